@@ -1,0 +1,19 @@
+"""jaxsusp: a differentiable batch simulator for vehicle active suspension, in JAX.
+
+The public API::
+
+    import jaxsusp as js
+    car = js.VehicleParams.paper()
+    q = js.road.iso8608(key, "C", speed=20.0, duration=20.0, dt=1e-3)
+    traj = js.simulate(car, js.controllers.skyhook(3000.0), q, dt=1e-3)
+"""
+
+from . import controllers, model
+from .model import CarState, dynamics, linearize, modal_frequencies
+from .params import VehicleParams
+from .simulate import Trajectory, simulate
+
+__version__ = "0.1.0"
+
+__all__ = ["VehicleParams", "CarState", "Trajectory", "dynamics", "linearize", "modal_frequencies",
+           "simulate", "controllers", "model", "__version__"]

@@ -1,0 +1,32 @@
+"""Smooth, gradient-safe elementary functions used by the physics."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+__all__ = ["signed_sqrt", "matvec", "saturate"]
+
+def signed_sqrt(v, eps: float):
+    """``v / sqrt(|v| + eps)``: equals ``sqrt(|v|) * sgn(v)`` for |v| >> eps, finite slope at 0."""
+    return v * jax.lax.rsqrt(jnp.abs(v) + eps)
+
+
+def matvec(M, v):
+    """Apply a small matrix to a batch-last vector.
+
+    ``M`` has shape (r, c) or (r, c, B) (a matrix per batch element, when the parameters it is
+    built from are batched); ``v`` has shape (c, ...) with, in the batched case, B last. The unbatched case is a dot product, which
+    XLA keeps as its own kernel: that stops the fusion pass from duplicating the whole RK4 stage
+    into every consumer (measured: 10-20x slower code when written elementwise).
+    """
+    if M.ndim == 2:
+        return jnp.tensordot(M, v, axes=1)
+    return jnp.einsum("ijb,j...b->i...b", M, v)
+
+
+def saturate(u, u_max):
+    """Clip actuator forces to ``[-u_max, u_max]``; ``u_max=None`` means no limit."""
+    if u_max is None:
+        return u
+    return jnp.clip(u, -u_max, u_max)

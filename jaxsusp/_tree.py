@@ -1,0 +1,146 @@
+"""Immutable parameter pytrees and the batch-last layout used by the fast rollout path.
+
+A parameter class is a frozen dataclass registered as a JAX pytree (like ``flax.struct`` or
+``equinox.Module``): its array fields are leaves, so any of them can be differentiated or vmapped,
+and fields marked ``static`` are hashable configuration that becomes part of the compiled program.
+
+Every leaf declares its *event* rank: the number of trailing axes that belong to the quantity
+itself (0 for a mass, 1 for the three output weights ``Q`` of a controller, ...). Axes in front of
+the event axes are batch axes. The rollout engine uses this to move every batch axis to the end
+(``batch-last``), the layout in which XLA vectorises the per-car arithmetic over the batch.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = ["pytree_dataclass", "param", "static", "event_ndims", "batch_shape_of", "to_batch_last",
+           "from_batch_last", "tree_cast"]
+
+
+def param(default: Any = dataclasses.MISSING, *, event_ndim: int = 0, doc: str = "", **kw):
+    """A traced array field with ``event_ndim`` trailing axes of its own."""
+    return dataclasses.field(default=default, metadata={"event_ndim": event_ndim, "doc": doc}, **kw)
+
+
+def static(default: Any = dataclasses.MISSING, *, doc: str = "", **kw):
+    """A static (hashable, compile-time) field: not a leaf."""
+    return dataclasses.field(default=default, metadata={"static": True, "doc": doc}, **kw)
+
+
+def pytree_dataclass(cls=None, /):
+    """Make ``cls`` a frozen dataclass registered as a pytree (array fields are children)."""
+
+    def wrap(c):
+        c = dataclasses.dataclass(frozen=True)(c)
+        fields = dataclasses.fields(c)
+        data = tuple(f.name for f in fields if not f.metadata.get("static", False))
+        meta = tuple(f.name for f in fields if f.metadata.get("static", False))
+        jax.tree_util.register_dataclass(c, data_fields=list(data), meta_fields=list(meta))
+
+        def replace(self, **changes):
+            """Return a copy with the given fields replaced (the instance itself is immutable)."""
+            return dataclasses.replace(self, **changes)
+
+        c.replace = replace
+        return c
+
+    return wrap if cls is None else wrap(cls)
+
+
+def event_ndims(tree) -> Any:
+    """A pytree of ints, same structure as ``tree``: the event rank of every leaf.
+
+    Leaves of a :func:`pytree_dataclass` take their rank from the field; nested parameter objects
+    are walked recursively; bare arrays outside a dataclass count as scalars per car (rank 0).
+    """
+    if dataclasses.is_dataclass(tree) and not isinstance(tree, type):
+        out = {}
+        for f in dataclasses.fields(tree):
+            if f.metadata.get("static", False):
+                continue
+            value = getattr(tree, f.name)
+            if dataclasses.is_dataclass(value) or isinstance(value, (tuple, list, dict)):
+                out[f.name] = event_ndims(value)
+            else:
+                out[f.name] = jax.tree_util.tree_map(lambda _: f.metadata.get("event_ndim", 0), value)
+        return dataclasses.replace(tree, **out)
+    if isinstance(tree, tuple) and hasattr(tree, "_fields"):  # NamedTuple
+        return type(tree)(*[event_ndims(t) for t in tree])
+    if isinstance(tree, (tuple, list)):
+        return type(tree)(event_ndims(t) for t in tree)
+    if isinstance(tree, dict):
+        return {k: event_ndims(v) for k, v in tree.items()}
+    return jax.tree_util.tree_map(lambda _: 0, tree)
+
+
+def _leaf_batch_shape(leaf, nd: int, name: str = "") -> tuple[int, ...]:
+    shape = np.shape(leaf)
+    if len(shape) < nd:
+        raise ValueError(f"parameter {name or 'leaf'} has shape {shape}; it needs at least {nd} "
+                         f"trailing axes of its own")
+    return tuple(shape[: len(shape) - nd])
+
+
+def batch_shape_of(*trees_and_ndims) -> tuple[int, ...]:
+    """Broadcast batch shape of several ``(tree, event_ndims_tree)`` pairs."""
+    shapes = []
+    for tree, nds in trees_and_ndims:
+        leaves = jax.tree_util.tree_leaves(tree)
+        nd_leaves = jax.tree_util.tree_leaves(nds)
+        shapes.extend(_leaf_batch_shape(l, n) for l, n in zip(leaves, nd_leaves))
+    try:
+        return tuple(np.broadcast_shapes(*shapes)) if shapes else ()
+    except ValueError as err:
+        raise ValueError(f"batch axes of the inputs do not broadcast: {sorted(set(shapes))}") from err
+
+
+def to_batch_last(tree, nds, batch_shape: tuple[int, ...]):
+    """Move the batch axes of every leaf to one trailing axis.
+
+    A leaf with event shape ``E`` becomes ``E + (B,)`` if it has batch axes (broadcast to
+    ``batch_shape``, B = prod(batch_shape)) and ``E + (1,)`` if it has none, so that it broadcasts
+    against batch-last arrays of shape ``(..., B)``.
+    """
+    size = int(math.prod(batch_shape))
+
+    def conv(leaf, nd):
+        leaf = jnp.asarray(leaf)
+        event = leaf.shape[leaf.ndim - nd:] if nd else ()
+        if leaf.ndim == nd:
+            return leaf[..., None]
+        leaf = jnp.broadcast_to(leaf, tuple(batch_shape) + event).reshape((size,) + event)
+        return jnp.moveaxis(leaf, 0, -1)
+
+    return jax.tree_util.tree_map(conv, tree, nds)
+
+
+def from_batch_last(tree, batch_shape: tuple[int, ...], axis: int = 0):
+    """Inverse of the layout change for outputs: trailing batch axis ``B`` -> ``batch_shape``.
+
+    The trailing axis is moved to position ``axis`` and unflattened; size-1 trailing axes are
+    broadcast first, so every output carries the full batch shape.
+    """
+    size = int(math.prod(batch_shape))
+
+    def conv(leaf):
+        leaf = jnp.broadcast_to(leaf, leaf.shape[:-1] + (size,))
+        leaf = jnp.moveaxis(leaf, -1, axis)
+        return leaf.reshape(leaf.shape[:axis] + tuple(batch_shape) + leaf.shape[axis + 1:])
+
+    return jax.tree_util.tree_map(conv, tree)
+
+
+def tree_cast(tree, dtype):
+    """Cast every floating leaf of ``tree`` to ``dtype``."""
+    def cast(x):
+        x = jnp.asarray(x)
+        return x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x
+    return jax.tree_util.tree_map(cast, tree)
+

@@ -1,0 +1,25 @@
+"""The passive car: no actuator force."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from .._tree import pytree_dataclass
+from .base import Controller, Observation
+
+__all__ = ["Passive", "passive"]
+
+
+@pytree_dataclass
+class Passive(Controller):
+    """``U_i = 0``: the car on its nonlinear springs and dampers alone."""
+
+    name = "passive"
+
+    def update(self, state, obs: Observation):
+        return jnp.zeros_like(obs.q), state
+
+
+def passive() -> Passive:
+    """The passive suspension (article's baseline)."""
+    return Passive()

@@ -1,0 +1,66 @@
+"""Skyhook control, in its add-on and ideal forms."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from .._math import matvec, saturate
+from .._tree import param, pytree_dataclass, static
+from ..model import car_matrices
+from ..params import VehicleParams
+from .base import Controller, Observation, check_positive
+
+__all__ = ["Skyhook", "skyhook"]
+
+
+@pytree_dataclass
+class Skyhook(Controller):
+    """Skyhook damping of the four body corners.
+
+    * add-on (``ideal=False``): ``U_i = -c_sky dz_i``, on top of the full passive damper;
+    * ideal (``ideal=True``): ``U_i = c1 v_i - c_sky dz_i``: the actuator also cancels the passive
+      damper's linear term, as when the damper itself is the skyhook damper,
+
+    with ``dz_i`` the absolute vertical velocity of body corner i and ``v_i = dz_i - dzu_i`` the
+    suspension's deflection rate. The controller computes both from the measured state with its own
+    model of the car (geometry a, b, l and damping c1), by default the article's.
+    """
+
+    c_sky: jax.Array = param(doc="skyhook damping c_sky [N s/m]")
+    u_max: jax.Array | None = param(None, doc="actuator force limit [N], None = unlimited")
+    model: VehicleParams = param(None, doc="the controller's nominal car (geometry, c1)")
+    ideal: bool = static(False, doc="cancel the passive damper's linear term")
+
+    @property
+    def name(self):
+        return "skyhook-ideal" if self.ideal else "skyhook"
+
+    def update(self, state, obs: Observation):
+        mats = car_matrices(self.model)
+        dz = matvec(mats.P, obs.x.body_rate)              # absolute corner velocities
+        u = -self.c_sky * dz
+        if self.ideal:
+            u = u + self.model.c1 * (dz - obs.x.wheel_rate)   # cancel c1 * v_i
+        return saturate(u, self.u_max), state
+
+    def validate(self):
+        check_positive("skyhook", "c_sky", self.c_sky, allow_zero=True)
+        check_positive("skyhook", "u_max", self.u_max, allow_none=True)
+        self.model.validate()
+        return self
+
+
+def skyhook(c_sky=3000.0, ideal: bool = False, u_max=None, model: VehicleParams | None = None) -> Skyhook:
+    """Skyhook controller with damping ``c_sky`` [N s/m] (see :class:`Skyhook`).
+
+    Args:
+      c_sky: skyhook damping [N s/m] (a leaf: differentiable, batchable).
+      ideal: False for the add-on form, True for the ideal form that cancels c1.
+      u_max: optional actuator force limit [N].
+      model: the controller's car; default :meth:`VehicleParams.paper`.
+    """
+    model = VehicleParams.paper() if model is None else model
+    c_sky = jnp.asarray(c_sky, dtype=jnp.result_type(float))
+    u_max = None if u_max is None else jnp.asarray(u_max, dtype=jnp.result_type(float))
+    return Skyhook(c_sky=c_sky, u_max=u_max, model=model, ideal=ideal)

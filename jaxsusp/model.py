@@ -1,0 +1,201 @@
+"""The nonlinear 7-DOF full car (article eqs 1-9), its linearisation and its energy.
+
+State order everywhere (article eq 9)::
+
+    x = [z, theta, phi, zu1, zu2, zu3, zu4, dz, dtheta, dphi, dzu1, dzu2, dzu3, dzu4]
+
+Corners 1 front-left, 2 front-right, 3 rear-left, 4 rear-right. States are deviations from static
+equilibrium (gravity cancels), heights positive up, positive pitch lowers the nose, positive roll
+raises the left side. ``U_i > 0`` pushes body and wheel apart.
+
+Layout: every function takes arrays whose *leading* axis is the physical one (3 body coordinates,
+4 corners, 14 states) and any number of *trailing* batch axes; parameter leaves are scalars, or
+carry one trailing batch axis of size 1 or B. A single car is simply the case with no batch axes.
+The batch-last layout is what the rollout engine uses, because it lets XLA vectorise over cars.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from ._math import matvec, signed_sqrt
+from .params import VehicleParams
+
+__all__ = ["CarState", "CarMatrices", "car_matrices", "corner_heights", "suspension_deflection",
+           "suspension_force", "state_derivative", "dynamics", "linearize", "modal_frequencies",
+           "energy", "N_STATES"]
+
+N_STATES = 14
+
+
+class CarState(NamedTuple):
+    """The 14 states in four blocks, each with trailing batch axes."""
+
+    body: jax.Array        #: (3, ...) heave z [m], pitch theta [rad], roll phi [rad]
+    wheel: jax.Array       #: (4, ...) wheel heights zu_i [m]
+    body_rate: jax.Array   #: (3, ...) dz [m/s], dtheta, dphi [rad/s]
+    wheel_rate: jax.Array  #: (4, ...) dzu_i [m/s]
+
+    @classmethod
+    def from_vector(cls, x) -> "CarState":
+        """Split a state vector of shape (14, ...) into blocks."""
+        return cls(x[0:3], x[3:7], x[7:10], x[10:14])
+
+    def to_vector(self) -> jax.Array:
+        """The state vector, shape (14, ...)."""
+        return jnp.concatenate(list(self), axis=0)
+
+    @classmethod
+    def zeros(cls, batch_shape=(), dtype=None) -> "CarState":
+        z = lambda n: jnp.zeros((n,) + tuple(batch_shape), dtype)  # noqa: E731
+        return cls(z(3), z(4), z(3), z(4))
+
+
+class CarMatrices(NamedTuple):
+    """Kinematic and inertial matrices of the car, precomputed once per rollout.
+
+    ``P`` maps body coordinates to corner heights (eqs 7-8, small angles): rows
+    ``[1, -a, l/2], [1, -a, -l/2], [1, b, l/2], [1, b, -l/2]``. ``G = -M^-1 P^T`` maps the four
+    suspension forces to body accelerations (eq 1). Shapes (4, 3) and (3, 4), or with a trailing
+    batch axis when a, b, l or the inertias are batched.
+    """
+
+    P: jax.Array
+    G: jax.Array
+    inv_mu: jax.Array
+
+
+def _single(x):
+    """Drop a size-1 trailing batch axis so unbatched matrices stay plain 2-D."""
+    x = jnp.asarray(x)
+    return x.reshape(()) if x.size == 1 else x
+
+
+def car_matrices(p: VehicleParams) -> CarMatrices:
+    """Build :class:`CarMatrices` from the parameters."""
+    a, b, h = _single(p.a), _single(p.b), _single(p.l) / 2
+    m, Jy, Jx = _single(p.m), _single(p.Jy), _single(p.Jx)
+    a, b, h, m, Jy, Jx = jnp.broadcast_arrays(a, b, h, m, Jy, Jx)
+    one = jnp.ones_like(a)
+    P = jnp.stack([jnp.stack([one, -a, h]), jnp.stack([one, -a, -h]),
+                   jnp.stack([one, b, h]), jnp.stack([one, b, -h])])
+    inv_M = jnp.stack([1 / m, 1 / Jy, 1 / Jx])
+    G = -inv_M[:, None] * jnp.swapaxes(P, 0, 1)
+    return CarMatrices(P, G, 1 / jnp.asarray(p.mu))
+
+
+def corner_heights(p: VehicleParams, body, mats: CarMatrices | None = None):
+    """Body heights above the four suspensions, ``z_i = P @ [z, theta, phi]`` (eqs 7-8) [m]."""
+    mats = car_matrices(p) if mats is None else mats
+    return matvec(mats.P, body)
+
+
+def suspension_deflection(p: VehicleParams, x: CarState, mats: CarMatrices | None = None):
+    """Suspension deflection ``d_i = z_i - zu_i`` [m] and its rate ``v_i`` [m/s], each (4, ...).
+
+    Positive deflection is extension (rebound).
+    """
+    mats = car_matrices(p) if mats is None else mats
+    d = matvec(mats.P, x.body) - x.wheel
+    v = matvec(mats.P, x.body_rate) - x.wheel_rate
+    return d, v
+
+
+def suspension_force(p: VehicleParams, d, v, u):
+    """Force of each suspension on the body, eqs 2-4 [N].
+
+    ``F = ks d + kn d^3 + c1 v + c2 |v| + c3 sqrt(|v|) sgn(v) - U``. The ``c2 |v|`` term makes the
+    damper asymmetric (c1 + c2 in rebound, c1 - c2 in compression). The square root is the smooth
+    :func:`~jaxsusp._math.signed_sqrt` with ``p.damper_eps``, so gradients are finite at rest.
+    """
+    return (p.ks * d + p.kn * (d * d * d) + p.c1 * v + p.c2 * jnp.abs(v)
+            + p.c3 * signed_sqrt(v, p.damper_eps) - u)
+
+
+def state_derivative(p: VehicleParams, x: CarState, u, q, mats: CarMatrices | None = None) -> CarState:
+    """Time derivative of the state, eqs 1, 5, 6: body ``M ddy = -P^T F``, wheels
+    ``mu ddzu_i = F_i - kt (zu_i - q_i)``.
+
+    Args:
+      p: vehicle parameters (plant).
+      x: state blocks.
+      u: actuator forces U_i [N], shape (4, ...).
+      q: road heights under the wheels [m], shape (4, ...).
+      mats: optional precomputed :func:`car_matrices` (the rollout computes them once).
+    """
+    mats = car_matrices(p) if mats is None else mats
+    d, v = suspension_deflection(p, x, mats)
+    F = suspension_force(p, d, v, u)
+    body_acc = matvec(mats.G, F)
+    wheel_acc = (F - p.kt * (x.wheel - q)) * mats.inv_mu
+    return CarState(x.body_rate, x.wheel_rate, body_acc, wheel_acc)
+
+
+def dynamics(params: VehicleParams, x, u, q):
+    """``dx/dt`` of one car as a 14-vector (article eq 10 with its nonlinear terms).
+
+    Args:
+      params: :class:`VehicleParams` with scalar leaves.
+      x: state (14,) in the order of eq 9 (trailing batch axes allowed).
+      u: actuator forces (4,) [N].
+      q: road heights under the four wheels (4,) [m].
+    Returns:
+      dx (14,): ``[dz, dtheta, dphi, dzu1..4, ddz, ddtheta, ddphi, ddzu1..4]``.
+    """
+    x = jnp.asarray(x)
+    dtype = jnp.result_type(x.dtype, jnp.float32)
+    return state_derivative(params, CarState.from_vector(x.astype(dtype)), jnp.asarray(u, dtype),
+                            jnp.asarray(q, dtype)).to_vector()
+
+
+def linearize(params: VehicleParams):
+    """State-space matrices ``dx = A x + B u + E q`` of the car linearised at rest.
+
+    The spring's cubic term and the ``c2 |v|`` and ``c3 sqrt(|v|)`` damper terms are dropped (the
+    cubic has zero slope at rest; the two damper terms have no linearisation at v = 0), leaving the
+    linear spring ``ks`` and damper ``c1``. Scalar parameters; returns jnp arrays (14, 14),
+    (14, 4), (14, 4), differentiable with respect to every parameter.
+    """
+    mats = car_matrices(params)
+    P, G = mats.P, mats.G
+    ks, c1, kt, inv_mu = params.ks, params.c1, params.kt, mats.inv_mu
+    I4 = jnp.eye(4, dtype=P.dtype)
+    Z = jnp.zeros
+    # suspension force F = ks (P yb - zu) + c1 (P vb - vu) - u
+    top = jnp.concatenate([Z((7, 7), P.dtype), jnp.eye(7, dtype=P.dtype)], axis=1)
+    body = jnp.concatenate([ks * G @ P, -ks * G, c1 * G @ P, -c1 * G], axis=1)
+    wheel = inv_mu * jnp.concatenate([ks * P, -(ks + kt) * I4, c1 * P, -c1 * I4], axis=1)
+    A = jnp.concatenate([top, body, wheel], axis=0)
+    B = jnp.concatenate([Z((7, 4), P.dtype), -G, -inv_mu * I4], axis=0)
+    E = jnp.concatenate([Z((10, 4), P.dtype), inv_mu * kt * I4], axis=0)
+    return A, B, E
+
+
+def modal_frequencies(params: VehicleParams):
+    """Undamped natural frequencies [Hz] of the linearised car, sorted (7 values).
+
+    From the generalised eigenproblem ``K phi = w^2 M phi`` of the 7 degrees of freedom (the
+    stiffness block of :func:`linearize`): heave, pitch and roll near 1 Hz, four wheel-hop modes near
+    12 Hz for the article's car.
+    """
+    import numpy as np
+
+    A, _, _ = linearize(params)
+    K_over_M = -np.asarray(A)[7:, :7]
+    w2 = np.linalg.eigvals(K_over_M).real
+    return np.sort(np.sqrt(np.maximum(w2, 0.0)) / (2 * np.pi))
+
+
+def energy(p: VehicleParams, x: CarState, q, mats: CarMatrices | None = None):
+    """Mechanical energy [J]: kinetic energy of body (heave, pitch, roll) and wheels, plus the
+    potential of the springs (``ks d^2/2 + kn d^4/4``) and tyres (``kt (zu - q)^2 / 2``)."""
+    mats = car_matrices(p) if mats is None else mats
+    d, _ = suspension_deflection(p, x, mats)
+    dz, dth, dph = x.body_rate[0], x.body_rate[1], x.body_rate[2]
+    kinetic = 0.5 * (p.m * dz**2 + p.Jy * dth**2 + p.Jx * dph**2) + 0.5 * p.mu * jnp.sum(x.wheel_rate**2, 0)
+    spring = jnp.sum(0.5 * p.ks * d**2 + 0.25 * p.kn * d**4, 0)
+    tyre = jnp.sum(0.5 * p.kt * (x.wheel - q) ** 2, 0)
+    return kinetic + spring + tyre

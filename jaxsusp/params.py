@@ -1,0 +1,171 @@
+"""Vehicle parameters of the 7-DOF full car (article Table 1) and their validation."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._tree import param, pytree_dataclass, static
+
+__all__ = ["VehicleParams", "validate_dt"]
+
+
+@pytree_dataclass
+class VehicleParams:
+    """Parameters of the nonlinear 7-DOF full car, SI units.
+
+    Every field is an array leaf (a scalar per car), so any of them can be differentiated,
+    vmapped, or given leading batch axes for the batched rollout. Corner numbering:
+    1 front-left, 2 front-right, 3 rear-left, 4 rear-right.
+
+    ``damper_eps`` (static) regularises the square-root damper: ``c3 v / sqrt(|v| + eps)``
+    equals the article's ``c3 sqrt(|v|) sgn(v)`` for |v| >> eps and has the finite slope
+    ``c3 / sqrt(eps)`` at rest, like the bleed orifice of a real damper. Its size is set by
+    differentiability, not taste: every rollout starts at rest, and the tangent (gradient) dynamics
+    there is RK4-stable only if ``dt * c3 / (sqrt(eps) m_eff)`` stays below ~2.8 (``m_eff`` ~ 40 kg,
+    the wheel against the body corner). With 1e-9 the gradient of a rollout that rests for 10 steps
+    overflows to NaN; 1e-4 m/s keeps it stable up to dt ~ 3 ms, and changes the damper force by at
+    most 1 N (near |v| = eps) and by 0.5% of the c3 term at 1 cm/s.
+    """
+
+    m: jax.Array = param(doc="sprung (body) mass m [kg]")
+    mu: jax.Array = param(doc="unsprung (wheel) mass per corner m_u [kg]")
+    ks: jax.Array = param(doc="linear suspension stiffness k_s [N/m]")
+    kn: jax.Array = param(doc="cubic suspension stiffness k_n [N/m^3]")
+    kt: jax.Array = param(doc="tyre vertical stiffness k_t [N/m]")
+    c1: jax.Array = param(doc="linear damping c_1 [N s/m]")
+    c2: jax.Array = param(doc="asymmetric damping c_2 (c1+c2 rebound, c1-c2 compression) [N s/m]")
+    c3: jax.Array = param(doc="square-root damping c_3 [N (s/m)^0.5]")
+    l: jax.Array = param(doc="track width l (left-right distance between suspensions) [m]")
+    Jx: jax.Array = param(doc="roll moment of inertia J_x [kg m^2]")
+    Jy: jax.Array = param(doc="pitch moment of inertia J_y [kg m^2]")
+    a: jax.Array = param(doc="distance from centre of mass to front axle a [m]")
+    b: jax.Array = param(doc="distance from centre of mass to rear axle b [m]")
+    g: jax.Array = param(doc="gravitational acceleration g [m/s^2] (static wheel loads only)")
+    damper_eps: float = static(1e-4, doc="velocity scale [m/s] below which the c3 sqrt(|v|) "
+                                         "damper term is linear")
+
+    @classmethod
+    def paper(cls, dtype=None) -> "VehicleParams":
+        """The article's Table 1 (the spring's k_n is given there as 1000, read as N/m^3)."""
+        values = dict(m=1600.0, mu=45.0, ks=14000.0, kn=1000.0, kt=250000.0, c1=1600.0, c2=350.0,
+                      c3=350.0, l=1.5, Jx=450.0, Jy=2100.0, a=1.4, b=1.7, g=9.81)
+        return cls(**{k: jnp.asarray(v, dtype=dtype) for k, v in values.items()})
+
+    def at_rest_slope(self) -> "VehicleParams":
+        """The car linearised at rest with the regularised damper's slope ``c1 + c2 + c3/sqrt(eps)``."""
+        return self.replace(c1=self.c1 + self.c2 + self.c3 / math.sqrt(self.damper_eps))
+
+    def linear(self) -> "VehicleParams":
+        """The same car with the nonlinear terms removed (k_n = c_2 = c_3 = 0)."""
+        zero = jnp.zeros_like(jnp.asarray(self.kn))
+        return self.replace(kn=zero, c2=zero, c3=zero)
+
+    @property
+    def wheelbase(self):
+        """a + b [m]."""
+        return self.a + self.b
+
+    def static_wheel_load(self):
+        """Static vertical tyre load of the four wheels (FL, FR, RL, RR) [N], shape (4, ...)."""
+        front = self.m * self.g * self.b / (2 * (self.a + self.b)) + self.mu * self.g
+        rear = self.m * self.g * self.a / (2 * (self.a + self.b)) + self.mu * self.g
+        return jnp.stack([front, front, rear, rear])
+
+    def validate(self, dt: float | None = None) -> "VehicleParams":
+        """Check every concrete field (traced ones are skipped) and, if given, the time step.
+
+        Raises ``ValueError`` naming the field, its value and the allowed range. Returns ``self``.
+        """
+        positive = ("m", "mu", "ks", "kt", "l", "Jx", "Jy", "a", "b", "g", "damper_eps")
+        nonnegative = ("kn", "c1", "c2", "c3")
+        for f in dataclasses.fields(self):
+            value = _concrete(getattr(self, f.name))
+            if value is None:
+                continue
+            if not np.all(np.isfinite(value)):
+                raise ValueError(f"VehicleParams.{f.name} = {_show(value)} is not finite; "
+                                 f"allowed: a finite number")
+            if f.name in positive and np.any(value <= 0):
+                raise ValueError(f"VehicleParams.{f.name} = {_show(value)} ({f.metadata['doc']}) "
+                                 f"must be > 0")
+            if f.name in nonnegative and np.any(value < 0):
+                raise ValueError(f"VehicleParams.{f.name} = {_show(value)} ({f.metadata['doc']}) "
+                                 f"must be >= 0")
+        c1, c2 = _concrete(self.c1), _concrete(self.c2)
+        if c1 is not None and c2 is not None and np.any(c2 > c1):
+            raise ValueError(f"VehicleParams.c2 = {_show(c2)} must be <= c1 = {_show(c1)}: "
+                             f"the compression damping c1 - c2 would be negative (the damper "
+                             f"would put energy in)")
+        if dt is not None:
+            validate_dt(dt, self)
+        return self
+
+
+def validate_dt(dt: float, params: VehicleParams) -> None:
+    """Raise ``ValueError`` if the fixed RK4 step ``dt`` is too coarse for the car.
+
+    Two bounds, over every batch element:
+
+    * accuracy of the wheel-hop mode: ``dt * |lambda|_max <= 0.5`` over the eigenvalues of the
+      linearised car (at least 12.5 steps per wheel-hop period; RK4's amplitude error is then below
+      1e-3 per period);
+    * stability at rest: the car linearised with the regularised damper's slope at v = 0 (see
+      :class:`VehicleParams`) must lie inside RK4's stability region, or the gradient of any rollout
+      that starts at rest explodes.
+    """
+    if not (isinstance(dt, (int, float, np.floating)) and math.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt = {dt!r} must be a positive finite number of seconds")
+    from .model import linearize  # local import: model sits one floor above params
+
+    vals = {f.name: _concrete(getattr(params, f.name)) for f in dataclasses.fields(params)
+            if not f.metadata.get("static", False)}
+    if any(v is None for v in vals.values()):
+        return
+    flat = {k: np.ravel(v) for k, v in vals.items()}
+    n = max(v.size for v in flat.values())
+    for i in range(n):
+        one = VehicleParams(**{k: np.float64(v[i % v.size]) for k, v in flat.items()},
+                            damper_eps=params.damper_eps)
+        where = f" (batch element {i})" if n > 1 else ""
+        lam = np.linalg.eigvals(np.asarray(linearize(one)[0], dtype=np.float64))
+        fastest = float(np.max(np.abs(lam)))
+        if dt * fastest > 0.5:
+            raise ValueError(
+                f"dt = {dt:g} s is too coarse for the wheel-hop mode{where}: the fastest linearised "
+                f"mode has |lambda| = {fastest:.1f} rad/s ({fastest / (2 * np.pi):.1f} Hz); "
+                f"allowed: 0 < dt <= {0.5 / fastest:.3g} s")
+        z = dt * np.linalg.eigvals(np.asarray(linearize(one.at_rest_slope())[0], dtype=np.float64))
+        growth = float(np.max(np.abs(1 + z + z**2 / 2 + z**3 / 6 + z**4 / 24)))
+        if growth > 1.0:
+            # largest stable step, by bisection on the amplification factor
+            lo, hi = 0.0, dt
+            for _ in range(40):
+                mid = 0.5 * (lo + hi)
+                zm = z * (mid / dt)
+                ok = np.max(np.abs(1 + zm + zm**2 / 2 + zm**3 / 6 + zm**4 / 24)) <= 1.0
+                lo, hi = (mid, hi) if ok else (lo, mid)
+            raise ValueError(
+                f"dt = {dt:g} s is too coarse for the regularised damper at rest{where} (slope "
+                f"c3/sqrt(damper_eps) = {float(one.c3) / math.sqrt(params.damper_eps):.3g} N s/m): "
+                f"RK4 would amplify perturbations {growth:.3g}x per step and gradients would "
+                f"explode; allowed: 0 < dt <= {lo:.3g} s, or raise damper_eps")
+
+
+def _concrete(x):
+    """Numpy value of a concrete leaf, or None for a tracer."""
+    if isinstance(x, jax.core.Tracer):
+        return None
+    return np.asarray(x)
+
+
+def _show(v) -> str:
+    v = np.asarray(v)
+    if v.size == 1:
+        return f"{float(v.reshape(())):g}"
+    bad = v.reshape(-1)
+    return f"array(shape={v.shape}, min={bad.min():g}, max={bad.max():g})"

@@ -1,0 +1,251 @@
+"""The controller-in-the-loop rollout: one engine for every job.
+
+:func:`simulate` integrates the nonlinear car (:func:`jaxsusp.model.state_derivative`) with fixed-step
+RK4 inside ``lax.scan``, the road linearly interpolated between its samples, and a controller that
+runs every ``control_dt`` with its force held in between (zero-order hold).
+
+Batching: ``q`` may carry leading batch axes, and so may any leaf of the vehicle or controller
+parameters (axes in front of the leaf's own axes). The batch is run in the batch-last layout
+(``state (14, B)``), the fast way on every backend. ``jax.vmap(simulate, in_axes=...)`` works too,
+for anything the leading-axes convention cannot express, but runs the slower batch-first layout.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._tree import batch_shape_of, event_ndims, from_batch_last, pytree_dataclass, static, \
+    to_batch_last, tree_cast
+from .controllers.base import Controller, Observation
+from .integrate import chunked_scan, rk4_step
+from .model import CarState, car_matrices, state_derivative, suspension_deflection
+from .params import VehicleParams
+
+__all__ = ["Trajectory", "simulate", "rollout", "Sample", "control_steps"]
+
+
+@pytree_dataclass
+class Trajectory:
+    """Time histories of a rollout; batch axes lead, then time, then the physical axis.
+
+    ``x[..., k, :]`` is the state at ``t[k]``; ``u[..., k, :]`` the force applied from ``t[k]`` on;
+    accelerations are evaluated at the samples from the state, force and road at ``t[k]``.
+    """
+
+    t: jax.Array                      #: (N,) time [s]
+    x: jax.Array                      #: (..., N, 14) state, order of article eq 9
+    u: jax.Array                      #: (..., N, 4) actuator forces U_i [N]
+    q: jax.Array                      #: (..., N, 4) road heights under the wheels [m]
+    body_accel: jax.Array             #: (..., N, 3) heave [m/s^2], pitch, roll [rad/s^2]
+    suspension_deflection: jax.Array  #: (..., N, 4) z_i - zu_i [m] (positive = extension)
+    suspension_velocity: jax.Array    #: (..., N, 4) dz_i - dzu_i [m/s]
+    tyre_deflection: jax.Array        #: (..., N, 4) zu_i - q_i [m]
+    controller_state: Any             #: the controller's state after the last step
+    dt: float = static(doc="integration step [s]")
+
+    @property
+    def fs(self) -> float:
+        """Sample rate [Hz]."""
+        return 1.0 / self.dt
+
+    @property
+    def batch_shape(self) -> tuple[int, ...]:
+        return tuple(self.x.shape[:-2])
+
+
+class Sample(NamedTuple):
+    """What the engine hands an observer at every integration step (batch-last)."""
+
+    k: jax.Array          #: step index
+    x: CarState           #: state at t_k
+    u: jax.Array          #: (4, B) force held over the step
+    q: jax.Array          #: (4, B) road at t_k
+    dx: CarState          #: state derivative at t_k (accelerations in ``dx.body_rate``)
+
+
+def control_steps(dt: float, control_dt: float | None) -> int:
+    """Integration steps per control period; ``control_dt`` must be a whole multiple of ``dt``."""
+    if control_dt is None:
+        return 1
+    ratio = control_dt / dt
+    n = int(round(ratio))
+    if n < 1 or abs(ratio - n) > 1e-9 * max(1.0, ratio):
+        raise ValueError(f"control_dt = {control_dt:g} s must be a whole multiple (>= 1) of "
+                         f"dt = {dt:g} s")
+    return n
+
+
+def rollout(vehicle: VehicleParams, controller: Controller, q, dt: float, x0: CarState, *,
+            n_sub: int = 1, observe: Callable[[Sample], Any] | None = None,
+            accumulate: tuple[Callable, Callable] | None = None, checkpoint_every: int | None = None):
+    """The engine, in the batch-last layout. Most users want :func:`simulate`.
+
+    Args:
+      vehicle, controller: parameters with batch-last leaves (see :mod:`jaxsusp._tree`).
+      q: road samples, shape (T, 4, B) (or B = 1 to broadcast), every ``dt``.
+      x0: initial state blocks, each (n, B).
+      n_sub: integration steps per control period (ZOH of the force over them).
+      observe: ``observe(sample) -> y``, recorded at every step (stacked along a leading time axis).
+      accumulate: ``(init(sample0) -> acc, update(acc, sample) -> acc)``, a running reduction
+        carried through the scan (streaming metrics: memory independent of the duration).
+      checkpoint_every: checkpoint the scan in chunks of this many control periods (bounded
+        memory for reverse-mode gradients).
+
+    Returns ``(x_final, u_last, controller_state, acc, ys)``.
+    """
+    n_steps = q.shape[0] - 1
+    if n_steps % n_sub:
+        raise ValueError(f"the road has {n_steps} steps, not a whole number of control periods of "
+                         f"{n_sub} steps: choose duration and control_dt accordingly")
+    n_ctrl = n_steps // n_sub
+    mats = car_matrices(vehicle)
+
+    def f(u):
+        return lambda x, qq: state_derivative(vehicle, x, u, qq, mats)
+
+    obs0 = Observation(jnp.zeros((), q.dtype), x0, q[0])
+    cstate0 = controller.init(obs0)
+    u0 = jnp.zeros_like(jnp.broadcast_to(q[0], x0.wheel.shape))
+    sample0 = Sample(jnp.zeros((), jnp.int32), x0, u0, q[0], f(u0)(x0, q[0]))
+    acc0 = accumulate[0](sample0) if accumulate else ()
+
+    @jax.checkpoint  # per-step remat: the backward pass keeps only the carry of each step
+    def substep(carry, xs):
+        x, u, acc = carry
+        k, q0, q1 = xs
+        x_next, dx = rk4_step(f(u), x, q0, q1, dt)
+        sample = Sample(k, x, u, q0, dx)
+        acc = accumulate[1](acc, sample) if accumulate else acc
+        y = observe(sample) if observe else ()
+        return (x_next, u, acc), y
+
+    def period(carry, xs):
+        x, _, cstate, acc = carry
+        k, q0, q1 = xs
+        obs = Observation(k[0].astype(q.dtype) * dt, x, q0[0])
+        u, cstate = controller.update(cstate, obs)
+        u = jnp.broadcast_to(u, x.wheel.shape).astype(q.dtype)
+        (x, u, acc), ys = jax.lax.scan(substep, (x, u, acc), (k, q0, q1), length=n_sub)
+        return (x, u, cstate, acc), ys
+
+    ks = jnp.arange(n_steps, dtype=jnp.int32).reshape(n_ctrl, n_sub)
+    q0s = q[:-1].reshape((n_ctrl, n_sub) + q.shape[1:])
+    q1s = q[1:].reshape((n_ctrl, n_sub) + q.shape[1:])
+    carry = (x0, u0, cstate0, acc0)
+    (x, u, cstate, acc), ys = chunked_scan(period, carry, (ks, q0s, q1s), n_ctrl, checkpoint_every)
+    ys = jax.tree_util.tree_map(lambda a: a.reshape((n_steps,) + a.shape[2:]), ys)
+    # the last sample, t = T dt, with the force still held
+    last = Sample(jnp.asarray(n_steps, jnp.int32), x, u, q[-1], f(u)(x, q[-1]))
+    if accumulate:
+        acc = accumulate[1](acc, last)
+    if observe:
+        ys = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b[None]], 0), ys, observe(last))
+    return x, u, cstate, acc, ys
+
+
+def _record(sample: Sample):
+    return (sample.x.to_vector(), sample.u, sample.q, sample.dx.body_rate)
+
+
+def _check_shapes(q, x0):
+    if q.ndim < 2 or q.shape[-1] != 4:
+        raise ValueError(f"q must have shape (..., T, 4): road heights under the 4 wheels; got {q.shape}")
+    if q.shape[-2] < 2:
+        raise ValueError(f"q needs at least 2 time samples; got shape {q.shape}")
+    if x0 is not None and (np.ndim(x0) < 1 or np.shape(x0)[-1] != 14):
+        raise ValueError(f"x0 must have shape (..., 14); got {np.shape(x0)}")
+    if not jnp.issubdtype(q.dtype, jnp.floating):
+        raise ValueError(f"q must be a floating-point array; got dtype {q.dtype}")
+
+
+def _batch_setup(params, controller, q, x0):
+    """Batch shape and the batch-last versions of every input."""
+    dtype = q.dtype
+    params = tree_cast(params, dtype)
+    controller = tree_cast(controller, dtype)
+    nd_p, nd_c = event_ndims(params), event_ndims(controller)
+    batch = batch_shape_of((params, nd_p), (controller, nd_c),
+                           (q, jnp.asarray(2)), *([(x0, jnp.asarray(1))] if x0 is not None else []))
+    size = int(math.prod(batch))
+    params_bl = to_batch_last(params, nd_p, batch)
+    ctrl_bl = to_batch_last(controller, nd_c, batch)
+    q_bl = to_batch_last(q, 2, batch)                         # (T, 4, B or 1)
+    if x0 is None:
+        x0_bl = CarState.zeros((size,), dtype)
+    else:
+        x0_bl = to_batch_last(jnp.asarray(x0, dtype), 1, batch)
+        x0_bl = CarState.from_vector(jnp.broadcast_to(x0_bl, (14, size)))
+    return batch, params_bl, ctrl_bl, q_bl, x0_bl
+
+
+def simulate(params: VehicleParams, controller: Controller, q, dt: float, x0=None, *,
+             control_dt: float | None = None, checkpoint_every: int | None = None) -> Trajectory:
+    """Simulate the car under ``controller`` over the road ``q``.
+
+    Args:
+      params: the plant's :class:`VehicleParams` (leaves may carry leading batch axes).
+      controller: a :mod:`jaxsusp.controllers` controller (leaves may carry leading batch axes).
+      q: road heights under the four wheels [m], shape (..., T, 4), sampled every ``dt``; e.g.
+        from :func:`jaxsusp.road.iso8608`. Linearly interpolated inside each RK4 step.
+      dt: integration step [s] (static).
+      x0: initial state (..., 14); default rest at static equilibrium (zeros).
+      control_dt: control period [s], a whole multiple of ``dt`` (default ``dt``).
+      checkpoint_every: checkpoint the scan every this many control periods, to differentiate
+        long rollouts in bounded memory.
+
+    Returns:
+      :class:`Trajectory` with N = T samples at ``t = k dt``.
+
+    Works under ``jax.jit``, ``jax.grad`` and ``jax.vmap``. Concrete inputs are validated before
+    anything is compiled (bad values raise ``ValueError`` naming the parameter).
+    """
+    q = jnp.asarray(q)
+    if not jnp.issubdtype(q.dtype, jnp.floating):
+        q = q.astype(jnp.result_type(float))
+    _check_shapes(q, x0)
+    params.validate(dt)
+    controller.validate()
+    n_sub = control_steps(dt, control_dt)
+    if checkpoint_every is not None and (not isinstance(checkpoint_every, int) or checkpoint_every < 1):
+        raise ValueError(f"checkpoint_every = {checkpoint_every!r} must be a positive integer or None")
+    batch, p_bl, c_bl, q_bl, x0_bl = _batch_setup(params, controller, q, x0)
+    out = _simulate_batch_last(p_bl, c_bl, q_bl, x0_bl, dt=float(dt), n_sub=n_sub,
+                               checkpoint_every=checkpoint_every)
+    x, u, qq, acc, d, v, cstate = out
+    n = q.shape[-2]
+    to_first = lambda a: from_batch_last(a, batch, axis=0)  # noqa: E731  (N, n, B) -> (*b, N, n)
+    return Trajectory(
+        t=jnp.arange(n, dtype=q.dtype) * dt,
+        x=_time_major(x, batch),
+        u=_time_major(u, batch), q=_time_major(qq, batch), body_accel=_time_major(acc, batch),
+        suspension_deflection=_time_major(d, batch), suspension_velocity=_time_major(v, batch),
+        tyre_deflection=_time_major(x[:, 3:7] - qq, batch),
+        controller_state=jax.tree_util.tree_map(to_first, cstate), dt=float(dt))
+
+
+def _time_major(a, batch):
+    """(N, n, B) batch-last history -> (*batch, N, n)."""
+    size = int(math.prod(batch))
+    a = jnp.broadcast_to(a, a.shape[:-1] + (size,))
+    a = jnp.moveaxis(a, -1, 0)
+    return a.reshape(tuple(batch) + a.shape[1:])
+
+
+@functools.partial(jax.jit, static_argnames=("dt", "n_sub", "checkpoint_every"))
+def _simulate_batch_last(params, controller, q, x0, *, dt, n_sub, checkpoint_every):
+    _, _, cstate, _, ys = rollout(params, controller, q, dt, x0, n_sub=n_sub, observe=_record,
+                                  checkpoint_every=checkpoint_every)
+    x, u, qq, acc = ys
+    qq = jnp.broadcast_to(qq, u.shape)
+    # deflections from the recorded states, vectorised over time after the scan: (n, N, B) blocks
+    xs = CarState(*(jnp.moveaxis(x[:, s], 0, 1) for s in (slice(0, 3), slice(3, 7), slice(7, 10),
+                                                          slice(10, 14))))
+    d, v = (jnp.moveaxis(a, 0, 1) for a in suspension_deflection(params, xs))
+    return x, u, qq, acc, d, v, cstate
+

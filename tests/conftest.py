@@ -1,0 +1,9 @@
+"""Test configuration: float64 available everywhere (tests choose float32 explicitly)."""
+
+import os
+
+os.environ.setdefault("MPLBACKEND", "Agg")
+
+import jax  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
