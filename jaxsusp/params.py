@@ -132,14 +132,17 @@ def validate_dt(dt: float, params: VehicleParams) -> None:
         one = VehicleParams(**{k: np.float64(v[i % v.size]) for k, v in flat.items()},
                             damper_eps=params.damper_eps)
         where = f" (batch element {i})" if n > 1 else ""
-        lam = np.linalg.eigvals(np.asarray(linearize(one)[0], dtype=np.float64))
+        with jax.ensure_compile_time_eval():  # concrete even when called under a trace
+            A = np.asarray(linearize(one)[0], dtype=np.float64)
+            A_rest = np.asarray(linearize(one.at_rest_slope())[0], dtype=np.float64)
+        lam = np.linalg.eigvals(A)
         fastest = float(np.max(np.abs(lam)))
         if dt * fastest > 0.5:
             raise ValueError(
                 f"dt = {dt:g} s is too coarse for the wheel-hop mode{where}: the fastest linearised "
                 f"mode has |lambda| = {fastest:.1f} rad/s ({fastest / (2 * np.pi):.1f} Hz); "
                 f"allowed: 0 < dt <= {0.5 / fastest:.3g} s")
-        z = dt * np.linalg.eigvals(np.asarray(linearize(one.at_rest_slope())[0], dtype=np.float64))
+        z = dt * np.linalg.eigvals(A_rest)
         growth = float(np.max(np.abs(1 + z + z**2 / 2 + z**3 / 6 + z**4 / 24)))
         if growth > 1.0:
             # largest stable step, by bisection on the amplification factor

@@ -171,7 +171,7 @@ def _batch_setup(params, controller, q, x0):
     controller = tree_cast(controller, dtype)
     nd_p, nd_c = event_ndims(params), event_ndims(controller)
     batch = batch_shape_of((params, nd_p), (controller, nd_c),
-                           (q, jnp.asarray(2)), *([(x0, jnp.asarray(1))] if x0 is not None else []))
+                           (q, 2), *([(x0, 1)] if x0 is not None else []))
     size = int(math.prod(batch))
     params_bl = to_batch_last(params, nd_p, batch)
     ctrl_bl = to_batch_last(controller, nd_c, batch)

@@ -1,0 +1,317 @@
+"""Signal metrics for ride comfort and road holding: pure JAX, jit- and vmap-able, no I/O.
+
+Convention (as in ``scipy.signal``): every function acts along ``axis`` (default -1, the time
+axis) and keeps the other axes. ``fs`` is the sample rate [Hz]; where a filter design depends on
+it, it is a static Python float (part of the compiled program).
+
+Contents
+    rms, peak, mean_abs, crest_factor            plain statistics
+    weighting_response, weighting_sos            ISO 2631-1 weightings Wk, We, Wd (analog / digital)
+    sos_init, sos_step                           streaming biquad cascade (usable inside a scan)
+    weight, rms_weighted, vdv                    weighted signal, weighted RMS, vibration dose
+    welch, band_power, band_rms                  PSD (= scipy.signal.welch defaults), band energy
+    dynamic_tyre_load_ratio, actuator_power      suspension helpers
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = ["rms", "peak", "mean_abs", "crest_factor", "WEIGHTINGS", "weighting_response",
+           "weighting_sos", "sos_init", "sos_step", "weight", "rms_weighted", "vdv", "welch",
+           "band_power", "band_rms", "dynamic_tyre_load_ratio", "actuator_power"]
+
+
+def _float(x):
+    """``x`` as a JAX array of a floating dtype (integers are promoted to the default float)."""
+    x = jnp.asarray(x)
+    return x if jnp.issubdtype(x.dtype, jnp.inexact) else x.astype(jnp.result_type(float))
+
+
+# --------------------------------------------------------------------------- plain statistics
+def rms(x, axis=-1):
+    """Root mean square ``sqrt(mean(x**2))`` along ``axis`` (units of x)."""
+    x = _float(x)
+    return jnp.sqrt(jnp.mean(x * x, axis=axis))
+
+
+def peak(x, axis=-1):
+    """Peak magnitude ``max |x|`` along ``axis`` (units of x)."""
+    return jnp.max(jnp.abs(_float(x)), axis=axis)
+
+
+def mean_abs(x, axis=-1):
+    """Mean magnitude ``mean |x|`` along ``axis`` (units of x)."""
+    return jnp.mean(jnp.abs(_float(x)), axis=axis)
+
+
+def crest_factor(x, axis=-1):
+    """Crest factor ``peak(x) / rms(x)`` (dimensionless; sqrt(2) for a sine, 1 for a square)."""
+    return peak(x, axis) / rms(x, axis)
+
+
+# --------------------------------------------------------------------------- ISO 2631-1 weightings
+#: Parameters of the ISO 2631-1 (1997) weightings, frequencies in Hz. Wk: vertical whole-body
+#: vibration (seat/floor z); We: rotational vibration (pitch, roll); Wd: horizontal (x, y).
+#: ``f5 = None`` means the weighting has no upward-step section Hs.
+WEIGHTINGS = {
+    "Wk": dict(f1=0.4, f2=100.0, f3=12.5, f4=12.5, Q4=0.63, f5=2.37, Q5=0.91, f6=3.35, Q6=0.91),
+    "We": dict(f1=0.4, f2=100.0, f3=1.0, f4=1.0, Q4=0.63, f5=None, Q5=None, f6=None, Q6=None),
+    "Wd": dict(f1=0.4, f2=100.0, f3=2.0, f4=2.0, Q4=0.63, f5=None, Q5=None, f6=None, Q6=None),
+}
+_Q_BAND = 1.0 / math.sqrt(2.0)  # Q1 = Q2: the band limits are 2nd-order Butterworth filters
+
+
+def _canonical(name):
+    for key in WEIGHTINGS:
+        if key.lower() == str(name).lower():
+            return key
+    raise ValueError(f"unknown weighting {name!r}; expected one of {sorted(WEIGHTINGS)}")
+
+
+def _analog_sections(name):
+    """Analog second-order sections ``(B, A, f_char)`` of a weighting, float64.
+
+    ``B = (B0, B1, B2)`` and ``A = (A0, A1, A2)`` are the coefficients of
+    ``H(s) = (B0 s^2 + B1 s + B2) / (A0 s^2 + A1 s + A2)``, s in rad/s; ``f_char`` [Hz] is the
+    section's characteristic frequency, where the bilinear transform is prewarped.
+    """
+    p = WEIGHTINGS[_canonical(name)]
+    w = {k: 2.0 * math.pi * v for k, v in p.items() if k.startswith("f") and v is not None}
+    sections = [
+        # Hh = s^2 / (s^2 + w1 s/Q1 + w1^2): high-pass band limit
+        ((1.0, 0.0, 0.0), (1.0, w["f1"] / _Q_BAND, w["f1"] ** 2), p["f1"]),
+        # Hl = w2^2 / (s^2 + w2 s/Q2 + w2^2): low-pass band limit
+        ((0.0, 0.0, w["f2"] ** 2), (1.0, w["f2"] / _Q_BAND, w["f2"] ** 2), p["f2"]),
+        # Ht = (1 + s/w3) / (1 + s/(Q4 w4) + s^2/w4^2): acceleration-velocity transition
+        ((0.0, 1.0 / w["f3"], 1.0), (1.0 / w["f4"] ** 2, 1.0 / (p["Q4"] * w["f4"]), 1.0), p["f4"]),
+    ]
+    if p["f5"] is not None:
+        # Hs = (s^2 + w5 s/Q5 + w5^2) / (s^2 + w6 s/Q6 + w6^2): upward step. No extra gain: it
+        # tends to 1 at high frequency and to (f5/f6)^2 at low frequency (ISO 2631-1 Table 3:
+        # Wk is ~0.48 around 1 Hz and ~1 at 5-8 Hz). Prewarped at the geometric mean of f5, f6.
+        sections.append(((1.0, w["f5"] / p["Q5"], w["f5"] ** 2),
+                         (1.0, w["f6"] / p["Q6"], w["f6"] ** 2), math.sqrt(p["f5"] * p["f6"])))
+    return sections
+
+
+def weighting_response(name, f):
+    """Complex analog response ``W(j 2 pi f) = Hh Hl Ht [Hs]`` of an ISO 2631-1 weighting.
+
+    Args:
+        name: "Wk" (vertical), "We" (rotational) or "Wd" (horizontal); case-insensitive, static.
+        f: frequencies [Hz], any shape.
+    Returns:
+        complex array of the shape of ``f`` (dimensionless; |W| is the weighting factor).
+    The sections are those of ISO 2631-1 Annex A, with w = 2 pi f and s = j w:
+    Hh = s^2/(s^2 + w1 s/Q1 + w1^2), Hl = w2^2/(s^2 + w2 s/Q2 + w2^2), Q1 = Q2 = 1/sqrt(2),
+    Ht = (1 + s/w3)/(1 + s/(Q4 w4) + s^2/w4^2), Hs = (s^2 + w5 s/Q5 + w5^2)/(s^2 + w6 s/Q6 + w6^2).
+    """
+    s = 2j * jnp.pi * _float(f)
+    h = jnp.ones_like(s)
+    for (b0, b1, b2), (a0, a1, a2), _ in _analog_sections(name):
+        h = h * ((b0 * s + b1) * s + b2) / ((a0 * s + a1) * s + a2)
+    return h
+
+
+def weighting_sos(name, fs):
+    """Digital second-order sections of an ISO 2631-1 weighting at sample rate ``fs`` [Hz].
+
+    Each analog section is mapped by the bilinear transform ``s = K (z - 1)/(z + 1)`` with
+    ``K = w_c / tan(w_c / (2 fs))``, so the digital response equals the analog one exactly at the
+    section's characteristic frequency f_c (w_c = 2 pi f_c; f1, f2, f4 and sqrt(f5 f6)). Where
+    f_c > fs/4 (the 100 Hz band limit when fs < 400 Hz) the section is prewarped at fs/4 instead,
+    since tan() blows up at Nyquist; such a band limit lies outside the band that fs resolves.
+
+    Returns:
+        numpy float64 array (n_sections, 6), scipy's sos layout ``b0 b1 b2 a0 a1 a2``, a0 = 1.
+        The same layout is accepted by :func:`sos_step` and ``scipy.signal.sosfilt``.
+    """
+    fs = float(fs)
+    rows = []
+    for (B0, B1, B2), (A0, A1, A2), fc in _analog_sections(name):
+        wc = 2.0 * math.pi * min(fc, fs / 4.0)
+        K = wc / math.tan(wc / (2.0 * fs))
+        # (z+1)^2 H(s) with s = K (z-1)/(z+1), written in powers of z^-1
+        b = [B0 * K * K + B1 * K + B2, 2.0 * (B2 - B0 * K * K), B0 * K * K - B1 * K + B2]
+        a = [A0 * K * K + A1 * K + A2, 2.0 * (A2 - A0 * K * K), A0 * K * K - A1 * K + A2]
+        rows.append([*(bi / a[0] for bi in b), 1.0, a[1] / a[0], a[2] / a[0]])
+    return np.asarray(rows, dtype=np.float64)
+
+
+# --------------------------------------------------------------------------- biquad cascade
+def sos_init(sos, batch_shape=(), dtype=None):
+    """Zero state of the cascade ``sos`` for signals of shape ``batch_shape`` per time step.
+
+    Returns an array of shape ``(n_sections, 2) + batch_shape``: the two delay registers of each
+    Direct Form II transposed section.
+    """
+    n = np.shape(sos)[0]
+    return jnp.zeros((n, 2) + tuple(batch_shape), dtype=dtype if dtype is not None else float)
+
+
+def sos_step(sos, state, x_t):
+    """One time step of the biquad cascade ``sos`` (Direct Form II transposed).
+
+    Per section, with a0 = 1:  y = b0 x + s0;  s0' = b1 x - a1 y + s1;  s1' = b2 x - a2 y.
+    The output of a section is the input of the next.
+
+    Args:
+        sos: (n_sections, 6) array, layout ``b0 b1 b2 a0 a1 a2`` (numpy: folded into the program).
+        state: array ``(n_sections, 2) + batch`` from :func:`sos_init` or a previous step.
+        x_t: input sample(s), shape ``batch`` (any shape broadcastable to the state's batch).
+    Returns:
+        ``(y_t, new_state)``. The coefficients are cast to the state's dtype.
+    """
+    c = jnp.asarray(sos, dtype=state.dtype)
+    y = jnp.asarray(x_t, dtype=state.dtype)
+    regs = []
+    for k in range(c.shape[0]):
+        b0, b1, b2, _, a1, a2 = (c[k, j] for j in range(6))
+        s0, s1 = state[k, 0], state[k, 1]
+        x = y
+        y = b0 * x + s0
+        regs.append(jnp.stack([b1 * x - a1 * y + s1, b2 * x - a2 * y]))
+    return y, jnp.stack(regs)
+
+
+def _sosfilt(sos, x, axis):
+    """Filter ``x`` along ``axis`` with the cascade ``sos`` from zero state (lax.scan in time)."""
+    xt = jnp.moveaxis(_float(x), axis, 0)
+
+    def step(state, x_t):
+        y_t, state = sos_step(sos, state, x_t)
+        return state, y_t
+
+    _, y = jax.lax.scan(step, sos_init(sos, xt.shape[1:], xt.dtype), xt)
+    return jnp.moveaxis(y, 0, axis)
+
+
+@functools.partial(jax.jit, static_argnames=("fs", "name", "axis"))
+def weight(x, fs, name, axis=-1):
+    """Frequency-weighted signal ``a_w`` (ISO 2631-1 weighting ``name`` applied to ``x``).
+
+    Args:
+        x: signal sampled at ``fs`` (usually acceleration [m/s^2] or [rad/s^2]).
+        fs: sample rate [Hz], static. The digital filter is :func:`weighting_sos` (bilinear).
+            Its |W| is within 0.1% of the analog definition at 0.5-16 Hz for fs = 1000 Hz; the
+            bilinear frequency warping grows as fs falls: at 16 Hz 0.6% (Wk) / 2% (We) for
+            fs = 200 Hz, 3% / 9% for fs = 100 Hz.
+        name: "Wk", "We" or "Wd", static.
+    Returns:
+        the weighted signal, same shape and dtype as ``x`` (units of x). The filter starts from
+        zero state, so the first ~1.5 s (the 0.4 Hz high-pass settling) are a transient.
+    In float32 the 0.4 Hz high-pass coefficients are rounded (its poles sit near z = 1): at
+    fs = 1000 Hz the weighted RMS of a sine moves by ~5e-4 at 0.5 Hz, < 1e-4 above 4 Hz. The
+    rounding grows with fs; use float64 where it matters.
+    """
+    return _sosfilt(weighting_sos(name, fs), x, axis)
+
+
+def rms_weighted(x, fs, name, axis=-1):
+    """Frequency-weighted RMS ``a_w = sqrt(mean(weight(x)^2))`` (ISO 2631-1 eq. 1; units of x)."""
+    return rms(weight(x, fs, name, axis), axis)
+
+
+def vdv(x, fs, name=None, axis=-1):
+    """Vibration dose value ``VDV = (integral a_w(t)^4 dt)^(1/4)`` [m/s^1.75 for x in m/s^2].
+
+    ``a_w`` is ``x`` weighted by ``name`` (ISO 2631-1 eq. 6) or ``x`` itself when ``name`` is
+    None; the integral is the rectangle sum ``sum(a_w^4) / fs``.
+    """
+    a = _float(x) if name is None else weight(x, fs, name, axis)
+    return (jnp.sum(a ** 4, axis=axis) / fs) ** 0.25
+
+
+# --------------------------------------------------------------------------- spectra
+@functools.partial(jax.jit, static_argnames=("fs", "nperseg", "axis"))
+def welch(x, fs=1.0, nperseg=256, axis=-1):
+    """One-sided power spectral density by Welch's method (= ``scipy.signal.welch`` defaults).
+
+    Segments of ``nperseg`` samples overlapping by ``nperseg // 2``; each segment has its mean
+    removed (detrend 'constant') and is multiplied by the periodic Hann window w; its periodogram
+    ``P_k = c |X_k|^2 / (fs sum(w^2))`` (X = rfft, c = 2 except c = 1 at DC and, for even
+    nperseg, at Nyquist) is averaged over segments (mean). A sine of amplitude A then integrates
+    to A^2 / 2 over f. ``nperseg`` is cut to the signal length if longer (as scipy does).
+
+    Args:
+        x: signal, time along ``axis``; fs: sample rate [Hz] (static); nperseg: int (static).
+    Returns:
+        ``(f, Pxx)``: f [Hz], shape (nperseg//2 + 1,); Pxx [units(x)^2 / Hz], the shape of x with
+        the time axis replaced by the frequency axis (at the same position).
+    """
+    x = jnp.moveaxis(_float(x), axis, -1)
+    n = x.shape[-1]
+    nperseg = min(int(nperseg), n)
+    step = nperseg - nperseg // 2
+    nseg = (n - nperseg // 2) // step
+    idx = np.arange(nseg)[:, None] * step + np.arange(nperseg)[None, :]  # constant gather index
+    seg = x[..., idx]                                                     # (..., nseg, nperseg)
+    seg = seg - jnp.mean(seg, axis=-1, keepdims=True)
+    win = 0.5 - 0.5 * np.cos(2.0 * np.pi * np.arange(nperseg) / nperseg)  # periodic Hann
+    scale = np.full(nperseg // 2 + 1, 2.0 / (fs * np.sum(win * win)))
+    scale[0] /= 2.0
+    if nperseg % 2 == 0:
+        scale[-1] /= 2.0  # the Nyquist bin has no negative-frequency twin
+    spec = jnp.fft.rfft(seg * jnp.asarray(win, x.dtype), axis=-1)
+    pxx = jnp.mean(jnp.real(spec * jnp.conj(spec)), axis=-2) * jnp.asarray(scale, x.dtype)
+    f = jnp.asarray(np.arange(nperseg // 2 + 1) * (fs / nperseg), x.dtype)
+    return f, jnp.moveaxis(pxx, -1, axis)
+
+
+def band_power(f, pxx, f_lo, f_hi, axis=-1):
+    """Power in a band, ``integral_{f_lo}^{f_hi} Pxx(f) df`` [units(x)^2], trapezoid rule.
+
+    The trapezoid runs over the bins with f_lo <= f <= f_hi only, with no interpolation at the
+    band edges: it covers [first bin inside, last bin inside], up to one bin spacing less than
+    the band, so choose the resolution fs/nperseg well below the band width. ``f_lo`` and
+    ``f_hi`` may be traced (and broadcast against the result).
+
+    Args:
+        f: bin frequencies [Hz], 1-D, increasing; pxx: PSD [units^2/Hz] with frequency on ``axis``.
+    Returns:
+        pxx's shape without ``axis``.
+    """
+    p = jnp.moveaxis(jnp.asarray(pxx), axis, -1)
+    f = jnp.asarray(f)
+    f_lo, f_hi = jnp.asarray(f_lo)[..., None], jnp.asarray(f_hi)[..., None]
+    inside = (f >= f_lo) & (f <= f_hi)
+    pair = inside[..., :-1] & inside[..., 1:]  # trapezoids with both ends inside the band
+    return jnp.sum(jnp.where(pair, 0.5 * (p[..., :-1] + p[..., 1:]) * jnp.diff(f), 0.0), axis=-1)
+
+
+def band_rms(f, pxx, f_lo, f_hi, axis=-1):
+    """RMS of the signal content in [f_lo, f_hi]: ``sqrt(band_power)`` (units of the signal)."""
+    return jnp.sqrt(band_power(f, pxx, f_lo, f_hi, axis))
+
+
+# --------------------------------------------------------------------------- suspension helpers
+def dynamic_tyre_load_ratio(tyre_deflection, kt, static_load, axis=-1):
+    """RMS dynamic tyre load relative to the static wheel load (dimensionless).
+
+    ``RMS(kt (zu - q)) / F_static``, with ``tyre_deflection = zu - q`` [m] (wheel height minus
+    road height, deviations from static equilibrium), ``kt`` the tyre stiffness [N/m] and
+    ``static_load`` the static wheel load [N]; kt and static_load are constant in time and
+    broadcast against the result (x's shape without ``axis``). A value below 1/3 is the usual
+    road-holding criterion: with Gaussian load the tyre then leaves the road (dynamic load
+    beyond the static one) about 0.13% of the time (3-sigma one-sided tail).
+    """
+    return jnp.abs(jnp.asarray(kt)) * rms(tyre_deflection, axis) / jnp.asarray(static_load)
+
+
+def actuator_power(u, deflection_rate):
+    """Instantaneous mechanical power of the actuator ``P = U v`` [W].
+
+    ``u`` is the actuator force U [N], positive pushing body and wheel apart (the model's sign);
+    ``deflection_rate`` is ``v = d(z_i - zu_i)/dt`` [m/s], positive when the suspension extends.
+    The actuator pushes the body up with U and the wheel down with U, so the power it delivers
+    to the masses is ``U dz_i - U dzu_i = U v``: P > 0 when it does work on the car (motoring),
+    P < 0 when it absorbs energy (acts as a damper; regenerative if the hardware allows).
+    Mean of ``max(P, 0)`` is the usual drive-power figure.
+    """
+    return jnp.asarray(u) * jnp.asarray(deflection_rate)

@@ -1,0 +1,154 @@
+"""The 7-DOF model: linear limit, modes, energy, validation, smoothness at rest."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxsusp as js
+from jaxsusp.model import CarState, energy, state_derivative
+
+CAR = js.VehicleParams.paper()
+
+
+def random_point(seed, scale=1.0):
+    rng = np.random.default_rng(seed)
+    x = rng.normal(size=14) * np.r_[0.02, 0.01, 0.01, [0.01] * 4, 0.2, 0.1, 0.1, [0.5] * 4] * scale
+    u = rng.normal(size=4) * 500.0
+    q = rng.normal(size=4) * 0.01
+    return jnp.asarray(x), jnp.asarray(u), jnp.asarray(q)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_linear_limit_equals_state_space(seed):
+    lin = CAR.linear()
+    A, B, E = js.linearize(lin)
+    x, u, q = random_point(seed)
+    dx = js.dynamics(lin, x, u, q)
+    np.testing.assert_allclose(dx, A @ x + B @ u + E @ q, rtol=1e-10, atol=1e-10)
+
+
+def test_linearisation_is_the_jacobian_at_rest():
+    lin = CAR.linear()
+    A, B, E = js.linearize(CAR)
+    z14, z4 = jnp.zeros(14), jnp.zeros(4)
+    np.testing.assert_allclose(jax.jacfwd(lambda x: js.dynamics(lin, x, z4, z4))(z14), A, atol=1e-9)
+    np.testing.assert_allclose(jax.jacfwd(lambda u: js.dynamics(lin, z14, u, z4))(z4), B, atol=1e-12)
+    np.testing.assert_allclose(jax.jacfwd(lambda q: js.dynamics(lin, z14, z4, q))(z4), E, atol=1e-9)
+
+
+def test_modal_frequencies():
+    f = js.modal_frequencies(CAR)
+    body, wheels = f[:3], f[3:]
+    assert np.all((body > 0.8) & (body < 1.5)), body
+    assert np.all((wheels > 11.0) & (wheels < 13.0)), wheels
+
+
+def test_force_law_matches_article_away_from_zero():
+    # eqs 3-4 at a deflection rate far above the regulariser's scale
+    d, v = 0.03, np.array([-0.4, -0.05, 0.05, 0.4])
+    p = CAR
+    F = js.model.suspension_force(p, d, jnp.asarray(v), 0.0)
+    ref = 14000 * d + 1000 * d**3 + 1600 * v + 350 * np.abs(v) + 350 * np.sqrt(np.abs(v)) * np.sign(v)
+    np.testing.assert_allclose(F, ref, rtol=2e-3)
+    # asymmetry: rebound (v > 0) damps harder than compression
+    assert F[3] - 14000 * d - 1000 * d**3 > -(F[0] - 14000 * d - 1000 * d**3)
+
+
+def test_symmetric_state_gives_no_roll_acceleration():
+    x = jnp.zeros(14).at[0].set(0.01).at[1].set(0.002).at[7].set(0.1)
+    dx = js.dynamics(CAR, x, jnp.array([100.0, 100.0, -50.0, -50.0]), jnp.array([0.01, 0.01, 0.0, 0.0]))
+    assert abs(float(dx[9])) < 1e-12
+
+
+def test_gradients_finite_at_rest():
+    z14, z4 = jnp.zeros(14), jnp.zeros(4)
+    g = jax.grad(lambda p: jnp.sum(js.dynamics(p, z14, z4, z4 + 0.01) ** 2))(CAR)
+    for f in dataclasses.fields(g):
+        if not f.metadata.get("static"):
+            assert np.isfinite(getattr(g, f.name)), f.name
+    jx = jax.jacrev(lambda x: js.dynamics(CAR, x, z4, z4))(z14)
+    assert np.all(np.isfinite(jx))
+
+
+def test_energy_balance_of_the_derivative():
+    """dE/dt = -(dissipated power) + actuator power + tyre power, checked pointwise."""
+    x, u, q = random_point(3)
+    s = CarState.from_vector(x)
+    dE = jax.jvp(lambda xv: energy(CAR, CarState.from_vector(xv), q),
+                 (x,), (js.dynamics(CAR, x, u, q),))[1]
+    d, v = js.model.suspension_deflection(CAR, s)
+    F_damp = js.model.suspension_force(CAR, 0 * d, v, 0.0)
+    # with q held fixed, the only sources are damper dissipation and the actuator's power U*v
+    np.testing.assert_allclose(dE, float(jnp.sum(-F_damp * v + u * v)), rtol=1e-10)
+
+
+def test_damper_is_dissipative():
+    v = jnp.linspace(-1, 1, 2001)
+    F = js.model.suspension_force(CAR, 0.0, v, 0.0)
+    assert np.all(np.asarray(F * v) >= 0)
+
+
+FIELDS = ["m", "mu", "ks", "kt", "l", "Jx", "Jy", "a", "b"]
+
+
+@pytest.mark.parametrize("field", FIELDS)
+def test_validation_names_field(field):
+    with pytest.raises(ValueError, match=rf"VehicleParams\.{field} = -1 .*must be > 0"):
+        CAR.replace(**{field: jnp.asarray(-1.0)}).validate()
+
+
+@pytest.mark.parametrize("field", ["kn", "c1", "c2", "c3"])
+def test_validation_nonnegative(field):
+    with pytest.raises(ValueError, match=rf"VehicleParams\.{field} = -5 .*must be >= 0"):
+        CAR.replace(**{field: jnp.asarray(-5.0)}).validate()
+
+
+def test_validation_of_batched_leaf_and_nan():
+    with pytest.raises(ValueError, match=r"VehicleParams\.m = array\(shape=\(3,\), min=-1"):
+        CAR.replace(m=jnp.array([1600.0, -1.0, 1500.0])).validate()
+    with pytest.raises(ValueError, match=r"VehicleParams\.ks = nan is not finite"):
+        CAR.replace(ks=jnp.asarray(np.nan)).validate()
+    with pytest.raises(ValueError, match=r"c2 = 2000 must be <= c1"):
+        CAR.replace(c2=jnp.asarray(2000.0)).validate()
+
+
+def test_validation_of_dt():
+    CAR.validate(1e-3)
+    with pytest.raises(ValueError, match=r"dt = 0.007 s is too coarse for the wheel-hop mode.*"
+                                         r"allowed: 0 < dt <= 0.00653"):
+        CAR.validate(7e-3)
+    with pytest.raises(ValueError, match=r"dt = 0.004 s is too coarse for the regularised damper"):
+        CAR.validate(4e-3)
+    with pytest.raises(ValueError, match=r"dt = -0.001 must be a positive"):
+        CAR.validate(-1e-3)
+    # a stiffer tyre in one batch element is found and named
+    with pytest.raises(ValueError, match=r"batch element 1"):
+        CAR.replace(kt=jnp.array([2.5e5, 2.5e7])).validate(1e-3)
+
+
+def test_validation_runs_before_compile():
+    q = jnp.zeros((11, 4))
+    with pytest.raises(ValueError, match=r"VehicleParams\.m"):
+        js.simulate(CAR.replace(m=jnp.asarray(0.0)), js.controllers.passive(), q, 1e-3)
+    with pytest.raises(ValueError, match=r"skyhook\.c_sky = -1"):
+        js.simulate(CAR, js.controllers.skyhook(-1.0), q, 1e-3)
+    with pytest.raises(ValueError, match=r"skyhook\.u_max = 0"):
+        js.simulate(CAR, js.controllers.skyhook(100.0, u_max=0.0), q, 1e-3)
+    with pytest.raises(ValueError, match=r"q must have shape"):
+        js.simulate(CAR, js.controllers.passive(), jnp.zeros((11, 3)), 1e-3)
+    with pytest.raises(ValueError, match=r"control_dt = 0.0015 s must be a whole multiple"):
+        js.simulate(CAR, js.controllers.passive(), q, 1e-3, control_dt=1.5e-3)
+
+
+def test_state_derivative_batch_last_equals_single():
+    rng = np.random.default_rng(7)
+    xs = jnp.asarray(rng.normal(size=(14, 5)) * 0.01)
+    qs = jnp.asarray(rng.normal(size=(4, 5)) * 0.01)
+    us = jnp.asarray(rng.normal(size=(4, 5)) * 100)
+    batched = state_derivative(CAR, CarState.from_vector(xs), us, qs).to_vector()
+    for i in range(5):
+        np.testing.assert_allclose(batched[:, i], js.dynamics(CAR, xs[:, i], us[:, i], qs[:, i]),
+                                   rtol=1e-12, atol=1e-12)
