@@ -8,7 +8,7 @@ The public API::
     traj = js.simulate(car, js.controllers.skyhook(3000.0), q, dt=1e-3)
 """
 
-from . import controllers, model
+from . import controllers, metrics, model, road
 from .model import CarState, dynamics, linearize, modal_frequencies
 from .params import VehicleParams
 from .simulate import Trajectory, simulate
@@ -16,4 +16,4 @@ from .simulate import Trajectory, simulate
 __version__ = "0.1.0"
 
 __all__ = ["VehicleParams", "CarState", "Trajectory", "dynamics", "linearize", "modal_frequencies",
-           "simulate", "controllers", "model", "__version__"]
+           "simulate", "controllers", "metrics", "model", "road", "__version__"]

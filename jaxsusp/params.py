@@ -28,8 +28,10 @@ class VehicleParams:
     differentiability, not taste: every rollout starts at rest, and the tangent (gradient) dynamics
     there is RK4-stable only if ``dt * c3 / (sqrt(eps) m_eff)`` stays below ~2.8 (``m_eff`` ~ 40 kg,
     the wheel against the body corner). With 1e-9 the gradient of a rollout that rests for 10 steps
-    overflows to NaN; 1e-4 m/s keeps it stable up to dt ~ 3 ms, and changes the damper force by at
-    most 1 N (near |v| = eps) and by 0.5% of the c3 term at 1 cm/s.
+    overflows to NaN. 3e-5 m/s keeps it stable up to dt = 1.56 ms and changes the damper force by
+    at most 0.6 N (near |v| = eps) and by 0.15% of the c3 term at 1 cm/s: on a bump it moves the
+    body accelerations by 4.7e-4 of their peak against an exact solution of the article's law
+    (1e-4 m/s: 1.1e-3; 1e-5 m/s: 2.2e-4, but stable only up to dt ~ 1 ms).
     """
 
     m: jax.Array = param(doc="sprung (body) mass m [kg]")
@@ -46,7 +48,7 @@ class VehicleParams:
     a: jax.Array = param(doc="distance from centre of mass to front axle a [m]")
     b: jax.Array = param(doc="distance from centre of mass to rear axle b [m]")
     g: jax.Array = param(doc="gravitational acceleration g [m/s^2] (static wheel loads only)")
-    damper_eps: float = static(1e-4, doc="velocity scale [m/s] below which the c3 sqrt(|v|) "
+    damper_eps: float = static(3e-5, doc="velocity scale [m/s] below which the c3 sqrt(|v|) "
                                          "damper term is linear")
 
     @classmethod

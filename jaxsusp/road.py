@@ -1,4 +1,4 @@
-"""Road height under the four wheels: ISO 8608 random roads, deterministic events, measured profiles.
+"""Road height under the four wheels: ISO 8608 random roads, events, measured profiles.
 
 Every generator returns an array ``q`` of shape ``(T, 4)``: the road height [m, positive up] under
 the wheels FL, FR, RL, RR (corners 1 front-left, 2 front-right, 3 rear-left, 4 rear-right), sampled
@@ -149,7 +149,8 @@ def gd_n0(road_class) -> float:
     A traced value is passed through unchecked (so the roughness can be vmapped or differentiated).
     Raises ``ValueError`` naming ``road_class`` and the allowed values otherwise.
     """
-    allowed = "allowed: a class letter " + "/".join(ISO8608_CLASSES) + " or a positive Gd(n0) in m^3"
+    allowed = ("allowed: a class letter " + "/".join(ISO8608_CLASSES)
+               + " or a positive Gd(n0) in m^3")
     if isinstance(road_class, str):
         key = road_class.strip().upper()
         if key not in ISO8608_CLASSES:
@@ -212,7 +213,7 @@ def _ou_tracks(key, n_tracks: int, n_samples: int, ds, alpha, sigma, dtype):
     any ``dt`` or speed): ``q[k+1] = a q[k] + b xi[k]`` with ``a = exp(-alpha ds)``,
     ``b = sqrt(sigma^2 (1 - exp(-2 alpha ds)) / (2 alpha))`` and ``xi`` i.i.d. standard normal.
     """
-    a = 1 - alpha * ds
+    a = jnp.exp(-alpha * ds)
     # expm1 keeps 1 - exp(-2 alpha ds) accurate in float32 when alpha*ds is tiny.
     b = sigma * jnp.sqrt(-jnp.expm1(-2.0 * alpha * ds) / (2.0 * alpha))
     a = a.astype(dtype)
@@ -268,7 +269,9 @@ def _delay_track(track, shift):
     nearest = jnp.round(shift)
     tol = 16 * jnp.finfo(track.dtype).eps * jnp.maximum(jnp.abs(shift), 1.0)
     shift = jnp.where(jnp.abs(shift - nearest) <= tol, nearest, shift)
-    whole = jnp.floor(shift)
+    # Clipped to n before the integer cast: a delay longer than the record (a very slow car)
+    # must not overflow int32; every rear sample is then on the flat patch.
+    whole = jnp.minimum(jnp.floor(shift), n)
     frac = (shift - whole).astype(track.dtype)
     idx = jnp.arange(n) - whole.astype(jnp.int32)
 
@@ -444,7 +447,7 @@ def bump(height, length, speed, duration, dt, *, start=5.0, sides: str = "both",
          dtype=None):
     """A single bump (raised cosine, "1 - cos" shape), shape ``(T, 4)`` [m], columns FL, FR, RL, RR.
 
-    Track profile ``q(s) = h/2 (1 - cos(2 pi (s - s0) / l))`` for ``s0 <= s <= s0 + l``, 0 elsewhere:
+    Track profile ``q(s) = h/2 (1 - cos(2 pi (s - s0) / l))`` for ``s0 <= s <= s0 + l``, else 0:
     height ``h = height`` [m] (> 0) reached at ``s0 + l/2``, base length ``l = length`` [m] (> 0),
     starting ``s0 = start`` [m] (>= 0) ahead of the front axle's position at ``t = 0``. This is the
     shape usually called a "half-sine" bump in suspension work (it is one full period of a cosine,

@@ -1,8 +1,10 @@
 """Test configuration: float64 available everywhere (tests choose float32 explicitly)."""
 
 import os
+import sys
 
 os.environ.setdefault("MPLBACKEND", "Agg")
+sys.path.insert(0, os.path.dirname(__file__))  # the independent reference model lives here
 
 import jax  # noqa: E402
 

@@ -54,11 +54,13 @@ def test_spatial_psd_matches_iso8608(speed, dt):
     iso = GD_C * (n[band] / N0) ** -2
     ratio_iso = np.mean(p_space[band] / iso)
     assert abs(ratio_iso - 1) < 0.10, ratio_iso
-    # Sharper: against the exact spectrum of the sampled process, in three sub-bands.
+    # Sharper: against the exact spectrum of the sampled process (aliases included: at 30 m/s and
+    # dt = 4 ms the ISO ratio is 1.07 from aliasing alone), in three sub-bands. Statistical
+    # standard error of a sub-band mean: about 2.5% in the lowest band (30 bins), under 1% above.
     exact = p_space[band] / sampled_ou_psd(n[band], ds)
-    for lo, hi in ((0.05, 0.2), (0.2, 0.5), (0.5, 2.0)):
+    for lo, hi, tol in ((0.05, 0.2, 0.08), (0.2, 0.5, 0.05), (0.5, 2.0, 0.03)):
         sub = (n[band] >= lo) & (n[band] <= hi)
-        assert abs(np.mean(exact[sub]) - 1) < 0.05, (lo, hi, np.mean(exact[sub]))
+        assert abs(np.mean(exact[sub]) - 1) < tol, (lo, hi, np.mean(exact[sub]))
 
 
 @pytest.mark.parametrize("dt", [4e-3, 0.4])
@@ -361,7 +363,8 @@ def test_from_profile_reproduces_sine():
     np.testing.assert_allclose(q, expect, atol=amp * (np.pi * 0.01 / wavelength) ** 2)
     # A different right track, held at its last value beyond the end.
     q2 = np.asarray(road.from_profile(d, h, speed, 6.0, dt, right=np.full_like(d, 0.01)))
-    np.testing.assert_allclose(q2[:, [0, 2]], np.asarray(road.from_profile(d, h, speed, 6.0, dt))[:, [0, 2]])
+    same = np.asarray(road.from_profile(d, h, speed, 6.0, dt))
+    np.testing.assert_allclose(q2[:, [0, 2]], same[:, [0, 2]])
     assert np.all(q2[:, 1] == 0.01) and np.all(q2[-1, 3] == 0.01)
     assert np.all(q2[: int(round(L / speed / dt)), 3] == 0)  # rear still on the flat patch
     t = np.arange(q2.shape[0]) * dt

@@ -70,9 +70,9 @@ def test_rk4_order_four_on_smooth_model():
 
 
 def test_full_model_converges():
-    dts = np.array([2e-3, 1e-3, 5e-4, 2.5e-4])
+    dts = np.array([1e-3, 5e-4, 2.5e-4, 1.25e-4])
     x0 = jnp.zeros(14).at[0].set(0.02).at[3].set(0.01).at[8].set(0.1)
-    err = _final_state_error(CAR, dts, 1.25e-4 / 2, 1.0, x0)
+    err = _final_state_error(CAR, dts, 1.25e-4 / 4, 1.0, x0)
     assert np.all(np.diff(err) < 0), err
     order = np.polyfit(np.log(dts), np.log(err), 1)[0]
     assert order > 1.0, (order, err)
