@@ -8,12 +8,12 @@ The public API::
     traj = js.simulate(car, js.controllers.skyhook(3000.0), q, dt=1e-3)
 """
 
-from . import controllers, metrics, model, road
+from . import controllers, metrics, model, road, streaming
 from .model import CarState, dynamics, linearize, modal_frequencies
 from .params import VehicleParams
-from .simulate import Trajectory, simulate
+from .simulate import Trajectory, simulate, simulate_metrics
 
 __version__ = "0.1.0"
 
 __all__ = ["VehicleParams", "CarState", "Trajectory", "dynamics", "linearize", "modal_frequencies",
-           "simulate", "controllers", "metrics", "model", "road", "__version__"]
+           "simulate", "simulate_metrics", "controllers", "metrics", "model", "road", "__version__"]

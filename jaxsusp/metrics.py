@@ -23,8 +23,9 @@ import jax.numpy as jnp
 import numpy as np
 
 __all__ = ["rms", "peak", "mean_abs", "crest_factor", "WEIGHTINGS", "weighting_response",
-           "weighting_sos", "sos_init", "sos_step", "weight", "rms_weighted", "vdv", "welch",
-           "band_power", "band_rms", "dynamic_tyre_load_ratio", "actuator_power"]
+           "weighting_sos", "butterworth_sos", "band_sos", "sos_init", "sos_step", "weight", "rms_weighted", "vdv", "welch",
+           "band_power", "band_rms", "dynamic_tyre_load_ratio", "actuator_power", "summary",
+           "SUMMARY_UNITS"]
 
 
 def _float(x):
@@ -132,9 +133,14 @@ def weighting_sos(name, fs):
         numpy float64 array (n_sections, 6), scipy's sos layout ``b0 b1 b2 a0 a1 a2``, a0 = 1.
         The same layout is accepted by :func:`sos_step` and ``scipy.signal.sosfilt``.
     """
+    return _bilinear(_analog_sections(name), fs)
+
+
+def _bilinear(sections, fs):
+    """Bilinear transform of analog sections ``(B, A, f_c)``, prewarped at each f_c (<= fs/4)."""
     fs = float(fs)
     rows = []
-    for (B0, B1, B2), (A0, A1, A2), fc in _analog_sections(name):
+    for (B0, B1, B2), (A0, A1, A2), fc in sections:
         wc = 2.0 * math.pi * min(fc, fs / 4.0)
         K = wc / math.tan(wc / (2.0 * fs))
         # (z+1)^2 H(s) with s = K (z-1)/(z+1), written in powers of z^-1
@@ -142,6 +148,35 @@ def weighting_sos(name, fs):
         a = [A0 * K * K + A1 * K + A2, 2.0 * (A2 - A0 * K * K), A0 * K * K - A1 * K + A2]
         rows.append([*(bi / a[0] for bi in b), 1.0, a[1] / a[0], a[2] / a[0]])
     return np.asarray(rows, dtype=np.float64)
+
+
+def butterworth_sos(btype, f, fs, order=4):
+    """Digital Butterworth filter as second-order sections (bilinear, prewarped at ``f``).
+
+    ``btype`` "lowpass" or "highpass", cut-off ``f`` [Hz], even ``order``. The analog prototype
+    has sections ``w^2/(s^2 + w s/Q_k + w^2)`` (or ``s^2/...``) with ``Q_k = 1/(2 cos theta_k)``,
+    ``theta_k = pi (2k - 1)/(2 order)``. A band [f_lo, f_hi] is a highpass at f_lo cascaded with a
+    lowpass at f_hi (:func:`band_sos`): the streaming band-energy estimator of the sweeps.
+    """
+    if order % 2 or order < 2:
+        raise ValueError(f"order = {order} must be an even number >= 2")
+    w = 2.0 * math.pi * f
+    sections = []
+    for k in range(1, order // 2 + 1):
+        q = 1.0 / (2.0 * math.cos(math.pi * (2 * k - 1) / (2 * order)))
+        num = (0.0, 0.0, w * w) if btype == "lowpass" else (1.0, 0.0, 0.0)
+        if btype not in ("lowpass", "highpass"):
+            raise ValueError(f"btype = {btype!r} must be 'lowpass' or 'highpass'")
+        sections.append((num, (1.0, w / q, w * w), f))
+    return _bilinear(sections, fs)
+
+
+def band_sos(f_lo, f_hi, fs, order=4):
+    """Band filter [f_lo, f_hi] Hz: Butterworth highpass at f_lo (none if f_lo <= 0) then
+    lowpass at f_hi, each of ``order``; sections in scipy's sos layout."""
+    parts = [] if f_lo <= 0 else [butterworth_sos("highpass", f_lo, fs, order)]
+    parts.append(butterworth_sos("lowpass", f_hi, fs, order))
+    return np.concatenate(parts, axis=0)
 
 
 # --------------------------------------------------------------------------- biquad cascade
@@ -315,3 +350,68 @@ def actuator_power(u, deflection_rate):
     Mean of ``max(P, 0)`` is the usual drive-power figure.
     """
     return jnp.asarray(u) * jnp.asarray(deflection_rate)
+
+
+# --------------------------------------------------------------------------- trajectory summary
+#: The metric names :func:`summary` returns, in table order, with their units.
+SUMMARY_UNITS = {
+    "heave_acc_rms": "m/s^2", "heave_acc_peak": "m/s^2",
+    "pitch_acc_rms": "rad/s^2", "pitch_acc_peak": "rad/s^2",
+    "roll_acc_rms": "rad/s^2", "roll_acc_peak": "rad/s^2",
+    "heave_acc_wk_rms": "m/s^2", "pitch_acc_we_rms": "rad/s^2", "roll_acc_we_rms": "rad/s^2",
+    "heave_vdv_wk": "m/s^1.75",
+    "susp_defl_rms": "m", "susp_defl_peak": "m",
+    "tyre_defl_rms": "m", "tyre_defl_peak": "m", "tyre_load_ratio": "-",
+    "force_rms": "N", "force_peak": "N", "power_mean": "W",
+}
+
+
+def summary(traj, params, *, warmup: float = 0.0, weighted: bool = True) -> dict:
+    """The field's standard metrics of a :class:`~jaxsusp.Trajectory`, as a dict of arrays.
+
+    Every value has the trajectory's batch shape. Per-corner quantities are reduced to the worst
+    corner (the largest RMS or peak over the four). The first ``warmup`` seconds (static) are
+    dropped, so the start from rest and the ISO 2631 filters' settling do not count.
+
+    * ``*_acc_rms`` / ``*_acc_peak``: body heave [m/s^2], pitch and roll [rad/s^2] acceleration;
+    * ``heave_acc_wk_rms``, ``pitch_acc_we_rms``, ``roll_acc_we_rms``: ISO 2631-1 weighted RMS
+      (Wk vertical, We rotational), filtered over the whole run and measured after the warm-up;
+      ``heave_vdv_wk``: Wk-weighted vibration dose value over the measured part;
+    * ``susp_defl_*``: suspension deflection z_i - zu_i [m] (compare the peak with the travel
+      limit); ``tyre_defl_*``: tyre deflection zu_i - q_i [m];
+    * ``tyre_load_ratio``: RMS dynamic tyre load over the static wheel load (road holding: < 1/3);
+    * ``force_rms`` / ``force_peak``: actuator force [N], RMS over all four, peak over all four;
+      ``power_mean``: mean of the summed positive actuator power [W] (drive power).
+    """
+    fs = 1.0 / traj.dt
+    k0 = int(round(warmup * fs))
+    n = traj.t.shape[-1]
+    if not 0 <= k0 < n - 1:
+        raise ValueError(f"warmup = {warmup:g} s must be >= 0 and shorter than the run "
+                         f"({(n - 1) / fs:g} s)")
+    acc = jnp.moveaxis(traj.body_accel, -1, 0)          # (3, ..., N)
+    meas = acc[..., k0:]
+    corner_t = lambda a: jnp.moveaxis(a, -1, 0)[..., k0:]  # noqa: E731  (4, ..., N - k0)
+    d, zt, u, v = (corner_t(traj.suspension_deflection), corner_t(traj.tyre_deflection),
+                   corner_t(traj.u), corner_t(traj.suspension_velocity))
+    out = {}
+    for i, name in enumerate(("heave", "pitch", "roll")):
+        out[f"{name}_acc_rms"] = rms(meas[i])
+        out[f"{name}_acc_peak"] = peak(meas[i])
+    if weighted:
+        wk = weight(acc[0], fs, "Wk")[..., k0:]
+        out["heave_acc_wk_rms"] = rms(wk)
+        out["pitch_acc_we_rms"] = rms(weight(acc[1], fs, "We")[..., k0:])
+        out["roll_acc_we_rms"] = rms(weight(acc[2], fs, "We")[..., k0:])
+        out["heave_vdv_wk"] = (jnp.sum(wk ** 4, axis=-1) / fs) ** 0.25
+    out["susp_defl_rms"] = jnp.max(rms(d), axis=0)
+    out["susp_defl_peak"] = jnp.max(peak(d), axis=0)
+    out["tyre_defl_rms"] = jnp.max(rms(zt), axis=0)
+    out["tyre_defl_peak"] = jnp.max(peak(zt), axis=0)
+    static = params.static_wheel_load()                    # (4,) or (4, batch)
+    static = static.reshape(static.shape + (1,) * (rms(zt).ndim - static.ndim))
+    out["tyre_load_ratio"] = jnp.max(dynamic_tyre_load_ratio(zt, params.kt, static), axis=0)
+    out["force_rms"] = jnp.sqrt(jnp.mean(u ** 2, axis=(0, -1)))
+    out["force_peak"] = jnp.max(jnp.abs(u), axis=(0, -1))
+    out["power_mean"] = jnp.mean(jnp.sum(jnp.maximum(actuator_power(u, v), 0.0), axis=0), axis=-1)
+    return out

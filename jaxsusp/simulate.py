@@ -26,8 +26,9 @@ from .controllers.base import Controller, Observation
 from .integrate import chunked_scan, rk4_step
 from .model import CarState, car_matrices, state_derivative, suspension_deflection
 from .params import VehicleParams
+from .streaming import streaming_summary
 
-__all__ = ["Trajectory", "simulate", "rollout", "Sample", "control_steps"]
+__all__ = ["Trajectory", "simulate", "simulate_metrics", "rollout", "Sample", "control_steps", "batch_sharded"]
 
 
 @pytree_dataclass
@@ -131,6 +132,9 @@ def rollout(vehicle: VehicleParams, controller: Controller, q, dt: float, x0: Ca
         obs = Observation(k[0].astype(q.dtype) * dt, x, q0[0])
         u, cstate = controller.update(cstate, obs)
         u = jnp.broadcast_to(u, x.wheel.shape).astype(q.dtype)
+        if n_sub == 1:  # no inner loop: its per-iteration overhead is measurable at small batch
+            (x, u, acc), y = substep((x, u, acc), (k[0], q0[0], q1[0]))
+            return (x, u, cstate, acc), jax.tree_util.tree_map(lambda a: a[None], y)
         (x, u, acc), ys = jax.lax.scan(substep, (x, u, acc), (k, q0, q1), length=n_sub)
         return (x, u, cstate, acc), ys
 
@@ -229,6 +233,43 @@ def simulate(params: VehicleParams, controller: Controller, q, dt: float, x0=Non
         controller_state=jax.tree_util.tree_map(to_first, cstate), dt=float(dt))
 
 
+def simulate_metrics(params: VehicleParams, controller: Controller, q, dt: float, x0=None, *,
+                     warmup: float = 0.0, weighted: bool = True, bands=((0.0, 5.0), (10.0, 20.0)),
+                     control_dt: float | None = None, checkpoint_every: int | None = None) -> dict:
+    """Like :func:`simulate`, but returns only the metrics, accumulated inside the rollout.
+
+    Nothing of the time history is kept (memory independent of the duration), which makes this
+    the fast path for Monte Carlo batches and for tuning losses. The keys are those of
+    :func:`jaxsusp.metrics.summary` plus band RMS values and the divergence flags of
+    :func:`jaxsusp.streaming.streaming_summary`; each value has the batch shape. A diverged batch
+    element has ``diverged = 1`` and NaN metrics.
+    """
+    q = jnp.asarray(q)
+    if not jnp.issubdtype(q.dtype, jnp.floating):
+        q = q.astype(jnp.result_type(float))
+    _check_shapes(q, x0)
+    params.validate(dt)
+    controller.validate()
+    n_sub = control_steps(dt, control_dt)
+    batch, p_bl, c_bl, q_bl, x0_bl = _batch_setup(params, controller, q, x0)
+    out = _metrics_batch_last(p_bl, c_bl, q_bl, x0_bl, dt=float(dt), n_sub=n_sub,
+                              checkpoint_every=checkpoint_every, warmup=float(warmup),
+                              weighted=weighted, bands=tuple(tuple(map(float, b)) for b in bands))
+    return {k: from_batch_last(v, batch) for k, v in out.items()}
+
+
+@functools.partial(jax.jit, static_argnames=("dt", "n_sub", "checkpoint_every", "warmup", "weighted", "bands"))
+def _metrics_batch_last(params, controller, q, x0, *, dt, n_sub, checkpoint_every, warmup, weighted, bands):
+    def run(params, controller, q, x0):
+        init, update, finalize = streaming_summary(params, q.shape[0] - 1, dt, warmup=warmup,
+                                                   weighted=weighted, bands=bands)
+        _, _, _, acc, _ = rollout(params, controller, q, dt, x0, n_sub=n_sub, accumulate=(init, update),
+                                  checkpoint_every=checkpoint_every)
+        return finalize(acc)
+
+    return batch_sharded(run, x0.body.shape[-1], params, controller, q, x0)
+
+
 def _time_major(a, batch):
     """(N, n, B) batch-last history -> (*batch, N, n)."""
     size = int(math.prod(batch))
@@ -237,8 +278,42 @@ def _time_major(a, batch):
     return a.reshape(tuple(batch) + a.shape[1:])
 
 
+def batch_sharded(fn: Callable, size: int, *args):
+    """Run ``fn(*args)`` with every batch-last array split over the local devices.
+
+    Arrays whose trailing axis has length ``size`` (> 1) are sharded on it, everything else is
+    replicated; each device runs ``fn`` on its share (``shard_map``), so no communication happens
+    inside the rollout. With one device, or a batch that does not divide evenly, this is just
+    ``fn(*args)``; the results are identical either way.
+    """
+    devices = jax.devices()
+    n_dev = len(devices)
+    if n_dev == 1 or size % n_dev or size == 1:
+        return fn(*args)
+    from jax.sharding import Mesh, PartitionSpec as P
+
+    mesh = Mesh(np.asarray(devices), ("batch",))
+
+    def spec(a):
+        shape = np.shape(a)
+        if len(shape) and shape[-1] == size:
+            return P(*([None] * (len(shape) - 1)), "batch")
+        return P()
+
+    in_specs = jax.tree_util.tree_map(spec, args)
+    out_shapes = jax.eval_shape(fn, *args)
+    out_specs = jax.tree_util.tree_map(spec, out_shapes)
+    # check_vma=False: zero-initialised carries (metric accumulators) are per-device by design
+    return jax.shard_map(fn, mesh=mesh, in_specs=in_specs, out_specs=out_specs, check_vma=False)(*args)
+
+
 @functools.partial(jax.jit, static_argnames=("dt", "n_sub", "checkpoint_every"))
 def _simulate_batch_last(params, controller, q, x0, *, dt, n_sub, checkpoint_every):
+    run = functools.partial(_simulate_local, dt=dt, n_sub=n_sub, checkpoint_every=checkpoint_every)
+    return batch_sharded(run, x0.body.shape[-1], params, controller, q, x0)
+
+
+def _simulate_local(params, controller, q, x0, *, dt, n_sub, checkpoint_every):
     _, _, cstate, _, ys = rollout(params, controller, q, dt, x0, n_sub=n_sub, observe=_record,
                                   checkpoint_every=checkpoint_every)
     x, u, qq, acc = ys

@@ -1,0 +1,137 @@
+"""Metrics accumulated inside the rollout: memory independent of the duration.
+
+:func:`streaming_summary` returns the ``(init, update, finalize)`` triple that
+:func:`jaxsusp.simulate.rollout` carries through its scan. It computes the same quantities as
+:func:`jaxsusp.metrics.summary` does from a recorded trajectory (running sums of squares, running
+peaks, the ISO 2631-1 weightings as IIR filters in the carry), plus band energies by a streaming
+filter bank and a divergence flag, so a Monte Carlo sweep or a tuning loss never materialises a
+time history. All arrays are batch-last.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from . import metrics
+from .model import car_matrices, suspension_deflection
+
+__all__ = ["streaming_summary", "DIVERGENCE_DEFLECTION", "band_name"]
+
+#: A suspension deflection beyond this [m] means the rollout left the model's range (the car
+#: "diverged"); the element is flagged and must not be averaged in.
+DIVERGENCE_DEFLECTION = 1.0
+
+
+def band_name(signal: str, band) -> str:
+    lo, hi = band
+    fmt = lambda f: f"{f:g}".replace(".", "p")  # noqa: E731
+    return f"{signal}_acc_band_{fmt(lo)}_{fmt(hi)}_rms"
+
+
+def streaming_summary(params, n_steps: int, dt: float, *, warmup: float = 0.0,
+                      weighted: bool = True, bands=((0.0, 5.0), (10.0, 20.0))):
+    """Accumulator for :func:`~jaxsusp.simulate.rollout` giving :func:`metrics.summary`'s metrics.
+
+    Args:
+      params: the plant's batch-last :class:`~jaxsusp.VehicleParams`.
+      n_steps: number of integration steps (the rollout visits ``n_steps + 1`` samples).
+      dt: step [s]; ``warmup`` [s] is dropped from every statistic (filters still run through it).
+      weighted: include the ISO 2631-1 weighted RMS and VDV.
+      bands: frequency bands [Hz]; for each, the RMS of heave, pitch and roll acceleration after a
+        4th-order Butterworth band filter (:func:`metrics.band_sos`): a streaming estimate of the
+        PSD's band energy (the filter skirts make it differ from a brick-wall Welch integral by a few %).
+    Returns:
+      ``(init, update, finalize)``; ``finalize(acc)`` returns a dict of (B,) arrays with the keys of
+      :func:`metrics.summary`, the band RMS values (:func:`band_name`), ``diverged`` (1.0 where any
+      state became non-finite or a deflection exceeded :data:`DIVERGENCE_DEFLECTION`) and
+      ``diverged_step`` (first such step, -1 if none).
+    """
+    fs = 1.0 / dt
+    k0 = int(round(warmup * fs))
+    n_meas = n_steps + 1 - k0
+    if not 0 <= k0 < n_steps:
+        raise ValueError(f"warmup = {warmup:g} s must be >= 0 and shorter than the run ({n_steps * dt:g} s)")
+    mats = car_matrices(params)
+    wk, we = metrics.weighting_sos("Wk", fs), metrics.weighting_sos("We", fs)
+    band_filters = [metrics.band_sos(lo, hi, fs) for lo, hi in bands]
+    static = params.static_wheel_load()
+
+    def signals(sample):
+        d, v = suspension_deflection(params, sample.x, mats)
+        zt = sample.x.wheel - sample.q
+        return sample.dx.body_rate, d, v, zt, sample.u
+
+    def init(sample0):
+        acc, d, _, _, _ = signals(sample0)
+        B = d.shape[-1]
+        z = lambda *shape: jnp.zeros(shape + (B,), d.dtype)  # noqa: E731
+        state = dict(sq=z(3), pk=z(3), d_sq=z(4), d_pk=z(4), zt_sq=z(4), zt_pk=z(4), u_sq=z(),
+                     u_pk=z(), pwr=z(), bad_step=jnp.full((B,), -1, jnp.int32))
+        if weighted:
+            state.update(wk=metrics.sos_init(wk, (B,), d.dtype), we=metrics.sos_init(we, (2, B), d.dtype),
+                         w_sq=z(3), w4=z())
+        state["bands"] = [(metrics.sos_init(f, (3, B), d.dtype), z(3)) for f in band_filters]
+        return state
+
+    def update(st, sample):
+        acc, d, v, zt, u = signals(sample)
+        on = (sample.k >= k0).astype(d.dtype)          # measured sample?
+        new = dict(st)
+        new["sq"] = st["sq"] + on * acc * acc
+        new["pk"] = jnp.maximum(st["pk"], on * jnp.abs(acc))
+        new["d_sq"] = st["d_sq"] + on * d * d
+        new["d_pk"] = jnp.maximum(st["d_pk"], on * jnp.abs(d))
+        new["zt_sq"] = st["zt_sq"] + on * zt * zt
+        new["zt_pk"] = jnp.maximum(st["zt_pk"], on * jnp.abs(zt))
+        new["u_sq"] = st["u_sq"] + on * jnp.sum(u * u, 0)
+        new["u_pk"] = jnp.maximum(st["u_pk"], on * jnp.max(jnp.abs(u), 0))
+        new["pwr"] = st["pwr"] + on * jnp.sum(jnp.maximum(metrics.actuator_power(u, v), 0.0), 0)
+        if weighted:
+            yk, new["wk"] = metrics.sos_step(wk, st["wk"], acc[0])
+            ye, new["we"] = metrics.sos_step(we, st["we"], acc[1:])
+            yw = jnp.concatenate([yk[None], ye], 0)
+            new["w_sq"] = st["w_sq"] + on * yw * yw
+            new["w4"] = st["w4"] + on * yk ** 4
+        bands_new = []
+        for f, (fstate, sq) in zip(band_filters, st["bands"]):
+            y, fstate = metrics.sos_step(f, fstate, acc)
+            bands_new.append((fstate, sq + on * y * y))
+        new["bands"] = bands_new
+        ok = (jnp.all(jnp.isfinite(sample.x.body), 0) & jnp.all(jnp.isfinite(sample.x.wheel), 0)
+              & jnp.all(jnp.abs(d) < DIVERGENCE_DEFLECTION, 0))
+        new["bad_step"] = jnp.where((st["bad_step"] < 0) & ~ok, sample.k.astype(jnp.int32), st["bad_step"])
+        return new
+
+    def finalize(st):
+        n = float(n_meas)
+        out = {}
+        for i, name in enumerate(("heave", "pitch", "roll")):
+            out[f"{name}_acc_rms"] = jnp.sqrt(st["sq"][i] / n)
+            out[f"{name}_acc_peak"] = st["pk"][i]
+        if weighted:
+            out["heave_acc_wk_rms"] = jnp.sqrt(st["w_sq"][0] / n)
+            out["pitch_acc_we_rms"] = jnp.sqrt(st["w_sq"][1] / n)
+            out["roll_acc_we_rms"] = jnp.sqrt(st["w_sq"][2] / n)
+            out["heave_vdv_wk"] = (st["w4"] / fs) ** 0.25
+        out["susp_defl_rms"] = jnp.max(jnp.sqrt(st["d_sq"] / n), 0)
+        out["susp_defl_peak"] = jnp.max(st["d_pk"], 0)
+        out["tyre_defl_rms"] = jnp.max(jnp.sqrt(st["zt_sq"] / n), 0)
+        out["tyre_defl_peak"] = jnp.max(st["zt_pk"], 0)
+        out["tyre_load_ratio"] = jnp.max(params.kt * jnp.sqrt(st["zt_sq"] / n) / static, 0)
+        out["force_rms"] = jnp.sqrt(st["u_sq"] / (4.0 * n))
+        out["force_peak"] = st["u_pk"]
+        out["power_mean"] = st["pwr"] / n
+        for band, (_, sq) in zip(bands, st["bands"]):
+            for i, name in enumerate(("heave", "pitch", "roll")):
+                out[band_name(name, band)] = jnp.sqrt(sq[i] / n)
+        out["diverged"] = (st["bad_step"] >= 0).astype(st["sq"].dtype)
+        out["diverged_step"] = st["bad_step"]
+        # a diverged element's statistics are meaningless: make that impossible to miss
+        bad = st["bad_step"] >= 0
+        for k in list(out):
+            if k not in ("diverged", "diverged_step"):
+                out[k] = jnp.where(bad, jnp.nan, out[k])
+        return out
+
+    return init, update, finalize
