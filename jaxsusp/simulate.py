@@ -223,14 +223,13 @@ def simulate(params: VehicleParams, controller: Controller, q, dt: float, x0=Non
                                checkpoint_every=checkpoint_every)
     x, u, qq, acc, d, v, cstate = out
     n = q.shape[-2]
-    to_first = lambda a: from_batch_last(a, batch, axis=0)  # noqa: E731  (N, n, B) -> (*b, N, n)
     return Trajectory(
         t=jnp.arange(n, dtype=q.dtype) * dt,
         x=_time_major(x, batch),
         u=_time_major(u, batch), q=_time_major(qq, batch), body_accel=_time_major(acc, batch),
         suspension_deflection=_time_major(d, batch), suspension_velocity=_time_major(v, batch),
         tyre_deflection=_time_major(x[:, 3:7] - qq, batch),
-        controller_state=jax.tree_util.tree_map(to_first, cstate), dt=float(dt))
+        controller_state=jax.tree_util.tree_map(lambda a: _gather(a, batch), cstate), dt=float(dt))
 
 
 def simulate_metrics(params: VehicleParams, controller: Controller, q, dt: float, x0=None, *,
@@ -255,7 +254,7 @@ def simulate_metrics(params: VehicleParams, controller: Controller, q, dt: float
     out = _metrics_batch_last(p_bl, c_bl, q_bl, x0_bl, dt=float(dt), n_sub=n_sub,
                               checkpoint_every=checkpoint_every, warmup=float(warmup),
                               weighted=weighted, bands=tuple(tuple(map(float, b)) for b in bands))
-    return {k: from_batch_last(v, batch) for k, v in out.items()}
+    return {k: _gather(v, batch) for k, v in out.items()}
 
 
 @functools.partial(jax.jit, static_argnames=("dt", "n_sub", "checkpoint_every", "warmup", "weighted", "bands"))
@@ -270,12 +269,20 @@ def _metrics_batch_last(params, controller, q, x0, *, dt, n_sub, checkpoint_ever
     return batch_sharded(run, x0.body.shape[-1], params, controller, q, x0)
 
 
+def _gather(a, batch):
+    """A batch-last output -> batch shape. Concrete (sharded) results are assembled on the host
+    from their shards, never by an XLA collective: on forced host CPU devices a collective that
+    waits behind a long rollout on another device can hit XLA's 40 s rendezvous timeout."""
+    if isinstance(a, jax.core.Tracer):
+        return from_batch_last(a, batch)
+    a = np.asarray(jax.device_get(a))  # (n..., B) in host memory
+    a = np.broadcast_to(a, a.shape[:-1] + (int(math.prod(batch)),))
+    return jnp.asarray(np.moveaxis(a, -1, 0).reshape(tuple(batch) + a.shape[:-1]))
+
+
 def _time_major(a, batch):
-    """(N, n, B) batch-last history -> (*batch, N, n)."""
-    size = int(math.prod(batch))
-    a = jnp.broadcast_to(a, a.shape[:-1] + (size,))
-    a = jnp.moveaxis(a, -1, 0)
-    return a.reshape(tuple(batch) + a.shape[1:])
+    """(N, n, B) batch-last history -> (*batch, N, n), assembled like :func:`_gather`."""
+    return _gather(a, batch)
 
 
 def batch_sharded(fn: Callable, size: int, *args):
