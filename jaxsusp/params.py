@@ -139,27 +139,27 @@ def validate_dt(dt: float, params: VehicleParams) -> None:
             A_rest = np.asarray(linearize(one.at_rest_slope())[0], dtype=np.float64)
         lam = np.linalg.eigvals(A)
         fastest = float(np.max(np.abs(lam)))
-        if dt * fastest > 0.5:
-            raise ValueError(
-                f"dt = {dt:g} s is too coarse for the wheel-hop mode{where}: the fastest linearised "
-                f"mode has |lambda| = {fastest:.1f} rad/s ({fastest / (2 * np.pi):.1f} Hz); "
-                f"allowed: 0 < dt <= {0.5 / fastest:.3g} s")
-        z = dt * np.linalg.eigvals(A_rest)
-        growth = float(np.max(np.abs(1 + z + z**2 / 2 + z**3 / 6 + z**4 / 24)))
-        if growth > 1.0:
-            # largest stable step, by bisection on the amplification factor
-            lo, hi = 0.0, dt
-            for _ in range(40):
-                mid = 0.5 * (lo + hi)
-                zm = z * (mid / dt)
-                ok = np.max(np.abs(1 + zm + zm**2 / 2 + zm**3 / 6 + zm**4 / 24)) <= 1.0
-                lo, hi = (mid, hi) if ok else (lo, mid)
+        z_unit = np.linalg.eigvals(A_rest)              # eigenvalues at rest, per second
+        # largest RK4-stable step at rest, by bisection on the amplification factor
+        amp = lambda h: float(np.max(np.abs(1 + (h * z_unit) + (h * z_unit) ** 2 / 2  # noqa: E731
+                                            + (h * z_unit) ** 3 / 6 + (h * z_unit) ** 4 / 24)))
+        lo, hi = 0.0, 1.0
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if amp(mid) <= 1.0 else (lo, mid)
+        dt_accuracy, dt_stable = 0.5 / fastest, lo
+        if dt <= min(dt_accuracy, dt_stable):
+            continue
+        allowed = f"allowed: 0 < dt <= {min(dt_accuracy, dt_stable):.3g} s"
+        if dt_stable < dt_accuracy:
             raise ValueError(
                 f"dt = {dt:g} s is too coarse for the regularised damper at rest{where} (slope "
                 f"c3/sqrt(damper_eps) = {float(one.c3) / math.sqrt(params.damper_eps):.3g} N s/m): "
-                f"RK4 would amplify perturbations {growth:.3g}x per step and gradients would "
-                f"explode; allowed: 0 < dt <= {lo:.3g} s, or raise damper_eps")
-
+                f"RK4 would amplify perturbations {amp(dt):.3g}x per step and gradients would "
+                f"explode; {allowed}, or raise damper_eps")
+        raise ValueError(
+            f"dt = {dt:g} s is too coarse for the wheel-hop mode{where}: the fastest linearised "
+            f"mode has |lambda| = {fastest:.1f} rad/s ({fastest / (2 * np.pi):.1f} Hz); {allowed}")
 
 def _concrete(x):
     """Numpy value of a concrete leaf, or None for a tracer."""

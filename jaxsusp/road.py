@@ -218,7 +218,10 @@ def _ou_tracks(key, n_tracks: int, n_samples: int, ds, alpha, sigma, dtype):
     b = sigma * jnp.sqrt(-jnp.expm1(-2.0 * alpha * ds) / (2.0 * alpha))
     a = a.astype(dtype)
     b = b.astype(dtype)
-    xi = jax.random.normal(key, (n_samples - 1, n_tracks), dtype=dtype)
+    # the noise is always drawn in float32, then cast: the same key gives the same road in float32
+    # and float64 (jax.random draws different numbers per dtype), so precision studies compare
+    # like with like
+    xi = jax.random.normal(key, (n_samples - 1, n_tracks), dtype=jnp.float32).astype(dtype)
     q = _linear_recurrence(a, b * xi)
     # q[0] = 0: the track starts flat where the front axle stands at t = 0.
     return jnp.concatenate([jnp.zeros((1, n_tracks), dtype), q], axis=0)

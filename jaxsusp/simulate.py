@@ -110,7 +110,7 @@ def rollout(vehicle: VehicleParams, controller: Controller, q, dt: float, x0: Ca
     def f(u):
         return lambda x, qq: state_derivative(vehicle, x, u, qq, mats)
 
-    obs0 = Observation(jnp.zeros((), q.dtype), x0, q[0])
+    obs0 = Observation(jnp.zeros((), q.dtype), x0, q[0], dt * n_sub)
     cstate0 = controller.init(obs0)
     u0 = jnp.zeros_like(jnp.broadcast_to(q[0], x0.wheel.shape))
     sample0 = Sample(jnp.zeros((), jnp.int32), x0, u0, q[0], f(u0)(x0, q[0]))
@@ -129,7 +129,7 @@ def rollout(vehicle: VehicleParams, controller: Controller, q, dt: float, x0: Ca
     def period(carry, xs):
         x, _, cstate, acc = carry
         k, q0, q1 = xs
-        obs = Observation(k[0].astype(q.dtype) * dt, x, q0[0])
+        obs = Observation(k[0].astype(q.dtype) * dt, x, q0[0], dt * n_sub)
         u, cstate = controller.update(cstate, obs)
         u = jnp.broadcast_to(u, x.wheel.shape).astype(q.dtype)
         if n_sub == 1:  # no inner loop: its per-iteration overhead is measurable at small batch

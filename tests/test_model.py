@@ -117,11 +117,13 @@ def test_validation_of_batched_leaf_and_nan():
 
 def test_validation_of_dt():
     CAR.validate(1e-3)
+    # without the sqrt damper the wheel-hop accuracy bound binds; with it the at-rest stability bound
     with pytest.raises(ValueError, match=r"dt = 0.007 s is too coarse for the wheel-hop mode.*"
                                          r"allowed: 0 < dt <= 0.00653"):
+        CAR.replace(c3=jnp.asarray(0.0)).validate(7e-3)
+    with pytest.raises(ValueError, match=r"dt = 0.007 s is too coarse for the regularised damper.*"
+                                         r"allowed: 0 < dt <= 0.00156 s"):
         CAR.validate(7e-3)
-    with pytest.raises(ValueError, match=r"dt = 0.004 s is too coarse for the regularised damper"):
-        CAR.validate(4e-3)
     with pytest.raises(ValueError, match=r"dt = -0.001 must be a positive"):
         CAR.validate(-1e-3)
     # a stiffer tyre in one batch element is found and named

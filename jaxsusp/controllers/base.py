@@ -22,7 +22,7 @@ import jax.numpy as jnp
 
 from ..model import CarState
 
-__all__ = ["Observation", "Controller", "check_positive"]
+__all__ = ["Observation", "Controller", "check_positive", "per_car"]
 
 
 class Observation(NamedTuple):
@@ -32,11 +32,13 @@ class Observation(NamedTuple):
       t: time [s], a scalar.
       x: the car's state blocks (each with a trailing batch axis).
       q: road heights under the four wheels [m], shape (4, B).
+      dt: the control period [s] (a static float): the sample time of discrete controller states.
     """
 
     t: jax.Array
     x: CarState
     q: jax.Array
+    dt: float
 
 
 class Controller:
@@ -74,3 +76,22 @@ def check_positive(owner: str, name: str, value, allow_zero: bool = False, allow
         rng = ">= 0" if allow_zero else "> 0"
         shown = f"{float(v.reshape(-1)[np.argmax(bad.reshape(-1))]):g}"
         raise ValueError(f"{owner}.{name} = {shown} is out of range; allowed: finite and {rng}")
+
+
+def per_car(fn, *trees):
+    """Evaluate ``fn`` once per car on batch-last parameter trees, returning a batch-last result.
+
+    For design computations (gain matrices, Riccati solutions) that need per-car linear algebra:
+    every leaf's trailing axis (size 1 or B) is the car index. With no batched leaf ``fn`` runs
+    once and its result keeps no batch axis (so it multiplies batch-last signals as a plain
+    matrix); otherwise ``fn`` is vmapped over the B cars and the batch axis is put last.
+    """
+    leaves = jax.tree_util.tree_leaves(trees)
+    size = max([int(jnp.shape(l)[-1]) for l in leaves if jnp.ndim(l)] + [1])
+    if size == 1:
+        return fn(*jax.tree_util.tree_map(lambda l: l[..., 0] if jnp.ndim(l) else l, trees))
+    first = jax.tree_util.tree_map(
+        lambda l: jnp.moveaxis(jnp.broadcast_to(l, l.shape[:-1] + (size,)), -1, 0) if jnp.ndim(l) else
+        jnp.broadcast_to(l, (size,)), trees)
+    out = jax.vmap(fn)(*first)
+    return jax.tree_util.tree_map(lambda a: jnp.moveaxis(a, 0, -1), out)

@@ -1,0 +1,441 @@
+"""The ``jaxsusp`` command line (top floor): ``jaxsusp <command> [options]``.
+
+Each command is two small functions, ``_args_<name>(parser)`` that declares its options and
+``_cmd_<name>(args) -> int`` that runs it, listed once in :data:`COMMANDS` at the bottom. Option
+groups shared by several commands (road, precision, output) have ``_add_*`` helpers.
+
+Errors: a bad option value, or a ``ValueError`` raised by the library while a command runs, is
+printed as ONE line ``jaxsusp: error: <message>`` on stderr and gives exit status 2 (no
+traceback); an output file that cannot be written gives status 1. Set the environment variable
+``JAXSUSP_TRACEBACK=1`` to get the library's full traceback instead (for debugging). ``main``
+returns the exit status; it never calls ``sys.exit`` (``python -m jaxsusp`` and the console
+script do).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import math
+import os
+import platform
+import sys
+import time
+from typing import Callable, NamedTuple, Sequence
+
+__all__ = ["main", "build_parser", "COMMANDS", "CLIError"]
+
+PROG = "jaxsusp"
+
+
+class CLIError(Exception):
+    """A user error: printed as one line ``jaxsusp: error: <message>``, exit status ``code``."""
+
+    def __init__(self, message: str, code: int = 2):
+        super().__init__(message)
+        self.code = code
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that raises :class:`CLIError` instead of printing usage and exiting."""
+
+    def error(self, message):
+        raise CLIError(message)
+
+
+class _Formatter(argparse.RawDescriptionHelpFormatter):
+    """Keeps the descriptions' line breaks; every help string states its own default."""
+
+    def __init__(self, prog):
+        super().__init__(prog, max_help_position=30)
+
+
+# ------------------------------------------------------------------------------- option types
+
+
+def _number(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"{text!r} must be finite")
+    return value
+
+
+def positive(unit: str) -> Callable[[str], float]:
+    """argparse type: a finite number > 0 (``unit`` shown in the error)."""
+    def parse(text: str) -> float:
+        value = _number(text)
+        if not value > 0:
+            raise argparse.ArgumentTypeError(f"must be > 0 [{unit}]; got {text}")
+        return value
+    parse.__name__ = "positive number"
+    return parse
+
+
+def nonnegative(unit: str) -> Callable[[str], float]:
+    """argparse type: a finite number >= 0."""
+    def parse(text: str) -> float:
+        value = _number(text)
+        if not value >= 0:
+            raise argparse.ArgumentTypeError(f"must be >= 0 [{unit}]; got {text}")
+        return value
+    parse.__name__ = "non-negative number"
+    return parse
+
+
+def seed_type(text: str) -> int:
+    """argparse type: an integer in [0, 2^32)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if not 0 <= value < 2 ** 32:
+        raise argparse.ArgumentTypeError(f"must be an integer in [0, 2^32); got {text}")
+    return value
+
+
+def road_class_type(text: str):
+    """argparse type: an ISO 8608 class letter A-H (returned upper-case) or Gd(n0) > 0 [m^3]."""
+    from .road import ISO8608_CLASSES
+
+    if text.strip().upper() in ISO8608_CLASSES:
+        return text.strip().upper()
+    try:
+        value = float(text)
+    except ValueError:
+        value = None
+    if value is None or not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not an ISO 8608 class; allowed: a letter "
+            f"{'/'.join(ISO8608_CLASSES)} or a number Gd(n0) > 0 [m^3], e.g. 256e-6 (= class C)")
+    return value
+
+
+# ---------------------------------------------------------------------- shared option groups
+
+
+def _add_road_arguments(p, *, seed: bool = True) -> None:
+    from .road import ISO8608_CLASSES, LAYOUTS
+
+    g = p.add_argument_group("road (ISO 8608 random road, see jaxsusp.road.iso8608)")
+    classes = ", ".join(f"{k}={v:.6g}" for k, v in ISO8608_CLASSES.items())
+    g.add_argument("--road-class", type=road_class_type, default="C", metavar="CLASS",
+                   help="ISO 8608 road class A (smooth) .. H (very rough), the geometric mean of "
+                        f"the class, Gd(n0) [m^3] at n0 = 0.1 cycles/m: {classes}; or a Gd(n0) "
+                        "value > 0 in m^3 directly (default: %(default)s)")
+    g.add_argument("--speed", type=positive("m/s"), default=20.0, metavar="M_S",
+                   help="vehicle speed [m/s], > 0 (default: %(default)s)")
+    g.add_argument("--duration", type=positive("s"), default=20.0, metavar="S",
+                   help="simulated time [s], > 0; the road is speed x duration long "
+                        "(default: %(default)s)")
+    g.add_argument("--layout", choices=LAYOUTS, default="delayed",
+                   help="wheel layout of the road: 'delayed' = two tracks (left, right), the rear "
+                        "wheels follow the front ones a wheelbase later; 'independent' = four "
+                        "independent tracks, one per wheel (the article's literal reading) "
+                        "(default: %(default)s)")
+    if seed:
+        g.add_argument("--seed", type=seed_type, default=0,
+                       help="random seed of the road, integer in [0, 2^32): "
+                            "jax.random.PRNGKey(seed); same seed, same road (default: %(default)s)")
+
+
+def _add_precision_arguments(p, default: str = "float64") -> None:
+    g = p.add_argument_group(
+        "precision (the road is always drawn in float64 and then rounded, so a seed names the "
+        "same road at either precision)").add_mutually_exclusive_group()
+    g.add_argument("--float64", dest="precision", action="store_const", const="float64",
+                   help="simulate and compute the metrics in float64"
+                        + (" (default: accurate, and cheap for a single case)"
+                           if default == "float64" else ""))
+    g.add_argument("--float32", dest="precision", action="store_const", const="float32",
+                   help="simulate and compute the metrics in float32 (faster on accelerators; "
+                        "on the same road the metrics agree with float64 to ~1e-6 relative, "
+                        "the ISO 2631-weighted ones to ~1e-4: their IIR filters lose digits in "
+                        "float32)"
+                        + (" (default)" if default == "float32" else ""))
+    p.set_defaults(precision=default)
+
+
+def _add_output_arguments(p) -> None:
+    g = p.add_argument_group("output")
+    g.add_argument("--out", required=True, metavar="DIR",
+                   help="output directory (created if missing; files in it are overwritten)")
+    g.add_argument("--quiet", action="store_true",
+                   help="no progress messages on stderr (the results table still goes to stdout)")
+
+
+def _setup_precision(precision: str):
+    """Apply ``--float32/--float64``: return the dtype of the computation.
+
+    Enables ``jax_enable_x64`` in either case, because roads are drawn in float64 (see
+    :func:`_road`); float32 computations stay float32 (every input is cast to it).
+    """
+    import jax
+    import jax.numpy as jnp
+
+    jax.config.update("jax_enable_x64", True)
+    return jnp.float64 if precision == "float64" else jnp.float32
+
+
+def _road(args, dtype):
+    """The ISO 8608 road of ``args`` (seed, class, speed, duration, dt, layout) in ``dtype``.
+
+    Drawn in float64 and then cast: ``jax.random.normal`` draws different numbers for float32 and
+    float64 from the same key, so a road drawn in the computation's dtype would change with
+    ``--float32`` (by far more than the float32 round-off of the simulation).
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from .road import iso8608
+
+    q = iso8608(jax.random.PRNGKey(args.seed), args.road_class, args.speed, args.duration,
+                args.dt, layout=args.layout, dtype=jnp.float64)
+    return jax.block_until_ready(q.astype(dtype))
+
+
+def _output_dir(path: str) -> str:
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise CLIError(f"argument --out: {path!r} exists and is not a directory")
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError as e:
+        raise CLIError(f"argument --out: cannot create {path!r}: {e.strerror}", code=1) from None
+    return path
+
+
+def versions() -> dict:
+    """Versions of Python and the packages a result depends on."""
+    from importlib import metadata
+
+    from . import __version__
+
+    out = {"python": platform.python_version(), "jaxsusp": __version__}
+    for name in ("jax", "jaxlib", "numpy", "matplotlib"):
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def environment() -> dict:
+    import jax
+
+    dev = jax.devices()[0]
+    return {"platform": platform.platform(), "machine": platform.machine(),
+            "jax_backend": jax.default_backend(), "device": str(getattr(dev, "device_kind", dev)),
+            "device_count": jax.device_count()}
+
+
+# ---------------------------------------------------------------------------------- simulate
+
+CONTROLLERS = ("passive", "skyhook", "skyhook-ideal")
+
+_SIMULATE_DESCRIPTION = """\
+Simulate one case: the article's car (VehicleParams.paper()) on an ISO 8608 random road under one
+controller, with fixed-step RK4. Prints the standard metrics (jaxsusp.metrics.summary) and writes
+to --out:
+  metrics.csv         one row: the case parameters and every metric
+  time_histories.png  body accelerations, suspension and tyre deflections, actuator forces
+  case.json           the inputs, the car's parameters, package versions, timings
+"""
+
+_SIMULATE_EPILOG = """\
+example:
+  jaxsusp simulate --controller skyhook --c-sky 3000 --road-class C --speed 20 --out results/sky
+"""
+
+
+def _args_simulate(p) -> None:
+    g = p.add_argument_group("controller")
+    g.add_argument("--controller", required=True, choices=CONTROLLERS,
+                   help="'passive' = no actuator force; 'skyhook' = U_i = -c_sky dz_i on top of "
+                        "the passive damper; 'skyhook-ideal' = also cancels the damper's linear "
+                        "term c1 (dz_i: absolute vertical velocity of body corner i)")
+    g.add_argument("--c-sky", type=nonnegative("N s/m"), default=3000.0, metavar="NS_M",
+                   help="skyhook damping c_sky [N s/m], >= 0 (skyhook controllers only; "
+                        "default: %(default)s)")
+    g.add_argument("--u-max", type=positive("N"), default=None, metavar="N",
+                   help="actuator force limit [N], > 0, forces saturated to [-u_max, u_max] "
+                        "(skyhook controllers only; default: unlimited)")
+    _add_road_arguments(p)
+    g = p.add_argument_group("integration and metrics")
+    g.add_argument("--dt", type=positive("s"), default=1e-3, metavar="S",
+                   help="RK4 integration step [s], > 0; a step too coarse for the car (wheel-hop "
+                        "mode, damper at rest) is refused, naming the largest allowed value "
+                        "(about 1.5e-3 s for the paper's car) (default: %(default)s)")
+    g.add_argument("--control-dt", type=positive("s"), default=None, metavar="S",
+                   help="control period [s], a whole multiple of --dt, force held in between "
+                        "(default: --dt)")
+    g.add_argument("--warmup", type=nonnegative("s"), default=2.0, metavar="S",
+                   help="initial time [s] left out of the metrics (start from rest, filter "
+                        "settling), >= 0 and < --duration (default: %(default)s)")
+    g.add_argument("--no-plot", action="store_true", help="do not write time_histories.png")
+    _add_precision_arguments(p, default="float64")
+    _add_output_arguments(p)
+
+
+def _cmd_simulate(args) -> int:
+    dtype = _setup_precision(args.precision)  # before any array is created
+
+    import jax
+
+    import jaxsusp as js
+    from . import io, plots
+    from ._progress import stages
+    from .metrics import SUMMARY_UNITS, summary
+    from .road import gd_n0
+    from .simulate import control_steps
+
+    wall = {}
+    t_start = time.perf_counter()
+    # Validation first: every error below is one line, before any progress output.
+    if not args.warmup < args.duration:
+        raise CLIError(f"argument --warmup: {args.warmup:g} s must be shorter than --duration "
+                       f"({args.duration:g} s)")
+    n_sub = control_steps(args.dt, args.control_dt)
+    n_steps = int(round(args.duration / args.dt))
+    if n_steps % n_sub:
+        raise CLIError(f"argument --control-dt: {args.control_dt:g} s does not divide --duration "
+                       f"= {args.duration:g} s into whole control periods")
+    params = js.VehicleParams.paper(dtype=dtype).validate(args.dt)
+    skyhook = args.controller.startswith("skyhook")
+    if skyhook:
+        controller = js.controllers.skyhook(args.c_sky, ideal=args.controller == "skyhook-ideal",
+                                            u_max=args.u_max)
+    else:
+        controller = js.controllers.passive()
+    controller.validate()
+    out_dir = _output_dir(args.out)
+
+    case = {"controller": args.controller, "c_sky": args.c_sky if skyhook else None,
+            "u_max": args.u_max if skyhook else None, "road_class": args.road_class,
+            "gd_n0": gd_n0(args.road_class), "speed": args.speed, "duration": args.duration,
+            "dt": args.dt, "control_dt": args.control_dt if args.control_dt else args.dt,
+            "seed": args.seed, "layout": args.layout, "warmup": args.warmup,
+            "dtype": args.precision, "road_dtype": "float64"}
+    case_units = {"c_sky": "N s/m", "u_max": "N", "gd_n0": "m^3", "speed": "m/s", "duration": "s",
+                  "dt": "s", "control_dt": "s", "warmup": "s"}
+    road_name = (f"class {args.road_class}" if isinstance(args.road_class, str)
+                 else f"Gd(n0) = {args.road_class:g} m^3")
+    names = ["generating the road", f"simulating {args.controller} (compile + run)",
+             "computing the metrics", f"writing {out_dir}"]
+    with stages(names, disable=args.quiet) as st:
+        st.next()
+        t0 = time.perf_counter()
+        q = _road(args, dtype)
+        wall["road"] = time.perf_counter() - t0
+
+        st.next()
+        t0 = time.perf_counter()
+        traj = js.simulate(params, controller, q, args.dt, control_dt=args.control_dt)
+        traj = jax.block_until_ready(traj)
+        wall["simulate"] = time.perf_counter() - t0
+
+        st.next()
+        t0 = time.perf_counter()
+        metrics = {k: float(v) for k, v in summary(traj, params, warmup=args.warmup).items()}
+        wall["metrics"] = time.perf_counter() - t0
+
+        st.next()
+        files = ["metrics.csv", "case.json"]
+        io.write_csv_atomic(os.path.join(out_dir, "metrics.csv"), [{**case, **metrics}])
+        if not args.no_plot:
+            import numpy as np
+
+            fig = plots.simulate_overview(
+                np.asarray(traj.t), traj.body_accel, traj.suspension_deflection,
+                traj.tyre_deflection, traj.u, warmup=args.warmup,
+                title=f"{args.controller} on an ISO 8608 {road_name} road at {args.speed:g} m/s "
+                      f"({args.layout} tracks, seed {args.seed}), dt = {args.dt:g} s")
+            io.save_figure_atomic(fig, os.path.join(out_dir, "time_histories.png"))
+            files.insert(1, "time_histories.png")
+        wall["total"] = time.perf_counter() - t_start
+        io.write_json_atomic(os.path.join(out_dir, "case.json"), {
+            "command": "simulate", "argv": list(getattr(args, "argv", [])),
+            "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+            "inputs": case, "units": case_units,
+            "vehicle": {f.name: getattr(params, f.name) for f in dataclasses.fields(params)},
+            "versions": versions(), "environment": environment(),
+            "wall_time_s": wall, "outputs": files})
+
+    rows = [{"metric": k, "value": v, "unit": SUMMARY_UNITS.get(k, "")} for k, v in metrics.items()]
+    sys.stdout.write(io.format_table(rows, ["metric", "value", "unit"], floatfmt=".6g"))
+    sys.stdout.flush()
+    if not args.quiet:
+        print(f"wrote {', '.join(os.path.join(out_dir, f) for f in files)}", file=sys.stderr)
+    return 0
+
+
+# ---------------------------------------------------------------------------------- registry
+
+
+class Command(NamedTuple):
+    name: str
+    help: str                                   #: one line, shown in ``jaxsusp --help``
+    add_arguments: Callable[[argparse.ArgumentParser], None]
+    run: Callable[[argparse.Namespace], int]
+    description: str | None = None              #: shown in ``jaxsusp <name> --help``
+    epilog: str | None = None
+
+
+#: Every subcommand, in the order ``jaxsusp --help`` lists them. Add a command here.
+COMMANDS: tuple[Command, ...] = (
+    Command("simulate", "simulate one car, controller and road; print and save the metrics",
+            _args_simulate, _cmd_simulate, _SIMULATE_DESCRIPTION, _SIMULATE_EPILOG),
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from . import __version__
+
+    parser = _Parser(prog=PROG, formatter_class=_Formatter,
+                     description="jaxsusp: differentiable batch simulator of a 7-DOF nonlinear "
+                                 "full-car active suspension, in JAX.")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True,
+                                parser_class=_Parser)
+    for cmd in COMMANDS:
+        p = sub.add_parser(cmd.name, help=cmd.help, description=cmd.description or cmd.help,
+                           epilog=cmd.epilog, formatter_class=_Formatter)
+        cmd.add_arguments(p)
+        p.set_defaults(_run=cmd.run)
+    return parser
+
+
+def _one_line(message) -> str:
+    return " ".join(str(message).split()) or "unknown error"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the ``jaxsusp`` command line; returns the exit status."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    traceback = os.environ.get("JAXSUSP_TRACEBACK", "") not in ("", "0")
+    try:
+        try:
+            args = build_parser().parse_args(argv)
+        except SystemExit as e:  # --help, --version
+            return e.code if isinstance(e.code, int) else 0
+        args.argv = argv
+        return int(args._run(args) or 0)
+    except CLIError as e:
+        print(f"{PROG}: error: {_one_line(e)}", file=sys.stderr)
+        return e.code
+    except ValueError as e:  # the library's validation: a clear message naming the parameter
+        if traceback:
+            raise
+        print(f"{PROG}: error: {_one_line(e)}", file=sys.stderr)
+        return 2
+    except OSError as e:
+        if traceback:
+            raise
+        where = f": {e.filename}" if getattr(e, "filename", None) else ""
+        print(f"{PROG}: error: {_one_line(e.strerror or e)}{where}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 130

@@ -1,0 +1,207 @@
+"""Result files and tables: atomic writers (CSV, JSON, text, figures) and table formatting.
+
+Floor 1: no physics. Every writer puts the content in a temporary file in the target's directory
+and then ``os.replace``-s it onto the target, so a reader (or a crash, or a parallel job) never
+sees a half-written file; the temporary file is removed if writing fails. Parent directories are
+created as needed. Nothing here pickles.
+
+CSV files have one header row and plain numbers (floats at ``repr`` precision, so they round-trip
+exactly); they load with ``numpy.genfromtxt(path, names=True, delimiter=",", dtype=None,
+encoding="utf-8")`` and ``pandas.read_csv(path)``. ``None`` is written as an empty field.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import io
+import json
+import math
+import os
+import tempfile
+from typing import Any, Iterable, Mapping, Sequence
+
+__all__ = ["write_csv_atomic", "write_text_atomic", "write_json_atomic", "save_figure_atomic",
+           "markdown_table", "format_table", "to_plain"]
+
+_UMASK = os.umask(0)
+os.umask(_UMASK)
+
+
+@contextlib.contextmanager
+def _atomic_path(path, mode: str = "w"):
+    """Yield an open temporary file next to ``path``; on success it replaces ``path`` atomically."""
+    path = os.fspath(path)
+    directory = os.path.dirname(os.path.abspath(path))
+    os.makedirs(directory, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=directory, prefix="." + os.path.basename(path) + ".",
+                               suffix=".tmp")
+    try:
+        kwargs = {"encoding": "utf-8", "newline": ""} if "b" not in mode else {}
+        with os.fdopen(fd, mode, **kwargs) as f:
+            yield f, tmp
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600; give the file the usual mode
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+
+
+def to_plain(x: Any) -> Any:
+    """``x`` with numpy / JAX scalars and arrays turned into Python numbers and lists."""
+    if isinstance(x, Mapping):
+        return {str(k): to_plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [to_plain(v) for v in x]
+    if isinstance(x, (str, bool, int, float)) or x is None:
+        return x
+    if isinstance(x, os.PathLike):
+        return os.fspath(x)
+    if hasattr(x, "__array__") or hasattr(x, "item"):
+        import numpy as np
+
+        a = np.asarray(x)
+        return a.item() if a.ndim == 0 else a.tolist()
+    return str(x)
+
+
+def _csv_field(x: Any) -> str:
+    x = to_plain(x)
+    if x is None:
+        return ""
+    if isinstance(x, bool):
+        return str(int(x))
+    if isinstance(x, float):
+        return repr(x)  # shortest string that round-trips; 'nan', 'inf', '-inf' as numpy reads them
+    if isinstance(x, list):
+        raise TypeError(f"CSV fields must be scalars, got a sequence {x!r:.60}")
+    return str(x)
+
+
+def _columns_of(rows) -> tuple[list[str], list[Mapping]]:
+    """Header and row dicts from a list of dicts or a dict of equal-length columns."""
+    if isinstance(rows, Mapping):
+        cols = {str(k): to_plain(v) for k, v in rows.items()}
+        cols = {k: (v if isinstance(v, list) else [v]) for k, v in cols.items()}
+        lengths = {len(v) for v in cols.values()}
+        if len(lengths) > 1:
+            raise ValueError(f"columns have different lengths: "
+                             + ", ".join(f"{k}: {len(v)}" for k, v in cols.items()))
+        n = lengths.pop() if lengths else 0
+        return list(cols), [{k: v[i] for k, v in cols.items()} for i in range(n)]
+    rows = list(rows)
+    header: dict[str, None] = {}
+    for r in rows:
+        header.update((str(k), None) for k in r)
+    return list(header), [{str(k): v for k, v in r.items()} for r in rows]
+
+
+def write_csv_atomic(path, rows) -> None:
+    """Write ``rows`` (a list of dicts, or a dict of columns) as CSV with a header row.
+
+    The header is the union of the keys in first-seen order; a missing key is an empty field.
+    Floats are written at ``repr`` precision, booleans as 1/0, ``None`` as empty.
+    """
+    header, dict_rows = _columns_of(rows)
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(header)
+    for r in dict_rows:
+        w.writerow([_csv_field(r.get(k)) for k in header])
+    write_text_atomic(path, buf.getvalue())
+
+
+def write_text_atomic(path, text: str) -> None:
+    """Write ``text`` (UTF-8) to ``path`` atomically."""
+    with _atomic_path(path) as (f, _):
+        f.write(text)
+
+
+def _finite_or_none(x):
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: _finite_or_none(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_finite_or_none(v) for v in x]
+    return x
+
+
+def write_json_atomic(path, obj) -> None:
+    """Write ``obj`` as indented, strict JSON (numpy/JAX values converted; NaN/inf -> null)."""
+    text = json.dumps(_finite_or_none(to_plain(obj)), indent=2, allow_nan=False)
+    write_text_atomic(path, text + "\n")
+
+
+def save_figure_atomic(fig, path, **savefig_kwargs) -> None:
+    """``fig.savefig(path)`` atomically; the format comes from the extension (default png)."""
+    ext = os.path.splitext(os.fspath(path))[1].lstrip(".").lower() or "png"
+    savefig_kwargs.setdefault("format", ext)
+    with _atomic_path(path, "wb") as (f, _):
+        fig.savefig(f, **savefig_kwargs)
+
+
+# ---------------------------------------------------------------------------------------- tables
+
+
+def _cell(x, floatfmt: str) -> tuple[str, bool]:
+    """Text of a table cell and whether it is numeric (right-aligned)."""
+    x = to_plain(x)
+    if x is None:
+        return "", False
+    if isinstance(x, bool):
+        return str(x), False
+    if isinstance(x, float):
+        return format(x, floatfmt), True
+    if isinstance(x, int):
+        return str(x), True
+    return str(x), False
+
+
+def _numeric_columns(cells, n: int) -> list[bool]:
+    """Columns whose non-empty cells are all numbers (right-aligned)."""
+    return [bool(cells) and all(c[i][1] or not c[i][0] for c in cells) for i in range(n)]
+
+
+def _normalise(rows, columns) -> tuple[list[str], list[str], list[Sequence]]:
+    """Keys, headers and row values; ``columns`` is a list of keys or a {key: header} dict."""
+    if isinstance(columns, Mapping):
+        keys, headers = [str(k) for k in columns], [str(v) for v in columns.values()]
+    else:
+        keys = headers = [str(c) for c in columns]
+    out = []
+    for r in rows:
+        out.append([r.get(k) for k in keys] if isinstance(r, Mapping) else list(r))
+    return keys, headers, out
+
+
+def markdown_table(rows: Iterable, columns, floatfmt: str = ".4g") -> str:
+    """A GitHub-markdown table: ``rows`` dicts (or sequences in column order), ``columns`` keys
+    (or ``{key: header}``); numeric columns right-aligned, floats with ``floatfmt``."""
+    _, headers, values = _normalise(rows, columns)
+    cells = [[_cell(v, floatfmt) for v in r] for r in values]
+    numeric = _numeric_columns(cells, len(headers))
+    esc = lambda s: s.replace("|", "\\|")  # noqa: E731
+    lines = ["| " + " | ".join(esc(h) for h in headers) + " |",
+             "|" + "|".join(" ---: " if n else " --- " for n in numeric) + "|"]
+    lines += ["| " + " | ".join(esc(c[0]) for c in r) + " |" for r in cells]
+    return "\n".join(lines) + "\n"
+
+
+def format_table(rows: Iterable, columns, floatfmt: str = ".6g") -> str:
+    """A fixed-width text table for the terminal (same arguments as :func:`markdown_table`)."""
+    _, headers, values = _normalise(rows, columns)
+    cells = [[_cell(v, floatfmt) for v in r] for r in values]
+    widths = [max([len(h)] + [len(r[i][0]) for r in cells]) for i, h in enumerate(headers)]
+    numeric = _numeric_columns(cells, len(headers))
+
+    def line(texts, nums):
+        return "  ".join(t.rjust(w) if n else t.ljust(w)
+                         for t, w, n in zip(texts, widths, nums)).rstrip()
+
+    out = [line(headers, numeric), "  ".join("-" * w for w in widths)]
+    out += [line([c[0] for c in r], numeric) for r in cells]
+    return "\n".join(out) + "\n"

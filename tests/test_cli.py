@@ -1,0 +1,313 @@
+"""The command line (jaxsusp.cli), result writers (jaxsusp.io), progress bar and plots."""
+
+from __future__ import annotations
+
+import contextlib
+import io as _io
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from jaxsusp import io, plots
+from jaxsusp._progress import Progress, stages
+from jaxsusp.cli import build_parser, main
+from jaxsusp.metrics import SUMMARY_UNITS
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+SHORT = ["--duration", "3", "--warmup", "1"]
+
+
+def _run(argv):
+    out, err = _io.StringIO(), _io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        rc = main(argv)
+    return rc, out.getvalue(), err.getvalue()
+
+
+# ------------------------------------------------------------------------------------ simulate
+
+
+def test_simulate_prints_metrics_table(simulated):
+    rc, stdout, stderr, _ = simulated
+    assert rc == 0, stderr
+    lines = stdout.splitlines()
+    assert lines[0].split() == ["metric", "value", "unit"]
+    assert set(lines[1]) <= {"-", " "}
+    rows = {ln.split()[0]: ln.split()[1:] for ln in lines[2:]}
+    assert list(rows) == list(SUMMARY_UNITS)
+    for name, (value, unit) in rows.items():
+        assert np.isfinite(float(value)) and unit == SUMMARY_UNITS[name]
+    assert float(rows["force_rms"][0]) > 0  # skyhook pushes
+    assert "[1/4]" in stderr and "Traceback" not in stderr
+
+
+def test_simulate_writes_csv_png_json(simulated):
+    rc, _, _, out = simulated
+    assert rc == 0
+    assert sorted(os.listdir(out)) == ["case.json", "metrics.csv", "time_histories.png"]
+    data = np.genfromtxt(out / "metrics.csv", names=True, delimiter=",", dtype=None,
+                         encoding="utf-8")
+    assert data.shape == ()  # one row
+    for name in SUMMARY_UNITS:
+        assert name in data.dtype.names and np.isfinite(data[name])
+    assert str(data["controller"]) == "skyhook" and str(data["road_class"]) == "C"
+    assert float(data["speed"]) == 15.0 and float(data["c_sky"]) == 2500.0
+    assert float(data["gd_n0"]) == 256e-6 and int(data["seed"]) == 3
+    assert (out / "time_histories.png").read_bytes()[:8] == PNG_MAGIC
+    case = json.loads((out / "case.json").read_text())
+    assert case["inputs"]["controller"] == "skyhook" and case["inputs"]["duration"] == 3.0
+    assert case["inputs"]["u_max"] is None and case["inputs"]["dtype"] == "float64"
+    assert case["versions"]["jax"] and case["versions"]["jaxsusp"]
+    assert case["vehicle"]["m"] > 0
+
+
+FIXTURE_CASE = ["--controller", "skyhook", "--c-sky", "2500", "--road-class", "C", "--speed", "15",
+                *SHORT, "--seed", "3"]
+
+
+@pytest.fixture(scope="module")
+def simulated(tmp_path_factory):
+    out = tmp_path_factory.mktemp("simulate")
+    rc, stdout, stderr = _run(["simulate", *FIXTURE_CASE, "--out", str(out)])
+    return rc, stdout, stderr, out
+
+
+def _metrics_row(path):
+    return np.genfromtxt(path, names=True, delimiter=",", dtype=None, encoding="utf-8")
+
+
+def test_simulate_float32_same_road_as_float64(simulated, tmp_path):
+    rc, stdout, stderr = _run(["simulate", *FIXTURE_CASE, "--float32", "--no-plot", "--quiet",
+                               "--out", str(tmp_path)])
+    assert rc == 0, stderr
+    assert stderr == ""  # --quiet
+    assert sorted(os.listdir(tmp_path)) == ["case.json", "metrics.csv"]
+    f32, f64 = _metrics_row(tmp_path / "metrics.csv"), _metrics_row(simulated[3] / "metrics.csv")
+    assert str(f32["dtype"]) == "float32" and str(f64["dtype"]) == "float64"
+    for name in SUMMARY_UNITS:  # the same road: only float32 round-off separates them
+        np.testing.assert_allclose(float(f32[name]), float(f64[name]), rtol=1e-3, err_msg=name)
+
+
+def test_simulate_passive_independent_gd_number(tmp_path):
+    rc, stdout, stderr = _run(["simulate", "--controller", "passive", *SHORT, "--no-plot",
+                               "--layout", "independent", "--road-class", "64e-6", "--u-max",
+                               "100", "--out", str(tmp_path)])
+    assert rc == 0, stderr
+    data = _metrics_row(tmp_path / "metrics.csv")
+    assert float(data["force_rms"]) == 0.0 and str(data["layout"]) == "independent"
+    assert float(data["gd_n0"]) == 64e-6 and float(data["road_class"]) == 64e-6
+    # c_sky and u_max do not apply: empty fields (numpy's dtype=None reads an all-empty column
+    # as bool; the default float dtype reads it as nan, like pandas)
+    floats = np.genfromtxt(tmp_path / "metrics.csv", names=True, delimiter=",")
+    assert np.isnan(floats["c_sky"]) and np.isnan(floats["u_max"]) and floats["speed"] == 20.0
+
+
+def _simulate_help() -> str:
+    out = _io.StringIO()
+    with contextlib.redirect_stdout(out):
+        assert main(["simulate", "--help"]) == 0
+    return out.getvalue()
+
+
+def test_simulate_help_mentions_every_option():
+    text = _simulate_help()
+    expected = ["--controller", "--c-sky", "--u-max", "--road-class", "--speed", "--duration",
+                "--dt", "--seed", "--layout", "--warmup", "--float32", "--float64", "--out",
+                "--control-dt", "--no-plot", "--quiet"]
+    sub = next(a for a in build_parser()._subparsers._group_actions[0].choices.values()
+               if a.prog.endswith("simulate"))
+    declared = [s for a in sub._actions for s in a.option_strings if s.startswith("--")]
+    for opt in set(expected) | set(declared):
+        assert opt in text, opt
+    for action in sub._actions:  # every option has a real explanation
+        assert action.help and len(action.help) > 15, action.option_strings
+    for unit in ("[m/s]", "[s]", "[N s/m]", "[N]", "[m^3]", "A (smooth) .. H"):
+        assert unit in text
+
+
+def test_top_level_help_and_version(capsys):
+    assert main(["--help"]) == 0
+    assert "simulate" in capsys.readouterr().out
+    assert main(["--version"]) == 0
+    assert "jaxsusp" in capsys.readouterr().out
+
+
+BASE = ["simulate", "--controller", "passive", *SHORT]
+
+
+@pytest.mark.parametrize("argv, names", [
+    (BASE + ["--speed", "-1"], "--speed"),
+    (BASE + ["--speed", "fast"], "--speed"),
+    (BASE + ["--road-class", "Z"], "--road-class"),
+    (BASE + ["--road-class", "-1e-4"], "--road-class"),
+    (["simulate", "--controller", "foo", *SHORT], "--controller"),
+    (BASE + ["--dt", "0.01"], "dt"),
+    (BASE + ["--warmup", "5"], "--warmup"),
+    (BASE + ["--seed", "1.5"], "--seed"),
+    (BASE + ["--control-dt", "0.0015"], "control_dt"),
+    (["simulate", "--controller", "passive"], "--out"),
+    (["frobnicate"], "frobnicate"),
+])
+def test_bad_values_give_one_line_and_exit_2(argv, names, tmp_path, capsys):
+    if "--out" not in argv and names != "--out":
+        argv = argv + ["--out", str(tmp_path / "never")]
+    assert main(argv) == 2
+    captured = capsys.readouterr()
+    lines = captured.err.strip().splitlines()
+    assert len(lines) == 1, captured.err
+    assert lines[0].startswith("jaxsusp: error: ") and names in lines[0]
+    assert "Traceback" not in captured.err and captured.out == ""
+    assert not (tmp_path / "never").exists()  # nothing written for a refused case
+
+
+def test_python_m_jaxsusp():
+    env = dict(os.environ, MPLBACKEND="Agg")
+    r = subprocess.run([sys.executable, "-m", "jaxsusp", "--help"], capture_output=True,
+                       text=True, env=env, timeout=120)
+    assert r.returncode == 0 and "simulate" in r.stdout and r.stdout.startswith("usage: jaxsusp")
+    r = subprocess.run([sys.executable, "-m", "jaxsusp", "simulate", "--controller", "skyhook",
+                        "--road-class", "Z", "--out", "unused"], capture_output=True, text=True,
+                       env=env, timeout=120)
+    assert r.returncode == 2 and r.stdout == ""
+    assert r.stderr.strip().splitlines() == [r.stderr.strip()]
+    assert r.stderr.startswith("jaxsusp: error: argument --road-class")
+
+
+# ------------------------------------------------------------------------------------------ io
+
+
+def test_csv_rows_and_columns_roundtrip(tmp_path):
+    x = [0.1 + 0.2, 1 / 3, -2.5e-300]
+    path = tmp_path / "sub" / "t.csv"  # parent created
+    io.write_csv_atomic(path, [{"a": x[0], "name": "p", "n": 1},
+                               {"a": x[1], "name": "q", "n": 2, "extra": None},
+                               {"a": x[2], "name": "r", "n": 3, "extra": np.float32(0.5)}])
+    d = np.genfromtxt(path, names=True, delimiter=",", dtype=None, encoding="utf-8")
+    assert d.dtype.names == ("a", "name", "n", "extra")
+    assert list(d["a"]) == x  # repr precision: exact round trip
+    assert list(d["name"]) == ["p", "q", "r"] and list(d["n"]) == [1, 2, 3]
+    assert np.isnan(d["extra"][0]) and d["extra"][2] == 0.5
+    assert os.listdir(path.parent) == ["t.csv"]
+
+    io.write_csv_atomic(path, {"t": np.arange(3) * 0.1, "y": [1.0, float("nan"), float("inf")]})
+    d = np.genfromtxt(path, names=True, delimiter=",")
+    assert np.allclose(d["t"], [0, 0.1, 0.2]) and np.isnan(d["y"][1]) and np.isinf(d["y"][2])
+    assert path.read_text().splitlines()[0] == "t,y"
+    with pytest.raises(ValueError, match="different lengths"):
+        io.write_csv_atomic(path, {"a": [1, 2], "b": [1]})
+
+
+def test_text_and_json_writers_are_atomic(tmp_path):
+    path = tmp_path / "x.json"
+    io.write_json_atomic(path, {"a": np.float64(1.5), "b": np.arange(3), "c": float("nan"),
+                                "d": {"e": np.int64(7)}, "f": tmp_path})
+    assert json.loads(path.read_text()) == {"a": 1.5, "b": [0, 1, 2], "c": None, "d": {"e": 7},
+                                            "f": str(tmp_path)}
+    io.write_text_atomic(tmp_path / "x.txt", "héllo\n")
+    assert (tmp_path / "x.txt").read_text(encoding="utf-8") == "héllo\n"
+    umask = os.umask(0)
+    os.umask(umask)
+    assert os.stat(path).st_mode & 0o777 == 0o666 & ~umask  # not mkstemp's 0600
+
+    class Broken:
+        def savefig(self, f, **kwargs):
+            f.write(b"partial")
+            raise RuntimeError("disk full")
+
+    io.write_text_atomic(tmp_path / "fig.png", "old")
+    with pytest.raises(RuntimeError):
+        io.save_figure_atomic(Broken(), tmp_path / "fig.png")
+    assert (tmp_path / "fig.png").read_text() == "old"  # untouched
+    assert sorted(os.listdir(tmp_path)) == ["fig.png", "x.json", "x.txt"]  # no temp files left
+
+
+def test_save_figure_atomic_png(tmp_path):
+    fig = plots.time_histories(np.linspace(0, 1, 11), {"a": {"x": np.arange(11.0)}}, ["x"],
+                               {"x": "m"}, title="t")
+    io.save_figure_atomic(fig, tmp_path / "f.png")
+    assert (tmp_path / "f.png").read_bytes()[:8] == PNG_MAGIC
+    assert os.listdir(tmp_path) == ["f.png"]
+
+
+def test_tables():
+    rows = [{"name": "heave", "value": 0.123456789, "unit": "m/s^2"},
+            {"name": "a|b", "value": 12, "unit": None}]
+    md = io.markdown_table(rows, ["name", "value", "unit"], floatfmt=".3g")
+    assert md.splitlines() == ["| name | value | unit |", "| --- | ---: | --- |",
+                               "| heave | 0.123 | m/s^2 |", "| a\\|b | 12 |  |"]
+    md = io.markdown_table([["x", 1.0]], {"k": "Key", "v": "Value"})
+    assert md.splitlines()[0] == "| Key | Value |"
+    text = io.format_table(rows, ["name", "value"], floatfmt=".4g")
+    assert text.splitlines() == ["name    value", "-----  ------", "heave  0.1235",
+                                 "a|b        12"]
+
+
+# ------------------------------------------------------------------------------------ progress
+
+
+class _Tty(_io.StringIO):
+    def isatty(self):
+        return True
+
+
+def test_progress_non_tty_prints_about_every_ten_percent():
+    buf = _io.StringIO()
+    with Progress(100, "cases", unit="case", stream=buf) as p:
+        for i in range(100):
+            p.update(1, loss=0.5)
+    lines = buf.getvalue().splitlines()
+    assert "\r" not in buf.getvalue() and 10 <= len(lines) <= 12
+    assert lines[-1].startswith("cases: 100% |") and "100/100" in lines[-1]
+    assert "case/s" in lines[-1] and "loss=0.5" in lines[-1] and "<" in lines[-1]
+
+
+def test_progress_tty_and_disabled():
+    tty = _Tty()
+    with Progress(3, "x", stream=tty) as p:
+        p.update(3)
+    assert tty.getvalue().startswith("\r") and tty.getvalue().endswith("\n")
+    assert "100%" in tty.getvalue()
+    quiet = _io.StringIO()
+    with Progress(3, stream=quiet, disable=True) as p:
+        p.update(3)
+    assert quiet.getvalue() == ""
+
+
+def test_stages():
+    buf = _io.StringIO()
+    with stages(["road", "rollout"], stream=buf) as st:
+        st.next()
+        st.next()
+    lines = buf.getvalue().splitlines()
+    assert lines[0].startswith("[1/2] road ...") and lines[0].endswith(" s")
+    assert lines[1].startswith("[2/2] rollout ...")
+    buf = _io.StringIO()
+    assert list(stages(["a", "b", "c"], stream=buf)) == ["a", "b", "c"]
+    assert buf.getvalue().count("\n") == 3
+
+
+# --------------------------------------------------------------------------------------- plots
+
+
+def test_plots_from_plain_arrays():
+    t = np.linspace(0, 2, 201)
+    fig = plots.time_histories(t, {"A": {"h": t, "r": -t}, "B": {"h": 2 * t}}, ["h", "r"],
+                               ["m/s^2", "rad/s^2"], title="demo", warmup=0.5)
+    axes = fig.get_axes()
+    assert [ax.get_ylabel() for ax in axes] == ["h [m/s^2]", "r [rad/s^2]"]
+    assert len(axes[0].get_lines()) == 2 and len(axes[1].get_lines()) == 1
+    assert axes[-1].get_xlabel() == "time [s]"
+    f = np.linspace(0, 50, 101)
+    fig = plots.psd_comparison(f, {"A": np.exp(-f), "B": np.zeros_like(f)}, ylabel="P [x]")
+    (ax,) = fig.get_axes()
+    assert ax.get_yscale() == "log" and {"0-5 Hz", "10-20 Hz"} <= {t.get_text() for t in ax.texts}
+    fig = plots.simulate_overview(t, np.zeros((201, 3)), np.zeros((201, 4)), np.zeros((201, 4)),
+                                  np.zeros((201, 4)), warmup=0.5)
+    assert len(fig.get_axes()) == 5  # 4 rows and the pitch/roll twin axis
+    with pytest.raises(ValueError, match="u must have shape"):
+        plots.simulate_overview(t, np.zeros((201, 3)), np.zeros((201, 4)), np.zeros((201, 4)),
+                                np.zeros((201, 3)))
