@@ -219,6 +219,7 @@ def simulate(params: VehicleParams, controller: Controller, q, dt: float, x0=Non
     if checkpoint_every is not None and (not isinstance(checkpoint_every, int) or checkpoint_every < 1):
         raise ValueError(f"checkpoint_every = {checkpoint_every!r} must be a positive integer or None")
     batch, p_bl, c_bl, q_bl, x0_bl = _batch_setup(params, controller, q, x0)
+    c_bl = _prepare(c_bl)
     out = _simulate_batch_last(p_bl, c_bl, q_bl, x0_bl, dt=float(dt), n_sub=n_sub,
                                checkpoint_every=checkpoint_every)
     x, u, qq, acc, d, v, cstate = out
@@ -251,6 +252,7 @@ def simulate_metrics(params: VehicleParams, controller: Controller, q, dt: float
     controller.validate()
     n_sub = control_steps(dt, control_dt)
     batch, p_bl, c_bl, q_bl, x0_bl = _batch_setup(params, controller, q, x0)
+    c_bl = _prepare(c_bl)
     out = _metrics_batch_last(p_bl, c_bl, q_bl, x0_bl, dt=float(dt), n_sub=n_sub,
                               checkpoint_every=checkpoint_every, warmup=float(warmup),
                               weighted=weighted, bands=tuple(tuple(map(float, b)) for b in bands))
@@ -267,6 +269,14 @@ def _metrics_batch_last(params, controller, q, x0, *, dt, n_sub, checkpoint_ever
         return finalize(acc)
 
     return batch_sharded(run, x0.body.shape[-1], params, controller, q, x0)
+
+
+@jax.jit
+def _prepare(controller):
+    """The controller's design step, compiled on its own: its linear algebra (LAPACK solves of
+    the Riccati iteration) must not run inside the multi-device program, where batched solves on
+    forced host CPU devices were seen to deadlock."""
+    return controller.prepare()
 
 
 def _gather(a, batch):

@@ -1,7 +1,10 @@
 """Suspension controllers: one small interface (:class:`Controller`), pure and differentiable."""
 
 from .base import Controller, Observation
+from .lqr import LQR, lqr
 from .passive import Passive, passive
+from .psmc import PSMC, PSMCState, psmc
 from .skyhook import Skyhook, skyhook
 
-__all__ = ["Controller", "Observation", "Passive", "passive", "Skyhook", "skyhook"]
+__all__ = ["Controller", "Observation", "LQR", "lqr", "Passive", "passive", "PSMC", "PSMCState", "psmc", "Skyhook",
+           "skyhook"]

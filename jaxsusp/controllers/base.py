@@ -47,6 +47,15 @@ class Controller:
     #: display name used in tables and plots
     name: str = "controller"
 
+    def prepare(self) -> "Controller":
+        """Design step: return a copy with derived quantities (gain matrices) filled in.
+
+        The engine calls it once per rollout, inside the traced program (so gradients reach the
+        design parameters) but outside the per-device part, where heavy linear algebra does not
+        belong. Leaves are batch-last here, as in :meth:`init` and :meth:`update`.
+        """
+        return self
+
     def init(self, obs: Observation) -> Any:
         """Initial controller state (a pytree, possibly empty)."""
         return ()

@@ -1,0 +1,75 @@
+"""The fuzzy logic system of the article (eqs 27-37): Gaussian memberships, product inference,
+normalised firing strengths, and the projected adaptive law.
+
+Shapes are batch-last. For ``n_out`` outputs with two inputs each and ``n_mf`` memberships per
+input there are ``n_mf**2`` rules per output.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+__all__ = ["memberships", "firing_strengths", "estimate", "adapt", "default_centres"]
+
+
+def memberships(xi, centres, widths):
+    """Gaussian memberships ``F(x) = exp(-(x - p)^2 / (2 q^2))`` (eq 31).
+
+    Args:
+      xi: inputs, shape (n_out, 2, B).
+      centres, widths: p and q, shape (n_out, 2, n_mf) or with a trailing batch axis.
+    Returns:
+      (n_out, 2, n_mf, B).
+    """
+    x = xi[:, :, None, :]
+    p = centres if centres.ndim == 4 else centres[..., None]
+    q = widths if widths.ndim == 4 else widths[..., None]
+    return jnp.exp(-0.5 * ((x - p) / q) ** 2)
+
+
+def firing_strengths(xi, centres, widths):
+    """Normalised rule strengths ``mu(xi)`` (eq 30), one rule per pair of memberships.
+
+    Returns (n_out, n_mf**2, B); they sum to one over the rules.
+    """
+    m = memberships(xi, centres, widths)
+    rules = m[:, 0, :, None, :] * m[:, 1, None, :, :]            # product inference (eq 28)
+    rules = rules.reshape(rules.shape[0], -1, rules.shape[-1])
+    # the sum of Gaussians is positive everywhere; the floor only guards float underflow far
+    # outside every membership (then all rules fire equally, a neutral estimate)
+    total = jnp.sum(rules, axis=1, keepdims=True)
+    tiny = jnp.finfo(rules.dtype).tiny
+    return jnp.where(total > tiny, rules / jnp.maximum(total, tiny), 1.0 / rules.shape[1])
+
+
+def estimate(w, mu):
+    """Fuzzy estimate ``D_hat_i = w_i^T mu_i`` (eq 32), shape (n_out, B)."""
+    return jnp.sum(w * mu, axis=1)
+
+
+def adapt(w, mu, sigma, rate, bound, dt):
+    """One step of the adaptive law ``dw_i = lambda mu_i sigma_i`` (eq 37), then projection onto
+    ``||w_i|| <= M0`` (eq 34).
+
+    Args:
+      w: weights (n_out, n_rules, B); mu: strengths (n_out, n_rules, B); sigma: (n_out, B);
+      rate: lambda_mu; bound: M0; dt: the control period [s].
+    """
+    w = w + dt * rate * mu * sigma[:, None, :]
+    # written with the squared norm: sqrt'(0) is infinite and the weights start at zero
+    n2 = jnp.sum(w * w, axis=1, keepdims=True)
+    b2 = bound * bound
+    return w * jnp.where(n2 > b2, bound * jax.lax.rsqrt(jnp.maximum(n2, b2)), 1.0)
+
+
+def default_centres(spans, n_mf: int = 5):
+    """Centres evenly spread over ``[-span, span]`` and widths ``span / (n_mf - 1) * 2``.
+
+    Args: spans (n_out, 2): the half-range of each input. Returns (centres, widths), (n_out, 2, n_mf).
+    """
+    spans = jnp.asarray(spans)
+    grid = jnp.linspace(-1.0, 1.0, n_mf)
+    centres = spans[..., None] * grid
+    widths = jnp.broadcast_to(spans[..., None] * (2.0 / (n_mf - 1)), centres.shape)
+    return centres, widths

@@ -1,0 +1,154 @@
+"""LQR on the linearised car with a road model: the field's standard optimal baseline.
+
+State ``xi = [x (14), q (4)]``: the car's states and the road heights under the wheels, the road
+modelled as the article's first-order filter ``dq/dt = -2 pi f0 v q + w`` (so the design knows
+the road's low frequencies are not to be fought, and every mode is stabilisable). The cost
+
+    J = E[ sum_k w_k (y_k / s_k)^2 + w_u sum_i (U_i / s_u)^2 ]
+
+weighs body heave, pitch and roll acceleration, the four suspension deflections, the four tyre
+deflections (``zu_i - q_i``) and the forces, each normalised by a reference scale ``s`` (1 m/s^2,
+1 rad/s^2, the travel limit, the tyre deflection of a third of the static load, the force limit),
+so the weights are dimensionless. Accelerations depend on U, so the cost has a cross term.
+
+The Riccati equation is solved in JAX by Newton-Kleinman iteration (each step a Lyapunov equation
+solved as a Kronecker-product linear system), started from the passive car (stable), so the gain
+is differentiable with respect to every weight and vehicle parameter.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+
+from .._math import matvec, saturate
+from .._tree import param, pytree_dataclass
+from ..model import car_matrices, linearize
+from ..params import VehicleParams
+from .base import Controller, Observation, check_positive, per_car
+
+__all__ = ["LQR", "lqr", "solve_care", "lqr_gain"]
+
+
+def solve_care(A, B, Q, R, N=None, iterations: int = 30):
+    """Stabilising solution P of ``A'P + PA - (PB + N) R^-1 (B'P + N') + Q = 0``.
+
+    Newton-Kleinman from the stabilising initial gain ``K0 = -R^-1 N'`` (i.e. u = 0, the open loop,
+    which must be stable): each iteration solves ``Acl' P + P Acl + Qk = 0`` exactly; convergence is
+    quadratic, ``iterations`` is fixed so the whole solve is a differentiable, jit-able program.
+    Returns ``(P, K)`` with the optimal feedback ``u = -K x``.
+    """
+    n = A.shape[0]
+    N = jnp.zeros((n, B.shape[1]), A.dtype) if N is None else N
+    Rinv = jnp.linalg.inv(R)
+    I = jnp.eye(n, dtype=A.dtype)
+
+    def lyapunov(Acl, Qk):
+        # vec(Acl' P + P Acl) = (I kron Acl' + Acl' kron I) vec(P)  (row-major vec)
+        L = jnp.kron(Acl.T, I) + jnp.kron(I, Acl.T)
+        P = jnp.linalg.solve(L, -Qk.reshape(-1)).reshape(n, n)
+        return 0.5 * (P + P.T)
+
+    def step(K, _):
+        Acl = A - B @ K
+        Qk = Q + K.T @ R @ K - N @ K - K.T @ N.T
+        P = lyapunov(Acl, Qk)
+        return Rinv @ (B.T @ P + N.T), None
+
+    K0 = jnp.zeros((B.shape[1], n), A.dtype)        # u = -K0 x = 0: the (stable) open loop
+    K, _ = jax.lax.scan(step, K0, None, length=iterations)
+    Acl = A - B @ K
+    P = lyapunov(Acl, Q + K.T @ R @ K - N @ K - K.T @ N.T)
+    return P, K
+
+
+def _design_matrices(model: VehicleParams, speed, f0):
+    """Augmented (A, B) and the output map y = C xi + D u of the LQR design."""
+    A, Bu, E = linearize(model)
+    alpha = 2 * math.pi * f0 * speed
+    n, dt = 18, A.dtype
+    top = jnp.concatenate([A, E], axis=1)
+    bottom = jnp.concatenate([jnp.zeros((4, 14), dt), -alpha * jnp.eye(4, dtype=dt)], axis=1)
+    A_aug = jnp.concatenate([top, bottom], axis=0)
+    B_aug = jnp.concatenate([Bu, jnp.zeros((4, 4), dt)], axis=0)
+    P = car_matrices(model).P
+    C_acc = top[7:10]                                   # body accelerations (E rows are zero)
+    D_acc = Bu[7:10]
+    C_defl = jnp.concatenate([P, -jnp.eye(4, dtype=dt), jnp.zeros((4, 11), dt)], axis=1)
+    C_tyre = jnp.concatenate([jnp.zeros((4, 3), dt), jnp.eye(4, dtype=dt), jnp.zeros((4, 7), dt),
+                              -jnp.eye(4, dtype=dt)], axis=1)
+    C = jnp.concatenate([C_acc, C_defl, C_tyre], axis=0)          # (11, 18)
+    D = jnp.concatenate([D_acc, jnp.zeros((8, 4), dt)], axis=0)   # (11, 4)
+    assert A_aug.shape == (n, n)
+    return A_aug, B_aug, C, D
+
+
+def lqr_gain(model, w_acc, w_defl, w_tyre, w_force, travel, force_scale, speed, f0):
+    """Optimal gain (4, 18) for one car; weights are dimensionless (see the module docstring)."""
+    A, B, C, D = _design_matrices(model, speed, f0)
+    static = model.static_wheel_load()
+    tyre_scale = static / (3.0 * model.kt)
+    scale = jnp.concatenate([jnp.ones(3, A.dtype), jnp.full((4,), travel, A.dtype), tyre_scale])
+    w = jnp.concatenate([w_acc, jnp.broadcast_to(w_defl, (4,)), jnp.broadcast_to(w_tyre, (4,))]) / scale ** 2
+    Q = C.T @ (w[:, None] * C)
+    N = C.T @ (w[:, None] * D)
+    R = D.T @ (w[:, None] * D) + (w_force / force_scale ** 2) * jnp.eye(4, dtype=A.dtype)
+    _, K = solve_care(A, B, Q, R, N)
+    return K
+
+
+@pytree_dataclass
+class LQR(Controller):
+    """``U = -K [x; q]`` with K from :func:`lqr_gain`, computed at ``init`` from the weights."""
+
+    model: VehicleParams = param(doc="the car the gain is designed for (linearised)")
+    w_acc: jax.Array = param(event_ndim=1, doc="weights on heave, pitch, roll acceleration (3,)")
+    w_defl: jax.Array = param(doc="weight on suspension deflection (scale: travel)")
+    w_tyre: jax.Array = param(doc="weight on tyre deflection (scale: a third of the static load)")
+    w_force: jax.Array = param(doc="weight on actuator force (scale: force_scale)")
+    travel: jax.Array = param(doc="suspension travel scale [m]")
+    force_scale: jax.Array = param(doc="force scale [N]")
+    speed: jax.Array = param(doc="design speed of the road model [m/s]")
+    f0: jax.Array = param(doc="road cut-off spatial frequency [1/m]")
+    u_max: jax.Array | None = param(None, doc="actuator force limit [N]")
+    gain: jax.Array | None = param(None, event_ndim=2, doc="K (4, 18), filled in by prepare()")
+
+    name = "lqr"
+
+    def prepare(self):
+        K = per_car(lqr_gain, self.model, self.w_acc, self.w_defl, self.w_tyre, self.w_force,
+                    self.travel, self.force_scale, self.speed, self.f0)
+        return self.replace(gain=K)
+
+    def update(self, state, obs: Observation):
+        xi = jnp.concatenate([obs.x.to_vector(), jnp.broadcast_to(obs.q, obs.x.wheel.shape)], axis=0)
+        return saturate(-matvec(self.gain, xi), self.u_max), state
+
+    def validate(self):
+        for name in ("w_acc", "w_defl", "w_tyre"):
+            check_positive("lqr", name, getattr(self, name), allow_zero=True)
+        for name in ("w_force", "travel", "force_scale", "speed", "f0"):
+            check_positive("lqr", name, getattr(self, name))
+        check_positive("lqr", "u_max", self.u_max, allow_none=True)
+        self.model.validate()
+        return self
+
+
+def lqr(params: VehicleParams | None = None, *, heave=1.0, pitch=1.0, roll=1.0, susp_defl=1.0,
+        tyre_defl=0.3, force=0.01, travel=0.08, force_scale=3000.0, speed=20.0, f0=0.01,
+        u_max=3000.0) -> LQR:
+    """LQR baseline designed on ``params.linear()`` (default the article's car).
+
+    Weights (dimensionless, on normalised outputs): ``heave``, ``pitch``, ``roll`` body
+    accelerations [per 1 m/s^2, 1 rad/s^2], ``susp_defl`` [per ``travel``], ``tyre_defl`` [per the
+    tyre deflection of a third of the static wheel load], ``force`` [per ``force_scale``].
+    ``speed`` and ``f0`` set the road model's corner ``2 pi f0 v``.
+    """
+    params = VehicleParams.paper() if params is None else params
+    f = jnp.result_type(float)
+    a = lambda v: jnp.asarray(v, dtype=f)  # noqa: E731
+    return LQR(model=params.linear(), w_acc=a([heave, pitch, roll]), w_defl=a(susp_defl),
+               w_tyre=a(tyre_defl), w_force=a(force), travel=a(travel), force_scale=a(force_scale),
+               speed=a(speed), f0=a(f0), u_max=None if u_max is None else a(u_max))

@@ -1,0 +1,208 @@
+"""Nonlinear predictive sliding-mode control with fuzzy adaptive compensation (article eqs 18-50).
+
+Controlled outputs ``y = [z, theta, phi]`` (relative degree 2 from U), ``ddy = F(x) + G u`` with
+the constant input matrix ``G = M^-1 P^T`` (:mod:`jaxsusp.model`). With the error ``e = y - y_r``
+and the sliding variable (eq 22, rho = 2) ``sigma = de + k1 e + k0 int(e)``, the prediction
+``sigma(t+T) ~ sigma + T dsigma`` (eq 26) and the cost
+``J = 1/2 sigma(t+T)' Q sigma(t+T) + 1/2 u' R u`` (eq 44), dJ/du = 0 gives (eqs 46-48)::
+
+    u_P = -K [sigma/T + F_hat(x) + Z_k - ddy_r],   K = (T^2 G'QG + R)^-1 T^2 G'Q,   Z_k = k1 de + k0 e
+
+with ``F_hat`` the controller's *nominal* model (by default only the linear spring and damper and
+the nominal masses). The mismatch is learnt by a fuzzy system per output (two inputs ``e_i,
+de_i``, 5 Gaussian memberships each, 25 rules, eqs 27-32) with the projected adaptive law (eqs 34,
+37), and a robust term with a boundary layer (eq 49 with ``sat`` instead of ``sign``)::
+
+    u_A = -K [D_hat + eta sat(sigma / eps)],   u = clip(u_P + u_A, -U_max, U_max)      (eq 50)
+
+Every gain is a pytree leaf; the fuzzy weights, the integral of the error and the reference filter
+are controller state carried through the rollout.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from .._math import matvec, saturate
+from .._tree import param, pytree_dataclass, static
+from ..model import car_matrices, suspension_deflection, suspension_force
+from ..params import VehicleParams
+from . import fuzzy
+from .base import Controller, Observation, check_positive, per_car
+
+__all__ = ["PSMC", "PSMCState", "psmc", "predictive_gain"]
+
+#: membership half-ranges (error e, error rate de) per output, from the prototype's tuning:
+#: heave [m, m/s], pitch and roll [rad, rad/s]
+DEFAULT_SPANS = ((1.2e-3, 9e-3), (5e-4, 1e-2), (2.6e-3, 2.4e-2))
+
+
+class PSMCState(NamedTuple):
+    int_e: jax.Array      #: (3, B) integral of the tracking error
+    w: jax.Array          #: (3, 25, B) fuzzy weights
+    y_r: jax.Array        #: (3, B) reference
+    dy_r: jax.Array       #: (3, B) its rate
+    sigma: jax.Array      #: (3, B) the last sliding variable
+    sigma_sq: jax.Array   #: (3, B) running sum of sigma^2 after ``stats_after`` (diagnostics)
+    n_stats: jax.Array    #: number of samples in sigma_sq
+
+
+def predictive_gain(G, Q, R, T):
+    """``K = (T^2 G' Q G + R)^-1 T^2 G' Q`` (eq 48), for one car: G (3, 4), Q (3,), R (4,)."""
+    GtQ = G.T * Q[None, :]
+    H = T * T * GtQ @ G + jnp.diag(R)
+    return jnp.linalg.solve(H, T * T * GtQ)
+
+
+@pytree_dataclass
+class PSMC(Controller):
+    """Predictive sliding-mode controller; see the module docstring for the law."""
+
+    model: VehicleParams = param(doc="the controller's nominal car")
+    k1: jax.Array = param(event_ndim=1, doc="sliding gain on e, per output (3,) [1/s]")
+    k0: jax.Array = param(event_ndim=1, doc="sliding gain on int(e), per output (3,) [1/s^2]")
+    T: jax.Array = param(doc="prediction horizon T [s]")
+    Q: jax.Array = param(event_ndim=1, doc="weights on the predicted sliding variable (3,)")
+    R: jax.Array = param(event_ndim=1, doc="weights on the actuator forces (4,)")
+    eta: jax.Array = param(event_ndim=1, doc="robust gain per output (3,) [m/s^2, rad/s^2]")
+    eps: jax.Array = param(event_ndim=1, doc="boundary-layer width per output (3,) [m/s, rad/s]")
+    rate: jax.Array = param(doc="adaptation rate lambda_mu")
+    M0: jax.Array = param(doc="bound of the fuzzy weights' norm per output")
+    centres: jax.Array = param(event_ndim=3, doc="membership centres p (3, 2, 5)")
+    widths: jax.Array = param(event_ndim=3, doc="membership widths q (3, 2, 5)")
+    ref_hz: jax.Array = param(doc="cut-off of the reference low-pass [Hz]")
+    ref_zeta: jax.Array = param(doc="damping ratio of the reference low-pass")
+    groundhook: jax.Array = param(doc="road-holding wheel damping c_g [N s/m] (0: the article's law)")
+    u_max: jax.Array | None = param(None, doc="actuator force limit [N]")
+    reference: str = static("lowpass", doc="'lowpass' (wheel attitude, 2nd order) or 'zero'")
+    robust: str = static("sat", doc="'sat' (boundary layer) or 'sign' (the article's literal law)")
+    stats_after: float = static(0.0, doc="start of the sigma statistics in the state [s]")
+    gain: jax.Array | None = param(None, event_ndim=2, doc="K (4, 3), filled in by prepare()")
+    attitude: jax.Array | None = param(None, event_ndim=2, doc="(P'P)^-1 P' (3, 4), by prepare()")
+
+    name = "psmc"
+
+    def prepare(self):
+        def design(model, Q, R, T):
+            P = car_matrices(model).P
+            return predictive_gain(-car_matrices(model).G, Q, R, T), jnp.linalg.solve(P.T @ P, P.T)
+
+        K, Pinv = per_car(design, self.model, self.Q, self.R, self.T)
+        return self.replace(gain=K, attitude=Pinv)
+
+    def init(self, obs: Observation) -> PSMCState:
+        B = obs.x.wheel.shape[-1]
+        dtype = obs.x.wheel.dtype
+        y_r = (matvec(self.attitude, obs.x.wheel) if self.reference == "lowpass"
+               else jnp.zeros((3, B), dtype))
+        zeros3 = jnp.zeros((3, B), dtype)
+        n_rules = self.centres.shape[2] ** 2
+        return PSMCState(int_e=zeros3, w=jnp.zeros((3, n_rules, B), dtype), y_r=y_r,
+                         dy_r=zeros3, sigma=zeros3, sigma_sq=zeros3, n_stats=jnp.zeros((), dtype))
+
+    def update(self, state: PSMCState, obs: Observation):
+        h = obs.dt
+        x = obs.x
+        mats = car_matrices(self.model)
+        if self.reference == "lowpass":
+            om = 2 * math.pi * self.ref_hz
+            y_wheels = matvec(self.attitude, x.wheel)
+            ddy_r = om * om * (y_wheels - state.y_r) - 2 * self.ref_zeta * om * state.dy_r
+        else:
+            ddy_r = jnp.zeros_like(x.body)
+        e = x.body - state.y_r
+        de = x.body_rate - state.dy_r
+        int_e = state.int_e + h * e
+        sigma = de + self.k1 * e + self.k0 * int_e
+        Zk = self.k1 * de + self.k0 * e
+        # nominal model: body accelerations of the passive car F_hat(x) (no actuator force)
+        d, v = suspension_deflection(self.model, x, mats)
+        F_hat = matvec(mats.G, suspension_force(self.model, d, v, 0.0))
+        # road-holding variant: a known groundhook force U_g = c_g dzu damps wheel hop; its effect on
+        # the body is part of the prediction, so the optimiser works around it
+        u_g = self.groundhook * x.wheel_rate
+        F_hat = F_hat + matvec(-mats.G, u_g)
+        xi = jnp.stack([e, de], axis=1)                                  # (3, 2, B)
+        mu = fuzzy.firing_strengths(xi, self.centres, self.widths)
+        D_hat = fuzzy.estimate(state.w, mu)
+        s = sigma / self.eps
+        switching = jnp.clip(s, -1.0, 1.0) if self.robust == "sat" else jnp.sign(s)
+        u = -matvec(self.gain, sigma / self.T + F_hat + Zk - ddy_r + D_hat + self.eta * switching) + u_g
+        u = saturate(u, self.u_max)
+        w = fuzzy.adapt(state.w, mu, sigma, self.rate, self.M0, h)
+        dy_r = state.dy_r + h * ddy_r                                    # semi-implicit Euler
+        y_r = state.y_r + h * dy_r if self.reference == "lowpass" else state.y_r
+        on = (obs.t >= self.stats_after).astype(sigma.dtype)
+        new = state._replace(int_e=int_e, w=w, y_r=y_r, dy_r=dy_r, sigma=sigma,
+                             sigma_sq=state.sigma_sq + on * sigma * sigma, n_stats=state.n_stats + on)
+        return u, new
+
+    def validate(self):
+        for name in ("k1", "k0", "T", "Q", "R", "eps", "M0", "widths", "ref_hz", "ref_zeta"):
+            check_positive("psmc", name, getattr(self, name))
+        for name in ("eta", "rate", "groundhook"):
+            check_positive("psmc", name, getattr(self, name), allow_zero=True)
+        check_positive("psmc", "u_max", self.u_max, allow_none=True)
+        if self.reference not in ("lowpass", "zero"):
+            raise ValueError(f"psmc.reference = {self.reference!r}; allowed: 'lowpass' or 'zero'")
+        if self.robust not in ("sat", "sign"):
+            raise ValueError(f"psmc.robust = {self.robust!r}; allowed: 'sat' or 'sign'")
+        shapes = dict(k1=(3,), k0=(3,), Q=(3,), R=(4,), eta=(3,), eps=(3,))
+        for name, shape in shapes.items():
+            got = jnp.shape(getattr(self, name))[-len(shape):]
+            if got != shape:
+                raise ValueError(f"psmc.{name} has trailing shape {got}; it needs {shape}")
+        if jnp.shape(self.centres)[-3:-1] != (3, 2) or jnp.shape(self.centres) != jnp.shape(self.widths):
+            raise ValueError(f"psmc.centres and psmc.widths need shape (3, 2, n_mf); got "
+                             f"{jnp.shape(self.centres)} and {jnp.shape(self.widths)}")
+        self.model.validate()
+        return self
+
+    @staticmethod
+    def rms_sigma(state: PSMCState):
+        """RMS of the sliding variable over the run (after ``stats_after``), shape (..., 3)."""
+        return jnp.sqrt(state.sigma_sq / jnp.maximum(state.n_stats[..., None], 1.0))
+
+
+def psmc(params: VehicleParams | None = None, **overrides) -> PSMC:
+    """The article's controller with documented defaults.
+
+    Args:
+      params: the car the controller is designed for (default :meth:`VehicleParams.paper`); the
+        controller's internal model is ``params.linear()`` (linear spring and damper, nominal
+        masses: it does not know k_n, c_2, c_3). Pass ``model=...`` to give it a mass or stiffness
+        error instead.
+      **overrides: any field of :class:`PSMC`. Defaults (the article gives lambda_mu = 0.6, two
+        fuzzy inputs and 5 memberships per input; the rest are the prototype's documented
+        choices): ``k1 = k0 = 4``, ``T = 0.02 s``, ``Q = (m^2, Jy^2, Jx^2)`` (so the three
+        outputs weigh as forces), ``R = 1e-3 T^2``, ``eta = (0.1, 0.1, 0.2)``,
+        ``eps = (0.022, 0.012, 0.030)``, ``rate = 0.6``, ``M0 = 10``, memberships at
+        ``span * [-1, -.5, 0, .5, 1]`` with width ``span/2`` (:data:`DEFAULT_SPANS`), reference a
+        0.5 Hz, zeta 0.707 low-pass of the wheels' attitude, ``u_max = 3000 N``, no groundhook.
+    """
+    params = VehicleParams.paper() if params is None else params
+    model = overrides.pop("model", params.linear())
+    f = jnp.result_type(float)
+    arr = lambda v: jnp.asarray(v, dtype=f)  # noqa: E731
+    T = overrides.pop("T", 0.02)
+    centres, widths = fuzzy.default_centres(DEFAULT_SPANS)
+    defaults = dict(
+        k1=arr([4.0, 4.0, 4.0]), k0=arr([4.0, 4.0, 4.0]), T=arr(T),
+        Q=jnp.stack([model.m ** 2, model.Jy ** 2, model.Jx ** 2]).astype(f),
+        R=arr(1e-3 * jnp.asarray(T) ** 2 * jnp.ones(4)), eta=arr([0.1, 0.1, 0.2]),
+        eps=arr([0.022, 0.012, 0.030]), rate=arr(0.6), M0=arr(10.0), centres=arr(centres),
+        widths=arr(widths), ref_hz=arr(0.5), ref_zeta=arr(0.707), groundhook=arr(0.0),
+        u_max=arr(3000.0))
+    unknown = set(overrides) - set(defaults) - {"reference", "robust", "stats_after"}
+    if unknown:
+        raise ValueError(f"psmc() got unknown parameters {sorted(unknown)}; allowed: "
+                         f"{sorted(set(defaults) | {'model', 'reference', 'robust', 'stats_after'})}")
+    for k, v in list(overrides.items()):
+        if k in defaults and v is not None:
+            overrides[k] = arr(v)
+    defaults.update(overrides)
+    return PSMC(model=model, **defaults)
