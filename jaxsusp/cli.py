@@ -371,6 +371,62 @@ def _cmd_simulate(args) -> int:
     return 0
 
 
+# ---------------------------------------------------------------------------------- reproduce
+
+_REPRODUCE_DESCRIPTION = """\
+Reproduce the article's comparison (passive, Skyhook, predictive sliding-mode control; LQR and a
+road-holding PSMC as extra rows) on an ISO 8608 road over many realisations, one batched call per
+controller, and write into DIR: table.csv and table.md (mean and 95% interval over realisations,
+the article's value and the ratio to passive), per_realisation.csv, the figures matching the
+article's Figures 2-12 (fig02..fig12_*.png), tradeoff_comfort_tyre_load.png, summary.md (which of
+the article's claims hold, with numbers) and results.json. No option is needed."""
+
+
+def _args_reproduce(p) -> None:
+    from .reproduce import ReproduceConfig
+
+    d = ReproduceConfig()
+    g = p.add_argument_group("experiment")
+    g.add_argument("--n-roads", type=int, default=d.n_roads, metavar="N",
+                   help="road realisations, >= 2 (default: %(default)s)")
+    g.add_argument("--n-psd", type=int, default=d.n_psd, metavar="N",
+                   help="realisations recorded in full for the PSD figures (default: %(default)s)")
+    g.add_argument("--n-tradeoff", type=int, default=d.n_tradeoff, metavar="N",
+                   help="realisations for the comfort/tyre-load trade-off of PSMC's R (default: %(default)s)")
+    g.add_argument("--c-sky", type=positive("N s/m"), default=d.c_sky, metavar="NS_M",
+                   help="ideal Skyhook damping [N s/m] (default: %(default)s)")
+    g.add_argument("--u-max", type=positive("N"), default=d.u_max, metavar="N",
+                   help="actuator force limit of every active controller [N] (default: %(default)s)")
+    g.add_argument("--warmup", type=nonnegative("s"), default=d.warmup, metavar="S",
+                   help="initial time dropped from every statistic [s] (default: %(default)s)")
+    g.add_argument("--dt", type=positive("s"), default=d.dt, metavar="S",
+                   help="integration step [s] (default: %(default)s)")
+    _add_road_arguments(p)
+    _add_output_arguments(p)
+    p.set_defaults(road_class=d.road_class, speed=d.speed, duration=d.duration)
+
+
+def _cmd_reproduce(args) -> int:
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    from .reproduce import ReproduceConfig, reproduce
+
+    cfg = ReproduceConfig(n_roads=args.n_roads, n_psd=min(args.n_psd, args.n_roads),
+                          n_tradeoff=min(args.n_tradeoff, args.n_roads), c_sky=args.c_sky,
+                          u_max=args.u_max, warmup=args.warmup, dt=args.dt, road_class=args.road_class,
+                          speed=args.speed, duration=args.duration, layout=args.layout, seed=args.seed)
+    cfg.validate()
+    out_dir = _output_dir(args.out)
+    results = reproduce(out_dir, cfg, progress=not args.quiet)
+    with open(os.path.join(out_dir, "table.md")) as f:
+        print(f.read())
+    if not args.quiet:
+        print(f"wrote {out_dir}/ (summary.md, table.csv, table.md, figures) in "
+              f"{results['wall_time_s']:.0f} s", file=sys.stderr)
+    return 0
+
+
 # ---------------------------------------------------------------------------------- registry
 
 
@@ -387,6 +443,8 @@ class Command(NamedTuple):
 COMMANDS: tuple[Command, ...] = (
     Command("simulate", "simulate one car, controller and road; print and save the metrics",
             _args_simulate, _cmd_simulate, _SIMULATE_DESCRIPTION, _SIMULATE_EPILOG),
+    Command("reproduce", "reproduce the article's comparison (the main job): table, figures, summary",
+            _args_reproduce, _cmd_reproduce, _REPRODUCE_DESCRIPTION),
 )
 
 
@@ -407,6 +465,15 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _use_all_cores() -> None:
+    """On CPU, XLA runs one device's program on one core: expose one CPU device per core (the
+    batch is sharded over them). Must happen before jax is imported; a user's XLA_FLAGS win."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" not in flags and "jax" not in sys.modules:
+        n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
+
+
 def _one_line(message) -> str:
     return " ".join(str(message).split()) or "unknown error"
 
@@ -414,6 +481,7 @@ def _one_line(message) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the ``jaxsusp`` command line; returns the exit status."""
     argv = list(sys.argv[1:] if argv is None else argv)
+    _use_all_cores()
     traceback = os.environ.get("JAXSUSP_TRACEBACK", "") not in ("", "0")
     try:
         try:

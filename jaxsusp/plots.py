@@ -13,7 +13,7 @@ from typing import Mapping, Sequence
 import numpy as np
 from matplotlib.figure import Figure
 
-__all__ = ["time_histories", "psd_comparison", "simulate_overview", "CORNERS", "DPI"]
+__all__ = ["time_histories", "psd_comparison", "simulate_overview", "CORNERS", "DPI", "tradeoff"]
 
 #: Figure resolution [dots per inch].
 DPI = 120
@@ -181,5 +181,32 @@ def simulate_overview(t, body_accel, suspension_deflection, tyre_deflection, u, 
     axes[-1].set_xlim(float(t[0]), float(t[-1]))
     if title:
         fig.suptitle(title)
+    fig.tight_layout()
+    return fig
+
+
+def tradeoff(x, y, *, labels: Sequence[str] | None = None, points: Mapping[str, tuple] | None = None,
+             xlabel: str = "", ylabel: str = "", title: str | None = None,
+             xline: float | None = None, curve_label: str = "swept") -> Figure:
+    """A trade-off curve ``y(x)`` (e.g. comfort against tyre load as a weight varies), optional
+    labelled reference points (other controllers) and a vertical criterion line at ``xline``."""
+    fig = Figure(figsize=(7.5, 5.0), dpi=DPI)
+    ax = fig.subplots()
+    ax.grid(True, alpha=0.3)
+    ax.plot(np.asarray(x), np.asarray(y), "o-", color="tab:blue", label=curve_label, **_LINE)
+    for i, text in enumerate(labels or ()):
+        ax.annotate(text, (float(x[i]), float(y[i])), textcoords="offset points", xytext=(4, 4),
+                    fontsize="x-small", color="tab:blue")
+    markers = "s^vDP*X"
+    for j, (name, (px, py)) in enumerate((points or {}).items()):
+        ax.plot([px], [py], markers[j % len(markers)], markersize=8, label=name)
+    if xline is not None:
+        ax.axvline(xline, color="0.4", linestyle="--", linewidth=1.0)
+        ax.text(xline, ax.get_ylim()[1], " criterion", va="top", fontsize="small", color="0.3")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    if title:
+        ax.set_title(title)
+    ax.legend(**_LEGEND)
     fig.tight_layout()
     return fig

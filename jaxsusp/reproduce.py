@@ -1,0 +1,342 @@
+"""The article's comparison, reproduced: passive, Skyhook and PSMC (plus LQR and a road-holding
+PSMC) on one ISO 8608 road, over many realisations in one batched call per controller.
+
+:func:`reproduce` writes the table (CSV and Markdown), the figures matching the article's
+Figures 2-12, a comfort / road-holding trade-off figure, and ``summary.md`` that checks each of the
+article's claims with numbers.
+
+Default road. The article states neither the road class nor the speed. Class C (Gd(n0) =
+256e-6 m^3, the geometric mean of the class) at 20 m/s, rear wheels delayed by (a+b)/v, gives the
+passive car an RMS body acceleration within 10% of the article's 0.641 m/s^2 (measured 0.68,
+over 200 realisations; see ``summary.md``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import controllers, io, metrics, plots, road
+from ._progress import stages
+from .params import VehicleParams
+from .simulate import simulate, simulate_metrics
+from .streaming import band_name
+
+__all__ = ["ReproduceConfig", "reproduce", "ARTICLE", "article_controllers"]
+
+#: The article's Section 4 figures (peak / RMS) for passive, Skyhook and predictive SMC.
+ARTICLE = {
+    "heave_acc_peak": {"passive": 2.12, "skyhook": 1.10, "psmc": 0.81},
+    "heave_acc_rms": {"passive": 0.641, "skyhook": 0.319, "psmc": 0.202},
+    "pitch_acc_peak": {"passive": 7.45, "skyhook": 3.94, "psmc": 2.10},
+    "pitch_acc_rms": {"passive": 2.170, "skyhook": 1.247, "psmc": 0.661},
+    "roll_acc_peak": {"passive": 2.69, "skyhook": 1.74, "psmc": 0.85},
+    "roll_acc_rms": {"passive": 0.951, "skyhook": 0.576, "psmc": 0.322},
+}
+
+TABLE_METRICS = ("heave_acc_rms", "heave_acc_peak", "pitch_acc_rms", "pitch_acc_peak", "roll_acc_rms",
+                 "roll_acc_peak", "heave_acc_wk_rms", "pitch_acc_we_rms", "roll_acc_we_rms",
+                 "susp_defl_rms", "susp_defl_peak", "tyre_defl_rms", "tyre_defl_peak",
+                 "tyre_load_ratio", "force_rms", "force_peak", "power_mean")
+BANDS = ((0.0, 5.0), (10.0, 20.0))
+
+
+@dataclasses.dataclass(frozen=True)
+class ReproduceConfig:
+    """Settings of :func:`reproduce` (defaults need no change to reproduce the article)."""
+
+    n_roads: int = 200            #: road realisations (one batched call per controller)
+    road_class: Any = "C"         #: ISO 8608 class or Gd(n0) [m^3]
+    speed: float = 20.0           #: [m/s]
+    duration: float = 20.0        #: [s]
+    warmup: float = 2.0           #: dropped from every statistic [s]
+    dt: float = 1e-3              #: integration step [s]
+    layout: str = "delayed"       #: wheel layout of the road
+    seed: int = 0                 #: PRNG seed of the roads
+    c_sky: float = 5000.0         #: ideal Skyhook gain [N s/m] (the note's "article level")
+    u_max: float = 3000.0         #: actuator force limit of every active controller [N]
+    travel_limit: float = 0.08    #: suspension travel limit [m] (reported, not enforced)
+    groundhook: float = 3000.0    #: wheel damping of the road-holding PSMC [N s/m]
+    n_psd: int = 16               #: realisations recorded in full for the PSDs
+    n_tradeoff: int = 32          #: realisations for the R trade-off curve
+    tradeoff_R: tuple = (1e-3, 3e-3, 1e-2, 3e-2, 0.1, 0.3, 1.0, 3.0, 10.0)  #: R / T^2 values
+
+    def validate(self):
+        if int(self.n_roads) < 2:
+            raise ValueError(f"n_roads = {self.n_roads} must be >= 2 (intervals need realisations)")
+        for name in ("speed", "duration", "dt", "c_sky", "u_max", "travel_limit"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} = {v!r} must be a positive number")
+        if not 0 <= self.warmup < self.duration:
+            raise ValueError(f"warmup = {self.warmup!r} must be >= 0 and shorter than duration = {self.duration}")
+        if not 1 <= self.n_psd <= self.n_roads or not 1 <= self.n_tradeoff <= self.n_roads:
+            raise ValueError(f"n_psd and n_tradeoff must be between 1 and n_roads = {self.n_roads}")
+        road.gd_n0(self.road_class)
+        return self
+
+
+def article_controllers(car: VehicleParams, cfg: ReproduceConfig) -> dict:
+    """The compared controllers, by display name."""
+    return {
+        "passive": controllers.passive(),
+        "skyhook": controllers.skyhook(cfg.c_sky, ideal=True, u_max=cfg.u_max, model=car),
+        "psmc": controllers.psmc(car, u_max=cfg.u_max),
+        "lqr": controllers.lqr(car, u_max=cfg.u_max, speed=cfg.speed, travel=cfg.travel_limit),
+        "psmc-roadholding": controllers.psmc(car, u_max=cfg.u_max, groundhook=cfg.groundhook),
+    }
+
+
+def _interval(v):
+    v = np.asarray(v, dtype=np.float64)
+    v = v[np.isfinite(v)]
+    n = v.size
+    mean = float(np.mean(v)) if n else math.nan
+    sd = float(np.std(v, ddof=1)) if n > 1 else math.nan
+    lo, hi = (np.percentile(v, [2.5, 97.5]) if n else (math.nan, math.nan))
+    return dict(mean=mean, p2_5=float(lo), p97_5=float(hi), ci95_lo=mean - 1.96 * sd / math.sqrt(max(n, 1)),
+                ci95_hi=mean + 1.96 * sd / math.sqrt(max(n, 1)), n=n)
+
+
+def _roads(cfg: ReproduceConfig, n: int, dtype):
+    keys = jax.random.split(jax.random.PRNGKey(cfg.seed), cfg.n_roads)[:n]
+    gen = lambda k: road.iso8608(k, cfg.road_class, cfg.speed, cfg.duration, cfg.dt,  # noqa: E731
+                                 layout=cfg.layout, dtype=dtype)
+    return jax.vmap(gen)(keys)
+
+
+def reproduce(out_dir: str, cfg: ReproduceConfig | None = None, *, progress: bool = True) -> dict:
+    """Run the comparison and write every artefact into ``out_dir``; returns the results dict."""
+    cfg = (cfg or ReproduceConfig()).validate()
+    os.makedirs(out_dir, exist_ok=True)
+    car = VehicleParams.paper().validate(cfg.dt)
+    dtype = jnp.result_type(float)
+    ctrls = article_controllers(car, cfg)
+    names = list(ctrls)
+    t_start = time.perf_counter()
+    per_road: dict[str, dict[str, np.ndarray]] = {}
+    timing: dict[str, float] = {}
+    plan = (["generate roads"] + [f"roll out {n} on {cfg.n_roads} roads" for n in names]
+            + ["record histories and PSDs", "trade-off of PSMC's R", "write table, figures, summary"])
+    with stages(plan, disable=not progress) as st:
+        st.next()
+        q = _roads(cfg, cfg.n_roads, dtype)
+        q.block_until_ready()
+        for name in names:
+            st.next()
+            t0 = time.perf_counter()
+            out = simulate_metrics(car, ctrls[name], q, cfg.dt, warmup=cfg.warmup, bands=BANDS)
+            per_road[name] = {k: np.asarray(v) for k, v in out.items()}
+            timing[name] = time.perf_counter() - t0
+        st.next()
+        histories, psd = _histories_and_psd(car, ctrls, q[: cfg.n_psd], cfg)
+        st.next()
+        tradeoff = _tradeoff(car, cfg, q[: cfg.n_tradeoff], per_road)
+        st.next()
+        table = _table(per_road, names)
+        results = dict(config=dataclasses.asdict(cfg), table=table, timing_s=timing,
+                       diverged={n: int(np.sum(per_road[n]["diverged"])) for n in names},
+                       bands={n: {band_name(s, b): _interval(per_road[n][band_name(s, b)])["mean"]
+                                  for b in BANDS for s in ("heave", "pitch", "roll")} for n in names},
+                       tradeoff=tradeoff)
+        _write_table(out_dir, table, names)
+        _write_figures(out_dir, histories, psd, tradeoff, cfg)
+        per_road_rows = [dict(controller=n, realisation=i, **{k: float(per_road[n][k][i]) for k in TABLE_METRICS})
+                         for n in names for i in range(cfg.n_roads)]
+        io.write_csv_atomic(os.path.join(out_dir, "per_realisation.csv"), per_road_rows)
+        results["wall_time_s"] = time.perf_counter() - t_start
+        io.write_text_atomic(os.path.join(out_dir, "summary.md"), _summary(results, cfg))
+        io.write_json_atomic(os.path.join(out_dir, "results.json"), results)
+    return results
+
+
+def _histories_and_psd(car, ctrls, q, cfg):
+    """Full time histories of one realisation and Welch PSDs averaged over ``n_psd`` realisations."""
+    fs = 1.0 / cfg.dt
+    k0 = int(round(cfg.warmup * fs))
+    nperseg = int(2 ** round(math.log2(2.0 * fs)))        # ~2 s segments: 0.5 Hz resolution
+    histories, psd = {}, {}
+    for name, ctrl in ctrls.items():
+        tr = simulate(car, ctrl, q, cfg.dt)
+        histories[name] = dict(t=np.asarray(tr.t), body_accel=np.asarray(tr.body_accel[0]),
+                               susp=np.asarray(tr.suspension_deflection[0]),
+                               tyre=np.asarray(tr.tyre_deflection[0]), u=np.asarray(tr.u[0]))
+        f, pxx = metrics.welch(tr.body_accel[:, k0:, :], fs, nperseg=nperseg, axis=-2)
+        psd[name] = (np.asarray(f), np.asarray(jnp.mean(pxx, axis=0)))   # (M, 3)
+    return histories, psd
+
+
+def _tradeoff(car, cfg, q, per_road):
+    """PSMC's comfort and tyre load as R sweeps: the trade-off the article does not show."""
+    T = 0.02
+    R = jnp.asarray(cfg.tradeoff_R, dtype=jnp.result_type(float))[:, None, None] * T * T * jnp.ones(4)
+    ctrl = controllers.psmc(car, u_max=cfg.u_max).replace(R=R)          # R batched: (nR, 1, 4)
+    out = simulate_metrics(car, ctrl, q, cfg.dt, warmup=cfg.warmup, weighted=False, bands=())
+    n = q.shape[0]
+    ref = {k: float(np.nanmean(per_road["passive"][k][:n])) for k in ("heave_acc_rms", "tyre_load_ratio")}
+    curve = dict(R_over_T2=list(cfg.tradeoff_R),
+                 heave_ratio=[float(np.nanmean(out["heave_acc_rms"][i]) / ref["heave_acc_rms"]) for i in range(len(R))],
+                 tyre_ratio=[float(np.nanmean(out["tyre_load_ratio"][i]) / ref["tyre_load_ratio"]) for i in range(len(R))],
+                 tyre_load=[float(np.nanmean(out["tyre_load_ratio"][i])) for i in range(len(R))],
+                 travel=[float(np.nanmax(out["susp_defl_peak"][i])) for i in range(len(R))])
+    points = {name: dict(heave_ratio=float(np.nanmean(per_road[name]["heave_acc_rms"][:n]) / ref["heave_acc_rms"]),
+                         tyre_ratio=float(np.nanmean(per_road[name]["tyre_load_ratio"][:n]) / ref["tyre_load_ratio"]),
+                         tyre_load=float(np.nanmean(per_road[name]["tyre_load_ratio"][:n])))
+              for name in per_road}
+    return dict(curve=curve, points=points)
+
+
+def _table(per_road, names):
+    rows = []
+    for metric in TABLE_METRICS:
+        base = _interval(per_road["passive"][metric])["mean"]
+        for name in names:
+            s = _interval(per_road[name][metric])
+            art = ARTICLE.get(metric, {})
+            key = "skyhook" if name == "skyhook" else name
+            a = art.get(key)
+            rows.append(dict(metric=metric, unit=metrics.SUMMARY_UNITS[metric], controller=name, **s,
+                             ratio_to_passive=s["mean"] / base if base else math.nan,
+                             article=a if a is not None else math.nan,
+                             article_ratio=(a / art["passive"]) if a is not None else math.nan))
+    return rows
+
+
+def _write_table(out_dir, table, names):
+    io.write_csv_atomic(os.path.join(out_dir, "table.csv"), table)
+    by = {(r["metric"], r["controller"]): r for r in table}
+    lines = ["| metric | unit | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names)]
+    for metric in TABLE_METRICS:
+        cells = []
+        for name in names:
+            r = by[(metric, name)]
+            cell = f"{r['mean']:.4g} [{r['p2_5']:.3g}, {r['p97_5']:.3g}]"
+            if name != "passive" and r["ratio_to_passive"] == r["ratio_to_passive"]:
+                cell += f" ({r['ratio_to_passive']:.2f}x)"
+            if r["article"] == r["article"]:
+                cell += f"; article {r['article']:g}" + (f" ({r['article_ratio']:.2f}x)" if name != "passive" else "")
+            cells.append(cell)
+        lines.append(f"| {metric} | {by[(metric, names[0])]['unit']} | " + " | ".join(cells) + " |")
+    text = ("Mean over realisations [2.5%, 97.5%] (ratio to passive); the article's value beside it.\n\n"
+            + "\n".join(lines) + "\n")
+    io.write_text_atomic(os.path.join(out_dir, "table.md"), text)
+
+
+def _write_figures(out_dir, histories, psd, tradeoff, cfg):
+    names = list(histories)
+    t = histories[names[0]]["t"]
+    fig_specs = [
+        ("fig02_heave_acceleration.png", "body_accel", 0, "heave acc.", "m/s^2"),
+        ("fig03_pitch_acceleration.png", "body_accel", 1, "pitch acc.", "rad/s^2"),
+        ("fig04_roll_acceleration.png", "body_accel", 2, "roll acc.", "rad/s^2"),
+    ]
+    for fname, key, col, label, unit in fig_specs:
+        series = {n: {label: histories[n][key][:, col]} for n in names}
+        fig = plots.time_histories(t, series, [label], {label: unit}, title=f"{label} (one realisation)",
+                                   warmup=cfg.warmup)
+        io.save_figure_atomic(fig, os.path.join(out_dir, fname))
+    for fname, key, side, what, unit in [
+        ("fig05_suspension_deflection_left.png", "susp", (0, 2), "suspension deflection", "m"),
+        ("fig06_suspension_deflection_right.png", "susp", (1, 3), "suspension deflection", "m"),
+        ("fig07_tyre_deflection_left.png", "tyre", (0, 2), "tyre deflection", "m"),
+        ("fig08_tyre_deflection_right.png", "tyre", (1, 3), "tyre deflection", "m")]:
+        corner = ("front-left", "front-right", "rear-left", "rear-right")
+        chans = [f"{what} {corner[i]}" for i in side]
+        series = {n: {c: histories[n][key][:, i] for c, i in zip(chans, side)} for n in names}
+        fig = plots.time_histories(t, series, chans, {c: unit for c in chans}, warmup=cfg.warmup,
+                                   title=f"{what}, {'left' if side[0] == 0 else 'right'} side")
+        io.save_figure_atomic(fig, os.path.join(out_dir, fname))
+    active = [n for n in names if n != "passive"]
+    chans = [f"U{i + 1}" for i in range(4)]
+    series = {n: {c: histories[n]["u"][:, i] for i, c in enumerate(chans)} for n in active}
+    fig = plots.time_histories(t, series, chans, {c: "N" for c in chans}, warmup=cfg.warmup,
+                               title="actuator forces (U1 FL, U2 FR, U3 RL, U4 RR)")
+    io.save_figure_atomic(fig, os.path.join(out_dir, "fig09_actuator_forces.png"))
+    for i, (fname, label, unit) in enumerate([
+            ("fig10_heave_psd.png", "heave acc. PSD", "(m/s^2)^2/Hz"),
+            ("fig11_pitch_psd.png", "pitch acc. PSD", "(rad/s^2)^2/Hz"),
+            ("fig12_roll_psd.png", "roll acc. PSD", "(rad/s^2)^2/Hz")]):
+        f = psd[names[0]][0]
+        fig = plots.psd_comparison(f, {n: psd[n][1][:, i] for n in names}, bands=BANDS,
+                                   ylabel=f"{label} [{unit}]", title=f"{label}, mean of {cfg.n_psd} realisations",
+                                   xlim=(0.0, 30.0))
+        io.save_figure_atomic(fig, os.path.join(out_dir, fname))
+    fig = plots.tradeoff(tradeoff["curve"]["tyre_load"], tradeoff["curve"]["heave_ratio"],
+                         labels=[f"R={r:g} T^2" for r in tradeoff["curve"]["R_over_T2"]],
+                         points={n: (p["tyre_load"], p["heave_ratio"]) for n, p in tradeoff["points"].items()},
+                         xlabel="RMS dynamic tyre load / static load", ylabel="RMS heave acc. / passive",
+                         title="comfort against road holding: PSMC as R varies", xline=1.0 / 3.0)
+    io.save_figure_atomic(fig, os.path.join(out_dir, "tradeoff_comfort_tyre_load.png"))
+
+
+def _summary(results, cfg) -> str:
+    table = {(r["metric"], r["controller"]): r for r in results["table"]}
+    get = lambda m, c: table[(m, c)]["mean"]  # noqa: E731
+    lines = ["# Reproduction of the article's comparison", ""]
+    gd = road.gd_n0(cfg.road_class)
+    lines += [f"Road: ISO 8608 class {cfg.road_class} (Gd(n0) = {gd:.3g} m^3), {cfg.speed:g} m/s, "
+              f"{cfg.layout} rear wheels, {cfg.n_roads} realisations of {cfg.duration:g} s "
+              f"(first {cfg.warmup:g} s dropped), dt = {cfg.dt:g} s. Active controllers limited to "
+              f"{cfg.u_max:g} N. Skyhook: the ideal form (the actuator also cancels c1) with c_sky = "
+              f"{cfg.c_sky:g} N s/m; the add-on form cuts RMS heave by only 3-7% (see README).", ""]
+    p = get("heave_acc_rms", "passive")
+    lines += [f"Passive RMS body acceleration: {p:.3f} m/s^2 against the article's 0.641 "
+              f"({100 * (p / 0.641 - 1):+.1f}%, {'within' if abs(p / 0.641 - 1) <= 0.1 else 'outside'} 10%).", ""]
+    lines += ["## The article's claims", ""]
+    for axis in ("heave", "pitch", "roll"):
+        for kind in ("rms", "peak"):
+            m = f"{axis}_acc_{kind}"
+            a, b, c = get(m, "passive"), get(m, "skyhook"), get(m, "psmc")
+            ok = a > b > c
+            art = ARTICLE[m]
+            lines.append(f"- {'HOLDS' if ok else 'FAILS'}: passive > Skyhook > PSMC in {kind.upper()} {axis} "
+                         f"acceleration: {a:.3g} > {b:.3g} > {c:.3g} (ratios {b / a:.2f}, {c / a:.2f}; article "
+                         f"{art['skyhook'] / art['passive']:.2f}, {art['psmc'] / art['passive']:.2f})")
+    bands = results["bands"]
+    for axis in ("heave", "pitch", "roll"):
+        hi = band_name(axis, (10.0, 20.0))
+        lo = band_name(axis, (0.0, 5.0))
+        ok_hi = bands["psmc"][hi] < bands["skyhook"][hi]
+        ok_lo = bands["skyhook"][lo] < bands["psmc"][lo]
+        lines.append(f"- {'HOLDS' if ok_hi else 'FAILS'}: PSMC better than Skyhook at 10-20 Hz ({axis}): band RMS "
+                     f"{bands['psmc'][hi]:.3g} vs {bands['skyhook'][hi]:.3g}")
+        lines.append(f"- {'HOLDS' if ok_lo else 'FAILS'}: Skyhook better than PSMC at 0-5 Hz ({axis}): band RMS "
+                     f"{bands['skyhook'][lo]:.3g} vs {bands['psmc'][lo]:.3g}")
+    for m, what in (("susp_defl_rms", "RMS suspension deflection"), ("tyre_defl_rms", "RMS tyre deflection")):
+        a, c = get(m, "passive"), get(m, "psmc")
+        lines.append(f"- {'HOLDS' if c < a else 'FAILS'}: PSMC improves {what}: {c:.3g} m vs passive {a:.3g} m "
+                     f"({c / a:.2f}x)")
+    lines += ["", "## What the article does not show", ""]
+    names = sorted({r["controller"] for r in results["table"]}, key=list(results["timing_s"]).index)
+    for name in names:
+        lines.append(f"- {name}: RMS dynamic tyre load {get('tyre_load_ratio', name):.3f} of static "
+                     f"({get('tyre_load_ratio', name) / get('tyre_load_ratio', 'passive'):.2f}x passive; "
+                     f"road-holding criterion < 0.333), peak travel {table[('susp_defl_peak', name)]['p97_5']:.3f} m "
+                     f"(97.5th percentile; limit {cfg.travel_limit:g} m), RMS force {get('force_rms', name):.0f} N"
+                     + (f", {results['diverged'][name]} diverged" if results['diverged'][name] else ""))
+    curve = results["tradeoff"]["curve"]
+    lines += ["", "PSMC's R trades comfort for road holding along one curve "
+              "(tradeoff_comfort_tyre_load.png): "
+              + "; ".join(f"R = {r:g} T^2: heave {h:.2f}x at tyre load {t:.2f}x"
+                          for r, h, t in zip(curve["R_over_T2"], curve["heave_ratio"], curve["tyre_ratio"])) + "."]
+    lines += ["", "## Not reached, and why", ""]
+    ratios = [get(f"{a}_acc_rms", "psmc") / get(f"{a}_acc_rms", "passive") for a in ("heave", "pitch", "roll")]
+    lines.append(f"- The article's PSMC/passive RMS ratios 0.32 / 0.30 / 0.34 are not reached: here "
+                 f"{ratios[0]:.2f} / {ratios[1]:.2f} / {ratios[2]:.2f} within the {cfg.u_max:g} N force limit. "
+                 f"Cancelling the suspension forces on the body removes the damping of wheel hop, so comfort "
+                 f"is bought with tyre load; the article never reports tyre load.")
+    pp = get("pitch_acc_rms", "passive") / get("heave_acc_rms", "passive")
+    rr = get("roll_acc_rms", "passive") / get("heave_acc_rms", "passive")
+    lines.append(f"- The article's passive pitch and roll figures (2.17 and 0.951 rad/s^2, ratios 3.4 and 1.5 to "
+                 f"heave) cannot both come from this model with Table 1's parameters: here pitch/heave is "
+                 f"{pp:.2f} and roll/heave {rr:.2f}. Only the ratios to passive are comparable.")
+    lines += ["", f"Wall time of this run: {results['wall_time_s']:.0f} s "
+              f"(roll-outs: " + ", ".join(f"{n} {t:.1f} s" for n, t in results["timing_s"].items()) + ")."]
+    return "\n".join(lines) + "\n"
