@@ -182,7 +182,10 @@ def psmc(params: VehicleParams | None = None, **overrides) -> PSMC:
         outputs weigh as forces), ``R = 1e-3 T^2``, ``eta = (0.1, 0.1, 0.2)``,
         ``eps = (0.022, 0.012, 0.030)``, ``rate = 0.6``, ``M0 = 10``, memberships at
         ``span * [-1, -.5, 0, .5, 1]`` with width ``span/2`` (:data:`DEFAULT_SPANS`), reference a
-        0.5 Hz, zeta 0.707 low-pass of the wheels' attitude, ``u_max = 3000 N``, no groundhook.
+        0.7 Hz, zeta 0.707 low-pass of the wheels' attitude, ``u_max = 3000 N``, no groundhook.
+        On 32 class C roads at 20 m/s the reference's cut-off measured (RMS heave / pitch / roll
+        over passive, max travel): 0.5 Hz 0.438 / 0.415 / 0.468, 82 mm; 0.7 Hz 0.431 / 0.392 /
+        0.457, 79 mm; 1.0 Hz 0.464 / 0.364 / 0.446, 72 mm; a zero reference takes 111 mm.
     """
     params = VehicleParams.paper() if params is None else params
     model = overrides.pop("model", params.linear())
@@ -195,7 +198,7 @@ def psmc(params: VehicleParams | None = None, **overrides) -> PSMC:
         Q=jnp.stack([model.m ** 2, model.Jy ** 2, model.Jx ** 2]).astype(f),
         R=arr(1e-3 * jnp.asarray(T) ** 2 * jnp.ones(4)), eta=arr([0.1, 0.1, 0.2]),
         eps=arr([0.022, 0.012, 0.030]), rate=arr(0.6), M0=arr(10.0), centres=arr(centres),
-        widths=arr(widths), ref_hz=arr(0.5), ref_zeta=arr(0.707), groundhook=arr(0.0),
+        widths=arr(widths), ref_hz=arr(0.7), ref_zeta=arr(0.707), groundhook=arr(0.0),
         u_max=arr(3000.0))
     unknown = set(overrides) - set(defaults) - {"reference", "robust", "stats_after"}
     if unknown:

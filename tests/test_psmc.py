@@ -1,0 +1,157 @@
+"""The article's controller in closed loop on the nonlinear car: its claims, adaptation, chattering,
+gradients; and the LQR baseline."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.linalg
+
+import jaxsusp as js
+from jaxsusp.controllers.lqr import _design_matrices, solve_care
+from jaxsusp.controllers.psmc import predictive_gain
+
+CAR = js.VehicleParams.paper()
+DT = 1e-3
+
+
+@pytest.fixture(scope="module")
+def roads():
+    keys = jax.random.split(jax.random.PRNGKey(42), 6)
+    return jax.vmap(lambda k: js.road.iso8608(k, "C", 20.0, 12.0, DT))(keys)
+
+
+def _mean(m, key):
+    return float(np.mean(np.asarray(m[key])))
+
+
+@pytest.mark.slow
+def test_psmc_beats_passive_and_skyhook_within_limits(roads):
+    passive = js.simulate_metrics(CAR, js.controllers.passive(), roads, DT, warmup=2.0)
+    # the note's "article level" Skyhook: the ideal form at c_sky = 5000 N s/m, same force limit
+    sky = js.simulate_metrics(CAR, js.controllers.skyhook(5000.0, ideal=True, u_max=3000.0), roads, DT, warmup=2.0)
+    ctrl = js.controllers.psmc(CAR)
+    psmc = js.simulate_metrics(CAR, ctrl, roads, DT, warmup=2.0)
+    for axis in ("heave", "pitch", "roll"):
+        k = f"{axis}_acc_rms"
+        assert _mean(psmc, k) < 0.6 * _mean(passive, k), axis
+        assert _mean(psmc, k) < _mean(sky, k), axis
+    assert float(np.max(psmc["susp_defl_peak"])) < 0.08          # the travel limit
+    assert float(np.max(psmc["force_peak"])) <= 3000.0 + 1e-9     # the actuator limit
+    assert not np.any(np.asarray(psmc["diverged"]))
+
+
+@pytest.mark.slow
+def test_adaptation_reduces_sliding_variable_under_model_error(roads):
+    # plant 20% heavier than the controller's model, which also lacks k_n, c_2, c_3
+    plant = CAR.replace(m=CAR.m * 1.2)
+    q = roads[:4, :8001]
+
+    def rms_sigma(rate):
+        tr = js.simulate(plant, js.controllers.psmc(CAR, rate=rate, stats_after=2.0), q, DT)
+        return np.asarray(js.controllers.PSMC.rms_sigma(tr.controller_state)), tr
+
+    off, tr_off = rms_sigma(0.0)
+    on, tr_on = rms_sigma(60.0)
+    # heave sigma, the output the mass error disturbs, averaged over the roads
+    reduction = 1 - on[:, 0].mean() / off[:, 0].mean()
+    assert reduction > 0.10, reduction
+    assert np.all(np.isfinite(on))
+    # the weights moved and stayed inside the projection ball ||w_i|| <= M0
+    w = np.asarray(tr_on.controller_state.w)
+    assert np.max(np.abs(w)) > 0 and np.max(np.linalg.norm(w, axis=-1)) <= 10.0 + 1e-9
+
+
+def _high_frequency_force_rms(u, fs=1000.0, f_cut=30.0):
+    sos = js.metrics.butterworth_sos("highpass", f_cut, fs)
+    y = js.metrics._sosfilt(sos, jnp.asarray(u), axis=-2)
+    return float(jnp.sqrt(jnp.mean(y[..., 2000:, :] ** 2)))
+
+
+@pytest.mark.slow
+def test_boundary_layer_prevents_chattering(roads):
+    q = roads[:2, :6001]
+    eta = (1.0, 1.0, 2.0)
+    sat = js.simulate(CAR, js.controllers.psmc(CAR, eta=eta), q, DT)
+    sign = js.simulate(CAR, js.controllers.psmc(CAR, eta=eta, robust="sign"), q, DT)
+    hf_sat, hf_sign = _high_frequency_force_rms(sat.u), _high_frequency_force_rms(sign.u)
+    assert hf_sat < 200.0 < hf_sign, (hf_sat, hf_sign)
+
+
+def test_gradients_of_comfort_match_finite_differences():
+    q = js.road.iso8608(jax.random.PRNGKey(5), "C", 20.0, 1.5, DT)
+    base = js.controllers.psmc(CAR, rate=60.0, u_max=None)
+
+    def comfort(c):
+        m = js.simulate_metrics(CAR, c, q, DT, weighted=False, bands=())
+        return m["heave_acc_rms"] + m["pitch_acc_rms"]
+
+    grads = jax.grad(comfort)(base)
+    for name, index, rel in (("k1", (0,), 1e-5), ("Q", (1,), 1e-5), ("R", (2,), 1e-5),
+                             ("centres", (0, 1, 3), 1e-4), ("T", (), 1e-5)):
+        g = np.asarray(getattr(grads, name))[index]
+        x0 = np.asarray(getattr(base, name))
+        h = rel * (abs(float(x0[index])) or 1.0)
+
+        def at(delta):
+            x = x0.copy()
+            x[index] = x[index] + delta
+            return float(comfort(base.replace(**{name: jnp.asarray(x)})))
+
+        fd = (at(h) - at(-h)) / (2 * h)
+        assert np.isfinite(g), name
+        np.testing.assert_allclose(g, fd, rtol=2e-3, atol=1e-10, err_msg=name)
+    # and Skyhook's gain, through the same metric path
+    f = lambda c: comfort(js.controllers.skyhook(c, ideal=True))  # noqa: E731
+    g = float(jax.grad(f)(4000.0))
+    fd = (f(4000.0 * (1 + 1e-6)) - f(4000.0 * (1 - 1e-6))) / (2 * 4000.0 * 1e-6)
+    np.testing.assert_allclose(g, fd, rtol=1e-4)
+
+
+def test_psmc_gain_is_the_stationary_point_of_the_predictive_cost():
+    G = jnp.asarray(-js.model.car_matrices(CAR).G)
+    Q, R, T = jnp.array([1.0, 2.0, 3.0]), jnp.array([0.1, 0.2, 0.3, 0.4]), 0.05
+    K = predictive_gain(G, Q, R, T)
+    rng = np.random.default_rng(0)
+    s, v = jnp.asarray(rng.normal(size=3)), jnp.asarray(rng.normal(size=3))   # sigma, F + Zk - ddy_r
+    J = lambda u: 0.5 * jnp.sum(Q * (s + T * (v + G @ u)) ** 2) + 0.5 * jnp.sum(R * u ** 2)  # noqa: E731
+    u_opt = -K @ (s / T + v)
+    np.testing.assert_allclose(jax.grad(J)(u_opt), 0.0, atol=1e-10)
+
+
+def test_psmc_validation_names_parameter():
+    with pytest.raises(ValueError, match=r"psmc\.T = -0.1 is out of range"):
+        js.simulate(CAR, js.controllers.psmc(CAR, T=-0.1), jnp.zeros((11, 4)), DT)
+    with pytest.raises(ValueError, match=r"psmc\(\) got unknown parameters \['k2'\]"):
+        js.controllers.psmc(CAR, k2=1.0)
+    with pytest.raises(ValueError, match=r"psmc\.robust = 'tanh'"):
+        js.simulate(CAR, js.controllers.psmc(CAR, robust="tanh"), jnp.zeros((11, 4)), DT)
+
+
+def test_lqr_riccati_matches_scipy_and_is_differentiable():
+    A, B, C, D = _design_matrices(CAR.linear(), 20.0, 0.01)
+    w = np.r_[1.0, 1.0, 1.0, [150.0] * 4, [2.0e4] * 4]
+    Q, N = C.T @ (w[:, None] * C), C.T @ (w[:, None] * D)
+    R = D.T @ (w[:, None] * D) + np.eye(4) * 1e-9
+    P, K = solve_care(A, B, Q, R, N)
+    P_ref = scipy.linalg.solve_continuous_are(np.asarray(A), np.asarray(B), np.asarray(Q), np.asarray(R),
+                                              s=np.asarray(N))
+    np.testing.assert_allclose(P, P_ref, rtol=1e-8, atol=1e-8 * np.abs(P_ref).max())
+    assert np.max(np.linalg.eigvals(np.asarray(A - B @ K)).real) < 0
+
+    q = js.road.iso8608(jax.random.PRNGKey(1), "C", 20.0, 1.5, DT)
+    f = lambda wt: js.simulate_metrics(CAR, js.controllers.lqr(CAR).replace(w_tyre=wt), q, DT,  # noqa: E731
+                                       weighted=False, bands=())["heave_acc_rms"]
+    g = float(jax.grad(f)(0.3))
+    fd = (f(0.3 * (1 + 1e-5)) - f(0.3 * (1 - 1e-5))) / (2 * 0.3e-5)
+    assert np.isfinite(g)
+    np.testing.assert_allclose(g, fd, rtol=1e-3)
+
+
+@pytest.mark.slow
+def test_lqr_improves_comfort_at_passive_road_holding(roads):
+    passive = js.simulate_metrics(CAR, js.controllers.passive(), roads, DT, warmup=2.0)
+    lqr = js.simulate_metrics(CAR, js.controllers.lqr(CAR), roads, DT, warmup=2.0)
+    assert _mean(lqr, "heave_acc_rms") < 0.9 * _mean(passive, "heave_acc_rms")
+    assert _mean(lqr, "tyre_load_ratio") < 1.1 * _mean(passive, "tyre_load_ratio")
+    assert float(np.max(lqr["susp_defl_peak"])) < 0.08
