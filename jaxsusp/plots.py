@@ -194,7 +194,12 @@ def tradeoff(x, y, *, labels: Sequence[str] | None = None, points: Mapping[str, 
     ax = fig.subplots()
     ax.grid(True, alpha=0.3)
     ax.plot(np.asarray(x), np.asarray(y), "o-", color="tab:blue", label=curve_label, **_LINE)
+    last = None
+    span = float(np.ptp(np.asarray(x))) or 1.0
     for i, text in enumerate(labels or ()):
+        if last is not None and abs(float(x[i]) - last) < 0.04 * span:
+            continue  # crowded: label only points that stand apart
+        last = float(x[i])
         ax.annotate(text, (float(x[i]), float(y[i])), textcoords="offset points", xytext=(4, 4),
                     fontsize="x-small", color="tab:blue")
     markers = "s^vDP*X"
@@ -207,6 +212,6 @@ def tradeoff(x, y, *, labels: Sequence[str] | None = None, points: Mapping[str, 
     ax.set_ylabel(ylabel)
     if title:
         ax.set_title(title)
-    ax.legend(**_LEGEND)
+    ax.legend(loc="upper right", fontsize="small")
     fig.tight_layout()
     return fig

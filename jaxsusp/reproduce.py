@@ -63,7 +63,7 @@ class ReproduceConfig:
     c_sky: float = 5000.0         #: ideal Skyhook gain [N s/m] (the note's "article level")
     u_max: float = 3000.0         #: actuator force limit of every active controller [N]
     travel_limit: float = 0.08    #: suspension travel limit [m] (reported, not enforced)
-    groundhook: float = 3000.0    #: wheel damping of the road-holding PSMC [N s/m]
+    roadholding_R: float = 6.0    #: R / T^2 of the road-holding PSMC (tyre load under 1/3)
     n_psd: int = 16               #: realisations recorded in full for the PSDs
     n_tradeoff: int = 32          #: realisations for the R trade-off curve
     tradeoff_R: tuple = (1e-3, 3e-3, 1e-2, 3e-2, 0.1, 0.3, 1.0, 3.0, 10.0)  #: R / T^2 values
@@ -90,7 +90,7 @@ def article_controllers(car: VehicleParams, cfg: ReproduceConfig) -> dict:
         "skyhook": controllers.skyhook(cfg.c_sky, ideal=True, u_max=cfg.u_max, model=car),
         "psmc": controllers.psmc(car, u_max=cfg.u_max),
         "lqr": controllers.lqr(car, u_max=cfg.u_max, speed=cfg.speed, travel=cfg.travel_limit),
-        "psmc-roadholding": controllers.psmc(car, u_max=cfg.u_max, groundhook=cfg.groundhook),
+        "psmc-roadholding": controllers.psmc(car, u_max=cfg.u_max, R=cfg.roadholding_R * 0.02 ** 2 * np.ones(4)),
     }
 
 

@@ -122,10 +122,10 @@ class PSMC(Controller):
         # nominal model: body accelerations of the passive car F_hat(x) (no actuator force)
         d, v = suspension_deflection(self.model, x, mats)
         F_hat = matvec(mats.G, suspension_force(self.model, d, v, 0.0))
-        # road-holding variant: a known groundhook force U_g = c_g dzu damps wheel hop; its effect on
-        # the body is part of the prediction, so the optimiser works around it
+        # optional groundhook U_g = c_g dzu: damps wheel hop, which the law itself undamps by
+        # cancelling the suspension forces. Added after the optimisation on purpose: inside the
+        # prediction the optimiser would cancel its effect on the body and with it the damping
         u_g = self.groundhook * x.wheel_rate
-        F_hat = F_hat + matvec(-mats.G, u_g)
         xi = jnp.stack([e, de], axis=1)                                  # (3, 2, B)
         mu = fuzzy.firing_strengths(xi, self.centres, self.widths)
         D_hat = fuzzy.estimate(state.w, mu)

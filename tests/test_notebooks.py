@@ -1,0 +1,27 @@
+"""The analysis notebooks run from top to bottom without a cell error."""
+
+import os
+
+import pytest
+
+nbformat = pytest.importorskip("nbformat")
+nbclient = pytest.importorskip("nbclient")
+
+HERE = os.path.dirname(__file__)
+NOTEBOOKS = os.path.join(HERE, "..", "notebooks")
+
+
+def _run(name, timeout=600):
+    path = os.path.join(NOTEBOOKS, name)
+    nb = nbformat.read(path, as_version=4)
+    client = nbclient.NotebookClient(nb, timeout=timeout, kernel_name="python3",
+                                     resources={"metadata": {"path": NOTEBOOKS}})
+    client.execute()   # raises CellExecutionError on the first failing cell
+    return nb
+
+
+@pytest.mark.slow
+def test_reproduce_notebook_runs():
+    nb = _run("01_reproduce_article.ipynb")
+    outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])]
+    assert any(o.get("output_type") == "display_data" and "image/png" in o.get("data", {}) for o in outputs)
