@@ -45,6 +45,10 @@ __all__ = [
     "step",
     "sine_sweep",
     "from_profile",
+    "ISO8608Stream",
+    "iso8608_stream",
+    "NOISE_BLOCK",
+    "track_noise",
 ]
 
 #: ISO 8608 road classes: class letter -> displacement PSD coefficient Gd(n0) [m^3] at
@@ -201,9 +205,33 @@ def ou_parameters(road_class, *, n0: float = 0.1, f0: float = 0.01):
     gd = gd_n0(road_class)
     _check_scalar("n0", n0, positive=True, unit=" cycles/m")
     _check_scalar("f0", f0, positive=True, unit=" cycles/m")
-    alpha = 2.0 * math.pi * f0
-    sigma = 2.0 * math.pi * n0 * (gd / 2.0) ** 0.5
-    return alpha, sigma
+    return _ou_coefficients(gd, n0, f0)
+
+
+def _ou_coefficients(gd, n0, f0):
+    """``(alpha, sigma)`` of :func:`ou_parameters` for validated (possibly batched) values."""
+    return 2.0 * math.pi * f0, 2.0 * math.pi * n0 * (gd / 2.0) ** 0.5
+
+
+#: The road noise is drawn in blocks of this many samples, block ``j`` from ``fold_in(key, j)``:
+#: the same increments come out whether a road is drawn at once (:func:`iso8608`) or chunk by chunk
+#: inside a rollout (:class:`ISO8608Stream`), for any chunk length.
+NOISE_BLOCK = 128
+
+
+def track_noise(key, start, length: int, n_tracks: int, dtype):
+    """Standard normal increments ``xi[start : start + length]`` of ``n_tracks`` tracks, (length, n).
+
+    ``start`` may be traced; ``length`` is static. Always drawn in float32, then cast: the same key
+    gives the same road in float32 and float64 (jax.random draws different numbers per dtype).
+    """
+    first = start // NOISE_BLOCK
+    n_blocks = length // NOISE_BLOCK + 2            # enough to cover any alignment of the window
+    blocks = first + jnp.arange(n_blocks)
+    xi = jax.vmap(lambda j: jax.random.normal(jax.random.fold_in(key, j), (NOISE_BLOCK, n_tracks),
+                                              dtype=jnp.float32))(blocks)
+    xi = xi.reshape(n_blocks * NOISE_BLOCK, n_tracks)
+    return jax.lax.dynamic_slice_in_dim(xi, start - first * NOISE_BLOCK, length, 0).astype(dtype)
 
 
 def _ou_tracks(key, n_tracks: int, n_samples: int, ds, alpha, sigma, dtype):
@@ -218,10 +246,7 @@ def _ou_tracks(key, n_tracks: int, n_samples: int, ds, alpha, sigma, dtype):
     b = sigma * jnp.sqrt(-jnp.expm1(-2.0 * alpha * ds) / (2.0 * alpha))
     a = a.astype(dtype)
     b = b.astype(dtype)
-    # the noise is always drawn in float32, then cast: the same key gives the same road in float32
-    # and float64 (jax.random draws different numbers per dtype), so precision studies compare
-    # like with like
-    xi = jax.random.normal(key, (n_samples - 1, n_tracks), dtype=jnp.float32).astype(dtype)
+    xi = track_noise(key, 0, n_samples - 1, n_tracks, dtype)
     q = _linear_recurrence(a, b * xi)
     # q[0] = 0: the track starts flat where the front axle stands at t = 0.
     return jnp.concatenate([jnp.zeros((1, n_tracks), dtype), q], axis=0)
@@ -259,24 +284,28 @@ def _linear_recurrence(a, u, block: int = 128):
     return q.reshape(n_blocks * block, n)[:m]
 
 
+def _split_delay(shift, dtype, limit):
+    """Whole and fractional parts of a delay in samples; a delay within round-off of a whole number
+    is snapped to it (an integer delay then copies samples exactly). Clipped to ``limit`` before the
+    integer cast, so a very long delay (a very slow car) cannot overflow int32."""
+    nearest = jnp.round(shift)
+    tol = 16 * jnp.finfo(dtype).eps * jnp.maximum(jnp.abs(shift), 1.0)
+    shift = jnp.where(jnp.abs(shift - nearest) <= tol, nearest, shift)
+    whole = jnp.minimum(jnp.floor(shift), limit)
+    return whole.astype(jnp.int32), (shift - whole).astype(dtype)
+
+
 def _delay_track(track, shift):
     """Track samples delayed by ``shift`` samples (a traced, generally fractional number >= 0).
 
     ``out[k] = track(k - shift)`` by linear interpolation between neighbouring samples, with the
     track 0 before its first sample (the flat patch behind the start). The integer and fractional
-    parts of the delay are split once, so the interpolation weights do not lose precision at large
-    ``k`` in float32; a delay within round-off of a whole number is snapped to it, so an integer
-    delay gives the track samples exactly.
+    parts of the delay are split once (:func:`_split_delay`), so the interpolation weights do not
+    lose precision at large ``k`` in float32.
     """
     n = track.shape[0]
-    nearest = jnp.round(shift)
-    tol = 16 * jnp.finfo(track.dtype).eps * jnp.maximum(jnp.abs(shift), 1.0)
-    shift = jnp.where(jnp.abs(shift - nearest) <= tol, nearest, shift)
-    # Clipped to n before the integer cast: a delay longer than the record (a very slow car)
-    # must not overflow int32; every rear sample is then on the flat patch.
-    whole = jnp.minimum(jnp.floor(shift), n)
-    frac = (shift - whole).astype(track.dtype)
-    idx = jnp.arange(n) - whole.astype(jnp.int32)
+    whole, frac = _split_delay(shift, track.dtype, n)
+    idx = jnp.arange(n) - whole
 
     def take(i):
         vals = jnp.take(track, jnp.clip(i, 0, n - 1), axis=0)
@@ -591,3 +620,108 @@ def from_profile(distance, height, speed, duration, dt, *, layout: str = "delaye
     dtype = _float_dtype(dtype)
     return _wheels_on_profiles(_table_profile, wheel_args, speed, dt, wheelbase,
                                n_samples=_num_samples(duration, dt), dtype=dtype)
+
+
+# ----------------------------------------------------------------------------------------------
+# The same random road, generated chunk by chunk inside a rollout
+# ----------------------------------------------------------------------------------------------
+
+from ._tree import param, pytree_dataclass, static  # noqa: E402  (floor 1, used only here)
+
+
+@pytree_dataclass
+class ISO8608Stream:
+    """ISO 8608 roads of B cars generated inside the rollout, one time chunk at a time.
+
+    The same road as :func:`iso8608` with the same key (the same noise blocks, the same exact OU
+    update, the same rear-wheel interpolation), but memory independent of the duration: a rollout
+    asks for chunks of ``chunk`` samples and keeps only the road's state (the tracks' last value and
+    a history of the front tracks as long as the rear wheels' delay). Leaves are per car (B,),
+    batch-last; build it with :func:`iso8608_stream`.
+    """
+
+    keys: jax.Array = param(event_ndim=1, doc="PRNG key data per car (B, 2) uint32")
+    gd: jax.Array = param(doc="Gd(n0) per car [m^3]")
+    speed: jax.Array = param(doc="speed per car [m/s]")
+    wheelbase: jax.Array = param(doc="a + b per car [m]")
+    n0: float = static(0.1)
+    f0: float = static(0.01)
+    dt: float = static(1e-3)
+    n_steps: int = static(0, doc="steps of the rollout (samples - 1)")
+    layout: str = static("delayed")
+    history: int = static(2, doc="front-track samples kept for the rear wheels (>= delay + 2)")
+
+    @property
+    def n_tracks(self) -> int:
+        return 2 if self.layout == "delayed" else 4
+
+    def _ou(self, dtype):
+        alpha, sigma = _ou_coefficients(self.gd, self.n0, self.f0)
+        ds = self.speed.astype(dtype) * self.dt
+        a = jnp.exp(-alpha * ds).astype(dtype)
+        b = (sigma * jnp.sqrt(-jnp.expm1(-2.0 * alpha * ds) / (2.0 * alpha))).astype(dtype)
+        return a, b, ds
+
+    def init(self, dtype):
+        """Road state at t = 0: every track at 0, the history flat."""
+        B = self.gd.shape[-1]
+        state = dict(last=jnp.zeros((self.n_tracks, B), dtype))
+        if self.layout == "delayed":
+            state["hist"] = jnp.zeros((self.history, 2, B), dtype)
+        return state
+
+    def first(self, dtype):
+        """The road at t = 0 (flat: every track starts at 0)."""
+        return jnp.zeros((4, self.gd.shape[-1]), dtype)
+
+    def chunk(self, state, start, length: int):
+        """Road samples ``start .. start + length`` (length + 1 samples, (length + 1, 4, B)) and the
+        next state; ``start`` (traced) must continue from the previous chunk."""
+        dtype = state["last"].dtype
+        a, b, ds = self._ou(dtype)
+        xi = jax.vmap(lambda k: track_noise(k, start, length, self.n_tracks, dtype), out_axes=-1)(
+            jax.random.wrap_key_data(jnp.moveaxis(self.keys, -1, 0)))        # (length, n, B)
+
+        def ou(s, x):
+            s = a * s + b * x
+            return s, s
+
+        last, new = jax.lax.scan(ou, state["last"], xi)                     # (length, n, B)
+        tracks = jnp.concatenate([state["last"][None], new], axis=0)         # samples start..end
+        if self.layout == "independent":
+            return tracks, dict(last=last)
+        hist = state["hist"]                                  # front samples start-H+1 .. start
+        ext = jnp.concatenate([hist, new], axis=0)            # start-H+1 .. start+length
+        H = self.history
+        whole, frac = _split_delay(self.wheelbase.astype(dtype) / ds, dtype, H - 2)
+        # sample start + j (j = 0..length) sits at ext[H - 1 + j]; the rear reads it `shift` back
+        j = jnp.arange(length + 1)[:, None]
+        i0 = H - 1 + j - whole[None, :]                                       # (length+1, B)
+        take = lambda i: jnp.take_along_axis(ext, jnp.clip(i, 0, ext.shape[0] - 1)[:, None, :], 0)  # noqa: E731
+        rear = (1 - frac) * take(i0) + frac * take(i0 - 1)                    # (length+1, 2, B)
+        q = jnp.stack([tracks[:, 0], tracks[:, 1], rear[:, 0], rear[:, 1]], axis=1)
+        return q, dict(last=last, hist=ext[-H:])
+
+
+def iso8608_stream(keys, road_class, speed, duration, dt, layout: str = "delayed", *, wheelbase=3.1,
+                   n0: float = 0.1, f0: float = 0.01) -> ISO8608Stream:
+    """Build an :class:`ISO8608Stream` for B cars: ``keys`` (B,) typed keys or (B, 2) key data,
+    ``road_class``, ``speed`` and ``wheelbase`` scalars or (B,) arrays (concrete), ``duration`` and
+    ``dt`` static. Validated like :func:`iso8608`."""
+    duration = _static_positive("duration", duration, "s")
+    dt = _static_positive("dt", dt, "s")
+    layout = _choice("layout", layout, LAYOUTS)
+    keys = jnp.asarray(jax.random.key_data(keys) if jnp.issubdtype(getattr(keys, "dtype", None),
+                                                                   jax.dtypes.prng_key) else keys)
+    B = keys.shape[0]
+    f = jnp.result_type(float)
+    gd = jnp.broadcast_to(jnp.asarray([gd_n0(c) for c in np.ravel(road_class)] if not
+                                      isinstance(road_class, (str, float, int)) else gd_n0(road_class), f), (B,))
+    speed = jnp.broadcast_to(jnp.asarray(speed, f), (B,))
+    wheelbase = jnp.broadcast_to(jnp.asarray(wheelbase, f), (B,))
+    if np.any(np.asarray(speed) <= 0):
+        raise ValueError(f"speed = {float(np.min(speed)):g} m/s must be > 0")
+    delay = float(np.max(np.asarray(wheelbase) / (np.asarray(speed) * dt)))
+    return ISO8608Stream(keys=keys.T, gd=gd, speed=speed, wheelbase=wheelbase, n0=float(n0), f0=float(f0),
+                         dt=dt, n_steps=_num_samples(duration, dt) - 1, layout=layout,
+                         history=int(math.ceil(delay)) + 3)

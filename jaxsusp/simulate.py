@@ -23,9 +23,10 @@ import numpy as np
 from ._tree import batch_shape_of, event_ndims, from_batch_last, pytree_dataclass, static, \
     to_batch_last, tree_cast
 from .controllers.base import Controller, Observation
-from .integrate import chunked_scan, rk4_step
+from .integrate import rk4_step
 from .model import CarState, car_matrices, state_derivative, suspension_deflection
 from .params import VehicleParams
+from .road import ISO8608Stream
 from .streaming import streaming_summary
 
 __all__ = ["Trajectory", "simulate", "simulate_metrics", "rollout", "Sample", "control_steps", "batch_sharded"]
@@ -82,38 +83,72 @@ def control_steps(dt: float, control_dt: float | None) -> int:
     return n
 
 
-def rollout(vehicle: VehicleParams, controller: Controller, q, dt: float, x0: CarState, *,
+class ArrayRoad(NamedTuple):
+    """A road given as samples, shape (T, 4, B), in the road-source protocol of :func:`rollout`."""
+
+    q: jax.Array
+
+    @property
+    def n_steps(self) -> int:
+        return self.q.shape[0] - 1
+
+    def init(self, dtype):
+        return ()
+
+    def first(self, dtype):
+        return self.q[0]
+
+    def chunk(self, state, start, length: int):
+        return jax.lax.dynamic_slice_in_dim(self.q, start, length + 1, 0), state
+
+
+def rollout(vehicle: VehicleParams, controller: Controller, road, dt: float, x0: CarState, *,
             n_sub: int = 1, observe: Callable[[Sample], Any] | None = None,
-            accumulate: tuple[Callable, Callable] | None = None, checkpoint_every: int | None = None):
+            accumulate: tuple[Callable, Callable] | None = None, checkpoint_every: int | None = None,
+            chunk_steps: int | None = None):
     """The engine, in the batch-last layout. Most users want :func:`simulate`.
 
     Args:
       vehicle, controller: parameters with batch-last leaves (see :mod:`jaxsusp._tree`).
-      q: road samples, shape (T, 4, B) (or B = 1 to broadcast), every ``dt``.
+      road: road samples (T, 4, B) (B = 1 broadcasts) every ``dt``, or a road source generating
+        them inside the rollout (:class:`jaxsusp.road.ISO8608Stream`: ``n_steps``,
+        ``init(dtype)``, ``first(dtype)``, ``chunk(state, start, length) -> (q (length+1, 4, B),
+        state)``).
       x0: initial state blocks, each (n, B).
       n_sub: integration steps per control period (ZOH of the force over them).
       observe: ``observe(sample) -> y``, recorded at every step (stacked along a leading time axis).
       accumulate: ``(init(sample0) -> acc, update(acc, sample) -> acc)``, a running reduction
         carried through the scan (streaming metrics: memory independent of the duration).
-      checkpoint_every: checkpoint the scan in chunks of this many control periods (bounded
-        memory for reverse-mode gradients).
+      checkpoint_every: process the run in chunks of this many control periods, each under
+        :func:`jax.checkpoint`: the backward pass stores the carry only at chunk ends and recomputes
+        each chunk once, so gradient memory grows like ``n/chunk + chunk`` steps, not ``n``.
+      chunk_steps: chunk length in steps without checkpointing (a generated road is produced one
+        chunk at a time, so memory is independent of the duration); default: the whole run.
 
+    Every integration step is itself rematerialised in the backward pass (only its carry is kept).
     Returns ``(x_final, u_last, controller_state, acc, ys)``.
     """
-    n_steps = q.shape[0] - 1
+    source = ArrayRoad(road) if isinstance(road, (jax.Array, np.ndarray)) else road
+    n_steps = source.n_steps
     if n_steps % n_sub:
         raise ValueError(f"the road has {n_steps} steps, not a whole number of control periods of "
                          f"{n_sub} steps: choose duration and control_dt accordingly")
-    n_ctrl = n_steps // n_sub
+    dtype = x0.body.dtype
+    C = checkpoint_every * n_sub if checkpoint_every else (chunk_steps or n_steps)
+    if C % n_sub:
+        raise ValueError(f"chunk_steps = {C} must be a multiple of the {n_sub} steps per control period")
+    C = min(C, n_steps)
+    n_chunks, rem = divmod(n_steps, C)
     mats = car_matrices(vehicle)
 
     def f(u):
         return lambda x, qq: state_derivative(vehicle, x, u, qq, mats)
 
-    obs0 = Observation(jnp.zeros((), q.dtype), x0, q[0], dt * n_sub)
+    q_first = jnp.broadcast_to(source.first(dtype), x0.wheel.shape[:1] + source.first(dtype).shape[1:])
+    obs0 = Observation(jnp.zeros((), dtype), x0, q_first, dt * n_sub)
     cstate0 = controller.init(obs0)
-    u0 = jnp.zeros_like(jnp.broadcast_to(q[0], x0.wheel.shape))
-    sample0 = Sample(jnp.zeros((), jnp.int32), x0, u0, q[0], f(u0)(x0, q[0]))
+    u0 = jnp.zeros_like(x0.wheel)
+    sample0 = Sample(jnp.zeros((), jnp.int32), x0, u0, q_first, f(u0)(x0, q_first))
     acc0 = accumulate[0](sample0) if accumulate else ()
 
     @jax.checkpoint  # per-step remat: the backward pass keeps only the carry of each step
@@ -129,23 +164,39 @@ def rollout(vehicle: VehicleParams, controller: Controller, q, dt: float, x0: Ca
     def period(carry, xs):
         x, _, cstate, acc = carry
         k, q0, q1 = xs
-        obs = Observation(k[0].astype(q.dtype) * dt, x, q0[0], dt * n_sub)
+        obs = Observation(k[0].astype(dtype) * dt, x, q0[0], dt * n_sub)
         u, cstate = controller.update(cstate, obs)
-        u = jnp.broadcast_to(u, x.wheel.shape).astype(q.dtype)
+        u = jnp.broadcast_to(u, x.wheel.shape).astype(dtype)
         if n_sub == 1:  # no inner loop: its per-iteration overhead is measurable at small batch
             (x, u, acc), y = substep((x, u, acc), (k[0], q0[0], q1[0]))
             return (x, u, cstate, acc), jax.tree_util.tree_map(lambda a: a[None], y)
         (x, u, acc), ys = jax.lax.scan(substep, (x, u, acc), (k, q0, q1), length=n_sub)
         return (x, u, cstate, acc), ys
 
-    ks = jnp.arange(n_steps, dtype=jnp.int32).reshape(n_ctrl, n_sub)
-    q0s = q[:-1].reshape((n_ctrl, n_sub) + q.shape[1:])
-    q1s = q[1:].reshape((n_ctrl, n_sub) + q.shape[1:])
-    carry = (x0, u0, cstate0, acc0)
-    (x, u, cstate, acc), ys = chunked_scan(period, carry, (ks, q0s, q1s), n_ctrl, checkpoint_every)
-    ys = jax.tree_util.tree_map(lambda a: a.reshape((n_steps,) + a.shape[2:]), ys)
+    def run_chunk(carry, start, length: int):
+        x, u, cstate, acc, rstate = carry
+        q, rstate = source.chunk(rstate, start, length)                  # (length + 1, 4, B)
+        n_per = length // n_sub
+        ks = (start + jnp.arange(length, dtype=jnp.int32)).reshape(n_per, n_sub)
+        q0s = q[:-1].reshape((n_per, n_sub) + q.shape[1:])
+        q1s = q[1:].reshape((n_per, n_sub) + q.shape[1:])
+        (x, u, cstate, acc), ys = jax.lax.scan(period, (x, u, cstate, acc), (ks, q0s, q1s), length=n_per)
+        ys = jax.tree_util.tree_map(lambda a: a.reshape((length,) + a.shape[2:]), ys)
+        return (x, u, cstate, acc, rstate), (ys, q[-1])
+
+    body = lambda carry, c: run_chunk(carry, c * C, C)  # noqa: E731
+    if checkpoint_every:
+        body = jax.checkpoint(body)
+    carry = (x0, u0, cstate0, acc0, source.init(dtype))
+    carry, (ys, q_ends) = jax.lax.scan(body, carry, jnp.arange(n_chunks, dtype=jnp.int32), length=n_chunks)
+    ys = jax.tree_util.tree_map(lambda a: a.reshape((n_chunks * C,) + a.shape[2:]), ys)
+    q_last = q_ends[-1]
+    if rem:
+        carry, (ys_tail, q_last) = run_chunk(carry, n_chunks * C, rem)
+        ys = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b], 0), ys, ys_tail)
+    x, u, cstate, acc, _ = carry
     # the last sample, t = T dt, with the force still held
-    last = Sample(jnp.asarray(n_steps, jnp.int32), x, u, q[-1], f(u)(x, q[-1]))
+    last = Sample(jnp.asarray(n_steps, jnp.int32), x, u, q_last, f(u)(x, q_last))
     if accumulate:
         acc = accumulate[1](acc, last)
     if observe:
@@ -235,37 +286,56 @@ def simulate(params: VehicleParams, controller: Controller, q, dt: float, x0=Non
 
 def simulate_metrics(params: VehicleParams, controller: Controller, q, dt: float, x0=None, *,
                      warmup: float = 0.0, weighted: bool = True, bands=((0.0, 5.0), (10.0, 20.0)),
-                     control_dt: float | None = None, checkpoint_every: int | None = None) -> dict:
+                     control_dt: float | None = None, checkpoint_every: int | None = None,
+                     chunk_steps: int | None = None) -> dict:
     """Like :func:`simulate`, but returns only the metrics, accumulated inside the rollout.
 
-    Nothing of the time history is kept (memory independent of the duration), which makes this
-    the fast path for Monte Carlo batches and for tuning losses. The keys are those of
-    :func:`jaxsusp.metrics.summary` plus band RMS values and the divergence flags of
-    :func:`jaxsusp.streaming.streaming_summary`; each value has the batch shape. A diverged batch
-    element has ``diverged = 1`` and NaN metrics.
+    Nothing of the time history is kept, which makes this the fast path for Monte Carlo batches
+    and for tuning losses. ``q`` is a road array (..., T, 4) or an :class:`jaxsusp.road.ISO8608Stream`
+    (B cars' roads generated inside the rollout, ``chunk_steps`` at a time: then memory does not grow
+    with the duration at all). The keys are those of :func:`jaxsusp.metrics.summary` plus band RMS
+    values and the divergence flags of :func:`jaxsusp.streaming.streaming_summary`; each value has
+    the batch shape. A diverged batch element has ``diverged = 1`` and NaN metrics.
     """
-    q = jnp.asarray(q)
-    if not jnp.issubdtype(q.dtype, jnp.floating):
-        q = q.astype(jnp.result_type(float))
-    _check_shapes(q, x0)
+    stream = isinstance(q, ISO8608Stream)
+    if stream:
+        if abs(q.dt - dt) > 1e-12 * dt:
+            raise ValueError(f"dt = {dt:g} s differs from the road stream's dt = {q.dt:g} s")
+        dtype = jnp.result_type(float)
+        batch = (q.gd.shape[-1],)
+    else:
+        q = jnp.asarray(q)
+        if not jnp.issubdtype(q.dtype, jnp.floating):
+            q = q.astype(jnp.result_type(float))
+        _check_shapes(q, x0)
     params.validate(dt)
     controller.validate()
     n_sub = control_steps(dt, control_dt)
-    batch, p_bl, c_bl, q_bl, x0_bl = _batch_setup(params, controller, q, x0)
+    if chunk_steps is not None and (not isinstance(chunk_steps, int) or chunk_steps < 1):
+        raise ValueError(f"chunk_steps = {chunk_steps!r} must be a positive integer or None")
+    if stream:
+        _, p_bl, c_bl, _, x0_bl = _batch_setup(params, controller, jnp.zeros(batch + (2, 4), dtype), x0)
+        q_bl = tree_cast(q, dtype)
+    else:
+        batch, p_bl, c_bl, q_bl, x0_bl = _batch_setup(params, controller, q, x0)
     c_bl = _prepare(c_bl)
     out = _metrics_batch_last(p_bl, c_bl, q_bl, x0_bl, dt=float(dt), n_sub=n_sub,
-                              checkpoint_every=checkpoint_every, warmup=float(warmup),
-                              weighted=weighted, bands=tuple(tuple(map(float, b)) for b in bands))
+                              checkpoint_every=checkpoint_every, chunk_steps=chunk_steps,
+                              warmup=float(warmup), weighted=weighted,
+                              bands=tuple(tuple(map(float, b)) for b in bands))
     return {k: _gather(v, batch) for k, v in out.items()}
 
 
-@functools.partial(jax.jit, static_argnames=("dt", "n_sub", "checkpoint_every", "warmup", "weighted", "bands"))
-def _metrics_batch_last(params, controller, q, x0, *, dt, n_sub, checkpoint_every, warmup, weighted, bands):
+@functools.partial(jax.jit, static_argnames=("dt", "n_sub", "checkpoint_every", "chunk_steps", "warmup",
+                                             "weighted", "bands"))
+def _metrics_batch_last(params, controller, q, x0, *, dt, n_sub, checkpoint_every, chunk_steps, warmup,
+                        weighted, bands):
     def run(params, controller, q, x0):
-        init, update, finalize = streaming_summary(params, q.shape[0] - 1, dt, warmup=warmup,
-                                                   weighted=weighted, bands=bands)
+        n_steps = q.n_steps if isinstance(q, ISO8608Stream) else q.shape[0] - 1
+        init, update, finalize = streaming_summary(params, n_steps, dt, warmup=warmup, weighted=weighted,
+                                                   bands=bands)
         _, _, _, acc, _ = rollout(params, controller, q, dt, x0, n_sub=n_sub, accumulate=(init, update),
-                                  checkpoint_every=checkpoint_every)
+                                  checkpoint_every=checkpoint_every, chunk_steps=chunk_steps)
         return finalize(acc)
 
     return batch_sharded(run, x0.body.shape[-1], params, controller, q, x0)

@@ -378,3 +378,21 @@ def test_from_profile_independent_layout():
     q = np.asarray(road.from_profile(d, h, 10.0, 1.0, 0.5, layout="independent"))
     np.testing.assert_allclose(q[2], [0.1, 0.2, 0.3, 0.4])  # t = 1 s: every wheel at s = 10 m
     np.testing.assert_allclose(q[1], [0.05, 0.1, 0.15, 0.2])
+
+
+def test_stream_generates_the_same_road_chunk_by_chunk():
+    """ISO8608Stream (inside a rollout, chunk by chunk) gives iso8608's road for the same key."""
+    keys = jax.random.split(jax.random.PRNGKey(11), 3)
+    speeds = jnp.array([10.0, 20.0, 27.3])
+    for layout in ("delayed", "independent"):
+        offline = jnp.stack([road.iso8608(keys[i], "C", speeds[i], 1.5, 1e-3, layout=layout) for i in range(3)])
+        st = road.iso8608_stream(keys, "C", speeds, 1.5, 1e-3, layout=layout)
+        state = st.init(jnp.float64)
+        parts, start = [], 0
+        while start < st.n_steps:
+            n = min(333, st.n_steps - start)            # a chunk length unrelated to the noise blocks
+            q, state = st.chunk(state, start, n)
+            parts.append(q if start == 0 else q[1:])
+            start += n
+        streamed = jnp.moveaxis(jnp.concatenate(parts, 0), -1, 0)
+        np.testing.assert_allclose(streamed, offline, rtol=0, atol=1e-14)

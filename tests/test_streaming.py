@@ -43,3 +43,15 @@ def test_streaming_gradient_is_finite_and_matches_fd():
     g = jax.grad(loss)(3000.0)
     h = 3000.0 * 5e-6
     np.testing.assert_allclose(g, (loss(3000.0 + h) - loss(3000.0 - h)) / (2 * h), rtol=1e-4)
+
+
+def test_roads_generated_inside_the_rollout_equal_precomputed_roads():
+    keys = jax.random.split(jax.random.PRNGKey(3), 4)
+    speeds = jnp.array([10.0, 20.0, 27.3, 15.0])
+    offline = jnp.stack([js.road.iso8608(keys[i], "C", speeds[i], 2.0, 1e-3) for i in range(4)])
+    ctrl = js.controllers.skyhook(4000.0, ideal=True)
+    a = js.simulate_metrics(CAR, ctrl, offline, 1e-3, warmup=0.5)
+    b = js.simulate_metrics(CAR, ctrl, js.road.iso8608_stream(keys, "C", speeds, 2.0, 1e-3), 1e-3,
+                            warmup=0.5, chunk_steps=300)
+    for k in ("heave_acc_rms", "roll_acc_peak", "tyre_load_ratio", "heave_acc_wk_rms"):
+        np.testing.assert_allclose(b[k], a[k], rtol=1e-12, err_msg=k)
