@@ -207,21 +207,6 @@ def _output_dir(path: str) -> str:
     return path
 
 
-def versions() -> dict:
-    """Versions of Python and the packages a result depends on."""
-    from importlib import metadata
-
-    from . import __version__
-
-    out = {"python": platform.python_version(), "jaxsusp": __version__}
-    for name in ("jax", "jaxlib", "numpy", "matplotlib"):
-        try:
-            out[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            out[name] = None
-    return out
-
-
 def environment() -> dict:
     import jax
 
@@ -360,7 +345,7 @@ def _cmd_simulate(args) -> int:
             "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
             "inputs": case, "units": case_units,
             "vehicle": {f.name: getattr(params, f.name) for f in dataclasses.fields(params)},
-            "versions": versions(), "environment": environment(),
+            "versions": io.versions(), "environment": environment(),
             "wall_time_s": wall, "outputs": files})
 
     rows = [{"metric": k, "value": v, "unit": SUMMARY_UNITS.get(k, "")} for k, v in metrics.items()]
@@ -427,6 +412,97 @@ def _cmd_reproduce(args) -> int:
     return 0
 
 
+# ---------------------------------------------------------------------------------- sweep, plot
+
+_SWEEP_DESCRIPTION = """\
+Run a Monte Carlo sweep defined in a TOML file (see sweeps/README.md): every grid point (controller
+configuration x road class x speed x layout x vehicle variant) over its road realisations, in
+jitted chunks sharded over all devices, roads and metrics generated inside the rollout. Finished
+chunks are written atomically to DIR/chunks; running the same command again resumes where it
+stopped. Writes DIR/results.csv (one row per grid point x realisation), DIR/summary.csv (mean, std,
+95% interval per point), DIR/diverged.csv, the sweep definition and versions."""
+
+
+def _memory(text: str) -> float:
+    """argparse type: a byte count with an optional K/M/G suffix, > 0."""
+    t = text.strip().upper().rstrip("B")
+    scale = {"K": 1e3, "M": 1e6, "G": 1e9}.get(t[-1:], 1.0)
+    try:
+        value = float(t[:-1] if t[-1:] in "KMG" else t) * scale
+    except ValueError:
+        value = -1.0
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a memory size; use e.g. 2G, 500M or 1e9")
+    return value
+
+
+def _shard(text: str):
+    try:
+        i, n = (int(v) for v in text.split("/"))
+    except ValueError:
+        i, n = -1, 0
+    if not 0 <= i < n:
+        raise argparse.ArgumentTypeError(f"{text!r} must be i/n with 0 <= i < n, e.g. 0/4")
+    return i, n
+
+
+def _args_sweep(p) -> None:
+    p.add_argument("file", metavar="FILE", help="sweep definition (TOML), e.g. sweeps/smoke.toml")
+    g = p.add_argument_group("execution")
+    g.add_argument("--max-memory", type=_memory, default=2e9, metavar="BYTES",
+                   help="memory budget of one chunk, e.g. 2G (default: 2G); sets the chunk size")
+    g.add_argument("--chunk-size", type=int, default=None, metavar="N",
+                   help="rollouts per chunk (overrides --max-memory; a resumed sweep must use the same)")
+    g.add_argument("--save-traces", type=int, default=0, metavar="N",
+                   help="also keep full trajectories of the first N realisations of every point (traces/)")
+    g.add_argument("--shard", type=_shard, default=(0, 1), metavar="I/N",
+                   help="run only every N-th chunk starting at I (one process of a multi-host sweep; "
+                        "default 0/1: everything)")
+    _add_output_arguments(p)
+
+
+def _cmd_sweep(args) -> int:
+    import jax
+
+    jax.config.update("jax_enable_x64", True)  # float64 sweeps need it; float32 ones stay float32
+    from . import io
+    from .sweep import run_sweep
+
+    if args.chunk_size is not None and args.chunk_size < 1:
+        raise CLIError(f"argument --chunk-size: {args.chunk_size} must be >= 1")
+    if args.save_traces < 0:
+        raise CLIError(f"argument --save-traces: {args.save_traces} must be >= 0")
+    out_dir = _output_dir(args.out)
+    rows = run_sweep(args.file, out_dir, max_memory=args.max_memory, chunk_size=args.chunk_size,
+                     save_traces=args.save_traces, shard=args.shard, progress=not args.quiet)
+    if rows is None:
+        print(f"shard {args.shard[0]}/{args.shard[1]} done; other shards' chunks are still missing",
+              file=sys.stderr)
+        return 0
+    varied = [k for k in rows[0] if (k.startswith("ctrl_") or k.startswith("vehicle_"))
+              and len({str(r.get(k)) for r in rows}) > 1]
+    cols = (["point", "controller"] + varied + ["road_class", "speed", "n", "n_diverged",
+            "heave_acc_rms_mean", "pitch_acc_rms_mean", "roll_acc_rms_mean", "tyre_load_ratio_mean"])
+    print(io.format_table(rows, [c for c in cols if c in rows[0]]))
+    return 0
+
+
+def _args_plot(p) -> None:
+    p.add_argument("dir", metavar="DIR", help="output directory of a finished `jaxsusp sweep`")
+    p.add_argument("--metric", action="append", default=None, metavar="NAME",
+                   help="metric to plot (repeatable; default: RMS heave, pitch, roll acceleration "
+                        "and the tyre load ratio)")
+
+
+def _cmd_plot(args) -> int:
+    from .sweep_plots import plot_sweep
+
+    kw = {} if not args.metric else {"metrics": tuple(args.metric)}
+    paths = plot_sweep(args.dir, **kw)
+    print("\n".join(paths))
+    return 0
+
+
 # ---------------------------------------------------------------------------------- registry
 
 
@@ -445,6 +521,10 @@ COMMANDS: tuple[Command, ...] = (
             _args_simulate, _cmd_simulate, _SIMULATE_DESCRIPTION, _SIMULATE_EPILOG),
     Command("reproduce", "reproduce the article's comparison (the main job): table, figures, summary",
             _args_reproduce, _cmd_reproduce, _REPRODUCE_DESCRIPTION),
+    Command("sweep", "run (or resume) a Monte Carlo sweep from a TOML file", _args_sweep, _cmd_sweep,
+            _SWEEP_DESCRIPTION),
+    Command("plot", "plot a finished sweep: metric against speed, improvement heat maps", _args_plot,
+            _cmd_plot),
 )
 
 

@@ -78,7 +78,11 @@ def _csv_field(x: Any) -> str:
         return repr(x)  # shortest string that round-trips; 'nan', 'inf', '-inf' as numpy reads them
     if isinstance(x, list):
         raise TypeError(f"CSV fields must be scalars, got a sequence {x!r:.60}")
-    return str(x)
+    text = str(x)
+    if any(c in text for c in ',"\n\r'):
+        # numpy.genfromtxt does not read quoted fields: keep the files plain instead of quoting
+        raise ValueError(f"CSV text field {text!r:.60} contains a comma, quote or newline")
+    return text
 
 
 def _columns_of(rows) -> tuple[list[str], list[Mapping]]:
@@ -205,3 +209,19 @@ def format_table(rows: Iterable, columns, floatfmt: str = ".6g") -> str:
     out = [line(headers, numeric), "  ".join("-" * w for w in widths)]
     out += [line([c[0] for c in r], numeric) for r in cells]
     return "\n".join(out) + "\n"
+
+
+def versions() -> dict:
+    """Versions of Python and the packages a result depends on (recorded beside every result)."""
+    import platform
+    from importlib import metadata
+
+    from . import __version__
+
+    out = {"python": platform.python_version(), "jaxsusp": __version__}
+    for name in ("jax", "jaxlib", "numpy", "optax", "matplotlib"):
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = None
+    return out

@@ -130,8 +130,11 @@ def validate_dt(dt: float, params: VehicleParams) -> None:
         return
     flat = {k: np.ravel(v) for k, v in vals.items()}
     n = max(v.size for v in flat.values())
-    for i in range(n):
-        one = VehicleParams(**{k: np.float64(v[i % v.size]) for k, v in flat.items()},
+    # one check per distinct car (a batch of thousands usually holds a handful of variants)
+    table = np.stack([np.resize(v.astype(np.float64), n) for v in flat.values()], axis=1)
+    _, first = np.unique(table, axis=0, return_index=True)
+    for i in sorted(first):
+        one = VehicleParams(**{k: np.float64(table[i, j]) for j, k in enumerate(flat)},
                             damper_eps=params.damper_eps)
         where = f" (batch element {i})" if n > 1 else ""
         with jax.ensure_compile_time_eval():  # concrete even when called under a trace

@@ -301,7 +301,7 @@ def simulate_metrics(params: VehicleParams, controller: Controller, q, dt: float
     if stream:
         if abs(q.dt - dt) > 1e-12 * dt:
             raise ValueError(f"dt = {dt:g} s differs from the road stream's dt = {q.dt:g} s")
-        dtype = jnp.result_type(float)
+        dtype = q.gd.dtype
         batch = (q.gd.shape[-1],)
     else:
         q = jnp.asarray(q)

@@ -1,0 +1,173 @@
+"""TOML experiment files (sweeps, tuning recipes): loading, and errors that name key and line.
+
+``load(path)`` parses the file with the standard library's ``tomllib`` and also records the line
+of every key, so semantic validation elsewhere can say ``sweeps/x.toml:12: road.speeds: ...``.
+:class:`Spec` describes the allowed keys of a table; :meth:`Spec.check` rejects unknown keys,
+wrong types and impossible values with that message, before anything is compiled.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+from typing import Any, Callable, Mapping
+
+try:  # Python >= 3.11
+    import tomllib
+except ModuleNotFoundError:  # pragma: no cover - Python 3.10
+    import tomli as tomllib
+
+__all__ = ["ConfigError", "Document", "load", "loads", "Field", "Spec"]
+
+
+class ConfigError(ValueError):
+    """A bad experiment file: the message starts with ``file:line: key:``."""
+
+
+_HEADER = re.compile(r"^\s*(\[\[?)\s*([^\]]+?)\s*\]\]?\s*(#.*)?$")
+_KEY = re.compile(r"^\s*([A-Za-z0-9_\-\"'.]+)\s*=")
+
+
+def _split_key(text: str) -> tuple[str, ...]:
+    return tuple(part.strip().strip("\"'") for part in text.split("."))
+
+
+@dataclasses.dataclass
+class Document:
+    """A parsed TOML file: ``data`` and the line of each key path (array tables indexed)."""
+
+    path: str
+    data: dict
+    lines: dict
+
+    def line(self, key_path: tuple) -> int:
+        """Line of ``key_path`` (or of its closest recorded parent; 0 if unknown)."""
+        key_path = tuple(key_path)
+        while key_path:
+            if key_path in self.lines:
+                return self.lines[key_path]
+            key_path = key_path[:-1]
+        return 0
+
+    def error(self, key_path: tuple, message: str) -> ConfigError:
+        name = ".".join(str(k) if not isinstance(k, int) else f"[{k}]" for k in key_path).replace(".[", "[")
+        return ConfigError(f"{self.path}:{self.line(key_path)}: {name or '(top level)'}: {message}")
+
+
+def loads(text: str, path: str = "<string>") -> Document:
+    """Parse TOML ``text``; a syntax error becomes a :class:`ConfigError` with its line."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        line = getattr(e, "lineno", None)
+        if line is None:
+            m = re.search(r"line (\d+)", str(e))
+            line = int(m.group(1)) if m else 0
+        raise ConfigError(f"{path}:{line}: not valid TOML: {e}") from None
+    lines: dict[tuple, int] = {}
+    table: tuple = ()
+    counts: dict[tuple, int] = {}
+    for number, raw in enumerate(text.splitlines(), start=1):
+        stripped = raw.split("#", 1)[0] if '"' not in raw and "'" not in raw else raw
+        m = _HEADER.match(stripped)
+        if m and not _KEY.match(stripped):
+            name = _split_key(m.group(2))
+            if m.group(1) == "[[":
+                i = counts.get(name, 0)
+                counts[name] = i + 1
+                table = name + (i,)
+            else:
+                table = name
+            lines.setdefault(table, number)
+            continue
+        m = _KEY.match(stripped)
+        if m:
+            lines.setdefault(table + _split_key(m.group(1)), number)
+    return Document(path=path, data=data, lines=lines)
+
+
+def load(path) -> Document:
+    """Read and parse a TOML file (see :func:`loads`)."""
+    with open(path, "rb") as f:
+        raw = f.read()
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{path}:0: not UTF-8 text: {e}") from None
+    return loads(text, str(path))
+
+
+@dataclasses.dataclass(frozen=True)
+class Field:
+    """One allowed key: its type(s), whether a list of them is accepted, and a value check."""
+
+    types: tuple
+    doc: str = ""
+    required: bool = False
+    default: Any = None
+    list_ok: bool = False                       #: a list of values (a grid axis) is accepted
+    check: Callable[[Any], str | None] | None = None   #: returns an error message or None
+
+    def describe(self) -> str:
+        names = "/".join(t.__name__ for t in self.types)
+        return f"{names} or a list of them" if self.list_ok else names
+
+
+@dataclasses.dataclass(frozen=True)
+class Spec:
+    """The allowed keys of one table."""
+
+    fields: Mapping[str, Field]
+    allow_extra: bool = False
+
+    def check(self, doc: Document, table: Mapping, where: tuple) -> dict:
+        """Validate ``table`` (found at ``where`` in ``doc``); return it with defaults filled in."""
+        if not isinstance(table, Mapping):
+            raise doc.error(where, f"must be a table, got {type(table).__name__}")
+        for key in table:
+            if key not in self.fields and not self.allow_extra:
+                raise doc.error(where + (key,), f"unknown key; allowed here: {', '.join(sorted(self.fields))}")
+        out = {}
+        for key, f in self.fields.items():
+            if key not in table:
+                if f.required:
+                    raise doc.error(where, f"missing required key '{key}' ({f.doc})")
+                out[key] = f.default
+                continue
+            value = table[key]
+            values = value if (f.list_ok and isinstance(value, list)) else [value]
+            if f.list_ok and isinstance(value, list) and not value:
+                raise doc.error(where + (key,), "an empty list has no values to sweep")
+            for v in values:
+                if not _is(v, f.types):
+                    raise doc.error(where + (key,), f"expected {f.describe()}, got {type(v).__name__} {v!r}")
+                if f.check is not None:
+                    problem = f.check(v)
+                    if problem:
+                        raise doc.error(where + (key,), problem)
+            out[key] = value
+        for key in table:
+            if key not in out:
+                out[key] = table[key]
+        return out
+
+
+def _is(v, types) -> bool:
+    if isinstance(v, bool):
+        return bool in types
+    if isinstance(v, int) and float in types:
+        return True
+    return isinstance(v, types)
+
+
+def positive(v) -> str | None:
+    return None if (isinstance(v, (int, float)) and math.isfinite(v) and v > 0) else f"{v!r} must be > 0"
+
+
+def nonnegative(v) -> str | None:
+    return None if (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0) else f"{v!r} must be >= 0"
+
+
+def one_of(*allowed) -> Callable[[Any], str | None]:
+    return lambda v: None if v in allowed else f"{v!r} is not allowed; choose one of {', '.join(map(repr, allowed))}"

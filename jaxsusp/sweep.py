@@ -1,0 +1,470 @@
+"""Batch Monte Carlo sweeps: a grid over controllers, roads, speeds and vehicle variants, run in
+jitted, device-sharded chunks with the roads and the metrics generated inside the rollout,
+written atomically chunk by chunk so an interrupted sweep resumes without losing work.
+
+A sweep file (TOML, see ``sweeps/README.md``)::
+
+    [sweep]       name, seed, realisations, duration, dt, warmup, precision, metrics, bands
+    [road]        classes = ["A", "C"], speeds = [10, 20], layouts = ["delayed"]
+    [vehicle]     any VehicleParams field, a value or a list (a grid axis), e.g. m = [1280, 1600]
+    [[controller]] kind = "passive" | "skyhook" | "lqr" | "psmc", with its parameters (a list of
+                  scalars is a grid axis; vector parameters take a list, a list of lists is a grid)
+
+Every realisation's road noise derives from the sweep seed and the realisation index alone
+(``fold_in(PRNGKey(seed), r)``): every grid point sees the same road realisations (common random
+numbers, so differences between controllers are not blurred by different roads), and no result
+depends on the chunk size, the device count or the order of execution.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import itertools
+import json
+import math
+import os
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import config, controllers, io, road
+from ._progress import Progress
+from .config import ConfigError, Field, Spec
+from .metrics import SUMMARY_UNITS
+from .params import VehicleParams
+from .simulate import simulate, simulate_metrics
+from .streaming import band_name
+
+__all__ = ["SweepDefinition", "GridPoint", "load_sweep", "run_sweep", "summarise", "CONTROLLER_KINDS"]
+
+CONTROLLER_KINDS = ("passive", "skyhook", "lqr", "psmc")
+_VEHICLE_FIELDS = [f.name for f in dataclasses.fields(VehicleParams) if not f.metadata.get("static")]
+_NONNEG_VEHICLE = ("kn", "c1", "c2", "c3")
+
+_SWEEP = Spec({
+    "name": Field((str,), "sweep name", default="sweep"),
+    "seed": Field((int,), "PRNG seed of the roads", default=0,
+                  check=lambda v: None if 0 <= v < 2 ** 32 else f"{v} must be in [0, 2^32)"),
+    "realisations": Field((int,), "road realisations per grid point", required=True,
+                          check=lambda v: None if v >= 1 else f"{v} must be >= 1"),
+    "duration": Field((float,), "simulated time per realisation [s]", required=True, check=config.positive),
+    "dt": Field((float,), "integration step [s]", default=1e-3, check=config.positive),
+    "warmup": Field((float,), "initial time dropped from the metrics [s]", default=2.0, check=config.nonnegative),
+    "control_dt": Field((float,), "control period [s]", default=None, check=config.positive),
+    "precision": Field((str,), "float32 or float64", default="float32",
+                       check=config.one_of("float32", "float64")),
+    "metrics": Field((list,), "metric names to keep (default all)", default=None),
+    "bands": Field((list,), "frequency bands [Hz] for band RMS", default=[[0.0, 5.0], [10.0, 20.0]]),
+    "chunk_steps": Field((int,), "time steps per road chunk inside the rollout", default=1000,
+                         check=lambda v: None if v >= 1 else f"{v} must be >= 1"),
+})
+_ROAD = Spec({
+    "classes": Field((str, float), "ISO 8608 classes or Gd(n0) [m^3]", default="C", list_ok=True,
+                     check=lambda v: _road_class_problem(v)),
+    "speeds": Field((float,), "vehicle speeds [m/s]", default=20.0, list_ok=True, check=config.positive),
+    "layouts": Field((str,), "wheel layouts", default="delayed", list_ok=True,
+                     check=config.one_of(*road.LAYOUTS)),
+    "wheelbase": Field((float,), "a + b for the rear delay [m] (default: the vehicle's)", default=None,
+                       check=config.positive),
+})
+_VEHICLE = Spec({name: Field((float,), f"VehicleParams.{name}", list_ok=True,
+                             check=config.nonnegative if name in _NONNEG_VEHICLE else config.positive)
+                 for name in _VEHICLE_FIELDS})
+_VEC = dict(k1=3, k0=3, Q=3, R=4, eta=3, eps=3)
+_CONTROLLERS = {
+    "passive": Spec({"kind": Field((str,)), "label": Field((str,))}),
+    "skyhook": Spec({"kind": Field((str,)), "label": Field((str,)),
+                     "c_sky": Field((float,), "skyhook damping [N s/m]", default=3000.0, list_ok=True,
+                                    check=config.nonnegative),
+                     "ideal": Field((bool,), "ideal form (cancel c1)", default=False, list_ok=True),
+                     "u_max": Field((float,), "force limit [N]", list_ok=True, check=config.positive)}),
+    "lqr": Spec({"kind": Field((str,)), "label": Field((str,)),
+                 **{w: Field((float,), f"LQR weight on {w}", list_ok=True, check=config.nonnegative)
+                    for w in ("heave", "pitch", "roll", "susp_defl", "tyre_defl")},
+                 "force": Field((float,), "LQR weight on force", list_ok=True, check=config.positive),
+                 **{w: Field((float,), w, list_ok=True, check=config.positive)
+                    for w in ("travel", "force_scale", "speed", "u_max")}}),
+    "psmc": Spec({"kind": Field((str,)), "label": Field((str,)),
+                  **{k: Field((list,), f"PSMC {k} ({n} values; a list of lists is a grid axis)")
+                     for k, n in _VEC.items()},
+                  **{k: Field((float,), f"PSMC {k}", list_ok=True, check=config.positive)
+                     for k in ("T", "M0", "ref_hz", "ref_zeta", "u_max")},
+                  **{k: Field((float,), f"PSMC {k}", list_ok=True, check=config.nonnegative)
+                     for k in ("rate", "groundhook")},
+                  "reference": Field((str,), "lowpass or zero", list_ok=True, check=config.one_of("lowpass", "zero")),
+                  "robust": Field((str,), "sat or sign", list_ok=True, check=config.one_of("sat", "sign")),
+                  "model_scale_m": Field((float,), "controller's sprung mass / plant's", list_ok=True,
+                                         check=config.positive)}),
+}
+_STATIC = {"skyhook": ("ideal",), "psmc": ("reference", "robust"), "lqr": (), "passive": ()}
+
+
+def _road_class_problem(v):
+    try:
+        road.gd_n0(v)
+    except ValueError as e:
+        return str(e)
+    return None
+
+
+@dataclasses.dataclass(frozen=True)
+class GridPoint:
+    """One point of the grid: a controller configuration, a road, a vehicle variant."""
+
+    index: int
+    controller: str                     #: label
+    kind: str
+    ctrl_params: tuple                  #: ((name, value), ...) incl. static ones
+    road_class: Any
+    gd: float
+    speed: float
+    layout: str
+    vehicle: tuple                      #: ((field, value), ...) of the varied fields
+
+    def group(self) -> tuple:
+        statics = tuple((k, v) for k, v in self.ctrl_params if k in _STATIC[self.kind])
+        return (self.kind, statics, self.layout)
+
+    def columns(self) -> dict:
+        cols = dict(point=self.index, controller=self.controller, road_class=str(self.road_class),
+                    gd_n0=self.gd, speed=self.speed, layout=self.layout)
+        for k, v in self.ctrl_params:
+            cols[f"ctrl_{k}"] = v if not isinstance(v, list) else ";".join(f"{x:g}" for x in v)
+        for k, v in self.vehicle:
+            cols[f"vehicle_{k}"] = v
+        return cols
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepDefinition:
+    path: str
+    text: str
+    name: str
+    seed: int
+    realisations: int
+    duration: float
+    dt: float
+    warmup: float
+    control_dt: float | None
+    precision: str
+    metrics: tuple | None
+    bands: tuple
+    chunk_steps: int
+    points: tuple
+
+    @property
+    def digest(self) -> str:
+        """Identifies the results: the file's content (so a changed sweep never mixes results)."""
+        return hashlib.sha256(self.text.encode()).hexdigest()[:16]
+
+
+def _grid_values(value, vector_len=None):
+    """A parameter value as a list of grid values."""
+    if vector_len is not None:   # vector parameter: a flat list is one value, a list of lists a grid
+        if value and all(isinstance(v, list) for v in value):
+            return [list(map(float, v)) for v in value]
+        return [list(map(float, value))]
+    return value if isinstance(value, list) else [value]
+
+
+def load_sweep(path) -> SweepDefinition:
+    """Parse and validate a sweep file; every error names the key and the line."""
+    doc = config.load(path)
+    data = doc.data
+    for key in data:
+        if key not in ("sweep", "road", "vehicle", "controller"):
+            raise doc.error((key,), "unknown table; allowed: sweep, road, vehicle, controller")
+    if "sweep" not in data:
+        raise doc.error((), "missing table [sweep]")
+    sw = _SWEEP.check(doc, data["sweep"], ("sweep",))
+    rd = _ROAD.check(doc, data.get("road", {}), ("road",))
+    vh = _VEHICLE.check(doc, data.get("vehicle", {}), ("vehicle",))
+    if sw["warmup"] >= sw["duration"]:
+        raise doc.error(("sweep", "warmup"), f"{sw['warmup']} s must be shorter than duration = {sw['duration']} s")
+    n_steps = int(round(sw["duration"] / sw["dt"]))
+    if abs(n_steps * sw["dt"] - sw["duration"]) > 1e-9 * sw["duration"]:
+        raise doc.error(("sweep", "duration"), f"{sw['duration']} s is not a whole number of dt = {sw['dt']} s")
+    try:
+        VehicleParams.paper().validate(sw["dt"])
+    except ValueError as e:
+        raise doc.error(("sweep", "dt"), str(e)) from None
+    known = set(SUMMARY_UNITS) | {"diverged", "diverged_step"}
+    bands = []
+    for i, b in enumerate(sw["bands"]):
+        if not (isinstance(b, list) and len(b) == 2 and all(isinstance(x, (int, float)) for x in b) and 0 <= b[0] < b[1]):
+            raise doc.error(("sweep", "bands"), f"band {i} = {b!r} must be [f_lo, f_hi] with 0 <= f_lo < f_hi [Hz]")
+        if b[1] >= 0.5 / sw["dt"]:
+            raise doc.error(("sweep", "bands"), f"band {b!r} reaches the Nyquist frequency {0.5 / sw['dt']:g} Hz")
+        bands.append((float(b[0]), float(b[1])))
+        known |= {band_name(s, tuple(b)) for s in ("heave", "pitch", "roll")}
+    metrics = None
+    if sw["metrics"] is not None:
+        for m in sw["metrics"]:
+            if m not in known:
+                raise doc.error(("sweep", "metrics"), f"unknown metric {m!r}; known: {', '.join(sorted(known))}")
+        metrics = tuple(sw["metrics"])
+    ctrl_tables = data.get("controller")
+    if not ctrl_tables:
+        raise doc.error((), "needs at least one [[controller]] table")
+    if not isinstance(ctrl_tables, list):
+        raise doc.error(("controller",), "must be an array of tables: write [[controller]]")
+    ctrl_points = []
+    for i, t in enumerate(ctrl_tables):
+        where = ("controller", i)
+        kind = t.get("kind") if isinstance(t, dict) else None
+        if kind not in CONTROLLER_KINDS:
+            raise doc.error(where + ("kind",), f"{kind!r}; allowed: {', '.join(CONTROLLER_KINDS)}")
+        t = _CONTROLLERS[kind].check(doc, t, where)
+        for k, n in _VEC.items():
+            if kind == "psmc" and t.get(k) is not None:
+                for v in _grid_values(t[k], n):
+                    if len(v) != n or any(not math.isfinite(x) or x <= 0 for x in v if k != "eta"):
+                        raise doc.error(where + (k,), f"{v!r} must be {n} positive numbers")
+        params = {k: _grid_values(v, _VEC.get(k) if kind == "psmc" else None)
+                  for k, v in t.items() if k not in ("kind", "label") and v is not None}
+        names = sorted(params)
+        for combo in itertools.product(*(params[k] for k in names)):
+            cp = tuple(zip(names, combo))
+            label = t.get("label") or (kind + ("-ideal" if dict(cp).get("ideal") else ""))
+            ctrl_points.append((label, kind, cp))
+    classes = _grid_values(rd["classes"])
+    speeds = [float(s) for s in _grid_values(rd["speeds"])]
+    layouts = _grid_values(rd["layouts"])
+    v_names = sorted(k for k, v in vh.items() if v is not None)
+    v_combos = list(itertools.product(*(_grid_values(vh[k]) for k in v_names))) or [()]
+    points = []
+    for (label, kind, cp), c, s, lay, vc in itertools.product(ctrl_points, classes, speeds, layouts, v_combos):
+        vehicle = tuple(zip(v_names, map(float, vc)))
+        try:
+            _vehicle(vehicle).validate(sw["dt"])
+        except ValueError as e:
+            raise doc.error(("vehicle",), str(e)) from None
+        points.append(GridPoint(index=len(points), controller=label, kind=kind, ctrl_params=cp, road_class=c,
+                                gd=float(road.gd_n0(c)), speed=s, layout=lay, vehicle=vehicle))
+    with open(path) as f:
+        text = f.read()
+    return SweepDefinition(path=str(path), text=text, name=sw["name"], seed=sw["seed"],
+                           realisations=sw["realisations"], duration=float(sw["duration"]), dt=float(sw["dt"]),
+                           warmup=float(sw["warmup"]), control_dt=sw["control_dt"], precision=sw["precision"],
+                           metrics=metrics, bands=tuple(bands), chunk_steps=sw["chunk_steps"], points=tuple(points))
+
+
+def _vehicle(fields: tuple) -> VehicleParams:
+    car = VehicleParams.paper()
+    return car.replace(**{k: jnp.asarray(v) for k, v in fields}) if fields else car
+
+
+def _controller(point: GridPoint, car: VehicleParams):
+    p = dict(point.ctrl_params)
+    if point.kind == "passive":
+        return controllers.passive()
+    if point.kind == "skyhook":
+        return controllers.skyhook(p.get("c_sky", 3000.0), ideal=bool(p.get("ideal", False)),
+                                   u_max=p.get("u_max"), model=car)
+    if point.kind == "lqr":
+        kw = {k: v for k, v in p.items()}
+        kw.setdefault("speed", point.speed)
+        return controllers.lqr(car, **kw)
+    scale = p.pop("model_scale_m", None)
+    model = car.linear() if scale is None else car.linear().replace(m=car.m * scale)
+    return controllers.psmc(car, model=model, **p)
+
+
+def _stack(trees):
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *trees)
+
+
+def _plan(defn: SweepDefinition, chunk_size: int):
+    """Chunks: (group id, chunk index, [(point, realisation), ...]) in a fixed order."""
+    groups: dict[tuple, list[GridPoint]] = {}
+    for p in defn.points:
+        groups.setdefault(p.group(), []).append(p)
+    plan = []
+    for g, (_, pts) in enumerate(groups.items()):
+        elements = [(p, r) for p in pts for r in range(defn.realisations)]
+        for c in range(0, len(elements), chunk_size):
+            plan.append((g, c // chunk_size, elements[c:c + chunk_size]))
+    return plan
+
+
+def chunk_size_for(defn: SweepDefinition, max_memory: float, n_devices: int) -> int:
+    """Elements per chunk so that one chunk's working set stays under ``max_memory`` bytes: per car,
+    the road chunk and its noise, the rear-wheel history, the carried state and metric accumulators."""
+    item = 4 if defn.precision == "float32" else 8
+    steps = min(defn.chunk_steps, int(round(defn.duration / defn.dt)))
+    history = max(int(math.ceil(3.1 / (min(p.speed for p in defn.points) * defn.dt))) + 3, 2)
+    per_car = item * (steps * (4 + 4 + 8) + 2 * history + 600)
+    n = max(1, int(max_memory // per_car))
+    n = min(n, 8192)                                   # beyond this, cache misses cost more
+    return max(n_devices, n - n % n_devices)
+
+
+def _run_chunk(defn: SweepDefinition, elements, pad_to: int):
+    """One jitted, sharded call: every element's road generated in the rollout, metrics back."""
+    dtype = jnp.float32 if defn.precision == "float32" else jnp.float64
+    pts = sorted({p.index: p for p, _ in elements}.values(), key=lambda p: p.index)
+    local = {p.index: i for i, p in enumerate(pts)}
+    cars = [_vehicle(p.vehicle) for p in pts]
+    ctrls = [_controller(p, car) for p, car in zip(pts, cars)]
+    which = np.array([local[p.index] for p, _ in elements] + [local[elements[-1][0].index]] * (pad_to - len(elements)))
+    reals = np.array([r for _, r in elements] + [elements[-1][1]] * (pad_to - len(elements)))
+    take = lambda tree: jax.tree_util.tree_map(lambda a: jnp.asarray(a)[which], _stack(tree))  # noqa: E731
+    car_b, ctrl_b = take(cars), take(ctrls)
+    base = jax.random.PRNGKey(defn.seed)
+    keys = jax.vmap(lambda r: jax.random.fold_in(base, r))(jnp.asarray(reals))
+    gd = np.array([pts[i].gd for i in which])
+    speed = np.array([pts[i].speed for i in which])
+    wheelbase = np.asarray(car_b.a + car_b.b)
+    stream = road.iso8608_stream(keys, gd, speed, defn.duration, defn.dt, layout=pts[0].layout, wheelbase=wheelbase)
+    stream = stream.replace(gd=jnp.asarray(gd, dtype), speed=jnp.asarray(speed, dtype),
+                            wheelbase=jnp.asarray(wheelbase, dtype))
+    car_b = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), car_b)
+    out = simulate_metrics(car_b, ctrl_b, stream, defn.dt, warmup=defn.warmup, bands=defn.bands,
+                           control_dt=defn.control_dt, chunk_steps=min(defn.chunk_steps, stream.n_steps))
+    n = len(elements)
+    arrays = {k: np.asarray(v)[:n] for k, v in out.items() if defn.metrics is None or k in defn.metrics
+              or k in ("diverged", "diverged_step")}
+    arrays["point"] = np.array([p.index for p, _ in elements])
+    arrays["realisation"] = np.array([r for _, r in elements])
+    return arrays
+
+
+def run_sweep(path, out_dir, *, max_memory: float = 2e9, chunk_size: int | None = None,
+              save_traces: int = 0, shard: tuple[int, int] = (0, 1), progress: bool = True) -> dict | None:
+    """Run (or resume) the sweep in ``path``, writing into ``out_dir``.
+
+    Finished chunks are files ``out_dir/chunks/*.npz`` written atomically; a rerun of the same sweep
+    skips them, so an interrupted sweep resumes where it stopped and ends with the same results.
+    ``shard = (i, n)`` runs only every n-th chunk starting at i (one process of a multi-host run);
+    the results are assembled by whichever run finds every chunk done. Returns the summary rows, or
+    None when chunks of other shards are still missing.
+    """
+    defn = load_sweep(path)
+    n_dev = jax.device_count()
+    size = chunk_size or chunk_size_for(defn, max_memory, n_dev)
+    if size < 1:
+        raise ValueError(f"chunk_size = {size} must be >= 1")
+    size = max(n_dev, size + (-size) % n_dev)          # whole shards per device
+    if not (0 <= shard[0] < shard[1]):
+        raise ValueError(f"shard = {shard[0]}/{shard[1]} must satisfy 0 <= i < n")
+    os.makedirs(os.path.join(out_dir, "chunks"), exist_ok=True)
+    manifest = dict(sweep=defn.name, digest=defn.digest, chunk_size=size, points=len(defn.points),
+                    realisations=defn.realisations)
+    mpath = os.path.join(out_dir, "manifest.json")
+    if os.path.exists(mpath):
+        with open(mpath) as f:
+            old = json.load(f)
+        if old.get("digest") != defn.digest or old.get("chunk_size") != size:
+            raise ValueError(f"{out_dir} holds results of a different sweep definition or chunk size "
+                             f"({old.get('digest')}, chunk_size {old.get('chunk_size')}); use the same "
+                             f"--chunk-size, or another --out directory")
+    else:
+        io.write_json_atomic(mpath, manifest)
+    plan = _plan(defn, size)
+    mine = [c for i, c in enumerate(plan) if i % shard[1] == shard[0]]
+    veh_s = lambda chunk: len(chunk[2]) * defn.duration  # noqa: E731
+    total = sum(veh_s(c) for c in mine)
+    done_files = set(os.listdir(os.path.join(out_dir, "chunks")))
+    name_of = lambda g, c: f"g{g:03d}-c{c:05d}.npz"  # noqa: E731
+    with Progress(int(total), f"sweep {defn.name}", unit="veh-s", disable=not progress) as bar:
+        t0 = time.perf_counter()
+        for g, c, elements in mine:
+            fname = name_of(g, c)
+            if fname in done_files:
+                bar.update(int(veh_s((g, c, elements))), resumed="yes")
+                continue
+            arrays = _run_chunk(defn, elements, size)
+            arrays["digest"] = np.frombuffer(defn.digest.encode(), dtype=np.uint8)
+            _save_npz_atomic(os.path.join(out_dir, "chunks", fname), arrays)
+            bar.update(int(veh_s((g, c, elements))), diverged=int(np.sum(arrays["diverged"])))
+        elapsed = time.perf_counter() - t0
+    done_files = set(os.listdir(os.path.join(out_dir, "chunks")))
+    if any(name_of(g, c) not in done_files for g, c, _ in plan):
+        return None
+    rows = summarise(defn, out_dir, [name_of(g, c) for g, c, _ in plan])
+    if save_traces:
+        _save_traces(defn, out_dir, save_traces)
+    io.write_text_atomic(os.path.join(out_dir, "sweep.toml"), defn.text)
+    io.write_json_atomic(os.path.join(out_dir, "versions.json"), dict(io.versions(), devices=n_dev,
+                                                                      last_run_seconds=elapsed))
+    return rows
+
+
+def _save_npz_atomic(path, arrays):
+    tmp = f"{path}.tmp-{os.getpid()}"
+    with open(tmp, "wb") as f:
+        np.savez(f, **arrays)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _load_npz(path):
+    with np.load(path, allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
+
+
+def summarise(defn: SweepDefinition, out_dir, files) -> list[dict]:
+    """Assemble the chunks into ``results.csv`` (one row per grid point x realisation),
+    ``summary.csv`` (mean, std, 95% CI per point; diverged elements excluded and counted) and
+    ``diverged.csv`` (grid point, realisation, road key, step of every diverged element)."""
+    parts = [_load_npz(os.path.join(out_dir, "chunks", f)) for f in files]
+    for f, p in zip(files, parts):
+        if bytes(p.pop("digest")).decode() != defn.digest:
+            raise ValueError(f"chunk {f} belongs to another sweep definition")
+    data = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    order = np.lexsort((data["realisation"], data["point"]))
+    data = {k: v[order] for k, v in data.items()}
+    metric_names = [k for k in data if k not in ("point", "realisation", "diverged", "diverged_step")]
+    points = {p.index: p for p in defn.points}
+    rows = []
+    for i in range(data["point"].size):
+        p = points[int(data["point"][i])]
+        rows.append(dict(**p.columns(), realisation=int(data["realisation"][i]),
+                         **{m: float(data[m][i]) for m in metric_names}, diverged=int(data["diverged"][i])))
+    io.write_csv_atomic(os.path.join(out_dir, "results.csv"), rows)
+    def key_hex(r):  # the realisation's road key, as jax.random.key_data words
+        words = np.asarray(jax.random.key_data(jax.random.fold_in(jax.random.PRNGKey(defn.seed), r)))
+        return "".join(f"{int(w):08x}" for w in words.ravel())
+
+    bad = [dict(**points[int(data["point"][i])].columns(), realisation=int(data["realisation"][i]),
+                seed=defn.seed, key_data=key_hex(int(data["realisation"][i])), step=int(data["diverged_step"][i]))
+           for i in np.flatnonzero(data["diverged"] > 0)]
+    io.write_csv_atomic(os.path.join(out_dir, "diverged.csv"),
+                        bad or [dict(point="", realisation="", seed="", key_data="", step="")])
+    summary = []
+    for idx, p in points.items():
+        sel = data["point"] == idx
+        ok = sel & (data["diverged"] == 0)
+        row = dict(**p.columns(), n=int(np.sum(ok)), n_diverged=int(np.sum(sel) - np.sum(ok)))
+        for m in metric_names:
+            v = data[m][ok]
+            n = v.size
+            mean = float(np.mean(v)) if n else math.nan
+            sd = float(np.std(v, ddof=1)) if n > 1 else math.nan
+            half = 1.96 * sd / math.sqrt(n) if n > 1 else math.nan
+            row.update({f"{m}_mean": mean, f"{m}_std": sd, f"{m}_ci95_lo": mean - half, f"{m}_ci95_hi": mean + half})
+        summary.append(row)
+    io.write_csv_atomic(os.path.join(out_dir, "summary.csv"), summary)
+    return summary
+
+
+def _save_traces(defn: SweepDefinition, out_dir, n: int):
+    """Full trajectories of the first ``n`` realisations of every point (the same roads as the sweep)."""
+    os.makedirs(os.path.join(out_dir, "traces"), exist_ok=True)
+    dtype = jnp.float32 if defn.precision == "float32" else jnp.float64
+    base = jax.random.PRNGKey(defn.seed)
+    for p in defn.points:
+        car = _vehicle(p.vehicle)
+        ctrl = _controller(p, car)
+        reals = list(range(min(n, defn.realisations)))
+        q = jnp.stack([road.iso8608(jax.random.fold_in(base, r), p.gd, p.speed, defn.duration, defn.dt,
+                                    layout=p.layout, wheelbase=float(car.a + car.b), dtype=dtype) for r in reals])
+        tr = simulate(car, ctrl, q, defn.dt, control_dt=defn.control_dt)
+        _save_npz_atomic(os.path.join(out_dir, "traces", f"point{p.index:05d}.npz"),
+                         dict(t=np.asarray(tr.t), x=np.asarray(tr.x), u=np.asarray(tr.u), q=np.asarray(tr.q),
+                              body_accel=np.asarray(tr.body_accel), realisation=np.asarray(reals)))

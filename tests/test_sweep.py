@@ -1,0 +1,219 @@
+"""Monte Carlo sweeps: definitions, determinism, resume after a kill, divergence, shards."""
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+import pytest
+
+from jaxsusp import sweep
+from jaxsusp.config import ConfigError
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+TINY = """
+[sweep]
+name = "tiny"
+seed = 7
+realisations = {n}
+duration = {duration}
+warmup = 0.5
+precision = "float64"
+
+[road]
+classes = {classes}
+speeds = [15.0, 30.0]
+
+[[controller]]
+kind = "passive"
+
+[[controller]]
+kind = "skyhook"
+ideal = true
+c_sky = 4000.0
+"""
+
+
+def write(tmp_path, name="tiny.toml", n=3, duration=1.5, classes='["C"]', extra=""):
+    path = tmp_path / name
+    path.write_text(TINY.format(n=n, duration=duration, classes=classes) + extra)
+    return str(path)
+
+
+def load_results(out):
+    data = np.genfromtxt(os.path.join(out, "results.csv"), delimiter=",", names=True, dtype=None, encoding="utf-8")
+    return data
+
+
+# ------------------------------------------------------------------ definitions and their errors
+
+@pytest.mark.parametrize("bad, pattern", [
+    ("[sweep]\nname = 'x'\nrealisations = 2\nduration = 3.0\nspeedz = 3\n", r"x\.toml:5: sweep\.speedz: unknown key"),
+    ("[sweep]\nrealisations = 'many'\nduration = 3.0\n", r"x\.toml:2: sweep\.realisations: expected int, got str"),
+    ("[sweep]\nrealisations = 2\nduration = 3.0\n[road]\nspeeds = [10.0, -5.0]\n",
+     r"x\.toml:5: road\.speeds: -5\.0 must be > 0"),
+    ("[sweep]\nrealisations = 2\nduration = 3.0\n[road]\nclasses = ['Z']\n", r"x\.toml:5: road\.classes: .*Z"),
+    ("[sweep]\nrealisations = 2\nduration = 3.0\n[[controller]]\nkind = 'fuzzy'\n",
+     r"x\.toml:5: controller\[0\]\.kind: 'fuzzy'; allowed: passive, skyhook, lqr, psmc"),
+    ("[sweep]\nrealisations = 2\nduration = 3.0\n[[controller]]\nkind = 'passive'\n[[controller]]\nkind = 'skyhook'\n"
+     "c_sky = -3.0\n", r"x\.toml:8: controller\[1\]\.c_sky: -3\.0 must be >= 0"),
+    ("[sweep]\nrealisations = 2\nduration = 3.0\nmetrics = ['comfort']\n[[controller]]\nkind = 'passive'\n",
+     r"x\.toml:4: sweep\.metrics: unknown metric 'comfort'"),
+    ("[sweep]\nrealisations = 2\nduration = 3.0\ndt = 0.01\n[[controller]]\nkind = 'passive'\n",
+     r"x\.toml:4: sweep\.dt: dt = 0\.01 s is too coarse"),
+    ("[sweep]\nrealisations = 2\nduration = 3.0\n[vehicle]\nm = [1600.0, 0.0]\n[[controller]]\nkind = 'passive'\n",
+     r"x\.toml:5: vehicle\.m: 0\.0 must be > 0"),
+    ("[sweep]\nrealisations = 2\nduration = 3.0\n[[controller]]\nkind = 'psmc'\nk1 = [4.0, 4.0]\n",
+     r"x\.toml:6: controller\[0\]\.k1: \[4\.0, 4\.0\] must be 3 positive numbers"),
+    ("[sweep\nrealisations = 2\n", r"x\.toml:1: not valid TOML"),
+])
+def test_bad_definitions_name_key_and_line(tmp_path, bad, pattern):
+    path = tmp_path / "x.toml"
+    path.write_text(bad)
+    with pytest.raises(ConfigError, match=pattern):
+        sweep.load_sweep(str(path))
+
+
+def test_shipped_definitions_load():
+    for name in ("smoke.toml", "article_grid.toml"):
+        d = sweep.load_sweep(os.path.join(ROOT, "sweeps", name))
+        assert d.points
+    grid = sweep.load_sweep(os.path.join(ROOT, "sweeps", "article_grid.toml"))
+    assert len(grid.points) == 4 * 4 * 4 and grid.realisations == 500
+    assert {p.controller for p in grid.points} == {"passive", "skyhook-ideal", "psmc", "lqr"}
+
+
+def test_grid_expansion_of_lists_and_vectors(tmp_path):
+    path = write(tmp_path, extra=textwrap.dedent("""
+        [vehicle]
+        m = [1280.0, 1920.0]
+        [[controller]]
+        kind = "psmc"
+        k1 = [[4.0, 4.0, 4.0], [8.0, 8.0, 8.0]]
+        R = [1e-6, 1e-6, 1e-6, 1e-6]
+    """))
+    d = sweep.load_sweep(path)
+    # (passive + skyhook + 2 psmc) x 1 class x 2 speeds x 2 masses
+    assert len(d.points) == 4 * 2 * 2
+    psmc = [p for p in d.points if p.kind == "psmc"]
+    assert {tuple(dict(p.ctrl_params)["k1"]) for p in psmc} == {(4.0,) * 3, (8.0,) * 3}
+
+
+# ------------------------------------------------------------------ running
+
+def test_results_do_not_depend_on_chunk_size_and_are_complete(tmp_path):
+    path = write(tmp_path)
+    a = sweep.run_sweep(path, str(tmp_path / "a"), chunk_size=2, progress=False)
+    b = sweep.run_sweep(path, str(tmp_path / "b"), chunk_size=6, progress=False)
+    ra, rb = load_results(str(tmp_path / "a")), load_results(str(tmp_path / "b"))
+    assert ra.shape == (2 * 2 * 3,)
+    for name in ("heave_acc_rms", "tyre_load_ratio", "heave_acc_wk_rms"):
+        np.testing.assert_allclose(ra[name], rb[name], rtol=1e-12)
+    assert [r["n"] for r in a] == [3] * 4
+    for ra_row, rb_row in zip(a, b):   # equal up to the vector code's rounding at other batch sizes
+        assert ra_row.keys() == rb_row.keys()
+        for k, v in ra_row.items():
+            if isinstance(v, float):
+                np.testing.assert_allclose(v, rb_row[k], rtol=1e-11, atol=1e-15, err_msg=k)
+            else:
+                assert v == rb_row[k], k
+    # common random numbers: realisation r is the same road for every grid point, so the
+    # skyhook-minus-passive difference is far tighter than either metric
+    pas = ra["heave_acc_rms"][ra["controller"] == "passive"]
+    sky = ra["heave_acc_rms"][ra["controller"] == "skyhook-ideal"]
+    assert np.all(sky < pas)
+    for name in ("summary.csv", "diverged.csv", "sweep.toml", "versions.json", "manifest.json"):
+        assert os.path.exists(tmp_path / "a" / name)
+
+
+@pytest.mark.slow
+def test_results_do_not_depend_on_device_count(tmp_path):
+    path = write(tmp_path)
+    code = ("import jax, sys; jax.config.update('jax_enable_x64', True); "
+            "from jaxsusp import sweep; assert jax.device_count() == int(sys.argv[3]); "
+            "sweep.run_sweep(sys.argv[1], sys.argv[2], chunk_size=4, progress=False)")
+    for n in (1, 4):
+        env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={n}")
+        subprocess.run([sys.executable, "-c", code, path, str(tmp_path / f"d{n}"), str(n)], check=True,
+                       env=env, timeout=600)
+    r1, r4 = load_results(str(tmp_path / "d1")), load_results(str(tmp_path / "d4"))
+    for name in ("heave_acc_rms", "roll_acc_peak", "tyre_load_ratio"):
+        np.testing.assert_allclose(r1[name], r4[name], rtol=1e-12)
+
+
+@pytest.mark.slow
+def test_killed_sweep_resumes_to_identical_results(tmp_path):
+    path = write(tmp_path, n=8, duration=3.0)
+    ref = str(tmp_path / "ref")
+    sweep.run_sweep(path, ref, chunk_size=2, progress=False)
+    out = str(tmp_path / "killed")
+    cmd = [sys.executable, "-m", "jaxsusp", "sweep", path, "--out", out, "--chunk-size", "2", "--quiet"]
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1")
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    chunks = os.path.join(out, "chunks")
+    deadline = time.time() + 300
+    while time.time() < deadline:
+        done = [f for f in os.listdir(chunks) if f.endswith(".npz")] if os.path.isdir(chunks) else []
+        if len(done) >= 2:
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    done = [f for f in os.listdir(chunks) if f.endswith(".npz")]
+    assert 2 <= len(done) < 16, "the sweep must be killed part way"
+    assert not os.path.exists(os.path.join(out, "results.csv"))
+    subprocess.run(cmd, env=env, check=True, timeout=600)
+    a, b = load_results(ref), load_results(out)
+    for name in a.dtype.names:
+        if a.dtype[name].kind == "f":
+            np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+        else:
+            assert np.all(a[name] == b[name]), name
+
+
+def test_diverged_elements_are_flagged_and_excluded(tmp_path):
+    # Gd(n0) = 5 m^3: a road no car survives (deflections beyond a metre)
+    path = write(tmp_path, classes='["C", 5.0]', n=2)
+    rows = sweep.run_sweep(path, str(tmp_path / "o"), chunk_size=4, progress=False)
+    by = {(r["controller"], r["road_class"], r["speed"]): r for r in rows}
+    assert by[("passive", "C", 15.0)]["n_diverged"] == 0
+    wild = by[("passive", "5.0", 15.0)]
+    assert wild["n_diverged"] == 2 and wild["n"] == 0 and np.isnan(wild["heave_acc_rms_mean"])
+    bad = np.genfromtxt(os.path.join(tmp_path, "o", "diverged.csv"), delimiter=",", names=True, dtype=None,
+                        encoding="utf-8")
+    assert bad.size >= 2 and set(bad["gd_n0"]) == {5.0}
+    assert set(bad["seed"]) == {7} and all(len(str(k)) == 16 for k in bad["key_data"])
+
+
+def test_shards_then_assembly_equal_a_single_run(tmp_path):
+    path = write(tmp_path)
+    single = sweep.run_sweep(path, str(tmp_path / "one"), chunk_size=3, progress=False)
+    out = str(tmp_path / "shards")
+    assert sweep.run_sweep(path, out, chunk_size=3, shard=(0, 2), progress=False) is None
+    rows = sweep.run_sweep(path, out, chunk_size=3, shard=(1, 2), progress=False)
+    assert rows == single
+
+
+def test_changed_definition_is_not_mixed_in(tmp_path):
+    path = write(tmp_path)
+    out = str(tmp_path / "o")
+    sweep.run_sweep(path, out, chunk_size=3, progress=False)
+    changed = write(tmp_path, n=4)
+    with pytest.raises(ValueError, match="different sweep definition or chunk size"):
+        sweep.run_sweep(changed, out, chunk_size=3, progress=False)
+
+
+def test_save_traces(tmp_path):
+    path = write(tmp_path, n=2, duration=1.0)
+    out = str(tmp_path / "o")
+    sweep.run_sweep(path, out, chunk_size=4, save_traces=1, progress=False)
+    with np.load(os.path.join(out, "traces", "point00000.npz"), allow_pickle=False) as z:
+        assert z["x"].shape == (1, 1001, 14) and z["body_accel"].shape == (1, 1001, 3)
+        # the trace is the same rollout as the sweep's first realisation
+        rms = float(np.sqrt(np.mean(z["body_accel"][0, 500:, 0] ** 2)))
+    r = load_results(out)
+    np.testing.assert_allclose(rms, r["heave_acc_rms"][(r["point"] == 0) & (r["realisation"] == 0)][0], rtol=1e-9)
