@@ -503,6 +503,50 @@ def _cmd_plot(args) -> int:
     return 0
 
 
+# ---------------------------------------------------------------------------------- tune
+
+_TUNE_DESCRIPTION = """\
+Tune a controller's parameters by gradient descent through whole rollouts, as a recipe (TOML, see
+tuning/README.md) says: Adam with gradient clipping on fresh ISO 8608 roads every step, a fixed
+held-out validation set, reverse or forward mode chosen by timing. Saves a checkpoint every few
+steps (running the same command again resumes exactly) and writes tuned_parameters.json,
+loss_curves.png and before_after.{csv,md} (the validation roads before and after tuning).
+With --pareto, tunes every controller family at several tyre-load bounds instead and plots the
+comfort against tyre load and suspension travel fronts (pareto.csv, pareto_*.png)."""
+
+
+def _args_tune(p) -> None:
+    p.add_argument("file", metavar="FILE", help="tuning recipe (TOML), e.g. tuning/skyhook_csky.toml")
+    p.add_argument("--pareto", action="store_true",
+                   help="sweep the tyre-load bound and tune every family at each point (the recipe gives "
+                        "the roads, steps and learning rate)")
+    p.add_argument("--bounds", type=float, nargs="+", default=None, metavar="B",
+                   help="tyre-load bounds of the Pareto sweep (default: 0.25 0.30 0.35 0.45 0.60)")
+    _add_output_arguments(p)
+
+
+def _cmd_tune(args) -> int:
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    from . import io
+    from .tune import run_recipe
+
+    out_dir = _output_dir(args.out)
+    if args.pareto:
+        from .pareto import run_pareto
+
+        rows = run_pareto(args.file, out_dir, bounds=args.bounds, progress=not args.quiet)
+        print(io.format_table(rows, list(rows[0])))
+        return 0
+    res = run_recipe(args.file, out_dir, progress=not args.quiet)
+    with open(os.path.join(out_dir, "before_after.md")) as f:
+        print(f.read())
+    if not args.quiet:
+        print(f"gradient mode: {res['mode']}; wrote {out_dir}/", file=sys.stderr)
+    return 0
+
+
 # ---------------------------------------------------------------------------------- registry
 
 
@@ -525,6 +569,8 @@ COMMANDS: tuple[Command, ...] = (
             _SWEEP_DESCRIPTION),
     Command("plot", "plot a finished sweep: metric against speed, improvement heat maps", _args_plot,
             _cmd_plot),
+    Command("tune", "tune controller parameters by gradient descent through rollouts (or --pareto fronts)",
+            _args_tune, _cmd_tune, _TUNE_DESCRIPTION),
 )
 
 

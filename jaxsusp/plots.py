@@ -13,7 +13,7 @@ from typing import Mapping, Sequence
 import numpy as np
 from matplotlib.figure import Figure
 
-__all__ = ["time_histories", "psd_comparison", "simulate_overview", "CORNERS", "DPI", "tradeoff"]
+__all__ = ["time_histories", "psd_comparison", "simulate_overview", "CORNERS", "DPI", "tradeoff", "loss_curves"]
 
 #: Figure resolution [dots per inch].
 DPI = 120
@@ -212,6 +212,30 @@ def tradeoff(x, y, *, labels: Sequence[str] | None = None, points: Mapping[str, 
     ax.set_ylabel(ylabel)
     if title:
         ax.set_title(title)
+    ax.legend(loc="upper right", fontsize="small")
+    fig.tight_layout()
+    return fig
+
+
+def loss_curves(steps, train, val=(), *, title: str | None = None, others: Mapping[str, tuple] | None = None,
+                logy: bool = True) -> Figure:
+    """Training loss per step, validation loss as markers, and optional other curves
+    ``{label: (steps, values)}`` (e.g. a gradient-free baseline at the same number of rollouts)."""
+    fig = Figure(figsize=(8.0, 4.5), dpi=DPI)
+    ax = fig.subplots()
+    ax.grid(True, which="both", alpha=0.3)
+    ax.plot(np.asarray(steps), np.asarray(train), color="tab:blue", label="train (fresh roads each step)", **_LINE)
+    if len(val):
+        vs, vv = zip(*val)
+        ax.plot(vs, vv, "o-", color="tab:orange", markersize=4, label="validation (held-out roads)", **_LINE)
+    for label, (xs, ys) in (others or {}).items():
+        ax.plot(np.asarray(xs), np.asarray(ys), "--", label=label, **_LINE)
+    if logy:
+        ax.set_yscale("log")
+    ax.set_xlabel("optimiser step (one batch of rollouts each)")
+    ax.set_ylabel("loss (passive car = 1 per comfort term)")
+    if title:
+        ax.set_title(title, fontsize="medium")
     ax.legend(loc="upper right", fontsize="small")
     fig.tight_layout()
     return fig

@@ -105,7 +105,7 @@ class ArrayRoad(NamedTuple):
 def rollout(vehicle: VehicleParams, controller: Controller, road, dt: float, x0: CarState, *,
             n_sub: int = 1, observe: Callable[[Sample], Any] | None = None,
             accumulate: tuple[Callable, Callable] | None = None, checkpoint_every: int | None = None,
-            chunk_steps: int | None = None):
+            chunk_steps: int | None = None, truncate: bool = False):
     """The engine, in the batch-last layout. Most users want :func:`simulate`.
 
     Args:
@@ -124,6 +124,9 @@ def rollout(vehicle: VehicleParams, controller: Controller, road, dt: float, x0:
         each chunk once, so gradient memory grows like ``n/chunk + chunk`` steps, not ``n``.
       chunk_steps: chunk length in steps without checkpointing (a generated road is produced one
         chunk at a time, so memory is independent of the duration); default: the whole run.
+      truncate: stop gradients through the carried state at every chunk boundary (truncated
+        backpropagation through time: each chunk's influence on later chunks is ignored). The
+        forward values are unchanged.
 
     Every integration step is itself rematerialised in the backward pass (only its carry is kept).
     Returns ``(x_final, u_last, controller_state, acc, ys)``.
@@ -175,6 +178,8 @@ def rollout(vehicle: VehicleParams, controller: Controller, road, dt: float, x0:
 
     def run_chunk(carry, start, length: int):
         x, u, cstate, acc, rstate = carry
+        if truncate:   # the metric accumulators keep their gradient; the dynamics' state does not
+            x, u, cstate = jax.lax.stop_gradient((x, u, cstate))
         q, rstate = source.chunk(rstate, start, length)                  # (length + 1, 4, B)
         n_per = length // n_sub
         ks = (start + jnp.arange(length, dtype=jnp.int32)).reshape(n_per, n_sub)
@@ -287,7 +292,8 @@ def simulate(params: VehicleParams, controller: Controller, q, dt: float, x0=Non
 def simulate_metrics(params: VehicleParams, controller: Controller, q, dt: float, x0=None, *,
                      warmup: float = 0.0, weighted: bool = True, bands=((0.0, 5.0), (10.0, 20.0)),
                      control_dt: float | None = None, checkpoint_every: int | None = None,
-                     chunk_steps: int | None = None) -> dict:
+                     chunk_steps: int | None = None, travel_limit: float | None = None,
+                     force_limit: float | None = None, truncate: bool = False) -> dict:
     """Like :func:`simulate`, but returns only the metrics, accumulated inside the rollout.
 
     Nothing of the time history is kept, which makes this the fast path for Monte Carlo batches
@@ -296,6 +302,9 @@ def simulate_metrics(params: VehicleParams, controller: Controller, q, dt: float
     with the duration at all). The keys are those of :func:`jaxsusp.metrics.summary` plus band RMS
     values and the divergence flags of :func:`jaxsusp.streaming.streaming_summary`; each value has
     the batch shape. A diverged batch element has ``diverged = 1`` and NaN metrics.
+    ``travel_limit`` / ``force_limit`` add the smooth excess measures of
+    :func:`jaxsusp.streaming.streaming_summary`; ``truncate`` stops gradients at every checkpoint
+    chunk boundary (truncated backpropagation through time, see :func:`rollout`).
     """
     stream = isinstance(q, ISO8608Stream)
     if stream:
@@ -322,20 +331,25 @@ def simulate_metrics(params: VehicleParams, controller: Controller, q, dt: float
     out = _metrics_batch_last(p_bl, c_bl, q_bl, x0_bl, dt=float(dt), n_sub=n_sub,
                               checkpoint_every=checkpoint_every, chunk_steps=chunk_steps,
                               warmup=float(warmup), weighted=weighted,
-                              bands=tuple(tuple(map(float, b)) for b in bands))
+                              bands=tuple(tuple(map(float, b)) for b in bands),
+                              travel_limit=None if travel_limit is None else float(travel_limit),
+                              force_limit=None if force_limit is None else float(force_limit),
+                              truncate=bool(truncate))
     return {k: _gather(v, batch) for k, v in out.items()}
 
 
 @functools.partial(jax.jit, static_argnames=("dt", "n_sub", "checkpoint_every", "chunk_steps", "warmup",
-                                             "weighted", "bands"))
+                                             "weighted", "bands", "travel_limit", "force_limit", "truncate"))
 def _metrics_batch_last(params, controller, q, x0, *, dt, n_sub, checkpoint_every, chunk_steps, warmup,
-                        weighted, bands):
+                        weighted, bands, travel_limit, force_limit, truncate):
     def run(params, controller, q, x0):
         n_steps = q.n_steps if isinstance(q, ISO8608Stream) else q.shape[0] - 1
         init, update, finalize = streaming_summary(params, n_steps, dt, warmup=warmup, weighted=weighted,
-                                                   bands=bands)
+                                                   bands=bands, travel_limit=travel_limit,
+                                                   force_limit=force_limit)
         _, _, _, acc, _ = rollout(params, controller, q, dt, x0, n_sub=n_sub, accumulate=(init, update),
-                                  checkpoint_every=checkpoint_every, chunk_steps=chunk_steps)
+                                  checkpoint_every=checkpoint_every, chunk_steps=chunk_steps,
+                                  truncate=truncate)
         return finalize(acc)
 
     return batch_sharded(run, x0.body.shape[-1], params, controller, q, x0)
@@ -373,7 +387,7 @@ def batch_sharded(fn: Callable, size: int, *args):
     inside the rollout. With one device, or a batch that does not divide evenly, this is just
     ``fn(*args)``; the results are identical either way.
     """
-    devices = jax.devices()
+    devices = jax.local_devices()   # a multi-host run shards each process's own batch locally
     n_dev = len(devices)
     if n_dev == 1 or size % n_dev or size == 1:
         return fn(*args)

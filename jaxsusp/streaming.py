@@ -30,7 +30,8 @@ def band_name(signal: str, band) -> str:
 
 
 def streaming_summary(params, n_steps: int, dt: float, *, warmup: float = 0.0,
-                      weighted: bool = True, bands=((0.0, 5.0), (10.0, 20.0))):
+                      weighted: bool = True, bands=((0.0, 5.0), (10.0, 20.0)),
+                      travel_limit: float | None = None, force_limit: float | None = None):
     """Accumulator for :func:`~jaxsusp.simulate.rollout` giving :func:`metrics.summary`'s metrics.
 
     Args:
@@ -45,7 +46,10 @@ def streaming_summary(params, n_steps: int, dt: float, *, warmup: float = 0.0,
       ``(init, update, finalize)``; ``finalize(acc)`` returns a dict of (B,) arrays with the keys of
       :func:`metrics.summary`, the band RMS values (:func:`band_name`), ``diverged`` (1.0 where any
       state became non-finite or a deflection exceeded :data:`DIVERGENCE_DEFLECTION`) and
-      ``diverged_step`` (first such step, -1 if none).
+      ``diverged_step`` (first such step, -1 if none). With ``travel_limit`` [m] also
+      ``travel_excess_rms``, the RMS over time of ``max(|d_i| - limit, 0)`` (worst corner), and with
+      ``force_limit`` [N] ``force_excess_rms`` likewise for the actuator forces: smooth (C1)
+      measures of a limit's violation, for tuning penalties (a peak has a gradient at one sample only).
     """
     fs = 1.0 / dt
     k0 = int(round(warmup * fs))
@@ -72,6 +76,10 @@ def streaming_summary(params, n_steps: int, dt: float, *, warmup: float = 0.0,
             state.update(wk=metrics.sos_init(wk, (B,), d.dtype), we=metrics.sos_init(we, (2, B), d.dtype),
                          w_sq=z(3), w4=z())
         state["bands"] = [(metrics.sos_init(f, (3, B), d.dtype), z(3)) for f in band_filters]
+        if travel_limit is not None:
+            state["travel_ex"] = z(4)
+        if force_limit is not None:
+            state["force_ex"] = z()
         return state
 
     def update(st, sample):
@@ -98,6 +106,10 @@ def streaming_summary(params, n_steps: int, dt: float, *, warmup: float = 0.0,
             y, fstate = metrics.sos_step(f, fstate, acc)
             bands_new.append((fstate, sq + on * y * y))
         new["bands"] = bands_new
+        if travel_limit is not None:
+            new["travel_ex"] = st["travel_ex"] + on * jnp.maximum(jnp.abs(d) - travel_limit, 0.0) ** 2
+        if force_limit is not None:
+            new["force_ex"] = st["force_ex"] + on * jnp.sum(jnp.maximum(jnp.abs(u) - force_limit, 0.0) ** 2, 0)
         ok = (jnp.all(jnp.isfinite(sample.x.body), 0) & jnp.all(jnp.isfinite(sample.x.wheel), 0)
               & jnp.all(jnp.abs(d) < DIVERGENCE_DEFLECTION, 0))
         new["bad_step"] = jnp.where((st["bad_step"] < 0) & ~ok, sample.k.astype(jnp.int32), st["bad_step"])
@@ -125,6 +137,10 @@ def streaming_summary(params, n_steps: int, dt: float, *, warmup: float = 0.0,
         for band, (_, sq) in zip(bands, st["bands"]):
             for i, name in enumerate(("heave", "pitch", "roll")):
                 out[band_name(name, band)] = jnp.sqrt(sq[i] / n)
+        if travel_limit is not None:
+            out["travel_excess_rms"] = jnp.max(jnp.sqrt(st["travel_ex"] / n + 1e-30), 0)
+        if force_limit is not None:
+            out["force_excess_rms"] = jnp.sqrt(st["force_ex"] / (4.0 * n) + 1e-30)
         out["diverged"] = (st["bad_step"] >= 0).astype(st["sq"].dtype)
         out["diverged_step"] = st["bad_step"]
         # a diverged element's statistics are meaningless: make that impossible to miss

@@ -68,8 +68,6 @@ _ROAD = Spec({
     "speeds": Field((float,), "vehicle speeds [m/s]", default=20.0, list_ok=True, check=config.positive),
     "layouts": Field((str,), "wheel layouts", default="delayed", list_ok=True,
                      check=config.one_of(*road.LAYOUTS)),
-    "wheelbase": Field((float,), "a + b for the rear delay [m] (default: the vehicle's)", default=None,
-                       check=config.positive),
 })
 _VEHICLE = Spec({name: Field((float,), f"VehicleParams.{name}", list_ok=True,
                              check=config.nonnegative if name in _NONNEG_VEHICLE else config.positive)
@@ -344,7 +342,7 @@ def run_sweep(path, out_dir, *, max_memory: float = 2e9, chunk_size: int | None 
     None when chunks of other shards are still missing.
     """
     defn = load_sweep(path)
-    n_dev = jax.device_count()
+    n_dev = jax.local_device_count()
     size = chunk_size or chunk_size_for(defn, max_memory, n_dev)
     if size < 1:
         raise ValueError(f"chunk_size = {size} must be >= 1")

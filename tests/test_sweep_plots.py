@@ -1,0 +1,149 @@
+"""Sweep figures: loaders, improvement ratios, PNG files, error messages (one tiny sweep, ~15 s)."""
+
+import math
+import os
+
+import pytest
+from matplotlib.figure import Figure
+
+from jaxsusp import io, sweep, sweep_plots as sp
+
+TOML = """
+[sweep]
+name = "plots-test"
+seed = 3
+realisations = 3
+duration = 2.5
+warmup = 0.5
+precision = "float64"
+
+[road]
+classes = ["B", "C"]
+speeds = [10.0, 20.0]
+
+[[controller]]
+kind = "passive"
+
+[[controller]]
+kind = "skyhook"
+ideal = true
+c_sky = 3000.0
+"""
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    """(output directory, the summary rows run_sweep returned)."""
+    root = tmp_path_factory.mktemp("sweep")
+    path = root / "tiny.toml"
+    path.write_text(TOML)
+    out = root / "out"
+    rows = sweep.run_sweep(str(path), str(out), chunk_size=16, progress=False)
+    assert rows is not None and len(rows) == 8
+    return str(out), rows
+
+
+@pytest.fixture
+def out(run):
+    return run[0]
+
+
+def test_loaders_convert_numbers(out):
+    summary = sp.load_summary(out)
+    results = sp.load_results(out)
+    assert len(summary) == 2 * 2 * 2 and len(results) == 8 * 3
+    r = summary[0]
+    assert isinstance(r["point"], int) and isinstance(r["n"], int) and r["n"] == 3
+    assert isinstance(r["speed"], float) and isinstance(r["gd_n0"], float)
+    assert isinstance(r["controller"], str) and isinstance(r["road_class"], str) and r["road_class"] == "B"
+    assert isinstance(r["heave_acc_rms_mean"], float) and r["heave_acc_rms_ci95_lo"] < r["heave_acc_rms_mean"]
+    assert r["controller"] == "passive" and r["ctrl_c_sky"] is None      # empty field
+    sky = [x for x in summary if x["controller"] == "skyhook-ideal"]
+    assert len(sky) == 4 and all(x["ctrl_c_sky"] == 3000.0 for x in sky)
+    assert {x["realisation"] for x in results} == {0, 1, 2}
+    assert all(x["diverged"] == 0 and isinstance(x["heave_acc_rms"], float) for x in results)
+    # the summary's mean is the mean of the results
+    vals = [x["heave_acc_rms"] for x in results if x["point"] == r["point"]]
+    assert math.isclose(sum(vals) / 3, r["heave_acc_rms_mean"], rel_tol=1e-12)
+
+
+def test_improvement_table(out, run):
+    rows = sp.load_summary(out)
+    own = sp.improvement_table(rows, "heave_acc_rms", "passive", include_baseline=True)
+    assert own["passive"] == {(c, s): 1.0 for c in ("B", "C") for s in (10.0, 20.0)}
+    table = sp.improvement_table(rows, "heave_acc_rms", "passive")
+    assert list(table) == ["skyhook-ideal"]
+    mean = {(r["controller"], r["road_class"], r["speed"]): r["heave_acc_rms_mean"] for r in rows}
+    for (c, s), ratio in table["skyhook-ideal"].items():
+        assert ratio == pytest.approx(mean[("skyhook-ideal", c, s)] / mean[("passive", c, s)], rel=1e-12)
+        assert 0 < ratio < 1                                   # skyhook improves comfort
+    # a copy of the baseline under another label compares as exactly 1
+    copy = [dict(r, controller="passive-copy") for r in rows if r["controller"] == "passive"]
+    assert set(sp.improvement_table(rows + copy, "tyre_load_ratio")["passive-copy"].values()) == {1.0}
+    # run_sweep's returned rows work too (numbers, no empty ctrl_ fields)
+    assert sp.improvement_table(run[1])["skyhook-ideal"] == table["skyhook-ideal"]
+
+
+def test_line_labels_name_the_varying_parameters(out):
+    rows = sp.load_summary(out)
+    extra = [dict(r, ctrl_c_sky=6000.0, point=r["point"] + 100) for r in rows if r["controller"] == "skyhook-ideal"]
+    labels = sp.line_labels(rows + extra)
+    assert set(labels) == {"passive", "skyhook-ideal c_sky=3000", "skyhook-ideal c_sky=6000"}
+    variants = [dict(r, vehicle_m=m) for r in rows for m in (1280.0, 1600.0)]
+    assert "passive m=1600" in sp.line_labels(variants)
+    table = sp.improvement_table(variants, "heave_acc_rms")            # matched per vehicle variant
+    assert set(table) == {"skyhook-ideal m=1280", "skyhook-ideal m=1600"}
+    assert table["skyhook-ideal m=1280"] == table["skyhook-ideal m=1600"]
+
+
+def test_figures(out):
+    rows = sp.load_summary(out)
+    fig = sp.metric_vs_speed(rows, "pitch_acc_rms", title="t")
+    assert isinstance(fig, Figure) and len(fig.axes) == 2                # one per road class
+    assert len(fig.axes[0].get_lines()) == 2                             # one per controller
+    assert "rad/s" in fig.axes[0].get_ylabel() and fig.axes[0].get_xlabel() == "speed [m/s]"
+    assert fig.axes[0].get_title().startswith("ISO 8608 class B")
+    heat = sp.improvement_heatmap(rows, "heave_acc_rms")
+    texts = [t.get_text() for t in heat.axes[0].texts]
+    assert len(texts) == 4 and all(t.startswith("0.") for t in texts)
+    assert sp.metric_unit("roll_acc_band_10_20_rms") == "rad/s^2" and sp.metric_unit("x") is None
+
+
+def test_plot_sweep_writes_pngs(out):
+    paths = sp.plot_sweep(out)
+    names = sorted(os.path.basename(p) for p in paths)
+    expect = sorted(f"{m}_{k}.png" for m in sp.DEFAULT_METRICS for k in ("vs_speed", "improvement"))
+    assert names == expect
+    for p in paths:
+        assert os.path.dirname(p) == os.path.join(out, "plots")
+        with open(p, "rb") as f:
+            assert f.read(8) == PNG
+    assert not [f for f in os.listdir(os.path.join(out, "plots")) if f.endswith(".tmp")]
+
+
+def test_no_baseline_skips_heatmap(out, tmp_path):
+    rows = [r for r in sp.load_summary(out) if r["controller"] != "passive"]
+    io.write_csv_atomic(tmp_path / "summary.csv", rows)
+    paths = sp.plot_sweep(str(tmp_path), ["heave_acc_rms", "heave_acc_band_0_5_rms"])
+    assert [os.path.basename(p) for p in paths] == ["heave_acc_rms_vs_speed.png", "heave_acc_band_0_5_rms_vs_speed.png"]
+    with pytest.raises(ValueError, match="no baseline controller 'passive'"):
+        sp.improvement_heatmap(rows)
+
+
+def test_errors(out, tmp_path):
+    with pytest.raises(ValueError, match="has no summary.csv"):
+        sp.plot_sweep(str(tmp_path))
+    with pytest.raises(ValueError, match="has no results.csv"):
+        sp.load_results(str(tmp_path))
+    with pytest.raises(ValueError, match="unknown metric 'heave_rms'; available: .*heave_acc_rms"):
+        sp.plot_sweep(out, ["heave_acc_rms", "heave_rms"])
+    rows = sp.load_summary(out)
+    with pytest.raises(ValueError, match="unknown metric 'bogus'"):
+        sp.metric_vs_speed(rows, "bogus")
+    with pytest.raises(ValueError, match="no baseline controller 'lqr' in this sweep; "
+                                         "controllers: passive, skyhook-ideal"):
+        sp.improvement_table(rows, "heave_acc_rms", "lqr")
+    kept = [{k: v for k, v in r.items() if not k.startswith("force_rms")} for r in rows]
+    with pytest.raises(ValueError, match="'force_rms' is not in this sweep's summary"):
+        sp.metric_vs_speed(kept, "force_rms")

@@ -1,0 +1,118 @@
+"""Gradient tuning through rollouts: gradients per parameter group, a known 1-D optimum, the article's
+PSMC improved, a gradient-free baseline beaten, checkpoints resumed exactly, recipes validated."""
+
+import math
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxsusp import tune
+from jaxsusp.config import ConfigError
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def small(family, names, **kw):
+    base = dict(duration=3.0, warmup=1.0, batch=8, n_val=8, speeds=(15.0, 25.0), checkpoint_every=100)
+    base.update(kw)
+    return tune.make_problem(family, names, **base)
+
+
+@pytest.mark.parametrize("family, names", [
+    ("skyhook", ("c_sky", "vehicle.c1")),
+    ("lqr", ("w_acc", "w_tyre")),
+    ("psmc", ("k1", "k0", "T", "R", "eta", "eps", "rate", "centres", "widths", "ref_hz")),
+    ("passive", ("vehicle.c1", "vehicle.ks")),
+])
+def test_loss_gradient_matches_finite_differences(family, names):
+    p = small(family, names, duration=2.0, warmup=0.5, batch=4, speeds=(20.0,), checkpoint_every=200)
+    stream, scale = tune._roads(p, jax.random.PRNGKey(3), p.batch)
+    raw = {n: 0.1 * jax.random.normal(jax.random.PRNGKey(i), jnp.shape(v)) for i, (n, v) in
+           enumerate(tune.initial_raw(p).items())}
+    f = lambda r: tune.loss_and_metrics(p, r, stream, scale)[0]  # noqa: E731
+    g = jax.grad(f)(raw)
+    for n in names:                    # a directional derivative per parameter group
+        d = jax.random.normal(jax.random.PRNGKey(99), jnp.shape(raw[n]))
+        h = 1e-6
+        plus = dict(raw, **{n: raw[n] + h * d})
+        minus = dict(raw, **{n: raw[n] - h * d})
+        fd = (f(plus) - f(minus)) / (2 * h)
+        np.testing.assert_allclose(float(jnp.sum(g[n] * d)), float(fd), rtol=2e-3, atol=1e-9, err_msg=n)
+    # forward mode agrees with reverse mode
+    _, gf = tune.gradient(p, raw, stream, scale, "forward")
+    for n in names:
+        np.testing.assert_allclose(gf[n], g[n], rtol=1e-6, atol=1e-12, err_msg=n)
+
+
+@pytest.mark.slow
+def test_skyhook_gradient_tuning_finds_the_grid_optimum():
+    # deterministic descent on fixed roads, compared with a dense grid over c_sky on the same roads
+    p = small("skyhook", ("c_sky",), fixed_roads=True, batch=8)
+    res = tune.tune(p, 40, learning_rate=0.1, eval_every=40, progress=False, mode="forward")
+    stream, scale = tune._roads(p, tune._train_key(p, 0), p.batch)
+    grid = np.linspace(500.0, 12000.0, 47)
+    value = jax.jit(lambda r: tune.loss_and_metrics(p, r, stream, scale)[0])
+    c0 = float(p.base_controller.c_sky)
+    losses = [float(value({"c_sky": jnp.asarray(math.log(math.expm1(c / c0)) - tune._C0)})) for c in grid]
+    best = grid[int(np.argmin(losses))]
+    tuned = float(res["controller"].c_sky)
+    assert abs(tuned - best) <= 0.05 * best + (grid[1] - grid[0]) / 2, (tuned, best)
+    assert float(value(res["raw"])) <= min(losses) + 1e-3 * abs(min(losses))
+
+
+@pytest.mark.slow
+def test_psmc_tuning_beats_the_article_parameters():
+    p = small("psmc", ("k1", "k0", "R", "eta", "eps", "ref_hz"), batch=8, n_val=16)
+    res = tune.tune(p, 25, learning_rate=0.15, eval_every=25, progress=False)
+    before, after = res["before"], res["after"]
+    assert after["loss"] < 0.8 * before["loss"], (before["loss"], after["loss"])
+    assert after["susp_defl_peak"] < 0.08 and after["tyre_load_ratio"] < before["tyre_load_ratio"]
+    assert after["force_peak"] <= 3000.0 + 1e-6
+
+
+@pytest.mark.slow
+def test_gradient_beats_random_search_at_equal_rollouts():
+    p = small("psmc", ("k1", "R", "eps", "ref_hz"), batch=8, n_val=16)
+    steps = 12
+    grad = tune.tune(p, steps, learning_rate=0.15, eval_every=steps, progress=False, mode="reverse")
+    # random search: one candidate per gradient step (a gradient costs more than a forward pass, so
+    # this gives the baseline *more* rollouts per unit of compute, not fewer)
+    rs = tune.random_search(p, steps, scale=1.0)
+    assert grad["after"]["loss"] < rs["val"], (grad["after"]["loss"], rs["val"])
+
+
+def test_checkpoint_resumes_exactly(tmp_path):
+    p = small("skyhook", ("c_sky",), duration=2.0, warmup=0.5, batch=4, speeds=(20.0,))
+    full = tune.tune(p, 6, str(tmp_path / "full"), learning_rate=0.1, eval_every=3, progress=False,
+                     mode="reverse", checkpoint_every_steps=1)
+    part = str(tmp_path / "part")
+    tune.tune(p, 3, part, learning_rate=0.1, eval_every=3, progress=False, mode="reverse", checkpoint_every_steps=1)
+    resumed = tune.tune(p, 6, part, learning_rate=0.1, eval_every=3, progress=False, mode="reverse",
+                        checkpoint_every_steps=1)
+    np.testing.assert_array_equal(np.asarray(full["raw"]["c_sky"]), np.asarray(resumed["raw"]["c_sky"]))
+    assert [h["train"] for h in full["history"]] == [h["train"] for h in resumed["history"]]
+
+
+def test_nan_gradient_stops_with_the_step_named():
+    p = small("skyhook", ("c_sky",), duration=2.0, warmup=0.5, batch=4, speeds=(20.0,))
+    tuner = tune.Tuner(p)
+    state = tuner.init()
+    state["raw"] = {"c_sky": jnp.asarray(jnp.nan)}
+    with pytest.raises(FloatingPointError, match=r"step 0: non-finite"):
+        tuner.step(state, "reverse")
+
+
+def test_recipes_load_and_errors_name_key_and_line(tmp_path):
+    for name in ("psmc_article_road.toml", "skyhook_csky.toml"):
+        r = tune.load_recipe(os.path.join(ROOT, "tuning", name))
+        assert r["tune"]["parameters"]
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[tune]\nfamily = 'skyhook'\nparameters = ['c_sky', 'Q']\n")
+    with pytest.raises(ConfigError, match=r"bad\.toml:3: tune\.parameters: cannot tune 'Q' for skyhook"):
+        tune.load_recipe(str(bad))
+    bad.write_text("[tune]\nfamily = 'skyhook'\nparameters = ['c_sky']\n[roads]\nspeeds = [20.0]\nbatchsize = 3\n")
+    with pytest.raises(ConfigError, match=r"bad\.toml:6: roads\.batchsize: unknown key"):
+        tune.load_recipe(str(bad))
