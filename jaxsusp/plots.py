@@ -13,7 +13,7 @@ from typing import Mapping, Sequence
 import numpy as np
 from matplotlib.figure import Figure
 
-__all__ = ["time_histories", "psd_comparison", "simulate_overview", "CORNERS", "DPI", "tradeoff", "loss_curves"]
+__all__ = ["time_histories", "psd_comparison", "simulate_overview", "CORNERS", "DPI", "tradeoff", "loss_curves", "fronts"]
 
 #: Figure resolution [dots per inch].
 DPI = 120
@@ -236,6 +236,27 @@ def loss_curves(steps, train, val=(), *, title: str | None = None, others: Mappi
     ax.set_ylabel("loss (passive car = 1 per comfort term)")
     if title:
         ax.set_title(title, fontsize="medium")
+    ax.legend(loc="upper right", fontsize="small")
+    fig.tight_layout()
+    return fig
+
+
+def fronts(curves: Mapping[str, Sequence[tuple]], *, xlabel: str = "", ylabel: str = "", title: str | None = None,
+           xline: float | None = None) -> Figure:
+    """Trade-off fronts ``{label: [(x, y), ...]}``, one line with markers per family."""
+    fig = Figure(figsize=(7.5, 5.0), dpi=DPI)
+    ax = fig.subplots()
+    ax.grid(True, alpha=0.3)
+    markers = "os^vDP*X"
+    for i, (label, pts) in enumerate(curves.items()):
+        xs, ys = zip(*pts) if pts else ((), ())
+        ax.plot(xs, ys, marker=markers[i % len(markers)], label=label, **_LINE)
+    if xline is not None:
+        ax.axvline(xline, color="0.4", linestyle="--", linewidth=1.0)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    if title:
+        ax.set_title(title)
     ax.legend(loc="upper right", fontsize="small")
     fig.tight_layout()
     return fig

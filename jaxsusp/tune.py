@@ -344,15 +344,15 @@ def tune(problem: TuningProblem, steps: int, out_dir: str | None = None, *, lear
                 timings=getattr(tuner, "timings", None))
 
 
-def random_search(problem: TuningProblem, n_candidates: int, *, scale: float = 1.0, seed: int = 1) -> dict:
-    """Gradient-free baseline: ``n_candidates`` points around the start (raw ~ N(0, scale^2)), each
+def random_search(problem: TuningProblem, n_candidates: int, *, spread: float = 1.0, seed: int = 1) -> dict:
+    """Gradient-free baseline: ``n_candidates`` points around the start (raw ~ N(0, spread^2)), each
     evaluated on a fresh training batch like one gradient step (same number of rollouts), the best
     kept by its training loss; returns its raw parameters and the running best validation curve."""
     tuner = Tuner(problem)
     key = jax.random.PRNGKey(seed)
     best, best_loss, curve = initial_raw(problem), math.inf, []
     for i in range(n_candidates):
-        cand = {n: scale * jax.random.normal(jax.random.fold_in(jax.random.fold_in(key, i), j), jnp.shape(v))
+        cand = {n: spread * jax.random.normal(jax.random.fold_in(jax.random.fold_in(key, i), j), jnp.shape(v))
                 for j, (n, v) in enumerate(initial_raw(problem).items())} if i else initial_raw(problem)
         stream, scale = _roads(problem, _train_key(problem, i), problem.batch)
         loss = float(tuner.value(cand, stream, scale)[0])

@@ -80,7 +80,7 @@ def test_gradient_beats_random_search_at_equal_rollouts():
     grad = tune.tune(p, steps, learning_rate=0.15, eval_every=steps, progress=False, mode="reverse")
     # random search: one candidate per gradient step (a gradient costs more than a forward pass, so
     # this gives the baseline *more* rollouts per unit of compute, not fewer)
-    rs = tune.random_search(p, steps, scale=1.0)
+    rs = tune.random_search(p, steps, spread=1.0)
     assert grad["after"]["loss"] < rs["val"], (grad["after"]["loss"], rs["val"])
 
 
@@ -116,3 +116,20 @@ def test_recipes_load_and_errors_name_key_and_line(tmp_path):
     bad.write_text("[tune]\nfamily = 'skyhook'\nparameters = ['c_sky']\n[roads]\nspeeds = [20.0]\nbatchsize = 3\n")
     with pytest.raises(ConfigError, match=r"bad\.toml:6: roads\.batchsize: unknown key"):
         tune.load_recipe(str(bad))
+
+
+@pytest.mark.slow
+def test_pareto_front_small(tmp_path):
+    from jaxsusp import pareto
+
+    recipe = tmp_path / "r.toml"
+    recipe.write_text("[tune]\nfamily = 'skyhook'\nparameters = ['c_sky']\nsteps = 3\nlearning_rate = 0.2\n"
+                      "mode = 'forward'\n[roads]\nspeeds = [20.0]\nduration = 2.5\nwarmup = 0.5\nbatch = 4\n"
+                      "validation = 8\n")
+    rows = pareto.run_pareto(str(recipe), str(tmp_path / "o"), bounds=(0.3, 0.5), families=("passive", "skyhook"),
+                             progress=False)
+    assert [(r["family"], r["tyre_bound"]) for r in rows] == [("passive", 0.3), ("passive", 0.5),
+                                                              ("skyhook", 0.3), ("skyhook", 0.5)]
+    assert all(np.isfinite(r["comfort_ratio"]) and r["tyre_load_ratio"] > 0 for r in rows)
+    for f in ("pareto.csv", "pareto_tyre_load.png", "pareto_travel.png"):
+        assert os.path.getsize(tmp_path / "o" / f) > 0

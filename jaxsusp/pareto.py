@@ -1,0 +1,76 @@
+"""Pareto fronts: every controller family tuned at several road-holding bounds, so families are
+compared at equal tyre load and travel (the comparison the article does not make)."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+
+import numpy as np
+
+from . import io, plots
+from ._progress import stages
+from .tune import load_recipe, make_problem, tune
+
+__all__ = ["PARETO_FAMILIES", "run_pareto", "pareto_front"]
+
+#: what each family may tune on the front: the passive damper alone, Skyhook, LQR and PSMC
+PARETO_FAMILIES = {
+    "passive": ("vehicle.c1",),
+    "skyhook": ("c_sky", "vehicle.c1"),
+    "lqr": ("w_acc", "w_defl", "w_tyre", "w_force"),
+    "psmc": ("k1", "k0", "R", "eps", "ref_hz", "groundhook"),
+}
+DEFAULT_BOUNDS = (0.25, 0.30, 0.35, 0.45, 0.60)
+
+
+def pareto_front(recipe: dict, bounds=DEFAULT_BOUNDS, families=None, *, steps: int | None = None,
+                 progress: bool = True) -> list[dict]:
+    """Tune each family at each tyre-load bound (the recipe gives roads, steps, learning rate and the
+    other loss weights; the tyre penalty is raised so the bound binds); one row per (family, bound)
+    with the validation comfort (Wk/We RMS over passive), tyre load ratio and peak travel."""
+    t, r = recipe["tune"], recipe["roads"]
+    families = families or tuple(PARETO_FAMILIES)
+    rows = []
+    plan = [(f, b) for f in families for b in bounds]
+    with stages([f"tune {f} at tyre-load bound {b:g}" for f, b in plan], disable=not progress) as st:
+        for family, bound in plan:
+            st.next()
+            weights = dataclasses.replace(recipe["loss"], tyre_bound=float(bound), tyre=10.0)
+            problem = make_problem(family, PARETO_FAMILIES[family], weights=weights, road_class=r["road_class"],
+                                   speeds=tuple(float(s) for s in r["speeds"]), duration=float(r["duration"]),
+                                   dt=float(r["dt"]), warmup=float(r["warmup"]), batch=r["batch"],
+                                   n_val=r["validation"], checkpoint_every=r["checkpoint_every"], seed=t["seed"])
+            res = tune(problem, steps or t["steps"], learning_rate=t["learning_rate"], mode=t["mode"],
+                       eval_every=max(1, (steps or t["steps"])), progress=False)
+            ref = problem.reference
+            a = res["after"]
+            comfort = np.mean([a["heave_acc_wk_rms"] / np.mean(list(ref["heave"].values())),
+                               a["pitch_acc_we_rms"] / np.mean(list(ref["pitch"].values())),
+                               a["roll_acc_we_rms"] / np.mean(list(ref["roll"].values()))])
+            rows.append(dict(family=family, tyre_bound=float(bound), comfort_ratio=float(comfort),
+                             heave_wk_ratio=a["heave_acc_wk_rms"] / np.mean(list(ref["heave"].values())),
+                             tyre_load_ratio=a["tyre_load_ratio"], travel_peak=a["susp_defl_peak"],
+                             force_rms=a["force_rms"], loss=a["loss"], mode=res["mode"]))
+    return rows
+
+
+def run_pareto(path, out_dir, *, bounds=None, families=None, steps: int | None = None,
+               progress: bool = True) -> list[dict]:
+    """``jaxsusp tune FILE --pareto``: the fronts as pareto.csv and two figures."""
+    recipe = load_recipe(path)
+    rows = pareto_front(recipe, tuple(bounds or DEFAULT_BOUNDS), families, steps=steps, progress=progress)
+    os.makedirs(out_dir, exist_ok=True)
+    io.write_csv_atomic(os.path.join(out_dir, "pareto.csv"), rows)
+    for x, xlabel, fname, xline in (("tyre_load_ratio", "RMS dynamic tyre load / static load", "pareto_tyre_load.png", 1 / 3),
+                                    ("travel_peak", "peak suspension travel [m]", "pareto_travel.png",
+                                     recipe["loss"].travel_limit)):
+        fronts = {}
+        for row in rows:
+            fronts.setdefault(row["family"], []).append((row[x], row["comfort_ratio"]))
+        fig = plots.fronts({k: sorted(v) for k, v in fronts.items()}, xlabel=xlabel,
+                           ylabel="ISO 2631 comfort (weighted RMS / passive, mean of heave, pitch, roll)",
+                           title="controllers tuned at equal road holding", xline=xline)
+        io.save_figure_atomic(fig, os.path.join(out_dir, fname))
+    return rows
+
