@@ -1,13 +1,12 @@
-"""Fixed-step RK4 with a first-order-hold input, and a checkpointed ``lax.scan``."""
+"""Fixed-step RK4 with a first-order-hold input (the scan around it lives in :mod:`jaxsusp.simulate`)."""
 
 from __future__ import annotations
 
 from typing import Callable
 
 import jax
-import jax.numpy as jnp
 
-__all__ = ["rk4_step", "chunked_scan"]
+__all__ = ["rk4_step"]
 
 
 def _axpy(x, k, s):
@@ -33,30 +32,3 @@ def rk4_step(f: Callable, x, q0, q1, dt: float):
     x_next = jax.tree_util.tree_map(
         lambda xi, a, b, c, d: xi + (dt / 6.0) * (a + 2.0 * b + 2.0 * c + d), x, k1, k2, k3, k4)
     return x_next, k1
-
-
-def chunked_scan(body: Callable, carry, xs, length: int, chunk: int | None = None):
-    """``lax.scan(body, carry, xs)`` whose reverse-mode memory is bounded by checkpointing.
-
-    With ``chunk = None`` this is a plain scan. Otherwise the steps are grouped into chunks of
-    ``chunk`` steps, each wrapped in :func:`jax.checkpoint`: the backward pass stores the carry only
-    at chunk boundaries and recomputes each chunk once, so the memory of a gradient grows like
-    ``length/chunk + chunk`` carries instead of ``length`` sets of residuals. A remainder shorter
-    than a chunk runs as its own scan. Outputs are identical to the plain scan.
-    """
-    if chunk is None or chunk >= length:
-        return jax.lax.scan(body, carry, xs, length=length)
-    n_chunks, rem = divmod(length, chunk)
-    head = jax.tree_util.tree_map(lambda a: a[: n_chunks * chunk].reshape((n_chunks, chunk) + a.shape[1:]), xs)
-
-    @jax.checkpoint
-    def run_chunk(c, x_chunk):
-        return jax.lax.scan(body, c, x_chunk, length=chunk)
-
-    carry, ys = jax.lax.scan(run_chunk, carry, head, length=n_chunks)
-    ys = jax.tree_util.tree_map(lambda a: a.reshape((n_chunks * chunk,) + a.shape[2:]), ys)
-    if rem:
-        tail = jax.tree_util.tree_map(lambda a: a[n_chunks * chunk:], xs)
-        carry, ys_tail = jax.lax.scan(body, carry, tail, length=rem)
-        ys = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b], axis=0), ys, ys_tail)
-    return carry, ys

@@ -8,7 +8,7 @@ The loss (dimensionless, 1 for the passive car with unit weights)::
 
     L = sum_a w_a * a_w,rms / a_w,rms(passive)          a = heave (Wk), pitch, roll (We)
         + w_travel * (travel_excess_rms / limit)^2 * 1e2
-        + w_tyre   * softplus((tyre_load_ratio - bound) / 0.01)^2 * 1e-2
+        + w_tyre   * (0.002 softplus((tyre_load_ratio - bound) / 0.002) / bound)^2 * 1e2
         + w_force  * (force_excess_rms / force_limit)^2 * 1e2
 
 with the smooth excess measures of :func:`jaxsusp.streaming.streaming_summary`. Parameters are
@@ -162,7 +162,9 @@ def loss_from_metrics(problem: TuningProblem, m: dict, scale: dict) -> jax.Array
     comfort = (w.heave * m["heave_acc_wk_rms"] / scale["heave"] + w.pitch * m["pitch_acc_we_rms"] / scale["pitch"]
                + w.roll * m["roll_acc_we_rms"] / scale["roll"])
     travel = w.travel * 1e2 * (m["travel_excess_rms"] / w.travel_limit) ** 2
-    tyre = w.tyre * 1e-2 * jax.nn.softplus((m["tyre_load_ratio"] - w.tyre_bound) / 0.01) ** 2
+    # softplus with a 0.002 corner: the excess over the bound, smooth where it starts
+    tyre_excess = 0.002 * jax.nn.softplus((m["tyre_load_ratio"] - w.tyre_bound) / 0.002)
+    tyre = w.tyre * 1e2 * (tyre_excess / w.tyre_bound) ** 2
     force = w.force * 1e2 * (m["force_excess_rms"] / w.force_limit) ** 2
     return jnp.mean(comfort + travel + tyre + force)
 
