@@ -8,7 +8,7 @@ import os
 
 import numpy as np
 
-from . import io, plots
+from . import controllers, io, plots
 from ._progress import stages
 from .tune import load_recipe, make_problem, tune
 
@@ -37,7 +37,9 @@ def pareto_front(recipe: dict, bounds=DEFAULT_BOUNDS, families=None, *, steps: i
         for family, bound in plan:
             st.next()
             weights = dataclasses.replace(recipe["loss"], tyre_bound=float(bound), tyre=10.0)
-            problem = make_problem(family, PARETO_FAMILIES[family], weights=weights, road_class=r["road_class"],
+            start = controllers.psmc(groundhook=200.0) if family == "psmc" else None   # > 0: tunable
+            problem = make_problem(family, PARETO_FAMILIES[family], controller=start, weights=weights,
+                                   road_class=r["road_class"],
                                    speeds=tuple(float(s) for s in r["speeds"]), duration=float(r["duration"]),
                                    dt=float(r["dt"]), warmup=float(r["warmup"]), batch=r["batch"],
                                    n_val=r["validation"], checkpoint_every=r["checkpoint_every"], seed=t["seed"])

@@ -228,8 +228,8 @@ def loss_curves(steps, train, val=(), *, title: str | None = None, others: Mappi
     if len(val):
         vs, vv = zip(*val)
         ax.plot(vs, vv, "o-", color="tab:orange", markersize=4, label="validation (held-out roads)", **_LINE)
-    for label, (xs, ys) in (others or {}).items():
-        ax.plot(np.asarray(xs), np.asarray(ys), "--", label=label, **_LINE)
+    for i, (label, (xs, ys)) in enumerate((others or {}).items()):
+        ax.plot(np.asarray(xs), np.asarray(ys), "--", color=f"C{i + 2}", label=label, **_LINE)
     if logy:
         ax.set_yscale("log")
     ax.set_xlabel("optimiser step (one batch of rollouts each)")

@@ -203,11 +203,21 @@ def make_problem(family: str, names=None, *, vehicle: VehicleParams | None = Non
                       "lqr": lambda: controllers.lqr(vehicle),
                       "psmc": lambda: controllers.psmc(vehicle)}[family]()
     names = tuple(names or TUNABLE[family][:1])
+    n_speeds = len(kw.get("speeds", (20.0,)))
+    for what in ("batch", "n_val"):
+        n = kw.get(what, 256)
+        if n % n_speeds:
+            raise ValueError(f"{what} = {n} must be a multiple of the {n_speeds} speeds (every speed needs roads)")
     for n in names:
         if n not in TUNABLE[family]:
             raise ValueError(f"cannot tune {n!r} for {family}; allowed: {', '.join(TUNABLE[family])}")
     problem = TuningProblem(family=family, names=names, base_vehicle=vehicle, base_controller=controller,
                             weights=weights or LossWeights(), **kw)
+    for n in names:
+        base = n.split(".", 1)[-1]
+        if base not in _UNCONSTRAINED and np.any(np.asarray(_get((vehicle, controller), n)) == 0):
+            raise ValueError(f"{n} starts at 0: tuned on a relative scale (p0 softplus(r)), it could never "
+                             f"move; start it at a small positive value")
     return dataclasses.replace(problem, reference=_passive_reference(problem))
 
 
@@ -248,7 +258,10 @@ class Tuner:
 
     def init(self):
         raw = initial_raw(self.problem)
-        return dict(step=0, raw=raw, opt_state=self.opt.init(raw), history=[])
+        p = self.problem
+        identity = (f"{p.family}:{','.join(p.names)}:{p.road_class}:{p.speeds}:{p.duration}:{p.dt}:{p.batch}:"
+                    f"{p.n_val}:{p.seed}:{dataclasses.astuple(p.weights)}")
+        return dict(step=0, raw=raw, opt_state=self.opt.init(raw), history=[], identity=identity)
 
     def validation(self, raw) -> tuple[float, dict]:
         loss, m = self.value(raw, self.val_stream, self.val_scale)
@@ -290,6 +303,7 @@ def save_checkpoint(path, state):
     arrays.update({f"opt/{i:04d}": np.asarray(v) for i, v in enumerate(leaves)})
     hist = state["history"]
     arrays["step"] = np.asarray(state["step"])
+    arrays["identity"] = np.frombuffer(state.get("identity", "").encode(), dtype=np.uint8)
     arrays["history"] = np.asarray([[h["step"], h["train"], h.get("val", np.nan)] for h in hist], float).reshape(-1, 3)
     tmp = f"{path}.tmp-{os.getpid()}"
     with open(tmp, "wb") as f:
@@ -301,13 +315,17 @@ def save_checkpoint(path, state):
 
 def load_checkpoint(path, template):
     with np.load(path, allow_pickle=False) as z:
+        found = bytes(z["identity"]).decode() if "identity" in z.files else ""
+        if found != template.get("identity", ""):
+            raise ValueError(f"{path} is the checkpoint of another tuning problem ({found or 'unknown'}); "
+                             f"this one is {template.get('identity')}: use another --out directory")
         raw = {k: jnp.asarray(z[f"raw/{k}"]) for k in template["raw"]}
         leaves, treedef = jax.tree_util.tree_flatten(template["opt_state"])
         opt_leaves = [jnp.asarray(z[f"opt/{i:04d}"]) for i in range(len(leaves))]
         hist = [dict(step=int(r[0]), train=float(r[1]), **({"val": float(r[2])} if np.isfinite(r[2]) else {}))
                 for r in z["history"]]
         return dict(step=int(z["step"]), raw=raw, opt_state=jax.tree_util.tree_unflatten(treedef, opt_leaves),
-                    history=hist)
+                    history=hist, identity=found)
 
 
 def tune(problem: TuningProblem, steps: int, out_dir: str | None = None, *, learning_rate: float = 0.05,
@@ -349,7 +367,9 @@ def tune(problem: TuningProblem, steps: int, out_dir: str | None = None, *, lear
 def random_search(problem: TuningProblem, n_candidates: int, *, spread: float = 1.0, seed: int = 1) -> dict:
     """Gradient-free baseline: ``n_candidates`` points around the start (raw ~ N(0, spread^2)), each
     evaluated on a fresh training batch like one gradient step (same number of rollouts), the best
-    kept by its training loss; returns its raw parameters and the running best validation curve."""
+    kept by its training loss; returns its raw parameters, its validation loss and the running best
+    *training* loss per candidate (``history``). Each candidate meets a different batch, as each
+    gradient step does."""
     tuner = Tuner(problem)
     key = jax.random.PRNGKey(seed)
     best, best_loss, curve = initial_raw(problem), math.inf, []
@@ -432,7 +452,8 @@ def problem_from_recipe(recipe: dict) -> tuple[TuningProblem, dict]:
     family = t["family"]
     controller = None
     if ctrl_kw:
-        factory = {"skyhook": lambda **k: controllers.skyhook(model=car, **k), "lqr": lambda **k: controllers.lqr(car, **k),
+        factory = {"skyhook": lambda **k: controllers.skyhook(**{"ideal": True, "u_max": 3000.0, "model": car, **k}),
+                   "lqr": lambda **k: controllers.lqr(car, **k),
                    "psmc": lambda **k: controllers.psmc(car, **k), "passive": lambda **k: controllers.passive()}[family]
         try:
             controller = factory(**ctrl_kw)

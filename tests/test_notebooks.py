@@ -32,3 +32,10 @@ def test_sweep_notebook_runs():
     nb = _run("02_monte_carlo_sweeps.ipynb")
     outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])]
     assert any(o.get("output_type") == "display_data" and "image/png" in o.get("data", {}) for o in outputs)
+
+
+@pytest.mark.slow
+def test_tuning_notebook_runs():
+    nb = _run("03_gradient_tuning.ipynb", timeout=900)
+    outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])]
+    assert any(o.get("output_type") == "display_data" and "image/png" in o.get("data", {}) for o in outputs)
