@@ -225,3 +225,28 @@ def versions() -> dict:
         except metadata.PackageNotFoundError:
             out[name] = None
     return out
+
+
+def save_npz_atomic(path, arrays: Mapping) -> None:
+    """Arrays as a plain ``.npz`` (numeric arrays only, read back with ``allow_pickle=False``),
+    written to a temporary file and moved into place: a reader never sees a partial file."""
+    import numpy as np
+
+    tmp = f"{path}.tmp-{os.getpid()}"
+    try:
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def load_npz(path) -> dict:
+    """All arrays of an ``.npz`` written by :func:`save_npz_atomic` (never unpickles)."""
+    import numpy as np
+
+    with np.load(path, allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}

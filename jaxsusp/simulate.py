@@ -224,6 +224,24 @@ def _check_shapes(q, x0):
         raise ValueError(f"q must be a floating-point array; got dtype {q.dtype}")
 
 
+def _road_array(q, x0):
+    q = jnp.asarray(q)
+    if not jnp.issubdtype(q.dtype, jnp.floating):
+        q = q.astype(jnp.result_type(float))
+    _check_shapes(q, x0)
+    return q
+
+
+def _validate(params, controller, dt, control_dt, **counts) -> int:
+    """Every public entry point's checks, before anything compiles; returns steps per control period."""
+    params.validate(dt)
+    controller.validate()
+    for name, value in counts.items():
+        if value is not None and (not isinstance(value, int) or value < 1):
+            raise ValueError(f"{name} = {value!r} must be a positive integer or None")
+    return control_steps(dt, control_dt)
+
+
 def _batch_setup(params, controller, q, x0):
     """Batch shape and the batch-last versions of every input."""
     dtype = q.dtype
@@ -265,15 +283,8 @@ def simulate(params: VehicleParams, controller: Controller, q, dt: float, x0=Non
     Works under ``jax.jit``, ``jax.grad`` and ``jax.vmap``. Concrete inputs are validated before
     anything is compiled (bad values raise ``ValueError`` naming the parameter).
     """
-    q = jnp.asarray(q)
-    if not jnp.issubdtype(q.dtype, jnp.floating):
-        q = q.astype(jnp.result_type(float))
-    _check_shapes(q, x0)
-    params.validate(dt)
-    controller.validate()
-    n_sub = control_steps(dt, control_dt)
-    if checkpoint_every is not None and (not isinstance(checkpoint_every, int) or checkpoint_every < 1):
-        raise ValueError(f"checkpoint_every = {checkpoint_every!r} must be a positive integer or None")
+    q = _road_array(q, x0)
+    n_sub = _validate(params, controller, dt, control_dt, checkpoint_every=checkpoint_every)
     batch, p_bl, c_bl, q_bl, x0_bl = _batch_setup(params, controller, q, x0)
     c_bl = _prepare(c_bl)
     out = _simulate_batch_last(p_bl, c_bl, q_bl, x0_bl, dt=float(dt), n_sub=n_sub,
@@ -313,15 +324,9 @@ def simulate_metrics(params: VehicleParams, controller: Controller, q, dt: float
         dtype = q.gd.dtype
         batch = (q.gd.shape[-1],)
     else:
-        q = jnp.asarray(q)
-        if not jnp.issubdtype(q.dtype, jnp.floating):
-            q = q.astype(jnp.result_type(float))
-        _check_shapes(q, x0)
-    params.validate(dt)
-    controller.validate()
-    n_sub = control_steps(dt, control_dt)
-    if chunk_steps is not None and (not isinstance(chunk_steps, int) or chunk_steps < 1):
-        raise ValueError(f"chunk_steps = {chunk_steps!r} must be a positive integer or None")
+        q = _road_array(q, x0)
+    n_sub = _validate(params, controller, dt, control_dt, checkpoint_every=checkpoint_every,
+                      chunk_steps=chunk_steps)
     if stream:
         _, p_bl, c_bl, _, x0_bl = _batch_setup(params, controller, jnp.zeros(batch + (2, 4), dtype), x0)
         q_bl = tree_cast(q, dtype)

@@ -377,7 +377,7 @@ def run_sweep(path, out_dir, *, max_memory: float = 2e9, chunk_size: int | None 
                 continue
             arrays = _run_chunk(defn, elements, size)
             arrays["digest"] = np.frombuffer(defn.digest.encode(), dtype=np.uint8)
-            _save_npz_atomic(os.path.join(out_dir, "chunks", fname), arrays)
+            io.save_npz_atomic(os.path.join(out_dir, "chunks", fname), arrays)
             bar.update(int(veh_s((g, c, elements))), diverged=int(np.sum(arrays["diverged"])))
         elapsed = time.perf_counter() - t0
     done_files = set(os.listdir(os.path.join(out_dir, "chunks")))
@@ -392,25 +392,11 @@ def run_sweep(path, out_dir, *, max_memory: float = 2e9, chunk_size: int | None 
     return rows
 
 
-def _save_npz_atomic(path, arrays):
-    tmp = f"{path}.tmp-{os.getpid()}"
-    with open(tmp, "wb") as f:
-        np.savez(f, **arrays)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def _load_npz(path):
-    with np.load(path, allow_pickle=False) as z:
-        return {k: z[k] for k in z.files}
-
-
 def summarise(defn: SweepDefinition, out_dir, files) -> list[dict]:
     """Assemble the chunks into ``results.csv`` (one row per grid point x realisation),
     ``summary.csv`` (mean, std, 95% CI per point; diverged elements excluded and counted) and
     ``diverged.csv`` (grid point, realisation, road key, step of every diverged element)."""
-    parts = [_load_npz(os.path.join(out_dir, "chunks", f)) for f in files]
+    parts = [io.load_npz(os.path.join(out_dir, "chunks", f)) for f in files]
     for f, p in zip(files, parts):
         if bytes(p.pop("digest")).decode() != defn.digest:
             raise ValueError(f"chunk {f} belongs to another sweep definition")
@@ -463,6 +449,6 @@ def _save_traces(defn: SweepDefinition, out_dir, n: int):
         q = jnp.stack([road.iso8608(jax.random.fold_in(base, r), p.gd, p.speed, defn.duration, defn.dt,
                                     layout=p.layout, wheelbase=float(car.a + car.b), dtype=dtype) for r in reals])
         tr = simulate(car, ctrl, q, defn.dt, control_dt=defn.control_dt)
-        _save_npz_atomic(os.path.join(out_dir, "traces", f"point{p.index:05d}.npz"),
+        io.save_npz_atomic(os.path.join(out_dir, "traces", f"point{p.index:05d}.npz"),
                          dict(t=np.asarray(tr.t), x=np.asarray(tr.x), u=np.asarray(tr.u), q=np.asarray(tr.q),
                               body_accel=np.asarray(tr.body_accel), realisation=np.asarray(reals)))

@@ -305,27 +305,23 @@ def save_checkpoint(path, state):
     arrays["step"] = np.asarray(state["step"])
     arrays["identity"] = np.frombuffer(state.get("identity", "").encode(), dtype=np.uint8)
     arrays["history"] = np.asarray([[h["step"], h["train"], h.get("val", np.nan)] for h in hist], float).reshape(-1, 3)
-    tmp = f"{path}.tmp-{os.getpid()}"
-    with open(tmp, "wb") as f:
-        np.savez(f, **arrays)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    io.save_npz_atomic(path, arrays)
 
 
 def load_checkpoint(path, template):
-    with np.load(path, allow_pickle=False) as z:
-        found = bytes(z["identity"]).decode() if "identity" in z.files else ""
-        if found != template.get("identity", ""):
-            raise ValueError(f"{path} is the checkpoint of another tuning problem ({found or 'unknown'}); "
-                             f"this one is {template.get('identity')}: use another --out directory")
-        raw = {k: jnp.asarray(z[f"raw/{k}"]) for k in template["raw"]}
-        leaves, treedef = jax.tree_util.tree_flatten(template["opt_state"])
-        opt_leaves = [jnp.asarray(z[f"opt/{i:04d}"]) for i in range(len(leaves))]
-        hist = [dict(step=int(r[0]), train=float(r[1]), **({"val": float(r[2])} if np.isfinite(r[2]) else {}))
-                for r in z["history"]]
-        return dict(step=int(z["step"]), raw=raw, opt_state=jax.tree_util.tree_unflatten(treedef, opt_leaves),
-                    history=hist, identity=found)
+    """The state saved by :func:`save_checkpoint`, rebuilt on ``template``'s optimiser structure."""
+    z = io.load_npz(path)
+    found = bytes(z["identity"]).decode() if "identity" in z else ""
+    if found != template.get("identity", ""):
+        raise ValueError(f"{path} is the checkpoint of another tuning problem ({found or 'unknown'}); "
+                         f"this one is {template.get('identity')}: use another --out directory")
+    raw = {k: jnp.asarray(z[f"raw/{k}"]) for k in template["raw"]}
+    leaves, treedef = jax.tree_util.tree_flatten(template["opt_state"])
+    opt_leaves = [jnp.asarray(z[f"opt/{i:04d}"]) for i in range(len(leaves))]
+    hist = [dict(step=int(r[0]), train=float(r[1]), **({"val": float(r[2])} if np.isfinite(r[2]) else {}))
+            for r in z["history"]]
+    return dict(step=int(z["step"]), raw=raw, opt_state=jax.tree_util.tree_unflatten(treedef, opt_leaves),
+                history=hist, identity=found)
 
 
 def tune(problem: TuningProblem, steps: int, out_dir: str | None = None, *, learning_rate: float = 0.05,
