@@ -84,7 +84,10 @@ class TuningProblem:
     warmup: float = 2.0
     batch: int = 256                  #: roads per step (split across the speeds)
     n_val: int = 256                  #: held-out roads
-    checkpoint_every: int = 100       #: steps per checkpointed chunk of the scan
+    #: steps per checkpointed chunk of the scan. 200 measured best at 1024 roads x 10 s, dt = 1 ms
+    #: (benchmarks/RESULTS.md): 0.27 GB more than the forward pass, where 100, 125, 250, 400 and 500
+    #: all took 1.1 GB (XLA allocated ~0.8 GB beyond its own temp estimate); same time within noise
+    checkpoint_every: int = 200
     truncate: bool = False
     fixed_roads: bool = False         #: every step on the same training roads (deterministic descent)
     seed: int = 0
@@ -402,7 +405,7 @@ _ROADS = Spec({
     "warmup": Field((float,), "dropped from the metrics [s]", default=2.0, check=config.nonnegative),
     "batch": Field((int,), "roads per step", default=256, check=lambda v: None if v >= 1 else f"{v} must be >= 1"),
     "validation": Field((int,), "held-out roads", default=256, check=lambda v: None if v >= 1 else f"{v} must be >= 1"),
-    "checkpoint_every": Field((int,), "steps per checkpointed scan chunk", default=100,
+    "checkpoint_every": Field((int,), "steps per checkpointed scan chunk", default=200,
                               check=lambda v: None if v >= 1 else f"{v} must be >= 1"),
     "truncate": Field((bool,), "truncated backpropagation at chunk boundaries", default=False),
 })

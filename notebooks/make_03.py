@@ -336,7 +336,7 @@ show(fig)"""),
 
 * **reverse mode** (`jax.value_and_grad`) runs the rollout forward, then backwards through time. Storing every one
   of the thousands of integration steps would take memory proportional to the road length, so the scan is
-  *checkpointed*: only the state at every `checkpoint_every` (default 100) steps is kept, and each chunk is
+  *checkpointed*: only the state at every `checkpoint_every` (default 200) steps is kept, and each chunk is
   recomputed during the backward pass. Cost: a few forward passes, **independent of the number of parameters**.
   (With `truncate=True` the gradient is also cut at every chunk boundary - truncated backpropagation through time,
   cheaper and more stable for very long or chaotic horizons, but biased.)

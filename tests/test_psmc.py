@@ -155,3 +155,25 @@ def test_lqr_improves_comfort_at_passive_road_holding(roads):
     assert _mean(lqr, "heave_acc_rms") < 0.9 * _mean(passive, "heave_acc_rms")
     assert _mean(lqr, "tyre_load_ratio") < 1.1 * _mean(passive, "tyre_load_ratio")
     assert float(np.max(lqr["susp_defl_peak"])) < 0.08
+
+
+def test_firing_strengths_are_eq_30_and_stay_finite_far_from_every_centre():
+    from jaxsusp.controllers import fuzzy
+    rng = np.random.default_rng(3)
+    centres = jnp.asarray(np.sort(rng.normal(size=(3, 2, 5)), axis=-1))
+    widths = jnp.asarray(rng.uniform(0.3, 1.0, size=(3, 2, 5)))
+    xi = jnp.asarray(rng.normal(size=(3, 2, 7)))
+    # eq 28 (product of memberships) and eq 30 (normalised), written plainly, in float64
+    m = np.exp(-0.5 * ((np.asarray(xi)[:, :, None, :] - np.asarray(centres)[..., None])
+                       / np.asarray(widths)[..., None]) ** 2)
+    rules = (m[:, 0, :, None, :] * m[:, 1, None, :, :]).reshape(3, 25, 7)
+    np.testing.assert_allclose(fuzzy.firing_strengths(xi, centres, widths), rules / rules.sum(1, keepdims=True),
+                               rtol=1e-12)
+    # inputs 2-40 units (up to ~130 widths) from the centres in float32: written plainly, the
+    # quotient's gradient is NaN from about 6 units on (its sum underflows, 1/sum^2 overflows)
+    c32, w32 = centres.astype(jnp.float32), widths.astype(jnp.float32)
+    far = jnp.broadcast_to(jnp.linspace(2.0, 40.0, 96, dtype=jnp.float32), (3, 2, 96))
+    g = jax.grad(lambda x: jnp.sum(fuzzy.firing_strengths(x, c32, w32) * jnp.arange(25.0)[:, None]))(far)
+    mu = fuzzy.firing_strengths(far, c32, w32)
+    assert bool(jnp.all(jnp.isfinite(g))) and bool(jnp.all(jnp.isfinite(mu)))
+    np.testing.assert_allclose(jnp.sum(mu, axis=1), 1.0, rtol=1e-6)

@@ -13,34 +13,43 @@ import jax.numpy as jnp
 __all__ = ["memberships", "firing_strengths", "estimate", "adapt", "default_centres"]
 
 
-def memberships(xi, centres, widths):
-    """Gaussian memberships ``F(x) = exp(-(x - p)^2 / (2 q^2))`` (eq 31).
+def log_memberships(xi, centres, widths):
+    """Logarithms of the Gaussian memberships ``F(x) = exp(-(x - p)^2 / (2 q^2))`` (eq 31).
 
     Args:
       xi: inputs, shape (n_out, 2, B).
       centres, widths: p and q, shape (n_out, 2, n_mf) or with a trailing batch axis.
     Returns:
-      (n_out, 2, n_mf, B).
+      ``log F``, (n_out, 2, n_mf, B).
     """
     x = xi[:, :, None, :]
     p = centres if centres.ndim == 4 else centres[..., None]
     q = widths if widths.ndim == 4 else widths[..., None]
-    return jnp.exp(-0.5 * ((x - p) / q) ** 2)
+    return -0.5 * ((x - p) / q) ** 2
+
+
+def memberships(xi, centres, widths):
+    """The Gaussian memberships ``F(x)`` of eq 31, (n_out, 2, n_mf, B)."""
+    return jnp.exp(log_memberships(xi, centres, widths))
 
 
 def firing_strengths(xi, centres, widths):
     """Normalised rule strengths ``mu(xi)`` (eq 30), one rule per pair of memberships.
 
+    The quotient ``prod / sum(prod)`` (eqs 28, 30) is unchanged when each input's memberships are
+    divided by their largest, and that is how it is computed: then the best rule fires with
+    strength 1, so the sum never underflows. Written plainly it does (float32: 13 widths from
+    every centre), and its derivative ``-prod / sum^2`` overflows before that, which made float32
+    gradients NaN on rare roads.
+
     Returns (n_out, n_mf**2, B); they sum to one over the rules.
     """
-    m = memberships(xi, centres, widths)
+    log_m = log_memberships(xi, centres, widths)
+    # the shift cancels in the quotient: no gradient needs to flow through it
+    m = jnp.exp(log_m - jax.lax.stop_gradient(jnp.max(log_m, axis=2, keepdims=True)))
     rules = m[:, 0, :, None, :] * m[:, 1, None, :, :]            # product inference (eq 28)
     rules = rules.reshape(rules.shape[0], -1, rules.shape[-1])
-    # the sum of Gaussians is positive everywhere; the floor only guards float underflow far
-    # outside every membership (then all rules fire equally, a neutral estimate)
-    total = jnp.sum(rules, axis=1, keepdims=True)
-    tiny = jnp.finfo(rules.dtype).tiny
-    return jnp.where(total > tiny, rules / jnp.maximum(total, tiny), 1.0 / rules.shape[1])
+    return rules / jnp.sum(rules, axis=1, keepdims=True)         # >= 1: the best rule is 1 x 1
 
 
 def estimate(w, mu):
