@@ -106,7 +106,7 @@ def test_nan_gradient_stops_with_the_step_named():
 
 
 def test_recipes_load_and_errors_name_key_and_line(tmp_path):
-    for name in ("psmc_article_road.toml", "skyhook_csky.toml"):
+    for name in ("psmc_article_road.toml", "skyhook_csky.toml", "pareto_fronts.toml"):
         r = tune.load_recipe(os.path.join(ROOT, "tuning", name))
         assert r["tune"]["parameters"]
     bad = tmp_path / "bad.toml"
