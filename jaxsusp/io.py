@@ -56,7 +56,7 @@ def to_plain(x: Any) -> Any:
         return {str(k): to_plain(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
         return [to_plain(v) for v in x]
-    if isinstance(x, (str, bool, int, float)) or x is None:
+    if type(x) in (str, bool, int, float) or x is None:   # exact types: np.float64 subclasses float
         return x
     if isinstance(x, os.PathLike):
         return os.fspath(x)

@@ -133,3 +133,5 @@ def test_pareto_front_small(tmp_path):
     assert all(np.isfinite(r["comfort_ratio"]) and r["tyre_load_ratio"] > 0 for r in rows)
     for f in ("pareto.csv", "pareto_tyre_load.png", "pareto_travel.png"):
         assert os.path.getsize(tmp_path / "o" / f) > 0
+    table = np.genfromtxt(tmp_path / "o" / "pareto.csv", delimiter=",", names=True, dtype=None, encoding="utf-8")
+    np.testing.assert_allclose(table["heave_wk_ratio"], [r["heave_wk_ratio"] for r in rows], rtol=1e-12)
