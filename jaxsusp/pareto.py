@@ -71,7 +71,7 @@ def run_pareto(path, out_dir, *, bounds=None, families=None, steps: int | None =
         for row in rows:
             fronts.setdefault(row["family"], []).append((row[x], row["comfort_ratio"]))
         fig = plots.fronts({k: sorted(v) for k, v in fronts.items()}, xlabel=xlabel,
-                           ylabel="ISO 2631 comfort (weighted RMS / passive, mean of heave, pitch, roll)",
+                           ylabel="comfort: weighted RMS / passive (mean of 3)",
                            title="controllers tuned at equal road holding", xline=xline)
         io.save_figure_atomic(fig, os.path.join(out_dir, fname))
     return rows
