@@ -25,10 +25,13 @@ DEFAULT_BOUNDS = (0.25, 0.30, 0.35, 0.45, 0.60)
 
 
 def pareto_front(recipe: dict, bounds=DEFAULT_BOUNDS, families=None, *, steps: int | None = None,
-                 progress: bool = True) -> list[dict]:
+                 out_dir: str | None = None, progress: bool = True) -> list[dict]:
     """Tune each family at each tyre-load bound (the recipe gives roads, steps, learning rate and the
     other loss weights; the tyre penalty is raised so the bound binds); one row per (family, bound)
-    with the validation comfort (Wk/We RMS over passive), tyre load ratio and peak travel."""
+    with the validation comfort (Wk/We RMS over passive), tyre load ratio and peak travel.
+
+    With ``out_dir``, each point keeps its tuning checkpoint in ``out_dir/points/<family>_tyre<bound>``:
+    running the same front again resumes every unfinished point and does not retune finished ones."""
     t, r = recipe["tune"], recipe["roads"]
     families = families or tuple(PARETO_FAMILIES)
     rows = []
@@ -43,7 +46,8 @@ def pareto_front(recipe: dict, bounds=DEFAULT_BOUNDS, families=None, *, steps: i
                                    speeds=tuple(float(s) for s in r["speeds"]), duration=float(r["duration"]),
                                    dt=float(r["dt"]), warmup=float(r["warmup"]), batch=r["batch"],
                                    n_val=r["validation"], checkpoint_every=r["checkpoint_every"], seed=t["seed"])
-            res = tune(problem, steps or t["steps"], learning_rate=t["learning_rate"], mode=t["mode"],
+            point_dir = os.path.join(out_dir, "points", f"{family}_tyre{bound:g}") if out_dir else None
+            res = tune(problem, steps or t["steps"], point_dir, learning_rate=t["learning_rate"], mode=t["mode"],
                        eval_every=max(1, (steps or t["steps"])), progress=False)
             ref = problem.reference
             a = res["after"]
@@ -59,10 +63,12 @@ def pareto_front(recipe: dict, bounds=DEFAULT_BOUNDS, families=None, *, steps: i
 
 def run_pareto(path, out_dir, *, bounds=None, families=None, steps: int | None = None,
                progress: bool = True) -> list[dict]:
-    """``jaxsusp tune FILE --pareto``: the fronts as pareto.csv and two figures."""
+    """``jaxsusp tune FILE --pareto``: the fronts as pareto.csv and two figures (resumable: see
+    :func:`pareto_front`)."""
     recipe = load_recipe(path)
-    rows = pareto_front(recipe, tuple(bounds or DEFAULT_BOUNDS), families, steps=steps, progress=progress)
     os.makedirs(out_dir, exist_ok=True)
+    rows = pareto_front(recipe, tuple(bounds or DEFAULT_BOUNDS), families, steps=steps, out_dir=out_dir,
+                        progress=progress)
     io.write_csv_atomic(os.path.join(out_dir, "pareto.csv"), rows)
     for x, xlabel, fname, xline in (("tyre_load_ratio", "RMS dynamic tyre load / static load", "pareto_tyre_load.png", 1 / 3),
                                     ("travel_peak", "peak suspension travel [m]", "pareto_travel.png",
