@@ -88,7 +88,7 @@ def parse_args(argv=None):
     ap.add_argument("--duration", type=float, default=None, help="seconds per road (default 10; quick 2)")
     ap.add_argument("--dt", type=float, default=1e-3, help="RK4 step [s] (default 1e-3)")
     ap.add_argument("--warmup", type=float, default=None, help="dropped from the metrics [s] (default 2; quick 0.5)")
-    ap.add_argument("--checkpoint-every", type=int, default=200, help="control periods per checkpointed chunk (200, the tuning default)")
+    ap.add_argument("--checkpoint-every", type=int, default=200, help="control periods per checkpointed chunk (200, the tuning default; 0: no chunks, every period carry stored)")
     ap.add_argument("--batch", type=int, default=None, help="item 1 roads per gradient (default 256; quick 64)")
     ap.add_argument("--problems", nargs="+", default=["passive-1", "psmc-4", "psmc-16"], choices=list(PROBLEMS),
                     help="item 1 problems (default passive-1 psmc-4 psmc-16)")
@@ -184,7 +184,7 @@ class Child:
         family, names = PROBLEMS[label]
         a, tune = self.args, self.tune
         p = tune.make_problem(family, names, batch=batch, n_val=a.n_val, duration=a.duration, dt=a.dt,
-                              warmup=a.warmup, checkpoint_every=a.checkpoint_every)
+                              warmup=a.warmup, checkpoint_every=a.checkpoint_every or None)
         if checkpoint_every != "default":
             p = dataclasses.replace(p, checkpoint_every=checkpoint_every)
         raw = tune.initial_raw(p)
