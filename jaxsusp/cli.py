@@ -218,7 +218,7 @@ def environment() -> dict:
 
 # ---------------------------------------------------------------------------------- simulate
 
-CONTROLLERS = ("passive", "skyhook", "skyhook-ideal")
+CONTROLLERS = ("passive", "skyhook", "skyhook-ideal", "psmc", "lqr")
 
 _SIMULATE_DESCRIPTION = """\
 Simulate one case: the article's car (VehicleParams.paper()) on an ISO 8608 random road under one
@@ -232,6 +232,7 @@ to --out:
 _SIMULATE_EPILOG = """\
 example:
   jaxsusp simulate --controller skyhook --c-sky 3000 --road-class C --speed 20 --out results/sky
+  jaxsusp simulate --controller psmc --road-class C --speed 20 --duration 20 --out results/psmc
 """
 
 
@@ -240,13 +241,16 @@ def _args_simulate(p) -> None:
     g.add_argument("--controller", required=True, choices=CONTROLLERS,
                    help="'passive' = no actuator force; 'skyhook' = U_i = -c_sky dz_i on top of "
                         "the passive damper; 'skyhook-ideal' = also cancels the damper's linear "
-                        "term c1 (dz_i: absolute vertical velocity of body corner i)")
+                        "term c1 (dz_i: absolute vertical velocity of body corner i); 'psmc' = the "
+                        "article's predictive sliding-mode controller with fuzzy adaptive "
+                        "compensation, its default parameters (jaxsusp.controllers.psmc); 'lqr' = "
+                        "the LQR baseline designed for --speed (jaxsusp.controllers.lqr)")
     g.add_argument("--c-sky", type=nonnegative("N s/m"), default=3000.0, metavar="NS_M",
                    help="skyhook damping c_sky [N s/m], >= 0 (skyhook controllers only; "
                         "default: %(default)s)")
     g.add_argument("--u-max", type=positive("N"), default=None, metavar="N",
                    help="actuator force limit [N], > 0, forces saturated to [-u_max, u_max] "
-                        "(skyhook controllers only; default: unlimited)")
+                        "(active controllers; default: unlimited for skyhook, 3000 for psmc and lqr)")
     _add_road_arguments(p)
     g = p.add_argument_group("integration and metrics")
     g.add_argument("--dt", type=positive("s"), default=1e-3, metavar="S",
@@ -289,16 +293,22 @@ def _cmd_simulate(args) -> int:
                        f"= {args.duration:g} s into whole control periods")
     params = js.VehicleParams.paper(dtype=dtype).validate(args.dt)
     skyhook = args.controller.startswith("skyhook")
+    limit = {} if args.u_max is None else {"u_max": args.u_max}
     if skyhook:
         controller = js.controllers.skyhook(args.c_sky, ideal=args.controller == "skyhook-ideal",
                                             u_max=args.u_max)
+    elif args.controller == "psmc":
+        controller = js.controllers.psmc(params, **limit)
+    elif args.controller == "lqr":
+        controller = js.controllers.lqr(params, speed=args.speed, **limit)
     else:
         controller = js.controllers.passive()
     controller.validate()
+    u_max = getattr(controller, "u_max", None)
     out_dir = _output_dir(args.out)
 
     case = {"controller": args.controller, "c_sky": args.c_sky if skyhook else None,
-            "u_max": args.u_max if skyhook else None, "road_class": args.road_class,
+            "u_max": None if u_max is None else float(u_max), "road_class": args.road_class,
             "gd_n0": gd_n0(args.road_class), "speed": args.speed, "duration": args.duration,
             "dt": args.dt, "control_dt": args.control_dt if args.control_dt else args.dt,
             "seed": args.seed, "layout": args.layout, "warmup": args.warmup,
@@ -593,11 +603,20 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _use_all_cores() -> None:
     """On CPU, XLA runs one device's program on one core: expose one CPU device per core (the
-    batch is sharded over them). Must happen before jax is imported; a user's XLA_FLAGS win."""
+    batch is sharded over them). XLA reads the flag when the first backend starts, which importing
+    jax does not do: it works until the first device query. A user's XLA_FLAGS win."""
     flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_force_host_platform_device_count" not in flags and "jax" not in sys.modules:
+    if "xla_force_host_platform_device_count" not in flags and not _backends_started():
         n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
         os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
+
+
+def _backends_started() -> bool:
+    try:
+        from jax._src import xla_bridge   # private, hence the fallback: assume started
+        return bool(xla_bridge.backends_are_initialized())
+    except (ImportError, AttributeError):
+        return True
 
 
 def _one_line(message) -> str:

@@ -332,7 +332,7 @@ def _run_chunk(defn: SweepDefinition, elements, pad_to: int):
 
 
 def run_sweep(path, out_dir, *, max_memory: float = 2e9, chunk_size: int | None = None,
-              save_traces: int = 0, shard: tuple[int, int] = (0, 1), progress: bool = True) -> dict | None:
+              save_traces: int = 0, shard: tuple[int, int] = (0, 1), progress: bool = True) -> list[dict] | None:
     """Run (or resume) the sweep in ``path``, writing into ``out_dir``.
 
     Finished chunks are files ``out_dir/chunks/*.npz`` written atomically; a rerun of the same sweep

@@ -80,6 +80,23 @@ def _metrics_row(path):
     return np.genfromtxt(path, names=True, delimiter=",", dtype=None, encoding="utf-8")
 
 
+def test_simulate_runs_the_article_controllers(simulated, tmp_path):
+    # same road as the fixture's skyhook case (seed, class, speed, duration): PSMC and LQR in
+    # closed loop, at their default 3 kN force limit, both more comfortable than the passive car
+    rows = {}
+    for name in ("passive", "psmc", "lqr"):
+        argv = ["simulate", *FIXTURE_CASE, "--no-plot", "--quiet", "--out", str(tmp_path / name)]
+        argv[argv.index("skyhook")] = name
+        rc, _, stderr = _run(argv)
+        assert rc == 0, stderr
+        rows[name] = _metrics_row(tmp_path / name / "metrics.csv")
+        assert str(rows[name]["controller"]) == name
+    for name in ("psmc", "lqr"):
+        assert float(rows[name]["heave_acc_rms"]) < float(rows["passive"]["heave_acc_rms"])
+        assert 0 < float(rows[name]["force_peak"]) <= 3000.0 + 1e-9
+        assert float(rows[name]["u_max"]) == 3000.0
+
+
 def test_simulate_float32_same_road_as_float64(simulated, tmp_path):
     rc, stdout, stderr = _run(["simulate", *FIXTURE_CASE, "--float32", "--no-plot", "--quiet",
                                "--out", str(tmp_path)])
