@@ -4,6 +4,7 @@ compared at equal tyre load and travel (the comparison the article does not make
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 
 import numpy as np
@@ -30,8 +31,9 @@ def pareto_front(recipe: dict, bounds=DEFAULT_BOUNDS, families=None, *, steps: i
     other loss weights; the tyre penalty is raised so the bound binds); one row per (family, bound)
     with the validation comfort (Wk/We RMS over passive), tyre load ratio and peak travel.
 
-    With ``out_dir``, each point keeps its tuning checkpoint in ``out_dir/points/<family>_tyre<bound>``:
-    running the same front again resumes every unfinished point and does not retune finished ones."""
+    With ``out_dir``, each point keeps its tuning checkpoint and, once finished, its row (``row.json``,
+    with the settings it was made with) in ``out_dir/points/<family>_tyre<bound>``: running the same
+    front again resumes every unfinished point and takes the finished ones from their rows."""
     t, r = recipe["tune"], recipe["roads"]
     families = families or tuple(PARETO_FAMILIES)
     rows = []
@@ -39,6 +41,16 @@ def pareto_front(recipe: dict, bounds=DEFAULT_BOUNDS, families=None, *, steps: i
     with stages([f"tune {f} at tyre-load bound {b:g}" for f, b in plan], disable=not progress) as st:
         for family, bound in plan:
             st.next()
+            n_steps = steps or t["steps"]
+            point_dir = os.path.join(out_dir, "points", f"{family}_tyre{bound:g}") if out_dir else None
+            row_path = os.path.join(point_dir, "row.json") if point_dir else None
+            identity = _point_identity(recipe, family, bound, n_steps)
+            if row_path and os.path.exists(row_path):
+                with open(row_path, encoding="utf-8") as fh:
+                    saved = json.load(fh)
+                if saved.get("identity") == identity:      # else: other settings, tune (or resume) again
+                    rows.append(saved["row"])
+                    continue
             weights = dataclasses.replace(recipe["loss"], tyre_bound=float(bound), tyre=10.0)
             start = controllers.psmc(groundhook=200.0) if family == "psmc" else None   # > 0: tunable
             problem = make_problem(family, PARETO_FAMILIES[family], controller=start, weights=weights,
@@ -46,19 +58,30 @@ def pareto_front(recipe: dict, bounds=DEFAULT_BOUNDS, families=None, *, steps: i
                                    speeds=tuple(float(s) for s in r["speeds"]), duration=float(r["duration"]),
                                    dt=float(r["dt"]), warmup=float(r["warmup"]), batch=r["batch"],
                                    n_val=r["validation"], checkpoint_every=r["checkpoint_every"], seed=t["seed"])
-            point_dir = os.path.join(out_dir, "points", f"{family}_tyre{bound:g}") if out_dir else None
-            res = tune(problem, steps or t["steps"], point_dir, learning_rate=t["learning_rate"], mode=t["mode"],
-                       eval_every=max(1, (steps or t["steps"])), progress=False)
+            res = tune(problem, n_steps, point_dir, learning_rate=t["learning_rate"], mode=t["mode"],
+                       eval_every=max(1, n_steps), progress=False)
             ref = problem.reference
             a = res["after"]
             comfort = np.mean([a["heave_acc_wk_rms"] / np.mean(list(ref["heave"].values())),
                                a["pitch_acc_we_rms"] / np.mean(list(ref["pitch"].values())),
                                a["roll_acc_we_rms"] / np.mean(list(ref["roll"].values()))])
-            rows.append(dict(family=family, tyre_bound=float(bound), comfort_ratio=float(comfort),
-                             heave_wk_ratio=a["heave_acc_wk_rms"] / np.mean(list(ref["heave"].values())),
-                             tyre_load_ratio=a["tyre_load_ratio"], travel_peak=a["susp_defl_peak"],
-                             force_rms=a["force_rms"], loss=a["loss"], mode=res["mode"]))
+            row = io.to_plain(dict(family=family, tyre_bound=float(bound), comfort_ratio=float(comfort),
+                                   heave_wk_ratio=a["heave_acc_wk_rms"] / np.mean(list(ref["heave"].values())),
+                                   tyre_load_ratio=a["tyre_load_ratio"], travel_peak=a["susp_defl_peak"],
+                                   force_rms=a["force_rms"], loss=a["loss"], mode=res["mode"]))
+            if row_path:
+                io.write_json_atomic(row_path, dict(identity=identity, row=row))
+            rows.append(row)
     return rows
+
+
+def _point_identity(recipe: dict, family: str, bound: float, steps: int) -> str:
+    """Everything a front point's result depends on, as a string (compared on resume)."""
+    t = recipe["tune"]
+    return json.dumps(dict(family=family, names=list(PARETO_FAMILIES[family]), bound=float(bound), steps=int(steps),
+                           roads=recipe["roads"], loss=dataclasses.astuple(recipe["loss"]),
+                           learning_rate=t["learning_rate"], mode=t["mode"], seed=t["seed"]),
+                      sort_keys=True, default=str)
 
 
 def run_pareto(path, out_dir, *, bounds=None, families=None, steps: int | None = None,

@@ -126,16 +126,16 @@ def test_pareto_front_small(tmp_path):
     recipe.write_text("[tune]\nfamily = 'skyhook'\nparameters = ['c_sky']\nsteps = 3\nlearning_rate = 0.2\n"
                       "mode = 'forward'\n[roads]\nspeeds = [20.0]\nduration = 2.5\nwarmup = 0.5\nbatch = 4\n"
                       "validation = 8\n")
-    # a front cut short after its passive points, then run again in full: the finished points are
-    # not retuned (their checkpoints are not rewritten) and give the same rows
-    first = pareto.run_pareto(str(recipe), str(tmp_path / "o"), bounds=(0.3, 0.5), families=("passive",),
+    # a front cut short after its first point, then run again in full: the finished point is not
+    # retuned (its checkpoint is not rewritten) and gives the same row
+    first = pareto.run_pareto(str(recipe), str(tmp_path / "o"), bounds=(0.3,), families=("passive",),
                               progress=False)
     ckpt = tmp_path / "o" / "points" / "passive_tyre0.3" / "checkpoint.npz"
     stamp = os.stat(ckpt).st_mtime_ns
     rows = pareto.run_pareto(str(recipe), str(tmp_path / "o"), bounds=(0.3, 0.5), families=("passive", "skyhook"),
                              progress=False)
     assert os.stat(ckpt).st_mtime_ns == stamp
-    assert rows[:2] == first
+    assert rows[:1] == first
     assert [(r["family"], r["tyre_bound"]) for r in rows] == [("passive", 0.3), ("passive", 0.5),
                                                               ("skyhook", 0.3), ("skyhook", 0.5)]
     assert all(np.isfinite(r["comfort_ratio"]) and r["tyre_load_ratio"] > 0 for r in rows)
