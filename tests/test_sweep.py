@@ -105,6 +105,7 @@ def test_grid_expansion_of_lists_and_vectors(tmp_path):
 
 # ------------------------------------------------------------------ running
 
+@pytest.mark.slow
 def test_results_do_not_depend_on_chunk_size_and_are_complete(tmp_path):
     path = write(tmp_path)
     a = sweep.run_sweep(path, str(tmp_path / "a"), chunk_size=2, progress=False)

@@ -21,6 +21,7 @@ def small(family, names, **kw):
     return tune.make_problem(family, names, **base)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("family, names", [
     ("skyhook", ("c_sky", "vehicle.c1")),
     ("lqr", ("w_acc", "w_tyre")),
@@ -84,6 +85,7 @@ def test_gradient_beats_random_search_at_equal_rollouts():
     assert grad["after"]["loss"] < rs["val"], (grad["after"]["loss"], rs["val"])
 
 
+@pytest.mark.slow
 def test_checkpoint_resumes_exactly(tmp_path):
     p = small("skyhook", ("c_sky",), duration=2.0, warmup=0.5, batch=4, speeds=(20.0,))
     full = tune.tune(p, 6, str(tmp_path / "full"), learning_rate=0.1, eval_every=3, progress=False,
