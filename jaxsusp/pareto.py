@@ -62,11 +62,11 @@ def pareto_front(recipe: dict, bounds=DEFAULT_BOUNDS, families=None, *, steps: i
                        eval_every=max(1, n_steps), progress=False)
             ref = problem.reference
             a = res["after"]
-            comfort = np.mean([a["heave_acc_wk_rms"] / np.mean(list(ref["heave"].values())),
-                               a["pitch_acc_we_rms"] / np.mean(list(ref["pitch"].values())),
-                               a["roll_acc_we_rms"] / np.mean(list(ref["roll"].values()))])
-            row = io.to_plain(dict(family=family, tyre_bound=float(bound), comfort_ratio=float(comfort),
-                                   heave_wk_ratio=a["heave_acc_wk_rms"] / np.mean(list(ref["heave"].values())),
+            heave, pitch, roll = (a[k] / np.mean(list(ref[axis].values())) for k, axis in
+                                  (("heave_acc_wk_rms", "heave"), ("pitch_acc_we_rms", "pitch"),
+                                   ("roll_acc_we_rms", "roll")))
+            row = io.to_plain(dict(family=family, tyre_bound=float(bound),
+                                   comfort_ratio=float(np.mean([heave, pitch, roll])), heave_wk_ratio=heave,
                                    tyre_load_ratio=a["tyre_load_ratio"], travel_peak=a["susp_defl_peak"],
                                    force_rms=a["force_rms"], loss=a["loss"], mode=res["mode"]))
             if row_path:
