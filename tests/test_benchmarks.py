@@ -1,0 +1,36 @@
+"""The benchmarks' own JAX code paths, at toy size (no timing: speed lives in benchmarks/).
+
+``bench_rollout`` calls the library's private compiled rollout directly, to run the article's
+exact damper law (a regulariser the public entry points reject); a change of that private
+signature once broke the default benchmark run at its agreement check, after all the timings.
+"""
+
+import importlib.util
+import os
+
+import numpy as np
+
+import jaxsusp as js
+
+_BENCH = os.path.join(os.path.dirname(__file__), os.pardir, "benchmarks", "bench_rollout.py")
+
+
+def _bench_rollout():
+    spec = importlib.util.spec_from_file_location("bench_rollout", _BENCH)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_bench_rollout_exact_damper_path_runs_and_matches_the_library():
+    br = _bench_rollout()
+    b = br.Bench(br.parse_args(["--batch", "4", "--duration", "0.5", "--out", ""]))
+    q = b.roads()
+    exact = b.jax_exact("float64", 4)                # damper_eps = 1e-30: sqrt(|v|) sgn(v)
+    lib = js.simulate_metrics(js.VehicleParams.paper(), js.controllers.passive(), q, b.dt,
+                              weighted=False, bands=())["heave_acc_rms"]
+    assert exact.shape == (4,) and np.all(np.isfinite(exact)) and np.all(exact > 0)
+    # the library's regulariser (damper_eps = 3e-5) moves this metric by ~1e-5 relative
+    rel = np.abs(exact - np.asarray(lib)) / np.asarray(lib)
+    assert np.all(rel < 1e-3), rel
+    assert np.any(rel > 0), "the exact path should differ from the regularised one by rounding at least"
