@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
 """Cost of a tuning gradient: time against the forward rollout, forward vs reverse mode, memory.
 
-What is timed is what one :class:`jaxsusp.tune.Tuner` step compiles and runs: ``jax.jit`` of
+What is timed is what one :class:`jaxsusp.tune.Tuner` step compiles and runs: the library's
+``jit`` (:mod:`jaxsusp._compile`: ``jax.jit``, in float64 with its XLA:CPU options) of
 ``tune.gradient(problem, raw, stream, scale, mode)`` (value and gradient of the tuning loss; roads
 generated inside the rollout by :func:`jaxsusp.road.iso8608_stream`, class C, 20 m/s, RK4 at
 dt = 1 ms, ``warmup = 2 s``, the batch sharded over all host devices, made with
@@ -176,8 +177,8 @@ class Child:
         if precision == "float64":
             jax.config.update("jax_enable_x64", True)
         import jax.numpy as jnp
-        from jaxsusp import tune
-        self.jax, self.jnp, self.tune, self.args = jax, jnp, tune, args
+        from jaxsusp import _compile, tune
+        self.jax, self.jnp, self.tune, self.args, self.jit = jax, jnp, tune, args, _compile.jit
         self.precision = precision
 
     def problem(self, label, batch, checkpoint_every="default"):
@@ -195,10 +196,11 @@ class Child:
         return p, raw, stream, scale, size
 
     def fn(self, p, mode):
-        tune = self.tune
+        # the library's jit, as the Tuner compiles its steps (float64: XLA:CPU options of jaxsusp._compile)
+        tune, jit = self.tune, self.jit
         if mode == "value":
-            return self.jax.jit(lambda r, s, sc: tune.loss_and_metrics(p, r, s, sc)[0])
-        return self.jax.jit(lambda r, s, sc: tune.gradient(p, r, s, sc, mode))
+            return jit(lambda r, s, sc: tune.loss_and_metrics(p, r, s, sc)[0])
+        return jit(lambda r, s, sc: tune.gradient(p, r, s, sc, mode))
 
     def compile(self, f, *xs):
         t0 = time.perf_counter()

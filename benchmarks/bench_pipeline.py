@@ -489,7 +489,10 @@ class Bench:
         warmup = self.warmup_for(duration)
         chunk = min(self.args.chunk_steps, self.n_steps(duration, self.dt))
         s = self.stream(prec, B, duration)
-        f = jax.jit(lambda st: js.simulate_metrics(car, ctrl, st, self.dt, warmup=warmup, chunk_steps=chunk))
+        # the library's jit (what simulate_metrics compiles when called directly: float64 gets its
+        # XLA:CPU options), ahead of time
+        f = sys.modules["jaxsusp._compile"].jit(
+            lambda st: js.simulate_metrics(car, ctrl, st, self.dt, warmup=warmup, chunk_steps=chunk))
         t0 = time.perf_counter()
         low = f.lower(s)
         t1 = time.perf_counter()

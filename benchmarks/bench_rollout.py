@@ -379,7 +379,8 @@ class Bench:
         # the compiled rollout itself (public path, sharded like the benchmark)
         B = B_dev * self.n_dev
         q = jnp.zeros((B, 101, 4), dtype)   # the scan body does not depend on the length
-        comp = jax.jit(lambda q: js.simulate_metrics(car, self.ctrl, q, self.dt, **kw)).lower(q).compile()
+        comp = sys.modules["jaxsusp._compile"].jit(  # the library's jit, as simulate_metrics compiles
+            lambda q: js.simulate_metrics(car, self.ctrl, q, self.dt, **kw)).lower(q).compile()
         counts = while_body_counts(comp.as_text())
         return dict(flops=flops, transcendentals=trans, bytes=nbytes, kernels=counts)
 

@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._compile import jit
 from ._tree import batch_shape_of, event_ndims, from_batch_last, pytree_dataclass, static, \
     to_batch_last, tree_cast
 from .controllers.base import Controller, Observation
@@ -348,8 +349,8 @@ def simulate_metrics(params: VehicleParams, controller: Controller, q, dt: float
     return {k: _gather(v, batch) for k, v in out.items()}
 
 
-@functools.partial(jax.jit, static_argnames=("dt", "n_sub", "checkpoint_every", "chunk_steps", "warmup",
-                                             "weighted", "bands", "travel_limit", "force_limit", "truncate"))
+@functools.partial(jit, static_argnames=("dt", "n_sub", "checkpoint_every", "chunk_steps", "warmup",
+                                         "weighted", "bands", "travel_limit", "force_limit", "truncate"))
 def _metrics_batch_last(params, controller, q, x0, *, dt, n_sub, checkpoint_every, chunk_steps, warmup,
                         weighted, bands, travel_limit, force_limit, truncate):
     def run(params, controller, q, x0):
@@ -394,7 +395,11 @@ def batch_sharded(fn: Callable, size: int, *args):
 
     Arrays whose trailing axis has length ``size`` (> 1) are sharded on it, everything else is
     replicated; each device runs ``fn`` on its share (``shard_map``), so no communication happens
-    inside the rollout. With one device, or a batch that does not divide evenly, this is just
+    inside the rollout. A parameter field that holds exactly its event rank (a design matrix
+    that ``prepare()`` computed once for every car, e.g. PSMC's (3, 4) attitude map or LQR's
+    (4, 14) gain) has no batch axis, whatever its last dimension: it is replicated (sharding it
+    when that dimension happened to equal the batch once split a (3, 4) matrix in two, for PSMC on
+    4 roads). With one device, or a batch that does not divide evenly, this is just
     ``fn(*args)``; the results are identical either way.
     """
     devices = jax.local_devices()   # a multi-host run shards each process's own batch locally
@@ -405,20 +410,20 @@ def batch_sharded(fn: Callable, size: int, *args):
 
     mesh = Mesh(np.asarray(devices), ("batch",))
 
-    def spec(a):
+    def spec(a, event_ndim=0):
         shape = np.shape(a)
-        if len(shape) and shape[-1] == size:
+        if len(shape) and shape[-1] == size and (event_ndim == 0 or len(shape) > event_ndim):
             return P(*([None] * (len(shape) - 1)), "batch")
         return P()
 
-    in_specs = jax.tree_util.tree_map(spec, args)
+    in_specs = jax.tree_util.tree_map(spec, args, event_ndims(args))
     out_shapes = jax.eval_shape(fn, *args)
     out_specs = jax.tree_util.tree_map(spec, out_shapes)
     # check_vma=False: zero-initialised carries (metric accumulators) are per-device by design
     return jax.shard_map(fn, mesh=mesh, in_specs=in_specs, out_specs=out_specs, check_vma=False)(*args)
 
 
-@functools.partial(jax.jit, static_argnames=("dt", "n_sub", "checkpoint_every"))
+@functools.partial(jit, static_argnames=("dt", "n_sub", "checkpoint_every"))
 def _simulate_batch_last(params, controller, q, x0, *, dt, n_sub, checkpoint_every):
     run = functools.partial(_simulate_local, dt=dt, n_sub=n_sub, checkpoint_every=checkpoint_every)
     return batch_sharded(run, x0.body.shape[-1], params, controller, q, x0)

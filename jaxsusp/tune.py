@@ -32,6 +32,7 @@ import numpy as np
 import optax
 
 from . import config, controllers, io, road
+from ._compile import jit
 from ._progress import Progress
 from .config import Field, Spec
 from .params import VehicleParams
@@ -255,8 +256,8 @@ class Tuner:
         self.eval_every = eval_every
         self.val_stream, self.val_scale = _roads(problem, _val_key(problem), problem.n_val)
         # compiled once per tuner: every step reuses the programs (new roads are new values only)
-        self.value = jax.jit(lambda raw, stream, scale: loss_and_metrics(problem, raw, stream, scale))
-        self.grads = {m: jax.jit(lambda raw, stream, scale, m=m: gradient(problem, raw, stream, scale, m))
+        self.value = jit(lambda raw, stream, scale: loss_and_metrics(problem, raw, stream, scale))
+        self.grads = {m: jit(lambda raw, stream, scale, m=m: gradient(problem, raw, stream, scale, m))
                       for m in ("reverse", "forward")}
 
     def init(self):

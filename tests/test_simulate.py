@@ -207,3 +207,61 @@ def test_actuator_limit_saturates():
     q = bump_left(1001, 1e-3, height=0.08)
     tr = js.simulate(CAR, js.controllers.skyhook(20000.0, u_max=300.0), q, 1e-3)
     assert float(jnp.max(jnp.abs(tr.u))) == pytest.approx(300.0)
+
+
+def test_library_jit_compiles_float64_without_ynn_fusions_and_float32_with_xla_defaults():
+    """``jaxsusp._compile.jit``: float64 arguments get the CPU options (no YNNPACK fusions, which
+    are slow in float64), float32 ones XLA's defaults; both give the same numbers to rounding."""
+    import re
+
+    from jaxsusp import _compile
+
+    def f(w, mu):
+        return jnp.sum(w * mu, axis=1) @ jnp.ones((w.shape[-1], 4), w.dtype)
+
+    g = _compile.jit(f)
+    w = jnp.linspace(0.0, 1.0, 3 * 25 * 8).reshape(3, 25, 8)
+    kinds = lambda *a: set(re.findall(r'"kind":"(__\w+)"', g.lower(*a).compile().as_text()))  # noqa: E731
+    if _compile._float64_options() is None:
+        pytest.skip("this backend or jaxlib does not take the float64 CPU options")
+    if "__ynn_fusion" not in set(re.findall(r'"kind":"(__\w+)"', jax.jit(f).lower(w, w).compile().as_text())):
+        pytest.skip("this jaxlib makes no YNN fusions by default: nothing to switch off")
+    assert "__ynn_fusion" not in kinds(w, w)
+    w32 = w.astype(jnp.float32)
+    default32 = set(re.findall(r'"kind":"(__\w+)"', jax.jit(f).lower(w32, w32).compile().as_text()))
+    assert kinds(w32, w32) == default32           # float32: exactly what plain jax.jit compiles
+    np.testing.assert_allclose(g(w, w), f(w, w), rtol=1e-14)
+    np.testing.assert_allclose(g(w32, w32), f(w32, w32), rtol=1e-6)
+
+
+_SHARDED_PSMC = """
+import json, sys
+import jax
+jax.config.update("jax_enable_x64", True)
+import jaxsusp as js
+assert len(jax.devices()) == 2
+car = js.VehicleParams.paper()
+keys = jax.random.split(jax.random.PRNGKey(0), 4)
+q = jax.vmap(lambda k: js.road.iso8608(k, "C", 20.0, 0.5, 1e-3))(keys)
+m = js.simulate_metrics(car, js.controllers.psmc(car), q, 1e-3)
+print(json.dumps([float(v) for v in m["heave_acc_rms"]]))
+"""
+
+
+def test_psmc_on_as_many_roads_as_its_design_matrix_has_columns_shards_correctly():
+    """Regression: with 4 roads on 2 devices the batch sharding once split PSMC's (3, 4) attitude
+    matrix (computed once by prepare(), no batch axis) as if its 4 columns were the 4 cars."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    out = subprocess.run([sys.executable, "-c", _SHARDED_PSMC], env=env, check=True, timeout=300,
+                         capture_output=True, text=True).stdout
+    two_devices = json.loads(out.strip().splitlines()[-1])
+    car = js.VehicleParams.paper()
+    keys = jax.random.split(jax.random.PRNGKey(0), 4)
+    q = jax.vmap(lambda k: js.road.iso8608(k, "C", 20.0, 0.5, 1e-3))(keys)
+    one_device = js.simulate_metrics(car, js.controllers.psmc(car), q, 1e-3)["heave_acc_rms"]
+    np.testing.assert_allclose(two_devices, np.asarray(one_device), rtol=1e-12)
