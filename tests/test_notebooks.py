@@ -20,8 +20,12 @@ def _run(name, timeout=600):
     return nb
 
 
+# the kernels inherit the environment: the notebooks' size knobs (JAXSUSP_NB_*) are set smaller than
+# their defaults, so that the suite stays inside its time budget; the code paths are the same
+
 @pytest.mark.slow
-def test_reproduce_notebook_runs():
+def test_reproduce_notebook_runs(monkeypatch):
+    monkeypatch.setenv("JAXSUSP_NB_DURATION", "4")
     nb = _run("01_reproduce_article.ipynb")
     outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])]
     assert any(o.get("output_type") == "display_data" and "image/png" in o.get("data", {}) for o in outputs)
@@ -35,7 +39,9 @@ def test_sweep_notebook_runs():
 
 
 @pytest.mark.slow
-def test_tuning_notebook_runs():
+def test_tuning_notebook_runs(monkeypatch):
+    monkeypatch.setenv("JAXSUSP_NB_STEPS", "8")
+    monkeypatch.setenv("JAXSUSP_NB_DURATION", "3")
     nb = _run("03_gradient_tuning.ipynb", timeout=900)
     outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])]
     assert any(o.get("output_type") == "display_data" and "image/png" in o.get("data", {}) for o in outputs)

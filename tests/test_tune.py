@@ -42,10 +42,12 @@ def test_loss_gradient_matches_finite_differences(family, names):
         minus = dict(raw, **{n: raw[n] - h * d})
         fd = (f(plus) - f(minus)) / (2 * h)
         np.testing.assert_allclose(float(jnp.sum(g[n] * d)), float(fd), rtol=2e-3, atol=1e-9, err_msg=n)
-    # forward mode agrees with reverse mode
-    _, gf = tune.gradient(p, raw, stream, scale, "forward")
-    for n in names:
-        np.testing.assert_allclose(gf[n], g[n], rtol=1e-6, atol=1e-12, err_msg=n)
+    # forward mode agrees with reverse mode (not for PSMC's 79 scalars: one tangent each would make this
+    # the suite's slowest test; bench_gradient.py compares the two modes on PSMC at 4-64 parameters)
+    if family != "psmc":
+        _, gf = tune.gradient(p, raw, stream, scale, "forward")
+        for n in names:
+            np.testing.assert_allclose(gf[n], g[n], rtol=1e-6, atol=1e-12, err_msg=n)
 
 
 @pytest.mark.slow
