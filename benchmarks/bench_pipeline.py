@@ -362,6 +362,7 @@ class Bench:
         import jaxsusp as js
         self.jax, self.jnp, self.np, self.js = jax, jnp, np, js
         self.S = sys.modules["jaxsusp.simulate"]
+        self.jit = sys.modules["jaxsusp._compile"].jit   # the library's jit (float64: its XLA:CPU options)
         self.args, self.dt = args, args.dt
         self.n_dev = len(jax.devices())
         self.dtypes = {"float32": jnp.float32, "float64": jnp.float64}
@@ -489,10 +490,8 @@ class Bench:
         warmup = self.warmup_for(duration)
         chunk = min(self.args.chunk_steps, self.n_steps(duration, self.dt))
         s = self.stream(prec, B, duration)
-        # the library's jit (what simulate_metrics compiles when called directly: float64 gets its
-        # XLA:CPU options), ahead of time
-        f = sys.modules["jaxsusp._compile"].jit(
-            lambda st: js.simulate_metrics(car, ctrl, st, self.dt, warmup=warmup, chunk_steps=chunk))
+        # ahead of time, with the library's jit (what simulate_metrics compiles when called directly)
+        f = self.jit(lambda st: js.simulate_metrics(car, ctrl, st, self.dt, warmup=warmup, chunk_steps=chunk))
         t0 = time.perf_counter()
         low = f.lower(s)
         t1 = time.perf_counter()

@@ -215,6 +215,7 @@ class Bench:
         import jaxsusp as js
         self.jax, self.jnp, self.np, self.js = jax, jnp, np, js
         self.S = sys.modules["jaxsusp.simulate"]    # the module (jaxsusp.simulate is the function)
+        self.jit = sys.modules["jaxsusp._compile"].jit   # the library's jit (float64: its XLA:CPU options)
         self.args = args
         self.dt = args.dt
         self.T = int(round(args.duration / args.dt)) + 1
@@ -379,8 +380,7 @@ class Bench:
         # the compiled rollout itself (public path, sharded like the benchmark)
         B = B_dev * self.n_dev
         q = jnp.zeros((B, 101, 4), dtype)   # the scan body does not depend on the length
-        comp = sys.modules["jaxsusp._compile"].jit(  # the library's jit, as simulate_metrics compiles
-            lambda q: js.simulate_metrics(car, self.ctrl, q, self.dt, **kw)).lower(q).compile()
+        comp = self.jit(lambda q: js.simulate_metrics(car, self.ctrl, q, self.dt, **kw)).lower(q).compile()
         counts = while_body_counts(comp.as_text())
         return dict(flops=flops, transcendentals=trans, bytes=nbytes, kernels=counts)
 

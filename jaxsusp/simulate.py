@@ -412,7 +412,7 @@ def batch_sharded(fn: Callable, size: int, *args):
 
     def spec(a, event_ndim=0):
         shape = np.shape(a)
-        if len(shape) and shape[-1] == size and (event_ndim == 0 or len(shape) > event_ndim):
+        if len(shape) > event_ndim and shape[-1] == size:   # a batch axis beyond the event axes
             return P(*([None] * (len(shape) - 1)), "batch")
         return P()
 

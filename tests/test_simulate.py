@@ -219,17 +219,18 @@ def test_library_jit_compiles_float64_without_ynn_fusions_and_float32_with_xla_d
     def f(w, mu):
         return jnp.sum(w * mu, axis=1) @ jnp.ones((w.shape[-1], 4), w.dtype)
 
+    def kinds(jitted, *args):       # the custom fusion kinds in the compiled program
+        return set(re.findall(r'"kind":"(__\w+)"', jitted.lower(*args).compile().as_text()))
+
     g = _compile.jit(f)
     w = jnp.linspace(0.0, 1.0, 3 * 25 * 8).reshape(3, 25, 8)
-    kinds = lambda *a: set(re.findall(r'"kind":"(__\w+)"', g.lower(*a).compile().as_text()))  # noqa: E731
     if _compile._float64_options() is None:
         pytest.skip("this backend or jaxlib does not take the float64 CPU options")
-    if "__ynn_fusion" not in set(re.findall(r'"kind":"(__\w+)"', jax.jit(f).lower(w, w).compile().as_text())):
+    if "__ynn_fusion" not in kinds(jax.jit(f), w, w):
         pytest.skip("this jaxlib makes no YNN fusions by default: nothing to switch off")
-    assert "__ynn_fusion" not in kinds(w, w)
+    assert "__ynn_fusion" not in kinds(g, w, w)
     w32 = w.astype(jnp.float32)
-    default32 = set(re.findall(r'"kind":"(__\w+)"', jax.jit(f).lower(w32, w32).compile().as_text()))
-    assert kinds(w32, w32) == default32           # float32: exactly what plain jax.jit compiles
+    assert kinds(g, w32, w32) == kinds(jax.jit(f), w32, w32)    # float32: exactly what plain jax.jit compiles
     np.testing.assert_allclose(g(w, w), f(w, w), rtol=1e-14)
     np.testing.assert_allclose(g(w32, w32), f(w32, w32), rtol=1e-6)
 

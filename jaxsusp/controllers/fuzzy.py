@@ -42,9 +42,9 @@ def firing_strengths(xi, centres, widths):
     of a sum of 25 and 25 divisions: 28% less time for this function alone on XLA:CPU; in the
     closed loop the PSMC rollout was unchanged within noise and its gradient about 5% faster).
     Each input's memberships are also divided by their largest before the sum, which leaves the
-    quotient unchanged: the best membership is then 1, so the sum never underflows. Written plainly it does (float32: 13 widths
-    from every centre), and its derivative ``-prod / sum^2`` overflows before that, which made
-    float32 gradients NaN on rare roads.
+    quotient unchanged: the best membership is then 1, so the sum never underflows. Written plainly
+    it does (float32: 13 widths from every centre), and its derivative ``-prod / sum^2`` overflows
+    before that, which made float32 gradients NaN on rare roads.
 
     Returns (n_out, n_mf**2, B); they sum to one over the rules.
     """
