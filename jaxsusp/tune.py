@@ -20,6 +20,7 @@ positive; unconstrained ones (fuzzy centres) as ``p = p0 + s r``.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import os
 import time
@@ -34,6 +35,7 @@ import optax
 from . import config, controllers, io, road
 from ._compile import jit
 from ._progress import Progress
+from ._tree import param, pytree_dataclass, static
 from .config import Field, Spec
 from .params import VehicleParams
 from .simulate import simulate_metrics
@@ -54,19 +56,23 @@ TUNABLE = {
 }
 
 
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class LossWeights:
-    """Weights of the loss terms and the limits they protect (see the module docstring)."""
+    """Weights of the loss terms and the limits they protect (see the module docstring).
 
-    heave: float = 1.0
-    pitch: float = 1.0
-    roll: float = 1.0
-    travel: float = 1.0
-    tyre: float = 1.0
-    force: float = 1.0
-    travel_limit: float = 0.08       #: suspension travel limit [m]
-    tyre_bound: float = 1.0 / 3.0    #: RMS dynamic tyre load / static load bound
-    force_limit: float = 3000.0      #: actuator force limit [N]
+    A pytree: the weights and the tyre-load bound are arguments of the compiled loss (problems that
+    differ only in them share one compilation, as the points of a Pareto front do); the travel and
+    force limits shape the streaming metrics and are static."""
+
+    heave: float = param(1.0)
+    pitch: float = param(1.0)
+    roll: float = param(1.0)
+    travel: float = param(1.0)
+    tyre: float = param(1.0)
+    force: float = param(1.0)
+    tyre_bound: float = param(1.0 / 3.0, doc="RMS dynamic tyre load / static load bound")
+    travel_limit: float = static(0.08, doc="suspension travel limit [m]")
+    force_limit: float = static(3000.0, doc="actuator force limit [N]")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -244,6 +250,49 @@ def _train_key(problem, step):
     return jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(problem.seed), 1), step)
 
 
+class _ProgramKey:
+    """A tuning problem as a static ``jit`` argument. Two keys are equal when their problems build
+    the same compiled programs: every field equal (arrays by value) except the values of the loss
+    weights, which are arguments of the programs. Tuners, random searches and Pareto points on such
+    problems then share one compilation instead of compiling their own."""
+
+    def __init__(self, problem: TuningProblem):
+        self.problem = problem
+        fields = {f.name: getattr(problem, f.name) for f in dataclasses.fields(problem) if f.name != "weights"}
+        fields["weights"] = jax.tree_util.tree_structure(problem.weights)    # the static limits
+        leaves, self._treedef = jax.tree_util.tree_flatten(fields)
+        self._leaves = tuple(np.asarray(x) if isinstance(x, (jax.Array, np.ndarray)) else x for x in leaves)
+        self._hash = hash((self._treedef,) + tuple(
+            (x.shape, str(x.dtype), x.tobytes()) if isinstance(x, np.ndarray) else x for x in self._leaves))
+
+    def __hash__(self):
+        return self._hash
+
+    def __eq__(self, other):
+        if not isinstance(other, _ProgramKey) or other._treedef != self._treedef:
+            return False
+        for a, b in zip(self._leaves, other._leaves):
+            if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+                if not (isinstance(a, np.ndarray) and isinstance(b, np.ndarray) and a.dtype == b.dtype
+                        and np.array_equal(a, b)):
+                    return False
+            elif type(a) is not type(b) or a != b:
+                return False
+        return True
+
+
+@functools.partial(jit, static_argnames=("key",))
+def _loss_program(weights, raw, stream, scale, *, key):
+    """``loss_and_metrics`` of ``key``'s problem with ``weights`` (compiled per key)."""
+    return loss_and_metrics(dataclasses.replace(key.problem, weights=weights), raw, stream, scale)
+
+
+@functools.partial(jit, static_argnames=("key", "mode"))
+def _gradient_program(weights, raw, stream, scale, *, key, mode):
+    """``gradient`` of ``key``'s problem with ``weights`` in ``mode`` (compiled per key and mode)."""
+    return gradient(dataclasses.replace(key.problem, weights=weights), raw, stream, scale, mode)
+
+
 class Tuner:
     """An optax optimisation of ``problem``, resumable from its checkpoint file."""
 
@@ -255,9 +304,11 @@ class Tuner:
         self.mode = mode
         self.eval_every = eval_every
         self.val_stream, self.val_scale = _roads(problem, _val_key(problem), problem.n_val)
-        # compiled once per tuner: every step reuses the programs (new roads are new values only)
-        self.value = jit(lambda raw, stream, scale: loss_and_metrics(problem, raw, stream, scale))
-        self.grads = {m: jit(lambda raw, stream, scale, m=m: gradient(problem, raw, stream, scale, m))
+        # compiled once per problem: every step reuses the programs (new roads are new values
+        # only), and so do other tuners on an equal problem or one with other loss weights
+        key, weights = _ProgramKey(problem), problem.weights
+        self.value = functools.partial(_loss_program, weights, key=key)
+        self.grads = {m: functools.partial(_gradient_program, weights, key=key, mode=m)
                       for m in ("reverse", "forward")}
 
     def init(self):

@@ -109,6 +109,32 @@ def test_nan_gradient_stops_with_the_step_named():
         tuner.step(state, "reverse")
 
 
+def test_tuners_share_programs_across_loss_weights_and_never_reuse_stale_ones():
+    import dataclasses
+
+    p = tune.make_problem("skyhook", ("c_sky",), duration=1.0, warmup=0.2, batch=2, n_val=2)
+    w = p.weights
+    other = dataclasses.replace(p, weights=dataclasses.replace(w, tyre_bound=0.2, tyre=10.0, heave=2.0))
+    key = tune._ProgramKey
+    # equal programs: the same problem, or other weight values (arguments of the programs)
+    assert key(p) == key(dataclasses.replace(p)) and hash(key(p)) == hash(key(other)) and key(p) == key(other)
+    # different programs: a static limit, a parameter value, a tuned name, a duration
+    assert key(p) != key(dataclasses.replace(p, weights=dataclasses.replace(w, travel_limit=0.05)))
+    ctrl = p.base_controller.replace(c_sky=p.base_controller.c_sky * 2)
+    assert key(p) != key(dataclasses.replace(p, base_controller=ctrl))
+    assert key(p) != key(dataclasses.replace(p, names=("vehicle.c1",)))
+    assert key(p) != key(dataclasses.replace(p, duration=2.0))
+    # the shared program computes each problem's own loss
+    raw = {"c_sky": jnp.asarray(0.3)}
+    for q in (p, other):
+        tuner = tune.Tuner(q)
+        got = float(tuner.value(raw, tuner.val_stream, tuner.val_scale)[0])
+        m = tune.evaluate(q, *tune.apply(q, raw), tuner.val_stream)
+        want = float(tune.loss_from_metrics(q, m, tuner.val_scale))
+        np.testing.assert_allclose(got, want, rtol=1e-10)
+    assert got != float(tune.loss_from_metrics(p, m, tuner.val_scale))
+
+
 def test_recipes_load_and_errors_name_key_and_line(tmp_path):
     for name in ("psmc_article_road.toml", "skyhook_csky.toml", "pareto_fronts.toml"):
         r = tune.load_recipe(os.path.join(ROOT, "tuning", name))
