@@ -13,7 +13,7 @@ same roads). Reverse mode is ``jax.value_and_grad`` through the library's checkp
 well); forward mode is the library's ``jacfwd`` (one tangent per tuned scalar, no stored
 trajectory). Each program is compiled ahead of time (``jit(...).lower(...).compile()``, timed as
 *compile*); *steady* is the min of ``--repeats`` calls of the compiled program (a single call when
-one takes longer than ``--long`` seconds).
+one takes longer than ``--long`` seconds), the programs of one problem called in turn.
 
 1. **Gradient step vs forward rollout**, 256 roads x 10 s, float64 and float32 (float32: a
    separate process with ``jax_enable_x64`` off, so everything, roads included, is float32):
@@ -213,15 +213,20 @@ class Child:
             temp = None
         return c, t, temp
 
-    def timed(self, c, *xs):
+    def timed(self, compiled: dict, *xs):
+        """Time every compiled program ``repeats`` times, *interleaved* (one call of each in turn),
+        so that a drift of the machine's speed moves the forward pass and the gradients alike and
+        leaves their ratio alone; a program whose call exceeds ``--long`` s is not called again."""
         a, jax = self.args, self.jax
-        ts, out = [], None
+        ts = {k: [] for k in compiled}
+        out = {}
         for _ in range(a.repeats):
-            t0 = time.perf_counter()
-            out = jax.block_until_ready(c(*xs))
-            ts.append(time.perf_counter() - t0)
-            if ts[-1] > a.long:
-                break
+            for k, c in compiled.items():
+                if ts[k] and ts[k][-1] > a.long:
+                    continue
+                t0 = time.perf_counter()
+                out[k] = jax.block_until_ready(c(*xs))
+                ts[k].append(time.perf_counter() - t0)
         return ts, out
 
     def measure(self, label, batch, log):
@@ -230,9 +235,12 @@ class Child:
         p, raw, stream, scale, size = self.problem(label, batch)
         rows, grads = [], {}
         n_dev = len(self.jax.devices())
-        for mode in ("value",) + MODES:
-            c, t_c, temp = self.compile(self.fn(p, mode), raw, stream, scale)
-            ts, out = self.timed(c, raw, stream, scale)
+        modes = ("value",) + MODES
+        compiled = {mode: self.compile(self.fn(p, mode), raw, stream, scale) for mode in modes}
+        times, outs = self.timed({m: compiled[m][0] for m in modes}, raw, stream, scale)
+        for mode in modes:
+            _, t_c, temp = compiled[mode]
+            ts, out = times[mode], outs[mode]
             if mode != "value":
                 loss, g = out
                 flat = np.concatenate([np.ravel(np.asarray(v, np.float64)) for v in g.values()])
@@ -355,7 +363,7 @@ def report(args, timing, memory, meta):
              f"loss value alone (`loss_and_metrics(...)[0]`); *reverse* = `jit(tune.gradient(..., 'reverse'))` "
              f"(`value_and_grad` through the scan checkpointed every {args.checkpoint_every} steps, each control "
              f"period rematerialised); *forward mode* = `jit(tune.gradient(..., 'forward'))` (`jacfwd`). steady = min of "
-             f"{args.repeats} calls of the AOT-compiled program (one call where it exceeds {args.long:g} s); compile = "
+             f"{args.repeats} calls of the AOT-compiled program (one call where it exceeds {args.long:g} s), the programs of a problem called in turn; compile = "
              f"`lower().compile()`. Ratio = gradient steady / forward steady, same process, same roads.")
     L.append("")
     # ---- item 1
