@@ -41,7 +41,7 @@ from .params import VehicleParams
 from .simulate import simulate_metrics
 
 __all__ = ["TuningProblem", "make_problem", "loss_and_metrics", "Tuner", "tune", "load_recipe", "gradient",
-           "random_search", "FAMILIES"]
+           "random_search", "forward_mode_can_win", "FAMILIES"]
 
 _C0 = math.log(math.e - 1.0)          # softplus(_C0) = 1
 FAMILIES = ("passive", "skyhook", "lqr", "psmc")
@@ -293,6 +293,13 @@ def _gradient_program(weights, raw, stream, scale, *, key, mode):
     return gradient(dataclasses.replace(key.problem, weights=weights), raw, stream, scale, mode)
 
 
+def forward_mode_can_win(n_scalars: int, t_loss: float, t_reverse: float) -> bool:
+    """Whether a forward-mode gradient of ``n_scalars`` tuned scalars can beat a reverse-mode one
+    that took ``t_reverse`` s, where the loss alone takes ``t_loss`` s: forward mode evaluates the
+    loss and one tangent per scalar, each tangent at least one more pass of the rollout."""
+    return (1 + n_scalars) * t_loss < t_reverse
+
+
 class Tuner:
     """An optax optimisation of ``problem``, resumable from its checkpoint file."""
 
@@ -323,15 +330,33 @@ class Tuner:
         return float(loss), {k: float(np.nanmean(np.asarray(v))) for k, v in m.items()}
 
     def choose_mode(self, raw, stream, scale) -> str:
-        """'auto': time one gradient in each mode (after compiling) and keep the faster."""
+        """'auto': time one reverse-mode gradient (after compiling) and, where it can win, one in
+        forward mode; keep the faster.
+
+        Forward mode carries one tangent per tuned scalar, and a tangent costs at least one more
+        pass of the rollout (measured 1.2-3.5 passes each, ``benchmarks/RESULTS.md``): ``(1 + n)``
+        loss evaluations is its floor. Where that floor is already slower than the reverse-mode
+        gradient (PSMC with a dozen scalars: ~12 passes against ~5), forward mode is not compiled
+        or run (``self.skipped`` says why); its gradient would cost 15-30 s per call at 256 roads."""
         if self.mode != "auto":
             return self.mode
         times = {}
-        for mode in ("reverse", "forward"):
-            jax.block_until_ready(self.grads[mode](raw, stream, scale))
+
+        def timed(f):
+            jax.block_until_ready(f(raw, stream, scale))      # compile and warm up
             t = time.perf_counter()
-            jax.block_until_ready(self.grads[mode](raw, stream, scale))
-            times[mode] = time.perf_counter() - t
+            jax.block_until_ready(f(raw, stream, scale))
+            return time.perf_counter() - t
+
+        times["reverse"] = timed(self.grads["reverse"])
+        n = sum(int(np.size(v)) for v in raw.values())
+        t_loss = timed(self.value)
+        self.skipped = None
+        if forward_mode_can_win(n, t_loss, times["reverse"]):
+            times["forward"] = timed(self.grads["forward"])
+        else:
+            self.skipped = (f"forward mode not tried: {n} tangents cost at least {(1 + n) * t_loss:.3g} s "
+                            f"(1 + {n} loss evaluations) against {times['reverse']:.3g} s in reverse mode")
         self.timings = times
         return min(times, key=times.get)
 
@@ -412,7 +437,7 @@ def tune(problem: TuningProblem, steps: int, out_dir: str | None = None, *, lear
     vehicle, ctrl = apply(problem, state["raw"])
     return dict(raw=state["raw"], vehicle=vehicle, controller=ctrl, history=state["history"], mode=chosen,
                 before=dict(loss=before_loss, **before), after=dict(loss=after_loss, **after),
-                timings=getattr(tuner, "timings", None))
+                timings=getattr(tuner, "timings", None), mode_note=getattr(tuner, "skipped", None))
 
 
 def random_search(problem: TuningProblem, n_candidates: int, *, spread: float = 1.0, seed: int = 1) -> dict:
@@ -530,7 +555,8 @@ def run_recipe(path, out_dir, *, progress: bool = True) -> dict:
     tuned = {n: np.asarray(_get((res["vehicle"], res["controller"]), n)).tolist() for n in problem.names}
     start = {n: np.asarray(_get((problem.base_vehicle, problem.base_controller), n)).tolist() for n in problem.names}
     io.write_json_atomic(os.path.join(out_dir, "tuned_parameters.json"),
-                         dict(recipe=recipe["tune"]["name"], family=problem.family, mode=res["mode"], start=start,
+                         dict(recipe=recipe["tune"]["name"], family=problem.family, mode=res["mode"],
+                              mode_timings=res["timings"], mode_note=res["mode_note"], start=start,
                               tuned=tuned, validation_before=res["before"], validation_after=res["after"],
                               versions=io.versions()))
     rows = [dict(metric=k, before=res["before"][k], after=res["after"][k],

@@ -169,15 +169,17 @@ print(f"tyre load ratio {m0['tyre_load_ratio']:.3f} (bound 1/3), peak travel {1e
 `tune.tune` runs the optimisation: every step draws `BATCH` new roads (a new key per step), computes the loss and its
 gradient over the batch, clips the gradient's global norm to 1 and takes an Adam step; every `eval_every` steps it
 evaluates the held-out roads. With an output directory it writes `checkpoint.npz` every few steps, and calling it
-again with the same arguments resumes from there. `mode="auto"` times one gradient in reverse and one in forward mode
-before the first step and keeps the faster (see the last section)."""),
+again with the same arguments resumes from there. `mode="auto"` times one gradient in reverse mode before the first
+step, and one in forward mode where that can be faster (not here: forward mode costs at least one more pass per tuned
+scalar, and these are 11), and keeps the faster (see the last section)."""),
     ("code", """\
 out = tempfile.mkdtemp(prefix="jaxsusp-tune-")
 t0 = time.perf_counter()
 res = tune.tune(problem, STEPS, out, learning_rate=LR, mode="auto", eval_every=EVAL_EVERY, progress=False)
 t_tune = time.perf_counter() - t0
 print(f"{STEPS} steps in {t_tune:.1f} s (compilation included); gradient mode chosen: {res['mode']}; "
-      f"timed gradients: {({k: round(v, 3) for k, v in res['timings'].items()} if res['timings'] else None)} s")
+      f"timed gradients: {({k: round(v, 3) for k, v in res['timings'].items()} if res['timings'] else None)} s"
+      + (f"; {res['mode_note']}" if res["mode_note"] else ""))
 print("files:", sorted(os.listdir(out)))
 hist = res["history"]
 show(plots.loss_curves([h["step"] for h in hist], [h["train"] for h in hist],
@@ -346,12 +348,12 @@ show(fig)"""),
 
 So forward mode wins for one or two parameters (a sky-hook damping), reverse mode for many (the 60 fuzzy membership
 centres and widths); in between the answer depends on the machine, and `mode="auto"` (what `tune` and the recipes
-use by default) measures one gradient each way after compiling and keeps the faster. Below both modes are timed once
+use by default) measures the reverse-mode gradient after compiling, and the forward mode too unless its floor of
+one pass per scalar already loses, and keeps the faster. Below both modes are timed once
 for this problem, against one plain evaluation of the loss on the same batch, and checked against each other."""),
     ("code", """\
 stream, scale = tune._roads(problem, tune._train_key(problem, 0), problem.batch)
-value = jax.jit(lambda r, s, sc: tune.loss_and_metrics(problem, r, s, sc))
-grad = {m: jax.jit(lambda r, s, sc, m=m: tune.gradient(problem, r, s, sc, m)) for m in ("reverse", "forward")}
+value, grad = tuner.value, tuner.grads       # the tuner's compiled loss and gradients (one per mode)
 
 def timed(f):
     jax.block_until_ready(f(res["raw"], stream, scale))        # compile (or load from the cache) and warm up

@@ -135,6 +135,16 @@ def test_tuners_share_programs_across_loss_weights_and_never_reuse_stale_ones():
     assert got != float(tune.loss_from_metrics(p, m, tuner.val_scale))
 
 
+def test_auto_mode_does_not_try_forward_mode_where_its_floor_loses():
+    assert tune.forward_mode_can_win(1, 0.1, 0.45) and not tune.forward_mode_can_win(11, 0.1, 0.6)
+    # 60 fuzzy centres and widths: forward mode's floor is 61 loss evaluations, reverse mode ~5
+    p = tune.make_problem("psmc", ("centres", "widths"), duration=0.5, warmup=0.1, batch=2, n_val=2)
+    tuner = tune.Tuner(p, mode="auto")
+    stream, scale = tune._roads(p, tune._train_key(p, 0), p.batch)
+    assert tuner.choose_mode(tune.initial_raw(p), stream, scale) == "reverse"
+    assert set(tuner.timings) == {"reverse"} and "60 tangents" in tuner.skipped
+
+
 def test_recipes_load_and_errors_name_key_and_line(tmp_path):
     for name in ("psmc_article_road.toml", "skyhook_csky.toml", "pareto_fronts.toml"):
         r = tune.load_recipe(os.path.join(ROOT, "tuning", name))
