@@ -553,7 +553,8 @@ def _cmd_tune(args) -> int:
     with open(os.path.join(out_dir, "before_after.md")) as f:
         print(f.read())
     if not args.quiet:
-        print(f"gradient mode: {res['mode']}; wrote {out_dir}/", file=sys.stderr)
+        why = f" ({res['mode_note']})" if res.get("mode_note") else ""
+        print(f"gradient mode: {res['mode']}{why}; wrote {out_dir}/", file=sys.stderr)
     return 0
 
 

@@ -194,6 +194,36 @@ def test_python_m_jaxsusp():
     assert r.stderr.startswith("jaxsusp: error: argument --road-class")
 
 
+# ------------------------------------------------------------------------------------------ tune
+
+@pytest.mark.slow
+def test_tune_writes_parameters_curves_and_table_and_resumes(tmp_path):
+    recipe = tmp_path / "r.toml"
+    recipe.write_text("[tune]\nname = 'tiny'\nfamily = 'skyhook'\nparameters = ['c_sky']\nsteps = 2\n"
+                      "learning_rate = 0.2\neval_every = 1\nmode = 'reverse'\n[roads]\nspeeds = [20.0]\nduration = 1.5\n"
+                      "warmup = 0.5\nbatch = 2\nvalidation = 2\n")
+    out = tmp_path / "o"
+    rc, stdout, stderr = _run(["tune", str(recipe), "--out", str(out)])
+    assert rc == 0, stderr
+    assert stdout.split()[:8] == ["|", "metric", "|", "before", "|", "after", "|", "ratio"]   # markdown table
+    assert "heave_acc_wk_rms" in stdout
+    assert "gradient mode:" in stderr
+    with open(out / "tuned_parameters.json") as f:
+        res = json.load(f)
+    assert res["family"] == "skyhook" and res["mode"] == "reverse" and res["mode_timings"] is None
+    assert res["tuned"]["c_sky"] != res["start"]["c_sky"] and res["validation_after"]["loss"] > 0
+    with open(out / "loss_curves.png", "rb") as f:
+        assert f.read(8) == PNG_MAGIC
+    table = np.genfromtxt(out / "before_after.csv", delimiter=",", names=True, dtype=None, encoding="utf-8")
+    assert {"loss", "heave_acc_wk_rms", "tyre_load_ratio"} <= set(table["metric"])
+    assert np.all(np.isfinite(table["before"])) and np.all(np.isfinite(table["after"]))
+    # the same command again: the finished run is taken from its checkpoint, not tuned again
+    stamp = os.stat(out / "checkpoint.npz").st_mtime_ns
+    rc, stdout2, stderr = _run(["tune", str(recipe), "--out", str(out), "--quiet"])
+    assert rc == 0, stderr
+    assert os.stat(out / "checkpoint.npz").st_mtime_ns == stamp and stdout2 == stdout
+
+
 # ------------------------------------------------------------------------------------------ io
 
 
