@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
 """Cost of a tuning gradient: time against the forward rollout, forward vs reverse mode, memory.
 
-What is timed is what one :class:`jaxsusp.tune.Tuner` step compiles and runs: the library's
+What is timed is what one :class:`jaxsusp.tune.Tuner` step compiles and runs (except that the
+Tuner passes the loss weights as arguments, here they are constants of the program): the library's
 ``jit`` (:mod:`jaxsusp._compile`: ``jax.jit``, in float64 with its XLA:CPU options) of
 ``tune.gradient(problem, raw, stream, scale, mode)`` (value and gradient of the tuning loss; roads
 generated inside the rollout by :func:`jaxsusp.road.iso8608_stream`, class C, 20 m/s, RK4 at

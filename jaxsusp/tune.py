@@ -70,8 +70,10 @@ class LossWeights:
     travel: float = param(1.0)
     tyre: float = param(1.0)
     force: float = param(1.0)
-    tyre_bound: float = param(1.0 / 3.0, doc="RMS dynamic tyre load / static load bound")
+    # the order of the fields is that of the checkpoints' identity strings (dataclasses.astuple):
+    # keep it, or the checkpoints and Pareto points written before no longer resume
     travel_limit: float = static(0.08, doc="suspension travel limit [m]")
+    tyre_bound: float = param(1.0 / 3.0, doc="RMS dynamic tyre load / static load bound")
     force_limit: float = static(3000.0, doc="actuator force limit [N]")
 
 
@@ -262,8 +264,10 @@ class _ProgramKey:
         fields["weights"] = jax.tree_util.tree_structure(problem.weights)    # the static limits
         leaves, self._treedef = jax.tree_util.tree_flatten(fields)
         self._leaves = tuple(np.asarray(x) if isinstance(x, (jax.Array, np.ndarray)) else x for x in leaves)
+        # arrays hash by shape and dtype only (0.0 and -0.0 are equal, their bytes are not); their
+        # values are compared in __eq__
         self._hash = hash((self._treedef,) + tuple(
-            (x.shape, str(x.dtype), x.tobytes()) if isinstance(x, np.ndarray) else x for x in self._leaves))
+            (x.shape, str(x.dtype)) if isinstance(x, np.ndarray) else x for x in self._leaves))
 
     def __hash__(self):
         return self._hash
@@ -350,7 +354,10 @@ class Tuner:
 
         times["reverse"] = timed(self.grads["reverse"])
         n = sum(int(np.size(v)) for v in raw.values())
-        t_loss = timed(self.value)
+        # the loss on the validation roads (compiled already), scaled down to the batch where that
+        # is smaller (never up: a fixed cost per call would be scaled too, and the floor overstated)
+        t_val = timed(lambda r, *_: self.value(r, self.val_stream, self.val_scale))
+        t_loss = t_val * min(1.0, self.problem.batch / self.problem.n_val)
         self.skipped = None
         if forward_mode_can_win(n, t_loss, times["reverse"]):
             times["forward"] = timed(self.grads["forward"])

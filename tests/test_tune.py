@@ -114,6 +114,8 @@ def test_tuners_share_programs_across_loss_weights_and_never_reuse_stale_ones():
 
     p = tune.make_problem("skyhook", ("c_sky",), duration=1.0, warmup=0.2, batch=2, n_val=2)
     w = p.weights
+    # the field order is part of the checkpoints' identity strings: runs written before resume
+    assert dataclasses.astuple(w) == (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.08, 1.0 / 3.0, 3000.0)
     other = dataclasses.replace(p, weights=dataclasses.replace(w, tyre_bound=0.2, tyre=10.0, heave=2.0))
     key = tune._ProgramKey
     # equal programs: the same problem, or other weight values (arguments of the programs)
