@@ -553,7 +553,7 @@ def _cmd_tune(args) -> int:
     with open(os.path.join(out_dir, "before_after.md")) as f:
         print(f.read())
     if not args.quiet:
-        why = f" ({res['mode_note']})" if res.get("mode_note") else ""
+        why = f" ({res['mode_note']})" if res["mode_note"] else ""
         print(f"gradient mode: {res['mode']}{why}; wrote {out_dir}/", file=sys.stderr)
     return 0
 

@@ -321,6 +321,8 @@ class Tuner:
         self.value = functools.partial(_loss_program, weights, key=key)
         self.grads = {m: functools.partial(_gradient_program, weights, key=key, mode=m)
                       for m in ("reverse", "forward")}
+        self.timings = None      #: seconds per gradient mode, as timed by choose_mode ('auto')
+        self.skipped = None      #: why choose_mode did not try forward mode, if it did not
 
     def init(self):
         raw = initial_raw(self.problem)
@@ -346,21 +348,21 @@ class Tuner:
             return self.mode
         times = {}
 
-        def timed(f):
-            jax.block_until_ready(f(raw, stream, scale))      # compile and warm up
+        def timed(f, *args):
+            jax.block_until_ready(f(*args))      # compile and warm up
             t = time.perf_counter()
-            jax.block_until_ready(f(raw, stream, scale))
+            jax.block_until_ready(f(*args))
             return time.perf_counter() - t
 
-        times["reverse"] = timed(self.grads["reverse"])
+        times["reverse"] = timed(self.grads["reverse"], raw, stream, scale)
         n = sum(int(np.size(v)) for v in raw.values())
         # the loss on the validation roads (compiled already), scaled down to the batch where that
         # is smaller (never up: a fixed cost per call would be scaled too, and the floor overstated)
-        t_val = timed(lambda r, *_: self.value(r, self.val_stream, self.val_scale))
+        t_val = timed(self.value, raw, self.val_stream, self.val_scale)
         t_loss = t_val * min(1.0, self.problem.batch / self.problem.n_val)
         self.skipped = None
         if forward_mode_can_win(n, t_loss, times["reverse"]):
-            times["forward"] = timed(self.grads["forward"])
+            times["forward"] = timed(self.grads["forward"], raw, stream, scale)
         else:
             self.skipped = (f"forward mode not tried: {n} tangents cost at least {(1 + n) * t_loss:.3g} s "
                             f"(1 + {n} loss evaluations) against {times['reverse']:.3g} s in reverse mode")
@@ -444,7 +446,7 @@ def tune(problem: TuningProblem, steps: int, out_dir: str | None = None, *, lear
     vehicle, ctrl = apply(problem, state["raw"])
     return dict(raw=state["raw"], vehicle=vehicle, controller=ctrl, history=state["history"], mode=chosen,
                 before=dict(loss=before_loss, **before), after=dict(loss=after_loss, **after),
-                timings=getattr(tuner, "timings", None), mode_note=getattr(tuner, "skipped", None))
+                timings=tuner.timings, mode_note=tuner.skipped)
 
 
 def random_search(problem: TuningProblem, n_candidates: int, *, spread: float = 1.0, seed: int = 1) -> dict:
