@@ -10,7 +10,8 @@ Contents
     sos_init, sos_step                           streaming biquad cascade (usable inside a scan)
     weight, rms_weighted, vdv                    weighted signal, weighted RMS, vibration dose
     welch, band_power, band_rms                  PSD (= scipy.signal.welch defaults), band energy
-    dynamic_tyre_load_ratio, actuator_power      suspension helpers
+    dynamic_tyre_load_ratio, tyre_liftoff_fraction,
+    actuator_power                               suspension helpers
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ import numpy as np
 
 __all__ = ["rms", "peak", "mean_abs", "crest_factor", "WEIGHTINGS", "weighting_response",
            "weighting_sos", "butterworth_sos", "band_sos", "sos_init", "sos_step", "weight", "rms_weighted", "vdv", "welch",
-           "band_power", "band_rms", "dynamic_tyre_load_ratio", "actuator_power", "summary",
+           "band_power", "band_rms", "dynamic_tyre_load_ratio", "tyre_liftoff_fraction", "actuator_power", "summary",
            "SUMMARY_UNITS"]
 
 
@@ -171,9 +172,14 @@ def butterworth_sos(btype, f, fs, order=4):
     return _bilinear(sections, fs)
 
 
-def band_sos(f_lo, f_hi, fs, order=4):
+def band_sos(f_lo, f_hi, fs, order=8):
     """Band filter [f_lo, f_hi] Hz: Butterworth highpass at f_lo (none if f_lo <= 0) then
-    lowpass at f_hi, each of ``order``; sections in scipy's sos layout."""
+    lowpass at f_hi, each of ``order``; sections in scipy's sos layout.
+
+    Order 8 because the article's bands are narrow: 10-20 Hz is one octave, and with order 4 the
+    two skirts overlap so much that the gain is 0.90 at the 12 Hz wheel hop and 0.94 mid-band;
+    measured on class C roads (passive and PSMC, 6 s records), the 10-20 Hz band RMS then read
+    7-10 % below the exact (FFT) band RMS, with order 8 2-5 % below, at the same run time."""
     parts = [] if f_lo <= 0 else [butterworth_sos("highpass", f_lo, fs, order)]
     parts.append(butterworth_sos("lowpass", f_hi, fs, order))
     return np.concatenate(parts, axis=0)
@@ -339,6 +345,20 @@ def dynamic_tyre_load_ratio(tyre_deflection, kt, static_load, axis=-1):
     return jnp.abs(jnp.asarray(kt)) * rms(tyre_deflection, axis) / jnp.asarray(static_load)
 
 
+def tyre_liftoff_fraction(tyre_deflection, kt, static_load, axis=-1):
+    """Share of the samples in which the tyre would leave the road (dimensionless, 0 to 1).
+
+    The model's tyre is linear and two-sided (article eq 9): it pulls the wheel down when the
+    dynamic load ``kt (zu - q)`` exceeds the static wheel load, where a real tyre lifts off. This
+    counts those samples, ``mean(kt (zu - q) > F_static)``, so results that rest on the two-sided
+    tyre are visible: a non-zero value means the car's wheels left the road in reality. ``kt`` and
+    ``static_load`` broadcast against the result (the deflection's shape without ``axis``).
+    """
+    zt = jnp.moveaxis(jnp.asarray(tyre_deflection), axis, -1)
+    load = jnp.asarray(kt)[..., None] * zt
+    return jnp.mean((load > jnp.asarray(static_load)[..., None]).astype(zt.dtype), axis=-1)
+
+
 def actuator_power(u, deflection_rate):
     """Instantaneous mechanical power of the actuator ``P = U v`` [W].
 
@@ -361,7 +381,7 @@ SUMMARY_UNITS = {
     "heave_acc_wk_rms": "m/s^2", "pitch_acc_we_rms": "rad/s^2", "roll_acc_we_rms": "rad/s^2",
     "heave_vdv_wk": "m/s^1.75",
     "susp_defl_rms": "m", "susp_defl_peak": "m",
-    "tyre_defl_rms": "m", "tyre_defl_peak": "m", "tyre_load_ratio": "-",
+    "tyre_defl_rms": "m", "tyre_defl_peak": "m", "tyre_load_ratio": "-", "tyre_liftoff_fraction": "-",
     "force_rms": "N", "force_peak": "N", "power_mean": "W",
 }
 
@@ -380,6 +400,8 @@ def summary(traj, params, *, warmup: float = 0.0, weighted: bool = True) -> dict
     * ``susp_defl_*``: suspension deflection z_i - zu_i [m] (compare the peak with the travel
       limit); ``tyre_defl_*``: tyre deflection zu_i - q_i [m];
     * ``tyre_load_ratio``: RMS dynamic tyre load over the static wheel load (road holding: < 1/3);
+      ``tyre_liftoff_fraction``: share of the time a tyre would have left the road (worst corner;
+      the model's two-sided tyre keeps pulling, so anything above 0 marks an unphysical result);
     * ``force_rms`` / ``force_peak``: actuator force [N], RMS over all four, peak over all four;
       ``power_mean``: mean of the summed positive actuator power [W] (drive power).
     """
@@ -411,6 +433,7 @@ def summary(traj, params, *, warmup: float = 0.0, weighted: bool = True) -> dict
     static = params.static_wheel_load()                    # (4,) or (4, batch)
     static = static.reshape(static.shape + (1,) * (rms(zt).ndim - static.ndim))
     out["tyre_load_ratio"] = jnp.max(dynamic_tyre_load_ratio(zt, params.kt, static), axis=0)
+    out["tyre_liftoff_fraction"] = jnp.max(tyre_liftoff_fraction(zt, params.kt, static), axis=0)
     out["force_rms"] = jnp.sqrt(jnp.mean(u ** 2, axis=(0, -1)))
     out["force_peak"] = jnp.max(jnp.abs(u), axis=(0, -1))
     out["power_mean"] = jnp.mean(jnp.sum(jnp.maximum(actuator_power(u, v), 0.0), axis=0), axis=-1)

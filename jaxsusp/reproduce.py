@@ -44,7 +44,7 @@ ARTICLE = {
 TABLE_METRICS = ("heave_acc_rms", "heave_acc_peak", "pitch_acc_rms", "pitch_acc_peak", "roll_acc_rms",
                  "roll_acc_peak", "heave_acc_wk_rms", "pitch_acc_we_rms", "roll_acc_we_rms",
                  "susp_defl_rms", "susp_defl_peak", "tyre_defl_rms", "tyre_defl_peak",
-                 "tyre_load_ratio", "force_rms", "force_peak", "power_mean")
+                 "tyre_load_ratio", "tyre_liftoff_fraction", "force_rms", "force_peak", "power_mean")
 BANDS = ((0.0, 5.0), (10.0, 20.0))
 
 
@@ -320,6 +320,9 @@ def _summary(results, cfg) -> str:
                      f"({get('tyre_load_ratio', name) / get('tyre_load_ratio', 'passive'):.2f}x passive; "
                      f"road-holding criterion < 0.333), peak travel {table[('susp_defl_peak', name)]['p97_5']:.3f} m "
                      f"(97.5th percentile; limit {cfg.travel_limit:g} m), RMS force {get('force_rms', name):.0f} N"
+                     + (f"; a wheel would leave the road {100 * get('tyre_liftoff_fraction', name):.2g} % of the time "
+                        "(worst corner; the model's two-sided tyre keeps pulling it down)"
+                        if get('tyre_liftoff_fraction', name) > 0 else "")
                      + (f", {results['diverged'][name]} diverged" if results['diverged'][name] else ""))
     curve = results["tradeoff"]["curve"]
     lines += ["", "PSMC's R trades comfort for road holding along one curve "

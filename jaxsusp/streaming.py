@@ -40,8 +40,9 @@ def streaming_summary(params, n_steps: int, dt: float, *, warmup: float = 0.0,
       dt: step [s]; ``warmup`` [s] is dropped from every statistic (filters still run through it).
       weighted: include the ISO 2631-1 weighted RMS and VDV.
       bands: frequency bands [Hz]; for each, the RMS of heave, pitch and roll acceleration after a
-        4th-order Butterworth band filter (:func:`metrics.band_sos`): a streaming estimate of the
-        PSD's band energy (the filter skirts make it differ from a brick-wall Welch integral by a few %).
+        8th-order Butterworth band filter (:func:`metrics.band_sos`): a streaming estimate of the
+        band energy (the filter skirts make it read a few % below the exact band RMS of the record's
+        spectrum; see ``band_sos``).
     Returns:
       ``(init, update, finalize)``; ``finalize(acc)`` returns a dict of (B,) arrays with the keys of
       :func:`metrics.summary`, the band RMS values (:func:`band_name`), ``diverged`` (1.0 where any
@@ -71,7 +72,7 @@ def streaming_summary(params, n_steps: int, dt: float, *, warmup: float = 0.0,
         B = d.shape[-1]
         z = lambda *shape: jnp.zeros(shape + (B,), d.dtype)  # noqa: E731
         state = dict(sq=z(3), pk=z(3), d_sq=z(4), d_pk=z(4), zt_sq=z(4), zt_pk=z(4), u_sq=z(),
-                     u_pk=z(), pwr=z(), bad_step=jnp.full((B,), -1, jnp.int32))
+                     u_pk=z(), pwr=z(), lift=z(4), bad_step=jnp.full((B,), -1, jnp.int32))
         if weighted:
             state.update(wk=metrics.sos_init(wk, (B,), d.dtype), we=metrics.sos_init(we, (2, B), d.dtype),
                          w_sq=z(3), w4=z())
@@ -92,6 +93,7 @@ def streaming_summary(params, n_steps: int, dt: float, *, warmup: float = 0.0,
         new["d_pk"] = jnp.maximum(st["d_pk"], on * jnp.abs(d))
         new["zt_sq"] = st["zt_sq"] + on * zt * zt
         new["zt_pk"] = jnp.maximum(st["zt_pk"], on * jnp.abs(zt))
+        new["lift"] = st["lift"] + on * (params.kt * zt > static).astype(d.dtype)
         new["u_sq"] = st["u_sq"] + on * jnp.sum(u * u, 0)
         new["u_pk"] = jnp.maximum(st["u_pk"], on * jnp.max(jnp.abs(u), 0))
         new["pwr"] = st["pwr"] + on * jnp.sum(jnp.maximum(metrics.actuator_power(u, v), 0.0), 0)
@@ -131,6 +133,7 @@ def streaming_summary(params, n_steps: int, dt: float, *, warmup: float = 0.0,
         out["tyre_defl_rms"] = jnp.max(jnp.sqrt(st["zt_sq"] / n), 0)
         out["tyre_defl_peak"] = jnp.max(st["zt_pk"], 0)
         out["tyre_load_ratio"] = jnp.max(params.kt * jnp.sqrt(st["zt_sq"] / n) / static, 0)
+        out["tyre_liftoff_fraction"] = jnp.max(st["lift"] / n, 0)
         out["force_rms"] = jnp.sqrt(st["u_sq"] / (4.0 * n))
         out["force_peak"] = st["u_pk"]
         out["power_mean"] = st["pwr"] / n

@@ -241,6 +241,10 @@ def test_suspension_helpers():
     ratio = M.dynamic_tyre_load_ratio(defl, kt, load)
     np.testing.assert_allclose(np.asarray(ratio), kt * 2e-3 * np.array([1, 2]) / np.sqrt(2) / load,
                                rtol=1e-12)
+    # lift-off: kt A = 2 F_static on corner 2, so the load exceeds the static one while sin > 1/2,
+    # a third of each period; corner 1 peaks at 0.83 F_static and never lifts off
+    lift = M.tyre_liftoff_fraction(defl, kt, np.array([3000.0, kt * 2e-3]))
+    np.testing.assert_allclose(np.asarray(lift), [0.0, 1.0 / 3.0], atol=0.01)   # one sample per edge
     # sign: force pushing apart (U > 0) while the suspension extends (v > 0) delivers work
     assert float(M.actuator_power(100.0, 0.1)) == pytest.approx(10.0)
     assert float(M.actuator_power(100.0, -0.1)) == pytest.approx(-10.0)

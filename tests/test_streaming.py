@@ -22,10 +22,35 @@ def test_streaming_equals_offline_summary(controller):
     for k in offline:
         np.testing.assert_allclose(stream[k], offline[k], rtol=1e-9, atol=1e-12, err_msg=k)
     assert np.all(np.asarray(stream["diverged"]) == 0)
-    # the streaming band RMS is a filter-bank estimate of the Welch band energy
-    f, pxx = js.metrics.welch(tr.body_accel[..., 1000:, 0], 1000.0, nperseg=1024)
-    welch_band = np.sqrt(np.asarray(js.metrics.band_power(f, pxx, 10.0, 20.0)))
-    np.testing.assert_allclose(stream["heave_acc_band_10_20_rms"], welch_band, rtol=0.25)
+    # the streaming band RMS is a filter-bank estimate of the exact band RMS of the measured
+    # record's spectrum (Parseval over the FFT bins in the band). The filter skirts make it read
+    # low in the one-octave 10-20 Hz band: 2-5 % with the 8th-order filters, 7-10 % with 4th order
+    # (which this mean, 0.96-0.97 here, rules out); single short records scatter more
+    seg = np.asarray(tr.body_accel)[:, 1000:, :]
+    spec, f = np.fft.rfft(seg, axis=1), np.fft.rfftfreq(seg.shape[1], 1e-3)
+    power = np.where(f == 0, 1.0, 2.0)[None, :, None] * np.abs(spec) ** 2 / seg.shape[1] ** 2
+    for lo, hi in ((0.0, 5.0), (10.0, 20.0)):
+        exact = np.sqrt(np.sum(power[:, (f >= lo) & (f <= hi)], axis=1))          # (roads, 3)
+        est = np.stack([stream[js.streaming.band_name(a, (lo, hi))] for a in ("heave", "pitch", "roll")], -1)
+        np.testing.assert_allclose(est, exact, rtol=0.3)
+        if lo == 10.0:
+            assert 0.95 < np.mean(est[:, 0] / exact[:, 0]) < 1.01
+
+
+def test_tyre_liftoff_is_counted_where_the_wheel_would_leave_the_road():
+    """The linear tyre pulls the wheel down where a real one would leave the road: a 10 cm,
+    0.5 m bump at 20 m/s throws the wheels, class C at 20 m/s on the passive car does not."""
+    bump = js.road.bump(0.10, 0.5, 20.0, 2.0, 1e-3, start=5.0)
+    smooth = js.road.iso8608(jax.random.PRNGKey(1), "C", 20.0, 2.0, 1e-3)
+    q = jnp.stack([bump, smooth])
+    tr = js.simulate(CAR, js.controllers.passive(), q, 1e-3)
+    offline = js.metrics.summary(tr, CAR)
+    stream = js.simulate_metrics(CAR, js.controllers.passive(), q, 1e-3)
+    np.testing.assert_allclose(stream["tyre_liftoff_fraction"], offline["tyre_liftoff_fraction"], atol=1e-12)
+    contact = CAR.static_wheel_load()[:, None] - CAR.kt * np.moveaxis(np.asarray(tr.tyre_deflection[0]), -1, 0)
+    expected = np.max(np.mean(contact < 0, axis=1))
+    assert 0.005 < expected == pytest.approx(float(offline["tyre_liftoff_fraction"][0]))
+    assert float(offline["tyre_liftoff_fraction"][1]) == 0.0
 
 
 def test_divergence_is_flagged_not_averaged():
