@@ -332,7 +332,7 @@ def band_rms(f, pxx, f_lo, f_hi, axis=-1):
 
 
 # --------------------------------------------------------------------------- suspension helpers
-def dynamic_tyre_load_ratio(tyre_deflection, kt, static_load, axis=-1):
+def dynamic_tyre_load_ratio(tyre_deflection, kt, static_load, axis=-1, liftoff: bool = False):
     """RMS dynamic tyre load relative to the static wheel load (dimensionless).
 
     ``RMS(kt (zu - q)) / F_static``, with ``tyre_deflection = zu - q`` [m] (wheel height minus
@@ -341,8 +341,15 @@ def dynamic_tyre_load_ratio(tyre_deflection, kt, static_load, axis=-1):
     broadcast against the result (x's shape without ``axis``). A value below 1/3 is the usual
     road-holding criterion: with Gaussian load the tyre then leaves the road (dynamic load
     beyond the static one) about 0.13% of the time (3-sigma one-sided tail).
+
+    ``liftoff=True`` is the one-sided tyre (``VehicleParams.tyre_liftoff``): the load lost in
+    flight is the static load, no more, so the dynamic load is ``min(kt (zu - q), F_static)``.
     """
-    return jnp.abs(jnp.asarray(kt)) * rms(tyre_deflection, axis) / jnp.asarray(static_load)
+    if not liftoff:
+        return jnp.abs(jnp.asarray(kt)) * rms(tyre_deflection, axis) / jnp.asarray(static_load)
+    zt = jnp.moveaxis(jnp.asarray(tyre_deflection), axis, -1)
+    static = jnp.asarray(static_load)[..., None]
+    return rms(jnp.minimum(jnp.asarray(kt)[..., None] * zt, static), -1) / static[..., 0]
 
 
 def tyre_liftoff_fraction(tyre_deflection, kt, static_load, axis=-1):
@@ -432,7 +439,8 @@ def summary(traj, params, *, warmup: float = 0.0, weighted: bool = True) -> dict
     out["tyre_defl_peak"] = jnp.max(peak(zt), axis=0)
     static = params.static_wheel_load()                    # (4,) or (4, batch)
     static = static.reshape(static.shape + (1,) * (rms(zt).ndim - static.ndim))
-    out["tyre_load_ratio"] = jnp.max(dynamic_tyre_load_ratio(zt, params.kt, static), axis=0)
+    out["tyre_load_ratio"] = jnp.max(dynamic_tyre_load_ratio(zt, params.kt, static,
+                                                             liftoff=params.tyre_liftoff), axis=0)
     out["tyre_liftoff_fraction"] = jnp.max(tyre_liftoff_fraction(zt, params.kt, static), axis=0)
     out["force_rms"] = jnp.sqrt(jnp.mean(u ** 2, axis=(0, -1)))
     out["force_peak"] = jnp.max(jnp.abs(u), axis=(0, -1))

@@ -25,7 +25,7 @@ from ._math import matvec, signed_sqrt
 from .params import VehicleParams
 
 __all__ = ["CarState", "CarMatrices", "car_matrices", "corner_heights", "suspension_deflection",
-           "suspension_force", "state_derivative", "dynamics", "linearize", "modal_frequencies",
+           "suspension_force", "tyre_force", "state_derivative", "dynamics", "linearize", "modal_frequencies",
            "energy", "N_STATES"]
 
 N_STATES = 14
@@ -60,18 +60,27 @@ class CarMatrices(NamedTuple):
     ``P`` maps body coordinates to corner heights (eqs 7-8, small angles): rows
     ``[1, -a, l/2], [1, -a, -l/2], [1, b, l/2], [1, b, -l/2]``. ``G = -M^-1 P^T`` maps the four
     suspension forces to body accelerations (eq 1). Shapes (4, 3) and (3, 4), or with a trailing
-    batch axis when a, b, l or the inertias are batched.
+    batch axis when a, b, l or the inertias are batched. ``static_load`` is
+    :meth:`VehicleParams.static_wheel_load`.
     """
 
     P: jax.Array
     G: jax.Array
     inv_mu: jax.Array
+    static_load: jax.Array   #: static wheel loads F_s [N], (4, ...): the one-sided tyre's preload
 
 
 def _single(x):
     """Drop a size-1 trailing batch axis so unbatched matrices stay plain 2-D."""
     x = jnp.asarray(x)
     return x.reshape(()) if x.size == 1 else x
+
+
+def _trailing(a, like):
+    """``a`` with size-1 axes appended so that it broadcasts against ``like``'s trailing batch axes
+    (per-corner parameters of an unbatched car against a (4, N) time series, say)."""
+    a = jnp.asarray(a)
+    return a.reshape(a.shape + (1,) * (jnp.ndim(like) - a.ndim))
 
 
 def car_matrices(p: VehicleParams) -> CarMatrices:
@@ -84,7 +93,7 @@ def car_matrices(p: VehicleParams) -> CarMatrices:
                    jnp.stack([one, b, h]), jnp.stack([one, b, -h])])
     inv_M = jnp.stack([1 / m, 1 / Jy, 1 / Jx])
     G = -inv_M[:, None] * jnp.swapaxes(P, 0, 1)
-    return CarMatrices(P, G, 1 / jnp.asarray(p.mu))
+    return CarMatrices(P, G, 1 / jnp.asarray(p.mu), p.static_wheel_load())
 
 
 def corner_heights(p: VehicleParams, body, mats: CarMatrices | None = None):
@@ -115,9 +124,33 @@ def suspension_force(p: VehicleParams, d, v, u):
             + p.c3 * signed_sqrt(v, p.damper_eps) - u)
 
 
+#: width of the one-sided tyre's touch-down transition, as a fraction of the static wheel load:
+#: 1 % (~45 N, 0.2 mm of tyre deflection) keeps the contact force smooth enough for finite
+#: gradients and moves the force by at most 0.7 % of F_s, and only within 0.2 mm of lift-off
+TYRE_CONTACT_SMOOTHING = 0.01
+
+
+def tyre_force(p: VehicleParams, zt, static_load):
+    """Dynamic tyre force on the wheels, upward positive, relative to static equilibrium (eq 6) [N].
+
+    ``zt = zu_i - q_i`` is the tyre deflection from static equilibrium [m] (positive when the wheel
+    rises off its static position), ``static_load`` the static wheel loads F_s [N], (4, ...). The
+    article's tyre is linear and two-sided: ``-kt zt``, which pulls the wheel down once
+    ``kt zt > F_s``, where a real tyre leaves the road. With ``p.tyre_liftoff`` the contact force
+    ``F_s - kt zt`` cannot turn negative: ``w softplus((F_s - kt zt) / w) - F_s`` with
+    ``w = TYRE_CONTACT_SMOOTHING F_s`` (exactly ``-kt zt`` in contact, ``-F_s`` in flight, a smooth
+    corner of width w between, so gradients stay finite through touch-down).
+    """
+    if not p.tyre_liftoff:
+        return -p.kt * zt
+    static_load = _trailing(static_load, zt)
+    w = TYRE_CONTACT_SMOOTHING * static_load
+    return w * jax.nn.softplus((static_load - p.kt * zt) / w) - static_load
+
+
 def state_derivative(p: VehicleParams, x: CarState, u, q, mats: CarMatrices | None = None) -> CarState:
     """Time derivative of the state, eqs 1, 5, 6: body ``M ddy = -P^T F``, wheels
-    ``mu ddzu_i = F_i - kt (zu_i - q_i)``.
+    ``mu ddzu_i = F_i - kt (zu_i - q_i)`` (the tyre term is :func:`tyre_force`).
 
     Args:
       p: vehicle parameters (plant).
@@ -130,7 +163,7 @@ def state_derivative(p: VehicleParams, x: CarState, u, q, mats: CarMatrices | No
     d, v = suspension_deflection(p, x, mats)
     F = suspension_force(p, d, v, u)
     body_acc = matvec(mats.G, F)
-    wheel_acc = (F - p.kt * (x.wheel - q)) * mats.inv_mu
+    wheel_acc = (F + tyre_force(p, x.wheel - q, mats.static_load)) * mats.inv_mu
     return CarState(x.body_rate, x.wheel_rate, body_acc, wheel_acc)
 
 
@@ -191,11 +224,19 @@ def modal_frequencies(params: VehicleParams):
 
 def energy(p: VehicleParams, x: CarState, q, mats: CarMatrices | None = None):
     """Mechanical energy [J]: kinetic energy of body (heave, pitch, roll) and wheels, plus the
-    potential of the springs (``ks d^2/2 + kn d^4/4``) and tyres (``kt (zu - q)^2 / 2``)."""
+    potential of the springs (``ks d^2/2 + kn d^4/4``) and tyres (``kt (zu - q)^2 / 2``).
+
+    With ``p.tyre_liftoff`` the tyre's potential is that of the hard one-sided contact: ``kt zt^2/2``
+    in contact, ``F_s zt - F_s^2 / (2 kt)`` in flight (the preload's work; the contact smoothing of
+    :func:`tyre_force` changes it by at most ~``w^2 / kt``, a few mJ)."""
     mats = car_matrices(p) if mats is None else mats
     d, _ = suspension_deflection(p, x, mats)
     dz, dth, dph = x.body_rate[0], x.body_rate[1], x.body_rate[2]
     kinetic = 0.5 * (p.m * dz**2 + p.Jy * dth**2 + p.Jx * dph**2) + 0.5 * p.mu * jnp.sum(x.wheel_rate**2, 0)
     spring = jnp.sum(0.5 * p.ks * d**2 + 0.25 * p.kn * d**4, 0)
-    tyre = jnp.sum(0.5 * p.kt * (x.wheel - q) ** 2, 0)
-    return kinetic + spring + tyre
+    zt = x.wheel - q
+    tyre = 0.5 * p.kt * zt ** 2
+    if p.tyre_liftoff:
+        S = _trailing(mats.static_load, zt)
+        tyre = jnp.where(p.kt * zt > S, S * zt - S * S / (2 * p.kt), tyre)
+    return kinetic + spring + jnp.sum(tyre, 0)

@@ -22,6 +22,11 @@ class VehicleParams:
     vmapped, or given leading batch axes for the batched rollout. Corner numbering:
     1 front-left, 2 front-right, 3 rear-left, 4 rear-right.
 
+    ``tyre_liftoff`` (static, default False as in the article) makes the tyre one-sided: its
+    contact force cannot pull the wheel down, so a wheel thrown off the road flies until it lands
+    (see :func:`jaxsusp.model.tyre_force`). The article's tyre is linear and two-sided; the
+    ``tyre_liftoff_fraction`` metric says how often that matters.
+
     ``damper_eps`` (static) regularises the square-root damper: ``c3 v / sqrt(|v| + eps)``
     equals the article's ``c3 sqrt(|v|) sgn(v)`` for |v| >> eps and has the finite slope
     ``c3 / sqrt(eps)`` at rest, like the bleed orifice of a real damper. Its size is set by
@@ -50,6 +55,9 @@ class VehicleParams:
     g: jax.Array = param(doc="gravitational acceleration g [m/s^2] (static wheel loads only)")
     damper_eps: float = static(3e-5, doc="velocity scale [m/s] below which the c3 sqrt(|v|) "
                                          "damper term is linear")
+    tyre_liftoff: bool = static(False, doc="the tyre can leave the road (one-sided contact, "
+                                           ":func:`jaxsusp.model.tyre_force`); False: the "
+                                           "article's linear two-sided tyre")
 
     @classmethod
     def paper(cls, dtype=None) -> "VehicleParams":
@@ -135,7 +143,7 @@ def validate_dt(dt: float, params: VehicleParams) -> None:
     _, first = np.unique(table, axis=0, return_index=True)
     for i in sorted(first):
         one = VehicleParams(**{k: np.float64(table[i, j]) for j, k in enumerate(flat)},
-                            damper_eps=params.damper_eps)
+                            damper_eps=params.damper_eps, tyre_liftoff=params.tyre_liftoff)
         where = f" (batch element {i})" if n > 1 else ""
         with jax.ensure_compile_time_eval():  # concrete even when called under a trace
             A = np.asarray(linearize(one)[0], dtype=np.float64)

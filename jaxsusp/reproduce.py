@@ -124,7 +124,8 @@ def reproduce(out_dir: str, cfg: ReproduceConfig | None = None, *, progress: boo
     per_road: dict[str, dict[str, np.ndarray]] = {}
     timing: dict[str, float] = {}
     plan = (["generate roads"] + [f"roll out {n} on {cfg.n_roads} roads" for n in names]
-            + ["record histories and PSDs", "trade-off of PSMC's R", "write table, figures, summary"])
+            + ["record histories and PSDs", "trade-off of PSMC's R", "the same with a tyre that can leave the road",
+               "write table, figures, summary"])
     with stages(plan, disable=not progress) as st:
         st.next()
         q = _roads(cfg, cfg.n_roads, dtype)
@@ -140,12 +141,14 @@ def reproduce(out_dir: str, cfg: ReproduceConfig | None = None, *, progress: boo
         st.next()
         tradeoff = _tradeoff(car, cfg, q[: cfg.n_tradeoff], per_road)
         st.next()
+        liftoff = _with_tyre_liftoff(car, cfg, q, per_road)
+        st.next()
         table = _table(per_road, names)
         results = dict(config=dataclasses.asdict(cfg), table=table, timing_s=timing,
                        diverged={n: int(np.sum(per_road[n]["diverged"])) for n in names},
                        bands={n: {band_name(s, b): _interval(per_road[n][band_name(s, b)])["mean"]
                                   for b in BANDS for s in ("heave", "pitch", "roll")} for n in names},
-                       tradeoff=tradeoff)
+                       tradeoff=tradeoff, tyre_liftoff=liftoff)
         _write_table(out_dir, table, names)
         _write_figures(out_dir, histories, psd, tradeoff, cfg)
         per_road_rows = [dict(controller=n, realisation=i, **{k: float(per_road[n][k][i]) for k in TABLE_METRICS})
@@ -191,6 +194,27 @@ def _tradeoff(car, cfg, q, per_road):
                          tyre_load=float(np.nanmean(per_road[name]["tyre_load_ratio"][:n])))
               for name in per_road}
     return dict(curve=curve, points=points)
+
+
+def _with_tyre_liftoff(car, cfg, q, per_road):
+    """The article's three controllers again on the same roads, with the one-sided tyre
+    (``VehicleParams.tyre_liftoff``): does the comparison rest on the linear tyre pulling wheels
+    back onto the road? Ratios to the passive car with the same tyre, and the lift-off fractions of both."""
+    one_sided = car.replace(tyre_liftoff=True)
+    ctrls = {k: v for k, v in article_controllers(one_sided, cfg).items() if k in ("passive", "skyhook", "psmc")}
+    means = {}
+    for name, ctrl in ctrls.items():
+        out = simulate_metrics(one_sided, ctrl, q, cfg.dt, warmup=cfg.warmup, bands=())
+        means[name] = {k: float(np.nanmean(np.asarray(out[k]))) for k in
+                       ("heave_acc_rms", "pitch_acc_rms", "roll_acc_rms", "tyre_load_ratio", "tyre_liftoff_fraction")}
+    ratio = lambda src, name, k: src[name][k] / src["passive"][k]  # noqa: E731
+    two = {n: {k: float(np.nanmean(per_road[n][k])) for k in means[n]} for n in means}
+    return {name: dict(**{f"{a}_ratio": ratio(means, name, f"{a}_acc_rms") for a in ("heave", "pitch", "roll")},
+                       **{f"{a}_ratio_two_sided": ratio(two, name, f"{a}_acc_rms") for a in ("heave", "pitch", "roll")},
+                       tyre_load_ratio=means[name]["tyre_load_ratio"],
+                       liftoff_fraction=means[name]["tyre_liftoff_fraction"],
+                       liftoff_fraction_two_sided=two[name]["tyre_liftoff_fraction"])
+            for name in means}
 
 
 def _table(per_road, names):
@@ -324,6 +348,15 @@ def _summary(results, cfg) -> str:
                         "(worst corner; the model's two-sided tyre keeps pulling it down)"
                         if get('tyre_liftoff_fraction', name) > 0 else "")
                      + (f", {results['diverged'][name]} diverged" if results['diverged'][name] else ""))
+    lift = results["tyre_liftoff"]
+    lines += ["", "The model's tyre is linear and two-sided (as the article's): it pulls a wheel back onto the road "
+              "where a real one would leave it. Run again with a tyre that can leave the road "
+              "(`VehicleParams(tyre_liftoff=True)`, same roads): "
+              + "; ".join(f"{n}: RMS heave / pitch / roll {v['heave_ratio']:.2f} / {v['pitch_ratio']:.2f} / "
+                          f"{v['roll_ratio']:.2f} of passive (two-sided {v['heave_ratio_two_sided']:.2f} / "
+                          f"{v['pitch_ratio_two_sided']:.2f} / {v['roll_ratio_two_sided']:.2f}), a wheel off the road "
+                          f"{100 * v['liftoff_fraction']:.2g} % of the time"
+                          for n, v in lift.items() if n != "passive") + "."]
     curve = results["tradeoff"]["curve"]
     lines += ["", "PSMC's R trades comfort for road holding along one curve "
               "(tradeoff_comfort_tyre_load.png): "

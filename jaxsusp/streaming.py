@@ -77,6 +77,8 @@ def streaming_summary(params, n_steps: int, dt: float, *, warmup: float = 0.0,
             state.update(wk=metrics.sos_init(wk, (B,), d.dtype), we=metrics.sos_init(we, (2, B), d.dtype),
                          w_sq=z(3), w4=z())
         state["bands"] = [(metrics.sos_init(f, (3, B), d.dtype), z(3)) for f in band_filters]
+        if params.tyre_liftoff:
+            state["load_sq"] = z(4)
         if travel_limit is not None:
             state["travel_ex"] = z(4)
         if force_limit is not None:
@@ -94,6 +96,8 @@ def streaming_summary(params, n_steps: int, dt: float, *, warmup: float = 0.0,
         new["zt_sq"] = st["zt_sq"] + on * zt * zt
         new["zt_pk"] = jnp.maximum(st["zt_pk"], on * jnp.abs(zt))
         new["lift"] = st["lift"] + on * (params.kt * zt > static).astype(d.dtype)
+        if params.tyre_liftoff:     # in flight the load lost is the static load, no more
+            new["load_sq"] = st["load_sq"] + on * jnp.minimum(params.kt * zt, static) ** 2
         new["u_sq"] = st["u_sq"] + on * jnp.sum(u * u, 0)
         new["u_pk"] = jnp.maximum(st["u_pk"], on * jnp.max(jnp.abs(u), 0))
         new["pwr"] = st["pwr"] + on * jnp.sum(jnp.maximum(metrics.actuator_power(u, v), 0.0), 0)
@@ -132,7 +136,10 @@ def streaming_summary(params, n_steps: int, dt: float, *, warmup: float = 0.0,
         out["susp_defl_peak"] = jnp.max(st["d_pk"], 0)
         out["tyre_defl_rms"] = jnp.max(jnp.sqrt(st["zt_sq"] / n), 0)
         out["tyre_defl_peak"] = jnp.max(st["zt_pk"], 0)
-        out["tyre_load_ratio"] = jnp.max(params.kt * jnp.sqrt(st["zt_sq"] / n) / static, 0)
+        if params.tyre_liftoff:
+            out["tyre_load_ratio"] = jnp.max(jnp.sqrt(st["load_sq"] / n) / static, 0)
+        else:
+            out["tyre_load_ratio"] = jnp.max(params.kt * jnp.sqrt(st["zt_sq"] / n) / static, 0)
         out["tyre_liftoff_fraction"] = jnp.max(st["lift"] / n, 0)
         out["force_rms"] = jnp.sqrt(st["u_sq"] / (4.0 * n))
         out["force_peak"] = st["u_pk"]

@@ -89,8 +89,15 @@ def rhs(t, x, p, u_fn=None, q_fn=None):
     ddtheta = (a * (F1 + F2) - b * (F3 + F4)) / Jy
     ddphi = (l / 2) * (-F1 + F2 - F3 + F4) / Jx
 
-    # wheels (eqs 5-6)
-    ddzu = [(F[i] - kt * (zu[i] - q[i])) / mu for i in range(4)]
+    # wheels (eqs 5-6); with p["tyre_liftoff"] the tyre is a one-sided hard contact: the
+    # compressive contact force F_s - kt (zu - q) is clipped at 0 (the wheel flies)
+    if p.get("tyre_liftoff", False):
+        g = p.get("g", 9.81)
+        Fs = (m * g * b / (2 * (a + b)) + mu * g,) * 2 + (m * g * a / (2 * (a + b)) + mu * g,) * 2
+        Ft = [max(Fs[i] - kt * (zu[i] - q[i]), 0.0) - Fs[i] for i in range(4)]
+    else:
+        Ft = [-kt * (zu[i] - q[i]) for i in range(4)]
+    ddzu = [(F[i] + Ft[i]) / mu for i in range(4)]
 
     return np.array([dz, dtheta, dphi, dzu[0], dzu[1], dzu[2], dzu[3],
                      ddz, ddtheta, ddphi, ddzu[0], ddzu[1], ddzu[2], ddzu[3]])

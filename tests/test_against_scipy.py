@@ -56,3 +56,25 @@ def test_skyhook_matches_solve_ivp_with_sampled_control(ideal):
     _compare(tr, x_ref, xdot_ref, rel=2.5e-3 if ideal else 1e-3)
     u_ref = np.array([law(0.0, x) for x in x_ref])
     np.testing.assert_allclose(np.asarray(tr.u), u_ref, atol=1e-3 * np.max(np.abs(u_ref)))
+
+
+def test_one_sided_tyre_matches_solve_ivp_when_the_wheels_fly():
+    """An 8 cm, 0.5 m bump under the left wheels at 20 m/s throws them off the road for ~5 % of
+    the run. The one-sided tyre (VehicleParams.tyre_liftoff) against the reference's hard contact
+    (max(F_s - kt (zu - q), 0)): 2.9e-3 of the peak body acceleration at dt = 1 ms (1.7e-3 at
+    0.5 ms); the article's two-sided tyre is 100 % of the peak away."""
+    dt, t = 1e-3, np.arange(1201) * 1e-3
+    q_fn = ref.half_sine_bump_left(height=0.08, length=0.5, speed=20.0, start=2.0)
+    x_ref, xdot_ref = ref.solve(dict(ref.PAPER, tyre_liftoff=True), q_fn, None, t)
+    acc_ref = xdot_ref[:, 7:10]
+    peak = np.max(np.abs(acc_ref), axis=0)
+    one_sided = CAR.replace(tyre_liftoff=True)
+    tr = js.simulate(one_sided, js.controllers.passive(), q_fn(t), dt)
+    err = np.max(np.abs(np.asarray(tr.body_accel) - acc_ref), axis=0)
+    assert np.all(err < 5e-3 * peak), err / peak
+    flying = np.asarray(one_sided.kt * (x_ref[:, 3:7] - q_fn(t)) > one_sided.static_wheel_load())
+    assert flying[:, 0].mean() > 0.03 and flying[:, 2].mean() > 0.03 and not flying[:, [1, 3]].any()
+    assert float(js.metrics.summary(tr, one_sided)["tyre_liftoff_fraction"]) == pytest.approx(
+        flying.mean(axis=0).max(), abs=2e-3)
+    two_sided = js.simulate(CAR, js.controllers.passive(), q_fn(t), dt)
+    assert np.all(np.max(np.abs(np.asarray(two_sided.body_accel) - acc_ref), axis=0) > 0.5 * peak)

@@ -85,6 +85,24 @@ def test_energy_balance_of_the_derivative():
     np.testing.assert_allclose(dE, float(jnp.sum(-F_damp * v + u * v)), rtol=1e-10)
 
 
+def test_one_sided_tyre_force_is_linear_in_contact_and_the_preload_in_flight():
+    one_sided = CAR.replace(tyre_liftoff=True)
+    S = one_sided.static_wheel_load()                   # (4,) [N]
+    w = js.model.TYRE_CONTACT_SMOOTHING * S
+    zt = jnp.stack([jnp.linspace(-0.05, (S[i] - 20 * w[i]) / CAR.kt, 50) for i in range(4)])  # in contact
+    np.testing.assert_allclose(js.model.tyre_force(one_sided, zt, S), -CAR.kt * zt, rtol=1e-9, atol=1e-6)
+    np.testing.assert_array_equal(js.model.tyre_force(CAR, zt, S), -CAR.kt * zt)   # the article's tyre
+    flying = S[:, None] / CAR.kt + jnp.linspace(20, 2000, 30) * w[:, None] / CAR.kt
+    np.testing.assert_allclose(js.model.tyre_force(one_sided, flying, S), -S[:, None] * jnp.ones((1, 30)),
+                               rtol=1e-12, atol=1e-6)
+    # the contact force S + F never pulls, and its slope is finite and between -kt and 0 at touch-down
+    grid = S[0] / CAR.kt + jnp.linspace(-5, 5, 201) * w[0] / CAR.kt
+    F = js.model.tyre_force(one_sided, grid, S[0])
+    assert np.all(np.asarray(S[0] + F) > 0)
+    slope = jax.vmap(jax.grad(lambda z: js.model.tyre_force(one_sided, z, S[0])))(grid)
+    assert np.all(np.isfinite(slope)) and np.all((slope <= 0) & (slope >= -CAR.kt * (1 + 1e-12)))
+
+
 def test_damper_is_dissipative():
     v = jnp.linspace(-1, 1, 2001)
     F = js.model.suspension_force(CAR, 0.0, v, 0.0)

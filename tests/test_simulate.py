@@ -87,6 +87,19 @@ def test_energy_conserved_without_damping():
     assert drift < 1e-6, drift
 
 
+def test_energy_conserved_without_damping_while_wheels_fly():
+    """One-sided tyre: wheels launched at 2-3 m/s leave the road (46 % of the time) and land again;
+    the energy with the contact's potential (preload work in flight) stays constant up to the
+    contact smoothing (measured 7.5e-5, the same at dt = 0.5, 0.25 and 0.1 ms)."""
+    undamped = CAR.replace(c1=jnp.asarray(0.0), c2=jnp.asarray(0.0), c3=jnp.asarray(0.0), tyre_liftoff=True)
+    x0 = jnp.zeros(14).at[0].set(0.03).at[1].set(0.01).at[2].set(-0.01).at[4].set(0.01).at[10].set(3.0).at[12].set(2.0)
+    tr = js.simulate(undamped, js.controllers.passive(), jnp.zeros((3001, 4)), 5e-4, x0=x0)
+    assert float(js.metrics.summary(tr, undamped)["tyre_liftoff_fraction"]) > 0.3
+    E = js.model.energy(undamped, js.CarState.from_vector(tr.x.T), 0.0)
+    drift = float(jnp.max(jnp.abs(E - E[0])) / E[0])
+    assert drift < 2e-4, drift
+
+
 def test_energy_never_increases_with_damping():
     x0 = jnp.zeros(14).at[0].set(0.03).at[1].set(0.01).at[2].set(-0.01).at[4].set(0.01).at[12].set(0.3)
     tr = js.simulate(CAR, js.controllers.passive(), jnp.zeros((3001, 4)), 1e-3, x0=x0)

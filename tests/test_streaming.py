@@ -51,6 +51,18 @@ def test_tyre_liftoff_is_counted_where_the_wheel_would_leave_the_road():
     expected = np.max(np.mean(contact < 0, axis=1))
     assert 0.005 < expected == pytest.approx(float(offline["tyre_liftoff_fraction"][0]))
     assert float(offline["tyre_liftoff_fraction"][1]) == 0.0
+    # the one-sided tyre: streaming equals offline, in flight the load lost is the static load only
+    one_sided = CAR.replace(tyre_liftoff=True)
+    tr1 = js.simulate(one_sided, js.controllers.passive(), q, 1e-3)
+    off1, st1 = js.metrics.summary(tr1, one_sided), js.simulate_metrics(one_sided, js.controllers.passive(), q, 1e-3)
+    for k in off1:
+        np.testing.assert_allclose(st1[k], off1[k], rtol=1e-9, atol=1e-12, err_msg=k)
+    assert float(off1["tyre_load_ratio"][0]) < float(offline["tyre_load_ratio"][0])
+    np.testing.assert_allclose(off1["tyre_load_ratio"][1], offline["tyre_load_ratio"][1], rtol=1e-9)
+    # gradients through take-off and touch-down stay finite
+    g = jax.grad(lambda c1: js.simulate_metrics(one_sided.replace(c1=c1), js.controllers.passive(), bump, 1e-3,
+                                                checkpoint_every=100)["heave_acc_wk_rms"])(1600.0)
+    assert np.isfinite(float(g)) and float(g) != 0.0
 
 
 def test_divergence_is_flagged_not_averaged():
