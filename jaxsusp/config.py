@@ -18,7 +18,7 @@ try:  # Python >= 3.11
 except ModuleNotFoundError:  # pragma: no cover - Python 3.10
     import tomli as tomllib
 
-__all__ = ["ConfigError", "Document", "load", "loads", "Field", "Spec"]
+__all__ = ["ConfigError", "Document", "load", "loads", "Field", "Spec", "repeated"]
 
 
 class ConfigError(ValueError):
@@ -146,6 +146,10 @@ class Spec:
                     problem = f.check(v)
                     if problem:
                         raise doc.error(where + (key,), problem)
+            if f.list_ok and isinstance(value, list):
+                problem = repeated(value)
+                if problem:
+                    raise doc.error(where + (key,), problem)
             out[key] = value
         for key in table:
             if key not in out:
@@ -159,6 +163,18 @@ def _is(v, types) -> bool:
     if isinstance(v, int) and float in types:
         return True
     return isinstance(v, types)
+
+
+def repeated(values, show=repr) -> str | None:
+    """An error message if a value occurs twice in ``values`` (a grid axis), else None."""
+    for i, v in enumerate(values):
+        for j in range(i):
+            if values[j] == v:
+                first, again = show(values[j]), show(v)
+                same = first if first == again else f"{first} and {again}"
+                return (f"{same} is given twice (entries {j} and {i}); every value of a grid axis "
+                        f"must differ")
+    return None
 
 
 def positive(v) -> str | None:

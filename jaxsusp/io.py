@@ -22,7 +22,10 @@ import tempfile
 from typing import Any, Iterable, Mapping, Sequence
 
 __all__ = ["write_csv_atomic", "write_text_atomic", "write_json_atomic", "save_figure_atomic",
-           "markdown_table", "format_table", "to_plain"]
+           "markdown_table", "format_table", "to_plain", "CSV_FORBIDDEN"]
+
+#: Characters a CSV text field may not contain (numpy.genfromtxt does not read quoted fields).
+CSV_FORBIDDEN = ',"\n\r'
 
 _UMASK = os.umask(0)
 os.umask(_UMASK)
@@ -79,7 +82,7 @@ def _csv_field(x: Any) -> str:
     if isinstance(x, list):
         raise TypeError(f"CSV fields must be scalars, got a sequence {x!r:.60}")
     text = str(x)
-    if any(c in text for c in ',"\n\r'):
+    if any(c in text for c in CSV_FORBIDDEN):
         # numpy.genfromtxt does not read quoted fields: keep the files plain instead of quoting
         raise ValueError(f"CSV text field {text!r:.60} contains a comma, quote or newline")
     return text

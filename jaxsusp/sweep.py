@@ -24,6 +24,7 @@ import itertools
 import json
 import math
 import os
+import re
 import time
 from typing import Any
 
@@ -36,7 +37,7 @@ from ._progress import Progress
 from .config import ConfigError, Field, Spec
 from .metrics import SUMMARY_UNITS
 from .params import VehicleParams
-from .simulate import simulate, simulate_metrics
+from .simulate import control_steps, simulate, simulate_metrics
 from .streaming import band_name
 
 __all__ = ["SweepDefinition", "GridPoint", "load_sweep", "run_sweep", "summarise", "CONTROLLER_KINDS"]
@@ -73,20 +74,31 @@ _VEHICLE = Spec({name: Field((float,), f"VehicleParams.{name}", list_ok=True,
                              check=config.nonnegative if name in _NONNEG_VEHICLE else config.positive)
                  for name in _VEHICLE_FIELDS})
 _VEC = dict(k1=3, k0=3, Q=3, R=4, eta=3, eps=3)
+_VEC_ZERO_OK = ("eta",)                 #: vector parameters whose elements may be 0 (the rest: > 0)
+
+
+def _csv_text(v) -> str | None:
+    """A label is a CSV field of results.csv: refuse the characters io's CSV writer refuses."""
+    bad = sorted({c for c in v if c in io.CSV_FORBIDDEN})
+    return (f"{v!r} contains {', '.join(map(repr, bad))}; a label may not contain a comma, quote or "
+            f"newline (it is a field of results.csv)") if bad else None
+
+
+_LABEL = Field((str,), "label of the configuration (default: the kind)", check=_csv_text)
 _CONTROLLERS = {
-    "passive": Spec({"kind": Field((str,)), "label": Field((str,))}),
-    "skyhook": Spec({"kind": Field((str,)), "label": Field((str,)),
+    "passive": Spec({"kind": Field((str,)), "label": _LABEL}),
+    "skyhook": Spec({"kind": Field((str,)), "label": _LABEL,
                      "c_sky": Field((float,), "skyhook damping [N s/m]", default=3000.0, list_ok=True,
                                     check=config.nonnegative),
                      "ideal": Field((bool,), "ideal form (cancel c1)", default=False, list_ok=True),
                      "u_max": Field((float,), "force limit [N]", list_ok=True, check=config.positive)}),
-    "lqr": Spec({"kind": Field((str,)), "label": Field((str,)),
+    "lqr": Spec({"kind": Field((str,)), "label": _LABEL,
                  **{w: Field((float,), f"LQR weight on {w}", list_ok=True, check=config.nonnegative)
                     for w in ("heave", "pitch", "roll", "susp_defl", "tyre_defl")},
                  "force": Field((float,), "LQR weight on force", list_ok=True, check=config.positive),
                  **{w: Field((float,), w, list_ok=True, check=config.positive)
                     for w in ("travel", "force_scale", "speed", "u_max")}}),
-    "psmc": Spec({"kind": Field((str,)), "label": Field((str,)),
+    "psmc": Spec({"kind": Field((str,)), "label": _LABEL,
                   **{k: Field((list,), f"PSMC {k} ({n} values; a list of lists is a grid axis)")
                      for k, n in _VEC.items()},
                   **{k: Field((float,), f"PSMC {k}", list_ok=True, check=config.positive)
@@ -131,7 +143,7 @@ class GridPoint:
         cols = dict(point=self.index, controller=self.controller, road_class=str(self.road_class),
                     gd_n0=self.gd, speed=self.speed, layout=self.layout)
         for k, v in self.ctrl_params:
-            cols[f"ctrl_{k}"] = v if not isinstance(v, list) else ";".join(f"{x:g}" for x in v)
+            cols[f"ctrl_{k}"] = v if not isinstance(v, list) else ";".join(map(_number_text, v))
         for k, v in self.vehicle:
             cols[f"vehicle_{k}"] = v
         return cols
@@ -160,13 +172,96 @@ class SweepDefinition:
         return hashlib.sha256(self.text.encode()).hexdigest()[:16]
 
 
-def _grid_values(value, vector_len=None):
-    """A parameter value as a list of grid values."""
-    if vector_len is not None:   # vector parameter: a flat list is one value, a list of lists a grid
-        if value and all(isinstance(v, list) for v in value):
-            return [list(map(float, v)) for v in value]
-        return [list(map(float, value))]
+def _number_text(x: float) -> str:
+    """``x`` as short as ``%g`` where that reads back as ``x``, else its round-trip ``repr``."""
+    short = f"{x:g}"
+    return short if float(short) == x else repr(float(x))
+
+
+def _grid_values(value):
+    """A scalar parameter's value as a list of grid values."""
     return value if isinstance(value, list) else [value]
+
+
+def _vector_grid(value: list) -> list:
+    """A vector parameter's grid values: a flat list is one value, a list of lists one per entry."""
+    return value if value and all(isinstance(v, list) for v in value) else [value]
+
+
+def _vector_problem(v, n: int, zero_ok: bool) -> str | None:
+    """Why ``v`` is not a vector of ``n`` finite numbers > 0 (>= 0 if ``zero_ok``), or None."""
+    what = f"must be {n} {'non-negative' if zero_ok else 'positive'} numbers"
+    if any(isinstance(x, list) for x in v):
+        return (f"{v!r} mixes numbers and lists: give one vector [a, b, ...] of {n} numbers, or a "
+                f"list of such vectors (a grid axis)")
+    if len(v) != n:
+        return f"{v!r} {what}"
+    for i, x in enumerate(v):
+        if not config._is(x, (float,)):
+            return f"{v!r} {what}: element {i} is {type(x).__name__} {x!r}"
+        if not (math.isfinite(x) and (x >= 0 if zero_ok else x > 0)):
+            return f"{v!r} {what}: element {i} is {x!r}"
+    return None
+
+
+def _check_vector(doc, where: tuple, value: list, n: int, zero_ok: bool) -> list:
+    """A PSMC vector parameter's grid as lists of floats; errors name the key and the line."""
+    grid = _vector_grid(value)
+    for v in grid:
+        problem = _vector_problem(v, n, zero_ok)
+        if problem:
+            raise doc.error(where, problem)
+    grid = [[float(x) for x in v] for v in grid]
+    problem = config.repeated(grid)
+    if problem:
+        raise doc.error(where, problem)
+    return grid
+
+
+def _road_classes(doc, value) -> list:
+    """The road classes: letters upper-case (as the CLI's --road-class), no road given twice."""
+    classes = [c.strip().upper() if isinstance(c, str) else c for c in _grid_values(value)]
+    problem = config.repeated([road.gd_n0(c) for c in classes],
+                              show=lambda gd: f"Gd(n0) = {gd:g} m^3")
+    if problem:
+        raise doc.error(("road", "classes"), f"{value!r}: {problem}")
+    return classes
+
+
+def _time_problems(sw: dict, given: dict) -> tuple | None:
+    """``(key, message)`` if the run's time grid does not fit together (control period, road
+    chunks, warm-up), else None: the checks the rollout would otherwise make after compiling."""
+    dt, n_steps = sw["dt"], int(round(sw["duration"] / sw["dt"]))
+    try:
+        n_sub = control_steps(dt, sw["control_dt"])
+    except ValueError as e:
+        return "control_dt", str(e)
+    if n_steps % n_sub:
+        return "control_dt", (f"{sw['control_dt']:g} s does not divide duration = {sw['duration']:g} s "
+                              f"({n_steps} steps of dt) into whole control periods of {n_sub} steps")
+    chunk = min(sw["chunk_steps"], n_steps)
+    if chunk % n_sub:
+        default = "" if "chunk_steps" in given else " (the default)"
+        return ("chunk_steps" if "chunk_steps" in given else "control_dt",
+                f"chunk_steps = {sw['chunk_steps']}{default} is not a multiple of the {n_sub} steps per "
+                f"control period (control_dt = {sw['control_dt']:g} s); set chunk_steps to a multiple of {n_sub}")
+    k0 = int(round(sw["warmup"] / dt))
+    if k0 >= n_steps:
+        return "warmup", (f"{sw['warmup']:g} s leaves no sample after the warm-up: it is {k0} steps of "
+                          f"dt = {dt:g} s, and the run has {n_steps}")
+    return None
+
+
+def _controller_problem(kind: str, cp: tuple) -> tuple | None:
+    """``(key or None, message)`` if the configuration's controller (built for the paper's car)
+    fails its own validation, else None: every range check the controller makes, before compiling."""
+    try:
+        _controller_of(kind, dict(cp), VehicleParams.paper(), speed=20.0).validate()
+    except ValueError as e:
+        m = re.match(rf"{kind}\.(\w+)", str(e))
+        key = m.group(1) if m and m.group(1) in dict(cp) else None
+        return key, str(e)
+    return None
 
 
 def load_sweep(path) -> SweepDefinition:
@@ -190,6 +285,9 @@ def load_sweep(path) -> SweepDefinition:
         VehicleParams.paper().validate(sw["dt"])
     except ValueError as e:
         raise doc.error(("sweep", "dt"), str(e)) from None
+    problem = _time_problems(sw, data["sweep"])
+    if problem:
+        raise doc.error(("sweep", problem[0]), problem[1])
     known = set(SUMMARY_UNITS) | {"diverged", "diverged_step"}
     bands = []
     for i, b in enumerate(sw["bands"]):
@@ -199,37 +297,48 @@ def load_sweep(path) -> SweepDefinition:
             raise doc.error(("sweep", "bands"), f"band {b!r} reaches the Nyquist frequency {0.5 / sw['dt']:g} Hz")
         bands.append((float(b[0]), float(b[1])))
         known |= {band_name(s, tuple(b)) for s in ("heave", "pitch", "roll")}
+    problem = config.repeated(bands, show=lambda b: repr(list(b)))
+    if problem:
+        raise doc.error(("sweep", "bands"), problem)
     metrics = None
     if sw["metrics"] is not None:
+        if not sw["metrics"]:
+            raise doc.error(("sweep", "metrics"), "an empty list keeps no metric; leave the key out to keep all")
         for m in sw["metrics"]:
-            if m not in known:
+            if not isinstance(m, str) or m not in known:
                 raise doc.error(("sweep", "metrics"), f"unknown metric {m!r}; known: {', '.join(sorted(known))}")
+        problem = config.repeated(sw["metrics"])
+        if problem:
+            raise doc.error(("sweep", "metrics"), problem)
         metrics = tuple(sw["metrics"])
     ctrl_tables = data.get("controller")
     if not ctrl_tables:
         raise doc.error((), "needs at least one [[controller]] table")
     if not isinstance(ctrl_tables, list):
         raise doc.error(("controller",), "must be an array of tables: write [[controller]]")
-    ctrl_points = []
+    ctrl_points, seen = [], {}
     for i, t in enumerate(ctrl_tables):
         where = ("controller", i)
         kind = t.get("kind") if isinstance(t, dict) else None
         if kind not in CONTROLLER_KINDS:
             raise doc.error(where + ("kind",), f"{kind!r}; allowed: {', '.join(CONTROLLER_KINDS)}")
         t = _CONTROLLERS[kind].check(doc, t, where)
-        for k, n in _VEC.items():
-            if kind == "psmc" and t.get(k) is not None:
-                for v in _grid_values(t[k], n):
-                    if len(v) != n or any(not math.isfinite(x) or x <= 0 for x in v if k != "eta"):
-                        raise doc.error(where + (k,), f"{v!r} must be {n} positive numbers")
-        params = {k: _grid_values(v, _VEC.get(k) if kind == "psmc" else None)
+        params = {k: (_check_vector(doc, where + (k,), v, _VEC[k], k in _VEC_ZERO_OK)
+                      if kind == "psmc" and k in _VEC else _grid_values(v))
                   for k, v in t.items() if k not in ("kind", "label") and v is not None}
         names = sorted(params)
         for combo in itertools.product(*(params[k] for k in names)):
             cp = tuple(zip(names, combo))
             label = t.get("label") or (kind + ("-ideal" if dict(cp).get("ideal") else ""))
+            problem = _controller_problem(kind, cp)
+            if problem:
+                raise doc.error(where + ((problem[0],) if problem[0] else ()), problem[1])
+            same = seen.setdefault(repr((label, kind, cp)), i)
+            if same != i:
+                raise doc.error(where, f"repeats a configuration of controller[{same}] under the same label "
+                                       f"{label!r}; remove it, or give it a label of its own")
             ctrl_points.append((label, kind, cp))
-    classes = _grid_values(rd["classes"])
+    classes = _road_classes(doc, rd["classes"])
     speeds = [float(s) for s in _grid_values(rd["speeds"])]
     layouts = _grid_values(rd["layouts"])
     v_names = sorted(k for k, v in vh.items() if v is not None)
@@ -257,15 +366,20 @@ def _vehicle(fields: tuple) -> VehicleParams:
 
 
 def _controller(point: GridPoint, car: VehicleParams):
-    p = dict(point.ctrl_params)
-    if point.kind == "passive":
+    return _controller_of(point.kind, dict(point.ctrl_params), car, point.speed)
+
+
+def _controller_of(kind: str, p: dict, car: VehicleParams, speed: float):
+    """The controller of one configuration ``p`` (parameter name -> value), designed for ``car``
+    (an LQR without its own ``speed`` is designed for the grid point's ``speed``)."""
+    if kind == "passive":
         return controllers.passive()
-    if point.kind == "skyhook":
+    if kind == "skyhook":
         return controllers.skyhook(p.get("c_sky", 3000.0), ideal=bool(p.get("ideal", False)),
                                    u_max=p.get("u_max"), model=car)
-    if point.kind == "lqr":
+    if kind == "lqr":
         kw = {k: v for k, v in p.items()}
-        kw.setdefault("speed", point.speed)
+        kw.setdefault("speed", speed)
         return controllers.lqr(car, **kw)
     scale = p.pop("model_scale_m", None)
     model = car.linear() if scale is None else car.linear().replace(m=car.m * scale)

@@ -78,6 +78,108 @@ def test_bad_definitions_name_key_and_line(tmp_path, bad, pattern):
         sweep.load_sweep(str(path))
 
 
+HEAD = "[sweep]\nrealisations = 2\nduration = {duration}\nwarmup = {warmup}\n"
+PASSIVE = "[[controller]]\nkind = 'passive'\n"
+PSMC = "[[controller]]\nkind = 'passive'\n[[controller]]\nkind = 'psmc'\n"
+
+
+def _raises(tmp_path, text, pattern):
+    path = tmp_path / "x.toml"
+    path.write_text(text)
+    with pytest.raises(ConfigError, match=pattern):
+        sweep.load_sweep(str(path))
+    return str(path)
+
+
+@pytest.mark.parametrize("body, pattern", [
+    ("control_dt = 0.0015\n" + PASSIVE, r"x\.toml:5: sweep\.control_dt: control_dt = 0\.0015 s must be a whole multiple"),
+    ("control_dt = 0.003\n" + PASSIVE, r"x\.toml:5: sweep\.control_dt: 0\.003 s does not divide duration = 1 s"),
+    ("control_dt = 0.003\nchunk_steps = 500\n" + PASSIVE,
+     r"x\.toml:6: sweep\.chunk_steps: chunk_steps = 500 is not a multiple of the 3 steps"),
+])
+def test_time_grid_errors_name_key_and_line(tmp_path, body, pattern):
+    duration = 1.5 if "chunk_steps" in body else 1.0
+    _raises(tmp_path, HEAD.format(duration=duration, warmup=0.2) + body, pattern)
+
+
+def test_default_chunk_steps_and_warmup_without_samples_are_refused_before_running(tmp_path):
+    # 1.2 s = 1200 steps divides into control periods of 3, the default 1000-step road chunk does not
+    _raises(tmp_path, HEAD.format(duration=1.2, warmup=0.2) + "control_dt = 0.003\n" + PASSIVE,
+            r"x\.toml:5: sweep\.control_dt: chunk_steps = 1000 \(the default\) is not a multiple of the 3 steps")
+    path = _raises(tmp_path, HEAD.format(duration=1.0, warmup=0.9996) + PASSIVE,
+                   r"x\.toml:4: sweep\.warmup: 0\.9996 s leaves no sample after the warm-up")
+    with pytest.raises(ConfigError):   # run_sweep refuses it before writing anything
+        sweep.run_sweep(path, str(tmp_path / "o"), progress=False)
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("line, pattern", [
+    ("eta = [-1.0, -1.0, -1.0]", r"x\.toml:9: controller\[1\]\.eta: \[-1\.0, -1\.0, -1\.0\] must be 3 non-negative numbers"),
+    ("eta = [nan, 0.1, 0.1]", r"controller\[1\]\.eta: .* element 0 is nan"),
+    ("k1 = ['a', 'b', 'c']", r"x\.toml:9: controller\[1\]\.k1: .* element 0 is str 'a'"),
+    ("k1 = [[1.0, 2.0, 3.0], 4.0]", r"x\.toml:9: controller\[1\]\.k1: .* mixes numbers and lists"),
+    ("k1 = [true, true, true]", r"controller\[1\]\.k1: .* element 0 is bool True"),
+    ("k1 = [[4.0, 4.0, 4.0], [4, 4, 4]]", r"x\.toml:9: controller\[1\]\.k1: \[4\.0, 4\.0, 4\.0\] is given twice"),
+    ("T = nan", r"x\.toml:9: controller\[1\]\.T: nan must be > 0"),
+])
+def test_psmc_parameters_are_checked_element_by_element(tmp_path, line, pattern):
+    _raises(tmp_path, HEAD.format(duration=1.0, warmup=0.2) + PSMC + line + "\n", pattern)
+
+
+def test_psmc_zero_eta_is_valid_and_every_configuration_is_validated(tmp_path, monkeypatch):
+    path = tmp_path / "ok.toml"
+    path.write_text(HEAD.format(duration=1.0, warmup=0.2) + PSMC + "eta = [0.0, 0.0, 0.0]\n")
+    assert len(sweep.load_sweep(str(path)).points) == 2
+    # a range check only the controller itself makes is reported at the table, before running
+    from jaxsusp.controllers.psmc import PSMC as Cls
+
+    def strict(self):
+        raise ValueError("psmc.eta = 0 is out of range; allowed: finite and > 0")
+    monkeypatch.setattr(Cls, "validate", strict)
+    with pytest.raises(ConfigError, match=r"ok\.toml:9: controller\[1\]\.eta: psmc\.eta = 0 is out of range"):
+        sweep.load_sweep(str(path))
+
+
+@pytest.mark.parametrize("label", ["passive, stock", 'say \\"hi\\"', "two\\nlines"])
+def test_label_with_csv_characters_is_refused(tmp_path, label):
+    _raises(tmp_path, HEAD.format(duration=1.0, warmup=0.2) + PASSIVE + f'label = "{label}"\n',
+            r"x\.toml:7: controller\[0\]\.label: .* may not contain a comma, quote or newline")
+
+
+@pytest.mark.parametrize("text, pattern", [
+    ("[road]\nspeeds = [20.0, 20]\n", r"x\.toml:8: road\.speeds: 20\.0 and 20 is given twice \(entries 0 and 1\)"),
+    ("[road]\nclasses = ['C', 'c']\n", r"x\.toml:8: road\.classes: .*Gd\(n0\) = 0\.000256 m\^3 is given twice"),
+    ("[road]\nclasses = ['C', 256e-6]\n", r"x\.toml:8: road\.classes: .* is given twice"),
+    ("[vehicle]\nm = [1600.0, 1600.0]\n", r"x\.toml:8: vehicle\.m: 1600\.0 is given twice"),
+    ("metrics = ['heave_acc_rms', 'heave_acc_rms']\n", r"x\.toml:5: sweep\.metrics: 'heave_acc_rms' is given twice"),
+    ("bands = [[0.0, 5.0], [0, 5]]\n", r"x\.toml:5: sweep\.bands: \[0\.0, 5\.0\] is given twice"),
+    ("[[controller]]\nkind = 'passive'\n", r"x\.toml:7: controller\[1\]: repeats a configuration of controller\[0\]"),
+])
+def test_repeated_grid_values_are_refused(tmp_path, text, pattern):
+    head = HEAD.format(duration=1.0, warmup=0.2)
+    text = head + text + PASSIVE if text.startswith(("metrics", "bands")) else head + PASSIVE + text
+    _raises(tmp_path, text, pattern)
+
+
+def test_road_class_letters_are_upper_case(tmp_path):
+    path = tmp_path / "c.toml"
+    path.write_text(HEAD.format(duration=1.0, warmup=0.2) + "[road]\nclasses = ['c', 'b ']\n" + PASSIVE)
+    assert [p.road_class for p in sweep.load_sweep(str(path)).points] == ["C", "B"]
+
+
+def test_empty_metrics_list_is_refused(tmp_path):
+    _raises(tmp_path, HEAD.format(duration=1.0, warmup=0.2) + "metrics = []\n" + PASSIVE,
+            r"x\.toml:5: sweep\.metrics: an empty list keeps no metric")
+
+
+def test_vector_values_are_written_to_round_trip(tmp_path):
+    path = tmp_path / "v.toml"
+    path.write_text(HEAD.format(duration=1.0, warmup=0.2) + PSMC
+                    + "eta = [[0.1000001, 0.1, 0.2], [0.1000002, 0.1, 0.2], [4.0, 1e-7, 0.0]]\n")
+    cols = [p.columns()["ctrl_eta"] for p in sweep.load_sweep(str(path)).points if p.kind == "psmc"]
+    assert cols == ["0.1000001;0.1;0.2", "0.1000002;0.1;0.2", "4;1e-07;0"]
+
+
 def test_shipped_definitions_load():
     for name in ("smoke.toml", "article_grid.toml"):
         d = sweep.load_sweep(os.path.join(ROOT, "sweeps", name))
