@@ -21,13 +21,15 @@ class Progress:
     """``with Progress(total, "rollouts", unit="case") as p: ... p.update(1, loss=0.3)``.
 
     Shows ``rollouts:  42% |##########   | 42/100 [00:03<00:04, 12.3 case/s] loss=0.3``.
+    Work done before (a resumed run) is counted with :meth:`skip`: it fills the bar, but the rate
+    and the ETA measure only the work done now (shown as ``, 40 done before``).
     """
 
     def __init__(self, total: int, desc: str = "", unit: str = "", stream=None,
                  disable: bool = False, width: int = 24):
         self.total, self.desc, self.unit, self.width = max(int(total), 0), desc, unit, width
         self.stream = sys.stderr if stream is None else stream
-        self.disable, self.n, self.postfix = disable, 0, {}
+        self.disable, self.n, self.skipped, self.postfix = disable, 0, 0, {}
         self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
         self._decile, self._printed, self._closed = -1, -1, False
         self._drawn = self.start = time.perf_counter()
@@ -46,17 +48,24 @@ class Progress:
         self.postfix.update(postfix)
         self._draw()
 
+    def skip(self, n: int = 1) -> None:
+        """Advance by ``n`` units done before (a resumed run): left out of the rate and the ETA."""
+        self.n += n
+        self.skipped += n
+        self._draw()
+
     def line(self) -> str:  # the text of the bar
         elapsed = time.perf_counter() - self.start
-        rate = self.n / elapsed if elapsed > 0 else 0.0
+        rate = (self.n - self.skipped) / elapsed if elapsed > 0 else 0.0
         frac = min(self.n / self.total, 1.0) if self.total else 0.0
         eta = (self.total - self.n) / rate if rate > 0 else float("nan")
         bar = ("#" * int(frac * self.width)).ljust(self.width)
         post = "".join(f" {k}={v:.4g}" if isinstance(v, float) else f" {k}={v}"
                        for k, v in self.postfix.items())
         head = f"{self.desc}: " if self.desc else ""
+        before = f", {self.skipped} done before" if self.skipped else ""
         return (f"{head}{frac * 100:3.0f}% |{bar}| {self.n}/{self.total} [{_hms(elapsed)}<"
-                f"{_hms(eta)}, {rate:.3g} {self.unit or 'it'}/s]{post}")
+                f"{_hms(eta)}, {rate:.3g} {self.unit or 'it'}/s{before}]{post}")
 
     def _draw(self, force: bool = False, final: bool = False) -> None:
         if self.disable:

@@ -390,17 +390,53 @@ def _stack(trees):
     return jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *trees)
 
 
-def _plan(defn: SweepDefinition, chunk_size: int):
-    """Chunks: (group id, chunk index, [(point, realisation), ...]) in a fixed order."""
+def _groups(defn: SweepDefinition) -> list[list[GridPoint]]:
+    """The points of each group (one compiled program: kind, static options, layout), in order."""
     groups: dict[tuple, list[GridPoint]] = {}
     for p in defn.points:
         groups.setdefault(p.group(), []).append(p)
+    return list(groups.values())
+
+
+def _plan(defn: SweepDefinition, chunk_size: int):
+    """Chunks: (group id, chunk index, [(point, realisation), ...]) in a fixed order."""
     plan = []
-    for g, (_, pts) in enumerate(groups.items()):
+    for g, pts in enumerate(_groups(defn)):
         elements = [(p, r) for p in pts for r in range(defn.realisations)]
         for c in range(0, len(elements), chunk_size):
             plan.append((g, c // chunk_size, elements[c:c + chunk_size]))
     return plan
+
+
+def _round_up(n: int, k: int) -> int:
+    return n + (-n) % k
+
+
+def effective_chunk_size(defn: SweepDefinition, size: int, n_devices: int) -> int:
+    """The chunk size a run uses (and its manifest records): ``size`` rounded up to whole shards
+    per device, but no more than the largest group's element count (a chunk never spans groups,
+    so a larger size only simulates padding). The cap does not depend on the device count: a
+    small sweep resumes on any machine."""
+    return min(max(n_devices, _round_up(size, n_devices)), _largest_group(defn))
+
+
+def _largest_group(defn: SweepDefinition) -> int:
+    return max(len(pts) for pts in _groups(defn)) * defn.realisations
+
+
+def _manifest_conflict(old: dict, new: dict, largest: int) -> str | None:
+    """What makes an output directory's manifest ``old`` incompatible with this run's, or None.
+    Chunk sizes of at least the ``largest`` group's element count give the same chunks (one per
+    group): they agree (a directory written before the chunk size was capped resumes)."""
+    problems = []
+    if old.get("digest") != new["digest"]:
+        problems.append(f"of a different sweep definition (digest {old.get('digest')}; this file's is "
+                        f"{new['digest']}): use another --out directory")
+    same = lambda a, b: a == b or (isinstance(a, int) and min(a, largest) == min(b, largest))  # noqa: E731
+    if not same(old.get("chunk_size"), new["chunk_size"]):
+        problems.append(f"computed at chunk size {old.get('chunk_size')} (this run's is {new['chunk_size']}): "
+                        f"use --chunk-size {old.get('chunk_size')}, or another --out directory")
+    return "; and ".join(problems) or None
 
 
 def chunk_size_for(defn: SweepDefinition, max_memory: float, n_devices: int) -> int:
@@ -456,27 +492,32 @@ def run_sweep(path, out_dir, *, max_memory: float = 2e9, chunk_size: int | None 
     None when chunks of other shards are still missing.
     """
     defn = load_sweep(path)
+    if defn.precision == "float64" and not jax.config.jax_enable_x64:
+        raise ValueError(f"{path}: precision = 'float64' needs 64-bit JAX: call "
+                         f"jax.config.update('jax_enable_x64', True) before creating any array (the "
+                         f"jaxsusp command line does), or set precision = 'float32'")
     n_dev = jax.local_device_count()
     size = chunk_size or chunk_size_for(defn, max_memory, n_dev)
     if size < 1:
         raise ValueError(f"chunk_size = {size} must be >= 1")
-    size = max(n_dev, size + (-size) % n_dev)          # whole shards per device
+    size = effective_chunk_size(defn, size, n_dev)
     if not (0 <= shard[0] < shard[1]):
         raise ValueError(f"shard = {shard[0]}/{shard[1]} must satisfy 0 <= i < n")
     os.makedirs(os.path.join(out_dir, "chunks"), exist_ok=True)
     manifest = dict(sweep=defn.name, digest=defn.digest, chunk_size=size, points=len(defn.points),
                     realisations=defn.realisations)
     mpath = os.path.join(out_dir, "manifest.json")
+    conflict = None
     if os.path.exists(mpath):
         with open(mpath) as f:
-            old = json.load(f)
-        if old.get("digest") != defn.digest or old.get("chunk_size") != size:
-            raise ValueError(f"{out_dir} holds results of a different sweep definition or chunk size "
-                             f"({old.get('digest')}, chunk_size {old.get('chunk_size')}); use the same "
-                             f"--chunk-size, or another --out directory")
-    else:
+            conflict = _manifest_conflict(json.load(f), manifest, _largest_group(defn))
+    finished = [f for f in os.listdir(os.path.join(out_dir, "chunks")) if f.endswith(".npz")]
+    if conflict and finished:
+        raise ValueError(f"{out_dir} holds {len(finished)} finished chunk(s) {conflict}")
+    if conflict or not os.path.exists(mpath):     # a directory without finished chunks is reused
         io.write_json_atomic(mpath, manifest)
     plan = _plan(defn, size)
+    pad = [_round_up(min(size, len(pts) * defn.realisations), n_dev) for pts in _groups(defn)]
     mine = [c for i, c in enumerate(plan) if i % shard[1] == shard[0]]
     veh_s = lambda chunk: len(chunk[2]) * defn.duration  # noqa: E731
     total = sum(veh_s(c) for c in mine)
@@ -487,9 +528,9 @@ def run_sweep(path, out_dir, *, max_memory: float = 2e9, chunk_size: int | None 
         for g, c, elements in mine:
             fname = name_of(g, c)
             if fname in done_files:
-                bar.update(int(veh_s((g, c, elements))), resumed="yes")
+                bar.skip(int(veh_s((g, c, elements))))
                 continue
-            arrays = _run_chunk(defn, elements, size)
+            arrays = _run_chunk(defn, elements, pad[g])
             arrays["digest"] = np.frombuffer(defn.digest.encode(), dtype=np.uint8)
             io.save_npz_atomic(os.path.join(out_dir, "chunks", fname), arrays)
             bar.update(int(veh_s((g, c, elements))), diverged=int(np.sum(arrays["diverged"])))

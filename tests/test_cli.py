@@ -324,6 +324,18 @@ def test_progress_tty_and_disabled():
     assert quiet.getvalue() == ""
 
 
+def test_progress_skipped_work_is_left_out_of_the_rate(monkeypatch):
+    now = [0.0]
+    monkeypatch.setattr("jaxsusp._progress.time.perf_counter", lambda: now[0])
+    p = Progress(100, "sweep", unit="veh-s", stream=_io.StringIO(), disable=True)
+    p.skip(90)                                   # done by an earlier run: instantly
+    now[0] = 10.0
+    p.update(5)                                  # 5 units in 10 s now
+    line = p.line()
+    assert "95/100" in line and "0.5 veh-s/s" in line and "90 done before" in line
+    assert "<00:10," in line                     # 5 units left at 0.5 per second
+
+
 def test_stages():
     buf = _io.StringIO()
     with stages(["road", "rollout"], stream=buf) as st:

@@ -1,5 +1,6 @@
 """Monte Carlo sweeps: definitions, determinism, resume after a kill, divergence, shards."""
 
+import json
 import os
 import signal
 import subprocess
@@ -306,8 +307,84 @@ def test_changed_definition_is_not_mixed_in(tmp_path):
     out = str(tmp_path / "o")
     sweep.run_sweep(path, out, chunk_size=3, progress=False)
     changed = write(tmp_path, n=4)
-    with pytest.raises(ValueError, match="different sweep definition or chunk size"):
+    with pytest.raises(ValueError, match=r"holds 4 finished chunk\(s\) of a different sweep definition"):
         sweep.run_sweep(changed, out, chunk_size=3, progress=False)
+    with pytest.raises(ValueError, match=r"computed at chunk size 3 \(this run's is 2\): use --chunk-size 3"):
+        sweep.run_sweep(path, out, chunk_size=2, progress=False)
+
+
+def test_manifest_conflict_says_what_differs():
+    new = dict(digest="abc", chunk_size=16)
+    assert sweep._manifest_conflict(dict(digest="abc", chunk_size=16), new, largest=16) is None
+    # written before the chunk size was capped: a larger size gives the same chunks (one per group)
+    assert sweep._manifest_conflict(dict(digest="abc", chunk_size=8192), new, largest=16) is None
+    assert "different sweep definition" in sweep._manifest_conflict(dict(digest="x", chunk_size=16), new, 16)
+    only = sweep._manifest_conflict(dict(digest="abc", chunk_size=8), new, 16)
+    assert "chunk size 8" in only and "definition" not in only
+
+
+def _fake_chunk(calls):
+    """A stand-in for _run_chunk (no compile): records the padded size, returns plausible arrays."""
+    def run(defn, elements, pad_to):
+        calls.append((len(elements), pad_to))
+        n = len(elements)
+        return dict(heave_acc_rms=np.ones(n), diverged=np.zeros(n), diverged_step=-np.ones(n, int),
+                    point=np.array([p.index for p, _ in elements]), realisation=np.array([r for _, r in elements]))
+    return run
+
+
+def test_chunks_are_not_padded_beyond_their_group(tmp_path, monkeypatch):
+    # passive: 2 points x 2 realisations; skyhook c_sky = [a, b]: 4 points; default (memory) chunk size
+    path = tmp_path / "g.toml"
+    path.write_text(TINY.format(n=2, duration=1.0, classes='["C"]').replace("c_sky = 4000.0", "c_sky = [2000.0, 5000.0]"))
+    calls = []
+    monkeypatch.setattr(sweep, "_run_chunk", _fake_chunk(calls))
+    monkeypatch.setattr(sweep.jax, "local_device_count", lambda: 3)
+    out = str(tmp_path / "o")
+    rows = sweep.run_sweep(str(path), out, progress=False)
+    assert len(rows) == 6 and calls == [(4, 6), (8, 9)]    # padded to whole shards, not to 8192
+    assert sweep.effective_chunk_size(sweep.load_sweep(str(path)), 8192, 3) == 8
+    with open(os.path.join(out, "manifest.json")) as f:
+        assert json.load(f)["chunk_size"] == 8
+    # a resume with the same code (the same default chunk size) is accepted, also with an explicit one
+    os.remove(os.path.join(out, "chunks", "g001-c00000.npz"))
+    assert sweep.run_sweep(str(path), out, chunk_size=64, progress=False) == rows
+    assert calls[2:] == [(8, 9)]
+
+
+def test_manifest_is_replaced_while_no_chunk_is_finished(tmp_path, monkeypatch):
+    path = write(tmp_path, n=1, duration=1.0)
+    out = tmp_path / "o"
+    (out / "chunks").mkdir(parents=True)
+    (out / "manifest.json").write_text(json.dumps(dict(digest="0123456789abcdef", chunk_size=2)))
+    monkeypatch.setattr(sweep, "_run_chunk", _fake_chunk([]))
+    assert sweep.run_sweep(path, str(out), chunk_size=1, progress=False)
+    assert json.loads((out / "manifest.json").read_text())["digest"] == sweep.load_sweep(path).digest
+
+
+def test_resumed_progress_rate_counts_only_new_work(tmp_path, monkeypatch, capsys):
+    path = write(tmp_path, n=2, duration=1.0)
+    out = str(tmp_path / "o")
+    monkeypatch.setattr(sweep, "_run_chunk", _fake_chunk([]))
+    sweep.run_sweep(path, out, chunk_size=1, progress=False)
+    os.remove(os.path.join(out, "chunks", "g001-c00003.npz"))
+    capsys.readouterr()
+    sweep.run_sweep(path, out, chunk_size=1, progress=True)
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "8/8" in last and "7 done before" in last and "resumed" not in last
+
+
+def test_float64_sweep_needs_x64(tmp_path):
+    import jax
+
+    path = write(tmp_path, n=1, duration=1.0)
+    jax.config.update("jax_enable_x64", False)
+    try:
+        with pytest.raises(ValueError, match=r"precision = 'float64' needs 64-bit JAX: call jax\.config"):
+            sweep.run_sweep(path, str(tmp_path / "o"), progress=False)
+    finally:
+        jax.config.update("jax_enable_x64", True)
+    assert not (tmp_path / "o").exists()
 
 
 def test_save_traces(tmp_path):
