@@ -268,6 +268,22 @@ def _args_simulate(p) -> None:
     _add_output_arguments(p)
 
 
+def _steps_problem(duration: float, dt: float, warmup: float) -> tuple[int, str | None]:
+    """``(steps, None)``, or ``(steps, message)`` if --duration is not a whole number (>= 1) of
+    --dt steps or --warmup leaves no sample after it (the sweep file's rules)."""
+    n_steps = int(round(duration / dt))
+    if n_steps < 1:
+        return n_steps, f"argument --duration: {duration:g} s is shorter than one step of --dt = {dt:g} s"
+    if abs(n_steps * dt - duration) > 1e-9 * duration:
+        return n_steps, (f"argument --duration: {duration:g} s is not a whole number of steps of "
+                         f"--dt = {dt:g} s (e.g. {n_steps * dt:g} s)")
+    k0 = int(round(warmup / dt))
+    if k0 >= n_steps:
+        return n_steps, (f"argument --warmup: {warmup:g} s leaves no sample after the warm-up: it is "
+                         f"{k0} steps of --dt = {dt:g} s, and the run has {n_steps}")
+    return n_steps, None
+
+
 def _cmd_simulate(args) -> int:
     dtype = _setup_precision(args.precision)  # before any array is created
 
@@ -287,7 +303,9 @@ def _cmd_simulate(args) -> int:
         raise CLIError(f"argument --warmup: {args.warmup:g} s must be shorter than --duration "
                        f"({args.duration:g} s)")
     n_sub = control_steps(args.dt, args.control_dt)
-    n_steps = int(round(args.duration / args.dt))
+    n_steps, problem = _steps_problem(args.duration, args.dt, args.warmup)
+    if problem:
+        raise CLIError(problem)
     if n_steps % n_sub:
         raise CLIError(f"argument --control-dt: {args.control_dt:g} s does not divide --duration "
                        f"= {args.duration:g} s into whole control periods")
@@ -489,12 +507,22 @@ def _cmd_sweep(args) -> int:
         print(f"shard {args.shard[0]}/{args.shard[1]} done; other shards' chunks are still missing",
               file=sys.stderr)
         return 0
-    varied = [k for k in rows[0] if (k.startswith("ctrl_") or k.startswith("vehicle_"))
-              and len({str(r.get(k)) for r in rows}) > 1]
-    cols = (["point", "controller"] + varied + ["road_class", "speed", "n", "n_diverged",
-            "heave_acc_rms_mean", "pitch_acc_rms_mean", "roll_acc_rms_mean", "tyre_load_ratio_mean"])
-    print(io.format_table(rows, [c for c in cols if c in rows[0]]))
+    print(io.format_table(rows, sweep_table_columns(rows)))
     return 0
+
+
+def sweep_table_columns(rows) -> list[str]:
+    """Columns of the printed sweep table: the point, its controller, every parameter that varies
+    over the rows (controller parameters, vehicle fields, the layout), road, counts and the means
+    of the main metrics. Keys come from every row: a parameter absent from some rows (c_sky of a
+    passive row) still varies."""
+    keys = list(dict.fromkeys(k for r in rows for k in r))
+    varies = lambda k: len({str(r.get(k)) for r in rows}) > 1  # noqa: E731
+    varied = [k for k in keys if k.startswith(("ctrl_", "vehicle_")) and varies(k)]
+    cols = (["point", "controller"] + varied + (["layout"] if varies("layout") else [])
+            + ["road_class", "speed", "n", "n_diverged", "heave_acc_rms_mean", "pitch_acc_rms_mean",
+               "roll_acc_rms_mean", "tyre_load_ratio_mean"])
+    return [c for c in cols if c in keys]
 
 
 def _args_plot(p) -> None:

@@ -366,6 +366,15 @@ SUMMARY_UNITS = {
 }
 
 
+def warmup_problem(warmup: float, k0: int, n_steps: int, dt: float) -> str:
+    """The message for a ``warmup`` [s] (``k0`` steps of ``dt``) that leaves no sample of a run
+    of ``n_steps`` steps to measure."""
+    if k0 < 0:
+        return f"warmup = {warmup:g} s must be >= 0"
+    return (f"warmup = {warmup:g} s leaves no sample after the warm-up: it is {k0} steps of dt = {dt:g} s, "
+            f"and the run has {n_steps} ({n_steps * dt:g} s)")
+
+
 def summary(traj, params, *, warmup: float = 0.0, weighted: bool = True) -> dict:
     """The field's standard metrics of a :class:`~jaxsusp.Trajectory`, as a dict of arrays.
 
@@ -387,8 +396,7 @@ def summary(traj, params, *, warmup: float = 0.0, weighted: bool = True) -> dict
     k0 = int(round(warmup * fs))
     n = traj.t.shape[-1]
     if not 0 <= k0 < n - 1:
-        raise ValueError(f"warmup = {warmup:g} s must be >= 0 and shorter than the run "
-                         f"({(n - 1) / fs:g} s)")
+        raise ValueError(warmup_problem(warmup, k0, n - 1, traj.dt))
     acc = jnp.moveaxis(traj.body_accel, -1, 0)          # (3, ..., N)
     meas = acc[..., k0:]
     corner_t = lambda a: jnp.moveaxis(a, -1, 0)[..., k0:]  # noqa: E731  (4, ..., N - k0)

@@ -55,7 +55,7 @@ def streaming_summary(params, n_steps: int, dt: float, *, warmup: float = 0.0,
     k0 = int(round(warmup * fs))
     n_meas = n_steps + 1 - k0
     if not 0 <= k0 < n_steps:
-        raise ValueError(f"warmup = {warmup:g} s must be >= 0 and shorter than the run ({n_steps * dt:g} s)")
+        raise ValueError(metrics.warmup_problem(warmup, k0, n_steps, dt))
     mats = car_matrices(params)
     wk, we = metrics.weighting_sos("Wk", fs), metrics.weighting_sos("We", fs)
     band_filters = [metrics.band_sos(lo, hi, fs) for lo, hi in bands]

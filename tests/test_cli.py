@@ -167,6 +167,9 @@ BASE = ["simulate", "--controller", "passive", *SHORT]
     (BASE + ["--seed", "1.5"], "--seed"),
     (BASE + ["--control-dt", "0.0015"], "control_dt"),
     (["simulate", "--controller", "passive"], "--out"),
+    (BASE + ["--duration", "1.0005", "--warmup", "0"], "--duration: 1.0005 s is not a whole number of steps"),
+    (BASE + ["--duration", "0.0004", "--warmup", "0"], "--duration: 0.0004 s is shorter than one step"),
+    (BASE + ["--duration", "1", "--warmup", "0.9999"], "--warmup: 0.9999 s leaves no sample after the warm-up"),
     (["frobnicate"], "frobnicate"),
 ])
 def test_bad_values_give_one_line_and_exit_2(argv, names, tmp_path, capsys):
@@ -334,6 +337,20 @@ def test_progress_skipped_work_is_left_out_of_the_rate(monkeypatch):
     line = p.line()
     assert "95/100" in line and "0.5 veh-s/s" in line and "90 done before" in line
     assert "<00:10," in line                     # 5 units left at 0.5 per second
+
+
+def test_sweep_table_shows_parameters_varied_in_later_rows():
+    from jaxsusp.cli import sweep_table_columns
+
+    base = dict(point=0, controller="passive", road_class="B", speed=15.0, layout="delayed", n=4,
+                n_diverged=0, heave_acc_rms_mean=1.0)
+    rows = [base, dict(base, point=1, layout="independent"),
+            dict(base, point=2, controller="skyhook-ideal", ctrl_c_sky=2000.0, ctrl_u_max=3000.0),
+            dict(base, point=3, controller="skyhook-ideal", ctrl_c_sky=5000.0, ctrl_u_max=3000.0)]
+    cols = sweep_table_columns(rows)
+    # c_sky and u_max are absent from the first rows (passive) and vary; the layout varies too
+    assert cols[:5] == ["point", "controller", "ctrl_c_sky", "ctrl_u_max", "layout"]
+    assert "layout" not in sweep_table_columns([r for r in rows if r["layout"] == "delayed"])
 
 
 def test_stages():

@@ -55,3 +55,13 @@ def test_roads_generated_inside_the_rollout_equal_precomputed_roads():
                             warmup=0.5, chunk_steps=300)
     for k in ("heave_acc_rms", "roll_acc_peak", "tyre_load_ratio", "heave_acc_wk_rms"):
         np.testing.assert_allclose(b[k], a[k], rtol=1e-12, err_msg=k)
+
+
+def test_warmup_leaving_no_sample_says_so():
+    import types
+
+    message = r"warmup = 0\.9999 s leaves no sample after the warm-up: it is 1000 steps of dt = 0\.001 s"
+    with pytest.raises(ValueError, match=message):
+        js.streaming.streaming_summary(CAR, 1000, 1e-3, warmup=0.9999)
+    with pytest.raises(ValueError, match=message):
+        js.metrics.summary(types.SimpleNamespace(t=np.zeros(1001), dt=1e-3), CAR, warmup=0.9999)
