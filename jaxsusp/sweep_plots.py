@@ -374,8 +374,8 @@ def plot_sweep(out_dir, metrics: Iterable[str] = DEFAULT_METRICS, *, baseline: s
     """Write ``<out_dir>/plots/<metric>_vs_speed.png`` and ``<metric>_improvement.png`` (the latter
     only if the sweep has the ``baseline`` controller and another one) for every metric; returns
     the paths. With the default ``metrics``, those the sweep did not keep are skipped; a metric
-    named explicitly must be in ``summary.csv``. Raises ValueError (no summary.csv, unknown metric)
-    before any file is written."""
+    named explicitly must be in ``summary.csv``. Raises ValueError (no summary.csv, unknown metric,
+    a figure that cannot be drawn) before any file is written."""
     rows = load_summary(out_dir)
     if not rows:
         raise ValueError(f"{os.path.join(out_dir, 'summary.csv')} has no rows")
@@ -395,14 +395,12 @@ def plot_sweep(out_dir, metrics: Iterable[str] = DEFAULT_METRICS, *, baseline: s
         pass
     controllers = {r["controller"] for r in rows}
     heat = baseline in controllers and len(controllers) > 1
-    paths = []
+    figures = {}                      # every figure is built before any is saved: an error writes nothing
     for m in metrics:
         title = f"{'sweep ' + name + ': ' if name else ''}{_pretty(m)} against speed ({m})"
-        path = os.path.join(out_dir, "plots", f"{m}_vs_speed.png")
-        io.save_figure_atomic(metric_vs_speed(rows, m, title=title), path)
-        paths.append(path)
+        figures[os.path.join(out_dir, "plots", f"{m}_vs_speed.png")] = metric_vs_speed(rows, m, title=title)
         if heat:
-            path = os.path.join(out_dir, "plots", f"{m}_improvement.png")
-            io.save_figure_atomic(improvement_heatmap(rows, m, baseline), path)
-            paths.append(path)
-    return paths
+            figures[os.path.join(out_dir, "plots", f"{m}_improvement.png")] = improvement_heatmap(rows, m, baseline)
+    for path, fig in figures.items():
+        io.save_figure_atomic(fig, path)
+    return list(figures)

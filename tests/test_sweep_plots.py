@@ -147,3 +147,14 @@ def test_errors(out, tmp_path):
     kept = [{k: v for k, v in r.items() if not k.startswith("force_rms")} for r in rows]
     with pytest.raises(ValueError, match="'force_rms' is not in this sweep's summary"):
         sp.metric_vs_speed(kept, "force_rms")
+
+
+def test_plot_sweep_writes_nothing_when_a_figure_fails(out, tmp_path):
+    # a second passive configuration at every cell: the vs-speed figures could be drawn, the
+    # improvement heat map cannot; no figure may be written before the error
+    rows = sp.load_summary(out)
+    copy = [dict(r, point=r["point"] + 100) for r in rows if r["controller"] == "passive"]
+    io.write_csv_atomic(tmp_path / "summary.csv", rows + copy)
+    with pytest.raises(ValueError, match="the baseline 'passive' has several configurations"):
+        sp.plot_sweep(str(tmp_path))
+    assert not (tmp_path / "plots").exists()
