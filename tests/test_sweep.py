@@ -1,5 +1,6 @@
 """Monte Carlo sweeps: definitions, determinism, resume after a kill, divergence, shards."""
 
+import json
 import os
 import signal
 import subprocess
@@ -76,6 +77,108 @@ def test_bad_definitions_name_key_and_line(tmp_path, bad, pattern):
     path.write_text(bad)
     with pytest.raises(ConfigError, match=pattern):
         sweep.load_sweep(str(path))
+
+
+HEAD = "[sweep]\nrealisations = 2\nduration = {duration}\nwarmup = {warmup}\n"
+PASSIVE = "[[controller]]\nkind = 'passive'\n"
+PSMC = "[[controller]]\nkind = 'passive'\n[[controller]]\nkind = 'psmc'\n"
+
+
+def _raises(tmp_path, text, pattern):
+    path = tmp_path / "x.toml"
+    path.write_text(text)
+    with pytest.raises(ConfigError, match=pattern):
+        sweep.load_sweep(str(path))
+    return str(path)
+
+
+@pytest.mark.parametrize("body, pattern", [
+    ("control_dt = 0.0015\n" + PASSIVE, r"x\.toml:5: sweep\.control_dt: control_dt = 0\.0015 s must be a whole multiple"),
+    ("control_dt = 0.003\n" + PASSIVE, r"x\.toml:5: sweep\.control_dt: 0\.003 s does not divide duration = 1 s"),
+    ("control_dt = 0.003\nchunk_steps = 500\n" + PASSIVE,
+     r"x\.toml:6: sweep\.chunk_steps: chunk_steps = 500 is not a multiple of the 3 steps"),
+])
+def test_time_grid_errors_name_key_and_line(tmp_path, body, pattern):
+    duration = 1.5 if "chunk_steps" in body else 1.0
+    _raises(tmp_path, HEAD.format(duration=duration, warmup=0.2) + body, pattern)
+
+
+def test_default_chunk_steps_and_warmup_without_samples_are_refused_before_running(tmp_path):
+    # 1.2 s = 1200 steps divides into control periods of 3, the default 1000-step road chunk does not
+    _raises(tmp_path, HEAD.format(duration=1.2, warmup=0.2) + "control_dt = 0.003\n" + PASSIVE,
+            r"x\.toml:5: sweep\.control_dt: chunk_steps = 1000 \(the default\) is not a multiple of the 3 steps")
+    path = _raises(tmp_path, HEAD.format(duration=1.0, warmup=0.9996) + PASSIVE,
+                   r"x\.toml:4: sweep\.warmup: 0\.9996 s leaves no sample after the warm-up")
+    with pytest.raises(ConfigError):   # run_sweep refuses it before writing anything
+        sweep.run_sweep(path, str(tmp_path / "o"), progress=False)
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("line, pattern", [
+    ("eta = [-1.0, -1.0, -1.0]", r"x\.toml:9: controller\[1\]\.eta: \[-1\.0, -1\.0, -1\.0\] must be 3 non-negative numbers"),
+    ("eta = [nan, 0.1, 0.1]", r"controller\[1\]\.eta: .* element 0 is nan"),
+    ("k1 = ['a', 'b', 'c']", r"x\.toml:9: controller\[1\]\.k1: .* element 0 is str 'a'"),
+    ("k1 = [[1.0, 2.0, 3.0], 4.0]", r"x\.toml:9: controller\[1\]\.k1: .* mixes numbers and lists"),
+    ("k1 = [true, true, true]", r"controller\[1\]\.k1: .* element 0 is bool True"),
+    ("k1 = [[4.0, 4.0, 4.0], [4, 4, 4]]", r"x\.toml:9: controller\[1\]\.k1: \[4\.0, 4\.0, 4\.0\] is given twice"),
+    ("T = nan", r"x\.toml:9: controller\[1\]\.T: nan must be > 0"),
+])
+def test_psmc_parameters_are_checked_element_by_element(tmp_path, line, pattern):
+    _raises(tmp_path, HEAD.format(duration=1.0, warmup=0.2) + PSMC + line + "\n", pattern)
+
+
+def test_psmc_zero_eta_is_valid_and_every_configuration_is_validated(tmp_path, monkeypatch):
+    path = tmp_path / "ok.toml"
+    path.write_text(HEAD.format(duration=1.0, warmup=0.2) + PSMC + "eta = [0.0, 0.0, 0.0]\n")
+    assert len(sweep.load_sweep(str(path)).points) == 2
+    # a range check only the controller itself makes is reported at the table, before running
+    from jaxsusp.controllers.psmc import PSMC as Cls
+
+    def strict(self):
+        raise ValueError("psmc.eta = 0 is out of range; allowed: finite and > 0")
+    monkeypatch.setattr(Cls, "validate", strict)
+    with pytest.raises(ConfigError, match=r"ok\.toml:9: controller\[1\]\.eta: psmc\.eta = 0 is out of range"):
+        sweep.load_sweep(str(path))
+
+
+@pytest.mark.parametrize("label", ["passive, stock", 'say \\"hi\\"', "two\\nlines"])
+def test_label_with_csv_characters_is_refused(tmp_path, label):
+    _raises(tmp_path, HEAD.format(duration=1.0, warmup=0.2) + PASSIVE + f'label = "{label}"\n',
+            r"x\.toml:7: controller\[0\]\.label: .* may not contain a comma, quote or newline")
+
+
+@pytest.mark.parametrize("text, pattern", [
+    ("[road]\nspeeds = [20.0, 20]\n", r"x\.toml:8: road\.speeds: 20\.0 and 20 is given twice \(entries 0 and 1\)"),
+    ("[road]\nclasses = ['C', 'c']\n", r"x\.toml:8: road\.classes: .*Gd\(n0\) = 0\.000256 m\^3 is given twice"),
+    ("[road]\nclasses = ['C', 256e-6]\n", r"x\.toml:8: road\.classes: .* is given twice"),
+    ("[vehicle]\nm = [1600.0, 1600.0]\n", r"x\.toml:8: vehicle\.m: 1600\.0 is given twice"),
+    ("metrics = ['heave_acc_rms', 'heave_acc_rms']\n", r"x\.toml:5: sweep\.metrics: 'heave_acc_rms' is given twice"),
+    ("bands = [[0.0, 5.0], [0, 5]]\n", r"x\.toml:5: sweep\.bands: \[0\.0, 5\.0\] is given twice"),
+    ("[[controller]]\nkind = 'passive'\n", r"x\.toml:7: controller\[1\]: repeats a configuration of controller\[0\]"),
+])
+def test_repeated_grid_values_are_refused(tmp_path, text, pattern):
+    head = HEAD.format(duration=1.0, warmup=0.2)
+    text = head + text + PASSIVE if text.startswith(("metrics", "bands")) else head + PASSIVE + text
+    _raises(tmp_path, text, pattern)
+
+
+def test_road_class_letters_are_upper_case(tmp_path):
+    path = tmp_path / "c.toml"
+    path.write_text(HEAD.format(duration=1.0, warmup=0.2) + "[road]\nclasses = ['c', 'b ']\n" + PASSIVE)
+    assert [p.road_class for p in sweep.load_sweep(str(path)).points] == ["C", "B"]
+
+
+def test_empty_metrics_list_is_refused(tmp_path):
+    _raises(tmp_path, HEAD.format(duration=1.0, warmup=0.2) + "metrics = []\n" + PASSIVE,
+            r"x\.toml:5: sweep\.metrics: an empty list keeps no metric")
+
+
+def test_vector_values_are_written_to_round_trip(tmp_path):
+    path = tmp_path / "v.toml"
+    path.write_text(HEAD.format(duration=1.0, warmup=0.2) + PSMC
+                    + "eta = [[0.1000001, 0.1, 0.2], [0.1000002, 0.1, 0.2], [4.0, 1e-7, 0.0]]\n")
+    cols = [p.columns()["ctrl_eta"] for p in sweep.load_sweep(str(path)).points if p.kind == "psmc"]
+    assert cols == ["0.1000001;0.1;0.2", "0.1000002;0.1;0.2", "4;1e-07;0"]
 
 
 def test_shipped_definitions_load():
@@ -204,8 +307,84 @@ def test_changed_definition_is_not_mixed_in(tmp_path):
     out = str(tmp_path / "o")
     sweep.run_sweep(path, out, chunk_size=3, progress=False)
     changed = write(tmp_path, n=4)
-    with pytest.raises(ValueError, match="different sweep definition or chunk size"):
+    with pytest.raises(ValueError, match=r"holds 4 finished chunk\(s\) of a different sweep definition"):
         sweep.run_sweep(changed, out, chunk_size=3, progress=False)
+    with pytest.raises(ValueError, match=r"computed at chunk size 3 \(this run's is 2\): use --chunk-size 3"):
+        sweep.run_sweep(path, out, chunk_size=2, progress=False)
+
+
+def test_manifest_conflict_says_what_differs():
+    new = dict(digest="abc", chunk_size=16)
+    assert sweep._manifest_conflict(dict(digest="abc", chunk_size=16), new, largest=16) is None
+    # written before the chunk size was capped: a larger size gives the same chunks (one per group)
+    assert sweep._manifest_conflict(dict(digest="abc", chunk_size=8192), new, largest=16) is None
+    assert "different sweep definition" in sweep._manifest_conflict(dict(digest="x", chunk_size=16), new, 16)
+    only = sweep._manifest_conflict(dict(digest="abc", chunk_size=8), new, 16)
+    assert "chunk size 8" in only and "definition" not in only
+
+
+def _fake_chunk(calls):
+    """A stand-in for _run_chunk (no compile): records the padded size, returns plausible arrays."""
+    def run(defn, elements, pad_to):
+        calls.append((len(elements), pad_to))
+        n = len(elements)
+        return dict(heave_acc_rms=np.ones(n), diverged=np.zeros(n), diverged_step=-np.ones(n, int),
+                    point=np.array([p.index for p, _ in elements]), realisation=np.array([r for _, r in elements]))
+    return run
+
+
+def test_chunks_are_not_padded_beyond_their_group(tmp_path, monkeypatch):
+    # passive: 2 points x 2 realisations; skyhook c_sky = [a, b]: 4 points; default (memory) chunk size
+    path = tmp_path / "g.toml"
+    path.write_text(TINY.format(n=2, duration=1.0, classes='["C"]').replace("c_sky = 4000.0", "c_sky = [2000.0, 5000.0]"))
+    calls = []
+    monkeypatch.setattr(sweep, "_run_chunk", _fake_chunk(calls))
+    monkeypatch.setattr(sweep.jax, "local_device_count", lambda: 3)
+    out = str(tmp_path / "o")
+    rows = sweep.run_sweep(str(path), out, progress=False)
+    assert len(rows) == 6 and calls == [(4, 6), (8, 9)]    # padded to whole shards, not to 8192
+    assert sweep.effective_chunk_size(sweep.load_sweep(str(path)), 8192, 3) == 8
+    with open(os.path.join(out, "manifest.json")) as f:
+        assert json.load(f)["chunk_size"] == 8
+    # a resume with the same code (the same default chunk size) is accepted, also with an explicit one
+    os.remove(os.path.join(out, "chunks", "g001-c00000.npz"))
+    assert sweep.run_sweep(str(path), out, chunk_size=64, progress=False) == rows
+    assert calls[2:] == [(8, 9)]
+
+
+def test_manifest_is_replaced_while_no_chunk_is_finished(tmp_path, monkeypatch):
+    path = write(tmp_path, n=1, duration=1.0)
+    out = tmp_path / "o"
+    (out / "chunks").mkdir(parents=True)
+    (out / "manifest.json").write_text(json.dumps(dict(digest="0123456789abcdef", chunk_size=2)))
+    monkeypatch.setattr(sweep, "_run_chunk", _fake_chunk([]))
+    assert sweep.run_sweep(path, str(out), chunk_size=1, progress=False)
+    assert json.loads((out / "manifest.json").read_text())["digest"] == sweep.load_sweep(path).digest
+
+
+def test_resumed_progress_rate_counts_only_new_work(tmp_path, monkeypatch, capsys):
+    path = write(tmp_path, n=2, duration=1.0)
+    out = str(tmp_path / "o")
+    monkeypatch.setattr(sweep, "_run_chunk", _fake_chunk([]))
+    sweep.run_sweep(path, out, chunk_size=1, progress=False)
+    os.remove(os.path.join(out, "chunks", "g001-c00003.npz"))
+    capsys.readouterr()
+    sweep.run_sweep(path, out, chunk_size=1, progress=True)
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "8/8" in last and "7 done before" in last and "resumed" not in last
+
+
+def test_float64_sweep_needs_x64(tmp_path):
+    import jax
+
+    path = write(tmp_path, n=1, duration=1.0)
+    jax.config.update("jax_enable_x64", False)
+    try:
+        with pytest.raises(ValueError, match=r"precision = 'float64' needs 64-bit JAX: call jax\.config"):
+            sweep.run_sweep(path, str(tmp_path / "o"), progress=False)
+    finally:
+        jax.config.update("jax_enable_x64", True)
+    assert not (tmp_path / "o").exists()
 
 
 def test_save_traces(tmp_path):
