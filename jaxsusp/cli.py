@@ -251,6 +251,11 @@ def _args_simulate(p) -> None:
     g.add_argument("--u-max", type=positive("N"), default=None, metavar="N",
                    help="actuator force limit [N], > 0, forces saturated to [-u_max, u_max] "
                         "(active controllers; default: unlimited for skyhook, 3000 for psmc and lqr)")
+    g = p.add_argument_group("vehicle (the article's Table 1)")
+    g.add_argument("--tyre-liftoff", action="store_true",
+                   help="a tyre that can leave the road (one-sided contact; VehicleParams.tyre_liftoff); "
+                        "default: the article's linear two-sided tyre, which pulls a thrown wheel back "
+                        "down (the metric tyre_liftoff_fraction says how often)")
     _add_road_arguments(p)
     g = p.add_argument_group("integration and metrics")
     g.add_argument("--dt", type=positive("s"), default=1e-3, metavar="S",
@@ -309,7 +314,7 @@ def _cmd_simulate(args) -> int:
     if n_steps % n_sub:
         raise CLIError(f"argument --control-dt: {args.control_dt:g} s does not divide --duration "
                        f"= {args.duration:g} s into whole control periods")
-    params = js.VehicleParams.paper(dtype=dtype).validate(args.dt)
+    params = js.VehicleParams.paper(dtype=dtype).replace(tyre_liftoff=args.tyre_liftoff).validate(args.dt)
     skyhook = args.controller.startswith("skyhook")
     limit = {} if args.u_max is None else {"u_max": args.u_max}
     if skyhook:
@@ -329,7 +334,7 @@ def _cmd_simulate(args) -> int:
             "u_max": None if u_max is None else float(u_max), "road_class": args.road_class,
             "gd_n0": gd_n0(args.road_class), "speed": args.speed, "duration": args.duration,
             "dt": args.dt, "control_dt": args.control_dt if args.control_dt else args.dt,
-            "seed": args.seed, "layout": args.layout, "warmup": args.warmup,
+            "seed": args.seed, "layout": args.layout, "warmup": args.warmup, "tyre_liftoff": args.tyre_liftoff,
             "dtype": args.precision, "road_dtype": "float64"}
     case_units = {"c_sky": "N s/m", "u_max": "N", "gd_n0": "m^3", "speed": "m/s", "duration": "s",
                   "dt": "s", "control_dt": "s", "warmup": "s"}

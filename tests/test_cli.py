@@ -117,10 +117,21 @@ def test_simulate_passive_independent_gd_number(tmp_path):
     data = _metrics_row(tmp_path / "metrics.csv")
     assert float(data["force_rms"]) == 0.0 and str(data["layout"]) == "independent"
     assert float(data["gd_n0"]) == 64e-6 and float(data["road_class"]) == 64e-6
+    assert float(data["tyre_liftoff_fraction"]) == 0.0 and data["tyre_liftoff"] in (False, "False")
     # c_sky and u_max do not apply: empty fields (numpy's dtype=None reads an all-empty column
     # as bool; the default float dtype reads it as nan, like pandas)
     floats = np.genfromtxt(tmp_path / "metrics.csv", names=True, delimiter=",")
     assert np.isnan(floats["c_sky"]) and np.isnan(floats["u_max"]) and floats["speed"] == 20.0
+
+
+def test_simulate_with_a_tyre_that_can_leave_the_road(tmp_path):
+    """Class H at 30 m/s throws the wheels: the one-sided tyre flies, and says how often."""
+    rc, _, stderr = _run(["simulate", "--controller", "passive", *SHORT, "--no-plot", "--road-class", "H",
+                          "--speed", "30", "--tyre-liftoff", "--out", str(tmp_path)])
+    assert rc == 0, stderr
+    case = json.loads((tmp_path / "case.json").read_text())
+    assert case["inputs"]["tyre_liftoff"] is True and case["vehicle"]["tyre_liftoff"] is True
+    assert float(_metrics_row(tmp_path / "metrics.csv")["tyre_liftoff_fraction"]) > 0.01
 
 
 def _simulate_help() -> str:
@@ -134,7 +145,7 @@ def test_simulate_help_mentions_every_option():
     text = _simulate_help()
     expected = ["--controller", "--c-sky", "--u-max", "--road-class", "--speed", "--duration",
                 "--dt", "--seed", "--layout", "--warmup", "--float32", "--float64", "--out",
-                "--control-dt", "--no-plot", "--quiet"]
+                "--control-dt", "--no-plot", "--quiet", "--tyre-liftoff"]
     sub = next(a for a in build_parser()._subparsers._group_actions[0].choices.values()
                if a.prog.endswith("simulate"))
     declared = [s for a in sub._actions for s in a.option_strings if s.startswith("--")]
