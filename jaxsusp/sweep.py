@@ -70,9 +70,11 @@ _ROAD = Spec({
     "layouts": Field((str,), "wheel layouts", default="delayed", list_ok=True,
                      check=config.one_of(*road.LAYOUTS)),
 })
-_VEHICLE = Spec({name: Field((float,), f"VehicleParams.{name}", list_ok=True,
-                             check=config.nonnegative if name in _NONNEG_VEHICLE else config.positive)
-                 for name in _VEHICLE_FIELDS})
+_VEHICLE = Spec({**{name: Field((float,), f"VehicleParams.{name}", list_ok=True,
+                                check=config.nonnegative if name in _NONNEG_VEHICLE else config.positive)
+                    for name in _VEHICLE_FIELDS},
+                 "tyre_liftoff": Field((bool,), "a tyre that can leave the road (VehicleParams.tyre_liftoff)",
+                                       list_ok=True)})
 _VEC = dict(k1=3, k0=3, Q=3, R=4, eta=3, eps=3)
 _VEC_ZERO_OK = ("eta",)                 #: vector parameters whose elements may be 0 (the rest: > 0)
 
@@ -137,7 +139,7 @@ class GridPoint:
 
     def group(self) -> tuple:
         statics = tuple((k, v) for k, v in self.ctrl_params if k in _STATIC[self.kind])
-        return (self.kind, statics, self.layout)
+        return (self.kind, statics, self.layout, dict(self.vehicle).get("tyre_liftoff", False))
 
     def columns(self) -> dict:
         cols = dict(point=self.index, controller=self.controller, road_class=str(self.road_class),
@@ -345,7 +347,7 @@ def load_sweep(path) -> SweepDefinition:
     v_combos = list(itertools.product(*(_grid_values(vh[k]) for k in v_names))) or [()]
     points = []
     for (label, kind, cp), c, s, lay, vc in itertools.product(ctrl_points, classes, speeds, layouts, v_combos):
-        vehicle = tuple(zip(v_names, map(float, vc)))
+        vehicle = tuple((k, v if isinstance(v, bool) else float(v)) for k, v in zip(v_names, vc))
         try:
             _vehicle(vehicle).validate(sw["dt"])
         except ValueError as e:
@@ -362,7 +364,7 @@ def load_sweep(path) -> SweepDefinition:
 
 def _vehicle(fields: tuple) -> VehicleParams:
     car = VehicleParams.paper()
-    return car.replace(**{k: jnp.asarray(v) for k, v in fields}) if fields else car
+    return car.replace(**{k: v if isinstance(v, bool) else jnp.asarray(v) for k, v in fields}) if fields else car
 
 
 def _controller(point: GridPoint, car: VehicleParams):

@@ -8,9 +8,12 @@ import sys
 import textwrap
 import time
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import jaxsusp as js
 from jaxsusp import sweep
 from jaxsusp.config import ConfigError
 
@@ -291,6 +294,26 @@ def test_diverged_elements_are_flagged_and_excluded(tmp_path):
                         encoding="utf-8")
     assert bad.size >= 2 and set(bad["gd_n0"]) == {5.0}
     assert set(bad["seed"]) == {7} and all(len(str(k)) == 16 for k in bad["key_data"])
+
+
+def test_tyre_liftoff_is_a_vehicle_grid_axis(tmp_path):
+    """[vehicle] tyre_liftoff = [false, true]: its own group of chunks; each point equals the
+    library's rollout of that car (class E at 30 m/s throws the wheels of the Skyhook car)."""
+    path = write(tmp_path, n=2, duration=1.0, classes='["E"]', extra="\n[vehicle]\ntyre_liftoff = [false, true]\n")
+    defn = sweep.load_sweep(path)
+    assert len(defn.points) == 8 and len(sweep._groups(defn)) == 4
+    sweep.run_sweep(path, str(tmp_path / "o"), progress=False)
+    res = load_results(str(tmp_path / "o"))
+    sel = (res["controller"] == "skyhook-ideal") & (res["speed"] == 30.0)
+    lift = {str(v): res["tyre_liftoff_fraction"][sel & (res["vehicle_tyre_liftoff"] == v)] for v in (False, True)}
+    assert np.all(lift["True"] > 0.01)
+    car = js.VehicleParams.paper().replace(tyre_liftoff=True)
+    keys = jax.vmap(lambda r: jax.random.fold_in(jax.random.PRNGKey(7), r))(jnp.arange(2))
+    stream = js.road.iso8608_stream(keys, "E", jnp.full(2, 30.0), 1.0, 1e-3)
+    direct = js.simulate_metrics(car, js.controllers.skyhook(4000.0, ideal=True), stream, 1e-3, warmup=0.5,
+                                 chunk_steps=1000)
+    one_sided = sel & (res["vehicle_tyre_liftoff"] == True)  # noqa: E712
+    np.testing.assert_allclose(res["heave_acc_rms"][one_sided], direct["heave_acc_rms"], rtol=1e-9)
 
 
 def test_shards_then_assembly_equal_a_single_run(tmp_path):
