@@ -82,8 +82,10 @@ def loads(text: str, path: str = "<string>") -> Document:
             lines.setdefault(table, number)
             continue
         m = _KEY.match(stripped)
-        if m:
-            lines.setdefault(table + _split_key(m.group(1)), number)
+        if m:   # a dotted key also defines its tables: `a.b = 1` gives the line of ("a",) too
+            key = table + _split_key(m.group(1))
+            for end in range(len(table) + 1, len(key) + 1):
+                lines.setdefault(key[:end], number)
     return Document(path=path, data=data, lines=lines)
 
 
