@@ -519,10 +519,19 @@ _TUNE_DESCRIPTION = """\
 Tune a controller's parameters by gradient descent through whole rollouts, as a recipe (TOML, see
 tuning/README.md) says: Adam with gradient clipping on fresh ISO 8608 roads every step, a fixed
 held-out validation set, reverse or forward mode chosen by timing. Saves a checkpoint every few
-steps (running the same command again resumes exactly) and writes tuned_parameters.json,
+steps (running the same command again resumes exactly; a changed recipe's checkpoint is refused,
+saying what differs) and writes tuned_parameters.json (tune.load_tuned(DIR) rebuilds the result),
 loss_curves.png and before_after.{csv,md} (the validation roads before and after tuning).
 With --pareto, tunes every controller family at several tyre-load bounds instead and plots the
 comfort against tyre load and suspension travel fronts (pareto.csv, pareto_*.png)."""
+
+
+def _tyre_bound(text: str) -> float:
+    """argparse type of --bounds: a tyre-load bound in (0, 1) (RMS dynamic / static load)."""
+    value = _number(text)
+    if not 0 < value < 1:
+        raise argparse.ArgumentTypeError(f"must be in (0, 1) (RMS dynamic tyre load / static load); got {text}")
+    return value
 
 
 def _args_tune(p) -> None:
@@ -530,8 +539,8 @@ def _args_tune(p) -> None:
     p.add_argument("--pareto", action="store_true",
                    help="sweep the tyre-load bound and tune every family at each point (the recipe gives "
                         "the roads, steps and learning rate)")
-    p.add_argument("--bounds", type=float, nargs="+", default=None, metavar="B",
-                   help="tyre-load bounds of the Pareto sweep (default: 0.25 0.30 0.35 0.45 0.60)")
+    p.add_argument("--bounds", type=_tyre_bound, nargs="+", default=None, metavar="B",
+                   help="tyre-load bounds of the Pareto sweep, each in (0, 1) (default: 0.25 0.30 0.35 0.45 0.60)")
     _add_output_arguments(p)
 
 

@@ -11,9 +11,9 @@ import numpy as np
 
 from . import controllers, io, plots
 from ._progress import stages
-from .tune import load_recipe, make_problem, tune
+from .tune import _fraction, load_recipe, make_problem, tune
 
-__all__ = ["PARETO_FAMILIES", "run_pareto", "pareto_front"]
+__all__ = ["PARETO_FAMILIES", "run_pareto", "pareto_front", "check_bounds"]
 
 #: what each family may tune on the front: the passive damper alone, Skyhook, LQR and PSMC
 PARETO_FAMILIES = {
@@ -33,8 +33,10 @@ def pareto_front(recipe: dict, bounds=DEFAULT_BOUNDS, families=None, *, steps: i
 
     With ``out_dir``, each point keeps its tuning checkpoint and, once finished, its row (``row.json``,
     with the settings it was made with) in ``out_dir/points/<family>_tyre<bound>``: running the same
-    front again resumes every unfinished point and takes the finished ones from their rows."""
+    front again resumes every unfinished point and takes the finished ones from their rows. A point's
+    checkpoint of other settings (learning rate, mode, roads, ...) is refused, as by :func:`tune`."""
     t, r = recipe["tune"], recipe["roads"]
+    check_bounds(bounds)
     families = families or tuple(PARETO_FAMILIES)
     rows = []
     plan = [(f, b) for f in families for b in bounds]
@@ -57,7 +59,8 @@ def pareto_front(recipe: dict, bounds=DEFAULT_BOUNDS, families=None, *, steps: i
                                    road_class=r["road_class"],
                                    speeds=tuple(float(s) for s in r["speeds"]), duration=float(r["duration"]),
                                    dt=float(r["dt"]), warmup=float(r["warmup"]), batch=r["batch"],
-                                   n_val=r["validation"], checkpoint_every=r["checkpoint_every"], seed=t["seed"])
+                                   n_val=r["validation"], checkpoint_every=r["checkpoint_every"],
+                                   truncate=r["truncate"], seed=t["seed"])
             res = tune(problem, n_steps, point_dir, learning_rate=t["learning_rate"], mode=t["mode"],
                        eval_every=max(1, n_steps), progress=False)
             ref = problem.reference
@@ -73,6 +76,16 @@ def pareto_front(recipe: dict, bounds=DEFAULT_BOUNDS, families=None, *, steps: i
                 io.write_json_atomic(row_path, dict(identity=identity, row=row))
             rows.append(row)
     return rows
+
+
+def check_bounds(bounds) -> None:
+    """Raise ``ValueError`` unless every tyre-load bound is a number in (0, 1)."""
+    if not len(bounds):
+        raise ValueError("bounds is empty; allowed: one or more tyre-load bounds in (0, 1)")
+    for b in bounds:
+        problem = _fraction(float(b))
+        if problem:
+            raise ValueError(f"bounds: {problem}")
 
 
 def _point_identity(recipe: dict, family: str, bound: float, steps: int) -> str:

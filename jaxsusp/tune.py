@@ -14,15 +14,20 @@ The loss (dimensionless, 1 for the passive car with unit weights)::
 with the smooth excess measures of :func:`jaxsusp.streaming.streaming_summary`. Parameters are
 optimised in an unconstrained space: a positive parameter ``p = p0 softplus(r + c)`` (``r = 0``
 at the start, ``softplus(c) = 1``), so every parameter moves on a relative scale and stays
-positive; unconstrained ones (fuzzy centres) as ``p = p0 + s r``.
+positive; unconstrained ones (fuzzy centres) as ``p = p0 + s r``. The damper pair keeps
+:meth:`VehicleParams.validate`'s ``c2 <= c1`` for every ``r``: ``c1 = c2 + (c1_0 - c2_0) softplus(r + c)``
+(above c2, tuned or not), and ``c2`` alone below the fixed c1 as ``c1 sigmoid(r + logit(c2_0 / (c1 - c2_0)))``.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
+import json
 import math
 import os
+import re
 import time
 from typing import Any, Callable
 
@@ -40,8 +45,9 @@ from .config import Field, Spec
 from .params import VehicleParams
 from .simulate import simulate_metrics
 
-__all__ = ["TuningProblem", "make_problem", "loss_and_metrics", "Tuner", "tune", "load_recipe", "gradient",
-           "random_search", "forward_mode_can_win", "FAMILIES"]
+__all__ = ["TuningProblem", "LossWeights", "make_problem", "start_controller", "check_start", "initial_raw", "apply",
+           "loss_and_metrics", "Tuner", "tune", "TuningError", "NonFiniteError", "load_recipe", "problem_from_recipe",
+           "run_recipe", "load_tuned", "gradient", "random_search", "forward_mode_can_win", "FAMILIES", "TUNABLE"]
 
 _C0 = math.log(math.e - 1.0)          # softplus(_C0) = 1
 FAMILIES = ("passive", "skyhook", "lqr", "psmc")
@@ -54,6 +60,15 @@ TUNABLE = {
     "lqr": ("w_acc", "w_defl", "w_tyre", "w_force"),
     "psmc": ("k1", "k0", "T", "Q", "R", "eta", "eps", "rate", "centres", "widths", "ref_hz", "groundhook"),
 }
+
+
+class TuningError(ValueError):
+    """A tuning run that cannot go on (the message names the step); a ``ValueError``, so the
+    command line prints it as one line."""
+
+
+class NonFiniteError(TuningError, FloatingPointError):
+    """A non-finite loss or gradient (also a ``FloatingPointError``, as it was before)."""
 
 
 @pytree_dataclass
@@ -123,18 +138,29 @@ def _span(p0):
     return jnp.maximum(jnp.max(jnp.abs(p0)), 1e-12)
 
 
+def _transformed(name: str, raw: dict, vehicle, ctrl):
+    """The value of the tuned parameter ``name`` at the raw variables ``raw`` (module docstring)."""
+    r = raw[name]
+    p0 = jnp.asarray(_get((vehicle, ctrl), name))
+    if name == "vehicle.c2" and "vehicle.c1" not in raw:       # below the fixed c1
+        c1 = jnp.asarray(vehicle.c1)
+        return c1 * jax.nn.sigmoid(r + jnp.log(p0 / (c1 - p0)))
+    if name == "vehicle.c1":                                    # above c2, tuned or not
+        c2_0 = jnp.asarray(vehicle.c2)
+        c2 = _transformed("vehicle.c2", raw, vehicle, ctrl) if "vehicle.c2" in raw else c2_0
+        return c2 + (p0 - c2_0) * jax.nn.softplus(r + _C0)
+    if name.split(".", 1)[-1] in _UNCONSTRAINED:
+        return p0 + _span(p0) * r
+    return p0 * jax.nn.softplus(r + _C0)
+
+
 def apply(problem: TuningProblem, raw: dict):
     """``(vehicle, controller)`` with the tuned parameters set from the unconstrained ``raw``."""
     vehicle, ctrl = problem.base_vehicle, problem.base_controller
     v_changes, c_changes = {}, {}
-    for name, r in raw.items():
-        p0 = jnp.asarray(_get((vehicle, ctrl), name))
+    for name in raw:
         base = name.split(".", 1)[-1]
-        if base in _UNCONSTRAINED:
-            value = p0 + _span(p0) * r
-        else:
-            value = p0 * jax.nn.softplus(r + _C0)
-        (v_changes if name.startswith("vehicle.") else c_changes)[base] = value
+        (v_changes if name.startswith("vehicle.") else c_changes)[base] = _transformed(name, raw, vehicle, ctrl)
     if v_changes:
         vehicle = vehicle.replace(**v_changes)
         if problem.family == "skyhook":          # the controller's model follows the plant's damper
@@ -144,11 +170,33 @@ def apply(problem: TuningProblem, raw: dict):
     return vehicle, ctrl
 
 
+def checked_apply(problem: TuningProblem, raw: dict, step: int):
+    """:func:`apply` on concrete ``raw``, validated: the tuned car (with the problem's ``dt``: the
+    integration bounds move with ``ks``, ``c1``, ``c3``) and controller must be ones that
+    :func:`~jaxsusp.simulate` accepts. Raises :class:`TuningError` naming ``step``."""
+    vehicle, ctrl = apply(problem, raw)
+    try:
+        if any(n.startswith("vehicle.") for n in problem.names):
+            vehicle.validate(problem.dt)
+        ctrl.validate()
+    except ValueError as e:
+        raise TuningError(f"step {step}: the tuned parameters left their valid range: {e}; lower the "
+                          f"learning rate or tune fewer parameters") from None
+    return vehicle, ctrl
+
+
+def road_speeds(speeds, n: int) -> np.ndarray:
+    """The speed of each of ``n`` roads: ``speeds`` in blocks as even as possible (the first
+    ``n mod len(speeds)`` speeds get one road more; equal blocks when ``n`` is a multiple)."""
+    k = len(speeds)
+    return np.repeat(np.asarray(speeds, float), [n // k + (i < n % k) for i in range(k)])
+
+
 def _roads(problem: TuningProblem, key, n: int, with_scale: bool = True):
-    """``n`` fresh roads split evenly over the problem's speeds, generated in the rollout, and the
-    passive reference of each road's speed (the loss's normalisation)."""
+    """``n`` fresh roads split over the problem's speeds (:func:`road_speeds`), generated in the
+    rollout, and the passive reference of each road's speed (the loss's normalisation)."""
     keys = jax.random.split(key, n)
-    speeds = np.repeat(np.asarray(problem.speeds, float), -(-n // len(problem.speeds)))[:n]
+    speeds = road_speeds(problem.speeds, n)
     wheelbase = float(problem.base_vehicle.a + problem.base_vehicle.b)
     stream = road.iso8608_stream(keys, problem.road_class, speeds, problem.duration, problem.dt,
                                  wheelbase=wheelbase)
@@ -202,34 +250,115 @@ def gradient(problem: TuningProblem, raw: dict, stream, scale, mode: str = "reve
     raise ValueError(f"mode = {mode!r}; allowed: 'reverse', 'forward' or 'auto'")
 
 
+def start_controller(family: str, vehicle: VehicleParams | None = None, **overrides):
+    """The starting controller of ``family`` for the plant ``vehicle``: the family's factory with
+    ``overrides`` (its keyword arguments) on top of these defaults: ideal Skyhook with
+    ``c_sky = 3000``, ``u_max = 3000`` and the plant as its model; ``lqr(vehicle)``;
+    ``psmc(vehicle)``; the passive car (no overrides). A recipe's ``[controller]`` table is
+    ``overrides``, so a table that sets ``c_sky`` alone keeps the ideal form and the force limit."""
+    vehicle = VehicleParams.paper() if vehicle is None else vehicle
+    if family == "passive":
+        if overrides:
+            raise ValueError(f"the passive family has no controller parameters (got {', '.join(sorted(overrides))}); "
+                             f"allowed: none")
+        return controllers.passive()
+    if family == "skyhook":
+        return controllers.skyhook(**{"c_sky": 3000.0, "ideal": True, "u_max": 3000.0, "model": vehicle, **overrides})
+    if family == "lqr":
+        return controllers.lqr(vehicle, **overrides)
+    if family == "psmc":
+        return controllers.psmc(vehicle, **overrides)
+    raise ValueError(f"family = {family!r}; allowed: {', '.join(FAMILIES)}")
+
+
+def _fmt(v) -> str:
+    v = np.asarray(v, float)
+    return f"{float(v.reshape(())):g}" if v.size == 1 else f"array(shape={v.shape}, min={v.min():g}, max={v.max():g})"
+
+
+def check_start(names, vehicle, controller) -> None:
+    """Raise ``ValueError`` naming the first of ``names`` whose start its transform (module
+    docstring) cannot move from or keep valid: a multiplicative parameter must start > 0 (it
+    keeps its sign and never leaves 0), ``vehicle.c1`` above ``c2``, and ``vehicle.c2`` tuned
+    without ``c1`` strictly between 0 and ``c1``."""
+    for n in names:
+        p0 = np.asarray(_get((vehicle, controller), n), float)
+        if not np.all(np.isfinite(p0)):
+            raise ValueError(f"{n} = {_fmt(p0)} starts non-finite; allowed: a finite start")
+        if n.split(".", 1)[-1] in _UNCONSTRAINED:
+            continue
+        if n == "vehicle.c1":
+            c2 = np.asarray(vehicle.c2, float)
+            if np.any(p0 <= c2):
+                raise ValueError(f"vehicle.c1 = {_fmt(p0)} starts at or below c2 = {_fmt(c2)}; allowed: a start "
+                                 f"c1 > c2 (tuned as c2 + (c1 - c2) softplus(r), so that c1 >= c2 as VehicleParams "
+                                 f"requires; from c1 = c2 it could never move)")
+        elif n == "vehicle.c2" and "vehicle.c1" not in names:
+            c1 = np.asarray(vehicle.c1, float)
+            if np.any(p0 <= 0) or np.any(p0 >= c1):
+                raise ValueError(f"vehicle.c2 = {_fmt(p0)} starts outside (0, c1 = {_fmt(c1)}); allowed: "
+                                 f"0 < c2 < c1 (tuned below the fixed c1 as c1 sigmoid(r)); or tune vehicle.c1 too")
+        elif np.any(p0 <= 0):
+            raise ValueError(f"{n} starts at {_fmt(p0)}; allowed: a start > 0 (tuned on a relative scale, "
+                             f"p0 softplus(r), it keeps its sign and could never leave 0)")
+
+
+def check_weights(w: LossWeights) -> None:
+    """Raise ``ValueError`` naming the first out-of-range field of ``w``: weights finite >= 0,
+    limits finite > 0, ``0 < tyre_bound < 1``."""
+    for f in dataclasses.fields(w):
+        check = _fraction if f.name == "tyre_bound" else config.positive if f.name.endswith("_limit") \
+            else config.nonnegative
+        for v in np.ravel(np.asarray(getattr(w, f.name), float)):      # Python floats or arrays
+            problem = check(float(v))
+            if problem:
+                raise ValueError(f"LossWeights.{f.name} = {problem}")
+
+
+def _fraction(v) -> str | None:
+    """None if ``v`` is a number in (0, 1), else the error (the tyre-load bound: a fraction of the
+    static load, which the RMS dynamic load of a wheel that stays on the road cannot reach)."""
+    ok = isinstance(v, (int, float)) and not isinstance(v, bool) and 0 < v < 1
+    return None if ok else f"{v!r} is out of range; allowed: 0 < bound < 1 (RMS dynamic tyre load / static load)"
+
+
+def _check_problem(p: TuningProblem) -> None:
+    """Raise ``ValueError`` for a problem that cannot be tuned (before anything is compiled)."""
+    if not p.names:
+        raise ValueError(f"names is empty; allowed: one or more of {', '.join(TUNABLE[p.family])}")
+    for i, n in enumerate(p.names):
+        if n not in TUNABLE[p.family]:
+            raise ValueError(f"cannot tune {n!r} for {p.family}; allowed: {', '.join(TUNABLE[p.family])}")
+        if n in p.names[:i]:
+            raise ValueError(f"{n!r} is named twice in names; allowed: each parameter once")
+    if not p.speeds or not all(isinstance(s, (int, float, np.integer, np.floating)) and not isinstance(s, bool)
+                               and math.isfinite(s) and s > 0 for s in p.speeds):
+        raise ValueError(f"speeds = {p.speeds!r}; allowed: one or more finite speeds > 0 [m/s]")
+    for what in ("batch", "n_val"):
+        n = getattr(p, what)
+        if not (isinstance(n, (int, np.integer)) and not isinstance(n, bool) and n >= len(p.speeds)):
+            raise ValueError(f"{what} = {n!r} must be an integer >= {len(p.speeds)}, the number of speeds "
+                             f"(every speed needs roads)")
+    check_weights(p.weights)
+    p.base_vehicle.validate(p.dt)
+    p.base_controller.validate()
+    check_start(p.names, p.base_vehicle, p.base_controller)
+
+
 def make_problem(family: str, names=None, *, vehicle: VehicleParams | None = None, controller=None,
                  weights: LossWeights | None = None, **kw) -> TuningProblem:
-    """A :class:`TuningProblem`; the passive car's weighted RMS at each speed (on the held-out
-    roads) normalises the comfort terms."""
+    """A :class:`TuningProblem` (``names``: the tuned parameters, default the family's first;
+    ``controller``: the start, default :func:`start_controller`); the passive car's weighted RMS
+    at each speed (on the held-out roads) normalises the comfort terms. Everything is validated
+    (``ValueError`` naming the parameter) before the reference is compiled."""
     if family not in FAMILIES:
         raise ValueError(f"family = {family!r}; allowed: {', '.join(FAMILIES)}")
     vehicle = VehicleParams.paper() if vehicle is None else vehicle
-    if controller is None:
-        controller = {"passive": lambda: controllers.passive(),
-                      "skyhook": lambda: controllers.skyhook(3000.0, ideal=True, u_max=3000.0, model=vehicle),
-                      "lqr": lambda: controllers.lqr(vehicle),
-                      "psmc": lambda: controllers.psmc(vehicle)}[family]()
-    names = tuple(names or TUNABLE[family][:1])
-    n_speeds = len(kw.get("speeds", (20.0,)))
-    for what in ("batch", "n_val"):
-        n = kw.get(what, 256)
-        if n % n_speeds:
-            raise ValueError(f"{what} = {n} must be a multiple of the {n_speeds} speeds (every speed needs roads)")
-    for n in names:
-        if n not in TUNABLE[family]:
-            raise ValueError(f"cannot tune {n!r} for {family}; allowed: {', '.join(TUNABLE[family])}")
+    controller = start_controller(family, vehicle) if controller is None else controller
+    names = TUNABLE[family][:1] if names is None else tuple(names)
     problem = TuningProblem(family=family, names=names, base_vehicle=vehicle, base_controller=controller,
-                            weights=weights or LossWeights(), **kw)
-    for n in names:
-        base = n.split(".", 1)[-1]
-        if base not in _UNCONSTRAINED and np.any(np.asarray(_get((vehicle, controller), n)) == 0):
-            raise ValueError(f"{n} starts at 0: tuned on a relative scale (p0 softplus(r)), it could never "
-                             f"move; start it at a small positive value")
+                            weights=LossWeights() if weights is None else weights, **kw)
+    _check_problem(problem)
     return dataclasses.replace(problem, reference=_passive_reference(problem))
 
 
@@ -312,6 +441,11 @@ class Tuner:
                  eval_every: int = 5):
         self.problem = problem
         self.opt = optimizer or optax.chain(optax.clip_by_global_norm(clip), optax.adam(learning_rate))
+        #: the optimiser's settings in the checkpoint identity (a custom optimiser: only its state's structure)
+        lr = float(learning_rate) if isinstance(learning_rate, (int, float, np.number)) else \
+            f"schedule {getattr(learning_rate, '__name__', type(learning_rate).__name__)}"
+        self.settings = (dict(optimizer="adam", learning_rate=lr, clip=float(clip), mode=mode)
+                         if optimizer is None else dict(optimizer="custom", mode=mode))
         self.mode = mode
         self.eval_every = eval_every
         self.val_stream, self.val_scale = _roads(problem, _val_key(problem), problem.n_val)
@@ -326,10 +460,12 @@ class Tuner:
 
     def init(self):
         raw = initial_raw(self.problem)
-        p = self.problem
-        identity = (f"{p.family}:{','.join(p.names)}:{p.road_class}:{p.speeds}:{p.duration}:{p.dt}:{p.batch}:"
-                    f"{p.n_val}:{p.seed}:{dataclasses.astuple(p.weights)}")
-        return dict(step=0, raw=raw, opt_state=self.opt.init(raw), history=[], identity=identity)
+        opt_state = self.opt.init(raw)
+        settings = dict(self.settings)
+        if settings["optimizer"] == "custom":
+            settings["state"] = str(jax.tree_util.tree_structure(opt_state))
+        identity = json.dumps(run_identity(self.problem, settings), sort_keys=True, default=str)
+        return dict(step=0, raw=raw, opt_state=opt_state, history=[], identity=identity)
 
     def validation(self, raw) -> tuple[float, dict]:
         loss, m = self.value(raw, self.val_stream, self.val_scale)
@@ -376,13 +512,59 @@ class Tuner:
         loss = float(loss)
         bad = [n for n, g in grads.items() if not bool(jnp.all(jnp.isfinite(g)))]
         if not math.isfinite(loss) or bad:
-            raise FloatingPointError(
-                f"step {state['step']}: non-finite {'loss ' + repr(loss) if not math.isfinite(loss) else ''}"
+            raise NonFiniteError(
+                f"step {state['step'] + 1}: non-finite {'loss ' + repr(loss) if not math.isfinite(loss) else ''}"
                 f"{' gradient of ' + ', '.join(bad) if bad else ''}; lower the learning rate, tune fewer "
                 f"parameters, or shorten the horizon (truncate = true)")
         updates, opt_state = self.opt.update(grads, state["opt_state"], state["raw"])
         raw = optax.apply_updates(state["raw"], updates)
         return dict(state, step=state["step"] + 1, raw=raw, opt_state=opt_state), loss
+
+
+def _digest(tree) -> str:
+    """A digest of a pytree: its structure (static fields included) and every leaf's shape, dtype
+    and bytes."""
+    h = hashlib.sha256(str(jax.tree_util.tree_structure(tree)).encode())
+    for leaf in jax.tree_util.tree_leaves(tree):
+        a = np.ascontiguousarray(np.asarray(leaf))
+        h.update(f"{a.shape}{a.dtype}".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()[:16]
+
+
+#: what each component of a checkpoint's identity is, for the message that refuses another run's
+_IDENTITY_DOC = {"start": "start controller and vehicle (digest of their values: [controller], the car)",
+                 "optimizer": "optimiser", "state": "optimiser state", "names": "tuned parameters", "n_val": "validation roads",
+                 "weights": "loss weights and limits"}
+
+
+def run_identity(problem: TuningProblem, settings: dict) -> dict:
+    """Everything a tuning run's steps depend on (a checkpoint resumes only into an equal one):
+    the problem (its start values as a digest) and the optimiser ``settings`` (learning rate,
+    clipping, gradient mode: :attr:`Tuner.settings`). The loss weights
+    as ``dataclasses.astuple`` (in :class:`LossWeights`' field order, as before)."""
+    p = problem
+    num = lambda v: v if isinstance(v, str) else float(v)  # noqa: E731  (2 and 2.0 are one setting)
+    return dict(family=p.family, names=list(p.names), road_class=num(p.road_class),
+                speeds=[float(s) for s in p.speeds], duration=float(p.duration), dt=float(p.dt),
+                batch=int(p.batch), n_val=int(p.n_val), seed=int(p.seed), weights=str(dataclasses.astuple(p.weights)),
+                warmup=float(p.warmup), checkpoint_every=int(p.checkpoint_every), truncate=bool(p.truncate),
+                fixed_roads=bool(p.fixed_roads), start=_digest((p.base_vehicle, p.base_controller)),
+                **settings)
+
+
+def identity_differences(found: str, wanted: str) -> list[str] | None:
+    """What differs between two checkpoint identities, one line each (``None``: ``found`` is of
+    the format before the identity recorded start values, warmup, chunking and optimiser)."""
+    try:
+        f = json.loads(found)
+    except ValueError:
+        return None
+    if not isinstance(f, dict):
+        return None
+    w = json.loads(wanted)
+    return [f"{_IDENTITY_DOC.get(k, k)}: {f.get(k, 'not recorded')} there, {w.get(k, 'not recorded')} here"
+            for k in sorted(set(f) | set(w)) if f.get(k) != w.get(k)]
 
 
 def save_checkpoint(path, state):
@@ -401,9 +583,16 @@ def load_checkpoint(path, template):
     """The state saved by :func:`save_checkpoint`, rebuilt on ``template``'s optimiser structure."""
     z = io.load_npz(path)
     found = bytes(z["identity"]).decode() if "identity" in z else ""
-    if found != template.get("identity", ""):
-        raise ValueError(f"{path} is the checkpoint of another tuning problem ({found or 'unknown'}); "
-                         f"this one is {template.get('identity')}: use another --out directory")
+    wanted = template.get("identity", "")
+    if found != wanted:
+        fresh = f"use a fresh --out directory, or delete {path} to start this run over"
+        diffs = identity_differences(found, wanted)
+        if diffs is None:
+            raise ValueError(f"{path} was written by an earlier jaxsusp, whose checkpoints do not record the start "
+                             f"values, warmup, chunking and optimiser settings, so it cannot be checked against "
+                             f"this run: {fresh}")
+        raise ValueError(f"{path} is the checkpoint of another tuning run ({'; '.join(diffs)}); resuming it "
+                         f"would mix the two runs: {fresh}")
     raw = {k: jnp.asarray(z[f"raw/{k}"]) for k in template["raw"]}
     leaves, treedef = jax.tree_util.tree_flatten(template["opt_state"])
     opt_leaves = [jnp.asarray(z[f"opt/{i:04d}"]) for i in range(len(leaves))]
@@ -418,6 +607,11 @@ def tune(problem: TuningProblem, steps: int, out_dir: str | None = None, *, lear
          optimizer=None) -> dict:
     """Run (or resume from ``out_dir/checkpoint.npz``) ``steps`` optimiser steps.
 
+    A checkpoint resumes only into the run that wrote it (:func:`run_identity`: the problem, its
+    start values, the learning rate, clipping and mode); another run's, or one already past
+    ``steps``, is refused (``ValueError`` saying what differs). The tuned parameters are
+    validated at every validation step and at the end (:class:`TuningError` naming the step).
+
     Returns a dict with the tuned raw parameters, the tuned (vehicle, controller), the loss history
     (train every step, validation every ``eval_every``) and the validation metrics before and after.
     """
@@ -428,6 +622,11 @@ def tune(problem: TuningProblem, steps: int, out_dir: str | None = None, *, lear
     ckpt = os.path.join(out_dir, "checkpoint.npz") if out_dir else None
     if ckpt and os.path.exists(ckpt):
         state = load_checkpoint(ckpt, state)
+        if state["step"] > steps:
+            raise TuningError(f"{ckpt} is at step {state['step']}, past the {steps} steps asked for: a run cannot be "
+                              f"shortened (the parameters of step {steps} are not kept); ask for at least "
+                              f"{state['step']} steps to take its result, or use a fresh --out directory (or delete "
+                              f"{ckpt}) for a {steps}-step run")
     before_loss, before = tuner.validation(initial_raw(problem))
     stream, scale = _roads(problem, _train_key(problem, state["step"]), problem.batch)
     chosen = tuner.choose_mode(state["raw"], stream, scale)
@@ -437,13 +636,14 @@ def tune(problem: TuningProblem, steps: int, out_dir: str | None = None, *, lear
             state, loss = tuner.step(state, chosen)
             entry = dict(step=state["step"], train=loss)
             if state["step"] % eval_every == 0 or state["step"] == steps:
+                checked_apply(problem, state["raw"], state["step"])
                 entry["val"], _ = tuner.validation(state["raw"])
             state["history"].append(entry)
             bar.update(1, train=loss, **({"val": entry["val"]} if "val" in entry else {}))
             if ckpt and (state["step"] % checkpoint_every_steps == 0 or state["step"] == steps):
                 save_checkpoint(ckpt, state)
+    vehicle, ctrl = checked_apply(problem, state["raw"], state["step"])
     after_loss, after = tuner.validation(state["raw"])
-    vehicle, ctrl = apply(problem, state["raw"])
     return dict(raw=state["raw"], vehicle=vehicle, controller=ctrl, history=state["history"], mode=chosen,
                 before=dict(loss=before_loss, **before), after=dict(loss=after_loss, **after),
                 timings=tuner.timings, mode_note=tuner.skipped)
@@ -472,10 +672,28 @@ def random_search(problem: TuningProblem, n_candidates: int, *, spread: float = 
 
 # ------------------------------------------------------------------------------- recipes (TOML)
 
+
+def _names(v) -> str | None:
+    """None for a non-empty list of distinct names, else the error."""
+    if not v:
+        return "an empty list; allowed: one or more parameter names"
+    twice = [n for i, n in enumerate(v) if n in v[:i]]
+    return f"{twice[0]!r} is listed twice; allowed: each parameter once" if twice else None
+
+
+def _numbers(v) -> str | None:
+    """None for a finite number or a (nested) list of them, else the error."""
+    flat = [v]
+    while any(isinstance(x, list) for x in flat):
+        flat = [y for x in flat for y in (x if isinstance(x, list) else [x])]
+    bad = [x for x in flat if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x)]
+    return f"{bad[0]!r} is not a finite number; allowed: a number or a list of numbers" if bad else None
+
+
 _RECIPE = Spec({
     "name": Field((str,), "recipe name", default="tune"),
     "family": Field((str,), "controller family", required=True, check=config.one_of(*FAMILIES)),
-    "parameters": Field((list,), "names of the tuned parameters", required=True),
+    "parameters": Field((list,), "names of the tuned parameters", required=True, check=_names),
     "steps": Field((int,), "optimiser steps", default=50, check=lambda v: None if v >= 1 else f"{v} must be >= 1"),
     "learning_rate": Field((float,), "Adam learning rate", default=0.05, check=config.positive),
     "mode": Field((str,), "gradient mode", default="auto", check=config.one_of("auto", "reverse", "forward")),
@@ -485,7 +703,8 @@ _RECIPE = Spec({
 })
 _ROADS = Spec({
     "road_class": Field((str, float), "ISO 8608 class or Gd(n0)", default="C"),
-    "speeds": Field((list,), "speeds [m/s]", default=[20.0]),
+    "speeds": Field((list,), "speeds [m/s]", default=[20.0],
+                    check=lambda v: None if v else "an empty list; allowed: one or more speeds > 0 [m/s]"),
     "duration": Field((float,), "seconds per road", default=10.0, check=config.positive),
     "dt": Field((float,), "step [s]", default=1e-3, check=config.positive),
     "warmup": Field((float,), "dropped from the metrics [s]", default=2.0, check=config.nonnegative),
@@ -496,9 +715,38 @@ _ROADS = Spec({
     "truncate": Field((bool,), "truncated backpropagation at chunk boundaries", default=False),
 })
 _LOSS = Spec({k: Field((float,), f"loss weight/limit {k}", default=getattr(LossWeights(), k),
-                       check=config.nonnegative if k in ("heave", "pitch", "roll", "travel", "tyre", "force")
-                       else config.positive)
+                       check=(_fraction if k == "tyre_bound" else config.positive if k.endswith("_limit")
+                              else config.nonnegative))
               for k in (f.name for f in dataclasses.fields(LossWeights))})
+#: the keys of [controller] per family: the factory's keyword arguments (ranges the factory or the
+#: controller's validate() does not check are checked here)
+_PSMC_LEAVES = ("k1", "k0", "T", "Q", "R", "eta", "eps", "rate", "M0", "centres", "widths", "ref_hz", "ref_zeta",
+                "groundhook", "u_max")
+_CONTROLLER = {
+    "passive": Spec({}),
+    "skyhook": Spec({"c_sky": Field((float,), "skyhook damping [N s/m]", check=config.nonnegative),
+                     "ideal": Field((bool,), "cancel the passive damper's linear term"),
+                     "u_max": Field((float,), "actuator force limit [N]", check=config.positive)}),
+    "lqr": Spec({**{k: Field((float,), f"LQR weight {k}", check=config.nonnegative)
+                    for k in ("heave", "pitch", "roll", "susp_defl", "tyre_defl")},
+                 **{k: Field((float,), f"LQR {k}", check=config.positive)
+                    for k in ("force", "travel", "force_scale", "speed", "f0", "u_max")}}),
+    "psmc": Spec({**{k: Field((float, list), f"PSMC {k}", check=_numbers) for k in _PSMC_LEAVES},
+                  "reference": Field((str,), "reference of the sliding surface", check=config.one_of("lowpass", "zero")),
+                  "robust": Field((str,), "robust term", check=config.one_of("sat", "sign")),
+                  "stats_after": Field((float,), "start of the sigma statistics [s]", check=config.nonnegative)}),
+}
+#: LQR's tuned fields and the factory keywords that set them
+_LQR_KEYS = {"w_acc": ("heave", "pitch", "roll"), "w_defl": ("susp_defl",), "w_tyre": ("tyre_defl",),
+             "w_force": ("force",)}
+
+
+def _controller_key(family: str, field: str, table: dict, fallback: tuple) -> tuple:
+    """The recipe key that sets the controller's ``field`` (``fallback`` where the table does not)."""
+    for k in _LQR_KEYS.get(field, (field,)) if family == "lqr" else (field,):
+        if k in table:
+            return ("controller", k)
+    return fallback
 
 
 def load_recipe(path) -> dict:
@@ -517,8 +765,12 @@ def load_recipe(path) -> dict:
             raise doc.error(("tune", "parameters"), f"cannot tune {n!r} for {t['family']}; allowed: "
                                                     f"{', '.join(TUNABLE[t['family']])}")
     for s in r["speeds"]:
-        if not (isinstance(s, (int, float)) and s > 0):
+        if not (isinstance(s, (int, float)) and not isinstance(s, bool) and math.isfinite(s) and s > 0):
             raise doc.error(("roads", "speeds"), f"{s!r} must be > 0")
+    for key in ("batch", "validation"):
+        if r[key] < len(r["speeds"]):
+            raise doc.error(("roads", key), f"{r[key]} roads for {len(r['speeds'])} speeds; allowed: at least one "
+                                            f"road per speed (>= {len(r['speeds'])})")
     try:
         road.gd_n0(r["road_class"])
         VehicleParams.paper().validate(r["dt"])
@@ -527,29 +779,51 @@ def load_recipe(path) -> dict:
     if r["warmup"] >= r["duration"]:
         raise doc.error(("roads", "warmup"), f"{r['warmup']} s must be shorter than duration = {r['duration']} s")
     ctrl = doc.data.get("controller", {})
-    return dict(tune=t, roads=r, loss=LossWeights(**w), controller=ctrl, path=str(path), doc=doc)
+    if t["family"] == "passive" and isinstance(ctrl, dict) and ctrl:
+        raise doc.error(("controller", next(iter(ctrl))), "the passive family has no controller parameters; "
+                                                           "allowed: no [controller] table")
+    _CONTROLLER[t["family"]].check(doc, ctrl, ("controller",))
+    return dict(tune=t, roads=r, loss=LossWeights(**w), controller=dict(ctrl), path=str(path), doc=doc)
+
+
+def controller_from_recipe(recipe: dict):
+    """``(vehicle, controller)`` at the start of ``recipe`` (:func:`start_controller` with the
+    ``[controller]`` table), validated; errors name the key and the line. Nothing is compiled."""
+    doc, family, table = recipe["doc"], recipe["tune"]["family"], recipe["controller"]
+    car = VehicleParams.paper()
+    try:
+        controller = start_controller(family, car, **table)
+        controller.validate()
+        car.validate(recipe["roads"]["dt"])
+    except (TypeError, ValueError) as e:
+        m = re.match(r"(\w+)\.(\w+)", str(e))            # "skyhook.u_max = ...": the field
+        key = _controller_key(family, m.group(2), table, ("controller",)) if m else ("controller",)
+        raise doc.error(key, str(e)) from None
+    for n in recipe["tune"]["parameters"]:
+        try:
+            check_start((n,), car, controller)
+        except ValueError as e:
+            key = ("tune", "parameters") if n.startswith("vehicle.") else \
+                _controller_key(family, n, table, ("tune", "parameters"))
+            raise doc.error(key, str(e)) from None
+    return car, controller
 
 
 def problem_from_recipe(recipe: dict) -> tuple[TuningProblem, dict]:
+    """The :class:`TuningProblem` of a loaded recipe and its ``[tune]`` table (every check with
+    the key and line before the passive reference is compiled)."""
     t, r = recipe["tune"], recipe["roads"]
-    car = VehicleParams.paper()
-    ctrl_kw = dict(recipe["controller"])
-    family = t["family"]
-    controller = None
-    if ctrl_kw:
-        factory = {"skyhook": lambda **k: controllers.skyhook(**{"ideal": True, "u_max": 3000.0, "model": car, **k}),
-                   "lqr": lambda **k: controllers.lqr(car, **k),
-                   "psmc": lambda **k: controllers.psmc(car, **k), "passive": lambda **k: controllers.passive()}[family]
-        try:
-            controller = factory(**ctrl_kw)
-        except (TypeError, ValueError) as e:
-            raise recipe["doc"].error(("controller",), str(e)) from None
-    problem = make_problem(family, t["parameters"], vehicle=car, controller=controller, weights=recipe["loss"],
-                           road_class=r["road_class"], speeds=tuple(float(s) for s in r["speeds"]),
-                           duration=float(r["duration"]), dt=float(r["dt"]), warmup=float(r["warmup"]),
-                           batch=r["batch"], n_val=r["validation"], checkpoint_every=r["checkpoint_every"],
-                           truncate=r["truncate"], seed=t["seed"])
-    return problem, t
+    car, controller = controller_from_recipe(recipe)
+    kw = dict(road_class=r["road_class"], speeds=tuple(float(s) for s in r["speeds"]), duration=float(r["duration"]),
+              dt=float(r["dt"]), warmup=float(r["warmup"]), batch=r["batch"], n_val=r["validation"],
+              checkpoint_every=r["checkpoint_every"], truncate=r["truncate"], seed=t["seed"])
+    problem = TuningProblem(family=t["family"], names=tuple(t["parameters"]), base_vehicle=car,
+                            base_controller=controller, weights=recipe["loss"], **kw)
+    try:
+        _check_problem(problem)
+    except ValueError as e:
+        raise recipe["doc"].error(("tune",), str(e)) from None
+    return dataclasses.replace(problem, reference=_passive_reference(problem)), t
 
 
 def run_recipe(path, out_dir, *, progress: bool = True) -> dict:
@@ -566,7 +840,9 @@ def run_recipe(path, out_dir, *, progress: bool = True) -> dict:
     io.write_json_atomic(os.path.join(out_dir, "tuned_parameters.json"),
                          dict(recipe=recipe["tune"]["name"], family=problem.family, mode=res["mode"],
                               mode_timings=res["timings"], mode_note=res["mode_note"], start=start,
-                              tuned=tuned, validation_before=res["before"], validation_after=res["after"],
+                              tuned=tuned, raw={n: np.asarray(v).tolist() for n, v in res["raw"].items()},
+                              start_configuration=start_configuration(problem, recipe),
+                              validation_before=res["before"], validation_after=res["after"],
                               versions=io.versions()))
     rows = [dict(metric=k, before=res["before"][k], after=res["after"][k],
                  ratio=(res["after"][k] / res["before"][k]) if res["before"][k] else math.nan)
@@ -582,3 +858,63 @@ def run_recipe(path, out_dir, *, progress: bool = True) -> dict:
                             title=f"{recipe['tune']['name']}: {problem.family}, tuning {', '.join(problem.names)}")
     io.save_figure_atomic(fig, os.path.join(out_dir, "loss_curves.png"))
     return res
+
+
+# ------------------------------------------------------------------------- the tuned result, reloaded
+
+_CLASSES = {c.__name__: c for c in (VehicleParams, controllers.Skyhook, controllers.LQR, controllers.PSMC,
+                                    controllers.Passive)}
+
+
+def _to_plain(x):
+    """A vehicle or controller as JSON: ``{"class": name, field: value, ...}``, nested."""
+    if dataclasses.is_dataclass(x) and not isinstance(x, type):
+        return {"class": type(x).__name__, **{f.name: _to_plain(getattr(x, f.name)) for f in dataclasses.fields(x)}}
+    if x is None or type(x) in (bool, str, int, float):
+        return x
+    return np.asarray(x).tolist()
+
+
+def _from_plain(d: dict):
+    """Inverse of :func:`_to_plain` (leaves as arrays of the default float dtype)."""
+    cls = _CLASSES[d["class"]]
+    kw = {}
+    for f in dataclasses.fields(cls):
+        v = d[f.name]
+        if isinstance(v, dict):
+            kw[f.name] = _from_plain(v)
+        elif f.metadata.get("static", False) or v is None:
+            kw[f.name] = v
+        else:
+            kw[f.name] = jnp.asarray(v, dtype=jnp.result_type(float))
+    return cls(**kw)
+
+
+def start_configuration(problem: TuningProblem, recipe: dict | None = None) -> dict:
+    """The start of a run as JSON (``tuned_parameters.json``): family, tuned names, every field of
+    the start vehicle and controller, and the recipe's tables (``[controller]`` as written)."""
+    out = dict(family=problem.family, parameters=list(problem.names), vehicle=_to_plain(problem.base_vehicle),
+               controller=_to_plain(problem.base_controller))
+    if recipe is not None:
+        out.update(recipe_path=recipe["path"], tune=recipe["tune"], roads=recipe["roads"],
+                   loss=dataclasses.asdict(recipe["loss"]), controller_table=recipe["controller"])
+    return out
+
+
+def load_tuned(out_dir) -> tuple:
+    """The tuned ``(vehicle, controller)`` of a ``jaxsusp tune FILE --out DIR`` run, rebuilt from
+    ``DIR/tuned_parameters.json`` (its start configuration and the raw variables, through
+    :func:`apply`): the same values as the run's ``res["vehicle"], res["controller"]``, validated."""
+    path = os.path.join(os.fspath(out_dir), "tuned_parameters.json")
+    with open(path, encoding="utf-8") as f:
+        saved = json.load(f)
+    if "start_configuration" not in saved or "raw" not in saved:
+        raise ValueError(f"{path} has no start_configuration and raw values (written by an earlier jaxsusp); "
+                         f"allowed: a file written by this version: run the recipe again into a fresh --out")
+    start = saved["start_configuration"]
+    vehicle, controller = _from_plain(start["vehicle"]), _from_plain(start["controller"])
+    problem = TuningProblem(family=start["family"], names=tuple(start["parameters"]), base_vehicle=vehicle,
+                            base_controller=controller, weights=LossWeights())
+    raw = {n: jnp.asarray(saved["raw"][n], dtype=jnp.result_type(float)) for n in problem.names}
+    vehicle, controller = apply(problem, raw)
+    return vehicle.validate(), controller.validate()

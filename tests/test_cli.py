@@ -224,6 +224,29 @@ def test_tune_writes_parameters_curves_and_table_and_resumes(tmp_path):
     assert os.stat(out / "checkpoint.npz").st_mtime_ns == stamp and stdout2 == stdout
 
 
+def test_tune_refuses_pareto_bounds_outside_0_1_before_compiling(tmp_path):
+    recipe = tmp_path / "r.toml"
+    recipe.write_text("[tune]\nfamily = 'skyhook'\nparameters = ['c_sky']\n")
+    for bound in ("0", "1", "1.5", "-0.2", "nan"):
+        rc, stdout, stderr = _run(["tune", str(recipe), "--pareto", "--bounds", "0.3", bound, "--out",
+                                   str(tmp_path / "o")])
+        assert rc == 2 and stdout == "" and stderr.count("\n") == 1, (bound, stderr)
+        assert stderr.startswith("jaxsusp: error: argument --bounds: ")
+    assert not (tmp_path / "o" / "points").exists()
+
+
+def test_tune_stopped_by_a_non_finite_loss_prints_one_line(tmp_path, monkeypatch):
+    from jaxsusp import tune
+
+    def stopped(*args, **kwargs):
+        raise tune.NonFiniteError("step 2: non-finite loss nan; lower the learning rate")
+
+    monkeypatch.setattr(tune, "run_recipe", stopped)
+    monkeypatch.delenv("JAXSUSP_TRACEBACK", raising=False)
+    rc, stdout, stderr = _run(["tune", str(tmp_path / "r.toml"), "--out", str(tmp_path / "o")])
+    assert (rc, stdout) == (2, "") and stderr == "jaxsusp: error: step 2: non-finite loss nan; lower the learning rate\n"
+
+
 # ------------------------------------------------------------------------------------------ io
 
 

@@ -105,8 +105,11 @@ def test_nan_gradient_stops_with_the_step_named():
     tuner = tune.Tuner(p)
     state = tuner.init()
     state["raw"] = {"c_sky": jnp.asarray(jnp.nan)}
-    with pytest.raises(FloatingPointError, match=r"step 0: non-finite"):
+    # the step that failed, numbered as in the history and the loss curve (1 for the first); a
+    # ValueError, so the command line prints it as one line
+    with pytest.raises(tune.NonFiniteError, match=r"step 1: non-finite") as e:
         tuner.step(state, "reverse")
+    assert isinstance(e.value, ValueError) and isinstance(e.value, FloatingPointError)
 
 
 def test_tuners_share_programs_across_loss_weights_and_never_reuse_stale_ones():
@@ -185,3 +188,220 @@ def test_pareto_front_small(tmp_path):
         assert os.path.getsize(tmp_path / "o" / f) > 0
     table = np.genfromtxt(tmp_path / "o" / "pareto.csv", delimiter=",", names=True, dtype=None, encoding="utf-8")
     np.testing.assert_allclose(table["heave_wk_ratio"], [r["heave_wk_ratio"] for r in rows], rtol=1e-12)
+    # another learning rate into the same directory: refused by the points' checkpoints (it once
+    # relabelled the finished points' results with the new rate)
+    recipe.write_text(recipe.read_text().replace("learning_rate = 0.2", "learning_rate = 0.5"))
+    with pytest.raises(ValueError, match="learning_rate: 0.2 there, 0.5 here"):
+        pareto.run_pareto(str(recipe), str(tmp_path / "o"), bounds=(0.3,), families=("passive",), progress=False)
+
+
+def test_pareto_front_passes_every_road_setting_and_checks_its_bounds(tmp_path, monkeypatch):
+    from jaxsusp import pareto
+
+    recipe = tune.load_recipe(_recipe(tmp_path, BASE.replace("checkpoint_every = 100", "checkpoint_every = 100\n"
+                                                                                      "truncate = true")))
+    for bad in ((0.0,), (1.0,), (0.3, 1.5), ()):
+        with pytest.raises(ValueError, match="bounds"):
+            pareto.pareto_front(recipe, bad, ("passive",), progress=False)
+    seen = {}
+
+    def spy(family, names, **kw):
+        seen.update(kw)
+        raise StopIteration
+
+    monkeypatch.setattr(pareto, "make_problem", spy)
+    with pytest.raises(StopIteration):
+        pareto.pareto_front(recipe, (0.3,), ("passive",), progress=False)
+    assert seen["truncate"] is True and seen["warmup"] == 0.2 and seen["checkpoint_every"] == 100
+
+
+# ------------------------------------------------------------- problems checked before compiling
+
+
+def fake(family, names, **kw):
+    """A TuningProblem without make_problem's compiled passive reference (unit reference)."""
+    car = kw.pop("vehicle", None) or tune.VehicleParams.paper()
+    ctrl = kw.pop("controller", None) or tune.start_controller(family, car)
+    base = dict(duration=1.0, warmup=0.2, batch=2, n_val=2, speeds=(20.0,), checkpoint_every=100)
+    base.update(kw)
+    ref = {a: {s: 1.0 for s in base["speeds"]} for a in ("heave", "pitch", "roll")}
+    return tune.TuningProblem(family=family, names=tuple(names), base_vehicle=car, base_controller=ctrl,
+                              weights=tune.LossWeights(), reference=ref, **base)
+
+
+@pytest.mark.parametrize("names", [("vehicle.c1",), ("vehicle.c2",), ("vehicle.c1", "vehicle.c2")])
+def test_tuned_damper_keeps_c2_below_c1_for_any_raw(names):
+    p = fake("passive", names)
+    assert {n: float(v) for n, v in zip(names, (tune._get(tune.apply(p, tune.initial_raw(p)), n) for n in names))} \
+        == {n: float(tune._get((p.base_vehicle, None), n)) for n in names}            # the start at r = 0
+    for r in (-60.0, -8.0, 3.0, 60.0):
+        for i in range(len(names)):
+            raw = {n: jnp.asarray(r if j == i else -r) for j, n in enumerate(names)}
+            v, _ = tune.apply(p, raw)
+            assert float(v.c2) <= float(v.c1) and float(v.c2) >= 0, (raw, float(v.c1), float(v.c2))
+            v.validate()
+    # a skyhook's model follows the plant's damper
+    sky = fake("skyhook", ("vehicle.c1",))
+    v, c = tune.apply(sky, {"vehicle.c1": jnp.asarray(-40.0)})
+    assert float(c.model.c1) == float(v.c1) >= float(v.c2)
+
+
+def test_tuned_parameters_are_validated_with_the_step_named():
+    p = fake("passive", ("vehicle.c3",))
+    tune.checked_apply(p, tune.initial_raw(p), 3)
+    # c3 x e^12: the regularised damper's slope at rest is too stiff for dt
+    with pytest.raises(tune.TuningError, match=r"step 7: the tuned parameters left their valid range: dt = "):
+        tune.checked_apply(p, {"vehicle.c3": jnp.asarray(12.0)}, 7)
+
+
+def test_make_problem_rejects_starts_it_cannot_tune_before_compiling():
+    sky = tune.controllers.skyhook
+    cases = [(("skyhook", ()), {}, "names is empty"),
+             (("skyhook", ("c_sky", "c_sky")), {}, "named twice"),
+             (("skyhook", ("c_sky",)), dict(controller=sky(-3000.0, u_max=3000.0)), "skyhook.c_sky = -3000"),
+             (("skyhook", ("c_sky",)), dict(controller=sky(0.0)), "c_sky starts at 0; allowed: a start > 0"),
+             (("skyhook", ("c_sky",)), dict(controller=sky(3000.0, u_max=-5.0)), "skyhook.u_max = -5"),
+             (("lqr", ("w_tyre",)), dict(controller=tune.controllers.lqr(tyre_defl=0.0)), "w_tyre starts at 0"),
+             (("passive", ("vehicle.c1",)), dict(vehicle=tune.VehicleParams.paper().replace(c1=jnp.asarray(350.0))),
+              "vehicle.c1 = 350 starts at or below c2 = 350"),
+             (("passive", ("vehicle.c2",)), dict(vehicle=tune.VehicleParams.paper().replace(c2=jnp.asarray(0.0))),
+              r"vehicle.c2 = 0 starts outside \(0, c1 = 1600\)"),
+             (("skyhook", ("c_sky",)), dict(speeds=()), "speeds = "),
+             (("skyhook", ("c_sky",)), dict(speeds=(15.0, 25.0), batch=1), "batch = 1 must be an integer >= 2"),
+             (("skyhook", ("c_sky",)), dict(weights=tune.LossWeights(tyre_bound=1.5)), "tyre_bound = 1.5 is out of"),
+             ]
+    for args, kw, match in cases:
+        with pytest.raises(ValueError, match=match):
+            tune.make_problem(*args, **kw)
+    # names=None is the family's first parameter (checked further, up to the speeds), () is refused
+    with pytest.raises(ValueError, match="speeds = "):
+        tune.make_problem("skyhook", None, speeds=())
+
+
+def test_roads_split_over_speeds_as_evenly_as_possible():
+    assert list(tune.road_speeds((15.0, 25.0), 4)) == [15.0, 15.0, 25.0, 25.0]       # multiples: as before
+    assert list(tune.road_speeds((15.0, 25.0), 5)) == [15.0, 15.0, 15.0, 25.0, 25.0]
+    assert list(tune.road_speeds((10.0, 20.0, 30.0), 4)) == [10.0, 10.0, 20.0, 30.0]  # every speed gets a road
+    assert list(tune.road_speeds((20.0,), 3)) == [20.0] * 3
+
+
+def _recipe(tmp_path, text, name="r.toml"):
+    path = tmp_path / name
+    path.write_text(text)
+    return str(path)
+
+
+BASE = ("[tune]\nname = 'tiny'\nfamily = 'skyhook'\nparameters = ['c_sky', 'vehicle.c1']\nsteps = 1\n"
+        "mode = 'reverse'\n[controller]\nc_sky = 3000.0\nideal = false\nu_max = 3000.0\n[roads]\n"
+        "speeds = [20.0]\nduration = 1.0\nwarmup = 0.2\nbatch = 4\nvalidation = 4\ncheckpoint_every = 100\n")
+
+
+@pytest.mark.parametrize("change, match", [
+    (("parameters = ['c_sky', 'vehicle.c1']", "parameters = []"), r":4: tune\.parameters: an empty list"),
+    (("speeds = [20.0]\nduration = 1.0\nwarmup = 0.2\nbatch = 4", "speeds = [15.0, 25.0]\nduration = 1.0\n"
+      "warmup = 0.2\nbatch = 1"), r":15: roads\.batch: 1 roads for 2 speeds; allowed: at least one road per speed"),
+    (("speeds = [20.0]", "speeds = []"), r":12: roads\.speeds: an empty list"),
+    (("c_sky = 3000.0", "c_sky = 0.0"), r":8: controller\.c_sky: c_sky starts at 0"),
+    (("c_sky = 3000.0", "c_sky = -3000.0"), r":8: controller\.c_sky: -3000.0 must be >= 0"),
+    (("c_sky = 3000.0", "c_sky = 'abc'"), r":8: controller\.c_sky: expected float, got str"),
+    (("u_max = 3000.0", "u_max = -5.0"), r":10: controller\.u_max: -5.0 must be > 0"),
+    (("u_max = 3000.0", "u_max = 3000.0\nfoo = 1"), r":11: controller\.foo: unknown key"),
+    (("steps = 1", "tune.steps = 1"), r":5: tune\.tune: unknown key"),
+    (("checkpoint_every = 100\n", "checkpoint_every = 100\n[loss]\ntyre_bound = 1.5\n"),
+     r":19: loss\.tyre_bound: 1\.5 is out of range; allowed: 0 < bound < 1"),
+    (("family = 'skyhook'\nparameters = ['c_sky', 'vehicle.c1']", "family = 'passive'\nparameters = ['vehicle.c1']"),
+     r":8: controller\.c_sky: the passive family has no controller parameters"),
+])
+def test_recipe_errors_name_key_and_line_before_compiling(tmp_path, change, match):
+    path = _recipe(tmp_path, BASE.replace(*change))
+    with pytest.raises(ConfigError, match=match):
+        tune.controller_from_recipe(tune.load_recipe(path))      # everything checked here is checked
+    with pytest.raises(ConfigError, match=match):                # before problem_from_recipe compiles
+        tune.problem_from_recipe(tune.load_recipe(path))
+
+
+def test_recipe_controller_table_overrides_the_default_start(tmp_path):
+    # batch 5 over 2 speeds is allowed (split 3 + 2); a table with c_sky alone keeps make_problem's
+    # start (ideal form, 3 kN limit), as tuning/README.md says
+    text = BASE.replace("ideal = false\nu_max = 3000.0\n", "").replace("c_sky = 3000.0", "c_sky = 2000.0")
+    text = text.replace("speeds = [20.0]", "speeds = [15.0, 25.0]").replace("batch = 4", "batch = 5")
+    car, c = tune.controller_from_recipe(tune.load_recipe(_recipe(tmp_path, text)))
+    d = tune.start_controller("skyhook", car)
+    assert (float(c.c_sky), c.ideal, float(c.u_max)) == (2000.0, d.ideal, float(d.u_max)) == (2000.0, True, 3000.0)
+
+
+def test_public_names_are_exported():
+    for name in ("apply", "run_recipe", "initial_raw", "LossWeights", "load_tuned", "start_controller"):
+        assert name in tune.__all__ and getattr(tune, name).__doc__
+
+
+# ------------------------------------------------------------------- checkpoint identity
+
+
+def test_a_checkpoint_resumes_only_into_the_run_that_wrote_it(tmp_path):
+    import dataclasses
+
+    p = fake("skyhook", ("c_sky", "vehicle.c1"))
+    tuner = tune.Tuner(p, learning_rate=0.1, mode="reverse")
+    state = tuner.init()
+    ckpt = str(tmp_path / "checkpoint.npz")
+    tune.save_checkpoint(ckpt, dict(state, step=3))
+    assert tune.load_checkpoint(ckpt, tune.Tuner(fake("skyhook", ("c_sky", "vehicle.c1")), learning_rate=0.1,
+                                                  mode="reverse").init())["step"] == 3
+    c = p.base_controller
+    others = [("start controller", dataclasses.replace(p, base_controller=c.replace(c_sky=c.c_sky * 2)), {}),
+              ("start controller", dataclasses.replace(p, base_controller=c.replace(u_max=c.u_max / 6)), {}),
+              ("start controller", dataclasses.replace(p, base_controller=c.replace(ideal=False)), {}),
+              ("warmup: 0.2 there, 0.5 here", dataclasses.replace(p, warmup=0.5), {}),
+              ("checkpoint_every: 100 there, 50 here", dataclasses.replace(p, checkpoint_every=50), {}),
+              ("truncate: False there, True here", dataclasses.replace(p, truncate=True), {}),
+              ("fixed_roads: False there, True here", dataclasses.replace(p, fixed_roads=True), {}),
+              ("learning_rate: 0.1 there, 0.5 here", p, dict(learning_rate=0.5)),
+              ("clip: 1.0 there, 2.0 here", p, dict(clip=2.0)),
+              ("mode: reverse there, auto here", p, dict(mode="auto"))]
+    for what, q, kw in others:
+        settings = dict(dict(learning_rate=0.1, mode="reverse"), **kw)
+        template = tune.Tuner(q, **settings).init()
+        with pytest.raises(ValueError, match=r"checkpoint of another tuning run \(.*" + what +
+                           r".*use a fresh --out directory, or delete .*checkpoint\.npz to start this run over"):
+            tune.load_checkpoint(ckpt, template)
+    # tune() refuses it too, before compiling anything; and a run past the steps asked for
+    with pytest.raises(ValueError, match="learning_rate: 0.1 there, 0.5 here"):
+        tune.tune(p, 5, str(tmp_path), progress=False, learning_rate=0.5, mode="reverse")
+    with pytest.raises(tune.TuningError, match=r"is at step 3, past the 2 steps asked for: a run cannot be shortened"):
+        tune.tune(p, 2, str(tmp_path), progress=False, learning_rate=0.1, mode="reverse")
+    # a checkpoint of the format before (no record of the start and the optimiser) is refused
+    tune.save_checkpoint(ckpt, dict(state, identity="skyhook:c_sky,vehicle.c1:C:(20.0,):1.0:0.001:2:2:0:(1.0,)"))
+    with pytest.raises(ValueError, match="written by an earlier jaxsusp"):
+        tune.load_checkpoint(ckpt, state)
+
+
+# ------------------------------------------------------------------- the tuned result, reloaded
+
+
+@pytest.mark.slow
+def test_load_tuned_rebuilds_the_tuned_pair_and_its_validation_metrics(tmp_path):
+    import json
+
+    path = _recipe(tmp_path, BASE)
+    out = tmp_path / "o"
+    res = tune.run_recipe(path, str(out), progress=False)
+    with open(out / "tuned_parameters.json") as f:
+        saved = json.load(f)
+    start = saved["start_configuration"]
+    assert start["controller"]["class"] == "Skyhook" and start["controller"]["ideal"] is False
+    assert start["controller"]["u_max"] == 3000.0 and start["controller_table"]["c_sky"] == 3000.0
+    assert start["vehicle"]["c1"] == 1600.0 and start["parameters"] == ["c_sky", "vehicle.c1"]
+    vehicle, controller = tune.load_tuned(out)
+    for a, b in ((vehicle, res["vehicle"]), (controller, res["controller"])):
+        assert jax.tree_util.tree_structure(a) == jax.tree_util.tree_structure(b)
+        for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    # the loaded pair, simulated on the held-out roads, gives the recorded validation metrics
+    problem, _ = tune.problem_from_recipe(tune.load_recipe(path))
+    tuner = tune.Tuner(problem)
+    m = tune.evaluate(problem, vehicle, controller, tuner.val_stream)
+    for k in ("heave_acc_wk_rms", "tyre_load_ratio", "susp_defl_peak", "force_rms"):
+        np.testing.assert_allclose(float(np.mean(np.asarray(m[k]))), saved["validation_after"][k], rtol=1e-9, err_msg=k)
+    np.testing.assert_allclose(float(tune.loss_from_metrics(problem, m, tuner.val_scale)),
+                               saved["validation_after"]["loss"], rtol=1e-9)
