@@ -381,7 +381,8 @@ print(f"notebook total: {time.perf_counter() - T_START:.0f} s")"""),
 
 * The same run as a file: a recipe (`[tune]`, `[controller]`, `[roads]`, `[loss]` tables, see `tuning/README.md`)
   and `jaxsusp tune RECIPE --out DIR`, which writes `tuned_parameters.json`, `loss_curves.png`,
-  `before_after.csv/.md` and resumes from `DIR/checkpoint.npz` when rerun.
+  `before_after.csv/.md` and resumes from `DIR/checkpoint.npz` when rerun (a changed recipe's checkpoint is
+  refused); `tune.load_tuned(DIR)` rebuilds the tuned `(vehicle, controller)` from `tuned_parameters.json`.
 * `jaxsusp tune RECIPE --pareto --out DIR` tunes every controller family (passive damper, Skyhook, LQR, PSMC) at
   several tyre-load bounds and draws the comfort / road-holding fronts: controllers compared at *equal* road holding,
   which a comparison at one hand-picked parameter set cannot do.
