@@ -398,15 +398,16 @@ def test_resumed_progress_rate_counts_only_new_work(tmp_path, monkeypatch, capsy
 
 
 def test_float64_sweep_needs_x64(tmp_path):
-    import jax
-
+    # in a fresh interpreter with JAX's default 32-bit mode: turning x64 off and on again inside
+    # the test process would change global state under every later test
     path = write(tmp_path, n=1, duration=1.0)
-    jax.config.update("jax_enable_x64", False)
-    try:
-        with pytest.raises(ValueError, match=r"precision = 'float64' needs 64-bit JAX: call jax\.config"):
-            sweep.run_sweep(path, str(tmp_path / "o"), progress=False)
-    finally:
-        jax.config.update("jax_enable_x64", True)
+    code = ("import sys; from jaxsusp import sweep\n"
+            "try:\n    sweep.run_sweep(sys.argv[1], sys.argv[2], progress=False)\n"
+            "except ValueError as e:\n    print(e)\n")
+    env = {k: v for k, v in os.environ.items() if k != "JAX_ENABLE_X64"}
+    out = subprocess.run([sys.executable, "-c", code, path, str(tmp_path / "o")], capture_output=True, text=True,
+                         env=env, timeout=300)
+    assert "precision = 'float64' needs 64-bit JAX: call jax.config" in out.stdout, out.stdout + out.stderr
     assert not (tmp_path / "o").exists()
 
 
