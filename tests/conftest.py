@@ -1,7 +1,11 @@
-"""Test configuration: float64 available everywhere (tests choose float32 explicitly)."""
+"""Test configuration: float64 available everywhere (tests choose float32 explicitly); compiled
+programs released after every test module."""
 
+import gc
 import os
 import sys
+
+import pytest
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 sys.path.insert(0, os.path.dirname(__file__))  # the independent reference model lives here
@@ -9,3 +13,15 @@ sys.path.insert(0, os.path.dirname(__file__))  # the independent reference model
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_programs():
+    """Every XLA:CPU executable holds ~300 memory mappings (measured: one rollout program, 293),
+    and Linux allows a process 65530 (``vm.max_map_count``). The whole suite in one process
+    compiles more programs than that allows: at ~220 programs the next compile segfaulted inside
+    XLA. Clearing JAX's caches after each module unmaps them (programs shared across modules are
+    few, so this costs little compile time)."""
+    yield
+    jax.clear_caches()
+    gc.collect()

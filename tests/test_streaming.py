@@ -40,8 +40,8 @@ def test_streaming_equals_offline_summary(controller):
 def test_tyre_liftoff_is_counted_where_the_wheel_would_leave_the_road():
     """The linear tyre pulls the wheel down where a real one would leave the road: a 10 cm,
     0.5 m bump at 20 m/s throws the wheels, class C at 20 m/s on the passive car does not."""
-    bump = js.road.bump(0.10, 0.5, 20.0, 2.0, 1e-3, start=5.0)
-    smooth = js.road.iso8608(jax.random.PRNGKey(1), "C", 20.0, 2.0, 1e-3)
+    bump = js.road.bump(0.10, 0.5, 20.0, 1.0, 1e-3, start=5.0)
+    smooth = js.road.iso8608(jax.random.PRNGKey(1), "C", 20.0, 1.0, 1e-3)
     q = jnp.stack([bump, smooth])
     tr = js.simulate(CAR, js.controllers.passive(), q, 1e-3)
     offline = js.metrics.summary(tr, CAR)

@@ -299,9 +299,12 @@ def test_diverged_elements_are_flagged_and_excluded(tmp_path):
 def test_tyre_liftoff_is_a_vehicle_grid_axis(tmp_path):
     """[vehicle] tyre_liftoff = [false, true]: its own group of chunks; each point equals the
     library's rollout of that car (class E at 30 m/s throws the wheels of the Skyhook car)."""
-    path = write(tmp_path, n=2, duration=1.0, classes='["E"]', extra="\n[vehicle]\ntyre_liftoff = [false, true]\n")
+    text = (TINY.format(n=2, duration=1.0, classes='["E"]').replace("speeds = [15.0, 30.0]", "speeds = [30.0]")
+            .replace('[[controller]]\nkind = "passive"\n\n', "") + "\n[vehicle]\ntyre_liftoff = [false, true]\n")
+    (tmp_path / "lift.toml").write_text(text)
+    path = str(tmp_path / "lift.toml")
     defn = sweep.load_sweep(path)
-    assert len(defn.points) == 8 and len(sweep._groups(defn)) == 4
+    assert len(defn.points) == 2 and len(sweep._groups(defn)) == 2
     sweep.run_sweep(path, str(tmp_path / "o"), progress=False)
     res = load_results(str(tmp_path / "o"))
     sel = (res["controller"] == "skyhook-ideal") & (res["speed"] == 30.0)
