@@ -71,9 +71,29 @@ class VehicleParams:
         return self.replace(c1=self.c1 + self.c2 + self.c3 / math.sqrt(self.damper_eps))
 
     def linear(self) -> "VehicleParams":
-        """The same car with the nonlinear terms removed (k_n = c_2 = c_3 = 0)."""
+        """The same car with the nonlinear terms removed (k_n = c_2 = c_3 = 0).
+
+        This is the car :func:`jaxsusp.linearize` describes. At ride amplitudes it is under-damped
+        against the plant: ``c3 sqrt(|v|)`` outweighs ``c1 v`` below |v| = (c3/c1)^2 = 4.8 cm/s
+        (Table 1). :meth:`equivalent_linear` keeps that damping."""
         zero = jnp.zeros_like(jnp.asarray(self.kn))
         return self.replace(kn=zero, c2=zero, c3=zero)
+
+    def equivalent_linear(self, v_rms, d_rms=0.0) -> "VehicleParams":
+        """The linear car that matches this one in the mean-square sense for Gaussian motion
+        (statistical linearisation), for controller design models and modal damping.
+
+        With the suspension velocity v ~ N(0, v_rms^2) [m/s] and deflection d ~ N(0, d_rms^2) [m],
+        each nonlinear force term f is replaced by the slope ``E[x f(x)] / E[x^2]``:
+        ``c_eq = c1 + c3 (2^(3/4) Gamma(5/4) / sqrt(pi)) / sqrt(v_rms)`` (= c1 + 0.860 c3 / sqrt(v_rms)),
+        ``k_eq = ks + 3 kn d_rms^2``; ``c2 |v|`` has no linear part (``E[v |v|] = 0``). ``v_rms`` is
+        typically 0.1-0.3 m/s on ISO 8608 class C at 10-30 m/s (passive car: 0.22 m/s at 20 m/s).
+        Returns a car with ``kn = c2 = c3 = 0``; the leaves may be traced (differentiable in v_rms).
+        """
+        gain = 2.0 ** 0.75 * math.gamma(1.25) / math.sqrt(math.pi)
+        v_rms, d_rms = jnp.asarray(v_rms), jnp.asarray(d_rms)
+        lin = self.linear()
+        return lin.replace(c1=self.c1 + gain * self.c3 / jnp.sqrt(v_rms), ks=self.ks + 3.0 * self.kn * d_rms ** 2)
 
     @property
     def wheelbase(self):

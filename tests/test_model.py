@@ -46,6 +46,23 @@ def test_modal_frequencies():
     assert np.all((wheels > 11.0) & (wheels < 13.0)), wheels
 
 
+def test_equivalent_linear_damper_is_the_gaussian_mean_square_slope():
+    """c_eq = E[v F(v)] / E[v^2] of the model's own damper law for v ~ N(0, s^2), by sampling."""
+    rng = np.random.default_rng(0)
+    for s in (0.05, 0.2, 0.5):
+        v = rng.normal(0.0, s, 400_000)
+        F = np.asarray(js.model.suspension_force(CAR, 0.0, jnp.asarray(v), 0.0))
+        c_sampled = np.mean(v * F) / np.mean(v * v)
+        eq = CAR.equivalent_linear(s)
+        np.testing.assert_allclose(float(eq.c1), c_sampled, rtol=5e-3)
+        assert float(eq.c3) == float(eq.c2) == float(eq.kn) == 0.0
+        assert float(eq.c1) > 1.25 * float(CAR.c1)             # the sqrt term is not small
+    d = rng.normal(0.0, 0.03, 400_000)
+    F = np.asarray(js.model.suspension_force(CAR, jnp.asarray(d), 0.0, 0.0))
+    np.testing.assert_allclose(float(CAR.equivalent_linear(0.2, d_rms=0.03).ks), np.mean(d * F) / np.mean(d * d),
+                               rtol=1e-3)
+
+
 def test_force_law_matches_article_away_from_zero():
     # eqs 3-4 at a deflection rate far above the regulariser's scale
     d, v = 0.03, np.array([-0.4, -0.05, 0.05, 0.4])

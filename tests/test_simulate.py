@@ -100,6 +100,24 @@ def test_energy_conserved_without_damping_while_wheels_fly():
     assert drift < 2e-4, drift
 
 
+def test_equivalent_linear_car_rides_like_the_nonlinear_one():
+    """Passive car, class C at 20 m/s: the statistically linearised car (at the nonlinear car's own
+    RMS suspension velocity) has the nonlinear car's RMS heave and tyre load within 3 %; the plain
+    linear part (c1 only, what linearize() describes) is under-damped: it passes less of the road's
+    velocity to the body and reads >8 % smoother than the car it stands for."""
+    keys = jax.random.split(jax.random.PRNGKey(5), 4)
+    q = jax.vmap(lambda k: js.road.iso8608(k, "C", 20.0, 6.0, 1e-3))(keys)
+    ctrl = js.controllers.passive()
+    tr = js.simulate(CAR, ctrl, q, 1e-3)
+    v_rms = float(np.sqrt(np.mean(np.asarray(tr.suspension_velocity)[:, 1000:] ** 2)))
+    ref = js.simulate_metrics(CAR, ctrl, q, 1e-3, warmup=1.0)
+    eq = js.simulate_metrics(CAR.equivalent_linear(v_rms), ctrl, q, 1e-3, warmup=1.0)
+    lin = js.simulate_metrics(CAR.linear(), ctrl, q, 1e-3, warmup=1.0)
+    for k in ("heave_acc_rms", "tyre_load_ratio"):
+        np.testing.assert_allclose(np.mean(eq[k]), np.mean(ref[k]), rtol=0.03, err_msg=k)
+    assert np.mean(lin["heave_acc_rms"]) < 0.92 * np.mean(ref["heave_acc_rms"])
+
+
 def test_energy_never_increases_with_damping():
     x0 = jnp.zeros(14).at[0].set(0.03).at[1].set(0.01).at[2].set(-0.01).at[4].set(0.01).at[12].set(0.3)
     tr = js.simulate(CAR, js.controllers.passive(), jnp.zeros((3001, 4)), 1e-3, x0=x0)
