@@ -60,7 +60,7 @@ def streaming_summary(params, n_steps: int, dt: float, *, warmup: float = 0.0,
     mats = car_matrices(params)
     wk, we = metrics.weighting_sos("Wk", fs), metrics.weighting_sos("We", fs)
     band_filters = [metrics.band_sos(lo, hi, fs) for lo, hi in bands]
-    static = params.static_wheel_load()
+    static = mats.static_load
 
     def signals(sample):
         d, v = suspension_deflection(params, sample.x, mats)
