@@ -273,22 +273,6 @@ def _args_simulate(p) -> None:
     _add_output_arguments(p)
 
 
-def _steps_problem(duration: float, dt: float, warmup: float) -> tuple[int, str | None]:
-    """``(steps, None)``, or ``(steps, message)`` if --duration is not a whole number (>= 1) of
-    --dt steps or --warmup leaves no sample after it (the sweep file's rules)."""
-    n_steps = int(round(duration / dt))
-    if n_steps < 1:
-        return n_steps, f"argument --duration: {duration:g} s is shorter than one step of --dt = {dt:g} s"
-    if abs(n_steps * dt - duration) > 1e-9 * duration:
-        return n_steps, (f"argument --duration: {duration:g} s is not a whole number of steps of "
-                         f"--dt = {dt:g} s (e.g. {n_steps * dt:g} s)")
-    k0 = int(round(warmup / dt))
-    if k0 >= n_steps:
-        return n_steps, (f"argument --warmup: {warmup:g} s leaves no sample after the warm-up: it is "
-                         f"{k0} steps of --dt = {dt:g} s, and the run has {n_steps}")
-    return n_steps, None
-
-
 def _cmd_simulate(args) -> int:
     dtype = _setup_precision(args.precision)  # before any array is created
 
@@ -299,21 +283,14 @@ def _cmd_simulate(args) -> int:
     from ._progress import stages
     from .metrics import SUMMARY_UNITS, summary
     from .road import gd_n0
-    from .simulate import control_steps
+    from .integrate import time_grid_problem
 
     wall = {}
     t_start = time.perf_counter()
     # Validation first: every error below is one line, before any progress output.
-    if not args.warmup < args.duration:
-        raise CLIError(f"argument --warmup: {args.warmup:g} s must be shorter than --duration "
-                       f"({args.duration:g} s)")
-    n_sub = control_steps(args.dt, args.control_dt)
-    n_steps, problem = _steps_problem(args.duration, args.dt, args.warmup)
+    problem = time_grid_problem(args.duration, args.dt, args.warmup, args.control_dt)
     if problem:
-        raise CLIError(problem)
-    if n_steps % n_sub:
-        raise CLIError(f"argument --control-dt: {args.control_dt:g} s does not divide --duration "
-                       f"= {args.duration:g} s into whole control periods")
+        raise CLIError(f"argument --{problem[0].replace('_', '-')}: {problem[1]}")
     params = js.VehicleParams.paper(dtype=dtype).replace(tyre_liftoff=args.tyre_liftoff).validate(args.dt)
     skyhook = args.controller.startswith("skyhook")
     limit = {} if args.u_max is None else {"u_max": args.u_max}

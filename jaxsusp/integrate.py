@@ -1,4 +1,5 @@
-"""Fixed-step RK4 with a first-order-hold input (the scan around it lives in :mod:`jaxsusp.simulate`)."""
+"""Fixed-step RK4 with a first-order-hold input, and the run's time grid (steps, control periods,
+warm-up) with the one set of checks every entry point makes; the scan lives in :mod:`jaxsusp.simulate`."""
 
 from __future__ import annotations
 
@@ -6,7 +7,65 @@ from typing import Callable
 
 import jax
 
-__all__ = ["rk4_step"]
+__all__ = ["rk4_step", "control_steps", "warmup_steps", "warmup_problem", "time_grid_problem"]
+
+
+def control_steps(dt: float, control_dt: float | None) -> int:
+    """Integration steps per control period; ``control_dt`` must be a whole multiple of ``dt``."""
+    if control_dt is None:
+        return 1
+    ratio = control_dt / dt
+    n = int(round(ratio))
+    if n < 1 or abs(ratio - n) > 1e-9 * max(1.0, ratio):
+        raise ValueError(f"control_dt = {control_dt:g} s must be a whole multiple (>= 1) of "
+                         f"dt = {dt:g} s")
+    return n
+
+
+def warmup_steps(warmup: float, dt: float) -> int:
+    """The steps of ``dt`` [s] that a ``warmup`` [s] drops from the statistics."""
+    return int(round(warmup / dt))
+
+
+def warmup_problem(warmup: float, dt: float, n_steps: int) -> str | None:
+    """Why ``warmup`` [s] leaves no sample of a run of ``n_steps`` steps of ``dt`` to measure
+    (the message starts with the value, so a caller prefixes the parameter's name), else None."""
+    k0 = warmup_steps(warmup, dt)
+    if warmup < 0:
+        return f"{warmup:g} s must be >= 0"
+    if k0 >= n_steps:
+        return (f"{warmup:g} s leaves no sample after the warm-up: it is {k0} steps of dt = {dt:g} s, "
+                f"and the run has {n_steps} ({n_steps * dt:g} s)")
+    return None
+
+
+def time_grid_problem(duration: float, dt: float, warmup: float = 0.0,
+                      control_dt: float | None = None) -> tuple[str, str] | None:
+    """``(parameter, message)`` if a run of ``duration`` [s] in steps of ``dt`` [s] with a
+    ``warmup`` [s] and a control period ``control_dt`` [s] does not fit together, else None.
+
+    The checks of every entry point (CLI options, sweep files, tuning recipes), made before
+    anything is compiled: the duration is a whole number (>= 1) of steps, the control period a
+    whole multiple of ``dt`` that divides the run, and the warm-up leaves samples to measure.
+    ``parameter`` is ``"duration"``, ``"control_dt"`` or ``"warmup"``; the message starts with
+    the offending value, so a caller prefixes the name in its own vocabulary (``--warmup``,
+    ``sweep.warmup``).
+    """
+    n_steps = int(round(duration / dt))
+    if n_steps < 1:
+        return "duration", f"{duration:g} s is shorter than one step of dt = {dt:g} s"
+    if abs(n_steps * dt - duration) > 1e-9 * duration:
+        return "duration", (f"{duration:g} s is not a whole number of steps of dt = {dt:g} s "
+                            f"(e.g. {n_steps * dt:g} s)")
+    try:
+        n_sub = control_steps(dt, control_dt)
+    except ValueError:
+        return "control_dt", f"{control_dt:g} s must be a whole multiple (>= 1) of dt = {dt:g} s"
+    if n_steps % n_sub:
+        return "control_dt", (f"{control_dt:g} s does not divide duration = {duration:g} s ({n_steps} steps "
+                              f"of dt) into whole control periods of {n_sub} steps")
+    problem = warmup_problem(warmup, dt, n_steps)
+    return ("warmup", problem) if problem else None
 
 
 def _axpy(x, k, s):

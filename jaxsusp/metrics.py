@@ -23,6 +23,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .integrate import warmup_problem, warmup_steps
+
 __all__ = ["rms", "peak", "mean_abs", "crest_factor", "WEIGHTINGS", "weighting_response",
            "weighting_sos", "butterworth_sos", "band_sos", "sos_init", "sos_step", "weight", "rms_weighted", "vdv", "welch",
            "band_power", "band_rms", "dynamic_tyre_load_ratio", "tyre_liftoff_fraction", "actuator_power", "summary",
@@ -393,15 +395,6 @@ SUMMARY_UNITS = {
 }
 
 
-def warmup_problem(warmup: float, k0: int, n_steps: int, dt: float) -> str:
-    """The message for a ``warmup`` [s] (``k0`` steps of ``dt``) that leaves no sample of a run
-    of ``n_steps`` steps to measure."""
-    if k0 < 0:
-        return f"warmup = {warmup:g} s must be >= 0"
-    return (f"warmup = {warmup:g} s leaves no sample after the warm-up: it is {k0} steps of dt = {dt:g} s, "
-            f"and the run has {n_steps} ({n_steps * dt:g} s)")
-
-
 def summary(traj, params, *, warmup: float = 0.0, weighted: bool = True) -> dict:
     """The field's standard metrics of a :class:`~jaxsusp.Trajectory`, as a dict of arrays.
 
@@ -422,10 +415,11 @@ def summary(traj, params, *, warmup: float = 0.0, weighted: bool = True) -> dict
       ``power_mean``: mean of the summed positive actuator power [W] (drive power).
     """
     fs = 1.0 / traj.dt
-    k0 = int(round(warmup * fs))
     n = traj.t.shape[-1]
-    if not 0 <= k0 < n - 1:
-        raise ValueError(warmup_problem(warmup, k0, n - 1, traj.dt))
+    problem = warmup_problem(warmup, traj.dt, n - 1)
+    if problem:
+        raise ValueError(f"warmup = {problem}")
+    k0 = warmup_steps(warmup, traj.dt)
     acc = jnp.moveaxis(traj.body_accel, -1, 0)          # (3, ..., N)
     meas = acc[..., k0:]
     corner_t = lambda a: jnp.moveaxis(a, -1, 0)[..., k0:]  # noqa: E731  (4, ..., N - k0)

@@ -25,6 +25,7 @@ import numpy as np
 
 from . import controllers, io, metrics, plots, road
 from ._progress import stages
+from .integrate import time_grid_problem, warmup_steps
 from .params import VehicleParams
 from .simulate import simulate, simulate_metrics
 from .streaming import band_name
@@ -75,8 +76,9 @@ class ReproduceConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} = {v!r} must be a positive number")
-        if not 0 <= self.warmup < self.duration:
-            raise ValueError(f"warmup = {self.warmup!r} must be >= 0 and shorter than duration = {self.duration}")
+        problem = time_grid_problem(self.duration, self.dt, self.warmup)
+        if problem:
+            raise ValueError(f"{problem[0]} = {problem[1]}")
         if not 1 <= self.n_psd <= self.n_roads or not 1 <= self.n_tradeoff <= self.n_roads:
             raise ValueError(f"n_psd and n_tradeoff must be between 1 and n_roads = {self.n_roads}")
         road.gd_n0(self.road_class)
@@ -163,7 +165,7 @@ def reproduce(out_dir: str, cfg: ReproduceConfig | None = None, *, progress: boo
 def _histories_and_psd(car, ctrls, q, cfg):
     """Full time histories of one realisation and Welch PSDs averaged over ``n_psd`` realisations."""
     fs = 1.0 / cfg.dt
-    k0 = int(round(cfg.warmup * fs))
+    k0 = warmup_steps(cfg.warmup, cfg.dt)
     nperseg = int(2 ** round(math.log2(2.0 * fs)))        # ~2 s segments: 0.5 Hz resolution
     histories, psd = {}, {}
     for name, ctrl in ctrls.items():

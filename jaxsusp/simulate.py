@@ -24,7 +24,7 @@ from ._compile import jit
 from ._tree import batch_shape_of, event_ndims, from_batch_last, pytree_dataclass, static, \
     to_batch_last, tree_cast
 from .controllers.base import Controller, Observation
-from .integrate import rk4_step
+from .integrate import control_steps, rk4_step
 from .model import CarState, car_matrices, state_derivative, suspension_deflection
 from .params import VehicleParams
 from .road import ISO8608Stream
@@ -70,18 +70,6 @@ class Sample(NamedTuple):
     u: jax.Array          #: (4, B) force held over the step
     q: jax.Array          #: (4, B) road at t_k
     dx: CarState          #: state derivative at t_k (accelerations in ``dx.body_rate``)
-
-
-def control_steps(dt: float, control_dt: float | None) -> int:
-    """Integration steps per control period; ``control_dt`` must be a whole multiple of ``dt``."""
-    if control_dt is None:
-        return 1
-    ratio = control_dt / dt
-    n = int(round(ratio))
-    if n < 1 or abs(ratio - n) > 1e-9 * max(1.0, ratio):
-        raise ValueError(f"control_dt = {control_dt:g} s must be a whole multiple (>= 1) of "
-                         f"dt = {dt:g} s")
-    return n
 
 
 class ArrayRoad(NamedTuple):

@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 
 from . import metrics
+from .integrate import warmup_problem, warmup_steps
 from .model import car_matrices, suspension_deflection
 
 __all__ = ["streaming_summary", "DIVERGENCE_DEFLECTION", "band_name"]
@@ -53,10 +54,11 @@ def streaming_summary(params, n_steps: int, dt: float, *, warmup: float = 0.0,
       measures of a limit's violation, for tuning penalties (a peak has a gradient at one sample only).
     """
     fs = 1.0 / dt
-    k0 = int(round(warmup * fs))
+    problem = warmup_problem(warmup, dt, n_steps)
+    if problem:
+        raise ValueError(f"warmup = {problem}")
+    k0 = warmup_steps(warmup, dt)
     n_meas = n_steps + 1 - k0
-    if not 0 <= k0 < n_steps:
-        raise ValueError(metrics.warmup_problem(warmup, k0, n_steps, dt))
     mats = car_matrices(params)
     wk, we = metrics.weighting_sos("Wk", fs), metrics.weighting_sos("We", fs)
     band_filters = [metrics.band_sos(lo, hi, fs) for lo, hi in bands]

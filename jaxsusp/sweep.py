@@ -37,7 +37,8 @@ from ._progress import Progress
 from .config import ConfigError, Field, Spec
 from .metrics import SUMMARY_UNITS
 from .params import VehicleParams
-from .simulate import control_steps, simulate, simulate_metrics
+from .integrate import control_steps, time_grid_problem
+from .simulate import simulate, simulate_metrics
 from .streaming import band_name
 
 __all__ = ["SweepDefinition", "GridPoint", "load_sweep", "run_sweep", "summarise", "CONTROLLER_KINDS"]
@@ -231,26 +232,19 @@ def _road_classes(doc, value) -> list:
 
 
 def _time_problems(sw: dict, given: dict) -> tuple | None:
-    """``(key, message)`` if the run's time grid does not fit together (control period, road
-    chunks, warm-up), else None: the checks the rollout would otherwise make after compiling."""
-    dt, n_steps = sw["dt"], int(round(sw["duration"] / sw["dt"]))
-    try:
-        n_sub = control_steps(dt, sw["control_dt"])
-    except ValueError as e:
-        return "control_dt", str(e)
-    if n_steps % n_sub:
-        return "control_dt", (f"{sw['control_dt']:g} s does not divide duration = {sw['duration']:g} s "
-                              f"({n_steps} steps of dt) into whole control periods of {n_sub} steps")
-    chunk = min(sw["chunk_steps"], n_steps)
+    """``(key, message)`` if the run's time grid does not fit together (duration, control period,
+    warm-up: :func:`~jaxsusp.integrate.time_grid_problem`; road chunks), else None: the checks the
+    rollout would otherwise make after compiling."""
+    problem = time_grid_problem(sw["duration"], sw["dt"], sw["warmup"], sw["control_dt"])
+    if problem:
+        return problem
+    n_sub = control_steps(sw["dt"], sw["control_dt"])
+    chunk = min(sw["chunk_steps"], int(round(sw["duration"] / sw["dt"])))
     if chunk % n_sub:
         default = "" if "chunk_steps" in given else " (the default)"
         return ("chunk_steps" if "chunk_steps" in given else "control_dt",
                 f"chunk_steps = {sw['chunk_steps']}{default} is not a multiple of the {n_sub} steps per "
                 f"control period (control_dt = {sw['control_dt']:g} s); set chunk_steps to a multiple of {n_sub}")
-    k0 = int(round(sw["warmup"] / dt))
-    if k0 >= n_steps:
-        return "warmup", (f"{sw['warmup']:g} s leaves no sample after the warm-up: it is {k0} steps of "
-                          f"dt = {dt:g} s, and the run has {n_steps}")
     return None
 
 
@@ -278,11 +272,6 @@ def load_sweep(path) -> SweepDefinition:
     sw = _SWEEP.check(doc, data["sweep"], ("sweep",))
     rd = _ROAD.check(doc, data.get("road", {}), ("road",))
     vh = _VEHICLE.check(doc, data.get("vehicle", {}), ("vehicle",))
-    if sw["warmup"] >= sw["duration"]:
-        raise doc.error(("sweep", "warmup"), f"{sw['warmup']} s must be shorter than duration = {sw['duration']} s")
-    n_steps = int(round(sw["duration"] / sw["dt"]))
-    if abs(n_steps * sw["dt"] - sw["duration"]) > 1e-9 * sw["duration"]:
-        raise doc.error(("sweep", "duration"), f"{sw['duration']} s is not a whole number of dt = {sw['dt']} s")
     try:
         VehicleParams.paper().validate(sw["dt"])
     except ValueError as e:

@@ -42,6 +42,7 @@ from ._compile import jit
 from ._progress import Progress
 from ._tree import param, pytree_dataclass, static
 from .config import Field, Spec
+from .integrate import time_grid_problem
 from .params import VehicleParams
 from .simulate import simulate_metrics
 
@@ -341,6 +342,9 @@ def _check_problem(p: TuningProblem) -> None:
                              f"(every speed needs roads)")
     check_weights(p.weights)
     p.base_vehicle.validate(p.dt)
+    problem = time_grid_problem(p.duration, p.dt, p.warmup)
+    if problem:
+        raise ValueError(f"{problem[0]} = {problem[1]}")
     p.base_controller.validate()
     check_start(p.names, p.base_vehicle, p.base_controller)
 
@@ -776,8 +780,9 @@ def load_recipe(path) -> dict:
         VehicleParams.paper().validate(r["dt"])
     except ValueError as e:
         raise doc.error(("roads",), str(e)) from None
-    if r["warmup"] >= r["duration"]:
-        raise doc.error(("roads", "warmup"), f"{r['warmup']} s must be shorter than duration = {r['duration']} s")
+    problem = time_grid_problem(r["duration"], r["dt"], r["warmup"])
+    if problem:
+        raise doc.error(("roads", problem[0]), problem[1])
     ctrl = doc.data.get("controller", {})
     if t["family"] == "passive" and isinstance(ctrl, dict) and ctrl:
         raise doc.error(("controller", next(iter(ctrl))), "the passive family has no controller parameters; "

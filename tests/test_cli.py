@@ -176,7 +176,7 @@ BASE = ["simulate", "--controller", "passive", *SHORT]
     (BASE + ["--dt", "0.01"], "dt"),
     (BASE + ["--warmup", "5"], "--warmup"),
     (BASE + ["--seed", "1.5"], "--seed"),
-    (BASE + ["--control-dt", "0.0015"], "control_dt"),
+    (BASE + ["--control-dt", "0.0015"], "--control-dt: 0.0015 s must be a whole multiple"),
     (["simulate", "--controller", "passive"], "--out"),
     (BASE + ["--duration", "1.0005", "--warmup", "0"], "--duration: 1.0005 s is not a whole number of steps"),
     (BASE + ["--duration", "0.0004", "--warmup", "0"], "--duration: 0.0004 s is shorter than one step"),

@@ -297,3 +297,39 @@ def test_psmc_on_as_many_roads_as_its_design_matrix_has_columns_shards_correctly
     q = jax.vmap(lambda k: js.road.iso8608(k, "C", 20.0, 0.5, 1e-3))(keys)
     one_device = js.simulate_metrics(car, js.controllers.psmc(car), q, 1e-3)["heave_acc_rms"]
     np.testing.assert_allclose(two_devices, np.asarray(one_device), rtol=1e-12)
+
+
+@pytest.mark.parametrize("args, expected", [
+    ((1.0, 1e-3, 0.5, 5e-3), None),
+    ((1.0, 1e-3), None),
+    ((0.0004, 1e-3), ("duration", "0.0004 s is shorter than one step of dt = 0.001 s")),
+    ((1.0005, 1e-3), ("duration", "1.0005 s is not a whole number of steps of dt = 0.001 s (e.g. 1 s)")),
+    ((1.0, 1e-3, 0.0, 2.5e-3), ("control_dt", "0.0025 s must be a whole multiple (>= 1) of dt = 0.001 s")),
+    ((1.0, 1e-3, 0.0, 3e-3), ("control_dt", "0.003 s does not divide duration = 1 s (1000 steps of dt) "
+                                            "into whole control periods of 3 steps")),
+    ((1.0, 1e-3, -0.1), ("warmup", "-0.1 s must be >= 0")),
+    ((1.0, 1e-3, 0.9999), ("warmup", "0.9999 s leaves no sample after the warm-up: it is 1000 steps of "
+                                     "dt = 0.001 s, and the run has 1000 (1 s)")),
+    ((1.0, 1e-3, 0.9994), None),
+])
+def test_time_grid_problem_is_the_one_check_of_every_entry_point(args, expected):
+    from jaxsusp.integrate import time_grid_problem
+    assert time_grid_problem(*args) == expected
+
+
+def test_every_entry_point_refuses_the_same_warmup_with_the_same_words(tmp_path):
+    """simulate_metrics, metrics.summary, the sweep file, the tuning problem and the reproduce
+    config all say the same thing about a warm-up that leaves nothing to measure."""
+    from jaxsusp import tune
+    from jaxsusp.reproduce import ReproduceConfig
+    words = "1 s leaves no sample after the warm-up: it is 1000 steps of dt = 0.001 s, and the run has 1000"
+    q = jnp.zeros((1001, 4))
+    with pytest.raises(ValueError, match="warmup = " + words):
+        js.simulate_metrics(CAR, js.controllers.passive(), q, 1e-3, warmup=1.0)
+    tr = js.simulate(CAR, js.controllers.passive(), q, 1e-3)
+    with pytest.raises(ValueError, match="warmup = " + words):
+        js.metrics.summary(tr, CAR, warmup=1.0)
+    with pytest.raises(ValueError, match="warmup = " + words):
+        ReproduceConfig(duration=1.0, warmup=1.0).validate()
+    with pytest.raises(ValueError, match="warmup = " + words):
+        tune.make_problem("skyhook", duration=1.0, warmup=1.0, batch=4, n_val=4)

@@ -96,7 +96,7 @@ def _raises(tmp_path, text, pattern):
 
 
 @pytest.mark.parametrize("body, pattern", [
-    ("control_dt = 0.0015\n" + PASSIVE, r"x\.toml:5: sweep\.control_dt: control_dt = 0\.0015 s must be a whole multiple"),
+    ("control_dt = 0.0015\n" + PASSIVE, r"x\.toml:5: sweep\.control_dt: 0\.0015 s must be a whole multiple"),
     ("control_dt = 0.003\n" + PASSIVE, r"x\.toml:5: sweep\.control_dt: 0\.003 s does not divide duration = 1 s"),
     ("control_dt = 0.003\nchunk_steps = 500\n" + PASSIVE,
      r"x\.toml:6: sweep\.chunk_steps: chunk_steps = 500 is not a multiple of the 3 steps"),

@@ -307,6 +307,8 @@ BASE = ("[tune]\nname = 'tiny'\nfamily = 'skyhook'\nparameters = ['c_sky', 'vehi
     (("u_max = 3000.0", "u_max = -5.0"), r":10: controller\.u_max: -5.0 must be > 0"),
     (("u_max = 3000.0", "u_max = 3000.0\nfoo = 1"), r":11: controller\.foo: unknown key"),
     (("steps = 1", "tune.steps = 1"), r":5: tune\.tune: unknown key"),
+    (("duration = 1.0", "duration = 1.0005"), r":13: roads\.duration: 1\.0005 s is not a whole number of steps"),
+    (("warmup = 0.2", "warmup = 1.0"), r":14: roads\.warmup: 1 s leaves no sample after the warm-up"),
     (("checkpoint_every = 100\n", "checkpoint_every = 100\n[loss]\ntyre_bound = 1.5\n"),
      r":19: loss\.tyre_bound: 1\.5 is out of range; allowed: 0 < bound < 1"),
     (("family = 'skyhook'\nparameters = ['c_sky', 'vehicle.c1']", "family = 'passive'\nparameters = ['vehicle.c1']"),
