@@ -89,6 +89,8 @@ class VehicleParams:
         ``k_eq = ks + 3 kn d_rms^2``; ``c2 |v|`` has no linear part (``E[v |v|] = 0``). ``v_rms`` is
         typically 0.1-0.3 m/s on ISO 8608 class C at 10-30 m/s (passive car: 0.22 m/s at 20 m/s).
         Returns a car with ``kn = c2 = c3 = 0``; the leaves may be traced (differentiable in v_rms).
+        As a controller design model it is no better than :meth:`linear` (``sweeps/design_models.py``:
+        LQR moves along its comfort/tyre-load trade-off, PSMC gets worse in every metric).
         """
         gain = 2.0 ** 0.75 * math.gamma(1.25) / math.sqrt(math.pi)
         v_rms, d_rms = jnp.asarray(v_rms), jnp.asarray(d_rms)
