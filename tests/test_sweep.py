@@ -424,3 +424,15 @@ def test_save_traces(tmp_path):
         rms = float(np.sqrt(np.mean(z["body_accel"][0, 500:, 0] ** 2)))
     r = load_results(out)
     np.testing.assert_allclose(rms, r["heave_acc_rms"][(r["point"] == 0) & (r["realisation"] == 0)][0], rtol=1e-9)
+
+
+def test_design_models_script_prints_its_table():
+    import subprocess
+    import sys
+    script = os.path.join(os.path.dirname(__file__), "..", "sweeps", "design_models.py")
+    out = subprocess.run([sys.executable, script, "--roads", "2", "--duration", "3", "--iterations", "1"],
+                         capture_output=True, text=True, timeout=600, check=True).stdout
+    rows = [line.split("|")[1:-1] for line in out.splitlines() if line.startswith("| ") and "---" not in line][1:]
+    assert [(r[0].strip(), r[1].strip().split("(")[0]) for r in rows] == [
+        ("passive", "-"), ("lqr", "linear"), ("lqr", "equivalent_linear"), ("psmc", "linear"), ("psmc", "equivalent_linear")]
+    assert [float(r[2]) for r in rows][0] == 1.0 and all(0.0 < float(r[2]) < 3.0 for r in rows)
