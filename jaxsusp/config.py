@@ -18,7 +18,7 @@ try:  # Python >= 3.11
 except ModuleNotFoundError:  # pragma: no cover - Python 3.10
     import tomli as tomllib
 
-__all__ = ["ConfigError", "Document", "load", "loads", "Field", "Spec", "repeated"]
+__all__ = ["ConfigError", "Document", "load", "loads", "Field", "Spec", "repeated", "vehicle_spec", "vehicle_from_table"]
 
 
 class ConfigError(ValueError):
@@ -189,3 +189,27 @@ def nonnegative(v) -> str | None:
 
 def one_of(*allowed) -> Callable[[Any], str | None]:
     return lambda v: None if v in allowed else f"{v!r} is not allowed; choose one of {', '.join(map(repr, allowed))}"
+
+
+def vehicle_spec(*, list_ok: bool) -> Spec:
+    """The ``[vehicle]`` table of sweep files (``list_ok``: a list is a grid axis) and tuning
+    recipes (one car): any :class:`~jaxsusp.VehicleParams` leaf (``kn``, ``c1``, ``c2``, ``c3`` >= 0,
+    the rest > 0) and ``tyre_liftoff``."""
+    from .params import VehicleParams
+    nonneg = ("kn", "c1", "c2", "c3")
+    fields = {f.name: Field((float,), f"VehicleParams.{f.name}", list_ok=list_ok,
+                            check=nonnegative if f.name in nonneg else positive)
+              for f in dataclasses.fields(VehicleParams) if not f.metadata.get("static")}
+    fields["tyre_liftoff"] = Field((bool,), "a tyre that can leave the road (VehicleParams.tyre_liftoff)",
+                                   list_ok=list_ok)
+    return Spec(fields)
+
+
+def vehicle_from_table(table: Mapping):
+    """The article's car (:meth:`~jaxsusp.VehicleParams.paper`) with the fields of a checked
+    ``[vehicle]`` table (one value each) replaced."""
+    import jax.numpy as jnp
+
+    from .params import VehicleParams
+    car = VehicleParams.paper()
+    return car.replace(**{k: v if isinstance(v, bool) else jnp.asarray(v) for k, v in table.items()}) if table else car

@@ -44,8 +44,6 @@ from .streaming import band_name
 __all__ = ["SweepDefinition", "GridPoint", "load_sweep", "run_sweep", "summarise", "CONTROLLER_KINDS"]
 
 CONTROLLER_KINDS = ("passive", "skyhook", "lqr", "psmc")
-_VEHICLE_FIELDS = [f.name for f in dataclasses.fields(VehicleParams) if not f.metadata.get("static")]
-_NONNEG_VEHICLE = ("kn", "c1", "c2", "c3")
 
 _SWEEP = Spec({
     "name": Field((str,), "sweep name", default="sweep"),
@@ -71,11 +69,7 @@ _ROAD = Spec({
     "layouts": Field((str,), "wheel layouts", default="delayed", list_ok=True,
                      check=config.one_of(*road.LAYOUTS)),
 })
-_VEHICLE = Spec({**{name: Field((float,), f"VehicleParams.{name}", list_ok=True,
-                                check=config.nonnegative if name in _NONNEG_VEHICLE else config.positive)
-                    for name in _VEHICLE_FIELDS},
-                 "tyre_liftoff": Field((bool,), "a tyre that can leave the road (VehicleParams.tyre_liftoff)",
-                                       list_ok=True)})
+_VEHICLE = config.vehicle_spec(list_ok=True)
 _VEC = dict(k1=3, k0=3, Q=3, R=4, eta=3, eps=3)
 _VEC_ZERO_OK = ("eta",)                 #: vector parameters whose elements may be 0 (the rest: > 0)
 
@@ -352,8 +346,7 @@ def load_sweep(path) -> SweepDefinition:
 
 
 def _vehicle(fields: tuple) -> VehicleParams:
-    car = VehicleParams.paper()
-    return car.replace(**{k: v if isinstance(v, bool) else jnp.asarray(v) for k, v in fields}) if fields else car
+    return config.vehicle_from_table(dict(fields))
 
 
 def _controller(point: GridPoint, car: VehicleParams):

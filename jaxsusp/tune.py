@@ -718,6 +718,7 @@ _ROADS = Spec({
                               check=lambda v: None if v >= 1 else f"{v} must be >= 1"),
     "truncate": Field((bool,), "truncated backpropagation at chunk boundaries", default=False),
 })
+_VEHICLE = config.vehicle_spec(list_ok=False)
 _LOSS = Spec({k: Field((float,), f"loss weight/limit {k}", default=getattr(LossWeights(), k),
                        check=(_fraction if k == "tyre_bound" else config.positive if k.endswith("_limit")
                               else config.nonnegative))
@@ -757,8 +758,8 @@ def load_recipe(path) -> dict:
     """Parse and validate a tuning recipe; errors name the key and the line."""
     doc = config.load(path)
     for key in doc.data:
-        if key not in ("tune", "roads", "loss", "controller"):
-            raise doc.error((key,), "unknown table; allowed: tune, roads, loss, controller")
+        if key not in ("tune", "roads", "loss", "controller", "vehicle"):
+            raise doc.error((key,), "unknown table; allowed: tune, roads, loss, controller, vehicle")
     if "tune" not in doc.data:
         raise doc.error((), "missing table [tune]")
     t = _RECIPE.check(doc, doc.data["tune"], ("tune",))
@@ -788,14 +789,25 @@ def load_recipe(path) -> dict:
         raise doc.error(("controller", next(iter(ctrl))), "the passive family has no controller parameters; "
                                                            "allowed: no [controller] table")
     _CONTROLLER[t["family"]].check(doc, ctrl, ("controller",))
-    return dict(tune=t, roads=r, loss=LossWeights(**w), controller=dict(ctrl), path=str(path), doc=doc)
+    given = doc.data.get("vehicle", {})
+    vh = _VEHICLE.check(doc, given, ("vehicle",))
+    vehicle = {k: vh[k] for k in given}
+    return dict(tune=t, roads=r, loss=LossWeights(**w), controller=dict(ctrl), vehicle=vehicle, path=str(path),
+                doc=doc)
 
 
 def controller_from_recipe(recipe: dict):
     """``(vehicle, controller)`` at the start of ``recipe`` (:func:`start_controller` with the
     ``[controller]`` table), validated; errors name the key and the line. Nothing is compiled."""
     doc, family, table = recipe["doc"], recipe["tune"]["family"], recipe["controller"]
-    car = VehicleParams.paper()
+    car = config.vehicle_from_table(recipe.get("vehicle", {}))
+    try:
+        car.validate(recipe["roads"]["dt"])
+    except ValueError as e:
+        m = re.match(r"VehicleParams\.(\w+)", str(e))
+        if m and m.group(1) in recipe.get("vehicle", {}):
+            raise doc.error(("vehicle", m.group(1)), str(e)) from None
+        raise doc.error(("roads", "dt"), f"{e} for the car of the [vehicle] table") from None
     try:
         controller = start_controller(family, car, **table)
         controller.validate()
@@ -902,7 +914,8 @@ def start_configuration(problem: TuningProblem, recipe: dict | None = None) -> d
                controller=_to_plain(problem.base_controller))
     if recipe is not None:
         out.update(recipe_path=recipe["path"], tune=recipe["tune"], roads=recipe["roads"],
-                   loss=dataclasses.asdict(recipe["loss"]), controller_table=recipe["controller"])
+                   loss=dataclasses.asdict(recipe["loss"]), controller_table=recipe["controller"],
+                   vehicle_table=recipe.get("vehicle", {}))
     return out
 
 

@@ -407,3 +407,32 @@ def test_load_tuned_rebuilds_the_tuned_pair_and_its_validation_metrics(tmp_path)
         np.testing.assert_allclose(float(np.mean(np.asarray(m[k]))), saved["validation_after"][k], rtol=1e-9, err_msg=k)
     np.testing.assert_allclose(float(tune.loss_from_metrics(problem, m, tuner.val_scale)),
                                saved["validation_after"]["loss"], rtol=1e-9)
+
+
+def test_recipe_vehicle_table_sets_the_plant_and_the_design_car(tmp_path):
+    import jaxsusp as js
+    text = BASE.replace("family = 'skyhook'\nparameters = ['c_sky', 'vehicle.c1']", "family = 'lqr'\nparameters = ['w_force']")
+    text = text.replace("[controller]\nc_sky = 3000.0\nideal = false\nu_max = 3000.0\n", "")
+    car, c = tune.controller_from_recipe(tune.load_recipe(_recipe(tmp_path, text + "[vehicle]\nm = 1800.0\n"
+                                                                  "tyre_liftoff = true\n")))
+    assert float(car.m) == 1800.0 and car.tyre_liftoff and float(car.ks) == float(js.VehicleParams.paper().ks)
+    assert float(c.model.m) == 1800.0                      # LQR designed on the loaded car
+    paper_car, paper_c = tune.controller_from_recipe(tune.load_recipe(_recipe(tmp_path, text)))
+    assert not paper_car.tyre_liftoff and float(paper_c.model.m) == float(js.VehicleParams.paper().m)
+    # a different car is a different run: a checkpoint of one is refused by the other
+    problem = lambda v, ctl: tune.TuningProblem(family="lqr", names=("force",), base_vehicle=v,  # noqa: E731
+                                                base_controller=ctl, weights=tune.LossWeights())
+    ids = [tune.run_identity(problem(v, ctl), {})["start"] for v, ctl in
+           ((car, c), (paper_car, paper_c), (car.replace(tyre_liftoff=False), c))]
+    assert len(set(ids)) == 3
+
+
+@pytest.mark.parametrize("table, match", [
+    ("[vehicle]\nm = -5.0\n", r":19: vehicle\.m: -5\.0 must be > 0"),
+    ("[vehicle]\nmass = 1800.0\n", r":19: vehicle\.mass: unknown key"),
+    ("[vehicle]\nm = [1500.0, 1800.0]\n", r":19: vehicle\.m: expected float, got list"),
+    ("[vehicle]\nkt = 1e9\n", r":11: roads\.dt: dt = 0\.001 s is too coarse .* for the car of the \[vehicle\] table"),
+])
+def test_recipe_vehicle_errors_name_key_and_line(tmp_path, table, match):
+    with pytest.raises(ConfigError, match=match):
+        tune.controller_from_recipe(tune.load_recipe(_recipe(tmp_path, BASE + table)))
