@@ -95,7 +95,7 @@ def _columns_of(rows) -> tuple[list[str], list[Mapping]]:
         cols = {k: (v if isinstance(v, list) else [v]) for k, v in cols.items()}
         lengths = {len(v) for v in cols.values()}
         if len(lengths) > 1:
-            raise ValueError(f"columns have different lengths: "
+            raise ValueError("columns have different lengths: "
                              + ", ".join(f"{k}: {len(v)}" for k, v in cols.items()))
         n = lengths.pop() if lengths else 0
         return list(cols), [{k: v[i] for k, v in cols.items()} for i in range(n)]

@@ -10,7 +10,6 @@ time history. All arrays are batch-last.
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 
 from . import metrics

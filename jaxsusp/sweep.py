@@ -34,7 +34,7 @@ import numpy as np
 
 from . import config, controllers, io, road
 from ._progress import Progress
-from .config import ConfigError, Field, Spec
+from .config import Field, Spec
 from .metrics import SUMMARY_UNITS
 from .params import VehicleParams
 from .integrate import control_steps, time_grid_problem

@@ -29,7 +29,7 @@ import math
 import os
 import re
 import time
-from typing import Any, Callable
+from typing import Any
 
 import jax
 import jax.flatten_util
