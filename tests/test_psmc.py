@@ -177,3 +177,22 @@ def test_firing_strengths_are_eq_30_and_stay_finite_far_from_every_centre():
     mu = fuzzy.firing_strengths(far, c32, w32)
     assert bool(jnp.all(jnp.isfinite(g))) and bool(jnp.all(jnp.isfinite(mu)))
     np.testing.assert_allclose(jnp.sum(mu, axis=1), 1.0, rtol=1e-6)
+
+
+def test_factories_with_batched_inputs_equal_a_loop_of_single_cars():
+    """psmc(T=batch), psmc(batch of cars) and lqr(heave=batch) build per-car defaults (Q, R, w_acc)
+    with the batch axes leading, so the batched rollout equals one car at a time."""
+    q = js.road.iso8608(jax.random.PRNGKey(0), "C", 20.0, 0.3, DT)
+    one = lambda car, c: float(js.simulate_metrics(car, c, q, DT)["pitch_acc_rms"])  # noqa: E731
+    Ts = jnp.array([0.01, 0.04, 0.08])
+    batched = js.simulate_metrics(CAR, js.controllers.psmc(T=Ts), q, DT)["pitch_acc_rms"]
+    np.testing.assert_allclose(batched, [one(CAR, js.controllers.psmc(T=float(t))) for t in Ts], rtol=1e-9)
+    ms, jys, jxs = [1400.0, 1800.0], [2000.0, 2800.0], [400.0, 500.0]
+    cars = CAR.replace(m=jnp.array(ms), Jy=jnp.array(jys), Jx=jnp.array(jxs))
+    singles = [CAR.replace(m=jnp.asarray(m), Jy=jnp.asarray(jy), Jx=jnp.asarray(jx)) for m, jy, jx in zip(ms, jys, jxs)]
+    batched = js.simulate_metrics(cars, js.controllers.psmc(cars), q, DT)["pitch_acc_rms"]
+    np.testing.assert_allclose(batched, [one(c, js.controllers.psmc(c)) for c in singles], rtol=1e-9)
+    assert js.controllers.psmc(CAR.replace(m=jnp.array(ms))).Q.shape == (2, 3)   # only m batched
+    h = jnp.array([1.0, 2.0])
+    batched = js.simulate_metrics(CAR, js.controllers.lqr(heave=h), q, DT)["pitch_acc_rms"]
+    np.testing.assert_allclose(batched, [one(CAR, js.controllers.lqr(heave=float(x))) for x in h], rtol=1e-9)

@@ -149,6 +149,7 @@ def lqr(params: VehicleParams | None = None, *, heave=1.0, pitch=1.0, roll=1.0, 
     params = VehicleParams.paper() if params is None else params
     f = jnp.result_type(float)
     a = lambda v: jnp.asarray(v, dtype=f)  # noqa: E731
-    return LQR(model=params.linear(), w_acc=a([heave, pitch, roll]), w_defl=a(susp_defl),
+    w_acc = jnp.stack(jnp.broadcast_arrays(a(heave), a(pitch), a(roll)), axis=-1)   # batch axes lead
+    return LQR(model=params.linear(), w_acc=w_acc, w_defl=a(susp_defl),
                w_tyre=a(tyre_defl), w_force=a(force), travel=a(travel), force_scale=a(force_scale),
                speed=a(speed), f0=a(f0), u_max=None if u_max is None else a(u_max))

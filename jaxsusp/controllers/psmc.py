@@ -195,8 +195,9 @@ def psmc(params: VehicleParams | None = None, **overrides) -> PSMC:
     centres, widths = fuzzy.default_centres(DEFAULT_SPANS)
     defaults = dict(
         k1=arr([4.0, 4.0, 4.0]), k0=arr([4.0, 4.0, 4.0]), T=arr(T),
-        Q=jnp.stack([model.m ** 2, model.Jy ** 2, model.Jx ** 2]).astype(f),
-        R=arr(1e-3 * jnp.asarray(T) ** 2 * jnp.ones(4)), eta=arr([0.1, 0.1, 0.2]),
+        # batch axes lead, the three outputs / four wheels trail (as every vector leaf)
+        Q=jnp.stack(jnp.broadcast_arrays(model.m ** 2, model.Jy ** 2, model.Jx ** 2), axis=-1).astype(f),
+        R=arr(1e-3 * jnp.asarray(T)[..., None] ** 2 * jnp.ones(4)), eta=arr([0.1, 0.1, 0.2]),
         eps=arr([0.022, 0.012, 0.030]), rate=arr(0.6), M0=arr(10.0), centres=arr(centres),
         widths=arr(widths), ref_hz=arr(0.7), ref_zeta=arr(0.707), groundhook=arr(0.0),
         u_max=arr(3000.0))
