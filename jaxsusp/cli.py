@@ -281,7 +281,7 @@ def _cmd_simulate(args) -> int:
     import jaxsusp as js
     from . import io, plots
     from ._progress import stages
-    from .metrics import SUMMARY_UNITS, summary
+    from .metrics import DIVERGENCE_DEFLECTION, SUMMARY_UNITS, summary
     from .road import gd_n0
     from .integrate import time_grid_problem
 
@@ -358,6 +358,10 @@ def _cmd_simulate(args) -> int:
             "versions": io.versions(), "environment": environment(),
             "wall_time_s": wall, "outputs": files})
 
+    if metrics["diverged"]:
+        print(f"jaxsusp: warning: the car diverged at step {int(metrics['diverged_step'])} (t = "
+              f"{metrics['diverged_step'] * args.dt:g} s: a state not finite or a suspension deflection beyond "
+              f"{DIVERGENCE_DEFLECTION:g} m); its metrics are NaN", file=sys.stderr)
     rows = [{"metric": k, "value": v, "unit": SUMMARY_UNITS.get(k, "")} for k, v in metrics.items()]
     sys.stdout.write(io.format_table(rows, ["metric", "value", "unit"], floatfmt=".6g"))
     sys.stdout.flush()

@@ -27,7 +27,7 @@ from .integrate import warmup_problem, warmup_steps
 
 __all__ = ["rms", "peak", "mean_abs", "crest_factor", "WEIGHTINGS", "weighting_response",
            "weighting_sos", "butterworth_sos", "band_sos", "sos_init", "sos_step", "weight", "rms_weighted", "vdv", "welch",
-           "band_power", "band_rms", "dynamic_tyre_load_ratio", "tyre_liftoff_fraction", "actuator_power", "summary",
+           "band_power", "band_rms", "dynamic_tyre_load_ratio", "tyre_liftoff_fraction", "actuator_power", "summary", "DIVERGENCE_DEFLECTION",
            "SUMMARY_UNITS"]
 
 
@@ -37,21 +37,48 @@ def _float(x):
     return x if jnp.issubdtype(x.dtype, jnp.inexact) else x.astype(jnp.result_type(float))
 
 
+def _signal(x, axis):
+    """``x`` as a float array (:func:`_float`) with at least one sample along ``axis``: a statistic
+    of no samples is an error, not a NaN or a silent 0."""
+    x = _float(x)
+    axes = (axis,) if isinstance(axis, int) else tuple(axis)
+    for a in axes:
+        if not -x.ndim <= a < x.ndim:
+            raise ValueError(f"axis = {a} is out of range for a signal of shape {x.shape}")
+        if x.shape[a] == 0:
+            raise ValueError(f"the signal has no samples along axis {a} (shape {x.shape}); "
+                             f"allowed: at least one sample")
+    return x
+
+
+def _sample_rate(fs) -> float:
+    """``fs`` [Hz] as a float, checked: a positive finite number (static)."""
+    if isinstance(fs, jax.core.Tracer):
+        raise ValueError("fs must be a static Python number [Hz], not a traced value")
+    try:
+        value = float(fs)
+    except (TypeError, ValueError):
+        raise ValueError(f"fs = {fs!r} must be a positive finite sample rate [Hz]") from None
+    if not (math.isfinite(value) and value > 0):
+        raise ValueError(f"fs = {fs!r} must be a positive finite sample rate [Hz]")
+    return value
+
+
 # --------------------------------------------------------------------------- plain statistics
 def rms(x, axis=-1):
     """Root mean square ``sqrt(mean(x**2))`` along ``axis`` (units of x)."""
-    x = _float(x)
+    x = _signal(x, axis)
     return jnp.sqrt(jnp.mean(x * x, axis=axis))
 
 
 def peak(x, axis=-1):
     """Peak magnitude ``max |x|`` along ``axis`` (units of x)."""
-    return jnp.max(jnp.abs(_float(x)), axis=axis)
+    return jnp.max(jnp.abs(_signal(x, axis)), axis=axis)
 
 
 def mean_abs(x, axis=-1):
     """Mean magnitude ``mean |x|`` along ``axis`` (units of x)."""
-    return jnp.mean(jnp.abs(_float(x)), axis=axis)
+    return jnp.mean(jnp.abs(_signal(x, axis)), axis=axis)
 
 
 def crest_factor(x, axis=-1):
@@ -141,7 +168,7 @@ def weighting_sos(name, fs):
 
 def _bilinear(sections, fs):
     """Bilinear transform of analog sections ``(B, A, f_c)``, prewarped at each f_c (<= fs/4)."""
-    fs = float(fs)
+    fs = _sample_rate(fs)
     rows = []
     for (B0, B1, B2), (A0, A1, A2), fc in sections:
         wc = 2.0 * math.pi * min(fc, fs / 4.0)
@@ -163,7 +190,14 @@ def butterworth_sos(btype, f, fs, order=4):
     """
     if order % 2 or order < 2:
         raise ValueError(f"order = {order} must be an even number >= 2")
-    w = 2.0 * math.pi * f
+    fs = _sample_rate(fs)
+    try:
+        ok = 0 < float(f) < fs / 2
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise ValueError(f"f = {f!r} Hz is out of range; allowed: 0 < f < fs/2 = {fs / 2:g} Hz")
+    w = 2.0 * math.pi * float(f)
     sections = []
     for k in range(1, order // 2 + 1):
         q = 1.0 / (2.0 * math.cos(math.pi * (2 * k - 1) / (2 * order)))
@@ -253,7 +287,7 @@ def weight(x, fs, name, axis=-1):
     fs = 1000 Hz the weighted RMS of a sine moves by ~5e-4 at 0.5 Hz, < 1e-4 above 4 Hz. The
     rounding grows with fs; use float64 where it matters.
     """
-    return _sosfilt(weighting_sos(name, fs), x, axis)
+    return _sosfilt(weighting_sos(name, fs), _signal(x, axis), axis)
 
 
 def rms_weighted(x, fs, name, axis=-1):
@@ -267,7 +301,8 @@ def vdv(x, fs, name=None, axis=-1):
     ``a_w`` is ``x`` weighted by ``name`` (ISO 2631-1 eq. 6) or ``x`` itself when ``name`` is
     None; the integral is the rectangle sum ``sum(a_w^4) / fs``.
     """
-    a = _float(x) if name is None else weight(x, fs, name, axis)
+    fs = _sample_rate(fs)
+    a = _signal(x, axis) if name is None else weight(_signal(x, axis), fs, name, axis)
     return (jnp.sum(a ** 4, axis=axis) / fs) ** 0.25
 
 
@@ -288,8 +323,13 @@ def welch(x, fs=1.0, nperseg=256, axis=-1):
         ``(f, Pxx)``: f [Hz], shape (nperseg//2 + 1,); Pxx [units(x)^2 / Hz], the shape of x with
         the time axis replaced by the frequency axis (at the same position).
     """
-    x = jnp.moveaxis(_float(x), axis, -1)
+    fs = _sample_rate(fs)
+    if not (isinstance(nperseg, (int, np.integer)) and not isinstance(nperseg, bool) and nperseg >= 2):
+        raise ValueError(f"nperseg = {nperseg!r} must be an integer >= 2 (samples per segment)")
+    x = jnp.moveaxis(_signal(x, axis), axis, -1)
     n = x.shape[-1]
+    if n < 2:
+        raise ValueError(f"the signal has {n} sample along axis {axis}; allowed: at least 2 for a spectrum")
     nperseg = min(int(nperseg), n)
     step = nperseg - nperseg // 2
     nseg = (n - nperseg // 2) // step
@@ -395,6 +435,11 @@ SUMMARY_UNITS = {
 }
 
 
+#: A suspension deflection beyond this [m] means the rollout left the model's range (the car
+#: "diverged"); the element is flagged and must not be averaged in.
+DIVERGENCE_DEFLECTION = 1.0
+
+
 def summary(traj, params, *, warmup: float = 0.0, weighted: bool = True) -> dict:
     """The field's standard metrics of a :class:`~jaxsusp.Trajectory`, as a dict of arrays.
 
@@ -412,7 +457,11 @@ def summary(traj, params, *, warmup: float = 0.0, weighted: bool = True) -> dict
       ``tyre_liftoff_fraction``: share of the time a tyre would have left the road (worst corner;
       the model's two-sided tyre keeps pulling, so anything above 0 marks an unphysical result);
     * ``force_rms`` / ``force_peak``: actuator force [N], RMS over all four, peak over all four;
-      ``power_mean``: mean of the summed positive actuator power [W] (drive power).
+      ``power_mean``: mean of the summed positive actuator power [W] (drive power);
+    * ``diverged`` (1.0 where any state became non-finite or a suspension deflection exceeded
+      :data:`DIVERGENCE_DEFLECTION` at any sample, warm-up included; every other value of such an
+      element is NaN, so it cannot be averaged in) and ``diverged_step`` (the first such sample,
+      -1 if none): the same flags as the streaming metrics (:func:`jaxsusp.simulate_metrics`).
     """
     fs = 1.0 / traj.dt
     n = traj.t.shape[-1]
@@ -447,4 +496,12 @@ def summary(traj, params, *, warmup: float = 0.0, weighted: bool = True) -> dict
     out["force_rms"] = jnp.sqrt(jnp.mean(u ** 2, axis=(0, -1)))
     out["force_peak"] = jnp.max(jnp.abs(u), axis=(0, -1))
     out["power_mean"] = jnp.mean(jnp.sum(jnp.maximum(actuator_power(u, v), 0.0), axis=0), axis=-1)
+    # divergence over the whole run, as the streaming metrics judge it: a state not finite or a
+    # deflection beyond DIVERGENCE_DEFLECTION at any sample; such an element's statistics are NaN
+    ok = (jnp.all(jnp.isfinite(traj.x), axis=-1)
+          & jnp.all(jnp.abs(traj.suspension_deflection) < DIVERGENCE_DEFLECTION, axis=-1))   # (..., N)
+    bad = ~jnp.all(ok, axis=-1)
+    out = {k: jnp.where(bad, jnp.nan, val) for k, val in out.items()}
+    out["diverged"] = bad.astype(meas.dtype)
+    out["diverged_step"] = jnp.where(bad, jnp.argmin(ok, axis=-1), -1).astype(jnp.int32)
     return out

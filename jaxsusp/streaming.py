@@ -18,9 +18,7 @@ from .model import car_matrices, suspension_deflection
 
 __all__ = ["streaming_summary", "DIVERGENCE_DEFLECTION", "band_name"]
 
-#: A suspension deflection beyond this [m] means the rollout left the model's range (the car
-#: "diverged"); the element is flagged and must not be averaged in.
-DIVERGENCE_DEFLECTION = 1.0
+DIVERGENCE_DEFLECTION = metrics.DIVERGENCE_DEFLECTION   #: [m], shared with metrics.summary
 
 
 def band_name(signal: str, band) -> str:

@@ -102,3 +102,23 @@ def test_warmup_leaving_no_sample_says_so():
         js.streaming.streaming_summary(CAR, 1000, 1e-3, warmup=0.9999)
     with pytest.raises(ValueError, match=message):
         js.metrics.summary(types.SimpleNamespace(t=np.zeros(1001), dt=1e-3), CAR, warmup=0.9999)
+
+
+def test_offline_summary_flags_divergence_as_the_streaming_metrics_do():
+    """A 1.5 m step drives the suspension past DIVERGENCE_DEFLECTION: metrics.summary flags the
+    element and NaNs its statistics, at the same step as simulate_metrics; the other is untouched."""
+    step = js.road.step(1.5, 10.0, 1.0, 1e-3, start=1.0, rise_length=0.5)
+    smooth = js.road.iso8608(jax.random.PRNGKey(1), "C", 10.0, 1.0, 1e-3)
+    q = jnp.stack([step, smooth])
+    tr = js.simulate(CAR, js.controllers.passive(), q, 1e-3)
+    offline = js.metrics.summary(tr, CAR, warmup=0.2)
+    stream = js.simulate_metrics(CAR, js.controllers.passive(), q, 1e-3, warmup=0.2)
+    assert np.asarray(offline["diverged"]).tolist() == np.asarray(stream["diverged"]).tolist() == [1.0, 0.0]
+    assert np.asarray(offline["diverged_step"]).tolist() == np.asarray(stream["diverged_step"]).tolist()
+    first = int(offline["diverged_step"][0])
+    assert first > 0 and np.max(np.abs(np.asarray(tr.suspension_deflection[0, first]))) >= 1.0
+    assert np.all(np.abs(np.asarray(tr.suspension_deflection[0, :first])) < 1.0)
+    for k in offline:
+        if k not in ("diverged", "diverged_step"):
+            assert np.isnan(offline[k][0]) and np.isfinite(offline[k][1]), k
+            np.testing.assert_allclose(stream[k][1], offline[k][1], rtol=1e-9, atol=1e-12, err_msg=k)
