@@ -362,7 +362,7 @@ def _cmd_simulate(args) -> int:
         print(f"jaxsusp: warning: the car diverged at step {int(metrics['diverged_step'])} (t = "
               f"{metrics['diverged_step'] * args.dt:g} s: a state not finite or a suspension deflection beyond "
               f"{DIVERGENCE_DEFLECTION:g} m); its metrics are NaN", file=sys.stderr)
-    rows = [{"metric": k, "value": v, "unit": SUMMARY_UNITS.get(k, "")} for k, v in metrics.items()]
+    rows = [{"metric": k, "value": metrics[k], "unit": unit} for k, unit in SUMMARY_UNITS.items()]
     sys.stdout.write(io.format_table(rows, ["metric", "value", "unit"], floatfmt=".6g"))
     sys.stdout.flush()
     if not args.quiet:

@@ -431,7 +431,7 @@ SUMMARY_UNITS = {
     "heave_vdv_wk": "m/s^1.75",
     "susp_defl_rms": "m", "susp_defl_peak": "m",
     "tyre_defl_rms": "m", "tyre_defl_peak": "m", "tyre_load_ratio": "-", "tyre_liftoff_fraction": "-",
-    "force_rms": "N", "force_peak": "N", "power_mean": "W",
+    "force_rms": "N", "force_peak": "N", "force_rate_rms": "N/s", "power_mean": "W",
 }
 
 
@@ -457,6 +457,9 @@ def summary(traj, params, *, warmup: float = 0.0, weighted: bool = True) -> dict
       ``tyre_liftoff_fraction``: share of the time a tyre would have left the road (worst corner;
       the model's two-sided tyre keeps pulling, so anything above 0 marks an unphysical result);
     * ``force_rms`` / ``force_peak``: actuator force [N], RMS over all four, peak over all four;
+      ``force_rate_rms``: RMS over all four of the force's rate of change [N/s], from the
+      step-to-step differences of the (zero-order held) force: what the actuator's bandwidth and
+      slew rate must deliver (a force that flips sign every few steps shows here, not in its RMS);
       ``power_mean``: mean of the summed positive actuator power [W] (drive power);
     * ``diverged`` (1.0 where any state became non-finite or a suspension deflection exceeded
       :data:`DIVERGENCE_DEFLECTION` at any sample, warm-up included; every other value of such an
@@ -495,6 +498,8 @@ def summary(traj, params, *, warmup: float = 0.0, weighted: bool = True) -> dict
     out["tyre_liftoff_fraction"] = jnp.max(tyre_liftoff_fraction(zt, params.kt, static), axis=0)
     out["force_rms"] = jnp.sqrt(jnp.mean(u ** 2, axis=(0, -1)))
     out["force_peak"] = jnp.max(jnp.abs(u), axis=(0, -1))
+    du = jnp.diff(jnp.moveaxis(traj.u, -1, 0), axis=-1)[..., max(k0, 1) - 1:]   # ends at samples >= max(k0, 1)
+    out["force_rate_rms"] = jnp.sqrt(jnp.mean(du ** 2, axis=(0, -1))) * fs
     out["power_mean"] = jnp.mean(jnp.sum(jnp.maximum(actuator_power(u, v), 0.0), axis=0), axis=-1)
     # divergence over the whole run, as the streaming metrics judge it: a state not finite or a
     # deflection beyond DIVERGENCE_DEFLECTION at any sample; such an element's statistics are NaN

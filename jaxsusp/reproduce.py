@@ -45,7 +45,8 @@ ARTICLE = {
 TABLE_METRICS = ("heave_acc_rms", "heave_acc_peak", "pitch_acc_rms", "pitch_acc_peak", "roll_acc_rms",
                  "roll_acc_peak", "heave_acc_wk_rms", "pitch_acc_we_rms", "roll_acc_we_rms",
                  "susp_defl_rms", "susp_defl_peak", "tyre_defl_rms", "tyre_defl_peak",
-                 "tyre_load_ratio", "tyre_liftoff_fraction", "force_rms", "force_peak", "power_mean")
+                 "tyre_load_ratio", "tyre_liftoff_fraction", "force_rms", "force_peak", "force_rate_rms",
+                 "power_mean")
 BANDS = ((0.0, 5.0), (10.0, 20.0))
 
 
@@ -345,7 +346,8 @@ def _summary(results, cfg) -> str:
         lines.append(f"- {name}: RMS dynamic tyre load {get('tyre_load_ratio', name):.3f} of static "
                      f"({get('tyre_load_ratio', name) / get('tyre_load_ratio', 'passive'):.2f}x passive; "
                      f"road-holding criterion < 0.333), peak travel {table[('susp_defl_peak', name)]['p97_5']:.3f} m "
-                     f"(97.5th percentile; limit {cfg.travel_limit:g} m), RMS force {get('force_rms', name):.0f} N"
+                     f"(97.5th percentile; limit {cfg.travel_limit:g} m), RMS force {get('force_rms', name):.0f} N, "
+                     f"RMS force rate {get('force_rate_rms', name) / 1e3:.0f} kN/s"
                      + (f"; a wheel would leave the road {100 * get('tyre_liftoff_fraction', name):.2g} % of the time "
                         "(worst corner; the model's two-sided tyre keeps pulling it down)"
                         if get('tyre_liftoff_fraction', name) > 0 else "")

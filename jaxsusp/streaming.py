@@ -56,6 +56,7 @@ def streaming_summary(params, n_steps: int, dt: float, *, warmup: float = 0.0,
         raise ValueError(f"warmup = {problem}")
     k0 = warmup_steps(warmup, dt)
     n_meas = n_steps + 1 - k0
+    n_rate = n_meas - (k0 == 0)          # force differences end at the measured samples k >= 1
     mats = car_matrices(params)
     wk, we = metrics.weighting_sos("Wk", fs), metrics.weighting_sos("We", fs)
     band_filters = [metrics.band_sos(lo, hi, fs) for lo, hi in bands]
@@ -71,7 +72,8 @@ def streaming_summary(params, n_steps: int, dt: float, *, warmup: float = 0.0,
         B = d.shape[-1]
         z = lambda *shape: jnp.zeros(shape + (B,), d.dtype)  # noqa: E731
         state = dict(sq=z(3), pk=z(3), d_sq=z(4), d_pk=z(4), zt_sq=z(4), zt_pk=z(4), u_sq=z(),
-                     u_pk=z(), pwr=z(), lift=z(4), bad_step=jnp.full((B,), -1, jnp.int32))
+                     u_pk=z(), pwr=z(), lift=z(4), bad_step=jnp.full((B,), -1, jnp.int32),
+                     du_sq=z(), u_prev=jnp.zeros_like(sample0.u))
         if weighted:
             state.update(wk=metrics.sos_init(wk, (B,), d.dtype), we=metrics.sos_init(we, (2, B), d.dtype),
                          w_sq=z(3), w4=z())
@@ -98,6 +100,9 @@ def streaming_summary(params, n_steps: int, dt: float, *, warmup: float = 0.0,
         if params.tyre_liftoff:     # in flight the load lost is the static load, no more
             new["load_sq"] = st["load_sq"] + on * jnp.minimum(params.kt * zt, static) ** 2
         new["u_sq"] = st["u_sq"] + on * jnp.sum(u * u, 0)
+        du = u - st["u_prev"]                           # force change over one step (zero-order hold)
+        new["du_sq"] = st["du_sq"] + on * (sample.k >= 1).astype(d.dtype) * jnp.sum(du * du, 0)
+        new["u_prev"] = u
         new["u_pk"] = jnp.maximum(st["u_pk"], on * jnp.max(jnp.abs(u), 0))
         new["pwr"] = st["pwr"] + on * jnp.sum(jnp.maximum(metrics.actuator_power(u, v), 0.0), 0)
         if weighted:
@@ -142,6 +147,7 @@ def streaming_summary(params, n_steps: int, dt: float, *, warmup: float = 0.0,
         out["tyre_liftoff_fraction"] = jnp.max(st["lift"] / n, 0)
         out["force_rms"] = jnp.sqrt(st["u_sq"] / (4.0 * n))
         out["force_peak"] = st["u_pk"]
+        out["force_rate_rms"] = jnp.sqrt(st["du_sq"] / (4.0 * n_rate)) * fs
         out["power_mean"] = st["pwr"] / n
         for band, (_, sq) in zip(bands, st["bands"]):
             for i, name in enumerate(("heave", "pitch", "roll")):

@@ -59,6 +59,7 @@ _NAMES = {
     "tyre_defl_peak": "peak tyre deflection (worst corner)",
     "tyre_load_ratio": "RMS dynamic tyre load / static load (worst corner)",
     "force_rms": "RMS actuator force", "force_peak": "peak actuator force",
+    "force_rate_rms": "RMS actuator force rate",
     "power_mean": "mean actuator power",
 }
 _AXIS = {"tyre_load_ratio": "dyn. / static tyre load"}

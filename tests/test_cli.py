@@ -125,8 +125,9 @@ def test_simulate_passive_independent_gd_number(tmp_path):
 
 
 def test_simulate_with_a_tyre_that_can_leave_the_road(tmp_path):
-    """Class H at 30 m/s throws the wheels: the one-sided tyre flies, and says how often."""
-    rc, _, stderr = _run(["simulate", "--controller", "passive", *SHORT, "--no-plot", "--road-class", "H",
+    """Class E at 30 m/s throws the wheels: the one-sided tyre flies, and says how often (class H
+    drives the suspension beyond 1 m: the run is flagged diverged and its metrics are NaN)."""
+    rc, _, stderr = _run(["simulate", "--controller", "passive", *SHORT, "--no-plot", "--road-class", "E",
                           "--speed", "30", "--tyre-liftoff", "--out", str(tmp_path)])
     assert rc == 0, stderr
     case = json.loads((tmp_path / "case.json").read_text())

@@ -155,6 +155,9 @@ def test_lqr_improves_comfort_at_passive_road_holding(roads):
     assert _mean(lqr, "heave_acc_rms") < 0.9 * _mean(passive, "heave_acc_rms")
     assert _mean(lqr, "tyre_load_ratio") < 1.1 * _mean(passive, "tyre_load_ratio")
     assert float(np.max(lqr["susp_defl_peak"])) < 0.08
+    # a force an actuator can deliver: the earlier default (force weight 0.01) slewed 1.4 MN/s RMS
+    # with a 40 Hz closed-loop mode and sat at the 3 kN limit 11 % of the time
+    assert _mean(lqr, "force_rate_rms") < 2e5 and float(np.max(lqr["force_peak"])) < 3000.0
 
 
 def test_firing_strengths_are_eq_30_and_stay_finite_far_from_every_centre():

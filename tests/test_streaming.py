@@ -122,3 +122,18 @@ def test_offline_summary_flags_divergence_as_the_streaming_metrics_do():
         if k not in ("diverged", "diverged_step"):
             assert np.isnan(offline[k][0]) and np.isfinite(offline[k][1]), k
             np.testing.assert_allclose(stream[k][1], offline[k][1], rtol=1e-9, atol=1e-12, err_msg=k)
+
+
+@pytest.mark.parametrize("warmup", [0.0, 0.5])
+def test_force_rate_is_the_rms_of_the_step_differences_streaming_and_offline(warmup):
+    q = js.road.iso8608(jax.random.PRNGKey(2), "C", 20.0, 1.0, 1e-3)[None]
+    ctrl = js.controllers.lqr(CAR)
+    tr = js.simulate(CAR, ctrl, q, 1e-3)
+    u = np.asarray(tr.u[0])                                         # (N, 4)
+    k0 = int(round(warmup / 1e-3))
+    du = np.diff(u, axis=0)[max(k0, 1) - 1:]                          # differences ending at k >= max(k0, 1)
+    expected = np.sqrt(np.mean(du ** 2)) / 1e-3
+    assert expected > 1e3                                             # the force moves
+    offline = js.metrics.summary(tr, CAR, warmup=warmup)["force_rate_rms"]
+    stream = js.simulate_metrics(CAR, ctrl, q, 1e-3, warmup=warmup)["force_rate_rms"]
+    np.testing.assert_allclose([float(offline[0]), float(stream[0])], [expected, expected], rtol=1e-9)

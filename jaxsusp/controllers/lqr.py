@@ -137,7 +137,7 @@ class LQR(Controller):
 
 
 def lqr(params: VehicleParams | None = None, *, heave=1.0, pitch=1.0, roll=1.0, susp_defl=1.0,
-        tyre_defl=0.3, force=0.01, travel=0.08, force_scale=3000.0, speed=20.0, f0=0.01,
+        tyre_defl=0.5, force=1.0, travel=0.08, force_scale=3000.0, speed=20.0, f0=0.01,
         u_max=3000.0) -> LQR:
     """LQR baseline designed on ``params.linear()`` (default the article's car).
 
@@ -145,6 +145,16 @@ def lqr(params: VehicleParams | None = None, *, heave=1.0, pitch=1.0, roll=1.0, 
     accelerations [per 1 m/s^2, 1 rad/s^2], ``susp_defl`` [per ``travel``], ``tyre_defl`` [per the
     tyre deflection of a third of the static wheel load], ``force`` [per ``force_scale``].
     ``speed`` and ``f0`` set the road model's corner ``2 pi f0 v``.
+
+    The default ``force = 1`` keeps the loop within an actuator's reach: the fastest closed-loop
+    mode of the design is at 16 Hz, and on 16 class C roads at 20 m/s (10 s) the force measured
+    332 N RMS, 101 kN/s RMS rate, 10 % of its power above 50 Hz, never at the 3 kN limit, for
+    0.87 / 0.83 / 0.70 of passive RMS heave / pitch / roll at 1.07x its tyre load
+    (``tyre_defl = 0.5``). A cheap force (``force = 0.01``, ``tyre_defl = 0.3``, the earlier
+    defaults) bought little (0.83 / 0.80 / 0.74 at 1.02x) with a 40 Hz closed-loop mode: 1668 N
+    RMS, 1360 kN/s, 66 % of the power above 50 Hz, 11 % of the time at the limit - a force no
+    actuator delivers.
+    Watch ``force_rate_rms`` when lowering it.
     """
     params = VehicleParams.paper() if params is None else params
     f = jnp.result_type(float)
