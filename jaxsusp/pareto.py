@@ -9,9 +9,9 @@ import os
 
 import numpy as np
 
-from . import controllers, io, plots
+from . import config, io, plots
 from ._progress import stages
-from .tune import _fraction, load_recipe, make_problem, tune
+from .tune import _digest, _fraction, load_recipe, make_problem, start_controller, tune
 
 __all__ = ["PARETO_FAMILIES", "run_pareto", "pareto_front", "check_bounds"]
 
@@ -46,7 +46,10 @@ def pareto_front(recipe: dict, bounds=DEFAULT_BOUNDS, families=None, *, steps: i
             n_steps = steps or t["steps"]
             point_dir = os.path.join(out_dir, "points", f"{family}_tyre{bound:g}") if out_dir else None
             row_path = os.path.join(point_dir, "row.json") if point_dir else None
-            identity = _point_identity(recipe, family, bound, n_steps)
+            car = config.vehicle_from_table(recipe.get("vehicle", {}))
+            # PSMC's groundhook starts > 0 so that it is tunable (multiplicative transform)
+            start = start_controller(family, car, **({"groundhook": 200.0} if family == "psmc" else {}))
+            identity = _point_identity(recipe, family, bound, n_steps, _digest((car, start)))
             if row_path and os.path.exists(row_path):
                 with open(row_path, encoding="utf-8") as fh:
                     saved = json.load(fh)
@@ -54,8 +57,7 @@ def pareto_front(recipe: dict, bounds=DEFAULT_BOUNDS, families=None, *, steps: i
                     rows.append(saved["row"])
                     continue
             weights = dataclasses.replace(recipe["loss"], tyre_bound=float(bound), tyre=10.0)
-            start = controllers.psmc(groundhook=200.0) if family == "psmc" else None   # > 0: tunable
-            problem = make_problem(family, PARETO_FAMILIES[family], controller=start, weights=weights,
+            problem = make_problem(family, PARETO_FAMILIES[family], vehicle=car, controller=start, weights=weights,
                                    road_class=r["road_class"],
                                    speeds=tuple(float(s) for s in r["speeds"]), duration=float(r["duration"]),
                                    dt=float(r["dt"]), warmup=float(r["warmup"]), batch=r["batch"],
@@ -71,7 +73,8 @@ def pareto_front(recipe: dict, bounds=DEFAULT_BOUNDS, families=None, *, steps: i
             row = io.to_plain(dict(family=family, tyre_bound=float(bound),
                                    comfort_ratio=float(np.mean([heave, pitch, roll])), heave_wk_ratio=heave,
                                    tyre_load_ratio=a["tyre_load_ratio"], travel_peak=a["susp_defl_peak"],
-                                   force_rms=a["force_rms"], loss=a["loss"], mode=res["mode"]))
+                                   force_rms=a["force_rms"], force_rate_rms=a["force_rate_rms"], loss=a["loss"],
+                                   mode=res["mode"]))
             if row_path:
                 io.write_json_atomic(row_path, dict(identity=identity, row=row))
             rows.append(row)
@@ -88,12 +91,19 @@ def check_bounds(bounds) -> None:
             raise ValueError(f"bounds: {problem}")
 
 
-def _point_identity(recipe: dict, family: str, bound: float, steps: int) -> str:
-    """Everything a front point's result depends on, as a string (compared on resume)."""
+#: version of a front point's row (2: force_rate_rms, start digest): rows of another are redone
+_ROW_FORMAT = 2
+
+
+def _point_identity(recipe: dict, family: str, bound: float, steps: int, start: str) -> str:
+    """Everything a front point's result depends on, as a string (compared on resume): the
+    settings, and ``start``, the digest of the start car and controller (a changed default or
+    ``[vehicle]`` table is another point)."""
     t = recipe["tune"]
     return json.dumps(dict(family=family, names=list(PARETO_FAMILIES[family]), bound=float(bound), steps=int(steps),
                            roads=recipe["roads"], loss=dataclasses.astuple(recipe["loss"]),
-                           learning_rate=t["learning_rate"], mode=t["mode"], seed=t["seed"]),
+                           learning_rate=t["learning_rate"], mode=t["mode"], seed=t["seed"], start=start,
+                           row_format=_ROW_FORMAT),
                       sort_keys=True, default=str)
 
 

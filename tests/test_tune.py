@@ -1,6 +1,7 @@
 """Gradient tuning through rollouts: gradients per parameter group, a known 1-D optimum, the article's
 PSMC improved, a gradient-free baseline beaten, checkpoints resumed exactly, recipes validated."""
 
+import json
 import math
 import os
 
@@ -436,3 +437,32 @@ def test_recipe_vehicle_table_sets_the_plant_and_the_design_car(tmp_path):
 def test_recipe_vehicle_errors_name_key_and_line(tmp_path, table, match):
     with pytest.raises(ConfigError, match=match):
         tune.controller_from_recipe(tune.load_recipe(_recipe(tmp_path, BASE + table)))
+
+
+def test_pareto_points_are_tuned_on_the_recipes_vehicle_and_rows_of_another_car_are_not_reused(tmp_path, monkeypatch):
+    from jaxsusp import pareto
+
+    seen = []
+
+    def fake_tune(problem, n_steps, point_dir, **kw):      # the car, not the optimisation, is tested here
+        seen.append(problem.base_vehicle)
+        after = {k: 1.0 for k in ("heave_acc_wk_rms", "pitch_acc_we_rms", "roll_acc_we_rms", "tyre_load_ratio",
+                                  "susp_defl_peak", "force_rms", "force_rate_rms", "loss")}
+        return dict(after=after, mode="reverse")
+
+    monkeypatch.setattr(pareto, "tune", fake_tune)
+    text = ("[tune]\nfamily = 'skyhook'\nparameters = ['c_sky']\nsteps = 1\n[roads]\nspeeds = [20.0]\n"
+            "duration = 1.0\nwarmup = 0.2\nbatch = 2\nvalidation = 2\n")
+    recipe = tmp_path / "r.toml"
+    recipe.write_text(text)
+    out = str(tmp_path / "o")
+    pareto.pareto_front(tune.load_recipe(str(recipe)), (0.3,), ("passive",), out_dir=out, progress=False)
+    row = os.path.join(out, "points", "passive_tyre0.3", "row.json")
+    os.makedirs(os.path.dirname(row), exist_ok=True)
+    with open(row, "w") as f:       # as the finished point would have written it
+        json.dump(dict(identity=pareto._point_identity(tune.load_recipe(str(recipe)), "passive", 0.3, 1,
+                                                       tune._digest((seen[0], tune.start_controller("passive")))),
+                       row={"family": "passive"}), f)
+    recipe.write_text(text + "[vehicle]\nm = 1800.0\n")
+    pareto.pareto_front(tune.load_recipe(str(recipe)), (0.3,), ("passive",), out_dir=out, progress=False)
+    assert [float(v.m) for v in seen] == [float(seen[0].m), 1800.0]     # retuned on the heavier car
