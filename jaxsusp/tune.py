@@ -10,6 +10,7 @@ The loss (dimensionless, 1 for the passive car with unit weights)::
         + w_travel * (travel_excess_rms / limit)^2 * 1e2
         + w_tyre   * (0.002 softplus((tyre_load_ratio - bound) / 0.002) / bound)^2 * 1e2
         + w_force  * (force_excess_rms / force_limit)^2 * 1e2
+        + w_force_rate * (0.01 F softplus((force_rate_rms - F) / (0.01 F)) / F)^2 * 1e2,  F = force_rate_limit
 
 with the smooth excess measures of :func:`jaxsusp.streaming.streaming_summary`. Parameters are
 optimised in an unconstrained space: a positive parameter ``p = p0 softplus(r + c)`` (``r = 0``
@@ -91,6 +92,9 @@ class LossWeights:
     travel_limit: float = static(0.08, doc="suspension travel limit [m]")
     tyre_bound: float = param(1.0 / 3.0, doc="RMS dynamic tyre load / static load bound")
     force_limit: float = static(3000.0, doc="actuator force limit [N]")
+    # appended (the identity order above): off by default, so the losses before it are unchanged
+    force_rate: float = param(0.0)
+    force_rate_limit: float = param(1e5, doc="bound on the RMS force rate force_rate_rms [N/s] (actuator bandwidth)")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -227,7 +231,11 @@ def loss_from_metrics(problem: TuningProblem, m: dict, scale: dict) -> jax.Array
     tyre_excess = 0.002 * jax.nn.softplus((m["tyre_load_ratio"] - w.tyre_bound) / 0.002)
     tyre = w.tyre * 1e2 * (tyre_excess / w.tyre_bound) ** 2
     force = w.force * 1e2 * (m["force_excess_rms"] / w.force_limit) ** 2
-    return jnp.mean(comfort + travel + tyre + force)
+    # the force an actuator of finite bandwidth can follow: RMS rate over its bound, smooth (1 % corner)
+    corner = 0.01 * w.force_rate_limit
+    rate_excess = corner * jax.nn.softplus((m["force_rate_rms"] - w.force_rate_limit) / corner)
+    rate = w.force_rate * 1e2 * (rate_excess / w.force_rate_limit) ** 2
+    return jnp.mean(comfort + travel + tyre + force + rate)
 
 
 def loss_and_metrics(problem: TuningProblem, raw: dict, stream, scale):
@@ -865,7 +873,7 @@ def run_recipe(path, out_dir, *, progress: bool = True) -> dict:
                  ratio=(res["after"][k] / res["before"][k]) if res["before"][k] else math.nan)
             for k in ("loss", "heave_acc_wk_rms", "pitch_acc_we_rms", "roll_acc_we_rms", "heave_acc_rms",
                       "pitch_acc_rms", "roll_acc_rms", "susp_defl_peak", "tyre_load_ratio", "force_rms",
-                      "travel_excess_rms") if k in res["after"]]
+                      "force_rate_rms", "travel_excess_rms") if k in res["after"]]
     io.write_csv_atomic(os.path.join(out_dir, "before_after.csv"), rows)
     io.write_text_atomic(os.path.join(out_dir, "before_after.md"),
                          io.markdown_table(rows, ["metric", "before", "after", "ratio"]) + "\n")

@@ -1,6 +1,7 @@
 """Gradient tuning through rollouts: gradients per parameter group, a known 1-D optimum, the article's
 PSMC improved, a gradient-free baseline beaten, checkpoints resumed exactly, recipes validated."""
 
+import dataclasses
 import json
 import math
 import os
@@ -30,7 +31,9 @@ def small(family, names, **kw):
     ("passive", ("vehicle.c1", "vehicle.ks")),
 ])
 def test_loss_gradient_matches_finite_differences(family, names):
-    p = small(family, names, duration=2.0, warmup=0.5, batch=4, speeds=(20.0,), checkpoint_every=200)
+    # LQR with the force-rate penalty active (its RMS rate is ~100 kN/s), so that term is checked too
+    extra = dict(weights=tune.LossWeights(force_rate=1.0, force_rate_limit=3e4)) if family == "lqr" else {}
+    p = small(family, names, duration=2.0, warmup=0.5, batch=4, speeds=(20.0,), checkpoint_every=200, **extra)
     stream, scale = tune._roads(p, jax.random.PRNGKey(3), p.batch)
     raw = {n: 0.1 * jax.random.normal(jax.random.PRNGKey(i), jnp.shape(v)) for i, (n, v) in
            enumerate(tune.initial_raw(p).items())}
@@ -466,3 +469,20 @@ def test_pareto_points_are_tuned_on_the_recipes_vehicle_and_rows_of_another_car_
     recipe.write_text(text + "[vehicle]\nm = 1800.0\n")
     pareto.pareto_front(tune.load_recipe(str(recipe)), (0.3,), ("passive",), out_dir=out, progress=False)
     assert [float(v.m) for v in seen] == [float(seen[0].m), 1800.0]     # retuned on the heavier car
+
+
+def test_force_rate_penalty_is_off_by_default_and_smooth_above_its_bound():
+    p = tune.TuningProblem(family="lqr", names=("w_force",), base_vehicle=None, base_controller=None,
+                           weights=tune.LossWeights())
+    m = {k: jnp.asarray([1.0]) for k in ("heave_acc_wk_rms", "pitch_acc_we_rms", "roll_acc_we_rms")}
+    m.update(travel_excess_rms=jnp.zeros(1), tyre_load_ratio=jnp.asarray([0.2]), force_excess_rms=jnp.zeros(1))
+    scale = {a: jnp.ones(1) for a in ("heave", "pitch", "roll")}
+    loss = lambda w, rate: float(tune.loss_from_metrics(dataclasses.replace(p, weights=w), dict(  # noqa: E731
+        m, force_rate_rms=jnp.asarray([rate])), scale))
+    base = loss(tune.LossWeights(), 0.0)
+    assert loss(tune.LossWeights(), 1e7) == base                    # weight 0: no term
+    on = tune.LossWeights(force_rate=1.0, force_rate_limit=1e5)
+    assert loss(on, 5e4) - base < 1e-6                               # inside the bound: ~0
+    assert loss(on, 2e5) - base == pytest.approx(100.0, rel=1e-3)    # 100 % over: 1e2 (excess / bound)^2
+    with pytest.raises(ValueError, match="LossWeights.force_rate_limit"):
+        tune.check_weights(tune.LossWeights(force_rate_limit=0.0))
