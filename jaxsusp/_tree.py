@@ -21,7 +21,38 @@ import jax.numpy as jnp
 import numpy as np
 
 __all__ = ["pytree_dataclass", "param", "static", "event_ndims", "batch_shape_of", "to_batch_last",
-           "from_batch_last", "tree_cast"]
+           "from_batch_last", "tree_cast", "FLOAT_DTYPES", "float_dtype", "dtype_problem"]
+
+#: The floating dtypes a rollout computes in. Narrower floats are refused: every parameter is cast
+#: to the road's dtype, and in float16 kt = 250000 N/m overflows (inf, then NaN states) while
+#: bfloat16 keeps 8 bits (the accelerations come out several % wrong).
+FLOAT_DTYPES = ("float32", "float64")
+
+
+def dtype_problem(name: str, dtype) -> str | None:
+    """Why an array ``name`` of ``dtype`` cannot enter a rollout (complex, or a float other than
+    float32/float64), else None; integer and bool arrays pass (the caller converts them)."""
+    dt = jnp.dtype(dtype)
+    if dt.name in FLOAT_DTYPES or jnp.issubdtype(dt, jnp.integer) or dt == jnp.bool_:
+        return None
+    why = ("complex values have no meaning here (the imaginary part would be dropped)"
+           if jnp.issubdtype(dt, jnp.complexfloating) else
+           "too narrow: every parameter would be cast down to it (kt = 250000 N/m overflows float16, "
+           "bfloat16 keeps 8 bits)" if jnp.issubdtype(dt, jnp.floating) else "not a number")
+    return f"{name} has dtype {dt.name}: {why}; allowed: float32 or float64"
+
+
+def float_dtype(dtype, name: str = "dtype"):
+    """The requested floating dtype (float32 or float64), or JAX's default float for None."""
+    if dtype is None:
+        return jnp.dtype(jnp.result_type(float))
+    try:
+        dt = jnp.dtype(dtype)
+    except TypeError:
+        raise ValueError(f"{name} = {dtype!r} is not a dtype; allowed: float32 or float64") from None
+    if dt.name not in FLOAT_DTYPES:
+        raise ValueError(f"{name} = {dtype!r} must be a floating dtype (float32 or float64)")
+    return dt
 
 
 def param(default: Any = dataclasses.MISSING, *, event_ndim: int = 0, doc: str = "", **kw):
@@ -88,17 +119,40 @@ def _leaf_batch_shape(leaf, nd: int, name: str = "") -> tuple[int, ...]:
     return tuple(shape[: len(shape) - nd])
 
 
-def batch_shape_of(*trees_and_ndims) -> tuple[int, ...]:
-    """Broadcast batch shape of several ``(tree, event_ndims_tree)`` pairs."""
-    shapes = []
+def batch_shape_of(*trees_and_ndims, names: tuple[str, ...] | None = None) -> tuple[int, ...]:
+    """Broadcast batch shape of several ``(tree, event_ndims_tree)`` pairs.
+
+    ``names`` (one per pair, e.g. ``("params", "controller", "q", "x0")``) name the inputs in the
+    error raised when their batch axes do not broadcast.
+    """
+    per_input = []
     for tree, nds in trees_and_ndims:
-        leaves = jax.tree_util.tree_leaves(tree)
+        leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
         nd_leaves = jax.tree_util.tree_leaves(nds)
-        shapes.extend(_leaf_batch_shape(l, n) for l, n in zip(leaves, nd_leaves))
+        per_input.append([(jax.tree_util.keystr(path), _leaf_batch_shape(leaf, n))
+                          for (path, leaf), n in zip(leaves, nd_leaves)])
+    shapes = [shape for one in per_input for _, shape in one]
     try:
         return tuple(np.broadcast_shapes(*shapes)) if shapes else ()
     except ValueError as err:
-        raise ValueError(f"batch axes of the inputs do not broadcast: {sorted(set(shapes))}") from err
+        names = names or tuple(f"input {i}" for i in range(len(per_input)))
+        parts = []
+        for name, one in zip(names, per_input):
+            batched = [(path, shape) for path, shape in one if shape]
+            if not batched:
+                parts.append(f"{name} ()")
+                continue
+            try:
+                shape = tuple(np.broadcast_shapes(*(s for _, s in batched)))
+            except ValueError:   # the input's own leaves disagree: name each
+                parts.append(", ".join(f"{name}{p} {s}" for p, s in batched))
+                continue
+            leaves = [name + p for p, _ in batched if p]   # the batched fields of a parameter tree
+            more = f", ... ({len(leaves)} leaves)" if len(leaves) > 3 else ""
+            parts.append(f"{name} {shape}" + (f" (from {', '.join(leaves[:3])}{more})" if leaves else ""))
+        raise ValueError(f"batch axes of the inputs do not broadcast: {'; '.join(parts)}. Leading "
+                         f"batch axes broadcast like NumPy shapes (equal, or 1, aligned from the "
+                         f"right); use one batch shape for every input that has one") from err
 
 
 def to_batch_last(tree, nds, batch_shape: tuple[int, ...]):

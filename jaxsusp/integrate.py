@@ -3,23 +3,68 @@ warm-up) with the one set of checks every entry point makes; the scan lives in :
 
 from __future__ import annotations
 
+import math
 from typing import Callable
 
 import jax
+import numpy as np
 
-__all__ = ["rk4_step", "control_steps", "warmup_steps", "warmup_problem", "time_grid_problem"]
+__all__ = ["rk4_step", "control_steps", "control_dt_problem", "warmup_steps", "warmup_problem",
+           "time_grid_problem", "is_traced", "static_error", "real_number"]
+
+
+def is_traced(value) -> bool:
+    """Whether ``value`` or any leaf of it is a JAX tracer (inside jit, vmap, grad)."""
+    return any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(value))
+
+
+def static_error(name: str, fn: str = "simulate", what: str = "a static Python number") -> ValueError:
+    """The error for a traced value where the compiled program needs a static one (a step, a
+    control period, a warm-up, a chunk length: they fix the time grid and the program's shape)."""
+    return ValueError(
+        f"{name} is traced (a JAX tracer), but it must be {what}: it fixes the time grid and the "
+        f"shape of the compiled program. Under jax.jit mark it static, e.g. "
+        f"jax.jit(js.{fn}, static_argnames=({name!r},)), or close over it "
+        f"(jax.jit(lambda q: js.{fn}(car, controller, q, dt)))")
+
+
+def real_number(value) -> float | None:
+    """``value`` as a float if it is a concrete real scalar (a Python or NumPy number or a 0-d
+    integer/float array; not a bool, not a string), else None."""
+    if isinstance(value, (bool, np.bool_, str, bytes)) or value is None or is_traced(value):
+        return None
+    if not isinstance(value, (int, float, np.integer, np.floating)):
+        if not hasattr(value, "dtype") or np.ndim(value) != 0 or np.dtype(value.dtype).kind not in "iuf":
+            return None
+    return float(value)
+
+
+def control_dt_problem(dt: float, control_dt) -> str | None:
+    """Why ``control_dt`` [s] is not a period of a whole number (>= 1) of steps of ``dt`` [s] (the
+    message starts with the value, so a caller prefixes the parameter's name), else None."""
+    if control_dt is None:
+        return None
+    v = real_number(control_dt)
+    if v is None or not (math.isfinite(v) and v > 0):
+        return (f"{control_dt!r} must be a positive finite number of seconds, a whole multiple of "
+                f"dt = {dt:g} s (or None: dt)")
+    ratio = v / dt
+    n = int(round(ratio))
+    if n < 1 or abs(ratio - n) > 1e-9 * max(1.0, ratio):
+        return f"{v:g} s must be a whole multiple (>= 1) of dt = {dt:g} s"
+    return None
 
 
 def control_steps(dt: float, control_dt: float | None) -> int:
     """Integration steps per control period; ``control_dt`` must be a whole multiple of ``dt``."""
     if control_dt is None:
         return 1
-    ratio = control_dt / dt
-    n = int(round(ratio))
-    if n < 1 or abs(ratio - n) > 1e-9 * max(1.0, ratio):
-        raise ValueError(f"control_dt = {control_dt:g} s must be a whole multiple (>= 1) of "
-                         f"dt = {dt:g} s")
-    return n
+    if is_traced(control_dt):
+        raise static_error("control_dt")
+    problem = control_dt_problem(dt, control_dt)
+    if problem:
+        raise ValueError(f"control_dt = {problem}")
+    return int(round(float(control_dt) / dt))
 
 
 def warmup_steps(warmup: float, dt: float) -> int:
@@ -30,6 +75,12 @@ def warmup_steps(warmup: float, dt: float) -> int:
 def warmup_problem(warmup: float, dt: float, n_steps: int) -> str | None:
     """Why ``warmup`` [s] leaves no sample of a run of ``n_steps`` steps of ``dt`` to measure
     (the message starts with the value, so a caller prefixes the parameter's name), else None."""
+    if is_traced(warmup):
+        return "(traced) must be a static Python number of seconds >= 0, not a JAX tracer"
+    v = real_number(warmup)
+    if v is None or not math.isfinite(v):
+        return f"{warmup!r} must be a finite number of seconds >= 0"
+    warmup = v
     k0 = warmup_steps(warmup, dt)
     if warmup < 0:
         return f"{warmup:g} s must be >= 0"
@@ -57,10 +108,10 @@ def time_grid_problem(duration: float, dt: float, warmup: float = 0.0,
     if abs(n_steps * dt - duration) > 1e-9 * duration:
         return "duration", (f"{duration:g} s is not a whole number of steps of dt = {dt:g} s "
                             f"(e.g. {n_steps * dt:g} s)")
-    try:
-        n_sub = control_steps(dt, control_dt)
-    except ValueError:
-        return "control_dt", f"{control_dt:g} s must be a whole multiple (>= 1) of dt = {dt:g} s"
+    problem = control_dt_problem(dt, control_dt)
+    if problem:
+        return "control_dt", problem
+    n_sub = control_steps(dt, control_dt)
     if n_steps % n_sub:
         return "control_dt", (f"{control_dt:g} s does not divide duration = {duration:g} s ({n_steps} steps "
                               f"of dt) into whole control periods of {n_sub} steps")

@@ -172,13 +172,26 @@ def dynamics(params: VehicleParams, x, u, q):
 
     Args:
       params: :class:`VehicleParams` with scalar leaves.
-      x: state (14,) in the order of eq 9 (trailing batch axes allowed).
-      u: actuator forces (4,) [N].
-      q: road heights under the four wheels (4,) [m].
+      x: state (14,) in the order of eq 9 (trailing batch axes allowed: (14, B)).
+      u: actuator forces (4,) [N] (or a scalar, the same at every corner).
+      q: road heights under the four wheels (4,) [m] (or a scalar).
+
+    Raises ``ValueError`` when the leading axes are not 14, 4 and 4.
     Returns:
       dx (14,): ``[dz, dtheta, dphi, dzu1..4, ddz, ddtheta, ddphi, ddzu1..4]``.
     """
     x = jnp.asarray(x)
+    if x.ndim < 1 or x.shape[0] != N_STATES:
+        hint = ("; these look batch-first: pass x.T, u.T, q.T (batch last) or use "
+                "jax.vmap(js.dynamics, in_axes=(None, 0, 0, 0))" if x.ndim > 1 and x.shape[-1] == N_STATES
+                else "")
+        raise ValueError(f"x must have shape (14, ...): the 14 states of eq 9 first, any batch axes "
+                         f"after them; got {x.shape}{hint}")
+    for name, a in (("u", u), ("q", q)):
+        shape = jnp.shape(a)
+        if len(shape) and shape[0] != 4:
+            raise ValueError(f"{name} must have shape (4, ...) (one value per corner FL, FR, RL, RR, "
+                             f"batch axes after), or be a scalar; got {shape}")
     dtype = jnp.result_type(x.dtype, jnp.float32)
     return state_derivative(params, CarState.from_vector(x.astype(dtype)), jnp.asarray(u, dtype),
                             jnp.asarray(q, dtype)).to_vector()

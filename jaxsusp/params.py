@@ -9,7 +9,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._tree import param, pytree_dataclass, static
+from ._tree import float_dtype, param, pytree_dataclass, static
+from .integrate import is_traced, static_error
 
 __all__ = ["VehicleParams", "validate_dt"]
 
@@ -64,6 +65,7 @@ class VehicleParams:
         """The article's Table 1 (the spring's k_n is given there as 1000, read as N/m^3)."""
         values = dict(m=1600.0, mu=45.0, ks=14000.0, kn=1000.0, kt=250000.0, c1=1600.0, c2=350.0,
                       c3=350.0, l=1.5, Jx=450.0, Jy=2100.0, a=1.4, b=1.7, g=9.81)
+        dtype = None if dtype is None else float_dtype(dtype)
         return cls(**{k: jnp.asarray(v, dtype=dtype) for k, v in values.items()})
 
     def at_rest_slope(self) -> "VehicleParams":
@@ -111,14 +113,26 @@ class VehicleParams:
     def validate(self, dt: float | None = None) -> "VehicleParams":
         """Check every concrete field (traced ones are skipped) and, if given, the time step.
 
-        Raises ``ValueError`` naming the field, its value and the allowed range. Returns ``self``.
+        Raises ``ValueError`` naming the field, its value and the allowed range (``TypeError`` for a
+        field that is not a real number, or a ``tyre_liftoff`` that is not a bool). Returns ``self``.
         """
         positive = ("m", "mu", "ks", "kt", "l", "Jx", "Jy", "a", "b", "g", "damper_eps")
         nonnegative = ("kn", "c1", "c2", "c3")
         for f in dataclasses.fields(self):
-            value = _concrete(getattr(self, f.name))
+            raw = getattr(self, f.name)
+            if f.name == "tyre_liftoff":
+                if not isinstance(raw, (bool, np.bool_)):
+                    raise TypeError(f"VehicleParams.tyre_liftoff = {raw!r} (one-sided tyre contact) "
+                                    f"must be a bool; allowed: True or False")
+                continue
+            value = _concrete(raw)
             if value is None:
                 continue
+            if value.dtype.kind not in "iuf":
+                shown = repr(raw) if value.size <= 4 else f"array(shape={value.shape}, dtype={value.dtype})"
+                raise TypeError(f"VehicleParams.{f.name} = {shown} ({f.metadata['doc']}) must be a "
+                                f"real number (a Python/NumPy int or float, or an array of them); "
+                                f"got {value.dtype if hasattr(raw, 'dtype') else type(raw).__name__}")
             if not np.all(np.isfinite(value)):
                 raise ValueError(f"VehicleParams.{f.name} = {_show(value)} is not finite; "
                                  f"allowed: a finite number")
@@ -150,6 +164,8 @@ def validate_dt(dt: float, params: VehicleParams) -> None:
       :class:`VehicleParams`) must lie inside RK4's stability region, or the gradient of any rollout
       that starts at rest explodes.
     """
+    if is_traced(dt):
+        raise static_error("dt")
     if not (isinstance(dt, (int, float, np.floating)) and math.isfinite(dt) and dt > 0):
         raise ValueError(f"dt = {dt!r} must be a positive finite number of seconds")
     from .model import linearize  # local import: model sits one floor above params

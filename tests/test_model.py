@@ -150,6 +150,48 @@ def test_validation_of_batched_leaf_and_nan():
         CAR.replace(c2=jnp.asarray(2000.0)).validate()
 
 
+@pytest.mark.parametrize("dtype", ["float16", "bfloat16", jnp.float16, "int32", "complex64"])
+def test_paper_refuses_dtypes_other_than_float32_and_float64(dtype):
+    with pytest.raises(ValueError, match=r"dtype = .* must be a floating dtype \(float32 or float64\)"):
+        js.VehicleParams.paper(dtype)
+    assert js.VehicleParams.paper("float32").kt.dtype == jnp.float32
+
+
+@pytest.mark.parametrize("change, pattern", [
+    (dict(m="1600"), r"VehicleParams\.m = '1600' \(sprung .*must be a real number.*got str"),
+    (dict(m=None), r"VehicleParams\.m = None \(sprung .*must be a real number.*got NoneType"),
+    (dict(ks=True), r"VehicleParams\.ks = True .*must be a real number"),
+    (dict(tyre_liftoff="no"), r"VehicleParams\.tyre_liftoff = 'no' .*must be a bool; allowed: True or False"),
+])
+def test_validation_names_a_field_of_the_wrong_type(change, pattern):
+    with pytest.raises(TypeError, match=pattern):
+        CAR.replace(**change).validate()
+    with pytest.raises(TypeError, match=pattern):
+        js.simulate(CAR.replace(**change), js.controllers.passive(), jnp.zeros((11, 4)), 1e-3)
+
+
+def test_traced_dt_is_refused_as_not_static():
+    with pytest.raises(ValueError, match=r"dt is traced .* must be a static Python number.*static_argnames"):
+        jax.jit(lambda dt: CAR.validate(dt))(1e-3)
+    # traced parameter leaves still pass through (checked only when concrete)
+    assert jax.jit(lambda m: CAR.replace(m=m).validate(1e-3).m)(1600.0) == 1600.0
+
+
+def test_dynamics_checks_the_state_and_corner_axes():
+    z4 = jnp.zeros(4)
+    with pytest.raises(ValueError, match=r"x must have shape \(14, \.\.\.\).*got \(15,\)"):
+        js.dynamics(CAR, jnp.zeros(15), z4, z4)
+    with pytest.raises(ValueError, match=r"got \(5, 14\); these look batch-first: pass x\.T"):
+        js.dynamics(CAR, jnp.zeros((5, 14)), jnp.zeros((5, 4)), jnp.zeros((5, 4)))
+    with pytest.raises(ValueError, match=r"u must have shape \(4, \.\.\.\).*got \(3,\)"):
+        js.dynamics(CAR, jnp.zeros(14), jnp.zeros(3), z4)
+    with pytest.raises(ValueError, match=r"q must have shape \(4, \.\.\.\).*got \(5,\)"):
+        js.dynamics(CAR, jnp.zeros(14), z4, jnp.zeros(5))
+    assert js.dynamics(CAR, jnp.zeros((14, 5)), jnp.zeros((4, 5)), jnp.zeros((4, 5))).shape == (14, 5)
+    assert jax.vmap(js.dynamics, in_axes=(None, 0, 0, 0))(CAR, jnp.zeros((5, 14)), jnp.zeros((5, 4)),
+                                                         jnp.zeros((5, 4))).shape == (5, 14)
+
+
 def test_validation_of_dt():
     CAR.validate(1e-3)
     # without the sqrt damper the wheel-hop accuracy bound binds; with it the at-rest stability bound
