@@ -31,6 +31,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._tree import float_dtype
+
 __all__ = [
     "ISO8608_CLASSES",
     "LAYOUTS",
@@ -92,23 +94,31 @@ def _concrete(x):
 
 
 def _check_scalar(name: str, x, *, positive: bool = False, nonnegative: bool = False,
-                  unit: str = "") -> None:
-    """Check a scalar argument that may be traced: skipped for tracers, ``ValueError`` otherwise."""
+                  unit: str = "", n_cars: int | None = None) -> None:
+    """Check a scalar argument that may be traced: skipped for tracers, ``ValueError`` otherwise.
+
+    With ``n_cars`` (the road stream of that many cars) the value may also be one per car, shape
+    ``(n_cars,)``, and every element is checked.
+    """
     value = _concrete(x)
     if value is None:
         return
-    if value.ndim != 0:
+    if n_cars is None and value.ndim != 0:
         raise ValueError(f"{name} must be a scalar, got an array of shape {value.shape} "
                          f"(use jax.vmap for several values)")
+    if n_cars is not None and value.ndim != 0 and value.shape not in ((n_cars,), (1,)):
+        raise ValueError(f"{name} has shape {value.shape}; allowed: a scalar or one value per key, "
+                         f"shape ({n_cars},)")
     if value.dtype.kind not in "iuf":
         raise ValueError(f"{name} = {x!r} must be a real number")
-    v = float(value)
-    if not math.isfinite(v):
-        raise ValueError(f"{name} = {v!r} must be finite")
-    if positive and not v > 0:
-        raise ValueError(f"{name} = {v:g}{unit} must be > 0")
-    if nonnegative and not v >= 0:
-        raise ValueError(f"{name} = {v:g}{unit} must be >= 0")
+    flat = np.ravel(value).astype(np.float64)
+    for bad, rule in ((~np.isfinite(flat), "finite"), (positive and ~(flat > 0), "> 0"),
+                      (nonnegative and ~(flat >= 0), ">= 0")):
+        if np.any(bad):
+            i = int(np.argmax(bad))
+            where, v = (f"{name}[{i}]" if value.ndim else name), flat[i]
+            shown = repr(float(v)) if rule == "finite" else f"{v:g}{unit}"
+            raise ValueError(f"{where} = {shown} must be {rule}")
 
 
 def _static_positive(name: str, x, unit: str) -> float:
@@ -134,10 +144,7 @@ def _choice(name: str, value, allowed: Sequence[str]) -> str:
 
 def _float_dtype(dtype):
     """The requested floating dtype, or JAX's default float (float64 when x64 is enabled)."""
-    dt = jnp.result_type(float) if dtype is None else jnp.dtype(dtype)
-    if not jnp.issubdtype(dt, jnp.floating):
-        raise ValueError(f"dtype = {dtype!r} must be a floating dtype (float32 or float64)")
-    return dt
+    return float_dtype(dtype)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -347,17 +354,61 @@ def iso8608(key, road_class, speed, duration, dt, layout: str = "delayed", *, wh
     patch and drives onto the rough road, so the first few ``1 / alpha`` ~ 16 m of road are less
     rough than the stationary road (variance ``sigma^2 (1 - exp(-2 alpha s)) / (2 alpha)``).
     """
+    gd, duration, dt, layout = _iso8608_arguments(road_class, speed, duration, dt, layout, wheelbase,
+                                                  n0, f0)
+    dtype = _float_dtype(dtype)
+    return _iso8608_jit(key, gd, speed, wheelbase, n0, f0, n_samples=_num_samples(duration, dt),
+                        dt=dt, layout=layout, dtype=dtype)
+
+
+def _iso8608_arguments(road_class, speed, duration, dt, layout, wheelbase, n0, f0, n_cars=None):
+    """The one set of checks of :func:`iso8608` and :func:`iso8608_stream`; returns
+    ``(gd, duration, dt, layout)``. With ``n_cars`` (the stream) ``road_class``, ``speed`` and
+    ``wheelbase`` may also hold one value per car."""
     duration = _static_positive("duration", duration, "s")
     dt = _static_positive("dt", dt, "s")
     layout = _choice("layout", layout, LAYOUTS)
-    _check_scalar("speed", speed, positive=True, unit=" m/s")
-    _check_scalar("wheelbase", wheelbase, nonnegative=True, unit=" m")
-    dtype = _float_dtype(dtype)
-    gd = gd_n0(road_class)
+    _check_scalar("speed", speed, positive=True, unit=" m/s", n_cars=n_cars)
+    _check_scalar("wheelbase", wheelbase, nonnegative=True, unit=" m", n_cars=n_cars)
+    gd = gd_n0(road_class) if n_cars is None else _gd_per_car(road_class, n_cars)
     _check_scalar("n0", n0, positive=True, unit=" cycles/m")
     _check_scalar("f0", f0, positive=True, unit=" cycles/m")
-    return _iso8608_jit(key, gd, speed, wheelbase, n0, f0, n_samples=_num_samples(duration, dt),
-                        dt=dt, layout=layout, dtype=dtype)
+    return gd, duration, dt, layout
+
+
+def _gd_per_car(road_class, n_cars: int):
+    """``Gd(n0)`` [m^3] of one road class for every car, or of one class per car (:func:`gd_n0`)."""
+    if isinstance(road_class, str) or np.ndim(road_class) == 0:
+        return gd_n0(road_class)
+    if isinstance(road_class, jax.core.Tracer):
+        classes = road_class
+    else:
+        classes = np.asarray(road_class, dtype=object)
+    if classes.shape not in ((n_cars,), (1,)):
+        raise ValueError(f"road_class has shape {classes.shape}; allowed: one class letter or Gd(n0) "
+                         f"for every car, or one per key, shape ({n_cars},)")
+    if isinstance(classes, jax.core.Tracer):
+        return classes
+    return np.asarray([gd_n0(c) for c in classes])
+
+
+def _stream_keys(keys):
+    """Key data (B, k) of ``keys``: (B,) typed keys or a (B, 2) uint32 array of key data."""
+    allowed = ("allowed: a (B, 2) uint32 array of key data (jax.random.split(jax.random.PRNGKey(0), B)) "
+               "or (B,) typed keys (jax.random.split(jax.random.key(0), B)), one key per car; for one "
+               "car pass jax.random.split(key, 1)")
+    dtype = getattr(keys, "dtype", None)
+    if dtype is not None and jnp.issubdtype(dtype, jax.dtypes.prng_key):
+        if np.ndim(keys) != 1:
+            raise ValueError(f"keys are typed keys of shape {np.shape(keys)}; {allowed}")
+        return jax.random.key_data(keys)
+    try:
+        data = jnp.asarray(keys)
+    except TypeError:
+        raise ValueError(f"keys = {keys!r} is not an array of keys; {allowed}") from None
+    if data.ndim != 2 or data.shape[1] != 2 or data.dtype != jnp.uint32:
+        raise ValueError(f"keys has shape {data.shape} and dtype {data.dtype}; {allowed}")
+    return data
 
 
 @partial(jax.jit, static_argnames=("n_samples", "layout", "dtype"))
@@ -705,22 +756,24 @@ class ISO8608Stream:
 
 def iso8608_stream(keys, road_class, speed, duration, dt, layout: str = "delayed", *, wheelbase=3.1,
                    n0: float = 0.1, f0: float = 0.01) -> ISO8608Stream:
-    """Build an :class:`ISO8608Stream` for B cars: ``keys`` (B,) typed keys or (B, 2) key data,
-    ``road_class``, ``speed`` and ``wheelbase`` scalars or (B,) arrays (concrete), ``duration`` and
-    ``dt`` static. Validated like :func:`iso8608`."""
-    duration = _static_positive("duration", duration, "s")
-    dt = _static_positive("dt", dt, "s")
-    layout = _choice("layout", layout, LAYOUTS)
-    keys = jnp.asarray(jax.random.key_data(keys) if jnp.issubdtype(getattr(keys, "dtype", None),
-                                                                   jax.dtypes.prng_key) else keys)
+    """Build an :class:`ISO8608Stream` for B cars: ``keys`` (B,) typed keys or a (B, 2) uint32
+    array of key data (one key per car, e.g. ``jax.random.split(key, B)``), ``road_class``,
+    ``speed`` and ``wheelbase`` scalars or one per car, (B,) (concrete), ``duration`` and ``dt``
+    static. Validated like :func:`iso8608` (the same checks, element by element), plus the keys'
+    shape and the per-car values' length; ``ValueError`` names the parameter."""
+    keys = _stream_keys(keys)
     B = keys.shape[0]
+    for name, value in (("speed", speed), ("wheelbase", wheelbase), ("n0", n0), ("f0", f0)):
+        if isinstance(value, jax.core.Tracer):
+            raise ValueError(f"{name} is traced, but iso8608_stream needs concrete values (speed and "
+                             f"wheelbase set the front-track history the rear wheels read, n0 and f0 "
+                             f"are static): build the stream outside jax.jit / jax.vmap")
+    gd, duration, dt, layout = _iso8608_arguments(road_class, speed, duration, dt, layout, wheelbase,
+                                                  n0, f0, n_cars=B)
     f = jnp.result_type(float)
-    gd = jnp.broadcast_to(jnp.asarray([gd_n0(c) for c in np.ravel(road_class)] if not
-                                      isinstance(road_class, (str, float, int)) else gd_n0(road_class), f), (B,))
+    gd = jnp.broadcast_to(jnp.asarray(gd, f), (B,))
     speed = jnp.broadcast_to(jnp.asarray(speed, f), (B,))
     wheelbase = jnp.broadcast_to(jnp.asarray(wheelbase, f), (B,))
-    if np.any(np.asarray(speed) <= 0):
-        raise ValueError(f"speed = {float(np.min(speed)):g} m/s must be > 0")
     delay = float(np.max(np.asarray(wheelbase) / (np.asarray(speed) * dt)))
     return ISO8608Stream(keys=keys.T, gd=gd, speed=speed, wheelbase=wheelbase, n0=float(n0), f0=float(f0),
                          dt=dt, n_steps=_num_samples(duration, dt) - 1, layout=layout,

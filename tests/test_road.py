@@ -396,3 +396,61 @@ def test_stream_generates_the_same_road_chunk_by_chunk():
             start += n
         streamed = jnp.moveaxis(jnp.concatenate(parts, 0), -1, 0)
         np.testing.assert_allclose(streamed, offline, rtol=0, atol=1e-14)
+
+
+@pytest.mark.parametrize("kwargs, pattern", [
+    (dict(speed=float("inf")), r"speed = inf must be finite"),
+    (dict(speed=float("nan")), r"speed = nan must be finite"),
+    (dict(speed=0.0), r"speed = 0 m/s must be > 0"),
+    (dict(n0=0.0), r"n0 = 0 cycles/m must be > 0"),
+    (dict(f0=0.0), r"f0 = 0 cycles/m must be > 0"),
+    (dict(f0=-1.0), r"f0 = -1 cycles/m must be > 0"),
+    (dict(wheelbase=-1.0), r"wheelbase = -1 m must be >= 0"),
+    (dict(wheelbase=float("nan")), r"wheelbase = nan must be finite"),
+    (dict(road_class="Z"), r"road_class = 'Z' is not an ISO 8608 class"),
+    (dict(layout="skew"), r"layout = 'skew' is not allowed"),
+    (dict(duration=0.0), r"duration = 0.0 must be a finite number > 0"),
+])
+def test_stream_is_validated_like_iso8608(kwargs, pattern):
+    """iso8608_stream makes iso8608's checks, with iso8608's words."""
+    args = dict(road_class="C", speed=20.0, duration=0.4, dt=1e-3)
+    args.update(kwargs)
+    with pytest.raises(ValueError, match=pattern):
+        road.iso8608(jax.random.PRNGKey(0), **args)
+    with pytest.raises(ValueError, match=pattern):
+        road.iso8608_stream(jax.random.split(jax.random.PRNGKey(0), 2), **args)
+
+
+def test_stream_checks_every_car_and_the_number_of_keys():
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    with pytest.raises(ValueError, match=r"speed\[1\] = -1 m/s must be > 0"):
+        road.iso8608_stream(keys, "C", np.array([10.0, -1.0]), 0.4, 1e-3)
+    with pytest.raises(ValueError, match=r"speed has shape \(3,\); allowed: a scalar or one value per key, "
+                                         r"shape \(2,\)"):
+        road.iso8608_stream(keys, "C", np.array([10.0, 20.0, 30.0]), 0.4, 1e-3)
+    with pytest.raises(ValueError, match=r"wheelbase has shape \(3,\)"):
+        road.iso8608_stream(keys, "C", 20.0, 0.4, 1e-3, wheelbase=np.ones(3))
+    with pytest.raises(ValueError, match=r"road_class has shape \(3,\).*one per key, shape \(2,\)"):
+        road.iso8608_stream(keys, ["A", "B", "C"], 20.0, 0.4, 1e-3)
+    # one key is not two cars: the (2,) key data of PRNGKey(0) and a scalar typed key are refused
+    with pytest.raises(ValueError, match=r"keys has shape \(2,\) and dtype uint32; allowed: a \(B, 2\) "
+                                         r"uint32 array of key data .* or \(B,\) typed keys"):
+        road.iso8608_stream(jax.random.PRNGKey(0), "C", 20.0, 0.4, 1e-3)
+    with pytest.raises(ValueError, match=r"typed keys of shape \(\); allowed"):
+        road.iso8608_stream(jax.random.key(0), "C", 20.0, 0.4, 1e-3)
+    with pytest.raises(ValueError, match=r"keys has shape \(2, 2\) and dtype int"):
+        road.iso8608_stream(np.zeros((2, 2), int), "C", 20.0, 0.4, 1e-3)
+    # what is allowed still works: typed keys, one class per car, per-car speeds
+    st = road.iso8608_stream(jax.random.split(jax.random.key(0), 2), ["A", "c"], np.array([10.0, 20.0]),
+                             0.4, 1e-3)
+    np.testing.assert_allclose(st.gd, [16e-6, 256e-6])
+    assert st.keys.shape == (2, 2)
+    assert road.iso8608_stream(jax.random.split(jax.random.PRNGKey(0), 1), "C", 20.0, 0.4, 1e-3).gd.shape == (1,)
+
+
+@pytest.mark.parametrize("dtype", ["float16", "bfloat16", "int32"])
+def test_road_dtype_is_float32_or_float64(dtype):
+    with pytest.raises(ValueError, match=r"dtype = .* must be a floating dtype \(float32 or float64\)"):
+        road.iso8608(jax.random.PRNGKey(0), "C", 20.0, 0.1, 1e-3, dtype=dtype)
+    with pytest.raises(ValueError, match=r"dtype = .* must be a floating dtype"):
+        road.bump(0.05, 0.5, 10.0, 0.1, 1e-3, dtype=dtype)
