@@ -10,13 +10,15 @@ time history. All arrays are batch-last.
 
 from __future__ import annotations
 
+import math
+
 import jax.numpy as jnp
 
 from . import metrics
-from .integrate import warmup_problem, warmup_steps
+from .integrate import is_traced, real_number, warmup_problem, warmup_steps
 from .model import car_matrices, suspension_deflection
 
-__all__ = ["streaming_summary", "DIVERGENCE_DEFLECTION", "band_name"]
+__all__ = ["streaming_summary", "DIVERGENCE_DEFLECTION", "band_name", "bands_problem"]
 
 #: A suspension deflection beyond this [m] means the rollout left the model's range (the car
 #: "diverged"); the element is flagged and must not be averaged in.
@@ -27,6 +29,32 @@ def band_name(signal: str, band) -> str:
     lo, hi = band
     fmt = lambda f: f"{f:g}".replace(".", "p")  # noqa: E731
     return f"{signal}_acc_band_{fmt(lo)}_{fmt(hi)}_rms"
+
+
+def bands_problem(bands, dt: float) -> str | None:
+    """Why ``bands`` is not a sequence of frequency bands ``(f_lo, f_hi)`` [Hz] with
+    ``0 <= f_lo < f_hi < 1 / (2 dt)`` (below the Nyquist frequency of the step ``dt`` [s]), else
+    None. The one check of :func:`jaxsusp.simulate_metrics` and the sweep files; the message names
+    the offending band by its index and ends with what is allowed."""
+    nyquist = 0.5 / dt
+    allowed = (f"allowed: a sequence of (f_lo, f_hi) pairs [Hz] with 0 <= f_lo < f_hi < fs/2 = "
+               f"{nyquist:g} Hz, e.g. ((0.0, 5.0), (10.0, 20.0))")
+    if is_traced(bands):
+        return "bands are traced (JAX tracers); they must be static Python numbers; " + allowed
+    if isinstance(bands, (str, bytes, dict)) or not hasattr(bands, "__iter__"):
+        return f"bands = {bands!r} is not a sequence of bands; {allowed}"
+    for i, b in enumerate(bands):
+        pair = list(b) if hasattr(b, "__iter__") and not isinstance(b, (str, bytes, dict)) else None
+        if pair is None or len(pair) != 2:
+            return f"band {i} = {b!r} is not a pair (f_lo, f_hi); {allowed}"
+        lo, hi = (real_number(f) for f in pair)
+        if lo is None or hi is None or not (math.isfinite(lo) and math.isfinite(hi)):
+            return f"band {i} = {b!r} must hold two finite numbers [Hz]; {allowed}"
+        if not 0 <= lo < hi:
+            return f"band {i} = {b!r} must have 0 <= f_lo < f_hi [Hz]; {allowed}"
+        if hi >= nyquist:
+            return f"band {i} = {b!r} reaches the Nyquist frequency {nyquist:g} Hz; {allowed}"
+    return None
 
 
 def streaming_summary(params, n_steps: int, dt: float, *, warmup: float = 0.0,

@@ -39,7 +39,7 @@ from .metrics import SUMMARY_UNITS
 from .params import VehicleParams
 from .integrate import control_steps, time_grid_problem
 from .simulate import simulate, simulate_metrics
-from .streaming import band_name
+from .streaming import band_name, bands_problem
 
 __all__ = ["SweepDefinition", "GridPoint", "load_sweep", "run_sweep", "summarise", "CONTROLLER_KINDS"]
 
@@ -274,12 +274,11 @@ def load_sweep(path) -> SweepDefinition:
     if problem:
         raise doc.error(("sweep", problem[0]), problem[1])
     known = set(SUMMARY_UNITS) | {"diverged", "diverged_step"}
+    problem = bands_problem(sw["bands"], sw["dt"])
+    if problem:
+        raise doc.error(("sweep", "bands"), problem)
     bands = []
-    for i, b in enumerate(sw["bands"]):
-        if not (isinstance(b, list) and len(b) == 2 and all(isinstance(x, (int, float)) for x in b) and 0 <= b[0] < b[1]):
-            raise doc.error(("sweep", "bands"), f"band {i} = {b!r} must be [f_lo, f_hi] with 0 <= f_lo < f_hi [Hz]")
-        if b[1] >= 0.5 / sw["dt"]:
-            raise doc.error(("sweep", "bands"), f"band {b!r} reaches the Nyquist frequency {0.5 / sw['dt']:g} Hz")
+    for b in sw["bands"]:
         bands.append((float(b[0]), float(b[1])))
         known |= {band_name(s, tuple(b)) for s in ("heave", "pitch", "roll")}
     problem = config.repeated(bands, show=lambda b: repr(list(b)))

@@ -117,6 +117,18 @@ def test_default_chunk_steps_and_warmup_without_samples_are_refused_before_runni
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.parametrize("bands, words", [
+    ([[20.0, 10.0]], r"band 0 = \[20\.0, 10\.0\] must have 0 <= f_lo < f_hi \[Hz\]; allowed: "),
+    ([[0.0, 5.0], [10.0, 600.0]], r"band 1 = \[10\.0, 600\.0\] reaches the Nyquist frequency 500 Hz"),
+    ([[True, 5.0]], r"band 0 = \[True, 5\.0\] must hold two finite numbers"),
+    ([5.0], r"band 0 = 5\.0 is not a pair \(f_lo, f_hi\)"),
+])
+def test_sweep_bands_get_the_shared_band_check(tmp_path, bands, words):
+    toml = repr(bands).replace("True", "true")
+    _raises(tmp_path, HEAD.format(duration=1.0, warmup=0.2) + f"bands = {toml}\n" + PASSIVE,
+            r"x\.toml:5: sweep\.bands: " + words)
+
+
 @pytest.mark.parametrize("line, pattern", [
     ("eta = [-1.0, -1.0, -1.0]", r"x\.toml:9: controller\[1\]\.eta: \[-1\.0, -1\.0, -1\.0\] must be 3 non-negative numbers"),
     ("eta = [nan, 0.1, 0.1]", r"controller\[1\]\.eta: .* element 0 is nan"),
