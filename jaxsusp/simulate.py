@@ -21,14 +21,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._compile import jit
-from ._tree import batch_shape_of, event_ndims, from_batch_last, pytree_dataclass, static, \
-    to_batch_last, tree_cast
+from ._tree import batch_shape_of, dtype_problem, event_ndims, from_batch_last, pytree_dataclass, \
+    static, to_batch_last, tree_cast
 from .controllers.base import Controller, Observation
-from .integrate import control_steps, rk4_step
+from .integrate import control_steps, is_traced, real_number, rk4_step, static_error, warmup_problem
 from .model import CarState, car_matrices, state_derivative, suspension_deflection
 from .params import VehicleParams
 from .road import ISO8608Stream
-from .streaming import streaming_summary
+from .streaming import bands_problem, streaming_summary
 
 __all__ = ["Trajectory", "simulate", "simulate_metrics", "rollout", "Sample", "control_steps", "batch_sharded"]
 
@@ -218,22 +218,103 @@ def _check_shapes(q, x0):
         raise ValueError(f"q must be a floating-point array; got dtype {q.dtype}")
 
 
+def _brief(value, n: int = 80) -> str:
+    text = repr(value)
+    return text if len(text) <= n else text[: n - 3] + "..."
+
+
+def _check_models(params, controller):
+    """The plant and the controller are what the engine needs (before their values are checked)."""
+    if not isinstance(params, VehicleParams):
+        raise TypeError(f"params = {_brief(params)} must be a jaxsusp.VehicleParams (the plant), e.g. "
+                        f"js.VehicleParams.paper() or js.VehicleParams.paper().replace(m=1500.0); "
+                        f"got {type(params).__name__}")
+    if not all(callable(getattr(controller, m, None)) for m in ("prepare", "init", "update", "validate")):
+        raise TypeError(f"controller = {_brief(controller)} must be a jaxsusp controller (a "
+                        f"jaxsusp.controllers.Controller, with prepare/init/update/validate), e.g. "
+                        f"js.controllers.passive(), skyhook(c_sky), lqr(), psmc(); "
+                        f"got {type(controller).__name__}")
+
+
+def _all_finite(a) -> bool:
+    """One pass over a concrete array: on the host for NumPy and CPU arrays, on the device otherwise
+    (no copy of a large road to the host)."""
+    if isinstance(a, jax.Array) and any(d.platform != "cpu" for d in a.devices()):
+        return bool(jnp.all(jnp.isfinite(a)))
+    return bool(np.all(np.isfinite(np.asarray(a))))
+
+
+def _check_finite(name: str, a, what: str) -> None:
+    """Refuse NaN/inf in a concrete input array (a traced one passes through)."""
+    if is_traced(a) or not jnp.issubdtype(a.dtype, jnp.inexact) or _all_finite(a):
+        return
+    v = np.asarray(a)
+    bad = ~np.isfinite(v)
+    where = tuple(int(i) for i in np.unravel_index(int(np.argmax(bad)), v.shape))
+    raise ValueError(f"{name} holds {int(bad.sum())} non-finite value(s) (the first, {v[where].item()!r}, at "
+                     f"index {where}); allowed: finite {what}")
+
+
+def _initial_state(x0):
+    """``x0`` as an array (..., 14): an array, a (nested) list or tuple of numbers, or a
+    :class:`~jaxsusp.model.CarState` (blocks (3, ...), (4, ...), (3, ...), (4, ...), batch axes last)."""
+    if x0 is None:
+        return None
+    if isinstance(x0, CarState):
+        shapes = [np.shape(b) for b in x0]
+        if [s[:1] for s in shapes] != [(3,), (4,), (3,), (4,)] or len({s[1:] for s in shapes}) != 1:
+            raise ValueError(f"x0 is a CarState with blocks of shapes {shapes}; allowed: (3, ...), "
+                             f"(4, ...), (3, ...), (4, ...) with the same trailing batch axes")
+        x0 = jnp.moveaxis(x0.to_vector(), 0, -1)        # (14, ...) batch-last -> (..., 14)
+    elif not hasattr(x0, "dtype") or not hasattr(x0, "shape"):
+        try:
+            x0 = jnp.asarray(x0)
+        except (TypeError, ValueError):
+            raise ValueError(f"x0 = {_brief(x0)} must be an array (..., 14) of initial states (a "
+                             f"list of 14 numbers, an array, or a CarState)") from None
+    problem = dtype_problem("x0", x0.dtype)
+    if problem:
+        raise ValueError(problem)
+    return x0
+
+
 def _road_array(q, x0):
-    q = jnp.asarray(q)
+    """The road samples as a float32/float64 array, checked (shape, dtype, finite values)."""
+    if isinstance(q, ISO8608Stream):
+        raise TypeError("simulate needs sampled roads: q must be an array (..., T, 4) of road heights; "
+                        "got an ISO8608Stream, a road generated inside the rollout, which only "
+                        "simulate_metrics takes. Sample the same roads with js.road.iso8608(key, "
+                        "road_class, speed, duration, dt) (jax.vmap over the keys for a batch), or "
+                        "pass the stream to js.simulate_metrics")
+    try:
+        q = jnp.asarray(q)
+    except (TypeError, ValueError):
+        raise TypeError(f"q = {_brief(q)} must be an array (..., T, 4) of road heights [m]") from None
+    problem = dtype_problem("q", q.dtype)
+    if problem:
+        raise ValueError(problem)
     if not jnp.issubdtype(q.dtype, jnp.floating):
         q = q.astype(jnp.result_type(float))
     _check_shapes(q, x0)
+    _check_finite("q", q, "road heights [m]")
     return q
 
 
-def _validate(params, controller, dt, control_dt, **counts) -> int:
-    """Every public entry point's checks, before anything compiles; returns steps per control period."""
+def _validate(params, controller, dt, control_dt, fn: str = "simulate", **counts):
+    """Every public entry point's checks, before anything compiles; returns the steps per control
+    period and the counts (``checkpoint_every``, ``chunk_steps``) as ints or None."""
+    for name, value in (("dt", dt), ("control_dt", control_dt), *counts.items()):
+        if is_traced(value):
+            raise static_error(name, fn)
     params.validate(dt)
     controller.validate()
+    out = {}
     for name, value in counts.items():
-        if value is not None and (not isinstance(value, int) or value < 1):
+        if value is not None and (isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer))
+                                  or value < 1):
             raise ValueError(f"{name} = {value!r} must be a positive integer or None")
-    return control_steps(dt, control_dt)
+        out[name] = None if value is None else int(value)
+    return control_steps(dt, control_dt), out
 
 
 def _batch_setup(params, controller, q, x0):
@@ -242,8 +323,9 @@ def _batch_setup(params, controller, q, x0):
     params = tree_cast(params, dtype)
     controller = tree_cast(controller, dtype)
     nd_p, nd_c = event_ndims(params), event_ndims(controller)
-    batch = batch_shape_of((params, nd_p), (controller, nd_c),
-                           (q, 2), *([(x0, 1)] if x0 is not None else []))
+    batch = batch_shape_of((params, nd_p), (controller, nd_c), (q, 2),
+                           *([(x0, 1)] if x0 is not None else []),
+                           names=("params", "controller", "q", "x0"))
     size = int(math.prod(batch))
     params_bl = to_batch_last(params, nd_p, batch)
     ctrl_bl = to_batch_last(controller, nd_c, batch)
@@ -264,9 +346,11 @@ def simulate(params: VehicleParams, controller: Controller, q, dt: float, x0=Non
       params: the plant's :class:`VehicleParams` (leaves may carry leading batch axes).
       controller: a :mod:`jaxsusp.controllers` controller (leaves may carry leading batch axes).
       q: road heights under the four wheels [m], shape (..., T, 4), sampled every ``dt``; e.g.
-        from :func:`jaxsusp.road.iso8608`. Linearly interpolated inside each RK4 step.
+        from :func:`jaxsusp.road.iso8608`. Linearly interpolated inside each RK4 step. float32 or
+        float64 (integer arrays are converted; the parameters are cast to this dtype).
       dt: integration step [s] (static).
-      x0: initial state (..., 14); default rest at static equilibrium (zeros).
+      x0: initial state (..., 14) (an array, a list of 14 numbers, or a
+        :class:`~jaxsusp.model.CarState`, batch axes last); default rest at static equilibrium.
       control_dt: control period [s], a whole multiple of ``dt`` (default ``dt``).
       checkpoint_every: checkpoint the scan every this many control periods, to differentiate
         long rollouts in bounded memory.
@@ -274,11 +358,18 @@ def simulate(params: VehicleParams, controller: Controller, q, dt: float, x0=Non
     Returns:
       :class:`Trajectory` with N = T samples at ``t = k dt``.
 
-    Works under ``jax.jit``, ``jax.grad`` and ``jax.vmap``. Concrete inputs are validated before
-    anything is compiled (bad values raise ``ValueError`` naming the parameter).
+    Works under ``jax.jit``, ``jax.grad`` and ``jax.vmap`` (``dt``, ``control_dt`` and
+    ``checkpoint_every`` static). Concrete inputs are validated before anything is compiled: bad
+    values (NaN/inf in ``q`` or ``x0`` included) raise ``ValueError`` naming the parameter and
+    the allowed range, inputs of the wrong kind ``TypeError``; traced values pass unchecked.
     """
+    _check_models(params, controller)
+    x0 = _initial_state(x0)
     q = _road_array(q, x0)
-    n_sub = _validate(params, controller, dt, control_dt, checkpoint_every=checkpoint_every)
+    n_sub, counts = _validate(params, controller, dt, control_dt, checkpoint_every=checkpoint_every)
+    checkpoint_every = counts["checkpoint_every"]
+    if x0 is not None:
+        _check_finite("x0", x0, "initial states")
     batch, p_bl, c_bl, q_bl, x0_bl = _batch_setup(params, controller, q, x0)
     c_bl = _prepare(c_bl)
     out = _simulate_batch_last(p_bl, c_bl, q_bl, x0_bl, dt=float(dt), n_sub=n_sub,
@@ -307,20 +398,31 @@ def simulate_metrics(params: VehicleParams, controller: Controller, q, dt: float
     with the duration at all). The keys are those of :func:`jaxsusp.metrics.summary` plus band RMS
     values and the divergence flags of :func:`jaxsusp.streaming.streaming_summary`; each value has
     the batch shape. A diverged batch element has ``diverged = 1`` and NaN metrics.
-    ``travel_limit`` / ``force_limit`` add the smooth excess measures of
-    :func:`jaxsusp.streaming.streaming_summary`; ``truncate`` stops gradients at every checkpoint
-    chunk boundary (truncated backpropagation through time, see :func:`rollout`).
+    ``travel_limit`` [m] / ``force_limit`` [N] (> 0, finite) add the smooth excess measures of
+    :func:`jaxsusp.streaming.streaming_summary`; ``bands`` are (f_lo, f_hi) pairs [Hz] with
+    ``0 <= f_lo < f_hi < 1/(2 dt)`` (:func:`jaxsusp.streaming.bands_problem`); ``truncate`` stops
+    gradients at every checkpoint chunk boundary (truncated backpropagation through time, see
+    :func:`rollout`). Validated like :func:`simulate`, every option static.
     """
+    _check_models(params, controller)
+    x0 = _initial_state(x0)
     stream = isinstance(q, ISO8608Stream)
     if stream:
-        if abs(q.dt - dt) > 1e-12 * dt:
-            raise ValueError(f"dt = {dt:g} s differs from the road stream's dt = {q.dt:g} s")
         dtype = q.gd.dtype
         batch = (q.gd.shape[-1],)
+        n_steps = q.n_steps
     else:
         q = _road_array(q, x0)
-    n_sub = _validate(params, controller, dt, control_dt, checkpoint_every=checkpoint_every,
-                      chunk_steps=chunk_steps)
+        n_steps = q.shape[-2] - 1
+    n_sub, counts = _validate(params, controller, dt, control_dt, "simulate_metrics",
+                              checkpoint_every=checkpoint_every, chunk_steps=chunk_steps)
+    checkpoint_every, chunk_steps = counts["checkpoint_every"], counts["chunk_steps"]
+    if stream and abs(q.dt - dt) > 1e-12 * dt:
+        raise ValueError(f"dt = {dt:g} s differs from the road stream's dt = {q.dt:g} s")
+    bands, travel_limit, force_limit = _check_metric_options(dt, n_steps, warmup, weighted, bands,
+                                                             travel_limit, force_limit, truncate)
+    if x0 is not None:
+        _check_finite("x0", x0, "initial states")
     if stream:
         _, p_bl, c_bl, _, x0_bl = _batch_setup(params, controller, jnp.zeros(batch + (2, 4), dtype), x0)
         q_bl = tree_cast(q, dtype)
@@ -329,12 +431,41 @@ def simulate_metrics(params: VehicleParams, controller: Controller, q, dt: float
     c_bl = _prepare(c_bl)
     out = _metrics_batch_last(p_bl, c_bl, q_bl, x0_bl, dt=float(dt), n_sub=n_sub,
                               checkpoint_every=checkpoint_every, chunk_steps=chunk_steps,
-                              warmup=float(warmup), weighted=weighted,
-                              bands=tuple(tuple(map(float, b)) for b in bands),
-                              travel_limit=None if travel_limit is None else float(travel_limit),
-                              force_limit=None if force_limit is None else float(force_limit),
-                              truncate=bool(truncate))
+                              warmup=float(warmup), weighted=bool(weighted), bands=bands,
+                              travel_limit=travel_limit, force_limit=force_limit, truncate=bool(truncate))
     return {k: _gather(v, batch) for k, v in out.items()}
+
+
+def _check_metric_options(dt, n_steps, warmup, weighted, bands, travel_limit, force_limit, truncate):
+    """The static options of :func:`simulate_metrics`, checked before anything compiles; returns
+    ``(bands, travel_limit, force_limit)`` as the hashable floats the compiled program takes."""
+    for name, value, what in (("warmup", warmup, "a static Python number"),
+                              ("weighted", weighted, "a static Python bool"),
+                              ("bands", bands, "static Python numbers"),
+                              ("travel_limit", travel_limit, "a static Python number"),
+                              ("force_limit", force_limit, "a static Python number"),
+                              ("truncate", truncate, "a static Python bool")):
+        if is_traced(value):
+            raise static_error(name, "simulate_metrics", what)
+    problem = warmup_problem(warmup, dt, n_steps)
+    if problem:
+        raise ValueError(f"warmup = {problem}")
+    for name, value in (("weighted", weighted), ("truncate", truncate)):
+        if not isinstance(value, (bool, np.bool_)):
+            raise TypeError(f"{name} = {value!r} must be a bool; allowed: True or False")
+    if hasattr(bands, "__iter__") and not isinstance(bands, (str, bytes, dict)):
+        bands = tuple(bands)          # one pass, even over an iterator
+    problem = bands_problem(bands, dt)
+    if problem:
+        raise ValueError(problem if problem.startswith("bands") else f"bands = {_brief(bands)}: {problem}")
+    limits = []
+    for name, value, unit in (("travel_limit", travel_limit, "m"), ("force_limit", force_limit, "N")):
+        v = real_number(value)
+        if value is not None and (v is None or not (math.isfinite(v) and v > 0)):
+            raise ValueError(f"{name} = {value!r} must be a positive finite number [{unit}] or None; "
+                             f"allowed: 0 < {name} < inf")
+        limits.append(v)
+    return tuple((float(lo), float(hi)) for lo, hi in bands), limits[0], limits[1]
 
 
 @functools.partial(jit, static_argnames=("dt", "n_sub", "checkpoint_every", "chunk_steps", "warmup",

@@ -123,10 +123,13 @@ def test_default_chunk_steps_and_warmup_without_samples_are_refused_before_runni
     ([[True, 5.0]], r"band 0 = \[True, 5\.0\] must hold two finite numbers"),
     ([5.0], r"band 0 = 5\.0 is not a pair \(f_lo, f_hi\)"),
 ])
-def test_sweep_bands_get_the_shared_band_check(tmp_path, bands, words):
+def test_sweep_bands_get_the_check_and_words_of_simulate_metrics(tmp_path, bands, words):
     toml = repr(bands).replace("True", "true")
     _raises(tmp_path, HEAD.format(duration=1.0, warmup=0.2) + f"bands = {toml}\n" + PASSIVE,
             r"x\.toml:5: sweep\.bands: " + words)
+    with pytest.raises(ValueError, match=words):
+        js.simulate_metrics(js.VehicleParams.paper(), js.controllers.passive(), jnp.zeros((11, 4)), 1e-3,
+                            bands=bands)
 
 
 @pytest.mark.parametrize("line, pattern", [
