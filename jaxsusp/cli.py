@@ -219,6 +219,7 @@ def environment() -> dict:
 # ---------------------------------------------------------------------------------- simulate
 
 CONTROLLERS = ("passive", "skyhook", "skyhook-ideal", "psmc", "lqr")
+DEFAULT_C_SKY = 3000.0  #: --c-sky of ``simulate`` when not given [N s/m]
 
 _SIMULATE_DESCRIPTION = """\
 Simulate one case: the article's car (VehicleParams.paper()) on an ISO 8608 random road under one
@@ -245,9 +246,9 @@ def _args_simulate(p) -> None:
                         "article's predictive sliding-mode controller with fuzzy adaptive "
                         "compensation, its default parameters (jaxsusp.controllers.psmc); 'lqr' = "
                         "the LQR baseline designed for --speed (jaxsusp.controllers.lqr)")
-    g.add_argument("--c-sky", type=nonnegative("N s/m"), default=3000.0, metavar="NS_M",
-                   help="skyhook damping c_sky [N s/m], >= 0 (skyhook controllers only; "
-                        "default: %(default)s)")
+    g.add_argument("--c-sky", type=nonnegative("N s/m"), default=None, metavar="NS_M",
+                   help="skyhook damping c_sky [N s/m], >= 0 (skyhook and skyhook-ideal only, an "
+                        f"error with another controller; default: {DEFAULT_C_SKY:g})")
     g.add_argument("--u-max", type=positive("N"), default=None, metavar="N",
                    help="actuator force limit [N], > 0, forces saturated to [-u_max, u_max] "
                         "(active controllers; default: unlimited for skyhook, 3000 for psmc and lqr)")
@@ -288,11 +289,15 @@ def _cmd_simulate(args) -> int:
     wall = {}
     t_start = time.perf_counter()
     # Validation first: every error below is one line, before any progress output.
+    skyhook = args.controller.startswith("skyhook")
+    if args.c_sky is None:
+        args.c_sky = DEFAULT_C_SKY
+    elif not skyhook:
+        raise CLIError("argument --c-sky: applies to skyhook and skyhook-ideal only")
     problem = time_grid_problem(args.duration, args.dt, args.warmup, args.control_dt)
     if problem:
         raise CLIError(f"argument --{problem[0].replace('_', '-')}: {problem[1]}")
     params = js.VehicleParams.paper(dtype=dtype).replace(tyre_liftoff=args.tyre_liftoff).validate(args.dt)
-    skyhook = args.controller.startswith("skyhook")
     limit = {} if args.u_max is None else {"u_max": args.u_max}
     if skyhook:
         controller = js.controllers.skyhook(args.c_sky, ideal=args.controller == "skyhook-ideal",
@@ -388,10 +393,12 @@ def _args_reproduce(p) -> None:
     g = p.add_argument_group("experiment")
     g.add_argument("--n-roads", type=int, default=d.n_roads, metavar="N",
                    help="road realisations, >= 2 (default: %(default)s)")
-    g.add_argument("--n-psd", type=int, default=d.n_psd, metavar="N",
-                   help="realisations recorded in full for the PSD figures (default: %(default)s)")
-    g.add_argument("--n-tradeoff", type=int, default=d.n_tradeoff, metavar="N",
-                   help="realisations for the comfort/tyre-load trade-off of PSMC's R (default: %(default)s)")
+    g.add_argument("--n-psd", type=int, default=None, metavar="N",
+                   help="realisations recorded in full for the PSD figures, 1 .. --n-roads "
+                        f"(default: {d.n_psd}, or --n-roads if fewer)")
+    g.add_argument("--n-tradeoff", type=int, default=None, metavar="N",
+                   help="realisations for the comfort/tyre-load trade-off of PSMC's R, 1 .. --n-roads "
+                        f"(default: {d.n_tradeoff}, or --n-roads if fewer)")
     g.add_argument("--c-sky", type=positive("N s/m"), default=d.c_sky, metavar="NS_M",
                    help="ideal Skyhook damping [N s/m] (default: %(default)s)")
     g.add_argument("--u-max", type=positive("N"), default=d.u_max, metavar="N",
@@ -411,8 +418,17 @@ def _cmd_reproduce(args) -> int:
     jax.config.update("jax_enable_x64", True)
     from .reproduce import ReproduceConfig, reproduce
 
-    cfg = ReproduceConfig(n_roads=args.n_roads, n_psd=min(args.n_psd, args.n_roads),
-                          n_tradeoff=min(args.n_tradeoff, args.n_roads), c_sky=args.c_sky,
+    d = ReproduceConfig()
+    if args.n_roads < 2:
+        raise CLIError(f"argument --n-roads: {args.n_roads} must be >= 2 (intervals need realisations)")
+    for name, default in (("n_psd", d.n_psd), ("n_tradeoff", d.n_tradeoff)):
+        value = getattr(args, name)
+        if value is None:
+            setattr(args, name, min(default, args.n_roads))
+        elif not 1 <= value <= args.n_roads:
+            raise CLIError(f"argument --{name.replace('_', '-')}: {value} must be between 1 and "
+                           f"--n-roads = {args.n_roads}")
+    cfg = ReproduceConfig(n_roads=args.n_roads, n_psd=args.n_psd, n_tradeoff=args.n_tradeoff, c_sky=args.c_sky,
                           u_max=args.u_max, warmup=args.warmup, dt=args.dt, road_class=args.road_class,
                           speed=args.speed, duration=args.duration, layout=args.layout, seed=args.seed)
     cfg.validate()
@@ -559,6 +575,8 @@ def _args_tune(p) -> None:
 
 
 def _cmd_tune(args) -> int:
+    if args.bounds is not None and not args.pareto:
+        raise CLIError("--bounds needs --pareto")
     import jax
 
     jax.config.update("jax_enable_x64", True)

@@ -87,6 +87,7 @@ def test_simulate_runs_the_article_controllers(simulated, tmp_path):
     for name in ("passive", "psmc", "lqr"):
         argv = ["simulate", *FIXTURE_CASE, "--no-plot", "--quiet", "--out", str(tmp_path / name)]
         argv[argv.index("skyhook")] = name
+        del argv[argv.index("--c-sky"):argv.index("--c-sky") + 2]   # skyhook's only
         rc, _, stderr = _run(argv)
         assert rc == 0, stderr
         rows[name] = _metrics_row(tmp_path / name / "metrics.csv")
@@ -183,6 +184,14 @@ BASE = ["simulate", "--controller", "passive", *SHORT]
     (BASE + ["--duration", "0.0004", "--warmup", "0"], "--duration: 0.0004 s is shorter than one step"),
     (BASE + ["--duration", "1", "--warmup", "0.9999"], "--warmup: 0.9999 s leaves no sample after the warm-up"),
     (["frobnicate"], "frobnicate"),
+    # an option that does not apply is refused, not ignored (--c-sky has a default: only a given one)
+    (BASE + ["--c-sky", "1000"], "argument --c-sky: applies to skyhook and skyhook-ideal only"),
+    (["simulate", "--controller", "psmc", *SHORT, "--c-sky", "1000"], "--c-sky: applies to skyhook"),
+    (["simulate", "--controller", "lqr", *SHORT, "--c-sky", "0"], "--c-sky: applies to skyhook"),
+    (["reproduce", "--n-roads", "4", "--n-psd", "10"], "argument --n-psd: 10 must be between 1 and --n-roads = 4"),
+    (["reproduce", "--n-roads", "4", "--n-psd", "0"], "argument --n-psd: 0 must be between 1"),
+    (["reproduce", "--n-roads", "4", "--n-tradeoff", "5"], "argument --n-tradeoff: 5 must be between 1"),
+    (["reproduce", "--n-roads", "1"], "argument --n-roads: 1 must be >= 2"),
 ])
 def test_bad_values_give_one_line_and_exit_2(argv, names, tmp_path, capsys):
     if "--out" not in argv and names != "--out":
@@ -248,6 +257,25 @@ def test_tune_refuses_pareto_bounds_outside_0_1_before_compiling(tmp_path):
         assert rc == 2 and stdout == "" and stderr.count("\n") == 1, (bound, stderr)
         assert stderr.startswith("jaxsusp: error: argument --bounds: ")
     assert not (tmp_path / "o" / "points").exists()
+
+
+def test_tune_refuses_bounds_without_pareto_before_anything_runs(tmp_path):
+    recipe = tmp_path / "r.toml"
+    recipe.write_text("[tune]\nfamily = 'skyhook'\nparameters = ['c_sky']\n")
+    rc, stdout, stderr = _run(["tune", str(recipe), "--bounds", "0.3", "--out", str(tmp_path / "o")])
+    assert (rc, stdout, stderr) == (2, "", "jaxsusp: error: --bounds needs --pareto\n")
+    assert not (tmp_path / "o").exists()
+
+
+def test_simulate_and_reproduce_help_give_the_ranges():
+    text = " ".join(_simulate_help().split())
+    assert "skyhook and skyhook-ideal only" in text and "default: 3000)" in text
+    out = _io.StringIO()
+    with contextlib.redirect_stdout(out):
+        assert main(["reproduce", "--help"]) == 0
+    text = " ".join(out.getvalue().split())
+    assert "1 .. --n-roads (default: 16, or --n-roads if fewer)" in text
+    assert "1 .. --n-roads (default: 32, or --n-roads if fewer)" in text
 
 
 def test_tune_stopped_by_a_non_finite_loss_prints_one_line(tmp_path, monkeypatch):
