@@ -151,10 +151,12 @@ def _add_precision_arguments(p, default: str = "float64") -> None:
                         + (" (default: accurate, and cheap for a single case)"
                            if default == "float64" else ""))
     g.add_argument("--float32", dest="precision", action="store_const", const="float32",
-                   help="simulate and compute the metrics in float32 (faster on accelerators; "
-                        "on the same road the metrics agree with float64 to ~1e-6 relative, "
-                        "the ISO 2631-weighted ones to ~1e-4: their IIR filters lose digits in "
-                        "float32)"
+                   help="simulate and compute the metrics in float32 (faster on accelerators). On "
+                        "the same road the metrics differ from float64 by, relative, at most "
+                        "(measured: class C, 20 m/s, 5 s, 3 seeds; plain / ISO 2631-weighted metrics): "
+                        "passive 4e-7 / 3e-4, skyhook-ideal 6e-7 / 2e-4, lqr 3e-6 / 3e-4, psmc 6e-5 / "
+                        "9e-4; the weighted ones differ most because their IIR filters lose digits "
+                        "in float32"
                         + (" (default)" if default == "float32" else ""))
     p.set_defaults(precision=default)
 
@@ -381,9 +383,12 @@ _REPRODUCE_DESCRIPTION = """\
 Reproduce the article's comparison (passive, Skyhook, predictive sliding-mode control; LQR and a
 road-holding PSMC as extra rows) on an ISO 8608 road over many realisations, one batched call per
 controller, and write into DIR: table.csv and table.md (mean and 95% interval over realisations,
-the article's value and the ratio to passive), per_realisation.csv, the figures matching the
+the ratio to passive and the article's value), per_realisation.csv, the figures matching the
 article's Figures 2-12 (fig02..fig12_*.png), tradeoff_comfort_tyre_load.png, summary.md (which of
-the article's claims hold, with numbers) and results.json. No option is needed."""
+the article's claims hold, with numbers) and results.json. No option is needed. The article's
+values apply to its road only, ISO 8608 class C at 20 m/s with delayed rear wheels (the default):
+on another road (class, speed or layout) they are left out and the controllers are compared with
+each other only."""
 
 
 def _args_reproduce(p) -> None:

@@ -159,6 +159,13 @@ def test_simulate_help_mentions_every_option():
         assert unit in text
 
 
+def test_simulate_float32_help_gives_the_measured_differences_per_controller():
+    text = " ".join(_simulate_help().split())
+    assert "~1e-6" not in text      # what PSMC does not meet (6e-5 measured)
+    for measured in ("passive 4e-7 / 3e-4", "skyhook-ideal 6e-7 / 2e-4", "lqr 3e-6 / 3e-4", "psmc 6e-5 / 9e-4"):
+        assert measured in text, measured
+
+
 def test_top_level_help_and_version(capsys):
     assert main(["--help"]) == 0
     assert "simulate" in capsys.readouterr().out
