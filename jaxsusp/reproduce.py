@@ -30,7 +30,7 @@ from .params import VehicleParams
 from .simulate import simulate, simulate_metrics
 from .streaming import band_name
 
-__all__ = ["ReproduceConfig", "reproduce", "ARTICLE", "article_controllers"]
+__all__ = ["ReproduceConfig", "reproduce", "ARTICLE", "ARTICLE_ROAD", "article_road", "article_controllers"]
 
 #: The article's Section 4 figures (peak / RMS) for passive, Skyhook and predictive SMC.
 ARTICLE = {
@@ -41,6 +41,9 @@ ARTICLE = {
     "roll_acc_peak": {"passive": 2.69, "skyhook": 1.74, "psmc": 0.85},
     "roll_acc_rms": {"passive": 0.951, "skyhook": 0.576, "psmc": 0.322},
 }
+
+#: The road the article's values are compared on (module docstring): they apply to it only.
+ARTICLE_ROAD = dict(road_class="C", speed=20.0, layout="delayed")
 
 TABLE_METRICS = ("heave_acc_rms", "heave_acc_peak", "pitch_acc_rms", "pitch_acc_peak", "roll_acc_rms",
                  "roll_acc_peak", "heave_acc_wk_rms", "pitch_acc_we_rms", "roll_acc_we_rms",
@@ -84,6 +87,18 @@ class ReproduceConfig:
             raise ValueError(f"n_psd and n_tradeoff must be between 1 and n_roads = {self.n_roads}")
         road.gd_n0(self.road_class)
         return self
+
+
+def article_road(cfg: ReproduceConfig) -> bool:
+    """Whether ``cfg`` drives the article's road (:data:`ARTICLE_ROAD`: the same Gd(n0), speed and
+    layout), the only one its values (:data:`ARTICLE`) can be compared with."""
+    return (math.isclose(road.gd_n0(cfg.road_class), road.gd_n0(ARTICLE_ROAD["road_class"]))
+            and math.isclose(cfg.speed, ARTICLE_ROAD["speed"]) and cfg.layout == ARTICLE_ROAD["layout"])
+
+
+def _article_road_text() -> str:
+    r = ARTICLE_ROAD
+    return f"ISO 8608 class {r['road_class']} at {r['speed']:g} m/s ({r['layout']} rear wheels)"
 
 
 def article_controllers(car: VehicleParams, cfg: ReproduceConfig) -> dict:
@@ -146,19 +161,19 @@ def reproduce(out_dir: str, cfg: ReproduceConfig | None = None, *, progress: boo
         st.next()
         liftoff = _with_tyre_liftoff(car, cfg, q, per_road)
         st.next()
-        table = _table(per_road, names)
-        results = dict(config=dataclasses.asdict(cfg), table=table, timing_s=timing,
+        table = _table(per_road, names, article=article_road(cfg))
+        results = dict(config=dataclasses.asdict(cfg), article_road=article_road(cfg), table=table, timing_s=timing,
                        diverged={n: int(np.sum(per_road[n]["diverged"])) for n in names},
                        bands={n: {band_name(s, b): _interval(per_road[n][band_name(s, b)])["mean"]
                                   for b in BANDS for s in ("heave", "pitch", "roll")} for n in names},
                        tradeoff=tradeoff, tyre_liftoff=liftoff)
-        _write_table(out_dir, table, names)
+        _write_table(out_dir, table, names, article=article_road(cfg))
         _write_figures(out_dir, histories, psd, tradeoff, cfg)
         per_road_rows = [dict(controller=n, realisation=i, **{k: float(per_road[n][k][i]) for k in TABLE_METRICS})
                          for n in names for i in range(cfg.n_roads)]
         io.write_csv_atomic(os.path.join(out_dir, "per_realisation.csv"), per_road_rows)
         results["wall_time_s"] = time.perf_counter() - t_start
-        io.write_text_atomic(os.path.join(out_dir, "summary.md"), _summary(results, cfg))
+        io.write_text_atomic(os.path.join(out_dir, "summary.md"), _summary(results, cfg, car))
         io.write_json_atomic(os.path.join(out_dir, "results.json"), results)
     return results
 
@@ -220,13 +235,14 @@ def _with_tyre_liftoff(car, cfg, q, per_road):
             for name in means}
 
 
-def _table(per_road, names):
+def _table(per_road, names, article: bool = True):
+    """Rows of table.csv; the article's values only where ``article`` (on :data:`ARTICLE_ROAD`)."""
     rows = []
     for metric in TABLE_METRICS:
         base = _interval(per_road["passive"][metric])["mean"]
         for name in names:
             s = _interval(per_road[name][metric])
-            art = ARTICLE.get(metric, {})
+            art = ARTICLE.get(metric, {}) if article else {}
             key = "skyhook" if name == "skyhook" else name
             a = art.get(key)
             rows.append(dict(metric=metric, unit=metrics.SUMMARY_UNITS[metric], controller=name, **s,
@@ -236,23 +252,37 @@ def _table(per_road, names):
     return rows
 
 
-def _write_table(out_dir, table, names):
+#: table.md shows a ratio to passive only where passive's mean is at least this share of the
+#: largest mean of the metric (a ratio to a near-zero passive value, such as a wheel off the road
+#: one sample in many thousands, says nothing).
+RATIO_BASELINE_SHARE = 0.01
+
+
+def _write_table(out_dir, table, names, article: bool = True):
     io.write_csv_atomic(os.path.join(out_dir, "table.csv"), table)
     by = {(r["metric"], r["controller"]): r for r in table}
     lines = ["| metric | unit | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names)]
     for metric in TABLE_METRICS:
+        top = max((abs(by[(metric, n)]["mean"]) for n in names if math.isfinite(by[(metric, n)]["mean"])),
+                  default=0.0)
+        meaningful = abs(by[(metric, "passive")]["mean"]) >= RATIO_BASELINE_SHARE * top > 0
         cells = []
         for name in names:
             r = by[(metric, name)]
             cell = f"{r['mean']:.4g} [{r['p2_5']:.3g}, {r['p97_5']:.3g}]"
-            if name != "passive" and r["ratio_to_passive"] == r["ratio_to_passive"]:
+            if name != "passive" and meaningful and r["ratio_to_passive"] == r["ratio_to_passive"]:
                 cell += f" ({r['ratio_to_passive']:.2f}x)"
+            elif name != "passive":
+                cell += " (-)"
             if r["article"] == r["article"]:
                 cell += f"; article {r['article']:g}" + (f" ({r['article_ratio']:.2f}x)" if name != "passive" else "")
             cells.append(cell)
         lines.append(f"| {metric} | {by[(metric, names[0])]['unit']} | " + " | ".join(cells) + " |")
-    text = ("Mean over realisations [2.5%, 97.5%] (ratio to passive); the article's value beside it.\n\n"
-            + "\n".join(lines) + "\n")
+    head = ("Mean over realisations [2.5%, 97.5%] (ratio to passive; '-' where passive's value is 0 or under "
+            f"{100 * RATIO_BASELINE_SHARE:g}% of the largest)")
+    head += ("; the article's value beside it." if article else
+             f". The article's values apply to {_article_road_text()} only: not shown for this road.")
+    text = head + "\n\n" + "\n".join(lines) + "\n"
     io.write_text_atomic(os.path.join(out_dir, "table.md"), text)
 
 
@@ -303,10 +333,16 @@ def _write_figures(out_dir, histories, psd, tradeoff, cfg):
     io.save_figure_atomic(fig, os.path.join(out_dir, "tradeoff_comfort_tyre_load.png"))
 
 
-def _summary(results, cfg) -> str:
+def _summary(results, cfg, car: VehicleParams | None = None) -> str:
     table = {(r["metric"], r["controller"]): r for r in results["table"]}
     get = lambda m, c: table[(m, c)]["mean"]  # noqa: E731
+    on_article_road = article_road(cfg)
+    one_sided = bool(car is not None and car.tyre_liftoff)
     lines = ["# Reproduction of the article's comparison", ""]
+    if not on_article_road:
+        lines += [f"**The article's values apply to {_article_road_text()} only.** This road differs, so "
+                  "they are not compared here: the claims below compare the controllers with each other, "
+                  "which holds on any road.", ""]
     gd = road.gd_n0(cfg.road_class)
     lines += [f"Road: ISO 8608 class {cfg.road_class} (Gd(n0) = {gd:.3g} m^3), {cfg.speed:g} m/s, "
               f"{cfg.layout} rear wheels, {cfg.n_roads} realisations of {cfg.duration:g} s "
@@ -314,8 +350,10 @@ def _summary(results, cfg) -> str:
               f"{cfg.u_max:g} N. Skyhook: the ideal form (the actuator also cancels c1) with c_sky = "
               f"{cfg.c_sky:g} N s/m; the add-on form cuts RMS heave by only 3-7% (see README).", ""]
     p = get("heave_acc_rms", "passive")
-    lines += [f"Passive RMS body acceleration: {p:.3f} m/s^2 against the article's 0.641 "
-              f"({100 * (p / 0.641 - 1):+.1f}%, {'within' if abs(p / 0.641 - 1) <= 0.1 else 'outside'} 10%).", ""]
+    if on_article_road:
+        lines += [f"Passive RMS body acceleration: {p:.3f} m/s^2 against the article's 0.641 "
+                  f"({100 * (p / 0.641 - 1):+.1f}%, {'within' if abs(p / 0.641 - 1) <= 0.1 else 'outside'} 10%).",
+                  ""]
     lines += ["## The article's claims", ""]
     for axis in ("heave", "pitch", "roll"):
         for kind in ("rms", "peak"):
@@ -323,9 +361,10 @@ def _summary(results, cfg) -> str:
             a, b, c = get(m, "passive"), get(m, "skyhook"), get(m, "psmc")
             ok = a > b > c
             art = ARTICLE[m]
+            versus = (f"; article {art['skyhook'] / art['passive']:.2f}, {art['psmc'] / art['passive']:.2f}"
+                      if on_article_road else "")
             lines.append(f"- {'HOLDS' if ok else 'FAILS'}: passive > Skyhook > PSMC in {kind.upper()} {axis} "
-                         f"acceleration: {a:.3g} > {b:.3g} > {c:.3g} (ratios {b / a:.2f}, {c / a:.2f}; article "
-                         f"{art['skyhook'] / art['passive']:.2f}, {art['psmc'] / art['passive']:.2f})")
+                         f"acceleration: {a:.3g} > {b:.3g} > {c:.3g} (ratios {b / a:.2f}, {c / a:.2f}{versus})")
     bands = results["bands"]
     for axis in ("heave", "pitch", "roll"):
         hi = band_name(axis, (10.0, 20.0))
@@ -348,25 +387,40 @@ def _summary(results, cfg) -> str:
                      f"road-holding criterion < 0.333), peak travel {table[('susp_defl_peak', name)]['p97_5']:.3f} m "
                      f"(97.5th percentile; limit {cfg.travel_limit:g} m), RMS force {get('force_rms', name):.0f} N, "
                      f"RMS force rate {get('force_rate_rms', name) / 1e3:.0f} kN/s"
-                     + (f"; a wheel would leave the road {100 * get('tyre_liftoff_fraction', name):.2g} % of the time "
-                        "(worst corner; the model's two-sided tyre keeps pulling it down)"
+                     + ((f"; a wheel is off the road {100 * get('tyre_liftoff_fraction', name):.2g} % of the time "
+                         "(worst corner)" if one_sided else
+                         f"; a wheel would leave the road {100 * get('tyre_liftoff_fraction', name):.2g} % of the time "
+                         "(worst corner; the model's two-sided tyre keeps pulling it down)")
                         if get('tyre_liftoff_fraction', name) > 0 else "")
                      + (f", {results['diverged'][name]} diverged" if results['diverged'][name] else ""))
     lift = results["tyre_liftoff"]
-    lines += ["", "The model's tyre is linear and two-sided (as the article's): it pulls a wheel back onto the road "
-              "where a real one would leave it. Run again with a tyre that can leave the road "
-              "(`VehicleParams(tyre_liftoff=True)`, same roads): "
-              + "; ".join(f"{n}: RMS heave / pitch / roll {v['heave_ratio']:.2f} / {v['pitch_ratio']:.2f} / "
-                          f"{v['roll_ratio']:.2f} of passive (two-sided {v['heave_ratio_two_sided']:.2f} / "
-                          f"{v['pitch_ratio_two_sided']:.2f} / {v['roll_ratio_two_sided']:.2f}), a wheel off the road "
-                          f"{100 * v['liftoff_fraction']:.2g} % of the time"
-                          for n, v in lift.items() if n != "passive") + "."]
+    if one_sided:
+        lines += ["", "This car's tyre can leave the road (`VehicleParams(tyre_liftoff=True)`), unlike the article's "
+                  "linear two-sided one: the figures above count the time a wheel is in the air."]
+    else:
+        lines += ["", "The model's tyre is linear and two-sided (as the article's): it pulls a wheel back onto the "
+                  "road where a real one would leave it. Run again with a tyre that can leave the road "
+                  "(`VehicleParams(tyre_liftoff=True)`, same roads): "
+                  + "; ".join(f"{n}: RMS heave / pitch / roll {v['heave_ratio']:.2f} / {v['pitch_ratio']:.2f} / "
+                              f"{v['roll_ratio']:.2f} of passive (two-sided {v['heave_ratio_two_sided']:.2f} / "
+                              f"{v['pitch_ratio_two_sided']:.2f} / {v['roll_ratio_two_sided']:.2f}), a wheel off the "
+                              f"road {100 * v['liftoff_fraction']:.2g} % of the time"
+                              for n, v in lift.items() if n != "passive") + "."]
     curve = results["tradeoff"]["curve"]
     lines += ["", "PSMC's R trades comfort for road holding along one curve "
               "(tradeoff_comfort_tyre_load.png): "
               + "; ".join(f"R = {r:g} T^2: heave {h:.2f}x at tyre load {t:.2f}x"
                           for r, h, t in zip(curve["R_over_T2"], curve["heave_ratio"], curve["tyre_ratio"])) + "."]
-    lines += ["", "## Not reached, and why", ""]
+    if on_article_road:
+        lines += _not_reached(get, cfg)
+    lines += ["", f"Wall time of this run: {results['wall_time_s']:.0f} s "
+              f"(roll-outs: " + ", ".join(f"{n} {t:.1f} s" for n, t in results["timing_s"].items()) + ")."]
+    return "\n".join(lines) + "\n"
+
+
+def _not_reached(get, cfg) -> list[str]:
+    """The article's numbers that this model does not reach (on :data:`ARTICLE_ROAD` only)."""
+    lines = ["", "## Not reached, and why", ""]
     ratios = [get(f"{a}_acc_rms", "psmc") / get(f"{a}_acc_rms", "passive") for a in ("heave", "pitch", "roll")]
     lines.append(f"- The article's PSMC/passive RMS ratios 0.32 / 0.30 / 0.34 are not reached: here "
                  f"{ratios[0]:.2f} / {ratios[1]:.2f} / {ratios[2]:.2f} within the {cfg.u_max:g} N force limit. "
@@ -377,6 +431,4 @@ def _summary(results, cfg) -> str:
     lines.append(f"- The article's passive pitch and roll figures (2.17 and 0.951 rad/s^2, ratios 3.4 and 1.5 to "
                  f"heave) cannot both come from this model with Table 1's parameters: here pitch/heave is "
                  f"{pp:.2f} and roll/heave {rr:.2f}. Only the ratios to passive are comparable.")
-    lines += ["", f"Wall time of this run: {results['wall_time_s']:.0f} s "
-              f"(roll-outs: " + ", ".join(f"{n} {t:.1f} s" for n, t in results["timing_s"].items()) + ")."]
-    return "\n".join(lines) + "\n"
+    return lines

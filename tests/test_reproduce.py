@@ -1,0 +1,100 @@
+"""jaxsusp.reproduce's table, summary and figures, from made-up results (no simulation)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from jaxsusp import VehicleParams, reproduce as rp
+from jaxsusp.streaming import band_name
+
+NAMES = ("passive", "skyhook", "psmc", "lqr", "psmc-roadholding")
+
+
+def _per_road(n=4, seed=0):
+    rng = np.random.default_rng(seed)
+    scale = {"passive": 1.0, "skyhook": 0.5, "psmc": 0.4, "lqr": 0.8, "psmc-roadholding": 0.7}
+    out = {}
+    for name in NAMES:
+        d = {m: scale[name] * (1.0 + 0.05 * rng.standard_normal(n)) for m in rp.TABLE_METRICS}
+        # passive: no force; a wheel off the road once in a long while
+        for m in ("force_rms", "force_peak", "force_rate_rms", "power_mean"):
+            d[m] = np.zeros(n) if name == "passive" else d[m] * 1e3
+        d["tyre_liftoff_fraction"] = np.full(n, 4e-5 if name == "passive" else 0.05 * scale[name])
+        out[name] = d
+    return out
+
+
+def _results(cfg, per_road):
+    table = rp._table(per_road, list(NAMES), article=rp.article_road(cfg))
+    bands = {n: {band_name(a, b): 0.1 * (i + 1) for a in ("heave", "pitch", "roll") for b in rp.BANDS}
+             for i, n in enumerate(NAMES)}
+    curve = dict(R_over_T2=[0.1, 1.0], heave_ratio=[0.4, 0.5], tyre_ratio=[2.0, 1.5], tyre_load=[0.5, 0.4],
+                 travel=[0.05, 0.04])
+    lift = {n: dict(heave_ratio=0.5, pitch_ratio=0.5, roll_ratio=0.5, heave_ratio_two_sided=0.5,
+                    pitch_ratio_two_sided=0.5, roll_ratio_two_sided=0.5, tyre_load_ratio=0.3,
+                    liftoff_fraction=0.01, liftoff_fraction_two_sided=0.02) for n in ("passive", "skyhook", "psmc")}
+    return dict(config=dataclasses.asdict(cfg), table=table, timing_s={n: 1.0 for n in NAMES},
+                diverged={n: 0 for n in NAMES}, bands=bands, tradeoff=dict(curve=curve, points={}),
+                tyre_liftoff=lift, wall_time_s=1.0)
+
+
+ARTICLE_CFG = rp.ReproduceConfig(n_roads=4, n_psd=2, n_tradeoff=2)
+
+
+@pytest.mark.parametrize("changes", [dict(road_class="A"), dict(speed=10.0), dict(road_class=1e-4),
+                                     dict(layout="independent")])
+def test_the_articles_values_are_left_out_on_another_road(changes, tmp_path):
+    cfg = dataclasses.replace(ARTICLE_CFG, **changes)
+    assert not rp.article_road(cfg)
+    res = _results(cfg, _per_road())
+    assert all(r["article"] != r["article"] for r in res["table"])          # NaN: none compared
+    rp._write_table(str(tmp_path), res["table"], list(NAMES), article=False)
+    md = (tmp_path / "table.md").read_text()
+    assert "article 0.641" not in md and "article " not in md.split("\n", 1)[1]
+    assert "apply to ISO 8608 class C at 20 m/s (delayed rear wheels) only" in md
+    text = rp._summary(res, cfg)
+    first = text.split("\n\n")[1]
+    assert "article's values apply to ISO 8608 class C at 20 m/s" in first and "only" in first
+    assert "0.641" not in text and "outside 10%" not in text and "within 10%" not in text
+    assert "Not reached" not in text and "0.32 / 0.30 / 0.34" not in text and "; article" not in text
+    # the comparisons between controllers stay
+    assert text.count("HOLDS: passive > Skyhook > PSMC") == 6
+    assert "PSMC better than Skyhook at 10-20 Hz" in text
+
+
+def test_the_articles_values_are_compared_on_its_road(tmp_path):
+    for cfg in (ARTICLE_CFG, dataclasses.replace(ARTICLE_CFG, road_class=256e-6, duration=4.0, seed=3)):
+        assert rp.article_road(cfg)
+        res = _results(cfg, _per_road())
+        row = next(r for r in res["table"] if r["metric"] == "heave_acc_rms" and r["controller"] == "passive")
+        assert row["article"] == 0.641
+        rp._write_table(str(tmp_path), res["table"], list(NAMES), article=True)
+        assert "article 0.641" in (tmp_path / "table.md").read_text()
+        text = rp._summary(res, cfg)
+        assert "against the article's 0.641" in text and "; article 0.50, 0.32)" in text
+        assert "Not reached" in text and "apply to ISO 8608" not in text
+
+
+def test_table_shows_ratios_only_against_a_meaningful_passive_value(tmp_path):
+    res = _results(ARTICLE_CFG, _per_road())
+    rp._write_table(str(tmp_path), res["table"], list(NAMES))
+    rows = {line.split(" | ")[0].lstrip("| "): line for line in (tmp_path / "table.md").read_text().splitlines()}
+    # passive's lift-off fraction is 4e-5 against up to 0.025: no 625x ratio
+    assert "x)" not in rows["tyre_liftoff_fraction"] and rows["tyre_liftoff_fraction"].count("(-)") == 4
+    assert "x)" not in rows["force_rms"] and rows["force_rms"].count("(-)") == 4     # passive force is 0
+    assert rows["heave_acc_rms"].count("x)") == 4 + 2                  # a real baseline (+ 2 article ratios)
+    # table.csv keeps the numbers
+    csv = (tmp_path / "table.csv").read_text()
+    assert "tyre_liftoff_fraction" in csv
+
+
+def test_summary_words_the_lift_off_by_the_cars_tyre():
+    res = _results(ARTICLE_CFG, _per_road())
+    two = rp._summary(res, ARTICLE_CFG, VehicleParams.paper())
+    assert "two-sided tyre keeps pulling it down" in two
+    one = rp._summary(res, ARTICLE_CFG, VehicleParams.paper().replace(tyre_liftoff=True))
+    assert "keeps pulling" not in one and "two-sided (as the article's)" not in one
+    assert "a wheel is off the road 2.5 % of the time (worst corner)" in one
