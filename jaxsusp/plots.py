@@ -11,9 +11,11 @@ from __future__ import annotations
 from typing import Mapping, Sequence
 
 import numpy as np
+from matplotlib import ticker
 from matplotlib.figure import Figure
 
-__all__ = ["time_histories", "psd_comparison", "simulate_overview", "CORNERS", "DPI", "tradeoff", "loss_curves", "fronts"]
+__all__ = ["time_histories", "psd_comparison", "simulate_overview", "CORNERS", "DPI", "tradeoff", "loss_curves", "fronts",
+           "comparison_panels"]
 
 #: Figure resolution [dots per inch].
 DPI = 120
@@ -44,9 +46,13 @@ def _shade_warmup(ax, t0: float, warmup: float | None, text: bool) -> None:
                    label="warm-up (not in metrics)" if text else None)
 
 
+def _color(colors: Mapping[str, str] | None, label: str) -> dict:
+    return {"color": colors[label]} if colors and label in colors else {}
+
+
 def time_histories(t, series: Mapping[str, Mapping[str, object]], channels: Sequence[str],
                    units: Mapping[str, str] | Sequence[str] | None = None, title: str | None = None,
-                   *, warmup: float | None = None) -> Figure:
+                   *, warmup: float | None = None, colors: Mapping[str, str] | None = None) -> Figure:
     """One subplot per channel, one line per label, shared time axis.
 
     Args:
@@ -56,6 +62,8 @@ def time_histories(t, series: Mapping[str, Mapping[str, object]], channels: Sequ
       channels: the channels to plot, top to bottom (also the y-axis names).
       units: ``{channel: unit}`` or a sequence aligned with ``channels`` (shown as ``[unit]``).
       title: figure title.  warmup: shade ``[t0, t0 + warmup]`` [s] as the warm-up.
+      colors: ``{label: colour}``, so a label keeps its colour across figures (default: the
+        colour cycle in the order of ``series``).
     """
     t = np.asarray(t)
     channels = list(channels)
@@ -68,7 +76,7 @@ def time_histories(t, series: Mapping[str, Mapping[str, object]], channels: Sequ
         _shade_warmup(ax, float(t[0]), warmup, text=ax is axes[0])
         for label, chans in series.items():
             if ch in chans:
-                ax.plot(t, np.asarray(chans[ch]), label=label, **_LINE)
+                ax.plot(t, np.asarray(chans[ch]), label=label, **_color(colors, label), **_LINE)
         ax.set_ylabel(_label(ch, units.get(ch)))
     axes[0].legend(**_LEGEND)
     axes[-1].set_xlabel("time [s]")
@@ -79,10 +87,53 @@ def time_histories(t, series: Mapping[str, Mapping[str, object]], channels: Sequ
     return fig
 
 
+def comparison_panels(t, signals: Mapping[str, object], *, ylabel: str = "", title: str | None = None,
+                      reference: str | None = None, window: tuple[float, float] | None = None,
+                      colors: Mapping[str, str] | None = None) -> Figure:
+    """One signal per label, one panel each (shared axes), so that no trace hides another.
+
+    Args:
+      t: (N,) time [s].  signals: ``{label: (N,) array}``, top to bottom.
+      ylabel: y-axis label with its unit.  title: figure title.
+      reference: a label drawn again, thin and faint, behind every other panel's signal (e.g.
+        the passive car).
+      window: ``(t0, t1)`` [s]: plot only this stretch (a few seconds show a signal's shape; a
+        long run's traces merge into a band).
+      colors: ``{label: colour}`` (default: the colour cycle).
+    """
+    t = np.asarray(t)
+    keep = np.ones(t.shape, bool) if window is None else (t >= window[0]) & (t <= window[1])
+    if not np.any(keep):
+        raise ValueError(f"window = {window} holds no sample of t = [{t[0]:g}, {t[-1]:g}]")
+    labels = list(signals)
+    fig = Figure(figsize=(10.0, 0.8 + 1.45 * len(labels)), dpi=DPI)
+    axes = fig.subplots(len(labels), 1, sharex=True, sharey=True, squeeze=False)[:, 0]
+    cycle = [f"C{i}" for i in range(10)]
+    for i, (ax, label) in enumerate(zip(axes, labels)):
+        ax.grid(True, alpha=0.3)
+        color = (colors or {}).get(label, cycle[i % len(cycle)])
+        if reference is not None and label != reference and reference in signals:
+            ref_color = (colors or {}).get(reference, cycle[labels.index(reference) % len(cycle)])
+            ax.plot(t[keep], np.asarray(signals[reference])[keep], color=ref_color, alpha=0.45,
+                    linewidth=0.7, label=reference)
+        ax.plot(t[keep], np.asarray(signals[label])[keep], color=color, label=label, **_LINE)
+        ax.set_title(label, fontsize="medium", loc="left", color=color, pad=2)
+        if reference is not None and label != reference and reference in signals:
+            ax.legend(**{**_LEGEND, "fontsize": "x-small"})     # above the panel, beside its title
+    if ylabel:
+        fig.supylabel(ylabel)
+    axes[-1].set_xlabel("time [s]")
+    axes[-1].set_xlim(float(t[keep][0]), float(t[keep][-1]))
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    return fig
+
+
 def psd_comparison(f, pxx: Mapping[str, object], bands=((0.0, 5.0), (10.0, 20.0)),
                    ylabel: str = "PSD", title: str | None = None, logy: bool = True, *,
                    xlabel: str = "frequency [Hz]",
-                   xlim: tuple[float, float] | None = None) -> Figure:
+                   xlim: tuple[float, float] | None = None, colors: Mapping[str, str] | None = None) -> Figure:
     """Power spectral densities of several signals on one axis, frequency bands shaded.
 
     Args:
@@ -90,6 +141,7 @@ def psd_comparison(f, pxx: Mapping[str, object], bands=((0.0, 5.0), (10.0, 20.0)
       bands: ``(f_lo, f_hi)`` pairs [Hz] to shade and label (e.g. the body and wheel-hop bands).
       ylabel: y-axis label with its unit, e.g. ``"heave acc. PSD [(m/s^2)^2/Hz]"``.
       logy: logarithmic PSD axis.  xlim: frequency range (default up to 1.5x the highest band).
+      colors: ``{label: colour}`` (default: the colour cycle).
     """
     f = np.asarray(f)
     fig = Figure(figsize=(9.0, 4.2), dpi=DPI)
@@ -104,7 +156,7 @@ def psd_comparison(f, pxx: Mapping[str, object], bands=((0.0, 5.0), (10.0, 20.0)
         p = np.asarray(p)
         if logy:
             p = np.where(p > 0, p, np.nan)  # zeros cannot be drawn on a log axis
-        ax.plot(f, p, label=label, **_LINE)
+        ax.plot(f, p, label=label, **_color(colors, label), **_LINE)
     if logy:
         ax.set_yscale("log")
     if xlim is None:
@@ -187,13 +239,15 @@ def simulate_overview(t, body_accel, suspension_deflection, tyre_deflection, u, 
 
 def tradeoff(x, y, *, labels: Sequence[str] | None = None, points: Mapping[str, tuple] | None = None,
              xlabel: str = "", ylabel: str = "", title: str | None = None,
-             xline: float | None = None, curve_label: str = "swept") -> Figure:
+             xline: float | None = None, curve_label: str = "swept", curve_color: str = "tab:blue",
+             colors: Mapping[str, str] | None = None) -> Figure:
     """A trade-off curve ``y(x)`` (e.g. comfort against tyre load as a weight varies), optional
-    labelled reference points (other controllers) and a vertical criterion line at ``xline``."""
+    labelled reference points (other controllers, coloured by ``colors`` ``{name: colour}``) and a
+    vertical criterion line at ``xline``."""
     fig = Figure(figsize=(7.5, 5.0), dpi=DPI)
     ax = fig.subplots()
     ax.grid(True, alpha=0.3)
-    ax.plot(np.asarray(x), np.asarray(y), "o-", color="tab:blue", label=curve_label, **_LINE)
+    ax.plot(np.asarray(x), np.asarray(y), "o-", color=curve_color, label=curve_label, **_LINE)
     last = None
     span = float(np.ptp(np.asarray(x))) or 1.0
     for i, text in enumerate(labels or ()):
@@ -201,10 +255,10 @@ def tradeoff(x, y, *, labels: Sequence[str] | None = None, points: Mapping[str, 
             continue  # crowded: label only points that stand apart
         last = float(x[i])
         ax.annotate(text, (float(x[i]), float(y[i])), textcoords="offset points", xytext=(4, 4),
-                    fontsize="x-small", color="tab:blue")
+                    fontsize="x-small", color=curve_color)
     markers = "s^vDP*X"
     for j, (name, (px, py)) in enumerate((points or {}).items()):
-        ax.plot([px], [py], markers[j % len(markers)], markersize=8, label=name)
+        ax.plot([px], [py], markers[j % len(markers)], markersize=8, label=name, **_color(colors, name))
     if xline is not None:
         ax.axvline(xline, color="0.4", linestyle="--", linewidth=1.0)
         ax.text(xline, ax.get_ylim()[1], " criterion", va="top", fontsize="small", color="0.3")
@@ -215,6 +269,14 @@ def tradeoff(x, y, *, labels: Sequence[str] | None = None, points: Mapping[str, 
     ax.legend(loc="upper right", fontsize="small")
     fig.tight_layout()
     return fig
+
+
+class _PlainLogFormatter(ticker.LogFormatterSciNotation):
+    """A log axis's tick labels as plain numbers (``2.4``, ``0.5``, ``1e-05``); the ticks it
+    labels are the ones matplotlib's default log formatter labels."""
+
+    def __call__(self, x, pos=None):
+        return f"{x:.3g}" if super().__call__(x, pos) else ""
 
 
 def loss_curves(steps, train, val=(), *, title: str | None = None, others: Mapping[str, tuple] | None = None,
@@ -232,6 +294,8 @@ def loss_curves(steps, train, val=(), *, title: str | None = None, others: Mappi
         ax.plot(np.asarray(xs), np.asarray(ys), "--", color=f"C{i + 2}", label=label, **_LINE)
     if logy:
         ax.set_yscale("log")
+        for axis_set in (ax.yaxis.set_major_formatter, ax.yaxis.set_minor_formatter):
+            axis_set(_PlainLogFormatter(labelOnlyBase=False))   # "2.4", not "2.4x10^0"
     ax.set_xlabel("optimiser step (one batch of rollouts each)")
     ax.set_ylabel("loss (passive car = 1 per comfort term)")
     if title:

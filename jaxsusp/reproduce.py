@@ -51,6 +51,10 @@ TABLE_METRICS = ("heave_acc_rms", "heave_acc_peak", "pitch_acc_rms", "pitch_acc_
                  "tyre_load_ratio", "tyre_liftoff_fraction", "force_rms", "force_peak", "force_rate_rms",
                  "power_mean")
 BANDS = ((0.0, 5.0), (10.0, 20.0))
+#: One colour per controller in every figure of :func:`reproduce` (matplotlib's first five).
+COLORS = {"passive": "C0", "skyhook": "C1", "psmc": "C2", "lqr": "C3", "psmc-roadholding": "C4"}
+#: Time histories (Figures 2-4) show this long a stretch after the warm-up [s].
+HISTORY_WINDOW = 3.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -289,31 +293,35 @@ def _write_table(out_dir, table, names, article: bool = True):
 def _write_figures(out_dir, histories, psd, tradeoff, cfg):
     names = list(histories)
     t = histories[names[0]]["t"]
+    t0 = float(t[0]) + cfg.warmup
+    window = (t0, min(t0 + HISTORY_WINDOW, float(t[-1])))
     fig_specs = [
         ("fig02_heave_acceleration.png", "body_accel", 0, "heave acc.", "m/s^2"),
         ("fig03_pitch_acceleration.png", "body_accel", 1, "pitch acc.", "rad/s^2"),
         ("fig04_roll_acceleration.png", "body_accel", 2, "roll acc.", "rad/s^2"),
     ]
     for fname, key, col, label, unit in fig_specs:
-        series = {n: {label: histories[n][key][:, col]} for n in names}
-        fig = plots.time_histories(t, series, [label], {label: unit}, title=f"{label} (one realisation)",
-                                   warmup=cfg.warmup)
+        fig = plots.comparison_panels(
+            t, {n: histories[n][key][:, col] for n in names}, ylabel=f"{label} [{unit}]", reference="passive",
+            window=window, colors=COLORS,
+            title=f"{label}, one realisation, t = {window[0]:g}-{window[1]:g} s (after the warm-up)")
         io.save_figure_atomic(fig, os.path.join(out_dir, fname))
     for fname, key, side, what, unit in [
         ("fig05_suspension_deflection_left.png", "susp", (0, 2), "suspension deflection", "m"),
         ("fig06_suspension_deflection_right.png", "susp", (1, 3), "suspension deflection", "m"),
         ("fig07_tyre_deflection_left.png", "tyre", (0, 2), "tyre deflection", "m"),
         ("fig08_tyre_deflection_right.png", "tyre", (1, 3), "tyre deflection", "m")]:
-        corner = ("front-left", "front-right", "rear-left", "rear-right")
-        chans = [f"{what} {corner[i]}" for i in side]
+        short = {"susp": "susp. defl.", "tyre": "tyre defl."}[key]     # y-labels that fit their panel
+        chans = [f"{short} {plots.CORNERS[i]}" for i in side]
         series = {n: {c: histories[n][key][:, i] for c, i in zip(chans, side)} for n in names}
-        fig = plots.time_histories(t, series, chans, {c: unit for c in chans}, warmup=cfg.warmup,
-                                   title=f"{what}, {'left' if side[0] == 0 else 'right'} side")
+        fig = plots.time_histories(t, series, chans, {c: unit for c in chans}, warmup=cfg.warmup, colors=COLORS,
+                                   title=f"{what}, {'left' if side[0] == 0 else 'right'} side "
+                                         f"({', '.join(plots.CORNERS[i] for i in side)})")
         io.save_figure_atomic(fig, os.path.join(out_dir, fname))
     active = [n for n in names if n != "passive"]
     chans = [f"U{i + 1}" for i in range(4)]
     series = {n: {c: histories[n]["u"][:, i] for i, c in enumerate(chans)} for n in active}
-    fig = plots.time_histories(t, series, chans, {c: "N" for c in chans}, warmup=cfg.warmup,
+    fig = plots.time_histories(t, series, chans, {c: "N" for c in chans}, warmup=cfg.warmup, colors=COLORS,
                                title="actuator forces (U1 FL, U2 FR, U3 RL, U4 RR)")
     io.save_figure_atomic(fig, os.path.join(out_dir, "fig09_actuator_forces.png"))
     for i, (fname, label, unit) in enumerate([
@@ -323,13 +331,14 @@ def _write_figures(out_dir, histories, psd, tradeoff, cfg):
         f = psd[names[0]][0]
         fig = plots.psd_comparison(f, {n: psd[n][1][:, i] for n in names}, bands=BANDS,
                                    ylabel=f"{label} [{unit}]", title=f"{label}, mean of {cfg.n_psd} realisations",
-                                   xlim=(0.0, 30.0))
+                                   xlim=(0.0, 30.0), colors=COLORS)
         io.save_figure_atomic(fig, os.path.join(out_dir, fname))
     fig = plots.tradeoff(tradeoff["curve"]["tyre_load"], tradeoff["curve"]["heave_ratio"],
                          labels=[f"R={r:g} T^2" for r in tradeoff["curve"]["R_over_T2"]],
                          points={n: (p["tyre_load"], p["heave_ratio"]) for n, p in tradeoff["points"].items()},
                          xlabel="RMS dynamic tyre load / static load", ylabel="RMS heave acc. / passive",
-                         title="comfort against road holding: PSMC as R varies", xline=1.0 / 3.0)
+                         title="comfort against road holding: PSMC as R varies", xline=1.0 / 3.0,
+                         curve_label="psmc, R swept", curve_color="0.3", colors=COLORS)
     io.save_figure_atomic(fig, os.path.join(out_dir, "tradeoff_comfort_tyre_load.png"))
 
 
@@ -341,8 +350,8 @@ def _summary(results, cfg, car: VehicleParams | None = None) -> str:
     lines = ["# Reproduction of the article's comparison", ""]
     if not on_article_road:
         lines += [f"**The article's values apply to {_article_road_text()} only.** This road differs, so "
-                  "they are not compared here: the claims below compare the controllers with each other, "
-                  "which holds on any road.", ""]
+                  "they are not compared here: the claims below compare the controllers with each other "
+                  "(that comparison can be made on any road).", ""]
     gd = road.gd_n0(cfg.road_class)
     lines += [f"Road: ISO 8608 class {cfg.road_class} (Gd(n0) = {gd:.3g} m^3), {cfg.speed:g} m/s, "
               f"{cfg.layout} rear wheels, {cfg.n_roads} realisations of {cfg.duration:g} s "

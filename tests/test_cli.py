@@ -454,6 +454,25 @@ def test_plots_from_plain_arrays():
     fig = plots.simulate_overview(t, np.zeros((201, 3)), np.zeros((201, 4)), np.zeros((201, 4)),
                                   np.zeros((201, 4)), warmup=0.5)
     assert len(fig.get_axes()) == 5  # 4 rows and the pitch/roll twin axis
+    fig = plots.comparison_panels(t, {"A": t, "B": -t}, ylabel="h [m]", reference="A", window=(0.5, 1.0))
+    assert [ax.get_title(loc="left") for ax in fig.get_axes()] == ["A", "B"]
+    assert len(fig.get_axes()[1].get_lines()) == 2 and fig.get_axes()[0].get_xlim() == (0.5, 1.0)
+    with pytest.raises(ValueError, match="holds no sample"):
+        plots.comparison_panels(t, {"A": t}, window=(5.0, 6.0))
     with pytest.raises(ValueError, match="u must have shape"):
         plots.simulate_overview(t, np.zeros((201, 3)), np.zeros((201, 4)), np.zeros((201, 4)),
                                 np.zeros((201, 3)))
+
+
+def test_loss_curves_label_the_log_axis_with_plain_numbers():
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    for train in (np.linspace(2.4, 1.8, 40), np.geomspace(30.0, 0.02, 40)):   # within a decade, and over three
+        fig = plots.loss_curves(np.arange(1, 41), train, [(5, float(train[4])), (40, float(train[-1]))])
+        FigureCanvasAgg(fig).draw()
+        (ax,) = fig.get_axes()
+        assert ax.get_yscale() == "log"
+        labels = [t.get_text() for t in ax.get_yticklabels(which="both") if t.get_text()]
+        assert labels, "no tick label at all"
+        for text in labels:
+            assert float(text) > 0 and "10^" not in text and "times" not in text, text

@@ -98,3 +98,86 @@ def test_summary_words_the_lift_off_by_the_cars_tyre():
     one = rp._summary(res, ARTICLE_CFG, VehicleParams.paper().replace(tyre_liftoff=True))
     assert "keeps pulling" not in one and "two-sided (as the article's)" not in one
     assert "a wheel is off the road 2.5 % of the time (worst corner)" in one
+
+
+# ------------------------------------------------------------------------------------- figures
+
+
+def _figures(monkeypatch, tmp_path, warmup=2.0, duration=8.0):
+    """The figures _write_figures draws from made-up histories, by file name (not saved)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    figs = {}
+
+    def keep(fig, path, **kw):
+        FigureCanvasAgg(fig)
+        figs[path.rsplit("/", 1)[-1]] = fig
+
+    monkeypatch.setattr(rp.io, "save_figure_atomic", keep)
+    dt = 1e-2
+    t = np.arange(0.0, duration + dt / 2, dt)
+    rng = np.random.default_rng(0)
+    hist = {n: dict(t=t, body_accel=rng.standard_normal((t.size, 3)), susp=0.01 * rng.standard_normal((t.size, 4)),
+                    tyre=1e-3 * rng.standard_normal((t.size, 4)),
+                    u=np.zeros((t.size, 4)) if n == "passive" else 1e3 * rng.standard_normal((t.size, 4)))
+            for n in NAMES}
+    f = np.linspace(0.0, 50.0, 101)
+    psd = {n: (f, np.exp(-f)[:, None] * np.ones(3)) for n in NAMES}
+    points = {n: dict(tyre_load=0.1 * i + 0.2, heave_ratio=1.0 - 0.1 * i) for i, n in enumerate(NAMES)}
+    tradeoff = dict(curve=dict(R_over_T2=[0.1, 1.0], heave_ratio=[0.5, 0.6], tyre_load=[0.5, 0.4]), points=points)
+    cfg = dataclasses.replace(ARTICLE_CFG, warmup=warmup, duration=duration, dt=dt)
+    rp._write_figures(str(tmp_path), hist, psd, tradeoff, cfg)
+    return figs
+
+
+def _colors(ax):
+    from matplotlib.colors import to_hex
+
+    return {ln.get_label(): to_hex(ln.get_color()) for ln in ax.get_lines() if ln.get_label() in NAMES}
+
+
+def test_every_figure_gives_a_controller_the_same_colour(monkeypatch, tmp_path):
+    from matplotlib.colors import to_hex
+
+    figs = _figures(monkeypatch, tmp_path)
+    want = {n: to_hex(c) for n, c in rp.COLORS.items()}
+    assert len(set(want.values())) == len(NAMES)
+    seen = {}
+    for name, fig in figs.items():
+        for ax in fig.axes:
+            for label, color in _colors(ax).items():
+                seen.setdefault(label, set()).add(color)
+                assert color == want[label], (name, label, color)
+    # fig09 has no passive car, and the others keep their colours there
+    assert set(_colors(figs["fig09_actuator_forces.png"].axes[0])) == set(NAMES) - {"passive"}
+    assert all(len(c) == 1 for c in seen.values()) and set(seen) == set(NAMES)
+    # the R sweep of PSMC is not drawn in the passive car's blue
+    curve = figs["tradeoff_comfort_tyre_load.png"].axes[0].get_lines()[0]
+    assert to_hex(curve.get_color()) not in want.values()
+
+
+def test_time_histories_show_every_controller_in_a_short_window(monkeypatch, tmp_path):
+    figs = _figures(monkeypatch, tmp_path)
+    for name in ("fig02_heave_acceleration.png", "fig03_pitch_acceleration.png", "fig04_roll_acceleration.png"):
+        axes = figs[name].axes
+        assert [ax.get_title(loc="left") for ax in axes] == list(NAMES)          # one panel each
+        for ax in axes:
+            assert ax.get_xlim() == pytest.approx((2.0, 2.0 + rp.HISTORY_WINDOW))   # after the warm-up
+            assert all(np.min(ln.get_xdata()) >= 2.0 - 1e-9 for ln in ax.get_lines())
+    short = _figures(monkeypatch, tmp_path, warmup=1.0, duration=2.5)["fig02_heave_acceleration.png"]
+    assert short.axes[0].get_xlim() == pytest.approx((1.0, 2.5))                  # clipped to the run
+
+
+def test_deflection_figures_labels_do_not_collide(monkeypatch, tmp_path):
+    figs = _figures(monkeypatch, tmp_path)
+    for name in ("fig05_suspension_deflection_left.png", "fig06_suspension_deflection_right.png",
+                 "fig07_tyre_deflection_left.png", "fig08_tyre_deflection_right.png", "fig09_actuator_forces.png"):
+        fig = figs[name]
+        renderer = fig.canvas.get_renderer()
+        fig.draw(renderer)
+        boxes = [ax.yaxis.label.get_window_extent(renderer) for ax in fig.axes]
+        for ax, box in zip(fig.axes, boxes):       # each label within the height of its own panel
+            panel = ax.get_window_extent(renderer)
+            assert panel.y0 - 1 <= box.y0 and box.y1 <= panel.y1 + 1, (name, ax.get_ylabel())
+        for a, b in zip(boxes, boxes[1:]):
+            assert not a.overlaps(b), name
