@@ -543,7 +543,7 @@ def _cmd_plot(args) -> int:
     from .sweep_plots import plot_sweep
 
     kw = {} if not args.metric else {"metrics": tuple(args.metric)}
-    paths = plot_sweep(args.dir, **kw)
+    paths = plot_sweep(args.dir, note=lambda text: print(f"{PROG}: {text}", file=sys.stderr), **kw)
     print("\n".join(paths))
     return 0
 

@@ -25,8 +25,9 @@ import json
 import math
 import os
 import re
+import sys
 import textwrap
-from typing import Iterable, Mapping, Sequence
+from typing import Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 from matplotlib import colormaps
@@ -371,12 +372,24 @@ def improvement_heatmap(summary_rows: Sequence[Mapping], metric: str = "heave_ac
     return fig
 
 
-def plot_sweep(out_dir, metrics: Iterable[str] = DEFAULT_METRICS, *, baseline: str = "passive") -> list[str]:
+def _baseline_zero(rows: Sequence[Mapping], metric: str, baseline: str) -> bool:
+    """Whether the baseline's mean of ``metric`` is 0 wherever it is given (its ratios all n/a)."""
+    values = [r.get(f"{metric}_mean") for r in rows if r["controller"] == baseline]
+    values = [v for v in values if isinstance(v, (int, float)) and math.isfinite(v)]
+    return bool(values) and all(v == 0 for v in values)
+
+
+def plot_sweep(out_dir, metrics: Iterable[str] = DEFAULT_METRICS, *, baseline: str = "passive",
+               note: Callable[[str], None] | None = None) -> list[str]:
     """Write ``<out_dir>/plots/<metric>_vs_speed.png`` and ``<metric>_improvement.png`` (the latter
-    only if the sweep has the ``baseline`` controller and another one) for every metric; returns
-    the paths. With the default ``metrics``, those the sweep did not keep are skipped; a metric
-    named explicitly must be in ``summary.csv``. Raises ValueError (no summary.csv, unknown metric,
-    a figure that cannot be drawn) before any file is written."""
+    only if the sweep has the ``baseline`` controller and another one, and not for a metric whose
+    baseline value is zero everywhere, such as the passive car's force: no ratio to draw) for every
+    metric; returns the paths. A skipped heat map is reported as one line through ``note``
+    (default: printed on stderr). With the default ``metrics``, those the sweep did not keep are
+    skipped; a metric named explicitly must be in ``summary.csv``. Raises ValueError (no
+    summary.csv, unknown metric, a figure that cannot be drawn) before any file is written."""
+    if note is None:
+        note = lambda text: print(text, file=sys.stderr)  # noqa: E731
     rows = load_summary(out_dir)
     if not rows:
         raise ValueError(f"{os.path.join(out_dir, 'summary.csv')} has no rows")
@@ -400,7 +413,9 @@ def plot_sweep(out_dir, metrics: Iterable[str] = DEFAULT_METRICS, *, baseline: s
     for m in metrics:
         title = f"{'sweep ' + name + ': ' if name else ''}{_pretty(m)} against speed ({m})"
         figures[os.path.join(out_dir, "plots", f"{m}_vs_speed.png")] = metric_vs_speed(rows, m, title=title)
-        if heat:
+        if heat and _baseline_zero(rows, m, baseline):
+            note(f"note: no {m}_improvement.png: {baseline}'s {m} is 0 at every point (no ratio to it)")
+        elif heat:
             figures[os.path.join(out_dir, "plots", f"{m}_improvement.png")] = improvement_heatmap(rows, m, baseline)
     for path, fig in figures.items():
         io.save_figure_atomic(fig, path)

@@ -131,6 +131,20 @@ def test_no_baseline_skips_heatmap(out, tmp_path):
         sp.improvement_heatmap(rows)
 
 
+def test_plot_sweep_skips_the_heatmap_of_a_metric_zero_for_the_baseline(out, tmp_path, capsys):
+    from jaxsusp.cli import main
+
+    paths = sp.plot_sweep(out, ["force_rms", "heave_acc_rms"])        # the passive car has no force
+    assert sorted(os.path.basename(p) for p in paths) == ["force_rms_vs_speed.png", "heave_acc_rms_improvement.png",
+                                                          "heave_acc_rms_vs_speed.png"]
+    err = capsys.readouterr().err
+    assert err == "note: no force_rms_improvement.png: passive's force_rms is 0 at every point (no ratio to it)\n"
+    assert main(["plot", out, "--metric", "force_rms"]) == 0
+    captured = capsys.readouterr()
+    assert captured.err.startswith("jaxsusp: note: no force_rms_improvement.png") and captured.err.count("\n") == 1
+    assert captured.out.strip().endswith("force_rms_vs_speed.png") and "improvement" not in captured.out
+
+
 def test_errors(out, tmp_path):
     with pytest.raises(ValueError, match="has no summary.csv"):
         sp.plot_sweep(str(tmp_path))
