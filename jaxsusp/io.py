@@ -169,8 +169,8 @@ def _cell(x, floatfmt: str) -> tuple[str, bool]:
 
 
 def _numeric_columns(cells, n: int) -> list[bool]:
-    """Columns whose non-empty cells are all numbers (right-aligned)."""
-    return [bool(cells) and all(c[i][1] or not c[i][0] for c in cells) for i in range(n)]
+    """Columns whose non-empty cells are all numbers or "-" (no value) (right-aligned)."""
+    return [bool(cells) and all(c[i][1] or c[i][0] in ("", "-") for c in cells) for i in range(n)]
 
 
 def _normalise(rows, columns) -> tuple[list[str], list[str], list[Sequence]]:

@@ -843,6 +843,35 @@ def problem_from_recipe(recipe: dict) -> tuple[TuningProblem, dict]:
     return dataclasses.replace(problem, reference=_passive_reference(problem)), t
 
 
+#: Values below this share of a metric's scale are shown as 0: ``travel_excess_rms`` (and
+#: ``force_excess_rms``) add 1e-30 inside their square root for a smooth gradient, so "none"
+#: reads 1e-15.
+ZERO_SHARE = 1e-12
+BEFORE_AFTER_METRICS = ("loss", "heave_acc_wk_rms", "pitch_acc_we_rms", "roll_acc_we_rms", "heave_acc_rms",
+                        "pitch_acc_rms", "roll_acc_rms", "susp_defl_peak", "tyre_load_ratio", "force_rms",
+                        "travel_excess_rms")
+
+
+def before_after_rows(before: dict, after: dict, *, travel_limit: float) -> list[dict]:
+    """Rows ``metric, before, after, ratio`` of before_after.{csv,md}. ``travel_excess_rms`` below
+    :data:`ZERO_SHARE` of ``travel_limit`` [m] is 0 (the smoothing floor, not an excess); the ratio
+    is None where ``before`` is 0."""
+    floor = {"travel_excess_rms": ZERO_SHARE * travel_limit}
+    rows = []
+    for k in BEFORE_AFTER_METRICS:
+        if k not in after:
+            continue
+        b, a = (0.0 if abs(v) < floor.get(k, 0.0) else v for v in (float(before[k]), float(after[k])))
+        rows.append(dict(metric=k, before=b, after=a, ratio=a / b if b else None))
+    return rows
+
+
+def before_after_markdown(rows: list[dict]) -> str:
+    """before_after.md from :func:`before_after_rows` (a missing ratio shown as "-")."""
+    shown = [dict(r, ratio="-" if r["ratio"] is None else r["ratio"]) for r in rows]
+    return io.markdown_table(shown, ["metric", "before", "after", "ratio"])
+
+
 def run_recipe(path, out_dir, *, progress: bool = True) -> dict:
     """``jaxsusp tune FILE --out DIR``: tune, then write params JSON, loss curves and the table."""
     from . import plots
@@ -861,14 +890,9 @@ def run_recipe(path, out_dir, *, progress: bool = True) -> dict:
                               start_configuration=start_configuration(problem, recipe),
                               validation_before=res["before"], validation_after=res["after"],
                               versions=io.versions()))
-    rows = [dict(metric=k, before=res["before"][k], after=res["after"][k],
-                 ratio=(res["after"][k] / res["before"][k]) if res["before"][k] else math.nan)
-            for k in ("loss", "heave_acc_wk_rms", "pitch_acc_we_rms", "roll_acc_we_rms", "heave_acc_rms",
-                      "pitch_acc_rms", "roll_acc_rms", "susp_defl_peak", "tyre_load_ratio", "force_rms",
-                      "travel_excess_rms") if k in res["after"]]
+    rows = before_after_rows(res["before"], res["after"], travel_limit=problem.weights.travel_limit)
     io.write_csv_atomic(os.path.join(out_dir, "before_after.csv"), rows)
-    io.write_text_atomic(os.path.join(out_dir, "before_after.md"),
-                         io.markdown_table(rows, ["metric", "before", "after", "ratio"]) + "\n")
+    io.write_text_atomic(os.path.join(out_dir, "before_after.md"), before_after_markdown(rows) + "\n")
     hist = res["history"]
     fig = plots.loss_curves([h["step"] for h in hist], [h["train"] for h in hist],
                             [(h["step"], h["val"]) for h in hist if "val" in h],
