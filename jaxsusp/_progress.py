@@ -20,7 +20,8 @@ def _hms(seconds: float) -> str:
 class Progress:
     """``with Progress(total, "rollouts", unit="case") as p: ... p.update(1, loss=0.3)``.
 
-    Shows ``rollouts:  42% |##########   | 42/100 [00:03<00:04, 12.3 case/s] loss=0.3``.
+    Shows ``rollouts:  42% |##########   | 42/100 case [00:03<00:04, 12.3 case/s] loss=0.3``
+    (the unit after the count too, so the count says what it counts).
     Work done before (a resumed run) is counted with :meth:`skip`: it fills the bar, but the rate
     and the ETA measure only the work done now (shown as ``, 40 done before``).
     """
@@ -64,7 +65,8 @@ class Progress:
                        for k, v in self.postfix.items())
         head = f"{self.desc}: " if self.desc else ""
         before = f", {self.skipped} done before" if self.skipped else ""
-        return (f"{head}{frac * 100:3.0f}% |{bar}| {self.n}/{self.total} [{_hms(elapsed)}<"
+        unit = f" {self.unit}" if self.unit else ""
+        return (f"{head}{frac * 100:3.0f}% |{bar}| {self.n}/{self.total}{unit} [{_hms(elapsed)}<"
                 f"{_hms(eta)}, {rate:.3g} {self.unit or 'it'}/s{before}]{post}")
 
     def _draw(self, force: bool = False, final: bool = False) -> None:

@@ -507,7 +507,8 @@ def run_sweep(path, out_dir, *, max_memory: float = 2e9, chunk_size: int | None 
     total = sum(veh_s(c) for c in mine)
     done_files = set(os.listdir(os.path.join(out_dir, "chunks")))
     name_of = lambda g, c: f"g{g:03d}-c{c:05d}.npz"  # noqa: E731
-    with Progress(int(total), f"sweep {defn.name}", unit="veh-s", disable=not progress) as bar:
+    # counted in simulated vehicle-seconds (cars x seconds of road): chunks differ in duration
+    with Progress(int(total), f"sweep {defn.name}", unit="vehicle-s", disable=not progress) as bar:
         t0 = time.perf_counter()
         for g, c, elements in mine:
             fname = name_of(g, c)

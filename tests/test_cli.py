@@ -381,7 +381,7 @@ def test_progress_non_tty_prints_about_every_ten_percent():
             p.update(1, loss=0.5)
     lines = buf.getvalue().splitlines()
     assert "\r" not in buf.getvalue() and 10 <= len(lines) <= 12
-    assert lines[-1].startswith("cases: 100% |") and "100/100" in lines[-1]
+    assert lines[-1].startswith("cases: 100% |") and "100/100 case [" in lines[-1]
     assert "case/s" in lines[-1] and "loss=0.5" in lines[-1] and "<" in lines[-1]
 
 
@@ -400,12 +400,12 @@ def test_progress_tty_and_disabled():
 def test_progress_skipped_work_is_left_out_of_the_rate(monkeypatch):
     now = [0.0]
     monkeypatch.setattr("jaxsusp._progress.time.perf_counter", lambda: now[0])
-    p = Progress(100, "sweep", unit="veh-s", stream=_io.StringIO(), disable=True)
+    p = Progress(100, "sweep", unit="vehicle-s", stream=_io.StringIO(), disable=True)
     p.skip(90)                                   # done by an earlier run: instantly
     now[0] = 10.0
     p.update(5)                                  # 5 units in 10 s now
     line = p.line()
-    assert "95/100" in line and "0.5 veh-s/s" in line and "90 done before" in line
+    assert "95/100 vehicle-s [" in line and "0.5 vehicle-s/s" in line and "90 done before" in line
     assert "<00:10," in line                     # 5 units left at 0.5 per second
 
 
