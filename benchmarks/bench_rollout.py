@@ -32,11 +32,12 @@ numba measured minutes apart on the same (shared, noisy) machine:
 Usage::
 
     python3 benchmarks/bench_rollout.py                 # the default run (~4-5 min on 2 cores)
-    python3 benchmarks/bench_rollout.py --quick         # smoke run (~1 min)
+    python3 benchmarks/bench_rollout.py --quick         # smoke run (~1 min), prints only
     python3 benchmarks/bench_rollout.py --batch 1024 --duration 10 --devices 2 --out ''
 
 Results are printed and written as a section of ``--out`` (``benchmarks/RESULTS.md``; a section of
 the same kind -- default/quick/custom -- is replaced, others are kept; ``--out ''`` writes nothing).
+``--quick`` only prints, unless ``--out`` is given.
 """
 from __future__ import annotations
 
@@ -61,6 +62,7 @@ DEFAULT_DT = 1e-3
 ROAD_CLASS, SPEED, SEED = "C", 20.0, 0
 EXACT_EPS = 1e-30   # damper regulariser "off": v / sqrt(|v| + 1e-30) == sqrt(|v|) sgn(v) to rounding
 CHECK_RTOL = 1e-6   # float64 agreement required between JAX and the peers
+RESULTS = os.path.join("benchmarks", "RESULTS.md")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -76,8 +78,9 @@ def parse_args(argv=None):
     ap.add_argument("--repeats", type=int, default=None, help="timed repeats per figure (default 3), min is reported")
     ap.add_argument("--devices", type=int, default=os.cpu_count(),
                     help="host devices for the JAX batch sharding (default: os.cpu_count())")
-    ap.add_argument("--out", default=os.path.join("benchmarks", "RESULTS.md"),
-                    help="markdown file to write the results section into ('' for none)")
+    ap.add_argument("--out", default=None,
+                    help=f"markdown file to write the results section into ('' for none; default {RESULTS}, "
+                         "none with --quick)")
     ap.add_argument("--quick", action="store_true",
                     help="smoke run: batch 256, 2 s, 2 repeats, small analysis")
     ap.add_argument("--numpy-batch", type=int, default=None, help="NumPy peer batch (default: the first --batch)")
@@ -89,6 +92,8 @@ def parse_args(argv=None):
     ap.add_argument("--jax-only-json", default=None, help=argparse.SUPPRESS)  # internal: child mode
     a = ap.parse_args(argv)
     a.kind = "quick" if a.quick else "default"
+    if a.out is None:
+        a.out = "" if a.quick else RESULTS
     if a.batch is None:
         a.batch = [256] if a.quick else list(DEFAULT_BATCH)
     elif a.batch != DEFAULT_BATCH:

@@ -34,3 +34,11 @@ def test_bench_rollout_exact_damper_path_runs_and_matches_the_library():
     rel = np.abs(exact - np.asarray(lib)) / np.asarray(lib)
     assert np.all(rel < 1e-3), rel
     assert np.any(rel > 0), "the exact path should differ from the regularised one by rounding at least"
+
+
+def test_bench_rollout_quick_prints_only_unless_out_is_given():
+    br = _bench_rollout()
+    assert br.parse_args(["--quick"]).out == ""                          # the tracked RESULTS.md untouched
+    assert br.parse_args(["--quick", "--out", "q.md"]).out == "q.md"
+    assert br.parse_args([]).out == os.path.join("benchmarks", "RESULTS.md")
+    assert br.parse_args(["--batch", "8"]).out == os.path.join("benchmarks", "RESULTS.md")   # custom: as before
