@@ -397,10 +397,12 @@ def dynamic_tyre_load_ratio(tyre_deflection, kt, static_load, axis=-1, liftoff: 
 def tyre_liftoff_fraction(tyre_deflection, kt, static_load, axis=-1):
     """Share of the samples in which the tyre would leave the road (dimensionless, 0 to 1).
 
-    The model's tyre is linear and two-sided (article eq 9): it pulls the wheel down when the
-    dynamic load ``kt (zu - q)`` exceeds the static wheel load, where a real tyre lifts off. This
-    counts those samples, ``mean(kt (zu - q) > F_static)``, so results that rest on the two-sided
-    tyre are visible: a non-zero value means the car's wheels left the road in reality. ``kt`` and
+    This counts the samples in which the dynamic load ``kt (zu - q)`` exceeds the static wheel
+    load, ``mean(kt (zu - q) > F_static)``. With the article's linear two-sided tyre (article eq 9,
+    the default) the tyre pulls the wheel down there, where a real tyre lifts off, so results
+    that rest on the two-sided tyre are visible: a non-zero value means the car's wheels would
+    have left the road. With the one-sided tyre (``VehicleParams(tyre_liftoff=True)``) the wheel
+    does leave the road there: it is the share of the time the wheel is in the air. ``kt`` and
     ``static_load`` broadcast against the result (the deflection's shape without ``axis``).
     """
     zt = jnp.moveaxis(jnp.asarray(tyre_deflection), axis, -1)
@@ -454,8 +456,10 @@ def summary(traj, params, *, warmup: float = 0.0, weighted: bool = True) -> dict
     * ``susp_defl_*``: suspension deflection z_i - zu_i [m] (compare the peak with the travel
       limit); ``tyre_defl_*``: tyre deflection zu_i - q_i [m];
     * ``tyre_load_ratio``: RMS dynamic tyre load over the static wheel load (road holding: < 1/3);
-      ``tyre_liftoff_fraction``: share of the time a tyre would have left the road (worst corner;
-      the model's two-sided tyre keeps pulling, so anything above 0 marks an unphysical result);
+      ``tyre_liftoff_fraction``: share of the time a tyre is off the road (worst corner). With
+      the article's two-sided tyre (the default) the tyre keeps pulling the wheel down where a real
+      one would lift off, so anything above 0 marks a result that rests on that; with
+      ``VehicleParams(tyre_liftoff=True)`` it is the share of the time a wheel is in the air;
     * ``force_rms`` / ``force_peak``: actuator force [N], RMS over all four, peak over all four;
       ``force_rate_rms``: RMS over all four of the force's rate of change [N/s], from the
       step-to-step differences of the (zero-order held) force: what the actuator's bandwidth and

@@ -39,16 +39,40 @@ class Trajectory:
 
     ``x[..., k, :]`` is the state at ``t[k]``; ``u[..., k, :]`` the force applied from ``t[k]`` on;
     accelerations are evaluated at the samples from the state, force and road at ``t[k]``.
+
+    Shapes: ``...`` are the batch axes (none for one car), ``N`` the samples. Corners (the last
+    axis of size 4) are in the order 1 front-left, 2 front-right, 3 rear-left, 4 rear-right (FL,
+    FR, RL, RR); the body's three coordinates in the order heave, pitch, roll. Heights are
+    positive up, positive pitch lowers the nose, positive roll raises the left side; all values
+    are deviations from static equilibrium (:mod:`jaxsusp.model`).
+
+    Fields:
+      t: (N,) time [s], ``t[k] = k dt``.
+      x: (..., N, 14) state in the order of article eq 9: heave z [m], pitch theta [rad], roll
+        phi [rad], wheel heights zu1..zu4 [m], then their rates dz [m/s], dtheta, dphi [rad/s],
+        dzu1..dzu4 [m/s].
+      u: (..., N, 4) actuator forces U_1..U_4 [N] (FL, FR, RL, RR), positive pushing body and
+        wheel apart; held from ``t[k]`` over the control period.
+      q: (..., N, 4) road heights under the wheels q_1..q_4 [m] (FL, FR, RL, RR).
+      body_accel: (..., N, 3) body accelerations: heave [m/s^2], pitch [rad/s^2], roll [rad/s^2].
+      suspension_deflection: (..., N, 4) z_i - zu_i [m] (FL, FR, RL, RR), body corner height
+        minus wheel height; positive = extension.
+      suspension_velocity: (..., N, 4) dz_i - dzu_i [m/s] (FL, FR, RL, RR), the rate of
+        ``suspension_deflection``; positive = extending.
+      tyre_deflection: (..., N, 4) zu_i - q_i [m] (FL, FR, RL, RR); positive = the wheel above
+        its static position on the road (the tyre's load below static by ``kt (zu_i - q_i)``).
+      controller_state: the controller's state after the last step (its own pytree).
+      dt: integration step [s] (static).
     """
 
     t: jax.Array                      #: (N,) time [s]
-    x: jax.Array                      #: (..., N, 14) state, order of article eq 9
-    u: jax.Array                      #: (..., N, 4) actuator forces U_i [N]
-    q: jax.Array                      #: (..., N, 4) road heights under the wheels [m]
+    x: jax.Array                      #: (..., N, 14) state, order of article eq 9 (z, theta, phi, zu1-4, rates)
+    u: jax.Array                      #: (..., N, 4) actuator forces U_i [N], corners FL, FR, RL, RR
+    q: jax.Array                      #: (..., N, 4) road heights under the wheels [m], FL, FR, RL, RR
     body_accel: jax.Array             #: (..., N, 3) heave [m/s^2], pitch, roll [rad/s^2]
-    suspension_deflection: jax.Array  #: (..., N, 4) z_i - zu_i [m] (positive = extension)
-    suspension_velocity: jax.Array    #: (..., N, 4) dz_i - dzu_i [m/s]
-    tyre_deflection: jax.Array        #: (..., N, 4) zu_i - q_i [m]
+    suspension_deflection: jax.Array  #: (..., N, 4) z_i - zu_i [m] (positive = extension), FL, FR, RL, RR
+    suspension_velocity: jax.Array    #: (..., N, 4) dz_i - dzu_i [m/s], FL, FR, RL, RR
+    tyre_deflection: jax.Array        #: (..., N, 4) zu_i - q_i [m], FL, FR, RL, RR
     controller_state: Any             #: the controller's state after the last step
     dt: float = static(doc="integration step [s]")
 
@@ -59,6 +83,7 @@ class Trajectory:
 
     @property
     def batch_shape(self) -> tuple[int, ...]:
+        """The batch axes ``...`` (``()`` for one car)."""
         return tuple(self.x.shape[:-2])
 
 
