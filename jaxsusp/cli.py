@@ -151,10 +151,12 @@ def _add_precision_arguments(p, default: str = "float64") -> None:
                         + (" (default: accurate, and cheap for a single case)"
                            if default == "float64" else ""))
     g.add_argument("--float32", dest="precision", action="store_const", const="float32",
-                   help="simulate and compute the metrics in float32 (faster on accelerators; "
-                        "on the same road the metrics agree with float64 to ~1e-6 relative, "
-                        "the ISO 2631-weighted ones to ~1e-4: their IIR filters lose digits in "
-                        "float32)"
+                   help="simulate and compute the metrics in float32 (faster on accelerators). On "
+                        "the same road the metrics differ from float64 by, relative, at most "
+                        "(measured: class C, 20 m/s, 5 s, 3 seeds; plain / ISO 2631-weighted metrics): "
+                        "passive 4e-7 / 3e-4, skyhook-ideal 6e-7 / 2e-4, lqr 3e-6 / 3e-4, psmc 6e-5 / "
+                        "9e-4; the weighted ones differ most because their IIR filters lose digits "
+                        "in float32"
                         + (" (default)" if default == "float32" else ""))
     p.set_defaults(precision=default)
 
@@ -219,6 +221,7 @@ def environment() -> dict:
 # ---------------------------------------------------------------------------------- simulate
 
 CONTROLLERS = ("passive", "skyhook", "skyhook-ideal", "psmc", "lqr")
+DEFAULT_C_SKY = 3000.0  #: --c-sky of ``simulate`` when not given [N s/m]
 
 _SIMULATE_DESCRIPTION = """\
 Simulate one case: the article's car (VehicleParams.paper()) on an ISO 8608 random road under one
@@ -245,9 +248,9 @@ def _args_simulate(p) -> None:
                         "article's predictive sliding-mode controller with fuzzy adaptive "
                         "compensation, its default parameters (jaxsusp.controllers.psmc); 'lqr' = "
                         "the LQR baseline designed for --speed (jaxsusp.controllers.lqr)")
-    g.add_argument("--c-sky", type=nonnegative("N s/m"), default=3000.0, metavar="NS_M",
-                   help="skyhook damping c_sky [N s/m], >= 0 (skyhook controllers only; "
-                        "default: %(default)s)")
+    g.add_argument("--c-sky", type=nonnegative("N s/m"), default=None, metavar="NS_M",
+                   help="skyhook damping c_sky [N s/m], >= 0 (skyhook and skyhook-ideal only, an "
+                        f"error with another controller; default: {DEFAULT_C_SKY:g})")
     g.add_argument("--u-max", type=positive("N"), default=None, metavar="N",
                    help="actuator force limit [N], > 0, forces saturated to [-u_max, u_max] "
                         "(active controllers; default: unlimited for skyhook, 3000 for psmc and lqr)")
@@ -288,11 +291,15 @@ def _cmd_simulate(args) -> int:
     wall = {}
     t_start = time.perf_counter()
     # Validation first: every error below is one line, before any progress output.
+    skyhook = args.controller.startswith("skyhook")
+    if args.c_sky is None:
+        args.c_sky = DEFAULT_C_SKY
+    elif not skyhook:
+        raise CLIError("argument --c-sky: applies to skyhook and skyhook-ideal only")
     problem = time_grid_problem(args.duration, args.dt, args.warmup, args.control_dt)
     if problem:
         raise CLIError(f"argument --{problem[0].replace('_', '-')}: {problem[1]}")
     params = js.VehicleParams.paper(dtype=dtype).replace(tyre_liftoff=args.tyre_liftoff).validate(args.dt)
-    skyhook = args.controller.startswith("skyhook")
     limit = {} if args.u_max is None else {"u_max": args.u_max}
     if skyhook:
         controller = js.controllers.skyhook(args.c_sky, ideal=args.controller == "skyhook-ideal",
@@ -376,9 +383,12 @@ _REPRODUCE_DESCRIPTION = """\
 Reproduce the article's comparison (passive, Skyhook, predictive sliding-mode control; LQR and a
 road-holding PSMC as extra rows) on an ISO 8608 road over many realisations, one batched call per
 controller, and write into DIR: table.csv and table.md (mean and 95% interval over realisations,
-the article's value and the ratio to passive), per_realisation.csv, the figures matching the
+the ratio to passive and the article's value), per_realisation.csv, the figures matching the
 article's Figures 2-12 (fig02..fig12_*.png), tradeoff_comfort_tyre_load.png, summary.md (which of
-the article's claims hold, with numbers) and results.json. No option is needed."""
+the article's claims hold, with numbers) and results.json. No option is needed. The article's
+values apply to its road only, ISO 8608 class C at 20 m/s with delayed rear wheels (the default):
+on another road (class, speed or layout) they are left out and the controllers are compared with
+each other only."""
 
 
 def _args_reproduce(p) -> None:
@@ -388,10 +398,12 @@ def _args_reproduce(p) -> None:
     g = p.add_argument_group("experiment")
     g.add_argument("--n-roads", type=int, default=d.n_roads, metavar="N",
                    help="road realisations, >= 2 (default: %(default)s)")
-    g.add_argument("--n-psd", type=int, default=d.n_psd, metavar="N",
-                   help="realisations recorded in full for the PSD figures (default: %(default)s)")
-    g.add_argument("--n-tradeoff", type=int, default=d.n_tradeoff, metavar="N",
-                   help="realisations for the comfort/tyre-load trade-off of PSMC's R (default: %(default)s)")
+    g.add_argument("--n-psd", type=int, default=None, metavar="N",
+                   help="realisations recorded in full for the PSD figures, 1 .. --n-roads "
+                        f"(default: {d.n_psd}, or --n-roads if fewer)")
+    g.add_argument("--n-tradeoff", type=int, default=None, metavar="N",
+                   help="realisations for the comfort/tyre-load trade-off of PSMC's R, 1 .. --n-roads "
+                        f"(default: {d.n_tradeoff}, or --n-roads if fewer)")
     g.add_argument("--c-sky", type=positive("N s/m"), default=d.c_sky, metavar="NS_M",
                    help="ideal Skyhook damping [N s/m] (default: %(default)s)")
     g.add_argument("--u-max", type=positive("N"), default=d.u_max, metavar="N",
@@ -411,8 +423,17 @@ def _cmd_reproduce(args) -> int:
     jax.config.update("jax_enable_x64", True)
     from .reproduce import ReproduceConfig, reproduce
 
-    cfg = ReproduceConfig(n_roads=args.n_roads, n_psd=min(args.n_psd, args.n_roads),
-                          n_tradeoff=min(args.n_tradeoff, args.n_roads), c_sky=args.c_sky,
+    d = ReproduceConfig()
+    if args.n_roads < 2:
+        raise CLIError(f"argument --n-roads: {args.n_roads} must be >= 2 (intervals need realisations)")
+    for name, default in (("n_psd", d.n_psd), ("n_tradeoff", d.n_tradeoff)):
+        value = getattr(args, name)
+        if value is None:
+            setattr(args, name, min(default, args.n_roads))
+        elif not 1 <= value <= args.n_roads:
+            raise CLIError(f"argument --{name.replace('_', '-')}: {value} must be between 1 and "
+                           f"--n-roads = {args.n_roads}")
+    cfg = ReproduceConfig(n_roads=args.n_roads, n_psd=args.n_psd, n_tradeoff=args.n_tradeoff, c_sky=args.c_sky,
                           u_max=args.u_max, warmup=args.warmup, dt=args.dt, road_class=args.road_class,
                           speed=args.speed, duration=args.duration, layout=args.layout, seed=args.seed)
     cfg.validate()
@@ -522,7 +543,7 @@ def _cmd_plot(args) -> int:
     from .sweep_plots import plot_sweep
 
     kw = {} if not args.metric else {"metrics": tuple(args.metric)}
-    paths = plot_sweep(args.dir, **kw)
+    paths = plot_sweep(args.dir, note=lambda text: print(f"{PROG}: {text}", file=sys.stderr), **kw)
     print("\n".join(paths))
     return 0
 
@@ -559,6 +580,8 @@ def _args_tune(p) -> None:
 
 
 def _cmd_tune(args) -> int:
+    if args.bounds is not None and not args.pareto:
+        raise CLIError("--bounds needs --pareto")
     import jax
 
     jax.config.update("jax_enable_x64", True)

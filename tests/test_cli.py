@@ -87,6 +87,7 @@ def test_simulate_runs_the_article_controllers(simulated, tmp_path):
     for name in ("passive", "psmc", "lqr"):
         argv = ["simulate", *FIXTURE_CASE, "--no-plot", "--quiet", "--out", str(tmp_path / name)]
         argv[argv.index("skyhook")] = name
+        del argv[argv.index("--c-sky"):argv.index("--c-sky") + 2]   # skyhook's only
         rc, _, stderr = _run(argv)
         assert rc == 0, stderr
         rows[name] = _metrics_row(tmp_path / name / "metrics.csv")
@@ -158,6 +159,13 @@ def test_simulate_help_mentions_every_option():
         assert unit in text
 
 
+def test_simulate_float32_help_gives_the_measured_differences_per_controller():
+    text = " ".join(_simulate_help().split())
+    assert "~1e-6" not in text      # what PSMC does not meet (6e-5 measured)
+    for measured in ("passive 4e-7 / 3e-4", "skyhook-ideal 6e-7 / 2e-4", "lqr 3e-6 / 3e-4", "psmc 6e-5 / 9e-4"):
+        assert measured in text, measured
+
+
 def test_top_level_help_and_version(capsys):
     assert main(["--help"]) == 0
     assert "simulate" in capsys.readouterr().out
@@ -183,6 +191,14 @@ BASE = ["simulate", "--controller", "passive", *SHORT]
     (BASE + ["--duration", "0.0004", "--warmup", "0"], "--duration: 0.0004 s is shorter than one step"),
     (BASE + ["--duration", "1", "--warmup", "0.9999"], "--warmup: 0.9999 s leaves no sample after the warm-up"),
     (["frobnicate"], "frobnicate"),
+    # an option that does not apply is refused, not ignored (--c-sky has a default: only a given one)
+    (BASE + ["--c-sky", "1000"], "argument --c-sky: applies to skyhook and skyhook-ideal only"),
+    (["simulate", "--controller", "psmc", *SHORT, "--c-sky", "1000"], "--c-sky: applies to skyhook"),
+    (["simulate", "--controller", "lqr", *SHORT, "--c-sky", "0"], "--c-sky: applies to skyhook"),
+    (["reproduce", "--n-roads", "4", "--n-psd", "10"], "argument --n-psd: 10 must be between 1 and --n-roads = 4"),
+    (["reproduce", "--n-roads", "4", "--n-psd", "0"], "argument --n-psd: 0 must be between 1"),
+    (["reproduce", "--n-roads", "4", "--n-tradeoff", "5"], "argument --n-tradeoff: 5 must be between 1"),
+    (["reproduce", "--n-roads", "1"], "argument --n-roads: 1 must be >= 2"),
 ])
 def test_bad_values_give_one_line_and_exit_2(argv, names, tmp_path, capsys):
     if "--out" not in argv and names != "--out":
@@ -248,6 +264,25 @@ def test_tune_refuses_pareto_bounds_outside_0_1_before_compiling(tmp_path):
         assert rc == 2 and stdout == "" and stderr.count("\n") == 1, (bound, stderr)
         assert stderr.startswith("jaxsusp: error: argument --bounds: ")
     assert not (tmp_path / "o" / "points").exists()
+
+
+def test_tune_refuses_bounds_without_pareto_before_anything_runs(tmp_path):
+    recipe = tmp_path / "r.toml"
+    recipe.write_text("[tune]\nfamily = 'skyhook'\nparameters = ['c_sky']\n")
+    rc, stdout, stderr = _run(["tune", str(recipe), "--bounds", "0.3", "--out", str(tmp_path / "o")])
+    assert (rc, stdout, stderr) == (2, "", "jaxsusp: error: --bounds needs --pareto\n")
+    assert not (tmp_path / "o").exists()
+
+
+def test_simulate_and_reproduce_help_give_the_ranges():
+    text = " ".join(_simulate_help().split())
+    assert "skyhook and skyhook-ideal only" in text and "default: 3000)" in text
+    out = _io.StringIO()
+    with contextlib.redirect_stdout(out):
+        assert main(["reproduce", "--help"]) == 0
+    text = " ".join(out.getvalue().split())
+    assert "1 .. --n-roads (default: 16, or --n-roads if fewer)" in text
+    assert "1 .. --n-roads (default: 32, or --n-roads if fewer)" in text
 
 
 def test_tune_stopped_by_a_non_finite_loss_prints_one_line(tmp_path, monkeypatch):
@@ -346,7 +381,7 @@ def test_progress_non_tty_prints_about_every_ten_percent():
             p.update(1, loss=0.5)
     lines = buf.getvalue().splitlines()
     assert "\r" not in buf.getvalue() and 10 <= len(lines) <= 12
-    assert lines[-1].startswith("cases: 100% |") and "100/100" in lines[-1]
+    assert lines[-1].startswith("cases: 100% |") and "100/100 case [" in lines[-1]
     assert "case/s" in lines[-1] and "loss=0.5" in lines[-1] and "<" in lines[-1]
 
 
@@ -365,12 +400,12 @@ def test_progress_tty_and_disabled():
 def test_progress_skipped_work_is_left_out_of_the_rate(monkeypatch):
     now = [0.0]
     monkeypatch.setattr("jaxsusp._progress.time.perf_counter", lambda: now[0])
-    p = Progress(100, "sweep", unit="veh-s", stream=_io.StringIO(), disable=True)
+    p = Progress(100, "sweep", unit="vehicle-s", stream=_io.StringIO(), disable=True)
     p.skip(90)                                   # done by an earlier run: instantly
     now[0] = 10.0
     p.update(5)                                  # 5 units in 10 s now
     line = p.line()
-    assert "95/100" in line and "0.5 veh-s/s" in line and "90 done before" in line
+    assert "95/100 vehicle-s [" in line and "0.5 vehicle-s/s" in line and "90 done before" in line
     assert "<00:10," in line                     # 5 units left at 0.5 per second
 
 
@@ -419,6 +454,25 @@ def test_plots_from_plain_arrays():
     fig = plots.simulate_overview(t, np.zeros((201, 3)), np.zeros((201, 4)), np.zeros((201, 4)),
                                   np.zeros((201, 4)), warmup=0.5)
     assert len(fig.get_axes()) == 5  # 4 rows and the pitch/roll twin axis
+    fig = plots.comparison_panels(t, {"A": t, "B": -t}, ylabel="h [m]", reference="A", window=(0.5, 1.0))
+    assert [ax.get_title(loc="left") for ax in fig.get_axes()] == ["A", "B"]
+    assert len(fig.get_axes()[1].get_lines()) == 2 and fig.get_axes()[0].get_xlim() == (0.5, 1.0)
+    with pytest.raises(ValueError, match="holds no sample"):
+        plots.comparison_panels(t, {"A": t}, window=(5.0, 6.0))
     with pytest.raises(ValueError, match="u must have shape"):
         plots.simulate_overview(t, np.zeros((201, 3)), np.zeros((201, 4)), np.zeros((201, 4)),
                                 np.zeros((201, 3)))
+
+
+def test_loss_curves_label_the_log_axis_with_plain_numbers():
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    for train in (np.linspace(2.4, 1.8, 40), np.geomspace(30.0, 0.02, 40)):   # within a decade, and over three
+        fig = plots.loss_curves(np.arange(1, 41), train, [(5, float(train[4])), (40, float(train[-1]))])
+        FigureCanvasAgg(fig).draw()
+        (ax,) = fig.get_axes()
+        assert ax.get_yscale() == "log"
+        labels = [t.get_text() for t in ax.get_yticklabels(which="both") if t.get_text()]
+        assert labels, "no tick label at all"
+        for text in labels:
+            assert float(text) > 0 and "10^" not in text and "times" not in text, text
