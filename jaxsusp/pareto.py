@@ -11,7 +11,7 @@ import numpy as np
 
 from . import config, io, plots
 from ._progress import stages
-from .tune import _digest, _fraction, load_recipe, make_problem, start_controller, tune
+from .tune import _digest, _fraction, load_recipe, make_problem, start_controller, tune, weights_identity
 
 __all__ = ["PARETO_FAMILIES", "run_pareto", "pareto_front", "check_bounds"]
 
@@ -101,7 +101,7 @@ def _point_identity(recipe: dict, family: str, bound: float, steps: int, start: 
     ``[vehicle]`` table is another point)."""
     t = recipe["tune"]
     return json.dumps(dict(family=family, names=list(PARETO_FAMILIES[family]), bound=float(bound), steps=int(steps),
-                           roads=recipe["roads"], loss=dataclasses.astuple(recipe["loss"]),
+                           roads=recipe["roads"], loss=weights_identity(recipe["loss"]),
                            learning_rate=t["learning_rate"], mode=t["mode"], seed=t["seed"], start=start,
                            row_format=_ROW_FORMAT),
                       sort_keys=True, default=str)

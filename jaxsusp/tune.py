@@ -550,16 +550,28 @@ _IDENTITY_DOC = {"start": "start controller and vehicle (digest of their values:
                  "weights": "loss weights and limits"}
 
 
+#: LossWeights' fields before the force-rate term; identities of weights with that term at its
+#: defaults are written as before it existed, so those runs' checkpoints still resume
+_WEIGHTS_V1 = 9
+
+
+def weights_identity(w: LossWeights) -> tuple:
+    """``dataclasses.astuple(w)``, without the appended fields where they hold their defaults (the
+    identity of checkpoints and Pareto points: the field order is part of it, keep it)."""
+    t, default = dataclasses.astuple(w), dataclasses.astuple(LossWeights())
+    return t[:_WEIGHTS_V1] if t[_WEIGHTS_V1:] == default[_WEIGHTS_V1:] else t
+
+
 def run_identity(problem: TuningProblem, settings: dict) -> dict:
     """Everything a tuning run's steps depend on (a checkpoint resumes only into an equal one):
     the problem (its start values as a digest) and the optimiser ``settings`` (learning rate,
     clipping, gradient mode: :attr:`Tuner.settings`). The loss weights
-    as ``dataclasses.astuple`` (in :class:`LossWeights`' field order, as before)."""
+    as :func:`weights_identity` (in :class:`LossWeights`' field order, as before)."""
     p = problem
     num = lambda v: v if isinstance(v, str) else float(v)  # noqa: E731  (2 and 2.0 are one setting)
     return dict(family=p.family, names=list(p.names), road_class=num(p.road_class),
                 speeds=[float(s) for s in p.speeds], duration=float(p.duration), dt=float(p.dt),
-                batch=int(p.batch), n_val=int(p.n_val), seed=int(p.seed), weights=str(dataclasses.astuple(p.weights)),
+                batch=int(p.batch), n_val=int(p.n_val), seed=int(p.seed), weights=str(weights_identity(p.weights)),
                 warmup=float(p.warmup), checkpoint_every=int(p.checkpoint_every), truncate=bool(p.truncate),
                 fixed_roads=bool(p.fixed_roads), start=_digest((p.base_vehicle, p.base_controller)),
                 **settings)

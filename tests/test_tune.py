@@ -122,7 +122,9 @@ def test_tuners_share_programs_across_loss_weights_and_never_reuse_stale_ones():
     p = tune.make_problem("skyhook", ("c_sky",), duration=1.0, warmup=0.2, batch=2, n_val=2)
     w = p.weights
     # the field order is part of the checkpoints' identity strings: runs written before resume
-    assert dataclasses.astuple(w) == (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.08, 1.0 / 3.0, 3000.0)
+    assert tune.weights_identity(w) == (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.08, 1.0 / 3.0, 3000.0)
+    assert tune.weights_identity(dataclasses.replace(w, force_rate=1.0)) == (
+        1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.08, 1.0 / 3.0, 3000.0, 1.0, 1e5)      # appended fields in use
     other = dataclasses.replace(p, weights=dataclasses.replace(w, tyre_bound=0.2, tyre=10.0, heave=2.0))
     key = tune._ProgramKey
     # equal programs: the same problem, or other weight values (arguments of the programs)
@@ -491,7 +493,7 @@ def test_force_rate_penalty_is_off_by_default_and_smooth_above_its_bound():
 def test_before_after_shows_the_smoothing_floor_as_zero_without_a_ratio():
     before = dict(loss=2.39, heave_acc_wk_rms=0.5992, pitch_acc_we_rms=0.1, roll_acc_we_rms=0.2, heave_acc_rms=0.64,
                   pitch_acc_rms=0.76, roll_acc_rms=1.7, susp_defl_peak=0.035, tyre_load_ratio=0.26, force_rms=0.0,
-                  travel_excess_rms=1e-15)                       # sqrt(0 + 1e-30): no excess at all
+                  force_rate_rms=0.0, travel_excess_rms=1e-15)                       # sqrt(0 + 1e-30): no excess at all
     after = dict(before, loss=1.821, force_rms=166.7, travel_excess_rms=1.0000000000000002e-15)
     rows = {r["metric"]: r for r in tune.before_after_rows(before, after, travel_limit=0.08)}
     assert list(rows) == list(tune.BEFORE_AFTER_METRICS)
