@@ -13,6 +13,10 @@ sys.path.insert(0, os.path.dirname(__file__))  # the independent reference model
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
+# start the backend now, with the environment's device count: the jaxsusp command (cli.main, which
+# tests call in-process) asks for one host device per core when jax has not started yet, and a
+# session that happened to begin with such a test would run every later test on 2 devices
+jax.devices()
 
 
 @pytest.fixture(autouse=True, scope="module")

@@ -182,6 +182,7 @@ def test_firing_strengths_are_eq_30_and_stay_finite_far_from_every_centre():
     np.testing.assert_allclose(jnp.sum(mu, axis=1), 1.0, rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_factories_with_batched_inputs_equal_a_loop_of_single_cars():
     """psmc(T=batch), psmc(batch of cars) and lqr(heave=batch) build per-car defaults (Q, R, w_acc)
     with the batch axes leading, so the batched rollout equals one car at a time."""

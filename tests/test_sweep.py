@@ -334,6 +334,7 @@ def test_tyre_liftoff_is_a_vehicle_grid_axis(tmp_path):
     np.testing.assert_allclose(res["heave_acc_rms"][one_sided], direct["heave_acc_rms"], rtol=1e-9)
 
 
+@pytest.mark.slow
 def test_shards_then_assembly_equal_a_single_run(tmp_path):
     path = write(tmp_path)
     single = sweep.run_sweep(path, str(tmp_path / "one"), chunk_size=3, progress=False)
@@ -441,6 +442,7 @@ def test_save_traces(tmp_path):
     np.testing.assert_allclose(rms, r["heave_acc_rms"][(r["point"] == 0) & (r["realisation"] == 0)][0], rtol=1e-9)
 
 
+@pytest.mark.slow
 def test_design_models_script_prints_its_table():
     import subprocess
     import sys

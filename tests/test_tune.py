@@ -146,6 +146,7 @@ def test_tuners_share_programs_across_loss_weights_and_never_reuse_stale_ones():
     assert got != float(tune.loss_from_metrics(p, m, tuner.val_scale))
 
 
+@pytest.mark.slow
 def test_auto_mode_does_not_try_forward_mode_where_its_floor_loses():
     assert tune.forward_mode_can_win(1, 0.1, 0.45) and not tune.forward_mode_can_win(11, 0.1, 0.6)
     # 60 fuzzy centres and widths: forward mode's floor is 61 loss evaluations, reverse mode ~5
