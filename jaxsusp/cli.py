@@ -253,7 +253,7 @@ def _args_simulate(p) -> None:
                         f"error with another controller; default: {DEFAULT_C_SKY:g})")
     g.add_argument("--u-max", type=positive("N"), default=None, metavar="N",
                    help="actuator force limit [N], > 0, forces saturated to [-u_max, u_max] "
-                        "(active controllers; default: unlimited for skyhook, 3000 for psmc and lqr)")
+                        "(active controllers only: an error with passive; default: unlimited for skyhook, 3000 for psmc and lqr)")
     g = p.add_argument_group("vehicle (the article's Table 1)")
     g.add_argument("--tyre-liftoff", action="store_true",
                    help="a tyre that can leave the road (one-sided contact; VehicleParams.tyre_liftoff); "
@@ -296,6 +296,8 @@ def _cmd_simulate(args) -> int:
         args.c_sky = DEFAULT_C_SKY
     elif not skyhook:
         raise CLIError("argument --c-sky: applies to skyhook and skyhook-ideal only")
+    if args.u_max is not None and args.controller == "passive":
+        raise CLIError("argument --u-max: applies to the active controllers only (the passive car has no actuator)")
     problem = time_grid_problem(args.duration, args.dt, args.warmup, args.control_dt)
     if problem:
         raise CLIError(f"argument --{problem[0].replace('_', '-')}: {problem[1]}")

@@ -112,8 +112,7 @@ def test_simulate_float32_same_road_as_float64(simulated, tmp_path):
 
 def test_simulate_passive_independent_gd_number(tmp_path):
     rc, stdout, stderr = _run(["simulate", "--controller", "passive", *SHORT, "--no-plot",
-                               "--layout", "independent", "--road-class", "64e-6", "--u-max",
-                               "100", "--out", str(tmp_path)])
+                               "--layout", "independent", "--road-class", "64e-6", "--out", str(tmp_path)])
     assert rc == 0, stderr
     data = _metrics_row(tmp_path / "metrics.csv")
     assert float(data["force_rms"]) == 0.0 and str(data["layout"]) == "independent"
@@ -193,6 +192,7 @@ BASE = ["simulate", "--controller", "passive", *SHORT]
     (["frobnicate"], "frobnicate"),
     # an option that does not apply is refused, not ignored (--c-sky has a default: only a given one)
     (BASE + ["--c-sky", "1000"], "argument --c-sky: applies to skyhook and skyhook-ideal only"),
+    (BASE + ["--u-max", "100"], "argument --u-max: applies to the active controllers only"),
     (["simulate", "--controller", "psmc", *SHORT, "--c-sky", "1000"], "--c-sky: applies to skyhook"),
     (["simulate", "--controller", "lqr", *SHORT, "--c-sky", "0"], "--c-sky: applies to skyhook"),
     (["reproduce", "--n-roads", "4", "--n-psd", "10"], "argument --n-psd: 10 must be between 1 and --n-roads = 4"),
