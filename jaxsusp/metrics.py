@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .integrate import warmup_problem, warmup_steps
+from .integrate import is_traced, real_number, warmup_problem, warmup_steps
 
 __all__ = ["rms", "peak", "mean_abs", "crest_factor", "WEIGHTINGS", "weighting_response",
            "weighting_sos", "butterworth_sos", "band_sos", "sos_init", "sos_step", "weight", "rms_weighted", "vdv", "welch",
@@ -53,13 +53,10 @@ def _signal(x, axis):
 
 def _sample_rate(fs) -> float:
     """``fs`` [Hz] as a float, checked: a positive finite number (static)."""
-    if isinstance(fs, jax.core.Tracer):
+    if is_traced(fs):
         raise ValueError("fs must be a static Python number [Hz], not a traced value")
-    try:
-        value = float(fs)
-    except (TypeError, ValueError):
-        raise ValueError(f"fs = {fs!r} must be a positive finite sample rate [Hz]") from None
-    if not (math.isfinite(value) and value > 0):
+    value = real_number(fs)
+    if value is None or not (math.isfinite(value) and value > 0):
         raise ValueError(f"fs = {fs!r} must be a positive finite sample rate [Hz]")
     return value
 
@@ -191,13 +188,10 @@ def butterworth_sos(btype, f, fs, order=4):
     if order % 2 or order < 2:
         raise ValueError(f"order = {order} must be an even number >= 2")
     fs = _sample_rate(fs)
-    try:
-        ok = 0 < float(f) < fs / 2
-    except (TypeError, ValueError):
-        ok = False
-    if not ok:
+    value = real_number(f)
+    if value is None or not 0 < value < fs / 2:
         raise ValueError(f"f = {f!r} Hz is out of range; allowed: 0 < f < fs/2 = {fs / 2:g} Hz")
-    w = 2.0 * math.pi * float(f)
+    w = 2.0 * math.pi * value
     sections = []
     for k in range(1, order // 2 + 1):
         q = 1.0 / (2.0 * math.cos(math.pi * (2 * k - 1) / (2 * order)))

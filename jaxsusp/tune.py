@@ -831,7 +831,6 @@ def controller_from_recipe(recipe: dict):
     try:
         controller = start_controller(family, car, **table)
         controller.validate()
-        car.validate(recipe["roads"]["dt"])
     except (TypeError, ValueError) as e:
         m = re.match(r"(\w+)\.(\w+)", str(e))            # "skyhook.u_max = ...": the field
         key = _controller_key(family, m.group(2), table, ("controller",)) if m else ("controller",)
