@@ -371,11 +371,11 @@ class Bench:
         x0 = CarState.zeros((B_dev,), dtype)
         q0 = jnp.zeros((4, B_dev), dtype)
         u0 = jnp.zeros((4, B_dev), dtype)
-        acc0 = init(Sample(jnp.zeros((), jnp.int32), x0, u0, q0, f_of(u0)(x0, q0)))
+        acc0 = init(Sample(jnp.zeros((), jnp.int32), x0, u0, q0, f_of(u0)(x0, q0), u0))
 
         def one_step(x, acc, q0, q1, k):
             x1, dx = rk4_step(f_of(u0), x, q0, q1, dt)
-            return x1, update(acc, Sample(k, x, u0, q0, dx))
+            return x1, update(acc, Sample(k, x, u0, q0, dx, u0))
 
         ca = jax.jit(one_step).lower(x0, acc0, q0, q0, jnp.asarray(1, jnp.int32)).compile().cost_analysis()
         ca = ca[0] if isinstance(ca, (list, tuple)) else ca

@@ -259,6 +259,10 @@ def _args_simulate(p) -> None:
                    help="a tyre that can leave the road (one-sided contact; VehicleParams.tyre_liftoff); "
                         "default: the article's linear two-sided tyre, which pulls a thrown wheel back "
                         "down (the metric tyre_liftoff_fraction says how often)")
+    g.add_argument("--actuator-tau", type=nonnegative("s"), default=None, metavar="S",
+                   help="actuator time constant [s] of a first-order lag tau dU/dt = U_c - U "
+                        "(bandwidth 1/(2 pi tau); VehicleParams.actuator_tau), 0 or >= --dt (active "
+                        "controllers only); default: the article's ideal actuator")
     _add_road_arguments(p)
     g = p.add_argument_group("integration and metrics")
     g.add_argument("--dt", type=positive("s"), default=1e-3, metavar="S",
@@ -298,10 +302,18 @@ def _cmd_simulate(args) -> int:
         raise CLIError("argument --c-sky: applies to skyhook and skyhook-ideal only")
     if args.u_max is not None and args.controller == "passive":
         raise CLIError("argument --u-max: applies to the active controllers only (the passive car has no actuator)")
+    if args.actuator_tau is not None and args.controller == "passive":
+        raise CLIError("argument --actuator-tau: applies to the active controllers only (the passive car has no actuator)")
+    if args.actuator_tau and args.actuator_tau < args.dt:
+        raise CLIError(f"argument --actuator-tau: {args.actuator_tau:g} s is shorter than --dt = {args.dt:g} s, "
+                       f"which cannot resolve it; allowed: 0 (ideal) or >= --dt")
     problem = time_grid_problem(args.duration, args.dt, args.warmup, args.control_dt)
     if problem:
         raise CLIError(f"argument --{problem[0].replace('_', '-')}: {problem[1]}")
-    params = js.VehicleParams.paper(dtype=dtype).replace(tyre_liftoff=args.tyre_liftoff).validate(args.dt)
+    params = js.VehicleParams.paper(dtype=dtype).replace(tyre_liftoff=args.tyre_liftoff)
+    if args.actuator_tau is not None:
+        params = params.replace(actuator_tau=jax.numpy.asarray(args.actuator_tau, dtype))
+    params = params.validate(args.dt)
     limit = {} if args.u_max is None else {"u_max": args.u_max}
     if skyhook:
         controller = js.controllers.skyhook(args.c_sky, ideal=args.controller == "skyhook-ideal",
@@ -321,9 +333,10 @@ def _cmd_simulate(args) -> int:
             "gd_n0": gd_n0(args.road_class), "speed": args.speed, "duration": args.duration,
             "dt": args.dt, "control_dt": args.control_dt if args.control_dt else args.dt,
             "seed": args.seed, "layout": args.layout, "warmup": args.warmup, "tyre_liftoff": args.tyre_liftoff,
+            "actuator_tau": args.actuator_tau,
             "dtype": args.precision, "road_dtype": "float64"}
     case_units = {"c_sky": "N s/m", "u_max": "N", "gd_n0": "m^3", "speed": "m/s", "duration": "s",
-                  "dt": "s", "control_dt": "s", "warmup": "s"}
+                  "dt": "s", "control_dt": "s", "warmup": "s", "actuator_tau": "s"}
     road_name = (f"class {args.road_class}" if isinstance(args.road_class, str)
                  else f"Gd(n0) = {args.road_class:g} m^3")
     names = ["generating the road", f"simulating {args.controller} (compile + run)",

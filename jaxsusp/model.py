@@ -25,7 +25,7 @@ from ._math import matvec, signed_sqrt
 from .params import VehicleParams
 
 __all__ = ["CarState", "CarMatrices", "car_matrices", "corner_heights", "suspension_deflection",
-           "suspension_force", "tyre_force", "state_derivative", "dynamics", "linearize", "modal_frequencies",
+           "suspension_force", "tyre_force", "actuator_force", "state_derivative", "dynamics", "linearize", "modal_frequencies",
            "energy", "N_STATES"]
 
 N_STATES = 14
@@ -148,6 +148,25 @@ def tyre_force(p: VehicleParams, zt, static_load):
     return w * jax.nn.softplus((static_load - p.kt * zt) / w) - static_load
 
 
+def actuator_force(p: VehicleParams, f0, command, s: float):
+    """Force of a first-order actuator s seconds into an integration step [N], (4, ...).
+
+    The actuator follows its command with the lag ``tau dU/dt = U_c - U`` (``tau = p.actuator_tau``
+    [s], bandwidth ``1 / (2 pi tau)`` Hz): with the command ``U_c`` held over the step and the force
+    ``f0`` at its start, ``U(s) = U_c + (f0 - U_c) exp(-s / tau)`` exactly (the lag is linear and
+    independent of the car's motion, so the rollout evaluates it in closed form at RK4's stage
+    times rather than integrating it). ``tau = 0`` is the ideal actuator (``U = U_c`` from the start
+    of the step). ``s`` is a static number of seconds, 0 <= s.
+    """
+    tau = p.actuator_tau
+    lagging = tau > 0
+    start = jnp.where(lagging, f0, command)
+    if s == 0:
+        return start
+    tau_safe = jnp.where(lagging, tau, 1.0)   # the untaken branch must not divide by zero (gradients)
+    return command + (start - command) * jnp.where(lagging, jnp.exp(-s / tau_safe), 0.0)
+
+
 def state_derivative(p: VehicleParams, x: CarState, u, q, mats: CarMatrices | None = None) -> CarState:
     """Time derivative of the state, eqs 1, 5, 6: body ``M ddy = -P^T F``, wheels
     ``mu ddzu_i = F_i - kt (zu_i - q_i)`` (the tyre term is :func:`tyre_force`).
@@ -155,7 +174,8 @@ def state_derivative(p: VehicleParams, x: CarState, u, q, mats: CarMatrices | No
     Args:
       p: vehicle parameters (plant).
       x: state blocks.
-      u: actuator forces U_i [N], shape (4, ...).
+      u: actuator forces U_i [N] acting on the car, shape (4, ...) (a lagging actuator's delivered
+        force, :func:`actuator_force`, not its command).
       q: road heights under the wheels [m], shape (4, ...).
       mats: optional precomputed :func:`car_matrices` (the rollout computes them once).
     """

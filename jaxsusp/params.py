@@ -28,6 +28,13 @@ class VehicleParams:
     (see :func:`jaxsusp.model.tyre_force`). The article's tyre is linear and two-sided; the
     ``tyre_liftoff_fraction`` metric says how often that matters.
 
+    ``actuator_tau`` makes the four actuators first-order lags, ``tau dU/dt = U_c - U``: the force
+    ``U`` on the car follows the controller's command ``U_c`` with time constant tau [s] (bandwidth
+    ``1 / (2 pi tau)``; hydraulic and electromagnetic suspension actuators have roughly 5-30 ms).
+    ``None`` (the default, as in the article) is the ideal actuator at no cost; ``0`` is the same
+    ideal actuator as a number, so that a sweep or a batch can mix it with lags. Controllers are not
+    told of the lag (their internal models assume an ideal actuator, as the article's does).
+
     ``damper_eps`` (static) regularises the square-root damper: ``c3 v / sqrt(|v| + eps)``
     equals the article's ``c3 sqrt(|v|) sgn(v)`` for |v| >> eps and has the finite slope
     ``c3 / sqrt(eps)`` at rest, like the bleed orifice of a real damper. Its size is set by
@@ -54,6 +61,8 @@ class VehicleParams:
     a: jax.Array = param(doc="distance from centre of mass to front axle a [m]")
     b: jax.Array = param(doc="distance from centre of mass to rear axle b [m]")
     g: jax.Array = param(doc="gravitational acceleration g [m/s^2] (static wheel loads only)")
+    actuator_tau: jax.Array | None = param(None, doc="actuator time constant tau [s] of the lag "
+                                                     "tau dU/dt = U_c - U (>= 0; 0 or None: ideal)")
     damper_eps: float = static(3e-5, doc="velocity scale [m/s] below which the c3 sqrt(|v|) "
                                          "damper term is linear")
     tyre_liftoff: bool = static(False, doc="the tyre can leave the road (one-sided contact, "
@@ -117,9 +126,11 @@ class VehicleParams:
         field that is not a real number, or a ``tyre_liftoff`` that is not a bool). Returns ``self``.
         """
         positive = ("m", "mu", "ks", "kt", "l", "Jx", "Jy", "a", "b", "g", "damper_eps")
-        nonnegative = ("kn", "c1", "c2", "c3")
+        nonnegative = ("kn", "c1", "c2", "c3", "actuator_tau")
         for f in dataclasses.fields(self):
             raw = getattr(self, f.name)
+            if f.name == "actuator_tau" and raw is None:
+                continue
             if f.name == "tyre_liftoff":
                 if not isinstance(raw, (bool, np.bool_)):
                     raise TypeError(f"VehicleParams.tyre_liftoff = {raw!r} (one-sided tyre contact) "
@@ -149,6 +160,14 @@ class VehicleParams:
                              f"would put energy in)")
         if dt is not None:
             validate_dt(dt, self)
+            tau = None if self.actuator_tau is None else _concrete(self.actuator_tau)
+            if tau is not None and np.any((tau > 0) & (tau < dt)):
+                short = float(np.min(np.where(tau > 0, tau, np.inf)))
+                # RK4 samples the force at the step's start, middle and end: a lag shorter than the
+                # step is not resolved (at tau = dt/2 Simpson's rule already misses its impulse by 0.5 %)
+                raise ValueError(f"VehicleParams.actuator_tau = {short:g} s is shorter than the time step "
+                                 f"dt = {dt:g} s, which cannot resolve it; allowed: 0 (an ideal "
+                                 f"actuator) or actuator_tau >= dt")
         return self
 
 
@@ -170,8 +189,9 @@ def validate_dt(dt: float, params: VehicleParams) -> None:
         raise ValueError(f"dt = {dt!r} must be a positive finite number of seconds")
     from .model import linearize  # local import: model sits one floor above params
 
+    # the actuator's lag is integrated exactly (model.actuator_force): it sets no bound on dt
     vals = {f.name: _concrete(getattr(params, f.name)) for f in dataclasses.fields(params)
-            if not f.metadata.get("static", False)}
+            if not f.metadata.get("static", False) and f.name != "actuator_tau"}
     if any(v is None for v in vals.values()):
         return
     flat = {k: np.ravel(v) for k, v in vals.items()}

@@ -25,7 +25,7 @@ from ._tree import batch_shape_of, dtype_problem, event_ndims, from_batch_last, 
     static, to_batch_last, tree_cast
 from .controllers.base import Controller, Observation
 from .integrate import control_steps, is_traced, real_number, rk4_step, static_error, warmup_problem
-from .model import CarState, car_matrices, state_derivative, suspension_deflection
+from .model import CarState, actuator_force, car_matrices, state_derivative, suspension_deflection
 from .params import VehicleParams
 from .road import ISO8608Stream
 from .streaming import bands_problem, streaming_summary
@@ -37,8 +37,10 @@ __all__ = ["Trajectory", "simulate", "simulate_metrics", "rollout", "Sample", "c
 class Trajectory:
     """Time histories of a rollout; batch axes lead, then time, then the physical axis.
 
-    ``x[..., k, :]`` is the state at ``t[k]``; ``u[..., k, :]`` the force applied from ``t[k]`` on;
-    accelerations are evaluated at the samples from the state, force and road at ``t[k]``.
+    ``x[..., k, :]`` is the state at ``t[k]``; ``u[..., k, :]`` the actuator force acting at ``t[k]``
+    (held from ``t[k]`` over the control period by the ideal actuator; with a first-order actuator,
+    ``VehicleParams.actuator_tau``, it follows ``command`` with that lag); accelerations are evaluated
+    at the samples from the state, force and road at ``t[k]``.
 
     Shapes: ``...`` are the batch axes (none for one car), ``N`` the samples. Corners (the last
     axis of size 4) are in the order 1 front-left, 2 front-right, 3 rear-left, 4 rear-right (FL,
@@ -51,8 +53,10 @@ class Trajectory:
       x: (..., N, 14) state in the order of article eq 9: heave z [m], pitch theta [rad], roll
         phi [rad], wheel heights zu1..zu4 [m], then their rates dz [m/s], dtheta, dphi [rad/s],
         dzu1..dzu4 [m/s].
-      u: (..., N, 4) actuator forces U_1..U_4 [N] (FL, FR, RL, RR), positive pushing body and
-        wheel apart; held from ``t[k]`` over the control period.
+      u: (..., N, 4) actuator forces U_1..U_4 [N] acting on the car at ``t[k]`` (FL, FR, RL, RR),
+        positive pushing body and wheel apart.
+      command: (..., N, 4) the controller's force commands [N], held from ``t[k]`` over the control
+        period; equal to ``u`` for the ideal actuator (``actuator_tau = None``).
       q: (..., N, 4) road heights under the wheels q_1..q_4 [m] (FL, FR, RL, RR).
       body_accel: (..., N, 3) body accelerations: heave [m/s^2], pitch [rad/s^2], roll [rad/s^2].
       suspension_deflection: (..., N, 4) z_i - zu_i [m] (FL, FR, RL, RR), body corner height
@@ -67,7 +71,8 @@ class Trajectory:
 
     t: jax.Array                      #: (N,) time [s]
     x: jax.Array                      #: (..., N, 14) state, order of article eq 9 (z, theta, phi, zu1-4, rates)
-    u: jax.Array                      #: (..., N, 4) actuator forces U_i [N], corners FL, FR, RL, RR
+    u: jax.Array                      #: (..., N, 4) actuator forces U_i [N] acting, corners FL, FR, RL, RR
+    command: jax.Array                #: (..., N, 4) controller force commands [N], held over the period
     q: jax.Array                      #: (..., N, 4) road heights under the wheels [m], FL, FR, RL, RR
     body_accel: jax.Array             #: (..., N, 3) heave [m/s^2], pitch, roll [rad/s^2]
     suspension_deflection: jax.Array  #: (..., N, 4) z_i - zu_i [m] (positive = extension), FL, FR, RL, RR
@@ -92,9 +97,11 @@ class Sample(NamedTuple):
 
     k: jax.Array          #: step index
     x: CarState           #: state at t_k
-    u: jax.Array          #: (4, B) force held over the step
+    u: jax.Array          #: (4, B) actuator force acting on the car at t_k (held over the step
+                          #: by an ideal actuator; see ``VehicleParams.actuator_tau``)
     q: jax.Array          #: (4, B) road at t_k
     dx: CarState          #: state derivative at t_k (accelerations in ``dx.body_rate``)
+    command: jax.Array    #: (4, B) the controller's force command held over the control period
 
 
 class ArrayRoad(NamedTuple):
@@ -161,21 +168,37 @@ def rollout(vehicle: VehicleParams, controller: Controller, road, dt: float, x0:
     def f(u):
         return lambda x, qq: state_derivative(vehicle, x, u, qq, mats)
 
+    # A lagging actuator (VehicleParams.actuator_tau) is a fifth input that changes inside the step:
+    # its exact response to the held command is evaluated at RK4's stage times. The ideal actuator
+    # (None, the article's) carries nothing and costs nothing.
+    lag = vehicle.actuator_tau is not None
+
+    def f_lagged(x, inputs):
+        qq, force = inputs
+        return state_derivative(vehicle, x, force, qq, mats)
+
     q_first = jnp.broadcast_to(source.first(dtype), x0.wheel.shape[:1] + source.first(dtype).shape[1:])
     obs0 = Observation(jnp.zeros((), dtype), x0, q_first, dt * n_sub)
     cstate0 = controller.init(obs0)
     u0 = jnp.zeros_like(x0.wheel)
-    sample0 = Sample(jnp.zeros((), jnp.int32), x0, u0, q_first, f(u0)(x0, q_first))
+    fa0 = u0 if lag else ()          # the actuator starts at rest, with no force
+    sample0 = Sample(jnp.zeros((), jnp.int32), x0, u0, q_first, f(u0)(x0, q_first), u0)
     acc0 = accumulate[0](sample0) if accumulate else ()
 
     def substep(carry, xs):
-        x, u, acc = carry
+        x, u, fa, acc = carry
         k, q0, q1 = xs
-        x_next, dx = rk4_step(f(u), x, q0, q1, dt)
-        sample = Sample(k, x, u, q0, dx)
+        if lag:
+            f0, fm, f1 = (actuator_force(vehicle, fa, u, s) for s in (0.0, 0.5 * dt, dt))
+            x_next, dx = rk4_step(f_lagged, x, (q0, f0), (q1, f1), dt, mid=(0.5 * (q0 + q1), fm))
+            fa = f1
+        else:
+            f0 = u
+            x_next, dx = rk4_step(f(u), x, q0, q1, dt)
+        sample = Sample(k, x, f0, q0, dx, u)
         acc = accumulate[1](acc, sample) if accumulate else acc
         y = observe(sample) if observe else ()
-        return (x_next, u, acc), y
+        return (x_next, u, fa, acc), y
 
     # per-period remat: the backward pass keeps only the carry of each control period and
     # recomputes the period (controller and integration) from it. Measured (PSMC, 256 roads x 10 s,
@@ -184,43 +207,45 @@ def rollout(vehicle: VehicleParams, controller: Controller, road, dt: float, x0:
     # scan the CSE barrier is not needed and costs time.
     @functools.partial(jax.checkpoint, prevent_cse=False)
     def period(carry, xs):
-        x, _, cstate, acc = carry
+        x, _, fa, cstate, acc = carry
         k, q0, q1 = xs
         obs = Observation(k[0].astype(dtype) * dt, x, q0[0], dt * n_sub)
         u, cstate = controller.update(cstate, obs)
         u = jnp.broadcast_to(u, x.wheel.shape).astype(dtype)
         if n_sub == 1:  # no inner loop: its per-iteration overhead is measurable at small batch
-            (x, u, acc), y = substep((x, u, acc), (k[0], q0[0], q1[0]))
-            return (x, u, cstate, acc), jax.tree_util.tree_map(lambda a: a[None], y)
-        (x, u, acc), ys = jax.lax.scan(substep, (x, u, acc), (k, q0, q1), length=n_sub)
-        return (x, u, cstate, acc), ys
+            (x, u, fa, acc), y = substep((x, u, fa, acc), (k[0], q0[0], q1[0]))
+            return (x, u, fa, cstate, acc), jax.tree_util.tree_map(lambda a: a[None], y)
+        (x, u, fa, acc), ys = jax.lax.scan(substep, (x, u, fa, acc), (k, q0, q1), length=n_sub)
+        return (x, u, fa, cstate, acc), ys
 
     def run_chunk(carry, start, length: int):
-        x, u, cstate, acc, rstate = carry
+        x, u, fa, cstate, acc, rstate = carry
         if truncate:   # the metric accumulators keep their gradient; the dynamics' state does not
-            x, u, cstate = jax.lax.stop_gradient((x, u, cstate))
+            x, u, fa, cstate = jax.lax.stop_gradient((x, u, fa, cstate))
         q, rstate = source.chunk(rstate, start, length)                  # (length + 1, 4, B)
         n_per = length // n_sub
         ks = (start + jnp.arange(length, dtype=jnp.int32)).reshape(n_per, n_sub)
         q0s = q[:-1].reshape((n_per, n_sub) + q.shape[1:])
         q1s = q[1:].reshape((n_per, n_sub) + q.shape[1:])
-        (x, u, cstate, acc), ys = jax.lax.scan(period, (x, u, cstate, acc), (ks, q0s, q1s), length=n_per)
+        (x, u, fa, cstate, acc), ys = jax.lax.scan(period, (x, u, fa, cstate, acc), (ks, q0s, q1s),
+                                                   length=n_per)
         ys = jax.tree_util.tree_map(lambda a: a.reshape((length,) + a.shape[2:]), ys)
-        return (x, u, cstate, acc, rstate), (ys, q[-1])
+        return (x, u, fa, cstate, acc, rstate), (ys, q[-1])
 
     body = lambda carry, c: run_chunk(carry, c * C, C)  # noqa: E731
     if checkpoint_every:
         body = jax.checkpoint(body)
-    carry = (x0, u0, cstate0, acc0, source.init(dtype))
+    carry = (x0, u0, fa0, cstate0, acc0, source.init(dtype))
     carry, (ys, q_ends) = jax.lax.scan(body, carry, jnp.arange(n_chunks, dtype=jnp.int32), length=n_chunks)
     ys = jax.tree_util.tree_map(lambda a: a.reshape((n_chunks * C,) + a.shape[2:]), ys)
     q_last = q_ends[-1]
     if rem:
         carry, (ys_tail, q_last) = run_chunk(carry, n_chunks * C, rem)
         ys = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b], 0), ys, ys_tail)
-    x, u, cstate, acc, _ = carry
-    # the last sample, t = T dt, with the force still held
-    last = Sample(jnp.asarray(n_steps, jnp.int32), x, u, q_last, f(u)(x, q_last))
+    x, u, fa, cstate, acc, _ = carry
+    # the last sample, t = T dt, with the command still held
+    force = fa if lag else u
+    last = Sample(jnp.asarray(n_steps, jnp.int32), x, force, q_last, f(force)(x, q_last), u)
     if accumulate:
         acc = accumulate[1](acc, last)
     if observe:
@@ -229,7 +254,7 @@ def rollout(vehicle: VehicleParams, controller: Controller, road, dt: float, x0:
 
 
 def _record(sample: Sample):
-    return (sample.x.to_vector(), sample.u, sample.q, sample.dx.body_rate)
+    return (sample.x.to_vector(), sample.u, sample.q, sample.dx.body_rate, sample.command)
 
 
 def _check_shapes(q, x0):
@@ -399,12 +424,13 @@ def simulate(params: VehicleParams, controller: Controller, q, dt: float, x0=Non
     c_bl = _prepare(c_bl)
     out = _simulate_batch_last(p_bl, c_bl, q_bl, x0_bl, dt=float(dt), n_sub=n_sub,
                                checkpoint_every=checkpoint_every)
-    x, u, qq, acc, d, v, cstate = out
+    x, u, qq, acc, d, v, command, cstate = out
     n = q.shape[-2]
     return Trajectory(
         t=jnp.arange(n, dtype=q.dtype) * dt,
         x=_time_major(x, batch),
-        u=_time_major(u, batch), q=_time_major(qq, batch), body_accel=_time_major(acc, batch),
+        u=_time_major(u, batch), command=_time_major(command, batch), q=_time_major(qq, batch),
+        body_accel=_time_major(acc, batch),
         suspension_deflection=_time_major(d, batch), suspension_velocity=_time_major(v, batch),
         tyre_deflection=_time_major(x[:, 3:7] - qq, batch),
         controller_state=jax.tree_util.tree_map(lambda a: _gather(a, batch), cstate), dt=float(dt))
@@ -576,11 +602,11 @@ def _simulate_batch_last(params, controller, q, x0, *, dt, n_sub, checkpoint_eve
 def _simulate_local(params, controller, q, x0, *, dt, n_sub, checkpoint_every):
     _, _, cstate, _, ys = rollout(params, controller, q, dt, x0, n_sub=n_sub, observe=_record,
                                   checkpoint_every=checkpoint_every)
-    x, u, qq, acc = ys
+    x, u, qq, acc, command = ys
     qq = jnp.broadcast_to(qq, u.shape)
     # deflections from the recorded states, vectorised over time after the scan: (n, N, B) blocks
     xs = CarState(*(jnp.moveaxis(x[:, s], 0, 1) for s in (slice(0, 3), slice(3, 7), slice(7, 10),
                                                           slice(10, 14))))
     d, v = (jnp.moveaxis(a, 0, 1) for a in suspension_deflection(params, xs))
-    return x, u, qq, acc, d, v, cstate
+    return x, u, qq, acc, d, v, command, cstate
 

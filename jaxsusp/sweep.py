@@ -134,7 +134,8 @@ class GridPoint:
 
     def group(self) -> tuple:
         statics = tuple((k, v) for k, v in self.ctrl_params if k in _STATIC[self.kind])
-        return (self.kind, statics, self.layout, dict(self.vehicle).get("tyre_liftoff", False))
+        vehicle = dict(self.vehicle)   # static structure: the tyre model, and whether the actuator lags
+        return (self.kind, statics, self.layout, vehicle.get("tyre_liftoff", False), "actuator_tau" in vehicle)
 
     def columns(self) -> dict:
         cols = dict(point=self.index, controller=self.controller, road_class=str(self.road_class),
@@ -589,5 +590,6 @@ def _save_traces(defn: SweepDefinition, out_dir, n: int):
                                     layout=p.layout, wheelbase=float(car.a + car.b), dtype=dtype) for r in reals])
         tr = simulate(car, ctrl, q, defn.dt, control_dt=defn.control_dt)
         io.save_npz_atomic(os.path.join(out_dir, "traces", f"point{p.index:05d}.npz"),
-                         dict(t=np.asarray(tr.t), x=np.asarray(tr.x), u=np.asarray(tr.u), q=np.asarray(tr.q),
+                         dict(t=np.asarray(tr.t), x=np.asarray(tr.x), u=np.asarray(tr.u), command=np.asarray(tr.command),
+                              q=np.asarray(tr.q),
                               body_accel=np.asarray(tr.body_accel), realisation=np.asarray(reals)))

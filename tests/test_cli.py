@@ -193,6 +193,10 @@ BASE = ["simulate", "--controller", "passive", *SHORT]
     # an option that does not apply is refused, not ignored (--c-sky has a default: only a given one)
     (BASE + ["--c-sky", "1000"], "argument --c-sky: applies to skyhook and skyhook-ideal only"),
     (BASE + ["--u-max", "100"], "argument --u-max: applies to the active controllers only"),
+    (BASE + ["--actuator-tau", "0.02"], "argument --actuator-tau: applies to the active controllers only"),
+    (["simulate", "--controller", "skyhook", "--out", "x", "--actuator-tau", "0.0005"],
+     "argument --actuator-tau: 0.0005 s is shorter than --dt = 0.001 s"),
+    (["simulate", "--controller", "skyhook", "--out", "x", "--actuator-tau", "-1"], "--actuator-tau"),
     (["simulate", "--controller", "psmc", *SHORT, "--c-sky", "1000"], "--c-sky: applies to skyhook"),
     (["simulate", "--controller", "lqr", *SHORT, "--c-sky", "0"], "--c-sky: applies to skyhook"),
     (["reproduce", "--n-roads", "4", "--n-psd", "10"], "argument --n-psd: 10 must be between 1 and --n-roads = 4"),

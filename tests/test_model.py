@@ -84,8 +84,9 @@ def test_gradients_finite_at_rest():
     z14, z4 = jnp.zeros(14), jnp.zeros(4)
     g = jax.grad(lambda p: jnp.sum(js.dynamics(p, z14, z4, z4 + 0.01) ** 2))(CAR)
     for f in dataclasses.fields(g):
-        if not f.metadata.get("static"):
+        if not f.metadata.get("static") and f.name != "actuator_tau":   # None: the rollout's, not dx's
             assert np.isfinite(getattr(g, f.name)), f.name
+    assert g.actuator_tau is None
     jx = jax.jacrev(lambda x: js.dynamics(CAR, x, z4, z4))(z14)
     assert np.all(np.isfinite(jx))
 
