@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._tree import float_dtype
+from ._tree import FLOAT_DTYPES, float_dtype
 
 __all__ = [
     "ISO8608_CLASSES",
@@ -366,14 +366,35 @@ def _iso8608_arguments(road_class, speed, duration, dt, layout, wheelbase, n0, f
     ``(gd, duration, dt, layout)``. With ``n_cars`` (the stream) ``road_class``, ``speed`` and
     ``wheelbase`` may also hold one value per car."""
     duration = _static_positive("duration", duration, "s")
-    dt = _static_positive("dt", dt, "s")
-    layout = _choice("layout", layout, LAYOUTS)
-    _check_scalar("speed", speed, positive=True, unit=" m/s", n_cars=n_cars)
-    _check_scalar("wheelbase", wheelbase, nonnegative=True, unit=" m", n_cars=n_cars)
+    dt, layout = _track_arguments(speed, dt, layout, wheelbase, n0, f0, n_cars)
     gd = gd_n0(road_class) if n_cars is None else _gd_per_car(road_class, n_cars)
-    _check_scalar("n0", n0, positive=True, unit=" cycles/m")
-    _check_scalar("f0", f0, positive=True, unit=" cycles/m")
     return gd, duration, dt, layout
+
+
+def _track_arguments(speed, dt, layout, wheelbase, n0, f0, n_cars=None, prefix: str = ""):
+    """The checks of the road tracks' arguments, shared by :func:`iso8608`, :func:`iso8608_stream`
+    and :meth:`ISO8608Stream.validate` (``prefix`` is put before every name, e.g.
+    ``"ISO8608Stream."``); returns ``(dt, layout)``."""
+    dt = _static_positive(prefix + "dt", dt, "s")
+    layout = _choice(prefix + "layout", layout, LAYOUTS)
+    _check_scalar(prefix + "speed", speed, positive=True, unit=" m/s", n_cars=n_cars)
+    _check_scalar(prefix + "wheelbase", wheelbase, nonnegative=True, unit=" m", n_cars=n_cars)
+    _check_scalar(prefix + "n0", n0, positive=True, unit=" cycles/m")
+    _check_scalar(prefix + "f0", f0, positive=True, unit=" cycles/m")
+    return dt, layout
+
+
+def _rear_delay(speed, wheelbase, dt: float) -> float:
+    """The rear wheels' largest delay behind the front ones over the cars, ``L / (v dt)`` [samples]
+    (concrete ``speed`` and ``wheelbase``, scalars or one per car)."""
+    return float(np.max(np.asarray(wheelbase) / (np.asarray(speed) * dt)))
+
+
+def _min_history(delay: float) -> int:
+    """Front-track samples a stream must keep for a rear delay of ``delay`` samples: the rear wheels
+    interpolate between the samples ``floor(delay)`` and ``floor(delay) + 1`` back, and the chunk
+    holds the current one (a delay within round-off of a whole number may be snapped up to it)."""
+    return int(math.ceil(delay)) + 2
 
 
 def _gd_per_car(road_class, n_cars: int):
@@ -688,7 +709,8 @@ class ISO8608Stream:
     update, the same rear-wheel interpolation), but memory independent of the duration: a rollout
     asks for chunks of ``chunk`` samples and keeps only the road's state (the tracks' last value and
     a history of the front tracks as long as the rear wheels' delay). Leaves are per car (B,),
-    batch-last; build it with :func:`iso8608_stream`.
+    batch-last; build it with :func:`iso8608_stream` (which validates its arguments), or check one
+    built or changed directly with :meth:`validate`.
     """
 
     keys: jax.Array = param(event_ndim=1, doc="PRNG key data per car (B, 2) uint32")
@@ -705,6 +727,45 @@ class ISO8608Stream:
     @property
     def n_tracks(self) -> int:
         return 2 if self.layout == "delayed" else 4
+
+    def validate(self) -> "ISO8608Stream":
+        """Check every field with :func:`iso8608_stream`'s checks (traced values are skipped, their
+        shapes and dtypes are not) and that ``history`` covers the rear wheels' delay; raises
+        ``ValueError`` naming the field, its value and the allowed range. Returns ``self``."""
+        prefix = "ISO8608Stream."
+        keys_shape, keys_dtype = np.shape(self.keys), getattr(self.keys, "dtype", None)
+        if len(keys_shape) != 2 or keys_dtype != jnp.uint32:
+            raise ValueError(f"{prefix}keys has shape {keys_shape} and dtype {keys_dtype}; allowed: key "
+                             f"data (k, B) uint32, one column per car (k = 2 for the default keys; "
+                             f"iso8608_stream builds it from B keys)")
+        gd_shape = np.shape(self.gd)
+        if len(gd_shape) != 1:
+            raise ValueError(f"{prefix}gd has shape {gd_shape}; allowed: one Gd(n0) [m^3] per car, "
+                             f"shape (B,)")
+        B = keys_shape[1]
+        if gd_shape != (B,):
+            raise ValueError(f"{prefix}gd has shape {gd_shape} ({gd_shape[0]} cars) and {prefix}keys "
+                             f"shape {keys_shape} ({B} cars); allowed: one Gd(n0) and one key column "
+                             f"per car")
+        gd_dtype = jnp.dtype(self.gd.dtype if hasattr(self.gd, "dtype") else np.asarray(self.gd).dtype)
+        if gd_dtype.name not in FLOAT_DTYPES:
+            raise ValueError(f"{prefix}gd has dtype {gd_dtype.name}; allowed: float32 or float64 "
+                             f"(the rollout computes in gd's dtype)")
+        _check_scalar(prefix + "gd", self.gd, positive=True, unit=" m^3", n_cars=B)
+        _track_arguments(self.speed, self.dt, self.layout, self.wheelbase, self.n0, self.f0, n_cars=B,
+                         prefix=prefix)
+        for name, low in (("n_steps", 1), ("history", 2)):
+            value = getattr(self, name)
+            if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or value < low:
+                raise ValueError(f"{prefix}{name} = {value!r} must be an integer >= {low}")
+        if self.layout == "delayed" and _concrete(self.speed) is not None \
+                and _concrete(self.wheelbase) is not None:
+            delay = _rear_delay(self.speed, self.wheelbase, self.dt)
+            if self.history < _min_history(delay):
+                raise ValueError(f"{prefix}history = {self.history} is too short for the rear wheels' "
+                                 f"delay of up to {delay:g} samples (wheelbase / (speed dt)); allowed: "
+                                 f"an integer >= {_min_history(delay)} (iso8608_stream sets it)")
+        return self
 
     def _ou(self, dtype):
         alpha, sigma = _ou_coefficients(self.gd, self.n0, self.f0)
@@ -774,7 +835,8 @@ def iso8608_stream(keys, road_class, speed, duration, dt, layout: str = "delayed
     gd = jnp.broadcast_to(jnp.asarray(gd, f), (B,))
     speed = jnp.broadcast_to(jnp.asarray(speed, f), (B,))
     wheelbase = jnp.broadcast_to(jnp.asarray(wheelbase, f), (B,))
-    delay = float(np.max(np.asarray(wheelbase) / (np.asarray(speed) * dt)))
+    # one sample more than the minimum: validate() recomputes the delay from the stored values,
+    # which a caller may cast to another float (sweep.py casts them to the run's dtype)
     return ISO8608Stream(keys=keys.T, gd=gd, speed=speed, wheelbase=wheelbase, n0=float(n0), f0=float(f0),
                          dt=dt, n_steps=_num_samples(duration, dt) - 1, layout=layout,
-                         history=int(math.ceil(delay)) + 3)
+                         history=_min_history(_rear_delay(speed, wheelbase, dt)) + 1)

@@ -454,3 +454,66 @@ def test_road_dtype_is_float32_or_float64(dtype):
         road.iso8608(jax.random.PRNGKey(0), "C", 20.0, 0.1, 1e-3, dtype=dtype)
     with pytest.raises(ValueError, match=r"dtype = .* must be a floating dtype"):
         road.bump(0.05, 0.5, 10.0, 0.1, 1e-3, dtype=dtype)
+
+
+def _good_stream(layout="delayed"):
+    keys = jax.random.split(jax.random.PRNGKey(0), 3)
+    return road.iso8608_stream(keys, "C", np.array([10.0, 20.0, 30.0]), 0.4, 1e-3, layout=layout)
+
+
+@pytest.mark.parametrize("changes, pattern", [
+    (dict(speed=jnp.array([10.0, -1.0, 30.0])), r"ISO8608Stream.speed\[1\] = -1 m/s must be > 0"),
+    (dict(speed=jnp.array([10.0, 20.0, jnp.nan])), r"ISO8608Stream.speed\[2\] = nan must be finite"),
+    (dict(speed=jnp.ones(2)), r"ISO8608Stream.speed has shape \(2,\); allowed: a scalar or one value "
+                              r"per key, shape \(3,\)"),
+    (dict(wheelbase=jnp.array([3.1, -1.0, 3.1])), r"ISO8608Stream.wheelbase\[1\] = -1 m must be >= 0"),
+    (dict(gd=jnp.array([256e-6, 0.0, 256e-6])), r"ISO8608Stream.gd\[1\] = 0 m\^3 must be > 0"),
+    (dict(gd=jnp.full(2, 256e-6)), r"ISO8608Stream.gd has shape \(2,\) \(2 cars\) and ISO8608Stream.keys "
+                                   r"shape \(2, 3\) \(3 cars\); allowed: one Gd\(n0\) and one key column "
+                                   r"per car"),
+    (dict(gd=jnp.full((3, 1), 256e-6)), r"ISO8608Stream.gd has shape \(3, 1\); allowed: one Gd\(n0\) "
+                                        r"\[m\^3\] per car, shape \(B,\)"),
+    (dict(gd=jnp.ones(3, jnp.int32)), r"ISO8608Stream.gd has dtype int32; allowed: float32 or float64"),
+    (dict(keys=jnp.zeros((3, 2), jnp.uint32)), r"ISO8608Stream.gd has shape \(3,\) \(3 cars\) and "
+                                               r"ISO8608Stream.keys shape \(3, 2\) \(2 cars\)"),
+    (dict(keys=jnp.zeros((3,), jnp.uint32)), r"ISO8608Stream.keys has shape \(3,\) and dtype uint32; "
+                                             r"allowed: key data \(k, B\) uint32, one column per car"),
+    (dict(keys=jnp.zeros((2, 3), jnp.int32)), r"ISO8608Stream.keys has shape \(2, 3\) and dtype int32"),
+    (dict(dt=0.0), r"ISO8608Stream.dt = 0.0 must be a finite number > 0"),
+    (dict(dt=float("nan")), r"ISO8608Stream.dt = nan must be a finite number > 0"),
+    (dict(n0=-1.0), r"ISO8608Stream.n0 = -1 cycles/m must be > 0"),
+    (dict(f0=0.0), r"ISO8608Stream.f0 = 0 cycles/m must be > 0"),
+    (dict(n_steps=0), r"ISO8608Stream.n_steps = 0 must be an integer >= 1"),
+    (dict(n_steps=2.5), r"ISO8608Stream.n_steps = 2.5 must be an integer >= 1"),
+    (dict(n_steps=True), r"ISO8608Stream.n_steps = True must be an integer >= 1"),
+    (dict(layout="skew"), r"ISO8608Stream.layout = 'skew' is not allowed; allowed: 'delayed', 'independent'"),
+    (dict(history=3), r"ISO8608Stream.history = 3 is too short for the rear wheels' delay of up to "
+                      r"310 samples \(wheelbase / \(speed dt\)\); allowed: an integer >= 312"),
+    (dict(history=1.5), r"ISO8608Stream.history = 1.5 must be an integer >= 2"),
+])
+def test_stream_validate_names_the_bad_field(changes, pattern):
+    """A stream built (or changed) directly gets iso8608_stream's checks from validate()."""
+    st = _good_stream().replace(**changes)
+    with pytest.raises(ValueError, match=pattern):
+        st.validate()
+
+
+def test_stream_validate_accepts_what_iso8608_stream_builds():
+    for layout in road.LAYOUTS:
+        st = _good_stream(layout)
+        assert st.validate() is st
+    st = _good_stream("independent").replace(history=2)    # the independent layout keeps no history
+    assert st.validate() is st
+    # built directly: scalar speed and wheelbase broadcast over the cars
+    keys = jax.random.key_data(jax.random.split(jax.random.key(1), 2)).T
+    direct = road.ISO8608Stream(keys=keys, gd=jnp.full(2, 64e-6), speed=jnp.asarray(20.0),
+                                wheelbase=jnp.asarray(3.0), dt=1e-3, n_steps=100, history=153)
+    assert direct.validate() is direct
+    assert direct.replace(history=152).validate().history == 152
+    with pytest.raises(ValueError, match=r"history = 151 is too short for the rear wheels' delay of up to "
+                                         r"150 samples .*; allowed: an integer >= 152"):
+        direct.replace(history=151).validate()
+    # under jax.jit the traced values are skipped, shapes and static fields still checked
+    assert jax.jit(lambda s: s.validate().gd)(_good_stream()).shape == (3,)
+    with pytest.raises(ValueError, match=r"ISO8608Stream.gd has shape \(2,\) \(2 cars\)"):
+        jax.jit(lambda s: s.validate().gd)(_good_stream().replace(gd=jnp.ones(2)))
