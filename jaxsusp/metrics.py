@@ -27,7 +27,7 @@ from .integrate import is_traced, real_number, warmup_problem, warmup_steps
 
 __all__ = ["rms", "peak", "mean_abs", "crest_factor", "WEIGHTINGS", "weighting_response",
            "weighting_sos", "butterworth_sos", "band_sos", "sos_init", "sos_step", "weight", "rms_weighted", "vdv", "welch",
-           "band_power", "band_rms", "dynamic_tyre_load_ratio", "tyre_liftoff_fraction", "actuator_power", "summary", "DIVERGENCE_DEFLECTION",
+           "band_power", "band_rms", "dynamic_tyre_load_ratio", "tyre_liftoff_fraction", "actuator_power", "summary", "DIVERGENCE_DEFLECTION", "within_bounds",
            "SUMMARY_UNITS"]
 
 
@@ -436,6 +436,22 @@ SUMMARY_UNITS = {
 DIVERGENCE_DEFLECTION = 1.0
 
 
+def within_bounds(states, deflection, axis: int = -1):
+    """True where a car has not diverged: every state finite and every suspension deflection
+    ``|d_i| < DIVERGENCE_DEFLECTION`` [m]; the one criterion of :func:`summary` (per sample of a
+    trajectory) and of :func:`jaxsusp.streaming.streaming_summary` (per rollout step).
+
+    ``states`` is a state array or a sequence of state blocks (a :class:`~jaxsusp.model.CarState`),
+    ``deflection`` the four deflections; each is reduced over its axis ``axis`` (the state /
+    corner axis: -1 for a trajectory's (..., N, 14) and (..., N, 4), 0 for batch-last blocks).
+    """
+    blocks = states if isinstance(states, (tuple, list)) else (states,)
+    ok = jnp.all(jnp.isfinite(blocks[0]), axis=axis)
+    for block in blocks[1:]:
+        ok = ok & jnp.all(jnp.isfinite(block), axis=axis)
+    return ok & jnp.all(jnp.abs(deflection) < DIVERGENCE_DEFLECTION, axis=axis)
+
+
 def summary(traj, params, *, warmup: float = 0.0, weighted: bool = True) -> dict:
     """The field's standard metrics of a :class:`~jaxsusp.Trajectory`, as a dict of arrays.
 
@@ -501,8 +517,7 @@ def summary(traj, params, *, warmup: float = 0.0, weighted: bool = True) -> dict
     out["power_mean"] = jnp.mean(jnp.sum(jnp.maximum(actuator_power(u, v), 0.0), axis=0), axis=-1)
     # divergence over the whole run, as the streaming metrics judge it: a state not finite or a
     # deflection beyond DIVERGENCE_DEFLECTION at any sample; such an element's statistics are NaN
-    ok = (jnp.all(jnp.isfinite(traj.x), axis=-1)
-          & jnp.all(jnp.abs(traj.suspension_deflection) < DIVERGENCE_DEFLECTION, axis=-1))   # (..., N)
+    ok = within_bounds(traj.x, traj.suspension_deflection, axis=-1)      # (..., N)
     bad = ~jnp.all(ok, axis=-1)
     out = {k: jnp.where(bad, jnp.nan, val) for k, val in out.items()}
     out["diverged"] = bad.astype(meas.dtype)

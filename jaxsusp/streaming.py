@@ -148,8 +148,7 @@ def streaming_summary(params, n_steps: int, dt: float, *, warmup: float = 0.0,
             new["travel_ex"] = st["travel_ex"] + on * jnp.maximum(jnp.abs(d) - travel_limit, 0.0) ** 2
         if force_limit is not None:
             new["force_ex"] = st["force_ex"] + on * jnp.sum(jnp.maximum(jnp.abs(u) - force_limit, 0.0) ** 2, 0)
-        ok = (jnp.all(jnp.isfinite(sample.x.body), 0) & jnp.all(jnp.isfinite(sample.x.wheel), 0)
-              & jnp.all(jnp.abs(d) < DIVERGENCE_DEFLECTION, 0))
+        ok = metrics.within_bounds(sample.x, d, axis=0)
         new["bad_step"] = jnp.where((st["bad_step"] < 0) & ~ok, sample.k.astype(jnp.int32), st["bad_step"])
         return new
 

@@ -310,3 +310,19 @@ def test_float32_and_float64_run(dtype):
 def test_metric_functions_refuse_bad_sample_rates_and_empty_signals(call, match):
     with pytest.raises(ValueError, match=match):
         call()
+
+
+def test_within_bounds_is_finite_state_and_deflection_below_the_limit():
+    """The one divergence criterion of summary and the streaming metrics: every state finite and
+    every |suspension deflection| < DIVERGENCE_DEFLECTION, reduced over the given axis."""
+    x = np.zeros((5, 14))
+    x[1, 9] = np.inf                     # a rate, not a position
+    x[2, 0] = np.nan
+    d = np.zeros((5, 4))
+    d[3, 2] = -M.DIVERGENCE_DEFLECTION   # at the limit is out (strictly below is in)
+    d[4, 1] = np.nextafter(M.DIVERGENCE_DEFLECTION, 0.0)
+    expected = [True, False, False, False, True]
+    assert np.asarray(M.within_bounds(x, d, axis=-1)).tolist() == expected
+    # state blocks along axis 0 (the batch-last layout of the rollout) judge the same
+    blocks = (x.T[0:3], x.T[3:7], x.T[7:10], x.T[10:14])
+    assert np.asarray(M.within_bounds(blocks, d.T, axis=0)).tolist() == expected

@@ -137,3 +137,28 @@ def test_force_rate_is_the_rms_of_the_step_differences_streaming_and_offline(war
     offline = js.metrics.summary(tr, CAR, warmup=warmup)["force_rate_rms"]
     stream = js.simulate_metrics(CAR, ctrl, q, 1e-3, warmup=warmup)["force_rate_rms"]
     np.testing.assert_allclose([float(offline[0]), float(stream[0])], [expected, expected], rtol=1e-9)
+
+
+def test_streaming_divergence_judges_every_state_like_summary():
+    """A non-finite rate with finite positions is flagged at its own step, as metrics.summary
+    (which checks the whole state vector) flags it; both use metrics.within_bounds."""
+    from jaxsusp._tree import event_ndims, to_batch_last
+    from jaxsusp.model import CarState, car_matrices, state_derivative
+    from jaxsusp.simulate import Sample
+
+    params = to_batch_last(CAR, event_ndims(CAR), (2,))
+    init, update, finalize = js.streaming.streaming_summary(params, 10, 1e-3, weighted=False, bands=())
+    q = jnp.zeros((4, 2))
+    u = jnp.zeros((4, 2))
+
+    def sample(k, x):        # by field name: the fields Sample has (a held command too, where it has one)
+        values = dict(k=jnp.asarray(k, jnp.int32), x=x, u=u, q=q, command=u,
+                      dx=state_derivative(params, x, u, q, car_matrices(params)))
+        return Sample(**{f: values[f] for f in Sample._fields})
+
+    x = CarState.zeros((2,), jnp.float64)
+    acc = init(sample(0, x))
+    bad = x._replace(body_rate=x.body_rate.at[0, 1].set(jnp.inf))
+    for k in range(11):
+        acc = update(acc, sample(k, bad if k == 5 else x))
+    assert np.asarray(finalize(acc)["diverged_step"]).tolist() == [-1, 5]
