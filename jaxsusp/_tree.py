@@ -43,7 +43,10 @@ def dtype_problem(name: str, dtype) -> str | None:
 
 
 def float_dtype(dtype, name: str = "dtype"):
-    """The requested floating dtype (float32 or float64), or JAX's default float for None."""
+    """The requested floating dtype (float32 or float64), or JAX's default float for None.
+
+    float64 needs JAX's 64-bit mode (without it JAX silently makes float32 arrays): asked for while
+    ``jax_enable_x64`` is off it raises ``ValueError`` saying how to turn the mode on."""
     if dtype is None:
         return jnp.dtype(jnp.result_type(float))
     try:
@@ -52,6 +55,11 @@ def float_dtype(dtype, name: str = "dtype"):
         raise ValueError(f"{name} = {dtype!r} is not a dtype; allowed: float32 or float64") from None
     if dt.name not in FLOAT_DTYPES:
         raise ValueError(f"{name} = {dtype!r} must be a floating dtype (float32 or float64)")
+    if dt.name == "float64" and not jax.config.jax_enable_x64:
+        raise ValueError(f"{name} = {dtype!r} asks for float64, but JAX's 64-bit mode is off (JAX would "
+                         f"silently give float32): call jax.config.update(\"jax_enable_x64\", True) "
+                         f"(or set JAX_ENABLE_X64=1) before creating any array; allowed with x64 off: "
+                         f"float32")
     return dt
 
 

@@ -517,3 +517,34 @@ def test_stream_validate_accepts_what_iso8608_stream_builds():
     assert jax.jit(lambda s: s.validate().gd)(_good_stream()).shape == (3,)
     with pytest.raises(ValueError, match=r"ISO8608Stream.gd has shape \(2,\) \(2 cars\)"):
         jax.jit(lambda s: s.validate().gd)(_good_stream().replace(gd=jnp.ones(2)))
+
+
+def test_float64_asked_for_without_x64_is_refused():
+    """With JAX's 64-bit mode off, float64 would silently come out as float32: every dtype request
+    (road generators, VehicleParams.paper, _tree.float_dtype) says so and how to turn it on."""
+    from jaxsusp import VehicleParams
+    from jaxsusp._tree import float_dtype
+
+    message = (r"dtype = .*float64.* asks for float64, but JAX's 64-bit mode is off .*"
+               r"jax\.config\.update\(\"jax_enable_x64\", True\) \(or set JAX_ENABLE_X64=1\) before "
+               r"creating any array; allowed with x64 off: float32")
+    before = jax.config.jax_enable_x64
+    jax.config.update("jax_enable_x64", False)
+    try:
+        for request in ("float64", np.float64, jnp.float64, np.dtype("float64")):
+            with pytest.raises(ValueError, match=message):
+                float_dtype(request)
+        with pytest.raises(ValueError, match=message):
+            road.iso8608(jax.random.PRNGKey(0), "C", 20.0, 0.1, 1e-3, dtype="float64")
+        with pytest.raises(ValueError, match=message):
+            road.bump(0.05, 0.5, 10.0, 0.1, 1e-3, dtype=jnp.float64)
+        with pytest.raises(ValueError, match=message):
+            road.time_grid(0.1, 1e-3, dtype="float64")
+        with pytest.raises(ValueError, match=message):
+            VehicleParams.paper(dtype="float64")
+        # float32 and the default stay allowed
+        assert float_dtype("float32") == jnp.float32 and float_dtype(None) == jnp.float32
+        assert VehicleParams.paper(dtype="float32").m.dtype == jnp.float32
+    finally:
+        jax.config.update("jax_enable_x64", before)
+    assert float_dtype("float64") == jnp.float64
