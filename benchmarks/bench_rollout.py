@@ -35,9 +35,10 @@ Usage::
     python3 benchmarks/bench_rollout.py --quick         # smoke run (~1 min), prints only
     python3 benchmarks/bench_rollout.py --batch 1024 --duration 10 --devices 2 --out ''
 
-Results are printed and written as a section of ``--out`` (``benchmarks/RESULTS.md``; a section of
-the same kind -- default/quick/custom -- is replaced, others are kept; ``--out ''`` writes nothing).
-``--quick`` only prints, unless ``--out`` is given.
+Results are printed; the default run also writes them as a section of ``--out``
+(``benchmarks/RESULTS.md``; a section of the same kind -- default/quick/custom -- is replaced, others
+are kept; ``--out ''`` writes nothing). ``--quick`` and custom runs (any option not at its default)
+only print, unless ``--out`` is given.
 """
 from __future__ import annotations
 
@@ -59,6 +60,8 @@ ROOT = os.path.dirname(HERE)
 DEFAULT_BATCH = [1024, 4096]
 DEFAULT_DURATION = 10.0
 DEFAULT_DT = 1e-3
+DEFAULT_REPEATS = 3
+DEFAULT_NUMPY_DURATION = 2.0
 ROAD_CLASS, SPEED, SEED = "C", 20.0, 0
 EXACT_EPS = 1e-30   # damper regulariser "off": v / sqrt(|v| + 1e-30) == sqrt(|v|) sgn(v) to rounding
 CHECK_RTOL = 1e-6   # float64 agreement required between JAX and the peers
@@ -75,40 +78,46 @@ def parse_args(argv=None):
                     help=f"batch sizes (roads per rollout), default {DEFAULT_BATCH}")
     ap.add_argument("--duration", type=float, default=None, help=f"simulated seconds per road (default {DEFAULT_DURATION:g})")
     ap.add_argument("--dt", type=float, default=DEFAULT_DT, help="RK4 step [s] (default 1e-3)")
-    ap.add_argument("--repeats", type=int, default=None, help="timed repeats per figure (default 3), min is reported")
+    ap.add_argument("--repeats", type=int, default=None,
+                    help=f"timed repeats per figure (default {DEFAULT_REPEATS}), min is reported")
     ap.add_argument("--devices", type=int, default=os.cpu_count(),
                     help="host devices for the JAX batch sharding (default: os.cpu_count())")
     ap.add_argument("--out", default=None,
-                    help=f"markdown file to write the results section into ('' for none; default {RESULTS}, "
-                         "none with --quick)")
+                    help=f"markdown file to write the results section into ('' for none; default run: {RESULTS}; "
+                         "quick/custom: none)")
     ap.add_argument("--quick", action="store_true",
                     help="smoke run: batch 256, 2 s, 2 repeats, small analysis")
     ap.add_argument("--numpy-batch", type=int, default=None, help="NumPy peer batch (default: the first --batch)")
-    ap.add_argument("--numpy-duration", type=float, default=None, help="NumPy peer duration [s] (default 2)")
+    ap.add_argument("--numpy-duration", type=float, default=None,
+                    help=f"NumPy peer duration [s] (default {DEFAULT_NUMPY_DURATION:g}; quick 1)")
     ap.add_argument("--no-single-device", action="store_true", help="skip the 1-device JAX subprocess")
     ap.add_argument("--single-device-variants", nargs="+", default=["kernel"], choices=["kernel", "full"],
                     help="variants timed on 1 device (default: kernel; add full for both, ~+1 min)")
     ap.add_argument("--no-analysis", action="store_true", help="skip the cost / scaling analysis")
     ap.add_argument("--jax-only-json", default=None, help=argparse.SUPPRESS)  # internal: child mode
     a = ap.parse_args(argv)
-    a.kind = "quick" if a.quick else "default"
+    # the rule of bench_pipeline and bench_gradient: only the default run writes RESULTS.md unasked
+    a.kind = "quick" if a.quick else ("custom" if _custom(a) else "default")
     if a.out is None:
-        a.out = "" if a.quick else RESULTS
+        a.out = RESULTS if a.kind == "default" else ""
     if a.batch is None:
         a.batch = [256] if a.quick else list(DEFAULT_BATCH)
-    elif a.batch != DEFAULT_BATCH:
-        a.kind = "custom"
     if a.duration is None:
         a.duration = 2.0 if a.quick else DEFAULT_DURATION
-    elif a.duration != DEFAULT_DURATION:
-        a.kind = "custom"
-    if a.dt != DEFAULT_DT or a.devices != os.cpu_count():
-        a.kind = "custom" if not a.quick else a.kind
     if a.repeats is None:
-        a.repeats = 2 if a.quick else 3
+        a.repeats = 2 if a.quick else DEFAULT_REPEATS
     a.numpy_batch = min(a.numpy_batch or a.batch[0], max(a.batch))
-    a.numpy_duration = min(a.numpy_duration or (1.0 if a.quick else 2.0), a.duration)
+    a.numpy_duration = min(a.numpy_duration or (1.0 if a.quick else DEFAULT_NUMPY_DURATION), a.duration)
     return a
+
+
+def _custom(a) -> bool:
+    """Whether any option (as parsed, before the defaults are filled in) differs from the default run."""
+    return (a.batch not in (None, DEFAULT_BATCH) or a.duration not in (None, DEFAULT_DURATION)
+            or a.dt != DEFAULT_DT or a.devices != os.cpu_count() or a.repeats not in (None, DEFAULT_REPEATS)
+            or a.numpy_batch not in (None, DEFAULT_BATCH[0])
+            or a.numpy_duration not in (None, DEFAULT_NUMPY_DURATION)
+            or a.no_single_device or a.single_device_variants != ["kernel"] or a.no_analysis)
 
 
 def set_device_count(n):

@@ -41,4 +41,19 @@ def test_bench_rollout_quick_prints_only_unless_out_is_given():
     assert br.parse_args(["--quick"]).out == ""                          # the tracked RESULTS.md untouched
     assert br.parse_args(["--quick", "--out", "q.md"]).out == "q.md"
     assert br.parse_args([]).out == os.path.join("benchmarks", "RESULTS.md")
-    assert br.parse_args(["--batch", "8"]).out == os.path.join("benchmarks", "RESULTS.md")   # custom: as before
+
+
+def test_bench_rollout_only_the_default_run_writes_results_md():
+    """As bench_pipeline and bench_gradient: a run with any non-default option (a custom run) only
+    prints unless --out is given, so it cannot overwrite the tracked RESULTS.md by accident."""
+    br = _bench_rollout()
+    results = os.path.join("benchmarks", "RESULTS.md")
+    for default in ([], ["--batch", *map(str, br.DEFAULT_BATCH)], ["--duration", "10", "--repeats", "3"]):
+        a = br.parse_args(default)
+        assert (a.kind, a.out) == ("default", results), default
+    for custom in (["--batch", "8"], ["--duration", "1"], ["--dt", "5e-4"], ["--devices", str(os.cpu_count() + 1)],
+                   ["--repeats", "1"], ["--numpy-batch", "8"], ["--numpy-duration", "1"], ["--no-single-device"],
+                   ["--single-device-variants", "kernel", "full"], ["--no-analysis"]):
+        a = br.parse_args(custom)
+        assert (a.kind, a.out) == ("custom", ""), custom
+        assert br.parse_args(custom + ["--out", "c.md"]).out == "c.md"        # asked for: written
