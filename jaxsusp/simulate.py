@@ -459,6 +459,7 @@ def simulate_metrics(params: VehicleParams, controller: Controller, q, dt: float
     x0 = _initial_state(x0)
     stream = isinstance(q, ISO8608Stream)
     if stream:
+        q = q.validate()           # a stream built directly gets iso8608_stream's checks
         dtype = q.gd.dtype
         batch = (q.gd.shape[-1],)
         n_steps = q.n_steps

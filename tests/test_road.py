@@ -12,6 +12,7 @@ import pytest  # noqa: E402
 from hypothesis import given, settings, strategies as st  # noqa: E402
 from scipy.signal import welch  # noqa: E402
 
+import jaxsusp as js  # noqa: E402
 from jaxsusp import road  # noqa: E402
 
 GD_C = 256e-6
@@ -548,3 +549,9 @@ def test_float64_asked_for_without_x64_is_refused():
     finally:
         jax.config.update("jax_enable_x64", before)
     assert float_dtype("float64") == jnp.float64
+
+
+def test_simulate_metrics_validates_a_stream_built_directly():
+    bad = _good_stream().replace(history=3)
+    with pytest.raises(ValueError, match=r"ISO8608Stream.history = 3 is too short"):
+        js.simulate_metrics(js.VehicleParams.paper(), js.controllers.passive(), bad, bad.dt)
