@@ -193,10 +193,10 @@ def one_of(*allowed) -> Callable[[Any], str | None]:
 
 def vehicle_spec(*, list_ok: bool) -> Spec:
     """The ``[vehicle]`` table of sweep files (``list_ok``: a list is a grid axis) and tuning
-    recipes (one car): any :class:`~jaxsusp.VehicleParams` leaf (``kn``, ``c1``, ``c2``, ``c3`` >= 0,
-    the rest > 0) and ``tyre_liftoff``."""
+    recipes (one car): any :class:`~jaxsusp.VehicleParams` leaf (``kn``, ``c1``, ``c2``, ``c3`` and
+    ``actuator_tau`` >= 0, the rest > 0) and ``tyre_liftoff``."""
     from .params import VehicleParams
-    nonneg = ("kn", "c1", "c2", "c3")
+    nonneg = ("kn", "c1", "c2", "c3", "actuator_tau")
     fields = {f.name: Field((float,), f"VehicleParams.{f.name}", list_ok=list_ok,
                             check=nonnegative if f.name in nonneg else positive)
               for f in dataclasses.fields(VehicleParams) if not f.metadata.get("static")}

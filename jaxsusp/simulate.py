@@ -254,7 +254,11 @@ def rollout(vehicle: VehicleParams, controller: Controller, road, dt: float, x0:
 
 
 def _record(sample: Sample):
-    return (sample.x.to_vector(), sample.u, sample.q, sample.dx.body_rate, sample.command)
+    return (sample.x.to_vector(), sample.u, sample.q, sample.dx.body_rate)
+
+
+def _record_lagged(sample: Sample):
+    return _record(sample) + (sample.command,)
 
 
 def _check_shapes(q, x0):
@@ -426,10 +430,11 @@ def simulate(params: VehicleParams, controller: Controller, q, dt: float, x0=Non
                                checkpoint_every=checkpoint_every)
     x, u, qq, acc, d, v, command, cstate = out
     n = q.shape[-2]
+    u = _time_major(u, batch)
     return Trajectory(
         t=jnp.arange(n, dtype=q.dtype) * dt,
         x=_time_major(x, batch),
-        u=_time_major(u, batch), command=_time_major(command, batch), q=_time_major(qq, batch),
+        u=u, command=u if command is None else _time_major(command, batch), q=_time_major(qq, batch),
         body_accel=_time_major(acc, batch),
         suspension_deflection=_time_major(d, batch), suspension_velocity=_time_major(v, batch),
         tyre_deflection=_time_major(x[:, 3:7] - qq, batch),
@@ -601,9 +606,12 @@ def _simulate_batch_last(params, controller, q, x0, *, dt, n_sub, checkpoint_eve
 
 
 def _simulate_local(params, controller, q, x0, *, dt, n_sub, checkpoint_every):
-    _, _, cstate, _, ys = rollout(params, controller, q, dt, x0, n_sub=n_sub, observe=_record,
+    lag = params.actuator_tau is not None      # else the command is the force: not stored twice
+    _, _, cstate, _, ys = rollout(params, controller, q, dt, x0, n_sub=n_sub,
+                                  observe=_record_lagged if lag else _record,
                                   checkpoint_every=checkpoint_every)
-    x, u, qq, acc, command = ys
+    x, u, qq, acc = ys[:4]
+    command = ys[4] if lag else None
     qq = jnp.broadcast_to(qq, u.shape)
     # deflections from the recorded states, vectorised over time after the scan: (n, N, B) blocks
     xs = CarState(*(jnp.moveaxis(x[:, s], 0, 1) for s in (slice(0, 3), slice(3, 7), slice(7, 10),

@@ -334,7 +334,8 @@ def load_sweep(path) -> SweepDefinition:
         try:
             _vehicle(vehicle).validate(sw["dt"])
         except ValueError as e:
-            raise doc.error(("vehicle",), str(e)) from None
+            m = re.match(r"VehicleParams\.(\w+)", str(e))     # a field's own error: that key's line
+            raise doc.error(("vehicle", m.group(1)) if m and m.group(1) in vh else ("vehicle",), str(e)) from None
         points.append(GridPoint(index=len(points), controller=label, kind=kind, ctrl_params=cp, road_class=c,
                                 gd=float(road.gd_n0(c)), speed=s, layout=lay, vehicle=vehicle))
     with open(path) as f:

@@ -1,6 +1,7 @@
 """Monte Carlo sweeps: definitions, determinism, resume after a kill, divergence, shards."""
 
 import json
+import glob
 import os
 import signal
 import subprocess
@@ -71,6 +72,10 @@ def load_results(out):
      r"x\.toml:4: sweep\.dt: dt = 0\.01 s is too coarse"),
     ("[sweep]\nrealisations = 2\nduration = 3.0\n[vehicle]\nm = [1600.0, 0.0]\n[[controller]]\nkind = 'passive'\n",
      r"x\.toml:5: vehicle\.m: 0\.0 must be > 0"),
+    ("[sweep]\nrealisations = 2\nduration = 3.0\n[vehicle]\nactuator_tau = [0.0, -0.01]\n[[controller]]\nkind = 'passive'\n",
+     r"x\.toml:5: vehicle\.actuator_tau: -0\.01 must be >= 0"),
+    ("[sweep]\nrealisations = 2\nduration = 3.0\n[vehicle]\nactuator_tau = [0.0, 0.0005]\n[[controller]]\nkind = 'passive'\n",
+     r"x\.toml:5: vehicle\.actuator_tau: VehicleParams\.actuator_tau = 0\.0005 s is shorter than the time step"),
     ("[sweep]\nrealisations = 2\nduration = 3.0\n[[controller]]\nkind = 'psmc'\nk1 = [4.0, 4.0]\n",
      r"x\.toml:6: controller\[0\]\.k1: \[4\.0, 4\.0\] must be 3 positive numbers"),
     ("[sweep\nrealisations = 2\n", r"x\.toml:1: not valid TOML"),
@@ -200,9 +205,13 @@ def test_vector_values_are_written_to_round_trip(tmp_path):
 
 
 def test_shipped_definitions_load():
-    for name in ("smoke.toml", "article_grid.toml"):
+    names = sorted(os.path.basename(f) for f in glob.glob(os.path.join(ROOT, "sweeps", "*.toml")))
+    assert {"smoke.toml", "article_grid.toml", "actuator_lag.toml"} <= set(names)
+    for name in names:
         d = sweep.load_sweep(os.path.join(ROOT, "sweeps", name))
         assert d.points
+    lag = sweep.load_sweep(os.path.join(ROOT, "sweeps", "actuator_lag.toml"))
+    assert sorted({dict(p.vehicle)["actuator_tau"] for p in lag.points}) == [0.0, 0.005, 0.01, 0.02, 0.04]
     grid = sweep.load_sweep(os.path.join(ROOT, "sweeps", "article_grid.toml"))
     assert len(grid.points) == 4 * 4 * 4 and grid.realisations == 500
     assert {p.controller for p in grid.points} == {"passive", "skyhook-ideal", "psmc", "lqr"}

@@ -4,6 +4,7 @@ PSMC improved, a gradient-free baseline beaten, checkpoints resumed exactly, rec
 import dataclasses
 import json
 import math
+import glob
 import os
 
 import jax
@@ -158,9 +159,13 @@ def test_auto_mode_does_not_try_forward_mode_where_its_floor_loses():
 
 
 def test_recipes_load_and_errors_name_key_and_line(tmp_path):
-    for name in ("psmc_article_road.toml", "skyhook_csky.toml", "pareto_fronts.toml"):
+    names = sorted(os.path.basename(f) for f in glob.glob(os.path.join(ROOT, "tuning", "*.toml")))
+    assert {"psmc_article_road.toml", "skyhook_csky.toml", "pareto_fronts.toml", "psmc_actuator_lag.toml"} <= set(names)
+    for name in names:
         r = tune.load_recipe(os.path.join(ROOT, "tuning", name))
         assert r["tune"]["parameters"]
+    problem, _ = tune.problem_from_recipe(tune.load_recipe(os.path.join(ROOT, "tuning", "psmc_actuator_lag.toml")))
+    assert float(problem.base_vehicle.actuator_tau) == 0.01 and "T" in problem.names
     bad = tmp_path / "bad.toml"
     bad.write_text("[tune]\nfamily = 'skyhook'\nparameters = ['c_sky', 'Q']\n")
     with pytest.raises(ConfigError, match=r"bad\.toml:3: tune\.parameters: cannot tune 'Q' for skyhook"):
