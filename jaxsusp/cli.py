@@ -367,6 +367,7 @@ def _cmd_simulate(args) -> int:
             fig = plots.simulate_overview(
                 np.asarray(traj.t), traj.body_accel, traj.suspension_deflection,
                 traj.tyre_deflection, traj.u, warmup=args.warmup,
+                command=traj.command if args.actuator_tau else None,
                 title=f"{args.controller} on an ISO 8608 {road_name} road at {args.speed:g} m/s "
                       f"({args.layout} tracks, seed {args.seed}), dt = {args.dt:g} s")
             io.save_figure_atomic(fig, os.path.join(out_dir, "time_histories.png"))

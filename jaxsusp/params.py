@@ -144,6 +144,10 @@ class VehicleParams:
                 raise TypeError(f"VehicleParams.{f.name} = {shown} ({f.metadata['doc']}) must be a "
                                 f"real number (a Python/NumPy int or float, or an array of them); "
                                 f"got {value.dtype if hasattr(raw, 'dtype') else type(raw).__name__}")
+            if f.name == "damper_eps" and value.ndim:
+                # static: one number compiled into the program, shared by every car of a batch
+                raise ValueError(f"VehicleParams.damper_eps = {_show(value)} must be one number (a static "
+                                 f"setting shared by every car of a batch); allowed: a float > 0")
             if not np.all(np.isfinite(value)):
                 raise ValueError(f"VehicleParams.{f.name} = {_show(value)} is not finite; "
                                  f"allowed: a finite number")

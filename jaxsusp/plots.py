@@ -174,7 +174,7 @@ def psd_comparison(f, pxx: Mapping[str, object], bands=((0.0, 5.0), (10.0, 20.0)
 
 def simulate_overview(t, body_accel, suspension_deflection, tyre_deflection, u, *,
                       title: str | None = None, warmup: float | None = None,
-                      corners: Sequence[str] = CORNERS) -> Figure:
+                      corners: Sequence[str] = CORNERS, command=None) -> Figure:
     """One run at a glance: four rows against time [s].
 
     1. body heave acceleration [m/s^2] (left axis), pitch and roll acceleration [rad/s^2] (right);
@@ -185,12 +185,14 @@ def simulate_overview(t, body_accel, suspension_deflection, tyre_deflection, u, 
       t: (N,) time [s].  body_accel: (N, 3) heave [m/s^2], pitch, roll [rad/s^2].
       suspension_deflection, tyre_deflection: (N, 4) [m] (plotted in mm).  u: (N, 4) force [N].
       title: figure title.  warmup: shade ``[t0, t0 + warmup]`` [s] (excluded from the metrics).
-      corners: the four corner labels.
+      corners: the four corner labels.  command: (N, 4) the controllers' commands [N] of a lagging
+        actuator (``Trajectory.command``), drawn thin and dashed behind the delivered force.
     """
     t = np.asarray(t)
     acc, d, zt, u = (np.asarray(a) for a in (body_accel, suspension_deflection, tyre_deflection, u))
+    command = None if command is None else np.asarray(command)
     for name, a, n in (("body_accel", acc, 3), ("suspension_deflection", d, 4),
-                       ("tyre_deflection", zt, 4), ("u", u, 4)):
+                       ("tyre_deflection", zt, 4), ("u", u, 4), *([("command", command, 4)] if command is not None else [])):
         if a.shape != (t.shape[0], n):
             raise ValueError(f"{name} must have shape (N, {n}) = ({t.shape[0]}, {n}); "
                              f"got {a.shape}")
@@ -218,10 +220,15 @@ def simulate_overview(t, body_accel, suspension_deflection, tyre_deflection, u, 
     rows = ((axes[1], 1e3 * d, "suspension defl. [mm]", "suspension deflection z$_i$ - zu$_i$ "
              "(+ = extension)"),
             (axes[2], 1e3 * zt, "tyre defl. [mm]", "tyre deflection zu$_i$ - q$_i$"),
-            (axes[3], u, "actuator force [N]", "actuator force U$_i$"))
+            (axes[3], u, "actuator force [N]", "actuator force U$_i$" if command is None else
+             "actuator force U$_i$ (dashed: the command U$_{c,i}$, which the lagging actuator follows)"))
     for ax, values, ylabel, heading in rows:
         for j, name in enumerate(corners):
-            ax.plot(t, values[:, j], label=name, **_LINE)
+            line, = ax.plot(t, values[:, j], label=name, **_LINE)
+            if values is u and command is not None:
+                ax.plot(t, command[:, j], color=line.get_color(), lw=0.6, ls="--", alpha=0.7)
+        if values is u and command is not None:
+            ax.plot([], [], color="0.4", lw=0.6, ls="--", label="command")   # the legend's key
         ax.set_ylabel(ylabel)
         ax.set_title(heading, fontsize="medium", loc="left")
         ax.legend(**_LEGEND)

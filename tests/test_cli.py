@@ -458,6 +458,14 @@ def test_plots_from_plain_arrays():
     fig = plots.simulate_overview(t, np.zeros((201, 3)), np.zeros((201, 4)), np.zeros((201, 4)),
                                   np.zeros((201, 4)), warmup=0.5)
     assert len(fig.get_axes()) == 5  # 4 rows and the pitch/roll twin axis
+    lagged = plots.simulate_overview(t, np.zeros((201, 3)), np.zeros((201, 4)), np.zeros((201, 4)),
+                                     np.ones((201, 4)), command=2 * np.ones((201, 4)))
+    force_ax = lagged.get_axes()[3]
+    assert len(force_ax.get_lines()) == 9                     # 4 forces, 4 commands, the legend's key
+    assert [tx.get_text() for tx in force_ax.get_legend().get_texts()] == ["FL", "FR", "RL", "RR", "command"]
+    with pytest.raises(ValueError, match="command must have shape"):
+        plots.simulate_overview(t, np.zeros((201, 3)), np.zeros((201, 4)), np.zeros((201, 4)),
+                                np.zeros((201, 4)), command=np.zeros((200, 4)))
     fig = plots.comparison_panels(t, {"A": t, "B": -t}, ylabel="h [m]", reference="A", window=(0.5, 1.0))
     assert [ax.get_title(loc="left") for ax in fig.get_axes()] == ["A", "B"]
     assert len(fig.get_axes()[1].get_lines()) == 2 and fig.get_axes()[0].get_xlim() == (0.5, 1.0)

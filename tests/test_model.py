@@ -158,6 +158,13 @@ def test_paper_refuses_dtypes_other_than_float32_and_float64(dtype):
     assert js.VehicleParams.paper("float32").kt.dtype == jnp.float32
 
 
+def test_damper_eps_must_be_one_number():
+    pattern = r"VehicleParams\.damper_eps = array\(shape=\(2,\).* must be one number"
+    with pytest.raises(ValueError, match=pattern):
+        js.simulate(CAR.replace(damper_eps=np.array([1e-4, 2e-4])), js.controllers.passive(), jnp.zeros((11, 4)), 1e-3)
+    assert CAR.replace(damper_eps=np.float64(1e-4)).validate(1e-3).damper_eps == 1e-4
+
+
 @pytest.mark.parametrize("change, pattern", [
     (dict(m="1600"), r"VehicleParams\.m = '1600' \(sprung .*must be a real number.*got str"),
     (dict(m=None), r"VehicleParams\.m = None \(sprung .*must be a real number.*got NoneType"),
