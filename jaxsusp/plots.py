@@ -52,7 +52,8 @@ def _color(colors: Mapping[str, str] | None, label: str) -> dict:
 
 def time_histories(t, series: Mapping[str, Mapping[str, object]], channels: Sequence[str],
                    units: Mapping[str, str] | Sequence[str] | None = None, title: str | None = None,
-                   *, warmup: float | None = None, colors: Mapping[str, str] | None = None) -> Figure:
+                   *, warmup: float | None = None, colors: Mapping[str, str] | None = None,
+                   window: tuple[float, float] | None = None) -> Figure:
     """One subplot per channel, one line per label, shared time axis.
 
     Args:
@@ -64,19 +65,27 @@ def time_histories(t, series: Mapping[str, Mapping[str, object]], channels: Sequ
       title: figure title.  warmup: shade ``[t0, t0 + warmup]`` [s] as the warm-up.
       colors: ``{label: colour}``, so a label keeps its colour across figures (default: the
         colour cycle in the order of ``series``).
+      window: ``(t0, t1)`` [s]: plot only this stretch (several labels overlaid over a long run
+        are unreadable; a few seconds show each one's shape).
     """
     t = np.asarray(t)
+    keep = np.ones(t.shape, bool) if window is None else (t >= window[0]) & (t <= window[1])
+    if not keep.any():
+        raise ValueError(f"window = {window} holds no sample of t = [{t[0]:g}, {t[-1]:g}]")
+    t0_all = float(t[0])
+    t = t[keep]
     channels = list(channels)
     if units is None:
         units = {}
     elif not isinstance(units, Mapping):
         units = dict(zip(channels, units))
     fig, axes = _figure(len(channels))
+    shade = warmup if warmup and t0_all + warmup > float(t[0]) else None   # not when the window starts later
     for ax, ch in zip(axes, channels):
-        _shade_warmup(ax, float(t[0]), warmup, text=ax is axes[0])
+        _shade_warmup(ax, t0_all, shade, text=ax is axes[0])
         for label, chans in series.items():
             if ch in chans:
-                ax.plot(t, np.asarray(chans[ch]), label=label, **_color(colors, label), **_LINE)
+                ax.plot(t, np.asarray(chans[ch])[keep], label=label, **_color(colors, label), **_LINE)
         ax.set_ylabel(_label(ch, units.get(ch)))
     axes[0].legend(**_LEGEND)
     axes[-1].set_xlabel("time [s]")

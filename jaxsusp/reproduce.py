@@ -315,14 +315,17 @@ def _write_figures(out_dir, histories, psd, tradeoff, cfg):
         chans = [f"{short} {plots.CORNERS[i]}" for i in side]
         series = {n: {c: histories[n][key][:, i] for c, i in zip(chans, side)} for n in names}
         fig = plots.time_histories(t, series, chans, {c: unit for c in chans}, warmup=cfg.warmup, colors=COLORS,
+                                   window=window,
                                    title=f"{what}, {'left' if side[0] == 0 else 'right'} side "
-                                         f"({', '.join(plots.CORNERS[i] for i in side)})")
+                                         f"({', '.join(plots.CORNERS[i] for i in side)}), one realisation, "
+                                         f"t = {window[0]:g}-{window[1]:g} s")
         io.save_figure_atomic(fig, os.path.join(out_dir, fname))
     active = [n for n in names if n != "passive"]
     chans = [f"U{i + 1}" for i in range(4)]
     series = {n: {c: histories[n]["u"][:, i] for i, c in enumerate(chans)} for n in active}
     fig = plots.time_histories(t, series, chans, {c: "N" for c in chans}, warmup=cfg.warmup, colors=COLORS,
-                               title="actuator forces (U1 FL, U2 FR, U3 RL, U4 RR)")
+                               window=window, title=f"actuator forces (U1 FL, U2 FR, U3 RL, U4 RR), one "
+                                                    f"realisation, t = {window[0]:g}-{window[1]:g} s")
     io.save_figure_atomic(fig, os.path.join(out_dir, "fig09_actuator_forces.png"))
     for i, (fname, label, unit) in enumerate([
             ("fig10_heave_psd.png", "heave acc. PSD", "(m/s^2)^2/Hz"),

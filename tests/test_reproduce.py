@@ -164,6 +164,10 @@ def test_time_histories_show_every_controller_in_a_short_window(monkeypatch, tmp
         for ax in axes:
             assert ax.get_xlim() == pytest.approx((2.0, 2.0 + rp.HISTORY_WINDOW))   # after the warm-up
             assert all(np.min(ln.get_xdata()) >= 2.0 - 1e-9 for ln in ax.get_lines())
+    for name in ("fig05_suspension_deflection_left.png", "fig07_tyre_deflection_left.png", "fig09_actuator_forces.png"):
+        for ax in figs[name].axes:        # overlaid controllers: the same short window keeps them readable
+            assert ax.get_xlim() == pytest.approx((2.0, 2.0 + rp.HISTORY_WINDOW)), name
+            assert all(np.min(ln.get_xdata()) >= 2.0 - 1e-9 for ln in ax.get_lines())
     short = _figures(monkeypatch, tmp_path, warmup=1.0, duration=2.5)["fig02_heave_acceleration.png"]
     assert short.axes[0].get_xlim() == pytest.approx((1.0, 2.5))                  # clipped to the run
 
