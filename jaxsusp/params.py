@@ -32,8 +32,13 @@ class VehicleParams:
     ``U`` on the car follows the controller's command ``U_c`` with time constant tau [s] (bandwidth
     ``1 / (2 pi tau)``; hydraulic and electromagnetic suspension actuators have roughly 5-30 ms).
     ``None`` (the default, as in the article) is the ideal actuator at no cost; ``0`` is the same
-    ideal actuator as a number, so that a sweep or a batch can mix it with lags. Controllers are not
-    told of the lag (their internal models assume an ideal actuator, as the article's does).
+    ideal actuator as a number, so that a sweep or a batch can mix it with lags; a lag shorter than
+    the time step is refused (the step cannot resolve it), so the derivative with respect to tau at
+    tau = 0 is 0 (the ideal branch) and says nothing about small lags: tune or sweep tau from
+    tau >= dt. Controllers are not told of the lag (their internal models assume an ideal actuator,
+    as the article's does). Every rollout starts with the actuators at zero force (``x0`` holds the
+    car's 14 states only), so a run restarted from ``traj.x[-1]`` of a lagged run is not its
+    continuation.
 
     ``damper_eps`` (static) regularises the square-root damper: ``c3 v / sqrt(|v| + eps)``
     equals the article's ``c3 sqrt(|v|) sgn(v)`` for |v| >> eps and has the finite slope
@@ -136,6 +141,9 @@ class VehicleParams:
                     raise TypeError(f"VehicleParams.tyre_liftoff = {raw!r} (one-sided tyre contact) "
                                     f"must be a bool; allowed: True or False")
                 continue
+            if isinstance(raw, (list, tuple)):   # a pytree node, not a leaf: JAX would split it up
+                raise TypeError(f"VehicleParams.{f.name} = {_brief(raw)} is a {type(raw).__name__}; allowed: "
+                                f"a number or an array (for a batch of cars: jnp.asarray({_brief(list(raw))}))")
             value = _concrete(raw)
             if value is None:
                 continue
@@ -239,6 +247,11 @@ def _concrete(x):
     if isinstance(x, jax.core.Tracer):
         return None
     return np.asarray(x)
+
+
+def _brief(v, n: int = 60) -> str:
+    text = repr(v)
+    return text if len(text) <= n else text[: n - 3] + "..."
 
 
 def _show(v) -> str:

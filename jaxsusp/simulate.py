@@ -404,7 +404,8 @@ def simulate(params: VehicleParams, controller: Controller, q, dt: float, x0=Non
         float64 (integer arrays are converted; the parameters are cast to this dtype).
       dt: integration step [s] (static).
       x0: initial state (..., 14) (an array, a list of 14 numbers, or a
-        :class:`~jaxsusp.model.CarState`, batch axes last); default rest at static equilibrium.
+        :class:`~jaxsusp.model.CarState`, batch axes last); default rest at static equilibrium. A
+        lagging actuator (``VehicleParams.actuator_tau``) always starts at zero force.
       control_dt: control period [s], a whole multiple of ``dt`` (default ``dt``).
       checkpoint_every: checkpoint the scan every this many control periods, to differentiate
         long rollouts in bounded memory.
@@ -481,7 +482,11 @@ def simulate_metrics(params: VehicleParams, controller: Controller, q, dt: float
     if x0 is not None:
         _check_finite("x0", x0, "initial states")
     if stream:
-        _, p_bl, c_bl, _, x0_bl = _batch_setup(params, controller, jnp.zeros(batch + (2, 4), dtype), x0)
+        full, p_bl, c_bl, _, x0_bl = _batch_setup(params, controller, jnp.zeros(batch + (2, 4), dtype), x0)
+        if tuple(full) != batch:
+            raise ValueError(f"the road stream generates {batch[0]} cars, but params, controller and x0 have "
+                             f"batch axes that broadcast with them to {tuple(full)}; allowed: batched leaves "
+                             f"of shape ({batch[0]},) (one value per car of the stream) or none")
         q_bl = tree_cast(q, dtype)
     else:
         batch, p_bl, c_bl, q_bl, x0_bl = _batch_setup(params, controller, q, x0)

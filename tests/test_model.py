@@ -170,6 +170,8 @@ def test_damper_eps_must_be_one_number():
     (dict(m=None), r"VehicleParams\.m = None \(sprung .*must be a real number.*got NoneType"),
     (dict(ks=True), r"VehicleParams\.ks = True .*must be a real number"),
     (dict(tyre_liftoff="no"), r"VehicleParams\.tyre_liftoff = 'no' .*must be a bool; allowed: True or False"),
+    (dict(m=[1600.0, 1500.0]), r"VehicleParams\.m = \[1600\.0, 1500\.0\] is a list; allowed: a number or an array"),
+    (dict(actuator_tau=(0.0, 0.01)), r"VehicleParams\.actuator_tau = \(0\.0, 0\.01\) is a tuple"),
 ])
 def test_validation_names_a_field_of_the_wrong_type(change, pattern):
     with pytest.raises(TypeError, match=pattern):

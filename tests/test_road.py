@@ -555,3 +555,10 @@ def test_simulate_metrics_validates_a_stream_built_directly():
     bad = _good_stream().replace(history=3)
     with pytest.raises(ValueError, match=r"ISO8608Stream.history = 3 is too short"):
         js.simulate_metrics(js.VehicleParams.paper(), js.controllers.passive(), bad, bad.dt)
+
+
+def test_simulate_metrics_refuses_batch_axes_that_do_not_match_the_stream():
+    st = _good_stream()                                    # 3 cars
+    car = js.VehicleParams.paper()
+    with pytest.raises(ValueError, match=r"the road stream generates 3 cars, but .* broadcast with them to \(2, 3\)"):
+        js.simulate_metrics(car.replace(m=jnp.array([[1600.0], [1500.0]])), js.controllers.passive(), st, st.dt)
