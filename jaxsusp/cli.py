@@ -428,6 +428,10 @@ def _args_reproduce(p) -> None:
                    help="initial time dropped from every statistic [s] (default: %(default)s)")
     g.add_argument("--dt", type=positive("s"), default=d.dt, metavar="S",
                    help="integration step [s] (default: %(default)s)")
+    g.add_argument("--actuator-tau", type=nonnegative("s"), default=None, metavar="S",
+                   help="every actuator a first-order lag with this time constant [s], 0 or >= --dt "
+                        "(VehicleParams.actuator_tau; the article's values, which assume ideal actuators, "
+                        "are then not shown); default: ideal actuators")
     _add_road_arguments(p)
     _add_output_arguments(p)
     p.set_defaults(road_class=d.road_class, speed=d.speed, duration=d.duration)
@@ -451,7 +455,11 @@ def _cmd_reproduce(args) -> int:
                            f"--n-roads = {args.n_roads}")
     cfg = ReproduceConfig(n_roads=args.n_roads, n_psd=args.n_psd, n_tradeoff=args.n_tradeoff, c_sky=args.c_sky,
                           u_max=args.u_max, warmup=args.warmup, dt=args.dt, road_class=args.road_class,
-                          speed=args.speed, duration=args.duration, layout=args.layout, seed=args.seed)
+                          speed=args.speed, duration=args.duration, layout=args.layout, seed=args.seed,
+                          actuator_tau=args.actuator_tau)
+    if args.actuator_tau and args.actuator_tau < args.dt:
+        raise CLIError(f"argument --actuator-tau: {args.actuator_tau:g} s is shorter than --dt = {args.dt:g} s, "
+                       f"which cannot resolve it; allowed: 0 (ideal) or >= --dt")
     cfg.validate()
     out_dir = _output_dir(args.out)
     results = reproduce(out_dir, cfg, progress=not args.quiet)

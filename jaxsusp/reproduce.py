@@ -75,6 +75,7 @@ class ReproduceConfig:
     roadholding_R: float = 6.0    #: R / T^2 of the road-holding PSMC (tyre load under 1/3)
     n_psd: int = 16               #: realisations recorded in full for the PSDs
     n_tradeoff: int = 32          #: realisations for the R trade-off curve
+    actuator_tau: float | None = None  #: first-order actuator lag [s] (VehicleParams.actuator_tau); None: ideal
     tradeoff_R: tuple = (1e-3, 3e-3, 1e-2, 3e-2, 0.1, 0.3, 1.0, 3.0, 10.0)  #: R / T^2 values
 
     def validate(self):
@@ -90,14 +91,36 @@ class ReproduceConfig:
         if not 1 <= self.n_psd <= self.n_roads or not 1 <= self.n_tradeoff <= self.n_roads:
             raise ValueError(f"n_psd and n_tradeoff must be between 1 and n_roads = {self.n_roads}")
         road.gd_n0(self.road_class)
+        tau = self.actuator_tau
+        if tau is not None and not (isinstance(tau, (int, float)) and math.isfinite(tau) and tau >= 0):
+            raise ValueError(f"actuator_tau = {tau!r} must be None or a finite number of seconds >= 0")
+        if tau and tau < self.dt:
+            raise ValueError(f"actuator_tau = {tau:g} s is shorter than dt = {self.dt:g} s, which cannot resolve it; "
+                             f"allowed: 0 (ideal) or actuator_tau >= dt")
         return self
+
+    def vehicle(self) -> VehicleParams:
+        """The article's car (Table 1), with this configuration's actuator lag."""
+        car = VehicleParams.paper()
+        return car if self.actuator_tau is None else car.replace(actuator_tau=jnp.asarray(float(self.actuator_tau)))
 
 
 def article_road(cfg: ReproduceConfig) -> bool:
-    """Whether ``cfg`` drives the article's road (:data:`ARTICLE_ROAD`: the same Gd(n0), speed and
-    layout), the only one its values (:data:`ARTICLE`) can be compared with."""
-    return (math.isclose(road.gd_n0(cfg.road_class), road.gd_n0(ARTICLE_ROAD["road_class"]))
-            and math.isclose(cfg.speed, ARTICLE_ROAD["speed"]) and cfg.layout == ARTICLE_ROAD["layout"])
+    """Whether ``cfg`` is the article's setting, the only one its values (:data:`ARTICLE`) can be
+    compared with: its road (:data:`ARTICLE_ROAD`: the same Gd(n0), speed and layout) and its ideal
+    actuators (no ``actuator_tau``, or 0)."""
+    return _not_the_article(cfg) is None
+
+
+def _not_the_article(cfg: ReproduceConfig) -> str | None:
+    """Why the article's values do not apply to ``cfg`` (one sentence), or None."""
+    if not (math.isclose(road.gd_n0(cfg.road_class), road.gd_n0(ARTICLE_ROAD["road_class"]))
+            and math.isclose(cfg.speed, ARTICLE_ROAD["speed"]) and cfg.layout == ARTICLE_ROAD["layout"]):
+        return f"The article's values apply to {_article_road_text()} only: not shown for this road."
+    if cfg.actuator_tau:
+        return (f"The article's values assume ideal actuators: not shown for this run's actuators, which lag "
+                f"their commands by tau = {1e3 * cfg.actuator_tau:g} ms.")
+    return None
 
 
 def _article_road_text() -> str:
@@ -138,7 +161,7 @@ def reproduce(out_dir: str, cfg: ReproduceConfig | None = None, *, progress: boo
     """Run the comparison and write every artefact into ``out_dir``; returns the results dict."""
     cfg = (cfg or ReproduceConfig()).validate()
     os.makedirs(out_dir, exist_ok=True)
-    car = VehicleParams.paper().validate(cfg.dt)
+    car = cfg.vehicle().validate(cfg.dt)
     dtype = jnp.result_type(float)
     ctrls = article_controllers(car, cfg)
     names = list(ctrls)
@@ -171,7 +194,7 @@ def reproduce(out_dir: str, cfg: ReproduceConfig | None = None, *, progress: boo
                        bands={n: {band_name(s, b): _interval(per_road[n][band_name(s, b)])["mean"]
                                   for b in BANDS for s in ("heave", "pitch", "roll")} for n in names},
                        tradeoff=tradeoff, tyre_liftoff=liftoff)
-        _write_table(out_dir, table, names, article=article_road(cfg))
+        _write_table(out_dir, table, names, article=article_road(cfg), note=_not_the_article(cfg))
         _write_figures(out_dir, histories, psd, tradeoff, cfg)
         per_road_rows = [dict(controller=n, realisation=i, **{k: float(per_road[n][k][i]) for k in TABLE_METRICS})
                          for n in names for i in range(cfg.n_roads)]
@@ -262,7 +285,7 @@ def _table(per_road, names, article: bool = True):
 RATIO_BASELINE_SHARE = 0.01
 
 
-def _write_table(out_dir, table, names, article: bool = True):
+def _write_table(out_dir, table, names, article: bool = True, note: str | None = None):
     io.write_csv_atomic(os.path.join(out_dir, "table.csv"), table)
     by = {(r["metric"], r["controller"]): r for r in table}
     lines = ["| metric | unit | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names)]
@@ -285,7 +308,7 @@ def _write_table(out_dir, table, names, article: bool = True):
     head = ("Mean over realisations [2.5%, 97.5%] (ratio to passive; '-' where passive's value is 0 or under "
             f"{100 * RATIO_BASELINE_SHARE:g}% of the largest)")
     head += ("; the article's value beside it." if article else
-             f". The article's values apply to {_article_road_text()} only: not shown for this road.")
+             ". " + (note or f"The article's values apply to {_article_road_text()} only: not shown for this road."))
     text = head + "\n\n" + "\n".join(lines) + "\n"
     io.write_text_atomic(os.path.join(out_dir, "table.md"), text)
 
@@ -351,7 +374,13 @@ def _summary(results, cfg, car: VehicleParams | None = None) -> str:
     on_article_road = article_road(cfg)
     one_sided = bool(car is not None and car.tyre_liftoff)
     lines = ["# Reproduction of the article's comparison", ""]
-    if not on_article_road:
+    if not on_article_road and cfg.actuator_tau and _not_the_article(
+            dataclasses.replace(cfg, actuator_tau=None)) is None:
+        lines += [f"**The article's values assume ideal actuators.** This run's actuators lag their commands by "
+                  f"tau = {1e3 * cfg.actuator_tau:g} ms (a first-order lag, `VehicleParams.actuator_tau`; the "
+                  "controllers are not told of it), so they are not compared here: the claims below compare the "
+                  "controllers with each other.", ""]
+    elif not on_article_road:
         lines += [f"**The article's values apply to {_article_road_text()} only.** This road differs, so "
                   "they are not compared here: the claims below compare the controllers with each other "
                   "(that comparison can be made on any road).", ""]
@@ -359,7 +388,8 @@ def _summary(results, cfg, car: VehicleParams | None = None) -> str:
     lines += [f"Road: ISO 8608 class {cfg.road_class} (Gd(n0) = {gd:.3g} m^3), {cfg.speed:g} m/s, "
               f"{cfg.layout} rear wheels, {cfg.n_roads} realisations of {cfg.duration:g} s "
               f"(first {cfg.warmup:g} s dropped), dt = {cfg.dt:g} s. Active controllers limited to "
-              f"{cfg.u_max:g} N. Skyhook: the ideal form (the actuator also cancels c1) with c_sky = "
+              f"{cfg.u_max:g} N" + (f", actuators lagging by tau = {1e3 * cfg.actuator_tau:g} ms"
+                                    if cfg.actuator_tau else "") + f". Skyhook: the ideal form (the actuator also cancels c1) with c_sky = "
               f"{cfg.c_sky:g} N s/m; the add-on form cuts RMS heave by only 3-7% (see README).", ""]
     p = get("heave_acc_rms", "passive")
     if on_article_road:

@@ -203,6 +203,7 @@ BASE = ["simulate", "--controller", "passive", *SHORT]
     (["reproduce", "--n-roads", "4", "--n-psd", "0"], "argument --n-psd: 0 must be between 1"),
     (["reproduce", "--n-roads", "4", "--n-tradeoff", "5"], "argument --n-tradeoff: 5 must be between 1"),
     (["reproduce", "--n-roads", "1"], "argument --n-roads: 1 must be >= 2"),
+    (["reproduce", "--actuator-tau", "0.0005"], "argument --actuator-tau: 0.0005 s is shorter than --dt = 0.001 s"),
 ])
 def test_bad_values_give_one_line_and_exit_2(argv, names, tmp_path, capsys):
     if "--out" not in argv and names != "--out":

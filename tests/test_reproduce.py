@@ -185,3 +185,24 @@ def test_deflection_figures_labels_do_not_collide(monkeypatch, tmp_path):
             assert panel.y0 - 1 <= box.y0 and box.y1 <= panel.y1 + 1, (name, ax.get_ylabel())
         for a, b in zip(boxes, boxes[1:]):
             assert not a.overlaps(b), name
+
+
+def test_the_articles_values_are_left_out_with_lagging_actuators(tmp_path):
+    cfg = dataclasses.replace(ARTICLE_CFG, actuator_tau=0.01)
+    assert not rp.article_road(cfg) and rp.article_road(dataclasses.replace(cfg, actuator_tau=0.0))
+    assert float(cfg.vehicle().actuator_tau) == 0.01 and ARTICLE_CFG.vehicle().actuator_tau is None
+    res = _results(cfg, _per_road())
+    assert all(r["article"] != r["article"] for r in res["table"])
+    rp._write_table(str(tmp_path), res["table"], list(NAMES), article=False, note=rp._not_the_article(cfg))
+    md = (tmp_path / "table.md").read_text()
+    assert "assume ideal actuators: not shown for this run's actuators, which lag their commands by tau = 10 ms" in md
+    text = rp._summary(res, cfg)
+    assert "**The article's values assume ideal actuators.**" in text.split("\n\n")[1]
+    assert "actuators lagging by tau = 10 ms" in text and "0.641" not in text
+
+
+@pytest.mark.parametrize("tau, pattern", [(-0.01, "actuator_tau = -0.01 must be None or"),
+                                          (5e-4, "actuator_tau = 0.0005 s is shorter than dt")])
+def test_reproduce_config_refuses_a_bad_actuator_lag(tau, pattern):
+    with pytest.raises(ValueError, match=pattern):
+        dataclasses.replace(ARTICLE_CFG, actuator_tau=tau).validate()
