@@ -42,7 +42,10 @@ c_sky = 4000.0
 """
 
 
-def write(tmp_path, name="tiny.toml", n=3, duration=1.5, classes='["C"]', extra=""):
+# the running tests share compiled programs: one per group (passive, skyhook) and padded chunk size,
+# so they run this 1 s sweep in chunks of 4 (6 elements per group: a full chunk and a padded one)
+# where the chunk size is not what they vary
+def write(tmp_path, name="tiny.toml", n=3, duration=1.0, classes='["C"]', extra=""):
     path = tmp_path / name
     path.write_text(TINY.format(n=n, duration=duration, classes=classes) + extra)
     return str(path)
@@ -229,7 +232,7 @@ def test_grid_expansion_of_lists_and_vectors(tmp_path):
 @pytest.mark.slow
 def test_results_do_not_depend_on_chunk_size_and_are_complete(tmp_path):
     path = write(tmp_path)
-    a = sweep.run_sweep(path, str(tmp_path / "a"), chunk_size=2, progress=False)
+    a = sweep.run_sweep(path, str(tmp_path / "a"), chunk_size=4, progress=False)
     b = sweep.run_sweep(path, str(tmp_path / "b"), chunk_size=6, progress=False)
     ra, rb = load_results(str(tmp_path / "a")), load_results(str(tmp_path / "b"))
     assert ra.shape == (2 * 2 * 3,)
@@ -259,6 +262,9 @@ def test_results_do_not_depend_on_device_count(tmp_path):
             "from jaxsusp import sweep; assert jax.device_count() == int(sys.argv[3]); "
             "sweep.run_sweep(sys.argv[1], sys.argv[2], chunk_size=4, progress=False)")
     for n in (1, 4):
+        if jax.device_count() == n:     # this process (its compiled programs are the other tests')
+            sweep.run_sweep(path, str(tmp_path / f"d{n}"), chunk_size=4, progress=False)
+            continue
         env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={n}")
         subprocess.run([sys.executable, "-c", code, path, str(tmp_path / f"d{n}"), str(n)], check=True,
                        env=env, timeout=600)
@@ -269,11 +275,11 @@ def test_results_do_not_depend_on_device_count(tmp_path):
 
 @pytest.mark.slow
 def test_killed_sweep_resumes_to_identical_results(tmp_path):
-    path = write(tmp_path, n=8, duration=3.0)
+    path = write(tmp_path, n=8)                 # 2 groups x 16 elements: 8 chunks of 4
     ref = str(tmp_path / "ref")
-    sweep.run_sweep(path, ref, chunk_size=2, progress=False)
+    sweep.run_sweep(path, ref, chunk_size=4, progress=False)
     out = str(tmp_path / "killed")
-    cmd = [sys.executable, "-m", "jaxsusp", "sweep", path, "--out", out, "--chunk-size", "2", "--quiet"]
+    cmd = [sys.executable, "-m", "jaxsusp", "sweep", path, "--out", out, "--chunk-size", "4", "--quiet"]
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1")
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     chunks = os.path.join(out, "chunks")
@@ -286,7 +292,7 @@ def test_killed_sweep_resumes_to_identical_results(tmp_path):
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     done = [f for f in os.listdir(chunks) if f.endswith(".npz")]
-    assert 2 <= len(done) < 16, "the sweep must be killed part way"
+    assert 2 <= len(done) < 8, "the sweep must be killed part way"
     assert not os.path.exists(os.path.join(out, "results.csv"))
     subprocess.run(cmd, env=env, check=True, timeout=600)
     a, b = load_results(ref), load_results(out)
@@ -314,7 +320,8 @@ def test_diverged_elements_are_flagged_and_excluded(tmp_path):
 def test_tyre_liftoff_is_a_vehicle_grid_axis(tmp_path):
     """[vehicle] tyre_liftoff = [false, true]: its own group of chunks; each point equals the
     library's rollout of that car (class E at 30 m/s throws the wheels of the Skyhook car)."""
-    text = (TINY.format(n=2, duration=1.0, classes='["E"]').replace("speeds = [15.0, 30.0]", "speeds = [30.0]")
+    # 4 realisations: the stock car's chunk is the program of the other tests' skyhook group
+    text = (TINY.format(n=4, duration=1.0, classes='["E"]').replace("speeds = [15.0, 30.0]", "speeds = [30.0]")
             .replace('[[controller]]\nkind = "passive"\n\n', "") + "\n[vehicle]\ntyre_liftoff = [false, true]\n")
     (tmp_path / "lift.toml").write_text(text)
     path = str(tmp_path / "lift.toml")
@@ -326,8 +333,8 @@ def test_tyre_liftoff_is_a_vehicle_grid_axis(tmp_path):
     lift = {str(v): res["tyre_liftoff_fraction"][sel & (res["vehicle_tyre_liftoff"] == v)] for v in (False, True)}
     assert np.all(lift["True"] > 0.01)
     car = js.VehicleParams.paper().replace(tyre_liftoff=True)
-    keys = jax.vmap(lambda r: jax.random.fold_in(jax.random.PRNGKey(7), r))(jnp.arange(2))
-    stream = js.road.iso8608_stream(keys, "E", jnp.full(2, 30.0), 1.0, 1e-3)
+    keys = jax.vmap(lambda r: jax.random.fold_in(jax.random.PRNGKey(7), r))(jnp.arange(4))
+    stream = js.road.iso8608_stream(keys, "E", jnp.full(4, 30.0), 1.0, 1e-3)
     direct = js.simulate_metrics(car, js.controllers.skyhook(4000.0, ideal=True), stream, 1e-3, warmup=0.5,
                                  chunk_steps=1000)
     one_sided = sel & (res["vehicle_tyre_liftoff"] == True)  # noqa: E712
@@ -337,21 +344,21 @@ def test_tyre_liftoff_is_a_vehicle_grid_axis(tmp_path):
 @pytest.mark.slow
 def test_shards_then_assembly_equal_a_single_run(tmp_path):
     path = write(tmp_path)
-    single = sweep.run_sweep(path, str(tmp_path / "one"), chunk_size=3, progress=False)
+    single = sweep.run_sweep(path, str(tmp_path / "one"), chunk_size=4, progress=False)
     out = str(tmp_path / "shards")
-    assert sweep.run_sweep(path, out, chunk_size=3, shard=(0, 2), progress=False) is None
-    rows = sweep.run_sweep(path, out, chunk_size=3, shard=(1, 2), progress=False)
+    assert sweep.run_sweep(path, out, chunk_size=4, shard=(0, 2), progress=False) is None
+    rows = sweep.run_sweep(path, out, chunk_size=4, shard=(1, 2), progress=False)
     assert rows == single
 
 
 def test_changed_definition_is_not_mixed_in(tmp_path):
     path = write(tmp_path)
     out = str(tmp_path / "o")
-    sweep.run_sweep(path, out, chunk_size=3, progress=False)
+    sweep.run_sweep(path, out, chunk_size=4, progress=False)
     changed = write(tmp_path, n=4)
     with pytest.raises(ValueError, match=r"holds 4 finished chunk\(s\) of a different sweep definition"):
-        sweep.run_sweep(changed, out, chunk_size=3, progress=False)
-    with pytest.raises(ValueError, match=r"computed at chunk size 3 \(this run's is 2\): use --chunk-size 3"):
+        sweep.run_sweep(changed, out, chunk_size=4, progress=False)
+    with pytest.raises(ValueError, match=r"computed at chunk size 4 \(this run's is 2\): use --chunk-size 4"):
         sweep.run_sweep(path, out, chunk_size=2, progress=False)
 
 
