@@ -1,13 +1,23 @@
 """Test configuration: float64 available everywhere (tests choose float32 explicitly); compiled
-programs released after every test module."""
+programs released after every test module, and kept on disk for the session."""
 
+import atexit
 import gc
 import os
+import shutil
 import sys
+import tempfile
 
 import pytest
 
 os.environ.setdefault("MPLBACKEND", "Agg")
+# a persistent compilation cache for this session (a fresh temporary directory, removed at exit,
+# unless one is configured): a program compiled again (in a later module, after the caches are
+# cleared below, or by a subprocess or notebook kernel, which inherit the environment) is loaded
+# from disk instead (a compile here costs seconds, a load a fraction of that)
+if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="jaxsusp-tests-jit-")
+    atexit.register(shutil.rmtree, os.environ["JAX_COMPILATION_CACHE_DIR"], ignore_errors=True)
 sys.path.insert(0, os.path.dirname(__file__))  # the independent reference model lives here
 
 import jax  # noqa: E402
