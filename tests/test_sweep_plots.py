@@ -1,4 +1,4 @@
-"""Sweep figures: loaders, improvement ratios, PNG files, error messages (one tiny sweep, ~15 s)."""
+"""Sweep figures: loaders, improvement ratios, PNG files, error messages (one tiny sweep)."""
 
 import math
 import os
@@ -13,13 +13,13 @@ TOML = """
 name = "plots-test"
 seed = 3
 realisations = 3
-duration = 2.5
+duration = 1.0
 warmup = 0.5
 precision = "float64"
 
 [road]
 classes = ["B", "C"]
-speeds = [10.0, 20.0]
+speeds = [15.0, 30.0]
 
 [[controller]]
 kind = "passive"
@@ -39,7 +39,9 @@ def run(tmp_path_factory):
     path = root / "tiny.toml"
     path.write_text(TOML)
     out = root / "out"
-    rows = sweep.run_sweep(str(path), str(out), chunk_size=16, progress=False)
+    # 1 s at 15 and 30 m/s in chunks of 4, as test_sweep's running tests: the same compiled programs
+    # (in a whole-suite run, loaded from the session's compilation cache)
+    rows = sweep.run_sweep(str(path), str(out), chunk_size=4, progress=False)
     assert rows is not None and len(rows) == 8
     return str(out), rows
 
@@ -71,7 +73,7 @@ def test_loaders_convert_numbers(out):
 def test_improvement_table(out, run):
     rows = sp.load_summary(out)
     own = sp.improvement_table(rows, "heave_acc_rms", "passive", include_baseline=True)
-    assert own["passive"] == {(c, s): 1.0 for c in ("B", "C") for s in (10.0, 20.0)}
+    assert own["passive"] == {(c, s): 1.0 for c in ("B", "C") for s in (15.0, 30.0)}
     table = sp.improvement_table(rows, "heave_acc_rms", "passive")
     assert list(table) == ["skyhook-ideal"]
     mean = {(r["controller"], r["road_class"], r["speed"]): r["heave_acc_rms_mean"] for r in rows}
