@@ -37,8 +37,10 @@ def test_loss_gradient_matches_finite_differences(family, names):
     stream, scale = tune._roads(p, jax.random.PRNGKey(3), p.batch)
     raw = {n: 0.1 * jax.random.normal(jax.random.PRNGKey(i), jnp.shape(v)) for i, (n, v) in
            enumerate(tune.initial_raw(p).items())}
-    f = lambda r: tune.loss_and_metrics(p, r, stream, scale)[0]  # noqa: E731
-    g = jax.grad(f)(raw)
+    # compiled whole (as the tuner's programs are): the controller design (LQR's Riccati iterations,
+    # PSMC's factory) is then one program, not hundreds of eager operations and their gradients
+    f = jax.jit(lambda r: tune.loss_and_metrics(p, r, stream, scale)[0])
+    g = jax.jit(jax.grad(f))(raw)
     for n in names:                    # a directional derivative per parameter group
         d = jax.random.normal(jax.random.PRNGKey(99), jnp.shape(raw[n]))
         h = 1e-6
@@ -49,7 +51,7 @@ def test_loss_gradient_matches_finite_differences(family, names):
     # forward mode agrees with reverse mode (not for PSMC's 79 scalars: one tangent each would make this
     # the suite's slowest test; bench_gradient.py compares the two modes on PSMC at 4-64 parameters)
     if family != "psmc":
-        _, gf = tune.gradient(p, raw, stream, scale, "forward")
+        _, gf = jax.jit(lambda r: tune.gradient(p, r, stream, scale, "forward"))(raw)
         for n in names:
             np.testing.assert_allclose(gf[n], g[n], rtol=1e-6, atol=1e-12, err_msg=n)
 
@@ -61,7 +63,9 @@ def test_skyhook_gradient_tuning_finds_the_grid_optimum():
     res = tune.tune(p, 40, learning_rate=0.1, eval_every=40, progress=False, mode="forward")
     stream, scale = tune._roads(p, tune._train_key(p, 0), p.batch)
     grid = np.linspace(500.0, 12000.0, 47)
-    value = jax.jit(lambda r: tune.loss_and_metrics(p, r, stream, scale)[0])
+    # the loss program tune() compiled for its validation (loss_and_metrics on as many roads as these)
+    tuner = tune.Tuner(p)
+    value = lambda r: tuner.value(r, stream, scale)[0]  # noqa: E731
     c0 = float(p.base_controller.c_sky)
     losses = [float(value({"c_sky": jnp.asarray(math.log(math.expm1(c / c0)) - tune._C0)})) for c in grid]
     best = grid[int(np.argmin(losses))]
