@@ -233,9 +233,9 @@ def test_python_m_jaxsusp():
 
 @pytest.mark.slow
 def test_tune_writes_parameters_curves_and_table_and_resumes(tmp_path):
-    recipe = tmp_path / "r.toml"
+    recipe = tmp_path / "r.toml"     # 1.6 s: whole checkpoint chunks of 200 steps (no remainder to compile)
     recipe.write_text("[tune]\nname = 'tiny'\nfamily = 'skyhook'\nparameters = ['c_sky']\nsteps = 2\n"
-                      "learning_rate = 0.2\neval_every = 1\nmode = 'reverse'\n[roads]\nspeeds = [20.0]\nduration = 1.5\n"
+                      "learning_rate = 0.2\neval_every = 1\nmode = 'reverse'\n[roads]\nspeeds = [20.0]\nduration = 1.6\n"
                       "warmup = 0.5\nbatch = 2\nvalidation = 2\n")
     out = tmp_path / "o"
     rc, stdout, stderr = _run(["tune", str(recipe), "--out", str(out)])

@@ -154,7 +154,8 @@ def test_tuners_share_programs_across_loss_weights_and_never_reuse_stale_ones():
 def test_auto_mode_does_not_try_forward_mode_where_its_floor_loses():
     assert tune.forward_mode_can_win(1, 0.1, 0.45) and not tune.forward_mode_can_win(11, 0.1, 0.6)
     # 60 fuzzy centres and widths: forward mode's floor is 61 loss evaluations, reverse mode ~5
-    p = tune.make_problem("psmc", ("centres", "widths"), duration=0.5, warmup=0.1, batch=2, n_val=2)
+    # (0.4 s: two whole checkpoint chunks of 200 steps; a remainder chunk is compiled as a second body)
+    p = tune.make_problem("psmc", ("centres", "widths"), duration=0.4, warmup=0.1, batch=2, n_val=2)
     tuner = tune.Tuner(p, mode="auto")
     stream, scale = tune._roads(p, tune._train_key(p, 0), p.batch)
     assert tuner.choose_mode(tune.initial_raw(p), stream, scale) == "reverse"
@@ -178,9 +179,9 @@ def test_recipes_load_and_errors_name_key_and_line(tmp_path):
 def test_pareto_front_small(tmp_path):
     from jaxsusp import pareto
 
-    recipe = tmp_path / "r.toml"
+    recipe = tmp_path / "r.toml"     # 2 s: whole checkpoint chunks (no remainder chunk to compile)
     recipe.write_text("[tune]\nfamily = 'skyhook'\nparameters = ['c_sky']\nsteps = 3\nlearning_rate = 0.2\n"
-                      "mode = 'forward'\n[roads]\nspeeds = [20.0]\nduration = 2.5\nwarmup = 0.5\nbatch = 4\n"
+                      "mode = 'forward'\n[roads]\nspeeds = [20.0]\nduration = 2.0\nwarmup = 0.5\nbatch = 4\n"
                       "validation = 8\n")
     # a front cut short after its first point, then run again in full: the finished point is not
     # retuned (its checkpoint is not rewritten) and gives the same row
