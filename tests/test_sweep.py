@@ -30,7 +30,7 @@ precision = "float64"
 
 [road]
 classes = {classes}
-speeds = [15.0, 30.0]
+speeds = [30.0, 15.0]
 
 [[controller]]
 kind = "passive"
@@ -42,12 +42,16 @@ c_sky = 4000.0
 """
 
 
-# the running tests share compiled programs: one per group (passive, skyhook) and padded chunk size,
-# so they run this 1 s sweep in chunks of 4 (6 elements per group: a full chunk and a padded one)
-# where the chunk size is not what they vary
-def write(tmp_path, name="tiny.toml", n=3, duration=1.0, classes='["C"]', extra=""):
+# the running tests share compiled programs: one per group (passive, skyhook), padded chunk size and
+# slowest car of the chunk (its speed sets the rear wheels' road history, a static size), so they run
+# this 1 s sweep in chunks of 4 (6 elements per group: a full chunk and a padded one) where the chunk
+# size is not what they vary, the slower speed last (every chunk holds a car at 15 m/s)
+def write(tmp_path, name="tiny.toml", n=3, duration=1.0, classes='["C"]', extra="", speeds=None):
     path = tmp_path / name
-    path.write_text(TINY.format(n=n, duration=duration, classes=classes) + extra)
+    text = TINY.format(n=n, duration=duration, classes=classes)
+    if speeds is not None:
+        text = text.replace("speeds = [30.0, 15.0]", f"speeds = {speeds}")
+    path.write_text(text + extra)
     return str(path)
 
 
@@ -275,7 +279,7 @@ def test_results_do_not_depend_on_device_count(tmp_path):
 
 @pytest.mark.slow
 def test_killed_sweep_resumes_to_identical_results(tmp_path):
-    path = write(tmp_path, n=8)                 # 2 groups x 16 elements: 8 chunks of 4
+    path = write(tmp_path, n=16, speeds="[15.0]")      # 2 groups x 16 elements: 8 chunks of 4
     ref = str(tmp_path / "ref")
     sweep.run_sweep(path, ref, chunk_size=4, progress=False)
     out = str(tmp_path / "killed")
@@ -319,9 +323,9 @@ def test_diverged_elements_are_flagged_and_excluded(tmp_path):
 
 def test_tyre_liftoff_is_a_vehicle_grid_axis(tmp_path):
     """[vehicle] tyre_liftoff = [false, true]: its own group of chunks; each point equals the
-    library's rollout of that car (class E at 30 m/s throws the wheels of the Skyhook car)."""
+    library's rollout of that car (class E at 15 m/s throws the wheels of the Skyhook car)."""
     # 4 realisations: the stock car's chunk is the program of the other tests' skyhook group
-    text = (TINY.format(n=4, duration=1.0, classes='["E"]').replace("speeds = [15.0, 30.0]", "speeds = [30.0]")
+    text = (TINY.format(n=4, duration=1.0, classes='["E"]').replace("speeds = [30.0, 15.0]", "speeds = [15.0]")
             .replace('[[controller]]\nkind = "passive"\n\n', "") + "\n[vehicle]\ntyre_liftoff = [false, true]\n")
     (tmp_path / "lift.toml").write_text(text)
     path = str(tmp_path / "lift.toml")
@@ -329,12 +333,12 @@ def test_tyre_liftoff_is_a_vehicle_grid_axis(tmp_path):
     assert len(defn.points) == 2 and len(sweep._groups(defn)) == 2
     sweep.run_sweep(path, str(tmp_path / "o"), progress=False)
     res = load_results(str(tmp_path / "o"))
-    sel = (res["controller"] == "skyhook-ideal") & (res["speed"] == 30.0)
+    sel = (res["controller"] == "skyhook-ideal") & (res["speed"] == 15.0)
     lift = {str(v): res["tyre_liftoff_fraction"][sel & (res["vehicle_tyre_liftoff"] == v)] for v in (False, True)}
     assert np.all(lift["True"] > 0.01)
     car = js.VehicleParams.paper().replace(tyre_liftoff=True)
     keys = jax.vmap(lambda r: jax.random.fold_in(jax.random.PRNGKey(7), r))(jnp.arange(4))
-    stream = js.road.iso8608_stream(keys, "E", jnp.full(4, 30.0), 1.0, 1e-3)
+    stream = js.road.iso8608_stream(keys, "E", jnp.full(4, 15.0), 1.0, 1e-3)
     direct = js.simulate_metrics(car, js.controllers.skyhook(4000.0, ideal=True), stream, 1e-3, warmup=0.5,
                                  chunk_steps=1000)
     one_sided = sel & (res["vehicle_tyre_liftoff"] == True)  # noqa: E712
