@@ -43,7 +43,7 @@ def test_tuning_notebook_runs(monkeypatch):
     monkeypatch.setenv("JAXSUSP_NB_STEPS", "8")
     monkeypatch.setenv("JAXSUSP_NB_DURATION", "3")
     monkeypatch.setenv("JAXSUSP_NB_BATCH", "4")
-    monkeypatch.setenv("JAXSUSP_NB_VAL", "8")
+    monkeypatch.setenv("JAXSUSP_NB_VAL", "4")       # as many as a batch: one compiled loss for both
     nb = _run("03_gradient_tuning.ipynb", timeout=900)
     outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])]
     assert any(o.get("output_type") == "display_data" and "image/png" in o.get("data", {}) for o in outputs)
