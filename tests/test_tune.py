@@ -97,7 +97,8 @@ def test_gradient_beats_random_search_at_equal_rollouts():
 
 @pytest.mark.slow
 def test_checkpoint_resumes_exactly(tmp_path):
-    p = small("skyhook", ("c_sky",), duration=2.0, warmup=0.5, batch=4, speeds=(20.0,))
+    # the roads and scan chunks of the finite-difference test: its compiled passive reference
+    p = small("skyhook", ("c_sky",), duration=2.0, warmup=0.5, batch=4, speeds=(20.0,), checkpoint_every=200)
     full = tune.tune(p, 6, str(tmp_path / "full"), learning_rate=0.1, eval_every=3, progress=False,
                      mode="reverse", checkpoint_every_steps=1)
     part = str(tmp_path / "part")
@@ -109,7 +110,7 @@ def test_checkpoint_resumes_exactly(tmp_path):
 
 
 def test_nan_gradient_stops_with_the_step_named():
-    p = small("skyhook", ("c_sky",), duration=2.0, warmup=0.5, batch=4, speeds=(20.0,))
+    p = small("skyhook", ("c_sky",), duration=2.0, warmup=0.5, batch=4, speeds=(20.0,), checkpoint_every=200)
     tuner = tune.Tuner(p)
     state = tuner.init()
     state["raw"] = {"c_sky": jnp.asarray(jnp.nan)}
