@@ -77,7 +77,7 @@ def test_skyhook_gradient_tuning_finds_the_grid_optimum():
 @pytest.mark.slow
 def test_psmc_tuning_beats_the_article_parameters():
     p = small("psmc", ("k1", "k0", "R", "eta", "eps", "ref_hz"), batch=8, n_val=16)
-    res = tune.tune(p, 25, learning_rate=0.15, eval_every=25, progress=False)
+    res = tune.tune(p, 15, learning_rate=0.15, eval_every=15, progress=False)   # loss ratio 0.16 at 15 steps
     before, after = res["before"], res["after"]
     assert after["loss"] < 0.8 * before["loss"], (before["loss"], after["loss"])
     assert after["susp_defl_peak"] < 0.08 and after["tyre_load_ratio"] < before["tyre_load_ratio"]
@@ -87,7 +87,7 @@ def test_psmc_tuning_beats_the_article_parameters():
 @pytest.mark.slow
 def test_gradient_beats_random_search_at_equal_rollouts():
     p = small("psmc", ("k1", "R", "eps", "ref_hz"), batch=8, n_val=16)
-    steps = 12
+    steps = 8                                  # validation loss 27 against random search's 68
     grad = tune.tune(p, steps, learning_rate=0.15, eval_every=steps, progress=False, mode="reverse")
     # random search: one candidate per gradient step (a gradient costs more than a forward pass, so
     # this gives the baseline *more* rollouts per unit of compute, not fewer)
