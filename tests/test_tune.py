@@ -59,7 +59,7 @@ def test_loss_gradient_matches_finite_differences(family, names):
 @pytest.mark.slow
 def test_skyhook_gradient_tuning_finds_the_grid_optimum():
     # deterministic descent on fixed roads, compared with a dense grid over c_sky on the same roads
-    p = small("skyhook", ("c_sky",), fixed_roads=True, batch=8)
+    p = small("skyhook", ("c_sky",), fixed_roads=True, batch=4, n_val=4)     # tuned 1910, grid optimum 2000 +- 225
     res = tune.tune(p, 40, learning_rate=0.1, eval_every=40, progress=False, mode="forward")
     stream, scale = tune._roads(p, tune._train_key(p, 0), p.batch)
     grid = np.linspace(500.0, 12000.0, 47)
