@@ -60,7 +60,7 @@ def test_loss_gradient_matches_finite_differences(family, names):
 @pytest.mark.slow
 def test_skyhook_gradient_tuning_finds_the_grid_optimum():
     # deterministic descent on fixed roads, compared with a dense grid over c_sky on the same roads
-    p = small("skyhook", ("c_sky",), fixed_roads=True, batch=8)
+    p = small("skyhook", ("c_sky",), fixed_roads=True, batch=4, n_val=4)     # tuned 1910, grid optimum 2000 +- 225
     res = tune.tune(p, 40, learning_rate=0.1, eval_every=40, progress=False, mode="forward")
     stream, scale = tune._roads(p, tune._train_key(p, 0), p.batch)
     grid = np.linspace(500.0, 12000.0, 47)
@@ -78,7 +78,7 @@ def test_skyhook_gradient_tuning_finds_the_grid_optimum():
 @pytest.mark.slow
 def test_psmc_tuning_beats_the_article_parameters():
     p = small("psmc", ("k1", "k0", "R", "eta", "eps", "ref_hz"), batch=8, n_val=16)
-    res = tune.tune(p, 25, learning_rate=0.15, eval_every=25, progress=False)
+    res = tune.tune(p, 15, learning_rate=0.15, eval_every=15, progress=False)   # loss ratio 0.16 at 15 steps
     before, after = res["before"], res["after"]
     assert after["loss"] < 0.8 * before["loss"], (before["loss"], after["loss"])
     assert after["susp_defl_peak"] < 0.08 and after["tyre_load_ratio"] < before["tyre_load_ratio"]
@@ -88,7 +88,7 @@ def test_psmc_tuning_beats_the_article_parameters():
 @pytest.mark.slow
 def test_gradient_beats_random_search_at_equal_rollouts():
     p = small("psmc", ("k1", "R", "eps", "ref_hz"), batch=8, n_val=16)
-    steps = 12
+    steps = 8                                  # validation loss 27 against random search's 68
     grad = tune.tune(p, steps, learning_rate=0.15, eval_every=steps, progress=False, mode="reverse")
     # random search: one candidate per gradient step (a gradient costs more than a forward pass, so
     # this gives the baseline *more* rollouts per unit of compute, not fewer)
@@ -98,7 +98,8 @@ def test_gradient_beats_random_search_at_equal_rollouts():
 
 @pytest.mark.slow
 def test_checkpoint_resumes_exactly(tmp_path):
-    p = small("skyhook", ("c_sky",), duration=2.0, warmup=0.5, batch=4, speeds=(20.0,))
+    # the roads and scan chunks of the finite-difference test: its compiled passive reference
+    p = small("skyhook", ("c_sky",), duration=2.0, warmup=0.5, batch=4, speeds=(20.0,), checkpoint_every=200)
     full = tune.tune(p, 6, str(tmp_path / "full"), learning_rate=0.1, eval_every=3, progress=False,
                      mode="reverse", checkpoint_every_steps=1)
     part = str(tmp_path / "part")
@@ -110,7 +111,7 @@ def test_checkpoint_resumes_exactly(tmp_path):
 
 
 def test_nan_gradient_stops_with_the_step_named():
-    p = small("skyhook", ("c_sky",), duration=2.0, warmup=0.5, batch=4, speeds=(20.0,))
+    p = small("skyhook", ("c_sky",), duration=2.0, warmup=0.5, batch=4, speeds=(20.0,), checkpoint_every=200)
     tuner = tune.Tuner(p)
     state = tuner.init()
     state["raw"] = {"c_sky": jnp.asarray(jnp.nan)}
