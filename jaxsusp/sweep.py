@@ -105,7 +105,10 @@ _CONTROLLERS = {
                   "reference": Field((str,), "lowpass or zero", list_ok=True, check=config.one_of("lowpass", "zero")),
                   "robust": Field((str,), "sat or sign", list_ok=True, check=config.one_of("sat", "sign")),
                   "model_scale_m": Field((float,), "controller's sprung mass / plant's", list_ok=True,
-                                         check=config.positive)}),
+                                         check=config.positive),
+                  "model_actuator_tau": Field((float,), "actuator lag the prediction assumes [s] (default: the "
+                                              "car's; 0: the article's law)", list_ok=True,
+                                              check=config.nonnegative)}),
 }
 _STATIC = {"skyhook": ("ideal",), "psmc": ("reference", "robust"), "lqr": (), "passive": ()}
 

@@ -759,7 +759,9 @@ _CONTROLLER = {
     "psmc": Spec({**{k: Field((float, list), f"PSMC {k}", check=_numbers) for k in _PSMC_LEAVES},
                   "reference": Field((str,), "reference of the sliding surface", check=config.one_of("lowpass", "zero")),
                   "robust": Field((str,), "robust term", check=config.one_of("sat", "sign")),
-                  "stats_after": Field((float,), "start of the sigma statistics [s]", check=config.nonnegative)}),
+                  "stats_after": Field((float,), "start of the sigma statistics [s]", check=config.nonnegative),
+                  "model_actuator_tau": Field((float,), "actuator lag the prediction assumes [s] (default: the "
+                                              "[vehicle] table's; 0: the article's law)", check=config.nonnegative)}),
 }
 #: LQR's tuned fields and the factory keywords that set them
 _LQR_KEYS = {"w_acc": ("heave", "pitch", "roll"), "w_defl": ("susp_defl",), "w_tyre": ("tyre_defl",),

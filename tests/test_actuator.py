@@ -9,7 +9,7 @@ from scipy.integrate import solve_ivp
 
 import jaxsusp as js
 import reference_model as ref
-from jaxsusp._tree import param, pytree_dataclass
+from jaxsusp._tree import event_ndims, param, pytree_dataclass, to_batch_last
 from jaxsusp.controllers.base import Controller
 
 CAR = js.VehicleParams.paper()
@@ -139,3 +139,90 @@ def test_lag_costs_skyhook_comfort_and_smooths_its_force():
     rate = np.asarray(m["force_rate_rms"]).mean(-1)
     assert heave[0] < 0.97 and heave[1] > heave[0] + 0.02, heave
     assert rate[1] < 0.8 * rate[0], rate
+
+
+# --- the lag-aware PSMC (its nominal car has an actuator_tau) ------------------------------------------
+
+def test_lag_aware_psmc_gain_is_the_stationary_point_of_the_lagged_prediction():
+    """K_a of prepare() minimises J = 1/2 |sigma + int_0^T dsigma|_Q^2 + 1/2 |U_c|_R^2 with the delivered
+    force U(s) = U_c + (U0 - U_c) exp(-s/tau) integrated by scipy's quad (not the closed form a)."""
+    from scipy.integrate import quad
+
+    from jaxsusp.controllers.psmc import lag_factor
+
+    tau, T = 0.01, 0.03
+    car = CAR.replace(actuator_tau=jnp.asarray(tau))
+    ctl = js.controllers.psmc(car, T=T, R=np.array([1e-6, 2e-6, 3e-6, 4e-6]))
+    K = np.asarray(to_batch_last(ctl, event_ndims(ctl), ()).prepare().gain)       # the engine's design step
+    G = -np.asarray(js.model.car_matrices(car).G)
+    Q, R = np.asarray(ctl.Q), np.asarray(ctl.R)
+    a = quad(lambda s: 1.0 - np.exp(-s / tau), 0.0, T)[0] / T          # the command's share of int U
+    np.testing.assert_allclose(float(lag_factor(jnp.asarray(tau), T)), a, rtol=1e-12)
+    rng = np.random.default_rng(1)
+    s, v, U0 = rng.normal(size=3), rng.normal(size=3), 300.0 * rng.normal(size=4)
+    # the law: U_c = -K_a [sigma/T + v + (1 - a) G U0]
+    u_law = -K @ (s / T + v + (1.0 - a) * G @ U0)
+    grad = (T * a * G).T @ (Q * (s + T * (v + G @ (a * u_law + (1.0 - a) * U0)))) + R * u_law
+    scale = np.abs((T * a * G).T @ (Q * s)).max()
+    np.testing.assert_allclose(grad / scale, 0.0, atol=1e-9)
+
+
+def test_lag_aware_psmc_tracks_the_delivered_force_exactly():
+    """The controller runs the lag on its own commands: with the plant's tau its estimate is the
+    plant's force (here over control periods of two steps)."""
+    q = ref.half_sine_bump_left(height=0.05, length=2.0, speed=10.0, start=0.2)(np.arange(601) * DT)
+    car = CAR.replace(actuator_tau=jnp.asarray(0.004))
+    traj = js.simulate(car, js.controllers.psmc(car), q, DT, control_dt=2 * DT)
+    assert float(jnp.max(jnp.abs(traj.u))) > 100.0
+    np.testing.assert_allclose(np.asarray(traj.controller_state.force).reshape(4), np.asarray(traj.u[-1]),
+                               rtol=1e-12, atol=1e-9)
+
+
+def test_psmc_with_an_ideal_model_actuator_is_the_article_law():
+    """model.actuator_tau = 0 (a = 1, no persisting force) gives the unaware law of tau = None bitwise."""
+    q = ref.half_sine_bump_left(height=0.05, length=2.0, speed=10.0, start=0.2)(np.arange(401) * DT)
+    car = CAR.replace(actuator_tau=jnp.asarray(0.005))
+    none = js.simulate(car, js.controllers.psmc(car, model=car.linear().replace(actuator_tau=None)), q, DT)
+    zero = js.simulate(car, js.controllers.psmc(car, model=car.linear().replace(actuator_tau=jnp.asarray(0.0))),
+                       q, DT)
+    np.testing.assert_array_equal(none.command, zero.command)
+    np.testing.assert_array_equal(none.x, zero.x)
+
+
+@pytest.mark.slow
+def test_lag_aware_psmc_rides_better_than_the_article_law_on_slow_actuators():
+    """Closed loop, nonlinear car, 20 ms actuators (8 Hz), 4 class C roads at 20 m/s: the article's law,
+    which assumes its command is delivered, rides worse than passive in heave (measured 1.7x on
+    16 roads x 8 s); predicting the lag brings it back below passive (0.97) and halves roll."""
+    keys = jax.random.split(jax.random.PRNGKey(3), 4)
+    q = jax.vmap(lambda k: js.road.iso8608(k, "C", speed=20.0, duration=6.0, dt=DT, dtype=jnp.float64))(keys)
+    car = CAR.replace(actuator_tau=jnp.asarray(0.02))
+    passive = js.simulate_metrics(CAR, js.controllers.passive(), q, DT, warmup=2.0)
+    unaware = js.controllers.psmc(car, model=car.linear().replace(actuator_tau=None))
+    m = {name: js.simulate_metrics(car, c, q, DT, warmup=2.0)
+         for name, c in (("unaware", unaware), ("aware", js.controllers.psmc(car)))}
+    ratio = {name: {k: float(np.mean(m[name][k]) / np.mean(passive[k]))
+                    for k in ("heave_acc_wk_rms", "roll_acc_we_rms")} for name in m}
+    print(ratio)
+    assert ratio["unaware"]["heave_acc_wk_rms"] > 1.2 and ratio["aware"]["heave_acc_wk_rms"] < 1.05, ratio
+    assert ratio["aware"]["roll_acc_we_rms"] < 0.7 * ratio["unaware"]["roll_acc_we_rms"], ratio
+    assert not np.any(np.asarray(m["aware"]["diverged"]))
+
+
+def test_lag_aware_psmc_gradient_matches_finite_differences():
+    """d(heave RMS)/d(T) and d/d(model tau) through the lag-aware prediction, against central differences."""
+    q = ref.half_sine_bump_left(height=0.05, length=2.0, speed=10.0, start=0.1)(np.arange(301) * DT)
+    car = CAR.replace(actuator_tau=jnp.asarray(0.01))
+
+    def loss(T, tau_m):
+        ctl = js.controllers.psmc(car, T=T, model=car.linear().replace(actuator_tau=tau_m))
+        return js.simulate_metrics(car, ctl, q, DT)["heave_acc_rms"]
+
+    T0, tau0 = jnp.asarray(0.03), jnp.asarray(0.01)
+    g = jax.jit(jax.grad(loss, argnums=(0, 1)))(T0, tau0)
+    f = jax.jit(loss)
+    for i, (h, g_i) in enumerate(((1e-6, g[0]), (1e-7, g[1]))):
+        args_p, args_m = [T0, tau0], [T0, tau0]
+        args_p[i], args_m[i] = args_p[i] + h, args_m[i] - h
+        fd = (f(*args_p) - f(*args_m)) / (2 * h)
+        np.testing.assert_allclose(float(g_i), float(fd), rtol=2e-4)

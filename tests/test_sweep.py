@@ -219,6 +219,9 @@ def test_shipped_definitions_load():
         assert d.points
     lag = sweep.load_sweep(os.path.join(ROOT, "sweeps", "actuator_lag.toml"))
     assert sorted({dict(p.vehicle)["actuator_tau"] for p in lag.points}) == [0.0, 0.005, 0.01, 0.02, 0.04]
+    psmc = {p.controller: sweep._controller(p, sweep._vehicle(p.vehicle)) for p in lag.points
+            if p.kind == "psmc" and dict(p.vehicle)["actuator_tau"] == 0.02}
+    assert float(psmc["psmc-article"].model.actuator_tau) == 0.0 and float(psmc["psmc-lag-aware"].model.actuator_tau) == 0.02
     grid = sweep.load_sweep(os.path.join(ROOT, "sweeps", "article_grid.toml"))
     assert len(grid.points) == 4 * 4 * 4 and grid.realisations == 500
     assert {p.controller for p in grid.points} == {"passive", "skyhook-ideal", "psmc", "lqr"}

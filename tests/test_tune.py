@@ -172,6 +172,9 @@ def test_recipes_load_and_errors_name_key_and_line(tmp_path):
         assert r["tune"]["parameters"]
     problem, _ = tune.problem_from_recipe(tune.load_recipe(os.path.join(ROOT, "tuning", "psmc_actuator_lag.toml")))
     assert float(problem.base_vehicle.actuator_tau) == 0.01 and "T" in problem.names
+    assert float(problem.base_controller.model.actuator_tau) == 0.0          # the article's law
+    aware, _ = tune.problem_from_recipe(tune.load_recipe(os.path.join(ROOT, "tuning", "psmc_lag_aware.toml")))
+    assert float(aware.base_controller.model.actuator_tau) == 0.01           # predicts the car's lag
     bad = tmp_path / "bad.toml"
     bad.write_text("[tune]\nfamily = 'skyhook'\nparameters = ['c_sky', 'Q']\n")
     with pytest.raises(ConfigError, match=r"bad\.toml:3: tune\.parameters: cannot tune 'Q' for skyhook"):

@@ -17,6 +17,20 @@ de_i``, 5 Gaussian memberships each, 25 rules, eqs 27-32) with the projected ada
 
 Every gain is a pytree leaf; the fuzzy weights, the integral of the error and the reference filter
 are controller state carried through the rollout.
+
+**Lagging actuators** (not in the article). When the nominal car ``model`` has an
+``actuator_tau`` (the first-order lag ``tau dU/dt = U_c - U`` of :class:`~jaxsusp.VehicleParams`),
+the prediction integrates the force the actuator will deliver over the horizon instead of assuming
+it equals the command: with the command held, ``int_0^T U dt = T [a U_c + (1 - a) U]`` with
+``a = 1 - (tau/T)(1 - exp(-T/tau))`` (:func:`lag_factor`), so ``sigma(t+T) = b + T a G U_c`` and
+dJ/dU_c = 0 gives::
+
+    U_c = -K_a [sigma/T + F_hat(x, (1 - a) U) + Z_k - ddy_r + D_hat + eta sat],
+    K_a = (T^2 a^2 G'QG + R)^-1 T^2 a G'Q
+
+with ``U`` the delivered force, which the controller tracks by running the same lag on its own
+(saturated) commands (state ``force``; exact when the model's tau is the plant's). ``a = 1`` at
+``tau = 0`` gives the law above; ``tau = None`` (the default) adds nothing to the program.
 """
 
 from __future__ import annotations
@@ -29,12 +43,12 @@ import jax.numpy as jnp
 
 from .._math import matvec, saturate
 from .._tree import param, pytree_dataclass, static
-from ..model import car_matrices, suspension_deflection, suspension_force
+from ..model import actuator_force, car_matrices, suspension_deflection, suspension_force
 from ..params import VehicleParams
 from . import fuzzy
 from .base import Controller, Observation, check_positive, per_car
 
-__all__ = ["PSMC", "PSMCState", "psmc", "predictive_gain"]
+__all__ = ["PSMC", "PSMCState", "psmc", "predictive_gain", "lag_factor"]
 
 #: membership half-ranges (error e, error rate de) per output, from the prototype's tuning:
 #: heave [m, m/s], pitch and roll [rad, rad/s]
@@ -49,6 +63,8 @@ class PSMCState(NamedTuple):
     sigma: jax.Array      #: (3, B) the last sliding variable
     sigma_sq: jax.Array   #: (3, B) running sum of sigma^2 after ``stats_after`` (diagnostics)
     n_stats: jax.Array    #: number of samples in sigma_sq
+    force: jax.Array | tuple = ()   #: (4, B) the lagging actuators' force as the model predicts it
+                                    #: (``()`` when the model's actuator is ideal, ``actuator_tau = None``)
 
 
 def predictive_gain(G, Q, R, T):
@@ -56,6 +72,16 @@ def predictive_gain(G, Q, R, T):
     GtQ = G.T * Q[None, :]
     H = T * T * GtQ @ G + jnp.diag(R)
     return jnp.linalg.solve(H, T * T * GtQ)
+
+
+def lag_factor(tau, T):
+    """``a = 1 - (tau/T)(1 - exp(-T/tau))``: the share of a held command that a first-order actuator
+    of time constant ``tau`` [s] delivers on average over the horizon ``T`` [s] (the rest,
+    ``1 - a``, is the force it already delivers). ``a = 1`` at ``tau = 0`` (ideal), ``a ~ T/(2 tau)``
+    for ``tau >> T``."""
+    lagging = tau > 0
+    tau_safe = jnp.where(lagging, tau, 1.0)     # the untaken branch must not divide by zero (gradients)
+    return jnp.where(lagging, 1.0 + (tau_safe / T) * jnp.expm1(-T / tau_safe), 1.0)
 
 
 @pytree_dataclass
@@ -89,7 +115,10 @@ class PSMC(Controller):
     def prepare(self):
         def design(model, Q, R, T):
             P = car_matrices(model).P
-            return predictive_gain(-car_matrices(model).G, Q, R, T), jnp.linalg.solve(P.T @ P, P.T)
+            G = -car_matrices(model).G               # ddy = F(x) + G U: U enters F as -U
+            if model.actuator_tau is not None:
+                G = lag_factor(model.actuator_tau, T) * G
+            return predictive_gain(G, Q, R, T), jnp.linalg.solve(P.T @ P, P.T)
 
         K, Pinv = per_car(design, self.model, self.Q, self.R, self.T)
         return self.replace(gain=K, attitude=Pinv)
@@ -101,8 +130,11 @@ class PSMC(Controller):
                else jnp.zeros((3, B), dtype))
         zeros3 = jnp.zeros((3, B), dtype)
         n_rules = self.centres.shape[2] ** 2
+        # a lagging actuator starts at rest, as the rollout's does
+        force = () if self.model.actuator_tau is None else jnp.zeros((4, B), dtype)
         return PSMCState(int_e=zeros3, w=jnp.zeros((3, n_rules, B), dtype), y_r=y_r,
-                         dy_r=zeros3, sigma=zeros3, sigma_sq=zeros3, n_stats=jnp.zeros((), dtype))
+                         dy_r=zeros3, sigma=zeros3, sigma_sq=zeros3, n_stats=jnp.zeros((), dtype),
+                         force=force)
 
     def update(self, state: PSMCState, obs: Observation):
         h = obs.dt
@@ -119,9 +151,12 @@ class PSMC(Controller):
         int_e = state.int_e + h * e
         sigma = de + self.k1 * e + self.k0 * int_e
         Zk = self.k1 * de + self.k0 * e
-        # nominal model: body accelerations of the passive car F_hat(x) (no actuator force)
+        # nominal model: body accelerations of the passive car F_hat(x) (no actuator force); with
+        # a lagging actuator, plus the share (1 - a) of its present force that persists over T
         d, v = suspension_deflection(self.model, x, mats)
-        F_hat = matvec(mats.G, suspension_force(self.model, d, v, 0.0))
+        lagging = self.model.actuator_tau is not None
+        persisting = (1.0 - lag_factor(self.model.actuator_tau, self.T)) * state.force if lagging else 0.0
+        F_hat = matvec(mats.G, suspension_force(self.model, d, v, persisting))
         # optional groundhook U_g = c_g dzu: damps wheel hop, which the law itself undamps by
         # cancelling the suspension forces. Added after the optimisation on purpose: inside the
         # prediction the optimiser would cancel its effect on the body and with it the damping
@@ -137,8 +172,11 @@ class PSMC(Controller):
         dy_r = state.dy_r + h * ddy_r                                    # semi-implicit Euler
         y_r = state.y_r + h * dy_r if self.reference == "lowpass" else state.y_r
         on = (obs.t >= self.stats_after).astype(sigma.dtype)
+        # the force at the next control instant: the lag's exact response to the held command
+        force = actuator_force(self.model, state.force, u, h) if lagging else ()
         new = state._replace(int_e=int_e, w=w, y_r=y_r, dy_r=dy_r, sigma=sigma,
-                             sigma_sq=state.sigma_sq + on * sigma * sigma, n_stats=state.n_stats + on)
+                             sigma_sq=state.sigma_sq + on * sigma * sigma, n_stats=state.n_stats + on,
+                             force=force)
         return u, new
 
     def validate(self):
@@ -175,7 +213,14 @@ def psmc(params: VehicleParams | None = None, **overrides) -> PSMC:
       params: the car the controller is designed for (default :meth:`VehicleParams.paper`); the
         controller's internal model is ``params.linear()`` (linear spring and damper, nominal
         masses: it does not know k_n, c_2, c_3). Pass ``model=...`` to give it a mass or stiffness
-        error instead.
+        error instead. The model keeps the car's ``actuator_tau``, so on a car with lagging
+        actuators the prediction includes the lag (module docstring);
+        ``model_actuator_tau=None`` (or 0) gives the article's law, which assumes that every
+        command is delivered at once, and any other value a lag the controller assumes [s].
+        Measured (class C, 20 m/s, 16 roads x 8 s, ISO-weighted heave / pitch / roll over passive,
+        ``model_actuator_tau=None`` -> the car's tau): tau = 5 ms 1.21 / 0.75 / 0.53 -> 1.04 / 0.56 /
+        0.48; 20 ms 1.72 / 0.99 / 0.87 -> 0.97 / 0.93 / 0.48; at 10 ms it trades heave for pitch
+        (0.99 / 1.29 / 0.47 -> 1.17 / 0.81 / 0.51).
       **overrides: any field of :class:`PSMC`. Defaults (the article gives lambda_mu = 0.6, two
         fuzzy inputs and 5 memberships per input; the rest are the prototype's documented
         choices): ``k1 = k0 = 4``, ``T = 0.02 s``, ``Q = (m^2, Jy^2, Jx^2)`` (so the three
@@ -189,6 +234,10 @@ def psmc(params: VehicleParams | None = None, **overrides) -> PSMC:
     """
     params = VehicleParams.paper() if params is None else params
     model = overrides.pop("model", params.linear())
+    if "model_actuator_tau" in overrides:       # the lag the prediction assumes, not the plant's
+        tau = overrides.pop("model_actuator_tau")
+        check_positive("psmc", "model_actuator_tau", tau, allow_zero=True, allow_none=True)
+        model = model.replace(actuator_tau=None if tau is None else jnp.asarray(tau, jnp.result_type(float)))
     f = jnp.result_type(float)
     arr = lambda v: jnp.asarray(v, dtype=f)  # noqa: E731
     T = overrides.pop("T", 0.02)
@@ -204,7 +253,7 @@ def psmc(params: VehicleParams | None = None, **overrides) -> PSMC:
     unknown = set(overrides) - set(defaults) - {"reference", "robust", "stats_after"}
     if unknown:
         raise ValueError(f"psmc() got unknown parameters {sorted(unknown)}; allowed: "
-                         f"{sorted(set(defaults) | {'model', 'reference', 'robust', 'stats_after'})}")
+                         f"{sorted(set(defaults) | {'model', 'model_actuator_tau', 'reference', 'robust', 'stats_after'})}")
     for k, v in list(overrides.items()):
         if k in defaults and v is not None:
             overrides[k] = arr(v)
