@@ -262,7 +262,7 @@ def _args_simulate(p) -> None:
     g.add_argument("--actuator-tau", type=nonnegative("s"), default=None, metavar="S",
                    help="actuator time constant [s] of a first-order lag tau dU/dt = U_c - U "
                         "(bandwidth 1/(2 pi tau); VehicleParams.actuator_tau), 0 or >= --dt (active "
-                        "controllers only; psmc predicts the lag); default: the article's ideal actuator")
+                        "controllers only; psmc and lqr are designed for the lag); default: the article's ideal actuator")
     _add_road_arguments(p)
     g = p.add_argument_group("integration and metrics")
     g.add_argument("--dt", type=positive("s"), default=1e-3, metavar="S",

@@ -35,9 +35,9 @@ class VehicleParams:
     ideal actuator as a number, so that a sweep or a batch can mix it with lags; a lag shorter than
     the time step is refused (the step cannot resolve it), so the derivative with respect to tau at
     tau = 0 is 0 (the ideal branch) and says nothing about small lags: tune or sweep tau from
-    tau >= dt. Skyhook and LQR are not told of the lag; PSMC predicts it when its nominal car has
-    one (``psmc(car)`` keeps the car's tau; ``model_actuator_tau=0`` gives the article's law, which
-    assumes an ideal actuator). Every rollout starts with the actuators at zero force (``x0`` holds the
+    tau >= dt. Skyhook is not told of the lag; LQR and PSMC design for it when the car they are
+    built for has one (``lqr(car)``, ``psmc(car)``; ``model_actuator_tau=0`` gives their designs for
+    an ideal actuator, the article's law for PSMC). Every rollout starts with the actuators at zero force (``x0`` holds the
     car's 14 states only), so a run restarted from ``traj.x[-1]`` of a lagged run is not its
     continuation.
 

@@ -378,7 +378,7 @@ def _summary(results, cfg, car: VehicleParams | None = None) -> str:
             dataclasses.replace(cfg, actuator_tau=None)) is None:
         lines += [f"**The article's values assume ideal actuators.** This run's actuators lag their commands by "
                   f"tau = {1e3 * cfg.actuator_tau:g} ms (a first-order lag, `VehicleParams.actuator_tau`; "
-                  "PSMC predicts it, Skyhook and LQR are not told of it), so they are not compared here: the claims below compare the "
+                  "PSMC and LQR are designed for it, Skyhook is not told of it), so they are not compared here: the claims below compare the "
                   "controllers with each other.", ""]
     elif not on_article_road:
         lines += [f"**The article's values apply to {_article_road_text()} only.** This road differs, so "

@@ -94,7 +94,9 @@ _CONTROLLERS = {
                     for w in ("heave", "pitch", "roll", "susp_defl", "tyre_defl")},
                  "force": Field((float,), "LQR weight on force", list_ok=True, check=config.positive),
                  **{w: Field((float,), w, list_ok=True, check=config.positive)
-                    for w in ("travel", "force_scale", "speed", "u_max")}}),
+                    for w in ("travel", "force_scale", "speed", "u_max")},
+                 "model_actuator_tau": Field((float,), "actuator lag the design assumes [s] (default: the car's; "
+                                             "0: ideal actuators)", list_ok=True, check=config.nonnegative)}),
     "psmc": Spec({"kind": Field((str,)), "label": _LABEL,
                   **{k: Field((list,), f"PSMC {k} ({n} values; a list of lists is a grid axis)")
                      for k, n in _VEC.items()},

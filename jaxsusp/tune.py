@@ -755,7 +755,9 @@ _CONTROLLER = {
     "lqr": Spec({**{k: Field((float,), f"LQR weight {k}", check=config.nonnegative)
                     for k in ("heave", "pitch", "roll", "susp_defl", "tyre_defl")},
                  **{k: Field((float,), f"LQR {k}", check=config.positive)
-                    for k in ("force", "travel", "force_scale", "speed", "f0", "u_max")}}),
+                    for k in ("force", "travel", "force_scale", "speed", "f0", "u_max")},
+                 "model_actuator_tau": Field((float,), "actuator lag the design assumes [s] (default: the "
+                                             "[vehicle] table's; 0: ideal actuators)", check=config.nonnegative)}),
     "psmc": Spec({**{k: Field((float, list), f"PSMC {k}", check=_numbers) for k in _PSMC_LEAVES},
                   "reference": Field((str,), "reference of the sliding surface", check=config.one_of("lowpass", "zero")),
                   "robust": Field((str,), "robust term", check=config.one_of("sat", "sign")),

@@ -167,15 +167,16 @@ def test_lag_aware_psmc_gain_is_the_stationary_point_of_the_lagged_prediction():
     np.testing.assert_allclose(grad / scale, 0.0, atol=1e-9)
 
 
-def test_lag_aware_psmc_tracks_the_delivered_force_exactly():
+@pytest.mark.parametrize("family", ["psmc", "lqr"])
+def test_lag_aware_controllers_track_the_delivered_force_exactly(family):
     """The controller runs the lag on its own commands: with the plant's tau its estimate is the
     plant's force (here over control periods of two steps)."""
     q = ref.half_sine_bump_left(height=0.05, length=2.0, speed=10.0, start=0.2)(np.arange(601) * DT)
     car = CAR.replace(actuator_tau=jnp.asarray(0.004))
-    traj = js.simulate(car, js.controllers.psmc(car), q, DT, control_dt=2 * DT)
+    traj = js.simulate(car, getattr(js.controllers, family)(car), q, DT, control_dt=2 * DT)
     assert float(jnp.max(jnp.abs(traj.u))) > 100.0
-    np.testing.assert_allclose(np.asarray(traj.controller_state.force).reshape(4), np.asarray(traj.u[-1]),
-                               rtol=1e-12, atol=1e-9)
+    force = traj.controller_state.force if family == "psmc" else traj.controller_state
+    np.testing.assert_allclose(np.asarray(force).reshape(4), np.asarray(traj.u[-1]), rtol=1e-12, atol=1e-9)
 
 
 def test_psmc_with_an_ideal_model_actuator_is_the_article_law():
@@ -226,3 +227,71 @@ def test_lag_aware_psmc_gradient_matches_finite_differences():
         args_p[i], args_m[i] = args_p[i] + h, args_m[i] - h
         fd = (f(*args_p) - f(*args_m)) / (2 * h)
         np.testing.assert_allclose(float(g_i), float(fd), rtol=2e-4)
+
+
+# --- the lag-aware LQR: the 22-state design [x, q, U] ---------------------------------------------------
+
+def _lqr_args(ctl):
+    return (ctl.w_acc, ctl.w_defl, ctl.w_tyre, ctl.w_force, ctl.travel, ctl.force_scale, ctl.speed, ctl.f0)
+
+
+def test_lagged_lqr_riccati_matches_scipy():
+    import scipy.linalg
+
+    from jaxsusp.controllers.lqr import _design_matrices, _lagged_design, lqr_gain
+
+    tau = 0.01
+    model = CAR.linear().replace(actuator_tau=jnp.asarray(tau))
+    ctl = js.controllers.lqr(CAR)
+    K = np.asarray(lqr_gain(model, *_lqr_args(ctl)))
+    assert K.shape == (4, 22)
+    # the same problem assembled here from the design matrices and solved by scipy
+    A, B, C, D = (np.asarray(m) for m in _design_matrices(CAR.linear(), 20.0, 0.01))
+    A_lag, B_lag, C_lag = (np.asarray(m) for m in _lagged_design(A, B, C, D, tau))
+    scale = np.r_[np.ones(3), np.full(4, 0.08), np.asarray(CAR.static_wheel_load()) / (3.0 * float(CAR.kt))]
+    w = np.r_[1.0, 1.0, 1.0, [1.0] * 4, [0.5] * 4] / scale ** 2
+    R = np.eye(4) / 3000.0 ** 2
+    P = scipy.linalg.solve_continuous_are(A_lag, B_lag, C_lag.T @ (w[:, None] * C_lag), R)
+    K_ref = np.linalg.solve(R, B_lag.T @ P)
+    np.testing.assert_allclose(K, K_ref, rtol=1e-6, atol=1e-8 * np.abs(K_ref).max())
+    assert np.max(np.linalg.eigvals(A_lag - B_lag @ K).real) < 0
+
+
+def test_lagged_lqr_tends_to_the_ideal_design_as_tau_vanishes():
+    """Singular perturbation: with U = U_c the 22-state law U_c = -K_x xi - K_U U is the ideal
+    U = -(I + K_U)^-1 K_x xi; its distance to the 18-state gain falls like tau (measured 1.3e-1,
+    1.3e-2, 1.4e-3 of its largest entry at 1, 0.1, 0.01 ms)."""
+    from jaxsusp.controllers.lqr import lqr_gain
+
+    args = _lqr_args(js.controllers.lqr(CAR))
+    K0 = np.asarray(lqr_gain(CAR.linear(), *args))
+    err = []
+    for tau in (1e-4, 1e-5):
+        K = np.asarray(lqr_gain(CAR.linear().replace(actuator_tau=jnp.asarray(tau)), *args))
+        err.append(np.abs(np.linalg.solve(np.eye(4) + K[:, 18:], K[:, :18]) - K0).max() / np.abs(K0).max())
+    assert err[1] < 3e-3 and 7.0 < err[0] / err[1] < 13.0, err
+    # tau = 0 as a number is the ideal design, with no weight on the tracked force
+    K_zero = np.asarray(lqr_gain(CAR.linear().replace(actuator_tau=jnp.asarray(0.0)), *args))
+    np.testing.assert_array_equal(K_zero[:, :18], K0)
+    np.testing.assert_array_equal(K_zero[:, 18:], 0.0)
+
+
+@pytest.mark.slow
+def test_lag_aware_lqr_keeps_more_of_its_gain_on_slow_actuators():
+    """Closed loop, nonlinear car, 40 ms actuators (4 Hz), 4 class C roads at 20 m/s: the design for
+    ideal actuators keeps little of its roll gain (measured 0.72 of passive on 16 roads x 8 s), the
+    22-state design most of it (0.56), at about the same tyre load."""
+    keys = jax.random.split(jax.random.PRNGKey(5), 4)
+    q = jax.vmap(lambda k: js.road.iso8608(k, "C", speed=20.0, duration=6.0, dt=DT, dtype=jnp.float64))(keys)
+    car = CAR.replace(actuator_tau=jnp.asarray(0.04))
+    passive = js.simulate_metrics(CAR, js.controllers.passive(), q, DT, warmup=2.0)
+    m = {name: js.simulate_metrics(car, c, q, DT, warmup=2.0) for name, c in
+         (("ideal design", js.controllers.lqr(car, model_actuator_tau=None)), ("aware", js.controllers.lqr(car)))}
+    ratio = {name: {k: float(np.mean(m[name][k]) / np.mean(passive[k]))
+                    for k in ("heave_acc_wk_rms", "pitch_acc_we_rms", "roll_acc_we_rms", "tyre_load_ratio")}
+             for name in m}
+    print(ratio)
+    for k in ("heave_acc_wk_rms", "pitch_acc_we_rms"):
+        assert ratio["aware"][k] < ratio["ideal design"][k] - 0.02, ratio
+    assert ratio["aware"]["roll_acc_we_rms"] < 0.85 * ratio["ideal design"]["roll_acc_we_rms"], ratio
+    assert ratio["aware"]["tyre_load_ratio"] < 1.15 * ratio["ideal design"]["tyre_load_ratio"], ratio

@@ -14,6 +14,13 @@ so the weights are dimensionless. Accelerations depend on U, so the cost has a c
 The Riccati equation is solved in JAX by Newton-Kleinman iteration (each step a Lyapunov equation
 solved as a Kronecker-product linear system), started from the passive car (stable), so the gain
 is differentiable with respect to every weight and vehicle parameter.
+
+**Lagging actuators** (``model.actuator_tau``, the first-order lag ``tau dU/dt = U_c - U`` of
+:class:`~jaxsusp.VehicleParams`): the delivered forces become four more states,
+``xi = [x, q, U]`` (22), and the input is the command ``U_c``. The accelerations' cost rows act on
+the state ``U``, the force weight on the command (so that as tau -> 0, where ``U = U_c``, the
+design tends to the ideal actuator's). The controller tracks ``U`` by running the lag on its own
+(saturated) commands. ``actuator_tau = None`` (the default) or 0 is the 18-state design.
 """
 
 from __future__ import annotations
@@ -25,7 +32,7 @@ import jax.numpy as jnp
 
 from .._math import matvec, saturate
 from .._tree import param, pytree_dataclass
-from ..model import car_matrices, linearize
+from ..model import actuator_force, car_matrices, linearize
 from ..params import VehicleParams
 from .base import Controller, Observation, check_positive, per_car
 
@@ -85,18 +92,40 @@ def _design_matrices(model: VehicleParams, speed, f0):
     return A_aug, B_aug, C, D
 
 
+def _lagged_design(A, B, C, D, tau):
+    """The design of :func:`_design_matrices` with first-order actuators: states ``[xi, U]`` (22),
+    input the command ``U_c``, ``dU/dt = (U_c - U) / tau``; the outputs' force term moves to the
+    state ``U`` (``C_lag = [C, D]``)."""
+    n, dt = A.shape[0], A.dtype
+    A_lag = jnp.concatenate([jnp.concatenate([A, B], axis=1),
+                             jnp.concatenate([jnp.zeros((4, n), dt), -jnp.eye(4, dtype=dt) / tau], axis=1)], axis=0)
+    B_lag = jnp.concatenate([jnp.zeros((n, 4), dt), jnp.eye(4, dtype=dt) / tau], axis=0)
+    return A_lag, B_lag, jnp.concatenate([C, D], axis=1)
+
+
 def lqr_gain(model, w_acc, w_defl, w_tyre, w_force, travel, force_scale, speed, f0):
-    """Optimal gain (4, 18) for one car; weights are dimensionless (see the module docstring)."""
+    """Optimal gain for one car: (4, 18) for an ideal actuator (``model.actuator_tau`` None), (4, 22)
+    on ``[x, q, U]`` for a lagging one (tau = 0: the ideal gain, zero on U). Weights are
+    dimensionless (see the module docstring)."""
     A, B, C, D = _design_matrices(model, speed, f0)
     static = model.static_wheel_load()
     tyre_scale = static / (3.0 * model.kt)
     scale = jnp.concatenate([jnp.ones(3, A.dtype), jnp.full((4,), travel, A.dtype), tyre_scale])
     w = jnp.concatenate([w_acc, jnp.broadcast_to(w_defl, (4,)), jnp.broadcast_to(w_tyre, (4,))]) / scale ** 2
+    r_force = (w_force / force_scale ** 2) * jnp.eye(4, dtype=A.dtype)
     Q = C.T @ (w[:, None] * C)
     N = C.T @ (w[:, None] * D)
-    R = D.T @ (w[:, None] * D) + (w_force / force_scale ** 2) * jnp.eye(4, dtype=A.dtype)
+    R = D.T @ (w[:, None] * D) + r_force
     _, K = solve_care(A, B, Q, R, N)
-    return K
+    tau = model.actuator_tau
+    if tau is None:
+        return K
+    lagging = tau > 0
+    tau_safe = jnp.where(lagging, tau, 1.0)      # the untaken branch must stay finite (gradients)
+    A_lag, B_lag, C_lag = _lagged_design(A, B, C, D, tau_safe)
+    _, K_lag = solve_care(A_lag, B_lag, C_lag.T @ (w[:, None] * C_lag), r_force)
+    K_ideal = jnp.concatenate([K, jnp.zeros((4, 4), K.dtype)], axis=1)
+    return jnp.where(lagging, K_lag, K_ideal)
 
 
 @pytree_dataclass
@@ -113,7 +142,8 @@ class LQR(Controller):
     speed: jax.Array = param(doc="design speed of the road model [m/s]")
     f0: jax.Array = param(doc="road cut-off spatial frequency [1/m]")
     u_max: jax.Array | None = param(None, doc="actuator force limit [N]")
-    gain: jax.Array | None = param(None, event_ndim=2, doc="K (4, 18), filled in by prepare()")
+    gain: jax.Array | None = param(None, event_ndim=2, doc="K (4, 18), or (4, 22) with the model's "
+                                   "actuator lag, filled in by prepare()")
 
     name = "lqr"
 
@@ -122,9 +152,17 @@ class LQR(Controller):
                     self.travel, self.force_scale, self.speed, self.f0)
         return self.replace(gain=K)
 
+    def init(self, obs: Observation):
+        # with a lagging model actuator: the force it delivers (starting at rest, as the rollout's)
+        return () if self.model.actuator_tau is None else jnp.zeros_like(obs.x.wheel)
+
     def update(self, state, obs: Observation):
-        xi = jnp.concatenate([obs.x.to_vector(), jnp.broadcast_to(obs.q, obs.x.wheel.shape)], axis=0)
-        return saturate(-matvec(self.gain, xi), self.u_max), state
+        parts = [obs.x.to_vector(), jnp.broadcast_to(obs.q, obs.x.wheel.shape)]
+        lagging = self.model.actuator_tau is not None
+        xi = jnp.concatenate(parts + ([state] if lagging else []), axis=0)
+        u = saturate(-matvec(self.gain, xi), self.u_max)
+        # the force at the next control instant: the lag's exact response to the held command
+        return u, (actuator_force(self.model, state, u, obs.dt) if lagging else state)
 
     def validate(self):
         for name in ("w_acc", "w_defl", "w_tyre"):
@@ -138,8 +176,12 @@ class LQR(Controller):
 
 def lqr(params: VehicleParams | None = None, *, heave=1.0, pitch=1.0, roll=1.0, susp_defl=1.0,
         tyre_defl=0.5, force=1.0, travel=0.08, force_scale=3000.0, speed=20.0, f0=0.01,
-        u_max=3000.0) -> LQR:
+        u_max=3000.0, model_actuator_tau="car") -> LQR:
     """LQR baseline designed on ``params.linear()`` (default the article's car).
+
+    The design keeps the car's ``actuator_tau``: on a car with lagging actuators it is the 22-state
+    design of the module docstring (``model_actuator_tau="car"``, the default). ``None`` or 0 designs
+    for ideal actuators, any other value for the lag given [s].
 
     Weights (dimensionless, on normalised outputs): ``heave``, ``pitch``, ``roll`` body
     accelerations [per 1 m/s^2, 1 rad/s^2], ``susp_defl`` [per ``travel``], ``tyre_defl`` [per the
@@ -159,7 +201,11 @@ def lqr(params: VehicleParams | None = None, *, heave=1.0, pitch=1.0, roll=1.0, 
     params = VehicleParams.paper() if params is None else params
     f = jnp.result_type(float)
     a = lambda v: jnp.asarray(v, dtype=f)  # noqa: E731
+    model = params.linear()
+    if not (isinstance(model_actuator_tau, str) and model_actuator_tau == "car"):
+        check_positive("lqr", "model_actuator_tau", model_actuator_tau, allow_zero=True, allow_none=True)
+        model = model.replace(actuator_tau=None if model_actuator_tau is None else a(model_actuator_tau))
     w_acc = jnp.stack(jnp.broadcast_arrays(a(heave), a(pitch), a(roll)), axis=-1)   # batch axes lead
-    return LQR(model=params.linear(), w_acc=w_acc, w_defl=a(susp_defl),
+    return LQR(model=model, w_acc=w_acc, w_defl=a(susp_defl),
                w_tyre=a(tyre_defl), w_force=a(force), travel=a(travel), force_scale=a(force_scale),
                speed=a(speed), f0=a(f0), u_max=None if u_max is None else a(u_max))

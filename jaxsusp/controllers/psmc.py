@@ -216,7 +216,8 @@ def psmc(params: VehicleParams | None = None, **overrides) -> PSMC:
         error instead. The model keeps the car's ``actuator_tau``, so on a car with lagging
         actuators the prediction includes the lag (module docstring);
         ``model_actuator_tau=None`` (or 0) gives the article's law, which assumes that every
-        command is delivered at once, and any other value a lag the controller assumes [s].
+        command is delivered at once, and any other value a lag the controller assumes [s]
+        (``"car"``, the default: the car's).
         Measured (class C, 20 m/s, 16 roads x 8 s, ISO-weighted heave / pitch / roll over passive,
         ``model_actuator_tau=None`` -> the car's tau): tau = 5 ms 1.21 / 0.75 / 0.53 -> 1.04 / 0.56 /
         0.48; 20 ms 1.72 / 0.99 / 0.87 -> 0.97 / 0.93 / 0.48; at 10 ms it trades heave for pitch
@@ -234,8 +235,8 @@ def psmc(params: VehicleParams | None = None, **overrides) -> PSMC:
     """
     params = VehicleParams.paper() if params is None else params
     model = overrides.pop("model", params.linear())
-    if "model_actuator_tau" in overrides:       # the lag the prediction assumes, not the plant's
-        tau = overrides.pop("model_actuator_tau")
+    tau = overrides.pop("model_actuator_tau", "car")    # the lag the prediction assumes ("car": the car's)
+    if not (isinstance(tau, str) and tau == "car"):
         check_positive("psmc", "model_actuator_tau", tau, allow_zero=True, allow_none=True)
         model = model.replace(actuator_tau=None if tau is None else jnp.asarray(tau, jnp.result_type(float)))
     f = jnp.result_type(float)
