@@ -49,6 +49,7 @@ __all__ = [
     "from_profile",
     "ISO8608Stream",
     "iso8608_stream",
+    "stream_history",
     "NOISE_BLOCK",
     "track_noise",
 ]
@@ -815,13 +816,30 @@ class ISO8608Stream:
         return q, dict(last=last, hist=ext[-H:])
 
 
+def stream_history(speed, wheelbase, dt: float) -> int:
+    """The front-track history (samples) :func:`iso8608_stream` keeps by default for cars of these
+    ``speed`` and ``wheelbase`` (concrete scalars or arrays): the rear wheels' longest delay plus
+    two, plus one sample of margin (:meth:`ISO8608Stream.validate` recomputes the delay from the
+    stored values, which a caller may cast to another float; ``sweep.py`` casts them to the run's
+    dtype). A longer history gives the same road; batches of different speeds given the history
+    of the slowest of them share one compiled program (the history is a static size)."""
+    f = jnp.result_type(float)
+    speed, wheelbase = np.asarray(jnp.asarray(speed, f)), np.asarray(jnp.asarray(wheelbase, f))
+    return _min_history(_rear_delay(speed, wheelbase, dt)) + 1
+
+
 def iso8608_stream(keys, road_class, speed, duration, dt, layout: str = "delayed", *, wheelbase=3.1,
-                   n0: float = 0.1, f0: float = 0.01) -> ISO8608Stream:
+                   n0: float = 0.1, f0: float = 0.01, history: int | None = None) -> ISO8608Stream:
     """Build an :class:`ISO8608Stream` for B cars: ``keys`` (B,) typed keys or a (B, 2) uint32
     array of key data (one key per car, e.g. ``jax.random.split(key, B)``), ``road_class``,
     ``speed`` and ``wheelbase`` scalars or one per car, (B,) (concrete), ``duration`` and ``dt``
     static. Validated like :func:`iso8608` (the same checks, element by element), plus the keys'
-    shape and the per-car values' length; ``ValueError`` names the parameter."""
+    shape and the per-car values' length; ``ValueError`` names the parameter.
+
+    ``history``: front-track samples kept for the rear wheels, an integer of at least
+    :func:`stream_history` of these cars (the default). It is a static size of the compiled
+    rollout and does not change the road: batches of other speeds given the same (the largest)
+    history run one program."""
     keys = _stream_keys(keys)
     B = keys.shape[0]
     for name, value in (("speed", speed), ("wheelbase", wheelbase), ("n0", n0), ("f0", f0)):
@@ -835,8 +853,12 @@ def iso8608_stream(keys, road_class, speed, duration, dt, layout: str = "delayed
     gd = jnp.broadcast_to(jnp.asarray(gd, f), (B,))
     speed = jnp.broadcast_to(jnp.asarray(speed, f), (B,))
     wheelbase = jnp.broadcast_to(jnp.asarray(wheelbase, f), (B,))
-    # one sample more than the minimum: validate() recomputes the delay from the stored values,
-    # which a caller may cast to another float (sweep.py casts them to the run's dtype)
+    needed = stream_history(speed, wheelbase, dt)
+    if history is None:
+        history = needed
+    elif isinstance(history, (bool, np.bool_)) or not isinstance(history, (int, np.integer)) or history < needed:
+        raise ValueError(f"history = {history!r} must be an integer >= {needed} for these cars (the rear "
+                         f"wheels' delay of up to {_rear_delay(speed, wheelbase, dt):g} samples, wheelbase / "
+                         f"(speed dt), plus 3), or None for that minimum")
     return ISO8608Stream(keys=keys.T, gd=gd, speed=speed, wheelbase=wheelbase, n0=float(n0), f0=float(f0),
-                         dt=dt, n_steps=_num_samples(duration, dt) - 1, layout=layout,
-                         history=_min_history(_rear_delay(speed, wheelbase, dt)) + 1)
+                         dt=dt, n_steps=_num_samples(duration, dt) - 1, layout=layout, history=int(history))

@@ -393,6 +393,20 @@ def _plan(defn: SweepDefinition, chunk_size: int):
     return plan
 
 
+def _group_history(defn: SweepDefinition, pts) -> int:
+    """The rear wheels' road history (a static size of the compiled rollout) of every chunk of the
+    group of ``pts``: that of its slowest car (speed and wheelbase of every point), so the chunks of
+    a group share one program whatever speeds each of them holds (a longer history gives the same
+    road, :func:`road.iso8608_stream`)."""
+    wheelbase = {}
+    for p in pts:
+        if p.vehicle not in wheelbase:
+            car = _vehicle(p.vehicle)
+            wheelbase[p.vehicle] = np.asarray(car.a + car.b)
+    return road.stream_history(np.array([p.speed for p in pts]), np.array([wheelbase[p.vehicle] for p in pts]),
+                               defn.dt)
+
+
 def _round_up(n: int, k: int) -> int:
     return n + (-n) % k
 
@@ -436,8 +450,9 @@ def chunk_size_for(defn: SweepDefinition, max_memory: float, n_devices: int) -> 
     return max(n_devices, n - n % n_devices)
 
 
-def _run_chunk(defn: SweepDefinition, elements, pad_to: int):
-    """One jitted, sharded call: every element's road generated in the rollout, metrics back."""
+def _run_chunk(defn: SweepDefinition, elements, pad_to: int, history: int):
+    """One jitted, sharded call: every element's road generated in the rollout, metrics back;
+    ``history``: the group's rear-wheel road history (:func:`_group_history`)."""
     dtype = jnp.float32 if defn.precision == "float32" else jnp.float64
     pts = sorted({p.index: p for p, _ in elements}.values(), key=lambda p: p.index)
     local = {p.index: i for i, p in enumerate(pts)}
@@ -452,7 +467,8 @@ def _run_chunk(defn: SweepDefinition, elements, pad_to: int):
     gd = np.array([pts[i].gd for i in which])
     speed = np.array([pts[i].speed for i in which])
     wheelbase = np.asarray(car_b.a + car_b.b)
-    stream = road.iso8608_stream(keys, gd, speed, defn.duration, defn.dt, layout=pts[0].layout, wheelbase=wheelbase)
+    stream = road.iso8608_stream(keys, gd, speed, defn.duration, defn.dt, layout=pts[0].layout, wheelbase=wheelbase,
+                                 history=history)
     stream = stream.replace(gd=jnp.asarray(gd, dtype), speed=jnp.asarray(speed, dtype),
                             wheelbase=jnp.asarray(wheelbase, dtype))
     car_b = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), car_b)
@@ -503,6 +519,7 @@ def run_sweep(path, out_dir, *, max_memory: float = 2e9, chunk_size: int | None 
         io.write_json_atomic(mpath, manifest)
     plan = _plan(defn, size)
     pad = [_round_up(min(size, len(pts) * defn.realisations), n_dev) for pts in _groups(defn)]
+    history = [_group_history(defn, pts) for pts in _groups(defn)]   # one program per group and pad
     mine = [c for i, c in enumerate(plan) if i % shard[1] == shard[0]]
     veh_s = lambda chunk: len(chunk[2]) * defn.duration  # noqa: E731
     total = sum(veh_s(c) for c in mine)
@@ -516,7 +533,7 @@ def run_sweep(path, out_dir, *, max_memory: float = 2e9, chunk_size: int | None 
             if fname in done_files:
                 bar.skip(int(veh_s((g, c, elements))))
                 continue
-            arrays = _run_chunk(defn, elements, pad[g])
+            arrays = _run_chunk(defn, elements, pad[g], history[g])
             arrays["digest"] = np.frombuffer(defn.digest.encode(), dtype=np.uint8)
             io.save_npz_atomic(os.path.join(out_dir, "chunks", fname), arrays)
             bar.update(int(veh_s((g, c, elements))), diverged=int(np.sum(arrays["diverged"])))

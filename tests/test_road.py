@@ -399,6 +399,28 @@ def test_stream_generates_the_same_road_chunk_by_chunk():
         np.testing.assert_allclose(streamed, offline, rtol=0, atol=1e-14)
 
 
+def test_stream_with_a_longer_history_is_the_same_road():
+    """A history longer than the cars need (a sweep gives every chunk its group's slowest car's)
+    gives the same samples, bitwise; a shorter one is refused."""
+    keys = jax.random.split(jax.random.PRNGKey(3), 3)
+    speeds = np.array([20.0, 27.3, 30.0])
+    need = road.stream_history(speeds, 3.1, 1e-3)
+    assert need == road.iso8608_stream(keys, "C", speeds, 0.3, 1e-3).history
+    roads = []
+    for history in (None, 2 * need + 5):
+        st = road.iso8608_stream(keys, "C", speeds, 0.3, 1e-3, history=history)
+        state, parts = st.init(jnp.float32), []
+        for start in range(0, st.n_steps, 100):
+            q, state = st.chunk(state, start, 100)
+            parts.append(np.asarray(q))
+        roads.append(np.concatenate(parts))
+    assert np.any(roads[0][:, 2:] != 0) and roads[0].tobytes() == roads[1].tobytes()
+    for bad in (need - 1, 100.0, True):
+        with pytest.raises(ValueError, match=rf"history = {bad!r} must be an integer >= {need} for these "
+                                             rf"cars \(the rear wheels' delay of up to 155 samples"):
+            road.iso8608_stream(keys, "C", speeds, 0.3, 1e-3, history=bad)
+
+
 @pytest.mark.parametrize("kwargs, pattern", [
     (dict(speed=float("inf")), r"speed = inf must be finite"),
     (dict(speed=float("nan")), r"speed = nan must be finite"),

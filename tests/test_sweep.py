@@ -43,10 +43,10 @@ c_sky = 4000.0
 """
 
 
-# the running tests share compiled programs: one per group (passive, skyhook), padded chunk size and
-# slowest car of the chunk (its speed sets the rear wheels' road history, a static size), so they run
-# this 1 s sweep in chunks of 4 (6 elements per group: a full chunk and a padded one) where the chunk
-# size is not what they vary, the slower speed last (every chunk holds a car at 15 m/s)
+# the running tests share compiled programs: one per group (passive, skyhook) and padded chunk size
+# (the rear wheels' road history, a static size, is the group's slowest car's in every chunk), so they
+# run this 1 s sweep in chunks of 4 (6 elements per group: a full chunk and a padded one) where the
+# chunk size is not what they vary
 def write(tmp_path, name="tiny.toml", n=3, duration=1.0, classes='["C"]', extra="", speeds=None):
     path = tmp_path / name
     text = TINY.format(n=n, duration=duration, classes=classes)
@@ -387,12 +387,36 @@ def test_manifest_conflict_says_what_differs():
 
 def _fake_chunk(calls):
     """A stand-in for _run_chunk (no compile): records the padded size, returns plausible arrays."""
-    def run(defn, elements, pad_to):
+    def run(defn, elements, pad_to, history):
         calls.append((len(elements), pad_to))
         n = len(elements)
         return dict(heave_acc_rms=np.ones(n), diverged=np.zeros(n), diverged_step=-np.ones(n, int),
                     point=np.array([p.index for p, _ in elements]), realisation=np.array([r for _, r in elements]))
     return run
+
+
+def test_every_chunk_of_a_group_has_the_same_road_history(tmp_path, monkeypatch):
+    """The rear wheels' road history is a static size of the rollout: every chunk of a group gets
+    the group's slowest car's (one compiled program per group and chunk size, whatever speeds a
+    chunk holds), never less than its own cars need. The rollout is a stand-in (no compile)."""
+    seen = []
+
+    def fake(car, ctrl, stream, dt, **kw):
+        stream.validate()                      # history >= what this chunk's own cars need
+        seen.append((type(ctrl).__name__, stream.history, sorted(set(np.asarray(stream.speed).tolist()))))
+        B = stream.gd.shape[0]
+        return dict(heave_acc_rms=np.ones(B), diverged=np.zeros(B, int), diverged_step=-np.ones(B, int))
+
+    monkeypatch.setattr(sweep, "simulate_metrics", fake)
+    # 2 groups x 3 speeds x 3 realisations in chunks of 4: chunks at 10, 10-20, 20-30, 30 m/s
+    path = write(tmp_path, speeds="[10.0, 20.0, 30.0]", extra="\n[vehicle]\na = [1.2, 1.5]\n")
+    sweep.run_sweep(path, str(tmp_path / "o"), chunk_size=4, progress=False)
+    assert len(seen) == 2 * 5 and {tuple(s) for *_, s in seen} >= {(10.0,), (10.0, 20.0), (30.0,)}
+    slowest = js.road.stream_history(10.0, js.VehicleParams.paper().replace(a=1.5).a
+                                     + js.VehicleParams.paper().b, 1e-3)
+    for kind in ("Passive", "Skyhook"):
+        assert {h for k, h, _ in seen if k == kind} == {slowest}
+    assert slowest > js.road.stream_history(30.0, 3.1, 1e-3)
 
 
 def test_chunks_are_not_padded_beyond_their_group(tmp_path, monkeypatch):
