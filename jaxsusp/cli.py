@@ -280,6 +280,18 @@ def _args_simulate(p) -> None:
     _add_output_arguments(p)
 
 
+def _validate_car(car, dt: float):
+    """``car.validate(dt)`` (:meth:`VehicleParams.validate`, the library's checks), with its
+    ``actuator_tau`` error (a lag shorter than the step) as the one-line error of ``--actuator-tau``;
+    its other errors are raised as they are. Returns ``car``."""
+    try:
+        return car.validate(dt)
+    except ValueError as e:
+        if str(e).startswith("VehicleParams.actuator_tau"):
+            raise CLIError(f"argument --actuator-tau: {e}") from None
+        raise
+
+
 def _cmd_simulate(args) -> int:
     dtype = _setup_precision(args.precision)  # before any array is created
 
@@ -304,16 +316,13 @@ def _cmd_simulate(args) -> int:
         raise CLIError("argument --u-max: applies to the active controllers only (the passive car has no actuator)")
     if args.actuator_tau is not None and args.controller == "passive":
         raise CLIError("argument --actuator-tau: applies to the active controllers only (the passive car has no actuator)")
-    if args.actuator_tau and args.actuator_tau < args.dt:
-        raise CLIError(f"argument --actuator-tau: {args.actuator_tau:g} s is shorter than --dt = {args.dt:g} s, "
-                       f"which cannot resolve it; allowed: 0 (ideal) or >= --dt")
     problem = time_grid_problem(args.duration, args.dt, args.warmup, args.control_dt)
     if problem:
         raise CLIError(f"argument --{problem[0].replace('_', '-')}: {problem[1]}")
     params = js.VehicleParams.paper(dtype=dtype).replace(tyre_liftoff=args.tyre_liftoff)
     if args.actuator_tau is not None:
         params = params.replace(actuator_tau=jax.numpy.asarray(args.actuator_tau, dtype))
-    params = params.validate(args.dt)
+    params = _validate_car(params, args.dt)
     limit = {} if args.u_max is None else {"u_max": args.u_max}
     if skyhook:
         controller = js.controllers.skyhook(args.c_sky, ideal=args.controller == "skyhook-ideal",
@@ -457,9 +466,7 @@ def _cmd_reproduce(args) -> int:
                           u_max=args.u_max, warmup=args.warmup, dt=args.dt, road_class=args.road_class,
                           speed=args.speed, duration=args.duration, layout=args.layout, seed=args.seed,
                           actuator_tau=args.actuator_tau)
-    if args.actuator_tau and args.actuator_tau < args.dt:
-        raise CLIError(f"argument --actuator-tau: {args.actuator_tau:g} s is shorter than --dt = {args.dt:g} s, "
-                       f"which cannot resolve it; allowed: 0 (ideal) or >= --dt")
+    _validate_car(cfg.vehicle(), args.dt)
     cfg.validate()
     out_dir = _output_dir(args.out)
     results = reproduce(out_dir, cfg, progress=not args.quiet)

@@ -94,9 +94,7 @@ class ReproduceConfig:
         tau = self.actuator_tau
         if tau is not None and not (isinstance(tau, (int, float)) and math.isfinite(tau) and tau >= 0):
             raise ValueError(f"actuator_tau = {tau!r} must be None or a finite number of seconds >= 0")
-        if tau and tau < self.dt:
-            raise ValueError(f"actuator_tau = {tau:g} s is shorter than dt = {self.dt:g} s, which cannot resolve it; "
-                             f"allowed: 0 (ideal) or actuator_tau >= dt")
+        self.vehicle().validate(self.dt)    # the car at this step, its actuator lag included
         return self
 
     def vehicle(self) -> VehicleParams:

@@ -195,15 +195,22 @@ BASE = ["simulate", "--controller", "passive", *SHORT]
     (BASE + ["--u-max", "100"], "argument --u-max: applies to the active controllers only"),
     (BASE + ["--actuator-tau", "0.02"], "argument --actuator-tau: applies to the active controllers only"),
     (["simulate", "--controller", "skyhook", "--out", "x", "--actuator-tau", "0.0005"],
-     "argument --actuator-tau: 0.0005 s is shorter than --dt = 0.001 s"),
+     "argument --actuator-tau: VehicleParams.actuator_tau = 0.0005 s is shorter than the time step dt = 0.001 s, "
+     "which cannot resolve it; allowed: 0 (an ideal actuator) or actuator_tau >= dt"),
     (["simulate", "--controller", "skyhook", "--out", "x", "--actuator-tau", "-1"], "--actuator-tau"),
+    # the car's own check of the step is not --actuator-tau's error
+    (["simulate", "--controller", "skyhook", "--out", "x", "--actuator-tau", "0.02", "--dt", "0.01"],
+     "jaxsusp: error: dt = 0.01 s is too coarse"),
+    (["reproduce", "--actuator-tau", "0.02", "--dt", "0.01"], "jaxsusp: error: dt = 0.01 s is too coarse"),
     (["simulate", "--controller", "psmc", *SHORT, "--c-sky", "1000"], "--c-sky: applies to skyhook"),
     (["simulate", "--controller", "lqr", *SHORT, "--c-sky", "0"], "--c-sky: applies to skyhook"),
     (["reproduce", "--n-roads", "4", "--n-psd", "10"], "argument --n-psd: 10 must be between 1 and --n-roads = 4"),
     (["reproduce", "--n-roads", "4", "--n-psd", "0"], "argument --n-psd: 0 must be between 1"),
     (["reproduce", "--n-roads", "4", "--n-tradeoff", "5"], "argument --n-tradeoff: 5 must be between 1"),
     (["reproduce", "--n-roads", "1"], "argument --n-roads: 1 must be >= 2"),
-    (["reproduce", "--actuator-tau", "0.0005"], "argument --actuator-tau: 0.0005 s is shorter than --dt = 0.001 s"),
+    (["reproduce", "--actuator-tau", "0.0005"],
+     "argument --actuator-tau: VehicleParams.actuator_tau = 0.0005 s is shorter than the time step dt = 0.001 s, "
+     "which cannot resolve it; allowed: 0 (an ideal actuator) or actuator_tau >= dt"),
 ])
 def test_bad_values_give_one_line_and_exit_2(argv, names, tmp_path, capsys):
     if "--out" not in argv and names != "--out":

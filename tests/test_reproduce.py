@@ -202,7 +202,9 @@ def test_the_articles_values_are_left_out_with_lagging_actuators(tmp_path):
 
 
 @pytest.mark.parametrize("tau, pattern", [(-0.01, "actuator_tau = -0.01 must be None or"),
-                                          (5e-4, "actuator_tau = 0.0005 s is shorter than dt")])
+                                          (5e-4, r"actuator_tau = 0.0005 s is shorter than the time step dt = "
+                                                 r"0.001 s, which cannot resolve it; allowed: 0 \(an ideal "
+                                                 r"actuator\) or actuator_tau >= dt")])
 def test_reproduce_config_refuses_a_bad_actuator_lag(tau, pattern):
     with pytest.raises(ValueError, match=pattern):
         dataclasses.replace(ARTICLE_CFG, actuator_tau=tau).validate()
