@@ -383,10 +383,31 @@ def _groups(defn: SweepDefinition) -> list[list[GridPoint]]:
     return list(groups.values())
 
 
+def _copies(defn: SweepDefinition) -> dict[int, int]:
+    """Points not simulated but copied: a passive point that differs from an earlier one only in the
+    vehicle's ``actuator_tau`` -> that earlier point's index. The passive car commands no force, so
+    its actuator delivers exactly none whatever its lag (``model.actuator_force`` of a zero command
+    from rest is 0): its metrics are the earlier point's."""
+    first, copies = {}, {}
+    for p in defn.points:
+        if p.kind == "passive":
+            key = (p.controller, p.ctrl_params, p.gd, p.speed, p.layout,
+                   tuple(kv for kv in p.vehicle if kv[0] != "actuator_tau"))
+            if first.setdefault(key, p.index) != p.index:
+                copies[p.index] = first[key]
+    return copies
+
+
+def _computed_groups(defn: SweepDefinition) -> list[list[GridPoint]]:
+    """:func:`_groups` without the points :func:`_copies` copies (what is simulated)."""
+    copies = _copies(defn)
+    return [[p for p in pts if p.index not in copies] for pts in _groups(defn)]
+
+
 def _plan(defn: SweepDefinition, chunk_size: int):
     """Chunks: (group id, chunk index, [(point, realisation), ...]) in a fixed order."""
     plan = []
-    for g, pts in enumerate(_groups(defn)):
+    for g, pts in enumerate(_computed_groups(defn)):
         elements = [(p, r) for p in pts for r in range(defn.realisations)]
         for c in range(0, len(elements), chunk_size):
             plan.append((g, c // chunk_size, elements[c:c + chunk_size]))
@@ -420,7 +441,7 @@ def effective_chunk_size(defn: SweepDefinition, size: int, n_devices: int) -> in
 
 
 def _largest_group(defn: SweepDefinition) -> int:
-    return max(len(pts) for pts in _groups(defn)) * defn.realisations
+    return max(len(pts) for pts in _computed_groups(defn)) * defn.realisations
 
 
 def _manifest_conflict(old: dict, new: dict, largest: int) -> str | None:
@@ -432,6 +453,10 @@ def _manifest_conflict(old: dict, new: dict, largest: int) -> str | None:
         problems.append(f"of a different sweep definition (digest {old.get('digest')}; this file's is "
                         f"{new['digest']}): use another --out directory")
     same = lambda a, b: a == b or (isinstance(a, int) and min(a, largest) == min(b, largest))  # noqa: E731
+    if old.get("copied_points", 0) != new.get("copied_points", 0):
+        problems.append(f"planned with {old.get('copied_points', 0)} passive point(s) copied from the same car "
+                        f"at another actuator_tau (this run copies {new.get('copied_points', 0)}: its chunks hold "
+                        f"other elements): use another --out directory")
     if not same(old.get("chunk_size"), new["chunk_size"]):
         problems.append(f"computed at chunk size {old.get('chunk_size')} (this run's is {new['chunk_size']}): "
                         f"use --chunk-size {old.get('chunk_size')}, or another --out directory")
@@ -507,6 +532,9 @@ def run_sweep(path, out_dir, *, max_memory: float = 2e9, chunk_size: int | None 
     os.makedirs(os.path.join(out_dir, "chunks"), exist_ok=True)
     manifest = dict(sweep=defn.name, digest=defn.digest, chunk_size=size, points=len(defn.points),
                     realisations=defn.realisations)
+    copies = _copies(defn)
+    if copies:        # recorded only where there are any: other sweeps' directories resume as before
+        manifest["copied_points"] = len(copies)
     mpath = os.path.join(out_dir, "manifest.json")
     conflict = None
     if os.path.exists(mpath):
@@ -518,8 +546,9 @@ def run_sweep(path, out_dir, *, max_memory: float = 2e9, chunk_size: int | None 
     if conflict or not os.path.exists(mpath):     # a directory without finished chunks is reused
         io.write_json_atomic(mpath, manifest)
     plan = _plan(defn, size)
-    pad = [_round_up(min(size, len(pts) * defn.realisations), n_dev) for pts in _groups(defn)]
-    history = [_group_history(defn, pts) for pts in _groups(defn)]   # one program per group and pad
+    groups = _computed_groups(defn)
+    pad = [_round_up(min(size, len(pts) * defn.realisations), n_dev) for pts in groups]
+    history = [_group_history(defn, pts) for pts in groups]   # one program per group and pad
     mine = [c for i, c in enumerate(plan) if i % shard[1] == shard[0]]
     veh_s = lambda chunk: len(chunk[2]) * defn.duration  # noqa: E731
     total = sum(veh_s(c) for c in mine)
@@ -559,6 +588,11 @@ def summarise(defn: SweepDefinition, out_dir, files) -> list[dict]:
         if bytes(p.pop("digest")).decode() != defn.digest:
             raise ValueError(f"chunk {f} belongs to another sweep definition")
     data = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    copies = _copies(defn)
+    if copies:                        # the rows of the points copied from another (_copies)
+        sel = {d: data["point"] == src for d, src in copies.items()}
+        data = {k: np.concatenate([v] + [np.full(int(m.sum()), d) if k == "point" else v[m]
+                                         for d, m in sel.items()]) for k, v in data.items()}
     order = np.lexsort((data["realisation"], data["point"]))
     data = {k: v[order] for k, v in data.items()}
     metric_names = [k for k in data if k not in ("point", "realisation", "diverged", "diverged_step")]

@@ -419,6 +419,73 @@ def test_every_chunk_of_a_group_has_the_same_road_history(tmp_path, monkeypatch)
     assert slowest > js.road.stream_history(30.0, 3.1, 1e-3)
 
 
+def test_passive_car_is_simulated_once_for_every_actuator_lag(tmp_path, monkeypatch):
+    """[vehicle] actuator_tau = [...]: the passive car (no force, so no lag) is simulated at the first
+    tau only and its rows copied to the others; every row is still there, the active controller's
+    computed at every tau. The rollout is a stand-in (no compile) whose metrics tell the elements
+    apart; a resume of a directory planned without the copies is refused."""
+    calls = []
+
+    def fake(car, ctrl, stream, dt, **kw):
+        tau, key = np.asarray(car.actuator_tau, float).ravel(), np.asarray(stream.keys)[0].astype(float)
+        calls.append((type(ctrl).__name__, sorted(set(tau.tolist()))))
+        B = stream.gd.shape[0]
+        m, v = np.asarray(car.m, float).ravel(), np.asarray(stream.speed, float)
+        return dict(heave_acc_rms=key + 1e3 * tau + m + 10 * v, tyre_load_ratio=v + tau,
+                    diverged=np.zeros(B, int), diverged_step=-np.ones(B, int))
+
+    monkeypatch.setattr(sweep, "simulate_metrics", fake)
+    extra = "\n[vehicle]\nactuator_tau = [0.0, 0.01, 0.02]\nm = [1280.0, 1600.0]\n"
+    path = write(tmp_path, extra=extra)                  # 2 speeds x 3 tau x 2 masses x 3 realisations
+    defn = sweep.load_sweep(path)
+    copies = sweep._copies(defn)
+    assert len(copies) == 2 * 2 * 2 and all(defn.points[i].kind == "passive" for i in copies)
+    out = str(tmp_path / "o")
+    rows = sweep.run_sweep(path, out, chunk_size=4, progress=False)
+    assert sum(1 for k, _ in calls if k == "Passive") == 3 and {t for k, ts in calls if k == "Passive"
+                                                                 for t in ts} == {0.0}   # 12 elements
+    assert {t for k, ts in calls if k == "Skyhook" for t in ts} == {0.0, 0.01, 0.02}
+    res = load_results(out)
+    assert res.shape == (2 * 12 * 3,) and len(rows) == 24
+    first = (res["vehicle_actuator_tau"] == 0.0) & (res["controller"] == "passive")
+    assert np.unique(res["heave_acc_rms"][first]).size == 12            # the stand-in tells elements apart
+    assert sorted(zip(res["point"], res["realisation"])) == [(i, r) for i in range(24) for r in range(3)]
+    for ctrl, copied in (("passive", True), ("skyhook-ideal", False)):
+        sel = res["controller"] == ctrl
+        for name in ("heave_acc_rms", "tyre_load_ratio"):
+            at = {t: res[name][sel & (res["vehicle_actuator_tau"] == t)] for t in (0.0, 0.01, 0.02)}
+            assert at[0.0].size == 12
+            assert [np.array_equal(at[0.0], at[t]) for t in (0.01, 0.02)] == [copied] * 2, (ctrl, name)
+    summary = {(r["controller"], r["speed"], r["vehicle_m"], r["vehicle_actuator_tau"]): r for r in rows}
+    for (c, v, m, t), r in summary.items():
+        if c == "passive":
+            base = summary[(c, v, m, 0.0)]
+            assert {k: x for k, x in r.items() if k not in ("point", "vehicle_actuator_tau")} == \
+                   {k: x for k, x in base.items() if k not in ("point", "vehicle_actuator_tau")}
+    # a directory of the same sweep planned without the copies (an earlier version) is not mixed in
+    with open(os.path.join(out, "manifest.json")) as f:
+        manifest = json.load(f)
+    assert manifest["copied_points"] == 8
+    del manifest["copied_points"]
+    with open(os.path.join(out, "manifest.json"), "w") as f:
+        json.dump(manifest, f)
+    with pytest.raises(ValueError, match=r"planned with 0 passive point\(s\) copied .*\(this run copies 8"):
+        sweep.run_sweep(path, out, chunk_size=4, progress=False)
+
+
+def test_passive_car_is_the_same_at_every_actuator_lag():
+    """What the copies rest on: the passive car's metrics do not depend on actuator_tau, bitwise
+    (compared at the same batch positions: the vector code's rounding differs between positions,
+    measured 1e-13 relative in heave_acc_wk_rms for one car at three positions)."""
+    keys = jax.random.split(jax.random.PRNGKey(3), 3)
+    q = jnp.stack([js.road.iso8608(k, "C", 20.0, 0.4, 1e-3) for k in keys])
+    ideal, lag = (js.simulate_metrics(js.VehicleParams.paper().replace(actuator_tau=jnp.array(t)),
+                                      js.controllers.passive(), q, 1e-3, warmup=0.1)
+                  for t in ([0.0, 0.0, 0.0], [0.0, 0.005, 0.04]))
+    for name in ideal:
+        assert np.array_equal(np.asarray(ideal[name]), np.asarray(lag[name]), equal_nan=True), name
+
+
 def test_chunks_are_not_padded_beyond_their_group(tmp_path, monkeypatch):
     # passive: 2 points x 2 realisations; skyhook c_sky = [a, b]: 4 points; default (memory) chunk size
     path = tmp_path / "g.toml"
