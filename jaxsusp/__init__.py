@@ -8,7 +8,8 @@ The public API::
     traj = js.simulate(car, js.controllers.skyhook(3000.0), q, dt=1e-3)
 """
 
-from . import controllers, metrics, model, road, streaming
+from . import analysis, controllers, metrics, model, road, streaming
+from .analysis import closed_loop_poles
 from .model import CarState, dynamics, linearize, modal_frequencies
 from .params import VehicleParams
 from .simulate import Trajectory, simulate, simulate_metrics
@@ -16,4 +17,5 @@ from .simulate import Trajectory, simulate, simulate_metrics
 __version__ = "0.1.0"
 
 __all__ = ["VehicleParams", "CarState", "Trajectory", "dynamics", "linearize", "modal_frequencies",
-           "simulate", "simulate_metrics", "controllers", "metrics", "model", "road", "__version__"]
+           "simulate", "simulate_metrics", "closed_loop_poles", "analysis", "controllers", "metrics", "model",
+           "road", "__version__"]

@@ -126,7 +126,7 @@ class ArrayRoad(NamedTuple):
 def rollout(vehicle: VehicleParams, controller: Controller, road, dt: float, x0: CarState, *,
             n_sub: int = 1, observe: Callable[[Sample], Any] | None = None,
             accumulate: tuple[Callable, Callable] | None = None, checkpoint_every: int | None = None,
-            chunk_steps: int | None = None, truncate: bool = False):
+            chunk_steps: int | None = None, truncate: bool = False, controller_state0=None, force0=None):
     """The engine, in the batch-last layout. Most users want :func:`simulate`.
 
     Args:
@@ -148,6 +148,9 @@ def rollout(vehicle: VehicleParams, controller: Controller, road, dt: float, x0:
       truncate: stop gradients through the carried state at every chunk boundary (truncated
         backpropagation through time: each chunk's influence on later chunks is ignored). The
         forward values are unchanged.
+      controller_state0: the controller's state at the start (default ``controller.init``).
+      force0: a lagging actuator's force at the start, (4, B) [N] (default 0: at rest); ignored for
+        the ideal actuator. With ``controller_state0`` it continues a run exactly.
 
     Every control period is itself rematerialised in the backward pass (only its carry is kept).
     Returns ``(x_final, u_last, controller_state, acc, ys)``.
@@ -179,10 +182,14 @@ def rollout(vehicle: VehicleParams, controller: Controller, road, dt: float, x0:
 
     q_first = jnp.broadcast_to(source.first(dtype), x0.wheel.shape[:1] + source.first(dtype).shape[1:])
     obs0 = Observation(jnp.zeros((), dtype), x0, q_first, dt * n_sub)
-    cstate0 = controller.init(obs0)
+    cstate0 = controller.init(obs0) if controller_state0 is None else controller_state0
     u0 = jnp.zeros_like(x0.wheel)
-    fa0 = u0 if lag else ()          # the actuator starts at rest, with no force
-    sample0 = Sample(jnp.zeros((), jnp.int32), x0, u0, q_first, f(u0)(x0, q_first), u0)
+    if lag:                          # by default the actuator starts at rest, with no force
+        fa0 = u0 if force0 is None else jnp.broadcast_to(jnp.asarray(force0, dtype), u0.shape)
+    else:
+        fa0 = ()
+    force_first = fa0 if lag else u0
+    sample0 = Sample(jnp.zeros((), jnp.int32), x0, force_first, q_first, f(force_first)(x0, q_first), u0)
     acc0 = accumulate[0](sample0) if accumulate else ()
 
     def substep(carry, xs):

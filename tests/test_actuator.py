@@ -295,3 +295,26 @@ def test_lag_aware_lqr_keeps_more_of_its_gain_on_slow_actuators():
         assert ratio["aware"][k] < ratio["ideal design"][k] - 0.02, ratio
     assert ratio["aware"]["roll_acc_we_rms"] < 0.85 * ratio["ideal design"]["roll_acc_we_rms"], ratio
     assert ratio["aware"]["tyre_load_ratio"] < 1.15 * ratio["ideal design"]["tyre_load_ratio"], ratio
+
+
+def test_rollout_continues_a_lagged_run_exactly_from_its_state():
+    """The engine's controller_state0 and force0: two halves of a lagged PSMC run, the second started
+    from the first's car, controller state and delivered force, equal the whole run."""
+    from jaxsusp.model import CarState
+    from jaxsusp.simulate import rollout
+
+    car = CAR.replace(actuator_tau=jnp.asarray(0.005))
+    ctl = js.controllers.psmc(car)
+    car_b, ctl_b = (to_batch_last(t, event_ndims(t), ()) for t in (car, ctl))
+    ctl_b = ctl_b.prepare()
+    q = ref.half_sine_bump_left(height=0.05, length=2.0, speed=10.0, start=0.05)(np.arange(401) * DT)
+    q = jnp.asarray(q)[:, :, None]                                        # (T, 4, 1)
+    x0 = CarState.zeros((1,), jnp.float64)
+    force = lambda s: s.u  # noqa: E731
+    x_all, _, c_all, _, f_all = rollout(car_b, ctl_b, q, DT, x0, observe=force)
+    x_h, _, c_h, _, f_h = rollout(car_b, ctl_b, q[:201], DT, x0, observe=force)
+    x_2, _, c_2, _, f_2 = rollout(car_b, ctl_b, q[200:], DT, x_h, observe=force, controller_state0=c_h,
+                                  force0=f_h[-1])
+    assert float(jnp.max(jnp.abs(f_h[-1]))) > 100.0
+    np.testing.assert_allclose(f_2, f_all[200:], rtol=1e-12, atol=1e-9)
+    np.testing.assert_allclose(x_2.to_vector(), x_all.to_vector(), rtol=1e-12, atol=1e-15)
