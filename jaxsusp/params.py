@@ -37,9 +37,10 @@ class VehicleParams:
     tau = 0 is 0 (the ideal branch) and says nothing about small lags: tune or sweep tau from
     tau >= dt. Skyhook is not told of the lag; LQR and PSMC design for it when the car they are
     built for has one (``lqr(car)``, ``psmc(car)``; ``model_actuator_tau=0`` gives their designs for
-    an ideal actuator, the article's law for PSMC). Every rollout starts with the actuators at zero force (``x0`` holds the
-    car's 14 states only), so a run restarted from ``traj.x[-1]`` of a lagged run is not its
-    continuation.
+    an ideal actuator, the article's law for PSMC). Every rollout starts with the actuators at zero
+    force (``x0`` holds the car's 14 states only), so a run restarted from ``traj.x[-1]`` of a lagged
+    run is not its continuation; the engine's ``simulate.rollout(..., controller_state0=, force0=)``
+    continues one exactly.
 
     ``damper_eps`` (static) regularises the square-root damper: ``c3 v / sqrt(|v| + eps)``
     equals the article's ``c3 sqrt(|v|) sgn(v)`` for |v| >> eps and has the finite slope

@@ -26,6 +26,10 @@ def test_passive_poles_are_the_linear_model_eigenvalues():
     # RK4 at 1 ms maps exp(A dt) to fifth order in omega dt: 1e-5 of |s| for the 12 Hz wheel hop
     _match(poles.s, np.linalg.eigvals(np.asarray(A)), rtol=1e-5)
     assert np.all(np.diff(poles.damping) >= 0)                   # least damped first
+    # five steps per control period: the same poles (lambda^5 per period, the same s)
+    slow = js.closed_loop_poles(LIN, js.controllers.passive(), 1e-3, control_dt=5e-3)
+    assert slow.control_dt == pytest.approx(5e-3)
+    _match(slow.s, poles.s, rtol=1e-9)
 
 
 def test_lqr_poles_approach_the_continuous_closed_loop():
