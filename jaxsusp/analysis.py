@@ -13,7 +13,8 @@ Linearising about rest is what it says: the nonlinear damper's ``c3 sqrt(|v|)`` 
 slope at v = 0 (the regularised ``damper_eps`` slope), so analyse ``params.linear()`` (what the
 controllers are designed on) or ``params.equivalent_linear(v_rms)`` (the damping at ride amplitude).
 Controller states that do not move at rest (counters, sums of squares, PSMC's fuzzy weights, whose
-adaptation is of second order there) appear as poles at ``lambda = 1`` (``s = 0``).
+adaptation is of second order there) appear as poles at ``lambda = 1`` (``s = 0``, damping 0; an
+eigenvalue within 1e-9 of 1 is taken as exactly 1).
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ class ClosedLoopPoles(NamedTuple):
     eigenvalues: np.ndarray   #: lambda, complex, per control period
     s: np.ndarray             #: log(lambda) / T_c, complex [1/s]
     frequency: np.ndarray     #: |s| / (2 pi) [Hz]
-    damping: np.ndarray       #: -Re(s) / |s| (1 where s = 0)
+    damping: np.ndarray       #: -Re(s) / |s| (0 for the marginal lambda = 1, 1 for lambda = 0)
     control_dt: float         #: the control period T_c [s]
 
     def unstable(self, tol: float = 1e-9) -> np.ndarray:
@@ -97,10 +98,12 @@ def closed_loop_poles(params: VehicleParams, controller: Controller, dt: float, 
 
     phi = np.asarray(jax.jit(jax.jacfwd(period))(z0), dtype=np.float64)
     lam = np.linalg.eigvals(phi).astype(complex)
+    # states that do not move at rest have lambda = 1 up to rounding: marginal, s = 0, damping 0
+    lam = np.where(np.abs(lam - 1.0) < 1e-9, 1.0 + 0j, lam)
     with np.errstate(divide="ignore", invalid="ignore"):   # lambda = 0 (a state forgotten in one period): s = -inf
         s = np.where(lam == 0, -np.inf, np.log(np.where(lam == 0, 1.0, lam)) / T_c)
         mag = np.abs(s)
-        damping = np.where((mag > 0) & np.isfinite(mag), -s.real / np.where(mag > 0, mag, 1.0), 1.0)
+        damping = np.where(lam == 1.0, 0.0, np.where(np.isfinite(mag), -s.real / np.where(mag > 0, mag, 1.0), 1.0))
     order = np.lexsort((-lam.imag, damping))
     return ClosedLoopPoles(eigenvalues=lam[order], s=s[order], frequency=mag[order] / (2 * np.pi),
                            damping=damping[order], control_dt=float(T_c))

@@ -239,7 +239,7 @@ example:
 """
 
 
-def _args_simulate(p) -> None:
+def _add_controller_arguments(p) -> None:
     g = p.add_argument_group("controller")
     g.add_argument("--controller", required=True, choices=CONTROLLERS,
                    help="'passive' = no actuator force; 'skyhook' = U_i = -c_sky dz_i on top of "
@@ -254,6 +254,10 @@ def _args_simulate(p) -> None:
     g.add_argument("--u-max", type=positive("N"), default=None, metavar="N",
                    help="actuator force limit [N], > 0, forces saturated to [-u_max, u_max] "
                         "(active controllers only: an error with passive; default: unlimited for skyhook, 3000 for psmc and lqr)")
+
+
+def _args_simulate(p) -> None:
+    _add_controller_arguments(p)
     g = p.add_argument_group("vehicle (the article's Table 1)")
     g.add_argument("--tyre-liftoff", action="store_true",
                    help="a tyre that can leave the road (one-sided contact; VehicleParams.tyre_liftoff); "
@@ -292,6 +296,38 @@ def _validate_car(car, dt: float):
         raise
 
 
+def _check_controller_arguments(args) -> bool:
+    """The controller options' own checks (one-line errors); returns whether it is a Skyhook."""
+    skyhook = args.controller.startswith("skyhook")
+    if args.c_sky is None:
+        args.c_sky = DEFAULT_C_SKY
+    elif not skyhook:
+        raise CLIError("argument --c-sky: applies to skyhook and skyhook-ideal only")
+    if args.u_max is not None and args.controller == "passive":
+        raise CLIError("argument --u-max: applies to the active controllers only (the passive car has no actuator)")
+    if args.actuator_tau is not None and args.controller == "passive":
+        raise CLIError("argument --actuator-tau: applies to the active controllers only (the passive car has no actuator)")
+    return skyhook
+
+
+def _controller(args, params):
+    """The controller of ``--controller`` and its options, designed for ``params`` (LQR for
+    ``--speed``), validated."""
+    import jaxsusp as js
+
+    limit = {} if args.u_max is None else {"u_max": args.u_max}
+    if args.controller.startswith("skyhook"):
+        controller = js.controllers.skyhook(args.c_sky, ideal=args.controller == "skyhook-ideal",
+                                            u_max=args.u_max)
+    elif args.controller == "psmc":
+        controller = js.controllers.psmc(params, **limit)
+    elif args.controller == "lqr":
+        controller = js.controllers.lqr(params, speed=args.speed, **limit)
+    else:
+        controller = js.controllers.passive()
+    return controller.validate()
+
+
 def _cmd_simulate(args) -> int:
     dtype = _setup_precision(args.precision)  # before any array is created
 
@@ -307,15 +343,7 @@ def _cmd_simulate(args) -> int:
     wall = {}
     t_start = time.perf_counter()
     # Validation first: every error below is one line, before any progress output.
-    skyhook = args.controller.startswith("skyhook")
-    if args.c_sky is None:
-        args.c_sky = DEFAULT_C_SKY
-    elif not skyhook:
-        raise CLIError("argument --c-sky: applies to skyhook and skyhook-ideal only")
-    if args.u_max is not None and args.controller == "passive":
-        raise CLIError("argument --u-max: applies to the active controllers only (the passive car has no actuator)")
-    if args.actuator_tau is not None and args.controller == "passive":
-        raise CLIError("argument --actuator-tau: applies to the active controllers only (the passive car has no actuator)")
+    skyhook = _check_controller_arguments(args)
     problem = time_grid_problem(args.duration, args.dt, args.warmup, args.control_dt)
     if problem:
         raise CLIError(f"argument --{problem[0].replace('_', '-')}: {problem[1]}")
@@ -323,17 +351,7 @@ def _cmd_simulate(args) -> int:
     if args.actuator_tau is not None:
         params = params.replace(actuator_tau=jax.numpy.asarray(args.actuator_tau, dtype))
     params = _validate_car(params, args.dt)
-    limit = {} if args.u_max is None else {"u_max": args.u_max}
-    if skyhook:
-        controller = js.controllers.skyhook(args.c_sky, ideal=args.controller == "skyhook-ideal",
-                                            u_max=args.u_max)
-    elif args.controller == "psmc":
-        controller = js.controllers.psmc(params, **limit)
-    elif args.controller == "lqr":
-        controller = js.controllers.lqr(params, speed=args.speed, **limit)
-    else:
-        controller = js.controllers.passive()
-    controller.validate()
+    controller = _controller(args, params)
     u_max = getattr(controller, "u_max", None)
     out_dir = _output_dir(args.out)
 
@@ -487,6 +505,60 @@ jitted chunks sharded over all devices, roads and metrics generated inside the r
 chunks are written atomically to DIR/chunks; running the same command again resumes where it
 stopped. Writes DIR/results.csv (one row per grid point x realisation), DIR/summary.csv (mean, std,
 95% interval per point), DIR/diverged.csv, the sweep definition and versions."""
+
+
+def _args_poles(p) -> None:
+    _add_controller_arguments(p)
+    g = p.add_argument_group("car and loop")
+    g.add_argument("--actuator-tau", type=nonnegative("s"), default=None, metavar="S",
+                   help="actuator time constant [s] of a first-order lag, 0 or >= --dt (active controllers "
+                        "only; psmc and lqr are designed for it); default: the article's ideal actuator")
+    g.add_argument("--speed", type=positive("m/s"), default=20.0, metavar="M_S",
+                   help="design speed of the LQR's road model [m/s] (default: %(default)s)")
+    g.add_argument("--dt", type=positive("s"), default=1e-3, metavar="S",
+                   help="integration step [s] (default: %(default)s)")
+    g.add_argument("--control-dt", type=positive("s"), default=None, metavar="S",
+                   help="control period [s], a whole multiple of --dt (default: --dt)")
+    g = p.add_argument_group("output")
+    g.add_argument("--rows", type=int, default=10, metavar="N",
+                   help="least damped conjugate pairs printed (default: %(default)s)")
+    g.add_argument("--out", default=None, metavar="DIR",
+                   help="also write every pole to DIR/poles.csv (default: print only)")
+
+
+def _cmd_poles(args) -> int:
+    _setup_precision("float64")    # poles near the unit circle need the precision
+    import jax
+
+    import jaxsusp as js
+    from . import io
+
+    _check_controller_arguments(args)
+    if args.rows < 1:
+        raise CLIError(f"argument --rows: {args.rows} must be >= 1")
+    if args.control_dt is not None:
+        n_sub = args.control_dt / args.dt
+        if abs(n_sub - round(n_sub)) > 1e-9 * n_sub or round(n_sub) < 1:
+            raise CLIError(f"argument --control-dt: {args.control_dt:g} s is not a whole multiple of --dt = {args.dt:g} s")
+    params = js.VehicleParams.paper()
+    if args.actuator_tau is not None:
+        params = params.replace(actuator_tau=jax.numpy.asarray(args.actuator_tau))
+    params = _validate_car(params, args.dt)
+    controller = _controller(args, params)
+    poles = js.closed_loop_poles(params.linear(), controller, args.dt, control_dt=args.control_dt)
+    n_unstable = int(poles.unstable().sum())
+    print(f"{args.controller} on the linear car (jaxsusp.closed_loop_poles), control period "
+          f"{1e3 * poles.control_dt:g} ms" + (f", actuator lag {1e3 * args.actuator_tau:g} ms" if args.actuator_tau else "")
+          + f": {len(poles.s)} poles, {n_unstable} unstable")
+    print(poles.table(args.rows, min_frequency=1e-6))
+    if args.out:
+        out_dir = _output_dir(args.out)
+        io.write_csv_atomic(os.path.join(out_dir, "poles.csv"), {
+            "frequency_hz": poles.frequency, "damping": poles.damping, "abs_lambda": abs(poles.eigenvalues),
+            "lambda_re": poles.eigenvalues.real, "lambda_im": poles.eigenvalues.imag,
+            "s_re": poles.s.real, "s_im": poles.s.imag})
+        print(f"wrote {os.path.join(out_dir, 'poles.csv')}")
+    return 0
 
 
 def _memory(text: str) -> float:
@@ -659,6 +731,8 @@ COMMANDS: tuple[Command, ...] = (
             _cmd_plot),
     Command("tune", "tune controller parameters by gradient descent through rollouts (or --pareto fronts)",
             _args_tune, _cmd_tune, _TUNE_DESCRIPTION),
+    Command("poles", "closed-loop poles of a controller on the linear car (stability, wheel-hop damping)",
+            _args_poles, _cmd_poles),
 )
 
 

@@ -496,3 +496,27 @@ def test_loss_curves_label_the_log_axis_with_plain_numbers():
         assert labels, "no tick label at all"
         for text in labels:
             assert float(text) > 0 and "10^" not in text and "times" not in text, text
+
+
+def test_poles_prints_the_least_damped_pairs_and_writes_them(tmp_path, capsys):
+    out = str(tmp_path / "poles")
+    assert main(["poles", "--controller", "psmc", "--rows", "3", "--out", out]) == 0
+    text = capsys.readouterr().out
+    assert "105 poles, 6 unstable" in text and "frequency [Hz]" in text          # PSMC's undamped wheel hop
+    import csv
+    with open(os.path.join(out, "poles.csv")) as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 105 and float(rows[0]["damping"]) < 0 and 11.0 < float(rows[0]["frequency_hz"]) < 13.0
+    assert main(["poles", "--controller", "lqr", "--actuator-tau", "0.01"]) == 0
+    assert "22 poles, 0 unstable" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--controller", "passive", "--actuator-tau", "0.01"], "argument --actuator-tau: applies to the active"),
+    (["--controller", "psmc", "--rows", "0"], "argument --rows: 0 must be >= 1"),
+    (["--controller", "psmc", "--control-dt", "0.0015"], "argument --control-dt: 0.0015 s is not a whole multiple"),
+    (["--controller", "lqr", "--actuator-tau", "0.0005"], "argument --actuator-tau: VehicleParams.actuator_tau"),
+])
+def test_poles_refuses_bad_options_with_one_line(args, message, capsys):
+    assert main(["poles"] + args) == 2
+    assert message in capsys.readouterr().err
