@@ -318,3 +318,14 @@ def test_rollout_continues_a_lagged_run_exactly_from_its_state():
     assert float(jnp.max(jnp.abs(f_h[-1]))) > 100.0
     np.testing.assert_allclose(f_2, f_all[200:], rtol=1e-12, atol=1e-9)
     np.testing.assert_allclose(x_2.to_vector(), x_all.to_vector(), rtol=1e-12, atol=1e-15)
+
+
+@pytest.mark.parametrize("family", ["psmc", "lqr"])
+def test_model_actuator_tau_is_validated_and_defaults_to_the_cars(family):
+    factory = getattr(js.controllers, family)
+    car = CAR.replace(actuator_tau=jnp.asarray(0.01))
+    assert float(factory(car).model.actuator_tau) == 0.01                      # "car": the car's lag
+    assert factory(car, model_actuator_tau=None).model.actuator_tau is None    # the ideal-actuator design
+    assert float(factory(CAR, model_actuator_tau=0.02).model.actuator_tau) == 0.02
+    with pytest.raises(ValueError, match=rf"{family}\.model_actuator_tau = -0.01 is out of range; allowed: finite and >= 0"):
+        factory(car, model_actuator_tau=-0.01)
