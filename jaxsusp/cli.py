@@ -532,14 +532,14 @@ def _cmd_poles(args) -> int:
 
     import jaxsusp as js
     from . import io
+    from .integrate import control_dt_problem
 
     _check_controller_arguments(args)
     if args.rows < 1:
         raise CLIError(f"argument --rows: {args.rows} must be >= 1")
-    if args.control_dt is not None:
-        n_sub = args.control_dt / args.dt
-        if abs(n_sub - round(n_sub)) > 1e-9 * n_sub or round(n_sub) < 1:
-            raise CLIError(f"argument --control-dt: {args.control_dt:g} s is not a whole multiple of --dt = {args.dt:g} s")
+    problem = control_dt_problem(args.dt, args.control_dt)
+    if problem:
+        raise CLIError(f"argument --control-dt: {problem}")
     params = js.VehicleParams.paper()
     if args.actuator_tau is not None:
         params = params.replace(actuator_tau=jax.numpy.asarray(args.actuator_tau))

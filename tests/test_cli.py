@@ -514,7 +514,7 @@ def test_poles_prints_the_least_damped_pairs_and_writes_them(tmp_path, capsys):
 @pytest.mark.parametrize("args, message", [
     (["--controller", "passive", "--actuator-tau", "0.01"], "argument --actuator-tau: applies to the active"),
     (["--controller", "psmc", "--rows", "0"], "argument --rows: 0 must be >= 1"),
-    (["--controller", "psmc", "--control-dt", "0.0015"], "argument --control-dt: 0.0015 s is not a whole multiple"),
+    (["--controller", "psmc", "--control-dt", "0.0015"], "argument --control-dt: 0.0015 s must be a whole multiple (>= 1) of dt = 0.001 s"),
     (["--controller", "lqr", "--actuator-tau", "0.0005"], "argument --actuator-tau: VehicleParams.actuator_tau"),
 ])
 def test_poles_refuses_bad_options_with_one_line(args, message, capsys):
