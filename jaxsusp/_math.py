@@ -5,7 +5,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-__all__ = ["signed_sqrt", "matvec", "saturate"]
+__all__ = ["signed_sqrt", "matvec", "saturate", "positive_or_one"]
 
 def signed_sqrt(v, eps: float):
     """``v / sqrt(|v| + eps)``: equals ``sqrt(|v|) * sgn(v)`` for |v| >> eps, finite slope at 0."""
@@ -23,6 +23,17 @@ def matvec(M, v):
     if M.ndim == 2:
         return jnp.tensordot(M, v, axes=1)
     return jnp.einsum("ijb,j...b->i...b", M, v)
+
+
+def positive_or_one(x):
+    """``(x > 0, where(x > 0, x, 1))``: the mask and a stand-in that is safe to divide by.
+
+    For laws with a limit at ``x = 0`` (a lag time constant of 0 is the ideal actuator): the
+    caller selects the limit with the mask, and the untaken branch, evaluated on 1 instead of 0,
+    stays finite, so ``where`` passes no NaN into the gradient.
+    """
+    positive = x > 0
+    return positive, jnp.where(positive, x, jnp.ones_like(x))
 
 
 def saturate(u, u_max):

@@ -21,7 +21,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from ._math import matvec, signed_sqrt
+from ._math import matvec, positive_or_one, signed_sqrt
 from .params import VehicleParams
 
 __all__ = ["CarState", "CarMatrices", "car_matrices", "corner_heights", "suspension_deflection",
@@ -158,12 +158,10 @@ def actuator_force(p: VehicleParams, f0, command, s: float):
     times rather than integrating it). ``tau = 0`` is the ideal actuator (``U = U_c`` from the start
     of the step). ``s`` is a static number of seconds, 0 <= s.
     """
-    tau = p.actuator_tau
-    lagging = tau > 0
+    lagging, tau_safe = positive_or_one(p.actuator_tau)
     start = jnp.where(lagging, f0, command)
     if s == 0:
         return start
-    tau_safe = jnp.where(lagging, tau, 1.0)   # the untaken branch must not divide by zero (gradients)
     return command + (start - command) * jnp.where(lagging, jnp.exp(-s / tau_safe), 0.0)
 
 

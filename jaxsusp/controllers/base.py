@@ -22,7 +22,7 @@ import jax.numpy as jnp
 
 from ..model import CarState
 
-__all__ = ["Observation", "Controller", "check_positive", "per_car"]
+__all__ = ["Observation", "Controller", "check_positive", "with_model_lag", "per_car"]
 
 
 class Observation(NamedTuple):
@@ -85,6 +85,21 @@ def check_positive(owner: str, name: str, value, allow_zero: bool = False, allow
         rng = ">= 0" if allow_zero else "> 0"
         shown = f"{float(v.reshape(-1)[np.argmax(bad.reshape(-1))]):g}"
         raise ValueError(f"{owner}.{name} = {shown} is out of range; allowed: finite and {rng}")
+
+
+def with_model_lag(owner: str, model, model_actuator_tau):
+    """The design model with the actuator lag a controller's design assumes.
+
+    ``model_actuator_tau``: ``"car"`` keeps ``model.actuator_tau`` (the car's own lag); ``None``
+    designs for an ideal actuator; a number >= 0 [s] is the lag assumed (0: the ideal design, as
+    a traced value). A negative or non-finite number raises ``ValueError`` naming
+    ``{owner}.model_actuator_tau``.
+    """
+    if isinstance(model_actuator_tau, str) and model_actuator_tau == "car":
+        return model
+    check_positive(owner, "model_actuator_tau", model_actuator_tau, allow_zero=True, allow_none=True)
+    tau = None if model_actuator_tau is None else jnp.asarray(model_actuator_tau, jnp.result_type(float))
+    return model.replace(actuator_tau=tau)
 
 
 def per_car(fn, *trees):

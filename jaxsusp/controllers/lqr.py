@@ -30,11 +30,11 @@ import math
 import jax
 import jax.numpy as jnp
 
-from .._math import matvec, saturate
+from .._math import matvec, positive_or_one, saturate
 from .._tree import param, pytree_dataclass
 from ..model import actuator_force, car_matrices, linearize
 from ..params import VehicleParams
-from .base import Controller, Observation, check_positive, per_car
+from .base import Controller, Observation, check_positive, per_car, with_model_lag
 
 __all__ = ["LQR", "lqr", "solve_care", "lqr_gain"]
 
@@ -120,8 +120,7 @@ def lqr_gain(model, w_acc, w_defl, w_tyre, w_force, travel, force_scale, speed, 
     tau = model.actuator_tau
     if tau is None:
         return K
-    lagging = tau > 0
-    tau_safe = jnp.where(lagging, tau, 1.0)      # the untaken branch must stay finite (gradients)
+    lagging, tau_safe = positive_or_one(tau)
     A_lag, B_lag, C_lag = _lagged_design(A, B, C, D, tau_safe)
     _, K_lag = solve_care(A_lag, B_lag, C_lag.T @ (w[:, None] * C_lag), r_force)
     K_ideal = jnp.concatenate([K, jnp.zeros((4, 4), K.dtype)], axis=1)
@@ -201,10 +200,7 @@ def lqr(params: VehicleParams | None = None, *, heave=1.0, pitch=1.0, roll=1.0, 
     params = VehicleParams.paper() if params is None else params
     f = jnp.result_type(float)
     a = lambda v: jnp.asarray(v, dtype=f)  # noqa: E731
-    model = params.linear()
-    if not (isinstance(model_actuator_tau, str) and model_actuator_tau == "car"):
-        check_positive("lqr", "model_actuator_tau", model_actuator_tau, allow_zero=True, allow_none=True)
-        model = model.replace(actuator_tau=None if model_actuator_tau is None else a(model_actuator_tau))
+    model = with_model_lag("lqr", params.linear(), model_actuator_tau)
     w_acc = jnp.stack(jnp.broadcast_arrays(a(heave), a(pitch), a(roll)), axis=-1)   # batch axes lead
     return LQR(model=model, w_acc=w_acc, w_defl=a(susp_defl),
                w_tyre=a(tyre_defl), w_force=a(force), travel=a(travel), force_scale=a(force_scale),

@@ -41,12 +41,12 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from .._math import matvec, saturate
+from .._math import matvec, positive_or_one, saturate
 from .._tree import param, pytree_dataclass, static
 from ..model import actuator_force, car_matrices, suspension_deflection, suspension_force
 from ..params import VehicleParams
 from . import fuzzy
-from .base import Controller, Observation, check_positive, per_car
+from .base import Controller, Observation, check_positive, per_car, with_model_lag
 
 __all__ = ["PSMC", "PSMCState", "psmc", "predictive_gain", "lag_factor"]
 
@@ -79,8 +79,7 @@ def lag_factor(tau, T):
     of time constant ``tau`` [s] delivers on average over the horizon ``T`` [s] (the rest,
     ``1 - a``, is the force it already delivers). ``a = 1`` at ``tau = 0`` (ideal), ``a ~ T/(2 tau)``
     for ``tau >> T``."""
-    lagging = tau > 0
-    tau_safe = jnp.where(lagging, tau, 1.0)     # the untaken branch must not divide by zero (gradients)
+    lagging, tau_safe = positive_or_one(tau)
     return jnp.where(lagging, 1.0 + (tau_safe / T) * jnp.expm1(-T / tau_safe), 1.0)
 
 
@@ -235,10 +234,7 @@ def psmc(params: VehicleParams | None = None, **overrides) -> PSMC:
     """
     params = VehicleParams.paper() if params is None else params
     model = overrides.pop("model", params.linear())
-    tau = overrides.pop("model_actuator_tau", "car")    # the lag the prediction assumes ("car": the car's)
-    if not (isinstance(tau, str) and tau == "car"):
-        check_positive("psmc", "model_actuator_tau", tau, allow_zero=True, allow_none=True)
-        model = model.replace(actuator_tau=None if tau is None else jnp.asarray(tau, jnp.result_type(float)))
+    model = with_model_lag("psmc", model, overrides.pop("model_actuator_tau", "car"))
     f = jnp.result_type(float)
     arr = lambda v: jnp.asarray(v, dtype=f)  # noqa: E731
     T = overrides.pop("T", 0.02)
