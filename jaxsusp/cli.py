@@ -699,8 +699,9 @@ def _cmd_tune(args) -> int:
         print(io.format_table(rows, list(rows[0])))
         return 0
     res = run_recipe(args.file, out_dir, progress=not args.quiet)
-    with open(os.path.join(out_dir, "before_after.md")) as f:
-        print(f.read())
+    for name in ["before_after.md"] + (["variants.md"] if "before_by_variant" in res else []):
+        with open(os.path.join(out_dir, name)) as f:
+            print(f.read())
     if not args.quiet:
         why = f" ({res['mode_note']})" if res["mode_note"] else ""
         print(f"gradient mode: {res['mode']}{why}; wrote {out_dir}/", file=sys.stderr)

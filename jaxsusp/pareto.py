@@ -62,7 +62,8 @@ def pareto_front(recipe: dict, bounds=DEFAULT_BOUNDS, families=None, *, steps: i
                                    speeds=tuple(float(s) for s in r["speeds"]), duration=float(r["duration"]),
                                    dt=float(r["dt"]), warmup=float(r["warmup"]), batch=r["batch"],
                                    n_val=r["validation"], checkpoint_every=r["checkpoint_every"],
-                                   truncate=r["truncate"], seed=t["seed"])
+                                   truncate=r["truncate"], seed=t["seed"],
+                                   variants=tuple((k, tuple(v)) for k, v in recipe.get("variants", {}).items()))
             res = tune(problem, n_steps, point_dir, learning_rate=t["learning_rate"], mode=t["mode"],
                        eval_every=max(1, n_steps), progress=False)
             ref = problem.reference
@@ -103,7 +104,9 @@ def _point_identity(recipe: dict, family: str, bound: float, steps: int, start: 
     return json.dumps(dict(family=family, names=list(PARETO_FAMILIES[family]), bound=float(bound), steps=int(steps),
                            roads=recipe["roads"], loss=weights_identity(recipe["loss"]),
                            learning_rate=t["learning_rate"], mode=t["mode"], seed=t["seed"], start=start,
-                           row_format=_ROW_FORMAT),
+                           row_format=_ROW_FORMAT,
+                           # absent without variants: rows written before robust tuning are still taken
+                           **({"variants": recipe["variants"]} if recipe.get("variants") else {})),
                       sort_keys=True, default=str)
 
 

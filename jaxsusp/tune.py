@@ -12,7 +12,14 @@ The loss (dimensionless, 1 for the passive car with unit weights)::
         + w_force  * (force_excess_rms / force_limit)^2 * 1e2
         + w_force_rate * (0.01 F softplus((force_rate_rms - F) / (0.01 F)) / F)^2 * 1e2,  F = force_rate_limit
 
-with the smooth excess measures of :func:`jaxsusp.streaming.streaming_summary`. Parameters are
+with the smooth excess measures of :func:`jaxsusp.streaming.streaming_summary`.
+
+Robust tuning: ``variants`` (a recipe's ``[variants]`` table) varies the plant - any
+:class:`~jaxsusp.VehicleParams` leaf, a list of values each - while the controller keeps its design
+for the nominal car. Every combination of the values (their product) drives an equal share of
+each speed's roads, training and validation alike, and its comfort terms are normalised by the
+passive car of the same variant, so the loss is the average over plants of each plant's own
+comfort ratio plus the penalties. Parameters are
 optimised in an unconstrained space: a positive parameter ``p = p0 softplus(r + c)`` (``r = 0``
 at the start, ``softplus(c) = 1``), so every parameter moves on a relative scale and stays
 positive; unconstrained ones (fuzzy centres) as ``p = p0 + s r``. The damper pair keeps
@@ -25,6 +32,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import hashlib
+import itertools
 import json
 import math
 import os
@@ -120,10 +128,15 @@ class TuningProblem:
     truncate: bool = False
     fixed_roads: bool = False         #: every step on the same training roads (deterministic descent)
     seed: int = 0
-    reference: dict = dataclasses.field(default_factory=dict)   #: passive weighted RMS per speed
+    #: passive weighted RMS: {axis: {speed: value}}, and {axis: {speed: (value per variant)}} with variants
+    reference: dict = dataclasses.field(default_factory=dict)
+    #: plant variants (robust tuning): ((VehicleParams field, (value, ...)), ...); the plant runs
+    #: every combination (:func:`variant_cells`), each on an equal share of each speed's roads
+    variants: tuple = ()
 
     def __hash__(self):
-        return hash((self.family, self.names, self.speeds, self.duration, self.dt, self.batch, self.seed))
+        return hash((self.family, self.names, self.speeds, self.duration, self.dt, self.batch, self.seed,
+                     self.variants))
 
 
 def _get(problem_or_pair, name):
@@ -197,24 +210,56 @@ def road_speeds(speeds, n: int) -> np.ndarray:
     return np.repeat(np.asarray(speeds, float), [n // k + (i < n % k) for i in range(k)])
 
 
+def variant_cells(problem: TuningProblem) -> list[dict]:
+    """The plant variants' combinations in order, ``{field: value}`` each (the last field varies
+    fastest); one empty combination where the problem has no variants."""
+    fields = [k for k, _ in problem.variants]
+    return [dict(zip(fields, values)) for values in itertools.product(*(v for _, v in problem.variants))]
+
+
+def road_cells(problem: TuningProblem, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The speed and the plant variant (index into :func:`variant_cells`) of each of ``n`` roads:
+    the (speed, variant) cells in blocks as even as possible, as :func:`road_speeds` (without
+    variants the speeds are exactly ``road_speeds(problem.speeds, n)``)."""
+    n_var = len(variant_cells(problem))
+    cell = road_speeds(tuple(range(len(problem.speeds) * n_var)), n).astype(int)
+    return np.asarray(problem.speeds, float)[cell // n_var], cell % n_var
+
+
+def plant(problem: TuningProblem, vehicle, n: int):
+    """The plant of each of ``n`` roads: ``vehicle`` with the variant fields of :func:`road_cells`
+    as (n,) leaves (``vehicle`` itself without variants)."""
+    if not problem.variants:
+        return vehicle
+    cells, (_, variant) = variant_cells(problem), road_cells(problem, n)
+    dtype = jnp.result_type(vehicle.m)
+    return vehicle.replace(**{k: jnp.asarray(np.array([cells[j][k] for j in variant]), dtype)
+                              for k, _ in problem.variants})
+
+
 def _roads(problem: TuningProblem, key, n: int, with_scale: bool = True):
-    """``n`` fresh roads split over the problem's speeds (:func:`road_speeds`), generated in the
-    rollout, and the passive reference of each road's speed (the loss's normalisation)."""
+    """``n`` fresh roads split over the problem's speeds and plant variants (:func:`road_cells`),
+    generated in the rollout, and the passive reference of each road's speed and variant (the
+    loss's normalisation)."""
     keys = jax.random.split(key, n)
-    speeds = road_speeds(problem.speeds, n)
-    wheelbase = float(problem.base_vehicle.a + problem.base_vehicle.b)
+    speeds, variant = road_cells(problem, n)
+    car = plant(problem, problem.base_vehicle, n)
+    wheelbase = np.asarray(car.a + car.b, float)
     stream = road.iso8608_stream(keys, problem.road_class, speeds, problem.duration, problem.dt,
-                                 wheelbase=wheelbase)
+                                 wheelbase=wheelbase if wheelbase.ndim else float(wheelbase))
     if not with_scale:
-        return stream, speeds
+        return stream, (speeds, variant)
     ref = problem.reference
-    scale = {a: jnp.asarray([ref[a][float(s)] for s in speeds]) for a in ("heave", "pitch", "roll")}
+    pick = (lambda r, s, j: r[float(s)][j]) if problem.variants else (lambda r, s, j: r[float(s)])  # noqa: E731
+    scale = {a: jnp.asarray([pick(ref[a], s, j) for s, j in zip(speeds, variant)]) for a in ("heave", "pitch", "roll")}
     return stream, scale
 
 
 def evaluate(problem: TuningProblem, vehicle, ctrl, stream):
-    """Streaming metrics of (vehicle, controller) on ``stream``'s roads (batch of cars)."""
-    return simulate_metrics(vehicle, ctrl, stream, problem.dt, warmup=problem.warmup, bands=(),
+    """Streaming metrics of (vehicle, controller) on ``stream``'s roads (batch of cars), each road
+    driven by its plant variant (:func:`plant`)."""
+    car = plant(problem, vehicle, int(stream.speed.shape[0]))
+    return simulate_metrics(car, ctrl, stream, problem.dt, warmup=problem.warmup, bands=(),
                             checkpoint_every=problem.checkpoint_every, truncate=problem.truncate,
                             travel_limit=problem.weights.travel_limit,
                             force_limit=problem.weights.force_limit)
@@ -350,11 +395,44 @@ def _check_problem(p: TuningProblem) -> None:
                              f"(every speed needs roads)")
     check_weights(p.weights)
     p.base_vehicle.validate(p.dt)
+    _check_variants(p)
     problem = time_grid_problem(p.duration, p.dt, p.warmup)
     if problem:
         raise ValueError(f"{problem[0]} = {problem[1]}")
     p.base_controller.validate()
     check_start(p.names, p.base_vehicle, p.base_controller)
+
+
+def _check_variants(p: TuningProblem) -> None:
+    """Raise ``ValueError`` for plant variants that cannot be tuned against (before compiling)."""
+    if not p.variants:
+        return
+    leaves = [f.name for f in dataclasses.fields(VehicleParams) if not f.metadata.get("static")]
+    for i, item in enumerate(p.variants):
+        if not (isinstance(item, tuple) and len(item) == 2 and isinstance(item[1], tuple)):
+            raise ValueError(f"variants[{i}] = {item!r}; allowed: a (field, (value, ...)) pair")
+        k, values = item
+        if k not in leaves:
+            raise ValueError(f"variants: {k!r} is not a VehicleParams leaf; allowed: {', '.join(leaves)}")
+        if any(k == q for q, _ in p.variants[:i]):
+            raise ValueError(f"variants: {k!r} is given twice; allowed: each field once")
+        if f"vehicle.{k}" in p.names:
+            raise ValueError(f"variants: {k!r} is also tuned (vehicle.{k}); allowed: a field that is not tuned")
+        if not values:
+            raise ValueError(f"variants: {k} has no values; allowed: one or more")
+        problem = config.repeated(list(values))
+        if problem:
+            raise ValueError(f"variants: {k}: {problem}")
+    n_cells = len(p.speeds) * len(variant_cells(p))
+    for what in ("batch", "n_val"):
+        if getattr(p, what) < n_cells:
+            raise ValueError(f"{what} = {getattr(p, what)} must be >= {n_cells}, the number of speeds x plant "
+                             f"variants (every speed needs roads on every variant)")
+    for cell in variant_cells(p):
+        try:
+            p.base_vehicle.replace(**{k: jnp.asarray(v) for k, v in cell.items()}).validate(p.dt)
+        except ValueError as e:
+            raise ValueError(f"variants: the plant {cell}: {e}") from None
 
 
 def make_problem(family: str, names=None, *, vehicle: VehicleParams | None = None, controller=None,
@@ -375,12 +453,14 @@ def make_problem(family: str, names=None, *, vehicle: VehicleParams | None = Non
 
 
 def _passive_reference(problem: TuningProblem) -> dict:
-    stream, speeds = _roads(problem, _val_key(problem), problem.n_val, with_scale=False)
+    stream, (speeds, variant) = _roads(problem, _val_key(problem), problem.n_val, with_scale=False)
     m = evaluate(problem, problem.base_vehicle, controllers.passive(), stream)
-    out = {}
+    out, n_var = {}, len(variant_cells(problem))
     for a, k in (("heave", "heave_acc_wk_rms"), ("pitch", "pitch_acc_we_rms"), ("roll", "roll_acc_we_rms")):
         v = np.asarray(m[k])
-        out[a] = {float(s): float(np.mean(v[speeds == s])) for s in problem.speeds}
+        per_cell = {float(s): tuple(float(np.mean(v[(speeds == s) & (variant == j)])) for j in range(n_var))
+                    for s in problem.speeds}
+        out[a] = per_cell if problem.variants else {s: c[0] for s, c in per_cell.items()}
     return out
 
 
@@ -483,6 +563,25 @@ class Tuner:
         loss, m = self.value(raw, self.val_stream, self.val_scale)
         return float(loss), {k: float(np.nanmean(np.asarray(v))) for k, v in m.items()}
 
+    def validation_by_variant(self, raw) -> list[dict]:
+        """Per plant variant (:func:`variant_cells`, in order): its fields, its loss and the means
+        of its metrics on its share of the validation roads, and its ISO-weighted comfort as a ratio
+        to its own passive car (``heave_ratio``, ``pitch_ratio``, ``roll_ratio``)."""
+        _, m = self.value(raw, self.val_stream, self.val_scale)
+        m = {k: np.asarray(v) for k, v in m.items()}
+        scale = {a: np.asarray(v) for a, v in self.val_scale.items()}
+        _, variant = road_cells(self.problem, self.problem.n_val)
+        rows = []
+        for j, cell in enumerate(variant_cells(self.problem)):
+            sel = variant == j
+            mj = {k: v[sel] for k, v in m.items()}
+            row = dict(cell, loss=float(loss_from_metrics(self.problem, mj, {a: v[sel] for a, v in scale.items()})))
+            for a, k in (("heave", "heave_acc_wk_rms"), ("pitch", "pitch_acc_we_rms"), ("roll", "roll_acc_we_rms")):
+                row[f"{a}_ratio"] = float(np.mean(mj[k] / scale[a][sel]))
+            row.update({k: float(np.nanmean(v)) for k, v in mj.items()})
+            rows.append(row)
+        return rows
+
     def choose_mode(self, raw, stream, scale) -> str:
         """'auto': time one reverse-mode gradient (after compiling) and, where it can win, one in
         forward mode; keep the faster.
@@ -547,7 +646,7 @@ def _digest(tree) -> str:
 #: what each component of a checkpoint's identity is, for the message that refuses another run's
 _IDENTITY_DOC = {"start": "start controller and vehicle (digest of their values: [controller], the car)",
                  "optimizer": "optimiser", "state": "optimiser state", "names": "tuned parameters", "n_val": "validation roads",
-                 "weights": "loss weights and limits"}
+                 "weights": "loss weights and limits", "variants": "plant variants ([variants])"}
 
 
 #: LossWeights' fields before the force-rate term; identities of weights with that term at its
@@ -574,6 +673,8 @@ def run_identity(problem: TuningProblem, settings: dict) -> dict:
                 batch=int(p.batch), n_val=int(p.n_val), seed=int(p.seed), weights=str(weights_identity(p.weights)),
                 warmup=float(p.warmup), checkpoint_every=int(p.checkpoint_every), truncate=bool(p.truncate),
                 fixed_roads=bool(p.fixed_roads), start=_digest((p.base_vehicle, p.base_controller)),
+                # absent without variants: the checkpoints written before robust tuning still resume
+                **({"variants": [[k, [float(v) for v in vals]] for k, vals in p.variants]} if p.variants else {}),
                 **settings)
 
 
@@ -637,7 +738,9 @@ def tune(problem: TuningProblem, steps: int, out_dir: str | None = None, *, lear
     validated at every validation step and at the end (:class:`TuningError` naming the step).
 
     Returns a dict with the tuned raw parameters, the tuned (vehicle, controller), the loss history
-    (train every step, validation every ``eval_every``) and the validation metrics before and after.
+    (train every step, validation every ``eval_every``) and the validation metrics before and after;
+    with plant variants also ``before_by_variant`` and ``after_by_variant``
+    (:meth:`Tuner.validation_by_variant`).
     """
     tuner = Tuner(problem, learning_rate=learning_rate, mode=mode, eval_every=eval_every, optimizer=optimizer)
     state = tuner.init()
@@ -668,9 +771,13 @@ def tune(problem: TuningProblem, steps: int, out_dir: str | None = None, *, lear
                 save_checkpoint(ckpt, state)
     vehicle, ctrl = checked_apply(problem, state["raw"], state["step"])
     after_loss, after = tuner.validation(state["raw"])
+    by_variant = {}
+    if problem.variants:
+        by_variant = dict(before_by_variant=tuner.validation_by_variant(initial_raw(problem)),
+                          after_by_variant=tuner.validation_by_variant(state["raw"]))
     return dict(raw=state["raw"], vehicle=vehicle, controller=ctrl, history=state["history"], mode=chosen,
                 before=dict(loss=before_loss, **before), after=dict(loss=after_loss, **after),
-                timings=tuner.timings, mode_note=tuner.skipped)
+                timings=tuner.timings, mode_note=tuner.skipped, **by_variant)
 
 
 def random_search(problem: TuningProblem, n_candidates: int, *, spread: float = 1.0, seed: int = 1) -> dict:
@@ -739,6 +846,9 @@ _ROADS = Spec({
     "truncate": Field((bool,), "truncated backpropagation at chunk boundaries", default=False),
 })
 _VEHICLE = config.vehicle_spec(list_ok=False)
+#: [variants]: the plant's leaves, a value or a list each (tyre_liftoff is static: one compiled
+#: program per tyre model, so it is a [vehicle] setting, or a sweep axis)
+_VARIANTS = Spec({k: f for k, f in config.vehicle_spec(list_ok=True).fields.items() if k != "tyre_liftoff"})
 _LOSS = Spec({k: Field((float,), f"loss weight/limit {k}", default=getattr(LossWeights(), k),
                        check=(_fraction if k == "tyre_bound" else config.positive if k.endswith("_limit")
                               else config.nonnegative))
@@ -782,8 +892,8 @@ def load_recipe(path) -> dict:
     """Parse and validate a tuning recipe; errors name the key and the line."""
     doc = config.load(path)
     for key in doc.data:
-        if key not in ("tune", "roads", "loss", "controller", "vehicle"):
-            raise doc.error((key,), "unknown table; allowed: tune, roads, loss, controller, vehicle")
+        if key not in ("tune", "roads", "loss", "controller", "vehicle", "variants"):
+            raise doc.error((key,), "unknown table; allowed: tune, roads, loss, controller, vehicle, variants")
     if "tune" not in doc.data:
         raise doc.error((), "missing table [tune]")
     t = _RECIPE.check(doc, doc.data["tune"], ("tune",))
@@ -816,8 +926,20 @@ def load_recipe(path) -> dict:
     given = doc.data.get("vehicle", {})
     vh = _VEHICLE.check(doc, given, ("vehicle",))
     vehicle = {k: vh[k] for k in given}
-    return dict(tune=t, roads=r, loss=LossWeights(**w), controller=dict(ctrl), vehicle=vehicle, path=str(path),
-                doc=doc)
+    given = doc.data.get("variants", {})
+    va = _VARIANTS.check(doc, given, ("variants",))
+    variants = {k: [float(x) for x in (va[k] if isinstance(va[k], list) else [va[k]])] for k in given}
+    for k in variants:
+        if f"vehicle.{k}" in t["parameters"]:
+            raise doc.error(("variants", k), f"vehicle.{k} is tuned; allowed: a field that is not tuned")
+    n_cells = len(r["speeds"]) * math.prod(len(v) for v in variants.values())
+    for key in ("batch", "validation"):
+        if variants and r[key] < n_cells:
+            raise doc.error(("roads", key), f"{r[key]} roads for {len(r['speeds'])} speeds x "
+                                            f"{n_cells // len(r['speeds'])} plant variants; allowed: at least one "
+                                            f"road per speed and variant (>= {n_cells})")
+    return dict(tune=t, roads=r, loss=LossWeights(**w), controller=dict(ctrl), vehicle=vehicle, variants=variants,
+                path=str(path), doc=doc)
 
 
 def controller_from_recipe(recipe: dict):
@@ -857,12 +979,18 @@ def problem_from_recipe(recipe: dict) -> tuple[TuningProblem, dict]:
     kw = dict(road_class=r["road_class"], speeds=tuple(float(s) for s in r["speeds"]), duration=float(r["duration"]),
               dt=float(r["dt"]), warmup=float(r["warmup"]), batch=r["batch"], n_val=r["validation"],
               checkpoint_every=r["checkpoint_every"], truncate=r["truncate"], seed=t["seed"])
+    variants = tuple((k, tuple(v)) for k, v in recipe.get("variants", {}).items())
     problem = TuningProblem(family=t["family"], names=tuple(t["parameters"]), base_vehicle=car,
-                            base_controller=controller, weights=recipe["loss"], **kw)
+                            base_controller=controller, weights=recipe["loss"], variants=variants, **kw)
     try:
         _check_problem(problem)
     except ValueError as e:
-        raise recipe["doc"].error(("tune",), str(e)) from None
+        text = str(e)
+        if text.startswith("variants: the plant "):        # a variant's car: its key, else the table
+            m = re.match(r"variants: the plant .*VehicleParams\.(\w+)", text)
+            key = ("variants", m.group(1)) if m and m.group(1) in recipe["variants"] else ("variants",)
+            raise recipe["doc"].error(key, text[len("variants: "):]) from None
+        raise recipe["doc"].error(("tune",), text) from None
     return dataclasses.replace(problem, reference=_passive_reference(problem)), t
 
 
@@ -895,6 +1023,23 @@ def before_after_markdown(rows: list[dict]) -> str:
     return io.markdown_table(shown, ["metric", "before", "after", "ratio"])
 
 
+#: the columns of ``variants.csv``: per plant variant, before and after tuning
+_VARIANT_COLUMNS = ("loss", "heave_ratio", "pitch_ratio", "roll_ratio", "tyre_load_ratio", "susp_defl_peak",
+                    "force_rms")
+
+
+def variant_rows(before: list, after: list, fields: list) -> list[dict]:
+    """One row per plant variant: its fields, then each of :data:`_VARIANT_COLUMNS` before and after
+    tuning (``heave_ratio``: ISO-weighted RMS over that variant's passive car)."""
+    rows = []
+    for b, a in zip(before, after):
+        row = {k: b[k] for k in fields}
+        for c in _VARIANT_COLUMNS:
+            row[f"{c}_before"], row[f"{c}_after"] = b[c], a[c]
+        rows.append(row)
+    return rows
+
+
 def run_recipe(path, out_dir, *, progress: bool = True) -> dict:
     """``jaxsusp tune FILE --out DIR``: tune, then write params JSON, loss curves and the table."""
     from . import plots
@@ -916,6 +1061,11 @@ def run_recipe(path, out_dir, *, progress: bool = True) -> dict:
     rows = before_after_rows(res["before"], res["after"], travel_limit=problem.weights.travel_limit)
     io.write_csv_atomic(os.path.join(out_dir, "before_after.csv"), rows)
     io.write_text_atomic(os.path.join(out_dir, "before_after.md"), before_after_markdown(rows) + "\n")
+    if problem.variants:
+        rows = variant_rows(res["before_by_variant"], res["after_by_variant"], [k for k, _ in problem.variants])
+        io.write_csv_atomic(os.path.join(out_dir, "variants.csv"), rows)
+        io.write_text_atomic(os.path.join(out_dir, "variants.md"),
+                             io.markdown_table(rows, list(rows[0])))
     hist = res["history"]
     fig = plots.loss_curves([h["step"] for h in hist], [h["train"] for h in hist],
                             [(h["step"], h["val"]) for h in hist if "val" in h],

@@ -520,3 +520,124 @@ def test_before_after_shows_the_smoothing_floor_as_zero_without_a_ratio():
     md = tune.before_after_markdown(list(rows.values()))
     assert "| travel_excess_rms | 0 | 0 | - |" in md and "1e-15" not in md
     assert md.splitlines()[1] == "| --- | ---: | ---: | ---: |"           # '-' keeps the column numeric
+
+
+# ------------------------------------------------------------- robust tuning: plant variants
+
+
+def test_roads_split_over_speeds_and_plant_variants_in_equal_blocks():
+    p = fake("skyhook", ("c_sky",), speeds=(15.0, 25.0), batch=8, n_val=8,
+             variants=(("m", (1400.0, 1800.0)), ("actuator_tau", (0.0, 0.01))))
+    assert tune.variant_cells(p) == [dict(m=1400.0, actuator_tau=0.0), dict(m=1400.0, actuator_tau=0.01),
+                                     dict(m=1800.0, actuator_tau=0.0), dict(m=1800.0, actuator_tau=0.01)]
+    speeds, variant = tune.road_cells(p, 16)
+    assert list(speeds) == [15.0] * 8 + [25.0] * 8 and list(variant) == [0, 0, 1, 1, 2, 2, 3, 3] * 2
+    car = tune.plant(p, p.base_vehicle, 16)
+    assert list(np.asarray(car.m)) == [1400.0] * 4 + [1800.0] * 4 + [1400.0] * 4 + [1800.0] * 4
+    assert list(np.asarray(car.actuator_tau)) == [0.0, 0.0, 0.01, 0.01] * 4
+    assert float(car.ks) == float(p.base_vehicle.ks)                    # the other leaves stay the car's
+    q = fake("skyhook", ("c_sky",), speeds=(15.0, 25.0))                 # no variants: road_speeds, the car itself
+    assert tune.variant_cells(q) == [{}] and list(tune.road_cells(q, 5)[0]) == list(tune.road_speeds((15.0, 25.0), 5))
+    assert tune.plant(q, q.base_vehicle, 5) is q.base_vehicle
+
+
+def test_each_road_is_driven_by_its_variant_and_normalised_by_that_variants_passive_car():
+    import jaxsusp as js
+    p = small("skyhook", ("c_sky",), duration=2.0, warmup=0.5, batch=4, n_val=4, speeds=(20.0,),
+              variants=(("m", (1300.0, 1900.0)),))
+    ref = p.reference["heave"][20.0]
+    assert len(ref) == 2 and ref[0] > ref[1] * 1.05          # the lighter body rides rougher (passive)
+    stream, scale = tune._roads(p, jax.random.PRNGKey(5), 4)
+    np.testing.assert_array_equal(np.asarray(scale["heave"]), [ref[0], ref[0], ref[1], ref[1]])
+    m = tune.evaluate(p, p.base_vehicle, p.base_controller, stream)
+    for j, mass in enumerate((1300.0, 1900.0)):     # each half of the batch alone, on its own car
+        half = jax.tree_util.tree_map(lambda a: a[..., 2 * j:2 * j + 2] if jnp.ndim(a) else a, stream)  # cars last
+        alone = js.simulate_metrics(p.base_vehicle.replace(m=jnp.asarray(mass)), p.base_controller, half, p.dt,
+                                    warmup=p.warmup, bands=(), checkpoint_every=p.checkpoint_every,
+                                    travel_limit=p.weights.travel_limit, force_limit=p.weights.force_limit)
+        for k in ("heave_acc_wk_rms", "tyre_load_ratio", "susp_defl_peak"):
+            np.testing.assert_allclose(np.asarray(m[k])[2 * j:2 * j + 2], np.asarray(alone[k]), rtol=1e-12, err_msg=k)
+    # the controller keeps its design car: Skyhook's model is the nominal car's, whatever the plant
+    assert float(tune.apply(p, tune.initial_raw(p))[1].model.m) == float(p.base_vehicle.m)
+    # one variant at the car's own value is the problem without variants (loss and gradient)
+    one = small("skyhook", ("c_sky",), duration=2.0, warmup=0.5, batch=4, n_val=4, speeds=(20.0,),
+                variants=(("m", (float(p.base_vehicle.m),)),))
+    none = small("skyhook", ("c_sky",), duration=2.0, warmup=0.5, batch=4, n_val=4, speeds=(20.0,))
+    np.testing.assert_allclose(one.reference["heave"][20.0][0], none.reference["heave"][20.0], rtol=1e-12)
+    raw, key5 = {"c_sky": jnp.asarray(0.3)}, jax.random.PRNGKey(5)
+    (l1, g1), (l0, g0) = (jax.jit(lambda r, s, c, q=q: tune.gradient(q, r, s, c))(raw, *tune._roads(q, key5, 4))
+                          for q in (one, none))
+    np.testing.assert_allclose(float(l1), float(l0), rtol=1e-12)
+    np.testing.assert_allclose(float(g1["c_sky"]), float(g0["c_sky"]), rtol=1e-10)
+    # the per-variant validation report: each variant's loss and comfort ratio on its own roads
+    rows = tune.Tuner(p).validation_by_variant(tune.initial_raw(p))
+    assert [r["m"] for r in rows] == [1300.0, 1900.0]
+    loss, _ = tune.Tuner(p).validation(tune.initial_raw(p))
+    np.testing.assert_allclose(np.mean([r["loss"] for r in rows]), loss, rtol=1e-12)   # equal shares
+    assert all(0.2 < r["heave_ratio"] < 1.5 for r in rows)
+
+
+@pytest.mark.parametrize("variants, kw, match", [
+    ((("mass", (1.0,)),), {}, r"variants: 'mass' is not a VehicleParams leaf; allowed: m, mu"),
+    ((("m", (1400.0, 1400.0)),), {}, r"variants: m: 1400\.0 is given twice"),
+    ((("m", ()),), {}, r"variants: m has no values"),
+    ((("m", (1400.0,)), ("m", (1500.0,))), {}, r"variants: 'm' is given twice; allowed: each field once"),
+    ((("c1", (1000.0, 1200.0)),), dict(names=("c_sky", "vehicle.c1")), r"variants: 'c1' is also tuned"),
+    ((("m", (1400.0, 1800.0)),), dict(batch=3), r"batch = 3 must be >= 4, the number of speeds x plant variants"),
+    ((("m", (1400.0, -5.0)),), {}, r"variants: the plant \{'m': -5\.0\}: VehicleParams\.m = -5"),
+])
+def test_plant_variants_are_checked_before_compiling(variants, kw, match):
+    names = kw.pop("names", ("c_sky",))
+    with pytest.raises(ValueError, match=match):
+        tune.make_problem("skyhook", names, speeds=(15.0, 25.0), batch=kw.pop("batch", 4), n_val=4,
+                          variants=variants, **kw)
+
+
+def test_recipe_variants_table_sets_the_problem_and_its_identity(tmp_path):
+    text = BASE + "[variants]\nm = [1400.0, 1800.0]\nactuator_tau = 0.01\n"
+    recipe = tune.load_recipe(_recipe(tmp_path, text))
+    assert recipe["variants"] == dict(m=[1400.0, 1800.0], actuator_tau=[0.01])
+    car, c = tune.controller_from_recipe(recipe)
+    assert car.actuator_tau is None and float(car.m) == float(tune.VehicleParams.paper().m)   # the design car
+    p = fake("skyhook", ("c_sky", "vehicle.c1"), variants=(("m", (1400.0, 1800.0)),), batch=2, n_val=2)
+    assert tune.run_identity(p, {})["variants"] == [["m", [1400.0, 1800.0]]]
+    assert "variants" not in tune.run_identity(fake("skyhook", ("c_sky", "vehicle.c1")), {})   # as before
+    for table, match in (("[variants]\nm = [1400.0, 1400.0]\n", r":19: variants\.m: 1400\.0 is given twice"),
+                         ("[variants]\ntyre_liftoff = [true, false]\n", r":19: variants\.tyre_liftoff: unknown key"),
+                         ("[variants]\nc1 = [1000.0, 1200.0]\n", r":19: variants\.c1: vehicle\.c1 is tuned"),
+                         ("[variants]\nm = [1400.0, 1800.0]\nmu = [40.0, 50.0, 60.0]\n",
+                          r":15: roads\.batch: 4 roads for 1 speeds x 6 plant variants; allowed: at least one road "
+                          r"per speed and variant \(>= 6\)"),
+                         ("[variants]\nm = [1400.0, -5.0]\n", r":19: variants\.m: -5\.0 must be > 0")):
+        with pytest.raises(ConfigError, match=match):
+            tune.load_recipe(_recipe(tmp_path, BASE + table))
+    with pytest.raises(ConfigError, match=r":18: variants: the plant \{'m': 1400\.0, 'kt': 1000000000\.0\}: dt = 0\.001 s is "
+                                          r"too coarse"):
+        tune.problem_from_recipe(tune.load_recipe(_recipe(tmp_path, BASE + "[variants]\nm = 1400.0\nkt = 1e9\n")))
+
+
+@pytest.mark.slow
+def test_a_robust_run_reports_each_variant_and_robustness_py_evaluates_it_again(tmp_path):
+    import csv
+    import importlib.util
+
+    text = ("[tune]\nname = 'tiny'\nfamily = 'skyhook'\nparameters = ['c_sky']\nsteps = 1\nlearning_rate = 0.2\n"
+            "eval_every = 1\nmode = 'reverse'\n[roads]\nspeeds = [20.0]\nduration = 1.6\nwarmup = 0.5\nbatch = 4\n"
+            "validation = 4\n[variants]\nm = [1300.0, 1900.0]\n")
+    out = tmp_path / "o"
+    res = tune.run_recipe(_recipe(tmp_path, text), str(out), progress=False)
+    with open(out / "variants.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [float(r["m"]) for r in rows] == [1300.0, 1900.0]
+    assert {"loss_before", "loss_after", "heave_ratio_after", "tyre_load_ratio_before"} <= set(rows[0])
+    # equal shares of the validation roads: the run's validation loss is the mean of the variants'
+    np.testing.assert_allclose(np.mean([float(r["loss_after"]) for r in rows]), res["after"]["loss"], rtol=1e-9)
+    assert "| m |" in (out / "variants.md").read_text()
+    # the evaluation script, on the run's own variants and validation roads, gives the run's own report
+    spec = importlib.util.spec_from_file_location("robustness", os.path.join(ROOT, "tuning", "robustness.py"))
+    robustness = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(robustness)
+    again = robustness.evaluate_run(str(out), (("m", (1300.0, 1900.0)),), 4, seed=0)
+    for mine, theirs in zip(res["after_by_variant"], again):
+        for k in ("loss", "heave_ratio", "pitch_ratio", "tyre_load_ratio", "susp_defl_peak"):
+            np.testing.assert_allclose(theirs[k], mine[k], rtol=1e-9, err_msg=k)
