@@ -8,7 +8,8 @@ A sweep file (TOML, see ``sweeps/README.md``)::
     [road]        classes = ["A", "C"], speeds = [10, 20], layouts = ["delayed"]
     [vehicle]     any VehicleParams field, a value or a list (a grid axis), e.g. m = [1280, 1600]
     [[controller]] kind = "passive" | "skyhook" | "lqr" | "psmc", with its parameters (a list of
-                  scalars is a grid axis; vector parameters take a list, a list of lists is a grid)
+                  scalars is a grid axis; vector parameters take a list, a list of lists is a grid),
+                  or kind = "tuned", run = "runs/psmc": the result of a ``jaxsusp tune`` run
 
 Every realisation's road noise derives from the sweep seed and the realisation index alone
 (``fold_in(PRNGKey(seed), r)``): every grid point sees the same road realisations (common random
@@ -43,7 +44,7 @@ from .streaming import band_name, bands_problem
 
 __all__ = ["SweepDefinition", "GridPoint", "load_sweep", "run_sweep", "summarise", "CONTROLLER_KINDS"]
 
-CONTROLLER_KINDS = ("passive", "skyhook", "lqr", "psmc")
+CONTROLLER_KINDS = ("passive", "skyhook", "lqr", "psmc", "tuned")
 
 _SWEEP = Spec({
     "name": Field((str,), "sweep name", default="sweep"),
@@ -97,6 +98,11 @@ _CONTROLLERS = {
                     for w in ("travel", "force_scale", "speed", "u_max")},
                  "model_actuator_tau": Field((float,), "actuator lag the design assumes [s] (default: the car's; "
                                              "0: ideal actuators)", list_ok=True, check=config.nonnegative)}),
+    "tuned": Spec({"kind": Field((str,)),
+                   "label": Field((str,), "label of the configuration (default: the run directory's name)",
+                                  check=_csv_text),
+                   "run": Field((str,), "output directory of a `jaxsusp tune` run (relative: to the working "
+                                "directory)", required=True, list_ok=True, check=_csv_text)}),
     "psmc": Spec({"kind": Field((str,)), "label": _LABEL,
                   **{k: Field((list,), f"PSMC {k} ({n} values; a list of lists is a grid axis)")
                      for k, n in _VEC.items()},
@@ -112,7 +118,8 @@ _CONTROLLERS = {
                                               "car's; 0: the article's law)", list_ok=True,
                                               check=config.nonnegative)}),
 }
-_STATIC = {"skyhook": ("ideal",), "psmc": ("reference", "robust"), "lqr": (), "passive": ()}
+#: static options: points that differ in one are compiled apart (a tuned run: its own program)
+_STATIC = {"skyhook": ("ideal",), "psmc": ("reference", "robust"), "lqr": (), "passive": (), "tuned": ("run",)}
 
 
 def _road_class_problem(v):
@@ -168,11 +175,14 @@ class SweepDefinition:
     bands: tuple
     chunk_steps: int
     points: tuple
+    #: the content of every tuned run's tuned_parameters.json the sweep reads ("" without one)
+    tuned_text: str = ""
 
     @property
     def digest(self) -> str:
-        """Identifies the results: the file's content (so a changed sweep never mixes results)."""
-        return hashlib.sha256(self.text.encode()).hexdigest()[:16]
+        """Identifies the results: the file's content and that of the tuned runs it reads (so a
+        changed sweep, or a run tuned again, never mixes results)."""
+        return hashlib.sha256((self.text + self.tuned_text).encode()).hexdigest()[:16]
 
 
 def _number_text(x: float) -> str:
@@ -306,7 +316,7 @@ def load_sweep(path) -> SweepDefinition:
         raise doc.error((), "needs at least one [[controller]] table")
     if not isinstance(ctrl_tables, list):
         raise doc.error(("controller",), "must be an array of tables: write [[controller]]")
-    ctrl_points, seen = [], {}
+    ctrl_points, seen, tuned = [], {}, {}
     for i, t in enumerate(ctrl_tables):
         where = ("controller", i)
         kind = t.get("kind") if isinstance(t, dict) else None
@@ -316,10 +326,13 @@ def load_sweep(path) -> SweepDefinition:
         params = {k: (_check_vector(doc, where + (k,), v, _VEC[k], k in _VEC_ZERO_OK)
                       if kind == "psmc" and k in _VEC else _grid_values(v))
                   for k, v in t.items() if k not in ("kind", "label") and v is not None}
+        if kind == "tuned":
+            params["run"] = [_tuned_run(doc, where + ("run",), r, vh, tuned) for r in params["run"]]
         names = sorted(params)
         for combo in itertools.product(*(params[k] for k in names)):
             cp = tuple(zip(names, combo))
-            label = t.get("label") or (kind + ("-ideal" if dict(cp).get("ideal") else ""))
+            label = t.get("label") or (os.path.basename(dict(cp)["run"]) if kind == "tuned" else
+                                       kind + ("-ideal" if dict(cp).get("ideal") else ""))
             problem = _controller_problem(kind, cp)
             if problem:
                 raise doc.error(where + ((problem[0],) if problem[0] else ()), problem[1])
@@ -336,6 +349,8 @@ def load_sweep(path) -> SweepDefinition:
     points = []
     for (label, kind, cp), c, s, lay, vc in itertools.product(ctrl_points, classes, speeds, layouts, v_combos):
         vehicle = tuple((k, v if isinstance(v, bool) else float(v)) for k, v in zip(v_names, vc))
+        if kind == "tuned":             # the run's tuned vehicle fields (a tuned damper) join the plant
+            vehicle = tuple(sorted(vehicle + _tuned_vehicle(dict(cp)["run"])))
         try:
             _vehicle(vehicle).validate(sw["dt"])
         except ValueError as e:
@@ -348,7 +363,46 @@ def load_sweep(path) -> SweepDefinition:
     return SweepDefinition(path=str(path), text=text, name=sw["name"], seed=sw["seed"],
                            realisations=sw["realisations"], duration=float(sw["duration"]), dt=float(sw["dt"]),
                            warmup=float(sw["warmup"]), control_dt=sw["control_dt"], precision=sw["precision"],
-                           metrics=metrics, bands=tuple(bands), chunk_steps=sw["chunk_steps"], points=tuple(points))
+                           metrics=metrics, bands=tuple(bands), chunk_steps=sw["chunk_steps"], points=tuple(points),
+                           tuned_text="".join(tuned[r] for r in sorted(tuned)))
+
+
+_TUNED_FILE = "tuned_parameters.json"
+
+
+def _tuned_run(doc, where: tuple, run: str, vehicle_table: dict, seen: dict) -> str:
+    """A ``kind = "tuned"`` configuration's run directory, absolute, after checking that it holds a
+    finished tuning run whose tuned vehicle fields the sweep's ``[vehicle]`` table does not also set;
+    its ``tuned_parameters.json`` text goes into ``seen`` (the sweep's digest)."""
+    from .tune import load_tuned
+
+    path = os.path.abspath(run)
+    file = os.path.join(path, _TUNED_FILE)
+    if not os.path.isfile(file):
+        raise doc.error(where, f"{run!r} holds no {_TUNED_FILE}; allowed: the --out directory of a finished "
+                               f"`jaxsusp tune RECIPE --out DIR` run")
+    try:
+        load_tuned(path)
+    except (ValueError, KeyError, TypeError) as e:
+        raise doc.error(where, f"{run!r}: {e}") from None
+    with open(file, encoding="utf-8") as f:
+        seen[path] = f.read()
+    both = sorted(k for k, _ in _tuned_vehicle(path) if vehicle_table.get(k) is not None)
+    if both:
+        raise doc.error(where, f"{run!r} tuned vehicle.{both[0]}, which the [vehicle] table also sets; allowed: "
+                               f"a [vehicle] table without the run's tuned fields")
+    return path
+
+
+def _tuned_vehicle(run: str) -> tuple:
+    """``((field, value), ...)``: the vehicle fields a tuning run tuned (the passive damper, say)."""
+    from .tune import load_tuned
+
+    with open(os.path.join(run, _TUNED_FILE), encoding="utf-8") as f:
+        names = json.load(f)["start_configuration"]["parameters"]
+    vehicle, _ = load_tuned(run)
+    return tuple((n.split(".", 1)[1], float(getattr(vehicle, n.split(".", 1)[1])))
+                 for n in names if n.startswith("vehicle."))
 
 
 def _vehicle(fields: tuple) -> VehicleParams:
@@ -364,6 +418,9 @@ def _controller_of(kind: str, p: dict, car: VehicleParams, speed: float):
     (an LQR without its own ``speed`` is designed for the grid point's ``speed``)."""
     if kind == "passive":
         return controllers.passive()
+    if kind == "tuned":                 # the tuned controller as it was tuned: its design car is its own
+        from .tune import load_tuned
+        return load_tuned(p["run"])[1]
     if kind == "skyhook":
         return controllers.skyhook(p.get("c_sky", 3000.0), ideal=bool(p.get("ideal", False)),
                                    u_max=p.get("u_max"), model=car)

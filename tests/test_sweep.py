@@ -567,3 +567,76 @@ def test_design_models_script_prints_its_table():
     assert [(r[0].strip(), r[1].strip().split("(")[0]) for r in rows] == [
         ("passive", "-"), ("lqr", "linear"), ("lqr", "equivalent_linear"), ("psmc", "linear"), ("psmc", "equivalent_linear")]
     assert [float(r[2]) for r in rows][0] == 1.0 and all(0.0 < float(r[2]) < 3.0 for r in rows)
+
+
+# ------------------------------------------------------------- tuned controllers in a sweep
+
+
+def _tune_tiny(tmp_path, family, names, name):
+    """A finished one-step `jaxsusp tune` run of ``family`` tuning ``names``: its --out directory."""
+    from jaxsusp import tune
+    recipe = tmp_path / f"{name}.toml"
+    table = "[controller]\nc_sky = 3000.0\nideal = false\nu_max = 3000.0\n" if family == "skyhook" else ""
+    recipe.write_text(f"[tune]\nname = '{name}'\nfamily = '{family}'\nparameters = {list(names)!r}\nsteps = 1\n"
+                      f"learning_rate = 0.3\neval_every = 1\nmode = 'reverse'\n{table}[roads]\nspeeds = [20.0]\n"
+                      f"duration = 1.6\nwarmup = 0.5\nbatch = 2\nvalidation = 2\n")
+    out = tmp_path / "runs" / name
+    tune.run_recipe(str(recipe), str(out), progress=False)
+    with open(out / "tuned_parameters.json") as f:
+        return str(out), json.load(f)["tuned"]
+
+
+SWEEP_HEAD = ("[sweep]\nname = 'with-tuned'\nseed = 3\nrealisations = 2\nduration = 1.0\nwarmup = 0.5\n"
+              "precision = 'float64'\n[road]\nclasses = ['C']\nspeeds = [20.0]\n")
+
+
+@pytest.mark.slow
+def test_a_tuned_run_sweeps_as_the_controller_and_car_it_tuned(tmp_path):
+    sky, sky_tuned = _tune_tiny(tmp_path, "skyhook", ("c_sky",), "sky")
+    damper, damper_tuned = _tune_tiny(tmp_path, "passive", ("vehicle.c1",), "damper")
+    assert sky_tuned["c_sky"] != 3000.0 and damper_tuned["vehicle.c1"] != float(js.VehicleParams.paper().c1)
+    path = tmp_path / "s.toml"
+    path.write_text(SWEEP_HEAD + f"[[controller]]\nkind = 'tuned'\nrun = [{sky!r}, {damper!r}]\n"
+                    f"[[controller]]\nkind = 'skyhook'\nc_sky = {sky_tuned['c_sky']!r}\nideal = false\nu_max = 3000.0\n")
+    defn = sweep.load_sweep(str(path))
+    assert [p.controller for p in defn.points] == ["sky", "damper", "skyhook"]       # labels: the run's name
+    assert dict(defn.points[1].vehicle) == {"c1": damper_tuned["vehicle.c1"]}        # the tuned damper is the plant's
+    sweep.run_sweep(str(path), str(tmp_path / "o"), progress=False)
+    r = load_results(str(tmp_path / "o"))
+    # the tuned Skyhook is the Skyhook with the tuned c_sky, road for road
+    for k in ("heave_acc_wk_rms", "tyre_load_ratio", "susp_defl_peak", "force_rms"):
+        np.testing.assert_allclose(r[k][r["controller"] == "sky"], r[k][r["controller"] == "skyhook"], rtol=1e-12)
+    # the tuned passive damper is the passive car with that c1 (another sweep, the same roads)
+    other = tmp_path / "p.toml"
+    other.write_text(SWEEP_HEAD + f"[vehicle]\nc1 = {damper_tuned['vehicle.c1']!r}\n[[controller]]\nkind = 'passive'\n")
+    sweep.run_sweep(str(other), str(tmp_path / "p"), progress=False)
+    p = load_results(str(tmp_path / "p"))
+    np.testing.assert_allclose(r["heave_acc_wk_rms"][r["controller"] == "damper"], p["heave_acc_wk_rms"], rtol=1e-12)
+    assert np.all(r["vehicle_c1"][r["controller"] == "damper"] == damper_tuned["vehicle.c1"])
+    # tuned again (another result in the run's file): another sweep, whose chunks are not mixed in
+    digest = defn.digest
+    with open(os.path.join(sky, "tuned_parameters.json")) as f:
+        saved = json.load(f)
+    saved["raw"]["c_sky"] = [saved["raw"]["c_sky"] + 0.1] if isinstance(saved["raw"]["c_sky"], list) else \
+        saved["raw"]["c_sky"] + 0.1
+    with open(os.path.join(sky, "tuned_parameters.json"), "w") as f:
+        json.dump(saved, f)
+    assert sweep.load_sweep(str(path)).digest != digest
+    with pytest.raises(ValueError, match="of a different sweep definition"):
+        sweep.run_sweep(str(path), str(tmp_path / "o"), progress=False)
+    # a [vehicle] table that sets a field the run tuned is refused, naming the run's line
+    path.write_text(SWEEP_HEAD + f"[vehicle]\nc1 = 1500.0\n[[controller]]\nkind = 'tuned'\nrun = {damper!r}\n")
+    with pytest.raises(ConfigError, match=r"s\.toml:15: controller\[0\]\.run: .*damper' tuned vehicle\.c1, which the "
+                                          r"\[vehicle\] table also sets"):
+        sweep.load_sweep(str(path))
+
+
+def test_a_tuned_configuration_needs_a_finished_run(tmp_path):
+    path = tmp_path / "s.toml"
+    path.write_text(SWEEP_HEAD + "[[controller]]\nkind = 'tuned'\nrun = 'runs/nothing-here'\n")
+    with pytest.raises(ConfigError, match=r"s\.toml:13: controller\[0\]\.run: 'runs/nothing-here' holds no "
+                                          r"tuned_parameters\.json; allowed: the --out directory of a finished"):
+        sweep.load_sweep(str(path))
+    path.write_text(SWEEP_HEAD + "[[controller]]\nkind = 'tuned'\n")
+    with pytest.raises(ConfigError, match=r"s\.toml:11: controller\[0\]: missing required key 'run'"):
+        sweep.load_sweep(str(path))
