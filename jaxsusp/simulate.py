@@ -126,7 +126,8 @@ class ArrayRoad(NamedTuple):
 def rollout(vehicle: VehicleParams, controller: Controller, road, dt: float, x0: CarState, *,
             n_sub: int = 1, observe: Callable[[Sample], Any] | None = None,
             accumulate: tuple[Callable, Callable] | None = None, checkpoint_every: int | None = None,
-            chunk_steps: int | None = None, truncate: bool = False, controller_state0=None, force0=None):
+            chunk_steps: int | None = None, truncate: bool = False, controller_state0=None, force0=None,
+            t0=0.0):
     """The engine, in the batch-last layout. Most users want :func:`simulate`.
 
     Args:
@@ -151,6 +152,7 @@ def rollout(vehicle: VehicleParams, controller: Controller, road, dt: float, x0:
       controller_state0: the controller's state at the start (default ``controller.init``).
       force0: a lagging actuator's force at the start, (4, B) [N] (default 0: at rest); ignored for
         the ideal actuator. With ``controller_state0`` it continues a run exactly.
+      t0: the time of the first sample [s] (the controllers' clock: PSMC's ``stats_after``).
 
     Every control period is itself rematerialised in the backward pass (only its carry is kept).
     Returns ``(x_final, u_last, controller_state, acc, ys)``.
@@ -181,7 +183,8 @@ def rollout(vehicle: VehicleParams, controller: Controller, road, dt: float, x0:
         return state_derivative(vehicle, x, force, qq, mats)
 
     q_first = jnp.broadcast_to(source.first(dtype), x0.wheel.shape[:1] + source.first(dtype).shape[1:])
-    obs0 = Observation(jnp.zeros((), dtype), x0, q_first, dt * n_sub)
+    t0 = jnp.asarray(t0, dtype)
+    obs0 = Observation(t0, x0, q_first, dt * n_sub)
     cstate0 = controller.init(obs0) if controller_state0 is None else controller_state0
     u0 = jnp.zeros_like(x0.wheel)
     if lag:                          # by default the actuator starts at rest, with no force
@@ -216,7 +219,7 @@ def rollout(vehicle: VehicleParams, controller: Controller, road, dt: float, x0:
     def period(carry, xs):
         x, _, fa, cstate, acc = carry
         k, q0, q1 = xs
-        obs = Observation(k[0].astype(dtype) * dt, x, q0[0], dt * n_sub)
+        obs = Observation(t0 + k[0].astype(dtype) * dt, x, q0[0], dt * n_sub)
         u, cstate = controller.update(cstate, obs)
         u = jnp.broadcast_to(u, x.wheel.shape).astype(dtype)
         if n_sub == 1:  # no inner loop: its per-iteration overhead is measurable at small batch
@@ -400,7 +403,8 @@ def _batch_setup(params, controller, q, x0):
 
 
 def simulate(params: VehicleParams, controller: Controller, q, dt: float, x0=None, *,
-             control_dt: float | None = None, checkpoint_every: int | None = None) -> Trajectory:
+             control_dt: float | None = None, checkpoint_every: int | None = None,
+             continue_from: Trajectory | None = None) -> Trajectory:
     """Simulate the car under ``controller`` over the road ``q``.
 
     Args:
@@ -416,9 +420,15 @@ def simulate(params: VehicleParams, controller: Controller, q, dt: float, x0=Non
       control_dt: control period [s], a whole multiple of ``dt`` (default ``dt``).
       checkpoint_every: checkpoint the scan every this many control periods, to differentiate
         long rollouts in bounded memory.
+      continue_from: a :class:`Trajectory` of the same car and controller (and batch) to continue
+        from its last sample: its final state, controller state, delivered force and time start
+        this run, and ``q[..., 0, :]`` is that last sample's road (the road from there on). A run in
+        segments equals the run in one piece (to rounding), so a long drive need not be held in
+        memory at once. Instead of ``x0``. The first sample of the new run (the controller's
+        update at that time) takes the place of ``continue_from``'s last (the command held).
 
     Returns:
-      :class:`Trajectory` with N = T samples at ``t = k dt``.
+      :class:`Trajectory` with N = T samples at ``t = k dt`` (from the continued run's last time).
 
     Works under ``jax.jit``, ``jax.grad`` and ``jax.vmap`` (``dt``, ``control_dt`` and
     ``checkpoint_every`` static). Concrete inputs are validated before anything is compiled: bad
@@ -426,6 +436,17 @@ def simulate(params: VehicleParams, controller: Controller, q, dt: float, x0=Non
     the allowed range, inputs of the wrong kind ``TypeError``; traced values pass unchecked.
     """
     _check_models(params, controller)
+    if continue_from is not None:
+        if x0 is not None:
+            raise ValueError("give x0 or continue_from, not both: a continued run starts from the state of "
+                             "continue_from's last sample")
+        if not isinstance(continue_from, Trajectory):
+            raise TypeError(f"continue_from is a {type(continue_from).__name__}; allowed: a Trajectory "
+                            f"returned by simulate")
+        if continue_from.dt != float(dt):
+            raise ValueError(f"continue_from has dt = {continue_from.dt:g} s and this run {float(dt):g} s; "
+                             f"allowed: the same dt")
+        x0 = continue_from.x[..., -1, :]
     x0 = _initial_state(x0)
     q = _road_array(q, x0)
     n_sub, counts = _validate(params, controller, dt, control_dt, checkpoint_every=checkpoint_every)
@@ -433,14 +454,16 @@ def simulate(params: VehicleParams, controller: Controller, q, dt: float, x0=Non
     if x0 is not None:
         _check_finite("x0", x0, "initial states")
     batch, p_bl, c_bl, q_bl, x0_bl = _batch_setup(params, controller, q, x0)
+    resume = _continuation(continue_from, c_bl, p_bl, batch, q.dtype) if continue_from is not None else {}
     c_bl = _prepare(c_bl)
     out = _simulate_batch_last(p_bl, c_bl, q_bl, x0_bl, dt=float(dt), n_sub=n_sub,
-                               checkpoint_every=checkpoint_every)
+                               checkpoint_every=checkpoint_every, **resume)
     x, u, qq, acc, d, v, command, cstate = out
     n = q.shape[-2]
     u = _time_major(u, batch)
+    t0 = continue_from.t[-1] if continue_from is not None else 0.0
     return Trajectory(
-        t=jnp.arange(n, dtype=q.dtype) * dt,
+        t=t0 + jnp.arange(n, dtype=q.dtype) * dt,
         x=_time_major(x, batch),
         u=u, command=u if command is None else _time_major(command, batch), q=_time_major(qq, batch),
         body_accel=_time_major(acc, batch),
@@ -611,17 +634,43 @@ def batch_sharded(fn: Callable, size: int, *args):
     return jax.shard_map(fn, mesh=mesh, in_specs=in_specs, out_specs=out_specs, check_vma=False)(*args)
 
 
+def _continuation(traj: Trajectory, controller, params, batch, dtype) -> dict:
+    """The engine's start (controller state, delivered force, time; batch-last) at the last sample
+    of ``traj``, checked against this run's controller and batch."""
+    ref = jax.eval_shape(lambda c: c.prepare().init(_rest_observation(batch, dtype)), controller)   # traced only
+    shape = tuple(traj.x.shape[:-2])
+    if shape != tuple(batch):
+        raise ValueError(f"continue_from has batch shape {shape} and this run {tuple(batch)}; allowed: the "
+                         f"same batch (the same cars, roads and controllers)")
+    if jax.tree_util.tree_structure(traj.controller_state) != jax.tree_util.tree_structure(ref):
+        raise ValueError(f"continue_from's controller state is that of another controller "
+                         f"({jax.tree_util.tree_structure(traj.controller_state)}); allowed: a trajectory of "
+                         f"the same kind of controller")
+    nds = jax.tree_util.tree_map(lambda a: jnp.ndim(a) - len(batch), traj.controller_state)
+    same_kind = lambda a: jnp.asarray(a, dtype) if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating) else a  # noqa: E731
+    cstate = to_batch_last(jax.tree_util.tree_map(same_kind, traj.controller_state), nds, batch)
+    force = to_batch_last(jnp.asarray(traj.u[..., -1, :], dtype), 1, batch) if params.actuator_tau is not None else None
+    return dict(controller_state0=cstate, force0=force, t0=jnp.asarray(traj.t[-1], dtype))
+
+
+def _rest_observation(batch, dtype):
+    size = int(math.prod(batch))
+    return Observation(jnp.zeros((), dtype), CarState.zeros((size,), dtype), jnp.zeros((4, size), dtype), 1e-3)
+
+
 @functools.partial(jit, static_argnames=("dt", "n_sub", "checkpoint_every"))
-def _simulate_batch_last(params, controller, q, x0, *, dt, n_sub, checkpoint_every):
+def _simulate_batch_last(params, controller, q, x0, controller_state0=None, force0=None, t0=0.0, *, dt, n_sub,
+                         checkpoint_every):
     run = functools.partial(_simulate_local, dt=dt, n_sub=n_sub, checkpoint_every=checkpoint_every)
-    return batch_sharded(run, x0.body.shape[-1], params, controller, q, x0)
+    return batch_sharded(run, x0.body.shape[-1], params, controller, q, x0, controller_state0, force0, t0)
 
 
-def _simulate_local(params, controller, q, x0, *, dt, n_sub, checkpoint_every):
+def _simulate_local(params, controller, q, x0, controller_state0, force0, t0, *, dt, n_sub, checkpoint_every):
     lag = params.actuator_tau is not None      # else the command is the force: not stored twice
     _, _, cstate, _, ys = rollout(params, controller, q, dt, x0, n_sub=n_sub,
                                   observe=_record_lagged if lag else _record,
-                                  checkpoint_every=checkpoint_every)
+                                  checkpoint_every=checkpoint_every, controller_state0=controller_state0,
+                                  force0=force0, t0=t0)
     x, u, qq, acc = ys[:4]
     command = ys[4] if lag else None
     qq = jnp.broadcast_to(qq, u.shape)
