@@ -659,8 +659,9 @@ tuning/README.md) says: Adam with gradient clipping on fresh ISO 8608 roads ever
 held-out validation set, reverse or forward mode chosen by timing. Saves a checkpoint every few
 steps (running the same command again resumes exactly; a changed recipe's checkpoint is refused,
 saying what differs) and writes tuned_parameters.json (tune.load_tuned(DIR) rebuilds the result),
-loss_curves.png and before_after.{csv,md} (the validation roads before and after tuning).
-With --pareto, tunes every controller family at several tyre-load bounds instead and plots the
+loss_curves.png and before_after.{csv,md} (the validation roads before and after tuning). A
+[variants] table tunes against several plants at once (robust tuning) and adds variants.{csv,md},
+each plant before and after. With --pareto, tunes every controller family at several tyre-load bounds instead and plots the
 comfort against tyre load and suspension travel fronts (pareto.csv, pareto_*.png)."""
 
 
