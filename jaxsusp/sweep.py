@@ -41,6 +41,7 @@ from .params import VehicleParams
 from .integrate import control_steps, time_grid_problem
 from .simulate import simulate, simulate_metrics
 from .streaming import band_name, bands_problem
+from .tune import load_tuned
 
 __all__ = ["SweepDefinition", "GridPoint", "load_sweep", "run_sweep", "summarise", "CONTROLLER_KINDS"]
 
@@ -350,7 +351,7 @@ def load_sweep(path) -> SweepDefinition:
     for (label, kind, cp), c, s, lay, vc in itertools.product(ctrl_points, classes, speeds, layouts, v_combos):
         vehicle = tuple((k, v if isinstance(v, bool) else float(v)) for k, v in zip(v_names, vc))
         if kind == "tuned":             # the run's tuned vehicle fields (a tuned damper) join the plant
-            vehicle = tuple(sorted(vehicle + _tuned_vehicle(dict(cp)["run"])))
+            vehicle = tuple(sorted(vehicle + tuned[dict(cp)["run"]][1]))
         try:
             _vehicle(vehicle).validate(sw["dt"])
         except ValueError as e:
@@ -364,7 +365,7 @@ def load_sweep(path) -> SweepDefinition:
                            realisations=sw["realisations"], duration=float(sw["duration"]), dt=float(sw["dt"]),
                            warmup=float(sw["warmup"]), control_dt=sw["control_dt"], precision=sw["precision"],
                            metrics=metrics, bands=tuple(bands), chunk_steps=sw["chunk_steps"], points=tuple(points),
-                           tuned_text="".join(tuned[r] for r in sorted(tuned)))
+                           tuned_text="".join(tuned[r][0] for r in sorted(tuned)))
 
 
 _TUNED_FILE = "tuned_parameters.json"
@@ -372,37 +373,28 @@ _TUNED_FILE = "tuned_parameters.json"
 
 def _tuned_run(doc, where: tuple, run: str, vehicle_table: dict, seen: dict) -> str:
     """A ``kind = "tuned"`` configuration's run directory, absolute, after checking that it holds a
-    finished tuning run whose tuned vehicle fields the sweep's ``[vehicle]`` table does not also set;
-    its ``tuned_parameters.json`` text goes into ``seen`` (the sweep's digest)."""
-    from .tune import load_tuned
-
+    finished tuning run whose tuned vehicle fields the sweep's ``[vehicle]`` table does not also set.
+    ``seen[path]`` gets its ``tuned_parameters.json`` text (the sweep's digest) and its tuned vehicle
+    fields, ``((field, value), ...)`` (the plant's in its points: a tuned passive damper, say)."""
     path = os.path.abspath(run)
     file = os.path.join(path, _TUNED_FILE)
     if not os.path.isfile(file):
         raise doc.error(where, f"{run!r} holds no {_TUNED_FILE}; allowed: the --out directory of a finished "
                                f"`jaxsusp tune RECIPE --out DIR` run")
     try:
-        load_tuned(path)
+        vehicle, _ = load_tuned(path)
     except (ValueError, KeyError, TypeError) as e:
         raise doc.error(where, f"{run!r}: {e}") from None
     with open(file, encoding="utf-8") as f:
-        seen[path] = f.read()
-    both = sorted(k for k, _ in _tuned_vehicle(path) if vehicle_table.get(k) is not None)
+        text = f.read()
+    fields = [n.split(".", 1)[1] for n in json.loads(text)["start_configuration"]["parameters"]
+              if n.startswith("vehicle.")]
+    seen[path] = (text, tuple((k, float(getattr(vehicle, k))) for k in fields))
+    both = sorted(k for k in fields if vehicle_table.get(k) is not None)
     if both:
         raise doc.error(where, f"{run!r} tuned vehicle.{both[0]}, which the [vehicle] table also sets; allowed: "
                                f"a [vehicle] table without the run's tuned fields")
     return path
-
-
-def _tuned_vehicle(run: str) -> tuple:
-    """``((field, value), ...)``: the vehicle fields a tuning run tuned (the passive damper, say)."""
-    from .tune import load_tuned
-
-    with open(os.path.join(run, _TUNED_FILE), encoding="utf-8") as f:
-        names = json.load(f)["start_configuration"]["parameters"]
-    vehicle, _ = load_tuned(run)
-    return tuple((n.split(".", 1)[1], float(getattr(vehicle, n.split(".", 1)[1])))
-                 for n in names if n.startswith("vehicle."))
 
 
 def _vehicle(fields: tuple) -> VehicleParams:
@@ -419,7 +411,6 @@ def _controller_of(kind: str, p: dict, car: VehicleParams, speed: float):
     if kind == "passive":
         return controllers.passive()
     if kind == "tuned":                 # the tuned controller as it was tuned: its design car is its own
-        from .tune import load_tuned
         return load_tuned(p["run"])[1]
     if kind == "skyhook":
         return controllers.skyhook(p.get("c_sky", 3000.0), ideal=bool(p.get("ideal", False)),
