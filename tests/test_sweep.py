@@ -406,7 +406,7 @@ def test_every_chunk_of_a_group_has_the_same_road_history(tmp_path, monkeypatch)
 
     def fake(car, ctrl, stream, dt, **kw):
         stream.validate()                      # history >= what this chunk's own cars need
-        seen.append((type(ctrl).__name__, stream.history, sorted(set(np.asarray(stream.speed).tolist()))))
+        seen.append((type(ctrl.inner).__name__, stream.history, sorted(set(np.asarray(stream.speed).tolist()))))
         B = stream.gd.shape[0]
         return dict(heave_acc_rms=np.ones(B), diverged=np.zeros(B, int), diverged_step=-np.ones(B, int))
 
@@ -431,7 +431,7 @@ def test_passive_car_is_simulated_once_for_every_actuator_lag(tmp_path, monkeypa
 
     def fake(car, ctrl, stream, dt, **kw):
         tau, key = np.asarray(car.actuator_tau, float).ravel(), np.asarray(stream.keys)[0].astype(float)
-        calls.append((type(ctrl).__name__, sorted(set(tau.tolist()))))
+        calls.append((type(ctrl.inner).__name__, sorted(set(tau.tolist()))))
         B = stream.gd.shape[0]
         m, v = np.asarray(car.m, float).ravel(), np.asarray(stream.speed, float)
         return dict(heave_acc_rms=key + 1e3 * tau + m + 10 * v, tyre_load_ratio=v + tau,
@@ -640,3 +640,24 @@ def test_a_tuned_configuration_needs_a_finished_run(tmp_path):
     path.write_text(SWEEP_HEAD + "[[controller]]\nkind = 'tuned'\n")
     with pytest.raises(ConfigError, match=r"s\.toml:11: controller\[0\]: missing required key 'run'"):
         sweep.load_sweep(str(path))
+
+
+def test_each_grid_point_is_designed_once_and_its_design_gathered_to_its_realisations(tmp_path, monkeypatch):
+    # an LQR design is a Riccati solve per car (44 ms in float64): the sweep designs each point once
+    # (controllers.base.Designed) instead of each realisation, and gets what designing each car gives
+    calls = []
+    real = sweep.simulate_metrics
+    monkeypatch.setattr(sweep, "simulate_metrics", lambda *a, **k: calls.append((a, k)) or real(*a, **k))
+    path = tmp_path / "s.toml"
+    path.write_text(SWEEP_HEAD + "[vehicle]\nactuator_tau = 0.01\n[[controller]]\nkind = 'lqr'\nheave = [1.0, 3.0]\n")
+    sweep.run_sweep(str(path), str(tmp_path / "o"), progress=False)
+    (car, ctrl, stream, dt), kw = calls[0]
+    assert isinstance(ctrl, js.controllers.base.Designed) and ctrl.inner.gain.shape == (4, 4, 22)   # 2 points x 2
+    assert float(ctrl.inner.gain[0, 0, 0]) != float(ctrl.inner.gain[2, 0, 0])                  # two designs
+    per_car = ctrl.inner.replace(gain=None)                 # the same weights, designed by the engine car by car
+    a, b = real(car, ctrl, stream, dt, **kw), real(car, per_car, stream, dt, **kw)
+    for k in ("heave_acc_wk_rms", "tyre_load_ratio", "force_rms"):
+        np.testing.assert_allclose(np.asarray(a[k]), np.asarray(b[k]), rtol=1e-12, err_msg=k)
+    # a designed controller is its own prepare(); validate() and the name are the inner controller's
+    one = js.controllers.base.designed(js.controllers.lqr(js.VehicleParams.paper()))
+    assert one.prepare() is one and one.name == "lqr" and one.validate() is one

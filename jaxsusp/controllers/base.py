@@ -20,9 +20,10 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from .._tree import event_ndims, param, pytree_dataclass, to_batch_last
 from ..model import CarState
 
-__all__ = ["Observation", "Controller", "check_positive", "with_model_lag", "per_car"]
+__all__ = ["Observation", "Controller", "Designed", "designed", "check_positive", "with_model_lag", "per_car"]
 
 
 class Observation(NamedTuple):
@@ -67,6 +68,53 @@ class Controller:
     def validate(self) -> "Controller":
         """Raise ``ValueError`` naming any out-of-range concrete parameter; return ``self``."""
         return self
+
+
+@pytree_dataclass
+class Designed(Controller):
+    """A controller whose design step has already run: ``prepare()`` is the identity, ``init`` and
+    ``update`` are the inner controller's.
+
+    For batches of many cars that share few designs: a Monte Carlo sweep designs each grid point
+    once (:func:`designed`) and gathers the designs to its realisations, where the engine would
+    otherwise redo the design per car (``per_car``: an LQR Riccati solve per car measured 44 ms in
+    float64, 44.6 s for a chunk of 1024 cars of one design; 161 s on lagging actuators). Its design
+    is frozen: changing the inner controller's weights does not change its gain.
+    """
+
+    inner: Any = param(doc="the prepared controller (batch axes leading, as any controller's)")
+
+    @property
+    def name(self) -> str:
+        return self.inner.name
+
+    def prepare(self) -> "Designed":
+        return self
+
+    def init(self, obs: Observation):
+        return self.inner.init(obs)
+
+    def update(self, state, obs: Observation):
+        return self.inner.update(state, obs)
+
+    def validate(self) -> "Designed":
+        self.inner.validate()
+        return self
+
+
+def designed(controller: Controller) -> Designed:
+    """``controller`` (one car: no batch axes) with its design step run once, as :class:`Designed`."""
+    nds = event_ndims(controller)
+    ready = _prepare_one(to_batch_last(controller, nds, ()))
+    # back to the batch-leading layout of one car: the trailing size-1 batch axis dropped, and the
+    # design's own fields (computed once, without a batch axis) as they are
+    return Designed(jax.tree_util.tree_map(lambda a, nd: a[..., 0] if jnp.ndim(a) == nd + 1 else a,
+                                           ready, event_ndims(ready)))
+
+
+@jax.jit
+def _prepare_one(controller):
+    return controller.prepare()
 
 
 def check_positive(owner: str, name: str, value, allow_zero: bool = False, allow_none: bool = False):
