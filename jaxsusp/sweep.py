@@ -536,7 +536,7 @@ def _run_chunk(defn: SweepDefinition, elements, pad_to: int, history: int):
     local = {p.index: i for i, p in enumerate(pts)}
     cars = [_vehicle(p.vehicle) for p in pts]
     # each point designed once (an LQR's Riccati solve, PSMC's gain), then gathered to its elements
-    ctrls = [controllers.base.designed(_controller(p, car)) for p, car in zip(pts, cars)]
+    ctrls = [controllers.designed(_controller(p, car)) for p, car in zip(pts, cars)]
     which = np.array([local[p.index] for p, _ in elements] + [local[elements[-1][0].index]] * (pad_to - len(elements)))
     reals = np.array([r for _, r in elements] + [elements[-1][1]] * (pad_to - len(elements)))
     take = lambda tree: jax.tree_util.tree_map(lambda a: jnp.asarray(a)[which], _stack(tree))  # noqa: E731

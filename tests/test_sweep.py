@@ -644,7 +644,7 @@ def test_a_tuned_configuration_needs_a_finished_run(tmp_path):
 
 def test_each_grid_point_is_designed_once_and_its_design_gathered_to_its_realisations(tmp_path, monkeypatch):
     # an LQR design is a Riccati solve per car (44 ms in float64): the sweep designs each point once
-    # (controllers.base.Designed) instead of each realisation, and gets what designing each car gives
+    # (controllers.Designed) instead of each realisation, and gets what designing each car gives
     calls = []
     real = sweep.simulate_metrics
     monkeypatch.setattr(sweep, "simulate_metrics", lambda *a, **k: calls.append((a, k)) or real(*a, **k))
@@ -652,12 +652,12 @@ def test_each_grid_point_is_designed_once_and_its_design_gathered_to_its_realisa
     path.write_text(SWEEP_HEAD + "[vehicle]\nactuator_tau = 0.01\n[[controller]]\nkind = 'lqr'\nheave = [1.0, 3.0]\n")
     sweep.run_sweep(str(path), str(tmp_path / "o"), progress=False)
     (car, ctrl, stream, dt), kw = calls[0]
-    assert isinstance(ctrl, js.controllers.base.Designed) and ctrl.inner.gain.shape == (4, 4, 22)   # 2 points x 2
+    assert isinstance(ctrl, js.controllers.Designed) and ctrl.inner.gain.shape == (4, 4, 22)   # 2 points x 2
     assert float(ctrl.inner.gain[0, 0, 0]) != float(ctrl.inner.gain[2, 0, 0])                  # two designs
     per_car = ctrl.inner.replace(gain=None)                 # the same weights, designed by the engine car by car
     a, b = real(car, ctrl, stream, dt, **kw), real(car, per_car, stream, dt, **kw)
     for k in ("heave_acc_wk_rms", "tyre_load_ratio", "force_rms"):
         np.testing.assert_allclose(np.asarray(a[k]), np.asarray(b[k]), rtol=1e-12, err_msg=k)
     # a designed controller is its own prepare(); validate() and the name are the inner controller's
-    one = js.controllers.base.designed(js.controllers.lqr(js.VehicleParams.paper()))
+    one = js.controllers.designed(js.controllers.lqr(js.VehicleParams.paper()))
     assert one.prepare() is one and one.name == "lqr" and one.validate() is one

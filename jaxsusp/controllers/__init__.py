@@ -1,10 +1,10 @@
 """Suspension controllers: one small interface (:class:`Controller`), pure and differentiable."""
 
-from .base import Controller, Observation
+from .base import Controller, Designed, Observation, designed
 from .lqr import LQR, lqr
 from .passive import Passive, passive
 from .psmc import PSMC, PSMCState, psmc
 from .skyhook import Skyhook, skyhook
 
-__all__ = ["Controller", "Observation", "LQR", "lqr", "Passive", "passive", "PSMC", "PSMCState", "psmc", "Skyhook",
+__all__ = ["Controller", "Designed", "designed", "Observation", "LQR", "lqr", "Passive", "passive", "PSMC", "PSMCState", "psmc", "Skyhook",
            "skyhook"]
