@@ -528,24 +528,51 @@ def chunk_size_for(defn: SweepDefinition, max_memory: float, n_devices: int) -> 
     return max(n_devices, n - n % n_devices)
 
 
-def _run_chunk(defn: SweepDefinition, elements, pad_to: int, history: int):
+def _same_trees(trees) -> bool:
+    """Whether every tree has the first's structure and leaf values."""
+    first, *rest = trees
+    leaves0, tdef0 = jax.tree_util.tree_flatten(first)
+    for t in rest:
+        leaves, tdef = jax.tree_util.tree_flatten(t)
+        if tdef != tdef0 or not all(np.array_equal(np.asarray(a), np.asarray(b)) for a, b in zip(leaves, leaves0)):
+            return False
+    return True
+
+
+def _group_designs(pts) -> tuple[dict, Any, Any]:
+    """A group's designs: ``{point index: (car, designed controller)}`` (each point designed once,
+    for all its chunks), and the car and the controller every point of the group shares (None
+    where they differ). A shared car or controller runs unbatched: its design matrices are then one
+    matrix for every car, and the rollout's small matrix products stay dots (measured, passive car,
+    1024 x 4 s, float32: 0.37 s against 0.88 s with the same car given per element). Decided per
+    group, so the results do not depend on the chunking."""
+    designs = {}
+    for p in pts:
+        car = _vehicle(p.vehicle)
+        designs[p.index] = (car, controllers.designed(_controller(p, car)))
+    cars, ctrls = zip(*designs.values())
+    return (designs, cars[0] if len({p.vehicle for p in pts}) == 1 else None,
+            ctrls[0] if _same_trees(ctrls) else None)
+
+
+def _run_chunk(defn: SweepDefinition, elements, pad_to: int, history: int, group: tuple):
     """One jitted, sharded call: every element's road generated in the rollout, metrics back;
-    ``history``: the group's rear-wheel road history (:func:`_group_history`)."""
+    ``history``: the group's rear-wheel road history (:func:`_group_history`); ``group``: its
+    designs (:func:`_group_designs`)."""
     dtype = jnp.float32 if defn.precision == "float32" else jnp.float64
+    designs, shared_car, shared_ctrl = group
     pts = sorted({p.index: p for p, _ in elements}.values(), key=lambda p: p.index)
     local = {p.index: i for i, p in enumerate(pts)}
-    cars = [_vehicle(p.vehicle) for p in pts]
-    # each point designed once (an LQR's Riccati solve, PSMC's gain), then gathered to its elements
-    ctrls = [controllers.designed(_controller(p, car)) for p, car in zip(pts, cars)]
     which = np.array([local[p.index] for p, _ in elements] + [local[elements[-1][0].index]] * (pad_to - len(elements)))
     reals = np.array([r for _, r in elements] + [elements[-1][1]] * (pad_to - len(elements)))
     take = lambda tree: jax.tree_util.tree_map(lambda a: jnp.asarray(a)[which], _stack(tree))  # noqa: E731
-    car_b, ctrl_b = take(cars), take(ctrls)
+    car_b = shared_car if shared_car is not None else take([designs[p.index][0] for p in pts])
+    ctrl_b = shared_ctrl if shared_ctrl is not None else take([designs[p.index][1] for p in pts])
     base = jax.random.PRNGKey(defn.seed)
     keys = jax.vmap(lambda r: jax.random.fold_in(base, r))(jnp.asarray(reals))
     gd = np.array([pts[i].gd for i in which])
     speed = np.array([pts[i].speed for i in which])
-    wheelbase = np.asarray(car_b.a + car_b.b)
+    wheelbase = np.broadcast_to(np.asarray(car_b.a + car_b.b), which.shape)
     stream = road.iso8608_stream(keys, gd, speed, defn.duration, defn.dt, layout=pts[0].layout, wheelbase=wheelbase,
                                  history=history)
     stream = stream.replace(gd=jnp.asarray(gd, dtype), speed=jnp.asarray(speed, dtype),
@@ -603,6 +630,7 @@ def run_sweep(path, out_dir, *, max_memory: float = 2e9, chunk_size: int | None 
     groups = _computed_groups(defn)
     pad = [_round_up(min(size, len(pts) * defn.realisations), n_dev) for pts in groups]
     history = [_group_history(defn, pts) for pts in groups]   # one program per group and pad
+    designs = {}                                                # per group, on its first chunk to run
     mine = [c for i, c in enumerate(plan) if i % shard[1] == shard[0]]
     veh_s = lambda chunk: len(chunk[2]) * defn.duration  # noqa: E731
     total = sum(veh_s(c) for c in mine)
@@ -616,7 +644,9 @@ def run_sweep(path, out_dir, *, max_memory: float = 2e9, chunk_size: int | None 
             if fname in done_files:
                 bar.skip(int(veh_s((g, c, elements))))
                 continue
-            arrays = _run_chunk(defn, elements, pad[g], history[g])
+            if g not in designs:
+                designs[g] = _group_designs(groups[g])
+            arrays = _run_chunk(defn, elements, pad[g], history[g], designs[g])
             arrays["digest"] = np.frombuffer(defn.digest.encode(), dtype=np.uint8)
             io.save_npz_atomic(os.path.join(out_dir, "chunks", fname), arrays)
             bar.update(int(veh_s((g, c, elements))), diverged=int(np.sum(arrays["diverged"])))

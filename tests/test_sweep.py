@@ -390,7 +390,7 @@ def test_manifest_conflict_says_what_differs():
 
 def _fake_chunk(calls):
     """A stand-in for _run_chunk (no compile): records the padded size, returns plausible arrays."""
-    def run(defn, elements, pad_to, history):
+    def run(defn, elements, pad_to, history, group):
         calls.append((len(elements), pad_to))
         n = len(elements)
         return dict(heave_acc_rms=np.ones(n), diverged=np.zeros(n), diverged_step=-np.ones(n, int),
@@ -661,3 +661,26 @@ def test_each_grid_point_is_designed_once_and_its_design_gathered_to_its_realisa
     # a designed controller is its own prepare(); validate() and the name are the inner controller's
     one = js.controllers.designed(js.controllers.lqr(js.VehicleParams.paper()))
     assert one.prepare() is one and one.name == "lqr" and one.validate() is one
+
+
+def test_a_group_that_shares_one_car_and_controller_runs_them_unbatched(tmp_path, monkeypatch):
+    # the article grid's case: one configuration per group over classes and speeds. Its car and its
+    # controller go to the rollout without a batch axis (one set of design matrices: the rollout's
+    # matrix products stay dots), whatever chunk holds them; a vehicle axis keeps them per element
+    calls = []
+    real = sweep.simulate_metrics
+    monkeypatch.setattr(sweep, "simulate_metrics", lambda *a, **k: calls.append(a) or real(*a, **k))
+    path = tmp_path / "s.toml"
+    path.write_text(SWEEP_HEAD.replace("speeds = [20.0]", "speeds = [15.0, 25.0]") +
+                    "[[controller]]\nkind = 'skyhook'\nc_sky = 4000.0\n")
+    rows = sweep.run_sweep(str(path), str(tmp_path / "o"), chunk_size=2, progress=False)
+    assert len(calls) == 2 and all(np.ndim(car.m) == 0 and np.ndim(ctrl.inner.c_sky) == 0 for car, ctrl, *_ in calls)
+    again = tmp_path / "v.toml"   # the same grid with a vehicle axis: per element, the same numbers
+    again.write_text(SWEEP_HEAD.replace("speeds = [20.0]", "speeds = [15.0, 25.0]") +
+                     "[vehicle]\nm = [1600.0, 1700.0]\n[[controller]]\nkind = 'skyhook'\nc_sky = 4000.0\n")
+    calls.clear()
+    rows_v = sweep.run_sweep(str(again), str(tmp_path / "v"), chunk_size=8, progress=False)
+    assert np.ndim(calls[0][0].m) == 1
+    same = [r for r in rows_v if r["vehicle_m"] == 1600.0]
+    for a, b in zip(rows, same):
+        np.testing.assert_allclose(b["heave_acc_wk_rms_mean"], a["heave_acc_wk_rms_mean"], rtol=1e-10)
