@@ -518,13 +518,17 @@ def _manifest_conflict(old: dict, new: dict, largest: int) -> str | None:
 
 def chunk_size_for(defn: SweepDefinition, max_memory: float, n_devices: int) -> int:
     """Elements per chunk so that one chunk's working set stays under ``max_memory`` bytes: per car,
-    the road chunk and its noise, the rear-wheel history, the carried state and metric accumulators."""
+    the road chunk and its noise, the rear-wheel history, the carried state and metric accumulators.
+    On CPU devices at most 512 cars per device: beyond that a step's arrays leave the cache
+    (benchmarks/RESULTS.md, pipeline scaling: 62 ns per car-step at 512 cars per device, 77 at 2048,
+    105 at 8192; the article grid ran in 1 min 26 s in chunks of 1024 cars on 2 devices, 1 min 56 s
+    in chunks of 8000). Elsewhere (accelerators want large batches) at most 8192."""
     item = 4 if defn.precision == "float32" else 8
     steps = min(defn.chunk_steps, int(round(defn.duration / defn.dt)))
     history = max(int(math.ceil(3.1 / (min(p.speed for p in defn.points) * defn.dt))) + 3, 2)
     per_car = item * (steps * (4 + 4 + 8) + 2 * history + 600)
     n = max(1, int(max_memory // per_car))
-    n = min(n, 8192)                                   # beyond this, cache misses cost more
+    n = min(n, 512 * n_devices if jax.default_backend() == "cpu" else 8192)
     return max(n_devices, n - n % n_devices)
 
 
