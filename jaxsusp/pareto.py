@@ -11,7 +11,8 @@ import numpy as np
 
 from . import config, io, plots
 from ._progress import stages
-from .tune import _digest, _fraction, load_recipe, make_problem, start_controller, tune, weights_identity
+from .tune import (COMFORT_METRICS, _digest, _fraction, load_recipe, make_problem, start_controller, tune,
+                   weights_identity)
 
 __all__ = ["PARETO_FAMILIES", "run_pareto", "pareto_front", "check_bounds"]
 
@@ -68,9 +69,7 @@ def pareto_front(recipe: dict, bounds=DEFAULT_BOUNDS, families=None, *, steps: i
                        eval_every=max(1, n_steps), progress=False)
             ref = problem.reference
             a = res["after"]
-            heave, pitch, roll = (a[k] / np.mean(list(ref[axis].values())) for k, axis in
-                                  (("heave_acc_wk_rms", "heave"), ("pitch_acc_we_rms", "pitch"),
-                                   ("roll_acc_we_rms", "roll")))
+            heave, pitch, roll = (a[k] / np.mean(list(ref[axis].values())) for axis, k in COMFORT_METRICS)
             row = io.to_plain(dict(family=family, tyre_bound=float(bound),
                                    comfort_ratio=float(np.mean([heave, pitch, roll])), heave_wk_ratio=heave,
                                    tyre_load_ratio=a["tyre_load_ratio"], travel_peak=a["susp_defl_peak"],

@@ -60,6 +60,8 @@ __all__ = ["TuningProblem", "LossWeights", "make_problem", "start_controller", "
            "run_recipe", "load_tuned", "gradient", "random_search", "forward_mode_can_win", "FAMILIES", "TUNABLE"]
 
 _C0 = math.log(math.e - 1.0)          # softplus(_C0) = 1
+#: the comfort axes of the loss and the ISO 2631 weighted metric each is measured by
+COMFORT_METRICS = (("heave", "heave_acc_wk_rms"), ("pitch", "pitch_acc_we_rms"), ("roll", "roll_acc_we_rms"))
 FAMILIES = ("passive", "skyhook", "lqr", "psmc")
 #: parameters that may take any sign (tuned additively, on the scale of their span)
 _UNCONSTRAINED = {"centres"}
@@ -456,7 +458,7 @@ def _passive_reference(problem: TuningProblem) -> dict:
     stream, (speeds, variant) = _roads(problem, _val_key(problem), problem.n_val, with_scale=False)
     m = evaluate(problem, problem.base_vehicle, controllers.passive(), stream)
     out, n_var = {}, len(variant_cells(problem))
-    for a, k in (("heave", "heave_acc_wk_rms"), ("pitch", "pitch_acc_we_rms"), ("roll", "roll_acc_we_rms")):
+    for a, k in COMFORT_METRICS:
         v = np.asarray(m[k])
         per_cell = {float(s): tuple(float(np.mean(v[(speeds == s) & (variant == j)])) for j in range(n_var))
                     for s in problem.speeds}
@@ -576,7 +578,7 @@ class Tuner:
             sel = variant == j
             mj = {k: v[sel] for k, v in m.items()}
             row = dict(cell, loss=float(loss_from_metrics(self.problem, mj, {a: v[sel] for a, v in scale.items()})))
-            for a, k in (("heave", "heave_acc_wk_rms"), ("pitch", "pitch_acc_we_rms"), ("roll", "roll_acc_we_rms")):
+            for a, k in COMFORT_METRICS:
                 row[f"{a}_ratio"] = float(np.mean(mj[k] / scale[a][sel]))
             row.update({k: float(np.nanmean(v)) for k, v in mj.items()})
             rows.append(row)
