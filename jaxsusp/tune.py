@@ -292,16 +292,19 @@ def loss_and_metrics(problem: TuningProblem, raw: dict, stream, scale):
 
 
 def gradient(problem: TuningProblem, raw: dict, stream, scale, mode: str = "reverse"):
-    """``(loss, grad)`` by reverse mode (checkpointed scan) or forward mode (``jacfwd``: no stored
-    trajectory, cost ~ one forward pass per parameter)."""
+    """``(loss, grad)`` by reverse mode (checkpointed scan) or forward mode (one tangent per tuned
+    scalar, pushed through the rollout beside a single primal pass: no stored trajectory, cost ~
+    one pass plus one tangent pass per scalar)."""
     f = lambda r: loss_and_metrics(problem, r, stream, scale)[0]  # noqa: E731
     if mode == "reverse":
         return jax.value_and_grad(f)(raw)
     if mode == "forward":
         flat, unravel = jax.flatten_util.ravel_pytree(raw)
         g = lambda v: f(unravel(v))  # noqa: E731
-        value = g(flat)
-        jac = jax.jacfwd(g)(flat)
+        # vmap of jvp over the basis tangents, the primal unbatched: the loss is computed once, where
+        # ``g(flat)`` beside ``jacfwd(g)`` computed it twice (passive, 1 scalar: 3.2x -> see RESULTS.md)
+        value, jac = jax.vmap(lambda t: jax.jvp(g, (flat,), (t,)), out_axes=(None, 0))(
+            jnp.eye(flat.size, dtype=flat.dtype))
         return value, unravel(jac)
     raise ValueError(f"mode = {mode!r}; allowed: 'reverse', 'forward' or 'auto'")
 
