@@ -342,8 +342,8 @@ show(fig)"""),
   recomputed during the backward pass. Cost: a few forward passes, **independent of the number of parameters**.
   (With `truncate=True` the gradient is also cut at every chunk boundary - truncated backpropagation through time,
   cheaper and more stable for very long or chaotic horizons, but biased.)
-* **forward mode** (`jax.jacfwd`) carries one tangent per parameter alongside the state through the same single
-  forward pass. It **needs no stored trajectory at all** (memory independent of the road length), but costs about
+* **forward mode** (`jax.jvp`, one tangent per scalar parameter, vmapped) carries the tangents alongside the state
+  through the same single forward pass. It **needs no stored trajectory at all** (memory independent of the road length), but costs about
   one forward pass **per scalar parameter**.
 
 So forward mode wins for one or two parameters (a sky-hook damping), reverse mode for many (the 60 fuzzy membership
@@ -376,6 +376,48 @@ diff = max(float(jnp.max(jnp.abs(grads["reverse"][k] - grads["forward"][k]))) /
 print(f"auto would choose: {min(timings, key=timings.get)} (tune() chose {res['mode']}); "
       f"largest relative difference between the two gradients: {diff:.1e}")
 print(f"notebook total: {time.perf_counter() - T_START:.0f} s")"""),
+    ("md", """\
+## Robust tuning: a spread of actuator lags
+
+The run above tuned the PSMC on one plant, the article's car with ideal actuators. Real actuators lag their command
+(a first-order lag `tau dU/dt = U_c - U`, `VehicleParams.actuator_tau`), and a law that cancels forces at 10 Hz is
+sensitive to that. `make_problem(..., variants=...)` tunes against several plants at once: every combination of the
+listed `VehicleParams` values drives an equal share of every batch and of the validation roads, each against its own
+passive car, while the controller keeps its design for the nominal car (here: it does not know about the lag). A
+recipe's `[variants]` table is the same on the command line. Below, the same four parameter groups are tuned over
+ideal actuators and a 20 ms lag, with the same steps and batch size as above, and three controllers are compared on
+the variants' validation roads: the article's parameters, the nominally tuned ones (from the run above) and the
+robustly tuned ones. `Tuner.validation_by_variant` gives the numbers per plant."""),
+    ("code", """\
+LAGS = (0.0, 0.02)                                            # actuator time constants [s]; 0: ideal
+robust = tune.make_problem("psmc", problem.names, road_class="C", speeds=(SPEED,), duration=DURATION, warmup=WARMUP,
+                           batch=BATCH, n_val=N_VAL, seed=0, variants=(("actuator_tau", LAGS),))
+t0 = time.perf_counter()
+res_rob = tune.tune(robust, STEPS, learning_rate=LR, mode="reverse", eval_every=STEPS, progress=False)
+print(f"robust tuning: {STEPS} steps over {len(LAGS)} plants in {time.perf_counter() - t0:.1f} s")
+tuner_rob = tune.Tuner(robust)
+rows = []
+for label, raw in (("article", raw0), ("tuned on the ideal car", res["raw"]), ("tuned on both plants", res_rob["raw"])):
+    for row in tuner_rob.validation_by_variant(raw):
+        rows.append(dict(controller=label, tau_ms=1e3 * row["actuator_tau"], loss=row["loss"],
+                         heave=row["heave_ratio"], pitch=row["pitch_ratio"], roll=row["roll_ratio"],
+                         tyre=row["tyre_load_ratio"], travel_mm=1e3 * row["susp_defl_peak"]))
+display(Markdown(markdown_table(rows, {"controller": "controller", "tau_ms": "actuator lag [ms]", "loss": "loss",
+                                       "heave": "heave Wk / passive", "pitch": "pitch We / passive",
+                                       "roll": "roll We / passive", "tyre": "tyre load ratio",
+                                       "travel_mm": "peak travel [mm]"}, floatfmt=".3g")))
+mean_loss = {label: np.mean([r["loss"] for r in rows if r["controller"] == label]) for label in dict.fromkeys(r["controller"] for r in rows)}
+print("mean loss over the plants:", {k: round(float(v), 3) for k, v in mean_loss.items()})"""),
+    ("md", """\
+Read the lagged rows. In the default run (15 steps of 8 roads, 4 s each) a 20 ms lag took the article's law from 0.40
+to 1.9 times the passive car's weighted heave - worse than no control - while its tyre load fell; the nominally tuned
+law kept little more of its comfort on the lagged plant (1.7 x passive), and the run tuned on both plants gave up
+some comfort on the ideal plant (0.49 against 0.44) to get the lagged car down to 1.2 x passive, the lowest mean loss
+of the three. At this size the ranking can change with the seed; the full-size experiment is
+`tuning/psmc_robust_lag.toml` (three lags, 36 roads per step). The README's "Actuator bandwidth" section compares it
+with a law that predicts the lag (`psmc(car)` on a car with `actuator_tau`), tuned at one lag: there the robust run
+bought no measurable gain over it. And
+`tuning/robustness.py` evaluates finished runs on plants they were not tuned on."""),
     ("md", """\
 ## From here
 

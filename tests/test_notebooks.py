@@ -1,6 +1,8 @@
 """The analysis notebooks run from top to bottom without a cell error."""
 
+import math
 import os
+import re
 
 import pytest
 
@@ -47,3 +49,9 @@ def test_tuning_notebook_runs(monkeypatch):
     nb = _run("03_gradient_tuning.ipynb", timeout=900)
     outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])]
     assert any(o.get("output_type") == "display_data" and "image/png" in o.get("data", {}) for o in outputs)
+    # the robust-tuning section: three controllers on two plants, each with a finite loss
+    robust = next(c for c in nb.cells if c.cell_type == "code" and "variants=" in c.source)
+    text = "".join(o.get("text", "") for o in robust.outputs if o.get("output_type") == "stream")
+    line = next(ln for ln in text.splitlines() if ln.startswith("mean loss over the plants:"))
+    losses = [float(v) for v in re.findall(r": ([-0-9.e+]+|nan|inf)[,}]", line)]
+    assert len(losses) == 3 and all(math.isfinite(v) and v > 0 for v in losses), line
