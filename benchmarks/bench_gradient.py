@@ -11,7 +11,7 @@ dt = 1 ms, ``warmup = 2 s``, the batch sharded over all host devices, made with
 of the loss value alone (``tune.loss_and_metrics(...)[0]``, the forward rollout of the same batch,
 same roads). Reverse mode is ``jax.value_and_grad`` through the library's checkpointed scan
 (``checkpoint_every = 200`` control periods per chunk, every control period rematerialised as
-well); forward mode is the library's ``jacfwd`` (one tangent per tuned scalar, no stored
+well); forward mode is the library's vmapped ``jvp`` (one tangent per tuned scalar beside one primal pass, no stored
 trajectory). Each program is compiled ahead of time (``jit(...).lower(...).compile()``, timed as
 *compile*); *steady* is the min of ``--repeats`` calls of the compiled program (a single call when
 one takes longer than ``--long`` seconds), the programs of one problem called in turn.
@@ -363,7 +363,7 @@ def report(args, timing, memory, meta):
              f"(warm-up {args.warmup:g} s), batch sharded over {args.devices} host devices. *forward* = `jit` of the "
              f"loss value alone (`loss_and_metrics(...)[0]`); *reverse* = `jit(tune.gradient(..., 'reverse'))` "
              f"(`value_and_grad` through the scan checkpointed every {args.checkpoint_every} steps, each control "
-             f"period rematerialised); *forward mode* = `jit(tune.gradient(..., 'forward'))` (`jacfwd`). steady = min of "
+             f"period rematerialised); *forward mode* = `jit(tune.gradient(..., 'forward'))` (`vmap` of `jvp` over the basis tangents, one primal pass). steady = min of "
              f"{args.repeats} calls of the AOT-compiled program (one call where it exceeds {args.long:g} s), the programs of a problem called in turn; compile = "
              f"`lower().compile()`. Ratio = gradient steady / forward steady, same process, same roads.")
     L.append("")

@@ -50,7 +50,8 @@ def control_dt_problem(dt: float, control_dt) -> str | None:
                 f"dt = {dt:g} s (or None: dt)")
     ratio = v / dt
     n = int(round(ratio))
-    if n < 1 or abs(ratio - n) > 1e-9 * max(1.0, ratio):
+    # 1e-6: a float32 period (np.float32(2e-3) / 1e-3 = 2.0000001) is still the whole multiple meant
+    if n < 1 or abs(ratio - n) > 1e-6 * max(1.0, ratio):
         return f"{v:g} s must be a whole multiple (>= 1) of dt = {dt:g} s"
     return None
 

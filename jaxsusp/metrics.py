@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .integrate import is_traced, real_number, warmup_problem, warmup_steps
+from .params import VehicleParams
 
 __all__ = ["rms", "peak", "mean_abs", "crest_factor", "WEIGHTINGS", "weighting_response",
            "weighting_sos", "butterworth_sos", "band_sos", "sos_init", "sos_step", "weight", "rms_weighted", "vdv", "welch",
@@ -202,6 +203,15 @@ def butterworth_sos(btype, f, fs, order=4):
     return _bilinear(sections, fs)
 
 
+def _check_band(f_lo, f_hi) -> None:
+    """``ValueError`` for a concrete band that is empty or reversed (it would silently measure 0)."""
+    if is_traced(f_lo) or is_traced(f_hi):
+        return                          # traced edges: their values are not known here
+    lo, hi = np.asarray(f_lo, dtype=float), np.asarray(f_hi, dtype=float)
+    if np.any(~(lo < hi)):
+        raise ValueError(f"f_lo = {f_lo!r} must be < f_hi = {f_hi!r} [Hz]; allowed: 0 <= f_lo < f_hi")
+
+
 def band_sos(f_lo, f_hi, fs, order=8):
     """Band filter [f_lo, f_hi] Hz: Butterworth highpass at f_lo (none if f_lo <= 0) then
     lowpass at f_hi, each of ``order``; sections in scipy's sos layout.
@@ -210,6 +220,7 @@ def band_sos(f_lo, f_hi, fs, order=8):
     two skirts overlap so much that the gain is 0.90 at the 12 Hz wheel hop and 0.94 mid-band;
     measured on class C roads (passive and PSMC, 6 s records), the 10-20 Hz band RMS then read
     7-10 % below the exact (FFT) band RMS, with order 8 2-5 % below, at the same run time."""
+    _check_band(f_lo, f_hi)
     parts = [] if f_lo <= 0 else [butterworth_sos("highpass", f_lo, fs, order)]
     parts.append(butterworth_sos("lowpass", f_hi, fs, order))
     return np.concatenate(parts, axis=0)
@@ -354,6 +365,7 @@ def band_power(f, pxx, f_lo, f_hi, axis=-1):
     Returns:
         pxx's shape without ``axis``.
     """
+    _check_band(f_lo, f_hi)
     p = jnp.moveaxis(jnp.asarray(pxx), axis, -1)
     f = jnp.asarray(f)
     f_lo, f_hi = jnp.asarray(f_lo)[..., None], jnp.asarray(f_hi)[..., None]
@@ -480,6 +492,14 @@ def summary(traj, params, *, warmup: float = 0.0, weighted: bool = True) -> dict
       element is NaN, so it cannot be averaged in) and ``diverged_step`` (the first such sample,
       -1 if none): the same flags as the streaming metrics (:func:`jaxsusp.simulate_metrics`).
     """
+    if not (hasattr(traj, "t") and hasattr(traj, "dt")):       # swapped arguments: a VehicleParams has neither
+        raise TypeError(f"traj = {type(traj).__name__} must be a jaxsusp.Trajectory (what js.simulate returns); "
+                        f"the call is summary(traj, params)")
+    if not isinstance(params, VehicleParams):
+        raise TypeError(f"params = {type(params).__name__} must be the jaxsusp.VehicleParams the trajectory was "
+                        f"simulated with; the call is summary(traj, params)")
+    if not isinstance(weighted, (bool, np.bool_)):
+        raise TypeError(f"weighted = {weighted!r} must be a bool; allowed: True or False")
     fs = 1.0 / traj.dt
     n = traj.t.shape[-1]
     problem = warmup_problem(warmup, traj.dt, n - 1)

@@ -223,7 +223,7 @@ def linearize(params: VehicleParams):
     linear spring ``ks`` and damper ``c1``. Scalar parameters; returns jnp arrays (14, 14),
     (14, 4), (14, 4), differentiable with respect to every parameter.
     """
-    mats = car_matrices(params)
+    mats = car_matrices(params.validate())   # concrete fields only: traced ones pass
     P, G = mats.P, mats.G
     ks, c1, kt, inv_mu = params.ks, params.c1, params.kt, mats.inv_mu
     I4 = jnp.eye(4, dtype=P.dtype)
@@ -247,7 +247,7 @@ def modal_frequencies(params: VehicleParams):
     """
     import numpy as np
 
-    A, _, _ = linearize(params)
+    A, _, _ = linearize(params.validate())
     K_over_M = -np.asarray(A)[7:, :7]
     w2 = np.linalg.eigvals(K_over_M).real
     return np.sort(np.sqrt(np.maximum(w2, 0.0)) / (2 * np.pi))

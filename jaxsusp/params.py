@@ -111,6 +111,10 @@ class VehicleParams:
         LQR moves along its comfort/tyre-load trade-off, PSMC gets worse in every metric).
         """
         gain = 2.0 ** 0.75 * math.gamma(1.25) / math.sqrt(math.pi)
+        for name, value, low, unit in (("v_rms", v_rms, "> 0", "m/s"), ("d_rms", d_rms, ">= 0", "m")):
+            v = _concrete(value)
+            if v is not None and not np.all(np.isfinite(v) & ((v > 0) if low == "> 0" else (v >= 0))):
+                raise ValueError(f"{name} = {value!r} must be finite and {low} [{unit}]")
         v_rms, d_rms = jnp.asarray(v_rms), jnp.asarray(d_rms)
         lin = self.linear()
         return lin.replace(c1=self.c1 + gain * self.c3 / jnp.sqrt(v_rms), ks=self.ks + 3.0 * self.kn * d_rms ** 2)

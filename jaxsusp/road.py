@@ -3,7 +3,7 @@
 Every generator returns an array ``q`` of shape ``(T, 4)``: the road height [m, positive up] under
 the wheels FL, FR, RL, RR (corners 1 front-left, 2 front-right, 3 rear-left, 4 rear-right), sampled
 at ``t_k = k * dt`` [s] for ``k = 0 .. T-1`` with ``T = round(duration / dt) + 1`` (both ends
-included, see :func:`time_grid`).
+included, see :func:`time_grid`; a duration more than 0.1 % from a whole number of steps is refused).
 
 Geometry (one convention everywhere, in :func:`wheel_positions`): the car drives in a straight
 line at constant speed ``v`` [m/s]. Distance ``s`` [m] is measured along the road from the point
@@ -355,6 +355,7 @@ def iso8608(key, road_class, speed, duration, dt, layout: str = "delayed", *, wh
     patch and drives onto the rough road, so the first few ``1 / alpha`` ~ 16 m of road are less
     rough than the stationary road (variance ``sigma^2 (1 - exp(-2 alpha s)) / (2 alpha)``).
     """
+    _check_key(key)
     gd, duration, dt, layout = _iso8608_arguments(road_class, speed, duration, dt, layout, wheelbase,
                                                   n0, f0)
     dtype = _float_dtype(dtype)
@@ -458,12 +459,37 @@ def _assemble(front_tracks, rear_tracks):
 # ----------------------------------------------------------------------------------------------
 
 
+def _check_key(key) -> None:
+    """``TypeError`` unless ``key`` is one ``jax.random`` key: a typed key of shape () or raw key
+    data, a 1-D uint32 array (``jax.random.PRNGKey(0)``)."""
+    dtype = getattr(key, "dtype", None)
+    shape = np.shape(key) if dtype is not None else None
+    typed = dtype is not None and jnp.issubdtype(dtype, jax.dtypes.prng_key)
+    if not ((typed and shape == ()) or (dtype == jnp.uint32 and len(shape) == 1)):
+        got = (f"shape {shape}" if typed else f"{dtype} {shape}") if dtype is not None else repr(key)
+        raise TypeError(f"key = {got} must be one jax.random key, e.g. jax.random.PRNGKey(0) (several roads: "
+                        f"jax.vmap over split keys, or iso8608_stream)")
+
+
 def _num_samples(duration: float, dt: float) -> int:
-    return int(round(duration / dt)) + 1
+    """Samples of a road of ``duration`` [s] every ``dt`` [s], both ends included: the duration is
+    rounded to a whole number of steps (``distance / speed`` seldom is one), and ``ValueError`` is
+    raised where that leaves no step or changes it by more than 0.1 % (0.5 s at dt = 0.3 s would
+    silently become 0.6 s)."""
+    n_steps = int(round(duration / dt))
+    if n_steps < 1:
+        raise ValueError(f"duration = {duration:g} s is shorter than one step of dt = {dt:g} s; allowed: "
+                         f"a whole number (>= 1) of steps")
+    if abs(n_steps * dt - duration) > 1e-3 * duration:
+        raise ValueError(f"duration = {duration:g} s is {abs(n_steps * dt - duration) / duration:.1%} away from a "
+                         f"whole number of steps of dt = {dt:g} s (e.g. {n_steps * dt:g} s); allowed: within 0.1 % "
+                         f"of a multiple of dt")
+    return n_steps + 1
 
 
 def time_grid(duration, dt, dtype=None):
-    """Sample times ``t_k = k dt`` [s], ``k = 0 .. T-1``, ``T = round(duration / dt) + 1``."""
+    """Sample times ``t_k = k dt`` [s], ``k = 0 .. T-1``, ``T = round(duration / dt) + 1`` (``ValueError``
+    where the rounding would change ``duration`` by more than 0.1 %)."""
     duration = _static_positive("duration", duration, "s")
     dt = _static_positive("dt", dt, "s")
     dtype = _float_dtype(dtype)
@@ -637,6 +663,11 @@ def _check_profile(name: str, distance: np.ndarray, height, n_cols: int | None):
     if shape != want:
         raise ValueError(f"{name} has shape {shape}; it must have shape {want} (one height per "
                          f"distance sample{'' if n_cols is None else ', one column per wheel'})")
+    dtype = getattr(height, "dtype", None)          # a tracer has one; np.asarray of it would fail
+    kind = np.dtype(dtype if dtype is not None else np.asarray(height).dtype).kind
+    if kind not in "iuf":
+        what = {"c": "complex", "b": "bool", "U": "str", "O": "object"}.get(kind, kind)
+        raise ValueError(f"{name} has dtype {what}; allowed: real (float) heights [m]")
     value = _concrete(height)
     if value is not None and not np.all(np.isfinite(value)):
         raise ValueError(f"{name} contains non-finite values")
@@ -663,6 +694,9 @@ def from_profile(distance, height, speed, duration, dt, *, layout: str = "delaye
     jump) and holds ``height[-1]`` after ``distance[-1]``.
     """
     layout = _choice("layout", layout, LAYOUTS)
+    kind = np.asarray(distance).dtype.kind
+    if kind not in "iuf":
+        raise ValueError(f"distance has dtype {np.asarray(distance).dtype}; allowed: a 1-D array of real numbers [m]")
     distance = np.asarray(distance, dtype=np.float64)
     if distance.ndim != 1 or distance.size < 2:
         raise ValueError(f"distance must be a 1-D array with at least 2 points, got shape "

@@ -293,6 +293,9 @@ def _check_models(params, controller):
         raise TypeError(f"params = {_brief(params)} must be a jaxsusp.VehicleParams (the plant), e.g. "
                         f"js.VehicleParams.paper() or js.VehicleParams.paper().replace(m=1500.0); "
                         f"got {type(params).__name__}")
+    if isinstance(controller, type):
+        raise TypeError(f"controller is the class {controller.__name__}; pass an instance, e.g. "
+                        f"js.controllers.passive(), skyhook(c_sky), lqr(), psmc()")
     if not all(callable(getattr(controller, m, None)) for m in ("prepare", "init", "update", "validate")):
         raise TypeError(f"controller = {_brief(controller)} must be a jaxsusp controller (a "
                         f"jaxsusp.controllers.Controller, with prepare/init/update/validate), e.g. "
@@ -357,6 +360,8 @@ def _road_array(q, x0):
     problem = dtype_problem("q", q.dtype)
     if problem:
         raise ValueError(problem)
+    if q.dtype == jnp.bool_:
+        raise ValueError("q has dtype bool; allowed: road heights [m] as float32 or float64 numbers")
     if not jnp.issubdtype(q.dtype, jnp.floating):
         q = q.astype(jnp.result_type(float))
     _check_shapes(q, x0)
@@ -370,6 +375,9 @@ def _validate(params, controller, dt, control_dt, fn: str = "simulate", **counts
     for name, value in (("dt", dt), ("control_dt", control_dt), *counts.items()):
         if is_traced(value):
             raise static_error(name, fn)
+    if real_number(dt) is None:       # None would mean "skip the dt checks" to validate()
+        raise ValueError(f"dt = {dt!r} must be a positive finite number of seconds")
+    dt = real_number(dt)
     params.validate(dt)
     controller.validate()
     out = {}
@@ -379,6 +387,14 @@ def _validate(params, controller, dt, control_dt, fn: str = "simulate", **counts
             raise ValueError(f"{name} = {value!r} must be a positive integer or None")
         out[name] = None if value is None else int(value)
     return control_steps(dt, control_dt), out
+
+
+def _check_periods(n_steps: int, n_sub: int, dt: float, control_dt) -> None:
+    """A run of ``n_steps`` steps must be a whole number of control periods of ``n_sub`` steps."""
+    if n_steps % n_sub:
+        raise ValueError(f"control_dt = {float(control_dt):g} s does not divide the run ({n_steps} steps = "
+                         f"{n_steps * float(dt):g} s of dt = {float(dt):g} s) into whole control periods; allowed: "
+                         f"a multiple of dt that divides {n_steps * float(dt):g} s")
 
 
 def _batch_setup(params, controller, q, x0):
@@ -450,6 +466,7 @@ def simulate(params: VehicleParams, controller: Controller, q, dt: float, x0=Non
     x0 = _initial_state(x0)
     q = _road_array(q, x0)
     n_sub, counts = _validate(params, controller, dt, control_dt, checkpoint_every=checkpoint_every)
+    _check_periods(q.shape[-2] - 1, n_sub, dt, control_dt)
     checkpoint_every = counts["checkpoint_every"]
     if x0 is not None:
         _check_finite("x0", x0, "initial states")
@@ -505,6 +522,7 @@ def simulate_metrics(params: VehicleParams, controller: Controller, q, dt: float
     n_sub, counts = _validate(params, controller, dt, control_dt, "simulate_metrics",
                               checkpoint_every=checkpoint_every, chunk_steps=chunk_steps)
     checkpoint_every, chunk_steps = counts["checkpoint_every"], counts["chunk_steps"]
+    _check_periods(n_steps, n_sub, dt, control_dt)
     if stream and abs(q.dt - dt) > 1e-12 * dt:
         raise ValueError(f"dt = {dt:g} s differs from the road stream's dt = {q.dt:g} s")
     bands, travel_limit, force_limit = _check_metric_options(dt, n_steps, warmup, weighted, bands,

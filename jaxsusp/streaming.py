@@ -41,6 +41,7 @@ def bands_problem(bands, dt: float) -> str | None:
         return "bands are traced (JAX tracers); they must be static Python numbers; " + allowed
     if isinstance(bands, (str, bytes, dict)) or not hasattr(bands, "__iter__"):
         return f"bands = {bands!r} is not a sequence of bands; {allowed}"
+    seen = {}
     for i, b in enumerate(bands):
         pair = list(b) if hasattr(b, "__iter__") and not isinstance(b, (str, bytes, dict)) else None
         if pair is None or len(pair) != 2:
@@ -52,6 +53,9 @@ def bands_problem(bands, dt: float) -> str | None:
             return f"band {i} = {b!r} must have 0 <= f_lo < f_hi [Hz]; {allowed}"
         if hi >= nyquist:
             return f"band {i} = {b!r} reaches the Nyquist frequency {nyquist:g} Hz; {allowed}"
+        if (lo, hi) in seen:    # both would write the same metric keys
+            return f"{list(pair)!r} is given twice (bands {seen[(lo, hi)]} and {i}); allowed: each band once"
+        seen[(lo, hi)] = i
     return None
 
 

@@ -298,9 +298,6 @@ def load_sweep(path) -> SweepDefinition:
     for b in sw["bands"]:
         bands.append((float(b[0]), float(b[1])))
         known |= {band_name(s, tuple(b)) for s in ("heave", "pitch", "roll")}
-    problem = config.repeated(bands, show=lambda b: repr(list(b)))
-    if problem:
-        raise doc.error(("sweep", "bands"), problem)
     metrics = None
     if sw["metrics"] is not None:
         if not sw["metrics"]:

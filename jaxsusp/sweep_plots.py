@@ -393,6 +393,10 @@ def plot_sweep(out_dir, metrics: Iterable[str] = DEFAULT_METRICS, *, baseline: s
     rows = load_summary(out_dir)
     if not rows:
         raise ValueError(f"{os.path.join(out_dir, 'summary.csv')} has no rows")
+    missing = [c for c in ("controller", "road_class", "speed") if c not in rows[0]]
+    if missing:
+        raise ValueError(f"{os.path.join(out_dir, 'summary.csv')} has no column {', '.join(missing)}: not the "
+                         f"summary of a jaxsusp sweep (jaxsusp sweep FILE --out DIR writes it)")
     if metrics is DEFAULT_METRICS:
         metrics = [m for m in DEFAULT_METRICS if m in available_metrics(rows)]
         if not metrics:

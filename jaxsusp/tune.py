@@ -51,7 +51,7 @@ from ._compile import jit
 from ._progress import Progress
 from ._tree import param, pytree_dataclass, static
 from .config import Field, Spec
-from .integrate import time_grid_problem
+from .integrate import real_number, time_grid_problem
 from .params import VehicleParams
 from .simulate import simulate_metrics
 
@@ -302,7 +302,7 @@ def gradient(problem: TuningProblem, raw: dict, stream, scale, mode: str = "reve
         flat, unravel = jax.flatten_util.ravel_pytree(raw)
         g = lambda v: f(unravel(v))  # noqa: E731
         # vmap of jvp over the basis tangents, the primal unbatched: the loss is computed once, where
-        # ``g(flat)`` beside ``jacfwd(g)`` computed it twice (passive, 1 scalar: 3.2x -> see RESULTS.md)
+        # ``g(flat)`` beside ``jacfwd(g)`` computed it twice (passive, 1 scalar, float64: 3.2x -> 2.4x the loss, RESULTS.md)
         value, jac = jax.vmap(lambda t: jax.jvp(g, (flat,), (t,)), out_axes=(None, 0))(
             jnp.eye(flat.size, dtype=flat.dtype))
         return value, unravel(jac)
@@ -383,6 +383,12 @@ def _fraction(v) -> str | None:
 
 def _check_problem(p: TuningProblem) -> None:
     """Raise ``ValueError`` for a problem that cannot be tuned (before anything is compiled)."""
+    kind = getattr(p.base_controller, "name", None)
+    if not isinstance(kind, str) or kind.split("-")[0] != p.family:
+        raise TypeError(f"controller = {type(p.base_controller).__name__} does not belong to family {p.family!r}; "
+                        f"allowed: a {p.family} controller (start_controller({p.family!r}, ...)) or None")
+    if isinstance(p.seed, (bool, np.bool_)) or not isinstance(p.seed, (int, np.integer)) or p.seed < 0:
+        raise ValueError(f"seed = {p.seed!r} must be an integer >= 0")
     if not p.names:
         raise ValueError(f"names is empty; allowed: one or more of {', '.join(TUNABLE[p.family])}")
     for i, n in enumerate(p.names):
@@ -450,6 +456,11 @@ def make_problem(family: str, names=None, *, vehicle: VehicleParams | None = Non
         raise ValueError(f"family = {family!r}; allowed: {', '.join(FAMILIES)}")
     vehicle = VehicleParams.paper() if vehicle is None else vehicle
     controller = start_controller(family, vehicle) if controller is None else controller
+    if isinstance(names, str):       # tuple("c_sky") would be its letters
+        raise TypeError(f"names = {names!r} must be a sequence of parameter names, e.g. [{names!r}]")
+    if not isinstance(kw.get("speeds", ()), (tuple, list)):
+        raise TypeError(f"speeds = {kw['speeds']!r} must be a sequence of speeds [m/s], e.g. ({kw['speeds']!r},)")
+    kw = {k: tuple(v) if k == "speeds" else v for k, v in kw.items()}
     names = TUNABLE[family][:1] if names is None else tuple(names)
     problem = TuningProblem(family=family, names=names, base_vehicle=vehicle, base_controller=controller,
                             weights=LossWeights() if weights is None else weights, **kw)
@@ -530,12 +541,35 @@ def forward_mode_can_win(n_scalars: int, t_loss: float, t_reverse: float) -> boo
     return (1 + n_scalars) * t_loss < t_reverse
 
 
+def _count(name: str, value, low: int) -> None:
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or value < low:
+        raise ValueError(f"{name} = {value!r} must be an integer >= {low}")
+
+
+def _check_tuner_arguments(problem, learning_rate, clip, mode, eval_every) -> None:
+    """The optimiser settings of :class:`Tuner` and :func:`tune`, checked before anything compiles."""
+    if not isinstance(problem, TuningProblem):
+        raise TypeError(f"problem = {problem!r:.60} must be a TuningProblem; build one with "
+                        f"tune.make_problem(family, names, ...)")
+    if not callable(learning_rate):       # an optax schedule is a callable of the step
+        lr = real_number(learning_rate)
+        if lr is None or not (math.isfinite(lr) and lr > 0):
+            raise ValueError(f"learning_rate = {learning_rate!r} must be a finite number > 0 (or an optax schedule)")
+    c = real_number(clip)
+    if c is None or not (math.isfinite(c) and c > 0):
+        raise ValueError(f"clip = {clip!r} must be a finite number > 0 (the global norm the gradient is clipped to)")
+    if mode not in ("auto", "reverse", "forward"):
+        raise ValueError(f"mode = {mode!r}; allowed: 'auto', 'reverse' or 'forward'")
+    _count("eval_every", eval_every, 1)
+
+
 class Tuner:
     """An optax optimisation of ``problem``, resumable from its checkpoint file."""
 
     def __init__(self, problem: TuningProblem, *, learning_rate: float = 0.05, clip: float = 1.0,
                  optimizer: optax.GradientTransformation | None = None, mode: str = "auto",
                  eval_every: int = 5):
+        _check_tuner_arguments(problem, learning_rate, clip, mode, eval_every)
         self.problem = problem
         self.opt = optimizer or optax.chain(optax.clip_by_global_norm(clip), optax.adam(learning_rate))
         #: the optimiser's settings in the checkpoint identity (a custom optimiser: only its state's structure)
@@ -747,6 +781,8 @@ def tune(problem: TuningProblem, steps: int, out_dir: str | None = None, *, lear
     with plant variants also ``before_by_variant`` and ``after_by_variant``
     (:meth:`Tuner.validation_by_variant`).
     """
+    _count("steps", steps, 0)
+    _count("checkpoint_every_steps", checkpoint_every_steps, 1)
     tuner = Tuner(problem, learning_rate=learning_rate, mode=mode, eval_every=eval_every, optimizer=optimizer)
     state = tuner.init()
     if out_dir:
@@ -955,9 +991,11 @@ def controller_from_recipe(recipe: dict):
     try:
         car.validate(recipe["roads"]["dt"])
     except ValueError as e:
-        m = re.match(r"VehicleParams\.(\w+)", str(e))
-        if m and m.group(1) in recipe.get("vehicle", {}):
-            raise doc.error(("vehicle", m.group(1)), str(e)) from None
+        # the first field the message names that the [vehicle] table sets ("c2 = 350 must be <= c1 = 300"
+        # with c1 in the table points at c1); else the time step, the only other input of the check
+        named = [k for k in re.findall(r"(?:VehicleParams\.)?(\w+) =", str(e)) if k in recipe.get("vehicle", {})]
+        if named:
+            raise doc.error(("vehicle", named[0]), str(e)) from None
         raise doc.error(("roads", "dt"), f"{e} for the car of the [vehicle] table") from None
     try:
         controller = start_controller(family, car, **table)

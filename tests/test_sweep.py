@@ -183,7 +183,7 @@ def test_label_with_csv_characters_is_refused(tmp_path, label):
     ("[road]\nclasses = ['C', 256e-6]\n", r"x\.toml:8: road\.classes: .* is given twice"),
     ("[vehicle]\nm = [1600.0, 1600.0]\n", r"x\.toml:8: vehicle\.m: 1600\.0 is given twice"),
     ("metrics = ['heave_acc_rms', 'heave_acc_rms']\n", r"x\.toml:5: sweep\.metrics: 'heave_acc_rms' is given twice"),
-    ("bands = [[0.0, 5.0], [0, 5]]\n", r"x\.toml:5: sweep\.bands: \[0\.0, 5\.0\] is given twice"),
+    ("bands = [[0.0, 5.0], [0, 5]]\n", r"x\.toml:5: sweep\.bands: \[0, 5\] is given twice \(bands 0 and 1\)"),
     ("[[controller]]\nkind = 'passive'\n", r"x\.toml:7: controller\[1\]: repeats a configuration of controller\[0\]"),
 ])
 def test_repeated_grid_values_are_refused(tmp_path, text, pattern):

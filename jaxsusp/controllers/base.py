@@ -23,7 +23,8 @@ import jax.numpy as jnp
 from .._tree import event_ndims, param, pytree_dataclass, to_batch_last
 from ..model import CarState
 
-__all__ = ["Observation", "Controller", "Designed", "designed", "check_positive", "with_model_lag", "per_car"]
+__all__ = ["Observation", "Controller", "Designed", "designed", "check_positive", "real_array", "check_model",
+           "check_flag", "with_model_lag", "per_car"]
 
 
 class Observation(NamedTuple):
@@ -135,6 +136,43 @@ def check_positive(owner: str, name: str, value, allow_zero: bool = False, allow
         raise ValueError(f"{owner}.{name} = {shown} is out of range; allowed: finite and {rng}")
 
 
+def real_array(owner: str, name: str, value, dtype=None):
+    """``value`` as a float array (``dtype``, default JAX's float), after checking that it is made of
+    real numbers: ``None``, strings, booleans and complex numbers raise ``TypeError`` naming
+    ``{owner}.{name}`` (instead of an error from inside ``jnp.asarray`` or a silent cast)."""
+    dtype = jnp.result_type(float) if dtype is None else dtype
+    if isinstance(value, jax.core.Tracer):
+        return jnp.asarray(value, dtype=dtype)
+    import numpy as np
+
+    try:
+        kind = np.asarray(value).dtype.kind
+    except (TypeError, ValueError):
+        kind = "O"
+    if value is None or kind not in "iuf":
+        what = {"b": "booleans", "c": "complex", "U": "a string", "S": "bytes"}.get(kind, type(value).__name__)
+        raise TypeError(f"{owner}.{name} = {value!r} ({what}) must be a real number or an array of real numbers")
+    return jnp.asarray(value, dtype=dtype)
+
+
+def check_model(owner: str, model, name: str = "model"):
+    """Raise ``TypeError`` unless ``model`` is a :class:`~jaxsusp.VehicleParams`; return it."""
+    from ..params import VehicleParams
+
+    if not isinstance(model, VehicleParams):
+        raise TypeError(f"{owner} {name} = {model!r:.60} must be a jaxsusp.VehicleParams, e.g. VehicleParams.paper()")
+    return model
+
+
+def check_flag(owner: str, name: str, value) -> bool:
+    """Raise ``TypeError`` unless ``value`` is a bool (``'False'`` is truthy: never guess); return it."""
+    import numpy as np
+
+    if not isinstance(value, (bool, np.bool_)):
+        raise TypeError(f"{owner}.{name} = {value!r} must be a bool; allowed: True or False")
+    return bool(value)
+
+
 def with_model_lag(owner: str, model, model_actuator_tau):
     """The design model with the actuator lag a controller's design assumes.
 
@@ -143,8 +181,13 @@ def with_model_lag(owner: str, model, model_actuator_tau):
     a traced value). A negative or non-finite number raises ``ValueError`` naming
     ``{owner}.model_actuator_tau``.
     """
-    if isinstance(model_actuator_tau, str) and model_actuator_tau == "car":
-        return model
+    if isinstance(model_actuator_tau, str):
+        if model_actuator_tau == "car":
+            return model
+        raise ValueError(f"{owner}.model_actuator_tau = {model_actuator_tau!r}; allowed: 'car' (the car's own lag), "
+                         f"None (ideal actuators) or a number of seconds >= 0")
+    if model_actuator_tau is not None:
+        model_actuator_tau = real_array(owner, "model_actuator_tau", model_actuator_tau)
     check_positive(owner, "model_actuator_tau", model_actuator_tau, allow_zero=True, allow_none=True)
     tau = None if model_actuator_tau is None else jnp.asarray(model_actuator_tau, jnp.result_type(float))
     return model.replace(actuator_tau=tau)

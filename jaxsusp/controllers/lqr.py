@@ -34,7 +34,7 @@ from .._math import matvec, positive_or_one, saturate
 from .._tree import param, pytree_dataclass
 from ..model import actuator_force, car_matrices, linearize
 from ..params import VehicleParams
-from .base import Controller, Observation, check_positive, per_car, with_model_lag
+from .base import Controller, Observation, check_model, check_positive, per_car, real_array, with_model_lag
 
 __all__ = ["LQR", "lqr", "solve_care", "lqr_gain"]
 
@@ -197,11 +197,12 @@ def lqr(params: VehicleParams | None = None, *, heave=1.0, pitch=1.0, roll=1.0, 
     actuator delivers.
     Watch ``force_rate_rms`` when lowering it.
     """
-    params = VehicleParams.paper() if params is None else params
+    params = VehicleParams.paper() if params is None else check_model("lqr", params, "params")
     f = jnp.result_type(float)
-    a = lambda v: jnp.asarray(v, dtype=f)  # noqa: E731
+    a = lambda name, v: real_array("lqr", name, v, f)  # noqa: E731
     model = with_model_lag("lqr", params.linear(), model_actuator_tau)
-    w_acc = jnp.stack(jnp.broadcast_arrays(a(heave), a(pitch), a(roll)), axis=-1)   # batch axes lead
-    return LQR(model=model, w_acc=w_acc, w_defl=a(susp_defl),
-               w_tyre=a(tyre_defl), w_force=a(force), travel=a(travel), force_scale=a(force_scale),
-               speed=a(speed), f0=a(f0), u_max=None if u_max is None else a(u_max))
+    w_acc = jnp.stack(jnp.broadcast_arrays(a("heave", heave), a("pitch", pitch), a("roll", roll)), axis=-1)
+    return LQR(model=model, w_acc=w_acc, w_defl=a("susp_defl", susp_defl),
+               w_tyre=a("tyre_defl", tyre_defl), w_force=a("force", force), travel=a("travel", travel),
+               force_scale=a("force_scale", force_scale), speed=a("speed", speed), f0=a("f0", f0),
+               u_max=None if u_max is None else a("u_max", u_max))

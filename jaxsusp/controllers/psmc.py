@@ -40,13 +40,14 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .._math import matvec, positive_or_one, saturate
 from .._tree import param, pytree_dataclass, static
 from ..model import actuator_force, car_matrices, suspension_deflection, suspension_force
 from ..params import VehicleParams
 from . import fuzzy
-from .base import Controller, Observation, check_positive, per_car, with_model_lag
+from .base import Controller, Observation, check_model, check_positive, per_car, real_array, with_model_lag
 
 __all__ = ["PSMC", "PSMCState", "psmc", "predictive_gain", "lag_factor"]
 
@@ -188,6 +189,12 @@ class PSMC(Controller):
             raise ValueError(f"psmc.reference = {self.reference!r}; allowed: 'lowpass' or 'zero'")
         if self.robust not in ("sat", "sign"):
             raise ValueError(f"psmc.robust = {self.robust!r}; allowed: 'sat' or 'sign'")
+        after = self.stats_after
+        if isinstance(after, (bool, np.bool_)) or not isinstance(after, (int, float, np.integer, np.floating)) \
+                or not math.isfinite(after) or after < 0:
+            raise ValueError(f"psmc.stats_after = {after!r} must be a finite number of seconds >= 0 (the start of "
+                             f"the sigma statistics)")
+        check_model("psmc", self.model)
         shapes = dict(k1=(3,), k0=(3,), Q=(3,), R=(4,), eta=(3,), eps=(3,))
         for name, shape in shapes.items():
             got = jnp.shape(getattr(self, name))[-len(shape):]
@@ -232,8 +239,9 @@ def psmc(params: VehicleParams | None = None, **overrides) -> PSMC:
         over passive, max travel): 0.5 Hz 0.438 / 0.415 / 0.468, 82 mm; 0.7 Hz 0.431 / 0.392 /
         0.457, 79 mm; 1.0 Hz 0.464 / 0.364 / 0.446, 72 mm; a zero reference takes 111 mm.
     """
-    params = VehicleParams.paper() if params is None else params
-    model = overrides.pop("model", params.linear())
+    params = VehicleParams.paper() if params is None else check_model("psmc", params, "params")
+    model = overrides.pop("model", None)
+    model = params.linear() if model is None else check_model("psmc", model)
     model = with_model_lag("psmc", model, overrides.pop("model_actuator_tau", "car"))
     f = jnp.result_type(float)
     arr = lambda v: jnp.asarray(v, dtype=f)  # noqa: E731
@@ -253,6 +261,6 @@ def psmc(params: VehicleParams | None = None, **overrides) -> PSMC:
                          f"{sorted(set(defaults) | {'model', 'model_actuator_tau', 'reference', 'robust', 'stats_after'})}")
     for k, v in list(overrides.items()):
         if k in defaults and v is not None:
-            overrides[k] = arr(v)
+            overrides[k] = real_array("psmc", k, v, f)
     defaults.update(overrides)
     return PSMC(model=model, **defaults)

@@ -9,7 +9,7 @@ from .._math import matvec, saturate
 from .._tree import param, pytree_dataclass, static
 from ..model import car_matrices
 from ..params import VehicleParams
-from .base import Controller, Observation, check_positive
+from .base import Controller, Observation, check_flag, check_model, check_positive, real_array
 
 __all__ = ["Skyhook", "skyhook"]
 
@@ -45,6 +45,8 @@ class Skyhook(Controller):
         return saturate(u, self.u_max), state
 
     def validate(self):
+        check_flag("skyhook", "ideal", self.ideal)
+        check_model("skyhook", self.model)
         check_positive("skyhook", "c_sky", self.c_sky, allow_zero=True)
         check_positive("skyhook", "u_max", self.u_max, allow_none=True)
         self.model.validate()
@@ -60,7 +62,7 @@ def skyhook(c_sky=3000.0, ideal: bool = False, u_max=None, model: VehicleParams 
       u_max: optional actuator force limit [N].
       model: the controller's car; default :meth:`VehicleParams.paper`.
     """
-    model = VehicleParams.paper() if model is None else model
-    c_sky = jnp.asarray(c_sky, dtype=jnp.result_type(float))
-    u_max = None if u_max is None else jnp.asarray(u_max, dtype=jnp.result_type(float))
-    return Skyhook(c_sky=c_sky, u_max=u_max, model=model, ideal=ideal)
+    model = VehicleParams.paper() if model is None else check_model("skyhook", model)
+    c_sky = real_array("skyhook", "c_sky", c_sky)
+    u_max = None if u_max is None else real_array("skyhook", "u_max", u_max)
+    return Skyhook(c_sky=c_sky, u_max=u_max, model=model, ideal=check_flag("skyhook", "ideal", ideal))
