@@ -274,7 +274,6 @@ def _sosfilt(sos, x, axis):
     return jnp.moveaxis(y, 0, axis)
 
 
-@functools.partial(jax.jit, static_argnames=("fs", "name", "axis"))
 def weight(x, fs, name, axis=-1):
     """Frequency-weighted signal ``a_w`` (ISO 2631-1 weighting ``name`` applied to ``x``).
 
@@ -292,6 +291,12 @@ def weight(x, fs, name, axis=-1):
     fs = 1000 Hz the weighted RMS of a sine moves by ~5e-4 at 0.5 Hz, < 1e-4 above 4 Hz. The
     rounding grows with fs; use float64 where it matters.
     """
+    # fs as a float before the jit: a concrete JAX scalar is not hashable as a static argument
+    return _weight(x, _sample_rate(fs), name, axis)
+
+
+@functools.partial(jax.jit, static_argnames=("fs", "name", "axis"))
+def _weight(x, fs, name, axis):
     return _sosfilt(weighting_sos(name, fs), _signal(x, axis), axis)
 
 
@@ -312,7 +317,6 @@ def vdv(x, fs, name=None, axis=-1):
 
 
 # --------------------------------------------------------------------------- spectra
-@functools.partial(jax.jit, static_argnames=("fs", "nperseg", "axis"))
 def welch(x, fs=1.0, nperseg=256, axis=-1):
     """One-sided power spectral density by Welch's method (= ``scipy.signal.welch`` defaults).
 
@@ -328,7 +332,11 @@ def welch(x, fs=1.0, nperseg=256, axis=-1):
         ``(f, Pxx)``: f [Hz], shape (nperseg//2 + 1,); Pxx [units(x)^2 / Hz], the shape of x with
         the time axis replaced by the frequency axis (at the same position).
     """
-    fs = _sample_rate(fs)
+    return _welch(x, _sample_rate(fs), nperseg, axis)    # fs a float: hashable as a static argument
+
+
+@functools.partial(jax.jit, static_argnames=("fs", "nperseg", "axis"))
+def _welch(x, fs, nperseg, axis):
     if not (isinstance(nperseg, (int, np.integer)) and not isinstance(nperseg, bool) and nperseg >= 2):
         raise ValueError(f"nperseg = {nperseg!r} must be an integer >= 2 (samples per segment)")
     x = jnp.moveaxis(_signal(x, axis), axis, -1)

@@ -372,6 +372,10 @@ def check_weights(w: LossWeights) -> None:
             problem = check(float(v))
             if problem:
                 raise ValueError(f"LossWeights.{f.name} = {problem}")
+    weights = [f.name for f in dataclasses.fields(w) if f.name != "tyre_bound" and not f.name.endswith("_limit")]
+    if all(np.all(np.asarray(getattr(w, n), float) == 0) for n in weights):
+        raise ValueError(f"LossWeights: every weight ({', '.join(weights)}) is 0, so the loss is identically 0; "
+                         f"allowed: at least one weight > 0")
 
 
 def _fraction(v) -> str | None:
@@ -399,6 +403,8 @@ def _check_problem(p: TuningProblem) -> None:
     if not p.speeds or not all(isinstance(s, (int, float, np.integer, np.floating)) and not isinstance(s, bool)
                                and math.isfinite(s) and s > 0 for s in p.speeds):
         raise ValueError(f"speeds = {p.speeds!r}; allowed: one or more finite speeds > 0 [m/s]")
+    if len(set(map(float, p.speeds))) < len(p.speeds):
+        raise ValueError(f"speeds = {p.speeds!r} names a speed twice; allowed: each speed once")
     for what in ("batch", "n_val"):
         n = getattr(p, what)
         if not (isinstance(n, (int, np.integer)) and not isinstance(n, bool) and n >= len(p.speeds)):
@@ -946,7 +952,10 @@ def load_recipe(path) -> dict:
                                                     f"{', '.join(TUNABLE[t['family']])}")
     for s in r["speeds"]:
         if not (isinstance(s, (int, float)) and not isinstance(s, bool) and math.isfinite(s) and s > 0):
-            raise doc.error(("roads", "speeds"), f"{s!r} must be > 0")
+            raise doc.error(("roads", "speeds"), f"{s!r} must be a finite number > 0 [m/s]")
+    problem = config.repeated(r["speeds"])     # a repeated speed would get its roads twice over
+    if problem:
+        raise doc.error(("roads", "speeds"), problem)
     for key in ("batch", "validation"):
         if r[key] < len(r["speeds"]):
             raise doc.error(("roads", key), f"{r[key]} roads for {len(r['speeds'])} speeds; allowed: at least one "
@@ -1165,7 +1174,10 @@ def load_tuned(out_dir) -> tuple:
     :func:`apply`): the same values as the run's ``res["vehicle"], res["controller"]``, validated."""
     path = os.path.join(os.fspath(out_dir), "tuned_parameters.json")
     with open(path, encoding="utf-8") as f:
-        saved = json.load(f)
+        try:
+            saved = json.load(f)
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{path} is not valid JSON ({e}); allowed: the file a jaxsusp tune run wrote") from None
     if "start_configuration" not in saved or "raw" not in saved:
         raise ValueError(f"{path} has no start_configuration and raw values (written by an earlier jaxsusp); "
                          f"allowed: a file written by this version: run the recipe again into a fresh --out")

@@ -199,3 +199,28 @@ def test_summary_names_swapped_or_wrong_arguments():
     with pytest.raises(TypeError, match=r"weighted = 'no' must be a bool"):
         metrics.summary(traj, CAR, weighted="no")
     assert metrics.summary(traj, CAR)["heave_acc_rms"].shape == ()
+
+
+def test_loss_weights_all_zero_and_repeated_speeds_are_refused(tmp_path):
+    zero = {n: 0.0 for n in ("heave", "pitch", "roll", "travel", "tyre", "force", "force_rate")}
+    with pytest.raises(ValueError, match=r"LossWeights: every weight .* is 0, so the loss is identically 0"):
+        tune.check_weights(tune.LossWeights(**zero))
+    with pytest.raises(ValueError, match=r"speeds = \(20\.0, 20\.0\) names a speed twice"):
+        tune.make_problem("skyhook", ("c_sky",), speeds=(20.0, 20.0), duration=0.5, warmup=0.1, batch=2, n_val=2)
+    path = tmp_path / "r.toml"
+    path.write_text('[tune]\nfamily = "skyhook"\nparameters = ["c_sky"]\n[roads]\nspeeds = [20.0, 20.0]\n')
+    with pytest.raises(ValueError, match=r"r\.toml:5: roads\.speeds: 20\.0 is given twice"):
+        tune.load_recipe(str(path))
+
+
+def test_sample_rates_may_be_concrete_jax_scalars():
+    x = jax.numpy.sin(jax.numpy.arange(2000) * 0.05)
+    np.testing.assert_array_equal(metrics.weight(x, jax.numpy.asarray(1000.0), "Wk"), metrics.weight(x, 1000.0, "Wk"))
+    f, p = metrics.welch(x, jax.numpy.asarray(1000.0), nperseg=256)
+    assert p.shape == (129,) and float(f[1]) == pytest.approx(1000.0 / 256)
+
+
+def test_corrupt_tuned_parameters_name_the_file(tmp_path):
+    (tmp_path / "tuned_parameters.json").write_text("{not json")
+    with pytest.raises(ValueError, match=r"tuned_parameters\.json is not valid JSON"):
+        tune.load_tuned(str(tmp_path))
