@@ -57,3 +57,26 @@ def test_bench_rollout_only_the_default_run_writes_results_md():
         a = br.parse_args(custom)
         assert (a.kind, a.out) == ("custom", ""), custom
         assert br.parse_args(custom + ["--out", "c.md"]).out == "c.md"        # asked for: written
+
+
+def test_fused_peer_kernel_agrees_with_the_numba_peer(tmp_path):
+    """bench_fused.py's C kernel (the ceiling it measures) integrates the same car as peers.py."""
+    import shutil
+
+    import pytest
+    if shutil.which("gcc") is None:
+        pytest.skip("no gcc")
+    pytest.importorskip("numba")
+    spec = importlib.util.spec_from_file_location("bench_fused", os.path.join(os.path.dirname(_BENCH), "bench_fused.py"))
+    bf = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bf)
+    lib = bf.build(str(tmp_path))
+    rng = np.random.default_rng(1)
+    q = np.cumsum(rng.standard_normal((64, 301, 4)), axis=1) * 2e-4
+    p = bf.params_tuple(bf.PAPER)
+    s_n, x_n = bf.rk4_rollout_numba(p, q, 1e-3)
+    s_c, x_c = bf.fused(lib, np.ascontiguousarray(np.transpose(q, (1, 2, 0))), bf._constants(p, q.dtype), 1e-3)
+    np.testing.assert_allclose(s_c, s_n, rtol=1e-12)
+    np.testing.assert_allclose(x_c, x_n, rtol=1e-9, atol=1e-15)
+    assert bf.parse_args([]).out == os.path.join("benchmarks", "RESULTS.md")
+    assert bf.parse_args(["--batch", "64"]).out == ""
