@@ -10,7 +10,7 @@ import jax
 import numpy as np
 
 __all__ = ["rk4_step", "control_steps", "control_dt_problem", "warmup_steps", "warmup_problem",
-           "time_grid_problem", "is_traced", "static_error", "real_number"]
+           "time_grid_problem", "is_traced", "static_error", "real_number", "check_count"]
 
 
 def is_traced(value) -> bool:
@@ -37,6 +37,12 @@ def real_number(value) -> float | None:
         if not hasattr(value, "dtype") or np.ndim(value) != 0 or np.dtype(value.dtype).kind not in "iuf":
             return None
     return float(value)
+
+
+def check_count(name: str, value, low: int) -> None:
+    """``ValueError`` unless ``value`` is an integer (not a bool) ``>= low``."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or value < low:
+        raise ValueError(f"{name} = {value!r} must be an integer >= {low}")
 
 
 def control_dt_problem(dt: float, control_dt) -> str | None:

@@ -247,7 +247,7 @@ def modal_frequencies(params: VehicleParams):
     """
     import numpy as np
 
-    A, _, _ = linearize(params.validate())
+    A, _, _ = linearize(params)            # which validates the car
     K_over_M = -np.asarray(A)[7:, :7]
     w2 = np.linalg.eigvals(K_over_M).real
     return np.sort(np.sqrt(np.maximum(w2, 0.0)) / (2 * np.pi))

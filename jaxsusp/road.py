@@ -32,6 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._tree import FLOAT_DTYPES, float_dtype
+from .integrate import check_count
 
 __all__ = [
     "ISO8608_CLASSES",
@@ -790,9 +791,7 @@ class ISO8608Stream:
         _track_arguments(self.speed, self.dt, self.layout, self.wheelbase, self.n0, self.f0, n_cars=B,
                          prefix=prefix)
         for name, low in (("n_steps", 1), ("history", 2)):
-            value = getattr(self, name)
-            if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or value < low:
-                raise ValueError(f"{prefix}{name} = {value!r} must be an integer >= {low}")
+            check_count(prefix + name, getattr(self, name), low)
         if self.layout == "delayed" and _concrete(self.speed) is not None \
                 and _concrete(self.wheelbase) is not None:
             delay = _rear_delay(self.speed, self.wheelbase, self.dt)

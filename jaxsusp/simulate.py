@@ -375,9 +375,9 @@ def _validate(params, controller, dt, control_dt, fn: str = "simulate", **counts
     for name, value in (("dt", dt), ("control_dt", control_dt), *counts.items()):
         if is_traced(value):
             raise static_error(name, fn)
-    if real_number(dt) is None:       # None would mean "skip the dt checks" to validate()
+    if (dt_value := real_number(dt)) is None:   # None would mean "skip the dt checks" to validate()
         raise ValueError(f"dt = {dt!r} must be a positive finite number of seconds")
-    dt = real_number(dt)
+    dt = dt_value
     params.validate(dt)
     controller.validate()
     out = {}

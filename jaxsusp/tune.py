@@ -51,7 +51,7 @@ from ._compile import jit
 from ._progress import Progress
 from ._tree import param, pytree_dataclass, static
 from .config import Field, Spec
-from .integrate import real_number, time_grid_problem
+from .integrate import check_count, real_number, time_grid_problem
 from .params import VehicleParams
 from .simulate import simulate_metrics
 
@@ -302,7 +302,8 @@ def gradient(problem: TuningProblem, raw: dict, stream, scale, mode: str = "reve
         flat, unravel = jax.flatten_util.ravel_pytree(raw)
         g = lambda v: f(unravel(v))  # noqa: E731
         # vmap of jvp over the basis tangents, the primal unbatched: the loss is computed once, where
-        # ``g(flat)`` beside ``jacfwd(g)`` computed it twice (passive, 1 scalar, float64: 3.2x -> 2.4x the loss, RESULTS.md)
+        # ``g(flat)`` beside ``jacfwd(g)`` computed it twice (passive, 1 scalar, float64: 3.2x -> 2.4x
+        # the loss, RESULTS.md)
         value, jac = jax.vmap(lambda t: jax.jvp(g, (flat,), (t,)), out_axes=(None, 0))(
             jnp.eye(flat.size, dtype=flat.dtype))
         return value, unravel(jac)
@@ -391,8 +392,7 @@ def _check_problem(p: TuningProblem) -> None:
     if not isinstance(kind, str) or kind.split("-")[0] != p.family:
         raise TypeError(f"controller = {type(p.base_controller).__name__} does not belong to family {p.family!r}; "
                         f"allowed: a {p.family} controller (start_controller({p.family!r}, ...)) or None")
-    if isinstance(p.seed, (bool, np.bool_)) or not isinstance(p.seed, (int, np.integer)) or p.seed < 0:
-        raise ValueError(f"seed = {p.seed!r} must be an integer >= 0")
+    check_count("seed", p.seed, 0)
     if not p.names:
         raise ValueError(f"names is empty; allowed: one or more of {', '.join(TUNABLE[p.family])}")
     for i, n in enumerate(p.names):
@@ -547,11 +547,6 @@ def forward_mode_can_win(n_scalars: int, t_loss: float, t_reverse: float) -> boo
     return (1 + n_scalars) * t_loss < t_reverse
 
 
-def _count(name: str, value, low: int) -> None:
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or value < low:
-        raise ValueError(f"{name} = {value!r} must be an integer >= {low}")
-
-
 def _check_tuner_arguments(problem, learning_rate, clip, mode, eval_every) -> None:
     """The optimiser settings of :class:`Tuner` and :func:`tune`, checked before anything compiles."""
     if not isinstance(problem, TuningProblem):
@@ -566,7 +561,7 @@ def _check_tuner_arguments(problem, learning_rate, clip, mode, eval_every) -> No
         raise ValueError(f"clip = {clip!r} must be a finite number > 0 (the global norm the gradient is clipped to)")
     if mode not in ("auto", "reverse", "forward"):
         raise ValueError(f"mode = {mode!r}; allowed: 'auto', 'reverse' or 'forward'")
-    _count("eval_every", eval_every, 1)
+    check_count("eval_every", eval_every, 1)
 
 
 class Tuner:
@@ -787,8 +782,8 @@ def tune(problem: TuningProblem, steps: int, out_dir: str | None = None, *, lear
     with plant variants also ``before_by_variant`` and ``after_by_variant``
     (:meth:`Tuner.validation_by_variant`).
     """
-    _count("steps", steps, 0)
-    _count("checkpoint_every_steps", checkpoint_every_steps, 1)
+    check_count("steps", steps, 0)
+    check_count("checkpoint_every_steps", checkpoint_every_steps, 1)
     tuner = Tuner(problem, learning_rate=learning_rate, mode=mode, eval_every=eval_every, optimizer=optimizer)
     state = tuner.init()
     if out_dir:

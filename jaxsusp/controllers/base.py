@@ -186,10 +186,8 @@ def with_model_lag(owner: str, model, model_actuator_tau):
             return model
         raise ValueError(f"{owner}.model_actuator_tau = {model_actuator_tau!r}; allowed: 'car' (the car's own lag), "
                          f"None (ideal actuators) or a number of seconds >= 0")
-    if model_actuator_tau is not None:
-        model_actuator_tau = real_array(owner, "model_actuator_tau", model_actuator_tau)
-    check_positive(owner, "model_actuator_tau", model_actuator_tau, allow_zero=True, allow_none=True)
-    tau = None if model_actuator_tau is None else jnp.asarray(model_actuator_tau, jnp.result_type(float))
+    tau = None if model_actuator_tau is None else real_array(owner, "model_actuator_tau", model_actuator_tau)
+    check_positive(owner, "model_actuator_tau", tau, allow_zero=True, allow_none=True)
     return model.replace(actuator_tau=tau)
 
 
