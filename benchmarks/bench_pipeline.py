@@ -70,7 +70,7 @@ from bench_rollout import (cpu_counters, fmt_s, loadavg, machine_info, md_table,
 
 ROAD_CLASS, SPEED, SEED = "C", 20.0, 0
 MARK_BEGIN, MARK_END = "<!-- bench_pipeline:begin -->", "<!-- bench_pipeline:end -->"
-CONTROLLERS = ("passive", "skyhook", "psmc", "lqr")
+CONTROLLERS = ("passive", "passive-xla", "skyhook", "psmc", "lqr")   # passive-xla: engine="xla"
 PRECISIONS = ("float32", "float64")
 DEF = dict(batch=1024, duration=10.0, repeats=3,
            scaling_batches=[1, 4, 16, 64, 256, 1024, 4096, 16384],
@@ -369,11 +369,13 @@ class Bench:
         paper = js.VehicleParams.paper()
         self.ctrl_factories = {
             "passive": lambda: js.controllers.passive(),
+            "passive-xla": lambda: js.controllers.passive(),
             "skyhook": lambda: js.controllers.skyhook(5000.0, ideal=True, u_max=3000.0),
             "psmc": lambda: js.controllers.psmc(paper),
             "lqr": lambda: js.controllers.lqr(paper),
         }
-        self.ctrl_desc = {"passive": "passive", "skyhook": "skyhook (ideal, c = 5000, u_max 3000)",
+        self.ctrl_desc = {"passive": "passive (the native kernel: engine auto)",
+                          "passive-xla": "passive on the XLA engine (engine = 'xla')", "skyhook": "skyhook (ideal, c = 5000, u_max 3000)",
                           "psmc": "psmc (defaults)", "lqr": "lqr (defaults)"}
         self.ctrls = {k: f() for k, f in self.ctrl_factories.items()}
         self.keys_cache = {}
@@ -403,14 +405,16 @@ class Bench:
         ctrl = self.ctrls[ctrl_name]
         warmup = self.warmup_for(duration)
         chunk = min(self.args.chunk_steps, self.n_steps(duration, self.dt))
+        engine = "xla" if ctrl_name.endswith("-xla") else "auto"
         if road == "stream":
             def call():
                 s = self.stream(prec, B, duration)
                 return jax.block_until_ready(js.simulate_metrics(car, ctrl, s, self.dt, warmup=warmup,
-                                                                 chunk_steps=chunk))
+                                                                 chunk_steps=chunk, engine=engine))
         else:
             def call():
-                return jax.block_until_ready(js.simulate_metrics(car, ctrl, q, self.dt, warmup=warmup))
+                return jax.block_until_ready(js.simulate_metrics(car, ctrl, q, self.dt, warmup=warmup,
+                                                                 engine=engine))
         return call
 
     def measure(self, call, repeats, B, duration):
@@ -491,7 +495,10 @@ class Bench:
         chunk = min(self.args.chunk_steps, self.n_steps(duration, self.dt))
         s = self.stream(prec, B, duration)
         # ahead of time, with the library's jit (what simulate_metrics compiles when called directly)
-        f = self.jit(lambda st: js.simulate_metrics(car, ctrl, st, self.dt, warmup=warmup, chunk_steps=chunk))
+        # engine="xla": the flops are counted in XLA's program; the native kernel (the default for
+        # the passive car) does the same arithmetic in one custom call that XLA cannot count
+        f = self.jit(lambda st: js.simulate_metrics(car, ctrl, st, self.dt, warmup=warmup, chunk_steps=chunk,
+                                                    engine="xla"))
         t0 = time.perf_counter()
         low = f.lower(s)
         t1 = time.perf_counter()

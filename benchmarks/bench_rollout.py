@@ -10,7 +10,9 @@ numba measured minutes apart on the same (shared, noisy) machine:
   float32 and float64, two variants:
 
   - ``kernel``: ``weighted=False, bands=()``: running sums and peaks only (closest to the peers);
-  - ``full``: the default metrics (ISO 2631 weighting filters and band filters in the scan).
+  - ``full``: the default metrics (ISO 2631 weighting filters and band filters in the scan);
+  - ``kernel-xla``, ``full-xla``: the same with ``engine="xla"``: the XLA engine, where the default
+    (``engine="auto"``) runs the passive car on the fused native kernel of :mod:`jaxsusp.native`.
 
   Compile time (first call minus steady state) is reported apart from the steady-state wall time
   (min of ``--repeats`` calls).
@@ -91,7 +93,7 @@ def parse_args(argv=None):
     ap.add_argument("--numpy-duration", type=float, default=None,
                     help=f"NumPy peer duration [s] (default {DEFAULT_NUMPY_DURATION:g}; quick 1)")
     ap.add_argument("--no-single-device", action="store_true", help="skip the 1-device JAX subprocess")
-    ap.add_argument("--single-device-variants", nargs="+", default=["kernel"], choices=["kernel", "full"],
+    ap.add_argument("--single-device-variants", nargs="+", default=["kernel"], choices=["kernel", "full", "kernel-xla", "full-xla"],
                     help="variants timed on 1 device (default: kernel; add full for both, ~+1 min)")
     ap.add_argument("--no-analysis", action="store_true", help="skip the cost / scaling analysis")
     ap.add_argument("--jax-only-json", default=None, help=argparse.SUPPRESS)  # internal: child mode
@@ -235,7 +237,10 @@ class Bench:
         self.T = int(round(args.duration / args.dt)) + 1
         self.n_dev = len(jax.devices())
         self.ctrl = js.controllers.passive()
-        self.variants = {"kernel": dict(weighted=False, bands=()), "full": {}}
+        # the default engine runs the passive car on the native kernel (jaxsusp.native); the -xla
+        # variants time the XLA engine on the same problem
+        self.variants = {"kernel": dict(weighted=False, bands=()), "full": {},
+                         "kernel-xla": dict(weighted=False, bands=(), engine="xla"), "full-xla": dict(engine="xla")}
         self.dtypes = {"float64": jnp.float64, "float32": jnp.float32}
 
     # -- roads ---------------------------------------------------------------------------------
@@ -281,15 +286,16 @@ class Bench:
         del q, out
         return res, heave
 
-    def jax_all(self, log, variants=("kernel", "full")):
+    def jax_all(self, log, variants=None):
         results, heave = [], {}
+        variants = list(self.variants) if variants is None else variants
         for B in self.args.batch:
             for prec in ("float64", "float32"):
                 for variant in variants:
                     r, h = self.jax_one(prec, variant, B)
                     results.append(r)
                     heave[f"{prec}/{variant}/{B}"] = h
-                    log(f"  jax   {prec} {variant:6s} B={B:5d} dev={self.n_dev}: compile {r['compile']:6.2f} s, "
+                    log(f"  jax   {prec} {variant:10s} B={B:5d} dev={self.n_dev}: compile {r['compile']:6.2f} s, "
                         f"steady {r['steady']:7.3f} s (median {r['median']:.3f}), {r['vs']:10.0f} vehicle-s/s")
         return results, heave
 
@@ -304,10 +310,12 @@ class Bench:
         jax, jnp, js, S = self.jax, self.jnp, self.js, self.S
         car = js.VehicleParams.paper(dtype=self.dtypes[prec]).replace(damper_eps=EXACT_EPS)
         q = jnp.asarray(self.q_np(prec, B))
+        native = S._native_engine("auto", car, self.ctrl, q.dtype)     # the engine simulate_metrics runs
         _, p_bl, c_bl, q_bl, x0_bl = S._batch_setup(car, self.ctrl, q, None)
         out = S._metrics_batch_last(p_bl, c_bl, q_bl, x0_bl, dt=float(self.dt), n_sub=1,
                                     checkpoint_every=None, chunk_steps=None, warmup=0.0, weighted=False,
-                                    bands=(), travel_limit=None, force_limit=None, truncate=False)
+                                    bands=(), travel_limit=None, force_limit=None, truncate=False,
+                                    native=native)
         return self.np.asarray(jax.block_until_ready(out["heave_acc_rms"]))
 
     # -- peers ---------------------------------------------------------------------------------
@@ -394,7 +402,7 @@ class Bench:
         # the compiled rollout itself (public path, sharded like the benchmark)
         B = B_dev * self.n_dev
         q = jnp.zeros((B, 101, 4), dtype)   # the scan body does not depend on the length
-        comp = self.jit(lambda q: js.simulate_metrics(car, self.ctrl, q, self.dt, **kw)).lower(q).compile()
+        comp = self.jit(lambda q: js.simulate_metrics(car, self.ctrl, q, self.dt, engine="xla", **kw)).lower(q).compile()
         counts = while_body_counts(comp.as_text())
         return dict(flops=flops, transcendentals=trans, bytes=nbytes, kernels=counts)
 
@@ -737,7 +745,7 @@ def report(args, b, jax_res, numba_res, numpy_res, single, checks, analysis, met
         for prec in ("float64", "float32"):
             add(numba_res[(prec, B)], numba_res[(prec, B)]["devices"], prec)
         for prec in ("float64", "float32"):
-            for variant in ("kernel", "full"):
+            for variant in b.variants:
                 for r in jax_res:
                     if (r["B"], r["prec"], r["variant"]) == (B, prec, variant):
                         add(r, f"{n_dev} dev", prec)
@@ -775,7 +783,7 @@ def report(args, b, jax_res, numba_res, numpy_res, single, checks, analysis, met
     B0 = 1024 if 1024 in args.batch else args.batch[0]
     lines.append(f"Targets (batch {B0}, {n_dev} devices):")
     lines.append("")
-    for variant in ("kernel", "full"):
+    for variant in b.variants:
         r32 = next(r for r in jax_res if (r["B"], r["prec"], r["variant"]) == (B0, "float32", variant))
         r64 = next(r for r in jax_res if (r["B"], r["prec"], r["variant"]) == (B0, "float64", variant))
         x32_32 = r32["vs"] / numba_vs[("float32", B0)]
@@ -876,6 +884,11 @@ def report(args, b, jax_res, numba_res, numpy_res, single, checks, analysis, met
             srows.append(row)
         lines.append(md_table(["batch", "JAX f32 us/step", "JAX f32 ns/car-step", "JAX f64 us/step",
                                "JAX f64 ns/car-step", "numba f32 ns/car-step", "numba f64 ns/car-step"], srows))
+        lines.append("")
+        lines.append("`kernel` and `full` are the default engine, which runs the passive car on the fused native "
+                     "kernel (`jaxsusp.native`): their achieved GFLOP/s count the same arithmetic (the XLA step's "
+                     "flops below) per native second. Kernels per step and the `_batch_setup` share are the XLA "
+                     "engine's (the native path reads the road in the caller's (B, T, 4) layout, no transposition).")
         lines.append("")
         lines.append("flops, rsqrt and bytes are XLA's `cost_analysis()` of one jitted step (the library's "
                      "`rk4_step` + `state_derivative` + the `streaming_summary` update, per-device batch) divided "

@@ -24,7 +24,9 @@ from ._compile import jit
 from ._tree import batch_shape_of, dtype_problem, event_ndims, from_batch_last, pytree_dataclass, \
     static, to_batch_last, tree_cast
 from .controllers.base import Controller, Observation
-from .integrate import control_steps, is_traced, real_number, rk4_step, static_error, warmup_problem
+from .controllers.passive import Passive
+from .integrate import control_steps, is_traced, real_number, rk4_step, static_error, warmup_problem, \
+    warmup_steps
 from .model import CarState, actuator_force, car_matrices, state_derivative, suspension_deflection
 from .params import VehicleParams
 from .road import ISO8608Stream
@@ -397,8 +399,10 @@ def _check_periods(n_steps: int, n_sub: int, dt: float, control_dt) -> None:
                          f"a multiple of dt that divides {n_steps * float(dt):g} s")
 
 
-def _batch_setup(params, controller, q, x0):
-    """Batch shape and the batch-last versions of every input."""
+def _batch_setup(params, controller, q, x0, road: bool = True):
+    """Batch shape and the batch-last versions of every input. With ``road=False`` the road is
+    returned as None where it already has the whole batch shape (the native kernel reads it as it
+    is), batch-last otherwise."""
     dtype = q.dtype
     params = tree_cast(params, dtype)
     controller = tree_cast(controller, dtype)
@@ -409,7 +413,7 @@ def _batch_setup(params, controller, q, x0):
     size = int(math.prod(batch))
     params_bl = to_batch_last(params, nd_p, batch)
     ctrl_bl = to_batch_last(controller, nd_c, batch)
-    q_bl = to_batch_last(q, 2, batch)                         # (T, 4, B or 1)
+    q_bl = to_batch_last(q, 2, batch) if road or tuple(q.shape[:-2]) != tuple(batch) else None  # (T, 4, B or 1)
     if x0 is None:
         x0_bl = CarState.zeros((size,), dtype)
     else:
@@ -493,7 +497,7 @@ def simulate_metrics(params: VehicleParams, controller: Controller, q, dt: float
                      warmup: float = 0.0, weighted: bool = True, bands=((0.0, 5.0), (10.0, 20.0)),
                      control_dt: float | None = None, checkpoint_every: int | None = None,
                      chunk_steps: int | None = None, travel_limit: float | None = None,
-                     force_limit: float | None = None, truncate: bool = False) -> dict:
+                     force_limit: float | None = None, truncate: bool = False, engine: str = "auto") -> dict:
     """Like :func:`simulate`, but returns only the metrics, accumulated inside the rollout.
 
     Nothing of the time history is kept, which makes this the fast path for Monte Carlo batches
@@ -507,6 +511,12 @@ def simulate_metrics(params: VehicleParams, controller: Controller, q, dt: float
     ``0 <= f_lo < f_hi < 1/(2 dt)`` (:func:`jaxsusp.streaming.bands_problem`); ``truncate`` stops
     gradients at every checkpoint chunk boundary (truncated backpropagation through time, see
     :func:`rollout`). Validated like :func:`simulate`, every option static.
+
+    ``engine``: ``"auto"`` (default) runs the passive car with the ideal actuator and the two-sided
+    tyre on the CPU through the fused native kernel of :mod:`jaxsusp.native` (the same numbers to
+    rounding, several times faster; derivatives are the XLA engine's), everything else on the XLA
+    engine; ``"xla"`` always uses the XLA engine; ``"native"`` requires the kernel and says why
+    where it cannot run.
     """
     _check_models(params, controller)
     x0 = _initial_state(x0)
@@ -527,6 +537,7 @@ def simulate_metrics(params: VehicleParams, controller: Controller, q, dt: float
         raise ValueError(f"dt = {dt:g} s differs from the road stream's dt = {q.dt:g} s")
     bands, travel_limit, force_limit = _check_metric_options(dt, n_steps, warmup, weighted, bands,
                                                              travel_limit, force_limit, truncate)
+    use_native = _native_engine(engine, params, controller, q.gd.dtype if stream else q.dtype)
     if x0 is not None:
         _check_finite("x0", x0, "initial states")
     if stream:
@@ -537,13 +548,46 @@ def simulate_metrics(params: VehicleParams, controller: Controller, q, dt: float
                              f"of shape ({batch[0]},) (one value per car of the stream) or none")
         q_bl = tree_cast(q, dtype)
     else:
-        batch, p_bl, c_bl, q_bl, x0_bl = _batch_setup(params, controller, q, x0)
+        batch, p_bl, c_bl, q_bl, x0_bl = _batch_setup(params, controller, q, x0, road=not use_native)
+        if use_native and q_bl is None:    # the road in the caller's layout: (B, T, 4), no transpose
+            q_bl = _NativeRoad(q.reshape((-1,) + q.shape[-2:]))
+        elif use_native:
+            q_bl = to_batch_last(q, 2, batch)
     c_bl = _prepare(c_bl)
     out = _metrics_batch_last(p_bl, c_bl, q_bl, x0_bl, dt=float(dt), n_sub=n_sub,
                               checkpoint_every=checkpoint_every, chunk_steps=chunk_steps,
                               warmup=float(warmup), weighted=bool(weighted), bands=bands,
-                              travel_limit=travel_limit, force_limit=force_limit, truncate=bool(truncate))
+                              travel_limit=travel_limit, force_limit=force_limit, truncate=bool(truncate),
+                              native=use_native)
     return {k: _gather(v, batch) for k, v in out.items()}
+
+
+ENGINES = ("auto", "xla", "native")
+
+
+def _native_engine(engine, params, controller, dtype) -> bool:
+    """Whether ``engine`` (checked) runs this problem on the native kernel."""
+    if not isinstance(engine, str) or engine not in ENGINES:
+        raise ValueError(f"engine = {_brief(engine)}; allowed: one of {', '.join(map(repr, ENGINES))}")
+    if engine == "xla":
+        return False
+    from . import native
+
+    why = native.unsupported(params, controller, dtype)
+    if why is None:
+        return True
+    if engine == "native":
+        raise ValueError(f"engine = 'native' cannot run this problem: {why}; use engine='auto' or 'xla'")
+    if isinstance(controller, Passive) and not native.available()[0]:
+        _warn_once(f"jaxsusp: the passive car runs on the XLA engine: {why}")
+    return False
+
+
+@functools.cache
+def _warn_once(message: str) -> None:
+    import warnings
+
+    warnings.warn(message, RuntimeWarning, stacklevel=3)
 
 
 def _check_metric_options(dt, n_steps, warmup, weighted, bands, travel_limit, force_limit, truncate):
@@ -579,20 +623,58 @@ def _check_metric_options(dt, n_steps, warmup, weighted, bands, travel_limit, fo
 
 
 @functools.partial(jit, static_argnames=("dt", "n_sub", "checkpoint_every", "chunk_steps", "warmup",
-                                         "weighted", "bands", "travel_limit", "force_limit", "truncate"))
+                                         "weighted", "bands", "travel_limit", "force_limit", "truncate",
+                                         "native"))
 def _metrics_batch_last(params, controller, q, x0, *, dt, n_sub, checkpoint_every, chunk_steps, warmup,
-                        weighted, bands, travel_limit, force_limit, truncate):
-    def run(params, controller, q, x0):
-        n_steps = q.n_steps if isinstance(q, ISO8608Stream) else q.shape[0] - 1
-        init, update, finalize = streaming_summary(params, n_steps, dt, warmup=warmup, weighted=weighted,
-                                                   bands=bands, travel_limit=travel_limit,
-                                                   force_limit=force_limit)
+                        weighted, bands, travel_limit, force_limit, truncate, native):
+    B = x0.body.shape[-1]
+    n_steps = q.n_steps if isinstance(q, ISO8608Stream) else q.q.shape[1] - 1 if isinstance(q, _NativeRoad) \
+        else q.shape[0] - 1
+    # built from each function's own arguments: the native path's derivative rule must not close
+    # over the traced parameters of the outer trace
+    summary = functools.partial(streaming_summary, n_steps=n_steps, dt=dt, warmup=warmup, weighted=weighted,
+                                bands=bands, travel_limit=travel_limit, force_limit=force_limit)
+
+    def on_xla(params, controller, q, x0):
+        init, update, finalize = summary(params)
         _, _, _, acc, _ = rollout(params, controller, q, dt, x0, n_sub=n_sub, accumulate=(init, update),
-                                  checkpoint_every=checkpoint_every, chunk_steps=chunk_steps,
-                                  truncate=truncate)
+                                  checkpoint_every=checkpoint_every, chunk_steps=chunk_steps, truncate=truncate)
         return finalize(acc)
 
-    return batch_sharded(run, x0.body.shape[-1], params, controller, q, x0)
+    def on_xla_sharded(params, controller, q, x0):
+        if isinstance(q, _NativeRoad):
+            q = jnp.moveaxis(q.q, 0, -1)               # (B, T, 4) -> the engine's (T, 4, B)
+        return batch_sharded(on_xla, B, params, controller, q, x0)
+
+    if not native:
+        return on_xla_sharded(params, controller, q, x0)
+    from . import native as kernel
+
+    # the XLA engine's chunk length, so that a road source is generated in the same chunks
+    C = checkpoint_every * n_sub if checkpoint_every else (chunk_steps or n_steps)
+
+    def on_native(params, controller, q, x0, threads):
+        road = q.q if isinstance(q, _NativeRoad) else q
+        return summary(params)[2](kernel.passive_statistics(
+            params, road, dt, x0, k0=warmup_steps(warmup, dt), weighted=weighted, bands=bands,
+            travel_limit=travel_limit, force_limit=force_limit, chunk_steps=C,
+            batch_first=isinstance(q, _NativeRoad), threads=threads))
+
+    if isinstance(q, ISO8608Stream):
+        # the road is generated by XLA: shard it over the devices, the kernel's threads share the rest
+        threads = max(1, kernel.cpu_threads() // max(1, len(jax.local_devices())))
+        native_local = kernel.with_xla_derivatives(functools.partial(on_native, threads=threads), on_xla)
+        return batch_sharded(native_local, B, params, controller, q, x0)
+    # road samples: one call, the kernel's threads over the whole batch (no copy of the road to
+    # other devices); derivatives are the sharded XLA engine's
+    return kernel.with_xla_derivatives(functools.partial(on_native, threads=kernel.cpu_threads()),
+                                       on_xla_sharded)(params, controller, q, x0)
+
+
+class _NativeRoad(NamedTuple):
+    """Road samples in the caller's layout (B, T, 4), for the native kernel (no transpose)."""
+
+    q: jax.Array
 
 
 @jax.jit

@@ -1,0 +1,192 @@
+"""The fused native kernel (jaxsusp.native) against the XLA engine it replaces for the passive car.
+
+Every check compares ``simulate_metrics(..., engine="native")`` with ``engine="xla"`` on the same
+problem: the kernel must give the XLA engine's metrics to rounding (float64: 1e-9; float32: the
+filters' rounding), flag the same diverged cars at the same step, give the same result for a car
+wherever it sits in the batch and however many threads run, and leave derivatives to the XLA engine.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxsusp as js
+from jaxsusp import native
+
+pytestmark = pytest.mark.skipif(not native.available()[0], reason=f"native kernel: {native.available()[1]}")
+
+DT = 1e-3
+CAR = js.VehicleParams.paper()
+PASSIVE = js.controllers.passive()
+
+
+def roads(n, seconds=1.0, seed=0, road_class="D", dtype=jnp.float64):
+    """n ISO 8608 roads (n, T, 4); the suite runs with float64 enabled (conftest)."""
+    keys = jax.random.split(jax.random.PRNGKey(seed), n)
+    return jax.vmap(lambda k: js.road.iso8608(k, road_class, 20.0, seconds, DT, dtype=dtype))(keys)
+
+
+def both(q, car=CAR, **kw):
+    return (js.simulate_metrics(car, PASSIVE, q, DT, engine="xla", **kw),
+            js.simulate_metrics(car, PASSIVE, q, DT, engine="native", **kw))
+
+
+def assert_close(a, b, rtol, atol=0.0):
+    assert a.keys() == b.keys()
+    for k in a:
+        np.testing.assert_allclose(np.asarray(b[k]), np.asarray(a[k]), rtol=rtol, atol=atol, err_msg=k)
+
+
+def test_float64_matches_xla_engine_every_metric_option():
+    q = roads(5, 1.5)
+    a, b = both(q, warmup=0.3, travel_limit=0.02, force_limit=1000.0)
+    assert q.dtype == jnp.float64 and {"travel_excess_rms", "force_excess_rms", "heave_vdv_wk"} <= a.keys()
+    assert float(np.max(np.asarray(a["travel_excess_rms"]))) > 0     # the travel term is exercised
+    assert_close(a, b, rtol=1e-9, atol=1e-14)
+
+
+def test_float64_unweighted_no_bands_and_extra_bands():
+    q = roads(3, 1.0)
+    assert_close(*both(q, weighted=False, bands=()), rtol=1e-9)
+    assert_close(*both(q, bands=((1.0, 2.0), (0.0, 30.0), (4.0, 8.0))), rtol=1e-9, atol=1e-14)
+
+
+def test_float32_matches_xla_engine_to_rounding():
+    q = roads(6, 2.0, dtype=jnp.float32)
+    assert q.dtype == jnp.float32
+    a, b = both(q)
+    plain = [k for k in a if "band" not in k and "_wk" not in k and "_we" not in k]
+    assert_close({k: a[k] for k in plain}, {k: b[k] for k in plain}, rtol=2e-5, atol=1e-12)
+    # IIR filters at 1 kHz with poles near z = 1 amplify float32 rounding: both engines are equally
+    # right, and differ by a few 1e-4
+    assert_close(a, b, rtol=2e-3, atol=1e-9)
+
+
+def test_road_stream_in_chunks_matches_xla_engine():
+    keys = jax.random.split(jax.random.PRNGKey(3), 4)
+    stream = js.road.iso8608_stream(keys, "C", 25.0, 1.0, DT)
+    for chunk in (300, 1000):          # 300 leaves a remainder chunk
+        assert_close(*both(stream, chunk_steps=chunk, warmup=0.1), rtol=1e-9, atol=1e-14)
+
+
+def test_batched_vehicle_and_one_road_broadcast():
+    q = roads(1, 1.0)[0]                                      # one road (T, 4) for three cars
+    car = CAR.replace(m=jnp.asarray([1200.0, 1500.0, 1800.0]), c1=jnp.asarray([900.0, 1400.0, 2000.0]))
+    a, b = both(q, car)
+    assert np.shape(a["heave_acc_rms"]) == (3,)
+    assert_close(a, b, rtol=1e-9, atol=1e-14)
+    q2 = roads(6, 0.5).reshape(2, 3, -1, 4)                   # two batch axes
+    a, b = both(q2, car)
+    assert np.shape(b["heave_acc_rms"]) == (2, 3)
+    assert_close(a, b, rtol=1e-9, atol=1e-14)
+
+
+def test_a_car_does_not_depend_on_batch_position_or_threads(monkeypatch):
+    q = roads(70, 0.5, dtype=jnp.float32)  # 70 cars: a full tile of 64 and a padded one of 6
+    whole = js.simulate_metrics(CAR, PASSIVE, q, DT, engine="native")
+    monkeypatch.setenv("JAXSUSP_NUM_THREADS", "3")
+    threaded = js.simulate_metrics(CAR, PASSIVE, q, DT, engine="native")
+    part = js.simulate_metrics(CAR, PASSIVE, q[np.array([69, 3, 64])], DT, engine="native")
+    for k in whole:
+        w = np.asarray(whole[k])
+        np.testing.assert_array_equal(np.asarray(threaded[k]), w, err_msg=k)
+        np.testing.assert_array_equal(np.asarray(part[k]), w[[69, 3, 64]], err_msg=k)
+
+
+def test_threads_setting_is_checked(monkeypatch):
+    monkeypatch.setenv("JAXSUSP_NUM_THREADS", "zero")
+    with pytest.raises(ValueError, match="JAXSUSP_NUM_THREADS"):
+        native.cpu_threads()
+
+
+def test_diverged_car_flagged_at_the_same_step():
+    q = roads(3, 1.0)
+    q = q.at[1, 400:, :].set(50.0)           # a 50 m step under one car: the deflection limit trips
+    a, b = both(q)
+    np.testing.assert_array_equal(np.asarray(b["diverged"]), [0.0, 1.0, 0.0])
+    np.testing.assert_array_equal(np.asarray(b["diverged_step"]), np.asarray(a["diverged_step"]))
+    assert np.isnan(np.asarray(b["heave_acc_rms"])[1]) and np.all(np.isfinite(np.asarray(b["heave_acc_rms"])[[0, 2]]))
+
+
+def test_gradients_are_the_xla_engines():
+    q = roads(3, 0.5)
+
+    def loss(c1, engine):
+        m = js.simulate_metrics(CAR.replace(c1=c1), PASSIVE, q, DT, engine=engine)
+        return jnp.mean(m["heave_acc_wk_rms"]) + jnp.mean(m["pitch_acc_rms"])   # smooth (no max over corners)
+
+    c1 = jnp.asarray(float(CAR.c1))
+    g_native, g_xla = jax.grad(loss)(c1, "native"), jax.grad(loss)(c1, "xla")
+    np.testing.assert_allclose(float(g_native), float(g_xla), rtol=1e-12)
+    eps = 1e-5 * float(c1)       # the damper's smooth corner near v = 0 needs a small step
+    fd = (loss(c1 + eps, "native") - loss(c1 - eps, "native")) / (2 * eps)
+    np.testing.assert_allclose(float(g_native), float(fd), rtol=1e-4)
+    t_native = jax.jvp(lambda c: loss(c, "native"), (c1,), (jnp.ones(()),))[1]
+    np.testing.assert_allclose(float(t_native), float(g_xla), rtol=1e-12)
+
+
+def test_jit_and_vmap_pass_through():
+    q = roads(4, 0.5, dtype=jnp.float32)
+    ref = js.simulate_metrics(CAR, PASSIVE, q, DT, engine="native")
+    jitted = jax.jit(lambda q: js.simulate_metrics(CAR, PASSIVE, q, DT, engine="native"))(q)
+    mapped = jax.vmap(lambda q: js.simulate_metrics(CAR, PASSIVE, q, DT, engine="native"))(q)
+    for k in ref:   # the kernel's sums are the same; XLA may fold the metrics' last divisions differently
+        np.testing.assert_allclose(np.asarray(jitted[k]), np.asarray(ref[k]), rtol=1e-6, err_msg=k)
+        np.testing.assert_allclose(np.asarray(mapped[k]), np.asarray(ref[k]), rtol=1e-6, err_msg=k)
+
+
+def test_auto_uses_native_for_passive_only():
+    q = roads(2, 0.3)
+    auto = js.simulate_metrics(CAR, PASSIVE, q, DT)
+    nat = js.simulate_metrics(CAR, PASSIVE, q, DT, engine="native")
+    for k in auto:
+        np.testing.assert_array_equal(np.asarray(auto[k]), np.asarray(nat[k]), err_msg=k)
+    assert native.unsupported(CAR, js.controllers.skyhook(2000.0), jnp.float32) is not None
+    assert native.unsupported(CAR.replace(actuator_tau=0.01), PASSIVE, jnp.float32) is not None
+    assert native.unsupported(CAR.replace(tyre_liftoff=True), PASSIVE, jnp.float32) is not None
+    assert native.unsupported(CAR, PASSIVE, jnp.float32) is None
+
+
+def test_engine_option_is_checked():
+    q = roads(2, 0.3)
+    with pytest.raises(ValueError, match="engine = 'fast'.*'auto', 'xla', 'native'"):
+        js.simulate_metrics(CAR, PASSIVE, q, DT, engine="fast")
+    with pytest.raises(ValueError, match="engine = 'native' cannot run this problem: it runs the passive"):
+        js.simulate_metrics(CAR, js.controllers.skyhook(2000.0), q, DT, engine="native")
+    with pytest.raises(ValueError, match="two-sided tyre"):
+        js.simulate_metrics(CAR.replace(tyre_liftoff=True), PASSIVE, q, DT, engine="native")
+
+
+def test_without_a_compiler_auto_falls_back_with_a_warning(monkeypatch, tmp_path):
+    monkeypatch.setenv("CXX", str(tmp_path / "no-such-compiler"))
+    native.available.cache_clear()
+    try:
+        ok, why = native.available()
+        assert not ok and "no C++ compiler" in why
+        q = roads(2, 0.3)
+        with pytest.warns(RuntimeWarning, match="XLA engine: no C\\+\\+ compiler"):
+            auto = js.simulate_metrics(CAR, PASSIVE, q, DT)
+        ref = js.simulate_metrics(CAR, PASSIVE, q, DT, engine="xla")
+        for k in ref:
+            np.testing.assert_array_equal(np.asarray(auto[k]), np.asarray(ref[k]), err_msg=k)
+        with pytest.raises(ValueError, match="no C\\+\\+ compiler"):
+            js.simulate_metrics(CAR, PASSIVE, q, DT, engine="native")
+    finally:
+        monkeypatch.undo()
+        native.available.cache_clear()
+        assert native.available()[0]
+
+
+def test_build_is_cached_and_keyed(tmp_path, monkeypatch):
+    monkeypatch.setenv("JAXSUSP_CACHE_DIR", str(tmp_path))
+    import shutil
+
+    path = native._build(shutil.which("g++") or "g++")
+    assert path.startswith(str(tmp_path)) and path.endswith(".so")
+    mtime = __import__("os").path.getmtime(path)
+    assert native._build(shutil.which("g++") or "g++") == path          # the second call builds nothing
+    assert __import__("os").path.getmtime(path) == mtime
+    assert [p.name for p in tmp_path.iterdir()] == [__import__("os").path.basename(path)]   # no temp file left
