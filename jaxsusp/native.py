@@ -39,7 +39,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import metrics
-from .controllers.passive import Passive
 
 __all__ = ["available", "unsupported", "passive_statistics", "with_xla_derivatives", "cpu_threads"]
 
@@ -136,11 +135,10 @@ def cpu_threads() -> int:
         return os.cpu_count() or 1
 
 
-def unsupported(params, controller, dtype) -> str | None:
-    """Why the native kernel cannot run this problem (None: it can). Static facts only: the
-    controller's kind, the actuator and tyre models, the dtype and the backend."""
-    if not isinstance(controller, Passive):
-        return f"it runs the passive controller only (got {type(controller).__name__})"
+def unsupported(params, dtype) -> str | None:
+    """Why the native kernel cannot run the passive car ``params`` in ``dtype`` (None: it can).
+    Static facts only: the actuator and tyre models, the dtype and the backend. (The caller checks
+    that the controller is the passive one.)"""
     if params.actuator_tau is not None:
         return "it runs the ideal actuator only (actuator_tau = None)"
     if params.tyre_liftoff:

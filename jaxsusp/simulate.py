@@ -573,7 +573,8 @@ def _native_engine(engine, params, controller, dtype) -> bool:
         return False
     from . import native
 
-    why = native.unsupported(params, controller, dtype)
+    why = (native.unsupported(params, dtype) if isinstance(controller, Passive)
+           else f"it runs the passive controller only (got {type(controller).__name__})")
     if why is None:
         return True
     if engine == "native":

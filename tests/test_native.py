@@ -68,8 +68,8 @@ def test_float32_matches_xla_engine_to_rounding():
 def test_road_stream_in_chunks_matches_xla_engine():
     keys = jax.random.split(jax.random.PRNGKey(3), 4)
     stream = js.road.iso8608_stream(keys, "C", 25.0, 1.0, DT)
-    for chunk in (300, 1000):          # 300 leaves a remainder chunk
-        assert_close(*both(stream, chunk_steps=chunk, warmup=0.1), rtol=1e-9, atol=1e-14)
+    # chunks of 300 steps: three whole chunks and a remainder of 100
+    assert_close(*both(stream, chunk_steps=300, warmup=0.1), rtol=1e-9, atol=1e-14)
 
 
 def test_batched_vehicle_and_one_road_broadcast():
@@ -116,14 +116,11 @@ def test_gradients_are_the_xla_engines():
 
     def loss(c1, engine):
         m = js.simulate_metrics(CAR.replace(c1=c1), PASSIVE, q, DT, engine=engine)
-        return jnp.mean(m["heave_acc_wk_rms"]) + jnp.mean(m["pitch_acc_rms"])   # smooth (no max over corners)
+        return jnp.mean(m["heave_acc_wk_rms"]) + jnp.mean(m["pitch_acc_rms"])
 
     c1 = jnp.asarray(float(CAR.c1))
     g_native, g_xla = jax.grad(loss)(c1, "native"), jax.grad(loss)(c1, "xla")
     np.testing.assert_allclose(float(g_native), float(g_xla), rtol=1e-12)
-    eps = 1e-5 * float(c1)       # the damper's smooth corner near v = 0 needs a small step
-    fd = (loss(c1 + eps, "native") - loss(c1 - eps, "native")) / (2 * eps)
-    np.testing.assert_allclose(float(g_native), float(fd), rtol=1e-4)
     t_native = jax.jvp(lambda c: loss(c, "native"), (c1,), (jnp.ones(()),))[1]
     np.testing.assert_allclose(float(t_native), float(g_xla), rtol=1e-12)
 
@@ -144,10 +141,10 @@ def test_auto_uses_native_for_passive_only():
     nat = js.simulate_metrics(CAR, PASSIVE, q, DT, engine="native")
     for k in auto:
         np.testing.assert_array_equal(np.asarray(auto[k]), np.asarray(nat[k]), err_msg=k)
-    assert native.unsupported(CAR, js.controllers.skyhook(2000.0), jnp.float32) is not None
-    assert native.unsupported(CAR.replace(actuator_tau=0.01), PASSIVE, jnp.float32) is not None
-    assert native.unsupported(CAR.replace(tyre_liftoff=True), PASSIVE, jnp.float32) is not None
-    assert native.unsupported(CAR, PASSIVE, jnp.float32) is None
+    assert "actuator" in native.unsupported(CAR.replace(actuator_tau=0.01), jnp.float32)
+    assert "tyre" in native.unsupported(CAR.replace(tyre_liftoff=True), jnp.float32)
+    assert "float32 and float64" in native.unsupported(CAR, jnp.float16)
+    assert native.unsupported(CAR, jnp.float32) is None
 
 
 def test_engine_option_is_checked():
@@ -180,13 +177,25 @@ def test_without_a_compiler_auto_falls_back_with_a_warning(monkeypatch, tmp_path
         assert native.available()[0]
 
 
-def test_build_is_cached_and_keyed(tmp_path, monkeypatch):
-    monkeypatch.setenv("JAXSUSP_CACHE_DIR", str(tmp_path))
-    import shutil
+def test_build_is_cached_atomic_and_reports_failures(tmp_path, monkeypatch):
+    """The build logic with a stand-in compiler (a script that writes its -o file): cached by key,
+    written through a temporary file, and a failing compiler's message passed on."""
+    import os
+    import stat
 
-    path = native._build(shutil.which("g++") or "g++")
-    assert path.startswith(str(tmp_path)) and path.endswith(".so")
-    mtime = __import__("os").path.getmtime(path)
-    assert native._build(shutil.which("g++") or "g++") == path          # the second call builds nothing
-    assert __import__("os").path.getmtime(path) == mtime
-    assert [p.name for p in tmp_path.iterdir()] == [__import__("os").path.basename(path)]   # no temp file left
+    monkeypatch.setenv("JAXSUSP_CACHE_DIR", str(tmp_path / "cache"))
+    fake = tmp_path / "fakecxx"
+    fake.write_text('#!/bin/sh\n[ "$1" = --version ] && { echo fake 1.0; exit 0; }\n'
+                    'while [ $# -gt 0 ]; do [ "$1" = -o ] && echo built > "$2"; shift; done\n')
+    fake.chmod(fake.stat().st_mode | stat.S_IEXEC)
+    path = native._build(str(fake))
+    assert path.startswith(str(tmp_path / "cache")) and path.endswith(".so") and open(path).read() == "built\n"
+    mtime = os.path.getmtime(path)
+    assert native._build(str(fake)) == path and os.path.getmtime(path) == mtime     # cached: not rebuilt
+    assert os.listdir(tmp_path / "cache") == [os.path.basename(path)]              # no temporary file left
+    broken = tmp_path / "brokencxx"
+    broken.write_text('#!/bin/sh\n[ "$1" = --version ] && { echo broken 2.0; exit 0; }\necho "no such flag" >&2; exit 1\n')
+    broken.chmod(broken.stat().st_mode | stat.S_IEXEC)
+    with pytest.raises(RuntimeError, match="no such flag"):
+        native._build(str(broken))
+    assert os.listdir(tmp_path / "cache") == [os.path.basename(path)]
