@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import jax
@@ -205,8 +206,6 @@ def validate_dt(dt: float, params: VehicleParams) -> None:
         raise static_error("dt")
     if not (isinstance(dt, (int, float, np.floating)) and math.isfinite(dt) and dt > 0):
         raise ValueError(f"dt = {dt!r} must be a positive finite number of seconds")
-    from .model import linearize  # local import: model sits one floor above params
-
     # the actuator's lag is integrated exactly (model.actuator_force): it sets no bound on dt
     vals = {f.name: _concrete(getattr(params, f.name)) for f in dataclasses.fields(params)
             if not f.metadata.get("static", False) and f.name != "actuator_tau"}
@@ -218,35 +217,53 @@ def validate_dt(dt: float, params: VehicleParams) -> None:
     table = np.stack([np.resize(v.astype(np.float64), n) for v in flat.values()], axis=1)
     _, first = np.unique(table, axis=0, return_index=True)
     for i in sorted(first):
-        one = VehicleParams(**{k: np.float64(table[i, j]) for j, k in enumerate(flat)},
-                            damper_eps=params.damper_eps, tyre_liftoff=params.tyre_liftoff)
+        row = tuple(float(v) for v in table[i])
         where = f" (batch element {i})" if n > 1 else ""
-        with jax.ensure_compile_time_eval():  # concrete even when called under a trace
-            A = np.asarray(linearize(one)[0], dtype=np.float64)
-            A_rest = np.asarray(linearize(one.at_rest_slope())[0], dtype=np.float64)
-        lam = np.linalg.eigvals(A)
-        fastest = float(np.max(np.abs(lam)))
-        z_unit = np.linalg.eigvals(A_rest)              # eigenvalues at rest, per second
-        # largest RK4-stable step at rest, by bisection on the amplification factor
-        amp = lambda h: float(np.max(np.abs(1 + (h * z_unit) + (h * z_unit) ** 2 / 2  # noqa: E731
-                                            + (h * z_unit) ** 3 / 6 + (h * z_unit) ** 4 / 24)))
-        lo, hi = 0.0, 1.0
-        for _ in range(60):
-            mid = 0.5 * (lo + hi)
-            lo, hi = (mid, hi) if amp(mid) <= 1.0 else (lo, mid)
-        dt_accuracy, dt_stable = 0.5 / fastest, lo
+        fastest, z_unit, dt_stable = _step_limits(tuple(flat), row, params.damper_eps, params.tyre_liftoff)
+        amp = lambda h: _rk4_amplification(h, z_unit)  # noqa: E731
+        dt_accuracy = 0.5 / fastest
         if dt <= min(dt_accuracy, dt_stable):
             continue
         allowed = f"allowed: 0 < dt <= {min(dt_accuracy, dt_stable):.3g} s"
         if dt_stable < dt_accuracy:
             raise ValueError(
                 f"dt = {dt:g} s is too coarse for the regularised damper at rest{where} (slope "
-                f"c3/sqrt(damper_eps) = {float(one.c3) / math.sqrt(params.damper_eps):.3g} N s/m): "
+                f"c3/sqrt(damper_eps) = {dict(zip(flat, row))['c3'] / math.sqrt(params.damper_eps):.3g} N s/m): "
                 f"RK4 would amplify perturbations {amp(dt):.3g}x per step and gradients would "
                 f"explode; {allowed}, or raise damper_eps")
         raise ValueError(
             f"dt = {dt:g} s is too coarse for the wheel-hop mode{where}: the fastest linearised "
             f"mode has |lambda| = {fastest:.1f} rad/s ({fastest / (2 * np.pi):.1f} Hz); {allowed}")
+
+
+def _rk4_amplification(h: float, z) -> float:
+    """Largest |R(h z)| of RK4's amplification polynomial over the eigenvalues ``z`` [1/s]."""
+    hz = h * z
+    return float(np.max(np.abs(1 + hz + hz ** 2 / 2 + hz ** 3 / 6 + hz ** 4 / 24)))
+
+
+@functools.lru_cache(maxsize=256)
+def _step_limits(names: tuple, values: tuple, damper_eps: float, tyre_liftoff: bool):
+    """``(|lambda|_max [rad/s], eigenvalues at rest [1/s], largest RK4-stable step at rest [s])`` of one
+    car given by its field values. Memoised by value: every public entry point validates its car, and the
+    two eigenproblems (built with eager jax ops) cost ~18 ms, a quarter of a fast rollout call."""
+    from .model import linearize  # local import: model sits one floor above params
+
+    one = VehicleParams(**{k: np.float64(v) for k, v in zip(names, values)}, damper_eps=damper_eps,
+                        tyre_liftoff=tyre_liftoff)
+    with jax.ensure_compile_time_eval():  # concrete even when called under a trace
+        A = np.asarray(linearize(one)[0], dtype=np.float64)
+        A_rest = np.asarray(linearize(one.at_rest_slope())[0], dtype=np.float64)
+    fastest = float(np.max(np.abs(np.linalg.eigvals(A))))
+    z_unit = np.linalg.eigvals(A_rest)              # eigenvalues at rest, per second
+    z_unit.setflags(write=False)                    # shared by the cache
+    # largest RK4-stable step at rest, by bisection on the amplification factor
+    lo, hi = 0.0, 1.0
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if _rk4_amplification(mid, z_unit) <= 1.0 else (lo, mid)
+    return fastest, z_unit, lo
+
 
 def _concrete(x):
     """Numpy value of a concrete leaf, or None for a tracer."""

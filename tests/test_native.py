@@ -48,9 +48,10 @@ def test_float64_matches_xla_engine_every_metric_option():
     assert_close(a, b, rtol=1e-9, atol=1e-14)
 
 
-def test_float64_unweighted_no_bands_and_extra_bands():
+def test_float64_unweighted_no_bands_and_extra_bands_and_an_initial_state():
     q = roads(3, 1.0)
-    assert_close(*both(q, weighted=False, bands=()), rtol=1e-9)
+    x0 = 0.01 * jax.random.normal(jax.random.PRNGKey(5), (3, 14))      # a displaced, moving start per car
+    assert_close(*both(q, x0=x0, weighted=False, bands=()), rtol=1e-9, atol=1e-14)
     assert_close(*both(q, bands=((1.0, 2.0), (0.0, 30.0), (4.0, 8.0))), rtol=1e-9, atol=1e-14)
 
 
