@@ -1,8 +1,9 @@
 #!/usr/bin/env python3
-"""How fast a fused native kernel runs the passive rollout: the ceiling for issue 2's target.
+"""How fast a fused C kernel runs the passive rollout, against numba and jaxsusp (issue 2's target).
 
 Issue 2 asks for the passive rollout at 3x a numba ``prange`` peer in float32 and ahead of it in
-float64; ``bench_rollout.py`` measures jaxsusp at 0.4-0.7x. This script measures, in one process
+float64; ``bench_rollout.py`` measures it (the XLA engine ran at 0.4-0.7x; the library's own native kernel,
+:mod:`jaxsusp.native`, since 2026-12-17 at 3.8x / 2.1x). This script measures, in one process
 and on the same roads (1024 cars x 10 s, dt = 1 ms, the RK4 and road convention of ``peers.py``):
 
 * ``numba``: ``peers.rk4_rollout_numba`` (one car per ``prange`` iteration, its 14 states in scalars);
@@ -11,7 +12,7 @@ and on the same roads (1024 cars x 10 s, dt = 1 ms, the RK4 and road convention 
   compiled here with ``gcc -O3 -march=native -fopenmp -fno-math-errno`` (no fast-math) and called
   through ctypes, OpenMP threads = cores;
 * ``jaxsusp``: ``simulate_metrics(car, passive(), q, dt, weighted=False, bands=())`` (the
-  ``kernel`` variant of ``bench_rollout.py``: RK4 plus the streaming RMS/peak metrics), one XLA
+  ``kernel`` variant of ``bench_rollout.py``, on the default engine: the native kernel), one XLA
   host device per core.
 
 It prints vehicle-seconds per wall-second (best of ``--repeats`` calls after a warm-up) and the
@@ -153,8 +154,9 @@ def main(argv=None):
         f"`python3 benchmarks/bench_fused.py`: {args.batch} cars x {args.seconds:g} s, dt = 1 ms, passive car, the "
         f"`peers.py` road, one process; best of {args.repeats} calls. *C SIMD* = `fused_peer.c` (batch last, a tile "
         f"of {TILE} cars in the SIMD lanes, {os.environ['OMP_NUM_THREADS']} OpenMP threads, {gcc}, `-O3 -march=native "
-        f"-fopenmp -fno-math-errno`); *jaxsusp* = `simulate_metrics(..., weighted=False, bands=())` on "
-        f"{N_CORES} host devices (RK4 plus the streaming RMS/peak metrics: a little more work than the peers).",
+        f"-fopenmp -fno-math-errno`); *jaxsusp* = `simulate_metrics(..., weighted=False, bands=())` "
+        f"(the default engine: the library's native kernel, `jaxsusp.native`, for the passive car; RK4 plus the "
+        f"streaming RMS/peak/lift/divergence statistics and the call's input checks: more work than the peers).",
         "",
         md_table(["precision", "implementation", "s", "vehicle-s/s", "x numba"],
                  [[r["precision"], r["implementation"], f"{r['seconds']:.3f}", f"{r['vehicle_s_per_s']:,.0f}",

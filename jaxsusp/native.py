@@ -197,7 +197,7 @@ def passive_statistics(params, road, dt: float, x0, *, k0: int, weighted: bool, 
 
     Args:
       params: batch-last :class:`~jaxsusp.VehicleParams`.
-      road: road samples (T, 4, B or 1), or (B, T, 4) with ``batch_first``, or a road source
+      road: road samples (T, 4, B or 1), or (B or 1, T, 4) with ``batch_first``, or a road source
         (:class:`jaxsusp.road.ISO8608Stream`).
       dt: step [s]; ``x0``: :class:`~jaxsusp.model.CarState` with blocks (n, B).
       k0: the warm-up steps excluded from the statistics; ``weighted``, ``bands``, ``travel_limit``,
@@ -227,8 +227,7 @@ def passive_statistics(params, road, dt: float, x0, *, k0: int, weighted: bool, 
     kernel = jax.ffi.ffi_call(target, shapes, vmap_method="sequential")
 
     def run(q, start, state, with_last: bool, batch_first: bool = False):
-        if not batch_first:
-            q = jnp.broadcast_to(q, q.shape[:2] + (B,))
+        # a road with a batch axis of 1 (one road for every car) is read with a zero stride: no copy
         return kernel(q.astype(dtype), *state[:1], consts[0], *state[1:], consts[1], consts[2],
                       jnp.asarray(start, jnp.int32).reshape(1), with_last=np.int64(with_last),
                       batch_first=np.int64(batch_first), **attrs)

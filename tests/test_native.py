@@ -86,15 +86,17 @@ def test_batched_vehicle_and_one_road_broadcast():
 
 
 def test_a_car_does_not_depend_on_batch_position_or_threads(monkeypatch):
-    q = roads(70, 0.5, dtype=jnp.float32)  # 70 cars: a full tile of 64 and a padded one of 6
-    whole = js.simulate_metrics(CAR, PASSIVE, q, DT, engine="native")
-    monkeypatch.setenv("JAXSUSP_NUM_THREADS", "3")
-    threaded = js.simulate_metrics(CAR, PASSIVE, q, DT, engine="native")
-    part = js.simulate_metrics(CAR, PASSIVE, q[np.array([69, 3, 64])], DT, engine="native")
-    for k in whole:
-        w = np.asarray(whole[k])
-        np.testing.assert_array_equal(np.asarray(threaded[k]), w, err_msg=k)
-        np.testing.assert_array_equal(np.asarray(part[k]), w[[69, 3, 64]], err_msg=k)
+    q = roads(200, 0.5, dtype=jnp.float32)  # 200 cars: three full tiles of 64 and a padded one of 8
+    monkeypatch.setenv("JAXSUSP_NUM_THREADS", "1")
+    one = js.simulate_metrics(CAR, PASSIVE, q, DT, engine="native")
+    monkeypatch.setenv("JAXSUSP_NUM_THREADS", "3")       # a new compile: the thread count is static
+    three = js.simulate_metrics(CAR, PASSIVE, q, DT, engine="native")
+    pick = np.array([199, 3, 64, 130])
+    part = js.simulate_metrics(CAR, PASSIVE, q[pick], DT, engine="native")
+    for k in one:
+        w = np.asarray(one[k])
+        np.testing.assert_array_equal(np.asarray(three[k]), w, err_msg=k)
+        np.testing.assert_array_equal(np.asarray(part[k]), w[pick], err_msg=k)
 
 
 def test_threads_setting_is_checked(monkeypatch):
@@ -146,6 +148,19 @@ def test_auto_uses_native_for_passive_only():
     assert "tyre" in native.unsupported(CAR.replace(tyre_liftoff=True), jnp.float32)
     assert "float32 and float64" in native.unsupported(CAR, jnp.float16)
     assert native.unsupported(CAR, jnp.float32) is None
+
+
+def test_a_passive_subclass_and_a_ragged_chunk_are_not_taken_natively():
+    class Pushing(type(PASSIVE)):
+        def update(self, state, obs):
+            return jnp.full_like(obs.q, 100.0), state
+
+    sim = __import__("importlib").import_module("jaxsusp.simulate")
+    assert sim._native_engine("auto", CAR, PASSIVE, jnp.float64)
+    assert not sim._native_engine("auto", CAR, Pushing(), jnp.float64)     # its update is not u = 0
+    q = roads(2, 0.3)
+    with pytest.raises(ValueError, match="chunk_steps = 3 must be a multiple of the 2 steps"):
+        js.simulate_metrics(CAR, PASSIVE, q, DT, control_dt=2 * DT, chunk_steps=3)
 
 
 def test_engine_option_is_checked():

@@ -1,6 +1,6 @@
 // The passive full car's RK4 rollout with the streaming metrics, fused into one XLA FFI kernel (CPU).
 //
-// The same arithmetic as the library's XLA engine (jaxsusp.simulate.rollout with
+// The same equations and statistics as the library's XLA engine, to rounding (jaxsusp.simulate.rollout with
 // jaxsusp.streaming.streaming_summary's update, for the passive controller, the ideal actuator and the
 // two-sided tyre): classical RK4 with the road linear inside the step, the nonlinear spring
 // ks d + kn d^3 and the damper c1 v + c2 |v| + c3 v / sqrt(|v| + eps) of eqs 2-4, and, at every sample,
@@ -12,8 +12,9 @@
 // streaming its operands through memory; here a tile of TILE cars sits in the SIMD lanes of one loop
 // and a car's 14 states stay in registers through the four stages (benchmarks/RESULTS.md: 4x numba
 // float32 against XLA's 0.7x). Every car, the last partial tile's included, runs through the same
-// vector code (padded lanes repeat a real car and are not written back), so a car's result does not
-// depend on where it sits in the batch: sharded, chunked and whole runs agree bit for bit.
+// vector code (padded lanes repeat a real car and are not written back), and every worker thread runs
+// in the calling thread's floating-point mode (XLA flushes denormals), so a car's result does not
+// depend on where it sits in the batch or on the thread count: such runs agree bit for bit.
 //
 // Layout: batch last. q (L + 1, 4, B) the road at steps start .. start + L; x (14, B); car (17, B):
 // ks kn kt c1 c2 c3 h a b 1/m 1/Jy 1/Jx 1/mu and the four static wheel loads; acc (NA, B) the
@@ -26,6 +27,14 @@
 #include <cstdint>
 #include <limits>
 #include <thread>
+#if defined(__x86_64__) || defined(__i386__)
+#include <xmmintrin.h>
+#define JAXSUSP_GET_FPMODE() _mm_getcsr()
+#define JAXSUSP_SET_FPMODE(m) _mm_setcsr(m)
+#else
+#define JAXSUSP_GET_FPMODE() 0u
+#define JAXSUSP_SET_FPMODE(m) ((void)(m))
+#endif
 #include <vector>
 
 #include "xla/ffi/api/ffi.h"
@@ -101,7 +110,9 @@ static inline void filter(T* acc, T* filt, const T* acc3, bool on, const Chains<
   }
 }
 
-// max by value (std::max returns a reference, which GCC keeps as a branch inside the lane loop)
+// max by value (std::max returns a reference, which GCC keeps as a branch inside the lane loop). Unlike
+// jnp.maximum it drops a NaN; where that could matter the state is non-finite too, the car is flagged
+// diverged and finalize makes every metric NaN.
 template <typename T>
 static inline T maxv(T p, T q) { return p > q ? p : q; }
 
@@ -204,13 +215,25 @@ ffi::Error PassiveRollout(ffi::Buffer<DT> q, ffi::Buffer<DT> x_in, ffi::Buffer<D
   // q (L + 1, 4, B) batch last, or (B, L + 1, 4) batch first (a caller's own layout: no transpose)
   if (qd.size() != 3 || qd[batch_first ? 2 : 1] != 4)
     return ffi::Error::InvalidArgument("q must have shape (L + 1, 4, B), or (B, L + 1, 4) with batch_first");
-  const int64_t L = (batch_first ? qd[1] : qd[0]) - 1, B = batch_first ? qd[0] : qd[2];
-  const int64_t sT = batch_first ? 4 : 4 * B, sI = batch_first ? 1 : B, sB = batch_first ? 4 * (L + 1) : 1;
+  // the road's batch axis is B or 1 (one road under every car: read with a zero stride, not copied)
+  const int64_t L = (batch_first ? qd[1] : qd[0]) - 1, Bq = batch_first ? qd[0] : qd[2];
+  const int64_t B = x_in.dimensions().size() == 2 ? x_in.dimensions()[1] : 0;
+  if (Bq != B && Bq != 1) return ffi::Error::InvalidArgument("q's batch axis must be B or 1");
+  const int64_t sT = batch_first ? 4 : 4 * Bq, sI = batch_first ? 1 : Bq;
+  const int64_t sB = Bq == 1 ? 0 : (batch_first ? 4 * (L + 1) : 1);
   const int64_t NA = acc_in.dimensions()[0], NSEC = filt_in.dimensions()[0];
   const int nch = static_cast<int>(chains.dimensions()[0]);
-  if (x_in.dimensions()[0] != NX || x_in.dimensions()[1] != B || car.dimensions()[0] != NC ||
-      car.dimensions()[1] != B || acc_in.dimensions()[1] != B || NA < N_FIXED || L < 0)
-    return ffi::Error::InvalidArgument("inconsistent shapes of q, x, car or acc");
+  const int64_t NSOS = sos.dimensions()[0];
+  if (x_in.dimensions()[0] != NX || car.dimensions()[0] != NC || car.dimensions()[1] != B ||
+      acc_in.dimensions()[1] != B || NA < N_FIXED || L < 0 || filt_in.dimensions().size() != 3 ||
+      filt_in.dimensions()[1] != 2 || filt_in.dimensions()[2] != B || bad_in.dimensions()[0] != B ||
+      NSOS != NSEC || (quartic_chain >= 0 && (quartic_row < N_FIXED || quartic_row >= NA)))
+    return ffi::Error::InvalidArgument("inconsistent shapes of q, x, car, acc, filt, bad or sos");
+  for (int c = 0; c < static_cast<int>(chains.dimensions()[0]); c++) {
+    const int32_t* ch = chains.typed_data() + 4 * c;
+    if (ch[0] < 0 || ch[0] > 2 || ch[1] < 0 || ch[2] < ch[1] || ch[2] > NSEC || ch[3] < N_FIXED || ch[3] >= NA)
+      return ffi::Error::InvalidArgument("a filter chain refers to a section or row that does not exist");
+  }
   const int64_t start = start_buf.typed_data()[0];
   const T* Q = q.typed_data();
   const T* C = car.typed_data();
@@ -222,7 +245,9 @@ ffi::Error PassiveRollout(ffi::Buffer<DT> q, ffi::Buffer<DT> x_in, ffi::Buffer<D
 
   // Tiles are independent: worker w takes tiles w, w + W, ...; each car's arithmetic is the same
   // whatever the number of workers.
+  const unsigned fpmode = JAXSUSP_GET_FPMODE();       // XLA's thread: denormals flushed
   auto work = [&](int64_t first, int64_t stride) {
+    JAXSUSP_SET_FPMODE(fpmode);
     std::vector<T> X(NX * TILE), A(NA * TILE), Fl(std::max<int64_t>(NSEC, 1) * 2 * TILE), P(NC * TILE);
     std::vector<T> qa(4 * TILE), qb(4 * TILE), a3(3 * TILE), d4(4 * TILE), zt4(4 * TILE);
     std::vector<int32_t> bad(TILE), fin(TILE);
