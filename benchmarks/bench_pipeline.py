@@ -55,6 +55,7 @@ import re
 import shlex
 import statistics
 import subprocess
+import tempfile
 import sys
 import time
 
@@ -555,6 +556,27 @@ class Bench:
 # ---------------------------------------------------------------------------------------------
 # main
 # ---------------------------------------------------------------------------------------------
+def native_fma_peak(precisions, iters=20_000_000, repeats=3) -> dict:
+    """FLOP/s of ``fused_peer.c``'s FMA peak loops (all cores, OpenMP), by precision; {} without gcc."""
+    import ctypes
+    import shutil
+    if shutil.which("gcc") is None:
+        return {}
+    from bench_fused import build
+    out = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        lib = build(tmp)
+        for prec in precisions:
+            fn = getattr(lib, "fma_peak_f32" if prec == "float32" else "fma_peak_f64")
+            fn.restype, fn.argtypes = ctypes.c_double, [ctypes.c_long]
+            fn(1000)
+            best = min(timed(lambda: fn(iters), repeats)[0])
+            lanes = 512 // (4 if prec == "float32" else 8)        # NACC chains per thread
+            threads = int(os.environ.get("OMP_NUM_THREADS") or os.cpu_count() or 1)
+            out[prec] = 2.0 * lanes * iters * threads / best
+    return out
+
+
 def rel_err(a, b):
     import numpy as np
     a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
@@ -693,6 +715,9 @@ def main(argv=None):
             peak[prec][cfg[:3]] = b.fma_peak(prec, cfg[0], cfg[1], cfg[2], it)
         log(f"  {prec} mul+add: " + ", ".join(f"{k[0]}/dev {k[1]} chain(s) x {k[2]}: {v / 1e9:.1f} GFLOP/s"
                                              for k, v in peak[prec].items()))
+    native_peak = native_fma_peak(args.precisions)
+    for prec, v in native_peak.items():
+        log(f"  {prec} native FMA peak (fused_peer.c, {os.cpu_count()} threads): {v / 1e9:.1f} GFLOP/s")
 
     # ---- 2. scaling ----
     scal_b, scal_d = [], []
@@ -738,7 +763,8 @@ def main(argv=None):
         path = args.plot if os.path.isabs(args.plot) else os.path.join(ROOT, args.plot)
         plot(path, scal_b, scal_d, numba, args)
         log(f"plot written to {os.path.relpath(path, ROOT)}")
-    text = report(args, b, R, pipe, pre, numba, gen, peers, checks, cost, road_fl, peak, scal_b, scal_d, mem)
+    text = report(args, b, R, pipe, pre, numba, gen, peers, checks, cost, road_fl, peak, scal_b, scal_d, mem,
+                  native_peak)
     print()
     print(text)
     if args.out:
@@ -816,7 +842,9 @@ def hitmiss(ok):
     return "**hit**" if ok else "**MISSED**"
 
 
-def report(args, b, R, pipe, pre, numba, gen, peers, checks, cost, road_fl, peak, scal_b, scal_d, mem):
+def report(args, b, R, pipe, pre, numba, gen, peers, checks, cost, road_fl, peak, scal_b, scal_d, mem,
+           native_peak=None):
+    native_peak = native_peak or {}
     import jax
     import jaxlib
     import numba as nb_mod
@@ -919,6 +947,12 @@ def report(args, b, R, pipe, pre, numba, gen, peers, checks, cost, road_fl, peak
         L.append(f"- at least {TARGET_PEAK:.0%} of the measured elementwise peak, passive {prec}: "
                  f"{ach[prec] / 1e9:.1f} GFLOP/s of {pk / 1e9:.1f} = **{ach[prec] / pk:.0%}**: "
                  f"{hitmiss(ach[prec] / pk >= TARGET_PEAK)}.")
+        if prec in native_peak:
+            npk = native_peak[prec]
+            tg[f"native_peak_{prec}"] = ach[prec] / npk
+            L.append(f"- the same against the machine's FMA peak as native code reaches it (`fused_peer.c`, "
+                     f"{os.cpu_count()} threads, contracted FMA), passive {prec}: {ach[prec] / 1e9:.1f} GFLOP/s of "
+                     f"{npk / 1e9:.1f} = **{ach[prec] / npk:.0%}**: {hitmiss(ach[prec] / npk >= TARGET_PEAK)}.")
     L.append("")
     # ---- flops table
     L.append("FLOP efficiency (flops per call from the compiled HLO, see below; per car-step = per car per RK4 step; "
@@ -1053,7 +1087,7 @@ def report(args, b, R, pipe, pre, numba, gen, peers, checks, cost, road_fl, peak
     # ---- analysis
     L.append("### What dominates (generated from this run's numbers)")
     L.append("")
-    L.extend(analysis(args, b, pipe, pre, numba, gen, cost, road_fl, peak, ach, tg, scal_b, mem))
+    L.extend(analysis(args, b, pipe, pre, numba, gen, cost, road_fl, peak, ach, tg, scal_b, mem, native_peak))
     L.append("")
     # ---- machine
     L.append("Machine and versions:")
@@ -1082,7 +1116,7 @@ def report(args, b, R, pipe, pre, numba, gen, peers, checks, cost, road_fl, peak
     return "\n".join(L) + "\n"
 
 
-def analysis(args, b, pipe, pre, numba, gen, cost, road_fl, peak, ach, tg, scal_b, mem):
+def analysis(args, b, pipe, pre, numba, gen, cost, road_fl, peak, ach, tg, scal_b, mem, native_peak):
     out = []
     B, D = args.batch, args.duration
     n = b.n_steps(D, args.dt)
@@ -1120,11 +1154,14 @@ def analysis(args, b, pipe, pre, numba, gen, cost, road_fl, peak, ach, tg, scal_
         pk = max(peak[prec].values())
         a = cost[("passive", prec)]
         out.append(f"- **Fraction of peak, {prec}:** {ach[prec] / 1e9:.1f} GFLOP/s of a {pk / 1e9:.1f} GFLOP/s "
-                   f"elementwise peak ({ach[prec] / pk:.0%}). The passive step is {a['n_kernels']} separate XLA "
-                   f"kernels in the step loop body ({a['kernels']}), run one after the other every step, each "
-                   "reading and writing its (k, B) operands through the cache and paying a fixed launch cost (see the "
-                   "rollout analysis above); the peak kernel keeps each element in a register for 32-64 dependent "
-                   "operations.")
+                   f"elementwise peak ({ach[prec] / pk:.0%})"
+                   + (f", {ach[prec] / native_peak[prec]:.0%} of the native FMA peak ({native_peak[prec] / 1e9:.1f} "
+                      "GFLOP/s)" if prec in native_peak else "")
+                   + ". The passive car runs on the native kernel (`jaxsusp.native`): the vehicle and metrics in "
+                   "one fused loop, the road generated by XLA around it; on the XLA engine (`passive-xla`) the "
+                   f"step is {a['n_kernels']} separate XLA kernels in the step loop body ({a['kernels']}), run one "
+                   "after the other every step, each reading and writing its (k, B) operands through the cache "
+                   "and paying a fixed launch cost (see the rollout analysis above).")
     if scal_b:
         best = max(scal_b, key=lambda r: r["vs"])
         small = scal_b[0]

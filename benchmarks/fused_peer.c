@@ -71,3 +71,26 @@ KERNEL(rk4_f32, float)
 #define SQRT sqrt
 #define COPYSIGN copysign
 KERNEL(rk4_f64, double)
+
+/* The machine's fused multiply-add peak as native code reaches it: every thread runs NACC independent
+   chains y = y*a + b in the SIMD lanes (GCC contracts them into FMA instructions under -march=native),
+   2 flops each per iteration; NACC fills 16 AVX2 registers (512 bytes), enough chains to hide the FMA
+   latency on two ports. Returns the sum of the chains (so the loop is not removed). */
+#define PEAK(NAME, T) \
+double NAME(long iters) { \
+  double total = 0.0; \
+  _Pragma("omp parallel reduction(+:total)") \
+  { \
+    enum { NACC = 512 / sizeof(T) }; \
+    T y[NACC]; const T a = (T)0.999999, b = (T)1e-7; \
+    for (int j = 0; j < NACC; j++) y[j] = (T)j; \
+    for (long it = 0; it < iters; it++) { \
+      _Pragma("omp simd") \
+      for (int j = 0; j < NACC; j++) y[j] = y[j]*a + b; \
+    } \
+    for (int j = 0; j < NACC; j++) total += (double)y[j]; \
+  } \
+  return total; \
+}
+PEAK(fma_peak_f32, float)
+PEAK(fma_peak_f64, double)
