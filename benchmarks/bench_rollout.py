@@ -315,7 +315,7 @@ class Bench:
         out = S._metrics_batch_last(p_bl, c_bl, q_bl, x0_bl, dt=float(self.dt), n_sub=1,
                                     checkpoint_every=None, chunk_steps=None, warmup=0.0, weighted=False,
                                     bands=(), travel_limit=None, force_limit=None, truncate=False,
-                                    native=native)
+                                    use_native=native)
         return self.np.asarray(jax.block_until_ready(out["heave_acc_rms"]))
 
     # -- peers ---------------------------------------------------------------------------------

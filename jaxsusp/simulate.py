@@ -24,6 +24,7 @@ from ._compile import jit
 from ._tree import batch_shape_of, dtype_problem, event_ndims, from_batch_last, pytree_dataclass, \
     static, to_batch_last, tree_cast
 from .controllers.base import Controller, Observation
+from . import native
 from .controllers.passive import Passive
 from .integrate import control_steps, is_traced, real_number, rk4_step, static_error, warmup_problem, \
     warmup_steps
@@ -165,10 +166,7 @@ def rollout(vehicle: VehicleParams, controller: Controller, road, dt: float, x0:
         raise ValueError(f"the road has {n_steps} steps, not a whole number of control periods of "
                          f"{n_sub} steps: choose duration and control_dt accordingly")
     dtype = x0.body.dtype
-    C = checkpoint_every * n_sub if checkpoint_every else (chunk_steps or n_steps)
-    if C % n_sub:
-        raise ValueError(f"chunk_steps = {C} must be a multiple of the {n_sub} steps per control period")
-    C = min(C, n_steps)
+    C = min(chunk_length(n_steps, n_sub, checkpoint_every, chunk_steps), n_steps)
     n_chunks, rem = divmod(n_steps, C)
     mats = car_matrices(vehicle)
 
@@ -263,6 +261,15 @@ def rollout(vehicle: VehicleParams, controller: Controller, road, dt: float, x0:
     if observe:
         ys = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b[None]], 0), ys, observe(last))
     return x, u, cstate, acc, ys
+
+
+def chunk_length(n_steps: int, n_sub: int, checkpoint_every: int | None, chunk_steps: int | None) -> int:
+    """Steps per chunk of :func:`rollout` (a road source is generated one chunk at a time): checked
+    to be a whole number of control periods of ``n_sub`` steps."""
+    C = checkpoint_every * n_sub if checkpoint_every else (chunk_steps or n_steps)
+    if C % n_sub:
+        raise ValueError(f"chunk_steps = {C} must be a multiple of the {n_sub} steps per control period")
+    return C
 
 
 def _record(sample: Sample):
@@ -538,16 +545,9 @@ def simulate_metrics(params: VehicleParams, controller: Controller, q, dt: float
     bands, travel_limit, force_limit = _check_metric_options(dt, n_steps, warmup, weighted, bands,
                                                              travel_limit, force_limit, truncate)
     use_native = _native_engine(engine, params, controller, q.gd.dtype if stream else q.dtype)
-    if use_native:
-        from . import native
-
-        threads = native.cpu_threads()           # static: a change of JAXSUSP_NUM_THREADS recompiles
-    else:
-        threads = 1
-    C = checkpoint_every * n_sub if checkpoint_every else chunk_steps
-    if C is not None and C % n_sub:              # the XLA engine's rule, checked for both engines
-        raise ValueError(f"chunk_steps = {C} must be a multiple of the {n_sub} steps per control period "
-                         f"(control_dt = {float(control_dt):g} s)")
+    # static: a change of JAXSUSP_NUM_THREADS recompiles
+    threads = native.cpu_threads() if use_native else 1
+    chunk_length(n_steps, n_sub, checkpoint_every, chunk_steps)   # the engine's rule, before compiling
     if x0 is not None:
         _check_finite("x0", x0, "initial states")
     if stream:
@@ -559,16 +559,14 @@ def simulate_metrics(params: VehicleParams, controller: Controller, q, dt: float
         q_bl = tree_cast(q, dtype)
     else:
         batch, p_bl, c_bl, q_bl, x0_bl = _batch_setup(params, controller, q, x0, road=not use_native)
-        if use_native and q_bl is None:    # the road in the caller's layout: (B, T, 4), no transpose
+        if q_bl is None:    # for the native kernel, the road in the caller's layout: (B, T, 4), no transpose
             q_bl = _NativeRoad(q.reshape((-1,) + q.shape[-2:]))
-        elif use_native:
-            q_bl = to_batch_last(q, 2, batch)
     c_bl = _prepare(c_bl)
     out = _metrics_batch_last(p_bl, c_bl, q_bl, x0_bl, dt=float(dt), n_sub=n_sub,
                               checkpoint_every=checkpoint_every, chunk_steps=chunk_steps,
                               warmup=float(warmup), weighted=bool(weighted), bands=bands,
                               travel_limit=travel_limit, force_limit=force_limit, truncate=bool(truncate),
-                              native=use_native, threads=threads)
+                              use_native=use_native, threads=threads)
     return {k: _gather(v, batch) for k, v in out.items()}
 
 
@@ -581,8 +579,6 @@ def _native_engine(engine, params, controller, dtype) -> bool:
         raise ValueError(f"engine = {_brief(engine)}; allowed: one of {', '.join(map(repr, ENGINES))}")
     if engine == "xla":
         return False
-    from . import native
-
     # the class itself: a subclass may override update (the kernel knows u = 0 only)
     why = (native.unsupported(params, dtype) if type(controller) is Passive
            else f"it runs the passive controller only (got {type(controller).__name__})")
@@ -636,9 +632,9 @@ def _check_metric_options(dt, n_steps, warmup, weighted, bands, travel_limit, fo
 
 @functools.partial(jit, static_argnames=("dt", "n_sub", "checkpoint_every", "chunk_steps", "warmup",
                                          "weighted", "bands", "travel_limit", "force_limit", "truncate",
-                                         "native", "threads"))
+                                         "use_native", "threads"))
 def _metrics_batch_last(params, controller, q, x0, *, dt, n_sub, checkpoint_every, chunk_steps, warmup,
-                        weighted, bands, travel_limit, force_limit, truncate, native, threads=1):
+                        weighted, bands, travel_limit, force_limit, truncate, use_native, threads=1):
     B = x0.body.shape[-1]
     n_steps = q.n_steps if isinstance(q, ISO8608Stream) else q.q.shape[1] - 1 if isinstance(q, _NativeRoad) \
         else q.shape[0] - 1
@@ -658,16 +654,14 @@ def _metrics_batch_last(params, controller, q, x0, *, dt, n_sub, checkpoint_ever
             q = jnp.moveaxis(q.q, 0, -1)               # (B, T, 4) -> the engine's (T, 4, B)
         return batch_sharded(on_xla, B, params, controller, q, x0)
 
-    if not native:
+    if not use_native:
         return on_xla_sharded(params, controller, q, x0)
-    from . import native as kernel
-
     # the XLA engine's chunk length, so that a road source is generated in the same chunks
-    C = checkpoint_every * n_sub if checkpoint_every else (chunk_steps or n_steps)
+    C = chunk_length(n_steps, n_sub, checkpoint_every, chunk_steps)
 
     def on_native(params, controller, q, x0, threads):
         road = q.q if isinstance(q, _NativeRoad) else q
-        return summary(params)[2](kernel.passive_statistics(
+        return summary(params)[2](native.passive_statistics(
             params, road, dt, x0, k0=warmup_steps(warmup, dt), weighted=weighted, bands=bands,
             travel_limit=travel_limit, force_limit=force_limit, chunk_steps=C,
             batch_first=isinstance(q, _NativeRoad), threads=threads))
@@ -676,11 +670,11 @@ def _metrics_batch_last(params, controller, q, x0, *, dt, n_sub, checkpoint_ever
         # the road is generated by XLA: shard it over the devices, the kernel's threads share the rest
         n_dev = len(jax.local_devices())
         shared = max(1, threads // n_dev) if n_dev > 1 and B > 1 and B % n_dev == 0 else threads
-        native_local = kernel.with_xla_derivatives(functools.partial(on_native, threads=shared), on_xla)
+        native_local = native.with_xla_derivatives(functools.partial(on_native, threads=shared), on_xla)
         return batch_sharded(native_local, B, params, controller, q, x0)
     # road samples: one call, the kernel's threads over the whole batch (no copy of the road to
     # other devices); derivatives are the sharded XLA engine's
-    return kernel.with_xla_derivatives(functools.partial(on_native, threads=threads),
+    return native.with_xla_derivatives(functools.partial(on_native, threads=threads),
                                        on_xla_sharded)(params, controller, q, x0)
 
 
