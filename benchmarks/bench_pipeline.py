@@ -71,7 +71,7 @@ from bench_rollout import (cpu_counters, fmt_s, loadavg, machine_info, md_table,
 
 ROAD_CLASS, SPEED, SEED = "C", 20.0, 0
 MARK_BEGIN, MARK_END = "<!-- bench_pipeline:begin -->", "<!-- bench_pipeline:end -->"
-CONTROLLERS = ("passive", "passive-xla", "skyhook", "psmc", "lqr")   # passive-xla: engine="xla"
+CONTROLLERS = ("passive", "passive-xla", "skyhook", "psmc", "psmc-xla", "lqr")   # -xla: engine="xla"
 PRECISIONS = ("float32", "float64")
 DEF = dict(batch=1024, duration=10.0, repeats=3,
            scaling_batches=[1, 4, 16, 64, 256, 1024, 4096, 16384],
@@ -373,11 +373,13 @@ class Bench:
             "passive-xla": lambda: js.controllers.passive(),
             "skyhook": lambda: js.controllers.skyhook(5000.0, ideal=True, u_max=3000.0),
             "psmc": lambda: js.controllers.psmc(paper),
+            "psmc-xla": lambda: js.controllers.psmc(paper),
             "lqr": lambda: js.controllers.lqr(paper),
         }
-        self.ctrl_desc = {"passive": "passive (the native kernel: engine auto)",
+        self.ctrl_desc = {"passive": "passive (the native kernel: engine auto, as every controller without -xla)",
                           "passive-xla": "passive on the XLA engine (engine = 'xla')", "skyhook": "skyhook (ideal, c = 5000, u_max 3000)",
-                          "psmc": "psmc (defaults)", "lqr": "lqr (defaults)"}
+                          "psmc": "psmc (defaults; the native kernel)",
+                          "psmc-xla": "psmc on the XLA engine (engine = 'xla')", "lqr": "lqr (defaults)"}
         self.ctrls = {k: f() for k, f in self.ctrl_factories.items()}
         self.keys_cache = {}
 

@@ -1,24 +1,28 @@
-"""The passive car's rollout and streaming metrics as one fused native kernel (XLA FFI, CPU).
+"""The full car's rollout and streaming metrics as one fused native kernel (XLA FFI, CPU).
 
-:func:`jaxsusp.simulate_metrics` runs the passive car through this kernel on the CPU (``engine="auto"``,
-the default; ``engine="xla"`` keeps the XLA engine). It computes exactly what the XLA engine does,
-:func:`jaxsusp.simulate.rollout` with :func:`jaxsusp.streaming.streaming_summary`'s accumulator (the
-same RK4 and road interpolation, the same statistics, the same ISO 2631-1 and band filters), and
-agrees with it to rounding (tested). Only the primal runs natively: derivatives (``jax.grad``,
-``jax.jvp``) are those of the XLA engine, through :func:`with_xla_derivatives`.
+:func:`jaxsusp.simulate_metrics` runs the passive, Skyhook, LQR and PSMC cars through this kernel on the
+CPU (``engine="auto"``, the default; ``engine="xla"`` keeps the XLA engine). It computes exactly what
+the XLA engine does, :func:`jaxsusp.simulate.rollout` with :func:`jaxsusp.streaming.streaming_summary`'s
+accumulator (the same RK4 and road interpolation, the same control laws with the force held over the
+control period, the same statistics, the same ISO 2631-1 and band filters), and agrees with it to
+rounding (tested). Only the primal runs natively: derivatives (``jax.grad``, ``jax.jvp``) are those of
+the XLA engine, through :func:`with_xla_derivatives`.
 
 Why: XLA:CPU runs one RK4 step as a chain of small kernels over the batch, each streaming its
 operands through memory; the kernel keeps a tile of 64 cars in the SIMD lanes of one loop, a car's
 14 states in registers through the four stages (``benchmarks/RESULTS.md``, ``bench_rollout.py``).
 
-The source, ``_native/passive_rk4.cc``, is compiled on first use with the system's C++ compiler
+The source, ``_native/rollout.cc``, is compiled on first use with the system's C++ compiler
 (``$CXX`` or ``g++``, C++17, against the XLA FFI headers that jaxlib ships) into a cache directory
 (``$JAXSUSP_CACHE_DIR`` or ``~/.cache/jaxsusp``), keyed by the source, the compiler, jaxlib and the
 CPU's instruction set, and written atomically. Where no compiler is found or the build fails,
 :func:`available` says why and ``engine="auto"`` uses the XLA engine (with one warning).
 
-Scope: the passive controller, the ideal actuator (``actuator_tau = None``) and the article's
-two-sided tyre (``tyre_liftoff = False``), float32 or float64; anything else runs on XLA.
+Scope: the controllers :class:`~jaxsusp.controllers.Passive`, :class:`~jaxsusp.controllers.Skyhook`,
+:class:`~jaxsusp.controllers.LQR` and :class:`~jaxsusp.controllers.PSMC` themselves (a subclass may
+change the law: it runs on XLA), the ideal actuator (``actuator_tau = None``, in the plant and in the
+controller's model) and the article's two-sided tyre (``tyre_liftoff = False``), float32 or float64;
+anything else runs on XLA.
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ from __future__ import annotations
 import ctypes
 import functools
 import hashlib
+import math
 import os
 import platform
 import shutil
@@ -40,18 +45,26 @@ import numpy as np
 
 from . import metrics
 
-__all__ = ["available", "unsupported", "passive_statistics", "with_xla_derivatives", "cpu_threads"]
+__all__ = ["available", "unsupported", "rollout_statistics", "with_xla_derivatives", "cpu_threads"]
 
-SOURCE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "_native", "passive_rk4.cc")
-FLAGS = ("-O3", "-march=native", "-fopenmp-simd", "-fno-math-errno", "-std=c++17", "-shared", "-fPIC", "-pthread")
-TARGETS = {"float32": ("jaxsusp_passive_rk4_f32", "JaxsuspPassiveF32"),
-           "float64": ("jaxsusp_passive_rk4_f64", "JaxsuspPassiveF64")}
-#: accumulator rows of the kernel (passive_rk4.cc): sums of squares and peaks of the three body
-#: accelerations, per-corner deflection, tyre deflection, lift count and travel excess, then the
+SOURCE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "_native", "rollout.cc")
+# -fno-trapping-math lets GCC turn the clamps and selects of the lane loops into vector blends (no
+# result changes: no reassociation, no fast-math)
+FLAGS = ("-O3", "-march=native", "-fopenmp-simd", "-fno-math-errno", "-fno-trapping-math", "-std=c++17",
+         "-shared", "-fPIC", "-pthread")
+TARGETS = {"float32": ("jaxsusp_rollout_f32", "JaxsuspRolloutF32"),
+           "float64": ("jaxsusp_rollout_f64", "JaxsuspRolloutF64")}
+#: accumulator rows of the kernel (rollout.cc): sums of squares and peaks of the three body
+#: accelerations, per-corner deflection, tyre deflection, lift count and travel excess, the
+#: actuator forces' sums (U^2, peak, positive power, dU^2), the last force and its excess, then the
 #: filter outputs (weighted RMS and VDV, band energies) from row ``N_FIXED`` on
 ROWS = dict(sq=(0, 3), pk=(3, 6), d_sq=(6, 10), d_pk=(10, 14), zt_sq=(14, 18), zt_pk=(18, 22),
-            lift=(22, 26), travel_ex=(26, 30))
-N_FIXED = 30
+            lift=(22, 26), travel_ex=(26, 30), u_sq=30, u_pk=31, pwr=32, du_sq=33, u_prev=(34, 38),
+            force_ex=38)
+N_FIXED = 39
+#: the controllers of the kernel (rollout.cc), by class name
+KINDS = {"Passive": 0, "Skyhook": 1, "LQR": 2, "PSMC": 3}
+MAX_MEMBERSHIPS = 9
 _lock = threading.Lock()
 
 
@@ -82,7 +95,7 @@ def _build(compiler: str) -> str:
     key = hashlib.sha256(b"\0".join([source, " ".join(FLAGS).encode(), version.encode(),
                                      jaxlib.__version__.encode(), _cpu_flags().encode()])).hexdigest()[:20]
     folder = _cache_dir()
-    path = os.path.join(folder, f"passive_rk4-{key}.so")
+    path = os.path.join(folder, f"rollout-{key}.so")
     if os.path.exists(path):
         return path
     os.makedirs(folder, exist_ok=True)
@@ -135,20 +148,80 @@ def cpu_threads() -> int:
         return os.cpu_count() or 1
 
 
-def unsupported(params, dtype) -> str | None:
-    """Why the native kernel cannot run the passive car ``params`` in ``dtype`` (None: it can).
-    Static facts only: the actuator and tyre models, the dtype and the backend. (The caller checks
-    that the controller is the passive one.)"""
+def unsupported(params, controller, dtype) -> str | None:
+    """Why the native kernel cannot run the car ``params`` under ``controller`` in ``dtype`` (None: it
+    can). Static facts only: the controller's class, the actuator and tyre models, the dtype and the
+    backend."""
+    kind = type(controller).__name__
+    from . import controllers
+
+    # the classes themselves: a subclass may override update (the kernel knows these laws only)
+    if type(controller) not in (controllers.Passive, controllers.Skyhook, controllers.LQR, controllers.PSMC):
+        return (f"it runs the Passive, Skyhook, LQR and PSMC controllers themselves (got {kind}; a subclass "
+                f"may change the law)")
     if params.actuator_tau is not None:
         return "it runs the ideal actuator only (actuator_tau = None)"
     if params.tyre_liftoff:
         return "it runs the two-sided tyre only (tyre_liftoff = False)"
+    model = getattr(controller, "model", None)
+    if model is not None and model.actuator_tau is not None:
+        return (f"it runs controllers designed for the ideal actuator only (the {kind} model's actuator_tau "
+                f"is {model.actuator_tau!r}; model_actuator_tau=None designs for the ideal one)")
+    if kind == "PSMC" and not 1 <= np.shape(controller.centres)[2] <= MAX_MEMBERSHIPS:
+        return f"it runs 1 to {MAX_MEMBERSHIPS} fuzzy memberships per input (got {np.shape(controller.centres)[2]})"
     if np.dtype(dtype).name not in TARGETS:
         return f"it runs float32 and float64 only (got {np.dtype(dtype).name})"
     if jax.default_backend() != "cpu":
         return f"it runs on the CPU only (the default backend is {jax.default_backend()})"
     ok, why = available()
     return None if ok else why
+
+
+def _rows(value, event_shape, B: int, dtype):
+    """A leaf of event shape ``event_shape`` with or without a trailing batch axis -> (prod, B) rows."""
+    v = jnp.asarray(value, dtype)
+    if v.ndim == len(event_shape):
+        v = v[..., None]
+    return jnp.broadcast_to(v, tuple(event_shape) + (B,)).reshape(-1, B)
+
+
+def _controller_rows(controller, params, x0, q0, dt_control: float, B: int, dtype):
+    """The kernel's view of ``controller`` (prepared, batch-last): ``(kind, constants (NCP, B),
+    state (NS, B), flags, memberships, the model's damper eps)``; layouts in rollout.cc."""
+    from .controllers.base import Observation
+    from .model import car_matrices
+
+    kind = KINDS[type(controller).__name__]
+    rows = functools.partial(_rows, B=B, dtype=dtype)
+    one = jnp.zeros((1, B), dtype)
+    if kind == KINDS["Passive"]:
+        return kind, one, one, 0, 0, 0.0
+    model = controller.model
+    big = jnp.asarray(np.inf, dtype)
+    u_max = lambda c: rows(big if c.u_max is None else c.u_max, ())  # noqa: E731
+    if kind == KINDS["Skyhook"]:
+        P = car_matrices(model).P
+        ctl = jnp.concatenate([rows(P, (4, 3)), rows(controller.c_sky, ()), rows(model.c1, ()),
+                               u_max(controller)])
+        return kind, ctl, one, int(bool(controller.ideal)), 0, float(model.damper_eps)
+    if kind == KINDS["LQR"]:
+        ctl = jnp.concatenate([rows(controller.gain, (4, 18)), u_max(controller)])
+        return kind, ctl, one, 0, 0, float(model.damper_eps)
+    c = controller
+    n = int(np.shape(c.centres)[2])
+    mats = car_matrices(model)
+    om = 2 * math.pi * jnp.asarray(c.ref_hz, dtype)          # as PSMC.update computes it
+    ctl = jnp.concatenate([
+        rows(c.gain, (4, 3)), rows(c.attitude, (3, 4)), rows(mats.P, (4, 3)), rows(mats.G, (3, 4)),
+        rows(c.k1, (3,)), rows(c.k0, (3,)), rows(c.eta, (3,)), rows(c.eps, (3,)), rows(c.T, ()),
+        rows(c.rate, ()), rows(c.M0, ()), rows(om, ()), rows(c.ref_zeta, ()), rows(c.groundhook, ()),
+        u_max(c), rows(model.ks, ()), rows(model.kn, ()), rows(model.c1, ()), rows(model.c2, ()),
+        rows(model.c3, ()), rows(c.centres, (3, 2, n)), rows(c.widths, (3, 2, n))])
+    st = c.init(Observation(jnp.zeros((), dtype), x0, q0, dt_control))
+    state = jnp.concatenate([rows(st.int_e, (3,)), rows(st.y_r, (3,)), rows(st.dy_r, (3,)),
+                             rows(st.w, (3, n * n))])
+    flags = 2 * (c.reference == "lowpass") + 4 * (c.robust == "sat")
+    return kind, ctl, state, flags, n, float(model.damper_eps)
 
 
 def _car_rows(params, B: int, dtype):
@@ -191,18 +264,22 @@ def _filter_bank(dt: float, weighted: bool, bands):
     return sos, np.asarray(chains, np.int32).reshape(-1, 4), quartic, rows, next_row
 
 
-def passive_statistics(params, road, dt: float, x0, *, k0: int, weighted: bool, bands, travel_limit,
-                       force_limit, chunk_steps: int, batch_first: bool = False, threads: int = 1) -> dict:
-    """The passive car's rollout with :func:`jaxsusp.streaming.streaming_summary`'s statistics.
+def rollout_statistics(params, controller, road, dt: float, x0, *, n_sub: int, k0: int, weighted: bool, bands,
+                       travel_limit, force_limit, chunk_steps: int, batch_first: bool = False,
+                       threads: int = 1) -> dict:
+    """The car's rollout under ``controller`` with :func:`jaxsusp.streaming.streaming_summary`'s statistics.
 
     Args:
-      params: batch-last :class:`~jaxsusp.VehicleParams`.
+      params: batch-last :class:`~jaxsusp.VehicleParams`; ``controller``: a prepared, batch-last
+        controller that :func:`unsupported` accepts.
       road: road samples (T, 4, B or 1), or (B or 1, T, 4) with ``batch_first``, or a road source
         (:class:`jaxsusp.road.ISO8608Stream`).
-      dt: step [s]; ``x0``: :class:`~jaxsusp.model.CarState` with blocks (n, B).
+      dt: step [s]; ``n_sub``: steps per control period; ``x0``: :class:`~jaxsusp.model.CarState`
+        with blocks (n, B).
       k0: the warm-up steps excluded from the statistics; ``weighted``, ``bands``, ``travel_limit``,
         ``force_limit``: as :func:`~jaxsusp.streaming.streaming_summary`.
-      chunk_steps: steps per call of the kernel for a road source (its chunk length).
+      chunk_steps: steps per call of the kernel for a road source (its chunk length, a multiple of
+        ``n_sub``).
       threads: worker threads of the kernel (the cars' results do not depend on it).
     Returns the accumulator state of ``streaming_summary`` (its ``finalize`` gives the metrics).
     """
@@ -213,26 +290,37 @@ def passive_statistics(params, road, dt: float, x0, *, k0: int, weighted: bool, 
     B = x0.body.shape[-1]
     target = TARGETS[np.dtype(dtype).name][0]
     sos, chains, quartic, rows, n_rows = _filter_bank(dt, weighted, bands)
-    consts = (_car_rows(params, B, dtype), jnp.asarray(sos, dtype), jnp.asarray(chains))
+    if isinstance(road, (jax.Array, np.ndarray)):
+        q_first = road[:, 0] if batch_first else road[0]                  # (B or 1, 4) or (4, B or 1)
+        q_first = jnp.broadcast_to(q_first.T if batch_first else q_first, (4, B)).astype(dtype)
+    else:
+        q_first = jnp.broadcast_to(road.first(dtype), (4, B))
+    kind, ctl, cstate, flags, n_mf, model_eps = _controller_rows(controller, params, x0, q_first,
+                                                                 dt * n_sub, B, dtype)
+    consts = (_car_rows(params, B, dtype), ctl, jnp.asarray(sos, dtype), jnp.asarray(chains))
     x = x0.to_vector()
     acc = jnp.zeros((n_rows, B), dtype)
     filt = jnp.zeros((len(sos), 2, B), dtype)
     bad = jnp.full((B,), -1, jnp.int32)
     attrs = dict(dt=np.float64(dt), eps=np.float64(params.damper_eps), k0=np.int64(k0),
-                 travel_limit=np.float64(travel_limit or 0.0), div_defl=np.float64(metrics.DIVERGENCE_DEFLECTION),
+                 travel_limit=np.float64(travel_limit or 0.0), force_limit=np.float64(force_limit or 0.0),
+                 div_defl=np.float64(metrics.DIVERGENCE_DEFLECTION),
                  quartic_chain=np.int64(quartic), quartic_row=np.int64(rows.get("w4", 0)),
-                 threads=np.int64(threads))
+                 threads=np.int64(threads), kind=np.int64(kind), n_sub=np.int64(n_sub), flags=np.int64(flags),
+                 n_mf=np.int64(n_mf), model_eps=np.float64(model_eps))
     shapes = (jax.ShapeDtypeStruct(x.shape, dtype), jax.ShapeDtypeStruct(acc.shape, dtype),
-              jax.ShapeDtypeStruct(filt.shape, dtype), jax.ShapeDtypeStruct(bad.shape, jnp.int32))
+              jax.ShapeDtypeStruct(filt.shape, dtype), jax.ShapeDtypeStruct(bad.shape, jnp.int32),
+              jax.ShapeDtypeStruct(cstate.shape, dtype))
     kernel = jax.ffi.ffi_call(target, shapes, vmap_method="sequential")
 
     def run(q, start, state, with_last: bool, batch_first: bool = False):
         # a road with a batch axis of 1 (one road for every car) is read with a zero stride: no copy
-        return kernel(q.astype(dtype), *state[:1], consts[0], *state[1:], consts[1], consts[2],
+        x, acc, filt, bad, cst = state
+        return kernel(q.astype(dtype), x, consts[0], acc, filt, bad, consts[1], cst, consts[2], consts[3],
                       jnp.asarray(start, jnp.int32).reshape(1), with_last=np.int64(with_last),
                       batch_first=np.int64(batch_first), **attrs)
 
-    state = (x, acc, filt, bad)
+    state = (x, acc, filt, bad, cstate)
     if isinstance(road, (jax.Array, np.ndarray)):
         state = run(road, 0, state, True, batch_first)
     else:
@@ -253,18 +341,17 @@ def passive_statistics(params, road, dt: float, x0, *, k0: int, weighted: bool, 
             state = run(q, n_chunks * C, state, False)
             q_last = q[-1]
         state = run(q_last[None], n_steps, state, True)     # the last sample, t = T dt
-    x, acc, filt, bad = state
-    z = jnp.zeros((B,), dtype)
-    st = {name: acc[lo:hi] for name, (lo, hi) in ROWS.items()}
-    st.update(u_sq=z, u_pk=z, pwr=z, du_sq=z, u_prev=jnp.zeros((4, B), dtype), bad_step=bad)
+    x, acc, filt, bad, _ = state
+    st = {name: (acc[r[0]:r[1]] if isinstance(r, tuple) else acc[r]) for name, r in ROWS.items()}
+    st["bad_step"] = bad
     if weighted:
         st["w_sq"] = acc[jnp.asarray(rows["w_sq"])]
         st["w4"] = acc[rows["w4"]]
     st["bands"] = [(None, acc[jnp.asarray(r)]) for r in rows["bands"]]
     if travel_limit is None:
         del st["travel_ex"]
-    if force_limit is not None:
-        st["force_ex"] = z                  # the passive car's actuators exert no force
+    if force_limit is None:
+        del st["force_ex"]
     return st
 
 

@@ -25,7 +25,6 @@ from ._tree import batch_shape_of, dtype_problem, event_ndims, from_batch_last, 
     static, to_batch_last, tree_cast
 from .controllers.base import Controller, Observation
 from . import native
-from .controllers.passive import Passive
 from .integrate import control_steps, is_traced, real_number, rk4_step, static_error, warmup_problem, \
     warmup_steps
 from .model import CarState, actuator_force, car_matrices, state_derivative, suspension_deflection
@@ -519,10 +518,10 @@ def simulate_metrics(params: VehicleParams, controller: Controller, q, dt: float
     gradients at every checkpoint chunk boundary (truncated backpropagation through time, see
     :func:`rollout`). Validated like :func:`simulate`, every option static.
 
-    ``engine``: ``"auto"`` (default) runs the passive car with the ideal actuator and the two-sided
-    tyre on the CPU through the fused native kernel of :mod:`jaxsusp.native` (the same numbers to
-    rounding, several times faster; derivatives are the XLA engine's), everything else on the XLA
-    engine; ``"xla"`` always uses the XLA engine; ``"native"`` requires the kernel and says why
+    ``engine``: ``"auto"`` (default) runs the passive, Skyhook, LQR and PSMC cars with the ideal
+    actuator and the two-sided tyre on the CPU through the fused native kernel of
+    :mod:`jaxsusp.native` (the same numbers to rounding, several times faster; derivatives are the
+    XLA engine's), everything else on the XLA engine; ``"xla"`` always uses the XLA engine; ``"native"`` requires the kernel and says why
     where it cannot run.
     """
     _check_models(params, controller)
@@ -579,15 +578,14 @@ def _native_engine(engine, params, controller, dtype) -> bool:
         raise ValueError(f"engine = {_brief(engine)}; allowed: one of {', '.join(map(repr, ENGINES))}")
     if engine == "xla":
         return False
-    # the class itself: a subclass may override update (the kernel knows u = 0 only)
-    why = (native.unsupported(params, dtype) if type(controller) is Passive
-           else f"it runs the passive controller only (got {type(controller).__name__})")
+    why = native.unsupported(params, controller, dtype)
     if why is None:
         return True
     if engine == "native":
         raise ValueError(f"engine = 'native' cannot run this problem: {why}; use engine='auto' or 'xla'")
-    if type(controller) is Passive and not native.available()[0]:
-        _warn_once(f"jaxsusp: the passive car runs on the XLA engine: {why}")
+    ok, build = native.available()
+    if not ok and why == build:            # the problem suits the kernel, but there is none
+        _warn_once(f"jaxsusp: simulate_metrics runs on the XLA engine: {why}")
     return False
 
 
@@ -661,8 +659,8 @@ def _metrics_batch_last(params, controller, q, x0, *, dt, n_sub, checkpoint_ever
 
     def on_native(params, controller, q, x0, threads):
         road = q.q if isinstance(q, _NativeRoad) else q
-        return summary(params)[2](native.passive_statistics(
-            params, road, dt, x0, k0=warmup_steps(warmup, dt), weighted=weighted, bands=bands,
+        return summary(params)[2](native.rollout_statistics(
+            params, controller, road, dt, x0, n_sub=n_sub, k0=warmup_steps(warmup, dt), weighted=weighted, bands=bands,
             travel_limit=travel_limit, force_limit=force_limit, chunk_steps=C,
             batch_first=isinstance(q, _NativeRoad), threads=threads))
 

@@ -1,9 +1,10 @@
-"""The fused native kernel (jaxsusp.native) against the XLA engine it replaces for the passive car.
+"""The fused native kernel (jaxsusp.native) against the XLA engine it replaces.
 
 Every check compares ``simulate_metrics(..., engine="native")`` with ``engine="xla"`` on the same
-problem: the kernel must give the XLA engine's metrics to rounding (float64: 1e-9; float32: the
-filters' rounding), flag the same diverged cars at the same step, give the same result for a car
-wherever it sits in the batch and however many threads run, and leave derivatives to the XLA engine.
+problem, for the passive car and the Skyhook, LQR and PSMC controllers: the kernel must give the XLA
+engine's metrics to rounding (float64: 1e-9; float32: the filters' rounding), flag the same diverged
+cars at the same step, give the same result for a car wherever it sits in the batch and however many
+threads run, and leave derivatives to the XLA engine.
 """
 
 from __future__ import annotations
@@ -29,9 +30,9 @@ def roads(n, seconds=1.0, seed=0, road_class="D", dtype=jnp.float64):
     return jax.vmap(lambda k: js.road.iso8608(k, road_class, 20.0, seconds, DT, dtype=dtype))(keys)
 
 
-def both(q, car=CAR, **kw):
-    return (js.simulate_metrics(car, PASSIVE, q, DT, engine="xla", **kw),
-            js.simulate_metrics(car, PASSIVE, q, DT, engine="native", **kw))
+def both(q, car=CAR, controller=PASSIVE, **kw):
+    return (js.simulate_metrics(car, controller, q, DT, engine="xla", **kw),
+            js.simulate_metrics(car, controller, q, DT, engine="native", **kw))
 
 
 def assert_close(a, b, rtol, atol=0.0):
@@ -138,19 +139,23 @@ def test_jit_and_vmap_pass_through():
         np.testing.assert_allclose(np.asarray(mapped[k]), np.asarray(ref[k]), rtol=1e-6, err_msg=k)
 
 
-def test_auto_uses_native_for_passive_only():
+def test_auto_uses_native_where_it_can():
     q = roads(2, 0.3)
     auto = js.simulate_metrics(CAR, PASSIVE, q, DT)
     nat = js.simulate_metrics(CAR, PASSIVE, q, DT, engine="native")
     for k in auto:
         np.testing.assert_array_equal(np.asarray(auto[k]), np.asarray(nat[k]), err_msg=k)
-    assert "actuator" in native.unsupported(CAR.replace(actuator_tau=0.01), jnp.float32)
-    assert "tyre" in native.unsupported(CAR.replace(tyre_liftoff=True), jnp.float32)
-    assert "float32 and float64" in native.unsupported(CAR, jnp.float16)
-    assert native.unsupported(CAR, jnp.float32) is None
+    psmc = js.controllers.psmc(CAR)
+    assert "actuator" in native.unsupported(CAR.replace(actuator_tau=0.01), PASSIVE, jnp.float32)
+    lagged = js.controllers.psmc(CAR, model_actuator_tau=0.01)       # designed for a lag the plant lacks
+    assert "designed for the ideal actuator" in native.unsupported(CAR, lagged, jnp.float32)
+    assert "tyre" in native.unsupported(CAR.replace(tyre_liftoff=True), psmc, jnp.float32)
+    assert "float32 and float64" in native.unsupported(CAR, PASSIVE, jnp.float16)
+    for c in (PASSIVE, psmc, js.controllers.skyhook(2000.0), js.controllers.lqr(CAR)):
+        assert native.unsupported(CAR, c, jnp.float32) is None
 
 
-def test_a_passive_subclass_and_a_ragged_chunk_are_not_taken_natively():
+def test_a_controller_subclass_and_a_ragged_chunk_are_not_taken_natively():
     class Pushing(type(PASSIVE)):
         def update(self, state, obs):
             return jnp.full_like(obs.q, 100.0), state
@@ -167,10 +172,96 @@ def test_engine_option_is_checked():
     q = roads(2, 0.3)
     with pytest.raises(ValueError, match="engine = 'fast'.*'auto', 'xla', 'native'"):
         js.simulate_metrics(CAR, PASSIVE, q, DT, engine="fast")
-    with pytest.raises(ValueError, match="engine = 'native' cannot run this problem: it runs the passive"):
-        js.simulate_metrics(CAR, js.controllers.skyhook(2000.0), q, DT, engine="native")
+
+    class Gentle(js.controllers.Skyhook):
+        pass
+
+    with pytest.raises(ValueError, match="engine = 'native' cannot run this problem: it runs the Passive, "
+                                         "Skyhook, LQR and PSMC controllers themselves \\(got Gentle"):
+        js.simulate_metrics(CAR, Gentle(**vars(js.controllers.skyhook(2000.0))), q, DT, engine="native")
     with pytest.raises(ValueError, match="two-sided tyre"):
         js.simulate_metrics(CAR.replace(tyre_liftoff=True), PASSIVE, q, DT, engine="native")
+
+
+# ---- the controllers: every law and option against the XLA engine ----
+
+def custom_memberships():
+    """Three memberships per input at uneven centres and widths (the kernel's n_mf is not fixed at 5)."""
+    from jaxsusp.controllers.psmc import DEFAULT_SPANS
+
+    spans = np.asarray(DEFAULT_SPANS)[..., None]
+    centres = spans * np.asarray([-0.8, 0.1, 1.2])
+    widths = spans * np.asarray([0.5, 0.9, 0.7])
+    return dict(centres=jnp.asarray(centres), widths=jnp.asarray(widths))
+
+
+CONTROLLERS = {
+    "skyhook": lambda: js.controllers.skyhook(4000.0, u_max=800.0),
+    "skyhook-ideal": lambda: js.controllers.skyhook(2500.0, ideal=True),
+    "lqr": lambda: js.controllers.lqr(CAR),
+    "psmc": lambda: js.controllers.psmc(CAR),
+    "psmc-sign-zero-groundhook": lambda: js.controllers.psmc(CAR, robust="sign", reference="zero", groundhook=800.0,
+                                                             u_max=None, **custom_memberships()),
+}
+
+
+@pytest.mark.parametrize("name", list(CONTROLLERS))
+def test_controllers_float64_match_xla_engine(name):
+    q = roads(3, 1.0, road_class="C")
+    kw = dict(warmup=0.2, travel_limit=0.02, force_limit=600.0)
+    if name == "psmc-sign-zero-groundhook":
+        kw["control_dt"] = 2 * DT                     # the force held over two steps
+    a, b = both(q, controller=CONTROLLERS[name](), **kw)
+    assert float(np.min(np.asarray(a["force_rms"]))) > 10.0          # the law acts
+    assert float(np.max(np.asarray(a["force_excess_rms"]))) > 0.1    # and the force statistics are exercised
+    assert_close(a, b, rtol=1e-9, atol=1e-12)
+
+
+def test_psmc_road_stream_control_period_and_batched_gains():
+    keys = jax.random.split(jax.random.PRNGKey(7), 4)
+    stream = js.road.iso8608_stream(keys, "C", 20.0, 1.0, DT)
+    cars = CAR.replace(m=jnp.asarray([1200.0, 1500.0, 1800.0, 1600.0]))
+    psmc = js.controllers.psmc(cars, k1=jnp.asarray([[4.0, 4, 4], [6, 5, 4], [3, 3, 3], [8, 8, 8]]),
+                               u_max=jnp.asarray([3000.0, 2000.0, 1000.0, 3000.0]))
+    # chunks of 300 steps: three whole chunks and a remainder of 100; a control period of 5 steps
+    a, b = both(stream, cars, psmc, chunk_steps=300, control_dt=5 * DT, warmup=0.1)
+    assert np.shape(a["heave_acc_rms"]) == (4,) and len(set(np.asarray(a["force_rms"]).round(3))) == 4
+    assert_close(a, b, rtol=1e-9, atol=1e-12)
+
+
+def test_psmc_float32_matches_xla_engine_to_rounding():
+    q = roads(4, 1.5, road_class="C", dtype=jnp.float32)
+    a, b = both(q, controller=js.controllers.psmc(CAR))
+    plain = [k for k in a if "band" not in k and "_wk" not in k and "_we" not in k]
+    assert_close({k: a[k] for k in plain}, {k: b[k] for k in plain}, rtol=2e-4, atol=1e-9)
+    assert_close(a, b, rtol=3e-3, atol=1e-9)
+
+
+def test_psmc_car_does_not_depend_on_batch_position_or_threads(monkeypatch):
+    q = roads(70, 0.3, road_class="C", dtype=jnp.float32)   # a full tile of 64 and a padded one of 6
+    psmc = js.controllers.psmc(CAR)
+    monkeypatch.setenv("JAXSUSP_NUM_THREADS", "1")
+    one = js.simulate_metrics(CAR, psmc, q, DT, engine="native")
+    monkeypatch.setenv("JAXSUSP_NUM_THREADS", "2")
+    two = js.simulate_metrics(CAR, psmc, q, DT, engine="native")
+    pick = np.array([69, 2, 64])
+    part = js.simulate_metrics(CAR, psmc, q[pick], DT, engine="native")
+    for k in one:
+        w = np.asarray(one[k])
+        np.testing.assert_array_equal(np.asarray(two[k]), w, err_msg=k)
+        np.testing.assert_array_equal(np.asarray(part[k]), w[pick], err_msg=k)
+
+
+def test_controller_gradients_are_the_xla_engines():
+    q = roads(2, 0.4, road_class="C")
+
+    def loss(c_sky, engine):
+        m = js.simulate_metrics(CAR, js.controllers.skyhook(c_sky, u_max=1500.0), q, DT, engine=engine)
+        return jnp.mean(m["heave_acc_rms"]) + 1e-4 * jnp.mean(m["force_rms"])
+
+    c = jnp.asarray(3000.0)
+    np.testing.assert_allclose(float(loss(c, "native")), float(loss(c, "xla")), rtol=1e-12)
+    np.testing.assert_allclose(float(jax.grad(loss)(c, "native")), float(jax.grad(loss)(c, "xla")), rtol=1e-12)
 
 
 def test_without_a_compiler_auto_falls_back_with_a_warning(monkeypatch, tmp_path):

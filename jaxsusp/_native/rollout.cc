@@ -1,0 +1,711 @@
+// The full car's RK4 rollout under the passive, Skyhook, LQR or PSMC controller, with the streaming
+// metrics, fused into one XLA FFI kernel (CPU).
+//
+// The same equations and statistics as the library's XLA engine, to rounding (jaxsusp.simulate.rollout with
+// jaxsusp.streaming.streaming_summary's update, for the ideal actuator and the two-sided tyre): classical RK4
+// with the road linear inside the step and the force held over the control period, the nonlinear spring
+// ks d + kn d^3 and the damper c1 v + c2 |v| + c3 v / sqrt(|v| + eps) of eqs 2-4; the controllers' laws of
+// jaxsusp/controllers (skyhook.py, lqr.py, psmc.py with fuzzy.py); and, at every sample, the running sums of
+// squares and peaks, the tyre lift count, the travel excess, the actuator force statistics, the divergence
+// flag and any number of biquad cascades (ISO 2631-1 weightings, band filters; Direct Form II transposed).
+// jaxsusp/native.py builds it on first use and checks it against the XLA engine in the tests.
+//
+// Why a native kernel: XLA:CPU runs the step as a chain of small kernels over the batch, each
+// streaming its operands through memory; here a tile of TILE cars sits in the SIMD lanes of one loop
+// and a car's 14 states stay in registers through the four stages (benchmarks/RESULTS.md: 4x numba
+// float32 against XLA's 0.7x). Every car, the last partial tile's included, runs through the same
+// vector code (padded lanes repeat a real car and are not written back), and every worker thread runs
+// in the calling thread's floating-point mode (XLA flushes denormals), so a car's result does not
+// depend on where it sits in the batch or on the thread count: such runs agree bit for bit.
+//
+// Layout: batch last. q (L + 1, 4, B) the road at steps start .. start + L; x (14, B); car (17, B):
+// ks kn kt c1 c2 c3 h a b 1/m 1/Jy 1/Jx 1/mu and the four static wheel loads; acc (NA, B) the
+// accumulator rows (see native.py: ROWS); filt (NSEC, 2, B) the cascades' registers; bad (B) the
+// first diverged step or -1; ctl (NCP, B) the controller's constants and cst (NS, B) its state
+// (layouts below and in native.py). sos (NSEC, 5): b0 b1 b2 a1 a2 per section (a0 = 1); chains (NCH, 4)
+// int32: signal (0 heave, 1 pitch, 2 roll acceleration), first section, end section, accumulator row of
+// y^2. The chain `quartic_chain` (or none, -1) also adds y^4 to row `quartic_row` (the VDV).
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <limits>
+#include <thread>
+#if defined(__x86_64__) || defined(__i386__)
+#include <xmmintrin.h>
+#define JAXSUSP_GET_FPMODE() _mm_getcsr()
+#define JAXSUSP_SET_FPMODE(m) _mm_setcsr(m)
+#else
+#define JAXSUSP_GET_FPMODE() 0u
+#define JAXSUSP_SET_FPMODE(m) ((void)(m))
+#endif
+#include <vector>
+
+#include "xla/ffi/api/ffi.h"
+
+namespace ffi = xla::ffi;
+
+namespace {
+
+constexpr int TILE = 64;
+constexpr int NX = 14, NC = 17;
+// accumulator rows (keep in step with native.py)
+constexpr int SQ = 0, PK = 3, D_SQ = 6, D_PK = 10, ZT_SQ = 14, ZT_PK = 18, LIFT = 22, TRAVEL = 26, U_SQ = 30,
+              U_PK = 31, PWR = 32, DU_SQ = 33, U_PREV = 34, FORCE_EX = 38, N_FIXED = 39;
+// controllers (keep in step with native.py: KINDS)
+constexpr int PASSIVE = 0, SKYHOOK = 1, LQR = 2, PSMC = 3;
+// Skyhook's constants: P (4, 3) of its model, c_sky, c1, u_max
+constexpr int SK_P = 0, SK_CSKY = 12, SK_C1 = 13, SK_UMAX = 14, SK_N = 15;
+// LQR's: the gain (4, 18) on [x, q], u_max
+constexpr int LQ_K = 0, LQ_UMAX = 72, LQ_N = 73;
+// PSMC's: K (4, 3), (P'P)^-1 P' (3, 4), the model's P (4, 3) and G (3, 4), k1, k0, eta, eps (3 each),
+// T, lambda_mu, M0, omega_ref, zeta_ref, c_g, u_max, the model's ks kn c1 c2 c3, then the centres and
+// widths (3, 2, n_mf) each. Its state: int(e), y_r, dy_r (3 each), then the weights (3, n_mf^2).
+constexpr int PS_K = 0, PS_PINV = 12, PS_PM = 24, PS_GM = 36, PS_K1 = 48, PS_K0 = 51, PS_ETA = 54, PS_EPS = 57,
+              PS_T = 60, PS_RATE = 61, PS_M0 = 62, PS_OM = 63, PS_ZETA = 64, PS_GH = 65, PS_UMAX = 66,
+              PS_KS = 67, PS_KN = 68, PS_C1 = 69, PS_C2 = 70, PS_C3 = 71, PS_CEN = 72;
+constexpr int PSS_INT = 0, PSS_YR = 3, PSS_DYR = 6, PSS_W = 9;
+constexpr int MAX_MF = 9;
+
+// dx/dt of the car at state X with road QQ and actuator forces UU (ACTIVE) into K, the suspension
+// deflections into D and their rates into V. A macro, not a function: GCC vectorises the lane loop
+// only while these small arrays are never passed by address (then they become registers); a function,
+// even inlined, keeps them in memory.
+#define JAXSUSP_DERIV(X, QQ, UU, K, D, V)                                                                 \
+  do {                                                                                                   \
+    const T zf = X[0] - a * X[1], zr = X[0] + b * X[1], hp = h * X[2];                                   \
+    const T vf = X[7] - a * X[8], vr = X[7] + b * X[8], hv = h * X[9];                                   \
+    D[0] = zf + hp - X[3]; D[1] = zf - hp - X[4]; D[2] = zr + hp - X[5]; D[3] = zr - hp - X[6];          \
+    V[0] = vf + hv - X[10]; V[1] = vf - hv - X[11]; V[2] = vr + hv - X[12]; V[3] = vr - hv - X[13];      \
+    T F_[4];                                                                                             \
+    _Pragma("GCC unroll 4") for (int i_ = 0; i_ < 4; i_++) {                                             \
+      const T di = D[i_], vi = V[i_], av = std::fabs(vi);                                                \
+      F_[i_] = ks * di + kn * (di * di * di) + c1 * vi + c2 * av + c3 * (vi / std::sqrt(av + E));        \
+      if (active) F_[i_] = F_[i_] - UU[i_];                                                              \
+    }                                                                                                    \
+    _Pragma("GCC unroll 7") for (int i_ = 0; i_ < 7; i_++) K[i_] = X[7 + i_];                            \
+    K[7] = -(F_[0] + F_[1] + F_[2] + F_[3]) * im;                                                        \
+    K[8] = (a * (F_[0] + F_[1]) - b * (F_[2] + F_[3])) * ijy;                                            \
+    K[9] = h * (-F_[0] + F_[1] - F_[2] + F_[3]) * ijx;                                                   \
+    _Pragma("GCC unroll 4") for (int i_ = 0; i_ < 4; i_++) K[10 + i_] = (F_[i_] - kt * (X[3 + i_] - QQ[i_])) * imu; \
+  } while (0)
+
+template <typename T>
+struct Chains {
+  const T* sos;
+  const int32_t* ch;
+  int nch;
+  int quartic_chain, quartic_row;
+};
+
+// The biquad cascades of one sample over the tile: body accelerations acc3 (3, TILE) in, y^2 (and the
+// quartic chain's y^4) into the accumulator rows. The lanes are the innermost loop, so it vectorises.
+template <typename T>
+static inline void filter(T* acc, T* filt, const T* acc3, bool on, const Chains<T>& f) {
+  const T w = on ? T(1) : T(0);
+  alignas(64) T y[TILE];
+  for (int c = 0; c < f.nch; c++) {
+    const T* in = acc3 + f.ch[4 * c] * TILE;
+    for (int j = 0; j < TILE; j++) y[j] = in[j];
+    for (int s = f.ch[4 * c + 1]; s < f.ch[4 * c + 2]; s++) {
+      const T b0 = f.sos[5 * s], b1 = f.sos[5 * s + 1], b2 = f.sos[5 * s + 2], a1 = f.sos[5 * s + 3],
+              a2 = f.sos[5 * s + 4];
+      T* r0 = filt + (2 * s) * TILE;
+      T* r1 = r0 + TILE;
+#pragma omp simd
+      for (int j = 0; j < TILE; j++) {
+        const T xin = y[j], out = b0 * xin + r0[j];
+        r0[j] = b1 * xin - a1 * out + r1[j];
+        r1[j] = b2 * xin - a2 * out;
+        y[j] = out;
+      }
+    }
+    T* sq = acc + f.ch[4 * c + 3] * TILE;
+#pragma omp simd
+    for (int j = 0; j < TILE; j++) sq[j] += w * y[j] * y[j];
+    if (c == f.quartic_chain) {
+      T* q4 = acc + f.quartic_row * TILE;
+#pragma omp simd
+      for (int j = 0; j < TILE; j++) q4[j] += w * (y[j] * y[j]) * (y[j] * y[j]);
+    }
+  }
+}
+
+// max and min by value (std::max returns a reference, which GCC keeps as a branch inside the lane loop).
+// Unlike jnp.maximum they drop a NaN; where that could matter the state is non-finite too, the car is
+// flagged diverged and finalize makes every metric NaN.
+template <typename T>
+static inline T maxv(T p, T q) { return p > q ? p : q; }
+template <typename T>
+static inline T minv(T p, T q) { return p < q ? p : q; }
+// jnp.clip(u, -m, m)
+template <typename T>
+static inline T clipv(T u, T m) { return minv(maxv(u, -m), m); }
+
+// exp(x) for x <= 0 in vector code (libm's exp is a call GCC does not vectorise without fast-math):
+// Cody-Waite reduction x = n ln2 + r, |r| <= ln2 / 2, a Taylor polynomial for exp(r) (error below
+// 1 ulp: degree 13 in float64, 7 in float32), and 2^n built in the exponent bits. The argument is
+// clamped where 2^n would leave the normal range (exp(-708) ~ 3e-308, exp(-87) ~ 2e-38): XLA's exp
+// with flushed denormals gives 0 or a denormal there, which no result of the fuzzy system can tell
+// apart (memberships are divided by their sum, which is at least 1).
+static inline double exp_nonpositive(double x) {
+  x = maxv(x, -708.0);
+  const double magic = 6755399441055744.0;               // 1.5 * 2^52: adding it rounds to an integer
+  const double t = x * 1.4426950408889634 + magic;
+  const double n = t - magic;
+  const double r = (x - n * 0.693147180369123816490) - n * 1.90821492927058770002e-10;
+  double p = 1.0 / 6227020800.0;
+  p = p * r + 1.0 / 479001600.0; p = p * r + 1.0 / 39916800.0; p = p * r + 1.0 / 3628800.0;
+  p = p * r + 1.0 / 362880.0; p = p * r + 1.0 / 40320.0; p = p * r + 1.0 / 5040.0; p = p * r + 1.0 / 720.0;
+  p = p * r + 1.0 / 120.0; p = p * r + 1.0 / 24.0; p = p * r + 1.0 / 6.0; p = p * r + 0.5;
+  p = p * r + 1.0; p = p * r + 1.0;
+  int64_t bits, magic_bits;
+  std::memcpy(&bits, &t, 8);
+  std::memcpy(&magic_bits, &magic, 8);
+  const int64_t scale_bits = (bits - magic_bits + 1023) << 52;  // the low bits of t hold n
+  double scale;
+  std::memcpy(&scale, &scale_bits, 8);
+  return p * scale;
+}
+
+static inline float exp_nonpositive(float x) {
+  x = maxv(x, -87.0f);
+  const float magic = 12582912.0f;                         // 1.5 * 2^23
+  const float t = x * 1.44269504f + magic;
+  const float n = t - magic;
+  const float r = (x - n * 0.693359375f) - n * -2.12194440e-4f;
+  float p = 1.0f / 5040.0f;
+  p = p * r + 1.0f / 720.0f; p = p * r + 1.0f / 120.0f; p = p * r + 1.0f / 24.0f; p = p * r + 1.0f / 6.0f;
+  p = p * r + 0.5f; p = p * r + 1.0f; p = p * r + 1.0f;
+  int32_t bits, magic_bits;
+  std::memcpy(&bits, &t, 4);
+  std::memcpy(&magic_bits, &magic, 4);
+  const int32_t scale_bits = (bits - magic_bits + 127) << 23;
+  float scale;
+  std::memcpy(&scale, &scale_bits, 4);
+  return p * scale;
+}
+
+// ---- the controllers' laws, one control instant of a tile: U (4, TILE) from the state X (14, TILE) ----
+
+// Skyhook (skyhook.py): U_i = -c_sky dz_i (+ c1 (dz_i - dzu_i) in the ideal form), clipped to u_max.
+template <typename T, bool ideal>
+static void skyhook_update(const T* __restrict Cp, const T* __restrict X, T* __restrict U) {
+#pragma omp simd
+  for (int j = 0; j < TILE; j++) {
+    const T vb0 = X[7 * TILE + j], vb1 = X[8 * TILE + j], vb2 = X[9 * TILE + j];
+    const T csky = Cp[SK_CSKY * TILE + j], c1 = Cp[SK_C1 * TILE + j], umax = Cp[SK_UMAX * TILE + j];
+#pragma GCC unroll 4
+    for (int i = 0; i < 4; i++) {
+      const T dz = Cp[(SK_P + 3 * i) * TILE + j] * vb0 + Cp[(SK_P + 3 * i + 1) * TILE + j] * vb1 +
+                   Cp[(SK_P + 3 * i + 2) * TILE + j] * vb2;
+      T u = -csky * dz;
+      if (ideal) u = u + c1 * (dz - X[(10 + i) * TILE + j]);
+      U[i * TILE + j] = clipv(u, umax);
+    }
+  }
+}
+
+// LQR (lqr.py): U = clip(-K [x; q]), K (4, 18).
+template <typename T>
+static void lqr_update(const T* __restrict Cp, const T* __restrict X, const T* __restrict Q0, T* __restrict U) {
+#pragma omp simd
+  for (int j = 0; j < TILE; j++) {
+    T xi[18];
+#pragma GCC unroll 14
+    for (int k = 0; k < 14; k++) xi[k] = X[k * TILE + j];
+#pragma GCC unroll 4
+    for (int k = 0; k < 4; k++) xi[14 + k] = Q0[k * TILE + j];
+    const T umax = Cp[LQ_UMAX * TILE + j];
+#pragma GCC unroll 4
+    for (int i = 0; i < 4; i++) {
+      T s = T(0);
+#pragma GCC unroll 18
+      for (int k = 0; k < 18; k++) s += Cp[(LQ_K + 18 * i + k) * TILE + j] * xi[k];
+      U[i * TILE + j] = clipv(-s, umax);
+    }
+  }
+}
+
+// Scratch rows of psmc_update (each TILE wide).
+constexpr int SC_E = 0, SC_DE = 3, SC_SIG = 6, SC_BASE = 9, SC_D = 12, SC_MAX = 15, SC_SUM = 16, SC_M = 17;
+constexpr int SC_N = SC_M + 6 * MAX_MF;
+
+// PSMC (psmc.py: PSMC.update, fuzzy.py). The sliding variable and the predictive law in one lane loop;
+// the fuzzy system in loops over memberships and rules with the lanes innermost.
+template <typename T, bool lowpass, bool sat>
+static void psmc_update(const T* __restrict Cp, T* __restrict S, const T* __restrict X, T* __restrict U,
+                        T* __restrict Z, int n, T hc, T meps) {
+  const int nr = n * n, CEN = PS_CEN, WID = PS_CEN + 6 * n;
+#pragma omp simd
+  for (int j = 0; j < TILE; j++) {
+    T yw[3], ddyr[3];
+#pragma GCC unroll 3
+    for (int o = 0; o < 3; o++) {
+      if (lowpass) {
+        T s = T(0);
+#pragma GCC unroll 4
+        for (int i = 0; i < 4; i++) s += Cp[(PS_PINV + 4 * o + i) * TILE + j] * X[(3 + i) * TILE + j];
+        yw[o] = s;
+        const T om = Cp[PS_OM * TILE + j], zeta = Cp[PS_ZETA * TILE + j];
+        ddyr[o] = om * om * (yw[o] - S[(PSS_YR + o) * TILE + j]) - T(2) * zeta * om * S[(PSS_DYR + o) * TILE + j];
+      } else {
+        yw[o] = T(0);
+        ddyr[o] = T(0);
+      }
+    }
+    // the nominal model's body accelerations F_hat = G F(d, v), U = 0
+    T F[4];
+#pragma GCC unroll 4
+    for (int i = 0; i < 4; i++) {
+      T d = T(0), v = T(0);
+#pragma GCC unroll 3
+      for (int k = 0; k < 3; k++) {
+        d += Cp[(PS_PM + 3 * i + k) * TILE + j] * X[k * TILE + j];
+        v += Cp[(PS_PM + 3 * i + k) * TILE + j] * X[(7 + k) * TILE + j];
+      }
+      d = d - X[(3 + i) * TILE + j];
+      v = v - X[(10 + i) * TILE + j];
+      const T av = std::fabs(v);
+      F[i] = Cp[PS_KS * TILE + j] * d + Cp[PS_KN * TILE + j] * (d * d * d) + Cp[PS_C1 * TILE + j] * v +
+             Cp[PS_C2 * TILE + j] * av + Cp[PS_C3 * TILE + j] * (v / std::sqrt(av + meps));
+    }
+    const T T_h = Cp[PS_T * TILE + j];
+#pragma GCC unroll 3
+    for (int o = 0; o < 3; o++) {
+      const T yr = S[(PSS_YR + o) * TILE + j], dyr = S[(PSS_DYR + o) * TILE + j];
+      const T e = X[o * TILE + j] - yr, de = X[(7 + o) * TILE + j] - dyr;
+      const T int_e = S[(PSS_INT + o) * TILE + j] + hc * e;
+      const T k1 = Cp[(PS_K1 + o) * TILE + j], k0 = Cp[(PS_K0 + o) * TILE + j];
+      const T sigma = de + k1 * e + k0 * int_e;
+      const T zk = k1 * de + k0 * e;
+      T fh = T(0);
+#pragma GCC unroll 4
+      for (int i = 0; i < 4; i++) fh += Cp[(PS_GM + 4 * o + i) * TILE + j] * F[i];
+      const T s = sigma / Cp[(PS_EPS + o) * TILE + j];
+      const T sw = sat ? clipv(s, T(1)) : (s > T(0) ? T(1) : (s < T(0) ? T(-1) : T(0)));
+      Z[(SC_E + o) * TILE + j] = e;
+      Z[(SC_DE + o) * TILE + j] = de;
+      Z[(SC_SIG + o) * TILE + j] = sigma;
+      // the bracket of the law but D_hat, and eta sat(.) added after it (the XLA engine's order)
+      Z[(SC_BASE + o) * TILE + j] = ((sigma / T_h + fh) + zk) - ddyr[o];
+      Z[(SC_D + o) * TILE + j] = Cp[(PS_ETA + o) * TILE + j] * sw;
+      S[(PSS_INT + o) * TILE + j] = int_e;
+      // the reference filter: semi-implicit Euler
+      const T dyr_new = dyr + hc * ddyr[o];
+      S[(PSS_DYR + o) * TILE + j] = dyr_new;
+      if (lowpass) S[(PSS_YR + o) * TILE + j] = yr + hc * dyr_new;
+    }
+  }
+  // fuzzy system (fuzzy.py: firing_strengths, estimate, adapt) per output o and input i (e, de)
+  for (int o = 0; o < 3; o++) {
+    for (int in = 0; in < 2; in++) {
+      const T* x = Z + (in == 0 ? SC_E + o : SC_DE + o) * TILE;
+      T* mx = Z + SC_MAX * TILE;
+      T* sm = Z + SC_SUM * TILE;
+      T* m = Z + (SC_M + (2 * o + in) * MAX_MF) * TILE;
+      for (int k = 0; k < n; k++) {
+        const T* p = Cp + (CEN + (2 * o + in) * n + k) * TILE;
+        const T* q = Cp + (WID + (2 * o + in) * n + k) * TILE;
+        T* mk = m + k * TILE;
+#pragma omp simd
+        for (int j = 0; j < TILE; j++) {
+          const T z = (x[j] - p[j]) / q[j];
+          const T lm = T(-0.5) * (z * z);
+          mk[j] = lm;
+          mx[j] = k == 0 ? lm : maxv(mx[j], lm);
+        }
+      }
+#pragma omp simd
+      for (int j = 0; j < TILE; j++) sm[j] = T(0);
+      for (int k = 0; k < n; k++) {
+        T* mk = m + k * TILE;
+#pragma omp simd
+        for (int j = 0; j < TILE; j++) {
+          const T v = exp_nonpositive(mk[j] - mx[j]);
+          mk[j] = v;
+          sm[j] += v;
+        }
+      }
+      for (int k = 0; k < n; k++) {
+        T* mk = m + k * TILE;
+#pragma omp simd
+        for (int j = 0; j < TILE; j++) mk[j] = mk[j] / sm[j];
+      }
+    }
+    // D_hat = sum_r w_r mu_r, mu_(i n + k) = m_e,i m_de,k
+    const T* me = Z + (SC_M + (2 * o) * MAX_MF) * TILE;
+    const T* mde = Z + (SC_M + (2 * o + 1) * MAX_MF) * TILE;
+    const T* w = S + (PSS_W + o * nr) * TILE;
+    T* D = Z + (SC_BASE + o) * TILE;        // base + D_hat, then + eta sat (in the SC_D row)
+    T* acc = Z + SC_MAX * TILE;
+#pragma omp simd
+    for (int j = 0; j < TILE; j++) acc[j] = T(0);
+    for (int i = 0; i < n; i++)
+      for (int k = 0; k < n; k++) {
+        const T* a = me + i * TILE;
+        const T* b = mde + k * TILE;
+        const T* wr = w + (i * n + k) * TILE;
+#pragma omp simd
+        for (int j = 0; j < TILE; j++) acc[j] += wr[j] * (a[j] * b[j]);
+      }
+    T* eta_sw = Z + (SC_D + o) * TILE;
+#pragma omp simd
+    for (int j = 0; j < TILE; j++) D[j] = (D[j] + acc[j]) + eta_sw[j];
+  }
+  // the law: U = clip(-K [.] + c_g dzu); then the adaptive law with projection per output
+#pragma omp simd
+  for (int j = 0; j < TILE; j++) {
+    const T b0 = Z[(SC_BASE + 0) * TILE + j], b1 = Z[(SC_BASE + 1) * TILE + j], b2 = Z[(SC_BASE + 2) * TILE + j];
+    const T gh = Cp[PS_GH * TILE + j], umax = Cp[PS_UMAX * TILE + j];
+#pragma GCC unroll 4
+    for (int i = 0; i < 4; i++) {
+      const T ku = Cp[(PS_K + 3 * i) * TILE + j] * b0 + Cp[(PS_K + 3 * i + 1) * TILE + j] * b1 +
+                   Cp[(PS_K + 3 * i + 2) * TILE + j] * b2;
+      U[i * TILE + j] = clipv(-ku + gh * X[(10 + i) * TILE + j], umax);
+    }
+  }
+  for (int o = 0; o < 3; o++) {
+    const T* me = Z + (SC_M + (2 * o) * MAX_MF) * TILE;
+    const T* mde = Z + (SC_M + (2 * o + 1) * MAX_MF) * TILE;
+    const T* sg = Z + (SC_SIG + o) * TILE;
+    T* w = S + (PSS_W + o * nr) * TILE;
+    T* n2 = Z + SC_MAX * TILE;
+#pragma omp simd
+    for (int j = 0; j < TILE; j++) n2[j] = T(0);
+    for (int i = 0; i < n; i++)
+      for (int k = 0; k < n; k++) {
+        const T* a = me + i * TILE;
+        const T* b = mde + k * TILE;
+        T* wr = w + (i * n + k) * TILE;
+#pragma omp simd
+        for (int j = 0; j < TILE; j++) {
+          const T lam = hc * Cp[PS_RATE * TILE + j];
+          const T v = wr[j] + lam * (a[j] * b[j]) * sg[j];
+          wr[j] = v;
+          n2[j] += v * v;
+        }
+      }
+    T* sc = Z + SC_SUM * TILE;
+#pragma omp simd
+    for (int j = 0; j < TILE; j++) {
+      const T M0 = Cp[PS_M0 * TILE + j], b2 = M0 * M0;
+      sc[j] = n2[j] > b2 ? M0 * (T(1) / std::sqrt(maxv(n2[j], b2))) : T(1);
+    }
+    for (int r = 0; r < nr; r++) {
+      T* wr = w + r * TILE;
+#pragma omp simd
+      for (int j = 0; j < TILE; j++) wr[j] = wr[j] * sc[j];
+    }
+  }
+}
+
+// One sample of a tile: the derivative there (its accelerations, deflections and their rates, tyre
+// deflections and finiteness go to the statistics), then, if `advance`, the RK4 step to the next sample
+// with the forces U held. The lanes are the loop; its body is straight-line code on the lane's registers.
+template <typename T, bool advance, bool active>
+static inline void tile_sample(const T* __restrict P, T* __restrict X, const T* __restrict U, T* __restrict a3,
+                               T* __restrict d4, T* __restrict v4, T* __restrict zt4, int32_t* __restrict fin,
+                               const T* __restrict qa, const T* __restrict qb, T E, T dt, T h2, T h6) {
+  const T half = T(0.5), two = T(2), big = std::numeric_limits<T>::max();
+#pragma omp simd
+  for (int j = 0; j < TILE; j++) {
+    const T ks = P[0 * TILE + j], kn = P[1 * TILE + j], kt = P[2 * TILE + j], c1 = P[3 * TILE + j],
+            c2 = P[4 * TILE + j], c3 = P[5 * TILE + j], h = P[6 * TILE + j], a = P[7 * TILE + j],
+            b = P[8 * TILE + j], im = P[9 * TILE + j], ijy = P[10 * TILE + j], ijx = P[11 * TILE + j],
+            imu = P[12 * TILE + j];
+    T x[NX], y[NX], k1[NX], k2[NX], k3[NX], k4[NX], d[4], v[4], u[4];
+    T q0[4], qm[4], q1[4];
+#pragma GCC unroll 16
+    for (int i = 0; i < NX; i++) x[i] = X[i * TILE + j];
+#pragma GCC unroll 4
+    for (int i = 0; i < 4; i++) { q0[i] = qa[i * TILE + j]; u[i] = active ? U[i * TILE + j] : T(0); }
+    JAXSUSP_DERIV(x, q0, u, k1, d, v);
+    // what the statistics need (tile_stats, a loop of its own: fused into this one it made the whole
+    // step 40% slower)
+    int finite = 1;   // an int mask, not a bool: it vectorises
+#pragma GCC unroll 16
+    for (int i = 0; i < NX; i++) finite &= int(std::fabs(x[i]) <= big);
+    fin[j] = finite;
+#pragma GCC unroll 3
+    for (int i = 0; i < 3; i++) a3[i * TILE + j] = k1[7 + i];
+#pragma GCC unroll 4
+    for (int i = 0; i < 4; i++) {
+      d4[i * TILE + j] = d[i];
+      if (active) v4[i * TILE + j] = v[i];
+      zt4[i * TILE + j] = x[3 + i] - q0[i];
+    }
+    if (advance) {
+#pragma GCC unroll 4
+      for (int i = 0; i < 4; i++) { q1[i] = qb[i * TILE + j]; qm[i] = half * (q0[i] + q1[i]); }
+#pragma GCC unroll 16
+      for (int i = 0; i < NX; i++) y[i] = x[i] + h2 * k1[i];
+      JAXSUSP_DERIV(y, qm, u, k2, d, v);
+#pragma GCC unroll 16
+      for (int i = 0; i < NX; i++) y[i] = x[i] + h2 * k2[i];
+      JAXSUSP_DERIV(y, qm, u, k3, d, v);
+#pragma GCC unroll 16
+      for (int i = 0; i < NX; i++) y[i] = x[i] + dt * k3[i];
+      JAXSUSP_DERIV(y, q1, u, k4, d, v);
+#pragma GCC unroll 16
+      for (int i = 0; i < NX; i++) X[i * TILE + j] = x[i] + h6 * (k1[i] + two * k2[i] + two * k3[i] + k4[i]);
+    }
+  }
+}
+
+// The statistics of one sample of a tile (streaming_summary's update): sums of squares and peaks, the
+// tyre lift count, the travel excess (if a limit is set), the actuator forces' statistics (`active`) and
+// the first diverged step.
+template <typename T, bool travel, bool active>
+static inline void tile_stats(const T* __restrict P, T* __restrict A, int32_t* __restrict bad,
+                              const T* __restrict a3, const T* __restrict d4, const T* __restrict v4,
+                              const T* __restrict zt4, const T* __restrict U, const int32_t* __restrict fin,
+                              int64_t step, bool on, T tl, T dd, T fl) {
+  const T w = on ? T(1) : T(0);
+  const T wr = (on && step >= 1) ? T(1) : T(0);     // force differences end at samples k >= 1
+  const int32_t k_now = static_cast<int32_t>(step);
+#pragma omp simd
+  for (int j = 0; j < TILE; j++) {
+    int ok = fin[j];
+    const T kt = P[2 * TILE + j];
+#pragma GCC unroll 3
+    for (int i = 0; i < 3; i++) {
+      const T acc = a3[i * TILE + j];
+      A[(SQ + i) * TILE + j] += w * acc * acc;
+      A[(PK + i) * TILE + j] = maxv(A[(PK + i) * TILE + j], w * std::fabs(acc));
+    }
+#pragma GCC unroll 4
+    for (int i = 0; i < 4; i++) {
+      const T di = d4[i * TILE + j], zt = zt4[i * TILE + j], Si = P[(13 + i) * TILE + j];
+      A[(D_SQ + i) * TILE + j] += w * di * di;
+      A[(D_PK + i) * TILE + j] = maxv(A[(D_PK + i) * TILE + j], w * std::fabs(di));
+      A[(ZT_SQ + i) * TILE + j] += w * zt * zt;
+      A[(ZT_PK + i) * TILE + j] = maxv(A[(ZT_PK + i) * TILE + j], w * std::fabs(zt));
+      A[(LIFT + i) * TILE + j] += (kt * zt > Si) ? w : T(0);
+      if (travel) {
+        const T ex = maxv(std::fabs(di) - tl, T(0));
+        A[(TRAVEL + i) * TILE + j] += w * ex * ex;
+      }
+      ok &= int(std::fabs(di) < dd);
+    }
+    if (active) {
+      T usq = T(0), dusq = T(0), upk = T(0), pwr = T(0), fex = T(0);
+#pragma GCC unroll 4
+      for (int i = 0; i < 4; i++) {
+        const T u = U[i * TILE + j], du = u - A[(U_PREV + i) * TILE + j], au = std::fabs(u);
+        usq += u * u;
+        dusq += du * du;
+        upk = i == 0 ? au : maxv(upk, au);
+        pwr += maxv(u * v4[i * TILE + j], T(0));
+        const T ex = maxv(au - fl, T(0));
+        fex += ex * ex;
+        A[(U_PREV + i) * TILE + j] = u;
+      }
+      A[U_SQ * TILE + j] += w * usq;
+      A[DU_SQ * TILE + j] += wr * dusq;
+      A[U_PK * TILE + j] = maxv(A[U_PK * TILE + j], w * upk);
+      A[PWR * TILE + j] += w * pwr;
+      A[FORCE_EX * TILE + j] += w * fex;
+    }
+    const int32_t bj = bad[j];
+    bad[j] = bj < 0 ? (ok ? bj : k_now) : bj;
+  }
+}
+
+template <typename T, bool active>
+static inline void stats_of(bool travel, const T* P, T* A, int32_t* bad, const T* a3, const T* d4, const T* v4,
+                            const T* zt4, const T* U, const int32_t* fin, int64_t step, bool on, T tl, T dd, T fl) {
+  if (travel)
+    tile_stats<T, true, active>(P, A, bad, a3, d4, v4, zt4, U, fin, step, on, tl, dd, fl);
+  else
+    tile_stats<T, false, active>(P, A, bad, a3, d4, v4, zt4, U, fin, step, on, tl, dd, fl);
+}
+
+template <ffi::DataType DT>
+ffi::Error Rollout(ffi::Buffer<DT> q, ffi::Buffer<DT> x_in, ffi::Buffer<DT> car, ffi::Buffer<DT> acc_in,
+                   ffi::Buffer<DT> filt_in, ffi::Buffer<ffi::S32> bad_in, ffi::Buffer<DT> ctl, ffi::Buffer<DT> cst_in,
+                   ffi::Buffer<DT> sos, ffi::Buffer<ffi::S32> chains, ffi::Buffer<ffi::S32> start_buf, double dt,
+                   double eps, int64_t k0, double travel_limit, double force_limit, double div_defl,
+                   int64_t with_last, int64_t quartic_chain, int64_t quartic_row, int64_t batch_first,
+                   int64_t threads, int64_t kind, int64_t n_sub, int64_t flags, int64_t n_mf, double model_eps,
+                   ffi::ResultBuffer<DT> x_out, ffi::ResultBuffer<DT> acc_out, ffi::ResultBuffer<DT> filt_out,
+                   ffi::ResultBuffer<ffi::S32> bad_out, ffi::ResultBuffer<DT> cst_out) {
+  using T = ffi::NativeType<DT>;
+  const auto qd = q.dimensions();
+  // q (L + 1, 4, B) batch last, or (B, L + 1, 4) batch first (a caller's own layout: no transpose)
+  if (qd.size() != 3 || qd[batch_first ? 2 : 1] != 4)
+    return ffi::Error::InvalidArgument("q must have shape (L + 1, 4, B), or (B, L + 1, 4) with batch_first");
+  // the road's batch axis is B or 1 (one road under every car: read with a zero stride, not copied)
+  const int64_t L = (batch_first ? qd[1] : qd[0]) - 1, Bq = batch_first ? qd[0] : qd[2];
+  const int64_t B = x_in.dimensions().size() == 2 ? x_in.dimensions()[1] : 0;
+  if (Bq != B && Bq != 1) return ffi::Error::InvalidArgument("q's batch axis must be B or 1");
+  const int64_t sT = batch_first ? 4 : 4 * Bq, sI = batch_first ? 1 : Bq;
+  const int64_t sB = Bq == 1 ? 0 : (batch_first ? 4 * (L + 1) : 1);
+  const int64_t NA = acc_in.dimensions()[0], NSEC = filt_in.dimensions()[0];
+  const int nch = static_cast<int>(chains.dimensions()[0]);
+  const int64_t NSOS = sos.dimensions()[0];
+  if (x_in.dimensions()[0] != NX || car.dimensions()[0] != NC || car.dimensions()[1] != B ||
+      acc_in.dimensions()[1] != B || NA < N_FIXED || L < 0 || filt_in.dimensions().size() != 3 ||
+      filt_in.dimensions()[1] != 2 || filt_in.dimensions()[2] != B || bad_in.dimensions()[0] != B ||
+      NSOS != NSEC || (quartic_chain >= 0 && (quartic_row < N_FIXED || quartic_row >= NA)))
+    return ffi::Error::InvalidArgument("inconsistent shapes of q, x, car, acc, filt, bad or sos");
+  for (int c = 0; c < static_cast<int>(chains.dimensions()[0]); c++) {
+    const int32_t* ch = chains.typed_data() + 4 * c;
+    if (ch[0] < 0 || ch[0] > 2 || ch[1] < 0 || ch[2] < ch[1] || ch[2] > NSEC || ch[3] < N_FIXED || ch[3] >= NA)
+      return ffi::Error::InvalidArgument("a filter chain refers to a section or row that does not exist");
+  }
+  // the controller's constants (NCP, B) and state (NS, B)
+  const int nmf = static_cast<int>(n_mf);
+  int64_t NCP = 0, NS = 0;
+  if (kind == SKYHOOK) NCP = SK_N;
+  else if (kind == LQR) NCP = LQ_N;
+  else if (kind == PSMC) {
+    if (nmf < 1 || nmf > MAX_MF) return ffi::Error::InvalidArgument("PSMC: 1 to 9 memberships per input");
+    NCP = PS_CEN + 12 * nmf;
+    NS = PSS_W + 3 * nmf * nmf;
+  } else if (kind != PASSIVE)
+    return ffi::Error::InvalidArgument("unknown controller kind");
+  if (n_sub < 1) return ffi::Error::InvalidArgument("n_sub must be >= 1");
+  const auto cd = ctl.dimensions(), sd = cst_in.dimensions();
+  if (cd.size() != 2 || sd.size() != 2 || cd[0] != std::max<int64_t>(NCP, 1) || cd[1] != B ||
+      sd[0] != std::max<int64_t>(NS, 1) || sd[1] != B)
+    return ffi::Error::InvalidArgument("the controller's constants or state have the wrong shape for its kind");
+  const int64_t start = start_buf.typed_data()[0];
+  const T* Q = q.typed_data();
+  const T* C = car.typed_data();
+  const Chains<T> f{sos.typed_data(), chains.typed_data(), nch, static_cast<int>(quartic_chain),
+                    static_cast<int>(quartic_row)};
+  const T h = T(dt), h2 = T(0.5 * dt), h6 = T(dt / 6.0), E = T(eps);
+  const T tl = T(travel_limit), dd = T(div_defl);
+  const T fl = force_limit > 0 ? T(force_limit) : std::numeric_limits<T>::infinity();
+  const T hc = T(dt * static_cast<double>(n_sub)), meps = T(model_eps);   // the control period
+  const bool active = kind != PASSIVE, travel = travel_limit > 0;
+  const bool ideal = flags & 1, lowpass = flags & 2, sat = flags & 4;
+  const int64_t n_tiles = (B + TILE - 1) / TILE;
+
+  // Tiles are independent: worker w takes tiles w, w + W, ...; each car's arithmetic is the same
+  // whatever the number of workers.
+  const unsigned fpmode = JAXSUSP_GET_FPMODE();       // XLA's thread: denormals flushed
+  auto work = [&](int64_t first, int64_t stride) {
+    JAXSUSP_SET_FPMODE(fpmode);
+    std::vector<T> X(NX * TILE), A(NA * TILE), Fl(std::max<int64_t>(NSEC, 1) * 2 * TILE), P(NC * TILE);
+    std::vector<T> qa(4 * TILE), qb(4 * TILE), a3(3 * TILE), d4(4 * TILE), v4(4 * TILE), zt4(4 * TILE);
+    std::vector<T> U(4 * TILE), Cp(std::max<int64_t>(NCP, 1) * TILE), S(std::max<int64_t>(NS, 1) * TILE),
+        Z(kind == PSMC ? SC_N * TILE : 1);
+    std::vector<int32_t> bad(TILE), fin(TILE);
+    for (int64_t tile = first; tile < n_tiles; tile += stride) {
+      const int64_t lo = tile * TILE;
+      const int n = static_cast<int>(std::min<int64_t>(TILE, B - lo));
+      int64_t lane[TILE];                                  // padded lanes repeat the last car
+      for (int j = 0; j < TILE; j++) lane[j] = lo + std::min(j, n - 1);
+      for (int j = 0; j < TILE; j++) {
+        const int64_t b = lane[j];
+        for (int i = 0; i < NX; i++) X[i * TILE + j] = x_in.typed_data()[i * B + b];
+        for (int i = 0; i < NC; i++) P[i * TILE + j] = C[i * B + b];
+        for (int64_t r = 0; r < NA; r++) A[r * TILE + j] = acc_in.typed_data()[r * B + b];
+        for (int64_t s = 0; s < 2 * NSEC; s++) Fl[s * TILE + j] = filt_in.typed_data()[s * B + b];
+        for (int64_t r = 0; r < NCP; r++) Cp[r * TILE + j] = ctl.typed_data()[r * B + b];
+        for (int64_t r = 0; r < NS; r++) S[r * TILE + j] = cst_in.typed_data()[r * B + b];
+        // the force held since the last control instant (the last sample's, in the accumulator)
+        for (int i = 0; i < 4; i++) U[i * TILE + j] = active ? A[(U_PREV + i) * TILE + j] : T(0);
+        bad[j] = bad_in.typed_data()[b];
+        for (int i = 0; i < 4; i++) qa[i * TILE + j] = Q[b * sB + i * sI];
+      }
+      T* Xp = X.data(); T* Ap = A.data(); T* Fp = Fl.data(); T* Pp = P.data(); int32_t* badp = bad.data();
+      T* qap = qa.data(); T* qbp = qb.data(); T* a3p = a3.data(); T* Up = U.data();
+      T* d4p = d4.data(); T* v4p = v4.data(); T* zt4p = zt4.data(); int32_t* finp = fin.data();
+      for (int64_t s = 0; s <= L; s++) {
+        const bool last = (s == L);
+        if (last && !with_last) break;
+        const int64_t step = start + s;
+        const bool on = step >= k0;
+        if (!last) {
+          const T* qn = Q + (s + 1) * sT;
+          for (int j = 0; j < TILE; j++)
+            for (int i = 0; i < 4; i++) qbp[i * TILE + j] = qn[lane[j] * sB + i * sI];
+          // a control instant: the controller updates (the last sample keeps the held command)
+          if (active && step % n_sub == 0) {
+            if (kind == SKYHOOK) {
+              if (ideal) skyhook_update<T, true>(Cp.data(), Xp, Up);
+              else skyhook_update<T, false>(Cp.data(), Xp, Up);
+            } else if (kind == LQR) {
+              lqr_update<T>(Cp.data(), Xp, qap, Up);
+            } else if (lowpass) {
+              if (sat) psmc_update<T, true, true>(Cp.data(), S.data(), Xp, Up, Z.data(), nmf, hc, meps);
+              else psmc_update<T, true, false>(Cp.data(), S.data(), Xp, Up, Z.data(), nmf, hc, meps);
+            } else {
+              if (sat) psmc_update<T, false, true>(Cp.data(), S.data(), Xp, Up, Z.data(), nmf, hc, meps);
+              else psmc_update<T, false, false>(Cp.data(), S.data(), Xp, Up, Z.data(), nmf, hc, meps);
+            }
+          }
+        }
+        if (active) {
+          if (last) tile_sample<T, false, true>(Pp, Xp, Up, a3p, d4p, v4p, zt4p, finp, qap, qbp, E, h, h2, h6);
+          else tile_sample<T, true, true>(Pp, Xp, Up, a3p, d4p, v4p, zt4p, finp, qap, qbp, E, h, h2, h6);
+          stats_of<T, true>(travel, Pp, Ap, badp, a3p, d4p, v4p, zt4p, Up, finp, step, on, tl, dd, fl);
+        } else {
+          if (last) tile_sample<T, false, false>(Pp, Xp, Up, a3p, d4p, v4p, zt4p, finp, qap, qbp, E, h, h2, h6);
+          else tile_sample<T, true, false>(Pp, Xp, Up, a3p, d4p, v4p, zt4p, finp, qap, qbp, E, h, h2, h6);
+          stats_of<T, false>(travel, Pp, Ap, badp, a3p, d4p, v4p, zt4p, Up, finp, step, on, tl, dd, fl);
+        }
+        filter(Ap, Fp, a3p, on, f);
+        std::swap(qap, qbp);
+      }
+      for (int j = 0; j < n; j++) {
+        const int64_t b = lo + j;
+        for (int i = 0; i < NX; i++) x_out->typed_data()[i * B + b] = Xp[i * TILE + j];
+        for (int64_t r = 0; r < NA; r++) acc_out->typed_data()[r * B + b] = Ap[r * TILE + j];
+        for (int64_t s = 0; s < 2 * NSEC; s++) filt_out->typed_data()[s * B + b] = Fp[s * TILE + j];
+        for (int64_t r = 0; r < std::max<int64_t>(NS, 1); r++)
+          cst_out->typed_data()[r * B + b] = NS ? S[r * TILE + j] : T(0);
+        bad_out->typed_data()[b] = badp[j];
+      }
+    }
+  };
+  const int64_t W = std::max<int64_t>(1, std::min<int64_t>(threads, n_tiles));
+  std::vector<std::thread> pool;
+  for (int64_t w = 1; w < W; w++) pool.emplace_back(work, w, W);
+  work(0, W);
+  for (auto& t : pool) t.join();
+  return ffi::Error::Success();
+}
+
+}  // namespace
+
+#define JAXSUSP_BIND(DT)                                                                                  \
+  ffi::Ffi::Bind()                                                                                       \
+      .Arg<ffi::Buffer<DT>>()        /* q */                                                             \
+      .Arg<ffi::Buffer<DT>>()        /* x */                                                             \
+      .Arg<ffi::Buffer<DT>>()        /* car */                                                           \
+      .Arg<ffi::Buffer<DT>>()        /* acc */                                                           \
+      .Arg<ffi::Buffer<DT>>()        /* filt */                                                          \
+      .Arg<ffi::Buffer<ffi::S32>>()  /* bad */                                                           \
+      .Arg<ffi::Buffer<DT>>()        /* ctl */                                                           \
+      .Arg<ffi::Buffer<DT>>()        /* cst */                                                           \
+      .Arg<ffi::Buffer<DT>>()        /* sos */                                                           \
+      .Arg<ffi::Buffer<ffi::S32>>()  /* chains */                                                        \
+      .Arg<ffi::Buffer<ffi::S32>>()  /* start */                                                         \
+      .Attr<double>("dt")                                                                                \
+      .Attr<double>("eps")                                                                               \
+      .Attr<int64_t>("k0")                                                                               \
+      .Attr<double>("travel_limit")                                                                      \
+      .Attr<double>("force_limit")                                                                       \
+      .Attr<double>("div_defl")                                                                          \
+      .Attr<int64_t>("with_last")                                                                        \
+      .Attr<int64_t>("quartic_chain")                                                                    \
+      .Attr<int64_t>("quartic_row")                                                                      \
+      .Attr<int64_t>("batch_first")                                                                      \
+      .Attr<int64_t>("threads")                                                                          \
+      .Attr<int64_t>("kind")                                                                             \
+      .Attr<int64_t>("n_sub")                                                                            \
+      .Attr<int64_t>("flags")                                                                            \
+      .Attr<int64_t>("n_mf")                                                                             \
+      .Attr<double>("model_eps")                                                                         \
+      .Ret<ffi::Buffer<DT>>()                                                                            \
+      .Ret<ffi::Buffer<DT>>()                                                                            \
+      .Ret<ffi::Buffer<DT>>()                                                                            \
+      .Ret<ffi::Buffer<ffi::S32>>()                                                                      \
+      .Ret<ffi::Buffer<DT>>()
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxsuspRolloutF32, Rollout<ffi::F32>, JAXSUSP_BIND(ffi::F32));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxsuspRolloutF64, Rollout<ffi::F64>, JAXSUSP_BIND(ffi::F64));
