@@ -216,7 +216,7 @@ def _controller_rows(controller, params, x0, q0, dt_control: float, B: int, dtyp
         rows(c.k1, (3,)), rows(c.k0, (3,)), rows(c.eta, (3,)), rows(c.eps, (3,)), rows(c.T, ()),
         rows(c.rate, ()), rows(c.M0, ()), rows(om, ()), rows(c.ref_zeta, ()), rows(c.groundhook, ()),
         u_max(c), rows(model.ks, ()), rows(model.kn, ()), rows(model.c1, ()), rows(model.c2, ()),
-        rows(model.c3, ()), rows(c.centres, (3, 2, n)), rows(c.widths, (3, 2, n))])
+        rows(model.c3, ()), rows(c.centres, (3, 2, n)), rows(1 / jnp.asarray(c.widths, dtype), (3, 2, n))])
     st = c.init(Observation(jnp.zeros((), dtype), x0, q0, dt_control))
     state = jnp.concatenate([rows(st.int_e, (3,)), rows(st.y_r, (3,)), rows(st.dy_r, (3,)),
                              rows(st.w, (3, n * n))])

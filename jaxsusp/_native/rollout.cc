@@ -60,7 +60,7 @@ constexpr int SK_P = 0, SK_CSKY = 12, SK_C1 = 13, SK_UMAX = 14, SK_N = 15;
 constexpr int LQ_K = 0, LQ_UMAX = 72, LQ_N = 73;
 // PSMC's: K (4, 3), (P'P)^-1 P' (3, 4), the model's P (4, 3) and G (3, 4), k1, k0, eta, eps (3 each),
 // T, lambda_mu, M0, omega_ref, zeta_ref, c_g, u_max, the model's ks kn c1 c2 c3, then the centres and
-// widths (3, 2, n_mf) each. Its state: int(e), y_r, dy_r (3 each), then the weights (3, n_mf^2).
+// the reciprocal widths (3, 2, n_mf) each. Its state: int(e), y_r, dy_r (3 each), then the weights (3, n_mf^2).
 constexpr int PS_K = 0, PS_PINV = 12, PS_PM = 24, PS_GM = 36, PS_K1 = 48, PS_K0 = 51, PS_ETA = 54, PS_EPS = 57,
               PS_T = 60, PS_RATE = 61, PS_M0 = 62, PS_OM = 63, PS_ZETA = 64, PS_GH = 65, PS_UMAX = 66,
               PS_KS = 67, PS_KN = 68, PS_C1 = 69, PS_C2 = 70, PS_C3 = 71, PS_CEN = 72;
@@ -206,24 +206,23 @@ static void skyhook_update(const T* __restrict Cp, const T* __restrict X, T* __r
   }
 }
 
-// LQR (lqr.py): U = clip(-K [x; q]), K (4, 18).
+// LQR (lqr.py): U = clip(-K [x; q]), K (4, 18). Row by row over [x; q], the lanes innermost: one
+// multiply-add pass over the tile per gain entry.
 template <typename T>
 static void lqr_update(const T* __restrict Cp, const T* __restrict X, const T* __restrict Q0, T* __restrict U) {
+  for (int i = 0; i < 4; i++) {
+    T* u = U + i * TILE;
 #pragma omp simd
-  for (int j = 0; j < TILE; j++) {
-    T xi[18];
-#pragma GCC unroll 14
-    for (int k = 0; k < 14; k++) xi[k] = X[k * TILE + j];
-#pragma GCC unroll 4
-    for (int k = 0; k < 4; k++) xi[14 + k] = Q0[k * TILE + j];
-    const T umax = Cp[LQ_UMAX * TILE + j];
-#pragma GCC unroll 4
-    for (int i = 0; i < 4; i++) {
-      T s = T(0);
-#pragma GCC unroll 18
-      for (int k = 0; k < 18; k++) s += Cp[(LQ_K + 18 * i + k) * TILE + j] * xi[k];
-      U[i * TILE + j] = clipv(-s, umax);
+    for (int j = 0; j < TILE; j++) u[j] = T(0);
+    for (int k = 0; k < 18; k++) {
+      const T* g = Cp + (LQ_K + 18 * i + k) * TILE;
+      const T* xk = k < 14 ? X + k * TILE : Q0 + (k - 14) * TILE;
+#pragma omp simd
+      for (int j = 0; j < TILE; j++) u[j] += g[j] * xk[j];
     }
+    const T* umax = Cp + LQ_UMAX * TILE;
+#pragma omp simd
+    for (int j = 0; j < TILE; j++) u[j] = clipv(-u[j], umax[j]);
   }
 }
 
@@ -298,19 +297,19 @@ static void psmc_update(const T* __restrict Cp, T* __restrict S, const T* __rest
     }
   }
   // fuzzy system (fuzzy.py: firing_strengths, estimate, adapt) per output o and input i (e, de)
+  T* mx = Z + SC_MAX * TILE;
+  T* sm = Z + SC_SUM * TILE;
   for (int o = 0; o < 3; o++) {
     for (int in = 0; in < 2; in++) {
       const T* x = Z + (in == 0 ? SC_E + o : SC_DE + o) * TILE;
-      T* mx = Z + SC_MAX * TILE;
-      T* sm = Z + SC_SUM * TILE;
       T* m = Z + (SC_M + (2 * o + in) * MAX_MF) * TILE;
       for (int k = 0; k < n; k++) {
         const T* p = Cp + (CEN + (2 * o + in) * n + k) * TILE;
-        const T* q = Cp + (WID + (2 * o + in) * n + k) * TILE;
+        const T* iq = Cp + (WID + (2 * o + in) * n + k) * TILE;    // 1 / width (native.py)
         T* mk = m + k * TILE;
 #pragma omp simd
         for (int j = 0; j < TILE; j++) {
-          const T z = (x[j] - p[j]) / q[j];
+          const T z = (x[j] - p[j]) * iq[j];
           const T lm = T(-0.5) * (z * z);
           mk[j] = lm;
           mx[j] = k == 0 ? lm : maxv(mx[j], lm);
@@ -327,33 +326,63 @@ static void psmc_update(const T* __restrict Cp, T* __restrict S, const T* __rest
           sm[j] += v;
         }
       }
+#pragma omp simd
+      for (int j = 0; j < TILE; j++) sm[j] = T(1) / sm[j];
       for (int k = 0; k < n; k++) {
         T* mk = m + k * TILE;
 #pragma omp simd
-        for (int j = 0; j < TILE; j++) mk[j] = mk[j] / sm[j];
+        for (int j = 0; j < TILE; j++) mk[j] = mk[j] * sm[j];
       }
     }
-    // D_hat = sum_r w_r mu_r, mu_(i n + k) = m_e,i m_de,k
+    // one pass over the rules: D_hat = sum_r w_r mu_r with the weights before the update, and the
+    // adaptive law w_r += lambda h mu_r sigma, mu_(i n + k) = m_e,i m_de,k, with the new norm
     const T* me = Z + (SC_M + (2 * o) * MAX_MF) * TILE;
     const T* mde = Z + (SC_M + (2 * o + 1) * MAX_MF) * TILE;
-    const T* w = S + (PSS_W + o * nr) * TILE;
-    T* D = Z + (SC_BASE + o) * TILE;        // base + D_hat, then + eta sat (in the SC_D row)
-    T* acc = Z + SC_MAX * TILE;
+    const T* sg = Z + (SC_SIG + o) * TILE;
+    const T* rate = Cp + PS_RATE * TILE;
+    T* w = S + (PSS_W + o * nr) * TILE;
+    T* acc = mx;
+    T* n2 = sm;
 #pragma omp simd
-    for (int j = 0; j < TILE; j++) acc[j] = T(0);
+    for (int j = 0; j < TILE; j++) { acc[j] = T(0); n2[j] = T(0); }
     for (int i = 0; i < n; i++)
       for (int k = 0; k < n; k++) {
         const T* a = me + i * TILE;
         const T* b = mde + k * TILE;
-        const T* wr = w + (i * n + k) * TILE;
+        T* wr = w + (i * n + k) * TILE;
 #pragma omp simd
-        for (int j = 0; j < TILE; j++) acc[j] += wr[j] * (a[j] * b[j]);
+        for (int j = 0; j < TILE; j++) {
+          const T mu = a[j] * b[j], wo = wr[j];
+          acc[j] += wo * mu;
+          const T v = wo + (hc * rate[j]) * mu * sg[j];
+          wr[j] = v;
+          n2[j] += v * v;
+        }
       }
-    T* eta_sw = Z + (SC_D + o) * TILE;
+    T* D = Z + (SC_BASE + o) * TILE;        // base + D_hat + eta sat (in the SC_D row)
+    const T* eta_sw = Z + (SC_D + o) * TILE;
+    int project = 0;
+#pragma omp simd reduction(| : project)
+    for (int j = 0; j < TILE; j++) {
+      D[j] = (D[j] + acc[j]) + eta_sw[j];
+      const T M0 = Cp[PS_M0 * TILE + j];
+      project |= int(n2[j] > M0 * M0);
+    }
+    if (project) {       // the projection onto |w| <= M0 (rarely active: only then a pass to rescale)
+      T* sc = acc;
 #pragma omp simd
-    for (int j = 0; j < TILE; j++) D[j] = (D[j] + acc[j]) + eta_sw[j];
+      for (int j = 0; j < TILE; j++) {
+        const T M0 = Cp[PS_M0 * TILE + j], b2 = M0 * M0;
+        sc[j] = n2[j] > b2 ? M0 * (T(1) / std::sqrt(maxv(n2[j], b2))) : T(1);
+      }
+      for (int r = 0; r < nr; r++) {
+        T* wr = w + r * TILE;
+#pragma omp simd
+        for (int j = 0; j < TILE; j++) wr[j] = wr[j] * sc[j];
+      }
+    }
   }
-  // the law: U = clip(-K [.] + c_g dzu); then the adaptive law with projection per output
+  // the law: U = clip(-K [.] + c_g dzu)
 #pragma omp simd
   for (int j = 0; j < TILE; j++) {
     const T b0 = Z[(SC_BASE + 0) * TILE + j], b1 = Z[(SC_BASE + 1) * TILE + j], b2 = Z[(SC_BASE + 2) * TILE + j];
@@ -363,39 +392,6 @@ static void psmc_update(const T* __restrict Cp, T* __restrict S, const T* __rest
       const T ku = Cp[(PS_K + 3 * i) * TILE + j] * b0 + Cp[(PS_K + 3 * i + 1) * TILE + j] * b1 +
                    Cp[(PS_K + 3 * i + 2) * TILE + j] * b2;
       U[i * TILE + j] = clipv(-ku + gh * X[(10 + i) * TILE + j], umax);
-    }
-  }
-  for (int o = 0; o < 3; o++) {
-    const T* me = Z + (SC_M + (2 * o) * MAX_MF) * TILE;
-    const T* mde = Z + (SC_M + (2 * o + 1) * MAX_MF) * TILE;
-    const T* sg = Z + (SC_SIG + o) * TILE;
-    T* w = S + (PSS_W + o * nr) * TILE;
-    T* n2 = Z + SC_MAX * TILE;
-#pragma omp simd
-    for (int j = 0; j < TILE; j++) n2[j] = T(0);
-    for (int i = 0; i < n; i++)
-      for (int k = 0; k < n; k++) {
-        const T* a = me + i * TILE;
-        const T* b = mde + k * TILE;
-        T* wr = w + (i * n + k) * TILE;
-#pragma omp simd
-        for (int j = 0; j < TILE; j++) {
-          const T lam = hc * Cp[PS_RATE * TILE + j];
-          const T v = wr[j] + lam * (a[j] * b[j]) * sg[j];
-          wr[j] = v;
-          n2[j] += v * v;
-        }
-      }
-    T* sc = Z + SC_SUM * TILE;
-#pragma omp simd
-    for (int j = 0; j < TILE; j++) {
-      const T M0 = Cp[PS_M0 * TILE + j], b2 = M0 * M0;
-      sc[j] = n2[j] > b2 ? M0 * (T(1) / std::sqrt(maxv(n2[j], b2))) : T(1);
-    }
-    for (int r = 0; r < nr; r++) {
-      T* wr = w + r * TILE;
-#pragma omp simd
-      for (int j = 0; j < TILE; j++) wr[j] = wr[j] * sc[j];
     }
   }
 }
