@@ -8,6 +8,13 @@ control period, the same statistics, the same ISO 2631-1 and band filters), and 
 rounding (tested). Only the primal runs natively: derivatives (``jax.grad``, ``jax.jvp``) are those of
 the XLA engine, through :func:`with_xla_derivatives`.
 
+A road stream (:class:`jaxsusp.road.ISO8608Stream`, the sweeps' roads) is drawn by the kernel itself,
+in one call for the whole run: the same threefry2x32 bits as ``jax.random`` for the same keys, mapped to
+normals as ``jax.random.normal`` maps them (XLA's erfinv polynomial; the logarithm is the kernel's own,
+so about 1 % of the normals differ from XLA's by 1-3 float32 ulp, and float64 metrics by ~1e-8
+relative), then the same exact OU update and rear-wheel interpolation. Results do not depend on the
+batch split, the thread count or ``chunk_steps``.
+
 Why: XLA:CPU runs one RK4 step as a chain of small kernels over the batch, each streaming its
 operands through memory; the kernel keeps a tile of 64 cars in the SIMD lanes of one loop, a car's
 14 states in registers through the four stages (``benchmarks/RESULTS.md``, ``bench_rollout.py``).
@@ -44,8 +51,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import metrics
+from .road import _split_delay
 
-__all__ = ["available", "unsupported", "rollout_statistics", "with_xla_derivatives", "cpu_threads"]
+__all__ = ["available", "unsupported", "rollout_statistics", "road_noise", "with_xla_derivatives", "cpu_threads"]
 
 SOURCE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "_native", "rollout.cc")
 # -fno-trapping-math lets GCC turn the clamps and selects of the lane loops into vector blends (no
@@ -62,6 +70,7 @@ ROWS = dict(sq=(0, 3), pk=(3, 6), d_sq=(6, 10), d_pk=(10, 14), zt_sq=(14, 18), z
             lift=(22, 26), travel_ex=(26, 30), u_sq=30, u_pk=31, pwr=32, du_sq=33, u_prev=(34, 38),
             force_ex=38)
 N_FIXED = 39
+NOISE_TARGET = ("jaxsusp_road_noise", "JaxsuspRoadNoise")
 #: the controllers of the kernel (rollout.cc), by class name
 KINDS = {"Passive": 0, "Skyhook": 1, "LQR": 2, "PSMC": 3}
 MAX_MEMBERSHIPS = 9
@@ -124,7 +133,7 @@ def available() -> tuple[bool, str]:
         try:
             path = _build(compiler)
             lib = ctypes.CDLL(path)
-            for target, symbol in TARGETS.values():
+            for target, symbol in (*TARGETS.values(), NOISE_TARGET):
                 jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(getattr(lib, symbol)), platform="cpu")
         except Exception as e:        # noqa: BLE001 -- any failure means: use the XLA engine
             return False, f"the native kernel could not be built: {e}"
@@ -148,10 +157,10 @@ def cpu_threads() -> int:
         return os.cpu_count() or 1
 
 
-def unsupported(params, controller, dtype) -> str | None:
-    """Why the native kernel cannot run the car ``params`` under ``controller`` in ``dtype`` (None: it
-    can). Static facts only: the controller's class, the actuator and tyre models, the dtype and the
-    backend."""
+def unsupported(params, controller, dtype, road=None) -> str | None:
+    """Why the native kernel cannot run the car ``params`` under ``controller`` in ``dtype`` on ``road``
+    (None: it can). Static facts only: the controller's class, the actuator and tyre models, the dtype,
+    the backend and, for a road stream, the random number generator its keys are for."""
     kind = type(controller).__name__
     from . import controllers
 
@@ -171,6 +180,11 @@ def unsupported(params, controller, dtype) -> str | None:
         return f"it runs 1 to {MAX_MEMBERSHIPS} fuzzy memberships per input (got {np.shape(controller.centres)[2]})"
     if np.dtype(dtype).name not in TARGETS:
         return f"it runs float32 and float64 only (got {np.dtype(dtype).name})"
+    if road is not None and not isinstance(road, (jax.Array, np.ndarray)):
+        impl = str(jax.config.jax_default_prng_impl)
+        if np.shape(road.keys)[0] != 2 or impl != "threefry2x32" or not jax.config.jax_threefry_partitionable:
+            return (f"it draws road streams with JAX's default generator only (threefry2x32, partitionable; "
+                    f"got {impl}, keys of {np.shape(road.keys)[0]} words)")
     if jax.default_backend() != "cpu":
         return f"it runs on the CPU only (the default backend is {jax.default_backend()})"
     ok, why = available()
@@ -265,21 +279,20 @@ def _filter_bank(dt: float, weighted: bool, bands):
 
 
 def rollout_statistics(params, controller, road, dt: float, x0, *, n_sub: int, k0: int, weighted: bool, bands,
-                       travel_limit, force_limit, chunk_steps: int, batch_first: bool = False,
+                       travel_limit, force_limit, batch_first: bool = False,
                        threads: int = 1) -> dict:
     """The car's rollout under ``controller`` with :func:`jaxsusp.streaming.streaming_summary`'s statistics.
 
     Args:
       params: batch-last :class:`~jaxsusp.VehicleParams`; ``controller``: a prepared, batch-last
         controller that :func:`unsupported` accepts.
-      road: road samples (T, 4, B or 1), or (B or 1, T, 4) with ``batch_first``, or a road source
-        (:class:`jaxsusp.road.ISO8608Stream`).
+      road: road samples (T, 4, B or 1), or (B or 1, T, 4) with ``batch_first``, or an
+        :class:`jaxsusp.road.ISO8608Stream`, which the kernel draws itself (JAX's threefry bits for
+        the same keys, so the same road to float32 rounding of the normals; see rollout.cc).
       dt: step [s]; ``n_sub``: steps per control period; ``x0``: :class:`~jaxsusp.model.CarState`
         with blocks (n, B).
       k0: the warm-up steps excluded from the statistics; ``weighted``, ``bands``, ``travel_limit``,
         ``force_limit``: as :func:`~jaxsusp.streaming.streaming_summary`.
-      chunk_steps: steps per call of the kernel for a road source (its chunk length, a multiple of
-        ``n_sub``).
       threads: worker threads of the kernel (the cars' results do not depend on it).
     Returns the accumulator state of ``streaming_summary`` (its ``finalize`` gives the metrics).
     """
@@ -313,35 +326,24 @@ def rollout_statistics(params, controller, road, dt: float, x0, *, n_sub: int, k
               jax.ShapeDtypeStruct(cstate.shape, dtype))
     kernel = jax.ffi.ffi_call(target, shapes, vmap_method="sequential")
 
-    def run(q, start, state, with_last: bool, batch_first: bool = False):
-        # a road with a batch axis of 1 (one road for every car) is read with a zero stride: no copy
-        x, acc, filt, bad, cst = state
-        return kernel(q.astype(dtype), x, consts[0], acc, filt, bad, consts[1], cst, consts[2], consts[3],
-                      jnp.asarray(start, jnp.int32).reshape(1), with_last=np.int64(with_last),
-                      batch_first=np.int64(batch_first), **attrs)
-
-    state = (x, acc, filt, bad, cstate)
-    if isinstance(road, (jax.Array, np.ndarray)):
-        state = run(road, 0, state, True, batch_first)
+    generated = not isinstance(road, (jax.Array, np.ndarray))
+    if generated:                     # an ISO8608Stream: the kernel draws the road itself, in one call
+        a, b, ds = road._ou(dtype)
+        if road.layout == "delayed":
+            whole, frac = _split_delay(road.wheelbase.astype(dtype) / ds, dtype, road.history - 2)
+        else:
+            whole, frac = jnp.zeros((B,), jnp.int32), jnp.zeros((B,), dtype)
+        gen = (jnp.asarray(road.keys, jnp.uint32), jnp.stack([a, b, frac]).astype(dtype), whole.astype(jnp.int32))
+        road_attrs = dict(road_tracks=np.int64(road.n_tracks), road_history=np.int64(road.history),
+                          road_steps=np.int64(road.n_steps))
+        road = jnp.zeros((1, 4, 1), dtype)              # not read
     else:
-        n_steps = road.n_steps
-        C = min(chunk_steps, n_steps)
-        n_chunks, rem = divmod(n_steps, C)
-
-        def body(carry, c):
-            state, rstate = carry
-            q, rstate = road.chunk(rstate, c * C, C)
-            return (run(q, c * C, state, False), rstate), q[-1]
-
-        (state, rstate), q_ends = jax.lax.scan(body, (state, road.init(dtype)),
-                                               jnp.arange(n_chunks, dtype=jnp.int32))
-        q_last = q_ends[-1]
-        if rem:
-            q, rstate = road.chunk(rstate, n_chunks * C, rem)
-            state = run(q, n_chunks * C, state, False)
-            q_last = q[-1]
-        state = run(q_last[None], n_steps, state, True)     # the last sample, t = T dt
-    x, acc, filt, bad, _ = state
+        gen = (jnp.zeros((2, 1), jnp.uint32), jnp.zeros((3, 1), dtype), jnp.zeros((1,), jnp.int32))
+        road_attrs = dict(road_tracks=np.int64(0), road_history=np.int64(0), road_steps=np.int64(0))
+    # a road with a batch axis of 1 (one road for every car) is read with a zero stride: no copy
+    x, acc, filt, bad, _ = kernel(road.astype(dtype), x, consts[0], acc, filt, bad, consts[1], cstate, consts[2],
+                                  consts[3], jnp.zeros((1,), jnp.int32), *gen, with_last=np.int64(1),
+                                  batch_first=np.int64(batch_first and not generated), **attrs, **road_attrs)
     st = {name: (acc[r[0]:r[1]] if isinstance(r, tuple) else acc[r]) for name, r in ROWS.items()}
     st["bad_step"] = bad
     if weighted:
@@ -353,6 +355,19 @@ def rollout_statistics(params, controller, road, dt: float, x0, *, n_sub: int, k
     if force_limit is None:
         del st["force_ex"]
     return st
+
+
+def road_noise(keys, start: int, length: int, n_tracks: int):
+    """The standard normal road increments the kernel draws for a road stream, (length, n_tracks, B)
+    float32, at samples ``start .. start + length - 1`` of each car's key (``keys`` (2, B) uint32
+    key data): what :func:`jaxsusp.road.track_noise` draws with ``jax.random``, bit for bit in the
+    threefry bits, to float32 rounding in the normals (a check of the generator)."""
+    ok, why = available()
+    if not ok:
+        raise RuntimeError(why)
+    keys = jnp.asarray(keys, jnp.uint32)
+    out = jax.ShapeDtypeStruct((length, n_tracks, keys.shape[1]), jnp.float32)
+    return jax.ffi.ffi_call(NOISE_TARGET[0], out)(keys, start=np.int64(start), n_tracks=np.int64(n_tracks))
 
 
 def with_xla_derivatives(native_fn, xla_fn):

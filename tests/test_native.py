@@ -67,11 +67,30 @@ def test_float32_matches_xla_engine_to_rounding():
     assert_close(a, b, rtol=2e-3, atol=1e-9)
 
 
-def test_road_stream_in_chunks_matches_xla_engine():
+def test_road_stream_drawn_by_the_kernel_matches_xla_engine():
     keys = jax.random.split(jax.random.PRNGKey(3), 4)
     stream = js.road.iso8608_stream(keys, "C", 25.0, 1.0, DT)
-    # chunks of 300 steps: three whole chunks and a remainder of 100
-    assert_close(*both(stream, chunk_steps=300, warmup=0.1), rtol=1e-9, atol=1e-14)
+    # the kernel draws the stream's road itself: the same threefry bits, normals equal to float32
+    # rounding (test_road_noise_is_jax_randoms), so float64 metrics agree to ~1e-8, not 1e-12
+    a, b = both(stream, chunk_steps=300, warmup=0.1)
+    assert_close(a, b, rtol=1e-6, atol=1e-12)
+    # the XLA engine's chunking does not reach the kernel: any chunk_steps, the same result
+    c = js.simulate_metrics(CAR, PASSIVE, stream, DT, engine="native", chunk_steps=128, warmup=0.1)
+    for k in b:
+        np.testing.assert_array_equal(np.asarray(c[k]), np.asarray(b[k]), err_msg=k)
+    independent = js.road.iso8608_stream(keys, "B", 12.0, 0.6, DT, layout="independent")
+    assert_close(*both(independent), rtol=1e-6, atol=1e-12)
+
+
+def test_road_noise_is_jax_randoms():
+    keys = jax.random.split(jax.random.PRNGKey(11), 6)
+    for start, length, tracks in ((0, 300, 2), (1000, 257, 4)):
+        ref = np.asarray(jax.vmap(lambda k: js.road.track_noise(k, start, length, tracks, jnp.float32),
+                                  out_axes=-1)(keys))
+        got = np.asarray(native.road_noise(jnp.asarray(keys).T, start, length, tracks))
+        ulps = np.abs(got.view(np.int32).astype(np.int64) - ref.view(np.int32).astype(np.int64))
+        # the bits are JAX's; the normals differ from XLA's only where the logarithms round apart
+        assert np.mean(ulps == 0) > 0.97 and ulps.max() <= 4, (np.mean(ulps == 0), ulps.max())
 
 
 def test_batched_vehicle_and_one_road_broadcast():
@@ -226,7 +245,7 @@ def test_psmc_road_stream_control_period_and_batched_gains():
     # chunks of 300 steps: three whole chunks and a remainder of 100; a control period of 5 steps
     a, b = both(stream, cars, psmc, chunk_steps=300, control_dt=5 * DT, warmup=0.1)
     assert np.shape(a["heave_acc_rms"]) == (4,) and len(set(np.asarray(a["force_rms"]).round(3))) == 4
-    assert_close(a, b, rtol=1e-9, atol=1e-12)
+    assert_close(a, b, rtol=1e-6, atol=1e-12)       # the kernel draws the road (float32 normals)
 
 
 def test_psmc_float32_matches_xla_engine_to_rounding():

@@ -186,6 +186,152 @@ static inline float exp_nonpositive(float x) {
   return p * scale;
 }
 
+// ---- ISO 8608 road noise, drawn as jaxsusp.road.track_noise draws it with jax.random ----
+// Sample m of track tr is jax.random.normal(fold_in(key, m / 128), (128, n_tracks), float32)[m % 128, tr]:
+// threefry2x32 (20 rounds, JAX's rotations and key schedule) of the block key fold_in(key, j) =
+// threefry(key, (0, j)) at the counter (0, (m % 128) n_tracks + tr), the two output words xor-ed (JAX's
+// partitionable random_bits), the 23 high bits as a uniform in [-1, 1) and sqrt(2) erfinv of it with the
+// single-precision polynomial of XLA's ErfInv (M. Giles). The bits are JAX's exactly (tested); the
+// normals agree to float32 rounding (the logarithm is this file's own, XLA's is its own).
+#define JAXSUSP_ROTL(X, R) (((X) << (R)) | ((X) >> (32 - (R))))
+#define JAXSUSP_MIX(X0, X1, R) do { X0 += X1; X1 = JAXSUSP_ROTL(X1, R); X1 ^= X0; } while (0)
+#define JAXSUSP_THREEFRY(K0, K1, X0, X1)                                                                 \
+  do {                                                                                                   \
+    const uint32_t k2_ = (K0) ^ (K1) ^ 0x1BD11BDAu;                                                      \
+    X0 += (K0); X1 += (K1);                                                                              \
+    JAXSUSP_MIX(X0, X1, 13); JAXSUSP_MIX(X0, X1, 15); JAXSUSP_MIX(X0, X1, 26); JAXSUSP_MIX(X0, X1, 6);   \
+    X0 += (K1); X1 += k2_ + 1u;                                                                          \
+    JAXSUSP_MIX(X0, X1, 17); JAXSUSP_MIX(X0, X1, 29); JAXSUSP_MIX(X0, X1, 16); JAXSUSP_MIX(X0, X1, 24);  \
+    X0 += k2_; X1 += (K0) + 2u;                                                                          \
+    JAXSUSP_MIX(X0, X1, 13); JAXSUSP_MIX(X0, X1, 15); JAXSUSP_MIX(X0, X1, 26); JAXSUSP_MIX(X0, X1, 6);   \
+    X0 += (K0); X1 += (K1) + 3u;                                                                         \
+    JAXSUSP_MIX(X0, X1, 17); JAXSUSP_MIX(X0, X1, 29); JAXSUSP_MIX(X0, X1, 16); JAXSUSP_MIX(X0, X1, 24);  \
+    X0 += (K1); X1 += k2_ + 4u;                                                                          \
+    JAXSUSP_MIX(X0, X1, 13); JAXSUSP_MIX(X0, X1, 15); JAXSUSP_MIX(X0, X1, 26); JAXSUSP_MIX(X0, X1, 6);   \
+    X0 += k2_; X1 += (K0) + 5u;                                                                          \
+  } while (0)
+
+// log(x) for normal x > 0 (Cephes' logf: the mantissa in [sqrt(1/2), sqrt(2)), a degree-8 polynomial).
+static inline float log_positive(float x) {
+  int32_t bits;
+  std::memcpy(&bits, &x, 4);
+  int32_t e = ((bits >> 23) & 0xff) - 126;
+  const int32_t mb = (bits & 0x007fffff) | 0x3f000000;            // mantissa in [0.5, 1)
+  float m;
+  std::memcpy(&m, &mb, 4);
+  const bool low = m < 0.707106781f;
+  e = low ? e - 1 : e;
+  const float f = low ? (m + m) - 1.0f : m - 1.0f;
+  const float z = f * f;
+  float p = 7.0376836292e-2f;
+  p = p * f - 1.1514610310e-1f; p = p * f + 1.1676998740e-1f; p = p * f - 1.2420140846e-1f;
+  p = p * f + 1.4249322787e-1f; p = p * f - 1.6668057665e-1f; p = p * f + 2.0000714765e-1f;
+  p = p * f - 2.4999993993e-1f; p = p * f + 3.3333331174e-1f;
+  const float fe = static_cast<float>(e);
+  float y = f * (z * p);
+  y = y + fe * -2.12194440e-4f;
+  y = y - 0.5f * z;
+  return (f + y) + fe * 0.693359375f;
+}
+
+// One standard normal from 32 random bits, as jax.random.normal maps them (float32), in two parts: the
+// uniform x in (-1, 1), w = -log1p(-x^2) (as log(1 + y) y / ((1 + y) - 1), exact where 1 + y rounds:
+// Goldberg) and erfinv's central polynomial (w < 5, 99.7 % of draws) in vector code; the tail (w >= 5)
+// by normal_tail for the few lanes that need it.
+#define JAXSUSP_NORMAL_CENTRAL(BITS, X, W, Z)                                                            \
+  do {                                                                                                   \
+    const uint32_t fb_ = ((BITS) >> 9) | 0x3f800000u;                                                    \
+    float f_;                                                                                            \
+    std::memcpy(&f_, &fb_, 4);                                                                           \
+    const float lo_ = -0.99999994f;                     /* nextafter(-1, 0) */                            \
+    X = maxv((f_ - 1.0f) * 2.0f + lo_, lo_);                                                             \
+    const float y_ = -(X * X), u_ = 1.0f + y_;                                                           \
+    W = u_ == 1.0f ? -y_ : -(log_positive(u_) * (y_ / (u_ - 1.0f)));                                     \
+    const float t_ = W - 2.5f;                                                                           \
+    float p_ = 2.81022636e-08f;                                                                          \
+    p_ = 3.43273939e-07f + p_ * t_; p_ = -3.5233877e-06f + p_ * t_; p_ = -4.39150654e-06f + p_ * t_;     \
+    p_ = 0.00021858087f + p_ * t_; p_ = -0.00125372503f + p_ * t_; p_ = -0.00417768164f + p_ * t_;       \
+    p_ = 0.246640727f + p_ * t_; p_ = 1.50140941f + p_ * t_;                                             \
+    Z = 1.41421354f * (p_ * X);                                                                          \
+  } while (0)
+
+static inline float normal_tail(float x, float w) {
+  const float t = std::sqrt(w) - 3.0f;
+  float p = -0.000200214257f;
+  p = 0.000100950558f + p * t; p = 0.00134934322f + p * t; p = -0.00367342844f + p * t;
+  p = 0.00573950773f + p * t; p = -0.0076224613f + p * t; p = 0.00943887047f + p * t;
+  p = 1.00167406f + p * t; p = 2.83297682f + p * t;
+  return 1.41421354f * (p * x);
+}
+
+// The road of a tile generated inside the rollout (jaxsusp.road.ISO8608Stream): per lane the key, the
+// block key, the OU coefficients a, b and the tracks' last value; for the delayed layout a ring of the
+// front tracks' last H samples and the rear wheels' delay (whole samples and fraction).
+template <typename T>
+struct RoadTile {
+  uint32_t *key0, *key1, *bk0, *bk1;
+  int32_t* whole;
+  T *a, *b, *frac, *last, *ring;
+  float *xs, *ws, *zs;            // scratch: the uniforms, w and the normals of one track
+  int nt, H;
+};
+
+// The road at sample m + 1 into qb (4, TILE), from the tracks at sample m: q[m + 1] = a q[m] + b xi[m]
+// per track, the rear wheels interpolated in the front tracks' history (ISO8608Stream.chunk).
+template <typename T>
+static void road_next(const RoadTile<T>& r, int64_t m, T* __restrict qb) {
+  const uint32_t block = static_cast<uint32_t>(m / 128), base = static_cast<uint32_t>((m % 128) * r.nt);
+  if (m % 128 == 0) {
+#pragma omp simd
+    for (int j = 0; j < TILE; j++) {
+      uint32_t x0 = 0u, x1 = block;
+      JAXSUSP_THREEFRY(r.key0[j], r.key1[j], x0, x1);
+      r.bk0[j] = x0;
+      r.bk1[j] = x1;
+    }
+  }
+  for (int tr = 0; tr < r.nt; tr++) {
+    T* last = r.last + tr * TILE;
+    float *xs = r.xs, *ws = r.ws, *zs = r.zs;
+#pragma omp simd
+    for (int j = 0; j < TILE; j++) {
+      uint32_t x0 = 0u, x1 = base + static_cast<uint32_t>(tr);
+      JAXSUSP_THREEFRY(r.bk0[j], r.bk1[j], x0, x1);
+      float x, w, z;
+      JAXSUSP_NORMAL_CENTRAL(x0 ^ x1, x, w, z);
+      xs[j] = x;
+      ws[j] = w;
+      zs[j] = z;
+    }
+    for (int j = 0; j < TILE; j++)
+      if (ws[j] >= 5.0f) zs[j] = normal_tail(xs[j], ws[j]);
+#pragma omp simd
+    for (int j = 0; j < TILE; j++) last[j] = r.a[j] * last[j] + r.b[j] * static_cast<T>(zs[j]);
+  }
+  if (r.nt == 4) {
+    for (int i = 0; i < 4; i++)
+      for (int j = 0; j < TILE; j++) qb[i * TILE + j] = r.last[i * TILE + j];
+    return;
+  }
+  const int H = r.H, slot = static_cast<int>((m + 1) % H);
+  T* ring = r.ring;
+#pragma omp simd
+  for (int j = 0; j < TILE; j++) {
+    const T l0 = r.last[j], l1 = r.last[TILE + j];
+    ring[(2 * slot) * TILE + j] = l0;
+    ring[(2 * slot + 1) * TILE + j] = l1;
+    int s0 = slot - r.whole[j];
+    s0 = s0 < 0 ? s0 + H : s0;
+    int s1 = s0 - 1;
+    s1 = s1 < 0 ? s1 + H : s1;
+    const T fr = r.frac[j], g = T(1) - fr;
+    qb[j] = l0;
+    qb[TILE + j] = l1;
+    qb[2 * TILE + j] = g * ring[(2 * s0) * TILE + j] + fr * ring[(2 * s1) * TILE + j];
+    qb[3 * TILE + j] = g * ring[(2 * s0 + 1) * TILE + j] + fr * ring[(2 * s1 + 1) * TILE + j];
+  }
+}
+
 // ---- the controllers' laws, one control instant of a tile: U (4, TILE) from the state X (14, TILE) ----
 
 // Skyhook (skyhook.py): U_i = -c_sky dz_i (+ c1 (dz_i - dzu_i) in the ideal form), clipped to u_max.
@@ -230,73 +376,11 @@ static void lqr_update(const T* __restrict Cp, const T* __restrict X, const T* _
 constexpr int SC_E = 0, SC_DE = 3, SC_SIG = 6, SC_BASE = 9, SC_D = 12, SC_MAX = 15, SC_SUM = 16, SC_M = 17;
 constexpr int SC_N = SC_M + 6 * MAX_MF;
 
-// PSMC (psmc.py: PSMC.update, fuzzy.py). The sliding variable and the predictive law in one lane loop;
-// the fuzzy system in loops over memberships and rules with the lanes innermost.
-template <typename T, bool lowpass, bool sat>
-static void psmc_update(const T* __restrict Cp, T* __restrict S, const T* __restrict X, T* __restrict U,
-                        T* __restrict Z, int n, T hc, T meps) {
+// The fuzzy system of psmc_update for any number of memberships: loops over memberships and rules with
+// the lanes innermost.
+template <typename T>
+static void psmc_fuzzy(const T* __restrict Cp, T* __restrict S, T* __restrict Z, int n, T hc) {
   const int nr = n * n, CEN = PS_CEN, WID = PS_CEN + 6 * n;
-#pragma omp simd
-  for (int j = 0; j < TILE; j++) {
-    T yw[3], ddyr[3];
-#pragma GCC unroll 3
-    for (int o = 0; o < 3; o++) {
-      if (lowpass) {
-        T s = T(0);
-#pragma GCC unroll 4
-        for (int i = 0; i < 4; i++) s += Cp[(PS_PINV + 4 * o + i) * TILE + j] * X[(3 + i) * TILE + j];
-        yw[o] = s;
-        const T om = Cp[PS_OM * TILE + j], zeta = Cp[PS_ZETA * TILE + j];
-        ddyr[o] = om * om * (yw[o] - S[(PSS_YR + o) * TILE + j]) - T(2) * zeta * om * S[(PSS_DYR + o) * TILE + j];
-      } else {
-        yw[o] = T(0);
-        ddyr[o] = T(0);
-      }
-    }
-    // the nominal model's body accelerations F_hat = G F(d, v), U = 0
-    T F[4];
-#pragma GCC unroll 4
-    for (int i = 0; i < 4; i++) {
-      T d = T(0), v = T(0);
-#pragma GCC unroll 3
-      for (int k = 0; k < 3; k++) {
-        d += Cp[(PS_PM + 3 * i + k) * TILE + j] * X[k * TILE + j];
-        v += Cp[(PS_PM + 3 * i + k) * TILE + j] * X[(7 + k) * TILE + j];
-      }
-      d = d - X[(3 + i) * TILE + j];
-      v = v - X[(10 + i) * TILE + j];
-      const T av = std::fabs(v);
-      F[i] = Cp[PS_KS * TILE + j] * d + Cp[PS_KN * TILE + j] * (d * d * d) + Cp[PS_C1 * TILE + j] * v +
-             Cp[PS_C2 * TILE + j] * av + Cp[PS_C3 * TILE + j] * (v / std::sqrt(av + meps));
-    }
-    const T T_h = Cp[PS_T * TILE + j];
-#pragma GCC unroll 3
-    for (int o = 0; o < 3; o++) {
-      const T yr = S[(PSS_YR + o) * TILE + j], dyr = S[(PSS_DYR + o) * TILE + j];
-      const T e = X[o * TILE + j] - yr, de = X[(7 + o) * TILE + j] - dyr;
-      const T int_e = S[(PSS_INT + o) * TILE + j] + hc * e;
-      const T k1 = Cp[(PS_K1 + o) * TILE + j], k0 = Cp[(PS_K0 + o) * TILE + j];
-      const T sigma = de + k1 * e + k0 * int_e;
-      const T zk = k1 * de + k0 * e;
-      T fh = T(0);
-#pragma GCC unroll 4
-      for (int i = 0; i < 4; i++) fh += Cp[(PS_GM + 4 * o + i) * TILE + j] * F[i];
-      const T s = sigma / Cp[(PS_EPS + o) * TILE + j];
-      const T sw = sat ? clipv(s, T(1)) : (s > T(0) ? T(1) : (s < T(0) ? T(-1) : T(0)));
-      Z[(SC_E + o) * TILE + j] = e;
-      Z[(SC_DE + o) * TILE + j] = de;
-      Z[(SC_SIG + o) * TILE + j] = sigma;
-      // the bracket of the law but D_hat, and eta sat(.) added after it (the XLA engine's order)
-      Z[(SC_BASE + o) * TILE + j] = ((sigma / T_h + fh) + zk) - ddyr[o];
-      Z[(SC_D + o) * TILE + j] = Cp[(PS_ETA + o) * TILE + j] * sw;
-      S[(PSS_INT + o) * TILE + j] = int_e;
-      // the reference filter: semi-implicit Euler
-      const T dyr_new = dyr + hc * ddyr[o];
-      S[(PSS_DYR + o) * TILE + j] = dyr_new;
-      if (lowpass) S[(PSS_YR + o) * TILE + j] = yr + hc * dyr_new;
-    }
-  }
-  // fuzzy system (fuzzy.py: firing_strengths, estimate, adapt) per output o and input i (e, de)
   T* mx = Z + SC_MAX * TILE;
   T* sm = Z + SC_SUM * TILE;
   for (int o = 0; o < 3; o++) {
@@ -382,6 +466,161 @@ static void psmc_update(const T* __restrict Cp, T* __restrict S, const T* __rest
       }
     }
   }
+}
+
+// The fuzzy system of psmc_update for the article's 5 memberships per input, fused: per output one lane
+// loop holds a car's 10 memberships in registers through the normalisation, the estimate and the
+// adaptive law (the same operations in the same order as psmc_fuzzy).
+template <typename T>
+static void psmc_fuzzy5(const T* __restrict Cp, T* __restrict S, T* __restrict Z, T hc) {
+  constexpr int n = 5, nr = 25, CEN = PS_CEN, WID = PS_CEN + 6 * n;
+  for (int o = 0; o < 3; o++) {
+    const T* e = Z + (SC_E + o) * TILE;
+    const T* de = Z + (SC_DE + o) * TILE;
+    const T* sg = Z + (SC_SIG + o) * TILE;
+    const T* eta_sw = Z + (SC_D + o) * TILE;
+    T* D = Z + (SC_BASE + o) * TILE;
+    T* n2row = Z + SC_MAX * TILE;
+    T* w = S + (PSS_W + o * nr) * TILE;
+    int project = 0;
+#pragma omp simd reduction(| : project)
+    for (int j = 0; j < TILE; j++) {
+      T m0[n], m1[n];
+      {
+        const T x = e[j];
+        T lm[n], mx = T(0), sum = T(0);
+#pragma GCC unroll 5
+        for (int k = 0; k < n; k++) {
+          const T z = (x - Cp[(CEN + (2 * o) * n + k) * TILE + j]) * Cp[(WID + (2 * o) * n + k) * TILE + j];
+          lm[k] = T(-0.5) * (z * z);
+          mx = k == 0 ? lm[k] : maxv(mx, lm[k]);
+        }
+#pragma GCC unroll 5
+        for (int k = 0; k < n; k++) { m0[k] = exp_nonpositive(lm[k] - mx); sum += m0[k]; }
+        const T r = T(1) / sum;
+#pragma GCC unroll 5
+        for (int k = 0; k < n; k++) m0[k] = m0[k] * r;
+      }
+      {
+        const T x = de[j];
+        T lm[n], mx = T(0), sum = T(0);
+#pragma GCC unroll 5
+        for (int k = 0; k < n; k++) {
+          const T z = (x - Cp[(CEN + (2 * o + 1) * n + k) * TILE + j]) * Cp[(WID + (2 * o + 1) * n + k) * TILE + j];
+          lm[k] = T(-0.5) * (z * z);
+          mx = k == 0 ? lm[k] : maxv(mx, lm[k]);
+        }
+#pragma GCC unroll 5
+        for (int k = 0; k < n; k++) { m1[k] = exp_nonpositive(lm[k] - mx); sum += m1[k]; }
+        const T r = T(1) / sum;
+#pragma GCC unroll 5
+        for (int k = 0; k < n; k++) m1[k] = m1[k] * r;
+      }
+      const T lam = hc * Cp[PS_RATE * TILE + j], sgm = sg[j];
+      T acc = T(0), nn = T(0);
+#pragma GCC unroll 5
+      for (int i = 0; i < n; i++) {
+#pragma GCC unroll 5
+        for (int k = 0; k < n; k++) {
+          const T mu = m0[i] * m1[k], wo = w[(i * n + k) * TILE + j];
+          acc += wo * mu;
+          const T v = wo + lam * mu * sgm;
+          w[(i * n + k) * TILE + j] = v;
+          nn += v * v;
+        }
+      }
+      D[j] = (D[j] + acc) + eta_sw[j];
+      n2row[j] = nn;
+      const T M0 = Cp[PS_M0 * TILE + j];
+      project |= int(nn > M0 * M0);
+    }
+    if (project) {      // the projection onto |w| <= M0 (rarely active: only then a pass to rescale)
+      T* sc = Z + SC_SUM * TILE;
+#pragma omp simd
+      for (int j = 0; j < TILE; j++) {
+        const T M0 = Cp[PS_M0 * TILE + j], b2 = M0 * M0;
+        sc[j] = n2row[j] > b2 ? M0 * (T(1) / std::sqrt(maxv(n2row[j], b2))) : T(1);
+      }
+      for (int r = 0; r < nr; r++) {
+        T* wr = w + r * TILE;
+#pragma omp simd
+        for (int j = 0; j < TILE; j++) wr[j] = wr[j] * sc[j];
+      }
+    }
+  }
+}
+
+// PSMC (psmc.py: PSMC.update, fuzzy.py). The sliding variable and the predictive law in one lane loop;
+// the fuzzy system in loops over memberships and rules with the lanes innermost.
+template <typename T, bool lowpass, bool sat>
+static void psmc_update(const T* __restrict Cp, T* __restrict S, const T* __restrict X, T* __restrict U,
+                        T* __restrict Z, int n, T hc, T meps) {
+  const int nr = n * n, CEN = PS_CEN, WID = PS_CEN + 6 * n;
+#pragma omp simd
+  for (int j = 0; j < TILE; j++) {
+    T yw[3], ddyr[3];
+#pragma GCC unroll 3
+    for (int o = 0; o < 3; o++) {
+      if (lowpass) {
+        T s = T(0);
+#pragma GCC unroll 4
+        for (int i = 0; i < 4; i++) s += Cp[(PS_PINV + 4 * o + i) * TILE + j] * X[(3 + i) * TILE + j];
+        yw[o] = s;
+        const T om = Cp[PS_OM * TILE + j], zeta = Cp[PS_ZETA * TILE + j];
+        ddyr[o] = om * om * (yw[o] - S[(PSS_YR + o) * TILE + j]) - T(2) * zeta * om * S[(PSS_DYR + o) * TILE + j];
+      } else {
+        yw[o] = T(0);
+        ddyr[o] = T(0);
+      }
+    }
+    // the nominal model's body accelerations F_hat = G F(d, v), U = 0
+    T F[4];
+#pragma GCC unroll 4
+    for (int i = 0; i < 4; i++) {
+      T d = T(0), v = T(0);
+#pragma GCC unroll 3
+      for (int k = 0; k < 3; k++) {
+        d += Cp[(PS_PM + 3 * i + k) * TILE + j] * X[k * TILE + j];
+        v += Cp[(PS_PM + 3 * i + k) * TILE + j] * X[(7 + k) * TILE + j];
+      }
+      d = d - X[(3 + i) * TILE + j];
+      v = v - X[(10 + i) * TILE + j];
+      const T av = std::fabs(v);
+      F[i] = Cp[PS_KS * TILE + j] * d + Cp[PS_KN * TILE + j] * (d * d * d) + Cp[PS_C1 * TILE + j] * v +
+             Cp[PS_C2 * TILE + j] * av + Cp[PS_C3 * TILE + j] * (v / std::sqrt(av + meps));
+    }
+    const T T_h = Cp[PS_T * TILE + j];
+#pragma GCC unroll 3
+    for (int o = 0; o < 3; o++) {
+      const T yr = S[(PSS_YR + o) * TILE + j], dyr = S[(PSS_DYR + o) * TILE + j];
+      const T e = X[o * TILE + j] - yr, de = X[(7 + o) * TILE + j] - dyr;
+      const T int_e = S[(PSS_INT + o) * TILE + j] + hc * e;
+      const T k1 = Cp[(PS_K1 + o) * TILE + j], k0 = Cp[(PS_K0 + o) * TILE + j];
+      const T sigma = de + k1 * e + k0 * int_e;
+      const T zk = k1 * de + k0 * e;
+      T fh = T(0);
+#pragma GCC unroll 4
+      for (int i = 0; i < 4; i++) fh += Cp[(PS_GM + 4 * o + i) * TILE + j] * F[i];
+      const T s = sigma / Cp[(PS_EPS + o) * TILE + j];
+      const T sw = sat ? clipv(s, T(1)) : (s > T(0) ? T(1) : (s < T(0) ? T(-1) : T(0)));
+      Z[(SC_E + o) * TILE + j] = e;
+      Z[(SC_DE + o) * TILE + j] = de;
+      Z[(SC_SIG + o) * TILE + j] = sigma;
+      // the bracket of the law but D_hat, and eta sat(.) added after it (the XLA engine's order)
+      Z[(SC_BASE + o) * TILE + j] = ((sigma / T_h + fh) + zk) - ddyr[o];
+      Z[(SC_D + o) * TILE + j] = Cp[(PS_ETA + o) * TILE + j] * sw;
+      S[(PSS_INT + o) * TILE + j] = int_e;
+      // the reference filter: semi-implicit Euler
+      const T dyr_new = dyr + hc * ddyr[o];
+      S[(PSS_DYR + o) * TILE + j] = dyr_new;
+      if (lowpass) S[(PSS_YR + o) * TILE + j] = yr + hc * dyr_new;
+    }
+  }
+  // fuzzy system (fuzzy.py: firing_strengths, estimate, adapt) per output o and input i (e, de)
+  if (n == 5)
+    psmc_fuzzy5(Cp, S, Z, hc);
+  else
+    psmc_fuzzy(Cp, S, Z, n, hc);
   // the law: U = clip(-K [.] + c_g dzu)
 #pragma omp simd
   for (int j = 0; j < TILE; j++) {
@@ -520,21 +759,35 @@ static inline void stats_of(bool travel, const T* P, T* A, int32_t* bad, const T
 template <ffi::DataType DT>
 ffi::Error Rollout(ffi::Buffer<DT> q, ffi::Buffer<DT> x_in, ffi::Buffer<DT> car, ffi::Buffer<DT> acc_in,
                    ffi::Buffer<DT> filt_in, ffi::Buffer<ffi::S32> bad_in, ffi::Buffer<DT> ctl, ffi::Buffer<DT> cst_in,
-                   ffi::Buffer<DT> sos, ffi::Buffer<ffi::S32> chains, ffi::Buffer<ffi::S32> start_buf, double dt,
+                   ffi::Buffer<DT> sos, ffi::Buffer<ffi::S32> chains, ffi::Buffer<ffi::S32> start_buf,
+                   ffi::Buffer<ffi::U32> rkeys, ffi::Buffer<DT> rconst, ffi::Buffer<ffi::S32> rwhole, double dt,
                    double eps, int64_t k0, double travel_limit, double force_limit, double div_defl,
                    int64_t with_last, int64_t quartic_chain, int64_t quartic_row, int64_t batch_first,
                    int64_t threads, int64_t kind, int64_t n_sub, int64_t flags, int64_t n_mf, double model_eps,
+                   int64_t road_tracks, int64_t road_history, int64_t road_steps,
                    ffi::ResultBuffer<DT> x_out, ffi::ResultBuffer<DT> acc_out, ffi::ResultBuffer<DT> filt_out,
                    ffi::ResultBuffer<ffi::S32> bad_out, ffi::ResultBuffer<DT> cst_out) {
   using T = ffi::NativeType<DT>;
   const auto qd = q.dimensions();
-  // q (L + 1, 4, B) batch last, or (B, L + 1, 4) batch first (a caller's own layout: no transpose)
+  // q (L + 1, 4, B) batch last, or (B, L + 1, 4) batch first (a caller's own layout: no transpose); with
+  // road_tracks > 0 the road is generated here (rkeys, rconst, rwhole) and q is not read
+  const bool gen = road_tracks > 0;
   if (qd.size() != 3 || qd[batch_first ? 2 : 1] != 4)
     return ffi::Error::InvalidArgument("q must have shape (L + 1, 4, B), or (B, L + 1, 4) with batch_first");
-  // the road's batch axis is B or 1 (one road under every car: read with a zero stride, not copied)
-  const int64_t L = (batch_first ? qd[1] : qd[0]) - 1, Bq = batch_first ? qd[0] : qd[2];
   const int64_t B = x_in.dimensions().size() == 2 ? x_in.dimensions()[1] : 0;
+  // the road's batch axis is B or 1 (one road under every car: read with a zero stride, not copied)
+  const int64_t L = gen ? road_steps : (batch_first ? qd[1] : qd[0]) - 1;
+  const int64_t Bq = gen ? B : (batch_first ? qd[0] : qd[2]);
   if (Bq != B && Bq != 1) return ffi::Error::InvalidArgument("q's batch axis must be B or 1");
+  if (gen && (!(road_tracks == 2 || road_tracks == 4) || road_history < 2 || rkeys.dimensions().size() != 2 ||
+              rkeys.dimensions()[0] != 2 || rkeys.dimensions()[1] != B || rconst.dimensions().size() != 2 ||
+              rconst.dimensions()[0] != 3 || rconst.dimensions()[1] != B || rwhole.dimensions()[0] != B))
+    return ffi::Error::InvalidArgument("road generation: keys (2, B), constants (3, B), delays (B), 2 or 4 tracks");
+  if (gen) {
+    for (int64_t b = 0; b < B; b++)
+      if (rwhole.typed_data()[b] < 0 || rwhole.typed_data()[b] > road_history - 2)
+        return ffi::Error::InvalidArgument("road generation: a rear delay beyond the history");
+  }
   const int64_t sT = batch_first ? 4 : 4 * Bq, sI = batch_first ? 1 : Bq;
   const int64_t sB = Bq == 1 ? 0 : (batch_first ? 4 * (L + 1) : 1);
   const int64_t NA = acc_in.dimensions()[0], NSEC = filt_in.dimensions()[0];
@@ -589,6 +842,15 @@ ffi::Error Rollout(ffi::Buffer<DT> q, ffi::Buffer<DT> x_in, ffi::Buffer<DT> car,
     std::vector<T> U(4 * TILE), Cp(std::max<int64_t>(NCP, 1) * TILE), S(std::max<int64_t>(NS, 1) * TILE),
         Z(kind == PSMC ? SC_N * TILE : 1);
     std::vector<int32_t> bad(TILE), fin(TILE);
+    const int H = static_cast<int>(road_history), NT = static_cast<int>(road_tracks);
+    std::vector<uint32_t> rk(gen ? 4 * TILE : 1);
+    std::vector<int32_t> rw(gen ? TILE : 1);
+    std::vector<T> rc(gen ? 3 * TILE : 1), rl(gen ? NT * TILE : 1),
+        rr(gen && NT == 2 ? static_cast<size_t>(2 * H) * TILE : 1);
+    std::vector<float> rs(3 * TILE);
+    RoadTile<T> road{rk.data(), rk.data() + TILE, rk.data() + 2 * TILE, rk.data() + 3 * TILE, rw.data(),
+                     rc.data(), rc.data() + TILE, rc.data() + 2 * TILE, rl.data(), rr.data(),
+                     rs.data(), rs.data() + TILE, rs.data() + 2 * TILE, NT, H};
     for (int64_t tile = first; tile < n_tiles; tile += stride) {
       const int64_t lo = tile * TILE;
       const int n = static_cast<int>(std::min<int64_t>(TILE, B - lo));
@@ -605,8 +867,18 @@ ffi::Error Rollout(ffi::Buffer<DT> q, ffi::Buffer<DT> x_in, ffi::Buffer<DT> car,
         // the force held since the last control instant (the last sample's, in the accumulator)
         for (int i = 0; i < 4; i++) U[i * TILE + j] = active ? A[(U_PREV + i) * TILE + j] : T(0);
         bad[j] = bad_in.typed_data()[b];
-        for (int i = 0; i < 4; i++) qa[i * TILE + j] = Q[b * sB + i * sI];
+        if (gen) {      // the road starts flat (ISO8608Stream.init, .first)
+          road.key0[j] = rkeys.typed_data()[b];
+          road.key1[j] = rkeys.typed_data()[B + b];
+          road.whole[j] = rwhole.typed_data()[b];
+          for (int i = 0; i < 3; i++) rc[i * TILE + j] = rconst.typed_data()[i * B + b];
+          for (int i = 0; i < NT; i++) road.last[i * TILE + j] = T(0);
+          for (int i = 0; i < 4; i++) qa[i * TILE + j] = T(0);
+        } else {
+          for (int i = 0; i < 4; i++) qa[i * TILE + j] = Q[b * sB + i * sI];
+        }
       }
+      if (gen) std::fill(rr.begin(), rr.end(), T(0));
       T* Xp = X.data(); T* Ap = A.data(); T* Fp = Fl.data(); T* Pp = P.data(); int32_t* badp = bad.data();
       T* qap = qa.data(); T* qbp = qb.data(); T* a3p = a3.data(); T* Up = U.data();
       T* d4p = d4.data(); T* v4p = v4.data(); T* zt4p = zt4.data(); int32_t* finp = fin.data();
@@ -616,9 +888,13 @@ ffi::Error Rollout(ffi::Buffer<DT> q, ffi::Buffer<DT> x_in, ffi::Buffer<DT> car,
         const int64_t step = start + s;
         const bool on = step >= k0;
         if (!last) {
-          const T* qn = Q + (s + 1) * sT;
-          for (int j = 0; j < TILE; j++)
-            for (int i = 0; i < 4; i++) qbp[i * TILE + j] = qn[lane[j] * sB + i * sI];
+          if (gen) {
+            road_next(road, step, qbp);
+          } else {
+            const T* qn = Q + (s + 1) * sT;
+            for (int j = 0; j < TILE; j++)
+              for (int i = 0; i < 4; i++) qbp[i * TILE + j] = qn[lane[j] * sB + i * sI];
+          }
           // a control instant: the controller updates (the last sample keeps the held command)
           if (active && step % n_sub == 0) {
             if (kind == SKYHOOK) {
@@ -666,6 +942,30 @@ ffi::Error Rollout(ffi::Buffer<DT> q, ffi::Buffer<DT> x_in, ffi::Buffer<DT> car,
   return ffi::Error::Success();
 }
 
+// The road noise alone (a check of the generator against jax.random in the tests): xi (length, n_tracks, B)
+// float32 at samples start .. start + length - 1 of each car's key, as road.track_noise draws them.
+ffi::Error RoadNoise(ffi::Buffer<ffi::U32> keys, int64_t start, int64_t n_tracks, ffi::ResultBuffer<ffi::F32> out) {
+  const auto od = out->dimensions();
+  if (keys.dimensions().size() != 2 || keys.dimensions()[0] != 2 || od.size() != 3 || od[1] != n_tracks ||
+      od[2] != keys.dimensions()[1] || start < 0)
+    return ffi::Error::InvalidArgument("road noise: keys (2, B), out (length, n_tracks, B), start >= 0");
+  const int64_t B = od[2], len = od[0];
+  for (int64_t b = 0; b < B; b++)
+    for (int64_t t = 0; t < len; t++) {
+      const int64_t m = start + t;
+      uint32_t b0 = 0u, b1 = static_cast<uint32_t>(m / 128);
+      JAXSUSP_THREEFRY(keys.typed_data()[b], keys.typed_data()[B + b], b0, b1);
+      for (int64_t tr = 0; tr < n_tracks; tr++) {
+        uint32_t x0 = 0u, x1 = static_cast<uint32_t>((m % 128) * n_tracks + tr);
+        JAXSUSP_THREEFRY(b0, b1, x0, x1);
+        float x, w, z;
+        JAXSUSP_NORMAL_CENTRAL(x0 ^ x1, x, w, z);
+        out->typed_data()[(t * n_tracks + tr) * B + b] = w >= 5.0f ? normal_tail(x, w) : z;
+      }
+    }
+  return ffi::Error::Success();
+}
+
 }  // namespace
 
 #define JAXSUSP_BIND(DT)                                                                                  \
@@ -681,6 +981,9 @@ ffi::Error Rollout(ffi::Buffer<DT> q, ffi::Buffer<DT> x_in, ffi::Buffer<DT> car,
       .Arg<ffi::Buffer<DT>>()        /* sos */                                                           \
       .Arg<ffi::Buffer<ffi::S32>>()  /* chains */                                                        \
       .Arg<ffi::Buffer<ffi::S32>>()  /* start */                                                         \
+      .Arg<ffi::Buffer<ffi::U32>>()  /* rkeys */                                                         \
+      .Arg<ffi::Buffer<DT>>()        /* rconst */                                                        \
+      .Arg<ffi::Buffer<ffi::S32>>()  /* rwhole */                                                        \
       .Attr<double>("dt")                                                                                \
       .Attr<double>("eps")                                                                               \
       .Attr<int64_t>("k0")                                                                               \
@@ -697,6 +1000,9 @@ ffi::Error Rollout(ffi::Buffer<DT> q, ffi::Buffer<DT> x_in, ffi::Buffer<DT> car,
       .Attr<int64_t>("flags")                                                                            \
       .Attr<int64_t>("n_mf")                                                                             \
       .Attr<double>("model_eps")                                                                         \
+      .Attr<int64_t>("road_tracks")                                                                      \
+      .Attr<int64_t>("road_history")                                                                     \
+      .Attr<int64_t>("road_steps")                                                                       \
       .Ret<ffi::Buffer<DT>>()                                                                            \
       .Ret<ffi::Buffer<DT>>()                                                                            \
       .Ret<ffi::Buffer<DT>>()                                                                            \
@@ -705,3 +1011,6 @@ ffi::Error Rollout(ffi::Buffer<DT> q, ffi::Buffer<DT> x_in, ffi::Buffer<DT> car,
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxsuspRolloutF32, Rollout<ffi::F32>, JAXSUSP_BIND(ffi::F32));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxsuspRolloutF64, Rollout<ffi::F64>, JAXSUSP_BIND(ffi::F64));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxsuspRoadNoise, RoadNoise,
+                              ffi::Ffi::Bind().Arg<ffi::Buffer<ffi::U32>>().Attr<int64_t>("start")
+                                  .Attr<int64_t>("n_tracks").Ret<ffi::Buffer<ffi::F32>>());
