@@ -87,11 +87,15 @@ def test_roads_generated_inside_the_rollout_equal_precomputed_roads():
     speeds = jnp.array([10.0, 20.0, 27.3, 15.0])
     offline = jnp.stack([js.road.iso8608(keys[i], "C", speeds[i], 2.0, 1e-3) for i in range(4)])
     ctrl = js.controllers.skyhook(4000.0, ideal=True)
-    a = js.simulate_metrics(CAR, ctrl, offline, 1e-3, warmup=0.5)
-    b = js.simulate_metrics(CAR, ctrl, js.road.iso8608_stream(keys, "C", speeds, 2.0, 1e-3), 1e-3,
-                            warmup=0.5, chunk_steps=300)
+    stream = js.road.iso8608_stream(keys, "C", speeds, 2.0, 1e-3)
+    a = js.simulate_metrics(CAR, ctrl, offline, 1e-3, warmup=0.5, engine="xla")
+    b = js.simulate_metrics(CAR, ctrl, stream, 1e-3, warmup=0.5, chunk_steps=300, engine="xla")
     for k in ("heave_acc_rms", "roll_acc_peak", "tyre_load_ratio", "heave_acc_wk_rms"):
         np.testing.assert_allclose(b[k], a[k], rtol=1e-12, err_msg=k)
+    # the native kernel (engine auto) draws the stream itself: the same bits, float32 normals to rounding
+    c = js.simulate_metrics(CAR, ctrl, stream, 1e-3, warmup=0.5)
+    for k in ("heave_acc_rms", "roll_acc_peak", "tyre_load_ratio", "heave_acc_wk_rms"):
+        np.testing.assert_allclose(c[k], a[k], rtol=1e-6, err_msg=k)
 
 
 def test_warmup_leaving_no_sample_says_so():
