@@ -199,8 +199,9 @@ class Child:
     def fn(self, p, mode):
         # the library's jit, as the Tuner compiles its steps (float64: XLA:CPU options of jaxsusp._compile)
         tune, jit = self.tune, self.jit
-        if mode == "value":
-            return jit(lambda r, s, sc: tune.loss_and_metrics(p, r, s, sc)[0])
+        if mode in ("value", "value-xla"):       # the library's default engine (native kernel) / XLA's
+            engine = "xla" if mode == "value-xla" else "auto"
+            return jit(lambda r, s, sc: tune.loss_and_metrics(p, r, s, sc, engine)[0])
         return jit(lambda r, s, sc: tune.gradient(p, r, s, sc, mode))
 
     def compile(self, f, *xs):
@@ -236,13 +237,13 @@ class Child:
         p, raw, stream, scale, size = self.problem(label, batch)
         rows, grads = [], {}
         n_dev = len(self.jax.devices())
-        modes = ("value",) + MODES
+        modes = ("value", "value-xla") + MODES
         compiled = {mode: self.compile(self.fn(p, mode), raw, stream, scale) for mode in modes}
         times, outs = self.timed({m: compiled[m][0] for m in modes}, raw, stream, scale)
         for mode in modes:
             _, t_c, temp = compiled[mode]
             ts, out = times[mode], outs[mode]
-            if mode != "value":
+            if not mode.startswith("value"):
                 loss, g = out
                 flat = np.concatenate([np.ravel(np.asarray(v, np.float64)) for v in g.values()])
                 grads[mode] = flat
@@ -355,17 +356,20 @@ def f3(x):
 def report(args, timing, memory, meta):
     rows = [r for res in timing.values() for r in res["rows"]]
     fwd = {(r["item"], r["precision"], r["problem"]): r["steady"] for r in rows if r["mode"] == "value"}
+    fwd_xla = {(r["item"], r["precision"], r["problem"]): r["steady"] for r in rows if r["mode"] == "value-xla"}
     L = []
     L.append(f"## Gradient cost ({args.kind} run, {meta['date']})")
     L.append("")
     L.append(f"Tuning loss of `jaxsusp.tune` (`make_problem(family, names, ...)`), ISO 8608 class C roads at 20 m/s "
              f"generated in the rollout, RK4 at dt = {args.dt * 1e3:g} ms, {args.duration:g} s per road "
              f"(warm-up {args.warmup:g} s), batch sharded over {args.devices} host devices. *forward* = `jit` of the "
-             f"loss value alone (`loss_and_metrics(...)[0]`); *reverse* = `jit(tune.gradient(..., 'reverse'))` "
+             f"loss value alone (`loss_and_metrics(...)[0]`, on the library's default engine: the native kernel for "
+             f"every family here; *forward (XLA)* the same on `engine='xla'`, the engine the gradients run on); *reverse* = `jit(tune.gradient(..., 'reverse'))` "
              f"(`value_and_grad` through the scan checkpointed every {args.checkpoint_every} steps, each control "
              f"period rematerialised); *forward mode* = `jit(tune.gradient(..., 'forward'))` (`vmap` of `jvp` over the basis tangents, one primal pass). steady = min of "
              f"{args.repeats} calls of the AOT-compiled program (one call where it exceeds {args.long:g} s), the programs of a problem called in turn; compile = "
-             f"`lower().compile()`. Ratio = gradient steady / forward steady, same process, same roads.")
+             f"`lower().compile()`. Ratio = gradient steady / forward steady (the default engine's), same process, same "
+             f"roads; *x forward (XLA)* against the XLA engine's forward.")
     L.append("")
     # ---- item 1
     verdicts = []
@@ -377,35 +381,39 @@ def report(args, timing, memory, meta):
         for r in rows:
             if r["item"] != 1:
                 continue
-            base = fwd[(1, r["precision"], r["problem"])]
-            ratio = r["steady"] / base if r["mode"] != "value" else 1.0
-            if r["mode"] != "value":
+            key = (1, r["precision"], r["problem"])
+            base, base_xla = fwd[key], fwd_xla.get(key, float("nan"))
+            ratio = r["steady"] / base
+            ratio_xla = r["steady"] / base_xla
+            if not r["mode"].startswith("value"):
                 key = (r["precision"], r["problem"])
                 if key not in best or ratio < best[key][1]:
-                    best[key] = (r["mode"], ratio, r["n_params"])
+                    best[key] = (r["mode"], ratio, r["n_params"], ratio_xla)
             t.append([r["problem"], r["n_params"], r["precision"],
-                      {"value": "forward (loss only)", "reverse": "reverse", "forward": "forward mode"}[r["mode"]],
-                      f"{r['compile_s']:.1f}", f3(r["steady"]), f"{ratio:.2f}" if r["mode"] != "value" else "1",
+                      {"value": "forward (loss only)", "value-xla": "forward (XLA)", "reverse": "reverse",
+                       "forward": "forward mode"}[r["mode"]],
+                      f"{r['compile_s']:.1f}", f3(r["steady"]), f"{ratio:.2f}", f"{ratio_xla:.2f}",
                       gb(r["temp_bytes"]),
-                      "" if r["mode"] == "value" else f"{r.get('mode_agreement', float('nan')):.1e}",
+                      "" if r["mode"].startswith("value") else f"{r.get('mode_agreement', float('nan')):.1e}",
                       "yes" if r["finite"] else "**no**"])
         L.append(md_table(["problem", "scalars", "precision", "what", "compile s", "steady s", "x forward",
-                           "XLA temp GB", "rev vs fwd-mode grad (max rel)", "finite"], t))
+                           "x forward (XLA)", "XLA temp GB", "rev vs fwd-mode grad (max rel)", "finite"], t))
         L.append("")
         L.append("Best mode per problem (target: gradient step <= "
                  f"{TARGET_RATIO:g}x the forward rollout for up to 16 parameters):")
         L.append("")
         bt = []
-        for (prec, prob), (mode, ratio, n) in best.items():
+        for (prec, prob), (mode, ratio, n, ratio_xla) in best.items():
             ok = ratio <= TARGET_RATIO
             verdicts.append(ok if n <= 16 else None)
-            bt.append([prob, n, prec, mode, f"{ratio:.2f}", "met" if ok else "**missed**"])
-        L.append(md_table(["problem", "scalars", "precision", "best mode", "x forward", f"<= {TARGET_RATIO:g}x"], bt))
+            bt.append([prob, n, prec, mode, f"{ratio:.2f}", f"{ratio_xla:.2f}", "met" if ok else "**missed**"])
+        L.append(md_table(["problem", "scalars", "precision", "best mode", "x forward", "x forward (XLA)",
+                           f"<= {TARGET_RATIO:g}x"], bt))
         L.append("")
         allok = all(v for v in verdicts if v is not None)
         L.append(f"**Target 1 (gradient <= {TARGET_RATIO:g}x forward, <= 16 parameters): "
                  f"{'met' if allok else 'missed'}**" + ("" if allok else " for: " + ", ".join(
-                     f"{prob} {prec} ({ratio:.1f}x, {mode})" for (prec, prob), (mode, ratio, n) in best.items()
+                     f"{prob} {prec} ({ratio:.1f}x, {mode})" for (prec, prob), (mode, ratio, n, _) in best.items()
                      if n <= 16 and ratio > TARGET_RATIO)) + ".")
         L.append("")
     # ---- item 2
@@ -416,7 +424,7 @@ def report(args, timing, memory, meta):
         t = []
         by = {}
         for r in rows:
-            if r["item"] == 2 and r["mode"] != "value":
+            if r["item"] == 2 and not r["mode"].startswith("value"):
                 by.setdefault((r["precision"], r["problem"]), {})[r["mode"]] = r
         for (prec, prob), d in by.items():
             base = fwd[(2, prec, prob)]

@@ -257,14 +257,15 @@ def _roads(problem: TuningProblem, key, n: int, with_scale: bool = True):
     return stream, scale
 
 
-def evaluate(problem: TuningProblem, vehicle, ctrl, stream):
+def evaluate(problem: TuningProblem, vehicle, ctrl, stream, engine: str = "auto"):
     """Streaming metrics of (vehicle, controller) on ``stream``'s roads (batch of cars), each road
-    driven by its plant variant (:func:`plant`)."""
+    driven by its plant variant (:func:`plant`); ``engine`` as :func:`~jaxsusp.simulate_metrics`'s
+    (values on the native kernel where it can run them, derivatives always the XLA engine's)."""
     car = plant(problem, vehicle, int(stream.speed.shape[0]))
     return simulate_metrics(car, ctrl, stream, problem.dt, warmup=problem.warmup, bands=(),
                             checkpoint_every=problem.checkpoint_every, truncate=problem.truncate,
                             travel_limit=problem.weights.travel_limit,
-                            force_limit=problem.weights.force_limit)
+                            force_limit=problem.weights.force_limit, engine=engine)
 
 
 def loss_from_metrics(problem: TuningProblem, m: dict, scale: dict) -> jax.Array:
@@ -285,9 +286,9 @@ def loss_from_metrics(problem: TuningProblem, m: dict, scale: dict) -> jax.Array
     return jnp.mean(comfort + travel + tyre + force + rate)
 
 
-def loss_and_metrics(problem: TuningProblem, raw: dict, stream, scale):
+def loss_and_metrics(problem: TuningProblem, raw: dict, stream, scale, engine: str = "auto"):
     vehicle, ctrl = apply(problem, raw)
-    m = evaluate(problem, vehicle, ctrl, stream)
+    m = evaluate(problem, vehicle, ctrl, stream, engine)
     return loss_from_metrics(problem, m, scale), m
 
 
