@@ -122,22 +122,29 @@ def _build(compiler: str) -> str:
     return path
 
 
-@functools.cache
 def available() -> tuple[bool, str]:
     """``(True, library path)`` once the kernel is built and registered with XLA, else
     ``(False, why not)``. Built on the first call; later calls are free."""
-    with _lock:
-        compiler = shutil.which(os.environ.get("CXX", "g++"))
-        if compiler is None:
-            return False, f"no C++ compiler found ({os.environ.get('CXX', 'g++')}; set CXX to one)"
-        try:
-            path = _build(compiler)
-            lib = ctypes.CDLL(path)
-            for target, symbol in (*TARGETS.values(), NOISE_TARGET):
-                jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(getattr(lib, symbol)), platform="cpu")
-        except Exception as e:        # noqa: BLE001 -- any failure means: use the XLA engine
-            return False, f"the native kernel could not be built: {e}"
-        return True, path
+    with _lock:                   # the check and the cache together: one build and registration
+        return _available()
+
+
+@functools.cache
+def _available() -> tuple[bool, str]:
+    compiler = shutil.which(os.environ.get("CXX", "g++"))
+    if compiler is None:
+        return False, f"no C++ compiler found ({os.environ.get('CXX', 'g++')}; set CXX to one)"
+    try:
+        path = _build(compiler)
+        lib = ctypes.CDLL(path)
+        for target, symbol in (*TARGETS.values(), NOISE_TARGET):
+            jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(getattr(lib, symbol)), platform="cpu")
+    except Exception as e:        # noqa: BLE001 -- any failure means: use the XLA engine
+        return False, f"the native kernel could not be built: {e}"
+    return True, path
+
+
+available.cache_clear = _available.cache_clear      # forget the outcome (a test changes CXX)
 
 
 def cpu_threads() -> int:
@@ -161,6 +168,7 @@ def unsupported(params, controller, dtype, road=None) -> str | None:
     """Why the native kernel cannot run the car ``params`` under ``controller`` in ``dtype`` on ``road``
     (None: it can). Static facts only: the controller's class, the actuator and tyre models, the dtype,
     the backend and, for a road stream, the random number generator its keys are for."""
+    controller = _law(controller)
     kind = type(controller).__name__
     from . import controllers
 
@@ -173,11 +181,13 @@ def unsupported(params, controller, dtype, road=None) -> str | None:
     if params.tyre_liftoff:
         return "it runs the two-sided tyre only (tyre_liftoff = False)"
     model = getattr(controller, "model", None)
-    if model is not None and model.actuator_tau is not None:
+    # Skyhook's law does not use its model's actuator (LQR's gain and PSMC's prediction do)
+    if kind != "Skyhook" and model is not None and model.actuator_tau is not None:
         return (f"it runs controllers designed for the ideal actuator only (the {kind} model's actuator_tau "
                 f"is {model.actuator_tau!r}; model_actuator_tau=None designs for the ideal one)")
-    if kind == "PSMC" and not 1 <= np.shape(controller.centres)[2] <= MAX_MEMBERSHIPS:
-        return f"it runs 1 to {MAX_MEMBERSHIPS} fuzzy memberships per input (got {np.shape(controller.centres)[2]})"
+    # the caller's layout: batch axes lead, the memberships are the last axis
+    if kind == "PSMC" and not 1 <= np.shape(controller.centres)[-1] <= MAX_MEMBERSHIPS:
+        return f"it runs 1 to {MAX_MEMBERSHIPS} fuzzy memberships per input (got {np.shape(controller.centres)[-1]})"
     if np.dtype(dtype).name not in TARGETS:
         return f"it runs float32 and float64 only (got {np.dtype(dtype).name})"
     if road is not None and not isinstance(road, (jax.Array, np.ndarray)):
@@ -189,6 +199,16 @@ def unsupported(params, controller, dtype, road=None) -> str | None:
         return f"it runs on the CPU only (the default backend is {jax.default_backend()})"
     ok, why = available()
     return None if ok else why
+
+
+def _law(controller):
+    """The controller whose law runs: a :class:`~jaxsusp.controllers.Designed` wrapper (a design
+    computed once, as the sweeps build them) runs its inner controller's law."""
+    from .controllers.base import Designed
+
+    while type(controller) is Designed:
+        controller = controller.inner
+    return controller
 
 
 def _rows(value, event_shape, B: int, dtype):
@@ -205,6 +225,7 @@ def _controller_rows(controller, params, x0, q0, dt_control: float, B: int, dtyp
     from .controllers.base import Observation
     from .model import car_matrices
 
+    controller = _law(controller)          # prepared: a Designed's inner controller carries its design
     kind = KINDS[type(controller).__name__]
     rows = functools.partial(_rows, B=B, dtype=dtype)
     one = jnp.zeros((1, B), dtype)

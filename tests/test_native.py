@@ -325,3 +325,28 @@ def test_build_is_cached_atomic_and_reports_failures(tmp_path, monkeypatch):
     with pytest.raises(RuntimeError, match="no such flag"):
         native._build(str(broken))
     assert os.listdir(tmp_path / "cache") == [os.path.basename(path)]
+
+
+def test_designed_controllers_run_natively_as_the_sweeps_build_them():
+    # the sweeps wrap every grid point's controller in controllers.designed (its design computed once)
+    sim = __import__("importlib").import_module("jaxsusp.simulate")
+    psmc = js.controllers.designed(js.controllers.psmc(CAR))
+    assert sim._native_engine("auto", CAR, psmc, jnp.float64)
+    q = roads(2, 0.5, road_class="C")
+    assert_close(*both(q, controller=psmc), rtol=1e-9, atol=1e-12)
+    # batched memberships: their count is the last axis of the caller's layout
+    c = js.controllers.psmc(CAR)
+    wide = c.replace(centres=jnp.zeros((2, 3, 2, 11)), widths=jnp.ones((2, 3, 2, 11)))
+    assert "1 to 9 fuzzy memberships" in native.unsupported(CAR, wide, jnp.float64)
+
+
+def test_a_nan_in_the_law_is_flagged_as_on_the_xla_engine():
+    q = roads(2, 0.3, road_class="C")
+
+    def diverged(eta, engine):
+        return js.simulate_metrics(CAR, js.controllers.psmc(CAR, eta=eta), q, DT, engine=engine)["diverged"]
+
+    eta = jnp.asarray([jnp.nan, 0.1, 0.2])       # traced: no validation catches it before the run
+    for engine in ("xla", "native"):
+        got = jax.jit(diverged, static_argnames="engine")(eta, engine)
+        np.testing.assert_array_equal(np.asarray(got), [1.0, 1.0], err_msg=engine)

@@ -132,15 +132,15 @@ static inline void filter(T* acc, T* filt, const T* acc3, bool on, const Chains<
 }
 
 // max and min by value (std::max returns a reference, which GCC keeps as a branch inside the lane loop).
-// Unlike jnp.maximum they drop a NaN; where that could matter the state is non-finite too, the car is
-// flagged diverged and finalize makes every metric NaN.
+// Unlike jnp.maximum they may drop a NaN: they serve the running peaks, where the state is then
+// non-finite too, the car is flagged diverged and finalize makes every metric NaN.
 template <typename T>
 static inline T maxv(T p, T q) { return p > q ? p : q; }
 template <typename T>
 static inline T minv(T p, T q) { return p < q ? p : q; }
-// jnp.clip(u, -m, m)
+// jnp.clip(u, -m, m), a NaN kept (as jnp.clip keeps it: the state turns NaN and the car is flagged)
 template <typename T>
-static inline T clipv(T u, T m) { return minv(maxv(u, -m), m); }
+static inline T clipv(T u, T m) { return u > m ? m : (u < -m ? -m : u); }
 
 // exp(x) for x <= 0 in vector code (libm's exp is a call GCC does not vectorise without fast-math):
 // Cody-Waite reduction x = n ln2 + r, |r| <= ln2 / 2, a Taylor polynomial for exp(r) (error below
@@ -149,7 +149,7 @@ static inline T clipv(T u, T m) { return minv(maxv(u, -m), m); }
 // with flushed denormals gives 0 or a denormal there, which no result of the fuzzy system can tell
 // apart (memberships are divided by their sum, which is at least 1).
 static inline double exp_nonpositive(double x) {
-  x = maxv(x, -708.0);
+  x = x < -708.0 ? -708.0 : x;                           // a NaN stays NaN
   const double magic = 6755399441055744.0;               // 1.5 * 2^52: adding it rounds to an integer
   const double t = x * 1.4426950408889634 + magic;
   const double n = t - magic;
@@ -169,7 +169,7 @@ static inline double exp_nonpositive(double x) {
 }
 
 static inline float exp_nonpositive(float x) {
-  x = maxv(x, -87.0f);
+  x = x < -87.0f ? -87.0f : x;
   const float magic = 12582912.0f;                         // 1.5 * 2^23
   const float t = x * 1.44269504f + magic;
   const float n = t - magic;
@@ -602,7 +602,7 @@ static void psmc_update(const T* __restrict Cp, T* __restrict S, const T* __rest
 #pragma GCC unroll 4
       for (int i = 0; i < 4; i++) fh += Cp[(PS_GM + 4 * o + i) * TILE + j] * F[i];
       const T s = sigma / Cp[(PS_EPS + o) * TILE + j];
-      const T sw = sat ? clipv(s, T(1)) : (s > T(0) ? T(1) : (s < T(0) ? T(-1) : T(0)));
+      const T sw = sat ? clipv(s, T(1)) : (s > T(0) ? T(1) : (s < T(0) ? T(-1) : s * T(0)));   // jnp.sign
       Z[(SC_E + o) * TILE + j] = e;
       Z[(SC_DE + o) * TILE + j] = de;
       Z[(SC_SIG + o) * TILE + j] = sigma;
@@ -779,6 +779,13 @@ ffi::Error Rollout(ffi::Buffer<DT> q, ffi::Buffer<DT> x_in, ffi::Buffer<DT> car,
   const int64_t L = gen ? road_steps : (batch_first ? qd[1] : qd[0]) - 1;
   const int64_t Bq = gen ? B : (batch_first ? qd[0] : qd[2]);
   if (Bq != B && Bq != 1) return ffi::Error::InvalidArgument("q's batch axis must be B or 1");
+  if (x_in.dimensions().size() != 2 || car.dimensions().size() != 2 || acc_in.dimensions().size() != 2 ||
+      bad_in.dimensions().size() != 1 || rwhole.dimensions().size() != 1 || start_buf.element_count() < 1 ||
+      sos.dimensions().size() != 2 || sos.dimensions()[1] != 5 || chains.dimensions().size() != 2 ||
+      chains.dimensions()[1] != 4)
+    return ffi::Error::InvalidArgument("x, car, acc (2-D), bad, rwhole (1-D), start, sos (NSEC, 5), chains (NCH, 4)");
+  if (gen && start_buf.typed_data()[0] != 0)
+    return ffi::Error::InvalidArgument("road generation starts at step 0 (one call for the whole run)");
   if (gen && (!(road_tracks == 2 || road_tracks == 4) || road_history < 2 || rkeys.dimensions().size() != 2 ||
               rkeys.dimensions()[0] != 2 || rkeys.dimensions()[1] != B || rconst.dimensions().size() != 2 ||
               rconst.dimensions()[0] != 3 || rconst.dimensions()[1] != B || rwhole.dimensions()[0] != B))
