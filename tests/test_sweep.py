@@ -553,7 +553,9 @@ def test_save_traces(tmp_path):
         # the trace is the same rollout as the sweep's first realisation
         rms = float(np.sqrt(np.mean(z["body_accel"][0, 500:, 0] ** 2)))
     r = load_results(out)
-    np.testing.assert_allclose(rms, r["heave_acc_rms"][(r["point"] == 0) & (r["realisation"] == 0)][0], rtol=1e-9)
+    # the trace runs on the XLA engine, the sweep's metrics on the native kernel, which draws the road
+    # itself (the same bits, the normals to float32 rounding): ~1e-9 apart in float64
+    np.testing.assert_allclose(rms, r["heave_acc_rms"][(r["point"] == 0) & (r["realisation"] == 0)][0], rtol=1e-6)
 
 
 @pytest.mark.slow
