@@ -376,6 +376,22 @@ static void lqr_update(const T* __restrict Cp, const T* __restrict X, const T* _
 constexpr int SC_E = 0, SC_DE = 3, SC_SIG = 6, SC_BASE = 9, SC_D = 12, SC_MAX = 15, SC_SUM = 16, SC_M = 17;
 constexpr int SC_N = SC_M + 6 * MAX_MF;
 
+// The projection of the adaptive law onto |w| <= M0 (fuzzy.adapt): the rules' weights w (nr, TILE) of the
+// cars whose squared norm n2 exceeds M0^2 rescaled onto the ball; sc is scratch (TILE).
+template <typename T>
+static void project_weights(const T* __restrict Cp, const T* __restrict n2, T* __restrict sc, T* __restrict w, int nr) {
+#pragma omp simd
+  for (int j = 0; j < TILE; j++) {
+    const T M0 = Cp[PS_M0 * TILE + j], b2 = M0 * M0;
+    sc[j] = n2[j] > b2 ? M0 * (T(1) / std::sqrt(maxv(n2[j], b2))) : T(1);
+  }
+  for (int r = 0; r < nr; r++) {
+    T* wr = w + r * TILE;
+#pragma omp simd
+    for (int j = 0; j < TILE; j++) wr[j] = wr[j] * sc[j];
+  }
+}
+
 // The fuzzy system of psmc_update for any number of memberships: loops over memberships and rules with
 // the lanes innermost.
 template <typename T>
@@ -452,21 +468,29 @@ static void psmc_fuzzy(const T* __restrict Cp, T* __restrict S, T* __restrict Z,
       const T M0 = Cp[PS_M0 * TILE + j];
       project |= int(n2[j] > M0 * M0);
     }
-    if (project) {       // the projection onto |w| <= M0 (rarely active: only then a pass to rescale)
-      T* sc = acc;
-#pragma omp simd
-      for (int j = 0; j < TILE; j++) {
-        const T M0 = Cp[PS_M0 * TILE + j], b2 = M0 * M0;
-        sc[j] = n2[j] > b2 ? M0 * (T(1) / std::sqrt(maxv(n2[j], b2))) : T(1);
-      }
-      for (int r = 0; r < nr; r++) {
-        T* wr = w + r * TILE;
-#pragma omp simd
-        for (int j = 0; j < TILE; j++) wr[j] = wr[j] * sc[j];
-      }
-    }
+    if (project) project_weights(Cp, n2, acc, w, nr);   // rarely active: only then a pass to rescale
   }
 }
+
+// The 5 normalised memberships M[k] of input value XV, row ROW (= 2 output + input) of the centres and
+// reciprocal widths, for lane j: exp(-(x - p)^2 / (2 q^2)) over their largest, divided by their sum. A macro
+// for the reason of JAXSUSP_DERIV (a function taking the lane's small array by address stops GCC).
+#define JAXSUSP_MEMBERSHIPS5(XV, ROW, M)                                                                 \
+  do {                                                                                                   \
+    const T x_ = (XV);                                                                                   \
+    T lm_[5], mx_ = T(0), sum_ = T(0);                                                                   \
+    _Pragma("GCC unroll 5") for (int k_ = 0; k_ < 5; k_++) {                                             \
+      const T z_ = (x_ - Cp[(CEN + (ROW) * 5 + k_) * TILE + j]) * Cp[(WID + (ROW) * 5 + k_) * TILE + j]; \
+      lm_[k_] = T(-0.5) * (z_ * z_);                                                                     \
+      mx_ = k_ == 0 ? lm_[k_] : maxv(mx_, lm_[k_]);                                                      \
+    }                                                                                                    \
+    _Pragma("GCC unroll 5") for (int k_ = 0; k_ < 5; k_++) {                                             \
+      M[k_] = exp_nonpositive(lm_[k_] - mx_);                                                            \
+      sum_ += M[k_];                                                                                     \
+    }                                                                                                    \
+    const T r_ = T(1) / sum_;                                                                            \
+    _Pragma("GCC unroll 5") for (int k_ = 0; k_ < 5; k_++) M[k_] = M[k_] * r_;                           \
+  } while (0)
 
 // The fuzzy system of psmc_update for the article's 5 memberships per input, fused: per output one lane
 // loop holds a car's 10 memberships in registers through the normalisation, the estimate and the
@@ -486,36 +510,8 @@ static void psmc_fuzzy5(const T* __restrict Cp, T* __restrict S, T* __restrict Z
 #pragma omp simd reduction(| : project)
     for (int j = 0; j < TILE; j++) {
       T m0[n], m1[n];
-      {
-        const T x = e[j];
-        T lm[n], mx = T(0), sum = T(0);
-#pragma GCC unroll 5
-        for (int k = 0; k < n; k++) {
-          const T z = (x - Cp[(CEN + (2 * o) * n + k) * TILE + j]) * Cp[(WID + (2 * o) * n + k) * TILE + j];
-          lm[k] = T(-0.5) * (z * z);
-          mx = k == 0 ? lm[k] : maxv(mx, lm[k]);
-        }
-#pragma GCC unroll 5
-        for (int k = 0; k < n; k++) { m0[k] = exp_nonpositive(lm[k] - mx); sum += m0[k]; }
-        const T r = T(1) / sum;
-#pragma GCC unroll 5
-        for (int k = 0; k < n; k++) m0[k] = m0[k] * r;
-      }
-      {
-        const T x = de[j];
-        T lm[n], mx = T(0), sum = T(0);
-#pragma GCC unroll 5
-        for (int k = 0; k < n; k++) {
-          const T z = (x - Cp[(CEN + (2 * o + 1) * n + k) * TILE + j]) * Cp[(WID + (2 * o + 1) * n + k) * TILE + j];
-          lm[k] = T(-0.5) * (z * z);
-          mx = k == 0 ? lm[k] : maxv(mx, lm[k]);
-        }
-#pragma GCC unroll 5
-        for (int k = 0; k < n; k++) { m1[k] = exp_nonpositive(lm[k] - mx); sum += m1[k]; }
-        const T r = T(1) / sum;
-#pragma GCC unroll 5
-        for (int k = 0; k < n; k++) m1[k] = m1[k] * r;
-      }
+      JAXSUSP_MEMBERSHIPS5(e[j], 2 * o, m0);
+      JAXSUSP_MEMBERSHIPS5(de[j], 2 * o + 1, m1);
       const T lam = hc * Cp[PS_RATE * TILE + j], sgm = sg[j];
       T acc = T(0), nn = T(0);
 #pragma GCC unroll 5
@@ -534,19 +530,7 @@ static void psmc_fuzzy5(const T* __restrict Cp, T* __restrict S, T* __restrict Z
       const T M0 = Cp[PS_M0 * TILE + j];
       project |= int(nn > M0 * M0);
     }
-    if (project) {      // the projection onto |w| <= M0 (rarely active: only then a pass to rescale)
-      T* sc = Z + SC_SUM * TILE;
-#pragma omp simd
-      for (int j = 0; j < TILE; j++) {
-        const T M0 = Cp[PS_M0 * TILE + j], b2 = M0 * M0;
-        sc[j] = n2row[j] > b2 ? M0 * (T(1) / std::sqrt(maxv(n2row[j], b2))) : T(1);
-      }
-      for (int r = 0; r < nr; r++) {
-        T* wr = w + r * TILE;
-#pragma omp simd
-        for (int j = 0; j < TILE; j++) wr[j] = wr[j] * sc[j];
-      }
-    }
+    if (project) project_weights(Cp, n2row, Z + SC_SUM * TILE, w, nr);
   }
 }
 
