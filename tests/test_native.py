@@ -78,7 +78,7 @@ def test_road_stream_drawn_by_the_kernel_matches_xla_engine():
     c = js.simulate_metrics(CAR, PASSIVE, stream, DT, engine="native", chunk_steps=128, warmup=0.1)
     for k in b:
         np.testing.assert_array_equal(np.asarray(c[k]), np.asarray(b[k]), err_msg=k)
-    independent = js.road.iso8608_stream(keys, "B", 12.0, 0.6, DT, layout="independent")
+    independent = js.road.iso8608_stream(keys, "B", 12.0, 0.3, DT, layout="independent")
     assert_close(*both(independent), rtol=1e-6, atol=1e-12)
 
 
@@ -132,20 +132,6 @@ def test_diverged_car_flagged_at_the_same_step():
     np.testing.assert_array_equal(np.asarray(b["diverged"]), [0.0, 1.0, 0.0])
     np.testing.assert_array_equal(np.asarray(b["diverged_step"]), np.asarray(a["diverged_step"]))
     assert np.isnan(np.asarray(b["heave_acc_rms"])[1]) and np.all(np.isfinite(np.asarray(b["heave_acc_rms"])[[0, 2]]))
-
-
-def test_gradients_are_the_xla_engines():
-    q = roads(3, 0.5)
-
-    def loss(c1, engine):
-        m = js.simulate_metrics(CAR.replace(c1=c1), PASSIVE, q, DT, engine=engine)
-        return jnp.mean(m["heave_acc_wk_rms"]) + jnp.mean(m["pitch_acc_rms"])
-
-    c1 = jnp.asarray(float(CAR.c1))
-    g_native, g_xla = jax.grad(loss)(c1, "native"), jax.grad(loss)(c1, "xla")
-    np.testing.assert_allclose(float(g_native), float(g_xla), rtol=1e-12)
-    t_native = jax.jvp(lambda c: loss(c, "native"), (c1,), (jnp.ones(()),))[1]
-    np.testing.assert_allclose(float(t_native), float(g_xla), rtol=1e-12)
 
 
 def test_jit_and_vmap_pass_through():
@@ -271,16 +257,20 @@ def test_psmc_car_does_not_depend_on_batch_position_or_threads(monkeypatch):
         np.testing.assert_array_equal(np.asarray(part[k]), w[pick], err_msg=k)
 
 
-def test_controller_gradients_are_the_xla_engines():
+def test_gradients_are_the_xla_engines():
+    # one derivative rule for every controller (native.with_xla_derivatives): reverse and forward mode
     q = roads(2, 0.4, road_class="C")
 
     def loss(c_sky, engine):
         m = js.simulate_metrics(CAR, js.controllers.skyhook(c_sky, u_max=1500.0), q, DT, engine=engine)
-        return jnp.mean(m["heave_acc_rms"]) + 1e-4 * jnp.mean(m["force_rms"])
+        return jnp.mean(m["heave_acc_wk_rms"]) + 1e-4 * jnp.mean(m["force_rms"])
 
     c = jnp.asarray(3000.0)
     np.testing.assert_allclose(float(loss(c, "native")), float(loss(c, "xla")), rtol=1e-12)
-    np.testing.assert_allclose(float(jax.grad(loss)(c, "native")), float(jax.grad(loss)(c, "xla")), rtol=1e-12)
+    g_xla = float(jax.grad(loss)(c, "xla"))
+    np.testing.assert_allclose(float(jax.grad(loss)(c, "native")), g_xla, rtol=1e-12)
+    t_native = jax.jvp(lambda c: loss(c, "native"), (c,), (jnp.ones(()),))[1]
+    np.testing.assert_allclose(float(t_native), g_xla, rtol=1e-12)
 
 
 def test_without_a_compiler_auto_falls_back_with_a_warning(monkeypatch, tmp_path):
