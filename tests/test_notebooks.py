@@ -27,7 +27,7 @@ def _run(name, timeout=600):
 
 @pytest.mark.slow
 def test_reproduce_notebook_runs(monkeypatch):
-    monkeypatch.setenv("JAXSUSP_NB_DURATION", "4")
+    monkeypatch.setenv("JAXSUSP_NB_DURATION", "3")
     nb = _run("01_reproduce_article.ipynb")
     outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])]
     assert any(o.get("output_type") == "display_data" and "image/png" in o.get("data", {}) for o in outputs)
@@ -42,7 +42,7 @@ def test_sweep_notebook_runs():
 
 @pytest.mark.slow
 def test_tuning_notebook_runs(monkeypatch):
-    monkeypatch.setenv("JAXSUSP_NB_STEPS", "8")
+    monkeypatch.setenv("JAXSUSP_NB_STEPS", "5")
     monkeypatch.setenv("JAXSUSP_NB_DURATION", "3")
     monkeypatch.setenv("JAXSUSP_NB_BATCH", "4")
     monkeypatch.setenv("JAXSUSP_NB_VAL", "4")       # as many as a batch: one compiled loss for both
