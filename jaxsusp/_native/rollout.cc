@@ -131,13 +131,11 @@ static inline void filter(T* acc, T* filt, const T* acc3, bool on, const Chains<
   }
 }
 
-// max and min by value (std::max returns a reference, which GCC keeps as a branch inside the lane loop).
+// max by value (std::max returns a reference, which GCC keeps as a branch inside the lane loop).
 // Unlike jnp.maximum they may drop a NaN: they serve the running peaks, where the state is then
 // non-finite too, the car is flagged diverged and finalize makes every metric NaN.
 template <typename T>
 static inline T maxv(T p, T q) { return p > q ? p : q; }
-template <typename T>
-static inline T minv(T p, T q) { return p < q ? p : q; }
 // jnp.clip(u, -m, m), a NaN kept (as jnp.clip keeps it: the state turns NaN and the car is flagged)
 template <typename T>
 static inline T clipv(T u, T m) { return u > m ? m : (u < -m ? -m : u); }
@@ -539,7 +537,6 @@ static void psmc_fuzzy5(const T* __restrict Cp, T* __restrict S, T* __restrict Z
 template <typename T, bool lowpass, bool sat>
 static void psmc_update(const T* __restrict Cp, T* __restrict S, const T* __restrict X, T* __restrict U,
                         T* __restrict Z, int n, T hc, T meps) {
-  const int nr = n * n, CEN = PS_CEN, WID = PS_CEN + 6 * n;
 #pragma omp simd
   for (int j = 0; j < TILE; j++) {
     T yw[3], ddyr[3];
