@@ -456,6 +456,29 @@ class Bench:
         for prec in PRECISIONS:
             peers.rk4_rollout_numba(self.p, self.np.zeros((2, 5, 4), self.dtypes[prec]), self.dt)
 
+    def numba_pipeline_time(self, prec, B, duration, repeats):
+        """The numba peer doing the pipeline's whole work (peers.pipeline_numba): the stream's OU
+        constants and rear delays, roads drawn in its loop with numba's own generator (seeded per car),
+        RK4, and every statistic with the library's filter bank. Returns (times, heave acc RMS (B,))."""
+        js, np = self.js, self.np
+        from jaxsusp import metrics, native
+        from jaxsusp.road import _split_delay
+        dtype = self.dtypes[prec]
+        s = self.stream(prec, B, duration)
+        a, b, ds = s._ou(dtype)
+        whole, frac = _split_delay(s.wheelbase.astype(dtype) / ds, dtype, s.history - 2)
+        road = dict(a=np.asarray(a), b=np.asarray(b), whole=np.asarray(whole), frac=np.asarray(frac),
+                    history=s.history, div_deflection=metrics.DIVERGENCE_DEFLECTION)
+        sos, chains, quartic, rows, n_rows = native._filter_bank(
+            self.dt, True, inspect.signature(js.simulate_metrics).parameters["bands"].default)
+        filters = (sos, chains, quartic, rows["w4"], n_rows)
+        n, k0 = s.n_steps, self.n_steps(self.warmup_for(duration), self.dt)
+        small = {k: (v[:2] if hasattr(v, "shape") else v) for k, v in road.items()}
+        self.peers.pipeline_numba(self.p, small, filters, 4, self.dt, 1, dtype=dtype)     # compile
+        ts, (acc, bad) = timed(lambda: self.peers.pipeline_numba(self.p, road, filters, n, self.dt, k0,
+                                                                 seed=SEED, dtype=dtype), repeats)
+        return ts, np.sqrt(acc[:, 0].astype(np.float64) / (n + 1 - k0)), int(np.sum(bad >= 0))
+
     def numba_time(self, q, repeats):
         ts, (sumsq, _) = timed(lambda: self.peers.rk4_rollout_numba(self.p, q, self.dt), repeats)
         return ts, sumsq
@@ -619,6 +642,12 @@ def main(argv=None):
         numba_t[prec] += ts
         numba_heave[prec] = np.sqrt(sumsq.astype(np.float64) / (n + 1))
         log(f"  numba {prec}: {min(ts):.3f} s, {B * D / min(ts):,.0f} vehicle-s/s")
+    log("numba doing the pipeline's whole work (roads drawn in its loop, every statistic)")
+    numba_same = {}
+    for prec in args.precisions:
+        ts, h, nbad = b.numba_pipeline_time(prec, B, D, args.repeats)
+        numba_same[prec] = dict(steady=min(ts), median=statistics.median(ts), vs=B * D / min(ts), heave=h, bad=nbad)
+        log(f"  numba pipeline {prec}: {min(ts):.3f} s, {B * D / min(ts):,.0f} vehicle-s/s")
 
     # ---- 1. the pipeline, every controller ----
     log(f"pipeline: {B} x {D:g} s, roads in the rollout, {b.n_dev} devices")
@@ -687,6 +716,16 @@ def main(argv=None):
     for key, r in list(pipe.items()) + [(("passive (array road)", p_), r_) for p_, r_ in pre.items()]:
         if r["diverged"]:
             checks.append((f"diverged cars, {key} (must be 0)", float(r["diverged"]), 0.0))
+    for prec, r in numba_same.items():
+        # other road realisations (numba's generator), the same road statistics: the mean heave RMS of
+        # the batch agrees within 4 standard errors of the difference of two independent means
+        hj, hn = pipe[("passive", prec)]["heave"], r["heave"]
+        se = float(np.sqrt(np.var(hj) / len(hj) + np.var(hn) / len(hn)))
+        checks.append((f"numba pipeline {prec} (its own roads) vs jaxsusp, mean heave acc RMS of the batch "
+                       f"({np.mean(hn):.4f} vs {np.mean(hj):.4f} m/s^2), in standard errors",
+                       abs(float(np.mean(hn) - np.mean(hj))) / se, 4.0))
+        if r["bad"]:
+            checks.append((f"diverged cars, numba pipeline {prec} (must be 0)", float(r["bad"]), 0.0))
     if ("numpy", "float64") in peers:
         checks.append(("NumPy float64 vs numba float64, heave acc RMS", peers[("numpy", "float64")]["err"], 1e-6))
     if ("scipy", "float64") in peers:
@@ -768,7 +807,7 @@ def main(argv=None):
         plot(path, scal_b, scal_d, numba, args)
         log(f"plot written to {os.path.relpath(path, ROOT)}")
     text = report(args, b, R, pipe, pre, numba, gen, peers, checks, cost, road_fl, peak, scal_b, scal_d, mem,
-                  native_peak)
+                  native_peak, numba_same)
     print()
     print(text)
     if args.out:
@@ -847,7 +886,8 @@ def hitmiss(ok):
 
 
 def report(args, b, R, pipe, pre, numba, gen, peers, checks, cost, road_fl, peak, scal_b, scal_d, mem,
-           native_peak=None):
+           native_peak=None, numba_same=None):
+    numba_same = numba_same or {}
     native_peak = native_peak or {}
     import jax
     import jaxlib
@@ -887,6 +927,11 @@ def report(args, b, R, pipe, pre, numba, gen, peers, checks, cost, road_fl, peak
                      f"iso8608 vmapped ({gen[prec]['steady']:.2f} s)", f"{os.cpu_count()} thr", "",
                      fmt_s(nbr["steady"] + gen[prec]["steady"]), "", f"{nbr['vs_with_roads']:,.0f}",
                      *ratio(nbr["vs_with_roads"], prec)])
+        if prec in numba_same:
+            r = numba_same[prec]
+            rows.append(["numba `prange`, the same work (peers.pipeline_numba)", "passive", prec, f"{B} x {D:g} s",
+                         "drawn in its loop (numba's generator)", f"{os.cpu_count()} thr", "", fmt_s(r["steady"]),
+                         fmt_s(r["median"]), f"{r['vs']:,.0f}", *ratio(r["vs"], prec)])
     for prec in args.precisions:
         for c in args.controllers:
             r = pipe[(c, prec)]
@@ -930,12 +975,23 @@ def report(args, b, R, pipe, pre, numba, gen, peers, checks, cost, road_fl, peak
         L.append(f"- passive float32 at least {TARGET_X_NUMBA_F32:g}x numba float32: measured **{x:.2f}x** "
                  f"({x64}{pipe[('passive', 'float32')]['vs'] / numba['float32']['vs_with_roads']:.2f}x "
                  f"numba float32 with its road generation counted): {hitmiss(x >= TARGET_X_NUMBA_F32)}.")
+        if "float32" in numba_same:
+            xs = pipe[("passive", "float32")]["vs"] / numba_same["float32"]["vs"]
+            tg["f32_same"] = xs
+            L.append(f"- the same target against the numba peer doing the pipeline's whole work (roads drawn in "
+                     f"its loop, RK4, every statistic and filter: `peers.pipeline_numba`): measured **{xs:.2f}x**: "
+                     f"{hitmiss(xs >= TARGET_X_NUMBA_F32)}.")
     if "float64" in args.precisions:
         x = pipe[("passive", "float64")]["vs"] / nb64
         tg["f64"] = x
         L.append(f"- passive float64 ahead of numba float64: measured **{x:.2f}x** "
                  f"({pipe[('passive', 'float64')]['vs'] / numba['float64']['vs_with_roads']:.2f}x with numba's road "
                  f"generation counted): {hitmiss(x > TARGET_X_NUMBA_F64)}.")
+        if "float64" in numba_same:
+            xs = pipe[("passive", "float64")]["vs"] / numba_same["float64"]["vs"]
+            tg["f64_same"] = xs
+            L.append(f"- the same target against the numba peer doing the pipeline's whole work: measured "
+                     f"**{xs:.2f}x**: {hitmiss(xs > TARGET_X_NUMBA_F64)}.")
     if "psmc" in args.controllers:
         for prec in args.precisions:
             x = pipe[("psmc", prec)]["vs"] / pipe[("passive", prec)]["vs"]

@@ -4,6 +4,13 @@
   car's 14 states in local scalars with the time loop inside the prange loop.
 - ``rk4_rollout_numpy(p, q, dt, u=None)``: plain vectorised NumPy (batch-last state); it
   lives in ``tests/reference_model.py`` (single copy) and is re-exported here.
+- ``pipeline_numba(p, road, filters, n_steps, dt, k0, seed)``: the sweep pipeline's whole work in
+  numba, as a user would write it: each car's road drawn inside its time loop (numba's
+  ``np.random.standard_normal``, seeded per car, through the same OU recursion and rear-wheel delay
+  as ``jaxsusp.road.ISO8608Stream``), the same RK4, and every statistic that
+  ``jaxsusp.simulate_metrics`` accumulates for the passive car (sums of squares and peaks of the
+  body accelerations, suspension and tyre deflections, tyre-lift counts, divergence flags, and the
+  ISO 2631 weighting and band filters as the same biquad chains).
 
 Both use the same convention: q (B, T, 4) road samples at t_k = k*dt, linearly
 interpolated inside each of the T-1 RK4 steps (stages 2 and 3 see (q_k + q_{k+1})/2,
@@ -29,7 +36,7 @@ from reference_model import PAPER, PARAM_ORDER, params_tuple, rk4_rollout_numpy 
 
 import numba  # noqa: E402
 
-__all__ = ["rk4_rollout_numba", "rk4_rollout_numpy", "PAPER", "PARAM_ORDER", "params_tuple"]
+__all__ = ["rk4_rollout_numba", "rk4_rollout_numpy", "pipeline_numba", "PAPER", "PARAM_ORDER", "params_tuple"]
 
 
 @numba.njit(inline="always", fastmath=False, cache=False)
@@ -153,6 +160,119 @@ def rk4_rollout_numba(p_tuple, q, dt, x0=None):
         x0a[...] = np.asarray(x0, dtype=q.dtype)
     hh = (ft(dt), ft(dt / 2), ft(dt / 6), ft(0.5))
     return _rk4_kernel(q, x0a, _constants(p_tuple, q.dtype), hh)
+
+
+@numba.njit(parallel=True, fastmath=False, cache=False)
+def _pipeline_kernel(c, static, ou, whole, frac, H, n_steps, k0, hh, sos, chains, quartic, n_rows, seed, div):
+    """One call of the sweep pipeline for B cars (batch-first accumulators (B, n_rows))."""
+    B = ou.shape[0]
+    dt, h2, h6, half = hh
+    zero, one = dt - dt, half + half
+    acc = np.zeros((B, n_rows), dtype=ou.dtype)
+    bad = np.full(B, -1, dtype=np.int32)
+    nsec = sos.shape[0]
+    nch = chains.shape[0]
+    ks, kn, kt = c[0], c[1], c[2]
+    h, a_, b_ = c[6], c[7], c[8]
+    for i in numba.prange(B):
+        np.random.seed(seed + i)
+        a, b, fr = ou[i, 0], ou[i, 1], frac[i]
+        g = one - fr
+        ring = np.zeros((H, 2), dtype=ou.dtype)
+        fz = np.zeros((nsec, 2), dtype=ou.dtype)
+        xi = np.zeros(2, dtype=ou.dtype)           # the draws in the working precision
+        l0 = zero
+        l1 = zero
+        x = (zero, zero, zero, zero, zero, zero, zero, zero, zero, zero, zero, zero, zero, zero)
+        q = (zero, zero, zero, zero)
+        qn = q
+        for k in range(n_steps + 1):
+            on = one if k >= k0 else zero
+            if k < n_steps:            # the road at the next sample, drawn here
+                xi[0] = np.random.standard_normal()
+                xi[1] = np.random.standard_normal()
+                l0 = a * l0 + b * xi[0]
+                l1 = a * l1 + b * xi[1]
+                slot = (k + 1) % H
+                ring[slot, 0] = l0
+                ring[slot, 1] = l1
+                s0 = slot - whole[i]
+                if s0 < 0:
+                    s0 += H
+                s1 = s0 - 1 if s0 > 0 else H - 1
+                qn = (l0, l1, g * ring[s0, 0] + fr * ring[s1, 0], g * ring[s0, 1] + fr * ring[s1, 1])
+            k1 = _f(x, q[0], q[1], q[2], q[3], c)
+            # statistics of this sample
+            ok = True
+            for j in range(14):
+                ok = ok and abs(x[j]) <= div[1]
+            for j in range(3):
+                v = k1[7 + j]
+                acc[i, j] += on * v * v
+                acc[i, 3 + j] = max(acc[i, 3 + j], on * abs(v))
+            for w in range(4):
+                sgn_a = -a_ if w < 2 else b_
+                sgn_h = h if w % 2 == 0 else -h
+                d = x[0] + sgn_a * x[1] + sgn_h * x[2] - x[3 + w]
+                zt = x[3 + w] - q[w]
+                acc[i, 6 + w] += on * d * d
+                acc[i, 10 + w] = max(acc[i, 10 + w], on * abs(d))
+                acc[i, 14 + w] += on * zt * zt
+                acc[i, 18 + w] = max(acc[i, 18 + w], on * abs(zt))
+                if kt * zt > static[i, w]:
+                    acc[i, 22 + w] += on
+                ok = ok and abs(d) < div[0]
+            if bad[i] < 0 and not ok:
+                bad[i] = k
+            # the ISO 2631 weighting and band filters of the body accelerations (biquad chains)
+            for ch in range(nch):
+                y = k1[7 + chains[ch, 0]]
+                for sct in range(chains[ch, 1], chains[ch, 2]):
+                    out = sos[sct, 0] * y + fz[sct, 0]
+                    fz[sct, 0] = sos[sct, 1] * y - sos[sct, 3] * out + fz[sct, 1]
+                    fz[sct, 1] = sos[sct, 2] * y - sos[sct, 4] * out
+                    y = out
+                acc[i, chains[ch, 3]] += on * y * y
+                if ch == quartic[0]:
+                    acc[i, quartic[1]] += on * (y * y) * (y * y)
+            if k == n_steps:
+                break
+            m1, m2 = half * (q[0] + qn[0]), half * (q[1] + qn[1])
+            m3, m4 = half * (q[2] + qn[2]), half * (q[3] + qn[3])
+            k2 = _f(_axpy(x, h2, k1), m1, m2, m3, m4, c)
+            k3 = _f(_axpy(x, h2, k2), m1, m2, m3, m4, c)
+            k4 = _f(_axpy(x, dt, k3), qn[0], qn[1], qn[2], qn[3], c)
+            x = _combine(x, h6, k1, k2, k3, k4)
+            q = qn
+    return acc, bad
+
+
+def pipeline_numba(p, road, filters, n_steps, dt, k0, seed=0, dtype=np.float64):
+    """The passive car's sweep pipeline in numba: roads drawn in the loop, RK4, every statistic.
+
+    p: parameters (a tuple in PARAM_ORDER or a dict like PAPER); road: dict of numpy arrays
+    ``a``, ``b`` (B,) (the OU recursion q[k+1] = a q[k] + b xi), ``whole`` (B,) int and ``frac``
+    (B,) (the rear wheels' delay in samples), ``history`` (ring length), as
+    ``jaxsusp.road.ISO8608Stream`` defines them; filters: ``(sos (NSEC, 5), chains (NCH, 4), quartic
+    chain, quartic row, n_rows)``, the biquad chains of ``jaxsusp.native`` (b0 b1 b2 a1 a2 per
+    section; signal, first and end section, accumulator row per chain); k0: warm-up samples.
+    Returns (accumulators (B, n_rows), first diverged sample (B,), -1 if none), rows as
+    ``jaxsusp.native.ROWS``."""
+    ft = np.dtype(dtype).type
+    pd = p if isinstance(p, dict) else dict(zip(PARAM_ORDER, p))
+    c = _constants(pd, dtype)
+    g = pd.get("g", 9.81)
+    m, mu, a, b = pd["m"], pd["mu"], pd["a"], pd["b"]
+    front, rear = m * g * b / (a + b) / 2, m * g * a / (a + b) / 2
+    B = len(road["a"])
+    static = np.tile(np.asarray([front + mu * g, front + mu * g, rear + mu * g, rear + mu * g], dtype), (B, 1))
+    ou = np.stack([road["a"], road["b"]], 1).astype(dtype)
+    sos, chains, quartic, qrow, n_rows = filters
+    hh = (ft(dt), ft(dt / 2), ft(dt / 6), ft(0.5))
+    return _pipeline_kernel(c, static, ou, np.asarray(road["whole"], np.int64), np.asarray(road["frac"], dtype),
+                            int(road["history"]), int(n_steps), int(k0), hh, np.asarray(sos, dtype),
+                            np.asarray(chains, np.int64), (int(quartic), int(qrow)), int(n_rows), int(seed),
+                            (ft(road.get("div_deflection", 1.0)), np.finfo(dtype).max))
 
 
 def _throughput(B=1024, seconds=2.0, dt=1e-3, repeats=3, numpy_too=True):
