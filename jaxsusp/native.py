@@ -344,7 +344,7 @@ def rollout_statistics(params, controller, road, dt: float, x0, *, n_sub: int, k
                  n_mf=np.int64(n_mf), model_eps=np.float64(model_eps))
     shapes = (jax.ShapeDtypeStruct(x.shape, dtype), jax.ShapeDtypeStruct(acc.shape, dtype),
               jax.ShapeDtypeStruct(filt.shape, dtype), jax.ShapeDtypeStruct(bad.shape, jnp.int32),
-              jax.ShapeDtypeStruct(cstate.shape, dtype))
+              jax.ShapeDtypeStruct(cstate.shape, dtype), jax.ShapeDtypeStruct((1, 1, 1), dtype))
     kernel = jax.ffi.ffi_call(target, shapes, vmap_method="sequential")
 
     generated = not isinstance(road, (jax.Array, np.ndarray))
@@ -362,9 +362,10 @@ def rollout_statistics(params, controller, road, dt: float, x0, *, n_sub: int, k
         gen = (jnp.zeros((2, 1), jnp.uint32), jnp.zeros((3, 1), dtype), jnp.zeros((1,), jnp.int32))
         road_attrs = dict(road_tracks=np.int64(0), road_history=np.int64(0), road_steps=np.int64(0))
     # a road with a batch axis of 1 (one road for every car) is read with a zero stride: no copy
-    x, acc, filt, bad, _ = kernel(road.astype(dtype), x, consts[0], acc, filt, bad, consts[1], cstate, consts[2],
-                                  consts[3], jnp.zeros((1,), jnp.int32), *gen, with_last=np.int64(1),
-                                  batch_first=np.int64(batch_first and not generated), **attrs, **road_attrs)
+    x, acc, filt, bad, _, _ = kernel(road.astype(dtype), x, consts[0], acc, filt, bad, consts[1], cstate,
+                                     consts[2], consts[3], jnp.zeros((1,), jnp.int32), *gen, with_last=np.int64(1),
+                                     batch_first=np.int64(batch_first and not generated), ckpt_every=np.int64(0),
+                                     **attrs, **road_attrs)
     st = {name: (acc[r[0]:r[1]] if isinstance(r, tuple) else acc[r]) for name, r in ROWS.items()}
     st["bad_step"] = bad
     if weighted:

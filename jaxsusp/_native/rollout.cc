@@ -737,6 +737,86 @@ static inline void stats_of(bool travel, const T* P, T* A, int32_t* bad, const T
     tile_stats<T, false, active>(P, A, bad, a3, d4, v4, zt4, U, fin, step, on, tl, dd, fl);
 }
 
+// What one run's samples share: the step, the controller's kind and options, the statistics' limits.
+template <typename T>
+struct Run {
+  Chains<T> f;
+  T h, h2, h6, E, tl, dd, fl, hc, meps;
+  int64_t k0, n_sub;
+  int kind, nmf;
+  bool active, travel, ideal, lowpass, sat;
+};
+
+// One tile's working set (TILE lanes): state X, accumulators A, filter registers Fl, car constants P,
+// the road at this sample and the next (qa, qb), the sample's accelerations, deflections and rates, the
+// held force U, the controller's constants Cp, state S and scratch Z.
+template <typename T>
+struct Tile {
+  std::vector<T> X, A, Fl, P, qa, qb, a3, d4, v4, zt4, U, Cp, S, Z;
+  std::vector<int32_t> bad, fin;
+  Tile(int64_t NA, int64_t NSEC, int64_t NCP, int64_t NS, int kind)
+      : X(NX * TILE), A(NA * TILE), Fl(std::max<int64_t>(NSEC, 1) * 2 * TILE), P(NC * TILE), qa(4 * TILE),
+        qb(4 * TILE), a3(3 * TILE), d4(4 * TILE), v4(4 * TILE), zt4(4 * TILE), U(4 * TILE),
+        Cp(std::max<int64_t>(NCP, 1) * TILE), S(std::max<int64_t>(NS, 1) * TILE), Z(kind == PSMC ? SC_N * TILE : 1),
+        bad(TILE), fin(TILE) {}
+};
+
+// Sample `step` of a tile, the road at it in qa and (unless `last`) at the next one in qb: a control
+// instant updates the held force, then the statistics of the sample, and (unless `last`) the RK4 step.
+template <typename T>
+static void run_sample(const Run<T>& r, Tile<T>& t, int64_t step, bool last) {
+  T *Xp = t.X.data(), *Ap = t.A.data(), *Fp = t.Fl.data(), *Pp = t.P.data(), *Up = t.U.data();
+  T *qap = t.qa.data(), *qbp = t.qb.data(), *a3p = t.a3.data(), *d4p = t.d4.data(), *v4p = t.v4.data();
+  T* zt4p = t.zt4.data();
+  int32_t *badp = t.bad.data(), *finp = t.fin.data();
+  const bool on = step >= r.k0;
+  if (!last && r.active && step % r.n_sub == 0) {   // the last sample keeps the held command
+    if (r.kind == SKYHOOK) {
+      if (r.ideal) skyhook_update<T, true>(t.Cp.data(), Xp, Up);
+      else skyhook_update<T, false>(t.Cp.data(), Xp, Up);
+    } else if (r.kind == LQR) {
+      lqr_update<T>(t.Cp.data(), Xp, qap, Up);
+    } else if (r.lowpass) {
+      if (r.sat) psmc_update<T, true, true>(t.Cp.data(), t.S.data(), Xp, Up, t.Z.data(), r.nmf, r.hc, r.meps);
+      else psmc_update<T, true, false>(t.Cp.data(), t.S.data(), Xp, Up, t.Z.data(), r.nmf, r.hc, r.meps);
+    } else {
+      if (r.sat) psmc_update<T, false, true>(t.Cp.data(), t.S.data(), Xp, Up, t.Z.data(), r.nmf, r.hc, r.meps);
+      else psmc_update<T, false, false>(t.Cp.data(), t.S.data(), Xp, Up, t.Z.data(), r.nmf, r.hc, r.meps);
+    }
+  }
+  if (r.active) {
+    if (last) tile_sample<T, false, true>(Pp, Xp, Up, a3p, d4p, v4p, zt4p, finp, qap, qbp, r.E, r.h, r.h2, r.h6);
+    else tile_sample<T, true, true>(Pp, Xp, Up, a3p, d4p, v4p, zt4p, finp, qap, qbp, r.E, r.h, r.h2, r.h6);
+    stats_of<T, true>(r.travel, Pp, Ap, badp, a3p, d4p, v4p, zt4p, Up, finp, step, on, r.tl, r.dd, r.fl);
+  } else {
+    if (last) tile_sample<T, false, false>(Pp, Xp, Up, a3p, d4p, v4p, zt4p, finp, qap, qbp, r.E, r.h, r.h2, r.h6);
+    else tile_sample<T, true, false>(Pp, Xp, Up, a3p, d4p, v4p, zt4p, finp, qap, qbp, r.E, r.h, r.h2, r.h6);
+    stats_of<T, false>(r.travel, Pp, Ap, badp, a3p, d4p, v4p, zt4p, Up, finp, step, on, r.tl, r.dd, r.fl);
+  }
+  filter(Ap, Fp, a3p, on, r.f);
+}
+
+// The checkpoint rows of a tile (the state at the start of a sample): X, U, A, Fl, S.
+template <typename T>
+static void checkpoint_io(Tile<T>& t, T* ck, int64_t B, const int64_t* lane, int n, bool save, int64_t NA,
+                          int64_t NSEC, int64_t NS) {
+  std::vector<T>* parts[5] = {&t.X, &t.U, &t.A, &t.Fl, &t.S};
+  const int64_t rows[5] = {NX, 4, NA, 2 * NSEC, NS};
+  int64_t r0 = 0;
+  for (int k = 0; k < 5; k++) {
+    T* v = parts[k]->data();
+    for (int64_t r = 0; r < rows[k]; r++)
+      for (int j = 0; j < TILE; j++) {
+        if (save) {
+          if (j < n) ck[(r0 + r) * B + lane[j]] = v[r * TILE + j];
+        } else {
+          v[r * TILE + j] = ck[(r0 + r) * B + lane[j]];
+        }
+      }
+    r0 += rows[k];
+  }
+}
+
 template <ffi::DataType DT>
 ffi::Error Rollout(ffi::Buffer<DT> q, ffi::Buffer<DT> x_in, ffi::Buffer<DT> car, ffi::Buffer<DT> acc_in,
                    ffi::Buffer<DT> filt_in, ffi::Buffer<ffi::S32> bad_in, ffi::Buffer<DT> ctl, ffi::Buffer<DT> cst_in,
@@ -745,9 +825,10 @@ ffi::Error Rollout(ffi::Buffer<DT> q, ffi::Buffer<DT> x_in, ffi::Buffer<DT> car,
                    double eps, int64_t k0, double travel_limit, double force_limit, double div_defl,
                    int64_t with_last, int64_t quartic_chain, int64_t quartic_row, int64_t batch_first,
                    int64_t threads, int64_t kind, int64_t n_sub, int64_t flags, int64_t n_mf, double model_eps,
-                   int64_t road_tracks, int64_t road_history, int64_t road_steps,
+                   int64_t road_tracks, int64_t road_history, int64_t road_steps, int64_t ck_every,
                    ffi::ResultBuffer<DT> x_out, ffi::ResultBuffer<DT> acc_out, ffi::ResultBuffer<DT> filt_out,
-                   ffi::ResultBuffer<ffi::S32> bad_out, ffi::ResultBuffer<DT> cst_out) {
+                   ffi::ResultBuffer<ffi::S32> bad_out, ffi::ResultBuffer<DT> cst_out,
+                   ffi::ResultBuffer<DT> ckpt) {
   using T = ffi::NativeType<DT>;
   const auto qd = q.dimensions();
   // q (L + 1, 4, B) batch last, or (B, L + 1, 4) batch first (a caller's own layout: no transpose); with
@@ -819,17 +900,24 @@ ffi::Error Rollout(ffi::Buffer<DT> q, ffi::Buffer<DT> x_in, ffi::Buffer<DT> car,
   const bool active = kind != PASSIVE, travel = travel_limit > 0;
   const bool ideal = flags & 1, lowpass = flags & 2, sat = flags & 4;
   const int64_t n_tiles = (B + TILE - 1) / TILE;
+  const Run<T> run{f, h, h2, h6, E, tl, dd, fl, hc, meps, k0, n_sub, static_cast<int>(kind), nmf, active,
+                   travel, ideal, lowpass, sat};
+  // checkpoints (the adjoint's, see adjoint.h): the state at samples 0, K, 2K, ... of the call
+  const int64_t NCK = NX + 4 + NA + 2 * NSEC + NS;
+  if (ck_every < 0 || (ck_every > 0 && (start != 0 || !with_last || ckpt->dimensions().size() != 3 ||
+                                        ckpt->dimensions()[0] != L / ck_every + 1 || ckpt->dimensions()[1] != NCK ||
+                                        ckpt->dimensions()[2] != B)))
+    return ffi::Error::InvalidArgument("checkpoints: (L / K + 1, NCK, B), from step 0, with the last sample");
 
   // Tiles are independent: worker w takes tiles w, w + W, ...; each car's arithmetic is the same
   // whatever the number of workers.
   const unsigned fpmode = JAXSUSP_GET_FPMODE();       // XLA's thread: denormals flushed
   auto work = [&](int64_t first, int64_t stride) {
     JAXSUSP_SET_FPMODE(fpmode);
-    std::vector<T> X(NX * TILE), A(NA * TILE), Fl(std::max<int64_t>(NSEC, 1) * 2 * TILE), P(NC * TILE);
-    std::vector<T> qa(4 * TILE), qb(4 * TILE), a3(3 * TILE), d4(4 * TILE), v4(4 * TILE), zt4(4 * TILE);
-    std::vector<T> U(4 * TILE), Cp(std::max<int64_t>(NCP, 1) * TILE), S(std::max<int64_t>(NS, 1) * TILE),
-        Z(kind == PSMC ? SC_N * TILE : 1);
-    std::vector<int32_t> bad(TILE), fin(TILE);
+    Tile<T> t(NA, NSEC, NCP, NS, static_cast<int>(kind));
+    T *X = t.X.data(), *A = t.A.data(), *Fl = t.Fl.data(), *P = t.P.data(), *Cp = t.Cp.data(), *S = t.S.data();
+    T* U = t.U.data();
+    int32_t* bad = t.bad.data();
     const int H = static_cast<int>(road_history), NT = static_cast<int>(road_tracks);
     std::vector<uint32_t> rk(gen ? 4 * TILE : 1);
     std::vector<int32_t> rw(gen ? TILE : 1);
@@ -861,56 +949,32 @@ ffi::Error Rollout(ffi::Buffer<DT> q, ffi::Buffer<DT> x_in, ffi::Buffer<DT> car,
           road.whole[j] = rwhole.typed_data()[b];
           for (int i = 0; i < 3; i++) rc[i * TILE + j] = rconst.typed_data()[i * B + b];
           for (int i = 0; i < NT; i++) road.last[i * TILE + j] = T(0);
-          for (int i = 0; i < 4; i++) qa[i * TILE + j] = T(0);
+          for (int i = 0; i < 4; i++) t.qa[i * TILE + j] = T(0);
         } else {
-          for (int i = 0; i < 4; i++) qa[i * TILE + j] = Q[b * sB + i * sI];
+          for (int i = 0; i < 4; i++) t.qa[i * TILE + j] = Q[b * sB + i * sI];
         }
       }
       if (gen) std::fill(rr.begin(), rr.end(), T(0));
-      T* Xp = X.data(); T* Ap = A.data(); T* Fp = Fl.data(); T* Pp = P.data(); int32_t* badp = bad.data();
-      T* qap = qa.data(); T* qbp = qb.data(); T* a3p = a3.data(); T* Up = U.data();
-      T* d4p = d4.data(); T* v4p = v4.data(); T* zt4p = zt4.data(); int32_t* finp = fin.data();
       for (int64_t s = 0; s <= L; s++) {
         const bool last = (s == L);
         if (last && !with_last) break;
         const int64_t step = start + s;
-        const bool on = step >= k0;
+        if (ck_every > 0 && s % ck_every == 0)
+          checkpoint_io(t, ckpt->typed_data() + (s / ck_every) * NCK * B, B, lane, n, true, NA, NSEC, NS);
         if (!last) {
           if (gen) {
-            road_next(road, step, qbp);
+            road_next(road, step, t.qb.data());
           } else {
             const T* qn = Q + (s + 1) * sT;
             for (int j = 0; j < TILE; j++)
-              for (int i = 0; i < 4; i++) qbp[i * TILE + j] = qn[lane[j] * sB + i * sI];
-          }
-          // a control instant: the controller updates (the last sample keeps the held command)
-          if (active && step % n_sub == 0) {
-            if (kind == SKYHOOK) {
-              if (ideal) skyhook_update<T, true>(Cp.data(), Xp, Up);
-              else skyhook_update<T, false>(Cp.data(), Xp, Up);
-            } else if (kind == LQR) {
-              lqr_update<T>(Cp.data(), Xp, qap, Up);
-            } else if (lowpass) {
-              if (sat) psmc_update<T, true, true>(Cp.data(), S.data(), Xp, Up, Z.data(), nmf, hc, meps);
-              else psmc_update<T, true, false>(Cp.data(), S.data(), Xp, Up, Z.data(), nmf, hc, meps);
-            } else {
-              if (sat) psmc_update<T, false, true>(Cp.data(), S.data(), Xp, Up, Z.data(), nmf, hc, meps);
-              else psmc_update<T, false, false>(Cp.data(), S.data(), Xp, Up, Z.data(), nmf, hc, meps);
-            }
+              for (int i = 0; i < 4; i++) t.qb[i * TILE + j] = qn[lane[j] * sB + i * sI];
           }
         }
-        if (active) {
-          if (last) tile_sample<T, false, true>(Pp, Xp, Up, a3p, d4p, v4p, zt4p, finp, qap, qbp, E, h, h2, h6);
-          else tile_sample<T, true, true>(Pp, Xp, Up, a3p, d4p, v4p, zt4p, finp, qap, qbp, E, h, h2, h6);
-          stats_of<T, true>(travel, Pp, Ap, badp, a3p, d4p, v4p, zt4p, Up, finp, step, on, tl, dd, fl);
-        } else {
-          if (last) tile_sample<T, false, false>(Pp, Xp, Up, a3p, d4p, v4p, zt4p, finp, qap, qbp, E, h, h2, h6);
-          else tile_sample<T, true, false>(Pp, Xp, Up, a3p, d4p, v4p, zt4p, finp, qap, qbp, E, h, h2, h6);
-          stats_of<T, false>(travel, Pp, Ap, badp, a3p, d4p, v4p, zt4p, Up, finp, step, on, tl, dd, fl);
-        }
-        filter(Ap, Fp, a3p, on, f);
-        std::swap(qap, qbp);
+        run_sample(run, t, step, last);
+        std::swap(t.qa, t.qb);
       }
+      const T *Xp = t.X.data(), *Ap = t.A.data(), *Fp = t.Fl.data();
+      int32_t* badp = t.bad.data();
       for (int j = 0; j < n; j++) {
         const int64_t b = lo + j;
         for (int i = 0; i < NX; i++) x_out->typed_data()[i * B + b] = Xp[i * TILE + j];
@@ -991,10 +1055,12 @@ ffi::Error RoadNoise(ffi::Buffer<ffi::U32> keys, int64_t start, int64_t n_tracks
       .Attr<int64_t>("road_tracks")                                                                      \
       .Attr<int64_t>("road_history")                                                                     \
       .Attr<int64_t>("road_steps")                                                                       \
+      .Attr<int64_t>("ckpt_every")                                                                       \
       .Ret<ffi::Buffer<DT>>()                                                                            \
       .Ret<ffi::Buffer<DT>>()                                                                            \
       .Ret<ffi::Buffer<DT>>()                                                                            \
       .Ret<ffi::Buffer<ffi::S32>>()                                                                      \
+      .Ret<ffi::Buffer<DT>>()                                                                            \
       .Ret<ffi::Buffer<DT>>()
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxsuspRolloutF32, Rollout<ffi::F32>, JAXSUSP_BIND(ffi::F32));
