@@ -45,6 +45,7 @@ import subprocess
 import tempfile
 import threading
 import warnings
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -56,6 +57,7 @@ from .road import _split_delay
 __all__ = ["available", "unsupported", "rollout_statistics", "road_noise", "with_xla_derivatives", "cpu_threads"]
 
 SOURCE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "_native", "rollout.cc")
+HEADERS = (os.path.join(os.path.dirname(SOURCE), "adjoint.h"),)      # included by SOURCE
 # -fno-trapping-math lets GCC turn the clamps and selects of the lane loops into vector blends (no
 # result changes: no reassociation, no fast-math)
 FLAGS = ("-O3", "-march=native", "-fopenmp-simd", "-fno-math-errno", "-fno-trapping-math", "-std=c++17",
@@ -71,6 +73,13 @@ ROWS = dict(sq=(0, 3), pk=(3, 6), d_sq=(6, 10), d_pk=(10, 14), zt_sq=(14, 18), z
             force_ex=38)
 N_FIXED = 39
 NOISE_TARGET = ("jaxsusp_road_noise", "JaxsuspRoadNoise")
+VJP_TARGETS = {"float32": ("jaxsusp_rollout_vjp_f32", "JaxsuspRolloutVjpF32"),
+               "float64": ("jaxsusp_rollout_vjp_f64", "JaxsuspRolloutVjpF64")}
+ROAD_TARGETS = {"float32": ("jaxsusp_road_samples_f32", "JaxsuspRoadSamplesF32"),
+                "float64": ("jaxsusp_road_samples_f64", "JaxsuspRoadSamplesF64")}
+#: samples between the adjoint's checkpoints (adjoint.h): memory (L / K + 1) x (the state's rows) per car,
+#: and a replay buffer of K samples per worker thread
+ADJOINT_CHECKPOINT = 50
 #: the controllers of the kernel (rollout.cc), by class name
 KINDS = {"Passive": 0, "Skyhook": 1, "LQR": 2, "PSMC": 3}
 MAX_MEMBERSHIPS = 9
@@ -98,8 +107,10 @@ def _build(compiler: str) -> str:
     """Compile the kernel (once per source, compiler, jaxlib and CPU) and return the library's path."""
     import jaxlib
 
-    with open(SOURCE, "rb") as f:
-        source = f.read()
+    source = b""
+    for name in (SOURCE, *HEADERS):
+        with open(name, "rb") as f:
+            source += f.read()
     version = subprocess.run([compiler, "--version"], capture_output=True, text=True, check=True).stdout
     key = hashlib.sha256(b"\0".join([source, " ".join(FLAGS).encode(), version.encode(),
                                      jaxlib.__version__.encode(), _cpu_flags().encode()])).hexdigest()[:20]
@@ -137,7 +148,7 @@ def _available() -> tuple[bool, str]:
     try:
         path = _build(compiler)
         lib = ctypes.CDLL(path)
-        for target, symbol in (*TARGETS.values(), NOISE_TARGET):
+        for target, symbol in (*TARGETS.values(), NOISE_TARGET, *VJP_TARGETS.values(), *ROAD_TARGETS.values()):
             jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(getattr(lib, symbol)), platform="cpu")
     except Exception as e:        # noqa: BLE001 -- any failure means: use the XLA engine
         return False, f"the native kernel could not be built: {e}"
@@ -301,7 +312,7 @@ def _filter_bank(dt: float, weighted: bool, bands):
 
 def rollout_statistics(params, controller, road, dt: float, x0, *, n_sub: int, k0: int, weighted: bool, bands,
                        travel_limit, force_limit, batch_first: bool = False,
-                       threads: int = 1) -> dict:
+                       threads: int = 1, adjoint: bool = False) -> dict:
     """The car's rollout under ``controller`` with :func:`jaxsusp.streaming.streaming_summary`'s statistics.
 
     Args:
@@ -315,6 +326,10 @@ def rollout_statistics(params, controller, road, dt: float, x0, *, n_sub: int, k
       k0: the warm-up steps excluded from the statistics; ``weighted``, ``bands``, ``travel_limit``,
         ``force_limit``: as :func:`~jaxsusp.streaming.streaming_summary`.
       threads: worker threads of the kernel (the cars' results do not depend on it).
+      adjoint: reverse-mode derivatives by the kernel's own adjoint (adjoint.h: checkpoints every
+        ``ADJOINT_CHECKPOINT`` samples, segments replayed backwards), for the car's, the controller's
+        and the initial state's values; the road gets no cotangent (a stream is drawn into samples
+        first), so only where the road is not differentiated (``simulate_metrics`` checks).
     Returns the accumulator state of ``streaming_summary`` (its ``finalize`` gives the metrics).
     """
     ok, why = available()              # builds and registers the kernel on first use
@@ -344,28 +359,35 @@ def rollout_statistics(params, controller, road, dt: float, x0, *, n_sub: int, k
                  n_mf=np.int64(n_mf), model_eps=np.float64(model_eps))
     shapes = (jax.ShapeDtypeStruct(x.shape, dtype), jax.ShapeDtypeStruct(acc.shape, dtype),
               jax.ShapeDtypeStruct(filt.shape, dtype), jax.ShapeDtypeStruct(bad.shape, jnp.int32),
-              jax.ShapeDtypeStruct(cstate.shape, dtype), jax.ShapeDtypeStruct((1, 1, 1), dtype))
-    kernel = jax.ffi.ffi_call(target, shapes, vmap_method="sequential")
-
+              jax.ShapeDtypeStruct(cstate.shape, dtype))
     generated = not isinstance(road, (jax.Array, np.ndarray))
-    if generated:                     # an ISO8608Stream: the kernel draws the road itself, in one call
-        a, b, ds = road._ou(dtype)
-        if road.layout == "delayed":
-            whole, frac = _split_delay(road.wheelbase.astype(dtype) / ds, dtype, road.history - 2)
+    if adjoint:
+        # the adjoint reads the road like a given one: a stream is drawn into samples first (the same
+        # values the kernel draws inside itself), a caller's layout or a shared road made (L + 1, 4, B)
+        if generated:
+            road = road_samples(road, dtype, threads)
         else:
-            whole, frac = jnp.zeros((B,), jnp.int32), jnp.zeros((B,), dtype)
-        gen = (jnp.asarray(road.keys, jnp.uint32), jnp.stack([a, b, frac]).astype(dtype), whole.astype(jnp.int32))
-        road_attrs = dict(road_tracks=np.int64(road.n_tracks), road_history=np.int64(road.history),
-                          road_steps=np.int64(road.n_steps))
-        road = jnp.zeros((1, 4, 1), dtype)              # not read
+            road = jnp.moveaxis(road, 0, -1) if batch_first else road
+            road = jnp.broadcast_to(road.astype(dtype), road.shape[:2] + (B,))
+        cfg = _AdjointConfig(np.dtype(dtype).name, tuple(sorted(attrs.items())), tuple(shapes))
+        x, acc, filt, bad, _ = _adjoint_kernel(cfg, road, consts[0], consts[1], cstate, x, acc, filt, bad,
+                                               consts[2], consts[3])
     else:
-        gen = (jnp.zeros((2, 1), jnp.uint32), jnp.zeros((3, 1), dtype), jnp.zeros((1,), jnp.int32))
-        road_attrs = dict(road_tracks=np.int64(0), road_history=np.int64(0), road_steps=np.int64(0))
-    # a road with a batch axis of 1 (one road for every car) is read with a zero stride: no copy
-    x, acc, filt, bad, _, _ = kernel(road.astype(dtype), x, consts[0], acc, filt, bad, consts[1], cstate,
-                                     consts[2], consts[3], jnp.zeros((1,), jnp.int32), *gen, with_last=np.int64(1),
-                                     batch_first=np.int64(batch_first and not generated), ckpt_every=np.int64(0),
-                                     **attrs, **road_attrs)
+        kernel = jax.ffi.ffi_call(target, shapes + (jax.ShapeDtypeStruct((1, 1, 1), dtype),),
+                                  vmap_method="sequential")
+        if generated:                 # an ISO8608Stream: the kernel draws the road itself, in one call
+            gen = _road_constants(road, dtype)
+            road_attrs = dict(road_tracks=np.int64(road.n_tracks), road_history=np.int64(road.history),
+                              road_steps=np.int64(road.n_steps))
+            road = jnp.zeros((1, 4, 1), dtype)              # not read
+        else:
+            gen = (jnp.zeros((2, 1), jnp.uint32), jnp.zeros((3, 1), dtype), jnp.zeros((1,), jnp.int32))
+            road_attrs = dict(road_tracks=np.int64(0), road_history=np.int64(0), road_steps=np.int64(0))
+        # a road with a batch axis of 1 (one road for every car) is read with a zero stride: no copy
+        x, acc, filt, bad, _, _ = kernel(road.astype(dtype), x, consts[0], acc, filt, bad, consts[1], cstate,
+                                         consts[2], consts[3], jnp.zeros((1,), jnp.int32), *gen,
+                                         with_last=np.int64(1), batch_first=np.int64(batch_first and not generated),
+                                         ckpt_every=np.int64(0), **attrs, **road_attrs)
     st = {name: (acc[r[0]:r[1]] if isinstance(r, tuple) else acc[r]) for name, r in ROWS.items()}
     st["bad_step"] = bad
     if weighted:
@@ -377,6 +399,85 @@ def rollout_statistics(params, controller, road, dt: float, x0, *, n_sub: int, k
     if force_limit is None:
         del st["force_ex"]
     return st
+
+
+def _road_constants(road, dtype):
+    """A stream's kernel inputs: keys (2, B) uint32, (a, b, frac) (3, B) and the rear delays (B,) int32."""
+    a, b, ds = road._ou(dtype)
+    B = road.keys.shape[-1]
+    if road.layout == "delayed":
+        whole, frac = _split_delay(road.wheelbase.astype(dtype) / ds, dtype, road.history - 2)
+    else:
+        whole, frac = jnp.zeros((B,), jnp.int32), jnp.zeros((B,), dtype)
+    return (jnp.asarray(road.keys, jnp.uint32), jnp.stack([a, b, frac]).astype(dtype),
+            jnp.broadcast_to(whole.astype(jnp.int32), (B,)))
+
+
+def road_samples(road, dtype, threads: int = 1):
+    """The samples (L + 1, 4, B) of the road stream ``road`` that the kernel draws inside a rollout
+    (the same values: the adjoint's passes read them)."""
+    keys, consts, whole = _road_constants(road, dtype)
+    out = jax.ShapeDtypeStruct((road.n_steps + 1, 4, keys.shape[1]), dtype)
+    call = jax.ffi.ffi_call(ROAD_TARGETS[np.dtype(dtype).name][0], out, vmap_method="sequential")
+    return call(keys, consts, whole, road_tracks=np.int64(road.n_tracks), road_history=np.int64(road.history),
+                threads=np.int64(threads))
+
+
+class _AdjointConfig(NamedTuple):
+    """The static part of an adjoint kernel call (hashable: a custom_vjp's nondiff argument)."""
+
+    dtype: str
+    attrs: tuple
+    shapes: tuple
+
+
+def _forward_call(cfg, road, car, ctl, cst, x, acc, filt, bad, sos, chains, ckpt_every):
+    dtype = np.dtype(cfg.dtype)
+    attrs = dict(cfg.attrs)
+    L = road.shape[0] - 1
+    B = x.shape[1]
+    n_ck = (L // ckpt_every + 1) if ckpt_every else 1
+    nck = (14 + 4 + acc.shape[0] + 2 * filt.shape[0] + cst.shape[0] * (attrs["kind"] == KINDS["PSMC"])
+           if ckpt_every else 1)
+    ck_shape = (n_ck, nck, B) if ckpt_every else (1, 1, 1)
+    kernel = jax.ffi.ffi_call(TARGETS[cfg.dtype][0], cfg.shapes + (jax.ShapeDtypeStruct(ck_shape, dtype),),
+                              vmap_method="sequential")
+    gen = (jnp.zeros((2, 1), jnp.uint32), jnp.zeros((3, 1), dtype), jnp.zeros((1,), jnp.int32))
+    return kernel(road, x, car, acc, filt, bad, ctl, cst, sos, chains, jnp.zeros((1,), jnp.int32), *gen,
+                  with_last=np.int64(1), batch_first=np.int64(0), ckpt_every=np.int64(ckpt_every),
+                  road_tracks=np.int64(0), road_history=np.int64(0), road_steps=np.int64(0), **attrs)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
+def _adjoint_kernel(cfg, road, car, ctl, cst, x, acc, filt, bad, sos, chains):
+    return _forward_call(cfg, road, car, ctl, cst, x, acc, filt, bad, sos, chains, 0)[:5]
+
+
+def _adjoint_fwd(cfg, road, car, ctl, cst, x, acc, filt, bad, sos, chains):
+    out = _forward_call(cfg, road, car, ctl, cst, x, acc, filt, bad, sos, chains, ADJOINT_CHECKPOINT)
+    return out[:5], (road, car, ctl, cst, x, acc, filt, bad, sos, chains, out[5])
+
+
+def _adjoint_bwd(cfg, res, cts):
+    road, car, ctl, cst, x, acc, filt, bad, sos, chains, ckpt = res
+    ct_x, ct_acc, ct_filt, _, ct_cst = cts
+    dtype = np.dtype(cfg.dtype)
+    attrs = dict(cfg.attrs)
+    keep = ("dt", "eps", "k0", "travel_limit", "force_limit", "quartic_chain", "quartic_row", "threads", "kind",
+            "n_sub", "flags", "n_mf", "model_eps")
+    outs = tuple(jax.ShapeDtypeStruct(a.shape, dtype) for a in (x, car, acc, filt, ctl, cst))
+    call = jax.ffi.ffi_call(VJP_TARGETS[cfg.dtype][0], outs, vmap_method="sequential")
+    lx0, lcar, lacc0, lfilt0, lctl, lcst0 = call(
+        road, car, ctl, sos, chains, ckpt, ct_x.astype(dtype), ct_acc.astype(dtype), ct_filt.astype(dtype),
+        ct_cst.astype(dtype), ckpt_every=np.int64(ADJOINT_CHECKPOINT), **{k: attrs[k] for k in keep})
+    if attrs["kind"] != KINDS["PSMC"]:
+        lcst0 = jnp.zeros_like(cst)                  # the placeholder row of a stateless controller
+    float0 = lambda a: np.zeros(a.shape, jax.dtypes.float0)  # noqa: E731
+    return (jnp.zeros_like(road), lcar, lctl, lcst0, lx0, lacc0, lfilt0, float0(bad), jnp.zeros_like(sos),
+            float0(chains))
+
+
+_adjoint_kernel.defvjp(_adjoint_fwd, _adjoint_bwd)
 
 
 def road_noise(keys, start: int, length: int, n_tracks: int):
@@ -392,12 +493,85 @@ def road_noise(keys, start: int, length: int, n_tracks: int):
     return jax.ffi.ffi_call(NOISE_TARGET[0], out)(keys, start=np.int64(start), n_tracks=np.int64(n_tracks))
 
 
-def with_xla_derivatives(native_fn, xla_fn):
-    """``native_fn`` for values, ``xla_fn`` (the same function on the XLA engine) for derivatives.
+def _register_linear_call_batching() -> bool:
+    """A batching rule for ``linear_call`` (JAX has none): the callee batched, i.e. forward mode over a
+    batch of tangents (``jax.jacfwd``, ``vmap`` of ``jvp``) evaluates the XLA engine's JVP. (Its custom
+    transpose is not kept under ``vmap``: reverse mode of a batched forward mode, which no caller does,
+    would transpose the XLA JVP.) Private JAX internals, so: False where they are not as expected, and
+    then the native adjoint is not used at all (:func:`with_derivatives`)."""
+    try:
+        from jax._src import core
+        from jax._src.custom_derivatives import linear_call_p
+        from jax._src.interpreters import batching
 
-    A :func:`jax.custom_jvp` whose rule is ``jax.jvp(xla_fn, ...)``: forward and reverse mode
-    (JAX transposes the linearised rule) both differentiate the XLA engine, so gradients are the
-    engine's exactly, and a call that is not differentiated runs natively."""
+        def rule(args, dims, *, callee, transpose_thunk, num_callee_consts, num_res):
+            del transpose_thunk, num_callee_consts, num_res
+            axes = [d if isinstance(d, int) else None for d in dims]     # not mapped: None or a marker
+            out = jax.vmap(lambda *a: core.eval_jaxpr(callee.jaxpr, (), *a), in_axes=axes)(*args)
+            return out, [0] * len(out)
+
+        batching.primitive_batchers[linear_call_p] = rule
+        return True
+    except Exception:  # noqa: BLE001 -- another JAX: the XLA engine's derivatives only
+        return False
+
+
+_LINEAR_CALL_BATCHES = _register_linear_call_batching()
+
+
+def with_derivatives(native_fn, adjoint_fn, xla_fn, drawn=lambda road: road):
+    """``native_fn(params, controller, road, x0)`` for values; reverse mode by ``adjoint_fn`` (the same
+    function on the kernel with its own adjoint, ``rollout_statistics(adjoint=True)``), forward mode
+    by ``xla_fn`` (the same function on the XLA engine).
+
+    A :func:`jax.custom_jvp` whose tangent is a :func:`jax.custom_derivatives.linear_call`: forward mode
+    evaluates its callee, the XLA engine's JVP; reverse mode transposes it, which is the kernel's
+    adjoint, so ``jax.grad`` never runs the XLA engine. The XLA engine's derivatives are used whole
+    (its ``jax.jvp`` for the tangent, JAX's transpose of it for reverse mode) where the adjoint does not
+    apply: ``adjoint_fn`` None or a differentiated road. Forward mode batched over tangents
+    (``jax.jacfwd``, ``vmap`` of ``jvp``) evaluates the callee batched
+    (:func:`_register_linear_call_batching`). ``drawn(road)``: the road as the kernel drives on it, for
+    the XLA engine's JVP (a stream's samples as the kernel draws them, :func:`road_samples`), so that
+    forward and reverse mode differentiate the same values."""
+    from jax.custom_derivatives import SymbolicZero, linear_call
+
     fn = jax.custom_jvp(native_fn)
-    fn.defjvp(lambda primals, tangents: jax.jvp(xla_fn, primals, tangents))
+    is_zero = lambda t: isinstance(t, SymbolicZero)  # noqa: E731
+
+    def zeros(t, p):
+        if not is_zero(t):
+            return t
+        dtype = jnp.result_type(p)
+        if jnp.issubdtype(dtype, jnp.inexact):
+            return jnp.zeros(jnp.shape(p), dtype)
+        return np.zeros(jnp.shape(p), jax.dtypes.float0)
+
+    def rule(primals, tangents):
+        params, controller, road, x0 = primals
+        dense = jax.tree_util.tree_map(zeros, tangents, primals, is_leaf=is_zero)
+        road_fixed = all(is_zero(t) for t in jax.tree_util.tree_leaves(tangents[2], is_leaf=is_zero))
+        if adjoint_fn is not None and road_fixed and _LINEAR_CALL_BATCHES:
+            others = (params, controller, x0)
+            out, vjp = jax.vjp(lambda p, c, x: adjoint_fn(p, c, road, x), *others)
+            # the perturbed leaves only are linear_call's operands (its transpose needs each of them
+            # to be a tangent); the others are zero
+            t_leaves, tdef = jax.tree_util.tree_flatten((tangents[0], tangents[1], tangents[3]), is_leaf=is_zero)
+            d_leaves = jax.tree_util.tree_leaves((dense[0], dense[1], dense[3]))
+            live = [i for i, t in enumerate(t_leaves) if not is_zero(t)]
+
+            def forward(res, lin):
+                full = list(d_leaves)
+                for i, t in zip(live, lin):
+                    full[i] = t
+                q = drawn(road)          # the road the kernel drives on: both modes differentiate it
+                return jax.jvp(lambda p, c, x: xla_fn(p, c, q, x), res[0], tuple(tdef.unflatten(full)))[1]
+
+            def transpose(res, ct):
+                cts = jax.tree_util.tree_leaves(res[1](ct))
+                return [cts[i] for i in live]
+
+            return out, linear_call(forward, transpose, (others, vjp), [t_leaves[i] for i in live])
+        return jax.jvp(xla_fn, primals, dense)
+
+    fn.defjvp(rule, symbolic_zeros=True)
     return fn

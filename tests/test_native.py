@@ -9,6 +9,8 @@ threads run, and leave derivatives to the XLA engine.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -257,20 +259,67 @@ def test_psmc_car_does_not_depend_on_batch_position_or_threads(monkeypatch):
         np.testing.assert_array_equal(np.asarray(part[k]), w[pick], err_msg=k)
 
 
-def test_gradients_are_the_xla_engines():
-    # one derivative rule for every controller (native.with_xla_derivatives): reverse and forward mode
+# ---- derivatives: reverse mode by the kernel's adjoint, forward mode by the XLA engine's JVP ----
+
+def every_metric(m):
+    """One scalar of every floating metric, each with its own weight: each statistic's adjoint counts."""
+    names = [k for k in sorted(m) if jnp.issubdtype(m[k].dtype, jnp.floating)]
+    return sum((0.3 + 0.1 * i) * jnp.mean(m[k]) for i, k in enumerate(names))
+
+
+ADJOINT_CASES = {
+    "passive": lambda: PASSIVE,
+    **CONTROLLERS,
+    # the adaptive law's projection onto |w| <= M0 active (weights that grow fast against a small bound)
+    "psmc-projected": lambda: js.controllers.psmc(CAR, M0=0.05, rate=50.0, u_max=800.0),
+}
+
+
+@pytest.mark.parametrize("name", [n if n in ("psmc", "psmc-sign-zero-groundhook") else
+                                  pytest.param(n, marks=pytest.mark.slow) for n in ADJOINT_CASES])
+def test_reverse_mode_is_the_kernels_adjoint_and_equals_the_xla_engines(name):
+    q = roads(3, 0.4, road_class="C")
+    kw = dict(warmup=0.1, travel_limit=0.01, force_limit=300.0)
+    if name == "psmc-sign-zero-groundhook":
+        kw["control_dt"] = 2 * DT                     # the force held over two steps
+    ctrl = ADJOINT_CASES[name]()
+
+    def loss(car, c, engine):
+        return every_metric(js.simulate_metrics(car, c, q, DT, engine=engine, **kw))
+
+    grad = jax.grad(loss, argnums=(0, 1))
+    assert "jaxsusp_rollout_vjp" in str(jax.make_jaxpr(functools.partial(grad, engine="auto"))(CAR, ctrl))
+    native_g, xla_g = grad(CAR, ctrl, "auto"), grad(CAR, ctrl, "xla")
+    checked = 0
+    for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(xla_g), jax.tree_util.tree_leaves(native_g)):
+        a, b = np.asarray(a), np.asarray(b)
+        if a.dtype.kind != "f":
+            continue
+        scale = float(np.max(np.abs(a))) if a.size else 0.0
+        np.testing.assert_allclose(b, a, rtol=0, atol=1e-9 * scale + 1e-300, err_msg=jax.tree_util.keystr(path))
+        checked += scale > 0
+    assert checked >= 8                               # the car's constants and the law's own
+
+
+def test_forward_mode_and_a_differentiated_road_are_the_xla_engines():
+    keys = jax.random.split(jax.random.PRNGKey(4), 2)
+    stream = js.road.iso8608_stream(keys, "C", 20.0, 0.4, DT)
     q = roads(2, 0.4, road_class="C")
 
-    def loss(c_sky, engine):
-        m = js.simulate_metrics(CAR, js.controllers.skyhook(c_sky, u_max=1500.0), q, DT, engine=engine)
+    def loss(c_sky, road, engine):
+        m = js.simulate_metrics(CAR, js.controllers.skyhook(c_sky, u_max=1500.0), road, DT, engine=engine)
         return jnp.mean(m["heave_acc_wk_rms"]) + 1e-4 * jnp.mean(m["force_rms"])
 
     c = jnp.asarray(3000.0)
-    np.testing.assert_allclose(float(loss(c, "native")), float(loss(c, "xla")), rtol=1e-12)
-    g_xla = float(jax.grad(loss)(c, "xla"))
-    np.testing.assert_allclose(float(jax.grad(loss)(c, "native")), g_xla, rtol=1e-12)
-    t_native = jax.jvp(lambda c: loss(c, "native"), (c,), (jnp.ones(()),))[1]
-    np.testing.assert_allclose(float(t_native), g_xla, rtol=1e-12)
+    g = float(jax.grad(loss)(c, stream, "auto"))     # the adjoint, on the road the kernel draws
+    # forward mode differentiates the same road: the stream's samples as the kernel draws them
+    t = jax.jvp(lambda c: loss(c, stream, "auto"), (c,), (jnp.ones(()),))[1]
+    np.testing.assert_allclose(float(t), g, rtol=1e-10)
+    batched = jax.vmap(lambda v: jax.jvp(lambda c: loss(c, stream, "auto"), (c,), (v,))[1])(jnp.ones(2))
+    np.testing.assert_allclose(np.asarray(batched), g, rtol=1e-10)
+    # a road that is differentiated: the XLA engine's derivatives whole
+    road_grad = jax.grad(loss, argnums=1)
+    np.testing.assert_array_equal(np.asarray(road_grad(c, q, "auto")), np.asarray(road_grad(c, q, "xla")))
 
 
 def test_without_a_compiler_auto_falls_back_with_a_warning(monkeypatch, tmp_path):

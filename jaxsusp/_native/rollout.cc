@@ -101,7 +101,7 @@ struct Chains {
 // The biquad cascades of one sample over the tile: body accelerations acc3 (3, TILE) in, y^2 (and the
 // quartic chain's y^4) into the accumulator rows. The lanes are the innermost loop, so it vectorises.
 template <typename T>
-static inline void filter(T* acc, T* filt, const T* acc3, bool on, const Chains<T>& f) {
+static inline void filter(T* acc, T* filt, const T* acc3, bool on, const Chains<T>& f, T* yout = nullptr) {
   const T w = on ? T(1) : T(0);
   alignas(64) T y[TILE];
   for (int c = 0; c < f.nch; c++) {
@@ -120,6 +120,8 @@ static inline void filter(T* acc, T* filt, const T* acc3, bool on, const Chains<
         y[j] = out;
       }
     }
+    if (yout)                          // the chain's output, for the adjoint's record
+      for (int j = 0; j < TILE; j++) yout[c * TILE + j] = y[j];
     T* sq = acc + f.ch[4 * c + 3] * TILE;
 #pragma omp simd
     for (int j = 0; j < TILE; j++) sq[j] += w * y[j] * y[j];
@@ -272,6 +274,31 @@ struct RoadTile {
   T *a, *b, *frac, *last, *ring;
   float *xs, *ws, *zs;            // scratch: the uniforms, w and the normals of one track
   int nt, H;
+};
+
+// The buffers behind a RoadTile (nt = 0: no road generated) and the loading of lane j's car b.
+template <typename T>
+struct RoadBuf {
+  std::vector<uint32_t> rk;
+  std::vector<int32_t> rw;
+  std::vector<T> rc, rl, rr;
+  std::vector<float> rs;
+  RoadTile<T> view;
+  RoadBuf(int nt, int H)
+      : rk(nt ? 4 * TILE : 1), rw(nt ? TILE : 1), rc(nt ? 3 * TILE : 1), rl(nt ? nt * TILE : 1),
+        rr(nt == 2 ? static_cast<size_t>(2 * H) * TILE : 1), rs(3 * TILE),
+        view{rk.data(), rk.data() + TILE, rk.data() + 2 * TILE, rk.data() + 3 * TILE, rw.data(), rc.data(),
+             rc.data() + TILE, rc.data() + 2 * TILE, rl.data(), rr.data(), rs.data(), rs.data() + TILE,
+             rs.data() + 2 * TILE, nt, H} {}
+  // the road starts flat (ISO8608Stream.init, .first)
+  void load(int j, int64_t b, int64_t B, const uint32_t* keys, const T* consts, const int32_t* whole) {
+    view.key0[j] = keys[b];
+    view.key1[j] = keys[B + b];
+    view.whole[j] = whole[b];
+    for (int i = 0; i < 3; i++) rc[i * TILE + j] = consts[i * B + b];
+    for (int i = 0; i < view.nt; i++) view.last[i * TILE + j] = T(0);
+  }
+  void flat() { std::fill(rr.begin(), rr.end(), T(0)); }
 };
 
 // The road at sample m + 1 into qb (4, TILE), from the tracks at sample m: q[m + 1] = a q[m] + b xi[m]
@@ -754,6 +781,7 @@ template <typename T>
 struct Tile {
   std::vector<T> X, A, Fl, P, qa, qb, a3, d4, v4, zt4, U, Cp, S, Z;
   std::vector<int32_t> bad, fin;
+  T* yout = nullptr;                 // where run_sample writes the chains' outputs (the adjoint's replay)
   Tile(int64_t NA, int64_t NSEC, int64_t NCP, int64_t NS, int kind)
       : X(NX * TILE), A(NA * TILE), Fl(std::max<int64_t>(NSEC, 1) * 2 * TILE), P(NC * TILE), qa(4 * TILE),
         qb(4 * TILE), a3(3 * TILE), d4(4 * TILE), v4(4 * TILE), zt4(4 * TILE), U(4 * TILE),
@@ -793,7 +821,7 @@ static void run_sample(const Run<T>& r, Tile<T>& t, int64_t step, bool last) {
     else tile_sample<T, true, false>(Pp, Xp, Up, a3p, d4p, v4p, zt4p, finp, qap, qbp, r.E, r.h, r.h2, r.h6);
     stats_of<T, false>(r.travel, Pp, Ap, badp, a3p, d4p, v4p, zt4p, Up, finp, step, on, r.tl, r.dd, r.fl);
   }
-  filter(Ap, Fp, a3p, on, r.f);
+  filter(Ap, Fp, a3p, on, r.f, t.yout);
 }
 
 // The checkpoint rows of a tile (the state at the start of a sample): X, U, A, Fl, S.
@@ -815,6 +843,21 @@ static void checkpoint_io(Tile<T>& t, T* ck, int64_t B, const int64_t* lane, int
       }
     r0 += rows[k];
   }
+}
+
+// The controller's constant rows NCP and state rows NS for its kind; false for an unknown kind or count.
+static bool controller_sizes(int64_t kind, int nmf, int64_t* NCP, int64_t* NS) {
+  *NCP = 0;
+  *NS = 0;
+  if (kind == SKYHOOK) *NCP = SK_N;
+  else if (kind == LQR) *NCP = LQ_N;
+  else if (kind == PSMC) {
+    if (nmf < 1 || nmf > MAX_MF) return false;
+    *NCP = PS_CEN + 12 * nmf;
+    *NS = PSS_W + 3 * nmf * nmf;
+  } else if (kind != PASSIVE)
+    return false;
+  return true;
 }
 
 template <ffi::DataType DT>
@@ -875,14 +918,8 @@ ffi::Error Rollout(ffi::Buffer<DT> q, ffi::Buffer<DT> x_in, ffi::Buffer<DT> car,
   // the controller's constants (NCP, B) and state (NS, B)
   const int nmf = static_cast<int>(n_mf);
   int64_t NCP = 0, NS = 0;
-  if (kind == SKYHOOK) NCP = SK_N;
-  else if (kind == LQR) NCP = LQ_N;
-  else if (kind == PSMC) {
-    if (nmf < 1 || nmf > MAX_MF) return ffi::Error::InvalidArgument("PSMC: 1 to 9 memberships per input");
-    NCP = PS_CEN + 12 * nmf;
-    NS = PSS_W + 3 * nmf * nmf;
-  } else if (kind != PASSIVE)
-    return ffi::Error::InvalidArgument("unknown controller kind");
+  if (!controller_sizes(kind, nmf, &NCP, &NS))
+    return ffi::Error::InvalidArgument("unknown controller kind, or PSMC not with 1 to 9 memberships per input");
   if (n_sub < 1) return ffi::Error::InvalidArgument("n_sub must be >= 1");
   const auto cd = ctl.dimensions(), sd = cst_in.dimensions();
   if (cd.size() != 2 || sd.size() != 2 || cd[0] != std::max<int64_t>(NCP, 1) || cd[1] != B ||
@@ -918,15 +955,8 @@ ffi::Error Rollout(ffi::Buffer<DT> q, ffi::Buffer<DT> x_in, ffi::Buffer<DT> car,
     T *X = t.X.data(), *A = t.A.data(), *Fl = t.Fl.data(), *P = t.P.data(), *Cp = t.Cp.data(), *S = t.S.data();
     T* U = t.U.data();
     int32_t* bad = t.bad.data();
-    const int H = static_cast<int>(road_history), NT = static_cast<int>(road_tracks);
-    std::vector<uint32_t> rk(gen ? 4 * TILE : 1);
-    std::vector<int32_t> rw(gen ? TILE : 1);
-    std::vector<T> rc(gen ? 3 * TILE : 1), rl(gen ? NT * TILE : 1),
-        rr(gen && NT == 2 ? static_cast<size_t>(2 * H) * TILE : 1);
-    std::vector<float> rs(3 * TILE);
-    RoadTile<T> road{rk.data(), rk.data() + TILE, rk.data() + 2 * TILE, rk.data() + 3 * TILE, rw.data(),
-                     rc.data(), rc.data() + TILE, rc.data() + 2 * TILE, rl.data(), rr.data(),
-                     rs.data(), rs.data() + TILE, rs.data() + 2 * TILE, NT, H};
+    RoadBuf<T> rb(gen ? static_cast<int>(road_tracks) : 0, static_cast<int>(road_history));
+    RoadTile<T>& road = rb.view;
     for (int64_t tile = first; tile < n_tiles; tile += stride) {
       const int64_t lo = tile * TILE;
       const int n = static_cast<int>(std::min<int64_t>(TILE, B - lo));
@@ -944,17 +974,13 @@ ffi::Error Rollout(ffi::Buffer<DT> q, ffi::Buffer<DT> x_in, ffi::Buffer<DT> car,
         for (int i = 0; i < 4; i++) U[i * TILE + j] = active ? A[(U_PREV + i) * TILE + j] : T(0);
         bad[j] = bad_in.typed_data()[b];
         if (gen) {      // the road starts flat (ISO8608Stream.init, .first)
-          road.key0[j] = rkeys.typed_data()[b];
-          road.key1[j] = rkeys.typed_data()[B + b];
-          road.whole[j] = rwhole.typed_data()[b];
-          for (int i = 0; i < 3; i++) rc[i * TILE + j] = rconst.typed_data()[i * B + b];
-          for (int i = 0; i < NT; i++) road.last[i * TILE + j] = T(0);
+          rb.load(j, b, B, rkeys.typed_data(), rconst.typed_data(), rwhole.typed_data());
           for (int i = 0; i < 4; i++) t.qa[i * TILE + j] = T(0);
         } else {
           for (int i = 0; i < 4; i++) t.qa[i * TILE + j] = Q[b * sB + i * sI];
         }
       }
-      if (gen) std::fill(rr.begin(), rr.end(), T(0));
+      if (gen) rb.flat();
       for (int64_t s = 0; s <= L; s++) {
         const bool last = (s == L);
         if (last && !with_last) break;
@@ -1018,6 +1044,8 @@ ffi::Error RoadNoise(ffi::Buffer<ffi::U32> keys, int64_t start, int64_t n_tracks
   return ffi::Error::Success();
 }
 
+#include "adjoint.h"
+
 }  // namespace
 
 #define JAXSUSP_BIND(DT)                                                                                  \
@@ -1068,3 +1096,51 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxsuspRolloutF64, Rollout<ffi::F64>, JAXSUSP_BIND
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxsuspRoadNoise, RoadNoise,
                               ffi::Ffi::Bind().Arg<ffi::Buffer<ffi::U32>>().Attr<int64_t>("start")
                                   .Attr<int64_t>("n_tracks").Ret<ffi::Buffer<ffi::F32>>());
+
+#define JAXSUSP_BIND_VJP(DT)                                                                              \
+  ffi::Ffi::Bind()                                                                                       \
+      .Arg<ffi::Buffer<DT>>()        /* q */                                                             \
+      .Arg<ffi::Buffer<DT>>()        /* car */                                                           \
+      .Arg<ffi::Buffer<DT>>()        /* ctl */                                                           \
+      .Arg<ffi::Buffer<DT>>()        /* sos */                                                           \
+      .Arg<ffi::Buffer<ffi::S32>>()  /* chains */                                                        \
+      .Arg<ffi::Buffer<DT>>()        /* ckpt */                                                          \
+      .Arg<ffi::Buffer<DT>>()        /* ct_x */                                                          \
+      .Arg<ffi::Buffer<DT>>()        /* ct_acc */                                                        \
+      .Arg<ffi::Buffer<DT>>()        /* ct_filt */                                                       \
+      .Arg<ffi::Buffer<DT>>()        /* ct_cst */                                                        \
+      .Attr<double>("dt")                                                                                \
+      .Attr<double>("eps")                                                                               \
+      .Attr<int64_t>("k0")                                                                               \
+      .Attr<double>("travel_limit")                                                                      \
+      .Attr<double>("force_limit")                                                                       \
+      .Attr<int64_t>("quartic_chain")                                                                    \
+      .Attr<int64_t>("quartic_row")                                                                      \
+      .Attr<int64_t>("threads")                                                                          \
+      .Attr<int64_t>("kind")                                                                             \
+      .Attr<int64_t>("n_sub")                                                                            \
+      .Attr<int64_t>("flags")                                                                            \
+      .Attr<int64_t>("n_mf")                                                                             \
+      .Attr<double>("model_eps")                                                                         \
+      .Attr<int64_t>("ckpt_every")                                                                       \
+      .Ret<ffi::Buffer<DT>>()                                                                            \
+      .Ret<ffi::Buffer<DT>>()                                                                            \
+      .Ret<ffi::Buffer<DT>>()                                                                            \
+      .Ret<ffi::Buffer<DT>>()                                                                            \
+      .Ret<ffi::Buffer<DT>>()                                                                            \
+      .Ret<ffi::Buffer<DT>>()
+
+#define JAXSUSP_BIND_ROAD(DT)                                                                             \
+  ffi::Ffi::Bind()                                                                                       \
+      .Arg<ffi::Buffer<ffi::U32>>()                                                                      \
+      .Arg<ffi::Buffer<DT>>()                                                                            \
+      .Arg<ffi::Buffer<ffi::S32>>()                                                                      \
+      .Attr<int64_t>("road_tracks")                                                                      \
+      .Attr<int64_t>("road_history")                                                                     \
+      .Attr<int64_t>("threads")                                                                          \
+      .Ret<ffi::Buffer<DT>>()
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxsuspRolloutVjpF32, RolloutVjp<ffi::F32>, JAXSUSP_BIND_VJP(ffi::F32));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxsuspRolloutVjpF64, RolloutVjp<ffi::F64>, JAXSUSP_BIND_VJP(ffi::F64));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxsuspRoadSamplesF32, RoadSamples<ffi::F32>, JAXSUSP_BIND_ROAD(ffi::F32));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxsuspRoadSamplesF64, RoadSamples<ffi::F64>, JAXSUSP_BIND_ROAD(ffi::F64));
