@@ -79,7 +79,7 @@ ROAD_TARGETS = {"float32": ("jaxsusp_road_samples_f32", "JaxsuspRoadSamplesF32")
                 "float64": ("jaxsusp_road_samples_f64", "JaxsuspRoadSamplesF64")}
 #: samples between the adjoint's checkpoints (adjoint.h): memory (L / K + 1) x (the state's rows) per car,
 #: and a replay buffer of K samples per worker thread
-ADJOINT_CHECKPOINT = 50
+ADJOINT_CHECKPOINT = 32
 #: the controllers of the kernel (rollout.cc), by class name
 KINDS = {"Passive": 0, "Skyhook": 1, "LQR": 2, "PSMC": 3}
 MAX_MEMBERSHIPS = 9

@@ -29,9 +29,11 @@ constexpr int NPD = 13;
     T D_[4], V_[4], F_[4], Ld_[4], Lv_[4];                                                               \
     D_[0] = zf + hp - X[3]; D_[1] = zf - hp - X[4]; D_[2] = zr + hp - X[5]; D_[3] = zr - hp - X[6];      \
     V_[0] = vf + hv - X[10]; V_[1] = vf - hv - X[11]; V_[2] = vr + hv - X[12]; V_[3] = vr - hv - X[13];  \
+    T rs_[4];                                                                                            \
     _Pragma("GCC unroll 4") for (int i_ = 0; i_ < 4; i_++) {                                             \
       const T di = D_[i_], vi = V_[i_], av = std::fabs(vi);                                              \
-      F_[i_] = ks * di + kn * (di * di * di) + c1 * vi + c2 * av + c3 * (vi / std::sqrt(av + E));        \
+      rs_[i_] = T(1) / std::sqrt(av + E);      /* one division: the damper's terms and their slope */   \
+      F_[i_] = ks * di + kn * (di * di * di) + c1 * vi + c2 * av + c3 * (vi * rs_[i_]);                  \
       if (active) F_[i_] = F_[i_] - UU[i_];                                                              \
     }                                                                                                    \
     const T fF_ = F_[0] + F_[1], rF_ = F_[2] + F_[3], rl_ = -F_[0] + F_[1] - F_[2] + F_[3];              \
@@ -50,15 +52,15 @@ constexpr int NPD = 13;
       lp[2] -= zt_ * imu * LK[10 + i_];                                                                  \
       lp[12] += (F_[i_] - kt * zt_) * LK[10 + i_];                                                       \
       if (active) LUO[i_] -= LF;                                                                         \
-      const T di = D_[i_], vi = V_[i_], av = std::fabs(vi), sq = std::sqrt(av + E);                      \
+      const T di = D_[i_], vi = V_[i_], av = std::fabs(vi), r_ = rs_[i_];                                \
       const T sg = vi >= T(0) ? T(1) : T(-1);                                                            \
       lp[0] += di * LF;                                                                                  \
       lp[1] += (di * di * di) * LF;                                                                      \
       lp[3] += vi * LF;                                                                                  \
       lp[4] += av * LF;                                                                                  \
-      lp[5] += (vi / sq) * LF;                                                                           \
+      lp[5] += (vi * r_) * LF;                                                                           \
       Ld_[i_] = LF * (ks + T(3) * kn * (di * di)) + LDX[i_];                                             \
-      Lv_[i_] = LF * (c1 + c2 * sg + c3 * ((T(0.5) * av + E) / (sq * sq * sq))) + LVX[i_];               \
+      Lv_[i_] = LF * (c1 + c2 * sg + c3 * ((T(0.5) * av + E) * (r_ * r_ * r_))) + LVX[i_];               \
     }                                                                                                    \
     const T Lzf = Ld_[0] + Ld_[1], Lzr = Ld_[2] + Ld_[3], Lhp = Ld_[0] - Ld_[1] + Ld_[2] - Ld_[3];       \
     LXO[0] += Lzf + Lzr; LXO[1] += -a * Lzf + b * Lzr; LXO[2] += h * Lhp;                                \
@@ -292,9 +294,9 @@ static void skyhook_adj(const T* __restrict Cp, const T* __restrict X, const T* 
       const T dzu = X[(10 + i) * TILE + j];
       const T u = ideal ? -csky * dz + c1 * (dz - dzu) : -csky * dz;
       const T l = LU[i * TILE + j];
-      const T lu = (u > umax || u < -umax) ? T(0) : l;
-      if (u > umax) LC[SK_UMAX * TILE + j] += l;
-      if (u < -umax) LC[SK_UMAX * TILE + j] -= l;
+      const bool hi = u > umax, lo = u < -umax;
+      const T lu = (hi || lo) ? T(0) : l;
+      LC[SK_UMAX * TILE + j] += hi ? l : (lo ? -l : T(0));
       const T ldz = (ideal ? c1 - csky : -csky) * lu;
       LC[SK_CSKY * TILE + j] -= dz * lu;
       if (ideal) {
@@ -319,12 +321,14 @@ static void lqr_adj(const T* __restrict Cp, const T* __restrict X, const T* __re
 #pragma GCC unroll 4
     for (int i = 0; i < 4; i++) {
       T s = T(0);
+#pragma GCC unroll 18
       for (int k = 0; k < 18; k++)
         s += Cp[(LQ_K + 18 * i + k) * TILE + j] * (k < 14 ? X[k * TILE + j] : Q0[(k - 14) * TILE + j]);
       const T u = -s, l = LU[i * TILE + j];
-      const T lu = (u > umax || u < -umax) ? T(0) : l;
-      if (u > umax) LC[LQ_UMAX * TILE + j] += l;
-      if (u < -umax) LC[LQ_UMAX * TILE + j] -= l;
+      const bool hi = u > umax, lo = u < -umax;
+      const T lu = (hi || lo) ? T(0) : l;
+      LC[LQ_UMAX * TILE + j] += hi ? l : (lo ? -l : T(0));
+#pragma GCC unroll 18
       for (int k = 0; k < 18; k++) {
         const T z = k < 14 ? X[k * TILE + j] : Q0[(k - 14) * TILE + j];
         LC[(LQ_K + 18 * i + k) * TILE + j] -= z * lu;
@@ -335,16 +339,17 @@ static void lqr_adj(const T* __restrict Cp, const T* __restrict X, const T* __re
 }
 
 // PSMC (psmc_update, psmc_fuzzy): the forward values recomputed from the recorded state S0 and X, then
-// the cotangents in reverse. Loops over outputs, memberships and rules with the lanes innermost (as
-// psmc_fuzzy), the intermediate values in the scratch rows Z (A_N rows of TILE).
+// the cotangents in reverse, with the memberships M the replay recorded. Loops over outputs, memberships
+// and rules with the lanes innermost (as psmc_fuzzy), the intermediate values in the scratch rows Z
+// (A_N rows of TILE).
 constexpr int A_E = 0, A_DE = 3, A_IE = 6, A_SIG = 9, A_SV = 12, A_SW = 15, A_BASE = 18, A_D = 21, A_YW = 24,
-              A_DDYR = 27, A_DM = 30, A_VM = 34, A_F = 38, A_LD = 42, A_LF = 45, A_NN = 49, A_SC = 50, A_G3 = 51,
-              A_SMU = 52, A_SD = 53, A_LXI = 54, A_MX = 56, A_SUM = 57, A_ACC = 58, A_LM = 59,
-              A_M = A_LM + 2 * MAX_MF, A_N = A_M + 6 * MAX_MF;
+              A_DDYR = 27, A_DM = 30, A_VM = 34, A_F = 38, A_LD = 42, A_LF = 45, A_NN = 49, A_SD = 52, A_SC = 55,
+              A_G3 = 56, A_SMU = 57, A_SDOT = 58, A_LXI = 59, A_ACC = 61, A_LM = 62, A_N = A_LM + 2 * MAX_MF;
 
 template <typename T, bool lowpass, bool sat>
 static void psmc_adj(const T* __restrict Cp, const T* __restrict S0, const T* __restrict X, const T* __restrict LU,
-                     T* __restrict LX, T* __restrict LS, T* __restrict LC, T* __restrict Z, int n, T hc, T meps) {
+                     T* __restrict LX, T* __restrict LS, T* __restrict LC, T* __restrict Z, const T* __restrict M,
+                     int n, T hc, T meps) {
   const int nr = n * n, CEN = PS_CEN, WID = PS_CEN + 6 * n;
 #define C(r) Cp[(r) * TILE + j]
 #define ZR(r) Z[(r) * TILE + j]
@@ -401,55 +406,30 @@ static void psmc_adj(const T* __restrict Cp, const T* __restrict S0, const T* __
       ZR(A_BASE + o) = ((sig / Th + fh) + zk) - ZR(A_DDYR + o);
     }
   }
-  // ---- forward: the memberships (psmc_fuzzy's), and D = base + D_hat + eta sw ----
+  // ---- forward: D = base + D_hat + eta sw, the memberships M (6 n rows: output o's e then de) recorded ----
   for (int o = 0; o < 3; o++) {
-    for (int in = 0; in < 2; in++) {
-      const T* xv = Z + (in == 0 ? A_E + o : A_DE + o) * TILE;
-      T* m = Z + (A_M + (2 * o + in) * MAX_MF) * TILE;
-      T* mx = Z + A_MX * TILE;
-      T* sm = Z + A_SUM * TILE;
-      for (int k = 0; k < n; k++) {
-        const T* p = Cp + (CEN + (2 * o + in) * n + k) * TILE;
-        const T* iq = Cp + (WID + (2 * o + in) * n + k) * TILE;
-        T* mk = m + k * TILE;
-#pragma omp simd
-        for (int j = 0; j < TILE; j++) {
-          const T z = (xv[j] - p[j]) * iq[j];
-          const T lm = T(-0.5) * (z * z);
-          mk[j] = lm;
-          mx[j] = k == 0 ? lm : maxv(mx[j], lm);
-        }
-      }
-#pragma omp simd
-      for (int j = 0; j < TILE; j++) sm[j] = T(0);
-      for (int k = 0; k < n; k++) {
-        T* mk = m + k * TILE;
-#pragma omp simd
-        for (int j = 0; j < TILE; j++) {
-          const T v = exp_nonpositive(mk[j] - mx[j]);
-          mk[j] = v;
-          sm[j] += v;
-        }
-      }
-#pragma omp simd
-      for (int j = 0; j < TILE; j++) sm[j] = T(1) / sm[j];
-      for (int k = 0; k < n; k++) {
-        T* mk = m + k * TILE;
-#pragma omp simd
-        for (int j = 0; j < TILE; j++) mk[j] = mk[j] * sm[j];
-      }
-    }
-    const T* me = Z + (A_M + (2 * o) * MAX_MF) * TILE;
-    const T* mde = Z + (A_M + (2 * o + 1) * MAX_MF) * TILE;
+    const T* me = M + (2 * o) * n * TILE;
+    const T* mde = M + (2 * o + 1) * n * TILE;
+    // one pass over the rules: D_hat = sum_r w_r mu_r; and for the adaptive law w' = P(w + lambda mu
+    // sigma) the squared norm before the projection and <Lw', w + lambda mu sigma> (Lw' is given)
     const T* w = S0 + (PSS_W + o * nr) * TILE;
+    const T* Lw = LS + (PSS_W + o * nr) * TILE;
     T* acc = Z + A_ACC * TILE;
+    T* nn = Z + (A_NN + o) * TILE;
+    T* dot = Z + (A_SD + o) * TILE;
 #pragma omp simd
-    for (int j = 0; j < TILE; j++) acc[j] = T(0);
+    for (int j = 0; j < TILE; j++) { acc[j] = T(0); nn[j] = T(0); dot[j] = T(0); }
     for (int i = 0; i < n; i++)
       for (int k = 0; k < n; k++) {
-        const T* wr = w + (i * n + k) * TILE;
+        const int r = i * n + k;
 #pragma omp simd
-        for (int j = 0; j < TILE; j++) acc[j] += wr[j] * (me[i * TILE + j] * mde[k * TILE + j]);
+        for (int j = 0; j < TILE; j++) {
+          const T mu = me[i * TILE + j] * mde[k * TILE + j], wo = w[r * TILE + j];
+          acc[j] += wo * mu;
+          const T wt = wo + (hc * C(PS_RATE)) * mu * ZR(A_SIG + o);
+          nn[j] += wt * wt;
+          dot[j] += Lw[r * TILE + j] * wt;
+        }
       }
 #pragma omp simd
     for (int j = 0; j < TILE; j++) ZR(A_D + o) = (ZR(A_BASE + o) + acc[j]) + C(PS_ETA + o) * ZR(A_SW + o);
@@ -484,24 +464,10 @@ static void psmc_adj(const T* __restrict Cp, const T* __restrict S0, const T* __
   for (int o = 0; o < 3; o++) {
     const T* w = S0 + (PSS_W + o * nr) * TILE;
     T* Lw = LS + (PSS_W + o * nr) * TILE;
-    const T* me = Z + (A_M + (2 * o) * MAX_MF) * TILE;
-    const T* mde = Z + (A_M + (2 * o + 1) * MAX_MF) * TILE;
-    T* nn = Z + A_NN * TILE;
-    T* dot = Z + A_SD * TILE;
-#pragma omp simd
-    for (int j = 0; j < TILE; j++) { nn[j] = T(0); dot[j] = T(0); }
-    // w' = P(w + lambda mu sigma): the squared norm before the projection, and <Lw', w + lambda mu sigma>
-    for (int i = 0; i < n; i++)
-      for (int k = 0; k < n; k++) {
-        const int r = i * n + k;
-#pragma omp simd
-        for (int j = 0; j < TILE; j++) {
-          const T lam = hc * C(PS_RATE);
-          const T wt = w[r * TILE + j] + lam * (me[i * TILE + j] * mde[k * TILE + j]) * ZR(A_SIG + o);
-          nn[j] += wt * wt;
-          dot[j] += Lw[r * TILE + j] * wt;
-        }
-      }
+    const T* me = M + (2 * o) * n * TILE;
+    const T* mde = M + (2 * o + 1) * n * TILE;
+    const T* nn = Z + (A_NN + o) * TILE;
+    const T* dot = Z + (A_SD + o) * TILE;
 #pragma omp simd
     for (int j = 0; j < TILE; j++) {
       const T M0 = C(PS_M0);
@@ -537,7 +503,7 @@ static void psmc_adj(const T* __restrict Cp, const T* __restrict S0, const T* __
       const T* m = in == 0 ? me : mde;
       const T* Lmi = Lm + in * n * TILE;
       const T* xv = Z + (in == 0 ? A_E + o : A_DE + o) * TILE;
-      T* sd = Z + A_SD * TILE;
+      T* sd = Z + A_SDOT * TILE;
       T* lx = Z + (A_LXI + in) * TILE;
 #pragma omp simd
       for (int j = 0; j < TILE; j++) { sd[j] = T(0); lx[j] = T(0); }
@@ -643,18 +609,18 @@ static void psmc_adj(const T* __restrict Cp, const T* __restrict S0, const T* __
 
 template <typename T>
 static void control_adj(const Run<T>& r, const T* Cp, const T* S0, const T* X, const T* Q0, const T* LU, T* LX,
-                        T* LS, T* LC, T* Z) {
+                        T* LS, T* LC, T* Z, const T* M) {
   if (r.kind == SKYHOOK) {
     if (r.ideal) skyhook_adj<T, true>(Cp, X, LU, LX, LC);
     else skyhook_adj<T, false>(Cp, X, LU, LX, LC);
   } else if (r.kind == LQR) {
     lqr_adj<T>(Cp, X, Q0, LU, LX, LC);
   } else if (r.lowpass) {
-    if (r.sat) psmc_adj<T, true, true>(Cp, S0, X, LU, LX, LS, LC, Z, r.nmf, r.hc, r.meps);
-    else psmc_adj<T, true, false>(Cp, S0, X, LU, LX, LS, LC, Z, r.nmf, r.hc, r.meps);
+    if (r.sat) psmc_adj<T, true, true>(Cp, S0, X, LU, LX, LS, LC, Z, M, r.nmf, r.hc, r.meps);
+    else psmc_adj<T, true, false>(Cp, S0, X, LU, LX, LS, LC, Z, M, r.nmf, r.hc, r.meps);
   } else {
-    if (r.sat) psmc_adj<T, false, true>(Cp, S0, X, LU, LX, LS, LC, Z, r.nmf, r.hc, r.meps);
-    else psmc_adj<T, false, false>(Cp, S0, X, LU, LX, LS, LC, Z, r.nmf, r.hc, r.meps);
+    if (r.sat) psmc_adj<T, false, true>(Cp, S0, X, LU, LX, LS, LC, Z, M, r.nmf, r.hc, r.meps);
+    else psmc_adj<T, false, false>(Cp, S0, X, LU, LX, LS, LC, Z, M, r.nmf, r.hc, r.meps);
   }
 }
 
@@ -755,7 +721,8 @@ ffi::Error RolloutVjp(ffi::Buffer<DT> q, ffi::Buffer<DT> car, ffi::Buffer<DT> ct
   const int64_t n_tiles = (B + TILE - 1) / TILE;
   const T* Q = q.typed_data();
   const T* CK = ckpt.typed_data();
-  const int64_t RS = R_Y + nch + NS;             // record rows per sample
+  const int64_t RM = R_Y + nch + NS;             // the memberships' rows (PSMC: 6 n_mf) in a record
+  const int64_t RS = RM + (kind == PSMC ? 6 * nmf : 0);   // record rows per sample
   const unsigned fpmode = JAXSUSP_GET_FPMODE();
   auto work = [&](int64_t first, int64_t stride) {
     JAXSUSP_SET_FPMODE(fpmode);
@@ -800,6 +767,9 @@ ffi::Error RolloutVjp(ffi::Buffer<DT> q, ffi::Buffer<DT> car, ffi::Buffer<DT> ct
           t.yout = R + R_Y * TILE;
           run_sample(run, t, s, last);
           std::copy(t.U.begin(), t.U.end(), R + R_U * TILE);
+          if (kind == PSMC && !last && s % n_sub == 0)   // the memberships of this control instant
+            for (int r = 0; r < 6; r++)
+              std::copy_n(t.Z.data() + (SC_M + r * MAX_MF) * TILE, nmf * TILE, R + (RM + r * nmf) * TILE);
           std::swap(t.qa, t.qb);
         }
         t.yout = nullptr;
@@ -810,7 +780,7 @@ ffi::Error RolloutVjp(ffi::Buffer<DT> q, ffi::Buffer<DT> car, ffi::Buffer<DT> ct
           sample_adj_of(run, !last, t.P.data(), R, La3.data(), LX.data(), LA.data(), LU.data(), LP.data(), s);
           if (run.active && !last && s % n_sub == 0) {
             control_adj(run, t.Cp.data(), R + (R_Y + nch) * TILE, R + R_X * TILE, R + R_QA * TILE, LU.data(),
-                        LX.data(), LS.data(), LC.data(), ZA.data());
+                        LX.data(), LS.data(), LC.data(), ZA.data(), R + RM * TILE);
             std::fill(LU.begin(), LU.end(), T(0));
           }
         }

@@ -537,6 +537,11 @@ static void psmc_fuzzy5(const T* __restrict Cp, T* __restrict S, T* __restrict Z
       T m0[n], m1[n];
       JAXSUSP_MEMBERSHIPS5(e[j], 2 * o, m0);
       JAXSUSP_MEMBERSHIPS5(de[j], 2 * o + 1, m1);
+#pragma GCC unroll 5
+      for (int k = 0; k < n; k++) {      // kept in psmc_fuzzy's rows (the adjoint's replay records them)
+        Z[(SC_M + (2 * o) * MAX_MF + k) * TILE + j] = m0[k];
+        Z[(SC_M + (2 * o + 1) * MAX_MF + k) * TILE + j] = m1[k];
+      }
       const T lam = hc * Cp[PS_RATE * TILE + j], sgm = sg[j];
       T acc = T(0), nn = T(0);
 #pragma GCC unroll 5
