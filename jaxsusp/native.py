@@ -34,6 +34,7 @@ anything else runs on XLA.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import functools
 import hashlib
@@ -119,18 +120,39 @@ def _build(compiler: str) -> str:
     if os.path.exists(path):
         return path
     os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".so", dir=folder)
-    os.close(fd)
-    try:
-        cmd = [compiler, *FLAGS, "-I", jax.ffi.include_dir(), "-o", tmp, SOURCE]
-        done = subprocess.run(cmd, capture_output=True, text=True)
-        if done.returncode:
-            raise RuntimeError(f"{' '.join(cmd)} failed:\n{done.stderr[-2000:]}")
-        os.replace(tmp, path)            # atomic: a concurrent build or a stop never leaves half a file
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    # one build per key at a time across processes (test workers, sweep processes start together): the
+    # others wait for it (a minute of compiling) instead of repeating it
+    with _file_lock(path + ".lock"):
+        if os.path.exists(path):
+            return path
+        fd, tmp = tempfile.mkstemp(suffix=".so", dir=folder)
+        os.close(fd)
+        try:
+            cmd = [compiler, *FLAGS, "-I", jax.ffi.include_dir(), "-o", tmp, SOURCE]
+            done = subprocess.run(cmd, capture_output=True, text=True)
+            if done.returncode:
+                raise RuntimeError(f"{' '.join(cmd)} failed:\n{done.stderr[-2000:]}")
+            os.replace(tmp, path)            # atomic: a concurrent build or a stop never leaves half a file
+        finally:
+            if os.path.exists(tmp):
+                os.remove(tmp)
     return path
+
+
+@contextlib.contextmanager
+def _file_lock(name: str):
+    """An exclusive advisory lock on the file ``name`` (``fcntl.flock``; none where it does not exist)."""
+    try:
+        import fcntl
+    except ImportError:                  # not POSIX: concurrent builds stay correct (atomic rename)
+        yield
+        return
+    with open(name, "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
 
 
 def available() -> tuple[bool, str]:

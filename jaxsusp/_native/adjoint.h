@@ -126,7 +126,7 @@ static void filter_adj(const T* LA, T* LFl, T* La3, const T* Y, bool on, const C
 // the state after the step (of the state itself at the last sample), out: of the state at the sample; LA
 // the accumulators' cotangents (peaks and last forces updated); LU (+=) the held force's; LP (+=) the
 // car rows'. rec: the sample's record; La3 the filters' cotangents of the body accelerations.
-template <typename T, bool advance, bool active, bool travel>
+template <typename T, bool advance, bool active>
 static void sample_adj(const T* __restrict P, const T* __restrict rec, const T* __restrict La3, T* __restrict LX,
                        T* __restrict LA, T* __restrict LU, T* __restrict LP, int64_t step, bool on, T E, T dt, T h2,
                        T h6, T tl, T fl) {
@@ -180,10 +180,9 @@ static void sample_adj(const T* __restrict P, const T* __restrict rec, const T* 
         l += w * sgn_abs(di) * LA[(D_PK + i) * TILE + j];
         LA[(D_PK + i) * TILE + j] = T(0);
       }
-      if (travel) {
-        const T ex = maxv(std::fabs(di) - tl, T(0));
-        l += two * w * ex * sgn_abs(di) * LA[(TRAVEL + i) * TILE + j];
-      }
+      // the travel excess (tl = inf without a limit: no excess; one instance for both)
+      const T ex = maxv(std::fabs(di) - tl, T(0));
+      l += two * w * ex * sgn_abs(di) * LA[(TRAVEL + i) * TILE + j];
       Ld[i] = l;
       T lz = two * w * zt * LA[(ZT_SQ + i) * TILE + j];
       const T pz = rec[(R_PK + 7 + i) * TILE + j];
@@ -346,10 +345,10 @@ constexpr int A_E = 0, A_DE = 3, A_IE = 6, A_SIG = 9, A_SV = 12, A_SW = 15, A_BA
               A_DDYR = 27, A_DM = 30, A_VM = 34, A_F = 38, A_LD = 42, A_LF = 45, A_NN = 49, A_SD = 52, A_SC = 55,
               A_G3 = 56, A_SMU = 57, A_SDOT = 58, A_LXI = 59, A_ACC = 61, A_LM = 62, A_N = A_LM + 2 * MAX_MF;
 
-template <typename T, bool lowpass, bool sat>
+template <typename T>
 static void psmc_adj(const T* __restrict Cp, const T* __restrict S0, const T* __restrict X, const T* __restrict LU,
                      T* __restrict LX, T* __restrict LS, T* __restrict LC, T* __restrict Z, const T* __restrict M,
-                     int n, T hc, T meps) {
+                     int n, T hc, T meps, bool lowpass, bool sat) {
   const int nr = n * n, CEN = PS_CEN, WID = PS_CEN + 6 * n;
 #define C(r) Cp[(r) * TILE + j]
 #define ZR(r) Z[(r) * TILE + j]
@@ -615,12 +614,8 @@ static void control_adj(const Run<T>& r, const T* Cp, const T* S0, const T* X, c
     else skyhook_adj<T, false>(Cp, X, LU, LX, LC);
   } else if (r.kind == LQR) {
     lqr_adj<T>(Cp, X, Q0, LU, LX, LC);
-  } else if (r.lowpass) {
-    if (r.sat) psmc_adj<T, true, true>(Cp, S0, X, LU, LX, LS, LC, Z, M, r.nmf, r.hc, r.meps);
-    else psmc_adj<T, true, false>(Cp, S0, X, LU, LX, LS, LC, Z, M, r.nmf, r.hc, r.meps);
   } else {
-    if (r.sat) psmc_adj<T, false, true>(Cp, S0, X, LU, LX, LS, LC, Z, M, r.nmf, r.hc, r.meps);
-    else psmc_adj<T, false, false>(Cp, S0, X, LU, LX, LS, LC, Z, M, r.nmf, r.hc, r.meps);
+    psmc_adj<T>(Cp, S0, X, LU, LX, LS, LC, Z, M, r.nmf, r.hc, r.meps, r.lowpass, r.sat);
   }
 }
 
@@ -628,13 +623,14 @@ template <typename T>
 static void sample_adj_of(const Run<T>& r, bool advance, const T* P, const T* rec, const T* La3, T* LX, T* LA,
                           T* LU, T* LP, int64_t step) {
   const bool on = step >= r.k0;
-#define JAXSUSP_SA(ADV, ACT, TR) sample_adj<T, ADV, ACT, TR>(P, rec, La3, LX, LA, LU, LP, step, on, r.E, r.h, r.h2, r.h6, r.tl, r.fl)
+  const T tl = r.travel ? r.tl : std::numeric_limits<T>::infinity();
+#define JAXSUSP_SA(ADV, ACT) sample_adj<T, ADV, ACT>(P, rec, La3, LX, LA, LU, LP, step, on, r.E, r.h, r.h2, r.h6, tl, r.fl)
   if (advance) {
-    if (r.active) { if (r.travel) JAXSUSP_SA(true, true, true); else JAXSUSP_SA(true, true, false); }
-    else { if (r.travel) JAXSUSP_SA(true, false, true); else JAXSUSP_SA(true, false, false); }
+    if (r.active) JAXSUSP_SA(true, true);
+    else JAXSUSP_SA(true, false);
   } else {
-    if (r.active) { if (r.travel) JAXSUSP_SA(false, true, true); else JAXSUSP_SA(false, true, false); }
-    else { if (r.travel) JAXSUSP_SA(false, false, true); else JAXSUSP_SA(false, false, false); }
+    if (r.active) JAXSUSP_SA(false, true);
+    else JAXSUSP_SA(false, false);
   }
 #undef JAXSUSP_SA
 }
