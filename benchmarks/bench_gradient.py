@@ -202,6 +202,10 @@ class Child:
         if mode in ("value", "value-xla"):       # the library's default engine (native kernel) / XLA's
             engine = "xla" if mode == "value-xla" else "auto"
             return jit(lambda r, s, sc: tune.loss_and_metrics(p, r, s, sc, engine)[0])
+        if mode == "reverse-xla":              # the XLA engine's reverse mode (the default engine's)
+            return jit(lambda r, s, sc: tune.gradient(p, r, s, sc, "reverse", "xla"))
+        if mode == "reverse":                  # the kernel's adjoint
+            return jit(lambda r, s, sc: tune.gradient(p, r, s, sc, "reverse", "adjoint"))
         return jit(lambda r, s, sc: tune.gradient(p, r, s, sc, mode))
 
     def compile(self, f, *xs):
@@ -231,13 +235,13 @@ class Child:
                 ts[k].append(time.perf_counter() - t0)
         return ts, out
 
-    def measure(self, label, batch, log):
-        """Forward value and both gradient modes of one problem: list of result rows."""
+    def measure(self, label, batch, log, extra=()):
+        """Forward value and both gradient modes of one problem (and the ``extra`` modes): result rows."""
         import numpy as np
         p, raw, stream, scale, size = self.problem(label, batch)
         rows, grads = [], {}
         n_dev = len(self.jax.devices())
-        modes = ("value", "value-xla") + MODES
+        modes = ("value", "value-xla") + MODES + tuple(extra)
         compiled = {mode: self.compile(self.fn(p, mode), raw, stream, scale) for mode in modes}
         times, outs = self.timed({m: compiled[m][0] for m in modes}, raw, stream, scale)
         for mode in modes:
@@ -257,11 +261,12 @@ class Child:
             rows.append(row)
             log(f"  {self.precision} {label:9s} B={batch:<5d} {mode:8s} compile {t_c:6.1f} s  steady "
                 f"{min(ts):7.3f} s  ({', '.join(f'{t:.3f}' for t in ts)})")
-        if len(grads) == 2:
-            r, f = grads["reverse"], grads["forward"]
-            err = float(np.max(np.abs(r - f)) / max(float(np.max(np.abs(f))), 1e-300))
+        if "reverse" in grads and "forward" in grads:
+            f = grads["forward"]
             for row in rows:
-                row["mode_agreement"] = err
+                if row["mode"] in grads:          # each gradient against forward mode's
+                    row["mode_agreement"] = float(np.max(np.abs(grads[row["mode"]] - f)) /
+                                                  max(float(np.max(np.abs(f))), 1e-300))
         return rows
 
 
@@ -272,7 +277,7 @@ def child_timing(args):
     items = args.items.split(",")
     if "1" in items:
         for label in args.problems:
-            out["rows"] += [dict(r, item=1) for r in c.measure(label, args.batch, log)]
+            out["rows"] += [dict(r, item=1) for r in c.measure(label, args.batch, log, extra=("reverse-xla",))]
             out["load"].append(loadavg())
     if "2" in items:
         for label in args.scaling_problems:
@@ -364,9 +369,11 @@ def report(args, timing, memory, meta):
              f"generated in the rollout, RK4 at dt = {args.dt * 1e3:g} ms, {args.duration:g} s per road "
              f"(warm-up {args.warmup:g} s), batch sharded over {args.devices} host devices. *forward* = `jit` of the "
              f"loss value alone (`loss_and_metrics(...)[0]`, on the library's default engine: the native kernel for "
-             f"every family here; *forward (XLA)* the same on `engine='xla'`, the engine the gradients run on); *reverse* = `jit(tune.gradient(..., 'reverse'))` "
-             f"(`value_and_grad` through the scan checkpointed every {args.checkpoint_every} steps, each control "
-             f"period rematerialised); *forward mode* = `jit(tune.gradient(..., 'forward'))` (`vmap` of `jvp` over the basis tangents, one primal pass). steady = min of "
+             f"every family here; *forward (XLA)* the same on `engine='xla'`); *reverse* = `jit(tune.gradient(..., 'reverse', engine='adjoint'))` "
+             f"(`value_and_grad`: the native kernel's adjoint, `jaxsusp/_native/adjoint.h`, checkpoints every "
+             f"`native.ADJOINT_CHECKPOINT` samples, segments replayed); *reverse, XLA engine* = the same with "
+             f"`engine='xla'` (through the XLA scan checkpointed every {args.checkpoint_every} steps, each control "
+             f"period rematerialised: the gradient before the adjoint); *forward mode* = `jit(tune.gradient(..., 'forward'))` (`vmap` of `jvp` over the basis tangents, the XLA engine's JVP, one primal pass). steady = min of "
              f"{args.repeats} calls of the AOT-compiled program (one call where it exceeds {args.long:g} s), the programs of a problem called in turn; compile = "
              f"`lower().compile()`. Ratio = gradient steady / forward steady (the default engine's), same process, same "
              f"roads; *x forward (XLA)* against the XLA engine's forward.")
@@ -385,13 +392,13 @@ def report(args, timing, memory, meta):
             base, base_xla = fwd[key], fwd_xla.get(key, float("nan"))
             ratio = r["steady"] / base
             ratio_xla = r["steady"] / base_xla
-            if not r["mode"].startswith("value"):
+            if r["mode"] in MODES:
                 key = (r["precision"], r["problem"])
                 if key not in best or ratio < best[key][1]:
                     best[key] = (r["mode"], ratio, r["n_params"], ratio_xla)
             t.append([r["problem"], r["n_params"], r["precision"],
                       {"value": "forward (loss only)", "value-xla": "forward (XLA)", "reverse": "reverse",
-                       "forward": "forward mode"}[r["mode"]],
+                       "forward": "forward mode", "reverse-xla": "reverse, XLA engine"}[r["mode"]],
                       f"{r['compile_s']:.1f}", f3(r["steady"]), f"{ratio:.2f}", f"{ratio_xla:.2f}",
                       gb(r["temp_bytes"]),
                       "" if r["mode"].startswith("value") else f"{r.get('mode_agreement', float('nan')):.1e}",

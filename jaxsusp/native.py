@@ -122,7 +122,7 @@ def _build(compiler: str) -> str:
     os.makedirs(folder, exist_ok=True)
     # one build per key at a time across processes (test workers, sweep processes start together): the
     # others wait for it (a minute of compiling) instead of repeating it
-    with _file_lock(path + ".lock"):
+    with _file_lock(os.path.join(folder, "build.lock")):
         if os.path.exists(path):
             return path
         fd, tmp = tempfile.mkstemp(suffix=".so", dir=folder)

@@ -523,7 +523,10 @@ def simulate_metrics(params: VehicleParams, controller: Controller, q, dt: float
     :mod:`jaxsusp.native` (the same numbers to rounding, several times faster; derivatives are the
     XLA engine's; a road stream is drawn by the kernel, with normals equal to ``jax.random``'s to
     float32 rounding), everything else on the XLA engine; ``"xla"`` always uses the XLA engine; ``"native"`` requires the kernel and says why
-    where it cannot run.
+    where it cannot run; ``"adjoint"`` runs as ``"auto"`` and takes reverse-mode derivatives
+    (``jax.grad``) from the kernel's own adjoint (``jaxsusp/_native/adjoint.h``; forward mode, a
+    differentiated road and ``truncate`` still use the XLA engine's). The adjoint is 2-3x faster than the
+    XLA engine's reverse mode (``benchmarks/RESULTS.md``).
     """
     _check_models(params, controller)
     x0 = _initial_state(x0)
@@ -566,11 +569,11 @@ def simulate_metrics(params: VehicleParams, controller: Controller, q, dt: float
                               checkpoint_every=checkpoint_every, chunk_steps=chunk_steps,
                               warmup=float(warmup), weighted=bool(weighted), bands=bands,
                               travel_limit=travel_limit, force_limit=force_limit, truncate=bool(truncate),
-                              use_native=use_native, threads=threads)
+                              use_native=use_native, threads=threads, adjoint=engine == "adjoint")
     return {k: _gather(v, batch) for k, v in out.items()}
 
 
-ENGINES = ("auto", "xla", "native")
+ENGINES = ("auto", "xla", "native", "adjoint")
 
 
 def _native_engine(engine, params, controller, dtype, road=None) -> bool:
@@ -631,9 +634,10 @@ def _check_metric_options(dt, n_steps, warmup, weighted, bands, travel_limit, fo
 
 @functools.partial(jit, static_argnames=("dt", "n_sub", "checkpoint_every", "chunk_steps", "warmup",
                                          "weighted", "bands", "travel_limit", "force_limit", "truncate",
-                                         "use_native", "threads"))
+                                         "use_native", "threads", "adjoint"))
 def _metrics_batch_last(params, controller, q, x0, *, dt, n_sub, checkpoint_every, chunk_steps, warmup,
-                        weighted, bands, travel_limit, force_limit, truncate, use_native, threads=1):
+                        weighted, bands, travel_limit, force_limit, truncate, use_native, threads=1,
+                        adjoint=False):
     B = x0.body.shape[-1]
     n_steps = q.n_steps if isinstance(q, ISO8608Stream) else q.q.shape[1] - 1 if isinstance(q, _NativeRoad) \
         else q.shape[0] - 1
@@ -671,13 +675,14 @@ def _metrics_batch_last(params, controller, q, x0, *, dt, n_sub, checkpoint_ever
             batch_first=isinstance(q, _NativeRoad), threads=threads, adjoint=True))
 
     # one call over the whole batch, the kernel's threads sharing it (road samples are read in the
-    # caller's layout, a road stream is drawn by the kernel); reverse-mode derivatives by the kernel's
-    # adjoint (truncated backpropagation is the XLA engine's own), forward mode the sharded XLA engine's
+    # caller's layout, a road stream is drawn by the kernel); engine "adjoint": reverse-mode derivatives
+    # by the kernel's adjoint (truncated backpropagation is the XLA engine's own); else, and in forward
+    # mode, the sharded XLA engine's
     def drawn(q):                  # a stream's samples as the kernel draws them, batch last
         return native.road_samples(q, q.gd.dtype, threads) if isinstance(q, ISO8608Stream) else q
 
-    return native.with_derivatives(on_native, None if truncate else on_native_adjoint, on_xla_sharded,
-                                   drawn)(params, controller, q, x0)
+    return native.with_derivatives(on_native, on_native_adjoint if adjoint and not truncate else None,
+                                   on_xla_sharded, drawn)(params, controller, q, x0)
 
 
 class _NativeRoad(NamedTuple):

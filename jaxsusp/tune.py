@@ -292,11 +292,13 @@ def loss_and_metrics(problem: TuningProblem, raw: dict, stream, scale, engine: s
     return loss_from_metrics(problem, m, scale), m
 
 
-def gradient(problem: TuningProblem, raw: dict, stream, scale, mode: str = "reverse"):
-    """``(loss, grad)`` by reverse mode (checkpointed scan) or forward mode (one tangent per tuned
-    scalar, pushed through the rollout beside a single primal pass: no stored trajectory, cost ~
-    one pass plus one tangent pass per scalar)."""
-    f = lambda r: loss_and_metrics(problem, r, stream, scale)[0]  # noqa: E731
+def gradient(problem: TuningProblem, raw: dict, stream, scale, mode: str = "reverse", engine: str = "auto"):
+    """``(loss, grad)`` by reverse mode or forward mode (one tangent per tuned scalar, pushed through
+    the rollout beside a single primal pass: no stored trajectory, cost ~ one pass plus one tangent
+    pass per scalar). ``engine`` as :func:`~jaxsusp.simulate_metrics`'s: with ``"adjoint"`` reverse
+    mode runs the native kernel's adjoint (checkpoints every ``native.ADJOINT_CHECKPOINT`` samples);
+    otherwise the derivatives are the XLA engine's (reverse mode through its checkpointed scan)."""
+    f = lambda r: loss_and_metrics(problem, r, stream, scale, engine)[0]  # noqa: E731
     if mode == "reverse":
         return jax.value_and_grad(f)(raw)
     if mode == "forward":

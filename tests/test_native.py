@@ -288,8 +288,8 @@ def test_reverse_mode_is_the_kernels_adjoint_and_equals_the_xla_engines(name):
         return every_metric(js.simulate_metrics(car, c, q, DT, engine=engine, **kw))
 
     grad = jax.grad(loss, argnums=(0, 1))
-    assert "jaxsusp_rollout_vjp" in str(jax.make_jaxpr(functools.partial(grad, engine="auto"))(CAR, ctrl))
-    native_g, xla_g = grad(CAR, ctrl, "auto"), grad(CAR, ctrl, "xla")
+    assert "jaxsusp_rollout_vjp" in str(jax.make_jaxpr(functools.partial(grad, engine="adjoint"))(CAR, ctrl))
+    native_g, xla_g = grad(CAR, ctrl, "adjoint"), grad(CAR, ctrl, "xla")
     checked = 0
     for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(xla_g), jax.tree_util.tree_leaves(native_g)):
         a, b = np.asarray(a), np.asarray(b)
@@ -311,15 +311,17 @@ def test_forward_mode_and_a_differentiated_road_are_the_xla_engines():
         return jnp.mean(m["heave_acc_wk_rms"]) + 1e-4 * jnp.mean(m["force_rms"])
 
     c = jnp.asarray(3000.0)
-    g = float(jax.grad(loss)(c, stream, "auto"))     # the adjoint, on the road the kernel draws
+    g = float(jax.grad(loss)(c, stream, "adjoint"))     # the adjoint, on the road the kernel draws
     # forward mode differentiates the same road: the stream's samples as the kernel draws them
-    t = jax.jvp(lambda c: loss(c, stream, "auto"), (c,), (jnp.ones(()),))[1]
+    t = jax.jvp(lambda c: loss(c, stream, "adjoint"), (c,), (jnp.ones(()),))[1]
     np.testing.assert_allclose(float(t), g, rtol=1e-10)
-    batched = jax.vmap(lambda v: jax.jvp(lambda c: loss(c, stream, "auto"), (c,), (v,))[1])(jnp.ones(2))
+    batched = jax.vmap(lambda v: jax.jvp(lambda c: loss(c, stream, "adjoint"), (c,), (v,))[1])(jnp.ones(2))
     np.testing.assert_allclose(np.asarray(batched), g, rtol=1e-10)
     # a road that is differentiated: the XLA engine's derivatives whole
     road_grad = jax.grad(loss, argnums=1)
-    np.testing.assert_array_equal(np.asarray(road_grad(c, q, "auto")), np.asarray(road_grad(c, q, "xla")))
+    np.testing.assert_array_equal(np.asarray(road_grad(c, q, "adjoint")), np.asarray(road_grad(c, q, "xla")))
+    # the default engine's derivatives are the XLA engine's
+    np.testing.assert_allclose(float(jax.grad(loss)(c, q, "auto")), float(jax.grad(loss)(c, q, "xla")), rtol=1e-12)
 
 
 def test_without_a_compiler_auto_falls_back_with_a_warning(monkeypatch, tmp_path):
@@ -357,13 +359,14 @@ def test_build_is_cached_atomic_and_reports_failures(tmp_path, monkeypatch):
     assert path.startswith(str(tmp_path / "cache")) and path.endswith(".so") and open(path).read() == "built\n"
     mtime = os.path.getmtime(path)
     assert native._build(str(fake)) == path and os.path.getmtime(path) == mtime     # cached: not rebuilt
-    assert os.listdir(tmp_path / "cache") == [os.path.basename(path)]              # no temporary file left
+    # no temporary file left (the build's lock file stays: a lock, not a library)
+    assert sorted(os.listdir(tmp_path / "cache")) == sorted([os.path.basename(path), "build.lock"])
     broken = tmp_path / "brokencxx"
     broken.write_text('#!/bin/sh\n[ "$1" = --version ] && { echo broken 2.0; exit 0; }\necho "no such flag" >&2; exit 1\n')
     broken.chmod(broken.stat().st_mode | stat.S_IEXEC)
     with pytest.raises(RuntimeError, match="no such flag"):
         native._build(str(broken))
-    assert os.listdir(tmp_path / "cache") == [os.path.basename(path)]
+    assert sorted(os.listdir(tmp_path / "cache")) == sorted([os.path.basename(path), "build.lock"])
 
 
 def test_designed_controllers_run_natively_as_the_sweeps_build_them():
