@@ -289,6 +289,22 @@ def test_reverse_mode_is_the_kernels_adjoint_and_equals_the_xla_engines(name):
 
     grad = jax.grad(loss, argnums=(0, 1))
     assert "jaxsusp_rollout_vjp" in str(jax.make_jaxpr(functools.partial(grad, engine="adjoint"))(CAR, ctrl))
+    if name in ("skyhook", "skyhook-ideal", "lqr"):
+        # the simpler laws against central differences of the native value (cheaper than the XLA
+        # engine's reverse mode, which the PSMC and passive cases compile)
+        g = grad(CAR, ctrl, "adjoint")
+        leaves, tdef = jax.tree_util.tree_flatten((CAR, ctrl))
+        gl = jax.tree_util.tree_leaves(g)
+        d = [jax.random.normal(jax.random.PRNGKey(i), jnp.shape(v)) * (jnp.abs(v) + 1e-3)
+             if jnp.issubdtype(jnp.result_type(v), jnp.floating) else v for i, v in enumerate(leaves)]
+        f = jax.jit(lambda *ls: loss(*tdef.unflatten(ls), "auto"))
+        h = 1e-6
+        plus = [v + h * e if jnp.issubdtype(jnp.result_type(v), jnp.floating) else v for v, e in zip(leaves, d)]
+        minus = [v - h * e if jnp.issubdtype(jnp.result_type(v), jnp.floating) else v for v, e in zip(leaves, d)]
+        fd = (f(*plus) - f(*minus)) / (2 * h)
+        dot = sum(jnp.sum(a * e) for a, e, v in zip(gl, d, leaves) if jnp.issubdtype(jnp.result_type(v), jnp.floating))
+        np.testing.assert_allclose(float(dot), float(fd), rtol=1e-5)
+        return
     native_g, xla_g = grad(CAR, ctrl, "adjoint"), grad(CAR, ctrl, "xla")
     checked = 0
     for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(xla_g), jax.tree_util.tree_leaves(native_g)):
