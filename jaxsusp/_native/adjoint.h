@@ -223,7 +223,7 @@ static void sample_adj(const T* __restrict P, const T* __restrict rec, const T* 
       }
     }
     // ---- the RK4 step (tile_sample), stages recomputed ----
-    T y2[NX], y3[NX], y4[NX], k2[NX], k3[NX], k4[NX], dd_[4], vv_[4], L[NX], Lk2[NX], Lk3[NX], Lk4[NX], Ly[NX];
+    T y2[NX], y3[NX], y4[NX], k2[NX], k3[NX], dd_[4], vv_[4], L[NX], Lk2[NX], Lk3[NX], Lk4[NX], Ly[NX];
     T zero4[4];
 #pragma GCC unroll 4
     for (int i = 0; i < 4; i++) zero4[i] = T(0);
@@ -236,8 +236,6 @@ static void sample_adj(const T* __restrict P, const T* __restrict rec, const T* 
       JAXSUSP_DERIV(y3, qm, u, k3, dd_, vv_);
 #pragma GCC unroll 16
       for (int i = 0; i < NX; i++) y4[i] = x[i] + dt * k3[i];
-      JAXSUSP_DERIV(y4, q1, u, k4, dd_, vv_);
-      (void)k4;
 #pragma GCC unroll 16
       for (int i = 0; i < NX; i++) {
         L[i] = LX[i * TILE + j];
@@ -671,11 +669,7 @@ ffi::Error RoadSamples(ffi::Buffer<ffi::U32> rkeys, ffi::Buffer<DT> rconst, ffi:
       }
     }
   };
-  const int64_t W = std::max<int64_t>(1, std::min<int64_t>(threads, n_tiles));
-  std::vector<std::thread> pool;
-  for (int64_t w = 1; w < W; w++) pool.emplace_back(work, w, W);
-  work(0, W);
-  for (auto& t : pool) t.join();
+  run_workers(threads, n_tiles, work);
   return ffi::Error::Success();
 }
 
@@ -795,10 +789,6 @@ ffi::Error RolloutVjp(ffi::Buffer<DT> q, ffi::Buffer<DT> car, ffi::Buffer<DT> ct
       store(lcst0->typed_data(), LS.data(), std::max<int64_t>(NS, 1));
     }
   };
-  const int64_t W = std::max<int64_t>(1, std::min<int64_t>(threads, n_tiles));
-  std::vector<std::thread> pool;
-  for (int64_t w = 1; w < W; w++) pool.emplace_back(work, w, W);
-  work(0, W);
-  for (auto& t : pool) t.join();
+  run_workers(threads, n_tiles, work);
   return ffi::Error::Success();
 }

@@ -769,6 +769,17 @@ static inline void stats_of(bool travel, const T* P, T* A, int32_t* bad, const T
     tile_stats<T, false, active>(P, A, bad, a3, d4, v4, zt4, U, fin, step, on, tl, dd, fl);
 }
 
+// work(first, stride) on min(threads, n_tiles) worker threads, the calling thread among them: worker w
+// takes tiles w, w + W, ...
+template <typename F>
+static void run_workers(int64_t threads, int64_t n_tiles, const F& work) {
+  const int64_t W = std::max<int64_t>(1, std::min<int64_t>(threads, n_tiles));
+  std::vector<std::thread> pool;
+  for (int64_t w = 1; w < W; w++) pool.emplace_back(work, w, W);
+  work(0, W);
+  for (auto& t : pool) t.join();
+}
+
 // What one run's samples share: the step, the controller's kind and options, the statistics' limits.
 template <typename T>
 struct Run {
@@ -1017,11 +1028,7 @@ ffi::Error Rollout(ffi::Buffer<DT> q, ffi::Buffer<DT> x_in, ffi::Buffer<DT> car,
       }
     }
   };
-  const int64_t W = std::max<int64_t>(1, std::min<int64_t>(threads, n_tiles));
-  std::vector<std::thread> pool;
-  for (int64_t w = 1; w < W; w++) pool.emplace_back(work, w, W);
-  work(0, W);
-  for (auto& t : pool) t.join();
+  run_workers(threads, n_tiles, work);
   return ffi::Error::Success();
 }
 
