@@ -204,8 +204,6 @@ class Child:
             return jit(lambda r, s, sc: tune.loss_and_metrics(p, r, s, sc, engine)[0])
         if mode == "reverse-xla":              # the XLA engine's reverse mode (the default engine's)
             return jit(lambda r, s, sc: tune.gradient(p, r, s, sc, "reverse", "xla"))
-        if mode == "reverse":                  # the kernel's adjoint
-            return jit(lambda r, s, sc: tune.gradient(p, r, s, sc, "reverse", "adjoint"))
         return jit(lambda r, s, sc: tune.gradient(p, r, s, sc, mode))
 
     def compile(self, f, *xs):
@@ -369,8 +367,8 @@ def report(args, timing, memory, meta):
              f"generated in the rollout, RK4 at dt = {args.dt * 1e3:g} ms, {args.duration:g} s per road "
              f"(warm-up {args.warmup:g} s), batch sharded over {args.devices} host devices. *forward* = `jit` of the "
              f"loss value alone (`loss_and_metrics(...)[0]`, on the library's default engine: the native kernel for "
-             f"every family here; *forward (XLA)* the same on `engine='xla'`); *reverse* = `jit(tune.gradient(..., 'reverse', engine='adjoint'))` "
-             f"(`value_and_grad`: the native kernel's adjoint, `jaxsusp/_native/adjoint.h`, checkpoints every "
+             f"every family here; *forward (XLA)* the same on `engine='xla'`); *reverse* = `jit(tune.gradient(..., 'reverse'))` "
+             f"(`value_and_grad` on the default engine: the native kernel's adjoint, `jaxsusp/_native/adjoint.h`, checkpoints every "
              f"`native.ADJOINT_CHECKPOINT` samples, segments replayed); *reverse, XLA engine* = the same with "
              f"`engine='xla'` (through the XLA scan checkpointed every {args.checkpoint_every} steps, each control "
              f"period rematerialised: the gradient before the adjoint); *forward mode* = `jit(tune.gradient(..., 'forward'))` (`vmap` of `jvp` over the basis tangents, the XLA engine's JVP, one primal pass). steady = min of "

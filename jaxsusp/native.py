@@ -5,8 +5,10 @@ CPU (``engine="auto"``, the default; ``engine="xla"`` keeps the XLA engine). It 
 the XLA engine does, :func:`jaxsusp.simulate.rollout` with :func:`jaxsusp.streaming.streaming_summary`'s
 accumulator (the same RK4 and road interpolation, the same control laws with the force held over the
 control period, the same statistics, the same ISO 2631-1 and band filters), and agrees with it to
-rounding (tested). Only the primal runs natively: derivatives (``jax.grad``, ``jax.jvp``) are those of
-the XLA engine, through :func:`with_xla_derivatives`.
+rounding (tested). Reverse-mode derivatives (``jax.grad``) run natively too: the kernel's own adjoint
+(``_native/adjoint.h``: checkpoints every :data:`ADJOINT_CHECKPOINT` samples, each segment replayed
+and reversed). Forward mode (``jax.jvp``) is the XLA engine's JVP on the road the kernel drives on,
+and so are both modes where the road itself is differentiated (:func:`with_derivatives`).
 
 A road stream (:class:`jaxsusp.road.ISO8608Stream`, the sweeps' roads) is drawn by the kernel itself,
 in one call for the whole run: the same threefry2x32 bits as ``jax.random`` for the same keys, mapped to
@@ -55,7 +57,7 @@ import numpy as np
 from . import metrics
 from .road import _split_delay
 
-__all__ = ["available", "unsupported", "rollout_statistics", "road_noise", "with_xla_derivatives", "cpu_threads"]
+__all__ = ["available", "unsupported", "rollout_statistics", "road_noise", "road_samples", "with_derivatives", "cpu_threads"]
 
 SOURCE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "_native", "rollout.cc")
 HEADERS = (os.path.join(os.path.dirname(SOURCE), "adjoint.h"),)      # included by SOURCE

@@ -520,13 +520,14 @@ def simulate_metrics(params: VehicleParams, controller: Controller, q, dt: float
 
     ``engine``: ``"auto"`` (default) runs the passive, Skyhook, LQR and PSMC cars with the ideal
     actuator and the two-sided tyre on the CPU through the fused native kernel of
-    :mod:`jaxsusp.native` (the same numbers to rounding, several times faster; derivatives are the
-    XLA engine's; a road stream is drawn by the kernel, with normals equal to ``jax.random``'s to
-    float32 rounding), everything else on the XLA engine; ``"xla"`` always uses the XLA engine; ``"native"`` requires the kernel and says why
-    where it cannot run; ``"adjoint"`` runs as ``"auto"`` and takes reverse-mode derivatives
-    (``jax.grad``) from the kernel's own adjoint (``jaxsusp/_native/adjoint.h``; forward mode, a
-    differentiated road and ``truncate`` still use the XLA engine's). The adjoint is 2-3x faster than the
-    XLA engine's reverse mode (``benchmarks/RESULTS.md``).
+    :mod:`jaxsusp.native` (the same numbers to rounding, several times faster; a road stream is
+    drawn by the kernel, with normals equal to ``jax.random``'s to float32 rounding), everything
+    else on the XLA engine; ``"xla"`` always uses the XLA engine; ``"native"`` requires the kernel
+    and says why where it cannot run. On the kernel, reverse-mode derivatives (``jax.grad``) are
+    the kernel's own adjoint (``jaxsusp/_native/adjoint.h``, checkpoints every
+    ``native.ADJOINT_CHECKPOINT`` samples, 2-3x faster than the XLA engine's reverse mode,
+    ``benchmarks/RESULTS.md``); forward mode (``jax.jvp``), a differentiated road and ``truncate``
+    use the XLA engine's derivatives, on the road the kernel drives on.
     """
     _check_models(params, controller)
     x0 = _initial_state(x0)
@@ -569,11 +570,11 @@ def simulate_metrics(params: VehicleParams, controller: Controller, q, dt: float
                               checkpoint_every=checkpoint_every, chunk_steps=chunk_steps,
                               warmup=float(warmup), weighted=bool(weighted), bands=bands,
                               travel_limit=travel_limit, force_limit=force_limit, truncate=bool(truncate),
-                              use_native=use_native, threads=threads, adjoint=engine == "adjoint")
+                              use_native=use_native, threads=threads)
     return {k: _gather(v, batch) for k, v in out.items()}
 
 
-ENGINES = ("auto", "xla", "native", "adjoint")
+ENGINES = ("auto", "xla", "native")
 
 
 def _native_engine(engine, params, controller, dtype, road=None) -> bool:
@@ -634,10 +635,9 @@ def _check_metric_options(dt, n_steps, warmup, weighted, bands, travel_limit, fo
 
 @functools.partial(jit, static_argnames=("dt", "n_sub", "checkpoint_every", "chunk_steps", "warmup",
                                          "weighted", "bands", "travel_limit", "force_limit", "truncate",
-                                         "use_native", "threads", "adjoint"))
+                                         "use_native", "threads"))
 def _metrics_batch_last(params, controller, q, x0, *, dt, n_sub, checkpoint_every, chunk_steps, warmup,
-                        weighted, bands, travel_limit, force_limit, truncate, use_native, threads=1,
-                        adjoint=False):
+                        weighted, bands, travel_limit, force_limit, truncate, use_native, threads=1):
     B = x0.body.shape[-1]
     n_steps = q.n_steps if isinstance(q, ISO8608Stream) else q.q.shape[1] - 1 if isinstance(q, _NativeRoad) \
         else q.shape[0] - 1
@@ -675,13 +675,13 @@ def _metrics_batch_last(params, controller, q, x0, *, dt, n_sub, checkpoint_ever
             batch_first=isinstance(q, _NativeRoad), threads=threads, adjoint=True))
 
     # one call over the whole batch, the kernel's threads sharing it (road samples are read in the
-    # caller's layout, a road stream is drawn by the kernel); engine "adjoint": reverse-mode derivatives
-    # by the kernel's adjoint (truncated backpropagation is the XLA engine's own); else, and in forward
-    # mode, the sharded XLA engine's
+    # caller's layout, a road stream is drawn by the kernel); reverse-mode derivatives by the
+    # kernel's adjoint (truncated backpropagation is the XLA engine's own); forward mode the sharded
+    # XLA engine's
     def drawn(q):                  # a stream's samples as the kernel draws them, batch last
         return native.road_samples(q, q.gd.dtype, threads) if isinstance(q, ISO8608Stream) else q
 
-    return native.with_derivatives(on_native, on_native_adjoint if adjoint and not truncate else None,
+    return native.with_derivatives(on_native, None if truncate else on_native_adjoint,
                                    on_xla_sharded, drawn)(params, controller, q, x0)
 
 

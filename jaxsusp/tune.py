@@ -260,7 +260,7 @@ def _roads(problem: TuningProblem, key, n: int, with_scale: bool = True):
 def evaluate(problem: TuningProblem, vehicle, ctrl, stream, engine: str = "auto"):
     """Streaming metrics of (vehicle, controller) on ``stream``'s roads (batch of cars), each road
     driven by its plant variant (:func:`plant`); ``engine`` as :func:`~jaxsusp.simulate_metrics`'s
-    (values on the native kernel where it can run them, derivatives always the XLA engine's)."""
+    (values and reverse-mode derivatives on the native kernel where it can run them)."""
     car = plant(problem, vehicle, int(stream.speed.shape[0]))
     return simulate_metrics(car, ctrl, stream, problem.dt, warmup=problem.warmup, bands=(),
                             checkpoint_every=problem.checkpoint_every, truncate=problem.truncate,
@@ -295,9 +295,10 @@ def loss_and_metrics(problem: TuningProblem, raw: dict, stream, scale, engine: s
 def gradient(problem: TuningProblem, raw: dict, stream, scale, mode: str = "reverse", engine: str = "auto"):
     """``(loss, grad)`` by reverse mode or forward mode (one tangent per tuned scalar, pushed through
     the rollout beside a single primal pass: no stored trajectory, cost ~ one pass plus one tangent
-    pass per scalar). ``engine`` as :func:`~jaxsusp.simulate_metrics`'s: with ``"adjoint"`` reverse
-    mode runs the native kernel's adjoint (checkpoints every ``native.ADJOINT_CHECKPOINT`` samples);
-    otherwise the derivatives are the XLA engine's (reverse mode through its checkpointed scan)."""
+    pass per scalar). ``engine`` as :func:`~jaxsusp.simulate_metrics`'s: on the native kernel (the
+    default where it runs) reverse mode is the kernel's own adjoint (checkpoints every
+    ``native.ADJOINT_CHECKPOINT`` samples) and forward mode the XLA engine's JVP; with ``"xla"`` both
+    are the XLA engine's (reverse mode through its checkpointed scan)."""
     f = lambda r: loss_and_metrics(problem, r, stream, scale, engine)[0]  # noqa: E731
     if mode == "reverse":
         return jax.value_and_grad(f)(raw)

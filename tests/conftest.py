@@ -1,4 +1,5 @@
-"""Test configuration: float64 available everywhere (tests choose float32 explicitly); compiled
+"""Test configuration: float64 available everywhere (tests choose float32 explicitly); XLA programs
+compiled at LLVM level 1 (the suite is compile-bound); compiled
 programs released after every test module, and kept on disk for the session."""
 
 import atexit
@@ -18,6 +19,15 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
     os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="jaxsusp-tests-jit-")
     atexit.register(shutil.rmtree, os.environ["JAX_COMPILATION_CACHE_DIR"], ignore_errors=True)
+# The suite is compile-bound (most tests compile a few programs and run them on a handful of short
+# roads), and most of a compile is LLVM's backend. Level 1 instead of XLA's default 3: the suite in
+# 805 s instead of 1167 s on 2 cores (12-17), every test passing at both levels. Level 0 is not
+# used: it changes rounding (no FMA contraction: jax.random's normals and a sharded PSMC run
+# differed in their last bits). JAXSUSP_TEST_XLA_OPT_LEVEL=3 tests at the level users run;
+# subprocesses and notebook kernels inherit the flag.
+if "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    level = os.environ.get("JAXSUSP_TEST_XLA_OPT_LEVEL", "1")
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level={level}".strip()
 sys.path.insert(0, os.path.dirname(__file__))  # the independent reference model lives here
 
 import jax  # noqa: E402

@@ -33,8 +33,10 @@ def test_ideal_actuator_as_none_and_as_zero_are_the_engine_without_lag():
     none = js.simulate(CAR, ctl, q, DT)
     zero = js.simulate(CAR.replace(actuator_tau=0.0), ctl, q, DT)
     assert float(jnp.max(jnp.abs(none.u))) > 50.0                     # the controller acts
+    # two programs (tau a traced zero, or no lag state): the same operations, equal to rounding (bitwise
+    # at XLA's default LLVM level 3; at the suite's level 1 LLVM contracts a few products differently)
     for field in ("x", "u", "body_accel", "command"):
-        np.testing.assert_array_equal(getattr(zero, field), getattr(none, field))
+        np.testing.assert_allclose(getattr(zero, field), getattr(none, field), rtol=1e-12, atol=1e-15)
     np.testing.assert_array_equal(none.command, none.u)              # ideal: force = command
 
 

@@ -288,11 +288,11 @@ def test_reverse_mode_is_the_kernels_adjoint_and_equals_the_xla_engines(name):
         return every_metric(js.simulate_metrics(car, c, q, DT, engine=engine, **kw))
 
     grad = jax.grad(loss, argnums=(0, 1))
-    assert "jaxsusp_rollout_vjp" in str(jax.make_jaxpr(functools.partial(grad, engine="adjoint"))(CAR, ctrl))
+    assert "jaxsusp_rollout_vjp" in str(jax.make_jaxpr(functools.partial(grad, engine="auto"))(CAR, ctrl))
     if name in ("skyhook", "skyhook-ideal", "lqr"):
         # the simpler laws against central differences of the native value (cheaper than the XLA
         # engine's reverse mode, which the PSMC and passive cases compile)
-        g = grad(CAR, ctrl, "adjoint")
+        g = grad(CAR, ctrl, "auto")
         leaves, tdef = jax.tree_util.tree_flatten((CAR, ctrl))
         gl = jax.tree_util.tree_leaves(g)
         d = [jax.random.normal(jax.random.PRNGKey(i), jnp.shape(v)) * (jnp.abs(v) + 1e-3)
@@ -305,7 +305,7 @@ def test_reverse_mode_is_the_kernels_adjoint_and_equals_the_xla_engines(name):
         dot = sum(jnp.sum(a * e) for a, e, v in zip(gl, d, leaves) if jnp.issubdtype(jnp.result_type(v), jnp.floating))
         np.testing.assert_allclose(float(dot), float(fd), rtol=1e-5)
         return
-    native_g, xla_g = grad(CAR, ctrl, "adjoint"), grad(CAR, ctrl, "xla")
+    native_g, xla_g = grad(CAR, ctrl, "auto"), grad(CAR, ctrl, "xla")
     checked = 0
     for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(xla_g), jax.tree_util.tree_leaves(native_g)):
         a, b = np.asarray(a), np.asarray(b)
@@ -327,17 +327,15 @@ def test_forward_mode_and_a_differentiated_road_are_the_xla_engines():
         return jnp.mean(m["heave_acc_wk_rms"]) + 1e-4 * jnp.mean(m["force_rms"])
 
     c = jnp.asarray(3000.0)
-    g = float(jax.grad(loss)(c, stream, "adjoint"))     # the adjoint, on the road the kernel draws
+    g = float(jax.grad(loss)(c, stream, "auto"))     # the adjoint, on the road the kernel draws
     # forward mode differentiates the same road: the stream's samples as the kernel draws them
-    t = jax.jvp(lambda c: loss(c, stream, "adjoint"), (c,), (jnp.ones(()),))[1]
+    t = jax.jvp(lambda c: loss(c, stream, "auto"), (c,), (jnp.ones(()),))[1]
     np.testing.assert_allclose(float(t), g, rtol=1e-10)
-    batched = jax.vmap(lambda v: jax.jvp(lambda c: loss(c, stream, "adjoint"), (c,), (v,))[1])(jnp.ones(2))
+    batched = jax.vmap(lambda v: jax.jvp(lambda c: loss(c, stream, "auto"), (c,), (v,))[1])(jnp.ones(2))
     np.testing.assert_allclose(np.asarray(batched), g, rtol=1e-10)
     # a road that is differentiated: the XLA engine's derivatives whole
     road_grad = jax.grad(loss, argnums=1)
-    np.testing.assert_array_equal(np.asarray(road_grad(c, q, "adjoint")), np.asarray(road_grad(c, q, "xla")))
-    # the default engine's derivatives are the XLA engine's
-    np.testing.assert_allclose(float(jax.grad(loss)(c, q, "auto")), float(jax.grad(loss)(c, q, "xla")), rtol=1e-12)
+    np.testing.assert_array_equal(np.asarray(road_grad(c, q, "auto")), np.asarray(road_grad(c, q, "xla")))
 
 
 def test_without_a_compiler_auto_falls_back_with_a_warning(monkeypatch, tmp_path):

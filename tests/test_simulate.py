@@ -288,7 +288,7 @@ def test_psmc_on_as_many_roads_as_its_design_matrix_has_columns_shards_correctly
     import subprocess
     import sys
 
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    env = dict(os.environ, XLA_FLAGS=os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2")
     out = subprocess.run([sys.executable, "-c", _SHARDED_PSMC], env=env, check=True, timeout=300,
                          capture_output=True, text=True).stdout
     two_devices = json.loads(out.strip().splitlines()[-1])

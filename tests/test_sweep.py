@@ -281,7 +281,7 @@ def test_results_do_not_depend_on_device_count(tmp_path):
         if jax.device_count() == n:     # this process (its compiled programs are the other tests')
             sweep.run_sweep(path, str(tmp_path / f"d{n}"), chunk_size=4, progress=False)
             continue
-        env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={n}")
+        env = dict(os.environ, XLA_FLAGS=os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={n}")
         subprocess.run([sys.executable, "-c", code, path, str(tmp_path / f"d{n}"), str(n)], check=True,
                        env=env, timeout=600)
     r1, r4 = load_results(str(tmp_path / "d1")), load_results(str(tmp_path / "d4"))
@@ -296,7 +296,7 @@ def test_killed_sweep_resumes_to_identical_results(tmp_path):
     sweep.run_sweep(path, ref, chunk_size=4, progress=False)
     out = str(tmp_path / "killed")
     cmd = [sys.executable, "-m", "jaxsusp", "sweep", path, "--out", out, "--chunk-size", "4", "--quiet"]
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1")
+    env = dict(os.environ, XLA_FLAGS=os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=1")
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     chunks = os.path.join(out, "chunks")
     deadline = time.time() + 300
