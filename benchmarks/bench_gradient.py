@@ -496,11 +496,13 @@ def report(args, timing, memory, meta):
                 (b0, v0), (b1, v1) = nk_rows[0], nk_rows[-1]
                 slope = (v1[0] - v0[0]) / (b1 - b0)
             est = (slope or per_road[-1]) * target_B
-            L.append(f"Without checkpointing: {', '.join(f'{gb(v[0])} GB at {B} roads' for B, v in nk_rows)} "
+            L.append(f"With `checkpoint_every = None` (it bounds the XLA engine's reverse mode only; the native kernel's "
+                     f"adjoint, the default here, checkpoints every `native.ADJOINT_CHECKPOINT` samples whatever it is): "
+                     f"{', '.join(f'{gb(v[0])} GB at {B} roads' for B, v in nk_rows)} "
                      f"({', '.join(f'{p / 1e6:.0f}' for p in per_road)} MB per road"
                      + (f"; slope {slope / 1e6:.0f} MB per road" if slope else "")
-                     + f"), i.e. about **{est / 1e9:.0f} GB for {target_B} roads** (linear extrapolation, not "
-                       f"run: it does not fit in this machine's {meta['info'].get('ram_gib')} GiB).")
+                     + f"), i.e. about **{est / 1e9:.0f} GB for {target_B} roads** (linear extrapolation, "
+                       f"not run).")
         L.append("")
     # ---- machine
     info = meta["info"]

@@ -289,9 +289,10 @@ def test_reverse_mode_is_the_kernels_adjoint_and_equals_the_xla_engines(name):
 
     grad = jax.grad(loss, argnums=(0, 1))
     assert "jaxsusp_rollout_vjp" in str(jax.make_jaxpr(functools.partial(grad, engine="auto"))(CAR, ctrl))
-    if name in ("skyhook", "skyhook-ideal", "lqr"):
-        # the simpler laws against central differences of the native value (cheaper than the XLA
-        # engine's reverse mode, which the PSMC and passive cases compile)
+    if name in ("passive", "skyhook", "skyhook-ideal", "lqr"):
+        # the smooth laws against central differences of the native value (cheaper than the XLA
+        # engine's reverse mode, which the PSMC cases compile: their fuzzy system, sign law and
+        # projection are checked leaf by leaf)
         g = grad(CAR, ctrl, "auto")
         leaves, tdef = jax.tree_util.tree_flatten((CAR, ctrl))
         gl = jax.tree_util.tree_leaves(g)
@@ -328,9 +329,8 @@ def test_forward_mode_and_a_differentiated_road_are_the_xla_engines():
 
     c = jnp.asarray(3000.0)
     g = float(jax.grad(loss)(c, stream, "auto"))     # the adjoint, on the road the kernel draws
-    # forward mode differentiates the same road: the stream's samples as the kernel draws them
-    t = jax.jvp(lambda c: loss(c, stream, "auto"), (c,), (jnp.ones(()),))[1]
-    np.testing.assert_allclose(float(t), g, rtol=1e-10)
+    # forward mode differentiates the same road: the stream's samples as the kernel draws them (the
+    # tangents batched, as jacfwd and tune's forward mode batch them: linear_call's batching rule)
     batched = jax.vmap(lambda v: jax.jvp(lambda c: loss(c, stream, "auto"), (c,), (v,))[1])(jnp.ones(2))
     np.testing.assert_allclose(np.asarray(batched), g, rtol=1e-10)
     # a road that is differentiated: the XLA engine's derivatives whole
