@@ -19,6 +19,8 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
     os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="jaxsusp-tests-jit-")
     atexit.register(shutil.rmtree, os.environ["JAX_COMPILATION_CACHE_DIR"], ignore_errors=True)
+    # every program, not only those compiling for over 1 s (JAX's default): a load is ~10x cheaper
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 # The suite is compile-bound (most tests compile a few programs and run them on a handful of short
 # roads), and most of a compile is LLVM's backend. Level 1 instead of XLA's default 3: the suite in
 # 805 s instead of 1167 s on 2 cores (12-17), every test passing at both levels. Level 0 is not

@@ -269,13 +269,15 @@ def every_metric(m):
 
 ADJOINT_CASES = {
     "passive": lambda: PASSIVE,
-    **CONTROLLERS,
-    # the adaptive law's projection onto |w| <= M0 active (weights that grow fast against a small bound)
+    # the article's PSMC ("psmc": lowpass reference, sat, u_max) with the adaptive law's projection onto
+    # |w| <= M0 active as well (weights that grow fast against a small bound): one XLA reverse-mode
+    # compile checks both
+    **{k: v for k, v in CONTROLLERS.items() if k != "psmc"},
     "psmc-projected": lambda: js.controllers.psmc(CAR, M0=0.05, rate=50.0, u_max=800.0),
 }
 
 
-@pytest.mark.parametrize("name", [n if n in ("psmc", "psmc-sign-zero-groundhook") else
+@pytest.mark.parametrize("name", [n if n in ("psmc-projected", "psmc-sign-zero-groundhook") else
                                   pytest.param(n, marks=pytest.mark.slow) for n in ADJOINT_CASES])
 def test_reverse_mode_is_the_kernels_adjoint_and_equals_the_xla_engines(name):
     q = roads(3, 0.4, road_class="C")
