@@ -660,19 +660,15 @@ def _metrics_batch_last(params, controller, q, x0, *, dt, n_sub, checkpoint_ever
     if not use_native:
         return on_xla_sharded(params, controller, q, x0)
 
-    def on_native(params, controller, q, x0):
-        road = q.q if isinstance(q, _NativeRoad) else q
-        return summary(params)[2](native.rollout_statistics(
-            params, controller, road, dt, x0, n_sub=n_sub, k0=warmup_steps(warmup, dt), weighted=weighted,
-            bands=bands, travel_limit=travel_limit, force_limit=force_limit,
-            batch_first=isinstance(q, _NativeRoad), threads=threads))
-
-    def on_native_adjoint(params, controller, q, x0):
-        road = q.q if isinstance(q, _NativeRoad) else q
-        return summary(params)[2](native.rollout_statistics(
-            params, controller, road, dt, x0, n_sub=n_sub, k0=warmup_steps(warmup, dt), weighted=weighted,
-            bands=bands, travel_limit=travel_limit, force_limit=force_limit,
-            batch_first=isinstance(q, _NativeRoad), threads=threads, adjoint=True))
+    def on_native(adjoint):    # the kernel's call, its derivative the kernel's adjoint or none (a
+        # closure, not a keyword: custom_jvp would trace a keyword's default as a primal)
+        def call(params, controller, q, x0):
+            road = q.q if isinstance(q, _NativeRoad) else q
+            return summary(params)[2](native.rollout_statistics(
+                params, controller, road, dt, x0, n_sub=n_sub, k0=warmup_steps(warmup, dt), weighted=weighted,
+                bands=bands, travel_limit=travel_limit, force_limit=force_limit,
+                batch_first=isinstance(q, _NativeRoad), threads=threads, adjoint=adjoint))
+        return call
 
     # one call over the whole batch, the kernel's threads sharing it (road samples are read in the
     # caller's layout, a road stream is drawn by the kernel); reverse-mode derivatives by the
@@ -681,7 +677,7 @@ def _metrics_batch_last(params, controller, q, x0, *, dt, n_sub, checkpoint_ever
     def drawn(q):                  # a stream's samples as the kernel draws them, batch last
         return native.road_samples(q, q.gd.dtype, threads) if isinstance(q, ISO8608Stream) else q
 
-    return native.with_derivatives(on_native, None if truncate else on_native_adjoint,
+    return native.with_derivatives(on_native(False), None if truncate else on_native(True),
                                    on_xla_sharded, drawn)(params, controller, q, x0)
 
 

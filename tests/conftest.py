@@ -1,6 +1,6 @@
 """Test configuration: float64 available everywhere (tests choose float32 explicitly); XLA programs
-compiled at LLVM level 1 (the suite is compile-bound); compiled
-programs released after every test module, and kept on disk for the session."""
+compiled at LLVM level 1 (the suite is compile-bound), released after every test module, and kept
+on disk for the session."""
 
 import atexit
 import gc
@@ -23,7 +23,8 @@ if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 # The suite is compile-bound (most tests compile a few programs and run them on a handful of short
 # roads), and most of a compile is LLVM's backend. Level 1 instead of XLA's default 3: the suite in
-# 805 s instead of 1167 s on 2 cores (12-17), every test passing at both levels. Level 0 is not
+# 727 s on 2 cores (12-17), where level 3 took 1167 s (that run still had reverse mode on the XLA
+# engine, which compiles more; every test passed at both levels). Level 0 is not
 # used: it changes rounding (no FMA contraction: jax.random's normals and a sharded PSMC run
 # differed in their last bits). JAXSUSP_TEST_XLA_OPT_LEVEL=3 tests at the level users run;
 # subprocesses and notebook kernels inherit the flag.

@@ -298,14 +298,15 @@ def test_reverse_mode_is_the_kernels_adjoint_and_equals_the_xla_engines(name):
         g = grad(CAR, ctrl, "auto")
         leaves, tdef = jax.tree_util.tree_flatten((CAR, ctrl))
         gl = jax.tree_util.tree_leaves(g)
-        d = [jax.random.normal(jax.random.PRNGKey(i), jnp.shape(v)) * (jnp.abs(v) + 1e-3)
-             if jnp.issubdtype(jnp.result_type(v), jnp.floating) else v for i, v in enumerate(leaves)]
+        real = [jnp.issubdtype(jnp.result_type(v), jnp.floating) for v in leaves]
+        d = [jax.random.normal(jax.random.PRNGKey(i), jnp.shape(v)) * (jnp.abs(v) + 1e-3) if r else v
+             for i, (v, r) in enumerate(zip(leaves, real))]
         f = jax.jit(lambda *ls: loss(*tdef.unflatten(ls), "auto"))
         h = 1e-6
-        plus = [v + h * e if jnp.issubdtype(jnp.result_type(v), jnp.floating) else v for v, e in zip(leaves, d)]
-        minus = [v - h * e if jnp.issubdtype(jnp.result_type(v), jnp.floating) else v for v, e in zip(leaves, d)]
+        plus = [v + h * e if r else v for v, e, r in zip(leaves, d, real)]
+        minus = [v - h * e if r else v for v, e, r in zip(leaves, d, real)]
         fd = (f(*plus) - f(*minus)) / (2 * h)
-        dot = sum(jnp.sum(a * e) for a, e, v in zip(gl, d, leaves) if jnp.issubdtype(jnp.result_type(v), jnp.floating))
+        dot = sum(jnp.sum(a * e) for a, e, r in zip(gl, d, real) if r)
         np.testing.assert_allclose(float(dot), float(fd), rtol=1e-5)
         return
     native_g, xla_g = grad(CAR, ctrl, "auto"), grad(CAR, ctrl, "xla")
