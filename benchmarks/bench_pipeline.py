@@ -19,6 +19,9 @@ on the same machine:
    the stream; shown with and without that generation), the vectorised NumPy RK4 peer (smaller
    problem) and scipy ``solve_ivp`` (DOP853) per realisation on ``tests/reference_model.rhs`` (a
    few short realisations). The same JAX pipeline on pre-generated roads is timed as well.
+   PSMC against passive (the target's ratio) is also timed interleaved, one call of each in turn
+   for ``--paired-repeats`` rounds, min against min, so that a drift of the machine's speed
+   between the two blocks does not enter the ratio.
 2. **Scaling**: throughput against the batch (passive, float32, batch x duration capped) and
    against the duration (batch 256), and lowering / compile time against the duration (the scan
    is not unrolled: the compiled program is the same size for every duration).
@@ -73,12 +76,12 @@ ROAD_CLASS, SPEED, SEED = "C", 20.0, 0
 MARK_BEGIN, MARK_END = "<!-- bench_pipeline:begin -->", "<!-- bench_pipeline:end -->"
 CONTROLLERS = ("passive", "passive-xla", "skyhook", "psmc", "psmc-xla", "lqr")   # -xla: engine="xla"
 PRECISIONS = ("float32", "float64")
-DEF = dict(batch=1024, duration=10.0, repeats=3,
+DEF = dict(batch=1024, duration=10.0, repeats=3, paired_repeats=6,
            scaling_batches=[1, 4, 16, 64, 256, 1024, 4096, 16384],
            scaling_durations=[1.0, 2.0, 5.0, 10.0, 20.0, 50.0], scaling_batch=256, max_vehicle_seconds=20480.0,
            numpy_batch=1024, numpy_duration=1.0, scipy_realisations=3, scipy_duration=2.0,
            memory_durations=[10.0, 60.0], memory_precisions=["float32", "float64"], memory_batch=1024)
-QUICK = dict(batch=256, duration=4.0, repeats=2, scaling_batches=[16, 256], scaling_durations=[2.0],
+QUICK = dict(batch=256, duration=4.0, repeats=2, paired_repeats=2, scaling_batches=[16, 256], scaling_durations=[2.0],
              scaling_batch=256, max_vehicle_seconds=2048.0, numpy_batch=256, numpy_duration=0.5,
              scipy_realisations=1, scipy_duration=0.5, memory_durations=[4.0], memory_precisions=["float32"],
              memory_batch=256)
@@ -101,6 +104,8 @@ def parse_args(argv=None):
                     "as the sweeps)")
     ap.add_argument("--repeats", type=int, default=None, help="timed calls per figure, min reported (default 3)")
     ap.add_argument("--devices", type=int, default=os.cpu_count(), help="host devices (default os.cpu_count())")
+    ap.add_argument("--paired-repeats", type=int, default=None, help="rounds of the interleaved PSMC / passive "
+                    "measurement (default 6; quick 2)")
     ap.add_argument("--controllers", nargs="+", choices=CONTROLLERS, default=None)
     ap.add_argument("--precisions", nargs="+", choices=PRECISIONS, default=None)
     ap.add_argument("--scaling-batches", type=int, nargs="+", default=None)
@@ -658,6 +663,26 @@ def main(argv=None):
             pipe[(c, prec)] = r
             log(f"  {prec} {c:8s}: compile {r['compile']:5.2f} s, steady {r['steady']:6.3f} s (median "
                 f"{r['median']:.3f}), {r['vs']:9,.0f} vehicle-s/s, diverged {r['diverged']}")
+    # PSMC against passive, interleaved: one call of each in turn, so that a drift of this VM's speed
+    # (10-20 % within minutes) moves both alike and leaves their ratio alone
+    paired = {}
+    if "psmc" in args.controllers:
+        log(f"PSMC against passive, interleaved ({args.paired_repeats} rounds)")
+        for prec in args.precisions:
+            calls = {c: b.pipeline_call(c, prec, B, D) for c in ("passive", "psmc")}
+            for c in calls.values():
+                c()                                 # compiled afresh: measure() cleared the caches
+            ts = {c: [] for c in calls}
+            for _ in range(args.paired_repeats):
+                for c, f in calls.items():
+                    t0 = time.perf_counter()
+                    f()
+                    ts[c].append(time.perf_counter() - t0)
+            rounds = [tp / tq for tp, tq in zip(ts["passive"], ts["psmc"])]
+            paired[prec] = dict(times=ts, ratio=min(ts["passive"]) / min(ts["psmc"]),
+                                median=statistics.median(rounds), rounds=rounds)
+            log(f"  {prec}: passive {min(ts['passive']):.3f} s, psmc {min(ts['psmc']):.3f} s (mins): throughput "
+                f"ratio {paired[prec]['ratio']:.3f}, median of the rounds' ratios {paired[prec]['median']:.3f}")
     log("pipeline on pre-generated roads (passive)")
     pre = {}
     for prec in args.precisions:
@@ -807,7 +832,7 @@ def main(argv=None):
         plot(path, scal_b, scal_d, numba, args)
         log(f"plot written to {os.path.relpath(path, ROOT)}")
     text = report(args, b, R, pipe, pre, numba, gen, peers, checks, cost, road_fl, peak, scal_b, scal_d, mem,
-                  native_peak, numba_same)
+                  native_peak, numba_same, paired)
     print()
     print(text)
     if args.out:
@@ -886,8 +911,9 @@ def hitmiss(ok):
 
 
 def report(args, b, R, pipe, pre, numba, gen, peers, checks, cost, road_fl, peak, scal_b, scal_d, mem,
-           native_peak=None, numba_same=None):
+           native_peak=None, numba_same=None, paired=None):
     numba_same = numba_same or {}
+    paired = paired or {}
     native_peak = native_peak or {}
     import jax
     import jaxlib
@@ -994,10 +1020,20 @@ def report(args, b, R, pipe, pre, numba, gen, peers, checks, cost, road_fl, peak
                      f"**{xs:.2f}x**: {hitmiss(xs > TARGET_X_NUMBA_F64)}.")
     if "psmc" in args.controllers:
         for prec in args.precisions:
-            x = pipe[("psmc", prec)]["vs"] / pipe[("passive", prec)]["vs"]
+            xb = pipe[("psmc", prec)]["vs"] / pipe[("passive", prec)]["vs"]
+            if prec in paired:       # the interleaved figure is the target's (a drift moves both calls alike)
+                pr = paired[prec]
+                x = pr["ratio"]
+                L.append(f"- PSMC at least {TARGET_PSMC:g}x the passive throughput, {prec}: measured **{x:.2f}x** "
+                         f"interleaved ({len(pr['rounds'])} rounds of one call each, min against min; median of "
+                         f"the rounds' ratios {pr['median']:.2f}, range {min(pr['rounds']):.2f}-"
+                         f"{max(pr['rounds']):.2f}; {xb:.2f}x from the separate blocks of item 1): "
+                         f"{hitmiss(x >= TARGET_PSMC)}.")
+            else:
+                x = xb
+                L.append(f"- PSMC at least {TARGET_PSMC:g}x the passive throughput, {prec}: measured **{x:.2f}x**: "
+                         f"{hitmiss(x >= TARGET_PSMC)}.")
             tg[f"psmc_{prec}"] = x
-            L.append(f"- PSMC at least {TARGET_PSMC:g}x the passive throughput, {prec}: measured **{x:.2f}x**: "
-                     f"{hitmiss(x >= TARGET_PSMC)}.")
     ach = {}
     for prec in args.precisions:
         a = cost[("passive", prec)]

@@ -341,7 +341,8 @@ static void lqr_adj(const T* __restrict Cp, const T* __restrict X, const T* __re
 // (A_N rows of TILE).
 constexpr int A_E = 0, A_DE = 3, A_IE = 6, A_SIG = 9, A_SV = 12, A_SW = 15, A_BASE = 18, A_D = 21, A_YW = 24,
               A_DDYR = 27, A_DM = 30, A_VM = 34, A_F = 38, A_LD = 42, A_LF = 45, A_NN = 49, A_SD = 52, A_SC = 55,
-              A_G3 = 56, A_SMU = 57, A_SDOT = 58, A_LXI = 59, A_ACC = 61, A_LM = 62, A_N = A_LM + 2 * MAX_MF;
+              A_G3 = 56, A_SMU = 57, A_SDOT = 58, A_LXI = 59, A_ACC = 61, A_LM = 62, A_AI = A_LM + 2 * MAX_MF,
+              A_N = A_AI + 1;
 
 template <typename T>
 static void psmc_adj(const T* __restrict Cp, const T* __restrict S0, const T* __restrict X, const T* __restrict LU,
@@ -407,27 +408,34 @@ static void psmc_adj(const T* __restrict Cp, const T* __restrict S0, const T* __
   for (int o = 0; o < 3; o++) {
     const T* me = M + (2 * o) * n * TILE;
     const T* mde = M + (2 * o + 1) * n * TILE;
-    // one pass over the rules: D_hat = sum_r w_r mu_r; and for the adaptive law w' = P(w + lambda mu
-    // sigma) the squared norm before the projection and <Lw', w + lambda mu sigma> (Lw' is given)
+    // one pass over the rules (as psmc_fuzzy): D_hat = sum_i m_e,i (sum_k w_r m_de,k); and for the
+    // adaptive law w' = P(w + lambda mu sigma) the squared norm before the projection and
+    // <Lw', w + lambda mu sigma> (Lw' is given)
     const T* w = S0 + (PSS_W + o * nr) * TILE;
     const T* Lw = LS + (PSS_W + o * nr) * TILE;
     T* acc = Z + A_ACC * TILE;
+    T* ai = Z + A_AI * TILE;
     T* nn = Z + (A_NN + o) * TILE;
     T* dot = Z + (A_SD + o) * TILE;
 #pragma omp simd
     for (int j = 0; j < TILE; j++) { acc[j] = T(0); nn[j] = T(0); dot[j] = T(0); }
-    for (int i = 0; i < n; i++)
+    for (int i = 0; i < n; i++) {
+#pragma omp simd
+      for (int j = 0; j < TILE; j++) ai[j] = T(0);
       for (int k = 0; k < n; k++) {
         const int r = i * n + k;
 #pragma omp simd
         for (int j = 0; j < TILE; j++) {
-          const T mu = me[i * TILE + j] * mde[k * TILE + j], wo = w[r * TILE + j];
-          acc[j] += wo * mu;
-          const T wt = wo + (hc * C(PS_RATE)) * mu * ZR(A_SIG + o);
+          const T m1 = mde[k * TILE + j], wo = w[r * TILE + j];
+          ai[j] += wo * m1;
+          const T wt = wo + (((hc * C(PS_RATE)) * ZR(A_SIG + o)) * me[i * TILE + j]) * m1;
           nn[j] += wt * wt;
           dot[j] += Lw[r * TILE + j] * wt;
         }
       }
+#pragma omp simd
+      for (int j = 0; j < TILE; j++) acc[j] += me[i * TILE + j] * ai[j];
+    }
 #pragma omp simd
     for (int j = 0; j < TILE; j++) ZR(A_D + o) = (ZR(A_BASE + o) + acc[j]) + C(PS_ETA + o) * ZR(A_SW + o);
   }
@@ -486,7 +494,7 @@ static void psmc_adj(const T* __restrict Cp, const T* __restrict S0, const T* __
         for (int j = 0; j < TILE; j++) {
           const T lam = hc * C(PS_RATE), sig = ZR(A_SIG + o), lD = ZR(A_LD + o);
           const T m0 = me[i * TILE + j], m1 = mde[k * TILE + j], mu = m0 * m1, wo = w[r * TILE + j];
-          const T wt = wo + lam * mu * sig;
+          const T wt = wo + ((lam * sig) * m0) * m1;     // the forward's rounding (psmc_fuzzy)
           const T lwt = ZR(A_SC) * Lw[r * TILE + j] - ZR(A_G3) * wt;
           Lw[r * TILE + j] = lwt + lD * mu;    // D_hat = sum_r w_r mu_r with the weights before the update
           const T lmu = lwt * lam * sig + lD * wo;

@@ -143,21 +143,25 @@ template <typename T>
 static inline T clipv(T u, T m) { return u > m ? m : (u < -m ? -m : u); }
 
 // exp(x) for x <= 0 in vector code (libm's exp is a call GCC does not vectorise without fast-math):
-// Cody-Waite reduction x = n ln2 + r, |r| <= ln2 / 2, a Taylor polynomial for exp(r) (error below
-// 1 ulp: degree 13 in float64, 7 in float32), and 2^n built in the exponent bits. The argument is
-// clamped where 2^n would leave the normal range (exp(-708) ~ 3e-308, exp(-87) ~ 2e-38): XLA's exp
-// with flushed denormals gives 0 or a denormal there, which no result of the fuzzy system can tell
-// apart (memberships are divided by their sum, which is at least 1).
+// Cody-Waite reduction x = n ln2 + r, |r| <= ln2 / 2, a polynomial for exp(r), and 2^n built in the
+// exponent bits. The polynomial is the Taylor one of degree 13 (float64) or 7 (float32) economised
+// by Chebyshev polynomials to degree 11 or 6 on |r| <= 0.3467 (exact rational arithmetic, then rounded):
+// its own relative error is 1.2e-17 (float64) or 1.5e-8 (float32), 0.11 or 0.24 of half an ulp, so
+// the result stays within an ulp of exp(x) with two (float64) or one (float32) multiply-add fewer
+// than the Taylor polynomial (the fuzzy memberships evaluate 30 of them per car and control step).
+// The argument is clamped where 2^n would leave the normal range (exp(-708) ~ 3e-308, exp(-87) ~
+// 2e-38): XLA's exp with flushed denormals gives 0 or a denormal there, which no result of the fuzzy
+// system can tell apart (memberships are divided by their sum, which is at least 1).
 static inline double exp_nonpositive(double x) {
   x = x < -708.0 ? -708.0 : x;                           // a NaN stays NaN
   const double magic = 6755399441055744.0;               // 1.5 * 2^52: adding it rounds to an integer
   const double t = x * 1.4426950408889634 + magic;
   const double n = t - magic;
   const double r = (x - n * 0.693147180369123816490) - n * 1.90821492927058770002e-10;
-  double p = 1.0 / 6227020800.0;
-  p = p * r + 1.0 / 479001600.0; p = p * r + 1.0 / 39916800.0; p = p * r + 1.0 / 3628800.0;
-  p = p * r + 1.0 / 362880.0; p = p * r + 1.0 / 40320.0; p = p * r + 1.0 / 5040.0; p = p * r + 1.0 / 720.0;
-  p = p * r + 1.0 / 120.0; p = p * r + 1.0 / 24.0; p = p * r + 1.0 / 6.0; p = p * r + 0.5;
+  double p = 2.5114843504698106e-08;
+  p = p * r + 2.7632601367093557e-07; p = p * r + 2.755722496377128e-06; p = p * r + 2.480148550055552e-05;
+  p = p * r + 0.0001984126990925081; p = p * r + 0.0013888888952337795; p = p * r + 0.0083333333333095;
+  p = p * r + 0.04166666666648792; p = p * r + 0.16666666666666702; p = p * r + 0.5000000000000019;
   p = p * r + 1.0; p = p * r + 1.0;
   int64_t bits, magic_bits;
   std::memcpy(&bits, &t, 8);
@@ -174,8 +178,8 @@ static inline float exp_nonpositive(float x) {
   const float t = x * 1.44269504f + magic;
   const float n = t - magic;
   const float r = (x - n * 0.693359375f) - n * -2.12194440e-4f;
-  float p = 1.0f / 5040.0f;
-  p = p * r + 1.0f / 720.0f; p = p * r + 1.0f / 120.0f; p = p * r + 1.0f / 24.0f; p = p * r + 1.0f / 6.0f;
+  float p = 0.0013888889225199819f;
+  p = p * r + 0.008375070057809353f; p = p * r + 0.0416666679084301f; p = p * r + 0.16666415333747864f;
   p = p * r + 0.5f; p = p * r + 1.0f; p = p * r + 1.0f;
   int32_t bits, magic_bits;
   std::memcpy(&bits, &t, 4);
@@ -399,7 +403,7 @@ static void lqr_update(const T* __restrict Cp, const T* __restrict X, const T* _
 
 // Scratch rows of psmc_update (each TILE wide).
 constexpr int SC_E = 0, SC_DE = 3, SC_SIG = 6, SC_BASE = 9, SC_D = 12, SC_MAX = 15, SC_SUM = 16, SC_M = 17;
-constexpr int SC_N = SC_M + 6 * MAX_MF;
+constexpr int SC_AI = SC_M + 6 * MAX_MF, SC_CI = SC_AI + 1, SC_N = SC_CI + 1;
 
 // The projection of the adaptive law onto |w| <= M0 (fuzzy.adapt): the rules' weights w (nr, TILE) of the
 // cars whose squared norm n2 exceeds M0^2 rescaled onto the ball; sc is scratch (TILE).
@@ -459,8 +463,9 @@ static void psmc_fuzzy(const T* __restrict Cp, T* __restrict S, T* __restrict Z,
         for (int j = 0; j < TILE; j++) mk[j] = mk[j] * sm[j];
       }
     }
-    // one pass over the rules: D_hat = sum_r w_r mu_r with the weights before the update, and the
-    // adaptive law w_r += lambda h mu_r sigma, mu_(i n + k) = m_e,i m_de,k, with the new norm
+    // one pass over the rules, mu_(i n + k) = m_e,i m_de,k: D_hat = sum_r w_r mu_r with the weights
+    // before the update, as sum_i m_e,i (sum_k w_(i n + k) m_de,k), and the adaptive law
+    // w_r += (lambda h sigma m_e,i) m_de,k, with the new norm (three multiply-adds per rule)
     const T* me = Z + (SC_M + (2 * o) * MAX_MF) * TILE;
     const T* mde = Z + (SC_M + (2 * o + 1) * MAX_MF) * TILE;
     const T* sg = Z + (SC_SIG + o) * TILE;
@@ -468,22 +473,29 @@ static void psmc_fuzzy(const T* __restrict Cp, T* __restrict S, T* __restrict Z,
     T* w = S + (PSS_W + o * nr) * TILE;
     T* acc = mx;
     T* n2 = sm;
+    T* ai = Z + SC_AI * TILE;
+    T* ci = Z + SC_CI * TILE;
 #pragma omp simd
     for (int j = 0; j < TILE; j++) { acc[j] = T(0); n2[j] = T(0); }
-    for (int i = 0; i < n; i++)
+    for (int i = 0; i < n; i++) {
+      const T* a = me + i * TILE;
+#pragma omp simd
+      for (int j = 0; j < TILE; j++) { ci[j] = ((hc * rate[j]) * sg[j]) * a[j]; ai[j] = T(0); }
       for (int k = 0; k < n; k++) {
-        const T* a = me + i * TILE;
         const T* b = mde + k * TILE;
         T* wr = w + (i * n + k) * TILE;
 #pragma omp simd
         for (int j = 0; j < TILE; j++) {
-          const T mu = a[j] * b[j], wo = wr[j];
-          acc[j] += wo * mu;
-          const T v = wo + (hc * rate[j]) * mu * sg[j];
+          const T wo = wr[j];
+          ai[j] += wo * b[j];
+          const T v = wo + ci[j] * b[j];
           wr[j] = v;
           n2[j] += v * v;
         }
       }
+#pragma omp simd
+      for (int j = 0; j < TILE; j++) acc[j] += a[j] * ai[j];
+    }
     T* D = Z + (SC_BASE + o) * TILE;        // base + D_hat + eta sat (in the SC_D row)
     const T* eta_sw = Z + (SC_D + o) * TILE;
     int project = 0;
@@ -542,18 +554,21 @@ static void psmc_fuzzy5(const T* __restrict Cp, T* __restrict S, T* __restrict Z
         Z[(SC_M + (2 * o) * MAX_MF + k) * TILE + j] = m0[k];
         Z[(SC_M + (2 * o + 1) * MAX_MF + k) * TILE + j] = m1[k];
       }
-      const T lam = hc * Cp[PS_RATE * TILE + j], sgm = sg[j];
+      const T c = (hc * Cp[PS_RATE * TILE + j]) * sg[j];
       T acc = T(0), nn = T(0);
 #pragma GCC unroll 5
       for (int i = 0; i < n; i++) {
+        const T ci = c * m0[i];
+        T ai = T(0);
 #pragma GCC unroll 5
         for (int k = 0; k < n; k++) {
-          const T mu = m0[i] * m1[k], wo = w[(i * n + k) * TILE + j];
-          acc += wo * mu;
-          const T v = wo + lam * mu * sgm;
+          const T wo = w[(i * n + k) * TILE + j];
+          ai += wo * m1[k];
+          const T v = wo + ci * m1[k];
           w[(i * n + k) * TILE + j] = v;
           nn += v * v;
         }
+        acc += m0[i] * ai;
       }
       D[j] = (D[j] + acc) + eta_sw[j];
       n2row[j] = nn;
