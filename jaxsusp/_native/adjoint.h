@@ -339,10 +339,9 @@ static void lqr_adj(const T* __restrict Cp, const T* __restrict X, const T* __re
 // the cotangents in reverse, with the memberships M the replay recorded. Loops over outputs, memberships
 // and rules with the lanes innermost (as psmc_fuzzy), the intermediate values in the scratch rows Z
 // (A_N rows of TILE).
-constexpr int A_E = 0, A_DE = 3, A_IE = 6, A_SIG = 9, A_SV = 12, A_SW = 15, A_BASE = 18, A_D = 21, A_YW = 24,
-              A_DDYR = 27, A_DM = 30, A_VM = 34, A_F = 38, A_LD = 42, A_LF = 45, A_NN = 49, A_SD = 52, A_SC = 55,
-              A_G3 = 56, A_SMU = 57, A_SDOT = 58, A_LXI = 59, A_ACC = 61, A_LM = 62, A_AI = A_LM + 2 * MAX_MF,
-              A_N = A_AI + 1;
+constexpr int A_E = 0, A_DE = 3, A_IE = 6, A_SIG = 9, A_SV = 12, A_SW = 15, A_YW = 18, A_DDYR = 21, A_DM = 24,
+              A_VM = 28, A_F = 32, A_LD = 36, A_LF = 39, A_SD = 43, A_SC = 46, A_G3 = 47, A_SMU = 48, A_SDOT = 49,
+              A_LXI = 50, A_ACC = 52, A_LM = 53, A_AI = A_LM + 2 * MAX_MF, A_N = A_AI + 1;
 
 template <typename T>
 static void psmc_adj(const T* __restrict Cp, const T* __restrict S0, const T* __restrict X, const T* __restrict LU,
@@ -385,15 +384,12 @@ static void psmc_adj(const T* __restrict Cp, const T* __restrict S0, const T* __
       ZR(A_F + i) = F[i];
       ZR(A_LF + i) = T(0);
     }
-    const T Th = C(PS_T);
+    // (the law's bracket itself is not needed: D, which contains it, was recorded)
 #pragma GCC unroll 3
     for (int o = 0; o < 3; o++) {
       const T e = X[o * TILE + j] - S0[(PSS_YR + o) * TILE + j], de = X[(7 + o) * TILE + j] - S0[(PSS_DYR + o) * TILE + j];
       const T ie = S0[(PSS_INT + o) * TILE + j] + hc * e;
-      const T sig = de + C(PS_K1 + o) * e + C(PS_K0 + o) * ie, zk = C(PS_K1 + o) * de + C(PS_K0 + o) * e;
-      T fh = T(0);
-#pragma GCC unroll 4
-      for (int i = 0; i < 4; i++) fh += C(PS_GM + 4 * o + i) * F[i];
+      const T sig = de + C(PS_K1 + o) * e + C(PS_K0 + o) * ie;
       const T sv = sig / C(PS_EPS + o);
       ZR(A_E + o) = e;
       ZR(A_DE + o) = de;
@@ -401,43 +397,38 @@ static void psmc_adj(const T* __restrict Cp, const T* __restrict S0, const T* __
       ZR(A_SIG + o) = sig;
       ZR(A_SV + o) = sv;
       ZR(A_SW + o) = sat ? clipv(sv, T(1)) : (sv > T(0) ? T(1) : (sv < T(0) ? T(-1) : sv * T(0)));
-      ZR(A_BASE + o) = ((sig / Th + fh) + zk) - ZR(A_DDYR + o);
     }
   }
-  // ---- forward: D = base + D_hat + eta sw, the memberships M (6 n rows: output o's e then de) recorded ----
+  // ---- forward: what the replay recorded after the memberships M (6 n rows: output o's e then de): D =
+  // base + D_hat + eta sw (3 rows) and the squared norms of the updated weights (3 rows). Only where a
+  // lane's weights were projected (rare: ||w|| > M0) the reverse needs <Lw', w + lambda mu sigma> ----
+  const T* Dr = M + 6 * n * TILE;
+  const T* N2 = M + (6 * n + 3) * TILE;
+  bool projected[3];
   for (int o = 0; o < 3; o++) {
+    const T* nn = N2 + o * TILE;
+    T* dot = Z + (A_SD + o) * TILE;
+    int any = 0;
+#pragma omp simd reduction(| : any)
+    for (int j = 0; j < TILE; j++) {
+      any |= int(nn[j] > C(PS_M0) * C(PS_M0));
+      dot[j] = T(0);
+    }
+    projected[o] = any != 0;
+    if (!any) continue;
     const T* me = M + (2 * o) * n * TILE;
     const T* mde = M + (2 * o + 1) * n * TILE;
-    // one pass over the rules (as psmc_fuzzy): D_hat = sum_i m_e,i (sum_k w_r m_de,k); and for the
-    // adaptive law w' = P(w + lambda mu sigma) the squared norm before the projection and
-    // <Lw', w + lambda mu sigma> (Lw' is given)
     const T* w = S0 + (PSS_W + o * nr) * TILE;
     const T* Lw = LS + (PSS_W + o * nr) * TILE;
-    T* acc = Z + A_ACC * TILE;
-    T* ai = Z + A_AI * TILE;
-    T* nn = Z + (A_NN + o) * TILE;
-    T* dot = Z + (A_SD + o) * TILE;
-#pragma omp simd
-    for (int j = 0; j < TILE; j++) { acc[j] = T(0); nn[j] = T(0); dot[j] = T(0); }
-    for (int i = 0; i < n; i++) {
-#pragma omp simd
-      for (int j = 0; j < TILE; j++) ai[j] = T(0);
+    for (int i = 0; i < n; i++)
       for (int k = 0; k < n; k++) {
         const int r = i * n + k;
 #pragma omp simd
-        for (int j = 0; j < TILE; j++) {
-          const T m1 = mde[k * TILE + j], wo = w[r * TILE + j];
-          ai[j] += wo * m1;
-          const T wt = wo + (((hc * C(PS_RATE)) * ZR(A_SIG + o)) * me[i * TILE + j]) * m1;
-          nn[j] += wt * wt;
+        for (int j = 0; j < TILE; j++) {   // w + lambda mu sigma with the forward's rounding (psmc_fuzzy)
+          const T wt = w[r * TILE + j] + (((hc * C(PS_RATE)) * ZR(A_SIG + o)) * me[i * TILE + j]) * mde[k * TILE + j];
           dot[j] += Lw[r * TILE + j] * wt;
         }
       }
-#pragma omp simd
-      for (int j = 0; j < TILE; j++) acc[j] += me[i * TILE + j] * ai[j];
-    }
-#pragma omp simd
-    for (int j = 0; j < TILE; j++) ZR(A_D + o) = (ZR(A_BASE + o) + acc[j]) + C(PS_ETA + o) * ZR(A_SW + o);
   }
   // ---- reverse: the law U_i = clip(-sum_o K_io D_o + c_g dzu_i, u_max) ----
 #pragma omp simd
@@ -448,7 +439,7 @@ static void psmc_adj(const T* __restrict Cp, const T* __restrict S0, const T* __
     for (int i = 0; i < 4; i++) {
       T ku = T(0);
 #pragma GCC unroll 3
-      for (int o = 0; o < 3; o++) ku += C(PS_K + 3 * i + o) * ZR(A_D + o);
+      for (int o = 0; o < 3; o++) ku += C(PS_K + 3 * i + o) * Dr[o * TILE + j];
       const T dzu = X[(10 + i) * TILE + j];
       const T u = -ku + gh * dzu, l = LU[i * TILE + j];
       const bool hi = u > umax, lo = u < -umax;
@@ -458,7 +449,7 @@ static void psmc_adj(const T* __restrict Cp, const T* __restrict S0, const T* __
       LX[(10 + i) * TILE + j] += gh * lu;
 #pragma GCC unroll 3
       for (int o = 0; o < 3; o++) {
-        LC[(PS_K + 3 * i + o) * TILE + j] -= ZR(A_D + o) * lu;
+        LC[(PS_K + 3 * i + o) * TILE + j] -= Dr[o * TILE + j] * lu;
         LD[o] -= C(PS_K + 3 * i + o) * lu;
       }
     }
@@ -471,7 +462,7 @@ static void psmc_adj(const T* __restrict Cp, const T* __restrict S0, const T* __
     T* Lw = LS + (PSS_W + o * nr) * TILE;
     const T* me = M + (2 * o) * n * TILE;
     const T* mde = M + (2 * o + 1) * n * TILE;
-    const T* nn = Z + (A_NN + o) * TILE;
+    const T* nn = N2 + o * TILE;
     const T* dot = Z + (A_SD + o) * TILE;
 #pragma omp simd
     for (int j = 0; j < TILE; j++) {
@@ -487,6 +478,66 @@ static void psmc_adj(const T* __restrict Cp, const T* __restrict S0, const T* __
     for (int k = 0; k < 2 * n; k++)
 #pragma omp simd
       for (int j = 0; j < TILE; j++) Lm[k * TILE + j] = T(0);
+    if (!projected[o]) {
+      // no lane projected (the scale is 1, G3 = 0): Lw' passes to w + lambda mu sigma unchanged, and
+      // with c = lambda sigma the sums factor over the rules mu_(i n + k) = m_e,i m_de,k:
+      // L m_e,i = c sum_k Lw'_r m_de,k + lD sum_k w_r m_de,k, L m_de,k = sum_i (c Lw'_r + lD w_r) m_e,i,
+      // L (lambda sigma) = sum_i m_e,i sum_k Lw'_r m_de,k, Lw_r = Lw'_r + lD mu_r
+      T* bi = Z + A_AI * TILE;
+      T* ai = Z + A_ACC * TILE;
+      if (n == 5) {     // the same, fused: a lane's memberships and sums in registers (bitwise the same)
+#pragma omp simd
+        for (int j = 0; j < TILE; j++) {
+          const T c = (hc * C(PS_RATE)) * ZR(A_SIG + o), lD = ZR(A_LD + o);
+          T m0[5], m1[5], l1[5], smu = T(0);
+#pragma GCC unroll 5
+          for (int k = 0; k < 5; k++) {
+            m0[k] = me[k * TILE + j];
+            m1[k] = mde[k * TILE + j];
+            l1[k] = T(0);
+          }
+#pragma GCC unroll 5
+          for (int i = 0; i < 5; i++) {
+            T b = T(0), a = T(0);
+#pragma GCC unroll 5
+            for (int k = 0; k < 5; k++) {
+              const T wo = w[(i * 5 + k) * TILE + j], lw = Lw[(i * 5 + k) * TILE + j];
+              b += lw * m1[k];
+              a += wo * m1[k];
+              l1[k] += (c * lw + lD * wo) * m0[i];
+              Lw[(i * 5 + k) * TILE + j] = lw + (lD * m0[i]) * m1[k];
+            }
+            Lm[i * TILE + j] = c * b + lD * a;
+            smu += m0[i] * b;
+          }
+#pragma GCC unroll 5
+          for (int k = 0; k < 5; k++) Lm[(5 + k) * TILE + j] = l1[k];
+          ZR(A_SMU) += smu;
+        }
+      } else
+      for (int i = 0; i < n; i++) {
+#pragma omp simd
+        for (int j = 0; j < TILE; j++) { bi[j] = T(0); ai[j] = T(0); }
+        for (int k = 0; k < n; k++) {
+          const int r = i * n + k;
+#pragma omp simd
+          for (int j = 0; j < TILE; j++) {
+            const T c = (hc * C(PS_RATE)) * ZR(A_SIG + o), lD = ZR(A_LD + o);
+            const T m0 = me[i * TILE + j], m1 = mde[k * TILE + j], wo = w[r * TILE + j], lw = Lw[r * TILE + j];
+            bi[j] += lw * m1;
+            ai[j] += wo * m1;
+            Lm[(n + k) * TILE + j] += (c * lw + lD * wo) * m0;
+            Lw[r * TILE + j] = lw + (lD * m0) * m1;
+          }
+        }
+#pragma omp simd
+        for (int j = 0; j < TILE; j++) {
+          const T c = (hc * C(PS_RATE)) * ZR(A_SIG + o), lD = ZR(A_LD + o), m0 = me[i * TILE + j];
+          Lm[i * TILE + j] = c * bi[j] + lD * ai[j];
+          ZR(A_SMU) += m0 * bi[j];
+        }
+      }
+    } else
     for (int i = 0; i < n; i++)
       for (int k = 0; k < n; k++) {
         const int r = i * n + k;
@@ -720,7 +771,8 @@ ffi::Error RolloutVjp(ffi::Buffer<DT> q, ffi::Buffer<DT> car, ffi::Buffer<DT> ct
   const T* Q = q.typed_data();
   const T* CK = ckpt.typed_data();
   const int64_t RM = R_Y + nch + NS;             // the memberships' rows (PSMC: 6 n_mf) in a record
-  const int64_t RS = RM + (kind == PSMC ? 6 * nmf : 0);   // record rows per sample
+  // record rows per sample; PSMC: the memberships (6 n_mf), D (3) and the weights' squared norms (3)
+  const int64_t RS = RM + (kind == PSMC ? 6 * nmf + 6 : 0);
   const unsigned fpmode = JAXSUSP_GET_FPMODE();
   auto work = [&](int64_t first, int64_t stride) {
     JAXSUSP_SET_FPMODE(fpmode);
@@ -765,9 +817,12 @@ ffi::Error RolloutVjp(ffi::Buffer<DT> q, ffi::Buffer<DT> car, ffi::Buffer<DT> ct
           t.yout = R + R_Y * TILE;
           run_sample(run, t, s, last);
           std::copy(t.U.begin(), t.U.end(), R + R_U * TILE);
-          if (kind == PSMC && !last && s % n_sub == 0)   // the memberships of this control instant
+          if (kind == PSMC && !last && s % n_sub == 0) {   // the fuzzy system's values at this control instant
             for (int r = 0; r < 6; r++)
               std::copy_n(t.Z.data() + (SC_M + r * MAX_MF) * TILE, nmf * TILE, R + (RM + r * nmf) * TILE);
+            std::copy_n(t.Z.data() + SC_BASE * TILE, 3 * TILE, R + (RM + 6 * nmf) * TILE);
+            std::copy_n(t.Z.data() + SC_N2 * TILE, 3 * TILE, R + (RM + 6 * nmf + 3) * TILE);
+          }
           std::swap(t.qa, t.qb);
         }
         t.yout = nullptr;

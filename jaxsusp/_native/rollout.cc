@@ -403,7 +403,9 @@ static void lqr_update(const T* __restrict Cp, const T* __restrict X, const T* _
 
 // Scratch rows of psmc_update (each TILE wide).
 constexpr int SC_E = 0, SC_DE = 3, SC_SIG = 6, SC_BASE = 9, SC_D = 12, SC_MAX = 15, SC_SUM = 16, SC_M = 17;
-constexpr int SC_AI = SC_M + 6 * MAX_MF, SC_CI = SC_AI + 1, SC_N = SC_CI + 1;
+// SC_N2 + o: output o's squared norm of the updated weights (before any projection; the adjoint's
+// replay records it with the memberships and D = SC_BASE + o)
+constexpr int SC_AI = SC_M + 6 * MAX_MF, SC_CI = SC_AI + 1, SC_N2 = SC_CI + 1, SC_N = SC_N2 + 3;
 
 // The projection of the adaptive law onto |w| <= M0 (fuzzy.adapt): the rules' weights w (nr, TILE) of the
 // cars whose squared norm n2 exceeds M0^2 rescaled onto the ball; sc is scratch (TILE).
@@ -472,7 +474,7 @@ static void psmc_fuzzy(const T* __restrict Cp, T* __restrict S, T* __restrict Z,
     const T* rate = Cp + PS_RATE * TILE;
     T* w = S + (PSS_W + o * nr) * TILE;
     T* acc = mx;
-    T* n2 = sm;
+    T* n2 = Z + (SC_N2 + o) * TILE;
     T* ai = Z + SC_AI * TILE;
     T* ci = Z + SC_CI * TILE;
 #pragma omp simd
@@ -541,7 +543,7 @@ static void psmc_fuzzy5(const T* __restrict Cp, T* __restrict S, T* __restrict Z
     const T* sg = Z + (SC_SIG + o) * TILE;
     const T* eta_sw = Z + (SC_D + o) * TILE;
     T* D = Z + (SC_BASE + o) * TILE;
-    T* n2row = Z + SC_MAX * TILE;
+    T* n2row = Z + (SC_N2 + o) * TILE;
     T* w = S + (PSS_W + o * nr) * TILE;
     int project = 0;
 #pragma omp simd reduction(| : project)
