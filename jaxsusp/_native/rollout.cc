@@ -146,9 +146,10 @@ static inline T clipv(T u, T m) { return u > m ? m : (u < -m ? -m : u); }
 // Cody-Waite reduction x = n ln2 + r, |r| <= ln2 / 2, a polynomial for exp(r), and 2^n built in the
 // exponent bits. The polynomial is the Taylor one of degree 13 (float64) or 7 (float32) economised
 // by Chebyshev polynomials to degree 11 or 6 on |r| <= 0.3467 (exact rational arithmetic, then rounded):
-// its own relative error is 1.2e-17 (float64) or 1.5e-8 (float32), 0.11 or 0.24 of half an ulp, so
-// the result stays within an ulp of exp(x) with two (float64) or one (float32) multiply-add fewer
-// than the Taylor polynomial (the fuzzy memberships evaluate 30 of them per car and control step).
+// its own relative error is 1.2e-17 (float64) or 1.5e-8 (float32), 0.11 or 0.24 of half an ulp. The
+// function's error, measured against long double exp over 2e7 arguments in [-700, 0]: 0.94 ulp
+// (float64) and 1.02 ulp (float32), where the Taylor polynomials gave 0.88 and 0.92, for two (float64)
+// or one (float32) multiply-add fewer (the fuzzy memberships evaluate 30 per car and control step).
 // The argument is clamped where 2^n would leave the normal range (exp(-708) ~ 3e-308, exp(-87) ~
 // 2e-38): XLA's exp with flushed denormals gives 0 or a denormal there, which no result of the fuzzy
 // system can tell apart (memberships are divided by their sum, which is at least 1).
