@@ -670,8 +670,8 @@ def main(argv=None):
         log(f"PSMC against passive, interleaved ({args.paired_repeats} rounds)")
         for prec in args.precisions:
             calls = {c: b.pipeline_call(c, prec, B, D) for c in ("passive", "psmc")}
-            for c in calls.values():
-                c()                                 # compiled afresh: measure() cleared the caches
+            for f in calls.values():
+                f()                                 # compiled afresh: measure() cleared the caches
             ts = {c: [] for c in calls}
             for _ in range(args.paired_repeats):
                 for c, f in calls.items():

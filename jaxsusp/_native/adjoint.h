@@ -336,12 +336,13 @@ static void lqr_adj(const T* __restrict Cp, const T* __restrict X, const T* __re
 }
 
 // PSMC (psmc_update, psmc_fuzzy): the forward values recomputed from the recorded state S0 and X, then
-// the cotangents in reverse, with the memberships M the replay recorded. Loops over outputs, memberships
+// the cotangents in reverse, with what the replay recorded of the fuzzy system (the memberships M, then D
+// and the weights' squared norms: RolloutVjp's record). Loops over outputs, memberships
 // and rules with the lanes innermost (as psmc_fuzzy), the intermediate values in the scratch rows Z
 // (A_N rows of TILE).
-constexpr int A_E = 0, A_DE = 3, A_IE = 6, A_SIG = 9, A_SV = 12, A_SW = 15, A_YW = 18, A_DDYR = 21, A_DM = 24,
-              A_VM = 28, A_F = 32, A_LD = 36, A_LF = 39, A_SD = 43, A_SC = 46, A_G3 = 47, A_SMU = 48, A_SDOT = 49,
-              A_LXI = 50, A_ACC = 52, A_LM = 53, A_AI = A_LM + 2 * MAX_MF, A_N = A_AI + 1;
+constexpr int A_E = 0, A_DE = 3, A_IE = 6, A_SIG = 9, A_SV = 12, A_SW = 15, A_YW = 18, A_DM = 21, A_VM = 25,
+              A_F = 29, A_LD = 33, A_LF = 36, A_SD = 40, A_SC = 43, A_G3 = 44, A_SMU = 45, A_SDOT = 46, A_LXI = 47,
+              A_ACC = 49, A_LM = 50, A_AI = A_LM + 2 * MAX_MF, A_N = A_AI + 1;
 
 template <typename T>
 static void psmc_adj(const T* __restrict Cp, const T* __restrict S0, const T* __restrict X, const T* __restrict LU,
@@ -350,10 +351,9 @@ static void psmc_adj(const T* __restrict Cp, const T* __restrict S0, const T* __
   const int nr = n * n, CEN = PS_CEN, WID = PS_CEN + 6 * n;
 #define C(r) Cp[(r) * TILE + j]
 #define ZR(r) Z[(r) * TILE + j]
-  // ---- forward: the sliding variables, the reference's acceleration and the nominal model ----
+  // ---- forward: the sliding variables, the reference's input and the nominal model ----
 #pragma omp simd
   for (int j = 0; j < TILE; j++) {
-    const T om = C(PS_OM), zeta = C(PS_ZETA);
 #pragma GCC unroll 3
     for (int o = 0; o < 3; o++) {
       T s = T(0);
@@ -362,9 +362,6 @@ static void psmc_adj(const T* __restrict Cp, const T* __restrict S0, const T* __
         for (int i = 0; i < 4; i++) s += C(PS_PINV + 4 * o + i) * X[(3 + i) * TILE + j];
       }
       ZR(A_YW + o) = s;
-      ZR(A_DDYR + o) = lowpass ? om * om * (s - S0[(PSS_YR + o) * TILE + j]) -
-                                     T(2) * zeta * om * S0[(PSS_DYR + o) * TILE + j]
-                               : T(0);
     }
     T F[4];
 #pragma GCC unroll 4
