@@ -344,10 +344,12 @@ constexpr int A_E = 0, A_DE = 3, A_IE = 6, A_SIG = 9, A_SV = 12, A_SW = 15, A_YW
               A_F = 29, A_LD = 33, A_LF = 36, A_SD = 40, A_SC = 43, A_G3 = 44, A_SMU = 45, A_SDOT = 46, A_LXI = 47,
               A_ACC = 49, A_LM = 50, A_AI = A_LM + 2 * MAX_MF, A_N = A_AI + 1;
 
-template <typename T>
+// lowpass and sat are template parameters, as in psmc_update: a run-time flag inside a lane loop leaves
+// loads and stores under a condition, which GCC does not if-convert, and the loop stays scalar.
+template <typename T, bool lowpass, bool sat>
 static void psmc_adj(const T* __restrict Cp, const T* __restrict S0, const T* __restrict X, const T* __restrict LU,
                      T* __restrict LX, T* __restrict LS, T* __restrict LC, T* __restrict Z, const T* __restrict M,
-                     int n, T hc, T meps, bool lowpass, bool sat) {
+                     int n, T hc, T meps) {
   const int nr = n * n, CEN = PS_CEN, WID = PS_CEN + 6 * n;
 #define C(r) Cp[(r) * TILE + j]
 #define ZR(r) Z[(r) * TILE + j]
@@ -669,7 +671,15 @@ static void control_adj(const Run<T>& r, const T* Cp, const T* S0, const T* X, c
   } else if (r.kind == LQR) {
     lqr_adj<T>(Cp, X, Q0, LU, LX, LC);
   } else {
-    psmc_adj<T>(Cp, S0, X, LU, LX, LS, LC, Z, M, r.nmf, r.hc, r.meps, r.lowpass, r.sat);
+#define JAXSUSP_PA(LP, SAT) psmc_adj<T, LP, SAT>(Cp, S0, X, LU, LX, LS, LC, Z, M, r.nmf, r.hc, r.meps)
+    if (r.lowpass) {
+      if (r.sat) JAXSUSP_PA(true, true);
+      else JAXSUSP_PA(true, false);
+    } else {
+      if (r.sat) JAXSUSP_PA(false, true);
+      else JAXSUSP_PA(false, false);
+    }
+#undef JAXSUSP_PA
   }
 }
 
