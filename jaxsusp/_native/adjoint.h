@@ -822,17 +822,17 @@ ffi::Error RolloutVjp(ffi::Buffer<DT> q, ffi::Buffer<DT> car, ffi::Buffer<DT> ct
           std::copy_n(t.A.data() + U_PREV * TILE, 4 * TILE, R + R_UP * TILE);
           if (NS) std::copy_n(t.S.data(), NS * TILE, R + (R_Y + nch) * TILE);
           t.yout = R + R_Y * TILE;
+          t.mout = R + RM * TILE;
           run_sample(run, t, s, last);
           std::copy(t.U.begin(), t.U.end(), R + R_U * TILE);
           if (kind == PSMC && !last && s % n_sub == 0) {   // the fuzzy system's values at this control instant
-            for (int r = 0; r < 6; r++)
-              std::copy_n(t.Z.data() + (SC_M + r * MAX_MF) * TILE, nmf * TILE, R + (RM + r * nmf) * TILE);
             std::copy_n(t.Z.data() + SC_BASE * TILE, 3 * TILE, R + (RM + 6 * nmf) * TILE);
             std::copy_n(t.Z.data() + SC_N2 * TILE, 3 * TILE, R + (RM + 6 * nmf + 3) * TILE);
           }
           std::swap(t.qa, t.qb);
         }
         t.yout = nullptr;
+        t.mout = nullptr;
         for (int64_t s = s1 - 1; s >= s0; s--) {   // the samples' adjoints, in reverse
           const T* R = rec.data() + (s - s0) * RS * TILE;
           const bool last = s == L;

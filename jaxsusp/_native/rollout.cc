@@ -534,9 +534,11 @@ static void psmc_fuzzy(const T* __restrict Cp, T* __restrict S, T* __restrict Z,
 
 // The fuzzy system of psmc_update for the article's 5 memberships per input, fused: per output one lane
 // loop holds a car's 10 memberships in registers through the normalisation, the estimate and the
-// adaptive law (the same operations in the same order as psmc_fuzzy).
-template <typename T>
-static void psmc_fuzzy5(const T* __restrict Cp, T* __restrict S, T* __restrict Z, T hc) {
+// adaptive law (the same operations in the same order as psmc_fuzzy). With `record` the memberships are
+// stored at M (6 rows of 5: output o's e then de), where the adjoint's replay keeps them; the plain
+// rollout does not store them.
+template <typename T, bool record>
+static void psmc_fuzzy5(const T* __restrict Cp, T* __restrict S, T* __restrict Z, T* __restrict M, T hc) {
   constexpr int n = 5, nr = 25, CEN = PS_CEN, WID = PS_CEN + 6 * n;
   for (int o = 0; o < 3; o++) {
     const T* e = Z + (SC_E + o) * TILE;
@@ -552,10 +554,12 @@ static void psmc_fuzzy5(const T* __restrict Cp, T* __restrict S, T* __restrict Z
       T m0[n], m1[n];
       JAXSUSP_MEMBERSHIPS5(e[j], 2 * o, m0);
       JAXSUSP_MEMBERSHIPS5(de[j], 2 * o + 1, m1);
+      if (record) {
 #pragma GCC unroll 5
-      for (int k = 0; k < n; k++) {      // kept in psmc_fuzzy's rows (the adjoint's replay records them)
-        Z[(SC_M + (2 * o) * MAX_MF + k) * TILE + j] = m0[k];
-        Z[(SC_M + (2 * o + 1) * MAX_MF + k) * TILE + j] = m1[k];
+        for (int k = 0; k < n; k++) {
+          M[((2 * o) * n + k) * TILE + j] = m0[k];
+          M[((2 * o + 1) * n + k) * TILE + j] = m1[k];
+        }
       }
       const T c = (hc * Cp[PS_RATE * TILE + j]) * sg[j];
       T acc = T(0), nn = T(0);
@@ -586,7 +590,7 @@ static void psmc_fuzzy5(const T* __restrict Cp, T* __restrict S, T* __restrict Z
 // the fuzzy system in loops over memberships and rules with the lanes innermost.
 template <typename T, bool lowpass, bool sat>
 static void psmc_update(const T* __restrict Cp, T* __restrict S, const T* __restrict X, T* __restrict U,
-                        T* __restrict Z, int n, T hc, T meps) {
+                        T* __restrict Z, T* __restrict M, int n, T hc, T meps) {
 #pragma omp simd
   for (int j = 0; j < TILE; j++) {
     T yw[3], ddyr[3];
@@ -648,10 +652,15 @@ static void psmc_update(const T* __restrict Cp, T* __restrict S, const T* __rest
     }
   }
   // fuzzy system (fuzzy.py: firing_strengths, estimate, adapt) per output o and input i (e, de)
-  if (n == 5)
-    psmc_fuzzy5(Cp, S, Z, hc);
-  else
+  // the memberships to M (6 n rows) if not null (the adjoint's replay)
+  if (n == 5) {
+    if (M) psmc_fuzzy5<T, true>(Cp, S, Z, M, hc);
+    else psmc_fuzzy5<T, false>(Cp, S, Z, M, hc);
+  } else {
     psmc_fuzzy(Cp, S, Z, n, hc);
+    if (M)
+      for (int r = 0; r < 6; r++) std::copy_n(Z + (SC_M + r * MAX_MF) * TILE, n * TILE, M + r * n * TILE);
+  }
   // the law: U = clip(-K [.] + c_g dzu)
 #pragma omp simd
   for (int j = 0; j < TILE; j++) {
@@ -816,6 +825,7 @@ struct Tile {
   std::vector<T> X, A, Fl, P, qa, qb, a3, d4, v4, zt4, U, Cp, S, Z;
   std::vector<int32_t> bad, fin;
   T* yout = nullptr;                 // where run_sample writes the chains' outputs (the adjoint's replay)
+  T* mout = nullptr;                 // and PSMC's memberships (6 n_mf rows)
   Tile(int64_t NA, int64_t NSEC, int64_t NCP, int64_t NS, int kind)
       : X(NX * TILE), A(NA * TILE), Fl(std::max<int64_t>(NSEC, 1) * 2 * TILE), P(NC * TILE), qa(4 * TILE),
         qb(4 * TILE), a3(3 * TILE), d4(4 * TILE), v4(4 * TILE), zt4(4 * TILE), U(4 * TILE),
@@ -839,11 +849,11 @@ static void run_sample(const Run<T>& r, Tile<T>& t, int64_t step, bool last) {
     } else if (r.kind == LQR) {
       lqr_update<T>(t.Cp.data(), Xp, qap, Up);
     } else if (r.lowpass) {
-      if (r.sat) psmc_update<T, true, true>(t.Cp.data(), t.S.data(), Xp, Up, t.Z.data(), r.nmf, r.hc, r.meps);
-      else psmc_update<T, true, false>(t.Cp.data(), t.S.data(), Xp, Up, t.Z.data(), r.nmf, r.hc, r.meps);
+      if (r.sat) psmc_update<T, true, true>(t.Cp.data(), t.S.data(), Xp, Up, t.Z.data(), t.mout, r.nmf, r.hc, r.meps);
+      else psmc_update<T, true, false>(t.Cp.data(), t.S.data(), Xp, Up, t.Z.data(), t.mout, r.nmf, r.hc, r.meps);
     } else {
-      if (r.sat) psmc_update<T, false, true>(t.Cp.data(), t.S.data(), Xp, Up, t.Z.data(), r.nmf, r.hc, r.meps);
-      else psmc_update<T, false, false>(t.Cp.data(), t.S.data(), Xp, Up, t.Z.data(), r.nmf, r.hc, r.meps);
+      if (r.sat) psmc_update<T, false, true>(t.Cp.data(), t.S.data(), Xp, Up, t.Z.data(), t.mout, r.nmf, r.hc, r.meps);
+      else psmc_update<T, false, false>(t.Cp.data(), t.S.data(), Xp, Up, t.Z.data(), t.mout, r.nmf, r.hc, r.meps);
     }
   }
   if (r.active) {
