@@ -810,6 +810,9 @@ ffi::Error RolloutVjp(ffi::Buffer<DT> q, ffi::Buffer<DT> car, ffi::Buffer<DT> ct
         checkpoint_io(t, const_cast<T*>(CK) + seg * NCK * B, B, lane, n, false, NA, NSEC, NS);
         for (int i = 0; i < 4; i++)
           for (int j = 0; j < TILE; j++) t.qa[i * TILE + j] = Q[s0 * 4 * B + i * B + lane[j]];
+        // PSMC's state: updated from the record's slot of one control instant straight into the next's
+        // (the last of the segment's into scratch); `cur` holds it (first: the checkpoint's)
+        T* cur = t.S.data();
         for (int64_t s = s0; s < s1; s++) {        // replay, recording
           T* R = rec.data() + (s - s0) * RS * TILE;
           const bool last = s == L;
@@ -820,7 +823,13 @@ ffi::Error RolloutVjp(ffi::Buffer<DT> q, ffi::Buffer<DT> car, ffi::Buffer<DT> ct
           std::copy(t.qb.begin(), t.qb.end(), R + R_QB * TILE);
           for (int k = 0; k < 12; k++) std::copy_n(t.A.data() + PEAK_ROWS[k] * TILE, TILE, R + (R_PK + k) * TILE);
           std::copy_n(t.A.data() + U_PREV * TILE, 4 * TILE, R + R_UP * TILE);
-          if (NS) std::copy_n(t.S.data(), NS * TILE, R + (R_Y + nch) * TILE);
+          if (NS && !last && s % n_sub == 0) {      // a control instant: its state before the update
+            T* here = R + (R_Y + nch) * TILE;
+            if (cur != here) std::copy_n(cur, NS * TILE, here);
+            t.s_in = here;
+            t.s_out = s + n_sub < s1 ? here + n_sub * RS * TILE : t.S2.data();
+            cur = t.s_out;
+          }
           t.yout = R + R_Y * TILE;
           t.mout = R + RM * TILE;
           run_sample(run, t, s, last);
@@ -833,6 +842,7 @@ ffi::Error RolloutVjp(ffi::Buffer<DT> q, ffi::Buffer<DT> car, ffi::Buffer<DT> ct
         }
         t.yout = nullptr;
         t.mout = nullptr;
+        t.s_in = t.s_out = nullptr;
         for (int64_t s = s1 - 1; s >= s0; s--) {   // the samples' adjoints, in reverse
           const T* R = rec.data() + (s - s0) * RS * TILE;
           const bool last = s == L;

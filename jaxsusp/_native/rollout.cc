@@ -427,7 +427,8 @@ static void project_weights(const T* __restrict Cp, const T* __restrict n2, T* _
 // The fuzzy system of psmc_update for any number of memberships: loops over memberships and rules with
 // the lanes innermost.
 template <typename T>
-static void psmc_fuzzy(const T* __restrict Cp, T* __restrict S, T* __restrict Z, int n, T hc) {
+static void psmc_fuzzy(const T* __restrict Cp, const T* __restrict S, T* __restrict So, T* __restrict Z, int n,
+                       T hc) {
   const int nr = n * n, CEN = PS_CEN, WID = PS_CEN + 6 * n;
   T* mx = Z + SC_MAX * TILE;
   T* sm = Z + SC_SUM * TILE;
@@ -473,7 +474,8 @@ static void psmc_fuzzy(const T* __restrict Cp, T* __restrict S, T* __restrict Z,
     const T* mde = Z + (SC_M + (2 * o + 1) * MAX_MF) * TILE;
     const T* sg = Z + (SC_SIG + o) * TILE;
     const T* rate = Cp + PS_RATE * TILE;
-    T* w = S + (PSS_W + o * nr) * TILE;
+    const T* w = S + (PSS_W + o * nr) * TILE;
+    T* wn = So + (PSS_W + o * nr) * TILE;
     T* acc = mx;
     T* n2 = Z + (SC_N2 + o) * TILE;
     T* ai = Z + SC_AI * TILE;
@@ -486,13 +488,14 @@ static void psmc_fuzzy(const T* __restrict Cp, T* __restrict S, T* __restrict Z,
       for (int j = 0; j < TILE; j++) { ci[j] = ((hc * rate[j]) * sg[j]) * a[j]; ai[j] = T(0); }
       for (int k = 0; k < n; k++) {
         const T* b = mde + k * TILE;
-        T* wr = w + (i * n + k) * TILE;
+        const T* wr = w + (i * n + k) * TILE;
+        T* wnr = wn + (i * n + k) * TILE;
 #pragma omp simd
         for (int j = 0; j < TILE; j++) {
           const T wo = wr[j];
           ai[j] += wo * b[j];
           const T v = wo + ci[j] * b[j];
-          wr[j] = v;
+          wnr[j] = v;
           n2[j] += v * v;
         }
       }
@@ -508,7 +511,7 @@ static void psmc_fuzzy(const T* __restrict Cp, T* __restrict S, T* __restrict Z,
       const T M0 = Cp[PS_M0 * TILE + j];
       project |= int(n2[j] > M0 * M0);
     }
-    if (project) project_weights(Cp, n2, acc, w, nr);   // rarely active: only then a pass to rescale
+    if (project) project_weights(Cp, n2, acc, wn, nr);   // rarely active: only then a pass to rescale
   }
 }
 
@@ -538,7 +541,8 @@ static void psmc_fuzzy(const T* __restrict Cp, T* __restrict S, T* __restrict Z,
 // stored at M (6 rows of 5: output o's e then de), where the adjoint's replay keeps them; the plain
 // rollout does not store them.
 template <typename T, bool record>
-static void psmc_fuzzy5(const T* __restrict Cp, T* __restrict S, T* __restrict Z, T* __restrict M, T hc) {
+static void psmc_fuzzy5(const T* __restrict Cp, const T* __restrict S, T* __restrict So, T* __restrict Z,
+                        T* __restrict M, T hc) {
   constexpr int n = 5, nr = 25, CEN = PS_CEN, WID = PS_CEN + 6 * n;
   for (int o = 0; o < 3; o++) {
     const T* e = Z + (SC_E + o) * TILE;
@@ -547,7 +551,8 @@ static void psmc_fuzzy5(const T* __restrict Cp, T* __restrict S, T* __restrict Z
     const T* eta_sw = Z + (SC_D + o) * TILE;
     T* D = Z + (SC_BASE + o) * TILE;
     T* n2row = Z + (SC_N2 + o) * TILE;
-    T* w = S + (PSS_W + o * nr) * TILE;
+    const T* w = S + (PSS_W + o * nr) * TILE;
+    T* wn = So + (PSS_W + o * nr) * TILE;
     int project = 0;
 #pragma omp simd reduction(| : project)
     for (int j = 0; j < TILE; j++) {
@@ -572,7 +577,7 @@ static void psmc_fuzzy5(const T* __restrict Cp, T* __restrict S, T* __restrict Z
           const T wo = w[(i * n + k) * TILE + j];
           ai += wo * m1[k];
           const T v = wo + ci * m1[k];
-          w[(i * n + k) * TILE + j] = v;
+          wn[(i * n + k) * TILE + j] = v;
           nn += v * v;
         }
         acc += m0[i] * ai;
@@ -582,15 +587,17 @@ static void psmc_fuzzy5(const T* __restrict Cp, T* __restrict S, T* __restrict Z
       const T M0 = Cp[PS_M0 * TILE + j];
       project |= int(nn > M0 * M0);
     }
-    if (project) project_weights(Cp, n2row, Z + SC_SUM * TILE, w, nr);
+    if (project) project_weights(Cp, n2row, Z + SC_SUM * TILE, wn, nr);
   }
 }
 
 // PSMC (psmc.py: PSMC.update, fuzzy.py). The sliding variable and the predictive law in one lane loop;
-// the fuzzy system in loops over memberships and rules with the lanes innermost.
+// the fuzzy system in loops over memberships and rules with the lanes innermost. The controller's state
+// S (NS rows) is read and the updated one written to So, another buffer (every row of it): the adjoint's
+// replay lets it write straight into its record, the rollout swaps two buffers.
 template <typename T, bool lowpass, bool sat>
-static void psmc_update(const T* __restrict Cp, T* __restrict S, const T* __restrict X, T* __restrict U,
-                        T* __restrict Z, T* __restrict M, int n, T hc, T meps) {
+static void psmc_update(const T* __restrict Cp, const T* __restrict S, T* __restrict So, const T* __restrict X,
+                        T* __restrict U, T* __restrict Z, T* __restrict M, int n, T hc, T meps) {
 #pragma omp simd
   for (int j = 0; j < TILE; j++) {
     T yw[3], ddyr[3];
@@ -644,20 +651,20 @@ static void psmc_update(const T* __restrict Cp, T* __restrict S, const T* __rest
       // the bracket of the law but D_hat, and eta sat(.) added after it (the XLA engine's order)
       Z[(SC_BASE + o) * TILE + j] = ((sigma / T_h + fh) + zk) - ddyr[o];
       Z[(SC_D + o) * TILE + j] = Cp[(PS_ETA + o) * TILE + j] * sw;
-      S[(PSS_INT + o) * TILE + j] = int_e;
+      So[(PSS_INT + o) * TILE + j] = int_e;
       // the reference filter: semi-implicit Euler
       const T dyr_new = dyr + hc * ddyr[o];
-      S[(PSS_DYR + o) * TILE + j] = dyr_new;
-      if (lowpass) S[(PSS_YR + o) * TILE + j] = yr + hc * dyr_new;
+      So[(PSS_DYR + o) * TILE + j] = dyr_new;
+      So[(PSS_YR + o) * TILE + j] = lowpass ? yr + hc * dyr_new : yr;
     }
   }
   // fuzzy system (fuzzy.py: firing_strengths, estimate, adapt) per output o and input i (e, de)
   // the memberships to M (6 n rows) if not null (the adjoint's replay)
   if (n == 5) {
-    if (M) psmc_fuzzy5<T, true>(Cp, S, Z, M, hc);
-    else psmc_fuzzy5<T, false>(Cp, S, Z, M, hc);
+    if (M) psmc_fuzzy5<T, true>(Cp, S, So, Z, M, hc);
+    else psmc_fuzzy5<T, false>(Cp, S, So, Z, M, hc);
   } else {
-    psmc_fuzzy(Cp, S, Z, n, hc);
+    psmc_fuzzy(Cp, S, So, Z, n, hc);
     if (M)
       for (int r = 0; r < 6; r++) std::copy_n(Z + (SC_M + r * MAX_MF) * TILE, n * TILE, M + r * n * TILE);
   }
@@ -822,14 +829,16 @@ struct Run {
 // held force U, the controller's constants Cp, state S and scratch Z.
 template <typename T>
 struct Tile {
-  std::vector<T> X, A, Fl, P, qa, qb, a3, d4, v4, zt4, U, Cp, S, Z;
+  std::vector<T> X, A, Fl, P, qa, qb, a3, d4, v4, zt4, U, Cp, S, S2, Z;
   std::vector<int32_t> bad, fin;
   T* yout = nullptr;                 // where run_sample writes the chains' outputs (the adjoint's replay)
   T* mout = nullptr;                 // and PSMC's memberships (6 n_mf rows)
+  T *s_in = nullptr, *s_out = nullptr;   // the replay's PSMC state before / after an update (else S, S2)
   Tile(int64_t NA, int64_t NSEC, int64_t NCP, int64_t NS, int kind)
       : X(NX * TILE), A(NA * TILE), Fl(std::max<int64_t>(NSEC, 1) * 2 * TILE), P(NC * TILE), qa(4 * TILE),
         qb(4 * TILE), a3(3 * TILE), d4(4 * TILE), v4(4 * TILE), zt4(4 * TILE), U(4 * TILE),
-        Cp(std::max<int64_t>(NCP, 1) * TILE), S(std::max<int64_t>(NS, 1) * TILE), Z(kind == PSMC ? SC_N * TILE : 1),
+        Cp(std::max<int64_t>(NCP, 1) * TILE), S(std::max<int64_t>(NS, 1) * TILE),
+        S2(kind == PSMC ? NS * TILE : 1), Z(kind == PSMC ? SC_N * TILE : 1),
         bad(TILE), fin(TILE) {}
 };
 
@@ -848,12 +857,18 @@ static void run_sample(const Run<T>& r, Tile<T>& t, int64_t step, bool last) {
       else skyhook_update<T, false>(t.Cp.data(), Xp, Up);
     } else if (r.kind == LQR) {
       lqr_update<T>(t.Cp.data(), Xp, qap, Up);
-    } else if (r.lowpass) {
-      if (r.sat) psmc_update<T, true, true>(t.Cp.data(), t.S.data(), Xp, Up, t.Z.data(), t.mout, r.nmf, r.hc, r.meps);
-      else psmc_update<T, true, false>(t.Cp.data(), t.S.data(), Xp, Up, t.Z.data(), t.mout, r.nmf, r.hc, r.meps);
     } else {
-      if (r.sat) psmc_update<T, false, true>(t.Cp.data(), t.S.data(), Xp, Up, t.Z.data(), t.mout, r.nmf, r.hc, r.meps);
-      else psmc_update<T, false, false>(t.Cp.data(), t.S.data(), Xp, Up, t.Z.data(), t.mout, r.nmf, r.hc, r.meps);
+      // the state from S into S2, then swapped; the adjoint's replay names its own buffers
+      T* si = t.s_in ? t.s_in : t.S.data();
+      T* so = t.s_in ? t.s_out : t.S2.data();
+      if (r.lowpass) {
+        if (r.sat) psmc_update<T, true, true>(t.Cp.data(), si, so, Xp, Up, t.Z.data(), t.mout, r.nmf, r.hc, r.meps);
+        else psmc_update<T, true, false>(t.Cp.data(), si, so, Xp, Up, t.Z.data(), t.mout, r.nmf, r.hc, r.meps);
+      } else {
+        if (r.sat) psmc_update<T, false, true>(t.Cp.data(), si, so, Xp, Up, t.Z.data(), t.mout, r.nmf, r.hc, r.meps);
+        else psmc_update<T, false, false>(t.Cp.data(), si, so, Xp, Up, t.Z.data(), t.mout, r.nmf, r.hc, r.meps);
+      }
+      if (!t.s_in) std::swap(t.S, t.S2);
     }
   }
   if (r.active) {
@@ -996,7 +1011,7 @@ ffi::Error Rollout(ffi::Buffer<DT> q, ffi::Buffer<DT> x_in, ffi::Buffer<DT> car,
   auto work = [&](int64_t first, int64_t stride) {
     JAXSUSP_SET_FPMODE(fpmode);
     Tile<T> t(NA, NSEC, NCP, NS, static_cast<int>(kind));
-    T *X = t.X.data(), *A = t.A.data(), *Fl = t.Fl.data(), *P = t.P.data(), *Cp = t.Cp.data(), *S = t.S.data();
+    T *X = t.X.data(), *A = t.A.data(), *Fl = t.Fl.data(), *P = t.P.data(), *Cp = t.Cp.data();
     T* U = t.U.data();
     int32_t* bad = t.bad.data();
     RoadBuf<T> rb(gen ? static_cast<int>(road_tracks) : 0, static_cast<int>(road_history));
@@ -1013,7 +1028,7 @@ ffi::Error Rollout(ffi::Buffer<DT> q, ffi::Buffer<DT> x_in, ffi::Buffer<DT> car,
         for (int64_t r = 0; r < NA; r++) A[r * TILE + j] = acc_in.typed_data()[r * B + b];
         for (int64_t s = 0; s < 2 * NSEC; s++) Fl[s * TILE + j] = filt_in.typed_data()[s * B + b];
         for (int64_t r = 0; r < NCP; r++) Cp[r * TILE + j] = ctl.typed_data()[r * B + b];
-        for (int64_t r = 0; r < NS; r++) S[r * TILE + j] = cst_in.typed_data()[r * B + b];
+        for (int64_t r = 0; r < NS; r++) t.S[r * TILE + j] = cst_in.typed_data()[r * B + b];
         // the force held since the last control instant (the last sample's, in the accumulator)
         for (int i = 0; i < 4; i++) U[i * TILE + j] = active ? A[(U_PREV + i) * TILE + j] : T(0);
         bad[j] = bad_in.typed_data()[b];
@@ -1051,7 +1066,7 @@ ffi::Error Rollout(ffi::Buffer<DT> q, ffi::Buffer<DT> x_in, ffi::Buffer<DT> car,
         for (int64_t r = 0; r < NA; r++) acc_out->typed_data()[r * B + b] = Ap[r * TILE + j];
         for (int64_t s = 0; s < 2 * NSEC; s++) filt_out->typed_data()[s * B + b] = Fp[s * TILE + j];
         for (int64_t r = 0; r < std::max<int64_t>(NS, 1); r++)
-          cst_out->typed_data()[r * B + b] = NS ? S[r * TILE + j] : T(0);
+          cst_out->typed_data()[r * B + b] = NS ? t.S[r * TILE + j] : T(0);
         bad_out->typed_data()[b] = badp[j];
       }
     }
