@@ -342,7 +342,7 @@ static void lqr_adj(const T* __restrict Cp, const T* __restrict X, const T* __re
 // (A_N rows of TILE).
 constexpr int A_E = 0, A_DE = 3, A_IE = 6, A_SIG = 9, A_SV = 12, A_SW = 15, A_YW = 18, A_DM = 21, A_VM = 25,
               A_F = 29, A_LD = 33, A_LF = 36, A_SD = 40, A_SC = 43, A_G3 = 44, A_SMU = 45, A_SDOT = 46, A_LXI = 47,
-              A_ACC = 49, A_LM = 50, A_AI = A_LM + 2 * MAX_MF, A_N = A_AI + 1;
+              A_ACC = 49, A_LM = 50, A_AI = A_LM + 2 * MAX_MF, A_SQ = A_AI + 1, A_VSQ = A_SQ + 4, A_N = A_VSQ + 4;
 
 // lowpass and sat are template parameters, as in psmc_update: a run-time flag inside a lane loop leaves
 // loads and stores under a condition, which GCC does not if-convert, and the loop stays scalar.
@@ -378,9 +378,11 @@ static void psmc_adj(const T* __restrict Cp, const T* __restrict S0, const T* __
       v = v - X[(10 + i) * TILE + j];
       ZR(A_DM + i) = d;
       ZR(A_VM + i) = v;
-      const T av = std::fabs(v);
-      F[i] = C(PS_KS) * d + C(PS_KN) * (d * d * d) + C(PS_C1) * v + C(PS_C2) * av + C(PS_C3) * (v / std::sqrt(av + meps));
+      const T av = std::fabs(v), sq = std::sqrt(av + meps), vsq = v / sq;
+      F[i] = C(PS_KS) * d + C(PS_KN) * (d * d * d) + C(PS_C1) * v + C(PS_C2) * av + C(PS_C3) * vsq;
       ZR(A_F + i) = F[i];
+      ZR(A_SQ + i) = sq;       // for the reverse below
+      ZR(A_VSQ + i) = vsq;
       ZR(A_LF + i) = T(0);
     }
     // (the law's bracket itself is not needed: D, which contains it, was recorded)
@@ -463,6 +465,14 @@ static void psmc_adj(const T* __restrict Cp, const T* __restrict S0, const T* __
     const T* mde = M + (2 * o + 1) * n * TILE;
     const T* nn = N2 + o * TILE;
     const T* dot = Z + (A_SD + o) * TILE;
+    if (!projected[o]) {        // the scale 1, no G3 term (the square root only where a lane projected)
+#pragma omp simd
+      for (int j = 0; j < TILE; j++) {
+        ZR(A_SC) = T(1);
+        ZR(A_G3) = T(0);
+        ZR(A_SMU) = T(0);
+      }
+    } else
 #pragma omp simd
     for (int j = 0; j < TILE; j++) {
       const T M0 = C(PS_M0);
@@ -640,12 +650,12 @@ static void psmc_adj(const T* __restrict Cp, const T* __restrict S0, const T* __
   for (int j = 0; j < TILE; j++) {
 #pragma GCC unroll 4
     for (int i = 0; i < 4; i++) {
-      const T d = ZR(A_DM + i), v = ZR(A_VM + i), av = std::fabs(v), sq = std::sqrt(av + meps), l = ZR(A_LF + i);
+      const T d = ZR(A_DM + i), v = ZR(A_VM + i), av = std::fabs(v), sq = ZR(A_SQ + i), l = ZR(A_LF + i);
       LC[PS_KS * TILE + j] += d * l;
       LC[PS_KN * TILE + j] += (d * d * d) * l;
       LC[PS_C1 * TILE + j] += v * l;
       LC[PS_C2 * TILE + j] += av * l;
-      LC[PS_C3 * TILE + j] += (v / sq) * l;
+      LC[PS_C3 * TILE + j] += ZR(A_VSQ + i) * l;
       const T ld = l * (C(PS_KS) + T(3) * C(PS_KN) * (d * d));
       const T lv = l * (C(PS_C1) + C(PS_C2) * sgn_abs(v) + C(PS_C3) * ((T(0.5) * av + meps) / (sq * sq * sq)));
 #pragma GCC unroll 3
