@@ -821,7 +821,8 @@ ffi::Error RolloutVjp(ffi::Buffer<DT> q, ffi::Buffer<DT> car, ffi::Buffer<DT> ct
         for (int i = 0; i < 4; i++)
           for (int j = 0; j < TILE; j++) t.qa[i * TILE + j] = Q[s0 * 4 * B + i * B + lane[j]];
         // PSMC's state: updated from the record's slot of one control instant straight into the next's
-        // (the last of the segment's into scratch); `cur` holds it (first: the checkpoint's)
+        // (the segment's last into t.S, copied to the first slot by then); `cur` holds it (first: the
+        // checkpoint's, in t.S)
         T* cur = t.S.data();
         for (int64_t s = s0; s < s1; s++) {        // replay, recording
           T* R = rec.data() + (s - s0) * RS * TILE;
@@ -837,7 +838,7 @@ ffi::Error RolloutVjp(ffi::Buffer<DT> q, ffi::Buffer<DT> car, ffi::Buffer<DT> ct
             T* here = R + (R_Y + nch) * TILE;
             if (cur != here) std::copy_n(cur, NS * TILE, here);
             t.s_in = here;
-            t.s_out = s + n_sub < s1 ? here + n_sub * RS * TILE : t.S2.data();
+            t.s_out = s + n_sub < s1 ? here + n_sub * RS * TILE : t.S.data();   // S: copied, free
             cur = t.s_out;
           }
           t.yout = R + R_Y * TILE;

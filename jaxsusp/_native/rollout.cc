@@ -427,8 +427,7 @@ static void project_weights(const T* __restrict Cp, const T* __restrict n2, T* _
 // The fuzzy system of psmc_update for any number of memberships: loops over memberships and rules with
 // the lanes innermost.
 template <typename T>
-static void psmc_fuzzy(const T* __restrict Cp, const T* __restrict S, T* __restrict So, T* __restrict Z, int n,
-                       T hc) {
+static void psmc_fuzzy(const T* __restrict Cp, T* __restrict S, T* __restrict So, T* __restrict Z, int n, T hc) {
   const int nr = n * n, CEN = PS_CEN, WID = PS_CEN + 6 * n;
   T* mx = Z + SC_MAX * TILE;
   T* sm = Z + SC_SUM * TILE;
@@ -475,7 +474,7 @@ static void psmc_fuzzy(const T* __restrict Cp, const T* __restrict S, T* __restr
     const T* sg = Z + (SC_SIG + o) * TILE;
     const T* rate = Cp + PS_RATE * TILE;
     const T* w = S + (PSS_W + o * nr) * TILE;
-    T* wn = So + (PSS_W + o * nr) * TILE;
+    T* wn = (So ? So : S) + (PSS_W + o * nr) * TILE;      // in place without So
     T* acc = mx;
     T* n2 = Z + (SC_N2 + o) * TILE;
     T* ai = Z + SC_AI * TILE;
@@ -537,11 +536,12 @@ static void psmc_fuzzy(const T* __restrict Cp, const T* __restrict S, T* __restr
 
 // The fuzzy system of psmc_update for the article's 5 memberships per input, fused: per output one lane
 // loop holds a car's 10 memberships in registers through the normalisation, the estimate and the
-// adaptive law (the same operations in the same order as psmc_fuzzy). With `record` the memberships are
-// stored at M (6 rows of 5: output o's e then de), where the adjoint's replay keeps them; the plain
-// rollout does not store them.
+// adaptive law (the same operations in the same order as psmc_fuzzy). With `record` (the adjoint's replay)
+// the memberships are stored at M (6 rows of 5: output o's e then de) and the updated weights go to So;
+// the plain rollout stores no memberships and updates the weights in place (a second buffer would add
+// its 600 bytes per car to the cache traffic: measured 14 % slower in float64).
 template <typename T, bool record>
-static void psmc_fuzzy5(const T* __restrict Cp, const T* __restrict S, T* __restrict So, T* __restrict Z,
+static void psmc_fuzzy5(const T* __restrict Cp, T* __restrict S, T* __restrict So, T* __restrict Z,
                         T* __restrict M, T hc) {
   constexpr int n = 5, nr = 25, CEN = PS_CEN, WID = PS_CEN + 6 * n;
   for (int o = 0; o < 3; o++) {
@@ -552,7 +552,7 @@ static void psmc_fuzzy5(const T* __restrict Cp, const T* __restrict S, T* __rest
     T* D = Z + (SC_BASE + o) * TILE;
     T* n2row = Z + (SC_N2 + o) * TILE;
     const T* w = S + (PSS_W + o * nr) * TILE;
-    T* wn = So + (PSS_W + o * nr) * TILE;
+    T* wn = (record ? So : S) + (PSS_W + o * nr) * TILE;
     int project = 0;
 #pragma omp simd reduction(| : project)
     for (int j = 0; j < TILE; j++) {
@@ -593,11 +593,12 @@ static void psmc_fuzzy5(const T* __restrict Cp, const T* __restrict S, T* __rest
 
 // PSMC (psmc.py: PSMC.update, fuzzy.py). The sliding variable and the predictive law in one lane loop;
 // the fuzzy system in loops over memberships and rules with the lanes innermost. The controller's state
-// S (NS rows) is read and the updated one written to So, another buffer (every row of it): the adjoint's
-// replay lets it write straight into its record, the rollout swaps two buffers.
+// S (NS rows) is updated in place, or, where the adjoint's replay gives M and So (its record's slots),
+// written to So (every row of it) with the memberships to M.
 template <typename T, bool lowpass, bool sat>
-static void psmc_update(const T* __restrict Cp, const T* __restrict S, T* __restrict So, const T* __restrict X,
+static void psmc_update(const T* __restrict Cp, T* __restrict S, T* __restrict So, const T* __restrict X,
                         T* __restrict U, T* __restrict Z, T* __restrict M, int n, T hc, T meps) {
+  T* Sn = So ? So : S;
 #pragma omp simd
   for (int j = 0; j < TILE; j++) {
     T yw[3], ddyr[3];
@@ -651,15 +652,15 @@ static void psmc_update(const T* __restrict Cp, const T* __restrict S, T* __rest
       // the bracket of the law but D_hat, and eta sat(.) added after it (the XLA engine's order)
       Z[(SC_BASE + o) * TILE + j] = ((sigma / T_h + fh) + zk) - ddyr[o];
       Z[(SC_D + o) * TILE + j] = Cp[(PS_ETA + o) * TILE + j] * sw;
-      So[(PSS_INT + o) * TILE + j] = int_e;
+      Sn[(PSS_INT + o) * TILE + j] = int_e;
       // the reference filter: semi-implicit Euler
       const T dyr_new = dyr + hc * ddyr[o];
-      So[(PSS_DYR + o) * TILE + j] = dyr_new;
-      So[(PSS_YR + o) * TILE + j] = lowpass ? yr + hc * dyr_new : yr;
+      Sn[(PSS_DYR + o) * TILE + j] = dyr_new;
+      Sn[(PSS_YR + o) * TILE + j] = lowpass ? yr + hc * dyr_new : yr;
     }
   }
   // fuzzy system (fuzzy.py: firing_strengths, estimate, adapt) per output o and input i (e, de)
-  // the memberships to M (6 n rows) if not null (the adjoint's replay)
+  // the memberships to M (6 n rows) and the state to So where given (the adjoint's replay: both or neither)
   if (n == 5) {
     if (M) psmc_fuzzy5<T, true>(Cp, S, So, Z, M, hc);
     else psmc_fuzzy5<T, false>(Cp, S, So, Z, M, hc);
@@ -829,16 +830,15 @@ struct Run {
 // held force U, the controller's constants Cp, state S and scratch Z.
 template <typename T>
 struct Tile {
-  std::vector<T> X, A, Fl, P, qa, qb, a3, d4, v4, zt4, U, Cp, S, S2, Z;
+  std::vector<T> X, A, Fl, P, qa, qb, a3, d4, v4, zt4, U, Cp, S, Z;
   std::vector<int32_t> bad, fin;
   T* yout = nullptr;                 // where run_sample writes the chains' outputs (the adjoint's replay)
   T* mout = nullptr;                 // and PSMC's memberships (6 n_mf rows)
-  T *s_in = nullptr, *s_out = nullptr;   // the replay's PSMC state before / after an update (else S, S2)
+  T *s_in = nullptr, *s_out = nullptr;   // the replay's PSMC state before / after an update (else S in place)
   Tile(int64_t NA, int64_t NSEC, int64_t NCP, int64_t NS, int kind)
       : X(NX * TILE), A(NA * TILE), Fl(std::max<int64_t>(NSEC, 1) * 2 * TILE), P(NC * TILE), qa(4 * TILE),
         qb(4 * TILE), a3(3 * TILE), d4(4 * TILE), v4(4 * TILE), zt4(4 * TILE), U(4 * TILE),
-        Cp(std::max<int64_t>(NCP, 1) * TILE), S(std::max<int64_t>(NS, 1) * TILE),
-        S2(kind == PSMC ? NS * TILE : 1), Z(kind == PSMC ? SC_N * TILE : 1),
+        Cp(std::max<int64_t>(NCP, 1) * TILE), S(std::max<int64_t>(NS, 1) * TILE), Z(kind == PSMC ? SC_N * TILE : 1),
         bad(TILE), fin(TILE) {}
 };
 
@@ -858,9 +858,9 @@ static void run_sample(const Run<T>& r, Tile<T>& t, int64_t step, bool last) {
     } else if (r.kind == LQR) {
       lqr_update<T>(t.Cp.data(), Xp, qap, Up);
     } else {
-      // the state from S into S2, then swapped; the adjoint's replay names its own buffers
+      // the state in place in S, or from and to the buffers the adjoint's replay names
       T* si = t.s_in ? t.s_in : t.S.data();
-      T* so = t.s_in ? t.s_out : t.S2.data();
+      T* so = t.s_in ? t.s_out : nullptr;
       if (r.lowpass) {
         if (r.sat) psmc_update<T, true, true>(t.Cp.data(), si, so, Xp, Up, t.Z.data(), t.mout, r.nmf, r.hc, r.meps);
         else psmc_update<T, true, false>(t.Cp.data(), si, so, Xp, Up, t.Z.data(), t.mout, r.nmf, r.hc, r.meps);
@@ -868,7 +868,6 @@ static void run_sample(const Run<T>& r, Tile<T>& t, int64_t step, bool last) {
         if (r.sat) psmc_update<T, false, true>(t.Cp.data(), si, so, Xp, Up, t.Z.data(), t.mout, r.nmf, r.hc, r.meps);
         else psmc_update<T, false, false>(t.Cp.data(), si, so, Xp, Up, t.Z.data(), t.mout, r.nmf, r.hc, r.meps);
       }
-      if (!t.s_in) std::swap(t.S, t.S2);
     }
   }
   if (r.active) {
