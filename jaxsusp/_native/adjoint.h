@@ -681,15 +681,9 @@ static void control_adj(const Run<T>& r, const T* Cp, const T* S0, const T* X, c
   } else if (r.kind == LQR) {
     lqr_adj<T>(Cp, X, Q0, LU, LX, LC);
   } else {
-#define JAXSUSP_PA(LP, SAT) psmc_adj<T, LP, SAT>(Cp, S0, X, LU, LX, LS, LC, Z, M, r.nmf, r.hc, r.meps)
-    if (r.lowpass) {
-      if (r.sat) JAXSUSP_PA(true, true);
-      else JAXSUSP_PA(true, false);
-    } else {
-      if (r.sat) JAXSUSP_PA(false, true);
-      else JAXSUSP_PA(false, false);
-    }
-#undef JAXSUSP_PA
+    with_flags(r.lowpass, r.sat, [&](auto lp, auto sat) {
+      psmc_adj<T, decltype(lp)::value, decltype(sat)::value>(Cp, S0, X, LU, LX, LS, LC, Z, M, r.nmf, r.hc, r.meps);
+    });
   }
 }
 
@@ -698,15 +692,10 @@ static void sample_adj_of(const Run<T>& r, bool advance, const T* P, const T* re
                           T* LU, T* LP, int64_t step) {
   const bool on = step >= r.k0;
   const T tl = r.travel ? r.tl : std::numeric_limits<T>::infinity();
-#define JAXSUSP_SA(ADV, ACT) sample_adj<T, ADV, ACT>(P, rec, La3, LX, LA, LU, LP, step, on, r.E, r.h, r.h2, r.h6, tl, r.fl)
-  if (advance) {
-    if (r.active) JAXSUSP_SA(true, true);
-    else JAXSUSP_SA(true, false);
-  } else {
-    if (r.active) JAXSUSP_SA(false, true);
-    else JAXSUSP_SA(false, false);
-  }
-#undef JAXSUSP_SA
+  with_flags(advance, r.active, [&](auto adv, auto act) {
+    sample_adj<T, decltype(adv)::value, decltype(act)::value>(P, rec, La3, LX, LA, LU, LP, step, on, r.E, r.h, r.h2,
+                                                              r.h6, tl, r.fl);
+  });
 }
 
 // The road samples of a stream, (L + 1, 4, B): what the rollout draws inside itself (road_next), for the
@@ -834,7 +823,8 @@ ffi::Error RolloutVjp(ffi::Buffer<DT> q, ffi::Buffer<DT> car, ffi::Buffer<DT> ct
           std::copy(t.qb.begin(), t.qb.end(), R + R_QB * TILE);
           for (int k = 0; k < 12; k++) std::copy_n(t.A.data() + PEAK_ROWS[k] * TILE, TILE, R + (R_PK + k) * TILE);
           std::copy_n(t.A.data() + U_PREV * TILE, 4 * TILE, R + R_UP * TILE);
-          if (NS && !last && s % n_sub == 0) {      // a control instant: its state before the update
+          const bool fuzzy_instant = kind == PSMC && !last && s % n_sub == 0;   // PSMC updates here
+          if (fuzzy_instant) {                      // its state before the update
             T* here = R + (R_Y + nch) * TILE;
             if (cur != here) std::copy_n(cur, NS * TILE, here);
             t.s_in = here;
@@ -845,7 +835,7 @@ ffi::Error RolloutVjp(ffi::Buffer<DT> q, ffi::Buffer<DT> car, ffi::Buffer<DT> ct
           t.mout = R + RM * TILE;
           run_sample(run, t, s, last);
           std::copy(t.U.begin(), t.U.end(), R + R_U * TILE);
-          if (kind == PSMC && !last && s % n_sub == 0) {   // the fuzzy system's values at this control instant
+          if (fuzzy_instant) {                      // the fuzzy system's values at this control instant
             std::copy_n(t.Z.data() + SC_BASE * TILE, 3 * TILE, R + (RM + 6 * nmf) * TILE);
             std::copy_n(t.Z.data() + SC_N2 * TILE, 3 * TILE, R + (RM + 6 * nmf + 3) * TILE);
           }

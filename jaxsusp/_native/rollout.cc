@@ -31,6 +31,7 @@
 #include <cstring>
 #include <limits>
 #include <thread>
+#include <type_traits>
 #if defined(__x86_64__) || defined(__i386__)
 #include <xmmintrin.h>
 #define JAXSUSP_GET_FPMODE() _mm_getcsr()
@@ -141,6 +142,19 @@ static inline T maxv(T p, T q) { return p > q ? p : q; }
 // jnp.clip(u, -m, m), a NaN kept (as jnp.clip keeps it: the state turns NaN and the car is flagged)
 template <typename T>
 static inline T clipv(T u, T m) { return u > m ? m : (u < -m ? -m : u); }
+
+// f(std::bool_constant<a>{}, std::bool_constant<b>{}): two run-time flags made template arguments, for the
+// functions whose lane loops they select in (a flag inside a lane loop can keep GCC from vectorising it).
+template <typename F>
+static inline void with_flags(bool a, bool b, F&& f) {
+  if (a) {
+    if (b) f(std::true_type{}, std::true_type{});
+    else f(std::true_type{}, std::false_type{});
+  } else {
+    if (b) f(std::false_type{}, std::true_type{});
+    else f(std::false_type{}, std::false_type{});
+  }
+}
 
 // exp(x) for x <= 0 in vector code (libm's exp is a call GCC does not vectorise without fast-math):
 // Cody-Waite reduction x = n ln2 + r, |r| <= ln2 / 2, a polynomial for exp(r), and 2^n built in the
@@ -861,13 +875,10 @@ static void run_sample(const Run<T>& r, Tile<T>& t, int64_t step, bool last) {
       // the state in place in S, or from and to the buffers the adjoint's replay names
       T* si = t.s_in ? t.s_in : t.S.data();
       T* so = t.s_in ? t.s_out : nullptr;
-      if (r.lowpass) {
-        if (r.sat) psmc_update<T, true, true>(t.Cp.data(), si, so, Xp, Up, t.Z.data(), t.mout, r.nmf, r.hc, r.meps);
-        else psmc_update<T, true, false>(t.Cp.data(), si, so, Xp, Up, t.Z.data(), t.mout, r.nmf, r.hc, r.meps);
-      } else {
-        if (r.sat) psmc_update<T, false, true>(t.Cp.data(), si, so, Xp, Up, t.Z.data(), t.mout, r.nmf, r.hc, r.meps);
-        else psmc_update<T, false, false>(t.Cp.data(), si, so, Xp, Up, t.Z.data(), t.mout, r.nmf, r.hc, r.meps);
-      }
+      with_flags(r.lowpass, r.sat, [&](auto lp, auto sat) {
+        psmc_update<T, decltype(lp)::value, decltype(sat)::value>(t.Cp.data(), si, so, Xp, Up, t.Z.data(), t.mout,
+                                                                   r.nmf, r.hc, r.meps);
+      });
     }
   }
   if (r.active) {
@@ -1010,7 +1021,7 @@ ffi::Error Rollout(ffi::Buffer<DT> q, ffi::Buffer<DT> x_in, ffi::Buffer<DT> car,
   auto work = [&](int64_t first, int64_t stride) {
     JAXSUSP_SET_FPMODE(fpmode);
     Tile<T> t(NA, NSEC, NCP, NS, static_cast<int>(kind));
-    T *X = t.X.data(), *A = t.A.data(), *Fl = t.Fl.data(), *P = t.P.data(), *Cp = t.Cp.data();
+    T *X = t.X.data(), *A = t.A.data(), *Fl = t.Fl.data(), *P = t.P.data(), *Cp = t.Cp.data(), *S = t.S.data();
     T* U = t.U.data();
     int32_t* bad = t.bad.data();
     RoadBuf<T> rb(gen ? static_cast<int>(road_tracks) : 0, static_cast<int>(road_history));
@@ -1027,7 +1038,7 @@ ffi::Error Rollout(ffi::Buffer<DT> q, ffi::Buffer<DT> x_in, ffi::Buffer<DT> car,
         for (int64_t r = 0; r < NA; r++) A[r * TILE + j] = acc_in.typed_data()[r * B + b];
         for (int64_t s = 0; s < 2 * NSEC; s++) Fl[s * TILE + j] = filt_in.typed_data()[s * B + b];
         for (int64_t r = 0; r < NCP; r++) Cp[r * TILE + j] = ctl.typed_data()[r * B + b];
-        for (int64_t r = 0; r < NS; r++) t.S[r * TILE + j] = cst_in.typed_data()[r * B + b];
+        for (int64_t r = 0; r < NS; r++) S[r * TILE + j] = cst_in.typed_data()[r * B + b];
         // the force held since the last control instant (the last sample's, in the accumulator)
         for (int i = 0; i < 4; i++) U[i * TILE + j] = active ? A[(U_PREV + i) * TILE + j] : T(0);
         bad[j] = bad_in.typed_data()[b];
@@ -1065,7 +1076,7 @@ ffi::Error Rollout(ffi::Buffer<DT> q, ffi::Buffer<DT> x_in, ffi::Buffer<DT> car,
         for (int64_t r = 0; r < NA; r++) acc_out->typed_data()[r * B + b] = Ap[r * TILE + j];
         for (int64_t s = 0; s < 2 * NSEC; s++) filt_out->typed_data()[s * B + b] = Fp[s * TILE + j];
         for (int64_t r = 0; r < std::max<int64_t>(NS, 1); r++)
-          cst_out->typed_data()[r * B + b] = NS ? t.S[r * TILE + j] : T(0);
+          cst_out->typed_data()[r * B + b] = NS ? S[r * TILE + j] : T(0);
         bad_out->typed_data()[b] = badp[j];
       }
     }
