@@ -386,18 +386,20 @@ def rollout_statistics(params, controller, road, dt: float, x0, *, n_sub: int, k
               jax.ShapeDtypeStruct(cstate.shape, dtype))
     generated = not isinstance(road, (jax.Array, np.ndarray))
     if adjoint:
-        # the adjoint reads the road like a given one: a stream is drawn into samples first (the same
-        # values the kernel draws inside itself), a caller's layout or a shared road made (L + 1, 4, B)
+        # a stream is drawn by the kernel's forward pass, which keeps its tracks for the adjoint's
+        # replay; a caller's layout or a shared road is made (L + 1, 4, B)
         if generated:
-            road = road_samples(road, dtype, threads)
+            stream = (road.n_tracks, road.history, road.n_steps)
+            road = _road_constants(road, dtype)
         else:
+            stream = None
             road = jnp.moveaxis(road, 0, -1) if batch_first else road
             road = jnp.broadcast_to(road.astype(dtype), road.shape[:2] + (B,))
-        cfg = _AdjointConfig(np.dtype(dtype).name, tuple(sorted(attrs.items())), tuple(shapes))
+        cfg = _AdjointConfig(np.dtype(dtype).name, tuple(sorted(attrs.items())), tuple(shapes), stream)
         x, acc, filt, bad, _ = _adjoint_kernel(cfg, road, consts[0], consts[1], cstate, x, acc, filt, bad,
                                                consts[2], consts[3])
     else:
-        kernel = jax.ffi.ffi_call(target, shapes + (jax.ShapeDtypeStruct((1, 1, 1), dtype),),
+        kernel = jax.ffi.ffi_call(target, shapes + (jax.ShapeDtypeStruct((1, 1, 1), dtype),) * 2,
                                   vmap_method="sequential")
         if generated:                 # an ISO8608Stream: the kernel draws the road itself, in one call
             gen = _road_constants(road, dtype)
@@ -408,7 +410,7 @@ def rollout_statistics(params, controller, road, dt: float, x0, *, n_sub: int, k
             gen = (jnp.zeros((2, 1), jnp.uint32), jnp.zeros((3, 1), dtype), jnp.zeros((1,), jnp.int32))
             road_attrs = dict(road_tracks=np.int64(0), road_history=np.int64(0), road_steps=np.int64(0))
         # a road with a batch axis of 1 (one road for every car) is read with a zero stride: no copy
-        x, acc, filt, bad, _, _ = kernel(road.astype(dtype), x, consts[0], acc, filt, bad, consts[1], cstate,
+        x, acc, filt, bad, _, _, _ = kernel(road.astype(dtype), x, consts[0], acc, filt, bad, consts[1], cstate,
                                          consts[2], consts[3], jnp.zeros((1,), jnp.int32), *gen,
                                          with_last=np.int64(1), batch_first=np.int64(batch_first and not generated),
                                          ckpt_every=np.int64(0), **attrs, **road_attrs)
@@ -448,28 +450,41 @@ def road_samples(road, dtype, threads: int = 1):
 
 
 class _AdjointConfig(NamedTuple):
-    """The static part of an adjoint kernel call (hashable: a custom_vjp's nondiff argument)."""
+    """The static part of an adjoint kernel call (hashable: a custom_vjp's nondiff argument); ``stream``
+    (tracks, history, steps) where the kernel draws the road (then ``road`` is :func:`_road_constants`'
+    tuple), None for given samples (L + 1, 4, B)."""
 
     dtype: str
     attrs: tuple
     shapes: tuple
+    stream: tuple | None
 
 
 def _forward_call(cfg, road, car, ctl, cst, x, acc, filt, bad, sos, chains, ckpt_every):
+    """The kernel's forward pass: the five outputs, the checkpoints every ``ckpt_every`` samples (0:
+    none) and, for a stream with checkpoints, the tracks it drew (L + 1, n_tracks, B)."""
     dtype = np.dtype(cfg.dtype)
     attrs = dict(cfg.attrs)
-    L = road.shape[0] - 1
     B = x.shape[1]
+    if cfg.stream:
+        n_tracks, history, L = cfg.stream
+        gen, q = road, jnp.zeros((1, 4, 1), dtype)                # q not read
+        road_attrs = dict(road_tracks=np.int64(n_tracks), road_history=np.int64(history), road_steps=np.int64(L))
+    else:
+        L = road.shape[0] - 1
+        gen, q = (jnp.zeros((2, 1), jnp.uint32), jnp.zeros((3, 1), dtype), jnp.zeros((1,), jnp.int32)), road
+        road_attrs = dict(road_tracks=np.int64(0), road_history=np.int64(0), road_steps=np.int64(0))
     n_ck = (L // ckpt_every + 1) if ckpt_every else 1
     nck = (14 + 4 + acc.shape[0] + 2 * filt.shape[0] + cst.shape[0] * (attrs["kind"] == KINDS["PSMC"])
            if ckpt_every else 1)
     ck_shape = (n_ck, nck, B) if ckpt_every else (1, 1, 1)
-    kernel = jax.ffi.ffi_call(TARGETS[cfg.dtype][0], cfg.shapes + (jax.ShapeDtypeStruct(ck_shape, dtype),),
+    tr_shape = (L + 1, cfg.stream[0], B) if cfg.stream and ckpt_every else (1, 1, 1)
+    kernel = jax.ffi.ffi_call(TARGETS[cfg.dtype][0], cfg.shapes + (jax.ShapeDtypeStruct(ck_shape, dtype),
+                                                                   jax.ShapeDtypeStruct(tr_shape, dtype)),
                               vmap_method="sequential")
-    gen = (jnp.zeros((2, 1), jnp.uint32), jnp.zeros((3, 1), dtype), jnp.zeros((1,), jnp.int32))
-    return kernel(road, x, car, acc, filt, bad, ctl, cst, sos, chains, jnp.zeros((1,), jnp.int32), *gen,
+    return kernel(q, x, car, acc, filt, bad, ctl, cst, sos, chains, jnp.zeros((1,), jnp.int32), *gen,
                   with_last=np.int64(1), batch_first=np.int64(0), ckpt_every=np.int64(ckpt_every),
-                  road_tracks=np.int64(0), road_history=np.int64(0), road_steps=np.int64(0), **attrs)
+                  **road_attrs, **attrs)
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
@@ -479,11 +494,13 @@ def _adjoint_kernel(cfg, road, car, ctl, cst, x, acc, filt, bad, sos, chains):
 
 def _adjoint_fwd(cfg, road, car, ctl, cst, x, acc, filt, bad, sos, chains):
     out = _forward_call(cfg, road, car, ctl, cst, x, acc, filt, bad, sos, chains, ADJOINT_CHECKPOINT)
-    return out[:5], (road, car, ctl, cst, x, acc, filt, bad, sos, chains, out[5])
+    # the replay's road: the stream's tracks as drawn (and its constants), or the given samples
+    replay = (out[6],) + tuple(road[1:]) if cfg.stream else (road,)
+    return out[:5], (replay, car, ctl, cst, x, acc, filt, bad, sos, chains, out[5])
 
 
 def _adjoint_bwd(cfg, res, cts):
-    road, car, ctl, cst, x, acc, filt, bad, sos, chains, ckpt = res
+    replay, car, ctl, cst, x, acc, filt, bad, sos, chains, ckpt = res
     ct_x, ct_acc, ct_filt, _, ct_cst = cts
     dtype = np.dtype(cfg.dtype)
     attrs = dict(cfg.attrs)
@@ -491,14 +508,26 @@ def _adjoint_bwd(cfg, res, cts):
             "n_sub", "flags", "n_mf", "model_eps")
     outs = tuple(jax.ShapeDtypeStruct(a.shape, dtype) for a in (x, car, acc, filt, ctl, cst))
     call = jax.ffi.ffi_call(VJP_TARGETS[cfg.dtype][0], outs, vmap_method="sequential")
+    if cfg.stream:
+        q, rconst, rwhole = replay
+        road_ct = (_float0((2, x.shape[1])), jnp.zeros_like(rconst), _float0(rwhole.shape))
+    else:
+        (q,) = replay
+        rconst, rwhole = jnp.zeros((3, 1), dtype), jnp.zeros((1,), jnp.int32)
+        road_ct = jnp.zeros_like(q)
     lx0, lcar, lacc0, lfilt0, lctl, lcst0 = call(
-        road, car, ctl, sos, chains, ckpt, ct_x.astype(dtype), ct_acc.astype(dtype), ct_filt.astype(dtype),
-        ct_cst.astype(dtype), ckpt_every=np.int64(ADJOINT_CHECKPOINT), **{k: attrs[k] for k in keep})
+        q, car, ctl, sos, chains, ckpt, ct_x.astype(dtype), ct_acc.astype(dtype), ct_filt.astype(dtype),
+        ct_cst.astype(dtype), rconst, rwhole, ckpt_every=np.int64(ADJOINT_CHECKPOINT),
+        road_tracks=np.int64(cfg.stream[0] if cfg.stream else 0), **{k: attrs[k] for k in keep})
     if attrs["kind"] != KINDS["PSMC"]:
         lcst0 = jnp.zeros_like(cst)                  # the placeholder row of a stateless controller
-    float0 = lambda a: np.zeros(a.shape, jax.dtypes.float0)  # noqa: E731
-    return (jnp.zeros_like(road), lcar, lctl, lcst0, lx0, lacc0, lfilt0, float0(bad), jnp.zeros_like(sos),
-            float0(chains))
+    return (road_ct, lcar, lctl, lcst0, lx0, lacc0, lfilt0, _float0(bad.shape), jnp.zeros_like(sos),
+            _float0(chains.shape))
+
+
+def _float0(shape):
+    """The cotangent of an integer array of ``shape``."""
+    return np.zeros(shape, jax.dtypes.float0)
 
 
 _adjoint_kernel.defvjp(_adjoint_fwd, _adjoint_bwd)

@@ -341,6 +341,35 @@ def test_forward_mode_and_a_differentiated_road_are_the_xla_engines():
     np.testing.assert_array_equal(np.asarray(road_grad(c, q, "auto")), np.asarray(road_grad(c, q, "xla")))
 
 
+@pytest.mark.parametrize("layout", ["delayed", "independent"])
+def test_adjoint_of_a_stream_replays_the_tracks_the_forward_pass_drew(layout):
+    # the gradient's forward pass draws the road and keeps only its tracks (two of them delayed: the
+    # replay rebuilds the rear wheels); value and gradient must be those on the stream's samples
+    # given as an array (cars of three speeds: three rear delays and fractions). The kernel's results
+    # are the same; the two programs' XLA parts (the statistics' finalisation) may round differently
+    keys = jax.random.split(jax.random.PRNGKey(11), 3)
+    stream = js.road.iso8608_stream(keys, "C", jnp.array([9.7, 20.0, 33.3]), 0.3, DT, layout=layout)
+    samples = native.road_samples(stream, jnp.float64)
+    ctrl = js.controllers.psmc(CAR, u_max=800.0)
+
+    def loss(car, c, road):
+        m = js.simulate_metrics(car, c, road, DT, warmup=0.05, travel_limit=0.01, force_limit=300.0)
+        return every_metric(m)
+
+    grad = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)))
+    v_stream, g_stream = grad(CAR, ctrl, stream)
+    v_given, g_given = grad(CAR, ctrl, jnp.moveaxis(samples, -1, 0))
+    np.testing.assert_allclose(float(v_stream), float(v_given), rtol=1e-14)
+    checked = 0
+    for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(g_given), jax.tree_util.tree_leaves(g_stream)):
+        a, b = np.asarray(a), np.asarray(b)
+        if a.dtype.kind == "f":
+            scale = float(np.max(np.abs(a))) if a.size else 0.0
+            np.testing.assert_allclose(b, a, rtol=0, atol=1e-10 * scale, err_msg=jax.tree_util.keystr(path))
+            checked += scale > 0
+    assert checked >= 8
+
+
 def test_without_a_compiler_auto_falls_back_with_a_warning(monkeypatch, tmp_path):
     monkeypatch.setenv("CXX", str(tmp_path / "no-such-compiler"))
     native.available.cache_clear()

@@ -738,6 +738,35 @@ ffi::Error RoadSamples(ffi::Buffer<ffi::U32> rkeys, ffi::Buffer<DT> rconst, ffi:
   return ffi::Error::Success();
 }
 
+// The road of the adjoint's replay from q: the wheels (L + 1, 4, B) of a given road (nt = 0), or the
+// tracks (L + 1, nt, B) that the forward pass drew (Rollout's `tracks`): four independent ones are the
+// wheels; of two, the rear wheels follow the front ones by `whole` samples and the fraction `frac`
+// (road_next's ring: the same samples, the same rear_height).
+template <typename T>
+struct ReplayRoad {
+  const T* Q;
+  const T* frac;              // (B,), nt = 2
+  const int32_t* whole;       // (B,), nt = 2
+  int64_t B;
+  int nt;
+  // the road at sample s of the tile's lanes into dst (4, TILE)
+  void at(int64_t s, const int64_t* lane, T* __restrict dst) const {
+    const int rows = nt == 2 ? 2 : 4;
+    const T* qs = Q + s * rows * B;
+    for (int i = 0; i < rows; i++)
+      for (int j = 0; j < TILE; j++) dst[i * TILE + j] = qs[i * B + lane[j]];
+    if (nt != 2) return;
+    for (int j = 0; j < TILE; j++) {
+      const int64_t b = lane[j], k = s - whole[b];        // the front tracks' newer sample (0 before 0)
+      for (int i = 0; i < 2; i++) {
+        const T newer = k >= 0 ? Q[k * 2 * B + i * B + b] : T(0);
+        const T older = k >= 1 ? Q[(k - 1) * 2 * B + i * B + b] : T(0);
+        dst[(2 + i) * TILE + j] = rear_height(frac[b], newer, older);
+      }
+    }
+  }
+};
+
 // The adjoint of Rollout (batch-last road q (L + 1, 4, B), from step 0, the last sample included) from
 // the forward's checkpoints ckpt (L / K + 1, NCK, B) and the cotangents of its outputs: ct_x (14, B),
 // ct_acc (NA, B), ct_filt (NSEC, 2, B), ct_cst (NS, B). Returns the cotangents of x_in, car (17, B: the
@@ -745,17 +774,26 @@ ffi::Error RoadSamples(ffi::Buffer<ffi::U32> rkeys, ffi::Buffer<DT> rconst, ffi:
 template <ffi::DataType DT>
 ffi::Error RolloutVjp(ffi::Buffer<DT> q, ffi::Buffer<DT> car, ffi::Buffer<DT> ctl, ffi::Buffer<DT> sos,
                       ffi::Buffer<ffi::S32> chains, ffi::Buffer<DT> ckpt, ffi::Buffer<DT> ct_x,
-                      ffi::Buffer<DT> ct_acc, ffi::Buffer<DT> ct_filt, ffi::Buffer<DT> ct_cst, double dt, double eps,
+                      ffi::Buffer<DT> ct_acc, ffi::Buffer<DT> ct_filt, ffi::Buffer<DT> ct_cst,
+                      ffi::Buffer<DT> rconst, ffi::Buffer<ffi::S32> rwhole, double dt, double eps,
                       int64_t k0, double travel_limit, double force_limit, int64_t quartic_chain,
                       int64_t quartic_row, int64_t threads, int64_t kind, int64_t n_sub, int64_t flags,
-                      int64_t n_mf, double model_eps, int64_t ck_every, ffi::ResultBuffer<DT> lx0,
+                      int64_t n_mf, double model_eps, int64_t ck_every, int64_t road_tracks, ffi::ResultBuffer<DT> lx0,
                       ffi::ResultBuffer<DT> lcar, ffi::ResultBuffer<DT> lacc0, ffi::ResultBuffer<DT> lfilt0,
                       ffi::ResultBuffer<DT> lctl, ffi::ResultBuffer<DT> lcst0) {
   using T = ffi::NativeType<DT>;
   const auto qd = q.dimensions();
-  if (qd.size() != 3 || qd[1] != 4 || car.dimensions().size() != 2 || car.dimensions()[0] != NC)
-    return ffi::Error::InvalidArgument("adjoint: q (L + 1, 4, B), car (17, B)");
+  if (!(road_tracks == 0 || road_tracks == 2 || road_tracks == 4) || qd.size() != 3 ||
+      qd[1] != (road_tracks == 2 ? 2 : 4) || car.dimensions().size() != 2 || car.dimensions()[0] != NC)
+    return ffi::Error::InvalidArgument("adjoint: q (L + 1, 4, B) or tracks (L + 1, 2 or 4, B), car (17, B)");
   const int64_t B = car.dimensions()[1], L = qd[0] - 1;
+  if (road_tracks == 2) {
+    if (rconst.dimensions().size() != 2 || rconst.dimensions()[0] != 3 || rconst.dimensions()[1] != B ||
+        rwhole.dimensions().size() != 1 || rwhole.dimensions()[0] != B)
+      return ffi::Error::InvalidArgument("adjoint: road constants (3, B) and delays (B) with two tracks");
+    for (int64_t b = 0; b < B; b++)
+      if (rwhole.typed_data()[b] < 0) return ffi::Error::InvalidArgument("adjoint: a negative rear delay");
+  }
   const int64_t NA = ct_acc.dimensions()[0], NSEC = ct_filt.dimensions()[0];
   const int nch = static_cast<int>(chains.dimensions()[0]);
   const int nmf = static_cast<int>(n_mf);
@@ -774,7 +812,8 @@ ffi::Error RolloutVjp(ffi::Buffer<DT> q, ffi::Buffer<DT> car, ffi::Buffer<DT> ct
                    T(dt * static_cast<double>(n_sub)), T(model_eps), k0, n_sub, static_cast<int>(kind), nmf,
                    kind != PASSIVE, travel_limit > 0, bool(flags & 1), bool(flags & 2), bool(flags & 4)};
   const int64_t n_tiles = (B + TILE - 1) / TILE;
-  const T* Q = q.typed_data();
+  const ReplayRoad<T> road{q.typed_data(), road_tracks == 2 ? rconst.typed_data() + 2 * B : nullptr,
+                           road_tracks == 2 ? rwhole.typed_data() : nullptr, B, static_cast<int>(road_tracks)};
   const T* CK = ckpt.typed_data();
   const int64_t RM = R_Y + nch + NS;             // the memberships' rows (PSMC: 6 n_mf) in a record
   // record rows per sample; PSMC: the memberships (6 n_mf), D (3) and the weights' squared norms (3)
@@ -807,8 +846,7 @@ ffi::Error RolloutVjp(ffi::Buffer<DT> q, ffi::Buffer<DT> car, ffi::Buffer<DT> ct
       for (int64_t seg = L / K; seg >= 0; seg--) {
         const int64_t s0 = seg * K, s1 = std::min<int64_t>(s0 + K, L + 1);
         checkpoint_io(t, const_cast<T*>(CK) + seg * NCK * B, B, lane, n, false, NA, NSEC, NS);
-        for (int i = 0; i < 4; i++)
-          for (int j = 0; j < TILE; j++) t.qa[i * TILE + j] = Q[s0 * 4 * B + i * B + lane[j]];
+        road.at(s0, lane, t.qa.data());
         // PSMC's state: updated from the record's slot of one control instant straight into the next's
         // (the segment's last into t.S, copied to the first slot by then); `cur` holds it (first: the
         // checkpoint's, in t.S)
@@ -816,8 +854,8 @@ ffi::Error RolloutVjp(ffi::Buffer<DT> q, ffi::Buffer<DT> car, ffi::Buffer<DT> ct
         for (int64_t s = s0; s < s1; s++) {        // replay, recording
           T* R = rec.data() + (s - s0) * RS * TILE;
           const bool last = s == L;
-          for (int i = 0; i < 4; i++)
-            for (int j = 0; j < TILE; j++) t.qb[i * TILE + j] = last ? t.qa[i * TILE + j] : Q[(s + 1) * 4 * B + i * B + lane[j]];
+          if (last) std::copy(t.qa.begin(), t.qa.end(), t.qb.begin());
+          else road.at(s + 1, lane, t.qb.data());
           std::copy(t.X.begin(), t.X.end(), R + R_X * TILE);
           std::copy(t.qa.begin(), t.qa.end(), R + R_QA * TILE);
           std::copy(t.qb.begin(), t.qb.end(), R + R_QB * TILE);

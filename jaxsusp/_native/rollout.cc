@@ -320,6 +320,14 @@ struct RoadBuf {
   void flat() { std::fill(rr.begin(), rr.end(), T(0)); }
 };
 
+// A rear wheel's height between the front track's samples `whole` and `whole + 1` behind (fraction fr
+// of the way to the older one): the one formula of road_next and of the adjoint's replay (adjoint.h),
+// which rebuilds the rear wheels from the front tracks the gradient's forward pass stored.
+template <typename T>
+static inline T rear_height(T fr, T newer, T older) {
+  return (T(1) - fr) * newer + fr * older;
+}
+
 // The road at sample m + 1 into qb (4, TILE), from the tracks at sample m: q[m + 1] = a q[m] + b xi[m]
 // per track, the rear wheels interpolated in the front tracks' history (ISO8608Stream.chunk).
 template <typename T>
@@ -368,11 +376,11 @@ static void road_next(const RoadTile<T>& r, int64_t m, T* __restrict qb) {
     s0 = s0 < 0 ? s0 + H : s0;
     int s1 = s0 - 1;
     s1 = s1 < 0 ? s1 + H : s1;
-    const T fr = r.frac[j], g = T(1) - fr;
+    const T fr = r.frac[j];
     qb[j] = l0;
     qb[TILE + j] = l1;
-    qb[2 * TILE + j] = g * ring[(2 * s0) * TILE + j] + fr * ring[(2 * s1) * TILE + j];
-    qb[3 * TILE + j] = g * ring[(2 * s0 + 1) * TILE + j] + fr * ring[(2 * s1 + 1) * TILE + j];
+    qb[2 * TILE + j] = rear_height(fr, ring[(2 * s0) * TILE + j], ring[(2 * s1) * TILE + j]);
+    qb[3 * TILE + j] = rear_height(fr, ring[(2 * s0 + 1) * TILE + j], ring[(2 * s1 + 1) * TILE + j]);
   }
 }
 
@@ -940,7 +948,7 @@ ffi::Error Rollout(ffi::Buffer<DT> q, ffi::Buffer<DT> x_in, ffi::Buffer<DT> car,
                    int64_t road_tracks, int64_t road_history, int64_t road_steps, int64_t ck_every,
                    ffi::ResultBuffer<DT> x_out, ffi::ResultBuffer<DT> acc_out, ffi::ResultBuffer<DT> filt_out,
                    ffi::ResultBuffer<ffi::S32> bad_out, ffi::ResultBuffer<DT> cst_out,
-                   ffi::ResultBuffer<DT> ckpt) {
+                   ffi::ResultBuffer<DT> ckpt, ffi::ResultBuffer<DT> tracks) {
   using T = ffi::NativeType<DT>;
   const auto qd = q.dimensions();
   // q (L + 1, 4, B) batch last, or (B, L + 1, 4) batch first (a caller's own layout: no transpose); with
@@ -1014,6 +1022,13 @@ ffi::Error Rollout(ffi::Buffer<DT> q, ffi::Buffer<DT> x_in, ffi::Buffer<DT> car,
                                         ckpt->dimensions()[0] != L / ck_every + 1 || ckpt->dimensions()[1] != NCK ||
                                         ckpt->dimensions()[2] != B)))
     return ffi::Error::InvalidArgument("checkpoints: (L / K + 1, NCK, B), from step 0, with the last sample");
+  // a generated road with checkpoints (the gradient's forward pass): the tracks' samples (L + 1, nt, B)
+  // for the adjoint's replay, which reads them like a given road (the rear wheels rebuilt by rear_height)
+  const bool keep_tracks = gen && ck_every > 0;
+  if (keep_tracks && (tracks->dimensions().size() != 3 || tracks->dimensions()[0] != L + 1 ||
+                      tracks->dimensions()[1] != road_tracks || tracks->dimensions()[2] != B))
+    return ffi::Error::InvalidArgument("tracks: (L + 1, road_tracks, B) for a generated road with checkpoints");
+  T* TR = keep_tracks ? tracks->typed_data() : nullptr;
 
   // Tiles are independent: worker w takes tiles w, w + W, ...; each car's arithmetic is the same
   // whatever the number of workers.
@@ -1050,6 +1065,9 @@ ffi::Error Rollout(ffi::Buffer<DT> q, ffi::Buffer<DT> x_in, ffi::Buffer<DT> car,
         }
       }
       if (gen) rb.flat();
+      if (TR)
+        for (int i = 0; i < road_tracks; i++)
+          for (int j = 0; j < n; j++) TR[i * B + lo + j] = T(0);
       for (int64_t s = 0; s <= L; s++) {
         const bool last = (s == L);
         if (last && !with_last) break;
@@ -1059,6 +1077,11 @@ ffi::Error Rollout(ffi::Buffer<DT> q, ffi::Buffer<DT> x_in, ffi::Buffer<DT> car,
         if (!last) {
           if (gen) {
             road_next(road, step, t.qb.data());
+            if (TR) {
+              T* row = TR + (s + 1) * road_tracks * B + lo;
+              for (int i = 0; i < road_tracks; i++)
+                for (int j = 0; j < n; j++) row[i * B + j] = road.last[i * TILE + j];
+            }
           } else {
             const T* qn = Q + (s + 1) * sT;
             for (int j = 0; j < TILE; j++)
@@ -1154,7 +1177,8 @@ ffi::Error RoadNoise(ffi::Buffer<ffi::U32> keys, int64_t start, int64_t n_tracks
       .Ret<ffi::Buffer<DT>>()                                                                            \
       .Ret<ffi::Buffer<ffi::S32>>()                                                                      \
       .Ret<ffi::Buffer<DT>>()                                                                            \
-      .Ret<ffi::Buffer<DT>>()
+      .Ret<ffi::Buffer<DT>>()                                                                            \
+      .Ret<ffi::Buffer<DT>>()        /* tracks */
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxsuspRolloutF32, Rollout<ffi::F32>, JAXSUSP_BIND(ffi::F32));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxsuspRolloutF64, Rollout<ffi::F64>, JAXSUSP_BIND(ffi::F64));
@@ -1174,6 +1198,8 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxsuspRoadNoise, RoadNoise,
       .Arg<ffi::Buffer<DT>>()        /* ct_acc */                                                        \
       .Arg<ffi::Buffer<DT>>()        /* ct_filt */                                                       \
       .Arg<ffi::Buffer<DT>>()        /* ct_cst */                                                        \
+      .Arg<ffi::Buffer<DT>>()        /* rconst */                                                        \
+      .Arg<ffi::Buffer<ffi::S32>>()  /* rwhole */                                                        \
       .Attr<double>("dt")                                                                                \
       .Attr<double>("eps")                                                                               \
       .Attr<int64_t>("k0")                                                                               \
@@ -1188,6 +1214,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxsuspRoadNoise, RoadNoise,
       .Attr<int64_t>("n_mf")                                                                             \
       .Attr<double>("model_eps")                                                                         \
       .Attr<int64_t>("ckpt_every")                                                                       \
+      .Attr<int64_t>("road_tracks")                                                                      \
       .Ret<ffi::Buffer<DT>>()                                                                            \
       .Ret<ffi::Buffer<DT>>()                                                                            \
       .Ret<ffi::Buffer<DT>>()                                                                            \
