@@ -441,7 +441,7 @@ def _road_constants(road, dtype):
 
 def road_samples(road, dtype, threads: int = 1):
     """The samples (L + 1, 4, B) of the road stream ``road`` that the kernel draws inside a rollout
-    (the same values: the adjoint's passes read them)."""
+    (the same values: the XLA engine's forward mode reads them)."""
     keys, consts, whole = _road_constants(road, dtype)
     out = jax.ShapeDtypeStruct((road.n_steps + 1, 4, keys.shape[1]), dtype)
     call = jax.ffi.ffi_call(ROAD_TARGETS[np.dtype(dtype).name][0], out, vmap_method="sequential")

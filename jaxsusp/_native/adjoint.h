@@ -699,7 +699,8 @@ static void sample_adj_of(const Run<T>& r, bool advance, const T* P, const T* re
 }
 
 // The road samples of a stream, (L + 1, 4, B): what the rollout draws inside itself (road_next), for the
-// adjoint's forward and backward passes, which read the road like a given one.
+// XLA engine's forward mode (jax.jvp), which reads the road like a given one. (The adjoint's replay reads
+// the tracks its forward pass kept: ReplayRoad.)
 template <ffi::DataType DT>
 ffi::Error RoadSamples(ffi::Buffer<ffi::U32> rkeys, ffi::Buffer<DT> rconst, ffi::Buffer<ffi::S32> rwhole,
                        int64_t road_tracks, int64_t road_history, int64_t threads, ffi::ResultBuffer<DT> q) {
