@@ -385,14 +385,13 @@ def rollout_statistics(params, controller, road, dt: float, x0, *, n_sub: int, k
               jax.ShapeDtypeStruct(filt.shape, dtype), jax.ShapeDtypeStruct(bad.shape, jnp.int32),
               jax.ShapeDtypeStruct(cstate.shape, dtype))
     generated = not isinstance(road, (jax.Array, np.ndarray))
+    stream = (road.n_tracks, road.history, road.n_steps) if generated else None
     if adjoint:
         # a stream is drawn by the kernel's forward pass, which keeps its tracks for the adjoint's
         # replay; a caller's layout or a shared road is made (L + 1, 4, B)
         if generated:
-            stream = (road.n_tracks, road.history, road.n_steps)
             road = _road_constants(road, dtype)
         else:
-            stream = None
             road = jnp.moveaxis(road, 0, -1) if batch_first else road
             road = jnp.broadcast_to(road.astype(dtype), road.shape[:2] + (B,))
         cfg = _AdjointConfig(np.dtype(dtype).name, tuple(sorted(attrs.items())), tuple(shapes), stream)
@@ -403,17 +402,14 @@ def rollout_statistics(params, controller, road, dt: float, x0, *, n_sub: int, k
                                   vmap_method="sequential")
         if generated:                 # an ISO8608Stream: the kernel draws the road itself, in one call
             gen = _road_constants(road, dtype)
-            road_attrs = dict(road_tracks=np.int64(road.n_tracks), road_history=np.int64(road.history),
-                              road_steps=np.int64(road.n_steps))
             road = jnp.zeros((1, 4, 1), dtype)              # not read
         else:
-            gen = (jnp.zeros((2, 1), jnp.uint32), jnp.zeros((3, 1), dtype), jnp.zeros((1,), jnp.int32))
-            road_attrs = dict(road_tracks=np.int64(0), road_history=np.int64(0), road_steps=np.int64(0))
+            gen = _no_stream(dtype)
         # a road with a batch axis of 1 (one road for every car) is read with a zero stride: no copy
         x, acc, filt, bad, _, _, _ = kernel(road.astype(dtype), x, consts[0], acc, filt, bad, consts[1], cstate,
                                          consts[2], consts[3], jnp.zeros((1,), jnp.int32), *gen,
                                          with_last=np.int64(1), batch_first=np.int64(batch_first and not generated),
-                                         ckpt_every=np.int64(0), **attrs, **road_attrs)
+                                         ckpt_every=np.int64(0), **attrs, **_stream_attrs(stream))
     st = {name: (acc[r[0]:r[1]] if isinstance(r, tuple) else acc[r]) for name, r in ROWS.items()}
     st["bad_step"] = bad
     if weighted:
@@ -437,6 +433,17 @@ def _road_constants(road, dtype):
         whole, frac = jnp.zeros((B,), jnp.int32), jnp.zeros((B,), dtype)
     return (jnp.asarray(road.keys, jnp.uint32), jnp.stack([a, b, frac]).astype(dtype),
             jnp.broadcast_to(whole.astype(jnp.int32), (B,)))
+
+
+def _no_stream(dtype):
+    """:func:`_road_constants`' placeholders where the road is given (not read)."""
+    return jnp.zeros((2, 1), jnp.uint32), jnp.zeros((3, 1), dtype), jnp.zeros((1,), jnp.int32)
+
+
+def _stream_attrs(stream):
+    """The kernel's road attributes for ``stream`` = (tracks, history, steps), or None: a given road."""
+    n_tracks, history, steps = stream or (0, 0, 0)
+    return dict(road_tracks=np.int64(n_tracks), road_history=np.int64(history), road_steps=np.int64(steps))
 
 
 def road_samples(road, dtype, threads: int = 1):
@@ -467,13 +474,11 @@ def _forward_call(cfg, road, car, ctl, cst, x, acc, filt, bad, sos, chains, ckpt
     attrs = dict(cfg.attrs)
     B = x.shape[1]
     if cfg.stream:
-        n_tracks, history, L = cfg.stream
+        L = cfg.stream[2]
         gen, q = road, jnp.zeros((1, 4, 1), dtype)                # q not read
-        road_attrs = dict(road_tracks=np.int64(n_tracks), road_history=np.int64(history), road_steps=np.int64(L))
     else:
         L = road.shape[0] - 1
-        gen, q = (jnp.zeros((2, 1), jnp.uint32), jnp.zeros((3, 1), dtype), jnp.zeros((1,), jnp.int32)), road
-        road_attrs = dict(road_tracks=np.int64(0), road_history=np.int64(0), road_steps=np.int64(0))
+        gen, q = _no_stream(dtype), road
     n_ck = (L // ckpt_every + 1) if ckpt_every else 1
     nck = (14 + 4 + acc.shape[0] + 2 * filt.shape[0] + cst.shape[0] * (attrs["kind"] == KINDS["PSMC"])
            if ckpt_every else 1)
@@ -484,7 +489,7 @@ def _forward_call(cfg, road, car, ctl, cst, x, acc, filt, bad, sos, chains, ckpt
                               vmap_method="sequential")
     return kernel(q, x, car, acc, filt, bad, ctl, cst, sos, chains, jnp.zeros((1,), jnp.int32), *gen,
                   with_last=np.int64(1), batch_first=np.int64(0), ckpt_every=np.int64(ckpt_every),
-                  **road_attrs, **attrs)
+                  **_stream_attrs(cfg.stream), **attrs)
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
@@ -513,7 +518,7 @@ def _adjoint_bwd(cfg, res, cts):
         road_ct = (_float0((2, x.shape[1])), jnp.zeros_like(rconst), _float0(rwhole.shape))
     else:
         (q,) = replay
-        rconst, rwhole = jnp.zeros((3, 1), dtype), jnp.zeros((1,), jnp.int32)
+        _, rconst, rwhole = _no_stream(dtype)
         road_ct = jnp.zeros_like(q)
     lx0, lcar, lacc0, lfilt0, lctl, lcst0 = call(
         q, car, ctl, sos, chains, ckpt, ct_x.astype(dtype), ct_acc.astype(dtype), ct_filt.astype(dtype),
