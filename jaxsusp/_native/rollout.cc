@@ -561,8 +561,13 @@ static void psmc_fuzzy(const T* __restrict Cp, T* __restrict S, T* __restrict So
 // adaptive law (the same operations in the same order as psmc_fuzzy). With `record` (the adjoint's replay)
 // the memberships are stored at M (6 rows of 5: output o's e then de) and the updated weights go to So;
 // the plain rollout stores no memberships and updates the weights in place (a second buffer would add
-// its 600 bytes per car to the cache traffic: measured 14 % slower in float64).
+// its 600 bytes per car to the cache traffic: measured 14 % slower in float64). GCC's scheduling pass
+// before register allocation (off by default on x86), pressure-aware, spreads the 30 exponentials'
+// independent multiply-add chains so that more of them are in flight: 11 % faster alone in float64
+// (59 against 66 ns per car and control instant); the same flags for the whole file made the passive
+// car about 6 % slower in float32, so they are this function's only.
 template <typename T, bool record>
+__attribute__((optimize("schedule-insns", "sched-pressure")))
 static void psmc_fuzzy5(const T* __restrict Cp, T* __restrict S, T* __restrict So, T* __restrict Z,
                         T* __restrict M, T hc) {
   constexpr int n = 5, nr = 25, CEN = PS_CEN, WID = PS_CEN + 6 * n;
@@ -613,35 +618,22 @@ static void psmc_fuzzy5(const T* __restrict Cp, T* __restrict S, T* __restrict S
   }
 }
 
-// PSMC (psmc.py: PSMC.update, fuzzy.py). The sliding variable and the predictive law in one lane loop;
-// the fuzzy system in loops over memberships and rules with the lanes innermost. The controller's state
-// S (NS rows) is updated in place, or, where the adjoint's replay gives M and So (its record's slots),
-// written to So (every row of it) with the memberships to M.
+// PSMC (psmc.py: PSMC.update, fuzzy.py). The nominal model's suspension forces in one lane loop per
+// corner (to the SC_M rows, free until the fuzzy system runs), the sliding variable and the predictive
+// law in one per output, then the fuzzy system. The short loops are what makes them fast: fused into
+// one lane loop of some 300 instructions (more than the core's reorder window), the square roots' and
+// divisions' latencies were not hidden behind the next lanes' work, and this function (without the
+// fuzzy system) took about 45 % longer (float64, 23-28 against 16-19 ns per car and control instant).
+// The controller's state S (NS rows) is updated in place, or, where the adjoint's replay gives M and So
+// (its record's slots), written to So (every row of it) with the memberships to M.
 template <typename T, bool lowpass, bool sat>
 static void psmc_update(const T* __restrict Cp, T* __restrict S, T* __restrict So, const T* __restrict X,
                         T* __restrict U, T* __restrict Z, T* __restrict M, int n, T hc, T meps) {
   T* Sn = So ? So : S;
+  // the nominal model's suspension forces F(d, v), U = 0, to SC_M + corner
+  for (int i = 0; i < 4; i++) {
 #pragma omp simd
-  for (int j = 0; j < TILE; j++) {
-    T yw[3], ddyr[3];
-#pragma GCC unroll 3
-    for (int o = 0; o < 3; o++) {
-      if (lowpass) {
-        T s = T(0);
-#pragma GCC unroll 4
-        for (int i = 0; i < 4; i++) s += Cp[(PS_PINV + 4 * o + i) * TILE + j] * X[(3 + i) * TILE + j];
-        yw[o] = s;
-        const T om = Cp[PS_OM * TILE + j], zeta = Cp[PS_ZETA * TILE + j];
-        ddyr[o] = om * om * (yw[o] - S[(PSS_YR + o) * TILE + j]) - T(2) * zeta * om * S[(PSS_DYR + o) * TILE + j];
-      } else {
-        yw[o] = T(0);
-        ddyr[o] = T(0);
-      }
-    }
-    // the nominal model's body accelerations F_hat = G F(d, v), U = 0
-    T F[4];
-#pragma GCC unroll 4
-    for (int i = 0; i < 4; i++) {
+    for (int j = 0; j < TILE; j++) {
       T d = T(0), v = T(0);
 #pragma GCC unroll 3
       for (int k = 0; k < 3; k++) {
@@ -651,12 +643,24 @@ static void psmc_update(const T* __restrict Cp, T* __restrict S, T* __restrict S
       d = d - X[(3 + i) * TILE + j];
       v = v - X[(10 + i) * TILE + j];
       const T av = std::fabs(v);
-      F[i] = Cp[PS_KS * TILE + j] * d + Cp[PS_KN * TILE + j] * (d * d * d) + Cp[PS_C1 * TILE + j] * v +
-             Cp[PS_C2 * TILE + j] * av + Cp[PS_C3 * TILE + j] * (v / std::sqrt(av + meps));
+      Z[(SC_M + i) * TILE + j] = Cp[PS_KS * TILE + j] * d + Cp[PS_KN * TILE + j] * (d * d * d) +
+                                 Cp[PS_C1 * TILE + j] * v + Cp[PS_C2 * TILE + j] * av +
+                                 Cp[PS_C3 * TILE + j] * (v / std::sqrt(av + meps));
     }
-    const T T_h = Cp[PS_T * TILE + j];
-#pragma GCC unroll 3
-    for (int o = 0; o < 3; o++) {
+  }
+  const T* Fr = Z + SC_M * TILE;
+  for (int o = 0; o < 3; o++) {
+#pragma omp simd
+    for (int j = 0; j < TILE; j++) {
+      T ddyr = T(0);
+      if (lowpass) {
+        T yw = T(0);
+#pragma GCC unroll 4
+        for (int i = 0; i < 4; i++) yw += Cp[(PS_PINV + 4 * o + i) * TILE + j] * X[(3 + i) * TILE + j];
+        const T om = Cp[PS_OM * TILE + j], zeta = Cp[PS_ZETA * TILE + j];
+        ddyr = om * om * (yw - S[(PSS_YR + o) * TILE + j]) - T(2) * zeta * om * S[(PSS_DYR + o) * TILE + j];
+      }
+      const T T_h = Cp[PS_T * TILE + j];
       const T yr = S[(PSS_YR + o) * TILE + j], dyr = S[(PSS_DYR + o) * TILE + j];
       const T e = X[o * TILE + j] - yr, de = X[(7 + o) * TILE + j] - dyr;
       const T int_e = S[(PSS_INT + o) * TILE + j] + hc * e;
@@ -665,18 +669,18 @@ static void psmc_update(const T* __restrict Cp, T* __restrict S, T* __restrict S
       const T zk = k1 * de + k0 * e;
       T fh = T(0);
 #pragma GCC unroll 4
-      for (int i = 0; i < 4; i++) fh += Cp[(PS_GM + 4 * o + i) * TILE + j] * F[i];
+      for (int i = 0; i < 4; i++) fh += Cp[(PS_GM + 4 * o + i) * TILE + j] * Fr[i * TILE + j];
       const T s = sigma / Cp[(PS_EPS + o) * TILE + j];
       const T sw = sat ? clipv(s, T(1)) : (s > T(0) ? T(1) : (s < T(0) ? T(-1) : s * T(0)));   // jnp.sign
       Z[(SC_E + o) * TILE + j] = e;
       Z[(SC_DE + o) * TILE + j] = de;
       Z[(SC_SIG + o) * TILE + j] = sigma;
       // the bracket of the law but D_hat, and eta sat(.) added after it (the XLA engine's order)
-      Z[(SC_BASE + o) * TILE + j] = ((sigma / T_h + fh) + zk) - ddyr[o];
+      Z[(SC_BASE + o) * TILE + j] = ((sigma / T_h + fh) + zk) - ddyr;
       Z[(SC_D + o) * TILE + j] = Cp[(PS_ETA + o) * TILE + j] * sw;
       Sn[(PSS_INT + o) * TILE + j] = int_e;
       // the reference filter: semi-implicit Euler
-      const T dyr_new = dyr + hc * ddyr[o];
+      const T dyr_new = dyr + hc * ddyr;
       Sn[(PSS_DYR + o) * TILE + j] = dyr_new;
       Sn[(PSS_YR + o) * TILE + j] = lowpass ? yr + hc * dyr_new : yr;
     }
