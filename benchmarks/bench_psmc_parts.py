@@ -1,0 +1,163 @@
+#!/usr/bin/env python3
+"""The PSMC law's parts in the native kernel, each timed alone on one tile, against the RK4 step.
+
+The float64 PSMC pipeline spends most of its extra time (against the passive car) in two functions of
+``jaxsusp/_native/rollout.cc``: ``psmc_fuzzy5`` (the fuzzy estimator: 30 memberships, 3 x 25 rules
+and their adaptive law per car and control instant) and ``psmc_update`` (the nominal model, the
+sliding variables, the law; it calls ``psmc_fuzzy5``). A pipeline run moves by 10-40 % on this VM,
+too much to see a 3 % change in one function. This script compiles a small C++ program that
+``#include``\\ s the kernel's source, with the kernel's compiler flags, and calls each function
+``--calls`` times on one tile of ``TILE`` cars with fixed inputs:
+
+- ``tile_sample`` (the passive car's RK4 step with its derivative: the peer, one per sample),
+- ``psmc_fuzzy5``,
+- ``psmc_update`` (with ``psmc_fuzzy5`` inside; "law only" = the difference),
+
+in nanoseconds per car, alternated ``--rounds`` times (min reported), and each controller part as a
+multiple of the RK4 step measured in the same run. ``--against REV`` builds the same program from
+the kernel at a git revision too (``git show REV:jaxsusp/_native/...``) and alternates the two, for
+an A/B of a kernel change. The inputs are plausible, not a simulation: a timing, not a check (the
+tests check the kernel).
+
+Usage::
+
+    python3 benchmarks/bench_psmc_parts.py                  # float64 and float32, the working tree
+    python3 benchmarks/bench_psmc_parts.py --against HEAD~1 --precisions float64
+
+Prints only (a development tool; the pipeline figures live in ``bench_pipeline.py``).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+sys.path.insert(0, ROOT)
+
+HARNESS = r"""
+#include "rollout.cc"
+#include <chrono>
+#include <cstdio>
+#include <cstdlib>
+#include <vector>
+
+template <typename T>
+static double per_car_ns(long calls, int which) {
+  const int n = 5, ncp = PS_CEN + 12 * n + 8;
+  std::vector<T> Cp(ncp * TILE), S((PSS_W + 3 * n * n) * TILE), Z((SC_N + 4) * TILE), X(NX * TILE), U(4 * TILE),
+      P(17 * TILE), a3(3 * TILE), d4(4 * TILE), v4(4 * TILE), zt4(4 * TILE), qa(4 * TILE), qb(4 * TILE);
+  std::vector<int32_t> fin(TILE);
+  unsigned s = 12345u;
+  auto u = [&s]() { s = s * 1664525u + 1013904223u; return T(s >> 8) / T(1 << 24) * T(2) - T(1); };
+  for (auto& v : Cp) v = T(0.1) * u();
+  for (int r = 0; r < 6; r++)
+    for (int k = 0; k < n; k++)
+      for (int j = 0; j < TILE; j++) {
+        Cp[(PS_CEN + r * n + k) * TILE + j] = T(-1.0 + 0.5 * k);          // the article's uniform sets
+        Cp[(PS_CEN + 6 * n + r * n + k) * TILE + j] = T(1.0 / 0.3);
+      }
+  for (int j = 0; j < TILE; j++) {
+    Cp[PS_M0 * TILE + j] = T(1e6); Cp[PS_RATE * TILE + j] = T(0.1); Cp[PS_T * TILE + j] = T(0.01);
+    Cp[PS_UMAX * TILE + j] = T(3000); Cp[PS_OM * TILE + j] = T(10); Cp[PS_ZETA * TILE + j] = T(0.7);
+    for (int o = 0; o < 3; o++) Cp[(PS_EPS + o) * TILE + j] = T(0.05);
+    // the car: ks kn kt c1 c2 c3 h a b 1/m 1/Iy 1/Ix 1/mu, then the tyres' static loads
+    const double car[17] = {2e4, 1e6, 2e5, 1.5e3, 2e2, 1e2, 0.75, 1.2, 1.4, 1 / 1500.0, 1 / 2500.0, 1 / 500.0,
+                            1 / 40.0, 4e3, 4e3, 4e3, 4e3};
+    for (int r = 0; r < 17; r++) P[r * TILE + j] = T(car[r]);
+  }
+  for (auto& v : S) v = T(0.01) * u();
+  for (auto& v : X) v = T(0.01) * u();
+  for (auto& v : Z) v = u();
+  for (auto& v : qa) v = T(0.005) * u();
+  for (auto& v : qb) v = T(0.005) * u();
+  const T dt = T(1e-3);
+  auto t0 = std::chrono::steady_clock::now();
+  for (long i = 0; i < calls; i++) {
+    if (which == 0)
+      tile_sample<T, true, false>(P.data(), X.data(), U.data(), a3.data(), d4.data(), v4.data(), zt4.data(),
+                                  fin.data(), qa.data(), qb.data(), T(3e-5), dt, dt / 2, dt / 6);
+    else if (which == 1)
+      psmc_fuzzy5<T, false>(Cp.data(), S.data(), nullptr, Z.data(), nullptr, dt);
+    else
+      psmc_update<T, true, true>(Cp.data(), S.data(), nullptr, X.data(), U.data(), Z.data(), nullptr, n, dt, T(3e-5));
+    for (int j = 0; j < TILE; j++) X[j] = T(0.999) * X[j] + T(1e-9) * U[j];   // keep the inputs moving, bounded
+  }
+  const double sec = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  volatile T sink = X[0] + S[PSS_W * TILE] + U[1];
+  (void)sink;
+  return sec / calls * 1e9 / TILE;
+}
+
+int main(int argc, char** argv) {
+  const long calls = std::atol(argv[1]);
+  const int which = std::atoi(argv[2]), f64 = std::atoi(argv[3]);
+  std::printf("%.3f\n", f64 ? per_car_ns<double>(calls, which) : per_car_ns<float>(calls, which));
+}
+"""
+
+PARTS = ("rk4 step (tile_sample)", "psmc_fuzzy5", "psmc_update")
+
+
+def build(src_dir, out):
+    from jaxsusp import native
+    import jaxlib
+    inc = os.path.join(os.path.dirname(jaxlib.__file__), "include")
+    with open(os.path.join(src_dir, "harness.cc"), "w") as f:
+        f.write(HARNESS)
+    flags = [x for x in native.FLAGS if x not in ("-shared", "-fPIC")]
+    cmd = [shutil.which(os.environ.get("CXX", "g++")), *flags, "-w", "-I", inc, "-I", src_dir, "-o", out,
+           os.path.join(src_dir, "harness.cc")]
+    subprocess.run(cmd, check=True)
+
+
+def sources(rev, dest):
+    os.makedirs(dest, exist_ok=True)
+    for name in ("rollout.cc", "adjoint.h"):
+        path = f"jaxsusp/_native/{name}"
+        if rev is None:
+            shutil.copy(os.path.join(ROOT, path), os.path.join(dest, name))
+        else:
+            text = subprocess.run(["git", "-C", ROOT, "show", f"{rev}:{path}"], check=True, capture_output=True).stdout
+            with open(os.path.join(dest, name), "wb") as f:
+                f.write(text)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--against", default=None, help="a git revision whose kernel is timed alternately too")
+    ap.add_argument("--precisions", nargs="+", default=["float64", "float32"], choices=["float64", "float32"])
+    ap.add_argument("--calls", type=int, default=50000, help="calls per timing (default 50000)")
+    ap.add_argument("--rounds", type=int, default=3, help="alternations, min reported (default 3)")
+    a = ap.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        kernels = {"tree": None} if a.against is None else {"tree": None, a.against: a.against}
+        exe = {}
+        for label, rev in kernels.items():
+            d = os.path.join(tmp, label.replace("/", "_").replace("~", "_"))
+            sources(rev, d)
+            exe[label] = os.path.join(d, "harness")
+            build(d, exe[label])
+        for prec in a.precisions:
+            best = {(k, w): float("inf") for k in exe for w in range(3)}
+            for _ in range(a.rounds):
+                for w in range(3):
+                    for k, path in exe.items():
+                        out = subprocess.run([path, str(a.calls), str(w), str(int(prec == "float64"))],
+                                             check=True, capture_output=True, text=True).stdout
+                        best[(k, w)] = min(best[(k, w)], float(out))
+            print(f"{prec}: ns per car (min of {a.rounds} alternated timings of {a.calls} calls on one tile)")
+            for k in exe:
+                rk4, fz, up = (best[(k, w)] for w in range(3))
+                law = up - fz
+                print(f"  {k:>10}: rk4 step {rk4:7.2f} | psmc_fuzzy5 {fz:7.2f} ({fz / rk4:.2f}x rk4) | "
+                      f"psmc_update {up:7.2f} ({up / rk4:.2f}x), of which the law without the fuzzy system "
+                      f"{law:6.2f} ({law / rk4:.2f}x)")
+
+
+if __name__ == "__main__":
+    main()
