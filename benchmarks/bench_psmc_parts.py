@@ -104,13 +104,14 @@ PARTS = ("rk4 step (tile_sample)", "psmc_fuzzy5", "psmc_update")
 
 
 def build(src_dir, out):
+    """The harness against the kernel source in ``src_dir``, as jaxsusp.native builds the kernel (its
+    flags, XLA's FFI headers), but as a program."""
+    import jax
     from jaxsusp import native
-    import jaxlib
-    inc = os.path.join(os.path.dirname(jaxlib.__file__), "include")
     with open(os.path.join(src_dir, "harness.cc"), "w") as f:
         f.write(HARNESS)
     flags = [x for x in native.FLAGS if x not in ("-shared", "-fPIC")]
-    cmd = [shutil.which(os.environ.get("CXX", "g++")), *flags, "-w", "-I", inc, "-I", src_dir, "-o", out,
+    cmd = [shutil.which(os.environ.get("CXX", "g++")), *flags, "-w", "-I", jax.ffi.include_dir(), "-I", src_dir, "-o", out,
            os.path.join(src_dir, "harness.cc")]
     subprocess.run(cmd, check=True)
 
