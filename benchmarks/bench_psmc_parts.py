@@ -23,6 +23,7 @@ Usage::
 
     python3 benchmarks/bench_psmc_parts.py                  # float64 and float32, the working tree
     python3 benchmarks/bench_psmc_parts.py --against HEAD~1 --precisions float64
+    python3 benchmarks/bench_psmc_parts.py --uniform     # the variant for lanes sharing their constants
 
 Prints only (a development tool; the pipeline figures live in ``bench_pipeline.py``).
 """
@@ -62,9 +63,15 @@ static double per_car_ns(long calls, int which) {
         Cp[(PS_CEN + 6 * n + r * n + k) * TILE + j] = T(1.0 / 0.3);
       }
   for (int j = 0; j < TILE; j++) {
-    Cp[PS_M0 * TILE + j] = T(1e6); Cp[PS_RATE * TILE + j] = T(0.1); Cp[PS_T * TILE + j] = T(0.01);
+    Cp[PS_M0 * TILE + j] = T(1e6); Cp[PS_RATE * TILE + j] = T(0.1);
     Cp[PS_UMAX * TILE + j] = T(3000); Cp[PS_OM * TILE + j] = T(10); Cp[PS_ZETA * TILE + j] = T(0.7);
+#ifdef JAXSUSP_RECIPROCALS   // T = 0.01 s and eps = 0.05, as the kernel's rows hold them
+    Cp[PS_IT * TILE + j] = T(1 / 0.01);
+    for (int o = 0; o < 3; o++) Cp[(PS_IEPS + o) * TILE + j] = T(1 / 0.05);
+#else                        // kernels before 1/T and 1/eps were rows
+    Cp[PS_T * TILE + j] = T(0.01);
     for (int o = 0; o < 3; o++) Cp[(PS_EPS + o) * TILE + j] = T(0.05);
+#endif
     // the car: ks kn kt c1 c2 c3 h a b 1/m 1/Iy 1/Ix 1/mu, then the tyres' static loads
     const double car[17] = {2e4, 1e6, 2e5, 1.5e3, 2e2, 1e2, 0.75, 1.2, 1.4, 1 / 1500.0, 1 / 2500.0, 1 / 500.0,
                             1 / 40.0, 4e3, 4e3, 4e3, 4e3};
@@ -82,9 +89,9 @@ static double per_car_ns(long calls, int which) {
       tile_sample<T, true, false>(P.data(), X.data(), U.data(), a3.data(), d4.data(), v4.data(), zt4.data(),
                                   fin.data(), qa.data(), qb.data(), T(3e-5), dt, dt / 2, dt / 6);
     else if (which == 1)
-      psmc_fuzzy5<T, false>(Cp.data(), S.data(), nullptr, Z.data(), nullptr, dt);
+      psmc_fuzzy5<T, false JAXSUSP_UNI_ARG>(Cp.data(), S.data(), nullptr, Z.data(), nullptr, dt);
     else
-      psmc_update<T, true, true>(Cp.data(), S.data(), nullptr, X.data(), U.data(), Z.data(), nullptr, n, dt, T(3e-5));
+      psmc_update<T, true, true JAXSUSP_UNI_ARG>(Cp.data(), S.data(), nullptr, X.data(), U.data(), Z.data(), nullptr, n, dt, T(3e-5));
     for (int j = 0; j < TILE; j++) X[j] = T(0.999) * X[j] + T(1e-9) * U[j];   // keep the inputs moving, bounded
   }
   const double sec = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
@@ -103,14 +110,21 @@ int main(int argc, char** argv) {
 PARTS = ("rk4 step (tile_sample)", "psmc_fuzzy5", "psmc_update")
 
 
-def build(src_dir, out):
+def build(src_dir, out, uniform=False):
     """The harness against the kernel source in ``src_dir``, as jaxsusp.native builds the kernel (its
-    flags, XLA's FFI headers), but as a program."""
+    flags, XLA's FFI headers), but as a program; with ``uniform`` the controller functions' variant for
+    tiles whose lanes share their constants (kernels before it have only the per-lane one)."""
     import jax
     from jaxsusp import native
     with open(os.path.join(src_dir, "harness.cc"), "w") as f:
         f.write(HARNESS)
     flags = [x for x in native.FLAGS if x not in ("-shared", "-fPIC")]
+    with open(os.path.join(src_dir, "rollout.cc")) as f:
+        text = f.read()
+    if "PS_IT =" in text:
+        flags.append("-DJAXSUSP_RECIPROCALS")
+    uni_arg = (",true" if uniform else ",false") if "JAXSUSP_CJ" in text else ""
+    flags.append(f"-DJAXSUSP_UNI_ARG={uni_arg}")
     cmd = [shutil.which(os.environ.get("CXX", "g++")), *flags, "-w", "-I", jax.ffi.include_dir(), "-I", src_dir, "-o", out,
            os.path.join(src_dir, "harness.cc")]
     subprocess.run(cmd, check=True)
@@ -134,6 +148,9 @@ def main():
     ap.add_argument("--precisions", nargs="+", default=["float64", "float32"], choices=["float64", "float32"])
     ap.add_argument("--calls", type=int, default=50000, help="calls per timing (default 50000)")
     ap.add_argument("--rounds", type=int, default=3, help="alternations, min reported (default 3)")
+    ap.add_argument("--uniform", action="store_true",
+                    help="time the controller functions' variant for tiles whose lanes share their constants "
+                         "(what a batch with one controller runs), where the kernel has it")
     a = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         kernels = {"tree": None} if a.against is None else {"tree": None, a.against: a.against}
@@ -142,7 +159,7 @@ def main():
             d = os.path.join(tmp, label.replace("/", "_").replace("~", "_"))
             sources(rev, d)
             exe[label] = os.path.join(d, "harness")
-            build(d, exe[label])
+            build(d, exe[label], a.uniform)
         for prec in a.precisions:
             best = {(k, w): float("inf") for k in exe for w in range(3)}
             for _ in range(a.rounds):

@@ -283,7 +283,8 @@ def _controller_rows(controller, params, x0, q0, dt_control: float, B: int, dtyp
     om = 2 * math.pi * jnp.asarray(c.ref_hz, dtype)          # as PSMC.update computes it
     ctl = jnp.concatenate([
         rows(c.gain, (4, 3)), rows(c.attitude, (3, 4)), rows(mats.P, (4, 3)), rows(mats.G, (3, 4)),
-        rows(c.k1, (3,)), rows(c.k0, (3,)), rows(c.eta, (3,)), rows(c.eps, (3,)), rows(c.T, ()),
+        rows(c.k1, (3,)), rows(c.k0, (3,)), rows(c.eta, (3,)), rows(1 / jnp.asarray(c.eps, dtype), (3,)),
+        rows(1 / jnp.asarray(c.T, dtype), ()),
         rows(c.rate, ()), rows(c.M0, ()), rows(om, ()), rows(c.ref_zeta, ()), rows(c.groundhook, ()),
         u_max(c), rows(model.ks, ()), rows(model.kn, ()), rows(model.c1, ()), rows(model.c2, ()),
         rows(model.c3, ()), rows(c.centres, (3, 2, n)), rows(1 / jnp.asarray(c.widths, dtype), (3, 2, n))])

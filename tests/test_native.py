@@ -259,6 +259,25 @@ def test_psmc_car_does_not_depend_on_batch_position_or_threads(monkeypatch):
         np.testing.assert_array_equal(np.asarray(part[k]), w[pick], err_msg=k)
 
 
+@pytest.mark.parametrize("name", ["skyhook", "lqr", "psmc"])
+def test_a_tile_of_shared_constants_gives_what_a_tile_of_its_own_rows_gives(name):
+    # 128 cars on one road: the first tile's lanes share the controller's constants (the kernel reads
+    # lane 0's for all), the second's do not (the last car's u_max differs by 1 N), so its other cars
+    # run the per-lane rows with the same values; they must give the first tile's results exactly
+    q = roads(1, 0.6, road_class="C")[0]
+    cars = CAR.replace(m=jnp.full((128,), CAR.m))
+    u_max = jnp.full((128,), 3000.0).at[127].set(2999.0)
+    make = {"skyhook": lambda: js.controllers.skyhook(4000.0, u_max=u_max),
+            "lqr": lambda: js.controllers.lqr(CAR, u_max=u_max),
+            "psmc": lambda: js.controllers.psmc(CAR, u_max=u_max)}
+    m = js.simulate_metrics(cars, make[name](), q, DT, engine="native")
+    assert float(np.asarray(m["force_rms"])[0]) > 10.0                 # the law acts
+    for k in m:
+        w = np.asarray(m[k])
+        np.testing.assert_array_equal(w[64:127], np.broadcast_to(w[0], w[64:127].shape), err_msg=k)
+        np.testing.assert_array_equal(w[1:64], np.broadcast_to(w[0], w[1:64].shape), err_msg=k)
+
+
 # ---- derivatives: reverse mode by the kernel's adjoint, forward mode by the XLA engine's JVP ----
 
 def every_metric(m):

@@ -391,7 +391,7 @@ static void psmc_adj(const T* __restrict Cp, const T* __restrict S0, const T* __
       const T e = X[o * TILE + j] - S0[(PSS_YR + o) * TILE + j], de = X[(7 + o) * TILE + j] - S0[(PSS_DYR + o) * TILE + j];
       const T ie = S0[(PSS_INT + o) * TILE + j] + hc * e;
       const T sig = de + C(PS_K1 + o) * e + C(PS_K0 + o) * ie;
-      const T sv = sig / C(PS_EPS + o);
+      const T sv = sig * C(PS_IEPS + o);
       ZR(A_E + o) = e;
       ZR(A_DE + o) = de;
       ZR(A_IE + o) = ie;
@@ -590,8 +590,8 @@ static void psmc_adj(const T* __restrict Cp, const T* __restrict S0, const T* __
     }
 #pragma omp simd
     for (int j = 0; j < TILE; j++) {
-      const T lam = hc * C(PS_RATE), sig = ZR(A_SIG + o), lD = ZR(A_LD + o), Th = C(PS_T);
-      const T om = C(PS_OM), zeta = C(PS_ZETA), eps = C(PS_EPS + o), sv = ZR(A_SV + o);
+      const T lam = hc * C(PS_RATE), sig = ZR(A_SIG + o), lD = ZR(A_LD + o), iT = C(PS_IT);
+      const T om = C(PS_OM), zeta = C(PS_ZETA), ieps = C(PS_IEPS + o), sv = ZR(A_SV + o);
       LC[PS_RATE * TILE + j] += hc * sig * ZR(A_SMU);
       T lsig = lam * ZR(A_SMU);
       // D = base + D_hat + eta sw
@@ -599,11 +599,11 @@ static void psmc_adj(const T* __restrict Cp, const T* __restrict S0, const T* __
       LC[(PS_ETA + o) * TILE + j] += ZR(A_SW + o) * lD;
       const T lsw = C(PS_ETA + o) * lD;
       const T ls = sat ? ((sv > T(1) || sv < T(-1)) ? T(0) : lsw) : T(0);
-      lsig += ls / eps;
-      LC[(PS_EPS + o) * TILE + j] -= sv / eps * ls;
-      // base = ((sigma / T + fh) + zk) - ddy_r
-      lsig += lbase / Th;
-      LC[PS_T * TILE + j] -= sig / (Th * Th) * lbase;
+      lsig += ls * ieps;                      // sv = sigma (1 / eps)
+      LC[(PS_IEPS + o) * TILE + j] += sig * ls;
+      // base = ((sigma (1 / T) + fh) + zk) - ddy_r
+      lsig += lbase * iT;
+      LC[PS_IT * TILE + j] += sig * lbase;
 #pragma GCC unroll 4
       for (int i = 0; i < 4; i++) {
         LC[(PS_GM + 4 * o + i) * TILE + j] += ZR(A_F + i) * lbase;
@@ -837,6 +837,7 @@ ffi::Error RolloutVjp(ffi::Buffer<DT> q, ffi::Buffer<DT> car, ffi::Buffer<DT> ct
       };
       load(t.P.data(), car.typed_data(), NC);
       if (NCP) load(t.Cp.data(), ctl.typed_data(), NCP);
+      t.set_uniform(NCP);
       load(LX.data(), ct_x.typed_data(), NX);
       load(LA.data(), ct_acc.typed_data(), NA);
       load(LFl.data(), ct_filt.typed_data(), 2 * NSEC);

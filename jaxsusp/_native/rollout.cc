@@ -62,8 +62,8 @@ constexpr int LQ_K = 0, LQ_UMAX = 72, LQ_N = 73;
 // PSMC's: K (4, 3), (P'P)^-1 P' (3, 4), the model's P (4, 3) and G (3, 4), k1, k0, eta, eps (3 each),
 // T, lambda_mu, M0, omega_ref, zeta_ref, c_g, u_max, the model's ks kn c1 c2 c3, then the centres and
 // the reciprocal widths (3, 2, n_mf) each. Its state: int(e), y_r, dy_r (3 each), then the weights (3, n_mf^2).
-constexpr int PS_K = 0, PS_PINV = 12, PS_PM = 24, PS_GM = 36, PS_K1 = 48, PS_K0 = 51, PS_ETA = 54, PS_EPS = 57,
-              PS_T = 60, PS_RATE = 61, PS_M0 = 62, PS_OM = 63, PS_ZETA = 64, PS_GH = 65, PS_UMAX = 66,
+constexpr int PS_K = 0, PS_PINV = 12, PS_PM = 24, PS_GM = 36, PS_K1 = 48, PS_K0 = 51, PS_ETA = 54, PS_IEPS = 57,
+              PS_IT = 60, PS_RATE = 61, PS_M0 = 62, PS_OM = 63, PS_ZETA = 64, PS_GH = 65, PS_UMAX = 66,
               PS_KS = 67, PS_KN = 68, PS_C1 = 69, PS_C2 = 70, PS_C3 = 71, PS_CEN = 72;
 constexpr int PSS_INT = 0, PSS_YR = 3, PSS_DYR = 6, PSS_W = 9;
 constexpr int MAX_MF = 9;
@@ -143,8 +143,13 @@ static inline T maxv(T p, T q) { return p > q ? p : q; }
 template <typename T>
 static inline T clipv(T u, T m) { return u > m ? m : (u < -m ? -m : u); }
 
-// f(std::bool_constant<a>{}, std::bool_constant<b>{}): two run-time flags made template arguments, for the
+// f(std::bool_constant<a>{}[, std::bool_constant<b>{}]): run-time flags made template arguments, for the
 // functions whose lane loops they select in (a flag inside a lane loop can keep GCC from vectorising it).
+template <typename F>
+static inline void with_flag(bool a, F&& f) {
+  if (a) f(std::true_type{});
+  else f(std::false_type{});
+}
 template <typename F>
 static inline void with_flags(bool a, bool b, F&& f) {
   if (a) {
@@ -386,17 +391,23 @@ static void road_next(const RoadTile<T>& r, int64_t m, T* __restrict qb) {
 
 // ---- the controllers' laws, one control instant of a tile: U (4, TILE) from the state X (14, TILE) ----
 
+// Their constants Cp are rows of TILE lanes. With `uni` (every lane's constants equal, the usual case of
+// one controller over many roads: run_sample checks each tile once) every lane reads lane 0's, which the
+// compiler broadcasts once per row instead of streaming the rows through the cache: PSMC's 132 rows are
+// 68 KB per float64 tile, more than the core's L1 data cache. The same values, the same results.
+#define JAXSUSP_CJ (uni ? 0 : j)
+
 // Skyhook (skyhook.py): U_i = -c_sky dz_i (+ c1 (dz_i - dzu_i) in the ideal form), clipped to u_max.
-template <typename T, bool ideal>
+template <typename T, bool ideal, bool uni = false>
 static void skyhook_update(const T* __restrict Cp, const T* __restrict X, T* __restrict U) {
 #pragma omp simd
   for (int j = 0; j < TILE; j++) {
     const T vb0 = X[7 * TILE + j], vb1 = X[8 * TILE + j], vb2 = X[9 * TILE + j];
-    const T csky = Cp[SK_CSKY * TILE + j], c1 = Cp[SK_C1 * TILE + j], umax = Cp[SK_UMAX * TILE + j];
+    const T csky = Cp[SK_CSKY * TILE + JAXSUSP_CJ], c1 = Cp[SK_C1 * TILE + JAXSUSP_CJ], umax = Cp[SK_UMAX * TILE + JAXSUSP_CJ];
 #pragma GCC unroll 4
     for (int i = 0; i < 4; i++) {
-      const T dz = Cp[(SK_P + 3 * i) * TILE + j] * vb0 + Cp[(SK_P + 3 * i + 1) * TILE + j] * vb1 +
-                   Cp[(SK_P + 3 * i + 2) * TILE + j] * vb2;
+      const T dz = Cp[(SK_P + 3 * i) * TILE + JAXSUSP_CJ] * vb0 + Cp[(SK_P + 3 * i + 1) * TILE + JAXSUSP_CJ] * vb1 +
+                   Cp[(SK_P + 3 * i + 2) * TILE + JAXSUSP_CJ] * vb2;
       T u = -csky * dz;
       if (ideal) u = u + c1 * (dz - X[(10 + i) * TILE + j]);
       U[i * TILE + j] = clipv(u, umax);
@@ -406,7 +417,7 @@ static void skyhook_update(const T* __restrict Cp, const T* __restrict X, T* __r
 
 // LQR (lqr.py): U = clip(-K [x; q]), K (4, 18). Row by row over [x; q], the lanes innermost: one
 // multiply-add pass over the tile per gain entry.
-template <typename T>
+template <typename T, bool uni = false>
 static void lqr_update(const T* __restrict Cp, const T* __restrict X, const T* __restrict Q0, T* __restrict U) {
   for (int i = 0; i < 4; i++) {
     T* u = U + i * TILE;
@@ -416,11 +427,11 @@ static void lqr_update(const T* __restrict Cp, const T* __restrict X, const T* _
       const T* g = Cp + (LQ_K + 18 * i + k) * TILE;
       const T* xk = k < 14 ? X + k * TILE : Q0 + (k - 14) * TILE;
 #pragma omp simd
-      for (int j = 0; j < TILE; j++) u[j] += g[j] * xk[j];
+      for (int j = 0; j < TILE; j++) u[j] += g[JAXSUSP_CJ] * xk[j];
     }
     const T* umax = Cp + LQ_UMAX * TILE;
 #pragma omp simd
-    for (int j = 0; j < TILE; j++) u[j] = clipv(-u[j], umax[j]);
+    for (int j = 0; j < TILE; j++) u[j] = clipv(-u[j], umax[JAXSUSP_CJ]);
   }
 }
 
@@ -432,11 +443,11 @@ constexpr int SC_AI = SC_M + 6 * MAX_MF, SC_CI = SC_AI + 1, SC_N2 = SC_CI + 1, S
 
 // The projection of the adaptive law onto |w| <= M0 (fuzzy.adapt): the rules' weights w (nr, TILE) of the
 // cars whose squared norm n2 exceeds M0^2 rescaled onto the ball; sc is scratch (TILE).
-template <typename T>
+template <typename T, bool uni>
 static void project_weights(const T* __restrict Cp, const T* __restrict n2, T* __restrict sc, T* __restrict w, int nr) {
 #pragma omp simd
   for (int j = 0; j < TILE; j++) {
-    const T M0 = Cp[PS_M0 * TILE + j], b2 = M0 * M0;
+    const T M0 = Cp[PS_M0 * TILE + JAXSUSP_CJ], b2 = M0 * M0;
     sc[j] = n2[j] > b2 ? M0 * (T(1) / std::sqrt(maxv(n2[j], b2))) : T(1);
   }
   for (int r = 0; r < nr; r++) {
@@ -448,7 +459,7 @@ static void project_weights(const T* __restrict Cp, const T* __restrict n2, T* _
 
 // The fuzzy system of psmc_update for any number of memberships: loops over memberships and rules with
 // the lanes innermost.
-template <typename T>
+template <typename T, bool uni>
 static void psmc_fuzzy(const T* __restrict Cp, T* __restrict S, T* __restrict So, T* __restrict Z, int n, T hc) {
   const int nr = n * n, CEN = PS_CEN, WID = PS_CEN + 6 * n;
   T* mx = Z + SC_MAX * TILE;
@@ -463,7 +474,7 @@ static void psmc_fuzzy(const T* __restrict Cp, T* __restrict S, T* __restrict So
         T* mk = m + k * TILE;
 #pragma omp simd
         for (int j = 0; j < TILE; j++) {
-          const T z = (x[j] - p[j]) * iq[j];
+          const T z = (x[j] - p[JAXSUSP_CJ]) * iq[JAXSUSP_CJ];
           const T lm = T(-0.5) * (z * z);
           mk[j] = lm;
           mx[j] = k == 0 ? lm : maxv(mx[j], lm);
@@ -506,7 +517,7 @@ static void psmc_fuzzy(const T* __restrict Cp, T* __restrict S, T* __restrict So
     for (int i = 0; i < n; i++) {
       const T* a = me + i * TILE;
 #pragma omp simd
-      for (int j = 0; j < TILE; j++) { ci[j] = ((hc * rate[j]) * sg[j]) * a[j]; ai[j] = T(0); }
+      for (int j = 0; j < TILE; j++) { ci[j] = ((hc * rate[JAXSUSP_CJ]) * sg[j]) * a[j]; ai[j] = T(0); }
       for (int k = 0; k < n; k++) {
         const T* b = mde + k * TILE;
         const T* wr = w + (i * n + k) * TILE;
@@ -529,10 +540,10 @@ static void psmc_fuzzy(const T* __restrict Cp, T* __restrict S, T* __restrict So
 #pragma omp simd reduction(| : project)
     for (int j = 0; j < TILE; j++) {
       D[j] = (D[j] + acc[j]) + eta_sw[j];
-      const T M0 = Cp[PS_M0 * TILE + j];
+      const T M0 = Cp[PS_M0 * TILE + JAXSUSP_CJ];
       project |= int(n2[j] > M0 * M0);
     }
-    if (project) project_weights(Cp, n2, acc, wn, nr);   // rarely active: only then a pass to rescale
+    if (project) project_weights<T, uni>(Cp, n2, acc, wn, nr);   // rarely active: only then a pass to rescale
   }
 }
 
@@ -544,7 +555,7 @@ static void psmc_fuzzy(const T* __restrict Cp, T* __restrict S, T* __restrict So
     const T x_ = (XV);                                                                                   \
     T lm_[5], mx_ = T(0), sum_ = T(0);                                                                   \
     _Pragma("GCC unroll 5") for (int k_ = 0; k_ < 5; k_++) {                                             \
-      const T z_ = (x_ - Cp[(CEN + (ROW) * 5 + k_) * TILE + j]) * Cp[(WID + (ROW) * 5 + k_) * TILE + j]; \
+      const T z_ = (x_ - Cp[(CEN + (ROW) * 5 + k_) * TILE + JAXSUSP_CJ]) * Cp[(WID + (ROW) * 5 + k_) * TILE + JAXSUSP_CJ]; \
       lm_[k_] = T(-0.5) * (z_ * z_);                                                                     \
       mx_ = k_ == 0 ? lm_[k_] : maxv(mx_, lm_[k_]);                                                      \
     }                                                                                                    \
@@ -566,7 +577,7 @@ static void psmc_fuzzy(const T* __restrict Cp, T* __restrict S, T* __restrict So
 // independent multiply-add chains so that more of them are in flight: 11 % faster alone in float64
 // (59 against 66 ns per car and control instant); the same flags for the whole file made the passive
 // car about 6 % slower in float32, so they are this function's only.
-template <typename T, bool record>
+template <typename T, bool record, bool uni>
 __attribute__((optimize("schedule-insns", "sched-pressure")))
 static void psmc_fuzzy5(const T* __restrict Cp, T* __restrict S, T* __restrict So, T* __restrict Z,
                         T* __restrict M, T hc) {
@@ -593,7 +604,7 @@ static void psmc_fuzzy5(const T* __restrict Cp, T* __restrict S, T* __restrict S
           M[((2 * o + 1) * n + k) * TILE + j] = m1[k];
         }
       }
-      const T c = (hc * Cp[PS_RATE * TILE + j]) * sg[j];
+      const T c = (hc * Cp[PS_RATE * TILE + JAXSUSP_CJ]) * sg[j];
       T acc = T(0), nn = T(0);
 #pragma GCC unroll 5
       for (int i = 0; i < n; i++) {
@@ -611,10 +622,10 @@ static void psmc_fuzzy5(const T* __restrict Cp, T* __restrict S, T* __restrict S
       }
       D[j] = (D[j] + acc) + eta_sw[j];
       n2row[j] = nn;
-      const T M0 = Cp[PS_M0 * TILE + j];
+      const T M0 = Cp[PS_M0 * TILE + JAXSUSP_CJ];
       project |= int(nn > M0 * M0);
     }
-    if (project) project_weights(Cp, n2row, Z + SC_SUM * TILE, wn, nr);
+    if (project) project_weights<T, uni>(Cp, n2row, Z + SC_SUM * TILE, wn, nr);
   }
 }
 
@@ -626,7 +637,7 @@ static void psmc_fuzzy5(const T* __restrict Cp, T* __restrict S, T* __restrict S
 // fuzzy system) took about 45 % longer (float64, 23-28 against 16-19 ns per car and control instant).
 // The controller's state S (NS rows) is updated in place, or, where the adjoint's replay gives M and So
 // (its record's slots), written to So (every row of it) with the memberships to M.
-template <typename T, bool lowpass, bool sat>
+template <typename T, bool lowpass, bool sat, bool uni = false>
 static void psmc_update(const T* __restrict Cp, T* __restrict S, T* __restrict So, const T* __restrict X,
                         T* __restrict U, T* __restrict Z, T* __restrict M, int n, T hc, T meps) {
   T* Sn = So ? So : S;
@@ -637,15 +648,15 @@ static void psmc_update(const T* __restrict Cp, T* __restrict S, T* __restrict S
       T d = T(0), v = T(0);
 #pragma GCC unroll 3
       for (int k = 0; k < 3; k++) {
-        d += Cp[(PS_PM + 3 * i + k) * TILE + j] * X[k * TILE + j];
-        v += Cp[(PS_PM + 3 * i + k) * TILE + j] * X[(7 + k) * TILE + j];
+        d += Cp[(PS_PM + 3 * i + k) * TILE + JAXSUSP_CJ] * X[k * TILE + j];
+        v += Cp[(PS_PM + 3 * i + k) * TILE + JAXSUSP_CJ] * X[(7 + k) * TILE + j];
       }
       d = d - X[(3 + i) * TILE + j];
       v = v - X[(10 + i) * TILE + j];
       const T av = std::fabs(v);
-      Z[(SC_M + i) * TILE + j] = Cp[PS_KS * TILE + j] * d + Cp[PS_KN * TILE + j] * (d * d * d) +
-                                 Cp[PS_C1 * TILE + j] * v + Cp[PS_C2 * TILE + j] * av +
-                                 Cp[PS_C3 * TILE + j] * (v / std::sqrt(av + meps));
+      Z[(SC_M + i) * TILE + j] = Cp[PS_KS * TILE + JAXSUSP_CJ] * d + Cp[PS_KN * TILE + JAXSUSP_CJ] * (d * d * d) +
+                                 Cp[PS_C1 * TILE + JAXSUSP_CJ] * v + Cp[PS_C2 * TILE + JAXSUSP_CJ] * av +
+                                 Cp[PS_C3 * TILE + JAXSUSP_CJ] * (v / std::sqrt(av + meps));
     }
   }
   const T* Fr = Z + SC_M * TILE;
@@ -656,28 +667,28 @@ static void psmc_update(const T* __restrict Cp, T* __restrict S, T* __restrict S
       if (lowpass) {
         T yw = T(0);
 #pragma GCC unroll 4
-        for (int i = 0; i < 4; i++) yw += Cp[(PS_PINV + 4 * o + i) * TILE + j] * X[(3 + i) * TILE + j];
-        const T om = Cp[PS_OM * TILE + j], zeta = Cp[PS_ZETA * TILE + j];
+        for (int i = 0; i < 4; i++) yw += Cp[(PS_PINV + 4 * o + i) * TILE + JAXSUSP_CJ] * X[(3 + i) * TILE + j];
+        const T om = Cp[PS_OM * TILE + JAXSUSP_CJ], zeta = Cp[PS_ZETA * TILE + JAXSUSP_CJ];
         ddyr = om * om * (yw - S[(PSS_YR + o) * TILE + j]) - T(2) * zeta * om * S[(PSS_DYR + o) * TILE + j];
       }
-      const T T_h = Cp[PS_T * TILE + j];
+      const T iT = Cp[PS_IT * TILE + JAXSUSP_CJ];          // 1 / T and 1 / eps (native.py)
       const T yr = S[(PSS_YR + o) * TILE + j], dyr = S[(PSS_DYR + o) * TILE + j];
       const T e = X[o * TILE + j] - yr, de = X[(7 + o) * TILE + j] - dyr;
       const T int_e = S[(PSS_INT + o) * TILE + j] + hc * e;
-      const T k1 = Cp[(PS_K1 + o) * TILE + j], k0 = Cp[(PS_K0 + o) * TILE + j];
+      const T k1 = Cp[(PS_K1 + o) * TILE + JAXSUSP_CJ], k0 = Cp[(PS_K0 + o) * TILE + JAXSUSP_CJ];
       const T sigma = de + k1 * e + k0 * int_e;
       const T zk = k1 * de + k0 * e;
       T fh = T(0);
 #pragma GCC unroll 4
-      for (int i = 0; i < 4; i++) fh += Cp[(PS_GM + 4 * o + i) * TILE + j] * Fr[i * TILE + j];
-      const T s = sigma / Cp[(PS_EPS + o) * TILE + j];
+      for (int i = 0; i < 4; i++) fh += Cp[(PS_GM + 4 * o + i) * TILE + JAXSUSP_CJ] * Fr[i * TILE + j];
+      const T s = sigma * Cp[(PS_IEPS + o) * TILE + JAXSUSP_CJ];
       const T sw = sat ? clipv(s, T(1)) : (s > T(0) ? T(1) : (s < T(0) ? T(-1) : s * T(0)));   // jnp.sign
       Z[(SC_E + o) * TILE + j] = e;
       Z[(SC_DE + o) * TILE + j] = de;
       Z[(SC_SIG + o) * TILE + j] = sigma;
       // the bracket of the law but D_hat, and eta sat(.) added after it (the XLA engine's order)
-      Z[(SC_BASE + o) * TILE + j] = ((sigma / T_h + fh) + zk) - ddyr;
-      Z[(SC_D + o) * TILE + j] = Cp[(PS_ETA + o) * TILE + j] * sw;
+      Z[(SC_BASE + o) * TILE + j] = ((sigma * iT + fh) + zk) - ddyr;
+      Z[(SC_D + o) * TILE + j] = Cp[(PS_ETA + o) * TILE + JAXSUSP_CJ] * sw;
       Sn[(PSS_INT + o) * TILE + j] = int_e;
       // the reference filter: semi-implicit Euler
       const T dyr_new = dyr + hc * ddyr;
@@ -688,10 +699,10 @@ static void psmc_update(const T* __restrict Cp, T* __restrict S, T* __restrict S
   // fuzzy system (fuzzy.py: firing_strengths, estimate, adapt) per output o and input i (e, de)
   // the memberships to M (6 n rows) and the state to So where given (the adjoint's replay: both or neither)
   if (n == 5) {
-    if (M) psmc_fuzzy5<T, true>(Cp, S, So, Z, M, hc);
-    else psmc_fuzzy5<T, false>(Cp, S, So, Z, M, hc);
+    if (M) psmc_fuzzy5<T, true, uni>(Cp, S, So, Z, M, hc);
+    else psmc_fuzzy5<T, false, uni>(Cp, S, So, Z, M, hc);
   } else {
-    psmc_fuzzy(Cp, S, So, Z, n, hc);
+    psmc_fuzzy<T, uni>(Cp, S, So, Z, n, hc);
     if (M)
       for (int r = 0; r < 6; r++) std::copy_n(Z + (SC_M + r * MAX_MF) * TILE, n * TILE, M + r * n * TILE);
   }
@@ -699,11 +710,11 @@ static void psmc_update(const T* __restrict Cp, T* __restrict S, T* __restrict S
 #pragma omp simd
   for (int j = 0; j < TILE; j++) {
     const T b0 = Z[(SC_BASE + 0) * TILE + j], b1 = Z[(SC_BASE + 1) * TILE + j], b2 = Z[(SC_BASE + 2) * TILE + j];
-    const T gh = Cp[PS_GH * TILE + j], umax = Cp[PS_UMAX * TILE + j];
+    const T gh = Cp[PS_GH * TILE + JAXSUSP_CJ], umax = Cp[PS_UMAX * TILE + JAXSUSP_CJ];
 #pragma GCC unroll 4
     for (int i = 0; i < 4; i++) {
-      const T ku = Cp[(PS_K + 3 * i) * TILE + j] * b0 + Cp[(PS_K + 3 * i + 1) * TILE + j] * b1 +
-                   Cp[(PS_K + 3 * i + 2) * TILE + j] * b2;
+      const T ku = Cp[(PS_K + 3 * i) * TILE + JAXSUSP_CJ] * b0 + Cp[(PS_K + 3 * i + 1) * TILE + JAXSUSP_CJ] * b1 +
+                   Cp[(PS_K + 3 * i + 2) * TILE + JAXSUSP_CJ] * b2;
       U[i * TILE + j] = clipv(-ku + gh * X[(10 + i) * TILE + j], umax);
     }
   }
@@ -861,11 +872,19 @@ struct Tile {
   T* yout = nullptr;                 // where run_sample writes the chains' outputs (the adjoint's replay)
   T* mout = nullptr;                 // and PSMC's memberships (6 n_mf rows)
   T *s_in = nullptr, *s_out = nullptr;   // the replay's PSMC state before / after an update (else S in place)
+  bool uniform = false;              // every lane's controller constants equal (set_uniform)
   Tile(int64_t NA, int64_t NSEC, int64_t NCP, int64_t NS, int kind)
       : X(NX * TILE), A(NA * TILE), Fl(std::max<int64_t>(NSEC, 1) * 2 * TILE), P(NC * TILE), qa(4 * TILE),
         qb(4 * TILE), a3(3 * TILE), d4(4 * TILE), v4(4 * TILE), zt4(4 * TILE), U(4 * TILE),
         Cp(std::max<int64_t>(NCP, 1) * TILE), S(std::max<int64_t>(NS, 1) * TILE), Z(kind == PSMC ? SC_N * TILE : 1),
         bad(TILE), fin(TILE) {}
+  // once the tile's constants are loaded: whether the controllers may read lane 0's for every lane (a NaN
+  // constant compares unequal, so such a tile keeps its own rows)
+  void set_uniform(int64_t NCP) {
+    uniform = true;
+    for (int64_t r = 0; r < NCP && uniform; r++)
+      for (int j = 1; j < TILE; j++) uniform = uniform && Cp[r * TILE + j] == Cp[r * TILE];
+  }
 };
 
 // Sample `step` of a tile, the road at it in qa and (unless `last`) at the next one in qb: a control
@@ -878,20 +897,23 @@ static void run_sample(const Run<T>& r, Tile<T>& t, int64_t step, bool last) {
   int32_t *badp = t.bad.data(), *finp = t.fin.data();
   const bool on = step >= r.k0;
   if (!last && r.active && step % r.n_sub == 0) {   // the last sample keeps the held command
-    if (r.kind == SKYHOOK) {
-      if (r.ideal) skyhook_update<T, true>(t.Cp.data(), Xp, Up);
-      else skyhook_update<T, false>(t.Cp.data(), Xp, Up);
-    } else if (r.kind == LQR) {
-      lqr_update<T>(t.Cp.data(), Xp, qap, Up);
-    } else {
-      // the state in place in S, or from and to the buffers the adjoint's replay names
-      T* si = t.s_in ? t.s_in : t.S.data();
-      T* so = t.s_in ? t.s_out : nullptr;
-      with_flags(r.lowpass, r.sat, [&](auto lp, auto sat) {
-        psmc_update<T, decltype(lp)::value, decltype(sat)::value>(t.Cp.data(), si, so, Xp, Up, t.Z.data(), t.mout,
-                                                                   r.nmf, r.hc, r.meps);
-      });
-    }
+    with_flag(t.uniform, [&](auto uni) {
+      constexpr bool U1 = decltype(uni)::value;
+      if (r.kind == SKYHOOK) {
+        if (r.ideal) skyhook_update<T, true, U1>(t.Cp.data(), Xp, Up);
+        else skyhook_update<T, false, U1>(t.Cp.data(), Xp, Up);
+      } else if (r.kind == LQR) {
+        lqr_update<T, U1>(t.Cp.data(), Xp, qap, Up);
+      } else {
+        // the state in place in S, or from and to the buffers the adjoint's replay names
+        T* si = t.s_in ? t.s_in : t.S.data();
+        T* so = t.s_in ? t.s_out : nullptr;
+        with_flags(r.lowpass, r.sat, [&](auto lp, auto sat) {
+          psmc_update<T, decltype(lp)::value, decltype(sat)::value, U1>(t.Cp.data(), si, so, Xp, Up, t.Z.data(),
+                                                                         t.mout, r.nmf, r.hc, r.meps);
+        });
+      }
+    });
   }
   if (r.active) {
     if (last) tile_sample<T, false, true>(Pp, Xp, Up, a3p, d4p, v4p, zt4p, finp, qap, qbp, r.E, r.h, r.h2, r.h6);
@@ -1068,6 +1090,7 @@ ffi::Error Rollout(ffi::Buffer<DT> q, ffi::Buffer<DT> x_in, ffi::Buffer<DT> car,
           for (int i = 0; i < 4; i++) t.qa[i * TILE + j] = Q[b * sB + i * sI];
         }
       }
+      t.set_uniform(NCP);
       if (gen) rb.flat();
       if (TR)
         for (int i = 0; i < road_tracks; i++)
