@@ -264,18 +264,34 @@ def test_a_tile_of_shared_constants_gives_what_a_tile_of_its_own_rows_gives(name
     # 128 cars on one road: the first tile's lanes share the controller's constants (the kernel reads
     # lane 0's for all), the second's do not (the last car's u_max differs by 1 N), so its other cars
     # run the per-lane rows with the same values; they must give the first tile's results exactly
+    # (and so must the kernel's adjoint, which reads the constants the same way)
     q = roads(1, 0.6, road_class="C")[0]
-    cars = CAR.replace(m=jnp.full((128,), CAR.m))
+    masses = jnp.full((128,), CAR.m)
     u_max = jnp.full((128,), 3000.0).at[127].set(2999.0)
-    make = {"skyhook": lambda: js.controllers.skyhook(4000.0, u_max=u_max),
-            "lqr": lambda: js.controllers.lqr(CAR, u_max=u_max),
-            "psmc": lambda: js.controllers.psmc(CAR, u_max=u_max)}
-    m = js.simulate_metrics(cars, make[name](), q, DT, engine="native")
+    make = {"skyhook": lambda u: js.controllers.skyhook(4000.0, u_max=u),
+            "lqr": lambda u: js.controllers.lqr(CAR, u_max=u),
+            "psmc": lambda u: js.controllers.psmc(CAR, u_max=u)}
+
+    def run(m, u):
+        return js.simulate_metrics(CAR.replace(m=m), make[name](u), q, DT, engine="native")
+
+    def same_in_both_tiles(w, what):
+        w = np.asarray(w)
+        np.testing.assert_array_equal(w[1:64], np.broadcast_to(w[0], w[1:64].shape), err_msg=what)
+        np.testing.assert_array_equal(w[64:127], np.broadcast_to(w[0], w[64:127].shape), err_msg=what)
+
+    m = run(masses, u_max)
     assert float(np.asarray(m["force_rms"])[0]) > 10.0                 # the law acts
     for k in m:
-        w = np.asarray(m[k])
-        np.testing.assert_array_equal(w[64:127], np.broadcast_to(w[0], w[64:127].shape), err_msg=k)
-        np.testing.assert_array_equal(w[1:64], np.broadcast_to(w[0], w[1:64].shape), err_msg=k)
+        same_in_both_tiles(m[k], k)
+    def loss(m, u):
+        out = run(m, u)
+        return jnp.sum(out["heave_acc_rms"] + 1e-4 * out["force_rms"])
+
+    g_m, g_u = jax.grad(loss, argnums=(0, 1))(masses, u_max)
+    assert float(np.abs(np.asarray(g_m)[0])) > 0
+    same_in_both_tiles(g_m, "d/dm")
+    same_in_both_tiles(g_u, "d/du_max")
 
 
 # ---- derivatives: reverse mode by the kernel's adjoint, forward mode by the XLA engine's JVP ----

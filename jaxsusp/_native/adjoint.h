@@ -274,20 +274,22 @@ static void sample_adj(const T* __restrict P, const T* __restrict rec, const T* 
 }
 
 // ---- the control laws' adjoints at a control instant: LU (the held force's cotangent) into LX, the
-// constants' LC and (PSMC) the state's LS (in: after the update, out: before it) ----
+// constants' LC and (PSMC) the state's LS (in: after the update, out: before it). With `uni` the constants
+// are read from lane 0 (as the laws read them: JAXSUSP_CJ); their cotangents LC stay per lane ----
 
-template <typename T, bool ideal>
+template <typename T, bool ideal, bool uni>
 static void skyhook_adj(const T* __restrict Cp, const T* __restrict X, const T* __restrict LU, T* __restrict LX,
                         T* __restrict LC) {
 #pragma omp simd
   for (int j = 0; j < TILE; j++) {
     const T vb[3] = {X[7 * TILE + j], X[8 * TILE + j], X[9 * TILE + j]};
-    const T csky = Cp[SK_CSKY * TILE + j], c1 = Cp[SK_C1 * TILE + j], umax = Cp[SK_UMAX * TILE + j];
+    const T csky = Cp[SK_CSKY * TILE + JAXSUSP_CJ], c1 = Cp[SK_C1 * TILE + JAXSUSP_CJ],
+            umax = Cp[SK_UMAX * TILE + JAXSUSP_CJ];
 #pragma GCC unroll 4
     for (int i = 0; i < 4; i++) {
       T dz = T(0);
 #pragma GCC unroll 3
-      for (int k = 0; k < 3; k++) dz += Cp[(SK_P + 3 * i + k) * TILE + j] * vb[k];
+      for (int k = 0; k < 3; k++) dz += Cp[(SK_P + 3 * i + k) * TILE + JAXSUSP_CJ] * vb[k];
       const T dzu = X[(10 + i) * TILE + j];
       const T u = ideal ? -csky * dz + c1 * (dz - dzu) : -csky * dz;
       const T l = LU[i * TILE + j];
@@ -303,24 +305,24 @@ static void skyhook_adj(const T* __restrict Cp, const T* __restrict X, const T* 
 #pragma GCC unroll 3
       for (int k = 0; k < 3; k++) {
         LC[(SK_P + 3 * i + k) * TILE + j] += vb[k] * ldz;
-        LX[(7 + k) * TILE + j] += Cp[(SK_P + 3 * i + k) * TILE + j] * ldz;
+        LX[(7 + k) * TILE + j] += Cp[(SK_P + 3 * i + k) * TILE + JAXSUSP_CJ] * ldz;
       }
     }
   }
 }
 
-template <typename T>
+template <typename T, bool uni>
 static void lqr_adj(const T* __restrict Cp, const T* __restrict X, const T* __restrict Q0, const T* __restrict LU,
                     T* __restrict LX, T* __restrict LC) {
 #pragma omp simd
   for (int j = 0; j < TILE; j++) {
-    const T umax = Cp[LQ_UMAX * TILE + j];
+    const T umax = Cp[LQ_UMAX * TILE + JAXSUSP_CJ];
 #pragma GCC unroll 4
     for (int i = 0; i < 4; i++) {
       T s = T(0);
 #pragma GCC unroll 18
       for (int k = 0; k < 18; k++)
-        s += Cp[(LQ_K + 18 * i + k) * TILE + j] * (k < 14 ? X[k * TILE + j] : Q0[(k - 14) * TILE + j]);
+        s += Cp[(LQ_K + 18 * i + k) * TILE + JAXSUSP_CJ] * (k < 14 ? X[k * TILE + j] : Q0[(k - 14) * TILE + j]);
       const T u = -s, l = LU[i * TILE + j];
       const bool hi = u > umax, lo = u < -umax;
       const T lu = (hi || lo) ? T(0) : l;
@@ -329,7 +331,7 @@ static void lqr_adj(const T* __restrict Cp, const T* __restrict X, const T* __re
       for (int k = 0; k < 18; k++) {
         const T z = k < 14 ? X[k * TILE + j] : Q0[(k - 14) * TILE + j];
         LC[(LQ_K + 18 * i + k) * TILE + j] -= z * lu;
-        if (k < 14) LX[k * TILE + j] -= Cp[(LQ_K + 18 * i + k) * TILE + j] * lu;
+        if (k < 14) LX[k * TILE + j] -= Cp[(LQ_K + 18 * i + k) * TILE + JAXSUSP_CJ] * lu;
       }
     }
   }
@@ -346,12 +348,12 @@ constexpr int A_E = 0, A_DE = 3, A_IE = 6, A_SIG = 9, A_SV = 12, A_SW = 15, A_YW
 
 // lowpass and sat are template parameters, as in psmc_update: a run-time flag inside a lane loop leaves
 // loads and stores under a condition, which GCC does not if-convert, and the loop stays scalar.
-template <typename T, bool lowpass, bool sat>
+template <typename T, bool lowpass, bool sat, bool uni>
 static void psmc_adj(const T* __restrict Cp, const T* __restrict S0, const T* __restrict X, const T* __restrict LU,
                      T* __restrict LX, T* __restrict LS, T* __restrict LC, T* __restrict Z, const T* __restrict M,
                      int n, T hc, T meps) {
   const int nr = n * n, CEN = PS_CEN, WID = PS_CEN + 6 * n;
-#define C(r) Cp[(r) * TILE + j]
+#define C(r) Cp[(r) * TILE + JAXSUSP_CJ]
 #define ZR(r) Z[(r) * TILE + j]
   // ---- forward: the sliding variables, the reference's input and the nominal model ----
 #pragma omp simd
@@ -673,18 +675,22 @@ static void psmc_adj(const T* __restrict Cp, const T* __restrict S0, const T* __
 }
 
 template <typename T>
-static void control_adj(const Run<T>& r, const T* Cp, const T* S0, const T* X, const T* Q0, const T* LU, T* LX,
-                        T* LS, T* LC, T* Z, const T* M) {
-  if (r.kind == SKYHOOK) {
-    if (r.ideal) skyhook_adj<T, true>(Cp, X, LU, LX, LC);
-    else skyhook_adj<T, false>(Cp, X, LU, LX, LC);
-  } else if (r.kind == LQR) {
-    lqr_adj<T>(Cp, X, Q0, LU, LX, LC);
-  } else {
-    with_flags(r.lowpass, r.sat, [&](auto lp, auto sat) {
-      psmc_adj<T, decltype(lp)::value, decltype(sat)::value>(Cp, S0, X, LU, LX, LS, LC, Z, M, r.nmf, r.hc, r.meps);
-    });
-  }
+static void control_adj(const Run<T>& r, bool uniform, const T* Cp, const T* S0, const T* X, const T* Q0, const T* LU,
+                        T* LX, T* LS, T* LC, T* Z, const T* M) {
+  with_flag(uniform, [&](auto uni) {
+    constexpr bool U1 = decltype(uni)::value;
+    if (r.kind == SKYHOOK) {
+      if (r.ideal) skyhook_adj<T, true, U1>(Cp, X, LU, LX, LC);
+      else skyhook_adj<T, false, U1>(Cp, X, LU, LX, LC);
+    } else if (r.kind == LQR) {
+      lqr_adj<T, U1>(Cp, X, Q0, LU, LX, LC);
+    } else {
+      with_flags(r.lowpass, r.sat, [&](auto lp, auto sat) {
+        psmc_adj<T, decltype(lp)::value, decltype(sat)::value, U1>(Cp, S0, X, LU, LX, LS, LC, Z, M, r.nmf, r.hc,
+                                                                  r.meps);
+      });
+    }
+  });
 }
 
 template <typename T>
@@ -890,8 +896,8 @@ ffi::Error RolloutVjp(ffi::Buffer<DT> q, ffi::Buffer<DT> car, ffi::Buffer<DT> ct
           filter_adj(LA.data(), LFl.data(), La3.data(), R + R_Y * TILE, s >= k0, f);
           sample_adj_of(run, !last, t.P.data(), R, La3.data(), LX.data(), LA.data(), LU.data(), LP.data(), s);
           if (run.active && !last && s % n_sub == 0) {
-            control_adj(run, t.Cp.data(), R + (R_Y + nch) * TILE, R + R_X * TILE, R + R_QA * TILE, LU.data(),
-                        LX.data(), LS.data(), LC.data(), ZA.data(), R + RM * TILE);
+            control_adj(run, t.uniform, t.Cp.data(), R + (R_Y + nch) * TILE, R + R_X * TILE, R + R_QA * TILE,
+                        LU.data(), LX.data(), LS.data(), LC.data(), ZA.data(), R + RM * TILE);
             std::fill(LU.begin(), LU.end(), T(0));
           }
         }

@@ -403,7 +403,8 @@ static void skyhook_update(const T* __restrict Cp, const T* __restrict X, T* __r
 #pragma omp simd
   for (int j = 0; j < TILE; j++) {
     const T vb0 = X[7 * TILE + j], vb1 = X[8 * TILE + j], vb2 = X[9 * TILE + j];
-    const T csky = Cp[SK_CSKY * TILE + JAXSUSP_CJ], c1 = Cp[SK_C1 * TILE + JAXSUSP_CJ], umax = Cp[SK_UMAX * TILE + JAXSUSP_CJ];
+    const T csky = Cp[SK_CSKY * TILE + JAXSUSP_CJ], c1 = Cp[SK_C1 * TILE + JAXSUSP_CJ],
+            umax = Cp[SK_UMAX * TILE + JAXSUSP_CJ];
 #pragma GCC unroll 4
     for (int i = 0; i < 4; i++) {
       const T dz = Cp[(SK_P + 3 * i) * TILE + JAXSUSP_CJ] * vb0 + Cp[(SK_P + 3 * i + 1) * TILE + JAXSUSP_CJ] * vb1 +
@@ -555,7 +556,8 @@ static void psmc_fuzzy(const T* __restrict Cp, T* __restrict S, T* __restrict So
     const T x_ = (XV);                                                                                   \
     T lm_[5], mx_ = T(0), sum_ = T(0);                                                                   \
     _Pragma("GCC unroll 5") for (int k_ = 0; k_ < 5; k_++) {                                             \
-      const T z_ = (x_ - Cp[(CEN + (ROW) * 5 + k_) * TILE + JAXSUSP_CJ]) * Cp[(WID + (ROW) * 5 + k_) * TILE + JAXSUSP_CJ]; \
+      const T p_ = Cp[(CEN + (ROW) * 5 + k_) * TILE + JAXSUSP_CJ];                                       \
+      const T z_ = (x_ - p_) * Cp[(WID + (ROW) * 5 + k_) * TILE + JAXSUSP_CJ];                           \
       lm_[k_] = T(-0.5) * (z_ * z_);                                                                     \
       mx_ = k_ == 0 ? lm_[k_] : maxv(mx_, lm_[k_]);                                                      \
     }                                                                                                    \
