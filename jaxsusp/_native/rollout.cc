@@ -59,8 +59,8 @@ constexpr int PASSIVE = 0, SKYHOOK = 1, LQR = 2, PSMC = 3;
 constexpr int SK_P = 0, SK_CSKY = 12, SK_C1 = 13, SK_UMAX = 14, SK_N = 15;
 // LQR's: the gain (4, 18) on [x, q], u_max
 constexpr int LQ_K = 0, LQ_UMAX = 72, LQ_N = 73;
-// PSMC's: K (4, 3), (P'P)^-1 P' (3, 4), the model's P (4, 3) and G (3, 4), k1, k0, eta, eps (3 each),
-// T, lambda_mu, M0, omega_ref, zeta_ref, c_g, u_max, the model's ks kn c1 c2 c3, then the centres and
+// PSMC's: K (4, 3), (P'P)^-1 P' (3, 4), the model's P (4, 3) and G (3, 4), k1, k0, eta, 1 / eps (3 each),
+// 1 / T, lambda_mu, M0, omega_ref, zeta_ref, c_g, u_max, the model's ks kn c1 c2 c3, then the centres and
 // the reciprocal widths (3, 2, n_mf) each. Its state: int(e), y_r, dy_r (3 each), then the weights (3, n_mf^2).
 constexpr int PS_K = 0, PS_PINV = 12, PS_PM = 24, PS_GM = 36, PS_K1 = 48, PS_K0 = 51, PS_ETA = 54, PS_IEPS = 57,
               PS_IT = 60, PS_RATE = 61, PS_M0 = 62, PS_OM = 63, PS_ZETA = 64, PS_GH = 65, PS_UMAX = 66,
