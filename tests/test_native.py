@@ -284,6 +284,7 @@ def test_a_tile_of_shared_constants_gives_what_a_tile_of_its_own_rows_gives(name
     assert float(np.asarray(m["force_rms"])[0]) > 10.0                 # the law acts
     for k in m:
         same_in_both_tiles(m[k], k)
+
     def loss(m, u):
         out = run(m, u)
         return jnp.sum(out["heave_acc_rms"] + 1e-4 * out["force_rms"])

@@ -392,13 +392,14 @@ static void road_next(const RoadTile<T>& r, int64_t m, T* __restrict qb) {
 // ---- the controllers' laws, one control instant of a tile: U (4, TILE) from the state X (14, TILE) ----
 
 // Their constants Cp are rows of TILE lanes. With `uni` (every lane's constants equal, the usual case of
-// one controller over many roads: run_sample checks each tile once) every lane reads lane 0's, which the
-// compiler broadcasts once per row instead of streaming the rows through the cache: PSMC's 132 rows are
-// 68 KB per float64 tile, more than the core's L1 data cache. The same values, the same results.
+// one controller over many roads: Tile::set_uniform checks each tile once as it is loaded) every lane
+// reads lane 0's, which the compiler broadcasts once per row instead of streaming the rows through the
+// cache: PSMC's 132 rows are 68 KB per float64 tile, more than the core's L1 data cache. The same
+// values, the same results.
 #define JAXSUSP_CJ (uni ? 0 : j)
 
 // Skyhook (skyhook.py): U_i = -c_sky dz_i (+ c1 (dz_i - dzu_i) in the ideal form), clipped to u_max.
-template <typename T, bool ideal, bool uni = false>
+template <typename T, bool ideal, bool uni>
 static void skyhook_update(const T* __restrict Cp, const T* __restrict X, T* __restrict U) {
 #pragma omp simd
   for (int j = 0; j < TILE; j++) {
@@ -418,7 +419,7 @@ static void skyhook_update(const T* __restrict Cp, const T* __restrict X, T* __r
 
 // LQR (lqr.py): U = clip(-K [x; q]), K (4, 18). Row by row over [x; q], the lanes innermost: one
 // multiply-add pass over the tile per gain entry.
-template <typename T, bool uni = false>
+template <typename T, bool uni>
 static void lqr_update(const T* __restrict Cp, const T* __restrict X, const T* __restrict Q0, T* __restrict U) {
   for (int i = 0; i < 4; i++) {
     T* u = U + i * TILE;
@@ -639,7 +640,7 @@ static void psmc_fuzzy5(const T* __restrict Cp, T* __restrict S, T* __restrict S
 // fuzzy system) took about 45 % longer (float64, 23-28 against 16-19 ns per car and control instant).
 // The controller's state S (NS rows) is updated in place, or, where the adjoint's replay gives M and So
 // (its record's slots), written to So (every row of it) with the memberships to M.
-template <typename T, bool lowpass, bool sat, bool uni = false>
+template <typename T, bool lowpass, bool sat, bool uni>
 static void psmc_update(const T* __restrict Cp, T* __restrict S, T* __restrict So, const T* __restrict X,
                         T* __restrict U, T* __restrict Z, T* __restrict M, int n, T hc, T meps) {
   T* Sn = So ? So : S;
