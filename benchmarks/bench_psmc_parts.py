@@ -17,7 +17,9 @@ in nanoseconds per car, alternated ``--rounds`` times (min reported), and each c
 multiple of the RK4 step measured in the same run. ``--against REV`` builds the same program from
 the kernel at a git revision too (``git show REV:jaxsusp/_native/...``) and alternates the two, for
 an A/B of a kernel change. The inputs are plausible, not a simulation: a timing, not a check (the
-tests check the kernel).
+tests check the kernel). The weights' bound M0 is far above their norm, as the article's M0 = 10 is in
+a run: kernels that carry a bound of the norm (``SC_WB``) skip the squared norm there, as they do in
+the pipeline.
 
 Usage::
 
@@ -80,6 +82,9 @@ static double per_car_ns(long calls, int which) {
   for (auto& v : S) v = T(0.01) * u();
   for (auto& v : X) v = T(0.01) * u();
   for (auto& v : Z) v = u();
+#ifdef JAXSUSP_NORM_BOUND    // the weights' norm bounds unknown, as a tile's loading leaves them
+  for (int j = 0; j < 3 * TILE; j++) Z[SC_WB * TILE + j] = std::numeric_limits<T>::infinity();
+#endif
   for (auto& v : qa) v = T(0.005) * u();
   for (auto& v : qb) v = T(0.005) * u();
   const T dt = T(1e-3);
@@ -123,6 +128,8 @@ def build(src_dir, out, uniform=False):
         text = f.read()
     if "PS_IT =" in text:
         flags.append("-DJAXSUSP_RECIPROCALS")
+    if "SC_WB" in text:
+        flags.append("-DJAXSUSP_NORM_BOUND")
     uni_arg = (",true" if uniform else ",false") if "JAXSUSP_CJ" in text else ""
     flags.append(f"-DJAXSUSP_UNI_ARG={uni_arg}")
     cmd = [shutil.which(os.environ.get("CXX", "g++")), *flags, "-w", "-I", jax.ffi.include_dir(), "-I", src_dir, "-o", out,

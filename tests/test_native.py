@@ -209,6 +209,10 @@ CONTROLLERS = {
     "psmc": lambda: js.controllers.psmc(CAR),
     "psmc-sign-zero-groundhook": lambda: js.controllers.psmc(CAR, robust="sign", reference="zero", groundhook=800.0,
                                                              u_max=None, **custom_memberships()),
+    # the projection onto |w| <= M0 from the first steps on, and from part way (the kernel skips the
+    # weights' norm while its bound of them stays below M0)
+    "psmc-projected": lambda: js.controllers.psmc(CAR, M0=0.05, rate=50.0, u_max=800.0),
+    "psmc-projected-later": lambda: js.controllers.psmc(CAR, M0=0.012, rate=8.0, u_max=800.0),
 }
 
 

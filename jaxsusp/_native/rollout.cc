@@ -139,6 +139,8 @@ static inline void filter(T* acc, T* filt, const T* acc3, bool on, const Chains<
 // non-finite too, the car is flagged diverged and finalize makes every metric NaN.
 template <typename T>
 static inline T maxv(T p, T q) { return p > q ? p : q; }
+template <typename T>
+static inline T minv(T p, T q) { return p < q ? p : q; }
 // jnp.clip(u, -m, m), a NaN kept (as jnp.clip keeps it: the state turns NaN and the car is flagged)
 template <typename T>
 static inline T clipv(T u, T m) { return u > m ? m : (u < -m ? -m : u); }
@@ -201,6 +203,54 @@ static inline float exp_nonpositive(float x) {
   float p = 0.0013888889225199819f;
   p = p * r + 0.008375070057809353f; p = p * r + 0.0416666679084301f; p = p * r + 0.16666415333747864f;
   p = p * r + 0.5f; p = p * r + 1.0f; p = p * r + 1.0f;
+  int32_t bits, magic_bits;
+  std::memcpy(&bits, &t, 4);
+  std::memcpy(&magic_bits, &magic, 4);
+  const int32_t scale_bits = (bits - magic_bits + 127) << 23;
+  float scale;
+  std::memcpy(&scale, &scale_bits, 4);
+  return p * scale;
+}
+
+// exp(d / 2) for d <= 0, bit for bit exp_nonpositive(0.5 * d) without the multiplication by 1/2: the
+// factor moves into the constants (1/2 log2(e), 2 ln2's two parts, the coefficients scaled by 2^-k for
+// the polynomial in 2 r), and scaling by a power of two commutes with every rounding (no result comes
+// near the subnormals). The memberships exp(-z^2 / 2) take it as exp_half(min z^2 - z^2). The float64
+// one also scales by 2^n with an integer addition instead of a multiplication (the float32 one cannot:
+// its n reaches -126, where the result is subnormal).
+static inline double exp_half(double d) {
+  d = d < -1416.0 ? -1416.0 : d;
+  const double magic = 6755399441055744.0;
+  const double t = d * (0.5 * 1.4426950408889634) + magic;
+  const double n = t - magic;
+  const double r2 = (d - n * (2.0 * 0.693147180369123816490)) - n * (2.0 * 1.90821492927058770002e-10);
+  double p = 2.5114843504698106e-08 / 2048.0;
+  p = p * r2 + 2.7632601367093557e-07 / 1024.0; p = p * r2 + 2.755722496377128e-06 / 512.0;
+  p = p * r2 + 2.480148550055552e-05 / 256.0; p = p * r2 + 0.0001984126990925081 / 128.0;
+  p = p * r2 + 0.0013888888952337795 / 64.0; p = p * r2 + 0.0083333333333095 / 32.0;
+  p = p * r2 + 0.04166666666648792 / 16.0; p = p * r2 + 0.16666666666666702 / 8.0;
+  p = p * r2 + 0.5000000000000019 / 4.0; p = p * r2 + 0.5; p = p * r2 + 1.0;
+  // p 2^n by adding n to p's exponent field, exact as the multiplication: n >= -1021 and p > 0.7 keep
+  // the result normal
+  uint64_t bits, magic_bits, p_bits;
+  std::memcpy(&bits, &t, 8);
+  std::memcpy(&magic_bits, &magic, 8);
+  std::memcpy(&p_bits, &p, 8);
+  const uint64_t out_bits = p_bits + ((bits - magic_bits) << 52);
+  double out;
+  std::memcpy(&out, &out_bits, 8);
+  return d == d ? out : d;        // a NaN argument stays NaN whatever its payload did to the exponent
+}
+
+static inline float exp_half(float d) {
+  d = d < -174.0f ? -174.0f : d;
+  const float magic = 12582912.0f;
+  const float t = d * (0.5f * 1.44269504f) + magic;
+  const float n = t - magic;
+  const float r2 = (d - n * (2.0f * 0.693359375f)) - n * (2.0f * -2.12194440e-4f);
+  float p = 0.0013888889225199819f / 64.0f;
+  p = p * r2 + 0.008375070057809353f / 32.0f; p = p * r2 + 0.0416666679084301f / 16.0f;
+  p = p * r2 + 0.16666415333747864f / 8.0f; p = p * r2 + 0.5f / 4.0f; p = p * r2 + 0.5f; p = p * r2 + 1.0f;
   int32_t bits, magic_bits;
   std::memcpy(&bits, &t, 4);
   std::memcpy(&magic_bits, &magic, 4);
@@ -440,8 +490,9 @@ static void lqr_update(const T* __restrict Cp, const T* __restrict X, const T* _
 // Scratch rows of psmc_update (each TILE wide).
 constexpr int SC_E = 0, SC_DE = 3, SC_SIG = 6, SC_BASE = 9, SC_D = 12, SC_MAX = 15, SC_SUM = 16, SC_M = 17;
 // SC_N2 + o: output o's squared norm of the updated weights (before any projection; the adjoint's
-// replay records it with the memberships and D = SC_BASE + o)
-constexpr int SC_AI = SC_M + 6 * MAX_MF, SC_CI = SC_AI + 1, SC_N2 = SC_CI + 1, SC_N = SC_N2 + 3;
+// replay records it with the memberships and D = SC_BASE + o); SC_WB + o: the plain rollout's upper bound
+// of the norm of output o's weights (psmc_fuzzy5), +inf (unknown) when a tile's lanes are loaded
+constexpr int SC_AI = SC_M + 6 * MAX_MF, SC_CI = SC_AI + 1, SC_N2 = SC_CI + 1, SC_WB = SC_N2 + 3, SC_N = SC_WB + 3;
 
 // The projection of the adaptive law onto |w| <= M0 (fuzzy.adapt): the rules' weights w (nr, TILE) of the
 // cars whose squared norm n2 exceeds M0^2 rescaled onto the ball; sc is scratch (TILE).
@@ -550,20 +601,21 @@ static void psmc_fuzzy(const T* __restrict Cp, T* __restrict S, T* __restrict So
 }
 
 // The 5 normalised memberships M[k] of input value XV, row ROW (= 2 output + input) of the centres and
-// reciprocal widths, for lane j: exp(-(x - p)^2 / (2 q^2)) over their largest, divided by their sum. A macro
-// for the reason of JAXSUSP_DERIV (a function taking the lane's small array by address stops GCC).
+// reciprocal widths, for lane j: exp(-(x - p)^2 / (2 q^2)) over their largest, divided by their sum, as
+// exp_half(min z^2 - z^2) (the same bits). A macro for the reason of JAXSUSP_DERIV (a function taking the
+// lane's small array by address stops GCC).
 #define JAXSUSP_MEMBERSHIPS5(XV, ROW, M)                                                                 \
   do {                                                                                                   \
     const T x_ = (XV);                                                                                   \
-    T lm_[5], mx_ = T(0), sum_ = T(0);                                                                   \
+    T zz_[5], mn_ = T(0), sum_ = T(0);                                                                   \
     _Pragma("GCC unroll 5") for (int k_ = 0; k_ < 5; k_++) {                                             \
       const T p_ = Cp[(CEN + (ROW) * 5 + k_) * TILE + JAXSUSP_CJ];                                       \
       const T z_ = (x_ - p_) * Cp[(WID + (ROW) * 5 + k_) * TILE + JAXSUSP_CJ];                           \
-      lm_[k_] = T(-0.5) * (z_ * z_);                                                                     \
-      mx_ = k_ == 0 ? lm_[k_] : maxv(mx_, lm_[k_]);                                                      \
+      zz_[k_] = z_ * z_;                                                                                 \
+      mn_ = k_ == 0 ? zz_[k_] : minv(mn_, zz_[k_]);                                                      \
     }                                                                                                    \
     _Pragma("GCC unroll 5") for (int k_ = 0; k_ < 5; k_++) {                                             \
-      M[k_] = exp_nonpositive(lm_[k_] - mx_);                                                            \
+      M[k_] = exp_half(mn_ - zz_[k_]);                                                                   \
       sum_ += M[k_];                                                                                     \
     }                                                                                                    \
     const T r_ = T(1) / sum_;                                                                            \
@@ -572,14 +624,26 @@ static void psmc_fuzzy(const T* __restrict Cp, T* __restrict S, T* __restrict So
 
 // The fuzzy system of psmc_update for the article's 5 memberships per input, fused: per output one lane
 // loop holds a car's 10 memberships in registers through the normalisation, the estimate and the
-// adaptive law (the same operations in the same order as psmc_fuzzy). With `record` (the adjoint's replay)
-// the memberships are stored at M (6 rows of 5: output o's e then de) and the updated weights go to So;
-// the plain rollout stores no memberships and updates the weights in place (a second buffer would add
-// its 600 bytes per car to the cache traffic: measured 14 % slower in float64). GCC's scheduling pass
-// before register allocation (off by default on x86), pressure-aware, spreads the 30 exponentials'
-// independent multiply-add chains so that more of them are in flight: 11 % faster alone in float64
-// (59 against 66 ns per car and control instant); the same flags for the whole file made the passive
-// car about 6 % slower in float32, so they are this function's only.
+// adaptive law (the operations of psmc_fuzzy; the weights' squared norm summed per row of 5, then over
+// the rows). With `record` (the adjoint's replay) the memberships are stored at M (6 rows of 5: output
+// o's e then de), the updated weights go to So and the squared norms to SC_N2; the plain rollout stores
+// no memberships and updates the weights in place (a second buffer would add its 600 bytes per car to
+// the cache traffic: measured 14 % slower in float64).
+// The plain rollout sums the squared norm (25 multiply-adds per output) only where the projection may
+// act: it carries an upper bound of each output's weight norm (SC_WB; |w + c m0 m1'| <= |w| + |c|, the
+// memberships being nonnegative of sum 1) and takes the norms in a pass of their own only on a tile
+// where a lane's bound comes within 1e-6 of M0 (or is unknown, as after loading the tile, or NaN),
+// resetting the bounds to the norms. The projections, so the results, are those of summing every
+// step; with the article's M0 = 10 no bound reaches it in a run of thousands of steps.
+// The lane loop carries no integer reduction (the projection's test is a loop of its own), so GCC
+// vectorises it 4 doubles (8 floats) wide instead of 8 (two registers per value): a quarter of the stack
+// spills per lane. Measured alone against the kernel before these changes (bench_psmc_parts.py): float32
+// 20-22 against 26-28 ns per car and control instant; float64 unchanged within this VM's noise (53-58
+// either way; a variant 8 doubles wide with the bound was slower). GCC's scheduling pass before register
+// allocation (off by default on x86), pressure-aware, spreads the 30 exponentials' independent
+// multiply-add chains so that more of them are in flight: 11 % faster alone in float64 when it was
+// added; the same flags for the whole file made the passive car about 6 % slower in float32, so they
+// are this function's only.
 template <typename T, bool record, bool uni>
 __attribute__((optimize("schedule-insns", "sched-pressure")))
 static void psmc_fuzzy5(const T* __restrict Cp, T* __restrict S, T* __restrict So, T* __restrict Z,
@@ -594,8 +658,8 @@ static void psmc_fuzzy5(const T* __restrict Cp, T* __restrict S, T* __restrict S
     T* n2row = Z + (SC_N2 + o) * TILE;
     const T* w = S + (PSS_W + o * nr) * TILE;
     T* wn = (record ? So : S) + (PSS_W + o * nr) * TILE;
-    int project = 0;
-#pragma omp simd reduction(| : project)
+    T* wb = Z + (SC_WB + o) * TILE;
+#pragma omp simd
     for (int j = 0; j < TILE; j++) {
       T m0[n], m1[n];
       JAXSUSP_MEMBERSHIPS5(e[j], 2 * o, m0);
@@ -608,27 +672,69 @@ static void psmc_fuzzy5(const T* __restrict Cp, T* __restrict S, T* __restrict S
         }
       }
       const T c = (hc * Cp[PS_RATE * TILE + JAXSUSP_CJ]) * sg[j];
-      T acc = T(0), nn = T(0);
+      T acc = T(0), ni[n];
 #pragma GCC unroll 5
       for (int i = 0; i < n; i++) {
         const T ci = c * m0[i];
-        T ai = T(0);
+        T ai = T(0), nr_ = T(0);
 #pragma GCC unroll 5
         for (int k = 0; k < n; k++) {
           const T wo = w[(i * n + k) * TILE + j];
           ai += wo * m1[k];
           const T v = wo + ci * m1[k];
           wn[(i * n + k) * TILE + j] = v;
-          nn += v * v;
+          nr_ += v * v;
         }
+        ni[i] = nr_;
         acc += m0[i] * ai;
       }
       D[j] = (D[j] + acc) + eta_sw[j];
-      n2row[j] = nn;
+      if (record) {
+        n2row[j] = ((ni[0] + ni[1]) + (ni[2] + ni[3])) + ni[4];
+      } else {
+        // |w + c m0 m1'| <= |w| + |c| |m0| |m1| <= |w| + |c|, with room for the roundings
+        wb[j] = (wb[j] + std::fabs(c)) * T(1.0 + 32.0 * std::numeric_limits<T>::epsilon());
+      }
+    }
+    if (record) {
+      std::fill_n(wb, TILE, std::numeric_limits<T>::infinity());   // a plain step after it sums afresh
+    } else {
+      // the squared norms only where a lane's bound comes near M0
+      int exact = 0;
+#pragma omp simd reduction(| : exact)
+      for (int j = 0; j < TILE; j++) {
+        const T M0 = Cp[PS_M0 * TILE + JAXSUSP_CJ];
+        exact |= int(!(wb[j] < M0 * T(1.0 - 1e-6)));
+      }
+      if (!exact) continue;
+#pragma omp simd
+      for (int j = 0; j < TILE; j++) {
+        T ni[n];
+#pragma GCC unroll 5
+        for (int i = 0; i < n; i++) {
+          T nr_ = T(0);
+#pragma GCC unroll 5
+          for (int k = 0; k < n; k++) nr_ += wn[(i * n + k) * TILE + j] * wn[(i * n + k) * TILE + j];
+          ni[i] = nr_;
+        }
+        n2row[j] = ((ni[0] + ni[1]) + (ni[2] + ni[3])) + ni[4];
+      }
+    }
+    int project = 0;
+#pragma omp simd reduction(| : project)
+    for (int j = 0; j < TILE; j++) {
       const T M0 = Cp[PS_M0 * TILE + JAXSUSP_CJ];
-      project |= int(nn > M0 * M0);
+      project |= int(n2row[j] > M0 * M0);
     }
     if (project) project_weights<T, uni>(Cp, n2row, Z + SC_SUM * TILE, wn, nr);
+    if (!record) {
+      // the new bounds: the norm (at most M0 after a projection), with room for the roundings
+#pragma omp simd
+      for (int j = 0; j < TILE; j++) {
+        const T M0 = Cp[PS_M0 * TILE + JAXSUSP_CJ];
+        wb[j] = std::sqrt(minv(n2row[j], M0 * M0)) * T(1.0 + 64.0 * std::numeric_limits<T>::epsilon());
+      }
+    }
   }
 }
 
@@ -884,6 +990,7 @@ struct Tile {
   // once the tile's constants are loaded: whether the controllers may read lane 0's for every lane (a NaN
   // constant compares unequal, so such a tile keeps its own rows)
   void set_uniform(int64_t NCP) {
+    if (Z.size() > 1) std::fill_n(Z.data() + SC_WB * TILE, 3 * TILE, std::numeric_limits<T>::infinity());
     uniform = true;
     for (int64_t r = 0; r < NCP && uniform; r++)
       for (int j = 1; j < TILE; j++) uniform = uniform && Cp[r * TILE + j] == Cp[r * TILE];
