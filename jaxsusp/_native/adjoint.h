@@ -854,6 +854,7 @@ ffi::Error RolloutVjp(ffi::Buffer<DT> q, ffi::Buffer<DT> car, ffi::Buffer<DT> ct
       for (int64_t seg = L / K; seg >= 0; seg--) {
         const int64_t s0 = seg * K, s1 = std::min<int64_t>(s0 + K, L + 1);
         checkpoint_io(t, const_cast<T*>(CK) + seg * NCK * B, B, lane, n, false, NA, NSEC, NS);
+        t.forget_weight_bounds();                  // the segment's weights are the checkpoint's
         road.at(s0, lane, t.qa.data());
         // PSMC's state: updated from the record's slot of one control instant straight into the next's
         // (the segment's last into t.S, copied to the first slot by then); `cur` holds it (first: the

@@ -490,8 +490,8 @@ static void lqr_update(const T* __restrict Cp, const T* __restrict X, const T* _
 // Scratch rows of psmc_update (each TILE wide).
 constexpr int SC_E = 0, SC_DE = 3, SC_SIG = 6, SC_BASE = 9, SC_D = 12, SC_MAX = 15, SC_SUM = 16, SC_M = 17;
 // SC_N2 + o: output o's squared norm of the updated weights (before any projection; the adjoint's
-// replay records it with the memberships and D = SC_BASE + o); SC_WB + o: the plain rollout's upper bound
-// of the norm of output o's weights (psmc_fuzzy5), +inf (unknown) when a tile's lanes are loaded
+// replay records it with the memberships and D = SC_BASE + o); SC_WB + o: an upper bound of the norm of
+// output o's weights (psmc_fuzzy5), +inf (unknown) whenever the weights are loaded
 constexpr int SC_AI = SC_M + 6 * MAX_MF, SC_CI = SC_AI + 1, SC_N2 = SC_CI + 1, SC_WB = SC_N2 + 3, SC_N = SC_WB + 3;
 
 // The projection of the adaptive law onto |w| <= M0 (fuzzy.adapt): the rules' weights w (nr, TILE) of the
@@ -626,13 +626,14 @@ static void psmc_fuzzy(const T* __restrict Cp, T* __restrict S, T* __restrict So
 // loop holds a car's 10 memberships in registers through the normalisation, the estimate and the
 // adaptive law (the operations of psmc_fuzzy; the weights' squared norm summed per row of 5, then over
 // the rows). With `record` (the adjoint's replay) the memberships are stored at M (6 rows of 5: output
-// o's e then de), the updated weights go to So and the squared norms to SC_N2; the plain rollout stores
-// no memberships and updates the weights in place (a second buffer would add its 600 bytes per car to
-// the cache traffic: measured 14 % slower in float64).
-// The plain rollout sums the squared norm (25 multiply-adds per output) only where the projection may
-// act: it carries an upper bound of each output's weight norm (SC_WB; |w + c m0 m1'| <= |w| + |c|, the
-// memberships being nonnegative of sum 1) and takes the norms in a pass of their own only on a tile
-// where a lane's bound comes within 1e-6 of M0 (or is unknown, as after loading the tile, or NaN),
+// o's e then de), the updated weights go to So and the squared norms to SC_N2 (0 where no lane of the
+// tile can project: what adjoint.h reads as "not projected"); the plain rollout stores no memberships
+// and updates the weights in place (a second buffer would add its 600 bytes per car to the cache
+// traffic: measured 14 % slower in float64).
+// The squared norm (25 multiply-adds per output) is summed only where the projection may act: each
+// lane carries an upper bound of each output's weight norm (SC_WB; |w + c m0 m1'| <= |w| + |c|, the
+// memberships being nonnegative of sum 1), and the norms are taken in a pass of their own only on a tile
+// where a lane's bound comes within 1e-6 of M0 (or is unknown, as after loading the weights, or NaN),
 // resetting the bounds to the norms. The projections, so the results, are those of summing every
 // step; with the article's M0 = 10 no bound reaches it in a run of thousands of steps.
 // The lane loop carries no integer reduction (the projection's test is a loop of its own), so GCC
@@ -672,53 +673,45 @@ static void psmc_fuzzy5(const T* __restrict Cp, T* __restrict S, T* __restrict S
         }
       }
       const T c = (hc * Cp[PS_RATE * TILE + JAXSUSP_CJ]) * sg[j];
-      T acc = T(0), ni[n];
+      T acc = T(0);
 #pragma GCC unroll 5
       for (int i = 0; i < n; i++) {
         const T ci = c * m0[i];
-        T ai = T(0), nr_ = T(0);
+        T ai = T(0);
 #pragma GCC unroll 5
         for (int k = 0; k < n; k++) {
           const T wo = w[(i * n + k) * TILE + j];
           ai += wo * m1[k];
-          const T v = wo + ci * m1[k];
-          wn[(i * n + k) * TILE + j] = v;
-          nr_ += v * v;
+          wn[(i * n + k) * TILE + j] = wo + ci * m1[k];
         }
-        ni[i] = nr_;
         acc += m0[i] * ai;
       }
       D[j] = (D[j] + acc) + eta_sw[j];
-      if (record) {
-        n2row[j] = ((ni[0] + ni[1]) + (ni[2] + ni[3])) + ni[4];
-      } else {
-        // |w + c m0 m1'| <= |w| + |c| |m0| |m1| <= |w| + |c|, with room for the roundings
-        wb[j] = (wb[j] + std::fabs(c)) * T(1.0 + 32.0 * std::numeric_limits<T>::epsilon());
-      }
+      // |w + c m0 m1'| <= |w| + |c| |m0| |m1| <= |w| + |c|, with room for the roundings
+      wb[j] = (wb[j] + std::fabs(c)) * T(1.0 + 32.0 * std::numeric_limits<T>::epsilon());
     }
-    if (record) {
-      std::fill_n(wb, TILE, std::numeric_limits<T>::infinity());   // a plain step after it sums afresh
-    } else {
-      // the squared norms only where a lane's bound comes near M0
-      int exact = 0;
+    // the squared norms only where a lane's bound comes near M0
+    int exact = 0;
 #pragma omp simd reduction(| : exact)
-      for (int j = 0; j < TILE; j++) {
-        const T M0 = Cp[PS_M0 * TILE + JAXSUSP_CJ];
-        exact |= int(!(wb[j] < M0 * T(1.0 - 1e-6)));
-      }
-      if (!exact) continue;
+    for (int j = 0; j < TILE; j++) {
+      const T M0 = Cp[PS_M0 * TILE + JAXSUSP_CJ];
+      exact |= int(!(wb[j] < M0 * T(1.0 - 1e-6)));
+    }
+    if (!exact) {
+      if (record) std::fill_n(n2row, TILE, T(0));   // the record's "not projected" (adjoint.h reads it so)
+      continue;
+    }
 #pragma omp simd
-      for (int j = 0; j < TILE; j++) {
-        T ni[n];
+    for (int j = 0; j < TILE; j++) {
+      T ni[n];
 #pragma GCC unroll 5
-        for (int i = 0; i < n; i++) {
-          T nr_ = T(0);
+      for (int i = 0; i < n; i++) {
+        T nr_ = T(0);
 #pragma GCC unroll 5
-          for (int k = 0; k < n; k++) nr_ += wn[(i * n + k) * TILE + j] * wn[(i * n + k) * TILE + j];
-          ni[i] = nr_;
-        }
-        n2row[j] = ((ni[0] + ni[1]) + (ni[2] + ni[3])) + ni[4];
+        for (int k = 0; k < n; k++) nr_ += wn[(i * n + k) * TILE + j] * wn[(i * n + k) * TILE + j];
+        ni[i] = nr_;
       }
+      n2row[j] = ((ni[0] + ni[1]) + (ni[2] + ni[3])) + ni[4];
     }
     int project = 0;
 #pragma omp simd reduction(| : project)
@@ -727,13 +720,11 @@ static void psmc_fuzzy5(const T* __restrict Cp, T* __restrict S, T* __restrict S
       project |= int(n2row[j] > M0 * M0);
     }
     if (project) project_weights<T, uni>(Cp, n2row, Z + SC_SUM * TILE, wn, nr);
-    if (!record) {
-      // the new bounds: the norm (at most M0 after a projection), with room for the roundings
+    // the new bounds: the norm (at most M0 after a projection), with room for the roundings
 #pragma omp simd
-      for (int j = 0; j < TILE; j++) {
-        const T M0 = Cp[PS_M0 * TILE + JAXSUSP_CJ];
-        wb[j] = std::sqrt(minv(n2row[j], M0 * M0)) * T(1.0 + 64.0 * std::numeric_limits<T>::epsilon());
-      }
+    for (int j = 0; j < TILE; j++) {
+      const T M0 = Cp[PS_M0 * TILE + JAXSUSP_CJ];
+      wb[j] = std::sqrt(minv(n2row[j], M0 * M0)) * T(1.0 + 64.0 * std::numeric_limits<T>::epsilon());
     }
   }
 }
@@ -987,10 +978,14 @@ struct Tile {
         qb(4 * TILE), a3(3 * TILE), d4(4 * TILE), v4(4 * TILE), zt4(4 * TILE), U(4 * TILE),
         Cp(std::max<int64_t>(NCP, 1) * TILE), S(std::max<int64_t>(NS, 1) * TILE), Z(kind == PSMC ? SC_N * TILE : 1),
         bad(TILE), fin(TILE) {}
+  // PSMC's bounds of its weights' norms unknown (psmc_fuzzy5): whenever the weights are loaded
+  void forget_weight_bounds() {
+    if (Z.size() > 1) std::fill_n(Z.data() + SC_WB * TILE, 3 * TILE, std::numeric_limits<T>::infinity());
+  }
   // once the tile's constants are loaded: whether the controllers may read lane 0's for every lane (a NaN
   // constant compares unequal, so such a tile keeps its own rows)
   void set_uniform(int64_t NCP) {
-    if (Z.size() > 1) std::fill_n(Z.data() + SC_WB * TILE, 3 * TILE, std::numeric_limits<T>::infinity());
+    forget_weight_bounds();
     uniform = true;
     for (int64_t r = 0; r < NCP && uniform; r++)
       for (int j = 1; j < TILE; j++) uniform = uniform && Cp[r * TILE + j] == Cp[r * TILE];
