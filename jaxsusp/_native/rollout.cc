@@ -163,6 +163,27 @@ static inline void with_flags(bool a, bool b, F&& f) {
   }
 }
 
+// 2^n for the integer n that adding `magic` (1.5 2^52, 1.5 2^23) rounded a value to: t's low bits hold n
+// (n within the normal range).
+static inline double pow2_rounded(double t, double magic) {
+  int64_t bits, magic_bits;
+  std::memcpy(&bits, &t, 8);
+  std::memcpy(&magic_bits, &magic, 8);
+  const int64_t scale_bits = (bits - magic_bits + 1023) << 52;
+  double scale;
+  std::memcpy(&scale, &scale_bits, 8);
+  return scale;
+}
+static inline float pow2_rounded(float t, float magic) {
+  int32_t bits, magic_bits;
+  std::memcpy(&bits, &t, 4);
+  std::memcpy(&magic_bits, &magic, 4);
+  const int32_t scale_bits = (bits - magic_bits + 127) << 23;
+  float scale;
+  std::memcpy(&scale, &scale_bits, 4);
+  return scale;
+}
+
 // exp(x) for x <= 0 in vector code (libm's exp is a call GCC does not vectorise without fast-math):
 // Cody-Waite reduction x = n ln2 + r, |r| <= ln2 / 2, a polynomial for exp(r), and 2^n built in the
 // exponent bits. The polynomial is the Taylor one of degree 13 (float64) or 7 (float32) economised
@@ -185,13 +206,7 @@ static inline double exp_nonpositive(double x) {
   p = p * r + 0.0001984126990925081; p = p * r + 0.0013888888952337795; p = p * r + 0.0083333333333095;
   p = p * r + 0.04166666666648792; p = p * r + 0.16666666666666702; p = p * r + 0.5000000000000019;
   p = p * r + 1.0; p = p * r + 1.0;
-  int64_t bits, magic_bits;
-  std::memcpy(&bits, &t, 8);
-  std::memcpy(&magic_bits, &magic, 8);
-  const int64_t scale_bits = (bits - magic_bits + 1023) << 52;  // the low bits of t hold n
-  double scale;
-  std::memcpy(&scale, &scale_bits, 8);
-  return p * scale;
+  return p * pow2_rounded(t, magic);
 }
 
 static inline float exp_nonpositive(float x) {
@@ -203,13 +218,7 @@ static inline float exp_nonpositive(float x) {
   float p = 0.0013888889225199819f;
   p = p * r + 0.008375070057809353f; p = p * r + 0.0416666679084301f; p = p * r + 0.16666415333747864f;
   p = p * r + 0.5f; p = p * r + 1.0f; p = p * r + 1.0f;
-  int32_t bits, magic_bits;
-  std::memcpy(&bits, &t, 4);
-  std::memcpy(&magic_bits, &magic, 4);
-  const int32_t scale_bits = (bits - magic_bits + 127) << 23;
-  float scale;
-  std::memcpy(&scale, &scale_bits, 4);
-  return p * scale;
+  return p * pow2_rounded(t, magic);
 }
 
 // exp(d / 2) for d <= 0, bit for bit exp_nonpositive(0.5 * d) without the multiplication by 1/2: the
@@ -251,13 +260,7 @@ static inline float exp_half(float d) {
   float p = 0.0013888889225199819f / 64.0f;
   p = p * r2 + 0.008375070057809353f / 32.0f; p = p * r2 + 0.0416666679084301f / 16.0f;
   p = p * r2 + 0.16666415333747864f / 8.0f; p = p * r2 + 0.5f / 4.0f; p = p * r2 + 0.5f; p = p * r2 + 1.0f;
-  int32_t bits, magic_bits;
-  std::memcpy(&bits, &t, 4);
-  std::memcpy(&magic_bits, &magic, 4);
-  const int32_t scale_bits = (bits - magic_bits + 127) << 23;
-  float scale;
-  std::memcpy(&scale, &scale_bits, 4);
-  return p * scale;
+  return p * pow2_rounded(t, magic);
 }
 
 // ---- ISO 8608 road noise, drawn as jaxsusp.road.track_noise draws it with jax.random ----
