@@ -163,73 +163,25 @@ static inline void with_flags(bool a, bool b, F&& f) {
   }
 }
 
-// 2^n for the integer n that adding `magic` (1.5 2^52, 1.5 2^23) rounded a value to: t's low bits hold n
-// (n within the normal range).
-static inline double pow2_rounded(double t, double magic) {
-  int64_t bits, magic_bits;
-  std::memcpy(&bits, &t, 8);
-  std::memcpy(&magic_bits, &magic, 8);
-  const int64_t scale_bits = (bits - magic_bits + 1023) << 52;
-  double scale;
-  std::memcpy(&scale, &scale_bits, 8);
-  return scale;
-}
-static inline float pow2_rounded(float t, float magic) {
-  int32_t bits, magic_bits;
-  std::memcpy(&bits, &t, 4);
-  std::memcpy(&magic_bits, &magic, 4);
-  const int32_t scale_bits = (bits - magic_bits + 127) << 23;
-  float scale;
-  std::memcpy(&scale, &scale_bits, 4);
-  return scale;
-}
-
-// exp(x) for x <= 0 in vector code (libm's exp is a call GCC does not vectorise without fast-math):
-// Cody-Waite reduction x = n ln2 + r, |r| <= ln2 / 2, a polynomial for exp(r), and 2^n built in the
-// exponent bits. The polynomial is the Taylor one of degree 13 (float64) or 7 (float32) economised
-// by Chebyshev polynomials to degree 11 or 6 on |r| <= 0.3467 (exact rational arithmetic, then rounded):
-// its own relative error is 1.2e-17 (float64) or 1.5e-8 (float32), 0.11 or 0.24 of half an ulp. The
-// function's error, measured against long double exp over 2e7 arguments in [-700, 0]: 0.94 ulp
-// (float64) and 1.02 ulp (float32), where the Taylor polynomials gave 0.88 and 0.92, for two (float64)
-// or one (float32) multiply-add fewer (the fuzzy memberships evaluate 30 per car and control step).
-// The argument is clamped where 2^n would leave the normal range (exp(-708) ~ 3e-308, exp(-87) ~
-// 2e-38): XLA's exp with flushed denormals gives 0 or a denormal there, which no result of the fuzzy
-// system can tell apart (memberships are divided by their sum, which is at least 1).
-static inline double exp_nonpositive(double x) {
-  x = x < -708.0 ? -708.0 : x;                           // a NaN stays NaN
-  const double magic = 6755399441055744.0;               // 1.5 * 2^52: adding it rounds to an integer
-  const double t = x * 1.4426950408889634 + magic;
-  const double n = t - magic;
-  const double r = (x - n * 0.693147180369123816490) - n * 1.90821492927058770002e-10;
-  double p = 2.5114843504698106e-08;
-  p = p * r + 2.7632601367093557e-07; p = p * r + 2.755722496377128e-06; p = p * r + 2.480148550055552e-05;
-  p = p * r + 0.0001984126990925081; p = p * r + 0.0013888888952337795; p = p * r + 0.0083333333333095;
-  p = p * r + 0.04166666666648792; p = p * r + 0.16666666666666702; p = p * r + 0.5000000000000019;
-  p = p * r + 1.0; p = p * r + 1.0;
-  return p * pow2_rounded(t, magic);
-}
-
-static inline float exp_nonpositive(float x) {
-  x = x < -87.0f ? -87.0f : x;
-  const float magic = 12582912.0f;                         // 1.5 * 2^23
-  const float t = x * 1.44269504f + magic;
-  const float n = t - magic;
-  const float r = (x - n * 0.693359375f) - n * -2.12194440e-4f;
-  float p = 0.0013888889225199819f;
-  p = p * r + 0.008375070057809353f; p = p * r + 0.0416666679084301f; p = p * r + 0.16666415333747864f;
-  p = p * r + 0.5f; p = p * r + 1.0f; p = p * r + 1.0f;
-  return p * pow2_rounded(t, magic);
-}
-
-// exp(d / 2) for d <= 0, bit for bit exp_nonpositive(0.5 * d) without the multiplication by 1/2: the
-// factor moves into the constants (1/2 log2(e), 2 ln2's two parts, the coefficients scaled by 2^-k for
-// the polynomial in 2 r), and scaling by a power of two commutes with every rounding (no result comes
-// near the subnormals). The memberships exp(-z^2 / 2) take it as exp_half(min z^2 - z^2). The float64
-// one also scales by 2^n with an integer addition instead of a multiplication (the float32 one cannot:
-// its n reaches -126, where the result is subnormal).
+// exp(d / 2) for d <= 0 in vector code (libm's exp is a call GCC does not vectorise without fast-math);
+// the fuzzy memberships exp(-z^2 / 2), normalised by their largest, take it as exp_half(min z^2 - z^2)
+// (30 per car and control step). Cody-Waite reduction d / 2 = n ln2 + r, |r| <= ln2 / 2, a polynomial
+// for exp(r), and 2^n built in the exponent bits. The polynomial is the Taylor one of degree 13
+// (float64) or 7 (float32) economised by Chebyshev polynomials to degree 11 or 6 on |r| <= 0.3467
+// (exact rational arithmetic, then rounded): its own relative error is 1.2e-17 (float64) or 1.5e-8
+// (float32), 0.11 or 0.24 of half an ulp. The function's error, measured against long double exp over
+// 2e7 arguments d / 2 in [-700, 0]: 0.94 ulp (float64) and 1.02 ulp (float32), where the Taylor
+// polynomials gave 0.88 and 0.92, for two (float64) or one (float32) multiply-add fewer. The factor 1/2
+// is in the constants (1/2 log2(e), 2 ln2's two parts, the coefficients scaled by 2^-k for the
+// polynomial in 2 r): scaling by a power of two commutes with every rounding, so this gives the bits of
+// the same function of d / 2 without the multiplication. The argument is clamped where 2^n would leave
+// the normal range (exp(-708) ~ 3e-308, exp(-87) ~ 2e-38): XLA's exp with flushed denormals gives 0 or a
+// denormal there, which no result of the fuzzy system can tell apart (memberships are divided by their
+// sum, which is at least 1). The float64 one scales by 2^n with an integer addition instead of a
+// multiplication (the float32 one cannot: its n reaches -126, where the result is subnormal).
 static inline double exp_half(double d) {
-  d = d < -1416.0 ? -1416.0 : d;
-  const double magic = 6755399441055744.0;
+  d = d < -1416.0 ? -1416.0 : d;                         // a NaN stays NaN
+  const double magic = 6755399441055744.0;               // 1.5 * 2^52: adding it rounds to an integer
   const double t = d * (0.5 * 1.4426950408889634) + magic;
   const double n = t - magic;
   const double r2 = (d - n * (2.0 * 0.693147180369123816490)) - n * (2.0 * 1.90821492927058770002e-10);
@@ -253,14 +205,20 @@ static inline double exp_half(double d) {
 
 static inline float exp_half(float d) {
   d = d < -174.0f ? -174.0f : d;
-  const float magic = 12582912.0f;
+  const float magic = 12582912.0f;                         // 1.5 * 2^23
   const float t = d * (0.5f * 1.44269504f) + magic;
   const float n = t - magic;
   const float r2 = (d - n * (2.0f * 0.693359375f)) - n * (2.0f * -2.12194440e-4f);
   float p = 0.0013888889225199819f / 64.0f;
   p = p * r2 + 0.008375070057809353f / 32.0f; p = p * r2 + 0.0416666679084301f / 16.0f;
   p = p * r2 + 0.16666415333747864f / 8.0f; p = p * r2 + 0.5f / 4.0f; p = p * r2 + 0.5f; p = p * r2 + 1.0f;
-  return p * pow2_rounded(t, magic);
+  int32_t bits, magic_bits;
+  std::memcpy(&bits, &t, 4);
+  std::memcpy(&magic_bits, &magic, 4);
+  const int32_t scale_bits = (bits - magic_bits + 127) << 23;   // the low bits of t hold n
+  float scale;
+  std::memcpy(&scale, &scale_bits, 4);
+  return p * scale;
 }
 
 // ---- ISO 8608 road noise, drawn as jaxsusp.road.track_noise draws it with jax.random ----
@@ -518,7 +476,7 @@ static void project_weights(const T* __restrict Cp, const T* __restrict n2, T* _
 template <typename T, bool uni>
 static void psmc_fuzzy(const T* __restrict Cp, T* __restrict S, T* __restrict So, T* __restrict Z, int n, T hc) {
   const int nr = n * n, CEN = PS_CEN, WID = PS_CEN + 6 * n;
-  T* mx = Z + SC_MAX * TILE;
+  T* mn = Z + SC_MAX * TILE;      // the smallest z^2: the largest membership
   T* sm = Z + SC_SUM * TILE;
   for (int o = 0; o < 3; o++) {
     for (int in = 0; in < 2; in++) {
@@ -531,9 +489,9 @@ static void psmc_fuzzy(const T* __restrict Cp, T* __restrict S, T* __restrict So
 #pragma omp simd
         for (int j = 0; j < TILE; j++) {
           const T z = (x[j] - p[JAXSUSP_CJ]) * iq[JAXSUSP_CJ];
-          const T lm = T(-0.5) * (z * z);
-          mk[j] = lm;
-          mx[j] = k == 0 ? lm : maxv(mx[j], lm);
+          const T zz = z * z;
+          mk[j] = zz;
+          mn[j] = k == 0 ? zz : minv(mn[j], zz);
         }
       }
 #pragma omp simd
@@ -542,7 +500,7 @@ static void psmc_fuzzy(const T* __restrict Cp, T* __restrict S, T* __restrict So
         T* mk = m + k * TILE;
 #pragma omp simd
         for (int j = 0; j < TILE; j++) {
-          const T v = exp_nonpositive(mk[j] - mx[j]);
+          const T v = exp_half(mn[j] - mk[j]);
           mk[j] = v;
           sm[j] += v;
         }
@@ -564,7 +522,7 @@ static void psmc_fuzzy(const T* __restrict Cp, T* __restrict S, T* __restrict So
     const T* rate = Cp + PS_RATE * TILE;
     const T* w = S + (PSS_W + o * nr) * TILE;
     T* wn = (So ? So : S) + (PSS_W + o * nr) * TILE;      // in place without So
-    T* acc = mx;
+    T* acc = mn;
     T* n2 = Z + (SC_N2 + o) * TILE;
     T* ai = Z + SC_AI * TILE;
     T* ci = Z + SC_CI * TILE;
@@ -605,7 +563,7 @@ static void psmc_fuzzy(const T* __restrict Cp, T* __restrict S, T* __restrict So
 
 // The 5 normalised memberships M[k] of input value XV, row ROW (= 2 output + input) of the centres and
 // reciprocal widths, for lane j: exp(-(x - p)^2 / (2 q^2)) over their largest, divided by their sum, as
-// exp_half(min z^2 - z^2) (the same bits). A macro for the reason of JAXSUSP_DERIV (a function taking the
+// exp_half(min z^2 - z^2). A macro for the reason of JAXSUSP_DERIV (a function taking the
 // lane's small array by address stops GCC).
 #define JAXSUSP_MEMBERSHIPS5(XV, ROW, M)                                                                 \
   do {                                                                                                   \
@@ -988,7 +946,6 @@ struct Tile {
   // once the tile's constants are loaded: whether the controllers may read lane 0's for every lane (a NaN
   // constant compares unequal, so such a tile keeps its own rows)
   void set_uniform(int64_t NCP) {
-    forget_weight_bounds();
     uniform = true;
     for (int64_t r = 0; r < NCP && uniform; r++)
       for (int j = 1; j < TILE; j++) uniform = uniform && Cp[r * TILE + j] == Cp[r * TILE];
@@ -1199,6 +1156,7 @@ ffi::Error Rollout(ffi::Buffer<DT> q, ffi::Buffer<DT> x_in, ffi::Buffer<DT> car,
         }
       }
       t.set_uniform(NCP);
+      t.forget_weight_bounds();
       if (gen) rb.flat();
       if (TR)
         for (int i = 0; i < road_tracks; i++)
