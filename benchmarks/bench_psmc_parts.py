@@ -17,7 +17,8 @@ in nanoseconds per car, alternated ``--rounds`` times (min reported), and each c
 multiple of the RK4 step measured in the same run. ``--against REV`` builds the same program from
 the kernel at a git revision too (``git show REV:jaxsusp/_native/...``) and alternates the two, for
 an A/B of a kernel change. The inputs are plausible, not a simulation: a timing, not a check (the
-tests check the kernel). The weights' bound M0 is far above their norm, as the article's M0 = 10 is in
+tests check the kernel). The rows are on cache lines (64-byte aligned), as the kernel's tiles have them:
+with malloc's alignment the same kernel timed 7-9 % apart from one process to the next. The weights' bound M0 is far above their norm, as the article's M0 = 10 is in
 a run: kernels that carry a bound of the norm (``SC_WB``) skip the squared norm there, as they do in
 the pipeline.
 
@@ -47,14 +48,33 @@ HARNESS = r"""
 #include <chrono>
 #include <cstdio>
 #include <cstdlib>
+#include <new>
 #include <vector>
+
+// the rows on cache lines, as the kernel's tiles have them (rollout.cc: Rows): malloc's 16-byte alignment
+// made the same kernel 7-9 % slower in some processes than in others
+template <typename T>
+struct HarnessLines {
+  using value_type = T;
+  HarnessLines() = default;
+  template <typename U>
+  HarnessLines(const HarnessLines<U>&) {}
+  T* allocate(std::size_t n) { return static_cast<T*>(::operator new(n * sizeof(T), std::align_val_t(64))); }
+  void deallocate(T* p, std::size_t) { ::operator delete(p, std::align_val_t(64)); }
+  template <typename U>
+  bool operator==(const HarnessLines<U>&) const { return true; }
+  template <typename U>
+  bool operator!=(const HarnessLines<U>&) const { return false; }
+};
+template <typename T>
+using HarnessRows = std::vector<T, HarnessLines<T>>;
 
 template <typename T>
 static double per_car_ns(long calls, int which) {
   const int n = 5, ncp = PS_CEN + 12 * n + 8;
-  std::vector<T> Cp(ncp * TILE), S((PSS_W + 3 * n * n) * TILE), Z((SC_N + 4) * TILE), X(NX * TILE), U(4 * TILE),
+  HarnessRows<T> Cp(ncp * TILE), S((PSS_W + 3 * n * n) * TILE), Z((SC_N + 4) * TILE), X(NX * TILE), U(4 * TILE),
       P(17 * TILE), a3(3 * TILE), d4(4 * TILE), v4(4 * TILE), zt4(4 * TILE), qa(4 * TILE), qb(4 * TILE);
-  std::vector<int32_t> fin(TILE);
+  HarnessRows<int32_t> fin(TILE);
   unsigned s = 12345u;
   auto u = [&s]() { s = s * 1664525u + 1013904223u; return T(s >> 8) / T(1 << 24) * T(2) - T(1); };
   for (auto& v : Cp) v = T(0.1) * u();

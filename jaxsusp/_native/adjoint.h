@@ -725,7 +725,7 @@ ffi::Error RoadSamples(ffi::Buffer<ffi::U32> rkeys, ffi::Buffer<DT> rconst, ffi:
   T* Q = q->typed_data();
   auto work = [&](int64_t first, int64_t stride) {
     RoadBuf<T> rb(static_cast<int>(road_tracks), static_cast<int>(road_history));
-    std::vector<T> qb(4 * TILE);
+    Rows<T> qb(4 * TILE);
     for (int64_t tile = first; tile < n_tiles; tile += stride) {
       const int64_t lo = tile * TILE;
       const int n = static_cast<int>(std::min<int64_t>(TILE, B - lo));
@@ -829,7 +829,7 @@ ffi::Error RolloutVjp(ffi::Buffer<DT> q, ffi::Buffer<DT> car, ffi::Buffer<DT> ct
   auto work = [&](int64_t first, int64_t stride) {
     JAXSUSP_SET_FPMODE(fpmode);
     Tile<T> t(NA, NSEC, NCP, NS, static_cast<int>(kind));
-    std::vector<T> LX(NX * TILE), LA(NA * TILE), LFl(std::max<int64_t>(NSEC, 1) * 2 * TILE),
+    Rows<T> LX(NX * TILE), LA(NA * TILE), LFl(std::max<int64_t>(NSEC, 1) * 2 * TILE),
         LS(std::max<int64_t>(NS, 1) * TILE), LU(4 * TILE), LP(NPD * TILE), LC(std::max<int64_t>(NCP, 1) * TILE),
         La3(3 * TILE), rec(static_cast<size_t>(K * RS) * TILE), ZA(kind == PSMC ? A_N * TILE : 1);
     int64_t lane[TILE];

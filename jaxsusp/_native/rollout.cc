@@ -30,6 +30,7 @@
 #include <cstdint>
 #include <cstring>
 #include <limits>
+#include <new>
 #include <thread>
 #include <type_traits>
 #if defined(__x86_64__) || defined(__i386__)
@@ -49,6 +50,30 @@ namespace ffi = xla::ffi;
 namespace {
 
 constexpr int TILE = 64;
+
+// A tile's rows in memory aligned to a cache line (64 bytes): std::vector's storage comes from malloc,
+// 16-byte aligned, so that half the time every fourth 32-byte load of a row crossed a cache line; timed
+// alone on one tile (bench_psmc_parts.py), PSMC's fuzzy system was 7-9 % slower (float64) with its rows
+// 16 bytes off a line than on one.
+template <typename T>
+struct LineAllocator {
+  using value_type = T;
+  static constexpr std::size_t kLine = 64;
+  LineAllocator() = default;
+  template <typename U>
+  LineAllocator(const LineAllocator<U>&) {}
+  T* allocate(std::size_t n) {
+    void* p = ::operator new(n * sizeof(T), std::align_val_t(kLine));
+    return static_cast<T*>(p);
+  }
+  void deallocate(T* p, std::size_t) { ::operator delete(p, std::align_val_t(kLine)); }
+  template <typename U>
+  bool operator==(const LineAllocator<U>&) const { return true; }
+  template <typename U>
+  bool operator!=(const LineAllocator<U>&) const { return false; }
+};
+template <typename T>
+using Rows = std::vector<T, LineAllocator<T>>;
 constexpr int NX = 14, NC = 17;
 // accumulator rows (keep in step with native.py)
 constexpr int SQ = 0, PK = 3, D_SQ = 6, D_PK = 10, ZT_SQ = 14, ZT_PK = 18, LIFT = 22, TRAVEL = 26, U_SQ = 30,
@@ -174,7 +199,13 @@ static inline void with_flags(bool a, bool b, F&& f) {
 // polynomials gave 0.88 and 0.92, for two (float64) or one (float32) multiply-add fewer. The factor 1/2
 // is in the constants (1/2 log2(e), 2 ln2's two parts, the coefficients scaled by 2^-k for the
 // polynomial in 2 r): scaling by a power of two commutes with every rounding, so this gives the bits of
-// the same function of d / 2 without the multiplication. The argument is clamped where 2^n would leave
+// the same function of d / 2 without the multiplication. The float64 polynomial's terms from r^4 on are
+// summed in Estrin's scheme (pairs, then pairs of pairs), the last four in Horner's: the chain of
+// dependent multiply-adds is 7 long instead of 11, so more of the 30 exponentials are in flight, for two
+// multiplications more. Measured: PSMC's fuzzy system 4-5 % faster (float64, bench_psmc_parts.py's
+// harness, the two versions alternated in one process); the error unchanged, 0.917 ulp at most over
+// 8.4e6 arguments (of which a third in [-14, 0] and a third in [-0.7, 0]). Regrouping the last terms
+// too was no faster (1 % slower than Horner's alone in one run) and 0.95 ulp. The argument is clamped where 2^n would leave
 // the normal range (exp(-708) ~ 3e-308, exp(-87) ~ 2e-38): XLA's exp with flushed denormals gives 0 or a
 // denormal there, which no result of the fuzzy system can tell apart (memberships are divided by their
 // sum, which is at least 1). The float64 one scales by 2^n with an integer addition instead of a
@@ -185,11 +216,15 @@ static inline double exp_half(double d) {
   const double t = d * (0.5 * 1.4426950408889634) + magic;
   const double n = t - magic;
   const double r2 = (d - n * (2.0 * 0.693147180369123816490)) - n * (2.0 * 1.90821492927058770002e-10);
-  double p = 2.5114843504698106e-08 / 2048.0;
-  p = p * r2 + 2.7632601367093557e-07 / 1024.0; p = p * r2 + 2.755722496377128e-06 / 512.0;
-  p = p * r2 + 2.480148550055552e-05 / 256.0; p = p * r2 + 0.0001984126990925081 / 128.0;
-  p = p * r2 + 0.0013888888952337795 / 64.0; p = p * r2 + 0.0083333333333095 / 32.0;
-  p = p * r2 + 0.04166666666648792 / 16.0; p = p * r2 + 0.16666666666666702 / 8.0;
+  const double c11 = 2.5114843504698106e-08 / 2048.0, c10 = 2.7632601367093557e-07 / 1024.0,
+    c9 = 2.755722496377128e-06 / 512.0, c8 = 2.480148550055552e-05 / 256.0, c7 = 0.0001984126990925081 / 128.0,
+    c6 = 0.0013888888952337795 / 64.0, c5 = 0.0083333333333095 / 32.0, c4 = 0.04166666666648792 / 16.0,
+    c3 = 0.16666666666666702 / 8.0;
+  const double x2 = r2 * r2, x4 = x2 * x2;
+  const double q9 = c10 + c11 * r2, q7 = c8 + c9 * r2, q5 = c6 + c7 * r2, q3 = c4 + c5 * r2;
+  const double s7 = q7 + q9 * x2, s3 = q3 + q5 * x2;
+  const double tail = s3 + s7 * x4;          // c4 + c5 r + ... + c11 r^7
+  double p = c3 + tail * r2;
   p = p * r2 + 0.5000000000000019 / 4.0; p = p * r2 + 0.5; p = p * r2 + 1.0;
   // p 2^n by adding n to p's exponent field, exact as the multiplication: n >= -1021 and p > 0.7 keep
   // the result normal
@@ -314,10 +349,10 @@ struct RoadTile {
 // The buffers behind a RoadTile (nt = 0: no road generated) and the loading of lane j's car b.
 template <typename T>
 struct RoadBuf {
-  std::vector<uint32_t> rk;
-  std::vector<int32_t> rw;
-  std::vector<T> rc, rl, rr;
-  std::vector<float> rs;
+  Rows<uint32_t> rk;
+  Rows<int32_t> rw;
+  Rows<T> rc, rl, rr;
+  Rows<float> rs;
   RoadTile<T> view;
   RoadBuf(int nt, int H)
       : rk(nt ? 4 * TILE : 1), rw(nt ? TILE : 1), rc(nt ? 3 * TILE : 1), rl(nt ? nt * TILE : 1),
@@ -928,8 +963,8 @@ struct Run {
 // held force U, the controller's constants Cp, state S and scratch Z.
 template <typename T>
 struct Tile {
-  std::vector<T> X, A, Fl, P, qa, qb, a3, d4, v4, zt4, U, Cp, S, Z;
-  std::vector<int32_t> bad, fin;
+  Rows<T> X, A, Fl, P, qa, qb, a3, d4, v4, zt4, U, Cp, S, Z;
+  Rows<int32_t> bad, fin;
   T* yout = nullptr;                 // where run_sample writes the chains' outputs (the adjoint's replay)
   T* mout = nullptr;                 // and PSMC's memberships (6 n_mf rows)
   T *s_in = nullptr, *s_out = nullptr;   // the replay's PSMC state before / after an update (else S in place)
@@ -996,7 +1031,7 @@ static void run_sample(const Run<T>& r, Tile<T>& t, int64_t step, bool last) {
 template <typename T>
 static void checkpoint_io(Tile<T>& t, T* ck, int64_t B, const int64_t* lane, int n, bool save, int64_t NA,
                           int64_t NSEC, int64_t NS) {
-  std::vector<T>* parts[5] = {&t.X, &t.U, &t.A, &t.Fl, &t.S};
+  Rows<T>* parts[5] = {&t.X, &t.U, &t.A, &t.Fl, &t.S};
   const int64_t rows[5] = {NX, 4, NA, 2 * NSEC, NS};
   int64_t r0 = 0;
   for (int k = 0; k < 5; k++) {
