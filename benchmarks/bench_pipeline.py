@@ -21,7 +21,10 @@ on the same machine:
    few short realisations). The same JAX pipeline on pre-generated roads is timed as well.
    PSMC against passive (the target's ratio) is also timed interleaved, one call of each in turn
    for ``--paired-repeats`` rounds, min against min, so that a drift of the machine's speed
-   between the two blocks does not enter the ratio.
+   between the two blocks does not enter the ratio. 30 rounds (about 40 s per precision): on this VM,
+   whose slow phases last for seconds to minutes, the float64 ratio of one build measured 0.39-0.61
+   over four runs of 5 rounds and 0.47-0.57 over the runs of 12 on 12-23; the min of more rounds
+   finds the machine's quiet phases for both controllers.
 2. **Scaling**: throughput against the batch (passive, float32, batch x duration capped) and
    against the duration (batch 256), and lowering / compile time against the duration (the scan
    is not unrolled: the compiled program is the same size for every duration).
@@ -76,7 +79,7 @@ ROAD_CLASS, SPEED, SEED = "C", 20.0, 0
 MARK_BEGIN, MARK_END = "<!-- bench_pipeline:begin -->", "<!-- bench_pipeline:end -->"
 CONTROLLERS = ("passive", "passive-xla", "skyhook", "psmc", "psmc-xla", "lqr")   # -xla: engine="xla"
 PRECISIONS = ("float32", "float64")
-DEF = dict(batch=1024, duration=10.0, repeats=3, paired_repeats=12,
+DEF = dict(batch=1024, duration=10.0, repeats=3, paired_repeats=30,
            scaling_batches=[1, 4, 16, 64, 256, 1024, 4096, 16384],
            scaling_durations=[1.0, 2.0, 5.0, 10.0, 20.0, 50.0], scaling_batch=256, max_vehicle_seconds=20480.0,
            numpy_batch=1024, numpy_duration=1.0, scipy_realisations=3, scipy_duration=2.0,
@@ -105,7 +108,7 @@ def parse_args(argv=None):
     ap.add_argument("--repeats", type=int, default=None, help="timed calls per figure, min reported (default 3)")
     ap.add_argument("--devices", type=int, default=os.cpu_count(), help="host devices (default os.cpu_count())")
     ap.add_argument("--paired-repeats", type=int, default=None, help="rounds of the interleaved PSMC / passive "
-                    "measurement (default 12; quick 2)")
+                    "measurement (default 30; quick 2)")
     ap.add_argument("--controllers", nargs="+", choices=CONTROLLERS, default=None)
     ap.add_argument("--precisions", nargs="+", choices=PRECISIONS, default=None)
     ap.add_argument("--scaling-batches", type=int, nargs="+", default=None)
