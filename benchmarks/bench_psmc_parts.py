@@ -17,10 +17,11 @@ in nanoseconds per car, alternated ``--rounds`` times (min reported), and each c
 multiple of the RK4 step measured in the same run. ``--against REV`` builds the same program from
 the kernel at a git revision too (``git show REV:jaxsusp/_native/...``) and alternates the two, for
 an A/B of a kernel change. The inputs are plausible, not a simulation: a timing, not a check (the
-tests check the kernel). The rows are on cache lines (64-byte aligned), as the kernel's tiles have them:
-with malloc's alignment the same kernel timed 7-9 % apart from one process to the next. The weights' bound M0 is far above their norm, as the article's M0 = 10 is in
-a run: kernels that carry a bound of the norm (``SC_WB``) skip the squared norm there, as they do in
-the pipeline.
+tests check the kernel). The rows are on cache lines (64-byte aligned), as the kernel's tiles have
+them since be5ec8a, for both builds of an A/B: with malloc's alignment, which differs from one process
+to the next, a kernel timed 7-9 % slower with its rows 16 bytes off a line. The weights' bound M0 is
+far above their norm, as the article's M0 = 10 is in a run: kernels that carry a bound of the norm
+(``SC_WB``) skip the squared norm there, as they do in the pipeline.
 
 Usage::
 

@@ -203,13 +203,14 @@ static inline void with_flags(bool a, bool b, F&& f) {
 // summed in Estrin's scheme (pairs, then pairs of pairs), the last four in Horner's: the chain of
 // dependent multiply-adds is 7 long instead of 11, so more of the 30 exponentials are in flight, for two
 // multiplications more. Measured: PSMC's fuzzy system 4-5 % faster (float64, bench_psmc_parts.py's
-// harness, the two versions alternated in one process); the error unchanged, 0.917 ulp at most over
-// 8.4e6 arguments (of which a third in [-14, 0] and a third in [-0.7, 0]). Regrouping the last terms
-// too was no faster (1 % slower than Horner's alone in one run) and 0.95 ulp. The argument is clamped where 2^n would leave
-// the normal range (exp(-708) ~ 3e-308, exp(-87) ~ 2e-38): XLA's exp with flushed denormals gives 0 or a
-// denormal there, which no result of the fuzzy system can tell apart (memberships are divided by their
-// sum, which is at least 1). The float64 one scales by 2^n with an integer addition instead of a
-// multiplication (the float32 one cannot: its n reaches -126, where the result is subnormal).
+// harness, the two versions alternated in one process); the error the same as Horner's in the same
+// test, 0.917 ulp at most over 8.4e6 arguments (of which a third in [-14, 0] and a third in [-0.7, 0]).
+// Regrouping the last terms too was no faster (1 % slower than Horner's alone in one run) and 0.95
+// ulp. The argument is clamped where 2^n would leave the normal range (exp(-708) ~ 3e-308, exp(-87) ~
+// 2e-38): XLA's exp with flushed denormals gives 0 or a denormal there, which no result of the fuzzy
+// system can tell apart (memberships are divided by their sum, which is at least 1). The float64 one
+// scales by 2^n with an integer addition instead of a multiplication (the float32 one cannot: its n
+// reaches -126, where the result is subnormal).
 static inline double exp_half(double d) {
   d = d < -1416.0 ? -1416.0 : d;                         // a NaN stays NaN
   const double magic = 6755399441055744.0;               // 1.5 * 2^52: adding it rounds to an integer
