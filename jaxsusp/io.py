@@ -22,7 +22,8 @@ import tempfile
 from typing import Any, Iterable, Mapping, Sequence
 
 __all__ = ["write_csv_atomic", "write_text_atomic", "write_json_atomic", "save_figure_atomic",
-           "markdown_table", "format_table", "to_plain", "CSV_FORBIDDEN"]
+           "markdown_table", "format_table", "to_plain", "CSV_FORBIDDEN", "BrokenFileError", "OutputLocked",
+           "output_lock", "save_npz_atomic", "load_npz", "read_json"]
 
 #: Characters a CSV text field may not contain (numpy.genfromtxt does not read quoted fields).
 CSV_FORBIDDEN = ',"\n\r'
@@ -230,26 +231,163 @@ def versions() -> dict:
     return out
 
 
+class BrokenFileError(ValueError):
+    """A file the run needs is corrupt, truncated, empty or foreign.
+
+    The message is one line: the file's path, what is wrong with it, and what to do.
+
+    Attributes:
+        path: the file.
+        problem: what is wrong with it.
+        fix: what to do about it.
+    """
+
+    def __init__(self, path, problem: str, fix: str):
+        self.path, self.problem, self.fix = os.fspath(path), problem, fix
+        super().__init__(f"{self.path}: {problem}; {fix}")
+
+
+class OutputLocked(ValueError):
+    """Another live process holds the output folder's lock (:func:`output_lock`)."""
+
+
+#: the key under which :func:`save_npz_atomic` stores the checksum of the other arrays
+_CHECKSUM_KEY = "__sha256__"
+
+
+def _arrays_digest(arrays: Mapping) -> bytes:
+    """SHA-256 over every array's name, dtype, shape and bytes, in sorted name order."""
+    import hashlib
+
+    import numpy as np
+
+    h = hashlib.sha256()
+    for k in sorted(arrays):
+        a = np.ascontiguousarray(arrays[k])
+        h.update(f"{k}|{a.dtype.str}|{a.shape}|".encode())
+        h.update(a.tobytes())
+    return h.digest()
+
+
 def save_npz_atomic(path, arrays: Mapping) -> None:
-    """Arrays as a plain ``.npz`` (numeric arrays only, read back with ``allow_pickle=False``),
-    written to a temporary file and moved into place: a reader never sees a partial file."""
+    """Write numeric arrays as a plain ``.npz`` with a checksum of their contents, atomically.
+
+    Args:
+        path: the target file.
+        arrays: name -> numeric array (no object arrays: the file is read back without pickle).
+    """
     import numpy as np
 
-    tmp = f"{path}.tmp-{os.getpid()}"
+    arrays = {k: np.asarray(v) for k, v in arrays.items()}
+    if _CHECKSUM_KEY in arrays:
+        raise ValueError(f"arrays: the name {_CHECKSUM_KEY!r} is reserved for the checksum")
+    digest = np.frombuffer(_arrays_digest(arrays), dtype=np.uint8)
+    with _atomic_path(path, "wb") as (f, _):
+        np.savez(f, **arrays, **{_CHECKSUM_KEY: digest})
+
+
+def load_npz(path, *, fix: str = "delete the file and run again") -> dict:
+    """All arrays of an ``.npz`` written by :func:`save_npz_atomic`, checked against its checksum.
+
+    Never unpickles.
+
+    Args:
+        path: the file.
+        fix: what the error tells the user to do when the file is broken.
+
+    Returns:
+        name -> numpy array, without the checksum.
+
+    Raises:
+        BrokenFileError: the file is empty, truncated, not an npz, holds object arrays, has no
+            checksum or fails it.
+    """
+    import zipfile
+    import zlib
+
+    import numpy as np
+
+    path = os.fspath(path)
     try:
-        with open(tmp, "wb") as f:
-            np.savez(f, **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
+        if os.path.getsize(path) == 0:
+            raise BrokenFileError(path, "is empty", fix)
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except BrokenFileError:
+        raise
+    except (zipfile.BadZipFile, zlib.error, EOFError, ValueError, OSError, KeyError) as e:
+        raise BrokenFileError(path, f"is not a readable npz file ({type(e).__name__}: {_first_line(e)})",
+                              fix) from None
+    stored = arrays.pop(_CHECKSUM_KEY, None)
+    if stored is None:
+        raise BrokenFileError(path, "carries no checksum (written by another program or an older jaxsusp)", fix)
+    if bytes(np.asarray(stored, dtype=np.uint8)) != _arrays_digest(arrays):
+        raise BrokenFileError(path, "fails its checksum (its contents changed after it was written)", fix)
+    return arrays
+
+
+def _first_line(e: BaseException) -> str:
+    return (str(e).strip().splitlines() or [""])[0][:200]
+
+
+def read_json(path, *, expect: type = dict, fix: str = "delete the file and run again"):
+    """Parse a JSON file written by this package.
+
+    Args:
+        path: the file.
+        expect: the type its top-level value must have.
+        fix: what the error tells the user to do when the file is broken.
+
+    Returns:
+        The parsed value.
+
+    Raises:
+        BrokenFileError: the file is unreadable as UTF-8, not JSON, or its top level is not ``expect``.
+    """
+    path = os.fspath(path)
+    try:
+        with open(path, encoding="utf-8") as f:
+            value = json.load(f)
+    except UnicodeDecodeError:
+        raise BrokenFileError(path, "is not UTF-8 text", fix) from None
+    except json.JSONDecodeError as e:
+        raise BrokenFileError(path, f"is not valid JSON ({e.msg} at line {e.lineno} column {e.colno})",
+                              fix) from None
+    if not isinstance(value, expect):
+        raise BrokenFileError(path, f"holds a JSON {type(value).__name__}, not the {expect.__name__} expected",
+                              fix)
+    return value
+
+
+@contextlib.contextmanager
+def output_lock(out_dir, what: str):
+    """Hold an exclusive advisory lock on an output folder for one writer.
+
+    The lock is an ``fcntl`` lock on ``out_dir/.lock``: the kernel releases it when its process
+    dies, so a killed run leaves no stale lock.
+
+    Args:
+        out_dir: the output folder (created if missing).
+        what: the command holding it, recorded in the lock file (e.g. ``"jaxsusp tune"``).
+
+    Raises:
+        OutputLocked: another live process holds the lock; the message names its process id and command.
+    """
+    import fcntl
+
+    out_dir = os.fspath(out_dir)
+    os.makedirs(out_dir, exist_ok=True)
+    path = os.path.join(out_dir, ".lock")
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666 & ~_UMASK)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 4096, 0).decode("utf-8", "replace").strip() or "another process"
+            raise OutputLocked(f"{out_dir} is in use by {holder}: wait for it to finish, or give another "
+                               f"output folder") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"process {os.getpid()} ({what})\n".encode(), 0)
+        yield
     finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-
-
-def load_npz(path) -> dict:
-    """All arrays of an ``.npz`` written by :func:`save_npz_atomic` (never unpickles)."""
-    import numpy as np
-
-    with np.load(path, allow_pickle=False) as z:
-        return {k: z[k] for k in z.files}
+        os.close(fd)   # closing the descriptor releases the lock
