@@ -3,6 +3,11 @@ site_description: A differentiable batch simulator for vehicle active suspension
 repo_name: jaxsusp
 docs_dir: docs
 strict: true
+exclude_docs: |
+  /_hooks/
+
+hooks:
+  - docs/_hooks/included.py
 
 theme:
   name: material
