@@ -6,6 +6,12 @@ strict: true
 exclude_docs: |
   /_hooks/
 
+validation:
+  omitted_files: warn
+  absolute_links: warn
+  unrecognized_links: warn
+  anchors: warn
+
 hooks:
   - docs/_hooks/included.py
 
