@@ -17,8 +17,8 @@ interpolated inside each of the T-1 RK4 steps (stages 2 and 3 see (q_k + q_{k+1}
 stage 4 sees q_{k+1}); the body accelerations are those at the T sample times (the first
 RK4 stage of each step, plus one evaluation at the end).
 
-Run ``python3 benchmarks/peers.py`` for a throughput measurement (vehicle-seconds
-simulated per wall-second).
+``python3 -m benchmarks peers`` measures the two against each other (vehicle-seconds simulated per
+wall-second, NumPy as a ratio to numba on the same synthetic road, same run).
 """
 from __future__ import annotations
 
@@ -276,7 +276,8 @@ def pipeline_numba(p, road, filters, n_steps, dt, k0, seed=0, dtype=np.float64):
 
 
 def _throughput(B=1024, seconds=2.0, dt=1e-3, repeats=3, numpy_too=True):
-    import time
+    """{(impl, dtype name): vehicle-s/s} on a synthetic random-walk road, min of ``repeats`` (NumPy: one fewer)."""
+    from .harness import best_of
     rng = np.random.default_rng(0)
     T = int(round(seconds / dt)) + 1
     # a rough, smooth-ish random road: cumulative sum of noise, a few cm
@@ -286,23 +287,40 @@ def _throughput(B=1024, seconds=2.0, dt=1e-3, repeats=3, numpy_too=True):
     for dtype in (np.float64, np.float32):
         q = base.astype(dtype)
         rk4_rollout_numba(p, q[:2, :5], dt)              # compile for this dtype
-        best = np.inf
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            s, xf = rk4_rollout_numba(p, q, dt)
-            best = min(best, time.perf_counter() - t0)
-        out[("numba", np.dtype(dtype).name)] = B * seconds / best
+        out[("numba", np.dtype(dtype).name)] = B * seconds / best_of(lambda: rk4_rollout_numba(p, q, dt), repeats,
+                                                                     warmup=False)
         if numpy_too:
-            best = np.inf
-            for _ in range(max(1, repeats - 1)):
-                t0 = time.perf_counter()
-                rk4_rollout_numpy(p, q, dt)
-                best = min(best, time.perf_counter() - t0)
-            out[("numpy", np.dtype(dtype).name)] = B * seconds / best
+            out[("numpy", np.dtype(dtype).name)] = B * seconds / best_of(lambda: rk4_rollout_numpy(p, q, dt),
+                                                                         max(1, repeats - 1), warmup=False)
     return out
 
 
-if __name__ == "__main__":
-    print(f"numba {numba.__version__}, threads {numba.get_num_threads()}, cpus {os.cpu_count()}")
-    for (impl, dt_name), v in _throughput().items():
-        print(f"{impl:6s} {dt_name:8s} {v:12.1f} vehicle-s / wall-s  (B=1024, 2 s, dt=1e-3)")
+def main(argv=None):
+    """``python3 -m benchmarks peers``: numba ``prange`` against vectorised NumPy, float64 and float32."""
+    import argparse
+
+    from . import harness
+    ap = argparse.ArgumentParser(prog="python3 -m benchmarks peers", description=main.__doc__)
+    ap.add_argument("--batch", type=int, default=None, help="cars (default 1024; quick 64)")
+    ap.add_argument("--seconds", type=float, default=None, help="simulated seconds per car (default 2; quick 0.2)")
+    ap.add_argument("--repeats", type=int, default=None, help="timed calls, min reported (default 3; quick 2)")
+    harness.add_common(ap)
+    a = ap.parse_args(argv)
+    kind = "quick" if a.quick else ("custom" if any(v is not None for v in (a.batch, a.seconds, a.repeats))
+                                    else "default")
+    a.batch = a.batch or (64 if a.quick else 1024)
+    a.seconds = a.seconds or (0.2 if a.quick else 2.0)
+    a.repeats = a.repeats or (2 if a.quick else 3)
+    run = harness.Run("peers", argv, kind, dict(batch=a.batch, seconds=a.seconds, dt=1e-3, repeats=a.repeats,
+                                                 numba_threads=numba.get_num_threads(),
+                                                 road="synthetic random walk"))
+    print(f"numba {numba.__version__}, threads {numba.get_num_threads()}, cpus {os.cpu_count()}", flush=True)
+    t = _throughput(a.batch, a.seconds, 1e-3, a.repeats)
+    for (impl, prec), v in t.items():
+        print(f"{impl:6s} {prec:8s} {v:12.1f} vehicle-s / wall-s  (B={a.batch}, {a.seconds:g} s, dt=1e-3)")
+    for prec in ("float64", "float32"):
+        run.figure(f"numba {prec}", t[("numba", prec)], "vehicle-s/s", "numba float64", t[("numba", "float64")],
+                   summary=prec == "float32", precision=prec)
+        run.figure(f"NumPy {prec}", t[("numpy", prec)], "vehicle-s/s", f"numba {prec}", t[("numba", prec)],
+                   summary=True, precision=prec)
+    return run.finish(a.results_dir)

@@ -1,4 +1,3 @@
-#!/usr/bin/env python3
 """Throughput of the batched passive rollout: jaxsusp against the NumPy and numba RK4 peers.
 
 Everything is measured in ONE process, on the SAME ISO 8608 roads (class C, 20 m/s, generated once
@@ -33,32 +32,29 @@ numba measured minutes apart on the same (shared, noisy) machine:
 
 Usage::
 
-    python3 benchmarks/bench_rollout.py                 # the default run (~4-5 min on 2 cores)
-    python3 benchmarks/bench_rollout.py --quick         # smoke run (~1 min), prints only
-    python3 benchmarks/bench_rollout.py --batch 1024 --duration 10 --devices 2 --out ''
+    python3 -m benchmarks rollout                 # the default run (~5 min on 2 cores)
+    python3 -m benchmarks rollout --quick         # smoke run (~1 min)
+    python3 -m benchmarks rollout --batch 1024 --duration 10 --devices 2
 
-Results are printed; the default run also writes them as a section of ``--out``
-(``benchmarks/RESULTS.md``; a section of the same kind -- default/quick/custom -- is replaced, others
-are kept; ``--out ''`` writes nothing). ``--quick`` and custom runs (any option not at its default)
-only print, unless ``--out`` is given.
+Prints the tables; every run writes its figures (each against numba of the same precision and batch,
+same run) and checks to ``benchmarks/results/rollout-<stamp>.json`` (``--results-dir``); the run's kind
+(default / quick / custom: any option not at its default) is recorded with it.
 """
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import os
-import platform
 import re
-import shlex
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-ROOT = os.path.dirname(HERE)
+from . import harness
+from .harness import ROOT, fmt_s, md_table, rel_err, set_device_count, timed
+
 DEFAULT_BATCH = [1024, 4096]
 DEFAULT_DURATION = 10.0
 DEFAULT_DT = 1e-3
@@ -67,14 +63,13 @@ DEFAULT_NUMPY_DURATION = 2.0
 ROAD_CLASS, SPEED, SEED = "C", 20.0, 0
 EXACT_EPS = 1e-30   # damper regulariser "off": v / sqrt(|v| + 1e-30) == sqrt(|v|) sgn(v) to rounding
 CHECK_RTOL = 1e-6   # float64 agreement required between JAX and the peers
-RESULTS = os.path.join("benchmarks", "RESULTS.md")
 
 
 # ---------------------------------------------------------------------------------------------
 # arguments and environment (before jax is imported)
 # ---------------------------------------------------------------------------------------------
 def parse_args(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+    ap = argparse.ArgumentParser(prog="python3 -m benchmarks rollout", description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--batch", type=int, nargs="+", default=None,
                     help=f"batch sizes (roads per rollout), default {DEFAULT_BATCH}")
@@ -84,11 +79,7 @@ def parse_args(argv=None):
                     help=f"timed repeats per figure (default {DEFAULT_REPEATS}), min is reported")
     ap.add_argument("--devices", type=int, default=os.cpu_count(),
                     help="host devices for the JAX batch sharding (default: os.cpu_count())")
-    ap.add_argument("--out", default=None,
-                    help=f"markdown file to write the results section into ('' for none; default run: {RESULTS}; "
-                         "quick/custom: none)")
-    ap.add_argument("--quick", action="store_true",
-                    help="smoke run: batch 256, 2 s, 2 repeats, small analysis")
+    harness.add_common(ap, "smoke run: batch 256, 2 s, 2 repeats, small analysis")
     ap.add_argument("--numpy-batch", type=int, default=None, help="NumPy peer batch (default: the first --batch)")
     ap.add_argument("--numpy-duration", type=float, default=None,
                     help=f"NumPy peer duration [s] (default {DEFAULT_NUMPY_DURATION:g}; quick 1)")
@@ -98,10 +89,7 @@ def parse_args(argv=None):
     ap.add_argument("--no-analysis", action="store_true", help="skip the cost / scaling analysis")
     ap.add_argument("--jax-only-json", default=None, help=argparse.SUPPRESS)  # internal: child mode
     a = ap.parse_args(argv)
-    # the rule of bench_pipeline and bench_gradient: only the default run writes RESULTS.md unasked
     a.kind = "quick" if a.quick else ("custom" if _custom(a) else "default")
-    if a.out is None:
-        a.out = RESULTS if a.kind == "default" else ""
     if a.batch is None:
         a.batch = [256] if a.quick else list(DEFAULT_BATCH)
     if a.duration is None:
@@ -120,103 +108,6 @@ def _custom(a) -> bool:
             or a.numpy_batch not in (None, DEFAULT_BATCH[0])
             or a.numpy_duration not in (None, DEFAULT_NUMPY_DURATION)
             or a.no_single_device or a.single_device_variants != ["kernel"] or a.no_analysis)
-
-
-def set_device_count(n):
-    """Ask XLA for n host devices; must run before jax is imported."""
-    if "jax" in sys.modules:
-        raise RuntimeError("jax was imported before the device count was set")
-    flags = re.sub(r"--xla_force_host_platform_device_count=\S+", "", os.environ.get("XLA_FLAGS", ""))
-    os.environ["XLA_FLAGS"] = (flags + f" --xla_force_host_platform_device_count={n}").strip()
-
-
-# ---------------------------------------------------------------------------------------------
-# machine information
-# ---------------------------------------------------------------------------------------------
-def machine_info():
-    info = {}
-    try:
-        cpu = open("/proc/cpuinfo").read()
-        m = re.search(r"^model name\s*:\s*(.*)$", cpu, re.M)
-        info["cpu"] = m.group(1).strip() if m else platform.processor()
-        flags = re.search(r"^flags\s*:\s*(.*)$", cpu, re.M)
-        fl = set(flags.group(1).split()) if flags else set()
-        info["simd"] = " ".join(f for f in ("avx2", "fma", "avx512f", "avx512_fp16") if f in fl)
-        phys = {(p, c) for p, c in re.findall(r"physical id\s*:\s*(\d+).*?core id\s*:\s*(\d+)", cpu, re.S)}
-        info["physical_cores"] = len(phys) or None
-        hv = "hypervisor" in fl
-        info["virtualised"] = hv
-    except OSError:
-        info["cpu"] = platform.processor()
-    info["logical_cpus"] = os.cpu_count()
-    try:
-        base = "/sys/devices/system/cpu/cpu0/cache"
-        caches = []
-        for d in sorted(os.listdir(base)):
-            if d.startswith("index"):
-                lvl = open(os.path.join(base, d, "level")).read().strip()
-                typ = open(os.path.join(base, d, "type")).read().strip()
-                size = open(os.path.join(base, d, "size")).read().strip()
-                if typ != "Instruction":
-                    caches.append(f"L{lvl} {size}")
-        info["caches"] = ", ".join(caches)
-    except OSError:
-        info["caches"] = "?"
-    try:
-        mem = open("/proc/meminfo").read()
-        kb = int(re.search(r"MemTotal:\s*(\d+)", mem).group(1))
-        info["ram_gib"] = round(kb / 2**20, 1)
-    except (OSError, AttributeError):
-        info["ram_gib"] = None
-    info["python"] = platform.python_version()
-    info["platform"] = platform.platform()
-    try:
-        rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
-                             text=True, timeout=10).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
-                               capture_output=True, text=True, timeout=10).stdout.strip()
-        info["git"] = rev + (" (with uncommitted changes)" if dirty else "")
-    except (OSError, subprocess.SubprocessError):
-        info["git"] = "?"
-    return info
-
-
-def cpu_counters():
-    """(busy CPU seconds of the whole machine, CPU seconds of this process and its children)."""
-    try:
-        with open("/proc/stat") as fh:
-            vals = [int(v) for v in fh.readline().split()[1:9]]
-        busy = (sum(vals) - vals[3] - vals[4]) / os.sysconf("SC_CLK_TCK")   # minus idle, iowait
-    except (OSError, ValueError):
-        busy = float("nan")
-    t = os.times()
-    return busy, t.user + t.system + t.children_user + t.children_system
-
-
-def loadavg():
-    try:
-        return tuple(round(x, 2) for x in os.getloadavg())
-    except OSError:
-        return (float("nan"),) * 3
-
-
-# ---------------------------------------------------------------------------------------------
-# timing helpers
-# ---------------------------------------------------------------------------------------------
-def timed(fn, repeats):
-    """(list of wall times, last result) of ``repeats`` calls."""
-    ts, out = [], None
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = fn()
-        ts.append(time.perf_counter() - t0)
-    return ts, out
-
-
-def rel_err(a, b):
-    import numpy as np
-    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
-    return float(np.max(np.abs(a - b) / np.maximum(np.abs(b), 1e-300)))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -320,9 +211,9 @@ class Bench:
 
     # -- peers ---------------------------------------------------------------------------------
     def peers(self):
-        sys.path.insert(0, HERE)
-        import peers
         import numba
+
+        from . import peers
         numba.set_num_threads(os.cpu_count())
         self.peers_mod, self.numba = peers, numba
         self.p = peers.params_tuple(peers.PAPER)
@@ -561,29 +452,6 @@ def while_body_counts(hlo_text):
 
 
 # ---------------------------------------------------------------------------------------------
-# reporting
-# ---------------------------------------------------------------------------------------------
-def fmt_s(x):
-    return "" if x is None else (f"{x:.3f}" if x < 10 else f"{x:.1f}")
-
-
-def md_table(headers, rows):
-    out = ["| " + " | ".join(headers) + " |", "|" + "|".join("---" for _ in headers) + "|"]
-    out += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
-    return "\n".join(out)
-
-
-def write_section(path, kind, text):
-    begin, end = f"<!-- bench_rollout:{kind}:begin -->", f"<!-- bench_rollout:{kind}:end -->"
-    block = f"{begin}\n{text.rstrip()}\n{end}\n"
-    old = open(path).read() if os.path.exists(path) else "# Rollout benchmark results\n\n"
-    pat = re.compile(re.escape(begin) + r".*?" + re.escape(end) + r"\n?", re.S)
-    new = pat.sub(lambda _: block, old) if pat.search(old) else old.rstrip("\n") + "\n\n" + block
-    with open(path, "w") as fh:
-        fh.write(new)
-
-
-# ---------------------------------------------------------------------------------------------
 # main
 # ---------------------------------------------------------------------------------------------
 def child_main(args):
@@ -593,7 +461,7 @@ def child_main(args):
     res, heave = b.jax_all(lambda s: print(s, flush=True), variants=args.single_device_variants)
     with open(args.jax_only_json, "w") as fh:
         json.dump(dict(results=res, heave={k: v.tolist() for k, v in heave.items()},
-                       loadavg=loadavg()), fh)
+                       loadavg=harness.loadavg()), fh)
 
 
 def main(argv=None):
@@ -601,17 +469,16 @@ def main(argv=None):
     set_device_count(args.devices)
     if args.jax_only_json:
         return child_main(args)
-    t_start = time.perf_counter()
-    load0 = loadavg()
-    cpu0 = cpu_counters()
-    date = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
-    command = "python3 " + " ".join(shlex.quote(a) for a in [os.path.relpath(__file__, ROOT)] + sys.argv[1:])
+    run = harness.Run("rollout", argv, args.kind, dict(
+        batch=args.batch, duration=args.duration, dt=args.dt, repeats=args.repeats, devices=args.devices,
+        numpy_batch=args.numpy_batch, numpy_duration=args.numpy_duration, road=f"ISO 8608 class {ROAD_CLASS}, "
+        f"{SPEED:g} m/s", single_device=not args.no_single_device and args.devices != 1))
+    t_start = run.t0
     log = lambda s: print(s, flush=True)  # noqa: E731
-    log(f"bench_rollout: batch {args.batch}, {args.duration:g} s, dt {args.dt:g}, repeats {args.repeats}, "
-        f"devices {args.devices}; load average {load0}")
+    log(f"rollout: batch {args.batch}, {args.duration:g} s, dt {args.dt:g}, repeats {args.repeats}, "
+        f"devices {args.devices}; load average {run.load0}")
 
     b = Bench(args)
-    np = b.np
     log(f"roads: {max(args.batch)} x ISO 8608 class {ROAD_CLASS}, {SPEED:g} m/s, {args.duration:g} s")
     b.roads()
     b.peers()
@@ -684,42 +551,49 @@ def main(argv=None):
         log("jax, 1 device (subprocess)")
         with tempfile.TemporaryDirectory() as tmp:
             path = os.path.join(tmp, "one.json")
-            cmd = [sys.executable, os.path.abspath(__file__), "--devices", "1", "--jax-only-json", path,
-                   "--batch", *map(str, args.batch), "--duration", repr(args.duration), "--dt", repr(args.dt),
-                   "--repeats", str(args.repeats), "--single-device-variants", *args.single_device_variants]
-            env = dict(os.environ)
-            env.pop("XLA_FLAGS", None)
-            subprocess.run(cmd, check=True, env=env, cwd=ROOT)
+            cmd = harness.child_command("rollout", [
+                "--devices", "1", "--jax-only-json", path, "--batch", *map(str, args.batch), "--duration",
+                repr(args.duration), "--dt", repr(args.dt), "--repeats", str(args.repeats),
+                "--single-device-variants", *args.single_device_variants])
+            subprocess.run(cmd, check=True, env=harness.child_env(), cwd=ROOT)
             single = json.load(open(path))
         for k, h in single["heave"].items():
             checks.append((f"JAX 1 device vs {b.n_dev} devices, {k}", rel_err(h, jax_heave[k]), None))
 
-    load1 = loadavg()
-    total = time.perf_counter() - t_start
-    cpu1 = cpu_counters()
-    others = max(0.0, ((cpu1[0] - cpu0[0]) - (cpu1[1] - cpu0[1])) / total)   # cores used by others
+    meta = run.result()
     text = report(args, b, jax_res, numba_res, numpy_res, single, checks, analysis,
-                  dict(date=date, command=command, load0=load0, load1=load1, total=total, others=others,
-                       road_time=b.road_time, info=machine_info()))
+                  dict(meta, total=time.perf_counter() - t_start, road_time=b.road_time))
     print()
     print(text)
-    if args.out:
-        out = args.out if os.path.isabs(args.out) else os.path.join(ROOT, args.out)
-        write_section(out, args.kind, text)
-        print(f"\n(written to {os.path.relpath(out, ROOT)}, section '{args.kind}')")
-    bad = [c for c in checks if c[2] is not None and not c[1] <= c[2]]
-    if bad:
-        print("AGREEMENT CHECK FAILED:", bad, file=sys.stderr)
-        return 1
-    return 0
+    record(run, args, b, jax_res, numba_res, numpy_res, single, checks)
+    return run.finish(args.results_dir)
+
+
+def record(run, args, b, jax_res, numba_res, numpy_res, single, checks):
+    """The run's figures, each against numba of the same precision and batch (same run), and its checks."""
+    B0 = 1024 if 1024 in args.batch else args.batch[0]
+    for r in list(numba_res.values()) + jax_res + (single["results"] if single else []):
+        nb = numba_res[(r["prec"], r["B"])]
+        devices = r["devices"] if r["impl"] == "numba" else f"{r['devices']} dev"
+        name = ("numba prange" if r["impl"] == "numba" else f"simulate_metrics {r['variant']}") + \
+            f" {r['prec']} B={r['B']}" + ("" if r["impl"] == "numba" else f" {devices}")
+        if r["impl"] == "numba":
+            if r["prec"] == "float32":
+                run.figure(name, r["vs"], "vehicle-s/s", f"numba prange float64 B={r['B']}",
+                           numba_res[("float64", r["B"])]["vs"], batch=r["B"], precision=r["prec"])
+            continue
+        summary = r["B"] == B0 and r["variant"] in ("kernel", "kernel-xla") and r["devices"] == b.n_dev
+        run.figure(name, r["vs"], "vehicle-s/s", f"numba prange {r['prec']} B={r['B']}", nb["vs"], summary=summary,
+                   batch=r["B"], precision=r["prec"], variant=r["variant"], devices=r["devices"],
+                   compile_s=r.get("compile"), steady_s=r["steady"], median_s=r["median"])
+    for prec, r in numpy_res.items():
+        run.figure(f"NumPy {prec} B={r['B']} x {args.numpy_duration:g} s", r["vs"], "vehicle-s/s",
+                   f"numba prange {prec}, same problem", r["numba_same"], batch=r["B"], precision=prec)
+    for name, err, tol in checks:
+        run.check(name, err, tol)
 
 
 def report(args, b, jax_res, numba_res, numpy_res, single, checks, analysis, meta):
-    import jax
-    import jaxlib
-    import numba
-    import numpy as np
-    info = meta["info"]
     n_dev = b.n_dev
     numba_vs = {k: r["vs"] for k, r in numba_res.items()}
     lines = []
@@ -899,36 +773,13 @@ def report(args, b, jax_res, numba_res, numpy_res, single, checks, analysis, met
                      "the rollout; XLA:CPU does not contract mul+add into FMA without fast-math, so this is the "
                      "elementwise ceiling of XLA's own code, below the chip's FMA peak.")
         lines.append("")
-    # machine
-    lines.append("Machine and versions:")
-    lines.append("")
-    lines.append("```")
-    lines.append(f"date        {meta['date']}")
-    lines.append(f"command     {meta['command']}")
-    if single:
-        lines.append(f"            + subprocess: same script --devices 1 --single-device-variants "
-                     f"{' '.join(args.single_device_variants)} (JAX block only)")
-    lines.append(f"cpu         {info.get('cpu')} ({info.get('simd', '')})"
-                 f"{', virtualised' if info.get('virtualised') else ''}")
-    lines.append(f"cores       {info.get('logical_cpus')} logical, {info.get('physical_cores')} physical; "
-                 f"RAM {info.get('ram_gib')} GiB; caches (per core as seen by cpu0) {info.get('caches')}")
-    lines.append(f"load avg    start {meta['load0']}, end {meta['load1']} (1/5/15 min; the end value includes this run)")
-    lines.append(f"others      other processes used {meta['others']:.2f} of the {os.cpu_count()} CPUs on average during the run")
-    lines.append(f"python      {info.get('python')} ({info.get('platform')})")
-    lines.append(f"versions    jax {jax.__version__}, jaxlib {jaxlib.__version__}, numpy {np.__version__}, "
-                 f"numba {numba.__version__} (threading layer {numba.threading_layer()}, "
-                 f"{numba.get_num_threads()} threads)")
-    lines.append(f"XLA_FLAGS   {os.environ.get('XLA_FLAGS', '')}")
-    lines.append(f"git         {info.get('git')}")
-    lines.append(f"wall        {meta['total']:.0f} s for the whole run (roads {meta['road_time']:.1f} s)")
-    lines.append("```")
-    if meta["others"] > 0.15:
+    lines.append(f"Command `{meta['command']}`; wall {meta['total']:.0f} s (roads {meta['road_time']:.1f} s); "
+                 f"machine, versions and commit in the JSON result.")
+    if meta["load"]["noisy"]:
         lines.append("")
-        lines.append(f"**Noisy machine:** other processes used {meta['others']:.2f} of the {os.cpu_count()} CPUs "
+        lines.append(f"**Noisy machine:** other processes used {meta['load']['other_cpus']:.2f} of the {os.cpu_count()} CPUs "
                      f"on average during this run: absolute figures "
                      "are unreliable, the in-run ratios less so (numba is timed before and after the JAX block).")
     return "\n".join(lines) + "\n"
 
 
-if __name__ == "__main__":
-    sys.exit(main())

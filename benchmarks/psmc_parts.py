@@ -1,4 +1,3 @@
-#!/usr/bin/env python3
 """The PSMC law's parts in the native kernel, each timed alone on one tile, against the RK4 step.
 
 The float64 PSMC pipeline spends most of its extra time (against the passive car) in two functions of
@@ -25,11 +24,12 @@ far above their norm, as the article's M0 = 10 is in a run: kernels that carry a
 
 Usage::
 
-    python3 benchmarks/bench_psmc_parts.py                  # float64 and float32, the working tree
-    python3 benchmarks/bench_psmc_parts.py --against HEAD~1 --precisions float64
-    python3 benchmarks/bench_psmc_parts.py --uniform     # the variant for lanes sharing their constants
+    python3 -m benchmarks psmc-parts                  # float64 and float32, the working tree
+    python3 -m benchmarks psmc-parts --against HEAD~1 --precisions float64
+    python3 -m benchmarks psmc-parts --uniform        # the variant for lanes sharing their constants
 
-Prints only (a development tool; the pipeline figures live in ``bench_pipeline.py``).
+Writes its figures (each part against the RK4 step of the same build, same run; with ``--against``,
+the working tree's parts against the revision's) to ``benchmarks/results/psmc-parts-<stamp>.json``.
 """
 from __future__ import annotations
 
@@ -37,12 +37,10 @@ import argparse
 import os
 import shutil
 import subprocess
-import sys
 import tempfile
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-ROOT = os.path.dirname(HERE)
-sys.path.insert(0, ROOT)
+from . import harness
+from .harness import ROOT
 
 HARNESS = r"""
 #include "rollout.cc"
@@ -170,16 +168,24 @@ def sources(rev, dest):
                 f.write(text)
 
 
-def main():
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def main(argv=None):
+    ap = argparse.ArgumentParser(prog="python3 -m benchmarks psmc-parts", description=__doc__.split("\n\n")[0])
     ap.add_argument("--against", default=None, help="a git revision whose kernel is timed alternately too")
     ap.add_argument("--precisions", nargs="+", default=["float64", "float32"], choices=["float64", "float32"])
-    ap.add_argument("--calls", type=int, default=50000, help="calls per timing (default 50000)")
-    ap.add_argument("--rounds", type=int, default=3, help="alternations, min reported (default 3)")
+    ap.add_argument("--calls", type=int, default=None, help="calls per timing (default 50000; quick 2000)")
+    ap.add_argument("--rounds", type=int, default=None, help="alternations, min reported (default 3; quick 1)")
     ap.add_argument("--uniform", action="store_true",
                     help="time the controller functions' variant for tiles whose lanes share their constants "
                          "(what a batch with one controller runs), where the kernel has it")
-    a = ap.parse_args()
+    harness.add_common(ap)
+    a = ap.parse_args(argv)
+    custom = (a.against is not None or a.uniform or a.precisions != ["float64", "float32"]
+              or a.calls not in (None, 50000) or a.rounds not in (None, 3))
+    kind = "quick" if a.quick else ("custom" if custom else "default")
+    a.calls = a.calls or (2000 if a.quick else 50000)
+    a.rounds = a.rounds or (1 if a.quick else 3)
+    run = harness.Run("psmc-parts", argv, kind, dict(against=a.against, precisions=a.precisions, calls=a.calls,
+                                                      rounds=a.rounds, uniform=a.uniform, tile="one tile"))
     with tempfile.TemporaryDirectory() as tmp:
         kernels = {"tree": None} if a.against is None else {"tree": None, a.against: a.against}
         exe = {}
@@ -203,7 +209,13 @@ def main():
                 print(f"  {k:>10}: rk4 step {rk4:7.2f} | psmc_fuzzy5 {fz:7.2f} ({fz / rk4:.2f}x rk4) | "
                       f"psmc_update {up:7.2f} ({up / rk4:.2f}x), of which the law without the fuzzy system "
                       f"{law:6.2f} ({law / rk4:.2f}x)")
-
-
-if __name__ == "__main__":
-    main()
+                peer = f"rk4 step (tile_sample) {prec}" + ("" if k == "tree" else f", {k}")
+                for part, v in (("psmc_fuzzy5", fz), ("psmc_update", up), ("psmc_update without psmc_fuzzy5", law)):
+                    run.figure(f"{part} {prec}" + ("" if k == "tree" else f", {k}"), v, "ns/car", peer, rk4,
+                               summary=k == "tree" and part != "psmc_update without psmc_fuzzy5", precision=prec,
+                               kernel=k)
+            if a.against is not None:
+                for w, part in enumerate(PARTS):
+                    run.figure(f"{part} {prec}, working tree", best[("tree", w)], "ns/car", f"{part} {prec}, "
+                               f"{a.against}", best[(a.against, w)], summary=True, precision=prec)
+    return run.finish(a.results_dir)

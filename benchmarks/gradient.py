@@ -1,4 +1,3 @@
-#!/usr/bin/env python3
 """Cost of a tuning gradient: time against the forward rollout, forward vs reverse mode, memory.
 
 What is timed is what one :class:`jaxsusp.tune.Tuner` step compiles and runs (except that the
@@ -35,38 +34,29 @@ one takes longer than ``--long`` seconds), the programs of one problem called in
 
 Usage::
 
-    python3 benchmarks/bench_gradient.py             # the default run (~9 min on 2 cores)
-    python3 benchmarks/bench_gradient.py --quick     # smoke run (~3 min: 2 s roads, small batches), prints only
-    python3 benchmarks/bench_gradient.py --no-memory --precisions float64 --out ''
+    python3 -m benchmarks gradient             # the default run (~8 min on 2 cores)
+    python3 -m benchmarks gradient --quick     # smoke run (~3 min: 2 s roads, small batches)
+    python3 -m benchmarks gradient --no-memory --precisions float64
 
-The default run writes its tables into ``benchmarks/RESULTS.md`` between the markers
-``<!-- bench_gradient:auto:begin -->`` and ``<!-- bench_gradient:auto:end -->``, inside the section
-``<!-- bench_gradient:begin -->`` ... ``<!-- bench_gradient:end -->`` (appended at the end of the file
-if absent; the rest of the file, including hand-written text inside the section but outside the
-auto block, is left alone); ``--quick`` and custom runs only print unless ``--out`` is given.
+Prints the tables; every run writes its figures (each gradient against the forward rollout of the same
+batch, same process; each memory figure against the forward-only child) to
+``benchmarks/results/gradient-<stamp>.json`` (``--results-dir``).
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import datetime
 import json
 import os
-import re
 import shlex
 import subprocess
 import sys
 import tempfile
 import time
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-ROOT = os.path.dirname(HERE)
-sys.path.insert(0, HERE)
-from bench_rollout import cpu_counters, loadavg, machine_info, md_table, set_device_count  # noqa: E402
+from . import harness
+from .harness import ROOT, loadavg, md_table, set_device_count
 
-RESULTS = os.path.join("benchmarks", "RESULTS.md")
-BEGIN, END = "<!-- bench_gradient:begin -->", "<!-- bench_gradient:end -->"
-AUTO_BEGIN, AUTO_END = "<!-- bench_gradient:auto:begin -->", "<!-- bench_gradient:auto:end -->"
 TARGET_RATIO = 5.0          # gradient step / forward rollout, up to 16 parameters
 TARGET_EXTRA_GB = 1.0       # extra memory of the gradient, 1024 roads x 10 s
 #: the tuned parameter sets: label -> (family, names); sizes checked at run time
@@ -83,10 +73,9 @@ MODES = ("reverse", "forward")
 # arguments
 # ---------------------------------------------------------------------------------------------
 def parse_args(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+    ap = argparse.ArgumentParser(prog="python3 -m benchmarks gradient", description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true",
-                    help="smoke run: 2 s roads, batches 64 / 16 / 256, float64 only, prints only")
+    harness.add_common(ap, "smoke run: 2 s roads, batches 64 / 16 / 256, float64 only")
     ap.add_argument("--duration", type=float, default=None, help="seconds per road (default 10; quick 2)")
     ap.add_argument("--dt", type=float, default=1e-3, help="RK4 step [s] (default 1e-3)")
     ap.add_argument("--warmup", type=float, default=None, help="dropped from the metrics [s] (default 2; quick 0.5)")
@@ -110,8 +99,6 @@ def parse_args(argv=None):
                     help="a figure whose first timed call exceeds this many seconds is timed once (default 12)")
     ap.add_argument("--n-val", type=int, default=16, help="held-out roads of the passive reference (16)")
     ap.add_argument("--devices", type=int, default=os.cpu_count(), help="host devices (default os.cpu_count())")
-    ap.add_argument("--out", default=None, help=f"markdown file for the results section (default run: {RESULTS}; "
-                                                "quick/custom: none; '' for none)")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)       # internal: timing | memory
     ap.add_argument("--json", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--case", default=None, help=argparse.SUPPRESS)        # memory child: grad | fwd
@@ -133,8 +120,6 @@ def parse_args(argv=None):
     a.scaling_batch = a.scaling_batch or (16 if q else 64)
     a.memory_batch = a.memory_batch or (256 if q else 1024)
     a.nockpt_batches = a.nockpt_batches or ([16] if q else [32, 64])
-    if a.out is None:
-        a.out = RESULTS if a.kind == "default" else ""
     return a
 
 
@@ -315,9 +300,9 @@ def run_child(argv, log, timeout=1800):
     """Run this script as a child; returns (json result, ru_maxrss bytes, wall s)."""
     fd, path = tempfile.mkstemp(suffix=".json", prefix="bench_gradient_")
     os.close(fd)
-    cmd = [sys.executable, os.path.abspath(__file__)] + argv + ["--json", path]
+    cmd = harness.child_command("gradient", argv + ["--json", path])
     t0 = time.perf_counter()
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=None, stderr=None)
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=None, stderr=None, env=harness.child_env())
     try:
         deadline = time.monotonic() + timeout
         while True:
@@ -504,29 +489,8 @@ def report(args, timing, memory, meta):
                      + f"), i.e. about **{est / 1e9:.0f} GB for {target_B} roads** (linear extrapolation, "
                        f"not run).")
         L.append("")
-    # ---- machine
-    info = meta["info"]
-    L.append("Machine and versions:")
-    L.append("")
-    L.append("```")
-    L.append(f"date        {meta['date']}")
-    L.append(f"command     {meta['command']}")
-    L.append("            (children: the same script with --child timing|memory, one process per precision "
-             "for items 1-2, two per memory figure)")
-    L.append(f"cpu         {info.get('cpu')} ({info.get('simd', '')})"
-             f"{', virtualised' if info.get('virtualised') else ''}")
-    L.append(f"cores       {info.get('logical_cpus')} logical, {info.get('physical_cores')} physical; "
-             f"RAM {info.get('ram_gib')} GiB")
-    L.append(f"load avg    start {meta['load0']}, end {meta['load1']} (1/5/15 min; the end value includes this run); "
-             f"per problem: {' '.join(str(x[0]) for res in timing.values() for x in res['load'][1:])}")
-    L.append(f"others      other processes used {meta['others']:.2f} of the {os.cpu_count()} CPUs on average "
-             "during the run")
-    L.append(f"python      {info.get('python')} ({info.get('platform')})")
-    L.append(f"versions    {', '.join(f'{k} {v}' for k, v in meta['versions'].items())}")
-    L.append(f"XLA_FLAGS   --xla_force_host_platform_device_count={args.devices} (children)")
-    L.append(f"git         {info.get('git')}")
-    L.append(f"wall        {meta['total']:.0f} s for the whole run")
-    L.append("```")
+    L.append(f"Command `{meta['command']}` (children: the same subcommand with --child timing|memory); wall "
+             f"{meta['total']:.0f} s; machine, versions and commit in the JSON result.")
     if meta["others"] > 0.15:
         L.append("")
         L.append(f"**Noisy machine:** other processes used {meta['others']:.2f} of the {os.cpu_count()} CPUs on "
@@ -535,45 +499,17 @@ def report(args, timing, memory, meta):
     return "\n".join(L) + "\n"
 
 
-def write_section(path, text):
-    """Replace the auto block inside this script's section (re-reading the file just before)."""
-    auto = f"{AUTO_BEGIN}\n{text.rstrip()}\n{AUTO_END}"
-    old = open(path).read() if os.path.exists(path) else "# Benchmark results\n"
-    pat_auto = re.compile(re.escape(AUTO_BEGIN) + r".*?" + re.escape(AUTO_END), re.S)
-    pat_sec = re.compile(re.escape(BEGIN) + r".*?" + re.escape(END), re.S)
-    if pat_auto.search(old):
-        new = pat_auto.sub(lambda _: auto, old)
-    elif pat_sec.search(old):
-        new = pat_sec.sub(lambda m: m.group(0)[:-len(END)].rstrip() + "\n\n" + auto + "\n" + END, old)
-    else:
-        new = old.rstrip("\n") + f"\n\n{BEGIN}\n{auto}\n{END}\n"
-    with open(path, "w") as fh:
-        fh.write(new)
-
-
-def versions():
-    from importlib import metadata
-    out = {}
-    for name in ("jaxsusp", "jax", "jaxlib", "numpy", "optax"):
-        try:
-            out[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            out[name] = None
-    return out
-
-
 def main(argv=None):
     args = parse_args(argv)
     if args.child:
         set_device_count(args.devices)
         return child_timing(args) if args.child == "timing" else child_memory(args)
-    t_start = time.perf_counter()
-    cpu0 = cpu_counters()
-    load0 = loadavg()
-    date = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
-    command = "python3 " + " ".join(shlex.quote(a) for a in [os.path.relpath(__file__, ROOT)] + sys.argv[1:])
+    run = harness.Run("gradient", argv, args.kind, {
+        k: getattr(args, k) for k in ("duration", "dt", "warmup", "checkpoint_every", "batch", "problems", "precisions",
+                                      "scaling_batch", "scaling_problems", "no_scaling", "memory_problem",
+                                      "memory_batch", "nockpt_batches", "no_memory", "repeats", "long", "devices")})
     log = lambda s: print(s, flush=True)  # noqa: E731
-    log(f"bench_gradient ({args.kind}): load {load0}")
+    log(f"gradient ({args.kind}): load {run.load0}")
     base = common_argv(args)
     timing = {}
     for prec in args.precisions:
@@ -597,19 +533,39 @@ def main(argv=None):
                     f"(VmHWM {res['end'].get('VmHWM', 0) / 1e9:.2f} GB during the call, compile {res['compile_s']:.1f} s, "
                     f"call {res['run_s']:.1f} s, XLA temp {gb(res['temp_bytes'])} GB; {wall:.0f} s)")
             memory[(ck, B)] = d
-    cpu1 = cpu_counters()
-    total = time.perf_counter() - t_start
-    others = max(0.0, ((cpu1[0] - cpu0[0]) - (cpu1[1] - cpu0[1])) / total)
-    meta = dict(date=date, command=command, load0=load0, load1=loadavg(), total=total, others=others,
-                info=machine_info(), versions=versions())
+    meta = run.result()
+    meta.update(total=meta["wall_s"], others=meta["load"]["other_cpus"] or 0.0)
     text = report(args, timing, memory, meta)
     print()
     print(text)
-    if args.out:
-        write_section(os.path.join(ROOT, args.out) if not os.path.isabs(args.out) else args.out, text)
-        print(f"written: {args.out}")
-    return 0
+    record(run, args, timing, memory)
+    return run.finish(args.results_dir)
 
 
-if __name__ == "__main__":
-    sys.exit(main())
+MODE_NAMES = {"value": "forward", "value-xla": "forward (XLA engine)", "reverse": "reverse-mode gradient",
+              "forward": "forward-mode gradient", "reverse-xla": "reverse-mode gradient (XLA engine)"}
+
+
+def record(run, args, timing, memory):
+    """Each gradient's steady time against the forward rollout of the same problem and batch (same process),
+    each memory figure against the forward-only child of the same batch."""
+    rows = [r for res in timing.values() for r in res["rows"]]
+    fwd = {(r["item"], r["precision"], r["problem"]): r for r in rows if r["mode"] == "value"}
+    for r in rows:
+        base = fwd.get((r["item"], r["precision"], r["problem"]))
+        if r["mode"] == "value" or base is None:
+            continue
+        B = args.batch if r["item"] == 1 else args.scaling_batch
+        run.figure(f"{r['problem']} {r['precision']} B={B}: {MODE_NAMES[r['mode']]}", r["steady"], "s",
+                   f"forward {r['problem']} {r['precision']} B={B}", base["steady"],
+                   summary=r["item"] == 1 and r["mode"] in ("reverse", "reverse-xla", "value-xla")
+                   and r["problem"] != "psmc-64", problem=r["problem"], precision=r["precision"], mode=r["mode"],
+                   n_params=r["n_params"], batch=B, compile_s=r["compile_s"], item=r["item"])
+        if r.get("mode_agreement") is not None:
+            run.check(f"{r['problem']} {r['precision']} {r['mode']} vs forward-mode gradient (max rel)",
+                      r["mode_agreement"])
+        run.check(f"{r['problem']} {r['precision']} {r['mode']}: finite", 0.0 if r["finite"] else 1.0, 0.0)
+    for (ck, B), d in memory.items():
+        run.figure(f"peak RSS, reverse-mode gradient {args.memory_problem} B={B}, checkpoint_every={ck}",
+                   d["grad"]["maxrss"] / 1e9, "GB", f"forward only, B={B}", d["fwd"]["maxrss"] / 1e9,
+                   summary=ck != "none", batch=B, checkpoint_every=ck)

@@ -1,4 +1,3 @@
-#!/usr/bin/env python3
 """Throughput, scaling, FLOP efficiency and memory of the FULL sweep pipeline.
 
 The pipeline is what ``jaxsusp sweep`` runs for every chunk of cars: ISO 8608 roads generated
@@ -40,43 +39,36 @@ on the same machine:
 
 Usage::
 
-    python3 benchmarks/bench_pipeline.py            # the default run (~6-7 min on 2 cores)
-    python3 benchmarks/bench_pipeline.py --quick    # smoke run (< 1 min), prints only
-    python3 benchmarks/bench_pipeline.py --no-memory --no-scaling --out ''
+    python3 -m benchmarks pipeline            # the default run (~6-7 min on 2 cores)
+    python3 -m benchmarks pipeline --quick    # smoke run (< 1 min)
+    python3 -m benchmarks pipeline --no-memory --no-scaling
 
-The default run writes its results into ``benchmarks/RESULTS.md`` between the markers
-``<!-- bench_pipeline:begin -->`` and ``<!-- bench_pipeline:end -->`` (appended if absent; the rest
-of the file is left alone) and the plot ``benchmarks/pipeline_scaling.png``; ``--quick`` and
-custom runs only print, unless ``--out`` / ``--plot`` are given.
+Prints the tables; every run writes its figures (each against its peer measured in the same run) and
+checks to ``benchmarks/results/pipeline-<stamp>.json`` (``--results-dir``). The default run also draws
+``benchmarks/pipeline_scaling.png``; other runs only where ``--plot`` is given.
 """
 from __future__ import annotations
 
 import argparse
-import datetime
 import inspect
 import json
 import math
 import os
 import re
-import shlex
 import statistics
 import subprocess
 import tempfile
 import sys
 import time
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-ROOT = os.path.dirname(HERE)
-for _p in (HERE, os.path.join(ROOT, "tests")):
-    if _p not in sys.path:
-        sys.path.insert(0, _p)
+from . import harness
+from .harness import ROOT, fmt_s, md_table, rel_err, set_device_count, timed
+from .rollout import while_body_counts
 
-# machine/version reporting and helpers shared with the rollout benchmark (they import no jax)
-from bench_rollout import (cpu_counters, fmt_s, loadavg, machine_info, md_table, set_device_count,  # noqa: E402
-                           timed, while_body_counts)
+if os.path.join(ROOT, "tests") not in sys.path:       # tests/reference_model.py: the scipy peer's right-hand side
+    sys.path.insert(0, os.path.join(ROOT, "tests"))
 
 ROAD_CLASS, SPEED, SEED = "C", 20.0, 0
-MARK_BEGIN, MARK_END = "<!-- bench_pipeline:begin -->", "<!-- bench_pipeline:end -->"
 CONTROLLERS = ("passive", "passive-xla", "skyhook", "psmc", "psmc-xla", "lqr")   # -xla: engine="xla"
 PRECISIONS = ("float32", "float64")
 DEF = dict(batch=1024, duration=10.0, repeats=3, paired_repeats=30,
@@ -95,9 +87,9 @@ TARGET_X_NUMBA_F32, TARGET_X_NUMBA_F64, TARGET_PSMC, TARGET_PEAK = 3.0, 1.0, 0.5
 # arguments (before jax is imported)
 # ---------------------------------------------------------------------------------------------
 def parse_args(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+    ap = argparse.ArgumentParser(prog="python3 -m benchmarks pipeline", description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true", help="smoke run (< 1 min): small problem, few configurations")
+    harness.add_common(ap, "smoke run (< 1 min): small problem, few configurations")
     ap.add_argument("--batch", type=int, default=None, help="cars per call for item 1 (default 1024)")
     ap.add_argument("--duration", type=float, default=None, help="simulated seconds per car for item 1 (default 10)")
     ap.add_argument("--dt", type=float, default=1e-3, help="RK4 step [s] (default 1e-3)")
@@ -126,8 +118,6 @@ def parse_args(argv=None):
     ap.add_argument("--no-scaling", action="store_true")
     ap.add_argument("--no-memory", action="store_true")
     ap.add_argument("--no-peers", action="store_true", help="skip NumPy and scipy (numba is always run)")
-    ap.add_argument("--out", default=None, help="markdown file for the results section ('' for none; default "
-                    "benchmarks/RESULTS.md for the default run, none otherwise)")
     ap.add_argument("--plot", default=None, help="scaling plot ('' for none; default benchmarks/pipeline_scaling.png "
                     "for the default run, none otherwise)")
     ap.add_argument("--memory-child", default=None, help=argparse.SUPPRESS)   # internal: one memory run
@@ -153,8 +143,6 @@ def parse_args(argv=None):
     elif a.precisions != list(PRECISIONS):
         custom = True
     a.kind = "quick" if a.quick else ("custom" if custom or a.no_scaling or a.no_memory or a.no_peers else "default")
-    if a.out is None:
-        a.out = os.path.join("benchmarks", "RESULTS.md") if a.kind == "default" else ""
     if a.plot is None:
         a.plot = os.path.join("benchmarks", "pipeline_scaling.png") if a.kind == "default" else ""
     a.argv = list(argv)
@@ -341,12 +329,10 @@ def run_memory(args, log):
         else:               # the others: the sweep configuration only (for the cost table)
             cfgs.append(dict(prec=prec, road="stream", B=args.memory_batch, duration=args.duration))
     for cfg in cfgs:
-        cmd = [sys.executable, os.path.abspath(__file__), "--devices", str(args.devices), "--dt", repr(args.dt),
-               "--warmup", repr(args.warmup), "--chunk-steps", str(args.chunk_steps),
-               "--memory-child", json.dumps(cfg)]
-        env = dict(os.environ)
-        env.pop("XLA_FLAGS", None)
-        p = subprocess.run(cmd, env=env, cwd=ROOT, capture_output=True, text=True)
+        cmd = harness.child_command("pipeline", ["--devices", str(args.devices), "--dt", repr(args.dt), "--warmup",
+                                                 repr(args.warmup), "--chunk-steps", str(args.chunk_steps),
+                                                 "--memory-child", json.dumps(cfg)])
+        p = subprocess.run(cmd, env=harness.child_env(), cwd=ROOT, capture_output=True, text=True)
         line = [s for s in p.stdout.splitlines() if s.startswith("MEMORY_RESULT ")]
         if p.returncode or not line:
             log(f"  memory run {cfg} failed: {p.stderr[-2000:]}")
@@ -457,7 +443,8 @@ class Bench:
     # -- peers ----------------------------------------------------------------------------------
     def numba_setup(self):
         import numba
-        import peers
+
+        from . import peers
         numba.set_num_threads(os.cpu_count())
         self.numba, self.peers = numba, peers
         self.p = peers.params_tuple(peers.PAPER)
@@ -595,7 +582,7 @@ def native_fma_peak(precisions, iters=20_000_000, repeats=3) -> dict:
     import shutil
     if shutil.which("gcc") is None:
         return {}
-    from bench_fused import build
+    from .fused import build
     out = {}
     with tempfile.TemporaryDirectory() as tmp:
         lib = build(tmp)
@@ -610,30 +597,24 @@ def native_fma_peak(precisions, iters=20_000_000, repeats=3) -> dict:
     return out
 
 
-def rel_err(a, b):
-    import numpy as np
-    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
-    return float(np.max(np.abs(a - b) / np.maximum(np.abs(b), 1e-300)))
-
-
 def main(argv=None):
     args = parse_args(argv)
     set_device_count(args.devices)
     if args.memory_child:
         return memory_child(args)
-    t_start = time.perf_counter()
-    load0, cpu0 = loadavg(), cpu_counters()
-    date = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
-    command = "python3 " + " ".join(shlex.quote(a) for a in [os.path.relpath(__file__, ROOT)] + args.argv)
+    run = harness.Run("pipeline", args.argv, args.kind, {
+        k: getattr(args, k) for k in ("batch", "duration", "dt", "warmup", "chunk_steps", "repeats", "devices",
+                                      "paired_repeats", "controllers", "precisions", "no_scaling", "no_memory",
+                                      "no_peers")})
+    t_start, load0 = run.t0, run.load0
     log = lambda s: print(s, flush=True)  # noqa: E731
-    log(f"bench_pipeline ({args.kind}): batch {args.batch} x {args.duration:g} s, dt {args.dt:g}, warmup "
+    log(f"pipeline ({args.kind}): batch {args.batch} x {args.duration:g} s, dt {args.dt:g}, warmup "
         f"{args.warmup:g} s, chunk {args.chunk_steps}, repeats {args.repeats}, devices {args.devices}; "
         f"load average {load0}")
     b = Bench(args)
     np = b.np
     B, D = args.batch, args.duration
     n = b.n_steps(D, args.dt)
-    R = {"load0": load0, "date": date, "command": command}
 
     # ---- roads for the peers, numba round 1 ----
     log("roads for the peers (iso8608 vmapped, the stream's keys)")
@@ -825,11 +806,7 @@ def main(argv=None):
         log("memory (one fresh process per configuration)")
         mem = run_memory(args, log)
 
-    load1 = loadavg()
-    total = time.perf_counter() - t_start
-    cpu1 = cpu_counters()
-    others = max(0.0, ((cpu1[0] - cpu0[0]) - (cpu1[1] - cpu0[1])) / total)
-    R.update(load1=load1, total=total, others=others, info=machine_info())
+    R = dict(run.result(), total=time.perf_counter() - t_start)
     if args.plot and scal_b and scal_d:
         path = args.plot if os.path.isabs(args.plot) else os.path.join(ROOT, args.plot)
         plot(path, scal_b, scal_d, numba, args)
@@ -838,15 +815,55 @@ def main(argv=None):
                   native_peak, numba_same, paired)
     print()
     print(text)
-    if args.out:
-        out = args.out if os.path.isabs(args.out) else os.path.join(ROOT, args.out)
-        write_section(out, text)
-        print(f"(written to {os.path.relpath(out, ROOT)} between {MARK_BEGIN} and {MARK_END})")
-    bad = [c for c in checks if c[2] is not None and not c[1] <= c[2]]
-    if bad:
-        print("CHECK FAILED:", bad, file=sys.stderr)
-        return 1
-    return 0
+    record(run, args, pipe, pre, numba, numba_same, paired, peers, checks, mem)
+    return run.finish(args.results_dir)
+
+
+def record(run, args, pipe, pre, numba, numba_same, paired, peers, checks, mem):
+    """The run's figures, each against its peer of the same run: numba passive (same precision, same
+    roads), passive (PSMC's throughput ratio, interleaved), and its checks."""
+    B, D = args.batch, args.duration
+    cfg = dict(batch=B, duration=D)
+    for prec in args.precisions:
+        nb = numba[prec]["vs"]
+        run.figure(f"numba prange {prec}, roads generated apart", numba[prec]["vs_with_roads"], "vehicle-s/s",
+                   f"numba prange {prec}, roads excluded", nb, precision=prec, **cfg)
+        if prec in numba_same:
+            run.figure(f"numba pipeline_numba {prec} (the same work)", numba_same[prec]["vs"], "vehicle-s/s",
+                       f"numba prange {prec}, roads excluded", nb, precision=prec, **cfg)
+        for c in args.controllers:
+            r = pipe[(c, prec)]
+            run.figure(f"pipeline {c} {prec}", r["vs"], "vehicle-s/s", f"numba prange {prec}, roads excluded", nb,
+                       summary=c in ("passive", "psmc", "passive-xla", "psmc-xla"), precision=prec, controller=c,
+                       compile_s=r["compile"], steady_s=r["steady"], median_s=r["median"], **cfg)
+            if c == "passive" and prec in numba_same:
+                run.figure(f"pipeline passive {prec} vs the same work in numba", r["vs"], "vehicle-s/s",
+                           f"numba pipeline_numba {prec}", numba_same[prec]["vs"], precision=prec, **cfg)
+        run.figure(f"passive {prec}, pre-generated roads", pre[prec]["vs"], "vehicle-s/s",
+                   f"numba prange {prec}, roads excluded", nb, precision=prec, **cfg)
+        if prec in paired:
+            p = paired[prec]
+            run.figure(f"psmc {prec} (interleaved, {args.paired_repeats} rounds)",
+                       B * D / min(p["times"]["psmc"]), "vehicle-s/s", f"passive {prec} (interleaved)",
+                       B * D / min(p["times"]["passive"]), summary=True, precision=prec,
+                       median_round_ratio=p["median"], **cfg)
+    for (impl, prec), r in peers.items():
+        peer = numba.get(prec) or numba.get("float64")
+        run.figure(f"{'NumPy' if impl == 'numpy' else 'scipy DOP853'} {prec} {r['B']} x {r['duration']:g} s",
+                   r["vs"], "vehicle-s/s", f"numba prange {prec}" + (", same problem" if impl == "numpy" else ""),
+                   r.get("numba_same", peer["vs"]), precision=prec, batch=r["B"], duration=r["duration"])
+    base = {(m["prec"], m["duration"]): m for m in mem if m["road"] == "stream"}
+    for m in mem:
+        if m["road"] == "array" and (m["prec"], m["duration"]) in base:
+            run.figure(f"peak RSS, {m['prec']} {m['B']} x {m['duration']:g} s, pre-generated roads",
+                       m["peak_kb"] / 2**20, "GiB", "roads in the rollout", base[(m["prec"], m["duration"])]["peak_kb"]
+                       / 2**20, precision=m["prec"], batch=m["B"], duration=m["duration"])
+        elif m["road"] == "stream":
+            run.figure(f"peak RSS, {m['prec']} {m['B']} x {m['duration']:g} s, roads in the rollout",
+                       m["peak_kb"] / 2**20, "GiB", "after imports", m["base_rss_kb"] / 2**20, precision=m["prec"],
+                       batch=m["B"], duration=m["duration"])
+    for name, err, tol in checks:
+        run.check(name, err, tol)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -900,15 +917,6 @@ def plot(path, scal_b, scal_d, numba, args):
     plt.close(fig)
 
 
-def write_section(path, text):
-    block = f"{MARK_BEGIN}\n{text.rstrip()}\n{MARK_END}\n"
-    old = open(path).read() if os.path.exists(path) else ""
-    pat = re.compile(re.escape(MARK_BEGIN) + r".*?" + re.escape(MARK_END) + r"\n?", re.S)
-    new = pat.sub(lambda _: block, old) if pat.search(old) else old.rstrip("\n") + "\n\n" + block
-    with open(path, "w") as fh:
-        fh.write(new)
-
-
 def hitmiss(ok):
     return "**hit**" if ok else "**MISSED**"
 
@@ -918,12 +926,7 @@ def report(args, b, R, pipe, pre, numba, gen, peers, checks, cost, road_fl, peak
     numba_same = numba_same or {}
     paired = paired or {}
     native_peak = native_peak or {}
-    import jax
-    import jaxlib
-    import numba as nb_mod
-    import numpy as np
-    import scipy
-    info = R["info"]
+    info = R["machine"]
     B, D = args.batch, args.duration
     n = b.n_steps(D, args.dt)
     n_dev = b.n_dev
@@ -931,7 +934,7 @@ def report(args, b, R, pipe, pre, numba, gen, peers, checks, cost, road_fl, peak
     L = []
     L.append(f"## Full sweep pipeline ({args.kind} run, {R['date']})")
     L.append("")
-    L.append(f"`benchmarks/bench_pipeline.py`: what a sweep chunk runs. ISO 8608 class {ROAD_CLASS} roads at "
+    L.append(f"`python3 -m benchmarks pipeline`: what a sweep chunk runs. ISO 8608 class {ROAD_CLASS} roads at "
              f"{SPEED:g} m/s generated **inside** the rollout (`iso8608_stream`, {args.chunk_steps} samples per chunk), "
              f"RK4 at dt = {args.dt * 1e3:g} ms, `simulate_metrics(..., warmup={args.warmup:g})` with its default "
              f"metrics (ISO 2631 weightings, band filters, peaks, divergence flags), batch {B} x {D:g} s "
@@ -1188,30 +1191,11 @@ def report(args, b, R, pipe, pre, numba, gen, peers, checks, cost, road_fl, peak
     L.append("")
     L.extend(analysis(args, b, pipe, pre, numba, gen, cost, road_fl, peak, ach, tg, scal_b, mem, native_peak))
     L.append("")
-    # ---- machine
-    L.append("Machine and versions:")
-    L.append("")
-    L.append("```")
-    L.append(f"date        {R['date']}")
-    L.append(f"command     {R['command']}")
-    L.append("            + one subprocess per memory configuration (same script, --memory-child)")
-    L.append(f"cpu         {info.get('cpu')} ({info.get('simd', '')}){', virtualised' if info.get('virtualised') else ''}")
-    L.append(f"cores       {info.get('logical_cpus')} logical, {info.get('physical_cores')} physical; RAM "
-             f"{info.get('ram_gib')} GiB; caches (per core as seen by cpu0) {info.get('caches')}")
-    L.append(f"load avg    start {R['load0']}, end {R['load1']} (1/5/15 min; the end value includes this run)")
-    L.append(f"others      other processes used {R['others']:.2f} of the {os.cpu_count()} CPUs on average during the run")
-    L.append(f"python      {info.get('python')} ({info.get('platform')})")
-    L.append(f"versions    jax {jax.__version__}, jaxlib {jaxlib.__version__}, numpy {np.__version__}, scipy "
-             f"{scipy.__version__}, numba {nb_mod.__version__} (threading layer {nb_mod.threading_layer()}, "
-             f"{nb_mod.get_num_threads()} threads)")
-    L.append(f"XLA_FLAGS   {os.environ.get('XLA_FLAGS', '')}")
-    L.append(f"git         {info.get('git')}")
-    L.append(f"wall        {R['total']:.0f} s for the whole run")
-    L.append("```")
-    if R["others"] > 0.15:
+    L.append(f"Command `{R['command']}`; wall {R['total']:.0f} s; machine, versions and commit in the JSON result.")
+    if R["load"]["noisy"]:
         L.append("")
-        L.append(f"**Noisy machine:** other processes used {R['others']:.2f} of the {os.cpu_count()} CPUs on average "
-                 "during this run; absolute figures are unreliable, the in-run ratios less so.")
+        L.append(f"**Noisy machine:** other processes used {R['load']['other_cpus']:.2f} of the {os.cpu_count()} CPUs "
+                 "on average during this run; absolute figures are unreliable, the in-run ratios less so.")
     return "\n".join(L) + "\n"
 
 
@@ -1280,7 +1264,3 @@ def analysis(args, b, pipe, pre, numba, gen, cost, road_fl, peak, ach, tg, scal_
                      "(the road array, its batch-last copy and the generator's temporaries grow with the duration)"
             out.append(s + ".")
     return out
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,8 +1,7 @@
-#!/usr/bin/env python3
 """How fast a fused C kernel runs the passive rollout, against numba and jaxsusp (issue 2's target).
 
 Issue 2 asks for the passive rollout at 3x a numba ``prange`` peer in float32 and ahead of it in
-float64; ``bench_rollout.py`` measures it (the XLA engine ran at 0.4-0.7x; the library's own native kernel,
+float64; the ``rollout`` benchmark measures it (the XLA engine ran at 0.4-0.7x; the library's own native kernel,
 :mod:`jaxsusp.native`, since 2026-12-17 at 3.8x / 2.1x). This script measures, in one process
 and on the same roads (1024 cars x 10 s, dt = 1 ms, the RK4 and road convention of ``peers.py``):
 
@@ -17,24 +16,19 @@ and on the same roads (1024 cars x 10 s, dt = 1 ms, the RK4 and road convention 
 
 It prints vehicle-seconds per wall-second (best of ``--repeats`` calls after a warm-up) and the
 ratios to numba, checks that C and numba agree (sum of squared heave acceleration and final
-state), and writes the table between ``<!-- bench_fused:begin -->`` and ``<!-- bench_fused:end -->``
-in ``benchmarks/RESULTS.md``: the default run does, a run with any other option only prints unless
-``--out FILE`` is given (as the other benchmarks; ``--out ''`` prints only).
+state), and writes the figures to ``benchmarks/results/fused-<stamp>.json`` (``--results-dir``).
 Needs gcc with OpenMP and numba (the ``bench`` extra); about 1 minute on 2 cores.
 
-    python3 benchmarks/bench_fused.py [--batch 1024] [--seconds 10] [--repeats 3] [--out '']
+    python3 -m benchmarks fused [--batch 1024] [--seconds 10] [--repeats 3] [--quick]
 """
 from __future__ import annotations
 
 import argparse
 import ctypes
-import datetime
 import os
 import shutil
 import subprocess
-import sys
 import tempfile
-import time
 
 N_CORES = os.cpu_count() or 1
 os.environ.setdefault("XLA_FLAGS", f"--xla_force_host_platform_device_count={N_CORES}")
@@ -42,13 +36,10 @@ os.environ.setdefault("OMP_NUM_THREADS", str(N_CORES))
 
 import numpy as np  # noqa: E402
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path.insert(0, HERE)
-from bench_gradient import versions  # noqa: E402
-from bench_rollout import machine_info, md_table  # noqa: E402
-from peers import PAPER, _constants, params_tuple, rk4_rollout_numba  # noqa: E402
+from . import harness  # noqa: E402
+from .harness import HERE, best_of, md_table  # noqa: E402
+from .peers import PAPER, _constants, params_tuple, rk4_rollout_numba  # noqa: E402
 
-BEGIN, END = "<!-- bench_fused:begin -->", "<!-- bench_fused:end -->"
 TILE = 64
 
 
@@ -78,34 +69,30 @@ def fused(lib, qT: np.ndarray, c: tuple, dt: float):
     return s, xf.T
 
 
-def best_of(fn, repeats: int) -> float:
-    fn()                                          # warm-up (compiles the JAX program)
-    best = np.inf
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
-
-
 DEFAULTS = dict(batch=1024, seconds=10.0, repeats=3)
+QUICK = dict(batch=128, seconds=0.5, repeats=2)
 
 
 def parse_args(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--batch", type=int, default=DEFAULTS["batch"], help="cars (a multiple of 64)")
-    ap.add_argument("--seconds", type=float, default=DEFAULTS["seconds"], help="simulated seconds per car")
-    ap.add_argument("--repeats", type=int, default=DEFAULTS["repeats"], help="timed calls (best of)")
-    ap.add_argument("--out", default=None, help="file to write the section into ('' prints only)")
+    ap = argparse.ArgumentParser(prog="python3 -m benchmarks fused", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--batch", type=int, default=None, help="cars (a multiple of 64; default 1024, quick 128)")
+    ap.add_argument("--seconds", type=float, default=None, help="simulated seconds per car (default 10, quick 0.5)")
+    ap.add_argument("--repeats", type=int, default=None, help="timed calls (best of; default 3, quick 2)")
+    harness.add_common(ap)
     args = ap.parse_args(argv)
-    if args.out is None:
-        default = all(getattr(args, k) == v for k, v in DEFAULTS.items())
-        args.out = os.path.join("benchmarks", "RESULTS.md") if default else ""
+    custom = any(getattr(args, k) not in (None, v) for k, v in DEFAULTS.items())
+    args.kind = "quick" if args.quick else ("custom" if custom else "default")
+    for k, v in (QUICK if args.quick else DEFAULTS).items():
+        if getattr(args, k) is None:
+            setattr(args, k, v)
     return args
 
 
 def main(argv=None):
     args = parse_args(argv)
+    run = harness.Run("fused", argv, args.kind, dict(batch=args.batch, seconds=args.seconds, dt=1e-3,
+                                                      repeats=args.repeats, tile=TILE, road="synthetic random walk",
+                                                      omp_threads=os.environ.get("OMP_NUM_THREADS")))
     import jax
 
     import jaxsusp as js
@@ -129,29 +116,27 @@ def main(argv=None):
                  "C SIMD": best_of(lambda: fused(lib, qT, c, dt), args.repeats),
                  "jaxsusp": best_of(run_jax, args.repeats)}
             (s_n, x_n), (s_c, x_c) = rk4_rollout_numba(p, q, dt), fused(lib, qT, c, dt)
+            rel_s, abs_x = float(np.max(np.abs(s_c - s_n) / np.abs(s_n))), float(np.max(np.abs(x_c - x_n)))
             checks.append(f"{precision}: C against numba, sum of squared heave acceleration max rel. diff "
-                          f"{float(np.max(np.abs(s_c - s_n) / np.abs(s_n))):.1e}, final state max abs. diff "
-                          f"{float(np.max(np.abs(x_c - x_n))):.1e}")
+                          f"{rel_s:.1e}, final state max abs. diff {abs_x:.1e}")
+            run.check(f"{precision}: C vs numba, sum of squared heave acceleration (max rel)", rel_s,
+                      1e-12 if precision == "float64" else None)
+            run.check(f"{precision}: C vs numba, final state (max abs)", abs_x)
             vs = args.batch * args.seconds
             for name, sec in t.items():
                 rows.append({"precision": precision, "implementation": name, "seconds": sec,
                              "vehicle_s_per_s": vs / sec, "x_numba": t["numba"] / sec})
+                if name != "numba":
+                    run.figure(f"{name} {precision}", vs / sec, "vehicle-s/s", f"numba prange {precision}",
+                               vs / t["numba"], summary=True, precision=precision, steady_s=sec)
             print(", ".join(f"{precision} {n} {vs / s:,.0f} veh-s/s ({t['numba'] / s:.2f}x numba)"
                             for n, s in t.items()), flush=True)
     for line in checks:
         print(line)
-    info, ver = machine_info(), versions()
-    try:
-        import numba
-        ver["numba"] = numba.__version__
-    except ImportError:
-        pass
     gcc = subprocess.run(["gcc", "--version"], capture_output=True, text=True).stdout.splitlines()[0]
-    text = "\n".join([
-        BEGIN,
-        f"## Fused native kernel: the ceiling for the rollout target ({datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC)",
-        "",
-        f"`python3 benchmarks/bench_fused.py`: {args.batch} cars x {args.seconds:g} s, dt = 1 ms, passive car, the "
+    run.options["gcc"] = gcc
+    print("\n".join([
+        f"`python3 -m benchmarks fused`: {args.batch} cars x {args.seconds:g} s, dt = 1 ms, passive car, the "
         f"`peers.py` road, one process; best of {args.repeats} calls. *C SIMD* = `fused_peer.c` (batch last, a tile "
         f"of {TILE} cars in the SIMD lanes, {os.environ['OMP_NUM_THREADS']} OpenMP threads, {gcc}, `-O3 -march=native "
         f"-fopenmp -fno-math-errno`); *jaxsusp* = `simulate_metrics(..., weighted=False, bands=())` "
@@ -162,24 +147,5 @@ def main(argv=None):
                  [[r["precision"], r["implementation"], f"{r['seconds']:.3f}", f"{r['vehicle_s_per_s']:,.0f}",
                    f"{r['x_numba']:.2f}"] for r in rows]),
         "",
-        *[f"- {line}" for line in checks],
-        f"- machine: {info.get('cpu')} ({info.get('simd')}), {info.get('logical_cpus')} logical CPUs; versions: "
-        + ", ".join(f"{k} {v}" for k, v in ver.items()),
-        END,
-    ])
-    print(text)
-    if args.out:
-        old = open(args.out).read() if os.path.exists(args.out) else "# Benchmark results\n"
-        if BEGIN in old and END in old:
-            new = old[:old.index(BEGIN)] + text + old[old.index(END) + len(END):]
-        else:
-            new = old.rstrip("\n") + "\n\n" + text + "\n"
-        tmp = args.out + ".tmp"
-        with open(tmp, "w") as f:
-            f.write(new)
-        os.replace(tmp, args.out)          # atomic: a stop never leaves half a file
-        print(f"wrote {args.out}")
-
-
-if __name__ == "__main__":
-    main()
+        *[f"- {line}" for line in checks]]))
+    return run.finish(args.results_dir)
