@@ -558,7 +558,7 @@ def record(run, args, timing, memory):
         B = args.batch if r["item"] == 1 else args.scaling_batch
         run.figure(f"{r['problem']} {r['precision']} B={B}: {MODE_NAMES[r['mode']]}", r["steady"], "s",
                    f"forward {r['problem']} {r['precision']} B={B}", base["steady"],
-                   summary=r["item"] == 1 and r["mode"] in ("reverse", "reverse-xla", "value-xla")
+                   summary=r["item"] == 1 and r["mode"] in ("reverse", "reverse-xla")
                    and r["problem"] != "psmc-64", problem=r["problem"], precision=r["precision"], mode=r["mode"],
                    n_params=r["n_params"], batch=B, compile_s=r["compile_s"], item=r["item"])
         if r.get("mode_agreement") is not None:

@@ -112,8 +112,10 @@ def section(name: str, runs: list, max_rows: int) -> str:
     failed = [c["name"] for c in checks if c.get("ok") is False]
     tail = f"{len(figs)} figures" + (f" ({more} more summary rows)" if more else "") + f" and {len(checks)} checks"
     tail += f" ({len(failed)} failed: {'; '.join(failed)})" if failed else (" (all passed)" if checks else "")
-    L += [f"{tail} in `results/{res['_file']}`. Measured by `{res.get('command', 'python3 -m benchmarks ' + name)}`.",
-          ""]
+    cmd = res.get("command") or ""
+    again = (f"Measured by `{cmd}`." if cmd.startswith("python3 -m benchmarks ") else
+             f"Measured by `{cmd}` (the script of the time); measure again: `python3 -m benchmarks {name}`.")
+    L += [f"{tail} in `results/{res['_file']}`. {again}", ""]
     return "\n".join(L)
 
 
