@@ -80,11 +80,7 @@ def parse_args(argv=None):
     ap.add_argument("--repeats", type=int, default=None, help="timed calls (best of; default 3, quick 2)")
     harness.add_common(ap)
     args = ap.parse_args(argv)
-    custom = any(getattr(args, k) not in (None, v) for k, v in DEFAULTS.items())
-    args.kind = "quick" if args.quick else ("custom" if custom else "default")
-    for k, v in (QUICK if args.quick else DEFAULTS).items():
-        if getattr(args, k) is None:
-            setattr(args, k, v)
+    harness.fill_defaults(args, DEFAULTS, QUICK)
     return args
 
 

@@ -50,11 +50,8 @@ def parse_args(argv=None):
     ap.add_argument("--allow-cpu", action="store_true", help="run the full sizes even without an accelerator")
     harness.add_common(ap, "64 and 256 cars x 0.2 s (a check that the script runs, on any machine)")
     a = ap.parse_args(argv)
-    custom = any(getattr(a, k) not in (None, v) for k, v in DEFAULT.items())
-    a.kind = "quick" if a.quick else ("custom" if custom else "default")
-    for k, v in (QUICK if a.quick else DEFAULT).items():
-        if getattr(a, k) is None:
-            setattr(a, k, v)
+    harness.fill_defaults(a, DEFAULT, QUICK, extra_custom=a.dt != 1e-3 or a.precision != "float32"
+                          or a.controllers != ["passive", "psmc"])
     return a
 
 

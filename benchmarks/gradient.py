@@ -206,17 +206,9 @@ class Child:
         """Time every compiled program ``repeats`` times, *interleaved* (one call of each in turn),
         so that a drift of the machine's speed moves the forward pass and the gradients alike and
         leaves their ratio alone; a program whose call exceeds ``--long`` s is not called again."""
-        a, jax = self.args, self.jax
-        ts = {k: [] for k in compiled}
-        out = {}
-        for _ in range(a.repeats):
-            for k, c in compiled.items():
-                if ts[k] and ts[k][-1] > a.long:
-                    continue
-                t0 = time.perf_counter()
-                out[k] = jax.block_until_ready(c(*xs))
-                ts[k].append(time.perf_counter() - t0)
-        return ts, out
+        jax = self.jax
+        return harness.interleaved({k: (lambda c=c: jax.block_until_ready(c(*xs))) for k, c in compiled.items()},
+                                   self.args.repeats, self.args.long)
 
     def measure(self, label, batch, log, extra=()):
         """Forward value and both gradient modes of one problem (and the ``extra`` modes): result rows."""

@@ -40,6 +40,18 @@ def add_common(ap: argparse.ArgumentParser, quick_help: str = "smoke run: tiny p
                     help="folder of the JSON result (default benchmarks/results; '' writes none)")
 
 
+def fill_defaults(args, default: dict, quick: dict, extra_custom: bool = False) -> str:
+    """Set the options left at None to their default (``quick``'s for a --quick run); returns the run's kind:
+    ``quick``, ``custom`` (an option given off its default, or ``extra_custom``) or ``default``."""
+    custom = extra_custom or any(getattr(args, k) not in (None, v) for k, v in default.items())
+    kind = "quick" if args.quick else ("custom" if custom else "default")
+    for k, v in (quick if args.quick else default).items():
+        if getattr(args, k) is None:
+            setattr(args, k, v)
+    args.kind = kind
+    return kind
+
+
 def set_device_count(n: int) -> None:
     """Ask XLA for ``n`` host devices; must run before jax is imported."""
     if "jax" in sys.modules:
@@ -90,6 +102,21 @@ def first_and_steady(fn, repeats: int) -> dict:
     steady = min(ts)
     return dict(first=first, compile=max(first - steady, 0.0), steady=steady, median=statistics.median(ts),
                 times=ts, out=out)
+
+
+def interleaved(calls: dict, rounds: int, long: float | None = None):
+    """({name: wall times}, {name: last result}) of ``rounds`` rounds of one call of each function in turn,
+    so that a drift of the machine's speed moves them alike and leaves their ratios alone; a function whose
+    call took more than ``long`` seconds is not called again."""
+    ts, out = {k: [] for k in calls}, {}
+    for _ in range(rounds):
+        for k, fn in calls.items():
+            if long is not None and ts[k] and ts[k][-1] > long:
+                continue
+            t0 = time.perf_counter()
+            out[k] = fn()
+            ts[k].append(time.perf_counter() - t0)
+    return ts, out
 
 
 def rel_err(a, b) -> float:

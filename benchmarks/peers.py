@@ -306,11 +306,7 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=None, help="timed calls, min reported (default 3; quick 2)")
     harness.add_common(ap)
     a = ap.parse_args(argv)
-    kind = "quick" if a.quick else ("custom" if any(v is not None for v in (a.batch, a.seconds, a.repeats))
-                                    else "default")
-    a.batch = a.batch or (64 if a.quick else 1024)
-    a.seconds = a.seconds or (0.2 if a.quick else 2.0)
-    a.repeats = a.repeats or (2 if a.quick else 3)
+    kind = harness.fill_defaults(a, dict(batch=1024, seconds=2.0, repeats=3), dict(batch=64, seconds=0.2, repeats=2))
     run = harness.Run("peers", argv, kind, dict(batch=a.batch, seconds=a.seconds, dt=1e-3, repeats=a.repeats,
                                                  numba_threads=numba.get_num_threads(),
                                                  road="synthetic random walk"))

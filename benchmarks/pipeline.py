@@ -416,14 +416,10 @@ class Bench:
 
     def measure(self, call, repeats, B, duration):
         self.jax.clear_caches()          # the first call compiles afresh even if this shape ran before
-        t0 = time.perf_counter()
-        out = call()
-        first = time.perf_counter() - t0
-        ts, out = timed(call, repeats)
-        steady = min(ts)
-        vs = B * self.n_steps(duration, self.dt) * self.dt / steady
-        return dict(first=first, compile=max(first - steady, 0.0), steady=steady, median=statistics.median(ts),
-                    times=ts, vs=vs, diverged=int(self.np.sum(self.np.asarray(out["diverged"]))),
+        m = harness.first_and_steady(call, repeats)
+        out = m.pop("out")
+        vs = B * self.n_steps(duration, self.dt) * self.dt / m["steady"]
+        return dict(m, vs=vs, diverged=int(self.np.sum(self.np.asarray(out["diverged"]))),
                     heave=self.np.asarray(out["heave_acc_rms"], self.np.float64)), out
 
     # -- roads for the peers --------------------------------------------------------------------
@@ -434,11 +430,8 @@ class Bench:
         dtype = self.dtypes[prec]
         gen = jax.jit(jax.vmap(lambda k: js.road.iso8608(k, ROAD_CLASS, SPEED, duration, self.dt, dtype=dtype)))
         keys = self.keys(B)
-        t0 = time.perf_counter()
-        q = np.asarray(jax.block_until_ready(gen(keys)))
-        first = time.perf_counter() - t0
-        ts, q = timed(lambda: np.asarray(jax.block_until_ready(gen(keys))), repeats)
-        return q, dict(first=first, steady=min(ts))
+        m = harness.first_and_steady(lambda: np.asarray(jax.block_until_ready(gen(keys))), repeats)
+        return m["out"], dict(first=m["first"], steady=m["steady"])
 
     # -- peers ----------------------------------------------------------------------------------
     def numba_setup(self):
@@ -656,12 +649,7 @@ def main(argv=None):
             calls = {c: b.pipeline_call(c, prec, B, D) for c in ("passive", "psmc")}
             for f in calls.values():
                 f()                                 # compiled afresh: measure() cleared the caches
-            ts = {c: [] for c in calls}
-            for _ in range(args.paired_repeats):
-                for c, f in calls.items():
-                    t0 = time.perf_counter()
-                    f()
-                    ts[c].append(time.perf_counter() - t0)
+            ts, _ = harness.interleaved(calls, args.paired_repeats)
             rounds = [tp / tq for tp, tq in zip(ts["passive"], ts["psmc"])]
             paired[prec] = dict(times=ts, ratio=min(ts["passive"]) / min(ts["psmc"]),
                                 median=statistics.median(rounds), rounds=rounds)

@@ -179,11 +179,9 @@ def main(argv=None):
                          "(what a batch with one controller runs), where the kernel has it")
     harness.add_common(ap)
     a = ap.parse_args(argv)
-    custom = (a.against is not None or a.uniform or a.precisions != ["float64", "float32"]
-              or a.calls not in (None, 50000) or a.rounds not in (None, 3))
-    kind = "quick" if a.quick else ("custom" if custom else "default")
-    a.calls = a.calls or (2000 if a.quick else 50000)
-    a.rounds = a.rounds or (1 if a.quick else 3)
+    kind = harness.fill_defaults(a, dict(calls=50000, rounds=3), dict(calls=2000, rounds=1),
+                                 extra_custom=a.against is not None or a.uniform
+                                 or a.precisions != ["float64", "float32"])
     run = harness.Run("psmc-parts", argv, kind, dict(against=a.against, precisions=a.precisions, calls=a.calls,
                                                       rounds=a.rounds, uniform=a.uniform, tile="one tile"))
     with tempfile.TemporaryDirectory() as tmp:

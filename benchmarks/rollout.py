@@ -163,14 +163,10 @@ class Bench:
         def call():
             return jax.block_until_ready(js.simulate_metrics(car, self.ctrl, q, self.dt, **kw))
 
-        t0 = time.perf_counter()
-        out = call()
-        first = time.perf_counter() - t0
-        ts, out = timed(call, self.args.repeats)
-        steady = min(ts)
-        res = dict(impl="jax", prec=prec, variant=variant, B=B, devices=self.n_dev, T=self.T,
-                   first=first, compile=first - steady, steady=steady, median=statistics.median(ts),
-                   times=ts, vs=B * (self.T - 1) * self.dt / steady,
+        m = harness.first_and_steady(call, self.args.repeats)
+        out = m.pop("out")
+        res = dict(impl="jax", prec=prec, variant=variant, B=B, devices=self.n_dev, T=self.T, **m,
+                   vs=B * (self.T - 1) * self.dt / m["steady"],
                    dtype_out=str(out["heave_acc_rms"].dtype),
                    diverged=int(self.np.sum(self.np.asarray(out["diverged"]))))
         heave = self.np.asarray(out["heave_acc_rms"])
