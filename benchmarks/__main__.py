@@ -82,7 +82,11 @@ def main(argv=None) -> int:
     if name not in SUBCOMMANDS:
         print(f"unknown subcommand {name!r}\n\n{usage()}", file=sys.stderr)
         return 2
-    module = importlib.import_module(f"benchmarks.{SUBCOMMANDS[name][0]}")
+    try:
+        module = importlib.import_module(f"benchmarks.{SUBCOMMANDS[name][0]}")
+    except ModuleNotFoundError as e:       # numba (the peers) or scipy: the bench extra
+        print(f"the {name} benchmark needs {e.name}: pip install -e '.[bench]'", file=sys.stderr)
+        return 2
     return module.main(rest) or 0
 
 

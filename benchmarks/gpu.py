@@ -43,7 +43,7 @@ def parse_args(argv=None):
     ap.add_argument("--repeats", type=int, default=None, help="timed calls per figure, min reported (default 2)")
     ap.add_argument("--chunk-elements", type=float, default=2.5e8,
                     help="road samples x cars x 4 generated per chunk, at most (default 2.5e8: 1 GB in float32); "
-                         "chunk_steps = min(1000, this / (4 x batch))")
+                         "chunk_steps: the largest of 1000, 500, 250, 200, 100, 50, 20, 10 under this / (4 x batch)")
     ap.add_argument("--budget", type=float, default=240.0,
                     help="seconds for the measurements; a configuration that would run past them is skipped "
                          "(default 240)")
@@ -56,7 +56,10 @@ def parse_args(argv=None):
 
 
 def chunk_steps(B: int, n_steps: int, chunk_elements: float) -> int:
-    return int(max(1, min(1000, n_steps, chunk_elements // (4 * B))))
+    """Road samples per chunk: the largest of 1000, 500, ... 10 (whole control periods) under the memory bound."""
+    limit = chunk_elements // (4 * B)
+    c = next((c for c in (1000, 500, 250, 200, 100, 50, 20, 10) if c <= limit), 10)
+    return int(min(c, n_steps))
 
 
 def main(argv=None) -> int:

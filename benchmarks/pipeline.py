@@ -299,18 +299,19 @@ def memory_child(args):
     jax.block_until_ready(jnp.ones(8) + 1)                        # backend and devices up
     base_rss, base_hwm = proc_status_kb("VmRSS"), proc_status_kb("VmHWM")
     B, dur, dt = cfg["B"], cfg["duration"], args.dt
+    warmup = args.warmup if dur > 2 * args.warmup else dur / 2      # as Bench.warmup_for
     car = js.VehicleParams.paper(dtype=dtype)
     keys = jax.random.split(jax.random.key(SEED), B)
     t0 = time.perf_counter()
     if cfg["road"] == "stream":
         s = js.road.iso8608_stream(keys, ROAD_CLASS, SPEED, dur, dt)
         s = s.replace(gd=s.gd.astype(dtype), speed=s.speed.astype(dtype), wheelbase=s.wheelbase.astype(dtype))
-        out = js.simulate_metrics(car, js.controllers.passive(), s, dt, warmup=args.warmup,
+        out = js.simulate_metrics(car, js.controllers.passive(), s, dt, warmup=warmup,
                                   chunk_steps=min(args.chunk_steps, s.n_steps))
     else:
         gen = jax.vmap(lambda k: js.road.iso8608(k, ROAD_CLASS, SPEED, dur, dt, dtype=dtype))
         q = jax.block_until_ready(gen(keys))
-        out = js.simulate_metrics(car, js.controllers.passive(), q, dt, warmup=args.warmup)
+        out = js.simulate_metrics(car, js.controllers.passive(), q, dt, warmup=warmup)
     h = np.asarray(jax.block_until_ready(out["heave_acc_rms"]))
     wall = time.perf_counter() - t0
     print("MEMORY_RESULT " + json.dumps(dict(cfg, base_rss_kb=base_rss, base_hwm_kb=base_hwm,
@@ -836,10 +837,11 @@ def record(run, args, pipe, pre, numba, numba_same, paired, peers, checks, mem):
                        B * D / min(p["times"]["passive"]), summary=True, precision=prec,
                        median_round_ratio=p["median"], **cfg)
     for (impl, prec), r in peers.items():
-        peer = numba.get(prec) or numba.get("float64")
+        pp = prec if prec in numba else next(iter(numba))          # scipy runs float64 only
         run.figure(f"{'NumPy' if impl == 'numpy' else 'scipy DOP853'} {prec} {r['B']} x {r['duration']:g} s",
-                   r["vs"], "vehicle-s/s", f"numba prange {prec}" + (", same problem" if impl == "numpy" else ""),
-                   r.get("numba_same", peer["vs"]), precision=prec, batch=r["B"], duration=r["duration"])
+                   r["vs"], "vehicle-s/s", f"numba prange {pp}" + (", same problem" if impl == "numpy" else
+                                                                   f", {B} x {D:g} s"),
+                   r.get("numba_same", numba[pp]["vs"]), precision=prec, batch=r["B"], duration=r["duration"])
     base = {(m["prec"], m["duration"]): m for m in mem if m["road"] == "stream"}
     for m in mem:
         if m["road"] == "array" and (m["prec"], m["duration"]) in base:
