@@ -1,8 +1,8 @@
 """How fast a fused C kernel runs the passive rollout, against numba and jaxsusp (issue 2's target).
 
 Issue 2 asks for the passive rollout at 3x a numba ``prange`` peer in float32 and ahead of it in
-float64; the ``rollout`` benchmark measures it (the XLA engine ran at 0.4-0.7x; the library's own native kernel,
-:mod:`jaxsusp.native`, since 2026-12-17 at 3.8x / 2.1x). This script measures, in one process
+float64; the ``rollout`` benchmark measures it (for the XLA engine and the library's own native kernel,
+:mod:`jaxsusp.native`). This one measures, in one process
 and on the same roads (1024 cars x 10 s, dt = 1 ms, the RK4 and road convention of ``peers.py``):
 
 * ``numba``: ``peers.rk4_rollout_numba`` (one car per ``prange`` iteration, its 14 states in scalars);
@@ -11,7 +11,7 @@ and on the same roads (1024 cars x 10 s, dt = 1 ms, the RK4 and road convention 
   compiled here with ``gcc -O3 -march=native -fopenmp -fno-math-errno`` (no fast-math) and called
   through ctypes, OpenMP threads = cores;
 * ``jaxsusp``: ``simulate_metrics(car, passive(), q, dt, weighted=False, bands=())`` (the
-  ``kernel`` variant of ``bench_rollout.py``, on the default engine: the native kernel), one XLA
+  ``kernel`` variant of the ``rollout`` benchmark, on the default engine: the native kernel), one XLA
   host device per core.
 
 It prints vehicle-seconds per wall-second (best of ``--repeats`` calls after a warm-up) and the
@@ -46,7 +46,7 @@ TILE = 64
 def build(workdir: str) -> ctypes.CDLL:
     """Compile fused_peer.c into ``workdir`` and load it."""
     if shutil.which("gcc") is None:
-        raise SystemExit("bench_fused.py needs gcc (with OpenMP) to build fused_peer.c")
+        raise SystemExit("the fused benchmark needs gcc (with OpenMP) to build fused_peer.c")
     lib = os.path.join(workdir, "libfused_peer.so")
     cmd = ["gcc", "-O3", "-march=native", "-fopenmp", "-fno-math-errno", "-shared", "-fPIC", "-o", lib,
            os.path.join(HERE, "fused_peer.c"), "-lm"]

@@ -20,10 +20,9 @@ on the same machine:
    few short realisations). The same JAX pipeline on pre-generated roads is timed as well.
    PSMC against passive (the target's ratio) is also timed interleaved, one call of each in turn
    for ``--paired-repeats`` rounds, min against min, so that a drift of the machine's speed
-   between the two blocks does not enter the ratio. 30 rounds (about 40 s per precision): on this VM,
-   whose slow phases last for seconds to minutes, the float64 ratio of one build measured 0.39-0.61
-   over four runs of 5 rounds and 0.47-0.57 over the runs of 12 on 12-23; the min of more rounds
-   finds the machine's quiet phases for both controllers.
+   between the two blocks does not enter the ratio. 30 rounds by default (about 40 s per precision):
+   on a shared machine, whose slow phases last for seconds to minutes, the min of more rounds finds
+   its quiet phases for both controllers (a few rounds spread the float64 ratio by +-20 %).
 2. **Scaling**: throughput against the batch (passive, float32, batch x duration capped) and
    against the duration (batch 256), and lowering / compile time against the duration (the scan
    is not unrolled: the compiled program is the same size for every duration).
@@ -641,7 +640,7 @@ def main(argv=None):
             pipe[(c, prec)] = r
             log(f"  {prec} {c:8s}: compile {r['compile']:5.2f} s, steady {r['steady']:6.3f} s (median "
                 f"{r['median']:.3f}), {r['vs']:9,.0f} vehicle-s/s, diverged {r['diverged']}")
-    # PSMC against passive, interleaved: one call of each in turn, so that a drift of this VM's speed
+    # PSMC against passive, interleaved: one call of each in turn, so that a drift of a shared machine's speed
     # (10-20 % within minutes) moves both alike and leaves their ratio alone
     paired = {}
     if "psmc" in args.controllers:

@@ -3,7 +3,7 @@
 The float64 PSMC pipeline spends most of its extra time (against the passive car) in two functions of
 ``jaxsusp/_native/rollout.cc``: ``psmc_fuzzy5`` (the fuzzy estimator: 30 memberships, 3 x 25 rules
 and their adaptive law per car and control instant) and ``psmc_update`` (the nominal model, the
-sliding variables, the law; it calls ``psmc_fuzzy5``). A pipeline run moves by 10-40 % on this VM,
+sliding variables, the law; it calls ``psmc_fuzzy5``). A pipeline run on a shared machine moves by 10-40 %,
 too much to see a 3 % change in one function. This script compiles a small C++ program that
 ``#include``\\ s the kernel's source, with the kernel's compiler flags, and calls each function
 ``--calls`` times on one tile of ``TILE`` cars with fixed inputs:
@@ -17,7 +17,7 @@ multiple of the RK4 step measured in the same run. ``--against REV`` builds the 
 the kernel at a git revision too (``git show REV:jaxsusp/_native/...``) and alternates the two, for
 an A/B of a kernel change. The inputs are plausible, not a simulation: a timing, not a check (the
 tests check the kernel). The rows are on cache lines (64-byte aligned), as the kernel's tiles have
-them since be5ec8a, for both builds of an A/B: with malloc's alignment, which differs from one process
+them, for both builds of an A/B: with malloc's alignment, which differs from one process
 to the next, a kernel timed 7-9 % slower with its rows 16 bytes off a line. The weights' bound M0 is
 far above their norm, as the article's M0 = 10 is in a run: kernels that carry a bound of the norm
 (``SC_WB``) skip the squared norm there, as they do in the pipeline.
