@@ -108,6 +108,8 @@ def section(name: str, runs: list, max_rows: int) -> str:
             L.append(f"| {f['name']} | {_num(f.get('value'))} | {f.get('unit', '')} | {f.get('peer', '')} | "
                      f"{_num(f.get('peer_value'))} | {_ratio(f.get('ratio'))} |")
         L.append("")
+    if res.get("skipped"):
+        L += [f"Skipped (over the time budget): {'; '.join(res['skipped'])}.", ""]
     checks = res.get("checks", [])
     failed = [c["name"] for c in checks if c.get("ok") is False]
     tail = f"{len(figs)} figures" + (f" ({more} more summary rows)" if more else "") + f" and {len(checks)} checks"
