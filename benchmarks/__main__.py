@@ -42,7 +42,7 @@ def usage() -> str:
     lines = [__doc__.strip(), "", "subcommands:"]
     lines += [f"  {name:<11} {desc}" for name, (_, desc) in SUBCOMMANDS.items()]
     lines += [f"  {'all':<11} run {', '.join(n for n, _ in ALL)} (each in its own process), then report;",
-              f"  {'':<11} options: --quick, --results-dir DIR, --keep-going"]
+              f"  {'':<11} options: --quick, --results-dir DIR (its report: DIR/RESULTS.md), --keep-going"]
     return "\n".join(lines)
 
 
@@ -67,7 +67,8 @@ def run_all(argv) -> int:
             if not a.keep_going:
                 return rc
     report = importlib.import_module("benchmarks.report")
-    rargs = ["--results-dir", a.results_dir] if a.results_dir else []
+    # results elsewhere: their report beside them, the tracked RESULTS.md untouched
+    rargs = ["--results-dir", a.results_dir, "--out", os.path.join(a.results_dir, "RESULTS.md")] if a.results_dir else []
     return report.main(rargs) or status
 
 

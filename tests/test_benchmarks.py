@@ -42,13 +42,14 @@ def test_entry_point_lists_every_subcommand_and_each_has_help():
     assert _bench("no-such-benchmark").returncode == 2
 
 
-def test_quick_run_writes_a_json_result_and_report_renders_it(tmp_path):
-    """``gpu --quick`` (the XLA engine, roads streamed in the rollout) at 8 cars: a JSON result with the
-    machine, versions, commit, command and each figure with its peer; then RESULTS.md from it."""
-    from benchmarks import gpu
+def test_quick_run_writes_a_json_result_and_report_renders_it(tmp_path, monkeypatch):
+    """``all --quick --results-dir DIR`` with one cheap benchmark, ``gpu --quick`` (the XLA engine, roads
+    streamed in the rollout) at 8 cars, in its own process: a JSON result with the machine, versions,
+    commit, command and each figure with its peer; then DIR/RESULTS.md from it."""
+    import benchmarks.__main__ as entry
     res_dir = tmp_path / "results"
-    argv = ["--quick", "--batches", "8", "--duration", "0.05", "--repeats", "1", "--results-dir", str(res_dir)]
-    assert gpu.main(argv) == 0
+    monkeypatch.setattr(entry, "QUICK_ALL", [("gpu", ["--batches", "8", "--duration", "0.05", "--repeats", "1"])])
+    assert entry.run_all(["--quick", "--results-dir", str(res_dir)]) == 0
     (path,) = res_dir.glob("gpu-*.json")
     res = json.loads(path.read_text())
     assert res["benchmark"] == "gpu" and res["kind"] == "quick" and res["source"] == "measured"
@@ -57,16 +58,15 @@ def test_quick_run_writes_a_json_result_and_report_renders_it(tmp_path):
     for key in ("python", "jax", "jaxlib", "numpy", "numba", "jaxsusp"):
         assert key in res["versions"], key
     assert set(res["git"]) == {"commit", "dirty"}
-    assert res["command"].startswith("python3 -m benchmarks gpu --quick") and res["date"].endswith("Z")
+    assert res["command"].startswith("python3 -m benchmarks gpu --batches 8") and res["date"].endswith("Z")
+    assert "--quick" in res["command"] and str(res_dir) in res["command"]
     (psmc,) = [f for f in res["figures"] if f["name"].startswith("psmc")]
     (passive,) = [f for f in res["figures"] if f["name"].startswith("passive")]
     assert psmc["peer"].startswith("passive") and psmc["peer_value"] == passive["value"] > 0
     assert psmc["ratio"] == pytest.approx(psmc["value"] / passive["value"])
     assert all(c["ok"] for c in res["checks"])                    # no car diverged
 
-    out = tmp_path / "RESULTS.md"
-    assert report.main(["--results-dir", str(res_dir), "--out", str(out)]) == 0
-    text = out.read_text()
+    text = (res_dir / "RESULTS.md").read_text()                 # written by `all`, beside its results
     assert len(text.encode()) <= report.MAX_BYTES
     assert "| psmc float32 B=8 |" in text and path.name in text and res["git"]["commit"][:10] in text
     assert "No recorded run - run `python3 -m benchmarks rollout`." in text
