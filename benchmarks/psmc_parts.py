@@ -1,10 +1,9 @@
-#!/usr/bin/env python3
 """The PSMC law's parts in the native kernel, each timed alone on one tile, against the RK4 step.
 
 The float64 PSMC pipeline spends most of its extra time (against the passive car) in two functions of
 ``jaxsusp/_native/rollout.cc``: ``psmc_fuzzy5`` (the fuzzy estimator: 30 memberships, 3 x 25 rules
 and their adaptive law per car and control instant) and ``psmc_update`` (the nominal model, the
-sliding variables, the law; it calls ``psmc_fuzzy5``). A pipeline run moves by 10-40 % on this VM,
+sliding variables, the law; it calls ``psmc_fuzzy5``). A pipeline run on a shared machine moves by 10-40 %,
 too much to see a 3 % change in one function. This script compiles a small C++ program that
 ``#include``\\ s the kernel's source, with the kernel's compiler flags, and calls each function
 ``--calls`` times on one tile of ``TILE`` cars with fixed inputs:
@@ -18,18 +17,19 @@ multiple of the RK4 step measured in the same run. ``--against REV`` builds the 
 the kernel at a git revision too (``git show REV:jaxsusp/_native/...``) and alternates the two, for
 an A/B of a kernel change. The inputs are plausible, not a simulation: a timing, not a check (the
 tests check the kernel). The rows are on cache lines (64-byte aligned), as the kernel's tiles have
-them since be5ec8a, for both builds of an A/B: with malloc's alignment, which differs from one process
+them, for both builds of an A/B: with malloc's alignment, which differs from one process
 to the next, a kernel timed 7-9 % slower with its rows 16 bytes off a line. The weights' bound M0 is
 far above their norm, as the article's M0 = 10 is in a run: kernels that carry a bound of the norm
 (``SC_WB``) skip the squared norm there, as they do in the pipeline.
 
 Usage::
 
-    python3 benchmarks/bench_psmc_parts.py                  # float64 and float32, the working tree
-    python3 benchmarks/bench_psmc_parts.py --against HEAD~1 --precisions float64
-    python3 benchmarks/bench_psmc_parts.py --uniform     # the variant for lanes sharing their constants
+    python3 -m benchmarks psmc-parts                  # float64 and float32, the working tree
+    python3 -m benchmarks psmc-parts --against HEAD~1 --precisions float64
+    python3 -m benchmarks psmc-parts --uniform        # the variant for lanes sharing their constants
 
-Prints only (a development tool; the pipeline figures live in ``bench_pipeline.py``).
+Writes its figures (each part against the RK4 step of the same build, same run; with ``--against``,
+the working tree's parts against the revision's) to ``benchmarks/results/psmc-parts-<stamp>.json``.
 """
 from __future__ import annotations
 
@@ -37,12 +37,10 @@ import argparse
 import os
 import shutil
 import subprocess
-import sys
 import tempfile
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-ROOT = os.path.dirname(HERE)
-sys.path.insert(0, ROOT)
+from . import harness
+from .harness import ROOT
 
 HARNESS = r"""
 #include "rollout.cc"
@@ -170,16 +168,22 @@ def sources(rev, dest):
                 f.write(text)
 
 
-def main():
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def main(argv=None):
+    ap = argparse.ArgumentParser(prog="python3 -m benchmarks psmc-parts", description=__doc__.split("\n\n")[0])
     ap.add_argument("--against", default=None, help="a git revision whose kernel is timed alternately too")
     ap.add_argument("--precisions", nargs="+", default=["float64", "float32"], choices=["float64", "float32"])
-    ap.add_argument("--calls", type=int, default=50000, help="calls per timing (default 50000)")
-    ap.add_argument("--rounds", type=int, default=3, help="alternations, min reported (default 3)")
+    ap.add_argument("--calls", type=int, default=None, help="calls per timing (default 50000; quick 2000)")
+    ap.add_argument("--rounds", type=int, default=None, help="alternations, min reported (default 3; quick 1)")
     ap.add_argument("--uniform", action="store_true",
                     help="time the controller functions' variant for tiles whose lanes share their constants "
                          "(what a batch with one controller runs), where the kernel has it")
-    a = ap.parse_args()
+    harness.add_common(ap)
+    a = ap.parse_args(argv)
+    kind = harness.fill_defaults(a, dict(calls=50000, rounds=3), dict(calls=2000, rounds=1),
+                                 extra_custom=a.against is not None or a.uniform
+                                 or a.precisions != ["float64", "float32"])
+    run = harness.Run("psmc-parts", argv, kind, dict(against=a.against, precisions=a.precisions, calls=a.calls,
+                                                      rounds=a.rounds, uniform=a.uniform, tile="one tile"))
     with tempfile.TemporaryDirectory() as tmp:
         kernels = {"tree": None} if a.against is None else {"tree": None, a.against: a.against}
         exe = {}
@@ -203,7 +207,13 @@ def main():
                 print(f"  {k:>10}: rk4 step {rk4:7.2f} | psmc_fuzzy5 {fz:7.2f} ({fz / rk4:.2f}x rk4) | "
                       f"psmc_update {up:7.2f} ({up / rk4:.2f}x), of which the law without the fuzzy system "
                       f"{law:6.2f} ({law / rk4:.2f}x)")
-
-
-if __name__ == "__main__":
-    main()
+                peer = f"rk4 step (tile_sample) {prec}" + ("" if k == "tree" else f", {k}")
+                for part, v in (("psmc_fuzzy5", fz), ("psmc_update", up), ("psmc_update without psmc_fuzzy5", law)):
+                    run.figure(f"{part} {prec}" + ("" if k == "tree" else f", {k}"), v, "ns/car", peer, rk4,
+                               summary=k == "tree" and part != "psmc_update without psmc_fuzzy5", precision=prec,
+                               kernel=k)
+            if a.against is not None:
+                for w, part in enumerate(PARTS):
+                    run.figure(f"{part} {prec}, working tree", best[("tree", w)], "ns/car", f"{part} {prec}, "
+                               f"{a.against}", best[(a.against, w)], summary=True, precision=prec)
+    return run.finish(a.results_dir)
