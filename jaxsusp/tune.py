@@ -37,7 +37,9 @@ import json
 import math
 import os
 import re
+import sys
 import time
+import warnings
 from typing import Any
 
 import jax
@@ -46,7 +48,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from . import config, controllers, io, road
+from . import config, controllers, io, limits, road
 from ._compile import jit
 from ._progress import Progress
 from ._tree import param, pytree_dataclass, static
@@ -57,7 +59,8 @@ from .simulate import simulate_metrics
 
 __all__ = ["TuningProblem", "LossWeights", "make_problem", "start_controller", "check_start", "initial_raw", "apply",
            "loss_and_metrics", "Tuner", "tune", "TuningError", "NonFiniteError", "load_recipe", "problem_from_recipe",
-           "run_recipe", "load_tuned", "gradient", "random_search", "forward_mode_can_win", "FAMILIES", "TUNABLE"]
+           "run_recipe", "load_tuned", "gradient", "random_search", "forward_mode_can_win", "FAMILIES", "TUNABLE",
+           "RisingLossWarning", "memory_estimate", "work_estimate"]
 
 _C0 = math.log(math.e - 1.0)          # softplus(_C0) = 1
 #: the comfort axes of the loss and the ISO 2631 weighted metric each is measured by
@@ -81,6 +84,10 @@ class TuningError(ValueError):
 
 class NonFiniteError(TuningError, FloatingPointError):
     """A non-finite loss or gradient (also a ``FloatingPointError``, as it was before)."""
+
+
+class RisingLossWarning(UserWarning):
+    """The validation loss rose for ``patience`` evaluations in a row, or tuning ended above its start."""
 
 
 @pytree_dataclass
@@ -409,17 +416,21 @@ def _check_problem(p: TuningProblem) -> None:
         raise ValueError(f"speeds = {p.speeds!r}; allowed: one or more finite speeds > 0 [m/s]")
     if len(set(map(float, p.speeds))) < len(p.speeds):
         raise ValueError(f"speeds = {p.speeds!r} names a speed twice; allowed: each speed once")
+    limits.check_speed(p.speeds, "speeds")
     for what in ("batch", "n_val"):
         n = getattr(p, what)
         if not (isinstance(n, (int, np.integer)) and not isinstance(n, bool) and n >= len(p.speeds)):
             raise ValueError(f"{what} = {n!r} must be an integer >= {len(p.speeds)}, the number of speeds "
                              f"(every speed needs roads)")
     check_weights(p.weights)
+    limits.check_dt(p.dt, "dt")
     p.base_vehicle.validate(p.dt)
     _check_variants(p)
     problem = time_grid_problem(p.duration, p.dt, p.warmup)
     if problem:
         raise ValueError(f"{problem[0]} = {problem[1]}")
+    for what in ("batch", "n_val"):
+        check_problem_memory(p, what)
     p.base_controller.validate()
     check_start(p.names, p.base_vehicle, p.base_controller)
 
@@ -454,6 +465,95 @@ def _check_variants(p: TuningProblem) -> None:
             p.base_vehicle.replace(**{k: jnp.asarray(v) for k, v in cell.items()}).validate(p.dt)
         except ValueError as e:
             raise ValueError(f"variants: the plant {cell}: {e}") from None
+
+
+#: bytes per number in the estimates (float64, the command line's precision: the larger case)
+_FLOAT_BYTES = 8
+#: numbers one car's rollout holds besides its road history (states, controller memory, streaming
+#: sums, and the compiled program's per-car temporaries), an upper bound over the families
+_CAR_FLOATS = 4096
+#: numbers a reverse-mode gradient keeps per car and integration step (chunk checkpoints and the
+#: residuals of one chunk); the families need 4 to 7
+_GRADIENT_FLOATS_PER_STEP = 8
+
+
+def memory_estimate(n_roads: int, n_steps: int, history: int, kind: str = "reverse", tangents: int = 0) -> float:
+    """About the memory one compiled call of the tuning needs, so that sizes are refused before allocating.
+
+    Args:
+        n_roads: roads of the call (a training batch or the validation set).
+        n_steps: integration steps per road.
+        history: front-track samples each car keeps for its rear wheels (:func:`road.stream_history`).
+        kind: ``"reverse"`` (a reverse-mode gradient: its checkpoints grow with ``n_steps``),
+            ``"forward"`` (a forward-mode gradient: one tangent per tuned scalar) or ``"loss"``
+            (the loss alone, as the validation).
+        tangents: tuned scalars, the tangents of forward mode.
+
+    Returns:
+        The estimate [bytes].
+    """
+    car = _CAR_FLOATS + 2 * history         # two tracks of history
+    per_road = {"reverse": car + _GRADIENT_FLOATS_PER_STEP * n_steps, "forward": (1 + tangents) * car,
+                "loss": car}[kind]
+    return float(_FLOAT_BYTES) * n_roads * per_road
+
+
+def work_estimate(steps: int, batch: int, n_val: int, n_steps: int, eval_every: int) -> float:
+    """Roads times integration steps a :func:`tune` run simulates: every step's training batch,
+    the validations (every ``eval_every`` steps, the last, before and after) and the passive
+    reference on the validation roads.
+
+    Returns:
+        The estimate [car-steps], compared with :data:`jaxsusp.limits.MAX_CAR_STEPS`.
+    """
+    validations = steps // max(int(eval_every), 1) + 4
+    return float(n_steps) * (float(steps) * batch + float(validations) * n_val)
+
+
+def _steps_per_road(p: TuningProblem) -> int:
+    return int(round(p.duration / p.dt))
+
+
+def _history(p: TuningProblem) -> int:
+    """The front-track history of the problem's slowest car with its longest wheelbase (variants included)."""
+    v = p.base_vehicle
+    longest = lambda c, k: float(np.max(np.asarray(c.get(k, getattr(v, k)), float)))  # noqa: E731
+    wheelbase = max(longest(c, "a") + longest(c, "b") for c in variant_cells(p))
+    return int(road.stream_history(np.asarray(min(map(float, p.speeds))), np.asarray(wheelbase), p.dt))
+
+
+def check_problem_memory(p: TuningProblem, what: str, name: str | None = None, kind: str | None = None) -> None:
+    """Refuse a training batch (``what = "batch"``) or validation set (``"n_val"``) whose compiled
+    calls would not fit the machine's memory (:func:`memory_estimate`), before anything is allocated.
+
+    Args:
+        p: the problem (its speeds, duration and ``dt`` already checked).
+        what: ``"batch"`` or ``"n_val"``.
+        name: the parameter named in the message (default ``what``).
+        kind: :func:`memory_estimate`'s kind (default: a reverse-mode gradient for the batch, the loss
+            for the validation set).
+
+    Raises:
+        jaxsusp.limits.LimitError: naming ``name`` and the estimate.
+    """
+    n, steps = int(getattr(p, what)), _steps_per_road(p)
+    kind = kind or ("reverse" if what == "batch" else "loss")
+    tangents = sum(int(np.size(_get((p.base_vehicle, p.base_controller), k))) for k in p.names)
+    pass_ = {"reverse": "a reverse-mode gradient", "forward": f"a forward-mode gradient ({tangents} tangents)",
+             "loss": "the loss"}[kind]
+    limits.check_memory(memory_estimate(n, steps, _history(p), kind, tangents),
+                        f"{pass_} on {n} roads x {steps} steps", name or what)
+
+
+def check_run_length(steps: int, batch: int, n_val: int, n_steps: int, eval_every: int, *, name: str = "steps",
+                     allow_long: bool = False) -> None:
+    """Refuse a run of more than :data:`jaxsusp.limits.MAX_CAR_STEPS` car-steps (:func:`work_estimate`)
+    unless ``allow_long``.
+
+    Raises:
+        jaxsusp.limits.LimitError: naming ``name``, the estimate and the override.
+    """
+    limits.check_work(work_estimate(steps, batch, n_val, n_steps, eval_every), name, allow_long=allow_long)
 
 
 def make_problem(family: str, names=None, *, vehicle: VehicleParams | None = None, controller=None,
@@ -575,6 +675,8 @@ class Tuner:
                  optimizer: optax.GradientTransformation | None = None, mode: str = "auto",
                  eval_every: int = 5):
         _check_tuner_arguments(problem, learning_rate, clip, mode, eval_every)
+        if mode == "forward":
+            check_problem_memory(problem, "batch", kind="forward")
         self.problem = problem
         self.opt = optimizer or optax.chain(optax.clip_by_global_norm(clip), optax.adam(learning_rate))
         #: the optimiser's settings in the checkpoint identity (a custom optimiser: only its state's structure)
@@ -601,7 +703,7 @@ class Tuner:
         if settings["optimizer"] == "custom":
             settings["state"] = str(jax.tree_util.tree_structure(opt_state))
         identity = json.dumps(run_identity(self.problem, settings), sort_keys=True, default=str)
-        return dict(step=0, raw=raw, opt_state=opt_state, history=[], identity=identity)
+        return dict(step=0, raw=raw, opt_state=opt_state, history=[], identity=identity, mode=None)
 
     def validation(self, raw) -> tuple[float, dict]:
         loss, m = self.value(raw, self.val_stream, self.val_scale)
@@ -652,7 +754,13 @@ class Tuner:
         t_val = timed(self.value, raw, self.val_stream, self.val_scale)
         t_loss = t_val * min(1.0, self.problem.batch / self.problem.n_val)
         self.skipped = None
-        if forward_mode_can_win(n, t_loss, times["reverse"]):
+        try:
+            check_problem_memory(self.problem, "batch", kind="forward")
+        except limits.LimitError as e:
+            self.skipped = f"forward mode not tried: {e}"
+        if self.skipped:
+            pass
+        elif forward_mode_can_win(n, t_loss, times["reverse"]):
             times["forward"] = timed(self.grads["forward"], raw, stream, scale)
         else:
             self.skipped = (f"forward mode not tried: {n} tangents cost at least {(1 + n) * t_loss:.3g} s "
@@ -737,7 +845,14 @@ def identity_differences(found: str, wanted: str) -> list[str] | None:
 
 
 def save_checkpoint(path, state):
-    """Raw parameters, optimiser state, step and history as a plain .npz (no pickle), atomically."""
+    """Write a tuning state as a checksummed plain ``.npz`` (no pickle), atomically.
+
+    Args:
+        path: the checkpoint file.
+        state: the state of :meth:`Tuner.init` / :meth:`Tuner.step`: raw parameters, optimiser state,
+            step, history, identity and the gradient mode chosen (``mode``: a dict with ``mode``,
+            ``timings`` and ``note``, or None before it is chosen).
+    """
     leaves = jax.tree_util.tree_leaves(state["opt_state"])
     arrays = {f"raw/{k}": np.asarray(v) for k, v in state["raw"].items()}
     arrays.update({f"opt/{i:04d}": np.asarray(v) for i, v in enumerate(leaves)})
@@ -745,13 +860,68 @@ def save_checkpoint(path, state):
     arrays["step"] = np.asarray(state["step"])
     arrays["identity"] = np.frombuffer(state.get("identity", "").encode(), dtype=np.uint8)
     arrays["history"] = np.asarray([[h["step"], h["train"], h.get("val", np.nan)] for h in hist], float).reshape(-1, 3)
+    if state.get("mode"):
+        arrays["mode"] = np.frombuffer(json.dumps(state["mode"], sort_keys=True).encode(), dtype=np.uint8)
     io.save_npz_atomic(path, arrays)
 
 
+#: what to do with a checkpoint that cannot be resumed
+_CHECKPOINT_FIX = "delete it to start this run again from step 0, or use a fresh --out directory"
+
+
+def _text_array(z: dict, key: str, broken) -> str:
+    """The UTF-8 text stored as the uint8 array ``z[key]``."""
+    a = z[key]
+    if a.dtype != np.uint8 or a.ndim != 1:
+        raise broken(f"its {key!r} array is {a.dtype}{list(a.shape)}, not the uint8 text of a checkpoint")
+    try:
+        return bytes(a).decode()
+    except UnicodeDecodeError:
+        raise broken(f"its {key!r} array is not UTF-8 text") from None
+
+
+def _check_mode_record(text: str, settings_mode, broken) -> dict:
+    """The gradient-mode record of a checkpoint, checked against the run's ``mode`` setting."""
+    try:
+        rec = json.loads(text)
+    except ValueError:
+        rec = None
+    if not (isinstance(rec, dict) and rec.get("mode") in ("reverse", "forward")
+            and (rec.get("timings") is None or isinstance(rec.get("timings"), dict))):
+        raise broken(f"its gradient-mode record {text[:80]!r} is not a mode, timings and note")
+    if settings_mode in ("reverse", "forward") and rec["mode"] != settings_mode:
+        raise broken(f"records gradient mode {rec['mode']} for a run whose mode is {settings_mode}")
+    return dict(mode=rec["mode"], timings=rec.get("timings"), note=rec.get("note"))
+
+
 def load_checkpoint(path, template):
-    """The state saved by :func:`save_checkpoint`, rebuilt on ``template``'s optimiser structure."""
-    z = io.load_npz(path)
-    found = bytes(z["identity"]).decode() if "identity" in z else ""
+    """The state saved by :func:`save_checkpoint`, checked and rebuilt on ``template``'s structure.
+
+    Args:
+        path: the checkpoint file.
+        template: a fresh state of the run (:meth:`Tuner.init`): its identity, raw parameters and
+            optimiser state say what the file must hold.
+
+    Returns:
+        The state: ``step``, ``raw``, ``opt_state``, ``history``, ``identity`` and ``mode`` (the
+        gradient mode chosen, its timings and note; None where the file does not record one).
+
+    Raises:
+        jaxsusp.io.BrokenFileError: the file is empty, truncated, corrupt (fails its checksum) or
+            foreign, lacks an array of this run's state, holds one of another shape, or its step
+            disagrees with its history or its optimiser's step count; the message names the file
+            and says to delete it.
+        ValueError: the checkpoint of another tuning run (saying what differs).
+    """
+    path = os.fspath(path)
+    z = io.load_npz(path, fix=_CHECKPOINT_FIX)
+
+    def broken(problem: str) -> io.BrokenFileError:
+        return io.BrokenFileError(path, problem, _CHECKPOINT_FIX)
+
+    if "identity" not in z:
+        raise broken("has no 'identity' array (not a jaxsusp tuning checkpoint)")
+    found = _text_array(z, "identity", broken)
     wanted = template.get("identity", "")
     if found != wanted:
         fresh = f"use a fresh --out directory, or delete {path} to start this run over"
@@ -762,32 +932,149 @@ def load_checkpoint(path, template):
                              f"this run: {fresh}")
         raise ValueError(f"{path} is the checkpoint of another tuning run ({'; '.join(diffs)}); resuming it "
                          f"would mix the two runs: {fresh}")
+    settings = json.loads(wanted) if wanted else {}
+    paths_leaves, treedef = jax.tree_util.tree_flatten_with_path(template["opt_state"])
+    need = (["step", "history"] + [f"raw/{k}" for k in template["raw"]]
+            + [f"opt/{i:04d}" for i in range(len(paths_leaves))])
+    missing = [k for k in need if k not in z]
+    if missing:
+        more = f" and {len(missing) - 1} more" if len(missing) > 1 else ""
+        raise broken(f"has no {missing[0]!r} array{more} (an incomplete checkpoint, or one of another optimiser)")
+    extra = sorted(k for k in z if k.startswith(("opt/", "raw/")) and k not in need)
+    if extra:
+        raise broken(f"holds {extra[0]!r}, which this run's parameters and optimiser state do not have")
+    step_a = z["step"]
+    if step_a.shape != () or step_a.dtype.kind not in "iu" or int(step_a) < 0:
+        raise broken(f"its step is {step_a.dtype}{list(step_a.shape)} = {step_a!r:.40}, not a count >= 0")
+    step = int(step_a)
+    expected = [(f"raw/{k}", np.shape(v), "f") for k, v in template["raw"].items()]
+    expected += [(f"opt/{i:04d}", np.shape(leaf), np.asarray(leaf).dtype.kind)
+                 for i, (_, leaf) in enumerate(paths_leaves)]
+    for key, shape, kind in expected:
+        a = z[key]
+        if a.shape != shape or a.dtype.kind != kind:
+            raise broken(f"its {key!r} array is {a.dtype}{list(a.shape)}, where this run's is of shape {list(shape)}")
+        if kind == "f" and not np.all(np.isfinite(a)):
+            raise broken(f"its {key!r} array holds non-finite values")
+    hist_a = z["history"]
+    if hist_a.ndim != 2 or hist_a.shape[1] != 3 or hist_a.dtype.kind != "f":
+        raise broken(f"its history is {hist_a.dtype}{list(hist_a.shape)}, not rows of (step, train, val)")
+    if hist_a.shape[0] != step or not np.array_equal(hist_a[:, 0], np.arange(1, step + 1)):
+        raise broken(f"its step ({step}) disagrees with its history ({hist_a.shape[0]} rows, steps "
+                     f"{_fmt_steps(hist_a[:, 0])}): it was changed after it was written")
+    if not np.all(np.isfinite(hist_a[:, 1])):
+        raise broken("its history holds a non-finite training loss")
+    if settings.get("optimizer") == "adam":        # optax's counters count the updates: one per step
+        for (keypath, _), i in zip(paths_leaves, range(len(paths_leaves))):
+            if getattr(keypath[-1], "name", None) == "count" and int(z[f"opt/{i:04d}"]) != step:
+                raise broken(f"its step ({step}) disagrees with its optimiser state, which has taken "
+                             f"{int(z[f'opt/{i:04d}'])} steps: it was changed after it was written")
+    mode = _check_mode_record(_text_array(z, "mode", broken), settings.get("mode"), broken) if "mode" in z else None
     raw = {k: jnp.asarray(z[f"raw/{k}"]) for k in template["raw"]}
-    leaves, treedef = jax.tree_util.tree_flatten(template["opt_state"])
-    opt_leaves = [jnp.asarray(z[f"opt/{i:04d}"]) for i in range(len(leaves))]
+    opt_leaves = [jnp.asarray(z[f"opt/{i:04d}"]) for i in range(len(paths_leaves))]
     hist = [dict(step=int(r[0]), train=float(r[1]), **({"val": float(r[2])} if np.isfinite(r[2]) else {}))
-            for r in z["history"]]
-    return dict(step=int(z["step"]), raw=raw, opt_state=jax.tree_util.tree_unflatten(treedef, opt_leaves),
-                history=hist, identity=found)
+            for r in hist_a]
+    return dict(step=step, raw=raw, opt_state=jax.tree_util.tree_unflatten(treedef, opt_leaves),
+                history=hist, identity=found, mode=mode)
+
+
+def _fmt_steps(steps: np.ndarray) -> str:
+    """A short text of a history's step column (``1..6``, or the first values)."""
+    if steps.size == 0:
+        return "none"
+    if np.array_equal(steps, np.arange(steps[0], steps[0] + steps.size)):
+        return f"{steps[0]:g}..{steps[-1]:g}"
+    return ", ".join(f"{v:g}" for v in steps[:4]) + (", ..." if steps.size > 4 else "")
+
+
+def _streak(points: list) -> int:
+    """How many evaluations in a row the validation loss has risen at the end of ``points``
+    (``(step, loss)`` pairs, the start first)."""
+    n = 0
+    while n + 1 < len(points) and points[-1 - n][1] > points[-2 - n][1]:
+        n += 1
+    return n
+
+
+def _rising_warnings(points: list, patience: int) -> list[str]:
+    """One message per evaluation of ``points`` (``(step, loss)``, the start first) where the
+    validation loss has just risen ``patience`` times in a row."""
+    out, run = [], 0
+    for i in range(1, len(points)):
+        run = run + 1 if points[i][1] > points[i - 1][1] else 0
+        if run == patience:
+            seq = " -> ".join(f"{v:.4g}" for _, v in points[i - patience:i + 1])
+            out.append(f"step {points[i][0]}: the validation loss rose {patience} evaluations in a row ({seq}); "
+                       f"the learning rate may be too high")
+    return out
+
+
+def _say(bar: Progress, text: str) -> None:
+    """A warning as a line of the progress output (below the bar on a terminal)."""
+    if not bar.disable:
+        bar.stream.write(("\n" if bar.tty else "") + f"warning: {text}\n")
+        bar.stream.flush()
 
 
 def tune(problem: TuningProblem, steps: int, out_dir: str | None = None, *, learning_rate: float = 0.05,
          mode: str = "auto", eval_every: int = 5, checkpoint_every_steps: int = 5, progress: bool = True,
-         optimizer=None) -> dict:
+         optimizer=None, patience: int = 3, on_rising: str = "warn", allow_long: bool = False) -> dict:
     """Run (or resume from ``out_dir/checkpoint.npz``) ``steps`` optimiser steps.
 
     A checkpoint resumes only into the run that wrote it (:func:`run_identity`: the problem, its
     start values, the learning rate, clipping and mode); another run's, or one already past
-    ``steps``, is refused (``ValueError`` saying what differs). The tuned parameters are
-    validated at every validation step and at the end (:class:`TuningError` naming the step).
+    ``steps``, is refused (``ValueError`` saying what differs), and a broken one
+    (:class:`jaxsusp.io.BrokenFileError`: corrupt, truncated, or its step not that of its history)
+    too. The gradient mode ``auto`` chose is recorded in the checkpoint and reused on resume. The
+    tuned parameters are validated at every validation step and at the end (:class:`TuningError`
+    naming the step). ``out_dir`` is locked for the run (:func:`jaxsusp.io.output_lock`).
 
-    Returns a dict with the tuned raw parameters, the tuned (vehicle, controller), the loss history
-    (train every step, validation every ``eval_every``) and the validation metrics before and after;
-    with plant variants also ``before_by_variant`` and ``after_by_variant``
-    (:meth:`Tuner.validation_by_variant`).
+    Args:
+        problem: the tuning problem (:func:`make_problem`).
+        steps: optimiser steps in all (a resumed run continues to it).
+        out_dir: where the checkpoint is kept (None: no checkpoint).
+        learning_rate: Adam's learning rate (or an optax schedule).
+        mode: ``"auto"``, ``"reverse"`` or ``"forward"``.
+        eval_every: steps between validations (the last step is always validated).
+        checkpoint_every_steps: steps between checkpoints (the last, and a stop, always write one).
+        progress: show a progress bar (and warnings as lines of it) on stderr.
+        optimizer: an optax optimiser in place of Adam with clipping.
+        patience: validations in a row (counting the start) whose loss rises before a
+            :class:`RisingLossWarning`.
+        on_rising: ``"warn"``, or ``"stop"``: end the run at that validation (``stopped`` says so).
+        allow_long: accept a run beyond :data:`jaxsusp.limits.MAX_CAR_STEPS` car-steps (:func:`work_estimate`).
+
+    Returns:
+        A dict with the tuned raw parameters, the tuned (vehicle, controller), the loss history
+        (train every step, validation every ``eval_every``), the validation metrics before and after,
+        the gradient ``mode`` with its ``timings`` and ``mode_note``, ``stopped`` (None, or
+        ``{"step", "reason"}`` where ``on_rising = "stop"`` ended the run) and ``warnings`` (the
+        messages of the run's :class:`RisingLossWarning`); with plant variants also ``before_by_variant``
+        and ``after_by_variant`` (:meth:`Tuner.validation_by_variant`).
+
+    Raises:
+        jaxsusp.limits.LimitError: the run is longer than the limit (without ``allow_long``).
+        jaxsusp.io.OutputLocked: another process is writing into ``out_dir``.
     """
     check_count("steps", steps, 0)
+    _check_tuner_arguments(problem, learning_rate, 1.0, mode, eval_every)
+    check_run_length(steps, problem.batch, problem.n_val, _steps_per_road(problem), eval_every, allow_long=allow_long)
+    kw = dict(learning_rate=learning_rate, mode=mode, eval_every=eval_every,
+              checkpoint_every_steps=checkpoint_every_steps, progress=progress, optimizer=optimizer,
+              patience=patience, on_rising=on_rising)
+    if not out_dir:
+        return _tune(problem, steps, None, **kw)
+    with io.output_lock(out_dir, "jaxsusp tune"):
+        return _tune(problem, steps, out_dir, **kw)
+
+
+def _tune(problem: TuningProblem, steps: int, out_dir, *, learning_rate, mode, eval_every, checkpoint_every_steps,
+          progress, optimizer, patience, on_rising) -> dict:
+    """:func:`tune` once its size is checked and ``out_dir`` locked."""
     check_count("checkpoint_every_steps", checkpoint_every_steps, 1)
+    check_count("patience", patience, 1)
+    if on_rising not in ("warn", "stop"):
+        raise ValueError(f"on_rising = {on_rising!r}; allowed: 'warn' or 'stop'")
     tuner = Tuner(problem, learning_rate=learning_rate, mode=mode, eval_every=eval_every, optimizer=optimizer)
     state = tuner.init()
     if out_dir:
@@ -801,29 +1088,59 @@ def tune(problem: TuningProblem, steps: int, out_dir: str | None = None, *, lear
                               f"{state['step']} steps to take its result, or use a fresh --out directory (or delete "
                               f"{ckpt}) for a {steps}-step run")
     before_loss, before = tuner.validation(initial_raw(problem))
-    stream, scale = _roads(problem, _train_key(problem, state["step"]), problem.batch)
-    chosen = tuner.choose_mode(state["raw"], stream, scale)
+    if state["mode"]:            # chosen when the run started: a resume keeps it without timing again
+        chosen, tuner.timings, tuner.skipped = state["mode"]["mode"], state["mode"]["timings"], state["mode"]["note"]
+    else:
+        stream, scale = _roads(problem, _train_key(problem, state["step"]), problem.batch)
+        chosen = tuner.choose_mode(state["raw"], stream, scale)
+        state["mode"] = dict(mode=chosen, timings=tuner.timings, note=tuner.skipped)
+    points = [(0, before_loss)] + [(h["step"], h["val"]) for h in state["history"] if "val" in h]
+
+    def stop_reason():
+        return (f"the validation loss rose {_streak(points)} evaluations in a row by step {points[-1][0]} "
+                f"(on_rising = 'stop', patience = {patience})")
+
+    stopped = None
+    if on_rising == "stop" and _streak(points) >= patience and state["step"] < steps:
+        stopped = dict(step=state["step"], reason=stop_reason())
     with Progress(steps, f"tune {problem.family}", unit="step", disable=not progress) as bar:
         bar.update(min(state["step"], steps))
-        while state["step"] < steps:
+        while state["step"] < steps and stopped is None:
             state, loss = tuner.step(state, chosen)
             entry = dict(step=state["step"], train=loss)
             if state["step"] % eval_every == 0 or state["step"] == steps:
                 checked_apply(problem, state["raw"], state["step"])
                 entry["val"], _ = tuner.validation(state["raw"])
+                points.append((state["step"], entry["val"]))
+                if _streak(points) == patience:
+                    text = _rising_warnings(points, patience)[-1]
+                    warnings.warn(text, RisingLossWarning, stacklevel=3)
+                    _say(bar, text)
+                if on_rising == "stop" and _streak(points) >= patience:
+                    stopped = dict(step=state["step"], reason=stop_reason())
             state["history"].append(entry)
             bar.update(1, train=loss, **({"val": entry["val"]} if "val" in entry else {}))
-            if ckpt and (state["step"] % checkpoint_every_steps == 0 or state["step"] == steps):
+            if ckpt and (state["step"] % checkpoint_every_steps == 0 or state["step"] == steps or stopped):
                 save_checkpoint(ckpt, state)
+        if stopped:
+            _say(bar, f"stopped at step {stopped['step']}: {stopped['reason']}")
     vehicle, ctrl = checked_apply(problem, state["raw"], state["step"])
     after_loss, after = tuner.validation(state["raw"])
+    notes = _rising_warnings(points, patience)     # from the history: the same for a resumed run
+    if after_loss > before_loss:
+        text = (f"the validation loss after tuning ({after_loss:.4g}) is above the start's ({before_loss:.4g}): the "
+                f"tuned parameters are worse than the start; lower the learning rate")
+        warnings.warn(text, RisingLossWarning, stacklevel=3)
+        if progress:
+            print(f"warning: {text}", file=sys.stderr, flush=True)
+        notes.append(text)
     by_variant = {}
     if problem.variants:
         by_variant = dict(before_by_variant=tuner.validation_by_variant(initial_raw(problem)),
                           after_by_variant=tuner.validation_by_variant(state["raw"]))
     return dict(raw=state["raw"], vehicle=vehicle, controller=ctrl, history=state["history"], mode=chosen,
                 before=dict(loss=before_loss, **before), after=dict(loss=after_loss, **after),
-                timings=tuner.timings, mode_note=tuner.skipped, **by_variant)
+                timings=tuner.timings, mode_note=tuner.skipped, stopped=stopped, warnings=notes, **by_variant)
 
 
 def random_search(problem: TuningProblem, n_candidates: int, *, spread: float = 1.0, seed: int = 1) -> dict:
@@ -877,6 +1194,10 @@ _RECIPE = Spec({
     "eval_every": Field((int,), "steps between validations", default=5,
                         check=lambda v: None if v >= 1 else f"{v} must be >= 1"),
     "seed": Field((int,), "PRNG seed", default=0, check=lambda v: None if v >= 0 else f"{v} must be >= 0"),
+    "patience": Field((int,), "validations in a row with a rising loss before a warning", default=3,
+                      check=lambda v: None if v >= 1 else f"{v} must be >= 1"),
+    "on_rising": Field((str,), "what a rising validation loss does", default="warn",
+                       check=config.one_of("warn", "stop")),
 })
 _ROADS = Spec({
     "road_class": Field((str, float), "ISO 8608 class or Gd(n0)", default="C"),
@@ -952,6 +1273,14 @@ def load_recipe(path) -> dict:
     for s in r["speeds"]:
         if not (isinstance(s, (int, float)) and not isinstance(s, bool) and math.isfinite(s) and s > 0):
             raise doc.error(("roads", "speeds"), f"{s!r} must be a finite number > 0 [m/s]")
+        try:
+            limits.check_speed(s, "speed")
+        except limits.LimitError as e:
+            raise doc.error(("roads", "speeds"), str(e)) from None
+    try:
+        limits.check_dt(r["dt"], "dt")
+    except limits.LimitError as e:
+        raise doc.error(("roads", "dt"), str(e)) from None
     problem = config.repeated(r["speeds"])     # a repeated speed would get its roads twice over
     if problem:
         raise doc.error(("roads", "speeds"), problem)
@@ -1033,6 +1362,12 @@ def problem_from_recipe(recipe: dict) -> tuple[TuningProblem, dict]:
     variants = tuple((k, tuple(v)) for k, v in recipe.get("variants", {}).items())
     problem = TuningProblem(family=t["family"], names=tuple(t["parameters"]), base_vehicle=car,
                             base_controller=controller, weights=recipe["loss"], variants=variants, **kw)
+    for what, key in (("batch", "batch"), ("n_val", "validation")):     # before any road is drawn
+        try:
+            check_problem_memory(problem, what, key, kind="forward" if what == "batch" and t["mode"] == "forward"
+                                 else None)
+        except limits.LimitError as e:
+            raise recipe["doc"].error(("roads", key), str(e)) from None
     try:
         _check_problem(problem)
     except ValueError as e:
@@ -1091,15 +1426,53 @@ def variant_rows(before: list, after: list, fields: list) -> list[dict]:
     return rows
 
 
-def run_recipe(path, out_dir, *, progress: bool = True) -> dict:
-    """``jaxsusp tune FILE --out DIR``: tune, then write params JSON, loss curves and the table."""
+def check_recipe_length(recipe: dict, *, allow_long: bool = False) -> None:
+    """Refuse a recipe whose run would simulate more than :data:`jaxsusp.limits.MAX_CAR_STEPS`
+    car-steps (:func:`work_estimate`) unless ``allow_long``; nothing is compiled.
+
+    Raises:
+        jaxsusp.config.ConfigError: naming ``tune.steps`` and its line, the estimate and the override.
+    """
+    t, r = recipe["tune"], recipe["roads"]
+    try:
+        check_run_length(t["steps"], r["batch"], r["validation"], int(round(r["duration"] / r["dt"])), t["eval_every"],
+                         name="steps (or roads.batch, roads.duration)", allow_long=allow_long)
+    except limits.LimitError as e:
+        raise recipe["doc"].error(("tune", "steps"), str(e)) from None
+
+
+def run_recipe(path, out_dir, *, progress: bool = True, allow_long: bool = False) -> dict:
+    """``jaxsusp tune FILE --out DIR``: tune, then write params JSON, loss curves and the table.
+
+    Args:
+        path: the recipe (TOML, tuning/README.md).
+        out_dir: the output folder, locked for the run (:func:`jaxsusp.io.output_lock`).
+        progress: show progress (and warnings) on stderr.
+        allow_long: accept a run beyond :data:`jaxsusp.limits.MAX_CAR_STEPS` car-steps (``--allow-long``).
+
+    Returns:
+        :func:`tune`'s result.
+
+    Raises:
+        jaxsusp.config.ConfigError: the recipe is invalid or too large (key and line named).
+        jaxsusp.io.OutputLocked: another process is writing into ``out_dir`` (its pid named).
+        jaxsusp.io.BrokenFileError: the folder's checkpoint is corrupt or inconsistent.
+    """
+    recipe = load_recipe(path)
+    check_recipe_length(recipe, allow_long=allow_long)
+    with io.output_lock(out_dir, "jaxsusp tune"):
+        return _run_recipe(recipe, out_dir, progress)
+
+
+def _run_recipe(recipe: dict, out_dir, progress: bool) -> dict:
+    """:func:`run_recipe` with ``out_dir`` locked."""
     from . import plots
 
-    recipe = load_recipe(path)
     problem, t = problem_from_recipe(recipe)
     os.makedirs(out_dir, exist_ok=True)
-    res = tune(problem, t["steps"], out_dir, learning_rate=t["learning_rate"], mode=t["mode"],
-               eval_every=t["eval_every"], progress=progress)
+    res = _tune(problem, t["steps"], out_dir, learning_rate=t["learning_rate"], mode=t["mode"],
+                eval_every=t["eval_every"], checkpoint_every_steps=5, progress=progress, optimizer=None,
+                patience=t["patience"], on_rising=t["on_rising"])
     tuned = {n: np.asarray(_get((res["vehicle"], res["controller"]), n)).tolist() for n in problem.names}
     start = {n: np.asarray(_get((problem.base_vehicle, problem.base_controller), n)).tolist() for n in problem.names}
     io.write_json_atomic(os.path.join(out_dir, "tuned_parameters.json"),
@@ -1108,6 +1481,8 @@ def run_recipe(path, out_dir, *, progress: bool = True) -> dict:
                               tuned=tuned, raw={n: np.asarray(v).tolist() for n, v in res["raw"].items()},
                               start_configuration=start_configuration(problem, recipe),
                               validation_before=res["before"], validation_after=res["after"],
+                              steps_done=res["history"][-1]["step"] if res["history"] else 0,
+                              stopped_early=res["stopped"], warnings=res["warnings"],
                               versions=io.versions()))
     rows = before_after_rows(res["before"], res["after"], travel_limit=problem.weights.travel_limit)
     io.write_csv_atomic(os.path.join(out_dir, "before_after.csv"), rows)
@@ -1140,19 +1515,43 @@ def _to_plain(x):
     return np.asarray(x).tolist()
 
 
-def _from_plain(d: dict):
-    """Inverse of :func:`_to_plain` (leaves as arrays of the default float dtype)."""
-    cls = _CLASSES[d["class"]]
+def _from_plain(d: dict, where: str = ""):
+    """Inverse of :func:`_to_plain` (leaves as arrays of the default float dtype).
+
+    Raises:
+        ValueError: naming the key (``where``, dotted) that is missing or of the wrong type.
+    """
+    if not isinstance(d, dict):
+        raise ValueError(f"{where or 'the value'} is a JSON {type(d).__name__}, not an object")
+    cls = _CLASSES.get(d.get("class"))
+    if cls is None:
+        raise ValueError(f"{where}.class = {d.get('class')!r}; allowed: {', '.join(_CLASSES)}")
     kw = {}
     for f in dataclasses.fields(cls):
+        key = f"{where}.{f.name}"
+        if f.name not in d:
+            raise ValueError(f"{key} is missing")
         v = d[f.name]
         if isinstance(v, dict):
-            kw[f.name] = _from_plain(v)
+            kw[f.name] = _from_plain(v, key)
         elif f.metadata.get("static", False) or v is None:
             kw[f.name] = v
         else:
-            kw[f.name] = jnp.asarray(v, dtype=jnp.result_type(float))
-    return cls(**kw)
+            kw[f.name] = _json_array(v, key)
+    try:
+        return cls(**kw)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{where}: {e}") from None
+
+
+def _json_array(v, key: str):
+    """A JSON number or (nested) list of numbers as an array of the default float dtype."""
+    if _numbers(v) is not None:
+        raise ValueError(f"{key} = {v!r:.60} is not a number or a list of numbers")
+    try:
+        return jnp.asarray(v, dtype=jnp.result_type(float))
+    except (TypeError, ValueError):     # ragged lists
+        raise ValueError(f"{key} = {v!r:.60} is not a rectangular list of numbers") from None
 
 
 def start_configuration(problem: TuningProblem, recipe: dict | None = None) -> dict:
@@ -1170,20 +1569,67 @@ def start_configuration(problem: TuningProblem, recipe: dict | None = None) -> d
 def load_tuned(out_dir) -> tuple:
     """The tuned ``(vehicle, controller)`` of a ``jaxsusp tune FILE --out DIR`` run, rebuilt from
     ``DIR/tuned_parameters.json`` (its start configuration and the raw variables, through
-    :func:`apply`): the same values as the run's ``res["vehicle"], res["controller"]``, validated."""
+    :func:`apply`): the same values as the run's ``res["vehicle"], res["controller"]``, validated.
+
+    Args:
+        out_dir: the run's output folder.
+
+    Returns:
+        ``(VehicleParams, controller)``.
+
+    Raises:
+        jaxsusp.io.BrokenFileError: the file is missing, not JSON, not an object, lacks a key or
+            holds a value of the wrong type or shape, or values the vehicle or controller refuse;
+            the message names the file and the key, and says to run the recipe again.
+    """
     path = os.path.join(os.fspath(out_dir), "tuned_parameters.json")
-    with open(path, encoding="utf-8") as f:
-        try:
-            saved = json.load(f)
-        except json.JSONDecodeError as e:
-            raise ValueError(f"{path} is not valid JSON ({e}); allowed: the file a jaxsusp tune run wrote") from None
-    if "start_configuration" not in saved or "raw" not in saved:
-        raise ValueError(f"{path} has no start_configuration and raw values (written by an earlier jaxsusp); "
-                         f"allowed: a file written by this version: run the recipe again into a fresh --out")
+    fix = "run the recipe again into this --out (jaxsusp tune FILE --out DIR) to write it afresh"
+    if not os.path.isfile(path):
+        raise io.BrokenFileError(path, "does not exist (not the output folder of a finished jaxsusp tune run)", fix)
+    saved = io.read_json(path, expect=dict, fix=fix)
+    try:
+        return _tuned_from_saved(saved)
+    except ValueError as e:
+        raise io.BrokenFileError(path, str(e), fix) from None
+
+
+def _tuned_from_saved(saved: dict) -> tuple:
+    """:func:`load_tuned` on the parsed file; ``ValueError`` naming the key that is wrong."""
+    for key in ("start_configuration", "raw"):
+        if key not in saved:
+            raise ValueError(f"has no {key!r} (written by an earlier jaxsusp, or not by jaxsusp tune)")
+        if not isinstance(saved[key], dict):
+            raise ValueError(f"{key} is a JSON {type(saved[key]).__name__}, not an object")
     start = saved["start_configuration"]
-    vehicle, controller = _from_plain(start["vehicle"]), _from_plain(start["controller"])
-    problem = TuningProblem(family=start["family"], names=tuple(start["parameters"]), base_vehicle=vehicle,
-                            base_controller=controller, weights=LossWeights())
-    raw = {n: jnp.asarray(saved["raw"][n], dtype=jnp.result_type(float)) for n in problem.names}
-    vehicle, controller = apply(problem, raw)
-    return vehicle.validate(), controller.validate()
+    for key, kind in (("family", str), ("parameters", list), ("vehicle", dict), ("controller", dict)):
+        if key not in start:
+            raise ValueError(f"start_configuration.{key} is missing")
+        if not isinstance(start[key], kind):
+            raise ValueError(f"start_configuration.{key} is a JSON {type(start[key]).__name__}, not a "
+                             f"{'string' if kind is str else 'list' if kind is list else 'object'}")
+    family, names = start["family"], start["parameters"]
+    if family not in FAMILIES:
+        raise ValueError(f"start_configuration.family = {family!r}; allowed: {', '.join(FAMILIES)}")
+    bad = [n for n in names if not isinstance(n, str) or n not in TUNABLE[family]]
+    if bad or not names:
+        raise ValueError(f"start_configuration.parameters = {names!r:.80}; allowed: one or more of "
+                         f"{', '.join(TUNABLE[family])}")
+    vehicle = _from_plain(start["vehicle"], "start_configuration.vehicle")
+    controller = _from_plain(start["controller"], "start_configuration.controller")
+    if not isinstance(vehicle, VehicleParams):
+        raise ValueError(f"start_configuration.vehicle.class = {start['vehicle']['class']!r}; allowed: VehicleParams")
+    problem = TuningProblem(family=family, names=tuple(names), base_vehicle=vehicle, base_controller=controller,
+                            weights=LossWeights())
+    raw = {}
+    for n in problem.names:
+        if n not in saved["raw"]:
+            raise ValueError(f"raw.{n} is missing (the optimiser's variable of the tuned parameter {n})")
+        raw[n] = _json_array(saved["raw"][n], f"raw.{n}")
+        shape = jnp.shape(_get((vehicle, controller), n))
+        if raw[n].shape != shape:
+            raise ValueError(f"raw.{n} has shape {list(raw[n].shape)}, where {n} has shape {list(shape)}")
+    try:
+        vehicle, controller = apply(problem, raw)
+        return vehicle.validate(), controller.validate()
+    except (TypeError, ValueError, AttributeError) as e:
+        raise ValueError(f"its tuned values are refused: {e}") from None

@@ -361,6 +361,16 @@ def test_public_names_are_exported():
 # ------------------------------------------------------------------- checkpoint identity
 
 
+def stepped(tuner, state, n):
+    """``state`` after ``n`` optimiser updates with zero gradients and their history rows: a
+    checkpoint whose step agrees with its history and optimiser state, without a rollout."""
+    opt_state, raw = state["opt_state"], state["raw"]
+    for _ in range(n):
+        _, opt_state = tuner.opt.update(jax.tree_util.tree_map(jnp.zeros_like, raw), opt_state, raw)
+    return dict(state, step=n, opt_state=opt_state,
+                history=[dict(step=i + 1, train=1.0) for i in range(n)])
+
+
 def test_a_checkpoint_resumes_only_into_the_run_that_wrote_it(tmp_path):
     import dataclasses
 
@@ -368,7 +378,7 @@ def test_a_checkpoint_resumes_only_into_the_run_that_wrote_it(tmp_path):
     tuner = tune.Tuner(p, learning_rate=0.1, mode="reverse")
     state = tuner.init()
     ckpt = str(tmp_path / "checkpoint.npz")
-    tune.save_checkpoint(ckpt, dict(state, step=3))
+    tune.save_checkpoint(ckpt, stepped(tuner, state, 3))
     assert tune.load_checkpoint(ckpt, tune.Tuner(fake("skyhook", ("c_sky", "vehicle.c1")), learning_rate=0.1,
                                                   mode="reverse").init())["step"] == 3
     c = p.base_controller
