@@ -112,9 +112,15 @@ def _point_identity(recipe: dict, family: str, bound: float, steps: int, start: 
 def run_pareto(path, out_dir, *, bounds=None, families=None, steps: int | None = None,
                progress: bool = True) -> list[dict]:
     """``jaxsusp tune FILE --pareto``: the fronts as pareto.csv and two figures (resumable: see
-    :func:`pareto_front`)."""
+    :func:`pareto_front`); ``out_dir`` is locked for the run (:func:`jaxsusp.io.output_lock`), so a
+    second front into it is refused with :class:`jaxsusp.io.OutputLocked` naming the holder."""
     recipe = load_recipe(path)
-    os.makedirs(out_dir, exist_ok=True)
+    with io.output_lock(out_dir, "jaxsusp tune --pareto"):      # one writer per folder, as a single run
+        return _write_pareto(recipe, out_dir, bounds, families, steps, progress)
+
+
+def _write_pareto(recipe: dict, out_dir, bounds, families, steps, progress: bool) -> list[dict]:
+    """:func:`run_pareto` with ``out_dir`` locked."""
     rows = pareto_front(recipe, tuple(bounds or DEFAULT_BOUNDS), families, steps=steps, out_dir=out_dir,
                         progress=progress)
     io.write_csv_atomic(os.path.join(out_dir, "pareto.csv"), rows)

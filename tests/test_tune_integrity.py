@@ -103,6 +103,16 @@ def test_a_held_folder_is_refused_before_anything_is_written(tmp_path):
     assert sorted(os.listdir(out)) == [".lock"]
 
 
+def test_a_pareto_front_into_a_held_folder_is_refused(tmp_path):
+    from jaxsusp import pareto
+
+    out = tmp_path / "o"
+    with io.output_lock(out, "another run"):
+        with pytest.raises(io.OutputLocked, match=str(os.getpid())):
+            pareto.run_pareto(_recipe(tmp_path), str(out), bounds=(0.3,), families=("passive",), progress=False)
+    assert sorted(os.listdir(out)) == [".lock"]
+
+
 # ------------------------------------------------------------------------ sizes, before compiling
 
 
