@@ -52,9 +52,8 @@ def pareto_front(recipe: dict, bounds=DEFAULT_BOUNDS, families=None, *, steps: i
             start = start_controller(family, car, **({"groundhook": 200.0} if family == "psmc" else {}))
             identity = _point_identity(recipe, family, bound, n_steps, _digest((car, start)))
             if row_path and os.path.exists(row_path):
-                with open(row_path, encoding="utf-8") as fh:
-                    saved = json.load(fh)
-                if saved.get("identity") == identity:      # else: other settings, tune (or resume) again
+                saved = io.read_json(row_path, expect=dict, fix="delete it to take the point from its checkpoint")
+                if saved.get("identity") == identity and isinstance(saved.get("row"), dict):   # else: tune again
                     rows.append(saved["row"])
                     continue
             weights = dataclasses.replace(recipe["loss"], tyre_bound=float(bound), tyre=10.0)

@@ -60,7 +60,8 @@ from .simulate import simulate_metrics
 __all__ = ["TuningProblem", "LossWeights", "make_problem", "start_controller", "check_start", "initial_raw", "apply",
            "loss_and_metrics", "Tuner", "tune", "TuningError", "NonFiniteError", "load_recipe", "problem_from_recipe",
            "run_recipe", "load_tuned", "gradient", "random_search", "forward_mode_can_win", "FAMILIES", "TUNABLE",
-           "RisingLossWarning", "memory_estimate", "work_estimate"]
+           "RisingLossWarning", "memory_estimate", "work_estimate", "check_problem_memory", "check_run_length",
+           "check_recipe_length"]
 
 _C0 = math.log(math.e - 1.0)          # softplus(_C0) = 1
 #: the comfort axes of the loss and the ISO 2631 weighted metric each is measured by
@@ -736,7 +737,8 @@ class Tuner:
         pass of the rollout (measured 1.2-3.5 passes each, ``benchmarks/RESULTS.md``): ``(1 + n)``
         loss evaluations is its floor. Where that floor is already slower than the reverse-mode
         gradient (PSMC with a dozen scalars: ~12 passes against ~5), forward mode is not compiled
-        or run (``self.skipped`` says why); its gradient would cost 15-30 s per call at 256 roads."""
+        or run (``self.skipped`` says why); its gradient would cost 15-30 s per call at 256 roads. Nor is
+        it where its tangents would not fit in memory (:func:`check_problem_memory`)."""
         if self.mode != "auto":
             return self.mode
         times = {}
@@ -754,15 +756,13 @@ class Tuner:
         t_val = timed(self.value, raw, self.val_stream, self.val_scale)
         t_loss = t_val * min(1.0, self.problem.batch / self.problem.n_val)
         self.skipped = None
-        try:
+        try:                 # its tangents multiply the memory of a pass: where they cannot fit, it is not tried
             check_problem_memory(self.problem, "batch", kind="forward")
         except limits.LimitError as e:
             self.skipped = f"forward mode not tried: {e}"
-        if self.skipped:
-            pass
-        elif forward_mode_can_win(n, t_loss, times["reverse"]):
+        if self.skipped is None and forward_mode_can_win(n, t_loss, times["reverse"]):
             times["forward"] = timed(self.grads["forward"], raw, stream, scale)
-        else:
+        elif self.skipped is None:
             self.skipped = (f"forward mode not tried: {n} tangents cost at least {(1 + n) * t_loss:.3g} s "
                             f"(1 + {n} loss evaluations) against {times['reverse']:.3g} s in reverse mode")
         self.timings = times
@@ -965,7 +965,7 @@ def load_checkpoint(path, template):
     if not np.all(np.isfinite(hist_a[:, 1])):
         raise broken("its history holds a non-finite training loss")
     if settings.get("optimizer") == "adam":        # optax's counters count the updates: one per step
-        for (keypath, _), i in zip(paths_leaves, range(len(paths_leaves))):
+        for i, (keypath, _) in enumerate(paths_leaves):
             if getattr(keypath[-1], "name", None) == "count" and int(z[f"opt/{i:04d}"]) != step:
                 raise broken(f"its step ({step}) disagrees with its optimiser state, which has taken "
                              f"{int(z[f'opt/{i:04d}'])} steps: it was changed after it was written")
@@ -1116,7 +1116,7 @@ def _tune(problem: TuningProblem, steps: int, out_dir, *, learning_rate, mode, e
                     text = _rising_warnings(points, patience)[-1]
                     warnings.warn(text, RisingLossWarning, stacklevel=3)
                     _say(bar, text)
-                if on_rising == "stop" and _streak(points) >= patience:
+                if on_rising == "stop" and _streak(points) >= patience and state["step"] < steps:
                     stopped = dict(step=state["step"], reason=stop_reason())
             state["history"].append(entry)
             bar.update(1, train=loss, **({"val": entry["val"]} if "val" in entry else {}))
@@ -1451,7 +1451,8 @@ def run_recipe(path, out_dir, *, progress: bool = True, allow_long: bool = False
         allow_long: accept a run beyond :data:`jaxsusp.limits.MAX_CAR_STEPS` car-steps (``--allow-long``).
 
     Returns:
-        :func:`tune`'s result.
+        :func:`tune`'s result, with ``tables``: the text of each markdown file written
+        (``before_after.md``, and ``variants.md`` with plant variants), as this run wrote them.
 
     Raises:
         jaxsusp.config.ConfigError: the recipe is invalid or too large (key and line named).
@@ -1486,12 +1487,13 @@ def _run_recipe(recipe: dict, out_dir, progress: bool) -> dict:
                               versions=io.versions()))
     rows = before_after_rows(res["before"], res["after"], travel_limit=problem.weights.travel_limit)
     io.write_csv_atomic(os.path.join(out_dir, "before_after.csv"), rows)
-    io.write_text_atomic(os.path.join(out_dir, "before_after.md"), before_after_markdown(rows) + "\n")
+    res["tables"] = {"before_after.md": before_after_markdown(rows) + "\n"}
     if problem.variants:
         rows = variant_rows(res["before_by_variant"], res["after_by_variant"], [k for k, _ in problem.variants])
         io.write_csv_atomic(os.path.join(out_dir, "variants.csv"), rows)
-        io.write_text_atomic(os.path.join(out_dir, "variants.md"),
-                             io.markdown_table(rows, list(rows[0])))
+        res["tables"]["variants.md"] = io.markdown_table(rows, list(rows[0]))
+    for name, text in res["tables"].items():
+        io.write_text_atomic(os.path.join(out_dir, name), text)
     hist = res["history"]
     fig = plots.loss_curves([h["step"] for h in hist], [h["train"] for h in hist],
                             [(h["step"], h["val"]) for h in hist if "val" in h],
