@@ -1069,8 +1069,9 @@ def tune(problem: TuningProblem, steps: int, out_dir: str | None = None, *, lear
 
 
 def _tune(problem: TuningProblem, steps: int, out_dir, *, learning_rate, mode, eval_every, checkpoint_every_steps,
-          progress, optimizer, patience, on_rising) -> dict:
-    """:func:`tune` once its size is checked and ``out_dir`` locked."""
+          progress, optimizer, patience, on_rising, stacklevel: int = 3) -> dict:
+    """:func:`tune` once its size is checked and ``out_dir`` locked (``stacklevel``: the warnings'
+    frame, the caller of the public function)."""
     check_count("checkpoint_every_steps", checkpoint_every_steps, 1)
     check_count("patience", patience, 1)
     if on_rising not in ("warn", "stop"):
@@ -1114,7 +1115,7 @@ def _tune(problem: TuningProblem, steps: int, out_dir, *, learning_rate, mode, e
                 points.append((state["step"], entry["val"]))
                 if _streak(points) == patience:
                     text = _rising_warnings(points, patience)[-1]
-                    warnings.warn(text, RisingLossWarning, stacklevel=3)
+                    warnings.warn(text, RisingLossWarning, stacklevel=stacklevel)
                     _say(bar, text)
                 if on_rising == "stop" and _streak(points) >= patience and state["step"] < steps:
                     stopped = dict(step=state["step"], reason=stop_reason())
@@ -1130,7 +1131,7 @@ def _tune(problem: TuningProblem, steps: int, out_dir, *, learning_rate, mode, e
     if after_loss > before_loss:
         text = (f"the validation loss after tuning ({after_loss:.4g}) is above the start's ({before_loss:.4g}): the "
                 f"tuned parameters are worse than the start; lower the learning rate")
-        warnings.warn(text, RisingLossWarning, stacklevel=3)
+        warnings.warn(text, RisingLossWarning, stacklevel=stacklevel)
         if progress:
             print(f"warning: {text}", file=sys.stderr, flush=True)
         notes.append(text)
@@ -1473,7 +1474,7 @@ def _run_recipe(recipe: dict, out_dir, progress: bool) -> dict:
     os.makedirs(out_dir, exist_ok=True)
     res = _tune(problem, t["steps"], out_dir, learning_rate=t["learning_rate"], mode=t["mode"],
                 eval_every=t["eval_every"], checkpoint_every_steps=5, progress=progress, optimizer=None,
-                patience=t["patience"], on_rising=t["on_rising"])
+                patience=t["patience"], on_rising=t["on_rising"], stacklevel=4)
     tuned = {n: np.asarray(_get((res["vehicle"], res["controller"]), n)).tolist() for n in problem.names}
     start = {n: np.asarray(_get((problem.base_vehicle, problem.base_controller), n)).tolist() for n in problem.names}
     io.write_json_atomic(os.path.join(out_dir, "tuned_parameters.json"),
