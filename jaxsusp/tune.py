@@ -474,7 +474,7 @@ _FLOAT_BYTES = 8
 #: sums, and the compiled program's per-car temporaries), an upper bound over the families
 _CAR_FLOATS = 4096
 #: numbers a reverse-mode gradient keeps per car and integration step (chunk checkpoints and the
-#: residuals of one chunk); the families need 4 to 7
+#: residuals of one chunk), with a margin over every family
 _GRADIENT_FLOATS_PER_STEP = 8
 
 
