@@ -1274,10 +1274,9 @@ def load_recipe(path) -> dict:
     for s in r["speeds"]:
         if not (isinstance(s, (int, float)) and not isinstance(s, bool) and math.isfinite(s) and s > 0):
             raise doc.error(("roads", "speeds"), f"{s!r} must be a finite number > 0 [m/s]")
-        try:
-            limits.check_speed(s, "speed")
-        except limits.LimitError as e:
-            raise doc.error(("roads", "speeds"), str(e)) from None
+        if not limits.SPEED_MIN <= s <= limits.SPEED_MAX:
+            raise doc.error(("roads", "speeds"), f"{s!r} m/s is outside the allowed {limits.SPEED_MIN:g}-"
+                                                 f"{limits.SPEED_MAX:g} m/s")
     try:
         limits.check_dt(r["dt"], "dt")
     except limits.LimitError as e:
@@ -1355,6 +1354,13 @@ def controller_from_recipe(recipe: dict):
 def problem_from_recipe(recipe: dict) -> tuple[TuningProblem, dict]:
     """The :class:`TuningProblem` of a loaded recipe and its ``[tune]`` table (every check with
     the key and line before the passive reference is compiled)."""
+    problem = _checked_recipe_problem(recipe)
+    return dataclasses.replace(problem, reference=_passive_reference(problem)), recipe["tune"]
+
+
+def _checked_recipe_problem(recipe: dict) -> TuningProblem:
+    """The recipe's :class:`TuningProblem` without its passive reference, checked (sizes first),
+    errors with the key and line; nothing is compiled."""
     t, r = recipe["tune"], recipe["roads"]
     car, controller = controller_from_recipe(recipe)
     kw = dict(road_class=r["road_class"], speeds=tuple(float(s) for s in r["speeds"]), duration=float(r["duration"]),
@@ -1378,7 +1384,7 @@ def problem_from_recipe(recipe: dict) -> tuple[TuningProblem, dict]:
             key = ("variants", m.group(1)) if m and m.group(1) in recipe["variants"] else ("variants",)
             raise recipe["doc"].error(key, text[len("variants: "):]) from None
         raise recipe["doc"].error(("tune",), text) from None
-    return dataclasses.replace(problem, reference=_passive_reference(problem)), t
+    return problem
 
 
 #: Values below this share of a metric's scale are shown as 0: ``travel_excess_rms`` (and
@@ -1461,16 +1467,18 @@ def run_recipe(path, out_dir, *, progress: bool = True, allow_long: bool = False
         jaxsusp.io.BrokenFileError: the folder's checkpoint is corrupt or inconsistent.
     """
     recipe = load_recipe(path)
+    problem = _checked_recipe_problem(recipe)      # the sizes the machine cannot hold, then the run's length
     check_recipe_length(recipe, allow_long=allow_long)
     with io.output_lock(out_dir, "jaxsusp tune"):
-        return _run_recipe(recipe, out_dir, progress)
+        return _run_recipe(recipe, dataclasses.replace(problem, reference=_passive_reference(problem)), out_dir,
+                           progress)
 
 
-def _run_recipe(recipe: dict, out_dir, progress: bool) -> dict:
-    """:func:`run_recipe` with ``out_dir`` locked."""
+def _run_recipe(recipe: dict, problem: TuningProblem, out_dir, progress: bool) -> dict:
+    """:func:`run_recipe` with the recipe's problem built and ``out_dir`` locked."""
     from . import plots
 
-    problem, t = problem_from_recipe(recipe)
+    t = recipe["tune"]
     os.makedirs(out_dir, exist_ok=True)
     res = _tune(problem, t["steps"], out_dir, learning_rate=t["learning_rate"], mode=t["mode"],
                 eval_every=t["eval_every"], checkpoint_every_steps=5, progress=progress, optimizer=None,
