@@ -129,6 +129,13 @@ def test_recipe_sizes_beyond_the_limits_are_refused_naming_the_key(tmp_path, cha
         tune.problem_from_recipe(tune.load_recipe(path))
 
 
+def test_a_huge_batch_is_refused_by_its_memory_even_with_allow_long(tmp_path):
+    path = _recipe(tmp_path, RECIPE.replace("batch = 2", "batch = 1000000000"))
+    with pytest.raises(ConfigError, match=r"roads\.batch"):
+        tune.run_recipe(path, str(tmp_path / "o"), progress=False, allow_long=True)
+    assert not os.path.exists(tmp_path / "o")
+
+
 def test_a_recipe_run_beyond_the_work_limit_needs_allow_long(tmp_path):
     recipe = tune.load_recipe(_recipe(tmp_path, RECIPE.replace("steps = 2", "steps = 1000000000")))
     with pytest.raises(ConfigError, match=r"tune\.steps"):
@@ -254,22 +261,21 @@ def test_a_garbled_tuned_parameters_file_is_named(tmp_path, text):
 # ------------------------------------------------------------------------ the gradient mode chosen
 
 
-@pytest.mark.filterwarnings("ignore::jaxsusp.tune.RisingLossWarning")
 def test_the_mode_auto_chose_is_recorded_and_reused_on_resume(tmp_path, monkeypatch):
     def choose(self, raw, stream, scale):     # the timing's outcome, fixed (no forward-mode compile)
         self.timings, self.skipped = {"reverse": 1.0, "forward": 2.0}, None
         return "reverse"
 
-    monkeypatch.setattr(tune.Tuner, "choose_mode", choose)
-    p = fake()
-    first = tune.tune(p, 1, str(tmp_path), progress=False, mode="auto", eval_every=1)
-    assert first["mode"] == "reverse"
-
     def refuse(self, *args):
         raise AssertionError("a resumed run timed the gradient modes again")
 
-    monkeypatch.setattr(tune.Tuner, "choose_mode", refuse)
-    resumed = tune.tune(p, 1, str(tmp_path), progress=False, mode="auto", eval_every=1)
+    p = fake()
+    with warnings.catch_warnings():           # one step on two roads may end above the start
+        warnings.simplefilter("ignore", tune.RisingLossWarning)
+        monkeypatch.setattr(tune.Tuner, "choose_mode", choose)
+        assert tune.tune(p, 1, str(tmp_path), progress=False, mode="auto", eval_every=1)["mode"] == "reverse"
+        monkeypatch.setattr(tune.Tuner, "choose_mode", refuse)
+        resumed = tune.tune(p, 1, str(tmp_path), progress=False, mode="auto", eval_every=1)
     assert (resumed["mode"], resumed["timings"]) == ("reverse", {"reverse": 1.0, "forward": 2.0})
     template = tune.Tuner(p, mode="auto").init()
     assert tune.load_checkpoint(str(tmp_path / "checkpoint.npz"), template)["mode"]["mode"] == "reverse"
