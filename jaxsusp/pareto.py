@@ -27,7 +27,7 @@ DEFAULT_BOUNDS = (0.25, 0.30, 0.35, 0.45, 0.60)
 
 
 def pareto_front(recipe: dict, bounds=DEFAULT_BOUNDS, families=None, *, steps: int | None = None,
-                 out_dir: str | None = None, progress: bool = True) -> list[dict]:
+                 out_dir: str | None = None, progress: bool = True, allow_long: bool = False) -> list[dict]:
     """Tune each family at each tyre-load bound (the recipe gives roads, steps, learning rate and the
     other loss weights; the tyre penalty is raised so the bound binds); one row per (family, bound)
     with the validation comfort (Wk/We RMS over passive), tyre load ratio and peak travel.
@@ -35,7 +35,8 @@ def pareto_front(recipe: dict, bounds=DEFAULT_BOUNDS, families=None, *, steps: i
     With ``out_dir``, each point keeps its tuning checkpoint and, once finished, its row (``row.json``,
     with the settings it was made with) in ``out_dir/points/<family>_tyre<bound>``: running the same
     front again resumes every unfinished point and takes the finished ones from their rows. A point's
-    checkpoint of other settings (learning rate, mode, roads, ...) is refused, as by :func:`tune`."""
+    checkpoint of other settings (learning rate, mode, roads, ...) is refused, as by :func:`tune`.
+    ``allow_long`` lets a point run beyond :data:`jaxsusp.limits.MAX_CAR_STEPS` car-steps."""
     t, r = recipe["tune"], recipe["roads"]
     check_bounds(bounds)
     families = families or tuple(PARETO_FAMILIES)
@@ -65,7 +66,7 @@ def pareto_front(recipe: dict, bounds=DEFAULT_BOUNDS, families=None, *, steps: i
                                    truncate=r["truncate"], seed=t["seed"],
                                    variants=tuple((k, tuple(v)) for k, v in recipe.get("variants", {}).items()))
             res = tune(problem, n_steps, point_dir, learning_rate=t["learning_rate"], mode=t["mode"],
-                       eval_every=max(1, n_steps), progress=False)
+                       eval_every=max(1, n_steps), progress=False, allow_long=allow_long)
             ref = problem.reference
             a = res["after"]
             heave, pitch, roll = (a[k] / np.mean(list(ref[axis].values())) for axis, k in COMFORT_METRICS)
@@ -109,19 +110,20 @@ def _point_identity(recipe: dict, family: str, bound: float, steps: int, start: 
 
 
 def run_pareto(path, out_dir, *, bounds=None, families=None, steps: int | None = None,
-               progress: bool = True) -> list[dict]:
+               progress: bool = True, allow_long: bool = False) -> list[dict]:
     """``jaxsusp tune FILE --pareto``: the fronts as pareto.csv and two figures (resumable: see
     :func:`pareto_front`); ``out_dir`` is locked for the run (:func:`jaxsusp.io.output_lock`), so a
-    second front into it is refused with :class:`jaxsusp.io.OutputLocked` naming the holder."""
+    second front into it is refused with :class:`jaxsusp.io.OutputLocked` naming the holder;
+    ``allow_long`` as :func:`pareto_front`'s (``--allow-long``)."""
     recipe = load_recipe(path)
     with io.output_lock(out_dir, "jaxsusp tune --pareto"):      # one writer per folder, as a single run
-        return _write_pareto(recipe, out_dir, bounds, families, steps, progress)
+        return _write_pareto(recipe, out_dir, bounds, families, steps, progress, allow_long)
 
 
-def _write_pareto(recipe: dict, out_dir, bounds, families, steps, progress: bool) -> list[dict]:
+def _write_pareto(recipe: dict, out_dir, bounds, families, steps, progress: bool, allow_long: bool) -> list[dict]:
     """:func:`run_pareto` with ``out_dir`` locked."""
     rows = pareto_front(recipe, tuple(bounds or DEFAULT_BOUNDS), families, steps=steps, out_dir=out_dir,
-                        progress=progress)
+                        progress=progress, allow_long=allow_long)
     io.write_csv_atomic(os.path.join(out_dir, "pareto.csv"), rows)
     for x, xlabel, fname, xline in (("tyre_load_ratio", "RMS dynamic tyre load / static load", "pareto_tyre_load.png", 1 / 3),
                                     ("travel_peak", "peak suspension travel [m]", "pareto_travel.png",
