@@ -20,8 +20,11 @@ import datetime
 import math
 import os
 import platform
+import re
 import sys
+import tempfile
 import time
+import warnings
 from typing import Callable, NamedTuple, Sequence
 
 __all__ = ["main", "build_parser", "COMMANDS", "CLIError"]
@@ -37,8 +40,21 @@ class CLIError(Exception):
         self.code = code
 
 
+#: Option values that are numbers, negative ones included (``-1e-3``, ``-.5``, ``-inf``).
+_NEGATIVE_NUMBER = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?$|^-(inf|infinity|nan)$", re.IGNORECASE)
+
+
 class _Parser(argparse.ArgumentParser):
-    """argparse that raises :class:`CLIError` instead of printing usage and exiting."""
+    """argparse that raises :class:`CLIError` instead of printing usage and exiting, and reads a
+    negative number after an option as its value (``--dt -1e-3``), so that the option's own check
+    refuses it by name; argparse's own pattern misses exponents and infinities and reports them as
+    a missing value."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        # the pattern argparse consults before taking a token for an option (no option here is
+        # spelt like a negative number, so every such token is a value)
+        self._negative_number_matcher = _NEGATIVE_NUMBER
 
     def error(self, message):
         raise CLIError(message)
@@ -73,6 +89,27 @@ def positive(unit: str) -> Callable[[str], float]:
         return value
     parse.__name__ = "positive number"
     return parse
+
+
+def step_type(text: str) -> float:
+    """argparse type: a time step [s], finite and at least :data:`jaxsusp.limits.DT_MIN`."""
+    from .limits import DT_MIN
+
+    value = _number(text)
+    if not value >= DT_MIN:
+        raise argparse.ArgumentTypeError(f"must be a step of at least {DT_MIN:g} s; got {text}")
+    return value
+
+
+def speed_type(text: str) -> float:
+    """argparse type: a vehicle speed [m/s] in [:data:`~jaxsusp.limits.SPEED_MIN`,
+    :data:`~jaxsusp.limits.SPEED_MAX`]."""
+    from .limits import SPEED_MAX, SPEED_MIN
+
+    value = _number(text)
+    if not SPEED_MIN <= value <= SPEED_MAX:
+        raise argparse.ArgumentTypeError(f"must be a speed in {SPEED_MIN:g}-{SPEED_MAX:g} m/s; got {text}")
+    return value
 
 
 def nonnegative(unit: str) -> Callable[[str], float]:
@@ -118,6 +155,7 @@ def road_class_type(text: str):
 
 
 def _add_road_arguments(p, *, seed: bool = True) -> None:
+    from .limits import SPEED_MAX, SPEED_MIN
     from .road import ISO8608_CLASSES, LAYOUTS
 
     g = p.add_argument_group("road (ISO 8608 random road, see jaxsusp.road.iso8608)")
@@ -126,8 +164,8 @@ def _add_road_arguments(p, *, seed: bool = True) -> None:
                    help="ISO 8608 road class A (smooth) .. H (very rough), the geometric mean of "
                         f"the class, Gd(n0) [m^3] at n0 = 0.1 cycles/m: {classes}; or a Gd(n0) "
                         "value > 0 in m^3 directly (default: %(default)s)")
-    g.add_argument("--speed", type=positive("m/s"), default=20.0, metavar="M_S",
-                   help="vehicle speed [m/s], > 0 (default: %(default)s)")
+    g.add_argument("--speed", type=speed_type, default=20.0, metavar="M_S",
+                   help=f"vehicle speed [m/s], {SPEED_MIN:g} to {SPEED_MAX:g} (default: %(default)s)")
     g.add_argument("--duration", type=positive("s"), default=20.0, metavar="S",
                    help="simulated time [s], > 0; the road is speed x duration long "
                         "(default: %(default)s)")
@@ -161,10 +199,19 @@ def _add_precision_arguments(p, default: str = "float64") -> None:
     p.set_defaults(precision=default)
 
 
+def _add_allow_long(p) -> None:
+    from .limits import MAX_CAR_STEPS
+
+    p.add_argument("--allow-long", action="store_true",
+                   help=f"run even where the work exceeds {MAX_CAR_STEPS:.0e} car-steps (cars or realisations x "
+                        "time steps; beyond it a run is refused before it starts); memory is checked still")
+
+
 def _add_output_arguments(p) -> None:
     g = p.add_argument_group("output")
     g.add_argument("--out", required=True, metavar="DIR",
-                   help="output directory (created if missing; files in it are overwritten)")
+                   help="output directory (created if missing, and checked to be writable before anything "
+                        "runs; files in it are overwritten)")
     g.add_argument("--quiet", action="store_true",
                    help="no progress messages on stderr (the results table still goes to stdout)")
 
@@ -200,12 +247,25 @@ def _road(args, dtype):
 
 
 def _output_dir(path: str) -> str:
+    """Create the directory ``path`` if missing and check that a file can be written into it (a
+    probe file, removed at once), so that an unwritable ``--out`` fails before any simulation.
+
+    Raises:
+        CLIError: naming ``--out``; status 2 for a file in the way, 1 for a directory that cannot be
+            created or written.
+    """
     if os.path.exists(path) and not os.path.isdir(path):
         raise CLIError(f"argument --out: {path!r} exists and is not a directory")
     try:
         os.makedirs(path, exist_ok=True)
     except OSError as e:
         raise CLIError(f"argument --out: cannot create {path!r}: {e.strerror}", code=1) from None
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".jaxsusp-write-probe-", dir=path)
+        os.close(fd)
+        os.remove(probe)
+    except OSError as e:
+        raise CLIError(f"argument --out: cannot write into {path!r}: {e.strerror}", code=1) from None
     return path
 
 
@@ -257,6 +317,8 @@ def _add_controller_arguments(p) -> None:
 
 
 def _args_simulate(p) -> None:
+    from .limits import DT_MIN
+
     _add_controller_arguments(p)
     g = p.add_argument_group("vehicle (the article's Table 1)")
     g.add_argument("--tyre-liftoff", action="store_true",
@@ -269,11 +331,11 @@ def _args_simulate(p) -> None:
                         "controllers only; psmc and lqr are designed for the lag); default: the article's ideal actuator")
     _add_road_arguments(p)
     g = p.add_argument_group("integration and metrics")
-    g.add_argument("--dt", type=positive("s"), default=1e-3, metavar="S",
-                   help="RK4 integration step [s], > 0; a step too coarse for the car (wheel-hop "
+    g.add_argument("--dt", type=step_type, default=1e-3, metavar="S",
+                   help=f"RK4 integration step [s], at least {DT_MIN:g}; a step too coarse for the car (wheel-hop "
                         "mode, damper at rest) is refused, naming the largest allowed value "
                         "(about 1.5e-3 s for the paper's car) (default: %(default)s)")
-    g.add_argument("--control-dt", type=positive("s"), default=None, metavar="S",
+    g.add_argument("--control-dt", type=step_type, default=None, metavar="S",
                    help="control period [s], a whole multiple of --dt, force held in between "
                         "(default: --dt)")
     g.add_argument("--warmup", type=nonnegative("s"), default=2.0, metavar="S",
@@ -281,6 +343,7 @@ def _args_simulate(p) -> None:
                         "settling), >= 0 and < --duration (default: %(default)s)")
     g.add_argument("--no-plot", action="store_true", help="do not write time_histories.png")
     _add_precision_arguments(p, default="float64")
+    _add_allow_long(p)
     _add_output_arguments(p)
 
 
@@ -328,6 +391,30 @@ def _controller(args, params):
     return controller.validate()
 
 
+def _check_simulate_size(args, dtype) -> None:
+    """Refuse, before the road is drawn, a run whose work exceeds the limit (without
+    ``--allow-long``) or whose road (drawn in float64, then cast) and trajectory would not fit the
+    machine's memory.
+
+    Raises:
+        jaxsusp.limits.LimitError: naming ``--duration``.
+    """
+    import numpy as np
+
+    from . import limits
+    from .road import iso8608_nbytes
+    from .simulate import simulate_nbytes
+
+    n_steps = args.duration / args.dt        # may be inf: then refused here, before it is rounded
+    limits.check_work(n_steps, "--duration", allow_long=args.allow_long)
+    n_samples = n_steps + 1
+    lag = args.actuator_tau is not None
+    nbytes = (iso8608_nbytes(n_samples, "float64") + n_samples * 4 * np.dtype(dtype).itemsize
+              + simulate_nbytes(1, n_samples, dtype, lag))
+    limits.check_memory(nbytes, f"the road and trajectory of {n_samples:.0f} samples", "--duration",
+                        advice="shorten --duration or raise --dt")
+
+
 def _cmd_simulate(args) -> int:
     dtype = _setup_precision(args.precision)  # before any array is created
 
@@ -344,6 +431,7 @@ def _cmd_simulate(args) -> int:
     t_start = time.perf_counter()
     # Validation first: every error below is one line, before any progress output.
     skyhook = _check_controller_arguments(args)
+    _check_simulate_size(args, dtype)
     problem = time_grid_problem(args.duration, args.dt, args.warmup, args.control_dt)
     if problem:
         raise CLIError(f"argument --{problem[0].replace('_', '-')}: {problem[1]}")
@@ -376,7 +464,10 @@ def _cmd_simulate(args) -> int:
 
         st.next()
         t0 = time.perf_counter()
-        traj = js.simulate(params, controller, q, args.dt, control_dt=args.control_dt)
+        with warnings.catch_warnings():     # a diverged car is reported below, in one line
+            warnings.filterwarnings("ignore", message="simulate: ", category=RuntimeWarning)
+            traj = js.simulate(params, controller, q, args.dt, control_dt=args.control_dt,
+                               allow_long=args.allow_long)
         traj = jax.block_until_ready(traj)
         wall["simulate"] = time.perf_counter() - t0
 
@@ -453,13 +544,14 @@ def _args_reproduce(p) -> None:
                    help="actuator force limit of every active controller [N] (default: %(default)s)")
     g.add_argument("--warmup", type=nonnegative("s"), default=d.warmup, metavar="S",
                    help="initial time dropped from every statistic [s] (default: %(default)s)")
-    g.add_argument("--dt", type=positive("s"), default=d.dt, metavar="S",
+    g.add_argument("--dt", type=step_type, default=d.dt, metavar="S",
                    help="integration step [s] (default: %(default)s)")
     g.add_argument("--actuator-tau", type=nonnegative("s"), default=None, metavar="S",
                    help="every actuator a first-order lag with this time constant [s], 0 or >= --dt "
                         "(VehicleParams.actuator_tau; the article's values, which assume ideal actuators, "
                         "are then not shown); default: ideal actuators")
     _add_road_arguments(p)
+    _add_allow_long(p)
     _add_output_arguments(p)
     p.set_defaults(road_class=d.road_class, speed=d.speed, duration=d.duration)
 
@@ -485,9 +577,9 @@ def _cmd_reproduce(args) -> int:
                           speed=args.speed, duration=args.duration, layout=args.layout, seed=args.seed,
                           actuator_tau=args.actuator_tau)
     _validate_car(cfg.vehicle(), args.dt)
-    cfg.validate()
+    cfg.validate().check_size(allow_long=args.allow_long, names=("--n-roads", "--duration"))
     out_dir = _output_dir(args.out)
-    results = reproduce(out_dir, cfg, progress=not args.quiet)
+    results = reproduce(out_dir, cfg, progress=not args.quiet, allow_long=args.allow_long)
     with open(os.path.join(out_dir, "table.md")) as f:
         print(f.read())
     if not args.quiet:
@@ -513,11 +605,11 @@ def _args_poles(p) -> None:
     g.add_argument("--actuator-tau", type=nonnegative("s"), default=None, metavar="S",
                    help="actuator time constant [s] of a first-order lag, 0 or >= --dt (active controllers "
                         "only; psmc and lqr are designed for it); default: the article's ideal actuator")
-    g.add_argument("--speed", type=positive("m/s"), default=20.0, metavar="M_S",
+    g.add_argument("--speed", type=speed_type, default=20.0, metavar="M_S",
                    help="design speed of the LQR's road model [m/s] (default: %(default)s)")
-    g.add_argument("--dt", type=positive("s"), default=1e-3, metavar="S",
+    g.add_argument("--dt", type=step_type, default=1e-3, metavar="S",
                    help="integration step [s] (default: %(default)s)")
-    g.add_argument("--control-dt", type=positive("s"), default=None, metavar="S",
+    g.add_argument("--control-dt", type=step_type, default=None, metavar="S",
                    help="control period [s], a whole multiple of --dt (default: --dt)")
     g = p.add_argument_group("output")
     g.add_argument("--rows", type=int, default=10, metavar="N",
@@ -596,6 +688,10 @@ def _args_sweep(p) -> None:
     g.add_argument("--shard", type=_shard, default=(0, 1), metavar="I/N",
                    help="run only every N-th chunk starting at I (one process of a multi-host sweep; "
                         "default 0/1: everything)")
+    g.add_argument("--repair", action="store_true",
+                   help="move broken or foreign chunk files (and a broken manifest) aside into DIR/chunks/broken/ "
+                        "and compute those chunks again (default: such a file stops the run, naming it)")
+    _add_allow_long(p)
     _add_output_arguments(p)
 
 
@@ -612,7 +708,8 @@ def _cmd_sweep(args) -> int:
         raise CLIError(f"argument --save-traces: {args.save_traces} must be >= 0")
     out_dir = _output_dir(args.out)
     rows = run_sweep(args.file, out_dir, max_memory=args.max_memory, chunk_size=args.chunk_size,
-                     save_traces=args.save_traces, shard=args.shard, progress=not args.quiet)
+                     save_traces=args.save_traces, shard=args.shard, progress=not args.quiet,
+                     allow_long=args.allow_long, repair=args.repair)
     if rows is None:
         print(f"shard {args.shard[0]}/{args.shard[1]} done; other shards' chunks are still missing",
               file=sys.stderr)
@@ -680,12 +777,15 @@ def _args_tune(p) -> None:
                         "the roads, steps and learning rate)")
     p.add_argument("--bounds", type=_tyre_bound, nargs="+", default=None, metavar="B",
                    help="tyre-load bounds of the Pareto sweep, each in (0, 1) (default: 0.25 0.30 0.35 0.45 0.60)")
+    _add_allow_long(p)
     _add_output_arguments(p)
 
 
 def _cmd_tune(args) -> int:
     if args.bounds is not None and not args.pareto:
         raise CLIError("--bounds needs --pareto")
+    if args.allow_long and args.pareto:
+        raise CLIError("argument --allow-long: applies to tuning one recipe, not to --pareto")
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -699,7 +799,7 @@ def _cmd_tune(args) -> int:
         rows = run_pareto(args.file, out_dir, bounds=args.bounds, progress=not args.quiet)
         print(io.format_table(rows, list(rows[0])))
         return 0
-    res = run_recipe(args.file, out_dir, progress=not args.quiet)
+    res = run_recipe(args.file, out_dir, progress=not args.quiet, allow_long=args.allow_long)
     for name in ["before_after.md"] + (["variants.md"] if "before_by_variant" in res else []):
         with open(os.path.join(out_dir, name)) as f:
             print(f.read())

@@ -81,7 +81,7 @@ def check_speed(speed, name: str = "speed") -> None:
         return
     bad = values[~((values >= SPEED_MIN) & (values <= SPEED_MAX))]
     if bad.size:
-        raise LimitError(f"{name} = {bad[0]!r} m/s is outside the allowed {SPEED_MIN:g}-{SPEED_MAX:g} m/s")
+        raise LimitError(f"{name} = {float(bad[0])!r} m/s is outside the allowed {SPEED_MIN:g}-{SPEED_MAX:g} m/s")
 
 
 def whole_steps(duration, dt, name: str = "duration") -> int:
@@ -93,28 +93,32 @@ def whole_steps(duration, dt, name: str = "duration") -> int:
     d = _float(duration, name)
     if not (math.isfinite(d) and d > 0):
         raise LimitError(f"{name} = {duration!r} s must be a positive, finite time")
-    n = int(round(d / dt))
+    ratio = d / dt
+    if not math.isfinite(ratio):     # round() of an infinite ratio would raise OverflowError
+        raise LimitError(f"{name} = {d!r} s holds more steps of dt = {dt!r} s than can be counted")
+    n = int(round(ratio))
     if n < 1 or abs(n * dt - d) > 1e-9 * max(d, 1.0):
         raise LimitError(f"{name} = {d!r} s is not a whole number of steps of dt = {dt!r} s; use a multiple of dt "
                          f"(e.g. {max(n, 1) * dt:.6g} s)")
     return n
 
 
-def check_memory(nbytes: float, what: str, name: str) -> None:
+def check_memory(nbytes: float, what: str, name: str, *, advice: str | None = None) -> None:
     """Refuse a plan whose memory would not fit the machine.
 
     Args:
         nbytes: the estimate [bytes].
         what: what the memory is for (e.g. ``"the trajectory of 1000 cars x 20000 steps"``).
         name: the parameter the user should change.
+        advice: what to do instead, where it is not "reduce ``name``" (e.g. "raise speed or dt").
 
     Raises:
         LimitError: the estimate exceeds :data:`MEMORY_SHARE` of :func:`available_memory`.
     """
     budget = MEMORY_SHARE * available_memory()
-    if nbytes > budget:
+    if not nbytes <= budget:
         raise LimitError(f"{name}: {what} needs about {_bytes(nbytes)}, more than the {_bytes(budget)} this machine "
-                         f"can give; reduce {name}")
+                         f"can give; {advice or f'reduce {name}'}")
 
 
 def check_work(car_steps: float, name: str, *, allow_long: bool = False) -> None:

@@ -23,11 +23,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import controllers, io, metrics, plots, road
+from . import controllers, io, limits, metrics, plots, road
 from ._progress import stages
 from .integrate import time_grid_problem, warmup_steps
 from .params import VehicleParams
-from .simulate import simulate, simulate_metrics
+from .simulate import simulate, simulate_metrics, simulate_nbytes
 from .streaming import band_name
 
 __all__ = ["ReproduceConfig", "reproduce", "ARTICLE", "ARTICLE_ROAD", "article_road", "article_controllers"]
@@ -53,6 +53,9 @@ TABLE_METRICS = ("heave_acc_rms", "heave_acc_peak", "pitch_acc_rms", "pitch_acc_
 BANDS = ((0.0, 5.0), (10.0, 20.0))
 #: One colour per controller in every figure of :func:`reproduce` (matplotlib's first five).
 COLORS = {"passive": "C0", "skyhook": "C1", "psmc": "C2", "lqr": "C3", "psmc-roadholding": "C4"}
+#: Rollouts of every road per run: the five compared controllers, and the three again with the tyre
+#: that can leave the road.
+_N_CONTROLLERS, _N_LIFTOFF = 5, 3
 #: Time histories (Figures 2-4) show this long a stretch after the warm-up [s].
 HISTORY_WINDOW = 3.0
 
@@ -79,12 +82,21 @@ class ReproduceConfig:
     tradeoff_R: tuple = (1e-3, 3e-3, 1e-2, 3e-2, 0.1, 0.3, 1.0, 3.0, 10.0)  #: R / T^2 values
 
     def validate(self):
-        if int(self.n_roads) < 2:
-            raise ValueError(f"n_roads = {self.n_roads} must be >= 2 (intervals need realisations)")
+        """Check every setting (ranges, the time grid, the car at this step) before anything runs;
+        returns ``self``.
+
+        Raises:
+            ValueError: naming the setting (:class:`jaxsusp.limits.LimitError` for a ``dt`` below
+                :data:`jaxsusp.limits.DT_MIN` or a speed outside the allowed range).
+        """
+        if isinstance(self.n_roads, bool) or not isinstance(self.n_roads, (int, np.integer)) or self.n_roads < 2:
+            raise ValueError(f"n_roads = {self.n_roads!r} must be an integer >= 2 (intervals need realisations)")
         for name in ("speed", "duration", "dt", "c_sky", "u_max", "travel_limit"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} = {v!r} must be a positive number")
+        limits.check_dt(self.dt, "dt")
+        limits.check_speed(self.speed, "speed")
         problem = time_grid_problem(self.duration, self.dt, self.warmup)
         if problem:
             raise ValueError(f"{problem[0]} = {problem[1]}")
@@ -95,6 +107,35 @@ class ReproduceConfig:
         if tau is not None and not (isinstance(tau, (int, float)) and math.isfinite(tau) and tau >= 0):
             raise ValueError(f"actuator_tau = {tau!r} must be None or a finite number of seconds >= 0")
         self.vehicle().validate(self.dt)    # the car at this step, its actuator lag included
+        return self
+
+    def check_size(self, *, allow_long: bool = False, names: tuple[str, str] = ("n_roads", "duration")):
+        """Refuse, before anything is drawn or compiled, a comparison whose work exceeds
+        :data:`jaxsusp.limits.MAX_CAR_STEPS` car-steps (without ``allow_long``) or whose roads and
+        trajectories would not fit the machine's memory; returns ``self`` (a validated config).
+
+        Args:
+            allow_long: accept any amount of work (the memory check stays).
+            names: how the message names ``n_roads`` and ``duration`` (the CLI's ``--n-roads``).
+
+        Raises:
+            jaxsusp.limits.LimitError: naming ``names[0]``, the estimate and the remedy.
+        """
+        n_steps = self.duration / self.dt
+        n_samples = n_steps + 1
+        rollouts = ((_N_CONTROLLERS + _N_LIFTOFF) * self.n_roads + _N_CONTROLLERS * self.n_psd
+                    + len(self.tradeoff_R) * self.n_tradeoff)
+        limits.check_work(rollouts * n_steps, names[0], allow_long=allow_long)
+        dtype = jnp.result_type(float)
+        itemsize = jnp.dtype(dtype).itemsize
+        roads = self.n_roads * n_samples * 4 * itemsize
+        # drawing the roads, then, with them held, the largest of: the histories of n_psd roads, the
+        # trade-off's road for every R (batch-last), the XLA engine's batch-last copy of the roads
+        peak = max(road.iso8608_nbytes(n_samples, dtype, cars=self.n_roads),
+                   roads + max(simulate_nbytes(self.n_psd, n_samples, dtype, self.actuator_tau is not None),
+                               len(self.tradeoff_R) * self.n_tradeoff * n_samples * 4 * itemsize, roads))
+        limits.check_memory(peak, f"{self.n_roads} roads of {n_samples:.0f} samples and their rollouts", names[0],
+                            advice=f"reduce {names[0]} or {names[1]}")
         return self
 
     def vehicle(self) -> VehicleParams:
@@ -155,9 +196,21 @@ def _roads(cfg: ReproduceConfig, n: int, dtype):
     return jax.vmap(gen)(keys)
 
 
-def reproduce(out_dir: str, cfg: ReproduceConfig | None = None, *, progress: bool = True) -> dict:
-    """Run the comparison and write every artefact into ``out_dir``; returns the results dict."""
-    cfg = (cfg or ReproduceConfig()).validate()
+def reproduce(out_dir: str, cfg: ReproduceConfig | None = None, *, progress: bool = True,
+              allow_long: bool = False) -> dict:
+    """Run the comparison and write every artefact into ``out_dir``; returns the results dict.
+
+    Args:
+        out_dir: the output directory (created if missing).
+        cfg: the settings (default :class:`ReproduceConfig`).
+        progress: show the stages on stderr.
+        allow_long: run even where the work exceeds :data:`jaxsusp.limits.MAX_CAR_STEPS` car-steps.
+
+    Raises:
+        ValueError: a bad setting, or (:class:`jaxsusp.limits.LimitError`) a run beyond the limits
+            of :meth:`ReproduceConfig.check_size`, before anything runs.
+    """
+    cfg = (cfg or ReproduceConfig()).validate().check_size(allow_long=allow_long)
     os.makedirs(out_dir, exist_ok=True)
     car = cfg.vehicle().validate(cfg.dt)
     dtype = jnp.result_type(float)

@@ -3,7 +3,15 @@
 Every generator returns an array ``q`` of shape ``(T, 4)``: the road height [m, positive up] under
 the wheels FL, FR, RL, RR (corners 1 front-left, 2 front-right, 3 rear-left, 4 rear-right), sampled
 at ``t_k = k * dt`` [s] for ``k = 0 .. T-1`` with ``T = round(duration / dt) + 1`` (both ends
-included, see :func:`time_grid`; a duration more than 0.1 % from a whole number of steps is refused).
+included, see :func:`time_grid`). The random roads (:func:`iso8608`, :func:`iso8608_stream`) take
+only a whole number of steps, as the command line and the sweeps do; the deterministic events and
+measured profiles, whose duration is often ``distance / speed``, round it to one and refuse a
+duration more than 0.1 % from one.
+
+Sizes are refused before anything is allocated (:mod:`jaxsusp.limits`): a step ``dt`` below
+:data:`jaxsusp.limits.DT_MIN`, a concrete speed outside :data:`~jaxsusp.limits.SPEED_MIN` -
+:data:`~jaxsusp.limits.SPEED_MAX`, and a road whose samples and working set would not fit the
+machine's memory (:class:`jaxsusp.limits.LimitError`, a ``ValueError`` naming the parameter).
 
 Geometry (one convention everywhere, in :func:`wheel_positions`): the car drives in a straight
 line at constant speed ``v`` [m/s]. Distance ``s`` [m] is measured along the road from the point
@@ -31,6 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import limits
 from ._tree import FLOAT_DTYPES, float_dtype
 from .integrate import check_count
 
@@ -43,6 +52,7 @@ __all__ = [
     "time_grid",
     "wheel_positions",
     "iso8608",
+    "iso8608_nbytes",
     "bump",
     "pothole",
     "step",
@@ -135,6 +145,11 @@ def _static_positive(name: str, x, unit: str) -> float:
     if not (math.isfinite(v) and v > 0):
         raise ValueError(f"{name} = {v!r} must be a finite number > 0 [{unit}]")
     return v
+
+
+def _step(name: str, dt) -> float:
+    """A static step [s]: finite, positive and at least :data:`jaxsusp.limits.DT_MIN`."""
+    return limits.check_dt(_static_positive(name, dt, "s"), name)
 
 
 def _choice(name: str, value, allowed: Sequence[str]) -> str:
@@ -360,8 +375,10 @@ def iso8608(key, road_class, speed, duration, dt, layout: str = "delayed", *, wh
     gd, duration, dt, layout = _iso8608_arguments(road_class, speed, duration, dt, layout, wheelbase,
                                                   n0, f0)
     dtype = _float_dtype(dtype)
-    return _iso8608_jit(key, gd, speed, wheelbase, n0, f0, n_samples=_num_samples(duration, dt),
-                        dt=dt, layout=layout, dtype=dtype)
+    n_samples = _num_samples(duration, dt, whole=True)
+    _check_samples_memory(n_samples, _ISO8608_BYTES_PER_ITEM, dtype, "the ISO 8608 road")
+    return _iso8608_jit(key, gd, speed, wheelbase, n0, f0, n_samples=n_samples, dt=dt, layout=layout,
+                        dtype=dtype)
 
 
 def _iso8608_arguments(road_class, speed, duration, dt, layout, wheelbase, n0, f0, n_cars=None):
@@ -378,9 +395,10 @@ def _track_arguments(speed, dt, layout, wheelbase, n0, f0, n_cars=None, prefix: 
     """The checks of the road tracks' arguments, shared by :func:`iso8608`, :func:`iso8608_stream`
     and :meth:`ISO8608Stream.validate` (``prefix`` is put before every name, e.g.
     ``"ISO8608Stream."``); returns ``(dt, layout)``."""
-    dt = _static_positive(prefix + "dt", dt, "s")
+    dt = _step(prefix + "dt", dt)
     layout = _choice(prefix + "layout", layout, LAYOUTS)
     _check_scalar(prefix + "speed", speed, positive=True, unit=" m/s", n_cars=n_cars)
+    limits.check_speed(speed, prefix + "speed")
     _check_scalar(prefix + "wheelbase", wheelbase, nonnegative=True, unit=" m", n_cars=n_cars)
     _check_scalar(prefix + "n0", n0, positive=True, unit=" cycles/m")
     _check_scalar(prefix + "f0", f0, positive=True, unit=" cycles/m")
@@ -472,15 +490,51 @@ def _check_key(key) -> None:
                         f"jax.vmap over split keys, or iso8608_stream)")
 
 
-def _num_samples(duration: float, dt: float) -> int:
-    """Samples of a road of ``duration`` [s] every ``dt`` [s], both ends included: the duration is
-    rounded to a whole number of steps (``distance / speed`` seldom is one), and ``ValueError`` is
-    raised where that leaves no step or changes it by more than 0.1 % (0.5 s at dt = 0.3 s would
-    silently become 0.6 s)."""
+#: Bytes per sample and wheel column of :func:`iso8608`'s result and working set, as a multiple of
+#: the itemsize plus a fixed part: the (T, 4) result, the float32 noise, its cast and the blocked
+#: recurrence's products (a bound on the compiled program's result and temporaries, either layout
+#: and dtype).
+_ISO8608_BYTES_PER_ITEM = (3, 8)
+#: The same for the deterministic events and profiles: the result, the wheels' positions and the
+#: profile values per wheel.
+_EVENT_BYTES_PER_ITEM = (4, 0)
+
+
+def iso8608_nbytes(n_samples: float, dtype=None, cars: int = 1) -> float:
+    """Estimated peak memory [bytes] of :func:`iso8608` drawing ``cars`` roads of ``n_samples``
+    samples in ``dtype`` (default: JAX's default float): the result and the working set."""
+    return _road_nbytes(n_samples, _ISO8608_BYTES_PER_ITEM, _float_dtype(dtype), cars)
+
+
+def _road_nbytes(n_samples: float, per_item: tuple[int, int], dtype, cars: int = 1) -> float:
+    return float(n_samples) * 4 * cars * (per_item[0] * jnp.dtype(dtype).itemsize + per_item[1])
+
+
+def _check_samples_memory(n_samples: int, per_item: tuple[int, int], dtype, what: str, cars: int = 1) -> None:
+    """Refuse (:class:`~jaxsusp.limits.LimitError` naming ``duration``) a road of ``n_samples``
+    samples x 4 wheels (x ``cars``) whose result and working set, ``per_item = (itemsizes, bytes)``
+    per sample and wheel, would not fit the machine's memory."""
+    limits.check_memory(_road_nbytes(n_samples, per_item, dtype, cars),
+                        f"{what} of {n_samples} samples x 4 wheels" + (f" x {cars} cars" if cars > 1 else ""),
+                        "duration")
+
+
+def _num_samples(duration: float, dt: float, *, whole: bool = False) -> int:
+    """Samples of a road of ``duration`` [s] every ``dt`` [s], both ends included.
+
+    With ``whole`` (the random roads) the duration must be a whole number of steps
+    (:func:`jaxsusp.limits.whole_steps`); otherwise it is rounded to one (``distance / speed``
+    seldom is one), and ``ValueError`` is raised where that leaves no step or changes it by more
+    than 0.1 % (0.5 s at dt = 0.3 s would silently become 0.6 s).
+    """
+    if not math.isfinite(duration / dt):
+        limits.whole_steps(duration, dt)          # names the duration: too many steps to count
     n_steps = int(round(duration / dt))
     if n_steps < 1:
         raise ValueError(f"duration = {duration:g} s is shorter than one step of dt = {dt:g} s; allowed: "
                          f"a whole number (>= 1) of steps")
+    if whole:
+        return limits.whole_steps(duration, dt) + 1
     if abs(n_steps * dt - duration) > 1e-3 * duration:
         raise ValueError(f"duration = {duration:g} s is {abs(n_steps * dt - duration) / duration:.1%} away from a "
                          f"whole number of steps of dt = {dt:g} s (e.g. {n_steps * dt:g} s); allowed: within 0.1 % "
@@ -492,9 +546,12 @@ def time_grid(duration, dt, dtype=None):
     """Sample times ``t_k = k dt`` [s], ``k = 0 .. T-1``, ``T = round(duration / dt) + 1`` (``ValueError``
     where the rounding would change ``duration`` by more than 0.1 %)."""
     duration = _static_positive("duration", duration, "s")
-    dt = _static_positive("dt", dt, "s")
+    dt = _step("dt", dt)
     dtype = _float_dtype(dtype)
-    return jnp.arange(_num_samples(duration, dt), dtype=dtype) * jnp.asarray(dt, dtype)
+    n_samples = _num_samples(duration, dt)
+    limits.check_memory(float(n_samples) * jnp.dtype(dtype).itemsize, f"the time grid of {n_samples} samples",
+                        "duration")
+    return jnp.arange(n_samples, dtype=dtype) * jnp.asarray(dt, dtype)
 
 
 def wheel_positions(speed, t, wheelbase=3.1):
@@ -534,15 +591,17 @@ def _event(profile: Callable, args: tuple, speed, duration, dt, sides, wheelbase
     0, i.e. stays flat.
     """
     duration = _static_positive("duration", duration, "s")
-    dt = _static_positive("dt", dt, "s")
+    dt = _step("dt", dt)
     sides = _choice("sides", sides, SIDES)
     _check_scalar("speed", speed, positive=True, unit=" m/s")
     _check_scalar("wheelbase", wheelbase, nonnegative=True, unit=" m")
     dtype = _float_dtype(dtype)
     on, off = tuple(args), (0.0 * jnp.asarray(args[0]),) + tuple(args[1:])
     left, right = (on if carries else off for carries in _TRACKS_OF_SIDE[sides])
+    n_samples = _num_samples(duration, dt)
+    _check_samples_memory(n_samples, _EVENT_BYTES_PER_ITEM, dtype, "the road")
     return _wheels_on_profiles(profile, _per_wheel(left, right), speed, dt, wheelbase,
-                               n_samples=_num_samples(duration, dt), dtype=dtype)
+                               n_samples=n_samples, dtype=dtype)
 
 
 def _raised_cosine_profile(s, height, length, start):
@@ -640,7 +699,7 @@ def sine_sweep(amplitude, f_start, f_end, speed, duration, dt, *, sides: str = "
     must lie in ``[0, 1 / (2 dt))`` (below the sampling Nyquist frequency).
     """
     duration = _static_positive("duration", duration, "s")
-    dt = _static_positive("dt", dt, "s")
+    dt = _step("dt", dt)
     nyquist = 0.5 / dt
     _check_scalar("amplitude", amplitude, unit=" m")
     for name, f in (("f_start", f_start), ("f_end", f_end)):
@@ -724,10 +783,12 @@ def from_profile(distance, height, speed, duration, dt, *, layout: str = "delaye
         wheel_args = _per_wheel((distance, left_h), (distance, right_h))
     _check_scalar("speed", speed, positive=True, unit=" m/s")
     duration = _static_positive("duration", duration, "s")
-    dt = _static_positive("dt", dt, "s")
+    dt = _step("dt", dt)
     dtype = _float_dtype(dtype)
+    n_samples = _num_samples(duration, dt)
+    _check_samples_memory(n_samples, _EVENT_BYTES_PER_ITEM, dtype, "the road")
     return _wheels_on_profiles(_table_profile, wheel_args, speed, dt, wheelbase,
-                               n_samples=_num_samples(duration, dt), dtype=dtype)
+                               n_samples=n_samples, dtype=dtype)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -882,6 +943,7 @@ def iso8608_stream(keys, road_class, speed, duration, dt, layout: str = "delayed
                              f"are static): build the stream outside jax.jit / jax.vmap")
     gd, duration, dt, layout = _iso8608_arguments(road_class, speed, duration, dt, layout, wheelbase,
                                                   n0, f0, n_cars=B)
+    n_steps = _num_samples(duration, dt, whole=True) - 1
     f = jnp.result_type(float)
     gd = jnp.broadcast_to(jnp.asarray(gd, f), (B,))
     speed = jnp.broadcast_to(jnp.asarray(speed, f), (B,))
@@ -893,5 +955,10 @@ def iso8608_stream(keys, road_class, speed, duration, dt, layout: str = "delayed
         raise ValueError(f"history = {history!r} must be an integer >= {needed} for these cars (the rear "
                          f"wheels' delay of up to {_rear_delay(speed, wheelbase, dt):g} samples, wheelbase / "
                          f"(speed dt), plus 3), or None for that minimum")
+    # the rollout holds the history, the history joined to a chunk, and the rear wheels' reads of it
+    limits.check_memory(3.0 * int(history) * 2 * B * jnp.dtype(f).itemsize,
+                        f"the rear wheels' road history of {int(history)} samples x {B} cars", "speed",
+                        advice="raise speed or dt, or shorten wheelbase (the history spans wheelbase / (speed dt) "
+                               "samples), or pass fewer keys")
     return ISO8608Stream(keys=keys.T, gd=gd, speed=speed, wheelbase=wheelbase, n0=float(n0), f0=float(f0),
-                         dt=dt, n_steps=_num_samples(duration, dt) - 1, layout=layout, history=int(history))
+                         dt=dt, n_steps=n_steps, layout=layout, history=int(history))

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import functools
 import math
+import warnings
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -24,15 +25,17 @@ from ._compile import jit
 from ._tree import batch_shape_of, dtype_problem, event_ndims, from_batch_last, pytree_dataclass, \
     static, to_batch_last, tree_cast
 from .controllers.base import Controller, Observation
-from . import native
+from . import limits, native
 from .integrate import control_steps, is_traced, real_number, rk4_step, static_error, warmup_problem, \
     warmup_steps
+from .metrics import DIVERGENCE_DEFLECTION, within_bounds
 from .model import CarState, actuator_force, car_matrices, state_derivative, suspension_deflection
 from .params import VehicleParams
 from .road import ISO8608Stream
 from .streaming import bands_problem, streaming_summary
 
-__all__ = ["Trajectory", "simulate", "simulate_metrics", "rollout", "Sample", "control_steps", "batch_sharded"]
+__all__ = ["Trajectory", "simulate", "simulate_metrics", "rollout", "Sample", "control_steps", "batch_sharded",
+           "simulate_nbytes"]
 
 
 @pytree_dataclass
@@ -67,6 +70,10 @@ class Trajectory:
         ``suspension_deflection``; positive = extending.
       tyre_deflection: (..., N, 4) zu_i - q_i [m] (FL, FR, RL, RR); positive = the wheel above
         its static position on the road (the tyre's load below static by ``kt (zu_i - q_i)``).
+      diverged: (...) bool, True where the car left the model's range at some sample: a state not
+        finite or a suspension deflection beyond :data:`jaxsusp.metrics.DIVERGENCE_DEFLECTION`
+        (the criterion of :func:`jaxsusp.simulate_metrics` and :func:`jaxsusp.metrics.summary`).
+      diverged_step: (...) int32, the first such sample ``k`` (index into ``t``), -1 where none.
       controller_state: the controller's state after the last step (its own pytree).
       dt: integration step [s] (static).
     """
@@ -80,6 +87,8 @@ class Trajectory:
     suspension_deflection: jax.Array  #: (..., N, 4) z_i - zu_i [m] (positive = extension), FL, FR, RL, RR
     suspension_velocity: jax.Array    #: (..., N, 4) dz_i - dzu_i [m/s], FL, FR, RL, RR
     tyre_deflection: jax.Array        #: (..., N, 4) zu_i - q_i [m], FL, FR, RL, RR
+    diverged: jax.Array               #: (...) bool: a state not finite or a deflection out of range
+    diverged_step: jax.Array          #: (...) int32: the first such sample, -1 where none
     controller_state: Any             #: the controller's state after the last step
     dt: float = static(doc="integration step [s]")
 
@@ -385,7 +394,7 @@ def _validate(params, controller, dt, control_dt, fn: str = "simulate", **counts
             raise static_error(name, fn)
     if (dt_value := real_number(dt)) is None:   # None would mean "skip the dt checks" to validate()
         raise ValueError(f"dt = {dt!r} must be a positive finite number of seconds")
-    dt = dt_value
+    dt = limits.check_dt(dt_value)
     params.validate(dt)
     controller.validate()
     out = {}
@@ -403,6 +412,43 @@ def _check_periods(n_steps: int, n_sub: int, dt: float, control_dt) -> None:
         raise ValueError(f"control_dt = {float(control_dt):g} s does not divide the run ({n_steps} steps = "
                          f"{n_steps * float(dt):g} s of dt = {float(dt):g} s) into whole control periods; allowed: "
                          f"a multiple of dt that divides {n_steps * float(dt):g} s")
+
+
+def _batch_shape(params, controller, q, x0) -> tuple[int, ...]:
+    """The broadcast batch shape of the inputs of :func:`simulate` (from their shapes only)."""
+    return batch_shape_of((params, event_ndims(params)), (controller, event_ndims(controller)), (q, 2),
+                          *([(x0, 1)] if x0 is not None else []), names=("params", "controller", "q", "x0"))
+
+
+#: Values per car and sample that :func:`simulate` holds at its peak, beyond the trajectory's own
+#: channels counted twice (the engine's outputs and the Trajectory assembled from them): the
+#: engine's working set and the road in the batch-last layout.
+_SIMULATE_EXTRA_CHANNELS = 30
+
+
+def _trajectory_channels(lag: bool) -> int:
+    """Values per car and sample in a :class:`Trajectory`: the state (14), forces (4), road (4),
+    body accelerations (3), deflections, their rates and the tyres' (4 each), and with a lagging
+    actuator (``lag``) the commands (4)."""
+    return 14 + 4 + 4 + 3 + 4 + 4 + 4 + (4 if lag else 0)
+
+
+def simulate_nbytes(batch_size: int, n_samples: int, dtype, lag: bool = False) -> float:
+    """Estimated peak memory [bytes] of :func:`simulate` for ``batch_size`` cars over ``n_samples``
+    samples in ``dtype`` (``lag``: a lagging actuator, whose commands are stored too)."""
+    channels = 2 * _trajectory_channels(lag) + _SIMULATE_EXTRA_CHANNELS
+    return float(batch_size) * float(n_samples) * channels * jnp.dtype(dtype).itemsize
+
+
+def _check_simulate_size(batch, n_samples: int, dtype, lag: bool, allow_long: bool) -> None:
+    """Refuse, before anything compiles, a :func:`simulate` call whose trajectory would not fit
+    the machine's memory or whose work exceeds :data:`jaxsusp.limits.MAX_CAR_STEPS`."""
+    size = int(math.prod(batch))
+    limits.check_work(size * (n_samples - 1), "q", allow_long=allow_long)
+    limits.check_memory(simulate_nbytes(size, n_samples, dtype, lag),
+                        f"the trajectory of {size} car(s) x {n_samples} samples", "q",
+                        advice="simulate fewer cars or a shorter road at once (continue_from continues a run "
+                               "in segments), or use simulate_metrics, whose memory does not grow with the road")
 
 
 def _batch_setup(params, controller, q, x0, road: bool = True):
@@ -430,7 +476,7 @@ def _batch_setup(params, controller, q, x0, road: bool = True):
 
 def simulate(params: VehicleParams, controller: Controller, q, dt: float, x0=None, *,
              control_dt: float | None = None, checkpoint_every: int | None = None,
-             continue_from: Trajectory | None = None) -> Trajectory:
+             continue_from: Trajectory | None = None, allow_long: bool = False) -> Trajectory:
     """Simulate the car under ``controller`` over the road ``q``.
 
     Args:
@@ -452,9 +498,18 @@ def simulate(params: VehicleParams, controller: Controller, q, dt: float, x0=Non
         segments equals the run in one piece (to rounding), so a long drive need not be held in
         memory at once. Instead of ``x0``. The first sample of the new run (the controller's
         update at that time) takes the place of ``continue_from``'s last (the command held).
+      allow_long: accept a run of more than :data:`jaxsusp.limits.MAX_CAR_STEPS` cars x steps (the
+        memory check stays).
 
     Returns:
       :class:`Trajectory` with N = T samples at ``t = k dt`` (from the continued run's last time).
+      A car that left the model's range is flagged in ``diverged`` and ``diverged_step``, and a
+      ``RuntimeWarning`` names the first such step and its time (where the result is concrete).
+
+    Raises:
+      jaxsusp.limits.LimitError: (a ``ValueError``) before anything compiles, where ``dt`` is below
+        :data:`jaxsusp.limits.DT_MIN`, the trajectory would not fit the machine's memory, or the
+        work exceeds :data:`jaxsusp.limits.MAX_CAR_STEPS` without ``allow_long``.
 
     Works under ``jax.jit``, ``jax.grad`` and ``jax.vmap`` (``dt``, ``control_dt`` and
     ``checkpoint_every`` static). Concrete inputs are validated before anything is compiled: bad
@@ -480,30 +535,54 @@ def simulate(params: VehicleParams, controller: Controller, q, dt: float, x0=Non
     checkpoint_every = counts["checkpoint_every"]
     if x0 is not None:
         _check_finite("x0", x0, "initial states")
+    _check_simulate_size(_batch_shape(params, controller, q, x0), q.shape[-2], q.dtype,
+                         params.actuator_tau is not None, bool(allow_long))
     batch, p_bl, c_bl, q_bl, x0_bl = _batch_setup(params, controller, q, x0)
     resume = _continuation(continue_from, c_bl, p_bl, batch, q.dtype) if continue_from is not None else {}
     c_bl = _prepare(c_bl)
     out = _simulate_batch_last(p_bl, c_bl, q_bl, x0_bl, dt=float(dt), n_sub=n_sub,
                                checkpoint_every=checkpoint_every, **resume)
-    x, u, qq, acc, d, v, command, cstate = out
+    x, u, qq, acc, d, v, command, cstate, diverged, diverged_step = out
     n = q.shape[-2]
     u = _time_major(u, batch)
     t0 = continue_from.t[-1] if continue_from is not None else 0.0
-    return Trajectory(
+    traj = Trajectory(
         t=t0 + jnp.arange(n, dtype=q.dtype) * dt,
         x=_time_major(x, batch),
         u=u, command=u if command is None else _time_major(command, batch), q=_time_major(qq, batch),
         body_accel=_time_major(acc, batch),
         suspension_deflection=_time_major(d, batch), suspension_velocity=_time_major(v, batch),
         tyre_deflection=_time_major(x[:, 3:7] - qq, batch),
+        diverged=_gather(diverged, batch), diverged_step=_gather(diverged_step, batch),
         controller_state=jax.tree_util.tree_map(lambda a: _gather(a, batch), cstate), dt=float(dt))
+    _warn_diverged(traj)
+    return traj
+
+
+def _warn_diverged(traj: Trajectory) -> None:
+    """A ``RuntimeWarning`` naming the first step (and its time) at which a car of ``traj``
+    diverged; nothing for a traced trajectory (its values are not known yet)."""
+    if isinstance(traj.diverged, jax.core.Tracer) or isinstance(traj.t, jax.core.Tracer):
+        return
+    bad = np.asarray(traj.diverged)
+    if not bad.any():
+        return
+    steps = np.asarray(traj.diverged_step)[bad]
+    k = int(steps.min())
+    where = tuple(int(i) for i in np.argwhere(bad & (np.asarray(traj.diverged_step) == k))[0]) if bad.ndim else ()
+    t = float(np.asarray(traj.t)[k])
+    car = f" (car {where})" if where else ""
+    warnings.warn(f"simulate: {int(bad.sum())} of {bad.size} car(s) diverged, the first at step {k}, t = {t:g} "
+                  f"s{car}: a state not finite or a suspension deflection beyond {DIVERGENCE_DEFLECTION:g} m; "
+                  f"Trajectory.diverged and diverged_step flag them", RuntimeWarning, stacklevel=3)
 
 
 def simulate_metrics(params: VehicleParams, controller: Controller, q, dt: float, x0=None, *,
                      warmup: float = 0.0, weighted: bool = True, bands=((0.0, 5.0), (10.0, 20.0)),
                      control_dt: float | None = None, checkpoint_every: int | None = None,
                      chunk_steps: int | None = None, travel_limit: float | None = None,
-                     force_limit: float | None = None, truncate: bool = False, engine: str = "auto") -> dict:
+                     force_limit: float | None = None, truncate: bool = False, engine: str = "auto",
+                     allow_long: bool = False) -> dict:
     """Like :func:`simulate`, but returns only the metrics, accumulated inside the rollout.
 
     Nothing of the time history is kept, which makes this the fast path for Monte Carlo batches
@@ -528,6 +607,12 @@ def simulate_metrics(params: VehicleParams, controller: Controller, q, dt: float
     ``native.ADJOINT_CHECKPOINT`` samples, 2-3x faster than the XLA engine's reverse mode,
     ``benchmarks/RESULTS.md``); forward mode (``jax.jvp``), a differentiated road and ``truncate``
     use the XLA engine's derivatives, on the road the kernel drives on.
+
+    ``allow_long``: accept a run of more than :data:`jaxsusp.limits.MAX_CAR_STEPS` cars x steps.
+    Before anything compiles, :class:`jaxsusp.limits.LimitError` (a ``ValueError``) refuses a
+    ``dt`` below :data:`jaxsusp.limits.DT_MIN`, longer work without ``allow_long``, and, for a road
+    stream on the XLA engine, a chunk of road (``chunk_steps``, default the whole run) that would
+    not fit the machine's memory.
     """
     _check_models(params, controller)
     x0 = _initial_state(x0)
@@ -551,9 +636,13 @@ def simulate_metrics(params: VehicleParams, controller: Controller, q, dt: float
     use_native = _native_engine(engine, params, controller, q.gd.dtype if stream else q.dtype, q)
     # static: a change of JAXSUSP_NUM_THREADS recompiles
     threads = native.cpu_threads() if use_native else 1
-    chunk_length(n_steps, n_sub, checkpoint_every, chunk_steps)   # the engine's rule, before compiling
+    chunk = chunk_length(n_steps, n_sub, checkpoint_every, chunk_steps)   # the engine's rule, before compiling
     if x0 is not None:
         _check_finite("x0", x0, "initial states")
+    size = int(math.prod(batch if stream else _batch_shape(params, controller, q, x0)))
+    limits.check_work(size * n_steps, "q", allow_long=bool(allow_long))
+    if stream and not use_native:     # the XLA engine draws the stream one chunk at a time
+        _check_stream_chunk(min(chunk, n_steps), size, q.n_tracks, dtype)
     if stream:
         full, p_bl, c_bl, _, x0_bl = _batch_setup(params, controller, jnp.zeros(batch + (2, 4), dtype), x0)
         if tuple(full) != batch:
@@ -575,6 +664,19 @@ def simulate_metrics(params: VehicleParams, controller: Controller, q, dt: float
 
 
 ENGINES = ("auto", "xla", "native")
+
+#: Bytes per sample, wheel and car of a road stream's chunk on the XLA engine, as (itemsizes,
+#: bytes): the float32 noise, its cast, the tracks and wheel heights, and the rollout's two shifted
+#: views of them.
+_STREAM_CHUNK_BYTES_PER_ITEM = (5, 8)
+
+
+def _check_stream_chunk(length: int, cars: int, n_tracks: int, dtype) -> None:
+    """Refuse a road-stream chunk of ``length`` steps x ``cars`` whose working set would not fit."""
+    per = _STREAM_CHUNK_BYTES_PER_ITEM[0] * jnp.dtype(dtype).itemsize + _STREAM_CHUNK_BYTES_PER_ITEM[1]
+    limits.check_memory(float(length + 1) * cars * max(n_tracks, 4) * per,
+                        f"a road chunk of {length} steps x {cars} cars", "chunk_steps",
+                        advice="pass a smaller chunk_steps (the stream is drawn that many steps at a time)")
 
 
 def _native_engine(engine, params, controller, dtype, road=None) -> bool:
@@ -788,5 +890,9 @@ def _simulate_local(params, controller, q, x0, controller_state0, force0, t0, *,
     xs = CarState(*(jnp.moveaxis(x[:, s], 0, 1) for s in (slice(0, 3), slice(3, 7), slice(7, 10),
                                                           slice(10, 14))))
     d, v = (jnp.moveaxis(a, 0, 1) for a in suspension_deflection(params, xs))
-    return x, u, qq, acc, d, v, command, cstate
+    # the criterion of simulate_metrics, per sample: (N, B)
+    ok = within_bounds(x, d, axis=1)
+    bad = ~jnp.all(ok, axis=0)
+    step = jnp.where(bad, jnp.argmin(ok, axis=0), -1).astype(jnp.int32)
+    return x, u, qq, acc, d, v, command, cstate, bad, step
 

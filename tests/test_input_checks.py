@@ -45,9 +45,9 @@ def test_good_controller_arguments_still_pass():
 
 @pytest.mark.parametrize("call, match", [
     (lambda: road.iso8608(KEY, "C", 20.0, 0.5, 1.0), r"duration = 0\.5 s is shorter than one step of dt = 1 s"),
-    # rounding used to make this a 0.6 s road
-    (lambda: road.iso8608(KEY, "C", 20.0, 0.5, 0.3), r"duration = 0\.5 s is 20\.0% away from a whole number of "
-                                                    r"steps of dt = 0\.3 s \(e\.g\. 0\.6 s\)"),
+    # rounding used to make this a 0.6 s road; the random roads take whole steps only, as the CLI
+    (lambda: road.iso8608(KEY, "C", 20.0, 0.5, 0.3), r"duration = 0\.5 s is not a whole number of steps"),
+    (lambda: road.iso8608(KEY, "C", 20.0, 1.0005, 1e-3), r"duration = 1\.0005 s is not a whole number of steps"),
     (lambda: road.bump(0.05, 2.0, 20.0, 0.504, 1e-2), r"duration = 0\.504 s is 0\.8% away"),
     (lambda: road.time_grid(0.504, 1e-2), r"duration = 0\.504 s"),
     (lambda: road.iso8608_stream(jax.random.split(KEY, 2), "C", 20.0, 0.504, 1e-2), r"duration = 0\.504 s"),
@@ -65,8 +65,8 @@ def test_road_durations_of_whole_steps_still_pass():
     assert road.iso8608(KEY, "C", 20.0, 0.5, 1e-3).shape == (501, 4)
     assert road.bump(0.05, 2.0, 20.0, 0.3, 1e-3).shape == (301, 4)
     assert road.from_profile(np.linspace(0, 20, 21), np.zeros(21), 10.0, 0.2, 1e-3).shape == (201, 4)
-    # distance / speed is seldom a whole number of steps: rounded where that changes it by <= 0.1 %
-    assert road.iso8608(KEY, "C", 30.0, 20.0 / 30.0, 1e-3).shape == (668, 4)
+    # distance / speed is seldom a whole number of steps: an event rounds where that changes it by <= 0.1 %
+    assert road.bump(0.05, 2.0, 30.0, 20.0 / 30.0, 1e-3).shape == (668, 4)
 
 
 @pytest.mark.parametrize("call, match", [

@@ -34,6 +34,11 @@ def sampled_ou_psd(n, ds, alpha=ALPHA, sigma=SIGMA):
     return 2 * ds * var * (1 - a * a) / np.abs(1 - a * np.exp(-2j * np.pi * n * ds)) ** 2
 
 
+def whole_steps(duration, dt):
+    """``duration`` [s] rounded to a whole number of steps of ``dt`` (iso8608 takes no other)."""
+    return round(duration / dt) * dt
+
+
 # --------------------------------------------------------------------------------------------
 # Spectrum and statistics
 # --------------------------------------------------------------------------------------------
@@ -44,7 +49,7 @@ def sampled_ou_psd(n, ds, alpha=ALPHA, sigma=SIGMA):
 def test_spatial_psd_matches_iso8608(speed, dt):
     distance, skip, segment = 2000.0, 50.0, 200.0  # metres
     keys = jax.random.split(jax.random.key(1), 4)
-    gen = jax.jit(jax.vmap(lambda k: road.iso8608(k, "C", speed, distance / speed, dt)))
+    gen = jax.jit(jax.vmap(lambda k: road.iso8608(k, "C", speed, whole_steps(distance / speed, dt), dt)))
     q = np.asarray(gen(keys))
     ds = speed * dt
     # Front wheels only (the rear ones are interpolated copies); drop the flat start's transient.
@@ -70,7 +75,7 @@ def test_stationary_variance_and_correlation_exact_for_any_dt(dt):
     # would give a variance 46% too high and lag-1 correlation 0.37 instead of 0.53.
     speed, distance, skip = 25.0, 5000.0, 100.0
     keys = jax.random.split(jax.random.key(7), 8)
-    q = jax.vmap(lambda k: road.iso8608(k, "C", speed, distance / speed, dt, "independent"))(keys)
+    q = jax.vmap(lambda k: road.iso8608(k, "C", speed, whole_steps(distance / speed, dt), dt, "independent"))(keys)
     ds = speed * dt
     x = np.asarray(q)[:, int(round(skip / ds)):, :].transpose(0, 2, 1).reshape(32, -1)
     var = SIGMA ** 2 / (2 * ALPHA)
@@ -176,14 +181,14 @@ def test_same_key_same_road_different_key_different_road():
 def test_independent_tracks_are_uncorrelated():
     # 20 km per track, correlation length 16 m: the sample correlation of two independent tracks
     # has a standard deviation of about sqrt(1 / (alpha * 20 km)) ~ 0.03.
-    q = np.asarray(road.iso8608(jax.random.key(9), "C", 30.0, 20000 / 30.0, 0.02, "independent"))
+    q = np.asarray(road.iso8608(jax.random.key(9), "C", 30.0, whole_steps(20000 / 30.0, 0.02), 0.02, "independent"))
     c = np.corrcoef(q[100:].T)
     off = c[~np.eye(4, dtype=bool)]
     assert np.max(np.abs(off)) < 0.15, c
     assert np.all(q[0] == 0)
     # Delayed layout: left and right independent; at equal times, front and rear are L apart on
     # the same track, so their correlation is the OU autocorrelation exp(-alpha L) = 0.82.
-    d = np.asarray(road.iso8608(jax.random.key(9), "C", 30.0, 20000 / 30.0, 0.02))
+    d = np.asarray(road.iso8608(jax.random.key(9), "C", 30.0, whole_steps(20000 / 30.0, 0.02), 0.02))
     cd = np.corrcoef(d[100:].T)
     assert abs(cd[0, 1]) < 0.15 and abs(cd[0, 3]) < 0.15
     assert cd[0, 2] == pytest.approx(np.exp(-ALPHA * L), abs=0.05)
