@@ -10,6 +10,13 @@ traceback); an output file that cannot be written gives status 1. Set the enviro
 ``JAXSUSP_TRACEBACK=1`` to get the library's full traceback instead (for debugging). ``main``
 returns the exit status; it never calls ``sys.exit`` (``python -m jaxsusp`` and the console
 script do).
+
+Start-up: building the parser imports neither JAX nor NumPy (every handler imports what it
+needs), so ``--help`` and ``--version`` answer at once. Before a command runs, JAX is asked for one
+CPU device per core and its persistent compilation cache is turned on in :func:`jit_cache_dir`
+(``$XDG_CACHE_HOME/jaxsusp/jit`` or ``~/.cache/jaxsusp/jit``), so a command run again loads its
+compiled programs instead of compiling them; ``JAXSUSP_NO_JIT_CACHE=1`` turns the cache off, and a
+cache directory of the user's own (``JAX_COMPILATION_CACHE_DIR``) is left as it is.
 """
 
 from __future__ import annotations
@@ -136,7 +143,7 @@ def seed_type(text: str) -> int:
 
 def road_class_type(text: str):
     """argparse type: an ISO 8608 class letter A-H (returned upper-case) or Gd(n0) > 0 [m^3]."""
-    from .road import ISO8608_CLASSES
+    from .config import ISO8608_CLASSES
 
     if text.strip().upper() in ISO8608_CLASSES:
         return text.strip().upper()
@@ -155,8 +162,8 @@ def road_class_type(text: str):
 
 
 def _add_road_arguments(p, *, seed: bool = True) -> None:
+    from .config import ISO8608_CLASSES, LAYOUTS
     from .limits import SPEED_MAX, SPEED_MIN
-    from .road import ISO8608_CLASSES, LAYOUTS
 
     g = p.add_argument_group("road (ISO 8608 random road, see jaxsusp.road.iso8608)")
     classes = ", ".join(f"{k}={v:.6g}" for k, v in ISO8608_CLASSES.items())
@@ -526,7 +533,7 @@ each other only."""
 
 
 def _args_reproduce(p) -> None:
-    from .reproduce import ReproduceConfig
+    from .config import ReproduceConfig
 
     d = ReproduceConfig()
     g = p.add_argument_group("experiment")
@@ -838,13 +845,28 @@ COMMANDS: tuple[Command, ...] = (
 )
 
 
-def build_parser() -> argparse.ArgumentParser:
-    from . import __version__
+class _Version(argparse.Action):
+    """``--version``: prints ``jaxsusp <version>`` and exits; the version is read only when asked
+    for, so that building the parser imports nothing of the package."""
 
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS,
+                 help="show the version and exit"):
+        super().__init__(option_strings, dest=dest, default=default, nargs=0, help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        from . import __version__
+
+        print(f"{parser.prog} {__version__}")
+        parser.exit()
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``jaxsusp`` parser with every subcommand; builds without importing JAX (or NumPy), so
+    that ``--help`` answers at once."""
     parser = _Parser(prog=PROG, formatter_class=_Formatter,
                      description="jaxsusp: differentiable batch simulator of a 7-DOF nonlinear "
                                  "full-car active suspension, in JAX.")
-    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    parser.add_argument("--version", action=_Version)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True,
                                 parser_class=_Parser)
     for cmd in COMMANDS:
@@ -855,22 +877,56 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _use_all_cores() -> None:
-    """On CPU, XLA runs one device's program on one core: expose one CPU device per core (the
-    batch is sharded over them). XLA reads the flag when the first backend starts, which importing
-    jax does not do: it works until the first device query. A user's XLA_FLAGS win."""
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_force_host_platform_device_count" not in flags and not _backends_started():
-        n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
+#: Set to 1 to run without the persistent compilation cache.
+NO_JIT_CACHE_ENV = "JAXSUSP_NO_JIT_CACHE"
 
 
-def _backends_started() -> bool:
+def jit_cache_dir() -> str:
+    """Where the command line keeps compiled programs: ``$XDG_CACHE_HOME/jaxsusp/jit``, or
+    ``~/.cache/jaxsusp/jit`` where ``XDG_CACHE_HOME`` is unset or not an absolute path."""
+    base = os.environ.get("XDG_CACHE_HOME", "")
+    if not os.path.isabs(base):
+        base = os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "jaxsusp", "jit")
+
+
+def _setup_jax() -> None:
+    """Before a command runs: one CPU device per core, and the persistent compilation cache."""
+    import jax
+
+    _use_all_cores(jax)
+    _enable_compilation_cache(jax)
+
+
+def _use_all_cores(jax) -> None:
+    """On CPU, XLA runs one device's program on one core: ask for one CPU device per core (the
+    batch is sharded over them). JAX takes the count until its backends start; after that (a caller
+    that ran JAX before :func:`main`) the count stays. A device count the user gave wins
+    (``--xla_force_host_platform_device_count`` in ``XLA_FLAGS``, ``JAX_NUM_CPU_DEVICES``)."""
+    if ("xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", "")
+            or os.environ.get("JAX_NUM_CPU_DEVICES") or jax.config.jax_num_cpu_devices > 0):
+        return
+    n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     try:
-        from jax._src import xla_bridge   # private, hence the fallback: assume started
-        return bool(xla_bridge.backends_are_initialized())
-    except (ImportError, AttributeError):
-        return True
+        jax.config.update("jax_num_cpu_devices", n)
+    except RuntimeError:       # the backends have started: the count can no longer change
+        pass
+
+
+def _enable_compilation_cache(jax) -> None:
+    """Keep compiled programs in :func:`jit_cache_dir`, so that a command run again loads them
+    instead of compiling. Off where ``JAXSUSP_NO_JIT_CACHE`` is set (not 0), and left to the user
+    where a cache directory is already configured (``JAX_COMPILATION_CACHE_DIR`` or
+    ``jax_compilation_cache_dir``); a directory that cannot be created leaves the cache off."""
+    if os.environ.get(NO_JIT_CACHE_ENV, "") not in ("", "0") or os.environ.get("JAX_COMPILATION_CACHE_DIR") \
+            or jax.config.jax_compilation_cache_dir:
+        return
+    path = jit_cache_dir()
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError:
+        return
+    jax.config.update("jax_compilation_cache_dir", path)
 
 
 def _one_line(message) -> str:
@@ -880,14 +936,14 @@ def _one_line(message) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the ``jaxsusp`` command line; returns the exit status."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    _use_all_cores()
     traceback = os.environ.get("JAXSUSP_TRACEBACK", "") not in ("", "0")
     try:
         try:
             args = build_parser().parse_args(argv)
-        except SystemExit as e:  # --help, --version
+        except SystemExit as e:  # --help, --version: answered without importing JAX
             return e.code if isinstance(e.code, int) else 0
         args.argv = argv
+        _setup_jax()
         return int(args._run(args) or 0)
     except CLIError as e:
         print(f"{PROG}: error: {_one_line(e)}", file=sys.stderr)

@@ -41,6 +41,9 @@ import numpy as np
 
 from . import limits
 from ._tree import FLOAT_DTYPES, float_dtype
+# the road classes (Gd(n0) [m^3] by letter, the classes' geometric means) and wheel layouts, defined
+# where the command line reads them without importing JAX
+from .config import ISO8608_CLASSES, LAYOUTS
 from .integrate import check_count
 
 __all__ = [
@@ -65,23 +68,6 @@ __all__ = [
     "track_noise",
 ]
 
-#: ISO 8608 road classes: class letter -> displacement PSD coefficient Gd(n0) [m^3] at
-#: n0 = 0.1 cycles/m. These are the GEOMETRIC MEANS of the classes; the class boundaries are half
-#: and double these values (some public code uses a boundary by mistake).
-ISO8608_CLASSES: dict[str, float] = {
-    "A": 16e-6,
-    "B": 64e-6,
-    "C": 256e-6,
-    "D": 1024e-6,
-    "E": 4096e-6,
-    "F": 16384e-6,
-    "G": 65536e-6,
-    "H": 262144e-6,
-}
-
-#: Wheel layouts of the random road: ``"delayed"`` (two tracks, rear wheels follow the front ones)
-#: and ``"independent"`` (four independent tracks, the article's literal reading).
-LAYOUTS = ("delayed", "independent")
 #: Which tracks carry a deterministic event.
 SIDES = ("both", "left", "right")
 
