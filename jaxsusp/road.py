@@ -333,8 +333,10 @@ def iso8608(key, road_class, speed, duration, dt, layout: str = "delayed", *, wh
     ----------
     key : jax.random key; the only source of randomness (same key, same road).
     road_class : ``'A'`` .. ``'H'`` or ``Gd(n0)`` [m^3] (may be traced), see :func:`gd_n0`.
-    speed : vehicle speed ``v`` [m/s], > 0 (may be traced, e.g. vmapped).
-    duration : simulated time [s], static, > 0.   dt : sample interval [s], static, > 0.
+    speed : vehicle speed ``v`` [m/s], in :data:`jaxsusp.limits.SPEED_MIN` -
+        :data:`~jaxsusp.limits.SPEED_MAX` (may be traced, e.g. vmapped; then unchecked).
+    duration : simulated time [s], static, > 0, a whole number of steps of ``dt``.
+    dt : sample interval [s], static, at least :data:`jaxsusp.limits.DT_MIN`.
     layout : ``"delayed"`` (default) or ``"independent"``, static:
 
         * ``"delayed"``: two independent tracks, left (FL, RL) and right (FR, RR). The front wheels
@@ -356,6 +358,10 @@ def iso8608(key, road_class, speed, duration, dt, layout: str = "delayed", *, wh
     track starts at ``q = 0`` at the front axle's position at ``t = 0``: the car stands on a flat
     patch and drives onto the rough road, so the first few ``1 / alpha`` ~ 16 m of road are less
     rough than the stationary road (variance ``sigma^2 (1 - exp(-2 alpha s)) / (2 alpha)``).
+
+    Raises :class:`jaxsusp.limits.LimitError` (a ``ValueError``) before anything is allocated where
+    the step, a concrete speed or the duration is out of bounds, or the road and its working set
+    (:func:`iso8608_nbytes`) would not fit the machine's memory.
     """
     _check_key(key)
     gd, duration, dt, layout = _iso8608_arguments(road_class, speed, duration, dt, layout, wheelbase,
@@ -913,8 +919,10 @@ def iso8608_stream(keys, road_class, speed, duration, dt, layout: str = "delayed
     """Build an :class:`ISO8608Stream` for B cars: ``keys`` (B,) typed keys or a (B, 2) uint32
     array of key data (one key per car, e.g. ``jax.random.split(key, B)``), ``road_class``,
     ``speed`` and ``wheelbase`` scalars or one per car, (B,) (concrete), ``duration`` and ``dt``
-    static. Validated like :func:`iso8608` (the same checks, element by element), plus the keys'
-    shape and the per-car values' length; ``ValueError`` names the parameter.
+    static. Validated like :func:`iso8608` (the same checks, element by element, a whole number of
+    steps and the bounds of :mod:`jaxsusp.limits` included), plus the keys' shape, the per-car
+    values' length and the memory of the rear wheels' history; ``ValueError`` names the parameter.
+    The run's length is checked where it runs (:func:`jaxsusp.simulate_metrics`).
 
     ``history``: front-track samples kept for the rear wheels, an integer of at least
     :func:`stream_history` of these cars (the default). It is a static size of the compiled
