@@ -10,6 +10,13 @@ traceback); an output file that cannot be written gives status 1. Set the enviro
 ``JAXSUSP_TRACEBACK=1`` to get the library's full traceback instead (for debugging). ``main``
 returns the exit status; it never calls ``sys.exit`` (``python -m jaxsusp`` and the console
 script do).
+
+Start-up: building the parser imports neither JAX nor NumPy (every handler imports what it
+needs), so ``--help`` and ``--version`` answer at once. Before a command runs, JAX is asked for one
+CPU device per core and its persistent compilation cache is turned on in :func:`jit_cache_dir`
+(``$XDG_CACHE_HOME/jaxsusp/jit`` or ``~/.cache/jaxsusp/jit``), so a command run again loads its
+compiled programs instead of compiling them; ``JAXSUSP_NO_JIT_CACHE=1`` turns the cache off, and a
+cache directory of the user's own (``JAX_COMPILATION_CACHE_DIR``) is left as it is.
 """
 
 from __future__ import annotations
@@ -20,8 +27,11 @@ import datetime
 import math
 import os
 import platform
+import re
 import sys
+import tempfile
 import time
+import warnings
 from typing import Callable, NamedTuple, Sequence
 
 __all__ = ["main", "build_parser", "COMMANDS", "CLIError"]
@@ -37,8 +47,21 @@ class CLIError(Exception):
         self.code = code
 
 
+#: Option values that are numbers, negative ones included (``-1e-3``, ``-.5``, ``-inf``).
+_NEGATIVE_NUMBER = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?$|^-(inf|infinity|nan)$", re.IGNORECASE)
+
+
 class _Parser(argparse.ArgumentParser):
-    """argparse that raises :class:`CLIError` instead of printing usage and exiting."""
+    """argparse that raises :class:`CLIError` instead of printing usage and exiting, and reads a
+    negative number after an option as its value (``--dt -1e-3``), so that the option's own check
+    refuses it by name; argparse's own pattern misses exponents and infinities and reports them as
+    a missing value."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        # the pattern argparse consults before taking a token for an option (no option here is
+        # spelt like a negative number, so every such token is a value)
+        self._negative_number_matcher = _NEGATIVE_NUMBER
 
     def error(self, message):
         raise CLIError(message)
@@ -75,6 +98,27 @@ def positive(unit: str) -> Callable[[str], float]:
     return parse
 
 
+def step_type(text: str) -> float:
+    """argparse type: a time step [s], finite and at least :data:`jaxsusp.limits.DT_MIN`."""
+    from .limits import DT_MIN
+
+    value = _number(text)
+    if not value >= DT_MIN:
+        raise argparse.ArgumentTypeError(f"must be a step of at least {DT_MIN:g} s; got {text}")
+    return value
+
+
+def speed_type(text: str) -> float:
+    """argparse type: a vehicle speed [m/s] in [:data:`~jaxsusp.limits.SPEED_MIN`,
+    :data:`~jaxsusp.limits.SPEED_MAX`]."""
+    from .limits import SPEED_MAX, SPEED_MIN
+
+    value = _number(text)
+    if not SPEED_MIN <= value <= SPEED_MAX:
+        raise argparse.ArgumentTypeError(f"must be a speed in {SPEED_MIN:g}-{SPEED_MAX:g} m/s; got {text}")
+    return value
+
+
 def nonnegative(unit: str) -> Callable[[str], float]:
     """argparse type: a finite number >= 0."""
     def parse(text: str) -> float:
@@ -99,7 +143,7 @@ def seed_type(text: str) -> int:
 
 def road_class_type(text: str):
     """argparse type: an ISO 8608 class letter A-H (returned upper-case) or Gd(n0) > 0 [m^3]."""
-    from .road import ISO8608_CLASSES
+    from .config import ISO8608_CLASSES
 
     if text.strip().upper() in ISO8608_CLASSES:
         return text.strip().upper()
@@ -118,7 +162,8 @@ def road_class_type(text: str):
 
 
 def _add_road_arguments(p, *, seed: bool = True) -> None:
-    from .road import ISO8608_CLASSES, LAYOUTS
+    from .config import ISO8608_CLASSES, LAYOUTS
+    from .limits import SPEED_MAX, SPEED_MIN
 
     g = p.add_argument_group("road (ISO 8608 random road, see jaxsusp.road.iso8608)")
     classes = ", ".join(f"{k}={v:.6g}" for k, v in ISO8608_CLASSES.items())
@@ -126,8 +171,8 @@ def _add_road_arguments(p, *, seed: bool = True) -> None:
                    help="ISO 8608 road class A (smooth) .. H (very rough), the geometric mean of "
                         f"the class, Gd(n0) [m^3] at n0 = 0.1 cycles/m: {classes}; or a Gd(n0) "
                         "value > 0 in m^3 directly (default: %(default)s)")
-    g.add_argument("--speed", type=positive("m/s"), default=20.0, metavar="M_S",
-                   help="vehicle speed [m/s], > 0 (default: %(default)s)")
+    g.add_argument("--speed", type=speed_type, default=20.0, metavar="M_S",
+                   help=f"vehicle speed [m/s], {SPEED_MIN:g} to {SPEED_MAX:g} (default: %(default)s)")
     g.add_argument("--duration", type=positive("s"), default=20.0, metavar="S",
                    help="simulated time [s], > 0; the road is speed x duration long "
                         "(default: %(default)s)")
@@ -161,10 +206,19 @@ def _add_precision_arguments(p, default: str = "float64") -> None:
     p.set_defaults(precision=default)
 
 
+def _add_allow_long(p) -> None:
+    from .limits import MAX_CAR_STEPS
+
+    p.add_argument("--allow-long", action="store_true",
+                   help=f"run even where the work exceeds {MAX_CAR_STEPS:.0e} car-steps (cars or realisations x "
+                        "time steps; beyond it a run is refused before it starts); memory is checked still")
+
+
 def _add_output_arguments(p) -> None:
     g = p.add_argument_group("output")
     g.add_argument("--out", required=True, metavar="DIR",
-                   help="output directory (created if missing; files in it are overwritten)")
+                   help="output directory (created if missing, and checked to be writable before anything "
+                        "runs; files in it are overwritten)")
     g.add_argument("--quiet", action="store_true",
                    help="no progress messages on stderr (the results table still goes to stdout)")
 
@@ -200,12 +254,25 @@ def _road(args, dtype):
 
 
 def _output_dir(path: str) -> str:
+    """Create the directory ``path`` if missing and check that a file can be written into it (a
+    probe file, removed at once), so that an unwritable ``--out`` fails before any simulation.
+
+    Raises:
+        CLIError: naming ``--out``; status 2 for a file in the way, 1 for a directory that cannot be
+            created or written.
+    """
     if os.path.exists(path) and not os.path.isdir(path):
         raise CLIError(f"argument --out: {path!r} exists and is not a directory")
     try:
         os.makedirs(path, exist_ok=True)
     except OSError as e:
         raise CLIError(f"argument --out: cannot create {path!r}: {e.strerror}", code=1) from None
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".jaxsusp-write-probe-", dir=path)
+        os.close(fd)
+        os.remove(probe)
+    except OSError as e:
+        raise CLIError(f"argument --out: cannot write into {path!r}: {e.strerror}", code=1) from None
     return path
 
 
@@ -257,6 +324,8 @@ def _add_controller_arguments(p) -> None:
 
 
 def _args_simulate(p) -> None:
+    from .limits import DT_MIN
+
     _add_controller_arguments(p)
     g = p.add_argument_group("vehicle (the article's Table 1)")
     g.add_argument("--tyre-liftoff", action="store_true",
@@ -269,11 +338,11 @@ def _args_simulate(p) -> None:
                         "controllers only; psmc and lqr are designed for the lag); default: the article's ideal actuator")
     _add_road_arguments(p)
     g = p.add_argument_group("integration and metrics")
-    g.add_argument("--dt", type=positive("s"), default=1e-3, metavar="S",
-                   help="RK4 integration step [s], > 0; a step too coarse for the car (wheel-hop "
+    g.add_argument("--dt", type=step_type, default=1e-3, metavar="S",
+                   help=f"RK4 integration step [s], at least {DT_MIN:g}; a step too coarse for the car (wheel-hop "
                         "mode, damper at rest) is refused, naming the largest allowed value "
                         "(about 1.5e-3 s for the paper's car) (default: %(default)s)")
-    g.add_argument("--control-dt", type=positive("s"), default=None, metavar="S",
+    g.add_argument("--control-dt", type=step_type, default=None, metavar="S",
                    help="control period [s], a whole multiple of --dt, force held in between "
                         "(default: --dt)")
     g.add_argument("--warmup", type=nonnegative("s"), default=2.0, metavar="S",
@@ -281,6 +350,7 @@ def _args_simulate(p) -> None:
                         "settling), >= 0 and < --duration (default: %(default)s)")
     g.add_argument("--no-plot", action="store_true", help="do not write time_histories.png")
     _add_precision_arguments(p, default="float64")
+    _add_allow_long(p)
     _add_output_arguments(p)
 
 
@@ -328,6 +398,30 @@ def _controller(args, params):
     return controller.validate()
 
 
+def _check_simulate_size(args, dtype) -> None:
+    """Refuse, before the road is drawn, a run whose work exceeds the limit (without
+    ``--allow-long``) or whose road (drawn in float64, then cast) and trajectory would not fit the
+    machine's memory.
+
+    Raises:
+        jaxsusp.limits.LimitError: naming ``--duration``.
+    """
+    import numpy as np
+
+    from . import limits
+    from .road import iso8608_nbytes
+    from .simulate import simulate_nbytes
+
+    n_steps = args.duration / args.dt        # may be inf: then refused here, before it is rounded
+    limits.check_work(n_steps, "--duration", allow_long=args.allow_long)
+    n_samples = n_steps + 1
+    lag = args.actuator_tau is not None
+    nbytes = (iso8608_nbytes(n_samples, "float64") + n_samples * 4 * np.dtype(dtype).itemsize
+              + simulate_nbytes(1, n_samples, dtype, lag))
+    limits.check_memory(nbytes, f"the road and trajectory of {n_samples:.0f} samples", "--duration",
+                        advice="shorten --duration or raise --dt")
+
+
 def _cmd_simulate(args) -> int:
     dtype = _setup_precision(args.precision)  # before any array is created
 
@@ -344,6 +438,7 @@ def _cmd_simulate(args) -> int:
     t_start = time.perf_counter()
     # Validation first: every error below is one line, before any progress output.
     skyhook = _check_controller_arguments(args)
+    _check_simulate_size(args, dtype)
     problem = time_grid_problem(args.duration, args.dt, args.warmup, args.control_dt)
     if problem:
         raise CLIError(f"argument --{problem[0].replace('_', '-')}: {problem[1]}")
@@ -376,7 +471,10 @@ def _cmd_simulate(args) -> int:
 
         st.next()
         t0 = time.perf_counter()
-        traj = js.simulate(params, controller, q, args.dt, control_dt=args.control_dt)
+        with warnings.catch_warnings():     # a diverged car is reported below, in one line
+            warnings.filterwarnings("ignore", message="simulate: ", category=RuntimeWarning)
+            traj = js.simulate(params, controller, q, args.dt, control_dt=args.control_dt,
+                               allow_long=args.allow_long)
         traj = jax.block_until_ready(traj)
         wall["simulate"] = time.perf_counter() - t0
 
@@ -435,7 +533,7 @@ each other only."""
 
 
 def _args_reproduce(p) -> None:
-    from .reproduce import ReproduceConfig
+    from .config import ReproduceConfig
 
     d = ReproduceConfig()
     g = p.add_argument_group("experiment")
@@ -453,13 +551,14 @@ def _args_reproduce(p) -> None:
                    help="actuator force limit of every active controller [N] (default: %(default)s)")
     g.add_argument("--warmup", type=nonnegative("s"), default=d.warmup, metavar="S",
                    help="initial time dropped from every statistic [s] (default: %(default)s)")
-    g.add_argument("--dt", type=positive("s"), default=d.dt, metavar="S",
+    g.add_argument("--dt", type=step_type, default=d.dt, metavar="S",
                    help="integration step [s] (default: %(default)s)")
     g.add_argument("--actuator-tau", type=nonnegative("s"), default=None, metavar="S",
                    help="every actuator a first-order lag with this time constant [s], 0 or >= --dt "
                         "(VehicleParams.actuator_tau; the article's values, which assume ideal actuators, "
                         "are then not shown); default: ideal actuators")
     _add_road_arguments(p)
+    _add_allow_long(p)
     _add_output_arguments(p)
     p.set_defaults(road_class=d.road_class, speed=d.speed, duration=d.duration)
 
@@ -485,9 +584,9 @@ def _cmd_reproduce(args) -> int:
                           speed=args.speed, duration=args.duration, layout=args.layout, seed=args.seed,
                           actuator_tau=args.actuator_tau)
     _validate_car(cfg.vehicle(), args.dt)
-    cfg.validate()
+    cfg.validate().check_size(allow_long=args.allow_long, names=("--n-roads", "--duration"))
     out_dir = _output_dir(args.out)
-    results = reproduce(out_dir, cfg, progress=not args.quiet)
+    results = reproduce(out_dir, cfg, progress=not args.quiet, allow_long=args.allow_long)
     with open(os.path.join(out_dir, "table.md")) as f:
         print(f.read())
     if not args.quiet:
@@ -513,11 +612,11 @@ def _args_poles(p) -> None:
     g.add_argument("--actuator-tau", type=nonnegative("s"), default=None, metavar="S",
                    help="actuator time constant [s] of a first-order lag, 0 or >= --dt (active controllers "
                         "only; psmc and lqr are designed for it); default: the article's ideal actuator")
-    g.add_argument("--speed", type=positive("m/s"), default=20.0, metavar="M_S",
+    g.add_argument("--speed", type=speed_type, default=20.0, metavar="M_S",
                    help="design speed of the LQR's road model [m/s] (default: %(default)s)")
-    g.add_argument("--dt", type=positive("s"), default=1e-3, metavar="S",
+    g.add_argument("--dt", type=step_type, default=1e-3, metavar="S",
                    help="integration step [s] (default: %(default)s)")
-    g.add_argument("--control-dt", type=positive("s"), default=None, metavar="S",
+    g.add_argument("--control-dt", type=step_type, default=None, metavar="S",
                    help="control period [s], a whole multiple of --dt (default: --dt)")
     g = p.add_argument_group("output")
     g.add_argument("--rows", type=int, default=10, metavar="N",
@@ -596,6 +695,10 @@ def _args_sweep(p) -> None:
     g.add_argument("--shard", type=_shard, default=(0, 1), metavar="I/N",
                    help="run only every N-th chunk starting at I (one process of a multi-host sweep; "
                         "default 0/1: everything)")
+    g.add_argument("--repair", action="store_true",
+                   help="move broken or foreign chunk files (and a broken manifest) aside into DIR/chunks/broken/ "
+                        "and compute those chunks again (default: such a file stops the run, naming it)")
+    _add_allow_long(p)
     _add_output_arguments(p)
 
 
@@ -612,7 +715,8 @@ def _cmd_sweep(args) -> int:
         raise CLIError(f"argument --save-traces: {args.save_traces} must be >= 0")
     out_dir = _output_dir(args.out)
     rows = run_sweep(args.file, out_dir, max_memory=args.max_memory, chunk_size=args.chunk_size,
-                     save_traces=args.save_traces, shard=args.shard, progress=not args.quiet)
+                     save_traces=args.save_traces, shard=args.shard, progress=not args.quiet,
+                     allow_long=args.allow_long, repair=args.repair)
     if rows is None:
         print(f"shard {args.shard[0]}/{args.shard[1]} done; other shards' chunks are still missing",
               file=sys.stderr)
@@ -680,12 +784,15 @@ def _args_tune(p) -> None:
                         "the roads, steps and learning rate)")
     p.add_argument("--bounds", type=_tyre_bound, nargs="+", default=None, metavar="B",
                    help="tyre-load bounds of the Pareto sweep, each in (0, 1) (default: 0.25 0.30 0.35 0.45 0.60)")
+    _add_allow_long(p)
     _add_output_arguments(p)
 
 
 def _cmd_tune(args) -> int:
     if args.bounds is not None and not args.pareto:
         raise CLIError("--bounds needs --pareto")
+    if args.allow_long and args.pareto:
+        raise CLIError("argument --allow-long: applies to tuning one recipe, not to --pareto")
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -699,7 +806,7 @@ def _cmd_tune(args) -> int:
         rows = run_pareto(args.file, out_dir, bounds=args.bounds, progress=not args.quiet)
         print(io.format_table(rows, list(rows[0])))
         return 0
-    res = run_recipe(args.file, out_dir, progress=not args.quiet)
+    res = run_recipe(args.file, out_dir, progress=not args.quiet, allow_long=args.allow_long)
     for name in ["before_after.md"] + (["variants.md"] if "before_by_variant" in res else []):
         with open(os.path.join(out_dir, name)) as f:
             print(f.read())
@@ -738,13 +845,28 @@ COMMANDS: tuple[Command, ...] = (
 )
 
 
-def build_parser() -> argparse.ArgumentParser:
-    from . import __version__
+class _Version(argparse.Action):
+    """``--version``: prints ``jaxsusp <version>`` and exits; the version is read only when asked
+    for, so that building the parser imports nothing of the package."""
 
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS,
+                 help="show the version and exit"):
+        super().__init__(option_strings, dest=dest, default=default, nargs=0, help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        from . import __version__
+
+        print(f"{parser.prog} {__version__}")
+        parser.exit()
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``jaxsusp`` parser with every subcommand; builds without importing JAX (or NumPy), so
+    that ``--help`` answers at once."""
     parser = _Parser(prog=PROG, formatter_class=_Formatter,
                      description="jaxsusp: differentiable batch simulator of a 7-DOF nonlinear "
                                  "full-car active suspension, in JAX.")
-    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    parser.add_argument("--version", action=_Version)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True,
                                 parser_class=_Parser)
     for cmd in COMMANDS:
@@ -755,22 +877,56 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _use_all_cores() -> None:
-    """On CPU, XLA runs one device's program on one core: expose one CPU device per core (the
-    batch is sharded over them). XLA reads the flag when the first backend starts, which importing
-    jax does not do: it works until the first device query. A user's XLA_FLAGS win."""
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_force_host_platform_device_count" not in flags and not _backends_started():
-        n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
+#: Set to 1 to run without the persistent compilation cache.
+NO_JIT_CACHE_ENV = "JAXSUSP_NO_JIT_CACHE"
 
 
-def _backends_started() -> bool:
+def jit_cache_dir() -> str:
+    """Where the command line keeps compiled programs: ``$XDG_CACHE_HOME/jaxsusp/jit``, or
+    ``~/.cache/jaxsusp/jit`` where ``XDG_CACHE_HOME`` is unset or not an absolute path."""
+    base = os.environ.get("XDG_CACHE_HOME", "")
+    if not os.path.isabs(base):
+        base = os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "jaxsusp", "jit")
+
+
+def _setup_jax() -> None:
+    """Before a command runs: one CPU device per core, and the persistent compilation cache."""
+    import jax
+
+    _use_all_cores(jax)
+    _enable_compilation_cache(jax)
+
+
+def _use_all_cores(jax) -> None:
+    """On CPU, XLA runs one device's program on one core: ask for one CPU device per core (the
+    batch is sharded over them). JAX takes the count until its backends start; after that (a caller
+    that ran JAX before :func:`main`) the count stays. A device count the user gave wins
+    (``--xla_force_host_platform_device_count`` in ``XLA_FLAGS``, ``JAX_NUM_CPU_DEVICES``)."""
+    if ("xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", "")
+            or os.environ.get("JAX_NUM_CPU_DEVICES") or jax.config.jax_num_cpu_devices > 0):
+        return
+    n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     try:
-        from jax._src import xla_bridge   # private, hence the fallback: assume started
-        return bool(xla_bridge.backends_are_initialized())
-    except (ImportError, AttributeError):
-        return True
+        jax.config.update("jax_num_cpu_devices", n)
+    except RuntimeError:       # the backends have started: the count can no longer change
+        pass
+
+
+def _enable_compilation_cache(jax) -> None:
+    """Keep compiled programs in :func:`jit_cache_dir`, so that a command run again loads them
+    instead of compiling. Off where ``JAXSUSP_NO_JIT_CACHE`` is set (not 0), and left to the user
+    where a cache directory is already configured (``JAX_COMPILATION_CACHE_DIR`` or
+    ``jax_compilation_cache_dir``); a directory that cannot be created leaves the cache off."""
+    if os.environ.get(NO_JIT_CACHE_ENV, "") not in ("", "0") or os.environ.get("JAX_COMPILATION_CACHE_DIR") \
+            or jax.config.jax_compilation_cache_dir:
+        return
+    path = jit_cache_dir()
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError:
+        return
+    jax.config.update("jax_compilation_cache_dir", path)
 
 
 def _one_line(message) -> str:
@@ -780,14 +936,14 @@ def _one_line(message) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the ``jaxsusp`` command line; returns the exit status."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    _use_all_cores()
     traceback = os.environ.get("JAXSUSP_TRACEBACK", "") not in ("", "0")
     try:
         try:
             args = build_parser().parse_args(argv)
-        except SystemExit as e:  # --help, --version
+        except SystemExit as e:  # --help, --version: answered without importing JAX
             return e.code if isinstance(e.code, int) else 0
         args.argv = argv
+        _setup_jax()
         return int(args._run(args) or 0)
     except CLIError as e:
         print(f"{PROG}: error: {_one_line(e)}", file=sys.stderr)

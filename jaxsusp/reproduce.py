@@ -17,7 +17,6 @@ import dataclasses
 import math
 import os
 import time
-from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -25,7 +24,8 @@ import numpy as np
 
 from . import controllers, io, metrics, plots, road
 from ._progress import stages
-from .integrate import time_grid_problem, warmup_steps
+from .config import ReproduceConfig
+from .integrate import warmup_steps
 from .params import VehicleParams
 from .simulate import simulate, simulate_metrics
 from .streaming import band_name
@@ -55,52 +55,6 @@ BANDS = ((0.0, 5.0), (10.0, 20.0))
 COLORS = {"passive": "C0", "skyhook": "C1", "psmc": "C2", "lqr": "C3", "psmc-roadholding": "C4"}
 #: Time histories (Figures 2-4) show this long a stretch after the warm-up [s].
 HISTORY_WINDOW = 3.0
-
-
-@dataclasses.dataclass(frozen=True)
-class ReproduceConfig:
-    """Settings of :func:`reproduce` (defaults need no change to reproduce the article)."""
-
-    n_roads: int = 200            #: road realisations (one batched call per controller)
-    road_class: Any = "C"         #: ISO 8608 class or Gd(n0) [m^3]
-    speed: float = 20.0           #: [m/s]
-    duration: float = 20.0        #: [s]
-    warmup: float = 2.0           #: dropped from every statistic [s]
-    dt: float = 1e-3              #: integration step [s]
-    layout: str = "delayed"       #: wheel layout of the road
-    seed: int = 0                 #: PRNG seed of the roads
-    c_sky: float = 5000.0         #: ideal Skyhook gain [N s/m] (the note's "article level")
-    u_max: float = 3000.0         #: actuator force limit of every active controller [N]
-    travel_limit: float = 0.08    #: suspension travel limit [m] (reported, not enforced)
-    roadholding_R: float = 6.0    #: R / T^2 of the road-holding PSMC (tyre load under 1/3)
-    n_psd: int = 16               #: realisations recorded in full for the PSDs
-    n_tradeoff: int = 32          #: realisations for the R trade-off curve
-    actuator_tau: float | None = None  #: first-order actuator lag [s] (VehicleParams.actuator_tau); None: ideal
-    tradeoff_R: tuple = (1e-3, 3e-3, 1e-2, 3e-2, 0.1, 0.3, 1.0, 3.0, 10.0)  #: R / T^2 values
-
-    def validate(self):
-        if int(self.n_roads) < 2:
-            raise ValueError(f"n_roads = {self.n_roads} must be >= 2 (intervals need realisations)")
-        for name in ("speed", "duration", "dt", "c_sky", "u_max", "travel_limit"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ValueError(f"{name} = {v!r} must be a positive number")
-        problem = time_grid_problem(self.duration, self.dt, self.warmup)
-        if problem:
-            raise ValueError(f"{problem[0]} = {problem[1]}")
-        if not 1 <= self.n_psd <= self.n_roads or not 1 <= self.n_tradeoff <= self.n_roads:
-            raise ValueError(f"n_psd and n_tradeoff must be between 1 and n_roads = {self.n_roads}")
-        road.gd_n0(self.road_class)
-        tau = self.actuator_tau
-        if tau is not None and not (isinstance(tau, (int, float)) and math.isfinite(tau) and tau >= 0):
-            raise ValueError(f"actuator_tau = {tau!r} must be None or a finite number of seconds >= 0")
-        self.vehicle().validate(self.dt)    # the car at this step, its actuator lag included
-        return self
-
-    def vehicle(self) -> VehicleParams:
-        """The article's car (Table 1), with this configuration's actuator lag."""
-        car = VehicleParams.paper()
-        return car if self.actuator_tau is None else car.replace(actuator_tau=jnp.asarray(float(self.actuator_tau)))
 
 
 def article_road(cfg: ReproduceConfig) -> bool:
@@ -155,9 +109,21 @@ def _roads(cfg: ReproduceConfig, n: int, dtype):
     return jax.vmap(gen)(keys)
 
 
-def reproduce(out_dir: str, cfg: ReproduceConfig | None = None, *, progress: bool = True) -> dict:
-    """Run the comparison and write every artefact into ``out_dir``; returns the results dict."""
-    cfg = (cfg or ReproduceConfig()).validate()
+def reproduce(out_dir: str, cfg: ReproduceConfig | None = None, *, progress: bool = True,
+              allow_long: bool = False) -> dict:
+    """Run the comparison and write every artefact into ``out_dir``; returns the results dict.
+
+    Args:
+        out_dir: the output directory (created if missing).
+        cfg: the settings (default :class:`ReproduceConfig`).
+        progress: show the stages on stderr.
+        allow_long: run even where the work exceeds :data:`jaxsusp.limits.MAX_CAR_STEPS` car-steps.
+
+    Raises:
+        ValueError: a bad setting, or (:class:`jaxsusp.limits.LimitError`) a run beyond the limits
+            of :meth:`ReproduceConfig.check_size`, before anything runs.
+    """
+    cfg = (cfg or ReproduceConfig()).validate().check_size(allow_long=allow_long)
     os.makedirs(out_dir, exist_ok=True)
     car = cfg.vehicle().validate(cfg.dt)
     dtype = jnp.result_type(float)
