@@ -6,16 +6,54 @@ The public API::
     car = js.VehicleParams.paper()
     q = js.road.iso8608(key, "C", speed=20.0, duration=20.0, dt=1e-3)
     traj = js.simulate(car, js.controllers.skyhook(3000.0), q, dt=1e-3)
+
+Importing the package imports nothing else: every name here, and every submodule as an attribute
+(``js.road``), is imported on first use (PEP 562), so the command line answers ``--help`` without
+importing JAX.
 """
 
-from . import analysis, controllers, metrics, model, road, streaming
-from .analysis import closed_loop_poles
-from .model import CarState, dynamics, linearize, modal_frequencies
-from .params import VehicleParams
-from .simulate import Trajectory, simulate, simulate_metrics
+import importlib
+import sys
+import types
 
 __version__ = "0.1.0"
+
+#: public names -> the submodule that defines them
+_NAMES = {"closed_loop_poles": "analysis", "CarState": "model", "dynamics": "model", "linearize": "model",
+          "modal_frequencies": "model", "VehicleParams": "params", "Trajectory": "simulate",
+          "simulate": "simulate", "simulate_metrics": "simulate"}
 
 __all__ = ["VehicleParams", "CarState", "Trajectory", "dynamics", "linearize", "modal_frequencies",
            "simulate", "simulate_metrics", "closed_loop_poles", "analysis", "controllers", "metrics", "model",
            "road", "__version__"]
+
+
+def __getattr__(name):
+    if name in _NAMES:
+        value = getattr(importlib.import_module(f".{_NAMES[name]}", __name__), name)
+        setattr(sys.modules[__name__], name, value)
+        return value
+    if not name.startswith("__"):      # a submodule as an attribute, imported now
+        try:
+            return importlib.import_module(f".{name}", __name__)
+        except ModuleNotFoundError as e:
+            if e.name != f"{__name__}.{name}":
+                raise
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))
+
+
+class _Package(types.ModuleType):
+    """The package's module type: ``jaxsusp.simulate`` stays the function when the submodule of the
+    same name is imported (the import system then sets the package's attribute to the module)."""
+
+    def __setattr__(self, name, value):
+        if isinstance(value, types.ModuleType) and _NAMES.get(name) == name:
+            value = getattr(value, name)
+        super().__setattr__(name, value)
+
+
+sys.modules[__name__].__class__ = _Package

@@ -791,8 +791,6 @@ def _args_tune(p) -> None:
 def _cmd_tune(args) -> int:
     if args.bounds is not None and not args.pareto:
         raise CLIError("--bounds needs --pareto")
-    if args.allow_long and args.pareto:
-        raise CLIError("argument --allow-long: applies to tuning one recipe, not to --pareto")
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -803,16 +801,18 @@ def _cmd_tune(args) -> int:
     if args.pareto:
         from .pareto import run_pareto
 
-        rows = run_pareto(args.file, out_dir, bounds=args.bounds, progress=not args.quiet)
+        rows = run_pareto(args.file, out_dir, bounds=args.bounds, progress=not args.quiet,
+                          allow_long=args.allow_long)
         print(io.format_table(rows, list(rows[0])))
         return 0
     res = run_recipe(args.file, out_dir, progress=not args.quiet, allow_long=args.allow_long)
-    for name in ["before_after.md"] + (["variants.md"] if "before_by_variant" in res else []):
-        with open(os.path.join(out_dir, name)) as f:
-            print(f.read())
+    # the tables as the run wrote them: the folder's lock is released once run_recipe returns
+    for name in ["before_after.md"] + (["variants.md"] if "variants.md" in res["tables"] else []):
+        print(res["tables"][name])
     if not args.quiet:
         why = f" ({res['mode_note']})" if res["mode_note"] else ""
-        print(f"gradient mode: {res['mode']}{why}; wrote {out_dir}/", file=sys.stderr)
+        stopped = f"; stopped early: {res['stopped']}" if res.get("stopped") else ""
+        print(f"gradient mode: {res['mode']}{why}{stopped}; wrote {out_dir}/", file=sys.stderr)
     return 0
 
 

@@ -222,5 +222,5 @@ def test_sample_rates_may_be_concrete_jax_scalars():
 
 def test_corrupt_tuned_parameters_name_the_file(tmp_path):
     (tmp_path / "tuned_parameters.json").write_text("{not json")
-    with pytest.raises(ValueError, match=r"tuned_parameters\.json is not valid JSON"):
+    with pytest.raises(ValueError, match=r"tuned_parameters\.json.*not valid JSON"):
         tune.load_tuned(str(tmp_path))
