@@ -1,15 +1,21 @@
-"""Fixed-step RK4 with a first-order-hold input, and the run's time grid (steps, control periods,
+"""Fixed-step RK4 with a first-order-hold input, the step's bounds for a car (accuracy of its fastest
+mode, stability at rest, the actuator's lag), and the run's time grid (steps, control periods,
 warm-up) with the one set of checks every entry point makes; the scan lives in :mod:`jaxsusp.simulate`."""
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import math
 from typing import Callable
 
 import jax
 import numpy as np
 
-__all__ = ["rk4_step", "control_steps", "control_dt_problem", "warmup_steps", "warmup_problem",
+from .model import linearize
+from .params import VehicleParams, register_step_check
+
+__all__ = ["rk4_step", "check_step", "control_steps", "control_dt_problem", "warmup_steps", "warmup_problem",
            "time_grid_problem", "is_traced", "static_error", "real_number", "check_count"]
 
 
@@ -126,6 +132,116 @@ def time_grid_problem(duration: float, dt: float, warmup: float = 0.0,
     return ("warmup", problem) if problem else None
 
 
+def check_step(params: VehicleParams, dt: float) -> None:
+    """Raise ``ValueError`` if the fixed RK4 step ``dt`` [s] is too coarse for the car ``params``.
+
+    Three bounds, over every batch element:
+
+    * accuracy of the wheel-hop mode: ``dt * |lambda|_max <= 0.5`` over the eigenvalues of the
+      linearised car (at least 12.5 steps per wheel-hop period; RK4's amplitude error is then below
+      1e-3 per period);
+    * stability at rest: the car linearised with the regularised damper's slope at v = 0 (see
+      :class:`~jaxsusp.VehicleParams`) must lie inside RK4's stability region, or the gradient of any
+      rollout that starts at rest explodes;
+    * the actuator's lag: a nonzero ``actuator_tau`` must be at least ``dt``.
+
+    :meth:`VehicleParams.validate` runs it when given ``dt`` (registered below).
+
+    Args:
+      params: the car, scalar or batched leaves; traced leaves are skipped.
+      dt: the step [s], a static positive number.
+
+    Raises:
+      ValueError: ``dt`` traced, not a positive finite number, or outside one of the bounds.
+    """
+    _check_modes(dt, params)
+    tau = None if params.actuator_tau is None or is_traced(params.actuator_tau) else np.asarray(params.actuator_tau)
+    if tau is not None and np.any((tau > 0) & (tau < dt)):
+        short = float(np.min(np.where(tau > 0, tau, np.inf)))
+        # RK4 samples the force at the step's start, middle and end: a lag shorter than the
+        # step is not resolved (at tau = dt/2 Simpson's rule already misses its impulse by 0.5 %)
+        raise ValueError(f"VehicleParams.actuator_tau = {short:g} s is shorter than the time step "
+                         f"dt = {dt:g} s, which cannot resolve it; allowed: 0 (an ideal "
+                         f"actuator) or actuator_tau >= dt")
+
+
+def _check_modes(dt: float, params: VehicleParams) -> None:
+    """The first two bounds of :func:`check_step`:
+
+    * accuracy of the wheel-hop mode: ``dt * |lambda|_max <= 0.5`` over the eigenvalues of the
+      linearised car (at least 12.5 steps per wheel-hop period; RK4's amplitude error is then below
+      1e-3 per period);
+    * stability at rest: the car linearised with the regularised damper's slope at v = 0 (see
+      :class:`~jaxsusp.VehicleParams`) must lie inside RK4's stability region, or the gradient of any
+      rollout that starts at rest explodes.
+    """
+    if is_traced(dt):
+        raise static_error("dt")
+    if not (isinstance(dt, (int, float, np.floating)) and math.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt = {dt!r} must be a positive finite number of seconds")
+    # the actuator's lag is integrated exactly (model.actuator_force): it sets no bound on dt
+    vals = {f.name: _concrete(getattr(params, f.name)) for f in dataclasses.fields(params)
+            if not f.metadata.get("static", False) and f.name != "actuator_tau"}
+    if any(v is None for v in vals.values()):
+        return
+    flat = {k: np.ravel(v) for k, v in vals.items()}
+    n = max(v.size for v in flat.values())
+    # one check per distinct car (a batch of thousands usually holds a handful of variants)
+    table = np.stack([np.resize(v.astype(np.float64), n) for v in flat.values()], axis=1)
+    _, first = np.unique(table, axis=0, return_index=True)
+    for i in sorted(first):
+        row = tuple(float(v) for v in table[i])
+        where = f" (batch element {i})" if n > 1 else ""
+        fastest, z_unit, dt_stable = _step_limits(tuple(flat), row, params.damper_eps, params.tyre_liftoff)
+        amp = lambda h: _rk4_amplification(h, z_unit)  # noqa: E731
+        dt_accuracy = 0.5 / fastest
+        if dt <= min(dt_accuracy, dt_stable):
+            continue
+        allowed = f"allowed: 0 < dt <= {min(dt_accuracy, dt_stable):.3g} s"
+        if dt_stable < dt_accuracy:
+            raise ValueError(
+                f"dt = {dt:g} s is too coarse for the regularised damper at rest{where} (slope "
+                f"c3/sqrt(damper_eps) = {dict(zip(flat, row))['c3'] / math.sqrt(params.damper_eps):.3g} N s/m): "
+                f"RK4 would amplify perturbations {amp(dt):.3g}x per step and gradients would "
+                f"explode; {allowed}, or raise damper_eps")
+        raise ValueError(
+            f"dt = {dt:g} s is too coarse for the wheel-hop mode{where}: the fastest linearised "
+            f"mode has |lambda| = {fastest:.1f} rad/s ({fastest / (2 * np.pi):.1f} Hz); {allowed}")
+
+
+def _rk4_amplification(h: float, z) -> float:
+    """Largest |R(h z)| of RK4's amplification polynomial over the eigenvalues ``z`` [1/s] for the step
+    ``h`` [s] (a step is stable where it is <= 1)."""
+    hz = h * z
+    return float(np.max(np.abs(1 + hz + hz ** 2 / 2 + hz ** 3 / 6 + hz ** 4 / 24)))
+
+
+@functools.lru_cache(maxsize=256)
+def _step_limits(names: tuple, values: tuple, damper_eps: float, tyre_liftoff: bool):
+    """``(|lambda|_max [rad/s], eigenvalues at rest [1/s], largest RK4-stable step at rest [s])`` of one
+    car given by its field values. Memoised by value: every public entry point validates its car, and the
+    two eigenproblems are built with eager jax ops."""
+    one = VehicleParams(**{k: np.float64(v) for k, v in zip(names, values)}, damper_eps=damper_eps,
+                        tyre_liftoff=tyre_liftoff)
+    with jax.ensure_compile_time_eval():  # concrete even when called under a trace
+        A = np.asarray(linearize(one)[0], dtype=np.float64)
+        A_rest = np.asarray(linearize(one.at_rest_slope())[0], dtype=np.float64)
+    fastest = float(np.max(np.abs(np.linalg.eigvals(A))))
+    z_unit = np.linalg.eigvals(A_rest)              # eigenvalues at rest, per second
+    z_unit.setflags(write=False)                    # shared by the cache
+    # largest RK4-stable step at rest, by bisection on the amplification factor
+    lo, hi = 0.0, 1.0
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if _rk4_amplification(mid, z_unit) <= 1.0 else (lo, mid)
+    return fastest, z_unit, lo
+
+
+def _concrete(x):
+    """Numpy value of a concrete leaf, or None for a tracer."""
+    return None if isinstance(x, jax.core.Tracer) else np.asarray(x)
+
+
 def _axpy(x, k, s):
     return jax.tree_util.tree_map(lambda xi, ki: xi + s * ki, x, k)
 
@@ -150,3 +266,6 @@ def rk4_step(f: Callable, x, q0, q1, dt: float, mid=None):
     x_next = jax.tree_util.tree_map(
         lambda xi, a, b, c, d: xi + (dt / 6.0) * (a + 2.0 * b + 2.0 * c + d), x, k1, k2, k3, k4)
     return x_next, k1
+
+
+register_step_check(check_step)          # VehicleParams.validate(dt) runs it

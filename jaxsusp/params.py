@@ -3,17 +3,16 @@
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ._tree import float_dtype, param, pytree_dataclass, static
-from .integrate import is_traced, static_error
 
-__all__ = ["VehicleParams", "validate_dt"]
+__all__ = ["VehicleParams", "register_step_check"]
 
 
 @pytree_dataclass
@@ -134,8 +133,15 @@ class VehicleParams:
     def validate(self, dt: float | None = None) -> "VehicleParams":
         """Check every concrete field (traced ones are skipped) and, if given, the time step.
 
-        Raises ``ValueError`` naming the field, its value and the allowed range (``TypeError`` for a
-        field that is not a real number, or a ``tyre_liftoff`` that is not a bool). Returns ``self``.
+        Args:
+          dt: the fixed RK4 step [s], checked against the car's fastest mode, its stability at rest
+            and the actuator's lag (:func:`jaxsusp.integrate.check_step`); None: the fields only.
+
+        Returns ``self``.
+
+        Raises:
+          ValueError: naming the field, its value and the allowed range, or the step and its bound.
+          TypeError: a field that is not a real number, or a ``tyre_liftoff`` that is not a bool.
         """
         positive = ("m", "mu", "ks", "kt", "l", "Jx", "Jy", "a", "b", "g", "damper_eps")
         nonnegative = ("kn", "c1", "c2", "c3", "actuator_tau")
@@ -178,91 +184,27 @@ class VehicleParams:
                              f"the compression damping c1 - c2 would be negative (the damper "
                              f"would put energy in)")
         if dt is not None:
-            validate_dt(dt, self)
-            tau = None if self.actuator_tau is None else _concrete(self.actuator_tau)
-            if tau is not None and np.any((tau > 0) & (tau < dt)):
-                short = float(np.min(np.where(tau > 0, tau, np.inf)))
-                # RK4 samples the force at the step's start, middle and end: a lag shorter than the
-                # step is not resolved (at tau = dt/2 Simpson's rule already misses its impulse by 0.5 %)
-                raise ValueError(f"VehicleParams.actuator_tau = {short:g} s is shorter than the time step "
-                                 f"dt = {dt:g} s, which cannot resolve it; allowed: 0 (an ideal "
-                                 f"actuator) or actuator_tau >= dt")
+            if _step_check is None:
+                raise RuntimeError("VehicleParams.validate(dt) needs the integrator's step check: import jaxsusp "
+                                   "(or jaxsusp.integrate, which registers it)")
+            _step_check(self, dt)
         return self
 
 
-def validate_dt(dt: float, params: VehicleParams) -> None:
-    """Raise ``ValueError`` if the fixed RK4 step ``dt`` is too coarse for the car.
+# The step check needs the model's linearisation, and the model sits above params: the integrator
+# layer registers it (jaxsusp.integrate does on import), so that params imports nothing above it.
+_step_check: Callable[["VehicleParams", float], None] | None = None
 
-    Two bounds, over every batch element:
 
-    * accuracy of the wheel-hop mode: ``dt * |lambda|_max <= 0.5`` over the eigenvalues of the
-      linearised car (at least 12.5 steps per wheel-hop period; RK4's amplitude error is then below
-      1e-3 per period);
-    * stability at rest: the car linearised with the regularised damper's slope at v = 0 (see
-      :class:`VehicleParams`) must lie inside RK4's stability region, or the gradient of any rollout
-      that starts at rest explodes.
+def register_step_check(check: Callable[["VehicleParams", float], None]) -> None:
+    """Install the check that :meth:`VehicleParams.validate` runs on its ``dt``.
+
+    Args:
+      check: ``check(params, dt)``, raising ``ValueError`` where the step ``dt`` [s] does not suit the
+        car ``params`` (:func:`jaxsusp.integrate.check_step`).
     """
-    if is_traced(dt):
-        raise static_error("dt")
-    if not (isinstance(dt, (int, float, np.floating)) and math.isfinite(dt) and dt > 0):
-        raise ValueError(f"dt = {dt!r} must be a positive finite number of seconds")
-    # the actuator's lag is integrated exactly (model.actuator_force): it sets no bound on dt
-    vals = {f.name: _concrete(getattr(params, f.name)) for f in dataclasses.fields(params)
-            if not f.metadata.get("static", False) and f.name != "actuator_tau"}
-    if any(v is None for v in vals.values()):
-        return
-    flat = {k: np.ravel(v) for k, v in vals.items()}
-    n = max(v.size for v in flat.values())
-    # one check per distinct car (a batch of thousands usually holds a handful of variants)
-    table = np.stack([np.resize(v.astype(np.float64), n) for v in flat.values()], axis=1)
-    _, first = np.unique(table, axis=0, return_index=True)
-    for i in sorted(first):
-        row = tuple(float(v) for v in table[i])
-        where = f" (batch element {i})" if n > 1 else ""
-        fastest, z_unit, dt_stable = _step_limits(tuple(flat), row, params.damper_eps, params.tyre_liftoff)
-        amp = lambda h: _rk4_amplification(h, z_unit)  # noqa: E731
-        dt_accuracy = 0.5 / fastest
-        if dt <= min(dt_accuracy, dt_stable):
-            continue
-        allowed = f"allowed: 0 < dt <= {min(dt_accuracy, dt_stable):.3g} s"
-        if dt_stable < dt_accuracy:
-            raise ValueError(
-                f"dt = {dt:g} s is too coarse for the regularised damper at rest{where} (slope "
-                f"c3/sqrt(damper_eps) = {dict(zip(flat, row))['c3'] / math.sqrt(params.damper_eps):.3g} N s/m): "
-                f"RK4 would amplify perturbations {amp(dt):.3g}x per step and gradients would "
-                f"explode; {allowed}, or raise damper_eps")
-        raise ValueError(
-            f"dt = {dt:g} s is too coarse for the wheel-hop mode{where}: the fastest linearised "
-            f"mode has |lambda| = {fastest:.1f} rad/s ({fastest / (2 * np.pi):.1f} Hz); {allowed}")
-
-
-def _rk4_amplification(h: float, z) -> float:
-    """Largest |R(h z)| of RK4's amplification polynomial over the eigenvalues ``z`` [1/s]."""
-    hz = h * z
-    return float(np.max(np.abs(1 + hz + hz ** 2 / 2 + hz ** 3 / 6 + hz ** 4 / 24)))
-
-
-@functools.lru_cache(maxsize=256)
-def _step_limits(names: tuple, values: tuple, damper_eps: float, tyre_liftoff: bool):
-    """``(|lambda|_max [rad/s], eigenvalues at rest [1/s], largest RK4-stable step at rest [s])`` of one
-    car given by its field values. Memoised by value: every public entry point validates its car, and the
-    two eigenproblems (built with eager jax ops) cost ~18 ms, a quarter of a fast rollout call."""
-    from .model import linearize  # local import: model sits one floor above params
-
-    one = VehicleParams(**{k: np.float64(v) for k, v in zip(names, values)}, damper_eps=damper_eps,
-                        tyre_liftoff=tyre_liftoff)
-    with jax.ensure_compile_time_eval():  # concrete even when called under a trace
-        A = np.asarray(linearize(one)[0], dtype=np.float64)
-        A_rest = np.asarray(linearize(one.at_rest_slope())[0], dtype=np.float64)
-    fastest = float(np.max(np.abs(np.linalg.eigvals(A))))
-    z_unit = np.linalg.eigvals(A_rest)              # eigenvalues at rest, per second
-    z_unit.setflags(write=False)                    # shared by the cache
-    # largest RK4-stable step at rest, by bisection on the amplification factor
-    lo, hi = 0.0, 1.0
-    for _ in range(60):
-        mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if _rk4_amplification(mid, z_unit) <= 1.0 else (lo, mid)
-    return fastest, z_unit, lo
+    global _step_check
+    _step_check = check
 
 
 def _concrete(x):
