@@ -552,30 +552,43 @@ def road_noise(keys, start: int, length: int, n_tracks: int):
     return jax.ffi.ffi_call(NOISE_TARGET[0], out)(keys, start=np.int64(start), n_tracks=np.int64(n_tracks))
 
 
-def _register_linear_call_batching() -> bool:
-    """A batching rule for ``linear_call`` (JAX has none): the callee batched, i.e. forward mode over a
-    batch of tangents (``jax.jacfwd``, ``vmap`` of ``jvp``) evaluates the XLA engine's JVP. (Its custom
-    transpose is not kept under ``vmap``: reverse mode of a batched forward mode, which no caller does,
-    would transpose the XLA JVP.) Private JAX internals, so: False where they are not as expected, and
-    then the native adjoint is not used at all (:func:`with_derivatives`)."""
-    try:
-        from jax._src import core
-        from jax._src.custom_derivatives import linear_call_p
-        from jax._src.interpreters import batching
+@functools.cache
+def linear_call_batches() -> bool:
+    """Give ``linear_call`` a batching rule (JAX has none), once; whether it has one.
 
-        def rule(args, dims, *, callee, transpose_thunk, num_callee_consts, num_res):
-            del transpose_thunk, num_callee_consts, num_res
+    Forward mode batched over tangents (``jax.jacfwd``, ``vmap`` of ``jvp``) binds the tangent's
+    ``linear_call`` under ``vmap``: the rule evaluates its callee, the XLA engine's JVP, batched. (Its
+    custom transpose is not kept under ``vmap``: reverse mode of a batched forward mode, which no
+    caller does, would transpose the XLA JVP.) No public mechanism does this: a
+    ``jax.custom_batching.custom_vmap`` around the ``linear_call`` (or a ``jax.custom_vjp`` in its place)
+    has no transpose rule, so reverse mode fails. The rule is registered the way a custom primitive's
+    is, through ``jax.interpreters.batching``, on the primitive that a traced ``linear_call`` binds;
+    False where either is not as expected, and then the native adjoint is not used at all
+    (:func:`with_derivatives`).
+
+    Returns:
+      Whether ``linear_call`` can be batched.
+    """
+    try:
+        from jax.custom_derivatives import linear_call
+        from jax.extend.core import jaxpr_as_fun
+        from jax.interpreters import batching
+
+        probe = jax.make_jaxpr(lambda t: linear_call(lambda _, t: t, lambda _, c: c, (), t))(1.0)
+        prim = probe.eqns[0].primitive
+
+        def rule(args, dims, **params):
             axes = [d if isinstance(d, int) else None for d in dims]     # not mapped: None or a marker
-            out = jax.vmap(lambda *a: core.eval_jaxpr(callee.jaxpr, (), *a), in_axes=axes)(*args)
+            out = jax.vmap(jaxpr_as_fun(params["callee"]), in_axes=axes)(*args)
             return out, [0] * len(out)
 
-        batching.primitive_batchers[linear_call_p] = rule
-        return True
+        batching.primitive_batchers[prim] = rule
+        # the rule as JAX calls it, on concrete values even where the first caller is being traced
+        with jax.ensure_compile_time_eval():
+            batched = jax.vmap(lambda t: linear_call(lambda _, t: 2 * t, lambda _, c: 2 * c, (), t))(np.ones(2))
+        return bool(np.all(np.asarray(batched) == 2))
     except Exception:  # noqa: BLE001 -- another JAX: the XLA engine's derivatives only
         return False
-
-
-_LINEAR_CALL_BATCHES = _register_linear_call_batching()
 
 
 def with_derivatives(native_fn, adjoint_fn, xla_fn, drawn=lambda road: road):
@@ -589,12 +602,13 @@ def with_derivatives(native_fn, adjoint_fn, xla_fn, drawn=lambda road: road):
     (its ``jax.jvp`` for the tangent, JAX's transpose of it for reverse mode) where the adjoint does not
     apply: ``adjoint_fn`` None or a differentiated road. Forward mode batched over tangents
     (``jax.jacfwd``, ``vmap`` of ``jvp``) evaluates the callee batched
-    (:func:`_register_linear_call_batching`). ``drawn(road)``: the road as the kernel drives on it, for
+    (:func:`linear_call_batches`). ``drawn(road)``: the road as the kernel drives on it, for
     the XLA engine's JVP (a stream's samples as the kernel draws them, :func:`road_samples`), so that
     forward and reverse mode differentiate the same values."""
     from jax.custom_derivatives import SymbolicZero, linear_call
 
     fn = jax.custom_jvp(native_fn)
+    batches = linear_call_batches()
     is_zero = lambda t: isinstance(t, SymbolicZero)  # noqa: E731
 
     def zeros(t, p):
@@ -609,7 +623,7 @@ def with_derivatives(native_fn, adjoint_fn, xla_fn, drawn=lambda road: road):
         params, controller, road, x0 = primals
         dense = jax.tree_util.tree_map(zeros, tangents, primals, is_leaf=is_zero)
         road_fixed = all(is_zero(t) for t in jax.tree_util.tree_leaves(tangents[2], is_leaf=is_zero))
-        if adjoint_fn is not None and road_fixed and _LINEAR_CALL_BATCHES:
+        if adjoint_fn is not None and road_fixed and batches:
             others = (params, controller, x0)
             out, vjp = jax.vjp(lambda p, c, x: adjoint_fn(p, c, road, x), *others)
             # the perturbed leaves only are linear_call's operands (its transpose needs each of them
