@@ -441,17 +441,17 @@ def test_build_is_cached_atomic_and_reports_failures(tmp_path, monkeypatch):
     fake.write_text('#!/bin/sh\n[ "$1" = --version ] && { echo fake 1.0; exit 0; }\n'
                     'while [ $# -gt 0 ]; do [ "$1" = -o ] && echo built > "$2"; shift; done\n')
     fake.chmod(fake.stat().st_mode | stat.S_IEXEC)
-    path = native._build(str(fake))
+    path = native.build_library(str(fake))
     assert path.startswith(str(tmp_path / "cache")) and path.endswith(".so") and open(path).read() == "built\n"
     mtime = os.path.getmtime(path)
-    assert native._build(str(fake)) == path and os.path.getmtime(path) == mtime     # cached: not rebuilt
+    assert native.build_library(str(fake)) == path and os.path.getmtime(path) == mtime     # cached: not rebuilt
     # no temporary file left (the build's lock file stays: a lock, not a library)
     assert sorted(os.listdir(tmp_path / "cache")) == sorted([os.path.basename(path), "build.lock"])
     broken = tmp_path / "brokencxx"
     broken.write_text('#!/bin/sh\n[ "$1" = --version ] && { echo broken 2.0; exit 0; }\necho "no such flag" >&2; exit 1\n')
     broken.chmod(broken.stat().st_mode | stat.S_IEXEC)
     with pytest.raises(RuntimeError, match="no such flag"):
-        native._build(str(broken))
+        native.build_library(str(broken))
     assert sorted(os.listdir(tmp_path / "cache")) == sorted([os.path.basename(path), "build.lock"])
 
 
