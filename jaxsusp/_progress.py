@@ -1,29 +1,43 @@
-"""A tiny progress bar and stage printer (no dependencies). On a terminal the bar is redrawn in
-place with ``\\r``; elsewhere (a CI log) a plain line is printed every ~10 % and at the end."""
+"""Progress bars and a stage printer.
+
+An interactive display gets tqdm's bar (:mod:`tqdm.auto`): redrawn in place on a terminal, a widget in a
+Jupyter notebook. Any other stream (a CI log, a file) gets a plain line every ~10 % and at the end,
+since a bar redrawn with ``\\r`` turns a log into one unreadable line.
+"""
 
 from __future__ import annotations
 
 import sys
 import time
 
+from tqdm.auto import tqdm as auto_tqdm
+from tqdm.std import tqdm as std_tqdm
+
 __all__ = ["Progress", "stages"]
 
-
-def _hms(seconds: float) -> str:
-    if not seconds < float("inf"):  # nan or inf
-        return "?"
-    m, s = divmod(int(round(seconds)), 60)
-    h, m = divmod(m, 60)
-    return f"{h}:{m:02d}:{s:02d}" if h else f"{m:02d}:{s:02d}"
+#: the plain line: tqdm's fields, the rate and the work done before in the project's wording
+LINE_FORMAT = ("{desc}: {percentage:3.0f}% |{bar:{bar_width}a}| {n}/{total}{unit_text} "
+               "[{elapsed}<{remaining}, {rate_text}{before}]{post}")
+#: whether tqdm.auto renders as a notebook widget here (it checks for a Jupyter kernel)
+NOTEBOOK = any(c.__module__ == "tqdm.notebook" for c in auto_tqdm.__mro__)
 
 
 class Progress:
     """``with Progress(total, "rollouts", unit="case") as p: ... p.update(1, loss=0.3)``.
 
-    Shows ``rollouts:  42% |##########   | 42/100 case [00:03<00:04, 12.3 case/s] loss=0.3``
-    (the unit after the count too, so the count says what it counts).
-    Work done before (a resumed run) is counted with :meth:`skip`: it fills the bar, but the rate
-    and the ETA measure only the work done now (shown as ``, 40 done before``).
+    A log gets ``rollouts:  42% |##########   | 42/100 case [00:03<00:04, 12.3 case/s] loss=0.3``
+    (the unit after the count too, so the count says what it counts); a terminal or a notebook gets
+    tqdm's bar with the same numbers. Work done before (a resumed run) is counted with :meth:`skip`:
+    it fills the bar, but the rate and the ETA measure only the work done now (shown as
+    ``, 40 done before``).
+
+    Args:
+      total: units of work in all, including those done before.
+      desc: the bar's label.
+      unit: what a unit is (``"case"``, ``"vehicle-s"``); empty: ``it``.
+      stream: where the bar goes (default ``sys.stderr``; a notebook shows a widget instead).
+      disable: show nothing (the counts and :meth:`line` still work).
+      width: characters of the plain line's bar.
     """
 
     def __init__(self, total: int, desc: str = "", unit: str = "", stream=None,
@@ -33,7 +47,12 @@ class Progress:
         self.disable, self.n, self.skipped, self.postfix = disable, 0, 0, {}
         self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
         self._decile, self._printed, self._closed = -1, -1, False
-        self._drawn = self.start = time.perf_counter()
+        self.start = time.perf_counter()
+        self._bar = None
+        if not disable and (self.tty or (stream is None and NOTEBOOK)):
+            # smoothing=0: the rate is the average since the start over the work done now (n - initial)
+            self._bar = auto_tqdm(total=self.total, desc=desc or None, unit=unit or "it", file=self.stream,
+                                  smoothing=0, mininterval=0.1, dynamic_ncols=True, leave=True)
 
     def __enter__(self):
         self.start = time.perf_counter()
@@ -44,39 +63,44 @@ class Progress:
         self.close()
 
     def update(self, n: int = 1, **postfix) -> None:
-        """Advance by ``n``; keyword arguments are shown after the bar (``loss=0.12``)."""
+        """Advance by ``n`` units; keyword arguments are shown after the bar (``loss=0.12``)."""
         self.n += n
         self.postfix.update(postfix)
+        if self._bar is not None:
+            self._bar.set_postfix_str(self._postfix_text(", "), refresh=False)
+            self._bar.update(n)
         self._draw()
 
     def skip(self, n: int = 1) -> None:
         """Advance by ``n`` units done before (a resumed run): left out of the rate and the ETA."""
         self.n += n
         self.skipped += n
+        if self._bar is not None:
+            self._bar.initial += n                  # tqdm's rate counts from `initial` on
+            self._bar.set_postfix_str(self._postfix_text(", "), refresh=False)
+            self._bar.update(n)
         self._draw()
 
-    def line(self) -> str:  # the text of the bar
+    def _postfix_text(self, sep: str) -> str:
+        """The work done before and the postfix values, for tqdm's bar (``sep`` between them)."""
+        parts = [f"{self.skipped} done before"] if self.skipped else []
+        parts += [f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in self.postfix.items()]
+        return sep.join(parts)
+
+    def line(self) -> str:
+        """The plain line of the bar as it stands (what a log gets)."""
         elapsed = time.perf_counter() - self.start
         rate = (self.n - self.skipped) / elapsed if elapsed > 0 else 0.0
-        frac = min(self.n / self.total, 1.0) if self.total else 0.0
-        eta = (self.total - self.n) / rate if rate > 0 else float("nan")
-        bar = ("#" * int(frac * self.width)).ljust(self.width)
-        post = "".join(f" {k}={v:.4g}" if isinstance(v, float) else f" {k}={v}"
-                       for k, v in self.postfix.items())
-        head = f"{self.desc}: " if self.desc else ""
-        before = f", {self.skipped} done before" if self.skipped else ""
-        unit = f" {self.unit}" if self.unit else ""
-        return (f"{head}{frac * 100:3.0f}% |{bar}| {self.n}/{self.total}{unit} [{_hms(elapsed)}<"
-                f"{_hms(eta)}, {rate:.3g} {self.unit or 'it'}/s{before}]{post}")
+        post = "".join(f" {k}={v:.4g}" if isinstance(v, float) else f" {k}={v}" for k, v in self.postfix.items())
+        return std_tqdm.format_meter(
+            self.n, self.total, elapsed, prefix=self.desc, rate=rate, initial=self.skipped,
+            bar_format=LINE_FORMAT if self.desc else LINE_FORMAT.replace("{desc}: ", ""),
+            bar_width=self.width, unit_text=f" {self.unit}" if self.unit else "",
+            rate_text=f"{rate:.3g} {self.unit or 'it'}/s", post=post,
+            before=f", {self.skipped} done before" if self.skipped else "")
 
     def _draw(self, force: bool = False, final: bool = False) -> None:
-        if self.disable:
-            return
-        if self.tty:  # redraw in place, at most every 0.1 s
-            if force or final or time.perf_counter() - self._drawn > 0.1:
-                self._drawn = time.perf_counter()
-                self.stream.write("\r" + self.line() + "\x1b[K" + ("\n" if final else ""))
-                self.stream.flush()
+        if self.disable or self._bar is not None:       # tqdm draws its own bar
             return
         decile = int(10 * self.n / self.total) if self.total else 0
         if force or decile > self._decile or (final and self.n != self._printed):
@@ -85,8 +109,11 @@ class Progress:
         self._decile = max(self._decile, decile)
 
     def close(self) -> None:
+        """Draw the final state (once)."""
         if not self._closed:
             self._closed = True
+            if self._bar is not None:
+                self._bar.close()
             self._draw(final=True)
 
 
