@@ -9,7 +9,7 @@ Contents
     weighting_response, weighting_sos            ISO 2631-1 weightings Wk, We, Wd (analog / digital)
     sos_init, sos_step                           streaming biquad cascade (usable inside a scan)
     weight, rms_weighted, vdv                    weighted signal, weighted RMS, vibration dose
-    welch, band_power, band_rms                  PSD (= scipy.signal.welch defaults), band energy
+    welch, band_power, band_rms                  PSD (scipy.signal.welch defaults), band energy
     dynamic_tyre_load_ratio, tyre_liftoff_fraction,
     actuator_power                               suspension helpers
 """
@@ -21,6 +21,7 @@ import math
 
 import jax
 import jax.numpy as jnp
+import jax.scipy.signal
 import numpy as np
 
 from .integrate import is_traced, real_number, warmup_problem, warmup_steps
@@ -318,7 +319,8 @@ def vdv(x, fs, name=None, axis=-1):
 
 # --------------------------------------------------------------------------- spectra
 def welch(x, fs=1.0, nperseg=256, axis=-1):
-    """One-sided power spectral density by Welch's method (= ``scipy.signal.welch`` defaults).
+    """One-sided power spectral density by Welch's method (:func:`jax.scipy.signal.welch`, whose defaults
+    are ``scipy.signal.welch``'s).
 
     Segments of ``nperseg`` samples overlapping by ``nperseg // 2``; each segment has its mean
     removed (detrend 'constant') and is multiplied by the periodic Hann window w; its periodogram
@@ -343,21 +345,10 @@ def _welch(x, fs, nperseg, axis):
     n = x.shape[-1]
     if n < 2:
         raise ValueError(f"the signal has {n} sample along axis {axis}; allowed: at least 2 for a spectrum")
-    nperseg = min(int(nperseg), n)
-    step = nperseg - nperseg // 2
-    nseg = (n - nperseg // 2) // step
-    idx = np.arange(nseg)[:, None] * step + np.arange(nperseg)[None, :]  # constant gather index
-    seg = x[..., idx]                                                     # (..., nseg, nperseg)
-    seg = seg - jnp.mean(seg, axis=-1, keepdims=True)
-    win = 0.5 - 0.5 * np.cos(2.0 * np.pi * np.arange(nperseg) / nperseg)  # periodic Hann
-    scale = np.full(nperseg // 2 + 1, 2.0 / (fs * np.sum(win * win)))
-    scale[0] /= 2.0
-    if nperseg % 2 == 0:
-        scale[-1] /= 2.0  # the Nyquist bin has no negative-frequency twin
-    spec = jnp.fft.rfft(seg * jnp.asarray(win, x.dtype), axis=-1)
-    pxx = jnp.mean(jnp.real(spec * jnp.conj(spec)), axis=-2) * jnp.asarray(scale, x.dtype)
-    f = jnp.asarray(np.arange(nperseg // 2 + 1) * (fs / nperseg), x.dtype)
-    return f, jnp.moveaxis(pxx, -1, axis)
+    # jax.scipy.signal.welch has scipy's defaults (hann, half overlap, constant detrend, density, mean);
+    # nperseg is cut here, as scipy cuts it, without its warning
+    f, pxx = jax.scipy.signal.welch(x, fs, nperseg=min(int(nperseg), n), axis=-1)
+    return f.astype(x.dtype), jnp.moveaxis(pxx, -1, axis)
 
 
 def band_power(f, pxx, f_lo, f_hi, axis=-1):
