@@ -1,0 +1,66 @@
+"""Problems and comparisons shared by the native kernel's tests (tests/test_native_*.py): the car, the
+roads, the controllers, and the native-against-XLA comparison."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxsusp as js
+from jaxsusp import native
+
+#: the skip of a test module that needs the kernel (no compiler: the reason)
+NEEDS_KERNEL = pytest.mark.skipif(not native.available()[0], reason=f"native kernel: {native.available()[1]}")
+
+DT = 1e-3
+CAR = js.VehicleParams.paper()
+PASSIVE = js.controllers.passive()
+
+
+def roads(n, seconds=1.0, seed=0, road_class="D", dtype=jnp.float64):
+    """n ISO 8608 roads (n, T, 4); the suite runs with float64 enabled (conftest)."""
+    keys = jax.random.split(jax.random.PRNGKey(seed), n)
+    return jax.vmap(lambda k: js.road.iso8608(k, road_class, 20.0, seconds, DT, dtype=dtype))(keys)
+
+
+def both(q, car=CAR, controller=PASSIVE, **kw):
+    return (js.simulate_metrics(car, controller, q, DT, engine="xla", **kw),
+            js.simulate_metrics(car, controller, q, DT, engine="native", **kw))
+
+
+def assert_close(a, b, rtol, atol=0.0):
+    assert a.keys() == b.keys()
+    for k in a:
+        np.testing.assert_allclose(np.asarray(b[k]), np.asarray(a[k]), rtol=rtol, atol=atol, err_msg=k)
+
+
+def custom_memberships():
+    """Three memberships per input at uneven centres and widths (the kernel's n_mf is not fixed at 5)."""
+    from jaxsusp.controllers.psmc import DEFAULT_SPANS
+
+    spans = np.asarray(DEFAULT_SPANS)[..., None]
+    centres = spans * np.asarray([-0.8, 0.1, 1.2])
+    widths = spans * np.asarray([0.5, 0.9, 0.7])
+    return dict(centres=jnp.asarray(centres), widths=jnp.asarray(widths))
+
+
+CONTROLLERS = {
+    "skyhook": lambda: js.controllers.skyhook(4000.0, u_max=800.0),
+    "skyhook-ideal": lambda: js.controllers.skyhook(2500.0, ideal=True),
+    "lqr": lambda: js.controllers.lqr(CAR),
+    "psmc": lambda: js.controllers.psmc(CAR),
+    "psmc-sign-zero-groundhook": lambda: js.controllers.psmc(CAR, robust="sign", reference="zero", groundhook=800.0,
+                                                             u_max=None, **custom_memberships()),
+    # the projection onto |w| <= M0 from the first steps on, and from part way (the kernel skips the
+    # weights' norm while its bound of them stays below M0)
+    "psmc-projected": lambda: js.controllers.psmc(CAR, M0=0.05, rate=50.0, u_max=800.0),
+    "psmc-projected-later": lambda: js.controllers.psmc(CAR, M0=0.012, rate=8.0, u_max=800.0),
+}
+
+
+def every_metric(m):
+    """One scalar of every floating metric, each with its own weight: each statistic's adjoint counts."""
+    names = [k for k in sorted(m) if jnp.issubdtype(m[k].dtype, jnp.floating)]
+    return sum((0.3 + 0.1 * i) * jnp.mean(m[k]) for i, k in enumerate(names))

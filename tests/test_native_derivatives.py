@@ -1,0 +1,149 @@
+"""jaxsusp.native.derivatives and the adjoint of jaxsusp.native.calls: reverse mode is the kernel's own
+adjoint and equals the XLA engine's; forward mode, batched or not, and a differentiated road are the XLA
+engine's."""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxsusp as js
+from jaxsusp import native
+from native_cases import CAR, CONTROLLERS, DT, NEEDS_KERNEL, PASSIVE, every_metric, roads
+
+pytestmark = NEEDS_KERNEL
+
+
+ADJOINT_CASES = {
+    "passive": lambda: PASSIVE,
+    # the article's PSMC ("psmc": lowpass reference, sat, u_max) with the adaptive law's projection onto
+    # |w| <= M0 active as well (weights that grow fast against a small bound): one XLA reverse-mode
+    # compile checks both
+    **{k: v for k, v in CONTROLLERS.items() if k != "psmc"},
+    "psmc-projected": lambda: js.controllers.psmc(CAR, M0=0.05, rate=50.0, u_max=800.0),
+}
+
+
+@pytest.mark.parametrize("name", [n if n in ("psmc-projected", "psmc-sign-zero-groundhook") else
+                                  pytest.param(n, marks=pytest.mark.slow) for n in ADJOINT_CASES])
+def test_reverse_mode_is_the_kernels_adjoint_and_equals_the_xla_engines(name):
+    q = roads(3, 0.4, road_class="C")
+    kw = dict(warmup=0.1, travel_limit=0.01, force_limit=300.0)
+    if name == "psmc-sign-zero-groundhook":
+        kw["control_dt"] = 2 * DT                     # the force held over two steps
+    ctrl = ADJOINT_CASES[name]()
+
+    def loss(car, c, engine):
+        return every_metric(js.simulate_metrics(car, c, q, DT, engine=engine, **kw))
+
+    grad = jax.grad(loss, argnums=(0, 1))
+    assert "jaxsusp_rollout_vjp" in str(jax.make_jaxpr(functools.partial(grad, engine="auto"))(CAR, ctrl))
+    if name in ("passive", "skyhook", "skyhook-ideal", "lqr"):
+        # the smooth laws against central differences of the native value (cheaper than the XLA
+        # engine's reverse mode, which the PSMC cases compile: their fuzzy system, sign law and
+        # projection are checked leaf by leaf)
+        g = grad(CAR, ctrl, "auto")
+        leaves, tdef = jax.tree_util.tree_flatten((CAR, ctrl))
+        gl = jax.tree_util.tree_leaves(g)
+        real = [jnp.issubdtype(jnp.result_type(v), jnp.floating) for v in leaves]
+        d = [jax.random.normal(jax.random.PRNGKey(i), jnp.shape(v)) * (jnp.abs(v) + 1e-3) if r else v
+             for i, (v, r) in enumerate(zip(leaves, real))]
+        f = jax.jit(lambda *ls: loss(*tdef.unflatten(ls), "auto"))
+        h = 1e-6
+        plus = [v + h * e if r else v for v, e, r in zip(leaves, d, real)]
+        minus = [v - h * e if r else v for v, e, r in zip(leaves, d, real)]
+        fd = (f(*plus) - f(*minus)) / (2 * h)
+        dot = sum(jnp.sum(a * e) for a, e, r in zip(gl, d, real) if r)
+        np.testing.assert_allclose(float(dot), float(fd), rtol=1e-5)
+        return
+    native_g, xla_g = grad(CAR, ctrl, "auto"), grad(CAR, ctrl, "xla")
+    checked = 0
+    for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(xla_g), jax.tree_util.tree_leaves(native_g)):
+        a, b = np.asarray(a), np.asarray(b)
+        if a.dtype.kind != "f":
+            continue
+        scale = float(np.max(np.abs(a))) if a.size else 0.0
+        np.testing.assert_allclose(b, a, rtol=0, atol=1e-9 * scale + 1e-300, err_msg=jax.tree_util.keystr(path))
+        checked += scale > 0
+    assert checked >= 8                               # the car's constants and the law's own
+
+
+def test_forward_mode_and_a_differentiated_road_are_the_xla_engines():
+    keys = jax.random.split(jax.random.PRNGKey(4), 2)
+    stream = js.road.iso8608_stream(keys, "C", 20.0, 0.4, DT)
+    q = roads(2, 0.4, road_class="C")
+
+    def loss(c_sky, road, engine):
+        m = js.simulate_metrics(CAR, js.controllers.skyhook(c_sky, u_max=1500.0), road, DT, engine=engine)
+        return jnp.mean(m["heave_acc_wk_rms"]) + 1e-4 * jnp.mean(m["force_rms"])
+
+    c = jnp.asarray(3000.0)
+    g = float(jax.grad(loss)(c, stream, "auto"))     # the adjoint, on the road the kernel draws
+    # forward mode differentiates the same road: the stream's samples as the kernel draws them (the
+    # tangents batched, as jacfwd and tune's forward mode batch them: linear_call's batching rule)
+    batched = jax.vmap(lambda v: jax.jvp(lambda c: loss(c, stream, "auto"), (c,), (v,))[1])(jnp.ones(2))
+    np.testing.assert_allclose(np.asarray(batched), g, rtol=1e-10)
+    # a road that is differentiated: the XLA engine's derivatives whole
+    road_grad = jax.grad(loss, argnums=1)
+    np.testing.assert_array_equal(np.asarray(road_grad(c, q, "auto")), np.asarray(road_grad(c, q, "xla")))
+
+
+@pytest.mark.parametrize("layout", ["delayed", "independent"])
+def test_adjoint_of_a_stream_replays_the_tracks_the_forward_pass_drew(layout):
+    # the gradient's forward pass draws the road and keeps only its tracks (two of them delayed: the
+    # replay rebuilds the rear wheels); value and gradient must be those on the stream's samples
+    # given as an array (cars of three speeds: three rear delays and fractions). The kernel's results
+    # are the same; the two programs' XLA parts (the statistics' finalisation) may round differently
+    keys = jax.random.split(jax.random.PRNGKey(11), 3)
+    stream = js.road.iso8608_stream(keys, "C", jnp.array([9.7, 20.0, 33.3]), 0.3, DT, layout=layout)
+    samples = native.road_samples(stream, jnp.float64)
+    ctrl = js.controllers.psmc(CAR, u_max=800.0)
+
+    def loss(car, c, road):
+        m = js.simulate_metrics(car, c, road, DT, warmup=0.05, travel_limit=0.01, force_limit=300.0)
+        return every_metric(m)
+
+    grad = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)))
+    v_stream, g_stream = grad(CAR, ctrl, stream)
+    v_given, g_given = grad(CAR, ctrl, jnp.moveaxis(samples, -1, 0))
+    np.testing.assert_allclose(float(v_stream), float(v_given), rtol=1e-14)
+    checked = 0
+    for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(g_given), jax.tree_util.tree_leaves(g_stream)):
+        a, b = np.asarray(a), np.asarray(b)
+        if a.dtype.kind == "f":
+            scale = float(np.max(np.abs(a))) if a.size else 0.0
+            np.testing.assert_allclose(b, a, rtol=0, atol=1e-10 * scale, err_msg=jax.tree_util.keystr(path))
+            checked += scale > 0
+    assert checked >= 8
+
+
+def test_with_derivatives_takes_each_mode_from_its_own_function():
+    """On stand-ins (no kernel): values from the native function, reverse mode from the adjoint's
+    derivative, forward mode (batched over tangents too, through linear_call's batching rule) from the
+    XLA function's, so that each mode is seen to come from where it should."""
+    assert native.linear_call_batches()
+
+    def values(p, c, road, x0):
+        return p * jnp.sin(x0) + c * road
+
+    def adjoint(p, c, road, x0):       # the same value, its derivatives scaled by 3
+        return jax.lax.stop_gradient(values(p, c, road, x0) - 3 * values(p, c, road, x0)) + 3 * values(p, c, road, x0)
+
+    def xla(p, c, road, x0):           # the same value, its derivatives scaled by 5
+        return jax.lax.stop_gradient(values(p, c, road, x0) - 5 * values(p, c, road, x0)) + 5 * values(p, c, road, x0)
+
+    f = native.with_derivatives(values, adjoint, xla)
+    p, c, road, x0 = 2.0, 0.5, 0.3, 0.7
+    np.testing.assert_allclose(float(f(p, c, road, x0)), float(values(p, c, road, x0)))
+    g = jax.grad(f, argnums=(0, 3))(p, c, road, x0)
+    np.testing.assert_allclose(g, (3 * np.sin(x0), 3 * p * np.cos(x0)), rtol=1e-12)
+    tangent = jax.jvp(lambda p: f(p, c, road, x0), (p,), (1.0,))[1]
+    np.testing.assert_allclose(float(tangent), 5 * np.sin(x0), rtol=1e-12)
+    batched = jax.vmap(lambda t: jax.jvp(lambda p: f(p, c, road, x0), (p,), (t,))[1])(jnp.asarray([1.0, 2.0]))
+    np.testing.assert_allclose(np.asarray(batched), 5 * np.sin(x0) * np.asarray([1.0, 2.0]), rtol=1e-12)
+    # a differentiated road: the XLA function's derivatives whole, in both modes
+    np.testing.assert_allclose(float(jax.grad(f, argnums=2)(p, c, road, x0)), 5 * c, rtol=1e-12)
