@@ -119,8 +119,11 @@ def _file_lock(name: str):
 
 
 def available() -> tuple[bool, str]:
-    """``(True, library path)`` once the kernel is built and registered with XLA, else
-    ``(False, why not)``. Built on the first call; later calls are free."""
+    """Whether the kernel is built and registered with XLA; built on the first call, later calls are free.
+
+    Returns:
+      ``(True, the library's path)``, or ``(False, why not)``: no compiler, or the build failed.
+    """
     with _lock:                   # the check and the cache together: one build and registration
         return _available()
 
@@ -144,7 +147,11 @@ available.cache_clear = _available.cache_clear      # forget the outcome (a test
 
 
 def cpu_threads() -> int:
-    """Worker threads of the kernel: ``$JAXSUSP_NUM_THREADS``, else the CPUs this process may use."""
+    """Worker threads of the kernel: ``$JAXSUSP_NUM_THREADS``, else the CPUs this process may use.
+
+    Raises:
+      ValueError: ``$JAXSUSP_NUM_THREADS`` is not a positive integer.
+    """
     value = os.environ.get("JAXSUSP_NUM_THREADS")
     if value:
         try:

@@ -111,8 +111,17 @@ def rollout_statistics(params, controller, road, dt: float, x0, *, n_sub: int, k
 
 
 def road_samples(road, dtype, threads: int = 1):
-    """The samples (L + 1, 4, B) of the road stream ``road`` that the kernel draws inside a rollout
-    (the same values: the XLA engine's forward mode reads them)."""
+    """The samples of a road stream as the kernel draws them inside a rollout (the XLA engine's forward
+    mode reads these, so both modes differentiate the same road).
+
+    Args:
+      road: an :class:`~jaxsusp.road.ISO8608Stream` of B cars and L steps.
+      dtype: float32 or float64.
+      threads: worker threads of the kernel (the samples do not depend on it).
+
+    Returns:
+      The road heights [m], (L + 1, 4, B).
+    """
     keys, consts, whole = _road_constants(road, dtype)
     out = jax.ShapeDtypeStruct((road.n_steps + 1, 4, keys.shape[1]), dtype)
     call = jax.ffi.ffi_call(ROAD_TARGETS[np.dtype(dtype).name][0], out, vmap_method="sequential")
@@ -203,10 +212,21 @@ _adjoint_kernel.defvjp(_adjoint_fwd, _adjoint_bwd)
 
 
 def road_noise(keys, start: int, length: int, n_tracks: int):
-    """The standard normal road increments the kernel draws for a road stream, (length, n_tracks, B)
-    float32, at samples ``start .. start + length - 1`` of each car's key (``keys`` (2, B) uint32
-    key data): what :func:`jaxsusp.road.track_noise` draws with ``jax.random``, bit for bit in the
-    threefry bits, to float32 rounding in the normals (a check of the generator)."""
+    """The standard normal road increments the kernel draws for a road stream (a check of its generator).
+
+    What :func:`jaxsusp.road.track_noise` draws with ``jax.random``: bit for bit in the threefry bits,
+    to float32 rounding in the normals.
+
+    Args:
+      keys: key data (2, B) uint32, one key per car.
+      start: the first sample; ``length``: the samples; ``n_tracks``: tracks per car.
+
+    Returns:
+      The increments, (length, n_tracks, B) float32, at samples ``start .. start + length - 1``.
+
+    Raises:
+      RuntimeError: the kernel is not available (why not).
+    """
     ok, why = available()
     if not ok:
         raise RuntimeError(why)

@@ -8,6 +8,7 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.custom_derivatives import SymbolicZero, linear_call
 
 __all__ = ["with_derivatives", "linear_call_batches"]
 
@@ -29,8 +30,7 @@ def linear_call_batches() -> bool:
     Returns:
       Whether ``linear_call`` can be batched.
     """
-    try:
-        from jax.custom_derivatives import linear_call
+    try:             # imported here: a JAX without them falls back instead of failing to import
         from jax.extend.core import jaxpr_as_fun
         from jax.interpreters import batching
 
@@ -52,9 +52,7 @@ def linear_call_batches() -> bool:
 
 
 def with_derivatives(native_fn, adjoint_fn, xla_fn, drawn=lambda road: road):
-    """``native_fn(params, controller, road, x0)`` for values; reverse mode by ``adjoint_fn`` (the same
-    function on the kernel with its own adjoint, ``rollout_statistics(adjoint=True)``), forward mode
-    by ``xla_fn`` (the same function on the XLA engine).
+    """A function with the values of ``native_fn``, reverse mode by ``adjoint_fn`` and forward mode by ``xla_fn``.
 
     A :func:`jax.custom_jvp` whose tangent is a :func:`jax.custom_derivatives.linear_call`: forward mode
     evaluates its callee, the XLA engine's JVP; reverse mode transposes it, which is the kernel's
@@ -62,11 +60,20 @@ def with_derivatives(native_fn, adjoint_fn, xla_fn, drawn=lambda road: road):
     (its ``jax.jvp`` for the tangent, JAX's transpose of it for reverse mode) where the adjoint does not
     apply: ``adjoint_fn`` None or a differentiated road. Forward mode batched over tangents
     (``jax.jacfwd``, ``vmap`` of ``jvp``) evaluates the callee batched
-    (:func:`linear_call_batches`). ``drawn(road)``: the road as the kernel drives on it, for
-    the XLA engine's JVP (a stream's samples as the kernel draws them, :func:`road_samples`), so that
-    forward and reverse mode differentiate the same values."""
-    from jax.custom_derivatives import SymbolicZero, linear_call
+    (:func:`linear_call_batches`).
 
+    Args:
+      native_fn: ``native_fn(params, controller, road, x0)``, the values (the kernel).
+      adjoint_fn: the same function on the kernel with its own adjoint
+        (``rollout_statistics(adjoint=True)``), or None: reverse mode by the XLA engine too.
+      xla_fn: the same function on the XLA engine.
+      drawn: ``drawn(road)``, the road as the kernel drives on it, for the XLA engine's JVP (a stream's
+        samples as the kernel draws them, :func:`~jaxsusp.native.road_samples`), so that forward and
+        reverse mode differentiate the same values.
+
+    Returns:
+      ``fn(params, controller, road, x0)``, differentiable in every argument.
+    """
     fn = jax.custom_jvp(native_fn)
     batches = linear_call_batches()
     is_zero = lambda t: isinstance(t, SymbolicZero)  # noqa: E731

@@ -32,9 +32,18 @@ MAX_MEMBERSHIPS = 9
 
 
 def unsupported(params, controller, dtype, road=None) -> str | None:
-    """Why the native kernel cannot run the car ``params`` under ``controller`` in ``dtype`` on ``road``
-    (None: it can). Static facts only: the controller's class, the actuator and tyre models, the dtype,
-    the backend and, for a road stream, the random number generator its keys are for."""
+    """Why the native kernel cannot run a problem, from static facts only: the controller's class, the
+    actuator and tyre models, the dtype, the backend and, for a road stream, its keys' generator.
+
+    Args:
+      params: the car (:class:`~jaxsusp.VehicleParams`).
+      controller: the controller, a :class:`~jaxsusp.controllers.Designed` wrapper included.
+      dtype: the rollout's dtype.
+      road: the road (samples or an :class:`~jaxsusp.road.ISO8608Stream`), or None.
+
+    Returns:
+      The reason as a sentence, or None where the kernel can run it.
+    """
     controller = _law(controller)
     kind = type(controller).__name__
     # the classes themselves: a subclass may override update (the kernel knows these laws only)
@@ -131,10 +140,19 @@ def _car_rows(params, B: int, dtype):
 
 
 def filter_bank(dt: float, weighted: bool, bands):
-    """The biquad chains of the kernel: (sos (NSEC, 5), chains (NCH, 4), quartic chain, rows, row count).
+    """The biquad chains of the kernel for the ISO 2631-1 weightings and the band filters.
 
     A chain filters one body acceleration (0 heave, 1 pitch, 2 roll) through its own sections and
-    adds y^2 to one accumulator row; ``rows`` maps the statistics of streaming_summary to them."""
+    adds y^2 to one accumulator row.
+
+    Args:
+      dt: the step [s]; ``weighted``: the Wk/We weightings too; ``bands``: ``(f_lo, f_hi)`` [Hz] pairs.
+
+    Returns:
+      ``(sos (NSEC, 5), chains (NCH, 4), quartic chain, rows, row count)``: the sections' b0 b1 b2 a1 a2,
+      each chain's (signal, first section, end section, row), the chain whose y^4 is summed too (-1:
+      none), and ``rows`` mapping the statistics of streaming_summary to accumulator rows.
+    """
     fs = 1.0 / dt
     sections, chains, rows = [], [], {}
     next_row = N_FIXED
