@@ -7,19 +7,34 @@ since a bar redrawn with ``\\r`` turns a log into one unreadable line.
 
 from __future__ import annotations
 
+import functools
 import sys
 import time
 
-from tqdm.auto import tqdm as auto_tqdm
 from tqdm.std import tqdm as std_tqdm
 
-__all__ = ["Progress", "stages"]
+__all__ = ["Progress", "stages", "auto_tqdm", "in_notebook"]
 
 #: the plain line: tqdm's fields, the rate and the work done before in the project's wording
 LINE_FORMAT = ("{desc}: {percentage:3.0f}% |{bar:{bar_width}a}| {n}/{total}{unit_text} "
                "[{elapsed}<{remaining}, {rate_text}{before}]{post}")
-#: whether tqdm.auto renders as a notebook widget here (it checks for a Jupyter kernel)
-NOTEBOOK = any(c.__module__ == "tqdm.notebook" for c in auto_tqdm.__mro__)
+
+
+@functools.cache
+def auto_tqdm():
+    """tqdm.auto's bar class: a notebook widget in a Jupyter kernel with ipywidgets, else the terminal's.
+
+    Imported on first use: in a kernel without ipywidgets the import warns, which a run that shows no
+    bar should not.
+    """
+    from tqdm.auto import tqdm
+
+    return tqdm
+
+
+def in_notebook() -> bool:
+    """Whether :func:`auto_tqdm` renders as a notebook widget here."""
+    return any(c.__module__ == "tqdm.notebook" for c in auto_tqdm().__mro__)
 
 
 class Progress:
@@ -49,9 +64,9 @@ class Progress:
         self._decile, self._printed, self._closed = -1, -1, False
         self.start = time.perf_counter()
         self._bar = None
-        if not disable and (self.tty or (stream is None and NOTEBOOK)):
+        if not disable and (self.tty or (stream is None and in_notebook())):
             # smoothing=0: the rate is the average since the start over the work done now (n - initial)
-            self._bar = auto_tqdm(total=self.total, desc=desc or None, unit=unit or "it", file=self.stream,
+            self._bar = auto_tqdm()(total=self.total, desc=desc or None, unit=unit or "it", file=self.stream,
                                   smoothing=0, mininterval=0.1, dynamic_ncols=True, leave=True)
 
     def __enter__(self):

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import io
 
-from jaxsusp._progress import NOTEBOOK, Progress
+from jaxsusp._progress import Progress, in_notebook
 
 
 class _Tty(io.StringIO):
@@ -25,7 +25,7 @@ def test_a_terminal_gets_tqdms_bar_with_the_work_done_before():
 
 
 def test_a_log_gets_plain_lines_and_a_script_no_widget():
-    assert not NOTEBOOK                       # no Jupyter kernel here: tqdm.auto is the terminal bar
+    assert not in_notebook()                  # no Jupyter kernel here: tqdm.auto is the terminal bar
     log = io.StringIO()
     with Progress(4, "cases", unit="case", stream=log) as p:
         p.skip(2)
@@ -33,3 +33,35 @@ def test_a_log_gets_plain_lines_and_a_script_no_widget():
     lines = log.getvalue().splitlines()
     assert "\r" not in log.getvalue() and lines[-1].startswith("cases: 100% |")
     assert "4/4 case [" in lines[-1] and ", 2 done before]" in lines[-1] and lines[-1].endswith(" loss=0.25")
+
+
+def test_a_notebook_gets_tqdm_autos_bar_on_the_default_stream(monkeypatch):
+    """In a notebook (stderr there is no terminal) the default stream gets tqdm.auto's bar (a widget)."""
+    from jaxsusp import _progress
+
+    made = []
+
+    class Widget:
+        def __init__(self, **kw):
+            made.append(self)
+            self.kw, self.initial, self.n, self.closed = kw, 0, 0, False
+
+        def set_postfix_str(self, text, refresh=True):
+            self.postfix = text
+
+        def update(self, n):
+            self.n += n
+
+        def close(self):
+            self.closed = True
+
+    monkeypatch.setattr(_progress, "in_notebook", lambda: True)
+    monkeypatch.setattr(_progress, "auto_tqdm", lambda: Widget)
+    monkeypatch.setattr("sys.stderr", io.StringIO())
+    with Progress(5, "tune", unit="step") as p:
+        p.skip(2)
+        p.update(3, train=0.5)
+    (bar,) = made
+    assert bar.kw["total"] == 5 and bar.kw["unit"] == "step" and bar.kw["desc"] == "tune"
+    assert bar.n == 5 and bar.initial == 2 and bar.closed and bar.postfix == "2 done before, train=0.5"
+    assert _progress.sys.stderr.getvalue() == ""          # no plain line beside the widget
