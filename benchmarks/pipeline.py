@@ -450,14 +450,14 @@ class Bench:
         RK4, and every statistic with the library's filter bank. Returns (times, heave acc RMS (B,))."""
         js, np = self.js, self.np
         from jaxsusp import metrics, native
-        from jaxsusp.road import _split_delay
+        from jaxsusp.road import split_delay
         dtype = self.dtypes[prec]
         s = self.stream(prec, B, duration)
-        a, b, ds = s._ou(dtype)
-        whole, frac = _split_delay(s.wheelbase.astype(dtype) / ds, dtype, s.history - 2)
+        a, b, ds = s.ou_coefficients(dtype)
+        whole, frac = split_delay(s.wheelbase.astype(dtype) / ds, dtype, s.history - 2)
         road = dict(a=np.asarray(a), b=np.asarray(b), whole=np.asarray(whole), frac=np.asarray(frac),
                     history=s.history, div_deflection=metrics.DIVERGENCE_DEFLECTION)
-        sos, chains, quartic, rows, n_rows = native._filter_bank(
+        sos, chains, quartic, rows, n_rows = native.filter_bank(
             self.dt, True, inspect.signature(js.simulate_metrics).parameters["bands"].default)
         filters = (sos, chains, quartic, rows["w4"], n_rows)
         n, k0 = s.n_steps, self.n_steps(self.warmup_for(duration), self.dt)

@@ -533,7 +533,7 @@ each other only."""
 
 
 def _args_reproduce(p) -> None:
-    from .config import ReproduceConfig
+    from .reproduce_config import ReproduceConfig
 
     d = ReproduceConfig()
     g = p.add_argument_group("experiment")

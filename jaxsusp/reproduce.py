@@ -24,7 +24,7 @@ import numpy as np
 
 from . import controllers, io, metrics, plots, road
 from ._progress import stages
-from .config import ReproduceConfig
+from .reproduce_config import ReproduceConfig
 from .integrate import warmup_steps
 from .params import VehicleParams
 from .simulate import simulate, simulate_metrics

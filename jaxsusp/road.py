@@ -294,7 +294,7 @@ def _linear_recurrence(a, u, block: int = 128):
     return q.reshape(n_blocks * block, n)[:m]
 
 
-def _split_delay(shift, dtype, limit):
+def split_delay(shift, dtype, limit):
     """Whole and fractional parts of a delay in samples; a delay within round-off of a whole number
     is snapped to it (an integer delay then copies samples exactly). Clipped to ``limit`` before the
     integer cast, so a very long delay (a very slow car) cannot overflow int32."""
@@ -310,11 +310,11 @@ def _delay_track(track, shift):
 
     ``out[k] = track(k - shift)`` by linear interpolation between neighbouring samples, with the
     track 0 before its first sample (the flat patch behind the start). The integer and fractional
-    parts of the delay are split once (:func:`_split_delay`), so the interpolation weights do not
+    parts of the delay are split once (:func:`split_delay`), so the interpolation weights do not
     lose precision at large ``k`` in float32.
     """
     n = track.shape[0]
-    whole, frac = _split_delay(shift, track.dtype, n)
+    whole, frac = split_delay(shift, track.dtype, n)
     idx = jnp.arange(n) - whole
 
     def take(i):
@@ -854,7 +854,16 @@ class ISO8608Stream:
                                  f"an integer >= {_min_history(delay)} (iso8608_stream sets it)")
         return self
 
-    def _ou(self, dtype):
+    def ou_coefficients(self, dtype):
+        """The exact discretisation of each car's Ornstein-Uhlenbeck road over one step.
+
+        Args:
+            dtype: the float type of the result.
+
+        Returns:
+            ``(a, b, ds)``, each of the batch's shape: the decay ``exp(-alpha ds)`` [-], the noise gain
+            [m per unit normal] and the distance travelled in one step ``ds`` [m].
+        """
         alpha, sigma = _ou_coefficients(self.gd, self.n0, self.f0)
         ds = self.speed.astype(dtype) * self.dt
         a = jnp.exp(-alpha * ds).astype(dtype)
@@ -877,7 +886,7 @@ class ISO8608Stream:
         """Road samples ``start .. start + length`` (length + 1 samples, (length + 1, 4, B)) and the
         next state; ``start`` (traced) must continue from the previous chunk."""
         dtype = state["last"].dtype
-        a, b, ds = self._ou(dtype)
+        a, b, ds = self.ou_coefficients(dtype)
         xi = jax.vmap(lambda k: track_noise(k, start, length, self.n_tracks, dtype), out_axes=-1)(
             jax.random.wrap_key_data(jnp.moveaxis(self.keys, -1, 0)))        # (length, n, B)
 
@@ -892,7 +901,7 @@ class ISO8608Stream:
         hist = state["hist"]                                  # front samples start-H+1 .. start
         ext = jnp.concatenate([hist, new], axis=0)            # start-H+1 .. start+length
         H = self.history
-        whole, frac = _split_delay(self.wheelbase.astype(dtype) / ds, dtype, H - 2)
+        whole, frac = split_delay(self.wheelbase.astype(dtype) / ds, dtype, H - 2)
         # sample start + j (j = 0..length) sits at ext[H - 1 + j]; the rear reads it `shift` back
         j = jnp.arange(length + 1)[:, None]
         i0 = H - 1 + j - whole[None, :]                                       # (length+1, B)

@@ -44,4 +44,3 @@ from .layout import ROWS, filter_bank, unsupported
 __all__ = ["available", "unsupported", "rollout_statistics", "road_noise", "road_samples", "with_derivatives",
            "cpu_threads", "build_library", "filter_bank", "linear_call_batches", "ADJOINT_CHECKPOINT", "FLAGS", "ROWS"]
 
-_filter_bank = filter_bank          # the old name, which benchmarks/bench_pipeline.py reads

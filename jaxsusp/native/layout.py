@@ -13,7 +13,7 @@ import numpy as np
 from .. import controllers, metrics
 from ..controllers import Designed, Observation
 from ..model import car_matrices
-from ..road import _split_delay
+from ..road import split_delay
 from .build import TARGETS, available
 
 __all__ = ["ROWS", "N_FIXED", "KINDS", "MAX_MEMBERSHIPS", "unsupported", "filter_bank"]
@@ -180,10 +180,10 @@ def filter_bank(dt: float, weighted: bool, bands):
 
 def _road_constants(road, dtype):
     """A stream's kernel inputs: keys (2, B) uint32, (a, b, frac) (3, B) and the rear delays (B,) int32."""
-    a, b, ds = road._ou(dtype)
+    a, b, ds = road.ou_coefficients(dtype)
     B = road.keys.shape[-1]
     if road.layout == "delayed":
-        whole, frac = _split_delay(road.wheelbase.astype(dtype) / ds, dtype, road.history - 2)
+        whole, frac = split_delay(road.wheelbase.astype(dtype) / ds, dtype, road.history - 2)
     else:
         whole, frac = jnp.zeros((B,), jnp.int32), jnp.zeros((B,), dtype)
     return (jnp.asarray(road.keys, jnp.uint32), jnp.stack([a, b, frac]).astype(dtype),
