@@ -19,6 +19,7 @@ depends on the chunk size, the device count or the order of execution.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import itertools
@@ -33,7 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import config, controllers, io, road
+from . import config, controllers, io, limits, road
 from ._progress import Progress
 from .config import Field, Spec
 from .metrics import SUMMARY_UNITS
@@ -46,13 +47,19 @@ from .tune import load_tuned
 __all__ = ["SweepDefinition", "GridPoint", "load_sweep", "run_sweep", "summarise", "CONTROLLER_KINDS"]
 
 CONTROLLER_KINDS = ("passive", "skyhook", "lqr", "psmc", "tuned")
+#: (point, realisation) elements per chunk unless the recipe's ``[sweep] chunk_size`` says otherwise:
+#: a constant, so the work plan never depends on the machine, its devices or ``--shard``
+DEFAULT_CHUNK_SIZE = 1024
+#: the most grid points a sweep file may define (counted before the grid is expanded)
+MAX_POINTS = 100_000
 
 _SWEEP = Spec({
     "name": Field((str,), "sweep name", default="sweep"),
     "seed": Field((int,), "PRNG seed of the roads", default=0,
                   check=lambda v: None if 0 <= v < 2 ** 32 else f"{v} must be in [0, 2^32)"),
+    # realisation indices are folded into the road keys as 32-bit integers
     "realisations": Field((int,), "road realisations per grid point", required=True,
-                          check=lambda v: None if v >= 1 else f"{v} must be >= 1"),
+                          check=lambda v: None if 1 <= v <= 2 ** 31 else f"{v} must be in [1, 2^31]"),
     "duration": Field((float,), "simulated time per realisation [s]", required=True, check=config.positive),
     "dt": Field((float,), "integration step [s]", default=1e-3, check=config.positive),
     "warmup": Field((float,), "initial time dropped from the metrics [s]", default=2.0, check=config.nonnegative),
@@ -63,6 +70,9 @@ _SWEEP = Spec({
     "bands": Field((list,), "frequency bands [Hz] for band RMS", default=[[0.0, 5.0], [10.0, 20.0]]),
     "chunk_steps": Field((int,), "time steps per road chunk inside the rollout", default=1000,
                          check=lambda v: None if v >= 1 else f"{v} must be >= 1"),
+    "chunk_size": Field((int,), "(point, realisation) elements per chunk of the work plan",
+                        default=DEFAULT_CHUNK_SIZE,
+                        check=lambda v: None if v >= 1 else f"{v} must be >= 1"),
 })
 _ROAD = Spec({
     "classes": Field((str, float), "ISO 8608 classes or Gd(n0) [m^3]", default="C", list_ok=True,
@@ -176,6 +186,8 @@ class SweepDefinition:
     bands: tuple
     chunk_steps: int
     points: tuple
+    #: (point, realisation) elements per chunk of the work plan
+    chunk_size: int = DEFAULT_CHUNK_SIZE
     #: the content of every tuned run's tuned_parameters.json the sweep reads ("" without one)
     tuned_text: str = ""
 
@@ -283,6 +295,17 @@ def load_sweep(path) -> SweepDefinition:
     sw = _SWEEP.check(doc, data["sweep"], ("sweep",))
     rd = _ROAD.check(doc, data.get("road", {}), ("road",))
     vh = _VEHICLE.check(doc, data.get("vehicle", {}), ("vehicle",))
+    for key in ("dt", "control_dt"):
+        if sw[key] is not None:
+            try:
+                limits.check_dt(sw[key], key)
+            except limits.LimitError as e:
+                raise doc.error(("sweep", key), str(e)) from None
+    for s in _grid_values(rd["speeds"]):
+        try:
+            limits.check_speed(s, "speed")
+        except limits.LimitError as e:
+            raise doc.error(("road", "speeds"), str(e)) from None
     try:
         VehicleParams.paper().validate(sw["dt"])
     except ValueError as e:
@@ -315,6 +338,10 @@ def load_sweep(path) -> SweepDefinition:
     if not isinstance(ctrl_tables, list):
         raise doc.error(("controller",), "must be an array of tables: write [[controller]]")
     ctrl_points, seen, tuned = [], {}, {}
+    # grid points per controller configuration (classes x speeds x layouts x vehicle variants)
+    per_config = math.prod(len(_grid_values(v)) for v in (rd["classes"], rd["speeds"], rd["layouts"])) * \
+        math.prod(len(_grid_values(v)) for v in vh.values() if v is not None)
+    n_configs = 0
     for i, t in enumerate(ctrl_tables):
         where = ("controller", i)
         kind = t.get("kind") if isinstance(t, dict) else None
@@ -324,6 +351,10 @@ def load_sweep(path) -> SweepDefinition:
         params = {k: (_check_vector(doc, where + (k,), v, _VEC[k], k in _VEC_ZERO_OK)
                       if kind == "psmc" and k in _VEC else _grid_values(v))
                   for k, v in t.items() if k not in ("kind", "label") and v is not None}
+        n_configs += math.prod(len(v) for v in params.values())
+        if n_configs * per_config > MAX_POINTS:     # counted before anything is expanded
+            raise doc.error(where, f"the grid reaches {n_configs * per_config:.3g} points, more than the "
+                                   f"{MAX_POINTS} a sweep may have; split it into several sweep files")
         if kind == "tuned":
             params["run"] = [_tuned_run(doc, where + ("run",), r, vh, tuned) for r in params["run"]]
         names = sorted(params)
@@ -362,6 +393,7 @@ def load_sweep(path) -> SweepDefinition:
                            realisations=sw["realisations"], duration=float(sw["duration"]), dt=float(sw["dt"]),
                            warmup=float(sw["warmup"]), control_dt=sw["control_dt"], precision=sw["precision"],
                            metrics=metrics, bands=tuple(bands), chunk_steps=sw["chunk_steps"], points=tuple(points),
+                           chunk_size=sw["chunk_size"],
                            tuned_text="".join(tuned[r][0] for r in sorted(tuned)))
 
 
@@ -378,15 +410,30 @@ def _tuned_run(doc, where: tuple, run: str, vehicle_table: dict, seen: dict) -> 
     if not os.path.isfile(file):
         raise doc.error(where, f"{run!r} holds no {_TUNED_FILE}; allowed: the --out directory of a finished "
                                f"`jaxsusp tune RECIPE --out DIR` run")
+    fix = (f"run `jaxsusp tune RECIPE --out {run}` again to write it, or point run at the directory of another "
+           f"finished tuning run")
     try:
-        vehicle, _ = load_tuned(path)
-    except (ValueError, KeyError, TypeError) as e:
-        raise doc.error(where, f"{run!r}: {e}") from None
-    with open(file, encoding="utf-8") as f:
-        text = f.read()
-    fields = [n.split(".", 1)[1] for n in json.loads(text)["start_configuration"]["parameters"]
-              if n.startswith("vehicle.")]
-    seen[path] = (text, tuple((k, float(getattr(vehicle, k))) for k in fields))
+        saved = io.read_json(file, expect=dict, fix=fix)
+        names = (saved.get("start_configuration") or {}).get("parameters") if isinstance(
+            saved.get("start_configuration"), dict) else None
+        if not (isinstance(names, list) and all(isinstance(n, str) for n in names)):
+            raise io.BrokenFileError(file, "has no start_configuration.parameters list: not a tuning result", fix)
+        try:
+            vehicle, _ = load_tuned(path)
+            fields = [n.split(".", 1)[1] for n in names if n.startswith("vehicle.")]
+            tuned_fields = tuple((k, float(getattr(vehicle, k))) for k in fields)
+        except io.BrokenFileError:
+            raise
+        except (ValueError, KeyError, TypeError, AttributeError, IndexError) as e:
+            # whatever the loader trips over, the user learns which file and what to do
+            detail = " ".join(str(e).split()) or type(e).__name__
+            raise io.BrokenFileError(file, f"is not a complete tuning result ({type(e).__name__}: {detail})",
+                                     fix) from None
+        with open(file, encoding="utf-8") as f:
+            text = f.read()
+    except (io.BrokenFileError, OSError) as e:
+        raise doc.error(where, f"{run!r}: {' '.join(str(e).split())}") from None
+    seen[path] = (text, tuned_fields)
     both = sorted(k for k in fields if vehicle_table.get(k) is not None)
     if both:
         raise doc.error(where, f"{run!r} tuned vehicle.{both[0]}, which the [vehicle] table also sets; allowed: "
@@ -454,14 +501,81 @@ def _computed_groups(defn: SweepDefinition) -> list[list[GridPoint]]:
     return [[p for p in pts if p.index not in copies] for pts in _groups(defn)]
 
 
-def _plan(defn: SweepDefinition, chunk_size: int):
-    """Chunks: (group id, chunk index, [(point, realisation), ...]) in a fixed order."""
-    plan = []
-    for g, pts in enumerate(_computed_groups(defn)):
-        elements = [(p, r) for p in pts for r in range(defn.realisations)]
-        for c in range(0, len(elements), chunk_size):
-            plan.append((g, c // chunk_size, elements[c:c + chunk_size]))
-    return plan
+#: a chunk file's name: its group and its range of the group's elements
+_CHUNK_NAME = re.compile(r"^g(\d+)-e(\d+)-(\d+)\.npz$")
+_REPAIR_FIX = "rerun with --repair (run_sweep(..., repair=True)) to move it aside into chunks/broken/ and compute it again"
+_MANIFEST_FIX = ("delete it (a run rebuilds it from the chunks when they agree with the sweep) or rerun with --repair "
+                 "(run_sweep(..., repair=True))")
+
+
+@dataclasses.dataclass(frozen=True)
+class _Chunk:
+    """One chunk of a work plan: elements ``start`` to ``stop - 1`` of group ``group`` (element ``i``
+    of a group is realisation ``i % realisations`` of the group's ``i // realisations``-th computed
+    point, :func:`_computed_groups`)."""
+
+    group: int
+    start: int
+    stop: int
+
+    @property
+    def name(self) -> str:
+        return f"g{self.group:03d}-e{self.start:09d}-{self.stop:09d}.npz"
+
+    def describe(self) -> str:
+        return f"group {self.group} elements {self.start}-{self.stop - 1}"
+
+    @classmethod
+    def parse(cls, name: str) -> "_Chunk | None":
+        """The chunk a file name stands for, or None for a name no chunk has."""
+        m = _CHUNK_NAME.match(name)
+        if not m:
+            return None
+        chunk = cls(*(int(v) for v in m.groups()))
+        return chunk if chunk.name == name and chunk.start < chunk.stop else None
+
+
+def _chunk_elements(groups, realisations: int, chunk: _Chunk) -> list[tuple[GridPoint, int]]:
+    """The (point, realisation) elements of ``chunk`` among ``groups`` (:func:`_computed_groups`)."""
+    pts = groups[chunk.group]
+    return [(pts[i // realisations], i % realisations) for i in range(chunk.start, chunk.stop)]
+
+
+class _Plan:
+    """A sweep's work plan: each group's elements cut into chunks of ``chunk_size`` (a group's last
+    chunk shorter), a function of the definition and the chunk size alone. Chunks are produced on
+    demand, so a plan of millions of chunks holds no list of them.
+
+    Args:
+        defn: the sweep.
+        chunk_size: elements per chunk, >= 1; sizes beyond the largest group cut the same chunks
+            (a chunk never spans groups) and are recorded as the largest group's size.
+    """
+
+    def __init__(self, defn: SweepDefinition, chunk_size: int):
+        self.groups = _computed_groups(defn)
+        self.realisations = defn.realisations
+        self.sizes = [len(pts) * defn.realisations for pts in self.groups]
+        self.chunk_size = min(int(chunk_size), max(self.sizes))
+        text = json.dumps(dict(sweep=defn.digest, groups=self.sizes, chunk_size=self.chunk_size))
+        self.digest = hashlib.sha256(text.encode()).hexdigest()[:16]
+
+    def __len__(self) -> int:
+        return sum(-(-n // self.chunk_size) for n in self.sizes)
+
+    def __iter__(self):
+        for g, n in enumerate(self.sizes):
+            for s in range(0, n, self.chunk_size):
+                yield _Chunk(g, s, min(s + self.chunk_size, n))
+
+    def has(self, chunk: _Chunk | None) -> bool:
+        """Whether ``chunk`` is one of the plan's."""
+        return (chunk is not None and chunk.group < len(self.sizes) and chunk.start % self.chunk_size == 0
+                and chunk.start < self.sizes[chunk.group]
+                and chunk.stop == min(chunk.start + self.chunk_size, self.sizes[chunk.group]))
+
+    def elements(self, chunk: _Chunk) -> list[tuple[GridPoint, int]]:
+        return _chunk_elements(self.groups, self.realisations, chunk)
 
 
 def _group_history(defn: SweepDefinition, pts) -> int:
@@ -482,51 +596,223 @@ def _round_up(n: int, k: int) -> int:
     return n + (-n) % k
 
 
-def effective_chunk_size(defn: SweepDefinition, size: int, n_devices: int) -> int:
-    """The chunk size a run uses (and its manifest records): ``size`` rounded up to whole shards
-    per device, but no more than the largest group's element count (a chunk never spans groups,
-    so a larger size only simulates padding). The cap does not depend on the device count: a
-    small sweep resumes on any machine."""
-    return min(max(n_devices, _round_up(size, n_devices)), _largest_group(defn))
+def _manifest_of(defn: SweepDefinition, plan: _Plan) -> dict:
+    """The manifest of an output directory computed with ``plan``."""
+    manifest = dict(sweep=defn.name, digest=defn.digest, chunk_size=plan.chunk_size, plan=plan.digest,
+                    chunks=len(plan), points=len(defn.points), realisations=defn.realisations)
+    copies = _copies(defn)
+    if copies:        # recorded only where there are any
+        manifest["copied_points"] = len(copies)
+    return manifest
 
 
-def _largest_group(defn: SweepDefinition) -> int:
-    return max(len(pts) for pts in _computed_groups(defn)) * defn.realisations
-
-
-def _manifest_conflict(old: dict, new: dict, largest: int) -> str | None:
-    """What makes an output directory's manifest ``old`` incompatible with this run's, or None.
-    Chunk sizes of at least the ``largest`` group's element count give the same chunks (one per
-    group): they agree (a directory written before the chunk size was capped resumes)."""
+def _manifest_conflict(old: dict, new: dict) -> str | None:
+    """What makes an output directory's manifest ``old`` incompatible with this run's ``new``, or None
+    (the same definition cut into the same chunks)."""
     problems = []
     if old.get("digest") != new["digest"]:
         problems.append(f"of a different sweep definition (digest {old.get('digest')}; this file's is "
                         f"{new['digest']}): use another --out directory")
-    same = lambda a, b: a == b or (isinstance(a, int) and min(a, largest) == min(b, largest))  # noqa: E731
     if old.get("copied_points", 0) != new.get("copied_points", 0):
         problems.append(f"planned with {old.get('copied_points', 0)} passive point(s) copied from the same car "
                         f"at another actuator_tau (this run copies {new.get('copied_points', 0)}: its chunks hold "
                         f"other elements): use another --out directory")
-    if not same(old.get("chunk_size"), new["chunk_size"]):
+    elif old.get("chunk_size") != new["chunk_size"] or (not problems and old.get("plan") != new["plan"]):
         problems.append(f"computed at chunk size {old.get('chunk_size')} (this run's is {new['chunk_size']}): "
                         f"use --chunk-size {old.get('chunk_size')}, or another --out directory")
     return "; and ".join(problems) or None
 
 
-def chunk_size_for(defn: SweepDefinition, max_memory: float, n_devices: int) -> int:
-    """Elements per chunk so that one chunk's working set stays under ``max_memory`` bytes: per car,
-    the road chunk and its noise, the rear-wheel history, the carried state and metric accumulators.
-    On CPU devices at most 512 cars per device: beyond that a step's arrays leave the cache
-    (benchmarks/RESULTS.md, pipeline scaling: 62 ns per car-step at 512 cars per device, 77 at 2048,
-    105 at 8192; the article grid ran in 1 min 26 s in chunks of 1024 cars on 2 devices, 1 min 56 s
-    in chunks of 8000). Elsewhere (accelerators want large batches) at most 8192."""
+def _read_manifest(mpath) -> dict:
+    """An output directory's manifest, checked to be one.
+
+    Raises:
+        io.BrokenFileError: the file is not UTF-8 JSON, not an object, or lacks the digest, chunk
+            size and plan a manifest has.
+    """
+    old = io.read_json(mpath, expect=dict, fix=_MANIFEST_FIX)
+    size = old.get("chunk_size")
+    if not (isinstance(old.get("digest"), str) and isinstance(old.get("plan"), str) and isinstance(size, int)
+            and not isinstance(size, bool) and size >= 1):
+        raise io.BrokenFileError(mpath, "is not a sweep manifest (it lacks a digest, a plan or a chunk_size >= 1)",
+                                 _MANIFEST_FIX)
+    return old
+
+
+def _create_manifest(mpath, manifest: dict) -> dict | None:
+    """Write ``manifest`` to ``mpath`` unless a file is there (checked and written in one step, so
+    of processes starting together exactly one writes it); returns the manifest found instead, or
+    None if this call wrote it."""
+    tmp = os.path.join(os.path.dirname(mpath), f".manifest.json.{os.getpid()}.{os.urandom(6).hex()}.new")
+    io.write_json_atomic(tmp, manifest)
+    try:
+        os.link(tmp, mpath)      # fails if the target exists, also on network filesystems
+        return None
+    except FileExistsError:
+        return _read_manifest(mpath)
+    finally:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+
+
+def _move_aside(out_dir, path) -> str:
+    """Move a broken or foreign file into ``out_dir/chunks/broken/`` (never over another); returns
+    its new path."""
+    broken = os.path.join(out_dir, "chunks", "broken")
+    os.makedirs(broken, exist_ok=True)
+    target = os.path.join(broken, os.path.basename(path))
+    k = 1
+    while os.path.exists(target):
+        target = os.path.join(broken, f"{os.path.basename(path)}.{k}")
+        k += 1
+    with contextlib.suppress(FileNotFoundError):    # a shard repairing beside this one moved it first
+        os.replace(path, target)
+    return target
+
+
+def _chunk_files(out_dir) -> list[str]:
+    """The names of the finished chunk files in ``out_dir/chunks`` (temporary files left out)."""
+    folder = os.path.join(out_dir, "chunks")
+    return sorted(f for f in os.listdir(folder) if f.endswith(".npz") and not f.startswith(".")
+                  and os.path.isfile(os.path.join(folder, f)))
+
+
+def _chunk_problem(defn: SweepDefinition, groups, arrays: dict, chunk: _Chunk) -> str | None:
+    """What makes a chunk file's ``arrays`` not the ``chunk`` its name says, or None."""
+    digest = arrays.get("digest")
+    digest = bytes(np.asarray(digest, dtype=np.uint8)).decode("ascii", "replace") if digest is not None else None
+    if digest != defn.digest:
+        return f"belongs to another sweep definition (digest {digest}; this sweep's is {defn.digest})"
+    rng = np.asarray(arrays.get("range", ())).tolist()
+    if rng != [chunk.group, chunk.start, chunk.stop]:
+        held = (f"group {rng[0]} elements {rng[1]}-{rng[2] - 1}" if len(rng) == 3 else "no range")
+        return f"holds {held}, not the {chunk.describe()} its name says (a chunk copied or renamed)"
+    if chunk.group >= len(groups) or chunk.stop > len(groups[chunk.group]) * defn.realisations:
+        return f"holds {chunk.describe()}, which this sweep does not have"
+    elements = _chunk_elements(groups, defn.realisations, chunk)
+    n = len(elements)
+    if any(np.shape(v) != (n,) for k, v in arrays.items() if k not in ("digest", "range")):
+        return f"has arrays of other lengths than its {n} elements"
+    if (not np.array_equal(arrays.get("point"), [p.index for p, _ in elements])
+            or not np.array_equal(arrays.get("realisation"), [r for _, r in elements])):
+        return f"holds other (point, realisation) rows than those of {chunk.describe()}"
+    return None
+
+
+def _read_chunk(defn: SweepDefinition, groups, path) -> tuple[_Chunk, dict]:
+    """A chunk file's chunk and arrays, checked against its checksum and its name.
+
+    Raises:
+        io.BrokenFileError: the file is unreadable, fails its checksum, is not named as a chunk, or
+            holds another chunk or another sweep's.
+    """
+    chunk = _Chunk.parse(os.path.basename(path))
+    if chunk is None:
+        raise io.BrokenFileError(path, "is not named as a chunk (g<group>-e<start>-<stop>.npz)", _REPAIR_FIX)
+    arrays = io.load_npz(path, fix=_REPAIR_FIX)
+    problem = _chunk_problem(defn, groups, arrays, chunk)
+    if problem:
+        raise io.BrokenFileError(path, problem, _REPAIR_FIX)
+    return chunk, arrays
+
+
+def _chunk_memory(defn: SweepDefinition, cars: int) -> float:
+    """Estimated working set of one chunk of ``cars`` elements [bytes]: per car, the road chunk and
+    its noise, the rear-wheel history, the carried state and the metric accumulators."""
     item = 4 if defn.precision == "float32" else 8
     steps = min(defn.chunk_steps, int(round(defn.duration / defn.dt)))
     history = max(int(math.ceil(3.1 / (min(p.speed for p in defn.points) * defn.dt))) + 3, 2)
-    per_car = item * (steps * (4 + 4 + 8) + 2 * history + 600)
-    n = max(1, int(max_memory // per_car))
-    n = min(n, 512 * n_devices if jax.default_backend() == "cpu" else 8192)
-    return max(n_devices, n - n % n_devices)
+    return float(cars) * item * (steps * (4 + 4 + 8) + 2 * history + 600)
+
+
+def _check_chunk_memory(defn: SweepDefinition, size: int, n_dev: int, max_memory: float) -> None:
+    """Refuse a chunk size whose chunk (padded to whole shards per device) would not fit ``max_memory``
+    bytes or the machine.
+
+    Raises:
+        limits.LimitError: naming chunk_size.
+    """
+    need = _chunk_memory(defn, _round_up(size, n_dev))
+    if need > max_memory:
+        raise limits.LimitError(
+            f"chunk_size: one chunk of {size} cars needs about {need / 1e9:.3g} GB, more than --max-memory = "
+            f"{max_memory / 1e9:.3g} GB; give a smaller chunk_size in the sweep file's [sweep] table (or --chunk-size) "
+            f"and a new --out directory, or a larger --max-memory")
+    limits.check_memory(need, f"one chunk of {size} cars", "chunk_size")
+
+
+def _ranges_text(slots: np.ndarray, computed: list[GridPoint], realisations: int, limit: int = 6) -> str:
+    """Sorted element slots (computed point ``k``, realisation ``r``: ``k * realisations + r``) as
+    ranges, e.g. ``point 3 realisations 32-63``; at most ``limit`` ranges, then a count."""
+    runs, start = [], None
+    for i, s in enumerate(slots.tolist()):
+        if start is None:
+            start = prev = s
+        elif s != prev + 1 or s // realisations != prev // realisations:
+            runs.append((start, prev))
+            start = s
+        prev = s
+    if start is not None:
+        runs.append((start, prev))
+    text = [f"point {computed[a // realisations].index} realisation{'s' if b > a else ''} {a % realisations}"
+            + (f"-{b % realisations}" if b > a else "") for a, b in runs[:limit]]
+    if len(runs) > limit:
+        text.append(f"and {len(runs) - limit} more range(s)")
+    return ", ".join(text)
+
+
+def _coverage_problem(defn: SweepDefinition, groups, parts: list[tuple[str, dict]]) -> str | None:
+    """What keeps the chunks ``parts`` (file name, arrays) from holding every computed (point,
+    realisation) exactly once, from their own point and realisation rows, or None."""
+    computed = [p for pts in groups for p in pts]
+    slot_of = np.full(len(defn.points), -1, dtype=np.int64)
+    slot_of[[p.index for p in computed]] = np.arange(len(computed))
+    R = defn.realisations
+    counts = np.zeros(len(computed) * R, dtype=np.int64)
+    slots = []
+    for _, arrays in parts:
+        s = slot_of[np.asarray(arrays["point"], dtype=np.int64)] * R + np.asarray(arrays["realisation"], np.int64)
+        slots.append(s)
+        np.add.at(counts, s, 1)
+    problems = []
+    missing = np.flatnonzero(counts == 0)
+    if missing.size:
+        problems.append(f"{missing.size} (point, realisation) element(s) are missing ({_ranges_text(missing, computed, R)})")
+    duplicated = np.flatnonzero(counts > 1)
+    if duplicated.size:
+        files = [f for (f, _), s in zip(parts, slots) if np.any(counts[s] > 1)]
+        problems.append(f"{duplicated.size} element(s) appear more than once "
+                        f"({_ranges_text(duplicated, computed, R)}; in {', '.join(files[:4])}"
+                        f"{' and more' if len(files) > 4 else ''})")
+    return "; ".join(problems) or None
+
+
+@contextlib.contextmanager
+def _shard_lock(out_dir, shard: tuple[int, int]):
+    """Hold a shared lock on the output folder for one shard of a sweep: shards of one sweep run
+    side by side (they coordinate through the manifest and the chunks' ranges), while a plain run
+    (:func:`io.output_lock`, exclusive) and a shard exclude each other. The lock dies with its process.
+
+    Raises:
+        io.OutputLocked: a plain run holds the folder; the message names its process id.
+    """
+    import fcntl
+
+    os.makedirs(out_dir, exist_ok=True)
+    fd = os.open(os.path.join(out_dir, ".lock"), os.O_RDWR | os.O_CREAT, 0o666)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 4096, 0).decode("utf-8", "replace").strip() or "another process"
+            raise io.OutputLocked(f"{out_dir} is in use by {' '.join(holder.split())}: wait for it to finish, or "
+                                  f"give another output folder") from None
+        # the holder a refused plain run names (of several shards, the last to start)
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"process {os.getpid()} (jaxsusp sweep --shard {shard[0]}/{shard[1]})\n".encode(), 0)
+        yield
+    finally:
+        os.close(fd)   # closing the descriptor releases the lock
 
 
 def _same_trees(trees) -> bool:
@@ -590,72 +876,168 @@ def _run_chunk(defn: SweepDefinition, elements, pad_to: int, history: int, group
 
 
 def run_sweep(path, out_dir, *, max_memory: float = 2e9, chunk_size: int | None = None,
-              save_traces: int = 0, shard: tuple[int, int] = (0, 1), progress: bool = True) -> list[dict] | None:
+              save_traces: int = 0, shard: tuple[int, int] = (0, 1), progress: bool = True,
+              allow_long: bool = False, repair: bool = False) -> list[dict] | None:
     """Run (or resume) the sweep in ``path``, writing into ``out_dir``.
 
-    Finished chunks are files ``out_dir/chunks/*.npz`` written atomically; a rerun of the same sweep
-    skips them, so an interrupted sweep resumes where it stopped and ends with the same results.
-    ``shard = (i, n)`` runs only every n-th chunk starting at i (one process of a multi-host run);
-    the results are assembled by whichever run finds every chunk done. Returns the summary rows, or
-    None when chunks of other shards are still missing.
+    The work plan is a function of the sweep file alone: every group's (point, realisation)
+    elements cut into chunks of ``[sweep] chunk_size`` elements (:data:`DEFAULT_CHUNK_SIZE` unless
+    the file says otherwise), whatever the devices, hosts or ``shard``. Finished chunks are files
+    ``out_dir/chunks/g<group>-e<start>-<stop>.npz``, written atomically, each holding its range and
+    the sweep's digest; a rerun skips them, so an interrupted sweep resumes where it stopped and
+    ends with the same results. Processes with different device counts compute the same chunks
+    (each pads a chunk to whole shards per device and drops the padding), so two processes that
+    happen to compute one chunk write the same content. The results are assembled only if the
+    chunks hold every (point, realisation) exactly once.
+
+    Args:
+        path: the sweep file (TOML).
+        out_dir: the output directory; one plain run at a time writes into it (shards of one sweep
+            run side by side).
+        max_memory: the memory one chunk may plan to use [bytes]; a larger chunk is refused.
+        chunk_size: elements per chunk, overriding the file's; a directory keeps the chunk size its
+            manifest records (a different one is refused), so a resume may leave it out.
+        save_traces: also save full trajectories of the first ``save_traces`` realisations of every point.
+        shard: ``(i, n)``: compute only the plan's chunks ``k`` with ``k % n == i`` (one process of a
+            multi-host run); whichever run finds every chunk done assembles the results.
+        progress: show a progress line on stderr.
+        allow_long: run a sweep beyond :data:`jaxsusp.limits.MAX_CAR_STEPS` car-steps.
+        repair: move broken or foreign chunk files (and a broken manifest) aside into
+            ``out_dir/chunks/broken/`` and compute those chunks again.
+
+    Returns:
+        The summary rows (one dict per grid point), or None while chunks of other shards are missing.
+
+    Raises:
+        ValueError: a bad file or argument, a size beyond the limits (:class:`jaxsusp.limits.LimitError`),
+            a folder in use (:class:`jaxsusp.io.OutputLocked`), a directory of another sweep or chunk
+            size, a broken chunk or manifest (:class:`jaxsusp.io.BrokenFileError`), or chunks that do not
+            hold every element exactly once; each message one line naming the file or parameter.
     """
     defn = load_sweep(path)
     if defn.precision == "float64" and not jax.config.jax_enable_x64:
         raise ValueError(f"{path}: precision = 'float64' needs 64-bit JAX: call "
                          f"jax.config.update('jax_enable_x64', True) before creating any array (the "
                          f"jaxsusp command line does), or set precision = 'float32'")
+    if not (isinstance(shard, tuple) and len(shard) == 2 and 0 <= shard[0] < shard[1]):
+        raise ValueError(f"shard = {shard!r} must be (i, n) with 0 <= i < n")
+    if chunk_size is not None and (isinstance(chunk_size, bool) or not isinstance(chunk_size, (int, np.integer))
+                                   or chunk_size < 1):
+        raise ValueError(f"chunk_size = {chunk_size!r} must be an int >= 1")
+    if not (isinstance(max_memory, (int, float)) and max_memory > 0):
+        raise ValueError(f"max_memory = {max_memory!r} must be a positive number of bytes")
+    n_steps = int(round(defn.duration / defn.dt))
+    n_elements = sum(len(pts) for pts in _computed_groups(defn)) * defn.realisations
+    limits.check_work(float(n_elements) * n_steps, "sweep.realisations or sweep.duration", allow_long=allow_long)
+    # assembly holds every row as a dict of its fields (about 100 bytes each)
+    n_fields = (len(defn.metrics) if defn.metrics else len(SUMMARY_UNITS) + 3 * len(defn.bands)) + 12
+    limits.check_memory(float(len(defn.points)) * defn.realisations * n_fields * 100,
+                        f"assembling results.csv of {len(defn.points) * defn.realisations} rows", "sweep.realisations")
     n_dev = jax.local_device_count()
-    size = chunk_size or chunk_size_for(defn, max_memory, n_dev)
-    if size < 1:
-        raise ValueError(f"chunk_size = {size} must be >= 1")
-    size = effective_chunk_size(defn, size, n_dev)
-    if not (0 <= shard[0] < shard[1]):
-        raise ValueError(f"shard = {shard[0]}/{shard[1]} must satisfy 0 <= i < n")
-    os.makedirs(os.path.join(out_dir, "chunks"), exist_ok=True)
-    manifest = dict(sweep=defn.name, digest=defn.digest, chunk_size=size, points=len(defn.points),
-                    realisations=defn.realisations)
-    copies = _copies(defn)
-    if copies:        # recorded only where there are any: other sweeps' directories resume as before
-        manifest["copied_points"] = len(copies)
+    _check_chunk_memory(defn, _Plan(defn, chunk_size or defn.chunk_size).chunk_size, n_dev, max_memory)
+    lock = io.output_lock(out_dir, "jaxsusp sweep") if shard[1] == 1 else _shard_lock(out_dir, shard)
+    with lock:
+        plan = _prepare_directory(defn, out_dir, chunk_size, repair)
+        _check_chunk_memory(defn, plan.chunk_size, n_dev, max_memory)
+        return _run_plan(defn, plan, out_dir, save_traces, shard, progress, n_dev)
+
+
+def _prepare_directory(defn: SweepDefinition, out_dir, chunk_size: int | None, repair: bool) -> _Plan:
+    """Tie ``out_dir`` to the sweep and its plan: read, create or rebuild the manifest, refuse
+    another sweep's or chunk size's chunks, and (``repair``) move broken and foreign files aside.
+    Returns the plan."""
+    folder = os.path.join(out_dir, "chunks")
+    os.makedirs(folder, exist_ok=True)
     mpath = os.path.join(out_dir, "manifest.json")
-    conflict = None
+    old = None
+    finished = _chunk_files(out_dir)
     if os.path.exists(mpath):
-        with open(mpath) as f:
-            conflict = _manifest_conflict(json.load(f), manifest, _largest_group(defn))
-    finished = [f for f in os.listdir(os.path.join(out_dir, "chunks")) if f.endswith(".npz")]
-    if conflict and finished:
-        raise ValueError(f"{out_dir} holds {len(finished)} finished chunk(s) {conflict}")
-    if conflict or not os.path.exists(mpath):     # a directory without finished chunks is reused
-        io.write_json_atomic(mpath, manifest)
-    plan = _plan(defn, size)
-    groups = _computed_groups(defn)
-    pad = [_round_up(min(size, len(pts) * defn.realisations), n_dev) for pts in groups]
-    history = [_group_history(defn, pts) for pts in groups]   # one program per group and pad
+        try:
+            old = _read_manifest(mpath)
+        except io.BrokenFileError:
+            if finished and not repair:
+                raise
+            if finished:
+                _move_aside(out_dir, mpath)
+            else:                        # nothing planned by it is there: the run plans afresh
+                os.unlink(mpath)
+    size = chunk_size or (old["chunk_size"] if old and old["digest"] == defn.digest else defn.chunk_size)
+    plan = _Plan(defn, size)
+    manifest = _manifest_of(defn, plan)
+    if old is not None:
+        conflict = _manifest_conflict(old, manifest)
+        if conflict and finished:
+            raise ValueError(f"{out_dir} holds {len(finished)} finished chunk(s) {conflict}")
+        if conflict:                      # a directory without finished chunks is reused
+            io.write_json_atomic(mpath, manifest)
+    foreign = [f for f in finished if not plan.has(_Chunk.parse(f))]
+    if foreign and not repair:
+        sizes = sorted({c.stop - c.start for c in map(_Chunk.parse, foreign) if c is not None})
+        hint = (f" (they look like chunks of size {sizes[-1]}: --chunk-size {sizes[-1]} resumes with them)"
+                if sizes and old is None else "")
+        raise ValueError(f"{folder} holds {len(foreign)} file(s) that are no chunk of this sweep at chunk size "
+                         f"{plan.chunk_size} (e.g. {foreign[0]}){hint}; rerun with --repair (run_sweep(..., "
+                         f"repair=True)) to move them aside into chunks/broken/, or use another --out directory")
+    for f in foreign:
+        _move_aside(out_dir, os.path.join(folder, f))
+    if repair or (old is None and finished):
+        # every chunk is read: a repair moves the broken ones aside, a manifest is rebuilt only
+        # from chunks that are this sweep's
+        for f in _chunk_files(out_dir):
+            try:
+                _read_chunk(defn, plan.groups, os.path.join(folder, f))
+            except io.BrokenFileError:
+                if not repair:
+                    raise
+                _move_aside(out_dir, os.path.join(folder, f))
+    if old is None:
+        found = _create_manifest(mpath, manifest)
+        if found is not None:           # another process (a shard starting together) wrote it first
+            conflict = _manifest_conflict(found, manifest)
+            if conflict:
+                raise ValueError(f"{out_dir} was just planned by another process {conflict}")
+    return plan
+
+
+def _run_plan(defn: SweepDefinition, plan: _Plan, out_dir, save_traces: int, shard: tuple[int, int],
+              progress: bool, n_dev: int) -> list[dict] | None:
+    """Compute this process's missing chunks of ``plan`` and, once every chunk is there, assemble them."""
+    folder = os.path.join(out_dir, "chunks")
+    # every chunk of a group padded to the same size (one compiled program per group), a whole
+    # number of shards per device: the padding rows are dropped, so no content depends on devices
+    pad = [_round_up(min(plan.chunk_size, n), n_dev) for n in plan.sizes]
+    history = [_group_history(defn, pts) for pts in plan.groups]
     designs = {}                                                # per group, on its first chunk to run
-    mine = [c for i, c in enumerate(plan) if i % shard[1] == shard[0]]
-    veh_s = lambda chunk: len(chunk[2]) * defn.duration  # noqa: E731
-    total = sum(veh_s(c) for c in mine)
-    done_files = set(os.listdir(os.path.join(out_dir, "chunks")))
-    name_of = lambda g, c: f"g{g:03d}-c{c:05d}.npz"  # noqa: E731
+    mine = [c for k, c in enumerate(plan) if k % shard[1] == shard[0]]
+    veh_s = lambda chunk: (chunk.stop - chunk.start) * defn.duration  # noqa: E731
+    done = set(_chunk_files(out_dir))
     # counted in simulated vehicle-seconds (cars x seconds of road): chunks differ in duration
-    with Progress(int(total), f"sweep {defn.name}", unit="vehicle-s", disable=not progress) as bar:
+    with Progress(int(sum(veh_s(c) for c in mine)), f"sweep {defn.name}", unit="vehicle-s",
+                  disable=not progress) as bar:
         t0 = time.perf_counter()
-        for g, c, elements in mine:
-            fname = name_of(g, c)
-            if fname in done_files:
-                bar.skip(int(veh_s((g, c, elements))))
+        for chunk in mine:
+            if chunk.name in done:
+                bar.skip(int(veh_s(chunk)))
                 continue
+            g = chunk.group
             if g not in designs:
-                designs[g] = _group_designs(groups[g])
-            arrays = _run_chunk(defn, elements, pad[g], history[g], designs[g])
+                designs[g] = _group_designs(plan.groups[g])
+            arrays = _run_chunk(defn, plan.elements(chunk), pad[g], history[g], designs[g])
             arrays["digest"] = np.frombuffer(defn.digest.encode(), dtype=np.uint8)
-            io.save_npz_atomic(os.path.join(out_dir, "chunks", fname), arrays)
-            bar.update(int(veh_s((g, c, elements))), diverged=int(np.sum(arrays["diverged"])))
+            arrays["range"] = np.array([chunk.group, chunk.start, chunk.stop], dtype=np.int64)
+            io.save_npz_atomic(os.path.join(folder, chunk.name), arrays)
+            bar.update(int(veh_s(chunk)), diverged=int(np.sum(arrays["diverged"])))
         elapsed = time.perf_counter() - t0
-    done_files = set(os.listdir(os.path.join(out_dir, "chunks")))
-    if any(name_of(g, c) not in done_files for g, c, _ in plan):
+    done = set(_chunk_files(out_dir))
+    names = [c.name for c in plan]
+    if any(n not in done for n in names):
         return None
-    rows = summarise(defn, out_dir, [name_of(g, c) for g, c, _ in plan])
+    manifest = _read_manifest(os.path.join(out_dir, "manifest.json"))
+    conflict = _manifest_conflict(manifest, _manifest_of(defn, plan))
+    if conflict:
+        raise ValueError(f"{out_dir} was planned again by another process while this one ran: its manifest is now "
+                         f"{conflict}")
+    rows = summarise(defn, out_dir, names)
     if save_traces:
         _save_traces(defn, out_dir, save_traces)
     io.write_text_atomic(os.path.join(out_dir, "sweep.toml"), defn.text)
@@ -664,15 +1046,37 @@ def run_sweep(path, out_dir, *, max_memory: float = 2e9, chunk_size: int | None 
     return rows
 
 
-def summarise(defn: SweepDefinition, out_dir, files) -> list[dict]:
+def summarise(defn: SweepDefinition, out_dir, files=None) -> list[dict]:
     """Assemble the chunks into ``results.csv`` (one row per grid point x realisation),
     ``summary.csv`` (mean, std, 95% CI per point; diverged elements excluded and counted) and
-    ``diverged.csv`` (grid point, realisation, road key, step of every diverged element)."""
-    parts = [io.load_npz(os.path.join(out_dir, "chunks", f)) for f in files]
-    for f, p in zip(files, parts):
-        if bytes(p.pop("digest")).decode() != defn.digest:
-            raise ValueError(f"chunk {f} belongs to another sweep definition")
-    data = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    ``diverged.csv`` (grid point, realisation, road key, step of every diverged element).
+
+    Args:
+        defn: the sweep (:func:`load_sweep`).
+        out_dir: its output directory.
+        files: the chunk files to assemble, names in ``out_dir/chunks`` (default: every one there).
+
+    Returns:
+        The summary rows, one dict per grid point.
+
+    Raises:
+        io.BrokenFileError: a chunk is unreadable, fails its checksum, or is not the chunk its name says.
+        ValueError: the chunks do not hold every computed (point, realisation) exactly once; the
+            message names the missing and the duplicated ranges.
+    """
+    groups = _computed_groups(defn)
+    files = _chunk_files(out_dir) if files is None else list(files)
+    parts = []
+    for f in files:
+        _, arrays = _read_chunk(defn, groups, os.path.join(out_dir, "chunks", f))
+        arrays.pop("digest")
+        arrays.pop("range")
+        parts.append((f, arrays))
+    problem = _coverage_problem(defn, groups, parts)
+    if problem:
+        raise ValueError(f"{os.path.join(out_dir, 'chunks')}: not assembled: {problem}; rerun the sweep into it "
+                         f"(it computes missing chunks; --repair moves chunks that do not belong aside)")
+    data = {k: np.concatenate([p[k] for _, p in parts]) for k in parts[0][1]}
     copies = _copies(defn)
     if copies:                        # the rows of the points copied from another (_copies)
         sel = {d: data["point"] == src for d, src in copies.items()}

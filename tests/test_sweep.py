@@ -379,12 +379,10 @@ def test_changed_definition_is_not_mixed_in(tmp_path):
 
 
 def test_manifest_conflict_says_what_differs():
-    new = dict(digest="abc", chunk_size=16)
-    assert sweep._manifest_conflict(dict(digest="abc", chunk_size=16), new, largest=16) is None
-    # written before the chunk size was capped: a larger size gives the same chunks (one per group)
-    assert sweep._manifest_conflict(dict(digest="abc", chunk_size=8192), new, largest=16) is None
-    assert "different sweep definition" in sweep._manifest_conflict(dict(digest="x", chunk_size=16), new, 16)
-    only = sweep._manifest_conflict(dict(digest="abc", chunk_size=8), new, 16)
+    new = dict(digest="abc", chunk_size=16, plan="p16")
+    assert sweep._manifest_conflict(dict(digest="abc", chunk_size=16, plan="p16"), new) is None
+    assert "different sweep definition" in sweep._manifest_conflict(dict(digest="x", chunk_size=16, plan="q"), new)
+    only = sweep._manifest_conflict(dict(digest="abc", chunk_size=8, plan="p8"), new)
     assert "chunk size 8" in only and "definition" not in only
 
 
@@ -498,12 +496,13 @@ def test_chunks_are_not_padded_beyond_their_group(tmp_path, monkeypatch):
     monkeypatch.setattr(sweep.jax, "local_device_count", lambda: 3)
     out = str(tmp_path / "o")
     rows = sweep.run_sweep(str(path), out, progress=False)
-    assert len(rows) == 6 and calls == [(4, 6), (8, 9)]    # padded to whole shards, not to 8192
-    assert sweep.effective_chunk_size(sweep.load_sweep(str(path)), 8192, 3) == 8
+    assert len(rows) == 6 and calls == [(4, 6), (8, 9)]    # padded to whole shards, not to the chunk size
+    assert sweep._Plan(sweep.load_sweep(str(path)), 8192).chunk_size == 8
     with open(os.path.join(out, "manifest.json")) as f:
         assert json.load(f)["chunk_size"] == 8
-    # a resume with the same code (the same default chunk size) is accepted, also with an explicit one
-    os.remove(os.path.join(out, "chunks", "g001-c00000.npz"))
+    # a resume with the same code (the same default chunk size) is accepted, also with an explicit
+    # one that cuts the same chunks
+    os.remove(os.path.join(out, "chunks", "g001-e000000000-000000008.npz"))
     assert sweep.run_sweep(str(path), out, chunk_size=64, progress=False) == rows
     assert calls[2:] == [(8, 9)]
 
@@ -523,7 +522,7 @@ def test_resumed_progress_rate_counts_only_new_work(tmp_path, monkeypatch, capsy
     out = str(tmp_path / "o")
     monkeypatch.setattr(sweep, "_run_chunk", _fake_chunk([]))
     sweep.run_sweep(path, out, chunk_size=1, progress=False)
-    os.remove(os.path.join(out, "chunks", "g001-c00003.npz"))
+    os.remove(os.path.join(out, "chunks", "g001-e000000003-000000004.npz"))
     capsys.readouterr()
     sweep.run_sweep(path, out, chunk_size=1, progress=True)
     last = capsys.readouterr().err.strip().splitlines()[-1]
