@@ -937,15 +937,17 @@ def run_sweep(path, out_dir, *, max_memory: float = 2e9, chunk_size: int | None 
     _check_chunk_memory(defn, _Plan(defn, chunk_size or defn.chunk_size).chunk_size, n_dev, max_memory)
     lock = io.output_lock(out_dir, "jaxsusp sweep") if shard[1] == 1 else _shard_lock(out_dir, shard)
     with lock:
-        plan = _prepare_directory(defn, out_dir, chunk_size, repair)
+        plan = _prepare_directory(defn, out_dir, chunk_size, repair, exclusive=shard[1] == 1)
         _check_chunk_memory(defn, plan.chunk_size, n_dev, max_memory)
         return _run_plan(defn, plan, out_dir, save_traces, shard, progress, n_dev)
 
 
-def _prepare_directory(defn: SweepDefinition, out_dir, chunk_size: int | None, repair: bool) -> _Plan:
+def _prepare_directory(defn: SweepDefinition, out_dir, chunk_size: int | None, repair: bool,
+                       exclusive: bool) -> _Plan:
     """Tie ``out_dir`` to the sweep and its plan: read, create or rebuild the manifest, refuse
     another sweep's or chunk size's chunks, and (``repair``) move broken and foreign files aside.
-    Returns the plan."""
+    ``exclusive``: this process is the folder's only writer (a plain run), so it may plan a folder
+    without finished chunks afresh; a shard must follow the manifest it finds. Returns the plan."""
     folder = os.path.join(out_dir, "chunks")
     os.makedirs(folder, exist_ok=True)
     mpath = os.path.join(out_dir, "manifest.json")
@@ -968,6 +970,8 @@ def _prepare_directory(defn: SweepDefinition, out_dir, chunk_size: int | None, r
         conflict = _manifest_conflict(old, manifest)
         if conflict and finished:
             raise ValueError(f"{out_dir} holds {len(finished)} finished chunk(s) {conflict}")
+        if conflict and not exclusive:    # another shard may be computing that plan's first chunks
+            raise ValueError(f"{out_dir} is planned (manifest.json) {conflict}")
         if conflict:                      # a directory without finished chunks is reused
             io.write_json_atomic(mpath, manifest)
     foreign = [f for f in finished if not plan.has(_Chunk.parse(f))]

@@ -86,13 +86,34 @@ def _convert(key: str, text: str):
 
 
 def _read_csv(out_dir, name: str) -> list[dict]:
+    """``out_dir/name`` as a list of dicts (:func:`_convert`-ed fields).
+
+    Raises:
+        ValueError: the file is missing.
+        io.BrokenFileError: the file is not UTF-8, not CSV, or has a row with more or fewer fields
+            than its header.
+    """
     path = os.path.join(os.fspath(out_dir), name)
     if not os.path.isfile(path):
         raise ValueError(f"{out_dir} has no {name}: not a finished sweep output directory (run "
                          f"`jaxsusp sweep FILE --out {out_dir}` first; a multi-host sweep writes it "
                          f"once every shard's chunks are done)")
-    with open(path, newline="", encoding="utf-8") as f:
-        return [{k: _convert(k, v) for k, v in row.items()} for row in csv.DictReader(f)]
+    fix = f"run `jaxsusp sweep FILE --out {out_dir}` again to write it anew"
+    try:
+        with open(path, newline="", encoding="utf-8") as f:
+            lines = list(csv.reader(f))
+    except UnicodeDecodeError:
+        raise io.BrokenFileError(path, "is not UTF-8 text", fix) from None
+    except csv.Error as e:
+        raise io.BrokenFileError(path, f"is not a CSV file ({e})", fix) from None
+    if not lines:
+        raise io.BrokenFileError(path, "is empty (no header row)", fix)
+    header = lines[0]
+    for i, row in enumerate(lines[1:], start=2):
+        if len(row) != len(header):
+            raise io.BrokenFileError(path, f"line {i} has {len(row)} fields where the header has {len(header)}",
+                                     fix)
+    return [{k: _convert(k, v) for k, v in zip(header, row)} for row in lines[1:]]
 
 
 def load_summary(out_dir) -> list[dict]:
@@ -406,11 +427,10 @@ def plot_sweep(out_dir, metrics: Iterable[str] = DEFAULT_METRICS, *, baseline: s
     for m in metrics:
         _check(rows, m)
     name = None
-    try:
-        with open(os.path.join(out_dir, "manifest.json"), encoding="utf-8") as f:
-            name = json.load(f).get("sweep")
-    except (OSError, ValueError):
-        pass
+    manifest = os.path.join(out_dir, "manifest.json")
+    if os.path.isfile(manifest):   # only the title needs it: a folder without one still plots
+        name = io.read_json(manifest, expect=dict, fix=f"run `jaxsusp sweep FILE --out {out_dir} --repair` to "
+                                                        f"write it anew").get("sweep")
     controllers = {r["controller"] for r in rows}
     heat = baseline in controllers and len(controllers) > 1
     figures = {}                      # every figure is built before any is saved: an error writes nothing
