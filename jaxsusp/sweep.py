@@ -15,6 +15,11 @@ Every realisation's road noise derives from the sweep seed and the realisation i
 (``fold_in(PRNGKey(seed), r)``): every grid point sees the same road realisations (common random
 numbers, so differences between controllers are not blurred by different roads), and no result
 depends on the chunk size, the device count or the order of execution.
+
+The work plan, which (point, realisation) elements each chunk holds, is a function of the sweep
+file alone (``[sweep] chunk_size``), never of the devices, the hosts or ``--shard``; every chunk
+file records its range and the sweep's digest, and the results are assembled only when the chunks
+hold every element exactly once.
 """
 
 from __future__ import annotations
@@ -726,8 +731,8 @@ def _chunk_memory(defn: SweepDefinition, cars: int) -> float:
 
 
 def _check_chunk_memory(defn: SweepDefinition, size: int, n_dev: int, max_memory: float) -> None:
-    """Refuse a chunk size whose chunk (padded to whole shards per device) would not fit ``max_memory``
-    bytes or the machine.
+    """Refuse a chunk size whose chunk would not fit ``max_memory`` bytes, or whose call (one chunk
+    per device at most) would not fit the machine.
 
     Raises:
         limits.LimitError: naming chunk_size.
@@ -738,7 +743,8 @@ def _check_chunk_memory(defn: SweepDefinition, size: int, n_dev: int, max_memory
             f"chunk_size: one chunk of {size} cars needs about {need / 1e9:.3g} GB, more than --max-memory = "
             f"{max_memory / 1e9:.3g} GB; give a smaller chunk_size in the sweep file's [sweep] table (or --chunk-size) "
             f"and a new --out directory, or a larger --max-memory")
-    limits.check_memory(need, f"one chunk of {size} cars", "chunk_size")
+    limits.check_memory(_chunk_memory(defn, size) * n_dev, f"{n_dev} chunk(s) of {size} cars at once (one per "
+                                                           f"device)", "chunk_size")
 
 
 def _ranges_text(slots: np.ndarray, computed: list[GridPoint], realisations: int, limit: int = 6) -> str:
@@ -842,6 +848,17 @@ def _group_designs(pts) -> tuple[dict, Any, Any]:
             ctrls[0] if _same_trees(ctrls) else None)
 
 
+def _runs_on_xla(defn: SweepDefinition, group: tuple) -> bool:
+    """Whether a group's chunks run on the XLA engine (not the native kernel): a fact of the group
+    (its controller class, actuator and tyre models), of the precision and of the backend."""
+    from . import native
+
+    designs, _, _ = group
+    car, ctrl = next(iter(designs.values()))
+    dtype = np.float32 if defn.precision == "float32" else np.float64
+    return native.unsupported(car, ctrl, dtype) is not None or not native.available()[0]
+
+
 def _run_chunk(defn: SweepDefinition, elements, pad_to: int, history: int, group: tuple):
     """One jitted, sharded call: every element's road generated in the rollout, metrics back;
     ``history``: the group's rear-wheel road history (:func:`_group_history`); ``group``: its
@@ -919,7 +936,11 @@ def run_sweep(path, out_dir, *, max_memory: float = 2e9, chunk_size: int | None 
         raise ValueError(f"{path}: precision = 'float64' needs 64-bit JAX: call "
                          f"jax.config.update('jax_enable_x64', True) before creating any array (the "
                          f"jaxsusp command line does), or set precision = 'float32'")
-    if not (isinstance(shard, tuple) and len(shard) == 2 and 0 <= shard[0] < shard[1]):
+    try:
+        shard = tuple(int(v) for v in shard)
+    except (TypeError, ValueError):
+        shard = ()
+    if not (len(shard) == 2 and 0 <= shard[0] < shard[1]):
         raise ValueError(f"shard = {shard!r} must be (i, n) with 0 <= i < n")
     if chunk_size is not None and (isinstance(chunk_size, bool) or not isinstance(chunk_size, (int, np.integer))
                                    or chunk_size < 1):
@@ -1007,14 +1028,38 @@ def _run_plan(defn: SweepDefinition, plan: _Plan, out_dir, save_traces: int, sha
               progress: bool, n_dev: int) -> list[dict] | None:
     """Compute this process's missing chunks of ``plan`` and, once every chunk is there, assemble them."""
     folder = os.path.join(out_dir, "chunks")
-    # every chunk of a group padded to the same size (one compiled program per group), a whole
-    # number of shards per device: the padding rows are dropped, so no content depends on devices
-    pad = [_round_up(min(plan.chunk_size, n), n_dev) for n in plan.sizes]
+    # every chunk of a group padded to the same size (one compiled program per group); the
+    # padding rows are dropped. On the native kernel a chunk is one call whatever the devices (its
+    # results do not depend on the batch split) padded to whole shards per device; the XLA
+    # engine's rounding depends on the batch each device runs, so there every device runs one
+    # whole chunk per call (a call holds as many chunks as devices), the same program on any count
+    size = [min(plan.chunk_size, n) for n in plan.sizes]
     history = [_group_history(defn, pts) for pts in plan.groups]
-    designs = {}                                                # per group, on its first chunk to run
+    designs, on_xla = {}, {}                                    # per group, on its first chunk to run
     mine = [c for k, c in enumerate(plan) if k % shard[1] == shard[0]]
     veh_s = lambda chunk: (chunk.stop - chunk.start) * defn.duration  # noqa: E731
     done = set(_chunk_files(out_dir))
+    pending: list[_Chunk] = []                                  # XLA-engine chunks of one call
+
+    def write(chunk, arrays, bar):
+        arrays["digest"] = np.frombuffer(defn.digest.encode(), dtype=np.uint8)
+        arrays["range"] = np.array([chunk.group, chunk.start, chunk.stop], dtype=np.int64)
+        io.save_npz_atomic(os.path.join(folder, chunk.name), arrays)
+        bar.update(int(veh_s(chunk)), diverged=int(np.sum(arrays["diverged"])))
+
+    def flush(bar):
+        if not pending:
+            return
+        g, S = pending[0].group, size[pending[0].group]
+        elements = []
+        for c in pending + [pending[-1]] * (n_dev - len(pending)):    # a device without a chunk repeats one
+            own = plan.elements(c)
+            elements += own + [own[-1]] * (S - len(own))
+        arrays = _run_chunk(defn, elements, len(elements), history[g], designs[g])
+        for k, c in enumerate(pending):
+            write(c, {key: v[k * S:k * S + c.stop - c.start] for key, v in arrays.items()}, bar)
+        pending.clear()
+
     # counted in simulated vehicle-seconds (cars x seconds of road): chunks differ in duration
     with Progress(int(sum(veh_s(c) for c in mine)), f"sweep {defn.name}", unit="vehicle-s",
                   disable=not progress) as bar:
@@ -1026,11 +1071,17 @@ def _run_plan(defn: SweepDefinition, plan: _Plan, out_dir, save_traces: int, sha
             g = chunk.group
             if g not in designs:
                 designs[g] = _group_designs(plan.groups[g])
-            arrays = _run_chunk(defn, plan.elements(chunk), pad[g], history[g], designs[g])
-            arrays["digest"] = np.frombuffer(defn.digest.encode(), dtype=np.uint8)
-            arrays["range"] = np.array([chunk.group, chunk.start, chunk.stop], dtype=np.int64)
-            io.save_npz_atomic(os.path.join(folder, chunk.name), arrays)
-            bar.update(int(veh_s(chunk)), diverged=int(np.sum(arrays["diverged"])))
+                on_xla[g] = _runs_on_xla(defn, designs[g])
+            if on_xla[g] and n_dev > 1:
+                if pending and pending[0].group != g:
+                    flush(bar)
+                pending.append(chunk)
+                if len(pending) == n_dev:
+                    flush(bar)
+                continue
+            write(chunk, _run_chunk(defn, plan.elements(chunk), _round_up(size[g], n_dev), history[g], designs[g]),
+                  bar)
+        flush(bar)
         elapsed = time.perf_counter() - t0
     done = set(_chunk_files(out_dir))
     names = [c.name for c in plan]

@@ -359,3 +359,20 @@ def test_shards_with_different_device_counts_started_together_equal_one_process(
     for f in chunk_names(one):
         a, b = (io.load_npz(os.path.join(d, "chunks", f)) for d in (one, out))
         assert all(np.array_equal(a[k], b[k], equal_nan=True) for k in a), f
+
+
+@pytest.mark.slow
+def test_xla_engine_chunks_do_not_depend_on_the_device_count(tmp_path):
+    # lagging actuators run on the XLA engine, whose rounding depends on each device's batch: every
+    # device runs one whole chunk per call, so 1, 2 and 3 devices give the same bits
+    path = tmp_path / "lag.toml"
+    path.write_text(RECIPE.format(n=3, duration=0.4, dt=1e-3, speeds="[20.0, 30.0]", extra="chunk_size = 2")
+                    .replace("ideal = true\n", "") + "\n[vehicle]\nactuator_tau = 0.01\n")
+    one = str(tmp_path / "one")
+    sweep.run_sweep(str(path), one, progress=False)
+    out = str(tmp_path / "shards")
+    procs = [_start(str(path), out, shard, devices) for shard, devices in (("0/2", 2), ("1/2", 3))]
+    for p in procs:
+        stdout, stderr = p.communicate(timeout=600)
+        assert p.returncode == 0, stderr
+    assert read(out) == read(one) and read(out, "summary.csv") == read(one, "summary.csv")
