@@ -687,14 +687,15 @@ def _args_sweep(p) -> None:
     p.add_argument("file", metavar="FILE", help="sweep definition (TOML), e.g. sweeps/smoke.toml")
     g = p.add_argument_group("execution")
     g.add_argument("--max-memory", type=_memory, default=2e9, metavar="BYTES",
-                   help="memory budget of one chunk, e.g. 2G (default: 2G); sets the chunk size")
+                   help="memory one chunk may use, e.g. 2G (default: 2G); a larger chunk is refused")
     g.add_argument("--chunk-size", type=int, default=None, metavar="N",
-                   help="rollouts per chunk (overrides --max-memory; a resumed sweep must use the same)")
+                   help="elements per chunk, overriding the sweep file's [sweep] chunk_size (default 1024); a "
+                        "directory keeps its manifest's chunk size, so a resume may leave it out")
     g.add_argument("--save-traces", type=int, default=0, metavar="N",
                    help="also keep full trajectories of the first N realisations of every point (traces/)")
     g.add_argument("--shard", type=_shard, default=(0, 1), metavar="I/N",
                    help="run only every N-th chunk starting at I (one process of a multi-host sweep; "
-                        "default 0/1: everything)")
+                        "default 0/1: everything); shards of one sweep may run together into one folder")
     g.add_argument("--repair", action="store_true",
                    help="move broken or foreign chunk files (and a broken manifest) aside into DIR/chunks/broken/ "
                         "and compute those chunks again (default: such a file stops the run, naming it)")

@@ -23,7 +23,7 @@ except ModuleNotFoundError:  # pragma: no cover - Python 3.10
     import tomli as tomllib
 
 __all__ = ["ConfigError", "Document", "load", "loads", "Field", "Spec", "repeated", "vehicle_spec", "vehicle_from_table",
-           "ISO8608_CLASSES", "LAYOUTS"]
+           "ISO8608_CLASSES", "LAYOUTS", "is_of_types"]
 
 #: ISO 8608 road classes: class letter -> displacement PSD coefficient Gd(n0) [m^3] at
 #: n0 = 0.1 cycles/m. These are the GEOMETRIC MEANS of the classes; the class boundaries are half
@@ -168,7 +168,7 @@ class Spec:
             if f.list_ok and isinstance(value, list) and not value:
                 raise doc.error(where + (key,), "an empty list has no values to sweep")
             for v in values:
-                if not _is(v, f.types):
+                if not is_of_types(v, f.types):
                     raise doc.error(where + (key,), f"expected {f.describe()}, got {type(v).__name__} {v!r}")
                 if f.check is not None:
                     problem = f.check(v)
@@ -185,7 +185,7 @@ class Spec:
         return out
 
 
-def _is(v, types) -> bool:
+def is_of_types(v, types) -> bool:
     if isinstance(v, bool):
         return bool in types
     if isinstance(v, int) and float in types:
