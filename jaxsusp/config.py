@@ -186,6 +186,8 @@ class Spec:
 
 
 def is_of_types(v, types) -> bool:
+    """Whether ``v`` is one of ``types`` as a TOML value reads: a bool only where ``bool`` is allowed,
+    an int wherever ``float`` is."""
     if isinstance(v, bool):
         return bool in types
     if isinstance(v, int) and float in types:
