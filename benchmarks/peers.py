@@ -172,7 +172,7 @@ def _pipeline_kernel(c, static, ou, whole, frac, H, n_steps, k0, hh, sos, chains
     bad = np.full(B, -1, dtype=np.int32)
     nsec = sos.shape[0]
     nch = chains.shape[0]
-    ks, kn, kt = c[0], c[1], c[2]
+    kt = c[2]
     h, a_, b_ = c[6], c[7], c[8]
     for i in numba.prange(B):
         np.random.seed(seed + i)

@@ -502,7 +502,7 @@ class Bench:
     # -- compiled program: flops, size, lowering / compile time -----------------------------------
     def aot(self, ctrl_name, prec, B, duration):
         """Lower and compile the whole pipeline call (stream in, metrics out) ahead of time."""
-        jax, js = self.jax, self.js
+        js = self.js
         car = js.VehicleParams.paper(dtype=self.dtypes[prec])
         ctrl = self.ctrls[ctrl_name]
         warmup = self.warmup_for(duration)

@@ -170,7 +170,7 @@ class Bench:
                    dtype_out=str(out["heave_acc_rms"].dtype),
                    diverged=int(self.np.sum(self.np.asarray(out["diverged"]))))
         heave = self.np.asarray(out["heave_acc_rms"])
-        del q, out
+        del out
         return res, heave
 
     def jax_all(self, log, variants=None):
