@@ -176,7 +176,7 @@ class Child:
             p = dataclasses.replace(p, checkpoint_every=checkpoint_every)
         raw = tune.initial_raw(p)
         size = sum(int(self.jnp.size(v)) for v in raw.values())
-        stream, scale = tune._roads(p, tune._train_key(p, 0), batch)
+        stream, scale = tune.draw_roads(p, tune.training_key(p, 0), batch)
         dtype = str(next(iter(raw.values())).dtype)
         assert dtype == self.precision, (dtype, self.precision)
         return p, raw, stream, scale, size

@@ -11,8 +11,12 @@ import numpy as np
 
 from . import config, io, plots
 from ._progress import stages
-from .tune import (COMFORT_METRICS, _digest, _fraction, load_recipe, make_problem, start_controller, tune,
-                   weights_identity)
+from .tuning.build import make_problem
+from .tuning.checkpoint import digest, weights_identity
+from .tuning.checks import fraction
+from .tuning.optimiser import tune
+from .tuning.problem import COMFORT_METRICS, start_controller
+from .tuning.recipe import load_recipe
 
 __all__ = ["PARETO_FAMILIES", "run_pareto", "pareto_front", "check_bounds"]
 
@@ -28,15 +32,31 @@ DEFAULT_BOUNDS = (0.25, 0.30, 0.35, 0.45, 0.60)
 
 def pareto_front(recipe: dict, bounds=DEFAULT_BOUNDS, families=None, *, steps: int | None = None,
                  out_dir: str | None = None, progress: bool = True, allow_long: bool = False) -> list[dict]:
-    """Tune each family at each tyre-load bound (the recipe gives roads, steps, learning rate and the
-    other loss weights; the tyre penalty is raised so the bound binds); one row per (family, bound)
-    with the validation comfort (Wk/We RMS over passive), tyre load ratio and peak travel.
+    """Tune each family at each tyre-load bound; one row per (family, bound).
 
-    With ``out_dir``, each point keeps its tuning checkpoint and, once finished, its row (``row.json``,
-    with the settings it was made with) in ``out_dir/points/<family>_tyre<bound>``: running the same
-    front again resumes every unfinished point and takes the finished ones from their rows. A point's
-    checkpoint of other settings (learning rate, mode, roads, ...) is refused, as by :func:`tune`.
-    ``allow_long`` lets a point run beyond :data:`jaxsusp.limits.MAX_CAR_STEPS` car-steps."""
+    The recipe gives roads, steps, learning rate and the other loss weights; the tyre penalty is
+    raised so the bound binds. Each row holds the validation comfort (Wk/We RMS over passive), tyre
+    load ratio and peak travel. With ``out_dir``, each point keeps its tuning checkpoint and, once
+    finished, its row (``row.json``, with the settings it was made with) in
+    ``out_dir/points/<family>_tyre<bound>``: running the same front again resumes every unfinished
+    point and takes the finished ones from their rows. A point's checkpoint of other settings
+    (learning rate, mode, roads, ...) is refused, as by :func:`~jaxsusp.tuning.optimiser.tune`.
+
+    Args:
+        recipe: from :func:`~jaxsusp.tuning.recipe.load_recipe`.
+        bounds: the tyre-load bounds, each in (0, 1).
+        families: the families (default every one of :data:`PARETO_FAMILIES`).
+        steps: optimiser steps per point (default the recipe's).
+        out_dir: where the points are kept (None: nothing kept).
+        progress: show the stages on stderr.
+        allow_long: let a point run beyond :data:`jaxsusp.limits.MAX_CAR_STEPS` car-steps.
+
+    Returns:
+        The rows, family by family, bound by bound.
+
+    Raises:
+        ValueError: a bound out of range, or a point's checkpoint of other settings.
+    """
     t, r = recipe["tune"], recipe["roads"]
     check_bounds(bounds)
     families = families or tuple(PARETO_FAMILIES)
@@ -51,7 +71,7 @@ def pareto_front(recipe: dict, bounds=DEFAULT_BOUNDS, families=None, *, steps: i
             car = config.vehicle_from_table(recipe.get("vehicle", {}))
             # PSMC's groundhook starts > 0 so that it is tunable (multiplicative transform)
             start = start_controller(family, car, **({"groundhook": 200.0} if family == "psmc" else {}))
-            identity = _point_identity(recipe, family, bound, n_steps, _digest((car, start)))
+            identity = _point_identity(recipe, family, bound, n_steps, digest((car, start)))
             if row_path and os.path.exists(row_path):
                 saved = io.read_json(row_path, expect=dict, fix="delete it to take the point from its checkpoint")
                 if saved.get("identity") == identity and isinstance(saved.get("row"), dict):   # else: tune again
@@ -82,11 +102,18 @@ def pareto_front(recipe: dict, bounds=DEFAULT_BOUNDS, families=None, *, steps: i
 
 
 def check_bounds(bounds) -> None:
-    """Raise ``ValueError`` unless every tyre-load bound is a number in (0, 1)."""
+    """Refuse tyre-load bounds that are not numbers in (0, 1).
+
+    Args:
+        bounds: the bounds (RMS dynamic tyre load / static load).
+
+    Raises:
+        ValueError: ``bounds`` is empty, or naming the first bound out of range.
+    """
     if not len(bounds):
         raise ValueError("bounds is empty; allowed: one or more tyre-load bounds in (0, 1)")
     for b in bounds:
-        problem = _fraction(float(b))
+        problem = fraction(float(b))
         if problem:
             raise ValueError(f"bounds: {problem}")
 
@@ -111,10 +138,24 @@ def _point_identity(recipe: dict, family: str, bound: float, steps: int, start: 
 
 def run_pareto(path, out_dir, *, bounds=None, families=None, steps: int | None = None,
                progress: bool = True, allow_long: bool = False) -> list[dict]:
-    """``jaxsusp tune FILE --pareto``: the fronts as pareto.csv and two figures (resumable: see
-    :func:`pareto_front`); ``out_dir`` is locked for the run (:func:`jaxsusp.io.output_lock`), so a
-    second front into it is refused with :class:`jaxsusp.io.OutputLocked` naming the holder;
-    ``allow_long`` as :func:`pareto_front`'s (``--allow-long``)."""
+    """``jaxsusp tune FILE --pareto``: the fronts as pareto.csv and two figures (resumable: :func:`pareto_front`).
+
+    Args:
+        path: the recipe.
+        out_dir: the output folder, locked for the run (:func:`jaxsusp.io.output_lock`).
+        bounds: the tyre-load bounds (default :data:`DEFAULT_BOUNDS`).
+        families: the families (default every one).
+        steps: optimiser steps per point (default the recipe's).
+        progress: show the stages on stderr.
+        allow_long: as :func:`pareto_front`'s (``--allow-long``).
+
+    Returns:
+        The rows of :func:`pareto_front`.
+
+    Raises:
+        jaxsusp.io.OutputLocked: another process is writing into ``out_dir`` (its holder named).
+        jaxsusp.config.ConfigError: the recipe is invalid.
+    """
     recipe = load_recipe(path)
     with io.output_lock(out_dir, "jaxsusp tune --pareto"):      # one writer per folder, as a single run
         return _write_pareto(recipe, out_dir, bounds, families, steps, progress, allow_long)

@@ -51,6 +51,7 @@ from IPython.display import Image, Markdown, display
 from matplotlib.figure import Figure
 import jaxsusp as js
 from jaxsusp import controllers, plots, tune
+from jaxsusp.tuning import loss as tuning_loss
 from jaxsusp.io import markdown_table
 
 def show(fig):
@@ -81,7 +82,7 @@ term with a boundary layer. We tune four of its parameter groups (11 numbers):
 | `ref_hz` | 1 | cut-off of the reference low-pass [Hz]: how much of the road's slow undulation the body is allowed to follow |
 
 **Loss.** Dimensionless, averaged over the roads of a batch; the passive car scores 1 per comfort term (the formula
-is printed below from `jaxsusp.tune`'s docstring, so it is the one the library uses):
+is printed below from `jaxsusp.tuning.loss`'s docstring, so it is the one the library uses):
 
 * three **comfort** terms: the frequency-weighted RMS accelerations that ISO 2631-1 uses for ride comfort (Wk for
   heave, We for pitch and roll), each divided by the passive car's value at the same speed (the *passive
@@ -102,11 +103,11 @@ problem = tune.make_problem("psmc", ("k1", "R", "eps", "ref_hz"), road_class="C"
 print("tuned:", problem.names, " family:", problem.family, " roads: class", problem.road_class, "at",
       problem.speeds, "m/s,", problem.duration, "s each, dt =", problem.dt, "s")
 print("loss weights and limits:", problem.weights)
-print("the loss (tune.py):", tune.__doc__.split("::", 1)[1].split("with the smooth", 1)[0].rstrip())
+print("the loss (jaxsusp/tuning/loss.py):", tuning_loss.__doc__.split("::", 1)[1].split("with the smooth", 1)[0].rstrip())
 print("passive reference (ISO-weighted RMS on the validation roads):",
       {a: round(v[SPEED], 4) for a, v in problem.reference.items()}, "(m/s^2, rad/s^2)")
 pair0 = (problem.base_vehicle, problem.base_controller)
-start = {n: np.asarray(tune._get(pair0, n)) for n in problem.names}
+start = {n: np.asarray(tune.parameter_value(pair0, n)) for n in problem.names}
 for n, v in start.items():
     print(f"  start {n:7s} = {np.array2string(v, precision=4)}")"""),
     ("md", """\
@@ -219,7 +220,7 @@ display(Markdown(markdown_table([dict(term=k, article=terms0[k], tuned=terms1[k]
                                 {"term": "loss term", "article": "article", "tuned": "tuned"}, floatfmt=".4g")))
 assert abs(loss1 - res["after"]["loss"]) < 1e-9 * max(1.0, abs(loss1))
 for n in problem.names:
-    tuned = np.asarray(tune._get((res["vehicle"], res["controller"]), n))
+    tuned = np.asarray(tune.parameter_value((res["vehicle"], res["controller"]), n))
     print(f"{n:7s} start {np.array2string(start[n], precision=4):40s} tuned {np.array2string(tuned, precision=4)}")"""),
     ("md", """\
 The passive car's loss is 3 by construction (three comfort terms of 1 each on the roads that define the
@@ -243,7 +244,7 @@ that key produces the same road as an array (its noise blocks are those of the i
 trajectory's RMS matches the streaming metric of that road."""),
     ("code", """\
 i_road = 0
-key = jax.random.split(tune._val_key(problem), problem.n_val)[i_road]
+key = jax.random.split(tune.validation_key(problem), problem.n_val)[i_road]
 car = problem.base_vehicle
 q = js.road.iso8608(key, problem.road_class, SPEED, DURATION, problem.dt, wheelbase=float(car.a + car.b))
 veh_t, ctrl_t = tune.apply(problem, res["raw"])
@@ -352,7 +353,7 @@ use by default) measures the reverse-mode gradient after compiling, and the forw
 one pass per scalar already loses, and keeps the faster. Below both modes are timed once
 for this problem, against one plain evaluation of the loss on the same batch, and checked against each other."""),
     ("code", """\
-stream, scale = tune._roads(problem, tune._train_key(problem, 0), problem.batch)
+stream, scale = tune.draw_roads(problem, tune.training_key(problem, 0), problem.batch)
 value, grad = tuner.value, tuner.grads       # the tuner's compiled loss and gradients (one per mode)
 
 def timed(f):

@@ -1,0 +1,81 @@
+"""``jaxsusp tune FILE --out DIR``: a recipe tuned, and its parameters, tables and loss curves written."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+
+import numpy as np
+
+from .. import io
+from .loss import passive_reference
+from .optimiser import tune_locked
+from .problem import TuningProblem, parameter_value
+from .recipe import check_recipe_length, checked_recipe_problem, load_recipe
+from .report import before_after_markdown, before_after_rows, variant_rows
+from .tuned import start_configuration
+
+__all__ = ["run_recipe"]
+
+def run_recipe(path, out_dir, *, progress: bool = True, allow_long: bool = False) -> dict:
+    """``jaxsusp tune FILE --out DIR``: tune, then write params JSON, loss curves and the table.
+
+    Args:
+        path: the recipe (TOML, tuning/README.md).
+        out_dir: the output folder, locked for the run (:func:`jaxsusp.io.output_lock`).
+        progress: show progress (and warnings) on stderr.
+        allow_long: accept a run beyond :data:`jaxsusp.limits.MAX_CAR_STEPS` car-steps (``--allow-long``).
+
+    Returns:
+        :func:`tune`'s result, with ``tables``: the text of each markdown file written
+        (``before_after.md``, and ``variants.md`` with plant variants), as this run wrote them.
+
+    Raises:
+        jaxsusp.config.ConfigError: the recipe is invalid or too large (key and line named).
+        jaxsusp.io.OutputLocked: another process is writing into ``out_dir`` (its pid named).
+        jaxsusp.io.BrokenFileError: the folder's checkpoint is corrupt or inconsistent.
+    """
+    recipe = load_recipe(path)
+    problem = checked_recipe_problem(recipe)      # the sizes the machine cannot hold, then the run's length
+    check_recipe_length(recipe, allow_long=allow_long)
+    with io.output_lock(out_dir, "jaxsusp tune"):
+        return _run_recipe(recipe, dataclasses.replace(problem, reference=passive_reference(problem)), out_dir,
+                           progress)
+
+
+def _run_recipe(recipe: dict, problem: TuningProblem, out_dir, progress: bool) -> dict:
+    """:func:`run_recipe` with the recipe's problem built and ``out_dir`` locked."""
+    from .. import plots
+
+    t = recipe["tune"]
+    os.makedirs(out_dir, exist_ok=True)
+    res = tune_locked(problem, t["steps"], out_dir, learning_rate=t["learning_rate"], mode=t["mode"],
+                eval_every=t["eval_every"], checkpoint_every_steps=5, progress=progress, optimizer=None,
+                patience=t["patience"], on_rising=t["on_rising"], stacklevel=4)
+    tuned = {n: np.asarray(parameter_value((res["vehicle"], res["controller"]), n)).tolist() for n in problem.names}
+    start = {n: np.asarray(parameter_value((problem.base_vehicle, problem.base_controller), n)).tolist()
+             for n in problem.names}
+    io.write_json_atomic(os.path.join(out_dir, "tuned_parameters.json"),
+                         dict(recipe=recipe["tune"]["name"], family=problem.family, mode=res["mode"],
+                              mode_timings=res["timings"], mode_note=res["mode_note"], start=start,
+                              tuned=tuned, raw={n: np.asarray(v).tolist() for n, v in res["raw"].items()},
+                              start_configuration=start_configuration(problem, recipe),
+                              validation_before=res["before"], validation_after=res["after"],
+                              steps_done=res["history"][-1]["step"] if res["history"] else 0,
+                              stopped_early=res["stopped"], warnings=res["warnings"],
+                              versions=io.versions()))
+    rows = before_after_rows(res["before"], res["after"], travel_limit=problem.weights.travel_limit)
+    io.write_csv_atomic(os.path.join(out_dir, "before_after.csv"), rows)
+    res["tables"] = {"before_after.md": before_after_markdown(rows) + "\n"}
+    if problem.variants:
+        rows = variant_rows(res["before_by_variant"], res["after_by_variant"], [k for k, _ in problem.variants])
+        io.write_csv_atomic(os.path.join(out_dir, "variants.csv"), rows)
+        res["tables"]["variants.md"] = io.markdown_table(rows, list(rows[0]))
+    for name, text in res["tables"].items():
+        io.write_text_atomic(os.path.join(out_dir, name), text)
+    hist = res["history"]
+    fig = plots.loss_curves([h["step"] for h in hist], [h["train"] for h in hist],
+                            [(h["step"], h["val"]) for h in hist if "val" in h],
+                            title=f"{recipe['tune']['name']}: {problem.family}, tuning {', '.join(problem.names)}")
+    io.save_figure_atomic(fig, os.path.join(out_dir, "loss_curves.png"))
+    return res
