@@ -179,7 +179,7 @@ def gradient(problem: TuningProblem, raw: dict, stream, scale, mode: str = "reve
         flat, unravel = jax.flatten_util.ravel_pytree(raw)
         g = lambda v: f(unravel(v))  # noqa: E731
         # vmap of jvp over the basis tangents, the primal unbatched: the loss is computed once, where
-        # ``g(flat)`` beside ``jacfwd(g)`` computes it twice (docs/performance.md)
+        # ``g(flat)`` beside ``jacfwd(g)`` computes it twice
         value, jac = jax.vmap(lambda t: jax.jvp(g, (flat,), (t,)), out_axes=(None, 0))(
             jnp.eye(flat.size, dtype=flat.dtype))
         return value, unravel(jac)

@@ -92,8 +92,8 @@ class TuningProblem:
     warmup: float = 2.0
     batch: int = 256                  #: roads per step (split across the speeds)
     n_val: int = 256                  #: held-out roads
-    #: steps per checkpointed chunk of the XLA engine's scan; the default took the least memory of the
-    #: sizes benchmarked (docs/performance.md; docs/tuning.md, "Checkpointing of the scan")
+    #: steps per checkpointed chunk of the XLA engine's scan: smaller chunks hold less each and store more
+    #: boundaries (docs/tuning.md, "Checkpointing of the scan, and truncation")
     checkpoint_every: int = 200
     truncate: bool = False
     fixed_roads: bool = False         #: every step on the same training roads (deterministic descent)
