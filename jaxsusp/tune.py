@@ -1,9 +1,9 @@
 """Gradient-based tuning of controllers (and passive parameters) through whole rollouts.
 
-The public names of :mod:`jaxsusp.tuning`, one import away: ``from jaxsusp import tune``, then
-``tune.make_problem``, ``tune.tune``, ``tune.run_recipe``, ``tune.load_tuned``. Each lives in the
-module of its job (:mod:`jaxsusp.tuning` lists them): the loss is :mod:`jaxsusp.tuning.loss`'s, the
-parameter transforms :mod:`jaxsusp.tuning.transforms`'.
+Every public name of :mod:`jaxsusp.tuning`, one import away: ``from jaxsusp import tune``, then
+``tune.make_problem``, ``tune.tune``, ``tune.run_recipe``, ``tune.load_tuned``. Each is defined in
+the module of its job (:mod:`jaxsusp.tuning` lists them); the loss is described in
+:mod:`jaxsusp.tuning.loss`, the parameter transforms in :mod:`jaxsusp.tuning.transforms`.
 """
 
 from __future__ import annotations
