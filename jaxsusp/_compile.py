@@ -1,16 +1,13 @@
 """``jit`` for the library's compiled entry points, with XLA:CPU options chosen by precision.
 
 jaxlib 0.10's CPU compiler hands reductions and small matrix products to YNNPACK. In float64 those
-kernels are slower than XLA's own: the fuzzy system's reductions over its 25 rules took 22 us per
-step as a YNN kernel against 1.7-1.8 us as an XLA loop fusion (profile of the PSMC tuning loss,
-128 cars per device). Measured on 2 CPU cores, 256 roads x 10 s, interleaved in one process
-(``benchmarks/RESULTS.md``, "Tried on 2026-12-16"): the PSMC tuning loss in float64 0.765 -> 0.567 s
-with YNN off; the library before/after this module 0.570 -> 0.487 s, its gradient 2.91 -> 2.78 s;
-the passive rollout unchanged. In float32 YNN is the faster one (the same loss 0.384 -> 0.533 s
-without it), so float32 programs keep XLA's defaults.
+kernels are slower than XLA's own loop fusions (most visibly the fuzzy system's reductions over its
+25 rules in the PSMC tuning loss), so float64 programs turn YNN off; in float32 YNN is the faster
+one, so float32 programs keep XLA's defaults (timings: ``python3 -m benchmarks gradient``, see
+docs/performance.md).
 
 The option is XLA's experimental ``xla_cpu_experimental_ynn_fusion_type``; where a jaxlib does not
-know it, or on other backends, the defaults are used. Results agree to rounding (5e-16 relative).
+know it, or on other backends, the defaults are used. Results agree to rounding.
 """
 
 from __future__ import annotations

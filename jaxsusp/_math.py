@@ -18,7 +18,7 @@ def matvec(M, v):
     ``M`` has shape (r, c) or (r, c, B) (a matrix per batch element, when the parameters it is
     built from are batched); ``v`` has shape (c, ...) with, in the batched case, B last. The unbatched case is a dot product, which
     XLA keeps as its own kernel: that stops the fusion pass from duplicating the whole RK4 stage
-    into every consumer (measured: 10-20x slower code when written elementwise).
+    into every consumer, which makes the elementwise form much slower.
     """
     if M.ndim == 2:
         return jnp.tensordot(M, v, axes=1)

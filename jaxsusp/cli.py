@@ -197,11 +197,9 @@ def _add_precision_arguments(p, default: str = "float64") -> None:
                            if default == "float64" else ""))
     g.add_argument("--float32", dest="precision", action="store_const", const="float32",
                    help="simulate and compute the metrics in float32 (faster on accelerators). On "
-                        "the same road the metrics differ from float64 by, relative, at most "
-                        "(measured: class C, 20 m/s, 5 s, 3 seeds; plain / ISO 2631-weighted metrics): "
-                        "passive 4e-7 / 3e-4, skyhook-ideal 6e-7 / 2e-4, lqr 3e-6 / 3e-4, psmc 6e-5 / "
-                        "9e-4; the weighted ones differ most because their IIR filters lose digits "
-                        "in float32"
+                        "the same road the metrics differ from float64 by rounding; the ISO "
+                        "2631-weighted ones differ most, because their IIR filters lose digits in "
+                        "float32 (see docs/metrics.md#iso-2631-1-frequency-weightings)"
                         + (" (default)" if default == "float32" else ""))
     p.set_defaults(precision=default)
 
@@ -598,7 +596,7 @@ def _cmd_reproduce(args) -> int:
 # ---------------------------------------------------------------------------------- sweep, plot
 
 _SWEEP_DESCRIPTION = """\
-Run a Monte Carlo sweep defined in a TOML file (see sweeps/README.md): every grid point (controller
+Run a Monte Carlo sweep defined in a TOML file (see docs/sweeps.md): every grid point (controller
 configuration x road class x speed x layout x vehicle variant) over its road realisations, in
 jitted chunks sharded over all devices, roads and metrics generated inside the rollout. Finished
 chunks are written atomically to DIR/chunks; running the same command again resumes where it
@@ -760,7 +758,7 @@ def _cmd_plot(args) -> int:
 
 _TUNE_DESCRIPTION = """\
 Tune a controller's parameters by gradient descent through whole rollouts, as a recipe (TOML, see
-tuning/README.md) says: Adam with gradient clipping on fresh ISO 8608 roads every step, a fixed
+docs/tuning.md) says: Adam with gradient clipping on fresh ISO 8608 roads every step, a fixed
 held-out validation set, reverse or forward mode chosen by timing. Saves a checkpoint every few
 steps (running the same command again resumes exactly; a changed recipe's checkpoint is refused,
 saying what differs) and writes tuned_parameters.json (tune.load_tuned(DIR) rebuilds the result),

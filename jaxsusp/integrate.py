@@ -250,9 +250,9 @@ def rk4_step(f: Callable, x, q0, q1, dt: float, mid=None):
     """One classical RK4 step of ``dx/dt = f(x, q(t))`` with ``q`` linear between samples.
 
     The road is sampled at the step ends (``q0`` at t, ``q1`` at t + dt) and linearly interpolated
-    inside: stages 2 and 3 see ``(q0 + q1)/2``. Holding ``q0`` over the step instead costs 3-5% in
-    body acceleration on a bump at dt = 1 ms (the road velocity is then wrong by half a step);
-    interpolating costs 0.02%. An input that is not linear over the step (a lagging actuator's force)
+    inside: stages 2 and 3 see ``(q0 + q1)/2``. Holding ``q0`` over the step instead would get the
+    road velocity wrong by half a step (docs/model.md#the-integration-scheme-and-the-road-inside-a-step).
+    An input that is not linear over the step (a lagging actuator's force)
     passes its exact value at mid-step as ``mid`` (the whole input pytree at t + dt/2).
 
     Returns ``(x_next, k1)``; ``k1 = f(x, q0)`` is the derivative at the start of the step, which

@@ -218,9 +218,8 @@ def band_sos(f_lo, f_hi, fs, order=8):
     lowpass at f_hi, each of ``order``; sections in scipy's sos layout.
 
     Order 8 because the article's bands are narrow: 10-20 Hz is one octave, and with order 4 the
-    two skirts overlap so much that the gain is 0.90 at the 12 Hz wheel hop and 0.94 mid-band;
-    measured on class C roads (passive and PSMC, 6 s records), the 10-20 Hz band RMS then read
-    7-10 % below the exact (FFT) band RMS, with order 8 2-5 % below, at the same run time."""
+    two skirts overlap so much that the gain drops below 1 inside the band (0.90 at the 12 Hz
+    wheel hop, 0.94 mid-band), so the band RMS reads low."""
     _check_band(f_lo, f_hi)
     parts = [] if f_lo <= 0 else [butterworth_sos("highpass", f_lo, fs, order)]
     parts.append(butterworth_sos("lowpass", f_hi, fs, order))

@@ -49,9 +49,9 @@ class VehicleParams:
     there is RK4-stable only if ``dt * c3 / (sqrt(eps) m_eff)`` stays below ~2.8 (``m_eff`` ~ 40 kg,
     the wheel against the body corner). With 1e-9 the gradient of a rollout that rests for 10 steps
     overflows to NaN. 3e-5 m/s keeps it stable up to dt = 1.56 ms and changes the damper force by
-    at most 0.6 N (near |v| = eps) and by 0.15% of the c3 term at 1 cm/s: on a bump it moves the
-    body accelerations by 4.7e-4 of their peak against an exact solution of the article's law
-    (1e-4 m/s: 1.1e-3; 1e-5 m/s: 2.2e-4, but stable only up to dt ~ 1 ms).
+    at most 0.6 N (near |v| = eps) and by 0.15% of the c3 term at 1 cm/s; a smaller eps would
+    lower that bound on dt (docs/model.md#the-damper-regulariser; ``tests/test_against_scipy.py``
+    compares against an exact solution of the article's law).
     """
 
     m: jax.Array = param(doc="sprung (body) mass m [kg]")

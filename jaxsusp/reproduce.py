@@ -7,8 +7,8 @@ article's claims with numbers.
 
 Default road. The article states neither the road class nor the speed. Class C (Gd(n0) =
 256e-6 m^3, the geometric mean of the class) at 20 m/s, rear wheels delayed by (a+b)/v, gives the
-passive car an RMS body acceleration within 10% of the article's 0.641 m/s^2 (measured 0.68,
-over 200 realisations; see ``summary.md``).
+passive car an RMS body acceleration within 10% of the article's 0.641 m/s^2 (see ``summary.md``
+and docs/findings.md#the-articles-comparison-reproduced).
 """
 
 from __future__ import annotations
@@ -354,7 +354,7 @@ def _summary(results, cfg, car: VehicleParams | None = None) -> str:
               f"(first {cfg.warmup:g} s dropped), dt = {cfg.dt:g} s. Active controllers limited to "
               f"{cfg.u_max:g} N" + (f", actuators lagging by tau = {1e3 * cfg.actuator_tau:g} ms"
                                     if cfg.actuator_tau else "") + f". Skyhook: the ideal form (the actuator also cancels c1) with c_sky = "
-              f"{cfg.c_sky:g} N s/m; the add-on form cuts RMS heave by only 3-7% (see README).", ""]
+              f"{cfg.c_sky:g} N s/m; the add-on form barely improves on passive (see docs/findings.md).", ""]
     p = get("heave_acc_rms", "passive")
     if on_article_road:
         lines += [f"Passive RMS body acceleration: {p:.3f} m/s^2 against the article's 0.641 "

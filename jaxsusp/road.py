@@ -269,9 +269,8 @@ def _linear_recurrence(a, u, block: int = 128):
     lower-triangular Toeplitz matrix ``M[i, j] = a^(i - j)`` (parallel); a ``lax.scan`` then carries
     the state across the ``m / block`` block ends, and each block adds ``a^(i + 1)`` times the
     previous block's end. This keeps the sequential depth at ``m / block`` (unlike a plain
-    ``lax.scan``, slow on accelerators for 1e5-sample roads) and compiles in a fraction of the time
-    of ``lax.associative_scan`` (about 0.2 s against 1-2 s on CPU for 1e5 samples). Only
-    non-negative powers of ``a <= 1`` appear, so nothing overflows.
+    ``lax.scan``, slow on accelerators for long roads) and compiles much faster than
+    ``lax.associative_scan``. Only non-negative powers of ``a <= 1`` appear, so nothing overflows.
     """
     m, n = u.shape
     n_blocks = -(-m // block)

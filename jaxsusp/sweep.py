@@ -2,7 +2,7 @@
 jitted, device-sharded chunks with the roads and the metrics generated inside the rollout,
 written atomically chunk by chunk so an interrupted sweep resumes without losing work.
 
-A sweep file (TOML, see ``sweeps/README.md``)::
+A sweep file (TOML, see docs/sweeps.md)::
 
     [sweep]       name, seed, realisations, duration, dt, warmup, precision, metrics, bands
     [road]        classes = ["A", "C"], speeds = [10, 20], layouts = ["delayed"]
@@ -836,9 +836,8 @@ def _group_designs(pts) -> tuple[dict, Any, Any]:
     """A group's designs: ``{point index: (car, designed controller)}`` (each point designed once,
     for all its chunks), and the car and the controller every point of the group shares (None
     where they differ). A shared car or controller runs unbatched: its design matrices are then one
-    matrix for every car, and the rollout's small matrix products stay dots (measured, passive car,
-    1024 x 4 s, float32: 0.37 s against 0.88 s with the same car given per element). Decided per
-    group, so the results do not depend on the chunking."""
+    matrix for every car, and the rollout's small matrix products stay dots (much faster than the
+    same car given per element). Decided per group, so the results do not depend on the chunking."""
     designs = {}
     for p in pts:
         car = _vehicle(p.vehicle)

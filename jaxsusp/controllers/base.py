@@ -78,9 +78,8 @@ class Designed(Controller):
 
     For batches of many cars that share few designs: a Monte Carlo sweep designs each grid point
     once (:func:`designed`) and gathers the designs to its realisations, where the engine would
-    otherwise redo the design per car (``per_car``: an LQR Riccati solve per car measured 44 ms in
-    float64, 44.6 s for a chunk of 1024 cars of one design; 161 s on lagging actuators). Its design
-    is frozen: changing the inner controller's weights does not change its gain.
+    otherwise redo the design per car (``per_car``: a Riccati solve per car, the most expensive
+    part of a chunk of LQR cars). Its design is frozen: changing the inner controller's weights does not change its gain.
     """
 
     inner: Any = param(doc="the prepared controller (batch axes leading, as any controller's)")

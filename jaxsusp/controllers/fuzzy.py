@@ -39,8 +39,7 @@ def firing_strengths(xi, centres, widths):
     With product inference (eq 28) the rule strengths factorise, ``prod_ij = F1_i F2_j``, and so
     does their sum, ``sum_ij prod_ij = (sum_i F1_i)(sum_j F2_j)``: eq 30 is computed as the product
     of each input's memberships normalised over that input (two sums of 5 and 10 divisions instead
-    of a sum of 25 and 25 divisions: 28% less time for this function alone on XLA:CPU; in the
-    closed loop the PSMC rollout was unchanged within noise and its gradient about 5% faster).
+    of a sum of 25 and 25 divisions).
     Each input's memberships are also divided by their largest before the sum, which leaves the
     quotient unchanged: the best membership is then 1, so the sum never underflows. Written plainly
     it does (float32: 13 widths from every centre), and its derivative ``-prod / sum^2`` overflows

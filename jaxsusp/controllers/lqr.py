@@ -187,15 +187,10 @@ def lqr(params: VehicleParams | None = None, *, heave=1.0, pitch=1.0, roll=1.0, 
     tyre deflection of a third of the static wheel load], ``force`` [per ``force_scale``].
     ``speed`` and ``f0`` set the road model's corner ``2 pi f0 v``.
 
-    The default ``force = 1`` keeps the loop within an actuator's reach: the fastest closed-loop
-    mode of the design is at 16 Hz, and on 16 class C roads at 20 m/s (10 s) the force measured
-    332 N RMS, 101 kN/s RMS rate, 10 % of its power above 50 Hz, never at the 3 kN limit, for
-    0.87 / 0.83 / 0.70 of passive RMS heave / pitch / roll at 1.07x its tyre load
-    (``tyre_defl = 0.5``). A cheap force (``force = 0.01``, ``tyre_defl = 0.3``, the earlier
-    defaults) bought little (0.83 / 0.80 / 0.74 at 1.02x) with a 40 Hz closed-loop mode: 1668 N
-    RMS, 1360 kN/s, 66 % of the power above 50 Hz, 11 % of the time at the limit - a force no
-    actuator delivers.
-    Watch ``force_rate_rms`` when lowering it.
+    The default ``force = 1`` keeps the loop within an actuator's reach; a much cheaper force buys
+    little comfort for a fast closed-loop mode and a force no actuator delivers, so watch
+    ``force_rate_rms`` when lowering it (the default's force and force rate:
+    docs/findings.md#the-articles-comparison-reproduced).
     """
     params = VehicleParams.paper() if params is None else check_model("lqr", params, "params")
     f = jnp.result_type(float)

@@ -224,10 +224,7 @@ def psmc(params: VehicleParams | None = None, **overrides) -> PSMC:
         ``model_actuator_tau=None`` (or 0) gives the article's law, which assumes that every
         command is delivered at once, and any other value a lag the controller assumes [s]
         (``"car"``, the default: the car's).
-        Measured (class C, 20 m/s, 16 roads x 8 s, ISO-weighted heave / pitch / roll over passive,
-        ``model_actuator_tau=None`` -> the car's tau): tau = 5 ms 1.21 / 0.75 / 0.53 -> 1.04 / 0.56 /
-        0.48; 20 ms 1.72 / 0.99 / 0.87 -> 0.97 / 0.93 / 0.48; at 10 ms it trades heave for pitch
-        (0.99 / 1.29 / 0.47 -> 1.17 / 0.81 / 0.51).
+        Predicting the lag helps most on slow actuators (docs/findings.md#actuator-bandwidth).
       **overrides: any field of :class:`PSMC`. Defaults (the article gives lambda_mu = 0.6, two
         fuzzy inputs and 5 memberships per input; the rest are the prototype's documented
         choices): ``k1 = k0 = 4``, ``T = 0.02 s``, ``Q = (m^2, Jy^2, Jx^2)`` (so the three
@@ -235,9 +232,8 @@ def psmc(params: VehicleParams | None = None, **overrides) -> PSMC:
         ``eps = (0.022, 0.012, 0.030)``, ``rate = 0.6``, ``M0 = 10``, memberships at
         ``span * [-1, -.5, 0, .5, 1]`` with width ``span/2`` (:data:`DEFAULT_SPANS`), reference a
         0.7 Hz, zeta 0.707 low-pass of the wheels' attitude, ``u_max = 3000 N``, no groundhook.
-        On 32 class C roads at 20 m/s the reference's cut-off measured (RMS heave / pitch / roll
-        over passive, max travel): 0.5 Hz 0.438 / 0.415 / 0.468, 82 mm; 0.7 Hz 0.431 / 0.392 /
-        0.457, 79 mm; 1.0 Hz 0.464 / 0.364 / 0.446, 72 mm; a zero reference takes 111 mm.
+        The 0.7 Hz reference balances heave against pitch and travel; a zero reference (hold the
+        body level) needs much more suspension travel.
     """
     params = VehicleParams.paper() if params is None else check_model("psmc", params, "params")
     model = overrides.pop("model", None)

@@ -19,7 +19,8 @@ batch split, the thread count or ``chunk_steps``.
 
 Why: XLA:CPU runs one RK4 step as a chain of small kernels over the batch, each streaming its
 operands through memory; the kernel keeps a tile of 64 cars in the SIMD lanes of one loop, a car's
-14 states in registers through the four stages (``benchmarks/RESULTS.md``, ``bench_rollout.py``).
+14 states in registers through the four stages (timings: ``python3 -m benchmarks rollout``, see
+docs/performance.md).
 
 The source, ``_native/rollout.cc``, is compiled on first use (:mod:`.build`). Where no compiler is
 found or the build fails, :func:`available` says why and ``engine="auto"`` uses the XLA engine (with
