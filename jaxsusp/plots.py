@@ -191,11 +191,22 @@ def simulate_overview(t, body_accel, suspension_deflection, tyre_deflection, u, 
        force [N].
 
     Args:
-      t: (N,) time [s].  body_accel: (N, 3) heave [m/s^2], pitch, roll [rad/s^2].
-      suspension_deflection, tyre_deflection: (N, 4) [m] (plotted in mm).  u: (N, 4) force [N].
-      title: figure title.  warmup: shade ``[t0, t0 + warmup]`` [s] (excluded from the metrics).
-      corners: the four corner labels.  command: (N, 4) the controllers' commands [N] of a lagging
-        actuator (``Trajectory.command``), drawn thin and dashed behind the delivered force.
+      t: time, shape (N,) [s].
+      body_accel: shape (N, 3): heave [m/s^2], pitch, roll [rad/s^2].
+      suspension_deflection: shape (N, 4) [m] (plotted in mm).
+      tyre_deflection: shape (N, 4) [m] (plotted in mm).
+      u: actuator force, shape (N, 4) [N].
+      title: figure title.
+      warmup: shade ``[t0, t0 + warmup]`` [s] (excluded from the metrics).
+      corners: the four corner labels.
+      command: shape (N, 4), the controllers' commands [N] of a lagging actuator
+        (``Trajectory.command``), drawn thin and dashed behind the delivered force.
+
+    Returns:
+      The matplotlib figure.
+
+    Raises:
+      ValueError: an array whose shape does not match ``t``.
     """
     t = np.asarray(t)
     acc, d, zt, u = (np.asarray(a) for a in (body_accel, suspension_deflection, tyre_deflection, u))

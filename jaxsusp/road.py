@@ -328,39 +328,48 @@ def iso8608(key, road_class, speed, duration, dt, layout: str = "delayed", *, wh
             n0: float = 0.1, f0: float = 0.01, dtype=None):
     """Random ISO 8608 road under the four wheels, shape ``(T, 4)`` [m], columns FL, FR, RL, RR.
 
-    Parameters
-    ----------
-    key : jax.random key; the only source of randomness (same key, same road).
-    road_class : ``'A'`` .. ``'H'`` or ``Gd(n0)`` [m^3] (may be traced), see :func:`gd_n0`.
-    speed : vehicle speed ``v`` [m/s], in :data:`jaxsusp.limits.SPEED_MIN` -
-        :data:`~jaxsusp.limits.SPEED_MAX` (may be traced, e.g. vmapped; then unchecked).
-    duration : simulated time [s], static, > 0, a whole number of steps of ``dt``.
-    dt : sample interval [s], static, at least :data:`jaxsusp.limits.DT_MIN`.
-    layout : ``"delayed"`` (default) or ``"independent"``, static:
-
-        * ``"delayed"``: two independent tracks, left (FL, RL) and right (FR, RR). The front wheels
-          see their track at ``s = v t``; the rear wheels see the same track at ``s = v t - L``,
-          i.e. the front signal delayed by ``L / v`` s, flat (0) while ``s < 0``. The delay is in
-          general not a whole number of samples; rear samples are then the linear interpolation of
-          the track in distance between its samples.
-        * ``"independent"``: four independent tracks, one per wheel, each starting at 0 at
-          ``t = 0`` (the article's literal reading of "road input vector of four tires").
-
-    wheelbase : ``L = a + b`` [m] (default 3.1, the article's car), >= 0; used by ``"delayed"``.
-    n0 : ISO reference spatial frequency [cycles/m] (0.1).  f0 : spatial cut-off [cycles/m] (0.01).
-    dtype : float dtype of the result (default: JAX's default float).
-
     Each track is the OU process of :func:`ou_parameters` sampled exactly on the spatial grid
-    ``ds = v dt``, so its one-sided spatial PSD is ``Gd(n0) (n / n0)^-2 `` for ``n >> f0`` and its
+    ``ds = v dt``, so its one-sided spatial PSD is ``Gd(n0) (n / n0)^-2`` for ``n >> f0`` and its
     statistics do not depend on ``dt`` (the discrete spectrum of the samples does contain the
     aliases of the continuous one above the spatial Nyquist frequency ``1 / (2 v dt)``). Every
     track starts at ``q = 0`` at the front axle's position at ``t = 0``: the car stands on a flat
     patch and drives onto the rough road, so the first few ``1 / alpha`` ~ 16 m of road are less
     rough than the stationary road (variance ``sigma^2 (1 - exp(-2 alpha s)) / (2 alpha)``).
 
-    Raises :class:`jaxsusp.limits.LimitError` (a ``ValueError``) before anything is allocated where
-    the step, a concrete speed or the duration is out of bounds, or the road and its working set
-    (:func:`iso8608_nbytes`) would not fit the machine's memory.
+    Layouts:
+
+    * ``"delayed"``: two independent tracks, left (FL, RL) and right (FR, RR). The front wheels
+      see their track at ``s = v t``; the rear wheels see the same track at ``s = v t - L``,
+      i.e. the front signal delayed by ``L / v`` s, flat (0) while ``s < 0``. The delay is in
+      general not a whole number of samples; rear samples are then the linear interpolation of
+      the track in distance between its samples.
+    * ``"independent"``: four independent tracks, one per wheel, each starting at 0 at
+      ``t = 0`` (the article's literal reading of "road input vector of four tires").
+
+    Args:
+      key: a ``jax.random`` key, the only source of randomness (same key, same road).
+      road_class: ``'A'`` .. ``'H'`` or ``Gd(n0)`` [m^3], a scalar (may be traced); see
+        :func:`gd_n0`.
+      speed: vehicle speed ``v`` [m/s], a scalar in :data:`jaxsusp.limits.SPEED_MIN` -
+        :data:`~jaxsusp.limits.SPEED_MAX` (may be traced, e.g. vmapped; then unchecked).
+      duration: simulated time [s], static, > 0, a whole number of steps of ``dt``.
+      dt: sample interval [s], static, at least :data:`jaxsusp.limits.DT_MIN`.
+      layout: ``"delayed"`` (default) or ``"independent"``, static (see above).
+      wheelbase: ``L = a + b`` [m] (default 3.1, the article's car), >= 0; used by ``"delayed"``.
+      n0: ISO reference spatial frequency [cycles/m].
+      f0: spatial cut-off [cycles/m].
+      dtype: float dtype of the result (default: JAX's default float).
+
+    Returns:
+      The road heights, shape ``(T, 4)`` with ``T = duration / dt + 1`` samples [m] (columns FL,
+      FR, RL, RR).
+
+    Raises:
+      jaxsusp.limits.LimitError: (a ``ValueError``) before anything is allocated, where the step,
+        a concrete speed or the duration is out of bounds, or the road and its working set
+        (:func:`iso8608_nbytes`) would not fit the machine's memory.
+      ValueError: an unknown road class or layout.
+      TypeError: ``key`` is not one ``jax.random`` key.
     """
     _check_key(key)
     gd, duration, dt, layout = _iso8608_arguments(road_class, speed, duration, dt, layout, wheelbase,
@@ -728,21 +737,38 @@ def from_profile(distance, height, speed, duration, dt, *, layout: str = "delaye
                  wheelbase=3.1, right=None, dtype=None):
     """Road from a measured profile (height against distance), shape ``(T, 4)`` [m].
 
-    Parameters
-    ----------
-    distance : 1-D array [m], strictly increasing, at least 2 points; distance along the road
-        from the front axle's position at ``t = 0`` (negative values lie behind it).
-    height : profile heights [m] at ``distance`` (may be traced). With ``layout="delayed"`` shape
-        ``(N,)``, the left track (and the right one too unless ``right`` is given); with
-        ``layout="independent"`` shape ``(N, 4)``, one profile per wheel (FL, FR, RL, RR), each
-        wheel at ``s = v t`` on its own profile.
-    right : optional ``(N,)`` heights of the right track (``layout="delayed"`` only).
-    speed [m/s] (may be traced), duration, dt [s] (static), wheelbase [m].
-
     Each wheel's height is the linear interpolation of its track at its position (front
     ``s = v t``, rear ``s = v t - L`` for ``"delayed"``). Outside the profile the road is 0 before
     ``distance[0]`` (the flat patch; a profile that does not start at 0 height then starts with a
     jump) and holds ``height[-1]`` after ``distance[-1]``.
+
+    Args:
+      distance: shape ``(N,)`` [m], strictly increasing, at least 2 points; distance along the
+        road from the front axle's position at ``t = 0`` (negative values lie behind it).
+      height: profile heights [m] at ``distance`` (may be traced). With ``layout="delayed"``
+        shape ``(N,)``, the left track (and the right one too unless ``right`` is given); with
+        ``layout="independent"`` shape ``(N, 4)``, one profile per wheel (FL, FR, RL, RR), each
+        wheel at ``s = v t`` on its own profile.
+      speed: vehicle speed ``v`` [m/s], a positive scalar (may be traced).
+      duration: simulated time [s], static, > 0.
+      dt: sample interval [s], static.
+      layout: ``"delayed"`` (default: rear wheels on the front wheels' tracks, ``L`` behind) or
+        ``"independent"`` (one profile per wheel), static.
+      wheelbase: ``L = a + b`` [m] (default 3.1, the article's car), >= 0; used by ``"delayed"``.
+      right: optional heights of the right track, shape ``(N,)`` [m] (``layout="delayed"`` only).
+      dtype: float dtype of the result (default: JAX's default float).
+
+    Returns:
+      The road heights, shape ``(T, 4)`` [m] (columns FL, FR, RL, RR), ``T`` the number of
+      samples of ``duration`` at ``dt``.
+
+    Raises:
+      ValueError: ``distance`` not a strictly increasing real 1-D array of at least 2 finite
+        points, ``height`` or ``right`` of the wrong shape, ``right`` given with
+        ``layout="independent"``, an unknown layout, a non-positive speed or duration, or a
+        duration more than 0.1 % from a whole number of steps.
+      jaxsusp.limits.LimitError: (a ``ValueError``) a step out of bounds, or a road that would
+        not fit the machine's memory.
     """
     layout = _choice("layout", layout, LAYOUTS)
     kind = np.asarray(distance).dtype.kind

@@ -17,10 +17,12 @@ def log_memberships(xi, centres, widths):
     """Logarithms of the Gaussian memberships ``F(x) = exp(-(x - p)^2 / (2 q^2))`` (eq 31).
 
     Args:
-      xi: inputs, shape (n_out, 2, B).
-      centres, widths: p and q, shape (n_out, 2, n_mf) or with a trailing batch axis.
+      xi: inputs (error, error rate), shape (n_out, 2, B).
+      centres: the centres p, shape (n_out, 2, n_mf) or with a trailing batch axis B.
+      widths: the widths q, shape (n_out, 2, n_mf) or with a trailing batch axis B.
+
     Returns:
-      ``log F``, (n_out, 2, n_mf, B).
+      ``log F``, shape (n_out, 2, n_mf, B).
     """
     x = xi[:, :, None, :]
     p = centres if centres.ndim == 4 else centres[..., None]
