@@ -161,7 +161,15 @@ def gd_n0(road_class) -> float:
     ``road_class`` is a class letter ``'A'`` .. ``'H'`` (case-insensitive; the geometric mean of the
     class, see :data:`ISO8608_CLASSES`) or a positive finite ``Gd(n0)`` in m^3 given directly.
     A traced value is passed through unchecked (so the roughness can be vmapped or differentiated).
-    Raises ``ValueError`` naming ``road_class`` and the allowed values otherwise.
+
+    Args:
+      road_class: a class letter ``'A'`` .. ``'H'`` or ``Gd(n0)`` [m^3], a scalar (may be traced).
+
+    Returns:
+      ``Gd(n0)`` [m^3] (``road_class`` itself where it is traced).
+
+    Raises:
+      ValueError: an unknown class letter, or a value that is not a positive finite scalar.
     """
     allowed = ("allowed: a class letter " + "/".join(ISO8608_CLASSES)
                + " or a positive Gd(n0) in m^3")
@@ -211,6 +219,18 @@ def ou_parameters(road_class, *, n0: float = 0.1, f0: float = 0.01):
     w_t(t) / sqrt(v)`` (``w_t`` unit white noise in time), so ``dq/dt = -2 pi f0 v q + sigma sqrt(v)
     w_t(t)``. The article's eq. 17 gain ``2 pi n0 sqrt(Gq(n0)) v`` has ``v`` where ``sqrt(v)``
     belongs; its spectrum would scale with ``v^2`` instead of the ``v`` of its own eq. 14.
+
+    Args:
+      road_class: a class letter ``'A'`` .. ``'H'`` or ``Gd(n0)`` [m^3] (see :func:`gd_n0`).
+      n0: ISO reference spatial frequency [cycles/m], > 0.
+      f0: spatial cut-off [cycles/m], > 0.
+
+    Returns:
+      ``(alpha, sigma)``: the decay rate ``alpha = 2 pi f0`` [rad/m] and the noise gain ``sigma``
+      [m^1/2].
+
+    Raises:
+      ValueError: an invalid ``road_class``, or ``n0`` or ``f0`` not positive and finite.
     """
     gd = gd_n0(road_class)
     _check_scalar("n0", n0, positive=True, unit=" cycles/m")
@@ -234,6 +254,16 @@ def track_noise(key, start, length: int, n_tracks: int, dtype):
 
     ``start`` may be traced; ``length`` is static. Always drawn in float32, then cast: the same key
     gives the same road in float32 and float64 (jax.random draws different numbers per dtype).
+
+    Args:
+      key: a ``jax.random`` key, the road's.
+      start: index of the first increment, an integer scalar (may be traced).
+      length: number of increments, static.
+      n_tracks: number of tracks, static.
+      dtype: float dtype of the result.
+
+    Returns:
+      The increments, shape ``(length, n_tracks)`` (dimensionless).
     """
     first = start // NOISE_BLOCK
     n_blocks = length // NOISE_BLOCK + 2            # enough to cover any alignment of the window
@@ -296,7 +326,16 @@ def _linear_recurrence(a, u, block: int = 128):
 def split_delay(shift, dtype, limit):
     """Whole and fractional parts of a delay in samples; a delay within round-off of a whole number
     is snapped to it (an integer delay then copies samples exactly). Clipped to ``limit`` before the
-    integer cast, so a very long delay (a very slow car) cannot overflow int32."""
+    integer cast, so a very long delay (a very slow car) cannot overflow int32.
+
+    Args:
+      shift: the delay in samples, any shape (may be traced).
+      dtype: float dtype of the fractional part.
+      limit: the largest whole part, in samples.
+
+    Returns:
+      ``(whole, fraction)``: int32 samples and the fraction in ``[0, 1)``, each of ``shift``'s shape.
+    """
     nearest = jnp.round(shift)
     tol = 16 * jnp.finfo(dtype).eps * jnp.maximum(jnp.abs(shift), 1.0)
     shift = jnp.where(jnp.abs(shift - nearest) <= tol, nearest, shift)
@@ -502,7 +541,16 @@ _EVENT_BYTES_PER_ITEM = (4, 0)
 
 def iso8608_nbytes(n_samples: float, dtype=None, cars: int = 1) -> float:
     """Estimated peak memory [bytes] of :func:`iso8608` drawing ``cars`` roads of ``n_samples``
-    samples in ``dtype`` (default: JAX's default float): the result and the working set."""
+    samples in ``dtype`` (default: JAX's default float): the result and the working set.
+
+    Args:
+      n_samples: samples per road.
+      dtype: float dtype of the road (default: JAX's default float).
+      cars: number of roads.
+
+    Returns:
+      The estimate [bytes].
+    """
     return _road_nbytes(n_samples, _ISO8608_BYTES_PER_ITEM, _float_dtype(dtype), cars)
 
 
@@ -544,7 +592,21 @@ def _num_samples(duration: float, dt: float, *, whole: bool = False) -> int:
 
 def time_grid(duration, dt, dtype=None):
     """Sample times ``t_k = k dt`` [s], ``k = 0 .. T-1``, ``T = round(duration / dt) + 1`` (``ValueError``
-    where the rounding would change ``duration`` by more than 0.1 %)."""
+    where the rounding would change ``duration`` by more than 0.1 %).
+
+    Args:
+      duration: simulated time [s], static, > 0.
+      dt: sample interval [s], static.
+      dtype: float dtype of the result (default: JAX's default float).
+
+    Returns:
+      The times, shape ``(T,)`` [s].
+
+    Raises:
+      ValueError: a non-positive duration or step, or a duration more than 0.1 % from a whole
+        number of steps.
+      jaxsusp.limits.LimitError: a step out of bounds, or a grid that would not fit in memory.
+    """
     duration = _static_positive("duration", duration, "s")
     dt = _step("dt", dt)
     dtype = _float_dtype(dtype)
@@ -559,6 +621,14 @@ def wheel_positions(speed, t, wheelbase=3.1):
 
     Front wheels at ``s = v t``, rear wheels at ``s = v t - L``; shape ``t.shape + (4,)``.
     ``speed`` ``v`` [m/s] and ``wheelbase`` ``L`` [m] may be traced.
+
+    Args:
+      speed: vehicle speed ``v`` [m/s], a scalar (may be traced).
+      t: times [s], any shape.
+      wheelbase: ``L = a + b`` [m] (may be traced).
+
+    Returns:
+      The distances, shape ``t.shape + (4,)`` [m].
     """
     t = jnp.asarray(t)
     behind = jnp.asarray(_REAR_OF_WHEEL, t.dtype) * jnp.asarray(wheelbase, t.dtype)
@@ -644,9 +714,28 @@ def bump(height, length, speed, duration, dt, *, start=5.0, sides: str = "both",
     shape usually called a "half-sine" bump in suspension work (it is one full period of a cosine,
     i.e. the square of a half sine, ``h sin^2(pi (s - s0) / l)``), chosen because height and slope
     are continuous at both ends. The front wheels meet it at ``t = s0 / v``, the rear ones
-    ``L / v`` later. ``sides`` (``"both"``, ``"left"``, ``"right"``) chooses the tracks that carry
-    it; the other track stays flat. ``speed`` [m/s], ``height``, ``length``, ``start`` and
-    ``wheelbase`` [m] may be traced; ``duration``, ``dt`` [s] and ``sides`` are static.
+    ``L / v`` later.
+
+    Args:
+      height: bump height ``h`` [m], > 0 (may be traced).
+      length: base length ``l`` [m], > 0 (may be traced).
+      speed: vehicle speed ``v`` [m/s], a positive scalar (may be traced).
+      duration: simulated time [s], static, > 0.
+      dt: sample interval [s], static.
+      start: distance ``s0`` [m] of its start ahead of the front axle at ``t = 0``, >= 0.
+      sides: ``"both"``, ``"left"`` or ``"right"``: the tracks that carry it (the other stays flat),
+        static.
+      wheelbase: ``L = a + b`` [m] (default 3.1, the article's car), >= 0 (may be traced).
+      dtype: float dtype of the result (default: JAX's default float).
+
+    Returns:
+      The road heights, shape ``(T, 4)`` [m] (columns FL, FR, RL, RR), ``T`` the number of samples
+      of ``duration`` at ``dt``.
+
+    Raises:
+      ValueError: an argument out of its range above, an unknown ``sides``, or a duration more than
+        0.1 % from a whole number of steps.
+      jaxsusp.limits.LimitError: a step out of bounds, or a road that would not fit in memory.
     """
     _check_scalar("height", height, positive=True, unit=" m")
     _check_scalar("length", length, positive=True, unit=" m")
@@ -662,6 +751,27 @@ def pothole(depth, length, speed, duration, dt, *, start=5.0, sides: str = "both
     Track profile ``q(s) = -d/2 (1 - cos(2 pi (s - s0) / l))`` on ``[s0, s0 + l]``, 0 elsewhere
     (``d = depth``, ``l = length``, ``s0 = start``, all metres). The tyre is modelled as a point
     contact, so the wheel follows the whole depth (no bridging of a short hole).
+
+    Args:
+      depth: depth ``d`` [m], > 0 (may be traced).
+      length: base length ``l`` [m], > 0 (may be traced).
+      speed: vehicle speed ``v`` [m/s], a positive scalar (may be traced).
+      duration: simulated time [s], static, > 0.
+      dt: sample interval [s], static.
+      start: distance ``s0`` [m] of its start ahead of the front axle at ``t = 0``, >= 0.
+      sides: ``"both"``, ``"left"`` or ``"right"``: the tracks that carry it (the other stays flat),
+        static.
+      wheelbase: ``L = a + b`` [m] (default 3.1, the article's car), >= 0 (may be traced).
+      dtype: float dtype of the result (default: JAX's default float).
+
+    Returns:
+      The road heights, shape ``(T, 4)`` [m] (columns FL, FR, RL, RR), ``T`` the number of samples
+      of ``duration`` at ``dt``.
+
+    Raises:
+      ValueError: an argument out of its range above, an unknown ``sides``, or a duration more than
+        0.1 % from a whole number of steps.
+      jaxsusp.limits.LimitError: a step out of bounds, or a road that would not fit in memory.
     """
     _check_scalar("depth", depth, positive=True, unit=" m")
     _check_scalar("length", length, positive=True, unit=" m")
@@ -678,6 +788,27 @@ def step(height, speed, duration, dt, *, start=5.0, rise_length=0.05, sides: str
     ``s0 <= s <= s0 + r``; ``h`` after. ``s0 = start`` [m] (>= 0), ``r = rise_length`` [m] (> 0,
     a raised-cosine ramp so the slope is continuous; a true step would ask an infinite wheel
     velocity of a point-contact tyre).
+
+    Args:
+      height: step height ``h`` [m], either sign (may be traced).
+      speed: vehicle speed ``v`` [m/s], a positive scalar (may be traced).
+      duration: simulated time [s], static, > 0.
+      dt: sample interval [s], static.
+      start: distance ``s0`` [m] of the rise ahead of the front axle at ``t = 0``, >= 0.
+      rise_length: length ``r`` [m] of the raised-cosine rise, > 0.
+      sides: ``"both"``, ``"left"`` or ``"right"``: the tracks that carry it (the other stays flat),
+        static.
+      wheelbase: ``L = a + b`` [m] (default 3.1, the article's car), >= 0 (may be traced).
+      dtype: float dtype of the result (default: JAX's default float).
+
+    Returns:
+      The road heights, shape ``(T, 4)`` [m] (columns FL, FR, RL, RR), ``T`` the number of samples
+      of ``duration`` at ``dt``.
+
+    Raises:
+      ValueError: an argument out of its range above, an unknown ``sides``, or a duration more than
+        0.1 % from a whole number of steps.
+      jaxsusp.limits.LimitError: a step out of bounds, or a road that would not fit in memory.
     """
     _check_scalar("height", height, unit=" m")
     _check_scalar("rise_length", rise_length, positive=True, unit=" m")
@@ -697,6 +828,27 @@ def sine_sweep(amplitude, f_start, f_end, speed, duration, dt, *, sides: str = "
     v + (f2 - f1) s^2 / (2 D v^2))`` for ``s >= 0``, flat for ``s < 0``), so the rear wheels meet
     the same profile ``L / v`` later (and see a lower frequency at any given time). Frequencies
     must lie in ``[0, 1 / (2 dt))`` (below the sampling Nyquist frequency).
+
+    Args:
+      amplitude: ``A`` [m] (may be traced).
+      f_start: ``f1`` [Hz], in ``[0, 1 / (2 dt))``.
+      f_end: ``f2`` [Hz], in ``[0, 1 / (2 dt))``.
+      speed: vehicle speed ``v`` [m/s], a positive scalar (may be traced).
+      duration: simulated time [s], static, > 0.
+      dt: sample interval [s], static.
+      sides: ``"both"``, ``"left"`` or ``"right"``: the tracks that carry it (the other stays flat),
+        static.
+      wheelbase: ``L = a + b`` [m] (default 3.1, the article's car), >= 0 (may be traced).
+      dtype: float dtype of the result (default: JAX's default float).
+
+    Returns:
+      The road heights, shape ``(T, 4)`` [m] (columns FL, FR, RL, RR), ``T`` the number of samples
+      of ``duration`` at ``dt``.
+
+    Raises:
+      ValueError: a frequency outside ``[0, 1 / (2 dt))``, an unknown ``sides``, or a duration more than
+        0.1 % from a whole number of steps.
+      jaxsusp.limits.LimitError: a step out of bounds, or a road that would not fit in memory.
     """
     duration = _static_positive("duration", duration, "s")
     dt = _step("dt", dt)
@@ -908,8 +1060,16 @@ class ISO8608Stream:
         return jnp.zeros((4, self.gd.shape[-1]), dtype)
 
     def chunk(self, state, start, length: int):
-        """Road samples ``start .. start + length`` (length + 1 samples, (length + 1, 4, B)) and the
-        next state; ``start`` (traced) must continue from the previous chunk."""
+        """Road samples ``start .. start + length`` and the next state.
+
+        Args:
+          state: the road state (:meth:`init`, or the previous chunk's).
+          start: the first sample's index (may be traced); must continue from the previous chunk.
+          length: steps in the chunk, static.
+
+        Returns:
+          ``(q, state)``: the heights, shape ``(length + 1, 4, B)`` [m], and the next state.
+        """
         dtype = state["last"].dtype
         a, b, ds = self.ou_coefficients(dtype)
         xi = jax.vmap(lambda k: track_noise(k, start, length, self.n_tracks, dtype), out_axes=-1)(
@@ -937,12 +1097,22 @@ class ISO8608Stream:
 
 
 def stream_history(speed, wheelbase, dt: float) -> int:
-    """The front-track history (samples) :func:`iso8608_stream` keeps by default for cars of these
-    ``speed`` and ``wheelbase`` (concrete scalars or arrays): the rear wheels' longest delay plus
-    two, plus one sample of margin (:meth:`ISO8608Stream.validate` recomputes the delay from the
-    stored values, which a caller may cast to another float; ``sweep.py`` casts them to the run's
-    dtype). A longer history gives the same road; batches of different speeds given the history
-    of the slowest of them share one compiled program (the history is a static size)."""
+    """The front-track history :func:`iso8608_stream` keeps by default for these cars.
+
+    The rear wheels' longest delay plus two, plus one sample of margin
+    (:meth:`ISO8608Stream.validate` recomputes the delay from the stored values, which a caller may
+    cast to another float; ``sweep.py`` casts them to the run's dtype). A longer history gives the
+    same road; batches of different speeds given the history of the slowest of them share one
+    compiled program (the history is a static size).
+
+    Args:
+      speed: vehicle speed [m/s], a concrete scalar or array, one per car.
+      wheelbase: ``a + b`` [m], a concrete scalar or array, one per car.
+      dt: sample interval [s].
+
+    Returns:
+      The history length [samples].
+    """
     f = jnp.result_type(float)
     speed, wheelbase = np.asarray(jnp.asarray(speed, f)), np.asarray(jnp.asarray(wheelbase, f))
     return _min_history(_rear_delay(speed, wheelbase, dt)) + 1
@@ -950,18 +1120,39 @@ def stream_history(speed, wheelbase, dt: float) -> int:
 
 def iso8608_stream(keys, road_class, speed, duration, dt, layout: str = "delayed", *, wheelbase=3.1,
                    n0: float = 0.1, f0: float = 0.01, history: int | None = None) -> ISO8608Stream:
-    """Build an :class:`ISO8608Stream` for B cars: ``keys`` (B,) typed keys or a (B, 2) uint32
-    array of key data (one key per car, e.g. ``jax.random.split(key, B)``), ``road_class``,
-    ``speed`` and ``wheelbase`` scalars or one per car, (B,) (concrete), ``duration`` and ``dt``
-    static. Validated like :func:`iso8608` (the same checks, element by element, a whole number of
-    steps and the bounds of :mod:`jaxsusp.limits` included), plus the keys' shape, the per-car
-    values' length and the memory of the rear wheels' history; ``ValueError`` names the parameter.
-    The run's length is checked where it runs (:func:`jaxsusp.simulate_metrics`).
+    """Build an :class:`ISO8608Stream` for B cars, validated like :func:`iso8608`.
 
-    ``history``: front-track samples kept for the rear wheels, an integer of at least
-    :func:`stream_history` of these cars (the default). It is a static size of the compiled
-    rollout and does not change the road: batches of other speeds given the same (the largest)
-    history run one program."""
+    The same checks as :func:`iso8608`, element by element (a whole number of steps and the bounds
+    of :mod:`jaxsusp.limits` included), plus the keys' shape, the per-car values' length and the
+    memory of the rear wheels' history. The run's length is checked where it runs
+    (:func:`jaxsusp.simulate_metrics`).
+
+    Args:
+      keys: one key per car: (B,) typed keys or a (B, 2) uint32 array of key data (e.g.
+        ``jax.random.split(key, B)``).
+      road_class: a class letter ``'A'`` .. ``'H'`` or ``Gd(n0)`` [m^3], a scalar or one per car
+        (B,), concrete.
+      speed: vehicle speed [m/s], a scalar or one per car (B,), concrete.
+      duration: simulated time [s], static, a whole number of steps of ``dt``.
+      dt: sample interval [s], static.
+      layout: ``"delayed"`` (default) or ``"independent"``, static (see :func:`iso8608`).
+      wheelbase: ``a + b`` [m], a scalar or one per car (B,), concrete.
+      n0: ISO reference spatial frequency [cycles/m].
+      f0: spatial cut-off [cycles/m].
+      history: front-track samples kept for the rear wheels, an integer of at least
+        :func:`stream_history` of these cars (the default). It is a static size of the compiled
+        rollout and does not change the road: batches of other speeds given the same (the
+        largest) history run one program.
+
+    Returns:
+      The stream, its leaves per car (B,).
+
+    Raises:
+      ValueError: naming the parameter, where one is out of range, of the wrong length or shape,
+        or traced.
+      jaxsusp.limits.LimitError: (a ``ValueError``) a step, speed or duration out of bounds, or a
+        history that would not fit in memory.
+    """
     keys = _stream_keys(keys)
     B = keys.shape[0]
     for name, value in (("speed", speed), ("wheelbase", wheelbase), ("n0", n0), ("f0", f0)):
