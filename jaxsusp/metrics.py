@@ -65,23 +65,67 @@ def _sample_rate(fs) -> float:
 
 # --------------------------------------------------------------------------- plain statistics
 def rms(x, axis=-1):
-    """Root mean square ``sqrt(mean(x**2))`` along ``axis`` (units of x)."""
+    """Root mean square ``sqrt(mean(x**2))`` along ``axis`` (units of x).
+
+    Args:
+      x: the signal, any shape, time along ``axis``.
+      axis: the time axis (or axes).
+
+    Returns:
+      The RMS, ``x``'s shape without ``axis`` (units of x).
+
+    Raises:
+      ValueError: ``axis`` out of range, or no samples along it.
+    """
     x = _signal(x, axis)
     return jnp.sqrt(jnp.mean(x * x, axis=axis))
 
 
 def peak(x, axis=-1):
-    """Peak magnitude ``max |x|`` along ``axis`` (units of x)."""
+    """Peak magnitude ``max |x|`` along ``axis`` (units of x).
+
+    Args:
+      x: the signal, any shape, time along ``axis``.
+      axis: the time axis (or axes).
+
+    Returns:
+      The peak, ``x``'s shape without ``axis`` (units of x).
+
+    Raises:
+      ValueError: ``axis`` out of range, or no samples along it.
+    """
     return jnp.max(jnp.abs(_signal(x, axis)), axis=axis)
 
 
 def mean_abs(x, axis=-1):
-    """Mean magnitude ``mean |x|`` along ``axis`` (units of x)."""
+    """Mean magnitude ``mean |x|`` along ``axis`` (units of x).
+
+    Args:
+      x: the signal, any shape, time along ``axis``.
+      axis: the time axis (or axes).
+
+    Returns:
+      The mean magnitude, ``x``'s shape without ``axis`` (units of x).
+
+    Raises:
+      ValueError: ``axis`` out of range, or no samples along it.
+    """
     return jnp.mean(jnp.abs(_signal(x, axis)), axis=axis)
 
 
 def crest_factor(x, axis=-1):
-    """Crest factor ``peak(x) / rms(x)`` (dimensionless; sqrt(2) for a sine, 1 for a square)."""
+    """Crest factor ``peak(x) / rms(x)`` (dimensionless; sqrt(2) for a sine, 1 for a square).
+
+    Args:
+      x: the signal, any shape, time along ``axis``.
+      axis: the time axis (or axes).
+
+    Returns:
+      The crest factor, ``x``'s shape without ``axis``.
+
+    Raises:
+      ValueError: ``axis`` out of range, or no samples along it.
+    """
     return peak(x, axis) / rms(x, axis)
 
 
@@ -133,14 +177,19 @@ def _analog_sections(name):
 def weighting_response(name, f):
     """Complex analog response ``W(j 2 pi f) = Hh Hl Ht [Hs]`` of an ISO 2631-1 weighting.
 
-    Args:
-        name: "Wk" (vertical), "We" (rotational) or "Wd" (horizontal); case-insensitive, static.
-        f: frequencies [Hz], any shape.
-    Returns:
-        complex array of the shape of ``f`` (dimensionless; |W| is the weighting factor).
     The sections are those of ISO 2631-1 Annex A, with w = 2 pi f and s = j w:
     Hh = s^2/(s^2 + w1 s/Q1 + w1^2), Hl = w2^2/(s^2 + w2 s/Q2 + w2^2), Q1 = Q2 = 1/sqrt(2),
     Ht = (1 + s/w3)/(1 + s/(Q4 w4) + s^2/w4^2), Hs = (s^2 + w5 s/Q5 + w5^2)/(s^2 + w6 s/Q6 + w6^2).
+
+    Args:
+      name: "Wk" (vertical), "We" (rotational) or "Wd" (horizontal); case-insensitive, static.
+      f: frequencies [Hz], any shape.
+
+    Returns:
+      A complex array of the shape of ``f`` (dimensionless; |W| is the weighting factor).
+
+    Raises:
+      ValueError: an unknown weighting.
     """
     s = 2j * jnp.pi * _float(f)
     h = jnp.ones_like(s)
@@ -158,9 +207,16 @@ def weighting_sos(name, fs):
     f_c > fs/4 (the 100 Hz band limit when fs < 400 Hz) the section is prewarped at fs/4 instead,
     since tan() blows up at Nyquist; such a band limit lies outside the band that fs resolves.
 
+    Args:
+      name: "Wk", "We" or "Wd"; case-insensitive.
+      fs: sample rate [Hz], a positive finite number (static).
+
     Returns:
-        numpy float64 array (n_sections, 6), scipy's sos layout ``b0 b1 b2 a0 a1 a2``, a0 = 1.
-        The same layout is accepted by :func:`sos_step` and ``scipy.signal.sosfilt``.
+      A numpy float64 array (n_sections, 6), scipy's sos layout ``b0 b1 b2 a0 a1 a2``, a0 = 1.
+      The same layout is accepted by :func:`sos_step` and ``scipy.signal.sosfilt``.
+
+    Raises:
+      ValueError: an unknown weighting, or ``fs`` not a positive finite number.
     """
     return _bilinear(_analog_sections(name), fs)
 
@@ -186,6 +242,18 @@ def butterworth_sos(btype, f, fs, order=4):
     has sections ``w^2/(s^2 + w s/Q_k + w^2)`` (or ``s^2/...``) with ``Q_k = 1/(2 cos theta_k)``,
     ``theta_k = pi (2k - 1)/(2 order)``. A band [f_lo, f_hi] is a highpass at f_lo cascaded with a
     lowpass at f_hi (:func:`band_sos`): the streaming band-energy estimator of the sweeps.
+
+    Args:
+      btype: ``"lowpass"`` or ``"highpass"``.
+      f: cut-off [Hz], in ``(0, fs / 2)``.
+      fs: sample rate [Hz], a positive finite number.
+      order: filter order, even, >= 2.
+
+    Returns:
+      A numpy float64 array (order / 2, 6) in scipy's sos layout.
+
+    Raises:
+      ValueError: an odd or too small order, a cut-off out of range, or an unknown ``btype``.
     """
     if order % 2 or order < 2:
         raise ValueError(f"order = {order} must be an even number >= 2")
@@ -219,7 +287,20 @@ def band_sos(f_lo, f_hi, fs, order=8):
 
     Order 8 because the article's bands are narrow: 10-20 Hz is one octave, and with order 4 the
     two skirts overlap so much that the gain drops below 1 inside the band (0.90 at the 12 Hz
-    wheel hop, 0.94 mid-band), so the band RMS reads low."""
+    wheel hop, 0.94 mid-band), so the band RMS reads low.
+
+    Args:
+      f_lo: lower band edge [Hz] (``<= 0``: no highpass).
+      f_hi: upper band edge [Hz], > ``f_lo`` and < ``fs / 2``.
+      fs: sample rate [Hz].
+      order: order of each of the two filters, even.
+
+    Returns:
+      A numpy float64 array (n_sections, 6) in scipy's sos layout.
+
+    Raises:
+      ValueError: an empty or reversed band, or an edge out of range.
+    """
     _check_band(f_lo, f_hi)
     parts = [] if f_lo <= 0 else [butterworth_sos("highpass", f_lo, fs, order)]
     parts.append(butterworth_sos("lowpass", f_hi, fs, order))
@@ -230,8 +311,14 @@ def band_sos(f_lo, f_hi, fs, order=8):
 def sos_init(sos, batch_shape=(), dtype=None):
     """Zero state of the cascade ``sos`` for signals of shape ``batch_shape`` per time step.
 
-    Returns an array of shape ``(n_sections, 2) + batch_shape``: the two delay registers of each
-    Direct Form II transposed section.
+    Args:
+      sos: the sections, shape (n_sections, 6).
+      batch_shape: shape of one time step's input.
+      dtype: float dtype of the state (default: JAX's default float).
+
+    Returns:
+      An array of shape ``(n_sections, 2) + batch_shape``: the two delay registers of each
+      Direct Form II transposed section.
     """
     n = np.shape(sos)[0]
     return jnp.zeros((n, 2) + tuple(batch_shape), dtype=dtype if dtype is not None else float)
@@ -244,11 +331,13 @@ def sos_step(sos, state, x_t):
     The output of a section is the input of the next.
 
     Args:
-        sos: (n_sections, 6) array, layout ``b0 b1 b2 a0 a1 a2`` (numpy: folded into the program).
-        state: array ``(n_sections, 2) + batch`` from :func:`sos_init` or a previous step.
-        x_t: input sample(s), shape ``batch`` (any shape broadcastable to the state's batch).
+      sos: (n_sections, 6) array, layout ``b0 b1 b2 a0 a1 a2`` (numpy: folded into the program).
+      state: array ``(n_sections, 2) + batch`` from :func:`sos_init` or a previous step.
+      x_t: input sample(s), shape ``batch`` (any shape broadcastable to the state's batch).
+
     Returns:
-        ``(y_t, new_state)``. The coefficients are cast to the state's dtype.
+      ``(y_t, new_state)``: the output (units of ``x_t``) and the state. The coefficients are
+      cast to the state's dtype.
     """
     c = jnp.asarray(sos, dtype=state.dtype)
     y = jnp.asarray(x_t, dtype=state.dtype)
@@ -277,19 +366,24 @@ def _sosfilt(sos, x, axis):
 def weight(x, fs, name, axis=-1):
     """Frequency-weighted signal ``a_w`` (ISO 2631-1 weighting ``name`` applied to ``x``).
 
+    In float32 the 0.4 Hz high-pass coefficients are rounded (its poles sit near z = 1), the more
+    so the higher ``fs``; use float64 where it matters (docs/metrics.md#iso-2631-1-frequency-weightings).
+
     Args:
-        x: signal sampled at ``fs`` (usually acceleration [m/s^2] or [rad/s^2]).
-        fs: sample rate [Hz], static. The digital filter is :func:`weighting_sos` (bilinear).
-            Its |W| is within 0.1% of the analog definition at 0.5-16 Hz for fs = 1000 Hz; the
-            bilinear frequency warping grows as fs falls: at 16 Hz 0.6% (Wk) / 2% (We) for
-            fs = 200 Hz, 3% / 9% for fs = 100 Hz.
-        name: "Wk", "We" or "Wd", static.
+      x: signal sampled at ``fs`` (usually acceleration [m/s^2] or [rad/s^2]), time along ``axis``.
+      fs: sample rate [Hz], static. The digital filter is :func:`weighting_sos` (bilinear).
+        Its |W| is within 0.1% of the analog definition at 0.5-16 Hz for fs = 1000 Hz; the
+        bilinear frequency warping grows as fs falls: at 16 Hz 0.6% (Wk) / 2% (We) for
+        fs = 200 Hz, 3% / 9% for fs = 100 Hz.
+      name: "Wk", "We" or "Wd", static.
+      axis: the time axis, static.
+
     Returns:
-        the weighted signal, same shape and dtype as ``x`` (units of x). The filter starts from
-        zero state, so the first ~1.5 s (the 0.4 Hz high-pass settling) are a transient.
-    In float32 the 0.4 Hz high-pass coefficients are rounded (its poles sit near z = 1): at
-    fs = 1000 Hz the weighted RMS of a sine moves by ~5e-4 at 0.5 Hz, < 1e-4 above 4 Hz. The
-    rounding grows with fs; use float64 where it matters.
+      The weighted signal, same shape and dtype as ``x`` (units of x). The filter starts from
+      zero state, so the first ~1.5 s (the 0.4 Hz high-pass settling) are a transient.
+
+    Raises:
+      ValueError: an unknown weighting, a bad ``fs``, or no samples along ``axis``.
     """
     # fs as a float before the jit: a concrete JAX scalar is not hashable as a static argument
     return _weight(x, _sample_rate(fs), name, axis)
@@ -301,7 +395,20 @@ def _weight(x, fs, name, axis):
 
 
 def rms_weighted(x, fs, name, axis=-1):
-    """Frequency-weighted RMS ``a_w = sqrt(mean(weight(x)^2))`` (ISO 2631-1 eq. 1; units of x)."""
+    """Frequency-weighted RMS ``a_w = sqrt(mean(weight(x)^2))`` (ISO 2631-1 eq. 1; units of x).
+
+    Args:
+      x: signal sampled at ``fs``, time along ``axis``.
+      fs: sample rate [Hz], static.
+      name: "Wk", "We" or "Wd", static.
+      axis: the time axis, static.
+
+    Returns:
+      The weighted RMS, ``x``'s shape without ``axis`` (units of x).
+
+    Raises:
+      ValueError: an unknown weighting, a bad ``fs``, or no samples along ``axis``.
+    """
     return rms(weight(x, fs, name, axis), axis)
 
 
@@ -310,6 +417,18 @@ def vdv(x, fs, name=None, axis=-1):
 
     ``a_w`` is ``x`` weighted by ``name`` (ISO 2631-1 eq. 6) or ``x`` itself when ``name`` is
     None; the integral is the rectangle sum ``sum(a_w^4) / fs``.
+
+    Args:
+      x: signal sampled at ``fs``, time along ``axis``.
+      fs: sample rate [Hz], static.
+      name: "Wk", "We" or "Wd", static (None: unweighted).
+      axis: the time axis, static.
+
+    Returns:
+      The VDV, ``x``'s shape without ``axis`` [units of x times s^0.25].
+
+    Raises:
+      ValueError: an unknown weighting, a bad ``fs``, or no samples along ``axis``.
     """
     fs = _sample_rate(fs)
     a = _signal(x, axis) if name is None else weight(_signal(x, axis), fs, name, axis)
@@ -328,10 +447,17 @@ def welch(x, fs=1.0, nperseg=256, axis=-1):
     to A^2 / 2 over f. ``nperseg`` is cut to the signal length if longer (as scipy does).
 
     Args:
-        x: signal, time along ``axis``; fs: sample rate [Hz] (static); nperseg: int (static).
+      x: signal, time along ``axis``, at least 2 samples.
+      fs: sample rate [Hz] (static).
+      nperseg: samples per segment, an integer >= 2 (static).
+      axis: the time axis (static).
+
     Returns:
-        ``(f, Pxx)``: f [Hz], shape (nperseg//2 + 1,); Pxx [units(x)^2 / Hz], the shape of x with
-        the time axis replaced by the frequency axis (at the same position).
+      ``(f, Pxx)``: f [Hz], shape (nperseg//2 + 1,); Pxx [units(x)^2 / Hz], the shape of x with
+      the time axis replaced by the frequency axis (at the same position).
+
+    Raises:
+      ValueError: a bad ``fs`` or ``nperseg``, or fewer than 2 samples.
     """
     return _welch(x, _sample_rate(fs), nperseg, axis)    # fs a float: hashable as a static argument
 
@@ -359,9 +485,17 @@ def band_power(f, pxx, f_lo, f_hi, axis=-1):
     ``f_hi`` may be traced (and broadcast against the result).
 
     Args:
-        f: bin frequencies [Hz], 1-D, increasing; pxx: PSD [units^2/Hz] with frequency on ``axis``.
+      f: bin frequencies [Hz], 1-D, increasing.
+      pxx: PSD [units^2/Hz] with frequency on ``axis``.
+      f_lo: lower band edge [Hz] (may be traced).
+      f_hi: upper band edge [Hz], > ``f_lo`` (may be traced).
+      axis: the frequency axis of ``pxx``.
+
     Returns:
-        pxx's shape without ``axis``.
+      The band power [units^2], pxx's shape without ``axis``.
+
+    Raises:
+      ValueError: a concrete band that is empty or reversed.
     """
     _check_band(f_lo, f_hi)
     p = jnp.moveaxis(jnp.asarray(pxx), axis, -1)
@@ -373,7 +507,21 @@ def band_power(f, pxx, f_lo, f_hi, axis=-1):
 
 
 def band_rms(f, pxx, f_lo, f_hi, axis=-1):
-    """RMS of the signal content in [f_lo, f_hi]: ``sqrt(band_power)`` (units of the signal)."""
+    """RMS of the signal content in [f_lo, f_hi]: ``sqrt(band_power)`` (units of the signal).
+
+    Args:
+      f: bin frequencies [Hz], 1-D, increasing.
+      pxx: PSD [units^2/Hz] with frequency on ``axis``.
+      f_lo: lower band edge [Hz] (may be traced).
+      f_hi: upper band edge [Hz], > ``f_lo`` (may be traced).
+      axis: the frequency axis of ``pxx``.
+
+    Returns:
+      The band RMS [units], pxx's shape without ``axis``.
+
+    Raises:
+      ValueError: a concrete band that is empty or reversed.
+    """
     return jnp.sqrt(band_power(f, pxx, f_lo, f_hi, axis))
 
 
@@ -390,6 +538,16 @@ def dynamic_tyre_load_ratio(tyre_deflection, kt, static_load, axis=-1, liftoff: 
 
     ``liftoff=True`` is the one-sided tyre (``VehicleParams.tyre_liftoff``): the load lost in
     flight is the static load, no more, so the dynamic load is ``min(kt (zu - q), F_static)``.
+
+    Args:
+      tyre_deflection: ``zu - q`` [m], time along ``axis``.
+      kt: tyre stiffness [N/m], broadcast against the result.
+      static_load: static wheel load [N], broadcast against the result.
+      axis: the time axis.
+      liftoff: the one-sided tyre.
+
+    Returns:
+      The ratio (dimensionless), the deflection's shape without ``axis``.
     """
     if not liftoff:
         return jnp.abs(jnp.asarray(kt)) * rms(tyre_deflection, axis) / jnp.asarray(static_load)
@@ -408,6 +566,15 @@ def tyre_liftoff_fraction(tyre_deflection, kt, static_load, axis=-1):
     have left the road. With the one-sided tyre (``VehicleParams(tyre_liftoff=True)``) the wheel
     does leave the road there: it is the share of the time the wheel is in the air. ``kt`` and
     ``static_load`` broadcast against the result (the deflection's shape without ``axis``).
+
+    Args:
+      tyre_deflection: ``zu - q`` [m], time along ``axis``.
+      kt: tyre stiffness [N/m], broadcast against the result.
+      static_load: static wheel load [N], broadcast against the result.
+      axis: the time axis.
+
+    Returns:
+      The fraction (0 to 1), the deflection's shape without ``axis``.
     """
     zt = jnp.moveaxis(jnp.asarray(tyre_deflection), axis, -1)
     load = jnp.asarray(kt)[..., None] * zt
@@ -423,6 +590,13 @@ def actuator_power(u, deflection_rate):
     to the masses is ``U dz_i - U dzu_i = U v``: P > 0 when it does work on the car (motoring),
     P < 0 when it absorbs energy (acts as a damper; regenerative if the hardware allows).
     Mean of ``max(P, 0)`` is the usual drive-power figure.
+
+    Args:
+      u: actuator force U [N], any shape.
+      deflection_rate: ``v`` [m/s], broadcast against ``u``.
+
+    Returns:
+      The power ``U v`` [W], the broadcast shape.
     """
     return jnp.asarray(u) * jnp.asarray(deflection_rate)
 
@@ -454,6 +628,14 @@ def within_bounds(states, deflection, axis: int = -1):
     ``states`` is a state array or a sequence of state blocks (a :class:`~jaxsusp.model.CarState`),
     ``deflection`` the four deflections; each is reduced over its axis ``axis`` (the state /
     corner axis: -1 for a trajectory's (..., N, 14) and (..., N, 4), 0 for batch-last blocks).
+
+    Args:
+      states: a state array or a sequence of state blocks.
+      deflection: the four suspension deflections [m].
+      axis: the state / corner axis each is reduced over.
+
+    Returns:
+      A boolean array, the inputs' shape without ``axis``.
     """
     blocks = states if isinstance(states, (tuple, list)) else (states,)
     ok = jnp.all(jnp.isfinite(blocks[0]), axis=axis)
@@ -489,6 +671,21 @@ def summary(traj, params, *, warmup: float = 0.0, weighted: bool = True) -> dict
       :data:`DIVERGENCE_DEFLECTION` at any sample, warm-up included; every other value of such an
       element is NaN, so it cannot be averaged in) and ``diverged_step`` (the first such sample,
       -1 if none): the same flags as the streaming metrics (:func:`jaxsusp.simulate_metrics`).
+
+    Args:
+      traj: a :class:`~jaxsusp.Trajectory` (any batch shape).
+      params: the car's :class:`~jaxsusp.VehicleParams` (for the tyre's stiffness and static load).
+      warmup: seconds dropped at the start [s], static.
+      weighted: compute the ISO 2631-1 weighted metrics (False: leave them out).
+
+    Returns:
+      A dict of arrays, keys :data:`SUMMARY_UNITS` (the weighted ones only with ``weighted``) plus
+      ``diverged`` and ``diverged_step``, each of the trajectory's batch shape.
+
+    Raises:
+      TypeError: ``traj`` not a trajectory, ``params`` not a ``VehicleParams``, or ``weighted``
+        not a bool.
+      ValueError: a warm-up that is traced, negative, not finite, or not shorter than the run.
     """
     if not (hasattr(traj, "t") and hasattr(traj, "dt")):       # swapped arguments: a VehicleParams has neither
         raise TypeError(f"traj = {type(traj).__name__} must be a jaxsusp.Trajectory (what js.simulate returns); "
