@@ -24,16 +24,33 @@ DIVERGENCE_DEFLECTION = metrics.DIVERGENCE_DEFLECTION   #: [m], shared with metr
 
 
 def band_name(signal: str, band) -> str:
+    """The metric key of a band's RMS, e.g. ``heave_acc_band_10_20_rms``.
+
+    Args:
+      signal: ``"heave"``, ``"pitch"`` or ``"roll"``.
+      band: ``(f_lo, f_hi)`` [Hz]; a decimal point is written ``p``.
+
+    Returns:
+      The key.
+    """
     lo, hi = band
     fmt = lambda f: f"{f:g}".replace(".", "p")  # noqa: E731
     return f"{signal}_acc_band_{fmt(lo)}_{fmt(hi)}_rms"
 
 
 def bands_problem(bands, dt: float) -> str | None:
-    """Why ``bands`` is not a sequence of frequency bands ``(f_lo, f_hi)`` [Hz] with
-    ``0 <= f_lo < f_hi < 1 / (2 dt)`` (below the Nyquist frequency of the step ``dt`` [s]), else
-    None. The one check of :func:`jaxsusp.simulate_metrics` and the sweep files; the message names
-    the offending band by its index and ends with what is allowed."""
+    """Why ``bands`` is not a valid sequence of frequency bands, else None.
+
+    The one check of :func:`jaxsusp.simulate_metrics` and the sweep files: bands ``(f_lo, f_hi)``
+    [Hz] with ``0 <= f_lo < f_hi < 1 / (2 dt)`` (below the Nyquist frequency), each given once.
+
+    Args:
+      bands: the bands to check, a sequence of pairs [Hz] (static).
+      dt: the step [s].
+
+    Returns:
+      None, or a message naming the offending band by its index and ending with what is allowed.
+    """
     nyquist = 0.5 / dt
     allowed = (f"allowed: a sequence of (f_lo, f_hi) pairs [Hz] with 0 <= f_lo < f_hi < fs/2 = "
                f"{nyquist:g} Hz, e.g. ((0.0, 5.0), (10.0, 20.0))")
@@ -67,12 +84,16 @@ def streaming_summary(params, n_steps: int, dt: float, *, warmup: float = 0.0,
     Args:
       params: the plant's batch-last :class:`~jaxsusp.VehicleParams`.
       n_steps: number of integration steps (the rollout visits ``n_steps + 1`` samples).
-      dt: step [s]; ``warmup`` [s] is dropped from every statistic (filters still run through it).
+      dt: step [s].
+      warmup: seconds dropped from every statistic [s], static (filters still run through it).
       weighted: include the ISO 2631-1 weighted RMS and VDV.
       bands: frequency bands [Hz]; for each, the RMS of heave, pitch and roll acceleration after a
         8th-order Butterworth band filter (:func:`metrics.band_sos`): a streaming estimate of the
-        band energy (the filter skirts make it read a few % below the exact band RMS of the record's
-        spectrum; see ``band_sos``).
+        band energy (the filter skirts make it read slightly below the exact band RMS of the
+        record's spectrum; see ``band_sos``).
+      travel_limit: suspension travel [m] for ``travel_excess_rms`` (None: not computed).
+      force_limit: actuator force [N] for ``force_excess_rms`` (None: not computed).
+
     Returns:
       ``(init, update, finalize)``; ``finalize(acc)`` returns a dict of (B,) arrays with the keys of
       :func:`metrics.summary`, the band RMS values (:func:`band_name`), ``diverged`` (1.0 where any
@@ -81,6 +102,10 @@ def streaming_summary(params, n_steps: int, dt: float, *, warmup: float = 0.0,
       ``travel_excess_rms``, the RMS over time of ``max(|d_i| - limit, 0)`` (worst corner), and with
       ``force_limit`` [N] ``force_excess_rms`` likewise for the actuator forces: smooth (C1)
       measures of a limit's violation, for tuning penalties (a peak has a gradient at one sample only).
+
+    Raises:
+      ValueError: a warm-up that is traced, negative, not finite, or not shorter than the run, or
+        a band outside ``(0, 1 / (2 dt))``.
     """
     fs = 1.0 / dt
     problem = warmup_problem(warmup, dt, n_steps)
