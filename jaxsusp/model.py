@@ -50,6 +50,7 @@ class CarState(NamedTuple):
 
     @classmethod
     def zeros(cls, batch_shape=(), dtype=None) -> "CarState":
+        """The car at rest, every block zero with trailing axes ``batch_shape``."""
         z = lambda n: jnp.zeros((n,) + tuple(batch_shape), dtype)  # noqa: E731
         return cls(z(3), z(4), z(3), z(4))
 
@@ -64,9 +65,9 @@ class CarMatrices(NamedTuple):
     :meth:`VehicleParams.static_wheel_load`.
     """
 
-    P: jax.Array
-    G: jax.Array
-    inv_mu: jax.Array
+    P: jax.Array             #: (4, 3, ...) body coordinates to corner heights
+    G: jax.Array             #: (3, 4, ...) suspension forces to body accelerations [per kg, kg m^2]
+    inv_mu: jax.Array        #: 1 / m_u [1/kg], a scalar or (4, ...)
     static_load: jax.Array   #: static wheel loads F_s [N], (4, ...): the one-sided tyre's preload
 
 
@@ -84,7 +85,14 @@ def _trailing(a, like):
 
 
 def car_matrices(p: VehicleParams) -> CarMatrices:
-    """Build :class:`CarMatrices` from the parameters."""
+    """Build :class:`CarMatrices` from the parameters.
+
+    Args:
+      p: vehicle parameters (scalar or batch-last leaves).
+
+    Returns:
+      The geometry and inertia matrices of :class:`CarMatrices`.
+    """
     a, b, h = _single(p.a), _single(p.b), _single(p.l) / 2
     m, Jy, Jx = _single(p.m), _single(p.Jy), _single(p.Jx)
     a, b, h, m, Jy, Jx = jnp.broadcast_arrays(a, b, h, m, Jy, Jx)
@@ -97,7 +105,16 @@ def car_matrices(p: VehicleParams) -> CarMatrices:
 
 
 def corner_heights(p: VehicleParams, body, mats: CarMatrices | None = None):
-    """Body heights above the four suspensions, ``z_i = P @ [z, theta, phi]`` (eqs 7-8) [m]."""
+    """Body heights above the four suspensions, ``z_i = P @ [z, theta, phi]`` (eqs 7-8) [m].
+
+    Args:
+      p: vehicle parameters.
+      body: body heave [m], pitch and roll [rad], shape (3, ...).
+      mats: optional precomputed :func:`car_matrices`.
+
+    Returns:
+      The corner heights, shape (4, ...) [m] (FL, FR, RL, RR).
+    """
     mats = car_matrices(p) if mats is None else mats
     return matvec(mats.P, body)
 
@@ -106,6 +123,14 @@ def suspension_deflection(p: VehicleParams, x: CarState, mats: CarMatrices | Non
     """Suspension deflection ``d_i = z_i - zu_i`` [m] and its rate ``v_i`` [m/s], each (4, ...).
 
     Positive deflection is extension (rebound).
+
+    Args:
+      p: vehicle parameters.
+      x: state blocks.
+      mats: optional precomputed :func:`car_matrices`.
+
+    Returns:
+      ``(d, v)``: deflection [m] and deflection rate [m/s], each shape (4, ...).
     """
     mats = car_matrices(p) if mats is None else mats
     d = matvec(mats.P, x.body) - x.wheel
@@ -119,6 +144,15 @@ def suspension_force(p: VehicleParams, d, v, u):
     ``F = ks d + kn d^3 + c1 v + c2 |v| + c3 sqrt(|v|) sgn(v) - U``. The ``c2 |v|`` term makes the
     damper asymmetric (c1 + c2 in rebound, c1 - c2 in compression). The square root is the smooth
     :func:`~jaxsusp._math.signed_sqrt` with ``p.damper_eps``, so gradients are finite at rest.
+
+    Args:
+      p: vehicle parameters.
+      d: suspension deflection [m], shape (4, ...).
+      v: deflection rate [m/s], shape (4, ...).
+      u: actuator force [N], shape (4, ...).
+
+    Returns:
+      The suspension forces, shape (4, ...) [N].
     """
     return (p.ks * d + p.kn * (d * d * d) + p.c1 * v + p.c2 * jnp.abs(v)
             + p.c3 * signed_sqrt(v, p.damper_eps) - u)
@@ -140,6 +174,14 @@ def tyre_force(p: VehicleParams, zt, static_load):
     ``F_s - kt zt`` cannot turn negative: ``w softplus((F_s - kt zt) / w) - F_s`` with
     ``w = TYRE_CONTACT_SMOOTHING F_s`` (exactly ``-kt zt`` in contact, ``-F_s`` in flight, a smooth
     corner of width w between, so gradients stay finite through touch-down).
+
+    Args:
+      p: vehicle parameters.
+      zt: tyre deflection ``zu_i - q_i`` [m], shape (4, ...).
+      static_load: static wheel loads F_s [N], shape (4, ...).
+
+    Returns:
+      The dynamic tyre forces, shape (4, ...) [N].
     """
     if not p.tyre_liftoff:
         return -p.kt * zt
@@ -157,6 +199,15 @@ def actuator_force(p: VehicleParams, f0, command, s: float):
     independent of the car's motion, so the rollout evaluates it in closed form at RK4's stage
     times rather than integrating it). ``tau = 0`` is the ideal actuator (``U = U_c`` from the start
     of the step). ``s`` is a static number of seconds, 0 <= s.
+
+    Args:
+      p: vehicle parameters (for ``actuator_tau``).
+      f0: delivered force at the step's start [N], shape (4, ...).
+      command: the held command ``U_c`` [N], shape (4, ...).
+      s: seconds into the step, static, >= 0.
+
+    Returns:
+      The delivered force, shape (4, ...) [N].
     """
     lagging, tau_safe = positive_or_one(p.actuator_tau)
     start = jnp.where(lagging, f0, command)
@@ -176,6 +227,10 @@ def state_derivative(p: VehicleParams, x: CarState, u, q, mats: CarMatrices | No
         force, :func:`actuator_force`, not its command).
       q: road heights under the wheels [m], shape (4, ...).
       mats: optional precomputed :func:`car_matrices` (the rollout computes them once).
+
+    Returns:
+      The derivative as state blocks: body and wheel rates [m/s, rad/s] and accelerations
+      [m/s^2, rad/s^2].
     """
     mats = car_matrices(p) if mats is None else mats
     d, v = suspension_deflection(p, x, mats)
@@ -194,9 +249,12 @@ def dynamics(params: VehicleParams, x, u, q):
       u: actuator forces (4,) [N] (or a scalar, the same at every corner).
       q: road heights under the four wheels (4,) [m] (or a scalar).
 
-    Raises ``ValueError`` when the leading axes are not 14, 4 and 4.
     Returns:
-      dx (14,): ``[dz, dtheta, dphi, dzu1..4, ddz, ddtheta, ddphi, ddzu1..4]``.
+      dx (14,) (or (14, B)): ``[dz, dtheta, dphi, dzu1..4, ddz, ddtheta, ddphi, ddzu1..4]``
+      [m/s, rad/s, m/s^2, rad/s^2].
+
+    Raises:
+      ValueError: the leading axes are not 14, 4 and 4.
     """
     x = jnp.asarray(x)
     if x.ndim < 1 or x.shape[0] != N_STATES:
@@ -220,8 +278,16 @@ def linearize(params: VehicleParams):
 
     The spring's cubic term and the ``c2 |v|`` and ``c3 sqrt(|v|)`` damper terms are dropped (the
     cubic has zero slope at rest; the two damper terms have no linearisation at v = 0), leaving the
-    linear spring ``ks`` and damper ``c1``. Scalar parameters; returns jnp arrays (14, 14),
-    (14, 4), (14, 4), differentiable with respect to every parameter.
+    linear spring ``ks`` and damper ``c1``. Differentiable with respect to every parameter.
+
+    Args:
+      params: vehicle parameters with scalar leaves.
+
+    Returns:
+      ``(A, B, E)``: jnp arrays (14, 14), (14, 4) [per N] and (14, 4) [per m of road].
+
+    Raises:
+      ValueError: a concrete parameter out of range (:meth:`VehicleParams.validate`).
     """
     mats = car_matrices(params.validate())   # concrete fields only: traced ones pass
     P, G = mats.P, mats.G
@@ -244,6 +310,15 @@ def modal_frequencies(params: VehicleParams):
     From the generalised eigenproblem ``K phi = w^2 M phi`` of the 7 degrees of freedom (the
     stiffness block of :func:`linearize`): heave, pitch and roll near 1 Hz, four wheel-hop modes near
     12 Hz for the article's car.
+
+    Args:
+      params: vehicle parameters with scalar, concrete leaves.
+
+    Returns:
+      A numpy array (7,) [Hz], ascending.
+
+    Raises:
+      ValueError: a parameter out of range (:meth:`VehicleParams.validate`).
     """
     import numpy as np
 
@@ -254,12 +329,23 @@ def modal_frequencies(params: VehicleParams):
 
 
 def energy(p: VehicleParams, x: CarState, q, mats: CarMatrices | None = None):
-    """Mechanical energy [J]: kinetic energy of body (heave, pitch, roll) and wheels, plus the
-    potential of the springs (``ks d^2/2 + kn d^4/4``) and tyres (``kt (zu - q)^2 / 2``).
+    """Mechanical energy [J] of the car: kinetic energy plus spring and tyre potential.
 
-    With ``p.tyre_liftoff`` the tyre's potential is that of the hard one-sided contact: ``kt zt^2/2``
-    in contact, ``F_s zt - F_s^2 / (2 kt)`` in flight (the preload's work; the contact smoothing of
-    :func:`tyre_force` changes it by at most ~``w^2 / kt``, a few mJ)."""
+    Kinetic energy of body (heave, pitch, roll) and wheels, plus the potential of the springs
+    (``ks d^2/2 + kn d^4/4``) and tyres (``kt (zu - q)^2 / 2``). With ``p.tyre_liftoff`` the tyre's
+    potential is that of the hard one-sided contact: ``kt zt^2/2`` in contact,
+    ``F_s zt - F_s^2 / (2 kt)`` in flight (the preload's work; the contact smoothing of
+    :func:`tyre_force` changes it by at most ~``w^2 / kt``, a few mJ).
+
+    Args:
+      p: vehicle parameters.
+      x: state blocks.
+      q: road heights under the wheels [m], shape (4, ...).
+      mats: optional precomputed :func:`car_matrices`.
+
+    Returns:
+      The energy [J], the batch shape.
+    """
     mats = car_matrices(p) if mats is None else mats
     d, _ = suspension_deflection(p, x, mats)
     dz, dth, dph = x.body_rate[0], x.body_rate[1], x.body_rate[2]
