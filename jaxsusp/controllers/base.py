@@ -103,7 +103,14 @@ class Designed(Controller):
 
 
 def designed(controller: Controller) -> Designed:
-    """``controller`` (one car: no batch axes) with its design step run once, as :class:`Designed`."""
+    """``controller`` with its design step run once, as :class:`Designed`.
+
+    Args:
+      controller: a controller for one car (no batch axes).
+
+    Returns:
+      The designed controller, in the batch-leading layout of one car.
+    """
     nds = event_ndims(controller)
     ready = _prepare_one(to_batch_last(controller, nds, ()))
     # back to the batch-leading layout of one car: the trailing size-1 batch axis dropped, and the

@@ -31,7 +31,16 @@ def log_memberships(xi, centres, widths):
 
 
 def memberships(xi, centres, widths):
-    """The Gaussian memberships ``F(x)`` of eq 31, (n_out, 2, n_mf, B)."""
+    """The Gaussian memberships ``F(x)`` of eq 31.
+
+    Args:
+      xi: inputs (error, error rate), shape (n_out, 2, B).
+      centres: the centres p, shape (n_out, 2, n_mf) or with a trailing batch axis B.
+      widths: the widths q, shape (n_out, 2, n_mf) or with a trailing batch axis B.
+
+    Returns:
+      The memberships, shape (n_out, 2, n_mf, B), in ``(0, 1]``.
+    """
     return jnp.exp(log_memberships(xi, centres, widths))
 
 
@@ -47,7 +56,13 @@ def firing_strengths(xi, centres, widths):
     it does (float32: 13 widths from every centre), and its derivative ``-prod / sum^2`` overflows
     before that, which made float32 gradients NaN on rare roads.
 
-    Returns (n_out, n_mf**2, B); they sum to one over the rules.
+    Args:
+      xi: inputs (error, error rate), shape (n_out, 2, B).
+      centres: the centres p, shape (n_out, 2, n_mf) or with a trailing batch axis B.
+      widths: the widths q, shape (n_out, 2, n_mf) or with a trailing batch axis B.
+
+    Returns:
+      The strengths, shape (n_out, n_mf**2, B); they sum to one over the rules.
     """
     log_m = log_memberships(xi, centres, widths)
     # the shift cancels in the quotient: no gradient needs to flow through it
@@ -58,7 +73,15 @@ def firing_strengths(xi, centres, widths):
 
 
 def estimate(w, mu):
-    """Fuzzy estimate ``D_hat_i = w_i^T mu_i`` (eq 32), shape (n_out, B)."""
+    """Fuzzy estimate ``D_hat_i = w_i^T mu_i`` (eq 32).
+
+    Args:
+      w: weights, shape (n_out, n_rules, B).
+      mu: rule strengths, shape (n_out, n_rules, B).
+
+    Returns:
+      The estimate, shape (n_out, B).
+    """
     return jnp.sum(w * mu, axis=1)
 
 
@@ -67,8 +90,15 @@ def adapt(w, mu, sigma, rate, bound, dt):
     ``||w_i|| <= M0`` (eq 34).
 
     Args:
-      w: weights (n_out, n_rules, B); mu: strengths (n_out, n_rules, B); sigma: (n_out, B);
-      rate: lambda_mu; bound: M0; dt: the control period [s].
+      w: weights, shape (n_out, n_rules, B).
+      mu: rule strengths, shape (n_out, n_rules, B).
+      sigma: the sliding variables, shape (n_out, B).
+      rate: the adaptation rate lambda_mu.
+      bound: the norm bound M0 of each output's weights.
+      dt: the control period [s].
+
+    Returns:
+      The new weights, shape (n_out, n_rules, B).
     """
     w = w + dt * rate * mu * sigma[:, None, :]
     # written with the squared norm: sqrt'(0) is infinite and the weights start at zero
@@ -80,7 +110,12 @@ def adapt(w, mu, sigma, rate, bound, dt):
 def default_centres(spans, n_mf: int = 5):
     """Centres evenly spread over ``[-span, span]`` and widths ``span / (n_mf - 1) * 2``.
 
-    Args: spans (n_out, 2): the half-range of each input. Returns (centres, widths), (n_out, 2, n_mf).
+    Args:
+      spans: the half-range of each input, shape (n_out, 2) (units of the input).
+      n_mf: memberships per input.
+
+    Returns:
+      ``(centres, widths)``, each shape (n_out, 2, n_mf).
     """
     spans = jnp.asarray(spans)
     grid = jnp.linspace(-1.0, 1.0, n_mf)

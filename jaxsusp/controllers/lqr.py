@@ -45,7 +45,17 @@ def solve_care(A, B, Q, R, N=None, iterations: int = 30):
     Newton-Kleinman from the stabilising initial gain ``K0 = -R^-1 N'`` (i.e. u = 0, the open loop,
     which must be stable): each iteration solves ``Acl' P + P Acl + Qk = 0`` exactly; convergence is
     quadratic, ``iterations`` is fixed so the whole solve is a differentiable, jit-able program.
-    Returns ``(P, K)`` with the optimal feedback ``u = -K x``.
+
+    Args:
+      A: state matrix (n, n); the open loop must be stable.
+      B: input matrix (n, m).
+      Q: state weight (n, n), symmetric positive semi-definite.
+      R: input weight (m, m), symmetric positive definite.
+      N: cross weight (n, m) (default zero).
+      iterations: Newton-Kleinman iterations, static.
+
+    Returns:
+      ``(P, K)``: the solution (n, n) and the optimal feedback gain (m, n), ``u = -K x``.
     """
     n = A.shape[0]
     N = jnp.zeros((n, B.shape[1]), A.dtype) if N is None else N
@@ -104,9 +114,23 @@ def _lagged_design(A, B, C, D, tau):
 
 
 def lqr_gain(model, w_acc, w_defl, w_tyre, w_force, travel, force_scale, speed, f0):
-    """Optimal gain for one car: (4, 18) for an ideal actuator (``model.actuator_tau`` None), (4, 22)
-    on ``[x, q, U]`` for a lagging one (tau = 0: the ideal gain, zero on U). Weights are
-    dimensionless (see the module docstring)."""
+    """Optimal LQR gain for one car.
+
+    Args:
+      model: the design car (scalar leaves), usually ``params.linear()``.
+      w_acc: weights on heave, pitch, roll acceleration (3,), per 1 m/s^2 and 1 rad/s^2.
+      w_defl: weight on suspension deflection, per ``travel`` (scalar or (4,)).
+      w_tyre: weight on tyre deflection, per a third of the static load's (scalar or (4,)).
+      w_force: weight on actuator force, per ``force_scale``.
+      travel: normalising suspension travel [m].
+      force_scale: normalising force [N].
+      speed: the road model's speed [m/s].
+      f0: the road model's spatial cut-off [cycles/m].
+
+    Returns:
+      The gain: (4, 18) on ``[x, q]`` for an ideal actuator (``model.actuator_tau`` None), (4, 22)
+      on ``[x, q, U]`` for a lagging one (tau = 0: the ideal gain, zero on U) [N per unit state].
+    """
     A, B, C, D = _design_matrices(model, speed, f0)
     static = model.static_wheel_load()
     tyre_scale = static / (3.0 * model.kt)
@@ -179,18 +203,37 @@ def lqr(params: VehicleParams | None = None, *, heave=1.0, pitch=1.0, roll=1.0, 
     """LQR baseline designed on ``params.linear()`` (default the article's car).
 
     The design keeps the car's ``actuator_tau``: on a car with lagging actuators it is the 22-state
-    design of the module docstring (``model_actuator_tau="car"``, the default). ``None`` or 0 designs
-    for ideal actuators, any other value for the lag given [s].
-
-    Weights (dimensionless, on normalised outputs): ``heave``, ``pitch``, ``roll`` body
-    accelerations [per 1 m/s^2, 1 rad/s^2], ``susp_defl`` [per ``travel``], ``tyre_defl`` [per the
-    tyre deflection of a third of the static wheel load], ``force`` [per ``force_scale``].
-    ``speed`` and ``f0`` set the road model's corner ``2 pi f0 v``.
+    design of the module docstring. The weights are dimensionless, on normalised outputs (every
+    weight may be an array of leading batch axes).
 
     The default ``force = 1`` keeps the loop within an actuator's reach; a much cheaper force buys
     little comfort for a fast closed-loop mode and a force no actuator delivers, so watch
     ``force_rate_rms`` when lowering it (the default's force and force rate:
     docs/findings.md#the-articles-comparison-reproduced).
+
+    Args:
+      params: the car the controller is designed for (default :meth:`VehicleParams.paper`).
+      heave: weight on body heave acceleration, per 1 m/s^2.
+      pitch: weight on body pitch acceleration, per 1 rad/s^2.
+      roll: weight on body roll acceleration, per 1 rad/s^2.
+      susp_defl: weight on suspension deflection, per ``travel``.
+      tyre_defl: weight on tyre deflection, per the tyre deflection of a third of the static
+        wheel load.
+      force: weight on actuator force, per ``force_scale``.
+      travel: normalising suspension travel [m].
+      force_scale: normalising actuator force [N].
+      speed: the road model's speed ``v`` [m/s]; with ``f0`` it sets the corner ``2 pi f0 v``.
+      f0: the road model's spatial cut-off [cycles/m].
+      u_max: actuator force limit [N] (None: unlimited).
+      model_actuator_tau: the lag the design assumes: ``"car"`` (default) the car's own, ``None``
+        or 0 ideal actuators, any other value the lag given [s].
+
+    Returns:
+      The controller (its gain is computed by :meth:`LQR.prepare`).
+
+    Raises:
+      TypeError: a non-real weight or scale, or ``params`` not a ``VehicleParams``.
+      ValueError: a negative or non-finite ``model_actuator_tau``.
     """
     params = VehicleParams.paper() if params is None else check_model("lqr", params, "params")
     f = jnp.result_type(float)

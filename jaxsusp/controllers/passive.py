@@ -21,5 +21,9 @@ class Passive(Controller):
 
 
 def passive() -> Passive:
-    """The passive suspension (article's baseline)."""
+    """The passive suspension (article's baseline).
+
+    Returns:
+      The controller (no parameters; its force is zero).
+    """
     return Passive()

@@ -57,6 +57,8 @@ DEFAULT_SPANS = ((1.2e-3, 9e-3), (5e-4, 1e-2), (2.6e-3, 2.4e-2))
 
 
 class PSMCState(NamedTuple):
+    """The controller's state, batch-last (B cars)."""
+
     int_e: jax.Array      #: (3, B) integral of the tracking error
     w: jax.Array          #: (3, 25, B) fuzzy weights
     y_r: jax.Array        #: (3, B) reference
@@ -69,17 +71,36 @@ class PSMCState(NamedTuple):
 
 
 def predictive_gain(G, Q, R, T):
-    """``K = (T^2 G' Q G + R)^-1 T^2 G' Q`` (eq 48), for one car: G (3, 4), Q (3,), R (4,)."""
+    """The predictive gain ``K = (T^2 G' Q G + R)^-1 T^2 G' Q`` (eq 48), for one car.
+
+    Args:
+      G: forces to body accelerations, shape (3, 4).
+      Q: weights on the predicted sliding variable, shape (3,).
+      R: weights on the actuator forces, shape (4,).
+      T: prediction horizon [s].
+
+    Returns:
+      The gain, shape (4, 3).
+    """
     GtQ = G.T * Q[None, :]
     H = T * T * GtQ @ G + jnp.diag(R)
     return jnp.linalg.solve(H, T * T * GtQ)
 
 
 def lag_factor(tau, T):
-    """``a = 1 - (tau/T)(1 - exp(-T/tau))``: the share of a held command that a first-order actuator
-    of time constant ``tau`` [s] delivers on average over the horizon ``T`` [s] (the rest,
-    ``1 - a``, is the force it already delivers). ``a = 1`` at ``tau = 0`` (ideal), ``a ~ T/(2 tau)``
-    for ``tau >> T``."""
+    """``a = 1 - (tau/T)(1 - exp(-T/tau))``, the share of a held command delivered over the horizon.
+
+    The share that a first-order actuator of time constant ``tau`` delivers on average over the
+    horizon ``T`` (the rest, ``1 - a``, is the force it already delivers). ``a = 1`` at ``tau = 0``
+    (ideal), ``a ~ T/(2 tau)`` for ``tau >> T``.
+
+    Args:
+      tau: actuator time constant [s], any shape (0: ideal).
+      T: prediction horizon [s].
+
+    Returns:
+      ``a`` (dimensionless, in ``(0, 1]``), ``tau``'s shape.
+    """
     lagging, tau_safe = positive_or_one(tau)
     return jnp.where(lagging, 1.0 + (tau_safe / T) * jnp.expm1(-T / tau_safe), 1.0)
 
@@ -234,6 +255,14 @@ def psmc(params: VehicleParams | None = None, **overrides) -> PSMC:
         0.7 Hz, zeta 0.707 low-pass of the wheels' attitude, ``u_max = 3000 N``, no groundhook.
         The 0.7 Hz reference balances heave against pitch and travel; a zero reference (hold the
         body level) needs much more suspension travel.
+
+    Returns:
+      The controller (its gain is computed by :meth:`PSMC.prepare`).
+
+    Raises:
+      ValueError: an override that is not a field of :class:`PSMC`, or a negative or non-finite
+        ``model_actuator_tau``.
+      TypeError: ``params`` or ``model`` not a ``VehicleParams``.
     """
     params = VehicleParams.paper() if params is None else check_model("psmc", params, "params")
     model = overrides.pop("model", None)

@@ -61,6 +61,13 @@ def skyhook(c_sky=3000.0, ideal: bool = False, u_max=None, model: VehicleParams 
       ideal: False for the add-on form, True for the ideal form that cancels c1.
       u_max: optional actuator force limit [N].
       model: the controller's car; default :meth:`VehicleParams.paper`.
+
+    Returns:
+      The controller.
+
+    Raises:
+      TypeError: a non-real ``c_sky`` or ``u_max``, a non-bool ``ideal``, or a ``model`` that is
+        not a ``VehicleParams``.
     """
     model = VehicleParams.paper() if model is None else check_model("skyhook", model)
     c_sky = real_array("skyhook", "c_sky", c_sky)
