@@ -43,10 +43,6 @@ ISO8608_CLASSES: dict[str, float] = {
 #: and ``"independent"`` (four independent tracks, the article's literal reading).
 LAYOUTS = ("delayed", "independent")
 
-#: Rollouts of every road in :func:`jaxsusp.reproduce.reproduce`: the five compared controllers, and
-#: three of them again with the tyre that can leave the road.
-
-
 class ConfigError(ValueError):
     """A bad experiment file: the message starts with ``file:line: key:``."""
 

@@ -58,9 +58,17 @@ HISTORY_WINDOW = 3.0
 
 
 def article_road(cfg: ReproduceConfig) -> bool:
-    """Whether ``cfg`` is the article's setting, the only one its values (:data:`ARTICLE`) can be
-    compared with: its road (:data:`ARTICLE_ROAD`: the same Gd(n0), speed and layout) and its ideal
-    actuators (no ``actuator_tau``, or 0)."""
+    """Whether ``cfg`` is the article's setting, the only one its values (:data:`ARTICLE`) apply to.
+
+    The article's road (:data:`ARTICLE_ROAD`: the same Gd(n0), speed and layout) and its ideal
+    actuators (no ``actuator_tau``, or 0).
+
+    Args:
+      cfg: the settings.
+
+    Returns:
+      True on the article's setting.
+    """
     return _not_the_article(cfg) is None
 
 
@@ -81,7 +89,15 @@ def _article_road_text() -> str:
 
 
 def article_controllers(car: VehicleParams, cfg: ReproduceConfig) -> dict:
-    """The compared controllers, by display name."""
+    """The compared controllers, by display name.
+
+    Args:
+      car: the car they are designed for.
+      cfg: the settings (force limit, Skyhook's ``c_sky``, speed, travel, the road-holding R).
+
+    Returns:
+      ``{name: controller}`` for passive, skyhook, psmc, lqr and psmc-roadholding.
+    """
     return {
         "passive": controllers.passive(),
         "skyhook": controllers.skyhook(cfg.c_sky, ideal=True, u_max=cfg.u_max, model=car),
@@ -111,13 +127,19 @@ def _roads(cfg: ReproduceConfig, n: int, dtype):
 
 def reproduce(out_dir: str, cfg: ReproduceConfig | None = None, *, progress: bool = True,
               allow_long: bool = False) -> dict:
-    """Run the comparison and write every artefact into ``out_dir``; returns the results dict.
+    """Run the comparison and write every artefact into ``out_dir``.
 
     Args:
         out_dir: the output directory (created if missing).
         cfg: the settings (default :class:`ReproduceConfig`).
         progress: show the stages on stderr.
         allow_long: run even where the work exceeds :data:`jaxsusp.limits.MAX_CAR_STEPS` car-steps.
+
+    Returns:
+        The results (also written to ``results.json``): ``config``, ``article_road``, ``table``
+        (per controller and metric: mean, percentiles, 95% interval over the roads), ``timing_s``,
+        ``diverged`` (count per controller), ``bands`` (band RMS means), ``tradeoff``,
+        ``tyre_liftoff`` and ``wall_time_s``.
 
     Raises:
         ValueError: a bad setting, or (:class:`jaxsusp.limits.LimitError`) a run beyond the limits

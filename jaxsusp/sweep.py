@@ -177,6 +177,8 @@ class GridPoint:
 
 @dataclasses.dataclass(frozen=True)
 class SweepDefinition:
+    """A validated sweep file: its settings and the grid points (:func:`load_sweep`)."""
+
     path: str
     text: str
     name: str
@@ -289,7 +291,19 @@ def _controller_problem(kind: str, cp: tuple) -> tuple | None:
 
 
 def load_sweep(path) -> SweepDefinition:
-    """Parse and validate a sweep file; every error names the key and the line."""
+    """Parse and validate a sweep file (docs/sweeps.md).
+
+    Args:
+      path: the sweep file (TOML).
+
+    Returns:
+      The definition, its grid expanded into points.
+
+    Raises:
+      jaxsusp.config.ConfigError: (a ``ValueError``) a bad file; every message names the file,
+        the line and the key.
+      OSError: the file cannot be read.
+    """
     doc = config.load(path)
     data = doc.data
     for key in data:
