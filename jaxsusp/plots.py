@@ -62,11 +62,18 @@ def time_histories(t, series: Mapping[str, Mapping[str, object]], channels: Sequ
         lacks a channel is skipped in that subplot.
       channels: the channels to plot, top to bottom (also the y-axis names).
       units: ``{channel: unit}`` or a sequence aligned with ``channels`` (shown as ``[unit]``).
-      title: figure title.  warmup: shade ``[t0, t0 + warmup]`` [s] as the warm-up.
+      title: figure title.
+      warmup: shade ``[t0, t0 + warmup]`` [s] as the warm-up.
       colors: ``{label: colour}``, so a label keeps its colour across figures (default: the
         colour cycle in the order of ``series``).
       window: ``(t0, t1)`` [s]: plot only this stretch (several labels overlaid over a long run
         are unreadable; a few seconds show each one's shape).
+
+    Returns:
+      The matplotlib figure.
+
+    Raises:
+      ValueError: a ``window`` that holds no sample of ``t``.
     """
     t = np.asarray(t)
     keep = np.ones(t.shape, bool) if window is None else (t >= window[0]) & (t <= window[1])
@@ -102,13 +109,21 @@ def comparison_panels(t, signals: Mapping[str, object], *, ylabel: str = "", tit
     """One signal per label, one panel each (shared axes), so that no trace hides another.
 
     Args:
-      t: (N,) time [s].  signals: ``{label: (N,) array}``, top to bottom.
-      ylabel: y-axis label with its unit.  title: figure title.
+      t: (N,) time [s].
+      signals: ``{label: (N,) array}``, top to bottom.
+      ylabel: y-axis label with its unit.
+      title: figure title.
       reference: a label drawn again, thin and faint, behind every other panel's signal (e.g.
         the passive car).
       window: ``(t0, t1)`` [s]: plot only this stretch (a few seconds show a signal's shape; a
         long run's traces merge into a band).
       colors: ``{label: colour}`` (default: the colour cycle).
+
+    Returns:
+      The matplotlib figure.
+
+    Raises:
+      ValueError: a ``window`` that holds no sample of ``t``.
     """
     t = np.asarray(t)
     keep = np.ones(t.shape, bool) if window is None else (t >= window[0]) & (t <= window[1])
@@ -146,11 +161,18 @@ def psd_comparison(f, pxx: Mapping[str, object], bands=((0.0, 5.0), (10.0, 20.0)
     """Power spectral densities of several signals on one axis, frequency bands shaded.
 
     Args:
-      f: (M,) frequencies [Hz].  pxx: ``{label: (M,) PSD}``.
+      f: (M,) frequencies [Hz].
+      pxx: ``{label: (M,) PSD}`` [unit^2/Hz].
       bands: ``(f_lo, f_hi)`` pairs [Hz] to shade and label (e.g. the body and wheel-hop bands).
       ylabel: y-axis label with its unit, e.g. ``"heave acc. PSD [(m/s^2)^2/Hz]"``.
-      logy: logarithmic PSD axis.  xlim: frequency range (default up to 1.5x the highest band).
+      title: figure title.
+      logy: logarithmic PSD axis.
+      xlabel: x-axis label.
+      xlim: frequency range [Hz] (default: up to 1.5 times the highest band edge).
       colors: ``{label: colour}`` (default: the colour cycle).
+
+    Returns:
+      The matplotlib figure.
     """
     f = np.asarray(f)
     fig = Figure(figsize=(9.0, 4.2), dpi=DPI)
@@ -268,9 +290,24 @@ def tradeoff(x, y, *, labels: Sequence[str] | None = None, points: Mapping[str, 
              xlabel: str = "", ylabel: str = "", title: str | None = None,
              xline: float | None = None, curve_label: str = "swept", curve_color: str = "tab:blue",
              colors: Mapping[str, str] | None = None) -> Figure:
-    """A trade-off curve ``y(x)`` (e.g. comfort against tyre load as a weight varies), optional
-    labelled reference points (other controllers, coloured by ``colors`` ``{name: colour}``) and a
-    vertical criterion line at ``xline``."""
+    """A trade-off curve ``y(x)``, optional labelled reference points and a criterion line.
+
+    Args:
+      x: the curve's x values (e.g. tyre load ratio as a weight varies), shape (K,).
+      y: the curve's y values (e.g. comfort), shape (K,).
+      labels: a label per curve point (e.g. the weight), shown where points stand apart.
+      points: reference points ``{name: (x, y)}`` (e.g. other controllers).
+      xlabel: x-axis label with its unit.
+      ylabel: y-axis label with its unit.
+      title: figure title.
+      xline: x of a vertical criterion line (None: none).
+      curve_label: the curve's legend label.
+      curve_color: the curve's colour.
+      colors: ``{name: colour}`` of the reference points (default: the colour cycle).
+
+    Returns:
+      The matplotlib figure.
+    """
     fig = Figure(figsize=(7.5, 5.0), dpi=DPI)
     ax = fig.subplots()
     ax.grid(True, alpha=0.3)
@@ -308,8 +345,20 @@ class _PlainLogFormatter(ticker.LogFormatterSciNotation):
 
 def loss_curves(steps, train, val=(), *, title: str | None = None, others: Mapping[str, tuple] | None = None,
                 logy: bool = True) -> Figure:
-    """Training loss per step, validation loss as markers, and optional other curves
-    ``{label: (steps, values)}`` (e.g. a gradient-free baseline at the same number of rollouts)."""
+    """Training loss per step, validation loss as markers, and optional other curves.
+
+    Args:
+      steps: optimiser steps, shape (K,).
+      train: training loss per step, shape (K,).
+      val: validation losses ``[(step, loss), ...]``.
+      title: figure title.
+      others: other curves ``{label: (steps, values)}`` (e.g. a gradient-free baseline at the
+        same number of rollouts).
+      logy: logarithmic loss axis.
+
+    Returns:
+      The matplotlib figure.
+    """
     fig = Figure(figsize=(8.0, 4.5), dpi=DPI)
     ax = fig.subplots()
     ax.grid(True, which="both", alpha=0.3)
@@ -334,7 +383,18 @@ def loss_curves(steps, train, val=(), *, title: str | None = None, others: Mappi
 
 def fronts(curves: Mapping[str, Sequence[tuple]], *, xlabel: str = "", ylabel: str = "", title: str | None = None,
            xline: float | None = None) -> Figure:
-    """Trade-off fronts ``{label: [(x, y), ...]}``, one line with markers per family."""
+    """Trade-off fronts, one line with markers per family.
+
+    Args:
+      curves: ``{label: [(x, y), ...]}``.
+      xlabel: x-axis label with its unit.
+      ylabel: y-axis label with its unit.
+      title: figure title.
+      xline: x of a vertical criterion line (None: none).
+
+    Returns:
+      The matplotlib figure.
+    """
     fig = Figure(figsize=(7.5, 5.0), dpi=DPI)
     ax = fig.subplots()
     ax.grid(True, alpha=0.3)
