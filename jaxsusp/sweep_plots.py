@@ -117,14 +117,36 @@ def _read_csv(out_dir, name: str) -> list[dict]:
 
 
 def load_summary(out_dir) -> list[dict]:
-    """``<out_dir>/summary.csv`` as a list of dicts, one per grid point (numbers as int/float,
-    empty fields None, ``controller``/``road_class``/``layout`` as text)."""
+    """``<out_dir>/summary.csv`` as a list of dicts, one per grid point.
+
+    Args:
+      out_dir: a sweep's output directory.
+
+    Returns:
+      The rows: numbers as int/float, empty fields None, ``controller``/``road_class``/``layout``
+      as text.
+
+    Raises:
+      ValueError: no ``summary.csv`` (not a finished sweep output directory).
+      jaxsusp.io.BrokenFileError: a ``summary.csv`` that is not UTF-8 CSV with whole rows.
+    """
     return _read_csv(out_dir, "summary.csv")
 
 
 def load_results(out_dir) -> list[dict]:
-    """``<out_dir>/results.csv`` as a list of dicts, one per grid point x realisation (as
-    :func:`load_summary`; ``diverged`` is 0/1, a diverged element's metrics are NaN)."""
+    """``<out_dir>/results.csv`` as a list of dicts, one per grid point x realisation.
+
+    Args:
+      out_dir: a sweep's output directory.
+
+    Returns:
+      The rows, typed as :func:`load_summary`'s; ``diverged`` is 0/1, a diverged element's
+      metrics are NaN.
+
+    Raises:
+      ValueError: no ``results.csv`` (not a finished sweep output directory).
+      jaxsusp.io.BrokenFileError: a ``results.csv`` that is not UTF-8 CSV with whole rows.
+    """
     return _read_csv(out_dir, "results.csv")
 
 
@@ -132,7 +154,14 @@ def load_results(out_dir) -> list[dict]:
 
 
 def metric_unit(metric: str) -> str | None:
-    """The unit of a metric name (band RMS values take their acceleration's); None if unknown."""
+    """The unit of a metric name (band RMS values take their acceleration's).
+
+    Args:
+      metric: a metric name, e.g. ``"heave_acc_rms"``.
+
+    Returns:
+      The unit, e.g. ``"m/s^2"``, or None if unknown.
+    """
     if metric in SUMMARY_UNITS:
         return SUMMARY_UNITS[metric]
     m = _BAND.match(metric)
@@ -160,7 +189,14 @@ def _axis_label(metric: str) -> str:
 
 
 def available_metrics(rows: Sequence[Mapping]) -> list[str]:
-    """The metric names a summary has (columns ``<metric>_mean``)."""
+    """The metric names a summary has (columns ``<metric>_mean``).
+
+    Args:
+      rows: summary rows (:func:`load_summary`).
+
+    Returns:
+      The metric names, in column order.
+    """
     keys = rows[0].keys() if rows else ()
     return [k[:-5] for k in keys if k.endswith("_mean")]
 
@@ -201,9 +237,18 @@ def _param_columns(rows: Sequence[Mapping]) -> list[str]:
 
 
 def line_labels(rows: Sequence[Mapping]) -> list[str]:
-    """A line label per row: the controller label, then ``name=value`` for every controller
-    parameter, vehicle field or layout that varies among the rows of that controller label
-    (``"skyhook-ideal c_sky=2000"``, ``"passive m=1600"``)."""
+    """A line label per row: the controller label and what varies among its rows.
+
+    After the controller label, ``name=value`` for every controller parameter, vehicle field or
+    layout that varies among the rows of that controller label (``"skyhook-ideal c_sky=2000"``,
+    ``"passive m=1600"``).
+
+    Args:
+      rows: summary or result rows.
+
+    Returns:
+      One label per row.
+    """
     cols = _param_columns(rows)
     by_ctrl: dict[str, list[Mapping]] = {}
     for r in rows:
@@ -245,6 +290,15 @@ def improvement_table(rows: Sequence[Mapping], metric: str = "heave_acc_rms", ba
     same roads, by common random numbers). A ratio < 1 means a lower (better) value than the
     baseline; NaN where the baseline is missing, zero or not finite. The baseline's own lines are
     left out unless ``include_baseline`` (they are 1 by construction: a check).
+
+    Args:
+      rows: summary rows (:func:`load_summary`).
+      metric: the metric name.
+      baseline: the baseline's controller label.
+      include_baseline: keep the baseline's own lines.
+
+    Returns:
+      The ratios (dimensionless).
     """
     _check(rows, metric)
     controllers = list(dict.fromkeys(r["controller"] for r in rows))
@@ -289,8 +343,18 @@ def _num(x) -> float:
 
 def metric_vs_speed(summary_rows: Sequence[Mapping], metric: str = "heave_acc_rms",
                     title: str | None = None) -> Figure:
-    """The mean of ``metric`` against speed: one subplot per road class (smoothest first), one
-    line per controller configuration, its 95% confidence interval of the mean shaded."""
+    """The mean of ``metric`` against speed, one subplot per road class (smoothest first).
+
+    One line per controller configuration, its 95% confidence interval of the mean shaded.
+
+    Args:
+      summary_rows: summary rows (:func:`load_summary`).
+      metric: the metric name.
+      title: figure title.
+
+    Returns:
+      The matplotlib figure.
+    """
     rows = list(summary_rows)
     _check(rows, metric)
     classes = _classes(rows)
@@ -343,10 +407,20 @@ def metric_vs_speed(summary_rows: Sequence[Mapping], metric: str = "heave_acc_rm
 
 def improvement_heatmap(summary_rows: Sequence[Mapping], metric: str = "heave_acc_rms",
                         baseline: str = "passive") -> Figure:
-    """For every non-baseline controller configuration, a heat map of mean(metric) / mean of the
-    baseline's on the same road class, speed, layout and vehicle variant: road classes as rows,
-    speeds as columns, the ratios written in the cells, a diverging colour map centred at 1
-    (blue: lower than the baseline, red: higher)."""
+    """A heat map of ``mean(metric)`` over the baseline's per non-baseline configuration.
+
+    The baseline's value on the same road class, speed, layout and vehicle variant: road classes
+    as rows, speeds as columns, the ratios written in the cells, a diverging colour map centred
+    at 1 (blue: lower than the baseline, red: higher).
+
+    Args:
+      summary_rows: summary rows (:func:`load_summary`).
+      metric: the metric name.
+      baseline: the baseline's controller label.
+
+    Returns:
+      The matplotlib figure.
+    """
     rows = list(summary_rows)
     table = improvement_table(rows, metric, baseline)
     if not table:
@@ -402,13 +476,27 @@ def _baseline_zero(rows: Sequence[Mapping], metric: str, baseline: str) -> bool:
 
 def plot_sweep(out_dir, metrics: Iterable[str] = DEFAULT_METRICS, *, baseline: str = "passive",
                note: Callable[[str], None] | None = None) -> list[str]:
-    """Write ``<out_dir>/plots/<metric>_vs_speed.png`` and ``<metric>_improvement.png`` (the latter
-    only if the sweep has the ``baseline`` controller and another one, and not for a metric whose
-    baseline value is zero everywhere, such as the passive car's force: no ratio to draw) for every
-    metric; returns the paths. A skipped heat map is reported as one line through ``note``
-    (default: printed on stderr). With the default ``metrics``, those the sweep did not keep are
-    skipped; a metric named explicitly must be in ``summary.csv``. Raises ValueError (no
-    summary.csv, unknown metric, a figure that cannot be drawn) before any file is written."""
+    """Write a sweep's figures into ``<out_dir>/plots/``.
+
+    For every metric ``<metric>_vs_speed.png`` and ``<metric>_improvement.png`` (the latter only
+    if the sweep has the ``baseline`` controller and another one, and not for a metric whose
+    baseline value is zero everywhere, such as the passive car's force: no ratio to draw). With
+    the default ``metrics``, those the sweep did not keep are skipped; a metric named explicitly
+    must be in ``summary.csv``.
+
+    Args:
+      out_dir: a sweep's output directory.
+      metrics: the metric names to plot.
+      baseline: the controller label the heat maps divide by.
+      note: called with one line per skipped heat map (default: printed on stderr).
+
+    Returns:
+      The paths written.
+
+    Raises:
+      ValueError: no summary.csv, an unknown metric, or a figure that cannot be drawn, before
+        any file is written.
+    """
     if note is None:
         note = lambda text: print(text, file=sys.stderr)  # noqa: E731
     rows = load_summary(out_dir)
