@@ -88,7 +88,14 @@ def _number(text: str) -> float:
 
 
 def positive(unit: str) -> Callable[[str], float]:
-    """argparse type: a finite number > 0 (``unit`` shown in the error)."""
+    """argparse type: a finite number > 0 (``unit`` shown in the error).
+
+    Args:
+      unit: the unit named in the error message.
+
+    Returns:
+      The parser: ``parse(text)`` returns a finite number > 0 or raises ``argparse.ArgumentTypeError``.
+    """
     def parse(text: str) -> float:
         value = _number(text)
         if not value > 0:
@@ -99,7 +106,17 @@ def positive(unit: str) -> Callable[[str], float]:
 
 
 def step_type(text: str) -> float:
-    """argparse type: a time step [s], finite and at least :data:`jaxsusp.limits.DT_MIN`."""
+    """argparse type: a time step [s], finite and at least :data:`jaxsusp.limits.DT_MIN`.
+
+    Args:
+      text: the option's value as typed.
+
+    Returns:
+      The step [s].
+
+    Raises:
+      argparse.ArgumentTypeError: not a number, or out of range.
+    """
     from .limits import DT_MIN
 
     value = _number(text)
@@ -110,7 +127,17 @@ def step_type(text: str) -> float:
 
 def speed_type(text: str) -> float:
     """argparse type: a vehicle speed [m/s] in [:data:`~jaxsusp.limits.SPEED_MIN`,
-    :data:`~jaxsusp.limits.SPEED_MAX`]."""
+    :data:`~jaxsusp.limits.SPEED_MAX`].
+
+    Args:
+      text: the option's value as typed.
+
+    Returns:
+      The speed [m/s].
+
+    Raises:
+      argparse.ArgumentTypeError: not a number, or out of range.
+    """
     from .limits import SPEED_MAX, SPEED_MIN
 
     value = _number(text)
@@ -120,7 +147,14 @@ def speed_type(text: str) -> float:
 
 
 def nonnegative(unit: str) -> Callable[[str], float]:
-    """argparse type: a finite number >= 0."""
+    """argparse type: a finite number >= 0.
+
+    Args:
+      unit: the unit named in the error message.
+
+    Returns:
+      The parser: ``parse(text)`` returns a finite number >= 0 or raises ``argparse.ArgumentTypeError``.
+    """
     def parse(text: str) -> float:
         value = _number(text)
         if not value >= 0:
@@ -131,7 +165,17 @@ def nonnegative(unit: str) -> Callable[[str], float]:
 
 
 def seed_type(text: str) -> int:
-    """argparse type: an integer in [0, 2^32)."""
+    """argparse type: an integer in [0, 2^32).
+
+    Args:
+      text: the option's value as typed.
+
+    Returns:
+      The seed.
+
+    Raises:
+      argparse.ArgumentTypeError: not a number, or out of range.
+    """
     try:
         value = int(text)
     except ValueError:
@@ -142,7 +186,17 @@ def seed_type(text: str) -> int:
 
 
 def road_class_type(text: str):
-    """argparse type: an ISO 8608 class letter A-H (returned upper-case) or Gd(n0) > 0 [m^3]."""
+    """argparse type: an ISO 8608 class letter A-H (returned upper-case) or Gd(n0) > 0 [m^3].
+
+    Args:
+      text: the option's value as typed.
+
+    Returns:
+      The class letter (upper-case) or ``Gd(n0)`` [m^3].
+
+    Raises:
+      argparse.ArgumentTypeError: not a number, or out of range.
+    """
     from .config import ISO8608_CLASSES
 
     if text.strip().upper() in ISO8608_CLASSES:
@@ -275,6 +329,12 @@ def _output_dir(path: str) -> str:
 
 
 def environment() -> dict:
+    """The machine and JAX backend a command ran on, as saved beside its results.
+
+    Returns:
+      ``platform``, ``machine``, ``jax_backend``, ``device`` (the first device's kind) and
+      ``device_count``.
+    """
     import jax
 
     dev = jax.devices()[0]
@@ -725,10 +785,18 @@ def _cmd_sweep(args) -> int:
 
 
 def sweep_table_columns(rows) -> list[str]:
-    """Columns of the printed sweep table: the point, its controller, every parameter that varies
-    over the rows (controller parameters, vehicle fields, the layout), road, counts and the means
-    of the main metrics. Keys come from every row: a parameter absent from some rows (c_sky of a
-    passive row) still varies."""
+    """Columns of the printed sweep table.
+
+    The point, its controller, every parameter that varies over the rows (controller parameters,
+    vehicle fields, the layout), road, counts and the means of the main metrics. Keys come from
+    every row: a parameter absent from some rows (c_sky of a passive row) still varies.
+
+    Args:
+      rows: the sweep's summary rows.
+
+    Returns:
+      The column names, in order.
+    """
     keys = list(dict.fromkeys(k for r in rows for k in r))
     varies = lambda k: len({str(r.get(k)) for r in rows}) > 1  # noqa: E731
     varied = [k for k in keys if k.startswith(("ctrl_", "vehicle_")) and varies(k)]
@@ -819,6 +887,8 @@ def _cmd_tune(args) -> int:
 
 
 class Command(NamedTuple):
+    """One subcommand: its name, help, how it adds its options and how it runs."""
+
     name: str
     help: str                                   #: one line, shown in ``jaxsusp --help``
     add_arguments: Callable[[argparse.ArgumentParser], None]
@@ -860,8 +930,13 @@ class _Version(argparse.Action):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The ``jaxsusp`` parser with every subcommand; builds without importing JAX (or NumPy), so
-    that ``--help`` answers at once."""
+    """The ``jaxsusp`` parser with every subcommand.
+
+    It builds without importing JAX (or NumPy), so that ``--help`` answers at once.
+
+    Returns:
+      The parser; its errors raise :class:`CLIError`.
+    """
     parser = _Parser(prog=PROG, formatter_class=_Formatter,
                      description="jaxsusp: differentiable batch simulator of a 7-DOF nonlinear "
                                  "full-car active suspension, in JAX.")
@@ -881,8 +956,12 @@ NO_JIT_CACHE_ENV = "JAXSUSP_NO_JIT_CACHE"
 
 
 def jit_cache_dir() -> str:
-    """Where the command line keeps compiled programs: ``$XDG_CACHE_HOME/jaxsusp/jit``, or
-    ``~/.cache/jaxsusp/jit`` where ``XDG_CACHE_HOME`` is unset or not an absolute path."""
+    """Where the command line keeps compiled programs.
+
+    Returns:
+      ``$XDG_CACHE_HOME/jaxsusp/jit``, or ``~/.cache/jaxsusp/jit`` where ``XDG_CACHE_HOME`` is
+      unset or not an absolute path.
+    """
     base = os.environ.get("XDG_CACHE_HOME", "")
     if not os.path.isabs(base):
         base = os.path.join(os.path.expanduser("~"), ".cache")
@@ -933,7 +1012,17 @@ def _one_line(message) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run the ``jaxsusp`` command line; returns the exit status."""
+    """Run the ``jaxsusp`` command line.
+
+    A user error (bad option, bad file, a library ``ValueError``) is printed as one line on stderr
+    instead of a traceback (set ``JAXSUSP_TRACEBACK=1`` for the traceback).
+
+    Args:
+      argv: the arguments after the program name (default ``sys.argv[1:]``).
+
+    Returns:
+      The exit status: 0 on success, 2 for a usage or validation error, 1 for an OS error.
+    """
     argv = list(sys.argv[1:] if argv is None else argv)
     traceback = os.environ.get("JAXSUSP_TRACEBACK", "") not in ("", "0")
     try:
