@@ -1021,7 +1021,8 @@ def main(argv: Sequence[str] | None = None) -> int:
       argv: the arguments after the program name (default ``sys.argv[1:]``).
 
     Returns:
-      The exit status: 0 on success, 2 for a usage or validation error, 1 for an OS error.
+      The exit status: 0 on success, 2 for a usage or validation error, 1 for an OS error, 130
+      when interrupted.
     """
     argv = list(sys.argv[1:] if argv is None else argv)
     traceback = os.environ.get("JAXSUSP_TRACEBACK", "") not in ("", "0")
