@@ -20,13 +20,29 @@ __all__ = ["rk4_step", "check_step", "control_steps", "control_dt_problem", "war
 
 
 def is_traced(value) -> bool:
-    """Whether ``value`` or any leaf of it is a JAX tracer (inside jit, vmap, grad)."""
+    """Whether ``value`` or any leaf of it is a JAX tracer (inside jit, vmap, grad).
+
+    Args:
+      value: any value or pytree.
+
+    Returns:
+      True if a leaf is traced.
+    """
     return any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(value))
 
 
 def static_error(name: str, fn: str = "simulate", what: str = "a static Python number") -> ValueError:
     """The error for a traced value where the compiled program needs a static one (a step, a
-    control period, a warm-up, a chunk length: they fix the time grid and the program's shape)."""
+    control period, a warm-up, a chunk length: they fix the time grid and the program's shape).
+
+    Args:
+      name: the parameter's name.
+      fn: the public function named in the advice.
+      what: what the parameter must be.
+
+    Returns:
+      The error, to raise.
+    """
     return ValueError(
         f"{name} is traced (a JAX tracer), but it must be {what}: it fixes the time grid and the "
         f"shape of the compiled program. Under jax.jit mark it static, e.g. "
@@ -36,7 +52,14 @@ def static_error(name: str, fn: str = "simulate", what: str = "a static Python n
 
 def real_number(value) -> float | None:
     """``value`` as a float if it is a concrete real scalar (a Python or NumPy number or a 0-d
-    integer/float array; not a bool, not a string), else None."""
+    integer/float array; not a bool, not a string), else None.
+
+    Args:
+      value: any value.
+
+    Returns:
+      The float, or None.
+    """
     if isinstance(value, (bool, np.bool_, str, bytes)) or value is None or is_traced(value):
         return None
     if not isinstance(value, (int, float, np.integer, np.floating)):
@@ -46,14 +69,31 @@ def real_number(value) -> float | None:
 
 
 def check_count(name: str, value, low: int) -> None:
-    """``ValueError`` unless ``value`` is an integer (not a bool) ``>= low``."""
+    """``ValueError`` unless ``value`` is an integer (not a bool) ``>= low``.
+
+    Args:
+      name: the parameter's name, for the message.
+      value: the value to check.
+      low: the smallest allowed value.
+
+    Raises:
+      ValueError: ``value`` not an integer ``>= low``.
+    """
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or value < low:
         raise ValueError(f"{name} = {value!r} must be an integer >= {low}")
 
 
 def control_dt_problem(dt: float, control_dt) -> str | None:
     """Why ``control_dt`` [s] is not a period of a whole number (>= 1) of steps of ``dt`` [s] (the
-    message starts with the value, so a caller prefixes the parameter's name), else None."""
+    message starts with the value, so a caller prefixes the parameter's name), else None.
+
+    Args:
+      dt: the integration step [s].
+      control_dt: the control period [s], or None (every step).
+
+    Returns:
+      The message, or None.
+    """
     if control_dt is None:
         return None
     v = real_number(control_dt)
@@ -69,7 +109,18 @@ def control_dt_problem(dt: float, control_dt) -> str | None:
 
 
 def control_steps(dt: float, control_dt: float | None) -> int:
-    """Integration steps per control period; ``control_dt`` must be a whole multiple of ``dt``."""
+    """Integration steps per control period; ``control_dt`` must be a whole multiple of ``dt``.
+
+    Args:
+      dt: the integration step [s].
+      control_dt: the control period [s], or None (every step).
+
+    Returns:
+      The number of steps, >= 1.
+
+    Raises:
+      ValueError: ``control_dt`` traced or not a whole multiple (>= 1) of ``dt``.
+    """
     if control_dt is None:
         return 1
     if is_traced(control_dt):
@@ -81,13 +132,30 @@ def control_steps(dt: float, control_dt: float | None) -> int:
 
 
 def warmup_steps(warmup: float, dt: float) -> int:
-    """The steps of ``dt`` [s] that a ``warmup`` [s] drops from the statistics."""
+    """The steps of ``dt`` [s] that a ``warmup`` [s] drops from the statistics.
+
+    Args:
+      warmup: the warm-up [s].
+      dt: the step [s].
+
+    Returns:
+      The number of steps.
+    """
     return int(round(warmup / dt))
 
 
 def warmup_problem(warmup: float, dt: float, n_steps: int) -> str | None:
     """Why ``warmup`` [s] leaves no sample of a run of ``n_steps`` steps of ``dt`` to measure
-    (the message starts with the value, so a caller prefixes the parameter's name), else None."""
+    (the message starts with the value, so a caller prefixes the parameter's name), else None.
+
+    Args:
+      warmup: the warm-up [s].
+      dt: the step [s].
+      n_steps: the run's steps.
+
+    Returns:
+      The message, or None.
+    """
     if is_traced(warmup):
         return "(traced) must be a static Python number of seconds >= 0, not a JAX tracer"
     v = real_number(warmup)
@@ -114,6 +182,15 @@ def time_grid_problem(duration: float, dt: float, warmup: float = 0.0,
     ``parameter`` is ``"duration"``, ``"control_dt"`` or ``"warmup"``; the message starts with
     the offending value, so a caller prefixes the name in its own vocabulary (``--warmup``,
     ``sweep.warmup``).
+
+    Args:
+      duration: the run [s].
+      dt: the step [s].
+      warmup: the warm-up [s].
+      control_dt: the control period [s], or None (every step).
+
+    Returns:
+      ``(parameter, message)``, or None where everything fits.
     """
     n_steps = int(round(duration / dt))
     if n_steps < 1:
@@ -255,8 +332,17 @@ def rk4_step(f: Callable, x, q0, q1, dt: float, mid=None):
     An input that is not linear over the step (a lagging actuator's force)
     passes its exact value at mid-step as ``mid`` (the whole input pytree at t + dt/2).
 
-    Returns ``(x_next, k1)``; ``k1 = f(x, q0)`` is the derivative at the start of the step, which
-    the rollout records as the accelerations at that sample for free.
+    Args:
+      f: the derivative ``f(x, q) -> dx/dt``, on pytrees.
+      x: the state at t (a pytree).
+      q0: the input at t (a pytree).
+      q1: the input at t + dt.
+      dt: the step [s].
+      mid: the input at t + dt/2 (default: ``(q0 + q1) / 2``).
+
+    Returns:
+      ``(x_next, k1)``: the state at t + dt, and ``k1 = f(x, q0)``, the derivative at the start of
+      the step, which the rollout records as the accelerations at that sample for free.
     """
     qm = jax.tree_util.tree_map(lambda a, b: 0.5 * (a + b), q0, q1) if mid is None else mid
     k1 = f(x, q0)
