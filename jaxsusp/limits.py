@@ -29,8 +29,12 @@ class LimitError(ValueError):
 
 
 def available_memory() -> float:
-    """Memory this process may still allocate [bytes]: ``MemAvailable`` where the kernel reports
-    it, else the physical memory."""
+    """Memory this process may still allocate.
+
+    Returns:
+      ``MemAvailable`` [bytes] where the kernel reports it, else the physical memory (``inf``
+      where neither is known).
+    """
     try:
         with open("/proc/meminfo") as f:
             for line in f:
@@ -55,6 +59,13 @@ def _float(value, name: str) -> float:
 def check_dt(dt, name: str = "dt") -> float:
     """``dt`` as a float after checking that it is finite and at least :data:`DT_MIN`.
 
+    Args:
+        dt: the step [s].
+        name: the parameter's name, for the message.
+
+    Returns:
+        The step [s].
+
     Raises:
         LimitError: naming ``name`` and the allowed range.
     """
@@ -69,6 +80,7 @@ def check_speed(speed, name: str = "speed") -> None:
 
     Args:
         speed: a number or an array of them [m/s]; traced values are not checked.
+        name: the parameter's name, for the message.
 
     Raises:
         LimitError: naming ``name``, the offending value and the allowed range.
@@ -86,6 +98,14 @@ def check_speed(speed, name: str = "speed") -> None:
 
 def whole_steps(duration, dt, name: str = "duration") -> int:
     """The number of steps of ``dt`` in ``duration``, which must be a whole number of them.
+
+    Args:
+        duration: the run [s].
+        dt: the step [s].
+        name: the parameter's name, for the message.
+
+    Returns:
+        The number of steps, >= 1.
 
     Raises:
         LimitError: the duration is not positive and finite, or not a whole number of steps.
