@@ -55,7 +55,14 @@ def _atomic_path(path, mode: str = "w"):
 
 
 def to_plain(x: Any) -> Any:
-    """``x`` with numpy / JAX scalars and arrays turned into Python numbers and lists."""
+    """``x`` with numpy / JAX scalars and arrays turned into Python numbers and lists.
+
+    Args:
+      x: any value (nested dicts, lists and tuples are converted throughout).
+
+    Returns:
+      The plain value.
+    """
     if isinstance(x, Mapping):
         return {str(k): to_plain(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
@@ -112,6 +119,10 @@ def write_csv_atomic(path, rows) -> None:
 
     The header is the union of the keys in first-seen order; a missing key is an empty field.
     Floats are written at ``repr`` precision, booleans as 1/0, ``None`` as empty.
+
+    Args:
+      path: the target file (replaced atomically).
+      rows: a list of dicts, or a dict of equal-length columns.
     """
     header, dict_rows = _columns_of(rows)
     buf = io.StringIO()
@@ -123,7 +134,12 @@ def write_csv_atomic(path, rows) -> None:
 
 
 def write_text_atomic(path, text: str) -> None:
-    """Write ``text`` (UTF-8) to ``path`` atomically."""
+    """Write ``text`` (UTF-8) to ``path`` atomically.
+
+    Args:
+      path: the target file (replaced atomically).
+      text: the content.
+    """
     with _atomic_path(path) as (f, _):
         f.write(text)
 
@@ -139,13 +155,24 @@ def _finite_or_none(x):
 
 
 def write_json_atomic(path, obj) -> None:
-    """Write ``obj`` as indented, strict JSON (numpy/JAX values converted; NaN/inf -> null)."""
+    """Write ``obj`` as indented, strict JSON (numpy/JAX values converted; NaN/inf -> null).
+
+    Args:
+      path: the target file (replaced atomically).
+      obj: a JSON-able value (numpy / JAX values allowed).
+    """
     text = json.dumps(_finite_or_none(to_plain(obj)), indent=2, allow_nan=False)
     write_text_atomic(path, text + "\n")
 
 
 def save_figure_atomic(fig, path, **savefig_kwargs) -> None:
-    """``fig.savefig(path)`` atomically; the format comes from the extension (default png)."""
+    """``fig.savefig(path)`` atomically; the format comes from the extension (default png).
+
+    Args:
+      fig: a matplotlib figure.
+      path: the target file (replaced atomically).
+      **savefig_kwargs: passed to ``fig.savefig``.
+    """
     ext = os.path.splitext(os.fspath(path))[1].lstrip(".").lower() or "png"
     savefig_kwargs.setdefault("format", ext)
     with _atomic_path(path, "wb") as (f, _):
@@ -187,8 +214,16 @@ def _normalise(rows, columns) -> tuple[list[str], list[str], list[Sequence]]:
 
 
 def markdown_table(rows: Iterable, columns, floatfmt: str = ".4g") -> str:
-    """A GitHub-markdown table: ``rows`` dicts (or sequences in column order), ``columns`` keys
-    (or ``{key: header}``); numeric columns right-aligned, floats with ``floatfmt``."""
+    """A GitHub-markdown table; numeric columns right-aligned.
+
+    Args:
+      rows: dicts (or sequences in column order).
+      columns: the keys (or ``{key: header}``).
+      floatfmt: the format of floats.
+
+    Returns:
+      The table, one line per row after the header.
+    """
     _, headers, values = _normalise(rows, columns)
     cells = [[_cell(v, floatfmt) for v in r] for r in values]
     numeric = _numeric_columns(cells, len(headers))
@@ -200,7 +235,16 @@ def markdown_table(rows: Iterable, columns, floatfmt: str = ".4g") -> str:
 
 
 def format_table(rows: Iterable, columns, floatfmt: str = ".6g") -> str:
-    """A fixed-width text table for the terminal (same arguments as :func:`markdown_table`)."""
+    """A fixed-width text table for the terminal.
+
+    Args:
+      rows: dicts (or sequences in column order).
+      columns: the keys (or ``{key: header}``).
+      floatfmt: the format of floats.
+
+    Returns:
+      The table.
+    """
     _, headers, values = _normalise(rows, columns)
     cells = [[_cell(v, floatfmt) for v in r] for r in values]
     widths = [max([len(h)] + [len(r[i][0]) for r in cells]) for i, h in enumerate(headers)]
@@ -216,7 +260,11 @@ def format_table(rows: Iterable, columns, floatfmt: str = ".6g") -> str:
 
 
 def versions() -> dict:
-    """Versions of Python and the packages a result depends on (recorded beside every result)."""
+    """Versions of Python and the packages a result depends on (recorded beside every result).
+
+    Returns:
+      ``{name: version}`` for Python, jaxsusp and its dependencies.
+    """
     import platform
     from importlib import metadata
 
@@ -372,6 +420,9 @@ def output_lock(out_dir, what: str):
 
     Raises:
         OutputLocked: another live process holds the lock; the message names its process id and command.
+
+    Returns:
+      A context manager holding the lock.
     """
     import fcntl
 
