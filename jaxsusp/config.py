@@ -73,12 +73,24 @@ class Document:
         return 0
 
     def error(self, key_path: tuple, message: str) -> ConfigError:
+        """The error for ``key_path``: ``file:line: key: message``, to raise."""
         name = ".".join(str(k) if not isinstance(k, int) else f"[{k}]" for k in key_path).replace(".[", "[")
         return ConfigError(f"{self.path}:{self.line(key_path)}: {name or '(top level)'}: {message}")
 
 
 def loads(text: str, path: str = "<string>") -> Document:
-    """Parse TOML ``text``; a syntax error becomes a :class:`ConfigError` with its line."""
+    """Parse TOML ``text``; a syntax error becomes a :class:`ConfigError` with its line.
+
+    Args:
+      text: the TOML text.
+      path: the file name the messages give.
+
+    Returns:
+      The document.
+
+    Raises:
+      ConfigError: the text is not valid TOML.
+    """
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
@@ -112,7 +124,18 @@ def loads(text: str, path: str = "<string>") -> Document:
 
 
 def load(path) -> Document:
-    """Read and parse a TOML file (see :func:`loads`)."""
+    """Read and parse a TOML file (see :func:`loads`).
+
+    Args:
+      path: the file.
+
+    Returns:
+      The document.
+
+    Raises:
+      ConfigError: the file is not UTF-8 or not valid TOML.
+      OSError: the file cannot be read.
+    """
     with open(path, "rb") as f:
         raw = f.read()
     try:
@@ -134,6 +157,7 @@ class Field:
     check: Callable[[Any], str | None] | None = None   #: returns an error message or None
 
     def describe(self) -> str:
+        """The allowed types in words, for messages."""
         names = "/".join(t.__name__ for t in self.types)
         return f"{names} or a list of them" if self.list_ok else names
 
@@ -146,7 +170,20 @@ class Spec:
     allow_extra: bool = False
 
     def check(self, doc: Document, table: Mapping, where: tuple) -> dict:
-        """Validate ``table`` (found at ``where`` in ``doc``); return it with defaults filled in."""
+        """Validate ``table``; return it with defaults filled in.
+
+        Args:
+          doc: the document, for the messages' lines.
+          table: the table to check.
+          where: its key path in ``doc``.
+
+        Returns:
+          The table, every field present.
+
+        Raises:
+          ConfigError: an unknown or missing key, a value of the wrong type, or one its check
+            refuses.
+        """
         if not isinstance(table, Mapping):
             raise doc.error(where, f"must be a table, got {type(table).__name__}")
         for key in table:
@@ -183,7 +220,15 @@ class Spec:
 
 def is_of_types(v, types) -> bool:
     """Whether ``v`` is one of ``types`` as a TOML value reads: a bool only where ``bool`` is allowed,
-    an int wherever ``float`` is."""
+    an int wherever ``float`` is.
+
+    Args:
+      v: a value read from TOML.
+      types: the allowed types.
+
+    Returns:
+      True where ``v`` is allowed.
+    """
     if isinstance(v, bool):
         return bool in types
     if isinstance(v, int) and float in types:
@@ -192,7 +237,15 @@ def is_of_types(v, types) -> bool:
 
 
 def repeated(values, show=repr) -> str | None:
-    """An error message if a value occurs twice in ``values`` (a grid axis), else None."""
+    """An error message if a value occurs twice in ``values`` (a grid axis), else None.
+
+    Args:
+      values: the values of a grid axis.
+      show: how a value is written in the message.
+
+    Returns:
+      The message, or None.
+    """
     for i, v in enumerate(values):
         for j in range(i):
             if values[j] == v:
@@ -204,21 +257,32 @@ def repeated(values, show=repr) -> str | None:
 
 
 def positive(v) -> str | None:
+    """A :class:`Field` check: an error message unless ``v`` is a finite number > 0."""
     return None if (isinstance(v, (int, float)) and math.isfinite(v) and v > 0) else f"{v!r} must be > 0"
 
 
 def nonnegative(v) -> str | None:
+    """A :class:`Field` check: an error message unless ``v`` is a finite number >= 0."""
     return None if (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0) else f"{v!r} must be >= 0"
 
 
 def one_of(*allowed) -> Callable[[Any], str | None]:
+    """A :class:`Field` check: an error message unless the value is one of ``allowed``."""
     return lambda v: None if v in allowed else f"{v!r} is not allowed; choose one of {', '.join(map(repr, allowed))}"
 
 
 def vehicle_spec(*, list_ok: bool) -> Spec:
-    """The ``[vehicle]`` table of sweep files (``list_ok``: a list is a grid axis) and tuning
-    recipes (one car): any :class:`~jaxsusp.VehicleParams` leaf (``kn``, ``c1``, ``c2``, ``c3`` and
-    ``actuator_tau`` >= 0, the rest > 0) and ``tyre_liftoff``."""
+    """The ``[vehicle]`` table of sweep files and tuning recipes.
+
+    Any :class:`~jaxsusp.VehicleParams` leaf (``kn``, ``c1``, ``c2``, ``c3`` and ``actuator_tau``
+    >= 0, the rest > 0) and ``tyre_liftoff``.
+
+    Args:
+      list_ok: a list is a grid axis (sweep files); False for one car (tuning recipes).
+
+    Returns:
+      The table's spec.
+    """
     from .params import VehicleParams
     nonneg = ("kn", "c1", "c2", "c3", "actuator_tau")
     fields = {f.name: Field((float,), f"VehicleParams.{f.name}", list_ok=list_ok,
@@ -230,8 +294,14 @@ def vehicle_spec(*, list_ok: bool) -> Spec:
 
 
 def vehicle_from_table(table: Mapping):
-    """The article's car (:meth:`~jaxsusp.VehicleParams.paper`) with the fields of a checked
-    ``[vehicle]`` table (one value each) replaced."""
+    """The article's car with the fields of a checked ``[vehicle]`` table replaced.
+
+    Args:
+      table: a checked ``[vehicle]`` table, one value per key.
+
+    Returns:
+      :meth:`~jaxsusp.VehicleParams.paper` with those fields replaced.
+    """
     import jax.numpy as jnp
 
     from .params import VehicleParams
