@@ -30,8 +30,18 @@ FLOAT_DTYPES = ("float32", "float64")
 
 
 def dtype_problem(name: str, dtype) -> str | None:
-    """Why an array ``name`` of ``dtype`` cannot enter a rollout (complex, or a float other than
-    float32/float64), else None; integer and bool arrays pass (the caller converts them)."""
+    """Why an array of ``dtype`` cannot enter a rollout, else None.
+
+    Complex and floats other than float32/float64 are refused; integer and bool arrays pass (the
+    caller converts them).
+
+    Args:
+      name: the array's name, for the message.
+      dtype: its dtype.
+
+    Returns:
+      The message, or None.
+    """
     dt = jnp.dtype(dtype)
     if dt.name in FLOAT_DTYPES or jnp.issubdtype(dt, jnp.integer) or dt == jnp.bool_:
         return None
@@ -45,8 +55,19 @@ def dtype_problem(name: str, dtype) -> str | None:
 def float_dtype(dtype, name: str = "dtype"):
     """The requested floating dtype (float32 or float64), or JAX's default float for None.
 
-    float64 needs JAX's 64-bit mode (without it JAX silently makes float32 arrays): asked for while
-    ``jax_enable_x64`` is off it raises ``ValueError`` saying how to turn the mode on."""
+    float64 needs JAX's 64-bit mode (without it JAX silently makes float32 arrays).
+
+    Args:
+      dtype: float32, float64 or None.
+      name: the parameter's name, for the message.
+
+    Returns:
+      The numpy dtype.
+
+    Raises:
+      ValueError: not a floating dtype of the two, or float64 while ``jax_enable_x64`` is off
+        (the message says how to turn the mode on).
+    """
     if dtype is None:
         return jnp.dtype(jnp.result_type(float))
     try:
@@ -64,17 +85,43 @@ def float_dtype(dtype, name: str = "dtype"):
 
 
 def param(default: Any = dataclasses.MISSING, *, event_ndim: int = 0, doc: str = "", **kw):
-    """A traced array field with ``event_ndim`` trailing axes of its own."""
+    """A traced array field with ``event_ndim`` trailing axes of its own.
+
+    Args:
+      default: the default value (none: required).
+      event_ndim: trailing axes of the field's own per car (0: a scalar per car).
+      doc: the field's meaning and unit.
+      **kw: passed to ``dataclasses.field``.
+
+    Returns:
+      The dataclass field.
+    """
     return dataclasses.field(default=default, metadata={"event_ndim": event_ndim, "doc": doc}, **kw)
 
 
 def static(default: Any = dataclasses.MISSING, *, doc: str = "", **kw):
-    """A static (hashable, compile-time) field: not a leaf."""
+    """A static (hashable, compile-time) field: not a leaf.
+
+    Args:
+      default: the default value (none: required).
+      doc: the field's meaning and unit.
+      **kw: passed to ``dataclasses.field``.
+
+    Returns:
+      The dataclass field.
+    """
     return dataclasses.field(default=default, metadata={"static": True, "doc": doc}, **kw)
 
 
 def pytree_dataclass(cls=None, /):
-    """Make ``cls`` a frozen dataclass registered as a pytree (array fields are children)."""
+    """Make ``cls`` a frozen dataclass registered as a pytree (array fields are children).
+
+    Args:
+      cls: the class (or none, for ``@pytree_dataclass()``).
+
+    Returns:
+      The class (or the decorator), with a ``replace(**changes)`` method.
+    """
 
     def wrap(c):
         c = dataclasses.dataclass(frozen=True)(c)
@@ -98,6 +145,12 @@ def event_ndims(tree) -> Any:
 
     Leaves of a :func:`pytree_dataclass` take their rank from the field; nested parameter objects
     are walked recursively; bare arrays outside a dataclass count as scalars per car (rank 0).
+
+    Args:
+      tree: a parameter object or pytree.
+
+    Returns:
+      The ranks, as a pytree of ``tree``'s structure.
     """
     if dataclasses.is_dataclass(tree) and not isinstance(tree, type):
         out = {}
@@ -130,8 +183,16 @@ def _leaf_batch_shape(leaf, nd: int, name: str = "") -> tuple[int, ...]:
 def batch_shape_of(*trees_and_ndims, names: tuple[str, ...] | None = None) -> tuple[int, ...]:
     """Broadcast batch shape of several ``(tree, event_ndims_tree)`` pairs.
 
-    ``names`` (one per pair, e.g. ``("params", "controller", "q", "x0")``) name the inputs in the
-    error raised when their batch axes do not broadcast.
+    Args:
+      *trees_and_ndims: ``(tree, event_ndims_tree)`` pairs.
+      names: one per pair (e.g. ``("params", "controller", "q", "x0")``), naming the inputs in
+        the error.
+
+    Returns:
+      The broadcast batch shape.
+
+    Raises:
+      ValueError: batch axes that do not broadcast, or a leaf with fewer axes than its event rank.
     """
     per_input = []
     for tree, nds in trees_and_ndims:
@@ -169,6 +230,14 @@ def to_batch_last(tree, nds, batch_shape: tuple[int, ...]):
     A leaf with event shape ``E`` becomes ``E + (B,)`` if it has batch axes (broadcast to
     ``batch_shape``, B = prod(batch_shape)) and ``E + (1,)`` if it has none, so that it broadcasts
     against batch-last arrays of shape ``(..., B)``.
+
+    Args:
+      tree: the pytree.
+      nds: its event ranks (:func:`event_ndims`).
+      batch_shape: the broadcast batch shape (:func:`batch_shape_of`).
+
+    Returns:
+      The tree in the batch-last layout.
     """
     size = int(math.prod(batch_shape))
 
@@ -188,6 +257,14 @@ def from_batch_last(tree, batch_shape: tuple[int, ...], axis: int = 0):
 
     The trailing axis is moved to position ``axis`` and unflattened; size-1 trailing axes are
     broadcast first, so every output carries the full batch shape.
+
+    Args:
+      tree: the batch-last pytree.
+      batch_shape: the batch shape to restore.
+      axis: where the batch axes go.
+
+    Returns:
+      The tree with ``batch_shape`` at ``axis``.
     """
     size = int(math.prod(batch_shape))
 
@@ -200,7 +277,15 @@ def from_batch_last(tree, batch_shape: tuple[int, ...], axis: int = 0):
 
 
 def tree_cast(tree, dtype):
-    """Cast every floating leaf of ``tree`` to ``dtype``."""
+    """Cast every floating leaf of ``tree`` to ``dtype``.
+
+    Args:
+      tree: any pytree.
+      dtype: the float dtype.
+
+    Returns:
+      The cast tree (integer and bool leaves unchanged).
+    """
     def cast(x):
         x = jnp.asarray(x)
         return x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x
