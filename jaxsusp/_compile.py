@@ -3,8 +3,7 @@
 jaxlib 0.10's CPU compiler hands reductions and small matrix products to YNNPACK. In float64 those
 kernels are slower than XLA's own loop fusions (most visibly the fuzzy system's reductions over its
 25 rules in the PSMC tuning loss), so float64 programs turn YNN off; in float32 YNN is the faster
-one, so float32 programs keep XLA's defaults (timings: ``python3 -m benchmarks gradient``, see
-docs/performance.md).
+one, so float32 programs keep XLA's defaults.
 
 The option is XLA's experimental ``xla_cpu_experimental_ynn_fusion_type``; where a jaxlib does not
 know it, or on other backends, the defaults are used. Results agree to rounding.
@@ -45,9 +44,19 @@ def _wants_float64_options(tree) -> bool:
 
 
 def jit(fun, **jit_kwargs):
-    """``jax.jit(fun, **jit_kwargs)``, compiled with :data:`FLOAT64_CPU_OPTIONS` when an array
-    argument is float64 (on CPU). Calls and ``.lower(...)`` dispatch on the arguments; called
-    inside an outer trace it is plain ``jax.jit`` (inlined; the outer ``jit``'s options apply)."""
+    """``jax.jit(fun, **jit_kwargs)``, compiled with :data:`FLOAT64_CPU_OPTIONS` for float64 on CPU.
+
+    Calls and ``.lower(...)`` dispatch on the arguments: the options apply when an array argument
+    is float64; called inside an outer trace it is plain ``jax.jit`` (inlined; the outer ``jit``'s
+    options apply).
+
+    Args:
+      fun: the function to compile.
+      **jit_kwargs: passed to ``jax.jit`` (``static_argnames``, ``donate_argnums``, ...).
+
+    Returns:
+      The jitted function, with a ``lower`` method.
+    """
     default = jax.jit(fun, **jit_kwargs)
 
     @functools.cache
