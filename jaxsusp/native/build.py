@@ -63,7 +63,8 @@ def build_library(compiler: str) -> str:
     Args:
       compiler: the C++ compiler's path.
 
-    Returns the library's path in the cache directory.
+    Returns:
+      The library's path in the cache directory.
 
     Raises:
       RuntimeError: the compiler failed (its message's last part attached).
@@ -148,6 +149,9 @@ available.cache_clear = _available.cache_clear      # forget the outcome (a test
 
 def cpu_threads() -> int:
     """Worker threads of the kernel: ``$JAXSUSP_NUM_THREADS``, else the CPUs this process may use.
+
+    Returns:
+      The thread count, >= 1.
 
     Raises:
       ValueError: ``$JAXSUSP_NUM_THREADS`` is not a positive integer.

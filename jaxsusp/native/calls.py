@@ -27,21 +27,31 @@ def rollout_statistics(params, controller, road, dt: float, x0, *, n_sub: int, k
     """The car's rollout under ``controller`` with :func:`jaxsusp.streaming.streaming_summary`'s statistics.
 
     Args:
-      params: batch-last :class:`~jaxsusp.VehicleParams`; ``controller``: a prepared, batch-last
-        controller that :func:`unsupported` accepts.
+      params: batch-last :class:`~jaxsusp.VehicleParams`.
+      controller: a prepared, batch-last controller that :func:`unsupported` accepts.
       road: road samples (T, 4, B or 1), or (B or 1, T, 4) with ``batch_first``, or an
         :class:`jaxsusp.road.ISO8608Stream`, which the kernel draws itself (JAX's threefry bits for
         the same keys, so the same road to float32 rounding of the normals; see rollout.cc).
-      dt: step [s]; ``n_sub``: steps per control period; ``x0``: :class:`~jaxsusp.model.CarState`
-        with blocks (n, B).
-      k0: the warm-up steps excluded from the statistics; ``weighted``, ``bands``, ``travel_limit``,
-        ``force_limit``: as :func:`~jaxsusp.streaming.streaming_summary`.
+      dt: step [s].
+      x0: :class:`~jaxsusp.model.CarState` with blocks (n, B).
+      n_sub: steps per control period.
+      k0: the warm-up steps excluded from the statistics.
+      weighted: as :func:`~jaxsusp.streaming.streaming_summary`.
+      bands: as :func:`~jaxsusp.streaming.streaming_summary` ([Hz]).
+      travel_limit: as :func:`~jaxsusp.streaming.streaming_summary` ([m] or None).
+      force_limit: as :func:`~jaxsusp.streaming.streaming_summary` ([N] or None).
+      batch_first: ``road`` samples are (B or 1, T, 4).
       threads: worker threads of the kernel (the cars' results do not depend on it).
       adjoint: reverse-mode derivatives by the kernel's own adjoint (adjoint.h: checkpoints every
         ``ADJOINT_CHECKPOINT`` samples, segments replayed backwards), for the car's, the controller's
         and the initial state's values; the road gets no cotangent (a stream is drawn into samples
         first), so only where the road is not differentiated (``simulate_metrics`` checks).
-    Returns the accumulator state of ``streaming_summary`` (its ``finalize`` gives the metrics).
+
+    Returns:
+      The accumulator state of ``streaming_summary`` (its ``finalize`` gives the metrics).
+
+    Raises:
+      RuntimeError: the kernel is not available (why not).
     """
     ok, why = available()              # builds and registers the kernel on first use
     if not ok:
@@ -219,7 +229,9 @@ def road_noise(keys, start: int, length: int, n_tracks: int):
 
     Args:
       keys: key data (2, B) uint32, one key per car.
-      start: the first sample; ``length``: the samples; ``n_tracks``: tracks per car.
+      start: the first sample.
+      length: the number of samples.
+      n_tracks: tracks per car.
 
     Returns:
       The increments, (length, n_tracks, B) float32, at samples ``start .. start + length - 1``.

@@ -146,7 +146,9 @@ def filter_bank(dt: float, weighted: bool, bands):
     adds y^2 to one accumulator row.
 
     Args:
-      dt: the step [s]; ``weighted``: the Wk/We weightings too; ``bands``: ``(f_lo, f_hi)`` [Hz] pairs.
+      dt: the step [s].
+      weighted: the Wk/We weightings too.
+      bands: ``(f_lo, f_hi)`` [Hz] pairs.
 
     Returns:
       ``(sos (NSEC, 5), chains (NCH, 4), quartic chain, rows, row count)``: the sections' b0 b1 b2 a1 a2,
