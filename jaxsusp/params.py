@@ -202,9 +202,6 @@ def register_step_check(check: Callable[["VehicleParams", float], None]) -> None
     Args:
       check: ``check(params, dt)``, raising ``ValueError`` where the step ``dt`` [s] does not suit the
         car ``params`` (:func:`jaxsusp.integrate.check_step`).
-
-    Returns:
-      None; the check replaces any installed before.
     """
     global _step_check
     _step_check = check
