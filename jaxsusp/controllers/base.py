@@ -55,19 +55,45 @@ class Controller:
         The engine calls it once per rollout, inside the traced program (so gradients reach the
         design parameters) but outside the per-device part, where heavy linear algebra does not
         belong. Leaves are batch-last here, as in :meth:`init` and :meth:`update`.
+
+        Returns:
+          The prepared controller (``self`` where there is nothing to design).
         """
         return self
 
     def init(self, obs: Observation) -> Any:
-        """Initial controller state (a pytree, possibly empty)."""
+        """Initial controller state.
+
+        Args:
+          obs: the observation at t = 0.
+
+        Returns:
+          The state, a pytree (possibly empty) of batch-last arrays.
+        """
         return ()
 
     def update(self, state, obs: Observation):
-        """Return ``(u, state)``: actuator forces U_i [N], shape (4, B), and the next state."""
+        """One control period's force and the next controller state.
+
+        Args:
+          state: the controller state (:meth:`init`, or the previous update's).
+          obs: the observation at this control instant.
+
+        Returns:
+          ``(u, state)``: the commanded actuator forces U_i [N], shape (4, B), held over the
+          control period, and the next state.
+        """
         raise NotImplementedError
 
     def validate(self) -> "Controller":
-        """Raise ``ValueError`` naming any out-of-range concrete parameter; return ``self``."""
+        """Check the concrete parameters (traced ones are skipped).
+
+        Returns:
+          ``self``.
+
+        Raises:
+          ValueError: naming any out-of-range concrete parameter.
+        """
         return self
 
 
@@ -89,15 +115,19 @@ class Designed(Controller):
         return self.inner.name
 
     def prepare(self) -> "Designed":
+        """The identity: the design has already run."""
         return self
 
     def init(self, obs: Observation):
+        """The inner controller's :meth:`~Controller.init`."""
         return self.inner.init(obs)
 
     def update(self, state, obs: Observation):
+        """The inner controller's :meth:`~Controller.update`."""
         return self.inner.update(state, obs)
 
     def validate(self) -> "Designed":
+        """The inner controller's :meth:`~Controller.validate`; returns ``self``."""
         self.inner.validate()
         return self
 

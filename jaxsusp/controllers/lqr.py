@@ -171,15 +171,18 @@ class LQR(Controller):
     name = "lqr"
 
     def prepare(self):
+        """Solve the Riccati equation per car (:func:`lqr_gain`) and fill in ``gain``."""
         K = per_car(lqr_gain, self.model, self.w_acc, self.w_defl, self.w_tyre, self.w_force,
                     self.travel, self.force_scale, self.speed, self.f0)
         return self.replace(gain=K)
 
     def init(self, obs: Observation):
+        """No state for ideal actuators; the model actuator's delivered force (zero) otherwise."""
         # with a lagging model actuator: the force it delivers (starting at rest, as the rollout's)
         return () if self.model.actuator_tau is None else jnp.zeros_like(obs.x.wheel)
 
     def update(self, state, obs: Observation):
+        """``U = -K xi``, saturated; with a lagging model the delivered force runs on."""
         parts = [obs.x.to_vector(), jnp.broadcast_to(obs.q, obs.x.wheel.shape)]
         lagging = self.model.actuator_tau is not None
         xi = jnp.concatenate(parts + ([state] if lagging else []), axis=0)
@@ -188,6 +191,7 @@ class LQR(Controller):
         return u, (actuator_force(self.model, state, u, obs.dt) if lagging else state)
 
     def validate(self):
+        """Check the concrete parameters; returns ``self`` (see :meth:`Controller.validate`)."""
         for name in ("w_acc", "w_defl", "w_tyre"):
             check_positive("lqr", name, getattr(self, name), allow_zero=True)
         for name in ("w_force", "travel", "force_scale", "speed", "f0"):

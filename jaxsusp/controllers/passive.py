@@ -17,6 +17,7 @@ class Passive(Controller):
     name = "passive"
 
     def update(self, state, obs: Observation):
+        """Zero force at every corner; the state is unchanged."""
         return jnp.zeros_like(obs.q), state
 
 

@@ -134,6 +134,8 @@ class PSMC(Controller):
     name = "psmc"
 
     def prepare(self):
+        """The predictive gain (eq 48, with the lag factor for a lagging model) and the wheels'
+        attitude map, per car."""
         def design(model, Q, R, T):
             P = car_matrices(model).P
             G = -car_matrices(model).G               # ddy = F(x) + G U: U enters F as -U
@@ -145,6 +147,7 @@ class PSMC(Controller):
         return self.replace(gain=K, attitude=Pinv)
 
     def init(self, obs: Observation) -> PSMCState:
+        """Zero errors and fuzzy weights; the reference starts at the wheels' attitude."""
         B = obs.x.wheel.shape[-1]
         dtype = obs.x.wheel.dtype
         y_r = (matvec(self.attitude, obs.x.wheel) if self.reference == "lowpass"
@@ -158,6 +161,7 @@ class PSMC(Controller):
                          force=force)
 
     def update(self, state: PSMCState, obs: Observation):
+        """One step of the law: reference, sliding variable, fuzzy compensation, predictive force."""
         h = obs.dt
         x = obs.x
         mats = car_matrices(self.model)
@@ -201,6 +205,7 @@ class PSMC(Controller):
         return u, new
 
     def validate(self):
+        """Check the concrete parameters, shapes and options; returns ``self``."""
         for name in ("k1", "k0", "T", "Q", "R", "eps", "M0", "widths", "ref_hz", "ref_zeta"):
             check_positive("psmc", name, getattr(self, name))
         for name in ("eta", "rate", "groundhook"):
@@ -229,7 +234,14 @@ class PSMC(Controller):
 
     @staticmethod
     def rms_sigma(state: PSMCState):
-        """RMS of the sliding variable over the run (after ``stats_after``), shape (..., 3)."""
+        """RMS of the sliding variable over the run (after ``stats_after``).
+
+        Args:
+          state: the final controller state.
+
+        Returns:
+          The RMS per output (heave, pitch, roll), shape (..., 3).
+        """
         return jnp.sqrt(state.sigma_sq / jnp.maximum(state.n_stats[..., None], 1.0))
 
 

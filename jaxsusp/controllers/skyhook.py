@@ -37,6 +37,7 @@ class Skyhook(Controller):
         return "skyhook-ideal" if self.ideal else "skyhook"
 
     def update(self, state, obs: Observation):
+        """The sky-hook force at each corner (plus ``c1 v_i`` in the ideal form), saturated."""
         mats = car_matrices(self.model)
         dz = matvec(mats.P, obs.x.body_rate)              # absolute corner velocities
         u = -self.c_sky * dz
@@ -45,6 +46,7 @@ class Skyhook(Controller):
         return saturate(u, self.u_max), state
 
     def validate(self):
+        """Check the concrete parameters; returns ``self`` (see :meth:`Controller.validate`)."""
         check_flag("skyhook", "ideal", self.ideal)
         check_model("skyhook", self.model)
         check_positive("skyhook", "c_sky", self.c_sky, allow_zero=True)
