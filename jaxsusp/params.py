@@ -78,14 +78,28 @@ class VehicleParams:
 
     @classmethod
     def paper(cls, dtype=None) -> "VehicleParams":
-        """The article's Table 1 (the spring's k_n is given there as 1000, read as N/m^3)."""
+        """The article's Table 1 (the spring's k_n is given there as 1000, read as N/m^3).
+
+        Args:
+          dtype: float dtype of the leaves (default: JAX's default float).
+
+        Returns:
+          The article's car, scalar leaves.
+
+        Raises:
+          ValueError: ``dtype`` not float32 or float64, or float64 with JAX's 64-bit mode off.
+        """
         values = dict(m=1600.0, mu=45.0, ks=14000.0, kn=1000.0, kt=250000.0, c1=1600.0, c2=350.0,
                       c3=350.0, l=1.5, Jx=450.0, Jy=2100.0, a=1.4, b=1.7, g=9.81)
         dtype = None if dtype is None else float_dtype(dtype)
         return cls(**{k: jnp.asarray(v, dtype=dtype) for k, v in values.items()})
 
     def at_rest_slope(self) -> "VehicleParams":
-        """The car linearised at rest with the regularised damper's slope ``c1 + c2 + c3/sqrt(eps)``."""
+        """The car linearised at rest with the regularised damper's slope ``c1 + c2 + c3/sqrt(eps)``.
+
+        Returns:
+          The car with that slope as ``c1`` (the other fields unchanged).
+        """
         return self.replace(c1=self.c1 + self.c2 + self.c3 / math.sqrt(self.damper_eps))
 
     def linear(self) -> "VehicleParams":
@@ -93,7 +107,11 @@ class VehicleParams:
 
         This is the car :func:`jaxsusp.linearize` describes. At ride amplitudes it is under-damped
         against the plant: ``c3 sqrt(|v|)`` outweighs ``c1 v`` below |v| = (c3/c1)^2 = 4.8 cm/s
-        (Table 1). :meth:`equivalent_linear` keeps that damping."""
+        (Table 1). :meth:`equivalent_linear` keeps that damping.
+
+        Returns:
+          The car with ``kn = c2 = c3 = 0``.
+        """
         zero = jnp.zeros_like(jnp.asarray(self.kn))
         return self.replace(kn=zero, c2=zero, c3=zero)
 
@@ -104,11 +122,19 @@ class VehicleParams:
         With the suspension velocity v ~ N(0, v_rms^2) [m/s] and deflection d ~ N(0, d_rms^2) [m],
         each nonlinear force term f is replaced by the slope ``E[x f(x)] / E[x^2]``:
         ``c_eq = c1 + c3 (2^(3/4) Gamma(5/4) / sqrt(pi)) / sqrt(v_rms)`` (= c1 + 0.860 c3 / sqrt(v_rms)),
-        ``k_eq = ks + 3 kn d_rms^2``; ``c2 |v|`` has no linear part (``E[v |v|] = 0``). ``v_rms`` is
-        typically 0.1-0.3 m/s on ISO 8608 class C at 10-30 m/s (passive car: 0.22 m/s at 20 m/s).
-        Returns a car with ``kn = c2 = c3 = 0``; the leaves may be traced (differentiable in v_rms).
-        As a controller design model it is no better than :meth:`linear` (``sweeps/design_models.py``:
-        LQR moves along its comfort/tyre-load trade-off, PSMC gets worse in every metric).
+        ``k_eq = ks + 3 kn d_rms^2``; ``c2 |v|`` has no linear part (``E[v |v|] = 0``). As a
+        controller design model it is no better than :meth:`linear`
+        (docs/findings.md#design-models).
+
+        Args:
+          v_rms: RMS suspension velocity [m/s], > 0 (may be traced: differentiable).
+          d_rms: RMS suspension deflection [m], >= 0 (may be traced).
+
+        Returns:
+          A car with ``kn = c2 = c3 = 0`` and the equivalent ``c1`` and ``ks``.
+
+        Raises:
+          ValueError: a concrete ``v_rms`` or ``d_rms`` out of range or not finite.
         """
         gain = 2.0 ** 0.75 * math.gamma(1.25) / math.sqrt(math.pi)
         for name, value, low, unit in (("v_rms", v_rms, "> 0", "m/s"), ("d_rms", d_rms, ">= 0", "m")):
@@ -125,7 +151,11 @@ class VehicleParams:
         return self.a + self.b
 
     def static_wheel_load(self):
-        """Static vertical tyre load of the four wheels (FL, FR, RL, RR) [N], shape (4, ...)."""
+        """Static vertical tyre load of the four wheels.
+
+        Returns:
+          The loads (FL, FR, RL, RR) [N], shape (4, ...).
+        """
         front = self.m * self.g * self.b / (2 * (self.a + self.b)) + self.mu * self.g
         rear = self.m * self.g * self.a / (2 * (self.a + self.b)) + self.mu * self.g
         return jnp.stack([front, front, rear, rear])
@@ -137,11 +167,13 @@ class VehicleParams:
           dt: the fixed RK4 step [s], checked against the car's fastest mode, its stability at rest
             and the actuator's lag (:func:`jaxsusp.integrate.check_step`); None: the fields only.
 
-        Returns ``self``.
+        Returns:
+          ``self``.
 
         Raises:
           ValueError: naming the field, its value and the allowed range, or the step and its bound.
           TypeError: a field that is not a real number, or a ``tyre_liftoff`` that is not a bool.
+          RuntimeError: ``dt`` given before :mod:`jaxsusp.integrate` registered its step check.
         """
         positive = ("m", "mu", "ks", "kt", "l", "Jx", "Jy", "a", "b", "g", "damper_eps")
         nonnegative = ("kn", "c1", "c2", "c3", "actuator_tau")

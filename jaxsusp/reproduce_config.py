@@ -37,8 +37,10 @@ class ReproduceConfig:
     tradeoff_R: tuple = (1e-3, 3e-3, 1e-2, 3e-2, 0.1, 0.3, 1.0, 3.0, 10.0)  #: R / T^2 values
 
     def validate(self):
-        """Check every setting (ranges, the time grid, the car at this step) before anything runs;
-        returns ``self``.
+        """Check every setting (ranges, the time grid, the car at this step) before anything runs.
+
+        Returns:
+            ``self``.
 
         Raises:
             ValueError: naming the setting (:class:`jaxsusp.limits.LimitError` for a ``dt`` below
@@ -68,13 +70,17 @@ class ReproduceConfig:
         return self
 
     def check_size(self, *, allow_long: bool = False, names: tuple[str, str] = ("n_roads", "duration")):
-        """Refuse, before anything is drawn or compiled, a comparison whose work exceeds
-        :data:`jaxsusp.limits.MAX_CAR_STEPS` car-steps (without ``allow_long``) or whose roads and
-        trajectories would not fit the machine's memory; returns ``self`` (a validated config).
+        """Refuse a comparison too long or too large, before anything is drawn or compiled.
+
+        Refused: work beyond :data:`jaxsusp.limits.MAX_CAR_STEPS` car-steps (without
+        ``allow_long``), or roads and trajectories that would not fit the machine's memory.
 
         Args:
             allow_long: accept any amount of work (the memory check stays).
             names: how the message names ``n_roads`` and ``duration`` (the CLI's ``--n-roads``).
+
+        Returns:
+            ``self`` (a validated config).
 
         Raises:
             jaxsusp.limits.LimitError: naming ``names[0]``, the estimate and the remedy.
@@ -102,7 +108,11 @@ class ReproduceConfig:
         return self
 
     def vehicle(self):
-        """The article's car (Table 1), with this configuration's actuator lag."""
+        """The article's car (Table 1), with this configuration's actuator lag.
+
+        Returns:
+            The car (:meth:`jaxsusp.VehicleParams.paper`, ``actuator_tau`` set where given).
+        """
         import jax.numpy as jnp
 
         from .params import VehicleParams
