@@ -41,7 +41,14 @@ class CarState(NamedTuple):
 
     @classmethod
     def from_vector(cls, x) -> "CarState":
-        """Split a state vector of shape (14, ...) into blocks."""
+        """Split a state vector into blocks.
+
+        Args:
+          x: the state vector, shape (14, ...), in the order of eq 9.
+
+        Returns:
+          The four blocks.
+        """
         return cls(x[0:3], x[3:7], x[7:10], x[10:14])
 
     def to_vector(self) -> jax.Array:
@@ -50,7 +57,15 @@ class CarState(NamedTuple):
 
     @classmethod
     def zeros(cls, batch_shape=(), dtype=None) -> "CarState":
-        """The car at rest, every block zero with trailing axes ``batch_shape``."""
+        """The car at rest, every block zero.
+
+        Args:
+          batch_shape: trailing axes of every block.
+          dtype: float dtype (default: JAX's default float).
+
+        Returns:
+          The zero state.
+        """
         z = lambda n: jnp.zeros((n,) + tuple(batch_shape), dtype)  # noqa: E731
         return cls(z(3), z(4), z(3), z(4))
 

@@ -995,9 +995,17 @@ class ISO8608Stream:
         return 2 if self.layout == "delayed" else 4
 
     def validate(self) -> "ISO8608Stream":
-        """Check every field with :func:`iso8608_stream`'s checks (traced values are skipped, their
-        shapes and dtypes are not) and that ``history`` covers the rear wheels' delay; raises
-        ``ValueError`` naming the field, its value and the allowed range. Returns ``self``."""
+        """Check every field with :func:`iso8608_stream`'s checks.
+
+        Traced values are skipped (their shapes and dtypes are not); ``history`` must cover the
+        rear wheels' delay.
+
+        Returns:
+          ``self``.
+
+        Raises:
+          ValueError: naming the field, its value and the allowed range.
+        """
         prefix = "ISO8608Stream."
         keys_shape, keys_dtype = np.shape(self.keys), getattr(self.keys, "dtype", None)
         if len(keys_shape) != 2 or keys_dtype != jnp.uint32:
@@ -1048,7 +1056,14 @@ class ISO8608Stream:
         return a, b, ds
 
     def init(self, dtype):
-        """Road state at t = 0: every track at 0, the history flat."""
+        """Road state at t = 0: every track at 0, the history flat.
+
+        Args:
+          dtype: float dtype of the state.
+
+        Returns:
+          The state: ``last`` (n_tracks, B) and, for ``"delayed"``, ``hist`` (history, 2, B) [m].
+        """
         B = self.gd.shape[-1]
         state = dict(last=jnp.zeros((self.n_tracks, B), dtype))
         if self.layout == "delayed":
@@ -1056,7 +1071,14 @@ class ISO8608Stream:
         return state
 
     def first(self, dtype):
-        """The road at t = 0 (flat: every track starts at 0)."""
+        """The road at t = 0 (flat: every track starts at 0).
+
+        Args:
+          dtype: float dtype of the result.
+
+        Returns:
+          Zeros, shape (4, B) [m].
+        """
         return jnp.zeros((4, self.gd.shape[-1]), dtype)
 
     def chunk(self, state, start, length: int):
