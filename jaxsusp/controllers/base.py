@@ -155,7 +155,18 @@ def _prepare_one(controller):
 
 
 def check_positive(owner: str, name: str, value, allow_zero: bool = False, allow_none: bool = False):
-    """Raise ``ValueError`` if a concrete ``value`` is not > 0 (or >= 0)."""
+    """Raise ``ValueError`` if a concrete ``value`` is not > 0 (or >= 0); traced values pass.
+
+    Args:
+      owner: the controller's name, for the message.
+      name: the parameter's name, for the message.
+      value: a number or array, or None.
+      allow_zero: accept 0 (check >= 0).
+      allow_none: accept None.
+
+    Raises:
+      ValueError: a value not finite or out of range, or None where it is not allowed.
+    """
     import numpy as np
 
     if value is None:
@@ -173,9 +184,21 @@ def check_positive(owner: str, name: str, value, allow_zero: bool = False, allow
 
 
 def real_array(owner: str, name: str, value, dtype=None):
-    """``value`` as a float array (``dtype``, default JAX's float), after checking that it is made of
-    real numbers: ``None``, strings, booleans and complex numbers raise ``TypeError`` naming
-    ``{owner}.{name}`` (instead of an error from inside ``jnp.asarray`` or a silent cast)."""
+    """``value`` as a float array, after checking that it is made of real numbers.
+
+    Args:
+      owner: the controller's name, for the message.
+      name: the parameter's name, for the message.
+      value: a number or array of them (may be traced).
+      dtype: float dtype of the result (default: JAX's default float).
+
+    Returns:
+      The array.
+
+    Raises:
+      TypeError: ``None``, strings, booleans or complex numbers, naming ``{owner}.{name}``
+        (instead of an error from inside ``jnp.asarray`` or a silent cast).
+    """
     dtype = jnp.result_type(float) if dtype is None else dtype
     if isinstance(value, jax.core.Tracer):
         return jnp.asarray(value, dtype=dtype)
@@ -192,7 +215,19 @@ def real_array(owner: str, name: str, value, dtype=None):
 
 
 def check_model(owner: str, model, name: str = "model"):
-    """Raise ``TypeError`` unless ``model`` is a :class:`~jaxsusp.VehicleParams`; return it."""
+    """Check that ``model`` is a :class:`~jaxsusp.VehicleParams`.
+
+    Args:
+      owner: the controller's name, for the message.
+      model: the value to check.
+      name: the parameter's name, for the message.
+
+    Returns:
+      ``model``.
+
+    Raises:
+      TypeError: ``model`` is not a ``VehicleParams``.
+    """
     from ..params import VehicleParams
 
     if not isinstance(model, VehicleParams):
@@ -201,7 +236,19 @@ def check_model(owner: str, model, name: str = "model"):
 
 
 def check_flag(owner: str, name: str, value) -> bool:
-    """Raise ``TypeError`` unless ``value`` is a bool (``'False'`` is truthy: never guess); return it."""
+    """Check that ``value`` is a bool (``'False'`` is truthy: never guess).
+
+    Args:
+      owner: the controller's name, for the message.
+      name: the parameter's name, for the message.
+      value: the value to check.
+
+    Returns:
+      ``value`` as a bool.
+
+    Raises:
+      TypeError: ``value`` is not a bool.
+    """
     import numpy as np
 
     if not isinstance(value, (bool, np.bool_)):
@@ -212,10 +259,20 @@ def check_flag(owner: str, name: str, value) -> bool:
 def with_model_lag(owner: str, model, model_actuator_tau):
     """The design model with the actuator lag a controller's design assumes.
 
-    ``model_actuator_tau``: ``"car"`` keeps ``model.actuator_tau`` (the car's own lag); ``None``
-    designs for an ideal actuator; a number >= 0 [s] is the lag assumed (0: the ideal design, as
-    a traced value). A negative or non-finite number raises ``ValueError`` naming
-    ``{owner}.model_actuator_tau``.
+    Args:
+      owner: the controller's name, for the message.
+      model: the design car.
+      model_actuator_tau: ``"car"`` keeps ``model.actuator_tau`` (the car's own lag); ``None``
+        designs for an ideal actuator; a number >= 0 [s] is the lag assumed (0: the ideal
+        design, as a traced value).
+
+    Returns:
+      The design car with that lag.
+
+    Raises:
+      ValueError: a string other than ``"car"``, or a negative or non-finite number, naming
+        ``{owner}.model_actuator_tau``.
+      TypeError: a value that is not a real number.
     """
     if isinstance(model_actuator_tau, str):
         if model_actuator_tau == "car":
@@ -234,6 +291,13 @@ def per_car(fn, *trees):
     every leaf's trailing axis (size 1 or B) is the car index. With no batched leaf ``fn`` runs
     once and its result keeps no batch axis (so it multiplies batch-last signals as a plain
     matrix); otherwise ``fn`` is vmapped over the B cars and the batch axis is put last.
+
+    Args:
+      fn: the per-car computation, on unbatched leaves.
+      *trees: batch-last parameter trees (every leaf's trailing axis of size 1 or B).
+
+    Returns:
+      ``fn``'s result, with the batch axis last (none where no leaf is batched).
     """
     leaves = jax.tree_util.tree_leaves(trees)
     size = max([int(jnp.shape(l)[-1]) for l in leaves if jnp.ndim(l)] + [1])
