@@ -2,7 +2,7 @@
 jitted, device-sharded chunks with the roads and the metrics generated inside the rollout,
 written atomically chunk by chunk so an interrupted sweep resumes without losing work.
 
-A sweep file (TOML, see ``sweeps/README.md``)::
+A sweep file (TOML, see docs/sweeps.md)::
 
     [sweep]       name, seed, realisations, duration, dt, warmup, precision, metrics, bands
     [road]        classes = ["A", "C"], speeds = [10, 20], layouts = ["delayed"]
@@ -177,6 +177,8 @@ class GridPoint:
 
 @dataclasses.dataclass(frozen=True)
 class SweepDefinition:
+    """A validated sweep file: its settings and the grid points (:func:`load_sweep`)."""
+
     path: str
     text: str
     name: str
@@ -289,7 +291,19 @@ def _controller_problem(kind: str, cp: tuple) -> tuple | None:
 
 
 def load_sweep(path) -> SweepDefinition:
-    """Parse and validate a sweep file; every error names the key and the line."""
+    """Parse and validate a sweep file (docs/sweeps.md).
+
+    Args:
+      path: the sweep file (TOML).
+
+    Returns:
+      The definition, its grid expanded into points.
+
+    Raises:
+      jaxsusp.config.ConfigError: (a ``ValueError``) a bad file; every message names the file,
+        the line and the key.
+      OSError: the file cannot be read.
+    """
     doc = config.load(path)
     data = doc.data
     for key in data:
@@ -836,9 +850,8 @@ def _group_designs(pts) -> tuple[dict, Any, Any]:
     """A group's designs: ``{point index: (car, designed controller)}`` (each point designed once,
     for all its chunks), and the car and the controller every point of the group shares (None
     where they differ). A shared car or controller runs unbatched: its design matrices are then one
-    matrix for every car, and the rollout's small matrix products stay dots (measured, passive car,
-    1024 x 4 s, float32: 0.37 s against 0.88 s with the same car given per element). Decided per
-    group, so the results do not depend on the chunking."""
+    matrix for every car, and the rollout's small matrix products stay dots (much faster than the
+    same car given per element). Decided per group, so the results do not depend on the chunking."""
     designs = {}
     for p in pts:
         car = _vehicle(p.vehicle)

@@ -55,19 +55,45 @@ class Controller:
         The engine calls it once per rollout, inside the traced program (so gradients reach the
         design parameters) but outside the per-device part, where heavy linear algebra does not
         belong. Leaves are batch-last here, as in :meth:`init` and :meth:`update`.
+
+        Returns:
+          The prepared controller (``self`` where there is nothing to design).
         """
         return self
 
     def init(self, obs: Observation) -> Any:
-        """Initial controller state (a pytree, possibly empty)."""
+        """Initial controller state.
+
+        Args:
+          obs: the observation at t = 0.
+
+        Returns:
+          The state, a pytree (possibly empty) of batch-last arrays.
+        """
         return ()
 
     def update(self, state, obs: Observation):
-        """Return ``(u, state)``: actuator forces U_i [N], shape (4, B), and the next state."""
+        """One control period's force and the next controller state.
+
+        Args:
+          state: the controller state (:meth:`init`, or the previous update's).
+          obs: the observation at this control instant.
+
+        Returns:
+          ``(u, state)``: the commanded actuator forces U_i [N], shape (4, B), held over the
+          control period, and the next state.
+        """
         raise NotImplementedError
 
     def validate(self) -> "Controller":
-        """Raise ``ValueError`` naming any out-of-range concrete parameter; return ``self``."""
+        """Check the concrete parameters (traced ones are skipped).
+
+        Returns:
+          ``self``.
+
+        Raises:
+          ValueError: naming any out-of-range concrete parameter.
+        """
         return self
 
 
@@ -78,9 +104,8 @@ class Designed(Controller):
 
     For batches of many cars that share few designs: a Monte Carlo sweep designs each grid point
     once (:func:`designed`) and gathers the designs to its realisations, where the engine would
-    otherwise redo the design per car (``per_car``: an LQR Riccati solve per car measured 44 ms in
-    float64, 44.6 s for a chunk of 1024 cars of one design; 161 s on lagging actuators). Its design
-    is frozen: changing the inner controller's weights does not change its gain.
+    otherwise redo the design per car (``per_car``: a Riccati solve per car, the most expensive
+    part of a chunk of LQR cars). Its design is frozen: changing the inner controller's weights does not change its gain.
     """
 
     inner: Any = param(doc="the prepared controller (batch axes leading, as any controller's)")
@@ -90,21 +115,32 @@ class Designed(Controller):
         return self.inner.name
 
     def prepare(self) -> "Designed":
+        """The identity: the design has already run."""
         return self
 
     def init(self, obs: Observation):
+        """The inner controller's :meth:`~Controller.init`."""
         return self.inner.init(obs)
 
     def update(self, state, obs: Observation):
+        """The inner controller's :meth:`~Controller.update`."""
         return self.inner.update(state, obs)
 
     def validate(self) -> "Designed":
+        """The inner controller's :meth:`~Controller.validate`; returns ``self``."""
         self.inner.validate()
         return self
 
 
 def designed(controller: Controller) -> Designed:
-    """``controller`` (one car: no batch axes) with its design step run once, as :class:`Designed`."""
+    """``controller`` with its design step run once, as :class:`Designed`.
+
+    Args:
+      controller: a controller for one car (no batch axes).
+
+    Returns:
+      The designed controller, in the batch-leading layout of one car.
+    """
     nds = event_ndims(controller)
     ready = _prepare_one(to_batch_last(controller, nds, ()))
     # back to the batch-leading layout of one car: the trailing size-1 batch axis dropped, and the
@@ -119,7 +155,18 @@ def _prepare_one(controller):
 
 
 def check_positive(owner: str, name: str, value, allow_zero: bool = False, allow_none: bool = False):
-    """Raise ``ValueError`` if a concrete ``value`` is not > 0 (or >= 0)."""
+    """Raise ``ValueError`` if a concrete ``value`` is not > 0 (or >= 0); traced values pass.
+
+    Args:
+      owner: the controller's name, for the message.
+      name: the parameter's name, for the message.
+      value: a number or array, or None.
+      allow_zero: accept 0 (check >= 0).
+      allow_none: accept None.
+
+    Raises:
+      ValueError: a value not finite or out of range, or None where it is not allowed.
+    """
     import numpy as np
 
     if value is None:
@@ -137,9 +184,21 @@ def check_positive(owner: str, name: str, value, allow_zero: bool = False, allow
 
 
 def real_array(owner: str, name: str, value, dtype=None):
-    """``value`` as a float array (``dtype``, default JAX's float), after checking that it is made of
-    real numbers: ``None``, strings, booleans and complex numbers raise ``TypeError`` naming
-    ``{owner}.{name}`` (instead of an error from inside ``jnp.asarray`` or a silent cast)."""
+    """``value`` as a float array, after checking that it is made of real numbers.
+
+    Args:
+      owner: the controller's name, for the message.
+      name: the parameter's name, for the message.
+      value: a number or array of them (may be traced).
+      dtype: float dtype of the result (default: JAX's default float).
+
+    Returns:
+      The array.
+
+    Raises:
+      TypeError: ``None``, strings, booleans or complex numbers, naming ``{owner}.{name}``
+        (instead of an error from inside ``jnp.asarray`` or a silent cast).
+    """
     dtype = jnp.result_type(float) if dtype is None else dtype
     if isinstance(value, jax.core.Tracer):
         return jnp.asarray(value, dtype=dtype)
@@ -156,7 +215,19 @@ def real_array(owner: str, name: str, value, dtype=None):
 
 
 def check_model(owner: str, model, name: str = "model"):
-    """Raise ``TypeError`` unless ``model`` is a :class:`~jaxsusp.VehicleParams`; return it."""
+    """Check that ``model`` is a :class:`~jaxsusp.VehicleParams`.
+
+    Args:
+      owner: the controller's name, for the message.
+      model: the value to check.
+      name: the parameter's name, for the message.
+
+    Returns:
+      ``model``.
+
+    Raises:
+      TypeError: ``model`` is not a ``VehicleParams``.
+    """
     from ..params import VehicleParams
 
     if not isinstance(model, VehicleParams):
@@ -165,7 +236,19 @@ def check_model(owner: str, model, name: str = "model"):
 
 
 def check_flag(owner: str, name: str, value) -> bool:
-    """Raise ``TypeError`` unless ``value`` is a bool (``'False'`` is truthy: never guess); return it."""
+    """Check that ``value`` is a bool (``'False'`` is truthy: never guess).
+
+    Args:
+      owner: the controller's name, for the message.
+      name: the parameter's name, for the message.
+      value: the value to check.
+
+    Returns:
+      ``value`` as a bool.
+
+    Raises:
+      TypeError: ``value`` is not a bool.
+    """
     import numpy as np
 
     if not isinstance(value, (bool, np.bool_)):
@@ -176,10 +259,20 @@ def check_flag(owner: str, name: str, value) -> bool:
 def with_model_lag(owner: str, model, model_actuator_tau):
     """The design model with the actuator lag a controller's design assumes.
 
-    ``model_actuator_tau``: ``"car"`` keeps ``model.actuator_tau`` (the car's own lag); ``None``
-    designs for an ideal actuator; a number >= 0 [s] is the lag assumed (0: the ideal design, as
-    a traced value). A negative or non-finite number raises ``ValueError`` naming
-    ``{owner}.model_actuator_tau``.
+    Args:
+      owner: the controller's name, for the message.
+      model: the design car.
+      model_actuator_tau: ``"car"`` keeps ``model.actuator_tau`` (the car's own lag); ``None``
+        designs for an ideal actuator; a number >= 0 [s] is the lag assumed (0: the ideal
+        design, as a traced value).
+
+    Returns:
+      The design car with that lag.
+
+    Raises:
+      ValueError: a string other than ``"car"``, or a negative or non-finite number, naming
+        ``{owner}.model_actuator_tau``.
+      TypeError: a value that is not a real number.
     """
     if isinstance(model_actuator_tau, str):
         if model_actuator_tau == "car":
@@ -198,6 +291,13 @@ def per_car(fn, *trees):
     every leaf's trailing axis (size 1 or B) is the car index. With no batched leaf ``fn`` runs
     once and its result keeps no batch axis (so it multiplies batch-last signals as a plain
     matrix); otherwise ``fn`` is vmapped over the B cars and the batch axis is put last.
+
+    Args:
+      fn: the per-car computation, on unbatched leaves.
+      *trees: batch-last parameter trees (every leaf's trailing axis of size 1 or B).
+
+    Returns:
+      ``fn``'s result, with the batch axis last (none where no leaf is batched).
     """
     leaves = jax.tree_util.tree_leaves(trees)
     size = max([int(jnp.shape(l)[-1]) for l in leaves if jnp.ndim(l)] + [1])

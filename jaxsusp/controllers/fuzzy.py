@@ -17,10 +17,12 @@ def log_memberships(xi, centres, widths):
     """Logarithms of the Gaussian memberships ``F(x) = exp(-(x - p)^2 / (2 q^2))`` (eq 31).
 
     Args:
-      xi: inputs, shape (n_out, 2, B).
-      centres, widths: p and q, shape (n_out, 2, n_mf) or with a trailing batch axis.
+      xi: inputs (error, error rate), shape (n_out, 2, B).
+      centres: the centres p, shape (n_out, 2, n_mf) or with a trailing batch axis B.
+      widths: the widths q, shape (n_out, 2, n_mf) or with a trailing batch axis B.
+
     Returns:
-      ``log F``, (n_out, 2, n_mf, B).
+      ``log F``, shape (n_out, 2, n_mf, B).
     """
     x = xi[:, :, None, :]
     p = centres if centres.ndim == 4 else centres[..., None]
@@ -29,7 +31,16 @@ def log_memberships(xi, centres, widths):
 
 
 def memberships(xi, centres, widths):
-    """The Gaussian memberships ``F(x)`` of eq 31, (n_out, 2, n_mf, B)."""
+    """The Gaussian memberships ``F(x)`` of eq 31.
+
+    Args:
+      xi: inputs (error, error rate), shape (n_out, 2, B).
+      centres: the centres p, shape (n_out, 2, n_mf) or with a trailing batch axis B.
+      widths: the widths q, shape (n_out, 2, n_mf) or with a trailing batch axis B.
+
+    Returns:
+      The memberships, shape (n_out, 2, n_mf, B), in ``(0, 1]``.
+    """
     return jnp.exp(log_memberships(xi, centres, widths))
 
 
@@ -39,14 +50,19 @@ def firing_strengths(xi, centres, widths):
     With product inference (eq 28) the rule strengths factorise, ``prod_ij = F1_i F2_j``, and so
     does their sum, ``sum_ij prod_ij = (sum_i F1_i)(sum_j F2_j)``: eq 30 is computed as the product
     of each input's memberships normalised over that input (two sums of 5 and 10 divisions instead
-    of a sum of 25 and 25 divisions: 28% less time for this function alone on XLA:CPU; in the
-    closed loop the PSMC rollout was unchanged within noise and its gradient about 5% faster).
+    of a sum of 25 and 25 divisions).
     Each input's memberships are also divided by their largest before the sum, which leaves the
     quotient unchanged: the best membership is then 1, so the sum never underflows. Written plainly
     it does (float32: 13 widths from every centre), and its derivative ``-prod / sum^2`` overflows
     before that, which made float32 gradients NaN on rare roads.
 
-    Returns (n_out, n_mf**2, B); they sum to one over the rules.
+    Args:
+      xi: inputs (error, error rate), shape (n_out, 2, B).
+      centres: the centres p, shape (n_out, 2, n_mf) or with a trailing batch axis B.
+      widths: the widths q, shape (n_out, 2, n_mf) or with a trailing batch axis B.
+
+    Returns:
+      The strengths, shape (n_out, n_mf**2, B); they sum to one over the rules.
     """
     log_m = log_memberships(xi, centres, widths)
     # the shift cancels in the quotient: no gradient needs to flow through it
@@ -57,7 +73,15 @@ def firing_strengths(xi, centres, widths):
 
 
 def estimate(w, mu):
-    """Fuzzy estimate ``D_hat_i = w_i^T mu_i`` (eq 32), shape (n_out, B)."""
+    """Fuzzy estimate ``D_hat_i = w_i^T mu_i`` (eq 32).
+
+    Args:
+      w: weights, shape (n_out, n_rules, B).
+      mu: rule strengths, shape (n_out, n_rules, B).
+
+    Returns:
+      The estimate, shape (n_out, B).
+    """
     return jnp.sum(w * mu, axis=1)
 
 
@@ -66,8 +90,15 @@ def adapt(w, mu, sigma, rate, bound, dt):
     ``||w_i|| <= M0`` (eq 34).
 
     Args:
-      w: weights (n_out, n_rules, B); mu: strengths (n_out, n_rules, B); sigma: (n_out, B);
-      rate: lambda_mu; bound: M0; dt: the control period [s].
+      w: weights, shape (n_out, n_rules, B).
+      mu: rule strengths, shape (n_out, n_rules, B).
+      sigma: the sliding variables, shape (n_out, B).
+      rate: the adaptation rate lambda_mu.
+      bound: the norm bound M0 of each output's weights.
+      dt: the control period [s].
+
+    Returns:
+      The new weights, shape (n_out, n_rules, B).
     """
     w = w + dt * rate * mu * sigma[:, None, :]
     # written with the squared norm: sqrt'(0) is infinite and the weights start at zero
@@ -79,7 +110,12 @@ def adapt(w, mu, sigma, rate, bound, dt):
 def default_centres(spans, n_mf: int = 5):
     """Centres evenly spread over ``[-span, span]`` and widths ``span / (n_mf - 1) * 2``.
 
-    Args: spans (n_out, 2): the half-range of each input. Returns (centres, widths), (n_out, 2, n_mf).
+    Args:
+      spans: the half-range of each input, shape (n_out, 2) (units of the input).
+      n_mf: memberships per input.
+
+    Returns:
+      ``(centres, widths)``, each shape (n_out, 2, n_mf).
     """
     spans = jnp.asarray(spans)
     grid = jnp.linspace(-1.0, 1.0, n_mf)

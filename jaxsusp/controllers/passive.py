@@ -17,9 +17,14 @@ class Passive(Controller):
     name = "passive"
 
     def update(self, state, obs: Observation):
+        """Zero force at every corner; the state is unchanged."""
         return jnp.zeros_like(obs.q), state
 
 
 def passive() -> Passive:
-    """The passive suspension (article's baseline)."""
+    """The passive suspension (article's baseline).
+
+    Returns:
+      The controller (no parameters; its force is zero).
+    """
     return Passive()

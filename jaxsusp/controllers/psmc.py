@@ -57,6 +57,8 @@ DEFAULT_SPANS = ((1.2e-3, 9e-3), (5e-4, 1e-2), (2.6e-3, 2.4e-2))
 
 
 class PSMCState(NamedTuple):
+    """The controller's state, batch-last (B cars)."""
+
     int_e: jax.Array      #: (3, B) integral of the tracking error
     w: jax.Array          #: (3, 25, B) fuzzy weights
     y_r: jax.Array        #: (3, B) reference
@@ -69,17 +71,36 @@ class PSMCState(NamedTuple):
 
 
 def predictive_gain(G, Q, R, T):
-    """``K = (T^2 G' Q G + R)^-1 T^2 G' Q`` (eq 48), for one car: G (3, 4), Q (3,), R (4,)."""
+    """The predictive gain ``K = (T^2 G' Q G + R)^-1 T^2 G' Q`` (eq 48), for one car.
+
+    Args:
+      G: forces to body accelerations, shape (3, 4).
+      Q: weights on the predicted sliding variable, shape (3,).
+      R: weights on the actuator forces, shape (4,).
+      T: prediction horizon [s].
+
+    Returns:
+      The gain, shape (4, 3).
+    """
     GtQ = G.T * Q[None, :]
     H = T * T * GtQ @ G + jnp.diag(R)
     return jnp.linalg.solve(H, T * T * GtQ)
 
 
 def lag_factor(tau, T):
-    """``a = 1 - (tau/T)(1 - exp(-T/tau))``: the share of a held command that a first-order actuator
-    of time constant ``tau`` [s] delivers on average over the horizon ``T`` [s] (the rest,
-    ``1 - a``, is the force it already delivers). ``a = 1`` at ``tau = 0`` (ideal), ``a ~ T/(2 tau)``
-    for ``tau >> T``."""
+    """``a = 1 - (tau/T)(1 - exp(-T/tau))``, the share of a held command delivered over the horizon.
+
+    The share that a first-order actuator of time constant ``tau`` delivers on average over the
+    horizon ``T`` (the rest, ``1 - a``, is the force it already delivers). ``a = 1`` at ``tau = 0``
+    (ideal), ``a ~ T/(2 tau)`` for ``tau >> T``.
+
+    Args:
+      tau: actuator time constant [s], any shape (0: ideal).
+      T: prediction horizon [s].
+
+    Returns:
+      ``a`` (dimensionless, in ``(0, 1]``), ``tau``'s shape.
+    """
     lagging, tau_safe = positive_or_one(tau)
     return jnp.where(lagging, 1.0 + (tau_safe / T) * jnp.expm1(-T / tau_safe), 1.0)
 
@@ -113,6 +134,8 @@ class PSMC(Controller):
     name = "psmc"
 
     def prepare(self):
+        """The predictive gain (eq 48, with the lag factor for a lagging model) and the wheels'
+        attitude map, per car."""
         def design(model, Q, R, T):
             P = car_matrices(model).P
             G = -car_matrices(model).G               # ddy = F(x) + G U: U enters F as -U
@@ -124,6 +147,7 @@ class PSMC(Controller):
         return self.replace(gain=K, attitude=Pinv)
 
     def init(self, obs: Observation) -> PSMCState:
+        """Zero errors and fuzzy weights; the reference starts at the wheels' attitude."""
         B = obs.x.wheel.shape[-1]
         dtype = obs.x.wheel.dtype
         y_r = (matvec(self.attitude, obs.x.wheel) if self.reference == "lowpass"
@@ -137,6 +161,7 @@ class PSMC(Controller):
                          force=force)
 
     def update(self, state: PSMCState, obs: Observation):
+        """One step of the law: reference, sliding variable, fuzzy compensation, predictive force."""
         h = obs.dt
         x = obs.x
         mats = car_matrices(self.model)
@@ -180,6 +205,7 @@ class PSMC(Controller):
         return u, new
 
     def validate(self):
+        """Check the concrete parameters, shapes and options; returns ``self``."""
         for name in ("k1", "k0", "T", "Q", "R", "eps", "M0", "widths", "ref_hz", "ref_zeta"):
             check_positive("psmc", name, getattr(self, name))
         for name in ("eta", "rate", "groundhook"):
@@ -208,7 +234,14 @@ class PSMC(Controller):
 
     @staticmethod
     def rms_sigma(state: PSMCState):
-        """RMS of the sliding variable over the run (after ``stats_after``), shape (..., 3)."""
+        """RMS of the sliding variable over the run (after ``stats_after``).
+
+        Args:
+          state: the final controller state.
+
+        Returns:
+          The RMS per output (heave, pitch, roll), shape (..., 3).
+        """
         return jnp.sqrt(state.sigma_sq / jnp.maximum(state.n_stats[..., None], 1.0))
 
 
@@ -224,10 +257,7 @@ def psmc(params: VehicleParams | None = None, **overrides) -> PSMC:
         ``model_actuator_tau=None`` (or 0) gives the article's law, which assumes that every
         command is delivered at once, and any other value a lag the controller assumes [s]
         (``"car"``, the default: the car's).
-        Measured (class C, 20 m/s, 16 roads x 8 s, ISO-weighted heave / pitch / roll over passive,
-        ``model_actuator_tau=None`` -> the car's tau): tau = 5 ms 1.21 / 0.75 / 0.53 -> 1.04 / 0.56 /
-        0.48; 20 ms 1.72 / 0.99 / 0.87 -> 0.97 / 0.93 / 0.48; at 10 ms it trades heave for pitch
-        (0.99 / 1.29 / 0.47 -> 1.17 / 0.81 / 0.51).
+        Predicting the lag helps most on slow actuators (docs/findings.md#actuator-bandwidth).
       **overrides: any field of :class:`PSMC`. Defaults (the article gives lambda_mu = 0.6, two
         fuzzy inputs and 5 memberships per input; the rest are the prototype's documented
         choices): ``k1 = k0 = 4``, ``T = 0.02 s``, ``Q = (m^2, Jy^2, Jx^2)`` (so the three
@@ -235,9 +265,16 @@ def psmc(params: VehicleParams | None = None, **overrides) -> PSMC:
         ``eps = (0.022, 0.012, 0.030)``, ``rate = 0.6``, ``M0 = 10``, memberships at
         ``span * [-1, -.5, 0, .5, 1]`` with width ``span/2`` (:data:`DEFAULT_SPANS`), reference a
         0.7 Hz, zeta 0.707 low-pass of the wheels' attitude, ``u_max = 3000 N``, no groundhook.
-        On 32 class C roads at 20 m/s the reference's cut-off measured (RMS heave / pitch / roll
-        over passive, max travel): 0.5 Hz 0.438 / 0.415 / 0.468, 82 mm; 0.7 Hz 0.431 / 0.392 /
-        0.457, 79 mm; 1.0 Hz 0.464 / 0.364 / 0.446, 72 mm; a zero reference takes 111 mm.
+        The 0.7 Hz reference balances heave against pitch and travel; a zero reference (hold the
+        body level) needs much more suspension travel.
+
+    Returns:
+      The controller (its gain is computed by :meth:`PSMC.prepare`).
+
+    Raises:
+      ValueError: an override that is not a field of :class:`PSMC`, or a negative or non-finite
+        ``model_actuator_tau``.
+      TypeError: ``params`` or ``model`` not a ``VehicleParams``.
     """
     params = VehicleParams.paper() if params is None else check_model("psmc", params, "params")
     model = overrides.pop("model", None)

@@ -37,6 +37,7 @@ class Skyhook(Controller):
         return "skyhook-ideal" if self.ideal else "skyhook"
 
     def update(self, state, obs: Observation):
+        """The sky-hook force at each corner (plus ``c1 v_i`` in the ideal form), saturated."""
         mats = car_matrices(self.model)
         dz = matvec(mats.P, obs.x.body_rate)              # absolute corner velocities
         u = -self.c_sky * dz
@@ -45,6 +46,7 @@ class Skyhook(Controller):
         return saturate(u, self.u_max), state
 
     def validate(self):
+        """Check the concrete parameters; returns ``self`` (see :meth:`Controller.validate`)."""
         check_flag("skyhook", "ideal", self.ideal)
         check_model("skyhook", self.model)
         check_positive("skyhook", "c_sky", self.c_sky, allow_zero=True)
@@ -61,6 +63,13 @@ def skyhook(c_sky=3000.0, ideal: bool = False, u_max=None, model: VehicleParams 
       ideal: False for the add-on form, True for the ideal form that cancels c1.
       u_max: optional actuator force limit [N].
       model: the controller's car; default :meth:`VehicleParams.paper`.
+
+    Returns:
+      The controller.
+
+    Raises:
+      TypeError: a non-real ``c_sky`` or ``u_max``, a non-bool ``ideal``, or a ``model`` that is
+        not a ``VehicleParams``.
     """
     model = VehicleParams.paper() if model is None else check_model("skyhook", model)
     c_sky = real_array("skyhook", "c_sky", c_sky)
