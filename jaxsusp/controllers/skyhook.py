@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import jax
-import jax.numpy as jnp
 
 from .._math import matvec, saturate
 from .._tree import param, pytree_dataclass, static
