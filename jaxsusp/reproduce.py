@@ -145,6 +145,7 @@ def reproduce(out_dir: str, cfg: ReproduceConfig | None = None, *, progress: boo
         ValueError: a bad setting, or (:class:`jaxsusp.limits.LimitError`) a run beyond the limits
             of :meth:`ReproduceConfig.check_size`, before anything runs.
     """
+    # the whole comparison's work is checked here, so its rollouts below pass allow_long=True
     cfg = (cfg or ReproduceConfig()).validate().check_size(allow_long=allow_long)
     os.makedirs(out_dir, exist_ok=True)
     car = cfg.vehicle().validate(cfg.dt)
@@ -164,7 +165,7 @@ def reproduce(out_dir: str, cfg: ReproduceConfig | None = None, *, progress: boo
         for name in names:
             st.next()
             t0 = time.perf_counter()
-            out = simulate_metrics(car, ctrls[name], q, cfg.dt, warmup=cfg.warmup, bands=BANDS)
+            out = simulate_metrics(car, ctrls[name], q, cfg.dt, warmup=cfg.warmup, bands=BANDS, allow_long=True)
             per_road[name] = {k: np.asarray(v) for k, v in out.items()}
             timing[name] = time.perf_counter() - t0
         st.next()
@@ -198,7 +199,7 @@ def _histories_and_psd(car, ctrls, q, cfg):
     nperseg = int(2 ** round(math.log2(2.0 * fs)))        # ~2 s segments: 0.5 Hz resolution
     histories, psd = {}, {}
     for name, ctrl in ctrls.items():
-        tr = simulate(car, ctrl, q, cfg.dt)
+        tr = simulate(car, ctrl, q, cfg.dt, allow_long=True)
         histories[name] = dict(t=np.asarray(tr.t), body_accel=np.asarray(tr.body_accel[0]),
                                susp=np.asarray(tr.suspension_deflection[0]),
                                tyre=np.asarray(tr.tyre_deflection[0]), u=np.asarray(tr.u[0]))
@@ -212,7 +213,7 @@ def _tradeoff(car, cfg, q, per_road):
     T = 0.02
     R = jnp.asarray(cfg.tradeoff_R, dtype=jnp.result_type(float))[:, None, None] * T * T * jnp.ones(4)
     ctrl = controllers.psmc(car, u_max=cfg.u_max).replace(R=R)          # R batched: (nR, 1, 4)
-    out = simulate_metrics(car, ctrl, q, cfg.dt, warmup=cfg.warmup, weighted=False, bands=())
+    out = simulate_metrics(car, ctrl, q, cfg.dt, warmup=cfg.warmup, weighted=False, bands=(), allow_long=True)
     n = q.shape[0]
     ref = {k: float(np.nanmean(per_road["passive"][k][:n])) for k in ("heave_acc_rms", "tyre_load_ratio")}
     curve = dict(R_over_T2=list(cfg.tradeoff_R),
@@ -235,7 +236,7 @@ def _with_tyre_liftoff(car, cfg, q, per_road):
     ctrls = {k: v for k, v in article_controllers(one_sided, cfg).items() if k in ("passive", "skyhook", "psmc")}
     means = {}
     for name, ctrl in ctrls.items():
-        out = simulate_metrics(one_sided, ctrl, q, cfg.dt, warmup=cfg.warmup, bands=())
+        out = simulate_metrics(one_sided, ctrl, q, cfg.dt, warmup=cfg.warmup, bands=(), allow_long=True)
         means[name] = {k: float(np.nanmean(np.asarray(out[k]))) for k in
                        ("heave_acc_rms", "pitch_acc_rms", "roll_acc_rms", "tyre_load_ratio", "tyre_liftoff_fraction")}
     ratio = lambda src, name, k: src[name][k] / src["passive"][k]  # noqa: E731

@@ -895,8 +895,10 @@ def _run_chunk(defn: SweepDefinition, elements, pad_to: int, history: int, group
     stream = stream.replace(gd=jnp.asarray(gd, dtype), speed=jnp.asarray(speed, dtype),
                             wheelbase=jnp.asarray(wheelbase, dtype))
     car_b = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), car_b)
+    # allow_long: the whole sweep's work was checked against the limit before the first chunk
     out = simulate_metrics(car_b, ctrl_b, stream, defn.dt, warmup=defn.warmup, bands=defn.bands,
-                           control_dt=defn.control_dt, chunk_steps=min(defn.chunk_steps, stream.n_steps))
+                           control_dt=defn.control_dt, chunk_steps=min(defn.chunk_steps, stream.n_steps),
+                           allow_long=True)
     n = len(elements)
     arrays = {k: np.asarray(v)[:n] for k, v in out.items() if defn.metrics is None or k in defn.metrics
               or k in ("diverged", "diverged_step")}

@@ -99,7 +99,8 @@ def evaluate(problem: TuningProblem, vehicle, ctrl, stream, engine: str = "auto"
         ``{metric: (n,) array}``, one value per road.
     """
     car = plant(problem, vehicle, int(stream.speed.shape[0]))
-    return simulate_metrics(car, ctrl, stream, problem.dt, warmup=problem.warmup, bands=(),
+    # allow_long: the run's whole work is checked against the limit before it starts
+    return simulate_metrics(car, ctrl, stream, problem.dt, warmup=problem.warmup, bands=(), allow_long=True,
                             checkpoint_every=problem.checkpoint_every, truncate=problem.truncate,
                             travel_limit=problem.weights.travel_limit,
                             force_limit=problem.weights.force_limit, engine=engine)
