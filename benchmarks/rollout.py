@@ -197,8 +197,10 @@ class Bench:
         jax, jnp, js, S = self.jax, self.jnp, self.js, self.S
         car = js.VehicleParams.paper(dtype=self.dtypes[prec]).replace(damper_eps=EXACT_EPS)
         q = jnp.asarray(self.q_np(prec, B))
-        native = S._native_engine("auto", car, self.ctrl, q.dtype)     # the engine simulate_metrics runs
-        _, p_bl, c_bl, q_bl, x0_bl = S._batch_setup(car, self.ctrl, q, None)
+        from jaxsusp.engine.batching import batch_setup
+        from jaxsusp.engine.select import native_engine
+        native = native_engine("auto", car, self.ctrl, q.dtype)     # the engine simulate_metrics runs
+        _, p_bl, c_bl, q_bl, x0_bl = batch_setup(car, self.ctrl, q, None)
         out = S._metrics_batch_last(p_bl, c_bl, q_bl, x0_bl, dt=float(self.dt), n_sub=1,
                                     checkpoint_every=None, chunk_steps=None, warmup=0.0, weighted=False,
                                     bands=(), travel_limit=None, force_limit=None, truncate=False,
@@ -398,7 +400,8 @@ class Bench:
         jax, jnp, js = self.jax, self.jnp, self.js
         car = js.VehicleParams.paper(dtype=self.dtypes[prec])
         q = jnp.asarray(self.q_np(prec, B))
-        setup = lambda: jax.block_until_ready(self.S._batch_setup(car, self.ctrl, q, None))  # noqa: E731
+        from jaxsusp.engine.batching import batch_setup
+        setup = lambda: jax.block_until_ready(batch_setup(car, self.ctrl, q, None))  # noqa: E731
         setup()
         ts, _ = timed(setup, reps)
         return min(ts)

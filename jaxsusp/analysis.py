@@ -1,6 +1,6 @@
 """Linear stability of a closed loop: the poles of one control period, linearised about rest.
 
-The loop is the engine's own (:func:`jaxsusp.simulate.rollout`): the controller's update, the
+The loop is the engine's own (:func:`jaxsusp.engine.scan.rollout`): the controller's update, the
 integration steps of the period with the force held (or the lagging actuator's exact response),
 on a flat road. Its state is the car's 14 states, the controller's state and a lagging actuator's
 delivered forces; :func:`jax.jacfwd` of one period about rest gives the discrete transition matrix
@@ -29,7 +29,9 @@ from jax.flatten_util import ravel_pytree
 from .controllers.base import Controller, Observation
 from .model import CarState
 from .params import VehicleParams
-from .simulate import _batch_setup, _check_models, _validate, rollout
+from .engine.batching import batch_setup
+from .engine.checks import check_models, validate_inputs
+from .engine.scan import rollout
 
 __all__ = ["ClosedLoopPoles", "closed_loop_poles"]
 
@@ -74,10 +76,10 @@ def closed_loop_poles(params: VehicleParams, controller: Controller, dt: float, 
     Validated like :func:`jaxsusp.simulate`. In float64 when x64 is enabled (recommended: poles
     near the unit circle need the precision).
     """
-    _check_models(params, controller)
-    n_sub, _ = _validate(params, controller, dt, control_dt, "closed_loop_poles")
+    check_models(params, controller)
+    n_sub, _ = validate_inputs(params, controller, dt, control_dt, "closed_loop_poles")
     dtype = jnp.result_type(float)
-    batch, p_bl, c_bl, _, _ = _batch_setup(params, controller, jnp.zeros((2, 4), dtype), None)
+    batch, p_bl, c_bl, _, _ = batch_setup(params, controller, jnp.zeros((2, 4), dtype), None)
     if tuple(batch) != ():
         raise ValueError(f"closed_loop_poles analyses one car: params and controller have batch axes "
                          f"{tuple(batch)}; allowed: none (jax.vmap the analysis, or loop, for several)")

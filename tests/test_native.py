@@ -167,9 +167,9 @@ def test_a_controller_subclass_and_a_ragged_chunk_are_not_taken_natively():
         def update(self, state, obs):
             return jnp.full_like(obs.q, 100.0), state
 
-    sim = __import__("importlib").import_module("jaxsusp.simulate")
-    assert sim._native_engine("auto", CAR, PASSIVE, jnp.float64)
-    assert not sim._native_engine("auto", CAR, Pushing(), jnp.float64)     # its update is not u = 0
+    sim = __import__("importlib").import_module("jaxsusp.engine.select")
+    assert sim.native_engine("auto", CAR, PASSIVE, jnp.float64)
+    assert not sim.native_engine("auto", CAR, Pushing(), jnp.float64)     # its update is not u = 0
     q = roads(2, 0.3)
     with pytest.raises(ValueError, match="chunk_steps = 3 must be a multiple of the 2 steps"):
         js.simulate_metrics(CAR, PASSIVE, q, DT, control_dt=2 * DT, chunk_steps=3)
@@ -457,9 +457,9 @@ def test_build_is_cached_atomic_and_reports_failures(tmp_path, monkeypatch):
 
 def test_designed_controllers_run_natively_as_the_sweeps_build_them():
     # the sweeps wrap every grid point's controller in controllers.designed (its design computed once)
-    sim = __import__("importlib").import_module("jaxsusp.simulate")
+    sim = __import__("importlib").import_module("jaxsusp.engine.select")
     psmc = js.controllers.designed(js.controllers.psmc(CAR))
-    assert sim._native_engine("auto", CAR, psmc, jnp.float64)
+    assert sim.native_engine("auto", CAR, psmc, jnp.float64)
     q = roads(2, 0.5, road_class="C")
     assert_close(*both(q, controller=psmc), rtol=1e-9, atol=1e-12)
     # batched memberships: their count is the last axis of the caller's layout
