@@ -55,6 +55,10 @@ def simulate(params: VehicleParams, controller: Controller, q: ArrayLike, dt: fl
              continue_from: Trajectory | None = None, allow_long: bool = False) -> Trajectory:
     """Simulate the car under ``controller`` over the road ``q``.
 
+    Works under ``jax.jit``, ``jax.grad`` and ``jax.vmap`` (``dt``, ``control_dt`` and
+    ``checkpoint_every`` static). Concrete inputs are validated before anything is compiled;
+    traced values pass unchecked.
+
     Args:
       params: the plant's :class:`VehicleParams` (leaves may carry leading batch axes).
       controller: a :mod:`jaxsusp.controllers` controller (leaves may carry leading batch axes).
@@ -86,11 +90,8 @@ def simulate(params: VehicleParams, controller: Controller, q: ArrayLike, dt: fl
       jaxsusp.limits.LimitError: (a ``ValueError``) before anything compiles, where ``dt`` is below
         :data:`jaxsusp.limits.DT_MIN`, the trajectory would not fit the machine's memory, or the
         work exceeds :data:`jaxsusp.limits.MAX_CAR_STEPS` without ``allow_long``.
-
-    Works under ``jax.jit``, ``jax.grad`` and ``jax.vmap`` (``dt``, ``control_dt`` and
-    ``checkpoint_every`` static). Concrete inputs are validated before anything is compiled: bad
-    values (NaN/inf in ``q`` or ``x0`` included) raise ``ValueError`` naming the parameter and
-    the allowed range, inputs of the wrong kind ``TypeError``; traced values pass unchecked.
+      ValueError: a bad value (NaN/inf in ``q`` or ``x0`` included), named with its allowed range.
+      TypeError: an input of the wrong kind.
     """
     check_models(params, controller)
     if continue_from is not None:
@@ -267,6 +268,7 @@ def simulate_metrics(params: VehicleParams, controller: Controller, q: ArrayLike
                                          "use_native", "threads"))
 def _metrics_batch_last(params, controller, q, x0, *, dt, n_sub, checkpoint_every, chunk_steps, warmup,
                         weighted, bands, travel_limit, force_limit, truncate, use_native, threads=1):
+    """:func:`simulate_metrics`' compiled program: the metrics of a checked, batch-last problem."""
     B = x0.body.shape[-1]
     n_steps = q.n_steps if isinstance(q, ISO8608Stream) else q.q.shape[1] - 1 if isinstance(q, NativeRoad) \
         else q.shape[0] - 1
@@ -314,11 +316,13 @@ def _metrics_batch_last(params, controller, q, x0, *, dt, n_sub, checkpoint_ever
 @functools.partial(jit, static_argnames=("dt", "n_sub", "checkpoint_every"))
 def _simulate_batch_last(params, controller, q, x0, controller_state0=None, force0=None, t0=0.0, *, dt, n_sub,
                          checkpoint_every):
+    """:func:`simulate`'s compiled program: the batch-last histories, sharded over the devices."""
     run = functools.partial(_simulate_local, dt=dt, n_sub=n_sub, checkpoint_every=checkpoint_every)
     return batch_sharded(run, x0.body.shape[-1], params, controller, q, x0, controller_state0, force0, t0)
 
 
 def _simulate_local(params, controller, q, x0, controller_state0, force0, t0, *, dt, n_sub, checkpoint_every):
+    """One device's share of :func:`_simulate_batch_last`: the recorded rollout and its deflections and flags."""
     lag = params.actuator_tau is not None      # else the command is the force: not stored twice
     _, _, cstate, _, ys = rollout(params, controller, q, dt, x0, n_sub=n_sub,
                                   observe=record_lagged if lag else record,
