@@ -49,6 +49,7 @@ checks to ``benchmarks/results/pipeline-<stamp>.json`` (``--results-dir``). The 
 from __future__ import annotations
 
 import argparse
+import importlib
 import inspect
 import json
 import math
@@ -356,8 +357,8 @@ class Bench:
         import numpy as np
         import jaxsusp as js
         self.jax, self.jnp, self.np, self.js = jax, jnp, np, js
-        self.S = sys.modules["jaxsusp.simulate"]
-        self.jit = sys.modules["jaxsusp._compile"].jit   # the library's jit (float64: its XLA:CPU options)
+        self.S = importlib.import_module("jaxsusp.simulate")   # the module (jaxsusp.simulate is the function)
+        self.jit = importlib.import_module("jaxsusp._compile").jit   # the library's jit (float64: its XLA:CPU options)
         self.args, self.dt = args, args.dt
         self.n_dev = len(jax.devices())
         self.dtypes = {"float32": jnp.float32, "float64": jnp.float64}

@@ -43,12 +43,12 @@ same run) and checks to ``benchmarks/results/rollout-<stamp>.json`` (``--results
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import os
 import re
 import statistics
 import subprocess
-import sys
 import tempfile
 import time
 
@@ -121,8 +121,8 @@ class Bench:
         import numpy as np
         import jaxsusp as js
         self.jax, self.jnp, self.np, self.js = jax, jnp, np, js
-        self.S = sys.modules["jaxsusp.simulate"]    # the module (jaxsusp.simulate is the function)
-        self.jit = sys.modules["jaxsusp._compile"].jit   # the library's jit (float64: its XLA:CPU options)
+        self.S = importlib.import_module("jaxsusp.simulate")   # the module (jaxsusp.simulate is the function)
+        self.jit = importlib.import_module("jaxsusp._compile").jit   # the library's jit (float64: its XLA:CPU options)
         self.args = args
         self.dt = args.dt
         self.T = int(round(args.duration / args.dt)) + 1
