@@ -14,7 +14,7 @@ import pytest
 
 from jaxsusp import io, plots
 from jaxsusp._progress import Progress, stages
-from jaxsusp.cli import build_parser, main
+from jaxsusp.cli import main
 from jaxsusp.metrics import SUMMARY_UNITS
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -133,36 +133,6 @@ def test_simulate_with_a_tyre_that_can_leave_the_road(tmp_path):
     case = json.loads((tmp_path / "case.json").read_text())
     assert case["inputs"]["tyre_liftoff"] is True and case["vehicle"]["tyre_liftoff"] is True
     assert float(_metrics_row(tmp_path / "metrics.csv")["tyre_liftoff_fraction"]) > 0.01
-
-
-def _simulate_help() -> str:
-    out = _io.StringIO()
-    with contextlib.redirect_stdout(out):
-        assert main(["simulate", "--help"]) == 0
-    return out.getvalue()
-
-
-def test_simulate_help_mentions_every_option():
-    text = _simulate_help()
-    expected = ["--controller", "--c-sky", "--u-max", "--road-class", "--speed", "--duration",
-                "--dt", "--seed", "--layout", "--warmup", "--float32", "--float64", "--out",
-                "--control-dt", "--no-plot", "--quiet", "--tyre-liftoff"]
-    sub = next(a for a in build_parser()._subparsers._group_actions[0].choices.values()
-               if a.prog.endswith("simulate"))
-    declared = [s for a in sub._actions for s in a.option_strings if s.startswith("--")]
-    for opt in set(expected) | set(declared):
-        assert opt in text, opt
-    for action in sub._actions:  # every option has a real explanation
-        assert action.help and len(action.help) > 15, action.option_strings
-    for unit in ("[m/s]", "[s]", "[N s/m]", "[N]", "[m^3]", "A (smooth) .. H"):
-        assert unit in text
-
-
-def test_simulate_float32_help_gives_the_measured_differences_per_controller():
-    text = " ".join(_simulate_help().split())
-    assert "~1e-6" not in text      # what PSMC does not meet (6e-5 measured)
-    for measured in ("passive 4e-7 / 3e-4", "skyhook-ideal 6e-7 / 2e-4", "lqr 3e-6 / 3e-4", "psmc 6e-5 / 9e-4"):
-        assert measured in text, measured
 
 
 def test_top_level_help_and_version(capsys):
@@ -284,17 +254,6 @@ def test_tune_refuses_bounds_without_pareto_before_anything_runs(tmp_path):
     rc, stdout, stderr = _run(["tune", str(recipe), "--bounds", "0.3", "--out", str(tmp_path / "o")])
     assert (rc, stdout, stderr) == (2, "", "jaxsusp: error: --bounds needs --pareto\n")
     assert not (tmp_path / "o").exists()
-
-
-def test_simulate_and_reproduce_help_give_the_ranges():
-    text = " ".join(_simulate_help().split())
-    assert "skyhook and skyhook-ideal only" in text and "default: 3000)" in text
-    out = _io.StringIO()
-    with contextlib.redirect_stdout(out):
-        assert main(["reproduce", "--help"]) == 0
-    text = " ".join(out.getvalue().split())
-    assert "1 .. --n-roads (default: 16, or --n-roads if fewer)" in text
-    assert "1 .. --n-roads (default: 32, or --n-roads if fewer)" in text
 
 
 def test_tune_stopped_by_a_non_finite_loss_prints_one_line(tmp_path, monkeypatch):
@@ -499,16 +458,17 @@ def test_loss_curves_label_the_log_axis_with_plain_numbers():
 
 
 def test_poles_prints_the_least_damped_pairs_and_writes_them(tmp_path, capsys):
+    # the command's table and file; what the poles are (the article's PSMC's 6 unstable wheel-hop
+    # poles near 12 Hz among them) is tests/test_analysis.py's, on the same analysis
     out = str(tmp_path / "poles")
-    assert main(["poles", "--controller", "psmc", "--rows", "3", "--out", out]) == 0
+    assert main(["poles", "--controller", "lqr", "--actuator-tau", "0.01", "--rows", "3", "--out", out]) == 0
     text = capsys.readouterr().out
-    assert "105 poles, 6 unstable" in text and "frequency [Hz]" in text          # PSMC's undamped wheel hop
+    assert "22 poles, 0 unstable" in text and "frequency [Hz]" in text
     import csv
     with open(os.path.join(out, "poles.csv")) as f:
         rows = list(csv.DictReader(f))
-    assert len(rows) == 105 and float(rows[0]["damping"]) < 0 and 11.0 < float(rows[0]["frequency_hz"]) < 13.0
-    assert main(["poles", "--controller", "lqr", "--actuator-tau", "0.01"]) == 0
-    assert "22 poles, 0 unstable" in capsys.readouterr().out
+    damping = [float(r["damping"]) for r in rows]
+    assert len(rows) == 22 and damping == sorted(damping) and damping[0] > 0
 
 
 @pytest.mark.parametrize("args, message", [

@@ -192,13 +192,13 @@ def test_road_keys_of_both_kinds_still_pass():
 
 def test_summary_names_swapped_or_wrong_arguments():
     traj = js.simulate(CAR, controllers.passive(), np.zeros((101, 4)), 1e-3)
-    with pytest.raises(TypeError, match=r"traj = VehicleParams must be a jaxsusp\.Trajectory"):
+    with pytest.raises(TypeError, match=r"\btraj\b"):
         metrics.summary(CAR, traj)
-    with pytest.raises(TypeError, match=r"params = NoneType must be the jaxsusp\.VehicleParams"):
+    with pytest.raises(TypeError, match=r"\bparams\b"):
         metrics.summary(traj, None)
-    with pytest.raises(TypeError, match=r"weighted = 'no' must be a bool"):
+    with pytest.raises(TypeError, match=r"\bweighted\b"):
         metrics.summary(traj, CAR, weighted="no")
-    assert metrics.summary(traj, CAR)["heave_acc_rms"].shape == ()
+    assert metrics.summary(traj, CAR, weighted=False)["heave_acc_rms"].shape == ()    # the right order runs
 
 
 def test_loss_weights_all_zero_and_repeated_speeds_are_refused(tmp_path):

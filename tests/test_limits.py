@@ -148,7 +148,7 @@ def test_simulate_flags_and_warns_about_a_diverged_car():
     assert len(messages) == 1 and "51" in messages[0]
     assert caught[0].filename == __file__                     # the warning points at the caller
     # the same criterion as the metrics of that trajectory
-    assert np.asarray(js.metrics.summary(tr, CAR)["diverged_step"]).tolist() == [-1, 51]
+    assert np.asarray(js.metrics.summary(tr, CAR, weighted=False)["diverged_step"]).tolist() == [-1, 51]
 
 
 # ---------------------------------------------------------------------------- command line

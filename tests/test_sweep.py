@@ -558,12 +558,13 @@ def test_save_traces(tmp_path):
 
 
 @pytest.mark.slow
-def test_design_models_script_prints_its_table():
-    import subprocess
-    import sys
+def test_design_models_script_prints_its_table(monkeypatch, capsys):
+    import runpy
     script = os.path.join(os.path.dirname(__file__), "..", "sweeps", "design_models.py")
-    out = subprocess.run([sys.executable, script, "--roads", "2", "--duration", "3", "--iterations", "1"],
-                         capture_output=True, text=True, timeout=600, check=True).stdout
+    # in this process (no second JAX start; float64 is on here as the script asks)
+    monkeypatch.setattr("sys.argv", [script, "--roads", "2", "--duration", "3", "--iterations", "1"])
+    runpy.run_path(script, run_name="__main__")
+    out = capsys.readouterr().out
     rows = [line.split("|")[1:-1] for line in out.splitlines() if line.startswith("| ") and "---" not in line][1:]
     assert [(r[0].strip(), r[1].strip().split("(")[0]) for r in rows] == [
         ("passive", "-"), ("lqr", "linear"), ("lqr", "equivalent_linear"), ("psmc", "linear"), ("psmc", "equivalent_linear")]

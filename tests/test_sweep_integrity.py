@@ -365,9 +365,12 @@ def test_shards_with_different_device_counts_started_together_equal_one_process(
 def test_xla_engine_chunks_do_not_depend_on_the_device_count(tmp_path):
     # lagging actuators run on the XLA engine, whose rounding depends on each device's batch: every
     # device runs one whole chunk per call, so 1, 2 and 3 devices give the same bits
+    # (one controller, the lagged Skyhook, at four speeds: the 12 elements in 6 chunks of the two-controller
+    # grid, one compiled program per process instead of two)
     path = tmp_path / "lag.toml"
-    path.write_text(RECIPE.format(n=3, duration=0.4, dt=1e-3, speeds="[20.0, 30.0]", extra="chunk_size = 2")
-                    .replace("ideal = true\n", "") + "\n[vehicle]\nactuator_tau = 0.01\n")
+    text = RECIPE.format(n=3, duration=0.4, dt=1e-3, speeds="[20.0, 30.0, 15.0, 25.0]", extra="chunk_size = 2")
+    path.write_text(text.replace('[[controller]]\nkind = "passive"\n\n', "").replace("ideal = true\n", "")
+                    + "\n[vehicle]\nactuator_tau = 0.01\n")
     one = str(tmp_path / "one")
     sweep.run_sweep(str(path), one, progress=False)
     out = str(tmp_path / "shards")

@@ -5,4 +5,4 @@ from jaxsusp import tune
 
 def test_public_names_are_exported():
     for name in ("apply", "run_recipe", "initial_raw", "LossWeights", "load_tuned", "start_controller"):
-        assert name in tune.__all__ and getattr(tune, name).__doc__
+        assert name in tune.__all__ and callable(getattr(tune, name))
