@@ -393,11 +393,12 @@ def test_stream_generates_the_same_road_chunk_by_chunk():
     for layout in ("delayed", "independent"):
         offline = jnp.stack([road.iso8608(keys[i], "C", speeds[i], 1.5, 1e-3, layout=layout) for i in range(3)])
         st = road.iso8608_stream(keys, "C", speeds, 1.5, 1e-3, layout=layout)
+        chunk = jax.jit(st.chunk, static_argnums=2)     # compiled, as in a rollout (eager: 3x the time)
         state = st.init(jnp.float64)
         parts, start = [], 0
         while start < st.n_steps:
             n = min(333, st.n_steps - start)            # a chunk length unrelated to the noise blocks
-            q, state = st.chunk(state, start, n)
+            q, state = chunk(state, start, n)
             parts.append(q if start == 0 else q[1:])
             start += n
         streamed = jnp.moveaxis(jnp.concatenate(parts, 0), -1, 0)
@@ -414,9 +415,9 @@ def test_stream_with_a_longer_history_is_the_same_road():
     roads = []
     for history in (None, 2 * need + 5):
         st = road.iso8608_stream(keys, "C", speeds, 0.3, 1e-3, history=history)
-        state, parts = st.init(jnp.float32), []
+        state, parts, chunk = st.init(jnp.float32), [], jax.jit(st.chunk, static_argnums=2)
         for start in range(0, st.n_steps, 100):
-            q, state = st.chunk(state, start, 100)
+            q, state = chunk(state, start, 100)
             parts.append(np.asarray(q))
         roads.append(np.concatenate(parts))
     assert np.any(roads[0][:, 2:] != 0) and roads[0].tobytes() == roads[1].tobytes()
