@@ -408,21 +408,24 @@ def read_json(path, *, expect: type = dict, fix: str = "delete the file and run 
 
 
 @contextlib.contextmanager
-def output_lock(out_dir, what: str):
-    """Hold an exclusive advisory lock on an output folder for one writer.
+def output_lock(out_dir, what: str, *, shared: bool = False):
+    """Hold an advisory lock on an output folder: exclusive for one writer, or shared.
 
     The lock is an ``fcntl`` lock on ``out_dir/.lock``: the kernel releases it when its process
-    dies, so a killed run leaves no stale lock.
+    dies, so a killed run leaves no stale lock. Shared holders (the shards of one sweep) run side by
+    side, and an exclusive holder and a shared one exclude each other.
 
     Args:
         out_dir: the output folder (created if missing).
-        what: the command holding it, recorded in the lock file (e.g. ``"jaxsusp tune"``).
+        what: the command holding it, recorded in the lock file (e.g. ``"jaxsusp tune"``); of several
+            shared holders, the last to start is the one recorded.
+        shared: take a shared lock instead of an exclusive one.
+
+    Returns:
+        A context manager holding the lock.
 
     Raises:
         OutputLocked: another live process holds the lock; the message names its process id and command.
-
-    Returns:
-      A context manager holding the lock.
     """
     import fcntl
 
@@ -432,9 +435,9 @@ def output_lock(out_dir, what: str):
     fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666 & ~_UMASK)
     try:
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            fcntl.flock(fd, (fcntl.LOCK_SH if shared else fcntl.LOCK_EX) | fcntl.LOCK_NB)
         except BlockingIOError:
-            holder = os.pread(fd, 4096, 0).decode("utf-8", "replace").strip() or "another process"
+            holder = " ".join(os.pread(fd, 4096, 0).decode("utf-8", "replace").split()) or "another process"
             raise OutputLocked(f"{out_dir} is in use by {holder}: wait for it to finish, or give another "
                                f"output folder") from None
         os.ftruncate(fd, 0)

@@ -807,34 +807,6 @@ def _coverage_problem(defn: SweepDefinition, groups, parts: list[tuple[str, dict
     return "; ".join(problems) or None
 
 
-@contextlib.contextmanager
-def _shard_lock(out_dir, shard: tuple[int, int]):
-    """Hold a shared lock on the output folder for one shard of a sweep: shards of one sweep run
-    side by side (they coordinate through the manifest and the chunks' ranges), while a plain run
-    (:func:`io.output_lock`, exclusive) and a shard exclude each other. The lock dies with its process.
-
-    Raises:
-        io.OutputLocked: a plain run holds the folder; the message names its process id.
-    """
-    import fcntl
-
-    os.makedirs(out_dir, exist_ok=True)
-    fd = os.open(os.path.join(out_dir, ".lock"), os.O_RDWR | os.O_CREAT, 0o666)
-    try:
-        try:
-            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
-        except BlockingIOError:
-            holder = os.pread(fd, 4096, 0).decode("utf-8", "replace").strip() or "another process"
-            raise io.OutputLocked(f"{out_dir} is in use by {' '.join(holder.split())}: wait for it to finish, or "
-                                  f"give another output folder") from None
-        # the holder a refused plain run names (of several shards, the last to start)
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, f"process {os.getpid()} (jaxsusp sweep --shard {shard[0]}/{shard[1]})\n".encode(), 0)
-        yield
-    finally:
-        os.close(fd)   # closing the descriptor releases the lock
-
-
 def _same_trees(trees) -> bool:
     """Whether every tree has the first's structure and leaf values."""
     first, *rest = trees
@@ -971,7 +943,9 @@ def run_sweep(path, out_dir, *, max_memory: float = 2e9, chunk_size: int | None 
                         f"assembling results.csv of {len(defn.points) * defn.realisations} rows", "sweep.realisations")
     n_dev = jax.local_device_count()
     _check_chunk_memory(defn, _Plan(defn, chunk_size or defn.chunk_size).chunk_size, n_dev, max_memory)
-    lock = io.output_lock(out_dir, "jaxsusp sweep") if shard[1] == 1 else _shard_lock(out_dir, shard)
+    # shards of one sweep share the folder (they coordinate through the manifest and the chunks' ranges)
+    lock = (io.output_lock(out_dir, "jaxsusp sweep") if shard[1] == 1 else
+            io.output_lock(out_dir, f"jaxsusp sweep --shard {shard[0]}/{shard[1]}", shared=True))
     with lock:
         plan = _prepare_directory(defn, out_dir, chunk_size, repair, exclusive=shard[1] == 1)
         _check_chunk_memory(defn, plan.chunk_size, n_dev, max_memory)

@@ -306,7 +306,7 @@ def test_a_second_plain_run_into_a_folder_in_use_is_refused(tmp_path, fake):
             sweep.run_sweep(path, out, progress=False)
         with pytest.raises(io.OutputLocked, match=str(os.getpid())):
             sweep.run_sweep(path, out, shard=(0, 2), progress=False)
-    with sweep._shard_lock(out, (0, 2)):      # shards of one sweep run side by side, a plain run not
+    with io.output_lock(out, "jaxsusp sweep --shard 0/2", shared=True):   # shards run side by side, a plain run not
         assert sweep.run_sweep(path, out, shard=(1, 2), progress=False) is None
         with pytest.raises(io.OutputLocked, match=str(os.getpid())):
             sweep.run_sweep(path, out, progress=False)
