@@ -22,15 +22,17 @@ if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
     # every program, not only those compiling for over 1 s (JAX's default): a load is ~10x cheaper
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 # The suite is compile-bound (most tests compile a few programs and run them on a handful of short
-# roads), and most of a compile is LLVM's backend. Level 1 instead of XLA's default 3: the suite in
-# 727 s on 2 cores (12-17), where level 3 took 1167 s (that run still had reverse mode on the XLA
-# engine, which compiles more; every test passed at both levels). Level 0 is not
-# used: it changes rounding (no FMA contraction: jax.random's normals and a sharded PSMC run
-# differed in their last bits). JAXSUSP_TEST_XLA_OPT_LEVEL=3 tests at the level users run;
-# subprocesses and notebook kernels inherit the flag.
-if "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    level = os.environ.get("JAXSUSP_TEST_XLA_OPT_LEVEL", "1")
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level={level}".strip()
+# roads), so it compiles with cheaper XLA:CPU code generation than users get: LLVM at level 1 (not 3)
+# and the loop emitters instead of the MLIR fusion emitters. Both keep every test's tolerances;
+# level 0 is not used, it changes rounding (no FMA contraction) in ways bitwise tests notice.
+# JAXSUSP_TEST_USER_XLA=1 tests with the compiler settings users run; subprocesses and notebook
+# kernels inherit the flags.
+if os.environ.get("JAXSUSP_TEST_USER_XLA", "0") != "1":
+    flags = os.environ.get("XLA_FLAGS", "")
+    for flag, value in (("xla_backend_optimization_level", "1"), ("xla_cpu_use_fusion_emitters", "false")):
+        if f"--{flag}" not in flags:
+            flags = f"{flags} --{flag}={value}".strip()
+    os.environ["XLA_FLAGS"] = flags
 sys.path.insert(0, os.path.dirname(__file__))  # the independent reference model lives here
 
 import jax  # noqa: E402

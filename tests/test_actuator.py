@@ -27,6 +27,7 @@ class ConstantForce(Controller):
         return jnp.broadcast_to(self.force, obs.q.shape), state   # (4, 1): batch-last
 
 
+@pytest.mark.slow
 def test_ideal_actuator_as_none_and_as_zero_are_the_engine_without_lag():
     q = ref.half_sine_bump_left(height=0.05, length=2.0, speed=10.0, start=2.0)(np.arange(801) * DT)
     ctl = js.controllers.skyhook(3000.0)
@@ -85,6 +86,7 @@ def test_lagged_skyhook_matches_solve_ivp_of_the_augmented_ode():
     assert np.max(np.abs(f_ref)) > 100.0 and peak[2] > 0.1
 
 
+@pytest.mark.slow
 def test_lag_keeps_rk4_fourth_order():
     """A smooth car (no sqrt/abs damper terms), a fixed control period of 2 ms, a piecewise-linear
     road on the coarsest grid (the same ODE on every grid): the force's exact response inside the
@@ -107,6 +109,7 @@ def test_lag_keeps_rk4_fourth_order():
     assert abs(order - 4.0) < 0.4, (order, err)
 
 
+@pytest.mark.slow
 def test_gradient_with_respect_to_tau_matches_finite_differences():
     q = js.road.iso8608(jax.random.PRNGKey(3), "C", speed=20.0, duration=1.0, dt=DT, dtype=jnp.float64)
     ctl = js.controllers.skyhook(3000.0)
@@ -128,6 +131,7 @@ def test_bad_actuator_tau_is_refused_before_compiling(tau, message):
         js.simulate(CAR.replace(actuator_tau=tau), js.controllers.skyhook(3000.0), np.zeros((11, 4)), DT)
 
 
+@pytest.mark.slow
 def test_lag_costs_skyhook_comfort_and_smooths_its_force():
     """Closed loop on the nonlinear car, 4 class C roads at 20 m/s: a 30 ms actuator (5.3 Hz) loses
     most of add-on Skyhook's gain in heave (measured 0.955 -> 0.998 of passive on 8 roads x 6 s),
@@ -169,6 +173,7 @@ def test_lag_aware_psmc_gain_is_the_stationary_point_of_the_lagged_prediction():
     np.testing.assert_allclose(grad / scale, 0.0, atol=1e-9)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("family", ["psmc", "lqr"])
 def test_lag_aware_controllers_track_the_delivered_force_exactly(family):
     """The controller runs the lag on its own commands: with the plant's tau its estimate is the
@@ -181,6 +186,7 @@ def test_lag_aware_controllers_track_the_delivered_force_exactly(family):
     np.testing.assert_allclose(np.asarray(force).reshape(4), np.asarray(traj.u[-1]), rtol=1e-12, atol=1e-9)
 
 
+@pytest.mark.slow
 def test_psmc_with_an_ideal_model_actuator_is_the_article_law():
     """model.actuator_tau = 0 (a = 1, no persisting force) gives the unaware law of tau = None bitwise."""
     q = ref.half_sine_bump_left(height=0.05, length=2.0, speed=10.0, start=0.2)(np.arange(401) * DT)
@@ -212,6 +218,7 @@ def test_lag_aware_psmc_rides_better_than_the_article_law_on_slow_actuators():
     assert not np.any(np.asarray(m["aware"]["diverged"]))
 
 
+@pytest.mark.slow
 def test_lag_aware_psmc_gradient_matches_finite_differences():
     """d(heave RMS)/d(T) and d/d(model tau) through the lag-aware prediction, against central differences."""
     q = ref.half_sine_bump_left(height=0.05, length=2.0, speed=10.0, start=0.1)(np.arange(301) * DT)
@@ -237,6 +244,7 @@ def _lqr_args(ctl):
     return (ctl.w_acc, ctl.w_defl, ctl.w_tyre, ctl.w_force, ctl.travel, ctl.force_scale, ctl.speed, ctl.f0)
 
 
+@pytest.mark.slow
 def test_lagged_lqr_riccati_matches_scipy():
     import scipy.linalg
 
@@ -259,6 +267,7 @@ def test_lagged_lqr_riccati_matches_scipy():
     assert np.max(np.linalg.eigvals(A_lag - B_lag @ K).real) < 0
 
 
+@pytest.mark.slow
 def test_lagged_lqr_tends_to_the_ideal_design_as_tau_vanishes():
     """Singular perturbation: with U = U_c the 22-state law U_c = -K_x xi - K_U U is the ideal
     U = -(I + K_U)^-1 K_x xi; its distance to the 18-state gain falls like tau (measured 1.3e-1,
@@ -299,6 +308,7 @@ def test_lag_aware_lqr_keeps_more_of_its_gain_on_slow_actuators():
     assert ratio["aware"]["tyre_load_ratio"] < 1.15 * ratio["ideal design"]["tyre_load_ratio"], ratio
 
 
+@pytest.mark.slow
 def test_rollout_continues_a_lagged_run_exactly_from_its_state():
     """The engine's controller_state0 and force0: two halves of a lagged PSMC run, the second started
     from the first's car, controller state and delivered force, equal the whole run."""

@@ -58,6 +58,7 @@ def test_skyhook_matches_solve_ivp_with_sampled_control(ideal):
     np.testing.assert_allclose(np.asarray(tr.u), u_ref, atol=1e-3 * np.max(np.abs(u_ref)))
 
 
+@pytest.mark.slow
 def test_one_sided_tyre_matches_solve_ivp_when_the_wheels_fly():
     """An 8 cm, 0.5 m bump under the left wheels at 20 m/s throws them off the road for ~5 % of
     the run. The one-sided tyre (VehicleParams.tyre_liftoff) against the reference's hard contact

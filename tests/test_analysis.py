@@ -19,6 +19,7 @@ def _match(s_discrete, s_continuous, rtol):
         assert err <= rtol * abs(sc) + 1e-6, (sc, err)
 
 
+@pytest.mark.slow
 def test_passive_poles_are_the_linear_model_eigenvalues():
     A, _, _ = js.linearize(LIN)
     poles = js.closed_loop_poles(LIN, js.controllers.passive(), 1e-3)
@@ -43,6 +44,7 @@ def test_lqr_poles_approach_the_continuous_closed_loop():
     _match(poles.s, np.linalg.eigvals(A - B @ K[:, :14]), rtol=1e-2)
 
 
+@pytest.mark.slow
 def test_lagging_actuator_poles_include_the_actuator_and_the_controllers_force_state():
     """22-state LQR on 10 ms actuators: the loop [x, U] with U_c = -K_x x - K_U U, dU/dt = (U_c - U)/tau
     (continuous, assembled here); the analysed loop also carries the controller's copy of U, which
@@ -63,6 +65,7 @@ def test_lagging_actuator_poles_include_the_actuator_and_the_controllers_force_s
     assert not np.any(poles.unstable())
 
 
+@pytest.mark.slow
 def test_the_articles_psmc_undamps_wheel_hop_and_groundhook_restores_it():
     """On the linear car the article's law cancels the suspension's damping of the wheels: the three
     wheel-hop pairs near 12 Hz are *unstable* at 1 kHz (measured zeta = -0.0035; the car's unmodelled

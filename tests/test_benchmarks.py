@@ -42,6 +42,7 @@ def test_entry_point_lists_every_subcommand_and_each_has_help():
     assert _bench("no-such-benchmark").returncode == 2
 
 
+@pytest.mark.slow
 def test_quick_run_writes_a_json_result_and_report_renders_it(tmp_path, monkeypatch):
     """``all --quick --results-dir DIR`` with one cheap benchmark, ``gpu --quick`` (the XLA engine, roads
     streamed in the rollout) at 8 cars, in its own process: a JSON result with the machine, versions,

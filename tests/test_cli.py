@@ -31,6 +31,7 @@ def _run(argv):
 # ------------------------------------------------------------------------------------ simulate
 
 
+@pytest.mark.slow
 def test_simulate_prints_metrics_table(simulated):
     rc, stdout, stderr, _ = simulated
     assert rc == 0, stderr
@@ -80,6 +81,7 @@ def _metrics_row(path):
     return np.genfromtxt(path, names=True, delimiter=",", dtype=None, encoding="utf-8")
 
 
+@pytest.mark.slow
 def test_simulate_runs_the_article_controllers(simulated, tmp_path):
     # same road as the fixture's skyhook case (seed, class, speed, duration): PSMC and LQR in
     # closed loop, at their default 3 kN force limit, both more comfortable than the passive car
@@ -98,6 +100,7 @@ def test_simulate_runs_the_article_controllers(simulated, tmp_path):
         assert float(rows[name]["u_max"]) == 3000.0
 
 
+@pytest.mark.slow
 def test_simulate_float32_same_road_as_float64(simulated, tmp_path):
     rc, stdout, stderr = _run(["simulate", *FIXTURE_CASE, "--float32", "--no-plot", "--quiet",
                                "--out", str(tmp_path)])
@@ -457,6 +460,7 @@ def test_loss_curves_label_the_log_axis_with_plain_numbers():
             assert float(text) > 0 and "10^" not in text and "times" not in text, text
 
 
+@pytest.mark.slow
 def test_poles_prints_the_least_damped_pairs_and_writes_them(tmp_path, capsys):
     # the command's table and file; what the poles are (the article's PSMC's 6 unstable wheel-hop
     # poles near 12 Hz among them) is tests/test_analysis.py's, on the same analysis

@@ -71,6 +71,7 @@ def test_a_command_keeps_its_compiled_programs_in_the_user_cache(tmp_path):
     assert r.stdout.strip() == str(cache) and any(cache.iterdir())
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("changes", [dict(JAXSUSP_NO_JIT_CACHE="1"), dict(JAX_COMPILATION_CACHE_DIR="")])
 def test_the_cache_is_off_with_jaxsusp_no_jit_cache_and_the_users_own_is_kept(tmp_path, changes):
     if "JAX_COMPILATION_CACHE_DIR" in changes:

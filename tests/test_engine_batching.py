@@ -4,11 +4,13 @@ leaves and vmap give the loop's numbers; a design matrix is not sharded as if it
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import jaxsusp as js
 from engine_cases import CAR, rough
 
 
+@pytest.mark.slow
 def test_leading_batch_axes_equal_loop_and_vmap():
     keys = jax.random.split(jax.random.PRNGKey(0), 3)
     qs = jnp.stack([rough(k, 501) for k in keys])
@@ -22,6 +24,7 @@ def test_leading_batch_axes_equal_loop_and_vmap():
         np.testing.assert_allclose(vm.body_accel[i], one.body_accel, rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_batched_parameter_leaves_equal_loop():
     q = rough(jax.random.PRNGKey(1), 401)
     masses = jnp.array([1300.0, 1600.0, 1900.0])
@@ -39,6 +42,7 @@ def test_batched_parameter_leaves_equal_loop():
     np.testing.assert_allclose(tr.suspension_deflection[1], one.suspension_deflection, rtol=1e-11, atol=1e-14)
 
 
+@pytest.mark.slow
 def test_vmap_over_vehicle_leaf_with_in_axes_pytree():
     q = rough(jax.random.PRNGKey(2), 301)
     ks = jnp.array([12000.0, 16000.0])
@@ -64,6 +68,7 @@ print(json.dumps([float(v) for v in m["heave_acc_rms"]]))
 """
 
 
+@pytest.mark.slow
 def test_psmc_on_as_many_roads_as_its_design_matrix_has_columns_shards_correctly():
     """Regression: with 4 roads on 2 devices the batch sharding once split PSMC's (3, 4) attitude
     matrix (computed once by prepare(), no batch axis) as if its 4 columns were the 4 cars."""

@@ -102,6 +102,7 @@ def test_warmup_nan_in_summary_is_refused_like_in_simulate_metrics():
         js.metrics.summary(tr, CAR, warmup=float("nan"))
 
 
+@pytest.mark.slow
 def test_initial_state_as_list_tuple_or_carstate_and_numpy_integer_counts():
     q = jnp.asarray(bump_left(101, 1e-3))
     x0 = np.zeros(14)

@@ -10,6 +10,7 @@ import jaxsusp as js
 from engine_cases import CAR, rough
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("tau", [None, 0.01])
 def test_a_run_in_segments_equals_the_run_in_one_piece(tau):
     # PSMC with a clock (its sigma statistics from 0.3 s, the split at 0.4 s) on two roads, with and
@@ -29,6 +30,7 @@ def test_a_run_in_segments_equals_the_run_in_one_piece(tau):
     assert float(jnp.max(jnp.abs(first.u))) > 100.0           # the controller was doing something
 
 
+@pytest.mark.slow
 def test_continue_from_is_checked_before_compiling():
     q = jnp.zeros((2, 11, 4))
     first = js.simulate(CAR, js.controllers.skyhook(3000.0), q, 1e-3)

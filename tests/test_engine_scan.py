@@ -41,6 +41,7 @@ def _final_state_error(p, dts, ref_dt, T_end, x0):
     return np.array([np.max(np.abs(run(dt) - ref)) for dt in dts])
 
 
+@pytest.mark.slow
 def test_rk4_order_four_on_smooth_model():
     smooth = CAR.replace(c2=jnp.asarray(0.0), c3=jnp.asarray(0.0))
     dts = np.array([2e-3, 1e-3, 5e-4, 2.5e-4])
@@ -50,6 +51,7 @@ def test_rk4_order_four_on_smooth_model():
     assert abs(order - 4.0) < 0.3, (order, err)
 
 
+@pytest.mark.slow
 def test_full_model_converges():
     dts = np.array([1e-3, 5e-4, 2.5e-4, 1.25e-4])
     x0 = jnp.zeros(14).at[0].set(0.02).at[3].set(0.01).at[8].set(0.1)
@@ -68,6 +70,7 @@ def test_energy_conserved_without_damping():
     assert drift < 1e-6, drift
 
 
+@pytest.mark.slow
 def test_energy_conserved_without_damping_while_wheels_fly():
     """One-sided tyre: wheels launched at 2-3 m/s leave the road (46 % of the time) and land again;
     the energy with the contact's potential (preload work in flight) stays constant up to the
@@ -99,6 +102,7 @@ def test_control_period_zero_order_hold():
     np.testing.assert_allclose(tr.body_accel, fast.body_accel, atol=0.05 * float(jnp.max(jnp.abs(fast.body_accel))))
 
 
+@pytest.mark.slow
 def test_checkpointing_changes_nothing():
     q = bump_left(1201, 1e-3)
     loss = lambda c, ck: jnp.mean(js.simulate(CAR, js.controllers.skyhook(c), q, 1e-3,  # noqa: E731
@@ -113,6 +117,7 @@ def _comfort(p, c, q):
     return jnp.mean(tr.body_accel[:, 0] ** 2) + jnp.mean(tr.body_accel[:, 1] ** 2)
 
 
+@pytest.mark.slow
 def test_gradient_matches_finite_differences():
     q = bump_left(1501, 1e-3)
     f_c = lambda c: _comfort(CAR, c, q)  # noqa: E731
@@ -128,6 +133,7 @@ def test_gradient_matches_finite_differences():
     np.testing.assert_allclose(g, fd, rtol=1e-4)
 
 
+@pytest.mark.slow
 def test_gradient_finite_from_rest_and_vmap_grad_equals_loop():
     q = bump_left(801, 1e-3, start=3.0)           # the car rests 0.3 s before the bump
     g = jax.grad(lambda p: _comfort(p, 2000.0, q))(CAR)
@@ -138,6 +144,7 @@ def test_gradient_finite_from_rest_and_vmap_grad_equals_loop():
     np.testing.assert_allclose(vg, loop, rtol=1e-10)
 
 
+@pytest.mark.slow
 def test_actuator_limit_saturates():
     q = bump_left(1001, 1e-3, height=0.08)
     tr = js.simulate(CAR, js.controllers.skyhook(20000.0, u_max=300.0), q, 1e-3)

@@ -136,6 +136,7 @@ class NanAfter(Controller):
         return jnp.where(obs.t >= self.after, jnp.nan, 0.0) * jnp.ones(obs.q.shape), state
 
 
+@pytest.mark.slow
 def test_simulate_flags_and_warns_about_a_diverged_car():
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")

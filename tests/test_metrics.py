@@ -179,6 +179,7 @@ def test_welch_batched_axis(axis):
     np.testing.assert_allclose(np.asarray(p), pr, rtol=1e-6)
 
 
+@pytest.mark.slow
 @settings(max_examples=15, deadline=None)
 @given(n=st.integers(16, 700), nperseg=st.integers(4, 300), seed=st.integers(0, 2**16))
 def test_welch_equals_scipy_property(n, nperseg, seed):

@@ -20,6 +20,7 @@ from native_cases import CAR, CONTROLLERS, DT, NEEDS_KERNEL, PASSIVE, assert_clo
 pytestmark = NEEDS_KERNEL
 
 
+@pytest.mark.slow
 def test_float64_matches_xla_engine_every_metric_option():
     q = roads(5, 1.5)
     a, b = both(q, warmup=0.3, travel_limit=0.02, force_limit=1000.0)
@@ -28,6 +29,7 @@ def test_float64_matches_xla_engine_every_metric_option():
     assert_close(a, b, rtol=1e-9, atol=1e-14)
 
 
+@pytest.mark.slow
 def test_float64_unweighted_no_bands_and_extra_bands_and_an_initial_state():
     q = roads(3, 1.0)
     x0 = 0.01 * jax.random.normal(jax.random.PRNGKey(5), (3, 14))      # a displaced, moving start per car
@@ -35,6 +37,7 @@ def test_float64_unweighted_no_bands_and_extra_bands_and_an_initial_state():
     assert_close(*both(q, bands=((1.0, 2.0), (0.0, 30.0), (4.0, 8.0))), rtol=1e-9, atol=1e-14)
 
 
+@pytest.mark.slow
 def test_float32_matches_xla_engine_to_rounding():
     q = roads(6, 2.0, dtype=jnp.float32)
     assert q.dtype == jnp.float32
@@ -46,6 +49,7 @@ def test_float32_matches_xla_engine_to_rounding():
     assert_close(a, b, rtol=2e-3, atol=1e-9)
 
 
+@pytest.mark.slow
 def test_road_stream_drawn_by_the_kernel_matches_xla_engine():
     keys = jax.random.split(jax.random.PRNGKey(3), 4)
     stream = js.road.iso8608_stream(keys, "C", 25.0, 1.0, DT)
@@ -72,6 +76,7 @@ def test_road_noise_is_jax_randoms():
         assert np.mean(ulps == 0) > 0.97 and ulps.max() <= 4, (np.mean(ulps == 0), ulps.max())
 
 
+@pytest.mark.slow
 def test_batched_vehicle_and_one_road_broadcast():
     q = roads(1, 1.0)[0]                                      # one road (T, 4) for three cars
     car = CAR.replace(m=jnp.asarray([1200.0, 1500.0, 1800.0]), c1=jnp.asarray([900.0, 1400.0, 2000.0]))
@@ -84,6 +89,7 @@ def test_batched_vehicle_and_one_road_broadcast():
     assert_close(a, b, rtol=1e-9, atol=1e-14)
 
 
+@pytest.mark.slow
 def test_a_car_does_not_depend_on_batch_position_or_threads(monkeypatch):
     q = roads(200, 0.5, dtype=jnp.float32)  # 200 cars: three full tiles of 64 and a padded one of 8
     monkeypatch.setenv("JAXSUSP_NUM_THREADS", "1")
@@ -117,6 +123,7 @@ def test_jit_and_vmap_pass_through():
         np.testing.assert_allclose(np.asarray(mapped[k]), np.asarray(ref[k]), rtol=1e-6, err_msg=k)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", list(CONTROLLERS))
 def test_controllers_float64_match_xla_engine(name):
     q = roads(3, 1.0, road_class="C")
@@ -129,6 +136,7 @@ def test_controllers_float64_match_xla_engine(name):
     assert_close(a, b, rtol=1e-9, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_psmc_road_stream_control_period_and_batched_gains():
     keys = jax.random.split(jax.random.PRNGKey(7), 4)
     stream = js.road.iso8608_stream(keys, "C", 20.0, 1.0, DT)
@@ -141,6 +149,7 @@ def test_psmc_road_stream_control_period_and_batched_gains():
     assert_close(a, b, rtol=1e-6, atol=1e-12)       # the kernel draws the road (float32 normals)
 
 
+@pytest.mark.slow
 def test_psmc_float32_matches_xla_engine_to_rounding():
     q = roads(4, 1.5, road_class="C", dtype=jnp.float32)
     a, b = both(q, controller=js.controllers.psmc(CAR))
@@ -149,6 +158,7 @@ def test_psmc_float32_matches_xla_engine_to_rounding():
     assert_close(a, b, rtol=3e-3, atol=1e-9)
 
 
+@pytest.mark.slow
 def test_psmc_car_does_not_depend_on_batch_position_or_threads(monkeypatch):
     q = roads(70, 0.3, road_class="C", dtype=jnp.float32)   # a full tile of 64 and a padded one of 6
     psmc = js.controllers.psmc(CAR)
@@ -164,6 +174,7 @@ def test_psmc_car_does_not_depend_on_batch_position_or_threads(monkeypatch):
         np.testing.assert_array_equal(np.asarray(part[k]), w[pick], err_msg=k)
 
 
+@pytest.mark.slow
 def test_a_nan_in_the_law_is_flagged_as_on_the_xla_engine():
     q = roads(2, 0.3, road_class="C")
 

@@ -72,6 +72,7 @@ def test_reverse_mode_is_the_kernels_adjoint_and_equals_the_xla_engines(name):
     assert checked >= 8                               # the car's constants and the law's own
 
 
+@pytest.mark.slow
 def test_forward_mode_and_a_differentiated_road_are_the_xla_engines():
     keys = jax.random.split(jax.random.PRNGKey(4), 2)
     stream = js.road.iso8608_stream(keys, "C", 20.0, 0.4, DT)
@@ -92,6 +93,7 @@ def test_forward_mode_and_a_differentiated_road_are_the_xla_engines():
     np.testing.assert_array_equal(np.asarray(road_grad(c, q, "auto")), np.asarray(road_grad(c, q, "xla")))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("layout", ["delayed", "independent"])
 def test_adjoint_of_a_stream_replays_the_tracks_the_forward_pass_drew(layout):
     # the gradient's forward pass draws the road and keeps only its tracks (two of them delayed: the

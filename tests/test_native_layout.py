@@ -59,6 +59,7 @@ def test_engine_option_is_checked():
         js.simulate_metrics(CAR.replace(tyre_liftoff=True), PASSIVE, q, DT, engine="native")
 
 
+@pytest.mark.slow
 def test_designed_controllers_run_natively_as_the_sweeps_build_them():
     # the sweeps wrap every grid point's controller in controllers.designed (its design computed once)
     sim = __import__("importlib").import_module("jaxsusp.engine.select")
@@ -72,6 +73,7 @@ def test_designed_controllers_run_natively_as_the_sweeps_build_them():
     assert "1 to 9 fuzzy memberships" in native.unsupported(CAR, wide, jnp.float64)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["skyhook", "lqr", "psmc"])
 def test_a_tile_of_shared_constants_gives_what_a_tile_of_its_own_rows_gives(name):
     # 128 cars on one road: the first tile's lanes share the controller's constants (the kernel reads

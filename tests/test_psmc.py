@@ -78,6 +78,7 @@ def test_boundary_layer_prevents_chattering(roads):
     assert hf_sat < 200.0 < hf_sign, (hf_sat, hf_sign)
 
 
+@pytest.mark.slow
 def test_gradients_of_comfort_match_finite_differences():
     q = js.road.iso8608(jax.random.PRNGKey(5), "C", 20.0, 1.5, DT)
     base = js.controllers.psmc(CAR, rate=60.0, u_max=None)
@@ -128,6 +129,7 @@ def test_psmc_validation_names_parameter():
         js.simulate(CAR, js.controllers.psmc(CAR, robust="tanh"), jnp.zeros((11, 4)), DT)
 
 
+@pytest.mark.slow
 def test_lqr_riccati_matches_scipy_and_is_differentiable():
     A, B, C, D = _design_matrices(CAR.linear(), 20.0, 0.01)
     w = np.r_[1.0, 1.0, 1.0, [150.0] * 4, [2.0e4] * 4]
@@ -160,6 +162,7 @@ def test_lqr_improves_comfort_at_passive_road_holding(roads):
     assert _mean(lqr, "force_rate_rms") < 2e5 and float(np.max(lqr["force_peak"])) < 3000.0
 
 
+@pytest.mark.slow
 def test_firing_strengths_are_eq_30_and_stay_finite_far_from_every_centre():
     from jaxsusp.controllers import fuzzy
     rng = np.random.default_rng(3)

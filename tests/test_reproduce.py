@@ -156,6 +156,7 @@ def test_every_figure_gives_a_controller_the_same_colour(monkeypatch, tmp_path):
     assert to_hex(curve.get_color()) not in want.values()
 
 
+@pytest.mark.slow
 def test_time_histories_show_every_controller_in_a_short_window(monkeypatch, tmp_path):
     figs = _figures(monkeypatch, tmp_path)
     for name in ("fig02_heave_acceleration.png", "fig03_pitch_acceleration.png", "fig04_roll_acceleration.png"):
@@ -172,6 +173,7 @@ def test_time_histories_show_every_controller_in_a_short_window(monkeypatch, tmp
     assert short.axes[0].get_xlim() == pytest.approx((1.0, 2.5))                  # clipped to the run
 
 
+@pytest.mark.slow
 def test_deflection_figures_labels_do_not_collide(monkeypatch, tmp_path):
     figs = _figures(monkeypatch, tmp_path)
     for name in ("fig05_suspension_deflection_left.png", "fig06_suspension_deflection_right.png",

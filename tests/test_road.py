@@ -215,6 +215,7 @@ def test_vmap_over_speeds_keys_and_roughness():
         np.testing.assert_allclose(batched[i], one, rtol=1e-10, atol=1e-14)
 
 
+@pytest.mark.slow
 def test_float32_and_float64():
     key = jax.random.key(0)
     for dtype in (jnp.float32, jnp.float64):
@@ -386,6 +387,7 @@ def test_from_profile_independent_layout():
     np.testing.assert_allclose(q[1], [0.05, 0.1, 0.15, 0.2])
 
 
+@pytest.mark.slow
 def test_stream_generates_the_same_road_chunk_by_chunk():
     """ISO8608Stream (inside a rollout, chunk by chunk) gives iso8608's road for the same key."""
     keys = jax.random.split(jax.random.PRNGKey(11), 3)

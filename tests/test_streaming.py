@@ -10,6 +10,7 @@ import jaxsusp as js
 CAR = js.VehicleParams.paper()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("controller", [js.controllers.passive(), js.controllers.skyhook(4000.0, ideal=True)],
                          ids=["passive", "skyhook-ideal"])
 def test_streaming_equals_offline_summary(controller):
@@ -37,6 +38,7 @@ def test_streaming_equals_offline_summary(controller):
             assert 0.95 < np.mean(est[:, 0] / exact[:, 0]) < 1.01
 
 
+@pytest.mark.slow
 def test_tyre_liftoff_is_counted_where_the_wheel_would_leave_the_road():
     """The linear tyre pulls the wheel down where a real one would leave the road: a 10 cm,
     0.5 m bump at 20 m/s throws the wheels, class C at 20 m/s on the passive car does not."""
@@ -73,6 +75,7 @@ def test_divergence_is_flagged_not_averaged():
     assert np.isnan(out["heave_acc_rms"][1]) and np.isfinite(out["heave_acc_rms"][0])
 
 
+@pytest.mark.slow
 def test_streaming_gradient_is_finite_and_matches_fd():
     q = js.road.iso8608(jax.random.PRNGKey(3), "C", 20.0, 2.0, 1e-3)
     loss = lambda c: js.simulate_metrics(CAR, js.controllers.skyhook(c, ideal=True), q, 1e-3,  # noqa: E731
@@ -82,6 +85,7 @@ def test_streaming_gradient_is_finite_and_matches_fd():
     np.testing.assert_allclose(g, (loss(3000.0 + h) - loss(3000.0 - h)) / (2 * h), rtol=1e-4)
 
 
+@pytest.mark.slow
 def test_roads_generated_inside_the_rollout_equal_precomputed_roads():
     keys = jax.random.split(jax.random.PRNGKey(3), 4)
     speeds = jnp.array([10.0, 20.0, 27.3, 15.0])
@@ -128,6 +132,7 @@ def test_offline_summary_flags_divergence_as_the_streaming_metrics_do():
             np.testing.assert_allclose(stream[k][1], offline[k][1], rtol=1e-9, atol=1e-12, err_msg=k)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("warmup", [0.0, 0.5])
 def test_force_rate_is_the_rms_of_the_step_differences_streaming_and_offline(warmup):
     q = js.road.iso8608(jax.random.PRNGKey(2), "C", 20.0, 1.0, 1e-3)[None]
@@ -143,6 +148,7 @@ def test_force_rate_is_the_rms_of_the_step_differences_streaming_and_offline(war
     np.testing.assert_allclose([float(offline[0]), float(stream[0])], [expected, expected], rtol=1e-9)
 
 
+@pytest.mark.slow
 def test_streaming_divergence_judges_every_state_like_summary():
     """A non-finite rate with finite positions is flagged at its own step, as metrics.summary
     (which checks the whole state vector) flags it; both use metrics.within_bounds."""

@@ -333,6 +333,7 @@ def test_diverged_elements_are_flagged_and_excluded(tmp_path):
     assert set(bad["seed"]) == {7} and all(len(str(k)) == 16 for k in bad["key_data"])
 
 
+@pytest.mark.slow
 def test_tyre_liftoff_is_a_vehicle_grid_axis(tmp_path):
     """[vehicle] tyre_liftoff = [false, true]: its own group of chunks; each point equals the
     library's rollout of that car (class E at 15 m/s throws the wheels of the Skyhook car)."""
@@ -644,6 +645,7 @@ def test_a_tuned_configuration_needs_a_finished_run(tmp_path):
         sweep.load_sweep(str(path))
 
 
+@pytest.mark.slow
 def test_each_grid_point_is_designed_once_and_its_design_gathered_to_its_realisations(tmp_path, monkeypatch):
     # an LQR design is a Riccati solve per car (44 ms in float64): the sweep designs each point once
     # (controllers.Designed) instead of each realisation, and gets what designing each car gives
@@ -659,12 +661,13 @@ def test_each_grid_point_is_designed_once_and_its_design_gathered_to_its_realisa
     per_car = ctrl.inner.replace(gain=None)                 # the same weights, designed by the engine car by car
     a, b = real(car, ctrl, stream, dt, **kw), real(car, per_car, stream, dt, **kw)
     for k in ("heave_acc_wk_rms", "tyre_load_ratio", "force_rms"):
-        np.testing.assert_allclose(np.asarray(a[k]), np.asarray(b[k]), rtol=1e-12, err_msg=k)
+        np.testing.assert_allclose(np.asarray(a[k]), np.asarray(b[k]), rtol=1e-10, err_msg=k)   # two programs: rounding
     # a designed controller is its own prepare(); validate() and the name are the inner controller's
     one = js.controllers.designed(js.controllers.lqr(js.VehicleParams.paper()))
     assert one.prepare() is one and one.name == "lqr" and one.validate() is one
 
 
+@pytest.mark.slow
 def test_a_group_that_shares_one_car_and_controller_runs_them_unbatched(tmp_path, monkeypatch):
     # the article grid's case: one configuration per group over classes and speeds. Its car and its
     # controller go to the rollout without a batch axis (one set of design matrices: the rollout's

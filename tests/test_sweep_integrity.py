@@ -343,6 +343,7 @@ def _start(path, out, shard, devices):
     # the last races the others on their chunks
     pytest.param([("0/3", 3), ("1/3", 1), ("2/3", 2), ("1/2", 3)], marks=pytest.mark.slow),
 ])
+@pytest.mark.slow
 def test_shards_with_different_device_counts_started_together_equal_one_process(tmp_path, processes):
     # the native kernel's controllers, 2 x 2 points x 3 realisations of 0.4 s in chunks of 2 elements
     path = recipe(tmp_path, n=3, duration=0.4, extra="chunk_size = 2")

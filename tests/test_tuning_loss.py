@@ -62,6 +62,7 @@ def test_force_rate_penalty_is_off_by_default_and_smooth_above_its_bound():
         tune.check_weights(tune.LossWeights(force_rate_limit=0.0))
 
 
+@pytest.mark.slow
 def test_each_road_is_driven_by_its_variant_and_normalised_by_that_variants_passive_car():
     import jaxsusp as js
     p = small("skyhook", ("c_sky",), duration=2.0, warmup=0.5, batch=4, n_val=4, speeds=(20.0,),

@@ -11,6 +11,7 @@ from jaxsusp.params import VehicleParams
 from tuning_helpers import ROOT, BASE, RECIPE, fake, fake_skyhook, write_recipe as _recipe
 
 
+@pytest.mark.slow
 def test_recipes_load_and_errors_name_key_and_line(tmp_path):
     names = sorted(os.path.basename(f) for f in glob.glob(os.path.join(ROOT, "tuning", "*.toml")))
     assert {"psmc_article_road.toml", "skyhook_csky.toml", "pareto_fronts.toml", "psmc_actuator_lag.toml"} <= set(names)

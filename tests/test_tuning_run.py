@@ -29,6 +29,7 @@ def _wait_for_holder(lock_path, pid, proc, timeout=120.0):
     raise AssertionError(f"process {pid} did not take {lock_path}")
 
 
+@pytest.mark.slow
 def test_a_second_run_into_one_out_is_refused_naming_the_holder_and_a_killed_one_leaves_no_lock(tmp_path):
     import fcntl
 
