@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["pytree_dataclass", "param", "static", "event_ndims", "batch_shape_of", "to_batch_last",
+__all__ = ["pytree_dataclass", "param", "static", "event_shape", "check_fields", "event_ndims", "batch_shape_of", "to_batch_last",
            "from_batch_last", "tree_cast", "FLOAT_DTYPES", "float_dtype", "dtype_problem"]
 
 #: The floating dtypes a rollout computes in. Narrower floats are refused: every parameter is cast
@@ -84,19 +84,57 @@ def float_dtype(dtype, name: str = "dtype"):
     return dt
 
 
-def param(default: Any = dataclasses.MISSING, *, event_ndim: int = 0, doc: str = "", **kw):
-    """A traced array field with ``event_ndim`` trailing axes of its own.
+def param(default: Any = dataclasses.MISSING, *, shape: tuple | None = None, doc: str = "", **kw):
+    """A traced array field: a leaf that ``jax.grad`` and ``jax.vmap`` reach.
+
+    The field's *own* shape per car is fixed, so that leading axes are always batch axes: a gain
+    declared per corner (``shape=(4,)``) given as an array of shape (4,) is one car with four
+    gains, and (8, 4) is eight cars.
 
     Args:
-      default: the default value (none: required).
-      event_ndim: trailing axes of the field's own per car (0: a scalar per car).
+      default: the default value (none: required). A number, list or array default gives the
+        field its shape when ``shape`` is not given; a list or an array default is handed to each
+        instance as a JAX array.
+      shape: the field's own shape per car: ``()`` a scalar, ``(4,)`` one value per corner,
+        ``(3,)`` one per output, ``(4, 18)`` a matrix; ``None`` in place of a size accepts any size
+        there. Leave it out for a field that holds a nested parameter tree (a
+        :class:`~jaxsusp.VehicleParams`, a controller) or ``None``.
       doc: the field's meaning and unit.
       **kw: passed to ``dataclasses.field``.
 
     Returns:
       The dataclass field.
+
+    Raises:
+      TypeError: ``shape`` not a tuple of sizes (ints or None).
     """
-    return dataclasses.field(default=default, metadata={"event_ndim": event_ndim, "doc": doc}, **kw)
+    if shape is not None:
+        if not isinstance(shape, (tuple, list)) or not all(d is None or isinstance(d, (int, np.integer))
+                                                          for d in shape):
+            raise TypeError(f"param(shape={shape!r}): allowed: a tuple of sizes (ints, or None for any size), "
+                            f"e.g. () for a scalar or (4,) per corner")
+        shape = tuple(None if d is None else int(d) for d in shape)
+    elif default is not dataclasses.MISSING and default is not None and _is_number_array(default):
+        shape = tuple(np.shape(default))
+    if isinstance(default, (list, tuple, np.ndarray, jax.Array)):   # dataclasses refuse unhashable defaults
+        value = default if isinstance(default, jax.Array) else np.asarray(default, dtype=float)
+        kw["default_factory"] = lambda: jnp.asarray(value)
+        default = dataclasses.MISSING
+    return dataclasses.field(default=default, metadata={"shape": shape, "doc": doc}, **kw)
+
+
+def _is_number_array(value) -> bool:
+    if hasattr(value, "shape") and hasattr(value, "dtype"):     # arrays and tracers (np.asarray fails on these)
+        return np.dtype(value.dtype).kind in "biuf" or jnp.issubdtype(value.dtype, jax.dtypes.prng_key)
+    try:
+        return np.asarray(value).dtype.kind in "biuf"
+    except (TypeError, ValueError):
+        return False
+
+
+def event_shape(f: dataclasses.Field) -> tuple | None:
+    """The declared own shape of a :func:`param` field (None: undeclared, a nested tree or a scalar)."""
+    return f.metadata.get("shape")
 
 
 def static(default: Any = dataclasses.MISSING, *, doc: str = "", **kw):
@@ -116,6 +154,9 @@ def static(default: Any = dataclasses.MISSING, *, doc: str = "", **kw):
 def pytree_dataclass(cls=None, /):
     """Make ``cls`` a frozen dataclass registered as a pytree (array fields are children).
 
+    Applying it to a class that already is one (for instance a subclass of
+    :class:`jaxsusp.controllers.Controller`, which is made one when it is defined) changes nothing.
+
     Args:
       cls: the class (or none, for ``@pytree_dataclass()``).
 
@@ -124,17 +165,20 @@ def pytree_dataclass(cls=None, /):
     """
 
     def wrap(c):
+        if c.__dict__.get("_jaxsusp_pytree", False):
+            return c
         c = dataclasses.dataclass(frozen=True)(c)
         fields = dataclasses.fields(c)
         data = tuple(f.name for f in fields if not f.metadata.get("static", False))
         meta = tuple(f.name for f in fields if f.metadata.get("static", False))
         jax.tree_util.register_dataclass(c, data_fields=list(data), meta_fields=list(meta))
+        if "replace" not in c.__dict__ and not hasattr(c, "replace"):
+            def replace(self, **changes):
+                """Return a copy with the given fields replaced (the instance itself is immutable)."""
+                return dataclasses.replace(self, **changes)
 
-        def replace(self, **changes):
-            """Return a copy with the given fields replaced (the instance itself is immutable)."""
-            return dataclasses.replace(self, **changes)
-
-        c.replace = replace
+            c.replace = replace
+        c._jaxsusp_pytree = True
         return c
 
     return wrap if cls is None else wrap(cls)
@@ -161,7 +205,7 @@ def event_ndims(tree) -> Any:
             if dataclasses.is_dataclass(value) or isinstance(value, (tuple, list, dict)):
                 out[f.name] = event_ndims(value)
             else:
-                out[f.name] = jax.tree_util.tree_map(lambda _: f.metadata.get("event_ndim", 0), value)
+                out[f.name] = jax.tree_util.tree_map(lambda _: len(event_shape(f) or ()), value)
         return dataclasses.replace(tree, **out)
     if isinstance(tree, tuple) and hasattr(tree, "_fields"):  # NamedTuple
         return type(tree)(*[event_ndims(t) for t in tree])
@@ -170,6 +214,63 @@ def event_ndims(tree) -> Any:
     if isinstance(tree, dict):
         return {k: event_ndims(v) for k, v in tree.items()}
     return jax.tree_util.tree_map(lambda _: 0, tree)
+
+
+def _shape_text(shape) -> str:
+    return "(" + ", ".join("any" if d is None else str(d) for d in shape) + ("," if len(shape) == 1 else "") + ")"
+
+
+def check_fields(tree, owner: str, require_shapes: bool = False) -> None:
+    """Check every array field of a parameter dataclass (and of the dataclasses nested in it)
+    against its declared own shape; concrete and traced values alike (shapes are static).
+
+    Args:
+      tree: a :func:`pytree_dataclass` instance.
+      owner: the name to report fields under (e.g. ``"controller"`` -> ``controller.gain``).
+      require_shapes: an array in a field that declares no shape is an error (controllers must
+        say every array field's shape; other parameter classes default to a scalar per car).
+
+    Raises:
+      TypeError: a field holds something that is not a number, an array, None or a nested
+        parameter tree (e.g. a string, which belongs in a ``static`` field).
+      ValueError: an array whose trailing axes contradict its field's declared shape, or (with
+        ``require_shapes``) an array in a field that declares none; naming the field.
+    """
+    if not dataclasses.is_dataclass(tree) or isinstance(tree, type):
+        return
+    for f in dataclasses.fields(tree):
+        if f.metadata.get("static", False):
+            continue
+        name, value = f"{owner}.{f.name}", getattr(tree, f.name)
+        if value is None:
+            continue
+        if dataclasses.is_dataclass(value):
+            check_fields(value, name, require_shapes=_requires_shapes(value))
+            continue
+        if isinstance(value, (tuple, list, dict)) and not _is_number_array(value):
+            for i, item in enumerate(value.values() if isinstance(value, dict) else value):
+                check_fields(item, f"{name}[{i}]", require_shapes)
+            continue
+        if not _is_number_array(value) or isinstance(value, (str, bytes)):
+            raise TypeError(f"{name} = {value!r:.60} ({type(value).__name__}) is not a number or an array of "
+                            f"numbers: a traced field (param) holds arrays; configuration such as a string or a "
+                            f"flag used in Python control flow is declared with static(...)")
+        declared, shape = event_shape(f), tuple(np.shape(value))
+        if declared is None:
+            if require_shapes:
+                raise ValueError(f"{name} holds an array of shape {shape} but its field declares no shape: "
+                                 f"declare it, param(shape=()) for a scalar per car, param(shape=(4,)) for one "
+                                 f"value per corner, ... (leading axes are batch axes)")
+            continue
+        n = len(declared)
+        own = shape[len(shape) - n:] if n else ()
+        if len(shape) < n or any(d is not None and d != s for d, s in zip(declared, own)):
+            raise ValueError(f"{name} has shape {shape}, but its own shape is {_shape_text(declared)} (per car; "
+                             f"any leading axes are batch axes): give it trailing axes {_shape_text(declared)}")
+
+
+def _requires_shapes(value) -> bool:
+    return getattr(type(value), "_require_field_shapes", False)
 
 
 def _leaf_batch_shape(leaf, nd: int, name: str = "") -> tuple[int, ...]:

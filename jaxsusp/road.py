@@ -979,7 +979,7 @@ class ISO8608Stream:
     built or changed directly with :meth:`validate`.
     """
 
-    keys: jax.Array = param(event_ndim=1, doc="PRNG key data per car (B, 2) uint32")
+    keys: jax.Array = param(shape=(None,), doc="PRNG key data per car (B, 2) uint32")
     gd: jax.Array = param(doc="Gd(n0) per car [m^3]")
     speed: jax.Array = param(doc="speed per car [m/s]")
     wheelbase: jax.Array = param(doc="a + b per car [m]")

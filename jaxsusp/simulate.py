@@ -36,6 +36,7 @@ from .engine.checks import batch_shape, check_finite, check_metric_options, chec
     check_simulate_size, check_stream_chunk, initial_state, road_array, simulate_nbytes, validate_inputs
 from .engine.continuation import continuation
 from .engine.scan import ArrayRoad, Sample, chunk_length, record, record_lagged, rollout
+from .engine.result import Metrics
 from .engine.select import NativeRoad, native_engine
 from .engine.trajectory import Trajectory
 from .integrate import control_steps, warmup_steps
@@ -191,7 +192,9 @@ def simulate_metrics(params: VehicleParams, controller: Controller, q: ArrayLike
         through time, see :func:`rollout`).
       engine: ``"auto"`` (default) runs the passive, Skyhook, LQR and PSMC cars with the ideal
         actuator and the two-sided tyre on the CPU through the fused native kernel of
-        :mod:`jaxsusp.native` (the same numbers to rounding; a road stream is drawn by the kernel,
+        :mod:`jaxsusp.native`, where the kernel declares every field of the car and of the
+        controller (any other case, a user's controller included, runs on XLA; the result's
+        ``engine`` says which ran) (the same numbers to rounding; a road stream is drawn by the kernel,
         with normals equal to ``jax.random``'s to float32 rounding), everything else on the XLA
         engine; ``"xla"`` always uses the XLA engine; ``"native"`` requires the kernel and says
         why where it cannot run. On the kernel, reverse-mode derivatives (``jax.grad``) are the
@@ -201,9 +204,10 @@ def simulate_metrics(params: VehicleParams, controller: Controller, q: ArrayLike
       allow_long: accept a run of more than :data:`jaxsusp.limits.MAX_CAR_STEPS` cars x steps.
 
     Returns:
-      The metrics by name, each of the batch shape: the keys of :func:`jaxsusp.metrics.summary`
-      plus band RMS values and the divergence flags of :func:`jaxsusp.streaming.streaming_summary`.
-      A diverged batch element has ``diverged = 1`` and NaN metrics.
+      A :class:`~jaxsusp.engine.result.Metrics` (a dict): the metrics by name, each of the batch
+      shape: the keys of :func:`jaxsusp.metrics.summary` plus band RMS values and the divergence
+      flags of :func:`jaxsusp.streaming.streaming_summary`; ``["engine"]`` is ``"native"`` or
+      ``"xla"``, the engine that ran. A diverged batch element has ``diverged = 1`` and NaN metrics.
 
     Raises:
       jaxsusp.limits.LimitError: (a ``ValueError``) before anything compiles, where ``dt`` is below
@@ -260,7 +264,7 @@ def simulate_metrics(params: VehicleParams, controller: Controller, q: ArrayLike
                               warmup=float(warmup), weighted=bool(weighted), bands=bands,
                               travel_limit=travel_limit, force_limit=force_limit, truncate=bool(truncate),
                               use_native=use_native, threads=threads)
-    return {k: gather(v, batch) for k, v in out.items()}
+    return Metrics({k: gather(v, batch) for k, v in out.items()}, engine="native" if use_native else "xla")
 
 
 @functools.partial(jit, static_argnames=("dt", "n_sub", "checkpoint_every", "chunk_steps", "warmup",

@@ -20,7 +20,7 @@ DT = 1e-3
 class ConstantForce(Controller):
     """A command that does not depend on the car: U_c = force at every corner."""
 
-    force: jax.Array = param(event_ndim=1)
+    force: jax.Array = param(shape=(4,))
     name = "constant"
 
     def update(self, state, obs):

@@ -172,7 +172,7 @@ def test_make_problem_refuses_odd_arguments(kwargs, error, match):
 
 @pytest.mark.parametrize("call, error, match", [
     (lambda: js.simulate(CAR, controllers.Passive, np.zeros((11, 4)), 1e-3), TypeError,
-     r"controller is the class Passive; pass an instance"),
+     r"controller = Passive"),
     (lambda: js.simulate(CAR, controllers.passive(), np.zeros((11, 4)) > 0, 1e-3), ValueError,
      r"q has dtype bool; allowed: road heights \[m\]"),
     (lambda: road.iso8608(0, "C", 20.0, 0.5, 1e-3), TypeError, r"key = 0 must be one jax\.random key"),

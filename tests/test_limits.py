@@ -129,7 +129,7 @@ def test_simulate_metrics_refuses_a_long_stream_before_compiling(monkeypatch):
 class NanAfter(Controller):
     """A controller that commands NaN from time ``after`` [s] on (one value per car)."""
 
-    after: jax.Array = param()
+    after: jax.Array = param(shape=())
     name = "nan-after"
 
     def update(self, state, obs):

@@ -1,10 +1,15 @@
-"""Suspension controllers: one small interface (:class:`Controller`), pure and differentiable."""
+"""Suspension controllers: one small interface (:class:`Controller`), pure and differentiable.
 
-from .base import Controller, Designed, Observation, designed
+A user's controller is written exactly as the built-in ones are: subclass :class:`Controller`,
+declare its numbers with :func:`param` and its configuration with :func:`static`, write
+``update`` (see :mod:`jaxsusp.controllers.base` and the docs page "Your own controller").
+"""
+
+from .base import Controller, Designed, Observation, check_controller, designed, param, static
 from .lqr import LQR, lqr
 from .passive import Passive, passive
 from .psmc import PSMC, PSMCState, psmc
 from .skyhook import Skyhook, skyhook
 
-__all__ = ["Controller", "Designed", "designed", "Observation", "LQR", "lqr", "Passive", "passive", "PSMC", "PSMCState", "psmc", "Skyhook",
-           "skyhook"]
+__all__ = ["Controller", "param", "static", "check_controller", "Observation", "Designed", "designed",
+           "LQR", "lqr", "Passive", "passive", "PSMC", "PSMCState", "psmc", "Skyhook", "skyhook"]

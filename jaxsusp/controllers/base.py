@@ -1,30 +1,48 @@
 """The controller interface: a parameter pytree with two pure methods, in the style of optax.
 
-A controller is an immutable :func:`~jaxsusp._tree.pytree_dataclass` whose array fields are its
-tunable numbers (every one a leaf, so ``jax.grad`` and ``jax.vmap`` reach it) and whose static
-fields are configuration. The rollout calls, once per control period::
+Every controller, built-in or a user's, is written the same way::
 
-    state = controller.init(obs0)               # before the first step
+    import jax, jax.numpy as jnp
+    from jaxsusp.controllers import Controller, param, static
+
+    class Groundhook(Controller):
+        gain: jax.Array = param(shape=(4,), doc="wheel damping per corner [N s/m]")
+        u_max: jax.Array | None = param(None, shape=(), doc="force limit [N]")
+        name = "groundhook"
+
+        def update(self, state, obs):
+            u = -self.gain * obs.x.wheel_rate       # (4, B): fields and signals are batch-last
+            return u if self.u_max is None else jnp.clip(u, -self.u_max, self.u_max), state
+
+Subclassing :class:`Controller` makes the class a frozen dataclass registered as a JAX pytree:
+its :func:`param` fields are leaves (so ``jax.grad`` and ``jax.vmap`` reach them), its
+:func:`static` fields are configuration compiled into the program. Every array field declares its
+own shape per car (or takes it from its default), so leading axes are always batch axes. The rollout
+calls, once per control period::
+
+    state = controller.init(obs0)               # before the first step (default: no state)
     u, state = controller.update(state, obs)    # force held over the control period (ZOH)
 
 Both are pure functions of their arguments. Arrays in the observation and in the state are
 batch-last: physical axes first, one trailing batch axis (size 1 for a single car). A controller
 knows the car only through its own fields (e.g. a nominal :class:`~jaxsusp.VehicleParams`) and
-the functions of :mod:`jaxsusp.model`; it never sees the plant's parameters.
+the functions of :mod:`jaxsusp.model`; it never sees the plant's parameters. ``prepare`` (a design
+step run once per rollout) and ``validate`` (range checks of concrete values) are optional.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 
-from .._tree import event_ndims, param, pytree_dataclass, to_batch_last
+from .._tree import check_fields, event_ndims, param, pytree_dataclass, static, to_batch_last
 from ..model import CarState
 
-__all__ = ["Observation", "Controller", "Designed", "designed", "check_positive", "real_array", "check_model",
-           "check_flag", "with_model_lag", "per_car"]
+__all__ = ["Observation", "Controller", "param", "static", "check_controller", "Designed", "designed",
+           "check_positive", "real_array", "check_model", "check_flag", "with_model_lag", "per_car"]
 
 
 class Observation(NamedTuple):
@@ -44,10 +62,32 @@ class Observation(NamedTuple):
 
 
 class Controller:
-    """Base class; subclasses are ``@pytree_dataclass`` classes that override the methods."""
+    """Base class of every controller: subclass it, declare fields with :func:`param` and
+    :func:`static`, and write :meth:`update` (and :meth:`init` for a controller with state).
+
+    A subclass is made a frozen dataclass and a registered pytree when it is defined (no
+    decorator to apply); its instances are immutable (:meth:`replace` gives a changed copy).
+    """
 
     #: display name used in tables and plots
     name: str = "controller"
+    #: every array field must declare its own shape (see :func:`jaxsusp.controllers.param`)
+    _require_field_shapes = True
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        pytree_dataclass(cls)
+
+    def replace(self, **changes) -> "Controller":
+        """A copy with the given fields replaced (the instance itself is immutable).
+
+        Args:
+          **changes: field name -> new value.
+
+        Returns:
+          The new controller.
+        """
+        return dataclasses.replace(self, **changes)
 
     def prepare(self) -> "Controller":
         """Design step: return a copy with derived quantities (gain matrices) filled in.
@@ -97,7 +137,36 @@ class Controller:
         return self
 
 
-@pytree_dataclass
+def check_controller(controller: Any, name: str = "controller") -> Controller:
+    """Check that ``controller`` is a :class:`Controller` whose fields hold what they declare,
+    then run its own :meth:`~Controller.validate`; nothing is compiled.
+
+    Args:
+      controller: the value to check.
+      name: the argument's name, for the messages.
+
+    Returns:
+      ``controller``.
+
+    Raises:
+      TypeError: not an instance of a :class:`Controller` subclass (the message says how to
+        write one), or a field holding something that is not an array.
+      ValueError: an array whose shape contradicts its field's declared shape, naming the field,
+        or a value the controller's ``validate`` refuses.
+    """
+    if isinstance(controller, type):
+        raise TypeError(f"{name} = {controller.__name__} is a class, not a controller: pass an instance, "
+                        f"e.g. {controller.__name__}(...) or a factory's result such as jaxsusp.controllers.passive()")
+    if not isinstance(controller, Controller):
+        raise TypeError(f"{name} = {controller!r:.60} ({type(controller).__name__}) is not a jaxsusp controller: "
+                        f"subclass jaxsusp.controllers.Controller, declare its numbers with "
+                        f"jaxsusp.controllers.param(shape=...) and write update(self, state, obs); "
+                        f"or use a built-in such as jaxsusp.controllers.passive()")
+    check_fields(controller, name, require_shapes=True)
+    controller.validate()
+    return controller
+
+
 class Designed(Controller):
     """A controller whose design step has already run: ``prepare()`` is the identity, ``init`` and
     ``update`` are the inner controller's.

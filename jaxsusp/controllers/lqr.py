@@ -31,10 +31,9 @@ import jax
 import jax.numpy as jnp
 
 from .._math import matvec, positive_or_one, saturate
-from .._tree import param, pytree_dataclass
 from ..model import actuator_force, car_matrices, linearize
 from ..params import VehicleParams
-from .base import Controller, Observation, check_model, check_positive, per_car, real_array, with_model_lag
+from .base import Controller, Observation, check_model, check_positive, per_car, real_array, with_model_lag, param
 
 __all__ = ["LQR", "lqr", "solve_care", "lqr_gain"]
 
@@ -151,21 +150,20 @@ def lqr_gain(model, w_acc, w_defl, w_tyre, w_force, travel, force_scale, speed, 
     return jnp.where(lagging, K_lag, K_ideal)
 
 
-@pytree_dataclass
 class LQR(Controller):
     """``U = -K [x; q]`` with K from :func:`lqr_gain`, computed at ``init`` from the weights."""
 
     model: VehicleParams = param(doc="the car the gain is designed for (linearised)")
-    w_acc: jax.Array = param(event_ndim=1, doc="weights on heave, pitch, roll acceleration (3,)")
-    w_defl: jax.Array = param(doc="weight on suspension deflection (scale: travel)")
-    w_tyre: jax.Array = param(doc="weight on tyre deflection (scale: a third of the static load)")
-    w_force: jax.Array = param(doc="weight on actuator force (scale: force_scale)")
-    travel: jax.Array = param(doc="suspension travel scale [m]")
-    force_scale: jax.Array = param(doc="force scale [N]")
-    speed: jax.Array = param(doc="design speed of the road model [m/s]")
-    f0: jax.Array = param(doc="road cut-off spatial frequency [1/m]")
-    u_max: jax.Array | None = param(None, doc="actuator force limit [N]")
-    gain: jax.Array | None = param(None, event_ndim=2, doc="K (4, 18), or (4, 22) with the model's "
+    w_acc: jax.Array = param(shape=(3,), doc="weights on heave, pitch, roll acceleration (3,)")
+    w_defl: jax.Array = param(shape=(), doc="weight on suspension deflection (scale: travel)")
+    w_tyre: jax.Array = param(shape=(), doc="weight on tyre deflection (scale: a third of the static load)")
+    w_force: jax.Array = param(shape=(), doc="weight on actuator force (scale: force_scale)")
+    travel: jax.Array = param(shape=(), doc="suspension travel scale [m]")
+    force_scale: jax.Array = param(shape=(), doc="force scale [N]")
+    speed: jax.Array = param(shape=(), doc="design speed of the road model [m/s]")
+    f0: jax.Array = param(shape=(), doc="road cut-off spatial frequency [1/m]")
+    u_max: jax.Array | None = param(None, shape=(), doc="actuator force limit [N]")
+    gain: jax.Array | None = param(None, shape=(4, None), doc="K (4, 18), or (4, 22) with the model's "
                                    "actuator lag, filled in by prepare()")
 
     name = "lqr"

@@ -4,13 +4,11 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from .._tree import pytree_dataclass
 from .base import Controller, Observation
 
 __all__ = ["Passive", "passive"]
 
 
-@pytree_dataclass
 class Passive(Controller):
     """``U_i = 0``: the car on its nonlinear springs and dampers alone."""
 

@@ -43,11 +43,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._math import matvec, positive_or_one, saturate
-from .._tree import param, pytree_dataclass, static
 from ..model import actuator_force, car_matrices, suspension_deflection, suspension_force
 from ..params import VehicleParams
 from . import fuzzy
-from .base import Controller, Observation, check_model, check_positive, per_car, real_array, with_model_lag
+from .base import Controller, Observation, check_model, check_positive, per_car, real_array, with_model_lag, param, static
 
 __all__ = ["PSMC", "PSMCState", "psmc", "predictive_gain", "lag_factor"]
 
@@ -105,31 +104,30 @@ def lag_factor(tau, T):
     return jnp.where(lagging, 1.0 + (tau_safe / T) * jnp.expm1(-T / tau_safe), 1.0)
 
 
-@pytree_dataclass
 class PSMC(Controller):
     """Predictive sliding-mode controller; see the module docstring for the law."""
 
     model: VehicleParams = param(doc="the controller's nominal car")
-    k1: jax.Array = param(event_ndim=1, doc="sliding gain on e, per output (3,) [1/s]")
-    k0: jax.Array = param(event_ndim=1, doc="sliding gain on int(e), per output (3,) [1/s^2]")
-    T: jax.Array = param(doc="prediction horizon T [s]")
-    Q: jax.Array = param(event_ndim=1, doc="weights on the predicted sliding variable (3,)")
-    R: jax.Array = param(event_ndim=1, doc="weights on the actuator forces (4,)")
-    eta: jax.Array = param(event_ndim=1, doc="robust gain per output (3,) [m/s^2, rad/s^2]")
-    eps: jax.Array = param(event_ndim=1, doc="boundary-layer width per output (3,) [m/s, rad/s]")
-    rate: jax.Array = param(doc="adaptation rate lambda_mu")
-    M0: jax.Array = param(doc="bound of the fuzzy weights' norm per output")
-    centres: jax.Array = param(event_ndim=3, doc="membership centres p (3, 2, 5)")
-    widths: jax.Array = param(event_ndim=3, doc="membership widths q (3, 2, 5)")
-    ref_hz: jax.Array = param(doc="cut-off of the reference low-pass [Hz]")
-    ref_zeta: jax.Array = param(doc="damping ratio of the reference low-pass")
-    groundhook: jax.Array = param(doc="road-holding wheel damping c_g [N s/m] (0: the article's law)")
-    u_max: jax.Array | None = param(None, doc="actuator force limit [N]")
+    k1: jax.Array = param(shape=(3,), doc="sliding gain on e, per output (3,) [1/s]")
+    k0: jax.Array = param(shape=(3,), doc="sliding gain on int(e), per output (3,) [1/s^2]")
+    T: jax.Array = param(shape=(), doc="prediction horizon T [s]")
+    Q: jax.Array = param(shape=(3,), doc="weights on the predicted sliding variable (3,)")
+    R: jax.Array = param(shape=(4,), doc="weights on the actuator forces (4,)")
+    eta: jax.Array = param(shape=(3,), doc="robust gain per output (3,) [m/s^2, rad/s^2]")
+    eps: jax.Array = param(shape=(3,), doc="boundary-layer width per output (3,) [m/s, rad/s]")
+    rate: jax.Array = param(shape=(), doc="adaptation rate lambda_mu")
+    M0: jax.Array = param(shape=(), doc="bound of the fuzzy weights' norm per output")
+    centres: jax.Array = param(shape=(3, 2, None), doc="membership centres p (3, 2, 5)")
+    widths: jax.Array = param(shape=(3, 2, None), doc="membership widths q (3, 2, 5)")
+    ref_hz: jax.Array = param(shape=(), doc="cut-off of the reference low-pass [Hz]")
+    ref_zeta: jax.Array = param(shape=(), doc="damping ratio of the reference low-pass")
+    groundhook: jax.Array = param(shape=(), doc="road-holding wheel damping c_g [N s/m] (0: the article's law)")
+    u_max: jax.Array | None = param(None, shape=(), doc="actuator force limit [N]")
     reference: str = static("lowpass", doc="'lowpass' (wheel attitude, 2nd order) or 'zero'")
     robust: str = static("sat", doc="'sat' (boundary layer) or 'sign' (the article's literal law)")
     stats_after: float = static(0.0, doc="start of the sigma statistics in the state [s]")
-    gain: jax.Array | None = param(None, event_ndim=2, doc="K (4, 3), filled in by prepare()")
-    attitude: jax.Array | None = param(None, event_ndim=2, doc="(P'P)^-1 P' (3, 4), by prepare()")
+    gain: jax.Array | None = param(None, shape=(4, 3), doc="K (4, 3), filled in by prepare()")
+    attitude: jax.Array | None = param(None, shape=(3, 4), doc="(P'P)^-1 P' (3, 4), by prepare()")
 
     name = "psmc"
 

@@ -5,15 +5,13 @@ from __future__ import annotations
 import jax
 
 from .._math import matvec, saturate
-from .._tree import param, pytree_dataclass, static
 from ..model import car_matrices
 from ..params import VehicleParams
-from .base import Controller, Observation, check_flag, check_model, check_positive, real_array
+from .base import Controller, Observation, check_flag, check_model, check_positive, real_array, param, static
 
 __all__ = ["Skyhook", "skyhook"]
 
 
-@pytree_dataclass
 class Skyhook(Controller):
     """Skyhook damping of the four body corners.
 
@@ -26,8 +24,8 @@ class Skyhook(Controller):
     model of the car (geometry a, b, l and damping c1), by default the article's.
     """
 
-    c_sky: jax.Array = param(doc="skyhook damping c_sky [N s/m]")
-    u_max: jax.Array | None = param(None, doc="actuator force limit [N], None = unlimited")
+    c_sky: jax.Array = param(shape=(), doc="skyhook damping c_sky [N s/m]")
+    u_max: jax.Array | None = param(None, shape=(), doc="actuator force limit [N], None = unlimited")
     model: VehicleParams = param(None, doc="the controller's nominal car (geometry, c1)")
     ideal: bool = static(False, doc="cancel the passive damper's linear term")
 

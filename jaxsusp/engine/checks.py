@@ -16,7 +16,7 @@ import numpy as np
 
 from .. import limits
 from .._tree import batch_shape_of, dtype_problem, event_ndims
-from ..controllers.base import Controller
+from ..controllers.base import Controller, check_controller
 from ..integrate import control_steps, is_traced, real_number, static_error, warmup_problem
 from ..model import CarState
 from ..params import VehicleParams
@@ -47,23 +47,18 @@ def check_models(params: Any, controller: Any) -> None:
 
     Args:
       params: should be a :class:`~jaxsusp.params.VehicleParams`.
-      controller: should be a controller instance (with ``prepare``, ``init``, ``update`` and ``validate``).
+      controller: should be an instance of a :class:`~jaxsusp.controllers.Controller` subclass.
 
     Raises:
-      TypeError: either is of another kind (a controller class instead of an instance included).
+      TypeError: either is of another kind (a controller class instead of an instance included),
+        or a controller field holds something other than arrays.
+      ValueError: a controller array whose shape contradicts its field's declared shape.
     """
     if not isinstance(params, VehicleParams):
         raise TypeError(f"params = {brief(params)} must be a jaxsusp.VehicleParams (the plant), e.g. "
                         f"js.VehicleParams.paper() or js.VehicleParams.paper().replace(m=1500.0); "
                         f"got {type(params).__name__}")
-    if isinstance(controller, type):
-        raise TypeError(f"controller is the class {controller.__name__}; pass an instance, e.g. "
-                        f"js.controllers.passive(), skyhook(c_sky), lqr(), psmc()")
-    if not all(callable(getattr(controller, m, None)) for m in ("prepare", "init", "update", "validate")):
-        raise TypeError(f"controller = {brief(controller)} must be a jaxsusp controller (a "
-                        f"jaxsusp.controllers.Controller, with prepare/init/update/validate), e.g. "
-                        f"js.controllers.passive(), skyhook(c_sky), lqr(), psmc(); "
-                        f"got {type(controller).__name__}")
+    check_controller(controller)
 
 
 def _check_shapes(q, x0):
@@ -202,7 +197,6 @@ def validate_inputs(params: VehicleParams, controller: Controller, dt: float, co
         raise ValueError(f"dt = {dt!r} must be a positive finite number of seconds")
     dt = limits.check_dt(dt_value)
     params.validate(dt)
-    controller.validate()
     out = {}
     for name, value in counts.items():
         if value is not None and (isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer))

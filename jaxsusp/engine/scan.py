@@ -82,6 +82,21 @@ class ArrayRoad(NamedTuple):
         return jax.lax.dynamic_slice_in_dim(self.q, start, length + 1, 0), state
 
 
+def _checked_force(u, shape, controller):
+    """``u`` if it broadcasts to the batch-last force shape ``(4, B)``, else a ``ValueError`` naming
+    the controller (at trace time, before anything runs)."""
+    try:
+        np.broadcast_shapes(np.shape(u), shape)
+    except ValueError:
+        raise ValueError(f"{type(controller).__name__}.update returned forces of shape {np.shape(u)}; allowed: "
+                         f"(4, B) = {shape}, one force [N] per corner and car (batch-last: a field of own shape "
+                         f"(4,) is (4, B) inside update)") from None
+    if len(np.shape(u)) > len(shape):
+        raise ValueError(f"{type(controller).__name__}.update returned forces of shape {np.shape(u)}; allowed: "
+                         f"(4, B) = {shape}")
+    return u
+
+
 def rollout(vehicle: VehicleParams, controller: Controller, road, dt: float, x0: CarState, *,
             n_sub: int = 1, observe: Callable[[Sample], Any] | None = None,
             accumulate: tuple[Callable, Callable] | None = None, checkpoint_every: int | None = None,
@@ -190,7 +205,7 @@ def rollout(vehicle: VehicleParams, controller: Controller, road, dt: float, x0:
         k, q0, q1 = xs
         obs = Observation(t0 + k[0].astype(dtype) * dt, x, q0[0], dt * n_sub)
         u, cstate = controller.update(cstate, obs)
-        u = jnp.broadcast_to(u, x.wheel.shape).astype(dtype)
+        u = jnp.broadcast_to(_checked_force(u, x.wheel.shape, controller), x.wheel.shape).astype(dtype)
         if n_sub == 1:  # no inner loop: a loop's per-iteration overhead shows at small batch
             (x, u, fa, acc), y = substep((x, u, fa, acc), (k[0], q0[0], q1[0]))
             return (x, u, fa, cstate, acc), jax.tree_util.tree_map(lambda a: a[None], y)

@@ -3,6 +3,7 @@ state it reads (layouts in ``_native/rollout.cc``), and what it can run (:func:`
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 
@@ -16,7 +17,8 @@ from ..model import car_matrices
 from ..road import split_delay
 from .build import TARGETS, available
 
-__all__ = ["ROWS", "N_FIXED", "KINDS", "MAX_MEMBERSHIPS", "unsupported", "filter_bank"]
+__all__ = ["ROWS", "N_FIXED", "KINDS", "MAX_MEMBERSHIPS", "CAR_FIELDS", "CONTROLLER_FIELDS", "unknown_field",
+           "unsupported", "filter_bank"]
 
 #: accumulator rows of the kernel (rollout.cc): sums of squares and peaks of the three body
 #: accelerations, per-corner deflection, tyre deflection, lift count and travel excess, the
@@ -29,6 +31,50 @@ N_FIXED = 39
 #: the controllers of the kernel (rollout.cc), by class name
 KINDS = {"Passive": 0, "Skyhook": 1, "LQR": 2, "PSMC": 3}
 MAX_MEMBERSHIPS = 9
+#: every VehicleParams field the kernel accounts for (a car, or a controller's model, with any other
+#: field runs on XLA: a field added to the JAX model and not to the kernel cannot give wrong results)
+CAR_FIELDS = frozenset({"m", "mu", "ks", "kn", "kt", "c1", "c2", "c3", "l", "Jx", "Jy", "a", "b", "g",
+                        "actuator_tau", "damper_eps", "tyre_liftoff"})
+#: every field of each controller class the kernel accounts for: read by the kernel, or consumed by
+#: the class's ``prepare`` (which runs in JAX before the kernel) into a field the kernel reads
+CONTROLLER_FIELDS = {
+    controllers.Passive: frozenset(),
+    controllers.Skyhook: frozenset({"c_sky", "u_max", "model", "ideal"}),
+    controllers.LQR: frozenset({"model", "w_acc", "w_defl", "w_tyre", "w_force", "travel", "force_scale", "speed",
+                                "f0", "u_max", "gain"}),
+    controllers.PSMC: frozenset({"model", "k1", "k0", "T", "Q", "R", "eta", "eps", "rate", "M0", "centres",
+                                 "widths", "ref_hz", "ref_zeta", "groundhook", "u_max", "reference", "robust",
+                                 "stats_after", "gain", "attitude"}),
+}
+
+
+def unknown_field(params, controller) -> str | None:
+    """The first field of the car or the controller that the kernel does not declare, else None.
+
+    Args:
+      params: the car.
+      controller: the controller (a :class:`~jaxsusp.controllers.Designed` wrapper included).
+
+    Returns:
+      The field as ``Class.field`` (``VehicleParams.x``, ``controller.model.x`` for a controller's
+      model, or the controller's class where the class itself is unknown), or None.
+    """
+    for f in dataclasses.fields(params):
+        if f.name not in CAR_FIELDS:
+            return f"VehicleParams.{f.name}"
+    law = _law(controller)
+    known = CONTROLLER_FIELDS.get(type(law))    # the classes themselves: a subclass may change the law
+    if known is None:
+        return type(law).__name__
+    for f in dataclasses.fields(law):
+        if f.name not in known:
+            return f"{type(law).__name__}.{f.name}"
+    model = getattr(law, "model", None)
+    if model is not None:
+        for f in dataclasses.fields(model):
+            if f.name not in CAR_FIELDS:
+                return f"{type(law).__name__}.model.{f.name}"
+    return None
 
 
 def unsupported(params, controller, dtype, road=None) -> str | None:
@@ -44,12 +90,14 @@ def unsupported(params, controller, dtype, road=None) -> str | None:
     Returns:
       The reason as a sentence, or None where the kernel can run it.
     """
+    unknown = unknown_field(params, controller)
     controller = _law(controller)
     kind = type(controller).__name__
-    # the classes themselves: a subclass may override update (the kernel knows these laws only)
-    if type(controller) not in (controllers.Passive, controllers.Skyhook, controllers.LQR, controllers.PSMC):
+    if unknown == kind:
         return (f"it runs the Passive, Skyhook, LQR and PSMC controllers themselves (got {kind}; a subclass "
                 f"may change the law)")
+    if unknown is not None:
+        return f"it does not know the field {unknown} (the kernel declares the fields it reads)"
     if params.actuator_tau is not None:
         return "it runs the ideal actuator only (actuator_tau = None)"
     if params.tyre_liftoff:
