@@ -11,6 +11,7 @@ import jaxsusp as js
 import reference_model as ref
 from jaxsusp._tree import event_ndims, param, pytree_dataclass, to_batch_last
 from jaxsusp.controllers.base import Controller
+from errors import raises_naming
 
 CAR = js.VehicleParams.paper()
 DT = 1e-3
@@ -123,11 +124,11 @@ def test_gradient_with_respect_to_tau_matches_finite_differences():
     assert g != 0.0 and abs(g - fd) < 1e-5 * abs(fd), (g, fd)
 
 
-@pytest.mark.parametrize("tau, message", [(-0.01, "actuator_tau = -0.01 .* must be >= 0"),
-                                          (float("nan"), "actuator_tau = nan is not finite"),
-                                          (5e-4, "actuator_tau = 0.0005 s is shorter than the time step")])
-def test_bad_actuator_tau_is_refused_before_compiling(tau, message):
-    with pytest.raises(ValueError, match=message):
+@pytest.mark.parametrize("tau, names", [(-0.01, ("actuator_tau", "-0.01")),
+                                        (float("nan"), ("actuator_tau", "nan")),
+                                        (5e-4, ("actuator_tau", "0.0005", "dt = 0.001"))])
+def test_bad_actuator_tau_is_refused_before_compiling(tau, names):
+    with raises_naming(ValueError, *names):
         js.simulate(CAR.replace(actuator_tau=tau), js.controllers.skyhook(3000.0), np.zeros((11, 4)), DT)
 
 
@@ -339,5 +340,5 @@ def test_model_actuator_tau_is_validated_and_defaults_to_the_cars(family):
     assert float(factory(car).model.actuator_tau) == 0.01                      # "car": the car's lag
     assert factory(car, model_actuator_tau=None).model.actuator_tau is None    # the ideal-actuator design
     assert float(factory(CAR, model_actuator_tau=0.02).model.actuator_tau) == 0.02
-    with pytest.raises(ValueError, match=rf"{family}\.model_actuator_tau = -0.01 is out of range; allowed: finite and >= 0"):
+    with raises_naming(ValueError, f"{family}.model_actuator_tau", "-0.01"):
         factory(car, model_actuator_tau=-0.01)

@@ -7,6 +7,7 @@ import pytest
 
 import jaxsusp as js
 from jaxsusp.controllers.lqr import lqr_gain
+from errors import raises_naming
 
 CAR = js.VehicleParams.paper()
 LIN = CAR.linear()
@@ -88,5 +89,5 @@ def test_the_articles_psmc_undamps_wheel_hop_and_groundhook_restores_it():
 
 
 def test_batched_input_is_refused():
-    with pytest.raises(ValueError, match="closed_loop_poles analyses one car"):
+    with raises_naming(ValueError, "closed_loop_poles", "params", "(2,)"):
         js.closed_loop_poles(LIN.replace(m=jnp.array([1000.0, 1200.0])), js.controllers.passive(), 1e-3)

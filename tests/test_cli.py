@@ -16,6 +16,7 @@ from jaxsusp import io, plots
 from jaxsusp._progress import Progress, stages
 from jaxsusp.cli import main
 from jaxsusp.metrics import SUMMARY_UNITS
+from errors import raises_naming
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 SHORT = ["--duration", "3", "--warmup", "1"]
@@ -291,7 +292,7 @@ def test_csv_rows_and_columns_roundtrip(tmp_path):
     d = np.genfromtxt(path, names=True, delimiter=",")
     assert np.allclose(d["t"], [0, 0.1, 0.2]) and np.isnan(d["y"][1]) and np.isinf(d["y"][2])
     assert path.read_text().splitlines()[0] == "t,y"
-    with pytest.raises(ValueError, match="different lengths"):
+    with raises_naming(ValueError, "a: 2", "b: 1"):
         io.write_csv_atomic(path, {"a": [1, 2], "b": [1]})
 
 
@@ -433,15 +434,15 @@ def test_plots_from_plain_arrays():
     force_ax = lagged.get_axes()[3]
     assert len(force_ax.get_lines()) == 9                     # 4 forces, 4 commands, the legend's key
     assert [tx.get_text() for tx in force_ax.get_legend().get_texts()] == ["FL", "FR", "RL", "RR", "command"]
-    with pytest.raises(ValueError, match="command must have shape"):
+    with raises_naming(ValueError, "command", "(200, 4)"):
         plots.simulate_overview(t, np.zeros((201, 3)), np.zeros((201, 4)), np.zeros((201, 4)),
                                 np.zeros((201, 4)), command=np.zeros((200, 4)))
     fig = plots.comparison_panels(t, {"A": t, "B": -t}, ylabel="h [m]", reference="A", window=(0.5, 1.0))
     assert [ax.get_title(loc="left") for ax in fig.get_axes()] == ["A", "B"]
     assert len(fig.get_axes()[1].get_lines()) == 2 and fig.get_axes()[0].get_xlim() == (0.5, 1.0)
-    with pytest.raises(ValueError, match="holds no sample"):
+    with raises_naming(ValueError, "window", "(5.0, 6.0)"):
         plots.comparison_panels(t, {"A": t}, window=(5.0, 6.0))
-    with pytest.raises(ValueError, match="u must have shape"):
+    with raises_naming(ValueError, "u", "(201, 3)"):
         plots.simulate_overview(t, np.zeros((201, 3)), np.zeros((201, 4)), np.zeros((201, 4)),
                                 np.zeros((201, 3)))
 

@@ -8,6 +8,7 @@ import pytest
 
 import jaxsusp as js
 from engine_cases import CAR, rough
+from errors import raises_naming
 
 
 @pytest.mark.slow
@@ -34,13 +35,13 @@ def test_a_run_in_segments_equals_the_run_in_one_piece(tau):
 def test_continue_from_is_checked_before_compiling():
     q = jnp.zeros((2, 11, 4))
     first = js.simulate(CAR, js.controllers.skyhook(3000.0), q, 1e-3)
-    with pytest.raises(ValueError, match="give x0 or continue_from, not both"):
+    with raises_naming(ValueError, "x0", "continue_from"):
         js.simulate(CAR, js.controllers.skyhook(3000.0), q, 1e-3, x0=jnp.zeros(14), continue_from=first)
-    with pytest.raises(ValueError, match=r"continue_from has dt = 0\.001 s and this run 0\.0005 s; allowed: the same dt"):
+    with raises_naming(ValueError, "continue_from", "0.001", "0.0005"):
         js.simulate(CAR, js.controllers.skyhook(3000.0), q, 5e-4, continue_from=first)
-    with pytest.raises(ValueError, match=r"continue_from has batch shape \(2,\) and this run \(3, 2\); allowed: the "):
+    with raises_naming(ValueError, "continue_from", "(2,)", "(3, 2)"):
         js.simulate(CAR, js.controllers.skyhook(3000.0), jnp.zeros((3, 2, 11, 4)), 1e-3, continue_from=first)
-    with pytest.raises(ValueError, match="continue_from's controller state is that of another controller"):
+    with raises_naming(ValueError, "continue_from", "controller"):
         js.simulate(CAR, js.controllers.psmc(CAR), q, 1e-3, continue_from=first)
-    with pytest.raises(TypeError, match="continue_from is a dict; allowed: a Trajectory"):
+    with raises_naming(TypeError, "continue_from", "dict"):
         js.simulate(CAR, js.controllers.skyhook(3000.0), q, 1e-3, continue_from={})

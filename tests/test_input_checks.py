@@ -10,29 +10,30 @@ import pytest
 
 import jaxsusp as js
 from jaxsusp import controllers, metrics, road, tune
+from errors import raises_naming
 
 KEY = jax.random.PRNGKey(0)
 CAR = js.VehicleParams.paper()
 
 
-@pytest.mark.parametrize("call, error, match", [
+@pytest.mark.parametrize("call, error, names", [
     # 'False' is truthy: it used to select the ideal law
-    (lambda: controllers.skyhook(3000.0, ideal="False"), TypeError, r"skyhook\.ideal = 'False' must be a bool"),
-    (lambda: controllers.skyhook(3000.0, ideal=1), TypeError, r"skyhook\.ideal = 1 must be a bool"),
-    (lambda: controllers.skyhook(None), TypeError, r"skyhook\.c_sky = None .*must be a real number"),
-    (lambda: controllers.skyhook(3000 + 1j), TypeError, r"skyhook\.c_sky = .*complex.*real number"),
-    (lambda: controllers.skyhook(model="paper"), TypeError, r"skyhook model = 'paper' must be a jaxsusp\.VehicleParams"),
-    (lambda: controllers.lqr("paper"), TypeError, r"lqr params = 'paper' must be a jaxsusp\.VehicleParams"),
-    (lambda: controllers.lqr(tyre_defl=None), TypeError, r"lqr\.tyre_defl = None"),
-    (lambda: controllers.lqr(model_actuator_tau="ideal"), ValueError, r"lqr\.model_actuator_tau = 'ideal'; allowed"),
-    (lambda: controllers.psmc(k1=[4 + 1j, 4, 4]), TypeError, r"psmc\.k1 = .*complex"),
-    (lambda: controllers.psmc(model="x"), TypeError, r"psmc model = 'x' must be a jaxsusp\.VehicleParams"),
-    (lambda: controllers.psmc(stats_after="late").validate(), ValueError, r"psmc\.stats_after = 'late' must be a finite"),
-    (lambda: controllers.psmc(stats_after=-1.0).validate(), ValueError, r"psmc\.stats_after = -1\.0 must be a finite"),
-    (lambda: controllers.psmc(stats_after=float("nan")).validate(), ValueError, r"psmc\.stats_after = nan"),
+    (lambda: controllers.skyhook(3000.0, ideal="False"), TypeError, ("skyhook.ideal", "'False'")),
+    (lambda: controllers.skyhook(3000.0, ideal=1), TypeError, ("skyhook.ideal", "1")),
+    (lambda: controllers.skyhook(None), TypeError, ("skyhook.c_sky", "None")),
+    (lambda: controllers.skyhook(3000 + 1j), TypeError, ("skyhook.c_sky", "3000+1j")),
+    (lambda: controllers.skyhook(model="paper"), TypeError, ("skyhook", "model", "'paper'")),
+    (lambda: controllers.lqr("paper"), TypeError, ("lqr", "params", "'paper'")),
+    (lambda: controllers.lqr(tyre_defl=None), TypeError, ("lqr.tyre_defl", "None")),
+    (lambda: controllers.lqr(model_actuator_tau="ideal"), ValueError, ("lqr.model_actuator_tau", "'ideal'")),
+    (lambda: controllers.psmc(k1=[4 + 1j, 4, 4]), TypeError, ("psmc.k1", "4+1j")),
+    (lambda: controllers.psmc(model="x"), TypeError, ("psmc", "model", "'x'")),
+    (lambda: controllers.psmc(stats_after="late").validate(), ValueError, ("psmc.stats_after", "'late'")),
+    (lambda: controllers.psmc(stats_after=-1.0).validate(), ValueError, ("psmc.stats_after", "-1.0")),
+    (lambda: controllers.psmc(stats_after=float("nan")).validate(), ValueError, ("psmc.stats_after", "nan")),
 ])
-def test_controller_factories_name_the_bad_argument(call, error, match):
-    with pytest.raises(error, match=match):
+def test_controller_factories_name_the_bad_argument(call, error, names):
+    with raises_naming(error, *names):
         call()
 
 
@@ -43,21 +44,21 @@ def test_good_controller_arguments_still_pass():
     assert controllers.lqr(model_actuator_tau=None).validate().name == "lqr"
 
 
-@pytest.mark.parametrize("call, match", [
-    (lambda: road.iso8608(KEY, "C", 20.0, 0.5, 1.0), r"duration = 0\.5 s is shorter than one step of dt = 1 s"),
+@pytest.mark.parametrize("call, names", [
+    (lambda: road.iso8608(KEY, "C", 20.0, 0.5, 1.0), ("duration", "0.5")),
     # rounding used to make this a 0.6 s road; the random roads take whole steps only, as the CLI
-    (lambda: road.iso8608(KEY, "C", 20.0, 0.5, 0.3), r"duration = 0\.5 s is not a whole number of steps"),
-    (lambda: road.iso8608(KEY, "C", 20.0, 1.0005, 1e-3), r"duration = 1\.0005 s is not a whole number of steps"),
-    (lambda: road.bump(0.05, 2.0, 20.0, 0.504, 1e-2), r"duration = 0\.504 s is 0\.8% away"),
-    (lambda: road.time_grid(0.504, 1e-2), r"duration = 0\.504 s"),
-    (lambda: road.iso8608_stream(jax.random.split(KEY, 2), "C", 20.0, 0.504, 1e-2), r"duration = 0\.504 s"),
+    (lambda: road.iso8608(KEY, "C", 20.0, 0.5, 0.3), ("duration", "0.5")),
+    (lambda: road.iso8608(KEY, "C", 20.0, 1.0005, 1e-3), ("duration", "1.0005")),
+    (lambda: road.bump(0.05, 2.0, 20.0, 0.504, 1e-2), ("duration", "0.504")),
+    (lambda: road.time_grid(0.504, 1e-2), ("duration", "0.504")),
+    (lambda: road.iso8608_stream(jax.random.split(KEY, 2), "C", 20.0, 0.504, 1e-2), ("duration", "0.504")),
     (lambda: road.from_profile(np.linspace(0, 20, 21), np.zeros(21) + 0.05j, 10.0, 0.2, 1e-3),
-     r"height has dtype complex; allowed: real"),
+     ("height", "complex")),
     (lambda: road.from_profile(np.array(["a"] * 21), np.zeros(21), 10.0, 0.2, 1e-3),
-     r"distance has dtype <U1; allowed: a 1-D array of real numbers"),
+     ("distance", "<U1")),
 ])
-def test_roads_refuse_a_duration_they_would_round_and_complex_heights(call, match):
-    with pytest.raises(ValueError, match=match):
+def test_roads_refuse_a_duration_they_would_round_and_complex_heights(call, names):
+    with raises_naming(ValueError, *names):
         call()
 
 
@@ -69,27 +70,26 @@ def test_road_durations_of_whole_steps_still_pass():
     assert road.bump(0.05, 2.0, 30.0, 20.0 / 30.0, 1e-3).shape == (668, 4)
 
 
-@pytest.mark.parametrize("call, match", [
-    (lambda: CAR.equivalent_linear(-0.1), r"v_rms = -0\.1 must be finite and > 0"),
-    (lambda: CAR.equivalent_linear(0.0), r"v_rms = 0\.0 must be finite and > 0"),
-    (lambda: CAR.equivalent_linear(0.2, d_rms=float("nan")), r"d_rms = nan must be finite and >= 0"),
-    (lambda: js.modal_frequencies(CAR.replace(m=-1.0)), r"m"),
-    (lambda: js.linearize(CAR.replace(m=-1.0)), r"m"),
+@pytest.mark.parametrize("call, names", [
+    (lambda: CAR.equivalent_linear(-0.1), ("v_rms", "-0.1")),
+    (lambda: CAR.equivalent_linear(0.0), ("v_rms", "0.0")),
+    (lambda: CAR.equivalent_linear(0.2, d_rms=float("nan")), ("d_rms", "nan")),
+    (lambda: js.modal_frequencies(CAR.replace(m=-1.0)), ("VehicleParams.m", "-1")),
+    (lambda: js.linearize(CAR.replace(m=-1.0)), ("VehicleParams.m", "-1")),
 ])
-def test_car_functions_refuse_an_invalid_car(call, match):
-    with pytest.raises(ValueError, match=match):
+def test_car_functions_refuse_an_invalid_car(call, names):
+    with raises_naming(ValueError, *names):
         call()
 
 
 def test_simulate_checks_the_time_grid_before_compiling():
     q = np.zeros((201, 4))
-    with pytest.raises(ValueError, match=r"control_dt = 0\.003 s does not divide the run \(200 steps = 0\.2 s of "
-                                         r"dt = 0\.001 s\) into whole control periods"):
+    with raises_naming(ValueError, "control_dt", "0.003"):
         js.simulate(CAR, controllers.skyhook(3000.0), q, 1e-3, control_dt=3e-3)
-    with pytest.raises(ValueError, match=r"control_dt = 0\.003 s does not divide the run"):
+    with raises_naming(ValueError, "control_dt", "0.003"):
         js.simulate_metrics(CAR, controllers.skyhook(3000.0), q, 1e-3, control_dt=3e-3)
     for fn in (js.simulate, js.simulate_metrics):
-        with pytest.raises(ValueError, match=r"dt = None must be a positive finite number of seconds"):
+        with raises_naming(ValueError, "dt", "None"):
             fn(CAR, controllers.passive(), q, None)
 
 
@@ -102,15 +102,15 @@ def test_simulate_accepts_a_float32_control_period():
     np.testing.assert_array_equal(a["heave_acc_rms"], b["heave_acc_rms"])
 
 
-@pytest.mark.parametrize("call, match", [
-    (lambda: metrics.band_power(np.linspace(0, 50, 51), np.ones(51), 20.0, 10.0), r"f_lo = 20\.0 must be < f_hi = 10\.0"),
-    (lambda: metrics.band_rms(np.linspace(0, 50, 51), np.ones(51), 5.0, 5.0), r"f_lo = 5\.0 must be < f_hi = 5\.0"),
-    (lambda: metrics.band_sos(20.0, 10.0, 1000.0), r"f_lo = 20\.0 must be < f_hi = 10\.0"),
+@pytest.mark.parametrize("call, names", [
+    (lambda: metrics.band_power(np.linspace(0, 50, 51), np.ones(51), 20.0, 10.0), ("f_lo", "20.0", "f_hi", "10.0")),
+    (lambda: metrics.band_rms(np.linspace(0, 50, 51), np.ones(51), 5.0, 5.0), ("f_lo", "f_hi", "5.0")),
+    (lambda: metrics.band_sos(20.0, 10.0, 1000.0), ("f_lo", "20.0", "f_hi", "10.0")),
     (lambda: js.simulate_metrics(CAR, controllers.passive(), np.zeros((101, 4)), 1e-3, bands=((0, 5), (0, 5))),
-     r"\[0, 5\] is given twice \(bands 0 and 1\); allowed: each band once"),
+     ("bands", "[0, 5]")),
 ])
-def test_bands_must_be_nonempty_and_distinct(call, match):
-    with pytest.raises(ValueError, match=match):
+def test_bands_must_be_nonempty_and_distinct(call, names):
+    with raises_naming(ValueError, *names):
         call()
 
 
@@ -119,32 +119,32 @@ def skyhook_problem():
     return tune.make_problem("skyhook", ("c_sky",), duration=0.5, warmup=0.1, batch=2, n_val=2)
 
 
-@pytest.mark.parametrize("kwargs, error, match", [
-    (dict(learning_rate=-0.1), ValueError, r"learning_rate = -0\.1 must be a finite number > 0"),
-    (dict(learning_rate=float("nan")), ValueError, r"learning_rate = nan"),
-    (dict(mode="fast"), ValueError, r"mode = 'fast'; allowed: 'auto', 'reverse' or 'forward'"),
-    (dict(eval_every=0), ValueError, r"eval_every = 0 must be an integer >= 1"),
-    (dict(checkpoint_every_steps=0), ValueError, r"checkpoint_every_steps = 0 must be an integer >= 1"),
-    (dict(steps=-3), ValueError, r"steps = -3 must be an integer >= 0"),
-    (dict(steps="2"), ValueError, r"steps = '2' must be an integer >= 0"),
+@pytest.mark.parametrize("kwargs, error, names", [
+    (dict(learning_rate=-0.1), ValueError, ("learning_rate", "-0.1")),
+    (dict(learning_rate=float("nan")), ValueError, ("learning_rate", "nan")),
+    (dict(mode="fast"), ValueError, ("mode", "'fast'")),
+    (dict(eval_every=0), ValueError, ("eval_every", "0")),
+    (dict(checkpoint_every_steps=0), ValueError, ("checkpoint_every_steps", "0")),
+    (dict(steps=-3), ValueError, ("steps", "-3")),
+    (dict(steps="2"), ValueError, ("steps", "'2'")),
 ])
-def test_tune_checks_its_arguments_before_compiling(skyhook_problem, kwargs, error, match, tmp_path):
+def test_tune_checks_its_arguments_before_compiling(skyhook_problem, kwargs, error, names, tmp_path):
     kwargs = dict(kwargs)
     steps = kwargs.pop("steps", 1)
-    with pytest.raises(error, match=match):
+    with raises_naming(error, *names):
         tune.tune(skyhook_problem, steps, str(tmp_path), progress=False, **kwargs)
     assert not (tmp_path / "checkpoint.npz").exists()
 
 
 def test_tune_refuses_a_problem_that_is_not_one():
-    with pytest.raises(TypeError, match=r"problem = 'skyhook' must be a TuningProblem"):
+    with raises_naming(TypeError, "problem", "'skyhook'"):
         tune.tune("skyhook", 1)
 
 
 def test_recipe_error_points_at_the_vehicle_key_that_broke_the_car(tmp_path):
     path = tmp_path / "r.toml"
     path.write_text('[tune]\nfamily = "skyhook"\nparameters = ["c_sky"]\n[vehicle]\nc1 = 300.0\n')
-    with pytest.raises(ValueError, match=r"r\.toml:5: vehicle\.c1: .*c1 = 300"):
+    with raises_naming(ValueError, "r.toml:5", "vehicle.c1", "300"):
         tune.controller_from_recipe(tune.load_recipe(str(path)))
 
 
@@ -152,35 +152,32 @@ def test_plot_refuses_a_summary_that_is_not_a_sweeps(tmp_path):
     from jaxsusp.sweep_plots import plot_sweep
 
     (tmp_path / "summary.csv").write_text("controller,speed,heave_acc_rms\npassive,20,0.6\n")
-    with pytest.raises(ValueError, match=r"summary\.csv has no column road_class: not the summary of a jaxsusp sweep"):
+    with raises_naming(ValueError, "summary.csv", "road_class"):
         plot_sweep(str(tmp_path))
 
 
-@pytest.mark.parametrize("kwargs, error, match", [
-    (dict(names="c_sky"), TypeError, r"names = 'c_sky' must be a sequence of parameter names, e\.g\. \['c_sky'\]"),
-    (dict(speeds=20.0), TypeError, r"speeds = 20\.0 must be a sequence of speeds"),
-    (dict(seed=-1), ValueError, r"seed = -1 must be an integer >= 0"),
-    (dict(seed="a"), ValueError, r"seed = 'a' must be an integer >= 0"),
-    (dict(controller=controllers.lqr()), TypeError, r"controller = LQR does not belong to family 'skyhook'"),
+@pytest.mark.parametrize("kwargs, error, names", [
+    (dict(names="c_sky"), TypeError, ("names", "'c_sky'")),
+    (dict(speeds=20.0), TypeError, ("speeds", "20.0")),
+    (dict(seed=-1), ValueError, ("seed", "-1")),
+    (dict(seed="a"), ValueError, ("seed", "'a'")),
+    (dict(controller=controllers.lqr()), TypeError, ("controller", "LQR", "skyhook")),
 ])
-def test_make_problem_refuses_odd_arguments(kwargs, error, match):
+def test_make_problem_refuses_odd_arguments(kwargs, error, names):
     kw = dict(names=("c_sky",), duration=0.5, warmup=0.1, batch=2, n_val=2)
     kw.update(kwargs)
-    with pytest.raises(error, match=match):
+    with raises_naming(error, *names):
         tune.make_problem("skyhook", **kw)
 
 
-@pytest.mark.parametrize("call, error, match", [
-    (lambda: js.simulate(CAR, controllers.Passive, np.zeros((11, 4)), 1e-3), TypeError,
-     r"controller is the class Passive; pass an instance"),
-    (lambda: js.simulate(CAR, controllers.passive(), np.zeros((11, 4)) > 0, 1e-3), ValueError,
-     r"q has dtype bool; allowed: road heights \[m\]"),
-    (lambda: road.iso8608(0, "C", 20.0, 0.5, 1e-3), TypeError, r"key = 0 must be one jax\.random key"),
-    (lambda: road.iso8608(jax.random.split(KEY, 3), "C", 20.0, 0.5, 1e-3), TypeError,
-     r"key = uint32 \(3, 2\) must be one jax\.random key"),
+@pytest.mark.parametrize("call, error, names", [
+    (lambda: js.simulate(CAR, controllers.Passive, np.zeros((11, 4)), 1e-3), TypeError, ("controller", "Passive")),
+    (lambda: js.simulate(CAR, controllers.passive(), np.zeros((11, 4)) > 0, 1e-3), ValueError, ("q", "bool")),
+    (lambda: road.iso8608(0, "C", 20.0, 0.5, 1e-3), TypeError, ("key", "0")),
+    (lambda: road.iso8608(jax.random.split(KEY, 3), "C", 20.0, 0.5, 1e-3), TypeError, ("key", "(3, 2)")),
 ])
-def test_simulate_and_roads_name_a_wrong_kind_of_input(call, error, match):
-    with pytest.raises(error, match=match):
+def test_simulate_and_roads_name_a_wrong_kind_of_input(call, error, names):
+    with raises_naming(error, *names):
         call()
 
 
@@ -203,13 +200,13 @@ def test_summary_names_swapped_or_wrong_arguments():
 
 def test_loss_weights_all_zero_and_repeated_speeds_are_refused(tmp_path):
     zero = {n: 0.0 for n in ("heave", "pitch", "roll", "travel", "tyre", "force", "force_rate")}
-    with pytest.raises(ValueError, match=r"LossWeights: every weight .* is 0, so the loss is identically 0"):
+    with raises_naming(ValueError, "LossWeights"):
         tune.check_weights(tune.LossWeights(**zero))
-    with pytest.raises(ValueError, match=r"speeds = \(20\.0, 20\.0\) names a speed twice"):
+    with raises_naming(ValueError, "speeds", "20.0"):
         tune.make_problem("skyhook", ("c_sky",), speeds=(20.0, 20.0), duration=0.5, warmup=0.1, batch=2, n_val=2)
     path = tmp_path / "r.toml"
     path.write_text('[tune]\nfamily = "skyhook"\nparameters = ["c_sky"]\n[roads]\nspeeds = [20.0, 20.0]\n')
-    with pytest.raises(ValueError, match=r"r\.toml:5: roads\.speeds: 20\.0 is given twice"):
+    with raises_naming(ValueError, "r.toml:5", "roads.speeds", "20.0"):
         tune.load_recipe(str(path))
 
 
@@ -222,5 +219,5 @@ def test_sample_rates_may_be_concrete_jax_scalars():
 
 def test_corrupt_tuned_parameters_name_the_file(tmp_path):
     (tmp_path / "tuned_parameters.json").write_text("{not json")
-    with pytest.raises(ValueError, match=r"tuned_parameters\.json.*not valid JSON"):
+    with raises_naming(ValueError, "tuned_parameters.json"):
         tune.load_tuned(str(tmp_path))

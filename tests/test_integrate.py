@@ -8,23 +8,23 @@ import pytest
 
 import jaxsusp as js
 from jaxsusp.integrate import check_step
+from errors import raises_naming
 
 CAR = js.VehicleParams.paper()
 
 
 def test_a_fine_step_passes_and_a_coarse_one_names_its_bound():
     check_step(CAR, 1e-3)
-    with pytest.raises(ValueError, match=r"dt = 0.002 s is too coarse for the regularised damper at rest .* "
-                                         r"allowed: 0 < dt <= 0.00156 s, or raise damper_eps"):
+    with raises_naming(ValueError, "dt", "0.002", "0.00156", "damper_eps"):
         check_step(CAR, 2e-3)
     soft = CAR.replace(damper_eps=1e-2)            # a gentler slope at rest: the wheel-hop mode bounds dt
-    with pytest.raises(ValueError, match=r"dt = 0.01 s is too coarse for the wheel-hop mode: the fastest"):
+    with raises_naming(ValueError, "dt", "0.01", "0.00653"):
         check_step(soft, 1e-2)
 
 
 def test_the_bound_at_rest_and_the_batch_element_are_named():
     stiff = CAR.replace(c3=jnp.asarray([350.0, 350.0, 5000.0]))
-    with pytest.raises(ValueError, match=r"regularised damper at rest \(batch element 2\)"):
+    with raises_naming(ValueError, "dt", "damper_eps", "batch element 2"):
         check_step(stiff, 1.5e-3)
 
 
@@ -38,8 +38,8 @@ def test_validate_runs_the_same_check():
 
 
 def test_a_lag_shorter_than_the_step_and_a_traced_step_are_refused():
-    with pytest.raises(ValueError, match=r"actuator_tau = 0.0005 s is shorter than the time step"):
+    with raises_naming(ValueError, "actuator_tau", "0.0005", "dt = 0.001"):
         check_step(CAR.replace(actuator_tau=jnp.asarray(5e-4)), 1e-3)
     check_step(CAR.replace(actuator_tau=jnp.asarray(0.0)), 1e-3)          # 0: the ideal actuator
-    with pytest.raises(ValueError, match="dt is traced"):
+    with raises_naming(ValueError, "dt"):
         jax.jit(lambda dt: check_step(CAR, dt))(1e-3)

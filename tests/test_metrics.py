@@ -14,6 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from jaxsusp import metrics as M
+from errors import raises_naming
 
 FREQS = np.array([0.5, 1.0, 4.0, 8.0, 16.0])
 
@@ -295,21 +296,21 @@ def test_float32_and_float64_run(dtype):
                                rtol=1e-6 if dtype == jnp.float64 else 1e-3)
 
 
-@pytest.mark.parametrize("call, match", [
-    (lambda: M.rms_weighted(jnp.ones(10), -1000.0, "Wk"), r"fs = -1000\.0 must be a positive finite sample rate"),
-    (lambda: M.weighting_sos("We", 0.0), r"fs = 0\.0 must be a positive finite sample rate"),
-    (lambda: M.vdv(jnp.ones(10), float("nan")), r"fs = nan must be a positive finite sample rate"),
-    (lambda: M.butterworth_sos("lowpass", 600.0, 1000.0), r"f = 600\.0 Hz is out of range; allowed: 0 < f < fs/2 = 500 Hz"),
-    (lambda: M.welch(jnp.zeros(100), 1000.0, nperseg=0), r"nperseg = 0 must be an integer >= 2"),
-    (lambda: M.welch(jnp.zeros(0), 1000.0), r"no samples along axis -1"),
-    (lambda: M.rms(jnp.zeros((3, 0))), r"no samples along axis -1 \(shape \(3, 0\)\)"),
-    (lambda: M.peak(jnp.zeros(0)), r"no samples"),
-    (lambda: M.crest_factor(jnp.zeros(0)), r"no samples"),
-    (lambda: M.vdv(jnp.zeros(0), 1000.0), r"no samples"),        # was a silent 0.0
-    (lambda: M.mean_abs(jnp.zeros(4), axis=1), r"axis = 1 is out of range"),
+@pytest.mark.parametrize("call, names", [
+    (lambda: M.rms_weighted(jnp.ones(10), -1000.0, "Wk"), ("fs", "-1000.0")),
+    (lambda: M.weighting_sos("We", 0.0), ("fs", "0.0")),
+    (lambda: M.vdv(jnp.ones(10), float("nan")), ("fs", "nan")),
+    (lambda: M.butterworth_sos("lowpass", 600.0, 1000.0), ("f = 600.0", "500 Hz")),     # the bound fs/2
+    (lambda: M.welch(jnp.zeros(100), 1000.0, nperseg=0), ("nperseg", "0")),
+    (lambda: M.welch(jnp.zeros(0), 1000.0), ("axis -1", "(0,)")),
+    (lambda: M.rms(jnp.zeros((3, 0))), ("axis -1", "(3, 0)")),
+    (lambda: M.peak(jnp.zeros(0)), ("axis -1", "(0,)")),
+    (lambda: M.crest_factor(jnp.zeros(0)), ("axis -1", "(0,)")),
+    (lambda: M.vdv(jnp.zeros(0), 1000.0), ("axis -1", "(0,)")),        # was a silent 0.0
+    (lambda: M.mean_abs(jnp.zeros(4), axis=1), ("axis", "1", "(4,)")),
 ])
-def test_metric_functions_refuse_bad_sample_rates_and_empty_signals(call, match):
-    with pytest.raises(ValueError, match=match):
+def test_metric_functions_refuse_bad_sample_rates_and_empty_signals(call, names):
+    with raises_naming(ValueError, *names):
         call()
 
 

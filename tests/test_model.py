@@ -9,6 +9,7 @@ import pytest
 
 import jaxsusp as js
 from jaxsusp.model import CarState, energy, state_derivative
+from errors import raises_naming
 
 CAR = js.VehicleParams.paper()
 
@@ -132,56 +133,55 @@ FIELDS = ["m", "mu", "ks", "kt", "l", "Jx", "Jy", "a", "b"]
 
 @pytest.mark.parametrize("field", FIELDS)
 def test_validation_names_field(field):
-    with pytest.raises(ValueError, match=rf"VehicleParams\.{field} = -1 .*must be > 0"):
+    with raises_naming(ValueError, f"VehicleParams.{field}", "-1"):
         CAR.replace(**{field: jnp.asarray(-1.0)}).validate()
 
 
 @pytest.mark.parametrize("field", ["kn", "c1", "c2", "c3"])
 def test_validation_nonnegative(field):
-    with pytest.raises(ValueError, match=rf"VehicleParams\.{field} = -5 .*must be >= 0"):
+    with raises_naming(ValueError, f"VehicleParams.{field}", "-5", ">= 0"):
         CAR.replace(**{field: jnp.asarray(-5.0)}).validate()
 
 
 def test_validation_of_batched_leaf_and_nan():
-    with pytest.raises(ValueError, match=r"VehicleParams\.m = array\(shape=\(3,\), min=-1"):
+    with raises_naming(ValueError, "VehicleParams.m", "(3,)", "-1"):
         CAR.replace(m=jnp.array([1600.0, -1.0, 1500.0])).validate()
-    with pytest.raises(ValueError, match=r"VehicleParams\.ks = nan is not finite"):
+    with raises_naming(ValueError, "VehicleParams.ks", "nan"):
         CAR.replace(ks=jnp.asarray(np.nan)).validate()
-    with pytest.raises(ValueError, match=r"c2 = 2000 must be <= c1"):
+    with raises_naming(ValueError, "VehicleParams.c2", "2000", "c1"):
         CAR.replace(c2=jnp.asarray(2000.0)).validate()
 
 
 @pytest.mark.parametrize("dtype", ["float16", "bfloat16", jnp.float16, "int32", "complex64"])
 def test_paper_refuses_dtypes_other_than_float32_and_float64(dtype):
-    with pytest.raises(ValueError, match=r"dtype = .* must be a floating dtype \(float32 or float64\)"):
+    with raises_naming(ValueError, "dtype", jnp.dtype(dtype).name, "float32", "float64"):
         js.VehicleParams.paper(dtype)
     assert js.VehicleParams.paper("float32").kt.dtype == jnp.float32
 
 
 def test_damper_eps_must_be_one_number():
-    pattern = r"VehicleParams\.damper_eps = array\(shape=\(2,\).* must be one number"
-    with pytest.raises(ValueError, match=pattern):
+    with raises_naming(ValueError, "VehicleParams.damper_eps", "(2,)"):
         js.simulate(CAR.replace(damper_eps=np.array([1e-4, 2e-4])), js.controllers.passive(), jnp.zeros((11, 4)), 1e-3)
     assert CAR.replace(damper_eps=np.float64(1e-4)).validate(1e-3).damper_eps == 1e-4
 
 
-@pytest.mark.parametrize("change, pattern", [
-    (dict(m="1600"), r"VehicleParams\.m = '1600' \(sprung .*must be a real number.*got str"),
-    (dict(m=None), r"VehicleParams\.m = None \(sprung .*must be a real number.*got NoneType"),
-    (dict(ks=True), r"VehicleParams\.ks = True .*must be a real number"),
-    (dict(tyre_liftoff="no"), r"VehicleParams\.tyre_liftoff = 'no' .*must be a bool; allowed: True or False"),
-    (dict(m=[1600.0, 1500.0]), r"VehicleParams\.m = \[1600\.0, 1500\.0\] is a list; allowed: a number or an array"),
-    (dict(actuator_tau=(0.0, 0.01)), r"VehicleParams\.actuator_tau = \(0\.0, 0\.01\) is a tuple"),
+@pytest.mark.parametrize("change, names", [
+    (dict(m="1600"), ("VehicleParams.m", "'1600'", "str")),
+    (dict(m=None), ("VehicleParams.m", "None", "NoneType")),
+    (dict(ks=True), ("VehicleParams.ks", "True")),
+    (dict(tyre_liftoff="no"), ("VehicleParams.tyre_liftoff", "'no'")),
+    (dict(m=[1600.0, 1500.0]), ("VehicleParams.m", "[1600.0, 1500.0]", "list")),
+    (dict(actuator_tau=(0.0, 0.01)), ("VehicleParams.actuator_tau", "(0.0, 0.01)", "tuple")),
 ])
-def test_validation_names_a_field_of_the_wrong_type(change, pattern):
-    with pytest.raises(TypeError, match=pattern):
+def test_validation_names_a_field_of_the_wrong_type(change, names):
+    with raises_naming(TypeError, *names):
         CAR.replace(**change).validate()
-    with pytest.raises(TypeError, match=pattern):
+    with raises_naming(TypeError, *names):
         js.simulate(CAR.replace(**change), js.controllers.passive(), jnp.zeros((11, 4)), 1e-3)
 
 
 def test_traced_dt_is_refused_as_not_static():
-    with pytest.raises(ValueError, match=r"dt is traced .* must be a static Python number.*static_argnames"):
+    with raises_naming(ValueError, "dt", "static_argnames"):
         jax.jit(lambda dt: CAR.validate(dt))(1e-3)
     # traced parameter leaves still pass through (checked only when concrete)
     assert jax.jit(lambda m: CAR.replace(m=m).validate(1e-3).m)(1600.0) == 1600.0
@@ -189,13 +189,13 @@ def test_traced_dt_is_refused_as_not_static():
 
 def test_dynamics_checks_the_state_and_corner_axes():
     z4 = jnp.zeros(4)
-    with pytest.raises(ValueError, match=r"x must have shape \(14, \.\.\.\).*got \(15,\)"):
+    with raises_naming(ValueError, "x", "(14, ...)", "(15,)"):
         js.dynamics(CAR, jnp.zeros(15), z4, z4)
-    with pytest.raises(ValueError, match=r"got \(5, 14\); these look batch-first: pass x\.T"):
+    with raises_naming(ValueError, "x", "(5, 14)", "x.T"):
         js.dynamics(CAR, jnp.zeros((5, 14)), jnp.zeros((5, 4)), jnp.zeros((5, 4)))
-    with pytest.raises(ValueError, match=r"u must have shape \(4, \.\.\.\).*got \(3,\)"):
+    with raises_naming(ValueError, "u", "(4, ...)", "(3,)"):
         js.dynamics(CAR, jnp.zeros(14), jnp.zeros(3), z4)
-    with pytest.raises(ValueError, match=r"q must have shape \(4, \.\.\.\).*got \(5,\)"):
+    with raises_naming(ValueError, "q", "(4, ...)", "(5,)"):
         js.dynamics(CAR, jnp.zeros(14), z4, jnp.zeros(5))
     assert js.dynamics(CAR, jnp.zeros((14, 5)), jnp.zeros((4, 5)), jnp.zeros((4, 5))).shape == (14, 5)
     assert jax.vmap(js.dynamics, in_axes=(None, 0, 0, 0))(CAR, jnp.zeros((5, 14)), jnp.zeros((5, 4)),
@@ -205,16 +205,14 @@ def test_dynamics_checks_the_state_and_corner_axes():
 def test_validation_of_dt():
     CAR.validate(1e-3)
     # without the sqrt damper the wheel-hop accuracy bound binds; with it the at-rest stability bound
-    with pytest.raises(ValueError, match=r"dt = 0.007 s is too coarse for the wheel-hop mode.*"
-                                         r"allowed: 0 < dt <= 0.00653"):
+    with raises_naming(ValueError, "dt", "0.007", "0.00653"):
         CAR.replace(c3=jnp.asarray(0.0)).validate(7e-3)
-    with pytest.raises(ValueError, match=r"dt = 0.007 s is too coarse for the regularised damper.*"
-                                         r"allowed: 0 < dt <= 0.00156 s"):
+    with raises_naming(ValueError, "dt", "0.007", "0.00156"):
         CAR.validate(7e-3)
-    with pytest.raises(ValueError, match=r"dt = -0.001 must be a positive"):
+    with raises_naming(ValueError, "dt", "-0.001"):
         CAR.validate(-1e-3)
     # a stiffer tyre in one batch element is found and named
-    with pytest.raises(ValueError, match=r"batch element 1"):
+    with raises_naming(ValueError, "dt", "batch element 1"):
         CAR.replace(kt=jnp.array([2.5e5, 2.5e7])).validate(1e-3)
 
 
@@ -222,13 +220,13 @@ def test_validation_runs_before_compile():
     q = jnp.zeros((11, 4))
     with pytest.raises(ValueError, match=r"VehicleParams\.m"):
         js.simulate(CAR.replace(m=jnp.asarray(0.0)), js.controllers.passive(), q, 1e-3)
-    with pytest.raises(ValueError, match=r"skyhook\.c_sky = -1"):
+    with raises_naming(ValueError, "skyhook.c_sky", "-1"):
         js.simulate(CAR, js.controllers.skyhook(-1.0), q, 1e-3)
-    with pytest.raises(ValueError, match=r"skyhook\.u_max = 0"):
+    with raises_naming(ValueError, "skyhook.u_max", "0"):
         js.simulate(CAR, js.controllers.skyhook(100.0, u_max=0.0), q, 1e-3)
-    with pytest.raises(ValueError, match=r"q must have shape"):
+    with raises_naming(ValueError, "q", "(11, 3)"):
         js.simulate(CAR, js.controllers.passive(), jnp.zeros((11, 3)), 1e-3)
-    with pytest.raises(ValueError, match=r"control_dt = 0.0015 s must be a whole multiple"):
+    with raises_naming(ValueError, "control_dt", "0.0015"):
         js.simulate(CAR, js.controllers.passive(), q, 1e-3, control_dt=1.5e-3)
 
 

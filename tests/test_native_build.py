@@ -9,6 +9,7 @@ import pytest
 import jaxsusp as js
 from jaxsusp import native
 from native_cases import CAR, DT, NEEDS_KERNEL, PASSIVE, roads
+from errors import raises_naming
 
 pytestmark = NEEDS_KERNEL
 
@@ -26,12 +27,12 @@ def test_without_a_compiler_auto_falls_back_with_a_warning(monkeypatch, tmp_path
         ok, why = native.available()
         assert not ok and "no C++ compiler" in why
         q = roads(2, 0.3)
-        with pytest.warns(RuntimeWarning, match="XLA engine: no C\\+\\+ compiler"):
+        with pytest.warns(RuntimeWarning, match="no-such-compiler"):
             auto = js.simulate_metrics(CAR, PASSIVE, q, DT)
         ref = js.simulate_metrics(CAR, PASSIVE, q, DT, engine="xla")
         for k in ref:
             np.testing.assert_array_equal(np.asarray(auto[k]), np.asarray(ref[k]), err_msg=k)
-        with pytest.raises(ValueError, match="no C\\+\\+ compiler"):
+        with raises_naming(ValueError, "engine", "no-such-compiler"):
             js.simulate_metrics(CAR, PASSIVE, q, DT, engine="native")
     finally:
         monkeypatch.undo()

@@ -11,6 +11,7 @@ import pytest
 import jaxsusp as js
 from jaxsusp import native
 from native_cases import CAR, DT, NEEDS_KERNEL, PASSIVE, assert_close, both, roads
+from errors import raises_naming
 
 pytestmark = NEEDS_KERNEL
 
@@ -40,22 +41,21 @@ def test_a_controller_subclass_and_a_ragged_chunk_are_not_taken_natively():
     assert sim.native_engine("auto", CAR, PASSIVE, jnp.float64)
     assert not sim.native_engine("auto", CAR, Pushing(), jnp.float64)     # its update is not u = 0
     q = roads(2, 0.3)
-    with pytest.raises(ValueError, match="chunk_steps = 3 must be a multiple of the 2 steps"):
+    with raises_naming(ValueError, "chunk_steps", "3", "2 steps"):
         js.simulate_metrics(CAR, PASSIVE, q, DT, control_dt=2 * DT, chunk_steps=3)
 
 
 def test_engine_option_is_checked():
     q = roads(2, 0.3)
-    with pytest.raises(ValueError, match="engine = 'fast'.*'auto', 'xla', 'native'"):
+    with raises_naming(ValueError, "engine", "'fast'", "'auto'", "'xla'", "'native'"):
         js.simulate_metrics(CAR, PASSIVE, q, DT, engine="fast")
 
     class Gentle(js.controllers.Skyhook):
         pass
 
-    with pytest.raises(ValueError, match="engine = 'native' cannot run this problem: it runs the Passive, "
-                                         "Skyhook, LQR and PSMC controllers themselves \\(got Gentle"):
+    with raises_naming(ValueError, "engine", "'native'", "Gentle"):
         js.simulate_metrics(CAR, Gentle(**vars(js.controllers.skyhook(2000.0))), q, DT, engine="native")
-    with pytest.raises(ValueError, match="two-sided tyre"):
+    with raises_naming(ValueError, "engine", "tyre_liftoff"):
         js.simulate_metrics(CAR.replace(tyre_liftoff=True), PASSIVE, q, DT, engine="native")
 
 

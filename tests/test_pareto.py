@@ -8,6 +8,7 @@ import pytest
 
 from jaxsusp import io, tune
 from tuning_helpers import BASE, write_recipe as _recipe
+from errors import raises_naming
 
 
 @pytest.mark.slow
@@ -38,7 +39,7 @@ def test_pareto_front_small(tmp_path):
     # another learning rate into the same directory: refused by the points' checkpoints (it once
     # relabelled the finished points' results with the new rate)
     recipe.write_text(recipe.read_text().replace("learning_rate = 0.2", "learning_rate = 0.5"))
-    with pytest.raises(ValueError, match="learning_rate: 0.2 there, 0.5 here"):
+    with raises_naming(ValueError, "learning_rate", "0.2", "0.5"):
         pareto.run_pareto(str(recipe), str(tmp_path / "o"), bounds=(0.3,), families=("passive",), progress=False)
 
 

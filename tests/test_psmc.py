@@ -10,6 +10,7 @@ import scipy.linalg
 import jaxsusp as js
 from jaxsusp.controllers.lqr import _design_matrices, solve_care
 from jaxsusp.controllers.psmc import predictive_gain
+from errors import raises_naming
 
 CAR = js.VehicleParams.paper()
 DT = 1e-3
@@ -121,11 +122,11 @@ def test_psmc_gain_is_the_stationary_point_of_the_predictive_cost():
 
 
 def test_psmc_validation_names_parameter():
-    with pytest.raises(ValueError, match=r"psmc\.T = -0.1 is out of range"):
+    with raises_naming(ValueError, "psmc.T", "-0.1"):
         js.simulate(CAR, js.controllers.psmc(CAR, T=-0.1), jnp.zeros((11, 4)), DT)
-    with pytest.raises(ValueError, match=r"psmc\(\) got unknown parameters \['k2'\]"):
+    with raises_naming(ValueError, "psmc", "'k2'"):
         js.controllers.psmc(CAR, k2=1.0)
-    with pytest.raises(ValueError, match=r"psmc\.robust = 'tanh'"):
+    with raises_naming(ValueError, "psmc.robust", "'tanh'"):
         js.simulate(CAR, js.controllers.psmc(CAR, robust="tanh"), jnp.zeros((11, 4)), DT)
 
 

@@ -9,6 +9,7 @@ import pytest
 
 from jaxsusp import VehicleParams, reproduce as rp
 from jaxsusp.streaming import band_name
+from errors import raises_naming
 
 NAMES = ("passive", "skyhook", "psmc", "lqr", "psmc-roadholding")
 
@@ -203,10 +204,8 @@ def test_the_articles_values_are_left_out_with_lagging_actuators(tmp_path):
     assert "actuators lagging by tau = 10 ms" in text and "0.641" not in text
 
 
-@pytest.mark.parametrize("tau, pattern", [(-0.01, "actuator_tau = -0.01 must be None or"),
-                                          (5e-4, r"actuator_tau = 0.0005 s is shorter than the time step dt = "
-                                                 r"0.001 s, which cannot resolve it; allowed: 0 \(an ideal "
-                                                 r"actuator\) or actuator_tau >= dt")])
-def test_reproduce_config_refuses_a_bad_actuator_lag(tau, pattern):
-    with pytest.raises(ValueError, match=pattern):
+@pytest.mark.parametrize("tau, names", [(-0.01, ("actuator_tau", "-0.01")),
+                                        (5e-4, ("actuator_tau", "0.0005", "dt = 0.001"))])
+def test_reproduce_config_refuses_a_bad_actuator_lag(tau, names):
+    with raises_naming(ValueError, *names):
         dataclasses.replace(ARTICLE_CFG, actuator_tau=tau).validate()

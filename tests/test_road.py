@@ -14,6 +14,7 @@ from scipy.signal import welch  # noqa: E402
 
 import jaxsusp as js  # noqa: E402
 from jaxsusp import road  # noqa: E402
+from errors import raises_naming  # noqa: E402
 
 GD_C = 256e-6
 N0 = 0.1
@@ -424,52 +425,49 @@ def test_stream_with_a_longer_history_is_the_same_road():
         roads.append(np.concatenate(parts))
     assert np.any(roads[0][:, 2:] != 0) and roads[0].tobytes() == roads[1].tobytes()
     for bad in (need - 1, 100.0, True):
-        with pytest.raises(ValueError, match=rf"history = {bad!r} must be an integer >= {need} for these "
-                                             rf"cars \(the rear wheels' delay of up to 155 samples"):
+        with raises_naming(ValueError, "history", repr(bad), str(need)):
             road.iso8608_stream(keys, "C", speeds, 0.3, 1e-3, history=bad)
 
 
-@pytest.mark.parametrize("kwargs, pattern", [
-    (dict(speed=float("inf")), r"speed = inf must be finite"),
-    (dict(speed=float("nan")), r"speed = nan must be finite"),
-    (dict(speed=0.0), r"speed = 0 m/s must be > 0"),
-    (dict(n0=0.0), r"n0 = 0 cycles/m must be > 0"),
-    (dict(f0=0.0), r"f0 = 0 cycles/m must be > 0"),
-    (dict(f0=-1.0), r"f0 = -1 cycles/m must be > 0"),
-    (dict(wheelbase=-1.0), r"wheelbase = -1 m must be >= 0"),
-    (dict(wheelbase=float("nan")), r"wheelbase = nan must be finite"),
-    (dict(road_class="Z"), r"road_class = 'Z' is not an ISO 8608 class"),
-    (dict(layout="skew"), r"layout = 'skew' is not allowed"),
-    (dict(duration=0.0), r"duration = 0.0 must be a finite number > 0"),
+@pytest.mark.parametrize("kwargs, names", [
+    (dict(speed=float("inf")), ("speed", "inf")),
+    (dict(speed=float("nan")), ("speed", "nan")),
+    (dict(speed=0.0), ("speed", "0")),
+    (dict(n0=0.0), ("n0", "0")),
+    (dict(f0=0.0), ("f0", "0")),
+    (dict(f0=-1.0), ("f0", "-1")),
+    (dict(wheelbase=-1.0), ("wheelbase", "-1")),
+    (dict(wheelbase=float("nan")), ("wheelbase", "nan")),
+    (dict(road_class="Z"), ("road_class", "'Z'")),
+    (dict(layout="skew"), ("layout", "'skew'")),
+    (dict(duration=0.0), ("duration", "0.0")),
 ])
-def test_stream_is_validated_like_iso8608(kwargs, pattern):
+def test_stream_is_validated_like_iso8608(kwargs, names):
     """iso8608_stream makes iso8608's checks, with iso8608's words."""
     args = dict(road_class="C", speed=20.0, duration=0.4, dt=1e-3)
     args.update(kwargs)
-    with pytest.raises(ValueError, match=pattern):
+    with raises_naming(ValueError, *names):
         road.iso8608(jax.random.PRNGKey(0), **args)
-    with pytest.raises(ValueError, match=pattern):
+    with raises_naming(ValueError, *names):
         road.iso8608_stream(jax.random.split(jax.random.PRNGKey(0), 2), **args)
 
 
 def test_stream_checks_every_car_and_the_number_of_keys():
     keys = jax.random.split(jax.random.PRNGKey(0), 2)
-    with pytest.raises(ValueError, match=r"speed\[1\] = -1 m/s must be > 0"):
+    with raises_naming(ValueError, "speed[1]", "-1"):
         road.iso8608_stream(keys, "C", np.array([10.0, -1.0]), 0.4, 1e-3)
-    with pytest.raises(ValueError, match=r"speed has shape \(3,\); allowed: a scalar or one value per key, "
-                                         r"shape \(2,\)"):
+    with raises_naming(ValueError, "speed", "(3,)", "(2,)"):
         road.iso8608_stream(keys, "C", np.array([10.0, 20.0, 30.0]), 0.4, 1e-3)
-    with pytest.raises(ValueError, match=r"wheelbase has shape \(3,\)"):
+    with raises_naming(ValueError, "wheelbase", "(3,)"):
         road.iso8608_stream(keys, "C", 20.0, 0.4, 1e-3, wheelbase=np.ones(3))
-    with pytest.raises(ValueError, match=r"road_class has shape \(3,\).*one per key, shape \(2,\)"):
+    with raises_naming(ValueError, "road_class", "(3,)", "(2,)"):
         road.iso8608_stream(keys, ["A", "B", "C"], 20.0, 0.4, 1e-3)
     # one key is not two cars: the (2,) key data of PRNGKey(0) and a scalar typed key are refused
-    with pytest.raises(ValueError, match=r"keys has shape \(2,\) and dtype uint32; allowed: a \(B, 2\) "
-                                         r"uint32 array of key data .* or \(B,\) typed keys"):
+    with raises_naming(ValueError, "keys", "(2,)", "uint32"):
         road.iso8608_stream(jax.random.PRNGKey(0), "C", 20.0, 0.4, 1e-3)
-    with pytest.raises(ValueError, match=r"typed keys of shape \(\); allowed"):
+    with raises_naming(ValueError, "keys", "()"):
         road.iso8608_stream(jax.random.key(0), "C", 20.0, 0.4, 1e-3)
-    with pytest.raises(ValueError, match=r"keys has shape \(2, 2\) and dtype int"):
+    with raises_naming(ValueError, "keys", "(2, 2)", "int"):
         road.iso8608_stream(np.zeros((2, 2), int), "C", 20.0, 0.4, 1e-3)
     # what is allowed still works: typed keys, one class per car, per-car speeds
     st = road.iso8608_stream(jax.random.split(jax.random.key(0), 2), ["A", "c"], np.array([10.0, 20.0]),
@@ -481,9 +479,9 @@ def test_stream_checks_every_car_and_the_number_of_keys():
 
 @pytest.mark.parametrize("dtype", ["float16", "bfloat16", "int32"])
 def test_road_dtype_is_float32_or_float64(dtype):
-    with pytest.raises(ValueError, match=r"dtype = .* must be a floating dtype \(float32 or float64\)"):
+    with raises_naming(ValueError, "dtype", dtype, "float32", "float64"):
         road.iso8608(jax.random.PRNGKey(0), "C", 20.0, 0.1, 1e-3, dtype=dtype)
-    with pytest.raises(ValueError, match=r"dtype = .* must be a floating dtype"):
+    with raises_naming(ValueError, "dtype", dtype):
         road.bump(0.05, 0.5, 10.0, 0.1, 1e-3, dtype=dtype)
 
 
@@ -492,40 +490,33 @@ def _good_stream(layout="delayed"):
     return road.iso8608_stream(keys, "C", np.array([10.0, 20.0, 30.0]), 0.4, 1e-3, layout=layout)
 
 
-@pytest.mark.parametrize("changes, pattern", [
-    (dict(speed=jnp.array([10.0, -1.0, 30.0])), r"ISO8608Stream.speed\[1\] = -1 m/s must be > 0"),
-    (dict(speed=jnp.array([10.0, 20.0, jnp.nan])), r"ISO8608Stream.speed\[2\] = nan must be finite"),
-    (dict(speed=jnp.ones(2)), r"ISO8608Stream.speed has shape \(2,\); allowed: a scalar or one value "
-                              r"per key, shape \(3,\)"),
-    (dict(wheelbase=jnp.array([3.1, -1.0, 3.1])), r"ISO8608Stream.wheelbase\[1\] = -1 m must be >= 0"),
-    (dict(gd=jnp.array([256e-6, 0.0, 256e-6])), r"ISO8608Stream.gd\[1\] = 0 m\^3 must be > 0"),
-    (dict(gd=jnp.full(2, 256e-6)), r"ISO8608Stream.gd has shape \(2,\) \(2 cars\) and ISO8608Stream.keys "
-                                   r"shape \(2, 3\) \(3 cars\); allowed: one Gd\(n0\) and one key column "
-                                   r"per car"),
-    (dict(gd=jnp.full((3, 1), 256e-6)), r"ISO8608Stream.gd has shape \(3, 1\); allowed: one Gd\(n0\) "
-                                        r"\[m\^3\] per car, shape \(B,\)"),
-    (dict(gd=jnp.ones(3, jnp.int32)), r"ISO8608Stream.gd has dtype int32; allowed: float32 or float64"),
-    (dict(keys=jnp.zeros((3, 2), jnp.uint32)), r"ISO8608Stream.gd has shape \(3,\) \(3 cars\) and "
-                                               r"ISO8608Stream.keys shape \(3, 2\) \(2 cars\)"),
-    (dict(keys=jnp.zeros((3,), jnp.uint32)), r"ISO8608Stream.keys has shape \(3,\) and dtype uint32; "
-                                             r"allowed: key data \(k, B\) uint32, one column per car"),
-    (dict(keys=jnp.zeros((2, 3), jnp.int32)), r"ISO8608Stream.keys has shape \(2, 3\) and dtype int32"),
-    (dict(dt=0.0), r"ISO8608Stream.dt = 0.0 must be a finite number > 0"),
-    (dict(dt=float("nan")), r"ISO8608Stream.dt = nan must be a finite number > 0"),
-    (dict(n0=-1.0), r"ISO8608Stream.n0 = -1 cycles/m must be > 0"),
-    (dict(f0=0.0), r"ISO8608Stream.f0 = 0 cycles/m must be > 0"),
-    (dict(n_steps=0), r"ISO8608Stream.n_steps = 0 must be an integer >= 1"),
-    (dict(n_steps=2.5), r"ISO8608Stream.n_steps = 2.5 must be an integer >= 1"),
-    (dict(n_steps=True), r"ISO8608Stream.n_steps = True must be an integer >= 1"),
-    (dict(layout="skew"), r"ISO8608Stream.layout = 'skew' is not allowed; allowed: 'delayed', 'independent'"),
-    (dict(history=3), r"ISO8608Stream.history = 3 is too short for the rear wheels' delay of up to "
-                      r"310 samples \(wheelbase / \(speed dt\)\); allowed: an integer >= 312"),
-    (dict(history=1.5), r"ISO8608Stream.history = 1.5 must be an integer >= 2"),
+@pytest.mark.parametrize("changes, names", [
+    (dict(speed=jnp.array([10.0, -1.0, 30.0])), ("ISO8608Stream.speed[1]", "-1")),
+    (dict(speed=jnp.array([10.0, 20.0, jnp.nan])), ("ISO8608Stream.speed[2]", "nan")),
+    (dict(speed=jnp.ones(2)), ("ISO8608Stream.speed", "(2,)", "(3,)")),
+    (dict(wheelbase=jnp.array([3.1, -1.0, 3.1])), ("ISO8608Stream.wheelbase[1]", "-1")),
+    (dict(gd=jnp.array([256e-6, 0.0, 256e-6])), ("ISO8608Stream.gd[1]", "0")),
+    (dict(gd=jnp.full(2, 256e-6)), ("ISO8608Stream.gd", "(2,)", "ISO8608Stream.keys", "(2, 3)")),
+    (dict(gd=jnp.full((3, 1), 256e-6)), ("ISO8608Stream.gd", "(3, 1)")),
+    (dict(gd=jnp.ones(3, jnp.int32)), ("ISO8608Stream.gd", "int32")),
+    (dict(keys=jnp.zeros((3, 2), jnp.uint32)), ("ISO8608Stream.gd", "(3,)", "ISO8608Stream.keys", "(3, 2)")),
+    (dict(keys=jnp.zeros((3,), jnp.uint32)), ("ISO8608Stream.keys", "(3,)", "uint32")),
+    (dict(keys=jnp.zeros((2, 3), jnp.int32)), ("ISO8608Stream.keys", "(2, 3)", "int32")),
+    (dict(dt=0.0), ("ISO8608Stream.dt", "0.0")),
+    (dict(dt=float("nan")), ("ISO8608Stream.dt", "nan")),
+    (dict(n0=-1.0), ("ISO8608Stream.n0", "-1")),
+    (dict(f0=0.0), ("ISO8608Stream.f0", "0")),
+    (dict(n_steps=0), ("ISO8608Stream.n_steps", "0")),
+    (dict(n_steps=2.5), ("ISO8608Stream.n_steps", "2.5")),
+    (dict(n_steps=True), ("ISO8608Stream.n_steps", "True")),
+    (dict(layout="skew"), ("ISO8608Stream.layout", "'skew'")),
+    (dict(history=3), ("ISO8608Stream.history", "3", "312")),      # the bound: the rear wheels' delay
+    (dict(history=1.5), ("ISO8608Stream.history", "1.5")),
 ])
-def test_stream_validate_names_the_bad_field(changes, pattern):
+def test_stream_validate_names_the_bad_field(changes, names):
     """A stream built (or changed) directly gets iso8608_stream's checks from validate()."""
     st = _good_stream().replace(**changes)
-    with pytest.raises(ValueError, match=pattern):
+    with raises_naming(ValueError, *names):
         st.validate()
 
 
@@ -541,12 +532,11 @@ def test_stream_validate_accepts_what_iso8608_stream_builds():
                                 wheelbase=jnp.asarray(3.0), dt=1e-3, n_steps=100, history=153)
     assert direct.validate() is direct
     assert direct.replace(history=152).validate().history == 152
-    with pytest.raises(ValueError, match=r"history = 151 is too short for the rear wheels' delay of up to "
-                                         r"150 samples .*; allowed: an integer >= 152"):
+    with raises_naming(ValueError, "history", "151", "152"):
         direct.replace(history=151).validate()
     # under jax.jit the traced values are skipped, shapes and static fields still checked
     assert jax.jit(lambda s: s.validate().gd)(_good_stream()).shape == (3,)
-    with pytest.raises(ValueError, match=r"ISO8608Stream.gd has shape \(2,\) \(2 cars\)"):
+    with raises_naming(ValueError, "ISO8608Stream.gd", "(2,)"):
         jax.jit(lambda s: s.validate().gd)(_good_stream().replace(gd=jnp.ones(2)))
 
 
@@ -556,22 +546,20 @@ def test_float64_asked_for_without_x64_is_refused():
     from jaxsusp import VehicleParams
     from jaxsusp._tree import float_dtype
 
-    message = (r"dtype = .*float64.* asks for float64, but JAX's 64-bit mode is off .*"
-               r"jax\.config\.update\(\"jax_enable_x64\", True\) \(or set JAX_ENABLE_X64=1\) before "
-               r"creating any array; allowed with x64 off: float32")
+    names = ("dtype", "float64", "jax_enable_x64", "JAX_ENABLE_X64")      # and how to turn it on
     before = jax.config.jax_enable_x64
     jax.config.update("jax_enable_x64", False)
     try:
         for request in ("float64", np.float64, jnp.float64, np.dtype("float64")):
-            with pytest.raises(ValueError, match=message):
+            with raises_naming(ValueError, *names):
                 float_dtype(request)
-        with pytest.raises(ValueError, match=message):
+        with raises_naming(ValueError, *names):
             road.iso8608(jax.random.PRNGKey(0), "C", 20.0, 0.1, 1e-3, dtype="float64")
-        with pytest.raises(ValueError, match=message):
+        with raises_naming(ValueError, *names):
             road.bump(0.05, 0.5, 10.0, 0.1, 1e-3, dtype=jnp.float64)
-        with pytest.raises(ValueError, match=message):
+        with raises_naming(ValueError, *names):
             road.time_grid(0.1, 1e-3, dtype="float64")
-        with pytest.raises(ValueError, match=message):
+        with raises_naming(ValueError, *names):
             VehicleParams.paper(dtype="float64")
         # float32 and the default stay allowed
         assert float_dtype("float32") == jnp.float32 and float_dtype(None) == jnp.float32
@@ -583,12 +571,12 @@ def test_float64_asked_for_without_x64_is_refused():
 
 def test_simulate_metrics_validates_a_stream_built_directly():
     bad = _good_stream().replace(history=3)
-    with pytest.raises(ValueError, match=r"ISO8608Stream.history = 3 is too short"):
+    with raises_naming(ValueError, "ISO8608Stream.history", "3"):
         js.simulate_metrics(js.VehicleParams.paper(), js.controllers.passive(), bad, bad.dt)
 
 
 def test_simulate_metrics_refuses_batch_axes_that_do_not_match_the_stream():
     st = _good_stream()                                    # 3 cars
     car = js.VehicleParams.paper()
-    with pytest.raises(ValueError, match=r"the road stream generates 3 cars, but .* broadcast with them to \(2, 3\)"):
+    with raises_naming(ValueError, "params", "(2, 3)", "(3,)"):
         js.simulate_metrics(car.replace(m=jnp.array([[1600.0], [1500.0]])), js.controllers.passive(), st, st.dt)

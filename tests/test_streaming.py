@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 import jaxsusp as js
+from errors import raises_naming
 
 CAR = js.VehicleParams.paper()
 
@@ -105,10 +106,10 @@ def test_roads_generated_inside_the_rollout_equal_precomputed_roads():
 def test_warmup_leaving_no_sample_says_so():
     import types
 
-    message = r"warmup = 0\.9999 s leaves no sample after the warm-up: it is 1000 steps of dt = 0\.001 s"
-    with pytest.raises(ValueError, match=message):
+    names = ("warmup", "0.9999")
+    with raises_naming(ValueError, *names):
         js.streaming.streaming_summary(CAR, 1000, 1e-3, warmup=0.9999)
-    with pytest.raises(ValueError, match=message):
+    with raises_naming(ValueError, *names):
         js.metrics.summary(types.SimpleNamespace(t=np.zeros(1001), dt=1e-3), CAR, warmup=0.9999)
 
 

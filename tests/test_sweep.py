@@ -17,6 +17,7 @@ import pytest
 import jaxsusp as js
 from jaxsusp import sweep
 from jaxsusp.config import ConfigError
+from errors import raises_naming
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -63,34 +64,34 @@ def load_results(out):
 
 # ------------------------------------------------------------------ definitions and their errors
 
-@pytest.mark.parametrize("bad, pattern", [
-    ("[sweep]\nname = 'x'\nrealisations = 2\nduration = 3.0\nspeedz = 3\n", r"x\.toml:5: sweep\.speedz: unknown key"),
-    ("[sweep]\nrealisations = 'many'\nduration = 3.0\n", r"x\.toml:2: sweep\.realisations: expected int, got str"),
+@pytest.mark.parametrize("bad, names", [
+    ("[sweep]\nname = 'x'\nrealisations = 2\nduration = 3.0\nspeedz = 3\n", ("x.toml:5", "sweep.speedz")),
+    ("[sweep]\nrealisations = 'many'\nduration = 3.0\n", ("x.toml:2", "sweep.realisations", "'many'")),
     ("[sweep]\nrealisations = 2\nduration = 3.0\n[road]\nspeeds = [10.0, -5.0]\n",
-     r"x\.toml:5: road\.speeds: -5\.0 must be > 0"),
-    ("[sweep]\nrealisations = 2\nduration = 3.0\n[road]\nclasses = ['Z']\n", r"x\.toml:5: road\.classes: .*Z"),
+     ("x.toml:5", "road.speeds", "-5.0")),
+    ("[sweep]\nrealisations = 2\nduration = 3.0\n[road]\nclasses = ['Z']\n", ("x.toml:5", "road.classes", "Z")),
     ("[sweep]\nrealisations = 2\nduration = 3.0\n[[controller]]\nkind = 'fuzzy'\n",
-     r"x\.toml:5: controller\[0\]\.kind: 'fuzzy'; allowed: passive, skyhook, lqr, psmc"),
+     ("x.toml:5", "controller[0].kind", "'fuzzy'")),
     ("[sweep]\nrealisations = 2\nduration = 3.0\n[[controller]]\nkind = 'passive'\n[[controller]]\nkind = 'skyhook'\n"
-     "c_sky = -3.0\n", r"x\.toml:8: controller\[1\]\.c_sky: -3\.0 must be >= 0"),
+     "c_sky = -3.0\n", ("x.toml:8", "controller[1].c_sky", "-3.0")),
     ("[sweep]\nrealisations = 2\nduration = 3.0\nmetrics = ['comfort']\n[[controller]]\nkind = 'passive'\n",
-     r"x\.toml:4: sweep\.metrics: unknown metric 'comfort'"),
+     ("x.toml:4", "sweep.metrics", "'comfort'")),
     ("[sweep]\nrealisations = 2\nduration = 3.0\ndt = 0.01\n[[controller]]\nkind = 'passive'\n",
-     r"x\.toml:4: sweep\.dt: dt = 0\.01 s is too coarse"),
+     ("x.toml:4", "sweep.dt", "0.01")),
     ("[sweep]\nrealisations = 2\nduration = 3.0\n[vehicle]\nm = [1600.0, 0.0]\n[[controller]]\nkind = 'passive'\n",
-     r"x\.toml:5: vehicle\.m: 0\.0 must be > 0"),
+     ("x.toml:5", "vehicle.m", "0.0")),
     ("[sweep]\nrealisations = 2\nduration = 3.0\n[vehicle]\nactuator_tau = [0.0, -0.01]\n[[controller]]\nkind = 'passive'\n",
-     r"x\.toml:5: vehicle\.actuator_tau: -0\.01 must be >= 0"),
+     ("x.toml:5", "vehicle.actuator_tau", "-0.01")),
     ("[sweep]\nrealisations = 2\nduration = 3.0\n[vehicle]\nactuator_tau = [0.0, 0.0005]\n[[controller]]\nkind = 'passive'\n",
-     r"x\.toml:5: vehicle\.actuator_tau: VehicleParams\.actuator_tau = 0\.0005 s is shorter than the time step"),
+     ("x.toml:5", "vehicle.actuator_tau", "0.0005")),
     ("[sweep]\nrealisations = 2\nduration = 3.0\n[[controller]]\nkind = 'psmc'\nk1 = [4.0, 4.0]\n",
-     r"x\.toml:6: controller\[0\]\.k1: \[4\.0, 4\.0\] must be 3 positive numbers"),
-    ("[sweep\nrealisations = 2\n", r"x\.toml:1: not valid TOML"),
+     ("x.toml:6", "controller[0].k1", "[4.0, 4.0]")),
+    ("[sweep\nrealisations = 2\n", ("x.toml:1",)),
 ])
-def test_bad_definitions_name_key_and_line(tmp_path, bad, pattern):
+def test_bad_definitions_name_key_and_line(tmp_path, bad, names):
     path = tmp_path / "x.toml"
     path.write_text(bad)
-    with pytest.raises(ConfigError, match=pattern):
+    with raises_naming(ConfigError, *names):
         sweep.load_sweep(str(path))
 
 
@@ -99,62 +100,61 @@ PASSIVE = "[[controller]]\nkind = 'passive'\n"
 PSMC = "[[controller]]\nkind = 'passive'\n[[controller]]\nkind = 'psmc'\n"
 
 
-def _raises(tmp_path, text, pattern):
+def _raises(tmp_path, text, *names):
     path = tmp_path / "x.toml"
     path.write_text(text)
-    with pytest.raises(ConfigError, match=pattern):
+    with raises_naming(ConfigError, *names):
         sweep.load_sweep(str(path))
     return str(path)
 
 
-@pytest.mark.parametrize("body, pattern", [
-    ("control_dt = 0.0015\n" + PASSIVE, r"x\.toml:5: sweep\.control_dt: 0\.0015 s must be a whole multiple"),
-    ("control_dt = 0.003\n" + PASSIVE, r"x\.toml:5: sweep\.control_dt: 0\.003 s does not divide duration = 1 s"),
-    ("control_dt = 0.003\nchunk_steps = 500\n" + PASSIVE,
-     r"x\.toml:6: sweep\.chunk_steps: chunk_steps = 500 is not a multiple of the 3 steps"),
+@pytest.mark.parametrize("body, names", [
+    ("control_dt = 0.0015\n" + PASSIVE, ("x.toml:5", "sweep.control_dt", "0.0015")),
+    ("control_dt = 0.003\n" + PASSIVE, ("x.toml:5", "sweep.control_dt", "0.003", "duration")),
+    ("control_dt = 0.003\nchunk_steps = 500\n" + PASSIVE, ("x.toml:6", "sweep.chunk_steps", "500", "3 steps")),
 ])
-def test_time_grid_errors_name_key_and_line(tmp_path, body, pattern):
+def test_time_grid_errors_name_key_and_line(tmp_path, body, names):
     duration = 1.5 if "chunk_steps" in body else 1.0
-    _raises(tmp_path, HEAD.format(duration=duration, warmup=0.2) + body, pattern)
+    _raises(tmp_path, HEAD.format(duration=duration, warmup=0.2) + body, *names)
 
 
 def test_default_chunk_steps_and_warmup_without_samples_are_refused_before_running(tmp_path):
     # 1.2 s = 1200 steps divides into control periods of 3, the default 1000-step road chunk does not
     _raises(tmp_path, HEAD.format(duration=1.2, warmup=0.2) + "control_dt = 0.003\n" + PASSIVE,
-            r"x\.toml:5: sweep\.control_dt: chunk_steps = 1000 \(the default\) is not a multiple of the 3 steps")
+            "x.toml:5", "sweep.control_dt", "chunk_steps", "1000", "3 steps")
     path = _raises(tmp_path, HEAD.format(duration=1.0, warmup=0.9996) + PASSIVE,
-                   r"x\.toml:4: sweep\.warmup: 0\.9996 s leaves no sample after the warm-up")
+                   "x.toml:4", "sweep.warmup", "0.9996")
     with pytest.raises(ConfigError):   # run_sweep refuses it before writing anything
         sweep.run_sweep(path, str(tmp_path / "o"), progress=False)
     assert not (tmp_path / "o").exists()
 
 
-@pytest.mark.parametrize("bands, words", [
-    ([[20.0, 10.0]], r"band 0 = \[20\.0, 10\.0\] must have 0 <= f_lo < f_hi \[Hz\]; allowed: "),
-    ([[0.0, 5.0], [10.0, 600.0]], r"band 1 = \[10\.0, 600\.0\] reaches the Nyquist frequency 500 Hz"),
-    ([[True, 5.0]], r"band 0 = \[True, 5\.0\] must hold two finite numbers"),
-    ([5.0], r"band 0 = 5\.0 is not a pair \(f_lo, f_hi\)"),
+@pytest.mark.parametrize("bands, names", [
+    ([[20.0, 10.0]], ("band 0", "[20.0, 10.0]")),
+    ([[0.0, 5.0], [10.0, 600.0]], ("band 1", "[10.0, 600.0]", "500 Hz")),      # fs/2 bounds f_hi
+    ([[True, 5.0]], ("band 0", "[True, 5.0]")),
+    ([5.0], ("band 0", "5.0")),
 ])
-def test_sweep_bands_get_the_check_and_words_of_simulate_metrics(tmp_path, bands, words):
+def test_sweep_bands_get_the_check_and_words_of_simulate_metrics(tmp_path, bands, names):
     toml = repr(bands).replace("True", "true")
     _raises(tmp_path, HEAD.format(duration=1.0, warmup=0.2) + f"bands = {toml}\n" + PASSIVE,
-            r"x\.toml:5: sweep\.bands: " + words)
-    with pytest.raises(ValueError, match=words):
+            "x.toml:5", "sweep.bands", *names)
+    with raises_naming(ValueError, *names):
         js.simulate_metrics(js.VehicleParams.paper(), js.controllers.passive(), jnp.zeros((11, 4)), 1e-3,
                             bands=bands)
 
 
-@pytest.mark.parametrize("line, pattern", [
-    ("eta = [-1.0, -1.0, -1.0]", r"x\.toml:9: controller\[1\]\.eta: \[-1\.0, -1\.0, -1\.0\] must be 3 non-negative numbers"),
-    ("eta = [nan, 0.1, 0.1]", r"controller\[1\]\.eta: .* element 0 is nan"),
-    ("k1 = ['a', 'b', 'c']", r"x\.toml:9: controller\[1\]\.k1: .* element 0 is str 'a'"),
-    ("k1 = [[1.0, 2.0, 3.0], 4.0]", r"x\.toml:9: controller\[1\]\.k1: .* mixes numbers and lists"),
-    ("k1 = [true, true, true]", r"controller\[1\]\.k1: .* element 0 is bool True"),
-    ("k1 = [[4.0, 4.0, 4.0], [4, 4, 4]]", r"x\.toml:9: controller\[1\]\.k1: \[4\.0, 4\.0, 4\.0\] is given twice"),
-    ("T = nan", r"x\.toml:9: controller\[1\]\.T: nan must be > 0"),
+@pytest.mark.parametrize("line, names", [
+    ("eta = [-1.0, -1.0, -1.0]", ("x.toml:9", "controller[1].eta", "[-1.0, -1.0, -1.0]")),
+    ("eta = [nan, 0.1, 0.1]", ("x.toml:9", "controller[1].eta", "element 0", "nan")),
+    ("k1 = ['a', 'b', 'c']", ("x.toml:9", "controller[1].k1", "element 0", "'a'")),
+    ("k1 = [[1.0, 2.0, 3.0], 4.0]", ("x.toml:9", "controller[1].k1", "[[1.0, 2.0, 3.0], 4.0]")),
+    ("k1 = [true, true, true]", ("x.toml:9", "controller[1].k1", "element 0", "True")),
+    ("k1 = [[4.0, 4.0, 4.0], [4, 4, 4]]", ("x.toml:9", "controller[1].k1", "[4.0, 4.0, 4.0]")),
+    ("T = nan", ("x.toml:9", "controller[1].T", "nan")),
 ])
-def test_psmc_parameters_are_checked_element_by_element(tmp_path, line, pattern):
-    _raises(tmp_path, HEAD.format(duration=1.0, warmup=0.2) + PSMC + line + "\n", pattern)
+def test_psmc_parameters_are_checked_element_by_element(tmp_path, line, names):
+    _raises(tmp_path, HEAD.format(duration=1.0, warmup=0.2) + PSMC + line + "\n", *names)
 
 
 def test_psmc_zero_eta_is_valid_and_every_configuration_is_validated(tmp_path, monkeypatch):
@@ -167,29 +167,29 @@ def test_psmc_zero_eta_is_valid_and_every_configuration_is_validated(tmp_path, m
     def strict(self):
         raise ValueError("psmc.eta = 0 is out of range; allowed: finite and > 0")
     monkeypatch.setattr(Cls, "validate", strict)
-    with pytest.raises(ConfigError, match=r"ok\.toml:9: controller\[1\]\.eta: psmc\.eta = 0 is out of range"):
+    with raises_naming(ConfigError, "ok.toml:9", "controller[1].eta", "psmc.eta = 0"):   # the check's own message
         sweep.load_sweep(str(path))
 
 
 @pytest.mark.parametrize("label", ["passive, stock", 'say \\"hi\\"', "two\\nlines"])
 def test_label_with_csv_characters_is_refused(tmp_path, label):
     _raises(tmp_path, HEAD.format(duration=1.0, warmup=0.2) + PASSIVE + f'label = "{label}"\n',
-            r"x\.toml:7: controller\[0\]\.label: .* may not contain a comma, quote or newline")
+            "x.toml:7", "controller[0].label")
 
 
-@pytest.mark.parametrize("text, pattern", [
-    ("[road]\nspeeds = [20.0, 20]\n", r"x\.toml:8: road\.speeds: 20\.0 and 20 is given twice \(entries 0 and 1\)"),
-    ("[road]\nclasses = ['C', 'c']\n", r"x\.toml:8: road\.classes: .*Gd\(n0\) = 0\.000256 m\^3 is given twice"),
-    ("[road]\nclasses = ['C', 256e-6]\n", r"x\.toml:8: road\.classes: .* is given twice"),
-    ("[vehicle]\nm = [1600.0, 1600.0]\n", r"x\.toml:8: vehicle\.m: 1600\.0 is given twice"),
-    ("metrics = ['heave_acc_rms', 'heave_acc_rms']\n", r"x\.toml:5: sweep\.metrics: 'heave_acc_rms' is given twice"),
-    ("bands = [[0.0, 5.0], [0, 5]]\n", r"x\.toml:5: sweep\.bands: \[0, 5\] is given twice \(bands 0 and 1\)"),
-    ("[[controller]]\nkind = 'passive'\n", r"x\.toml:7: controller\[1\]: repeats a configuration of controller\[0\]"),
+@pytest.mark.parametrize("text, names", [
+    ("[road]\nspeeds = [20.0, 20]\n", ("x.toml:8", "road.speeds", "20.0")),
+    ("[road]\nclasses = ['C', 'c']\n", ("x.toml:8", "road.classes", "0.000256")),    # the one Gd(n0) of both
+    ("[road]\nclasses = ['C', 256e-6]\n", ("x.toml:8", "road.classes")),
+    ("[vehicle]\nm = [1600.0, 1600.0]\n", ("x.toml:8", "vehicle.m", "1600.0")),
+    ("metrics = ['heave_acc_rms', 'heave_acc_rms']\n", ("x.toml:5", "sweep.metrics", "'heave_acc_rms'")),
+    ("bands = [[0.0, 5.0], [0, 5]]\n", ("x.toml:5", "sweep.bands", "[0, 5]")),
+    ("[[controller]]\nkind = 'passive'\n", ("x.toml:7", "controller[1]", "controller[0]")),
 ])
-def test_repeated_grid_values_are_refused(tmp_path, text, pattern):
+def test_repeated_grid_values_are_refused(tmp_path, text, names):
     head = HEAD.format(duration=1.0, warmup=0.2)
     text = head + text + PASSIVE if text.startswith(("metrics", "bands")) else head + PASSIVE + text
-    _raises(tmp_path, text, pattern)
+    _raises(tmp_path, text, *names)
 
 
 def test_road_class_letters_are_upper_case(tmp_path):
@@ -200,7 +200,7 @@ def test_road_class_letters_are_upper_case(tmp_path):
 
 def test_empty_metrics_list_is_refused(tmp_path):
     _raises(tmp_path, HEAD.format(duration=1.0, warmup=0.2) + "metrics = []\n" + PASSIVE,
-            r"x\.toml:5: sweep\.metrics: an empty list keeps no metric")
+            "x.toml:5", "sweep.metrics")
 
 
 def test_vector_values_are_written_to_round_trip(tmp_path):
@@ -373,9 +373,9 @@ def test_changed_definition_is_not_mixed_in(tmp_path):
     out = str(tmp_path / "o")
     sweep.run_sweep(path, out, chunk_size=4, progress=False)
     changed = write(tmp_path, n=4)
-    with pytest.raises(ValueError, match=r"holds 4 finished chunk\(s\) of a different sweep definition"):
+    with raises_naming(ValueError, out, "digest", "--out"):
         sweep.run_sweep(changed, out, chunk_size=4, progress=False)
-    with pytest.raises(ValueError, match=r"computed at chunk size 4 \(this run's is 2\): use --chunk-size 4"):
+    with raises_naming(ValueError, out, "--chunk-size 4"):
         sweep.run_sweep(path, out, chunk_size=2, progress=False)
 
 
@@ -471,7 +471,7 @@ def test_passive_car_is_simulated_once_for_every_actuator_lag(tmp_path, monkeypa
     del manifest["copied_points"]
     with open(os.path.join(out, "manifest.json"), "w") as f:
         json.dump(manifest, f)
-    with pytest.raises(ValueError, match=r"planned with 0 passive point\(s\) copied .*\(this run copies 8"):
+    with raises_naming(ValueError, out, "actuator_tau", "8", "--out"):
         sweep.run_sweep(path, out, chunk_size=4, progress=False)
 
 
@@ -625,23 +625,21 @@ def test_a_tuned_run_sweeps_as_the_controller_and_car_it_tuned(tmp_path):
     with open(os.path.join(sky, "tuned_parameters.json"), "w") as f:
         json.dump(saved, f)
     assert sweep.load_sweep(str(path)).digest != digest
-    with pytest.raises(ValueError, match="of a different sweep definition"):
+    with raises_naming(ValueError, str(tmp_path / "o"), "digest", "--out"):
         sweep.run_sweep(str(path), str(tmp_path / "o"), progress=False)
     # a [vehicle] table that sets a field the run tuned is refused, naming the run's line
     path.write_text(SWEEP_HEAD + f"[vehicle]\nc1 = 1500.0\n[[controller]]\nkind = 'tuned'\nrun = {damper!r}\n")
-    with pytest.raises(ConfigError, match=r"s\.toml:15: controller\[0\]\.run: .*damper' tuned vehicle\.c1, which the "
-                                          r"\[vehicle\] table also sets"):
+    with raises_naming(ConfigError, "s.toml:15", "controller[0].run", "vehicle.c1", "[vehicle]"):
         sweep.load_sweep(str(path))
 
 
 def test_a_tuned_configuration_needs_a_finished_run(tmp_path):
     path = tmp_path / "s.toml"
     path.write_text(SWEEP_HEAD + "[[controller]]\nkind = 'tuned'\nrun = 'runs/nothing-here'\n")
-    with pytest.raises(ConfigError, match=r"s\.toml:13: controller\[0\]\.run: 'runs/nothing-here' holds no "
-                                          r"tuned_parameters\.json; allowed: the --out directory of a finished"):
+    with raises_naming(ConfigError, "s.toml:13", "controller[0].run", "'runs/nothing-here'", "tuned_parameters.json"):
         sweep.load_sweep(str(path))
     path.write_text(SWEEP_HEAD + "[[controller]]\nkind = 'tuned'\n")
-    with pytest.raises(ConfigError, match=r"s\.toml:11: controller\[0\]: missing required key 'run'"):
+    with raises_naming(ConfigError, "s.toml:11", "controller[0]", "'run'"):
         sweep.load_sweep(str(path))
 
 

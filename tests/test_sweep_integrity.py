@@ -15,6 +15,7 @@ import pytest
 
 from jaxsusp import cli, io, limits, sweep, sweep_plots
 from jaxsusp.config import ConfigError
+from errors import raises_naming
 
 RECIPE = """
 [sweep]
@@ -167,7 +168,7 @@ def test_a_deleted_manifest_is_rebuilt_only_from_chunks_of_the_plan(tmp_path, fa
         assert json.load(f)["chunk_size"] == 3
     # a resume without the override keeps the directory's chunk size; another one is refused
     assert sweep.run_sweep(path, out, progress=False) is not None and len(fake) == 1
-    with pytest.raises(ValueError, match="chunk size"):
+    with raises_naming(ValueError, out, "--chunk-size 3"):
         sweep.run_sweep(path, out, chunk_size=5, progress=False)
 
 

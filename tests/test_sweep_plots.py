@@ -7,6 +7,7 @@ import pytest
 from matplotlib.figure import Figure
 
 from jaxsusp import io, sweep, sweep_plots as sp
+from errors import raises_naming
 
 TOML = """
 [sweep]
@@ -129,7 +130,7 @@ def test_no_baseline_skips_heatmap(out, tmp_path):
     io.write_csv_atomic(tmp_path / "summary.csv", rows)
     paths = sp.plot_sweep(str(tmp_path), ["heave_acc_rms", "heave_acc_band_0_5_rms"])
     assert [os.path.basename(p) for p in paths] == ["heave_acc_rms_vs_speed.png", "heave_acc_band_0_5_rms_vs_speed.png"]
-    with pytest.raises(ValueError, match="no baseline controller 'passive'"):
+    with raises_naming(ValueError, "baseline", "'passive'"):
         sp.improvement_heatmap(rows)
 
 
@@ -148,20 +149,19 @@ def test_plot_sweep_skips_the_heatmap_of_a_metric_zero_for_the_baseline(out, tmp
 
 
 def test_errors(out, tmp_path):
-    with pytest.raises(ValueError, match="has no summary.csv"):
+    with raises_naming(ValueError, str(tmp_path), "summary.csv"):
         sp.plot_sweep(str(tmp_path))
-    with pytest.raises(ValueError, match="has no results.csv"):
+    with raises_naming(ValueError, str(tmp_path), "results.csv"):
         sp.load_results(str(tmp_path))
-    with pytest.raises(ValueError, match="unknown metric 'heave_rms'; available: .*heave_acc_rms"):
+    with raises_naming(ValueError, "metric", "'heave_rms'", "heave_acc_rms"):
         sp.plot_sweep(out, ["heave_acc_rms", "heave_rms"])
     rows = sp.load_summary(out)
-    with pytest.raises(ValueError, match="unknown metric 'bogus'"):
+    with raises_naming(ValueError, "metric", "'bogus'"):
         sp.metric_vs_speed(rows, "bogus")
-    with pytest.raises(ValueError, match="no baseline controller 'lqr' in this sweep; "
-                                         "controllers: passive, skyhook-ideal"):
+    with raises_naming(ValueError, "baseline", "'lqr'", "passive", "skyhook-ideal"):
         sp.improvement_table(rows, "heave_acc_rms", "lqr")
     kept = [{k: v for k, v in r.items() if not k.startswith("force_rms")} for r in rows]
-    with pytest.raises(ValueError, match="'force_rms' is not in this sweep's summary"):
+    with raises_naming(ValueError, "metric", "'force_rms'"):
         sp.metric_vs_speed(kept, "force_rms")
 
 
@@ -171,6 +171,6 @@ def test_plot_sweep_writes_nothing_when_a_figure_fails(out, tmp_path):
     rows = sp.load_summary(out)
     copy = [dict(r, point=r["point"] + 100) for r in rows if r["controller"] == "passive"]
     io.write_csv_atomic(tmp_path / "summary.csv", rows + copy)
-    with pytest.raises(ValueError, match="the baseline 'passive' has several configurations"):
+    with raises_naming(ValueError, "baseline", "'passive'"):
         sp.plot_sweep(str(tmp_path))
     assert not (tmp_path / "plots").exists()

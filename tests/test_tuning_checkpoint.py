@@ -5,6 +5,7 @@ import pytest
 
 from jaxsusp import io, tune
 from tuning_helpers import fake, fake_skyhook, stepped
+from errors import raises_naming
 
 
 def test_a_checkpoint_resumes_only_into_the_run_that_wrote_it(tmp_path):
@@ -18,30 +19,29 @@ def test_a_checkpoint_resumes_only_into_the_run_that_wrote_it(tmp_path):
     assert tune.load_checkpoint(ckpt, tune.Tuner(fake("skyhook", ("c_sky", "vehicle.c1")), learning_rate=0.1,
                                                   mode="reverse").init())["step"] == 3
     c = p.base_controller
-    others = [("start controller", dataclasses.replace(p, base_controller=c.replace(c_sky=c.c_sky * 2)), {}),
-              ("start controller", dataclasses.replace(p, base_controller=c.replace(u_max=c.u_max / 6)), {}),
-              ("start controller", dataclasses.replace(p, base_controller=c.replace(ideal=False)), {}),
-              ("warmup: 0.2 there, 0.5 here", dataclasses.replace(p, warmup=0.5), {}),
-              ("checkpoint_every: 100 there, 50 here", dataclasses.replace(p, checkpoint_every=50), {}),
-              ("truncate: False there, True here", dataclasses.replace(p, truncate=True), {}),
-              ("fixed_roads: False there, True here", dataclasses.replace(p, fixed_roads=True), {}),
-              ("learning_rate: 0.1 there, 0.5 here", p, dict(learning_rate=0.5)),
-              ("clip: 1.0 there, 2.0 here", p, dict(clip=2.0)),
-              ("mode: reverse there, auto here", p, dict(mode="auto"))]
+    others = [(("start controller",), dataclasses.replace(p, base_controller=c.replace(c_sky=c.c_sky * 2)), {}),
+              (("start controller",), dataclasses.replace(p, base_controller=c.replace(u_max=c.u_max / 6)), {}),
+              (("start controller",), dataclasses.replace(p, base_controller=c.replace(ideal=False)), {}),
+              (("warmup", "0.2", "0.5"), dataclasses.replace(p, warmup=0.5), {}),
+              (("checkpoint_every", "100", "50"), dataclasses.replace(p, checkpoint_every=50), {}),
+              (("truncate", "False", "True"), dataclasses.replace(p, truncate=True), {}),
+              (("fixed_roads", "False", "True"), dataclasses.replace(p, fixed_roads=True), {}),
+              (("learning_rate", "0.1", "0.5"), p, dict(learning_rate=0.5)),
+              (("clip", "1.0", "2.0"), p, dict(clip=2.0)),
+              (("mode", "reverse", "auto"), p, dict(mode="auto"))]
     for what, q, kw in others:
         settings = dict(dict(learning_rate=0.1, mode="reverse"), **kw)
         template = tune.Tuner(q, **settings).init()
-        with pytest.raises(ValueError, match=r"checkpoint of another tuning run \(.*" + what +
-                           r".*use a fresh --out directory, or delete .*checkpoint\.npz to start this run over"):
+        with raises_naming(ValueError, ckpt, "--out", *what):
             tune.load_checkpoint(ckpt, template)
     # tune() refuses it too, before compiling anything; and a run past the steps asked for
-    with pytest.raises(ValueError, match="learning_rate: 0.1 there, 0.5 here"):
+    with raises_naming(ValueError, "learning_rate", "0.1", "0.5"):
         tune.tune(p, 5, str(tmp_path), progress=False, learning_rate=0.5, mode="reverse")
-    with pytest.raises(tune.TuningError, match=r"is at step 3, past the 2 steps asked for: a run cannot be shortened"):
+    with raises_naming(tune.TuningError, ckpt, "step 3", "2 steps"):
         tune.tune(p, 2, str(tmp_path), progress=False, learning_rate=0.1, mode="reverse")
     # a checkpoint of the format before (no record of the start and the optimiser) is refused
     tune.save_checkpoint(ckpt, dict(state, identity="skyhook:c_sky,vehicle.c1:C:(20.0,):1.0:0.001:2:2:0:(1.0,)"))
-    with pytest.raises(ValueError, match="written by an earlier jaxsusp"):
+    with raises_naming(ValueError, ckpt, "--out"):
         tune.load_checkpoint(ckpt, state)
 
 

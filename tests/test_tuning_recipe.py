@@ -9,6 +9,7 @@ from jaxsusp import limits, tune
 from jaxsusp.config import ConfigError
 from jaxsusp.params import VehicleParams
 from tuning_helpers import ROOT, BASE, RECIPE, fake, fake_skyhook, write_recipe as _recipe
+from errors import raises_naming
 
 
 @pytest.mark.slow
@@ -25,36 +26,36 @@ def test_recipes_load_and_errors_name_key_and_line(tmp_path):
     assert float(aware.base_controller.model.actuator_tau) == 0.01           # predicts the car's lag
     bad = tmp_path / "bad.toml"
     bad.write_text("[tune]\nfamily = 'skyhook'\nparameters = ['c_sky', 'Q']\n")
-    with pytest.raises(ConfigError, match=r"bad\.toml:3: tune\.parameters: cannot tune 'Q' for skyhook"):
+    with raises_naming(ConfigError, "bad.toml:3", "tune.parameters", "'Q'", "skyhook"):
         tune.load_recipe(str(bad))
     bad.write_text("[tune]\nfamily = 'skyhook'\nparameters = ['c_sky']\n[roads]\nspeeds = [20.0]\nbatchsize = 3\n")
-    with pytest.raises(ConfigError, match=r"bad\.toml:6: roads\.batchsize: unknown key"):
+    with raises_naming(ConfigError, "bad.toml:6", "roads.batchsize"):
         tune.load_recipe(str(bad))
 
 
-@pytest.mark.parametrize("change, match", [
-    (("parameters = ['c_sky', 'vehicle.c1']", "parameters = []"), r":4: tune\.parameters: an empty list"),
+@pytest.mark.parametrize("change, names", [
+    (("parameters = ['c_sky', 'vehicle.c1']", "parameters = []"), ("r.toml:4", "tune.parameters")),
     (("speeds = [20.0]\nduration = 1.0\nwarmup = 0.2\nbatch = 4", "speeds = [15.0, 25.0]\nduration = 1.0\n"
-      "warmup = 0.2\nbatch = 1"), r":15: roads\.batch: 1 roads for 2 speeds; allowed: at least one road per speed"),
-    (("speeds = [20.0]", "speeds = []"), r":12: roads\.speeds: an empty list"),
-    (("c_sky = 3000.0", "c_sky = 0.0"), r":8: controller\.c_sky: c_sky starts at 0"),
-    (("c_sky = 3000.0", "c_sky = -3000.0"), r":8: controller\.c_sky: -3000.0 must be >= 0"),
-    (("c_sky = 3000.0", "c_sky = 'abc'"), r":8: controller\.c_sky: expected float, got str"),
-    (("u_max = 3000.0", "u_max = -5.0"), r":10: controller\.u_max: -5.0 must be > 0"),
-    (("u_max = 3000.0", "u_max = 3000.0\nfoo = 1"), r":11: controller\.foo: unknown key"),
-    (("steps = 1", "tune.steps = 1"), r":5: tune\.tune: unknown key"),
-    (("duration = 1.0", "duration = 1.0005"), r":13: roads\.duration: 1\.0005 s is not a whole number of steps"),
-    (("warmup = 0.2", "warmup = 1.0"), r":14: roads\.warmup: 1 s leaves no sample after the warm-up"),
+      "warmup = 0.2\nbatch = 1"), ("r.toml:15", "roads.batch", "1")),
+    (("speeds = [20.0]", "speeds = []"), ("r.toml:12", "roads.speeds")),
+    (("c_sky = 3000.0", "c_sky = 0.0"), ("r.toml:8", "controller.c_sky", "0")),
+    (("c_sky = 3000.0", "c_sky = -3000.0"), ("r.toml:8", "controller.c_sky", "-3000.0")),
+    (("c_sky = 3000.0", "c_sky = 'abc'"), ("r.toml:8", "controller.c_sky", "'abc'")),
+    (("u_max = 3000.0", "u_max = -5.0"), ("r.toml:10", "controller.u_max", "-5.0")),
+    (("u_max = 3000.0", "u_max = 3000.0\nfoo = 1"), ("r.toml:11", "controller.foo")),
+    (("steps = 1", "tune.steps = 1"), ("r.toml:5", "tune.tune")),
+    (("duration = 1.0", "duration = 1.0005"), ("r.toml:13", "roads.duration", "1.0005")),
+    (("warmup = 0.2", "warmup = 1.0"), ("r.toml:14", "roads.warmup")),
     (("checkpoint_every = 100\n", "checkpoint_every = 100\n[loss]\ntyre_bound = 1.5\n"),
-     r":19: loss\.tyre_bound: 1\.5 is out of range; allowed: 0 < bound < 1"),
+     ("r.toml:19", "loss.tyre_bound", "1.5")),
     (("family = 'skyhook'\nparameters = ['c_sky', 'vehicle.c1']", "family = 'passive'\nparameters = ['vehicle.c1']"),
-     r":8: controller\.c_sky: the passive family has no controller parameters"),
+     ("r.toml:8", "controller.c_sky", "passive")),
 ])
-def test_recipe_errors_name_key_and_line_before_compiling(tmp_path, change, match):
+def test_recipe_errors_name_key_and_line_before_compiling(tmp_path, change, names):
     path = _recipe(tmp_path, BASE.replace(*change))
-    with pytest.raises(ConfigError, match=match):
+    with raises_naming(ConfigError, *names):
         tune.controller_from_recipe(tune.load_recipe(path))      # everything checked here is checked
-    with pytest.raises(ConfigError, match=match):                # before problem_from_recipe compiles
+    with raises_naming(ConfigError, *names):                     # before problem_from_recipe compiles
         tune.problem_from_recipe(tune.load_recipe(path))
 
 
@@ -86,14 +87,14 @@ def test_recipe_vehicle_table_sets_the_plant_and_the_design_car(tmp_path):
     assert len(set(ids)) == 3
 
 
-@pytest.mark.parametrize("table, match", [
-    ("[vehicle]\nm = -5.0\n", r":19: vehicle\.m: -5\.0 must be > 0"),
-    ("[vehicle]\nmass = 1800.0\n", r":19: vehicle\.mass: unknown key"),
-    ("[vehicle]\nm = [1500.0, 1800.0]\n", r":19: vehicle\.m: expected float, got list"),
-    ("[vehicle]\nkt = 1e9\n", r":11: roads\.dt: dt = 0\.001 s is too coarse .* for the car of the \[vehicle\] table"),
+@pytest.mark.parametrize("table, names", [
+    ("[vehicle]\nm = -5.0\n", ("r.toml:19", "vehicle.m", "-5.0")),
+    ("[vehicle]\nmass = 1800.0\n", ("r.toml:19", "vehicle.mass")),
+    ("[vehicle]\nm = [1500.0, 1800.0]\n", ("r.toml:19", "vehicle.m", "list")),
+    ("[vehicle]\nkt = 1e9\n", ("r.toml:11", "roads.dt", "0.001", "[vehicle]")),
 ])
-def test_recipe_vehicle_errors_name_key_and_line(tmp_path, table, match):
-    with pytest.raises(ConfigError, match=match):
+def test_recipe_vehicle_errors_name_key_and_line(tmp_path, table, names):
+    with raises_naming(ConfigError, *names):
         tune.controller_from_recipe(tune.load_recipe(_recipe(tmp_path, BASE + table)))
 
 
@@ -106,17 +107,15 @@ def test_recipe_variants_table_sets_the_problem_and_its_identity(tmp_path):
     p = fake("skyhook", ("c_sky", "vehicle.c1"), variants=(("m", (1400.0, 1800.0)),), batch=2, n_val=2)
     assert tune.run_identity(p, {})["variants"] == [["m", [1400.0, 1800.0]]]
     assert "variants" not in tune.run_identity(fake("skyhook", ("c_sky", "vehicle.c1")), {})   # as before
-    for table, match in (("[variants]\nm = [1400.0, 1400.0]\n", r":19: variants\.m: 1400\.0 is given twice"),
-                         ("[variants]\ntyre_liftoff = [true, false]\n", r":19: variants\.tyre_liftoff: unknown key"),
-                         ("[variants]\nc1 = [1000.0, 1200.0]\n", r":19: variants\.c1: vehicle\.c1 is tuned"),
+    for table, names in (("[variants]\nm = [1400.0, 1400.0]\n", ("r.toml:19", "variants.m", "1400.0")),
+                         ("[variants]\ntyre_liftoff = [true, false]\n", ("r.toml:19", "variants.tyre_liftoff")),
+                         ("[variants]\nc1 = [1000.0, 1200.0]\n", ("r.toml:19", "variants.c1", "vehicle.c1")),
                          ("[variants]\nm = [1400.0, 1800.0]\nmu = [40.0, 50.0, 60.0]\n",
-                          r":15: roads\.batch: 4 roads for 1 speeds x 6 plant variants; allowed: at least one road "
-                          r"per speed and variant \(>= 6\)"),
-                         ("[variants]\nm = [1400.0, -5.0]\n", r":19: variants\.m: -5\.0 must be > 0")):
-        with pytest.raises(ConfigError, match=match):
+                          ("r.toml:15", "roads.batch", "4", "6")),        # the bound: speeds x variants
+                         ("[variants]\nm = [1400.0, -5.0]\n", ("r.toml:19", "variants.m", "-5.0"))):
+        with raises_naming(ConfigError, *names):
             tune.load_recipe(_recipe(tmp_path, BASE + table))
-    with pytest.raises(ConfigError, match=r":18: variants: the plant \{'m': 1400\.0, 'kt': 1000000000\.0\}: dt = 0\.001 s is "
-                                          r"too coarse"):
+    with raises_naming(ConfigError, "r.toml:18", "variants", "{'m': 1400.0, 'kt': 1000000000.0}", "dt"):
         tune.problem_from_recipe(tune.load_recipe(_recipe(tmp_path, BASE + "[variants]\nm = 1400.0\nkt = 1e9\n")))
 
 

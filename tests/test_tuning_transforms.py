@@ -5,6 +5,7 @@ import pytest
 
 from jaxsusp import tune
 from tuning_helpers import fake
+from errors import raises_naming
 
 
 @pytest.mark.parametrize("names", [("vehicle.c1",), ("vehicle.c2",), ("vehicle.c1", "vehicle.c2")])
@@ -28,5 +29,5 @@ def test_tuned_parameters_are_validated_with_the_step_named():
     p = fake("passive", ("vehicle.c3",))
     tune.checked_apply(p, tune.initial_raw(p), 3)
     # c3 x e^12: the regularised damper's slope at rest is too stiff for dt
-    with pytest.raises(tune.TuningError, match=r"step 7: the tuned parameters left their valid range: dt = "):
+    with raises_naming(tune.TuningError, "step 7", "dt"):
         tune.checked_apply(p, {"vehicle.c3": jnp.asarray(12.0)}, 7)

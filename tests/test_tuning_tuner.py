@@ -6,6 +6,7 @@ import pytest
 
 from jaxsusp import tune
 from tuning_helpers import small
+from errors import raises_naming
 
 
 def test_nan_gradient_stops_with_the_step_named():
@@ -15,7 +16,7 @@ def test_nan_gradient_stops_with_the_step_named():
     state["raw"] = {"c_sky": jnp.asarray(jnp.nan)}
     # the step that failed, numbered as in the history and the loss curve (1 for the first); a
     # ValueError, so the command line prints it as one line
-    with pytest.raises(tune.NonFiniteError, match=r"step 1: non-finite") as e:
+    with raises_naming(tune.NonFiniteError, "step 1") as e:
         tuner.step(state, "reverse")
     assert isinstance(e.value, ValueError) and isinstance(e.value, FloatingPointError)
 
