@@ -12,9 +12,9 @@ Importing the package imports nothing else: every name here, and every submodule
 importing JAX.
 """
 
-import importlib
-import sys
-import types
+import importlib as _importlib
+import sys as _sys
+import types as _types
 
 __version__ = "0.1.0"
 
@@ -29,13 +29,16 @@ __all__ = ["VehicleParams", "CarState", "Trajectory", "dynamics", "linearize", "
 
 
 def __getattr__(name):
+    if not name.startswith("__"):
+        # the integrator registers VehicleParams.validate's step check (params sits below it)
+        _importlib.import_module(".integrate", __name__)
     if name in _NAMES:
-        value = getattr(importlib.import_module(f".{_NAMES[name]}", __name__), name)
-        setattr(sys.modules[__name__], name, value)
+        value = getattr(_importlib.import_module(f".{_NAMES[name]}", __name__), name)
+        setattr(_sys.modules[__name__], name, value)
         return value
     if not name.startswith("__"):      # a submodule as an attribute, imported now
         try:
-            return importlib.import_module(f".{name}", __name__)
+            return _importlib.import_module(f".{name}", __name__)
         except ModuleNotFoundError as e:
             if e.name != f"{__name__}.{name}":
                 raise
@@ -43,17 +46,17 @@ def __getattr__(name):
 
 
 def __dir__():
-    return sorted(set(globals()) | set(__all__))
+    return sorted({n for n in globals() if not n.startswith("_")} | set(__all__))
 
 
-class _Package(types.ModuleType):
+class _Package(_types.ModuleType):
     """The package's module type: ``jaxsusp.simulate`` stays the function when the submodule of the
     same name is imported (the import system then sets the package's attribute to the module)."""
 
     def __setattr__(self, name, value):
-        if isinstance(value, types.ModuleType) and _NAMES.get(name) == name:
+        if isinstance(value, _types.ModuleType) and _NAMES.get(name) == name:
             value = getattr(value, name)
         super().__setattr__(name, value)
 
 
-sys.modules[__name__].__class__ = _Package
+_sys.modules[__name__].__class__ = _Package

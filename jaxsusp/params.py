@@ -217,8 +217,8 @@ class VehicleParams:
                              f"would put energy in)")
         if dt is not None:
             if _step_check is None:
-                raise RuntimeError("VehicleParams.validate(dt) needs the integrator's step check: import jaxsusp "
-                                   "(or jaxsusp.integrate, which registers it)")
+                raise RuntimeError("VehicleParams.validate(dt) needs the integrator's step check, which "
+                                   "jaxsusp.integrate registers: import jaxsusp.integrate first")
             _step_check(self, dt)
         return self
 

@@ -48,6 +48,14 @@ def test_jaxsusp_help_answers_without_importing_jax():
     assert r.stdout.strip() == "[]"
 
 
+def test_the_first_public_name_used_loads_what_it_needs():
+    # a fresh process whose first use is the car: VehicleParams.validate(dt) has its step check
+    r = _python("import jaxsusp as js; js.VehicleParams.paper().validate(1e-3); print(sorted(n for n in dir(js) "
+                "if n in ('importlib', 'sys', 'types')))")
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "[]"
+
+
 def _env(tmp_path, **changes):
     env = {k: v for k, v in os.environ.items() if k not in ("JAX_COMPILATION_CACHE_DIR", "JAXSUSP_NO_JIT_CACHE")}
     env.update(XDG_CACHE_HOME=str(tmp_path / "cache"), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0", **changes)
