@@ -74,6 +74,7 @@ nav:
       - The model: model.md
       - Roads: roads.md
       - Controllers: controllers.md
+      - Your own controller: your-controller.md
       - Metrics: metrics.md
       - Sweeps: sweeps.md
       - Tuning: tuning.md
