@@ -346,7 +346,6 @@ def environment() -> dict:
 # ---------------------------------------------------------------------------------- simulate
 
 CONTROLLERS = ("passive", "skyhook", "skyhook-ideal", "psmc", "lqr")
-DEFAULT_C_SKY = 3000.0  #: --c-sky of ``simulate`` when not given [N s/m]
 
 _SIMULATE_DESCRIPTION = """\
 Simulate one case: the article's car (VehicleParams.paper()) on an ISO 8608 random road under one
@@ -375,10 +374,12 @@ def _add_controller_arguments(p) -> None:
                         "the LQR baseline designed for --speed (jaxsusp.controllers.lqr)")
     g.add_argument("--c-sky", type=nonnegative("N s/m"), default=None, metavar="NS_M",
                    help="skyhook damping c_sky [N s/m], >= 0 (skyhook and skyhook-ideal only, an "
-                        f"error with another controller; default: {DEFAULT_C_SKY:g})")
+                        "error with another controller; default: the controller's, "
+                        "jaxsusp.controllers.make, docs/controllers.md)")
     g.add_argument("--u-max", type=positive("N"), default=None, metavar="N",
                    help="actuator force limit [N], > 0, forces saturated to [-u_max, u_max] "
-                        "(active controllers only: an error with passive; default: unlimited for skyhook, 3000 for psmc and lqr)")
+                        "(active controllers only: an error with passive; default: the controller's, "
+                        "jaxsusp.controllers.make, docs/controllers.md)")
 
 
 def _args_simulate(p) -> None:
@@ -427,9 +428,7 @@ def _validate_car(car, dt: float):
 def _check_controller_arguments(args) -> bool:
     """The controller options' own checks (one-line errors); returns whether it is a Skyhook."""
     skyhook = args.controller.startswith("skyhook")
-    if args.c_sky is None:
-        args.c_sky = DEFAULT_C_SKY
-    elif not skyhook:
+    if args.c_sky is not None and not skyhook:
         raise CLIError("argument --c-sky: applies to skyhook and skyhook-ideal only")
     if args.u_max is not None and args.controller == "passive":
         raise CLIError("argument --u-max: applies to the active controllers only (the passive car has no actuator)")
@@ -439,21 +438,19 @@ def _check_controller_arguments(args) -> bool:
 
 
 def _controller(args, params):
-    """The controller of ``--controller`` and its options, designed for ``params`` (LQR for
-    ``--speed``), validated."""
-    import jaxsusp as js
+    """The controller of ``--controller`` and its options (:func:`jaxsusp.controllers.make`), built for the
+    plant ``params`` (LQR for ``--speed``), validated: ``skyhook-ideal`` is ``make("skyhook", params,
+    ideal=True)``, every other choice the kind of its name; an option not given takes the controller's default."""
+    from .controllers.make import make
 
-    limit = {} if args.u_max is None else {"u_max": args.u_max}
-    if args.controller.startswith("skyhook"):
-        controller = js.controllers.skyhook(args.c_sky, ideal=args.controller == "skyhook-ideal",
-                                            u_max=args.u_max)
-    elif args.controller == "psmc":
-        controller = js.controllers.psmc(params, **limit)
-    elif args.controller == "lqr":
-        controller = js.controllers.lqr(params, speed=args.speed, **limit)
-    else:
-        controller = js.controllers.passive()
-    return controller.validate()
+    kind, options = ("skyhook", {"ideal": True}) if args.controller == "skyhook-ideal" else (args.controller, {})
+    if kind == "skyhook" and args.c_sky is not None:
+        options["c_sky"] = args.c_sky
+    if kind != "passive" and args.u_max is not None:
+        options["u_max"] = args.u_max
+    if kind == "lqr":
+        options["speed"] = args.speed
+    return make(kind, params, **options).validate()
 
 
 def _check_simulate_size(args, dtype) -> None:
@@ -508,7 +505,7 @@ def _cmd_simulate(args) -> int:
     u_max = getattr(controller, "u_max", None)
     out_dir = _output_dir(args.out)
 
-    case = {"controller": args.controller, "c_sky": args.c_sky if skyhook else None,
+    case = {"controller": args.controller, "c_sky": float(controller.c_sky) if skyhook else None,
             "u_max": None if u_max is None else float(u_max), "road_class": args.road_class,
             "gd_n0": gd_n0(args.road_class), "speed": args.speed, "duration": args.duration,
             "dt": args.dt, "control_dt": args.control_dt if args.control_dt else args.dt,

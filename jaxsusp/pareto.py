@@ -11,14 +11,15 @@ import numpy as np
 
 from . import config, io, plots
 from ._progress import stages
+from .controllers.make import make
 from .tuning.build import make_problem
 from .tuning.checkpoint import digest, weights_identity
 from .tuning.checks import fraction
 from .tuning.optimiser import tune
-from .tuning.problem import COMFORT_METRICS, start_controller
+from .tuning.problem import COMFORT_METRICS
 from .tuning.recipe import load_recipe
 
-__all__ = ["PARETO_FAMILIES", "run_pareto", "pareto_front", "check_bounds"]
+__all__ = ["PARETO_FAMILIES", "PARETO_STARTS", "run_pareto", "pareto_front", "check_bounds"]
 
 #: what each family may tune on the front: the passive damper alone, Skyhook, LQR and PSMC
 PARETO_FAMILIES = {
@@ -26,6 +27,14 @@ PARETO_FAMILIES = {
     "skyhook": ("c_sky", "vehicle.c1"),
     "lqr": ("w_acc", "w_defl", "w_tyre", "w_force"),
     "psmc": ("k1", "k0", "R", "eps", "ref_hz", "groundhook"),
+}
+#: each family's start on the front: the options of :func:`jaxsusp.controllers.make` for the plant (the
+#: ideal Skyhook at a 3 kN limit; PSMC's groundhook > 0 so that it is tunable, by a multiplicative transform)
+PARETO_STARTS = {
+    "passive": {},
+    "skyhook": {"c_sky": 3000.0, "ideal": True, "u_max": 3000.0},
+    "lqr": {},
+    "psmc": {"groundhook": 200.0},
 }
 DEFAULT_BOUNDS = (0.25, 0.30, 0.35, 0.45, 0.60)
 
@@ -69,8 +78,7 @@ def pareto_front(recipe: dict, bounds=DEFAULT_BOUNDS, families=None, *, steps: i
             point_dir = os.path.join(out_dir, "points", f"{family}_tyre{bound:g}") if out_dir else None
             row_path = os.path.join(point_dir, "row.json") if point_dir else None
             car = config.vehicle_from_table(recipe.get("vehicle", {}))
-            # PSMC's groundhook starts > 0 so that it is tunable (multiplicative transform)
-            start = start_controller(family, car, **({"groundhook": 200.0} if family == "psmc" else {}))
+            start = make(family, car, **PARETO_STARTS[family])
             identity = _point_identity(recipe, family, bound, n_steps, digest((car, start)))
             if row_path and os.path.exists(row_path):
                 saved = io.read_json(row_path, expect=dict, fix="delete it to take the point from its checkpoint")

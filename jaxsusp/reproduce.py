@@ -98,12 +98,13 @@ def article_controllers(car: VehicleParams, cfg: ReproduceConfig) -> dict:
     Returns:
       ``{name: controller}`` for passive, skyhook, psmc, lqr and psmc-roadholding.
     """
+    make = controllers.make
     return {
-        "passive": controllers.passive(),
-        "skyhook": controllers.skyhook(cfg.c_sky, ideal=True, u_max=cfg.u_max, model=car),
-        "psmc": controllers.psmc(car, u_max=cfg.u_max),
-        "lqr": controllers.lqr(car, u_max=cfg.u_max, speed=cfg.speed, travel=cfg.travel_limit),
-        "psmc-roadholding": controllers.psmc(car, u_max=cfg.u_max, R=cfg.roadholding_R * 0.02 ** 2 * np.ones(4)),
+        "passive": make("passive", car),
+        "skyhook": make("skyhook", car, c_sky=cfg.c_sky, ideal=True, u_max=cfg.u_max),
+        "psmc": make("psmc", car, u_max=cfg.u_max),
+        "lqr": make("lqr", car, u_max=cfg.u_max, speed=cfg.speed, travel=cfg.travel_limit),
+        "psmc-roadholding": make("psmc", car, u_max=cfg.u_max, R=cfg.roadholding_R * 0.02 ** 2 * np.ones(4)),
     }
 
 
@@ -212,7 +213,7 @@ def _tradeoff(car, cfg, q, per_road):
     """PSMC's comfort and tyre load as R sweeps: the trade-off the article does not show."""
     T = 0.02
     R = jnp.asarray(cfg.tradeoff_R, dtype=jnp.result_type(float))[:, None, None] * T * T * jnp.ones(4)
-    ctrl = controllers.psmc(car, u_max=cfg.u_max).replace(R=R)          # R batched: (nR, 1, 4)
+    ctrl = controllers.make("psmc", car, u_max=cfg.u_max).replace(R=R)  # R batched: (nR, 1, 4)
     out = simulate_metrics(car, ctrl, q, cfg.dt, warmup=cfg.warmup, weighted=False, bands=(), allow_long=True)
     n = q.shape[0]
     ref = {k: float(np.nanmean(per_road["passive"][k][:n])) for k in ("heave_acc_rms", "tyre_load_ratio")}

@@ -9,6 +9,8 @@ A sweep file (TOML, see docs/sweeps.md)::
     [vehicle]     any VehicleParams field, a value or a list (a grid axis), e.g. m = [1280, 1600]
     [[controller]] kind = "passive" | "skyhook" | "lqr" | "psmc", with its parameters (a list of
                   scalars is a grid axis; vector parameters take a list, a list of lists is a grid),
+                  kind = "package.module:factory", a user's factory (jaxsusp.controllers.make, looked
+                  up in the sweep file's folder first) with its options (a list is a grid axis),
                   or kind = "tuned", run = "runs/psmc": the result of a ``jaxsusp tune`` run
 
 Every realisation's road noise derives from the sweep seed and the realisation index alone
@@ -27,6 +29,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import hashlib
+import inspect
 import itertools
 import json
 import math
@@ -42,6 +45,7 @@ import numpy as np
 from . import config, controllers, io, limits, road
 from ._progress import Progress
 from .config import Field, Spec
+from .controllers.make import factory_source, is_import_path, make
 from .metrics import SUMMARY_UNITS
 from .params import VehicleParams
 from .integrate import control_steps, time_grid_problem
@@ -99,12 +103,14 @@ def _csv_text(v) -> str | None:
 
 
 _LABEL = Field((str,), "label of the configuration (default: the kind)", check=_csv_text)
+#: the defaults of skyhook's options, recorded in every skyhook point (its ctrl_* columns): the factory's
+_SKYHOOK = {k: v.default for k, v in inspect.signature(controllers.skyhook).parameters.items()}
 _CONTROLLERS = {
     "passive": Spec({"kind": Field((str,)), "label": _LABEL}),
     "skyhook": Spec({"kind": Field((str,)), "label": _LABEL,
-                     "c_sky": Field((float,), "skyhook damping [N s/m]", default=3000.0, list_ok=True,
+                     "c_sky": Field((float,), "skyhook damping [N s/m]", default=_SKYHOOK["c_sky"], list_ok=True,
                                     check=config.nonnegative),
-                     "ideal": Field((bool,), "ideal form (cancel c1)", default=False, list_ok=True),
+                     "ideal": Field((bool,), "ideal form (cancel c1)", default=_SKYHOOK["ideal"], list_ok=True),
                      "u_max": Field((float,), "force limit [N]", list_ok=True, check=config.positive)}),
     "lqr": Spec({"kind": Field((str,)), "label": _LABEL,
                  **{w: Field((float,), f"LQR weight on {w}", list_ok=True, check=config.nonnegative)
@@ -159,9 +165,14 @@ class GridPoint:
     speed: float
     layout: str
     vehicle: tuple                      #: ((field, value), ...) of the varied fields
+    #: the folder a user's kind (an import path) is looked up in first: the sweep file's
+    base_dir: str | None = None
+    #: a user's kind: its controller's structure (static fields, leaf shapes), which its group shares
+    structure: str = ""
 
     def group(self) -> tuple:
-        statics = tuple((k, v) for k, v in self.ctrl_params if k in _STATIC[self.kind])
+        statics = (tuple((k, v) for k, v in self.ctrl_params if k in _STATIC[self.kind]) if self.kind in _STATIC
+                   else (("structure", self.structure),))
         vehicle = dict(self.vehicle)   # static structure: the tyre model, and whether the actuator lags
         return (self.kind, statics, self.layout, vehicle.get("tyre_liftoff", False), "actuator_tau" in vehicle)
 
@@ -197,12 +208,15 @@ class SweepDefinition:
     chunk_size: int = DEFAULT_CHUNK_SIZE
     #: the content of every tuned run's tuned_parameters.json the sweep reads ("" without one)
     tuned_text: str = ""
+    #: the source of every user's factory the sweep names ("" without one)
+    code_text: str = ""
 
     @property
     def digest(self) -> str:
-        """Identifies the results: the file's content and that of the tuned runs it reads (so a
-        changed sweep, or a run tuned again, never mixes results)."""
-        return hashlib.sha256((self.text + self.tuned_text).encode()).hexdigest()[:16]
+        """Identifies the results: the file's content and that of the tuned runs and the users'
+        controller modules it reads (so a changed sweep, a run tuned again or an edited controller
+        never mixes results)."""
+        return hashlib.sha256((self.text + self.tuned_text + self.code_text).encode()).hexdigest()[:16]
 
 
 def _number_text(x: float) -> str:
@@ -278,16 +292,53 @@ def _time_problems(sw: dict, given: dict) -> tuple | None:
     return None
 
 
-def _controller_problem(kind: str, cp: tuple) -> tuple | None:
+def _controller_problem(kind: str, cp: tuple, base_dir=None) -> tuple | None:
     """``(key or None, message)`` if the configuration's controller (built for the paper's car)
-    fails its own validation, else None: every range check the controller makes, before compiling."""
+    fails its own validation, else None: every range check the controller makes, before compiling.
+    A user's kind may also fail with a ``TypeError`` (an option its factory does not take)."""
+    user = is_import_path(kind)
     try:
-        _controller_of(kind, dict(cp), VehicleParams.paper(), speed=20.0).validate()
-    except ValueError as e:
-        m = re.match(rf"{kind}\.(\w+)", str(e))
+        _controller_of(kind, dict(cp), VehicleParams.paper(), speed=20.0, base_dir=base_dir).validate()
+    except (ValueError, TypeError) as e:
+        if not user and isinstance(e, TypeError):
+            raise
+        text = " ".join(str(e).split()) or type(e).__name__
+        m = re.search(r"keyword argument '(\w+)'", text) if user else re.match(rf"{kind}\.(\w+)", text)
+        if user and m is None:
+            m = re.search(r"\w+\.(\w+) = ", text)          # "hybrid.c_gnd = ...": the option's own line
         key = m.group(1) if m and m.group(1) in dict(cp) else None
-        return key, str(e)
+        return key, text
     return None
+
+
+def _user_structure(kind: str, cp: tuple, base_dir) -> str:
+    """A user's configuration's controller structure (its static fields and leaf shapes, built for
+    the paper's car): the points of one group are stacked, so they must share it."""
+    ctrl = _controller_of(kind, dict(cp), VehicleParams.paper(), speed=20.0, base_dir=base_dir)
+    leaves, treedef = jax.tree_util.tree_flatten(ctrl)
+    return repr((str(treedef), [tuple(np.shape(x)) for x in leaves]))
+
+
+def _user_options(doc, where: tuple, table: dict) -> dict:
+    """A user's kind's options (every key but ``kind`` and ``label``) as grid values: a list is a grid
+    axis of its entries (a vector option's value is a list: ``[[1, 2, 3, 4]]`` is one value)."""
+    params = {}
+    for k, v in table.items():
+        if k in ("kind", "label"):
+            continue
+        values = _grid_values(v)
+        if not values:
+            raise doc.error(where + (k,), "an empty list has no values to sweep")
+        for x in values:
+            flat = x if isinstance(x, list) else [x]
+            if not all(isinstance(y, (bool, int, float, str, list)) for y in flat):
+                raise doc.error(where + (k,), f"{x!r} is not a number, bool, string or list of them; allowed: "
+                                              f"one such value, or a list of them (a grid axis)")
+        problem = config.repeated(values)
+        if problem:
+            raise doc.error(where + (k,), problem)
+        params[k] = values
+    return params
 
 
 def load_sweep(path) -> SweepDefinition:
@@ -356,7 +407,8 @@ def load_sweep(path) -> SweepDefinition:
         raise doc.error((), "needs at least one [[controller]] table")
     if not isinstance(ctrl_tables, list):
         raise doc.error(("controller",), "must be an array of tables: write [[controller]]")
-    ctrl_points, seen, tuned = [], {}, {}
+    ctrl_points, seen, tuned, code = [], {}, {}, {}
+    base_dir = os.path.dirname(os.path.abspath(path))
     # grid points per controller configuration (classes x speeds x layouts x vehicle variants)
     per_config = math.prod(len(_grid_values(v)) for v in (rd["classes"], rd["speeds"], rd["layouts"])) * \
         math.prod(len(_grid_values(v)) for v in vh.values() if v is not None)
@@ -364,12 +416,25 @@ def load_sweep(path) -> SweepDefinition:
     for i, t in enumerate(ctrl_tables):
         where = ("controller", i)
         kind = t.get("kind") if isinstance(t, dict) else None
-        if kind not in CONTROLLER_KINDS:
-            raise doc.error(where + ("kind",), f"{kind!r}; allowed: {', '.join(CONTROLLER_KINDS)}")
-        t = _CONTROLLERS[kind].check(doc, t, where)
-        params = {k: (_check_vector(doc, where + (k,), v, _VEC[k], k in _VEC_ZERO_OK)
-                      if kind == "psmc" and k in _VEC else _grid_values(v))
-                  for k, v in t.items() if k not in ("kind", "label") and v is not None}
+        user = is_import_path(kind)
+        if kind not in CONTROLLER_KINDS and not user:
+            raise doc.error(where + ("kind",), f"{kind!r}; allowed: {', '.join(CONTROLLER_KINDS)}, or an import path "
+                                               f"'package.module:factory' (a user's controller)")
+        if user:
+            t = Spec({"kind": Field((str,)), "label": _LABEL}, allow_extra=True).check(doc, t, where) | \
+                {k: v for k, v in t.items() if k not in ("kind", "label")}
+            try:
+                source = factory_source(kind, base_dir)
+            except (ValueError, TypeError, ImportError) as e:
+                raise doc.error(where + ("kind",), str(e)) from None
+            if source is not None:
+                code[source[0]] = source[1]
+            params = _user_options(doc, where, t)
+        else:
+            t = _CONTROLLERS[kind].check(doc, t, where)
+            params = {k: (_check_vector(doc, where + (k,), v, _VEC[k], k in _VEC_ZERO_OK)
+                          if kind == "psmc" and k in _VEC else _grid_values(v))
+                      for k, v in t.items() if k not in ("kind", "label") and v is not None}
         n_configs += math.prod(len(v) for v in params.values())
         if n_configs * per_config > MAX_POINTS:     # counted before anything is expanded
             raise doc.error(where, f"the grid reaches {n_configs * per_config:.3g} points, more than the "
@@ -381,21 +446,22 @@ def load_sweep(path) -> SweepDefinition:
             cp = tuple(zip(names, combo))
             label = t.get("label") or (os.path.basename(dict(cp)["run"]) if kind == "tuned" else
                                        kind + ("-ideal" if dict(cp).get("ideal") else ""))
-            problem = _controller_problem(kind, cp)
+            problem = _controller_problem(kind, cp, base_dir)
             if problem:
                 raise doc.error(where + ((problem[0],) if problem[0] else ()), problem[1])
             same = seen.setdefault(repr((label, kind, cp)), i)
             if same != i:
                 raise doc.error(where, f"repeats a configuration of controller[{same}] under the same label "
                                        f"{label!r}; remove it, or give it a label of its own")
-            ctrl_points.append((label, kind, cp))
+            ctrl_points.append((label, kind, cp, _user_structure(kind, cp, base_dir) if user else ""))
     classes = _road_classes(doc, rd["classes"])
     speeds = [float(s) for s in _grid_values(rd["speeds"])]
     layouts = _grid_values(rd["layouts"])
     v_names = sorted(k for k, v in vh.items() if v is not None)
     v_combos = list(itertools.product(*(_grid_values(vh[k]) for k in v_names))) or [()]
     points = []
-    for (label, kind, cp), c, s, lay, vc in itertools.product(ctrl_points, classes, speeds, layouts, v_combos):
+    for (label, kind, cp, structure), c, s, lay, vc in itertools.product(ctrl_points, classes, speeds, layouts,
+                                                                        v_combos):
         vehicle = tuple((k, v if isinstance(v, bool) else float(v)) for k, v in zip(v_names, vc))
         if kind == "tuned":             # the run's tuned vehicle fields (a tuned damper) join the plant
             vehicle = tuple(sorted(vehicle + tuned[dict(cp)["run"]][1]))
@@ -405,7 +471,8 @@ def load_sweep(path) -> SweepDefinition:
             m = re.match(r"VehicleParams\.(\w+)", str(e))     # a field's own error: that key's line
             raise doc.error(("vehicle", m.group(1)) if m and m.group(1) in vh else ("vehicle",), str(e)) from None
         points.append(GridPoint(index=len(points), controller=label, kind=kind, ctrl_params=cp, road_class=c,
-                                gd=float(road.gd_n0(c)), speed=s, layout=lay, vehicle=vehicle))
+                                gd=float(road.gd_n0(c)), speed=s, layout=lay, vehicle=vehicle,
+                                **(dict(base_dir=base_dir, structure=structure) if is_import_path(kind) else {})))
     with open(path) as f:
         text = f.read()
     return SweepDefinition(path=str(path), text=text, name=sw["name"], seed=sw["seed"],
@@ -413,7 +480,8 @@ def load_sweep(path) -> SweepDefinition:
                            warmup=float(sw["warmup"]), control_dt=sw["control_dt"], precision=sw["precision"],
                            metrics=metrics, bands=tuple(bands), chunk_steps=sw["chunk_steps"], points=tuple(points),
                            chunk_size=sw["chunk_size"],
-                           tuned_text="".join(tuned[r][0] for r in sorted(tuned)))
+                           tuned_text="".join(tuned[r][0] for r in sorted(tuned)),
+                           code_text="".join(code[f] for f in sorted(code)))
 
 
 _TUNED_FILE = "tuned_parameters.json"
@@ -465,26 +533,22 @@ def _vehicle(fields: tuple) -> VehicleParams:
 
 
 def _controller(point: GridPoint, car: VehicleParams):
-    return _controller_of(point.kind, dict(point.ctrl_params), car, point.speed)
+    return _controller_of(point.kind, dict(point.ctrl_params), car, point.speed, point.base_dir)
 
 
-def _controller_of(kind: str, p: dict, car: VehicleParams, speed: float):
+def _controller_of(kind: str, p: dict, car: VehicleParams, speed: float, base_dir=None):
     """The controller of one configuration ``p`` (parameter name -> value), designed for ``car``
-    (an LQR without its own ``speed`` is designed for the grid point's ``speed``)."""
-    if kind == "passive":
-        return controllers.passive()
+    (:func:`jaxsusp.controllers.make`; an LQR without its own ``speed`` is designed for the grid
+    point's ``speed``, a PSMC's ``model_scale_m`` scales its model's sprung mass, a ``tuned`` run is
+    its tuned controller, and a user's kind is looked up in ``base_dir`` first)."""
     if kind == "tuned":                 # the tuned controller as it was tuned: its design car is its own
         return load_tuned(p["run"])[1]
-    if kind == "skyhook":
-        return controllers.skyhook(p.get("c_sky", 3000.0), ideal=bool(p.get("ideal", False)),
-                                   u_max=p.get("u_max"), model=car)
     if kind == "lqr":
-        kw = {k: v for k, v in p.items()}
-        kw.setdefault("speed", speed)
-        return controllers.lqr(car, **kw)
-    scale = p.pop("model_scale_m", None)
-    model = car.linear() if scale is None else car.linear().replace(m=car.m * scale)
-    return controllers.psmc(car, model=model, **p)
+        p.setdefault("speed", speed)
+    if kind == "psmc":
+        scale = p.pop("model_scale_m", None)
+        p["model"] = car.linear() if scale is None else car.linear().replace(m=car.m * scale)
+    return make(kind, car, base_dir=base_dir, **p)
 
 
 def _stack(trees):

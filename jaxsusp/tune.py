@@ -8,9 +8,9 @@ the module of its job (:mod:`jaxsusp.tuning` lists them); the loss is described 
 
 from __future__ import annotations
 
-from .tuning.problem import (COMFORT_METRICS, FAMILIES, TUNABLE, TuningError, NonFiniteError, RisingLossWarning,
-                             LossWeights, TuningProblem, parameter_value, start_controller, road_speeds, variant_cells,
-                             road_cells, plant)
+from .tuning.problem import (COMFORT_METRICS, FAMILIES, TUNABLE, VEHICLE_TUNABLE, TuningError, NonFiniteError,
+                             RisingLossWarning, LossWeights, TuningProblem, parameter_value, start_controller,
+                             tunable_names, controller_leaf_paths, road_speeds, variant_cells, road_cells, plant)
 from .tuning.transforms import C0, UNCONSTRAINED, initial_raw, apply, checked_apply
 from .tuning.checks import (check_start, check_weights, fraction, finite_numbers, check_problem, memory_estimate,
                             work_estimate, steps_per_road, check_problem_memory, check_run_length)
@@ -28,8 +28,9 @@ from .tuning.report import (ZERO_SHARE, BEFORE_AFTER_METRICS, VARIANT_COLUMNS, b
                             variant_rows)
 from .tuning.run import run_recipe
 
-__all__ = ["COMFORT_METRICS", "FAMILIES", "TUNABLE", "TuningError", "NonFiniteError", "RisingLossWarning",
-           "LossWeights", "TuningProblem", "parameter_value", "start_controller", "road_speeds", "variant_cells",
+__all__ = ["COMFORT_METRICS", "FAMILIES", "TUNABLE", "VEHICLE_TUNABLE", "TuningError", "NonFiniteError",
+           "RisingLossWarning", "LossWeights", "TuningProblem", "parameter_value", "start_controller", "tunable_names",
+           "controller_leaf_paths", "road_speeds", "variant_cells",
            "road_cells", "plant", "C0", "UNCONSTRAINED", "initial_raw", "apply", "checked_apply", "check_start",
            "check_weights", "fraction", "finite_numbers", "check_problem", "memory_estimate", "work_estimate",
            "steps_per_road", "check_problem_memory", "check_run_length", "validation_key", "training_key",

@@ -7,6 +7,7 @@ import pytest
 
 from jaxsusp import limits, tune
 from jaxsusp.config import ConfigError
+from jaxsusp.controllers import make
 from jaxsusp.params import VehicleParams
 from tuning_helpers import ROOT, BASE, RECIPE, fake, fake_skyhook, write_recipe as _recipe
 
@@ -59,13 +60,30 @@ def test_recipe_errors_name_key_and_line_before_compiling(tmp_path, change, matc
 
 
 def test_recipe_controller_table_overrides_the_default_start(tmp_path):
-    # batch 5 over 2 speeds is allowed (split 3 + 2); a table with c_sky alone keeps make_problem's
-    # start (ideal form, 3 kN limit), as tuning/README.md says
+    # batch 5 over 2 speeds is allowed (split 3 + 2); a table with c_sky alone takes make's other
+    # defaults (the add-on form, unlimited, the plant as its model), as every job does
     text = BASE.replace("ideal = false\nu_max = 3000.0\n", "").replace("c_sky = 3000.0", "c_sky = 2000.0")
     text = text.replace("speeds = [20.0]", "speeds = [15.0, 25.0]").replace("batch = 4", "batch = 5")
     car, c = tune.controller_from_recipe(tune.load_recipe(_recipe(tmp_path, text)))
-    d = tune.start_controller("skyhook", car)
-    assert (float(c.c_sky), c.ideal, float(c.u_max)) == (2000.0, d.ideal, float(d.u_max)) == (2000.0, True, 3000.0)
+    d = make("skyhook", car)
+    assert (float(c.c_sky), c.ideal, c.u_max) == (2000.0, d.ideal, d.u_max) == (2000.0, False, None)
+    assert c.model is car
+
+
+def test_recipe_kind_is_family_and_may_be_an_import_path(tmp_path):
+    plain = tune.load_recipe(_recipe(tmp_path, BASE))
+    kind = tune.load_recipe(_recipe(tmp_path, BASE.replace("family = 'skyhook'", "kind = 'skyhook'"), "k.toml"))
+    assert plain["tune"]["kind"] == plain["tune"]["family"] == kind["tune"]["kind"] == kind["tune"]["family"] == "skyhook"
+    assert plain["kind_key"] == "family" and kind["kind_key"] == "kind"
+    for change, match in ((("family = 'skyhook'", "family = 'skyhook'\nkind = 'lqr'"),
+                           r":3: tune\.family: 'skyhook' differs from kind = 'lqr'"),
+                          (("family = 'skyhook'\n", ""), r"tune: missing required key 'kind'"),
+                          (("family = 'skyhook'", "kind = 'sky'"),
+                           r":3: tune\.kind: 'sky'; allowed: passive, skyhook, lqr, psmc, or an import path"),
+                          (("family = 'skyhook'", "kind = 'no_such_module:f'"),
+                           r":3: tune\.kind: kind = 'no_such_module:f': no module 'no_such_module' in .* or on sys\.path")):
+        with pytest.raises(ConfigError, match=match):
+            tune.load_recipe(_recipe(tmp_path, BASE.replace(*change), "bad.toml"))
 
 
 def test_recipe_vehicle_table_sets_the_plant_and_the_design_car(tmp_path):

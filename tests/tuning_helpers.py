@@ -17,10 +17,13 @@ BASE = ("[tune]\nname = 'tiny'\nfamily = 'skyhook'\nparameters = ['c_sky', 'vehi
         "mode = 'reverse'\n[controller]\nc_sky = 3000.0\nideal = false\nu_max = 3000.0\n[roads]\n"
         "speeds = [20.0]\nduration = 1.0\nwarmup = 0.2\nbatch = 4\nvalidation = 4\ncheckpoint_every = 100\n")
 
-#: a one-parameter Skyhook recipe of two steps on two half-second roads
+#: the Skyhook start these tests tune from, stated (make's Skyhook is the add-on form, unlimited)
+SKYHOOK_START = dict(ideal=True, u_max=3000.0)
+
+#: a one-parameter Skyhook recipe of two steps on two half-second roads (the ideal form at 3 kN)
 RECIPE = ("[tune]\nname = 'tiny'\nfamily = 'skyhook'\nparameters = ['c_sky']\nsteps = 2\nmode = 'reverse'\n"
           "[roads]\nspeeds = [20.0]\nduration = 0.5\nwarmup = 0.1\nbatch = 2\nvalidation = 2\n"
-          "checkpoint_every = 100\n")
+          "checkpoint_every = 100\n[controller]\nideal = true\nu_max = 3000.0\n")
 
 
 def write_recipe(tmp_path, text=RECIPE, name="r.toml"):
@@ -30,17 +33,24 @@ def write_recipe(tmp_path, text=RECIPE, name="r.toml"):
     return str(path)
 
 
+def start(family, car=None):
+    """The start controller of the tests' problems: :data:`SKYHOOK_START` for Skyhook, else make's."""
+    return tune.start_controller(family, car, **(SKYHOOK_START if family == "skyhook" else {}))
+
+
 def small(family, names, **kw):
     """A small :func:`~jaxsusp.tune.make_problem` problem (two speeds, 3 s roads) with ``kw`` on top."""
     base = dict(duration=3.0, warmup=1.0, batch=8, n_val=8, speeds=(15.0, 25.0), checkpoint_every=100)
     base.update(kw)
+    if "controller" not in base:
+        base["controller"] = start(family, base.get("vehicle"))
     return tune.make_problem(family, names, **base)
 
 
 def fake(family, names, **kw):
     """A TuningProblem without make_problem's compiled passive reference (unit reference)."""
     car = kw.pop("vehicle", None) or VehicleParams.paper()
-    ctrl = kw.pop("controller", None) or tune.start_controller(family, car)
+    ctrl = kw.pop("controller", None) or start(family, car)
     base = dict(duration=1.0, warmup=0.2, batch=2, n_val=2, speeds=(20.0,), checkpoint_every=100)
     base.update(kw)
     ref = {a: {s: 1.0 for s in base["speeds"]} for a in ("heave", "pitch", "roll")}
@@ -55,7 +65,7 @@ def fake_skyhook(names=("c_sky",), **kw):
     base.update(kw)
     ref = {a: {s: 1.0 for s in base["speeds"]} for a in ("heave", "pitch", "roll")}
     return tune.TuningProblem(family="skyhook", names=tuple(names), base_vehicle=car,
-                              base_controller=tune.start_controller("skyhook", car), weights=tune.LossWeights(),
+                              base_controller=start("skyhook", car), weights=tune.LossWeights(),
                               reference=ref, **base)
 
 

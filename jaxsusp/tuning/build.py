@@ -7,24 +7,28 @@ import dataclasses
 from ..params import VehicleParams
 from .checks import check_problem
 from .loss import passive_reference
-from .problem import FAMILIES, TUNABLE, LossWeights, TuningProblem, start_controller
+from .problem import FAMILIES, TUNABLE, LossWeights, TuningProblem, is_kind, start_controller
 
 __all__ = ["make_problem"]
 
 def make_problem(family: str, names=None, *, vehicle: VehicleParams | None = None, controller=None,
-                 weights: LossWeights | None = None, **kw) -> TuningProblem:
+                 weights: LossWeights | None = None, base_dir=None, **kw) -> TuningProblem:
     """A checked :class:`~jaxsusp.tuning.problem.TuningProblem` with its passive reference.
 
     Everything is validated before the reference is compiled; the passive car's weighted RMS at
     each speed (on the held-out roads) normalises the comfort terms of the loss.
 
     Args:
-        family: one of :data:`~jaxsusp.tuning.problem.FAMILIES`.
+        family: the controller's kind: one of :data:`~jaxsusp.tuning.problem.FAMILIES`, or a user's
+            import path ``"package.module:factory"`` (:func:`jaxsusp.controllers.make`).
         names: the tuned parameters (default: the family's first in
-            :data:`~jaxsusp.tuning.problem.TUNABLE`).
+            :data:`~jaxsusp.tuning.problem.TUNABLE`; required for a user's kind: any of
+            :func:`~jaxsusp.tuning.problem.tunable_names`).
         vehicle: the plant (default :meth:`VehicleParams.paper`).
-        controller: the start (default :func:`~jaxsusp.tuning.problem.start_controller`).
+        controller: the start (default ``make(family, vehicle)``, :func:`jaxsusp.controllers.make`:
+            the defaults of docs/controllers.md).
         weights: the loss weights and limits (default :class:`~jaxsusp.tuning.problem.LossWeights`).
+        base_dir: the folder a user's kind is looked up in first (without ``controller``).
         **kw: the other fields of :class:`~jaxsusp.tuning.problem.TuningProblem` (roads, time step,
             batch, validation roads, seed, variants, ...).
 
@@ -36,10 +40,14 @@ def make_problem(family: str, names=None, *, vehicle: VehicleParams | None = Non
         TypeError: ``names`` or ``speeds`` not a sequence, or a controller of another family.
         jaxsusp.limits.LimitError: a size beyond the machine's memory or the allowed ranges.
     """
-    if family not in FAMILIES:
-        raise ValueError(f"family = {family!r}; allowed: {', '.join(FAMILIES)}")
+    if not is_kind(family):
+        raise ValueError(f"family = {family!r}; allowed: {', '.join(FAMILIES)}, or a user's import path "
+                         f"'package.module:factory'")
+    if names is None and family not in FAMILIES:
+        raise ValueError(f"names is required for the user's kind {family!r}; allowed: dotted paths to the "
+                         f"controller's array leaves, or vehicle.<field>")
     vehicle = VehicleParams.paper() if vehicle is None else vehicle
-    controller = start_controller(family, vehicle) if controller is None else controller
+    controller = start_controller(family, vehicle, base_dir=base_dir) if controller is None else controller
     if isinstance(names, str):       # tuple("c_sky") would be its letters
         raise TypeError(f"names = {names!r} must be a sequence of parameter names, e.g. [{names!r}]")
     if not isinstance(kw.get("speeds", ()), (tuple, list)):

@@ -11,7 +11,7 @@ import numpy as np
 from .. import config, limits, road
 from ..integrate import check_count, time_grid_problem
 from ..params import VehicleParams
-from .problem import TUNABLE, LossWeights, TuningProblem, parameter_value, variant_cells
+from .problem import FAMILIES, LossWeights, TuningProblem, is_kind, parameter_value, tunable_names, variant_cells
 from .transforms import UNCONSTRAINED
 
 __all__ = ["check_start", "check_weights", "fraction", "finite_numbers", "check_problem", "memory_estimate",
@@ -41,7 +41,7 @@ def check_start(names, vehicle, controller) -> None:
         p0 = np.asarray(parameter_value((vehicle, controller), n), float)
         if not np.all(np.isfinite(p0)):
             raise ValueError(f"{n} = {_fmt(p0)} starts non-finite; allowed: a finite start")
-        if n.split(".", 1)[-1] in UNCONSTRAINED:
+        if n.rsplit(".", 1)[-1] in UNCONSTRAINED:
             continue
         if n == "vehicle.c1":
             c2 = np.asarray(vehicle.c2, float)
@@ -120,20 +120,30 @@ def check_problem(p: TuningProblem) -> None:
         p: the tuning problem.
 
     Raises:
-        ValueError: a field out of range (named).
-        TypeError: a controller of another family.
+        ValueError: a field out of range (named), or a kind that is neither a family nor an import path.
+        TypeError: a controller of another family (a user's kind: not a ``Controller``).
         jaxsusp.limits.LimitError: a size beyond the machine's memory or the allowed ranges.
     """
+    from ..controllers import Controller
+
+    if not is_kind(p.family):
+        raise ValueError(f"family = {p.family!r}; allowed: {', '.join(FAMILIES)}, or a user's import path "
+                         f"'package.module:factory'")
     kind = getattr(p.base_controller, "name", None)
-    if not isinstance(kind, str) or kind.split("-")[0] != p.family:
+    if p.family not in FAMILIES:
+        if not isinstance(p.base_controller, Controller):
+            raise TypeError(f"controller = {type(p.base_controller).__name__} is not a jaxsusp.controllers.Controller; "
+                            f"allowed: the controller of {p.family!r} (jaxsusp.controllers.make)")
+    elif not isinstance(kind, str) or kind.split("-")[0] != p.family:
         raise TypeError(f"controller = {type(p.base_controller).__name__} does not belong to family {p.family!r}; "
                         f"allowed: a {p.family} controller (start_controller({p.family!r}, ...)) or None")
     check_count("seed", p.seed, 0)
+    allowed = tunable_names(p.family, p.base_controller)
     if not p.names:
-        raise ValueError(f"names is empty; allowed: one or more of {', '.join(TUNABLE[p.family])}")
+        raise ValueError(f"names is empty; allowed: one or more of {', '.join(allowed)}")
     for i, n in enumerate(p.names):
-        if n not in TUNABLE[p.family]:
-            raise ValueError(f"cannot tune {n!r} for {p.family}; allowed: {', '.join(TUNABLE[p.family])}")
+        if n not in allowed:
+            raise ValueError(f"cannot tune {n!r} for {p.family}; allowed: {', '.join(allowed)}")
         if n in p.names[:i]:
             raise ValueError(f"{n!r} is named twice in names; allowed: each parameter once")
     if not p.speeds or not all(isinstance(s, (int, float, np.integer, np.floating)) and not isinstance(s, bool)

@@ -1,6 +1,7 @@
 """What a tuning run is: its problem, loss weights, errors, starting controllers and how its roads split into cells.
 
-A :class:`TuningProblem` names a controller family, the parameters to tune, the loss weights
+A :class:`TuningProblem` names a controller kind (a built-in family, or a user's factory by its
+import path, :func:`jaxsusp.controllers.make`), the parameters to tune, the loss weights
 (:class:`LossWeights`, the loss of :mod:`jaxsusp.tuning.loss`) and the roads: every optimiser step
 draws fresh ISO 8608 realisations at several speeds, and a fixed held-out set is evaluated every
 few steps. Robust tuning: ``variants`` varies the plant - any :class:`~jaxsusp.VehicleParams` leaf,
@@ -15,16 +16,17 @@ import dataclasses
 import itertools
 from typing import Any
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import controllers
 from .._tree import param, pytree_dataclass, static
+from ..controllers.make import is_import_path, make
 from ..params import VehicleParams
 
-__all__ = ["COMFORT_METRICS", "FAMILIES", "TUNABLE", "TuningError", "NonFiniteError", "RisingLossWarning",
-           "LossWeights", "TuningProblem", "parameter_value", "start_controller", "road_speeds", "variant_cells",
-           "road_cells", "plant"]
+__all__ = ["COMFORT_METRICS", "FAMILIES", "TUNABLE", "VEHICLE_TUNABLE", "TuningError", "NonFiniteError",
+           "RisingLossWarning", "LossWeights", "TuningProblem", "parameter_value", "start_controller",
+           "tunable_names", "controller_leaf_paths", "road_speeds", "variant_cells", "road_cells", "plant"]
 
 #: the comfort axes of the loss and the ISO 2631 weighted metric of each
 COMFORT_METRICS = (("heave", "heave_acc_wk_rms"), ("pitch", "pitch_acc_we_rms"), ("roll", "roll_acc_we_rms"))
@@ -37,6 +39,8 @@ TUNABLE = {
     "lqr": ("w_acc", "w_defl", "w_tyre", "w_force"),
     "psmc": ("k1", "k0", "T", "Q", "R", "eta", "eps", "rate", "centres", "widths", "ref_hz", "groundhook"),
 }
+#: the plant's tunable fields beside a user's controller (an import-path kind)
+VEHICLE_TUNABLE = ("vehicle.c1", "vehicle.c2", "vehicle.c3", "vehicle.ks")
 
 
 class TuningError(ValueError):
@@ -80,7 +84,7 @@ class LossWeights:
 class TuningProblem:
     """Everything that defines a tuning run (static: part of the compiled programs)."""
 
-    family: str
+    family: str                       #: the controller's kind: a built-in family, or a user's import path
     names: tuple                      #: tuned parameter names
     base_vehicle: Any                 #: VehicleParams of the plant
     base_controller: Any              #: the starting controller
@@ -114,7 +118,8 @@ def parameter_value(pair, name: str):
 
     Args:
         pair: ``(vehicle, controller)``.
-        name: a name of :data:`TUNABLE` (``vehicle.<field>`` for a field of the vehicle).
+        name: a name of :data:`TUNABLE` (``vehicle.<field>`` for a field of the vehicle), or a
+            dotted path to an array leaf of the controller (``"gain"``, ``"model.c1"``).
 
     Returns:
         The parameter's value (a leaf of the vehicle or the controller, any shape).
@@ -122,41 +127,76 @@ def parameter_value(pair, name: str):
     vehicle, ctrl = pair
     if name.startswith("vehicle."):
         return getattr(vehicle, name.split(".", 1)[1])
-    return getattr(ctrl, name)
+    for part in name.split("."):
+        ctrl = getattr(ctrl, part)
+    return ctrl
 
 
-def start_controller(family: str, vehicle: VehicleParams | None = None, **overrides):
-    """The starting controller of ``family`` for the plant ``vehicle``.
+def controller_leaf_paths(controller) -> tuple:
+    """The dotted paths of a controller's array leaves, the names a user's kind may tune.
 
-    The family's factory with ``overrides`` on top of these defaults: ideal Skyhook with
-    ``c_sky = 3000``, ``u_max = 3000`` and the plant as its model; ``lqr(vehicle)``;
-    ``psmc(vehicle)``; the passive car (no overrides). A recipe's ``[controller]`` table is
-    ``overrides``, so a table that sets ``c_sky`` alone keeps the ideal form and the force limit.
+    Static fields, fields that are None and nested non-dataclass containers are left out; nested
+    parameter dataclasses (a model car) are walked (``"model.c1"``).
 
     Args:
-        family: one of :data:`FAMILIES`.
+        controller: the controller.
+
+    Returns:
+        The paths, in field order.
+    """
+    paths = []
+    for f in dataclasses.fields(controller) if dataclasses.is_dataclass(controller) else ():
+        if f.metadata.get("static", False):
+            continue
+        value = getattr(controller, f.name)
+        if dataclasses.is_dataclass(value) and not isinstance(value, type):
+            paths += [f"{f.name}.{p}" for p in controller_leaf_paths(value)]
+        elif isinstance(value, (jax.Array, np.ndarray, float, int)) and not isinstance(value, bool):
+            paths.append(f.name)
+    return tuple(paths)
+
+
+def tunable_names(kind: str, controller=None) -> tuple:
+    """The parameters a problem of ``kind`` may tune.
+
+    Args:
+        kind: a built-in family (its :data:`TUNABLE` names) or a user's import path.
+        controller: a user's kind's start controller (its array leaves, :func:`controller_leaf_paths`).
+
+    Returns:
+        The names: a user's kind's are :data:`VEHICLE_TUNABLE` and the controller's leaf paths.
+    """
+    if kind in TUNABLE:
+        return TUNABLE[kind]
+    return VEHICLE_TUNABLE + (controller_leaf_paths(controller) if controller is not None else ())
+
+
+def start_controller(family: str, vehicle: VehicleParams | None = None, *, base_dir=None, **options):
+    """The starting controller of ``family`` for the plant ``vehicle``: :func:`jaxsusp.controllers.make`.
+
+    ``make(family, vehicle, base_dir=base_dir, **options)``, the defaults of every job (the table of
+    docs/controllers.md; a recipe's ``[controller]`` table is ``options``).
+
+    Args:
+        family: the kind: one of :data:`FAMILIES` or a user's import path ``"package.module:factory"``.
         vehicle: the plant (default :meth:`VehicleParams.paper`).
-        **overrides: keyword arguments of the family's factory.
+        base_dir: the folder a user's import path is looked up in first.
+        **options: keyword arguments of the kind's factory.
 
     Returns:
         The controller.
 
     Raises:
-        ValueError: an unknown family, or overrides for the passive car.
+        ValueError: an unknown kind, or an option the built-in factory does not have (named).
+        TypeError: a user's factory's own error for an option it does not take, or its result
+            not a controller.
     """
-    vehicle = VehicleParams.paper() if vehicle is None else vehicle
-    if family == "passive":
-        if overrides:
-            raise ValueError(f"the passive family has no controller parameters (got {', '.join(sorted(overrides))}); "
-                             f"allowed: none")
-        return controllers.passive()
-    if family == "skyhook":
-        return controllers.skyhook(**{"c_sky": 3000.0, "ideal": True, "u_max": 3000.0, "model": vehicle, **overrides})
-    if family == "lqr":
-        return controllers.lqr(vehicle, **overrides)
-    if family == "psmc":
-        return controllers.psmc(vehicle, **overrides)
-    raise ValueError(f"family = {family!r}; allowed: {', '.join(FAMILIES)}")
+    return make(family, vehicle, base_dir=base_dir, **options)
+
+
+def is_kind(kind) -> bool:
+    """Whether ``kind`` names a tunable controller: one of :data:`FAMILIES` or an import path."""
+    return kind in FAMILIES or is_import_path(kind)
 
 
 def road_speeds(speeds, n: int) -> np.ndarray:

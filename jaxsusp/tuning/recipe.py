@@ -4,15 +4,17 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import re
 
 from .. import config, limits, road
 from ..config import Field, Spec
+from ..controllers.make import is_import_path, make, resolve
 from ..integrate import time_grid_problem
 from ..params import VehicleParams
 from .checks import check_problem, check_problem_memory, check_run_length, check_start, finite_numbers, fraction
 from .loss import passive_reference
-from .problem import FAMILIES, TUNABLE, LossWeights, TuningProblem, start_controller
+from .problem import FAMILIES, TUNABLE, LossWeights, TuningProblem, tunable_names
 
 __all__ = ["load_recipe", "controller_from_recipe", "problem_from_recipe", "checked_recipe_problem",
            "check_recipe_length"]
@@ -25,9 +27,18 @@ def _names(v) -> str | None:
     return f"{twice[0]!r} is listed twice; allowed: each parameter once" if twice else None
 
 
+def _kind(v) -> str | None:
+    """None for a built-in family or an import path, else the error."""
+    if v in FAMILIES or is_import_path(v):
+        return None
+    return (f"{v!r}; allowed: {', '.join(FAMILIES)}, or an import path 'package.module:factory' to a user's "
+            f"factory(car, **options)")
+
+
 _RECIPE = Spec({
     "name": Field((str,), "recipe name", default="tune"),
-    "family": Field((str,), "controller family", required=True, check=config.one_of(*FAMILIES)),
+    "kind": Field((str,), "controller kind: a family or a user's import path", check=_kind),
+    "family": Field((str,), "controller kind (a synonym of kind)", check=_kind),
     "parameters": Field((list,), "names of the tuned parameters", required=True, check=_names),
     "steps": Field((int,), "optimiser steps", default=50, check=lambda v: None if v >= 1 else f"{v} must be >= 1"),
     "learning_rate": Field((float,), "Adam learning rate", default=0.05, check=config.positive),
@@ -117,8 +128,11 @@ def load_recipe(path) -> dict:
         path: the TOML file.
 
     Returns:
-        ``tune``, ``roads``, ``loss`` (:class:`~jaxsusp.tuning.problem.LossWeights`), ``controller``,
-        ``vehicle`` and ``variants`` tables, ``path`` and ``doc`` (for errors with the line).
+        ``tune`` (its ``kind`` and ``family`` both set to the kind given), ``roads``, ``loss``
+        (:class:`~jaxsusp.tuning.problem.LossWeights`), ``controller``, ``vehicle`` and ``variants``
+        tables, ``path`` and ``doc`` (for errors with the line), ``base_dir`` (the recipe's folder,
+        where a user's kind is looked up first) and ``kind_key`` (``"kind"`` or ``"family"``, the key
+        the recipe wrote).
 
     Raises:
         jaxsusp.config.ConfigError: naming the key and its line.
@@ -130,12 +144,27 @@ def load_recipe(path) -> dict:
     if "tune" not in doc.data:
         raise doc.error((), "missing table [tune]")
     t = _RECIPE.check(doc, doc.data["tune"], ("tune",))
+    given = [k for k in ("kind", "family") if t[k] is not None]
+    if not given:
+        raise doc.error(("tune",), "missing required key 'kind' (the controller: a family or a user's import path; "
+                                   "'family' is a synonym)")
+    if len(given) == 2 and t["kind"] != t["family"]:
+        raise doc.error(("tune", "family"), f"{t['family']!r} differs from kind = {t['kind']!r}; allowed: one of "
+                                            f"the two keys (family is a synonym of kind)")
+    kind_key = given[0]
+    kind = t["kind"] = t["family"] = t[kind_key]
+    base_dir = os.path.dirname(os.path.abspath(os.fspath(path)))
+    if kind not in FAMILIES:                # a user's factory: its module found before anything else is read
+        try:
+            resolve(kind, base_dir)
+        except (ValueError, TypeError, ImportError) as e:
+            raise doc.error(("tune", kind_key), str(e)) from None
     r = _ROADS.check(doc, doc.data.get("roads", {}), ("roads",))
     w = _LOSS.check(doc, doc.data.get("loss", {}), ("loss",))
-    for n in t["parameters"]:
-        if n not in TUNABLE[t["family"]]:
-            raise doc.error(("tune", "parameters"), f"cannot tune {n!r} for {t['family']}; allowed: "
-                                                    f"{', '.join(TUNABLE[t['family']])}")
+    for n in t["parameters"] if kind in FAMILIES else ():   # a user's: checked on its start controller
+        if n not in TUNABLE[kind]:
+            raise doc.error(("tune", "parameters"), f"cannot tune {n!r} for {kind}; allowed: "
+                                                    f"{', '.join(TUNABLE[kind])}")
     for s in r["speeds"]:
         if not (isinstance(s, (int, float)) and not isinstance(s, bool) and math.isfinite(s) and s > 0):
             raise doc.error(("roads", "speeds"), f"{s!r} must be a finite number > 0 [m/s]")
@@ -162,10 +191,11 @@ def load_recipe(path) -> dict:
     if problem:
         raise doc.error(("roads", problem[0]), problem[1])
     ctrl = doc.data.get("controller", {})
-    if t["family"] == "passive" and isinstance(ctrl, dict) and ctrl:
+    if kind == "passive" and isinstance(ctrl, dict) and ctrl:
         raise doc.error(("controller", next(iter(ctrl))), "the passive family has no controller parameters; "
                                                            "allowed: no [controller] table")
-    _CONTROLLER[t["family"]].check(doc, ctrl, ("controller",))
+    # a user's factory takes any keyword arguments it declares: the factory checks them
+    _CONTROLLER.get(kind, Spec({}, allow_extra=True)).check(doc, ctrl, ("controller",))
     given = doc.data.get("vehicle", {})
     vh = _VEHICLE.check(doc, given, ("vehicle",))
     vehicle = {k: vh[k] for k in given}
@@ -182,13 +212,14 @@ def load_recipe(path) -> dict:
                                             f"{n_cells // len(r['speeds'])} plant variants; allowed: at least one "
                                             f"road per speed and variant (>= {n_cells})")
     return dict(tune=t, roads=r, loss=LossWeights(**w), controller=dict(ctrl), vehicle=vehicle, variants=variants,
-                path=str(path), doc=doc)
+                path=str(path), doc=doc, base_dir=base_dir, kind_key=kind_key)
 
 
 def controller_from_recipe(recipe: dict):
     """The vehicle and controller at the start of ``recipe``, validated; nothing is compiled.
 
-    :func:`~jaxsusp.tuning.problem.start_controller` with the ``[controller]`` table.
+    ``jaxsusp.controllers.make(kind, car, **table)`` with the ``[controller]`` table, a user's kind
+    looked up in the recipe's folder first.
 
     Args:
         recipe: from :func:`load_recipe`.
@@ -200,6 +231,7 @@ def controller_from_recipe(recipe: dict):
         jaxsusp.config.ConfigError: naming the key and its line.
     """
     doc, family, table = recipe["doc"], recipe["tune"]["family"], recipe["controller"]
+    kind_key = ("tune", recipe.get("kind_key", "family"))
     car = config.vehicle_from_table(recipe.get("vehicle", {}))
     try:
         car.validate(recipe["roads"]["dt"])
@@ -211,12 +243,25 @@ def controller_from_recipe(recipe: dict):
             raise doc.error(("vehicle", named[0]), str(e)) from None
         raise doc.error(("roads", "dt"), f"{e} for the car of the [vehicle] table") from None
     try:
-        controller = start_controller(family, car, **table)
+        controller = make(family, car, base_dir=recipe.get("base_dir"), **table)
         controller.validate()
     except (TypeError, ValueError) as e:
-        m = re.match(r"(\w+)\.(\w+)", str(e))            # "skyhook.u_max = ...": the field
+        text = " ".join(str(e).split()) or type(e).__name__
+        m = re.match(r"(\w+)\.(\w+)", text)              # "skyhook.u_max = ...": the field
         key = _controller_key(family, m.group(2), table, ("controller",)) if m else ("controller",)
-        raise doc.error(key, str(e)) from None
+        m = re.search(r"keyword argument '(\w+)'|option '(\w+)' is unknown", text)   # an option not taken
+        if m and (m.group(1) or m.group(2)) in table:
+            key = ("controller", m.group(1) or m.group(2))
+        elif text.startswith("kind = "):                  # the user's factory returned no controller
+            key = kind_key
+        raise doc.error(key, text) from None
+    if family not in FAMILIES:                              # a user's kind: its names are its leaves
+        allowed = tunable_names(family, controller)
+        for n in recipe["tune"]["parameters"]:
+            if n not in allowed:
+                raise doc.error(("tune", "parameters"), f"cannot tune {n!r} for {family}; allowed: "
+                                                        f"{', '.join(allowed)} (the controller's array leaves, by "
+                                                        f"their dotted paths, and the vehicle's)")
     for n in recipe["tune"]["parameters"]:
         try:
             check_start((n,), car, controller)

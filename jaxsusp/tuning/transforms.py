@@ -9,6 +9,7 @@ are ``p = p0 + s r`` with ``s`` the largest magnitude of ``p0``. The damper pair
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import jax
@@ -52,7 +53,7 @@ def _transformed(name: str, raw: dict, vehicle, ctrl):
         c2_0 = jnp.asarray(vehicle.c2)
         c2 = _transformed("vehicle.c2", raw, vehicle, ctrl) if "vehicle.c2" in raw else c2_0
         return c2 + (p0 - c2_0) * jax.nn.softplus(r + C0)
-    if name.split(".", 1)[-1] in UNCONSTRAINED:
+    if name.rsplit(".", 1)[-1] in UNCONSTRAINED:
         return p0 + _span(p0) * r
     return p0 * jax.nn.softplus(r + C0)
 
@@ -66,20 +67,28 @@ def apply(problem: TuningProblem, raw: dict):
 
     Returns:
         ``(vehicle, controller)`` with the tuned parameters set; a Skyhook controller's model follows the
-        plant's tuned damper.
+        plant's tuned damper (a user's controller keeps its own: tune ``model.<field>`` to move it).
     """
     vehicle, ctrl = problem.base_vehicle, problem.base_controller
     v_changes, c_changes = {}, {}
     for name in raw:
-        base = name.split(".", 1)[-1]
-        (v_changes if name.startswith("vehicle.") else c_changes)[base] = _transformed(name, raw, vehicle, ctrl)
+        if name.startswith("vehicle."):
+            v_changes[name.split(".", 1)[1]] = _transformed(name, raw, vehicle, ctrl)
+        else:
+            c_changes[name] = _transformed(name, raw, vehicle, ctrl)
     if v_changes:
         vehicle = vehicle.replace(**v_changes)
         if problem.family == "skyhook":          # the controller's model follows the plant's damper
             ctrl = ctrl.replace(model=ctrl.model.replace(**{k: v for k, v in v_changes.items()}))
-    if c_changes:
-        ctrl = ctrl.replace(**c_changes)
+    for name, value in c_changes.items():        # a dotted path: the nested field replaced
+        ctrl = _replaced(ctrl, name.split("."), value)
     return vehicle, ctrl
+
+
+def _replaced(obj, path: list, value):
+    """``obj`` with the field at ``path`` (a list of names) replaced by ``value``."""
+    inner = value if len(path) == 1 else _replaced(getattr(obj, path[0]), path[1:], value)
+    return dataclasses.replace(obj, **{path[0]: inner})
 
 
 def checked_apply(problem: TuningProblem, raw: dict, step: int):

@@ -9,9 +9,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import controllers, io
+from ..controllers.make import is_import_path, make
 from ..params import VehicleParams
 from .checks import finite_numbers
-from .problem import FAMILIES, TUNABLE, LossWeights, TuningProblem, parameter_value
+from .problem import FAMILIES, LossWeights, TuningProblem, parameter_value, tunable_names
 from .transforms import apply
 
 __all__ = ["start_configuration", "load_tuned"]
@@ -76,15 +77,19 @@ def start_configuration(problem: TuningProblem, recipe: dict | None = None) -> d
         recipe: the recipe it came from, if any.
 
     Returns:
-        Family, tuned names, every field of the start vehicle and controller, and the recipe's tables
-        (``[controller]`` as written).
+        Family and kind (the same string: a built-in family or a user's import path), tuned names,
+        every field of the start vehicle and controller, and the recipe's tables (``[controller]`` as
+        written); with a recipe also ``options`` (its ``[controller]`` table: the keyword arguments of
+        the kind's factory) and ``base_dir`` (the recipe's folder), from which :func:`load_tuned`
+        rebuilds a user's controller.
     """
-    out = dict(family=problem.family, parameters=list(problem.names), vehicle=_to_plain(problem.base_vehicle),
-               controller=_to_plain(problem.base_controller))
+    out = dict(family=problem.family, kind=problem.family, parameters=list(problem.names),
+               vehicle=_to_plain(problem.base_vehicle), controller=_to_plain(problem.base_controller))
     if recipe is not None:
         out.update(recipe_path=recipe["path"], tune=recipe["tune"], roads=recipe["roads"],
                    loss=dataclasses.asdict(recipe["loss"]), controller_table=recipe["controller"],
-                   vehicle_table=recipe.get("vehicle", {}))
+                   vehicle_table=recipe.get("vehicle", {}), options=recipe["controller"],
+                   base_dir=recipe.get("base_dir"))
     return out
 
 
@@ -92,6 +97,10 @@ def load_tuned(out_dir) -> tuple:
     """The tuned ``(vehicle, controller)`` of a ``jaxsusp tune FILE --out DIR`` run, rebuilt from
     ``DIR/tuned_parameters.json`` (its start configuration and the raw variables, through
     :func:`apply`): the same values as the run's ``res["vehicle"], res["controller"]``, validated.
+
+    A built-in family's start controller is rebuilt from its saved fields; a user's kind's from
+    the saved kind, options and folder, ``jaxsusp.controllers.make(kind, vehicle, base_dir=...,
+    **options)`` (its module looked up in the recipe's folder first, then on ``sys.path``).
 
     Args:
         out_dir: the run's output folder.
@@ -130,16 +139,19 @@ def _tuned_from_saved(saved: dict) -> tuple:
             raise ValueError(f"start_configuration.{key} is a JSON {type(start[key]).__name__}, not a "
                              f"{'string' if kind is str else 'list' if kind is list else 'object'}")
     family, names = start["family"], start["parameters"]
-    if family not in FAMILIES:
-        raise ValueError(f"start_configuration.family = {family!r}; allowed: {', '.join(FAMILIES)}")
-    bad = [n for n in names if not isinstance(n, str) or n not in TUNABLE[family]]
-    if bad or not names:
-        raise ValueError(f"start_configuration.parameters = {names!r:.80}; allowed: one or more of "
-                         f"{', '.join(TUNABLE[family])}")
+    if family not in FAMILIES and not is_import_path(family):
+        raise ValueError(f"start_configuration.family = {family!r}; allowed: {', '.join(FAMILIES)}, or a user's "
+                         f"import path 'package.module:factory'")
     vehicle = _from_plain(start["vehicle"], "start_configuration.vehicle")
-    controller = _from_plain(start["controller"], "start_configuration.controller")
     if not isinstance(vehicle, VehicleParams):
         raise ValueError(f"start_configuration.vehicle.class = {start['vehicle']['class']!r}; allowed: VehicleParams")
+    controller = (_from_plain(start["controller"], "start_configuration.controller") if family in FAMILIES
+                  else _user_start(start, family, vehicle))
+    allowed = tunable_names(family, controller)
+    bad = [n for n in names if not isinstance(n, str) or n not in allowed]
+    if bad or not names:
+        raise ValueError(f"start_configuration.parameters = {names!r:.80}; allowed: one or more of "
+                         f"{', '.join(allowed)}")
     problem = TuningProblem(family=family, names=tuple(names), base_vehicle=vehicle, base_controller=controller,
                             weights=LossWeights())
     raw = {}
@@ -155,3 +167,18 @@ def _tuned_from_saved(saved: dict) -> tuple:
         return vehicle.validate(), controller.validate()
     except (TypeError, ValueError, AttributeError) as e:
         raise ValueError(f"its tuned values are refused: {e}") from None
+
+
+def _user_start(start: dict, kind: str, vehicle: VehicleParams):
+    """A user's kind's start controller, rebuilt by :func:`jaxsusp.controllers.make` from the saved
+    options and folder; ``ValueError`` naming the key that is wrong."""
+    options, base_dir = start.get("options"), start.get("base_dir")
+    if not isinstance(options, dict):
+        raise ValueError(f"start_configuration.options is {'missing' if options is None else 'not an object'}: the "
+                         f"keyword arguments of {kind!r}, which a user's controller is rebuilt from")
+    if base_dir is not None and not isinstance(base_dir, str):
+        raise ValueError(f"start_configuration.base_dir = {base_dir!r:.60} is not a folder's path")
+    try:
+        return make(kind, vehicle, base_dir=base_dir, **options)
+    except (TypeError, ValueError, ImportError) as e:
+        raise ValueError(f"start_configuration.kind = {kind!r} cannot be rebuilt: {' '.join(str(e).split())}") from None
