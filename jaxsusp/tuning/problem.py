@@ -195,7 +195,14 @@ def start_controller(family: str, vehicle: VehicleParams | None = None, *, base_
 
 
 def is_kind(kind) -> bool:
-    """Whether ``kind`` names a tunable controller: one of :data:`FAMILIES` or an import path."""
+    """Whether ``kind`` names a tunable controller: one of :data:`FAMILIES` or an import path.
+
+    Args:
+        kind: the kind, any value.
+
+    Returns:
+        True for a family or a string of the form ``"package.module:factory"``.
+    """
     return kind in FAMILIES or is_import_path(kind)
 
 
