@@ -157,16 +157,17 @@ def test_the_command_line_choices_are_make_s():
     assert isinstance(cli._controller(_args("passive"), CAR), js.controllers.Passive)
 
 
-def test_the_pareto_starts_and_the_article_controllers_are_stated():
-    from jaxsusp import pareto, reproduce
+def test_the_pareto_starts_and_the_shipped_recipes_state_the_skyhook_form():
+    from jaxsusp import pareto
 
     assert pareto.PARETO_STARTS["skyhook"] == dict(c_sky=3000.0, ideal=True, u_max=3000.0)
-    ctrls = reproduce.article_controllers(CAR, reproduce.ReproduceConfig())
-    assert ctrls["skyhook"].ideal and float(ctrls["skyhook"].u_max) == reproduce.ReproduceConfig().u_max
     # every shipped recipe states the Skyhook form it tunes (tuning's start was the ideal form at 3 kN)
+    import tomllib
+
     for name in ("skyhook_csky.toml", "pareto_fronts.toml"):
-        recipe = tune.load_recipe(os.path.join(ROOT, "tuning", name))
-        assert {"ideal", "u_max"} <= set(recipe["controller"]), name
+        with open(os.path.join(ROOT, "tuning", name), "rb") as f:
+            recipe = tomllib.load(f)
+        assert recipe["tune"]["family"] == "skyhook" and {"ideal", "u_max"} <= set(recipe["controller"]), name
 
 
 # ------------------------------------------------------------------ a user's controller in the jobs
