@@ -7,9 +7,10 @@ declare its numbers with :func:`param` and its configuration with :func:`static`
 
 from .base import Controller, Designed, Observation, check_controller, designed, param, static
 from .lqr import LQR, lqr
+from .make import BUILT_IN, is_import_path, make
 from .passive import Passive, passive
 from .psmc import PSMC, PSMCState, psmc
 from .skyhook import Skyhook, skyhook
 
-__all__ = ["Controller", "param", "static", "check_controller", "Observation", "Designed", "designed",
-           "LQR", "lqr", "Passive", "passive", "PSMC", "PSMCState", "psmc", "Skyhook", "skyhook"]
+__all__ = ["Controller", "param", "static", "check_controller", "make", "BUILT_IN", "is_import_path", "Observation",
+           "Designed", "designed", "LQR", "lqr", "Passive", "passive", "PSMC", "PSMCState", "psmc", "Skyhook", "skyhook"]
