@@ -940,6 +940,7 @@ def _run_chunk(defn: SweepDefinition, elements, pad_to: int, history: int, group
               or k in ("diverged", "diverged_step")}
     arrays["point"] = np.array([p.index for p, _ in elements])
     arrays["realisation"] = np.array([r for _, r in elements])
+    arrays["engine"] = np.full(n, getattr(out, "engine", ""))     # "native" or "xla": which engine ran it
     return arrays
 
 
@@ -1184,6 +1185,8 @@ def summarise(defn: SweepDefinition, out_dir, files=None) -> list[dict]:
     if problem:
         raise ValueError(f"{os.path.join(out_dir, 'chunks')}: not assembled: {problem}; rerun the sweep into it "
                          f"(it computes missing chunks; --repair moves chunks that do not belong aside)")
+    for _, p in parts:            # chunks of a version that did not record the engine
+        p.setdefault("engine", np.full(p["point"].shape, ""))
     data = {k: np.concatenate([p[k] for _, p in parts]) for k in parts[0][1]}
     copies = _copies(defn)
     if copies:                        # the rows of the points copied from another (_copies)
@@ -1192,13 +1195,14 @@ def summarise(defn: SweepDefinition, out_dir, files=None) -> list[dict]:
                                          for d, m in sel.items()]) for k, v in data.items()}
     order = np.lexsort((data["realisation"], data["point"]))
     data = {k: v[order] for k, v in data.items()}
-    metric_names = [k for k in data if k not in ("point", "realisation", "diverged", "diverged_step")]
+    metric_names = [k for k in data if k not in ("point", "realisation", "diverged", "diverged_step", "engine")]
     points = {p.index: p for p in defn.points}
     rows = []
     for i in range(data["point"].size):
         p = points[int(data["point"][i])]
         rows.append(dict(**p.columns(), realisation=int(data["realisation"][i]),
-                         **{m: float(data[m][i]) for m in metric_names}, diverged=int(data["diverged"][i])))
+                         **{m: float(data[m][i]) for m in metric_names}, diverged=int(data["diverged"][i]),
+                         engine=str(data["engine"][i])))
     io.write_csv_atomic(os.path.join(out_dir, "results.csv"), rows)
     def key_hex(r):  # the realisation's road key, as jax.random.key_data words
         words = np.asarray(jax.random.key_data(jax.random.fold_in(jax.random.PRNGKey(defn.seed), r)))
@@ -1213,7 +1217,8 @@ def summarise(defn: SweepDefinition, out_dir, files=None) -> list[dict]:
     for idx, p in points.items():
         sel = data["point"] == idx
         ok = sel & (data["diverged"] == 0)
-        row = dict(**p.columns(), n=int(np.sum(ok)), n_diverged=int(np.sum(sel) - np.sum(ok)))
+        row = dict(**p.columns(), n=int(np.sum(ok)), n_diverged=int(np.sum(sel) - np.sum(ok)),
+                   engine="+".join(sorted(set(map(str, data["engine"][sel])))))
         for m in metric_names:
             v = data[m][ok]
             n = v.size

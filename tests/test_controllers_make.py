@@ -236,6 +236,7 @@ def test_a_sweep_names_a_user_controller_next_to_it(tmp_path):
     assert rows[0]["ctrl_c_gnd"] == "100;200;300;400"
     assert rows[0]["heave_acc_wk_rms_mean"] != rows[1]["heave_acc_wk_rms_mean"]
     assert os.path.isfile(tmp_path / "o" / "results.csv")
+    assert all(r["engine"] == "xla" for r in rows)      # the kernel does not know a user's controller
     # the module is part of the sweep's identity; a bad option names its line
     with open(folder / "user_controllers.py", "a") as f:
         f.write("\n# edited\n")
@@ -266,6 +267,7 @@ def test_a_user_controller_is_tuned_resumed_and_rebuilt(tmp_path):
     (folder / "r.toml").write_text(RECIPE.replace("steps = 1", "steps = 2"))    # extended: resumed from step 1
     res = tune.run_recipe(str(folder / "r.toml"), str(out), progress=False)
     assert [h["step"] for h in res["history"]] == [1, 2] and res["history"][0] == first["history"][0]
+    assert res["engine"] == json.load(open(out / "tuned_parameters.json"))["engine"] == "xla"
     saved = json.load(open(out / "tuned_parameters.json"))["start_configuration"]
     assert saved["kind"] == "user_controllers:hybrid" and saved["options"] == {"u_max": 3000.0}
     assert saved["base_dir"] == str(folder)

@@ -255,6 +255,7 @@ def test_results_do_not_depend_on_chunk_size_and_are_complete(tmp_path):
     for name in ("heave_acc_rms", "tyre_load_ratio", "heave_acc_wk_rms"):
         np.testing.assert_allclose(ra[name], rb[name], rtol=1e-12)
     assert [r["n"] for r in a] == [3] * 4
+    assert {r["engine"] for r in a} == {"native"}       # passive and skyhook: the kernel's
     for ra_row, rb_row in zip(a, b):   # equal up to the vector code's rounding at other batch sizes
         assert ra_row.keys() == rb_row.keys()
         for k, v in ra_row.items():

@@ -360,7 +360,7 @@ def test_shards_with_different_device_counts_started_together_equal_one_process(
     assert chunk_names(out) == chunk_names(one)
     for f in chunk_names(one):
         a, b = (io.load_npz(os.path.join(d, "chunks", f)) for d in (one, out))
-        assert all(np.array_equal(a[k], b[k], equal_nan=True) for k in a), f
+        assert all(np.array_equal(a[k], b[k], equal_nan=a[k].dtype.kind == "f") for k in a), f
 
 
 @pytest.mark.slow

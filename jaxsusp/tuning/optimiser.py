@@ -55,7 +55,8 @@ def tune(problem: TuningProblem, steps: int, out_dir: str | None = None, *, lear
         (train every step, validation every ``eval_every``), the validation metrics before and after,
         the gradient ``mode`` with its ``timings`` and ``mode_note``, ``stopped`` (None, or
         ``{"step", "reason"}`` where ``on_rising = "stop"`` ended the run) and ``warnings`` (the
-        messages of the run's :class:`RisingLossWarning`); with plant variants also ``before_by_variant``
+        messages of the run's :class:`RisingLossWarning`), ``engine`` (``"native"`` or ``"xla"``, the
+        engine that ran the rollouts' values); with plant variants also ``before_by_variant``
         and ``after_by_variant`` (:meth:`Tuner.validation_by_variant`).
 
     Raises:
@@ -164,7 +165,8 @@ def tune_locked(problem: TuningProblem, steps: int, out_dir, *, learning_rate, m
                           after_by_variant=tuner.validation_by_variant(state["raw"]))
     return dict(raw=state["raw"], vehicle=vehicle, controller=ctrl, history=state["history"], mode=chosen,
                 before=dict(loss=before_loss, **before), after=dict(loss=after_loss, **after),
-                timings=tuner.timings, mode_note=tuner.skipped, stopped=stopped, warnings=notes, **by_variant)
+                timings=tuner.timings, mode_note=tuner.skipped, stopped=stopped, warnings=notes, engine=tuner.engine,
+                **by_variant)
 
 
 def _streak(points: list) -> int:

@@ -56,7 +56,7 @@ def _run_recipe(recipe: dict, problem: TuningProblem, out_dir, progress: bool) -
     start = {n: np.asarray(parameter_value((problem.base_vehicle, problem.base_controller), n)).tolist()
              for n in problem.names}
     io.write_json_atomic(os.path.join(out_dir, "tuned_parameters.json"),
-                         dict(recipe=recipe["tune"]["name"], family=problem.family, mode=res["mode"],
+                         dict(recipe=recipe["tune"]["name"], family=problem.family, mode=res["mode"], engine=res["engine"],
                               mode_timings=res["timings"], mode_note=res["mode_note"], start=start,
                               tuned=tuned, raw={n: np.asarray(v).tolist() for n, v in res["raw"].items()},
                               start_configuration=start_configuration(problem, recipe),

@@ -159,6 +159,7 @@ class Tuner:
                       for m in ("reverse", "forward")}
         self.timings = None      #: seconds per gradient mode, as timed by choose_mode ('auto')
         self.skipped = None      #: why choose_mode did not try forward mode, if it did not
+        self.engine = None       #: the engine of the validation rollouts ("native" or "xla"), once run
 
     def init(self):
         """A fresh state of the run: the start, the optimiser's state and the run's identity.
@@ -184,6 +185,7 @@ class Tuner:
             ``(loss, {metric: mean over the roads})``.
         """
         loss, m = self.value(raw, self.val_stream, self.val_scale)
+        self.engine = m["engine"]          # "native" or "xla": the engine of the rollouts' values
         return float(loss), {k: float(np.nanmean(np.asarray(v))) for k, v in m.items()}
 
     def validation_by_variant(self, raw) -> list[dict]:
