@@ -72,7 +72,7 @@ template <typename T>
 static double per_car_ns(long calls, int which) {
   const int n = 5, ncp = PS_CEN + 12 * n + 8;
   HarnessRows<T> Cp(ncp * TILE), S((PSS_W + 3 * n * n) * TILE), Z((SC_N + 4) * TILE), X(NX * TILE), U(4 * TILE),
-      P(17 * TILE), a3(3 * TILE), d4(4 * TILE), v4(4 * TILE), zt4(4 * TILE), qa(4 * TILE), qb(4 * TILE);
+      P(NC * TILE), a3(3 * TILE), d4(4 * TILE), v4(4 * TILE), zt4(4 * TILE), qa(4 * TILE), qb(4 * TILE);
   HarnessRows<int32_t> fin(TILE);
   unsigned s = 12345u;
   auto u = [&s]() { s = s * 1664525u + 1013904223u; return T(s >> 8) / T(1 << 24) * T(2) - T(1); };
@@ -93,10 +93,11 @@ static double per_car_ns(long calls, int which) {
     Cp[PS_T * TILE + j] = T(0.01);
     for (int o = 0; o < 3; o++) Cp[(PS_EPS + o) * TILE + j] = T(0.05);
 #endif
-    // the car: ks kn kt c1 c2 c3 h a b 1/m 1/Iy 1/Ix 1/mu, then the tyres' static loads
-    const double car[17] = {2e4, 1e6, 2e5, 1.5e3, 2e2, 1e2, 0.75, 1.2, 1.4, 1 / 1500.0, 1 / 2500.0, 1 / 500.0,
-                            1 / 40.0, 4e3, 4e3, 4e3, 4e3};
-    for (int r = 0; r < 17; r++) P[r * TILE + j] = T(car[r]);
+    // the car: ks kn kt c1 c2 c3 h a b 1/m 1/Iy 1/Ix 1/mu, then the tyres' static loads, then (kernels with
+    // them: NC = 19) no anti-roll bars
+    const double car[19] = {2e4, 1e6, 2e5, 1.5e3, 2e2, 1e2, 0.75, 1.2, 1.4, 1 / 1500.0, 1 / 2500.0, 1 / 500.0,
+                            1 / 40.0, 4e3, 4e3, 4e3, 4e3, 0.0, 0.0};
+    for (int r = 0; r < NC; r++) P[r * TILE + j] = T(car[r]);
   }
   for (auto& v : S) v = T(0.01) * u();
   for (auto& v : X) v = T(0.01) * u();

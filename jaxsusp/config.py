@@ -274,8 +274,9 @@ def one_of(*allowed) -> Callable[[Any], str | None]:
 def vehicle_spec(*, list_ok: bool) -> Spec:
     """The ``[vehicle]`` table of sweep files and tuning recipes.
 
-    Any :class:`~jaxsusp.VehicleParams` leaf (``kn``, ``c1``, ``c2``, ``c3`` and ``actuator_tau``
-    >= 0, the rest > 0) and ``tyre_liftoff``.
+    Any :class:`~jaxsusp.VehicleParams` leaf (``kn``, ``c1``, ``c2``, ``c3``, the anti-roll bars
+    ``arb_front``, ``arb_rear`` and ``actuator_tau`` >= 0, the rest > 0:
+    :data:`~jaxsusp.params.NONNEGATIVE_FIELDS`) and ``tyre_liftoff``.
 
     Args:
       list_ok: a list is a grid axis (sweep files); False for one car (tuning recipes).
@@ -283,8 +284,8 @@ def vehicle_spec(*, list_ok: bool) -> Spec:
     Returns:
       The table's spec.
     """
+    from .params import NONNEGATIVE_FIELDS as nonneg
     from .params import VehicleParams
-    nonneg = ("kn", "c1", "c2", "c3", "actuator_tau")
     fields = {f.name: Field((float,), f"VehicleParams.{f.name}", list_ok=list_ok,
                             check=nonnegative if f.name in nonneg else positive)
               for f in dataclasses.fields(VehicleParams) if not f.metadata.get("static")}

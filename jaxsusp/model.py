@@ -25,8 +25,8 @@ from ._math import matvec, positive_or_one, signed_sqrt
 from .params import VehicleParams
 
 __all__ = ["CarState", "CarMatrices", "car_matrices", "corner_heights", "suspension_deflection",
-           "suspension_force", "tyre_force", "actuator_force", "state_derivative", "dynamics", "linearize", "modal_frequencies",
-           "energy", "N_STATES"]
+           "suspension_force", "anti_roll_force", "anti_roll_stiffness", "tyre_force", "actuator_force",
+           "state_derivative", "dynamics", "linearize", "modal_frequencies", "energy", "N_STATES"]
 
 N_STATES = 14
 
@@ -173,6 +173,49 @@ def suspension_force(p: VehicleParams, d, v, u):
             + p.c3 * signed_sqrt(v, p.damper_eps) - u)
 
 
+def anti_roll_force(p: VehicleParams, d):
+    """Force of the front and rear anti-roll bars at each corner, on the body [N].
+
+    The bar of an axle of track l, torsional stiffness k [N m/rad] (``p.arb_front``, ``p.arb_rear``), is
+    twisted by the roll of the body ``phi`` against the axle's ``phi_a = (zu_left - zu_right) / l`` (the
+    body's roll when the wheels follow their corners): ``phi - phi_a = (d_left - d_right) / l`` with the
+    deflections ``d = z_i - zu_i`` of its two corners. Its potential ``k (phi - phi_a)^2 / 2`` gives the
+    force ``f = k / l^2 (d_left - d_right)`` on the left corner and ``-f`` on the right, entering like the
+    suspension force :func:`suspension_force` (``M ddy = -P^T F`` on the body, ``+F`` on the wheels): the
+    torque ``-k (phi - phi_a)`` on the body, nothing in heave or pitch. Zero for the article's car
+    (no bars).
+
+    Computed as ``K d`` with :func:`anti_roll_stiffness` (for one car a dot product, which XLA keeps as
+    its own kernel: the suspension force's fusion is then compiled as without the bars, so the
+    article's car, ``K = 0``, gives the results it gave before the bars to the bit).
+
+    Args:
+      p: vehicle parameters (scalar or batch-last leaves).
+      d: suspension deflection [m], shape (4, ...) (FL, FR, RL, RR).
+
+    Returns:
+      The bars' forces ``[f_front, -f_front, f_rear, -f_rear]``, shape (4, ...) [N].
+    """
+    return matvec(anti_roll_stiffness(p), d)
+
+
+def anti_roll_stiffness(p: VehicleParams):
+    """The anti-roll bars as a stiffness matrix on the suspension deflections, ``F_bar = K d``.
+
+    Args:
+      p: vehicle parameters (scalar leaves, or batch-last ones with one trailing axis of size 1 or B).
+
+    Returns:
+      ``K`` [N/m], (4, 4), or (4, 4, B) for batched leaves: ``k_af / l^2 [[1, -1], [-1, 1]]`` on the
+      front corners, the same with ``k_ar`` on the rear ones (:func:`anti_roll_force` is ``K @ d``).
+    """
+    inv_l2 = 1.0 / (_single(p.l) * _single(p.l))
+    kf, kr = jnp.broadcast_arrays(_single(p.arb_front) * inv_l2, _single(p.arb_rear) * inv_l2)
+    z = jnp.zeros_like(kf)
+    return jnp.stack([jnp.stack([kf, -kf, z, z]), jnp.stack([-kf, kf, z, z]),
+                      jnp.stack([z, z, kr, -kr]), jnp.stack([z, z, -kr, kr])])
+
+
 #: width of the one-sided tyre's touch-down transition, as a fraction of the static wheel load:
 #: 1 % (~45 N, 0.2 mm of tyre deflection) keeps the contact force smooth enough for finite
 #: gradients and moves the force by at most 0.7 % of F_s, and only within 0.2 mm of lift-off
@@ -233,7 +276,8 @@ def actuator_force(p: VehicleParams, f0, command, s: float):
 
 def state_derivative(p: VehicleParams, x: CarState, u, q, mats: CarMatrices | None = None) -> CarState:
     """Time derivative of the state, eqs 1, 5, 6: body ``M ddy = -P^T F``, wheels
-    ``mu ddzu_i = F_i - kt (zu_i - q_i)`` (the tyre term is :func:`tyre_force`).
+    ``mu ddzu_i = F_i - kt (zu_i - q_i)`` (the tyre term is :func:`tyre_force`), with ``F`` the
+    suspension forces :func:`suspension_force` plus the anti-roll bars' :func:`anti_roll_force`.
 
     Args:
       p: vehicle parameters (plant).
@@ -249,7 +293,7 @@ def state_derivative(p: VehicleParams, x: CarState, u, q, mats: CarMatrices | No
     """
     mats = car_matrices(p) if mats is None else mats
     d, v = suspension_deflection(p, x, mats)
-    F = suspension_force(p, d, v, u)
+    F = suspension_force(p, d, v, u) + anti_roll_force(p, d)
     body_acc = matvec(mats.G, F)
     wheel_acc = (F + tyre_force(p, x.wheel - q, mats.static_load)) * mats.inv_mu
     return CarState(x.body_rate, x.wheel_rate, body_acc, wheel_acc)
@@ -293,7 +337,8 @@ def linearize(params: VehicleParams):
 
     The spring's cubic term and the ``c2 |v|`` and ``c3 sqrt(|v|)`` damper terms are dropped (the
     cubic has zero slope at rest; the two damper terms have no linearisation at v = 0), leaving the
-    linear spring ``ks`` and damper ``c1``. Differentiable with respect to every parameter.
+    linear spring ``ks``, damper ``c1`` and the anti-roll bars (linear: :func:`anti_roll_stiffness`).
+    Differentiable with respect to every parameter.
 
     Args:
       params: vehicle parameters with scalar leaves.
@@ -309,10 +354,12 @@ def linearize(params: VehicleParams):
     ks, c1, kt, inv_mu = params.ks, params.c1, params.kt, mats.inv_mu
     I4 = jnp.eye(4, dtype=P.dtype)
     Z = jnp.zeros
-    # suspension force F = ks (P yb - zu) + c1 (P vb - vu) - u
+    # suspension force F = ks (P yb - zu) + K_bar (P yb - zu) + c1 (P vb - vu) - u; the bars' terms
+    # added to the springs' (exact zeros without bars: the matrices are those of the car without)
+    Kb = anti_roll_stiffness(params).astype(P.dtype)
     top = jnp.concatenate([Z((7, 7), P.dtype), jnp.eye(7, dtype=P.dtype)], axis=1)
-    body = jnp.concatenate([ks * G @ P, -ks * G, c1 * G @ P, -c1 * G], axis=1)
-    wheel = inv_mu * jnp.concatenate([ks * P, -(ks + kt) * I4, c1 * P, -c1 * I4], axis=1)
+    body = jnp.concatenate([ks * G @ P + G @ (Kb @ P), -ks * G - G @ Kb, c1 * G @ P, -c1 * G], axis=1)
+    wheel = inv_mu * jnp.concatenate([ks * P + Kb @ P, -(ks + kt) * I4 - Kb, c1 * P, -c1 * I4], axis=1)
     A = jnp.concatenate([top, body, wheel], axis=0)
     B = jnp.concatenate([Z((7, 4), P.dtype), -G, -inv_mu * I4], axis=0)
     E = jnp.concatenate([Z((10, 4), P.dtype), inv_mu * kt * I4], axis=0)
@@ -344,12 +391,13 @@ def modal_frequencies(params: VehicleParams):
 
 
 def energy(p: VehicleParams, x: CarState, q, mats: CarMatrices | None = None):
-    """Mechanical energy [J] of the car: kinetic energy plus spring and tyre potential.
+    """Mechanical energy [J] of the car: kinetic energy plus spring, anti-roll bar and tyre potential.
 
     Kinetic energy of body (heave, pitch, roll) and wheels, plus the potential of the springs
-    (``ks d^2/2 + kn d^4/4``) and tyres (``kt (zu - q)^2 / 2``). With ``p.tyre_liftoff`` the tyre's
-    potential is that of the hard one-sided contact: ``kt zt^2/2`` in contact,
-    ``F_s zt - F_s^2 / (2 kt)`` in flight (the preload's work; the contact smoothing of
+    (``ks d^2/2 + kn d^4/4``), the anti-roll bars (``k (phi - phi_axle)^2 / 2`` per axle, with
+    ``phi - phi_axle = (d_left - d_right) / l``: :func:`anti_roll_force`) and tyres
+    (``kt (zu - q)^2 / 2``). With ``p.tyre_liftoff`` the tyre's potential is that of the hard one-sided
+    contact: ``kt zt^2/2`` in contact, ``F_s zt - F_s^2 / (2 kt)`` in flight (the preload's work; the contact smoothing of
     :func:`tyre_force` changes it by at most ~``w^2 / kt``, a few mJ).
 
     Args:
@@ -366,9 +414,11 @@ def energy(p: VehicleParams, x: CarState, q, mats: CarMatrices | None = None):
     dz, dth, dph = x.body_rate[0], x.body_rate[1], x.body_rate[2]
     kinetic = 0.5 * (p.m * dz**2 + p.Jy * dth**2 + p.Jx * dph**2) + 0.5 * p.mu * jnp.sum(x.wheel_rate**2, 0)
     spring = jnp.sum(0.5 * p.ks * d**2 + 0.25 * p.kn * d**4, 0)
+    twist_f, twist_r = (d[0] - d[1]) / p.l, (d[2] - d[3]) / p.l      # phi - phi_axle, front and rear
+    bars = 0.5 * p.arb_front * twist_f**2 + 0.5 * p.arb_rear * twist_r**2
     zt = x.wheel - q
     tyre = 0.5 * p.kt * zt ** 2
     if p.tyre_liftoff:
         S = _trailing(mats.static_load, zt)
         tyre = jnp.where(p.kt * zt > S, S * zt - S * S / (2 * p.kt), tyre)
-    return kinetic + spring + jnp.sum(tyre, 0)
+    return kinetic + spring + bars + jnp.sum(tyre, 0)

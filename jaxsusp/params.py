@@ -12,7 +12,17 @@ import numpy as np
 
 from ._tree import float_dtype, param, pytree_dataclass, static
 
-__all__ = ["VehicleParams", "register_step_check"]
+__all__ = ["VehicleParams", "register_step_check", "POSITIVE_FIELDS", "NONNEGATIVE_FIELDS", "ANTI_ROLL_FIELDS"]
+
+#: the fields of :class:`VehicleParams` that must be > 0, and those that must be >= 0 (the others are
+#: checked otherwise: ``tyre_liftoff`` a bool); :meth:`VehicleParams.validate` and the sweep files' and
+#: tuning recipes' ``[vehicle]`` tables (:func:`jaxsusp.config.vehicle_spec`) check these
+POSITIVE_FIELDS = ("m", "mu", "ks", "kt", "l", "Jx", "Jy", "a", "b", "g", "damper_eps")
+NONNEGATIVE_FIELDS = ("kn", "c1", "c2", "c3", "arb_front", "arb_rear", "actuator_tau")
+#: the anti-roll bars' fields, added after the article's car (default 0, no bar): the files and digests
+#: written before them (a tuned run's start configuration, a checkpoint's or Pareto point's identity) are
+#: those of the car without bars (:mod:`jaxsusp.tuning.tuned`, :func:`jaxsusp.tuning.checkpoint.digest`)
+ANTI_ROLL_FIELDS = ("arb_front", "arb_rear")
 
 
 @pytree_dataclass
@@ -42,6 +52,15 @@ class VehicleParams:
     run is not its continuation; the engine's ``simulate.rollout(..., controller_state0=, force0=)``
     continues one exactly.
 
+    ``arb_front`` and ``arb_rear`` are anti-roll bars (not in the article, whose car has none: the
+    default 0 is its car, to the bit): a torsion bar across an axle, of stiffness k [N m/rad], twisted
+    by the roll of the body against the axle's. With the axle's roll angle ``(zu_left - zu_right) / l``
+    (equal to the body's when the wheels follow their corners), the bar's torque is
+    ``k (phi - phi_axle)``, the force ``k / l^2 (d_left - d_right)`` on the left corner and its opposite
+    on the right (on the body; the reverse on the wheels), the potential ``k (phi - phi_axle)^2 / 2``
+    (:func:`jaxsusp.model.anti_roll_force`). It adds ``k`` to the roll stiffness ``ks l^2 / 2`` of the
+    axle's springs, and nothing in heave or pitch.
+
     ``damper_eps`` (static) regularises the square-root damper: ``c3 v / sqrt(|v| + eps)``
     equals the article's ``c3 sqrt(|v|) sgn(v)`` for |v| >> eps and has the finite slope
     ``c3 / sqrt(eps)`` at rest, like the bleed orifice of a real damper. Its size is set by
@@ -68,6 +87,10 @@ class VehicleParams:
     a: jax.Array = param(doc="distance from centre of mass to front axle a [m]")
     b: jax.Array = param(doc="distance from centre of mass to rear axle b [m]")
     g: jax.Array = param(doc="gravitational acceleration g [m/s^2] (static wheel loads only)")
+    arb_front: jax.Array = param(0.0, doc="front anti-roll bar's torsional stiffness k_af [N m/rad] (0: none, "
+                                          "as in the article)")
+    arb_rear: jax.Array = param(0.0, doc="rear anti-roll bar's torsional stiffness k_ar [N m/rad] (0: none, "
+                                         "as in the article)")
     actuator_tau: jax.Array | None = param(None, doc="actuator time constant tau [s] of the lag "
                                                      "tau dU/dt = U_c - U (>= 0; 0 or None: ideal)")
     damper_eps: float = static(3e-5, doc="velocity scale [m/s] below which the c3 sqrt(|v|) "
@@ -78,7 +101,8 @@ class VehicleParams:
 
     @classmethod
     def paper(cls, dtype=None) -> "VehicleParams":
-        """The article's Table 1 (the spring's k_n is given there as 1000, read as N/m^3).
+        """The article's Table 1 (the spring's k_n is given there as 1000, read as N/m^3), without
+        anti-roll bars (``arb_front = arb_rear = 0``, as the article's car).
 
         Args:
           dtype: float dtype of the leaves (default: JAX's default float).
@@ -90,7 +114,7 @@ class VehicleParams:
           ValueError: ``dtype`` not float32 or float64, or float64 with JAX's 64-bit mode off.
         """
         values = dict(m=1600.0, mu=45.0, ks=14000.0, kn=1000.0, kt=250000.0, c1=1600.0, c2=350.0,
-                      c3=350.0, l=1.5, Jx=450.0, Jy=2100.0, a=1.4, b=1.7, g=9.81)
+                      c3=350.0, l=1.5, Jx=450.0, Jy=2100.0, a=1.4, b=1.7, g=9.81, arb_front=0.0, arb_rear=0.0)
         dtype = None if dtype is None else float_dtype(dtype)
         return cls(**{k: jnp.asarray(v, dtype=dtype) for k, v in values.items()})
 
@@ -103,7 +127,8 @@ class VehicleParams:
         return self.replace(c1=self.c1 + self.c2 + self.c3 / math.sqrt(self.damper_eps))
 
     def linear(self) -> "VehicleParams":
-        """The same car with the nonlinear terms removed (k_n = c_2 = c_3 = 0).
+        """The same car with the nonlinear terms removed (k_n = c_2 = c_3 = 0); the anti-roll bars,
+        linear, are kept.
 
         This is the car :func:`jaxsusp.linearize` describes. At ride amplitudes it is under-damped
         against the plant: ``c3 sqrt(|v|)`` outweighs ``c1 v`` below |v| = (c3/c1)^2 = 4.8 cm/s
@@ -131,7 +156,7 @@ class VehicleParams:
           d_rms: RMS suspension deflection [m], >= 0 (may be traced).
 
         Returns:
-          A car with ``kn = c2 = c3 = 0`` and the equivalent ``c1`` and ``ks``.
+          A car with ``kn = c2 = c3 = 0`` and the equivalent ``c1`` and ``ks`` (the anti-roll bars kept).
 
         Raises:
           ValueError: a concrete ``v_rms`` or ``d_rms`` out of range or not finite.
@@ -175,8 +200,7 @@ class VehicleParams:
           TypeError: a field that is not a real number, or a ``tyre_liftoff`` that is not a bool.
           RuntimeError: ``dt`` given before :mod:`jaxsusp.integrate` registered its step check.
         """
-        positive = ("m", "mu", "ks", "kt", "l", "Jx", "Jy", "a", "b", "g", "damper_eps")
-        nonnegative = ("kn", "c1", "c2", "c3", "actuator_tau")
+        positive, nonnegative = POSITIVE_FIELDS, NONNEGATIVE_FIELDS
         for f in dataclasses.fields(self):
             raw = getattr(self, f.name)
             if f.name == "actuator_tau" and raw is None:

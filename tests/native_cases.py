@@ -16,6 +16,8 @@ NEEDS_KERNEL = pytest.mark.skipif(not native.available()[0], reason=f"native ker
 
 DT = 1e-3
 CAR = js.VehicleParams.paper()
+#: the article's car with front and rear anti-roll bars (different) [N m/rad]
+BARS = CAR.replace(arb_front=jnp.asarray(20000.0), arb_rear=jnp.asarray(8000.0))
 PASSIVE = js.controllers.passive()
 
 

@@ -10,6 +10,14 @@ State (article eq 9), everywhere in this module::
 Corners: 1 front-left, 2 front-right, 3 rear-left, 4 rear-right; heights positive up,
 deviations from static equilibrium (gravity cancels).
 
+Anti-roll bars (not in the article; optional keys ``arb_front``, ``arb_rear`` [N m/rad], default 0),
+written from the physics of a torsion bar: the bar of an axle is twisted by the body's roll angle
+phi against the axle's roll angle phi_axle = (zu_left - zu_right) / l (the angle of the line
+through its two wheel centres, positive raising the left wheel like phi). It stores
+k (phi - phi_axle)^2 / 2 and exerts the torque T = k (phi - phi_axle) on the axle's wheel pair,
+-T on the body: on the body as the vertical force pair -T/l at the left corner, +T/l at the right
+(a pure roll moment -T), on the wheels +T/l on the left wheel and -T/l on the right.
+
 Contents
 --------
 PAPER                       article Table 1 parameters (dict)
@@ -55,6 +63,7 @@ def rhs(t, x, p, u_fn=None, q_fn=None):
     m, mu, ks, kn, kt = p["m"], p["mu"], p["ks"], p["kn"], p["kt"]
     c1, c2, c3 = p["c1"], p["c2"], p["c3"]
     l, Jx, Jy, a, b = p["l"], p["Jx"], p["Jy"], p["a"], p["b"]
+    k_af, k_ar = p.get("arb_front", 0.0), p.get("arb_rear", 0.0)
 
     z, theta, phi = x[0], x[1], x[2]
     zu = (x[3], x[4], x[5], x[6])
@@ -84,10 +93,14 @@ def rhs(t, x, p, u_fn=None, q_fn=None):
         F[i] = F_spring + F_damper - U[i]
     F1, F2, F3, F4 = F
 
-    # body (eq 1)
+    # anti-roll bars (module docstring): torques on the wheel pairs, twisted by body against axle roll
+    T_front = k_af * (phi - (zu[0] - zu[1]) / l)
+    T_rear = k_ar * (phi - (zu[2] - zu[3]) / l)
+
+    # body (eq 1), the bars' reaction a pure roll moment -(T_front + T_rear)
     ddz = -(F1 + F2 + F3 + F4) / m
     ddtheta = (a * (F1 + F2) - b * (F3 + F4)) / Jy
-    ddphi = (l / 2) * (-F1 + F2 - F3 + F4) / Jx
+    ddphi = ((l / 2) * (-F1 + F2 - F3 + F4) - T_front - T_rear) / Jx
 
     # wheels (eqs 5-6); with p["tyre_liftoff"] the tyre is a one-sided hard contact: the
     # compressive contact force F_s - kt (zu - q) is clipped at 0 (the wheel flies)
@@ -97,7 +110,8 @@ def rhs(t, x, p, u_fn=None, q_fn=None):
         Ft = [max(Fs[i] - kt * (zu[i] - q[i]), 0.0) - Fs[i] for i in range(4)]
     else:
         Ft = [-kt * (zu[i] - q[i]) for i in range(4)]
-    ddzu = [(F[i] + Ft[i]) / mu for i in range(4)]
+    F_bar = (T_front / l, -T_front / l, T_rear / l, -T_rear / l)      # on the wheels, up positive
+    ddzu = [(F[i] + Ft[i] + F_bar[i]) / mu for i in range(4)]
 
     return np.array([dz, dtheta, dphi, dzu[0], dzu[1], dzu[2], dzu[3],
                      ddz, ddtheta, ddphi, ddzu[0], ddzu[1], ddzu[2], ddzu[3]])
@@ -198,6 +212,8 @@ def mass_stiffness_damping(p):
     Spring energy ks/2 * sum_i (T_i y_b - zu_i)^2 + kt/2 * sum_i zu_i^2 gives
     K = [[ks T'T, -ks T'], [-ks T, (ks + kt) I]] and likewise C with c1 and no tyre term.
     Written out: T'T = [[4, 2(b-a), 0], [2(b-a), 2(a^2+b^2), 0], [0, 0, l^2]].
+    An anti-roll bar's energy k/2 (g'y)^2, with the twist g'y = phi - (zu_left - zu_right)/l,
+    adds k g g' to K (g = 1 at phi, -1/l and +1/l at its axle's left and right wheel).
     """
     m, mu, ks, kt, c1 = p["m"], p["mu"], p["ks"], p["kt"], p["c1"]
     a, b, l = p["a"], p["b"], p["l"]
@@ -213,6 +229,10 @@ def mass_stiffness_damping(p):
     K[:3, 3:] = -ks * T.T
     K[3:, :3] = -ks * T
     K[3:, 3:] = (ks + kt) * np.eye(4)
+    for k_bar, left in ((p.get("arb_front", 0.0), 3), (p.get("arb_rear", 0.0), 5)):
+        g = np.zeros(7)
+        g[2], g[left], g[left + 1] = 1.0, -1.0 / l, 1.0 / l
+        K += k_bar * np.outer(g, g)
     C = np.zeros((7, 7))
     C[:3, :3] = c1 * TtT
     C[:3, 3:] = -c1 * T.T
@@ -261,7 +281,8 @@ def modal_frequencies(p):
 # ----------------------------------------------------------------------------------------
 def energy(x, p, q=None):
     """Total mechanical energy [J] for x (..., 14) and road q (..., 4) (default 0):
-    kinetic (heave, pitch, roll, 4 wheels) + ks/2 d^2 + kn/4 d^4 + kt/2 (zu - q)^2."""
+    kinetic (heave, pitch, roll, 4 wheels) + ks/2 d^2 + kn/4 d^4 + kt/2 (zu - q)^2
+    + the anti-roll bars' k/2 (phi - phi_axle)^2."""
     x = np.asarray(x, dtype=float)
     q = np.zeros(x.shape[:-1] + (4,)) if q is None else np.asarray(q, dtype=float)
     T = corner_matrix(p)
@@ -271,7 +292,10 @@ def energy(x, p, q=None):
                  + p["mu"] * np.sum(x[..., 10:14] ** 2, axis=-1))
     pot = np.sum(0.5 * p["ks"] * d ** 2 + 0.25 * p["kn"] * d ** 4
                  + 0.5 * p["kt"] * (x[..., 3:7] - q) ** 2, axis=-1)
-    return kin + pot
+    phi, l = x[..., 2], p["l"]
+    bars = (0.5 * p.get("arb_front", 0.0) * (phi - (x[..., 3] - x[..., 4]) / l) ** 2
+            + 0.5 * p.get("arb_rear", 0.0) * (phi - (x[..., 5] - x[..., 6]) / l) ** 2)
+    return kin + pot + bars
 
 
 def _corner_velocities(x, p):
@@ -321,7 +345,8 @@ def _rhs_batch(x, q, U, c):
 
 
 def rk4_rollout_numpy(p, q, dt, u=None, x0=None):
-    """Fixed-step RK4 of the full car over a batch, plain vectorised NumPy.
+    """Fixed-step RK4 of the full car over a batch, plain vectorised NumPy (the article's car: no
+    anti-roll bars, whatever ``p`` holds).
 
     q: (B, T, 4) road heights sampled at t_k = k*dt, k = 0..T-1, linearly interpolated
        inside a step (stage 2/3 use (q_k + q_{k+1})/2, stage 4 uses q_{k+1}); T-1 steps.

@@ -1,5 +1,6 @@
 """The JAX model against an independent scipy solve_ivp of the same equations (tests/reference_model.py)."""
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
@@ -43,6 +44,20 @@ def _compare(tr, x_ref, xdot_ref, rel=1e-3):
 def test_passive_body_accelerations_match_solve_ivp_on_left_bump():
     x_ref, xdot_ref = ref.solve(ref.PAPER, Q_FN, None, T)
     _compare(js.simulate(CAR, js.controllers.passive(), Q_FN(T), DT), x_ref, xdot_ref)
+
+
+def test_anti_roll_bars_match_solve_ivp_on_left_bump():
+    """Front and rear anti-roll bars (different) on the left-only bump, which rolls the car: the JAX
+    model's bar forces against the reference's torsion bars (tests/reference_model.py). The passive
+    test's road and compiled program (the bars are leaves like any other)."""
+    bars = dict(arb_front=20000.0, arb_rear=8000.0)
+    x_ref, xdot_ref = ref.solve(dict(ref.PAPER, **bars), Q_FN, None, T)
+    car = CAR.replace(**{k: jnp.asarray(v) for k, v in bars.items()})
+    _compare(js.simulate(car, js.controllers.passive(), Q_FN(T), DT), x_ref, xdot_ref)
+    # and the bars matter: the car without them rolls otherwise, by a quarter of the peak
+    none = js.simulate(CAR, js.controllers.passive(), Q_FN(T), DT)
+    roll_peak = np.max(np.abs(xdot_ref[:, 9]))
+    assert np.max(np.abs(np.asarray(none.body_accel)[:, 2] - xdot_ref[:, 9])) > 0.1 * roll_peak
 
 
 @pytest.mark.slow

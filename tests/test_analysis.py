@@ -20,14 +20,17 @@ def _match(s_discrete, s_continuous, rtol):
 
 
 def test_passive_poles_are_the_linear_model_eigenvalues():
-    A, _, _ = js.linearize(LIN)
-    poles = js.closed_loop_poles(LIN, js.controllers.passive(), 1e-3)
+    """With anti-roll bars (front and rear different): the loop's poles come from the rollout, the
+    eigenvalues from linearize, two paths the bars must both reach."""
+    lin = LIN.replace(arb_front=jnp.asarray(20000.0), arb_rear=jnp.asarray(8000.0))
+    A, _, _ = js.linearize(lin)
+    poles = js.closed_loop_poles(lin, js.controllers.passive(), 1e-3)
     assert len(poles.s) == 14 and not np.any(poles.unstable())
     # RK4 at 1 ms maps exp(A dt) to fifth order in omega dt: 1e-5 of |s| for the 12 Hz wheel hop
     _match(poles.s, np.linalg.eigvals(np.asarray(A)), rtol=1e-5)
     assert np.all(np.diff(poles.damping) >= 0)                   # least damped first
     # five steps per control period: the same poles (lambda^5 per period, the same s)
-    slow = js.closed_loop_poles(LIN, js.controllers.passive(), 1e-3, control_dt=5e-3)
+    slow = js.closed_loop_poles(lin, js.controllers.passive(), 1e-3, control_dt=5e-3)
     assert slow.control_dt == pytest.approx(5e-3)
     _match(slow.s, poles.s, rtol=1e-9)
 

@@ -11,6 +11,8 @@ import jaxsusp as js
 from jaxsusp.model import CarState, energy, state_derivative
 
 CAR = js.VehicleParams.paper()
+#: the article's car with anti-roll bars, front and rear different [N m/rad]
+BARS = CAR.replace(arb_front=jnp.asarray(20000.0), arb_rear=jnp.asarray(8000.0))
 
 
 def random_point(seed, scale=1.0):
@@ -21,18 +23,19 @@ def random_point(seed, scale=1.0):
     return jnp.asarray(x), jnp.asarray(u), jnp.asarray(q)
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_linear_limit_equals_state_space(seed):
-    lin = CAR.linear()
+@pytest.mark.parametrize("seed, car", [(0, CAR), (1, CAR), (2, CAR), (3, BARS)], ids=["0", "1", "2", "bars"])
+def test_linear_limit_equals_state_space(seed, car):
+    lin = car.linear()
     A, B, E = js.linearize(lin)
     x, u, q = random_point(seed)
     dx = js.dynamics(lin, x, u, q)
     np.testing.assert_allclose(dx, A @ x + B @ u + E @ q, rtol=1e-10, atol=1e-10)
 
 
-def test_linearisation_is_the_jacobian_at_rest():
-    lin = CAR.linear()
-    A, B, E = js.linearize(CAR)
+@pytest.mark.parametrize("car", [CAR, BARS], ids=["paper", "bars"])
+def test_linearisation_is_the_jacobian_at_rest(car):
+    lin = car.linear()
+    A, B, E = js.linearize(car)
     z14, z4 = jnp.zeros(14), jnp.zeros(4)
     np.testing.assert_allclose(jax.jacfwd(lambda x: js.dynamics(lin, x, z4, z4))(z14), A, atol=1e-9)
     np.testing.assert_allclose(jax.jacfwd(lambda u: js.dynamics(lin, z14, u, z4))(z4), B, atol=1e-12)
@@ -91,16 +94,77 @@ def test_gradients_finite_at_rest():
     assert np.all(np.isfinite(jx))
 
 
-def test_energy_balance_of_the_derivative():
-    """dE/dt = -(dissipated power) + actuator power + tyre power, checked pointwise."""
+@pytest.mark.parametrize("car", [CAR, BARS], ids=["paper", "bars"])
+def test_energy_balance_of_the_derivative(car):
+    """dE/dt = -(dissipated power) + actuator power + tyre power, checked pointwise (with anti-roll
+    bars: their force in the derivative is the gradient of their potential in the energy)."""
     x, u, q = random_point(3)
     s = CarState.from_vector(x)
-    dE = jax.jvp(lambda xv: energy(CAR, CarState.from_vector(xv), q),
-                 (x,), (js.dynamics(CAR, x, u, q),))[1]
-    d, v = js.model.suspension_deflection(CAR, s)
-    F_damp = js.model.suspension_force(CAR, 0 * d, v, 0.0)
+    dE = jax.jvp(lambda xv: energy(car, CarState.from_vector(xv), q),
+                 (x,), (js.dynamics(car, x, u, q),))[1]
+    d, v = js.model.suspension_deflection(car, s)
+    F_damp = js.model.suspension_force(car, 0 * d, v, 0.0)
     # with q held fixed, the only sources are damper dissipation and the actuator's power U*v
     np.testing.assert_allclose(dE, float(jnp.sum(-F_damp * v + u * v)), rtol=1e-10)
+
+
+def test_anti_roll_bars_are_roll_only_and_their_roll_stiffness_adds():
+    """The bars' force is the pair k / l^2 (d_left - d_right) of the module docstring, and the static
+    roll of the linear car under a roll moment M_x on the body is the roll-stiffness limit.
+
+    By left-right antisymmetry the response to M_x is z = theta = 0, zu_left = -zu_right = w per axle.
+    An axle's corner deflection is d = l phi / 2 - w; its springs (ks at +-l/2) and its bar (k on the
+    twist phi - phi_axle = 2 d / l) give the moment (ks l^2 / 2 + k) (phi - phi_axle) about the axle,
+    in series with its tyres' kt l^2 / 2 on phi_axle:
+    K_axle = S T / (S + T), S = ks l^2 / 2 + k, T = kt l^2 / 2, and the axles act in parallel on the
+    rigid body: phi = M_x / (K_front + K_rear). With rigid tyres (T -> inf) the wheels stay still and
+    the roll mode, decoupled from heave and pitch, has w^2 = (ks l^2 + k_front + k_rear) / Jx.
+    """
+    # the force: +f on the left corner, -f on the right, f = k / l^2 (d_left - d_right)
+    d = jnp.asarray([0.01, -0.002, 0.004, 0.003])
+    l2 = float(CAR.l) ** 2
+    np.testing.assert_allclose(js.model.anti_roll_force(BARS, d),
+                               [20000 / l2 * 0.012, -20000 / l2 * 0.012, 8000 / l2 * 1e-3, -8000 / l2 * 1e-3],
+                               rtol=1e-12)
+    # the linear models keep the bars
+    for model in (BARS.linear(), BARS.equivalent_linear(0.1), BARS.at_rest_slope()):
+        assert (float(model.arb_front), float(model.arb_rear)) == (20000.0, 8000.0)
+    # the static roll under a roll moment on the body: K y = f from the linearisation
+    lin = BARS.linear()
+    A, _, _ = js.linearize(lin)
+    M = np.diag([1600.0, 2100.0, 450.0] + [45.0] * 4)
+    K = -M @ np.asarray(A)[7:, :7]
+    Mx = 1000.0
+    y = np.linalg.solve(K, np.r_[0.0, 0.0, Mx, 0, 0, 0, 0])
+    ks, kt, l = 14000.0, 250000.0, 1.5
+    S = lambda k: ks * l**2 / 2 + k  # noqa: E731
+    T = kt * l**2 / 2
+    K_roll = S(20000.0) * T / (S(20000.0) + T) + S(8000.0) * T / (S(8000.0) + T)
+    np.testing.assert_allclose(y[2], Mx / K_roll, rtol=1e-12)
+    np.testing.assert_allclose(y[[0, 1]], 0.0, atol=1e-15)
+    np.testing.assert_allclose(y[[3, 5]], -y[[4, 6]], rtol=1e-12)      # antisymmetric wheels
+    # the roll mode with (nearly) rigid tyres: the bars add to the springs' ks l^2
+    f = js.modal_frequencies(lin.replace(kt=jnp.asarray(1e10)))
+    f_roll = np.sqrt((ks * l**2 + 20000.0 + 8000.0) / 450.0) / (2 * np.pi)
+    np.testing.assert_allclose(f[np.argmin(np.abs(f - f_roll))], f_roll, rtol=1e-5)
+
+
+def test_anti_roll_bars_change_nothing_in_heave_and_pitch():
+    """Left and right road inputs equal and a symmetric start: the bars are never twisted, the runs
+    with and without them are the same (and on a road that rolls the car they are not). One batch:
+    cars without and with bars, on the symmetric road and on the road it was made from."""
+    q = js.road.iso8608(jax.random.PRNGKey(2), "C", 20.0, 0.3, 1e-3)                 # (T, 4)
+    sym = q.at[:, 1].set(q[:, 0]).at[:, 3].set(q[:, 2])
+    roads = jnp.stack([sym, sym, q, q])
+    bars = jnp.asarray([0.0, 1.0, 0.0, 1.0])
+    cars = CAR.replace(arb_front=20000.0 * bars, arb_rear=8000.0 * bars)
+    x0 = jnp.zeros((4, 14)).at[:, 0].set(0.01).at[:, 1].set(-0.004).at[:, 3:5].set(0.002).at[:, 8].set(0.05)
+    tr = js.simulate(cars, js.controllers.passive(), roads, 1e-3, x0)
+    x, acc = np.asarray(tr.x), np.asarray(tr.body_accel)
+    assert np.max(np.abs(x[:2, :, 2])) < 1e-18                          # no roll, but for rounding
+    np.testing.assert_allclose(x[1], x[0], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(acc[1], acc[0], rtol=0, atol=1e-12)
+    assert np.max(np.abs(x[3, :, 2] - x[2, :, 2])) > 1e-4               # the bars act on roll
 
 
 def test_one_sided_tyre_force_is_linear_in_contact_and_the_preload_in_flight():
@@ -136,7 +200,7 @@ def test_validation_names_field(field):
         CAR.replace(**{field: jnp.asarray(-1.0)}).validate()
 
 
-@pytest.mark.parametrize("field", ["kn", "c1", "c2", "c3"])
+@pytest.mark.parametrize("field", ["kn", "c1", "c2", "c3", "arb_front", "arb_rear"])
 def test_validation_nonnegative(field):
     with pytest.raises(ValueError, match=rf"VehicleParams\.{field} = -5 .*must be >= 0"):
         CAR.replace(**{field: jnp.asarray(-5.0)}).validate()

@@ -15,7 +15,7 @@ import pytest
 
 import jaxsusp as js
 from jaxsusp import native
-from native_cases import CAR, CONTROLLERS, DT, NEEDS_KERNEL, PASSIVE, assert_close, both, roads
+from native_cases import BARS, CAR, CONTROLLERS, DT, NEEDS_KERNEL, PASSIVE, assert_close, both, roads
 
 pytestmark = NEEDS_KERNEL
 
@@ -127,6 +127,22 @@ def test_controllers_float64_match_xla_engine(name):
     assert float(np.min(np.asarray(a["force_rms"]))) > 10.0          # the law acts
     assert float(np.max(np.asarray(a["force_excess_rms"]))) > 0.1    # and the force statistics are exercised
     assert_close(a, b, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", ["passive", "psmc"])
+def test_anti_roll_bars_float64_match_xla_engine(name):
+    """Front and rear bars in the plant and, for PSMC, in its nominal model: the kernel's forces against
+    the XLA engine's, on roads whose left and right tracks differ (the shapes and options of
+    test_controllers_float64_match_xla_engine: its compiled programs). LQR's bars are in its gain, which
+    the kernel reads as it reads any gain (test_psmc.py's design-model test)."""
+    q = roads(3, 1.0, road_class="C")
+    kw = dict(warmup=0.2, travel_limit=0.02, force_limit=600.0)
+    make = {"passive": lambda car: PASSIVE, "psmc": js.controllers.psmc}[name]
+    a, b = both(q, BARS, make(BARS), **kw)
+    assert_close(a, b, rtol=1e-9, atol=1e-12)
+    # the bars act (far above the engines' 1e-9; the active laws, which fight roll, leave them less to do)
+    without = js.simulate_metrics(CAR, make(CAR), q, DT, engine="native", **kw)
+    assert np.min(np.abs(np.asarray(b["roll_acc_rms"]) / np.asarray(without["roll_acc_rms"]) - 1)) > 1e-4
 
 
 def test_psmc_road_stream_control_period_and_batched_gains():

@@ -13,7 +13,7 @@ import pytest
 
 import jaxsusp as js
 from jaxsusp import native
-from native_cases import CAR, CONTROLLERS, DT, NEEDS_KERNEL, PASSIVE, every_metric, roads
+from native_cases import BARS, CAR, CONTROLLERS, DT, NEEDS_KERNEL, PASSIVE, every_metric, roads
 
 pytestmark = NEEDS_KERNEL
 
@@ -70,6 +70,29 @@ def test_reverse_mode_is_the_kernels_adjoint_and_equals_the_xla_engines(name):
         np.testing.assert_allclose(b, a, rtol=0, atol=1e-9 * scale + 1e-300, err_msg=jax.tree_util.keystr(path))
         checked += scale > 0
     assert checked >= 8                               # the car's constants and the law's own
+
+
+@pytest.mark.parametrize("name", ["passive", "psmc"])
+def test_adjoint_of_the_anti_roll_bars_equals_the_xla_engines_forward_mode(name):
+    """The gradient with respect to the plant's bars (and ks) and, for PSMC, its nominal model's bars,
+    by the kernel's adjoint (reverse mode), against the XLA engine's JVP (forward mode of the same
+    function, with_derivatives), one tangent per leaf."""
+    q = roads(3, 0.4, road_class="C")
+    # the statistics without the filters (their adjoint does not see the bars): a smaller program
+    kw = dict(warmup=0.1, travel_limit=0.01, force_limit=300.0, weighted=False, bands=())
+    base = js.controllers.psmc(BARS) if name == "psmc" else PASSIVE
+
+    def loss(v):        # plant arb_front, arb_rear, ks; PSMC: its model's arb_front, arb_rear
+        car = BARS.replace(arb_front=v[0], arb_rear=v[1], ks=v[2])
+        ctrl = base.replace(model=base.model.replace(arb_front=v[3], arb_rear=v[4])) if name == "psmc" else base
+        return every_metric(js.simulate_metrics(car, ctrl, q, DT, **kw))
+
+    v0 = jnp.asarray([20000.0, 8000.0, 14000.0, 20000.0, 8000.0][:5 if name == "psmc" else 3])
+    assert "jaxsusp_rollout_vjp" in str(jax.make_jaxpr(jax.grad(loss))(v0))
+    adjoint = np.asarray(jax.jit(jax.grad(loss))(v0))
+    forward = np.asarray(jax.jit(jax.jacfwd(loss))(v0))
+    assert np.all(np.abs(forward) > 0)
+    np.testing.assert_allclose(adjoint, forward, rtol=1e-9)
 
 
 def test_forward_mode_and_a_differentiated_road_are_the_xla_engines():

@@ -119,6 +119,34 @@ def test_psmc_gain_is_the_stationary_point_of_the_predictive_cost():
     np.testing.assert_allclose(jax.grad(J)(u_opt), 0.0, atol=1e-10)
 
 
+def test_design_models_with_anti_roll_bars_predict_with_them():
+    """A controller whose model has anti-roll bars uses them: PSMC's nominal model F_hat adds the bars'
+    body accelerations G F_bar, so its first command moves by -K G F_bar (no saturation); LQR's design
+    model is the linearisation with the bars (the roll stiffness ks l^2 + k_front + k_rear)."""
+    from jaxsusp.controllers import Observation
+    from jaxsusp.engine.batching import batch_setup
+
+    bars = CAR.replace(arb_front=jnp.asarray(20000.0), arb_rear=jnp.asarray(8000.0))
+    x0 = jnp.zeros(14).at[2].set(0.01).at[3].set(0.002)            # rolled, a wheel up
+
+    @jax.jit
+    def first_command(ctrl):
+        _, _, c, _, x = batch_setup(CAR, ctrl, jnp.zeros((2, 4)), x0)
+        c = c.prepare()
+        obs = Observation(jnp.zeros(()), x, jnp.zeros((4, 1)), DT)
+        return c.update(c.init(obs), obs)[0][:, 0], c.gain
+
+    u_plain, K = first_command(js.controllers.psmc(CAR, u_max=None))
+    u_bars, _ = first_command(js.controllers.psmc(CAR, u_max=None, model=bars.linear()))
+    d, _ = js.model.suspension_deflection(bars, js.model.CarState.from_vector(x0))
+    dF = js.model.car_matrices(bars).G @ js.model.anti_roll_force(bars, d)
+    np.testing.assert_allclose(u_bars - u_plain, -np.asarray(K) @ np.asarray(dF), rtol=1e-9)
+    assert np.max(np.abs(np.asarray(u_bars - u_plain))) > 10.0
+    A, _, _, _ = _design_matrices(bars.linear(), 20.0, 0.01)
+    np.testing.assert_array_equal(A[:14, :14], js.linearize(bars.linear())[0])
+    np.testing.assert_allclose(A[9, 2], -(14000.0 * 1.5**2 + 28000.0) / 450.0, rtol=1e-12)
+
+
 def test_psmc_validation_names_parameter():
     with pytest.raises(ValueError, match=r"psmc\.T = -0.1 is out of range"):
         js.simulate(CAR, js.controllers.psmc(CAR, T=-0.1), jnp.zeros((11, 4)), DT)

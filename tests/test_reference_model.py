@@ -15,6 +15,8 @@ import reference_model as rm  # noqa: E402
 
 P = rm.PAPER
 SMOOTH = dict(P, kn=0.0, c2=0.0, c3=0.0)
+#: anti-roll bars, front and rear different [N m/rad] (the article's car has none)
+BARS = dict(arb_front=20000.0, arb_rear=8000.0)
 
 
 def _load_peers():
@@ -53,15 +55,18 @@ def test_modal_frequencies_in_range():
     np.testing.assert_allclose(rm.modal_frequencies(P), f)
 
 
-def test_linear_matrices_match_finite_difference_jacobian():
+@pytest.mark.parametrize("bars", [False, True])
+def test_linear_matrices_match_finite_difference_jacobian(bars):
+    """With anti-roll bars too: the bars' stiffness in K (from their energy) against their torques in rhs."""
+    smooth = dict(SMOOTH, **BARS) if bars else SMOOTH
     rng = np.random.default_rng(3)
     x0 = _random_state(rng)
     u0 = rng.uniform(-500, 500, 4)
     q0 = rng.uniform(-0.02, 0.02, 4)
-    A, B, E = rm.linear_matrices(SMOOTH)
+    A, B, E = rm.linear_matrices(smooth)
 
     def f(x, u, q):
-        return rm.rhs(0.0, x, SMOOTH, lambda t, xx: u, lambda t: q)
+        return rm.rhs(0.0, x, smooth, lambda t, xx: u, lambda t: q)
 
     def jac(g, y0, h):
         cols = []
@@ -83,7 +88,7 @@ def test_linear_matrices_match_finite_difference_jacobian():
 
 
 def test_energy_conserved_without_dampers_and_road():
-    p = dict(P, c1=0.0, c2=0.0, c3=0.0)           # nonlinear spring kept
+    p = dict(P, c1=0.0, c2=0.0, c3=0.0, **BARS)   # nonlinear spring and anti-roll bars kept
     rng = np.random.default_rng(5)
     x0 = _random_state(rng)
     t = np.linspace(0.0, 2.0, 401)

@@ -81,6 +81,8 @@ def load_results(out):
      r"x\.toml:5: vehicle\.m: 0\.0 must be > 0"),
     ("[sweep]\nrealisations = 2\nduration = 3.0\n[vehicle]\nactuator_tau = [0.0, -0.01]\n[[controller]]\nkind = 'passive'\n",
      r"x\.toml:5: vehicle\.actuator_tau: -0\.01 must be >= 0"),
+    ("[sweep]\nrealisations = 2\nduration = 3.0\n[vehicle]\narb_front = [0.0, -1.0]\n[[controller]]\nkind = 'passive'\n",
+     r"x\.toml:5: vehicle\.arb_front: -1\.0 must be >= 0"),
     ("[sweep]\nrealisations = 2\nduration = 3.0\n[vehicle]\nactuator_tau = [0.0, 0.0005]\n[[controller]]\nkind = 'passive'\n",
      r"x\.toml:5: vehicle\.actuator_tau: VehicleParams\.actuator_tau = 0\.0005 s is shorter than the time step"),
     ("[sweep]\nrealisations = 2\nduration = 3.0\n[[controller]]\nkind = 'psmc'\nk1 = [4.0, 4.0]\n",
@@ -231,16 +233,21 @@ def test_grid_expansion_of_lists_and_vectors(tmp_path):
     path = write(tmp_path, extra=textwrap.dedent("""
         [vehicle]
         m = [1280.0, 1920.0]
+        arb_rear = [0.0, 8000.0]
         [[controller]]
         kind = "psmc"
         k1 = [[4.0, 4.0, 4.0], [8.0, 8.0, 8.0]]
         R = [1e-6, 1e-6, 1e-6, 1e-6]
     """))
     d = sweep.load_sweep(path)
-    # (passive + skyhook + 2 psmc) x 1 class x 2 speeds x 2 masses
-    assert len(d.points) == 4 * 2 * 2
+    # (passive + skyhook + 2 psmc) x 1 class x 2 speeds x 2 masses x 2 rear anti-roll bars
+    assert len(d.points) == 4 * 2 * 2 * 2
     psmc = [p for p in d.points if p.kind == "psmc"]
     assert {tuple(dict(p.ctrl_params)["k1"]) for p in psmc} == {(4.0,) * 3, (8.0,) * 3}
+    # the plant's bar is in the design model of its point's controller
+    p = next(p for p in psmc if dict(p.vehicle)["arb_rear"] == 8000.0)
+    car = sweep._vehicle(p.vehicle)
+    assert float(car.arb_rear) == float(sweep._controller(p, car).model.arb_rear) == 8000.0
 
 
 # ------------------------------------------------------------------ running

@@ -15,18 +15,21 @@
 //
 // Included by rollout.cc inside its namespace, after the forward code.
 
-// Car rows with a derivative: ks kn kt c1 c2 c3 h a b 1/m 1/Jy 1/Jx 1/mu (the static wheel loads only
-// count tyre lifts, which are not differentiable).
-constexpr int NPD = 13;
+// Car rows with a derivative: ks kn kt c1 c2 c3 h a b 1/m 1/Jy 1/Jx 1/mu (rows 0 .. 12), then the anti-roll
+// bars' k_af / l^2, k_ar / l^2 (rows CAR_ARB, CAR_ARB + 1; the static wheel loads between them only count
+// tyre lifts, which are not differentiable). lp[] and LP hold them in this order, NPD rows.
+constexpr int NPD = 15, NPD_FIRST = 13;
 
 // The cotangents of the derivative's inputs (state X, forces UU; car constants into the lane's lp[])
 // from the cotangent LK of dX/dt, and LDX / LVX of the deflections D and rates V it also returns,
-// accumulated into LXO, LUO (if ACTIVE) and lp. The forward's values recomputed from X.
+// accumulated into LXO, LUO (if ACTIVE) and lp. The forward's values recomputed from X. The anti-roll
+// bars (JAXSUSP_DERIV: F_1 += fa, F_2 -= fa, fa = kaf (D_1 - D_2), the same at the rear) pass
+// LF_1 - LF_2 to fa: to kaf's lp[13] times D_1 - D_2, and to D_1 and D_2 times +-kaf.
 #define JAXSUSP_DERIV_ADJ(X, QQ, UU, LK, LDX, LVX, LXO, LUO)                                           \
   do {                                                                                                   \
     const T zf = X[0] - a * X[1], zr = X[0] + b * X[1], hp = h * X[2];                                   \
     const T vf = X[7] - a * X[8], vr = X[7] + b * X[8], hv = h * X[9];                                   \
-    T D_[4], V_[4], F_[4], Ld_[4], Lv_[4];                                                               \
+    T D_[4], V_[4], F_[4], Ld_[4], Lv_[4], LF_[4];                                                       \
     D_[0] = zf + hp - X[3]; D_[1] = zf - hp - X[4]; D_[2] = zr + hp - X[5]; D_[3] = zr - hp - X[6];      \
     V_[0] = vf + hv - X[10]; V_[1] = vf - hv - X[11]; V_[2] = vr + hv - X[12]; V_[3] = vr - hv - X[13];  \
     T rs_[4];                                                                                            \
@@ -36,6 +39,8 @@ constexpr int NPD = 13;
       F_[i_] = ks * di + kn * (di * di * di) + c1 * vi + c2 * av + c3 * (vi * rs_[i_]);                  \
       if (active) F_[i_] = F_[i_] - UU[i_];                                                              \
     }                                                                                                    \
+    const T fa_ = kaf * (D_[0] - D_[1]), ra_ = kar * (D_[2] - D_[3]);                                    \
+    F_[0] = F_[0] + fa_; F_[1] = F_[1] - fa_; F_[2] = F_[2] + ra_; F_[3] = F_[3] - ra_;                  \
     const T fF_ = F_[0] + F_[1], rF_ = F_[2] + F_[3], rl_ = -F_[0] + F_[1] - F_[2] + F_[3];              \
     lp[9] += -(F_[0] + F_[1] + F_[2] + F_[3]) * LK[7];                                                   \
     lp[10] += (a * fF_ - b * rF_) * LK[8];                                                               \
@@ -48,6 +53,7 @@ constexpr int NPD = 13;
       const T zt_ = X[3 + i_] - QQ[i_];                                                                  \
       const T LF = -im * LK[7] + (i_ < 2 ? a : -b) * ijy * LK[8] + ((i_ & 1) ? h : -h) * ijx * LK[9] +   \
                    imu * LK[10 + i_];                                                                    \
+      LF_[i_] = LF;                                                                                      \
       LXO[3 + i_] -= kt * imu * LK[10 + i_];                                                             \
       lp[2] -= zt_ * imu * LK[10 + i_];                                                                  \
       lp[12] += (F_[i_] - kt * zt_) * LK[10 + i_];                                                       \
@@ -61,6 +67,12 @@ constexpr int NPD = 13;
       lp[5] += (vi * r_) * LF;                                                                           \
       Ld_[i_] = LF * (ks + T(3) * kn * (di * di)) + LDX[i_];                                             \
       Lv_[i_] = LF * (c1 + c2 * sg + c3 * ((T(0.5) * av + E) * (r_ * r_ * r_))) + LVX[i_];               \
+    }                                                                                                    \
+    {                                                                                                    \
+      const T Lfa_ = LF_[0] - LF_[1], Lra_ = LF_[2] - LF_[3];                                            \
+      lp[13] += (D_[0] - D_[1]) * Lfa_;                                                                  \
+      lp[14] += (D_[2] - D_[3]) * Lra_;                                                                  \
+      Ld_[0] += kaf * Lfa_; Ld_[1] -= kaf * Lfa_; Ld_[2] += kar * Lra_; Ld_[3] -= kar * Lra_;            \
     }                                                                                                    \
     const T Lzf = Ld_[0] + Ld_[1], Lzr = Ld_[2] + Ld_[3], Lhp = Ld_[0] - Ld_[1] + Ld_[2] - Ld_[3];       \
     LXO[0] += Lzf + Lzr; LXO[1] += -a * Lzf + b * Lzr; LXO[2] += h * Lhp;                                \
@@ -138,7 +150,7 @@ static void sample_adj(const T* __restrict P, const T* __restrict rec, const T* 
     const T ks = P[0 * TILE + j], kn = P[1 * TILE + j], kt = P[2 * TILE + j], c1 = P[3 * TILE + j],
             c2 = P[4 * TILE + j], c3 = P[5 * TILE + j], h = P[6 * TILE + j], a = P[7 * TILE + j],
             b = P[8 * TILE + j], im = P[9 * TILE + j], ijy = P[10 * TILE + j], ijx = P[11 * TILE + j],
-            imu = P[12 * TILE + j];
+            imu = P[12 * TILE + j], kaf = P[CAR_ARB * TILE + j], kar = P[(CAR_ARB + 1) * TILE + j];
     T x[NX], u[4], q0[4], q1[4], qm[4], k1[NX], d[4], v[4];
     T lp[NPD], Lx[NX], Lk1[NX], Ld[4], Lv[4], Lu[4];
 #pragma GCC unroll 16
@@ -153,7 +165,7 @@ static void sample_adj(const T* __restrict P, const T* __restrict rec, const T* 
       Ld[i] = T(0);
       Lv[i] = T(0);
     }
-#pragma GCC unroll 13
+#pragma GCC unroll 15
     for (int i = 0; i < NPD; i++) lp[i] = T(0);
     JAXSUSP_DERIV(x, q0, u, k1, d, v);
     // ---- the statistics (tile_stats) ----
@@ -268,7 +280,7 @@ static void sample_adj(const T* __restrict P, const T* __restrict rec, const T* 
 #pragma GCC unroll 4
       for (int i = 0; i < 4; i++) LU[i * TILE + j] += Lu[i];
     }
-#pragma GCC unroll 13
+#pragma GCC unroll 15
     for (int i = 0; i < NPD; i++) LP[i * TILE + j] += lp[i];
   }
 }
@@ -382,11 +394,15 @@ static void psmc_adj(const T* __restrict Cp, const T* __restrict S0, const T* __
       ZR(A_VM + i) = v;
       const T av = std::fabs(v), sq = std::sqrt(av + meps), vsq = v / sq;
       F[i] = C(PS_KS) * d + C(PS_KN) * (d * d * d) + C(PS_C1) * v + C(PS_C2) * av + C(PS_C3) * vsq;
-      ZR(A_F + i) = F[i];
       ZR(A_SQ + i) = sq;       // for the reverse below
       ZR(A_VSQ + i) = vsq;
       ZR(A_LF + i) = T(0);
     }
+    // the model's anti-roll bars (psmc_update)
+    const T fa = C(PS_ARBF) * (ZR(A_DM) - ZR(A_DM + 1)), ra = C(PS_ARBR) * (ZR(A_DM + 2) - ZR(A_DM + 3));
+    F[0] = F[0] + fa; F[1] = F[1] - fa; F[2] = F[2] + ra; F[3] = F[3] - ra;
+#pragma GCC unroll 4
+    for (int i = 0; i < 4; i++) ZR(A_F + i) = F[i];
     // (the law's bracket itself is not needed: D, which contains it, was recorded)
 #pragma GCC unroll 3
     for (int o = 0; o < 3; o++) {
@@ -647,9 +663,13 @@ static void psmc_adj(const T* __restrict Cp, const T* __restrict S0, const T* __
       LS[(PSS_DYR + o) * TILE + j] = ldyr;
     }
   }
-  // ---- reverse: the nominal model's forces F_i(d_i, v_i) ----
+  // ---- reverse: the nominal model's forces F_i(d_i, v_i), the anti-roll bars' with them ----
 #pragma omp simd
   for (int j = 0; j < TILE; j++) {
+    const T lfa = ZR(A_LF) - ZR(A_LF + 1), lra = ZR(A_LF + 2) - ZR(A_LF + 3);
+    LC[PS_ARBF * TILE + j] += (ZR(A_DM) - ZR(A_DM + 1)) * lfa;
+    LC[PS_ARBR * TILE + j] += (ZR(A_DM + 2) - ZR(A_DM + 3)) * lra;
+    const T lbar[4] = {C(PS_ARBF) * lfa, -(C(PS_ARBF) * lfa), C(PS_ARBR) * lra, -(C(PS_ARBR) * lra)};
 #pragma GCC unroll 4
     for (int i = 0; i < 4; i++) {
       const T d = ZR(A_DM + i), v = ZR(A_VM + i), av = std::fabs(v), sq = ZR(A_SQ + i), l = ZR(A_LF + i);
@@ -658,7 +678,7 @@ static void psmc_adj(const T* __restrict Cp, const T* __restrict S0, const T* __
       LC[PS_C1 * TILE + j] += v * l;
       LC[PS_C2 * TILE + j] += av * l;
       LC[PS_C3 * TILE + j] += ZR(A_VSQ + i) * l;
-      const T ld = l * (C(PS_KS) + T(3) * C(PS_KN) * (d * d));
+      const T ld = l * (C(PS_KS) + T(3) * C(PS_KN) * (d * d)) + lbar[i];
       const T lv = l * (C(PS_C1) + C(PS_C2) * sgn_abs(v) + C(PS_C3) * ((T(0.5) * av + meps) / (sq * sq * sq)));
 #pragma GCC unroll 3
       for (int k = 0; k < 3; k++) {
@@ -776,7 +796,7 @@ struct ReplayRoad {
 
 // The adjoint of Rollout (batch-last road q (L + 1, 4, B), from step 0, the last sample included) from
 // the forward's checkpoints ckpt (L / K + 1, NCK, B) and the cotangents of its outputs: ct_x (14, B),
-// ct_acc (NA, B), ct_filt (NSEC, 2, B), ct_cst (NS, B). Returns the cotangents of x_in, car (17, B: the
+// ct_acc (NA, B), ct_filt (NSEC, 2, B), ct_cst (NS, B). Returns the cotangents of x_in, car (19, B: the
 // static loads' rows 0), acc_in, filt_in, ctl and cst_in.
 template <ffi::DataType DT>
 ffi::Error RolloutVjp(ffi::Buffer<DT> q, ffi::Buffer<DT> car, ffi::Buffer<DT> ctl, ffi::Buffer<DT> sos,
@@ -792,7 +812,7 @@ ffi::Error RolloutVjp(ffi::Buffer<DT> q, ffi::Buffer<DT> car, ffi::Buffer<DT> ct
   const auto qd = q.dimensions();
   if (!(road_tracks == 0 || road_tracks == 2 || road_tracks == 4) || qd.size() != 3 ||
       qd[1] != (road_tracks == 2 ? 2 : 4) || car.dimensions().size() != 2 || car.dimensions()[0] != NC)
-    return ffi::Error::InvalidArgument("adjoint: q (L + 1, 4, B) or tracks (L + 1, 2 or 4, B), car (17, B)");
+    return ffi::Error::InvalidArgument("adjoint: q (L + 1, 4, B) or tracks (L + 1, 2 or 4, B), car (19, B)");
   const int64_t B = car.dimensions()[1], L = qd[0] - 1;
   if (road_tracks == 2) {
     if (rconst.dimensions().size() != 2 || rconst.dimensions()[0] != 3 || rconst.dimensions()[1] != B ||
@@ -908,9 +928,11 @@ ffi::Error RolloutVjp(ffi::Buffer<DT> q, ffi::Buffer<DT> car, ffi::Buffer<DT> ct
           for (int j = 0; j < n; j++) dst[r * B + lo + j] = src[r * TILE + j];
       };
       store(lx0->typed_data(), LX.data(), NX);
-      store(lcar->typed_data(), LP.data(), NPD);
-      for (int r = NPD; r < NC; r++)
+      // LP's rows: the car's rows 0 .. NPD_FIRST - 1, then its anti-roll bars' (CAR_ARB ...); the static loads' 0
+      store(lcar->typed_data(), LP.data(), NPD_FIRST);
+      for (int r = NPD_FIRST; r < CAR_ARB; r++)
         for (int j = 0; j < n; j++) lcar->typed_data()[r * B + lo + j] = T(0);
+      store(lcar->typed_data() + CAR_ARB * B, LP.data() + NPD_FIRST * TILE, NPD - NPD_FIRST);
       store(lacc0->typed_data(), LA.data(), NA);
       store(lfilt0->typed_data(), LFl.data(), 2 * NSEC);
       store(lctl->typed_data(), LC.data(), std::max<int64_t>(NCP, 1));

@@ -4,7 +4,8 @@
 // The same equations and statistics as the library's XLA engine, to rounding (jaxsusp.simulate.rollout with
 // jaxsusp.streaming.streaming_summary's update, for the ideal actuator and the two-sided tyre): classical RK4
 // with the road linear inside the step and the force held over the control period, the nonlinear spring
-// ks d + kn d^3 and the damper c1 v + c2 |v| + c3 v / sqrt(|v| + eps) of eqs 2-4; the controllers' laws of
+// ks d + kn d^3 and the damper c1 v + c2 |v| + c3 v / sqrt(|v| + eps) of eqs 2-4, the anti-roll bars'
+// forces k / l^2 (d_left - d_right) (jaxsusp.model.anti_roll_force); the controllers' laws of
 // jaxsusp/controllers (skyhook.py, lqr.py, psmc.py with fuzzy.py); and, at every sample, the running sums of
 // squares and peaks, the tyre lift count, the travel excess, the actuator force statistics, the divergence
 // flag and any number of biquad cascades (ISO 2631-1 weightings, band filters; Direct Form II transposed).
@@ -18,8 +19,9 @@
 // in the calling thread's floating-point mode (XLA flushes denormals), so a car's result does not
 // depend on where it sits in the batch or on the thread count: such runs agree bit for bit.
 //
-// Layout: batch last. q (L + 1, 4, B) the road at steps start .. start + L; x (14, B); car (17, B):
-// ks kn kt c1 c2 c3 h a b 1/m 1/Jy 1/Jx 1/mu and the four static wheel loads; acc (NA, B) the
+// Layout: batch last. q (L + 1, 4, B) the road at steps start .. start + L; x (14, B); car (19, B):
+// ks kn kt c1 c2 c3 h a b 1/m 1/Jy 1/Jx 1/mu, the four static wheel loads, then the front and rear
+// anti-roll bars' k_af / l^2 and k_ar / l^2 (rows CAR_ARB, CAR_ARB + 1); acc (NA, B) the
 // accumulator rows (see native.py: ROWS); filt (NSEC, 2, B) the cascades' registers; bad (B) the
 // first diverged step or -1; ctl (NCP, B) the controller's constants and cst (NS, B) its state
 // (layouts below and in native.py). sos (NSEC, 5): b0 b1 b2 a1 a2 per section (a0 = 1); chains (NCH, 4)
@@ -74,7 +76,9 @@ struct LineAllocator {
 };
 template <typename T>
 using Rows = std::vector<T, LineAllocator<T>>;
-constexpr int NX = 14, NC = 17;
+constexpr int NX = 14, NC = 19;
+// the car's rows of the anti-roll bars' stiffness k / l^2 [N/m], front then rear (after the static loads)
+constexpr int CAR_ARB = 17;
 // accumulator rows (keep in step with native.py)
 constexpr int SQ = 0, PK = 3, D_SQ = 6, D_PK = 10, ZT_SQ = 14, ZT_PK = 18, LIFT = 22, TRAVEL = 26, U_SQ = 30,
               U_PK = 31, PWR = 32, DU_SQ = 33, U_PREV = 34, FORCE_EX = 38, N_FIXED = 39;
@@ -85,18 +89,21 @@ constexpr int SK_P = 0, SK_CSKY = 12, SK_C1 = 13, SK_UMAX = 14, SK_N = 15;
 // LQR's: the gain (4, 18) on [x, q], u_max
 constexpr int LQ_K = 0, LQ_UMAX = 72, LQ_N = 73;
 // PSMC's: K (4, 3), (P'P)^-1 P' (3, 4), the model's P (4, 3) and G (3, 4), k1, k0, eta, 1 / eps (3 each),
-// 1 / T, lambda_mu, M0, omega_ref, zeta_ref, c_g, u_max, the model's ks kn c1 c2 c3, then the centres and
-// the reciprocal widths (3, 2, n_mf) each. Its state: int(e), y_r, dy_r (3 each), then the weights (3, n_mf^2).
+// 1 / T, lambda_mu, M0, omega_ref, zeta_ref, c_g, u_max, the model's ks kn c1 c2 c3 and its anti-roll bars'
+// k_af / l^2, k_ar / l^2, then the centres and the reciprocal widths (3, 2, n_mf) each. Its state: int(e),
+// y_r, dy_r (3 each), then the weights (3, n_mf^2).
 constexpr int PS_K = 0, PS_PINV = 12, PS_PM = 24, PS_GM = 36, PS_K1 = 48, PS_K0 = 51, PS_ETA = 54, PS_IEPS = 57,
               PS_IT = 60, PS_RATE = 61, PS_M0 = 62, PS_OM = 63, PS_ZETA = 64, PS_GH = 65, PS_UMAX = 66,
-              PS_KS = 67, PS_KN = 68, PS_C1 = 69, PS_C2 = 70, PS_C3 = 71, PS_CEN = 72;
+              PS_KS = 67, PS_KN = 68, PS_C1 = 69, PS_C2 = 70, PS_C3 = 71, PS_ARBF = 72, PS_ARBR = 73,
+              PS_CEN = 74;
 constexpr int PSS_INT = 0, PSS_YR = 3, PSS_DYR = 6, PSS_W = 9;
 constexpr int MAX_MF = 9;
 
 // dx/dt of the car at state X with road QQ and actuator forces UU (ACTIVE) into K, the suspension
-// deflections into D and their rates into V. A macro, not a function: GCC vectorises the lane loop
-// only while these small arrays are never passed by address (then they become registers); a function,
-// even inlined, keeps them in memory.
+// deflections into D and their rates into V; the anti-roll bars' k / l^2 are kaf and kar (their forces
+// added to the suspension forces after the actuators', as jaxsusp.model.state_derivative adds them). A
+// macro, not a function: GCC vectorises the lane loop only while these small arrays are never passed by
+// address (then they become registers); a function, even inlined, keeps them in memory.
 #define JAXSUSP_DERIV(X, QQ, UU, K, D, V)                                                                 \
   do {                                                                                                   \
     const T zf = X[0] - a * X[1], zr = X[0] + b * X[1], hp = h * X[2];                                   \
@@ -108,6 +115,10 @@ constexpr int MAX_MF = 9;
       const T di = D[i_], vi = V[i_], av = std::fabs(vi);                                                \
       F_[i_] = ks * di + kn * (di * di * di) + c1 * vi + c2 * av + c3 * (vi / std::sqrt(av + E));        \
       if (active) F_[i_] = F_[i_] - UU[i_];                                                              \
+    }                                                                                                    \
+    {                                                                                                    \
+      const T fa_ = kaf * (D[0] - D[1]), ra_ = kar * (D[2] - D[3]);                                      \
+      F_[0] = F_[0] + fa_; F_[1] = F_[1] - fa_; F_[2] = F_[2] + ra_; F_[3] = F_[3] - ra_;                \
     }                                                                                                    \
     _Pragma("GCC unroll 7") for (int i_ = 0; i_ < 7; i_++) K[i_] = X[7 + i_];                            \
     K[7] = -(F_[0] + F_[1] + F_[2] + F_[3]) * im;                                                        \
@@ -441,7 +452,7 @@ static void road_next(const RoadTile<T>& r, int64_t m, T* __restrict qb) {
 // Their constants Cp are rows of TILE lanes. With `uni` (every lane's constants equal, the usual case of
 // one controller over many roads: Tile::set_uniform checks each tile once as it is loaded) every lane
 // reads lane 0's, which the compiler broadcasts once per row instead of streaming the rows through the
-// cache: PSMC's 132 rows are 68 KB per float64 tile, more than the core's L1 data cache. The same
+// cache: PSMC's 134 rows are 69 KB per float64 tile, more than the core's L1 data cache. The same
 // values, the same results.
 #define JAXSUSP_CJ (uni ? 0 : j)
 
@@ -727,7 +738,8 @@ static void psmc_fuzzy5(const T* __restrict Cp, T* __restrict S, T* __restrict S
 }
 
 // PSMC (psmc.py: PSMC.update, fuzzy.py). The nominal model's suspension forces in one lane loop per
-// corner (to the SC_M rows, free until the fuzzy system runs), the sliding variable and the predictive
+// corner (to the SC_M rows, free until the fuzzy system runs; its deflections to the next four, for the
+// anti-roll bars' forces added in a loop of their own), the sliding variable and the predictive
 // law in one per output, then the fuzzy system. The short loops are what makes them fast: fused into
 // one lane loop of some 300 instructions (more than the core's reorder window), the square roots' and
 // divisions' latencies were not hidden behind the next lanes' work, and this function (without the
@@ -738,7 +750,7 @@ template <typename T, bool lowpass, bool sat, bool uni>
 static void psmc_update(const T* __restrict Cp, T* __restrict S, T* __restrict So, const T* __restrict X,
                         T* __restrict U, T* __restrict Z, T* __restrict M, int n, T hc, T meps) {
   T* Sn = So ? So : S;
-  // the nominal model's suspension forces F(d, v), U = 0, to SC_M + corner
+  // the nominal model's suspension forces F(d, v), U = 0, to SC_M + corner, its deflections to SC_M + 4 + corner
   for (int i = 0; i < 4; i++) {
 #pragma omp simd
     for (int j = 0; j < TILE; j++) {
@@ -754,7 +766,19 @@ static void psmc_update(const T* __restrict Cp, T* __restrict S, T* __restrict S
       Z[(SC_M + i) * TILE + j] = Cp[PS_KS * TILE + JAXSUSP_CJ] * d + Cp[PS_KN * TILE + JAXSUSP_CJ] * (d * d * d) +
                                  Cp[PS_C1 * TILE + JAXSUSP_CJ] * v + Cp[PS_C2 * TILE + JAXSUSP_CJ] * av +
                                  Cp[PS_C3 * TILE + JAXSUSP_CJ] * (v / std::sqrt(av + meps));
+      Z[(SC_M + 4 + i) * TILE + j] = d;
     }
+  }
+  // the model's anti-roll bars: k_af / l^2 (d_1 - d_2) on the front corners, k_ar / l^2 (d_3 - d_4) on the rear
+#pragma omp simd
+  for (int j = 0; j < TILE; j++) {
+    const T* dm = Z + (SC_M + 4) * TILE + j;
+    const T fa = Cp[PS_ARBF * TILE + JAXSUSP_CJ] * (dm[0] - dm[TILE]);
+    const T ra = Cp[PS_ARBR * TILE + JAXSUSP_CJ] * (dm[2 * TILE] - dm[3 * TILE]);
+    Z[SC_M * TILE + j] = Z[SC_M * TILE + j] + fa;
+    Z[(SC_M + 1) * TILE + j] = Z[(SC_M + 1) * TILE + j] - fa;
+    Z[(SC_M + 2) * TILE + j] = Z[(SC_M + 2) * TILE + j] + ra;
+    Z[(SC_M + 3) * TILE + j] = Z[(SC_M + 3) * TILE + j] - ra;
   }
   const T* Fr = Z + SC_M * TILE;
   for (int o = 0; o < 3; o++) {
@@ -830,7 +854,7 @@ static inline void tile_sample(const T* __restrict P, T* __restrict X, const T* 
     const T ks = P[0 * TILE + j], kn = P[1 * TILE + j], kt = P[2 * TILE + j], c1 = P[3 * TILE + j],
             c2 = P[4 * TILE + j], c3 = P[5 * TILE + j], h = P[6 * TILE + j], a = P[7 * TILE + j],
             b = P[8 * TILE + j], im = P[9 * TILE + j], ijy = P[10 * TILE + j], ijx = P[11 * TILE + j],
-            imu = P[12 * TILE + j];
+            imu = P[12 * TILE + j], kaf = P[CAR_ARB * TILE + j], kar = P[(CAR_ARB + 1) * TILE + j];
     T x[NX], y[NX], k1[NX], k2[NX], k3[NX], k4[NX], d[4], v[4], u[4];
     T q0[4], qm[4], q1[4];
 #pragma GCC unroll 16

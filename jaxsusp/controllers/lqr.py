@@ -11,6 +11,7 @@ deflections (``zu_i - q_i``) and the forces, each normalised by a reference scal
 1 rad/s^2, the travel limit, the tyre deflection of a third of the static load, the force limit),
 so the weights are dimensionless. Accelerations depend on U, so the cost has a cross term.
 
+The design model is :func:`jaxsusp.linearize` of the controller's car (its anti-roll bars included).
 The Riccati equation is solved in JAX by Newton-Kleinman iteration (each step a Lyapunov equation
 solved as a Kronecker-product linear system), started from the passive car (stable), so the gain
 is differentiable with respect to every weight and vehicle parameter.

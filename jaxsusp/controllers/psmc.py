@@ -8,10 +8,11 @@ and the sliding variable (eq 22, rho = 2) ``sigma = de + k1 e + k0 int(e)``, the
 
     u_P = -K [sigma/T + F_hat(x) + Z_k - ddy_r],   K = (T^2 G'QG + R)^-1 T^2 G'Q,   Z_k = k1 de + k0 e
 
-with ``F_hat`` the controller's *nominal* model (by default only the linear spring and damper and
-the nominal masses). The mismatch is learnt by a fuzzy system per output (two inputs ``e_i,
-de_i``, 5 Gaussian memberships each, 25 rules, eqs 27-32) with the projected adaptive law (eqs 34,
-37), and a robust term with a boundary layer (eq 49 with ``sat`` instead of ``sign``)::
+with ``F_hat`` the controller's *nominal* model (by default only the linear spring and damper, the
+anti-roll bars of the car it is built for and the nominal masses). The mismatch is learnt by a fuzzy
+system per output (two inputs ``e_i, de_i``, 5 Gaussian memberships each, 25 rules, eqs 27-32) with
+the projected adaptive law (eqs 34, 37), and a robust term with a boundary layer (eq 49 with ``sat``
+instead of ``sign``)::
 
     u_A = -K [D_hat + eta sat(sigma / eps)],   u = clip(u_P + u_A, -U_max, U_max)      (eq 50)
 
@@ -44,7 +45,7 @@ import numpy as np
 
 from .._math import matvec, positive_or_one, saturate
 from .._tree import param, pytree_dataclass, static
-from ..model import actuator_force, car_matrices, suspension_deflection, suspension_force
+from ..model import actuator_force, anti_roll_force, car_matrices, suspension_deflection, suspension_force
 from ..params import VehicleParams
 from . import fuzzy
 from .base import Controller, Observation, check_model, check_positive, per_car, real_array, with_model_lag
@@ -176,12 +177,13 @@ class PSMC(Controller):
         int_e = state.int_e + h * e
         sigma = de + self.k1 * e + self.k0 * int_e
         Zk = self.k1 * de + self.k0 * e
-        # nominal model: body accelerations of the passive car F_hat(x) (no actuator force); with
-        # a lagging actuator, plus the share (1 - a) of its present force that persists over T
+        # nominal model: body accelerations of the passive car F_hat(x) (no actuator force), its
+        # anti-roll bars included; with a lagging actuator, plus the share (1 - a) of its present
+        # force that persists over T
         d, v = suspension_deflection(self.model, x, mats)
         lagging = self.model.actuator_tau is not None
         persisting = (1.0 - lag_factor(self.model.actuator_tau, self.T)) * state.force if lagging else 0.0
-        F_hat = matvec(mats.G, suspension_force(self.model, d, v, persisting))
+        F_hat = matvec(mats.G, suspension_force(self.model, d, v, persisting) + anti_roll_force(self.model, d))
         # optional groundhook U_g = c_g dzu: damps wheel hop, which the law itself undamps by
         # cancelling the suspension forces. Added after the optimisation on purpose: inside the
         # prediction the optimiser would cancel its effect on the body and with it the damping
@@ -250,10 +252,10 @@ def psmc(params: VehicleParams | None = None, **overrides) -> PSMC:
 
     Args:
       params: the car the controller is designed for (default :meth:`VehicleParams.paper`); the
-        controller's internal model is ``params.linear()`` (linear spring and damper, nominal
-        masses: it does not know k_n, c_2, c_3). Pass ``model=...`` to give it a mass or stiffness
-        error instead. The model keeps the car's ``actuator_tau``, so on a car with lagging
-        actuators the prediction includes the lag (module docstring);
+        controller's internal model is ``params.linear()`` (linear spring and damper, the car's
+        anti-roll bars, nominal masses: it does not know k_n, c_2, c_3). Pass ``model=...`` to give
+        it a mass or stiffness error instead. The model keeps the car's ``actuator_tau``, so on a car
+        with lagging actuators the prediction includes the lag (module docstring);
         ``model_actuator_tau=None`` (or 0) gives the article's law, which assumes that every
         command is delivered at once, and any other value a lag the controller assumes [s]
         (``"car"``, the default: the car's).

@@ -121,7 +121,8 @@ def _controller_rows(controller, params, x0, q0, dt_control: float, B: int, dtyp
         rows(1 / jnp.asarray(c.T, dtype), ()),
         rows(c.rate, ()), rows(c.M0, ()), rows(om, ()), rows(c.ref_zeta, ()), rows(c.groundhook, ()),
         u_max(c), rows(model.ks, ()), rows(model.kn, ()), rows(model.c1, ()), rows(model.c2, ()),
-        rows(model.c3, ()), rows(c.centres, (3, 2, n)), rows(1 / jnp.asarray(c.widths, dtype), (3, 2, n))])
+        rows(model.c3, ()), *(rows(k, ()) for k in _bar_rows(model)),
+        rows(c.centres, (3, 2, n)), rows(1 / jnp.asarray(c.widths, dtype), (3, 2, n))])
     st = c.init(Observation(jnp.zeros((), dtype), x0, q0, dt_control))
     state = jnp.concatenate([rows(st.int_e, (3,)), rows(st.y_r, (3,)), rows(st.dy_r, (3,)),
                              rows(st.w, (3, n * n))])
@@ -129,14 +130,23 @@ def _controller_rows(controller, params, x0, q0, dt_control: float, B: int, dtyp
     return kind, ctl, state, flags, n, float(model.damper_eps)
 
 
+def _bar_rows(p):
+    """The anti-roll bars' stiffness at the corners, ``(k_af / l^2, k_ar / l^2)`` [N/m], as
+    :func:`jaxsusp.model.anti_roll_force` computes them."""
+    inv_l2 = 1.0 / (p.l * p.l)
+    return p.arb_front * inv_l2, p.arb_rear * inv_l2
+
+
 def _car_rows(params, B: int, dtype):
-    """The per-car constants (17, B) of the kernel: ks kn kt c1 c2 c3 l/2 a b 1/m 1/Jy 1/Jx 1/mu F_s1..4."""
+    """The per-car constants (19, B) of the kernel: ks kn kt c1 c2 c3 l/2 a b 1/m 1/Jy 1/Jx 1/mu F_s1..4, then
+    the anti-roll bars' k_af / l^2 and k_ar / l^2 (rollout.cc: CAR_ARB)."""
     row = lambda v: jnp.broadcast_to(jnp.asarray(v, dtype), (B,))  # noqa: E731
     p = params
     rows = [p.ks, p.kn, p.kt, p.c1, p.c2, p.c3, p.l / 2, p.a, p.b, 1 / p.m, 1 / p.Jy, 1 / p.Jx, 1 / p.mu]
     static = jnp.asarray(p.static_wheel_load(), dtype)
     static = jnp.broadcast_to(static.reshape((4, -1)), (4, B))     # (4,) for an unbatched car
-    return jnp.concatenate([jnp.stack([row(v) for v in rows]), static], 0)
+    bars = jnp.stack([row(k) for k in _bar_rows(p)])
+    return jnp.concatenate([jnp.stack([row(v) for v in rows]), static, bars], 0)
 
 
 def filter_bank(dt: float, weighted: bool, bands):
