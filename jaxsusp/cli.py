@@ -349,9 +349,9 @@ CONTROLLERS = ("passive", "skyhook", "skyhook-ideal", "psmc", "lqr")
 DEFAULT_C_SKY = 3000.0  #: --c-sky of ``simulate`` when not given [N s/m]
 
 _SIMULATE_DESCRIPTION = """\
-Simulate one case: the article's car (VehicleParams.paper()) on an ISO 8608 random road under one
-controller, with fixed-step RK4. Prints the standard metrics (jaxsusp.metrics.summary) and writes
-to --out:
+Simulate one case: the article's car (VehicleParams.paper(), with anti-roll bars if asked) on an ISO
+8608 random road under one controller, with fixed-step RK4. Prints the standard metrics
+(jaxsusp.metrics.summary) and writes to --out:
   metrics.csv         one row: the case parameters and every metric
   time_histories.png  body accelerations, suspension and tyre deflections, actuator forces
   case.json           the inputs, the car's parameters, package versions, timings
@@ -381,11 +381,27 @@ def _add_controller_arguments(p) -> None:
                         "(active controllers only: an error with passive; default: unlimited for skyhook, 3000 for psmc and lqr)")
 
 
+def _add_bar_arguments(g) -> None:
+    """The anti-roll bars' options of the car (VehicleParams.arb_front, arb_rear) into the group ``g``."""
+    for axle in ("front", "rear"):
+        g.add_argument(f"--arb-{axle}", type=nonnegative("N m/rad"), default=0.0, metavar="NM_RAD",
+                       help=f"{axle} anti-roll bar's torsional stiffness [N m/rad], >= 0 (VehicleParams.arb_{axle}; "
+                            f"it adds to the axle's roll stiffness ks l^2/2); default: 0, none, as the article's car")
+
+
+def _with_bars(params, args, dtype=None):
+    """``params`` with the anti-roll bars of ``--arb-front`` and ``--arb-rear``."""
+    import jax.numpy as jnp
+
+    return params.replace(arb_front=jnp.asarray(args.arb_front, dtype), arb_rear=jnp.asarray(args.arb_rear, dtype))
+
+
 def _args_simulate(p) -> None:
     from .limits import DT_MIN
 
     _add_controller_arguments(p)
     g = p.add_argument_group("vehicle (the article's Table 1)")
+    _add_bar_arguments(g)
     g.add_argument("--tyre-liftoff", action="store_true",
                    help="a tyre that can leave the road (one-sided contact; VehicleParams.tyre_liftoff); "
                         "default: the article's linear two-sided tyre, which pulls a thrown wheel back "
@@ -500,7 +516,7 @@ def _cmd_simulate(args) -> int:
     problem = time_grid_problem(args.duration, args.dt, args.warmup, args.control_dt)
     if problem:
         raise CLIError(f"argument --{problem[0].replace('_', '-')}: {problem[1]}")
-    params = js.VehicleParams.paper(dtype=dtype).replace(tyre_liftoff=args.tyre_liftoff)
+    params = _with_bars(js.VehicleParams.paper(dtype=dtype).replace(tyre_liftoff=args.tyre_liftoff), args, dtype)
     if args.actuator_tau is not None:
         params = params.replace(actuator_tau=jax.numpy.asarray(args.actuator_tau, dtype))
     params = _validate_car(params, args.dt)
@@ -513,10 +529,11 @@ def _cmd_simulate(args) -> int:
             "gd_n0": gd_n0(args.road_class), "speed": args.speed, "duration": args.duration,
             "dt": args.dt, "control_dt": args.control_dt if args.control_dt else args.dt,
             "seed": args.seed, "layout": args.layout, "warmup": args.warmup, "tyre_liftoff": args.tyre_liftoff,
-            "actuator_tau": args.actuator_tau,
+            "actuator_tau": args.actuator_tau, "arb_front": args.arb_front, "arb_rear": args.arb_rear,
             "dtype": args.precision, "road_dtype": "float64"}
     case_units = {"c_sky": "N s/m", "u_max": "N", "gd_n0": "m^3", "speed": "m/s", "duration": "s",
-                  "dt": "s", "control_dt": "s", "warmup": "s", "actuator_tau": "s"}
+                  "dt": "s", "control_dt": "s", "warmup": "s", "actuator_tau": "s", "arb_front": "N m/rad",
+                  "arb_rear": "N m/rad"}
     road_name = (f"class {args.road_class}" if isinstance(args.road_class, str)
                  else f"Gd(n0) = {args.road_class:g} m^3")
     names = ["generating the road", f"simulating {args.controller} (compile + run)",
@@ -667,6 +684,7 @@ stopped. Writes DIR/results.csv (one row per grid point x realisation), DIR/summ
 def _args_poles(p) -> None:
     _add_controller_arguments(p)
     g = p.add_argument_group("car and loop")
+    _add_bar_arguments(g)
     g.add_argument("--actuator-tau", type=nonnegative("s"), default=None, metavar="S",
                    help="actuator time constant [s] of a first-order lag, 0 or >= --dt (active controllers "
                         "only; psmc and lqr are designed for it); default: the article's ideal actuator")
@@ -697,7 +715,7 @@ def _cmd_poles(args) -> int:
     problem = control_dt_problem(args.dt, args.control_dt)
     if problem:
         raise CLIError(f"argument --control-dt: {problem}")
-    params = js.VehicleParams.paper()
+    params = _with_bars(js.VehicleParams.paper(), args)
     if args.actuator_tau is not None:
         params = params.replace(actuator_tau=jax.numpy.asarray(args.actuator_tau))
     params = _validate_car(params, args.dt)

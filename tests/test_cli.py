@@ -111,10 +111,12 @@ def test_simulate_float32_same_road_as_float64(simulated, tmp_path):
 
 
 def test_simulate_passive_independent_gd_number(tmp_path):
-    rc, stdout, stderr = _run(["simulate", "--controller", "passive", *SHORT, "--no-plot",
+    rc, stdout, stderr = _run(["simulate", "--controller", "passive", *SHORT, "--no-plot", "--arb-front", "20000",
                                "--layout", "independent", "--road-class", "64e-6", "--out", str(tmp_path)])
     assert rc == 0, stderr
     data = _metrics_row(tmp_path / "metrics.csv")
+    assert float(data["arb_front"]) == 20000.0 and float(data["arb_rear"]) == 0.0          # anti-roll bars
+    assert json.loads((tmp_path / "case.json").read_text())["vehicle"]["arb_front"] == 20000.0
     assert float(data["force_rms"]) == 0.0 and str(data["layout"]) == "independent"
     assert float(data["gd_n0"]) == 64e-6 and float(data["road_class"]) == 64e-6
     assert float(data["tyre_liftoff_fraction"]) == 0.0 and data["tyre_liftoff"] in (False, "False")
@@ -164,6 +166,7 @@ BASE = ["simulate", "--controller", "passive", *SHORT]
     (BASE + ["--c-sky", "1000"], "argument --c-sky: applies to skyhook and skyhook-ideal only"),
     (BASE + ["--u-max", "100"], "argument --u-max: applies to the active controllers only"),
     (BASE + ["--actuator-tau", "0.02"], "argument --actuator-tau: applies to the active controllers only"),
+    (BASE + ["--arb-rear", "-1"], "argument --arb-rear: must be >= 0 [N m/rad]"),
     (["simulate", "--controller", "skyhook", "--out", "x", "--actuator-tau", "0.0005"],
      "argument --actuator-tau: VehicleParams.actuator_tau = 0.0005 s is shorter than the time step dt = 0.001 s, "
      "which cannot resolve it; allowed: 0 (an ideal actuator) or actuator_tau >= dt"),

@@ -45,6 +45,23 @@ def test_a_checkpoint_resumes_only_into_the_run_that_wrote_it(tmp_path):
         tune.load_checkpoint(ckpt, state)
 
 
+def test_the_start_digest_of_a_car_without_anti_roll_bars_is_the_one_before_them():
+    """A checkpoint's and a Pareto point's identity hash the start car and controller: without bars (0,
+    the default) the digests are those written before the bars' fields existed, so those runs resume
+    (the values below were computed then); a car with a bar is another start."""
+    import jax.numpy as jnp
+
+    import jaxsusp as js
+    from jaxsusp.tuning.checkpoint import digest
+
+    car = js.VehicleParams.paper()
+    assert digest((car, js.controllers.passive())) == "2a38ab4b6128c16e"
+    assert digest((car, js.controllers.lqr(car))) == "9182519220aee480"
+    assert digest((car, js.controllers.psmc(car))) == "4d4253319016024f"
+    assert digest((car.replace(actuator_tau=jnp.asarray(0.01)), js.controllers.skyhook(3000.0))) == "334ef122b8d3e802"
+    assert digest((car.replace(arb_rear=jnp.asarray(1.0)), js.controllers.passive())) != "2a38ab4b6128c16e"
+
+
 def _checkpoint(tmp_path, n=3):
     tuner = tune.Tuner(fake_skyhook(), learning_rate=0.1, mode="reverse")
     template = tuner.init()

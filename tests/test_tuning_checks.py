@@ -19,6 +19,8 @@ def test_make_problem_rejects_starts_it_cannot_tune_before_compiling():
               "vehicle.c1 = 350 starts at or below c2 = 350"),
              (("passive", ("vehicle.c2",)), dict(vehicle=VehicleParams.paper().replace(c2=jnp.asarray(0.0))),
               r"vehicle.c2 = 0 starts outside \(0, c1 = 1600\)"),
+             # the article's car has no anti-roll bars: one is tuned from a start > 0 ([vehicle] arb_front)
+             (("passive", ("vehicle.arb_front",)), {}, "vehicle.arb_front starts at 0; allowed: a start > 0"),
              (("skyhook", ("c_sky",)), dict(speeds=()), "speeds = "),
              (("skyhook", ("c_sky",)), dict(speeds=(15.0, 25.0), batch=1), "batch = 1 must be an integer >= 2"),
              (("skyhook", ("c_sky",)), dict(weights=tune.LossWeights(tyre_bound=1.5)), "tyre_bound = 1.5 is out of"),

@@ -22,6 +22,18 @@ def test_load_tuned_rebuilds_a_good_file(tmp_path):
     assert float(controller.c_sky) > float(tune.start_controller("skyhook").c_sky)
 
 
+def test_a_file_written_before_the_anti_roll_bars_is_the_car_without_them(tmp_path):
+    saved = _tuned_file(tmp_path)
+    start = saved["start_configuration"]
+    assert start["vehicle"]["arb_front"] == 0.0 and start["controller"]["model"]["arb_rear"] == 0.0
+    for car in (start["vehicle"], start["controller"]["model"]):
+        del car["arb_front"], car["arb_rear"]
+    io.write_json_atomic(os.path.join(tmp_path, "tuned_parameters.json"), saved)
+    vehicle, controller = tune.load_tuned(tmp_path)
+    for car in (vehicle, controller.model):
+        assert float(car.arb_front) == float(car.arb_rear) == 0.0
+
+
 @pytest.mark.parametrize("damage, named", [
     (lambda s: s["raw"].pop("c_sky"), "c_sky"),
     (lambda s: s["raw"].update(c_sky="abc"), "c_sky"),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import os
@@ -12,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import io
+from ..params import ANTI_ROLL_FIELDS, VehicleParams
 from .problem import LossWeights, TuningProblem
 
 __all__ = ["digest", "weights_identity", "run_identity", "identity_differences", "save_checkpoint",
@@ -20,18 +22,47 @@ __all__ = ["digest", "weights_identity", "run_identity", "identity_differences",
 def digest(tree) -> str:
     """A digest of a pytree: its structure (static fields included) and every leaf's shape, dtype and bytes.
 
+    A :class:`~jaxsusp.VehicleParams` without anti-roll bars (both 0) is digested as the car was before
+    the bars' fields existed (:func:`_as_before_anti_roll_bars`), so that the checkpoints and Pareto
+    points written then still resume.
+
     Args:
         tree: any pytree of arrays.
 
     Returns:
         16 hexadecimal characters.
     """
+    tree = _as_before_anti_roll_bars(tree)
     h = hashlib.sha256(str(jax.tree_util.tree_structure(tree)).encode())
     for leaf in jax.tree_util.tree_leaves(tree):
         a = np.ascontiguousarray(np.asarray(leaf))
         h.update(f"{a.shape}{a.dtype}".encode())
         h.update(a.tobytes())
     return h.hexdigest()[:16]
+
+
+@functools.cache
+def _car_before_anti_roll_bars() -> type:
+    """A pytree class with :class:`~jaxsusp.VehicleParams`' name and fields but the anti-roll bars', whose
+    tree structure prints as the car's did before the bars (the digest hashes that text)."""
+    fields = dataclasses.fields(VehicleParams)
+    data = [f.name for f in fields if not f.metadata.get("static") and f.name not in ANTI_ROLL_FIELDS]
+    meta = [f.name for f in fields if f.metadata.get("static")]
+    cls = dataclasses.make_dataclass("VehicleParams", data + meta, frozen=True)
+    return jax.tree_util.register_dataclass(cls, data_fields=data, meta_fields=meta)
+
+
+def _as_before_anti_roll_bars(tree):
+    """``tree`` with each car whose anti-roll bars are 0 (concrete) as :func:`_car_before_anti_roll_bars`."""
+    def plain(x):
+        if not isinstance(x, VehicleParams):
+            return x
+        bars = [getattr(x, n) for n in ANTI_ROLL_FIELDS]
+        if any(isinstance(b, jax.core.Tracer) or np.any(np.asarray(b) != 0) for b in bars):
+            return x
+        return _car_before_anti_roll_bars()(**{f.name: getattr(x, f.name) for f in dataclasses.fields(x)
+                                               if f.name not in ANTI_ROLL_FIELDS})
+    return jax.tree_util.tree_map(plain, tree, is_leaf=lambda x: isinstance(x, VehicleParams))
 
 
 #: what each component of a checkpoint's identity is, for the message that refuses another run's

@@ -32,7 +32,7 @@ COMFORT_METRICS = (("heave", "heave_acc_wk_rms"), ("pitch", "pitch_acc_we_rms"),
 FAMILIES = ("passive", "skyhook", "lqr", "psmc")
 #: tunable names per family (``vehicle.<field>`` tunes the passive car itself)
 TUNABLE = {
-    "passive": ("vehicle.c1", "vehicle.c2", "vehicle.c3", "vehicle.ks"),
+    "passive": ("vehicle.c1", "vehicle.c2", "vehicle.c3", "vehicle.ks", "vehicle.arb_front", "vehicle.arb_rear"),
     "skyhook": ("c_sky", "vehicle.c1"),
     "lqr": ("w_acc", "w_defl", "w_tyre", "w_force"),
     "psmc": ("k1", "k0", "T", "Q", "R", "eta", "eps", "rate", "centres", "widths", "ref_hz", "groundhook"),

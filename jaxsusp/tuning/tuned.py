@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import controllers, io
-from ..params import VehicleParams
+from ..params import ANTI_ROLL_FIELDS, VehicleParams
 from .checks import finite_numbers
 from .problem import FAMILIES, TUNABLE, LossWeights, TuningProblem, parameter_value
 from .transforms import apply
@@ -30,7 +30,8 @@ def _to_plain(x):
 
 
 def _from_plain(d: dict, where: str = ""):
-    """Inverse of :func:`_to_plain` (leaves as arrays of the default float dtype).
+    """Inverse of :func:`_to_plain` (leaves as arrays of the default float dtype). A vehicle without the
+    anti-roll bars' keys (written before them) has none.
 
     Raises:
         ValueError: naming the key (``where``, dotted) that is missing or of the wrong type.
@@ -43,6 +44,10 @@ def _from_plain(d: dict, where: str = ""):
     kw = {}
     for f in dataclasses.fields(cls):
         key = f"{where}.{f.name}"
+        if f.name not in d and cls is VehicleParams and f.name in ANTI_ROLL_FIELDS:
+            # a file written before the anti-roll bars: the car without them (the default)
+            kw[f.name] = jnp.asarray(f.default, dtype=jnp.result_type(float))
+            continue
         if f.name not in d:
             raise ValueError(f"{key} is missing")
         v = d[f.name]
