@@ -80,6 +80,7 @@ nav:
   - Findings: findings.md
   - Performance: performance.md
   - Architecture: architecture.md
+  - Adding a car feature: car-features.md
   - API reference:
       - Simulation: api/simulate.md
       - Vehicle and model: api/model.md
