@@ -187,7 +187,8 @@ def test_a_user_recipe_names_dotted_leaves_and_its_errors_name_key_and_line(tmp_
     assert os.path.samefile(inspect.getfile(type(ctrl)), folder / "user_controllers.py") and float(ctrl.c_gnd[3]) == 400.0
     assert tune.tunable_names(recipe["tune"]["kind"], ctrl) == tune.VEHICLE_TUNABLE + (
         "c_sky", "c_gnd", "model.m", "model.mu", "model.ks", "model.kn", "model.kt", "model.c1", "model.c2",
-        "model.c3", "model.l", "model.Jx", "model.Jy", "model.a", "model.b", "model.g")
+        "model.c3", "model.l", "model.Jx", "model.Jy", "model.a", "model.b", "model.g", "model.arb_front",
+        "model.arb_rear")
     problem = tune.TuningProblem(family=recipe["tune"]["kind"], names=("c_sky", "model.c1"), base_vehicle=car,
                                  base_controller=ctrl, weights=tune.LossWeights())
     raw = {"c_sky": jnp.full(4, 1.0), "model.c1": jnp.asarray(-1.0)}

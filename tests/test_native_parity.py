@@ -31,7 +31,8 @@ PARITY_CASES = {
 
 def _perturbed_batch(car, controller):
     """``(names, cars, controllers)``: car 0 as given, car j with the j-th floating leaf of the car or
-    of the controller scaled by 1.03 (the batch axis leads every leaf)."""
+    of the controller scaled by 1.03, or, where it is 0 (the anti-roll bars of the article's car),
+    set to 1000 (the batch axis leads every leaf)."""
     leaves = [("car" + jax.tree_util.keystr(p), ("car", i)) for i, (p, _) in
               enumerate(jax.tree_util.tree_leaves_with_path(car))]
     leaves += [("controller" + jax.tree_util.keystr(p), ("controller", i)) for i, (p, _) in
@@ -47,7 +48,8 @@ def _perturbed_batch(car, controller):
             for j, (_, (w, k)) in enumerate(leaves, start=1):
                 if w == which and k == i:
                     scale = scale.at[j].set(1.03)
-            out.append(jnp.broadcast_to(leaf, (n,) + leaf.shape) * scale)
+            wide = jnp.broadcast_to(leaf, (n,) + leaf.shape)
+            out.append(jnp.where((wide == 0) & (scale != 1), 1000.0, wide * scale).astype(leaf.dtype))
         return jax.tree_util.tree_unflatten(tdef, out)
 
     return ["base"] + [name for name, _ in leaves], stack(car, "car"), stack(controller, "controller")

@@ -20,6 +20,8 @@ def test_make_problem_rejects_starts_it_cannot_tune_before_compiling():
               ("vehicle.c1", "350", "c2")),
              (("passive", ("vehicle.c2",)), dict(vehicle=VehicleParams.paper().replace(c2=jnp.asarray(0.0))),
               ("vehicle.c2", "0", "c1 = 1600")),                       # the range's upper bound: c1
+             # the article's car has no anti-roll bars: one is tuned from a start > 0 ([vehicle] arb_front)
+             (("passive", ("vehicle.arb_front",)), {}, ("vehicle.arb_front", "0")),
              (("skyhook", ("c_sky",)), dict(speeds=()), ("speeds",)),
              (("skyhook", ("c_sky",)), dict(speeds=(15.0, 25.0), batch=1), ("batch", "1")),
              (("skyhook", ("c_sky",)), dict(weights=tune.LossWeights(tyre_bound=1.5)), ("LossWeights.tyre_bound", "1.5")),
