@@ -20,7 +20,7 @@ DT = 1e-3
 
 class HybridHook(Controller):
     """Skyhook on the body corners plus groundhook on the wheels, per corner:
-    ``U_i = -c_sky_i dz_i - c_gnd_i dzu_i``, saturated at ``u_max`` (a user's controller)."""
+    ``U_i = -c_sky_i dz_i + c_gnd_i dzu_i`` (the wheel feels -U_i), saturated at ``u_max`` (a user's controller)."""
 
     c_sky: jax.Array = param(shape=(4,), doc="skyhook damping per corner [N s/m]")
     c_gnd: jax.Array = param(jnp.zeros(4), doc="groundhook damping per corner [N s/m]")
@@ -30,7 +30,7 @@ class HybridHook(Controller):
 
     def update(self, state, obs):
         dz = js.model.corner_heights(CAR, obs.x.body_rate)          # absolute corner velocities (4, B)
-        u = -self.c_sky * dz - self.c_gnd * obs.x.wheel_rate
+        u = -self.c_sky * dz + self.c_gnd * obs.x.wheel_rate
         if self.u_max is not None and self.clip == "hard":
             u = jnp.clip(u, -self.u_max, self.u_max)
         return u, state
