@@ -11,7 +11,7 @@ Every controller, built-in or a user's, is written the same way::
         name = "groundhook"
 
         def update(self, state, obs):
-            u = -self.gain * obs.x.wheel_rate       # (4, B): fields and signals are batch-last
+            u = self.gain * obs.x.wheel_rate        # (4, B), batch-last; the wheel feels -U
             return u if self.u_max is None else jnp.clip(u, -self.u_max, self.u_max), state
 
 Subclassing :class:`Controller` makes the class a frozen dataclass registered as a JAX pytree:
