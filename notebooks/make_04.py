@@ -45,7 +45,7 @@ TUNE_SIZES = dict(steps=_knob("TUNE_STEPS"), batch=_knob("TUNE_ROADS"), validati
 SWEEP_SIZES = dict(realisations=_knob("SWEEP_ROADS"), duration=_knob("RECIPE_DURATION"),
                    warmup=_knob("RECIPE_WARMUP"))
 
-import re, shutil, subprocess, sys, tempfile, time
+import re, shutil, tempfile, time
 import numpy as np
 import jax
 jax.config.update("jax_enable_x64", True)       # as the jaxsusp command runs
@@ -67,15 +67,22 @@ def show(fig):
     display(Image(data=buf.getvalue()))
 
 def jaxsusp_command(*args):
-    \"\"\"Run `jaxsusp ARGS` as a command in the notebook's folder (this Python's jaxsusp); its stdout.\"\"\"
-    cmd = [sys.executable, "-m", "jaxsusp", *args]
+    \"\"\"Run the command `jaxsusp ARGS` in the notebook's folder, in this Python (`jaxsusp.cli.main` is the
+    console command: `!jaxsusp ARGS` in a cell runs the same in a new process); its standard output.\"\"\"
+    import contextlib, io
+    from jaxsusp import cli
     print("$ jaxsusp", " ".join(args))
-    t0 = time.perf_counter()
-    done = subprocess.run(cmd, cwd=HERE, capture_output=True, text=True)
-    if done.returncode:
-        raise RuntimeError(f"jaxsusp {' '.join(args)} failed ({done.returncode}):\\n{done.stderr}")
+    t0, out, here = time.perf_counter(), io.StringIO(), os.getcwd()
+    try:
+        os.chdir(HERE)
+        with contextlib.redirect_stdout(out):
+            code = cli.main(list(args))
+    finally:
+        os.chdir(here)
+    if code:
+        raise RuntimeError(f"jaxsusp {' '.join(args)} failed ({code}):\\n{out.getvalue()}")
     print(f"({time.perf_counter() - t0:.1f} s)")
-    return done.stdout
+    return out.getvalue()
 
 def recipe_at_size(name, sizes):
     \"\"\"The shipped recipe `name` if no size knob is set; else a copy with those sizes in a temporary folder
