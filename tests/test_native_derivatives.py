@@ -28,8 +28,8 @@ ADJOINT_CASES = {
 }
 
 
-@pytest.mark.parametrize("name", [n if n in ("psmc-projected", "psmc-sign-zero-groundhook") else
-                                  pytest.param(n, marks=pytest.mark.slow) for n in ADJOINT_CASES])
+@pytest.mark.slow
+@pytest.mark.parametrize("name", list(ADJOINT_CASES))
 def test_reverse_mode_is_the_kernels_adjoint_and_equals_the_xla_engines(name):
     q = roads(3, 0.4, road_class="C")
     kw = dict(warmup=0.1, travel_limit=0.01, force_limit=300.0)

@@ -55,8 +55,8 @@ def _perturbed_batch(car, controller):
     return ["base"] + [name for name, _ in leaves], stack(car, "car"), stack(controller, "controller")
 
 
-@pytest.mark.parametrize("kind", [k if k in ("psmc",) else pytest.param(k, marks=pytest.mark.slow)
-                                  for k in PARITY_CASES])
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", list(PARITY_CASES))
 def test_every_leaf_of_the_car_and_the_controller_reaches_the_kernel(kind):
     controller = PARITY_CASES[kind]()
     names, cars, ctrls = _perturbed_batch(CAR, controller)
