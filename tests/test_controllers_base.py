@@ -16,6 +16,8 @@ from jaxsusp.model import CarState
 
 CAR = js.VehicleParams.paper()
 DT = 1e-3
+#: the statistics without the ISO filters and bands, which these tests do not read (half the compile)
+PLAIN = dict(weighted=False, bands=())
 
 
 class HybridHook(Controller):
@@ -122,14 +124,14 @@ def _one_period(c, obs):
 def test_a_per_corner_gain_of_shape_4_is_one_car_and_leading_axes_are_cars():
     q = _q(1, n=101)[0]
     one = HybridHook(c_sky=jnp.array([1e3, 2e3, 3e3, 4e3]))
-    m1 = js.simulate_metrics(CAR, one, q, DT)
+    m1 = js.simulate_metrics(CAR, one, q, DT, **PLAIN)
     assert np.shape(m1["heave_acc_rms"]) == ()
     three = HybridHook(c_sky=jnp.array([1e3, 2e3, 3e3, 4e3]) * jnp.arange(1.0, 4.0)[:, None])
-    m3 = js.simulate_metrics(CAR, three, q, DT)
+    m3 = js.simulate_metrics(CAR, three, q, DT, **PLAIN)
     assert np.shape(m3["heave_acc_rms"]) == (3,)
     np.testing.assert_allclose(m3["heave_acc_rms"][0], m1["heave_acc_rms"], rtol=1e-12)
     # vmap over the gains is the batch
-    mv = jax.vmap(lambda g: js.simulate_metrics(CAR, HybridHook(c_sky=g), q, DT)["heave_acc_rms"])(three.c_sky)
+    mv = jax.vmap(lambda g: js.simulate_metrics(CAR, HybridHook(c_sky=g), q, DT, **PLAIN)["heave_acc_rms"])(three.c_sky)
     np.testing.assert_allclose(mv, m3["heave_acc_rms"], rtol=1e-12)
 
 
@@ -139,14 +141,14 @@ def test_a_users_controller_rides_differentiates_and_its_gradient_matches_finite
     ctrl = HybridHook(c_sky=jnp.full(4, 2500.0), c_gnd=jnp.full(4, 300.0), u_max=jnp.asarray(3000.0))
     traj = js.simulate(CAR, ctrl, q[0], DT)
     assert traj.u.shape == (q.shape[1], 4) and not bool(traj.diverged)
-    passive = js.simulate_metrics(CAR, js.controllers.passive(), q, DT)
-    m = js.simulate_metrics(CAR, ctrl.replace(c_gnd=jnp.zeros(4)), q, DT)
+    passive = js.simulate_metrics(CAR, js.controllers.passive(), q, DT, **PLAIN)
+    m = js.simulate_metrics(CAR, ctrl.replace(c_gnd=jnp.zeros(4)), q, DT, **PLAIN)
     # its effect, measured: the skyhook part calms the body against the passive car (-10 %)
     assert float(jnp.mean(m["heave_acc_rms"])) < 0.92 * float(jnp.mean(passive["heave_acc_rms"]))
 
     def loss(c_sky, c_gnd):                      # no force limit: a smooth loss for the differences
         c = HybridHook(c_sky=c_sky, c_gnd=c_gnd)
-        r = js.simulate_metrics(CAR, c, q, DT)
+        r = js.simulate_metrics(CAR, c, q, DT, **PLAIN)
         return jnp.mean(r["heave_acc_rms"]) + 0.1 * jnp.mean(r["tyre_load_ratio"])
 
     g_sky, g_gnd = jax.grad(loss, argnums=(0, 1))(ctrl.c_sky, ctrl.c_gnd)
