@@ -48,7 +48,7 @@ def _signal(x, axis):
         if not -x.ndim <= a < x.ndim:
             raise ValueError(f"axis = {a} is out of range for a signal of shape {x.shape}")
         if x.shape[a] == 0:
-            raise ValueError(f"the signal has no samples along axis {a} (shape {x.shape}); "
+            raise ValueError(f"x (the signal) has no samples along axis {a} (shape {x.shape}); "
                              f"allowed: at least one sample")
     return x
 

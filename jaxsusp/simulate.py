@@ -28,7 +28,7 @@ import numpy as np
 from jax.typing import ArrayLike
 
 from ._compile import jit
-from ._tree import tree_cast
+from ._tree import event_ndims, tree_cast
 from .controllers.base import Controller
 from . import limits, native
 from .engine.batching import batch_setup, batch_sharded, gather, prepare_controller, time_major
@@ -250,9 +250,12 @@ def simulate_metrics(params: VehicleParams, controller: Controller, q: ArrayLike
     if stream:
         full, p_bl, c_bl, _, x0_bl = batch_setup(params, controller, jnp.zeros(batch + (2, 4), dtype), x0)
         if tuple(full) != batch:
-            raise ValueError(f"the road stream generates {batch[0]} cars, but params, controller and x0 have "
-                             f"batch axes that broadcast with them to {tuple(full)}; allowed: batched leaves "
-                             f"of shape ({batch[0]},) (one value per car of the stream) or none")
+            odd = _batched_leaves(batch, params=params, controller=controller)
+            if x0 is not None and tuple(np.shape(x0)[:-1]) not in ((), batch):
+                odd.append(f"x0 {tuple(np.shape(x0)[:-1])}")
+            raise ValueError(f"the road stream generates {batch[0]} cars, but {', '.join(odd) or 'the inputs'} "
+                             f"broadcast with them to {tuple(full)}; allowed: batched leaves of shape "
+                             f"({batch[0]},) (one value per car of the stream) or none")
         q_bl = tree_cast(q, dtype)
     else:
         batch, p_bl, c_bl, q_bl, x0_bl = batch_setup(params, controller, q, x0, road=not use_native)
@@ -265,6 +268,20 @@ def simulate_metrics(params: VehicleParams, controller: Controller, q: ArrayLike
                               travel_limit=travel_limit, force_limit=force_limit, truncate=bool(truncate),
                               use_native=use_native, threads=threads)
     return Metrics({k: gather(v, batch) for k, v in out.items()}, engine="native" if use_native else "xla")
+
+
+def _batched_leaves(batch: tuple, **inputs) -> list[str]:
+    """``"name.path (shape)"`` of every input leaf whose batch axes are not ``batch`` or none."""
+    out = []
+    for name, tree in inputs.items():
+        if tree is None:
+            continue
+        nds = event_ndims(tree)
+        for (path, leaf), nd in zip(jax.tree_util.tree_leaves_with_path(tree), jax.tree_util.tree_leaves(nds)):
+            lead = tuple(np.shape(leaf)[:np.ndim(leaf) - nd])
+            if lead not in ((), tuple(batch)):
+                out.append(f"{name}{jax.tree_util.keystr(path)} {lead}")
+    return out
 
 
 @functools.partial(jit, static_argnames=("dt", "n_sub", "checkpoint_every", "chunk_steps", "warmup",

@@ -154,3 +154,7 @@ def test_batch_mismatch_names_each_input_and_its_batch_shape():
         js.simulate_metrics(CAR, PASSIVE, jnp.stack([Q11, Q11]), 1e-3, x0=jnp.zeros((3, 14)))
     with raises_naming(ValueError, "params.m (2,)", "params.ks (3,)"):
         js.simulate(CAR.replace(m=jnp.array([1600.0, 1700.0]), ks=jnp.full(3, 1.4e4)), PASSIVE, Q11, 1e-3)
+    # a road stream's cars against a leaf with more batch axes: the leaf is named
+    stream = js.road.iso8608_stream(jax.random.split(jax.random.PRNGKey(0), 2), "C", 20.0, 0.01, 1e-3)
+    with raises_naming(ValueError, "params.m (3, 2)"):
+        js.simulate_metrics(CAR.replace(m=jnp.full((3, 2), 1600.0)), PASSIVE, stream, 1e-3)

@@ -41,9 +41,10 @@ def continuation(traj: Trajectory, controller: Controller, params: VehicleParams
         raise ValueError(f"continue_from has batch shape {shape} and this run {tuple(batch)}; allowed: the "
                          f"same batch (the same cars, roads and controllers)")
     if jax.tree_util.tree_structure(traj.controller_state) != jax.tree_util.tree_structure(ref):
-        raise ValueError(f"continue_from's controller state is that of another controller "
-                         f"({jax.tree_util.tree_structure(traj.controller_state)}); allowed: a trajectory of "
-                         f"the same kind of controller")
+        raise ValueError(f"continue_from's controller state is not the state {type(controller).__name__} keeps "
+                         f"({jax.tree_util.tree_structure(traj.controller_state)}, where "
+                         f"{type(controller).__name__}.init gives {jax.tree_util.tree_structure(ref)}); allowed: a "
+                         f"trajectory of a {type(controller).__name__} controller")
     nds = jax.tree_util.tree_map(lambda a: jnp.ndim(a) - len(batch), traj.controller_state)
     same_kind = lambda a: jnp.asarray(a, dtype) if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating) else a  # noqa: E731
     cstate = to_batch_last(jax.tree_util.tree_map(same_kind, traj.controller_state), nds, batch)

@@ -114,6 +114,7 @@ def checked_apply(problem: TuningProblem, raw: dict, step: int):
             vehicle.validate(problem.dt)
         ctrl.validate()
     except ValueError as e:
-        raise TuningError(f"step {step}: the tuned parameters left their valid range: {e}; lower the "
+        raise TuningError(f"step {step}: the tuned parameters ({', '.join(problem.names)}) left their valid "
+                          f"range: {e}; lower the "
                           f"learning rate or tune fewer parameters") from None
     return vehicle, ctrl
