@@ -9,15 +9,14 @@ from scipy.integrate import solve_ivp
 
 import jaxsusp as js
 import reference_model as ref
-from jaxsusp._tree import event_ndims, param, pytree_dataclass, to_batch_last
-from jaxsusp.controllers.base import Controller
+from jaxsusp._tree import event_ndims, to_batch_last
+from jaxsusp.controllers import Controller, param
 from errors import raises_naming
 
 CAR = js.VehicleParams.paper()
 DT = 1e-3
 
 
-@pytree_dataclass
 class ConstantForce(Controller):
     """A command that does not depend on the car: U_c = force at every corner."""
 

@@ -17,9 +17,8 @@ import pytest
 
 import jaxsusp as js
 from jaxsusp import limits, road
-from jaxsusp._tree import param, pytree_dataclass
 from jaxsusp.cli import main
-from jaxsusp.controllers.base import Controller
+from jaxsusp.controllers import Controller, param
 from jaxsusp.reproduce import ReproduceConfig, reproduce
 
 KEY = jax.random.PRNGKey(0)
@@ -125,7 +124,6 @@ def test_simulate_metrics_refuses_a_long_stream_before_compiling(monkeypatch):
         js.simulate_metrics(CAR, PASSIVE, long, 1e-3, engine="xla", allow_long=True, chunk_steps=1000)
 
 
-@pytree_dataclass
 class NanAfter(Controller):
     """A controller that commands NaN from time ``after`` [s] on (one value per car)."""
 
