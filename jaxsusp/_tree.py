@@ -172,7 +172,7 @@ def pytree_dataclass(cls=None, /):
         data = tuple(f.name for f in fields if not f.metadata.get("static", False))
         meta = tuple(f.name for f in fields if f.metadata.get("static", False))
         jax.tree_util.register_dataclass(c, data_fields=list(data), meta_fields=list(meta))
-        if "replace" not in c.__dict__ and not hasattr(c, "replace"):
+        if not hasattr(c, "replace"):          # a Controller subclass has the base class's
             def replace(self, **changes):
                 """Return a copy with the given fields replaced (the instance itself is immutable)."""
                 return dataclasses.replace(self, **changes)

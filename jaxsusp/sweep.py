@@ -940,7 +940,7 @@ def _run_chunk(defn: SweepDefinition, elements, pad_to: int, history: int, group
               or k in ("diverged", "diverged_step")}
     arrays["point"] = np.array([p.index for p, _ in elements])
     arrays["realisation"] = np.array([r for _, r in elements])
-    arrays["engine"] = np.full(n, getattr(out, "engine", ""))     # "native" or "xla": which engine ran it
+    arrays["engine"] = np.full(n, out["engine"])          # "native" or "xla": which engine ran it
     return arrays
 
 

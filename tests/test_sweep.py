@@ -17,6 +17,7 @@ import pytest
 import jaxsusp as js
 from jaxsusp import sweep
 from jaxsusp.config import ConfigError
+from jaxsusp.engine.result import Metrics   # what the stand-ins of simulate_metrics return
 from errors import raises_naming
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -415,7 +416,7 @@ def test_every_chunk_of_a_group_has_the_same_road_history(tmp_path, monkeypatch)
         stream.validate()                      # history >= what this chunk's own cars need
         seen.append((type(ctrl.inner).__name__, stream.history, sorted(set(np.asarray(stream.speed).tolist()))))
         B = stream.gd.shape[0]
-        return dict(heave_acc_rms=np.ones(B), diverged=np.zeros(B, int), diverged_step=-np.ones(B, int))
+        return Metrics(dict(heave_acc_rms=np.ones(B), diverged=np.zeros(B, int), diverged_step=-np.ones(B, int)))
 
     monkeypatch.setattr(sweep, "simulate_metrics", fake)
     # 2 groups x 3 speeds x 3 realisations in chunks of 4: chunks at 10, 10-20, 20-30, 30 m/s
@@ -441,8 +442,8 @@ def test_passive_car_is_simulated_once_for_every_actuator_lag(tmp_path, monkeypa
         calls.append((type(ctrl.inner).__name__, sorted(set(tau.tolist()))))
         B = stream.gd.shape[0]
         m, v = np.asarray(car.m, float).ravel(), np.asarray(stream.speed, float)
-        return dict(heave_acc_rms=key + 1e3 * tau + m + 10 * v, tyre_load_ratio=v + tau,
-                    diverged=np.zeros(B, int), diverged_step=-np.ones(B, int))
+        return Metrics(dict(heave_acc_rms=key + 1e3 * tau + m + 10 * v, tyre_load_ratio=v + tau,
+                            diverged=np.zeros(B, int), diverged_step=-np.ones(B, int)))
 
     monkeypatch.setattr(sweep, "simulate_metrics", fake)
     extra = "\n[vehicle]\nactuator_tau = [0.0, 0.01, 0.02]\nm = [1280.0, 1600.0]\n"

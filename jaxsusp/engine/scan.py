@@ -83,17 +83,16 @@ class ArrayRoad(NamedTuple):
 
 
 def _checked_force(u, shape, controller):
-    """``u`` if it broadcasts to the batch-last force shape ``(4, B)``, else a ``ValueError`` naming
-    the controller (at trace time, before anything runs)."""
+    """``u`` if it broadcasts to the batch-last force shape ``(4, B)`` without adding axes, else a
+    ``ValueError`` naming the controller (at trace time, before anything runs)."""
     try:
-        np.broadcast_shapes(np.shape(u), shape)
+        fits = len(np.shape(u)) <= len(shape) and np.broadcast_shapes(np.shape(u), shape) == tuple(shape)
     except ValueError:
+        fits = False
+    if not fits:
         raise ValueError(f"{type(controller).__name__}.update returned forces of shape {np.shape(u)}; allowed: "
                          f"(4, B) = {shape}, one force [N] per corner and car (batch-last: a field of own shape "
-                         f"(4,) is (4, B) inside update)") from None
-    if len(np.shape(u)) > len(shape):
-        raise ValueError(f"{type(controller).__name__}.update returned forces of shape {np.shape(u)}; allowed: "
-                         f"(4, B) = {shape}")
+                         f"(4,) is (4, B) inside update)")
     return u
 
 
