@@ -2,7 +2,7 @@
 
 Each command is two small functions, ``_args_<name>(parser)`` that declares its options and
 ``_cmd_<name>(args) -> int`` that runs it, listed once in :data:`COMMANDS` at the bottom. Option
-groups shared by several commands (road, precision, output) have ``_add_*`` helpers.
+groups shared by several commands (road, precision, output, figures) have ``_add_*`` helpers.
 
 Errors: a bad option value, or a ``ValueError`` raised by the library while a command runs, is
 printed as ONE line ``jaxsusp: error: <message>`` on stderr and gives exit status 2 (no
@@ -185,6 +185,71 @@ def seed_type(text: str) -> int:
     return value
 
 
+def figure_formats_type(text: str) -> tuple[str, ...]:
+    """argparse type: a comma list of figure formats, each one of :data:`jaxsusp.io.FIGURE_FORMATS`.
+
+    Args:
+      text: the option's value as typed, e.g. ``"png,pdf"``.
+
+    Returns:
+      The formats, lower-case, duplicates dropped.
+
+    Raises:
+      argparse.ArgumentTypeError: an unknown format, or none.
+    """
+    from .io import FIGURE_FORMATS, check_figure_formats
+
+    try:
+        return check_figure_formats([f for f in text.split(",") if f.strip()])
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a comma list of figure formats; allowed: "
+                                         f"{', '.join(FIGURE_FORMATS)} (e.g. png,pdf)") from None
+
+
+def dpi_type(text: str) -> int:
+    """argparse type: a resolution [dots per inch], an integer > 0.
+
+    Args:
+      text: the option's value as typed.
+
+    Returns:
+      The resolution [dots per inch].
+
+    Raises:
+      argparse.ArgumentTypeError: not an integer > 0.
+    """
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer (dots per inch)") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be an integer > 0 [dots per inch]; got {text}")
+    return value
+
+
+def window_type(text: str) -> float | None:
+    """argparse type: the stretch of a time history [s] after the warm-up, > 0, or ``all``.
+
+    Args:
+      text: the option's value as typed.
+
+    Returns:
+      The length [s], or None for ``all`` (the whole run).
+
+    Raises:
+      argparse.ArgumentTypeError: neither ``all`` nor a finite number > 0.
+    """
+    if text.strip().lower() == "all":
+        return None
+    try:
+        value = _number(text)
+    except argparse.ArgumentTypeError:
+        value = -1.0
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be a length > 0 [s] or 'all' (the whole run); got {text}")
+    return value
+
+
 def road_class_type(text: str):
     """argparse type: an ISO 8608 class letter A-H (returned upper-case) or Gd(n0) > 0 [m^3].
 
@@ -266,13 +331,32 @@ def _add_allow_long(p) -> None:
                         "time steps; beyond it a run is refused before it starts); memory is checked still")
 
 
-def _add_output_arguments(p) -> None:
+def _add_output_arguments(p, default: str | None = None):
+    """``--out`` (required where ``default`` is None) and ``--quiet``; returns the group."""
     g = p.add_argument_group("output")
-    g.add_argument("--out", required=True, metavar="DIR",
+    g.add_argument("--out", required=default is None, default=default, metavar="DIR",
                    help="output directory (created if missing, and checked to be writable before anything "
-                        "runs; files in it are overwritten)")
+                        "runs; files in it are overwritten) "
+                        + ("(required)" if default is None else "(default: %(default)s, in the working directory)"))
     g.add_argument("--quiet", action="store_true",
                    help="no progress messages on stderr (the results table still goes to stdout)")
+    return g
+
+
+def _add_figure_arguments(g, window: float | None = None, what: str = "") -> None:
+    """``--format`` and ``--dpi`` (and, given a default ``window`` [s], ``--window``) into the group ``g``."""
+    from .io import FIGURE_FORMATS
+
+    g.add_argument("--format", type=figure_formats_type, default=("png",), metavar="LIST",
+                   help=f"figure file formats, a comma list of {', '.join(FIGURE_FORMATS)}: every figure is "
+                        "written once per format (default: png)")
+    g.add_argument("--dpi", type=dpi_type, default=None, metavar="N",
+                   help="resolution of the figures' raster output [dots per inch], an integer > 0: the PNG "
+                        "files' pixel size (default: the figures' own, jaxsusp.plots.DPI)")
+    if window is not None:
+        g.add_argument("--window", type=window_type, default=window, metavar="S",
+                       help=f"length [s] of the stretch of {what} after the warm-up, > 0, or 'all' for the "
+                            "whole run; the time axis names it (default: %(default)s)")
 
 
 def _setup_precision(precision: str):
@@ -346,27 +430,33 @@ def environment() -> dict:
 # ---------------------------------------------------------------------------------- simulate
 
 CONTROLLERS = ("passive", "skyhook", "skyhook-ideal", "psmc", "lqr")
+#: ``simulate``'s warm-up [s] when --warmup is not given (half of a --duration this short or shorter).
+SIMULATE_WARMUP = 2.0
 
 _SIMULATE_DESCRIPTION = """\
 Simulate one case: the article's car (VehicleParams.paper(), with anti-roll bars if asked) on an ISO
-8608 random road under one controller, with fixed-step RK4. Prints the standard metrics
-(jaxsusp.metrics.summary) and writes to --out:
-  metrics.csv         one row: the case parameters and every metric
+8608 random road under one controller, with fixed-step RK4, in float64 unless --float32. Prints the
+standard metrics (jaxsusp.metrics.summary) and the precision, and writes to --out:
+  metrics.csv         one row: the case parameters, the precision and every metric
   time_histories.png  body accelerations, suspension and tyre deflections, actuator forces
-  case.json           the inputs, the car's parameters, package versions, timings
+                      (the first --window seconds after the warm-up; one file per --format)
+  case.json           the inputs (the precision among them), the car's parameters, versions, timings
+No option is needed: by default the article's PSMC drives 20 s on an ISO 8608 class C road at
+20 m/s (seed 0), and the files go to ./simulate-out.
 """
 
 _SIMULATE_EPILOG = """\
 example:
+  jaxsusp simulate
   jaxsusp simulate --controller skyhook --c-sky 3000 --road-class C --speed 20 --out results/sky
-  jaxsusp simulate --controller psmc --road-class C --speed 20 --duration 20 --out results/psmc
+  jaxsusp simulate --controller passive --duration 60 --window all --format png,pdf --out results/passive
 """
 
 
-def _add_controller_arguments(p) -> None:
+def _add_controller_arguments(p, default: str | None = None) -> None:
     g = p.add_argument_group("controller")
-    g.add_argument("--controller", required=True, choices=CONTROLLERS,
-                   help="'passive' = no actuator force; 'skyhook' = U_i = -c_sky dz_i on top of "
+    g.add_argument("--controller", required=default is None, default=default, choices=CONTROLLERS,
+                   help=("(required) " if default is None else "(default: %(default)s) ") + "'passive' = no actuator force; 'skyhook' = U_i = -c_sky dz_i on top of "
                         "the passive damper; 'skyhook-ideal' = also cancels the damper's linear "
                         "term c1 (dz_i: absolute vertical velocity of body corner i); 'psmc' = the "
                         "article's predictive sliding-mode controller with fuzzy adaptive "
@@ -400,7 +490,7 @@ def _with_bars(params, args, dtype=None):
 def _args_simulate(p) -> None:
     from .limits import DT_MIN
 
-    _add_controller_arguments(p)
+    _add_controller_arguments(p, default="psmc")
     g = p.add_argument_group("vehicle (the article's Table 1)")
     _add_bar_arguments(g)
     g.add_argument("--tyre-liftoff", action="store_true",
@@ -420,13 +510,15 @@ def _args_simulate(p) -> None:
     g.add_argument("--control-dt", type=step_type, default=None, metavar="S",
                    help="control period [s], a whole multiple of --dt, force held in between "
                         "(default: --dt)")
-    g.add_argument("--warmup", type=nonnegative("s"), default=2.0, metavar="S",
-                   help="initial time [s] left out of the metrics (start from rest, filter "
-                        "settling), >= 0 and < --duration (default: %(default)s)")
-    g.add_argument("--no-plot", action="store_true", help="do not write time_histories.png")
+    g.add_argument("--warmup", type=nonnegative("s"), default=None, metavar="S",
+                   help=f"initial time [s] left out of the metrics (start from rest, filter "
+                        f"settling), >= 0 and < --duration (default: {SIMULATE_WARMUP:g}, or half of "
+                        f"--duration where that is {SIMULATE_WARMUP:g} s or less)")
     _add_precision_arguments(p, default="float64")
     _add_allow_long(p)
-    _add_output_arguments(p)
+    g = _add_output_arguments(p, default="simulate-out")
+    g.add_argument("--no-plot", action="store_true", help="do not write the time_histories figure")
+    _add_figure_arguments(g, window=5.0, what="the time_histories figure")
 
 
 def _validate_car(car, dt: float):
@@ -507,6 +599,8 @@ def _cmd_simulate(args) -> int:
 
     wall = {}
     t_start = time.perf_counter()
+    if args.warmup is None:
+        args.warmup = SIMULATE_WARMUP if args.duration > SIMULATE_WARMUP else args.duration / 2
     # Validation first: every error below is one line, before any progress output.
     skyhook = _check_controller_arguments(args)
     _check_simulate_size(args, dtype)
@@ -527,7 +621,7 @@ def _cmd_simulate(args) -> int:
             "dt": args.dt, "control_dt": args.control_dt if args.control_dt else args.dt,
             "seed": args.seed, "layout": args.layout, "warmup": args.warmup, "tyre_liftoff": args.tyre_liftoff,
             "actuator_tau": args.actuator_tau, "arb_front": args.arb_front, "arb_rear": args.arb_rear,
-            "dtype": args.precision, "road_dtype": "float64"}
+            "precision": args.precision, "road_dtype": "float64"}
     case_units = {"c_sky": "N s/m", "u_max": "N", "gd_n0": "m^3", "speed": "m/s", "duration": "s",
                   "dt": "s", "control_dt": "s", "warmup": "s", "actuator_tau": "s", "arb_front": "N m/rad",
                   "arb_rear": "N m/rad"}
@@ -563,12 +657,13 @@ def _cmd_simulate(args) -> int:
 
             fig = plots.simulate_overview(
                 np.asarray(traj.t), traj.body_accel, traj.suspension_deflection,
-                traj.tyre_deflection, traj.u, warmup=args.warmup,
+                traj.tyre_deflection, traj.u, warmup=args.warmup, window=args.window,
                 command=traj.command if args.actuator_tau else None,
                 title=f"{args.controller} on an ISO 8608 {road_name} road at {args.speed:g} m/s "
-                      f"({args.layout} tracks, seed {args.seed}), dt = {args.dt:g} s")
-            io.save_figure_atomic(fig, os.path.join(out_dir, "time_histories.png"))
-            files.insert(1, "time_histories.png")
+                      f"({args.layout} tracks, seed {args.seed}), dt = {args.dt:g} s, {args.precision}")
+            written = io.save_figure_atomic(fig, os.path.join(out_dir, "time_histories.png"), formats=args.format,
+                                            dpi=args.dpi)
+            files[1:1] = [os.path.basename(f) for f in written]
         wall["total"] = time.perf_counter() - t_start
         io.write_json_atomic(os.path.join(out_dir, "case.json"), {
             "command": "simulate", "argv": list(getattr(args, "argv", [])),
@@ -584,6 +679,7 @@ def _cmd_simulate(args) -> int:
               f"{DIVERGENCE_DEFLECTION:g} m); its metrics are NaN", file=sys.stderr)
     rows = [{"metric": k, "value": metrics[k], "unit": unit} for k, unit in SUMMARY_UNITS.items()]
     sys.stdout.write(io.format_table(rows, ["metric", "value", "unit"], floatfmt=".6g"))
+    print(f"precision: {args.precision}")
     sys.stdout.flush()
     if not args.quiet:
         print(f"wrote {', '.join(os.path.join(out_dir, f) for f in files)}", file=sys.stderr)
@@ -595,13 +691,14 @@ def _cmd_simulate(args) -> int:
 _REPRODUCE_DESCRIPTION = """\
 Reproduce the article's comparison (passive, Skyhook, predictive sliding-mode control; LQR and a
 road-holding PSMC as extra rows) on an ISO 8608 road over many realisations, one batched call per
-controller, and write into DIR: table.csv and table.md (mean and 95% interval over realisations,
-the ratio to passive and the article's value), per_realisation.csv, the figures matching the
-article's Figures 2-12 (fig02..fig12_*.png), tradeoff_comfort_tyre_load.png, summary.md (which of
-the article's claims hold, with numbers) and results.json. No option is needed. The article's
-values apply to its road only, ISO 8608 class C at 20 m/s with delayed rear wheels (the default):
-on another road (class, speed or layout) they are left out and the controllers are compared with
-each other only."""
+controller, in float64, and write into DIR: table.csv and table.md (mean and 95% interval over
+realisations, the ratio to passive and the article's value), per_realisation.csv, the figures
+matching the article's Figures 2-12 (fig02..fig12_*.png, one file per --format),
+tradeoff_comfort_tyre_load.png, summary.md (which of the article's claims hold, with numbers) and
+results.json (its "precision" says float64). No option is needed: the defaults below are the
+article's comparison, written to ./results. The article's values apply to its road only, ISO 8608
+class C at 20 m/s with delayed rear wheels (the default): on another road (class, speed or layout)
+they are left out and the controllers are compared with each other only."""
 
 
 def _args_reproduce(p) -> None:
@@ -631,7 +728,8 @@ def _args_reproduce(p) -> None:
                         "are then not shown); default: ideal actuators")
     _add_road_arguments(p)
     _add_allow_long(p)
-    _add_output_arguments(p)
+    _add_figure_arguments(_add_output_arguments(p, default="results"), window=3.0,
+                          what="Figures 2-9 (time histories)")
     p.set_defaults(road_class=d.road_class, speed=d.speed, duration=d.duration)
 
 
@@ -658,7 +756,8 @@ def _cmd_reproduce(args) -> int:
     _validate_car(cfg.vehicle(), args.dt)
     cfg.validate().check_size(allow_long=args.allow_long, names=("--n-roads", "--duration"))
     out_dir = _output_dir(args.out)
-    results = reproduce(out_dir, cfg, progress=not args.quiet, allow_long=args.allow_long)
+    results = reproduce(out_dir, cfg, progress=not args.quiet, allow_long=args.allow_long, formats=args.format,
+                        dpi=args.dpi, window=args.window)
     with open(os.path.join(out_dir, "table.md")) as f:
         print(f.read())
     if not args.quiet:
@@ -675,7 +774,9 @@ configuration x road class x speed x layout x vehicle variant) over its road rea
 jitted chunks sharded over all devices, roads and metrics generated inside the rollout. Finished
 chunks are written atomically to DIR/chunks; running the same command again resumes where it
 stopped. Writes DIR/results.csv (one row per grid point x realisation), DIR/summary.csv (mean, std,
-95% interval per point), DIR/diverged.csv, the sweep definition and versions."""
+95% interval per point), DIR/diverged.csv, the sweep definition and versions. The sweep file's
+[sweep] precision (float32 unless it says float64) is recorded in the manifest, in every row of
+results.csv and summary.csv, and under the printed table."""
 
 
 def _args_poles(p) -> None:
@@ -757,7 +858,7 @@ def _shard(text: str):
 
 
 def _args_sweep(p) -> None:
-    p.add_argument("file", metavar="FILE", help="sweep definition (TOML), e.g. sweeps/smoke.toml")
+    p.add_argument("file", metavar="FILE", help="sweep definition (TOML), e.g. sweeps/smoke.toml (required)")
     g = p.add_argument_group("execution")
     g.add_argument("--max-memory", type=_memory, default=2e9, metavar="BYTES",
                    help="memory one chunk may use, e.g. 2G (default: 2G); a larger chunk is refused")
@@ -795,7 +896,7 @@ def _cmd_sweep(args) -> int:
         print(f"shard {args.shard[0]}/{args.shard[1]} done; other shards' chunks are still missing",
               file=sys.stderr)
         return 0
-    print(io.format_table(rows, sweep_table_columns(rows)))
+    print(io.format_table(rows, sweep_table_columns(rows)) + f"precision: {rows[0]['precision']}")
     return 0
 
 
@@ -822,17 +923,20 @@ def sweep_table_columns(rows) -> list[str]:
 
 
 def _args_plot(p) -> None:
-    p.add_argument("dir", metavar="DIR", help="output directory of a finished `jaxsusp sweep`")
+    p.add_argument("dir", metavar="DIR", help="output directory of a finished `jaxsusp sweep` (required); "
+                                              "the figures go to DIR/plots/")
     p.add_argument("--metric", action="append", default=None, metavar="NAME",
                    help="metric to plot (repeatable; default: RMS heave, pitch, roll acceleration "
                         "and the tyre load ratio)")
+    _add_figure_arguments(p.add_argument_group("figures"))
 
 
 def _cmd_plot(args) -> int:
     from .sweep_plots import plot_sweep
 
     kw = {} if not args.metric else {"metrics": tuple(args.metric)}
-    paths = plot_sweep(args.dir, note=lambda text: print(f"{PROG}: {text}", file=sys.stderr), **kw)
+    paths = plot_sweep(args.dir, note=lambda text: print(f"{PROG}: {text}", file=sys.stderr), formats=args.format,
+                       dpi=args.dpi, **kw)
     print("\n".join(paths))
     return 0
 
@@ -844,8 +948,8 @@ Tune a controller's parameters by gradient descent through whole rollouts, as a 
 docs/tuning.md) says: Adam with gradient clipping on fresh ISO 8608 roads every step, a fixed
 held-out validation set, reverse or forward mode chosen by timing. Saves a checkpoint every few
 steps (running the same command again resumes exactly; a changed recipe's checkpoint is refused,
-saying what differs) and writes tuned_parameters.json (tune.load_tuned(DIR) rebuilds the result),
-loss_curves.png and before_after.{csv,md} (the validation roads before and after tuning). A
+saying what differs) and writes tuned_parameters.json (tune.load_tuned(DIR) rebuilds the result;
+its "precision" says float64, the command's), loss_curves.png and before_after.{csv,md} (the validation roads before and after tuning). A
 [variants] table tunes against several plants at once (robust tuning) and adds variants.{csv,md},
 each plant before and after. With --pareto, tunes every controller family at several tyre-load bounds instead and plots the
 comfort against tyre load and suspension travel fronts (pareto.csv, pareto_*.png)."""
@@ -860,7 +964,7 @@ def _tyre_bound(text: str) -> float:
 
 
 def _args_tune(p) -> None:
-    p.add_argument("file", metavar="FILE", help="tuning recipe (TOML), e.g. tuning/skyhook_csky.toml")
+    p.add_argument("file", metavar="FILE", help="tuning recipe (TOML), e.g. tuning/skyhook_csky.toml (required)")
     p.add_argument("--pareto", action="store_true",
                    help="sweep the tyre-load bound and tune every family at each point (the recipe gives "
                         "the roads, steps and learning rate)")
@@ -891,6 +995,7 @@ def _cmd_tune(args) -> int:
     # the tables as the run wrote them: the folder's lock is released once run_recipe returns
     for name in ["before_after.md"] + (["variants.md"] if "variants.md" in res["tables"] else []):
         print(res["tables"][name])
+    print(f"precision: {res['precision']}")
     if not args.quiet:
         why = f" ({res['mode_note']})" if res["mode_note"] else ""
         stopped = f"; stopped early: {res['stopped']}" if res.get("stopped") else ""

@@ -17,11 +17,13 @@ import csv
 import io
 import json
 import math
+import numbers
 import os
 import tempfile
 from typing import Any, Iterable, Mapping, Sequence
 
-__all__ = ["write_csv_atomic", "write_text_atomic", "write_json_atomic", "save_figure_atomic",
+__all__ = ["write_csv_atomic", "write_text_atomic", "write_json_atomic", "save_figure_atomic", "FIGURE_FORMATS",
+           "check_figure_formats", "check_dpi",
            "markdown_table", "format_table", "to_plain", "CSV_FORBIDDEN", "BrokenFileError", "OutputLocked",
            "output_lock", "save_npz_atomic", "load_npz", "read_json"]
 
@@ -165,18 +167,85 @@ def write_json_atomic(path, obj) -> None:
     write_text_atomic(path, text + "\n")
 
 
-def save_figure_atomic(fig, path, **savefig_kwargs) -> None:
-    """``fig.savefig(path)`` atomically; the format comes from the extension (default png).
+#: The figure formats :func:`save_figure_atomic` writes.
+FIGURE_FORMATS = ("png", "pdf", "svg")
+
+
+def check_figure_formats(formats: Sequence[str]) -> tuple[str, ...]:
+    """``formats`` checked against :data:`FIGURE_FORMATS`, lower-cased, duplicates dropped.
+
+    Args:
+      formats: figure formats, e.g. ``("png", "pdf")``.
+
+    Returns:
+      The formats, in the order given.
+
+    Raises:
+      ValueError: no format, or one outside :data:`FIGURE_FORMATS` (named with the allowed ones).
+    """
+    if isinstance(formats, str):
+        formats = (formats,)
+    out = tuple(dict.fromkeys(str(f).strip().lower() for f in formats))
+    bad = [f for f in out if f not in FIGURE_FORMATS]
+    if not out or bad:
+        raise ValueError(f"formats = {list(formats)!r}: {'unknown ' + ', '.join(map(repr, bad)) if bad else 'none given'}; "
+                         f"allowed: one or more of {', '.join(FIGURE_FORMATS)}")
+    return out
+
+
+def check_dpi(dpi) -> float | None:
+    """``dpi`` checked: None (the figure's own resolution) or a finite number > 0 [dots per inch].
+
+    Args:
+      dpi: the resolution of raster output [dots per inch], or None.
+
+    Returns:
+      ``dpi`` as a float, or None.
+
+    Raises:
+      ValueError: a ``dpi`` that is not a finite number > 0.
+    """
+    if dpi is None:
+        return None
+    if isinstance(dpi, bool) or not isinstance(dpi, numbers.Real) or not (math.isfinite(dpi) and dpi > 0):
+        raise ValueError(f"dpi = {dpi!r} must be a finite number > 0 [dots per inch]")
+    return float(dpi)
+
+
+def save_figure_atomic(fig, path, *, formats: Sequence[str] | None = None, dpi: float | None = None,
+                       **savefig_kwargs) -> list[str]:
+    """``fig.savefig`` atomically, once per format.
 
     Args:
       fig: a matplotlib figure.
-      path: the target file (replaced atomically).
+      path: the target file (replaced atomically). Without ``formats`` its extension names the
+        format (png without one); with ``formats`` the extension is replaced by each format's
+        (``out/fig02.png`` and ``("png", "pdf")`` write ``out/fig02.png`` and ``out/fig02.pdf``).
+      formats: the formats to write, each one of :data:`FIGURE_FORMATS`.
+      dpi: resolution of raster output [dots per inch], > 0 (a PNG's pixel size; default: the
+        figure's own, :data:`jaxsusp.plots.DPI` for the package's figures).
       **savefig_kwargs: passed to ``fig.savefig``.
+
+    Returns:
+      The paths written, in the order of ``formats``.
+
+    Raises:
+      ValueError: a format outside :data:`FIGURE_FORMATS` or a ``dpi`` that is not > 0, before
+        any file is written.
     """
-    ext = os.path.splitext(os.fspath(path))[1].lstrip(".").lower() or "png"
-    savefig_kwargs.setdefault("format", ext)
-    with _atomic_path(path, "wb") as (f, _):
-        fig.savefig(f, **savefig_kwargs)
+    path = os.fspath(path)
+    root, ext = os.path.splitext(path)
+    if formats is None:
+        targets = [(path, ext.lstrip(".").lower() or "png")]
+    else:
+        targets = [(f"{root}.{f}", f) for f in check_figure_formats(formats)]
+    dpi = check_dpi(dpi)
+    if dpi is not None:
+        savefig_kwargs["dpi"] = dpi
+    for target, fmt in targets:
+        with _atomic_path(target, "wb") as (f, _):
+            fig.savefig(f, **{"format": fmt, **savefig_kwargs})
+    return [t for t, _ in targets]
 
 
 # ---------------------------------------------------------------------------------------- tables

@@ -2,23 +2,35 @@
 
 Every function returns a :class:`matplotlib.figure.Figure` built without ``pyplot`` (no global
 figure registry, no GUI backend needed: safe under Agg, in threads and in tests); save it with
-:func:`jaxsusp.io.save_figure_atomic` or ``fig.savefig``. Inputs are numpy-compatible arrays
-(JAX arrays work), time along the first axis of each series.
+:func:`jaxsusp.io.save_figure_atomic` (PNG, PDF, SVG) or ``fig.savefig``. Inputs are
+numpy-compatible arrays (JAX arrays work), time along the first axis of each series.
+
+Every function takes ``ax=``: one :class:`~matplotlib.axes.Axes` for a one-panel figure, a
+sequence of as many axes as the figure has panels otherwise. Given ``ax``, the function draws into
+those axes and returns their figure, whose layout stays its owner's (the ``title`` goes above the
+first axes); without, it builds a new figure.
+
+Time histories show :data:`WINDOW` seconds after the warm-up by default (a long run's traces merge
+into a band), and their time axis says which stretch it shows; ``window=None`` shows the whole run.
 """
 
 from __future__ import annotations
 
-from typing import Mapping, Sequence
+import math
+from typing import Callable, Mapping, Sequence
 
 import numpy as np
 from matplotlib import ticker
+from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 
-__all__ = ["time_histories", "psd_comparison", "simulate_overview", "CORNERS", "DPI", "tradeoff", "loss_curves", "fronts",
-           "comparison_panels"]
+__all__ = ["time_histories", "psd_comparison", "simulate_overview", "CORNERS", "DPI", "WINDOW", "tradeoff",
+           "loss_curves", "fronts", "comparison_panels"]
 
 #: Figure resolution [dots per inch].
 DPI = 120
+#: The stretch of a run that time histories show by default, after the warm-up [s].
+WINDOW = 5.0
 #: Corner labels, in the package's wheel order (1 front-left .. 4 rear-right).
 CORNERS = ("FL", "FR", "RL", "RR")
 
@@ -30,10 +42,83 @@ _LEGEND = dict(loc="lower right", bbox_to_anchor=(1.0, 1.0), fontsize="small", n
 
 def _figure(nrows: int, width: float = 10.0, row_height: float = 2.3, sharex: bool = True):
     fig = Figure(figsize=(width, 0.6 + row_height * nrows), dpi=DPI)
-    axes = fig.subplots(nrows, 1, sharex=sharex, squeeze=False)[:, 0]
-    for ax in axes:
-        ax.grid(True, alpha=0.3)
-    return fig, axes
+    return fig, list(fig.subplots(nrows, 1, sharex=sharex, squeeze=False)[:, 0])
+
+
+def _single(width: float, height: float):
+    fig = Figure(figsize=(width, height), dpi=DPI)
+    return fig, [fig.subplots()]
+
+
+def _layout(fig, own: bool) -> Figure:
+    """A figure of the function's own gets a tight layout; a caller's keeps its own."""
+    if own:
+        fig.tight_layout()
+    return fig
+
+
+def _target(ax, n: int, new: Callable[[], tuple]) -> tuple[Figure, list, bool]:
+    """The figure and the ``n`` axes to draw into, and whether the figure is this function's own.
+
+    ``ax``: None (``new()`` builds the figure and its axes), one Axes where ``n`` is 1, or a
+    sequence (or array) of ``n`` axes.
+
+    Raises:
+      ValueError: an ``ax`` that is not ``n`` matplotlib axes.
+    """
+    if ax is None:
+        fig, axes = new()
+        return fig, list(axes), True
+    axes = [ax] if isinstance(ax, Axes) else np.asarray(ax, dtype=object).ravel().tolist()
+    if len(axes) != n or not all(isinstance(a, Axes) for a in axes):
+        what = "one matplotlib Axes or a sequence of 1" if n == 1 else f"a sequence of {n} matplotlib Axes"
+        raise ValueError(f"ax must be {what} (one per panel of the figure); got {len(axes)} item(s) "
+                         f"of type {', '.join(sorted({type(a).__name__ for a in axes})) or 'none'}")
+    return axes[0].figure, axes, False
+
+
+def _finish(fig, axes, own: bool, title: str | None) -> Figure:
+    """Title and layout of a multi-panel figure: its own gets a figure title and a tight layout; in
+    a caller's axes, the title goes above the first one and the layout stays the caller's."""
+    if title and own:
+        fig.suptitle(title)
+    elif title:
+        axes[0].set_title(title, fontsize="medium")
+    return _layout(fig, own)
+
+
+def _window(t: np.ndarray, window, warmup: float | None) -> tuple[np.ndarray, str]:
+    """The samples of ``t`` a time history shows and its time-axis label.
+
+    ``window``: None (all), a length [s] after ``t[0] + warmup``, or a ``(t_start, t_end)`` pair [s].
+
+    Raises:
+      ValueError: a bad ``window``, or one that holds no sample of ``t``.
+    """
+    bad = f"window = {window!r} must be a length > 0 [s], a (t_start, t_end) pair [s] or None (the whole run)"
+    if window is None:
+        keep = np.ones(t.shape, bool)
+    else:
+        if isinstance(window, (int, float, np.number)) and not isinstance(window, bool):
+            if not (math.isfinite(window) and window > 0):
+                raise ValueError(bad)
+            lo = float(t[0]) + float(warmup or 0.0)
+            hi = lo + float(window)
+        else:
+            try:
+                lo, hi = (float(w) for w in window)
+            except (TypeError, ValueError):
+                raise ValueError(bad) from None
+            if not lo < hi:
+                raise ValueError(f"window = {window!r}: t_start must be < t_end [s]")
+        tol = 1e-9 * max(1.0, abs(lo), abs(hi))      # a time grid's rounding keeps its edge samples
+        keep = (t >= lo - tol) & (t <= hi + tol)
+    if not keep.any():
+        raise ValueError(f"window = {window!r} holds no sample of t = [{t[0]:g}, {t[-1]:g}] s")
+    if keep.all():
+        return keep, "time [s]"
+    shown = t[keep]
+    return keep, f"time [s]: {shown[0]:g}-{shown[-1]:g} s shown of {t[0]:g}-{t[-1]:g} s"
 
 
 def _label(name: str, unit: str | None) -> str:
@@ -53,7 +138,7 @@ def _color(colors: Mapping[str, str] | None, label: str) -> dict:
 def time_histories(t, series: Mapping[str, Mapping[str, object]], channels: Sequence[str],
                    units: Mapping[str, str] | Sequence[str] | None = None, title: str | None = None,
                    *, warmup: float | None = None, colors: Mapping[str, str] | None = None,
-                   window: tuple[float, float] | None = None) -> Figure:
+                   window: float | tuple[float, float] | None = WINDOW, ax=None) -> Figure:
     """One subplot per channel, one line per label, shared time axis.
 
     Args:
@@ -63,22 +148,22 @@ def time_histories(t, series: Mapping[str, Mapping[str, object]], channels: Sequ
       channels: the channels to plot, top to bottom (also the y-axis names).
       units: ``{channel: unit}`` or a sequence aligned with ``channels`` (shown as ``[unit]``).
       title: figure title.
-      warmup: shade ``[t0, t0 + warmup]`` [s] as the warm-up.
+      warmup: shade ``[t0, t0 + warmup]`` [s] as the warm-up; a length ``window`` starts after it.
       colors: ``{label: colour}``, so a label keeps its colour across figures (default: the
         colour cycle in the order of ``series``).
-      window: ``(t0, t1)`` [s]: plot only this stretch (several labels overlaid over a long run
-        are unreadable; a few seconds show each one's shape).
+      window: the stretch shown: a length [s] after the warm-up (default :data:`WINDOW`), a
+        ``(t_start, t_end)`` pair [s], or None for the whole run; the time axis names it.
+      ax: ``len(channels)`` axes to draw into (one Axes for one channel); default: a new figure.
 
     Returns:
-      The matplotlib figure.
+      The matplotlib figure (``ax``'s where given).
 
     Raises:
-      ValueError: a ``window`` that holds no sample of ``t``.
+      ValueError: a bad ``window`` or one that holds no sample of ``t``; an ``ax`` that is not
+        ``len(channels)`` axes.
     """
     t = np.asarray(t)
-    keep = np.ones(t.shape, bool) if window is None else (t >= window[0]) & (t <= window[1])
-    if not keep.any():
-        raise ValueError(f"window = {window} holds no sample of t = [{t[0]:g}, {t[-1]:g}]")
+    keep, xlabel = _window(t, window, warmup)
     t0_all = float(t[0])
     t = t[keep]
     channels = list(channels)
@@ -86,26 +171,24 @@ def time_histories(t, series: Mapping[str, Mapping[str, object]], channels: Sequ
         units = {}
     elif not isinstance(units, Mapping):
         units = dict(zip(channels, units))
-    fig, axes = _figure(len(channels))
+    fig, axes, own = _target(ax, len(channels), lambda: _figure(len(channels)))
     shade = warmup if warmup and t0_all + warmup > float(t[0]) else None   # not when the window starts later
-    for ax, ch in zip(axes, channels):
-        _shade_warmup(ax, t0_all, shade, text=ax is axes[0])
+    for ax_, ch in zip(axes, channels):
+        ax_.grid(True, alpha=0.3)
+        _shade_warmup(ax_, t0_all, shade, text=ax_ is axes[0])
         for label, chans in series.items():
             if ch in chans:
-                ax.plot(t, np.asarray(chans[ch])[keep], label=label, **_color(colors, label), **_LINE)
-        ax.set_ylabel(_label(ch, units.get(ch)))
+                ax_.plot(t, np.asarray(chans[ch])[keep], label=label, **_color(colors, label), **_LINE)
+        ax_.set_ylabel(_label(ch, units.get(ch)))
+        ax_.set_xlim(float(t[0]), float(t[-1]))
     axes[0].legend(**_LEGEND)
-    axes[-1].set_xlabel("time [s]")
-    axes[-1].set_xlim(float(t[0]), float(t[-1]))
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    return fig
+    axes[-1].set_xlabel(xlabel)
+    return _finish(fig, axes, own, title)
 
 
 def comparison_panels(t, signals: Mapping[str, object], *, ylabel: str = "", title: str | None = None,
-                      reference: str | None = None, window: tuple[float, float] | None = None,
-                      colors: Mapping[str, str] | None = None) -> Figure:
+                      reference: str | None = None, window: float | tuple[float, float] | None = WINDOW,
+                      warmup: float | None = None, colors: Mapping[str, str] | None = None, ax=None) -> Figure:
     """One signal per label, one panel each (shared axes), so that no trace hides another.
 
     Args:
@@ -115,49 +198,54 @@ def comparison_panels(t, signals: Mapping[str, object], *, ylabel: str = "", tit
       title: figure title.
       reference: a label drawn again, thin and faint, behind every other panel's signal (e.g.
         the passive car).
-      window: ``(t0, t1)`` [s]: plot only this stretch (a few seconds show a signal's shape; a
-        long run's traces merge into a band).
+      window: the stretch shown: a length [s] after the warm-up (default :data:`WINDOW`), a
+        ``(t_start, t_end)`` pair [s], or None for the whole run; the time axis names it.
+      warmup: the warm-up [s] a length ``window`` starts after.
       colors: ``{label: colour}`` (default: the colour cycle).
+      ax: ``len(signals)`` axes to draw into (one Axes for one signal); default: a new figure.
 
     Returns:
-      The matplotlib figure.
+      The matplotlib figure (``ax``'s where given).
 
     Raises:
-      ValueError: a ``window`` that holds no sample of ``t``.
+      ValueError: a bad ``window`` or one that holds no sample of ``t``; an ``ax`` that is not
+        ``len(signals)`` axes.
     """
     t = np.asarray(t)
-    keep = np.ones(t.shape, bool) if window is None else (t >= window[0]) & (t <= window[1])
-    if not np.any(keep):
-        raise ValueError(f"window = {window} holds no sample of t = [{t[0]:g}, {t[-1]:g}]")
+    keep, xlabel = _window(t, window, warmup)
     labels = list(signals)
-    fig = Figure(figsize=(10.0, 0.8 + 1.45 * len(labels)), dpi=DPI)
-    axes = fig.subplots(len(labels), 1, sharex=True, sharey=True, squeeze=False)[:, 0]
+
+    def new():
+        fig = Figure(figsize=(10.0, 0.8 + 1.45 * len(labels)), dpi=DPI)
+        return fig, fig.subplots(len(labels), 1, sharex=True, sharey=True, squeeze=False)[:, 0]
+
+    fig, axes, own = _target(ax, len(labels), new)
     cycle = [f"C{i}" for i in range(10)]
-    for i, (ax, label) in enumerate(zip(axes, labels)):
-        ax.grid(True, alpha=0.3)
+    for i, (ax_, label) in enumerate(zip(axes, labels)):
+        ax_.grid(True, alpha=0.3)
         color = (colors or {}).get(label, cycle[i % len(cycle)])
         if reference is not None and label != reference and reference in signals:
             ref_color = (colors or {}).get(reference, cycle[labels.index(reference) % len(cycle)])
-            ax.plot(t[keep], np.asarray(signals[reference])[keep], color=ref_color, alpha=0.45,
-                    linewidth=0.7, label=reference)
-        ax.plot(t[keep], np.asarray(signals[label])[keep], color=color, label=label, **_LINE)
-        ax.set_title(label, fontsize="medium", loc="left", color=color, pad=2)
+            ax_.plot(t[keep], np.asarray(signals[reference])[keep], color=ref_color, alpha=0.45,
+                     linewidth=0.7, label=reference)
+        ax_.plot(t[keep], np.asarray(signals[label])[keep], color=color, label=label, **_LINE)
+        ax_.set_title(label, fontsize="medium", loc="left", color=color, pad=2)
         if reference is not None and label != reference and reference in signals:
-            ax.legend(**{**_LEGEND, "fontsize": "x-small"})     # above the panel, beside its title
-    if ylabel:
+            ax_.legend(**{**_LEGEND, "fontsize": "x-small"})     # above the panel, beside its title
+        ax_.set_xlim(float(t[keep][0]), float(t[keep][-1]))
+        if ylabel and not own:
+            ax_.set_ylabel(ylabel)
+    if ylabel and own:
         fig.supylabel(ylabel)
-    axes[-1].set_xlabel("time [s]")
-    axes[-1].set_xlim(float(t[keep][0]), float(t[keep][-1]))
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    return fig
+    axes[-1].set_xlabel(xlabel)
+    return _finish(fig, axes, own, title)
 
 
 def psd_comparison(f, pxx: Mapping[str, object], bands=((0.0, 5.0), (10.0, 20.0)),
                    ylabel: str = "PSD", title: str | None = None, logy: bool = True, *,
                    xlabel: str = "frequency [Hz]",
-                   xlim: tuple[float, float] | None = None, colors: Mapping[str, str] | None = None) -> Figure:
+                   xlim: tuple[float, float] | None = None, colors: Mapping[str, str] | None = None,
+                   ax=None) -> Figure:
     """Power spectral densities of several signals on one axis, frequency bands shaded.
 
     Args:
@@ -170,19 +258,22 @@ def psd_comparison(f, pxx: Mapping[str, object], bands=((0.0, 5.0), (10.0, 20.0)
       xlabel: x-axis label.
       xlim: frequency range [Hz] (default: up to 1.5 times the highest band edge).
       colors: ``{label: colour}`` (default: the colour cycle).
+      ax: the Axes to draw into (default: a new figure).
 
     Returns:
-      The matplotlib figure.
+      The matplotlib figure (``ax``'s where given).
+
+    Raises:
+      ValueError: an ``ax`` that is not one Axes.
     """
     f = np.asarray(f)
-    fig = Figure(figsize=(9.0, 4.2), dpi=DPI)
-    ax = fig.subplots()
+    fig, (ax,), own = _target(ax, 1, lambda: _single(9.0, 4.2))
     ax.grid(True, which="both", alpha=0.3)
-    colors = ("tab:green", "tab:orange", "tab:purple", "tab:brown")
+    band_colors = ("tab:green", "tab:orange", "tab:purple", "tab:brown")
     for i, (lo, hi) in enumerate(bands or ()):
-        ax.axvspan(lo, hi, color=colors[i % len(colors)], alpha=0.12, linewidth=0, zorder=0)
+        ax.axvspan(lo, hi, color=band_colors[i % len(band_colors)], alpha=0.12, linewidth=0, zorder=0)
         ax.text(0.5 * (lo + hi), 0.98, f"{lo:g}-{hi:g} Hz", transform=ax.get_xaxis_transform(),
-                ha="center", va="top", fontsize="small", color=colors[i % len(colors)])
+                ha="center", va="top", fontsize="small", color=band_colors[i % len(band_colors)])
     for label, p in pxx.items():
         p = np.asarray(p)
         if logy:
@@ -199,13 +290,13 @@ def psd_comparison(f, pxx: Mapping[str, object], bands=((0.0, 5.0), (10.0, 20.0)
     ax.legend(loc="lower left", fontsize="small")
     if title:
         ax.set_title(title)
-    fig.tight_layout()
-    return fig
+    return _layout(fig, own)
 
 
 def simulate_overview(t, body_accel, suspension_deflection, tyre_deflection, u, *,
                       title: str | None = None, warmup: float | None = None,
-                      corners: Sequence[str] = CORNERS, command=None) -> Figure:
+                      corners: Sequence[str] = CORNERS, command=None,
+                      window: float | tuple[float, float] | None = WINDOW, ax=None) -> Figure:
     """One run at a glance: four rows against time [s].
 
     1. body heave acceleration [m/s^2] (left axis), pitch and roll acceleration [rad/s^2] (right);
@@ -219,16 +310,22 @@ def simulate_overview(t, body_accel, suspension_deflection, tyre_deflection, u, 
       tyre_deflection: shape (N, 4) [m] (plotted in mm).
       u: actuator force, shape (N, 4) [N].
       title: figure title.
-      warmup: shade ``[t0, t0 + warmup]`` [s] (excluded from the metrics).
+      warmup: shade ``[t0, t0 + warmup]`` [s] (excluded from the metrics); a length ``window``
+        starts after it.
       corners: the four corner labels.
       command: shape (N, 4), the controllers' commands [N] of a lagging actuator
         (``Trajectory.command``), drawn thin and dashed behind the delivered force.
+      window: the stretch shown: a length [s] after the warm-up (default :data:`WINDOW`), a
+        ``(t_start, t_end)`` pair [s], or None for the whole run; the time axis names it.
+      ax: four axes to draw into, top to bottom (the first gets a twin for pitch and roll);
+        default: a new figure.
 
     Returns:
-      The matplotlib figure.
+      The matplotlib figure (``ax``'s where given).
 
     Raises:
-      ValueError: an array whose shape does not match ``t``.
+      ValueError: an array whose shape does not match ``t``; a bad ``window`` or one that holds
+        no sample of ``t``; an ``ax`` that is not four axes.
     """
     t = np.asarray(t)
     acc, d, zt, u = (np.asarray(a) for a in (body_accel, suspension_deflection, tyre_deflection, u))
@@ -238,58 +335,63 @@ def simulate_overview(t, body_accel, suspension_deflection, tyre_deflection, u, 
         if a.shape != (t.shape[0], n):
             raise ValueError(f"{name} must have shape (N, {n}) = ({t.shape[0]}, {n}); "
                              f"got {a.shape}")
-    fig, axes = _figure(4, width=11.0, row_height=2.2)
-    for ax in axes[1:]:
-        _shade_warmup(ax, float(t[0]), warmup, text=False)
+    keep, xlabel = _window(t, window, warmup)
+    t0_all = float(t[0])
+    t, acc, d, zt, u = t[keep], acc[keep], d[keep], zt[keep], u[keep]
+    command = None if command is None else command[keep]
+    warmup = warmup if warmup and t0_all + warmup > float(t[0]) else None   # not when the window starts later
+    fig, axes, own = _target(ax, 4, lambda: _figure(4, width=11.0, row_height=2.2))
+    for ax_ in axes:
+        ax_.grid(True, alpha=0.3)
+    for ax_ in axes[1:]:
+        _shade_warmup(ax_, t0_all, warmup, text=False)
 
-    ax = axes[0]
-    h0, = ax.plot(t, acc[:, 0], color="black", label="heave", **_LINE)
-    ax.set_ylabel("heave acc. [m/s$^2$]")
-    ax2 = ax.twinx()
+    ax_ = axes[0]
+    h0, = ax_.plot(t, acc[:, 0], color="black", label="heave", **_LINE)
+    ax_.set_ylabel("heave acc. [m/s$^2$]")
+    ax2 = ax_.twinx()
     h1, = ax2.plot(t, acc[:, 1], color="tab:blue", alpha=0.8, label="pitch (right axis)", **_LINE)
     h2, = ax2.plot(t, acc[:, 2], color="tab:red", alpha=0.8, label="roll (right axis)", **_LINE)
     ax2.set_ylabel("pitch, roll acc. [rad/s$^2$]")
-    _shade_warmup(ax2, float(t[0]), warmup, text=True)  # under every line of the row
-    ax.set_zorder(ax2.get_zorder() + 1)  # heave drawn over pitch and roll
-    ax.patch.set_visible(False)
-    for a, cols in ((ax, acc[:, :1]), (ax2, acc[:, 1:])):  # zero of both axes at the same height
+    _shade_warmup(ax2, t0_all, warmup, text=True)  # under every line of the row
+    ax_.set_zorder(ax2.get_zorder() + 1)  # heave drawn over pitch and roll
+    ax_.patch.set_visible(False)
+    for a, cols in ((ax_, acc[:, :1]), (ax2, acc[:, 1:])):  # zero of both axes at the same height
         top = float(np.nanmax(np.abs(cols))) if cols.size else 0.0
         a.set_ylim(-1.05 * top, 1.05 * top) if top > 0 else None
     handles = [h0, h1, h2] + (ax2.patches[:1] if warmup else [])
-    ax.legend(handles=handles, **_LEGEND)
-    ax.set_title("body acceleration", fontsize="medium", loc="left")
+    ax_.legend(handles=handles, **_LEGEND)
+    ax_.set_title("body acceleration", fontsize="medium", loc="left")
 
     rows = ((axes[1], 1e3 * d, "suspension defl. [mm]", "suspension deflection z$_i$ - zu$_i$ "
              "(+ = extension)"),
             (axes[2], 1e3 * zt, "tyre defl. [mm]", "tyre deflection zu$_i$ - q$_i$"),
             (axes[3], u, "actuator force [N]", "actuator force U$_i$" if command is None else
              "actuator force U$_i$ (dashed: the command U$_{c,i}$, which the lagging actuator follows)"))
-    for ax, values, ylabel, heading in rows:
+    for ax_, values, ylabel, heading in rows:
         for j, name in enumerate(corners):
-            line, = ax.plot(t, values[:, j], label=name, **_LINE)
+            line, = ax_.plot(t, values[:, j], label=name, **_LINE)
             if values is u and command is not None:
-                ax.plot(t, command[:, j], color=line.get_color(), lw=0.6, ls="--", alpha=0.7)
+                ax_.plot(t, command[:, j], color=line.get_color(), lw=0.6, ls="--", alpha=0.7)
         if values is u and command is not None:
-            ax.plot([], [], color="0.4", lw=0.6, ls="--", label="command")   # the legend's key
-        ax.set_ylabel(ylabel)
-        ax.set_title(heading, fontsize="medium", loc="left")
-        ax.legend(**_LEGEND)
+            ax_.plot([], [], color="0.4", lw=0.6, ls="--", label="command")   # the legend's key
+        ax_.set_ylabel(ylabel)
+        ax_.set_title(heading, fontsize="medium", loc="left")
+        ax_.legend(**_LEGEND)
     if not np.any(u):
         axes[3].text(0.5, 0.75, "no actuator force (U = 0)", transform=axes[3].transAxes,
                      ha="center", va="center", color="0.3",
                      bbox=dict(facecolor="white", edgecolor="0.7", boxstyle="round"))
-    axes[-1].set_xlabel("time [s]")
-    axes[-1].set_xlim(float(t[0]), float(t[-1]))
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    return fig
+    for ax_ in axes:
+        ax_.set_xlim(float(t[0]), float(t[-1]))
+    axes[-1].set_xlabel(xlabel)
+    return _finish(fig, axes, own, title)
 
 
 def tradeoff(x, y, *, labels: Sequence[str] | None = None, points: Mapping[str, tuple] | None = None,
              xlabel: str = "", ylabel: str = "", title: str | None = None,
              xline: float | None = None, curve_label: str = "swept", curve_color: str = "tab:blue",
-             colors: Mapping[str, str] | None = None) -> Figure:
+             colors: Mapping[str, str] | None = None, ax=None) -> Figure:
     """A trade-off curve ``y(x)``, optional labelled reference points and a criterion line.
 
     Args:
@@ -304,12 +406,15 @@ def tradeoff(x, y, *, labels: Sequence[str] | None = None, points: Mapping[str, 
       curve_label: the curve's legend label.
       curve_color: the curve's colour.
       colors: ``{name: colour}`` of the reference points (default: the colour cycle).
+      ax: the Axes to draw into (default: a new figure).
 
     Returns:
-      The matplotlib figure.
+      The matplotlib figure (``ax``'s where given).
+
+    Raises:
+      ValueError: an ``ax`` that is not one Axes.
     """
-    fig = Figure(figsize=(7.5, 5.0), dpi=DPI)
-    ax = fig.subplots()
+    fig, (ax,), own = _target(ax, 1, lambda: _single(7.5, 5.0))
     ax.grid(True, alpha=0.3)
     ax.plot(np.asarray(x), np.asarray(y), "o-", color=curve_color, label=curve_label, **_LINE)
     last = None
@@ -331,8 +436,7 @@ def tradeoff(x, y, *, labels: Sequence[str] | None = None, points: Mapping[str, 
     if title:
         ax.set_title(title)
     ax.legend(loc="upper right", fontsize="small")
-    fig.tight_layout()
-    return fig
+    return _layout(fig, own)
 
 
 class _PlainLogFormatter(ticker.LogFormatterSciNotation):
@@ -344,7 +448,7 @@ class _PlainLogFormatter(ticker.LogFormatterSciNotation):
 
 
 def loss_curves(steps, train, val=(), *, title: str | None = None, others: Mapping[str, tuple] | None = None,
-                logy: bool = True) -> Figure:
+                logy: bool = True, ax=None) -> Figure:
     """Training loss per step, validation loss as markers, and optional other curves.
 
     Args:
@@ -355,12 +459,15 @@ def loss_curves(steps, train, val=(), *, title: str | None = None, others: Mappi
       others: other curves ``{label: (steps, values)}`` (e.g. a gradient-free baseline at the
         same number of rollouts).
       logy: logarithmic loss axis.
+      ax: the Axes to draw into (default: a new figure).
 
     Returns:
-      The matplotlib figure.
+      The matplotlib figure (``ax``'s where given).
+
+    Raises:
+      ValueError: an ``ax`` that is not one Axes.
     """
-    fig = Figure(figsize=(8.0, 4.5), dpi=DPI)
-    ax = fig.subplots()
+    fig, (ax,), own = _target(ax, 1, lambda: _single(8.0, 4.5))
     ax.grid(True, which="both", alpha=0.3)
     ax.plot(np.asarray(steps), np.asarray(train), color="tab:blue", label="train (fresh roads each step)", **_LINE)
     if len(val):
@@ -377,12 +484,11 @@ def loss_curves(steps, train, val=(), *, title: str | None = None, others: Mappi
     if title:
         ax.set_title(title, fontsize="medium")
     ax.legend(loc="upper right", fontsize="small")
-    fig.tight_layout()
-    return fig
+    return _layout(fig, own)
 
 
 def fronts(curves: Mapping[str, Sequence[tuple]], *, xlabel: str = "", ylabel: str = "", title: str | None = None,
-           xline: float | None = None) -> Figure:
+           xline: float | None = None, ax=None) -> Figure:
     """Trade-off fronts, one line with markers per family.
 
     Args:
@@ -391,12 +497,15 @@ def fronts(curves: Mapping[str, Sequence[tuple]], *, xlabel: str = "", ylabel: s
       ylabel: y-axis label with its unit.
       title: figure title.
       xline: x of a vertical criterion line (None: none).
+      ax: the Axes to draw into (default: a new figure).
 
     Returns:
-      The matplotlib figure.
+      The matplotlib figure (``ax``'s where given).
+
+    Raises:
+      ValueError: an ``ax`` that is not one Axes.
     """
-    fig = Figure(figsize=(7.5, 5.0), dpi=DPI)
-    ax = fig.subplots()
+    fig, (ax,), own = _target(ax, 1, lambda: _single(7.5, 5.0))
     ax.grid(True, alpha=0.3)
     markers = "os^vDP*X"
     for i, (label, pts) in enumerate(curves.items()):
@@ -409,5 +518,4 @@ def fronts(curves: Mapping[str, Sequence[tuple]], *, xlabel: str = "", ylabel: s
     if title:
         ax.set_title(title)
     ax.legend(loc="upper right", fontsize="small")
-    fig.tight_layout()
-    return fig
+    return _layout(fig, own)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 import os
 import time
 
@@ -53,7 +54,7 @@ TABLE_METRICS = ("heave_acc_rms", "heave_acc_peak", "pitch_acc_rms", "pitch_acc_
 BANDS = ((0.0, 5.0), (10.0, 20.0))
 #: One colour per controller in every figure of :func:`reproduce` (matplotlib's first five).
 COLORS = {"passive": "C0", "skyhook": "C1", "psmc": "C2", "lqr": "C3", "psmc-roadholding": "C4"}
-#: Time histories (Figures 2-4) show this long a stretch after the warm-up [s].
+#: The time histories (Figures 2-9) show this long a stretch after the warm-up by default [s].
 HISTORY_WINDOW = 3.0
 
 
@@ -127,30 +128,45 @@ def _roads(cfg: ReproduceConfig, n: int, dtype):
 
 
 def reproduce(out_dir: str, cfg: ReproduceConfig | None = None, *, progress: bool = True,
-              allow_long: bool = False) -> dict:
+              allow_long: bool = False, formats=("png",), dpi: float | None = None,
+              window: float | None = HISTORY_WINDOW) -> dict:
     """Run the comparison and write every artefact into ``out_dir``.
+
+    The computation runs in JAX's default float dtype (float32 unless ``jax_enable_x64`` is on, as
+    the command line turns it); ``precision`` in the results says which.
 
     Args:
         out_dir: the output directory (created if missing).
         cfg: the settings (default :class:`ReproduceConfig`).
         progress: show the stages on stderr.
         allow_long: run even where the work exceeds :data:`jaxsusp.limits.MAX_CAR_STEPS` car-steps.
+        formats: the figures' file formats, each one of :data:`jaxsusp.io.FIGURE_FORMATS`.
+        dpi: resolution of the PNG figures [dots per inch], > 0 (default: :data:`jaxsusp.plots.DPI`).
+        window: the stretch the time histories (Figures 2-9) show after the warm-up [s], > 0, or
+            None for the whole run.
 
     Returns:
-        The results (also written to ``results.json``): ``config``, ``article_road``, ``table``
-        (per controller and metric: mean, percentiles, 95% interval over the roads), ``timing_s``,
-        ``diverged`` (count per controller), ``bands`` (band RMS means), ``tradeoff``,
-        ``tyre_liftoff`` and ``wall_time_s``.
+        The results (also written to ``results.json``): ``config``, ``precision`` (``"float32"``
+        or ``"float64"``), ``article_road``, ``table`` (per controller and metric: mean,
+        percentiles, 95% interval over the roads), ``timing_s``, ``diverged`` (count per
+        controller), ``bands`` (band RMS means), ``tradeoff``, ``tyre_liftoff`` and
+        ``wall_time_s``.
 
     Raises:
-        ValueError: a bad setting, or (:class:`jaxsusp.limits.LimitError`) a run beyond the limits
-            of :meth:`ReproduceConfig.check_size`, before anything runs.
+        ValueError: a bad setting, format, ``dpi`` or ``window``, or
+            (:class:`jaxsusp.limits.LimitError`) a run beyond the limits of
+            :meth:`ReproduceConfig.check_size`, before anything runs.
     """
     # the whole comparison's work is checked here, so its rollouts below pass allow_long=True
     cfg = (cfg or ReproduceConfig()).validate().check_size(allow_long=allow_long)
+    formats, dpi = io.check_figure_formats(formats), io.check_dpi(dpi)
+    if window is not None and not (isinstance(window, numbers.Real) and not isinstance(window, bool)
+                                   and math.isfinite(window) and window > 0):
+        raise ValueError(f"window = {window!r} must be a length > 0 [s] or None (the whole run)")
     os.makedirs(out_dir, exist_ok=True)
     car = cfg.vehicle().validate(cfg.dt)
     dtype = jnp.result_type(float)
+    precision = jnp.dtype(dtype).name
     ctrls = article_controllers(car, cfg)
     names = list(ctrls)
     t_start = time.perf_counter()
@@ -177,13 +193,15 @@ def reproduce(out_dir: str, cfg: ReproduceConfig | None = None, *, progress: boo
         liftoff = _with_tyre_liftoff(car, cfg, q, per_road)
         st.next()
         table = _table(per_road, names, article=article_road(cfg))
-        results = dict(config=dataclasses.asdict(cfg), article_road=article_road(cfg), table=table, timing_s=timing,
+        results = dict(config=dataclasses.asdict(cfg), precision=precision, article_road=article_road(cfg),
+                       table=table, timing_s=timing,
                        diverged={n: int(np.sum(per_road[n]["diverged"])) for n in names},
                        bands={n: {band_name(s, b): _interval(per_road[n][band_name(s, b)])["mean"]
                                   for b in BANDS for s in ("heave", "pitch", "roll")} for n in names},
                        tradeoff=tradeoff, tyre_liftoff=liftoff)
-        _write_table(out_dir, table, names, article=article_road(cfg), note=_not_the_article(cfg))
-        _write_figures(out_dir, histories, psd, tradeoff, cfg)
+        _write_table(out_dir, table, names, article=article_road(cfg), note=_not_the_article(cfg),
+                     precision=precision)
+        _write_figures(out_dir, histories, psd, tradeoff, cfg, formats=formats, dpi=dpi, window=window)
         per_road_rows = [dict(controller=n, realisation=i, **{k: float(per_road[n][k][i]) for k in TABLE_METRICS})
                          for n in names for i in range(cfg.n_roads)]
         io.write_csv_atomic(os.path.join(out_dir, "per_realisation.csv"), per_road_rows)
@@ -273,7 +291,7 @@ def _table(per_road, names, article: bool = True):
 RATIO_BASELINE_SHARE = 0.01
 
 
-def _write_table(out_dir, table, names, article: bool = True, note: str | None = None):
+def _write_table(out_dir, table, names, article: bool = True, note: str | None = None, *, precision: str):
     io.write_csv_atomic(os.path.join(out_dir, "table.csv"), table)
     by = {(r["metric"], r["controller"]): r for r in table}
     lines = ["| metric | unit | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names)]
@@ -297,15 +315,19 @@ def _write_table(out_dir, table, names, article: bool = True, note: str | None =
             f"{100 * RATIO_BASELINE_SHARE:g}% of the largest)")
     head += ("; the article's value beside it." if article else
              ". " + (note or f"The article's values apply to {_article_road_text()} only: not shown for this road."))
+    head += f" Computed in {precision}."
     text = head + "\n\n" + "\n".join(lines) + "\n"
     io.write_text_atomic(os.path.join(out_dir, "table.md"), text)
 
 
-def _write_figures(out_dir, histories, psd, tradeoff, cfg):
+def _write_figures(out_dir, histories, psd, tradeoff, cfg, *, formats=("png",), dpi=None,
+                   window: float | None = HISTORY_WINDOW):
+    def save(fig, fname):
+        io.save_figure_atomic(fig, os.path.join(out_dir, fname), formats=formats, dpi=dpi)
+
     names = list(histories)
     t = histories[names[0]]["t"]
-    t0 = float(t[0]) + cfg.warmup
-    window = (t0, min(t0 + HISTORY_WINDOW, float(t[-1])))
+    stretch = "the whole run" if window is None else f"{window:g} s after the warm-up"
     fig_specs = [
         ("fig02_heave_acceleration.png", "body_accel", 0, "heave acc.", "m/s^2"),
         ("fig03_pitch_acceleration.png", "body_accel", 1, "pitch acc.", "rad/s^2"),
@@ -314,9 +336,8 @@ def _write_figures(out_dir, histories, psd, tradeoff, cfg):
     for fname, key, col, label, unit in fig_specs:
         fig = plots.comparison_panels(
             t, {n: histories[n][key][:, col] for n in names}, ylabel=f"{label} [{unit}]", reference="passive",
-            window=window, colors=COLORS,
-            title=f"{label}, one realisation, t = {window[0]:g}-{window[1]:g} s (after the warm-up)")
-        io.save_figure_atomic(fig, os.path.join(out_dir, fname))
+            window=window, warmup=cfg.warmup, colors=COLORS, title=f"{label}, one realisation, {stretch}")
+        save(fig, fname)
     for fname, key, side, what, unit in [
         ("fig05_suspension_deflection_left.png", "susp", (0, 2), "suspension deflection", "m"),
         ("fig06_suspension_deflection_right.png", "susp", (1, 3), "suspension deflection", "m"),
@@ -328,16 +349,15 @@ def _write_figures(out_dir, histories, psd, tradeoff, cfg):
         fig = plots.time_histories(t, series, chans, {c: unit for c in chans}, warmup=cfg.warmup, colors=COLORS,
                                    window=window,
                                    title=f"{what}, {'left' if side[0] == 0 else 'right'} side "
-                                         f"({', '.join(plots.CORNERS[i] for i in side)}), one realisation, "
-                                         f"t = {window[0]:g}-{window[1]:g} s")
-        io.save_figure_atomic(fig, os.path.join(out_dir, fname))
+                                         f"({', '.join(plots.CORNERS[i] for i in side)}), one realisation, {stretch}")
+        save(fig, fname)
     active = [n for n in names if n != "passive"]
     chans = [f"U{i + 1}" for i in range(4)]
     series = {n: {c: histories[n]["u"][:, i] for i, c in enumerate(chans)} for n in active}
     fig = plots.time_histories(t, series, chans, {c: "N" for c in chans}, warmup=cfg.warmup, colors=COLORS,
                                window=window, title=f"actuator forces (U1 FL, U2 FR, U3 RL, U4 RR), one "
-                                                    f"realisation, t = {window[0]:g}-{window[1]:g} s")
-    io.save_figure_atomic(fig, os.path.join(out_dir, "fig09_actuator_forces.png"))
+                                                    f"realisation, {stretch}")
+    save(fig, "fig09_actuator_forces.png")
     for i, (fname, label, unit) in enumerate([
             ("fig10_heave_psd.png", "heave acc. PSD", "(m/s^2)^2/Hz"),
             ("fig11_pitch_psd.png", "pitch acc. PSD", "(rad/s^2)^2/Hz"),
@@ -346,14 +366,14 @@ def _write_figures(out_dir, histories, psd, tradeoff, cfg):
         fig = plots.psd_comparison(f, {n: psd[n][1][:, i] for n in names}, bands=BANDS,
                                    ylabel=f"{label} [{unit}]", title=f"{label}, mean of {cfg.n_psd} realisations",
                                    xlim=(0.0, 30.0), colors=COLORS)
-        io.save_figure_atomic(fig, os.path.join(out_dir, fname))
+        save(fig, fname)
     fig = plots.tradeoff(tradeoff["curve"]["tyre_load"], tradeoff["curve"]["heave_ratio"],
                          labels=[f"R={r:g} T^2" for r in tradeoff["curve"]["R_over_T2"]],
                          points={n: (p["tyre_load"], p["heave_ratio"]) for n, p in tradeoff["points"].items()},
                          xlabel="RMS dynamic tyre load / static load", ylabel="RMS heave acc. / passive",
                          title="comfort against road holding: PSMC as R varies", xline=1.0 / 3.0,
                          curve_label="psmc, R swept", curve_color="0.3", colors=COLORS)
-    io.save_figure_atomic(fig, os.path.join(out_dir, "tradeoff_comfort_tyre_load.png"))
+    save(fig, "tradeoff_comfort_tyre_load.png")
 
 
 def _summary(results, cfg, car: VehicleParams | None = None) -> str:
@@ -375,7 +395,8 @@ def _summary(results, cfg, car: VehicleParams | None = None) -> str:
     gd = road.gd_n0(cfg.road_class)
     lines += [f"Road: ISO 8608 class {cfg.road_class} (Gd(n0) = {gd:.3g} m^3), {cfg.speed:g} m/s, "
               f"{cfg.layout} rear wheels, {cfg.n_roads} realisations of {cfg.duration:g} s "
-              f"(first {cfg.warmup:g} s dropped), dt = {cfg.dt:g} s. Active controllers limited to "
+              f"(first {cfg.warmup:g} s dropped), dt = {cfg.dt:g} s, computed in {results['precision']}. "
+              f"Active controllers limited to "
               f"{cfg.u_max:g} N" + (f", actuators lagging by tau = {1e3 * cfg.actuator_tau:g} ms"
                                     if cfg.actuator_tau else "") + f". Skyhook: the ideal form (the actuator also cancels c1) with c_sky = "
               f"{cfg.c_sky:g} N s/m; the add-on form barely improves on passive (see docs/findings.md).", ""]

@@ -681,8 +681,8 @@ def _round_up(n: int, k: int) -> int:
 
 def _manifest_of(defn: SweepDefinition, plan: _Plan) -> dict:
     """The manifest of an output directory computed with ``plan``."""
-    manifest = dict(sweep=defn.name, digest=defn.digest, chunk_size=plan.chunk_size, plan=plan.digest,
-                    chunks=len(plan), points=len(defn.points), realisations=defn.realisations)
+    manifest = dict(sweep=defn.name, digest=defn.digest, precision=defn.precision, chunk_size=plan.chunk_size,
+                    plan=plan.digest, chunks=len(plan), points=len(defn.points), realisations=defn.realisations)
     copies = _copies(defn)
     if copies:        # recorded only where there are any
         manifest["copied_points"] = len(copies)
@@ -1202,7 +1202,7 @@ def summarise(defn: SweepDefinition, out_dir, files=None) -> list[dict]:
         p = points[int(data["point"][i])]
         rows.append(dict(**p.columns(), realisation=int(data["realisation"][i]),
                          **{m: float(data[m][i]) for m in metric_names}, diverged=int(data["diverged"][i]),
-                         engine=str(data["engine"][i])))
+                         engine=str(data["engine"][i]), precision=defn.precision))
     io.write_csv_atomic(os.path.join(out_dir, "results.csv"), rows)
     def key_hex(r):  # the realisation's road key, as jax.random.key_data words
         words = np.asarray(jax.random.key_data(jax.random.fold_in(jax.random.PRNGKey(defn.seed), r)))
@@ -1218,7 +1218,7 @@ def summarise(defn: SweepDefinition, out_dir, files=None) -> list[dict]:
         sel = data["point"] == idx
         ok = sel & (data["diverged"] == 0)
         row = dict(**p.columns(), n=int(np.sum(ok)), n_diverged=int(np.sum(sel) - np.sum(ok)),
-                   engine="+".join(sorted(set(map(str, data["engine"][sel])))))
+                   engine="+".join(sorted(set(map(str, data["engine"][sel])))), precision=defn.precision)
         for m in metric_names:
             v = data[m][ok]
             n = v.size

@@ -13,14 +13,16 @@ layout x vehicle variant) with ``<metric>_mean``, ``_std``, ``_ci95_lo``, ``_ci9
 
 A *line* is one controller configuration: the controller label plus the values of those
 controller parameters (``ctrl_*``), vehicle fields (``vehicle_*``) and the layout that take
-several values among the rows of that label, e.g. ``"skyhook-ideal c_sky=2000"``
-(:func:`line_labels`). Figures are :class:`matplotlib.figure.Figure` objects built without
-``pyplot`` (Agg-safe, no global state).
+several values among the rows of that label, with its unit, e.g. ``"skyhook-ideal c_sky=2000
+N s/m"`` (:func:`line_labels`). Figures are :class:`matplotlib.figure.Figure` objects built
+without ``pyplot`` (Agg-safe, no global state); both figure functions take ``ax=``, the axes to
+draw into, as :mod:`jaxsusp.plots`'s do.
 """
 
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 import os
@@ -36,7 +38,8 @@ from matplotlib.figure import Figure
 
 from . import io
 from .metrics import SUMMARY_UNITS
-from .plots import DPI
+from .params import VehicleParams
+from .plots import DPI, _target
 
 __all__ = ["load_summary", "load_results", "metric_vs_speed", "improvement_heatmap", "improvement_table",
            "plot_sweep", "line_labels", "metric_unit", "available_metrics", "DEFAULT_METRICS"]
@@ -64,6 +67,15 @@ _NAMES = {
     "power_mean": "mean actuator power",
 }
 _AXIS = {"tyre_load_ratio": "dyn. / static tyre load"}
+#: Units of the controller options a sweep varies (``ctrl_<option>``; docs/controllers.md#defaults); the
+#: options not named are dimensionless, flags or text.
+_OPTION_UNITS = {"c_sky": "N s/m", "u_max": "N", "travel": "m", "force_scale": "N", "speed": "m/s",
+                 "f0": "cycles/m", "model_actuator_tau": "s", "k1": "1/s", "k0": "1/s^2", "T": "s",
+                 "Q": "kg^2, (kg m^2)^2", "R": "s^2", "eta": "m/s^2, rad/s^2", "eps": "m/s, rad/s", "ref_hz": "Hz",
+                 "groundhook": "N s/m", "stats_after": "s"}
+#: Units of the vehicle fields (``vehicle_<field>``), as VehicleParams' field docs state them.
+_VEHICLE_UNITS = {f.name: m.group(1) for f in dataclasses.fields(VehicleParams)
+                  if (m := re.search(r"\[([^\[\]]+)\]", f.metadata.get("doc", "")))}
 
 
 # ------------------------------------------------------------------------------------- loading
@@ -236,12 +248,29 @@ def _param_columns(rows: Sequence[Mapping]) -> list[str]:
     return list(cols) + ["layout"]
 
 
+def _column_unit(column: str) -> str | None:
+    """The unit of a ``ctrl_<option>`` or ``vehicle_<field>`` column, None if dimensionless."""
+    kind, _, name = column.partition("_")
+    return (_OPTION_UNITS if kind == "ctrl" else _VEHICLE_UNITS if kind == "vehicle" else {}).get(name)
+
+
+def _part(column: str, value) -> str:
+    """``name=value unit`` of one column of a line label (a unit list in parentheses)."""
+    name = column.split("_", 1)[1] if column != "layout" else column
+    unit = _column_unit(column) if value is not None else None
+    text = f"{name}={_fmt(value)}"
+    if unit:
+        text += f" ({unit})" if "," in unit else f" {unit}"
+    return text
+
+
 def line_labels(rows: Sequence[Mapping]) -> list[str]:
     """A line label per row: the controller label and what varies among its rows.
 
-    After the controller label, ``name=value`` for every controller parameter, vehicle field or
-    layout that varies among the rows of that controller label (``"skyhook-ideal c_sky=2000"``,
-    ``"passive m=1600"``).
+    After the controller label, ``name=value unit`` for every controller parameter, vehicle field
+    or layout that varies among the rows of that controller label (``"skyhook-ideal c_sky=2000
+    N s/m"``, ``"passive m=1600 kg"``; the units of docs/controllers.md#defaults and
+    :class:`~jaxsusp.VehicleParams`, none for a dimensionless one).
 
     Args:
       rows: summary or result rows.
@@ -256,7 +285,7 @@ def line_labels(rows: Sequence[Mapping]) -> list[str]:
     varying = {c: [k for k in cols if len({_fmt(r.get(k)) for r in rs}) > 1] for c, rs in by_ctrl.items()}
     out = []
     for r in rows:
-        parts = [f"{k.split('_', 1)[1] if k != 'layout' else k}={_fmt(r.get(k))}" for k in varying[r["controller"]]]
+        parts = [_part(k, r.get(k)) for k in varying[r["controller"]]]
         out.append(r["controller"] + (" " + ", ".join(parts) if parts else ""))
     return out
 
@@ -341,8 +370,13 @@ def _num(x) -> float:
 # ------------------------------------------------------------------------------------- figures
 
 
+def _over_first(ax, title: str) -> None:
+    """``title`` above the first of a caller's axes, over that panel's own title."""
+    ax.set_title(f"{title}\n{ax.get_title()}" if ax.get_title() else title, fontsize="medium")
+
+
 def metric_vs_speed(summary_rows: Sequence[Mapping], metric: str = "heave_acc_rms",
-                    title: str | None = None) -> Figure:
+                    title: str | None = None, *, ax=None) -> Figure:
     """The mean of ``metric`` against speed, one subplot per road class (smoothest first).
 
     One line per controller configuration, its 95% confidence interval of the mean shaded.
@@ -351,9 +385,15 @@ def metric_vs_speed(summary_rows: Sequence[Mapping], metric: str = "heave_acc_rm
       summary_rows: summary rows (:func:`load_summary`).
       metric: the metric name.
       title: figure title.
+      ax: one axes per road class to draw into (one Axes for one class); the legend then goes
+        to the first and the title above it. Default: a new figure.
 
     Returns:
-      The matplotlib figure.
+      The matplotlib figure (``ax``'s where given).
+
+    Raises:
+      ValueError: an unknown metric or one the summary lacks; an ``ax`` that is not one axes per
+        road class.
     """
     rows = list(summary_rows)
     _check(rows, metric)
@@ -361,8 +401,12 @@ def metric_vs_speed(summary_rows: Sequence[Mapping], metric: str = "heave_acc_rm
     lines = _lines(rows)
     ncols = min(len(classes), 4)
     nrows = math.ceil(len(classes) / ncols)
-    fig = Figure(figsize=(max(6.5, 1.0 + 4.0 * ncols), 1.4 + 3.3 * nrows), dpi=DPI, layout="constrained")
-    axes = fig.subplots(nrows, ncols, squeeze=False).ravel()
+
+    def new():
+        fig = Figure(figsize=(max(6.5, 1.0 + 4.0 * ncols), 1.4 + 3.3 * nrows), dpi=DPI, layout="constrained")
+        return fig, fig.subplots(nrows, ncols, squeeze=False).ravel()
+
+    fig, axes, own = _target(ax, len(classes), new)
     colors = colormaps["tab10"].colors
     nonnegative = all(not _num(r.get(f"{metric}_mean")) < 0 for r in rows)   # RMS, peaks, ratios
     for ax, c in zip(axes, classes):
@@ -390,23 +434,29 @@ def metric_vs_speed(summary_rows: Sequence[Mapping], metric: str = "heave_acc_rm
             ax.set_ylim(bottom=0.0)
     for ax in axes[len(classes):]:
         ax.remove()
+    axes = axes[:len(classes)]
     ns = sorted({int(r["n"]) for r in rows if isinstance(r.get("n"), (int, float))})
     n_text = f"n = {ns[0]}" if len(ns) == 1 else f"n = {ns[0]}-{ns[-1]}" if ns else "n = ?"
     bad = sum(int(r.get("n_diverged") or 0) for r in rows)
     note = f"line: mean over the realisations ({n_text} per point); band: 95% CI of the mean"
     if bad:
         note += f"; {bad} diverged realisations excluded"
+    title = title or f"{_pretty(metric)} against speed ({metric})"
+    if not own:
+        axes[0].legend(fontsize="small", title=note, title_fontsize="x-small")
+        _over_first(axes[0], title)
+        return fig
     handles, labels = axes[0].get_legend_handles_labels()
     col_width = 0.75 + 0.068 * max(len(t) for t in labels)          # [in] at fontsize "small"
     ncol = max(1, min(len(labels), int(fig.get_figwidth() // col_width)))
     fig.legend(handles, labels, loc="outside lower center", ncol=ncol, fontsize="small",
                title=note, title_fontsize="small", frameon=False)
-    fig.suptitle(_wrap(title or f"{_pretty(metric)} against speed ({metric})", fig))
+    fig.suptitle(_wrap(title, fig))
     return fig
 
 
 def improvement_heatmap(summary_rows: Sequence[Mapping], metric: str = "heave_acc_rms",
-                        baseline: str = "passive") -> Figure:
+                        baseline: str = "passive", *, ax=None) -> Figure:
     """A heat map of ``mean(metric)`` over the baseline's per non-baseline configuration.
 
     The baseline's value on the same road class, speed, layout and vehicle variant: road classes
@@ -417,9 +467,15 @@ def improvement_heatmap(summary_rows: Sequence[Mapping], metric: str = "heave_ac
       summary_rows: summary rows (:func:`load_summary`).
       metric: the metric name.
       baseline: the baseline's controller label.
+      ax: one axes per non-baseline configuration to draw into (one Axes for one); the colour bar
+        takes room from them and the title goes above the first. Default: a new figure.
 
     Returns:
-      The matplotlib figure.
+      The matplotlib figure (``ax``'s where given).
+
+    Raises:
+      ValueError: no baseline, or no other configuration; an ``ax`` that is not one axes per
+        non-baseline configuration.
     """
     rows = list(summary_rows)
     table = improvement_table(rows, metric, baseline)
@@ -439,8 +495,12 @@ def improvement_heatmap(summary_rows: Sequence[Mapping], metric: str = "heave_ac
     nrows = math.ceil(n / ncols)
     w = max(3.2, 1.4 + 0.85 * len(speeds))
     h = max(2.2, 1.2 + 0.45 * len(classes))
-    fig = Figure(figsize=(0.8 + w * ncols + 1.0, 1.0 + h * nrows), dpi=DPI, layout="constrained")
-    axes = fig.subplots(nrows, ncols, squeeze=False).ravel()
+
+    def new():
+        fig = Figure(figsize=(0.8 + w * ncols + 1.0, 1.0 + h * nrows), dpi=DPI, layout="constrained")
+        return fig, fig.subplots(nrows, ncols, squeeze=False).ravel()
+
+    fig, axes, own = _target(ax, n, new)
     im = None
     for ax, (label, m) in zip(axes, mats.items()):
         im = ax.imshow(np.ma.masked_invalid(m), cmap=cmap, norm=norm, aspect="auto")
@@ -460,10 +520,13 @@ def improvement_heatmap(summary_rows: Sequence[Mapping], metric: str = "heave_ac
         ax.set_title(label, fontsize="medium")
     for ax in axes[n:]:
         ax.remove()
-    fig.colorbar(im, ax=axes[:n].tolist(), shrink=0.9,
-                 label=f"mean / mean of {baseline} (< 1: lower)")
-    fig.suptitle(_wrap(f"{_pretty(metric)} relative to {baseline} ({metric})\nsame roads (common random "
-                       f"numbers), speed, layout and vehicle", fig, 11.0), fontsize="medium")
+    fig.colorbar(im, ax=list(axes[:n]), shrink=0.9, label=f"mean / mean of {baseline} (< 1: lower)")
+    title = (f"{_pretty(metric)} relative to {baseline} ({metric})\nsame roads (common random numbers), speed, "
+             f"layout and vehicle")
+    if own:
+        fig.suptitle(_wrap(title, fig, 11.0), fontsize="medium")
+    else:
+        _over_first(axes[0], title)
     return fig
 
 
@@ -475,28 +538,33 @@ def _baseline_zero(rows: Sequence[Mapping], metric: str, baseline: str) -> bool:
 
 
 def plot_sweep(out_dir, metrics: Iterable[str] = DEFAULT_METRICS, *, baseline: str = "passive",
-               note: Callable[[str], None] | None = None) -> list[str]:
+               note: Callable[[str], None] | None = None, formats: Sequence[str] = ("png",),
+               dpi: float | None = None) -> list[str]:
     """Write a sweep's figures into ``<out_dir>/plots/``.
 
-    For every metric ``<metric>_vs_speed.png`` and ``<metric>_improvement.png`` (the latter only
-    if the sweep has the ``baseline`` controller and another one, and not for a metric whose
-    baseline value is zero everywhere, such as the passive car's force: no ratio to draw). With
-    the default ``metrics``, those the sweep did not keep are skipped; a metric named explicitly
-    must be in ``summary.csv``.
+    For every metric ``<metric>_vs_speed.<format>`` and ``<metric>_improvement.<format>`` (the
+    latter only if the sweep has the ``baseline`` controller and another one, and not for a metric
+    whose baseline value is zero everywhere, such as the passive car's force: no ratio to draw),
+    in each of ``formats``. With the default ``metrics``, those the sweep did not keep are
+    skipped; a metric named explicitly must be in ``summary.csv``.
 
     Args:
       out_dir: a sweep's output directory.
       metrics: the metric names to plot.
       baseline: the controller label the heat maps divide by.
       note: called with one line per skipped heat map (default: printed on stderr).
+      formats: the file formats, each one of :data:`jaxsusp.io.FIGURE_FORMATS`.
+      dpi: resolution of the PNG files [dots per inch], > 0 (default: :data:`jaxsusp.plots.DPI`).
 
     Returns:
       The paths written.
 
     Raises:
-      ValueError: no summary.csv, an unknown metric, or a figure that cannot be drawn, before
-        any file is written.
+      ValueError: no summary.csv, an unknown metric, a bad format or ``dpi``, or a figure that
+        cannot be drawn, before any file is written.
     """
+    formats = io.check_figure_formats(formats)
+    dpi = io.check_dpi(dpi)
     if note is None:
         note = lambda text: print(text, file=sys.stderr)  # noqa: E731
     rows = load_summary(out_dir)
@@ -526,9 +594,8 @@ def plot_sweep(out_dir, metrics: Iterable[str] = DEFAULT_METRICS, *, baseline: s
         title = f"{'sweep ' + name + ': ' if name else ''}{_pretty(m)} against speed ({m})"
         figures[os.path.join(out_dir, "plots", f"{m}_vs_speed.png")] = metric_vs_speed(rows, m, title=title)
         if heat and _baseline_zero(rows, m, baseline):
-            note(f"note: no {m}_improvement.png: {baseline}'s {m} is 0 at every point (no ratio to it)")
+            note(f"note: no {m}_improvement.{'/'.join(formats)}: {baseline}'s {m} is 0 at every point "
+                 f"(no ratio to it)")
         elif heat:
             figures[os.path.join(out_dir, "plots", f"{m}_improvement.png")] = improvement_heatmap(rows, m, baseline)
-    for path, fig in figures.items():
-        io.save_figure_atomic(fig, path)
-    return list(figures)
+    return [p for path, fig in figures.items() for p in io.save_figure_atomic(fig, path, formats=formats, dpi=dpi)]

@@ -39,7 +39,8 @@ def test_simulate_prints_metrics_table(simulated):
     lines = stdout.splitlines()
     assert lines[0].split() == ["metric", "value", "unit"]
     assert set(lines[1]) <= {"-", " "}
-    rows = {ln.split()[0]: ln.split()[1:] for ln in lines[2:]}
+    assert lines[-1] == "precision: float64"          # the table says what it was computed in
+    rows = {ln.split()[0]: ln.split()[1:] for ln in lines[2:-1]}
     assert list(rows) == list(SUMMARY_UNITS)
     for name, (value, unit) in rows.items():
         assert np.isfinite(float(value)) and unit == SUMMARY_UNITS[name]
@@ -47,10 +48,19 @@ def test_simulate_prints_metrics_table(simulated):
     assert "[1/4]" in stderr and "Traceback" not in stderr
 
 
+def _png_size(path) -> tuple[int, int]:
+    head = open(path, "rb").read(24)
+    assert head[:8] == PNG_MAGIC
+    return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+
+
 def test_simulate_writes_csv_png_json(simulated):
     rc, _, _, out = simulated
     assert rc == 0
-    assert sorted(os.listdir(out)) == ["case.json", "metrics.csv", "time_histories.png"]
+    # --format png,pdf: the figure in both formats; --dpi 50: the PNG's pixels are its inches x 50
+    assert sorted(os.listdir(out)) == ["case.json", "metrics.csv", "time_histories.pdf", "time_histories.png"]
+    assert (out / "time_histories.pdf").read_bytes()[:5] == b"%PDF-"
+    assert _png_size(out / "time_histories.png") == (11 * 50, round((0.6 + 2.2 * 4) * 50))
     data = np.genfromtxt(out / "metrics.csv", names=True, delimiter=",", dtype=None,
                          encoding="utf-8")
     assert data.shape == ()  # one row
@@ -62,7 +72,9 @@ def test_simulate_writes_csv_png_json(simulated):
     assert (out / "time_histories.png").read_bytes()[:8] == PNG_MAGIC
     case = json.loads((out / "case.json").read_text())
     assert case["inputs"]["controller"] == "skyhook" and case["inputs"]["duration"] == 3.0
-    assert case["inputs"]["u_max"] is None and case["inputs"]["dtype"] == "float64"
+    assert case["inputs"]["u_max"] is None and case["inputs"]["precision"] == "float64"
+    assert str(data["precision"]) == "float64"
+    assert case["outputs"] == ["metrics.csv", "time_histories.png", "time_histories.pdf", "case.json"]
     assert case["versions"]["jax"] and case["versions"]["jaxsusp"]
     assert case["vehicle"]["m"] > 0
 
@@ -74,7 +86,7 @@ FIXTURE_CASE = ["--controller", "skyhook", "--c-sky", "2500", "--road-class", "C
 @pytest.fixture(scope="module")
 def simulated(tmp_path_factory):
     out = tmp_path_factory.mktemp("simulate")
-    rc, stdout, stderr = _run(["simulate", *FIXTURE_CASE, "--out", str(out)])
+    rc, stdout, stderr = _run(["simulate", *FIXTURE_CASE, "--format", "png,pdf", "--dpi", "50", "--out", str(out)])
     return rc, stdout, stderr, out
 
 
@@ -109,7 +121,9 @@ def test_simulate_float32_same_road_as_float64(simulated, tmp_path):
     assert stderr == ""  # --quiet
     assert sorted(os.listdir(tmp_path)) == ["case.json", "metrics.csv"]
     f32, f64 = _metrics_row(tmp_path / "metrics.csv"), _metrics_row(simulated[3] / "metrics.csv")
-    assert str(f32["dtype"]) == "float32" and str(f64["dtype"]) == "float64"
+    assert str(f32["precision"]) == "float32" and str(f64["precision"]) == "float64"
+    assert json.loads((tmp_path / "case.json").read_text())["inputs"]["precision"] == "float32"
+    assert stdout.splitlines()[-1] == "precision: float32"
     for name in SUMMARY_UNITS:  # the same road: only float32 round-off separates them
         np.testing.assert_allclose(float(f32[name]), float(f64[name]), rtol=1e-3, err_msg=name)
 
@@ -141,6 +155,49 @@ def test_simulate_with_a_tyre_that_can_leave_the_road(tmp_path):
     assert float(_metrics_row(tmp_path / "metrics.csv")["tyre_liftoff_fraction"]) > 0.01
 
 
+def test_the_parsers_defaults_are_complete():
+    """``jaxsusp simulate`` and ``jaxsusp reproduce`` need no option: every value has a default."""
+    from jaxsusp.cli import build_parser
+    from jaxsusp.reproduce import HISTORY_WINDOW
+
+    sim = build_parser().parse_args(["simulate"])
+    assert (sim.controller, sim.road_class, sim.speed, sim.out) == ("psmc", "C", 20.0, "simulate-out")
+    assert sim.duration > 0 and sim.precision == "float64" and sim.format == ("png",) and sim.dpi is None
+    assert sim.window == plots.WINDOW
+    rep = build_parser().parse_args(["reproduce"])
+    assert rep.out == "results" and rep.window == HISTORY_WINDOW and rep.format == ("png",)
+    parsed = build_parser().parse_args(["plot", "d", "--format", "svg,PNG,svg", "--dpi", "300"])
+    assert parsed.format == ("svg", "png") and parsed.dpi == 300
+    assert build_parser().parse_args(["simulate", "--window", "all"]).window is None
+
+
+def test_helps_say_what_is_required_and_the_default_output(capsys, monkeypatch):
+    monkeypatch.setenv("COLUMNS", "1000")            # argparse wraps at the terminal's width, hyphens too
+    assert main(["simulate", "--help"]) == 0
+    text = " ".join(capsys.readouterr().out.split())
+    assert "No option is needed" in text and "(default: simulate-out" in text and "(default: psmc)" in text
+    assert "(required)" not in text
+    assert main(["reproduce", "--help"]) == 0
+    text = " ".join(capsys.readouterr().out.split())
+    assert "No option is needed" in text and "(default: results" in text and "(required)" not in text
+    for command in (["sweep", "--help"], ["tune", "--help"], ["poles", "--help"]):
+        assert main(command) == 0
+        assert "(required)" in capsys.readouterr().out, command
+
+
+@pytest.mark.slow
+def test_simulate_runs_without_an_option(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    rc, stdout, stderr = _run(["simulate", "--duration", "1"])       # the default warm-up: half of 1 s
+    assert rc == 0, stderr
+    out = tmp_path / "simulate-out"
+    assert sorted(os.listdir(out)) == ["case.json", "metrics.csv", "time_histories.png"]
+    case = json.loads((out / "case.json").read_text())["inputs"]
+    assert case["controller"] == "psmc" and case["warmup"] == 0.5 and case["precision"] == "float64"
+    assert str(_metrics_row(out / "metrics.csv")["precision"]) == "float64"
+    assert stdout.splitlines()[-1] == "precision: float64"
+
+
 def test_top_level_help_and_version(capsys):
     assert main(["--help"]) == 0
     assert "simulate" in capsys.readouterr().out
@@ -161,7 +218,13 @@ BASE = ["simulate", "--controller", "passive", *SHORT]
     (BASE + ["--warmup", "5"], "--warmup"),
     (BASE + ["--seed", "1.5"], "--seed"),
     (BASE + ["--control-dt", "0.0015"], "--control-dt: 0.0015 s must be a whole multiple"),
-    (["simulate", "--controller", "passive"], "--out"),
+    (["sweep", "s.toml"], "--out"),                                 # required where there is no default
+    (BASE + ["--format", "png,jpg"], "argument --format"),
+    (BASE + ["--format", ","], "argument --format"),
+    (BASE + ["--dpi", "0"], "argument --dpi"),
+    (BASE + ["--dpi", "72.5"], "argument --dpi"),
+    (BASE + ["--window", "-1"], "argument --window"),
+    (["reproduce", "--format", "tiff"], "argument --format"),
     (BASE + ["--duration", "1.0005", "--warmup", "0"], "--duration: 1.0005 s is not a whole number of steps"),
     (BASE + ["--duration", "0.0004", "--warmup", "0"], "--duration: 0.0004 s is shorter than one step"),
     (BASE + ["--duration", "1", "--warmup", "0.9999"], "--warmup: 0.9999 s leaves no sample after the warm-up"),
@@ -231,6 +294,7 @@ def test_tune_writes_parameters_curves_and_table_and_resumes(tmp_path):
     with open(out / "tuned_parameters.json") as f:
         res = json.load(f)
     assert res["family"] == "skyhook" and res["mode"] == "reverse" and res["mode_timings"] is None
+    assert res["precision"] == "float64" and stdout.splitlines()[-1] == "precision: float64"
     assert res["tuned"]["c_sky"] != res["start"]["c_sky"] and res["validation_after"]["loss"] > 0
     with open(out / "loss_curves.png", "rb") as f:
         assert f.read(8) == PNG_MAGIC
@@ -420,7 +484,7 @@ def test_stages():
 def test_plots_from_plain_arrays():
     t = np.linspace(0, 2, 201)
     fig = plots.time_histories(t, {"A": {"h": t, "r": -t}, "B": {"h": 2 * t}}, ["h", "r"],
-                               ["m/s^2", "rad/s^2"], title="demo", warmup=0.5)
+                               ["m/s^2", "rad/s^2"], title="demo", warmup=0.5, window=None)
     axes = fig.get_axes()
     assert [ax.get_ylabel() for ax in axes] == ["h [m/s^2]", "r [rad/s^2]"]
     assert len(axes[0].get_lines()) == 2 and len(axes[1].get_lines()) == 1

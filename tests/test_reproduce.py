@@ -37,7 +37,7 @@ def _results(cfg, per_road):
     lift = {n: dict(heave_ratio=0.5, pitch_ratio=0.5, roll_ratio=0.5, heave_ratio_two_sided=0.5,
                     pitch_ratio_two_sided=0.5, roll_ratio_two_sided=0.5, tyre_load_ratio=0.3,
                     liftoff_fraction=0.01, liftoff_fraction_two_sided=0.02) for n in ("passive", "skyhook", "psmc")}
-    return dict(config=dataclasses.asdict(cfg), table=table, timing_s={n: 1.0 for n in NAMES},
+    return dict(config=dataclasses.asdict(cfg), precision="float32", table=table, timing_s={n: 1.0 for n in NAMES},
                 diverged={n: 0 for n in NAMES}, bands=bands, tradeoff=dict(curve=curve, points={}),
                 tyre_liftoff=lift, wall_time_s=1.0)
 
@@ -52,11 +52,13 @@ def test_the_articles_values_are_left_out_on_another_road(changes, tmp_path):
     assert not rp.article_road(cfg)
     res = _results(cfg, _per_road())
     assert all(r["article"] != r["article"] for r in res["table"])          # NaN: none compared
-    rp._write_table(str(tmp_path), res["table"], list(NAMES), article=False)
+    rp._write_table(str(tmp_path), res["table"], list(NAMES), article=False, precision="float32")
     md = (tmp_path / "table.md").read_text()
     assert "article 0.641" not in md and "article " not in md.split("\n", 1)[1]
+    assert "Computed in float32." in md.split("\n", 1)[0]          # the printed table says its precision
     assert "apply to ISO 8608 class C at 20 m/s (delayed rear wheels) only" in md
     text = rp._summary(res, cfg)
+    assert "computed in float32" in text
     first = text.split("\n\n")[1]
     assert "article's values apply to ISO 8608 class C at 20 m/s" in first and "only" in first
     assert "0.641" not in text and "outside 10%" not in text and "within 10%" not in text
@@ -72,7 +74,7 @@ def test_the_articles_values_are_compared_on_its_road(tmp_path):
         res = _results(cfg, _per_road())
         row = next(r for r in res["table"] if r["metric"] == "heave_acc_rms" and r["controller"] == "passive")
         assert row["article"] == 0.641
-        rp._write_table(str(tmp_path), res["table"], list(NAMES), article=True)
+        rp._write_table(str(tmp_path), res["table"], list(NAMES), article=True, precision="float64")
         assert "article 0.641" in (tmp_path / "table.md").read_text()
         text = rp._summary(res, cfg)
         assert "against the article's 0.641" in text and "; article 0.50, 0.32)" in text
@@ -81,7 +83,7 @@ def test_the_articles_values_are_compared_on_its_road(tmp_path):
 
 def test_table_shows_ratios_only_against_a_meaningful_passive_value(tmp_path):
     res = _results(ARTICLE_CFG, _per_road())
-    rp._write_table(str(tmp_path), res["table"], list(NAMES))
+    rp._write_table(str(tmp_path), res["table"], list(NAMES), precision="float64")
     rows = {line.split(" | ")[0].lstrip("| "): line for line in (tmp_path / "table.md").read_text().splitlines()}
     # passive's lift-off fraction is 4e-5 against up to 0.025: no 625x ratio
     assert "x)" not in rows["tyre_liftoff_fraction"] and rows["tyre_liftoff_fraction"].count("(-)") == 4
@@ -104,8 +106,9 @@ def test_summary_words_the_lift_off_by_the_cars_tyre():
 # ------------------------------------------------------------------------------------- figures
 
 
-def _figures(monkeypatch, tmp_path, warmup=2.0, duration=8.0):
-    """The figures _write_figures draws from made-up histories, by file name (not saved)."""
+def _figures(monkeypatch, tmp_path, warmup=2.0, duration=8.0, saved=None, **options):
+    """The figures _write_figures draws from made-up histories, by file name (not saved; ``saved``
+    collects the options each would be saved with)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
 
     figs = {}
@@ -113,6 +116,8 @@ def _figures(monkeypatch, tmp_path, warmup=2.0, duration=8.0):
     def keep(fig, path, **kw):
         FigureCanvasAgg(fig)
         figs[path.rsplit("/", 1)[-1]] = fig
+        if saved is not None:
+            saved[path.rsplit("/", 1)[-1]] = kw
 
     monkeypatch.setattr(rp.io, "save_figure_atomic", keep)
     dt = 1e-2
@@ -127,7 +132,7 @@ def _figures(monkeypatch, tmp_path, warmup=2.0, duration=8.0):
     points = {n: dict(tyre_load=0.1 * i + 0.2, heave_ratio=1.0 - 0.1 * i) for i, n in enumerate(NAMES)}
     tradeoff = dict(curve=dict(R_over_T2=[0.1, 1.0], heave_ratio=[0.5, 0.6], tyre_load=[0.5, 0.4]), points=points)
     cfg = dataclasses.replace(ARTICLE_CFG, warmup=warmup, duration=duration, dt=dt)
-    rp._write_figures(str(tmp_path), hist, psd, tradeoff, cfg)
+    rp._write_figures(str(tmp_path), hist, psd, tradeoff, cfg, **options)
     return figs
 
 
@@ -175,6 +180,20 @@ def test_time_histories_show_every_controller_in_a_short_window(monkeypatch, tmp
 
 
 @pytest.mark.slow
+def test_every_figure_is_saved_in_the_formats_asked_and_the_window_can_be_the_whole_run(monkeypatch, tmp_path):
+    saved = {}
+    figs = _figures(monkeypatch, tmp_path, saved=saved, formats=("png", "pdf"), dpi=300, window=None)
+    assert len(saved) == 12 and all(kw == dict(formats=("png", "pdf"), dpi=300) for kw in saved.values())
+    for name in ("fig02_heave_acceleration.png", "fig05_suspension_deflection_left.png", "fig09_actuator_forces.png"):
+        assert figs[name].axes[-1].get_xlim() == pytest.approx((0.0, 8.0)), name
+    with raises_naming(ValueError, "window", "-1"):
+        rp.reproduce(str(tmp_path / "never"), ARTICLE_CFG, window=-1.0, progress=False)
+    with raises_naming(ValueError, "formats", "'tiff'"):
+        rp.reproduce(str(tmp_path / "never"), ARTICLE_CFG, formats=("tiff",), progress=False)
+    assert not (tmp_path / "never").exists()
+
+
+@pytest.mark.slow
 def test_deflection_figures_labels_do_not_collide(monkeypatch, tmp_path):
     figs = _figures(monkeypatch, tmp_path)
     for name in ("fig05_suspension_deflection_left.png", "fig06_suspension_deflection_right.png",
@@ -196,7 +215,8 @@ def test_the_articles_values_are_left_out_with_lagging_actuators(tmp_path):
     assert float(cfg.vehicle().actuator_tau) == 0.01 and ARTICLE_CFG.vehicle().actuator_tau is None
     res = _results(cfg, _per_road())
     assert all(r["article"] != r["article"] for r in res["table"])
-    rp._write_table(str(tmp_path), res["table"], list(NAMES), article=False, note=rp._not_the_article(cfg))
+    rp._write_table(str(tmp_path), res["table"], list(NAMES), article=False, note=rp._not_the_article(cfg),
+                    precision="float64")
     md = (tmp_path / "table.md").read_text()
     assert "assume ideal actuators: not shown for this run's actuators, which lag their commands by tau = 10 ms" in md
     text = rp._summary(res, cfg)

@@ -1,5 +1,6 @@
 """Sweep figures: loaders, improvement ratios, PNG files, error messages (one tiny sweep)."""
 
+import json
 import math
 import os
 
@@ -91,13 +92,21 @@ def test_improvement_table(out, run):
 def test_line_labels_name_the_varying_parameters(out):
     rows = sp.load_summary(out)
     extra = [dict(r, ctrl_c_sky=6000.0, point=r["point"] + 100) for r in rows if r["controller"] == "skyhook-ideal"]
-    labels = sp.line_labels(rows + extra)
-    assert set(labels) == {"passive", "skyhook-ideal c_sky=3000", "skyhook-ideal c_sky=6000"}
+    labels = sp.line_labels(rows + extra)                               # with the parameters' units
+    assert set(labels) == {"passive", "skyhook-ideal c_sky=3000 N s/m", "skyhook-ideal c_sky=6000 N s/m"}
     variants = [dict(r, vehicle_m=m) for r in rows for m in (1280.0, 1600.0)]
-    assert "passive m=1600" in sp.line_labels(variants)
+    assert "passive m=1600 kg" in sp.line_labels(variants)
     table = sp.improvement_table(variants, "heave_acc_rms")            # matched per vehicle variant
-    assert set(table) == {"skyhook-ideal m=1280", "skyhook-ideal m=1600"}
-    assert table["skyhook-ideal m=1280"] == table["skyhook-ideal m=1600"]
+    assert set(table) == {"skyhook-ideal m=1280 kg", "skyhook-ideal m=1600 kg"}
+    assert table["skyhook-ideal m=1280 kg"] == table["skyhook-ideal m=1600 kg"]
+    # a dimensionless option has no unit; a vector of mixed units is named in parentheses
+    mixed = [dict(rows[0], controller="psmc", ctrl_rate=r, ctrl_eta=e, point=i)
+             for i, (r, e) in enumerate(((0.6, "0.1;0.1;0.2"), (1.2, "0.2;0.2;0.4")))]
+    assert sp.line_labels(mixed)[0] == "psmc rate=0.6, eta=0.1;0.1;0.2 (m/s^2, rad/s^2)"
+    # the legend of the figure says them too
+    fig = sp.metric_vs_speed(rows + extra, "heave_acc_rms")
+    legend = [t.get_text() for leg in fig.legends for t in leg.get_texts()]
+    assert "skyhook-ideal c_sky=6000 N s/m" in legend
 
 
 def test_figures(out):
@@ -123,6 +132,40 @@ def test_plot_sweep_writes_pngs(out):
         with open(p, "rb") as f:
             assert f.read(8) == PNG
     assert not [f for f in os.listdir(os.path.join(out, "plots")) if f.endswith(".tmp")]
+
+
+def test_plot_writes_every_format_at_the_dpi_asked(out, tmp_path, capsys):
+    from jaxsusp.cli import main
+
+    assert main(["plot", out, "--metric", "heave_acc_rms", "--format", "png,svg", "--dpi", "40"]) == 0
+    paths = capsys.readouterr().out.split()
+    names = sorted(os.path.basename(p) for p in paths)
+    assert names == sorted(f"heave_acc_rms_{k}.{e}" for k in ("vs_speed", "improvement") for e in ("png", "svg"))
+    fig = sp.metric_vs_speed(sp.load_summary(out), "heave_acc_rms")
+    with open(os.path.join(out, "plots", "heave_acc_rms_vs_speed.png"), "rb") as f:
+        head = f.read(24)
+    assert int.from_bytes(head[16:20], "big") == round(fig.get_figwidth() * 40)     # pixels = inches x dpi
+    with open(os.path.join(out, "plots", "heave_acc_rms_vs_speed.svg"), "rb") as f:
+        assert b"<svg" in f.read(400)
+    assert main(["plot", out, "--format", "gif"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("jaxsusp: error: argument --format") and "png, pdf, svg" in err
+    with raises_naming(ValueError, "formats", "'gif'", "png"):
+        sp.plot_sweep(out, formats=("png", "gif"))
+    with raises_naming(ValueError, "dpi", "0"):
+        sp.plot_sweep(out, dpi=0)
+
+
+def test_the_sweep_records_its_precision(out, capsys):
+    from jaxsusp.cli import main
+
+    with open(os.path.join(out, "manifest.json")) as f:
+        assert json.load(f)["precision"] == "float64"
+    assert {r["precision"] for r in sp.load_summary(out)} == {"float64"}
+    assert {r["precision"] for r in sp.load_results(out)} == {"float64"}
+    # the finished sweep run again: assembled from its chunks, the table printed with the precision
+    assert main(["sweep", os.path.join(os.path.dirname(out), "tiny.toml"), "--out", out, "--quiet"]) == 0
+    assert capsys.readouterr().out.splitlines()[-1] == "precision: float64"
 
 
 def test_no_baseline_skips_heatmap(out, tmp_path):

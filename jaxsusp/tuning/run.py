@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import os
 
+import jax.numpy as jnp
 import numpy as np
 
 from .. import io
@@ -28,7 +29,9 @@ def run_recipe(path, out_dir, *, progress: bool = True, allow_long: bool = False
 
     Returns:
         :func:`tune`'s result, with ``tables``: the text of each markdown file written
-        (``before_after.md``, and ``variants.md`` with plant variants), as this run wrote them.
+        (``before_after.md``, and ``variants.md`` with plant variants), as this run wrote them, and
+        ``precision``: the rollouts' dtype (``"float32"`` or ``"float64"``, also in
+        ``tuned_parameters.json``).
 
     Raises:
         jaxsusp.config.ConfigError: the recipe is invalid or too large (key and line named).
@@ -55,8 +58,10 @@ def _run_recipe(recipe: dict, problem: TuningProblem, out_dir, progress: bool) -
     tuned = {n: np.asarray(parameter_value((res["vehicle"], res["controller"]), n)).tolist() for n in problem.names}
     start = {n: np.asarray(parameter_value((problem.base_vehicle, problem.base_controller), n)).tolist()
              for n in problem.names}
+    res["precision"] = jnp.dtype(jnp.result_type(problem.base_vehicle.m)).name     # the rollouts' dtype
     io.write_json_atomic(os.path.join(out_dir, "tuned_parameters.json"),
-                         dict(recipe=recipe["tune"]["name"], family=problem.family, mode=res["mode"], engine=res["engine"],
+                         dict(recipe=recipe["tune"]["name"], family=problem.family, precision=res["precision"],
+                              mode=res["mode"], engine=res["engine"],
                               mode_timings=res["timings"], mode_note=res["mode_note"], start=start,
                               tuned=tuned, raw={n: np.asarray(v).tolist() for n, v in res["raw"].items()},
                               start_configuration=start_configuration(problem, recipe),
