@@ -1,85 +1,69 @@
-"""The analysis notebooks run from top to bottom without a cell error."""
+"""The stored notebooks are current, executed, short and on the public API.
 
-import math
+Executing them is CI's job (``python3 notebooks/build.py --check`` in ``.ci/run``): each needs a kernel and
+a minute of compiling, which this suite does not spend. Here: every source has its stored notebook, executed
+from the current source, with no error and with its figures; prose within ~800 words; no private name of
+jaxsusp used.
+"""
+
+import importlib.util
 import os
 import re
 
 import pytest
 
 nbformat = pytest.importorskip("nbformat")
-nbclient = pytest.importorskip("nbclient")
+pytest.importorskip("jupytext")
 
 HERE = os.path.dirname(__file__)
 NOTEBOOKS = os.path.join(HERE, "..", "notebooks")
+_spec = importlib.util.spec_from_file_location("notebook_build", os.path.join(NOTEBOOKS, "build.py"))
+build = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(build)
+
+SOURCES = build.sources()
+MAX_WORDS = 800
 
 
-def _run(name, timeout=600):
-    path = os.path.join(NOTEBOOKS, name)
-    nb = nbformat.read(path, as_version=4)
-    client = nbclient.NotebookClient(nb, timeout=timeout, kernel_name="python3",
-                                     resources={"metadata": {"path": NOTEBOOKS}})
-    client.execute()   # raises CellExecutionError on the first failing cell
-    return nb
+def _code(nb) -> str:
+    return "\n".join(c.source for c in nb.cells if c.cell_type == "code")
 
 
-# the kernels inherit the environment: the notebooks' size knobs (JAXSUSP_NB_*) are set smaller than
-# their defaults, so that the suite stays inside its time budget; the code paths are the same
-
-@pytest.mark.slow
-def test_reproduce_notebook_runs(monkeypatch):
-    monkeypatch.setenv("JAXSUSP_NB_DURATION", "3")
-    nb = _run("01_reproduce_article.ipynb")
-    outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])]
-    assert any(o.get("output_type") == "display_data" and "image/png" in o.get("data", {}) for o in outputs)
+def test_there_are_notebooks():
+    assert len(SOURCES) >= 4
 
 
-@pytest.mark.slow
-def test_sweep_notebook_runs():
-    nb = _run("02_monte_carlo_sweeps.ipynb")
-    outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])]
-    assert any(o.get("output_type") == "display_data" and "image/png" in o.get("data", {}) for o in outputs)
+@pytest.mark.parametrize("source", SOURCES, ids=os.path.basename)
+def test_the_stored_notebook_is_executed_from_the_current_source(source):
+    assert build.stored_problems(source) == []
+    nb = nbformat.read(build.stored_path(source), as_version=4)
+    # the stored cells are the source's cells
+    fresh = build.jupytext.read(source, fmt="py:percent")
+    assert [(c.cell_type, c.source) for c in nb.cells] == [(c.cell_type, c.source) for c in fresh.cells]
+    # and it shows figures
+    assert any("image/png" in o.get("data", {}) for c in nb.cells if c.cell_type == "code" for o in c.outputs)
 
 
-@pytest.mark.slow
-def test_tuning_notebook_runs(monkeypatch):
-    monkeypatch.setenv("JAXSUSP_NB_STEPS", "5")
-    monkeypatch.setenv("JAXSUSP_NB_DURATION", "3")
-    monkeypatch.setenv("JAXSUSP_NB_BATCH", "4")
-    monkeypatch.setenv("JAXSUSP_NB_VAL", "4")       # as many as a batch: one compiled loss for both
-    nb = _run("03_gradient_tuning.ipynb", timeout=900)
-    outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])]
-    assert any(o.get("output_type") == "display_data" and "image/png" in o.get("data", {}) for o in outputs)
-    # the robust-tuning section: three controllers on two plants, each with a finite loss
-    robust = next(c for c in nb.cells if c.cell_type == "code" and "variants=" in c.source)
-    text = "".join(o.get("text", "") for o in robust.outputs if o.get("output_type") == "stream")
-    line = next(ln for ln in text.splitlines() if ln.startswith("mean loss over the plants:"))
-    losses = [float(v) for v in re.findall(r": ([-0-9.e+]+|nan|inf)[,}]", line)]
-    assert len(losses) == 3 and all(math.isfinite(v) and v > 0 for v in losses), line
+@pytest.mark.parametrize("source", SOURCES, ids=os.path.basename)
+def test_prose_is_short_and_the_code_uses_the_public_api(source):
+    nb = build.jupytext.read(source, fmt="py:percent")
+    words = sum(len(c.source.split()) for c in nb.cells if c.cell_type == "markdown")
+    assert words <= MAX_WORDS, words
+    code = _code(nb)
+    private = re.findall(r"\b(?:js|jaxsusp)(?:\.[A-Za-z]\w*)*\._\w+|from jaxsusp[\w.]*\._\w+|import jaxsusp[\w.]*\._\w+"
+                         r"|from jaxsusp[\w.]* import [^\n]*\b_\w+", code)
+    assert private == []
 
 
-@pytest.mark.slow
-def test_your_own_controller_notebook_runs(monkeypatch):
-    root = os.path.abspath(os.path.join(HERE, ".."))
-    # the notebook's jaxsusp commands run this checkout's package, as its kernel does
-    monkeypatch.setenv("PYTHONPATH", os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH")) if p))
-    for knob, value in dict(ROADS="4", GRAD_ROADS="4", DURATION="1.5", WARMUP="0.5", TUNE_STEPS="2", TUNE_ROADS="2",
-                            SWEEP_ROADS="2", RECIPE_DURATION="1.0", RECIPE_WARMUP="0.25").items():
-        monkeypatch.setenv(f"JAXSUSP_NB_{knob}", value)
-    nb = _run("04_your_own_controller.ipynb")
-    outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])]
-    assert sum(o.get("output_type") == "display_data" and "image/png" in o.get("data", {}) for o in outputs) >= 3
-    text = lambda cell: "".join(o.get("text", "") for o in cell.outputs if o.get("output_type") == "stream")  # noqa: E731
-    tables = lambda cell: [o["data"]["text/markdown"] for o in cell.outputs  # noqa: E731
-                           if o.get("output_type") == "display_data" and "text/markdown" in o.get("data", {})]
-    cell = {key: next(c for c in nb.cells if c.cell_type == "code" and key in c.source)
-            for key in ("CONTROLLERS = ", "value_and_grad", "load_tuned", "load_summary")}
-    # the comparison: a user's controller runs on the XLA engine; every mean is a finite number
-    assert "hybrid-hook  engine = 'xla'" in text(cell["CONTROLLERS = "])
-    for key in ("CONTROLLERS = ", "value_and_grad", "load_tuned", "load_summary"):
-        numbers = [float(v) for t in tables(cell[key]) for line in t.splitlines()[2:]
-                   for v in re.findall(r"\| *([-+0-9.e]+|nan|inf) *(?=\|)", line)]
-        assert numbers and all(math.isfinite(v) for v in numbers), (key, tables(cell[key]))
-    # the gradient: eight finite derivatives, not all zero, one of them matching its central difference
-    grad, fd = map(float, re.search(r"gradient ([-+0-9.e]+), central difference ([-+0-9.e]+)",
-                                    text(cell["value_and_grad"])).groups())
-    assert math.isfinite(grad) and grad != 0.0 and abs(grad - fd) <= 1e-4 * abs(grad), (grad, fd)
+def test_the_check_finds_a_stale_notebook(tmp_path, monkeypatch):
+    source = tmp_path / "01_example.py"
+    source.write_text("# %% [markdown]\n# A title\n\n# %%\nx = 1\n")
+    monkeypatch.setattr(build, "HERE", str(tmp_path))
+    assert build.stored_problems(str(source))           # missing
+    nb = build.jupytext.read(str(source), fmt="py:percent")
+    nb.metadata["jaxsusp"] = {"source_sha256": build.source_digest(str(source))}
+    nb.cells[1].execution_count = 1
+    build.write_atomic(nb, build.stored_path(str(source)))
+    assert build.stored_problems(str(source)) == []
+    source.write_text("# %% [markdown]\n# A title\n\n# %%\nx = 2\n")
+    assert build.stored_problems(str(source))           # the source changed since
