@@ -87,5 +87,6 @@ nav:
       - Vehicle and model: api/model.md
       - Roads: api/road.md
       - Metrics: api/metrics.md
+      - Tables: api/tables.md
       - Controllers: api/controllers.md
       - Jobs: api/jobs.md

@@ -6,6 +6,8 @@ The public API::
     car = js.VehicleParams.paper()
     q = js.road.iso8608(key, "C", speed=20.0, duration=20.0, dt=1e-3)
     traj = js.simulate(car, js.controllers.skyhook(3000.0), q, dt=1e-3)
+    frame = traj.to_dataframe()                      # pandas: time index, named columns, units in attrs
+    tables = js.load_sweep("runs/smoke")             # a finished sweep's results, summary, diverged
 
 Importing the package imports nothing else: every name here, and every submodule as an attribute
 (``js.road``), is imported on first use (PEP 562), so the command line answers ``--help`` without
@@ -21,11 +23,11 @@ __version__ = "0.1.0"
 #: public names -> the submodule that defines them
 _NAMES = {"closed_loop_poles": "analysis", "CarState": "model", "dynamics": "model", "linearize": "model",
           "modal_frequencies": "model", "VehicleParams": "params", "Trajectory": "simulate",
-          "simulate": "simulate", "simulate_metrics": "simulate"}
+          "simulate": "simulate", "simulate_metrics": "simulate", "load_sweep": "tables", "load_tune": "tables"}
 
 __all__ = ["VehicleParams", "CarState", "Trajectory", "dynamics", "linearize", "modal_frequencies",
-           "simulate", "simulate_metrics", "closed_loop_poles", "analysis", "controllers", "metrics", "model",
-           "road", "__version__"]
+           "simulate", "simulate_metrics", "closed_loop_poles", "load_sweep", "load_tune", "analysis", "controllers",
+           "metrics", "model", "road", "tables", "__version__"]
 
 
 def __getattr__(name):

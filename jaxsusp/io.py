@@ -6,8 +6,9 @@ sees a half-written file; the temporary file is removed if writing fails. Parent
 created as needed. Nothing here pickles.
 
 CSV files have one header row and plain numbers (floats at ``repr`` precision, so they round-trip
-exactly); they load with ``numpy.genfromtxt(path, names=True, delimiter=",", dtype=None,
-encoding="utf-8")`` and ``pandas.read_csv(path)``. ``None`` is written as an empty field.
+exactly) and booleans as ``true``/``false``; they load with ``numpy.genfromtxt(path, names=True,
+delimiter=",", dtype=None, encoding="utf-8")`` and ``pandas.read_csv(path)``, which both read those
+as booleans. ``None`` is written as an empty field.
 """
 
 from __future__ import annotations
@@ -84,7 +85,7 @@ def _csv_field(x: Any) -> str:
     if x is None:
         return ""
     if isinstance(x, bool):
-        return str(int(x))
+        return "true" if x else "false"
     if isinstance(x, float):
         return repr(x)  # shortest string that round-trips; 'nan', 'inf', '-inf' as numpy reads them
     if isinstance(x, list):
@@ -114,17 +115,27 @@ def _columns_of(rows) -> tuple[list[str], list[Mapping]]:
     return list(header), [{str(k): v for k, v in r.items()} for r in rows]
 
 
-def write_csv_atomic(path, rows) -> None:
+def write_csv_atomic(path, rows, columns: Sequence[str] | None = None) -> None:
     """Write ``rows`` (a list of dicts, or a dict of columns) as CSV with a header row.
 
-    The header is the union of the keys in first-seen order; a missing key is an empty field.
-    Floats are written at ``repr`` precision, booleans as 1/0, ``None`` as empty.
+    The header is ``columns``, or the union of the keys in first-seen order; a missing key is an
+    empty field. Floats are written at ``repr`` precision, booleans as ``true``/``false``, ``None``
+    as empty. No rows with ``columns`` given: the header line alone.
 
     Args:
       path: the target file (replaced atomically).
       rows: a list of dicts, or a dict of equal-length columns.
+      columns: the header (it must hold every key of the rows), or None.
+
+    Raises:
+      ValueError: a row has a key that ``columns`` lacks (named).
     """
     header, dict_rows = _columns_of(rows)
+    if columns is not None:
+        extra = [k for k in header if k not in columns]
+        if extra:
+            raise ValueError(f"columns lacks the rows' key(s) {', '.join(map(repr, extra))}")
+        header = [str(c) for c in columns]
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(header)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import functools
 import math
+import re
 
 import jax
 import jax.numpy as jnp
@@ -30,7 +31,7 @@ from .params import VehicleParams
 __all__ = ["rms", "peak", "mean_abs", "crest_factor", "WEIGHTINGS", "weighting_response",
            "weighting_sos", "butterworth_sos", "band_sos", "sos_init", "sos_step", "weight", "rms_weighted", "vdv", "welch",
            "band_power", "band_rms", "dynamic_tyre_load_ratio", "tyre_liftoff_fraction", "actuator_power", "summary", "DIVERGENCE_DEFLECTION", "within_bounds",
-           "SUMMARY_UNITS"]
+           "SUMMARY_UNITS", "BAND_METRIC", "metric_unit"]
 
 
 def _float(x):
@@ -613,6 +614,23 @@ SUMMARY_UNITS = {
     "tyre_defl_rms": "m", "tyre_defl_peak": "m", "tyre_load_ratio": "-", "tyre_liftoff_fraction": "-",
     "force_rms": "N", "force_peak": "N", "force_rate_rms": "N/s", "power_mean": "W",
 }
+#: The names of the band-RMS metrics (:func:`jaxsusp.streaming.band_name`): signal, f_lo, f_hi ("." written "p").
+BAND_METRIC = re.compile(r"^(heave|pitch|roll)_acc_band_([0-9p]+)_([0-9p]+)_rms$")
+
+
+def metric_unit(metric: str) -> str | None:
+    """The unit of a metric name (a band RMS takes its acceleration's).
+
+    Args:
+      metric: a metric name, e.g. ``"heave_acc_rms"`` or ``"pitch_acc_band_0p5_4_rms"``.
+
+    Returns:
+      The unit, e.g. ``"m/s^2"`` (``"-"``: dimensionless), or None if the name is no metric.
+    """
+    if metric in SUMMARY_UNITS:
+        return SUMMARY_UNITS[metric]
+    m = BAND_METRIC.match(metric)
+    return SUMMARY_UNITS[f"{m.group(1)}_acc_rms"] if m else None
 
 
 #: A suspension deflection beyond this [m] means the rollout left the model's range (the car

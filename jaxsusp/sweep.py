@@ -42,7 +42,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import config, controllers, io, limits, road
+from . import config, controllers, io, limits, road, tables
 from ._progress import Progress
 from .config import Field, Spec
 from .controllers.make import factory_source, is_import_path, make
@@ -53,7 +53,8 @@ from .simulate import simulate, simulate_metrics
 from .streaming import band_name, bands_problem
 from .tune import load_tuned
 
-__all__ = ["SweepDefinition", "GridPoint", "load_sweep", "run_sweep", "summarise", "CONTROLLER_KINDS"]
+__all__ = ["SweepDefinition", "GridPoint", "load_definition", "run_sweep", "summarise", "point_columns",
+           "CONTROLLER_KINDS"]
 
 CONTROLLER_KINDS = ("passive", "skyhook", "lqr", "psmc", "tuned")
 #: (point, realisation) elements per chunk unless the recipe's ``[sweep] chunk_size`` says otherwise:
@@ -188,7 +189,7 @@ class GridPoint:
 
 @dataclasses.dataclass(frozen=True)
 class SweepDefinition:
-    """A validated sweep file: its settings and the grid points (:func:`load_sweep`)."""
+    """A validated sweep file: its settings and the grid points (:func:`load_definition`)."""
 
     path: str
     text: str
@@ -341,7 +342,7 @@ def _user_options(doc, where: tuple, table: dict) -> dict:
     return params
 
 
-def load_sweep(path) -> SweepDefinition:
+def load_definition(path) -> SweepDefinition:
     """Parse and validate a sweep file (docs/sweeps.md).
 
     Args:
@@ -407,7 +408,7 @@ def load_sweep(path) -> SweepDefinition:
         raise doc.error((), "needs at least one [[controller]] table")
     if not isinstance(ctrl_tables, list):
         raise doc.error(("controller",), "must be an array of tables: write [[controller]]")
-    ctrl_points, seen, tuned, code = [], {}, {}, {}
+    ctrl_points, seen, tuned, code, label_kinds = [], {}, {}, {}, {}
     base_dir = os.path.dirname(os.path.abspath(path))
     # grid points per controller configuration (classes x speeds x layouts x vehicle variants)
     per_config = math.prod(len(_grid_values(v)) for v in (rd["classes"], rd["speeds"], rd["layouts"])) * \
@@ -453,6 +454,12 @@ def load_sweep(path) -> SweepDefinition:
             if same != i:
                 raise doc.error(where, f"repeats a configuration of controller[{same}] under the same label "
                                        f"{label!r}; remove it, or give it a label of its own")
+            # the config column tells a label's configurations apart by their options, not their kind
+            other, first = label_kinds.setdefault(label, (kind, i))
+            if other != kind:
+                raise doc.error(where + (("label",) if t.get("label") else ("kind",)),
+                                f"the label {label!r} is controller[{first}]'s, of kind {other!r}; a label names "
+                                f"configurations of one kind: give this {kind!r} table a label of its own")
             ctrl_points.append((label, kind, cp, _user_structure(kind, cp, base_dir) if user else ""))
     classes = _road_classes(doc, rd["classes"])
     speeds = [float(s) for s in _grid_values(rd["speeds"])]
@@ -983,7 +990,7 @@ def run_sweep(path, out_dir, *, max_memory: float = 2e9, chunk_size: int | None 
             size, a broken chunk or manifest (:class:`jaxsusp.io.BrokenFileError`), or chunks that do not
             hold every element exactly once; each message one line naming the file or parameter.
     """
-    defn = load_sweep(path)
+    defn = load_definition(path)
     if defn.precision == "float64" and not jax.config.jax_enable_x64:
         raise ValueError(f"{path}: precision = 'float64' needs 64-bit JAX: call "
                          f"jax.config.update('jax_enable_x64', True) before creating any array (the "
@@ -1157,11 +1164,13 @@ def _run_plan(defn: SweepDefinition, plan: _Plan, out_dir, save_traces: int, sha
 
 def summarise(defn: SweepDefinition, out_dir, files=None) -> list[dict]:
     """Assemble the chunks into ``results.csv`` (one row per grid point x realisation),
-    ``summary.csv`` (mean, std, 95% CI per point; diverged elements excluded and counted) and
-    ``diverged.csv`` (grid point, realisation, road key, step of every diverged element).
+    ``summary.csv`` (mean, std, 95% CI per point; diverged elements excluded and counted),
+    ``diverged.csv`` (grid point, realisation, road key, step of every diverged element; the header
+    alone if none) and ``columns.json`` (every column's unit, file by file: :func:`jaxsusp.tables.sweep_columns`).
+    Every row carries its point's ``config`` (:func:`point_columns`).
 
     Args:
-        defn: the sweep (:func:`load_sweep`).
+        defn: the sweep (:func:`load_definition`).
         out_dir: its output directory.
         files: the chunk files to assemble, names in ``out_dir/chunks`` (default: every one there).
 
@@ -1197,27 +1206,32 @@ def summarise(defn: SweepDefinition, out_dir, files=None) -> list[dict]:
     data = {k: v[order] for k, v in data.items()}
     metric_names = [k for k in data if k not in ("point", "realisation", "diverged", "diverged_step", "engine")]
     points = {p.index: p for p in defn.points}
+    columns = point_columns(defn)
     rows = []
     for i in range(data["point"].size):
-        p = points[int(data["point"][i])]
-        rows.append(dict(**p.columns(), realisation=int(data["realisation"][i]),
-                         **{m: float(data[m][i]) for m in metric_names}, diverged=int(data["diverged"][i]),
+        rows.append(dict(**columns[int(data["point"][i])], realisation=int(data["realisation"][i]),
+                         **{m: float(data[m][i]) for m in metric_names}, diverged=bool(data["diverged"][i]),
                          engine=str(data["engine"][i])))
-    io.write_csv_atomic(os.path.join(out_dir, "results.csv"), rows)
+    # every file starts with the columns of every point (a passive point has no ctrl_c_sky, others do)
+    point_header = list(dict.fromkeys(k for c in columns.values() for k in c))
+    header = lambda table: list(dict.fromkeys(point_header + [k for r in table for k in r]))  # noqa: E731
+    headers = {"results.csv": header(rows)}
+    io.write_csv_atomic(os.path.join(out_dir, "results.csv"), rows, columns=headers["results.csv"])
     def key_hex(r):  # the realisation's road key, as jax.random.key_data words
         words = np.asarray(jax.random.key_data(jax.random.fold_in(jax.random.PRNGKey(defn.seed), r)))
         return "".join(f"{int(w):08x}" for w in words.ravel())
 
-    bad = [dict(**points[int(data["point"][i])].columns(), realisation=int(data["realisation"][i]),
+    bad = [dict(**columns[int(data["point"][i])], realisation=int(data["realisation"][i]),
                 seed=defn.seed, key_data=key_hex(int(data["realisation"][i])), step=int(data["diverged_step"][i]))
            for i in np.flatnonzero(data["diverged"] > 0)]
-    io.write_csv_atomic(os.path.join(out_dir, "diverged.csv"),
-                        bad or [dict(point="", realisation="", seed="", key_data="", step="")])
+    # an empty file is this header alone
+    headers["diverged.csv"] = point_header + ["realisation", "seed", "key_data", "step"]
+    io.write_csv_atomic(os.path.join(out_dir, "diverged.csv"), bad, columns=headers["diverged.csv"])
     summary = []
     for idx, p in points.items():
         sel = data["point"] == idx
         ok = sel & (data["diverged"] == 0)
-        row = dict(**p.columns(), n=int(np.sum(ok)), n_diverged=int(np.sum(sel) - np.sum(ok)),
+        row = dict(**columns[idx], n=int(np.sum(ok)), n_diverged=int(np.sum(sel) - np.sum(ok)),
                    engine="+".join(sorted(set(map(str, data["engine"][sel])))))
         for m in metric_names:
             v = data[m][ok]
@@ -1227,8 +1241,30 @@ def summarise(defn: SweepDefinition, out_dir, files=None) -> list[dict]:
             half = 1.96 * sd / math.sqrt(n) if n > 1 else math.nan
             row.update({f"{m}_mean": mean, f"{m}_std": sd, f"{m}_ci95_lo": mean - half, f"{m}_ci95_hi": mean + half})
         summary.append(row)
-    io.write_csv_atomic(os.path.join(out_dir, "summary.csv"), summary)
+    headers["summary.csv"] = header(summary)
+    io.write_csv_atomic(os.path.join(out_dir, "summary.csv"), summary, columns=headers["summary.csv"])
+    io.write_json_atomic(os.path.join(out_dir, tables.COLUMNS_FILE), tables.sweep_columns(headers))
     return summary
+
+
+def point_columns(defn: SweepDefinition) -> dict[int, dict]:
+    """Every grid point's columns in the CSV files: :meth:`GridPoint.columns` with ``config``, the
+    label of its configuration (:func:`jaxsusp.tables.line_labels` over all the points), after
+    ``controller``.
+
+    Args:
+        defn: the sweep (:func:`load_definition`).
+
+    Returns:
+        Point index -> its columns.
+    """
+    cols = [p.columns() for p in defn.points]
+    labels = tables.line_labels(cols)
+    out = {}
+    for p, c, label in zip(defn.points, cols, labels):
+        head = {k: c.pop(k) for k in ("point", "controller")}
+        out[p.index] = dict(**head, config=label, **c)
+    return out
 
 
 def _save_traces(defn: SweepDefinition, out_dir, n: int):

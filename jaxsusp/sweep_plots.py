@@ -3,7 +3,7 @@
 ``summary.csv`` has one row per grid point (controller configuration x road class x speed x
 layout x vehicle variant) with ``<metric>_mean``, ``_std``, ``_ci95_lo``, ``_ci95_hi``;
 ``results.csv`` one row per grid point x road realisation. This module loads them with the
-``csv`` module (no pandas) and draws:
+``csv`` module into lists of dicts (:func:`jaxsusp.load_sweep` gives pandas DataFrames) and draws:
 
 * :func:`metric_vs_speed`: one subplot per road class, the mean of a metric against speed, one
   line per controller configuration, the 95% confidence interval of the mean shaded;
@@ -14,14 +14,13 @@ layout x vehicle variant) with ``<metric>_mean``, ``_std``, ``_ci95_lo``, ``_ci9
 A *line* is one controller configuration: the controller label plus the values of those
 controller parameters (``ctrl_*``), vehicle fields (``vehicle_*``) and the layout that take
 several values among the rows of that label, e.g. ``"skyhook-ideal c_sky=2000"``
-(:func:`line_labels`). Figures are :class:`matplotlib.figure.Figure` objects built without
+(:func:`line_labels`, the CSV files' ``config`` column). Figures are :class:`matplotlib.figure.Figure` objects built without
 ``pyplot`` (Agg-safe, no global state).
 """
 
 from __future__ import annotations
 
 import csv
-import json
 import math
 import os
 import re
@@ -35,8 +34,9 @@ from matplotlib.colors import TwoSlopeNorm
 from matplotlib.figure import Figure
 
 from . import io
-from .metrics import SUMMARY_UNITS
+from .metrics import BAND_METRIC, metric_unit
 from .plots import DPI
+from .tables import line_labels
 
 __all__ = ["load_summary", "load_results", "metric_vs_speed", "improvement_heatmap", "improvement_table",
            "plot_sweep", "line_labels", "metric_unit", "available_metrics", "DEFAULT_METRICS"]
@@ -44,8 +44,7 @@ __all__ = ["load_summary", "load_results", "metric_vs_speed", "improvement_heatm
 #: The metrics :func:`plot_sweep` draws by default (those of them that the sweep kept).
 DEFAULT_METRICS = ("heave_acc_rms", "pitch_acc_rms", "roll_acc_rms", "tyre_load_ratio")
 
-_TEXT_COLUMNS = ("controller", "road_class", "layout")   # always kept as text ("1e-05" is a class too)
-_BAND = re.compile(r"^(heave|pitch|roll)_acc_band_([0-9p]+)_([0-9p]+)_rms$")
+_TEXT_COLUMNS = ("controller", "config", "road_class", "layout")   # always kept as text ("1e-05" is a class too)
 _NAMES = {
     "heave_acc_rms": "RMS heave acceleration", "heave_acc_peak": "peak heave acceleration",
     "pitch_acc_rms": "RMS pitch acceleration", "pitch_acc_peak": "peak pitch acceleration",
@@ -70,11 +69,13 @@ _AXIS = {"tyre_load_ratio": "dyn. / static tyre load"}
 
 
 def _convert(key: str, text: str):
-    """A CSV field as int, float or text; an empty field is None."""
+    """A CSV field as bool, int, float or text; an empty field is None."""
     if text == "":
         return None
     if key in _TEXT_COLUMNS:
         return text
+    if text in ("true", "false"):
+        return text == "true"
     try:
         return int(text)
     except ValueError:
@@ -123,8 +124,8 @@ def load_summary(out_dir) -> list[dict]:
       out_dir: a sweep's output directory.
 
     Returns:
-      The rows: numbers as int/float, empty fields None, ``controller``/``road_class``/``layout``
-      as text.
+      The rows: numbers as int/float, ``true``/``false`` as bool, empty fields None,
+      ``controller``/``config``/``road_class``/``layout`` as text.
 
     Raises:
       ValueError: no ``summary.csv`` (not a finished sweep output directory).
@@ -140,7 +141,7 @@ def load_results(out_dir) -> list[dict]:
       out_dir: a sweep's output directory.
 
     Returns:
-      The rows, typed as :func:`load_summary`'s; ``diverged`` is 0/1, a diverged element's
+      The rows, typed as :func:`load_summary`'s; ``diverged`` is a bool, a diverged element's
       metrics are NaN.
 
     Raises:
@@ -153,23 +154,8 @@ def load_results(out_dir) -> list[dict]:
 # ------------------------------------------------------------------------------------- metrics
 
 
-def metric_unit(metric: str) -> str | None:
-    """The unit of a metric name (band RMS values take their acceleration's).
-
-    Args:
-      metric: a metric name, e.g. ``"heave_acc_rms"``.
-
-    Returns:
-      The unit, e.g. ``"m/s^2"``, or None if unknown.
-    """
-    if metric in SUMMARY_UNITS:
-        return SUMMARY_UNITS[metric]
-    m = _BAND.match(metric)
-    return SUMMARY_UNITS[f"{m.group(1)}_acc_rms"] if m else None
-
-
 def _pretty(metric: str) -> str:
-    m = _BAND.match(metric)
+    m = BAND_METRIC.match(metric)
     if m:
         lo, hi = (s.replace("p", ".") for s in m.group(2, 3))
         return f"RMS {m.group(1)} acceleration, {lo}-{hi} Hz band"
@@ -214,51 +200,6 @@ def _check(rows: Sequence[Mapping], metric: str) -> None:
 
 
 # --------------------------------------------------------------------------------------- lines
-
-
-def _fmt(v) -> str:
-    if v is None:
-        return "-"
-    if isinstance(v, float):
-        return f"{v:g}"
-    if isinstance(v, str) and v.startswith("["):
-        try:
-            return "[" + ",".join(f"{x:g}" for x in json.loads(v)) + "]"
-        except (ValueError, TypeError):
-            return v.replace(" ", "")
-    return str(v)
-
-
-def _param_columns(rows: Sequence[Mapping]) -> list[str]:
-    cols: dict[str, None] = {}
-    for r in rows:
-        cols.update((k, None) for k in r if k.startswith(("ctrl_", "vehicle_")))
-    return list(cols) + ["layout"]
-
-
-def line_labels(rows: Sequence[Mapping]) -> list[str]:
-    """A line label per row: the controller label and what varies among its rows.
-
-    After the controller label, ``name=value`` for every controller parameter, vehicle field or
-    layout that varies among the rows of that controller label (``"skyhook-ideal c_sky=2000"``,
-    ``"passive m=1600"``).
-
-    Args:
-      rows: summary or result rows.
-
-    Returns:
-      One label per row.
-    """
-    cols = _param_columns(rows)
-    by_ctrl: dict[str, list[Mapping]] = {}
-    for r in rows:
-        by_ctrl.setdefault(r["controller"], []).append(r)
-    varying = {c: [k for k in cols if len({_fmt(r.get(k)) for r in rs}) > 1] for c, rs in by_ctrl.items()}
-    out = []
-    for r in rows:
-        parts = [f"{k.split('_', 1)[1] if k != 'layout' else k}={_fmt(r.get(k))}" for k in varying[r["controller"]]]
-        out.append(r["controller"] + (" " + ", ".join(parts) if parts else ""))
-    return out
 
 
 def _classes(rows: Sequence[Mapping]) -> list[str]:

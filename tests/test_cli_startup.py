@@ -10,7 +10,7 @@ import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 COMMANDS = ("simulate", "reproduce", "sweep", "plot", "tune", "poles")
-HEAVY = ("jax", "jaxlib", "numpy")
+HEAVY = ("jax", "jaxlib", "numpy", "pandas", "xarray")
 
 # every help of the command line, then the heavy modules that were imported (printed as a list)
 _HELPS = f"""

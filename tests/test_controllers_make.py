@@ -229,7 +229,7 @@ def test_a_sweep_names_a_user_controller_next_to_it(tmp_path):
 
     folder = _folder_with_module(tmp_path)
     (folder / "s.toml").write_text(SWEEP)
-    defn = sweep.load_sweep(str(folder / "s.toml"))
+    defn = sweep.load_definition(str(folder / "s.toml"))
     assert [p.controller for p in defn.points] == ["user_controllers:hybrid"] * 2
     assert len(sweep._groups(defn)) == 1                  # one structure: one group, one program
     rows = sweep.run_sweep(str(folder / "s.toml"), str(tmp_path / "o"), progress=False)
@@ -241,13 +241,13 @@ def test_a_sweep_names_a_user_controller_next_to_it(tmp_path):
     # the module is part of the sweep's identity; a bad option names its line
     with open(folder / "user_controllers.py", "a") as f:
         f.write("\n# edited\n")
-    assert sweep.load_sweep(str(folder / "s.toml")).digest != defn.digest
+    assert sweep.load_definition(str(folder / "s.toml")).digest != defn.digest
     (folder / "s.toml").write_text(SWEEP.replace("c_sky = [1000.0, 2000.0]", "c_sky = [1000.0, -5.0]"))
     with pytest.raises(ConfigError, match=r"s\.toml:13: controller\[0\]\.c_sky: hybrid\.c_sky = \[-5\.0"):
-        sweep.load_sweep(str(folder / "s.toml"))
+        sweep.load_definition(str(folder / "s.toml"))
     (folder / "s.toml").write_text(SWEEP.replace("c_gnd", "c_ground"))
     with pytest.raises(ConfigError, match=r"s\.toml:14: controller\[0\]\.c_ground: .*unexpected keyword"):
-        sweep.load_sweep(str(folder / "s.toml"))
+        sweep.load_definition(str(folder / "s.toml"))
 
 
 RECIPE = ("[tune]\nname = 'user'\nkind = 'user_controllers:hybrid'\nparameters = ['c_sky', 'c_gnd']\nsteps = 1\n"

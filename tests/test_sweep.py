@@ -95,7 +95,7 @@ def test_bad_definitions_name_key_and_line(tmp_path, bad, names):
     path = tmp_path / "x.toml"
     path.write_text(bad)
     with raises_naming(ConfigError, *names):
-        sweep.load_sweep(str(path))
+        sweep.load_definition(str(path))
 
 
 HEAD = "[sweep]\nrealisations = 2\nduration = {duration}\nwarmup = {warmup}\n"
@@ -107,7 +107,7 @@ def _raises(tmp_path, text, *names):
     path = tmp_path / "x.toml"
     path.write_text(text)
     with raises_naming(ConfigError, *names):
-        sweep.load_sweep(str(path))
+        sweep.load_definition(str(path))
     return str(path)
 
 
@@ -163,7 +163,7 @@ def test_psmc_parameters_are_checked_element_by_element(tmp_path, line, names):
 def test_psmc_zero_eta_is_valid_and_every_configuration_is_validated(tmp_path, monkeypatch):
     path = tmp_path / "ok.toml"
     path.write_text(HEAD.format(duration=1.0, warmup=0.2) + PSMC + "eta = [0.0, 0.0, 0.0]\n")
-    assert len(sweep.load_sweep(str(path)).points) == 2
+    assert len(sweep.load_definition(str(path)).points) == 2
     # a range check only the controller itself makes is reported at the table, before running
     from jaxsusp.controllers.psmc import PSMC as Cls
 
@@ -171,7 +171,7 @@ def test_psmc_zero_eta_is_valid_and_every_configuration_is_validated(tmp_path, m
         raise ValueError("psmc.eta = 0 is out of range; allowed: finite and > 0")
     monkeypatch.setattr(Cls, "validate", strict)
     with raises_naming(ConfigError, "ok.toml:9", "controller[1].eta", "psmc.eta = 0"):   # the check's own message
-        sweep.load_sweep(str(path))
+        sweep.load_definition(str(path))
 
 
 @pytest.mark.parametrize("label", ["passive, stock", 'say \\"hi\\"', "two\\nlines"])
@@ -198,7 +198,7 @@ def test_repeated_grid_values_are_refused(tmp_path, text, names):
 def test_road_class_letters_are_upper_case(tmp_path):
     path = tmp_path / "c.toml"
     path.write_text(HEAD.format(duration=1.0, warmup=0.2) + "[road]\nclasses = ['c', 'b ']\n" + PASSIVE)
-    assert [p.road_class for p in sweep.load_sweep(str(path)).points] == ["C", "B"]
+    assert [p.road_class for p in sweep.load_definition(str(path)).points] == ["C", "B"]
 
 
 def test_empty_metrics_list_is_refused(tmp_path):
@@ -210,7 +210,7 @@ def test_vector_values_are_written_to_round_trip(tmp_path):
     path = tmp_path / "v.toml"
     path.write_text(HEAD.format(duration=1.0, warmup=0.2) + PSMC
                     + "eta = [[0.1000001, 0.1, 0.2], [0.1000002, 0.1, 0.2], [4.0, 1e-7, 0.0]]\n")
-    cols = [p.columns()["ctrl_eta"] for p in sweep.load_sweep(str(path)).points if p.kind == "psmc"]
+    cols = [p.columns()["ctrl_eta"] for p in sweep.load_definition(str(path)).points if p.kind == "psmc"]
     assert cols == ["0.1000001;0.1;0.2", "0.1000002;0.1;0.2", "4;1e-07;0"]
 
 
@@ -218,14 +218,14 @@ def test_shipped_definitions_load():
     names = sorted(os.path.basename(f) for f in glob.glob(os.path.join(ROOT, "sweeps", "*.toml")))
     assert {"smoke.toml", "article_grid.toml", "actuator_lag.toml"} <= set(names)
     for name in names:
-        d = sweep.load_sweep(os.path.join(ROOT, "sweeps", name))
+        d = sweep.load_definition(os.path.join(ROOT, "sweeps", name))
         assert d.points
-    lag = sweep.load_sweep(os.path.join(ROOT, "sweeps", "actuator_lag.toml"))
+    lag = sweep.load_definition(os.path.join(ROOT, "sweeps", "actuator_lag.toml"))
     assert sorted({dict(p.vehicle)["actuator_tau"] for p in lag.points}) == [0.0, 0.005, 0.01, 0.02, 0.04]
     psmc = {p.controller: sweep._controller(p, sweep._vehicle(p.vehicle)) for p in lag.points
             if p.kind == "psmc" and dict(p.vehicle)["actuator_tau"] == 0.02}
     assert float(psmc["psmc-article"].model.actuator_tau) == 0.0 and float(psmc["psmc-lag-aware"].model.actuator_tau) == 0.02
-    grid = sweep.load_sweep(os.path.join(ROOT, "sweeps", "article_grid.toml"))
+    grid = sweep.load_definition(os.path.join(ROOT, "sweeps", "article_grid.toml"))
     assert len(grid.points) == 4 * 4 * 4 and grid.realisations == 500
     assert {p.controller for p in grid.points} == {"passive", "skyhook-ideal", "psmc", "lqr"}
 
@@ -240,7 +240,7 @@ def test_grid_expansion_of_lists_and_vectors(tmp_path):
         k1 = [[4.0, 4.0, 4.0], [8.0, 8.0, 8.0]]
         R = [1e-6, 1e-6, 1e-6, 1e-6]
     """))
-    d = sweep.load_sweep(path)
+    d = sweep.load_definition(path)
     # (passive + skyhook + 2 psmc) x 1 class x 2 speeds x 2 masses x 2 rear anti-roll bars
     assert len(d.points) == 4 * 2 * 2 * 2
     psmc = [p for p in d.points if p.kind == "psmc"]
@@ -351,7 +351,7 @@ def test_tyre_liftoff_is_a_vehicle_grid_axis(tmp_path):
             .replace('[[controller]]\nkind = "passive"\n\n', "") + "\n[vehicle]\ntyre_liftoff = [false, true]\n")
     (tmp_path / "lift.toml").write_text(text)
     path = str(tmp_path / "lift.toml")
-    defn = sweep.load_sweep(path)
+    defn = sweep.load_definition(path)
     assert len(defn.points) == 2 and len(sweep._groups(defn)) == 2
     sweep.run_sweep(path, str(tmp_path / "o"), progress=False)
     res = load_results(str(tmp_path / "o"))
@@ -448,7 +448,7 @@ def test_passive_car_is_simulated_once_for_every_actuator_lag(tmp_path, monkeypa
     monkeypatch.setattr(sweep, "simulate_metrics", fake)
     extra = "\n[vehicle]\nactuator_tau = [0.0, 0.01, 0.02]\nm = [1280.0, 1600.0]\n"
     path = write(tmp_path, extra=extra)                  # 2 speeds x 3 tau x 2 masses x 3 realisations
-    defn = sweep.load_sweep(path)
+    defn = sweep.load_definition(path)
     copies = sweep._copies(defn)
     assert len(copies) == 2 * 2 * 2 and all(defn.points[i].kind == "passive" for i in copies)
     out = str(tmp_path / "o")
@@ -471,8 +471,8 @@ def test_passive_car_is_simulated_once_for_every_actuator_lag(tmp_path, monkeypa
     for (c, v, m, t), r in summary.items():
         if c == "passive":
             base = summary[(c, v, m, 0.0)]
-            assert {k: x for k, x in r.items() if k not in ("point", "vehicle_actuator_tau")} == \
-                   {k: x for k, x in base.items() if k not in ("point", "vehicle_actuator_tau")}
+            assert {k: x for k, x in r.items() if k not in ("point", "config", "vehicle_actuator_tau")} == \
+                   {k: x for k, x in base.items() if k not in ("point", "config", "vehicle_actuator_tau")}
     # a directory of the same sweep planned without the copies (an earlier version) is not mixed in
     with open(os.path.join(out, "manifest.json")) as f:
         manifest = json.load(f)
@@ -507,7 +507,7 @@ def test_chunks_are_not_padded_beyond_their_group(tmp_path, monkeypatch):
     out = str(tmp_path / "o")
     rows = sweep.run_sweep(str(path), out, progress=False)
     assert len(rows) == 6 and calls == [(4, 6), (8, 9)]    # padded to whole shards, not to the chunk size
-    assert sweep._Plan(sweep.load_sweep(str(path)), 8192).chunk_size == 8
+    assert sweep._Plan(sweep.load_definition(str(path)), 8192).chunk_size == 8
     with open(os.path.join(out, "manifest.json")) as f:
         assert json.load(f)["chunk_size"] == 8
     # a resume with the same code (the same default chunk size) is accepted, also with an explicit
@@ -524,7 +524,7 @@ def test_manifest_is_replaced_while_no_chunk_is_finished(tmp_path, monkeypatch):
     (out / "manifest.json").write_text(json.dumps(dict(digest="0123456789abcdef", chunk_size=2)))
     monkeypatch.setattr(sweep, "_run_chunk", _fake_chunk([]))
     assert sweep.run_sweep(path, str(out), chunk_size=1, progress=False)
-    assert json.loads((out / "manifest.json").read_text())["digest"] == sweep.load_sweep(path).digest
+    assert json.loads((out / "manifest.json").read_text())["digest"] == sweep.load_definition(path).digest
 
 
 def test_resumed_progress_rate_counts_only_new_work(tmp_path, monkeypatch, capsys):
@@ -610,7 +610,7 @@ def test_a_tuned_run_sweeps_as_the_controller_and_car_it_tuned(tmp_path):
     path = tmp_path / "s.toml"
     path.write_text(SWEEP_HEAD + f"[[controller]]\nkind = 'tuned'\nrun = [{sky!r}, {damper!r}]\n"
                     f"[[controller]]\nkind = 'skyhook'\nc_sky = {sky_tuned['c_sky']!r}\nideal = false\nu_max = 3000.0\n")
-    defn = sweep.load_sweep(str(path))
+    defn = sweep.load_definition(str(path))
     assert [p.controller for p in defn.points] == ["sky", "damper", "skyhook"]       # labels: the run's name
     assert dict(defn.points[1].vehicle) == {"c1": damper_tuned["vehicle.c1"]}        # the tuned damper is the plant's
     sweep.run_sweep(str(path), str(tmp_path / "o"), progress=False)
@@ -633,23 +633,23 @@ def test_a_tuned_run_sweeps_as_the_controller_and_car_it_tuned(tmp_path):
         saved["raw"]["c_sky"] + 0.1
     with open(os.path.join(sky, "tuned_parameters.json"), "w") as f:
         json.dump(saved, f)
-    assert sweep.load_sweep(str(path)).digest != digest
+    assert sweep.load_definition(str(path)).digest != digest
     with raises_naming(ValueError, str(tmp_path / "o"), "digest", "--out"):
         sweep.run_sweep(str(path), str(tmp_path / "o"), progress=False)
     # a [vehicle] table that sets a field the run tuned is refused, naming the run's line
     path.write_text(SWEEP_HEAD + f"[vehicle]\nc1 = 1500.0\n[[controller]]\nkind = 'tuned'\nrun = {damper!r}\n")
     with raises_naming(ConfigError, "s.toml:15", "controller[0].run", "vehicle.c1", "[vehicle]"):
-        sweep.load_sweep(str(path))
+        sweep.load_definition(str(path))
 
 
 def test_a_tuned_configuration_needs_a_finished_run(tmp_path):
     path = tmp_path / "s.toml"
     path.write_text(SWEEP_HEAD + "[[controller]]\nkind = 'tuned'\nrun = 'runs/nothing-here'\n")
     with raises_naming(ConfigError, "s.toml:13", "controller[0].run", "'runs/nothing-here'", "tuned_parameters.json"):
-        sweep.load_sweep(str(path))
+        sweep.load_definition(str(path))
     path.write_text(SWEEP_HEAD + "[[controller]]\nkind = 'tuned'\n")
     with raises_naming(ConfigError, "s.toml:11", "controller[0]", "'run'"):
-        sweep.load_sweep(str(path))
+        sweep.load_definition(str(path))
 
 
 @pytest.mark.slow

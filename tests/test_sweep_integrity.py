@@ -97,7 +97,7 @@ def test_the_plan_is_the_recipes_whatever_the_devices_and_shards(tmp_path, fake,
 
 
 def test_a_huge_plan_holds_no_list(tmp_path):
-    defn = sweep.load_sweep(recipe(tmp_path, n=2 ** 31))
+    defn = sweep.load_definition(recipe(tmp_path, n=2 ** 31))
     start = time.perf_counter()
     plan = sweep._Plan(defn, 1024)
     assert len(plan) == 2 * -(-2 * 2 ** 31 // 1024)
@@ -116,7 +116,7 @@ def test_a_copied_chunk_is_refused_and_repaired(tmp_path, fake):
     with pytest.raises(io.BrokenFileError, match=names[1]):
         sweep.run_sweep(path, out, progress=False)
     with pytest.raises(io.BrokenFileError, match=names[1]):
-        sweep.summarise(sweep.load_sweep(path), out)
+        sweep.summarise(sweep.load_definition(path), out)
     fake.clear()
     sweep.run_sweep(path, out, repair=True, progress=False)
     assert len(fake) == 1 and read(out) == good
@@ -127,7 +127,7 @@ def test_assembly_refuses_missing_and_duplicated_elements(tmp_path, fake):
     path = recipe(tmp_path, extra="chunk_size = 3")
     out = str(tmp_path / "o")
     sweep.run_sweep(path, out, progress=False)
-    defn = sweep.load_sweep(path)
+    defn = sweep.load_definition(path)
     names = chunk_names(out)
     os.remove(os.path.join(out, "results.csv"))
     with pytest.raises(ValueError, match="chunks"):
@@ -217,7 +217,7 @@ def test_a_broken_manifest_is_named_and_repaired(tmp_path, fake, content):
     fake.clear()
     sweep.run_sweep(path, out, repair=True, progress=False)
     assert fake == [] and read(out) == good
-    assert json.loads(read(out, "manifest.json"))["digest"] == sweep.load_sweep(path).digest
+    assert json.loads(read(out, "manifest.json"))["digest"] == sweep.load_definition(path).digest
 
 
 @pytest.mark.parametrize("content", [b"", b"[]", b"{\"start_configuration\": {\"parameters\": [\"c_sky\"]}, "
@@ -230,7 +230,7 @@ def test_a_bad_tuned_parameters_file_is_named(tmp_path, content):
     path.write_text(RECIPE.format(n=2, duration=0.5, dt=1e-3, speeds="[20.0]", extra="")
                     + f"\n[[controller]]\nkind = 'tuned'\nrun = {str(run)!r}\n")
     with pytest.raises(ConfigError, match="tuned_parameters.json") as e:
-        sweep.load_sweep(str(path))
+        sweep.load_definition(str(path))
     assert "\n" not in str(e.value)
 
 
@@ -277,7 +277,7 @@ def test_a_sweep_beyond_the_work_limit_is_refused_at_once(tmp_path, change, name
 ])
 def test_out_of_range_sizes_are_refused_with_the_key(tmp_path, change, key):
     with pytest.raises(ConfigError, match=key):
-        sweep.load_sweep(recipe(tmp_path, **change))
+        sweep.load_definition(recipe(tmp_path, **change))
 
 
 def test_a_grid_too_large_is_refused_before_it_is_expanded(tmp_path):
@@ -287,7 +287,7 @@ def test_a_grid_too_large_is_refused_before_it_is_expanded(tmp_path):
                     + "\n[vehicle]\nm = [" + ", ".join(str(1500.0 + i) for i in range(400)) + "]\n")
     start = time.perf_counter()
     with pytest.raises(ConfigError, match="controller"):
-        sweep.load_sweep(str(path))
+        sweep.load_definition(str(path))
     assert time.perf_counter() - start < 5.0
 
 

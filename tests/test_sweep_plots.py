@@ -3,10 +3,11 @@
 import math
 import os
 
+import numpy as np
 import pytest
 from matplotlib.figure import Figure
 
-from jaxsusp import io, sweep, sweep_plots as sp
+from jaxsusp import io, sweep, sweep_plots as sp, tables
 from errors import raises_naming
 
 TOML = """
@@ -69,6 +70,18 @@ def test_loaders_convert_numbers(out):
     # the summary's mean is the mean of the results
     vals = [x["heave_acc_rms"] for x in results if x["point"] == r["point"]]
     assert math.isclose(sum(vals) / 3, r["heave_acc_rms_mean"], rel_tol=1e-12)
+
+
+def test_pandas_loads_the_tables_the_loaders_read(out):
+    t = tables.load_sweep(out)
+    summary, results = sp.load_summary(out), sp.load_results(out)
+    # the config column is the configurations' line label
+    assert t.summary["config"].tolist() == [r["config"] for r in summary] == sp.line_labels(summary)
+    assert set(t.results["config"]) == {"passive", "skyhook-ideal"}
+    np.testing.assert_array_equal(t.summary["heave_acc_rms_mean"], [r["heave_acc_rms_mean"] for r in summary])
+    np.testing.assert_array_equal(t.results["tyre_load_ratio"], [r["tyre_load_ratio"] for r in results])
+    assert t.results["diverged"].dtype == bool and [r["diverged"] for r in results] == [False] * len(results)
+    assert len(t.diverged) == 0 and t.summary.attrs["units"]["pitch_acc_rms_mean"] == "rad/s^2"
 
 
 def test_improvement_table(out, run):

@@ -17,7 +17,9 @@ class Metrics(dict):
     ``m.engine`` and ``m["engine"]``. It is a pytree whose arrays are the leaves and whose engine is
     static, so it passes through ``jax.jit``, ``jax.vmap`` and ``jax.grad`` like the plain dict.
 
-    A missing name raises ``KeyError`` listing the closest metric names.
+    A missing name raises ``KeyError`` listing the closest metric names. Its ``repr`` is one line
+    (engine, count, shape, the mean RMS heave acceleration, how many cars diverged); in a notebook
+    it shows a table of each metric's mean and 95% interval (:func:`jaxsusp.tables.metrics_html`).
     """
 
     def __init__(self, values=(), engine: str = "xla"):
@@ -32,7 +34,28 @@ class Metrics(dict):
                                                                     f"; the metrics: {', '.join(sorted(self))}"))
 
     def __repr__(self):
-        return f"Metrics(engine={self.engine!r}, {dict.__repr__(self)})"
+        from ..tables import metrics_repr
+
+        return metrics_repr(self)
+
+    def _repr_html_(self):
+        from ..tables import metrics_html
+
+        return metrics_html(self)
+
+    def to_dataframe(self):
+        """The metrics as a ``pandas.DataFrame``: one row per car, one column per metric.
+
+        Returns:
+          The frame of :func:`jaxsusp.tables.metrics_frame`: index ``car`` (the flat index over the
+          batch axes), ``attrs["units"]`` every column's unit, ``attrs["engine"]`` the engine.
+
+        Raises:
+          ValueError: the metrics differ in shape.
+        """
+        from ..tables import metrics_frame
+
+        return metrics_frame(self)
 
     def __reduce__(self):           # copy and deepcopy keep the engine
         return (Metrics, (dict(self), self.engine))

@@ -49,6 +49,9 @@ class Trajectory:
       diverged_step: (...) int32, the first such sample ``k`` (index into ``t``), -1 where none.
       controller_state: the controller's state after the last step (its own pytree).
       dt: integration step [s] (static).
+
+    Its ``repr`` is one line (batch, samples, step, cars diverged); :meth:`to_dataframe` and
+    :meth:`to_xarray` give the histories as pandas and xarray tables with named columns and units.
     """
 
     t: jax.Array                      #: (N,) time [s]
@@ -74,3 +77,41 @@ class Trajectory:
     def batch_shape(self) -> tuple[int, ...]:
         """The batch axes ``...`` (``()`` for one car)."""
         return tuple(self.x.shape[:-2])
+
+    def __repr__(self):
+        from ..tables import trajectory_repr
+
+        return trajectory_repr(self)
+
+    def _repr_html_(self):
+        from ..tables import trajectory_html
+
+        return trajectory_html(self)
+
+    def to_dataframe(self):
+        """The time histories as a ``pandas.DataFrame``: index ``time`` [s], one column per signal.
+
+        Columns ``z, theta, phi, zu_fl .. zu_rr``, the rates ``dz .. dzu_rr``, ``u_fl ..``,
+        ``command_fl ..``, ``q_fl ..``, ``heave_acc, pitch_acc, roll_acc``, ``susp_defl_fl ..``,
+        ``susp_vel_fl ..``, ``tyre_defl_fl ..`` (:data:`jaxsusp.tables.TRAJECTORY_COLUMNS`); a batch
+        in long form with a leading ``car`` column (the flat index over the batch axes).
+
+        Returns:
+          The frame of :func:`jaxsusp.tables.trajectory_frame` (``attrs["units"]``: every column's unit).
+        """
+        from ..tables import trajectory_frame
+
+        return trajectory_frame(self)
+
+    def to_xarray(self):
+        """The time histories as an ``xarray.Dataset``: dimensions ``car`` and ``time``, units as attributes.
+
+        Returns:
+          The dataset of :func:`jaxsusp.tables.trajectory_dataset`.
+
+        Raises:
+          ModuleNotFoundError: xarray is not installed.
+        """
+        from ..tables import trajectory_dataset
+
+        return trajectory_dataset(self)
