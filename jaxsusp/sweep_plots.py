@@ -3,7 +3,7 @@
 ``summary.csv`` has one row per grid point (controller configuration x road class x speed x
 layout x vehicle variant) with ``<metric>_mean``, ``_std``, ``_ci95_lo``, ``_ci95_hi``;
 ``results.csv`` one row per grid point x road realisation. This module loads them with the
-``csv`` module (no pandas) and draws:
+``csv`` module into lists of dicts (:func:`jaxsusp.load_sweep` gives pandas DataFrames) and draws:
 
 * :func:`metric_vs_speed`: one subplot per road class, the mean of a metric against speed, one
   line per controller configuration, the 95% confidence interval of the mean shaded;
@@ -13,17 +13,15 @@ layout x vehicle variant) with ``<metric>_mean``, ``_std``, ``_ci95_lo``, ``_ci9
 
 A *line* is one controller configuration: the controller label plus the values of those
 controller parameters (``ctrl_*``), vehicle fields (``vehicle_*``) and the layout that take
-several values among the rows of that label, with its unit, e.g. ``"skyhook-ideal c_sky=2000
-N s/m"`` (:func:`line_labels`). Figures are :class:`matplotlib.figure.Figure` objects built
-without ``pyplot`` (Agg-safe, no global state); both figure functions take ``ax=``, the axes to
-draw into, as :mod:`jaxsusp.plots`'s do.
+several values among the rows of that label, e.g. ``"skyhook-ideal c_sky=2000"`` (:func:`line_labels`,
+the CSV files' ``config`` column; in the figures' legends with units, ``"skyhook-ideal c_sky=2000 N s/m"``).
+Figures are :class:`matplotlib.figure.Figure` objects built without ``pyplot`` (Agg-safe, no global state);
+both figure functions take ``ax=``, the axes to draw into, as :mod:`jaxsusp.plots`'s do.
 """
 
 from __future__ import annotations
 
 import csv
-import dataclasses
-import json
 import math
 import os
 import re
@@ -37,9 +35,9 @@ from matplotlib.colors import TwoSlopeNorm
 from matplotlib.figure import Figure
 
 from . import io
-from .metrics import SUMMARY_UNITS
-from .params import VehicleParams
-from .plots import DPI, _target
+from .metrics import BAND_METRIC, metric_unit
+from .plots import DPI, target_axes
+from .tables import line_labels
 
 __all__ = ["load_summary", "load_results", "metric_vs_speed", "improvement_heatmap", "improvement_table",
            "plot_sweep", "line_labels", "metric_unit", "available_metrics", "DEFAULT_METRICS"]
@@ -47,8 +45,7 @@ __all__ = ["load_summary", "load_results", "metric_vs_speed", "improvement_heatm
 #: The metrics :func:`plot_sweep` draws by default (those of them that the sweep kept).
 DEFAULT_METRICS = ("heave_acc_rms", "pitch_acc_rms", "roll_acc_rms", "tyre_load_ratio")
 
-_TEXT_COLUMNS = ("controller", "road_class", "layout")   # always kept as text ("1e-05" is a class too)
-_BAND = re.compile(r"^(heave|pitch|roll)_acc_band_([0-9p]+)_([0-9p]+)_rms$")
+_TEXT_COLUMNS = ("controller", "config", "road_class", "layout")   # always kept as text ("1e-05" is a class too)
 _NAMES = {
     "heave_acc_rms": "RMS heave acceleration", "heave_acc_peak": "peak heave acceleration",
     "pitch_acc_rms": "RMS pitch acceleration", "pitch_acc_peak": "peak pitch acceleration",
@@ -67,26 +64,19 @@ _NAMES = {
     "power_mean": "mean actuator power",
 }
 _AXIS = {"tyre_load_ratio": "dyn. / static tyre load"}
-#: Units of the controller options a sweep varies (``ctrl_<option>``; docs/controllers.md#defaults); the
-#: options not named are dimensionless, flags or text.
-_OPTION_UNITS = {"c_sky": "N s/m", "u_max": "N", "travel": "m", "force_scale": "N", "speed": "m/s",
-                 "f0": "cycles/m", "model_actuator_tau": "s", "k1": "1/s", "k0": "1/s^2", "T": "s",
-                 "Q": "kg^2, (kg m^2)^2", "R": "s^2", "eta": "m/s^2, rad/s^2", "eps": "m/s, rad/s", "ref_hz": "Hz",
-                 "groundhook": "N s/m", "stats_after": "s"}
-#: Units of the vehicle fields (``vehicle_<field>``), as VehicleParams' field docs state them.
-_VEHICLE_UNITS = {f.name: m.group(1) for f in dataclasses.fields(VehicleParams)
-                  if (m := re.search(r"\[([^\[\]]+)\]", f.metadata.get("doc", "")))}
 
 
 # ------------------------------------------------------------------------------------- loading
 
 
 def _convert(key: str, text: str):
-    """A CSV field as int, float or text; an empty field is None."""
+    """A CSV field as bool, int, float or text; an empty field is None."""
     if text == "":
         return None
     if key in _TEXT_COLUMNS:
         return text
+    if text in ("true", "false"):
+        return text == "true"
     try:
         return int(text)
     except ValueError:
@@ -135,8 +125,8 @@ def load_summary(out_dir) -> list[dict]:
       out_dir: a sweep's output directory.
 
     Returns:
-      The rows: numbers as int/float, empty fields None, ``controller``/``road_class``/``layout``
-      as text.
+      The rows: numbers as int/float, ``true``/``false`` as bool, empty fields None,
+      ``controller``/``config``/``road_class``/``layout`` as text.
 
     Raises:
       ValueError: no ``summary.csv`` (not a finished sweep output directory).
@@ -152,7 +142,7 @@ def load_results(out_dir) -> list[dict]:
       out_dir: a sweep's output directory.
 
     Returns:
-      The rows, typed as :func:`load_summary`'s; ``diverged`` is 0/1, a diverged element's
+      The rows, typed as :func:`load_summary`'s; ``diverged`` is a bool, a diverged element's
       metrics are NaN.
 
     Raises:
@@ -165,23 +155,8 @@ def load_results(out_dir) -> list[dict]:
 # ------------------------------------------------------------------------------------- metrics
 
 
-def metric_unit(metric: str) -> str | None:
-    """The unit of a metric name (band RMS values take their acceleration's).
-
-    Args:
-      metric: a metric name, e.g. ``"heave_acc_rms"``.
-
-    Returns:
-      The unit, e.g. ``"m/s^2"``, or None if unknown.
-    """
-    if metric in SUMMARY_UNITS:
-        return SUMMARY_UNITS[metric]
-    m = _BAND.match(metric)
-    return SUMMARY_UNITS[f"{m.group(1)}_acc_rms"] if m else None
-
-
 def _pretty(metric: str) -> str:
-    m = _BAND.match(metric)
+    m = BAND_METRIC.match(metric)
     if m:
         lo, hi = (s.replace("p", ".") for s in m.group(2, 3))
         return f"RMS {m.group(1)} acceleration, {lo}-{hi} Hz band"
@@ -228,68 +203,6 @@ def _check(rows: Sequence[Mapping], metric: str) -> None:
 # --------------------------------------------------------------------------------------- lines
 
 
-def _fmt(v) -> str:
-    if v is None:
-        return "-"
-    if isinstance(v, float):
-        return f"{v:g}"
-    if isinstance(v, str) and v.startswith("["):
-        try:
-            return "[" + ",".join(f"{x:g}" for x in json.loads(v)) + "]"
-        except (ValueError, TypeError):
-            return v.replace(" ", "")
-    return str(v)
-
-
-def _param_columns(rows: Sequence[Mapping]) -> list[str]:
-    cols: dict[str, None] = {}
-    for r in rows:
-        cols.update((k, None) for k in r if k.startswith(("ctrl_", "vehicle_")))
-    return list(cols) + ["layout"]
-
-
-def _column_unit(column: str) -> str | None:
-    """The unit of a ``ctrl_<option>`` or ``vehicle_<field>`` column, None if dimensionless."""
-    kind, _, name = column.partition("_")
-    return (_OPTION_UNITS if kind == "ctrl" else _VEHICLE_UNITS if kind == "vehicle" else {}).get(name)
-
-
-def _part(column: str, value) -> str:
-    """``name=value unit`` of one column of a line label (a unit list in parentheses)."""
-    name = column.split("_", 1)[1] if column != "layout" else column
-    unit = _column_unit(column) if value is not None else None
-    text = f"{name}={_fmt(value)}"
-    if unit:
-        text += f" ({unit})" if "," in unit else f" {unit}"
-    return text
-
-
-def line_labels(rows: Sequence[Mapping]) -> list[str]:
-    """A line label per row: the controller label and what varies among its rows.
-
-    After the controller label, ``name=value unit`` for every controller parameter, vehicle field
-    or layout that varies among the rows of that controller label (``"skyhook-ideal c_sky=2000
-    N s/m"``, ``"passive m=1600 kg"``; the units of docs/controllers.md#defaults and
-    :class:`~jaxsusp.VehicleParams`, none for a dimensionless one).
-
-    Args:
-      rows: summary or result rows.
-
-    Returns:
-      One label per row.
-    """
-    cols = _param_columns(rows)
-    by_ctrl: dict[str, list[Mapping]] = {}
-    for r in rows:
-        by_ctrl.setdefault(r["controller"], []).append(r)
-    varying = {c: [k for k in cols if len({_fmt(r.get(k)) for r in rs}) > 1] for c, rs in by_ctrl.items()}
-    out = []
-    for r in rows:
-        parts = [_part(k, r.get(k)) for k in varying[r["controller"]]]
-        out.append(r["controller"] + (" " + ", ".join(parts) if parts else ""))
-    return out
-
-
 def _classes(rows: Sequence[Mapping]) -> list[str]:
     """Road classes, smoothest first (by Gd(n0))."""
     gd = {}
@@ -313,7 +226,7 @@ def _match_key(r: Mapping) -> tuple:
 
 def improvement_table(rows: Sequence[Mapping], metric: str = "heave_acc_rms", baseline: str = "passive", *,
                       include_baseline: bool = False) -> dict[str, dict[tuple[str, float], float]]:
-    """``{line label: {(road class, speed): mean(metric) / mean(baseline's metric)}}``.
+    """``{configuration: {(road class, speed): mean(metric) / mean(baseline's metric)}}``, by ``config`` label.
 
     The baseline's value is taken at the same road class, speed, layout and vehicle variant (the
     same roads, by common random numbers). A ratio < 1 means a lower (better) value than the
@@ -353,7 +266,7 @@ def improvement_table(rows: Sequence[Mapping], metric: str = "heave_acc_rms", ba
 
 def _lines(rows: Sequence[Mapping]) -> dict[str, list[Mapping]]:
     out: dict[str, list[Mapping]] = {}
-    for r, label in zip(rows, line_labels(rows)):
+    for r, label in zip(rows, line_labels(rows, units=True)):
         out.setdefault(label, []).append(r)
     return out
 
@@ -406,7 +319,7 @@ def metric_vs_speed(summary_rows: Sequence[Mapping], metric: str = "heave_acc_rm
         fig = Figure(figsize=(max(6.5, 1.0 + 4.0 * ncols), 1.4 + 3.3 * nrows), dpi=DPI, layout="constrained")
         return fig, fig.subplots(nrows, ncols, squeeze=False).ravel()
 
-    fig, axes, own = _target(ax, len(classes), new)
+    fig, axes, own = target_axes(ax, len(classes), new)
     colors = colormaps["tab10"].colors
     nonnegative = all(not _num(r.get(f"{metric}_mean")) < 0 for r in rows)   # RMS, peaks, ratios
     for ax, c in zip(axes, classes):
@@ -500,7 +413,8 @@ def improvement_heatmap(summary_rows: Sequence[Mapping], metric: str = "heave_ac
         fig = Figure(figsize=(0.8 + w * ncols + 1.0, 1.0 + h * nrows), dpi=DPI, layout="constrained")
         return fig, fig.subplots(nrows, ncols, squeeze=False).ravel()
 
-    fig, axes, own = _target(ax, n, new)
+    fig, axes, own = target_axes(ax, n, new)
+    titles = dict(zip(line_labels(rows), line_labels(rows, units=True)))    # config -> with units
     im = None
     for ax, (label, m) in zip(axes, mats.items()):
         im = ax.imshow(np.ma.masked_invalid(m), cmap=cmap, norm=norm, aspect="auto")
@@ -517,7 +431,7 @@ def improvement_heatmap(summary_rows: Sequence[Mapping], metric: str = "heave_ac
         ax.set_yticks(range(len(classes)), classes)
         ax.set_xlabel("speed [m/s]")
         ax.set_ylabel("road class")
-        ax.set_title(label, fontsize="medium")
+        ax.set_title(titles[label], fontsize="medium")
     for ax in axes[n:]:
         ax.remove()
     fig.colorbar(im, ax=list(axes[:n]), shrink=0.9, label=f"mean / mean of {baseline} (< 1: lower)")
