@@ -24,7 +24,7 @@ from matplotlib import ticker
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 
-__all__ = ["time_histories", "psd_comparison", "simulate_overview", "CORNERS", "DPI", "WINDOW", "tradeoff",
+__all__ = ["target_axes", "time_histories", "psd_comparison", "simulate_overview", "CORNERS", "DPI", "WINDOW", "tradeoff",
            "loss_curves", "fronts", "comparison_panels"]
 
 #: Figure resolution [dots per inch].
@@ -57,7 +57,7 @@ def _layout(fig, own: bool) -> Figure:
     return fig
 
 
-def _target(ax, n: int, new: Callable[[], tuple]) -> tuple[Figure, list, bool]:
+def target_axes(ax, n: int, new: Callable[[], tuple]) -> tuple[Figure, list, bool]:
     """The figure and the ``n`` axes to draw into, and whether the figure is this function's own.
 
     ``ax``: None (``new()`` builds the figure and its axes), one Axes where ``n`` is 1, or a
@@ -171,7 +171,7 @@ def time_histories(t, series: Mapping[str, Mapping[str, object]], channels: Sequ
         units = {}
     elif not isinstance(units, Mapping):
         units = dict(zip(channels, units))
-    fig, axes, own = _target(ax, len(channels), lambda: _figure(len(channels)))
+    fig, axes, own = target_axes(ax, len(channels), lambda: _figure(len(channels)))
     shade = warmup if warmup and t0_all + warmup > float(t[0]) else None   # not when the window starts later
     for ax_, ch in zip(axes, channels):
         ax_.grid(True, alpha=0.3)
@@ -219,7 +219,7 @@ def comparison_panels(t, signals: Mapping[str, object], *, ylabel: str = "", tit
         fig = Figure(figsize=(10.0, 0.8 + 1.45 * len(labels)), dpi=DPI)
         return fig, fig.subplots(len(labels), 1, sharex=True, sharey=True, squeeze=False)[:, 0]
 
-    fig, axes, own = _target(ax, len(labels), new)
+    fig, axes, own = target_axes(ax, len(labels), new)
     cycle = [f"C{i}" for i in range(10)]
     for i, (ax_, label) in enumerate(zip(axes, labels)):
         ax_.grid(True, alpha=0.3)
@@ -267,7 +267,7 @@ def psd_comparison(f, pxx: Mapping[str, object], bands=((0.0, 5.0), (10.0, 20.0)
       ValueError: an ``ax`` that is not one Axes.
     """
     f = np.asarray(f)
-    fig, (ax,), own = _target(ax, 1, lambda: _single(9.0, 4.2))
+    fig, (ax,), own = target_axes(ax, 1, lambda: _single(9.0, 4.2))
     ax.grid(True, which="both", alpha=0.3)
     band_colors = ("tab:green", "tab:orange", "tab:purple", "tab:brown")
     for i, (lo, hi) in enumerate(bands or ()):
@@ -340,7 +340,7 @@ def simulate_overview(t, body_accel, suspension_deflection, tyre_deflection, u, 
     t, acc, d, zt, u = t[keep], acc[keep], d[keep], zt[keep], u[keep]
     command = None if command is None else command[keep]
     warmup = warmup if warmup and t0_all + warmup > float(t[0]) else None   # not when the window starts later
-    fig, axes, own = _target(ax, 4, lambda: _figure(4, width=11.0, row_height=2.2))
+    fig, axes, own = target_axes(ax, 4, lambda: _figure(4, width=11.0, row_height=2.2))
     for ax_ in axes:
         ax_.grid(True, alpha=0.3)
     for ax_ in axes[1:]:
@@ -414,7 +414,7 @@ def tradeoff(x, y, *, labels: Sequence[str] | None = None, points: Mapping[str, 
     Raises:
       ValueError: an ``ax`` that is not one Axes.
     """
-    fig, (ax,), own = _target(ax, 1, lambda: _single(7.5, 5.0))
+    fig, (ax,), own = target_axes(ax, 1, lambda: _single(7.5, 5.0))
     ax.grid(True, alpha=0.3)
     ax.plot(np.asarray(x), np.asarray(y), "o-", color=curve_color, label=curve_label, **_LINE)
     last = None
@@ -467,7 +467,7 @@ def loss_curves(steps, train, val=(), *, title: str | None = None, others: Mappi
     Raises:
       ValueError: an ``ax`` that is not one Axes.
     """
-    fig, (ax,), own = _target(ax, 1, lambda: _single(8.0, 4.5))
+    fig, (ax,), own = target_axes(ax, 1, lambda: _single(8.0, 4.5))
     ax.grid(True, which="both", alpha=0.3)
     ax.plot(np.asarray(steps), np.asarray(train), color="tab:blue", label="train (fresh roads each step)", **_LINE)
     if len(val):
@@ -505,7 +505,7 @@ def fronts(curves: Mapping[str, Sequence[tuple]], *, xlabel: str = "", ylabel: s
     Raises:
       ValueError: an ``ax`` that is not one Axes.
     """
-    fig, (ax,), own = _target(ax, 1, lambda: _single(7.5, 5.0))
+    fig, (ax,), own = target_axes(ax, 1, lambda: _single(7.5, 5.0))
     ax.grid(True, alpha=0.3)
     markers = "os^vDP*X"
     for i, (label, pts) in enumerate(curves.items()):

@@ -4,10 +4,11 @@ import json
 import math
 import os
 
+import numpy as np
 import pytest
 from matplotlib.figure import Figure
 
-from jaxsusp import io, sweep, sweep_plots as sp
+from jaxsusp import io, sweep, sweep_plots as sp, tables
 from errors import raises_naming
 
 TOML = """
@@ -72,6 +73,18 @@ def test_loaders_convert_numbers(out):
     assert math.isclose(sum(vals) / 3, r["heave_acc_rms_mean"], rel_tol=1e-12)
 
 
+def test_pandas_loads_the_tables_the_loaders_read(out):
+    t = tables.load_sweep(out)
+    summary, results = sp.load_summary(out), sp.load_results(out)
+    # the config column is the configurations' line label
+    assert t.summary["config"].tolist() == [r["config"] for r in summary] == sp.line_labels(summary)
+    assert set(t.results["config"]) == {"passive", "skyhook-ideal"}
+    np.testing.assert_array_equal(t.summary["heave_acc_rms_mean"], [r["heave_acc_rms_mean"] for r in summary])
+    np.testing.assert_array_equal(t.results["tyre_load_ratio"], [r["tyre_load_ratio"] for r in results])
+    assert t.results["diverged"].dtype == bool and [r["diverged"] for r in results] == [False] * len(results)
+    assert len(t.diverged) == 0 and t.summary.attrs["units"]["pitch_acc_rms_mean"] == "rad/s^2"
+
+
 def test_improvement_table(out, run):
     rows = sp.load_summary(out)
     own = sp.improvement_table(rows, "heave_acc_rms", "passive", include_baseline=True)
@@ -92,17 +105,17 @@ def test_improvement_table(out, run):
 def test_line_labels_name_the_varying_parameters(out):
     rows = sp.load_summary(out)
     extra = [dict(r, ctrl_c_sky=6000.0, point=r["point"] + 100) for r in rows if r["controller"] == "skyhook-ideal"]
-    labels = sp.line_labels(rows + extra)                               # with the parameters' units
+    labels = sp.line_labels(rows + extra, units=True)                   # with the parameters' units
     assert set(labels) == {"passive", "skyhook-ideal c_sky=3000 N s/m", "skyhook-ideal c_sky=6000 N s/m"}
     variants = [dict(r, vehicle_m=m) for r in rows for m in (1280.0, 1600.0)]
-    assert "passive m=1600 kg" in sp.line_labels(variants)
-    table = sp.improvement_table(variants, "heave_acc_rms")            # matched per vehicle variant
-    assert set(table) == {"skyhook-ideal m=1280 kg", "skyhook-ideal m=1600 kg"}
-    assert table["skyhook-ideal m=1280 kg"] == table["skyhook-ideal m=1600 kg"]
+    assert "passive m=1600 kg" in sp.line_labels(variants, units=True)
+    table = sp.improvement_table(variants, "heave_acc_rms")            # matched per vehicle variant, by config
+    assert set(table) == {"skyhook-ideal m=1280", "skyhook-ideal m=1600"}
+    assert table["skyhook-ideal m=1280"] == table["skyhook-ideal m=1600"]
     # a dimensionless option has no unit; a vector of mixed units is named in parentheses
     mixed = [dict(rows[0], controller="psmc", ctrl_rate=r, ctrl_eta=e, point=i)
              for i, (r, e) in enumerate(((0.6, "0.1;0.1;0.2"), (1.2, "0.2;0.2;0.4")))]
-    assert sp.line_labels(mixed)[0] == "psmc rate=0.6, eta=0.1;0.1;0.2 (m/s^2, rad/s^2)"
+    assert sp.line_labels(mixed, units=True)[0] == "psmc rate=0.6 eta=0.1;0.1;0.2 (m/s^2, rad/s^2)"
     # the legend of the figure says them too
     fig = sp.metric_vs_speed(rows + extra, "heave_acc_rms")
     legend = [t.get_text() for leg in fig.legends for t in leg.get_texts()]
