@@ -1,78 +1,137 @@
 # %% [markdown]
 # # Reproducing the article's comparison
 #
-# *Nonlinear Predictive Sliding Mode Control for Active Suspension System* compares a passive car, a Skyhook
-# controller and a predictive sliding-mode controller (PSMC) on a 7-DOF nonlinear full car driven over random roads.
-# This notebook runs `jaxsusp.reproduce` at a small size (a few roads, a short duration) so that it finishes in about
-# a minute; `jaxsusp reproduce --out results` runs the full version (200 roads x 20 s).
+# *Nonlinear Predictive Sliding Mode Control for Active Suspension System* compares a passive car, Skyhook and a
+# predictive sliding-mode controller (PSMC) on a 7-DOF nonlinear full car over random roads. This notebook runs
+# `jaxsusp.reproduce` on 8 roads of 6 s so that it finishes in about a minute; `jaxsusp reproduce --out results`
+# runs the full size (200 roads of 20 s).
 
 # %%
-import os, tempfile
-import numpy as np
+# %matplotlib inline
+import os
+import tempfile
+
 import jax
-jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_enable_x64", True)          # float64, as the jaxsusp command runs
+import matplotlib.pyplot as plt
+import pandas as pd
+from IPython.display import Image, Markdown, display
+
 import jaxsusp as js
 from jaxsusp.reproduce import ReproduceConfig, reproduce
 
-N_ROADS = int(os.environ.get("JAXSUSP_NB_ROADS", "8"))
-DURATION = float(os.environ.get("JAXSUSP_NB_DURATION", "8"))
-cfg = ReproduceConfig(n_roads=N_ROADS, duration=DURATION, n_psd=min(4, N_ROADS), n_tradeoff=min(8, N_ROADS),
-                      tradeoff_R=(1e-3, 0.1, 1.0, 10.0))
+# %% [markdown]
+# ## Run it
+#
+# One call rolls out five controllers on the same roads (common random numbers) and writes the table, the
+# article's figures and a summary of its claims.
+
+# %%
+cfg = ReproduceConfig(n_roads=8, duration=6.0, n_psd=4, n_tradeoff=8, tradeoff_R=(1e-3, 0.1, 1.0, 10.0))
 out = tempfile.mkdtemp(prefix="jaxsusp-reproduce-")
-results = reproduce(out, cfg)
+results = reproduce(out, cfg, progress=False)
 sorted(os.listdir(out))
 
 # %% [markdown]
-# ## The table: mean over realisations, 95% interval, ratio to passive, the article's value
+# ## The table
+#
+# `results["table"]` has one row per metric and controller: a long table that pivots to any view. Body
+# accelerations as a ratio to the passive car, next to the article's ratios:
 
 # %%
-from IPython.display import Markdown, Image, display
-display(Markdown(open(os.path.join(out, "table.md")).read()))
+table = pd.DataFrame(results["table"])
+body = table[table["metric"].str.fullmatch(r"(heave|pitch|roll)_acc_(rms|peak)")
+             & table["controller"].isin(["skyhook", "psmc"])]
+(body.pivot_table(index="metric", columns="controller", values=["ratio_to_passive", "article_ratio"])
+     .swaplevel(axis=1).sort_index(axis=1).round(2))
 
 # %% [markdown]
-# Ratios of RMS body accelerations to the passive car, next to the article's:
+# Comfort, travel and road holding in their units (mean over the roads):
 
 # %%
-rows = {(r["metric"], r["controller"]): r for r in results["table"]}
-for axis in ("heave", "pitch", "roll"):
-    m = f"{axis}_acc_rms"
-    print(f"{axis:5s}  skyhook {rows[(m, 'skyhook')]['ratio_to_passive']:.2f} (article {rows[(m, 'skyhook')]['article_ratio']:.2f})"
-          f"   psmc {rows[(m, 'psmc')]['ratio_to_passive']:.2f} (article {rows[(m, 'psmc')]['article_ratio']:.2f})"
-          f"   lqr {rows[(m, 'lqr')]['ratio_to_passive']:.2f}")
+rows = ["heave_acc_wk_rms", "susp_defl_peak", "tyre_load_ratio", "force_rms"]
+table.pivot_table(index=["metric", "unit"], columns="controller", values="mean").loc[rows].round(3)
+
+# %% [markdown]
+# ## Road to road
+#
+# `per_realisation.csv` holds every road's metrics. The spread across roads is what a single run would not show.
+
+# %%
+per_road = pd.read_csv(os.path.join(out, "per_realisation.csv"))
+fig, axes = plt.subplots(1, 2, figsize=(11, 3.8), layout="constrained")
+for ax, metric, unit in zip(axes, ["heave_acc_rms", "tyre_load_ratio"], ["m/s$^2$", "-"]):
+    per_road.pivot(index="realisation", columns="controller", values=metric).plot.box(ax=ax, rot=20)
+    ax.set_ylabel(f"{metric} [{unit}]")
+axes[1].axhline(1 / 3, color="0.4", ls="--", lw=1)
+per_road.groupby("controller")[["heave_acc_rms", "tyre_load_ratio"]].agg(["mean", "std"]).round(3)
 
 # %% [markdown]
 # ## Which of the article's claims hold
+#
+# Written by `reproduce` from the numbers above (`summary.md`).
 
 # %%
-display(Markdown(open(os.path.join(out, "summary.md")).read()))
+display(Markdown(open(os.path.join(out, "summary.md"), encoding="utf-8").read()))
 
 # %% [markdown]
-# ## Figures 2-4 (accelerations), 5-8 (deflections), 9 (forces), 10-12 (PSDs)
+# ## The article's figures
+#
+# Figure 2 (heave acceleration), 5 (suspension deflection), 9 (actuator forces) and 10 (heave PSD), as written to
+# `out`; the other figures are beside them.
 
 # %%
 for name in ("fig02_heave_acceleration.png", "fig05_suspension_deflection_left.png", "fig09_actuator_forces.png",
              "fig10_heave_psd.png"):
-    display(Image(filename=os.path.join(out, name)))
+    display(Image(filename=os.path.join(out, name), width=800))
 
 # %% [markdown]
 # ## What the article does not show: comfort costs road holding
 #
-# Sweeping PSMC's force weight R moves it along one curve from the article's comfort to passive-like tyre load.
-# The dashed line is the usual road-holding criterion (RMS dynamic tyre load below a third of the static load).
+# Raising PSMC's force weight R moves it along one curve, from the article's comfort towards passive-like tyre
+# loads. The dashed line is the usual road-holding criterion: RMS dynamic tyre load below a third of the static load.
 
 # %%
-display(Image(filename=os.path.join(out, "tradeoff_comfort_tyre_load.png")))
-curve = results["tradeoff"]["curve"]
-list(zip(curve["R_over_T2"], np.round(curve["heave_ratio"], 3), np.round(curve["tyre_ratio"], 3)))
+display(Image(filename=os.path.join(out, "tradeoff_comfort_tyre_load.png"), width=650))
+pd.DataFrame(results["tradeoff"]["curve"]).round(3)
 
 # %% [markdown]
-# ## A single case by hand
+# ## One case by hand
 #
-# The same building blocks are available directly: a road, a controller, a rollout, metrics.
+# The same building blocks, one at a time: a car, a controller, a road, a rollout. Each prints as one line.
 
 # %%
 car = js.VehicleParams.paper()
-q = js.road.iso8608(jax.random.PRNGKey(0), "C", speed=20.0, duration=6.0, dt=1e-3)
-traj = js.simulate(car, js.controllers.psmc(car), q, dt=1e-3)
-summary = js.metrics.summary(traj, car, warmup=2.0)
-{k: round(float(v), 4) for k, v in summary.items() if k.endswith("_rms")}
+car
+
+# %%
+ctrl = js.controllers.psmc(car, u_max=3000.0)
+ctrl
+
+# %%
+keys = jax.random.split(jax.random.PRNGKey(1), 4)
+q = jax.vmap(lambda k: js.road.iso8608(k, "C", speed=20.0, duration=6.0, dt=1e-3))(keys)    # (4 roads, T, 4)
+traj = js.simulate(car, ctrl, q[0], dt=1e-3)
+traj
+
+# %% [markdown]
+# `to_dataframe()` gives the time histories with named columns, indexed by time; the units are in `attrs`.
+
+# %%
+df = traj.to_dataframe()
+units = df.attrs["units"]
+cols = ["heave_acc", "susp_defl_fl", "tyre_defl_fl", "u_fl"]
+axes = df.loc[2.0:5.0, cols].plot(subplots=True, figsize=(10, 6), legend=False, grid=True)
+for ax, c in zip(axes, cols):
+    ax.set_ylabel(f"{c} [{units[c]}]")
+df.filter(like="_fl").loc[2.0:].head(3)
+
+# %% [markdown]
+# `simulate_metrics` accumulates the metrics inside the rollout, one row per road in `to_dataframe()`:
+
+# %%
+m = js.simulate_metrics(car, ctrl, q, dt=1e-3, warmup=2.0)
+m
+
+# %%
+m.to_dataframe()[["heave_acc_rms", "pitch_acc_rms", "roll_acc_rms", "tyre_load_ratio", "force_rms"]].describe()
