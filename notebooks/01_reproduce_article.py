@@ -77,12 +77,11 @@ display(Markdown(open(os.path.join(out, "summary.md"), encoding="utf-8").read())
 # %% [markdown]
 # ## The article's figures
 #
-# Figure 2 (heave acceleration), 5 (suspension deflection), 9 (actuator forces) and 10 (heave PSD), as written to
-# `out`; the other figures are beside them.
+# Figure 2 (heave acceleration), 5 (suspension deflection) and 10 (heave PSD), as written to `out`; the other
+# figures (pitch, roll, tyre deflection, actuator forces) are beside them.
 
 # %%
-for name in ("fig02_heave_acceleration.png", "fig05_suspension_deflection_left.png", "fig09_actuator_forces.png",
-             "fig10_heave_psd.png"):
+for name in ("fig02_heave_acceleration.png", "fig05_suspension_deflection_left.png", "fig10_heave_psd.png"):
     display(Image(filename=os.path.join(out, name), width=800))
 
 # %% [markdown]
