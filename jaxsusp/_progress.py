@@ -44,7 +44,7 @@ class Progress:
     (the unit after the count too, so the count says what it counts); a terminal or a notebook gets
     tqdm's bar with the same numbers. Work done before (a resumed run) is counted with :meth:`skip`:
     it fills the bar, but the rate and the ETA measure only the work done now (shown as
-    ``, 40 done before``).
+    ``, 40 done before``). A stage before the first unit (compiling) is shown with :meth:`status`.
 
     Args:
       total: units of work in all, including those done before.
@@ -59,7 +59,7 @@ class Progress:
                  disable: bool = False, width: int = 24):
         self.total, self.desc, self.unit, self.width = max(int(total), 0), desc, unit, width
         self.stream = sys.stderr if stream is None else stream
-        self.disable, self.n, self.skipped, self.postfix = disable, 0, 0, {}
+        self.disable, self.n, self.skipped, self.postfix, self.note = disable, 0, 0, {}, ""
         self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
         self._decile, self._printed, self._closed = -1, -1, False
         self.start = time.perf_counter()
@@ -81,6 +81,7 @@ class Progress:
         """Advance by ``n`` units; keyword arguments are shown after the bar (``loss=0.12``)."""
         self.n += n
         self.postfix.update(postfix)
+        self.note = ""
         if self._bar is not None:
             self._bar.set_postfix_str(self._postfix_text(", "), refresh=False)
             self._bar.update(n)
@@ -90,23 +91,37 @@ class Progress:
         """Advance by ``n`` units done before (a resumed run): left out of the rate and the ETA."""
         self.n += n
         self.skipped += n
+        self.note = ""
         if self._bar is not None:
             self._bar.initial += n                  # tqdm's rate counts from `initial` on
             self._bar.set_postfix_str(self._postfix_text(", "), refresh=False)
             self._bar.update(n)
         self._draw()
 
+    def status(self, text: str) -> None:
+        """Show ``text`` after the bar until the next :meth:`update` or :meth:`skip`: what runs before
+        the next unit (``"compiling the loss ..."``); a log gets a line of it at once.
+
+        Args:
+          text: the stage, one line.
+        """
+        self.note = text
+        if self._bar is not None:
+            self._bar.set_postfix_str(self._postfix_text(", "), refresh=True)
+        self._draw(force=True)
+
     def _postfix_text(self, sep: str) -> str:
-        """The work done before and the postfix values, for tqdm's bar (``sep`` between them)."""
+        """The work done before, the postfix values and the status, for tqdm's bar (``sep`` between them)."""
         parts = [f"{self.skipped} done before"] if self.skipped else []
         parts += [f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in self.postfix.items()]
-        return sep.join(parts)
+        return sep.join(parts + ([self.note] if self.note else []))
 
     def line(self) -> str:
         """The plain line of the bar as it stands (what a log gets)."""
         elapsed = time.perf_counter() - self.start
         rate = (self.n - self.skipped) / elapsed if elapsed > 0 else 0.0
         post = "".join(f" {k}={v:.4g}" if isinstance(v, float) else f" {k}={v}" for k, v in self.postfix.items())
+        post += f" {self.note}" if self.note else ""
         return std_tqdm.format_meter(
             self.n, self.total, elapsed, prefix=self.desc, rate=rate, initial=self.skipped,
             bar_format=LINE_FORMAT if self.desc else LINE_FORMAT.replace("{desc}: ", ""),

@@ -845,7 +845,9 @@ docs/tuning.md) says: Adam with gradient clipping on fresh ISO 8608 roads every 
 held-out validation set, reverse or forward mode chosen by timing. Saves a checkpoint every few
 steps (running the same command again resumes exactly; a changed recipe's checkpoint is refused,
 saying what differs) and writes tuned_parameters.json (tune.load_tuned(DIR) rebuilds the result),
-loss_curves.png and before_after.{csv,md} (the validation roads before and after tuning). A
+history.csv (the losses and every tuned value per step), loss_curves.png, parameter_trajectories.png,
+before_after.{csv,md} (the validation roads before and after tuning) and parameters.md (each tuned value
+before and after; both tables are printed at the end). A
 [variants] table tunes against several plants at once (robust tuning) and adds variants.{csv,md},
 each plant before and after. With --pareto, tunes every controller family at several tyre-load bounds instead and plots the
 comfort against tyre load and suspension travel fronts (pareto.csv, pareto_*.png)."""
@@ -889,7 +891,7 @@ def _cmd_tune(args) -> int:
         return 0
     res = run_recipe(args.file, out_dir, progress=not args.quiet, allow_long=args.allow_long)
     # the tables as the run wrote them: the folder's lock is released once run_recipe returns
-    for name in ["before_after.md"] + (["variants.md"] if "variants.md" in res["tables"] else []):
+    for name in ["before_after.md"] + (["variants.md"] if "variants.md" in res["tables"] else []) + ["parameters.md"]:
         print(res["tables"][name])
     if not args.quiet:
         why = f" ({res['mode_note']})" if res["mode_note"] else ""

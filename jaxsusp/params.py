@@ -10,9 +10,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _repr
 from ._tree import float_dtype, param, pytree_dataclass, static
 
-__all__ = ["VehicleParams", "register_step_check", "POSITIVE_FIELDS", "NONNEGATIVE_FIELDS", "ANTI_ROLL_FIELDS"]
+__all__ = ["VehicleParams", "register_step_check", "POSITIVE_FIELDS", "NONNEGATIVE_FIELDS", "ANTI_ROLL_FIELDS", "SYMBOLS"]
 
 #: the fields of :class:`VehicleParams` that must be > 0, and those that must be >= 0 (the others are
 #: checked otherwise: ``tyre_liftoff`` a bool); :meth:`VehicleParams.validate` and the sweep files' and
@@ -23,6 +24,9 @@ NONNEGATIVE_FIELDS = ("kn", "c1", "c2", "c3", "arb_front", "arb_rear", "actuator
 #: written before them (a tuned run's start configuration, a checkpoint's or Pareto point's identity) are
 #: those of the car without bars (:mod:`jaxsusp.tuning.tuned`, :func:`jaxsusp.tuning.checkpoint.digest`)
 ANTI_ROLL_FIELDS = ("arb_front", "arb_rear")
+#: the symbol of each field, as the article's Table 1 writes it (``m_u``: a subscript), for the car's table
+SYMBOLS = dict(m="m", mu="m_u", ks="k_s", kn="k_n", kt="k_t", c1="c_1", c2="c_2", c3="c_3", l="l", Jx="J_x",
+               Jy="J_y", a="a", b="b", g="g", arb_front="k_af", arb_rear="k_ar", actuator_tau="τ", damper_eps="ε")
 
 
 @pytree_dataclass
@@ -71,6 +75,10 @@ class VehicleParams:
     at most 0.6 N (near |v| = eps) and by 0.15% of the c3 term at 1 cm/s; a smaller eps would
     lower that bound on dt (docs/model.md#the-damper-regulariser; ``tests/test_against_scipy.py``
     compares against an exact solution of the article's law).
+
+    ``repr(car)`` is one line of the fields' values and units (a range over a batch, the fields at
+    their defaults left out, the batch shape last); in Jupyter the car shows as Table 1 (field,
+    symbol, value, unit, meaning).
     """
 
     m: jax.Array = param(doc="sprung (body) mass m [kg]")
@@ -98,6 +106,14 @@ class VehicleParams:
     tyre_liftoff: bool = static(False, doc="the tyre can leave the road (one-sided contact, "
                                            ":func:`jaxsusp.model.tyre_force`); False: the "
                                            "article's linear two-sided tyre")
+
+    def __repr__(self) -> str:
+        """One line: every field's value and unit (a range over a batch), the batch shape; no arrays."""
+        return _repr.one_line(self)
+
+    def _repr_html_(self) -> str:
+        """The car as the article's Table 1 (field, symbol, value, unit, meaning), for Jupyter."""
+        return _repr.html_table(self, symbols=SYMBOLS)
 
     @classmethod
     def paper(cls, dtype=None) -> "VehicleParams":

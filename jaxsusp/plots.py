@@ -15,7 +15,7 @@ from matplotlib import ticker
 from matplotlib.figure import Figure
 
 __all__ = ["time_histories", "psd_comparison", "simulate_overview", "CORNERS", "DPI", "tradeoff", "loss_curves", "fronts",
-           "comparison_panels"]
+           "comparison_panels", "parameter_trajectories"]
 
 #: Figure resolution [dots per inch].
 DPI = 120
@@ -409,5 +409,41 @@ def fronts(curves: Mapping[str, Sequence[tuple]], *, xlabel: str = "", ylabel: s
     if title:
         ax.set_title(title)
     ax.legend(loc="upper right", fontsize="small")
+    fig.tight_layout()
+    return fig
+
+
+def parameter_trajectories(steps, curves: Mapping[str, Mapping[str, Sequence]], *,
+                           units: Mapping[str, str] | None = None, title: str | None = None) -> Figure:
+    """The tuned parameters along a tuning run, the companion of :func:`loss_curves`: a panel per
+    parameter, a line per scalar of it (a legend for up to 8).
+
+    Args:
+      steps: optimiser steps, shape (K,) (0: the start).
+      curves: ``{parameter: {scalar's name: values, shape (K,)}}`` (NaN: a step not recorded).
+      units: ``{parameter: unit}`` for the panels' titles.
+      title: figure title.
+
+    Returns:
+      The matplotlib figure.
+    """
+    ncols = min(max(len(curves), 1), 3)
+    nrows = -(-max(len(curves), 1) // ncols)
+    fig = Figure(figsize=(3.4 * ncols + 0.8, 1.0 + 2.4 * nrows), dpi=DPI)
+    axes = fig.subplots(nrows, ncols, squeeze=False).ravel()
+    x = np.asarray(steps)
+    for ax, (name, lines) in zip(axes, curves.items()):
+        ax.grid(True, alpha=0.3)
+        for i, (label, values) in enumerate(lines.items()):
+            ax.plot(x, np.asarray(values, float), color=f"C{i % 10}", label=label, **_LINE)
+        ax.set_title(_label(name, (units or {}).get(name)), fontsize="small", loc="left")
+        ax.xaxis.set_major_locator(ticker.MaxNLocator(integer=True))
+        if 1 < len(lines) <= 8:
+            ax.legend(fontsize="x-small")
+    for ax in axes[len(curves):]:
+        ax.set_visible(False)
+    fig.supxlabel("optimiser step (0: the start)", fontsize="small")
+    if title:
+        fig.suptitle(title, fontsize="medium")
     fig.tight_layout()
     return fig

@@ -232,6 +232,12 @@ def test_tune_writes_parameters_curves_and_table_and_resumes(tmp_path):
         res = json.load(f)
     assert res["family"] == "skyhook" and res["mode"] == "reverse" and res["mode_timings"] is None
     assert res["tuned"]["c_sky"] != res["start"]["c_sky"] and res["validation_after"]["loss"] > 0
+    # the tuned values before and after, printed last; the progress output from before the first step on
+    assert stdout.rstrip().splitlines()[-1].split()[:4] == ["|", "c_sky", "|", "3000"]
+    assert f"{res['tuned']['c_sky']:.6g}" in stdout.rstrip().splitlines()[-1]
+    lines = stderr.splitlines()
+    assert [i for i, line in enumerate(lines) if "1/2 step" in line][0] >= 4    # the recipe's stage, bar, statuses
+    assert (out / "history.csv").read_text().splitlines()[0] == "step,train_loss,val_loss,c_sky"
     with open(out / "loss_curves.png", "rb") as f:
         assert f.read(8) == PNG_MAGIC
     table = np.genfromtxt(out / "before_after.csv", delimiter=",", names=True, dtype=None, encoding="utf-8")

@@ -221,3 +221,45 @@ def test_a_stateless_controller_writes_only_update_and_list_defaults_are_arrays(
     a, b = Gains(), Gains()
     assert a.k.shape == (4,) and a.k is not b.k and dataclasses.fields(Gains)[0].metadata["shape"] == (4,)
     assert a.init(None) == () and a.prepare() is a and a.replace(k=2 * a.k).k[3] == 8.0
+
+
+def _one_short_line(text):
+    assert "\n" not in text and len(text) < 200, text
+    assert "[" not in text and "array(" not in text.lower(), text       # no array dumps
+
+
+def test_every_controller_prints_as_one_short_line_with_its_numbers_and_shapes():
+    for name, make in BUILT_INS.items():
+        c = make() if name != "designed" else js.controllers.Designed(BUILT_INS["psmc"]())   # not designed: no compile
+        _one_short_line(repr(c))
+        assert repr(c).startswith(type(c).__name__ + "("), name
+    assert repr(js.controllers.passive()) == "Passive()"
+    sky = repr(js.controllers.skyhook(3000.0, u_max=2000.0, ideal=True))
+    assert "c_sky=3000 N s/m" in sky and "u_max=2000 N" in sky and "ideal=True" in sky
+    psmc = repr(BUILT_INS["psmc"]())
+    assert "T=0.02 s" in psmc and "(3, 2, 5)" in psmc and "centres" in psmc and "reference" not in psmc   # at default
+    # a user's subclass gets the same for free: its (4,) gains by shape, its setting at its default left out
+    hybrid = repr(BUILT_INS["hybrid"]())
+    assert hybrid.startswith("HybridHook(") and "u_max=2500 N" in hybrid and "(4,)" in hybrid and "clip" not in hybrid
+    assert repr(BUILT_INS["subclass"]()).startswith("SkyhookTimesTwo(c_sky=1500")
+    # a batch: its scalars as ranges, its batch shape at the end
+    batched = repr(js.controllers.skyhook(jnp.linspace(1000.0, 5000.0, 8)))
+    _one_short_line(batched)
+    assert "c_sky=1000..5000" in batched and batched.endswith("batch shape (8,))")
+    traced = []
+    jax.make_jaxpr(lambda c: traced.append(repr(c)) or c.c_sky)(js.controllers.skyhook(3000.0))
+    assert "c_sky=traced" in traced[0]
+
+
+def test_a_controller_with_its_own_repr_keeps_it_and_tables_show_every_field():
+    class Named(HybridHook):
+        def __repr__(self):
+            return "mine"
+
+    assert repr(Named(c_sky=jnp.ones(4))) == "mine"
+    for c in (BUILT_INS["psmc"](), BUILT_INS["hybrid"]()):
+        table = c._repr_html_()
+        assert table.startswith("<table>") and table.count("<tr>") == 1 + len(dataclasses.fields(c))
+        assert "[" not in table
+    table = BUILT_INS["hybrid"]()._repr_html_()
+    assert "<td><code>c_sky</code></td><td>shape (4,)</td><td>N s/m</td>" in table

@@ -266,6 +266,18 @@ def test_dynamics_checks_the_state_and_corner_axes():
                                                          jnp.zeros((5, 4))).shape == (5, 14)
 
 
+def test_the_car_prints_as_one_short_line_and_as_table_1_in_jupyter():
+    text = repr(CAR)
+    assert "\n" not in text and len(text) < 200 and text.startswith("VehicleParams(m=1600 kg, mu=45 kg")
+    assert "arb_front" not in text and "g=9.81" in text                 # fields at their defaults left out
+    batch = repr(CAR.replace(m=jnp.linspace(1200.0, 2000.0, 8)))
+    assert len(batch) < 200 and "m=1200..2000" in batch and batch.endswith("batch shape (8,))") and "[" not in batch
+    assert "arb_front=20000" in repr(BARS)
+    table = CAR._repr_html_()
+    assert table.startswith("<table>") and table.count("<tr>") == 1 + len(dataclasses.fields(CAR))
+    assert "<td><code>mu</code></td><td>m<sub>u</sub></td><td>45</td><td>kg</td>" in table
+
+
 def test_validation_of_dt():
     CAR.validate(1e-3)
     # without the sqrt damper the wheel-hop accuracy bound binds; with it the at-rest stability bound

@@ -65,3 +65,19 @@ def test_a_notebook_gets_tqdm_autos_bar_on_the_default_stream(monkeypatch):
     assert bar.kw["total"] == 5 and bar.kw["unit"] == "step" and bar.kw["desc"] == "tune"
     assert bar.n == 5 and bar.initial == 2 and bar.closed and bar.postfix == "2 done before, train=0.5"
     assert _progress.sys.stderr.getvalue() == ""          # no plain line beside the widget
+
+
+def test_a_status_before_the_first_unit_is_a_line_of_a_log_until_the_next_update():
+    log = io.StringIO()
+    with Progress(2, "tune", unit="step", stream=log) as p:
+        p.status("compiling the loss ...")
+        p.update(1, train=0.5)
+    lines = log.getvalue().splitlines()
+    assert lines[1].endswith(" compiling the loss ...") and "0/2 step" in lines[1]
+    assert all("compiling" not in line for line in lines[2:]) and lines[-1].endswith(" train=0.5")
+    tty = _Tty()
+    with Progress(2, "tune", unit="step", stream=tty) as p:
+        p.status("compiling the loss ...")
+        shown = tty.getvalue().split("\r")[-1]
+        p.update(2)
+    assert "0/2" in shown and "compiling the loss ..." in shown and "compiling" not in tty.getvalue().split("\r")[-1]

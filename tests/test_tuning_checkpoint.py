@@ -115,3 +115,22 @@ def test_a_consistent_checkpoint_still_resumes(tmp_path):
     ckpt, template = _checkpoint(tmp_path)
     state = tune.load_checkpoint(ckpt, template)
     assert state["step"] == 3 and [h["step"] for h in state["history"]] == [1, 2, 3] and state["mode"] is None
+
+
+def test_a_checkpoint_keeps_each_steps_tuned_values_and_one_written_before_them_still_resumes(tmp_path):
+    tuner = tune.Tuner(fake_skyhook(), learning_rate=0.1, mode="reverse")
+    template = tuner.init()
+    state = stepped(tuner, template, 2)
+    state["history"] = [dict(h, params={"c_sky": 3000.0 + h["step"]}) for h in state["history"]]
+    ckpt = str(tmp_path / "checkpoint.npz")
+    tune.save_checkpoint(ckpt, state)
+    loaded = tune.load_checkpoint(ckpt, template)
+    assert [h["params"] for h in loaded["history"]] == [{"c_sky": 3001.0}, {"c_sky": 3002.0}]
+    assert tune.history_rows(loaded)["c_sky"] == [3001.0, 3002.0]
+    _rewrite(ckpt, lambda a: a.pop("history_params"))          # as written before the values were kept
+    old = tune.load_checkpoint(ckpt, template)
+    assert [h["step"] for h in old["history"]] == [1, 2] and not any("params" in h for h in old["history"])
+    assert tune.history_rows(old)["c_sky"] == [None, None]     # history.csv: empty cells
+    _rewrite(ckpt, lambda a: a.update(history_params=np.zeros((1, 1))))
+    with pytest.raises(io.BrokenFileError, match="checkpoint.npz"):
+        tune.load_checkpoint(ckpt, template)

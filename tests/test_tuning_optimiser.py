@@ -64,6 +64,7 @@ def test_checkpoint_resumes_exactly(tmp_path):
                         checkpoint_every_steps=1)
     np.testing.assert_array_equal(np.asarray(full["raw"]["c_sky"]), np.asarray(resumed["raw"]["c_sky"]))
     assert [h["train"] for h in full["history"]] == [h["train"] for h in resumed["history"]]
+    assert (tmp_path / "part" / "history.csv").read_bytes() == (tmp_path / "full" / "history.csv").read_bytes()
 
 
 def test_the_mode_auto_chose_is_recorded_and_reused_on_resume(tmp_path, monkeypatch):

@@ -20,3 +20,24 @@ def test_before_after_shows_the_smoothing_floor_as_zero_without_a_ratio():
     md = tune.before_after_markdown(list(rows.values()))
     assert "| travel_excess_rms | 0 | 0 | - |" in md and "1e-15" not in md
     assert md.splitlines()[1] == "| --- | ---: | ---: | ---: |"           # '-' keeps the column numeric
+
+
+def test_the_parameters_table_has_each_tuned_scalar_before_and_after_with_its_unit():
+    import jaxsusp as js
+
+    car = js.VehicleParams.paper()
+    before = (car, js.controllers.skyhook(3000.0, model=car))
+    after = (car.replace(c1=800.0), js.controllers.skyhook(4175.0, model=car))
+    rows = tune.parameter_rows(("c_sky", "vehicle.c1"), before, after)
+    assert rows == [dict(parameter="c_sky", before=3000.0, after=4175.0, unit="N s/m"),
+                    dict(parameter="vehicle.c1", before=1600.0, after=800.0, unit="N s/m")]
+    md = tune.parameters_markdown(rows)
+    cells = [[c.strip() for c in line.strip("|").split("|")] for line in md.splitlines()[2:]]
+    assert [(c[0], float(c[1]), float(c[2])) for c in cells] == [("c_sky", 3000.0, 4175.0), ("vehicle.c1", 1600.0, 800.0)]
+    # an array leaf: one row per scalar, named as history.csv's columns
+    psmc = js.controllers.psmc(car)
+    rows = tune.parameter_rows(("k1", "centres"), (car, psmc), (car, psmc.replace(k1=2 * psmc.k1)))
+    names = [r["parameter"] for r in rows]
+    assert names[:3] == ["k1[0]", "k1[1]", "k1[2]"] and names[3] == "centres[0][0][0]" and names[-1] == "centres[2][1][4]"
+    assert len(names) == 3 + 30 and [r["after"] for r in rows[:3]] == [8.0, 8.0, 8.0] and rows[0]["unit"] == "1/s"
+    assert names == tune.parameter_columns({"k1": psmc.k1, "centres": psmc.centres})

@@ -15,7 +15,7 @@ import pytest
 
 from jaxsusp import io, tune
 from jaxsusp.config import ConfigError
-from tuning_helpers import ROOT, BASE, RECIPE, fake_skyhook, rising, write_recipe as _recipe  # noqa: F401  (a fixture)
+from tuning_helpers import ROOT, BASE, RECIPE, drifting, fake, fake_skyhook, rising, write_recipe as _recipe  # noqa: F401  (fixtures)
 
 
 def _wait_for_holder(lock_path, pid, proc, timeout=120.0):
@@ -101,6 +101,21 @@ def test_load_tuned_rebuilds_the_tuned_pair_and_its_validation_metrics(tmp_path)
         np.testing.assert_allclose(float(np.mean(np.asarray(m[k]))), saved["validation_after"][k], rtol=1e-9, err_msg=k)
     np.testing.assert_allclose(float(tune.loss_from_metrics(problem, m, tuner.val_scale)),
                                saved["validation_after"]["loss"], rtol=1e-9)
+    # history.csv: the one step, validated, with both tuned values after it
+    (row,) = _csv(out / "history.csv")
+    assert list(row) == ["step", "train_loss", "val_loss", "c_sky", "vehicle.c1"] and row["step"] == "1"
+    assert float(row["val_loss"]) == saved["validation_after"]["loss"]
+    assert [float(row[n]) for n in ("c_sky", "vehicle.c1")] == [saved["tuned"]["c_sky"], saved["tuned"]["vehicle.c1"]]
+    # the parameters' table (printed by jaxsusp tune, and parameters.md): each tuned value before and after
+    table = res["tables"]["parameters.md"]
+    assert (out / "parameters.md").read_text() == table
+    for n in ("c_sky", "vehicle.c1"):
+        (line,) = [r for r in table.splitlines() if r.startswith(f"| {n} |")]
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        assert [float(c) for c in cells[1:3]] == pytest.approx([saved["start"][n], saved["tuned"][n]], rel=1e-5)   # 6 digits
+        assert cells[3] == "N s/m"
+    with open(out / "parameter_trajectories.png", "rb") as f:
+        assert f.read(8) == b"\x89PNG\r\n\x1a\n"
 
 
 @pytest.mark.slow
@@ -142,3 +157,47 @@ def test_a_recipe_records_that_it_stopped_early(tmp_path, rising):
     bad = _recipe(tmp_path, RECIPE.replace("steps = 2", "steps = 2\non_rising = 'explode'"), "bad.toml")
     with pytest.raises(ConfigError, match=r"tune\.on_rising"):
         tune.load_recipe(bad)
+
+
+def _csv(path):
+    import csv
+
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_history_csv_has_a_row_per_step_with_every_tuned_scalar_and_a_resume_writes_the_same(tmp_path, drifting):
+
+    p = fake("psmc", ("k1", "T"))
+    kw = dict(progress=False, mode="reverse", eval_every=2, checkpoint_every_steps=1)
+    full = tune.tune(p, 5, str(tmp_path / "full"), **kw)
+    rows = _csv(tmp_path / "full" / "history.csv")
+    assert list(rows[0]) == ["step", "train_loss", "val_loss", "k1[0]", "k1[1]", "k1[2]", "T"]
+    assert [int(r["step"]) for r in rows] == [1, 2, 3, 4, 5]
+    assert [r["val_loss"] == "" for r in rows] == [True, False, True, False, False]     # validated: 2, 4, the last
+    for k, r in enumerate(rows, start=1):       # each step's values: the raw variables after k steps, transformed
+        vehicle, ctrl = tune.apply(p, {n: np.full(np.shape(v), 0.1 * k) for n, v in full["raw"].items()})
+        np.testing.assert_allclose([float(r[f"k1[{i}]"]) for i in range(3)], np.asarray(ctrl.k1), rtol=1e-12)
+        np.testing.assert_allclose(float(r["T"]), float(ctrl.T), rtol=1e-12)
+        assert float(r["train_loss"]) == full["history"][k - 1]["train"]
+    # stopped after 2 steps and resumed to 5: the same file as the uninterrupted run's
+    tune.tune(p, 2, str(tmp_path / "part"), **kw)
+    assert len(_csv(tmp_path / "part" / "history.csv")) == 2
+    tune.tune(p, 5, str(tmp_path / "part"), **kw)
+    assert (tmp_path / "part" / "history.csv").read_bytes() == (tmp_path / "full" / "history.csv").read_bytes()
+
+
+def test_progress_is_shown_before_the_first_optimiser_step(tmp_path, drifting, capsys, monkeypatch):
+    moved, before = tune.Tuner.step, []
+
+    def step(self, state, mode):
+        if not before:
+            before.append(capsys.readouterr().err)
+        return moved(self, state, mode)
+
+    monkeypatch.setattr(tune.Tuner, "step", step)
+    tune.tune(fake_skyhook(), 2, str(tmp_path), progress=True, mode="reverse", eval_every=1)
+    lines = before[0].splitlines()
+    # the bar, then a status line per stage before the first step (the loss, the gradient)
+    assert len(lines) >= 3 and all(line.startswith("tune skyhook:") for line in lines), lines
+    assert len({line.split("]", 1)[1] for line in lines}) == len(lines)    # each line says something new

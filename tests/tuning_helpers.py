@@ -1,5 +1,6 @@
 """Shared by the tuning tests: small problems, problems without a compiled passive reference, recipes
-written to a temporary folder, checkpoints without a rollout, and a validation loss that rises."""
+written to a temporary folder, checkpoints without a rollout, a validation loss that rises, and steps
+that move the parameters without a rollout."""
 
 import os
 
@@ -97,3 +98,21 @@ def rising(monkeypatch):
     monkeypatch.setattr(tune.Tuner, "step", step)
     monkeypatch.setattr(tune.Tuner, "validation", validation)
     return calls
+
+
+@pytest.fixture
+def drifting(monkeypatch):
+    """Tuner steps that move every raw variable by 0.1 (the optimiser's state counting them) and a
+    validation loss that falls as they move: a run whose parameters change, without a rollout."""
+
+    def step(self, state, mode):
+        raw = state["raw"]
+        _, opt_state = self.opt.update(jax.tree_util.tree_map(jnp.zeros_like, raw), state["opt_state"], raw)
+        moved = {n: v + 0.1 for n, v in raw.items()}
+        return dict(state, step=state["step"] + 1, raw=moved, opt_state=opt_state), 2.0 + 0.25 * state["step"]
+
+    def validation(self, raw):
+        return 1.0 / (1.0 + float(sum(jnp.sum(v) for v in raw.values()))), {}
+
+    monkeypatch.setattr(tune.Tuner, "step", step)
+    monkeypatch.setattr(tune.Tuner, "validation", validation)

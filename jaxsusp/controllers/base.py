@@ -38,6 +38,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from .. import _repr
 from .._tree import check_fields, event_ndims, param, pytree_dataclass, static, to_batch_last
 from ..model import CarState
 
@@ -67,6 +68,10 @@ class Controller:
 
     A subclass is made a frozen dataclass and a registered pytree when it is defined (no
     decorator to apply); its instances are immutable (:meth:`replace` gives a changed copy).
+    It prints as one line, ``Skyhook(c_sky=3000 N s/m, u_max=3000 N, model: VehicleParams)``: its
+    scalars' values with the unit in brackets of their ``doc``, its arrays' own shapes, its static
+    fields that differ from their defaults, the batch shape where there is one (never an array's
+    values); in Jupyter as a table of its fields. A ``__repr__`` of its own is kept.
     """
 
     #: display name used in tables and plots
@@ -76,7 +81,18 @@ class Controller:
 
     def __init_subclass__(cls, **kwargs):
         super().__init_subclass__(**kwargs)
+        own_repr = "__repr__" in cls.__dict__
         pytree_dataclass(cls)
+        if not own_repr and "__repr__" in cls.__dict__:
+            del cls.__repr__          # the dataclass's repr dumps every array: keep the inherited one-line one
+
+    def __repr__(self) -> str:
+        """One line: the class, its scalars' values and units, its arrays' shapes, its changed settings."""
+        return _repr.one_line(self)
+
+    def _repr_html_(self) -> str:
+        """The parameters as a table (field, value or shape, unit, meaning), for Jupyter."""
+        return _repr.html_table(self)
 
     def replace(self, **changes) -> "Controller":
         """A copy with the given fields replaced (the instance itself is immutable).

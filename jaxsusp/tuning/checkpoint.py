@@ -14,10 +14,10 @@ import numpy as np
 
 from .. import io
 from ..params import ANTI_ROLL_FIELDS, VehicleParams
-from .problem import LossWeights, TuningProblem
+from .problem import LossWeights, TuningProblem, flat_names
 
 __all__ = ["digest", "weights_identity", "run_identity", "identity_differences", "save_checkpoint",
-           "load_checkpoint"]
+           "load_checkpoint", "parameter_columns", "history_rows"]
 
 def digest(tree) -> str:
     """A digest of a pytree: its structure (static fields included) and every leaf's shape, dtype and bytes.
@@ -139,14 +139,44 @@ def identity_differences(found: str, wanted: str) -> list[str] | None:
             for k in sorted(set(f) | set(w)) if f.get(k) != w.get(k)]
 
 
+def parameter_columns(raw: dict) -> list[str]:
+    """The tuned parameters' scalars as history.csv names them (:func:`~jaxsusp.tuning.problem.flat_names`).
+
+    Args:
+        raw: the raw variables, ``{name: array}`` of each tuned parameter's shape, in the problem's order.
+
+    Returns:
+        The flat names, in order.
+    """
+    return [c for name, v in raw.items() for c in flat_names(name, np.shape(v))]
+
+
+def history_rows(state) -> dict:
+    """The history of a tuning state as the columns of ``history.csv``.
+
+    Args:
+        state: a state with ``raw`` and ``history`` (:func:`load_checkpoint`, :meth:`Tuner.step`).
+
+    Returns:
+        ``{column: values}``: ``step``, ``train_loss``, ``val_loss`` (None where the step was not
+        validated), then each tuned scalar after the step (None where the history does not record it).
+    """
+    hist, columns = state["history"], parameter_columns(state["raw"])
+    out = dict(step=[h["step"] for h in hist], train_loss=[h["train"] for h in hist],
+               val_loss=[h.get("val") for h in hist])
+    out.update({c: [h.get("params", {}).get(c) for h in hist] for c in columns})
+    return out
+
+
 def save_checkpoint(path, state):
     """Write a tuning state as a checksummed plain ``.npz`` (no pickle), atomically.
 
     Args:
         path: the checkpoint file.
         state: the state of :meth:`Tuner.init` / :meth:`Tuner.step`: raw parameters, optimiser state,
-            step, history, identity and the gradient mode chosen (``mode``: a dict with ``mode``,
-            ``timings`` and ``note``, or None before it is chosen).
+            step, history (each row's ``params``, the tuned scalars after its step, saved as
+            ``history_params``; NaN where a row has none), identity and the gradient mode chosen
+            (``mode``: a dict with ``mode``, ``timings`` and ``note``, or None before it is chosen).
     """
     leaves = jax.tree_util.tree_leaves(state["opt_state"])
     arrays = {f"raw/{k}": np.asarray(v) for k, v in state["raw"].items()}
@@ -155,6 +185,9 @@ def save_checkpoint(path, state):
     arrays["step"] = np.asarray(state["step"])
     arrays["identity"] = np.frombuffer(state.get("identity", "").encode(), dtype=np.uint8)
     arrays["history"] = np.asarray([[h["step"], h["train"], h.get("val", np.nan)] for h in hist], float).reshape(-1, 3)
+    columns = parameter_columns(state["raw"])
+    arrays["history_params"] = np.asarray([[h.get("params", {}).get(c, np.nan) for c in columns] for h in hist],
+                                          float).reshape(-1, len(columns))
     if state.get("mode"):
         arrays["mode"] = np.frombuffer(json.dumps(state["mode"], sort_keys=True).encode(), dtype=np.uint8)
     io.save_npz_atomic(path, arrays)
@@ -198,7 +231,8 @@ def load_checkpoint(path, template):
             optimiser state say what the file must hold.
 
     Returns:
-        The state: ``step``, ``raw``, ``opt_state``, ``history``, ``identity`` and ``mode`` (the
+        The state: ``step``, ``raw``, ``opt_state``, ``history`` (a row's ``params`` where the file
+        records them: files written before ``history_params`` do not), ``identity`` and ``mode`` (the
         gradient mode chosen, its timings and note; None where the file does not record one).
 
     Raises:
@@ -259,6 +293,11 @@ def load_checkpoint(path, template):
                      f"{_fmt_steps(hist_a[:, 0])}): it was changed after it was written")
     if not np.all(np.isfinite(hist_a[:, 1])):
         raise broken("its history holds a non-finite training loss")
+    columns = parameter_columns(template["raw"])
+    params_a = z.get("history_params", np.full((step, len(columns)), np.nan))
+    if params_a.shape != (step, len(columns)) or params_a.dtype.kind != "f":
+        raise broken(f"its history_params array is {params_a.dtype}{list(params_a.shape)}, where this run's "
+                     f"history has {step} rows of {len(columns)} tuned scalars")
     if settings.get("optimizer") == "adam":        # optax's counters count the updates: one per step
         for i, (keypath, _) in enumerate(paths_leaves):
             if getattr(keypath[-1], "name", None) == "count" and int(z[f"opt/{i:04d}"]) != step:
@@ -267,8 +306,9 @@ def load_checkpoint(path, template):
     mode = _check_mode_record(_text_array(z, "mode", broken), settings.get("mode"), broken) if "mode" in z else None
     raw = {k: jnp.asarray(z[f"raw/{k}"]) for k in template["raw"]}
     opt_leaves = [jnp.asarray(z[f"opt/{i:04d}"]) for i in range(len(paths_leaves))]
-    hist = [dict(step=int(r[0]), train=float(r[1]), **({"val": float(r[2])} if np.isfinite(r[2]) else {}))
-            for r in hist_a]
+    hist = [dict(step=int(r[0]), train=float(r[1]), **({"val": float(r[2])} if np.isfinite(r[2]) else {}),
+                 **({"params": dict(zip(columns, p.tolist()))} if np.all(np.isfinite(p)) else {}))
+            for r, p in zip(hist_a, params_a)]
     return dict(step=step, raw=raw, opt_state=jax.tree_util.tree_unflatten(treedef, opt_leaves),
                 history=hist, identity=found, mode=mode)
 

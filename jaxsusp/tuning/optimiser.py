@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import sys
@@ -13,11 +14,11 @@ import jax.numpy as jnp
 from .. import io
 from .._progress import Progress
 from ..integrate import check_count
-from .checkpoint import load_checkpoint, save_checkpoint
+from .checkpoint import history_rows, load_checkpoint, save_checkpoint
 from .checks import check_run_length, steps_per_road
-from .loss import draw_roads, training_key
-from .problem import RisingLossWarning, TuningError, TuningProblem
-from .transforms import checked_apply, initial_raw
+from .loss import draw_roads, passive_reference, training_key
+from .problem import RisingLossWarning, TuningError, TuningProblem, flat_values
+from .transforms import apply, checked_apply, initial_raw
 from .tuner import Tuner, check_tuner_arguments
 
 __all__ = ["tune", "tune_locked", "random_search"]
@@ -35,8 +36,15 @@ def tune(problem: TuningProblem, steps: int, out_dir: str | None = None, *, lear
     tuned parameters are validated at every validation step and at the end (:class:`TuningError`
     naming the step). ``out_dir`` is locked for the run (:func:`jaxsusp.io.output_lock`).
 
+    With ``out_dir``, ``out_dir/history.csv`` is rewritten from the history at every checkpoint and
+    at the end (:func:`~jaxsusp.tuning.checkpoint.history_rows`: the step, the training and
+    validation losses, every tuned scalar after the step), so a resumed run's file is the
+    uninterrupted run's. The progress output starts before anything compiles: a status line names
+    each stage before the first step (the passive reference, the loss, the gradient).
+
     Args:
-        problem: the tuning problem (:func:`make_problem`).
+        problem: the tuning problem (:func:`make_problem`; one without its passive ``reference``,
+            as :func:`~jaxsusp.tuning.recipe.checked_recipe_problem` gives, has it computed first).
         steps: optimiser steps in all (a resumed run continues to it).
         out_dir: where the checkpoint is kept (None: no checkpoint).
         learning_rate: Adam's learning rate (or an optax schedule).
@@ -52,7 +60,8 @@ def tune(problem: TuningProblem, steps: int, out_dir: str | None = None, *, lear
 
     Returns:
         A dict with the tuned raw parameters, the tuned (vehicle, controller), the loss history
-        (train every step, validation every ``eval_every``), the validation metrics before and after,
+        (train every step, validation every ``eval_every``, ``params``: the tuned scalars after the
+        step by :func:`~jaxsusp.tuning.problem.flat_names` name), the validation metrics before and after,
         the gradient ``mode`` with its ``timings`` and ``mode_note``, ``stopped`` (None, or
         ``{"step", "reason"}`` where ``on_rising = "stop"`` ended the run) and ``warnings`` (the
         messages of the run's :class:`RisingLossWarning`), ``engine`` (``"native"`` or ``"xla"``, the
@@ -100,39 +109,49 @@ def tune_locked(problem: TuningProblem, steps: int, out_dir, *, learning_rate, m
     check_count("patience", patience, 1)
     if on_rising not in ("warn", "stop"):
         raise ValueError(f"on_rising = {on_rising!r}; allowed: 'warn' or 'stop'")
-    tuner = Tuner(problem, learning_rate=learning_rate, mode=mode, eval_every=eval_every, optimizer=optimizer)
-    state = tuner.init()
-    if out_dir:
-        os.makedirs(out_dir, exist_ok=True)
     ckpt = os.path.join(out_dir, "checkpoint.npz") if out_dir else None
-    if ckpt and os.path.exists(ckpt):
-        state = load_checkpoint(ckpt, state)
-        if state["step"] > steps:
-            raise TuningError(f"{ckpt} is at step {state['step']}, past the {steps} steps asked for: a run cannot be "
-                              f"shortened (the parameters of step {steps} are not kept); ask for at least "
-                              f"{state['step']} steps to take its result, or use a fresh --out directory (or delete "
-                              f"{ckpt}) for a {steps}-step run")
-    before_loss, before = tuner.validation(initial_raw(problem))
-    if state["mode"]:            # chosen when the run started: a resume keeps it without timing again
-        chosen, tuner.timings, tuner.skipped = state["mode"]["mode"], state["mode"]["timings"], state["mode"]["note"]
-    else:
-        stream, scale = draw_roads(problem, training_key(problem, state["step"]), problem.batch)
-        chosen = tuner.choose_mode(state["raw"], stream, scale)
-        state["mode"] = dict(mode=chosen, timings=tuner.timings, note=tuner.skipped)
-    points = [(0, before_loss)] + [(h["step"], h["val"]) for h in state["history"] if "val" in h]
-
-    def stop_reason():
-        return (f"the validation loss rose {_streak(points)} evaluations in a row by step {points[-1][0]} "
-                f"(on_rising = 'stop', patience = {patience})")
-
-    stopped = None
-    if on_rising == "stop" and _streak(points) >= patience and state["step"] < steps:
-        stopped = dict(step=state["step"], reason=stop_reason())
     with Progress(steps, f"tune {problem.family}", unit="step", disable=not progress) as bar:
-        bar.update(min(state["step"], steps))
+        if not problem.reference:
+            bar.status("the passive car's reference on the validation roads: compiling its rollouts ...")
+            problem = dataclasses.replace(problem, reference=passive_reference(problem))
+        tuner = Tuner(problem, learning_rate=learning_rate, mode=mode, eval_every=eval_every, optimizer=optimizer)
+        state = tuner.init()
+        if out_dir:
+            os.makedirs(out_dir, exist_ok=True)
+        if ckpt and os.path.exists(ckpt):
+            state = load_checkpoint(ckpt, state)
+            if state["step"] > steps:
+                raise TuningError(f"{ckpt} is at step {state['step']}, past the {steps} steps asked for: a run cannot "
+                                  f"be shortened (the parameters of step {steps} are not kept); ask for at least "
+                                  f"{state['step']} steps to take its result, or use a fresh --out directory (or "
+                                  f"delete {ckpt}) for a {steps}-step run")
+            bar.skip(state["step"])
+        bar.status("the loss: compiling it, validating the start ...")
+        before_loss, before = tuner.validation(initial_raw(problem))
+        compiled = False         # the gradient program: compiled by choose_mode where it times the modes
+        if state["mode"]:        # chosen when the run started: a resume keeps it without timing again
+            chosen, tuner.timings, tuner.skipped = state["mode"]["mode"], state["mode"]["timings"], state["mode"]["note"]
+        else:
+            if mode == "auto":
+                bar.status("the gradient mode: compiling and timing each ...")
+            stream, scale = draw_roads(problem, training_key(problem, state["step"]), problem.batch)
+            chosen = tuner.choose_mode(state["raw"], stream, scale)
+            compiled = mode == "auto"
+            state["mode"] = dict(mode=chosen, timings=tuner.timings, note=tuner.skipped)
+        points = [(0, before_loss)] + [(h["step"], h["val"]) for h in state["history"] if "val" in h]
+
+        def stop_reason():
+            return (f"the validation loss rose {_streak(points)} evaluations in a row by step {points[-1][0]} "
+                    f"(on_rising = 'stop', patience = {patience})")
+
+        stopped = None
+        if on_rising == "stop" and _streak(points) >= patience and state["step"] < steps:
+            stopped = dict(step=state["step"], reason=stop_reason())
+        if not compiled and state["step"] < steps and stopped is None:
+            bar.status(f"the {chosen}-mode gradient: compiling it (the first step) ...")
         while state["step"] < steps and stopped is None:
             state, loss = tuner.step(state, chosen)
-            entry = dict(step=state["step"], train=loss)
+            entry = dict(step=state["step"], train=loss, params=flat_values(apply(problem, state["raw"]), problem.names))
             if state["step"] % eval_every == 0 or state["step"] == steps:
                 checked_apply(problem, state["raw"], state["step"])
                 entry["val"], _ = tuner.validation(state["raw"])
@@ -147,8 +166,11 @@ def tune_locked(problem: TuningProblem, steps: int, out_dir, *, learning_rate, m
             bar.update(1, train=loss, **({"val": entry["val"]} if "val" in entry else {}))
             if ckpt and (state["step"] % checkpoint_every_steps == 0 or state["step"] == steps or stopped):
                 save_checkpoint(ckpt, state)
+                io.write_csv_atomic(os.path.join(out_dir, "history.csv"), history_rows(state))
         if stopped:
             _say(bar, f"stopped at step {stopped['step']}: {stopped['reason']}")
+    if out_dir:                  # also where no step ran now: the file of a finished or stopped run
+        io.write_csv_atomic(os.path.join(out_dir, "history.csv"), history_rows(state))
     vehicle, ctrl = checked_apply(problem, state["raw"], state["step"])
     after_loss, after = tuner.validation(state["raw"])
     notes = _rising_warnings(points, patience)     # from the history: the same for a resumed run

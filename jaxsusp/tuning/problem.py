@@ -25,7 +25,8 @@ from ..controllers.make import is_import_path, make
 from ..params import VehicleParams
 
 __all__ = ["COMFORT_METRICS", "FAMILIES", "TUNABLE", "VEHICLE_TUNABLE", "TuningError", "NonFiniteError",
-           "RisingLossWarning", "LossWeights", "TuningProblem", "parameter_value", "start_controller",
+           "RisingLossWarning", "LossWeights", "TuningProblem", "parameter_value", "flat_names", "flat_values",
+           "start_controller",
            "tunable_names", "controller_leaf_paths", "road_speeds", "variant_cells", "road_cells", "plant"]
 
 #: the comfort axes of the loss and the ISO 2631 weighted metric of each
@@ -130,6 +131,37 @@ def parameter_value(pair, name: str):
     for part in name.split("."):
         ctrl = getattr(ctrl, part)
     return ctrl
+
+
+def flat_names(name: str, shape) -> list[str]:
+    """The names of a tuned parameter's scalars, row-major: ``c_sky``; ``k1[0]``, ``k1[1]``, ...;
+    ``centres[0][1][4]`` (one index in brackets per axis: no comma, so that the names are plain CSV).
+
+    Args:
+        name: the tuned parameter's name.
+        shape: its shape.
+
+    Returns:
+        One name per scalar (``[name]`` for a scalar).
+    """
+    return [name + "".join(f"[{i}]" for i in index) for index in np.ndindex(*tuple(shape))]
+
+
+def flat_values(pair, names) -> dict:
+    """Every scalar of the tuned parameters, by its :func:`flat_names` name.
+
+    Args:
+        pair: ``(vehicle, controller)`` (concrete).
+        names: the tuned parameters' names.
+
+    Returns:
+        ``{flat name: float}``, in the order of ``names``, each row-major.
+    """
+    out = {}
+    for name in names:
+        value = np.asarray(parameter_value(pair, name), float)
+        out.update(zip(flat_names(name, value.shape), value.reshape(-1).tolist()))
+    return out
 
 
 def controller_leaf_paths(controller) -> tuple:

@@ -1,11 +1,16 @@
-"""The tables of a tuning run: validation metrics before and after, overall and per plant variant."""
+"""The tables of a tuning run: validation metrics before and after, overall and per plant variant, and the
+tuned parameters before and after."""
 
 from __future__ import annotations
 
+import dataclasses
+
 from .. import io
+from .._repr import unit_of
+from .problem import flat_values
 
 __all__ = ["ZERO_SHARE", "BEFORE_AFTER_METRICS", "VARIANT_COLUMNS", "before_after_rows", "before_after_markdown",
-           "variant_rows"]
+           "variant_rows", "parameter_unit", "parameter_rows", "parameters_markdown"]
 
 #: Values below this share of a metric's scale are shown as 0: ``travel_excess_rms`` (and
 #: ``force_excess_rms``) add 1e-30 inside their square root for a smooth gradient, so "none"
@@ -79,3 +84,55 @@ def variant_rows(before: list, after: list, fields: list) -> list[dict]:
             row[f"{c}_before"], row[f"{c}_after"] = b[c], a[c]
         rows.append(row)
     return rows
+
+
+def parameter_unit(pair, name: str) -> str:
+    """The unit of a tuned parameter, from its field's doc (``vehicle.c1`` -> ``N s/m``).
+
+    Args:
+        pair: ``(vehicle, controller)``.
+        name: the tuned parameter (``vehicle.<field>``, or a dotted path into the controller).
+
+    Returns:
+        The unit, or ``""`` where the field's doc gives none.
+    """
+    vehicle, owner = pair
+    path = name.split(".")
+    if path[0] == "vehicle":
+        owner, path = vehicle, path[1:]
+    for part in path[:-1]:
+        owner = getattr(owner, part)
+    fields = {f.name: f for f in dataclasses.fields(owner)} if dataclasses.is_dataclass(owner) else {}
+    f = fields.get(path[-1])
+    return unit_of(f.metadata.get("doc", "")) if f is not None else ""
+
+
+def parameter_rows(names, before, after) -> list[dict]:
+    """The rows of parameters.md: ``parameter, before, after, unit``, one per tuned scalar.
+
+    Args:
+        names: the tuned parameters.
+        before: the start ``(vehicle, controller)``.
+        after: the tuned ``(vehicle, controller)``.
+
+    Returns:
+        One dict per scalar, named as history.csv's columns (:func:`~jaxsusp.tuning.problem.flat_names`).
+    """
+    rows = []
+    for n in names:
+        unit = parameter_unit(before, n)
+        b, a = flat_values(before, (n,)), flat_values(after, (n,))
+        rows += [dict(parameter=c, before=b[c], after=a[c], unit=unit) for c in b]
+    return rows
+
+
+def parameters_markdown(rows: list[dict]) -> str:
+    """parameters.md: the rows as a markdown table, six significant digits.
+
+    Args:
+        rows: from :func:`parameter_rows`.
+
+    Returns:
+        The table's text.
+    """
+    return io.markdown_table(rows, ["parameter", "before", "after", "unit"], floatfmt=".6g")

@@ -286,4 +286,5 @@ class Tuner:
                 f"parameters, or shorten the horizon (truncate = true)")
         updates, opt_state = self.opt.update(grads, state["opt_state"], state["raw"])
         raw = optax.apply_updates(state["raw"], updates)
+        raw = {n: raw[n] for n in state["raw"]}     # the problem's order (a tree map sorts a dict's keys)
         return dict(state, step=state["step"] + 1, raw=raw, opt_state=opt_state), loss
