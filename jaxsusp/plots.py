@@ -24,8 +24,8 @@ from matplotlib import ticker
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 
-__all__ = ["target_axes", "time_histories", "psd_comparison", "simulate_overview", "CORNERS", "DPI", "WINDOW", "tradeoff",
-           "loss_curves", "fronts", "comparison_panels"]
+__all__ = ["target_axes", "time_histories", "psd_comparison", "simulate_overview", "CORNERS", "DPI", "WINDOW",
+           "tradeoff", "loss_curves", "parameter_trajectories", "fronts", "comparison_panels"]
 
 #: Figure resolution [dots per inch].
 DPI = 120
@@ -519,3 +519,46 @@ def fronts(curves: Mapping[str, Sequence[tuple]], *, xlabel: str = "", ylabel: s
         ax.set_title(title)
     ax.legend(loc="upper right", fontsize="small")
     return _layout(fig, own)
+
+
+def parameter_trajectories(steps, curves: Mapping[str, Mapping[str, Sequence]], *,
+                           units: Mapping[str, str] | None = None, title: str | None = None, ax=None) -> Figure:
+    """The tuned parameters along a tuning run, the companion of :func:`loss_curves`: a panel per
+    parameter, a line per scalar of it (a legend for up to 8).
+
+    Args:
+      steps: optimiser steps, shape (K,) (0: the start).
+      curves: ``{parameter: {scalar's name: values, shape (K,)}}`` (NaN: a step not recorded).
+      units: ``{parameter: unit}`` for the panels' titles.
+      title: figure title.
+      ax: the axes to draw into, one per parameter (None: a new figure).
+
+    Returns:
+      The matplotlib figure (``ax``'s where given).
+
+    Raises:
+      ValueError: an ``ax`` that is not one axes per parameter.
+    """
+    ncols = min(max(len(curves), 1), 3)
+    nrows = -(-max(len(curves), 1) // ncols)
+
+    def new():
+        fig = Figure(figsize=(3.4 * ncols + 0.8, 1.0 + 2.4 * nrows), dpi=DPI)
+        return fig, fig.subplots(nrows, ncols, squeeze=False).ravel()
+
+    fig, axes, own = target_axes(ax, len(curves), new)
+    x = np.asarray(steps)
+    for ax, (name, lines) in zip(axes, curves.items()):
+        ax.grid(True, alpha=0.3)
+        for i, (label, values) in enumerate(lines.items()):
+            ax.plot(x, np.asarray(values, float), color=f"C{i % 10}", label=label, **_LINE)
+        ax.set_title(_label(name, (units or {}).get(name)), fontsize="small", loc="left")
+        ax.xaxis.set_major_locator(ticker.MaxNLocator(integer=True))
+        if 1 < len(lines) <= 8:
+            ax.legend(fontsize="x-small")
+    for a in axes:
+        a.set_xlabel("optimiser step (0: the start)", fontsize="small")
+    if own:
+        for a in fig.axes[len(curves):]:
+            a.set_visible(False)
+    return _finish(fig, axes, own, title)

@@ -296,6 +296,14 @@ def test_tune_writes_parameters_curves_and_table_and_resumes(tmp_path):
     assert res["family"] == "skyhook" and res["mode"] == "reverse" and res["mode_timings"] is None
     assert res["precision"] == "float64" and stdout.splitlines()[-1] == "precision: float64"
     assert res["tuned"]["c_sky"] != res["start"]["c_sky"] and res["validation_after"]["loss"] > 0
+    # the tuned values before and after, the last table (then the precision); the progress output from
+    # before the first step on
+    last_row = [line for line in stdout.splitlines() if line.startswith("|")][-1]
+    assert last_row.split()[:4] == ["|", "c_sky", "|", "3000"]
+    assert f"{res['tuned']['c_sky']:.6g}" in last_row
+    lines = stderr.splitlines()
+    assert [i for i, line in enumerate(lines) if "1/2 step" in line][0] >= 4    # the recipe's stage, bar, statuses
+    assert (out / "history.csv").read_text().splitlines()[0] == "step,train_loss,val_loss,c_sky"
     with open(out / "loss_curves.png", "rb") as f:
         assert f.read(8) == PNG_MAGIC
     table = np.genfromtxt(out / "before_after.csv", delimiter=",", names=True, dtype=None, encoding="utf-8")

@@ -43,6 +43,9 @@ FIGURES = {
                                            xline=1 / 3, ax=ax), 1),
     "loss_curves": (lambda ax: plots.loss_curves([1, 2, 3], [3.0, 2.0, 1.5], [(3, 1.6)], title="t", ax=ax), 1),
     "fronts": (lambda ax: plots.fronts({"a": [(0.3, 1.0), (0.4, 0.8)]}, xline=1 / 3, ax=ax), 1),
+    "parameter_trajectories": (lambda ax: plots.parameter_trajectories(
+        [0, 1, 2], {"c_sky": {"c_sky": [3000.0, 3100.0, 3150.0]}, "k1": {"k1[0]": [1.0, 1.1, 1.2], "k1[1]": [2.0, 2.1, 2.0]}},
+        units={"c_sky": "N s/m"}, title="t", ax=ax), 2),
     "metric_vs_speed": (lambda ax: sp.metric_vs_speed(_rows(), "heave_acc_rms", ax=ax), 2),   # two road classes
     "improvement_heatmap": (lambda ax: sp.improvement_heatmap(_rows(), "heave_acc_rms", ax=ax), 2),   # two c_sky
 }
