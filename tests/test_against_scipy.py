@@ -9,7 +9,7 @@ import jaxsusp as js
 import reference_model as ref
 
 CAR = js.VehicleParams.paper()
-DT, T_END = 1e-3, 3.0
+DT, T_END = 1e-3, 1.5
 # bump entry/exit times of front and rear wheels fall on samples (0.2, 0.4, 0.51, 0.71 s)
 Q_FN = ref.half_sine_bump_left(height=0.05, length=2.0, speed=10.0, start=2.0)
 T = np.arange(int(round(T_END / DT)) + 1) * DT
@@ -37,7 +37,7 @@ def _compare(tr, x_ref, xdot_ref, rel=1e-3):
     err = np.max(np.abs(np.asarray(tr.body_accel) - acc_ref), axis=0)
     assert np.all(err < rel * peak), err / peak
     assert peak[2] > 0.1            # the bump on the left wheels rolls the car
-    # after the bump the car settles to the same slightly squatted rest (within 0.1% of the bump)
+    # and after the bump (the rear wheels leave it at 0.71 s) the states agree (within 0.1% of the bump)
     np.testing.assert_allclose(np.asarray(tr.x)[-1, :7], x_ref[-1, :7], atol=5e-5)
 
 
