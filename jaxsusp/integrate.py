@@ -293,16 +293,21 @@ def _rk4_amplification(h: float, z) -> float:
     return float(np.max(np.abs(1 + hz + hz ** 2 / 2 + hz ** 3 / 6 + hz ** 4 / 24)))
 
 
+@jax.jit
+def _state_matrices(params: VehicleParams):
+    """``A`` of the car linearised at rest, with its damper's ``c1`` and with the regularised slope at
+    v = 0 (one compiled program: built op by op, the two cost a compile per operation)."""
+    return linearize(params)[0], linearize(params.at_rest_slope())[0]
+
+
 @functools.lru_cache(maxsize=256)
 def _step_limits(names: tuple, values: tuple, damper_eps: float, tyre_liftoff: bool):
     """``(|lambda|_max [rad/s], eigenvalues at rest [1/s], largest RK4-stable step at rest [s])`` of one
-    car given by its field values. Memoised by value: every public entry point validates its car, and the
-    two eigenproblems are built with eager jax ops."""
+    car given by its field values. Memoised by value: every public entry point validates its car."""
     one = VehicleParams(**{k: np.float64(v) for k, v in zip(names, values)}, damper_eps=damper_eps,
                         tyre_liftoff=tyre_liftoff)
-    with jax.ensure_compile_time_eval():  # concrete even when called under a trace
-        A = np.asarray(linearize(one)[0], dtype=np.float64)
-        A_rest = np.asarray(linearize(one.at_rest_slope())[0], dtype=np.float64)
+    # the compiled program runs on the concrete car even when called under a trace
+    A, A_rest = (np.asarray(a, dtype=np.float64) for a in _state_matrices.lower(one).compile()(one))
     fastest = float(np.max(np.abs(np.linalg.eigvals(A))))
     z_unit = np.linalg.eigvals(A_rest)              # eigenvalues at rest, per second
     z_unit.setflags(write=False)                    # shared by the cache
