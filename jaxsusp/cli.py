@@ -979,6 +979,8 @@ def _args_tune(p) -> None:
 def _cmd_tune(args) -> int:
     if args.bounds is not None and not args.pareto:
         raise CLIError("--bounds needs --pareto")
+    if not args.quiet:      # at once: importing JAX and checking the recipe take seconds before the bar opens
+        print(f"jaxsusp tune: loading {args.file} ...", file=sys.stderr, flush=True)
     import jax
 
     jax.config.update("jax_enable_x64", True)
