@@ -344,7 +344,9 @@ def test_tune_stopped_by_a_non_finite_loss_prints_one_line(tmp_path, monkeypatch
     monkeypatch.setattr(tune, "run_recipe", stopped)
     monkeypatch.delenv("JAXSUSP_TRACEBACK", raising=False)
     rc, stdout, stderr = _run(["tune", str(tmp_path / "r.toml"), "--out", str(tmp_path / "o")])
-    assert (rc, stdout) == (2, "") and stderr == "jaxsusp: error: step 2: non-finite loss nan; lower the learning rate\n"
+    # the loading line, then the error on one line (no traceback)
+    assert (rc, stdout) == (2, "") and "Traceback" not in stderr
+    assert stderr.splitlines()[-1] == "jaxsusp: error: step 2: non-finite loss nan; lower the learning rate"
 
 
 # ------------------------------------------------------------------------------------------ io
