@@ -949,7 +949,9 @@ docs/tuning.md) says: Adam with gradient clipping on fresh ISO 8608 roads every 
 held-out validation set, reverse or forward mode chosen by timing. Saves a checkpoint every few
 steps (running the same command again resumes exactly; a changed recipe's checkpoint is refused,
 saying what differs) and writes tuned_parameters.json (tune.load_tuned(DIR) rebuilds the result;
-its "precision" says float64, the command's), loss_curves.png and before_after.{csv,md} (the validation roads before and after tuning). A
+its "precision" says float64, the command's), history.csv (the losses and every tuned value per step),
+loss_curves.png, parameter_trajectories.png, before_after.{csv,md} (the validation roads before and after
+tuning) and parameters.md (each tuned value before and after; both tables are printed at the end). A
 [variants] table tunes against several plants at once (robust tuning) and adds variants.{csv,md},
 each plant before and after. With --pareto, tunes every controller family at several tyre-load bounds instead and plots the
 comfort against tyre load and suspension travel fronts (pareto.csv, pareto_*.png)."""
@@ -977,6 +979,8 @@ def _args_tune(p) -> None:
 def _cmd_tune(args) -> int:
     if args.bounds is not None and not args.pareto:
         raise CLIError("--bounds needs --pareto")
+    if not args.quiet:      # at once: importing JAX and checking the recipe take seconds before the bar opens
+        print(f"jaxsusp tune: loading {args.file} ...", file=sys.stderr, flush=True)
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -993,7 +997,7 @@ def _cmd_tune(args) -> int:
         return 0
     res = run_recipe(args.file, out_dir, progress=not args.quiet, allow_long=args.allow_long)
     # the tables as the run wrote them: the folder's lock is released once run_recipe returns
-    for name in ["before_after.md"] + (["variants.md"] if "variants.md" in res["tables"] else []):
+    for name in ["before_after.md"] + (["variants.md"] if "variants.md" in res["tables"] else []) + ["parameters.md"]:
         print(res["tables"][name])
     print(f"precision: {res['precision']}")
     if not args.quiet:
