@@ -71,6 +71,7 @@ def write_atomic(nb, path: str) -> None:
     try:
         with os.fdopen(fd, "w", encoding="utf-8") as f:
             nbformat.write(nb, f)
+        os.chmod(tmp, 0o644)        # mkstemp's 0600 is for secrets, not a notebook
         os.replace(tmp, path)
     except BaseException:
         os.unlink(tmp)
