@@ -1055,20 +1055,69 @@ class ISO8608Stream:
         b = (sigma * jnp.sqrt(-jnp.expm1(-2.0 * alpha * ds) / (2.0 * alpha))).astype(dtype)
         return a, b, ds
 
-    def init(self, dtype):
+    def init(self, dtype, ahead: int = 0):
         """Road state at t = 0: every track at 0, the history flat.
 
         Args:
           dtype: float dtype of the state.
+          ahead: samples every chunk reaches beyond its end (static; a road preview's), drawn now
+            for the first chunk.
 
         Returns:
-          The state: ``last`` (n_tracks, B) and, for ``"delayed"``, ``hist`` (history, 2, B) [m].
+          The state: ``last`` (n_tracks, B) and, for ``"delayed"``, ``hist`` (history, 2, B) [m];
+          with ``ahead``, ``tracks``: the tracks' samples from ``-history + 1`` (``"delayed"``) or
+          0 (``"independent"``) to ``ahead``, (history + ahead or 1 + ahead, n_tracks, B) [m].
         """
         B = self.gd.shape[-1]
+        if ahead:
+            drawn = self._draw(jnp.zeros((self.n_tracks, B), dtype), 0, ahead)     # samples 1 .. ahead
+            kept = self.history if self.layout == "delayed" else 1
+            return dict(tracks=jnp.concatenate([jnp.zeros((kept, self.n_tracks, B), dtype), drawn], axis=0))
         state = dict(last=jnp.zeros((self.n_tracks, B), dtype))
         if self.layout == "delayed":
             state["hist"] = jnp.zeros((self.history, 2, B), dtype)
         return state
+
+    def _draw(self, last, start, length: int):
+        """The tracks' next ``length`` samples after ``last`` (the sample ``start``), (length, n, B)."""
+        dtype = last.dtype
+        if not length:
+            return jnp.zeros((0,) + last.shape, dtype)
+        a, b, _ = self.ou_coefficients(dtype)
+        xi = jax.vmap(lambda k: track_noise(k, start, length, self.n_tracks, dtype), out_axes=-1)(
+            jax.random.wrap_key_data(jnp.moveaxis(self.keys, -1, 0)))        # (length, n, B)
+
+        def ou(s, x):
+            s = a * s + b * x
+            return s, s
+
+        return jax.lax.scan(ou, last, xi)[1]
+
+    def _rear(self, ext, first: int, count: int, dtype):
+        """The rear wheels' heights at ``count`` samples whose front samples sit at ``ext[first:]``
+        (``ext``: front-track samples, (n, 2, B), at least ``history - 1`` of them before ``first``)."""
+        _, _, ds = self.ou_coefficients(dtype)
+        whole, frac = split_delay(self.wheelbase.astype(dtype) / ds, dtype, self.history - 2)
+        # the rear reads the track `shift` samples back, between samples whole and whole + 1 back
+        i0 = first + jnp.arange(count)[:, None] - whole[None, :]                 # (count, B)
+        take = lambda i: jnp.take_along_axis(ext, jnp.clip(i, 0, ext.shape[0] - 1)[:, None, :], 0)  # noqa: E731
+        return (1 - frac) * take(i0) + frac * take(i0 - 1)                       # (count, 2, B)
+
+    def _chunk_ahead(self, state, start, length: int, ahead: int):
+        """:meth:`chunk` for a road preview: the samples ``start .. start + length + ahead``."""
+        tracks = state["tracks"]
+        dtype = tracks.dtype
+        new = self._draw(tracks[-1], start + ahead, length)        # samples start + ahead + 1 ..
+        ext = jnp.concatenate([tracks, new], axis=0)
+        count = length + 1 + ahead
+        kept = tracks.shape[0]
+        if self.layout == "independent":
+            return ext, dict(tracks=ext[-kept:])
+        first = self.history - 1                                   # the sample `start` in ext
+        front = ext[first:first + count]
+        rear = self._rear(ext, first, count, dtype)
+        q = jnp.stack([front[:, 0], front[:, 1], rear[:, 0], rear[:, 1]], axis=1)
+        return q, dict(tracks=ext[-kept:])
 
     def first(self, dtype):
         """The road at t = 0 (flat: every track starts at 0).
@@ -1081,17 +1130,21 @@ class ISO8608Stream:
         """
         return jnp.zeros((4, self.gd.shape[-1]), dtype)
 
-    def chunk(self, state, start, length: int):
+    def chunk(self, state, start, length: int, ahead: int = 0):
         """Road samples ``start .. start + length`` and the next state.
 
         Args:
           state: the road state (:meth:`init`, or the previous chunk's).
           start: the first sample's index (may be traced); must continue from the previous chunk.
           length: steps in the chunk, static.
+          ahead: samples beyond the chunk's end (static; the ``ahead`` of :meth:`init`), drawn one
+            chunk before they are driven on.
 
         Returns:
-          ``(q, state)``: the heights, shape ``(length + 1, 4, B)`` [m], and the next state.
+          ``(q, state)``: the heights, shape ``(length + 1 + ahead, 4, B)`` [m], and the next state.
         """
+        if ahead:
+            return self._chunk_ahead(state, start, length, ahead)
         dtype = state["last"].dtype
         a, b, ds = self.ou_coefficients(dtype)
         xi = jax.vmap(lambda k: track_noise(k, start, length, self.n_tracks, dtype), out_axes=-1)(

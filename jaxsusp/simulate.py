@@ -28,13 +28,14 @@ import numpy as np
 from jax.typing import ArrayLike
 
 from ._compile import jit
-from ._tree import event_ndims, tree_cast
+from ._tree import event_ndims, to_batch_last, tree_cast
 from .controllers.base import Controller
 from . import limits, native
 from .engine.batching import batch_setup, batch_sharded, gather, prepare_controller, time_major
 from .engine.checks import batch_shape, check_finite, check_metric_options, check_models, check_periods, \
     check_simulate_size, check_stream_chunk, initial_state, road_array, simulate_nbytes, validate_inputs
 from .engine.continuation import continuation
+from .engine.preview import check_preview, noise_keys
 from .engine.scan import ArrayRoad, Sample, chunk_length, record, record_lagged, rollout
 from .engine.result import Metrics
 from .engine.select import NativeRoad, native_engine
@@ -53,7 +54,8 @@ __all__ = ["Trajectory", "simulate", "simulate_metrics", "rollout", "Sample", "A
 def simulate(params: VehicleParams, controller: Controller, q: ArrayLike, dt: float,
              x0: ArrayLike | CarState | None = None, *,
              control_dt: float | None = None, checkpoint_every: int | None = None,
-             continue_from: Trajectory | None = None, allow_long: bool = False) -> Trajectory:
+             continue_from: Trajectory | None = None, allow_long: bool = False, speed: ArrayLike | None = None,
+             preview_key: ArrayLike | None = None) -> Trajectory:
     """Simulate the car under ``controller`` over the road ``q``.
 
     Works under ``jax.jit``, ``jax.grad`` and ``jax.vmap`` (``dt``, ``control_dt`` and
@@ -81,6 +83,11 @@ def simulate(params: VehicleParams, controller: Controller, q: ArrayLike, dt: fl
         update at that time) takes the place of ``continue_from``'s last (the command held).
       allow_long: accept a run of more than :data:`jaxsusp.limits.MAX_CAR_STEPS` cars x steps (the
         memory check stays).
+      speed: the road's speed [m/s], a scalar or one per car (the batch shape): needed by a
+        controller with a road preview (:class:`~jaxsusp.controllers.Preview`), which it converts
+        the look-ahead and the wheelbase ``a + b`` to samples with; unused otherwise.
+      preview_key: a ``jax.random`` key for a preview's measurement noise: car ``b`` of the
+        (flattened) batch draws from ``fold_in(preview_key, b)``; unused otherwise.
 
     Returns:
       :class:`Trajectory` with N = T samples at ``t = k dt`` (from the continued run's last time).
@@ -115,7 +122,10 @@ def simulate(params: VehicleParams, controller: Controller, q: ArrayLike, dt: fl
         check_finite("x0", x0, "initial states")
     check_simulate_size(batch_shape(params, controller, q, x0), q.shape[-2], q.dtype,
                          params.actuator_tau is not None, bool(allow_long))
+    preview = check_preview(controller, q, speed, preview_key)
     batch, p_bl, c_bl, q_bl, x0_bl = batch_setup(params, controller, q, x0)
+    if preview:
+        q_bl = _preview_road(q_bl, batch, speed, preview_key if preview.noise > 0 else None)
     resume = continuation(continue_from, c_bl, p_bl, batch, q.dtype) if continue_from is not None else {}
     c_bl = prepare_controller(c_bl)
     out = _simulate_batch_last(p_bl, c_bl, q_bl, x0_bl, dt=float(dt), n_sub=n_sub,
@@ -161,7 +171,8 @@ def simulate_metrics(params: VehicleParams, controller: Controller, q: ArrayLike
                      control_dt: float | None = None, checkpoint_every: int | None = None,
                      chunk_steps: int | None = None, travel_limit: float | None = None,
                      force_limit: float | None = None, truncate: bool = False, engine: str = "auto",
-                     allow_long: bool = False) -> dict[str, jax.Array]:
+                     allow_long: bool = False, speed: ArrayLike | None = None,
+                     preview_key: ArrayLike | None = None) -> dict[str, jax.Array]:
     """Like :func:`simulate`, but returns only the metrics, accumulated inside the rollout.
 
     Nothing of the time history is kept, which makes this the fast path for Monte Carlo batches
@@ -202,6 +213,10 @@ def simulate_metrics(params: VehicleParams, controller: Controller, q: ArrayLike
         ``native.ADJOINT_CHECKPOINT`` samples); forward mode (``jax.jvp``), a differentiated road
         and ``truncate`` use the XLA engine's derivatives, on the road the kernel drives on.
       allow_long: accept a run of more than :data:`jaxsusp.limits.MAX_CAR_STEPS` cars x steps.
+      speed: an array road's speed [m/s], for a controller with a road preview (as for
+        :func:`simulate`; a road stream carries its own).
+      preview_key: an array road's key for a preview's measurement noise (as for :func:`simulate`;
+        a road stream draws it from its own keys).
 
     Returns:
       A :class:`~jaxsusp.engine.result.Metrics` (a dict): the metrics by name, each of the batch
@@ -237,6 +252,7 @@ def simulate_metrics(params: VehicleParams, controller: Controller, q: ArrayLike
         raise ValueError(f"dt = {dt:g} s differs from the road stream's dt = {q.dt:g} s")
     bands, travel_limit, force_limit = check_metric_options(dt, n_steps, warmup, weighted, bands,
                                                             travel_limit, force_limit, truncate)
+    preview = check_preview(controller, q, speed, preview_key)
     use_native = native_engine(engine, params, controller, q.gd.dtype if stream else q.dtype, q)
     # static: a change of JAXSUSP_NUM_THREADS recompiles
     threads = native.cpu_threads() if use_native else 1
@@ -261,6 +277,8 @@ def simulate_metrics(params: VehicleParams, controller: Controller, q: ArrayLike
         batch, p_bl, c_bl, q_bl, x0_bl = batch_setup(params, controller, q, x0, road=not use_native)
         if q_bl is None:    # for the native kernel, the road in the caller's layout: (B, T, 4), no transpose
             q_bl = NativeRoad(q.reshape((-1,) + q.shape[-2:]))
+        elif preview:
+            q_bl = _preview_road(q_bl, batch, speed, preview_key if preview.noise > 0 else None)
     c_bl = prepare_controller(c_bl)
     out = _metrics_batch_last(p_bl, c_bl, q_bl, x0_bl, dt=float(dt), n_sub=n_sub,
                               checkpoint_every=checkpoint_every, chunk_steps=chunk_steps,
@@ -268,6 +286,24 @@ def simulate_metrics(params: VehicleParams, controller: Controller, q: ArrayLike
                               travel_limit=travel_limit, force_limit=force_limit, truncate=bool(truncate),
                               use_native=use_native, threads=threads)
     return Metrics({k: gather(v, batch) for k, v in out.items()}, engine="native" if use_native else "xla")
+
+
+def _preview_road(q_bl, batch: tuple, speed, preview_key) -> ArrayRoad:
+    """A batch-last road array with what a controller's preview needs: the speed per car (B or 1,)
+    and, for measurement noise, the cars' keys (2, B)."""
+    v = jnp.asarray(speed, q_bl.dtype)
+    lead = tuple(np.shape(v))
+    try:
+        np.broadcast_shapes(lead, tuple(batch))
+        if len(lead) > len(batch) or np.broadcast_shapes(lead, tuple(batch)) != tuple(batch):
+            raise ValueError
+    except ValueError:
+        raise ValueError(f"speed has shape {lead}; allowed: a scalar [m/s] or one speed per car, an array that "
+                         f"broadcasts to the batch shape {tuple(batch)}") from None
+    v = to_batch_last(v, 0, batch) if lead else v[None]
+    size = int(math.prod(batch))
+    keys = None if preview_key is None else noise_keys(preview_key, size)
+    return ArrayRoad(q_bl, speed=v, keys=keys)
 
 
 def _batched_leaves(batch: tuple, **inputs) -> list[str]:
@@ -291,8 +327,8 @@ def _metrics_batch_last(params, controller, q, x0, *, dt, n_sub, checkpoint_ever
                         weighted, bands, travel_limit, force_limit, truncate, use_native, threads=1):
     """:func:`simulate_metrics`' compiled program: the metrics of a checked, batch-last problem."""
     B = x0.body.shape[-1]
-    n_steps = q.n_steps if isinstance(q, ISO8608Stream) else q.q.shape[1] - 1 if isinstance(q, NativeRoad) \
-        else q.shape[0] - 1
+    n_steps = q.n_steps if isinstance(q, (ISO8608Stream, ArrayRoad)) else q.q.shape[1] - 1 \
+        if isinstance(q, NativeRoad) else q.shape[0] - 1
     # built from each function's own arguments: the native path's derivative rule must not close
     # over the traced parameters of the outer trace
     summary = functools.partial(streaming_summary, n_steps=n_steps, dt=dt, warmup=warmup, weighted=weighted,

@@ -94,7 +94,7 @@ def test_each_built_in_kind_is_its_factory_built_for_the_car():
 
 @pytest.mark.parametrize("call, error, match", [
     (lambda: make("skyhok", CAR), ValueError,
-     r"kind = 'skyhok'; allowed: 'passive', 'skyhook', 'lqr', 'psmc', or an import path 'package\.module:factory'"),
+     r"kind = 'skyhok'; allowed: 'passive', 'skyhook', 'lqr', 'psmc', 'preview_lqr', or an import path 'package\.module:factory'"),
     (lambda: make(3, CAR), TypeError, r"kind = 3 must be a string"),
     (lambda: make("passive", CAR, c_sky=1.0), ValueError, r"passive option 'c_sky' is unknown; allowed: none"),
     (lambda: make("skyhook", CAR, gain=1.0), ValueError,

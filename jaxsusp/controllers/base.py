@@ -42,7 +42,7 @@ from .. import _repr
 from .._tree import check_fields, event_ndims, param, pytree_dataclass, static, to_batch_last
 from ..model import CarState
 
-__all__ = ["Observation", "Controller", "param", "static", "check_controller", "Designed", "designed",
+__all__ = ["Observation", "Preview", "Controller", "param", "static", "check_controller", "Designed", "designed",
            "check_positive", "real_array", "check_model", "check_flag", "with_model_lag", "per_car"]
 
 
@@ -54,12 +54,77 @@ class Observation(NamedTuple):
       x: the car's state blocks (each with a trailing batch axis).
       q: road heights under the four wheels [m], shape (4, B).
       dt: the control period [s] (a static float): the sample time of discrete controller states.
+      preview: for a controller that declares a :class:`Preview` of H control periods, the coming
+        road heights under the four wheels [m], shape (H, 4, B): ``preview[j - 1, i]`` is wheel
+        ``i``'s road at ``t + j dt`` (j = 1 .. H), as far as the preview's sources reach, and 0
+        beyond; None for a controller without preview.
     """
 
     t: jax.Array
     x: CarState
     q: jax.Array
     dt: float
+    preview: jax.Array | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class Preview:
+    """A controller's road preview: which coming road heights the engine puts in ``obs.preview``.
+
+    Static configuration (hashable, part of the compiled program), declared by a controller as a
+    class attribute or a :func:`static` field named ``preview``. Wheel ``i``'s road at ``j``
+    control periods ahead, ``j = 1 .. samples``, is handed where a source reaches it, at the
+    road's speed ``v`` (a road stream's own, or ``simulate``'s ``speed`` for an array road):
+
+    * ``lookahead = L`` [m]: a sensor ``L`` ahead of the front wheels sees the front wheels' road
+      ``L / (v T)`` control periods of ``T`` ahead;
+    * ``wheelbase``: the rear wheels' road is the front tracks' (the delayed layout only), known
+      ``(a + b) / (v T)`` periods ahead (the whole periods of the rear wheels' delay), and with a
+      sensor ``L / (v T)`` periods more.
+
+    Args:
+      samples: the horizon H, control periods ahead (>= 1).
+      wheelbase: preview the rear wheels from the front tracks.
+      lookahead: the sensor's distance ahead of the front wheels [m] (>= 0; 0: no sensor).
+      noise: standard deviation of the measurement noise on every previewed height [m] (>= 0),
+        drawn per wheel and road sample from the road's key (a road stream's, or ``simulate``'s
+        ``preview_key`` for an array road), so the same key gives the same readings for any batch
+        split or chunk length.
+
+    Raises:
+      ValueError: a field out of range, or no source (neither ``wheelbase`` nor ``lookahead``),
+        naming the field.
+      TypeError: a field of the wrong kind.
+    """
+
+    samples: int
+    wheelbase: bool = False
+    lookahead: float = 0.0
+    noise: float = 0.0
+
+    def __post_init__(self):
+        import numpy as np
+
+        s = self.samples
+        if isinstance(s, (bool, np.bool_)) or not isinstance(s, (int, np.integer)) or s < 1:
+            raise ValueError(f"Preview.samples = {s!r}; allowed: an integer >= 1 (control periods ahead)")
+        if not isinstance(self.wheelbase, (bool, np.bool_)):
+            raise TypeError(f"Preview.wheelbase = {self.wheelbase!r} must be a bool; allowed: True or False")
+        for name in ("lookahead", "noise"):
+            v = getattr(self, name)
+            if isinstance(v, (bool, np.bool_, jax.core.Tracer)) or not isinstance(v, (int, float, np.integer,
+                                                                                     np.floating)):
+                raise TypeError(f"Preview.{name} = {v!r} must be a number [m] (static: a Python float)")
+            if not np.isfinite(v) or v < 0:
+                raise ValueError(f"Preview.{name} = {v!r} is out of range; allowed: finite and >= 0 [m]")
+        if not self.wheelbase and self.lookahead == 0:
+            raise ValueError("Preview.lookahead = 0 and Preview.wheelbase = False: the preview has no source; "
+                             "allowed: wheelbase=True (the rear wheels from the front tracks) and/or a "
+                             "lookahead > 0 [m]")
+        object.__setattr__(self, "samples", int(s))
+        object.__setattr__(self, "wheelbase", bool(self.wheelbase))
+        object.__setattr__(self, "lookahead", float(self.lookahead))
+        object.__setattr__(self, "noise", float(self.noise))
 
 
 class Controller:
@@ -76,6 +141,9 @@ class Controller:
 
     #: display name used in tables and plots
     name: str = "controller"
+    #: the road preview the engine hands ``update`` in ``obs.preview`` (a :class:`Preview`), or None:
+    #: none, and ``obs.preview`` is None
+    preview: Preview | None = None
     #: every array field must declare its own shape (see :func:`jaxsusp.controllers.param`)
     _require_field_shapes = True
 
@@ -198,6 +266,11 @@ class Designed(Controller):
     @property
     def name(self) -> str:
         return self.inner.name
+
+    @property
+    def preview(self) -> Preview | None:
+        """The inner controller's road preview."""
+        return self.inner.preview
 
     def prepare(self) -> "Designed":
         """The identity: the design has already run."""

@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..controllers.base import Controller, Observation
+from . import preview as preview_window
 from ..integrate import rk4_step
 from ..model import CarState, actuator_force, car_matrices, state_derivative
 from ..params import VehicleParams
@@ -36,20 +37,28 @@ class Sample(NamedTuple):
 
 
 class ArrayRoad(NamedTuple):
-    """A road given as samples, shape (T, 4, B), in the road-source protocol of :func:`rollout`."""
+    """A road given as samples, shape (T, 4, B), in the road-source protocol of :func:`rollout`.
+
+    A controller with a road preview also needs the road's ``speed`` (to convert its look-ahead to
+    samples) and, for measurement noise, ``keys``; ``wheelbase`` defaults to the plant's ``a + b``.
+    """
 
     q: jax.Array          #: (T, 4, B) road heights [m] every ``dt`` (B = 1 broadcasts)
+    speed: jax.Array | None = None      #: (B,) or (1,) the road's speed [m/s], for a preview
+    wheelbase: jax.Array | None = None  #: (B,) or (1,) rear wheels behind the front ones [m] (None: a + b)
+    keys: jax.Array | None = None       #: (2, B) uint32 key data per car, for a preview's noise
 
     @property
     def n_steps(self) -> int:
         """Integration steps the road covers, T - 1."""
         return self.q.shape[0] - 1
 
-    def init(self, dtype: Any) -> tuple:
+    def init(self, dtype: Any, ahead: int = 0) -> tuple:
         """The source's state at the start: none for samples.
 
         Args:
           dtype: the run's float dtype (unused: the samples keep theirs).
+          ahead: samples the chunks reach beyond their end (unused: the samples are all there).
 
         Returns:
           ``()``.
@@ -67,19 +76,24 @@ class ArrayRoad(NamedTuple):
         """
         return self.q[0]
 
-    def chunk(self, state: tuple, start: jax.Array, length: int) -> tuple[jax.Array, tuple]:
+    def chunk(self, state: tuple, start: jax.Array, length: int, ahead: int = 0) -> tuple[jax.Array, tuple]:
         """The samples of one chunk of the run.
 
         Args:
           state: the source's state (``()``).
           start: the chunk's first step, a traced int32 scalar.
           length: steps in the chunk (static).
+          ahead: samples beyond the chunk's end (static), for a road preview; past the road's last
+            sample the road stays at its last height.
 
         Returns:
-          ``(q, state)``: samples ``start`` to ``start + length``, (length + 1, 4, B) [m], and the
-          unchanged state.
+          ``(q, state)``: samples ``start`` to ``start + length + ahead``, (length + 1 + ahead, 4, B)
+          [m], and the unchanged state.
         """
-        return jax.lax.dynamic_slice_in_dim(self.q, start, length + 1, 0), state
+        if not ahead:
+            return jax.lax.dynamic_slice_in_dim(self.q, start, length + 1, 0), state
+        steps = jnp.clip(start + jnp.arange(length + 1 + ahead), 0, self.q.shape[0] - 1)
+        return jnp.take(self.q, steps, axis=0), state
 
 
 def _checked_force(u, shape, controller):
@@ -113,7 +127,9 @@ def rollout(vehicle: VehicleParams, controller: Controller, road, dt: float, x0:
       road: road samples (T, 4, B) (B = 1 broadcasts) every ``dt``, or a road source generating
         them inside the rollout (:class:`jaxsusp.road.ISO8608Stream`: ``n_steps``,
         ``init(dtype)``, ``first(dtype)``, ``chunk(state, start, length) -> (q (length+1, 4, B),
-        state)``).
+        state)``). For a controller with a road preview the source also draws ``ahead`` samples
+        beyond each chunk (``init(dtype, ahead=)``, ``chunk(..., ahead=)``) and carries the road's
+        ``speed``, ``wheelbase`` and ``keys`` (:class:`ArrayRoad` for samples).
       dt: integration step [s] (static).
       x0: initial state blocks, each (n, B).
       n_sub: integration steps per control period (ZOH of the force over them).
@@ -142,7 +158,9 @@ def rollout(vehicle: VehicleParams, controller: Controller, road, dt: float, x0:
 
     Raises:
       ValueError: the road's steps are not a whole number of control periods of ``n_sub`` steps,
-        or the chunk length is not a whole number of control periods.
+        or the chunk length is not a whole number of control periods; a controller's road preview
+        on a road without a speed (or keys, for its noise), or wheelbase preview on a road of the
+        independent layout.
     """
     source = ArrayRoad(road) if isinstance(road, (jax.Array, np.ndarray)) else road
     n_steps = source.n_steps
@@ -166,9 +184,40 @@ def rollout(vehicle: VehicleParams, controller: Controller, road, dt: float, x0:
         qq, force = inputs
         return state_derivative(vehicle, x, force, qq, mats)
 
+    # a controller's road preview: the road drawn `ahead` samples beyond every chunk, the window of
+    # its coming heights cut out at every control instant (engine/preview.py)
+    preview = preview_window.preview_of(controller)
+    ahead = n_sub * preview.samples if preview else 0
+    mask = keys = None
+    if preview:
+        if getattr(source, "speed", None) is None:
+            raise ValueError(f"{type(controller).__name__}.preview needs the road's speed: pass the road as "
+                             f"ArrayRoad(q, speed=...) [m/s] (simulate and simulate_metrics take speed=...)")
+        if preview.wheelbase and getattr(source, "layout", "delayed") != "delayed":
+            raise ValueError(f"{type(controller).__name__}.preview.wheelbase = True on a road of layout "
+                             f"{source.layout!r}; allowed: wheelbase preview on layout='delayed'")
+        wheelbase = source.wheelbase if source.wheelbase is not None else vehicle.a + vehicle.b
+        mask = preview_window.known(preview, source.speed, wheelbase, dt, n_sub, dtype)
+        if preview.noise > 0:
+            keys = source.keys
+            if keys is None:
+                raise ValueError(f"{type(controller).__name__}.preview.noise > 0 needs the road's keys: pass "
+                                 f"ArrayRoad(q, keys=...) (simulate and simulate_metrics take preview_key=...)")
+    rstate0 = source.init(dtype, ahead=ahead) if ahead else source.init(dtype)
+
+    def previewed(q_ext, start, length: int):
+        """The function of a control instant's step that cuts its preview out of a chunk's samples."""
+        noise = preview_window.chunk_noise(keys, start, length + 1 + ahead, dtype) if keys is not None else None
+        shape = (preview.samples,) + x0.wheel.shape
+        return lambda k: jnp.broadcast_to(preview_window.window(q_ext, noise, mask, k - start, preview, n_sub),
+                                          shape)
+
     q_first = jnp.broadcast_to(source.first(dtype), x0.wheel.shape[:1] + source.first(dtype).shape[1:])
     t0 = jnp.asarray(t0, dtype)
     obs0 = Observation(t0, x0, q_first, dt * n_sub)
+    if preview and controller_state0 is None:
+        zero = jnp.zeros((), jnp.int32)
+        obs0 = obs0._replace(preview=previewed(source.chunk(rstate0, zero, 0, ahead=ahead)[0], zero, 0)(zero))
     cstate0 = controller.init(obs0) if controller_state0 is None else controller_state0
     u0 = jnp.zeros_like(x0.wheel)
     if lag:                          # by default the actuator starts at rest, with no force
@@ -194,28 +243,41 @@ def rollout(vehicle: VehicleParams, controller: Controller, road, dt: float, x0:
         y = observe(sample) if observe else ()
         return (x_next, u, fa, acc), y
 
-    # per-period remat: the backward pass keeps only the carry of each control period and
-    # recomputes the period (controller and integration) from it, faster and smaller than storing
-    # the controller's residuals (docs/performance.md). prevent_cse=False: inside a scan the CSE
-    # barrier is not needed and costs time.
-    @functools.partial(jax.checkpoint, prevent_cse=False)
-    def period(carry, xs):
-        x, _, fa, cstate, acc = carry
-        k, q0, q1 = xs
-        obs = Observation(t0 + k[0].astype(dtype) * dt, x, q0[0], dt * n_sub)
-        u, cstate = controller.update(cstate, obs)
-        u = jnp.broadcast_to(_checked_force(u, x.wheel.shape, controller), x.wheel.shape).astype(dtype)
-        if n_sub == 1:  # no inner loop: a loop's per-iteration overhead shows at small batch
-            (x, u, fa, acc), y = substep((x, u, fa, acc), (k[0], q0[0], q1[0]))
-            return (x, u, fa, cstate, acc), jax.tree_util.tree_map(lambda a: a[None], y)
-        (x, u, fa, acc), ys = jax.lax.scan(substep, (x, u, fa, acc), (k, q0, q1), length=n_sub)
-        return (x, u, fa, cstate, acc), ys
+    def control_period(seen=None):
+        """One control period's step; ``seen(k)`` is the preview at step ``k`` (None: no preview)."""
+
+        # per-period remat: the backward pass keeps only the carry of each control period and
+        # recomputes the period (controller and integration) from it, faster and smaller than storing
+        # the controller's residuals (docs/performance.md). prevent_cse=False: inside a scan the CSE
+        # barrier is not needed and costs time.
+        @functools.partial(jax.checkpoint, prevent_cse=False)
+        def period(carry, xs):
+            x, _, fa, cstate, acc = carry
+            k, q0, q1 = xs
+            obs = Observation(t0 + k[0].astype(dtype) * dt, x, q0[0], dt * n_sub)
+            if seen is not None:
+                obs = obs._replace(preview=seen(k[0]))
+            u, cstate = controller.update(cstate, obs)
+            u = jnp.broadcast_to(_checked_force(u, x.wheel.shape, controller), x.wheel.shape).astype(dtype)
+            if n_sub == 1:  # no inner loop: a loop's per-iteration overhead shows at small batch
+                (x, u, fa, acc), y = substep((x, u, fa, acc), (k[0], q0[0], q1[0]))
+                return (x, u, fa, cstate, acc), jax.tree_util.tree_map(lambda a: a[None], y)
+            (x, u, fa, acc), ys = jax.lax.scan(substep, (x, u, fa, acc), (k, q0, q1), length=n_sub)
+            return (x, u, fa, cstate, acc), ys
+
+        return period
 
     def run_chunk(carry, start, length: int):
         x, u, fa, cstate, acc, rstate = carry
         if truncate:   # the metric accumulators keep their gradient; the dynamics' state does not
             x, u, fa, cstate = jax.lax.stop_gradient((x, u, fa, cstate))
-        q, rstate = source.chunk(rstate, start, length)                  # (length + 1, 4, B)
+        if ahead:
+            q, rstate = source.chunk(rstate, start, length, ahead=ahead)     # (length + 1 + ahead, 4, B)
+            period = control_period(previewed(q, start, length))
+            q = q[:length + 1]
+        else:
+            q, rstate = source.chunk(rstate, start, length)                  # (length + 1, 4, B)
+            period = control_period()
         n_per = length // n_sub
         ks = (start + jnp.arange(length, dtype=jnp.int32)).reshape(n_per, n_sub)
         q0s = q[:-1].reshape((n_per, n_sub) + q.shape[1:])
@@ -228,7 +290,7 @@ def rollout(vehicle: VehicleParams, controller: Controller, road, dt: float, x0:
     body = lambda carry, c: run_chunk(carry, c * C, C)  # noqa: E731
     if checkpoint_every:
         body = jax.checkpoint(body)
-    carry = (x0, u0, fa0, cstate0, acc0, source.init(dtype))
+    carry = (x0, u0, fa0, cstate0, acc0, rstate0)
     carry, (ys, q_ends) = jax.lax.scan(body, carry, jnp.arange(n_chunks, dtype=jnp.int32), length=n_chunks)
     ys = jax.tree_util.tree_map(lambda a: a.reshape((n_chunks * C,) + a.shape[2:]), ys)
     q_last = q_ends[-1]

@@ -78,8 +78,9 @@ def unknown_field(params, controller) -> str | None:
 
 
 def unsupported(params, controller, dtype, road=None) -> str | None:
-    """Why the native kernel cannot run a problem, from static facts only: the controller's class, the
-    actuator and tyre models, the dtype, the backend and, for a road stream, its keys' generator.
+    """Why the native kernel cannot run a problem, from static facts only: the controller's road preview
+    and class, the actuator and tyre models, the dtype, the backend and, for a road stream, its keys'
+    generator.
 
     Args:
       params: the car (:class:`~jaxsusp.VehicleParams`).
@@ -90,6 +91,10 @@ def unsupported(params, controller, dtype, road=None) -> str | None:
     Returns:
       The reason as a sentence, or None where the kernel can run it.
     """
+    preview = getattr(controller, "preview", None)
+    if preview is not None:
+        return (f"it runs controllers without road preview only ({type(_law(controller)).__name__}.preview = "
+                f"{preview})")
     unknown = unknown_field(params, controller)
     controller = _law(controller)
     kind = type(controller).__name__

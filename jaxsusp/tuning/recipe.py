@@ -99,6 +99,17 @@ _CONTROLLER = {
                     for k in ("force", "travel", "force_scale", "speed", "f0", "u_max")},
                  "model_actuator_tau": Field((float,), "actuator lag the design assumes [s] (default: the "
                                              "[vehicle] table's; 0: ideal actuators)", check=config.nonnegative)}),
+    "preview_lqr": Spec({**{k: Field((float,), f"preview LQR weight {k}", check=config.nonnegative)
+                            for k in ("heave", "pitch", "roll", "susp_defl", "tyre_defl")},
+                         **{k: Field((float,), f"preview LQR {k}", check=config.positive)
+                            for k in ("force", "travel", "force_scale", "speed", "f0", "u_max", "dt")},
+                         "lookahead": Field((float,), "look-ahead sensor's distance ahead of the front wheels [m]",
+                                            check=config.nonnegative),
+                         "noise": Field((float,), "measurement noise of the preview [m]", check=config.nonnegative),
+                         "wheelbase": Field((bool,), "preview the rear wheels from the front tracks"),
+                         "model_actuator_tau": Field((float,), "actuator lag the design assumes [s] (default: the "
+                                                     "[vehicle] table's; 0: ideal actuators)",
+                                                     check=config.nonnegative)}),
     "psmc": Spec({**{k: Field((float, list), f"PSMC {k}", check=finite_numbers) for k in _PSMC_LEAVES},
                   "reference": Field((str,), "reference of the sliding surface", check=config.one_of("lowpass", "zero")),
                   "robust": Field((str,), "robust term", check=config.one_of("sat", "sign")),
@@ -115,7 +126,7 @@ _LQR_KEYS = {"w_acc": ("heave", "pitch", "roll"), "w_defl": ("susp_defl",), "w_t
 
 def _controller_key(family: str, field: str, table: dict, fallback: tuple) -> tuple:
     """The recipe key that sets the controller's ``field`` (``fallback`` where the table does not)."""
-    for k in _LQR_KEYS.get(field, (field,)) if family == "lqr" else (field,):
+    for k in _LQR_KEYS.get(field, (field,)) if family in ("lqr", "preview_lqr") else (field,):
         if k in table:
             return ("controller", k)
     return fallback

@@ -18,7 +18,7 @@ from .transforms import apply
 __all__ = ["start_configuration", "load_tuned"]
 
 _CLASSES = {c.__name__: c for c in (VehicleParams, controllers.Skyhook, controllers.LQR, controllers.PSMC,
-                                    controllers.Passive)}
+                                    controllers.Passive, controllers.PreviewLQR, controllers.Preview)}
 
 
 def _to_plain(x):
@@ -42,6 +42,11 @@ def _from_plain(d: dict, where: str = ""):
     cls = _CLASSES.get(d.get("class"))
     if cls is None:
         raise ValueError(f"{where}.class = {d.get('class')!r}; allowed: {', '.join(_CLASSES)}")
+    if cls is controllers.Preview:          # static configuration: its JSON values as they are
+        try:
+            return cls(**{k: v for k, v in d.items() if k != "class"})
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{where}: {e}") from None
     kw = {}
     for f in dataclasses.fields(cls):
         key = f"{where}.{f.name}"
@@ -55,7 +60,7 @@ def _from_plain(d: dict, where: str = ""):
         if isinstance(v, dict):
             kw[f.name] = _from_plain(v, key)
         elif f.metadata.get("static", False) or v is None:
-            kw[f.name] = v
+            kw[f.name] = tuple(v) if isinstance(v, list) else v     # a static sequence stays hashable
         else:
             kw[f.name] = _json_array(v, key)
     try:
