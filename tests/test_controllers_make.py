@@ -37,7 +37,9 @@ def _documented_defaults() -> dict:
 
 def _option_value(kind: str, ctrl, option: str):
     """The value an option of ``kind`` gave the built controller."""
-    if kind == "lqr":
+    if kind == "preview_lqr" and option in ("lookahead", "wheelbase", "noise"):
+        return getattr(ctrl.preview, option)
+    if kind in ("lqr", "preview_lqr"):
         lqr_fields = {"heave": ("w_acc", 0), "pitch": ("w_acc", 1), "roll": ("w_acc", 2), "susp_defl": ("w_defl",),
                       "tyre_defl": ("w_tyre",), "force": ("w_force",)}
         field, *index = lqr_fields.get(option, (option,))
@@ -48,18 +50,19 @@ def _option_value(kind: str, ctrl, option: str):
 
 def test_the_documented_defaults_are_make_s():
     table = _documented_defaults()
-    for kind in ("skyhook", "lqr", "psmc"):        # every option of every built-in is in the table, once
+    for kind in ("skyhook", "lqr", "psmc", "preview_lqr"):   # every option of every built-in is in the table, once
         options = {o for k, o in table if k == kind}
         fn = getattr(js.controllers, kind)
-        signature = [p.name for p in inspect.signature(fn).parameters.values()][1 if kind == "lqr" else 0:]
+        signature = [p.name for p in inspect.signature(fn).parameters.values()][1 if "lqr" in kind else 0:]
         expected = set(signature) if kind != "psmc" else (
             {f for f in js.controllers.PSMC.__dataclass_fields__ if f not in ("gain", "attitude")} | {"model_actuator_tau"})
         expected -= {"overrides"}
         assert options == expected, kind
     assert ("passive", "(none)") in table
-    built = {k: make(k, CAR) for k in ("skyhook", "lqr", "psmc")}
+    built = {k: make(k, CAR) for k in ("skyhook", "lqr", "psmc", "preview_lqr")}
     derived = {("skyhook", "model"), ("lqr", "model_actuator_tau"), ("psmc", "Q"), ("psmc", "R"), ("psmc", "centres"),
-               ("psmc", "widths"), ("psmc", "model"), ("psmc", "model_actuator_tau")}
+               ("psmc", "widths"), ("psmc", "model"), ("psmc", "model_actuator_tau"),
+               ("preview_lqr", "model_actuator_tau")}
     for (kind, option), cell in table.items():
         if kind == "passive" or (kind, option) in derived:
             continue

@@ -180,8 +180,12 @@ def preview_gains(model, w_acc, w_defl, w_tyre, w_force, travel, force_scale, sp
     Args:
       model: the design car (scalar leaves), usually ``params.linear()``; its ``actuator_tau`` the
         lag designed for (None: ideal actuators).
-      w_acc, w_defl, w_tyre, w_force, travel, force_scale: :func:`~jaxsusp.controllers.lqr_gain`'s
-        weights and scales.
+      w_acc: weights on heave, pitch, roll acceleration (3,), per 1 m/s^2 and 1 rad/s^2.
+      w_defl: weight on suspension deflection, per ``travel``.
+      w_tyre: weight on tyre deflection, per a third of the static load's.
+      w_force: weight on actuator force, per ``force_scale``.
+      travel: normalising suspension travel [m].
+      force_scale: normalising force [N].
       speed: the road model's speed [m/s].
       f0: the road model's spatial cut-off [cycles/m].
       dt: the control period T [s], static.
@@ -358,8 +362,15 @@ def preview_lqr(params: VehicleParams | None = None, *, lookahead=0.0, wheelbase
       wheelbase: preview the rear wheels from the front tracks (the delayed layout's roads).
       noise: the preview's measurement noise [m] (the engine adds it; the design ignores it).
       dt: the control period the design samples at [s] (the run's ``control_dt``, default its ``dt``).
-      heave, pitch, roll, susp_defl, tyre_defl, force, travel, force_scale: LQR's weights and scales
-        (:func:`~jaxsusp.controllers.lqr`).
+      heave: weight on body heave acceleration, per 1 m/s^2.
+      pitch: weight on body pitch acceleration, per 1 rad/s^2.
+      roll: weight on body roll acceleration, per 1 rad/s^2.
+      susp_defl: weight on suspension deflection, per ``travel``.
+      tyre_defl: weight on tyre deflection, per the tyre deflection of a third of the static
+        wheel load.
+      force: weight on actuator force, per ``force_scale``.
+      travel: normalising suspension travel [m].
+      force_scale: normalising actuator force [N].
       speed: the design speed ``v`` [m/s]: the road model's corner and the horizons.
       f0: the road model's spatial cut-off [cycles/m].
       u_max: actuator force limit [N] (None: unlimited).
