@@ -12,6 +12,7 @@ import jaxsusp as js
 from errors import raises_naming
 from jaxsusp._tree import event_ndims, to_batch_last
 from jaxsusp.controllers import Controller, Preview, static
+from jaxsusp.engine.preview import chunk_noise
 from jaxsusp.engine.scan import rollout
 from jaxsusp.engine.select import native_engine
 
@@ -88,42 +89,38 @@ def test_on_an_array_road_the_preview_is_the_road_ahead(keys, n_sub):
     assert np.all(seen[:, 160 // n_sub:(300 - 30 * n_sub) // n_sub, :, 2:] != 0)  # the rear wheels' rough road
 
 
+def _stream_run(keys, layout, preview, chunk):
+    """The previewed windows (B, periods + 1, H, 4) and the road driven on (B, T, 4) of a 0.3 s stream."""
+    stream = js.road.iso8608_stream(keys, "C", SPEED, 0.3, DT, layout=layout)
+    B, ctrl = len(keys), Recorder(preview=preview, periods=300)
+    c_bl, p_bl = to_batch_last(ctrl, event_ndims(ctrl), (B,)), to_batch_last(CAR, event_ndims(CAR), (B,))
+    _, _, (_, seen, _), _, q = rollout(p_bl, c_bl, stream, DT, js.model.CarState.zeros((B,), jnp.float64),
+                                       chunk_steps=chunk, observe=lambda s: s.q)
+    return np.moveaxis(np.asarray(seen), -1, 0), np.moveaxis(np.asarray(q), -1, 0)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("layout, preview", [("delayed", PREVIEW),
                                              ("independent", Preview(samples=30, lookahead=0.3))])
-def test_a_road_stream_previews_the_road_it_draws_for_any_chunk_length(keys, layout, preview):
-    stream = js.road.iso8608_stream(keys, "C", SPEED, 0.3, DT, layout=layout)
-    ctrl = Recorder(preview=preview, periods=300)
-    c_bl, p_bl = to_batch_last(ctrl, event_ndims(ctrl), (2,)), to_batch_last(CAR, event_ndims(CAR), (2,))
-    runs = []
-    for chunk in (None, 64) if layout == "delayed" else (64,):
-        _, _, (_, seen, _), _, q = rollout(p_bl, c_bl, stream, DT, js.model.CarState.zeros((2,), jnp.float64),
-                                           chunk_steps=chunk, observe=lambda s: s.q)
-        seen, q = np.moveaxis(np.asarray(seen), -1, 0), np.moveaxis(np.asarray(q), -1, 0)
-        _check_windows(seen, q, _expected_known(preview), 1, 300)     # what the wheels meet later, bitwise
-        runs.append(seen)
-    np.testing.assert_array_equal(runs[0], runs[-1])
+def test_a_road_stream_previews_the_road_it_draws(keys, layout, preview):
+    seen, q = _stream_run(keys, layout, preview, None if layout == "delayed" else 64)
+    _check_windows(seen, q, _expected_known(preview), 1, 300)          # what the wheels meet later, bitwise
     np.testing.assert_allclose(q, _arrays(keys, layout), rtol=0, atol=1e-12)   # iso8608's road
-
-
-@pytest.mark.slow
-def test_measurement_noise_comes_from_the_road_keys_whatever_the_chunks_and_the_batch(keys):
+    if layout == "independent":
+        return
+    # measurement noise: readings of the same road, their errors drawn per wheel and road sample from the
+    # road's key, whatever the chunks and the batch (one car alone, 64-step chunks)
     noisy = Preview(samples=30, wheelbase=True, lookahead=0.3, noise=0.01)
-    runs = {}
-    for name, ks, chunk in (("whole", keys, None), ("alone", keys[:1], 64)):   # another batch, other chunks
-        stream = js.road.iso8608_stream(ks, "C", SPEED, 0.3, DT)
-        B = len(ks)
-        ctrl = Recorder(preview=noisy, periods=300)
-        c_bl, p_bl = to_batch_last(ctrl, event_ndims(ctrl), (B,)), to_batch_last(CAR, event_ndims(CAR), (B,))
-        _, _, (_, seen, _), _, q = rollout(p_bl, c_bl, stream, DT, js.model.CarState.zeros((B,), jnp.float64),
-                                           chunk_steps=chunk, observe=lambda s: s.q)
-        runs[name] = (np.moveaxis(np.asarray(seen), -1, 0), np.moveaxis(np.asarray(q), -1, 0))
-    np.testing.assert_array_equal(runs["whole"][0][:1], runs["alone"][0])
-    seen, q = runs["whole"]
+    read, q1 = _stream_run(keys[:1], layout, noisy, 64)
+    np.testing.assert_allclose(q1, q[:1], rtol=0, atol=1e-15)
+    normals = np.asarray(chunk_noise(jnp.asarray(js.road.iso8608_stream(keys[:1], "C", SPEED, 0.3, DT).keys), 0,
+                                     301, jnp.float64))[:, :, 0]       # (T, 4): wheel i's error at sample n
     known = _expected_known(noisy)
-    errors = np.concatenate([seen[:, k][:, known] - q[:, k + np.arange(1, 31)][:, known] for k in range(250)])
+    for k in range(270):
+        ahead = q1[0, k + 1:k + 31] + 0.01 * normals[k + 1:k + 31]
+        np.testing.assert_allclose(read[0, k], np.where(known, ahead, 0.0), rtol=0, atol=1e-15)
+    errors = (read[0, :270][:, known] - seen[0, :270][:, known]).ravel()
     assert 0.009 < np.std(errors) < 0.011 and abs(np.mean(errors)) < 1e-3
-    assert np.all(seen[:, :, ~known] == 0)                             # no reading beyond the sources
 
 
 def test_the_checks_name_what_a_preview_needs(keys):

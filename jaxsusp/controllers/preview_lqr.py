@@ -167,8 +167,9 @@ def preview_horizons(model: VehicleParams, speed: float, dt: float, lookahead: f
       wheels' delay ``floor((a + b) / (v T))``.
     """
     ds = float(speed) * float(dt)
-    front = int(math.floor(float(lookahead) / ds + 1e-6))
-    delay = int(math.floor(float(np.asarray(model.a + model.b)) / ds + 1e-6))
+    snap = 1e-4             # a reach within round-off (float32 included) of a whole period counts it
+    front = int(math.floor(float(lookahead) / ds + snap))
+    delay = int(math.floor((float(np.asarray(model.a)) + float(np.asarray(model.b))) / ds + snap))
     rear = delay + front if wheelbase else 0
     return (front, front, rear, rear), delay
 

@@ -126,7 +126,7 @@ def known(preview: Preview, speed, wheelbase, dt: float, n_sub: int, dtype) -> j
     ds = jnp.asarray(speed, dtype) * dt                       # road travelled per step [m]
     ahead = (jnp.arange(1, preview.samples + 1) * n_sub).astype(dtype)[:, None]        # (H, 1) road steps
     sensor = preview.lookahead / ds                            # (B,) road steps the sensor sees ahead
-    tol = 1e-6
+    tol = 1e-4                              # a reach within round-off (float32 included) of a whole step counts it
     front = ahead <= sensor + tol
     if preview.wheelbase:
         whole, _ = split_delay(jnp.asarray(wheelbase, dtype) / ds, dtype, np.iinfo(np.int32).max // 2)
