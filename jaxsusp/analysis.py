@@ -31,7 +31,8 @@ from .model import CarState
 from .params import VehicleParams
 from .engine.batching import batch_setup
 from .engine.checks import check_models, validate_inputs
-from .engine.scan import rollout
+from .engine.preview import preview_of
+from .engine.scan import ArrayRoad, rollout
 
 __all__ = ["ClosedLoopPoles", "closed_loop_poles"]
 
@@ -88,7 +89,11 @@ def closed_loop_poles(params: VehicleParams, controller: Controller, dt: float, 
     rest = CarState.zeros((1,), dtype)
     flat = jnp.zeros((n_sub + 1, 4, 1), dtype)
     lag = p_bl.actuator_tau is not None
-    state0 = c_bl.init(Observation(jnp.zeros((), dtype), rest, flat[0], T_c))
+    preview = preview_of(c_bl)
+    if preview:             # the road is flat: so is what the preview shows (at any speed)
+        flat = ArrayRoad(flat, speed=jnp.ones((1,), dtype))
+    coming = None if preview is None else jnp.zeros((preview.samples, 4, 1), dtype)
+    state0 = c_bl.init(Observation(jnp.zeros((), dtype), rest, jnp.zeros((4, 1), dtype), T_c, coming))
     z0, unravel = ravel_pytree((rest, state0, jnp.zeros((4, 1), dtype) if lag else ()))
 
     def period(z):

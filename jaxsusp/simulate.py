@@ -80,7 +80,9 @@ def simulate(params: VehicleParams, controller: Controller, q: ArrayLike, dt: fl
         this run, and ``q[..., 0, :]`` is that last sample's road (the road from there on). A run in
         segments equals the run in one piece (to rounding), so a long drive need not be held in
         memory at once. Instead of ``x0``. The first sample of the new run (the controller's
-        update at that time) takes the place of ``continue_from``'s last (the command held).
+        update at that time) takes the place of ``continue_from``'s last (the command held). A
+        controller's road preview sees no further than a segment's last sample (the road held
+        there), so its segments equal the run in one piece only up to a horizon before each end.
       allow_long: accept a run of more than :data:`jaxsusp.limits.MAX_CAR_STEPS` cars x steps (the
         memory check stays).
       speed: the road's speed [m/s], a scalar or one per car (the batch shape): needed by a

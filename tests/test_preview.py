@@ -32,11 +32,11 @@ class Recorder(Controller):
 
     def init(self, obs):
         B = obs.x.wheel.shape[-1]
-        return (jnp.zeros((), jnp.int32), jnp.zeros((self.periods + 1, self.preview.samples, 4, B)), obs.preview)
+        return (jnp.zeros((B,), jnp.int32), jnp.zeros((self.periods + 1, self.preview.samples, 4, B)), obs.preview)
 
     def update(self, state, obs):
         i, seen, first = state
-        return jnp.zeros_like(obs.x.wheel), (i + 1, jax.lax.dynamic_update_index_in_dim(seen, obs.preview, i, 0),
+        return jnp.zeros_like(obs.x.wheel), (i + 1, jax.lax.dynamic_update_index_in_dim(seen, obs.preview, i[0], 0),
                                              first)
 
 
@@ -197,3 +197,14 @@ def test_without_preview_the_observation_and_the_result_are_unchanged(keys):
                                 preview_key=jax.random.PRNGKey(0))
     for k in plain:
         np.testing.assert_array_equal(plain[k], given[k])
+
+
+@pytest.mark.slow
+def test_poles_and_continued_runs_take_a_previewing_controller(keys):
+    poles = js.closed_loop_poles(CAR.linear(), Sees(), DT)          # on a flat road the preview shows nothing
+    passive = js.closed_loop_poles(CAR.linear(), js.controllers.passive(), DT)
+    np.testing.assert_allclose(np.sort_complex(poles.eigenvalues), np.sort_complex(passive.eigenvalues), atol=1e-12)
+    q = _arrays(keys, "delayed", 0.1)
+    first = js.simulate(CAR, Recorder(periods=100), q[:, :51], DT, speed=SPEED)
+    then = js.simulate(CAR, Recorder(periods=100), q[:, 50:], DT, speed=SPEED, continue_from=first)
+    assert np.all(np.asarray(then.controller_state[0]) == 100)    # the recorder's count went on

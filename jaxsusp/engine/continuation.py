@@ -12,6 +12,7 @@ from .._tree import to_batch_last
 from ..controllers.base import Controller, Observation
 from ..model import CarState
 from ..params import VehicleParams
+from .preview import preview_of
 from .trajectory import Trajectory
 
 __all__ = ["continuation"]
@@ -35,7 +36,8 @@ def continuation(traj: Trajectory, controller: Controller, params: VehicleParams
     Raises:
       ValueError: ``traj`` has another batch shape or is of another kind of controller.
     """
-    ref = jax.eval_shape(lambda c: c.prepare().init(_rest_observation(batch, dtype)), controller)   # traced only
+    ref = jax.eval_shape(lambda c: c.prepare().init(_rest_observation(batch, dtype, preview_of(c))),
+                         controller)   # traced only
     shape = tuple(traj.x.shape[:-2])
     if shape != tuple(batch):
         raise ValueError(f"continue_from has batch shape {shape} and this run {tuple(batch)}; allowed: the "
@@ -52,6 +54,8 @@ def continuation(traj: Trajectory, controller: Controller, params: VehicleParams
     return dict(controller_state0=cstate, force0=force, t0=jnp.asarray(traj.t[-1], dtype))
 
 
-def _rest_observation(batch, dtype):
+def _rest_observation(batch, dtype, preview):
     size = int(math.prod(batch))
-    return Observation(jnp.zeros((), dtype), CarState.zeros((size,), dtype), jnp.zeros((4, size), dtype), 1e-3)
+    coming = None if preview is None else jnp.zeros((preview.samples, 4, size), dtype)
+    return Observation(jnp.zeros((), dtype), CarState.zeros((size,), dtype), jnp.zeros((4, size), dtype), 1e-3,
+                       coming)
