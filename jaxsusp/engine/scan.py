@@ -16,10 +16,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..controllers.base import Controller, Observation
-from . import preview as preview_window
 from ..integrate import rk4_step
 from ..model import CarState, actuator_force, car_matrices, state_derivative
 from ..params import VehicleParams
+from . import preview as preview_window
 
 __all__ = ["Sample", "ArrayRoad", "rollout", "chunk_length", "record", "record_lagged"]
 
