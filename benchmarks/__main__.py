@@ -18,6 +18,7 @@ SUBCOMMANDS = {
     "pipeline": ("pipeline", "sweep pipeline (roads in the rollout + RK4 + metrics), 4 controllers, vs numba / "
                              "NumPy / scipy; PSMC vs passive; scaling, FLOP/s vs peaks, memory"),
     "gradient": ("gradient", "tuning gradient (reverse, forward mode) vs the forward rollout; memory"),
+    "policy": ("policy", "learned policy: its tuning gradient step vs its forward rollout (XLA engine)"),
     "fused": ("fused", "C peer fused_peer.c (batch in SIMD lanes) and simulate_metrics vs numba (needs gcc)"),
     "psmc-parts": ("psmc_parts", "PSMC parts of the native kernel timed alone vs its RK4 step (needs g++)"),
     "peers": ("peers", "the peers alone: numba prange vs vectorised NumPy"),

@@ -31,6 +31,8 @@ ABOUT = {
     "psmc-parts": "the PSMC law's parts in the native kernel on one tile; peer: the passive RK4 step of the same "
                   "build (with `--against REV`: the revision's parts).",
     "peers": "vectorised NumPy RK4; peer: numba `prange`, same synthetic road.",
+    "policy": "the learned policy's tuning gradient step (reverse mode, XLA engine) and the passive damper's on the "
+              "same engine; peer: the forward rollout of the same problem and batch.",
     "gpu": "the XLA engine's `simulate_metrics` throughput at 1e4-1e6 cars, roads streamed in the rollout; peer: "
            "passive (PSMC's figures) or the smallest batch (passive's); run by `benchmarks/gpu.sh` on an accelerator.",
 }

@@ -11,7 +11,7 @@ from __future__ import annotations
 from .tuning.problem import (COMFORT_METRICS, FAMILIES, TUNABLE, VEHICLE_TUNABLE, TuningError, NonFiniteError,
                              RisingLossWarning, LossWeights, TuningProblem, parameter_value, flat_names, flat_values,
                              start_controller, tunable_names, controller_leaf_paths, road_speeds, variant_cells, road_cells, plant)
-from .tuning.transforms import C0, UNCONSTRAINED, initial_raw, apply, checked_apply
+from .tuning.transforms import C0, UNCONSTRAINED, IDENTITY, initial_raw, apply, checked_apply
 from .tuning.checks import (check_start, check_weights, fraction, finite_numbers, check_problem, memory_estimate,
                             work_estimate, steps_per_road, check_problem_memory, check_run_length)
 from .tuning.loss import (validation_key, training_key, draw_roads, evaluate, loss_from_metrics, loss_and_metrics,
@@ -32,7 +32,7 @@ __all__ = ["COMFORT_METRICS", "FAMILIES", "TUNABLE", "VEHICLE_TUNABLE", "TuningE
            "RisingLossWarning", "LossWeights", "TuningProblem", "parameter_value", "flat_names", "flat_values",
            "start_controller", "tunable_names",
            "controller_leaf_paths", "road_speeds", "variant_cells",
-           "road_cells", "plant", "C0", "UNCONSTRAINED", "initial_raw", "apply", "checked_apply", "check_start",
+           "road_cells", "plant", "C0", "UNCONSTRAINED", "IDENTITY", "initial_raw", "apply", "checked_apply", "check_start",
            "check_weights", "fraction", "finite_numbers", "check_problem", "memory_estimate", "work_estimate",
            "steps_per_road", "check_problem_memory", "check_run_length", "validation_key", "training_key",
            "draw_roads", "evaluate", "loss_from_metrics", "loss_and_metrics", "gradient", "passive_reference",

@@ -59,6 +59,7 @@ BUILT_INS = {
     "skyhook": lambda: js.controllers.skyhook(3000.0, u_max=2000.0),
     "lqr": lambda: js.controllers.lqr(CAR),
     "psmc": lambda: js.controllers.psmc(CAR),
+    "policy": lambda: js.controllers.policy(CAR, hidden=(8,)),
     "designed": lambda: js.controllers.designed(js.controllers.lqr(CAR)),
     "hybrid": lambda: HybridHook(c_sky=jnp.array([2e3, 2e3, 3e3, 3e3]), u_max=jnp.asarray(2500.0)),
     "subclass": lambda: SkyhookTimesTwo(c_sky=jnp.asarray(1500.0), model=CAR),

@@ -48,18 +48,19 @@ def _option_value(kind: str, ctrl, option: str):
 
 def test_the_documented_defaults_are_make_s():
     table = _documented_defaults()
-    for kind in ("skyhook", "lqr", "psmc"):        # every option of every built-in is in the table, once
+    for kind in ("skyhook", "lqr", "psmc", "policy"):     # every option of every built-in is in the table, once
         options = {o for k, o in table if k == kind}
         fn = getattr(js.controllers, kind)
-        signature = [p.name for p in inspect.signature(fn).parameters.values()][1 if kind == "lqr" else 0:]
+        signature = [p.name for p in inspect.signature(fn).parameters.values()][1 if kind in ("lqr", "policy") else 0:]
         expected = set(signature) if kind != "psmc" else (
             {f for f in js.controllers.PSMC.__dataclass_fields__ if f not in ("gain", "attitude")} | {"model_actuator_tau"})
         expected -= {"overrides"}
         assert options == expected, kind
     assert ("passive", "(none)") in table
-    built = {k: make(k, CAR) for k in ("skyhook", "lqr", "psmc")}
+    built = {k: make(k, CAR) for k in ("skyhook", "lqr", "psmc", "policy")}
     derived = {("skyhook", "model"), ("lqr", "model_actuator_tau"), ("psmc", "Q"), ("psmc", "R"), ("psmc", "centres"),
-               ("psmc", "widths"), ("psmc", "model"), ("psmc", "model_actuator_tau")}
+               ("psmc", "widths"), ("psmc", "model"), ("psmc", "model_actuator_tau"), ("policy", "key"),
+               ("policy", "output_scale")}
     for (kind, option), cell in table.items():
         if kind == "passive" or (kind, option) in derived:
             continue
@@ -81,6 +82,10 @@ def test_the_documented_defaults_are_make_s():
     centres, widths = fuzzy.default_centres(DEFAULT_SPANS)
     np.testing.assert_allclose(psmc.centres, centres)
     np.testing.assert_allclose(psmc.widths, widths)
+    # the policy's key and output scale are its initial weights
+    np.testing.assert_array_equal(built["policy"].weights, js.controllers.policy(
+        CAR, key=jax.random.PRNGKey(0), output_scale=0.01).weights)
+    assert built["policy"].model is CAR
 
 
 def test_each_built_in_kind_is_its_factory_built_for_the_car():
@@ -94,7 +99,8 @@ def test_each_built_in_kind_is_its_factory_built_for_the_car():
 
 @pytest.mark.parametrize("call, error, match", [
     (lambda: make("skyhok", CAR), ValueError,
-     r"kind = 'skyhok'; allowed: 'passive', 'skyhook', 'lqr', 'psmc', or an import path 'package\.module:factory'"),
+     r"kind = 'skyhok'; allowed: 'passive', 'skyhook', 'lqr', 'psmc', 'policy', or an import path "
+     r"'package\.module:factory'"),
     (lambda: make(3, CAR), TypeError, r"kind = 3 must be a string"),
     (lambda: make("passive", CAR, c_sky=1.0), ValueError, r"passive option 'c_sky' is unknown; allowed: none"),
     (lambda: make("skyhook", CAR, gain=1.0), ValueError,

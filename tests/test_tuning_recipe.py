@@ -80,7 +80,7 @@ def test_recipe_kind_is_family_and_may_be_an_import_path(tmp_path):
                            r":3: tune\.family: 'skyhook' differs from kind = 'lqr'"),
                           (("family = 'skyhook'\n", ""), r"tune: missing required key 'kind'"),
                           (("family = 'skyhook'", "kind = 'sky'"),
-                           r":3: tune\.kind: 'sky'; allowed: passive, skyhook, lqr, psmc, or an import path"),
+                           r":3: tune\.kind: 'sky'; allowed: passive, skyhook, lqr, psmc, policy, or an import path"),
                           (("family = 'skyhook'", "kind = 'no_such_module:f'"),
                            r":3: tune\.kind: kind = 'no_such_module:f': no module 'no_such_module' in .* or on sys\.path")):
         with pytest.raises(ConfigError, match=match):

@@ -9,8 +9,9 @@ from .base import Controller, Designed, Observation, check_controller, designed,
 from .lqr import LQR, lqr
 from .make import BUILT_IN, is_import_path, make
 from .passive import Passive, passive
+from .policy import Policy, policy
 from .psmc import PSMC, PSMCState, psmc
 from .skyhook import Skyhook, skyhook
 
 __all__ = ["Controller", "param", "static", "check_controller", "make", "BUILT_IN", "is_import_path", "Observation",
-           "Designed", "designed", "LQR", "lqr", "Passive", "passive", "PSMC", "PSMCState", "psmc", "Skyhook", "skyhook"]
+           "Designed", "designed", "LQR", "lqr", "Passive", "passive", "Policy", "policy", "PSMC", "PSMCState", "psmc", "Skyhook", "skyhook"]

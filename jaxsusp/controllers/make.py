@@ -32,7 +32,7 @@ from .base import Controller, check_model
 __all__ = ["make", "BUILT_IN", "is_import_path", "resolve", "factory_source"]
 
 #: the built-in kinds, in the order the errors list them
-BUILT_IN = ("passive", "skyhook", "lqr", "psmc")
+BUILT_IN = ("passive", "skyhook", "lqr", "psmc", "policy")
 
 _IMPORT_PATH = re.compile(r"^[A-Za-z_]\w*(\.[A-Za-z_]\w*)*:[A-Za-z_]\w*(\.[A-Za-z_]\w*)*$")
 _FORM = "an import path 'package.module:factory' to a factory called as factory(car, **options)"
@@ -183,6 +183,7 @@ def make(kind: str, car: VehicleParams | None, *, base_dir=None, **options) -> C
     * ``"skyhook"``: :func:`~jaxsusp.controllers.skyhook` with ``model = car`` unless given;
     * ``"lqr"``: ``lqr(car, **options)`` (:func:`~jaxsusp.controllers.lqr`);
     * ``"psmc"``: ``psmc(car, **options)`` (:func:`~jaxsusp.controllers.psmc`);
+    * ``"policy"``: ``policy(car, **options)`` (:func:`~jaxsusp.controllers.policy`, an untrained network);
 
     and an import path ``"package.module:factory"``: ``factory(car, **options)``, looked up in
     ``base_dir`` and then on ``sys.path`` (the module docstring says how). The options' defaults
@@ -206,7 +207,7 @@ def make(kind: str, car: VehicleParams | None, *, base_dir=None, **options) -> C
         not a :class:`~jaxsusp.controllers.Controller`; a user factory's own ``TypeError`` for an
         option it does not take propagates as it is (it names the option).
     """
-    from . import lqr, passive, psmc, skyhook
+    from . import lqr, passive, policy, psmc, skyhook
 
     if not isinstance(kind, str):
         raise TypeError(f"kind = {kind!r} must be a string; allowed: {', '.join(map(repr, BUILT_IN))}, or {_FORM}")
@@ -222,6 +223,9 @@ def make(kind: str, car: VehicleParams | None, *, base_dir=None, **options) -> C
         return lqr(car, **options)
     if kind == "psmc":          # psmc() names an unknown option itself, with the allowed ones
         return psmc(car, **options)
+    if kind == "policy":
+        _check_options(kind, options, _keywords(policy, 1))
+        return policy(car, **options)
     factory = resolve(kind, base_dir)
     controller = factory(car, **options)
     if not isinstance(controller, Controller):

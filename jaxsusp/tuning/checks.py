@@ -12,7 +12,7 @@ from .. import config, limits, road
 from ..integrate import check_count, time_grid_problem
 from ..params import VehicleParams
 from .problem import FAMILIES, LossWeights, TuningProblem, is_kind, parameter_value, tunable_names, variant_cells
-from .transforms import UNCONSTRAINED
+from .transforms import IDENTITY, UNCONSTRAINED
 
 __all__ = ["check_start", "check_weights", "fraction", "finite_numbers", "check_problem", "memory_estimate",
            "work_estimate", "steps_per_road", "check_problem_memory", "check_run_length"]
@@ -41,7 +41,7 @@ def check_start(names, vehicle, controller) -> None:
         p0 = np.asarray(parameter_value((vehicle, controller), n), float)
         if not np.all(np.isfinite(p0)):
             raise ValueError(f"{n} = {_fmt(p0)} starts non-finite; allowed: a finite start")
-        if n.rsplit(".", 1)[-1] in UNCONSTRAINED:
+        if n.rsplit(".", 1)[-1] in UNCONSTRAINED | IDENTITY:
             continue
         if n == "vehicle.c1":
             c2 = np.asarray(vehicle.c2, float)

@@ -32,13 +32,14 @@ __all__ = ["COMFORT_METRICS", "FAMILIES", "TUNABLE", "VEHICLE_TUNABLE", "TuningE
 #: the comfort axes of the loss and the ISO 2631 weighted metric of each
 COMFORT_METRICS = (("heave", "heave_acc_wk_rms"), ("pitch", "pitch_acc_we_rms"), ("roll", "roll_acc_we_rms"))
 #: the controller families that can be tuned
-FAMILIES = ("passive", "skyhook", "lqr", "psmc")
+FAMILIES = ("passive", "skyhook", "lqr", "psmc", "policy")
 #: tunable names per family (``vehicle.<field>`` tunes the passive car itself)
 TUNABLE = {
     "passive": ("vehicle.c1", "vehicle.c2", "vehicle.c3", "vehicle.ks", "vehicle.arb_front", "vehicle.arb_rear"),
     "skyhook": ("c_sky", "vehicle.c1"),
     "lqr": ("w_acc", "w_defl", "w_tyre", "w_force"),
     "psmc": ("k1", "k0", "T", "Q", "R", "eta", "eps", "rate", "centres", "widths", "ref_hz", "groundhook"),
+    "policy": ("weights",),
 }
 #: the plant's tunable fields beside a user's controller (an import-path kind)
 VEHICLE_TUNABLE = ("vehicle.c1", "vehicle.c2", "vehicle.c3", "vehicle.ks")

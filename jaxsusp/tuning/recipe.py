@@ -35,6 +35,12 @@ def _kind(v) -> str | None:
             f"factory(car, **options)")
 
 
+def _widths(v) -> str | None:
+    """None for a non-empty list of integers >= 1 (a network's hidden layers), else the error."""
+    ok = v and all(isinstance(h, int) and not isinstance(h, bool) and h >= 1 for h in v)
+    return None if ok else f"{v!r}; allowed: one or more integer widths >= 1, e.g. [32, 32]"
+
+
 _RECIPE = Spec({
     "name": Field((str,), "recipe name", default="tune"),
     "kind": Field((str,), "controller kind: a family or a user's import path", check=_kind),
@@ -105,6 +111,11 @@ _CONTROLLER = {
                   "stats_after": Field((float,), "start of the sigma statistics [s]", check=config.nonnegative),
                   "model_actuator_tau": Field((float,), "actuator lag the prediction assumes [s] (default: the "
                                               "[vehicle] table's; 0: the article's law)", check=config.nonnegative)}),
+    "policy": Spec({"key": Field((int,), "seed of the initial weights",
+                                 check=lambda v: None if v >= 0 else f"{v} must be >= 0"),
+                    "hidden": Field((list,), "hidden layers' widths", check=_widths),
+                    "u_max": Field((float,), "actuator force limit [N]", check=config.positive),
+                    "output_scale": Field((float,), "initial output layer relative to LeCun's", check=config.positive)}),
 }
 
 

@@ -2,7 +2,8 @@
 
 A positive parameter is ``p = p0 softplus(r + c)`` (``r = 0`` at the start, ``softplus(c) = 1``),
 so every parameter moves on a relative scale and stays positive; unconstrained ones (fuzzy centres)
-are ``p = p0 + s r`` with ``s`` the largest magnitude of ``p0``. The damper pair keeps
+are ``p = p0 + s r`` with ``s`` the largest magnitude of ``p0``; a network's weights are tuned as they
+are, ``p = p0 + r`` (Adam's steps in the weights' own units). The damper pair keeps
 :meth:`VehicleParams.validate`'s ``c2 <= c1`` for every ``r``: ``c1 = c2 + (c1_0 - c2_0) softplus(r + c)``
 (above c2, tuned or not), and ``c2`` alone below the fixed c1 as ``c1 sigmoid(r + logit(c2_0 / (c1 - c2_0)))``.
 """
@@ -17,12 +18,14 @@ import jax.numpy as jnp
 
 from .problem import TuningError, TuningProblem, parameter_value
 
-__all__ = ["C0", "UNCONSTRAINED", "initial_raw", "apply", "checked_apply"]
+__all__ = ["C0", "UNCONSTRAINED", "IDENTITY", "initial_raw", "apply", "checked_apply"]
 
 #: the offset ``c`` with ``softplus(c) = 1``: a raw variable of 0 is the start
 C0 = math.log(math.e - 1.0)
 #: parameters that may take any sign (tuned additively, on the scale of their span)
 UNCONSTRAINED = {"centres"}
+#: parameters tuned as they are, ``p = p0 + r``: a network's weights (any sign, their own scale)
+IDENTITY = {"weights"}
 
 
 def initial_raw(problem: TuningProblem) -> dict:
@@ -53,6 +56,8 @@ def _transformed(name: str, raw: dict, vehicle, ctrl):
         c2_0 = jnp.asarray(vehicle.c2)
         c2 = _transformed("vehicle.c2", raw, vehicle, ctrl) if "vehicle.c2" in raw else c2_0
         return c2 + (p0 - c2_0) * jax.nn.softplus(r + C0)
+    if name.rsplit(".", 1)[-1] in IDENTITY:
+        return p0 + r
     if name.rsplit(".", 1)[-1] in UNCONSTRAINED:
         return p0 + _span(p0) * r
     return p0 * jax.nn.softplus(r + C0)

@@ -18,7 +18,7 @@ from .transforms import apply
 __all__ = ["start_configuration", "load_tuned"]
 
 _CLASSES = {c.__name__: c for c in (VehicleParams, controllers.Skyhook, controllers.LQR, controllers.PSMC,
-                                    controllers.Passive)}
+                                    controllers.Passive, controllers.Policy)}
 
 
 def _to_plain(x):
@@ -55,7 +55,7 @@ def _from_plain(d: dict, where: str = ""):
         if isinstance(v, dict):
             kw[f.name] = _from_plain(v, key)
         elif f.metadata.get("static", False) or v is None:
-            kw[f.name] = v
+            kw[f.name] = tuple(v) if isinstance(v, list) else v    # a static tuple (hashable) reads back as a list
         else:
             kw[f.name] = _json_array(v, key)
     try:
