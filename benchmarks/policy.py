@@ -123,7 +123,7 @@ def main(argv=None):
         ratio = r["gradient"] / r["forward"]
         name = f"{r['problem']} {r['precision']} B={r['batch']}"
         run.figure(f"{name}: reverse-mode gradient", r["gradient"], "s", f"forward {name}", r["forward"],
-                   summary=r["problem"] == "policy", problem=r["problem"], n_params=r["n_params"], batch=r["batch"],
+                   summary=True, problem=r["problem"], n_params=r["n_params"], batch=r["batch"],
                    precision=r["precision"], engine=r["engine"], compile_s=r["compile"])
         run.check(f"{name}: finite gradient", 0.0 if r["finite"] else 1.0, 0.0)
         if r["problem"] == "policy":
