@@ -18,7 +18,7 @@ from .transforms import apply
 __all__ = ["start_configuration", "load_tuned"]
 
 _CLASSES = {c.__name__: c for c in (VehicleParams, controllers.Skyhook, controllers.LQR, controllers.PSMC,
-                                    controllers.Passive, controllers.PreviewLQR, controllers.Preview)}
+                                    controllers.Passive, controllers.PreviewLQR, controllers.Preview, controllers.Policy)}
 
 
 def _to_plain(x):
