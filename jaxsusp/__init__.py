@@ -31,8 +31,9 @@ __all__ = ["VehicleParams", "CarState", "Trajectory", "dynamics", "linearize", "
 
 
 def __getattr__(name):
-    if not name.startswith("__"):
-        # the integrator registers VehicleParams.validate's step check (params sits below it)
+    if not name.startswith("_"):
+        # the integrator registers VehicleParams.validate's step check (params sits below it); not for
+        # a private submodule, which `from . import _x` inside the package asks for while importing
         _importlib.import_module(".integrate", __name__)
     if name in _NAMES:
         value = getattr(_importlib.import_module(f".{_NAMES[name]}", __name__), name)
