@@ -151,6 +151,52 @@ def static(default: Any = dataclasses.MISSING, *, doc: str = "", **kw):
     return dataclasses.field(default=default, metadata={"static": True, "doc": doc}, **kw)
 
 
+class _NodeData:
+    """A pytree node's static data: its class and its static fields' values, equal only for the same class;
+    it prints as the values alone (so a treedef's text, which checkpoint digests hash, names no module)."""
+
+    __slots__ = ("cls", "values")
+
+    def __init__(self, cls, values: tuple):
+        self.cls, self.values = cls, values
+
+    def __eq__(self, other):
+        return type(other) is _NodeData and self.cls is other.cls and self.values == other.values
+
+    def __hash__(self):
+        return hash((self.cls, self.values))
+
+    def __repr__(self):
+        return repr(self.values)
+
+
+def _register(c, data: tuple, meta: tuple) -> None:
+    """Registers the frozen dataclass ``c`` as a pytree: the ``data`` fields are children; the class and the
+    ``meta`` fields' values are the node's static data.
+
+    The class is in the static data because JAX's treedefs of two dataclasses registered by
+    ``register_dataclass`` with equal static values compare equal even when their classes differ, and a
+    compiled program of one (a built-in controller) could then be reused for the other (its subclass).
+    """
+    keys = tuple(jax.tree_util.GetAttrKey(n) for n in data)
+
+    def flatten_with_keys(x):
+        return [(k, getattr(x, n)) for k, n in zip(keys, data)], _NodeData(c, tuple(getattr(x, n) for n in meta))
+
+    def flatten(x):
+        return [getattr(x, n) for n in data], _NodeData(c, tuple(getattr(x, n) for n in meta))
+
+    def unflatten(aux, children):
+        obj = object.__new__(c)        # no __init__: the leaves may be tracers or JAX's placeholders
+        for n, v in zip(data, children):
+            object.__setattr__(obj, n, v)
+        for n, v in zip(meta, aux.values):
+            object.__setattr__(obj, n, v)
+        return obj
+
+    jax.tree_util.register_pytree_with_keys(c, flatten_with_keys, unflatten, flatten)
+
+
 def pytree_dataclass(cls=None, /):
     """Make ``cls`` a frozen dataclass registered as a pytree (array fields are children).
 
@@ -171,7 +217,7 @@ def pytree_dataclass(cls=None, /):
         fields = dataclasses.fields(c)
         data = tuple(f.name for f in fields if not f.metadata.get("static", False))
         meta = tuple(f.name for f in fields if f.metadata.get("static", False))
-        jax.tree_util.register_dataclass(c, data_fields=list(data), meta_fields=list(meta))
+        _register(c, data, meta)
         if not hasattr(c, "replace"):          # a Controller subclass has the base class's
             def replace(self, **changes):
                 """Return a copy with the given fields replaced (the instance itself is immutable)."""

@@ -1,5 +1,6 @@
 """The before/after table of a tuning run."""
 
+import numpy as np
 import pytest
 
 from jaxsusp import tune
@@ -41,3 +42,7 @@ def test_the_parameters_table_has_each_tuned_scalar_before_and_after_with_its_un
     assert names[:3] == ["k1[0]", "k1[1]", "k1[2]"] and names[3] == "centres[0][0][0]" and names[-1] == "centres[2][1][4]"
     assert len(names) == 3 + 30 and [r["after"] for r in rows[:3]] == [8.0, 8.0, 8.0] and rows[0]["unit"] == "1/s"
     assert names == tune.parameter_columns({"k1": psmc.k1, "centres": psmc.centres})
+    # a parameter of many scalars is one row: the RMS of its values before and after
+    rows = tune.parameter_rows(("k1", "centres"), (car, psmc), (car, psmc.replace(k1=2 * psmc.k1)), max_scalars=8)
+    assert [r["parameter"] for r in rows] == ["k1[0]", "k1[1]", "k1[2]", "centres (RMS of 30)"]
+    np.testing.assert_allclose(rows[-1]["before"], np.sqrt(np.mean(np.square(np.asarray(psmc.centres)))))

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
+
 from .. import io
 from .._repr import unit_of
 from .problem import flat_values
@@ -107,13 +109,16 @@ def parameter_unit(pair, name: str) -> str:
     return unit_of(f.metadata.get("doc", "")) if f is not None else ""
 
 
-def parameter_rows(names, before, after) -> list[dict]:
+def parameter_rows(names, before, after, *, max_scalars: int = 64) -> list[dict]:
     """The rows of parameters.md: ``parameter, before, after, unit``, one per tuned scalar.
 
     Args:
         names: the tuned parameters.
         before: the start ``(vehicle, controller)``.
         after: the tuned ``(vehicle, controller)``.
+        max_scalars: a parameter with more scalars (a policy's weights) is one row, ``name (RMS of N)``,
+            its before and after the root mean square of its scalars (history.csv and
+            tuned_parameters.json keep every value).
 
     Returns:
         One dict per scalar, named as history.csv's columns (:func:`~jaxsusp.tuning.problem.flat_names`).
@@ -122,6 +127,10 @@ def parameter_rows(names, before, after) -> list[dict]:
     for n in names:
         unit = parameter_unit(before, n)
         b, a = flat_values(before, (n,)), flat_values(after, (n,))
+        if len(b) > max_scalars:
+            rms = lambda d: float(np.sqrt(np.mean(np.square(list(d.values())))))  # noqa: E731
+            rows.append(dict(parameter=f"{n} (RMS of {len(b)})", before=rms(b), after=rms(a), unit=unit))
+            continue
         rows += [dict(parameter=c, before=b[c], after=a[c], unit=unit) for c in b]
     return rows
 
