@@ -71,6 +71,7 @@ def _solve_lagged_zoh(law, tau, q_fn, t):
     return np.array(xs), np.array(accs), np.array(forces)
 
 
+@pytest.mark.slow
 def test_lagged_skyhook_matches_solve_ivp_of_the_augmented_ode():
     tau = 0.015
     t = np.arange(1001) * DT

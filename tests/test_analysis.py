@@ -37,6 +37,7 @@ def test_passive_poles_are_the_linear_model_eigenvalues():
     _match(slow.s, poles.s, rtol=1e-9)
 
 
+@pytest.mark.slow
 def test_lqr_poles_approach_the_continuous_closed_loop():
     """u = -K_x x on a flat road (the road-model states are zero): the continuous poles of A - B K_x;
     at a 0.1 ms control period the sampled loop is within 1 % of them."""

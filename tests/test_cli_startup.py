@@ -72,6 +72,7 @@ print(jax.config.jax_compilation_cache_dir)
 """
 
 
+@pytest.mark.slow
 def test_a_command_keeps_its_compiled_programs_in_the_user_cache(tmp_path):
     r = _python(_COMPILE, env=_env(tmp_path))
     assert r.returncode == 0, r.stderr

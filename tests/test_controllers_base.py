@@ -122,6 +122,7 @@ def _one_period(c, obs):
     return jax.jit(lambda c, o: c.update(c.init(o), o))(ready, obs)
 
 
+@pytest.mark.slow
 def test_a_per_corner_gain_of_shape_4_is_one_car_and_leading_axes_are_cars():
     q = _q(1, n=101)[0]
     one = HybridHook(c_sky=jnp.array([1e3, 2e3, 3e3, 4e3]))

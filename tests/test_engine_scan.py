@@ -61,6 +61,7 @@ def test_full_model_converges():
     assert order > 1.0, (order, err)
 
 
+@pytest.mark.slow
 def test_energy_conserved_without_damping():
     undamped = CAR.replace(c1=jnp.asarray(0.0), c2=jnp.asarray(0.0), c3=jnp.asarray(0.0))
     x0 = jnp.zeros(14).at[0].set(0.03).at[1].set(0.01).at[2].set(-0.01).at[4].set(0.01).at[12].set(0.3)
@@ -92,6 +93,7 @@ def test_energy_never_increases_with_damping():
     assert np.all(np.diff(E) <= 1e-9 * E[0]), np.max(np.diff(E))
 
 
+@pytest.mark.slow
 def test_control_period_zero_order_hold():
     q = bump_left(1001, 1e-3)
     tr = js.simulate(CAR, js.controllers.skyhook(3000.0), q, 1e-3, control_dt=5e-3)

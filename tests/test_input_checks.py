@@ -187,6 +187,7 @@ def test_road_keys_of_both_kinds_still_pass():
     assert a.shape == (201, 4) and b.shape == (2, 201, 4)
 
 
+@pytest.mark.slow
 def test_summary_names_swapped_or_wrong_arguments():
     traj = js.simulate(CAR, controllers.passive(), np.zeros((101, 4)), 1e-3)
     with pytest.raises(TypeError, match=r"\btraj\b"):

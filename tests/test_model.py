@@ -84,6 +84,7 @@ def test_symmetric_state_gives_no_roll_acceleration():
     assert abs(float(dx[9])) < 1e-12
 
 
+@pytest.mark.slow
 def test_gradients_finite_at_rest():
     z14, z4 = jnp.zeros(14), jnp.zeros(4)
     g = jax.grad(lambda p: jnp.sum(js.dynamics(p, z14, z4, z4 + 0.01) ** 2))(CAR)
@@ -150,6 +151,7 @@ def test_anti_roll_bars_are_roll_only_and_their_roll_stiffness_adds():
     np.testing.assert_allclose(f[np.argmin(np.abs(f - f_roll))], f_roll, rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_anti_roll_bars_change_nothing_in_heave_and_pitch():
     """Left and right road inputs equal and a symmetric start: the bars are never twisted, the runs
     with and without them are the same (and on a road that rolls the car they are not). One batch:
@@ -168,6 +170,7 @@ def test_anti_roll_bars_change_nothing_in_heave_and_pitch():
     assert np.max(np.abs(x[3, :, 2] - x[2, :, 2])) > 1e-4               # the bars act on roll
 
 
+@pytest.mark.slow
 def test_one_sided_tyre_force_is_linear_in_contact_and_the_preload_in_flight():
     one_sided = CAR.replace(tyre_liftoff=True)
     S = one_sided.static_wheel_load()                   # (4,) [N]

@@ -20,6 +20,7 @@ def test_threads_setting_is_checked(monkeypatch):
         native.cpu_threads()
 
 
+@pytest.mark.slow
 def test_without_a_compiler_auto_falls_back_with_a_warning(monkeypatch, tmp_path):
     monkeypatch.setenv("CXX", str(tmp_path / "no-such-compiler"))
     native.available.cache_clear()

@@ -104,6 +104,7 @@ def test_a_car_does_not_depend_on_batch_position_or_threads(monkeypatch):
         np.testing.assert_array_equal(np.asarray(part[k]), w[pick], err_msg=k)
 
 
+@pytest.mark.slow
 def test_diverged_car_flagged_at_the_same_step():
     q = roads(3, 1.0)
     q = q.at[1, 400:, :].set(50.0)           # a 50 m step under one car: the deflection limit trips
@@ -113,6 +114,7 @@ def test_diverged_car_flagged_at_the_same_step():
     assert np.isnan(np.asarray(b["heave_acc_rms"])[1]) and np.all(np.isfinite(np.asarray(b["heave_acc_rms"])[[0, 2]]))
 
 
+@pytest.mark.slow
 def test_jit_and_vmap_pass_through():
     q = roads(4, 0.5, dtype=jnp.float32)
     ref = js.simulate_metrics(CAR, PASSIVE, q, DT, engine="native")

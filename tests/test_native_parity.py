@@ -81,6 +81,7 @@ def test_every_leaf_of_the_car_and_the_controller_reaches_the_kernel(kind):
     assert moved[1:].sum() >= len(jax.tree_util.tree_leaves(CAR)) + (kind != "passive")
 
 
+@pytest.mark.slow
 def test_a_field_the_kernel_does_not_declare_runs_on_xla_and_native_names_it(monkeypatch):
     q = roads(1, 0.1)[0]
     psmc = js.controllers.psmc(CAR)

@@ -121,6 +121,7 @@ def test_psmc_gain_is_the_stationary_point_of_the_predictive_cost():
     np.testing.assert_allclose(jax.grad(J)(u_opt), 0.0, atol=1e-10)
 
 
+@pytest.mark.slow
 def test_design_models_with_anti_roll_bars_predict_with_them():
     """A controller whose model has anti-roll bars uses them: PSMC's nominal model F_hat adds the bars'
     body accelerations G F_bar, so its first command moves by -K G F_bar (no saturation); LQR's design

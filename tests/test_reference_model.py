@@ -159,6 +159,7 @@ def test_numpy_batch_rhs_matches_scalar_rhs():
         np.testing.assert_allclose(got[:, j], ref, rtol=1e-12, atol=1e-9)
 
 
+@pytest.mark.slow
 def test_numpy_rk4_agrees_with_solve_ivp_on_bump():
     q_fn = rm.half_sine_bump_left(0.05, 2.0, 10.0, 5.0)
     t_end, dt = 1.6, 1e-4

@@ -6,11 +6,13 @@ import importlib
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import jaxsusp as js
 from engine_cases import CAR, bump_left, rough
 
 
+@pytest.mark.slow
 def test_equivalent_linear_car_rides_like_the_nonlinear_one():
     """Passive car, class C at 20 m/s: the statistically linearised car (at the nonlinear car's own
     RMS suspension velocity) has the nonlinear car's RMS heave and tyre load within 3 %; the plain
@@ -29,6 +31,7 @@ def test_equivalent_linear_car_rides_like_the_nonlinear_one():
     assert np.mean(lin["heave_acc_rms"]) < 0.92 * np.mean(ref["heave_acc_rms"])
 
 
+@pytest.mark.slow
 def test_jit_matches_eager_and_same_input_same_result():
     q = rough(jax.random.PRNGKey(3), 301)
     f = jax.jit(lambda q: js.simulate(CAR, js.controllers.skyhook(3000.0, ideal=True), q, 1e-3).x)
@@ -37,6 +40,7 @@ def test_jit_matches_eager_and_same_input_same_result():
     np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-15)
 
 
+@pytest.mark.slow
 def test_float32_and_float64_both_run():
     q = bump_left(1001, 1e-3)
     t64 = js.simulate(CAR, js.controllers.skyhook(3000.0), q, 1e-3)

@@ -113,6 +113,7 @@ def test_warmup_leaving_no_sample_says_so():
         js.metrics.summary(types.SimpleNamespace(t=np.zeros(1001), dt=1e-3), CAR, warmup=0.9999)
 
 
+@pytest.mark.slow
 def test_offline_summary_flags_divergence_as_the_streaming_metrics_do():
     """A 1.5 m step drives the suspension past DIVERGENCE_DEFLECTION: metrics.summary flags the
     element and NaNs its statistics, at the same step as simulate_metrics; the other is untouched."""

@@ -328,6 +328,7 @@ def test_killed_sweep_resumes_to_identical_results(tmp_path):
             assert np.all(a[name] == b[name]), name
 
 
+@pytest.mark.slow
 def test_diverged_elements_are_flagged_and_excluded(tmp_path):
     # Gd(n0) = 5 m^3: a road no car survives (deflections beyond a metre)
     path = write(tmp_path, classes='["C", 5.0]', n=2)
@@ -484,6 +485,7 @@ def test_passive_car_is_simulated_once_for_every_actuator_lag(tmp_path, monkeypa
         sweep.run_sweep(path, out, chunk_size=4, progress=False)
 
 
+@pytest.mark.slow
 def test_passive_car_is_the_same_at_every_actuator_lag():
     """What the copies rest on: the passive car's metrics do not depend on actuator_tau, bitwise
     (compared at the same batch positions: the vector code's rounding differs between positions,
@@ -539,6 +541,7 @@ def test_resumed_progress_rate_counts_only_new_work(tmp_path, monkeypatch, capsy
     assert "8/8" in last and "7 done before" in last and "resumed" not in last
 
 
+@pytest.mark.slow
 def test_float64_sweep_needs_x64(tmp_path):
     # in a fresh interpreter with JAX's default 32-bit mode: turning x64 off and on again inside
     # the test process would change global state under every later test
@@ -553,6 +556,7 @@ def test_float64_sweep_needs_x64(tmp_path):
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.slow
 def test_save_traces(tmp_path):
     path = write(tmp_path, n=2, duration=1.0)
     out = str(tmp_path / "o")

@@ -135,6 +135,7 @@ def test_figures(out):
     assert sp.metric_unit("roll_acc_band_10_20_rms") == "rad/s^2" and sp.metric_unit("x") is None
 
 
+@pytest.mark.slow
 def test_plot_sweep_writes_pngs(out):
     paths = sp.plot_sweep(out)
     names = sorted(os.path.basename(p) for p in paths)

@@ -67,6 +67,7 @@ def test_checkpoint_resumes_exactly(tmp_path):
     assert (tmp_path / "part" / "history.csv").read_bytes() == (tmp_path / "full" / "history.csv").read_bytes()
 
 
+@pytest.mark.slow
 def test_the_mode_auto_chose_is_recorded_and_reused_on_resume(tmp_path, monkeypatch):
     def choose(self, raw, stream, scale):     # the timing's outcome, fixed (no forward-mode compile)
         self.timings, self.skipped = {"reverse": 1.0, "forward": 2.0}, None

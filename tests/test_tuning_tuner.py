@@ -9,6 +9,7 @@ from tuning_helpers import small
 from errors import raises_naming
 
 
+@pytest.mark.slow
 def test_nan_gradient_stops_with_the_step_named():
     p = small("skyhook", ("c_sky",), duration=2.0, warmup=0.5, batch=4, speeds=(20.0,), checkpoint_every=200)
     tuner = tune.Tuner(p)
