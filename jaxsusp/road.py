@@ -1146,15 +1146,9 @@ class ISO8608Stream:
         if ahead:
             return self._chunk_ahead(state, start, length, ahead)
         dtype = state["last"].dtype
-        a, b, ds = self.ou_coefficients(dtype)
-        xi = jax.vmap(lambda k: track_noise(k, start, length, self.n_tracks, dtype), out_axes=-1)(
-            jax.random.wrap_key_data(jnp.moveaxis(self.keys, -1, 0)))        # (length, n, B)
-
-        def ou(s, x):
-            s = a * s + b * x
-            return s, s
-
-        last, new = jax.lax.scan(ou, state["last"], xi)                     # (length, n, B)
+        ds = self.ou_coefficients(dtype)[2]
+        new = self._draw(state["last"], start, length)                      # (length, n, B)
+        last = new[-1] if length else state["last"]
         tracks = jnp.concatenate([state["last"][None], new], axis=0)         # samples start..end
         if self.layout == "independent":
             return tracks, dict(last=last)

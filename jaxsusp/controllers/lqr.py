@@ -36,7 +36,7 @@ from ..model import actuator_force, car_matrices, linearize
 from ..params import VehicleParams
 from .base import Controller, Observation, check_model, check_positive, per_car, real_array, with_model_lag, param
 
-__all__ = ["LQR", "lqr", "solve_care", "lqr_gain"]
+__all__ = ["LQR", "lqr", "solve_care", "lqr_gain", "check_weights"]
 
 
 def solve_care(A, B, Q, R, N=None, iterations: int = 30):
@@ -191,13 +191,22 @@ class LQR(Controller):
 
     def validate(self):
         """Check the concrete parameters; returns ``self`` (see :meth:`Controller.validate`)."""
-        for name in ("w_acc", "w_defl", "w_tyre"):
-            check_positive("lqr", name, getattr(self, name), allow_zero=True)
-        for name in ("w_force", "travel", "force_scale", "speed", "f0"):
-            check_positive("lqr", name, getattr(self, name))
-        check_positive("lqr", "u_max", self.u_max, allow_none=True)
+        check_weights(self)
         self.model.validate()
         return self
+
+
+def check_weights(c) -> None:
+    """Check the concrete LQR weights, scales and force limit of ``c`` (an LQR or a preview LQR), by ``c.name``.
+
+    Raises:
+      ValueError: a weight below 0, a scale or ``u_max`` not above 0, naming it.
+    """
+    for name in ("w_acc", "w_defl", "w_tyre"):
+        check_positive(c.name, name, getattr(c, name), allow_zero=True)
+    for name in ("w_force", "travel", "force_scale", "speed", "f0"):
+        check_positive(c.name, name, getattr(c, name))
+    check_positive(c.name, "u_max", c.u_max, allow_none=True)
 
 
 def lqr(params: VehicleParams | None = None, *, heave=1.0, pitch=1.0, roll=1.0, susp_defl=1.0,

@@ -45,6 +45,7 @@ from ..model import actuator_force, car_matrices, linearize
 from ..params import VehicleParams
 from .base import (Controller, Observation, Preview, check_flag, check_model, check_positive, param, per_car,
                    real_array, static, with_model_lag)
+from .lqr import check_weights
 
 __all__ = ["PreviewLQR", "preview_lqr", "solve_dare", "discretise", "design_model", "preview_gains",
            "preview_horizons"]
@@ -336,11 +337,7 @@ class PreviewLQR(Controller):
 
     def validate(self):
         """Check the concrete parameters; returns ``self`` (see :meth:`Controller.validate`)."""
-        for name in ("w_acc", "w_defl", "w_tyre"):
-            check_positive("preview_lqr", name, getattr(self, name), allow_zero=True)
-        for name in ("w_force", "travel", "force_scale", "speed", "f0"):
-            check_positive("preview_lqr", name, getattr(self, name))
-        check_positive("preview_lqr", "u_max", self.u_max, allow_none=True)
+        check_weights(self)
         check_positive("preview_lqr", "dt", self.dt)
         self.model.validate()
         return self
