@@ -11,6 +11,7 @@ import jaxsusp as js
 import reference_model as ref
 from jaxsusp._tree import event_ndims, to_batch_last
 from jaxsusp.controllers import Controller, param
+from jaxsusp.controllers.lqr import lqr_gain
 from errors import raises_naming
 
 CAR = js.VehicleParams.paper()
@@ -91,7 +92,8 @@ def test_lagged_skyhook_matches_solve_ivp_of_the_augmented_ode():
 def test_lag_keeps_rk4_fourth_order():
     """A smooth car (no sqrt/abs damper terms), a fixed control period of 2 ms, a piecewise-linear
     road on the coarsest grid (the same ODE on every grid): the force's exact response inside the
-    step keeps the error O(dt^4)."""
+    step keeps the error O(dt^4). The order by Richardson from three steps h, h/2, h/4 (each step is
+    one compiled program): log2 |x(h) - x(h/2)| / |x(h/2) - x(h/4)|."""
     smooth = CAR.replace(c2=jnp.asarray(0.0), c3=jnp.asarray(0.0), actuator_tau=jnp.asarray(0.008))
     ctl = js.controllers.skyhook(4000.0, ideal=True)
     t_end, control_dt = 0.3, 2e-3
@@ -103,11 +105,10 @@ def test_lag_keeps_rk4_fourth_order():
         q = np.stack([np.interp(t, t_c, q_c[:, i]) for i in range(4)], -1)
         return np.asarray(js.simulate(smooth, ctl, q, dt, control_dt=control_dt).x[-1])
 
-    ref_x = final_state(control_dt / 32)
-    dts = np.array([1.0, 0.5, 0.25]) * control_dt / 2
-    err = np.array([np.max(np.abs(final_state(dt) - ref_x)) for dt in dts])
-    order = np.polyfit(np.log(dts), np.log(err), 1)[0]
-    assert abs(order - 4.0) < 0.4, (order, err)
+    x = [final_state(dt) for dt in np.array([1.0, 0.5, 0.25]) * control_dt / 2]
+    d = [np.max(np.abs(x[0] - x[1])), np.max(np.abs(x[1] - x[2]))]
+    order = np.log2(d[0] / d[1])
+    assert abs(order - 4.0) < 0.4, (order, d)
 
 
 @pytest.mark.slow
@@ -119,8 +120,10 @@ def test_gradient_with_respect_to_tau_matches_finite_differences():
         return js.simulate_metrics(CAR.replace(actuator_tau=tau), ctl, q, DT, weighted=False, bands=())["heave_acc_rms"]
 
     tau, h = 0.012, 1e-7     # the loss curves strongly in tau: larger steps (1e-5) are 2e-4 off
-    g = float(jax.grad(loss)(jnp.asarray(tau)))
-    fd = float((loss(jnp.asarray(tau + h)) - loss(jnp.asarray(tau - h))) / (2 * h))
+    # one program: the loss's values at tau +- h (the differences) from the gradient's own program
+    value_and_grad = jax.jit(jax.value_and_grad(loss))
+    g = float(value_and_grad(jnp.asarray(tau))[1])
+    fd = float((value_and_grad(jnp.asarray(tau + h))[0] - value_and_grad(jnp.asarray(tau - h))[0]) / (2 * h))
     assert g != 0.0 and abs(g - fd) < 1e-5 * abs(fd), (g, fd)
 
 
@@ -132,16 +135,23 @@ def test_bad_actuator_tau_is_refused_before_compiling(tau, names):
         js.simulate(CAR.replace(actuator_tau=tau), js.controllers.skyhook(3000.0), np.zeros((11, 4)), DT)
 
 
+@pytest.fixture(scope="module")
+def closed_loop():
+    """The closed-loop tests' roads and passive reference (one road program and one passive program
+    for the three): 4 class C roads of 6 s at 20 m/s, metrics after a 2 s warm-up."""
+    keys = jax.random.split(jax.random.PRNGKey(3), 4)
+    q = jax.vmap(lambda k: js.road.iso8608(k, "C", speed=20.0, duration=6.0, dt=DT, dtype=jnp.float64))(keys)
+    return q, js.simulate_metrics(CAR, js.controllers.passive(), q, DT, warmup=2.0)
+
+
 @pytest.mark.slow
-def test_lag_costs_skyhook_comfort_and_smooths_its_force():
+def test_lag_costs_skyhook_comfort_and_smooths_its_force(closed_loop):
     """Closed loop on the nonlinear car, 4 class C roads at 20 m/s: a 30 ms actuator (5.3 Hz) loses
-    most of add-on Skyhook's gain in heave (measured 0.955 -> 0.998 of passive on 8 roads x 6 s),
-    and its force changes more slowly."""
-    keys = jax.random.split(jax.random.PRNGKey(7), 4)
-    q = jax.vmap(lambda k: js.road.iso8608(k, "C", speed=20.0, duration=5.0, dt=DT, dtype=jnp.float64))(keys)
+    most of add-on Skyhook's gain in heave (measured 0.955 -> 0.998 of passive on 8 roads x 6 s;
+    0.959 -> 1.000 on these 4), and its force changes more slowly."""
+    q, passive = closed_loop
     cars = CAR.replace(actuator_tau=jnp.array([0.0, 0.03])[:, None])        # (2, 1) x 4 roads
-    m = js.simulate_metrics(cars, js.controllers.skyhook(3000.0), q, DT, warmup=1.0)
-    passive = js.simulate_metrics(CAR, js.controllers.passive(), q, DT, warmup=1.0)
+    m = js.simulate_metrics(cars, js.controllers.skyhook(3000.0), q, DT, warmup=2.0)
     heave = np.asarray(m["heave_acc_rms"]).mean(-1) / np.asarray(passive["heave_acc_rms"]).mean()
     rate = np.asarray(m["force_rate_rms"]).mean(-1)
     assert heave[0] < 0.97 and heave[1] > heave[0] + 0.02, heave
@@ -189,25 +199,25 @@ def test_lag_aware_controllers_track_the_delivered_force_exactly(family):
 
 @pytest.mark.slow
 def test_psmc_with_an_ideal_model_actuator_is_the_article_law():
-    """model.actuator_tau = 0 (a = 1, no persisting force) gives the unaware law of tau = None bitwise."""
-    q = ref.half_sine_bump_left(height=0.05, length=2.0, speed=10.0, start=0.2)(np.arange(401) * DT)
-    car = CAR.replace(actuator_tau=jnp.asarray(0.005))
-    none = js.simulate(car, js.controllers.psmc(car, model=car.linear().replace(actuator_tau=None)), q, DT)
+    """model.actuator_tau = 0 (a = 1, no persisting force) gives the unaware law of tau = None bitwise
+    (the problem of the tracking test above: the lag-aware run is the same program as its PSMC's)."""
+    q = ref.half_sine_bump_left(height=0.05, length=2.0, speed=10.0, start=0.2)(np.arange(601) * DT)
+    car = CAR.replace(actuator_tau=jnp.asarray(0.004))
+    none = js.simulate(car, js.controllers.psmc(car, model=car.linear().replace(actuator_tau=None)), q, DT,
+                       control_dt=2 * DT)
     zero = js.simulate(car, js.controllers.psmc(car, model=car.linear().replace(actuator_tau=jnp.asarray(0.0))),
-                       q, DT)
+                       q, DT, control_dt=2 * DT)
     np.testing.assert_array_equal(none.command, zero.command)
     np.testing.assert_array_equal(none.x, zero.x)
 
 
 @pytest.mark.slow
-def test_lag_aware_psmc_rides_better_than_the_article_law_on_slow_actuators():
+def test_lag_aware_psmc_rides_better_than_the_article_law_on_slow_actuators(closed_loop):
     """Closed loop, nonlinear car, 20 ms actuators (8 Hz), 4 class C roads at 20 m/s: the article's law,
     which assumes its command is delivered, rides worse than passive in heave (measured 1.7x on
     16 roads x 8 s); predicting the lag brings it back below passive (0.97) and halves roll."""
-    keys = jax.random.split(jax.random.PRNGKey(3), 4)
-    q = jax.vmap(lambda k: js.road.iso8608(k, "C", speed=20.0, duration=6.0, dt=DT, dtype=jnp.float64))(keys)
+    q, passive = closed_loop
     car = CAR.replace(actuator_tau=jnp.asarray(0.02))
-    passive = js.simulate_metrics(CAR, js.controllers.passive(), q, DT, warmup=2.0)
     unaware = js.controllers.psmc(car, model=car.linear().replace(actuator_tau=None))
     m = {name: js.simulate_metrics(car, c, q, DT, warmup=2.0)
          for name, c in (("unaware", unaware), ("aware", js.controllers.psmc(car)))}
@@ -230,8 +240,10 @@ def test_lag_aware_psmc_gradient_matches_finite_differences():
         return js.simulate_metrics(car, ctl, q, DT)["heave_acc_rms"]
 
     T0, tau0 = jnp.asarray(0.03), jnp.asarray(0.01)
-    g = jax.jit(jax.grad(loss, argnums=(0, 1)))(T0, tau0)
-    f = jax.jit(loss)
+    # one program: the differences' values come from the gradient's own program
+    value_and_grad = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)))
+    g = value_and_grad(T0, tau0)[1]
+    f = lambda *args: value_and_grad(*args)[0]  # noqa: E731
     for i, (h, g_i) in enumerate(((1e-6, g[0]), (1e-7, g[1]))):
         args_p, args_m = [T0, tau0], [T0, tau0]
         args_p[i], args_m[i] = args_p[i] + h, args_m[i] - h
@@ -245,16 +257,21 @@ def _lqr_args(ctl):
     return (ctl.w_acc, ctl.w_defl, ctl.w_tyre, ctl.w_force, ctl.travel, ctl.force_scale, ctl.speed, ctl.f0)
 
 
+#: lqr_gain compiled, as the engine runs it (inside jit(prepare_controller)): one program per design
+#: structure, the ideal (tau None) and the lagged (a tau array), instead of hundreds of eager operations
+_lqr_gain = jax.jit(lqr_gain)
+
+
 @pytest.mark.slow
 def test_lagged_lqr_riccati_matches_scipy():
     import scipy.linalg
 
-    from jaxsusp.controllers.lqr import _design_matrices, _lagged_design, lqr_gain
+    from jaxsusp.controllers.lqr import _design_matrices, _lagged_design
 
     tau = 0.01
     model = CAR.linear().replace(actuator_tau=jnp.asarray(tau))
     ctl = js.controllers.lqr(CAR)
-    K = np.asarray(lqr_gain(model, *_lqr_args(ctl)))
+    K = np.asarray(_lqr_gain(model, *_lqr_args(ctl)))
     assert K.shape == (4, 22)
     # the same problem assembled here from the design matrices and solved by scipy
     A, B, C, D = (np.asarray(m) for m in _design_matrices(CAR.linear(), 20.0, 0.01))
@@ -273,30 +290,26 @@ def test_lagged_lqr_tends_to_the_ideal_design_as_tau_vanishes():
     """Singular perturbation: with U = U_c the 22-state law U_c = -K_x xi - K_U U is the ideal
     U = -(I + K_U)^-1 K_x xi; its distance to the 18-state gain falls like tau (measured 1.3e-1,
     1.3e-2, 1.4e-3 of its largest entry at 1, 0.1, 0.01 ms)."""
-    from jaxsusp.controllers.lqr import lqr_gain
-
     args = _lqr_args(js.controllers.lqr(CAR))
-    K0 = np.asarray(lqr_gain(CAR.linear(), *args))
+    K0 = np.asarray(_lqr_gain(CAR.linear(), *args))
     err = []
     for tau in (1e-4, 1e-5):
-        K = np.asarray(lqr_gain(CAR.linear().replace(actuator_tau=jnp.asarray(tau)), *args))
+        K = np.asarray(_lqr_gain(CAR.linear().replace(actuator_tau=jnp.asarray(tau)), *args))
         err.append(np.abs(np.linalg.solve(np.eye(4) + K[:, 18:], K[:, :18]) - K0).max() / np.abs(K0).max())
     assert err[1] < 3e-3 and 7.0 < err[0] / err[1] < 13.0, err
     # tau = 0 as a number is the ideal design, with no weight on the tracked force
-    K_zero = np.asarray(lqr_gain(CAR.linear().replace(actuator_tau=jnp.asarray(0.0)), *args))
+    K_zero = np.asarray(_lqr_gain(CAR.linear().replace(actuator_tau=jnp.asarray(0.0)), *args))
     np.testing.assert_array_equal(K_zero[:, :18], K0)
     np.testing.assert_array_equal(K_zero[:, 18:], 0.0)
 
 
 @pytest.mark.slow
-def test_lag_aware_lqr_keeps_more_of_its_gain_on_slow_actuators():
+def test_lag_aware_lqr_keeps_more_of_its_gain_on_slow_actuators(closed_loop):
     """Closed loop, nonlinear car, 40 ms actuators (4 Hz), 4 class C roads at 20 m/s: the design for
     ideal actuators keeps little of its roll gain (measured 0.72 of passive on 16 roads x 8 s), the
     22-state design most of it (0.56), at about the same tyre load."""
-    keys = jax.random.split(jax.random.PRNGKey(5), 4)
-    q = jax.vmap(lambda k: js.road.iso8608(k, "C", speed=20.0, duration=6.0, dt=DT, dtype=jnp.float64))(keys)
+    q, passive = closed_loop
     car = CAR.replace(actuator_tau=jnp.asarray(0.04))
-    passive = js.simulate_metrics(CAR, js.controllers.passive(), q, DT, warmup=2.0)
     m = {name: js.simulate_metrics(car, c, q, DT, warmup=2.0) for name, c in
          (("ideal design", js.controllers.lqr(car, model_actuator_tau=None)), ("aware", js.controllers.lqr(car)))}
     ratio = {name: {k: float(np.mean(m[name][k]) / np.mean(passive[k]))

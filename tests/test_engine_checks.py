@@ -29,7 +29,13 @@ def test_time_grid_problem_is_the_one_check_of_every_entry_point(args, expected)
     assert time_grid_problem(*args) == expected
 
 
-def test_every_entry_point_refuses_the_same_warmup_with_the_same_words(tmp_path):
+@pytest.fixture(scope="module")
+def flat_trajectory():
+    """The passive car on a flat road of 1 s (one program for the summary checks)."""
+    return js.simulate(CAR, PASSIVE, jnp.zeros((1001, 4)), 1e-3)
+
+
+def test_every_entry_point_refuses_the_same_warmup_with_the_same_words(tmp_path, flat_trajectory):
     """simulate_metrics, metrics.summary, the sweep file, the tuning problem and the reproduce
     config all say the same thing about a warm-up that leaves nothing to measure."""
     from jaxsusp import tune
@@ -39,9 +45,8 @@ def test_every_entry_point_refuses_the_same_warmup_with_the_same_words(tmp_path)
     q = jnp.zeros((1001, 4))
     with raises_naming(ValueError, name, words):
         js.simulate_metrics(CAR, js.controllers.passive(), q, 1e-3, warmup=1.0)
-    tr = js.simulate(CAR, js.controllers.passive(), q, 1e-3)
     with raises_naming(ValueError, name, words):
-        js.metrics.summary(tr, CAR, warmup=1.0)
+        js.metrics.summary(flat_trajectory, CAR, warmup=1.0)
     with raises_naming(ValueError, name, words):
         ReproduceConfig(duration=1.0, warmup=1.0).validate()
     with raises_naming(ValueError, name, words):
@@ -95,10 +100,9 @@ def test_bad_options_are_refused_with_the_allowed_range(kwargs, names):
             js.simulate(CAR, PASSIVE, Q11, 1e-3, **kwargs)
 
 
-def test_warmup_nan_in_summary_is_refused_like_in_simulate_metrics():
-    tr = js.simulate(CAR, PASSIVE, Q11, 1e-3)
+def test_warmup_nan_in_summary_is_refused_like_in_simulate_metrics(flat_trajectory):
     with raises_naming(ValueError, "warmup", "nan"):
-        js.metrics.summary(tr, CAR, warmup=float("nan"))
+        js.metrics.summary(flat_trajectory, CAR, warmup=float("nan"))
 
 
 @pytest.mark.slow

@@ -16,6 +16,13 @@ CAR = js.VehicleParams.paper()
 BARS = CAR.replace(arb_front=jnp.asarray(20000.0), arb_rear=jnp.asarray(8000.0))
 
 
+# the model's functions compiled once (a program per car structure; the paper car and BARS share
+# theirs), instead of hundreds of eager operations: for the oracle checks below, not for validation
+_dynamics = jax.jit(js.dynamics)
+_linearize = jax.jit(js.linearize)
+_tyre_force = jax.jit(js.model.tyre_force)
+
+
 def random_point(seed, scale=1.0):
     rng = np.random.default_rng(seed)
     x = rng.normal(size=14) * np.r_[0.02, 0.01, 0.01, [0.01] * 4, 0.2, 0.1, 0.1, [0.5] * 4] * scale
@@ -27,20 +34,20 @@ def random_point(seed, scale=1.0):
 @pytest.mark.parametrize("seed, car", [(0, CAR), (1, CAR), (2, CAR), (3, BARS)], ids=["0", "1", "2", "bars"])
 def test_linear_limit_equals_state_space(seed, car):
     lin = car.linear()
-    A, B, E = js.linearize(lin)
+    A, B, E = _linearize(lin)
     x, u, q = random_point(seed)
-    dx = js.dynamics(lin, x, u, q)
+    dx = _dynamics(lin, x, u, q)
     np.testing.assert_allclose(dx, A @ x + B @ u + E @ q, rtol=1e-10, atol=1e-10)
 
 
 @pytest.mark.parametrize("car", [CAR, BARS], ids=["paper", "bars"])
 def test_linearisation_is_the_jacobian_at_rest(car):
-    lin = car.linear()
-    A, B, E = js.linearize(car)
+    A, B, E = _linearize(car)
     z14, z4 = jnp.zeros(14), jnp.zeros(4)
-    np.testing.assert_allclose(jax.jacfwd(lambda x: js.dynamics(lin, x, z4, z4))(z14), A, atol=1e-9)
-    np.testing.assert_allclose(jax.jacfwd(lambda u: js.dynamics(lin, z14, u, z4))(z4), B, atol=1e-12)
-    np.testing.assert_allclose(jax.jacfwd(lambda q: js.dynamics(lin, z14, z4, q))(z4), E, atol=1e-9)
+    jA, jB, jE = jax.jit(jax.jacfwd(js.dynamics, argnums=(1, 2, 3)))(car.linear(), z14, z4, z4)
+    np.testing.assert_allclose(jA, A, atol=1e-9)
+    np.testing.assert_allclose(jB, B, atol=1e-12)
+    np.testing.assert_allclose(jE, E, atol=1e-9)
 
 
 def test_modal_frequencies():
@@ -80,19 +87,19 @@ def test_force_law_matches_article_away_from_zero():
 
 def test_symmetric_state_gives_no_roll_acceleration():
     x = jnp.zeros(14).at[0].set(0.01).at[1].set(0.002).at[7].set(0.1)
-    dx = js.dynamics(CAR, x, jnp.array([100.0, 100.0, -50.0, -50.0]), jnp.array([0.01, 0.01, 0.0, 0.0]))
+    dx = _dynamics(CAR, x, jnp.array([100.0, 100.0, -50.0, -50.0]), jnp.array([0.01, 0.01, 0.0, 0.0]))
     assert abs(float(dx[9])) < 1e-12
 
 
 @pytest.mark.slow
 def test_gradients_finite_at_rest():
     z14, z4 = jnp.zeros(14), jnp.zeros(4)
-    g = jax.grad(lambda p: jnp.sum(js.dynamics(p, z14, z4, z4 + 0.01) ** 2))(CAR)
+    g = jax.jit(jax.grad(lambda p: jnp.sum(js.dynamics(p, z14, z4, z4 + 0.01) ** 2)))(CAR)
     for f in dataclasses.fields(g):
         if not f.metadata.get("static") and f.name != "actuator_tau":   # None: the rollout's, not dx's
             assert np.isfinite(getattr(g, f.name)), f.name
     assert g.actuator_tau is None
-    jx = jax.jacrev(lambda x: js.dynamics(CAR, x, z4, z4))(z14)
+    jx = jax.jit(jax.jacrev(lambda x: js.dynamics(CAR, x, z4, z4)))(z14)
     assert np.all(np.isfinite(jx))
 
 
@@ -101,13 +108,17 @@ def test_energy_balance_of_the_derivative(car):
     """dE/dt = -(dissipated power) + actuator power + tyre power, checked pointwise (with anti-roll
     bars: their force in the derivative is the gradient of their potential in the energy)."""
     x, u, q = random_point(3)
-    s = CarState.from_vector(x)
-    dE = jax.jvp(lambda xv: energy(car, CarState.from_vector(xv), q),
-                 (x,), (js.dynamics(car, x, u, q),))[1]
-    d, v = js.model.suspension_deflection(car, s)
-    F_damp = js.model.suspension_force(car, 0 * d, v, 0.0)
-    # with q held fixed, the only sources are damper dissipation and the actuator's power U*v
-    np.testing.assert_allclose(dE, float(jnp.sum(-F_damp * v + u * v)), rtol=1e-10)
+
+    @jax.jit
+    def balance(car, x, u, q):
+        dE = jax.jvp(lambda xv: energy(car, CarState.from_vector(xv), q), (x,), (js.dynamics(car, x, u, q),))[1]
+        d, v = js.model.suspension_deflection(car, CarState.from_vector(x))
+        F_damp = js.model.suspension_force(car, 0 * d, v, 0.0)
+        # with q held fixed, the only sources are damper dissipation and the actuator's power U*v
+        return dE, jnp.sum(-F_damp * v + u * v)
+
+    dE, power = balance(car, x, u, q)
+    np.testing.assert_allclose(dE, float(power), rtol=1e-10)
 
 
 def test_anti_roll_bars_are_roll_only_and_their_roll_stiffness_adds():
@@ -133,7 +144,7 @@ def test_anti_roll_bars_are_roll_only_and_their_roll_stiffness_adds():
         assert (float(model.arb_front), float(model.arb_rear)) == (20000.0, 8000.0)
     # the static roll under a roll moment on the body: K y = f from the linearisation
     lin = BARS.linear()
-    A, _, _ = js.linearize(lin)
+    A, _, _ = _linearize(lin)
     M = np.diag([1600.0, 2100.0, 450.0] + [45.0] * 4)
     K = -M @ np.asarray(A)[7:, :7]
     Mx = 1000.0
@@ -176,16 +187,16 @@ def test_one_sided_tyre_force_is_linear_in_contact_and_the_preload_in_flight():
     S = one_sided.static_wheel_load()                   # (4,) [N]
     w = js.model.TYRE_CONTACT_SMOOTHING * S
     zt = jnp.stack([jnp.linspace(-0.05, (S[i] - 20 * w[i]) / CAR.kt, 50) for i in range(4)])  # in contact
-    np.testing.assert_allclose(js.model.tyre_force(one_sided, zt, S), -CAR.kt * zt, rtol=1e-9, atol=1e-6)
-    np.testing.assert_array_equal(js.model.tyre_force(CAR, zt, S), -CAR.kt * zt)   # the article's tyre
+    np.testing.assert_allclose(_tyre_force(one_sided, zt, S), -CAR.kt * zt, rtol=1e-9, atol=1e-6)
+    np.testing.assert_array_equal(_tyre_force(CAR, zt, S), -CAR.kt * zt)   # the article's tyre
     flying = S[:, None] / CAR.kt + jnp.linspace(20, 2000, 30) * w[:, None] / CAR.kt
-    np.testing.assert_allclose(js.model.tyre_force(one_sided, flying, S), -S[:, None] * jnp.ones((1, 30)),
+    np.testing.assert_allclose(_tyre_force(one_sided, flying, S), -S[:, None] * jnp.ones((1, 30)),
                                rtol=1e-12, atol=1e-6)
     # the contact force S + F never pulls, and its slope is finite and between -kt and 0 at touch-down
     grid = S[0] / CAR.kt + jnp.linspace(-5, 5, 201) * w[0] / CAR.kt
-    F = js.model.tyre_force(one_sided, grid, S[0])
+    F = _tyre_force(one_sided, grid, S[0])
     assert np.all(np.asarray(S[0] + F) > 0)
-    slope = jax.vmap(jax.grad(lambda z: js.model.tyre_force(one_sided, z, S[0])))(grid)
+    slope = jax.jit(jax.vmap(jax.grad(lambda z: js.model.tyre_force(one_sided, z, S[0]))))(grid)
     assert np.all(np.isfinite(slope)) and np.all((slope <= 0) & (slope >= -CAR.kt * (1 + 1e-12)))
 
 
@@ -316,5 +327,5 @@ def test_state_derivative_batch_last_equals_single():
     us = jnp.asarray(rng.normal(size=(4, 5)) * 100)
     batched = state_derivative(CAR, CarState.from_vector(xs), us, qs).to_vector()
     for i in range(5):
-        np.testing.assert_allclose(batched[:, i], js.dynamics(CAR, xs[:, i], us[:, i], qs[:, i]),
+        np.testing.assert_allclose(batched[:, i], _dynamics(CAR, xs[:, i], us[:, i], qs[:, i]),
                                    rtol=1e-12, atol=1e-12)
