@@ -30,7 +30,8 @@ class ConstantForce(Controller):
 
 @pytest.mark.slow
 def test_ideal_actuator_as_none_and_as_zero_are_the_engine_without_lag():
-    q = ref.half_sine_bump_left(height=0.05, length=2.0, speed=10.0, start=2.0)(np.arange(801) * DT)
+    # the road of the solve_ivp check below: the lagged run (tau a traced zero) is its program
+    q = ref.half_sine_bump_left(height=0.05, length=2.0, speed=10.0, start=2.0)(np.arange(1001) * DT)
     ctl = js.controllers.skyhook(3000.0)
     none = js.simulate(CAR, ctl, q, DT)
     zero = js.simulate(CAR.replace(actuator_tau=0.0), ctl, q, DT)

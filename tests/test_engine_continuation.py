@@ -33,15 +33,18 @@ def test_a_run_in_segments_equals_the_run_in_one_piece(tau):
 
 @pytest.mark.slow
 def test_continue_from_is_checked_before_compiling():
+    # the first segment of the case tau = None above (the same program)
+    ctl = js.controllers.psmc(CAR, stats_after=0.3)
+    first = js.simulate(CAR, ctl, jnp.stack([rough(jax.random.PRNGKey(i), 1001, scale=0.02) for i in range(2)])[:, :401],
+                        1e-3)
     q = jnp.zeros((2, 11, 4))
-    first = js.simulate(CAR, js.controllers.skyhook(3000.0), q, 1e-3)
     with raises_naming(ValueError, "x0", "continue_from"):
-        js.simulate(CAR, js.controllers.skyhook(3000.0), q, 1e-3, x0=jnp.zeros(14), continue_from=first)
+        js.simulate(CAR, ctl, q, 1e-3, x0=jnp.zeros(14), continue_from=first)
     with raises_naming(ValueError, "continue_from", "0.001", "0.0005"):
-        js.simulate(CAR, js.controllers.skyhook(3000.0), q, 5e-4, continue_from=first)
+        js.simulate(CAR, ctl, q, 5e-4, continue_from=first)
     with raises_naming(ValueError, "continue_from", "(2,)", "(3, 2)"):
-        js.simulate(CAR, js.controllers.skyhook(3000.0), jnp.zeros((3, 2, 11, 4)), 1e-3, continue_from=first)
+        js.simulate(CAR, ctl, jnp.zeros((3, 2, 11, 4)), 1e-3, continue_from=first)
     with raises_naming(ValueError, "continue_from", "controller"):
-        js.simulate(CAR, js.controllers.psmc(CAR), q, 1e-3, continue_from=first)
+        js.simulate(CAR, js.controllers.skyhook(3000.0), q, 1e-3, continue_from=first)
     with raises_naming(TypeError, "continue_from", "dict"):
-        js.simulate(CAR, js.controllers.skyhook(3000.0), q, 1e-3, continue_from={})
+        js.simulate(CAR, ctl, q, 1e-3, continue_from={})

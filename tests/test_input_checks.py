@@ -182,9 +182,10 @@ def test_simulate_and_roads_name_a_wrong_kind_of_input(call, error, names):
 
 
 def test_road_keys_of_both_kinds_still_pass():
-    a = road.iso8608(jax.random.PRNGKey(3), "C", 20.0, 0.2, 1e-3)
+    # the single key's road is the program of test_road_durations_of_whole_steps_still_pass
+    a = road.iso8608(jax.random.PRNGKey(3), "C", 20.0, 0.5, 1e-3)
     b = jax.vmap(lambda k: road.iso8608(k, "C", 20.0, 0.2, 1e-3))(jax.random.split(jax.random.key(3), 2))
-    assert a.shape == (201, 4) and b.shape == (2, 201, 4)
+    assert a.shape == (501, 4) and b.shape == (2, 201, 4)
 
 
 @pytest.mark.slow

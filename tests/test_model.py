@@ -21,6 +21,17 @@ BARS = CAR.replace(arb_front=jnp.asarray(20000.0), arb_rear=jnp.asarray(8000.0))
 _dynamics = jax.jit(js.dynamics)
 _linearize = jax.jit(js.linearize)
 _tyre_force = jax.jit(js.model.tyre_force)
+_jacobians = jax.jit(jax.jacfwd(js.dynamics, argnums=(1, 2, 3)))     # d dx / d (x, u, q)
+
+
+@jax.jit
+def _energy_balance(car, x, u, q):
+    """dE/dt along the derivative (a jvp of the energy) and the power of the sources: the dampers'
+    dissipation and the actuators' U v (q held fixed)."""
+    dE = jax.jvp(lambda xv: energy(car, CarState.from_vector(xv), q), (x,), (js.dynamics(car, x, u, q),))[1]
+    d, v = js.model.suspension_deflection(car, CarState.from_vector(x))
+    F_damp = js.model.suspension_force(car, 0 * d, v, 0.0)
+    return dE, jnp.sum(-F_damp * v + u * v)
 
 
 def random_point(seed, scale=1.0):
@@ -44,7 +55,7 @@ def test_linear_limit_equals_state_space(seed, car):
 def test_linearisation_is_the_jacobian_at_rest(car):
     A, B, E = _linearize(car)
     z14, z4 = jnp.zeros(14), jnp.zeros(4)
-    jA, jB, jE = jax.jit(jax.jacfwd(js.dynamics, argnums=(1, 2, 3)))(car.linear(), z14, z4, z4)
+    jA, jB, jE = _jacobians(car.linear(), z14, z4, z4)
     np.testing.assert_allclose(jA, A, atol=1e-9)
     np.testing.assert_allclose(jB, B, atol=1e-12)
     np.testing.assert_allclose(jE, E, atol=1e-9)
@@ -108,16 +119,8 @@ def test_energy_balance_of_the_derivative(car):
     """dE/dt = -(dissipated power) + actuator power + tyre power, checked pointwise (with anti-roll
     bars: their force in the derivative is the gradient of their potential in the energy)."""
     x, u, q = random_point(3)
-
-    @jax.jit
-    def balance(car, x, u, q):
-        dE = jax.jvp(lambda xv: energy(car, CarState.from_vector(xv), q), (x,), (js.dynamics(car, x, u, q),))[1]
-        d, v = js.model.suspension_deflection(car, CarState.from_vector(x))
-        F_damp = js.model.suspension_force(car, 0 * d, v, 0.0)
-        # with q held fixed, the only sources are damper dissipation and the actuator's power U*v
-        return dE, jnp.sum(-F_damp * v + u * v)
-
-    dE, power = balance(car, x, u, q)
+    # with q held fixed, the only sources are damper dissipation and the actuator's power U*v
+    dE, power = _energy_balance(car, x, u, q)
     np.testing.assert_allclose(dE, float(power), rtol=1e-10)
 
 
