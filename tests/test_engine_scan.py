@@ -1,6 +1,8 @@
 """The scan rollout (jaxsusp.engine.scan): rest, symmetry, RK4's order, energy, the control period's hold,
 checkpointing, gradients against finite differences, the actuator limit."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -122,7 +124,8 @@ def test_control_period_zero_order_hold():
 
 
 # the gradient tests share one road (the car rests 0.3 s before a bump under the left wheels) and
-# one compiled program: the comfort loss and its gradient with respect to the whole car and c_sky
+# two compiled programs: the comfort loss and its gradient with respect to the whole car and c_sky,
+# and the loss and d/d c_sky vmapped over three c_sky (the checkpointed run is its one other program)
 GRAD_Q = jnp.asarray(bump_left(1501, 1e-3, start=3.0))
 
 
@@ -131,16 +134,24 @@ def _comfort(p, c, q, checkpoint_every=None):
     return jnp.mean(tr.body_accel[:, 0] ** 2) + jnp.mean(tr.body_accel[:, 1] ** 2)
 
 
-_comfort_and_grad = jax.jit(jax.value_and_grad(_comfort, argnums=(0, 1)), static_argnames="checkpoint_every")
+_comfort_and_grad = jax.jit(jax.value_and_grad(_comfort, argnums=(0, 1)))
+
+
+@functools.partial(jax.jit, static_argnames="checkpoint_every")
+def _comfort_and_grad_c(cs, checkpoint_every=None):
+    """The loss and d/d c_sky for a batch of c_sky values (vmap)."""
+    return jax.vmap(jax.value_and_grad(lambda c: _comfort(CAR, c, GRAD_Q, checkpoint_every)))(cs)
+
+
+CS = jnp.array([1000.0, 2000.0, 3000.0])
 
 
 @pytest.mark.slow
 def test_checkpointing_changes_nothing():
-    plain = _comfort_and_grad(CAR, jnp.asarray(2000.0), GRAD_Q)
-    chunked = _comfort_and_grad(CAR, jnp.asarray(2000.0), GRAD_Q, checkpoint_every=70)
+    plain = _comfort_and_grad_c(CS)
+    chunked = _comfort_and_grad_c(CS, checkpoint_every=70)
     np.testing.assert_allclose(plain[0], chunked[0], rtol=1e-13)
-    np.testing.assert_allclose(plain[1][1], chunked[1][1], rtol=1e-10)           # d/d c_sky
-    np.testing.assert_allclose(plain[1][0].ks, chunked[1][0].ks, rtol=1e-10)     # and d/d ks
+    np.testing.assert_allclose(plain[1], chunked[1], rtol=1e-10)
 
 
 @pytest.mark.slow
@@ -161,9 +172,8 @@ def test_gradient_matches_finite_differences():
 def test_gradient_finite_from_rest_and_vmap_grad_equals_loop():
     _, (g, _) = _comfort_and_grad(CAR, jnp.asarray(2000.0), GRAD_Q)
     assert all(np.isfinite(v) for v in jax.tree_util.tree_leaves(g))
-    cs = jnp.array([1000.0, 2000.0, 3000.0])
-    vg = jax.jit(jax.vmap(jax.grad(lambda c: _comfort(CAR, c, GRAD_Q))))(cs)
-    loop = jnp.stack([_comfort_and_grad(CAR, jnp.asarray(float(c)), GRAD_Q)[1][1] for c in cs])
+    vg = _comfort_and_grad_c(CS)[1]
+    loop = jnp.stack([_comfort_and_grad(CAR, jnp.asarray(float(c)), GRAD_Q)[1][1] for c in CS])
     np.testing.assert_allclose(vg, loop, rtol=1e-10)
 
 
