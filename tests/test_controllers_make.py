@@ -39,6 +39,9 @@ def _option_value(kind: str, ctrl, option: str):
     """The value an option of ``kind`` gave the built controller."""
     if kind == "preview_lqr" and option in ("lookahead", "wheelbase", "noise"):
         return getattr(ctrl.preview, option)
+    if kind == "policy" and option in ("lookahead", "wheelbase", "noise", "speed", "dt", "preview_spacing"):
+        # the default policy has no preview and keeps none of these: the factory's defaults
+        return inspect.signature(js.controllers.policy).parameters[option].default
     if kind in ("lqr", "preview_lqr"):
         lqr_fields = {"heave": ("w_acc", 0), "pitch": ("w_acc", 1), "roll": ("w_acc", 2), "susp_defl": ("w_defl",),
                       "tyre_defl": ("w_tyre",), "force": ("w_force",)}

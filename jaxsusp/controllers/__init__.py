@@ -9,11 +9,11 @@ from .base import Controller, Designed, Observation, Preview, check_controller, 
 from .lqr import LQR, lqr
 from .make import BUILT_IN, is_import_path, make
 from .passive import Passive, passive
-from .policy import Policy, policy
+from .policy import Policy, PreviewPolicy, policy
 from .preview_lqr import PreviewLQR, preview_lqr
 from .psmc import PSMC, PSMCState, psmc
 from .skyhook import Skyhook, skyhook
 
 __all__ = ["Controller", "param", "static", "check_controller", "make", "BUILT_IN", "is_import_path", "Observation",
            "Preview", "Designed", "designed", "LQR", "lqr", "PreviewLQR", "preview_lqr", "Passive", "passive",
-           "Policy", "policy", "PSMC", "PSMCState", "psmc", "Skyhook", "skyhook"]
+           "Policy", "PreviewPolicy", "policy", "PSMC", "PSMCState", "psmc", "Skyhook", "skyhook"]

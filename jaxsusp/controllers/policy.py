@@ -18,8 +18,18 @@ car ``model`` (:func:`feature_scales`):
   ``sqrt((k_s + k_t) / m_u)``.
 
 The scales make the features of order one on the usual roads (class C at 20 m/s, say). The features
-are the network's only view of the observation: a preview window of the coming road joins
-the input there (rows appended after these, and :attr:`Policy.n_inputs` counting them).
+are the network's only view of the observation.
+
+**Preview** (:class:`PreviewPolicy`, built by :func:`policy` with a ``lookahead`` or ``wheelbase``):
+the coming road joins the input after the 16 state features, wheel by wheel (FL, FR, RL, RR), as
+the road ``j`` control periods ahead less the road under the wheel now, per the tyre's static
+deflection ``F_s / k_t``: ``(q_i[k + j] - q_i[k]) / (F_s / k_t)``, again independent of the road's
+absolute height. Not every sample: one every ``preview_spacing`` metres of road (every
+``s = round(preview_spacing / (v T))`` periods at the design speed ``v`` and control period ``T``),
+``j = s, 2 s, ..`` as far as the wheel's preview reaches (:func:`~jaxsusp.controllers.preview_lqr.
+preview_horizons`): a 5 m look-ahead at 20 m/s, 1 ms and the default 0.25 m gives 19 inputs per front
+wheel, and with the wheelbase preview of the article's car 31 per rear wheel.
+:attr:`Policy.n_inputs` counts them (:attr:`PreviewPolicy.taps` lists the ``j``).
 
 **Weights**: one flat vector, an ordinary array leaf (so tuning, ``vmap``, checkpoints and the JSON of
 a tuned run hold it as every other parameter), layer by layer, each layer's ``W`` (row-major, shape
@@ -42,15 +52,18 @@ from .._math import matvec
 from .._tree import pytree_dataclass
 from ..model import car_matrices, corner_heights
 from ..params import VehicleParams
-from .base import Controller, Observation, check_model, check_positive, real_array, param, static
+from .base import Controller, Observation, Preview, check_flag, check_model, check_positive, real_array, param, static
+from .preview_lqr import check_preview_numbers, preview_horizons
 
-__all__ = ["Policy", "Dense", "policy", "N_FEATURES", "N_OUTPUTS", "feature_scales", "layer_shapes", "weight_count",
+__all__ = ["Policy", "PreviewPolicy", "Dense", "policy", "preview_taps", "N_FEATURES", "N_OUTPUTS", "feature_scales", "layer_shapes", "weight_count",
            "init_weights"]
 
 #: the features of the state per car: four per corner (:meth:`Policy.features`)
 N_FEATURES = 16
 #: the network's outputs: one force per corner
 N_OUTPUTS = 4
+#: road [m] between two of the preview's inputs per wheel, by default
+PREVIEW_SPACING = 0.25
 
 
 def feature_scales(model: VehicleParams):
@@ -251,6 +264,87 @@ class Policy(Controller):
         return self
 
 
+class PreviewPolicy(Policy):
+    """A :class:`Policy` that also reads the coming road: its input is the state features and, after
+    them, the previewed road at :attr:`taps` (module docstring, "Preview")."""
+
+    preview: Preview = static(None, doc="the road preview it reads")
+    taps: tuple = static(((), (), (), ()), doc="control periods ahead of each wheel's preview inputs (FL, FR, "
+                                               "RL, RR)")
+    dt: float = static(1e-3, doc="the control period the taps count [s]")
+
+    @property
+    def n_inputs(self) -> int:
+        """The network's input width: the 16 state features and one input per tap."""
+        return N_FEATURES + sum(len(t) for t in self.taps)
+
+    def features(self, obs: Observation) -> jax.Array:
+        """The state features of :meth:`Policy.features`, then the previewed road relative to the road now.
+
+        Args:
+          obs: the observation (batch-last), its ``preview`` (H, 4, B).
+
+        Returns:
+          The features, shape (:attr:`n_inputs`, B): the 16 of the state, then per wheel (FL, FR, RL,
+          RR) ``(q_i[k + j] - q_i[k]) / (F_s / k_t)`` for each ``j`` of :attr:`taps`, dimensionless.
+        """
+        rows = np.asarray([j - 1 for t in self.taps for j in t], np.int32)
+        wheels = np.asarray([i for i, t in enumerate(self.taps) for _ in t], np.int32)
+        q = jnp.broadcast_to(obs.q, obs.x.wheel.shape)
+        scale = jnp.broadcast_to(feature_scales(self.model)[0], q.shape)
+        ahead = (obs.preview[rows, wheels] - q[wheels]) / scale[wheels]
+        return jnp.concatenate([super().features(obs), ahead], axis=0)
+
+    def update(self, state, obs: Observation):
+        """:meth:`Policy.update`, at the control period the taps are counted in.
+
+        Raises:
+          ValueError: the control period is not :attr:`dt`.
+        """
+        if abs(float(obs.dt) - self.dt) > 1e-9 * self.dt:
+            raise ValueError(f"policy.dt = {self.dt:g} s, but the control period is {float(obs.dt):g} s; allowed: "
+                             f"the control period the preview's taps count (policy(dt=...))")
+        return super().update(state, obs)
+
+    def validate(self):
+        """:meth:`Policy.validate`, and taps within the preview; returns ``self``.
+
+        Raises:
+          ValueError: as :meth:`Policy.validate`; no preview, or a tap beyond its samples, naming
+            ``policy.taps``; ``dt`` not > 0.
+        """
+        check_positive("policy", "dt", self.dt)
+        if not isinstance(self.preview, Preview):
+            raise ValueError(f"policy.preview = {self.preview!r}; allowed: a jaxsusp.controllers.Preview "
+                             f"(jaxsusp.controllers.policy(lookahead=...) builds one)")
+        if len(self.taps) != 4 or not all(isinstance(j, int) and 1 <= j <= self.preview.samples
+                                          for t in self.taps for j in t):
+            raise ValueError(f"policy.taps = {self.taps!r}; allowed: four tuples of periods ahead in 1 .. "
+                             f"{self.preview.samples} (the preview's samples)")
+        return super().validate()
+
+
+def preview_taps(model: VehicleParams, speed: float, dt: float, lookahead: float, wheelbase: bool,
+                 spacing: float = PREVIEW_SPACING) -> tuple:
+    """The periods ahead of each wheel's preview inputs (module docstring, "Preview").
+
+    Args:
+      model: the car (concrete ``a`` and ``b``).
+      speed: the design speed [m/s].
+      dt: the control period [s].
+      lookahead: the sensor's distance ahead of the front wheels [m].
+      wheelbase: preview the rear wheels from the front tracks.
+      spacing: road between two inputs [m].
+
+    Returns:
+      Four tuples (FL, FR, RL, RR) of ``j = s, 2 s, ..`` up to the wheel's horizon, ``s =
+      max(1, round(spacing / (speed dt)))``.
+    """
+    horizons, _ = preview_horizons(model, speed, dt, lookahead, wheelbase)
+    stride = max(1, int(math.floor(float(spacing) / (float(speed) * float(dt)) + 0.5)))
+    return tuple(tuple(range(stride, n + 1, stride)) for n in horizons)
+
+
 def _check_hidden(hidden) -> tuple:
     """``hidden`` as a tuple of widths >= 1, or the error naming ``policy.hidden``."""
     if not isinstance(hidden, tuple) or not all(isinstance(h, (int, np.integer)) and not isinstance(h, bool)
@@ -263,8 +357,15 @@ def _check_hidden(hidden) -> tuple:
 
 
 def policy(params: VehicleParams | None = None, *, key=0, hidden=(32, 32), u_max=3000.0,
-           output_scale=0.01) -> Policy:
+           output_scale=0.01, lookahead=0.0, wheelbase=False, noise=0.0, speed=20.0, dt=1e-3,
+           preview_spacing=PREVIEW_SPACING) -> Policy:
     """An untrained policy for ``params`` (default the article's car), close to passive.
+
+    With a ``lookahead`` or ``wheelbase`` it is a :class:`PreviewPolicy`: it declares the
+    :class:`~jaxsusp.controllers.Preview` that :func:`~jaxsusp.controllers.preview_lqr` of the same
+    options declares, and reads it every ``preview_spacing`` metres (module docstring, "Preview");
+    without either it is the plain :class:`Policy` (``speed``, ``dt`` and ``preview_spacing``
+    unused).
 
     Args:
       params: the car the features are measured with (default :meth:`VehicleParams.paper`).
@@ -273,14 +374,23 @@ def policy(params: VehicleParams | None = None, *, key=0, hidden=(32, 32), u_max
       hidden: the hidden layers' widths (a tuple or list of integers >= 1).
       u_max: actuator force limit [N], > 0: the forces saturate smoothly at it.
       output_scale: the output layer's initial weights relative to LeCun's, > 0.
+      lookahead: the look-ahead sensor's distance ahead of the front wheels [m] (0: none).
+      wheelbase: preview the rear wheels from the front tracks (the delayed layout's roads).
+      noise: the preview's measurement noise [m] (the engine adds it).
+      speed: the speed the taps are placed for [m/s] (the roads' speed).
+      dt: the control period the taps count [s] (the run's ``control_dt``, default its ``dt``).
+      preview_spacing: road between two preview inputs of a wheel [m], > 0.
 
     Returns:
-      The controller.
+      The controller: a :class:`Policy`, or a :class:`PreviewPolicy` with a preview.
 
     Raises:
       TypeError: ``params`` not a ``VehicleParams``, ``hidden`` not integers, ``key`` neither a key
-        nor an integer, or a non-real ``u_max`` or ``output_scale``.
-      ValueError: a width below 1, or ``u_max`` or ``output_scale`` not finite and > 0; each named.
+        nor an integer, a non-real ``u_max``, ``output_scale`` or preview number, or ``wheelbase``
+        not a bool.
+      ValueError: a width below 1, ``u_max`` or ``output_scale`` not finite and > 0, a preview
+        number out of range (or traced), noise without a preview, wheelbase preview on a car whose
+        rear wheels are less than a period behind, or a preview shorter than one spacing; each named.
     """
     params = VehicleParams.paper() if params is None else check_model("policy", params, "params")
     hidden = _check_hidden(tuple(hidden) if isinstance(hidden, list) else hidden)
@@ -294,6 +404,29 @@ def policy(params: VehicleParams | None = None, *, key=0, hidden=(32, 32), u_max
     f = jnp.result_type(float)
     scale = real_array("policy", "output_scale", output_scale, f)
     check_positive("policy", "output_scale", scale)
-    weights = init_weights(key, N_FEATURES, hidden, scale, f)
-    return Policy(model=params, weights=weights, hidden=tuple(int(h) for h in hidden),
-                  u_max=real_array("policy", "u_max", u_max, f))
+    wheelbase = check_flag("policy", "wheelbase", wheelbase)
+    check_preview_numbers("policy", lookahead=lookahead, noise=noise, dt=dt, speed=speed,
+                          preview_spacing=preview_spacing)
+    hidden = tuple(int(h) for h in hidden)
+    u_max = real_array("policy", "u_max", u_max, f)
+    if not wheelbase and float(lookahead) == 0.0:
+        if float(noise):
+            raise ValueError(f"policy.noise = {noise!r}, but there is no preview (lookahead 0, wheelbase False); "
+                             f"allowed: 0")
+        return Policy(model=params, weights=init_weights(key, N_FEATURES, hidden, scale, f), hidden=hidden,
+                      u_max=u_max)
+    taps = preview_taps(params, float(speed), float(dt), float(lookahead), wheelbase, float(preview_spacing))
+    _, delay = preview_horizons(params, float(speed), float(dt), float(lookahead), wheelbase)
+    if wheelbase and delay < 1:
+        raise ValueError(f"policy.wheelbase = True, but the rear wheels are {delay} whole periods behind the front "
+                         f"ones at speed {float(speed):g} m/s and dt {float(dt):g} s; allowed: a delay "
+                         f"(a + b) / (speed dt) of at least one period, or wheelbase=False")
+    n_taps = sum(len(t) for t in taps)
+    if not n_taps:
+        raise ValueError(f"policy.lookahead = {float(lookahead):g} m is shorter than policy.preview_spacing = "
+                         f"{float(preview_spacing):g} m: no preview input; allowed: a lookahead of at least the "
+                         f"spacing, or a smaller preview_spacing")
+    preview = Preview(samples=max(j for t in taps for j in t), wheelbase=wheelbase, lookahead=float(lookahead),
+                      noise=float(noise))
+    return PreviewPolicy(model=params, weights=init_weights(key, N_FEATURES + n_taps, hidden, scale, f),
+                         hidden=hidden, u_max=u_max, preview=preview, taps=taps, dt=float(dt))

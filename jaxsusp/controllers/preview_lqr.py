@@ -48,7 +48,7 @@ from .base import (Controller, Observation, Preview, check_flag, check_model, ch
 from .lqr import check_weights
 
 __all__ = ["PreviewLQR", "preview_lqr", "solve_dare", "discretise", "design_model", "preview_gains",
-           "preview_horizons"]
+           "preview_horizons", "check_preview_numbers"]
 
 #: fixed iterations of the structured doubling algorithm: its error falls like ``rho^(2^k)`` with
 #: ``rho`` the slowest closed-loop pole, and 48 doublings cover poles as slow as ``1 - 1e-12``
@@ -173,6 +173,25 @@ def preview_horizons(model: VehicleParams, speed: float, dt: float, lookahead: f
     delay = int(math.floor((float(np.asarray(model.a)) + float(np.asarray(model.b))) / ds + snap))
     rear = delay + front if wheelbase else 0
     return (front, front, rear, rear), delay
+
+
+def check_preview_numbers(owner: str, **values) -> None:
+    """Check the numbers that fix a preview's horizons: each one concrete real number, ``lookahead``
+    and ``noise`` >= 0, the others > 0.
+
+    Args:
+      owner: the controller's name, for the message.
+      **values: name -> value (``lookahead`` [m], ``noise`` [m], ``dt`` [s], ``speed`` [m/s], ...).
+
+    Raises:
+      ValueError: a traced or non-scalar value, or one out of range, naming ``{owner}.{name}``.
+      TypeError: a value that is not a real number.
+    """
+    for name, value in values.items():
+        if isinstance(value, jax.core.Tracer) or np.ndim(value) != 0:
+            raise ValueError(f"{owner}.{name} = {value!r} must be one concrete number (it sets the "
+                             f"preview's horizons, static sizes of the compiled program)")
+        check_positive(owner, name, real_array(owner, name, value), allow_zero=name in ("lookahead", "noise"))
 
 
 def preview_gains(model, w_acc, w_defl, w_tyre, w_force, travel, force_scale, speed, f0, *, dt: float,
@@ -387,12 +406,7 @@ def preview_lqr(params: VehicleParams | None = None, *, lookahead=0.0, wheelbase
     """
     params = VehicleParams.paper() if params is None else check_model("preview_lqr", params, "params")
     wheelbase = check_flag("preview_lqr", "wheelbase", wheelbase)
-    for name, value, low in (("lookahead", lookahead, 0.0), ("noise", noise, 0.0), ("dt", dt, None),
-                             ("speed", speed, None)):
-        if isinstance(value, jax.core.Tracer) or np.ndim(value) != 0:
-            raise ValueError(f"preview_lqr.{name} = {value!r} must be one concrete number (it sets the "
-                             f"preview's horizons, static sizes of the compiled program)")
-        check_positive("preview_lqr", name, real_array("preview_lqr", name, value), allow_zero=low is not None)
+    check_preview_numbers("preview_lqr", lookahead=lookahead, noise=noise, dt=dt, speed=speed)
     f = jnp.result_type(float)
     a = lambda name, v: real_array("preview_lqr", name, v, f)  # noqa: E731
     model = with_model_lag("preview_lqr", params.linear(), model_actuator_tau)

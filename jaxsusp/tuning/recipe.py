@@ -126,7 +126,13 @@ _CONTROLLER = {
                                  check=lambda v: None if v >= 0 else f"{v} must be >= 0"),
                     "hidden": Field((list,), "hidden layers' widths", check=_widths),
                     "u_max": Field((float,), "actuator force limit [N]", check=config.positive),
-                    "output_scale": Field((float,), "initial output layer relative to LeCun's", check=config.positive)}),
+                    "output_scale": Field((float,), "initial output layer relative to LeCun's", check=config.positive),
+                    "lookahead": Field((float,), "look-ahead sensor's distance ahead of the front wheels [m]",
+                                       check=config.nonnegative),
+                    "wheelbase": Field((bool,), "preview the rear wheels from the front tracks"),
+                    "noise": Field((float,), "measurement noise of the preview [m]", check=config.nonnegative),
+                    **{k: Field((float,), f"policy {k}", check=config.positive)
+                       for k in ("speed", "dt", "preview_spacing")}}),
 }
 
 

@@ -18,7 +18,8 @@ from .transforms import apply
 __all__ = ["start_configuration", "load_tuned"]
 
 _CLASSES = {c.__name__: c for c in (VehicleParams, controllers.Skyhook, controllers.LQR, controllers.PSMC,
-                                    controllers.Passive, controllers.PreviewLQR, controllers.Preview, controllers.Policy)}
+                                    controllers.Passive, controllers.PreviewLQR, controllers.Preview, controllers.Policy,
+                                    controllers.PreviewPolicy)}
 
 
 def _to_plain(x):
@@ -27,6 +28,8 @@ def _to_plain(x):
         return {"class": type(x).__name__, **{f.name: _to_plain(getattr(x, f.name)) for f in dataclasses.fields(x)}}
     if x is None or type(x) in (bool, str, int, float):
         return x
+    if isinstance(x, tuple):            # a static sequence, possibly ragged (a policy's taps)
+        return [_to_plain(v) for v in x]
     return np.asarray(x).tolist()
 
 
@@ -60,13 +63,18 @@ def _from_plain(d: dict, where: str = ""):
         if isinstance(v, dict):
             kw[f.name] = _from_plain(v, key)
         elif f.metadata.get("static", False) or v is None:
-            kw[f.name] = tuple(v) if isinstance(v, list) else v     # a static sequence stays hashable
+            kw[f.name] = _hashable(v)        # a static sequence stays hashable
         else:
             kw[f.name] = _json_array(v, key)
     try:
         return cls(**kw)
     except (TypeError, ValueError) as e:
         raise ValueError(f"{where}: {e}") from None
+
+
+def _hashable(v):
+    """A static field's JSON value with its lists, nested ones included, as tuples."""
+    return tuple(_hashable(x) for x in v) if isinstance(v, list) else v
 
 
 def _json_array(v, key: str):
