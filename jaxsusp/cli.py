@@ -954,7 +954,8 @@ loss_curves.png, parameter_trajectories.png, before_after.{csv,md} (the validati
 tuning) and parameters.md (each tuned value before and after; both tables are printed at the end). A
 [variants] table tunes against several plants at once (robust tuning) and adds variants.{csv,md},
 each plant before and after. With --pareto, tunes every controller family at several tyre-load bounds instead and plots the
-comfort against tyre load and suspension travel fronts (pareto.csv, pareto_*.png)."""
+comfort against tyre load and suspension travel fronts (pareto.csv, pareto_*.png); --families picks the families
+(preview LQR and the learned policy with and without preview among them)."""
 
 
 def _tyre_bound(text: str) -> float:
@@ -972,13 +973,18 @@ def _args_tune(p) -> None:
                         "the roads, steps and learning rate)")
     p.add_argument("--bounds", type=_tyre_bound, nargs="+", default=None, metavar="B",
                    help="tyre-load bounds of the Pareto sweep, each in (0, 1) (default: 0.25 0.30 0.35 0.45 0.60)")
+    p.add_argument("--families", nargs="+", default=None, metavar="F",
+                   help="families of the Pareto sweep: passive, skyhook, lqr, psmc, preview_lqr_wheelbase, "
+                        "preview_lqr_2m, preview_lqr_5m, preview_lqr_10m, policy, policy_5m (default: the recipe's "
+                        "[pareto] families, else passive skyhook lqr psmc)")
     _add_allow_long(p)
     _add_output_arguments(p)
 
 
 def _cmd_tune(args) -> int:
-    if args.bounds is not None and not args.pareto:
-        raise CLIError("--bounds needs --pareto")
+    for flag in ("bounds", "families"):
+        if getattr(args, flag) is not None and not args.pareto:
+            raise CLIError(f"--{flag} needs --pareto")
     if not args.quiet:      # at once: importing JAX and checking the recipe take seconds before the bar opens
         print(f"jaxsusp tune: loading {args.file} ...", file=sys.stderr, flush=True)
     import jax
@@ -991,7 +997,7 @@ def _cmd_tune(args) -> int:
     if args.pareto:
         from .pareto import run_pareto
 
-        rows = run_pareto(args.file, out_dir, bounds=args.bounds, progress=not args.quiet,
+        rows = run_pareto(args.file, out_dir, bounds=args.bounds, families=args.families, progress=not args.quiet,
                           allow_long=args.allow_long)
         print(io.format_table(rows, list(rows[0])))
         return 0

@@ -333,6 +333,29 @@ def test_tune_refuses_bounds_without_pareto_before_anything_runs(tmp_path):
     rc, stdout, stderr = _run(["tune", str(recipe), "--bounds", "0.3", "--out", str(tmp_path / "o")])
     assert (rc, stdout, stderr) == (2, "", "jaxsusp: error: --bounds needs --pareto\n")
     assert not (tmp_path / "o").exists()
+    rc, stdout, stderr = _run(["tune", str(recipe), "--families", "lqr", "--out", str(tmp_path / "o")])
+    assert rc == 2 and "--families" in stderr and not (tmp_path / "o").exists()
+
+
+def test_tune_pareto_takes_the_families_given_and_names_an_unknown_one(tmp_path, monkeypatch):
+    from jaxsusp import pareto
+
+    recipe = tmp_path / "r.toml"
+    recipe.write_text("[tune]\nfamily = 'skyhook'\nparameters = ['c_sky']\n")
+    seen = {}
+
+    def fake(path, out_dir, **kw):
+        seen.update(kw)
+        return [{"family": f} for f in kw["families"]]
+
+    monkeypatch.setattr(pareto, "run_pareto", fake)
+    rc, stdout, _ = _run(["tune", str(recipe), "--pareto", "--families", "policy_5m", "preview_lqr_2m", "--out",
+                          str(tmp_path / "o")])
+    assert rc == 0 and seen["families"] == ["policy_5m", "preview_lqr_2m"] and "preview_lqr_2m" in stdout
+    monkeypatch.undo()                          # the real front: it refuses the family before anything runs
+    rc, stdout, stderr = _run(["tune", str(recipe), "--pareto", "--families", "policy_3m", "--out",
+                               str(tmp_path / "o")])
+    assert rc != 0 and "policy_3m" in stderr.splitlines()[-1] and "Traceback" not in stderr
 
 
 def test_tune_stopped_by_a_non_finite_loss_prints_one_line(tmp_path, monkeypatch):

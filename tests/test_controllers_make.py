@@ -171,7 +171,7 @@ def test_the_command_line_choices_are_make_s():
 def test_the_pareto_starts_and_the_shipped_recipes_state_the_skyhook_form():
     from jaxsusp import pareto
 
-    assert pareto.PARETO_STARTS["skyhook"] == dict(c_sky=3000.0, ideal=True, u_max=3000.0)
+    assert pareto.PARETO_FAMILIES["skyhook"].options == dict(c_sky=3000.0, ideal=True, u_max=3000.0)
     # every shipped recipe states the Skyhook form it tunes (tuning's start was the ideal form at 3 kN)
     import tomllib
 

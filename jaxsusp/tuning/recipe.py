@@ -158,7 +158,7 @@ def load_recipe(path) -> dict:
     Returns:
         ``tune`` (its ``kind`` and ``family`` both set to the kind given), ``roads``, ``loss``
         (:class:`~jaxsusp.tuning.problem.LossWeights`), ``controller``, ``vehicle`` and ``variants``
-        tables, ``path`` and ``doc`` (for errors with the line), ``base_dir`` (the recipe's folder,
+        tables, ``pareto`` (as written: :mod:`jaxsusp.pareto` checks it), ``path`` and ``doc`` (for errors with the line), ``base_dir`` (the recipe's folder,
         where a user's kind is looked up first) and ``kind_key`` (``"kind"`` or ``"family"``, the key
         the recipe wrote).
 
@@ -167,8 +167,11 @@ def load_recipe(path) -> dict:
     """
     doc = config.load(path)
     for key in doc.data:
-        if key not in ("tune", "roads", "loss", "controller", "vehicle", "variants"):
-            raise doc.error((key,), "unknown table; allowed: tune, roads, loss, controller, vehicle, variants")
+        if key not in ("tune", "roads", "loss", "controller", "vehicle", "variants", "pareto"):
+            raise doc.error((key,), "unknown table; allowed: tune, roads, loss, controller, vehicle, variants, "
+                                    "pareto")
+    if not isinstance(doc.data.get("pareto", {}), dict):
+        raise doc.error(("pareto",), "must be a table; allowed: [pareto] (read by jaxsusp tune --pareto)")
     if "tune" not in doc.data:
         raise doc.error((), "missing table [tune]")
     t = _RECIPE.check(doc, doc.data["tune"], ("tune",))
@@ -240,7 +243,8 @@ def load_recipe(path) -> dict:
                                             f"{n_cells // len(r['speeds'])} plant variants; allowed: at least one "
                                             f"road per speed and variant (>= {n_cells})")
     return dict(tune=t, roads=r, loss=LossWeights(**w), controller=dict(ctrl), vehicle=vehicle, variants=variants,
-                path=str(path), doc=doc, base_dir=base_dir, kind_key=kind_key)
+                pareto=dict(doc.data.get("pareto", {})), path=str(path), doc=doc, base_dir=base_dir,
+                kind_key=kind_key)
 
 
 def controller_from_recipe(recipe: dict):
