@@ -429,7 +429,7 @@ def environment() -> dict:
 
 # ---------------------------------------------------------------------------------- simulate
 
-CONTROLLERS = ("passive", "skyhook", "skyhook-ideal", "psmc", "lqr")
+CONTROLLERS = ("passive", "skyhook", "skyhook-ideal", "psmc", "lqr", "preview_lqr", "policy")
 #: ``simulate``'s warm-up [s] when --warmup is not given (half of a --duration this short or shorter).
 SIMULATE_WARMUP = 2.0
 
@@ -461,7 +461,14 @@ def _add_controller_arguments(p, default: str | None = None) -> None:
                         "term c1 (dz_i: absolute vertical velocity of body corner i); 'psmc' = the "
                         "article's predictive sliding-mode controller with fuzzy adaptive "
                         "compensation, its default parameters (jaxsusp.controllers.psmc); 'lqr' = "
-                        "the LQR baseline designed for --speed (jaxsusp.controllers.lqr)")
+                        "the LQR baseline designed for --speed (jaxsusp.controllers.lqr); 'preview_lqr' = "
+                        "LQR that previews the rear wheels' road from the front tracks (and --lookahead metres "
+                        "ahead of the front wheels), designed for --speed and the control period "
+                        "(jaxsusp.controllers.preview_lqr); 'policy' = an untrained learned policy "
+                        "(jaxsusp.controllers.policy; jaxsusp tune trains one)")
+    g.add_argument("--lookahead", type=nonnegative("m"), default=None, metavar="M",
+                   help="look-ahead sensor's distance ahead of the front wheels [m], >= 0 (preview_lqr and "
+                        "policy only; default: 0, no sensor)")
     g.add_argument("--c-sky", type=nonnegative("N s/m"), default=None, metavar="NS_M",
                    help="skyhook damping c_sky [N s/m], >= 0 (skyhook and skyhook-ideal only, an "
                         "error with another controller; default: the controller's, "
@@ -542,12 +549,14 @@ def _check_controller_arguments(args) -> bool:
         raise CLIError("argument --u-max: applies to the active controllers only (the passive car has no actuator)")
     if args.actuator_tau is not None and args.controller == "passive":
         raise CLIError("argument --actuator-tau: applies to the active controllers only (the passive car has no actuator)")
+    if getattr(args, "lookahead", None) is not None and args.controller not in ("preview_lqr", "policy"):
+        raise CLIError("argument --lookahead: applies to preview_lqr and policy only")
     return skyhook
 
 
 def _controller(args, params):
     """The controller of ``--controller`` and its options (:func:`jaxsusp.controllers.make`), built for the
-    plant ``params`` (LQR for ``--speed``), validated: ``skyhook-ideal`` is ``make("skyhook", params,
+    plant ``params`` (LQR for ``--speed``, a previewing one for ``--speed`` and the control period), validated: ``skyhook-ideal`` is ``make("skyhook", params,
     ideal=True)``, every other choice the kind of its name; an option not given takes the controller's default."""
     from .controllers.make import make
 
@@ -558,6 +567,10 @@ def _controller(args, params):
         options["u_max"] = args.u_max
     if kind == "lqr":
         options["speed"] = args.speed
+    if kind in ("preview_lqr", "policy") and getattr(args, "lookahead", None) is not None:
+        options["lookahead"] = args.lookahead
+    if kind == "preview_lqr" or options.get("lookahead"):     # the horizons: the road's speed, the control period
+        options.update(speed=args.speed, dt=args.control_dt or args.dt)
     return make(kind, params, **options).validate()
 
 
@@ -640,7 +653,8 @@ def _cmd_simulate(args) -> int:
         with warnings.catch_warnings():     # a diverged car is reported below, in one line
             warnings.filterwarnings("ignore", message="simulate: ", category=RuntimeWarning)
             traj = js.simulate(params, controller, q, args.dt, control_dt=args.control_dt,
-                               allow_long=args.allow_long)
+                               allow_long=args.allow_long,
+                               **({"speed": args.speed} if controller.preview is not None else {}))
         traj = jax.block_until_ready(traj)
         wall["simulate"] = time.perf_counter() - t0
 

@@ -7,7 +7,7 @@ A sweep file (TOML, see docs/sweeps.md)::
     [sweep]       name, seed, realisations, duration, dt, warmup, precision, metrics, bands
     [road]        classes = ["A", "C"], speeds = [10, 20], layouts = ["delayed"]
     [vehicle]     any VehicleParams field, a value or a list (a grid axis), e.g. m = [1280, 1600]
-    [[controller]] kind = "passive" | "skyhook" | "lqr" | "psmc", with its parameters (a list of
+    [[controller]] kind = "passive" | "skyhook" | "lqr" | "psmc" | "preview_lqr", with its parameters (a list of
                   scalars is a grid axis; vector parameters take a list, a list of lists is a grid),
                   kind = "package.module:factory", a user's factory (jaxsusp.controllers.make, looked
                   up in the sweep file's folder first) with its options (a list is a grid axis),
@@ -56,7 +56,7 @@ from .tune import load_tuned
 __all__ = ["SweepDefinition", "GridPoint", "load_definition", "run_sweep", "summarise", "point_columns",
            "CONTROLLER_KINDS"]
 
-CONTROLLER_KINDS = ("passive", "skyhook", "lqr", "psmc", "tuned")
+CONTROLLER_KINDS = ("passive", "skyhook", "lqr", "psmc", "preview_lqr", "tuned")
 #: (point, realisation) elements per chunk unless the recipe's ``[sweep] chunk_size`` says otherwise:
 #: a constant, so the work plan never depends on the machine, its devices or ``--shard``
 DEFAULT_CHUNK_SIZE = 1024
@@ -121,6 +121,23 @@ _CONTROLLERS = {
                     for w in ("travel", "force_scale", "speed", "u_max")},
                  "model_actuator_tau": Field((float,), "actuator lag the design assumes [s] (default: the car's; "
                                              "0: ideal actuators)", list_ok=True, check=config.nonnegative)}),
+    "preview_lqr": Spec({"kind": Field((str,)), "label": _LABEL,
+                         **{w: Field((float,), f"preview LQR weight on {w}", list_ok=True, check=config.nonnegative)
+                            for w in ("heave", "pitch", "roll", "susp_defl", "tyre_defl")},
+                         "force": Field((float,), "preview LQR weight on force", list_ok=True, check=config.positive),
+                         **{w: Field((float,), w, list_ok=True, check=config.positive)
+                            for w in ("travel", "force_scale", "speed", "u_max")},
+                         "lookahead": Field((float,), "look-ahead sensor's distance ahead of the front wheels [m]",
+                                            list_ok=True, check=config.nonnegative),
+                         "wheelbase": Field((bool,), "preview the rear wheels from the front tracks (delayed "
+                                            "layout)", list_ok=True),
+                         "noise": Field((float,), "measurement noise of the preview [m]", list_ok=True,
+                                        check=config.nonnegative),
+                         "dt": Field((float,), "control period the design samples at [s] (default: the sweep's)",
+                                     check=config.positive),
+                         "model_actuator_tau": Field((float,), "actuator lag the design assumes [s] (default: the "
+                                                     "car's; 0: ideal actuators)", list_ok=True,
+                                                     check=config.nonnegative)}),
     "tuned": Spec({"kind": Field((str,)),
                    "label": Field((str,), "label of the configuration (default: the run directory's name)",
                                   check=_csv_text),
@@ -142,7 +159,8 @@ _CONTROLLERS = {
                                               check=config.nonnegative)}),
 }
 #: static options: points that differ in one are compiled apart (a tuned run: its own program)
-_STATIC = {"skyhook": ("ideal",), "psmc": ("reference", "robust"), "lqr": (), "passive": (), "tuned": ("run",)}
+_STATIC = {"skyhook": ("ideal",), "psmc": ("reference", "robust"), "lqr": (), "passive": (), "tuned": ("run",),
+           "preview_lqr": ("lookahead", "wheelbase", "noise", "dt", "speed")}
 
 
 def _road_class_problem(v):
@@ -175,6 +193,9 @@ class GridPoint:
         statics = (tuple((k, v) for k, v in self.ctrl_params if k in _STATIC[self.kind]) if self.kind in _STATIC
                    else (("structure", self.structure),))
         vehicle = dict(self.vehicle)   # static structure: the tyre model, and whether the actuator lags
+        if self.kind == "preview_lqr":  # its horizons, static sizes, follow the design speed and the wheelbase
+            statics += (("design_speed", dict(self.ctrl_params).get("speed", self.speed)),
+                        ("a", vehicle.get("a")), ("b", vehicle.get("b")))
         return (self.kind, statics, self.layout, vehicle.get("tyre_liftoff", False), "actuator_tau" in vehicle)
 
     def columns(self) -> dict:
@@ -436,6 +457,14 @@ def load_definition(path) -> SweepDefinition:
             params = {k: (_check_vector(doc, where + (k,), v, _VEC[k], k in _VEC_ZERO_OK)
                           if kind == "psmc" and k in _VEC else _grid_values(v))
                       for k, v in t.items() if k not in ("kind", "label") and v is not None}
+            if kind == "preview_lqr":
+                params.setdefault("dt", [sw["control_dt"] or sw["dt"]])   # designed for the control period
+                if True in params.get("wheelbase", [True]) and "independent" in _grid_values(rd["layouts"]):
+                    raise doc.error(where + (("wheelbase",) if "wheelbase" in t and t["wheelbase"] is not None
+                                             else ("kind",)),
+                                    "wheelbase preview (preview_lqr's default) needs the delayed layout, and "
+                                    "road.layouts has 'independent'; allowed: wheelbase = false, or "
+                                    "layouts = ['delayed']")
         n_configs += math.prod(len(v) for v in params.values())
         if n_configs * per_config > MAX_POINTS:     # counted before anything is expanded
             raise doc.error(where, f"the grid reaches {n_configs * per_config:.3g} points, more than the "
@@ -545,12 +574,12 @@ def _controller(point: GridPoint, car: VehicleParams):
 
 def _controller_of(kind: str, p: dict, car: VehicleParams, speed: float, base_dir=None):
     """The controller of one configuration ``p`` (parameter name -> value), designed for ``car``
-    (:func:`jaxsusp.controllers.make`; an LQR without its own ``speed`` is designed for the grid
-    point's ``speed``, a PSMC's ``model_scale_m`` scales its model's sprung mass, a ``tuned`` run is
+    (:func:`jaxsusp.controllers.make`; an LQR or preview LQR without its own ``speed`` is designed for
+    the grid point's ``speed``, a PSMC's ``model_scale_m`` scales its model's sprung mass, a ``tuned`` run is
     its tuned controller, and a user's kind is looked up in ``base_dir`` first)."""
     if kind == "tuned":                 # the tuned controller as it was tuned: its design car is its own
         return load_tuned(p["run"])[1]
-    if kind == "lqr":
+    if kind in ("lqr", "preview_lqr"):
         p.setdefault("speed", speed)
     if kind == "psmc":
         scale = p.pop("model_scale_m", None)

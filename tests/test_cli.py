@@ -327,6 +327,18 @@ def test_tune_refuses_pareto_bounds_outside_0_1_before_compiling(tmp_path):
     assert not (tmp_path / "o" / "points").exists()
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("controller", ["preview_lqr", "policy"])
+def test_simulate_runs_a_previewing_controller(tmp_path, controller):
+    rc, stdout, stderr = _run(["simulate", "--controller", controller, "--lookahead", "1", "--duration", "0.5",
+                               "--warmup", "0.1", "--no-plot", "--quiet", "--out", str(tmp_path / "o")])
+    assert rc == 0, stderr
+    rows = {ln.split()[0]: ln.split()[1:] for ln in stdout.splitlines()[2:-1]}
+    assert float(rows["force_rms"][0]) > 0
+    rc, _, stderr = _run(["simulate", "--controller", "lqr", "--lookahead", "1", "--out", str(tmp_path / "p")])
+    assert rc == 2 and "--lookahead" in stderr
+
+
 def test_tune_refuses_bounds_without_pareto_before_anything_runs(tmp_path):
     recipe = tmp_path / "r.toml"
     recipe.write_text("[tune]\nfamily = 'skyhook'\nparameters = ['c_sky']\n")

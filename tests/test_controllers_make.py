@@ -158,7 +158,14 @@ def _args(controller, **kw):
 def test_the_command_line_choices_are_make_s():
     from jaxsusp import cli
 
-    assert cli.CONTROLLERS == ("passive", "skyhook", "skyhook-ideal", "psmc", "lqr")
+    assert cli.CONTROLLERS == ("passive", "skyhook", "skyhook-ideal", "psmc", "lqr", "preview_lqr", "policy")
+    # the previewing ones for the road's speed and the control period
+    preview = cli._controller(_args("preview_lqr", lookahead=2.0, speed=25.0, dt=5e-4, control_dt=1e-3), CAR)
+    assert digest(preview) == digest(make("preview_lqr", CAR, lookahead=2.0, speed=25.0, dt=1e-3))
+    assert digest(cli._controller(_args("policy", lookahead=None, dt=1e-3, control_dt=None), CAR)) == \
+        digest(make("policy", CAR))
+    assert digest(cli._controller(_args("policy", lookahead=5.0, speed=25.0, dt=1e-3, control_dt=None), CAR)) == \
+        digest(make("policy", CAR, lookahead=5.0, speed=25.0, dt=1e-3))
     ideal = cli._controller(_args("skyhook-ideal", c_sky=2000.0), CAR)
     assert digest(ideal) == digest(make("skyhook", CAR, ideal=True, c_sky=2000.0)) and ideal.model is CAR
     assert digest(cli._controller(_args("skyhook"), CAR)) == digest(make("skyhook", CAR))

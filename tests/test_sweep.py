@@ -251,6 +251,46 @@ def test_grid_expansion_of_lists_and_vectors(tmp_path):
     assert float(car.arb_rear) == float(sweep._controller(p, car).model.arb_rear) == 8000.0
 
 
+PREVIEW = """
+[[controller]]
+kind = "preview_lqr"
+lookahead = 5.0
+"""
+
+
+def test_a_preview_lqr_is_designed_for_each_speed_and_the_control_period(tmp_path):
+    path = write(tmp_path, extra=PREVIEW + "[vehicle]\na = [1.2, 1.4]\n")
+    d = sweep.load_definition(path)
+    pts = [p for p in d.points if p.kind == "preview_lqr"]
+    assert len(pts) == 4 and all(dict(p.ctrl_params)["dt"] == 1e-3 for p in pts)
+    # its horizons are static sizes: a speed or a wheelbase of its own is a group (a program) of its own
+    assert len({p.group() for p in pts}) == 4
+    for p in pts:
+        ctrl = sweep._controller(p, sweep._vehicle(p.vehicle))
+        assert float(ctrl.speed) == p.speed and ctrl.preview.lookahead == 5.0 and ctrl.preview.wheelbase
+    with raises_naming(ConfigError, "tiny.toml", "controller[2]", "independent"):
+        sweep.load_definition(_with_layouts(write(tmp_path, extra=PREVIEW)))
+    d = sweep.load_definition(_with_layouts(write(tmp_path, extra=PREVIEW + "wheelbase = false\n")))
+    assert {p.layout for p in d.points if p.kind == "preview_lqr"} == {"delayed", "independent"}
+
+
+def _with_layouts(path):
+    """The sweep file at ``path`` with both wheel layouts; its path."""
+    with open(path) as f:
+        text = f.read()
+    with open(path, "w") as f:
+        f.write(text.replace("speeds = [30.0, 15.0]", "speeds = [30.0, 15.0]\nlayouts = ['delayed', 'independent']"))
+    return path
+
+
+@pytest.mark.slow
+def test_a_preview_lqr_sweep_runs_and_previews_better_than_lqr(tmp_path):
+    path = write(tmp_path, n=2, extra="[[controller]]\nkind = 'lqr'\n" + PREVIEW, speeds="[20.0]")
+    rows = {r["controller"]: r for r in sweep.run_sweep(path, str(tmp_path / "o"), progress=False)}
+    assert rows["preview_lqr"]["n"] == 2 and rows["preview_lqr"]["n_diverged"] == 0
+    assert rows["preview_lqr"]["heave_acc_wk_rms_mean"] < rows["lqr"]["heave_acc_wk_rms_mean"]
+
+
 # ------------------------------------------------------------------ running
 
 @pytest.mark.slow
