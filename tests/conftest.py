@@ -44,13 +44,23 @@ jax.config.update("jax_enable_x64", True)
 jax.devices()
 
 
-@pytest.fixture(autouse=True, scope="module")
+#: clear JAX's caches once the process holds this many memory mappings (Linux allows 65530)
+_MAX_MAPPINGS = 40000
+
+
+def _mappings() -> int:
+    with open("/proc/self/maps", "rb") as f:
+        return f.read().count(b"\n")
+
+
+@pytest.fixture(autouse=True)
 def _release_compiled_programs():
-    """Every XLA:CPU executable holds ~300 memory mappings (measured: one rollout program, 293),
-    and Linux allows a process 65530 (``vm.max_map_count``). The whole suite in one process
-    compiles more programs than that allows: at ~220 programs the next compile segfaulted inside
-    XLA. Clearing JAX's caches after each module unmaps them (programs shared across modules are
-    few, so this costs little compile time)."""
+    """Every XLA:CPU executable holds ~300 memory mappings (one rollout program: 293), and Linux
+    allows a process 65530 (``vm.max_map_count``): the whole suite in one process compiles more
+    programs than that (at ~220 programs the next compile segfaulted inside XLA). JAX's caches are
+    cleared once a test leaves the process with over :data:`_MAX_MAPPINGS`, a margin no single test
+    comes near; until then later tests reuse the programs earlier ones compiled."""
     yield
-    jax.clear_caches()
-    gc.collect()
+    if sys.platform.startswith("linux") and _mappings() > _MAX_MAPPINGS:
+        jax.clear_caches()
+        gc.collect()

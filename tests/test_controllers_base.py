@@ -144,7 +144,8 @@ def test_a_users_controller_rides_differentiates_and_its_gradient_matches_finite
     traj = js.simulate(CAR, ctrl, q[0], DT)
     assert traj.u.shape == (q.shape[1], 4) and not bool(traj.diverged)
     passive = js.simulate_metrics(CAR, js.controllers.passive(), q, DT, **PLAIN)
-    m = js.simulate_metrics(CAR, ctrl.replace(c_gnd=jnp.zeros(4)), q, DT, **PLAIN)
+    # (no force limit here and below: the finite differences reuse this program)
+    m = js.simulate_metrics(CAR, HybridHook(c_sky=ctrl.c_sky, c_gnd=jnp.zeros(4)), q, DT, **PLAIN)
     # its effect, measured: the skyhook part calms the body against the passive car (-10 %)
     assert float(jnp.mean(m["heave_acc_rms"])) < 0.92 * float(jnp.mean(passive["heave_acc_rms"]))
 
@@ -154,7 +155,7 @@ def test_a_users_controller_rides_differentiates_and_its_gradient_matches_finite
         return jnp.mean(r["heave_acc_rms"]) + 0.1 * jnp.mean(r["tyre_load_ratio"])
 
     g_sky, g_gnd = jax.grad(loss, argnums=(0, 1))(ctrl.c_sky, ctrl.c_gnd)
-    f = jax.jit(loss)
+    f = loss                                     # not jitted: the rollout program of m above, compiled once
     for g, which in ((g_sky, 0), (g_gnd, 1)):
         d = jnp.array([1.0, -0.5, 0.25, 2.0])
         h = 0.02

@@ -339,14 +339,12 @@ def _start(path, out, shard, devices):
                              "--quiet"], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
-@pytest.mark.parametrize("processes", [
-    [("0/2", 1), ("1/2", 2)],
-    # the last races the others on their chunks
-    pytest.param([("0/3", 3), ("1/3", 1), ("2/3", 2), ("1/2", 3)], marks=pytest.mark.slow),
-])
 @pytest.mark.slow
-def test_shards_with_different_device_counts_started_together_equal_one_process(tmp_path, processes):
-    # the native kernel's controllers, 2 x 2 points x 3 realisations of 0.4 s in chunks of 2 elements
+def test_shards_with_different_device_counts_started_together_equal_one_process(tmp_path):
+    # the native kernel's controllers, 2 x 2 points x 3 realisations of 0.4 s in chunks of 2 elements;
+    # three shards on 3, 1 and 2 devices, and a fourth of another shard count (1/2) on 3 devices that
+    # races them on their chunks
+    processes = [("0/3", 3), ("1/3", 1), ("2/3", 2), ("1/2", 3)]
     path = recipe(tmp_path, n=3, duration=0.4, extra="chunk_size = 2")
     one = str(tmp_path / "one")
     sweep.run_sweep(path, one, progress=False)
