@@ -88,7 +88,10 @@ def test_gradients_of_comfort_match_finite_differences():
         m = js.simulate_metrics(CAR, c, q, DT, weighted=False, bands=())
         return m["heave_acc_rms"] + m["pitch_acc_rms"]
 
-    grads = jax.grad(comfort)(base)
+    # the finite differences take the loss of the gradient's own programs (value_and_grad): the
+    # rollout is not compiled a second time for the value alone
+    value_and_grad = jax.value_and_grad(comfort)
+    grads = value_and_grad(base)[1]
     for name, index, rel in (("k1", (0,), 1e-5), ("Q", (1,), 1e-5), ("R", (2,), 1e-5),
                              ("centres", (0, 1, 3), 1e-4), ("T", (), 1e-5)):
         g = np.asarray(getattr(grads, name))[index]
@@ -98,14 +101,15 @@ def test_gradients_of_comfort_match_finite_differences():
         def at(delta):
             x = x0.copy()
             x[index] = x[index] + delta
-            return float(comfort(base.replace(**{name: jnp.asarray(x)})))
+            return float(value_and_grad(base.replace(**{name: jnp.asarray(x)}))[0])
 
         fd = (at(h) - at(-h)) / (2 * h)
         assert np.isfinite(g), name
         np.testing.assert_allclose(g, fd, rtol=2e-3, atol=1e-10, err_msg=name)
     # and Skyhook's gain, through the same metric path
-    f = lambda c: comfort(js.controllers.skyhook(c, ideal=True))  # noqa: E731
-    g = float(jax.grad(f)(4000.0))
+    vg = jax.value_and_grad(lambda c: comfort(js.controllers.skyhook(c, ideal=True)))
+    f = lambda c: vg(c)[0]  # noqa: E731
+    g = float(vg(4000.0)[1])
     fd = (f(4000.0 * (1 + 1e-6)) - f(4000.0 * (1 - 1e-6))) / (2 * 4000.0 * 1e-6)
     np.testing.assert_allclose(g, fd, rtol=1e-4)
 
@@ -172,9 +176,11 @@ def test_lqr_riccati_matches_scipy_and_is_differentiable():
     assert np.max(np.linalg.eigvals(np.asarray(A - B @ K)).real) < 0
 
     q = js.road.iso8608(jax.random.PRNGKey(1), "C", 20.0, 1.5, DT)
-    f = lambda wt: js.simulate_metrics(CAR, js.controllers.lqr(CAR).replace(w_tyre=wt), q, DT,  # noqa: E731
-                                       weighted=False, bands=())["heave_acc_rms"]
-    g = float(jax.grad(f)(0.3))
+    # the finite differences take the value of the gradient's programs (one rollout program fewer)
+    vg = jax.value_and_grad(lambda wt: js.simulate_metrics(CAR, js.controllers.lqr(CAR).replace(w_tyre=wt), q, DT,
+                                                           weighted=False, bands=())["heave_acc_rms"])
+    f = lambda wt: vg(wt)[0]  # noqa: E731
+    g = float(vg(0.3)[1])
     fd = (f(0.3 * (1 + 1e-5)) - f(0.3 * (1 - 1e-5))) / (2 * 0.3e-5)
     assert np.isfinite(g)
     np.testing.assert_allclose(g, fd, rtol=1e-3)
@@ -203,14 +209,14 @@ def test_firing_strengths_are_eq_30_and_stay_finite_far_from_every_centre():
     m = np.exp(-0.5 * ((np.asarray(xi)[:, :, None, :] - np.asarray(centres)[..., None])
                        / np.asarray(widths)[..., None]) ** 2)
     rules = (m[:, 0, :, None, :] * m[:, 1, None, :, :]).reshape(3, 25, 7)
-    np.testing.assert_allclose(fuzzy.firing_strengths(xi, centres, widths), rules / rules.sum(1, keepdims=True),
-                               rtol=1e-12)
+    firing = jax.jit(fuzzy.firing_strengths)      # compiled, as inside a rollout (eager: ~80 one-op programs)
+    np.testing.assert_allclose(firing(xi, centres, widths), rules / rules.sum(1, keepdims=True), rtol=1e-12)
     # inputs 2-40 units (up to ~130 widths) from the centres in float32: written plainly, the
     # quotient's gradient is NaN from about 6 units on (its sum underflows, 1/sum^2 overflows)
     c32, w32 = centres.astype(jnp.float32), widths.astype(jnp.float32)
     far = jnp.broadcast_to(jnp.linspace(2.0, 40.0, 96, dtype=jnp.float32), (3, 2, 96))
-    g = jax.grad(lambda x: jnp.sum(fuzzy.firing_strengths(x, c32, w32) * jnp.arange(25.0)[:, None]))(far)
-    mu = fuzzy.firing_strengths(far, c32, w32)
+    g = jax.jit(jax.grad(lambda x: jnp.sum(fuzzy.firing_strengths(x, c32, w32) * jnp.arange(25.0)[:, None])))(far)
+    mu = firing(far, c32, w32)
     assert bool(jnp.all(jnp.isfinite(g))) and bool(jnp.all(jnp.isfinite(mu)))
     np.testing.assert_allclose(jnp.sum(mu, axis=1), 1.0, rtol=1e-6)
 
