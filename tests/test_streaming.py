@@ -105,9 +105,12 @@ def test_divergence_is_flagged_not_averaged():
 @pytest.mark.slow
 def test_streaming_gradient_is_finite_and_matches_fd():
     q = js.road.iso8608(jax.random.PRNGKey(3), "C", 20.0, 2.0, 1e-3)
-    loss = lambda c: js.simulate_metrics(CAR, js.controllers.skyhook(c, ideal=True), q, 1e-3,  # noqa: E731
-                                         warmup=0.5, checkpoint_every=100)["heave_acc_wk_rms"]
-    g = jax.grad(loss)(3000.0)
+    # the finite differences take the loss of the gradient's programs (value_and_grad): the rollout
+    # is not compiled again for the value alone
+    vg = jax.value_and_grad(lambda c: js.simulate_metrics(CAR, js.controllers.skyhook(c, ideal=True), q, 1e-3,
+                                                          warmup=0.5, checkpoint_every=100)["heave_acc_wk_rms"])
+    loss = lambda c: vg(c)[0]  # noqa: E731
+    g = vg(3000.0)[1]
     h = 3000.0 * 5e-6
     np.testing.assert_allclose(g, (loss(3000.0 + h) - loss(3000.0 - h)) / (2 * h), rtol=1e-4)
 

@@ -24,7 +24,8 @@ def test_skyhook_gradient_tuning_finds_the_grid_optimum():
     tuner = tune.Tuner(p)
     value = lambda r: tuner.value(r, stream, scale)[0]  # noqa: E731
     c0 = float(p.base_controller.c_sky)
-    losses = [float(value({"c_sky": jnp.asarray(math.log(math.expm1(c / c0)) - tune.C0)})) for c in grid]
+    # raw values typed as the run's (a weakly typed scalar would compile the loss program again)
+    losses = [float(value({"c_sky": jnp.asarray(math.log(math.expm1(c / c0)) - tune.C0, jnp.float64)})) for c in grid]
     best = grid[int(np.argmin(losses))]
     tuned = float(res["controller"].c_sky)
     assert abs(tuned - best) <= 0.05 * best + (grid[1] - grid[0]) / 2, (tuned, best)
@@ -54,8 +55,8 @@ def test_gradient_beats_random_search_at_equal_rollouts():
 
 @pytest.mark.slow
 def test_checkpoint_resumes_exactly(tmp_path):
-    # the roads and scan chunks of the finite-difference test: its compiled passive reference
-    p = small("skyhook", ("c_sky",), duration=2.0, warmup=0.5, batch=4, speeds=(20.0,), checkpoint_every=200)
+    # the problem of the next test (its loss and gradient programs; no passive reference compiled)
+    p = fake_skyhook()
     full = tune.tune(p, 6, str(tmp_path / "full"), learning_rate=0.1, eval_every=3, progress=False,
                      mode="reverse", checkpoint_every_steps=1)
     part = str(tmp_path / "part")

@@ -5,16 +5,19 @@ import numpy as np
 import pytest
 
 from jaxsusp import tune
-from tuning_helpers import small
 from errors import raises_naming
+
+
+#: the roads of every problem here: one compiled passive reference for all of them
+SHAPES = dict(duration=1.0, warmup=0.2, batch=2, n_val=2)
 
 
 @pytest.mark.slow
 def test_nan_gradient_stops_with_the_step_named():
-    p = small("skyhook", ("c_sky",), duration=2.0, warmup=0.5, batch=4, speeds=(20.0,), checkpoint_every=200)
+    p = tune.make_problem("skyhook", ("c_sky",), **SHAPES)
     tuner = tune.Tuner(p)
     state = tuner.init()
-    state["raw"] = {"c_sky": jnp.asarray(jnp.nan)}
+    state["raw"] = {"c_sky": jnp.asarray(jnp.nan, jnp.float64)}     # typed as initial_raw's: the program of a run
     # the step that failed, numbered as in the history and the loss curve (1 for the first); a
     # ValueError, so the command line prints it as one line
     with raises_naming(tune.NonFiniteError, "step 1") as e:
@@ -25,7 +28,7 @@ def test_nan_gradient_stops_with_the_step_named():
 def test_tuners_share_programs_across_loss_weights_and_never_reuse_stale_ones():
     import dataclasses
 
-    p = tune.make_problem("skyhook", ("c_sky",), duration=1.0, warmup=0.2, batch=2, n_val=2)
+    p = tune.make_problem("skyhook", ("c_sky",), **SHAPES)
     w = p.weights
     # the field order is part of the checkpoints' identity strings: runs written before resume
     assert tune.weights_identity(w) == (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.08, 1.0 / 3.0, 3000.0)
@@ -56,8 +59,8 @@ def test_tuners_share_programs_across_loss_weights_and_never_reuse_stale_ones():
 def test_auto_mode_does_not_try_forward_mode_where_its_floor_loses():
     assert tune.forward_mode_can_win(1, 0.1, 0.45) and not tune.forward_mode_can_win(11, 0.1, 0.6)
     # 60 fuzzy centres and widths: forward mode's floor is 61 loss evaluations, reverse mode ~5
-    # (0.4 s: two whole checkpoint chunks of 200 steps; a remainder chunk is compiled as a second body)
-    p = tune.make_problem("psmc", ("centres", "widths"), duration=0.4, warmup=0.1, batch=2, n_val=2)
+    # (1 s: five whole checkpoint chunks of 200 steps; a remainder chunk is compiled as a second body)
+    p = tune.make_problem("psmc", ("centres", "widths"), **SHAPES)
     tuner = tune.Tuner(p, mode="auto")
     stream, scale = tune.draw_roads(p, tune.training_key(p, 0), p.batch)
     assert tuner.choose_mode(tune.initial_raw(p), stream, scale) == "reverse"
