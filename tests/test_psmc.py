@@ -117,12 +117,12 @@ def test_gradients_of_comfort_match_finite_differences():
 def test_psmc_gain_is_the_stationary_point_of_the_predictive_cost():
     G = jnp.asarray(-js.model.car_matrices(CAR).G)
     Q, R, T = jnp.array([1.0, 2.0, 3.0]), jnp.array([0.1, 0.2, 0.3, 0.4]), 0.05
-    K = predictive_gain(G, Q, R, T)
+    K = jax.jit(predictive_gain)(G, Q, R, T)         # compiled, as in a rollout (eager: ~40 one-op programs)
     rng = np.random.default_rng(0)
     s, v = jnp.asarray(rng.normal(size=3)), jnp.asarray(rng.normal(size=3))   # sigma, F + Zk - ddy_r
     J = lambda u: 0.5 * jnp.sum(Q * (s + T * (v + G @ u)) ** 2) + 0.5 * jnp.sum(R * u ** 2)  # noqa: E731
     u_opt = -K @ (s / T + v)
-    np.testing.assert_allclose(jax.grad(J)(u_opt), 0.0, atol=1e-10)
+    np.testing.assert_allclose(jax.jit(jax.grad(J))(u_opt), 0.0, atol=1e-10)
 
 
 @pytest.mark.slow

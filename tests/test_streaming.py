@@ -193,6 +193,7 @@ def test_streaming_divergence_judges_every_state_like_summary():
     q = jnp.zeros((4, 2))
     u = jnp.zeros((4, 2))
 
+    @jax.jit
     def sample(k, x):        # by field name: the fields Sample has (a held command too, where it has one)
         values = dict(k=jnp.asarray(k, jnp.int32), x=x, u=u, q=q, command=u,
                       dx=state_derivative(params, x, u, q, car_matrices(params)))
