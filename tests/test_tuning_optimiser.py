@@ -57,12 +57,15 @@ def test_gradient_beats_random_search_at_equal_rollouts():
 def test_checkpoint_resumes_exactly(tmp_path):
     # the problem of the next test (its loss and gradient programs; no passive reference compiled)
     p = fake_skyhook()
-    full = tune.tune(p, 6, str(tmp_path / "full"), learning_rate=0.1, eval_every=3, progress=False,
-                     mode="reverse", checkpoint_every_steps=1)
-    part = str(tmp_path / "part")
-    tune.tune(p, 3, part, learning_rate=0.1, eval_every=3, progress=False, mode="reverse", checkpoint_every_steps=1)
-    resumed = tune.tune(p, 6, part, learning_rate=0.1, eval_every=3, progress=False, mode="reverse",
-                        checkpoint_every_steps=1)
+    with warnings.catch_warnings():           # a few steps on two roads may end above the start
+        warnings.simplefilter("ignore", tune.RisingLossWarning)
+        full = tune.tune(p, 6, str(tmp_path / "full"), learning_rate=0.1, eval_every=3, progress=False,
+                         mode="reverse", checkpoint_every_steps=1)
+        part = str(tmp_path / "part")
+        tune.tune(p, 3, part, learning_rate=0.1, eval_every=3, progress=False, mode="reverse",
+                  checkpoint_every_steps=1)
+        resumed = tune.tune(p, 6, part, learning_rate=0.1, eval_every=3, progress=False, mode="reverse",
+                            checkpoint_every_steps=1)
     np.testing.assert_array_equal(np.asarray(full["raw"]["c_sky"]), np.asarray(resumed["raw"]["c_sky"]))
     assert [h["train"] for h in full["history"]] == [h["train"] for h in resumed["history"]]
     assert (tmp_path / "part" / "history.csv").read_bytes() == (tmp_path / "full" / "history.csv").read_bytes()
