@@ -39,6 +39,9 @@ def _option_value(kind: str, ctrl, option: str):
     """The value an option of ``kind`` gave the built controller."""
     if kind == "preview_lqr" and option in ("lookahead", "wheelbase", "noise"):
         return getattr(ctrl.preview, option)
+    if kind == "policy" and option in ("lookahead", "wheelbase", "noise", "speed", "dt", "preview_spacing"):
+        # the default policy has no preview and keeps none of these: the factory's defaults
+        return inspect.signature(js.controllers.policy).parameters[option].default
     if kind in ("lqr", "preview_lqr"):
         lqr_fields = {"heave": ("w_acc", 0), "pitch": ("w_acc", 1), "roll": ("w_acc", 2), "susp_defl": ("w_defl",),
                       "tyre_defl": ("w_tyre",), "force": ("w_force",)}
@@ -155,7 +158,14 @@ def _args(controller, **kw):
 def test_the_command_line_choices_are_make_s():
     from jaxsusp import cli
 
-    assert cli.CONTROLLERS == ("passive", "skyhook", "skyhook-ideal", "psmc", "lqr")
+    assert cli.CONTROLLERS == ("passive", "skyhook", "skyhook-ideal", "psmc", "lqr", "preview_lqr", "policy")
+    # the previewing ones for the road's speed and the control period
+    preview = cli._controller(_args("preview_lqr", lookahead=2.0, speed=25.0, dt=5e-4, control_dt=1e-3), CAR)
+    assert digest(preview) == digest(make("preview_lqr", CAR, lookahead=2.0, speed=25.0, dt=1e-3))
+    assert digest(cli._controller(_args("policy", lookahead=None, dt=1e-3, control_dt=None), CAR)) == \
+        digest(make("policy", CAR))
+    assert digest(cli._controller(_args("policy", lookahead=5.0, speed=25.0, dt=1e-3, control_dt=None), CAR)) == \
+        digest(make("policy", CAR, lookahead=5.0, speed=25.0, dt=1e-3))
     ideal = cli._controller(_args("skyhook-ideal", c_sky=2000.0), CAR)
     assert digest(ideal) == digest(make("skyhook", CAR, ideal=True, c_sky=2000.0)) and ideal.model is CAR
     assert digest(cli._controller(_args("skyhook"), CAR)) == digest(make("skyhook", CAR))
@@ -168,7 +178,7 @@ def test_the_command_line_choices_are_make_s():
 def test_the_pareto_starts_and_the_shipped_recipes_state_the_skyhook_form():
     from jaxsusp import pareto
 
-    assert pareto.PARETO_STARTS["skyhook"] == dict(c_sky=3000.0, ideal=True, u_max=3000.0)
+    assert pareto.PARETO_FAMILIES["skyhook"].options == dict(c_sky=3000.0, ideal=True, u_max=3000.0)
     # every shipped recipe states the Skyhook form it tunes (tuning's start was the ideal form at 3 kN)
     import tomllib
 
