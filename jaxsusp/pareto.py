@@ -48,11 +48,12 @@ from .tuning.build import make_problem
 from .tuning.checkpoint import digest, weights_identity
 from .tuning.checks import fraction
 from .tuning.optimiser import tune
-from .tuning.problem import COMFORT_METRICS
+from .tuning.problem import COMFORT_METRICS, TuningProblem
+from .tuning.transforms import apply
 from .tuning.recipe import load_recipe
 
 __all__ = ["Family", "PARETO_FAMILIES", "DEFAULT_FAMILIES", "run_pareto", "pareto_front", "check_bounds",
-           "check_families", "front_settings", "start_options", "point_problem"]
+           "check_families", "front_settings", "start_options", "point_problem", "load_point"]
 
 
 class Family(NamedTuple):
@@ -205,7 +206,6 @@ def pareto_front(recipe: dict, bounds=DEFAULT_BOUNDS, families=None, *, steps: i
             settings.
         jaxsusp.config.ConfigError: a bad ``[pareto]`` table (:func:`front_settings`).
     """
-    t = recipe["tune"]
     check_bounds(bounds)
     settings = front_settings(recipe)
     families = settings["families"] if families is None else check_families(families)
@@ -214,16 +214,9 @@ def pareto_front(recipe: dict, bounds=DEFAULT_BOUNDS, families=None, *, steps: i
     with stages([f"tune {f} at tyre-load bound {b:g}" for f, b in plan], disable=not progress) as st:
         for family, bound in plan:
             st.next()
-            own = settings["optimiser"].get(family, {})
-            n_steps = steps or own.get("steps", t["steps"])
-            learning_rate, mode = own.get("learning_rate", t["learning_rate"]), own.get("mode", t["mode"])
+            n_steps, learning_rate, mode, car, start, identity = _point_setup(recipe, settings, family, bound, steps)
             point_dir = os.path.join(out_dir, "points", f"{family}_tyre{bound:g}") if out_dir else None
             row_path = os.path.join(point_dir, "row.json") if point_dir else None
-            car = config.vehicle_from_table(recipe.get("vehicle", {}))
-            kind, options = PARETO_FAMILIES[family].kind, start_options(family, recipe)
-            start = make(kind, car, **options)
-            identity = _point_identity(recipe, family, bound, n_steps, digest((car, start)),
-                                       learning_rate=learning_rate, mode=mode, options=options)
             if row_path and os.path.exists(row_path):
                 saved = io.read_json(row_path, expect=dict, fix="delete it to take the point from its checkpoint")
                 if saved.get("identity") == identity and isinstance(saved.get("row"), dict):   # else: tune again
@@ -244,6 +237,68 @@ def pareto_front(recipe: dict, bounds=DEFAULT_BOUNDS, families=None, *, steps: i
                 io.write_json_atomic(row_path, dict(identity=identity, row=row))
             rows.append(row)
     return rows
+
+
+def _point_setup(recipe: dict, settings: dict, family: str, bound: float, steps: int | None) -> tuple:
+    """A front point's steps, learning rate, mode, car, start controller and identity string."""
+    t = recipe["tune"]
+    own = settings["optimiser"].get(family, {})
+    n_steps = steps or own.get("steps", t["steps"])
+    learning_rate, mode = own.get("learning_rate", t["learning_rate"]), own.get("mode", t["mode"])
+    car = config.vehicle_from_table(recipe.get("vehicle", {}))
+    options = start_options(family, recipe)
+    start = make(PARETO_FAMILIES[family].kind, car, **options)
+    identity = _point_identity(recipe, family, bound, n_steps, digest((car, start)), learning_rate=learning_rate,
+                               mode=mode, options=options)
+    return n_steps, learning_rate, mode, car, start, identity
+
+
+def load_point(recipe: dict, out_dir, family: str, bound: float, *, steps: int | None = None) -> dict | None:
+    """A finished front point: its row and its tuned controller, rebuilt from its checkpoint.
+
+    The point is ``out_dir/points/<family>_tyre<bound>`` of :func:`pareto_front` run on ``recipe``;
+    it is finished when its ``row.json`` holds the row of these settings (the identity a resumed
+    front compares).
+
+    Args:
+        recipe: from :func:`~jaxsusp.tuning.recipe.load_recipe`, the front's.
+        out_dir: the front's output folder.
+        family: a family of :data:`PARETO_FAMILIES`.
+        bound: the tyre-load bound of the point, in (0, 1).
+        steps: the front's optimiser steps per point, where its command gave them (default the recipe's).
+
+    Returns:
+        None where the point is not finished (no row, or the row of other settings); else ``row``
+        (as :func:`pareto_front`'s), ``vehicle`` and ``controller`` (the tuned pair, validated) and
+        ``steps`` (the optimiser steps it was tuned with).
+
+    Raises:
+        ValueError: an unknown family or a bound out of range, naming it.
+        jaxsusp.io.BrokenFileError: a finished point's checkpoint is broken or lacks a tuned parameter.
+    """
+    check_bounds((bound,))
+    family = check_families((family,), "family")[0]
+    n_steps, _, _, car, start, identity = _point_setup(recipe, front_settings(recipe), family, bound, steps)
+    point_dir = os.path.join(os.fspath(out_dir), "points", f"{family}_tyre{bound:g}")
+    row_path, ckpt = os.path.join(point_dir, "row.json"), os.path.join(point_dir, "checkpoint.npz")
+    if not os.path.exists(row_path):
+        return None
+    saved = io.read_json(row_path, expect=dict, fix="delete it and run the front again")
+    if saved.get("identity") != identity or not isinstance(saved.get("row"), dict):
+        return None
+    fix = "delete the point's folder and run the front again"
+    z = io.load_npz(ckpt, fix=fix)
+    f = PARETO_FAMILIES[family]
+    problem = TuningProblem(family=f.kind, names=f.names, base_vehicle=car, base_controller=start,
+                            weights=recipe["loss"])
+    raw = {}
+    for n in f.names:
+        value = z.get(f"raw/{n}")
+        if value is None or int(z["step"]) != n_steps:
+            raise io.BrokenFileError(ckpt, f"holds no tuned {n} of step {n_steps}", fix)
+        raw[n] = value
+    vehicle, controller = apply(problem, raw)
+    return dict(row=saved["row"], vehicle=vehicle.validate(), controller=controller.validate(), steps=n_steps)
 
 
 def point_problem(recipe: dict, family: str, bound: float, car, start):
