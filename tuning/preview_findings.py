@@ -26,7 +26,8 @@ every bound of the front, on the same held-out roads.
 
 With ``--out``, writes ``best_points.csv``, ``carry_over.csv``, ``same_information.csv`` and
 ``preview_findings.md`` there
-(atomically); the markdown is printed either way. ``--log`` reads the wall time of each point from
+(atomically), and ``evaluations.json``, the metrics measured so far (a rerun measures only what is new);
+the markdown is printed either way. ``--log`` reads the wall time of each point from
 the front command's progress output (its stderr), the longest time seen per point.
 """
 
@@ -105,12 +106,16 @@ def best_point(points: list, loss):
 class Evaluator:
     """Metrics of a (car, controller) on held-out roads of a road class and speed, and its passive car's."""
 
-    def __init__(self, recipe: dict, n_roads: int, duration: float, warmup: float, seed: int):
+    def __init__(self, recipe: dict, n_roads: int, duration: float, warmup: float, seed: int,
+                 cache_path: str | None = None):
         self.dt, self.loss = float(recipe["roads"]["dt"]), recipe["loss"]
-        self.n, self.duration, self.warmup = n_roads, duration, warmup
+        self.n, self.duration, self.warmup, self.seed = n_roads, duration, warmup, seed
         self.key = jax.random.fold_in(jax.random.PRNGKey(seed), 0x484F4C44)     # the tuning never folds this
         self.car = js.config.vehicle_from_table(recipe.get("vehicle", {}))
         self._passive = {}
+        # metrics already measured (keyed by the pair's digest and the roads): a rerun measures only new points
+        self.cache_path = cache_path
+        self.cache = io.read_json(cache_path, expect=dict) if cache_path and os.path.exists(cache_path) else {}
 
     def stream(self, road_class: str, speed: float):
         keys = jax.random.split(self.key, self.n)
@@ -118,6 +123,15 @@ class Evaluator:
                                       wheelbase=float(self.car.a + self.car.b))
 
     def metrics(self, car, controller, road_class: str, speed: float) -> dict:
+        key = (f"{tune.digest((car, controller))} {road_class} {speed:g} m/s {self.n} x {self.duration:g} s "
+               f"warmup {self.warmup:g} seed {self.seed}")
+        if key not in self.cache:
+            self.cache[key] = self._measure(car, controller, road_class, speed)
+            if self.cache_path:
+                io.write_json_atomic(self.cache_path, self.cache)
+        return self.cache[key]
+
+    def _measure(self, car, controller, road_class: str, speed: float) -> dict:
         m = js.simulate_metrics(car, controller, self.stream(road_class, speed), self.dt, warmup=self.warmup,
                                 bands=(), travel_limit=self.loss.travel_limit, force_limit=self.loss.force_limit,
                                 allow_long=True)
@@ -163,12 +177,12 @@ def previewing(family: str) -> bool:
 
 
 def findings(front_dir: str, recipe_path: str, bounds, n_roads: int, duration: float, warmup: float, seed: int,
-             logs=None):
+             logs=None, cache_path=None):
     """The tables of the module docstring: ``(best rows, carry-over rows, same-information rows, markdown)``."""
     recipe = tune.load_recipe(recipe_path)
     loss, dt = recipe["loss"], float(recipe["roads"]["dt"])
     times = wall_times(logs)
-    ev = Evaluator(recipe, n_roads, duration, warmup, seed)
+    ev = Evaluator(recipe, n_roads, duration, warmup, seed, cache_path)
     points = finished_points(recipe, front_dir, bounds)
     best_rows, best = [], {}
     for family, pts in points.items():
@@ -279,7 +293,8 @@ def main(argv=None):
     ap.add_argument("--out", default=None, help="folder for best_points.csv, carry_over.csv, preview_findings.md")
     args = ap.parse_args(argv)
     best_rows, carry_rows, pair_rows, text = findings(args.front, args.recipe, args.bounds, args.roads, args.duration,
-                                           args.warmup, args.seed, args.log)
+                                           args.warmup, args.seed, args.log,
+                                           os.path.join(args.out, "evaluations.json") if args.out else None)
     if args.out:
         io.write_csv_atomic(os.path.join(args.out, "best_points.csv"), best_rows)
         io.write_csv_atomic(os.path.join(args.out, "carry_over.csv"), carry_rows)
