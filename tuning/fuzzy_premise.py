@@ -84,7 +84,7 @@ def evaluate(recipe: dict, controllers: list, n_roads: int, duration: float, war
 def markdown(rows: list, fields: list, n_roads: int, duration: float, seed: int) -> str:
     """Per controller and plant, then the means over the plants."""
     lines = [f"Held-out roads: {n_roads} per plant of {duration:g} s (seed {seed}); ratios to each plant's passive "
-             f"car.", "", "| controller | fuzzy | " + " | ".join(fields) + " | heave / pitch / roll (unweighted) | "
+             f"car.", "", "**Per plant:**", "", "| controller | fuzzy | " + " | ".join(fields) + " | heave / pitch / roll (unweighted) | "
              "mean | ISO-weighted mean | tyre load | within limits |",
              "| --- | --- | " + " | ".join("---:" for _ in fields) + " | ---: | ---: | ---: | ---: | --- |"]
     for r in rows:
@@ -93,7 +93,7 @@ def markdown(rows: list, fields: list, n_roads: int, duration: float, seed: int)
                      + f" | {r['heave_ratio']:.4f} / {r['pitch_ratio']:.4f} / {r['roll_ratio']:.4f} | "
                        f"{r['comfort']:.4f} | {r['comfort_iso']:.4f} | {r['tyre_load_ratio']:.4f} | "
                        f"{'yes' if r['within_limits'] else 'no'} |")
-    lines += ["", "| controller | fuzzy | mean over plants: comfort (unweighted) | ISO-weighted | tyre load | "
+    lines += ["", "**Over the plants:**", "", "| controller | fuzzy | mean over plants: comfort (unweighted) | ISO-weighted | tyre load | "
                   "worst tyre load | plants within limits |", "| --- | --- | ---: | ---: | ---: | ---: | ---: |"]
     for (name, fuzzy), group in itertools.groupby(rows, key=lambda r: (r["controller"], r["fuzzy"])):
         g = list(group)

@@ -242,6 +242,7 @@ def markdown(best_rows, carry_rows, pair_rows, missing, n_roads, duration, seed)
     """The tables as markdown: best points per family, the carry-over, the same information at every bound."""
     lines = [f"Held-out roads: {n_roads} realisations of {duration:g} s (seed {seed}); ratios to the passive car "
              f"on the same roads. Article (PSMC): {' / '.join(f'{a:.2f}' for a in ARTICLE)}.", "",
+             "**The best point of each family at tyre load <= 1/3**, class C at 20 m/s:", "",
              "| family | bound | heave / pitch / roll (unweighted) | mean | ISO-weighted mean | tyre load | "
              "peak travel [mm] | peak force [N] | force rate RMS [kN/s] | within limits | wall time [s] |",
              "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- | ---: |"]
@@ -254,7 +255,8 @@ def markdown(best_rows, carry_rows, pair_rows, missing, n_roads, duration, seed)
                      f"{r['tyre_load_ratio']:.3f} | {1e3 * r['travel_peak']:.1f} | {r['force_peak']:.0f} | "
                      f"{r['force_rate_rms'] / 1e3:.1f} | {'yes' if r['within_limits'] else 'no'} | "
                      f"{_f(r['wall_s'], '.0f')} |")
-    lines += ["", "| family | road | speed [m/s] | design | heave / pitch / roll (unweighted) | mean | "
+    lines += ["", "**Carry-over** to roads and speeds the points were not trained on:", "",
+              "| family | road | speed [m/s] | design | heave / pitch / roll (unweighted) | mean | "
                   "ISO-weighted mean | tyre load (passive) | within limits |",
               "| --- | --- | ---: | --- | ---: | ---: | ---: | ---: | --- |"]
     for r in carry_rows:
@@ -267,8 +269,9 @@ def markdown(best_rows, carry_rows, pair_rows, missing, n_roads, duration, seed)
                      f"({r['passive_tyre_load_ratio']:.3f}) | {'yes' if r['within_limits'] else 'no'} |")
     for f in missing:
         lines.append(f"| {f} | | | | not yet run | | | | |")
-    lines += ["", "| family | bound | heave / pitch / roll (unweighted) | mean | ISO-weighted mean | tyre load | "
-                  "within limits |", "| --- | ---: | ---: | ---: | ---: | ---: | --- |"]
+    lines += ["", "**The policy beside the LQR with the same information** at every bound, class C at 20 m/s:", "",
+              "| family | bound | heave / pitch / roll (unweighted) | mean | ISO-weighted mean | tyre load | "
+              "within limits |", "| --- | ---: | ---: | ---: | ---: | ---: | --- |"]
     for r in pair_rows:
         if r["status"] != "measured":
             lines.append(f"| {r['family']} | {r['bound']:.3g} | not yet run | | | | |")
