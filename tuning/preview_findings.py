@@ -9,8 +9,9 @@ drew from) of class C at 20 m/s, the front's roads: the unweighted RMS heave / p
 accelerations over the passive car's on the same roads and their mean, the ISO 2631 weighted ones'
 mean, the tyre load, peak travel, peak force and RMS force rate, and whether every limit holds.
 
-Then the carry-over: the best policy and preview LQR points on classes B and D at 20 m/s and on
-class C at 10 and 30 m/s, which they were not trained on. A previewing controller is designed for
+Then the carry-over: the best point of each policy family (its 1/3 point where none is within the
+bounds, marked so) and the best preview LQR point (within the limits on the held-out roads where one
+is) on classes B and D at 20 m/s and on class C at 10 and 30 m/s, which they were not trained on. A previewing controller is designed for
 the front's speed (its horizons, its road model, the policy's tap spacing in periods); off that
 speed it is shown twice: *as trained* (unchanged: the engine hands what its horizon reaches at the
 road's speed, zeros beyond the sensor) and *redesigned* at the road's speed with the tuned weights
@@ -199,19 +200,27 @@ def findings(front_dir: str, recipe_path: str, bounds, n_roads: int, duration: f
                    wall_s=times.get((family, f"{p['bound']:g}")),
                    **ev.ratios(p["vehicle"], p["controller"], *NOMINAL))
         best_rows.append(row)
-    carried = [f for f in best if f in CARRIED[:2]]
+    carried = []                                  # (family, point, why it is the one carried over)
+    for family in CARRIED[:2]:
+        third = [q for q in points.get(family, ()) if abs(q["bound"] - TYRE_BOUND) < 1e-6]
+        if family in best:
+            carried.append((family, best[family], "best within the bounds"))
+        elif third:                               # a policy whose 1/3 point missed the bound: still carried over
+            carried.append((family, third[0], "the 1/3 point, outside the bounds on validation"))
+    measured = {r["family"]: r for r in best_rows if r["status"] == "measured"}
     lqr_families = [f for f in best if pareto.PARETO_FAMILIES[f].kind == "preview_lqr"]
-    if lqr_families:                              # the best preview LQR on the held-out nominal roads
-        carried.append(min(lqr_families, key=lambda f: next(r["comfort"] for r in best_rows if r["family"] == f)))
+    if lqr_families:        # the best preview LQR on the held-out nominal roads, within the limits there if any is
+        f = min(lqr_families, key=lambda f: (not measured[f]["within_limits"], measured[f]["comfort"]))
+        carried.append((f, best[f], "best within the bounds"))
     carry_rows = []
-    for family in carried:
-        p = best[family]
+    for family, p, why in carried:
         for road_class, speed in (NOMINAL, *CARRY_OVER):
             variants = [("as trained", p["controller"])]
             if previewing(family) and speed != NOMINAL[1]:
                 variants.append(("redesigned", redesigned(family, p["vehicle"], p["controller"], speed, dt)))
             for how, ctrl in variants:
-                row = dict(family=family, bound=p["bound"], road_class=road_class, speed=speed, design=how)
+                row = dict(family=family, bound=p["bound"], road_class=road_class, speed=speed, design=how,
+                           point=why)
                 if ctrl is None:
                     row["status"] = "cannot be redesigned (its input count changes with the speed)"
                 else:
@@ -229,7 +238,7 @@ def findings(front_dir: str, recipe_path: str, bounds, n_roads: int, duration: f
                     row.update(status="measured", val_comfort_iso=p["row"]["comfort_ratio"],
                                **ev.ratios(p["vehicle"], p["controller"], *NOMINAL))
                 pair_rows.append(row)
-    missing = [f for f in ("policy", "policy_5m") if f not in best] + ([] if lqr_families else ["preview_lqr_*"])
+    missing = [f for f in ("policy", "policy_5m") if f not in {c[0] for c in carried}] + ([] if lqr_families else ["preview_lqr_*"])
     return best_rows, carry_rows, pair_rows, markdown(best_rows, carry_rows, pair_rows, missing, n_roads, duration,
                                                       seed)
 
@@ -256,11 +265,11 @@ def markdown(best_rows, carry_rows, pair_rows, missing, n_roads, duration, seed)
                      f"{r['force_rate_rms'] / 1e3:.1f} | {'yes' if r['within_limits'] else 'no'} | "
                      f"{_f(r['wall_s'], '.0f')} |")
     lines += ["", "**Carry-over** to roads and speeds the points were not trained on:", "",
-              "| family | road | speed [m/s] | design | heave / pitch / roll (unweighted) | mean | "
+              "| family (bound) | road | speed [m/s] | design | heave / pitch / roll (unweighted) | mean | "
                   "ISO-weighted mean | tyre load (passive) | within limits |",
               "| --- | --- | ---: | --- | ---: | ---: | ---: | ---: | --- |"]
     for r in carry_rows:
-        head = f"| {r['family']} | {r['road_class']} | {r['speed']:g} | {r['design']} |"
+        head = f"| {r['family']} ({r['bound']:.3g}) | {r['road_class']} | {r['speed']:g} | {r['design']} |"
         if r["status"] != "measured":
             lines.append(f"{head} {r['status']} | | | | |")
             continue
