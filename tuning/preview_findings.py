@@ -206,7 +206,7 @@ def findings(front_dir: str, recipe_path: str, bounds, n_roads: int, duration: f
         if family in best:
             carried.append((family, best[family], "best within the bounds"))
         elif third:                               # a policy whose 1/3 point missed the bound: still carried over
-            carried.append((family, third[0], "the 1/3 point, outside the bounds on validation"))
+            carried.append((family, third[0], "the 1/3 point (outside the bounds on validation)"))
     measured = {r["family"]: r for r in best_rows if r["status"] == "measured"}
     lqr_families = [f for f in best if pareto.PARETO_FAMILIES[f].kind == "preview_lqr"]
     if lqr_families:        # the best preview LQR on the held-out nominal roads, within the limits there if any is
