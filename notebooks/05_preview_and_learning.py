@@ -53,7 +53,8 @@ ax.axhline(1.0, color="k", lw=0.8)
 ax.set_xticks(x, measured["family"], rotation=30, ha="right")
 ax.set_ylabel("RMS acceleration / passive (unweighted)")
 ax.set_title("best point at tyre load <= 1/3, held-out class C roads at 20 m/s (dotted: the article's PSMC)")
-ax.legend();
+ax.legend(loc="upper right")
+plt.show()
 
 # %% [markdown]
 # ## Off the training roads
