@@ -258,7 +258,9 @@ def load_point(recipe: dict, out_dir, family: str, bound: float, *, steps: int |
 
     The point is ``out_dir/points/<family>_tyre<bound>`` of :func:`pareto_front` run on ``recipe``;
     it is finished when its ``row.json`` holds the row of these settings (the identity a resumed
-    front compares).
+    front compares). That identity includes the start's digest, which depends on the float
+    precision: read a front at the precision it ran at (float64, ``jax_enable_x64``, for the
+    command line's).
 
     Args:
         recipe: from :func:`~jaxsusp.tuning.recipe.load_recipe`, the front's.
