@@ -4,7 +4,11 @@ Every check compares ``simulate_metrics(..., engine="native")`` with ``engine="x
 problem, for the passive car and the Skyhook, LQR and PSMC controllers: the kernel must give the XLA
 engine's metrics to rounding (float64: 1e-9; float32: the filters' rounding), flag the same diverged
 cars at the same step, and give the same result for a car wherever it sits in the batch and however
-many threads run."""
+many threads run.
+
+The suite is compile-bound, so cases that differ only in array values (cars, controllers' constants,
+initial states, roads) run as one batch, one program per engine, computed once in a module-scoped
+fixture that several tests assert on."""
 
 from __future__ import annotations
 
@@ -19,40 +23,123 @@ from native_cases import BARS, CAR, CONTROLLERS, DT, NEEDS_KERNEL, PASSIVE, asse
 
 pytestmark = NEEDS_KERNEL
 
+#: the options of the controllers' comparisons (every force statistic exercised)
+KW = dict(warmup=0.2, travel_limit=0.02, force_limit=600.0)
 
-@pytest.mark.slow
-def test_float64_matches_xla_engine_every_metric_option():
-    q = roads(5, 1.5)
-    a, b = both(q, warmup=0.3, travel_limit=0.02, force_limit=1000.0)
-    assert q.dtype == jnp.float64 and {"travel_excess_rms", "force_excess_rms", "heave_vdv_wk"} <= a.keys()
-    assert float(np.max(np.asarray(a["travel_excess_rms"]))) > 0     # the travel term is exercised
+
+def stacked(*trees):
+    """One pytree whose every leaf stacks the trees' leaves on a leading batch axis."""
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *trees)
+
+
+def plain_keys(m):
+    """The metrics without the ISO weighting filters and the bands (float32 rounds those more)."""
+    return [k for k in m if "band" not in k and "_wk" not in k and "_we" not in k]
+
+
+@pytest.fixture(scope="module")
+def passive64():
+    """Six passive float64 cars, every option of the statistics (warmup, travel and force limits,
+    extra and overlapping bands), on both engines: cars 0 (the article's car) and 1 (with anti-roll
+    bars) on the same road, cars 2 and 3 of other masses and dampers from displaced, moving starts,
+    car 4 on a road with a 50 m step (the deflection limit trips), car 5 plain."""
+    q = roads(5, 1.0)
+    q = jnp.stack([q[0], q[0], q[1], q[2], q[3].at[400:, :].set(50.0), q[4]])
+    cars = stacked(CAR, BARS, CAR.replace(m=jnp.asarray(1200.0), c1=jnp.asarray(900.0)),
+                   CAR.replace(m=jnp.asarray(1800.0), c1=jnp.asarray(2000.0)), CAR, CAR)
+    x0 = 0.01 * jax.random.normal(jax.random.PRNGKey(5), (6, 14)) * jnp.asarray([0, 0, 1, 1, 0, 0])[:, None]
+    kw = dict(warmup=0.3, travel_limit=0.02, force_limit=1000.0, bands=((1.0, 2.0), (0.0, 30.0), (4.0, 8.0)))
+    a, b = both(q, cars, x0=x0, **kw)
+    return dict(q=q, cars=cars, x0=x0, kw=kw, xla=a, native=b)
+
+
+def test_float64_matches_xla_engine_every_metric_option(passive64):
+    a, b = passive64["xla"], passive64["native"]
+    assert passive64["q"].dtype == jnp.float64
+    assert {"travel_excess_rms", "force_excess_rms", "heave_vdv_wk", "heave_acc_band_4_8_rms"} <= a.keys()
+    assert float(np.nanmax(np.asarray(a["travel_excess_rms"]))) > 0     # the travel term is exercised
     assert_close(a, b, rtol=1e-9, atol=1e-14)
 
 
-@pytest.mark.slow
-def test_float64_unweighted_no_bands_and_extra_bands_and_an_initial_state():
-    q = roads(3, 1.0)
-    x0 = 0.01 * jax.random.normal(jax.random.PRNGKey(5), (3, 14))      # a displaced, moving start per car
-    assert_close(*both(q, x0=x0, weighted=False, bands=()), rtol=1e-9, atol=1e-14)
-    assert_close(*both(q, bands=((1.0, 2.0), (0.0, 30.0), (4.0, 8.0))), rtol=1e-9, atol=1e-14)
+def test_diverged_car_flagged_at_the_same_step(passive64):
+    a, b = passive64["xla"], passive64["native"]
+    np.testing.assert_array_equal(np.asarray(b["diverged"]), [0.0, 0.0, 0.0, 0.0, 1.0, 0.0])
+    np.testing.assert_array_equal(np.asarray(b["diverged_step"]), np.asarray(a["diverged_step"]))
+    heave = np.asarray(b["heave_acc_rms"])
+    assert np.isnan(heave[4]) and np.all(np.isfinite(np.delete(heave, 4)))
 
 
-@pytest.mark.slow
-def test_float32_matches_xla_engine_to_rounding():
-    q = roads(6, 2.0, dtype=jnp.float32)
-    assert q.dtype == jnp.float32
-    a, b = both(q)
-    plain = [k for k in a if "band" not in k and "_wk" not in k and "_we" not in k]
+def test_batched_vehicle_two_batch_axes(passive64):
+    """The same six cars as a (2, 3) batch (the same compiled programs): the result in that shape."""
+    p = passive64
+    grid = lambda a: jnp.reshape(a, (2, 3) + jnp.shape(a)[1:])     # noqa: E731
+    a, b = both(grid(p["q"]), jax.tree_util.tree_map(grid, p["cars"]), x0=grid(p["x0"]), **p["kw"])
+    assert np.shape(b["heave_acc_rms"]) == (2, 3)
+    for k in p["native"]:
+        np.testing.assert_array_equal(np.asarray(b[k]).ravel(), np.asarray(p["native"][k]), err_msg=k)
+        np.testing.assert_array_equal(np.asarray(a[k]).ravel(), np.asarray(p["xla"][k]), err_msg=k)
+
+
+def test_one_road_broadcast_unweighted_no_bands_and_an_initial_state():
+    """One road (T, 4) for three cars (the kernel reads it for every car), without the ISO weightings
+    and with no band, from a displaced, moving start per car."""
+    q = roads(1, 0.6)[0]
+    car = CAR.replace(m=jnp.asarray([1200.0, 1500.0, 1800.0]), c1=jnp.asarray([900.0, 1400.0, 2000.0]))
+    x0 = 0.01 * jax.random.normal(jax.random.PRNGKey(5), (3, 14))
+    a, b = both(q, car, x0=x0, weighted=False, bands=())
+    assert np.shape(a["heave_acc_rms"]) == (3,) and not any("band" in k or "_wk" in k for k in a)
+    assert len(set(np.asarray(a["heave_acc_rms"]).round(6))) == 3
+    assert_close(a, b, rtol=1e-9, atol=1e-14)
+
+
+@pytest.fixture(scope="module")
+def passive32():
+    """200 passive float32 cars (three full tiles of 64 and a padded one of 8) on the XLA engine and
+    on the kernel with one thread, three threads, and the batch in another order."""
+    q = roads(200, 0.5, dtype=jnp.float32)
+    perm = np.random.default_rng(0).permutation(200)
+    with pytest.MonkeyPatch.context() as mp:
+        xla = js.simulate_metrics(CAR, PASSIVE, q, DT, engine="xla")
+        mp.setenv("JAXSUSP_NUM_THREADS", "1")
+        one = js.simulate_metrics(CAR, PASSIVE, q, DT, engine="native")
+        permuted = js.simulate_metrics(CAR, PASSIVE, q[perm], DT, engine="native")
+        mp.setenv("JAXSUSP_NUM_THREADS", "3")       # a new compile: the thread count is static
+        three = js.simulate_metrics(CAR, PASSIVE, q, DT, engine="native")
+    return dict(q=q, perm=perm, xla=xla, one=one, permuted=permuted, three=three)
+
+
+def test_float32_matches_xla_engine_to_rounding(passive32):
+    a, b = passive32["xla"], passive32["one"]
+    assert passive32["q"].dtype == jnp.float32
+    plain = plain_keys(a)
     assert_close({k: a[k] for k in plain}, {k: b[k] for k in plain}, rtol=2e-5, atol=1e-12)
     # IIR filters at 1 kHz with poles near z = 1 amplify float32 rounding: both engines are equally
     # right, and differ by a few 1e-4
     assert_close(a, b, rtol=2e-3, atol=1e-9)
 
 
-@pytest.mark.slow
+def test_a_car_does_not_depend_on_batch_position_or_threads(passive32):
+    one, perm = passive32["one"], passive32["perm"]
+    for k in one:
+        w = np.asarray(one[k])
+        np.testing.assert_array_equal(np.asarray(passive32["three"][k]), w, err_msg=k)
+        np.testing.assert_array_equal(np.asarray(passive32["permuted"][k]), w[perm], err_msg=k)
+
+
+def test_jit_and_vmap_pass_through(passive32):
+    q, ref = passive32["q"][:4], passive32["one"]
+    jitted = jax.jit(lambda q: js.simulate_metrics(CAR, PASSIVE, q, DT, engine="native"))(q)
+    mapped = jax.vmap(lambda q: js.simulate_metrics(CAR, PASSIVE, q, DT, engine="native"))(q)
+    for k in ref:   # the kernel's sums are the same; XLA may fold the metrics' last divisions differently
+        np.testing.assert_allclose(np.asarray(jitted[k]), np.asarray(ref[k])[:4], rtol=1e-6, err_msg=k)
+        np.testing.assert_allclose(np.asarray(mapped[k]), np.asarray(ref[k])[:4], rtol=1e-6, err_msg=k)
+
+
 def test_road_stream_drawn_by_the_kernel_matches_xla_engine():
+    # the passive car on a stream of independent tracks (the delayed layout, rear wheels on the front
+    # tracks, is test_psmc_road_stream_control_period_and_batched_gains')
     keys = jax.random.split(jax.random.PRNGKey(3), 4)
-    stream = js.road.iso8608_stream(keys, "C", 25.0, 1.0, DT)
+    stream = js.road.iso8608_stream(keys, "C", 25.0, 1.0, DT, layout="independent")
     # the kernel draws the stream's road itself: the same threefry bits, normals equal to float32
     # rounding (test_road_noise_is_jax_randoms), so float64 metrics agree to ~1e-8, not 1e-12
     a, b = both(stream, chunk_steps=300, warmup=0.1)
@@ -61,8 +148,6 @@ def test_road_stream_drawn_by_the_kernel_matches_xla_engine():
     c = js.simulate_metrics(CAR, PASSIVE, stream, DT, engine="native", chunk_steps=128, warmup=0.1)
     for k in b:
         np.testing.assert_array_equal(np.asarray(c[k]), np.asarray(b[k]), err_msg=k)
-    independent = js.road.iso8608_stream(keys, "B", 12.0, 0.3, DT, layout="independent")
-    assert_close(*both(independent), rtol=1e-6, atol=1e-12)
 
 
 def test_road_noise_is_jax_randoms():
@@ -76,86 +161,63 @@ def test_road_noise_is_jax_randoms():
         assert np.mean(ulps == 0) > 0.97 and ulps.max() <= 4, (np.mean(ulps == 0), ulps.max())
 
 
-@pytest.mark.slow
-def test_batched_vehicle_and_one_road_broadcast():
-    q = roads(1, 1.0)[0]                                      # one road (T, 4) for three cars
-    car = CAR.replace(m=jnp.asarray([1200.0, 1500.0, 1800.0]), c1=jnp.asarray([900.0, 1400.0, 2000.0]))
-    a, b = both(q, car)
-    assert np.shape(a["heave_acc_rms"]) == (3,)
-    assert_close(a, b, rtol=1e-9, atol=1e-14)
-    q2 = roads(6, 0.5).reshape(2, 3, -1, 4)                   # two batch axes
-    a, b = both(q2, car)
-    assert np.shape(b["heave_acc_rms"]) == (2, 3)
-    assert_close(a, b, rtol=1e-9, atol=1e-14)
-
-
-@pytest.mark.slow
-def test_a_car_does_not_depend_on_batch_position_or_threads(monkeypatch):
-    q = roads(200, 0.5, dtype=jnp.float32)  # 200 cars: three full tiles of 64 and a padded one of 8
-    monkeypatch.setenv("JAXSUSP_NUM_THREADS", "1")
-    one = js.simulate_metrics(CAR, PASSIVE, q, DT, engine="native")
-    monkeypatch.setenv("JAXSUSP_NUM_THREADS", "3")       # a new compile: the thread count is static
-    three = js.simulate_metrics(CAR, PASSIVE, q, DT, engine="native")
-    pick = np.array([199, 3, 64, 130])
-    part = js.simulate_metrics(CAR, PASSIVE, q[pick], DT, engine="native")
-    for k in one:
-        w = np.asarray(one[k])
-        np.testing.assert_array_equal(np.asarray(three[k]), w, err_msg=k)
-        np.testing.assert_array_equal(np.asarray(part[k]), w[pick], err_msg=k)
-
-
-@pytest.mark.slow
-def test_diverged_car_flagged_at_the_same_step():
-    q = roads(3, 1.0)
-    q = q.at[1, 400:, :].set(50.0)           # a 50 m step under one car: the deflection limit trips
-    a, b = both(q)
-    np.testing.assert_array_equal(np.asarray(b["diverged"]), [0.0, 1.0, 0.0])
-    np.testing.assert_array_equal(np.asarray(b["diverged_step"]), np.asarray(a["diverged_step"]))
-    assert np.isnan(np.asarray(b["heave_acc_rms"])[1]) and np.all(np.isfinite(np.asarray(b["heave_acc_rms"])[[0, 2]]))
-
-
-@pytest.mark.slow
-def test_jit_and_vmap_pass_through():
-    q = roads(4, 0.5, dtype=jnp.float32)
-    ref = js.simulate_metrics(CAR, PASSIVE, q, DT, engine="native")
-    jitted = jax.jit(lambda q: js.simulate_metrics(CAR, PASSIVE, q, DT, engine="native"))(q)
-    mapped = jax.vmap(lambda q: js.simulate_metrics(CAR, PASSIVE, q, DT, engine="native"))(q)
-    for k in ref:   # the kernel's sums are the same; XLA may fold the metrics' last divisions differently
-        np.testing.assert_allclose(np.asarray(jitted[k]), np.asarray(ref[k]), rtol=1e-6, err_msg=k)
-        np.testing.assert_allclose(np.asarray(mapped[k]), np.asarray(ref[k]), rtol=1e-6, err_msg=k)
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("name", list(CONTROLLERS))
-def test_controllers_float64_match_xla_engine(name):
-    q = roads(3, 1.0, road_class="C")
-    kw = dict(warmup=0.2, travel_limit=0.02, force_limit=600.0)
-    if name == "psmc-sign-zero-groundhook":
-        kw["control_dt"] = 2 * DT                     # the force held over two steps
-    a, b = both(q, controller=CONTROLLERS[name](), **kw)
+def _check_controller(a, b):
     assert float(np.min(np.asarray(a["force_rms"]))) > 10.0          # the law acts
     assert float(np.max(np.asarray(a["force_excess_rms"]))) > 0.1    # and the force statistics are exercised
     assert_close(a, b, rtol=1e-9, atol=1e-12)
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("name", ["passive", "psmc"])
-def test_anti_roll_bars_float64_match_xla_engine(name):
-    """Front and rear bars in the plant and, for PSMC, in its nominal model: the kernel's forces against
-    the XLA engine's, on roads whose left and right tracks differ (the shapes and options of
-    test_controllers_float64_match_xla_engine: its compiled programs). LQR's bars are in its gain, which
-    the kernel reads as it reads any gain (test_psmc.py's design-model test)."""
+#: the PSMC cases that share one structure, run as one batch: the article's law, the projection onto
+#: |w| <= M0 from the first steps on and from part way (the kernel skips the weights' norm while its
+#: bound of them stays below M0), and the article's law on a car with anti-roll bars
+PSMC_BATCH = ("psmc", "psmc-projected", "psmc-projected-later", "psmc-bars")
+
+
+@pytest.fixture(scope="module")
+def psmc64():
+    """The PSMC_BATCH cases, each on the same three roads of class C (batch (4, 3)), on both engines,
+    and the article's car and law alone on the same roads as a batch of one structure (the kernel)."""
     q = roads(3, 1.0, road_class="C")
-    kw = dict(warmup=0.2, travel_limit=0.02, force_limit=600.0)
-    make = {"passive": lambda car: PASSIVE, "psmc": js.controllers.psmc}[name]
-    a, b = both(q, BARS, make(BARS), **kw)
-    assert_close(a, b, rtol=1e-9, atol=1e-12)
+    ctrls = [CONTROLLERS[k]() for k in PSMC_BATCH[:3]] + [js.controllers.psmc(BARS)]
+    cars = [CAR] * 3 + [BARS]
+    grid = lambda trees: jax.tree_util.tree_map(       # noqa: E731
+        lambda x: jnp.broadcast_to(x[:, None], (len(trees), 3) + x.shape[1:]), stacked(*trees))
+    a, b = both(q, grid(cars), grid(ctrls), **KW)
+    return {name: ({k: v[i] for k, v in a.items()}, {k: v[i] for k, v in b.items()})
+            for i, name in enumerate(PSMC_BATCH)}
+
+
+@pytest.mark.parametrize("name", [k for k in CONTROLLERS if k not in PSMC_BATCH] + list(PSMC_BATCH[:3]))
+def test_controllers_float64_match_xla_engine(name, psmc64):
+    if name in PSMC_BATCH:
+        _check_controller(*psmc64[name])
+        return
+    q = roads(3, 1.0, road_class="C")
+    kw = dict(KW)
+    if name == "psmc-sign-zero-groundhook":
+        kw["control_dt"] = 2 * DT                     # the force held over two steps
+    _check_controller(*both(q, controller=CONTROLLERS[name](), **kw))
+
+
+@pytest.mark.parametrize("name", ["passive", "psmc"])
+def test_anti_roll_bars_float64_match_xla_engine(name, passive64, psmc64):
+    """Front and rear bars in the plant and, for PSMC, in its nominal model: the kernel's forces against
+    the XLA engine's, on roads whose left and right tracks differ (in the batches of
+    test_float64_matches_xla_engine_every_metric_option and test_controllers_float64_match_xla_engine).
+    LQR's bars are in its gain, which the kernel reads as it reads any gain (test_psmc.py's
+    design-model test)."""
+    if name == "passive":      # cars 0 and 1 of passive64: the same road, without and with the bars
+        b = {k: np.asarray(v)[1:2] for k, v in passive64["native"].items()}
+        assert_close({k: np.asarray(v)[1:2] for k, v in passive64["xla"].items()}, b, rtol=1e-9, atol=1e-14)
+        without = np.asarray(passive64["native"]["roll_acc_rms"])[0:1]
+    else:
+        a, b = psmc64["psmc-bars"]
+        assert_close(a, b, rtol=1e-9, atol=1e-12)
+        without = np.asarray(psmc64["psmc"][1]["roll_acc_rms"])
     # the bars act (far above the engines' 1e-9; the active laws, which fight roll, leave them less to do)
-    without = js.simulate_metrics(CAR, make(CAR), q, DT, engine="native", **kw)
-    assert np.min(np.abs(np.asarray(b["roll_acc_rms"]) / np.asarray(without["roll_acc_rms"]) - 1)) > 1e-4
+    assert np.min(np.abs(np.asarray(b["roll_acc_rms"]) / without - 1)) > 1e-4
 
 
-@pytest.mark.slow
 def test_psmc_road_stream_control_period_and_batched_gains():
     keys = jax.random.split(jax.random.PRNGKey(7), 4)
     stream = js.road.iso8608_stream(keys, "C", 20.0, 1.0, DT)
@@ -168,32 +230,38 @@ def test_psmc_road_stream_control_period_and_batched_gains():
     assert_close(a, b, rtol=1e-6, atol=1e-12)       # the kernel draws the road (float32 normals)
 
 
-@pytest.mark.slow
-def test_psmc_float32_matches_xla_engine_to_rounding():
-    q = roads(4, 1.5, road_class="C", dtype=jnp.float32)
-    a, b = both(q, controller=js.controllers.psmc(CAR))
-    plain = [k for k in a if "band" not in k and "_wk" not in k and "_we" not in k]
+@pytest.fixture(scope="module")
+def psmc32():
+    """70 float32 PSMC cars (a full tile of 64 and a padded one of 6) on the XLA engine and on the
+    kernel with one thread, two threads, and the batch in another order."""
+    q = roads(70, 0.5, road_class="C", dtype=jnp.float32)
+    psmc = js.controllers.psmc(CAR)
+    perm = np.random.default_rng(1).permutation(70)
+    with pytest.MonkeyPatch.context() as mp:
+        xla = js.simulate_metrics(CAR, psmc, q, DT, engine="xla")
+        mp.setenv("JAXSUSP_NUM_THREADS", "1")
+        one = js.simulate_metrics(CAR, psmc, q, DT, engine="native")
+        permuted = js.simulate_metrics(CAR, psmc, q[perm], DT, engine="native")
+        mp.setenv("JAXSUSP_NUM_THREADS", "2")
+        two = js.simulate_metrics(CAR, psmc, q, DT, engine="native")
+    return dict(perm=perm, xla=xla, one=one, permuted=permuted, two=two)
+
+
+def test_psmc_float32_matches_xla_engine_to_rounding(psmc32):
+    a, b = psmc32["xla"], psmc32["one"]
+    plain = plain_keys(a)
     assert_close({k: a[k] for k in plain}, {k: b[k] for k in plain}, rtol=2e-4, atol=1e-9)
     assert_close(a, b, rtol=3e-3, atol=1e-9)
 
 
-@pytest.mark.slow
-def test_psmc_car_does_not_depend_on_batch_position_or_threads(monkeypatch):
-    q = roads(70, 0.3, road_class="C", dtype=jnp.float32)   # a full tile of 64 and a padded one of 6
-    psmc = js.controllers.psmc(CAR)
-    monkeypatch.setenv("JAXSUSP_NUM_THREADS", "1")
-    one = js.simulate_metrics(CAR, psmc, q, DT, engine="native")
-    monkeypatch.setenv("JAXSUSP_NUM_THREADS", "2")
-    two = js.simulate_metrics(CAR, psmc, q, DT, engine="native")
-    pick = np.array([69, 2, 64])
-    part = js.simulate_metrics(CAR, psmc, q[pick], DT, engine="native")
+def test_psmc_car_does_not_depend_on_batch_position_or_threads(psmc32):
+    one, perm = psmc32["one"], psmc32["perm"]
     for k in one:
         w = np.asarray(one[k])
-        np.testing.assert_array_equal(np.asarray(two[k]), w, err_msg=k)
-        np.testing.assert_array_equal(np.asarray(part[k]), w[pick], err_msg=k)
+        np.testing.assert_array_equal(np.asarray(psmc32["two"][k]), w, err_msg=k)
+        np.testing.assert_array_equal(np.asarray(psmc32["permuted"][k]), w[perm], err_msg=k)
 
 
-@pytest.mark.slow
 def test_a_nan_in_the_law_is_flagged_as_on_the_xla_engine():
     q = roads(2, 0.3, road_class="C")
 
