@@ -18,13 +18,29 @@ from native_cases import BARS, CAR, CONTROLLERS, DT, NEEDS_KERNEL, PASSIVE, ever
 pytestmark = NEEDS_KERNEL
 
 
+#: the PSMC cases of one structure, one batch (car and controller leaves batched, one road each), so
+#: that one XLA reverse-mode compile checks them all: the adaptive law's projection onto |w| <= M0
+#: active from the first steps (weights that grow fast against a small bound) and from part way,
+#: and the article's law ("psmc": lowpass reference, sat, u_max) on a car with front and rear
+#: anti-roll bars in the plant and in its nominal model (the gradients with respect to both bars)
+PSMC_BATCH = ("psmc-projected", "psmc-projected-later", "psmc-bars")
+
+
+def _psmc_batch():
+    def stack(*trees):
+        return jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *trees)
+
+    cars = stack(CAR, CAR, BARS)
+    ctrls = stack(CONTROLLERS["psmc-projected"](), CONTROLLERS["psmc-projected-later"](), js.controllers.psmc(BARS))
+    return cars, ctrls
+
+
 ADJOINT_CASES = {
-    "passive": lambda: PASSIVE,
-    # the article's PSMC ("psmc": lowpass reference, sat, u_max) with the adaptive law's projection onto
-    # |w| <= M0 active as well (weights that grow fast against a small bound): one XLA reverse-mode
-    # compile checks both
-    **{k: v for k, v in CONTROLLERS.items() if k != "psmc"},
-    "psmc-projected": lambda: js.controllers.psmc(CAR, M0=0.05, rate=50.0, u_max=800.0),
+    # the passive car with anti-roll bars (their gradients in the finite-difference direction too)
+    "passive": lambda: (BARS, PASSIVE),
+    **{k: (lambda k=k: (CAR, CONTROLLERS[k]())) for k in ("skyhook", "skyhook-ideal", "lqr",
+                                                          "psmc-sign-zero-groundhook")},
+    "psmc-batch": _psmc_batch,
 }
 
 
@@ -35,19 +51,19 @@ def test_reverse_mode_is_the_kernels_adjoint_and_equals_the_xla_engines(name):
     kw = dict(warmup=0.1, travel_limit=0.01, force_limit=300.0)
     if name == "psmc-sign-zero-groundhook":
         kw["control_dt"] = 2 * DT                     # the force held over two steps
-    ctrl = ADJOINT_CASES[name]()
+    car, ctrl = ADJOINT_CASES[name]()
 
     def loss(car, c, engine):
         return every_metric(js.simulate_metrics(car, c, q, DT, engine=engine, **kw))
 
-    grad = jax.grad(loss, argnums=(0, 1))
-    assert "jaxsusp_rollout_vjp" in str(jax.make_jaxpr(functools.partial(grad, engine="auto"))(CAR, ctrl))
+    grad = jax.jit(jax.grad(loss, argnums=(0, 1)), static_argnums=2)
+    assert "jaxsusp_rollout_vjp" in str(jax.make_jaxpr(functools.partial(grad, engine="auto"))(car, ctrl))
     if name in ("passive", "skyhook", "skyhook-ideal", "lqr"):
         # the smooth laws against central differences of the native value (cheaper than the XLA
         # engine's reverse mode, which the PSMC cases compile: their fuzzy system, sign law and
         # projection are checked leaf by leaf)
-        g = grad(CAR, ctrl, "auto")
-        leaves, tdef = jax.tree_util.tree_flatten((CAR, ctrl))
+        g = grad(car, ctrl, "auto")
+        leaves, tdef = jax.tree_util.tree_flatten((car, ctrl))
         gl = jax.tree_util.tree_leaves(g)
         real = [jnp.issubdtype(jnp.result_type(v), jnp.floating) for v in leaves]
         d = [jax.random.normal(jax.random.PRNGKey(i), jnp.shape(v)) * (jnp.abs(v) + 1e-3) if r else v
@@ -60,7 +76,7 @@ def test_reverse_mode_is_the_kernels_adjoint_and_equals_the_xla_engines(name):
         dot = sum(jnp.sum(a * e) for a, e, r in zip(gl, d, real) if r)
         np.testing.assert_allclose(float(dot), float(fd), rtol=1e-5)
         return
-    native_g, xla_g = grad(CAR, ctrl, "auto"), grad(CAR, ctrl, "xla")
+    native_g, xla_g = grad(car, ctrl, "auto"), grad(car, ctrl, "xla")
     checked = 0
     for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(xla_g), jax.tree_util.tree_leaves(native_g)):
         a, b = np.asarray(a), np.asarray(b)
@@ -70,30 +86,17 @@ def test_reverse_mode_is_the_kernels_adjoint_and_equals_the_xla_engines(name):
         np.testing.assert_allclose(b, a, rtol=0, atol=1e-9 * scale + 1e-300, err_msg=jax.tree_util.keystr(path))
         checked += scale > 0
     assert checked >= 8                               # the car's constants and the law's own
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("name", ["passive", "psmc"])
-def test_adjoint_of_the_anti_roll_bars_equals_the_xla_engines_forward_mode(name):
-    """The gradient with respect to the plant's bars (and ks) and, for PSMC, its nominal model's bars,
-    by the kernel's adjoint (reverse mode), against the XLA engine's JVP (forward mode of the same
-    function, with_derivatives), one tangent per leaf."""
-    q = roads(3, 0.4, road_class="C")
-    # the statistics without the filters (their adjoint does not see the bars): a smaller program
-    kw = dict(warmup=0.1, travel_limit=0.01, force_limit=300.0, weighted=False, bands=())
-    base = js.controllers.psmc(BARS) if name == "psmc" else PASSIVE
-
-    def loss(v):        # plant arb_front, arb_rear, ks; PSMC: its model's arb_front, arb_rear
-        car = BARS.replace(arb_front=v[0], arb_rear=v[1], ks=v[2])
-        ctrl = base.replace(model=base.model.replace(arb_front=v[3], arb_rear=v[4])) if name == "psmc" else base
-        return every_metric(js.simulate_metrics(car, ctrl, q, DT, **kw))
-
-    v0 = jnp.asarray([20000.0, 8000.0, 14000.0, 20000.0, 8000.0][:5 if name == "psmc" else 3])
-    assert "jaxsusp_rollout_vjp" in str(jax.make_jaxpr(jax.grad(loss))(v0))
-    adjoint = np.asarray(jax.jit(jax.grad(loss))(v0))
-    forward = np.asarray(jax.jit(jax.jacfwd(loss))(v0))
-    assert np.all(np.abs(forward) > 0)
-    np.testing.assert_allclose(adjoint, forward, rtol=1e-9)
+    if name == "psmc-batch":
+        # the bars' gradients (plant and nominal model; batch element 2) are there and equal too, each
+        # to 1e-9 of itself (the adjoint of the plant's bars is the passive car's as well)
+        g_car, g_ctrl = xla_g
+        bars = [g_car.arb_front, g_car.arb_rear, g_ctrl.model.arb_front, g_ctrl.model.arb_rear]
+        bars_native = [native_g[0].arb_front, native_g[0].arb_rear, native_g[1].model.arb_front,
+                       native_g[1].model.arb_rear]
+        for a, b in zip(bars, bars_native):
+            a, b = float(np.asarray(a)[2]), float(np.asarray(b)[2])
+            assert a != 0
+            np.testing.assert_allclose(b, a, rtol=1e-9)
 
 
 @pytest.mark.slow
@@ -107,14 +110,25 @@ def test_forward_mode_and_a_differentiated_road_are_the_xla_engines():
         return jnp.mean(m["heave_acc_wk_rms"]) + 1e-4 * jnp.mean(m["force_rms"])
 
     c = jnp.asarray(3000.0)
-    g = float(jax.grad(loss)(c, stream, "auto"))     # the adjoint, on the road the kernel draws
+    # each derivative one compiled program (jit): the adjoint, on the road the kernel draws
+    g = float(jax.jit(jax.grad(loss), static_argnums=2)(c, stream, "auto"))
     # forward mode differentiates the same road: the stream's samples as the kernel draws them (the
     # tangents batched, as jacfwd and tune's forward mode batch them: linear_call's batching rule)
-    batched = jax.vmap(lambda v: jax.jvp(lambda c: loss(c, stream, "auto"), (c,), (v,))[1])(jnp.ones(2))
+    batched = jax.jit(lambda c: jax.vmap(lambda v: jax.jvp(lambda c: loss(c, stream, "auto"), (c,), (v,))[1])(
+        jnp.ones(2)))(c)
     np.testing.assert_allclose(np.asarray(batched), g, rtol=1e-10)
     # a road that is differentiated: the XLA engine's derivatives whole
-    road_grad = jax.grad(loss, argnums=1)
+    road_grad = jax.jit(jax.grad(loss, argnums=1), static_argnums=2)
     np.testing.assert_array_equal(np.asarray(road_grad(c, q, "auto")), np.asarray(road_grad(c, q, "xla")))
+
+
+def _stream_loss(car, c, road):
+    m = js.simulate_metrics(car, c, road, DT, warmup=0.05, travel_limit=0.01, force_limit=300.0)
+    return every_metric(m)
+
+
+#: one function for both layouts: the program of the samples given as an array is compiled once
+_stream_grad = jax.jit(jax.value_and_grad(_stream_loss, argnums=(0, 1)))
 
 
 @pytest.mark.slow
@@ -128,12 +142,7 @@ def test_adjoint_of_a_stream_replays_the_tracks_the_forward_pass_drew(layout):
     stream = js.road.iso8608_stream(keys, "C", jnp.array([9.7, 20.0, 33.3]), 0.3, DT, layout=layout)
     samples = native.road_samples(stream, jnp.float64)
     ctrl = js.controllers.psmc(CAR, u_max=800.0)
-
-    def loss(car, c, road):
-        m = js.simulate_metrics(car, c, road, DT, warmup=0.05, travel_limit=0.01, force_limit=300.0)
-        return every_metric(m)
-
-    grad = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)))
+    grad = _stream_grad
     v_stream, g_stream = grad(CAR, ctrl, stream)
     v_given, g_given = grad(CAR, ctrl, jnp.moveaxis(samples, -1, 0))
     np.testing.assert_allclose(float(v_stream), float(v_given), rtol=1e-14)
@@ -163,13 +172,14 @@ def test_with_derivatives_takes_each_mode_from_its_own_function():
         return jax.lax.stop_gradient(values(p, c, road, x0) - 5 * values(p, c, road, x0)) + 5 * values(p, c, road, x0)
 
     f = native.with_derivatives(values, adjoint, xla)
+    # each mode jitted: one small program each instead of an eager dispatch per operation
     p, c, road, x0 = 2.0, 0.5, 0.3, 0.7
-    np.testing.assert_allclose(float(f(p, c, road, x0)), float(values(p, c, road, x0)))
-    g = jax.grad(f, argnums=(0, 3))(p, c, road, x0)
+    np.testing.assert_allclose(float(jax.jit(f)(p, c, road, x0)), float(values(p, c, road, x0)))
+    g = jax.jit(jax.grad(f, argnums=(0, 3)))(p, c, road, x0)
     np.testing.assert_allclose(g, (3 * np.sin(x0), 3 * p * np.cos(x0)), rtol=1e-12)
-    tangent = jax.jvp(lambda p: f(p, c, road, x0), (p,), (1.0,))[1]
+    tangent = jax.jit(lambda p: jax.jvp(lambda p: f(p, c, road, x0), (p,), (1.0,))[1])(p)
     np.testing.assert_allclose(float(tangent), 5 * np.sin(x0), rtol=1e-12)
-    batched = jax.vmap(lambda t: jax.jvp(lambda p: f(p, c, road, x0), (p,), (t,))[1])(jnp.asarray([1.0, 2.0]))
+    batched = jax.jit(jax.vmap(lambda t: jax.jvp(lambda p: f(p, c, road, x0), (p,), (t,))[1]))(jnp.asarray([1.0, 2.0]))
     np.testing.assert_allclose(np.asarray(batched), 5 * np.sin(x0) * np.asarray([1.0, 2.0]), rtol=1e-12)
     # a differentiated road: the XLA function's derivatives whole, in both modes
-    np.testing.assert_allclose(float(jax.grad(f, argnums=2)(p, c, road, x0)), 5 * c, rtol=1e-12)
+    np.testing.assert_allclose(float(jax.jit(jax.grad(f, argnums=2))(p, c, road, x0)), 5 * c, rtol=1e-12)
