@@ -3,6 +3,8 @@ roads, the controllers, and the native-against-XLA comparison."""
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -10,6 +12,7 @@ import pytest
 
 import jaxsusp as js
 from jaxsusp import native
+from jaxsusp.config import ISO8608_CLASSES
 
 #: the skip of a test module that needs the kernel (no compiler: the reason)
 NEEDS_KERNEL = pytest.mark.skipif(not native.available()[0], reason=f"native kernel: {native.available()[1]}")
@@ -21,10 +24,28 @@ BARS = CAR.replace(arb_front=jnp.asarray(20000.0), arb_rear=jnp.asarray(8000.0))
 PASSIVE = js.controllers.passive()
 
 
+#: the most roads and seconds :func:`roads` gives
+ROADS_MAX, SECONDS_MAX = 256, 2.0
+
+
+@functools.lru_cache(maxsize=None)
+def _road_set(seed):
+    """ROADS_MAX roads of SECONDS_MAX s at 20 m/s, class C, float64 (host memory): generated once per
+    process and seed (one compiled generator for every shape the tests ask for)."""
+    keys = jax.random.split(jax.random.PRNGKey(seed), ROADS_MAX)
+    return np.asarray(jax.vmap(lambda k: js.road.iso8608(k, "C", 20.0, SECONDS_MAX, DT))(keys))
+
+
 def roads(n, seconds=1.0, seed=0, road_class="D", dtype=jnp.float64):
-    """n ISO 8608 roads (n, T, 4); the suite runs with float64 enabled (conftest)."""
-    keys = jax.random.split(jax.random.PRNGKey(seed), n)
-    return jax.vmap(lambda k: js.road.iso8608(k, road_class, 20.0, seconds, DT, dtype=dtype))(keys)
+    """n ISO 8608 roads (n, T, 4) at 20 m/s; the suite runs with float64 enabled (conftest). The first
+    n roads and T samples of one set (a road's start is a road of that class), scaled from class C
+    to ``road_class`` by the square root of the ratio of the classes' Gd(n0) (the heights' spectrum
+    is proportional to Gd(n0))."""
+    steps = int(round(seconds / DT)) + 1
+    if n > ROADS_MAX or steps > int(round(SECONDS_MAX / DT)) + 1:
+        raise ValueError(f"roads: at most {ROADS_MAX} roads of {SECONDS_MAX} s")
+    scale = np.sqrt(ISO8608_CLASSES[road_class] / ISO8608_CLASSES["C"])
+    return jnp.asarray(scale * _road_set(seed)[:n, :steps], dtype)
 
 
 def both(q, car=CAR, controller=PASSIVE, **kw):

@@ -104,7 +104,7 @@ def test_a_tile_of_shared_constants_gives_what_a_tile_of_its_own_rows_gives(name
         out = run(m, u)
         return jnp.sum(out["heave_acc_rms"] + 1e-4 * out["force_rms"])
 
-    g_m, g_u = jax.grad(loss, argnums=(0, 1))(masses, u_max)
+    g_m, g_u = jax.jit(jax.grad(loss, argnums=(0, 1)))(masses, u_max)     # one program (not two, eager)
     assert float(np.abs(np.asarray(g_m)[0])) > 0
     same_in_both_tiles(g_m, "d/dm")
     same_in_both_tiles(g_u, "d/du_max")

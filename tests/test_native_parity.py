@@ -3,9 +3,11 @@ built-in controller changes the native result exactly as it changes XLA's (float
 case with a field the kernel does not declare runs on XLA (``engine="native"`` names the field).
 
 Each controller's perturbed cars run as one batch (car j has leaf j scaled), so the whole check is one
-compiled program per controller and engine."""
+compiled program per controller and engine; the undeclared-field check runs PSMC's batch again (the
+same programs)."""
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -19,8 +21,10 @@ from native_cases import CAR, DT, NEEDS_KERNEL, roads
 pytestmark = NEEDS_KERNEL
 
 #: the built-in controllers with every optional leaf set (u_max too), so that every leaf is perturbed
+#: (the passive law has no leaf of its own: the car's leaves, which the kernel reads in the same rows
+#: for every law, are perturbed under each of the others, and the passive car's metrics are compared
+#: with XLA's in test_native_calls)
 PARITY_CASES = {
-    "passive": lambda: js.controllers.passive(),
     "skyhook": lambda: js.controllers.skyhook(3500.0, u_max=900.0, model=CAR),
     "skyhook-ideal": lambda: js.controllers.skyhook(2500.0, ideal=True, u_max=2000.0, model=CAR),
     # the kernel reads LQR's gain (the design runs in JAX before either engine): perturb the gain itself
@@ -55,15 +59,21 @@ def _perturbed_batch(car, controller):
     return ["base"] + [name for name, _ in leaves], stack(car, "car"), stack(controller, "controller")
 
 
+KW = dict(warmup=0.05, travel_limit=0.02, force_limit=500.0)
+
+
+@functools.lru_cache(maxsize=None)
+def _case(kind):
+    """``(names, cars, controllers, road)`` of a controller's perturbed batch, built once."""
+    return (*_perturbed_batch(CAR, PARITY_CASES[kind]()), roads(1, 0.3, road_class="D")[0])
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("kind", list(PARITY_CASES))
 def test_every_leaf_of_the_car_and_the_controller_reaches_the_kernel(kind):
-    controller = PARITY_CASES[kind]()
-    names, cars, ctrls = _perturbed_batch(CAR, controller)
-    q = roads(1, 0.3, road_class="D")[0]
-    kw = dict(warmup=0.05, travel_limit=0.02, force_limit=500.0)
-    xla = js.simulate_metrics(cars, ctrls, q, DT, engine="xla", **kw)
-    nat = js.simulate_metrics(cars, ctrls, q, DT, engine="native", **kw)
+    names, cars, ctrls, q = _case(kind)
+    xla = js.simulate_metrics(cars, ctrls, q, DT, engine="xla", **KW)
+    nat = js.simulate_metrics(cars, ctrls, q, DT, engine="native", **KW)
     assert (xla["engine"], nat["engine"]) == ("xla", "native")
     for key in xla:
         a, b = np.asarray(xla[key], np.float64), np.asarray(nat[key], np.float64)
@@ -78,27 +88,27 @@ def test_every_leaf_of_the_car_and_the_controller_reaches_the_kernel(kind):
         moved |= np.abs(a - a[0]) > 1e-9 * np.maximum(np.abs(a[0]), 1e-30)
     unseen = [n for n, m in zip(names[1:], moved[1:]) if not m and n.startswith("car")]
     assert not unseen, f"perturbing these car leaves changed no metric: {unseen}"
-    assert moved[1:].sum() >= len(jax.tree_util.tree_leaves(CAR)) + (kind != "passive")
+    assert moved[1:].sum() >= len(jax.tree_util.tree_leaves(CAR)) + 1
 
 
 @pytest.mark.slow
 def test_a_field_the_kernel_does_not_declare_runs_on_xla_and_native_names_it(monkeypatch):
-    q = roads(1, 0.1)[0]
-    psmc = js.controllers.psmc(CAR)
-    assert js.simulate_metrics(CAR, psmc, q, DT)["engine"] == "native"
+    # PSMC's perturbed batch of the parity test: its two programs, compiled there
+    _, cars, psmc, q = _case("psmc")
+    assert js.simulate_metrics(cars, psmc, q, DT, **KW)["engine"] == "native"
     # a car field the kernel forgot (as a new VehicleParams field would be): XLA, and native names it
     monkeypatch.setattr(layout, "CAR_FIELDS", layout.CAR_FIELDS - {"kn"})
-    assert layout.unknown_field(CAR, psmc) == "VehicleParams.kn"
-    assert js.simulate_metrics(CAR, psmc, q, DT)["engine"] == "xla"
+    assert layout.unknown_field(cars, psmc) == "VehicleParams.kn"
+    assert js.simulate_metrics(cars, psmc, q, DT, **KW)["engine"] == "xla"
     with pytest.raises(ValueError, match="VehicleParams.kn"):
-        js.simulate_metrics(CAR, psmc, q, DT, engine="native")
+        js.simulate_metrics(cars, psmc, q, DT, engine="native", **KW)
     monkeypatch.undo()
     # a controller field the kernel does not declare
     monkeypatch.setitem(layout.CONTROLLER_FIELDS, js.controllers.PSMC,
                         layout.CONTROLLER_FIELDS[js.controllers.PSMC] - {"groundhook"})
-    assert layout.unknown_field(CAR, psmc) == "PSMC.groundhook"
+    assert layout.unknown_field(cars, psmc) == "PSMC.groundhook"
     with pytest.raises(ValueError, match="PSMC.groundhook"):
-        js.simulate_metrics(CAR, psmc, q, DT, engine="native")
+        js.simulate_metrics(cars, psmc, q, DT, engine="native", **KW)
 
 
 def test_the_declarations_cover_exactly_the_built_in_classes_fields():
