@@ -53,6 +53,7 @@ def passive64():
     return dict(q=q, cars=cars, x0=x0, kw=kw, xla=a, native=b)
 
 
+@pytest.mark.slow
 def test_float64_matches_xla_engine_every_metric_option(passive64):
     a, b = passive64["xla"], passive64["native"]
     assert passive64["q"].dtype == jnp.float64
@@ -61,6 +62,7 @@ def test_float64_matches_xla_engine_every_metric_option(passive64):
     assert_close(a, b, rtol=1e-9, atol=1e-14)
 
 
+@pytest.mark.slow
 def test_diverged_car_flagged_at_the_same_step(passive64):
     a, b = passive64["xla"], passive64["native"]
     np.testing.assert_array_equal(np.asarray(b["diverged"]), [0.0, 0.0, 0.0, 0.0, 1.0, 0.0])
@@ -69,6 +71,7 @@ def test_diverged_car_flagged_at_the_same_step(passive64):
     assert np.isnan(heave[4]) and np.all(np.isfinite(np.delete(heave, 4)))
 
 
+@pytest.mark.slow
 def test_batched_vehicle_two_batch_axes(passive64):
     """The same six cars as a (2, 3) batch (the same compiled programs): the result in that shape."""
     p = passive64
@@ -80,6 +83,7 @@ def test_batched_vehicle_two_batch_axes(passive64):
         np.testing.assert_array_equal(np.asarray(a[k]).ravel(), np.asarray(p["xla"][k]), err_msg=k)
 
 
+@pytest.mark.slow
 def test_one_road_broadcast_unweighted_no_bands_and_an_initial_state():
     """One road (T, 4) for three cars (the kernel reads it for every car), without the ISO weightings
     and with no band, from a displaced, moving start per car."""
@@ -108,6 +112,7 @@ def passive32():
     return dict(q=q, perm=perm, xla=xla, one=one, permuted=permuted, three=three)
 
 
+@pytest.mark.slow
 def test_float32_matches_xla_engine_to_rounding(passive32):
     a, b = passive32["xla"], passive32["one"]
     assert passive32["q"].dtype == jnp.float32
@@ -118,6 +123,7 @@ def test_float32_matches_xla_engine_to_rounding(passive32):
     assert_close(a, b, rtol=2e-3, atol=1e-9)
 
 
+@pytest.mark.slow
 def test_a_car_does_not_depend_on_batch_position_or_threads(passive32):
     one, perm = passive32["one"], passive32["perm"]
     for k in one:
@@ -126,6 +132,7 @@ def test_a_car_does_not_depend_on_batch_position_or_threads(passive32):
         np.testing.assert_array_equal(np.asarray(passive32["permuted"][k]), w[perm], err_msg=k)
 
 
+@pytest.mark.slow
 def test_jit_and_vmap_pass_through(passive32):
     q, ref = passive32["q"][:4], passive32["one"]
     jitted = jax.jit(lambda q: js.simulate_metrics(CAR, PASSIVE, q, DT, engine="native"))(q)
@@ -135,6 +142,7 @@ def test_jit_and_vmap_pass_through(passive32):
         np.testing.assert_allclose(np.asarray(mapped[k]), np.asarray(ref[k])[:4], rtol=1e-6, err_msg=k)
 
 
+@pytest.mark.slow
 def test_road_stream_drawn_by_the_kernel_matches_xla_engine():
     # the passive car on a stream of independent tracks (the delayed layout, rear wheels on the front
     # tracks, is test_psmc_road_stream_control_period_and_batched_gains')
@@ -187,6 +195,7 @@ def psmc64():
             for i, name in enumerate(PSMC_BATCH)}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", [k for k in CONTROLLERS if k not in PSMC_BATCH] + list(PSMC_BATCH[:3]))
 def test_controllers_float64_match_xla_engine(name, psmc64):
     if name in PSMC_BATCH:
@@ -199,6 +208,7 @@ def test_controllers_float64_match_xla_engine(name, psmc64):
     _check_controller(*both(q, controller=CONTROLLERS[name](), **kw))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["passive", "psmc"])
 def test_anti_roll_bars_float64_match_xla_engine(name, passive64, psmc64):
     """Front and rear bars in the plant and, for PSMC, in its nominal model: the kernel's forces against
@@ -218,6 +228,7 @@ def test_anti_roll_bars_float64_match_xla_engine(name, passive64, psmc64):
     assert np.min(np.abs(np.asarray(b["roll_acc_rms"]) / without - 1)) > 1e-4
 
 
+@pytest.mark.slow
 def test_psmc_road_stream_control_period_and_batched_gains():
     keys = jax.random.split(jax.random.PRNGKey(7), 4)
     stream = js.road.iso8608_stream(keys, "C", 20.0, 1.0, DT)
@@ -247,6 +258,7 @@ def psmc32():
     return dict(perm=perm, xla=xla, one=one, permuted=permuted, two=two)
 
 
+@pytest.mark.slow
 def test_psmc_float32_matches_xla_engine_to_rounding(psmc32):
     a, b = psmc32["xla"], psmc32["one"]
     plain = plain_keys(a)
@@ -254,6 +266,7 @@ def test_psmc_float32_matches_xla_engine_to_rounding(psmc32):
     assert_close(a, b, rtol=3e-3, atol=1e-9)
 
 
+@pytest.mark.slow
 def test_psmc_car_does_not_depend_on_batch_position_or_threads(psmc32):
     one, perm = psmc32["one"], psmc32["perm"]
     for k in one:
@@ -262,6 +275,7 @@ def test_psmc_car_does_not_depend_on_batch_position_or_threads(psmc32):
         np.testing.assert_array_equal(np.asarray(psmc32["permuted"][k]), w[perm], err_msg=k)
 
 
+@pytest.mark.slow
 def test_a_nan_in_the_law_is_flagged_as_on_the_xla_engine():
     q = roads(2, 0.3, road_class="C")
 
