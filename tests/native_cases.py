@@ -25,7 +25,7 @@ PASSIVE = js.controllers.passive()
 
 
 #: the most roads and seconds :func:`roads` gives
-ROADS_MAX, SECONDS_MAX = 256, 2.0
+ROADS_MAX, SECONDS_MAX = 200, 1.0
 
 
 @functools.lru_cache(maxsize=None)
