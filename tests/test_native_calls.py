@@ -23,8 +23,12 @@ from native_cases import BARS, CAR, CONTROLLERS, DT, NEEDS_KERNEL, PASSIVE, asse
 
 pytestmark = NEEDS_KERNEL
 
-#: the options of the controllers' comparisons (every force statistic exercised)
-KW = dict(warmup=0.2, travel_limit=0.02, force_limit=600.0)
+#: the options of the controllers' comparisons (every force statistic exercised; without the ISO
+#: weighting and band filters, which act on the body's accelerations whatever the law and double the
+#: XLA program's compile: they are compared in passive64, passive32 and psmc32)
+KW = dict(warmup=0.2, travel_limit=0.02, force_limit=600.0, weighted=False, bands=())
+#: a stream check's statistics (the filters' as above)
+PLAIN = dict(weighted=False, bands=())
 
 
 def stacked(*trees):
@@ -150,10 +154,10 @@ def test_road_stream_drawn_by_the_kernel_matches_xla_engine():
     stream = js.road.iso8608_stream(keys, "C", 25.0, 1.0, DT, layout="independent")
     # the kernel draws the stream's road itself: the same threefry bits, normals equal to float32
     # rounding (test_road_noise_is_jax_randoms), so float64 metrics agree to ~1e-8, not 1e-12
-    a, b = both(stream, chunk_steps=300, warmup=0.1)
+    a, b = both(stream, chunk_steps=300, warmup=0.1, **PLAIN)
     assert_close(a, b, rtol=1e-6, atol=1e-12)
     # the XLA engine's chunking does not reach the kernel: any chunk_steps, the same result
-    c = js.simulate_metrics(CAR, PASSIVE, stream, DT, engine="native", chunk_steps=128, warmup=0.1)
+    c = js.simulate_metrics(CAR, PASSIVE, stream, DT, engine="native", chunk_steps=128, warmup=0.1, **PLAIN)
     for k in b:
         np.testing.assert_array_equal(np.asarray(c[k]), np.asarray(b[k]), err_msg=k)
 
@@ -236,7 +240,7 @@ def test_psmc_road_stream_control_period_and_batched_gains():
     psmc = js.controllers.psmc(cars, k1=jnp.asarray([[4.0, 4, 4], [6, 5, 4], [3, 3, 3], [8, 8, 8]]),
                                u_max=jnp.asarray([3000.0, 2000.0, 1000.0, 3000.0]))
     # chunks of 300 steps: three whole chunks and a remainder of 100; a control period of 5 steps
-    a, b = both(stream, cars, psmc, chunk_steps=300, control_dt=5 * DT, warmup=0.1)
+    a, b = both(stream, cars, psmc, chunk_steps=300, control_dt=5 * DT, warmup=0.1, **PLAIN)
     assert np.shape(a["heave_acc_rms"]) == (4,) and len(set(np.asarray(a["force_rms"]).round(3))) == 4
     assert_close(a, b, rtol=1e-6, atol=1e-12)       # the kernel draws the road (float32 normals)
 

@@ -49,6 +49,11 @@ ADJOINT_CASES = {
 def test_reverse_mode_is_the_kernels_adjoint_and_equals_the_xla_engines(name):
     q = roads(3, 0.4, road_class="C")
     kw = dict(warmup=0.1, travel_limit=0.01, force_limit=300.0)
+    if name.startswith("psmc"):
+        # the XLA reverse mode without the ISO weighting and band filters (they double its compile):
+        # their adjoint acts on the body's accelerations whatever the law, and the smooth laws'
+        # cases check it against finite differences
+        kw.update(weighted=False, bands=())
     if name == "psmc-sign-zero-groundhook":
         kw["control_dt"] = 2 * DT                     # the force held over two steps
     car, ctrl = ADJOINT_CASES[name]()
@@ -106,8 +111,10 @@ def test_forward_mode_and_a_differentiated_road_are_the_xla_engines():
     q = roads(2, 0.4, road_class="C")
 
     def loss(c_sky, road, engine):
-        m = js.simulate_metrics(CAR, js.controllers.skyhook(c_sky, u_max=1500.0), road, DT, engine=engine)
-        return jnp.mean(m["heave_acc_wk_rms"]) + 1e-4 * jnp.mean(m["force_rms"])
+        # without the filters (a smaller XLA program; their derivatives are the reverse-mode tests')
+        m = js.simulate_metrics(CAR, js.controllers.skyhook(c_sky, u_max=1500.0), road, DT, engine=engine,
+                                weighted=False, bands=())
+        return jnp.mean(m["heave_acc_rms"]) + 1e-4 * jnp.mean(m["force_rms"])
 
     c = jnp.asarray(3000.0)
     # each derivative one compiled program (jit): the adjoint, on the road the kernel draws

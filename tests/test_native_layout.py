@@ -66,7 +66,8 @@ def test_designed_controllers_run_natively_as_the_sweeps_build_them():
     psmc = js.controllers.designed(js.controllers.psmc(CAR))
     assert sim.native_engine("auto", CAR, psmc, jnp.float64)
     q = roads(2, 0.5, road_class="C")
-    assert_close(*both(q, controller=psmc), rtol=1e-9, atol=1e-12)
+    # (without the filters, which do not depend on the law: a smaller XLA program)
+    assert_close(*both(q, controller=psmc, weighted=False, bands=()), rtol=1e-9, atol=1e-12)
     # batched memberships: their count is the last axis of the caller's layout
     c = js.controllers.psmc(CAR)
     wide = c.replace(centres=jnp.zeros((2, 3, 2, 11)), widths=jnp.ones((2, 3, 2, 11)))

@@ -59,7 +59,10 @@ def _perturbed_batch(car, controller):
     return ["base"] + [name for name, _ in leaves], stack(car, "car"), stack(controller, "controller")
 
 
-KW = dict(warmup=0.05, travel_limit=0.02, force_limit=500.0)
+#: the statistics without the ISO weighting and band filters (every leaf acts on the accelerations
+#: they filter, whatever filters them; they are compared with XLA's in test_native_calls and they
+#: double the XLA program's compile)
+KW = dict(warmup=0.05, travel_limit=0.02, force_limit=500.0, weighted=False, bands=())
 
 
 @functools.lru_cache(maxsize=None)
