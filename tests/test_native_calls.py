@@ -248,17 +248,18 @@ def test_psmc_road_stream_control_period_and_batched_gains():
 @pytest.fixture(scope="module")
 def psmc32():
     """70 float32 PSMC cars (a full tile of 64 and a padded one of 6) on the XLA engine and on the
-    kernel with one thread, two threads, and the batch in another order."""
+    kernel with one thread, two threads, and the batch in another order (without the filters, whose
+    float32 rounding passive32 checks: they filter the accelerations whatever the law)."""
     q = roads(70, 0.5, road_class="C", dtype=jnp.float32)
     psmc = js.controllers.psmc(CAR)
     perm = np.random.default_rng(1).permutation(70)
     with pytest.MonkeyPatch.context() as mp:
-        xla = js.simulate_metrics(CAR, psmc, q, DT, engine="xla")
+        xla = js.simulate_metrics(CAR, psmc, q, DT, engine="xla", **PLAIN)
         mp.setenv("JAXSUSP_NUM_THREADS", "1")
-        one = js.simulate_metrics(CAR, psmc, q, DT, engine="native")
-        permuted = js.simulate_metrics(CAR, psmc, q[perm], DT, engine="native")
+        one = js.simulate_metrics(CAR, psmc, q, DT, engine="native", **PLAIN)
+        permuted = js.simulate_metrics(CAR, psmc, q[perm], DT, engine="native", **PLAIN)
         mp.setenv("JAXSUSP_NUM_THREADS", "2")
-        two = js.simulate_metrics(CAR, psmc, q, DT, engine="native")
+        two = js.simulate_metrics(CAR, psmc, q, DT, engine="native", **PLAIN)
     return dict(perm=perm, xla=xla, one=one, permuted=permuted, two=two)
 
 
@@ -266,8 +267,8 @@ def psmc32():
 def test_psmc_float32_matches_xla_engine_to_rounding(psmc32):
     a, b = psmc32["xla"], psmc32["one"]
     plain = plain_keys(a)
-    assert_close({k: a[k] for k in plain}, {k: b[k] for k in plain}, rtol=2e-4, atol=1e-9)
-    assert_close(a, b, rtol=3e-3, atol=1e-9)
+    assert plain == list(a) and "force_rms" in plain
+    assert_close(a, b, rtol=2e-4, atol=1e-9)
 
 
 @pytest.mark.slow
@@ -284,7 +285,7 @@ def test_a_nan_in_the_law_is_flagged_as_on_the_xla_engine():
     q = roads(2, 0.3, road_class="C")
 
     def diverged(eta, engine):
-        return js.simulate_metrics(CAR, js.controllers.psmc(CAR, eta=eta), q, DT, engine=engine)["diverged"]
+        return js.simulate_metrics(CAR, js.controllers.psmc(CAR, eta=eta), q, DT, engine=engine, **PLAIN)["diverged"]
 
     eta = jnp.asarray([jnp.nan, 0.1, 0.2])       # traced: no validation catches it before the run
     for engine in ("xla", "native"):
