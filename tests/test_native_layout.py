@@ -66,7 +66,8 @@ def test_designed_controllers_run_natively_as_the_sweeps_build_them():
     psmc = js.controllers.designed(js.controllers.psmc(CAR))
     assert sim.native_engine("auto", CAR, psmc, jnp.float64)
     q = roads(2, 0.5, road_class="C")
-    assert_close(*both(q, controller=psmc), rtol=1e-9, atol=1e-12)
+    # (without the filters, which do not depend on the law: a smaller XLA program)
+    assert_close(*both(q, controller=psmc, weighted=False, bands=()), rtol=1e-9, atol=1e-12)
     # batched memberships: their count is the last axis of the caller's layout
     c = js.controllers.psmc(CAR)
     wide = c.replace(centres=jnp.zeros((2, 3, 2, 11)), widths=jnp.ones((2, 3, 2, 11)))
@@ -104,7 +105,7 @@ def test_a_tile_of_shared_constants_gives_what_a_tile_of_its_own_rows_gives(name
         out = run(m, u)
         return jnp.sum(out["heave_acc_rms"] + 1e-4 * out["force_rms"])
 
-    g_m, g_u = jax.grad(loss, argnums=(0, 1))(masses, u_max)
+    g_m, g_u = jax.jit(jax.grad(loss, argnums=(0, 1)))(masses, u_max)     # one program (not two, eager)
     assert float(np.abs(np.asarray(g_m)[0])) > 0
     same_in_both_tiles(g_m, "d/dm")
     same_in_both_tiles(g_u, "d/du_max")
