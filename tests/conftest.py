@@ -64,3 +64,4 @@ def _release_compiled_programs():
     if sys.platform.startswith("linux") and _mappings() > _MAX_MAPPINGS:
         jax.clear_caches()
         gc.collect()
+

@@ -83,8 +83,7 @@ def test_its_rollout_runs_on_xla_and_its_gradient_matches_finite_differences():
     pol = js.controllers.policy(CAR, key=1, hidden=(8,), output_scale=1.0)
     q = js.road.iso8608(jax.random.PRNGKey(0), "C", speed=20.0, duration=0.3, dt=DT)
 
-    @jax.jit
-    def loss(weights):
+    def loss(weights):     # not jitted: the finite differences rerun the rollout program of m below
         m = js.simulate_metrics(CAR, pol.replace(weights=weights), q, DT, bands=(), weighted=False)
         return m["heave_acc_rms"] + m["tyre_load_ratio"]
 
@@ -92,7 +91,7 @@ def test_its_rollout_runs_on_xla_and_its_gradient_matches_finite_differences():
     assert m["engine"] == "xla"
     with raises_naming(ValueError, "Policy"):
         js.simulate_metrics(CAR, pol, q, DT, bands=(), weighted=False, engine="native")
-    g = jax.grad(loss)(pol.weights)
+    g = jax.jit(jax.grad(loss))(pol.weights)
     direction = jax.random.normal(jax.random.PRNGKey(2), pol.weights.shape)
     h = 1e-6          # the damper's regularised square root curves sharply near rest: a small step
     fd = (loss(pol.weights + h * direction) - loss(pol.weights - h * direction)) / (2 * h)
@@ -224,13 +223,17 @@ def test_a_previewing_policy_runs_on_xla_and_its_gradient_matches_finite_differe
     q = js.road.iso8608(jax.random.PRNGKey(0), "C", speed=20.0, duration=0.3, dt=DT)
     run = lambda w: js.simulate_metrics(CAR, pol.replace(weights=w), q, DT, bands=(), weighted=False,  # noqa: E731
                                         speed=20.0)
-    loss = jax.jit(lambda w: run(w)["heave_acc_rms"] + run(w)["tyre_load_ratio"])
+    def loss(w):
+        m = run(w)
+        return m["heave_acc_rms"] + m["tyre_load_ratio"]
+
     assert run(pol.weights)["engine"] == "xla"
     with raises_naming(ValueError, "preview"):
         js.simulate_metrics(CAR, pol, q, DT, bands=(), weighted=False, speed=20.0, engine="native")
-    g = jax.grad(loss)(pol.weights)
+    g = jax.jit(jax.grad(loss))(pol.weights)
     h = 1e-6
     direction = jax.random.normal(jax.random.PRNGKey(2), pol.weights.shape)
+    # not jitted: the differences rerun the rollout program compiled above
     fd = (loss(pol.weights + h * direction) - loss(pol.weights - h * direction)) / (2 * h)
     np.testing.assert_allclose(float(g @ direction), float(fd), rtol=1e-4)
     # the weights that read the rear wheels' preview (first layer, the last inputs) reach the loss

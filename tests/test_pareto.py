@@ -204,12 +204,14 @@ def test_a_small_front_of_the_new_families_resumes_from_its_rows_and_refuses_ano
 
     recipe = _recipe(tmp_path, FRONT.replace("speeds = [15.0, 20.0]", "speeds = [20.0]"))
     out = str(tmp_path / "o")
-    first = pareto.run_pareto(recipe, out, bounds=(0.3,), progress=False)
-    assert [r["family"] for r in first] == ["preview_lqr_wheelbase", "policy_5m"]
+    # the previewing policy alone (its network reads the wheelbase and look-ahead preview; the recipe's
+    # families and their settings are the table test's above, with the optimisation stood in)
+    first = pareto.run_pareto(recipe, out, bounds=(0.3,), families=["policy_5m"], progress=False)
+    assert [r["family"] for r in first] == ["policy_5m"]
     assert all(np.isfinite(r["comfort_ratio"]) and r["force_rms"] > 0 for r in first)
     ckpt = os.path.join(out, "points", "policy_5m_tyre0.3", "checkpoint.npz")
     stamp = os.stat(ckpt).st_mtime_ns
-    assert pareto.run_pareto(recipe, out, bounds=(0.3,), progress=False) == first     # from the rows
+    assert pareto.run_pareto(recipe, out, bounds=(0.3,), families=["policy_5m"], progress=False) == first  # rows
     assert os.stat(ckpt).st_mtime_ns == stamp
     family = pareto.PARETO_FAMILIES["policy_5m"]
     monkeypatch.setitem(pareto.PARETO_FAMILIES, "policy_5m", family._replace(options={**family.options,
