@@ -1,6 +1,6 @@
 """Test configuration: float64 available everywhere (tests choose float32 explicitly); XLA programs
-compiled at LLVM level 1 (the suite is compile-bound), released after every test module, and kept
-on disk for the session."""
+compiled at LLVM level 1 (the suite is compile-bound), released when the process nears its limit
+of memory mappings, and kept on disk for the session."""
 
 import atexit
 import gc
@@ -13,8 +13,8 @@ import pytest
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 # a persistent compilation cache for this session (a fresh temporary directory, removed at exit,
-# unless one is configured): a program compiled again (in a later module, after the caches are
-# cleared below, or by a subprocess or notebook kernel, which inherit the environment) is loaded
+# unless one is configured): a program compiled again (after the caches are cleared near the
+# mapping limit below, or by a subprocess or notebook kernel, which inherit the environment) is loaded
 # from disk instead (a compile here costs seconds, a load a fraction of that)
 if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
     os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="jaxsusp-tests-jit-")

@@ -127,13 +127,19 @@ def test_float32_matches_xla_engine_to_rounding(passive32):
     assert_close(a, b, rtol=2e-3, atol=1e-9)
 
 
-@pytest.mark.slow
-def test_a_car_does_not_depend_on_batch_position_or_threads(passive32):
-    one, perm = passive32["one"], passive32["perm"]
+def assert_same_per_car(case, threads):
+    """Each car's metrics are bitwise those of the one-thread run, on ``threads`` threads and with the
+    batch permuted (``case["perm"]``)."""
+    one, perm = case["one"], case["perm"]
     for k in one:
         w = np.asarray(one[k])
-        np.testing.assert_array_equal(np.asarray(passive32["three"][k]), w, err_msg=k)
-        np.testing.assert_array_equal(np.asarray(passive32["permuted"][k]), w[perm], err_msg=k)
+        np.testing.assert_array_equal(np.asarray(case[threads][k]), w, err_msg=k)
+        np.testing.assert_array_equal(np.asarray(case["permuted"][k]), w[perm], err_msg=k)
+
+
+@pytest.mark.slow
+def test_a_car_does_not_depend_on_batch_position_or_threads(passive32):
+    assert_same_per_car(passive32, "three")
 
 
 @pytest.mark.slow
@@ -273,11 +279,7 @@ def test_psmc_float32_matches_xla_engine_to_rounding(psmc32):
 
 @pytest.mark.slow
 def test_psmc_car_does_not_depend_on_batch_position_or_threads(psmc32):
-    one, perm = psmc32["one"], psmc32["perm"]
-    for k in one:
-        w = np.asarray(one[k])
-        np.testing.assert_array_equal(np.asarray(psmc32["two"][k]), w, err_msg=k)
-        np.testing.assert_array_equal(np.asarray(psmc32["permuted"][k]), w[perm], err_msg=k)
+    assert_same_per_car(psmc32, "two")
 
 
 @pytest.mark.slow
